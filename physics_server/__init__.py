@@ -1,0 +1,1 @@
+"""Physics of elastic networks: model, energies, solvers, scenes, and the Zenoh physics server."""

@@ -1,0 +1,1 @@
+"""Supervisor: phase machine, halting, in-process training, CLI, bus runtime."""

@@ -1,0 +1,49 @@
+"""`clnet`: one console script, one module per subcommand.
+
+Each subcommand module exposes ``add_parser(subparsers) -> None`` (registering its parser
+with ``set_defaults(run=<callable(args) -> int>)``). Modules are imported only when
+needed, so `clnet --help` stays fast and a broken optional piece names itself.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+# subcommand name -> module that defines it
+SUBCOMMANDS = {
+    "scene": "supervisor.cmd_scene",
+    "relax": "supervisor.cmd_relax",
+    "train": "supervisor.cmd_train",
+    "bench": "supervisor.cmd_bench",
+}
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="clnet", description="Coupled learning in elastic networks.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, module_name in SUBCOMMANDS.items():
+        if only is not None and name != only:
+            sub.add_parser(name, help=f"(see clnet {name} --help)")
+            continue
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            continue  # subcommand not built yet
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = argv[0] if argv and argv[0] in SUBCOMMANDS else None
+    args = build_parser(command).parse_args(argv)
+    return int(args.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

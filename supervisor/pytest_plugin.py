@@ -1,0 +1,1 @@
+"""pytest plugin (entry point ``pytest11``): fixtures that run a clnet stack on one host."""
