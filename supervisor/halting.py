@@ -1,0 +1,148 @@
+"""Halting rules of a training run, checked after every step; the first that fires wins.
+
+- ``converged``:    every task's latest output error is below ``error_threshold``;
+- ``diverged``:     a non-finite error or update, or some edge's update has grown in
+                    magnitude over ``divergence_window`` consecutive steps of the same task
+                    while that task's error did not fall (the paper's buckled edge: it
+                    carries no force, yet the rule keeps lengthening it);
+- ``updates-zero``: the realised updates averaged over the last two steps are zero within
+                    ``zero_update_tol`` on every edge (the paper's rule: with alternating
+                    tasks the two updates can cancel; with a turnbuckle, no half-turn left);
+- ``step-limit``:   ``max_steps`` steps done.
+
+Pure: the caller feeds observations, nothing is read from a clock or a file.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Mapping, Optional, Sequence
+
+import numpy as np
+
+REASONS = ("converged", "diverged", "updates-zero", "step-limit")
+
+
+@dataclass(frozen=True)
+class HaltingRules:
+    """Thresholds; ``None`` switches a rule off (the step limit should always be set)."""
+
+    error_threshold: Optional[float] = None
+    max_steps: Optional[int] = None
+    zero_update_tol: Optional[float] = None
+    divergence_window: int = 4
+    divergence_fall: float = 0.05  # the error must fall by at least this fraction, or it "does not fall"
+
+    def __post_init__(self) -> None:
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.divergence_window < 2:
+            raise ValueError(f"divergence_window must be >= 2, got {self.divergence_window}")
+        for name in ("error_threshold", "zero_update_tol"):
+            value = getattr(self, name)
+            if value is not None and not (value >= 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+
+
+@dataclass(frozen=True)
+class HaltDecision:
+    """Why a run stopped: ``reason`` is one of REASONS, ``message`` says it for people."""
+
+    reason: str
+    message: str
+    step: int
+    edges: tuple[int, ...] = ()
+
+    def as_dict(self) -> dict:
+        return {"reason": self.reason, "message": self.message, "step": self.step,
+                "edges": list(self.edges)}
+
+
+@dataclass
+class _TaskHistory:
+    errors: list[float] = field(default_factory=list)
+    updates: list[np.ndarray] = field(default_factory=list)
+
+
+class Halting:
+    """Accumulates per-step observations and applies ``HaltingRules``."""
+
+    def __init__(self, rules: HaltingRules, edges: Sequence[int], tasks: Sequence[str]):
+        self.rules = rules
+        self.edges = tuple(int(e) for e in edges)
+        self.tasks = tuple(tasks)
+        self._updates: list[np.ndarray] = []
+        self._by_task: dict[str, _TaskHistory] = {}
+
+    def observe(self, step: int, task: str, errors: Mapping[str, float], update: Sequence[float],
+                slack: Sequence[int] = ()) -> Optional[HaltDecision]:
+        """Record step ``step`` (task trained, latest error of every task, realised dL per
+        edge in roster order, slack edges) and return a decision, or None to go on."""
+        u = np.asarray(update, dtype=float).reshape(-1)
+        if u.shape != (len(self.edges),):
+            raise ValueError(f"update: expected {len(self.edges)} values, got {u.shape[0]}")
+        if task not in self.tasks:
+            raise ValueError(f"task {task!r} is not one of {list(self.tasks)}")
+        history = self._by_task.setdefault(task, _TaskHistory())
+        history.errors.append(float(errors[task]))
+        history.updates.append(u)
+        self._updates.append(u)
+        for check in (self._nonfinite, self._converged, self._diverged, self._zero, self._limit):
+            decision = check(step, task, errors, u, tuple(int(e) for e in slack))
+            if decision is not None:
+                return decision
+        return None
+
+    # --- the rules -------------------------------------------------------------------------
+    def _nonfinite(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
+        bad = [name for name, e in errors.items() if not math.isfinite(e)]
+        if bad or not np.all(np.isfinite(u)):
+            what = f"error of task(s) {bad}" if bad else "update"
+            return HaltDecision("diverged", f"non-finite {what} at step {step}", step)
+        return None
+
+    def _converged(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
+        threshold = self.rules.error_threshold
+        if threshold is None or any(t not in errors for t in self.tasks):
+            return None  # a task not measured yet cannot count as learned
+        if all(errors[t] < threshold for t in self.tasks):
+            shown = ", ".join(f"{name} {e:.3g}" for name, e in errors.items())
+            return HaltDecision("converged", f"every task's error is below {threshold:g} ({shown})", step)
+        return None
+
+    def _diverged(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
+        w = self.rules.divergence_window
+        history = self._by_task[task]
+        if len(history.updates) < w:
+            return None
+        mags = np.abs(np.array(history.updates[-w:]))          # (w, edges)
+        growing = np.all(np.diff(mags, axis=0) > 0, axis=0)
+        floor = self.rules.zero_update_tol or 0.0
+        growing &= mags[-1] > floor
+        errs = history.errors[-w:]
+        not_falling = errs[-1] > (1.0 - self.rules.divergence_fall) * errs[0]
+        if not (np.any(growing) and not_falling):
+            return None
+        grown = tuple(self.edges[i] for i in np.flatnonzero(growing))
+        slack_grown = [e for e in grown if e in slack]
+        note = f"; slack: {slack_grown}" if slack_grown else ""
+        return HaltDecision(
+            "diverged",
+            f"updates of edge(s) {list(grown)} grew over {w} steps of task {task!r} "
+            f"({mags[0, growing].max():.3g} -> {mags[-1, growing].max():.3g}) while its error "
+            f"did not fall ({errs[0]:.3g} -> {errs[-1]:.3g}){note}", step, grown)
+
+    def _zero(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
+        tol = self.rules.zero_update_tol
+        if tol is None or len(self._updates) < 2:
+            return None
+        mean = 0.5 * (self._updates[-1] + self._updates[-2])
+        if float(np.max(np.abs(mean), initial=0.0)) <= tol:
+            return HaltDecision("updates-zero", f"updates averaged to zero over steps {step - 1}-{step} "
+                                f"(within {tol:g} on every edge)", step)
+        return None
+
+    def _limit(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
+        if self.rules.max_steps is not None and step >= self.rules.max_steps:
+            return HaltDecision("step-limit", f"step limit of {self.rules.max_steps} reached", step)
+        return None
