@@ -1,0 +1,604 @@
+"""The clnet wire protocol, sans I/O: schema version, messages, msgpack codec, key expressions.
+
+Every message is a frozen dataclass validated on construction, so an invalid message cannot
+exist in memory: ``to_wire()`` gives its msgpack bytes and :func:`decode` turns bytes back
+into a message or raises a :class:`~edge_agent.errors.ProtocolError` naming the problem.
+The format is specified in PROTOCOL.md (top level); this module is its reference
+implementation and imports only the standard library and msgpack.
+"""
+from __future__ import annotations
+
+import math
+import re
+import sys
+from array import array
+from dataclasses import dataclass, fields
+from typing import Any, Callable, ClassVar, Iterable, Mapping, Optional, TypeVar
+
+import msgpack
+
+from edge_agent.errors import (
+    InvalidId,
+    MalformedMessage,
+    Oversized,
+    ProtocolError,
+    RefusedError,
+    UnknownKind,
+    WrongRun,
+    WrongVersion,
+)
+
+SCHEMA_VERSION = 1
+# Per-edge messages are about 100 bytes; the default limit leaves room and refuses floods.
+MAX_MESSAGE_BYTES = 1 << 16
+# Receivers of RelaxDone and Batch (whole-network arrays) pass this limit explicitly.
+MAX_BULK_BYTES = 1 << 26
+MAX_NAME_CHARS = 128
+MAX_TEXT_CHARS = 4096
+_MAX_EXACT_INT = 2**53  # ints given for float fields must convert exactly
+_MAX_STEP = 2**63 - 1
+
+PHASES = ("free", "clamped")
+
+Validator = Callable[[str, Any], Any]
+
+
+class Reason:
+    """Reason codes carried by :class:`Refused` (stable strings; the text explains)."""
+
+    NOT_CONFIGURED = "not_configured"
+    WRONG_RUN = "wrong_run"
+    WRONG_EDGE = "wrong_edge"
+    STALE_STEP = "stale_step"
+    NO_FREE_LENGTH = "no_free_length"
+    BAD_VALUE = "bad_value"
+    BUSY = "busy"
+    UNEXPECTED_KIND = "unexpected_kind"
+
+    ALL = (NOT_CONFIGURED, WRONG_RUN, WRONG_EDGE, STALE_STEP, NO_FREE_LENGTH, BAD_VALUE, BUSY,
+           UNEXPECTED_KIND)
+
+
+# ---------------------------------------------------------------- field validators
+def _type_name(value: Any) -> str:
+    return "nil" if value is None else type(value).__name__
+
+
+def _count(where: str, value: Any) -> int:
+    if type(value) is not int:
+        raise MalformedMessage(f"{where} must be an integer, got {_type_name(value)}")
+    if not 0 <= value <= _MAX_STEP:
+        raise MalformedMessage(f"{where} must be in [0, 2^63), got {value}")
+    return value
+
+
+def _float(where: str, value: Any) -> float:
+    if type(value) is int:
+        if abs(value) > _MAX_EXACT_INT:
+            raise MalformedMessage(f"{where} integer {value} is too large to be a float")
+        return float(value)
+    if type(value) is not float:
+        raise MalformedMessage(f"{where} must be a float, got {_type_name(value)}")
+    if not math.isfinite(value):
+        raise MalformedMessage(f"{where} must be finite, got {value}")
+    return value
+
+
+def _bool(where: str, value: Any) -> bool:
+    if type(value) is not bool:
+        raise MalformedMessage(f"{where} must be a boolean, got {_type_name(value)}")
+    return value
+
+
+def _text(where: str, value: Any) -> str:
+    if type(value) is not str:
+        raise MalformedMessage(f"{where} must be a string, got {_type_name(value)}")
+    if len(value) > MAX_TEXT_CHARS:
+        raise MalformedMessage(f"{where} is longer than {MAX_TEXT_CHARS} characters")
+    return value
+
+
+def _name(where: str, value: Any) -> str:
+    if type(value) is not str:
+        raise MalformedMessage(f"{where} must be a string, got {_type_name(value)}")
+    if not 1 <= len(value) <= MAX_NAME_CHARS:
+        raise MalformedMessage(f"{where} must have 1 to {MAX_NAME_CHARS} characters, got {len(value)}")
+    return value
+
+
+def _ident(where: str, value: Any) -> str:
+    if type(value) is not str:
+        raise MalformedMessage(f"{where} must be a string, got {_type_name(value)}")
+    try:
+        return check_id(value, where)
+    except InvalidId as exc:
+        raise MalformedMessage(str(exc)) from None
+
+
+def _phase(where: str, value: Any) -> str:
+    if value not in PHASES or type(value) is not str:
+        raise MalformedMessage(f"{where} must be one of {PHASES}, got {value!r}")
+    return value
+
+
+def _reason(where: str, value: Any) -> str:
+    if type(value) is not str or value not in Reason.ALL:
+        raise MalformedMessage(f"{where} must be one of {Reason.ALL}, got {value!r}")
+    return value
+
+
+def _optional(inner: Validator) -> Validator:
+    def check(where: str, value: Any) -> Any:
+        return None if value is None else inner(where, value)
+
+    return check
+
+
+def _primitive(where: str, value: Any) -> Any:
+    if value is None or type(value) in (bool, str, int, bytes):
+        return value
+    if type(value) is float:
+        return _float(where, value)
+    raise MalformedMessage(f"{where} must be nil, bool, int, float, str or bytes, got {_type_name(value)}")
+
+
+def _primitive_map(where: str, value: Any) -> dict:
+    if not isinstance(value, Mapping):
+        raise MalformedMessage(f"{where} must be a map, got {_type_name(value)}")
+    out = {}
+    for key, item in value.items():
+        _name(f"{where} key", key)
+        out[key] = _primitive(f"{where}[{key!r}]", item)
+    return out
+
+
+# ---------------------------------------------------------------- messages
+M = TypeVar("M", bound="Message")
+KINDS: dict[str, type["Message"]] = {}
+
+
+def _register(kind: str, phase: str) -> Callable[[type[M]], type[M]]:
+    def wrap(cls: type[M]) -> type[M]:
+        cls.KIND = kind
+        cls.PHASE = phase
+        names = {f.name for f in fields(cls)}
+        assert names == set(cls.SPEC) | {"run", "step"}, f"{cls.__name__}: SPEC does not match fields"
+        KINDS[kind] = cls
+        return cls
+
+    return wrap
+
+
+@dataclass(frozen=True, kw_only=True)
+class Message:
+    """Fields every message carries: ``run`` (an id) and ``step`` (0 before the first step).
+
+    On the wire the map also holds ``v`` (SCHEMA_VERSION) and ``kind`` (the class's KIND).
+    ``PHASE`` names the phase the kind belongs to ("configure", "free", "clamped", "control").
+    """
+
+    KIND: ClassVar[str] = ""
+    PHASE: ClassVar[str] = ""
+    SPEC: ClassVar[dict[str, Validator]] = {}
+
+    run: str
+    step: int
+
+    def __post_init__(self) -> None:
+        where = self.KIND or type(self).__name__
+        object.__setattr__(self, "run", _ident(f"{where}.run", self.run))
+        object.__setattr__(self, "step", _count(f"{where}.step", self.step))
+        for name, check in self.SPEC.items():
+            value = check(f"{where}.{name}", getattr(self, name))
+            object.__setattr__(self, name, value)
+
+    def to_map(self) -> dict:
+        """The message as a msgpack-ready map (string keys, primitive values)."""
+        out: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": self.KIND, "run": self.run, "step": self.step}
+        for name in self.SPEC:
+            out[name] = getattr(self, name)
+        return out
+
+    def to_wire(self) -> bytes:
+        return msgpack.packb(self.to_map(), use_bin_type=True)
+
+    @classmethod
+    def _from_fields(cls: type[M], values: dict) -> M:
+        return cls(**values)
+
+
+@_register("configure", "configure")
+@dataclass(frozen=True, kw_only=True)
+class Configure(Message):
+    """supervisor -> agent: parameters of the edge, and where to put its turnbuckle."""
+
+    SPEC = {"edge": _ident, "alpha": _float, "L": _float, "L_min": _float, "L_max": _float,
+            "quantum": _float}
+    edge: str
+    alpha: float
+    L: float
+    L_min: float
+    L_max: float
+    quantum: float
+
+
+@_register("configured", "configure")
+@dataclass(frozen=True, kw_only=True)
+class Configured(Message):
+    """agent -> supervisor: configured; ``L`` is where the actuator actually is."""
+
+    SPEC = {"edge": _ident, "L": _float}
+    edge: str
+    L: float
+
+
+@_register("free", "free")
+@dataclass(frozen=True, kw_only=True)
+class FreeLength(Message):
+    """physics -> agent: the edge's length ``s`` in the relaxed free state of (step, task)."""
+
+    SPEC = {"task": _name, "edge": _ident, "s": _float}
+    task: str
+    edge: str
+    s: float
+
+
+@_register("free_ack", "free")
+@dataclass(frozen=True, kw_only=True)
+class FreeAck(Message):
+    """agent -> physics: the free length is in memory (echoed so the sender can check)."""
+
+    SPEC = {"task": _name, "edge": _ident, "s": _float}
+    task: str
+    edge: str
+    s: float
+
+
+@_register("clamped", "clamped")
+@dataclass(frozen=True, kw_only=True)
+class ClampedLength(Message):
+    """physics -> agent: the edge's length ``s`` in the relaxed clamped state of (step, task)."""
+
+    SPEC = {"task": _name, "edge": _ident, "s": _float}
+    task: str
+    edge: str
+    s: float
+
+
+@_register("actuated", "clamped")
+@dataclass(frozen=True, kw_only=True)
+class Actuated(Message):
+    """agent -> physics: the rule was applied; ``L`` is where the actuator actually is.
+
+    ``dL_requested`` = alpha (s_C - s_F) before any limit; ``dL_done`` = L after - L before;
+    ``saturated``: the request left [L_min, L_max] and was limited to it. A quantised
+    actuator may give ``dL_done == 0`` with ``dL_requested != 0``: learning has stalled.
+    """
+
+    SPEC = {"task": _name, "edge": _ident, "L": _float, "dL_requested": _float,
+            "dL_done": _float, "saturated": _bool}
+    task: str
+    edge: str
+    L: float
+    dL_requested: float
+    dL_done: float
+    saturated: bool
+
+
+@_register("refused", "control")
+@dataclass(frozen=True, kw_only=True)
+class Refused(Message):
+    """agent -> sender: the message (of kind ``about``, at ``step``) made no sense; nothing changed."""
+
+    SPEC = {"edge": _ident, "about": _name, "reason": _reason, "text": _text}
+    edge: str
+    about: str
+    reason: str
+    text: str
+
+    def raise_error(self) -> None:
+        raise RefusedError(self.reason, f"edge {self.edge}, {self.about} at step {self.step}: {self.text}")
+
+
+@_register("state", "control")
+@dataclass(frozen=True, kw_only=True)
+class AgentState(Message):
+    """agent -> world: what the agent holds. ``step`` is the last completed step.
+
+    ``L`` is nil before Configure; ``pending_step``/``pending_task`` name the free length in
+    memory (nil when none).
+    """
+
+    SPEC = {"edge": _ident, "configured": _bool, "L": _optional(_float),
+            "pending_step": _optional(_count), "pending_task": _optional(_name)}
+    edge: str
+    configured: bool
+    L: Optional[float]
+    pending_step: Optional[int]
+    pending_task: Optional[str]
+
+
+@_register("relax_request", "control")
+@dataclass(frozen=True, kw_only=True)
+class RelaxRequest(Message):
+    """supervisor -> physics: relax the ``phase`` state of (step, task) and deliver the lengths.
+
+    ``eta`` is the nudge (ignored for the free phase), ``ftol`` the fmax to reach, ``method``
+    the solver ("auto", "newton", ...). ``options``: further solver options (primitives).
+    """
+
+    SPEC = {"task": _name, "phase": _phase, "eta": _float, "ftol": _float, "method": _name,
+            "options": _primitive_map}
+    task: str
+    phase: str
+    eta: float
+    ftol: float
+    method: str
+    options: dict
+
+
+@_register("relax_done", "control")
+@dataclass(frozen=True, kw_only=True)
+class RelaxDone(Message):
+    """physics -> supervisor: the ``phase`` state of (step, task) is relaxed and every agent answered.
+
+    ``success`` is False when the solve failed or agents did not answer (``message`` says
+    which, naming the edges). ``data``: metrics and arrays (packed float64, see pack_f64).
+    """
+
+    SPEC = {"task": _name, "phase": _phase, "success": _bool, "fmax": _float, "energy": _float,
+            "nit": _count, "message": _text, "data": _primitive_map}
+    task: str
+    phase: str
+    success: bool
+    fmax: float
+    energy: float
+    nit: int
+    message: str
+    data: dict
+
+
+@_register("halt", "control")
+@dataclass(frozen=True, kw_only=True)
+class Halt(Message):
+    """supervisor -> everyone: the run is over after ``step``; ``reason`` says why."""
+
+    SPEC = {"reason": _text}
+    reason: str
+
+
+def _items(where: str, value: Any) -> tuple:
+    if not isinstance(value, (list, tuple)):
+        raise MalformedMessage(f"{where} must be an array, got {_type_name(value)}")
+    for i, item in enumerate(value):
+        if not isinstance(item, Message) or isinstance(item, Batch):
+            raise MalformedMessage(f"{where}[{i}] must be a message other than a batch, got {_type_name(item)}")
+    return tuple(value)
+
+
+@_register("batch", "control")
+@dataclass(frozen=True, kw_only=True)
+class Batch(Message):
+    """Many per-edge messages of one (run, step) in one payload, for a group of agents in one
+    process; the reply to a batch is a batch of the replies, in the same order."""
+
+    SPEC = {"items": _items}
+    items: tuple
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for i, item in enumerate(self.items):
+            if item.run != self.run or item.step != self.step:
+                raise MalformedMessage(
+                    f"batch.items[{i}] is for run {item.run!r} step {item.step}, "
+                    f"the batch for run {self.run!r} step {self.step}")
+
+    def to_map(self) -> dict:
+        out = super().to_map()
+        out["items"] = [item.to_map() for item in self.items]
+        return out
+
+    @classmethod
+    def _from_fields(cls, values: dict) -> "Batch":
+        raw = values["items"]
+        if not isinstance(raw, list):
+            raise MalformedMessage(f"batch.items must be an array, got {_type_name(raw)}")
+        items = tuple(_from_map(item, f"batch.items[{i}]") for i, item in enumerate(raw))
+        return cls(**{**values, "items": items})
+
+
+def phase_of(message: Message) -> str:
+    """The phase a message belongs to: its kind's PHASE, or its own ``phase`` field."""
+    return getattr(message, "phase", message.PHASE) if message.PHASE == "control" else message.PHASE
+
+
+# ---------------------------------------------------------------- codec
+def _from_map(obj: Any, where: str) -> Message:
+    if not isinstance(obj, dict):
+        raise MalformedMessage(f"{where} must be a msgpack map, got {_type_name(obj)}")
+    if "v" not in obj:
+        raise MalformedMessage(f"{where} has no field 'v' (schema version)")
+    version = obj["v"]
+    if type(version) is not int:
+        raise MalformedMessage(f"{where}.v must be an integer, got {_type_name(version)}")
+    if version != SCHEMA_VERSION:
+        raise WrongVersion(f"{where} has schema version {version}; this receiver speaks {SCHEMA_VERSION}")
+    kind = obj.get("kind")
+    if type(kind) is not str:
+        raise MalformedMessage(f"{where}.kind must be a string, got {_type_name(kind)}")
+    cls = KINDS.get(kind)
+    if cls is None:
+        raise UnknownKind(f"{where} has unknown kind {kind!r}; known kinds: {', '.join(sorted(KINDS))}")
+    expected = {"run", "step", *cls.SPEC}
+    present = set(obj) - {"v", "kind"}
+    missing = sorted(expected - present)
+    if missing:
+        raise MalformedMessage(f"{kind} message lacks field(s) {', '.join(missing)}")
+    unknown = sorted(str(k) for k in present - expected)
+    if unknown:
+        raise MalformedMessage(f"{kind} message has unknown field(s) {', '.join(unknown)}")
+    return cls._from_fields({name: obj[name] for name in expected})
+
+
+def decode(data: bytes, *, run: Optional[str] = None, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
+    """Bytes -> message. Refuses oversized, malformed, wrong-version and (if ``run`` given) wrong-run payloads."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MalformedMessage(f"payload must be bytes, got {_type_name(data)}")
+    size = len(data)
+    if size > max_bytes:
+        raise Oversized(f"payload of {size} bytes exceeds the limit of {max_bytes} bytes")
+    try:
+        obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True)
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:
+        raise MalformedMessage(f"payload is not one msgpack object ({type(exc).__name__}: {exc})") from None
+    message = _from_map(obj, "message")
+    if run is not None and message.run != run:
+        raise WrongRun(f"{message.KIND} message is for run {message.run!r}, this receiver is in run {run!r}")
+    return message
+
+
+def expect(reply: Message, cls: type[M]) -> M:
+    """For in-process callers: the reply as ``cls``; a Refused raises RefusedError."""
+    if isinstance(reply, Refused):
+        reply.raise_error()
+    if not isinstance(reply, cls):
+        raise ProtocolError(f"expected a {cls.KIND} reply, got {reply.KIND}")
+    return reply
+
+
+# ---------------------------------------------------------------- packed arrays
+def pack_f64(values: Iterable[float]) -> bytes:
+    """Floats -> little-endian float64 bytes (for arrays in RelaxDone.data / options)."""
+    packed = array("d", values)
+    if sys.byteorder == "big":
+        packed.byteswap()
+    return packed.tobytes()
+
+
+def unpack_f64(data: bytes) -> array:
+    """Little-endian float64 bytes -> array('d'). Length must be a multiple of 8."""
+    if len(data) % 8:
+        raise MalformedMessage(f"packed float64 array of {len(data)} bytes is not a multiple of 8")
+    out = array("d")
+    out.frombytes(bytes(data))
+    if sys.byteorder == "big":
+        out.byteswap()
+    return out
+
+
+# ---------------------------------------------------------------- key expressions
+ROOT = "clnet"
+EDGE_CHANNELS = ("configure", "free", "clamped", "reply", "state")
+_ID_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+
+
+def check_id(value: str, what: str = "id") -> str:
+    """A run, edge or group id: 1-64 characters from [A-Za-z0-9_.-] (a safe Zenoh key chunk)."""
+    if type(value) is not str:
+        raise InvalidId(f"{what} must be a string, got {_type_name(value)}")
+    if not _ID_RE.fullmatch(value):
+        raise InvalidId(f"{what} {value!r} is not 1-64 characters from A-Z a-z 0-9 _ . - "
+                        "(no '/', '*', '$', '?', '#', spaces, empty)")
+    return value
+
+
+def run_prefix(run: str) -> str:
+    return f"{ROOT}/{check_id(run, 'run')}"
+
+
+def edge_key(run: str, edge: str, channel: str) -> str:
+    if channel not in EDGE_CHANNELS:
+        raise InvalidId(f"edge channel must be one of {EDGE_CHANNELS}, got {channel!r}")
+    return f"{run_prefix(run)}/edge/{check_id(edge, 'edge')}/{channel}"
+
+
+def configure_key(run: str, edge: str) -> str:
+    return edge_key(run, edge, "configure")
+
+
+def free_key(run: str, edge: str) -> str:
+    return edge_key(run, edge, "free")
+
+
+def clamped_key(run: str, edge: str) -> str:
+    return edge_key(run, edge, "clamped")
+
+
+def reply_key(run: str, edge: str) -> str:
+    return edge_key(run, edge, "reply")
+
+
+def state_key(run: str, edge: str) -> str:
+    return edge_key(run, edge, "state")
+
+
+def edge_pattern(run: str, channel: str) -> str:
+    """Every edge's key on one channel, e.g. ``clnet/<run>/edge/*/reply``."""
+    if channel not in EDGE_CHANNELS:
+        raise InvalidId(f"edge channel must be one of {EDGE_CHANNELS}, got {channel!r}")
+    return f"{run_prefix(run)}/edge/*/{channel}"
+
+
+def parse_edge_key(key: str) -> tuple[str, str, str]:
+    """``clnet/<run>/edge/<edge>/<channel>`` -> (run, edge, channel)."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != ROOT or parts[2] != "edge" or parts[4] not in EDGE_CHANNELS:
+        raise InvalidId(f"{key!r} is not an edge key clnet/<run>/edge/<edge>/<channel>")
+    return check_id(parts[1], "run"), check_id(parts[3], "edge"), parts[4]
+
+
+def agent_token(run: str, edge: str) -> str:
+    """Liveliness token an agent declares while it holds ``edge``."""
+    return f"{run_prefix(run)}/agents/{check_id(edge, 'edge')}"
+
+
+def agents_pattern(run: str) -> str:
+    return f"{run_prefix(run)}/agents/*"
+
+
+def parse_agent_token(key: str) -> tuple[str, str]:
+    """``clnet/<run>/agents/<edge>`` -> (run, edge)."""
+    parts = str(key).split("/")
+    if len(parts) != 4 or parts[0] != ROOT or parts[2] != "agents":
+        raise InvalidId(f"{key!r} is not an agent token clnet/<run>/agents/<edge>")
+    return check_id(parts[1], "run"), check_id(parts[3], "edge")
+
+
+def physics_token(run: str) -> str:
+    return f"{run_prefix(run)}/alive/physics"
+
+
+def supervisor_token(run: str) -> str:
+    return f"{run_prefix(run)}/alive/supervisor"
+
+
+def relax_key(run: str) -> str:
+    """The physics server's queryable: RelaxRequest in, RelaxDone out."""
+    return f"{run_prefix(run)}/physics/relax"
+
+
+def control_key(run: str) -> str:
+    """Broadcast of Halt (supervisor -> everyone)."""
+    return f"{run_prefix(run)}/control"
+
+
+def group_key(run: str, group: str) -> str:
+    """Batches for a group of agents served by one process."""
+    return f"{run_prefix(run)}/group/{check_id(group, 'group')}/batch"
+
+
+def group_member_token(run: str, group: str, edge: str) -> str:
+    """Liveliness token declaring that ``edge`` is served by ``group`` (beside its agent token)."""
+    return f"{run_prefix(run)}/members/{check_id(group, 'group')}/{check_id(edge, 'edge')}"
+
+
+def group_members_pattern(run: str) -> str:
+    return f"{run_prefix(run)}/members/*/*"
+
+
+def parse_group_member_token(key: str) -> tuple[str, str, str]:
+    """``clnet/<run>/members/<group>/<edge>`` -> (run, group, edge)."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != ROOT or parts[2] != "members":
+        raise InvalidId(f"{key!r} is not a member token clnet/<run>/members/<group>/<edge>")
+    return check_id(parts[1], "run"), check_id(parts[3], "group"), check_id(parts[4], "edge")
