@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Mapping, Optional, Sequence
+from typing import Hashable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -51,7 +51,7 @@ class HaltDecision:
     reason: str
     message: str
     step: int
-    edges: tuple[int, ...] = ()
+    edges: tuple[Hashable, ...] = ()
 
     def as_dict(self) -> dict:
         return {"reason": self.reason, "message": self.message, "step": self.step,
@@ -67,15 +67,15 @@ class _TaskHistory:
 class Halting:
     """Accumulates per-step observations and applies ``HaltingRules``."""
 
-    def __init__(self, rules: HaltingRules, edges: Sequence[int], tasks: Sequence[str]):
+    def __init__(self, rules: HaltingRules, edges: Sequence[Hashable], tasks: Sequence[str]):
         self.rules = rules
-        self.edges = tuple(int(e) for e in edges)
+        self.edges = tuple(edges)
         self.tasks = tuple(tasks)
         self._updates: list[np.ndarray] = []
         self._by_task: dict[str, _TaskHistory] = {}
 
     def observe(self, step: int, task: str, errors: Mapping[str, float], update: Sequence[float],
-                slack: Sequence[int] = ()) -> Optional[HaltDecision]:
+                slack: Sequence[Hashable] = ()) -> Optional[HaltDecision]:
         """Record step ``step`` (task trained, latest error of every task, realised dL per
         edge in roster order, slack edges) and return a decision, or None to go on."""
         u = np.asarray(update, dtype=float).reshape(-1)
@@ -88,7 +88,7 @@ class Halting:
         history.updates.append(u)
         self._updates.append(u)
         for check in (self._nonfinite, self._converged, self._diverged, self._zero, self._limit):
-            decision = check(step, task, errors, u, tuple(int(e) for e in slack))
+            decision = check(step, task, errors, u, tuple(slack))
             if decision is not None:
                 return decision
         return None

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import Mapping, Optional, Sequence
+from typing import Hashable, Mapping, Optional, Sequence
 
 
 class PhaseError(RuntimeError):
@@ -65,8 +65,8 @@ class StepPlan:
 class PhaseMachine:
     """Phases and barriers of the learning steps of one run over a fixed roster of edges."""
 
-    def __init__(self, edges: Sequence[int], schedule: TaskSchedule, first_step: int = 1):
-        roster = [int(e) for e in edges]
+    def __init__(self, edges: Sequence[Hashable], schedule: TaskSchedule, first_step: int = 1):
+        roster = list(edges)  # edge ids: the protocol's strings, or ints
         if not roster:
             raise ValueError("PhaseMachine: the roster of edges is empty")
         if len(set(roster)) != len(roster):
@@ -80,20 +80,20 @@ class PhaseMachine:
         self.step = first_step - 1          # the last step begun (0: none yet)
         self.task: Optional[str] = None
         self.halt_reason: Optional[str] = None
-        self._acked: set[int] = set()
-        self._reached: dict[int, float] = {}
+        self._acked: set[Hashable] = set()
+        self._reached: dict[Hashable, float] = {}
 
     # --- queries -------------------------------------------------------------------------
     @property
-    def roster(self) -> tuple[int, ...]:
+    def roster(self) -> tuple[Hashable, ...]:
         return self._order
 
     @property
-    def acknowledged(self) -> frozenset[int]:
+    def acknowledged(self) -> frozenset[Hashable]:
         return frozenset(self._acked)
 
     @property
-    def pending(self) -> tuple[int, ...]:
+    def pending(self) -> tuple[Hashable, ...]:
         """Edges the current barrier still waits for (in roster order)."""
         if self.phase is Phase.FREE:
             return tuple(e for e in self._order if e not in self._acked)
@@ -110,7 +110,7 @@ class PhaseMachine:
         return self.phase is Phase.CLAMPED and len(self._reached) == len(self._roster)
 
     @property
-    def reached(self) -> Mapping[int, float]:
+    def reached(self) -> Mapping[Hashable, float]:
         """Edge id -> turnbuckle length reached in this step's update."""
         return dict(self._reached)
 
@@ -125,7 +125,7 @@ class PhaseMachine:
         self._reached = {}
         return StepPlan(step, task)
 
-    def ack_free(self, step: int, edge: int) -> bool:
+    def ack_free(self, step: int, edge: Hashable) -> bool:
         """An agent recorded its free length. True if new, False for a repeat (ignored)."""
         self._expect(Phase.FREE, "ack_free")
         edge = self._check(step, edge, "free acknowledgement")
@@ -142,7 +142,7 @@ class PhaseMachine:
                              f"by edges {list(self.pending)}")
         self.phase = Phase.CLAMPED
 
-    def record_update(self, step: int, edge: int, L: float) -> bool:
+    def record_update(self, step: int, edge: Hashable, L: float) -> bool:
         """An agent reports the length it reached. True if new, False for an identical repeat."""
         self._expect(Phase.CLAMPED, "record_update")
         edge = self._check(step, edge, "update")
@@ -157,7 +157,7 @@ class PhaseMachine:
         self._reached[edge] = L
         return True
 
-    def begin_update(self) -> dict[int, float]:
+    def begin_update(self) -> dict[Hashable, float]:
         """CLAMPED -> UPDATE, once every agent has reported; returns edge -> L reached."""
         self._expect(Phase.CLAMPED, "begin_update")
         if not self.update_complete:
@@ -190,11 +190,10 @@ class PhaseMachine:
             raise PhaseError(f"{event} needs phase {phase.value}, but the machine is in "
                              f"{self.phase.value}{extra} at step {self.step}")
 
-    def _check(self, step: int, edge: int, what: str) -> int:
+    def _check(self, step: int, edge: Hashable, what: str) -> Hashable:
         if int(step) != self.step:
             raise PhaseError(f"{what} from edge {edge} for step {step}, but the current step is "
                              f"{self.step} ({'stale' if step < self.step else 'from the future'})")
-        edge = int(edge)
         if edge not in self._roster:
             raise PhaseError(f"{what} from edge {edge}, which is not in the roster")
         return edge

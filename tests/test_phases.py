@@ -186,3 +186,14 @@ def test_first_step_resumes_numbering():
     plan = m.begin_step()
     assert (plan.step, plan.task) == (4, "b")
     assert copy.copy(m.roster) == EDGES
+
+
+def test_protocol_string_ids_work_as_edges():
+    m = PhaseMachine(("0", "4"), TaskSchedule(("t",)))
+    m.begin_step()
+    m.ack_free(1, "4")
+    with pytest.raises(PhaseError, match="not in the roster"):
+        m.ack_free(1, 4)  # an int is not the string id
+    m.ack_free(1, "0")
+    m.begin_clamped()
+    assert m.pending == ("0", "4")
