@@ -26,6 +26,7 @@ class RelaxResult:
     min_eigenvalue : smallest eigenvalue of the reduced true Hessian, when computed
     slack_edges : indices of tension-only edges that are slack at x
     chosen_by : why this method ran (set by `auto`)
+    certify_s : wall time of the minimum check (not included in wall_s)
     """
 
     x: np.ndarray
@@ -43,6 +44,7 @@ class RelaxResult:
     min_eigenvalue: Optional[float] = None
     slack_edges: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     chosen_by: str = ""
+    certify_s: float = 0.0
 
     def summary(self) -> dict:
         """JSON-ready scalars (no arrays)."""
@@ -54,6 +56,7 @@ class RelaxResult:
             "is_minimum": None if self.is_minimum is None else bool(self.is_minimum),
             "min_eigenvalue": None if self.min_eigenvalue is None else float(self.min_eigenvalue),
             "slack_edges": [int(e) for e in self.slack_edges], "chosen_by": self.chosen_by,
+            "certify_s": float(self.certify_s),
         }
 
 
@@ -65,4 +68,6 @@ MESSAGES = {
     "stalled": "not converged: no progress possible at machine precision",
     "floppy": "failed: network is floppy (zero modes on free DOFs)",
     "diverged": "failed: energy grew without bound (time step too large?)",
+    "saddle": "converged to a saddle point, not a minimum (reduced Hessian has a negative eigenvalue)",
+    "orientation": "failed: 1-D edge orientations kept changing (energy not quadratic here)",
 }

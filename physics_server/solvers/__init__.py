@@ -1,0 +1,76 @@
+"""One front door for relaxation: ``relax(net, hold, method=...)`` -> RelaxResult.
+
+Methods: "linear" (exact, 1-D linear springs), "newton" (default in 2-D/3-D), "fire"
+(FIRE 2.0, the paper's method), "lbfgs" (scipy L-BFGS-B); "auto" picks and says why in
+``result.chosen_by``. Convergence is always judged by fmax, the largest per-node force norm
+over the free DOFs (ASE's test), against ``ftol``.
+
+Options common to every method:
+  certify : "auto" (default), True/"full", "inertia" or False. Checks whether the end point
+            is a minimum from the reduced true Hessian (``is_minimum``, ``min_eigenvalue``):
+            "full" gives the smallest eigenvalue too; "inertia" only the LDL^T signs (one
+            sparse factorisation); "auto" is "full" up to 20,000 free DOFs, else "inertia".
+            A zero mode (floppy network) makes the result fail with the floppy message.
+            Its time is reported in ``certify_s``, apart from ``wall_s``.
+Method options are listed in each module's OPTIONS; an unknown option raises SolverError.
+"""
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+from ..energy import Energy
+from ..errors import SolverError
+from ..network import Hold, Network
+from . import fire, lbfgs, linear, newton
+from .problem import make_problem
+from .result import MESSAGES, RelaxResult
+
+__all__ = ["relax", "RelaxResult", "METHODS", "MESSAGES", "default_method"]
+
+_MODULES = {"linear": linear, "newton": newton, "fire": fire, "lbfgs": lbfgs}
+METHODS = tuple(_MODULES)
+_COMMON = {"certify": "auto"}
+
+
+def relax(net: Network, hold: Hold | None = None, x0=None, method: str = "auto",
+          ftol: float = 1e-8, maxiter: int | None = None, energy: Energy | None = None,
+          **options) -> RelaxResult:
+    """Relax the free DOFs of ``net`` (held: ``hold`` plus the frame ``net.fixed``).
+
+    x0 : (n, d) start positions (default ``net.positions``); held DOFs are overwritten.
+    ftol : target fmax; maxiter : iteration limit (None: the method's default).
+    energy : a cached ``Energy`` for this topology (its Hessian pattern is reused).
+    """
+    if method == "auto":
+        method, chosen_by = default_method(net)
+    elif method in _MODULES:
+        chosen_by = "requested"
+    else:
+        raise SolverError(f"method: unknown method {method!r}; choose from {('auto',) + METHODS}")
+    module = _MODULES[method]
+    known = {**_COMMON, **module.OPTIONS}
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise SolverError(f"{method}: unknown option(s) {unknown}; known: {sorted(known)}")
+    _check_limits(ftol, maxiter)
+    problem = make_problem(net, Hold.frame(net) if hold is None else hold, x0, energy)
+    result = module.solve(problem, ftol=float(ftol), maxiter=maxiter, **{**known, **options})
+    result.chosen_by = chosen_by
+    return result
+
+
+def default_method(net: Network) -> tuple[str, str]:
+    """The cheapest correct method for ``net`` and the reason."""
+    reason = linear.nonquadratic_reason(net)
+    if reason is None:
+        return "linear", "auto: 1-D linear springs, energy quadratic in positions: exact linear solve"
+    return "newton", f"auto: {reason}: sparse Newton"
+
+
+def _check_limits(ftol, maxiter) -> None:
+    if not isinstance(ftol, numbers.Real) or not np.isfinite(ftol) or ftol <= 0:
+        raise SolverError(f"ftol: expected a positive finite number, got {ftol!r}")
+    if maxiter is not None and (not isinstance(maxiter, numbers.Integral) or maxiter < 0):
+        raise SolverError(f"maxiter: expected a non-negative integer or None, got {maxiter!r}")

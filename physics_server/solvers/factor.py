@@ -1,0 +1,49 @@
+"""Sparse symmetric factorisation for Newton steps: qdldl's LDL^T with reused symbolic analysis.
+
+Measured on this machine (BENCHMARKS.md): for the reduced Hessian of a 10^5-edge random
+network (67k DOF) qdldl factors in 0.34 s the first time and 0.23 s on `update` (same pattern),
+against SuperLU 1.3 s (COLAMD) / 0.65 s (MMD on A^T + A, symmetric mode) and cholespy 0.41 s.
+Every Hessian of one Energy and free mask shares one CSR pattern, so the symbolic analysis
+(AMD ordering, elimination tree) is done once per solve, or once per pattern when reused.
+"""
+from __future__ import annotations
+
+import numpy as np
+import qdldl
+import scipy.sparse as sp
+
+
+class FactorError(ArithmeticError):
+    """The matrix could not be factored without pivoting (zero pivot: singular or near it)."""
+
+
+class Factor:
+    """An LDL^T factorisation that keeps its symbolic analysis while the pattern is unchanged."""
+
+    def __init__(self) -> None:
+        self._solver = None
+        self._indptr: np.ndarray | None = None
+        self._indices: np.ndarray | None = None
+
+    def factorize(self, H: sp.csr_matrix, pivots: bool = False) -> np.ndarray | None:
+        """Factor the symmetric CSR matrix H; with ``pivots`` return the LDL^T diagonal D."""
+        # A symmetric CSR matrix read as CSC is itself: no conversion needed.
+        A = sp.csc_matrix((H.data, H.indices, H.indptr), shape=H.shape)
+        try:
+            if self._solver is not None and self._same_pattern(H):
+                self._solver.update(A)
+            else:
+                self._solver = qdldl.Solver(A)
+                self._indptr, self._indices = H.indptr, H.indices
+        except RuntimeError as err:
+            raise FactorError(str(err)) from None
+        return self._solver.factors()[1] if pivots else None
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        return self._solver.solve(np.ascontiguousarray(b, dtype=float))
+
+    def _same_pattern(self, H) -> bool:
+        if H.indptr is self._indptr and H.indices is self._indices:
+            return True
+        return (H.indptr.shape == self._indptr.shape and H.indices.shape == self._indices.shape
+                and np.array_equal(H.indptr, self._indptr) and np.array_equal(H.indices, self._indices))

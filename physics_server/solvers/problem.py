@@ -1,0 +1,121 @@
+"""The reduced problem every solver works on: energy as a function of the free DOFs only.
+
+Held DOFs (the Hold, plus the network's frame) are baked into a template; a solver sees a
+flat vector ``z`` of the free DOFs. ``Problem`` counts energy/gradient evaluations for the
+result (one counter per solve, owned by that solve).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..energy import Energy, fmax as _fmax
+from ..errors import NetworkError, SolverError
+from ..network import Hold, Network
+from .certify import FULL_MAX, certify as _certify
+from .result import MESSAGES, RelaxResult
+
+
+@dataclass
+class Problem:
+    energy: Energy
+    held: np.ndarray        # (n, d) bool: held DOFs (hold mask | frame)
+    template: np.ndarray    # (n, d) positions with held DOFs at their values
+    free: np.ndarray        # (n*d,) bool, flat mask of free DOFs
+    nfev: int = field(default=0)
+
+    @property
+    def net(self) -> Network:
+        return self.energy.net
+
+    @property
+    def size(self) -> int:
+        return int(self.free.sum())
+
+    def z0(self) -> np.ndarray:
+        return self.template.ravel()[self.free].copy()
+
+    def full(self, z: np.ndarray) -> np.ndarray:
+        """(n, d) positions from the free-DOF vector z."""
+        x = self.template.copy()
+        x.ravel()[self.free] = z
+        return x
+
+    def value_and_gradient(self, z: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """Energy, flat free-DOF gradient, and the (n, d) gradient (zero on held DOFs)."""
+        self.nfev += 1
+        e, g = self.energy.value_and_gradient(self.full(z))
+        g = np.where(self.held, 0.0, g)
+        return e, g.ravel()[self.free], g
+
+    def fmax(self, g_full: np.ndarray) -> float:
+        return _fmax(g_full, ~self.held)
+
+    def hessian(self, z: np.ndarray, project: bool = False):
+        return self.energy.hessian(self.full(z), self.free, project=project)
+
+
+def make_problem(net: Network, hold: Hold, x0, energy: Energy | None) -> Problem:
+    """Validate shapes and build the reduced problem. The frame (net.fixed) is always held."""
+    if not isinstance(hold, Hold):
+        raise NetworkError(f"hold: expected a Hold, got {type(hold).__name__}")
+    if hold.mask.shape != net.positions.shape:
+        raise NetworkError(f"hold.mask: expected shape {net.positions.shape}, got {hold.mask.shape}")
+    x = net.positions if x0 is None else np.asarray(x0, dtype=float)
+    if x.shape != net.positions.shape:
+        raise NetworkError(f"x0: expected shape {net.positions.shape}, got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise NetworkError("x0: non-finite start positions")
+    held = hold.mask | net.fixed
+    template = np.array(x, dtype=float)
+    template[net.fixed] = net.positions[net.fixed]
+    template[hold.mask] = hold.values[hold.mask]
+    if energy is None:
+        energy = Energy(net)
+    elif energy.net is not net:
+        energy = energy.with_network(net)
+    return Problem(energy, held, template, ~held.ravel())
+
+
+def finish(problem: Problem, z: np.ndarray, e: float, g_full: np.ndarray, *, status: str,
+           method: str, ftol: float, nit: int, nhev: int, wall_s: float, certify="auto",
+           factor=None) -> RelaxResult:
+    """Build the RelaxResult: judge convergence by fmax, find slack edges, certify the end."""
+    x = problem.full(z)
+    fm = problem.fmax(g_full)
+    finite = np.isfinite(e) and np.all(np.isfinite(z)) and np.isfinite(fm)
+    if not finite:
+        status = "nonfinite"
+    elif status == "converged" and not fm <= ftol:
+        status = "stalled"   # a solver's own test passed but ASE's fmax did not
+    result = RelaxResult(x=x, fmax=fm, energy=float(e), nit=nit, nfev=problem.nfev, nhev=nhev,
+                         wall_s=wall_s, success=status == "converged", message=MESSAGES[status],
+                         method=method, ftol=ftol)
+    if not finite:
+        return result
+    result.slack_edges = np.flatnonzero(problem.energy.edge_state(x).slack)
+    level = _certify_level(certify, problem.size)
+    if level is not None:
+        t0 = time.perf_counter()
+        cert = _certify(problem.hessian(z), level, factor)
+        result.certify_s = time.perf_counter() - t0
+        result.is_minimum, result.min_eigenvalue = cert.is_minimum, cert.min_eigenvalue
+        if cert.floppy:
+            result.success, result.message = False, MESSAGES["floppy"]
+        elif not cert.is_minimum and result.success:
+            result.message = MESSAGES["saddle"]
+    return result
+
+
+def _certify_level(certify, size: int) -> str | None:
+    if certify is False or certify is None:
+        return None
+    if certify is True:
+        return "full"
+    if certify == "auto":
+        return "full" if size <= FULL_MAX else "inertia"
+    if certify in ("full", "inertia"):
+        return certify
+    raise SolverError(f"certify: expected True, False, 'auto', 'full' or 'inertia', got {certify!r}")
