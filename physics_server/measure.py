@@ -1,0 +1,304 @@
+"""What a learning step needs from physics: relaxed free and clamped states, and what a
+sensor would measure in them.
+
+``Physics(scene)`` holds the current network (the tunable L are the lengths the actuators
+reached) and answers:
+
+- ``relax_free(task)`` / ``relax_clamped(task, free, eta)`` -> ``State``; the clamped solve
+  is warm-started from the free state, each free solve from the last free state of the
+  same task, and every solve reuses one cached ``Energy``. A relaxation that did not
+  converge raises ``RelaxationFailed``: it is never used.
+- Output residual and error of a task in a state. **Error** = the Euclidean norm of
+  x_out - x_D over the task's output DOFs (for one output node: its distance from where it
+  should be, the paper's "error in position of the output node"; for one DOF: |residual|).
+- Contrast C = U_C - U_F, the learning signal s_C - s_F of the tunable edges, slack edges.
+- ``error_gradient(task, free)``: the exact gradient of the output error with respect to
+  the tunable L through the adjoint of the reduced free Hessian (paper, Appendix D), and
+  ``alignment`` (its cosine with the coupled-learning update).
+- Optional sensor noise (``noise`` = sigma in scene length units, seeded, off by default):
+  a sensor sees every non-frame node coordinate with independent N(0, sigma^2) error;
+  measured lengths come from measured positions (a camera or a ruler measures positions),
+  and the clamp is placed from the measured free output. Truth stays in ``State.x``/``s``.
+
+Tolerance: the learning signal is a small difference of two relaxed states, so its error
+grows like ftol / eta. ``calibrate(task, eta)`` picks the run's ftol (starting from the
+scene's ftol times min(1, eta)) and checks it once against a 100x tighter solve,
+tightening until the signal agrees to a relative ``rel`` (default 1e-6); the result
+carries the estimated absolute and relative error of the signal.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping, Optional, Sequence
+
+import numpy as np
+import scipy.sparse.linalg as spla
+
+from .energy import Energy, edge_state
+from .errors import NetworkError, SolverError
+from .network import Hold, Network
+
+DEFAULT_FTOL = 1e-10
+FTOL_FLOOR = 1e-13  # below this the forces are float rounding, not information
+
+
+class RelaxationFailed(SolverError):
+    """A relaxation did not converge: its state must not enter the learning rule."""
+
+
+@dataclass(frozen=True)
+class State:
+    """One relaxed state. Arrays: x (n, d), s (E,) true; *_measured as a sensor sees them."""
+
+    kind: str                 # "free" or "clamped"
+    task: str
+    x: np.ndarray
+    s: np.ndarray
+    x_measured: np.ndarray
+    s_measured: np.ndarray
+    energy: float
+    slack: np.ndarray         # indices of slack (tension-only, compressed) edges
+    hold: Hold
+    result: Any               # the solver's RelaxResult
+    eta: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class SignalAccuracy:
+    """Outcome of ``calibrate``: the ftol chosen and the signal's estimated error there."""
+
+    ftol: float
+    tight_ftol: float
+    abs_error: float
+    rel_error: float
+    signal_scale: float
+    target_rel: float
+    met: bool
+
+    def as_dict(self) -> dict:
+        return {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
+                for k, v in self.__dict__.items()}
+
+
+@dataclass
+class _Sensor:
+    sigma: float
+    rng: np.random.Generator
+    mask: np.ndarray          # (n, d) DOFs the sensor adds noise to
+
+    def read(self, x: np.ndarray) -> np.ndarray:
+        if self.sigma == 0.0:
+            return x
+        noisy = x + self.sigma * self.rng.standard_normal(x.shape)
+        return np.where(self.mask, noisy, x)
+
+
+class Physics:
+    """The network of one run and the measurements a learning step needs."""
+
+    def __init__(self, scene, solver: str = "auto", ftol: Optional[float] = None,
+                 noise: float = 0.0, seed: Optional[int] = None, L: Optional[Sequence[float]] = None,
+                 solver_options: Optional[Mapping[str, Any]] = None):
+        """``L``: (E,) initial turnbuckle lengths of every edge (default: the scene's);
+        ``noise``: sensor sigma; ``seed``: its random stream; ``solver_options``: passed to relax."""
+        self.scene = scene
+        self.solver = solver
+        self.solver_options = dict(solver_options or {})
+        defaults = getattr(scene, "defaults", {}) or {}
+        self.ftol = float(ftol if ftol is not None else defaults.get("ftol", DEFAULT_FTOL))
+        if not (self.ftol > 0 and np.isfinite(self.ftol)):
+            raise ValueError(f"ftol must be a positive number, got {self.ftol}")
+        if not (noise >= 0 and np.isfinite(noise)):
+            raise ValueError(f"noise must be a finite sigma >= 0, got {noise}")
+        self.tunable = np.asarray(scene.tunable, dtype=np.int64)
+        if self.tunable.size == 0:
+            raise NetworkError("scene has no tunable edges")
+        net: Network = scene.network
+        if L is not None:
+            L = np.asarray(L, dtype=float)
+            if L.shape != net.L.shape:
+                raise NetworkError(f"L: expected {net.L.shape[0]} lengths, got {L.shape}")
+            net = net.with_L(L)
+        self._energy = Energy(net)
+        self._sensor = _Sensor(float(noise), np.random.default_rng(seed), ~net.fixed)
+        self._last_free: dict[str, np.ndarray] = {}
+        self.accuracy: Optional[SignalAccuracy] = None
+
+    # --- the network -----------------------------------------------------------------------
+    @property
+    def net(self) -> Network:
+        return self._energy.net
+
+    @property
+    def L(self) -> np.ndarray:
+        """(E,) turnbuckle length of every edge."""
+        return self.net.L
+
+    @property
+    def tunable_L(self) -> np.ndarray:
+        """(K,) turnbuckle lengths of the tunable edges, in ``tunable`` order."""
+        return self.net.L[self.tunable].copy()
+
+    def set_tunable_L(self, values: Mapping[int, float] | Sequence[float]) -> None:
+        """Take the lengths the actuators reached: a mapping edge -> L, or K values in
+        ``tunable`` order. Validated (known edge, finite, in range) before anything changes."""
+        L = self.net.L.copy()
+        if isinstance(values, Mapping):
+            for edge, value in values.items():
+                if int(edge) not in set(self.tunable.tolist()):
+                    raise NetworkError(f"edge {edge} is not tunable")
+                L[int(edge)] = float(value)
+        else:
+            arr = np.asarray(values, dtype=float).reshape(-1)
+            if arr.shape != self.tunable.shape:
+                raise NetworkError(f"expected {self.tunable.size} tunable lengths, got {arr.size}")
+            L[self.tunable] = arr
+        if not np.all(np.isfinite(L)):
+            raise NetworkError("turnbuckle length is not finite")
+        out = (L < self.net.L_min) | (L > self.net.L_max)
+        if np.any(out):
+            e = int(np.flatnonzero(out)[0])
+            raise NetworkError(f"edge {e}: L = {L[e]} outside [{self.net.L_min[e]}, {self.net.L_max[e]}]")
+        self._energy = self._energy.with_network(self.net.with_L(L))
+
+    # --- relaxed states ----------------------------------------------------------------------
+    def relax_free(self, task, ftol: Optional[float] = None, measure: bool = True) -> State:
+        """Free state of ``task`` (inputs held), warm-started from its last free state."""
+        hold = self.scene.free_hold(task)
+        x0 = self._last_free.get(task.name)
+        state = self._relax("free", task, hold, x0, ftol, measure)
+        self._last_free[task.name] = state.x
+        return state
+
+    def relax_clamped(self, task, free: State, eta: float, ftol: Optional[float] = None,
+                      measure: bool = True) -> State:
+        """Clamped state: outputs held at x_F + eta (x_D - x_F), from the measured free state."""
+        if free.kind != "free" or free.task != task.name:
+            raise ValueError(f"relax_clamped needs the free state of task {task.name!r}, "
+                             f"got the {free.kind} state of {free.task!r}")
+        if not (0.0 < eta and np.isfinite(eta)):
+            raise ValueError(f"eta must be a positive number, got {eta}")
+        hold = self.scene.clamped_hold(task, free.x_measured, eta)
+        return self._relax("clamped", task, hold, free.x, ftol, measure, eta)
+
+    def _relax(self, kind, task, hold, x0, ftol, measure, eta=None) -> State:
+        from .solvers import relax  # late: the solvers package imports scenes' neighbours
+        tol = self.ftol if ftol is None else float(ftol)
+        result = relax(self.net, hold, x0=x0, method=self.solver, ftol=tol, energy=self._energy,
+                       **self.solver_options)
+        if not result.success or not np.all(np.isfinite(result.x)):
+            raise RelaxationFailed(f"{kind} state of task {task.name!r} did not relax: {result.message} "
+                                   f"(method {result.method}, fmax {result.fmax:.3g} > ftol {tol:.3g}, "
+                                   f"{result.nit} iterations)")
+        x = np.asarray(result.x, dtype=float)
+        es = edge_state(self.net, x)
+        xm = self._sensor.read(x) if measure else x
+        sm = es.s if xm is x else _lengths(xm, self.net.edges)
+        return State(kind, task.name, x, es.s, xm, sm, float(result.energy),
+                     np.flatnonzero(es.slack), hold, result, eta)
+
+    # --- measurements ------------------------------------------------------------------------
+    @staticmethod
+    def output_residual(task, state: State, measured: bool = True) -> np.ndarray:
+        """(n_outputs,) x_out - x_D in ``state`` (as measured, or the truth)."""
+        x = state.x_measured if measured else state.x
+        return np.array([x[int(node), int(axis)] - float(target) for node, axis, target in task.outputs])
+
+    def output_error(self, task, state: State, measured: bool = True) -> float:
+        """Euclidean norm of the output residual (see the module docstring)."""
+        return float(np.linalg.norm(self.output_residual(task, state, measured)))
+
+    @staticmethod
+    def contrast(free: State, clamped: State) -> float:
+        """C = U_C - U_F (>= 0 while both states share a basin and no edge buckles)."""
+        return clamped.energy - free.energy
+
+    def learning_signal(self, free: State, clamped: State, measured: bool = True) -> np.ndarray:
+        """(K,) s_C - s_F of the tunable edges."""
+        if measured:
+            return clamped.s_measured[self.tunable] - free.s_measured[self.tunable]
+        return clamped.s[self.tunable] - free.s[self.tunable]
+
+    def slack_tunable(self, *states: State) -> list[int]:
+        """Tunable edges slack in any of ``states``."""
+        slack = set()
+        for st in states:
+            slack.update(int(e) for e in st.slack)
+        return [int(e) for e in self.tunable if int(e) in slack]
+
+    # --- the exact gradient (Appendix D) ----------------------------------------------------
+    def cost_gradient(self, task, free: State) -> np.ndarray:
+        """(K,) d/dL of C = 1/2 |x_F,out - x_D|^2 at the (true) free state.
+
+        Force balance g_f(x, L) = 0 gives dx_f/dL = -H_ff^-1 dg_f/dL, so with one adjoint
+        solve H_ff lam = S_O^T r:  dC/dL_e = f'_e u_e . (lam_j - lam_i)  (zero if slack).
+        """
+        net = self.net
+        n, d = net.positions.shape
+        free_flat = free.hold.free
+        index = np.full(n * d, -1, dtype=np.int64)
+        index[free_flat] = np.arange(int(free_flat.sum()))
+        rhs = np.zeros(int(free_flat.sum()))
+        for (node, axis, target), r in zip(task.outputs, self.output_residual(task, free, measured=False)):
+            k = index[int(node) * d + int(axis)]
+            if k < 0:
+                raise NetworkError(f"output ({node}, {axis}) of task {task.name!r} is held in the free state")
+            rhs[k] += r
+        H = self._energy.hessian(free.x, free=free_flat, project=False).tocsc()
+        lam_free = spla.spsolve(H, rhs)
+        if not np.all(np.isfinite(lam_free)):
+            raise SolverError(f"adjoint solve failed for task {task.name!r}: singular free Hessian")
+        lam = np.zeros(n * d)
+        lam[free_flat] = lam_free
+        lam = lam.reshape(n, d)
+        es = edge_state(net, free.x)
+        edges = net.edges[self.tunable]
+        dlam = lam[edges[:, 1]] - lam[edges[:, 0]]
+        return es.stiffness[self.tunable] * np.einsum("ij,ij->i", es.unit[self.tunable], dlam)
+
+    def error_gradient(self, task, free: State) -> np.ndarray:
+        """(K,) d|x_F,out - x_D| / dL (the gradient of the output error itself)."""
+        e = self.output_error(task, free, measured=False)
+        g = self.cost_gradient(task, free)
+        return g / e if e > 0 else np.zeros_like(g)
+
+    def alignment(self, task, free: State, update: np.ndarray) -> float:
+        """Cosine between a coupled-learning update and -grad C (NaN if either is zero)."""
+        g = -self.cost_gradient(task, free)
+        u = np.asarray(update, dtype=float)
+        denom = float(np.linalg.norm(g) * np.linalg.norm(u))
+        return float(np.dot(g, u) / denom) if denom > 0 else float("nan")
+
+    # --- tolerance --------------------------------------------------------------------------
+    def calibrate(self, task, eta: float, rel: float = 1e-6, max_rounds: int = 5) -> SignalAccuracy:
+        """Choose this run's ftol so s_C - s_F is accurate to ``rel`` (relative to its
+        largest entry), judged against a 100x tighter solve. Noise-free, no state kept."""
+        ftol = max(min(self.ftol, self.ftol * eta), FTOL_FLOOR)
+        saved = dict(self._last_free)
+        try:
+            for _ in range(max_rounds):
+                signal = self._signal(task, eta, ftol)
+                tight = max(ftol / 100.0, FTOL_FLOOR / 10.0)
+                reference = self._signal(task, eta, tight)
+                scale = float(np.max(np.abs(reference), initial=0.0))
+                err = float(np.max(np.abs(signal - reference), initial=0.0))
+                met = err <= rel * scale or scale == 0.0
+                if met or ftol <= FTOL_FLOOR:
+                    break
+                ftol = max(ftol / 100.0, FTOL_FLOOR)
+        finally:
+            self._last_free = saved
+        self.ftol = ftol
+        self.accuracy = SignalAccuracy(ftol, tight, err, err / scale if scale else 0.0, scale, rel, met)
+        return self.accuracy
+
+    def _signal(self, task, eta: float, ftol: float) -> np.ndarray:
+        hold = self.scene.free_hold(task)
+        free = self._relax("free", task, hold, None, ftol, measure=False)
+        clamped = self.relax_clamped(task, free, eta, ftol=ftol, measure=False)
+        return self.learning_signal(free, clamped, measured=False)
+
+
+def _lengths(x: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    dx = x[edges[:, 1]] - x[edges[:, 0]]
+    return np.sqrt(np.einsum("ij,ij->i", dx, dx))
