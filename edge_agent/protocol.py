@@ -440,6 +440,11 @@ def _from_map(obj: Any, where: str) -> Message:
     return cls._from_fields({name: obj[name] for name in expected})
 
 
+def from_map(obj: Any) -> Message:
+    """An already-unpacked map -> message, validated as :func:`decode` does (no size or run check)."""
+    return _from_map(obj, "message")
+
+
 def decode(data: bytes, *, run: Optional[str] = None, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
     """Bytes -> message. Refuses oversized, malformed, wrong-version and (if ``run`` given) wrong-run payloads."""
     if not isinstance(data, (bytes, bytearray, memoryview)):

@@ -1,0 +1,267 @@
+"""`EdgeAgent`: one edge's learning rule and temporal memory, as a pure state machine.
+
+``handle(message) -> reply`` does no I/O and reads no clock. It never raises for a message
+that makes no sense: it returns a :class:`Refused` reply and leaves its state unchanged
+(in-process callers turn that into an exception with ``protocol.expect``). A duplicate of
+the last handled message of a kind gets the very same reply again, without acting twice.
+
+Rules (PROTOCOL.md, "The agent"): Configure first; then per step n a FreeLength (kept in
+memory; a newer one for a step not yet completed replaces it) and a ClampedLength of the
+same step and task, on which dL = alpha (s_C - s_F) is limited to [L_min, L_max] and
+carried out by the actuator. Steps at or before the last completed one are stale.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping, Optional
+
+from edge_agent.actuators import Actuator, ActuatorFactory, SimulatedTurnbuckle
+from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
+from edge_agent.protocol import (
+    Actuated,
+    AgentState,
+    Batch,
+    ClampedLength,
+    Configure,
+    Configured,
+    FreeAck,
+    FreeLength,
+    Message,
+    Reason,
+    Refused,
+    check_id,
+    from_map,
+)
+
+SNAPSHOT_FORMAT = "clnet.edge_agent/1"
+_HANDLED = ("configure", "free", "clamped")
+
+
+class _Refusal(Exception):
+    """Internal: a handler found the message senseless before changing anything."""
+
+    def __init__(self, reason: str, text: str) -> None:
+        super().__init__(text)
+        self.reason, self.text = reason, text
+
+
+class EdgeAgent:
+    """The agent of one edge in one run. ``actuator_factory(L, L_min, L_max, quantum)`` builds
+    the actuator when Configure arrives (default: a simulated turnbuckle)."""
+
+    def __init__(self, run: str, edge: str, actuator_factory: ActuatorFactory = SimulatedTurnbuckle) -> None:
+        self._run = check_id(run, "run")
+        self._edge = check_id(edge, "edge")
+        self._factory = actuator_factory
+        self._actuator: Optional[Actuator] = None
+        self._config: Optional[Configure] = None
+        self._completed = 0
+        self._memory: Optional[FreeLength] = None
+        self._last: dict[str, tuple[Message, Message]] = {}
+
+    # ------------------------------------------------------------ read-only view
+    @property
+    def run(self) -> str:
+        return self._run
+
+    @property
+    def edge(self) -> str:
+        return self._edge
+
+    @property
+    def configured(self) -> bool:
+        return self._config is not None
+
+    @property
+    def config(self) -> Optional[Configure]:
+        return self._config
+
+    @property
+    def L(self) -> Optional[float]:
+        return None if self._actuator is None else self._actuator.position
+
+    @property
+    def completed_step(self) -> int:
+        return self._completed
+
+    @property
+    def memory(self) -> Optional[FreeLength]:
+        """The free length waiting for its clamped length (None when none)."""
+        return self._memory
+
+    def state(self) -> AgentState:
+        memory = self._memory
+        return AgentState(run=self._run, step=self._completed, edge=self._edge,
+                          configured=self.configured, L=self.L,
+                          pending_step=None if memory is None else memory.step,
+                          pending_task=None if memory is None else memory.task)
+
+    # ------------------------------------------------------------ the state machine
+    def handle(self, message: Message) -> Message:
+        """One message in, one reply out: Configured, FreeAck, Actuated or Refused."""
+        if not isinstance(message, Message):
+            raise TypeError(f"EdgeAgent.handle takes a protocol Message, got {type(message).__name__}")
+        cached = self._last.get(message.KIND)
+        if cached is not None and cached[0] == message:
+            return cached[1]
+        try:
+            self._check_addressed(message)
+            if isinstance(message, Configure):
+                reply = self._configure(message)
+            elif isinstance(message, FreeLength):
+                reply = self._free(message)
+            else:
+                reply = self._clamped(message)
+        except _Refusal as refusal:
+            return Refused(run=self._run, step=message.step, edge=self._edge, about=message.KIND,
+                           reason=refusal.reason, text=refusal.text)
+        self._last[message.KIND] = (message, reply)
+        return reply
+
+    def _check_addressed(self, message: Message) -> None:
+        if message.KIND not in _HANDLED:
+            raise _Refusal(Reason.UNEXPECTED_KIND, f"an agent does not handle {message.KIND} messages")
+        if message.run != self._run:
+            raise _Refusal(Reason.WRONG_RUN, f"message is for run {message.run!r}, agent is in run {self._run!r}")
+        edge = getattr(message, "edge")
+        if edge != self._edge:
+            raise _Refusal(Reason.WRONG_EDGE, f"message is for edge {edge!r}, agent holds edge {self._edge!r}")
+        if not isinstance(message, Configure) and self._config is None:
+            raise _Refusal(Reason.NOT_CONFIGURED, f"{message.KIND} before configure")
+
+    def _check_step(self, message: Message) -> None:
+        if message.step <= self._completed:
+            raise _Refusal(Reason.STALE_STEP,
+                           f"step {message.step} is not after the last completed step {self._completed}")
+
+    @staticmethod
+    def _check_length(name: str, s: float) -> None:
+        if not math.isfinite(s) or s < 0:
+            raise _Refusal(Reason.BAD_VALUE, f"{name} must be a finite length >= 0, got {s}")
+
+    def _configure(self, message: Configure) -> Configured:
+        if self._config is not None:
+            if self._memory is not None:
+                raise _Refusal(Reason.BUSY, f"step {self._memory.step} is in progress (free length in memory)")
+            if message.step < self._completed:
+                raise _Refusal(Reason.STALE_STEP,
+                               f"configure at step {message.step} is before the last completed step {self._completed}")
+        _check_configure_values(message)
+        try:
+            actuator = self._factory(message.L, message.L_min, message.L_max, message.quantum)
+        except ActuatorError as exc:
+            raise _Refusal(Reason.BAD_VALUE, f"actuator refused the configuration: {exc}") from None
+        self._actuator, self._config, self._completed = actuator, message, message.step
+        return Configured(run=self._run, step=message.step, edge=self._edge, L=actuator.position)
+
+    def _free(self, message: FreeLength) -> FreeAck:
+        self._check_length("free length s", message.s)
+        self._check_step(message)
+        if self._memory is not None and message.step < self._memory.step:
+            raise _Refusal(Reason.STALE_STEP, f"step {message.step} is older than the free length of step "
+                           f"{self._memory.step} in memory")
+        self._memory = message
+        return FreeAck(run=self._run, step=message.step, task=message.task, edge=self._edge, s=message.s)
+
+    def _clamped(self, message: ClampedLength) -> Actuated:
+        self._check_length("clamped length s", message.s)
+        self._check_step(message)
+        memory = self._memory
+        if memory is None or memory.step != message.step or memory.task != message.task:
+            held = "nothing" if memory is None else f"step {memory.step} task {memory.task!r}"
+            raise _Refusal(Reason.NO_FREE_LENGTH, f"no free length for step {message.step} task "
+                           f"{message.task!r}; memory holds {held}")
+        config, actuator = self._config, self._actuator
+        assert config is not None and actuator is not None  # configured, checked above
+        before = actuator.position
+        requested = config.alpha * (message.s - memory.s)
+        wanted = before + requested
+        target = min(max(wanted, config.L_min), config.L_max)
+        reached = actuator.move_to(target)
+        self._completed, self._memory = message.step, None
+        return Actuated(run=self._run, step=message.step, task=message.task, edge=self._edge, L=reached,
+                        dL_requested=requested, dL_done=reached - before, saturated=target != wanted)
+
+    # ------------------------------------------------------------ state file
+    def snapshot(self) -> dict:
+        """Everything needed to resume exactly (primitives only: msgpack- and JSON-ready)."""
+        return {
+            "format": SNAPSHOT_FORMAT,
+            "run": self._run,
+            "edge": self._edge,
+            "completed": self._completed,
+            "config": None if self._config is None else self._config.to_map(),
+            "memory": None if self._memory is None else self._memory.to_map(),
+            "L": self.L,
+            "actuator": None if self._actuator is None else self._actuator.snapshot(),
+            "replies": {kind: [msg.to_map(), reply.to_map()] for kind, (msg, reply) in self._last.items()},
+        }
+
+    @classmethod
+    def from_snapshot(cls, snap: Mapping[str, Any], actuator: Optional[Actuator] = None,
+                      actuator_factory: ActuatorFactory = SimulatedTurnbuckle) -> "EdgeAgent":
+        """Restore an agent from ``snapshot()``. ``actuator``: the (real) actuator, which must be
+        where the snapshot says; None rebuilds a SimulatedTurnbuckle from the snapshot."""
+        try:
+            return cls._restore(snap, actuator, actuator_factory)
+        except (KeyError, TypeError, ProtocolError, ActuatorError) as exc:
+            raise AgentStateError(f"agent snapshot cannot be restored: {type(exc).__name__}: {exc}") from None
+
+    @classmethod
+    def _restore(cls, snap: Mapping[str, Any], actuator: Optional[Actuator],
+                 actuator_factory: ActuatorFactory) -> "EdgeAgent":
+        if snap.get("format") != SNAPSHOT_FORMAT:
+            raise AgentStateError(f"snapshot format is {snap.get('format')!r}, expected {SNAPSHOT_FORMAT!r}")
+        agent = cls(snap["run"], snap["edge"], actuator_factory)
+        config = None if snap["config"] is None else from_map(snap["config"])
+        memory = None if snap["memory"] is None else from_map(snap["memory"])
+        if config is not None and not isinstance(config, Configure) or \
+                memory is not None and not isinstance(memory, FreeLength):
+            raise AgentStateError("snapshot config/memory are not configure/free messages")
+        if config is not None and actuator is None:
+            actuator = SimulatedTurnbuckle.from_snapshot(snap["actuator"])
+        if config is not None:
+            _check_restored_actuator(actuator, config, snap["L"])
+        completed = snap["completed"]
+        if type(completed) is not int or completed < 0 or (memory is not None and memory.step <= completed):
+            raise AgentStateError(f"snapshot completed step {completed!r} is inconsistent with its memory")
+        agent._config, agent._actuator, agent._memory, agent._completed = config, actuator, memory, completed
+        for kind, (msg, reply) in snap["replies"].items():
+            agent._last[kind] = (from_map(msg), from_map(reply))
+        return agent
+
+
+def _check_configure_values(message: Configure) -> None:
+    if not 0 <= message.L_min < message.L_max:
+        raise _Refusal(Reason.BAD_VALUE, f"need 0 <= L_min < L_max, got [{message.L_min}, {message.L_max}]")
+    if not message.L_min <= message.L <= message.L_max:
+        raise _Refusal(Reason.BAD_VALUE, f"L = {message.L} is outside [{message.L_min}, {message.L_max}]")
+    if message.quantum < 0:
+        raise _Refusal(Reason.BAD_VALUE, f"quantum must be >= 0, got {message.quantum}")
+    if message.alpha < 0:
+        raise _Refusal(Reason.BAD_VALUE, f"alpha must be >= 0, got {message.alpha}")
+
+
+def _check_restored_actuator(actuator: Optional[Actuator], config: Configure, L: Any) -> None:
+    if actuator is None:
+        raise AgentStateError("a configured snapshot needs an actuator")
+    if actuator.position != L:
+        raise AgentStateError(f"actuator is at L = {actuator.position}, the snapshot at L = {L}")
+    if tuple(actuator.range) != (config.L_min, config.L_max):
+        raise AgentStateError(f"actuator range {tuple(actuator.range)} differs from the configured "
+                              f"[{config.L_min}, {config.L_max}]")
+
+
+def handle_batch(agents: Mapping[str, EdgeAgent], batch: Batch) -> Batch:
+    """Dispatch a batch to the agents of one process by edge; the replies in the same order."""
+    replies = []
+    for item in batch.items:
+        edge = getattr(item, "edge", None)
+        agent = agents.get(edge) if isinstance(edge, str) else None
+        if agent is None or agent.run != batch.run:
+            replies.append(Refused(run=batch.run, step=batch.step, edge=edge if isinstance(edge, str) else "none",
+                                   about=item.KIND, reason=Reason.WRONG_EDGE,
+                                   text=f"no agent for edge {edge!r} of run {batch.run!r} in this group"))
+        else:
+            replies.append(agent.handle(item))
+    return Batch(run=batch.run, step=batch.step, items=tuple(replies))
