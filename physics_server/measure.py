@@ -162,12 +162,15 @@ class Physics:
         self._energy = self._energy.with_network(self.net.with_L(L))
 
     # --- relaxed states ----------------------------------------------------------------------
-    def relax_free(self, task, ftol: Optional[float] = None, measure: bool = True) -> State:
-        """Free state of ``task`` (inputs held), warm-started from its last free state."""
+    def relax_free(self, task, ftol: Optional[float] = None, measure: bool = True,
+                   remember: bool = True) -> State:
+        """Free state of ``task`` (inputs held), warm-started from its last free state;
+        ``remember=False`` leaves that warm start alone (for evaluations off the loop)."""
         hold = self.scene.free_hold(task)
         x0 = self._last_free.get(task.name)
         state = self._relax("free", task, hold, x0, ftol, measure)
-        self._last_free[task.name] = state.x
+        if remember:
+            self._last_free[task.name] = state.x
         return state
 
     def relax_clamped(self, task, free: State, eta: float, ftol: Optional[float] = None,

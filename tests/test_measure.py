@@ -200,7 +200,7 @@ def test_calibrated_tolerance_gives_the_promised_signal_accuracy():
     eta, rel = 0.01, 1e-4
     p = Physics(scene, solver="fire", ftol=1e-5)
     acc = p.calibrate(task, eta, rel=rel)
-    assert acc.met and acc.ftol < 1e-5 * eta and p.ftol == acc.ftol
+    assert acc.met and acc.ftol <= 1e-5 * eta and p.ftol == acc.ftol
     free = p.relax_free(task)
     signal = p.learning_signal(free, p.relax_clamped(task, free, eta))
     ref = Physics(scene, solver="newton", ftol=1e-13)

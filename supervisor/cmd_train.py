@@ -1,0 +1,175 @@
+"""`clnet train SCENE`: train a scene in process (the reference path) or over Zenoh.
+
+Defaults come from the scene (alpha, eta, steps, quantum, error threshold); ``--seed``
+draws the initial L as the scene says (detuned where the paper says so). Sensor noise is
+off unless ``--noise SIGMA`` (or ``--noise lab``: the scene's measured lab value) is given.
+``--trials`` runs the scene's list of trials one after another without resetting L (the
+motion divider's four trainings). With ``--json`` the last stdout line is one JSON object.
+Exit status: 0 when a halting rule stopped the run (the reason is reported: converged,
+updates-zero, step-limit, diverged), 1 when a step failed, 2 for bad arguments.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+import sys
+import time
+from typing import Callable, Optional
+
+from .inproc import RunResult, StepRecord, TrainConfig, run_configs
+from .record import RunRecord, dumps
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train a scene (coupled learning)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scene", help="scene name (see `clnet scene list`) or scene file")
+    p.add_argument("--task", help="task set to train (e.g. one-output), or one task of the default set")
+    p.add_argument("--alpha", type=float, help="learning rate alpha (scene default)")
+    p.add_argument("--eta", type=float, help="nudge eta in (0, 1] (scene default)")
+    p.add_argument("--steps", type=int, help="step limit (scene default)")
+    p.add_argument("--seed", type=int, help="seed of the initial L draw and of the sensor noise")
+    p.add_argument("--variant", help="initial-L variant of the scene (e.g. buckle)")
+    p.add_argument("--noise", help="sensor noise sigma in scene length units, or 'lab' (default: off)")
+    p.add_argument("--no-quantize", action="store_true", help="continuous turnbuckles")
+    p.add_argument("--error-threshold", type=float, help="halt when every task's error is below")
+    p.add_argument("--trials", action="store_true", help="run the scene's trials in sequence, L kept")
+    p.add_argument("--solver", default="auto", help="relaxation method (auto, linear, newton, fire, lbfgs)")
+    p.add_argument("--ftol", type=float, help="starting fmax tolerance (calibrated per run)")
+    p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc")
+    p.add_argument("--out", metavar="DIR", help="write the run record (steps.jsonl, summary.json, charts)")
+    p.add_argument("--size", type=int, help="size of a generated scene (random)")
+    p.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.transport == "zenoh":
+        return _run_zenoh(args)
+    try:
+        scene, L, configs = prepare(args)
+    except (ValueError, LookupError) as exc:  # SceneError is a ValueError
+        print(f"clnet train: {exc}", file=sys.stderr)
+        return 2
+    record = RunRecord(args.out) if args.out else None
+    progress = _progress(configs, quiet=False)
+
+    def on_step(rec: StepRecord) -> None:
+        if record is not None:
+            record.write_step(rec.as_dict())
+        progress(rec)
+
+    started = time.perf_counter()
+    try:
+        results = run_configs(scene, configs, L, on_step, tasks=_task_filter(scene, args.task))
+    finally:
+        if record is not None:
+            record.close()
+    summary = summarise(scene.name, results, args.trials)
+    summary["wall_s"] = time.perf_counter() - started
+    if record is not None:
+        record.write_summary(summary)
+        _charts(record, scene, summary)
+    _print(summary, args.json)
+    return 1 if summary["halted"] == "failed" else 0
+
+
+def prepare(args: argparse.Namespace):
+    """Scene, initial L and the list of run configs (one, or the scene's trials)."""
+    from physics_server.scenes import initial_L, load_scene
+    scene = load_scene(args.scene, size=args.size, seed=args.seed)
+    L = initial_L(scene, args.seed, args.variant) if (args.seed is not None or args.variant) else None
+    noise = None
+    if args.noise is not None:
+        noise = float(scene.defaults.get("noise", 0.0)) if args.noise == "lab" else _sigma(args.noise)
+    common = dict(alpha=args.alpha, eta=args.eta, max_steps=args.steps, noise=noise if noise is not None else 0.0,
+                  seed=args.seed, error_threshold=args.error_threshold, solver=args.solver, ftol=args.ftol)
+    quantize = not args.no_quantize
+    if args.trials:
+        trials = scene.defaults.get("trials")
+        if not trials:
+            raise ValueError(f"scene {scene.name!r} defines no trials")
+        if args.task:
+            raise ValueError("--trials and --task exclude each other (each trial names its task set)")
+        configs = [TrainConfig.from_scene(scene, quantize, **{**common, "alpha": args.alpha or t["alpha"],
+                                                             "task_set": t["task_set"]}) for t in trials]
+    else:
+        task_set = args.task if args.task in scene.task_sets else None
+        configs = [TrainConfig.from_scene(scene, quantize, **common, task_set=task_set)]
+    return scene, L, configs
+
+
+def _sigma(text: str) -> float:
+    try:
+        sigma = float(text)
+    except ValueError:
+        raise ValueError(f"--noise: expected a number or 'lab', got {text!r}") from None
+    if not (sigma >= 0 and math.isfinite(sigma)):
+        raise ValueError(f"--noise: sigma must be finite and >= 0, got {sigma}")
+    return sigma
+
+
+def _task_filter(scene, task: Optional[str]):
+    """None (the config's task set), or one named task of the default set."""
+    if task is None or task in scene.task_sets:
+        return None
+    return [scene.task(task)]
+
+
+def summarise(scene_name: str, results: list[RunResult], trials: bool) -> dict:
+    """One summary; for trials the first trial's start, the last one's end and each trial."""
+    parts = [r.summary(scene_name) for r in results]
+    if not trials:
+        return parts[0]
+    first, last = parts[0], parts[-1]
+    out = dict(last)
+    out.update(alpha=[p["alpha"] for p in parts], steps=sum(p["steps"] for p in parts),
+               task_set=[p["task_set"] for p in parts],
+               error_initial=first["error_initial"], cost_initial=first["cost_initial"],
+               L_initial=first["L_initial"], trials=parts,
+               halted="failed" if any(p["halted"] == "failed" for p in parts) else last["halted"])
+    return out
+
+
+def _progress(configs, quiet: bool) -> Callable[[StepRecord], None]:
+    total = sum(c.max_steps for c in configs)
+    every = max(1, math.ceil(total / 20)) if total > 20 else 0
+
+    def show(rec: StepRecord) -> None:
+        if quiet or not every or (rec.step % every and rec.halted is None):
+            return
+        print(f"step {rec.step}/{total} task {rec.task}: error {rec.error:.3g}, cost {rec.contrast:.3g}"
+              + (f", halted: {rec.halted}" if rec.halted else ""), file=sys.stderr, flush=True)
+    return show
+
+
+def _charts(record: RunRecord, scene, summary: dict) -> None:
+    from . import plots
+    if not plots.available() or not record.steps:
+        return
+    labels = [next((n for n, i in scene.edge_names.items() if i == e), f"edge {e}") for e in summary["tunable"]]
+    plots.plot_run(record.steps, record.dir, title=scene.name, edge_labels=labels)
+
+
+def _print(summary: dict, as_json: bool) -> None:
+    tasks = ", ".join(f"{t} {summary['error_initial'].get(t, float('nan')):.3g} -> {e:.3g}"
+                      for t, e in summary["error_final"].items())
+    print(f"{summary['scene']}: {summary['steps']} steps, halted: {summary['halted']} "
+          f"({summary['halt_message']})")
+    print(f"  error {tasks}; cost {summary['cost_initial']:.3g} -> {summary['cost_final']:.3g}")
+    if summary.get("signal_accuracy"):
+        acc = summary["signal_accuracy"]
+        print(f"  relaxation ftol {acc['ftol']:.1e}: learning signal error ~{acc['abs_error']:.1e} "
+              f"(relative {acc['rel_error']:.1e})")
+    if as_json:
+        print(dumps(summary))
+
+
+def _run_zenoh(args: argparse.Namespace) -> int:
+    if importlib.util.find_spec("supervisor.launcher") is None:
+        print("clnet train: --transport zenoh needs supervisor.launcher, which is not built yet; "
+              "use --transport inproc", file=sys.stderr)
+        return 2
+    from . import launcher
+    return int(launcher.run_training(args) or 0)

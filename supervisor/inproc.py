@@ -1,0 +1,384 @@
+"""Training in one process: physics, one ``EdgeAgent`` per tunable edge, the phase machine.
+
+This is the reference path. ``Trainer`` runs the learning loop against two ports:
+
+- ``physics``: what ``physics_server.measure.Physics`` offers (relax_free, relax_clamped,
+  output_error, contrast, set_tunable_L, tunable_L, slack_tunable, alignment);
+- ``transport``: ``exchange(messages) -> replies``, one reply per message (any order). It
+  delivers protocol messages (``Configure``, ``FreeLength``, ``ClampedLength``) to the agent
+  of each message's edge and returns the agents' replies. ``InProcTransport`` calls the
+  agents directly; a bus transport carries the very same message objects over Zenoh.
+
+Per step: the phase machine picks the task; physics relaxes the free state; each agent
+gets its edge's measured free length and acknowledges (barrier by edge id); physics
+relaxes the clamped state warm-started from the free one; each agent gets its clamped
+length, applies dL = alpha (s_C - s_F) through its actuator and reports the L reached;
+physics takes those L; the halting rules decide. Edge ids on the wire are ``str(index)``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Mapping, Optional, Protocol, Sequence
+
+import numpy as np
+
+from edge_agent.actuators import SimulatedTurnbuckle
+from edge_agent.agent import EdgeAgent
+from edge_agent.errors import EdgeAgentError
+from edge_agent.protocol import (Actuated, ClampedLength, Configure, Configured, FreeAck, FreeLength,
+                                 Message, expect)
+from physics_server.errors import PhysicsError
+from physics_server.measure import Physics
+
+from .halting import HaltDecision, Halting, HaltingRules
+from .phases import PhaseError, PhaseMachine, TaskSchedule
+
+
+class TrainingError(RuntimeError):
+    """A step could not be completed (a refused message, a wrong reply); names the edge."""
+
+
+class Transport(Protocol):
+    def exchange(self, messages: Sequence[Message]) -> list[Message]:
+        """Deliver each message to its edge's agent; return one reply per message."""
+
+
+class InProcTransport:
+    """Direct calls into ``EdgeAgent.handle``: the same message objects, no bytes."""
+
+    def __init__(self, agents: Mapping[str, EdgeAgent]):
+        self.agents = dict(agents)
+
+    def exchange(self, messages: Sequence[Message]) -> list[Message]:
+        replies = []
+        for m in messages:
+            agent = self.agents.get(getattr(m, "edge", None))
+            if agent is None:
+                raise TrainingError(f"no agent for edge {getattr(m, 'edge', None)!r}")
+            replies.append(agent.handle(m))
+        return replies
+
+
+def edge_id(edge: int) -> str:
+    return str(int(edge))
+
+
+def make_agents(run: str, edges: Sequence[int]) -> dict[str, EdgeAgent]:
+    """One independent agent (with its own simulated turnbuckle) per edge."""
+    return {edge_id(e): EdgeAgent(run, edge_id(e), SimulatedTurnbuckle) for e in edges}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyperparameters and rules of one run (``from_scene`` fills them from scene defaults)."""
+
+    alpha: float
+    eta: float = 1.0
+    max_steps: int = 100
+    task_set: Optional[str] = None
+    quantum: float = 0.0
+    noise: float = 0.0
+    seed: Optional[int] = None
+    error_threshold: Optional[float] = None
+    zero_update_tol: Optional[float] = None
+    divergence_window: int = 4
+    solver: str = "auto"
+    ftol: Optional[float] = None
+    calibrate: bool = True
+    signal_rel: float = 1e-6
+    diagnostics: bool = True
+    run: str = "inproc"
+
+    def __post_init__(self) -> None:
+        for name in ("alpha", "eta"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if self.eta > 1:
+            raise ValueError(f"eta must be in (0, 1], got {self.eta}")
+        if int(self.max_steps) != self.max_steps or self.max_steps < 1:
+            raise ValueError(f"steps must be a positive integer, got {self.max_steps!r}")
+        if not (self.noise >= 0 and math.isfinite(self.noise)):
+            raise ValueError(f"noise must be a finite sigma >= 0, got {self.noise!r}")
+        if not (self.quantum >= 0 and math.isfinite(self.quantum)):
+            raise ValueError(f"quantum must be >= 0, got {self.quantum!r}")
+
+    @classmethod
+    def from_scene(cls, scene, quantize: bool = True, **overrides: Any) -> "TrainConfig":
+        """Scene defaults, then ``overrides`` (None values are ignored)."""
+        d = dict(scene.defaults)
+        values = dict(alpha=float(d.get("alpha", 0.4)), eta=float(d.get("eta", 1.0)),
+                      max_steps=int(d.get("steps", 100)),
+                      quantum=float(d.get("quantum", 0.0)) if quantize else 0.0,
+                      noise=float(d.get("noise", 0.0)),
+                      error_threshold=d.get("error_threshold"), ftol=d.get("ftol"))
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**values)
+
+    def rules(self, L_scale: float) -> HaltingRules:
+        """Halting rules; with no explicit tolerance, "zero" updates are no half-turn at all
+        (quantised) or zero to rounding (continuous)."""
+        tol = self.zero_update_tol
+        if tol is None:
+            tol = 0.5 * self.quantum if self.quantum > 0 else 1e-12 * max(1.0, L_scale)
+        return HaltingRules(error_threshold=self.error_threshold, max_steps=int(self.max_steps),
+                            zero_update_tol=tol, divergence_window=self.divergence_window)
+
+
+@dataclass
+class StepRecord:
+    """Metrics of one step; arrays are over the tunable edges in scene order."""
+
+    step: int
+    task: str
+    error: float              # this task's output error in its free state (as measured)
+    error_true: float         # the same without sensor noise
+    errors: dict              # latest measured error of every task seen so far
+    contrast: float           # U_C - U_F
+    L: list                   # L after the update
+    dL_requested: list        # alpha (s_C - s_F) as the agents computed it
+    dL_done: list             # what the actuators did
+    saturated: list           # edges whose request left [L_min, L_max]
+    slack: list               # tunable edges slack in the free or clamped state
+    alignment: Optional[float]
+    fmax_free: float
+    fmax_clamped: float
+    nit_free: int
+    nit_clamped: int
+    halted: Optional[str] = None
+
+    def as_dict(self) -> dict:
+        out = dict(self.__dict__)
+        if out["alignment"] is not None and not math.isfinite(out["alignment"]):
+            out["alignment"] = None
+        return out
+
+
+@dataclass
+class Evaluation:
+    """Noise-free error and cost (contrast at the run's eta) of every task at the current L."""
+
+    errors: dict
+    costs: dict
+
+    @property
+    def cost(self) -> float:
+        return float(sum(self.costs.values()))
+
+
+@dataclass
+class RunResult:
+    config: TrainConfig
+    tasks: list
+    tunable: list
+    L_initial: list
+    L_final: list
+    initial: Evaluation
+    final: Evaluation
+    steps: list = field(default_factory=list)
+    halt: Optional[HaltDecision] = None
+    failure: Optional[str] = None
+    accuracy: Optional[dict] = None
+
+    @property
+    def halted(self) -> str:
+        if self.failure is not None:
+            return "failed"
+        return self.halt.reason if self.halt is not None else "running"
+
+    def summary(self, scene_name: str) -> dict:
+        cfg = self.config
+        return {
+            "scene": scene_name, "task_set": cfg.task_set, "tasks": list(self.tasks),
+            "alpha": cfg.alpha, "eta": cfg.eta, "steps": len(self.steps), "max_steps": cfg.max_steps,
+            "halted": self.halted,
+            "halt_message": self.failure if self.failure else (self.halt.message if self.halt else None),
+            "halt_edges": list(self.halt.edges) if self.halt else [],
+            "error_initial": self.initial.errors, "error_final": self.final.errors,
+            "cost_initial": self.initial.cost, "cost_final": self.final.cost,
+            "cost_initial_per_task": self.initial.costs, "cost_final_per_task": self.final.costs,
+            "tunable": list(self.tunable), "L_initial": list(self.L_initial), "L_final": list(self.L_final),
+            "quantum": cfg.quantum, "noise": cfg.noise, "seed": cfg.seed, "solver": cfg.solver,
+            "error_threshold": cfg.error_threshold, "signal_accuracy": self.accuracy,
+        }
+
+
+def evaluate(physics: Physics, tasks: Sequence, eta: float) -> Evaluation:
+    """Error and cost of every task, noise-free, leaving the physics' warm starts alone."""
+    errors, costs = {}, {}
+    for task in tasks:
+        free = physics.relax_free(task, measure=False, remember=False)
+        clamped = physics.relax_clamped(task, free, eta, measure=False)
+        errors[task.name] = physics.output_error(task, free, measured=False)
+        costs[task.name] = physics.contrast(free, clamped)
+    return Evaluation(errors, costs)
+
+
+class Trainer:
+    """The learning loop over a physics port and a transport (see the module docstring)."""
+
+    def __init__(self, physics: Physics, transport: Transport, tasks: Sequence, config: TrainConfig,
+                 first_step: int = 1):
+        self.physics = physics
+        self.transport = transport
+        self.config = config
+        self.tasks = {t.name: t for t in tasks}
+        self.task_order = [t.name for t in tasks]
+        self.tunable = [int(e) for e in physics.tunable]
+        self.ids = [edge_id(e) for e in self.tunable]
+        self.machine = PhaseMachine(self.ids, TaskSchedule(tuple(self.task_order)), first_step=first_step)
+        scale = float(np.max(np.abs(physics.tunable_L), initial=1.0))
+        self.halting = Halting(config.rules(scale), self.ids, self.task_order)
+        self.errors: dict[str, float] = {}
+        self.decision: Optional[HaltDecision] = None
+
+    # --- configuration -------------------------------------------------------------------
+    def configure(self) -> None:
+        """Tell every agent its alpha, range, quantum and where its turnbuckle is."""
+        net, cfg, step = self.physics.net, self.config, self.machine.step
+        msgs = [Configure(run=cfg.run, step=step, edge=i, alpha=float(cfg.alpha), L=float(net.L[e]),
+                          L_min=float(net.L_min[e]), L_max=float(net.L_max[e]), quantum=float(cfg.quantum))
+                for e, i in zip(self.tunable, self.ids)]
+        reached = {}
+        for reply in self._exchange(msgs, Configured):
+            reached[int(reply.edge)] = reply.L
+        self.physics.set_tunable_L(reached)
+
+    # --- one step ---------------------------------------------------------------------------
+    def step(self) -> StepRecord:
+        cfg, physics, m = self.config, self.physics, self.machine
+        plan = m.begin_step()
+        task = self.tasks[plan.task]
+        free = physics.relax_free(task)
+        sent = {}
+        msgs = []
+        for e, i in zip(self.tunable, self.ids):
+            sent[i] = float(free.s_measured[e])
+            msgs.append(FreeLength(run=cfg.run, step=plan.step, task=task.name, edge=i, s=sent[i]))
+        for ack in self._exchange(msgs, FreeAck):
+            if ack.s != sent[ack.edge] or ack.task != task.name:
+                raise TrainingError(f"edge {ack.edge}: free acknowledgement does not echo what was sent")
+            m.ack_free(ack.step, ack.edge)
+        m.begin_clamped()
+        clamped = physics.relax_clamped(task, free, cfg.eta)
+        msgs = [ClampedLength(run=cfg.run, step=plan.step, task=task.name, edge=i,
+                              s=float(clamped.s_measured[e])) for e, i in zip(self.tunable, self.ids)]
+        acts: dict[str, Actuated] = {}
+        for act in self._exchange(msgs, Actuated):
+            m.record_update(act.step, act.edge, act.L)
+            acts[act.edge] = act
+        reached = m.begin_update()
+        physics.set_tunable_L({int(i): L for i, L in reached.items()})
+        requested = np.array([acts[i].dL_requested for i in self.ids])
+        done = np.array([acts[i].dL_done for i in self.ids])
+        error = physics.output_error(task, free)
+        self.errors[task.name] = error
+        slack = physics.slack_tunable(free, clamped)
+        record = StepRecord(
+            step=plan.step, task=task.name, error=error,
+            error_true=physics.output_error(task, free, measured=False), errors=dict(self.errors),
+            contrast=physics.contrast(free, clamped), L=physics.tunable_L.tolist(),
+            dL_requested=requested.tolist(), dL_done=done.tolist(),
+            saturated=[int(i) for i in self.ids if acts[i].saturated], slack=slack,
+            alignment=physics.alignment(task, free, requested) if cfg.diagnostics else None,
+            fmax_free=float(free.result.fmax), fmax_clamped=float(clamped.result.fmax),
+            nit_free=int(free.result.nit), nit_clamped=int(clamped.result.nit))
+        decision = self.halting.observe(plan.step, task.name, self.errors, done,
+                                        [edge_id(e) for e in slack])
+        m.end_step(decision.reason if decision else None)
+        if decision is not None:
+            record.halted = decision.reason
+            self.decision = decision
+        return record
+
+    def _exchange(self, messages: Sequence[Message], kind: type) -> list:
+        replies = self.transport.exchange(messages)
+        if len(replies) != len(messages):
+            raise TrainingError(f"{len(messages)} messages sent, {len(replies)} replies")
+        try:
+            return [expect(r, kind) for r in replies]
+        except EdgeAgentError as exc:
+            raise TrainingError(f"step {self.machine.step}: {exc}") from exc
+
+    # --- a whole run -----------------------------------------------------------------------
+    def run(self, on_step: Optional[Callable[[StepRecord], None]] = None,
+            result: Optional[RunResult] = None) -> RunResult:
+        """Configure, calibrate the tolerance, step until a halting rule fires or a step
+        fails (then ``failure`` says why and the record so far is kept)."""
+        physics, cfg = self.physics, self.config
+        tasks = [self.tasks[n] for n in self.task_order]
+        self.configure()
+        accuracy = self._calibrate(tasks) if cfg.calibrate else None
+        L0 = physics.tunable_L.tolist()
+        out = RunResult(cfg, list(self.task_order), list(self.tunable), L0, L0,
+                        evaluate(physics, tasks, cfg.eta), Evaluation({}, {}), accuracy=accuracy)
+        try:
+            while self.decision is None:
+                record = self.step()
+                out.steps.append(record)
+                if on_step is not None:
+                    on_step(record)
+        except (PhysicsError, TrainingError, PhaseError) as exc:
+            out.failure = f"step {self.machine.step}: {type(exc).__name__}: {exc}"
+            if self.machine.phase.value != "HALTED":
+                self.machine.halt(out.failure)
+        out.halt = self.decision
+        out.L_final = physics.tunable_L.tolist()
+        try:
+            out.final = evaluate(physics, tasks, cfg.eta)
+        except PhysicsError as exc:
+            out.failure = out.failure or f"final evaluation: {exc}"
+        return out
+
+    def _calibrate(self, tasks) -> dict:
+        """The strictest ftol any task needs for an accurate signal (see Physics.calibrate)."""
+        reports = [self.physics.calibrate(t, self.config.eta, rel=self.config.signal_rel) for t in tasks]
+        worst = min(reports, key=lambda r: r.ftol)
+        self.physics.ftol = worst.ftol
+        out = worst.as_dict()
+        out["abs_error"] = max(r.abs_error for r in reports)
+        out["rel_error"] = max(r.rel_error for r in reports)
+        out["met"] = all(r.met for r in reports)
+        return out
+
+
+def build(scene, config: TrainConfig, L: Optional[Sequence[float]] = None) -> Trainer:
+    """Physics (with the config's sensor and solver), one agent per tunable edge, a Trainer."""
+    physics = Physics(scene, solver=config.solver, ftol=config.ftol, noise=config.noise,
+                      seed=config.seed, L=L)
+    agents = make_agents(config.run, physics.tunable)
+    return Trainer(physics, InProcTransport(agents), scene.tasks(config.task_set), config)
+
+
+def train(scene, config: TrainConfig, L: Optional[Sequence[float]] = None,
+          on_step: Optional[Callable[[StepRecord], None]] = None) -> RunResult:
+    """One in-process training run of ``scene`` from lengths ``L`` (default: the scene's)."""
+    return build(scene, config, L).run(on_step)
+
+
+def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[float]] = None,
+                on_step: Optional[Callable[[StepRecord], None]] = None, tasks: Optional[Sequence] = None,
+                transport_factory: Optional[Callable[[str, Sequence[int]], Transport]] = None) -> list[RunResult]:
+    """Several trainings one after another on one physics and one set of agents, without
+    resetting L (the motion divider's four trials); step numbers run on across trials.
+    ``tasks`` overrides each config's task set; ``transport_factory(run, tunable)`` lets the
+    bus runtime supply its transport (default: in-process agents)."""
+    if not configs:
+        raise ValueError("run_configs: no configs")
+    first = configs[0]
+    physics = Physics(scene, solver=first.solver, ftol=first.ftol, noise=first.noise, seed=first.seed, L=L)
+    if transport_factory is None:
+        transport: Transport = InProcTransport(make_agents(first.run, physics.tunable))
+    else:
+        transport = transport_factory(first.run, physics.tunable)
+    results, step = [], 1
+    for cfg in configs:
+        cfg = replace(cfg, run=first.run)
+        trainer = Trainer(physics, transport, tasks or scene.tasks(cfg.task_set), cfg, first_step=step)
+        result = trainer.run(on_step)
+        results.append(result)
+        if result.failure is not None:
+            break
+        step = trainer.machine.step + 1
+    return results
