@@ -153,19 +153,22 @@ def make_network(positions, edges, *, k=1.0, l=0.0, L=0.0, L_min=-np.inf, L_max=
     edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     E = len(edges)
 
-    def per_edge(v, dtype=float):
-        return np.broadcast_to(np.asarray(v, dtype=dtype), (E,)).copy()
+    def per_edge(v, dtype=float, name="edge array"):
+        arr = np.asarray(v, dtype=dtype)
+        if arr.ndim > 1 or arr.size not in (1, E):
+            raise NetworkError(f"{name}: expected a scalar or shape ({E},), got shape {arr.shape}")
+        return np.broadcast_to(arr.reshape(-1) if arr.ndim else arr, (E,)).copy()
 
     trip = np.asarray(triplets, dtype=np.int64).reshape(-1, 3)
     if theta0 is None:
         theta0 = signed_angles(x, trip) if len(trip) else np.zeros(0)
     fixed = np.zeros(x.shape, dtype=bool) if fixed is None else fixed
-    L_arr = per_edge(L)
+    L_arr = per_edge(L, name="L")
     # infinite range bounds are kept finite-free by validation: replace with huge values
-    return Network(positions=x, edges=edges, k=per_edge(k), l=per_edge(l), L=L_arr,
-                   L_min=np.nan_to_num(per_edge(L_min), neginf=-1e300),
-                   L_max=np.nan_to_num(per_edge(L_max), posinf=1e300),
-                   k3=per_edge(k3), tension_only=per_edge(tension_only, bool), fixed=fixed,
+    return Network(positions=x, edges=edges, k=per_edge(k, name="k"), l=per_edge(l, name="l"), L=L_arr,
+                   L_min=np.nan_to_num(per_edge(L_min, name="L_min"), neginf=-1e300),
+                   L_max=np.nan_to_num(per_edge(L_max, name="L_max"), posinf=1e300),
+                   k3=per_edge(k3, name="k3"), tension_only=per_edge(tension_only, bool, "tension_only"), fixed=fixed,
                    triplets=trip, k_theta=np.broadcast_to(np.asarray(k_theta, float), (len(trip),)).copy(),
                    theta0=np.broadcast_to(np.asarray(theta0, float), (len(trip),)).copy(), load=load)
 
