@@ -16,7 +16,7 @@ import math
 from typing import Any, Mapping, Optional
 
 from edge_agent.actuators import Actuator, ActuatorFactory, SimulatedTurnbuckle
-from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
+from edge_agent.errors import ActuatorError, AgentStateError
 from edge_agent.protocol import (
     Actuated,
     AgentState,
@@ -204,7 +204,9 @@ class EdgeAgent:
         where the snapshot says; None rebuilds a SimulatedTurnbuckle from the snapshot."""
         try:
             return cls._restore(snap, actuator, actuator_factory)
-        except (KeyError, TypeError, ProtocolError, ActuatorError) as exc:
+        except AgentStateError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:  # ProtocolError, ActuatorError too
             raise AgentStateError(f"agent snapshot cannot be restored: {type(exc).__name__}: {exc}") from None
 
     @classmethod
@@ -227,7 +229,10 @@ class EdgeAgent:
             raise AgentStateError(f"snapshot completed step {completed!r} is inconsistent with its memory")
         agent._config, agent._actuator, agent._memory, agent._completed = config, actuator, memory, completed
         for kind, (msg, reply) in snap["replies"].items():
-            agent._last[kind] = (from_map(msg), from_map(reply))
+            message = from_map(msg)
+            if message.KIND != kind or kind not in _HANDLED:
+                raise AgentStateError(f"snapshot reply cache holds a {message.KIND} message under {kind!r}")
+            agent._last[kind] = (message, from_map(reply))
         return agent
 
 

@@ -291,6 +291,11 @@ def test_restore_refuses_an_actuator_elsewhere_or_a_broken_snapshot() -> None:
         EdgeAgent.from_snapshot({k: v for k, v in snap.items() if k != "replies"})
     with pytest.raises(AgentStateError, match="inconsistent"):
         EdgeAgent.from_snapshot({**pending().snapshot(), "completed": 5})
+    swapped = {"free": snap["replies"]["clamped"], "clamped": snap["replies"]["free"]}
+    with pytest.raises(AgentStateError, match="reply cache"):
+        EdgeAgent.from_snapshot({**snap, "replies": swapped})
+    with pytest.raises(AgentStateError):
+        EdgeAgent.from_snapshot(["not", "a", "map"])  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------ batches
@@ -304,3 +309,18 @@ def test_batch_is_dispatched_by_edge_in_order() -> None:
     assert [type(r).__name__ for r in replies] == ["FreeAck", "Refused", "FreeAck"]
     assert (replies[0].edge, replies[0].s, replies[2].edge, replies[2].s) == ("e2", 2.0, "e1", 4.0)
     assert replies[1].reason == p.Reason.WRONG_EDGE and replies[1].edge == "e9"
+
+
+def test_a_round_of_real_agent_replies_completes_the_tally() -> None:
+    agents = {e: agent() if e == EDGE else EdgeAgent(RUN, e) for e in ("e1", "e2")}
+    agents["e2"].handle(configure(edge="e2"))
+    requests = [free(1, 2.0, edge=e) for e in agents]
+    tally = p.ReplyTally(requests)
+    for request in requests:
+        reply = agents[request.edge].handle(request)
+        assert tally.add(reply) and not tally.add(agents[request.edge].handle(request))  # duplicate reply
+    assert tally.success
+    clamped_round = p.ReplyTally([clamped(1, 2.5, edge=e) for e in agents])
+    for request in [clamped(1, 2.5, edge=e) for e in agents]:
+        clamped_round.add(agents[request.edge].handle(request))
+    assert clamped_round.success and {r.L for r in clamped_round.replies.values()} == {1.25}

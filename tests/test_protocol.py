@@ -352,3 +352,48 @@ def test_key_parsers_invert_the_builders() -> None:
         p.parse_agent_token("clnet/r1/agents/e07/x")
     with pytest.raises(InvalidId):
         p.edge_key("r1", "e07", "teleport")
+
+
+# ------------------------------------------------------------ barrier bookkeeping
+def _free_round(step: int = 3) -> list[p.FreeLength]:
+    return [p.FreeLength(run=RUN, step=step, task="t", edge=e, s=s) for e, s in (("e1", 1.0), ("e2", 2.0))]
+
+
+def _ack(request: p.FreeLength, **change: object) -> p.FreeAck:
+    fields = dict(run=request.run, step=request.step, task=request.task, edge=request.edge, s=request.s)
+    fields.update(change)
+    return p.FreeAck(**fields)  # type: ignore[arg-type]
+
+
+def test_tally_counts_one_matching_reply_per_edge() -> None:
+    requests = _free_round()
+    tally = p.ReplyTally(requests)
+    assert tally.missing == ["e1", "e2"] and not tally.complete
+    assert not tally.add(_ack(requests[0], s=0.5))  # echo of an older free length: ignored
+    assert not tally.add(_ack(requests[0], step=2))  # another step
+    assert not tally.add(p.Configured(run=RUN, step=3, edge="e1", L=1.0))  # another kind
+    assert not tally.add(_ack(requests[0], edge="e9"))  # not in the round
+    assert tally.add(_ack(requests[0]))
+    assert not tally.add(_ack(requests[0]))  # a duplicate counts once
+    assert tally.missing == ["e2"] and "e2" in tally.summary()
+    assert tally.add(_ack(requests[1]))
+    assert tally.complete and tally.success and tally.request("e2") is requests[1]
+
+
+def test_tally_records_refusals_as_answers_that_fail_the_round() -> None:
+    requests = _free_round()
+    tally = p.ReplyTally(requests)
+    tally.add(_ack(requests[0]))
+    refusal = p.Refused(run=RUN, step=3, edge="e2", about="free", reason=p.Reason.STALE_STEP, text="old")
+    assert tally.add(refusal)
+    assert tally.complete and not tally.success
+    assert "e2" in tally.summary() and "stale_step" in tally.summary()
+
+
+def test_tally_refuses_a_mixed_round() -> None:
+    with pytest.raises(ProtocolError, match="share"):
+        p.ReplyTally(_free_round(3)[:1] + _free_round(4)[1:])
+    with pytest.raises(ProtocolError, match="two requests"):
+        p.ReplyTally(_free_round()[:1] * 2)
+    with pytest.raises(ProtocolError, match="per-edge request"):
+        p.ReplyTally([p.Halt(run=RUN, step=1, reason="x")])
