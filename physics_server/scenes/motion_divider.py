@@ -1,0 +1,48 @@
+"""The motion divider (paper Sec. III): two spring-turnbuckle edges in series, hanging.
+
+1-D, axis "y" measured downward from the fixed top node (y = 0), as in the paper. Node 1
+is the output y1, node 2 the input y2 (held in both states). Equal k and l, so force
+balance k (y1 - l - L1) = k (y2 - y1 - l - L2) gives y1 = y2/2 + (L1 - L2)/2, and the task
+y1_D = y2/2 + a is learned when (L1 - L2)/2 = a.
+
+Lab units: k = 13 N/cm, l = 5.5 cm, L in [12, 16] cm, half-turn 0.079 cm. y2 = 50 cm
+stretches each edge about 5.5 cm at L = 14 cm, so both springs stay in tension over the
+whole turnbuckle range (tension = k (y2 - 2 l - L1 - L2) / 2 >= 6.5 N): a linear law is
+then exact for these extension springs, and the scene solves with the exact linear method.
+Gravity on the keyrings (grams, ~1e-2 N) would shift y1 by ~1e-3 cm: left out.
+"""
+from __future__ import annotations
+
+from ..network import make_network
+from .model import Scene, Task
+
+K, L_REST, L_MIN, L_MAX, HALF_TURN = 13.0, 5.5, 12.0, 16.0, 0.079
+Y2 = 50.0
+L_START = 14.0
+TRIALS = ((2.00, 0.16), (-1.00, 0.32), (0.70, 0.48), (-1.20, 0.40))  # (a, alpha), paper's table
+
+
+def task_name(a: float) -> str:
+    return f"a={a:.2f}"
+
+
+def build() -> Scene:
+    L = [L_START, L_START]
+    y1 = 0.5 * Y2  # free state at L1 = L2
+    net = make_network([[0.0], [y1], [Y2]], [[0, 1], [1, 2]], k=K, l=L_REST, L=L,
+                       L_min=L_MIN, L_max=L_MAX, fixed=[[True], [False], [False]])
+    task_sets = {task_name(a): [Task(task_name(a), inputs=[(2, 0, Y2)], outputs=[(1, 0, 0.5 * Y2 + a)])]
+                 for a, _ in TRIALS}
+    trials = [{"task_set": task_name(a), "alpha": alpha} for a, alpha in TRIALS]
+    return Scene(
+        name="motion-divider",
+        description="Two spring-turnbuckle edges in series hanging from a fixed top node (y down "
+                    "from it): input y2 held, output y1; learns y1 = y2/2 + a (paper Sec. III).",
+        network=net, units={"length": "cm", "force": "N"}, task_sets=task_sets,
+        default_task_set=task_name(TRIALS[0][0]), tunable=[0, 1],
+        defaults={"alpha": TRIALS[0][1], "eta": 1.0, "steps": 60, "ftol": 1e-10,
+                  "quantum": HALF_TURN, "noise": 0.1, "error_threshold": 0.1, "trials": trials},
+        initial={"method": "fixed"},
+        goal={"description": "(L1 - L2)/2 = a of the task set; only the difference is learned"},
+        axes=("y",), node_names={"top": 0, "y1": 1, "y2": 2}, edge_names={"L1": 0, "L2": 1},
+    )
