@@ -1,0 +1,234 @@
+"""One contract over every solver (after ASE's test_optimizers): they agree with each other,
+with closed forms, and report failure (floppy, saddle, blow-up, iteration limit) honestly."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import Delaunay
+
+from physics_server.energy import Energy, edge_lengths
+from physics_server.errors import SolverError
+from physics_server.generate import random_network
+from physics_server.network import Hold, make_network
+from physics_server.solvers import MESSAGES, METHODS, relax
+
+FTOL = 1e-9
+# L-BFGS's line search works on energy values, whose round-off (eps * E) stops it near
+# fmax ~ sqrt(eps E lambda): 1e-8 on the 300-edge network. It is held to a looser target.
+FTOL_OF = {"lbfgs": 1e-7}
+
+
+def _chain_1d(seed: int = 0):
+    """1-D chain with second-neighbour springs, both ends held; linear springs."""
+    rng = np.random.default_rng(seed)
+    n = 9
+    x = np.cumsum(rng.uniform(0.8, 1.2, size=n))[:, None]
+    edges = np.array([[i, i + 1] for i in range(n - 1)] + [[i, i + 2] for i in range(n - 2)])
+    s = edge_lengths(x, edges)
+    fixed = np.zeros((n, 1), bool)
+    fixed[[0, -1]] = True
+    return make_network(x, edges, k=rng.uniform(0.5, 2, len(edges)), l=0.2, L=s * rng.uniform(0.7, 1.1, len(edges)) - 0.2,
+                        fixed=fixed)
+
+
+def _delaunay(d: int, n: int, seed: int):
+    """Small Delaunay network in d dimensions, hull fixed, under tension."""
+    rng = np.random.default_rng(seed)
+    x = rng.random((n, d))
+    tri = Delaunay(x)
+    m = tri.simplices.shape[1]
+    pairs = np.concatenate([tri.simplices[:, [a, b]] for a in range(m) for b in range(a + 1, m)])
+    edges = np.unique(np.sort(pairs, axis=1), axis=0)
+    hull = np.zeros(n, bool)
+    hull[np.unique(tri.convex_hull)] = True
+    s = edge_lengths(x, edges)
+    return make_network(x, edges, k=1.0, L=s * rng.uniform(0.7, 1.0, len(edges)),
+                        fixed=np.repeat(hull[:, None], d, axis=1))
+
+
+NETWORKS = {
+    "chain-1d": lambda: _chain_1d(0),
+    "delaunay-2d": lambda: _delaunay(2, 25, 1),
+    "delaunay-3d": lambda: _delaunay(3, 30, 2),
+    "random-300": lambda: random_network(300, 0),
+}
+
+
+def _methods(net):
+    return [m for m in METHODS if m != "linear" or (net.dim == 1 and net.is_linear)]
+
+
+@pytest.mark.parametrize("name", sorted(NETWORKS))
+def test_every_solver_agrees_with_every_other(name):
+    net = NETWORKS[name]()
+    results = {m: relax(net, Hold.frame(net), method=m, ftol=FTOL_OF.get(m, FTOL)) for m in _methods(net)}
+    for m, r in results.items():
+        assert r.success, (m, r.message)
+        assert r.method == m and r.fmax <= FTOL_OF.get(m, FTOL)
+        assert r.is_minimum, m
+        assert np.all(np.isfinite(r.x))
+        # the reported fmax and energy are those of the returned positions
+        e, g = Energy(net).value_and_gradient(r.x)
+        assert r.energy == pytest.approx(e, rel=1e-12, abs=1e-12)
+        assert np.all(r.x[net.fixed] == net.positions[net.fixed])
+    ref = results["newton"]
+    for m, r in results.items():
+        same_minimum = np.max(np.abs(r.x - ref.x)) < 1e-3
+        if same_minimum:   # position error ~ fmax / smallest eigenvalue, energy error ~ fmax^2 / lambda
+            ftol = FTOL_OF.get(m, FTOL)
+            np.testing.assert_allclose(r.x, ref.x, atol=10 * ftol / ref.min_eigenvalue)
+            assert r.energy == pytest.approx(ref.energy, rel=1e-12, abs=10 * ftol**2 / ref.min_eigenvalue)
+        else:              # random networks have several minima; both certified above
+            assert name.startswith("random") and abs(r.energy - ref.energy) < 1e-3 * abs(ref.energy)
+
+
+def test_auto_picks_linear_in_1d_and_newton_otherwise():
+    r1 = relax(_chain_1d(1), None, ftol=FTOL)
+    assert r1.method == "linear" and "1-D" in r1.chosen_by
+    r2 = relax(_delaunay(2, 20, 0), None, ftol=FTOL)
+    assert r2.method == "newton" and "2-D" in r2.chosen_by
+
+
+def _motion_divider(L1: float, L2: float, y2: float, **law):
+    """Fixed top node at y = 0, node 1 (output), node 2 (input) held at y2; y grows downward."""
+    net = make_network([0.0, 0.4 * y2, y2], [[0, 1], [1, 2]], k=13.0, l=5.5, L=[L1, L2],
+                       fixed=np.array([[True], [False], [False]]), **law)
+    return net, Hold.frame(net).also([2], [0], [y2])
+
+
+@pytest.mark.parametrize("method", ["linear", "newton", "fire", "lbfgs", "auto"])
+@pytest.mark.parametrize("L1,L2,y2", [(12.0, 16.0, 40.0), (15.3, 12.4, 37.0), (14.0, 14.0, 45.0)])
+def test_motion_divider_closed_form(method, L1, L2, y2):
+    # Energy k/2 (y1 - l - L1)^2 + k/2 (y2 - y1 - l - L2)^2 is stationary at y1 = y2/2 + (L1 - L2)/2.
+    net, hold = _motion_divider(L1, L2, y2)
+    r = relax(net, hold, method=method, ftol=1e-10)
+    assert r.success, r.message
+    assert r.x[1, 0] == pytest.approx(y2 / 2 + (L1 - L2) / 2, abs=1e-9)
+    assert r.x[2, 0] == y2
+
+
+def test_linear_refuses_nonlinear_networks_with_reason():
+    with pytest.raises(SolverError, match="2-D"):
+        relax(_delaunay(2, 12, 0), None, method="linear")
+    net, hold = _motion_divider(12.0, 14.0, 40.0, tension_only=True)
+    with pytest.raises(SolverError, match="tension-only"):
+        relax(net, hold, method="linear")
+    net, hold = _motion_divider(12.0, 14.0, 40.0, k3=0.1)
+    with pytest.raises(SolverError, match="cubic"):
+        relax(net, hold, method="linear")
+
+
+def _dangling():
+    """A rigid triangle frame plus a free node hanging on one spring: a zero mode at rest."""
+    x = np.array([[0.0, 0.0], [2.0, 0.0], [1.0, 1.5], [1.0, 0.6], [1.0, 3.0]])
+    edges = [[0, 3], [1, 3], [2, 3], [2, 4]]
+    fixed = np.zeros((5, 2), bool)
+    fixed[:3] = True
+    return make_network(x, edges, k=1.0, L=0.5, fixed=fixed)
+
+
+@pytest.mark.parametrize("method", ["newton", "fire", "lbfgs"])
+def test_floppy_network_is_reported(method):
+    r = relax(_dangling(), None, method=method, ftol=1e-10)
+    assert not r.success
+    assert r.message == MESSAGES["floppy"]
+
+
+def test_linear_reports_floppy_component():
+    # nodes 2-3 form a free group joined to nothing held
+    net = make_network([0.0, 1.0, 3.0, 4.0], [[0, 1], [2, 3]], L=1.0, fixed=np.array([[True], [False], [False], [False]]))
+    r = relax(net, None, method="linear")
+    assert not r.success and r.message == MESSAGES["floppy"]
+
+
+def test_fire_with_huge_time_step_fails_loudly():
+    r = relax(random_network(300, 0), None, method="fire", dt=50.0)
+    assert not r.success
+    assert r.message in (MESSAGES["diverged"], MESSAGES["nonfinite"])
+
+
+def _saddle_net():
+    """One free node between fixed nodes (-1, 0), (1, 0) on compressed springs (rest 1.5).
+
+    At (0, 0) the forces cancel; the transverse stiffness is 2 k (1 - 1.5) / 1 < 0: a saddle.
+    The minima are at y = +-sqrt(1.5^2 - 1).
+    """
+    x = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, 0.0]])
+    fixed = np.array([[True, True], [True, True], [False, False]])
+    return make_network(x, [[0, 2], [1, 2]], k=1.0, L=1.5, fixed=fixed)
+
+
+@pytest.mark.parametrize("method", ["newton", "fire", "lbfgs"])
+def test_saddle_is_reported_as_not_a_minimum(method):
+    r = relax(_saddle_net(), None, method=method, ftol=1e-10)
+    assert r.fmax == 0.0 and np.all(np.isfinite(r.x))      # FIRE starts at rest on F = 0: no NaN
+    assert r.is_minimum is False
+    assert r.min_eigenvalue == pytest.approx(-1.0)
+    assert r.message == MESSAGES["saddle"]
+
+
+def test_newton_leaves_a_nearby_saddle_for_the_minimum():
+    net = _saddle_net()
+    x0 = net.positions.copy()
+    x0[2, 1] = 1e-3
+    r = relax(net, None, x0=x0, method="newton", ftol=1e-12)
+    assert r.success and r.is_minimum
+    assert r.x[2, 1] == pytest.approx(np.sqrt(1.5**2 - 1), abs=1e-10)
+
+
+def test_newton_converges_with_slack_and_compressed_edges():
+    base = random_network(300, 3)
+    rng = np.random.default_rng(0)
+    tension = rng.random(base.n_edges) < 0.2
+    L = np.where(tension, base.L * 1.4, base.L)     # long enough to go slack
+    net = make_network(base.positions, base.edges, k=1.0, l=base.l, L=L, tension_only=tension, fixed=base.fixed)
+    r = relax(net, None, method="newton", ftol=1e-10)
+    assert r.success, r.message
+    assert r.is_minimum and r.min_eigenvalue > 0
+    assert len(r.slack_edges) > 0
+    es = Energy(net).edge_state(r.x)
+    assert np.any(es.force < 0)          # compressed linear springs too
+    assert set(r.slack_edges) == set(np.flatnonzero(es.slack))
+
+
+@pytest.mark.parametrize("method", ["newton", "fire", "lbfgs"])
+def test_maxiter_exhaustion_is_a_failure(method):
+    r = relax(random_network(300, 0), None, method=method, ftol=1e-12, maxiter=2)
+    assert not r.success
+    assert r.message == MESSAGES["maxiter"]
+    assert r.nit == 2
+
+
+def test_unknown_method_and_option_are_errors():
+    net = random_network(100, 0)
+    with pytest.raises(SolverError, match="bogus"):
+        relax(net, None, method="bogus")
+    with pytest.raises(SolverError, match="dtt"):
+        relax(net, None, method="fire", dtt=0.1)
+    with pytest.raises(SolverError, match="ftol"):
+        relax(net, None, ftol=-1.0)
+
+
+def test_single_held_coordinate():
+    # hold only x of a free node: its y must still relax, x must stay put
+    net = _delaunay(2, 20, 4)
+    node = int(np.flatnonzero(~net.fixed[:, 0])[0])
+    hold = Hold.frame(net).also([node], [0], [net.positions[node, 0] + 0.05])
+    r = relax(net, hold, method="newton", ftol=1e-10)
+    assert r.success and r.x[node, 0] == net.positions[node, 0] + 0.05
+    g = Energy(net).value_and_gradient(r.x)[1]
+    assert abs(g[node, 1]) <= 1e-10 and abs(g[node, 0]) > 1e-6
+
+
+def test_fire_needs_no_more_steps_than_ase():
+    pytest.importorskip("ase")
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from ase_peer import ase_fire
+    for seed in (0, 1):
+        net = random_network(300, seed)
+        ours = relax(net, None, method="fire", ftol=1e-6, certify=False)
+        theirs = ase_fire(net, 1e-6)
+        assert ours.success and theirs["converged"]
+        assert ours.nit <= theirs["steps"]
