@@ -95,8 +95,10 @@ def test_every_truncation_is_malformed() -> None:
 
 
 @pytest.mark.parametrize("payload", [b"\xc1", b"\x91\x01", pack([1, 2]), pack("free"), pack(3),
-                                     samples()[2].to_wire() + b"\x00"],
-                         ids=["reserved-byte", "array", "list", "string", "int", "trailing-byte"])
+                                     samples()[2].to_wire() + b"\x00", b"\x91" * 60_000 + b"\x00",
+                                     b"\xdf\x00\x01\x00\x00", b"\xc7\x01\x05a"],
+                         ids=["reserved-byte", "array", "list", "string", "int", "trailing-byte",
+                              "nested-too-deep", "map-longer-than-payload", "ext-type"])
 def test_not_a_single_map_is_malformed(payload: bytes) -> None:
     with pytest.raises(MalformedMessage):
         p.decode(payload)
