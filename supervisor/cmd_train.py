@@ -79,7 +79,8 @@ def prepare(args: argparse.Namespace):
     """Scene, initial L and the list of run configs (one, or the scene's trials)."""
     from physics_server.scenes import initial_L, load_scene
     scene = load_scene(args.scene, size=args.size, seed=args.seed)
-    L = initial_L(scene, args.seed, args.variant) if (args.seed is not None or args.variant) else None
+    # load_scene has drawn the seeded start already; a variant overrides some of its lengths
+    L = initial_L(scene, None, args.variant) if args.variant else None
     noise = None
     if args.noise is not None:
         noise = float(scene.defaults.get("noise", 0.0)) if args.noise == "lab" else _sigma(args.noise)

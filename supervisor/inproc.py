@@ -302,18 +302,19 @@ class Trainer:
             raise TrainingError(f"step {self.machine.step}: {exc}") from exc
 
     # --- a whole run -----------------------------------------------------------------------
-    def run(self, on_step: Optional[Callable[[StepRecord], None]] = None,
-            result: Optional[RunResult] = None) -> RunResult:
+    def run(self, on_step: Optional[Callable[[StepRecord], None]] = None) -> RunResult:
         """Configure, calibrate the tolerance, step until a halting rule fires or a step
         fails (then ``failure`` says why and the record so far is kept)."""
         physics, cfg = self.physics, self.config
         tasks = [self.tasks[n] for n in self.task_order]
-        self.configure()
-        accuracy = self._calibrate(tasks) if cfg.calibrate else None
         L0 = physics.tunable_L.tolist()
         out = RunResult(cfg, list(self.task_order), list(self.tunable), L0, L0,
-                        evaluate(physics, tasks, cfg.eta), Evaluation({}, {}), accuracy=accuracy)
+                        Evaluation({}, {}), Evaluation({}, {}))
         try:
+            self.configure()
+            out.L_initial = physics.tunable_L.tolist()
+            out.accuracy = self._calibrate(tasks) if cfg.calibrate else None
+            out.initial = evaluate(physics, tasks, cfg.eta)
             while self.decision is None:
                 record = self.step()
                 out.steps.append(record)
