@@ -16,6 +16,11 @@ alternating. The goal is L1 = L2 and L4 = L5 (any L3).
 
 All edges are linear springs: the paper's extension springs are pre-stretched so they
 never go slack, and then the linear law is the honest minimal model.
+
+The simulation scene is the lab network in units of 8 cm with k = 1: the lab's rest lengths
+l + L in [17.5, 21.5] cm become l + L with l = 1.6875 and L in [0.5, 1.0]. Equilibrium
+positions do not depend on a uniform k, so both scenes learn alike (up to the lab's
+half-turn quantum and measurement noise).
 """
 from __future__ import annotations
 
@@ -59,13 +64,14 @@ LAB = Units(
                 "target on the midline when symmetric; k = 27.8 N/cm, l = 5.5 cm, L in [12, 16] cm "
                 "(paper Sec. IV).")
 SIM = Units(
-    name="symmetry-sim", width=2.25, height=2.0, k=1.0, l=0.0, L_min=0.5, L_max=1.0,
+    name="symmetry-sim", width=45.0 / 8, height=40.0 / 8, k=1.0, l=1.6875, L_min=0.5, L_max=1.0,
     units={"length": "1", "force": "1"},
     defaults={"alpha": 0.4, "eta": 1.0, "steps": 15, "ftol": 1e-11, "quantum": 0.0,
               "noise": 0.0, "error_threshold": 1e-6},
     min_detune=0.1, low=0.5, high=1.0,
-    description="Symmetry network in the paper's simulation units: the lab frame scaled by 1/20 "
-                "(2.25 x 2), k = 1, rest length L in [0.5, 1.0] (paper Sec. IV B).")
+    description="Symmetry network in the paper's simulation units (k = 1, L in [0.5, 1.0]): the lab "
+                "network with lengths in units of 8 cm, l = 1.6875 so that l + L spans the lab's "
+                "17.5-21.5 cm (paper Sec. IV B).")
 
 
 def _symmetric_state(u: Units, L: float) -> tuple[float, float]:
@@ -82,17 +88,6 @@ def _symmetric_state(u: Units, L: float) -> tuple[float, float]:
 
     ys = brentq(balance, 0.0, u.height / 2)
     return ys, u.height - ys
-
-
-def _target_height(u: Units, L: float, ys: float) -> float:
-    """y_target of the symmetric network with the source held at (0, ys)."""
-    half, rest = u.width / 2, u.l + L
-
-    def balance(yt: float) -> float:
-        s4 = np.hypot(half, u.height - yt)
-        return 2 * u.k * (s4 - rest) * (u.height - yt) / s4 - u.k * (yt - ys - rest)
-
-    return brentq(balance, ys, u.height)
 
 
 def build(u: Units) -> Scene:
