@@ -214,24 +214,49 @@ class _Pattern:
 
     @staticmethod
     def build(net: Network, free: np.ndarray) -> "_Pattern":
-        d = net.dim
-        groups = [_block_dofs(net.edges, d)]
-        if len(net.triplets):
-            groups.append(_block_dofs(net.triplets, d))
-        rows = np.concatenate([np.repeat(g, g.shape[1], axis=1).ravel() for g in groups])
-        cols = np.concatenate([np.tile(g, (1, g.shape[1])).ravel() for g in groups])
-        reduced = np.full(net.n_dof, -1, dtype=np.int64)
-        reduced[free] = np.arange(int(free.sum()))
-        r, c = reduced[rows], reduced[cols]
-        keep = (r >= 0) & (c >= 0)
+        """Sort node pairs (d^2 times fewer keys than DOF pairs), then place each pair's
+        d x d block in CSR order arithmetically."""
+        n, d = net.n_nodes, net.dim
+        groups = [net.edges] + ([net.triplets] if len(net.triplets) else [])
+        pair_keys = []
+        for g in groups:
+            u, v = np.meshgrid(np.arange(g.shape[1]), np.arange(g.shape[1]), indexing="ij")
+            pair_keys.append((g[:, u.ravel()] * n + g[:, v.ravel()]).ravel())
+        pairs, pair_of = np.unique(np.concatenate(pair_keys), return_inverse=True)
+        pair_of = pair_of.ravel()
+        first, second = pairs // n, pairs % n
+        degree = np.bincount(first, minlength=n)                  # pairs in node a's rows
+        rank = np.arange(len(pairs)) - (np.cumsum(degree) - degree)[first]
+        row_len = np.repeat(d * degree, d)                        # full-DOF CSR row lengths
+        row_ptr = np.concatenate([[0], np.cumsum(row_len)])
+        # full CSR slot of every flattened block entry (the order hessian() produces)
+        full_slot, offset = [], 0
+        for g in groups:
+            m = g.shape[1]
+            r, c = np.divmod(np.arange((m * d) ** 2), m * d)
+            (ru, ra), (cv, cb) = np.divmod(r, d), np.divmod(c, d)
+            pid = pair_of[offset:offset + len(g) * m * m].reshape(len(g), m * m)[:, ru * m + cv]
+            full_slot.append((row_ptr[g[:, ru] * d + ra] + d * rank[pid] + cb).ravel())
+            offset += len(g) * m * m
+        full_slot = np.concatenate(full_slot)
+        # row and column of every full slot
+        full_rows = np.repeat(np.arange(n * d), row_len)
+        full_cols = np.empty(row_ptr[-1], dtype=np.int64)
+        for ra in range(d):
+            base = row_ptr[first * d + ra] + d * rank
+            for cb in range(d):
+                full_cols[base + cb] = second * d + cb
+        # restrict to the free DOFs
         size = int(free.sum())
-        keys = r[keep] * size + c[keep]
-        unique, slot = np.unique(keys, return_inverse=True)
-        urows = unique // size
+        reduced = np.full(n * d, -1, dtype=np.int64)
+        reduced[free] = np.arange(size)
+        kept = (reduced[full_rows] >= 0) & (reduced[full_cols] >= 0)
+        new_slot = np.cumsum(kept) - 1
+        keep = kept[full_slot]
         indptr = np.zeros(size + 1, dtype=np.int64)
-        np.cumsum(np.bincount(urows, minlength=size), out=indptr[1:])
-        return _Pattern(keep, slot.ravel(), (unique % size).astype(np.int32), indptr.astype(np.int32),
-                        len(unique), size)
+        np.cumsum(np.bincount(reduced[full_rows[kept]], minlength=size), out=indptr[1:])
+        return _Pattern(keep, new_slot[full_slot[keep]], reduced[full_cols[kept]].astype(np.int32),
+                        indptr.astype(np.int32), int(kept.sum()), size)
 
 
 def _block_dofs(groups: np.ndarray, d: int) -> np.ndarray:
