@@ -2,13 +2,18 @@
 
 - ``converged``:    every task's latest output error is below ``error_threshold``;
 - ``diverged``:     a non-finite error or update, or some edge's update has grown in
-                    magnitude over ``divergence_window`` consecutive steps of the same task
-                    while that task's error did not fall (the paper's buckled edge: it
-                    carries no force, yet the rule keeps lengthening it);
+                    magnitude over consecutive steps of the same task while that task's
+                    error did not fall: over ``slack_window`` steps for an edge that is
+                    slack (the paper's buckled edge: it carries no force, yet the rule keeps
+                    lengthening it), over ``divergence_window`` steps for any edge (long
+                    enough not to stop the transient oscillations of a large alpha that
+                    still converges: the one-output symmetry task at alpha = 2 grows its
+                    updates for up to 8 steps of a task before it settles);
 - ``updates-zero``: the realised updates averaged over the last two steps are zero within
                     ``zero_update_tol`` on every edge (the paper's rule: with alternating
                     tasks the two updates can cancel; with a turnbuckle, no half-turn left);
-- ``step-limit``:   ``max_steps`` steps done.
+- ``step-limit``:   ``max_steps`` steps observed (counted here: a run resumed or a later
+                    trial may number its steps from anywhere).
 
 Pure: the caller feeds observations, nothing is read from a clock or a file.
 """
@@ -30,14 +35,16 @@ class HaltingRules:
     error_threshold: Optional[float] = None
     max_steps: Optional[int] = None
     zero_update_tol: Optional[float] = None
-    divergence_window: int = 4
+    divergence_window: int = 10
+    slack_window: int = 4
     divergence_fall: float = 0.05  # the error must fall by at least this fraction, or it "does not fall"
 
     def __post_init__(self) -> None:
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        if self.divergence_window < 2:
-            raise ValueError(f"divergence_window must be >= 2, got {self.divergence_window}")
+        for name in ("divergence_window", "slack_window"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"{name} must be >= 2, got {getattr(self, name)}")
         for name in ("error_threshold", "zero_update_tol"):
             value = getattr(self, name)
             if value is not None and not (value >= 0 and math.isfinite(value)):
@@ -71,13 +78,16 @@ class Halting:
         self.rules = rules
         self.edges = tuple(edges)
         self.tasks = tuple(tasks)
-        self._updates: list[np.ndarray] = []
+        self._saturated: tuple = ()
+        self._updates: list[np.ndarray] = []   # one per observed step (steps may not start at 1)
         self._by_task: dict[str, _TaskHistory] = {}
 
     def observe(self, step: int, task: str, errors: Mapping[str, float], update: Sequence[float],
-                slack: Sequence[Hashable] = ()) -> Optional[HaltDecision]:
+                slack: Sequence[Hashable] = (), saturated: Sequence[Hashable] = ()) -> Optional[HaltDecision]:
         """Record step ``step`` (task trained, latest error of every task, realised dL per
-        edge in roster order, slack edges) and return a decision, or None to go on."""
+        edge in roster order, slack edges, edges stopped at a range end) and return a
+        decision, or None to go on."""
+        self._saturated = tuple(saturated)
         u = np.asarray(update, dtype=float).reshape(-1)
         if u.shape != (len(self.edges),):
             raise ValueError(f"update: expected {len(self.edges)} values, got {u.shape[0]}")
@@ -111,18 +121,21 @@ class Halting:
         return None
 
     def _diverged(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
-        w = self.rules.divergence_window
         history = self._by_task[task]
-        if len(history.updates) < w:
-            return None
-        mags = np.abs(np.array(history.updates[-w:]))          # (w, edges)
-        growing = np.all(np.diff(mags, axis=0) > 0, axis=0)
-        floor = self.rules.zero_update_tol or 0.0
-        growing &= mags[-1] > floor
-        errs = history.errors[-w:]
-        not_falling = errs[-1] > (1.0 - self.rules.divergence_fall) * errs[0]
-        if not (np.any(growing) and not_falling):
-            return None
+        is_slack = np.array([e in slack for e in self.edges], dtype=bool)
+        for w, only_slack in ((self.rules.slack_window, True), (self.rules.divergence_window, False)):
+            if len(history.updates) < w:
+                continue
+            mags = np.abs(np.array(history.updates[-w:]))          # (w, edges)
+            growing = np.all(np.diff(mags, axis=0) > 0, axis=0) & (mags[-1] > (self.rules.zero_update_tol or 0.0))
+            if only_slack:
+                growing &= is_slack
+            errs = history.errors[-w:]
+            if np.any(growing) and errs[-1] > (1.0 - self.rules.divergence_fall) * errs[0]:
+                return self._divergence(step, task, w, mags, growing, errs, slack)
+        return None
+
+    def _divergence(self, step, task, w, mags, growing, errs, slack) -> HaltDecision:
         grown = tuple(self.edges[i] for i in np.flatnonzero(growing))
         slack_grown = [e for e in grown if e in slack]
         note = f"; slack: {slack_grown}" if slack_grown else ""
@@ -137,12 +150,19 @@ class Halting:
         if tol is None or len(self._updates) < 2:
             return None
         mean = 0.5 * (self._updates[-1] + self._updates[-2])
-        if float(np.max(np.abs(mean), initial=0.0)) <= tol:
-            return HaltDecision("updates-zero", f"updates averaged to zero over steps {step - 1}-{step} "
-                                f"(within {tol:g} on every edge)", step)
-        return None
+        if float(np.max(np.abs(mean), initial=0.0)) > tol:
+            return None
+        text = f"updates averaged to zero over steps {step - 1}-{step} (within {tol:g} on every edge)"
+        threshold = self.rules.error_threshold
+        high = {t: e for t, e in errors.items() if threshold is not None and e >= threshold}
+        if high:
+            shown = ", ".join(f"{t} {e:.3g}" for t, e in high.items())
+            text += f"; learning stalled with error above {threshold:g} ({shown})"
+            if self._saturated:
+                text += f"; edge(s) {list(self._saturated)} stopped at a range end"
+        return HaltDecision("updates-zero", text, step, tuple(self._saturated))
 
     def _limit(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
-        if self.rules.max_steps is not None and step >= self.rules.max_steps:
+        if self.rules.max_steps is not None and len(self._updates) >= self.rules.max_steps:
             return HaltDecision("step-limit", f"step limit of {self.rules.max_steps} reached", step)
         return None

@@ -82,7 +82,8 @@ class TrainConfig:
     seed: Optional[int] = None
     error_threshold: Optional[float] = None
     zero_update_tol: Optional[float] = None
-    divergence_window: int = 4
+    divergence_window: int = 10
+    slack_window: int = 4
     solver: str = "auto"
     ftol: Optional[float] = None
     calibrate: bool = True
@@ -106,13 +107,14 @@ class TrainConfig:
 
     @classmethod
     def from_scene(cls, scene, quantize: bool = True, **overrides: Any) -> "TrainConfig":
-        """Scene defaults, then ``overrides`` (None values are ignored)."""
+        """Scene defaults (except noise: off unless given), then ``overrides`` (None ignored)."""
         d = dict(scene.defaults)
         values = dict(alpha=float(d.get("alpha", 0.4)), eta=float(d.get("eta", 1.0)),
                       max_steps=int(d.get("steps", 100)),
                       quantum=float(d.get("quantum", 0.0)) if quantize else 0.0,
-                      noise=float(d.get("noise", 0.0)),
-                      error_threshold=d.get("error_threshold"), ftol=d.get("ftol"))
+                      noise=0.0,  # a sensor is simulated only when asked for (not the scene's lab figure)
+                      error_threshold=d.get("error_threshold"), ftol=d.get("ftol"),
+                      task_set=scene.default_task_set)
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
 
@@ -123,7 +125,8 @@ class TrainConfig:
         if tol is None:
             tol = 0.5 * self.quantum if self.quantum > 0 else 1e-12 * max(1.0, L_scale)
         return HaltingRules(error_threshold=self.error_threshold, max_steps=int(self.max_steps),
-                            zero_update_tol=tol, divergence_window=self.divergence_window)
+                            zero_update_tol=tol, divergence_window=self.divergence_window,
+                            slack_window=self.slack_window)
 
 
 @dataclass
@@ -135,6 +138,7 @@ class StepRecord:
     error: float              # this task's output error in its free state (as measured)
     error_true: float         # the same without sensor noise
     errors: dict              # latest measured error of every task seen so far
+    residual: list            # x_out - x_D per output DOF of this task (as measured)
     contrast: float           # U_C - U_F
     L: list                   # L after the update
     dL_requested: list        # alpha (s_C - s_F) as the agents computed it
@@ -278,6 +282,7 @@ class Trainer:
         record = StepRecord(
             step=plan.step, task=task.name, error=error,
             error_true=physics.output_error(task, free, measured=False), errors=dict(self.errors),
+            residual=physics.output_residual(task, free).tolist(),
             contrast=physics.contrast(free, clamped), L=physics.tunable_L.tolist(),
             dL_requested=requested.tolist(), dL_done=done.tolist(),
             saturated=[int(i) for i in self.ids if acts[i].saturated], slack=slack,
@@ -285,7 +290,8 @@ class Trainer:
             fmax_free=float(free.result.fmax), fmax_clamped=float(clamped.result.fmax),
             nit_free=int(free.result.nit), nit_clamped=int(clamped.result.nit))
         decision = self.halting.observe(plan.step, task.name, self.errors, done,
-                                        [edge_id(e) for e in slack])
+                                        [edge_id(e) for e in slack],
+                                        [i for i in self.ids if acts[i].saturated])
         m.end_step(decision.reason if decision else None)
         if decision is not None:
             record.halted = decision.reason

@@ -90,3 +90,27 @@ def test_bad_input_is_refused():
         HaltingRules(max_steps=0)
     with pytest.raises(ValueError, match="zero_update_tol"):
         HaltingRules(zero_update_tol=-1.0)
+
+
+def test_step_limit_counts_steps_not_step_numbers():
+    # a later trial numbers its steps from 41 on: the limit still allows max_steps of them
+    h = Halting(HaltingRules(max_steps=3), EDGES, ("a",))
+    decisions = [h.observe(n, "a", {"a": 1.0 / n}, [1.0 / n, 0.0]) for n in (41, 42, 43)]
+    assert decisions[:2] == [None, None] and decisions[2].reason == "step-limit"
+
+
+def test_transient_growth_of_a_taut_edge_is_tolerated_longer_than_a_slack_one():
+    # same growing update and flat error; slack: halts after slack_window steps, taut: after
+    # divergence_window steps
+    rules = HaltingRules(max_steps=100, divergence_window=10, slack_window=4)
+    for slack, expected in (((1,), 4), ((), 10)):
+        h = Halting(rules, EDGES, ("a",))
+        d = feed(h, [("a", {"a": 0.4}, [0.0, 0.01 * 1.2**n], slack) for n in range(1, 30)])
+        assert d.reason == "diverged" and d.step == expected and d.edges == (1,)
+
+
+def test_stalled_learning_says_the_error_is_still_high():
+    h = Halting(HaltingRules(error_threshold=0.1, zero_update_tol=1e-9, max_steps=50), EDGES, ("a",))
+    h.observe(1, "a", {"a": 0.5}, [0.0, 0.0], saturated=(0,))
+    d = h.observe(2, "a", {"a": 0.5}, [0.0, 0.0], saturated=(0,))
+    assert d.reason == "updates-zero" and "stalled" in d.message and "range end" in d.message
