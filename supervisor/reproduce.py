@@ -101,28 +101,39 @@ def cost_drop(result: RunResult) -> float:
 
 
 def one_output(alpha: float, steps: int, seed: int = 0, error_threshold: float = 1e-9) -> dict:
+    """The one-output symmetry task (two alternating y_source values) at ``alpha``."""
     scene = load_scene("symmetry-sim", seed=seed)
     r = train(scene, TrainConfig.from_scene(scene, task_set="one-output", alpha=alpha, max_steps=steps,
                                             error_threshold=error_threshold, calibrate=False))
     c = np.array([s.contrast for s in r.steps])
-    logc = np.log10(np.maximum(c, 1e-300))
-    return {"alpha": alpha, "steps": len(r.steps), "halted": r.halted,
+    return {"alpha": alpha, "seed": seed, "steps": len(r.steps), "halted": r.halted,
             "message": r.halt.message if r.halt else r.failure,
             "cost_initial": r.initial.cost, "cost_final": r.final.cost,
-            "jumps_10x": int(np.sum(np.diff(logc) > 1.0)), "max_jump": float(np.max(np.diff(logc), initial=0.0)),
-            "rises": int(np.sum(np.diff(logc) > 0)), "L_final": r.L_final, "cost": c.tolist(),
-            "L": [s.L for s in r.steps]}
+            "jumps_10x": jumps(c, len(r.tasks)), "L_initial": r.L_initial, "L_final": r.L_final,
+            "cost": c.tolist(), "L": [s.L for s in r.steps]}
+
+
+def jumps(cost: np.ndarray, n_tasks: int, factor: float = 10.0, floor: float = 1e-13) -> int:
+    """How often a task's cost rose by ``factor`` or more from its previous step (costs
+    below ``floor`` are rounding, not learning, and are not counted)."""
+    count = 0
+    for k in range(n_tasks):
+        series = np.asarray(cost[k::n_tasks])
+        up = series[1:] >= factor * np.maximum(series[:-1], 0.0)
+        count += int(np.sum(up & (series[1:] > floor)))
+    return count
 
 
 # --- nonlinear network ------------------------------------------------------------------------------
 
-def nonlinear_runs(seeds: Sequence[int], variant: Optional[str] = None, **overrides) -> list[RunResult]:
+def nonlinear_runs(seeds: Sequence[int], variant: Optional[str] = None, quantize: bool = True,
+                   **overrides) -> list[RunResult]:
     from physics_server.scenes import initial_L
     out = []
     for seed in seeds:
         scene = load_scene("nonlinear-39", seed=seed)
         L = initial_L(scene, None, variant) if variant else None
-        out.append(train(scene, TrainConfig.from_scene(scene, seed=seed, **overrides), L=L))
+        out.append(train(scene, TrainConfig.from_scene(scene, quantize, seed=seed, **overrides), L=L))
     return out
 
 
@@ -165,11 +176,13 @@ def run_all(long: bool) -> dict:
                                "cost_drop": cost_drop(r), "L3_drift": r.L_final[2] - r.L_initial[2]}
                               for i, r in enumerate(lab)]
     steps = 3000 if long else 400
-    report["one_output"] = [one_output(a, steps) for a in (2.0, 2.5, 3.0)]
+    report["one_output"] = [one_output(a, steps, seed) for a in (2.0, 2.3, 2.5) for seed in (0, 1, 2)]
     try:
         nl = nonlinear_runs((1, 2, 3))
         report["nonlinear"] = [_nl(r) for r in nl]
-        report["nonlinear_buckle"] = [_nl(r) for r in nonlinear_runs((1,), variant="buckle")]
+        report["nonlinear_buckle"] = [_nl(r) for r in nonlinear_runs((1, 2, 3), variant="buckle",
+                                                                     quantize=False, max_steps=60)]
+        report["nonlinear_buckle_quantised"] = [_nl(r) for r in nonlinear_runs((1, 2, 3), variant="buckle")]
     except (KeyError, ValueError) as exc:  # scene not built
         report["nonlinear"] = {"error": str(exc)}
     return report

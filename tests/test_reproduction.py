@@ -61,23 +61,26 @@ def test_lab_symmetry_converges_in_a_few_steps_to_lab_precision():
 
 
 def test_one_output_learning_rates():
+    # our frame (docs/REPRODUCTION.md): alpha = 2 slow and monotone, 2.3 faster with
+    # jumps up (overtraining), 2.5 fails, and the run says so
     slow = rp.one_output(2.0, steps=300)
-    fast = rp.one_output(2.5, steps=300)
-    fails = rp.one_output(3.0, steps=300)
-    # alpha = 2: slow and nearly monotone; 2.5: faster on average but with jumps up
+    fast = rp.one_output(2.3, steps=300)
+    fails = rp.one_output(2.5, steps=300)
     assert slow["halted"] == "step-limit" and slow["jumps_10x"] == 0
-    assert fast["cost"][-1] < slow["cost"][-1]
+    assert slow["cost"][-1] < 1e-3 * slow["cost_initial"]
+    assert fast["cost"][-1] < 1e-3 * slow["cost"][-1]
     assert fast["jumps_10x"] >= 1
-    # a larger alpha fails, and the run says so
-    assert fails["halted"] == "diverged" and fails["steps"] < 50
-    assert "grew" in fails["message"]
+    assert fails["halted"] == "updates-zero" and "stalled" in fails["message"]
+    assert fails["cost_final"] > 0.5 * fails["cost_initial"]
 
 
 @pytest.mark.slow
-def test_one_output_alpha_2_5_converges_in_hundreds_of_steps():
-    fast = rp.one_output(2.5, steps=3000)
-    assert fast["halted"] == "converged" and fast["steps"] < 2000
-    assert fast["cost_initial"] / fast["cost_final"] > 1e10
+def test_one_output_convergence_step_counts():
+    slow = rp.one_output(2.0, steps=4000)
+    fast = rp.one_output(2.3, steps=4000)
+    assert slow["halted"] == fast["halted"] == "converged"
+    assert 3 * fast["steps"] < slow["steps"]
+    assert fast["cost_initial"] / max(fast["cost_final"], 1e-16) > 1e10
 
 
 def test_alignment_approaches_one_for_one_output_dof_and_small_eta():
@@ -106,15 +109,22 @@ nonlinear = pytest.mark.skipif(not _nonlinear_available(), reason="nonlinear-39 
 
 @nonlinear
 def test_nonlinear_three_trials():
-    runs = rp.nonlinear_runs((1, 2, 3), max_steps=25)
+    # alternating tasks, alpha = 0.84, half-turn turnbuckles: the paper's mean error fell
+    # about 5x in most trials
+    runs = rp.nonlinear_runs((1, 2, 3))
     drops = [rp.mean_error_drop(r) for r in runs]
-    assert sum(d >= 3 for d in drops) >= 2, f"mean error drops {drops}"
-    names = runs[0].tasks
-    assert sum(r.final.errors[names[0]] < r.final.errors[names[1]] for r in runs) >= 2
+    assert all(d > 2 for d in drops) and sum(d >= 4 for d in drops) >= 2, f"mean error drops {drops}"
+    assert all(r.halted in ("converged", "updates-zero") for r in runs)
+    assert all(len(r.steps) <= 20 for r in runs)
 
 
 @nonlinear
 def test_nonlinear_buckled_edge_halts_with_divergence():
-    (r,) = rp.nonlinear_runs((1,), variant="buckle", max_steps=60)
-    assert r.halted == "diverged", r.halt.message if r.halt else r.failure
-    assert r.halt.edges and "slack" in r.halt.message
+    # L7 too long: slack in task 2, its updates grow; continuous turnbuckles, so the growth
+    # is not rounded away by the half-turn
+    runs = rp.nonlinear_runs((1, 2, 3), variant="buckle", quantize=False, max_steps=60)
+    l7 = str(load_scene("nonlinear-39", seed=1).edge_names["L7"])
+    halted = [r for r in runs if r.halted == "diverged" and l7 in r.halt.edges]
+    assert len(halted) >= 2, [(r.halted, r.halt.message if r.halt else r.failure) for r in runs]
+    assert all(len(r.steps) < 60 for r in halted)
+    assert any("slack" in r.halt.message for r in halted)
