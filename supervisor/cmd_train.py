@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     if args.transport == "zenoh":
         return _run_zenoh(args)
     try:
-        scene, L, configs = prepare(args)
+        scene, L, configs, tasks = prepare(args)
     except (ValueError, LookupError) as exc:  # SceneError is a ValueError
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
     started = time.perf_counter()
     try:
-        results = run_configs(scene, configs, L, on_step, tasks=_task_filter(scene, args.task))
+        results = run_configs(scene, configs, L, on_step, tasks=tasks)
     finally:
         if record is not None:
             record.close()
@@ -76,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def prepare(args: argparse.Namespace):
-    """Scene, initial L and the list of run configs (one, or the scene's trials)."""
+    """Scene, initial L, the run configs (one, or the scene's trials), the tasks (None:
+    each config's task set)."""
     from physics_server.scenes import initial_L, load_scene
     scene = load_scene(args.scene, size=args.size, seed=args.seed)
     # load_scene has drawn the seeded start already; a variant overrides some of its lengths
@@ -98,7 +99,7 @@ def prepare(args: argparse.Namespace):
     else:
         task_set = args.task if args.task in scene.task_sets else None
         configs = [TrainConfig.from_scene(scene, quantize, **common, task_set=task_set)]
-    return scene, L, configs
+    return scene, L, configs, _task_filter(scene, args.task)
 
 
 def _sigma(text: str) -> float:
@@ -115,6 +116,10 @@ def _task_filter(scene, task: Optional[str]):
     """None (the config's task set), or one named task of the default set."""
     if task is None or task in scene.task_sets:
         return None
+    names = [t.name for t in scene.tasks()]
+    if task not in names:
+        raise ValueError(f"--task {task!r}: neither a task set ({', '.join(scene.task_sets)}) nor a task "
+                         f"of the default set ({', '.join(names)})")
     return [scene.task(task)]
 
 

@@ -96,18 +96,6 @@ def test_alignment_approaches_one_for_one_output_dof_and_small_eta():
 
 # --- nonlinear network -----------------------------------------------------------------------------
 
-def _nonlinear_available():
-    try:
-        load_scene("nonlinear-39")
-    except Exception:  # noqa: BLE001 - any failure to build means "not there yet"
-        return False
-    return True
-
-
-nonlinear = pytest.mark.skipif(not _nonlinear_available(), reason="nonlinear-39 scene not built")
-
-
-@nonlinear
 def test_nonlinear_three_trials():
     # alternating tasks, alpha = 0.84, half-turn turnbuckles: the paper's mean error fell
     # about 5x in most trials
@@ -118,7 +106,6 @@ def test_nonlinear_three_trials():
     assert all(len(r.steps) <= 20 for r in runs)
 
 
-@nonlinear
 def test_nonlinear_buckled_edge_halts_with_divergence():
     # L7 too long: slack in task 2, its updates grow; continuous turnbuckles, so the growth
     # is not rounded away by the half-turn

@@ -1,0 +1,105 @@
+"""`clnet train`: the JSON contract, the run record, the transports, bad input."""
+import importlib.util
+import json
+
+import pytest
+
+from physics_server.scenes import load_scene
+from supervisor.cli import main
+from supervisor.record import read_steps, read_summary
+
+REQUIRED = {"scene", "alpha", "eta", "steps", "halted", "error_initial", "error_final", "cost_initial",
+            "cost_final", "L_initial", "L_final"}
+
+
+def run_cli(capsys, *argv):
+    code = main(["train", *argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def last_json(out):
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_json_summary_and_run_record(tmp_path, capsys):
+    out_dir = tmp_path / "run"
+    code, out, _ = run_cli(capsys, "motion-divider", "--steps", "6", "--json", "--out", str(out_dir),
+                           "--error-threshold", "1e-9")
+    assert code == 0
+    summary = last_json(out)
+    assert REQUIRED <= set(summary)
+    assert summary["scene"] == "motion-divider" and summary["steps"] == 6 and summary["halted"] == "step-limit"
+    scene = load_scene("motion-divider")
+    assert summary["alpha"] == scene.defaults["alpha"] and summary["eta"] == scene.defaults["eta"]
+    assert summary["L_initial"] == list(scene.network.L[list(scene.tunable)])
+    # the record: one line per step, the same summary, charts (matplotlib is a test extra)
+    steps = read_steps(out_dir)
+    assert [s["step"] for s in steps] == list(range(1, 7))
+    assert steps[-1]["L"] == summary["L_final"]
+    assert read_summary(out_dir)["L_final"] == summary["L_final"]
+    for name in ("L.png", "error.png", "cost.png"):
+        assert (out_dir / name).stat().st_size > 1000
+    # error_final is the error after the last update: below the last step's (pre-update) error
+    task = summary["tasks"][0]
+    assert summary["error_final"][task] < steps[-1]["error"]
+
+
+def test_options_reach_the_run(capsys):
+    code, out, _ = run_cli(capsys, "symmetry-sim", "--task", "one-output", "--alpha", "2", "--eta", "0.5",
+                           "--steps", "4", "--seed", "3", "--json")
+    s = last_json(out)
+    assert code == 0 and s["alpha"] == 2.0 and s["eta"] == 0.5 and s["steps"] == 4
+    assert s["task_set"] == "one-output" and len(s["error_final"]) == 2
+    assert s["L_initial"] == list(load_scene("symmetry-sim", seed=3).network.L[:5])
+
+
+def test_quantisation_follows_the_scene_and_can_be_switched_off(capsys):
+    _, out, _ = run_cli(capsys, "motion-divider", "--steps", "2", "--json")
+    assert last_json(out)["quantum"] == load_scene("motion-divider").defaults["quantum"]
+    _, out, _ = run_cli(capsys, "motion-divider", "--steps", "2", "--json", "--no-quantize")
+    assert last_json(out)["quantum"] == 0.0
+
+
+def test_noise_is_off_unless_asked(capsys):
+    _, quiet, _ = run_cli(capsys, "motion-divider", "--steps", "3", "--json")
+    _, noisy, _ = run_cli(capsys, "motion-divider", "--steps", "3", "--json", "--noise", "0.1", "--seed", "4")
+    assert last_json(quiet)["noise"] == 0.0 and last_json(noisy)["noise"] == 0.1
+    _, lab, _ = run_cli(capsys, "motion-divider", "--steps", "3", "--json", "--noise", "lab", "--seed", "4")
+    assert last_json(lab)["L_final"] == last_json(noisy)["L_final"]  # lab sigma is 0.1 cm
+
+
+def test_trials_run_in_sequence(capsys):
+    code, out, _ = run_cli(capsys, "motion-divider", "--trials", "--json")
+    s = last_json(out)
+    assert code == 0 and len(s["trials"]) == 4
+    for prev, trial in zip(s["trials"], s["trials"][1:]):
+        assert trial["L_initial"] == prev["L_final"]
+    assert s["L_initial"] == s["trials"][0]["L_initial"] and s["L_final"] == s["trials"][-1]["L_final"]
+
+
+def test_progress_goes_to_stderr(capsys):
+    code, out, err = run_cli(capsys, "symmetry-sim", "--task", "one-output", "--alpha", "2", "--steps", "40",
+                             "--seed", "0", "--json")
+    assert code == 0 and "step 40/40" in err
+    assert "step 2/40" not in out
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["no-such-scene"], "no-such-scene"),
+    (["motion-divider", "--noise", "loud"], "--noise"),
+    (["motion-divider", "--alpha", "-1"], "alpha"),
+    (["motion-divider", "--task", "nope"], "nope"),
+    (["motion-divider", "--trials", "--task", "a=2.00"], "exclude"),
+    (["symmetry-sim", "--trials"], "no trials"),
+])
+def test_bad_arguments_exit_2_with_a_clear_message(capsys, argv, needle):
+    code, _, err = run_cli(capsys, *argv)
+    assert code == 2 and needle in err
+
+
+def test_zenoh_transport_without_launcher(capsys):
+    if importlib.util.find_spec("supervisor.launcher") is not None:
+        pytest.skip("the bus launcher exists: tested with the bus runtime")
+    code, _, err = run_cli(capsys, "motion-divider", "--transport", "zenoh")
+    assert code == 2 and "launcher" in err
