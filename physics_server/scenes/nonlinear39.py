@@ -11,8 +11,9 @@ in lab units (cm, N). Construction, deterministic in ``seed`` (docs/SCENES.md):
 3. Edge types: 2 cubic compound springs (k3 = k / delta_ref^2, so the cubic term matters
    at the working extension), every other edge a tension-only extension spring with k in
    [8, 25] N/cm; 4 torsion springs at free nodes (k_theta in [50, 150] N cm/rad, at rest
-   in the drawn geometry). Rest lengths l + L are 0.72-0.85 of the drawn lengths: the
-   network is pre-stretched, so its free states are under tension.
+   in the drawn geometry). Each edge's extension is drawn as 25-40 % of its length; the
+   network is relaxed, and every edge left stretched less than 18 % gets a new, shorter
+   rest length, until none is (pretension): the free states are under tension.
 4. Output: the free node nearest the centre. Tunable: the 8 tension-only edges whose
    midpoints are nearest the output. Task 1's input is a free node about 20 cm from the
    output, moved 3 cm away from it; task 2's input another such node, moved 3 cm toward
@@ -20,8 +21,9 @@ in lab units (cm, N). Construction, deterministic in ``seed`` (docs/SCENES.md):
 5. Targets are planted: L* is drawn inside the tunable ranges and each task's output
    target is the output position of the free state at L*, so both tasks are learnable at
    once within range. The scene's own L is the middle of each range.
-6. L7 is the tunable edge that task 2 shortens most relative to task 1. Variant "buckle" starts it too
-   long (1 cm past the length at which it goes slack in task 2), with room in its range
+6. L7 is the tunable edge that, started too long, is slack in task 2 (not task 1) and
+   is stretched further by task 2's clamped state, so the local rule keeps lengthening
+   it. Variant "buckle" starts it too long (0.5 cm past the length at which it goes slack in task 2), with room in its range
    to grow further, reproducing the paper's failure.
 
 A seed is accepted only if every tension-only edge is taut in both tasks' free states at
@@ -221,41 +223,69 @@ def _attempt(rng: np.random.Generator):
         if r is None or len(r.slack_edges):
             return None
         targets[t] = r.x[out_node].copy()
-    # L7: the tunable edge that task 2 relaxes most relative to task 1 (at the scene's L)
-    r1, r2 = _relax(net, holds[1]), _relax(net, holds[2])
-    if r1 is None or r2 is None or len(r1.slack_edges) or len(r2.slack_edges):
+    if not _taut(net, holds, tunable, rng):
         return None
-    gap = edge_lengths(r1.x, net.edges) - edge_lengths(r2.x, net.edges)
-    buckle = int(tunable[np.argmax(gap[tunable])])
-    buckle_L = _slack_length(net, holds[2], buckle)
-    if buckle_L is None:
+    # L7: a tunable edge that, once too long, is slack in task 2 (not in task 1) and that
+    # task 2's clamped state stretches further, so the local rule keeps lengthening it
+    choice = _buckle_edge(net, holds, tunable, targets, out_node)
+    if choice is None:
         return None
+    buckle, buckle_L = choice
     L_max[buckle] = max(L_max[buckle], buckle_L + L_HALF_RANGE)
-    net = make_network(x, edges, k=k, l=spring_l, L=L, L_min=L_min, L_max=L_max, k3=k3,
-                       tension_only=tension, fixed=np.repeat(frame[:, None], 2, axis=1),
-                       triplets=trip, k_theta=net.k_theta, theta0=net.theta0)
-    if not _checks(net, holds, tunable, buckle, buckle_L, rng):
-        return None
+    net = replace(net, L_max=L_max)
     return dict(net=net, tunable=tunable, buckle=buckle, buckle_L=buckle_L, inputs=inputs,
                 targets=targets, out_node=out_node, L_star=L_star, cubic=cubic)
 
 
-def _slack_length(net: Network, hold: Hold, e: int):
-    """Smallest L (in BUCKLE_STEP steps above the scene's) at which edge e is slack in the
-    relaxed state of ``hold``, plus BUCKLE_MARGIN; None if not within BUCKLE_SEARCH."""
-    for dL in np.arange(BUCKLE_STEP, BUCKLE_SEARCH, BUCKLE_STEP):
+def _slack_length(net: Network, hold: Hold, e: int, x0=None):
+    """BUCKLE_MARGIN plus the smallest L above the scene's (to BUCKLE_STEP, by bisection) at
+    which edge e is slack in the relaxed state of ``hold``; None if not within BUCKLE_SEARCH."""
+    def slack(dL: float):
         L = net.L.copy()
         L[e] += dL
-        r = _relax(net.with_L(L), hold)
-        if r is None:
+        r = _relax(net.with_L(L), hold, x0)
+        return None if r is None else e in r.slack_edges
+
+    lo, hi = 0.0, BUCKLE_SEARCH
+    if slack(hi) is not True:
+        return None
+    while hi - lo > BUCKLE_STEP:
+        mid = 0.5 * (lo + hi)
+        state = slack(mid)
+        if state is None:
             return None
-        if e in r.slack_edges:
-            return float(L[e] + BUCKLE_MARGIN)
-    return None
+        lo, hi = (lo, mid) if state else (mid, hi)
+    return float(net.L[e] + hi + BUCKLE_MARGIN)
 
 
-def _checks(net, holds, tunable, buckle, buckle_L, rng) -> bool:
-    """Taut and minimal at the scene's L and at seeded draws; the buckle variant slack in task 2."""
+def _buckle_edge(net: Network, holds: dict, tunable, targets: dict, out_node: int):
+    """(edge, L) of the tunable edge whose slack-in-task-2 start gets the largest
+    lengthening update from task 2 (s_C - s_F > 0 at eta = 1), or None."""
+    best = None
+    start = {t: _relax(net, h).x for t, h in holds.items()}
+    for e in tunable:
+        e = int(e)
+        buckle_L = _slack_length(net, holds[2], e, start[2])
+        if buckle_L is None:
+            continue
+        L = net.L.copy()
+        L[e] = buckle_L
+        trial = net.with_L(L)
+        r1, r2 = _relax(trial, holds[1], start[1]), _relax(trial, holds[2], start[2])
+        if r1 is None or r2 is None or e in r1.slack_edges or e not in r2.slack_edges:
+            continue
+        clamp = holds[2].also([out_node, out_node], [0, 1], targets[2])
+        rc = _relax(trial, clamp, r2.x)
+        if rc is None:
+            continue
+        grow = float(edge_lengths(rc.x, net.edges)[e] - edge_lengths(r2.x, net.edges)[e])
+        if grow > 0 and (best is None or grow > best[2]):
+            best = (e, buckle_L, grow)
+    return None if best is None else best[:2]
+
+
+def _taut(net: Network, holds: dict, tunable, rng: np.random.Generator) -> bool:
+    """Every free state taut and a certified minimum at the scene's L and at seeded draws."""
     draws = [net.L]
     for _ in range(4):
         L = net.L.copy()
@@ -266,10 +296,7 @@ def _checks(net, holds, tunable, buckle, buckle_L, rng) -> bool:
             r = _relax(net.with_L(L), hold)
             if r is None or len(r.slack_edges):
                 return False
-    L = net.L.copy()
-    L[buckle] = buckle_L
-    r1, r2 = _relax(net.with_L(L), holds[1]), _relax(net.with_L(L), holds[2])
-    return r1 is not None and r2 is not None and buckle in r2.slack_edges and buckle not in r1.slack_edges
+    return True
 
 
 def build(seed: int = 0) -> Scene:
