@@ -96,6 +96,7 @@ def settings_for(case: Case, solver: str) -> list[Setting]:
         return [Setting("linear", "linear")] if nonquadratic_reason(case.network) is None else []
     if solver == "newton":
         return [Setting("newton", "newton"),
+                Setting("newton", "newton cg_refresh=1 (fresh LDL^T each step)", {"cg_refresh": 1}),
                 Setting("newton", "newton max_step=0.1", {"max_step": 0.1 * case.scale})]
     if solver == "fire":
         base = stable_dt(case)
