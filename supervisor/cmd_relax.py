@@ -29,7 +29,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--size", type=int, help="size of a generated scene (random: about N edges)")
     p.add_argument("--seed", type=int, help="random: network seed; other scenes: initial-L draw")
     p.add_argument("--variant", help="initial-L variant (e.g. buckle for nonlinear-39)")
-    p.add_argument("--task", default="0", help="task index or name within the task set (default 0)")
+    p.add_argument("--task", default="0",
+                   help="task index or name within the task set (default 0), or a task set's name")
     p.add_argument("--task-set", help="task set (default: the scene's default set)")
     p.add_argument("--state", choices=("free", "clamped"), default="free")
     p.add_argument("--eta", type=float, help="nudge of the clamped state (scene default)")
@@ -43,6 +44,8 @@ def run(args: argparse.Namespace) -> int:
     from .cmd_scene import load
     try:
         scene = load(args)
+        if args.task_set is None and args.task in scene.task_sets:
+            args.task_set, args.task = args.task, "0"  # --task NAME of a task set: its first task
         task = scene.task(args.task, args.task_set)
     except PhysicsError as exc:
         print(f"clnet relax: {exc}", file=sys.stderr)
