@@ -64,3 +64,99 @@ def _save(fig, path: Path, plt) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+# --- the paper's figures, from supervisor.reproduce.run_all() ------------------------------------
+
+def write_reproduction(report: Mapping, out_dir: str | Path) -> list[Path]:
+    """One PNG per experiment of docs/REPRODUCTION.md; returns the paths written."""
+    plt = _pyplot()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, draw in (("md_trials", _md), ("symmetry_sim", _sym_sim), ("one_output", _one_output),
+                       ("nonlinear", _nonlinear), ("nonlinear_buckle", _buckle)):
+        if name in report and isinstance(report[name], list) and report[name]:
+            fig = draw(plt, report)
+            paths.append(_save(fig, out / f"{name}.png", plt))
+    return paths
+
+
+def _md(plt, report):
+    fig, (ax, bx) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    offset = 0
+    for t in report["md_trials"]:
+        n = [offset + k for k in t["n"]]
+        ax.plot(n, t["m"], "o", ms=4, label=f"a={t['a']:+.2f}, alpha={t['alpha']:.2f}")
+        if t["a_fit"] == t["a_fit"]:  # not NaN
+            import numpy as np
+            k = np.linspace(0, t["n"][-1], 50)
+            fit = t["a_fit"] + (t["m"][0] - t["a_fit"]) * np.exp(-t["alpha_fit"] * k)
+            ax.plot(offset + k, fit, "r-", lw=1)
+        ax.hlines(t["a"], n[0], n[-1], colors="gray", linestyles="dashed", lw=1)
+        L = t["L"]
+        bx.plot(n, [row[0] for row in L], "C1.-")
+        bx.plot(n, [row[1] for row in L], "C2.-")
+        offset = n[-1] + 1
+    ax.set(ylabel="measured y1 - y2/2 (cm)", title="motion divider: four trials, L not reset (red: fits)")
+    ax.legend(fontsize="x-small")
+    bx.set(xlabel="step", ylabel="L1 (orange), L2 (green) / cm")
+    return fig
+
+
+def _sym_sim(plt, report):
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
+    first = report["symmetry_sim"][0]
+    for i in range(5):
+        ax.plot([row[i] for row in first["L"]], ".-", label=f"L{i + 1}")
+    ax.set(xlabel="step", ylabel="L", title=f"symmetry-sim, seed {first['seed']}, alpha 0.4")
+    ax.legend(fontsize="small")
+    for run in report["symmetry_sim"]:
+        bx.semilogy([c for c in run["cost"] if c > 0], ".-", lw=0.8, label=f"seed {run['seed']}")
+    bx.set(xlabel="step", ylabel="cost C = U_C - U_F", title="cost, 8 detuned starts")
+    bx.legend(fontsize="x-small", ncol=2)
+    return fig
+
+
+def _one_output(plt, report):
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
+    for run in report["one_output"]:
+        if run["seed"] != 0:
+            continue
+        ax.semilogy([max(c, 1e-17) for c in run["cost"]], lw=0.6, label=f"alpha {run['alpha']} ({run['halted']})")
+        if run["alpha"] == 2.3:
+            for i in range(5):
+                bx.plot([row[i] for row in run["L"]], lw=0.8, label=f"L{i + 1}")
+    ax.set(xlabel="step", ylabel="cost (per step, tasks alternate)", title="one-output symmetry, seed 0")
+    ax.legend(fontsize="small")
+    bx.set(xlabel="step", ylabel="L", title="alpha 2.3 (overtraining)")
+    bx.legend(fontsize="small")
+    return fig
+
+
+def _nonlinear(plt, report):
+    runs = report["nonlinear"]
+    fig, axes = plt.subplots(1, len(runs), figsize=(4 * len(runs), 3.5), sharey=True)
+    for k, (ax, run) in enumerate(zip(list(axes) if len(runs) > 1 else [axes], runs)):
+        for task, color in zip(sorted(run["error_initial"]), ("C0", "C1")):
+            pts = [(s, e) for s, t, e in run["errors"] if t == task]
+            ax.semilogy(*zip(*pts), "o-", color=color, ms=3, label=task)
+        ax.set(xlabel="step", title=f"trial {k + 1}: {run['halted']}")
+    axes[0].set_ylabel("output error (cm)")
+    axes[0].legend(fontsize="small")
+    return fig
+
+
+def _buckle(plt, report):
+    run = report["nonlinear_buckle"][0]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    edges = run.get("halt_edges") or []
+    index = run.get("L7_index", 6)
+    for task, marker in (("task1", "o"), ("task2", "s")):
+        pts = [(s, u[index]) for s, t, u in run["updates"] if t == task]
+        if pts:
+            ax.plot(*zip(*pts), marker + "-", label=f"L7 update, {task}")
+    ax.axhline(0, color="gray", lw=0.5)
+    ax.set(xlabel="step", ylabel="dL of L7 (cm)", title=f"L7 starts too long: {run['halted']} {edges}")
+    ax.legend(fontsize="small")
+    return fig

@@ -154,8 +154,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for key, value in report.items():
         print(json.dumps({key: _brief(value)}))
     if args.figures:
-        from . import repro_plots
-        repro_plots.write_all(report, Path(args.figures))
+        from . import plots
+        if plots.available():
+            for path in plots.write_reproduction(report, Path(args.figures)):
+                print(f"wrote {path}", file=sys.stderr)
     return 0
 
 
@@ -189,7 +191,11 @@ def run_all(long: bool) -> dict:
 
 
 def _nl(r: RunResult) -> dict:
+    from physics_server.scenes import load_scene as _load
+    l7 = _load("nonlinear-39", seed=r.config.seed).edge_names.get("L7")
     return {"steps": len(r.steps), "halted": r.halted, "message": r.halt.message if r.halt else r.failure,
+            "halt_edges": list(r.halt.edges) if r.halt else [],
+            "L7_index": r.tunable.index(l7) if l7 in r.tunable else None,
             "error_initial": r.initial.errors, "error_final": r.final.errors,
             "mean_error_drop": mean_error_drop(r), "L_initial": r.L_initial, "L_final": r.L_final,
             "errors": [(s.step, s.task, s.error) for s in r.steps],
