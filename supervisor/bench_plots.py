@@ -17,6 +17,10 @@ _TINY = 1e-17   # exact results (error 0) are drawn at this floor of the log axi
 
 
 def _save(fig, stem: Path, plt) -> list[Path]:
+    from matplotlib.ticker import NullFormatter
+    for ax in fig.axes:   # log axes: label the decades only, so tick labels never overlap
+        if ax.get_xscale() == "log":
+            ax.xaxis.set_minor_formatter(NullFormatter())
     stem.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     paths = []
@@ -66,7 +70,7 @@ def pareto(points: Sequence[Mapping], front: Sequence[Mapping], stem: str | Path
                                 fontsize=6, xytext=(3, 2), textcoords="offset points")
             if bad:
                 ax.loglog([p["wall_s"] for p in bad], [1.0] * len(bad), "x", color=f"C{i}",
-                          label=f"{solver}: training failed")
+                          label=f"{solver}: training failed (drawn at 1)")
         ax.set(xlabel="wall time of the training (s)", ylabel="max |L_learned - L_reference|",
                title=f"{title}: learning (labels: ftol)")
         ax.legend(fontsize="x-small")
