@@ -317,12 +317,18 @@ def test_nonlinear39_free_states_under_tension_and_targets_reachable(nl39):
 
 def test_nonlinear39_buckle_variant_goes_slack_in_task2_only(nl39):
     L7 = nl39.edge_names["L7"]
-    L = initial_L(nl39, None, "buckle")
-    assert L[L7] > nl39.network.L[L7] and L[L7] < nl39.network.L_max[L7]
     task1, task2 = nl39.tasks()
-    assert L7 in free_state(nl39, task2, L).slack_edges
-    assert L7 not in free_state(nl39, task1, L).slack_edges
     assert L7 not in free_state(nl39, task2).slack_edges
+    for seed in (None, 0, 1):
+        L = initial_L(nl39, seed, "buckle")
+        assert L[L7] > nl39.network.L[L7] and L[L7] < nl39.network.L_max[L7]
+        assert L7 in free_state(nl39, task2, L).slack_edges
+        assert L7 not in free_state(nl39, task1, L).slack_edges
+    # task 2's clamped state stretches the slack edge: the local rule lengthens it
+    x_free = free_state(nl39, task2, L).x
+    net = nl39.network.with_L(L)
+    x_clamped = relax(net, nl39.clamped_hold(task2, x_free, 1.0), x_free, ftol=1e-11).x
+    assert edge_lengths(x_clamped, net.edges)[L7] > edge_lengths(x_free, net.edges)[L7]
     with pytest.raises(SceneError, match="variant 'wobble'"):
         initial_L(nl39, None, "wobble")
 

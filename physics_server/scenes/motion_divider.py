@@ -7,7 +7,7 @@ y1_D = y2/2 + a is learned when (L1 - L2)/2 = a.
 
 Lab units: k = 13 N/cm, l = 5.5 cm, L in [12, 16] cm, half-turn 0.079 cm. y2 = 50 cm
 stretches each edge about 5.5 cm at L = 14 cm, so both springs stay in tension over the
-whole turnbuckle range (tension = k (y2 - 2 l - L1 - L2) / 2 >= 6.5 N): a linear law is
+whole turnbuckle range (tension = k (y2 - 2 l - L1 - L2) / 2 >= 45 N): a linear law is
 then exact for these extension springs, and the scene solves with the exact linear method.
 Gravity on the keyrings (grams, ~1e-2 N) would shift y1 by ~1e-3 cm: left out.
 """
