@@ -74,9 +74,10 @@ class SignalAccuracy:
     signal_scale: float
     target_rel: float
     met: bool
+    free_is_minimum: Optional[bool] = None  # the certified reference free state
 
     def as_dict(self) -> dict:
-        return {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
+        return {k: (v if v is None else bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
                 for k, v in self.__dict__.items()}
 
 
@@ -103,7 +104,9 @@ class Physics:
         ``noise``: sensor sigma; ``seed``: its random stream; ``solver_options``: passed to relax."""
         self.scene = scene
         self.solver = solver
-        self.solver_options = dict(solver_options or {})
+        # certifying every state (an eigenvalue problem) would dominate a learning step:
+        # off in the loop by default, done once on the reference solve of ``calibrate``
+        self.solver_options = {"certify": False, **dict(solver_options or {})}
         defaults = getattr(scene, "defaults", {}) or {}
         self.ftol = float(ftol if ftol is not None else defaults.get("ftol", DEFAULT_FTOL))
         if not (self.ftol > 0 and np.isfinite(self.ftol)):
@@ -144,10 +147,11 @@ class Physics:
         ``tunable`` order. Validated (known edge, finite, in range) before anything changes."""
         L = self.net.L.copy()
         if isinstance(values, Mapping):
-            for edge, value in values.items():
-                if int(edge) not in set(self.tunable.tolist()):
-                    raise NetworkError(f"edge {edge} is not tunable")
-                L[int(edge)] = float(value)
+            edges = np.fromiter((int(e) for e in values), dtype=np.int64, count=len(values))
+            unknown = np.setdiff1d(edges, self.tunable)
+            if unknown.size:
+                raise NetworkError(f"edge {int(unknown[0])} is not tunable")
+            L[edges] = np.fromiter((float(v) for v in values.values()), dtype=float, count=len(values))
         else:
             arr = np.asarray(values, dtype=float).reshape(-1)
             if arr.shape != self.tunable.shape:
@@ -184,11 +188,11 @@ class Physics:
         hold = self.scene.clamped_hold(task, free.x_measured, eta)
         return self._relax("clamped", task, hold, free.x, ftol, measure, eta)
 
-    def _relax(self, kind, task, hold, x0, ftol, measure, eta=None) -> State:
+    def _relax(self, kind, task, hold, x0, ftol, measure, eta=None, **options) -> State:
         from .solvers import relax  # late: the solvers package imports scenes' neighbours
         tol = self.ftol if ftol is None else float(ftol)
         result = relax(self.net, hold, x0=x0, method=self.solver, ftol=tol, energy=self._energy,
-                       **self.solver_options)
+                       **{**self.solver_options, **options})
         if not result.success or not np.all(np.isfinite(result.x)):
             raise RelaxationFailed(f"{kind} state of task {task.name!r} did not relax: {result.message} "
                                    f"(method {result.method}, fmax {result.fmax:.3g} > ftol {tol:.3g}, "
@@ -280,9 +284,9 @@ class Physics:
         saved = dict(self._last_free)
         try:
             for _ in range(max_rounds):
-                signal = self._signal(task, eta, ftol)
+                signal, _ = self._signal(task, eta, ftol)
                 tight = max(ftol / 100.0, FTOL_FLOOR / 10.0)
-                reference = self._signal(task, eta, tight)
+                reference, is_minimum = self._signal(task, eta, tight, certify="auto")
                 scale = float(np.max(np.abs(reference), initial=0.0))
                 err = float(np.max(np.abs(signal - reference), initial=0.0))
                 met = err <= rel * scale or scale == 0.0
@@ -292,14 +296,17 @@ class Physics:
         finally:
             self._last_free = saved
         self.ftol = ftol
-        self.accuracy = SignalAccuracy(ftol, tight, err, err / scale if scale else 0.0, scale, rel, met)
+        self.accuracy = SignalAccuracy(ftol, tight, err, err / scale if scale else 0.0, scale, rel, met,
+                                       is_minimum)
         return self.accuracy
 
-    def _signal(self, task, eta: float, ftol: float) -> np.ndarray:
+    def _signal(self, task, eta: float, ftol: float, **options) -> tuple[np.ndarray, Optional[bool]]:
+        """Noise-free s_C - s_F from a cold start, and whether the free state is a minimum
+        (None unless certified)."""
         hold = self.scene.free_hold(task)
-        free = self._relax("free", task, hold, None, ftol, measure=False)
+        free = self._relax("free", task, hold, None, ftol, False, **options)
         clamped = self.relax_clamped(task, free, eta, ftol=ftol, measure=False)
-        return self.learning_signal(free, clamped, measured=False)
+        return self.learning_signal(free, clamped, measured=False), free.result.is_minimum
 
 
 def _lengths(x: np.ndarray, edges: np.ndarray) -> np.ndarray:

@@ -82,7 +82,7 @@ class TrainConfig:
     seed: Optional[int] = None
     error_threshold: Optional[float] = None
     zero_update_tol: Optional[float] = None
-    divergence_window: int = 10
+    divergence_window: int = 25
     slack_window: int = 4
     solver: str = "auto"
     ftol: Optional[float] = None
@@ -347,6 +347,8 @@ class Trainer:
         out["abs_error"] = max(r.abs_error for r in reports)
         out["rel_error"] = max(r.rel_error for r in reports)
         out["met"] = all(r.met for r in reports)
+        out["free_is_minimum"] = None if any(r.free_is_minimum is None for r in reports) \
+            else all(r.free_is_minimum for r in reports)
         return out
 
 
