@@ -75,8 +75,14 @@ def _edge_blocks(net: Network, es: EdgeState, project: bool) -> np.ndarray:
         axial = np.maximum(axial, 0.0)
         transverse = np.maximum(transverse, 0.0)
     nn = es.unit[:, :, None] * es.unit[:, None, :]
-    K = axial[:, None, None] * nn + transverse[:, None, None] * (np.eye(d) - nn)
-    return np.block([[K, -K], [-K, K]])
+    K = (axial - transverse)[:, None, None] * nn
+    K[:, np.arange(d), np.arange(d)] += transverse[:, None]
+    out = np.empty((len(K), 2, d, 2, d))    # [[K, -K], [-K, K]] without np.block's copies
+    out[:, 0, :, 0, :] = K
+    out[:, 1, :, 1, :] = K
+    np.negative(K, out=out[:, 0, :, 1, :])
+    out[:, 1, :, 0, :] = out[:, 0, :, 1, :]
+    return out.reshape(len(K), 2 * d, 2 * d)
 
 
 # --- torsion springs (2-D): u = k_theta/2 (theta - theta0)^2 ------------------------------
@@ -188,7 +194,7 @@ class Energy:
         data = [_edge_blocks(net, edge_state(net, x), project).ravel()]
         if len(net.triplets):
             data.append(_torsion_blocks(net, x, project).ravel())
-        values = np.concatenate(data)[pattern.keep]
+        values = (data[0] if len(data) == 1 else np.concatenate(data))[pattern.keep]
         csr_data = np.bincount(pattern.slot, values, minlength=pattern.nnz)
         return sp.csr_matrix((csr_data, pattern.indices, pattern.indptr), shape=(pattern.size, pattern.size))
 

@@ -232,3 +232,17 @@ def test_fire_needs_no_more_steps_than_ase():
         theirs = ase_fire(net, 1e-6)
         assert ours.success and theirs["converged"]
         assert ours.nit <= theirs["steps"]
+
+
+def test_newton_matrix_free_product_is_the_reduced_hessian():
+    from physics_server.solvers.newton import _HessianAt
+    from physics_server.solvers.problem import make_problem
+    base = random_network(200, 5)
+    tension = np.arange(base.n_edges) % 4 == 0
+    net = make_network(base.positions, base.edges, k=1.0, l=base.l, L=base.L * np.where(tension, 1.3, 1.0),
+                       k3=0.2, tension_only=tension, fixed=base.fixed)
+    problem = make_problem(net, Hold.frame(net), None, None)
+    z = problem.z0() + np.random.default_rng(1).normal(scale=0.05, size=problem.size)
+    v = np.random.default_rng(2).normal(size=problem.size)
+    hess = _HessianAt(problem, z)
+    np.testing.assert_allclose(hess.matvec(v), problem.hessian(z) @ v, rtol=1e-12, atol=1e-12)

@@ -27,7 +27,7 @@ from .factor import Factor, FactorError
 from .problem import Problem, finish
 from .result import RelaxResult
 
-OPTIONS = {"cg_refresh": 8, "cg_max": 60, "c1": 1e-4, "backtrack": 0.5, "max_backtracks": 40,
+OPTIONS = {"cg_refresh": 10, "cg_max": 80, "c1": 1e-4, "backtrack": 0.5, "max_backtracks": 40,
            "shift": 1e-8, "max_shifts": 12, "max_step": None}
 MAXITER = 500
 _EPS = np.finfo(float).eps
@@ -42,22 +42,30 @@ class _Preconditioner:
         self.is_true = False
         self.shift, self.max_shifts = shift, max_shifts
         self.count = 0
+        self.stale = False          # refresh before the next solve
+        self.saw_negative = False   # the last CG met negative curvature: H_true is indefinite
 
-    def refresh(self, problem: Problem, z: np.ndarray, H_true) -> bool:
-        """Factor H_true if positive definite, else the shifted projected Hessian."""
+    def refresh(self, problem: Problem, z: np.ndarray, hess: "_HessianAt", try_true: bool = True) -> bool:
+        """Factor H_true if positive definite, else the shifted projected Hessian.
+
+        ``try_true=False`` (CG just met negative curvature: H_true is indefinite) skips the try.
+        """
         self.count += 1
-        if _all_elements_convex(problem, z):
-            ok = self._factor_shifted(H_true.copy())
+        self.stale = False
+        if hess.convex:
+            ok = self._factor_shifted(hess.matrix().copy())
             self.is_true = ok
             return ok
-        try:
-            d = self.factor.factorize(H_true, pivots=True)
-            if np.all(d > 0):
-                self.matrix, self.is_true = H_true, True
-                return True
-        except FactorError:
-            pass
-        self.count += 1
+        if try_true:
+            H_true = hess.matrix()
+            try:
+                d = self.factor.factorize(H_true, pivots=True)
+                if np.all(d > 0):
+                    self.matrix, self.is_true = H_true, True
+                    return True
+            except FactorError:
+                pass
+            self.count += 1
         self.is_true = False
         return self._factor_shifted(problem.hessian(z, project=True))
 
@@ -91,7 +99,7 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
     z = problem.z0()
     e, g, g_full = problem.value_and_gradient(z)
     fmax0 = max(problem.fmax(g_full), 1e-300)
-    nit = nhev = 0
+    nit = 0
     while True:
         fm = problem.fmax(g_full)
         if not (np.isfinite(e) and np.all(np.isfinite(g))):
@@ -103,10 +111,8 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
         if nit >= maxiter:
             status = "maxiter"
             break
-        H = problem.hessian(z)
-        nhev += 1
         eta = min(0.5, np.sqrt(fm / fmax0))
-        p = _direction(problem, z, H, g, M, eta, cg_refresh, cg_max)
+        p = _direction(problem, z, _HessianAt(problem, z), g, M, eta, cg_refresh, cg_max)
         if p is None:
             status = "stalled"
             break
@@ -119,28 +125,28 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
         _, z, e, g, g_full = step
         nit += 1
     wall = time.perf_counter() - t0
-    nhev += max(M.count - 1, 0) if M.count else 0
     return finish(problem, z, e, g_full, status=status, method="newton", ftol=ftol, nit=nit,
-                  nhev=nhev, wall_s=wall, certify=certify, factor=M.factor)
+                  nhev=problem.nhev, wall_s=wall, certify=certify, factor=M.factor)
 
 
-def _direction(problem, z, H, g, M: _Preconditioner, eta, cg_refresh, cg_max) -> np.ndarray | None:
-    """PCG on the true Hessian; refresh the preconditioner when CG is slow."""
-    if M.matrix is None and not M.refresh(problem, z, H):
+def _direction(problem, z, hess: "_HessianAt", g, M: _Preconditioner, eta, cg_refresh,
+               cg_max) -> np.ndarray | None:
+    """PCG on the true Hessian. CG that needed more than ``cg_refresh`` iterations, or met
+    negative curvature under a true-Hessian preconditioner, marks M stale: it is refreshed
+    before the next solve (no CG work is thrown away)."""
+    if (M.matrix is None or M.stale) and not M.refresh(problem, z, hess, try_true=not M.saw_negative):
         return None
-    p, converged, iters = _pcg(H, g, M.solve, eta, cg_refresh)
-    if converged:
-        return p
-    if not M.refresh(problem, z, H):
-        return p
-    q, _, _ = _pcg(H, g, M.solve, eta, cg_max)
-    return q
+    p, outcome, iters = _pcg(hess, g, M.solve, eta, cg_max)
+    M.saw_negative = outcome == "negative"
+    M.stale = iters > cg_refresh or (M.saw_negative and M.is_true) or outcome == "maxiter"
+    return p
 
 
-def _pcg(H, g, precondition, eta: float, max_iter: int) -> tuple[np.ndarray, bool, int]:
+def _pcg(H, g, precondition, eta: float, max_iter: int) -> tuple[np.ndarray, str, int]:
     """Truncated PCG for H p = -g; stops at non-positive curvature with a descent direction.
 
-    Returns (p, converged, iterations). ``converged`` is False when the iteration cap was hit.
+    Returns (p, outcome, iterations); outcome "converged", "negative" (curvature <= 0 met)
+    or "maxiter". Every CG iterate is a descent direction, so p is usable in each case.
     """
     p = np.zeros_like(g)
     r = g.copy()
@@ -149,20 +155,20 @@ def _pcg(H, g, precondition, eta: float, max_iter: int) -> tuple[np.ndarray, boo
     ry = float(r @ y)
     target = eta * np.sqrt(float(g @ g))
     for j in range(max_iter):
-        Hd = H @ d
+        Hd = H.matvec(d)
         curvature = float(d @ Hd)
         if not curvature > 0:
-            return (d if j == 0 else p), True, j
+            return (d if j == 0 else p), "negative", j
         a = ry / curvature
         p = p + a * d
         r = r + a * Hd
         if np.sqrt(float(r @ r)) <= target:
-            return p, True, j + 1
+            return p, "converged", j + 1
         y = precondition(r)
         ry_new = float(r @ y)
         d = -y + (ry_new / ry) * d
         ry = ry_new
-    return p, False, max_iter
+    return p, "maxiter", max_iter
 
 
 def _diagonal_slots(H) -> np.ndarray | None:
@@ -173,13 +179,45 @@ def _diagonal_slots(H) -> np.ndarray | None:
     return slots if len(slots) == n else None
 
 
-def _all_elements_convex(problem: Problem, z) -> bool:
-    """True when no element has negative curvature (then the true Hessian is PSD)."""
-    net = problem.net
-    if len(net.triplets):
-        return False
-    es = problem.energy.edge_state(problem.full(z))
-    return bool(np.all(es.force >= 0) and np.all(es.stiffness >= 0))
+class _HessianAt:
+    """The true reduced Hessian at z: products matrix-free for edge-only networks (one
+    edge state, no assembly: most iterations need only a few products), the CSR matrix
+    assembled on demand (preconditioner refresh, torsion springs)."""
+
+    def __init__(self, problem: Problem, z: np.ndarray):
+        self.problem, self.z = problem, z
+        self._matrix = None
+        net = problem.net
+        if len(net.triplets):
+            self.convex = False
+            self._edge = None
+            return
+        es = problem.energy.edge_state(problem.full(z))
+        self.convex = bool(np.all(es.force >= 0) and np.all(es.stiffness >= 0))
+        transverse = es.force / np.maximum(es.s, 1e-300)
+        self._edge = (es.unit, es.stiffness - transverse, transverse)
+
+    def matrix(self):
+        if self._matrix is None:
+            self._matrix = self.problem.hessian(self.z)
+        return self._matrix
+
+    def matvec(self, v: np.ndarray) -> np.ndarray:
+        if self._edge is None:
+            return self.matrix() @ v
+        problem = self.problem
+        unit, along, transverse = self._edge
+        full = np.zeros(problem.template.size)
+        full[problem.free] = v
+        full = full.reshape(problem.template.shape)
+        i, j = problem.net.edges[:, 0], problem.net.edges[:, 1]
+        dv = full[j] - full[i]
+        f = (along * np.einsum("ij,ij->i", unit, dv))[:, None] * unit + transverse[:, None] * dv
+        n = full.shape[0]
+        out = np.empty_like(full)
+        for axis in range(full.shape[1]):
+            out[:, axis] = np.bincount(j, f[:, axis], minlength=n) - np.bincount(i, f[:, axis], minlength=n)
+        return out.ravel()[problem.free]
 
 
 def _line_search(problem: Problem, z, e, g, p, c1, backtrack, max_backtracks):

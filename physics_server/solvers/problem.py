@@ -25,6 +25,7 @@ class Problem:
     template: np.ndarray    # (n, d) positions with held DOFs at their values
     free: np.ndarray        # (n*d,) bool, flat mask of free DOFs
     nfev: int = field(default=0)
+    nhev: int = field(default=0)
 
     @property
     def net(self) -> Network:
@@ -54,6 +55,8 @@ class Problem:
         return _fmax(g_full, ~self.held)
 
     def hessian(self, z: np.ndarray, project: bool = False):
+        """Reduced sparse Hessian (CSR) over the free DOFs; counted in ``nhev``."""
+        self.nhev += 1
         return self.energy.hessian(self.full(z), self.free, project=project)
 
 

@@ -1,0 +1,191 @@
+"""Relaxation benchmark: time and iterations to fmax 1e-6 and 1e-10, per network and solver,
+against ASE's FIRE and jax-md's jitted FIRE on the same network in the same run.
+
+    python benchmarks/bench_relax.py                  # random networks of ~1e3 and ~1e4 edges
+    python benchmarks/bench_relax.py --big            # and ~1e5 edges (ASE skipped there)
+    python benchmarks/bench_relax.py --big --ase-big  # ASE at 1e5 too (minutes)
+    python benchmarks/bench_relax.py --factor         # sparse factorisation alternatives
+
+Our solvers get a warmed Energy (Hessian pattern built before timing; its build time is
+printed as "setup"), jax-md its compiled loop (compile time printed apart): both are the
+cost of one relaxation inside a learning run. Each figure is one run: the machine is
+shared, so compare ratios within a run. Certification (is it a minimum?) is timed apart.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+# One BLAS thread: on 2 shared cores a threaded BLAS oversubscribes and slows scipy's
+# L-BFGS-B ~20x (measured); set before numpy loads.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from physics_server.energy import Energy  # noqa: E402
+from physics_server.generate import random_network  # noqa: E402
+from physics_server.network import Hold  # noqa: E402
+from physics_server.solvers import relax  # noqa: E402
+
+TOLS = (1e-6, 1e-10)
+
+
+def _row(*cells) -> str:
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
+def _ours(net, hold, solvers, tols, label, table):
+    energy = Energy(net)
+    t0 = time.perf_counter()
+    energy.hessian(net.positions, ~(hold.mask | net.fixed).ravel())
+    setup = time.perf_counter() - t0
+    out = {}
+    for solver in solvers:
+        for tol in tols:
+            r = relax(net, hold, method=solver, ftol=tol, energy=energy, certify=False)
+            out[solver, tol] = r
+            table.append(_row(label, solver, f"{tol:g}", f"{r.wall_s:.3f}", r.nit, r.nfev,
+                              "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}", ""))
+    return out, setup
+
+
+def _certify(net, hold, energy_label, table):
+    r = relax(net, hold, method="newton", ftol=1e-10, certify=True)
+    table.append(_row(energy_label, "newton + certify", "1e-10", f"{r.wall_s:.3f} + {r.certify_s:.3f}",
+                      r.nit, r.nfev, "minimum" if r.is_minimum else f"NOT a minimum ({r.message})",
+                      f"{r.energy:.9f}", f"min eig {r.min_eigenvalue}"))
+
+
+def bench_random(args, table, ratios):
+    sizes = list(args.sizes) + ([100_000] if args.big else [])
+    for size in sizes:
+        net = random_network(size, args.seed)
+        hold = Hold.frame(net)
+        label = f"random {net.n_edges} edges ({int((~net.fixed).sum())} DOF)"
+        solvers = args.solvers if size < 100_000 or args.all_big else ["newton", "fire"]
+        ours, setup = _ours(net, hold, solvers, TOLS, label, table)
+        table.append(_row(label, "(setup: Hessian pattern)", "", f"{setup:.3f}", "", "", "", "", ""))
+        if args.certify:
+            _certify(net, hold, label, table)
+        newton6 = ours["newton", 1e-6].wall_s
+        newton10 = ours["newton", 1e-10].wall_s
+        if not args.no_ase and (size < 100_000 or args.ase_big) and _has("ase"):
+            from ase_peer import ase_fire
+            a = ase_fire(net, 1e-6)
+            table.append(_row(label, "ASE FIRE", "1e-6", f"{a['wall_s']:.3f}", a["steps"], a["steps"],
+                              "yes" if a["converged"] else "NO", f"{a['energy']:.9f}", ""))
+            ratios.append(_row(label, "ASE FIRE / newton, 1e-6", f"{a['wall_s'] / newton6:.0f}x",
+                               f"FIRE steps: ours {ours['fire', 1e-6].nit} vs ASE {a['steps']}"))
+        if not args.no_jax:
+            import jaxmd_peer
+            if jaxmd_peer.available():
+                run = jaxmd_peer.make_runner(net)
+                for tol in TOLS:
+                    j = run(tol)
+                    table.append(_row(label, "jax-md FIRE (jit, f64)", f"{tol:g}", f"{j['wall_s']:.3f}",
+                                      j["steps"], j["steps"], "yes" if j["converged"] else "NO",
+                                      f"{j['energy']:.9f}", f"compile {j['compile_s']:.2f} s"))
+                    ratios.append(_row(label, f"jax-md FIRE / newton, {tol:g}",
+                                       f"{j['wall_s'] / (newton6 if tol == 1e-6 else newton10):.1f}x",
+                                       f"steps {j['steps']} vs newton {ours['newton', tol].nit}"))
+
+
+def bench_scenes(args, table):
+    try:
+        from physics_server.scenes import list_scenes, load_scene
+    except ImportError:
+        return
+    for name, _ in list_scenes():
+        if name == "random":
+            continue
+        scene = load_scene(name, seed=args.seed + 1)   # seeded initial L: not at rest
+        task = scene.tasks()[0]
+        hold = scene.free_hold(task)
+        solvers = [s for s in ["linear", "newton", "fire", "lbfgs"]
+                   if s != "linear" or (scene.network.dim == 1 and scene.network.is_linear)]
+        _ours(scene.network, hold, solvers, TOLS, f"scene {name}", table)
+
+
+def bench_factor(args):
+    import qdldl
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    print("\n### Factorising the shifted projected Hessian (free DOFs), seconds\n")
+    print(_row("network", "DOF", "SuperLU COLAMD", "SuperLU MMD(A^T+A) sym", "qdldl first", "qdldl update", "cholespy"))
+    print(_row(*["---"] * 7))
+    sizes = list(args.sizes) + ([100_000] if args.big else [])
+    for size in sizes:
+        net = random_network(size, args.seed)
+        H = Energy(net).hessian(net.positions, ~net.fixed.ravel(), project=True)
+        H = (H + 1e-8 * sp.eye(H.shape[0])).tocsc()
+        times = []
+        for fn in (lambda: spla.splu(H, permc_spec="COLAMD"),
+                   lambda: spla.splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                     options=dict(SymmetricMode=True))):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        s = qdldl.Solver(H)
+        times.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        s.update(H)
+        times.append(time.perf_counter() - t0)
+        if _has("cholespy"):
+            import cholespy
+            Hr = H.tocsr()
+            t0 = time.perf_counter()
+            cholespy.CholeskySolverD(Hr.shape[0], Hr.indptr.astype(np.int32), Hr.indices.astype(np.int32),
+                                     Hr.data, cholespy.MatrixType.CSR)
+            times.append(time.perf_counter() - t0)
+        print(_row(f"random {net.n_edges} edges", H.shape[0], *[f"{t:.3f}" for t in times]))
+
+
+def _has(module: str) -> bool:
+    try:
+        __import__(module)
+    except ImportError:
+        return False
+    return True
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--sizes", type=int, nargs="*", default=[1000, 10000])
+    p.add_argument("--big", action="store_true", help="add the ~1e5-edge network")
+    p.add_argument("--ase-big", action="store_true", help="run ASE's FIRE at 1e5 edges too (minutes)")
+    p.add_argument("--all-big", action="store_true", help="run L-BFGS at 1e5 edges too")
+    p.add_argument("--solvers", nargs="*", default=["newton", "fire", "lbfgs"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-ase", action="store_true")
+    p.add_argument("--no-jax", action="store_true")
+    p.add_argument("--no-scenes", action="store_true")
+    p.add_argument("--certify", action="store_true", help="also time newton with certification")
+    p.add_argument("--factor", action="store_true", help="only the factorisation comparison")
+    args = p.parse_args(argv)
+    if args.factor:
+        bench_factor(args)
+        return
+    table, ratios = [], []
+    bench_random(args, table, ratios)
+    if not args.no_scenes:
+        bench_scenes(args, table)
+    print(_row("network", "solver", "fmax", "wall s", "iterations", "evaluations", "converged", "energy", "note"))
+    print(_row(*["---"] * 9))
+    print("\n".join(table))
+    if ratios:
+        print()
+        print(_row("network", "ratio", "value", "note"))
+        print(_row(*["---"] * 4))
+        print("\n".join(ratios))
+
+
+if __name__ == "__main__":
+    main()
