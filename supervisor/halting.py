@@ -7,8 +7,9 @@
                     slack (the paper's buckled edge: it carries no force, yet the rule keeps
                     lengthening it), over ``divergence_window`` steps for any edge (long
                     enough not to stop the transient oscillations of a large alpha that
-                    still converges: the one-output symmetry task at alpha = 2 grows its
-                    updates for up to 8 steps of a task before it settles);
+                    still converges: on the one-output symmetry task alpha = 2 grows its
+                    updates for up to 8 steps of a task, and alpha = 2.3 has unlearning
+                    spikes of 10-20, before they settle);
 - ``updates-zero``: the realised updates averaged over the last two steps are zero within
                     ``zero_update_tol`` on every edge (the paper's rule: with alternating
                     tasks the two updates can cancel; with a turnbuckle, no half-turn left);
@@ -35,7 +36,7 @@ class HaltingRules:
     error_threshold: Optional[float] = None
     max_steps: Optional[int] = None
     zero_update_tol: Optional[float] = None
-    divergence_window: int = 10
+    divergence_window: int = 25
     slack_window: int = 4
     divergence_fall: float = 0.05  # the error must fall by at least this fraction, or it "does not fall"
 
