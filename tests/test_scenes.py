@@ -319,11 +319,13 @@ def test_nonlinear39_buckle_variant_goes_slack_in_task2_only(nl39):
     L7 = nl39.edge_names["L7"]
     task1, task2 = nl39.tasks()
     assert L7 not in free_state(nl39, task2).slack_edges
-    for seed in (None, 0, 1):
-        L = initial_L(nl39, seed, "buckle")
-        assert L[L7] > nl39.network.L[L7] and L[L7] < nl39.network.L_max[L7]
-        assert L7 in free_state(nl39, task2, L).slack_edges
-        assert L7 not in free_state(nl39, task1, L).slack_edges
+    L = initial_L(nl39, None, "buckle")
+    assert L[L7] > nl39.network.L[L7] and L[L7] < nl39.network.L_max[L7]
+    assert np.array_equal(np.delete(L, L7), np.delete(nl39.network.L, L7))
+    assert L7 in free_state(nl39, task2, L).slack_edges
+    assert L7 not in free_state(nl39, task1, L).slack_edges
+    seeded = initial_L(nl39, 3, "buckle")
+    assert seeded[L7] == L[L7] and np.array_equal(np.delete(seeded, L7), np.delete(initial_L(nl39, 3), L7))
     # task 2's clamped state stretches the slack edge: the local rule lengthens it
     x_free = free_state(nl39, task2, L).x
     net = nl39.network.with_L(L)

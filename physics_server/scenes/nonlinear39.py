@@ -24,9 +24,10 @@ in lab units (cm, N). Construction, deterministic in ``seed`` (docs/SCENES.md):
 6. L7 is the tunable edge that, started too long, is slack in task 2 (not task 1) and
    is stretched further by task 2's clamped state, so the local rule keeps lengthening
    it. Variant "buckle" starts it too long (0.5 cm past the length at which it goes
-   slack in task 2; the other tunable edges at the scene's L, whatever the seed, since
-   the slack window is under 1 cm wide and moves with them), with room in its range to
-   grow further, reproducing the paper's failure.
+   slack in task 2 with the other edges at the scene's L), with room in its range to
+   grow further, reproducing the paper's failure. With a seeded draw of the other
+   edges the window of lengths slack in task 2 only (under 1 cm wide) moves, so L7 may
+   then start slack in both tasks, or in neither.
 
 A seed is accepted only if every tension-only edge is taut in both tasks' free states at
 L*, at the scene's L and at seeded draws, every free state is a certified minimum, and the
@@ -333,10 +334,8 @@ def build(seed: int = 0) -> Scene:
         initial={"method": "uniform", "low": low, "high": high,
                  "variants": {"buckle": {
                      "description": f"{BUCKLE_NAME} starts {BUCKLE_MARGIN:g} cm longer than the length at which it "
-                                    "goes slack in task 2, the other tunable edges at the scene's L: one "
-                                    "fixed start whatever the seed (paper Fig. 6)",
-                     "set": [[e, float(g["buckle_L"] if e == g["buckle"] else net.L[e])]
-                             for e in tunable_order]}}},
+                                    "goes slack in task 2 with the other edges at the scene's L (paper Fig. 6)",
+                     "set": [[g["buckle"], float(g["buckle_L"])]]}}},
         goal={"description": "a planted solution L* (targets are the free-state outputs at L*)",
               "solution": [[e, float(g["L_star"][e])] for e in tunable_order]},
         node_names={"output": out_node, "input1": g["inputs"][1][0], "input2": g["inputs"][2][0]},
