@@ -1,15 +1,18 @@
 """Halting rules of a training run, checked after every step; the first that fires wins.
 
 - ``converged``:    every task's latest output error is below ``error_threshold``;
-- ``diverged``:     a non-finite error or update, or some edge's update has grown in
-                    magnitude over consecutive steps of the same task while that task's
-                    error did not fall: over ``slack_window`` steps for an edge that is
-                    slack (the paper's buckled edge: it carries no force, yet the rule keeps
-                    lengthening it), over ``divergence_window`` steps for any edge (long
-                    enough not to stop the transient oscillations of a large alpha that
-                    still converges: on the one-output symmetry task alpha = 2 grows its
-                    updates for up to 8 steps of a task, and alpha = 2.3 has unlearning
-                    spikes of 10-20, before they settle);
+- ``diverged``:     a non-finite error or update; or, while a task's error does not fall
+                    over consecutive steps of that task:
+                    * a slack edge keeps being moved the same way by updates that do not
+                      converge (over ``slack_window`` steps each update has the same sign
+                      and the last is at least ``slack_shrink`` of the first; growing is
+                      the paper's case): the buckled edge carries no force, yet the rule
+                      keeps lengthening it;
+                    * any edge's update grows over ``divergence_window`` steps (long enough
+                      not to stop the transient oscillations of a large alpha that still
+                      converges: on the one-output symmetry task alpha = 2 grows its
+                      updates for up to 8 steps of a task, and alpha = 2.3 has unlearning
+                      spikes of 10-20, before they settle);
 - ``updates-zero``: the realised updates averaged over the last two steps are zero within
                     ``zero_update_tol`` on every edge (the paper's rule: with alternating
                     tasks the two updates can cancel; with a turnbuckle, no half-turn left);
@@ -38,6 +41,7 @@ class HaltingRules:
     zero_update_tol: Optional[float] = None
     divergence_window: int = 25
     slack_window: int = 4
+    slack_shrink: float = 0.5
     divergence_fall: float = 0.05  # the error must fall by at least this fraction, or it "does not fall"
 
     def __post_init__(self) -> None:
@@ -46,6 +50,8 @@ class HaltingRules:
         for name in ("divergence_window", "slack_window"):
             if getattr(self, name) < 2:
                 raise ValueError(f"{name} must be >= 2, got {getattr(self, name)}")
+        if not 0.0 <= self.slack_shrink:
+            raise ValueError(f"slack_shrink must be >= 0, got {self.slack_shrink}")
         for name in ("error_threshold", "zero_update_tol"):
             value = getattr(self, name)
             if value is not None and not (value >= 0 and math.isfinite(value)):
@@ -123,28 +129,38 @@ class Halting:
 
     def _diverged(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
         history = self._by_task[task]
+        floor = self.rules.zero_update_tol or 0.0
         is_slack = np.array([e in slack for e in self.edges], dtype=bool)
         for w, only_slack in ((self.rules.slack_window, True), (self.rules.divergence_window, False)):
             if len(history.updates) < w:
                 continue
-            mags = np.abs(np.array(history.updates[-w:]))          # (w, edges)
-            growing = np.all(np.diff(mags, axis=0) > 0, axis=0) & (mags[-1] > (self.rules.zero_update_tol or 0.0))
-            if only_slack:
-                growing &= is_slack
             errs = history.errors[-w:]
-            if np.any(growing) and errs[-1] > (1.0 - self.rules.divergence_fall) * errs[0]:
-                return self._divergence(step, task, w, mags, growing, errs, slack)
+            if errs[-1] <= (1.0 - self.rules.divergence_fall) * errs[0]:
+                continue  # the error is falling: this is learning, however the updates look
+            window = np.array(history.updates[-w:])           # (w, edges)
+            mags = np.abs(window)
+            if only_slack:
+                signs = np.sign(window)
+                persistent = (np.all(signs == signs[0], axis=0) & np.all(mags > floor, axis=0)
+                              & (mags[-1] >= self.rules.slack_shrink * mags[0]))
+                flagged = persistent & is_slack
+            else:
+                flagged = np.all(np.diff(mags, axis=0) > 0, axis=0) & (mags[-1] > floor)
+            if np.any(flagged):
+                return self._divergence(step, task, w, mags, flagged, errs, slack, only_slack)
         return None
 
-    def _divergence(self, step, task, w, mags, growing, errs, slack) -> HaltDecision:
-        grown = tuple(self.edges[i] for i in np.flatnonzero(growing))
-        slack_grown = [e for e in grown if e in slack]
-        note = f"; slack: {slack_grown}" if slack_grown else ""
+    def _divergence(self, step, task, w, mags, flagged, errs, slack, only_slack) -> HaltDecision:
+        edges = tuple(self.edges[i] for i in np.flatnonzero(flagged))
+        what = ("slack edge(s) {} kept being moved the same way, updates not converging"
+                if only_slack else "updates of edge(s) {} grew").format(list(edges))
+        slack_named = [e for e in edges if e in slack]
+        note = f"; slack: {slack_named}" if slack_named else ""
         return HaltDecision(
             "diverged",
-            f"updates of edge(s) {list(grown)} grew over {w} steps of task {task!r} "
-            f"({mags[0, growing].max():.3g} -> {mags[-1, growing].max():.3g}) while its error "
-            f"did not fall ({errs[0]:.3g} -> {errs[-1]:.3g}){note}", step, grown)
+            f"{what} over {w} steps of task {task!r} ({mags[0, flagged].max():.3g} -> "
+            f"{mags[-1, flagged].max():.3g}) while its error did not fall "
+            f"({errs[0]:.3g} -> {errs[-1]:.3g}){note}", step, edges)
 
     def _zero(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
         tol = self.rules.zero_update_tol
