@@ -2,8 +2,12 @@
 
 This is the reference path. ``Trainer`` runs the learning loop against two ports:
 
-- ``physics``: what ``physics_server.measure.Physics`` offers (relax_free, relax_clamped,
-  output_error, contrast, set_tunable_L, tunable_L, slack_tunable, alignment);
+- ``physics``: what ``physics_server.measure.Physics`` offers, and only this: ``tunable``,
+  ``net`` (its ``L``, ``L_min``, ``L_max``), ``tunable_L``, ``set_tunable_L``, ``ftol``
+  (read and set), ``calibrate``, ``relax_free``, ``relax_clamped``, ``output_residual``,
+  ``output_error``, ``contrast``, ``slack_tunable``, ``alignment``; states are read for
+  ``s_measured`` and ``result.fmax``/``result.nit`` (supervisor.bus.RemotePhysics is the
+  same port on the physics server);
 - ``transport``: ``exchange(messages) -> replies``, one reply per message (any order). It
   delivers protocol messages (``Configure``, ``FreeLength``, ``ClampedLength``) to the agent
   of each message's edge and returns the agents' replies. ``InProcTransport`` calls the

@@ -150,3 +150,24 @@ def test_trainer_reuses_any_transport():
     cfg = TrainConfig.from_scene(scene, max_steps=3, run="other-run")
     result = Trainer(phys, transport, scene.tasks(), cfg).run()
     assert len(result.steps) == 3 and result.failure is None
+
+
+def test_replies_out_of_step_fail_the_run_through_the_phase_machine():
+    # a transport that hands back replies labelled with a stale step: the barrier refuses them
+    from dataclasses import replace as dc_replace
+
+    scene = md_scene()
+    trainer = build(scene, TrainConfig.from_scene(scene, max_steps=5))
+    inner = trainer.transport
+
+    class Stale:
+        def exchange(self, messages):
+            replies = inner.exchange(messages)
+            if isinstance(messages[0], FreeLength) and messages[0].step == 2:
+                replies = [dc_replace(r, step=1) for r in replies]
+            return replies
+
+    trainer.transport = Stale()
+    result = trainer.run()
+    assert result.halted == "failed" and "stale" in result.failure
+    assert len(result.steps) == 1
