@@ -171,3 +171,24 @@ def test_replies_out_of_step_fail_the_run_through_the_phase_machine():
     result = trainer.run()
     assert result.halted == "failed" and "stale" in result.failure
     assert len(result.steps) == 1
+
+
+def test_messages_survive_the_wire_unchanged():
+    # every message and reply through msgpack bytes and back: the same learned L, bit for bit
+    from edge_agent.protocol import decode
+
+    class Wire:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def exchange(self, messages):
+            sent = [decode(m.to_wire()) for m in messages]
+            return [decode(r.to_wire()) for r in self.inner.exchange(sent)]
+
+    scene = load_scene("symmetry-sim", seed=4)
+    cfg = TrainConfig.from_scene(scene, max_steps=8, noise=1e-3, seed=4)
+    direct = train(scene, cfg)
+    trainer = build(scene, cfg)
+    trainer.transport = Wire(trainer.transport)
+    wired = trainer.run()
+    assert wired.L_final == direct.L_final and len(wired.steps) == len(direct.steps) == 8
