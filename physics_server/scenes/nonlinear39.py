@@ -244,9 +244,7 @@ def _slack_length(net: Network, hold: Hold, e: int, x0=None):
     """BUCKLE_MARGIN plus the smallest L above the scene's (to BUCKLE_STEP, by bisection) at
     which edge e is slack in the relaxed state of ``hold``; None if not within BUCKLE_SEARCH."""
     def slack(dL: float):
-        L = net.L.copy()
-        L[e] += dL
-        r = _relax(net.with_L(L), hold, x0)
+        r = _relax(_with(net, e, net.L[e] + dL), hold, x0)
         return None if r is None else e in r.slack_edges
 
     lo, hi = 0.0, BUCKLE_SEARCH
@@ -266,25 +264,40 @@ def _buckle_edge(net: Network, holds: dict, tunable, targets: dict, out_node: in
     lengthening update from task 2 (s_C - s_F > 0 at eta = 1), or None."""
     best = None
     start = {t: _relax(net, h).x for t, h in holds.items()}
-    for e in tunable:
-        e = int(e)
+    clamp = holds[2].also([out_node, out_node], [0, 1], targets[2])
+    for e in (int(e) for e in tunable):
+        # cheap screen at the longest length searched: slack in task 2 and lengthened by it
+        if _growth(net, holds[2], clamp, e, net.L[e] + BUCKLE_SEARCH, start[2]) is None:
+            continue
         buckle_L = _slack_length(net, holds[2], e, start[2])
         if buckle_L is None:
             continue
-        L = net.L.copy()
-        L[e] = buckle_L
-        trial = net.with_L(L)
-        r1, r2 = _relax(trial, holds[1], start[1]), _relax(trial, holds[2], start[2])
-        if r1 is None or r2 is None or e in r1.slack_edges or e not in r2.slack_edges:
+        r1 = _relax(_with(net, e, buckle_L), holds[1], start[1])
+        grow = _growth(net, holds[2], clamp, e, buckle_L, start[2])
+        if r1 is None or e in r1.slack_edges or grow is None:
             continue
-        clamp = holds[2].also([out_node, out_node], [0, 1], targets[2])
-        rc = _relax(trial, clamp, r2.x)
-        if rc is None:
-            continue
-        grow = float(edge_lengths(rc.x, net.edges)[e] - edge_lengths(r2.x, net.edges)[e])
-        if grow > 0 and (best is None or grow > best[2]):
+        if best is None or grow > best[2]:
             best = (e, buckle_L, grow)
     return None if best is None else best[:2]
+
+
+def _with(net: Network, e: int, value: float) -> Network:
+    L = net.L.copy()
+    L[e] = value
+    return net.with_L(L)
+
+
+def _growth(net: Network, free: Hold, clamp: Hold, e: int, value: float, x0):
+    """s_C - s_F of edge e at L_e = value if it is slack in the free state and grows, else None."""
+    trial = _with(net, e, value)
+    rf = _relax(trial, free, x0)
+    if rf is None or e not in rf.slack_edges:
+        return None
+    rc = _relax(trial, clamp, rf.x)
+    if rc is None:
+        return None
+    grow = float(edge_lengths(rc.x, net.edges)[e] - edge_lengths(rf.x, net.edges)[e])
+    return grow if grow > 0 else None
 
 
 def _taut(net: Network, holds: dict, tunable, rng: np.random.Generator) -> bool:
