@@ -37,6 +37,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--trials", action="store_true", help="run the scene's trials in sequence, L kept")
     p.add_argument("--solver", default="auto", help="relaxation method (auto, linear, newton, fire, lbfgs)")
     p.add_argument("--ftol", type=float, help="starting fmax tolerance (calibrated per run)")
+    p.add_argument("--no-alignment", action="store_true",
+                   help="skip the per-step adjoint solve for the alignment cosine (large networks)")
     p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc")
     p.add_argument("--out", metavar="DIR", help="write the run record (steps.jsonl, summary.json, charts)")
     p.add_argument("--size", type=int, help="size of a generated scene (random)")
@@ -86,7 +88,8 @@ def prepare(args: argparse.Namespace):
     if args.noise is not None:
         noise = float(scene.defaults.get("noise", 0.0)) if args.noise == "lab" else _sigma(args.noise)
     common = dict(alpha=args.alpha, eta=args.eta, max_steps=args.steps, noise=noise if noise is not None else 0.0,
-                  seed=args.seed, error_threshold=args.error_threshold, solver=args.solver, ftol=args.ftol)
+                  seed=args.seed, error_threshold=args.error_threshold, solver=args.solver, ftol=args.ftol,
+                  diagnostics=not getattr(args, "no_alignment", False))
     quantize = not args.no_quantize
     if args.trials:
         trials = scene.defaults.get("trials")

@@ -78,6 +78,15 @@ def test_trials_run_in_sequence(capsys):
     assert s["L_initial"] == s["trials"][0]["L_initial"] and s["L_final"] == s["trials"][-1]["L_final"]
 
 
+def test_alignment_can_be_skipped(tmp_path, capsys):
+    run_cli(capsys, "symmetry-sim", "--seed", "1", "--steps", "2", "--out", str(tmp_path / "a"))
+    run_cli(capsys, "symmetry-sim", "--seed", "1", "--steps", "2", "--out", str(tmp_path / "b"), "--no-alignment")
+    with_cos, without = read_steps(tmp_path / "a"), read_steps(tmp_path / "b")
+    assert all(0.5 < s["alignment"] <= 1.0 for s in with_cos)
+    assert all(s["alignment"] is None for s in without)
+    assert [s["L"] for s in with_cos] == [s["L"] for s in without]
+
+
 def test_progress_goes_to_stderr(capsys):
     code, out, err = run_cli(capsys, "symmetry-sim", "--task", "one-output", "--alpha", "2", "--steps", "40",
                              "--seed", "0", "--json")
