@@ -100,6 +100,12 @@ BROKEN = [
     ("default set missing", _set(["default_task_set"], "three-output"), "default_task_set: 'three-output'"),
     ("unknown initial method", _set(["initial", "method"], "gaussian"), "initial.method: expected one of"),
     ("detune on a fixed edge", _set(["initial", "detune", 0, "edges"], [0, 9]), "initial.detune[0].edges[1]"),
+    ("units not an object", _set(["units"], 5), "units: expected an object"),
+    ("task sets not an object", _set(["task_sets"], [1, 2]), "task_sets: expected an object"),
+    ("task set not a list", _set(["task_sets", "one-output"], {"a": 1}), "task_sets.one-output: expected a list"),
+    ("duplicate task name", _set(["task_sets", "one-output", 1, "name"], "y_source=eq"),
+     "task_sets.one-output[1].name: 'y_source=eq' used twice"),
+    ("only a format", lambda d: d.clear() or d.update({"format": "clnet-scene"}), "version: missing (required)"),
     ("bad fixed letters", _set(["nodes", 0, "fixed"], "xq"), "nodes[0].fixed: expected true, false or axis letters"),
 ]
 
@@ -113,6 +119,13 @@ def test_broken_scene_file_names_the_field(label, mutate, message, tmp_path):
     with pytest.raises(SceneError) as info:
         read_scene_file(path)
     assert str(info.value).startswith(message), str(info.value)
+
+
+def test_top_level_must_be_an_object(tmp_path):
+    path = tmp_path / "list.json"
+    path.write_text("[1, 2]")
+    with pytest.raises(SceneError, match="^scene: expected an object"):
+        read_scene_file(path)
 
 
 def test_not_json_names_the_position(tmp_path):

@@ -131,12 +131,17 @@ def scene_from_dict(d: Any) -> Scene:
     eref = lambda v, p: _ref(v, p, E, edge_names, "edge")  # noqa: E731
     initial = _read_initial(d.get("initial", {"method": "fixed"}), eref)
     goal = _read_goal(d["goal"], eref) if d.get("goal") is not None else None
-    units = {_str(k, "units"): _str(v, _at("units", k))
-             for k, v in _obj(d.get("units", {}), "units", tuple(d.get("units", {}))).items()}
+    units = _read_units(d.get("units", {}))
     return Scene(name=_str(d["name"], "name"), description=_str(d.get("description", ""), "description"),
                  network=net, units=units, task_sets=task_sets, default_task_set=default_set,
                  tunable=tunable, defaults=defaults, initial=initial, goal=goal, axes=axes,
                  node_names=node_names, edge_names=edge_names)
+
+
+def _read_units(value: Any) -> dict:
+    if not isinstance(value, dict):
+        raise SceneError(f"units: expected an object of names, got {_show(value)}")
+    return {key: _str(v, _at("units", key)) for key, v in value.items()}
 
 
 def _read_nodes(nodes: Any):
@@ -232,8 +237,7 @@ def _read_edges(edges: Any, defaults: Any, n: int, node_names: dict[str, int]) -
             if name in names:
                 raise SceneError(f"{path}.name: {name!r} already names edge {names[name]}")
             names[name] = i
-    out = {key: np.array(v, dtype=float if key not in ("nodes", "tension") else None)
-           for key, v in cols.items()}
+    out: dict[str, Any] = {key: np.array(cols[key], dtype=float) for key in ("k", "l", "L", "L_min", "L_max", "k3")}
     out["nodes"] = np.array(cols["nodes"], dtype=np.int64).reshape(-1, 2)
     out["tension"] = np.array(cols["tension"], dtype=bool)
     out["names"] = names
@@ -298,7 +302,8 @@ def _read_dof(item: Any, path: str, value_key: str, n: int, node_names: dict[str
 
 
 def _read_task_sets(value: Any, n: int, node_names: dict[str, int], axes: tuple[str, ...]) -> dict:
-    _obj(value, "task_sets", tuple(value) if isinstance(value, dict) else ())
+    if not isinstance(value, dict):
+        raise SceneError(f"task_sets: expected an object {{set name: [task, ...]}}, got {_show(value)}")
     out = {}
     for set_name, tasks in value.items():
         spath = _at("task_sets", set_name)
@@ -362,7 +367,8 @@ def _read_initial(value: Any, eref: Callable) -> dict:
             out["detune"].append({"edges": edges, "min_diff": _num(rule["min_diff"], _at(path, "min_diff"), 0.0)})
     if "variants" in value:
         out["variants"] = {}
-        _obj(value["variants"], "initial.variants", tuple(value["variants"]) if isinstance(value["variants"], dict) else ())
+        if not isinstance(value["variants"], dict):
+            raise SceneError(f"initial.variants: expected an object {{name: variant}}, got {_show(value['variants'])}")
         for name, variant in value["variants"].items():
             path = _at("initial.variants", name)
             _obj(variant, path, ("description", "set"), ("set",))

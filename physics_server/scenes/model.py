@@ -118,8 +118,12 @@ class Scene:
         for set_name, tasks in self.task_sets.items():
             if not tasks:
                 raise SceneError(f"task_sets.{set_name}: needs at least one task")
+            names: set[str] = set()
             for i, task in enumerate(tasks):
                 self._check_task(task, f"task_sets.{set_name}[{i}]")
+                if task.name in names:
+                    raise SceneError(f"task_sets.{set_name}[{i}].name: {task.name!r} used twice in the set")
+                names.add(task.name)
         seen = set()
         for i, e in enumerate(self.tunable):
             if not 0 <= e < net.n_edges:
