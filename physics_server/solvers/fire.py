@@ -8,11 +8,13 @@ P <= 0. The mixing v <- (1 - alpha) v + alpha |v| F/|F| uses whole-system norms 
 follows the velocity update. A start exactly at rest is safe (|F| = 0 means converged;
 |v| = 0 mixes to zero).
 
-Time step: with ``dt=None`` (default) dt_max is set at the stability limit of
+Time step: with ``dt=None`` (default) dt_max is 0.8 of the stability limit of
 semi-implicit Euler for the stiffest mode, 2 / sqrt(lambda), with lambda bounded above by
 the Gershgorin bound of the Hessian at the start, and dt = dt_max / 10 (the paper's ratio).
-On the random k = 1 networks that gives dt_max ~ 0.36-0.49, close to jax-md's 0.4; a fixed
-dt = 0.1 (dt_max = 1, ASE's) sits past the limit and needs ~10x more steps there.
+On the random k = 1 networks that gives dt_max ~ 0.28-0.40 (jax-md's default is 0.4).
+Measured there: step counts barely change between 0.5 and 0.9 of the limit, but at 1.0
+(with FIRE's velocity mixing) they jump 2-10x, and a fixed dt = 0.1 (dt_max = 1, ASE's
+default) needs ~10x more steps. Scaled by the bound, the choice carries over to lab units.
 
 A too-large time step is detected, never hidden: non-finite positions or forces, or an
 energy that climbs far above the start (blow-up), end the run as a failed result.
@@ -31,6 +33,7 @@ OPTIONS = {"dt": None, "dt_max": None, "dt_min": None, "n_delay": 5, "f_inc": 1.
            "alpha_start": 0.25, "f_alpha": 0.99, "max_uphill": 2000, "initial_delay": True,
            "blowup": 1e3}
 MAXITER = 100_000
+_LIMIT_SHARE = 0.8   # of the semi-implicit Euler stability limit, for dt_max
 
 
 def solve(problem: Problem, ftol: float, maxiter: int | None, certify, dt: float, dt_max,
@@ -95,9 +98,10 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, dt: float
 
 
 def _stable_dt(problem: Problem) -> float:
-    """2 / sqrt(Gershgorin bound of the reduced Hessian at the start): below every mode's limit."""
+    """0.8 * 2 / sqrt(Gershgorin bound of the reduced Hessian at the start): below every
+    mode's stability limit, with a margin for FIRE's velocity mixing."""
     if problem.size == 0:
         return 1.0
     H = problem.hessian(problem.z0())
     bound = float(abs(H).sum(axis=1).max())
-    return 2.0 / np.sqrt(bound) if bound > 0 and np.isfinite(bound) else 1.0
+    return _LIMIT_SHARE * 2.0 / np.sqrt(bound) if bound > 0 and np.isfinite(bound) else 1.0
