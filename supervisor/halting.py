@@ -3,11 +3,11 @@
 - ``converged``:    every task's latest output error is below ``error_threshold``;
 - ``diverged``:     a non-finite error or update; or, while a task's error does not fall
                     over consecutive steps of that task:
-                    * a slack edge keeps being moved the same way by updates that do not
-                      converge (over ``slack_window`` steps each update has the same sign
-                      and the last is at least ``slack_shrink`` of the first; growing is
-                      the paper's case): the buckled edge carries no force, yet the rule
-                      keeps lengthening it;
+                    * a slack edge keeps being lengthened by updates that do not converge
+                      (over ``slack_window`` steps each update is positive and the last is
+                      at least ``slack_shrink`` of the first; growing is the paper's case):
+                      the buckled edge carries no force, yet the rule keeps lengthening it,
+                      decoupling it further (a slack edge being shortened is recovering);
                     * any edge's update grows over ``divergence_window`` steps (long enough
                       not to stop the transient oscillations of a large alpha that still
                       converges: on the one-output symmetry task alpha = 2 grows its
@@ -140,9 +140,7 @@ class Halting:
             window = np.array(history.updates[-w:])           # (w, edges)
             mags = np.abs(window)
             if only_slack:
-                signs = np.sign(window)
-                persistent = (np.all(signs == signs[0], axis=0) & np.all(mags > floor, axis=0)
-                              & (mags[-1] >= self.rules.slack_shrink * mags[0]))
+                persistent = np.all(window > floor, axis=0) & (mags[-1] >= self.rules.slack_shrink * mags[0])
                 flagged = persistent & is_slack
             else:
                 flagged = np.all(np.diff(mags, axis=0) > 0, axis=0) & (mags[-1] > floor)
@@ -152,8 +150,10 @@ class Halting:
 
     def _divergence(self, step, task, w, mags, flagged, errs, slack, only_slack) -> HaltDecision:
         edges = tuple(self.edges[i] for i in np.flatnonzero(flagged))
-        what = ("slack edge(s) {} kept being moved the same way, updates not converging"
-                if only_slack else "updates of edge(s) {} grew").format(list(edges))
+        if only_slack:
+            what = f"slack edge(s) {list(edges)} kept being lengthened by updates that do not converge"
+        else:
+            what = f"updates of edge(s) {list(edges)} grew"
         slack_named = [e for e in edges if e in slack]
         note = f"; slack: {slack_named}" if slack_named else ""
         return HaltDecision(

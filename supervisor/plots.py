@@ -74,7 +74,8 @@ def write_reproduction(report: Mapping, out_dir: str | Path) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for name, draw in (("md_trials", _md), ("symmetry_sim", _sym_sim), ("one_output", _one_output),
+    for name, draw in (("md_trials", _md), ("symmetry_sim", _sym_sim), ("symmetry_lab", _sym_lab),
+                       ("one_output", _one_output),
                        ("nonlinear", _nonlinear), ("nonlinear_buckle", _buckle)):
         if name in report and isinstance(report[name], list) and report[name]:
             fig = draw(plt, report)
@@ -114,6 +115,22 @@ def _sym_sim(plt, report):
     for run in report["symmetry_sim"]:
         bx.semilogy([c for c in run["cost"] if c > 0], ".-", lw=0.8, label=f"seed {run['seed']}")
     bx.set(xlabel="step", ylabel="cost C = U_C - U_F", title="cost, 8 detuned starts")
+    bx.legend(fontsize="x-small", ncol=2)
+    return fig
+
+
+def _sym_lab(plt, report):
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
+    run = report.get("symmetry_lab_noisy", report["symmetry_lab"])[0]
+    for i in range(5):
+        ax.plot([row[i] for row in run["L"]], ".-", label=f"L{i + 1}")
+    ax.set(xlabel="step", ylabel="L (cm)", title=f"symmetry (lab units), seed {run['seed']}, 0.1 cm noise")
+    ax.legend(fontsize="small")
+    for key, style in (("symmetry_lab", "-"), ("symmetry_lab_on", ":")):
+        for r in report.get(key, []):
+            bx.semilogy([c for c in r["cost"] if c > 0], style, marker=".", lw=0.8,
+                        label=f"seed {r['seed']}" + (" (no threshold)" if key.endswith("_on") else ""))
+    bx.set(xlabel="step", ylabel="cost C (N cm)", title="cost, half-turn turnbuckles, noise off")
     bx.legend(fontsize="x-small", ncol=2)
     return fig
 

@@ -173,10 +173,11 @@ def run_all(long: bool) -> dict:
                                "L_final": r.L_final, "cost": [s.contrast for s in r.steps],
                                "L": [s.L for s in r.steps]} for i, r in enumerate(sim)]
     lab = symmetry_runs("symmetry", range(5))
-    report["symmetry_lab"] = [{"seed": i, "steps": len(r.steps), "halted": r.halted,
-                               "error_final": r.final.errors, "asym_final": asymmetry(r.L_final),
-                               "cost_drop": cost_drop(r), "L3_drift": r.L_final[2] - r.L_initial[2]}
-                              for i, r in enumerate(lab)]
+    report["symmetry_lab"] = [_lab(i, r) for i, r in enumerate(lab)]
+    noisy = symmetry_runs("symmetry", range(3), noise=0.1)
+    report["symmetry_lab_noisy"] = [_lab(i, r) for i, r in enumerate(noisy)]
+    longer = symmetry_runs("symmetry", range(3), error_threshold=0.0, max_steps=10)
+    report["symmetry_lab_on"] = [_lab(i, r) for i, r in enumerate(longer)]
     steps = 3000 if long else 400
     report["one_output"] = [one_output(a, steps, seed) for a in (2.0, 2.3, 2.5) for seed in (0, 1, 2)]
     try:
@@ -188,6 +189,13 @@ def run_all(long: bool) -> dict:
     except (KeyError, ValueError) as exc:  # scene not built
         report["nonlinear"] = {"error": str(exc)}
     return report
+
+
+def _lab(seed: int, r: RunResult) -> dict:
+    return {"seed": seed, "steps": len(r.steps), "halted": r.halted, "error_final": r.final.errors,
+            "asym_final": asymmetry(r.L_final), "cost_drop": cost_drop(r),
+            "L3_drift": r.L_final[2] - r.L_initial[2], "L": [s.L for s in r.steps],
+            "cost": [s.contrast for s in r.steps] + [r.final.cost]}
 
 
 def _nl(r: RunResult) -> dict:

@@ -116,15 +116,18 @@ def test_stalled_learning_says_the_error_is_still_high():
     assert d.reason == "updates-zero" and "stalled" in d.message and "range end" in d.message
 
 
-def test_slack_edge_moved_the_same_way_without_converging_is_divergence():
+def test_slack_edge_lengthened_without_converging_is_divergence():
     # the buckled edge of the paper: slack, lengthened step after step by a steady update
     rules = HaltingRules(max_steps=100, slack_window=4)
     h = Halting(rules, EDGES, ("a",))
     d = feed(h, [("a", {"a": 0.3}, [0.0, 0.01 * 0.98**n], (1,)) for n in range(1, 30)])
-    assert d.reason == "diverged" and d.step == 4 and d.edges == (1,) and "not converging" in d.message
+    assert d.reason == "diverged" and d.step == 4 and d.edges == (1,) and "lengthened" in d.message
     # a slack edge whose updates die out (halving each step) is left alone
     h = Halting(rules, EDGES, ("a",))
     assert feed(h, [("a", {"a": 0.3}, [0.0, 0.01 * 0.5**n], (1,)) for n in range(1, 12)]) is None
+    # and so is one being shortened (taking up its slack: recovering)
+    h = Halting(rules, EDGES, ("a",))
+    assert feed(h, [("a", {"a": 0.3}, [0.0, -0.01], (1,)) for n in range(1, 12)]) is None
     # and so is one whose task is learning (error falling)
     h = Halting(rules, EDGES, ("a",))
     assert feed(h, [("a", {"a": 0.3 * 0.8**n}, [0.0, 0.01], (1,)) for n in range(1, 12)]) is None
