@@ -37,6 +37,7 @@ import scipy.sparse.linalg as spla
 from .energy import Energy, edge_state
 from .errors import NetworkError, SolverError
 from .network import Hold, Network
+from .solvers import relax
 
 DEFAULT_FTOL = 1e-10
 FTOL_FLOOR = 1e-13  # below this the forces are float rounding, not information
@@ -189,7 +190,6 @@ class Physics:
         return self._relax("clamped", task, hold, free.x, ftol, measure, eta)
 
     def _relax(self, kind, task, hold, x0, ftol, measure, eta=None, **options) -> State:
-        from .solvers import relax  # late: the solvers package imports scenes' neighbours
         tol = self.ftol if ftol is None else float(ftol)
         result = relax(self.net, hold, x0=x0, method=self.solver, ftol=tol, energy=self._energy,
                        **{**self.solver_options, **options})
