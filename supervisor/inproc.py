@@ -265,7 +265,7 @@ class Trainer:
             sent[i] = float(free.s_measured[e])
             msgs.append(FreeLength(run=cfg.run, step=plan.step, task=task.name, edge=i, s=sent[i]))
         for ack in self._exchange(msgs, FreeAck):
-            if ack.s != sent[ack.edge] or ack.task != task.name:
+            if ack.s != sent.get(ack.edge) or ack.task != task.name:
                 raise TrainingError(f"edge {ack.edge}: free acknowledgement does not echo what was sent")
             m.ack_free(ack.step, ack.edge)
         m.begin_clamped()
