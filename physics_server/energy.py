@@ -198,6 +198,13 @@ class Energy:
         csr_data = np.bincount(pattern.slot, values, minlength=pattern.nnz)
         return sp.csr_matrix((csr_data, pattern.indices, pattern.indptr), shape=(pattern.size, pattern.size))
 
+    def hessian_pattern(self, free: np.ndarray | None = None) -> object:
+        """An opaque token for the sparsity pattern of ``hessian(x, free)``: the same object
+        for every call with this free mask (also across ``with_network``), so callers can
+        cache work that depends on the pattern only (e.g. a symbolic factorisation)."""
+        free = np.ones(self.net.n_dof, dtype=bool) if free is None else np.asarray(free, dtype=bool)
+        return self._pattern(free)
+
     def _pattern(self, free: np.ndarray) -> "_Pattern":
         key = free.tobytes()
         pattern = self._patterns.get(key)

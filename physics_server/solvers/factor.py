@@ -8,6 +8,8 @@ Every Hessian of one Energy and free mask shares one CSR pattern, so the symboli
 """
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import qdldl
 import scipy.sparse as sp
@@ -47,3 +49,21 @@ class Factor:
             return True
         return (H.indptr.shape == self._indptr.shape and H.indices.shape == self._indices.shape
                 and np.array_equal(H.indptr, self._indptr) and np.array_equal(H.indices, self._indices))
+
+
+# One Factor per Hessian pattern token (Energy.hessian_pattern): repeated relaxations of
+# one network (a learning run) skip the symbolic analysis after the first. An entry goes
+# when its pattern is freed. Single-threaded use, like the rest of the solvers.
+_SHARED: dict[int, tuple[weakref.ref, Factor]] = {}
+
+
+def factor_for(pattern: object) -> Factor:
+    """The Factor kept for ``pattern`` (a new one for an unseen pattern)."""
+    key = id(pattern)
+    entry = _SHARED.get(key)
+    if entry is not None and entry[0]() is pattern:
+        return entry[1]
+    factor = Factor()
+    _SHARED[key] = (weakref.ref(pattern), factor)
+    weakref.finalize(pattern, _SHARED.pop, key, None)
+    return factor

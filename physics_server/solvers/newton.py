@@ -23,21 +23,22 @@ import time
 
 import numpy as np
 
-from .factor import Factor, FactorError
+from .factor import Factor, FactorError, factor_for
 from .problem import Problem, finish
 from .result import RelaxResult
 
-OPTIONS = {"cg_refresh": 10, "cg_max": 80, "c1": 1e-4, "backtrack": 0.5, "max_backtracks": 40,
+OPTIONS = {"cg_refresh": None, "cg_max": 80, "c1": 1e-4, "backtrack": 0.5, "max_backtracks": 40,
            "shift": 1e-8, "max_shifts": 12, "max_step": None}
 MAXITER = 500
+MATRIX_FREE_PRODUCTS = 6
 _EPS = np.finfo(float).eps
 
 
 class _Preconditioner:
     """A positive-definite LDL^T factorisation of (a model of) the Hessian, and its matrix."""
 
-    def __init__(self, shift: float, max_shifts: int):
-        self.factor = Factor()
+    def __init__(self, factor: Factor, shift: float, max_shifts: int):
+        self.factor = factor
         self.matrix = None
         self.is_true = False
         self.shift, self.max_shifts = shift, max_shifts
@@ -94,8 +95,9 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
           c1: float, backtrack: float, max_backtracks: int, shift: float, max_shifts: int,
           max_step) -> RelaxResult:
     maxiter = MAXITER if maxiter is None else maxiter
+    cg_refresh = _default_refresh(problem.size) if cg_refresh is None else cg_refresh
     t0 = time.perf_counter()
-    M = _Preconditioner(shift, max_shifts)
+    M = _Preconditioner(factor_for(problem.energy.hessian_pattern(problem.free)), shift, max_shifts)
     z = problem.z0()
     e, g, g_full = problem.value_and_gradient(z)
     fmax0 = max(problem.fmax(g_full), 1e-300)
@@ -127,6 +129,12 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
     wall = time.perf_counter() - t0
     return finish(problem, z, e, g_full, status=status, method="newton", ftol=ftol, nit=nit,
                   nhev=problem.nhev, wall_s=wall, certify=certify, factor=M.factor)
+
+
+def _default_refresh(n: int) -> int:
+    """CG iterations worth one refresh: a factorisation costs ~7 CG iterations at 7k DOF and
+    ~19 at 67k (measured); the best thresholds found were ~4 and ~10-20: 0.05 sqrt(n)."""
+    return max(2, int(round(0.05 * np.sqrt(n))))
 
 
 def _direction(problem, z, hess: "_HessianAt", g, M: _Preconditioner, eta, cg_refresh,
@@ -180,13 +188,15 @@ def _diagonal_slots(H) -> np.ndarray | None:
 
 
 class _HessianAt:
-    """The true reduced Hessian at z: products matrix-free for edge-only networks (one
-    edge state, no assembly: most iterations need only a few products), the CSR matrix
-    assembled on demand (preconditioner refresh, torsion springs)."""
+    """The true reduced Hessian at z. For edge-only networks the first products are
+    matrix-free (one edge state, no assembly); past MATRIX_FREE_PRODUCTS the CSR matrix is
+    assembled (measured: assembly costs ~7 matrix-free products at 1e4-1e5 edges, a CSR
+    product 1/7 of one). Torsion springs and preconditioner refreshes use the matrix."""
 
     def __init__(self, problem: Problem, z: np.ndarray):
         self.problem, self.z = problem, z
         self._matrix = None
+        self._products = 0
         net = problem.net
         if len(net.triplets):
             self.convex = False
@@ -203,7 +213,8 @@ class _HessianAt:
         return self._matrix
 
     def matvec(self, v: np.ndarray) -> np.ndarray:
-        if self._edge is None:
+        self._products += 1
+        if self._matrix is not None or self._edge is None or self._products > MATRIX_FREE_PRODUCTS:
             return self.matrix() @ v
         problem = self.problem
         unit, along, transverse = self._edge
