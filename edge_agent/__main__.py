@@ -1,0 +1,69 @@
+"""`python -m edge_agent --edge ID --run RUN`: run one edge agent (or many, one process).
+
+Exit status: 0 after the run's Halt (or SIGTERM/SIGINT), 2 for bad arguments, 3 when an
+edge is already held by another agent, 4 for a state file that cannot be used.
+Imports no numpy or scipy: it runs on a small board.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Optional, Sequence
+
+from edge_agent.errors import AgentStateError, ProtocolError
+from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m edge_agent",
+                                     description="Run clnet edge agents (one independent agent per edge).")
+    parser.add_argument("--run", required=True, help="run id (the key namespace clnet/<run>/...)")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--edge", help="the edge id this agent holds")
+    which.add_argument("--edges", help="comma-separated edge ids: many independent agents, one process")
+    which.add_argument("--all-of-run", action="store_true",
+                       help="serve every edge of the run (asks the physics server for the list)")
+    parser.add_argument("--state-dir", default="clnet-state",
+                        help="directory of the state files (<dir>/<run>/<edge>.state), default ./clnet-state")
+    parser.add_argument("--roster-timeout", type=float, default=30.0,
+                        help="seconds to wait for the physics server with --all-of-run")
+    parser.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
+                        stream=sys.stderr)
+    import zenoh
+
+    from edge_agent import node  # late: --help stays fast
+    try:
+        conf = config_from_args(args)
+        edges = [args.edge] if args.edge else (args.edges.split(",") if args.edges else None)
+    except ConfigError as exc:
+        print(f"edge_agent: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout)
+    except node.EdgeHeldError as exc:
+        print(f"edge_agent: {exc}", file=sys.stderr)
+        return 3
+    except AgentStateError as exc:
+        print(f"edge_agent: {exc}", file=sys.stderr)
+        return 4
+    except (node.NodeError, ProtocolError, zenoh.ZError) as exc:
+        print(f"edge_agent: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,294 @@
+"""The Zenoh adapter of the edge agent: one session, one or many independent agents.
+
+Each hosted agent keeps its own ``EdgeAgent`` (state machine), its own keys, its own state
+file and its own liveliness token; the process only shares the session. Bytes in ->
+``protocol.decode`` (strict: oversized, malformed, wrong-version, wrong-run payloads are
+logged and dropped) -> ``agent.handle`` -> state file written -> reply published. The agent
+caches its last reply per kind, so a re-sent request gets the same reply again.
+
+State files: one per agent, ``<state-dir>/<run>/<edge>.state``. Two fixed-size slots, each
+``[u32 length][u32 crc32][msgpack snapshot]``, written alternately in place with one
+``pwrite`` (about 3 us, against 40 us for write-a-temporary-and-rename; this matters with
+1,000 agents in one process). A torn write can only spoil the slot being written, and the
+loader takes the valid slot with the highest sequence number, so the file always holds a
+complete snapshot.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import struct
+import threading
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import msgpack
+import zenoh
+
+from edge_agent import protocol as p
+from edge_agent.agent import EdgeAgent
+from edge_agent.errors import AgentStateError, EdgeAgentError, ProtocolError
+
+log = logging.getLogger("clnet.agent")
+
+SLOT_BYTES = 16384
+_HEADER = struct.Struct("<IIQ")  # payload length, crc32, sequence number
+ROSTER_FIFO = 16384  # a 256-slot FIFO stalled liveliness gets during 1,000 declarations
+
+
+class NodeError(EdgeAgentError):
+    """The node cannot start (edge already held, bad state file, bad arguments)."""
+
+
+class EdgeHeldError(NodeError):
+    """Another agent already holds this edge in this run (its liveliness token is up)."""
+
+
+# ------------------------------------------------------------------ state file
+class StateFile:
+    """A crash-safe snapshot file of one agent (two slots, CRC, sequence number)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        self._seq = 0
+
+    def load(self) -> Optional[dict]:
+        """The newest valid snapshot, or None for a new (empty) file."""
+        best: Optional[tuple[int, bytes]] = None
+        for slot in (0, 1):
+            raw = os.pread(self._fd, SLOT_BYTES, slot * SLOT_BYTES)
+            if len(raw) < _HEADER.size:
+                continue
+            length, crc, seq = _HEADER.unpack_from(raw)
+            body = raw[_HEADER.size:_HEADER.size + length]
+            if length == 0 or len(body) != length or zlib.crc32(body) != crc:
+                continue
+            if best is None or seq > best[0]:
+                best = (seq, body)
+        if best is None:
+            return None
+        self._seq = best[0]
+        try:
+            return msgpack.unpackb(best[1], raw=False)
+        except (ValueError, msgpack.UnpackException) as exc:
+            raise AgentStateError(f"state file {self.path}: snapshot is not msgpack ({exc})") from None
+
+    def save(self, snapshot: dict) -> None:
+        body = msgpack.packb(snapshot, use_bin_type=True)
+        if len(body) + _HEADER.size > SLOT_BYTES:
+            raise AgentStateError(f"state file {self.path}: snapshot of {len(body)} bytes is too large")
+        self._seq += 1
+        os.pwrite(self._fd, _HEADER.pack(len(body), zlib.crc32(body), self._seq) + body,
+                  (self._seq % 2) * SLOT_BYTES)
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+
+def state_path(state_dir: Path, run: str, edge: str) -> Path:
+    return Path(state_dir) / p.check_id(run, "run") / f"{p.check_id(edge, 'edge')}.state"
+
+
+def load_agent(run: str, edge: str, state: StateFile) -> EdgeAgent:
+    """The agent of (run, edge) from its state file, or a new one; refuses another run's file."""
+    snap = state.load()
+    if snap is None:
+        return EdgeAgent(run, edge)
+    agent = EdgeAgent.from_snapshot(snap)
+    if (agent.run, agent.edge) != (run, edge):
+        raise AgentStateError(f"state file {state.path} is of run {agent.run!r} edge {agent.edge!r}, "
+                              f"not run {run!r} edge {edge!r}")
+    return agent
+
+
+# ------------------------------------------------------------------ one hosted agent
+@dataclass
+class Hosted:
+    """One agent with its own state file and publishers (its keys only)."""
+
+    agent: EdgeAgent
+    state: StateFile
+    reply_pub: zenoh.Publisher
+    state_pub: zenoh.Publisher
+    lock: threading.Lock
+
+    def on_bytes(self, payload: bytes, run: str) -> Optional[p.Message]:
+        """Decode, handle, persist; the reply (None when the payload was dropped)."""
+        try:
+            message = p.decode(payload, run=run)
+        except ProtocolError as exc:
+            log.warning("edge %s: dropped payload: %s: %s", self.agent.edge, type(exc).__name__, exc)
+            return None
+        with self.lock:
+            reply = self.agent.handle(message)
+            if not isinstance(reply, p.Refused):
+                self.state.save(self.agent.snapshot())
+            else:
+                log.info("edge %s refused %s of step %d: %s", self.agent.edge, message.KIND,
+                         message.step, reply.text)
+        return reply
+
+
+class AgentNode:
+    """Agents of one run hosted on one Zenoh session (one or many edges)."""
+
+    def __init__(self, session: zenoh.Session, run: str, edges: Sequence[str], state_dir: Path,
+                 halted: Optional[threading.Event] = None):
+        self.session = session
+        self.run = p.check_id(run, "run")
+        self.edges = [p.check_id(e, "edge") for e in edges]
+        if not self.edges:
+            raise NodeError("no edges to serve")
+        if len(set(self.edges)) != len(self.edges):
+            raise NodeError(f"repeated edge ids in {self.edges}")
+        self.state_dir = Path(state_dir)
+        self.halted = halted if halted is not None else threading.Event()
+        self.halt_reason: Optional[str] = None
+        self._hosted: dict[str, Hosted] = {}
+        self._keep: list = []  # subscribers, queryables, tokens: alive while the node is
+
+    # --- start -----------------------------------------------------------------------------
+    def start(self) -> None:
+        """Refuse held edges, load state files, serve keys, then declare the tokens."""
+        held = sorted(set(self.edges) & held_edges(self.session, self.run))
+        if held:
+            raise EdgeHeldError(f"edge(s) {', '.join(held)} of run {self.run!r} already held by another "
+                                "agent (its liveliness token is up); refusing to start")
+        for edge in self.edges:
+            self._hosted[edge] = self._load(edge)
+        self._keep.append(self.session.declare_subscriber(
+            p.control_key(self.run), zenoh.handlers.Callback(self._on_control, indirect=False)))
+        for edge, hosted in self._hosted.items():
+            self._serve(edge, hosted)
+        for edge in self.edges:
+            self._keep.append(self.session.liveliness().declare_token(p.agent_token(self.run, edge)))
+            self._publish_state(self._hosted[edge])
+
+    def _load(self, edge: str) -> Hosted:
+        state = StateFile(state_path(self.state_dir, self.run, edge))
+        agent = load_agent(self.run, edge, state)
+        if agent.configured:
+            log.info("edge %s: resumed from %s at step %d (L = %r)", edge, state.path,
+                     agent.completed_step, agent.L)
+        block = zenoh.CongestionControl.BLOCK
+        return Hosted(agent, state,
+                      self.session.declare_publisher(p.reply_key(self.run, edge), congestion_control=block),
+                      self.session.declare_publisher(p.state_key(self.run, edge), congestion_control=block),
+                      threading.Lock())
+
+    def _serve(self, edge: str, hosted: Hosted) -> None:
+        for key in (p.configure_key(self.run, edge), p.free_key(self.run, edge), p.clamped_key(self.run, edge)):
+            self._keep.append(self.session.declare_subscriber(
+                key, zenoh.handlers.Callback(lambda s, h=hosted: self._on_put(h, s), indirect=False)))
+        # one queryable for the query path of every request and for `state`
+        self._keep.append(self.session.declare_queryable(
+            f"{p.run_prefix(self.run)}/edge/{edge}/*",
+            zenoh.handlers.Callback(lambda q, h=hosted: self._on_query(h, q), indirect=False)))
+
+    # --- traffic ---------------------------------------------------------------------------
+    def _on_put(self, hosted: Hosted, sample: zenoh.Sample) -> None:
+        reply = hosted.on_bytes(sample.payload.to_bytes(), self.run)
+        if reply is not None:
+            hosted.reply_pub.put(reply.to_wire())
+            if not isinstance(reply, p.Refused):
+                self._publish_state(hosted)
+
+    def _on_query(self, hosted: Hosted, query: zenoh.Query) -> None:
+        channel = str(query.key_expr).rsplit("/", 1)[-1]
+        if channel == "state":
+            query.reply(query.key_expr, hosted.agent.state().to_wire())
+            query.drop()
+            return
+        if channel not in ("configure", "free", "clamped") or query.payload is None:
+            log.warning("edge %s: dropped query on %s", hosted.agent.edge, query.key_expr)
+            return
+        reply = hosted.on_bytes(query.payload.to_bytes(), self.run)
+        if reply is not None:
+            query.reply(query.key_expr, reply.to_wire())
+            query.drop()
+            if not isinstance(reply, p.Refused):
+                self._publish_state(hosted)
+
+    def _publish_state(self, hosted: Hosted) -> None:
+        hosted.state_pub.put(hosted.agent.state().to_wire())
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        try:
+            message = p.decode(sample.payload.to_bytes(), run=self.run)
+        except ProtocolError as exc:
+            log.warning("control: dropped payload: %s: %s", type(exc).__name__, exc)
+            return
+        if isinstance(message, p.Halt):
+            self.halt_reason = message.reason
+            self.halted.set()
+
+    # --- queries -----------------------------------------------------------------------------
+    def agent(self, edge: str) -> EdgeAgent:
+        return self._hosted[edge].agent
+
+    def close(self) -> None:
+        for item in reversed(self._keep):
+            item.undeclare()
+        self._keep.clear()
+        for hosted in self._hosted.values():
+            hosted.state.close()
+
+
+def held_edges(session: zenoh.Session, run: str, timeout: float = 2.0) -> set[str]:
+    """Edges of ``run`` whose agent token is up now (a liveliness census)."""
+    out = set()
+    for reply in session.liveliness().get(p.agents_pattern(run), zenoh.handlers.FifoChannel(ROSTER_FIFO),
+                                          timeout=timeout):
+        if reply.ok is not None:
+            try:
+                out.add(p.parse_agent_token(str(reply.ok.key_expr))[1])
+            except ProtocolError:
+                continue
+    return out
+
+
+ROSTER_KEY_SUFFIX = "physics/roster"
+
+
+def roster_key(run: str) -> str:
+    """Queryable of the physics server: the run's edge ids (for ``--all-of-run``)."""
+    return f"{p.run_prefix(run)}/{ROSTER_KEY_SUFFIX}"
+
+
+def edges_of_run(session: zenoh.Session, run: str, timeout: float) -> list[str]:
+    """Ask the physics server which edges the run has, waiting for it to come up."""
+    up = threading.Event()
+    watch = session.liveliness().declare_subscriber(
+        p.physics_token(run), zenoh.handlers.Callback(lambda s: up.set(), indirect=False), history=True)
+    try:
+        if not up.wait(timeout):
+            raise NodeError(f"--all-of-run: no physics server of run {run!r} within {timeout:g} s")
+        for reply in session.get(roster_key(run), timeout=timeout):
+            if reply.ok is None:
+                continue
+            obj = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+            if isinstance(obj, dict) and obj.get("v") == p.SCHEMA_VERSION and obj.get("run") == run:
+                return [p.check_id(e, "edge") for e in obj.get("edges", [])]
+        raise NodeError(f"--all-of-run: the physics server of run {run!r} did not send its roster")
+    finally:
+        watch.undeclare()
+
+
+def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_dir: Path,
+          stop: threading.Event, roster_timeout: float = 30.0) -> int:
+    """Open a session, host the agents until Halt or ``stop``; the exit status."""
+    with zenoh.open(conf) as session:
+        chosen = list(edges) if edges else edges_of_run(session, run, roster_timeout)
+        node = AgentNode(session, run, chosen, state_dir, halted=stop)
+        node.start()
+        shown = ",".join(chosen) if len(chosen) <= 8 else f"{chosen[0]}..{chosen[-1]} ({len(chosen)})"
+        log.info("serving edge(s) %s of run %s", shown, run)
+        stop.wait()
+        if node.halt_reason is not None:
+            log.info("run %s halted: %s", run, node.halt_reason)
+        node.close()
+    return 0

@@ -1,0 +1,57 @@
+"""`python -m physics_server --scene NAME --run RUN`: the physics server of one run.
+
+It owns the network and relaxes it on the supervisor's request (see physics_server/server.py).
+Give it the same --scene / --size / --seed as the supervisor (setup checks the geometry).
+Exit status: 0 after the run's Halt (or SIGTERM/SIGINT), 1 if Zenoh fails, 2 for bad arguments.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from typing import Optional, Sequence
+
+from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m physics_server",
+                                     description="Run the clnet physics server of one run over Zenoh.")
+    parser.add_argument("--scene", required=True, help="scene name (see `clnet scene list`) or scene file")
+    parser.add_argument("--run", required=True, help="run id (the key namespace clnet/<run>/...)")
+    parser.add_argument("--size", type=int, help="size of a generated scene (random)")
+    parser.add_argument("--seed", type=int, help="seed of a generated scene (as given to the supervisor)")
+    parser.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
+                        stream=sys.stderr)
+    import zenoh
+
+    from physics_server import server
+    from physics_server.errors import SceneError
+    from physics_server.scenes import load_scene
+    try:
+        conf = config_from_args(args)
+        scene = load_scene(args.scene, size=args.size, seed=args.seed)
+    except (ConfigError, SceneError) as exc:
+        print(f"physics_server: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        return server.main(conf, args.run, scene, stop)
+    except zenoh.ZError as exc:
+        print(f"physics_server: zenoh: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

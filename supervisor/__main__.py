@@ -1,0 +1,138 @@
+"""`python -m supervisor SCENE --run RUN`: the supervisor component of a bus run, by hand.
+
+It waits for the physics server and every edge's agent (liveliness), configures the
+agents, runs the learning steps (the same phase machine and halting rules as in process)
+and ends the run with a Halt on ``clnet/<run>/control``. ``clnet train SCENE --transport
+zenoh`` starts it, with a router, the physics server and the agents, for you.
+
+Exit status: 0 when a halting rule stopped the run, 1 when a step failed (a barrier timed
+out: the message names the edges; the run record is saved first), 2 for bad arguments.
+"""
+from __future__ import annotations
+
+import argparse
+import faulthandler
+import logging
+import signal
+import sys
+import time
+from typing import Optional, Sequence
+
+from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+    """The training options of `clnet train` (the same names and meanings)."""
+    parser.add_argument("scene", help="scene name (see `clnet scene list`) or scene file")
+    parser.add_argument("--task", help="task set to train (e.g. one-output), or one task of the default set")
+    parser.add_argument("--alpha", type=float, help="learning rate alpha (scene default)")
+    parser.add_argument("--eta", type=float, help="nudge eta in (0, 1] (scene default)")
+    parser.add_argument("--steps", type=int, help="step limit (scene default)")
+    parser.add_argument("--seed", type=int, help="seed of the initial L draw and of the sensor noise")
+    parser.add_argument("--variant", help="initial-L variant of the scene (e.g. buckle)")
+    parser.add_argument("--noise", help="sensor noise sigma in scene length units, or 'lab' (default: off)")
+    parser.add_argument("--no-quantize", action="store_true", help="continuous turnbuckles")
+    parser.add_argument("--error-threshold", type=float, help="halt when every task's error is below")
+    parser.add_argument("--trials", action="store_true", help="run the scene's trials in sequence, L kept")
+    parser.add_argument("--solver", default="auto", help="relaxation method (auto, linear, newton, fire, lbfgs)")
+    parser.add_argument("--ftol", type=float, help="starting fmax tolerance (calibrated per run)")
+    parser.add_argument("--out", metavar="DIR", help="write the run record (steps.jsonl, summary.json)")
+    parser.add_argument("--size", type=int, help="size of a generated scene (random)")
+    parser.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--timeout", type=float, default=30.0,
+                        help="seconds a barrier (or a physics request) may take before the run fails")
+    parser.add_argument("--retry", type=float, default=2.0,
+                        help="seconds after which silent edges get the same request again")
+    parser.add_argument("--start-timeout", type=float, default=60.0,
+                        help="seconds to wait for the physics server and the full roster")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m supervisor",
+                                     description="Run the clnet supervisor of one bus run.")
+    add_train_arguments(parser)
+    parser.add_argument("--run", required=True, help="run id (the key namespace clnet/<run>/...)")
+    parser.add_argument("--log-level", default="WARNING", help="logging level (DEBUG, INFO, WARNING)")
+    add_bus_arguments(parser)
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def run_supervisor(args: argparse.Namespace) -> int:
+    """The supervisor of run ``args.run``: roster, configure, steps, halt, record."""
+    import zenoh
+
+    from edge_agent import protocol as p
+    from edge_agent.errors import ProtocolError
+
+    from . import bus, cmd_train
+    from .inproc import TrainingError
+    from .record import RunRecord
+    try:
+        p.check_id(args.run, "--run")
+        conf = config_from_args(args)
+        scene, L, configs, tasks = cmd_train.prepare(args)
+    except (ValueError, LookupError, ConfigError, ProtocolError) as exc:
+        print(f"supervisor: {exc}", file=sys.stderr)
+        return 2
+    record = RunRecord(args.out) if args.out else None
+    progress = cmd_train._progress(configs, quiet=False)
+
+    def on_step(rec) -> None:
+        if record is not None:
+            record.write_step(rec.as_dict())
+        progress(rec)
+
+    started = time.perf_counter()
+    ids = [str(int(e)) for e in scene.tunable]
+    with zenoh.open(conf) as session:
+        token = session.liveliness().declare_token(p.supervisor_token(args.run))
+        presence = bus.Presence(session, args.run)
+        try:
+            presence.wait_roster(ids, args.start_timeout)
+            ready_s = time.perf_counter() - started
+            first = configs[0]
+            physics = bus.RemotePhysics(session, args.run, scene, presence, solver=first.solver, ftol=first.ftol,
+                                        noise=first.noise, seed=first.seed, L=L,
+                                        task_sets=sorted({c.task_set or scene.default_task_set for c in configs}),
+                                        timeout_s=max(args.timeout, 10.0))
+            transport = bus.BusTransport(session, args.run, ids, presence, args.timeout, args.retry)
+            results = bus.run_configs_bus(physics, transport, scene, configs, args.run, on_step, tasks)
+        except (TrainingError, bus.RemotePhysicsError) as exc:
+            print(f"supervisor: {exc}", file=sys.stderr)
+            bus.publish_halt(session, args.run, 0, f"failed: {exc}")
+            if record is not None:
+                record.write_summary({"scene": scene.name, "halted": "failed", "halt_message": str(exc)})
+                record.close()
+            token.undeclare()
+            return 1
+        summary = cmd_train.summarise(scene.name, results, args.trials)
+        summary.update(wall_s=time.perf_counter() - started, startup_s=ready_s, transport="zenoh", run=args.run,
+                       bus={"physics_calls": physics.calls, "messages_out": transport.messages_out,
+                            "messages_in": transport.messages_in})
+        bus.publish_halt(session, args.run, sum(len(r.steps) for r in results),
+                         summary.get("halt_message") or summary["halted"])
+        transport.close()
+        physics.close()
+        presence.close()
+        token.undeclare()
+    if record is not None:
+        record.write_summary(summary)
+        record.close()
+    cmd_train._print(summary, args.json)
+    return 1 if summary["halted"] == "failed" else 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>` prints every thread's stack
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
+                        stream=sys.stderr)
+    return run_supervisor(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

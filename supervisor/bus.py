@@ -1,0 +1,416 @@
+"""The Zenoh adapter of the supervisor: the in-process ``Trainer`` over two bus ports.
+
+- ``RemotePhysics``: the physics port of ``inproc.Trainer`` (relax_free, relax_clamped,
+  output_error, contrast, set_tunable_L, calibrate, alignment, ...) carried to the physics
+  server (``relax_request`` / ``relax_done`` and the ``physics/call`` channel). A relax of
+  the learning loop asks the server to deliver each edge's length to that edge's key.
+- ``BusTransport``: the transport port, ``exchange(messages) -> replies``. Zenoh has no
+  barrier, so one is built from what it has: the roster from liveliness tokens, and the
+  replies counted per step and per edge (``protocol.ReplyTally``: duplicates, stale
+  steps, other runs and superseded echoes do not count). Silent edges get the identical
+  request again every ``retry_s`` and at once when their token comes back (a restarted
+  agent); at ``timeout_s`` the barrier fails naming the edges.
+
+So the very same phase machine, halting rules and step record run over the bus as in
+process, and the learned L is the same to the last bit.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from types import SimpleNamespace
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+import zenoh
+
+from edge_agent import protocol as p
+from edge_agent.errors import ProtocolError
+from physics_server import wire
+from physics_server.errors import PhysicsError
+from physics_server.measure import SignalAccuracy
+from physics_server.server import fingerprint
+
+from .inproc import RunResult, StepRecord, TrainConfig, Trainer, TrainingError
+
+log = logging.getLogger("clnet.supervisor")
+
+ROSTER_FIFO = 16384
+NOT_SET_UP = "not set up"
+
+
+class RemotePhysicsError(PhysicsError):
+    """The physics server failed a request or did not answer in time (the message says which)."""
+
+
+# ------------------------------------------------------------------ presence
+class Presence:
+    """Who is up, from liveliness: agents of the run and the physics server."""
+
+    def __init__(self, session: zenoh.Session, run: str):
+        self.run = run
+        self.cond = threading.Condition()
+        self.agents: set[str] = set()
+        self.physics_up = False
+        self._listeners: list[Callable[[str], None]] = []
+        live = session.liveliness()
+        self._subs = [
+            live.declare_subscriber(p.agents_pattern(run), zenoh.handlers.Callback(self._on_agent, indirect=False),
+                                    history=True),
+            live.declare_subscriber(p.physics_token(run), zenoh.handlers.Callback(self._on_physics, indirect=False),
+                                    history=True),
+        ]
+
+    def on_agent_up(self, listener: Callable[[str], None]) -> None:
+        self._listeners.append(listener)
+
+    def _on_agent(self, sample: zenoh.Sample) -> None:
+        try:
+            edge = p.parse_agent_token(str(sample.key_expr))[1]
+        except ProtocolError:
+            return
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self.cond:
+            (self.agents.add if up else self.agents.discard)(edge)
+            self.cond.notify_all()
+        log.info("agent of edge %s %s", edge, "up" if up else "gone")
+        if up:
+            for listener in self._listeners:
+                listener(edge)
+
+    def _on_physics(self, sample: zenoh.Sample) -> None:
+        with self.cond:
+            self.physics_up = sample.kind == zenoh.SampleKind.PUT
+            self.cond.notify_all()
+        log.info("physics server %s", "up" if self.physics_up else "gone")
+
+    def wait_roster(self, edges: Sequence[str], timeout: float) -> None:
+        """Until every edge's agent and the physics server are up; else name the missing."""
+        need = set(edges)
+        with self.cond:
+            ok = self.cond.wait_for(lambda: need <= self.agents and self.physics_up, timeout=timeout)
+            if not ok:
+                missing = sorted(need - self.agents, key=_edge_order)
+                parts = ([f"agents of edge(s) {', '.join(missing)}"] if missing else []) + \
+                        ([] if self.physics_up else ["the physics server"])
+                raise TrainingError(f"roster incomplete after {timeout:g} s: no {' and no '.join(parts)}")
+
+    def wait_physics(self, timeout: float) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: self.physics_up, timeout=timeout)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+
+
+def _edge_order(edge: str) -> tuple:
+    return (0, int(edge), "") if edge.isdigit() else (1, 0, edge)
+
+
+# ------------------------------------------------------------------ the transport port
+class BusTransport:
+    """Per-edge requests and their replies, counted per step (a barrier with a timeout)."""
+
+    def __init__(self, session: zenoh.Session, run: str, edges: Sequence[str], presence: Presence,
+                 timeout_s: float = 30.0, retry_s: float = 2.0):
+        self.session, self.run, self.presence = session, run, presence
+        self.timeout_s, self.retry_s = float(timeout_s), float(retry_s)
+        self.cond = threading.Condition()
+        self._inbox: list[p.Message] = []
+        self._tally: Optional[p.ReplyTally] = None
+        self._wake: set[str] = set()
+        block = zenoh.CongestionControl.BLOCK
+        self._pubs = {(e, ch): session.declare_publisher(p.edge_key(run, e, ch), congestion_control=block)
+                      for e in edges for ch in ("configure", "free", "clamped")}
+        self._subs = [session.declare_subscriber(p.reply_key(run, e),
+                                                 zenoh.handlers.Callback(self._on_reply, indirect=False))
+                      for e in edges]
+        presence.on_agent_up(self._on_agent_up)
+        self.messages_in = 0
+        self.messages_out = 0
+
+    def _on_reply(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = p.decode(sample.payload.to_bytes(), run=self.run)
+        except ProtocolError as exc:
+            log.warning("dropped reply payload on %s: %s: %s", sample.key_expr, type(exc).__name__, exc)
+            return
+        with self.cond:
+            self.messages_in += 1
+            tally = self._tally
+            if tally is not None and tally.add(msg):
+                self.cond.notify_all()
+            elif tally is None or msg.step >= tally.step:
+                self._inbox.append(msg)  # may belong to the next round (delivered before it began)
+
+    def _on_agent_up(self, edge: str) -> None:
+        with self.cond:
+            if self._tally is not None and edge in self._tally.missing:
+                self._wake.add(edge)
+                self.cond.notify_all()
+
+    def _send(self, msg: p.Message) -> None:
+        self._pubs[(msg.edge, msg.KIND)].put(msg.to_wire())  # type: ignore[attr-defined]
+        self.messages_out += 1
+
+    def exchange(self, messages: Sequence[p.Message]) -> list[p.Message]:
+        """One reply per message. Configure is sent here; free/clamped lengths were delivered
+        by the physics server with its relax, so they are only re-sent to silent edges."""
+        tally = p.ReplyTally(messages)
+        with self.cond:
+            self._tally = tally
+            early, self._inbox = self._inbox, []
+            for msg in early:
+                if not tally.add(msg) and msg.step > tally.step:
+                    self._inbox.append(msg)
+        if tally.kind == "configure":
+            for msg in messages:
+                self._send(msg)
+        try:
+            self._wait(tally)
+        finally:
+            with self.cond:
+                self._tally = None
+        return [tally.replies.get(m.edge) or tally.refusals[m.edge] for m in messages]  # type: ignore[attr-defined]
+
+    def _wait(self, tally: p.ReplyTally) -> None:
+        deadline = time.monotonic() + self.timeout_s
+        next_retry = time.monotonic() + self.retry_s
+        while True:
+            with self.cond:
+                self.cond.wait_for(lambda: tally.complete or bool(self._wake),
+                                   timeout=max(0.0, min(deadline, next_retry) - time.monotonic()))
+                if tally.complete:
+                    return
+                again, self._wake = set(self._wake), set()
+                missing = tally.missing
+            now = time.monotonic()
+            if now >= deadline:
+                raise TrainingError(f"step {tally.step}: barrier timed out after {self.timeout_s:g} s: "
+                                    f"{tally.summary()}")
+            if now >= next_retry:
+                again |= set(missing)
+                next_retry = now + self.retry_s
+            for edge in sorted(again & set(missing), key=_edge_order):
+                log.info("re-sending %s of step %d to edge %s", tally.kind, tally.step, edge)
+                self._send(tally.request(edge))
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+
+
+# ------------------------------------------------------------------ the physics port
+@dataclass
+class StateRef:
+    """A relaxed state kept by the physics server: what the Trainer reads of it."""
+
+    kind: str
+    task: str
+    id: int
+    energy: float
+    slack: np.ndarray
+    s_measured: np.ndarray
+    residual_measured: np.ndarray
+    residual_true: np.ndarray
+    result: Any
+    request: dict = field(default_factory=dict)
+    eta: Optional[float] = None
+
+
+class RemotePhysics:
+    """``physics_server.measure.Physics``, as far as the Trainer uses it, on the physics server."""
+
+    def __init__(self, session: zenoh.Session, run: str, scene, presence: Presence, *, solver: str = "auto",
+                 ftol: Optional[float] = None, noise: float = 0.0, seed: Optional[int] = None,
+                 L: Optional[Sequence[float]] = None, task_sets: Sequence[Optional[str]] = (None,),
+                 timeout_s: float = 120.0):
+        self.session, self.run, self.scene, self.presence = session, run, scene, presence
+        self.timeout_s = float(timeout_s)
+        self.tunable = np.asarray(scene.tunable, dtype=np.int64)
+        self.ids = [str(int(e)) for e in self.tunable]
+        # no consolidation: take the answer as it arrives, not at the query's end
+        none = zenoh.ConsolidationMode.NONE
+        self._relax_querier = session.declare_querier(p.relax_key(run), timeout=self.timeout_s, consolidation=none)
+        self._call_querier = session.declare_querier(wire.call_key(run), timeout=self.timeout_s, consolidation=none)
+        L0 = np.asarray(scene.network.L if L is None else L, dtype=float)
+        self._setup = {"fingerprint": fingerprint(scene), "solver": solver, "ftol": ftol, "noise": float(noise),
+                       "seed": seed, "task_sets": list(task_sets)}
+        self._L = L0.copy()
+        self._L_step = 0
+        self.solver = solver
+        self.step_source: Callable[[], int] = lambda: 0
+        self.calls = 0
+        self._ftol = ftol
+        self.setup()
+
+    # --- plumbing ------------------------------------------------------------------------
+    def _query(self, querier: zenoh.Querier, payload: bytes, what: str) -> bytes:
+        """One answer; waits out a physics server restart (its token gone and back)."""
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            self.calls += 1
+            for reply in querier.get(payload=payload):
+                if reply.ok is not None:
+                    return reply.ok.payload.to_bytes()
+            left = deadline - time.monotonic()
+            if left <= 0 or not self.presence.wait_physics(left):
+                raise RemotePhysicsError(f"{what}: no answer from the physics server within {self.timeout_s:g} s")
+            log.warning("%s: no answer from the physics server; asking again", what)
+
+    def _call(self, op: str, args: dict, step: Optional[int] = None) -> dict:
+        step = self.step_source() if step is None else step
+        for _ in range(3):
+            data = self._query(self._call_querier, wire.encode_call(self.run, step, op, args), op)
+            answer = wire.decode_answer(data, self.run)
+            if answer["ok"]:
+                return answer["result"]
+            if NOT_SET_UP in answer["error"] and op != "setup":
+                self.setup()  # the server restarted: give it the run again, then repeat
+                continue
+            raise RemotePhysicsError(f"physics {op}: {answer['error']}")
+        raise RemotePhysicsError(f"physics {op}: the server keeps losing its setup")
+
+    def setup(self) -> None:
+        args = dict(self._setup, L=wire.pack(self._L), ftol=self._ftol)
+        result = self._call("setup", args, step=self._L_step)
+        self.net = SimpleNamespace(L=wire.unpack(result["L"], "L"), L_min=wire.unpack(result["L_min"], "L_min"),
+                                   L_max=wire.unpack(result["L_max"], "L_max"))
+        self._L = self.net.L.copy()
+        self._ftol = float(result["ftol"])
+
+    # --- the network -----------------------------------------------------------------------
+    @property
+    def L(self) -> np.ndarray:
+        return self.net.L
+
+    @property
+    def tunable_L(self) -> np.ndarray:
+        return self.net.L[self.tunable].copy()
+
+    @property
+    def ftol(self) -> float:
+        return float(self._ftol)
+
+    @ftol.setter
+    def ftol(self, value: float) -> None:
+        self._ftol = float(self._call("set_ftol", {"ftol": float(value)})["ftol"])
+
+    def set_tunable_L(self, values) -> None:
+        L = self.net.L.copy()
+        for edge, value in dict(values).items():
+            L[int(edge)] = float(value)
+        step = self.step_source()
+        result = self._call("set_L", {"edges": self.ids, "L": wire.pack(L[self.tunable])}, step=step)
+        L[self.tunable] = wire.unpack(result["L"], "L")
+        self.net = SimpleNamespace(L=L, L_min=self.net.L_min, L_max=self.net.L_max)
+        self._L, self._L_step = L.copy(), step
+
+    # --- relaxed states --------------------------------------------------------------------
+    def relax_free(self, task, ftol: Optional[float] = None, measure: bool = True,
+                   remember: bool = True) -> StateRef:
+        opts = {"measure": measure, "remember": remember, "deliver": bool(measure and remember)}
+        return self._relax("free", task, ftol, opts, None)
+
+    def relax_clamped(self, task, free: StateRef, eta: float, ftol: Optional[float] = None,
+                      measure: bool = True) -> StateRef:
+        if free.kind != "free" or free.task != task.name:
+            raise ValueError(f"relax_clamped needs the free state of task {task.name!r}, "
+                             f"got the {free.kind} state of {free.task!r}")
+        opts = {"measure": measure, "deliver": bool(measure)}
+        try:
+            return self._relax("clamped", task, ftol, dict(opts, free=free.id), eta)
+        except RemotePhysicsError as exc:
+            if "unknown free state" not in str(exc):
+                raise
+        # the server restarted between the phases: relax the free state again, then go on
+        fresh = self._relax("free", task, free.request["ftol"], free.request["opts"], None)
+        free.id = fresh.id
+        return self._relax("clamped", task, ftol, dict(opts, free=free.id), eta)
+
+    def _relax(self, phase: str, task, ftol: Optional[float], opts: dict, eta: Optional[float]) -> StateRef:
+        options = dict(opts, default_ftol=ftol is None)
+        step = self.step_source()
+        for _ in range(3):
+            req = p.RelaxRequest(run=self.run, step=step, task=task.name, phase=phase,
+                                 eta=float(eta if eta is not None else 1.0),
+                                 ftol=float(self.ftol if ftol is None else ftol), method=self.solver,
+                                 options=options)
+            data = self._query(self._relax_querier, req.to_wire(), f"relax {phase}")
+            done = p.decode(data, run=self.run, max_bytes=p.MAX_BULK_BYTES)
+            if not isinstance(done, p.RelaxDone):
+                raise RemotePhysicsError(f"relax {phase}: the server answered {done.KIND}")
+            if done.success:
+                break
+            if NOT_SET_UP in done.message:
+                self.setup()
+                continue
+            raise RemotePhysicsError(f"relax {phase} of task {task.name!r} at step {step}: {done.message}")
+        else:
+            raise RemotePhysicsError(f"relax {phase}: the server keeps losing its setup")
+        d = done.data
+        s = np.full(self.net.L.shape, np.nan)
+        s[self.tunable] = wire.unpack(d["s"], "s")
+        return StateRef(phase, task.name, int(d["state"]), float(done.energy),
+                        wire.unpack(d["slack"], "slack").astype(np.int64), s,
+                        wire.unpack(d["res_m"], "res_m"), wire.unpack(d["res_t"], "res_t"),
+                        SimpleNamespace(fmax=float(done.fmax), nit=int(done.nit), message=done.message),
+                        {"ftol": ftol, "opts": opts}, eta)
+
+    # --- measurements (from what the relax returned; same arithmetic as Physics) -------------
+    @staticmethod
+    def output_residual(task, state: StateRef, measured: bool = True) -> np.ndarray:
+        return (state.residual_measured if measured else state.residual_true).copy()
+
+    def output_error(self, task, state: StateRef, measured: bool = True) -> float:
+        return float(np.linalg.norm(self.output_residual(task, state, measured)))
+
+    @staticmethod
+    def contrast(free: StateRef, clamped: StateRef) -> float:
+        return clamped.energy - free.energy
+
+    def slack_tunable(self, *states: StateRef) -> list[int]:
+        slack = set()
+        for st in states:
+            slack.update(int(e) for e in st.slack)
+        return [int(e) for e in self.tunable if int(e) in slack]
+
+    def alignment(self, task, free: StateRef, update) -> float:
+        return float(self._call("alignment", {"task": task.name, "state": free.id,
+                                              "update": wire.pack(update)})["alignment"])
+
+    def calibrate(self, task, eta: float, rel: float = 1e-6) -> SignalAccuracy:
+        result = self._call("calibrate", {"task": task.name, "eta": float(eta), "rel": float(rel)})
+        self._ftol = float(result["ftol"])
+        return SignalAccuracy(**result["accuracy"])
+
+    def close(self) -> None:
+        self._relax_querier.undeclare()
+        self._call_querier.undeclare()
+
+
+# ------------------------------------------------------------------ a run
+def run_configs_bus(physics: RemotePhysics, transport: BusTransport, scene, configs: Sequence[TrainConfig],
+                    run: str, on_step: Optional[Callable[[StepRecord], None]] = None,
+                    tasks: Optional[Sequence] = None) -> list[RunResult]:
+    """``inproc.run_configs`` with the bus ports: trials in turn, L kept, steps running on."""
+    results, step = [], 1
+    for cfg in configs:
+        cfg = replace(cfg, run=run)
+        trainer = Trainer(physics, transport, tasks or scene.tasks(cfg.task_set), cfg, first_step=step)
+        physics.step_source = lambda t=trainer: t.machine.step
+        result = trainer.run(on_step)
+        results.append(result)
+        if result.failure is not None:
+            break
+        step = trainer.machine.step + 1
+    return results
+
+
+def publish_halt(session: zenoh.Session, run: str, step: int, reason: str) -> None:
+    """Tell the physics server and the agents that the run is over."""
+    session.put(p.control_key(run), p.Halt(run=run, step=int(step), reason=reason[: p.MAX_TEXT_CHARS]).to_wire(),
+                congestion_control=zenoh.CongestionControl.BLOCK)

@@ -1,0 +1,84 @@
+"""`python -m supervisor.router` / `clnet router`: a Zenoh router from the Python package.
+
+eclipse-zenoh's own router mode (no home-made broker). Once the session is open it prints
+one line, ``clnet-router listening on <locator> [<locator> ...]``, so a launcher that asked
+for port 0 learns the port the system gave, with no race and no polling. It then serves
+until SIGTERM / SIGINT.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from typing import Optional, Sequence
+
+import zenoh
+
+from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
+
+READY_PREFIX = "clnet-router listening on"
+
+
+def open_router(conf: zenoh.Config) -> zenoh.Session:
+    """Open the router session; no scouting delay (nobody to wait for at start)."""
+    conf.insert_json5("scouting/delay", "0")
+    conf.insert_json5("adminspace/enabled", "true")  # read-only by default: lets us report locators
+    return zenoh.open(conf)
+
+
+def locators(session: zenoh.Session) -> list[str]:
+    """Locators the router really listens on (port 0 resolved), from its admin space."""
+    for reply in session.get(f"@/{session.info.zid()}/router", timeout=2.0):
+        if reply.ok is not None:
+            return list(json.loads(reply.ok.payload.to_string()).get("locators", []))
+    return []
+
+
+def main(conf: zenoh.Config, stop: threading.Event) -> int:
+    with open_router(conf) as session:
+        print(f"{READY_PREFIX} {' '.join(locators(session))}", flush=True)
+        stop.wait()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m supervisor.router",
+                                     description="Run a Zenoh router (Python package, router mode).")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """`clnet router`: the same entry point as `python -m supervisor.router`."""
+    parser = subparsers.add_parser("router", help="run a Zenoh router for clnet components",
+                                   description="Run a Zenoh router (Python package, router mode).")
+    add_zenoh_arguments(parser)
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        conf = config_from_args(args, mode="router")
+    except ConfigError as exc:
+        print(f"clnet router: {exc}", file=sys.stderr)
+        return 2
+    if not args.config and not args.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:7447"]))
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        return main(conf, stop)
+    except zenoh.ZError as exc:
+        print(f"clnet router: cannot start: {exc}", file=sys.stderr)
+        return 1
+
+
+def cli(argv: Optional[Sequence[str]] = None) -> int:
+    return run(build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
