@@ -66,15 +66,7 @@ def step_point(scene, diagnostics: bool, ordered: bool = True, certify="auto") -
     return out
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sizes", default=",".join(map(str, SIZES)))
-    p.add_argument("--fire-max", type=int, default=10_000, help="largest size FIRE is run at")
-    p.add_argument("--shipped-max", type=int, default=5000,
-                   help="largest size the step is also timed with Physics.set_tunable_L as shipped")
-    p.add_argument("--out", default="docs/figures", help="directory for scaling.json and the chart")
-    args = p.parse_args(argv)
-    sizes = [int(float(s)) for s in args.sizes.split(",")]
+def measure(sizes, args) -> list:
     rows = []
     for n in sizes:
         scene = load_scene("random", size=n, seed=0)
@@ -96,16 +88,30 @@ def main(argv=None) -> int:
               f" without diagnostic and minimum check {row['learn_lean']['step2']['wall_s'] * 1e3:.1f} ms"
               + (f"; as shipped {row['learn_shipped']['step2']['wall_s'] * 1e3:.1f} ms" if "learn_shipped" in row else ""),
               flush=True)
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sizes", default=",".join(map(str, SIZES)))
+    p.add_argument("--fire-max", type=int, default=10_000, help="largest size FIRE is run at")
+    p.add_argument("--shipped-max", type=int, default=5000,
+                   help="largest size the step is also timed with Physics.set_tunable_L as shipped")
+    p.add_argument("--out", default="docs/figures", help="directory for scaling.json and the chart")
+    p.add_argument("--replot", action="store_true", help="redraw the chart from DIR/scaling.json")
+    args = p.parse_args(argv)
     out = Path(args.out)
+    if args.replot:
+        rows = json.loads((out / "scaling.json").read_text())["rows"]
+    else:
+        rows = measure([int(float(s)) for s in args.sizes.split(",")], args)
     out.mkdir(parents=True, exist_ok=True)
     E = [r["edges"] for r in rows]
     series = {"relax, newton 1e-10": [r["newton"]["wall_s"] for r in rows],
               "relax, fire 1e-10": [r["fire"]["wall_s"] if "fire" in r else None for r in rows],
               "learning step": [r["learn"]["step2"]["wall_s"] for r in rows],
               "learning step, no diagnostic": [r["learn_no_diag"]["step2"]["wall_s"] for r in rows],
-              "learning step, no diagnostic, no minimum check": [r["learn_lean"]["step2"]["wall_s"] for r in rows],
-              "learning step, set_tunable_L as shipped": [r["learn_shipped"]["step2"]["wall_s"]
-                                                          if "learn_shipped" in r else None for r in rows]}
+              "learning step, no diagnostic, no minimum check": [r["learn_lean"]["step2"]["wall_s"] for r in rows]}
     fits = {}
     for name, ts in series.items():
         pts = [(e, t) for e, t in zip(E, ts) if t is not None and e >= 1000]

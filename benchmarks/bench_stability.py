@@ -132,7 +132,7 @@ def basin(out: Path) -> None:
         contrast.append(ph.contrast(free, clamped))
     first = next((e for e, d in zip(etas, dist) if d > 1e-6), None)
     print(f"  bistable: clamp crosses into the other well from eta = {first:.3g}; contrast there "
-          f"{contrast[etas.index(first)]:.3g} (never negative: C >= 0 does not reveal it)")
+          f"{contrast[etas.index(first)]:.3g}, smallest contrast over eta {min(contrast):.3g}")
     bench_plots.series({"released clamped state: distance from free state": (etas, dist),
                         "contrast C": (etas, contrast)}, out / "stability-basin",
                        "two-well node: a large nudge crosses the barrier", "eta", "length / energy")
