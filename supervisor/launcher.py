@@ -1,0 +1,229 @@
+"""Start a whole bus run on this host: router, physics server, agents, supervisor.
+
+``run_training(args)`` is ``clnet train SCENE --transport zenoh``: every component is a
+separate OS process (the same entry points as by hand or in docker-compose.yml), on
+127.0.0.1, the router on a port the system chooses. Progress is the supervisor's; every
+process is stopped at the end, on error and on Ctrl-C (each child leads its own process
+group, which is signalled by its pid: SIGTERM, then SIGKILL after a grace period).
+
+``Stack`` is the reusable part (tests, the pytest plugin and the benchmark use it).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import IO, Optional, Sequence
+
+from .router import READY_PREFIX
+
+GRACE_S = 3.0
+ONE_PER_PROCESS_UP_TO = 64  # beyond this, many agents share a process (1,000 interpreters do not fit)
+
+
+class LaunchError(RuntimeError):
+    """A component could not be started (the message names it and where its log is)."""
+
+
+class Stack:
+    """Processes of one bus run, each started by its entry point and stopped by its pid."""
+
+    def __init__(self, run: str, work_dir: Optional[Path] = None, python: str = sys.executable,
+                 log_level: str = "WARNING", inherit_logs: bool = False):
+        self.run = run
+        self.work_dir = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix=f"clnet-{run}-"))
+        self.work_dir.mkdir(parents=True, exist_ok=True)
+        self.state_dir = self.work_dir / "state"
+        self.log_dir = self.work_dir / "logs"
+        self.log_dir.mkdir(exist_ok=True)
+        self.python = python
+        self.log_level = log_level
+        self.inherit_logs = inherit_logs
+        self.endpoint: Optional[str] = None
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._files: list[IO] = []
+
+    # --- starting ---------------------------------------------------------------------------
+    def _spawn(self, name: str, argv: Sequence[str], stdout=None, show: bool = False) -> subprocess.Popen:
+        if name in self.procs and self.procs[name].poll() is None:
+            raise LaunchError(f"{name} is already running (pid {self.procs[name].pid})")
+        log = None if self.inherit_logs or show else open(self.log_dir / f"{name}.log", "ab")
+        if log is not None:
+            self._files.append(log)
+        proc = subprocess.Popen([self.python, *argv], stdout=stdout if stdout is not None else log,
+                                stderr=log, stdin=subprocess.DEVNULL, start_new_session=True,
+                                cwd=os.getcwd())
+        self.procs[name] = proc
+        return proc
+
+    def connect_args(self, config: Optional[str] = None) -> list[str]:
+        if config:
+            return ["--config", config]
+        if self.endpoint is None:
+            raise LaunchError("start the router first (or give a config file)")
+        return ["--connect", self.endpoint]
+
+    def start_router(self, config: Optional[str] = None) -> str:
+        """The router on 127.0.0.1, port 0 (or the config's endpoints); returns its endpoint."""
+        argv = ["-m", "supervisor.router"] + (["--config", config] if config else ["--listen", "tcp/127.0.0.1:0"])
+        proc = self._spawn("router", argv, stdout=subprocess.PIPE)
+        line = proc.stdout.readline().decode(errors="replace").strip()  # blocks until ready or dead
+        if not line.startswith(READY_PREFIX):
+            self.stop("router")
+            raise LaunchError(f"router did not start: {line or 'no output'} (log: {self.log_dir / 'router.log'})")
+        self.endpoint = line[len(READY_PREFIX):].split()[0]
+        return self.endpoint
+
+    def start_physics(self, scene: str, size: Optional[int] = None, seed: Optional[int] = None,
+                      config: Optional[str] = None, extra: Sequence[str] = ()) -> subprocess.Popen:
+        argv = ["-m", "physics_server", "--scene", scene, "--run", self.run, "--log-level", self.log_level]
+        argv += (["--size", str(size)] if size is not None else []) + (["--seed", str(seed)] if seed is not None else [])
+        return self._spawn("physics", argv + self.connect_args(config) + list(extra))
+
+    def start_agents(self, edges: Sequence[str], per_process: int = 1, config: Optional[str] = None,
+                     extra: Sequence[str] = ()) -> list[subprocess.Popen]:
+        """Agents of ``edges``: ``per_process`` independent agents per OS process."""
+        out = []
+        for k in range(0, len(edges), max(1, per_process)):
+            group = list(edges[k:k + max(1, per_process)])
+            out.append(self.start_agent(group, config=config, extra=extra))
+        return out
+
+    def start_agent(self, edges: Sequence[str], config: Optional[str] = None,
+                    extra: Sequence[str] = (), name: Optional[str] = None) -> subprocess.Popen:
+        which = ["--edge", edges[0]] if len(edges) == 1 else ["--edges", ",".join(edges)]
+        argv = ["-m", "edge_agent", *which, "--run", self.run, "--state-dir", str(self.state_dir),
+                "--log-level", self.log_level]
+        return self._spawn(name or agent_name(edges), argv + self.connect_args(config) + list(extra))
+
+    def start_supervisor(self, train_argv: Sequence[str], config: Optional[str] = None,
+                         extra: Sequence[str] = (), stdout=None, show: bool = False) -> subprocess.Popen:
+        """``show``: its stderr (progress, errors) is this process's stderr."""
+        argv = ["-m", "supervisor", *train_argv, "--run", self.run, "--log-level", self.log_level]
+        return self._spawn("supervisor", argv + self.connect_args(config) + list(extra), stdout=stdout, show=show)
+
+    # --- stopping ----------------------------------------------------------------------------
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        """Signal one component's process group (by its pid) and reap it."""
+        proc = self.procs[name]
+        if proc.poll() is None:
+            _signal_group(proc, sig)
+            proc.wait()
+
+    def stop(self, name: str) -> Optional[int]:
+        proc = self.procs.get(name)
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            _signal_group(proc, signal.SIGTERM)
+            try:
+                proc.wait(GRACE_S)
+            except subprocess.TimeoutExpired:
+                _signal_group(proc, signal.SIGKILL)
+                proc.wait()
+        if proc.stdout is not None:
+            proc.stdout.close()
+        return proc.returncode
+
+    def close(self) -> None:
+        """Stop everything: agents and supervisor first, the router last."""
+        order = sorted(self.procs, key=lambda n: (n == "router", n == "physics"))
+        for name in order:
+            self.stop(name)
+        for fh in self._files:
+            fh.close()
+        self._files.clear()
+
+    def log(self, name: str) -> str:
+        path = self.log_dir / f"{name}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def __enter__(self) -> "Stack":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def agent_name(edges: Sequence[str]) -> str:
+    return f"agent-{edges[0]}" if len(edges) == 1 else f"agents-{edges[0]}-{edges[-1]}"
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)  # the child leads its own group: its pid is the group id
+    except ProcessLookupError:
+        pass
+
+
+def train_argv(args: argparse.Namespace) -> list[str]:
+    """The supervisor's command line from `clnet train`'s arguments (the same option names)."""
+    argv = [str(args.scene)]
+    for name in ("task", "alpha", "eta", "steps", "seed", "variant", "noise", "error_threshold", "solver",
+                 "ftol", "out", "size"):
+        value = getattr(args, name, None)
+        if value is not None:
+            argv += [f"--{name.replace('_', '-')}", str(value)]
+    for flag in ("no_quantize", "trials", "json"):
+        if getattr(args, flag, False):
+            argv.append(f"--{flag.replace('_', '-')}")
+    return argv
+
+
+def tunable_ids(args: argparse.Namespace) -> list[str]:
+    from physics_server.scenes import load_scene
+    scene = load_scene(args.scene, size=getattr(args, "size", None), seed=getattr(args, "seed", None))
+    return [str(int(e)) for e in scene.tunable]
+
+
+def run_training(args: argparse.Namespace) -> int:
+    """`clnet train SCENE --transport zenoh`: the whole system as processes on this host."""
+    try:
+        edges = tunable_ids(args)
+    except (ValueError, LookupError) as exc:
+        print(f"clnet train: {exc}", file=sys.stderr)
+        return 2
+    run = f"train-{os.getpid()}-{int(time.time()) % 100000}"
+    per_process = getattr(args, "agents_per_process", None) or \
+        (1 if len(edges) <= ONE_PER_PROCESS_UP_TO else math.ceil(len(edges) / 2))
+    stack = Stack(run)
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    started = time.perf_counter()
+    code = 1
+    try:
+        endpoint = stack.start_router()
+        stack.start_physics(args.scene, getattr(args, "size", None), getattr(args, "seed", None))
+        stack.start_agents(edges, per_process)
+        print(f"clnet: run {run}: router {endpoint}, physics server, {len(edges)} agent(s) in "
+              f"{math.ceil(len(edges) / per_process)} process(es), supervisor", file=sys.stderr, flush=True)
+        sup = stack.start_supervisor(train_argv(args), stdout=subprocess.PIPE, show=True)
+        for line in sup.stdout:  # the supervisor's report, as it comes
+            sys.stdout.write(line.decode(errors="replace"))
+        code = sup.wait()
+        print(f"clnet: run {run} finished in {time.perf_counter() - started:.2f} s (exit {code})",
+              file=sys.stderr, flush=True)
+        if code not in (0, 2):
+            print(f"clnet: logs of every component: {stack.log_dir}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("clnet: interrupted; stopping every process", file=sys.stderr)
+        code = 130
+    except LaunchError as exc:
+        print(f"clnet train: {exc}", file=sys.stderr)
+        code = 1
+    finally:
+        stack.close()
+        signal.signal(signal.SIGTERM, previous)
+        if code in (0, 130):
+            shutil.rmtree(stack.work_dir, ignore_errors=True)
+    return code
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
