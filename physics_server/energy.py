@@ -168,6 +168,11 @@ class Energy:
 
     def value_and_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """Total energy and its (n, d) gradient."""
+        e, g, _ = self.evaluate(x)
+        return e, g
+
+    def evaluate(self, x: np.ndarray) -> tuple[float, np.ndarray, EdgeState]:
+        """Energy, (n, d) gradient and the edge state they came from (for reuse)."""
         net = self.net
         es = edge_state(net, x)
         e = _edge_energy(net, es)
@@ -178,7 +183,7 @@ class Energy:
         if net.load is not None:
             e -= float(np.sum(net.load * x))
             g = g - net.load
-        return e, g
+        return e, g, es
 
     def hessian(self, x: np.ndarray, free: np.ndarray | None = None, project: bool = False) -> sp.csr_matrix:
         """Sparse Hessian (CSR, symmetric) restricted to the ``free`` flat DOFs (all if None).

@@ -134,6 +134,15 @@ def test_floppy_network_is_reported(method):
     assert r.message == MESSAGES["floppy"]
 
 
+@pytest.mark.parametrize("method", ["newton", "fire", "lbfgs"])
+def test_node_without_springs_is_floppy(method):
+    net = _dangling()
+    x = np.vstack([net.positions, [[5.0, 5.0]]])
+    lonely = make_network(x, net.edges, k=1.0, L=0.5, fixed=np.vstack([net.fixed, [[False, False]]]))
+    r = relax(lonely, None, method=method, ftol=1e-10)
+    assert not r.success and r.message == MESSAGES["floppy"]
+
+
 def test_linear_reports_floppy_component():
     # nodes 2-3 form a free group joined to nothing held
     net = make_network([0.0, 1.0, 3.0, 4.0], [[0, 1], [2, 3]], L=1.0, fixed=np.array([[True], [False], [False], [False]]))

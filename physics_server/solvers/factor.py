@@ -20,23 +20,33 @@ class FactorError(ArithmeticError):
 
 
 class Factor:
-    """An LDL^T factorisation that keeps its symbolic analysis while the pattern is unchanged."""
+    """An LDL^T factorisation that keeps its symbolic analysis while the pattern is unchanged.
+
+    qdldl reads only the upper triangle; it is cut here with an index mask kept per
+    pattern (qdldl's own cut calls scipy's triu on every update: a quarter of its time).
+    """
 
     def __init__(self) -> None:
         self._solver = None
         self._indptr: np.ndarray | None = None
         self._indices: np.ndarray | None = None
+        self._upper: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def factorize(self, H: sp.csr_matrix, pivots: bool = False) -> np.ndarray | None:
         """Factor the symmetric CSR matrix H; with ``pivots`` return the LDL^T diagonal D."""
-        # A symmetric CSR matrix read as CSC is itself: no conversion needed.
-        A = sp.csc_matrix((H.data, H.indices, H.indptr), shape=H.shape)
+        same = self._solver is not None and self._same_pattern(H)
+        if not same:
+            self._indptr, self._indices = H.indptr, H.indices
+            self._upper = _upper_mask(H)
+        keep, indices, indptr = self._upper
+        # A symmetric CSR matrix read as CSC is itself; keep its upper triangle.
+        A = sp.csc_matrix((H.data[keep], indices, indptr), shape=H.shape)
         try:
-            if self._solver is not None and self._same_pattern(H):
-                self._solver.update(A)
+            if same:
+                self._solver.update(A, upper=True)
             else:
-                self._solver = qdldl.Solver(A)
-                self._indptr, self._indices = H.indptr, H.indices
+                self._solver = None
+                self._solver = qdldl.Solver(A, upper=True)
         except RuntimeError as err:
             raise FactorError(str(err)) from None
         return self._solver.factors()[1] if pivots else None
@@ -49,6 +59,15 @@ class Factor:
             return True
         return (H.indptr.shape == self._indptr.shape and H.indices.shape == self._indices.shape
                 and np.array_equal(H.indptr, self._indptr) and np.array_equal(H.indices, self._indices))
+
+
+def _upper_mask(H: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Entries of the upper triangle (CSC view: row index <= column) and their CSC arrays."""
+    column = np.repeat(np.arange(H.shape[0]), np.diff(H.indptr))
+    keep = H.indices <= column
+    indptr = np.zeros(H.shape[0] + 1, dtype=np.int64)
+    np.cumsum(np.bincount(column[keep], minlength=H.shape[0]), out=indptr[1:])
+    return keep, H.indices[keep].copy(), indptr.astype(H.indptr.dtype)
 
 
 # One Factor per Hessian pattern token (Energy.hessian_pattern): repeated relaxations of

@@ -39,34 +39,26 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, maxcor: i
     maxiter = MAXITER if maxiter is None else maxiter
     t0 = time.perf_counter()
     track = _Track(problem)
-    z0 = problem.z0()
-    e0, _ = track(z0)
-    status = None
-    if problem.fmax(track.g_full) <= ftol:
-        z, status = z0, "converged"
-    elif maxiter == 0:
-        z, status = z0, "maxiter"
-    else:
+    z = problem.z0()
+    track(z)
+    nit, scipy_message = 0, ""
+    if problem.fmax(track.g_full) > ftol and maxiter > 0:
         def stop(intermediate_result):
+            # the accepted iterate is the last point evaluated: its fmax needs no new evaluation
             if np.array_equal(intermediate_result.x, track.z) and problem.fmax(track.g_full) <= ftol:
                 raise StopIteration
 
-        res = minimize(track, z0, jac=True, method="L-BFGS-B", callback=stop,
+        res = minimize(track, z, jac=True, method="L-BFGS-B", callback=stop,
                        options=dict(maxiter=maxiter, maxcor=maxcor, maxls=maxls, maxfun=10 * maxiter + 100,
                                     gtol=ftol / np.sqrt(problem.net.dim), ftol=1e-20))
-        z, nit = res.x, res.nit
-    if not (track.z is not None and np.array_equal(track.z, z)):
-        track(z)
-    e, g_full = track.e, track.g_full
-    if status is None:
-        if problem.fmax(g_full) <= ftol:
-            status = "converged"
-        elif nit >= maxiter:
-            status = "maxiter"
-        else:
-            status = "linesearch" if "ABNORMAL" in str(res.message).upper() else "stalled"
-        nit_out = nit
-    else:
-        nit_out = 0
-    return finish(problem, z, e, g_full, status=status, method="lbfgs", ftol=ftol, nit=nit_out,
-                  nhev=0, wall_s=time.perf_counter() - t0, certify=certify)
+        z, nit, scipy_message = res.x, int(res.nit), str(res.message)
+        if not np.array_equal(track.z, z):
+            track(z)
+    if problem.fmax(track.g_full) <= ftol:
+        status = "converged"
+    elif nit >= maxiter:
+        status = "maxiter"
+    else:   # scipy stopped on its own test: energy changes below round-off, or line search failed
+        status = "linesearch" if "ABNORMAL" in scipy_message.upper() else "stalled"
+    return finish(problem, z, track.e, track.g_full, status=status, method="lbfgs", ftol=ftol,
+                  nit=nit, nhev=0, wall_s=time.perf_counter() - t0, certify=certify)

@@ -3,16 +3,24 @@ preconditioner and an Armijo line search (Nocedal & Wright, Algorithm 7.1, preco
 
 Each iteration solves H p = -g for the TRUE Hessian H by preconditioned conjugate
 gradients, to a relative residual eta = min(0.5, sqrt(fmax / fmax_0)) (superlinear, then
-quadratic convergence). The preconditioner M is an LDL^T factorisation (qdldl, one symbolic
-analysis per solve) of a positive-definite matrix, refreshed only when CG needs more than
-``cg_refresh`` iterations:
+quadratic convergence). The preconditioner M is an LDL^T factorisation (qdldl; its symbolic
+analysis is kept per Hessian pattern, across solves) of a positive-definite matrix,
+refreshed only when CG needed more than ``cg_refresh`` iterations (default 0.05 sqrt(DOF),
+the measured break-even) or met negative curvature under a true-Hessian M:
 - the true Hessian when its LDL^T pivots are all positive (near a minimum: then M = H and
   CG ends in one iteration: an exact Newton step),
 - else the projected Hessian (each element's negative curvature clamped to zero, PSD) plus
   a diagonal shift tau I, grown x100 until it factors.
 Indefinite H (compressed or slack edges, torsion, saddles): CG stops on the first
 direction of non-positive curvature and returns its last iterate (or -M^-1 g at once),
-which is always a descent direction, so Newton does not walk into saddles.
+always a descent direction, so every step lowers the energy. A descent path can still end
+on a saddle, so the end point is certified (solvers/certify.py) unless asked not to.
+A free DOF that no spring touches is reported as floppy at once; other zero modes by the
+certification.
+
+Options: cg_refresh, cg_max (CG iterations per solve), c1, backtrack, max_backtracks
+(Armijo), shift, max_shifts (diagonal shift of the projected Hessian: relative start,
+x100 growths), max_step (cap on the largest node displacement per step, None = off).
 
 Near convergence energy differences drown in round-off; there a step is accepted when it
 lowers the gradient norm instead. Stalls and limits end in a failed result, never silently.
@@ -42,7 +50,7 @@ class _Preconditioner:
         self.matrix = None
         self.is_true = False
         self.shift, self.max_shifts = shift, max_shifts
-        self.count = 0
+        self.floppy = False         # a free DOF touched by no element
         self.stale = False          # refresh before the next solve
         self.saw_negative = False   # the last CG met negative curvature: H_true is indefinite
 
@@ -51,7 +59,6 @@ class _Preconditioner:
 
         ``try_true=False`` (CG just met negative curvature: H_true is indefinite) skips the try.
         """
-        self.count += 1
         self.stale = False
         if hess.convex:
             ok = self._factor_shifted(hess.matrix().copy())
@@ -66,13 +73,13 @@ class _Preconditioner:
                     return True
             except FactorError:
                 pass
-            self.count += 1
         self.is_true = False
         return self._factor_shifted(problem.hessian(z, project=True))
 
     def _factor_shifted(self, H) -> bool:
         diag = _diagonal_slots(H)
         if diag is None:
+            self.floppy = True
             return False
         base = H.data[diag].copy()
         tau = 0.0
@@ -116,7 +123,7 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
         eta = min(0.5, np.sqrt(fm / fmax0))
         p = _direction(problem, z, _HessianAt(problem, z), g, M, eta, cg_refresh, cg_max)
         if p is None:
-            status = "stalled"
+            status = "floppy" if M.floppy else "stalled"
             break
         if max_step is not None:
             p = p * min(1.0, max_step / _largest_node_step(problem, p))
@@ -202,7 +209,7 @@ class _HessianAt:
             self.convex = False
             self._edge = None
             return
-        es = problem.energy.edge_state(problem.full(z))
+        es = problem.edge_state(z)
         self.convex = bool(np.all(es.force >= 0) and np.all(es.stiffness >= 0))
         transverse = es.force / np.maximum(es.s, 1e-300)
         self._edge = (es.unit, es.stiffness - transverse, transverse)

@@ -26,6 +26,7 @@ class Problem:
     free: np.ndarray        # (n*d,) bool, flat mask of free DOFs
     nfev: int = field(default=0)
     nhev: int = field(default=0)
+    _last: tuple | None = field(default=None, repr=False)
 
     @property
     def net(self) -> Network:
@@ -47,9 +48,16 @@ class Problem:
     def value_and_gradient(self, z: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """Energy, flat free-DOF gradient, and the (n, d) gradient (zero on held DOFs)."""
         self.nfev += 1
-        e, g = self.energy.value_and_gradient(self.full(z))
+        e, g, es = self.energy.evaluate(self.full(z))
+        self._last = (z, es)
         g = np.where(self.held, 0.0, g)
         return e, g.ravel()[self.free], g
+
+    def edge_state(self, z: np.ndarray):
+        """EdgeState at z; reused from the last evaluation when z is that very array."""
+        if self._last is not None and self._last[0] is z:
+            return self._last[1]
+        return self.energy.edge_state(self.full(z))
 
     def fmax(self, g_full: np.ndarray) -> float:
         return _fmax(g_full, ~self.held)
