@@ -35,7 +35,7 @@ from physics_server.measure import Physics, State
 log = logging.getLogger("clnet.physics")
 
 KEEP_STATES = 32
-REPORT_WAIT_S = 10.0  # how long set_L waits for the agents' own reports of a step
+REPORT_WAIT_S = 1.0  # how long set_L waits for the agents' own reports before asking their state
 STATE_FIFO = 16384
 
 
@@ -273,9 +273,14 @@ class PhysicsServer:
         given = dict(zip(self.ids, wire.unpack(args["L"], "set_L.L").tolist()))
         if set(args.get("edges", self.ids)) != set(self.ids):
             raise wire.WireError("set_L must cover every tunable edge")
+        def complete() -> bool:
+            return all(self._reported.get(i, (-1, 0))[0] == step for i in self.ids)
+
         with self._cond:
-            self._cond.wait_for(lambda: all(self._reported.get(i, (-1, 0))[0] == step for i in self.ids),
-                                timeout=REPORT_WAIT_S)
+            done = self._cond.wait_for(complete, timeout=REPORT_WAIT_S)
+        if not done:  # e.g. this server restarted after the agents had reported: ask them
+            self._recover_from_agents()
+        with self._cond:
             reported = dict(self._reported)
         values = {}
         for e, i in zip(self.tunable, self.ids):
@@ -308,7 +313,8 @@ class PhysicsServer:
                 found[msg.edge] = (msg.step, msg.L)
         with self._cond:
             for edge, (step, L) in found.items():
-                self._reported.setdefault(edge, (step, L))
+                if edge not in self._reported or step > self._reported[edge][0]:
+                    self._reported[edge] = (step, L)
         if found:
             log.info("read the state of %d agent(s)", len(found))
 

@@ -379,8 +379,15 @@ class RemotePhysics:
         return [int(e) for e in self.tunable if int(e) in slack]
 
     def alignment(self, task, free: StateRef, update) -> float:
-        return float(self._call("alignment", {"task": task.name, "state": free.id,
-                                              "update": wire.pack(update)})["alignment"])
+        """A diagnostic: NaN (with a warning) if a restarted server no longer has the state."""
+        try:
+            return float(self._call("alignment", {"task": task.name, "state": free.id,
+                                                  "update": wire.pack(update)})["alignment"])
+        except RemotePhysicsError as exc:
+            if "unknown state" not in str(exc):
+                raise
+            log.warning("alignment of step %d not available: %s", self.step_source(), exc)
+            return float("nan")
 
     def calibrate(self, task, eta: float, rel: float = 1e-6) -> SignalAccuracy:
         result = self._call("calibrate", {"task": task.name, "eta": float(eta), "rel": float(rel)})

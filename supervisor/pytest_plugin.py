@@ -1,1 +1,145 @@
-"""pytest plugin (entry point ``pytest11``): fixtures that run a clnet stack on one host."""
+"""pytest plugin (entry point ``pytest11``): fixtures that run a clnet stack on one host.
+
+- ``clnet_router``: one Zenoh router for the test session (127.0.0.1, a port the system
+  chooses, multicast scouting off); its endpoint string.
+- ``clnet_run``: a factory ``clnet_run(scene, own_edges=(), **train_options) -> BusRun``
+  that starts the physics server, the supervisor and built-in agents for every tunable
+  edge not in ``own_edges``, on the shared router, in a fresh run namespace. The edges in
+  ``own_edges`` are yours: start your agent (any language) with ``run.endpoint`` and
+  ``run.run``; the supervisor waits for it (``start_timeout``). ``run.wait()`` returns the
+  supervisor's exit status and summary. Every process is stopped by pid at teardown.
+
+Example::
+
+    def test_my_agent(clnet_run):
+        run = clnet_run("symmetry-sim", own_edges=["0"], steps=5, seed=1)
+        start_my_agent(edge="0", run=run.run, connect=run.endpoint)
+        result = run.wait()
+        assert result.returncode == 0 and result.summary["steps"] == 5
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import pytest
+
+_counter = itertools.count(1)
+
+
+@dataclass
+class RunResult:
+    returncode: int
+    summary: Optional[dict]
+    stdout: str
+
+
+class BusRun:
+    """A running bus run (physics server, supervisor, agents) on a shared router."""
+
+    def __init__(self, stack, scene: str, edges: Sequence[str], own_edges: Sequence[str]):
+        self.stack = stack
+        self.scene = scene
+        self.edges = list(edges)
+        self.own_edges = list(own_edges)
+
+    @property
+    def run(self) -> str:
+        return self.stack.run
+
+    @property
+    def endpoint(self) -> str:
+        return self.stack.endpoint
+
+    @property
+    def out_dir(self) -> Path:
+        return self.stack.work_dir / "out"
+
+    def zenoh_config(self):
+        """A client config for your own agent (connect to the shared router, no scouting)."""
+        from edge_agent.zenoh_config import zenoh_config
+        return zenoh_config(connect=[self.endpoint])
+
+    def agent_argv(self, edges: Sequence[str]) -> list[str]:
+        """The command line of a built-in agent for ``edges`` (for restarts in tests)."""
+        which = ["--edge", edges[0]] if len(edges) == 1 else ["--edges", ",".join(edges)]
+        return ["-m", "edge_agent", *which, "--run", self.run, "--connect", self.endpoint,
+                "--state-dir", str(self.stack.state_dir)]
+
+    def wait(self, timeout: float = 120.0) -> RunResult:
+        sup = self.stack.procs["supervisor"]
+        out, _ = sup.communicate(timeout=timeout)
+        text = out.decode(errors="replace") if out else ""
+        lines = [line for line in text.splitlines() if line.startswith("{")]
+        summary = json.loads(lines[-1]) if lines else None
+        return RunResult(sup.returncode, summary, text)
+
+
+def inproc_summary(scene: str, **options: Any) -> dict:
+    """The in-process reference run with `clnet train`'s options: its summary (L_final, ...)."""
+    import argparse
+
+    from supervisor import cmd_train
+    from supervisor.inproc import run_configs
+    args = argparse.Namespace(scene=scene, task=None, alpha=None, eta=None, steps=None, seed=None, variant=None,
+                              noise=None, no_quantize=False, error_threshold=None, trials=False, solver="auto",
+                              ftol=None, size=None)
+    for name, value in options.items():
+        setattr(args, name, value)
+    sc, L, configs, tasks = cmd_train.prepare(args)
+    return cmd_train.summarise(sc.name, run_configs(sc, configs, L, tasks=tasks), args.trials)
+
+
+def _run_id(prefix: str = "t") -> str:
+    return f"{prefix}{os.getpid()}-{next(_counter)}"
+
+
+@pytest.fixture(scope="session")
+def clnet_router(tmp_path_factory):
+    """A Zenoh router for the whole test session; yields its endpoint."""
+    from supervisor.launcher import Stack
+    stack = Stack("router", tmp_path_factory.mktemp("clnet-router"))
+    try:
+        yield stack.start_router()
+    finally:
+        stack.close()
+
+
+@pytest.fixture
+def clnet_run(clnet_router, tmp_path):
+    """Factory of bus runs on the shared router (see the module docstring)."""
+    from physics_server.scenes import load_scene
+    from supervisor.launcher import Stack
+    stacks = []
+
+    def make(scene: str, own_edges: Sequence[str] = (), per_process: int = 1, start_agents: bool = True,
+             timeout: float = 30.0, retry: float = 2.0, start_timeout: float = 30.0,
+             supervisor_extra: Sequence[str] = (), **train: Any) -> BusRun:
+        run = _run_id(train.pop("run_prefix", "t"))
+        stack = Stack(run, tmp_path / run)
+        stack.endpoint = clnet_router
+        stacks.append(stack)
+        seed, size = train.get("seed"), train.get("size")
+        loaded = load_scene(scene, size=size, seed=seed)
+        edges = [str(int(e)) for e in loaded.tunable]
+        stack.start_physics(scene, size, seed)
+        if start_agents:
+            stack.start_agents([e for e in edges if e not in set(own_edges)], per_process)
+        argv = [scene, "--json", "--out", str(stack.work_dir / "out"), "--timeout", str(timeout),
+                "--retry", str(retry), "--start-timeout", str(start_timeout)]
+        for name, value in train.items():
+            flag = f"--{name.replace('_', '-')}"
+            argv += [flag] if value is True else ([] if value is False or value is None else [flag, str(value)])
+        stack.start_supervisor(argv, stdout=subprocess.PIPE, extra=list(supervisor_extra))
+        return BusRun(stack, scene, edges, own_edges)
+
+    try:
+        yield make
+    finally:
+        for stack in stacks:
+            stack.close()

@@ -1,0 +1,140 @@
+"""Failures with real processes: killed agents and physics server, a silent agent, a second
+claimant, bad payloads. The truths: the in-process result (same L after an agent restart),
+the supervisor's exit status and message, and agents that keep answering correctly."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from edge_agent import protocol as p
+from edge_agent.zenoh_config import zenoh_config
+from supervisor.pytest_plugin import inproc_summary
+
+
+@pytest.fixture
+def session(clnet_router):
+    with zenoh.open(zenoh_config(connect=[clnet_router])) as s:
+        yield s
+
+
+class Watch:
+    """Events from the bus, seen by the test's own session (no sleeps)."""
+
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self._keep = []
+
+    def when_state(self, run: str, edge: str, predicate) -> threading.Event:
+        """Set once the agent of ``edge`` publishes a state for which ``predicate`` holds."""
+        event = threading.Event()
+
+        def on(sample):
+            msg = p.decode(sample.payload.to_bytes(), run=run)
+            if predicate(msg):
+                event.set()
+        self._keep.append(self.session.declare_subscriber(p.state_key(run, edge), on))
+        return event
+
+    def when_token(self, key: str, kind: zenoh.SampleKind) -> threading.Event:
+        event = threading.Event()
+        self._keep.append(self.session.liveliness().declare_subscriber(
+            key, lambda s: event.set() if s.kind == kind else None))
+        return event
+
+
+def test_agent_sigkilled_mid_step_resumes_and_training_ends_with_the_same_L(clnet_run, session):
+    opts = dict(seed=2, steps=8)
+    run = clnet_run("symmetry-sim", **opts)
+    watch = Watch(session)
+    # kill the agent of edge 2 while it holds a free length in memory (mid-step)
+    pending = watch.when_state(run.run, "2", lambda m: m.pending_step == 3)
+    gone = watch.when_token(p.agent_token(run.run, "2"), zenoh.SampleKind.DELETE)
+    assert pending.wait(60)
+    run.stack.kill("agent-2")
+    assert gone.wait(10)
+    run.stack.start_agent(["2"])
+    result = run.wait()
+    ref = inproc_summary("symmetry-sim", **opts)
+    expected = ref["L_final"]
+    assert result.returncode == 0, run.stack.log("supervisor")
+    assert result.summary["steps"] == ref["steps"]
+    np.testing.assert_allclose(result.summary["L_final"], expected, rtol=0, atol=1e-12)
+
+
+def test_physics_server_killed_and_restarted_the_run_resumes(clnet_run, session):
+    opts = dict(seed=4, steps=8)
+    run = clnet_run("symmetry-sim", **opts)
+    watch = Watch(session)
+    after = watch.when_state(run.run, "0", lambda m: m.step == 3)
+    gone = watch.when_token(p.physics_token(run.run), zenoh.SampleKind.DELETE)
+    assert after.wait(60)
+    run.stack.kill("physics")
+    assert gone.wait(10)
+    run.stack.start_physics("symmetry-sim", seed=opts["seed"])
+    result = run.wait()
+    ref = inproc_summary("symmetry-sim", **opts)
+    expected = ref["L_final"]
+    assert result.returncode == 0, run.stack.log("supervisor")
+    assert result.summary["steps"] == ref["steps"]
+    # a restarted server has lost its warm starts: equal to the relaxation tolerance
+    np.testing.assert_allclose(result.summary["L_final"], expected, rtol=0, atol=1e-8)
+
+
+def test_second_agent_for_a_held_edge_is_refused(clnet_run, session):
+    run = clnet_run("symmetry-sim", seed=1, steps=3)
+    up = Watch(session).when_token(p.agent_token(run.run, "1"), zenoh.SampleKind.PUT)
+    assert up.wait(30)
+    second = subprocess.run([sys.executable, *run.agent_argv(["1"])], capture_output=True, text=True, timeout=60)
+    assert second.returncode == 3
+    assert "edge(s) 1" in second.stderr and "already held" in second.stderr
+    assert run.wait().returncode == 0  # the first agent was not disturbed
+
+
+def test_silent_agent_times_out_names_the_edge_and_saves_the_run(clnet_run, session):
+    # edge 3 is "ours": a token that never answers (present in the roster, mute)
+    run = clnet_run("symmetry-sim", own_edges=["3"], seed=1, steps=5, timeout=1.5, retry=0.5)
+    token = session.liveliness().declare_token(p.agent_token(run.run, "3"))
+    result = run.wait()
+    token.undeclare()
+    assert result.returncode == 1
+    assert result.summary["halted"] == "failed"
+    assert "edge(s) 3" in result.summary["halt_message"] and "timed out" in result.summary["halt_message"]
+    saved = json.loads((run.out_dir / "summary.json").read_text())
+    assert saved["halted"] == "failed" and "edge(s) 3" in saved["halt_message"]
+
+
+BAD_PAYLOADS = {
+    "malformed": b"\xc1 not msgpack",
+    "oversized": b"\x00" * (p.MAX_MESSAGE_BYTES + 1),
+    "wrong version": msgpack.packb({"v": 99, "kind": "free", "run": "x", "step": 1}),
+    "unknown kind": msgpack.packb({"v": 1, "kind": "explode", "run": "x", "step": 1}),
+}
+
+
+def test_bad_payloads_are_logged_and_ignored(clnet_run, session):
+    opts = dict(seed=5, steps=6)
+    run = clnet_run("symmetry-sim", **opts)
+    watch = Watch(session)
+    started = watch.when_state(run.run, "1", lambda m: m.step == 2)
+    assert started.wait(60)
+    wrong_run = p.FreeLength(run="other-run", step=3, task="y_source=eq", edge="1", s=0.5).to_wire()
+    for payload in [*BAD_PAYLOADS.values(), wrong_run]:
+        for key in (p.free_key(run.run, "1"), p.clamped_key(run.run, "1"), p.reply_key(run.run, "4"),
+                    p.control_key(run.run)):
+            session.put(key, payload)
+        for reply in session.get(p.relax_key(run.run), payload=payload, timeout=0.5):
+            assert reply.ok is None  # the physics server answers nothing to a bad request
+    result = run.wait()
+    expected = inproc_summary("symmetry-sim", **opts)["L_final"]
+    assert result.returncode == 0, run.stack.log("supervisor")
+    np.testing.assert_allclose(result.summary["L_final"], expected, rtol=0, atol=1e-12)
+    log = run.stack.log("agent-1")
+    for name in ("Oversized", "MalformedMessage", "WrongVersion", "UnknownKind", "WrongRun"):
+        assert name in log
