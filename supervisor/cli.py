@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     "relax": "supervisor.cmd_relax",
     "train": "supervisor.cmd_train",
     "bench": "supervisor.cmd_bench",
+    "router": "supervisor.router",
 }
 
 
