@@ -27,6 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--edges", help="comma-separated edge ids: many independent agents, one process")
     which.add_argument("--all-of-run", action="store_true",
                        help="serve every edge of the run (asks the physics server for the list)")
+    which.add_argument("--any-free-edge", action="store_true",
+                       help="hold one edge of the run that no agent holds yet (replicas of a scaled service)")
     parser.add_argument("--state-dir", default="clnet-state",
                         help="directory of the state files (<dir>/<run>/<edge>.state), default ./clnet-state")
     parser.add_argument("--roster-timeout", type=float, default=30.0,
@@ -53,7 +55,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout)
+        return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,
+                          any_free=args.any_free_edge)
     except node.EdgeHeldError as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 3

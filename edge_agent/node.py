@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import os
+import random
 import struct
 import threading
 import zlib
@@ -278,11 +279,23 @@ def edges_of_run(session: zenoh.Session, run: str, timeout: float) -> list[str]:
         watch.undeclare()
 
 
+def any_free_edge(session: zenoh.Session, run: str, timeout: float) -> list[str]:
+    """One edge of the run nobody holds, picked at random (replicas of a scaled service
+    starting together rarely pick the same; one that does is refused and may be restarted)."""
+    free = sorted(set(edges_of_run(session, run, timeout)) - held_edges(session, run))
+    if not free:
+        raise NodeError(f"--any-free-edge: every edge of run {run!r} is held")
+    return [random.choice(free)]
+
+
 def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_dir: Path,
-          stop: threading.Event, roster_timeout: float = 30.0) -> int:
+          stop: threading.Event, roster_timeout: float = 30.0, any_free: bool = False) -> int:
     """Open a session, host the agents until Halt or ``stop``; the exit status."""
     with zenoh.open(conf) as session:
-        chosen = list(edges) if edges else edges_of_run(session, run, roster_timeout)
+        if any_free:
+            chosen = any_free_edge(session, run, roster_timeout)
+        else:
+            chosen = list(edges) if edges else edges_of_run(session, run, roster_timeout)
         node = AgentNode(session, run, chosen, state_dir, halted=stop)
         node.start()
         shown = ",".join(chosen) if len(chosen) <= 8 else f"{chosen[0]}..{chosen[-1]} ({len(chosen)})"
