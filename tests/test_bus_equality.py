@@ -26,3 +26,30 @@ def test_bus_runs_learn_the_same_L_as_in_process(clnet_run):
         assert result.returncode == (1 if ref["halted"] == "failed" else 0)
         np.testing.assert_allclose(result.summary["L_final"], ref["L_final"], rtol=0, atol=1e-12)
         assert result.summary["run"] == run.run
+
+
+def test_peer_mode_without_a_router_learns_the_same_L(tmp_path):
+    """Zenoh peer mode: the physics server listens, every other component connects to it."""
+    import json
+    import socket
+    import subprocess
+
+    from supervisor.launcher import Stack
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    listen = tmp_path / "physics-peer.json5"
+    listen.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                                  "scouting": {"multicast": {"enabled": False}}}))
+    peer = ["--mode", "peer", "--listen", "tcp/127.0.0.1:0"]
+    with Stack("peer-run", tmp_path / "stack") as stack:
+        stack.endpoint = f"tcp/127.0.0.1:{port}"
+        stack.start_physics("symmetry-sim", seed=1, config=str(listen))
+        stack.start_agents(["0", "1", "2", "3", "4"], extra=peer)
+        sup = stack.start_supervisor(["symmetry-sim", "--seed", "1", "--steps", "5", "--json"], extra=peer,
+                                     stdout=subprocess.PIPE)
+        out, _ = sup.communicate(timeout=120)
+        assert sup.returncode == 0, stack.log("supervisor")
+    summary = json.loads(out.decode().strip().splitlines()[-1])
+    np.testing.assert_allclose(summary["L_final"], inproc_summary("symmetry-sim", seed=1, steps=5)["L_final"],
+                               rtol=0, atol=1e-12)
