@@ -237,10 +237,14 @@ def pareto_front(points: Sequence[Point]) -> list[Point]:
 
 # --- peers: ASE's FIRE and scipy.optimize defaults, same problem, same run -----------------
 
+CG_MAX_DOFS = 5000   # scipy CG with its defaults (maxiter 200 n) can run for minutes beyond
+
+
 def peer_sweep(case: Case, ref: Reference, tolerances: Sequence[float] = (1e-4, 1e-6, 1e-8),
                ase_max_steps: int = 200_000) -> list[dict]:
-    """ASE FIRE at each tolerance (if ase is installed) and scipy's defaults, each beside
-    our auto solver at the same target; ratios are peer time / our time."""
+    """ASE FIRE at each tolerance (if ase is installed) and scipy's defaults (L-BFGS-B;
+    CG up to CG_MAX_DOFS free DOFs), each beside our auto solver at the same target;
+    ratios are peer time / our time."""
     energy = Energy(case.network)
     rows = []
     for tol in tolerances:
@@ -249,7 +253,8 @@ def peer_sweep(case: Case, ref: Reference, tolerances: Sequence[float] = (1e-4, 
         if ase is not None:
             rows.append(_peer_row(case, ref, "ase FIRE (defaults)", tol, ase, ours))
     ours = relax(case.network, case.hold, x0=case.x0, method="auto", ftol=1e-6, energy=energy, certify=False)
-    for method in ("L-BFGS-B", "CG"):
+    n_free = int((~(case.hold.mask | case.network.fixed)).sum())
+    for method in ("L-BFGS-B", "CG") if n_free <= CG_MAX_DOFS else ("L-BFGS-B",):
         sp = scipy_default(case, method)
         row = _peer_row(case, ref, f"scipy {method} (defaults)", None, sp, ours)
         # scipy stops by its own tests: compare with our solver at the fmax scipy reached
@@ -300,7 +305,11 @@ def ase_fire(case: Case, fmax: float, steps: int) -> Optional[dict]:
     mask[:, :d] = held
     mask[:, d:] = True
     atoms = Atoms(f"H{n}", positions=pos)
-    atoms.set_constraint([FixCartesian(i, mask[i]) for i in np.flatnonzero(mask.any(axis=1))])
+    # one constraint per distinct mask (at most 8), not per atom: ASE applies each in Python
+    patterns = {}
+    for i in np.flatnonzero(mask.any(axis=1)):
+        patterns.setdefault(tuple(mask[i]), []).append(int(i))
+    atoms.set_constraint([FixCartesian(idx, list(m)) for m, idx in patterns.items()])
     atoms.calc = Springs()
     opt = FIRE(atoms, logfile=None)
     t0 = time.perf_counter()
