@@ -3,7 +3,8 @@
 Each component takes a Zenoh json5 config file (endpoints, TLS, authentication and access
 control are Zenoh's own features, passed through untouched) plus `--connect` / `--listen`
 / `--mode` shortcuts that are written over the file's values. Without a file, multicast
-scouting is off: clnet components find each other through the endpoints they are given.
+scouting is off (clnet components find each other through the endpoints they are given)
+and a component given `--connect` waits up to 15 s for its router to come up.
 """
 from __future__ import annotations
 
@@ -14,6 +15,10 @@ from typing import Optional, Sequence
 import zenoh
 
 MODES = ("client", "peer", "router")
+# Without a config file, a component may start before its router: it keeps trying to
+# connect for this long (retrying every 50 ms at first) instead of failing at once.
+CONNECT_TIMEOUT_MS = 15000
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 class ConfigError(ValueError):
@@ -44,6 +49,9 @@ def zenoh_config(config_file: Optional[str] = None, connect: Optional[Sequence[s
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
+        if connect:
+            conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+            conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         if mode is None:
             mode = "client" if connect and not listen else "peer"
     if mode is not None:

@@ -20,6 +20,7 @@ import hashlib
 import logging
 import queue
 import threading
+import time
 from collections import OrderedDict
 from typing import Any, Optional
 
@@ -129,6 +130,7 @@ class PhysicsServer:
 
     # --- the serving thread ------------------------------------------------------------------
     def _handle(self, query: zenoh.Query) -> None:
+        started = time.perf_counter()
         channel = str(query.key_expr).rsplit("/", 1)[-1]
         payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
@@ -144,6 +146,7 @@ class PhysicsServer:
             return
         query.reply(query.key_expr, answer)
         query.drop()  # finalise now: the querier's get ends without waiting for its timeout
+        log.debug("%s answered in %.2f ms", channel, 1e3 * (time.perf_counter() - started))
 
     # --- relax ---------------------------------------------------------------------------------
     def _relax(self, payload: bytes) -> bytes:
@@ -157,6 +160,11 @@ class PhysicsServer:
         if self.physics is None:
             return self._done(req, False, "physics not set up (server restarted?): send setup")
         opts = req.options
+        if "L" in opts:  # the L of the last update, carried by the next request (no round trip of its own)
+            try:
+                self._take_L(opts["L"], int(opts.get("L_step", -1)))
+            except (PhysicsError, ValueError) as exc:
+                return self._done(req, False, f"{type(exc).__name__}: {exc}")
         task = self.tasks.get(req.task)
         if task is None:
             return self._done(req, False, f"unknown task {req.task!r} (set up: {', '.join(self.tasks)})")
@@ -218,6 +226,8 @@ class PhysicsServer:
         try:
             if op != "info" and op != "setup" and self.physics is None:
                 raise wire.WireError("physics not set up (server restarted?): send setup")
+            if "L_update" in args and op != "setup":
+                self._take_L(args["L_update"], int(args.get("L_step", -1)))
             result = getattr(self, f"_op_{op}")(args, step)
         except (PhysicsError, ValueError, KeyError, TypeError) as exc:  # WireError is a ValueError
             return wire.encode_answer(self.run, step, op, False, f"{type(exc).__name__}: {exc}")
@@ -269,10 +279,16 @@ class PhysicsServer:
         return {"alignment": float(value)}
 
     def _op_set_L(self, args: dict, step: int) -> dict:
-        """Take the L the agents reported for ``step``; the supervisor's values cross-check."""
-        given = dict(zip(self.ids, wire.unpack(args["L"], "set_L.L").tolist()))
         if set(args.get("edges", self.ids)) != set(self.ids):
             raise wire.WireError("set_L must cover every tunable edge")
+        self._take_L(args["L"], step)
+        return {"L": wire.pack(self.physics.tunable_L)}
+
+    def _take_L(self, packed: bytes, step: int) -> None:
+        """Take the L the agents reported for ``step``; the supervisor's values cross-check."""
+        given = dict(zip(self.ids, wire.unpack(packed, "L").tolist()))
+        if len(given) != len(self.ids):
+            raise wire.WireError(f"L of {len(given)} edges, expected {len(self.ids)}")
         def complete() -> bool:
             return all(self._reported.get(i, (-1, 0))[0] == step for i in self.ids)
 
@@ -294,7 +310,6 @@ class PhysicsServer:
                                 given[i])
                 values[e] = got[1]
         self.physics.set_tunable_L(values)
-        return {"L": wire.pack(self.physics.tunable_L)}
 
     # --- restart -------------------------------------------------------------------------------
     def _recover_from_agents(self) -> None:

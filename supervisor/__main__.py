@@ -81,7 +81,10 @@ def run_supervisor(args: argparse.Namespace) -> int:
     record = RunRecord(args.out) if args.out else None
     progress = cmd_train._progress(configs, quiet=False)
 
+    stamps: list[float] = []
+
     def on_step(rec) -> None:
+        stamps.append(time.perf_counter())
         if record is not None:
             record.write_step(rec.as_dict())
         progress(rec)
@@ -112,7 +115,8 @@ def run_supervisor(args: argparse.Namespace) -> int:
         summary = cmd_train.summarise(scene.name, results, args.trials)
         summary.update(wall_s=time.perf_counter() - started, startup_s=ready_s, transport="zenoh", run=args.run,
                        bus={"physics_calls": physics.calls, "messages_out": transport.messages_out,
-                            "messages_in": transport.messages_in})
+                            "messages_in": transport.messages_in,
+                            "step_s": [b - a for a, b in zip(stamps, stamps[1:])]})
         bus.publish_halt(session, args.run, sum(len(r.steps) for r in results),
                          summary.get("halt_message") or summary["halted"])
         transport.close()

@@ -245,6 +245,7 @@ class RemotePhysics:
         self.step_source: Callable[[], int] = lambda: 0
         self.calls = 0
         self._ftol = ftol
+        self._pending: Optional[tuple[bytes, int]] = None  # (packed tunable L, step) not sent yet
         self.setup()
 
     # --- plumbing ------------------------------------------------------------------------
@@ -263,10 +264,14 @@ class RemotePhysics:
 
     def _call(self, op: str, args: dict, step: Optional[int] = None) -> dict:
         step = self.step_source() if step is None else step
+        if self._pending is not None and op != "setup":
+            args = dict(args, L_update=self._pending[0], L_step=self._pending[1])
         for _ in range(3):
             data = self._query(self._call_querier, wire.encode_call(self.run, step, op, args), op)
             answer = wire.decode_answer(data, self.run)
             if answer["ok"]:
+                if "L_update" in args:
+                    self._pending = None
                 return answer["result"]
             if NOT_SET_UP in answer["error"] and op != "setup":
                 self.setup()  # the server restarted: give it the run again, then repeat
@@ -300,13 +305,16 @@ class RemotePhysics:
         self._ftol = float(self._call("set_ftol", {"ftol": float(value)})["ftol"])
 
     def set_tunable_L(self, values) -> None:
+        """The L the agents reached (the barrier's values); the physics server gets them with
+        the next request and takes its own agents' reports (no round trip of its own)."""
         L = self.net.L.copy()
         for edge, value in dict(values).items():
+            if str(int(edge)) not in self.ids:
+                raise RemotePhysicsError(f"edge {edge} is not tunable")
             L[int(edge)] = float(value)
         step = self.step_source()
-        result = self._call("set_L", {"edges": self.ids, "L": wire.pack(L[self.tunable])}, step=step)
-        L[self.tunable] = wire.unpack(result["L"], "L")
         self.net = SimpleNamespace(L=L, L_min=self.net.L_min, L_max=self.net.L_max)
+        self._pending = (wire.pack(L[self.tunable]), step)
         self._L, self._L_step = L.copy(), step
 
     # --- relaxed states --------------------------------------------------------------------
@@ -334,6 +342,9 @@ class RemotePhysics:
     def _relax(self, phase: str, task, ftol: Optional[float], opts: dict, eta: Optional[float]) -> StateRef:
         options = dict(opts, default_ftol=ftol is None)
         step = self.step_source()
+        pending = self._pending
+        if pending is not None:
+            options.update(L=pending[0], L_step=pending[1])
         for _ in range(3):
             req = p.RelaxRequest(run=self.run, step=step, task=task.name, phase=phase,
                                  eta=float(eta if eta is not None else 1.0),
@@ -344,6 +355,8 @@ class RemotePhysics:
             if not isinstance(done, p.RelaxDone):
                 raise RemotePhysicsError(f"relax {phase}: the server answered {done.KIND}")
             if done.success:
+                if pending is not None and self._pending is pending:
+                    self._pending = None
                 break
             if NOT_SET_UP in done.message:
                 self.setup()

@@ -15,6 +15,7 @@ import math
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -79,6 +80,13 @@ class Stack:
             self.stop("router")
             raise LaunchError(f"router did not start: {line or 'no output'} (log: {self.log_dir / 'router.log'})")
         self.endpoint = line[len(READY_PREFIX):].split()[0]
+        return self.endpoint
+
+    def start_router_at(self, port: int) -> str:
+        """The router on 127.0.0.1:``port`` without waiting for it: the other components,
+        started at once, keep trying to connect until it is up (no start-up in series)."""
+        self.endpoint = f"tcp/127.0.0.1:{int(port)}"
+        self._spawn("router", ["-m", "supervisor.router", "--listen", self.endpoint])
         return self.endpoint
 
     def start_physics(self, scene: str, size: Optional[int] = None, seed: Optional[int] = None,
@@ -198,7 +206,7 @@ def run_training(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     code = 1
     try:
-        endpoint = stack.start_router()
+        endpoint = stack.start_router_at(free_port())
         stack.start_physics(args.scene, getattr(args, "size", None), getattr(args, "seed", None))
         stack.start_agents(edges, per_process)
         print(f"clnet: run {run}: router {endpoint}, physics server, {len(edges)} agent(s) in "
@@ -223,6 +231,13 @@ def run_training(args: argparse.Namespace) -> int:
         if code in (0, 130):
             shutil.rmtree(stack.work_dir, ignore_errors=True)
     return code
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (the system's choice)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
 
 
 def _raise_interrupt(signum, frame) -> None:
