@@ -65,11 +65,11 @@ def _certify(net, hold, energy_label, table):
 
 def bench_random(args, table, ratios):
     sizes = list(args.sizes) + ([100_000] if args.big else [])
-    for size in sizes:
-        net = random_network(size, args.seed)
+    for size, seed in [(size, seed) for size in sizes for seed in args.seeds]:
+        net = random_network(size, seed)
         hold = Hold.frame(net)
-        label = f"random {net.n_edges} edges ({int((~net.fixed).sum())} DOF)"
-        solvers = args.solvers if size < 100_000 or args.all_big else ["newton", "fire"]
+        label = f"random {net.n_edges} edges ({int((~net.fixed).sum())} DOF), seed {seed}"
+        solvers = [s for s in args.solvers if size < 100_000 or args.all_big or s != "lbfgs"]
         ours, setup = _ours(net, hold, solvers, TOLS, label, table)
         table.append(_row(label, "(setup: Hessian pattern)", "", f"{setup:.3f}", "", "", "", "", ""))
         if args.certify:
@@ -105,7 +105,7 @@ def bench_scenes(args, table):
     for name, _ in list_scenes():
         if name == "random":
             continue
-        scene = load_scene(name, seed=args.seed + 1)   # seeded initial L: not at rest
+        scene = load_scene(name, seed=1)   # seeded initial L
         task = scene.tasks()[0]
         hold = scene.free_hold(task)
         solvers = [s for s in ["linear", "newton", "fire", "lbfgs"]
@@ -122,7 +122,7 @@ def bench_factor(args):
     print(_row(*["---"] * 7))
     sizes = list(args.sizes) + ([100_000] if args.big else [])
     for size in sizes:
-        net = random_network(size, args.seed)
+        net = random_network(size, args.seeds[0])
         H = Energy(net).hessian(net.positions, ~net.fixed.ravel(), project=True)
         H = (H + 1e-8 * sp.eye(H.shape[0])).tocsc()
         times = []
@@ -161,9 +161,9 @@ def main(argv=None) -> None:
     p.add_argument("--sizes", type=int, nargs="*", default=[1000, 10000])
     p.add_argument("--big", action="store_true", help="add the ~1e5-edge network")
     p.add_argument("--ase-big", action="store_true", help="run ASE's FIRE at 1e5 edges too (minutes)")
-    p.add_argument("--all-big", action="store_true", help="run L-BFGS at 1e5 edges too")
+    p.add_argument("--all-big", action="store_true", help="run L-BFGS at 1e5 edges too (slow)")
     p.add_argument("--solvers", nargs="*", default=["newton", "fire", "lbfgs"])
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, nargs="*", default=[0], help="random networks to draw")
     p.add_argument("--no-ase", action="store_true")
     p.add_argument("--no-jax", action="store_true")
     p.add_argument("--no-scenes", action="store_true")

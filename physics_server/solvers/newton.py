@@ -53,12 +53,15 @@ class _Preconditioner:
         self.floppy = False         # a free DOF touched by no element
         self.stale = False          # refresh before the next solve
         self.saw_negative = False   # the last CG met negative curvature: H_true is indefinite
+        self.true_failed_at = None  # fmax when H_true last proved indefinite
 
-    def refresh(self, problem: Problem, z: np.ndarray, hess: "_HessianAt", try_true: bool = True) -> bool:
+    def refresh(self, problem: Problem, z: np.ndarray, hess: "_HessianAt", fm: float) -> bool:
         """Factor H_true if positive definite, else the shifted projected Hessian.
 
-        ``try_true=False`` (CG just met negative curvature: H_true is indefinite) skips the try.
+        H_true is not tried (a wasted factorisation) when CG just met negative curvature,
+        nor again after it proved indefinite until fmax has fallen 10x.
         """
+        try_true = not self.saw_negative and (self.true_failed_at is None or fm < 0.1 * self.true_failed_at)
         self.stale = False
         if hess.convex:
             ok = self._factor_shifted(hess.matrix().copy())
@@ -73,6 +76,7 @@ class _Preconditioner:
                     return True
             except FactorError:
                 pass
+            self.true_failed_at = fm
         self.is_true = False
         return self._factor_shifted(problem.hessian(z, project=True))
 
@@ -120,8 +124,8 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
         if nit >= maxiter:
             status = "maxiter"
             break
-        eta = min(0.5, np.sqrt(fm / fmax0))
-        p = _direction(problem, z, _HessianAt(problem, z), g, M, eta, cg_refresh, cg_max)
+        eta = _forcing(fm, fmax0)
+        p = _direction(problem, z, _HessianAt(problem, z), g, M, eta, fm, cg_refresh, cg_max)
         if p is None:
             status = "floppy" if M.floppy else "stalled"
             break
@@ -138,18 +142,23 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
                   nhev=problem.nhev, wall_s=wall, certify=certify, factor=M.factor)
 
 
+def _forcing(fm: float, fmax0: float) -> float:
+    """CG's relative residual target: loose far away, tightening with fmax (superlinear)."""
+    return min(0.5, np.sqrt(fm / fmax0))
+
+
 def _default_refresh(n: int) -> int:
     """CG iterations worth one refresh: a factorisation costs ~7 CG iterations at 7k DOF and
     ~19 at 67k (measured); the best thresholds found were ~4 and ~10-20: 0.05 sqrt(n)."""
     return max(2, int(round(0.05 * np.sqrt(n))))
 
 
-def _direction(problem, z, hess: "_HessianAt", g, M: _Preconditioner, eta, cg_refresh,
+def _direction(problem, z, hess: "_HessianAt", g, M: _Preconditioner, eta, fm, cg_refresh,
                cg_max) -> np.ndarray | None:
     """PCG on the true Hessian. CG that needed more than ``cg_refresh`` iterations, or met
     negative curvature under a true-Hessian preconditioner, marks M stale: it is refreshed
     before the next solve (no CG work is thrown away)."""
-    if (M.matrix is None or M.stale) and not M.refresh(problem, z, hess, try_true=not M.saw_negative):
+    if (M.matrix is None or M.stale) and not M.refresh(problem, z, hess, fm):
         return None
     p, outcome, iters = _pcg(hess, g, M.solve, eta, cg_max)
     M.saw_negative = outcome == "negative"
