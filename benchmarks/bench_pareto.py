@@ -66,6 +66,9 @@ def table(out: dict) -> str:
                   "|---|---|---|---|---|---|---|---|"]
         for p in out["learned"]:
             wall = "" if not math.isfinite(p["wall_s"] or math.nan) else f"{p['wall_s']:.3g} s"
+            if p["message"] and p["solver"].startswith("reference"):
+                lines.append(f"| {p['solver']} | {p['ftol']:.0e} | {wall} | {p['steps']} | failed: {p['message']} | | | |")
+                continue
             lines.append(f"| {p['solver']} | {p['ftol']:.0e} | {wall} | {p['steps']} | {p['halted']} | "
                          f"{p['error_final']:.3g} | {p['cost_final']:.3g} | {p['dL_vs_ref']:.1e} |")
     return "\n".join(lines)

@@ -381,9 +381,10 @@ def learn_sweep(scene, solvers: Sequence[str] = ("newton", "fire", "lbfgs"),
     """Training per solver and tolerance against the reference training."""
     _check_tolerances(tolerances)
     ref_solver = "linear" if nonquadratic_reason(scene.network) is None else "newton"
-    ref, _ = train_once(scene, ref_solver, LEARN_REF_FTOL, steps)
-    if ref.failure:
-        raise BenchError(f"reference training failed: {ref.failure}")
+    ref, ref_wall = train_once(scene, ref_solver, LEARN_REF_FTOL, steps)
+    if ref.failure:   # nothing to compare with: report the failure as the only point
+        return [LearnPoint(scene.name, f"reference {ref_solver}", LEARN_REF_FTOL, ref_wall, len(ref.steps),
+                           "failed", ref.failure, math.nan, math.nan, math.nan)]
     L_ref = np.array(ref.L_final)
     points = []
     for solver in solvers:

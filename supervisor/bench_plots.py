@@ -71,6 +71,10 @@ def pareto(points: Sequence[Mapping], front: Sequence[Mapping], stem: str | Path
             if bad:
                 ax.loglog([p["wall_s"] for p in bad], [1.0] * len(bad), "x", color=f"C{i}",
                           label=f"{solver}: training failed (drawn at 1)")
+        failed = [p for p in learned if p["solver"].startswith("reference") and p.get("message")]
+        if failed:
+            ax.text(0.5, 0.5, "reference training failed:\n" + str(failed[0]["message"])[:120],
+                    transform=ax.transAxes, ha="center", va="center", fontsize=7, wrap=True)
         ax.set(xlabel="wall time of the training (s)", ylabel="max |L_learned - L_reference|",
                title=f"{title}: learning (labels: ftol)")
         ax.legend(fontsize="x-small")

@@ -143,6 +143,9 @@ def _print(out: dict) -> None:
               f"fmax {row['peer_fmax']:.1e}) vs {row['ours']} {row['ours_wall_s'] * 1e3:.2f} ms: "
               f"ratio {row['ratio']:.1f}")
     for p in out.get("learned", ()):
+        if p["message"] and p["solver"].startswith("reference"):
+            print(f"  learn {p['solver']}: {p['message']}")
+            continue
         print(f"  learn {p['solver']:16s} ftol {p['ftol']:.0e}: {p['steps']} steps, {p['halted']}, "
               f"error {p['error_final']:.3g}, cost {p['cost_final']:.3g}, max dL vs ref {p['dL_vs_ref']:.1e}")
 
