@@ -27,13 +27,12 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
 from physics_server.energy import Energy, edge_lengths
-from physics_server.errors import PhysicsError
 from physics_server.network import Hold, Network
 from physics_server.solvers import RelaxResult, relax
 from physics_server.solvers import fire as _fire
