@@ -17,7 +17,8 @@ Accuracy, physical:
 Accuracy, learned (``learn_sweep``): a short in-process training per solver and tolerance
 (calibration off, so the tolerance is the one used, continuous turnbuckles, no noise),
 compared with the reference training (Newton at ``LEARN_REF_FTOL``): final task error and
-cost, steps, how it halted, and the largest difference of the learned L.
+cost, steps, how it halted, the largest difference of the learned L, and the failure
+modes ``supervisor.stability.diagnose`` finds in the run.
 
 Peers (``peer_sweep``), on the same problem in the same run: ASE's FIRE (if installed)
 and scipy.optimize.minimize with its default options (L-BFGS-B and CG), so time ratios
@@ -38,6 +39,8 @@ from physics_server.solvers import RelaxResult, relax
 from physics_server.solvers import fire as _fire
 from physics_server.solvers.linear import nonquadratic_reason
 from physics_server.solvers.problem import make_problem
+
+from .stability import diagnose
 
 REF_FTOL = 1e-13
 LEARN_REF_FTOL = 1e-12
@@ -351,6 +354,7 @@ class LearnPoint:
     error_final: float     # mean over tasks of the noise-free final error
     cost_final: float
     dL_vs_ref: float       # largest |L_final - L_final of the reference training|
+    findings: tuple = ()   # kinds from supervisor.stability.diagnose
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -395,13 +399,14 @@ def learn_sweep(scene, solvers: Sequence[str] = ("newton", "fire", "lbfgs"),
             err = float(np.mean(errs)) if errs else math.nan
             p = LearnPoint(scene.name, solver, float(tol), wall, len(res.steps), res.halted, res.failure,
                            err, float(res.final.cost) if res.final.costs else math.nan,
-                           float(np.max(np.abs(np.array(res.L_final) - L_ref))))
+                           float(np.max(np.abs(np.array(res.L_final) - L_ref))),
+                           tuple(f.kind for f in diagnose(res)))
             points.append(p)
             if on_point is not None:
                 on_point(p)
     ref_point = LearnPoint(scene.name, f"reference {ref_solver}", LEARN_REF_FTOL, math.nan, len(ref.steps),
                            ref.halted, None, float(np.mean(list(ref.final.errors.values()))),
-                           float(ref.final.cost), 0.0)
+                           float(ref.final.cost), 0.0, tuple(f.kind for f in diagnose(ref)))
     return [ref_point] + points
 
 

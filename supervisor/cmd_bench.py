@@ -147,7 +147,8 @@ def _print(out: dict) -> None:
             print(f"  learn {p['solver']}: {p['message']}")
             continue
         print(f"  learn {p['solver']:16s} ftol {p['ftol']:.0e}: {p['steps']} steps, {p['halted']}, "
-              f"error {p['error_final']:.3g}, cost {p['cost_final']:.3g}, max dL vs ref {p['dL_vs_ref']:.1e}")
+              f"error {p['error_final']:.3g}, cost {p['cost_final']:.3g}, max dL vs ref {p['dL_vs_ref']:.1e}"
+              + (f"; findings: {', '.join(p['findings'])}" if p.get("findings") else ""))
 
 
 def _write(out: dict, directory: Path) -> None:
