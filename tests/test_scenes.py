@@ -369,3 +369,12 @@ def test_random_scene_wraps_the_generator_with_a_valid_task():
     assert r.is_minimum
     out = task.outputs[0][0]
     assert np.linalg.norm(r.x[out] - [t for _, _, t in task.outputs]) > 0
+
+
+def test_tunable_edge_with_negative_range_is_refused_at_load():
+    """An agent refuses L_min < 0 at configure; the scene must say so first, naming the edge."""
+    from physics_server.scenes import scene_from_dict, scene_to_dict
+    d = scene_to_dict(load_scene("symmetry-sim"))
+    d["edges"][0]["range"] = [-0.5, 1.0]
+    with pytest.raises(SceneError, match=r"tunable\[0\]: edge 0 needs 0 <= L_min"):
+        scene_from_dict(d)

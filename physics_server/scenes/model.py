@@ -130,6 +130,10 @@ class Scene:
                 raise SceneError(f"tunable[{i}]: edge {e} out of range 0..{net.n_edges - 1}")
             if e in seen:
                 raise SceneError(f"tunable[{i}]: edge {e} listed twice")
+            if not 0 <= net.L_min[e] < net.L_max[e]:
+                # a turnbuckle has no negative length (PROTOCOL.md, configure)
+                raise SceneError(f"tunable[{i}]: edge {e} needs 0 <= L_min < L_max, "
+                                 f"got [{net.L_min[e]:g}, {net.L_max[e]:g}]")
             seen.add(e)
         for key in self.defaults:
             if key not in DEFAULT_KEYS:

@@ -199,6 +199,8 @@ def _attempt(rng: np.random.Generator):
     L = np.zeros(E)
     spring_l[tunable] = rest[tunable] * rng.uniform(0.3, 0.45, N_TUNABLE)  # spring; the rest is turnbuckle
     L[tunable] = rest[tunable] - spring_l[tunable]
+    if np.any(L[tunable] < L_HALF_RANGE):
+        return None  # a turnbuckle cannot reach a negative length: draw again
     L_min = np.full(E, -1e300)
     L_max = np.full(E, 1e300)
     L_min[others], L_max[others] = L[others], L[others]
