@@ -215,7 +215,9 @@ class AgentNode:
                 self._publish_state(hosted)
 
     def _publish_state(self, hosted: Hosted) -> None:
-        hosted.state_pub.put(hosted.agent.state().to_wire())
+        # built only when someone listens (about 12 us an agent, a lot at 1,000 per process)
+        if hosted.state_pub.matching_status.matching:
+            hosted.state_pub.put(hosted.agent.state().to_wire())
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
