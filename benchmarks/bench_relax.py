@@ -8,8 +8,9 @@ against ASE's FIRE and jax-md's jitted FIRE on the same network in the same run.
 
 Our solvers get a warmed Energy (Hessian pattern built before timing; its build time is
 printed as "setup"), jax-md its compiled loop (compile time printed apart): both are the
-cost of one relaxation inside a learning run. Each figure is one run: the machine is
-shared, so compare ratios within a run. Certification (is it a minimum?) is timed apart.
+cost of one relaxation inside a learning run. Runs under a second are repeated
+(--repeat, best of 3), longer ones run once: the machine is shared, so compare ratios
+within a run. Certification (is it a minimum?) is timed apart.
 """
 from __future__ import annotations
 
@@ -41,7 +42,18 @@ def _row(*cells) -> str:
     return "| " + " | ".join(str(c) for c in cells) + " |"
 
 
-def _ours(net, hold, solvers, tols, label, table):
+def _best(run, wall, repeat: int):
+    """The fastest of ``repeat`` runs for runs under a second (one run otherwise): the
+    machine is shared, and the minimum is the least disturbed figure."""
+    result = run()
+    for _ in range(repeat - 1 if wall(result) < 1.0 else 0):
+        again = run()
+        if wall(again) < wall(result):
+            result = again
+    return result
+
+
+def _ours(net, hold, solvers, tols, label, table, repeat=1):
     energy = Energy(net)
     t0 = time.perf_counter()
     energy.hessian(net.positions, ~(hold.mask | net.fixed).ravel())
@@ -49,7 +61,8 @@ def _ours(net, hold, solvers, tols, label, table):
     out = {}
     for solver in solvers:
         for tol in tols:
-            r = relax(net, hold, method=solver, ftol=tol, energy=energy, certify=False)
+            r = _best(lambda: relax(net, hold, method=solver, ftol=tol, energy=energy, certify=False),
+                      lambda res: res.wall_s, repeat)
             out[solver, tol] = r
             table.append(_row(label, solver, f"{tol:g}", f"{r.wall_s:.3f}", r.nit, r.nfev,
                               "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}", ""))
@@ -70,7 +83,7 @@ def bench_random(args, table, ratios):
         hold = Hold.frame(net)
         label = f"random {net.n_edges} edges ({int((~net.fixed).sum())} DOF), seed {seed}"
         solvers = [s for s in args.solvers if size < 100_000 or args.all_big or s != "lbfgs"]
-        ours, setup = _ours(net, hold, solvers, TOLS, label, table)
+        ours, setup = _ours(net, hold, solvers, TOLS, label, table, args.repeat)
         table.append(_row(label, "(setup: Hessian pattern)", "", f"{setup:.3f}", "", "", "", "", ""))
         if args.certify:
             _certify(net, hold, label, table)
@@ -78,7 +91,7 @@ def bench_random(args, table, ratios):
         newton10 = ours["newton", 1e-10].wall_s
         if not args.no_ase and (size < 100_000 or args.ase_big) and _has("ase"):
             from ase_peer import ase_fire
-            a = ase_fire(net, 1e-6)
+            a = _best(lambda: ase_fire(net, 1e-6), lambda res: res["wall_s"], args.repeat)
             table.append(_row(label, "ASE FIRE", "1e-6", f"{a['wall_s']:.3f}", a["steps"], a["steps"],
                               "yes" if a["converged"] else "NO", f"{a['energy']:.9f}", ""))
             ratios.append(_row(label, "ASE FIRE / newton, 1e-6", f"{a['wall_s'] / newton6:.0f}x",
@@ -88,7 +101,7 @@ def bench_random(args, table, ratios):
             if jaxmd_peer.available():
                 run = jaxmd_peer.make_runner(net)
                 for tol in TOLS:
-                    j = run(tol)
+                    j = _best(lambda: run(tol), lambda res: res["wall_s"], args.repeat)
                     table.append(_row(label, "jax-md FIRE (jit, f64)", f"{tol:g}", f"{j['wall_s']:.3f}",
                                       j["steps"], j["steps"], "yes" if j["converged"] else "NO",
                                       f"{j['energy']:.9f}", f"compile {j['compile_s']:.2f} s"))
@@ -110,7 +123,7 @@ def bench_scenes(args, table):
         hold = scene.free_hold(task)
         solvers = [s for s in ["linear", "newton", "fire", "lbfgs"]
                    if s != "linear" or (scene.network.dim == 1 and scene.network.is_linear)]
-        _ours(scene.network, hold, solvers, TOLS, f"scene {name}", table)
+        _ours(scene.network, hold, solvers, TOLS, f"scene {name}", table, args.repeat)
 
 
 def bench_factor(args):
@@ -164,6 +177,7 @@ def main(argv=None) -> None:
     p.add_argument("--all-big", action="store_true", help="run L-BFGS at 1e5 edges too (slow)")
     p.add_argument("--solvers", nargs="*", default=["newton", "fire", "lbfgs"])
     p.add_argument("--seeds", type=int, nargs="*", default=[0], help="random networks to draw")
+    p.add_argument("--repeat", type=int, default=3, help="runs under 1 s: best of this many")
     p.add_argument("--no-ase", action="store_true")
     p.add_argument("--no-jax", action="store_true")
     p.add_argument("--no-scenes", action="store_true")
