@@ -351,6 +351,9 @@ def test_nonlinear39_buckle_variant_goes_slack_in_task2_only(nl39):
 def test_nonlinear39_generator_is_seeded():
     from physics_server.scenes import nonlinear39
     a, b = nonlinear39.build(0), nonlinear39.build(1)
+    # The scene name loads the stored seed-0 output (scenes/data/nonlinear-39.json). If this
+    # fails, a solver change moved the generator: regenerate the file on purpose and re-check
+    # the reproduction figures, rather than letting the scene drift.
     assert_same_scene(a, load_scene("nonlinear-39"))
     assert not np.array_equal(a.network.positions, b.network.positions)
 

@@ -37,8 +37,10 @@ def _symmetry_sim(size, seed):
 
 
 def _nonlinear39(size, seed):
-    from . import nonlinear39
-    return nonlinear39.build()
+    # The generator's output for seed 0, stored as data: the network must not change when a
+    # solver's internals do (the generator's accept/reject tests call relax).
+    # Regenerate with nonlinear39.build(seed) and write_scene_file (docs/SCENES.md).
+    return read_scene_file(Path(__file__).with_name("data") / "nonlinear-39.json")
 
 
 def _random(size, seed):
