@@ -255,3 +255,18 @@ def test_newton_matrix_free_product_is_the_reduced_hessian():
     v = np.random.default_rng(2).normal(size=problem.size)
     hess = _HessianAt(problem, z)
     np.testing.assert_allclose(hess.matvec(v), problem.hessian(z) @ v, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("net_of", [lambda: random_network(300, 2), _saddle_net, _dangling])
+def test_sparse_certificate_agrees_with_dense_eigenvalues(net_of, monkeypatch):
+    from physics_server.solvers import certify as cert
+    net = net_of()
+    r = relax(net, None, method="newton", ftol=1e-10, certify=False)
+    H = Energy(net).hessian(r.x, ~net.fixed.ravel())
+    dense = cert.certify(H)
+    monkeypatch.setattr(cert, "DENSE_MAX", 0)
+    sparse = cert.certify(H)
+    assert (sparse.is_minimum, sparse.floppy) == (dense.is_minimum, dense.floppy)
+    if sparse.min_eigenvalue is not None:
+        assert sparse.min_eigenvalue == pytest.approx(dense.min_eigenvalue, rel=1e-6, abs=1e-9)
+    assert sparse.min_eigenvalue is not None or sparse.floppy

@@ -19,7 +19,7 @@ import scipy.sparse.linalg as spla
 
 from .factor import Factor, FactorError
 
-DENSE_MAX = 1500
+DENSE_MAX = 400        # dense eigvalsh below this (0.03 s at 666 DOF, cubic growth)
 FULL_MAX = 20000      # "auto": eigenvalue as well as inertia up to this many free DOFs
 ZERO_TOL = 1e-6
 
