@@ -30,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    # a relax thread and Zenoh callbacks share the GIL: switch often, so that an answer or a
+    # reply is not held up by the default 5 ms interval
+    sys.setswitchinterval(0.0002)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
                         stream=sys.stderr)
     import zenoh

@@ -11,6 +11,7 @@ group, which is signalled by its pid: SIGTERM, then SIGKILL after a grace period
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import shutil
@@ -19,9 +20,10 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
-from typing import IO, Optional, Sequence
+from typing import IO, Iterator, Optional, Sequence
 
 from .router import READY_PREFIX
 
@@ -58,10 +60,11 @@ class Stack:
         log = None if self.inherit_logs or show else open(self.log_dir / f"{name}.log", "ab")
         if log is not None:
             self._files.append(log)
-        proc = subprocess.Popen([self.python, *argv], stdout=stdout if stdout is not None else log,
-                                stderr=log, stdin=subprocess.DEVNULL, start_new_session=True,
-                                cwd=os.getcwd())
-        self.procs[name] = proc
+        with _interrupts_deferred():  # a Ctrl-C between fork and bookkeeping would orphan the child
+            proc = subprocess.Popen([self.python, *argv], stdout=stdout if stdout is not None else log,
+                                    stderr=log, stdin=subprocess.DEVNULL, start_new_session=True,
+                                    cwd=os.getcwd())
+            self.procs[name] = proc
         return proc
 
     def connect_args(self, config: Optional[str] = None) -> list[str]:
@@ -158,6 +161,29 @@ class Stack:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+@contextlib.contextmanager
+def _interrupts_deferred() -> Iterator[None]:
+    """SIGINT/SIGTERM arriving inside the block are re-raised (as the usual handler would
+    act) once it is done. Only the main thread can do this; elsewhere it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: caught.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for sig in caught:
+            handler = previous[sig]
+            if callable(handler):
+                handler(sig, None)
+            elif handler == signal.SIG_DFL and sig == signal.SIGINT:
+                raise KeyboardInterrupt
 
 
 def agent_name(edges: Sequence[str]) -> str:

@@ -1,0 +1,49 @@
+"""`clnet train --transport zenoh` leaves no process behind: at the end and on Ctrl-C."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+from pathlib import Path
+
+
+def processes_of(run: str) -> list[int]:
+    """Pids whose command line names ``run`` (every component gets --run RUN)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                argv = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if run.encode() in argv:
+                out.append(int(entry.name))
+    return out
+
+
+def launch(*argv: str) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen(["clnet", "train", *argv, "--transport", "zenoh"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    for line in proc.stderr:
+        if line.startswith("clnet: run "):
+            return proc, line.split()[2].rstrip(":")
+    raise AssertionError(f"launcher said nothing (exit {proc.wait()})")
+
+
+def test_a_finished_run_reports_and_leaves_no_process():
+    proc, run = launch("symmetry-sim", "--seed", "1", "--steps", "3", "--json")
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert json.loads(out.strip().splitlines()[-1])["steps"] == 3
+    assert processes_of(run) == []
+
+
+def test_ctrl_c_stops_every_process():
+    proc, run = launch("random", "--size", "80", "--seed", "1", "--steps", "100000")
+    assert processes_of(run)  # the components are up (or starting)
+    os.kill(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    assert processes_of(run) == []
