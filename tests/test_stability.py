@@ -128,6 +128,19 @@ def test_alpha_2_one_output_symmetry_learns_and_is_not_flagged():
     assert not _kinds(diagnose(r)) & {"overshoot-cycle", "quantisation-stall", "negative-contrast"}
 
 
+@pytest.mark.parametrize("alpha", [0.5, 8.0])
+def test_cost_spikes_of_a_too_large_alpha_on_a_generated_network_are_found(alpha):
+    sc = load_scene("random", size=300, seed=3)
+    r = train(sc, TrainConfig.from_scene(sc, alpha=alpha, max_steps=25, diagnostics=False, error_threshold=1e-6))
+    kinds = _kinds(diagnose(r))
+    if alpha > 2:      # each update overshoots: the cost jumps 10x and keeps rising
+        assert r.final.cost > r.initial.cost
+        assert {"cost-spikes", "overshoot-cycle"} <= kinds
+    else:              # the same network and task learn at a small alpha, nothing flagged
+        assert r.halted == "converged" and r.final.cost < 1e-6 * r.initial.cost
+        assert not kinds
+
+
 def _bistable_scene() -> Scene:
     """A node on two compressed springs between (-1, 0) and (1, 0) (rest 1.5): minima at
     y = +-sqrt(1.25); the output is its y, the target the other minimum's y."""
