@@ -29,7 +29,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--alpha", type=float, help="learning rate alpha (scene default)")
     p.add_argument("--eta", type=float, help="nudge eta in (0, 1] (scene default)")
     p.add_argument("--steps", type=int, help="step limit (scene default)")
-    p.add_argument("--seed", type=int, help="seed of the initial L draw and of the sensor noise")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the initial L draw (detuned where the scene says so) and of the sensor "
+                        "noise; default 0, so every run is reproducible")
     p.add_argument("--variant", help="initial-L variant of the scene (e.g. buckle)")
     p.add_argument("--noise", help="sensor noise sigma in scene length units, or 'lab' (default: off)")
     p.add_argument("--no-quantize", action="store_true", help="continuous turnbuckles")
