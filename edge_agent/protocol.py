@@ -185,12 +185,26 @@ class Message:
     step: int
 
     def __post_init__(self) -> None:
-        where = self.KIND or type(self).__name__
-        object.__setattr__(self, "run", _ident(f"{where}.run", self.run))
-        object.__setattr__(self, "step", _count(f"{where}.step", self.step))
-        for name, check in self.SPEC.items():
-            value = check(f"{where}.{name}", getattr(self, name))
-            object.__setattr__(self, name, value)
+        # Validators are pure: run them with a blank path (the hot path builds no strings)
+        # and, only when one refuses, again with the field's path for the message.
+        setattr_ = object.__setattr__
+        for name, check in self._checks():
+            value = getattr(self, name)
+            try:
+                checked = check("", value)
+            except MalformedMessage:
+                check(f"{self.KIND or type(self).__name__}.{name}", value)
+                raise  # a validator that passes on the second call is a bug: keep its first error
+            if checked is not value:
+                setattr_(self, name, checked)
+
+    @classmethod
+    def _checks(cls) -> tuple:
+        checks = cls.__dict__.get("_CHECKS")
+        if checks is None:
+            checks = (("run", _ident), ("step", _count)) + tuple(cls.SPEC.items())
+            cls._CHECKS = checks
+        return checks
 
     def to_map(self) -> dict:
         """The message as a msgpack-ready map (string keys, primitive values)."""
@@ -579,10 +593,19 @@ EDGE_CHANNELS = ("configure", "free", "clamped", "reply", "state")
 _ID_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 
 
+_VALID_IDS: set[str] = set()  # ids already checked; bounded so hostile input cannot grow it
+_VALID_IDS_MAX = 1 << 16
+
+
 def check_id(value: str, what: str = "id") -> str:
     """A run, edge or group id: 1-64 characters from [A-Za-z0-9_.-] (a safe Zenoh key chunk)."""
     if type(value) is not str:
         raise InvalidId(f"{what} must be a string, got {_type_name(value)}")
+    if value in _VALID_IDS:
+        return value
+    if _ID_RE.fullmatch(value) and len(_VALID_IDS) < _VALID_IDS_MAX:
+        _VALID_IDS.add(value)
+        return value
     if not _ID_RE.fullmatch(value):
         raise InvalidId(f"{what} {value!r} is not 1-64 characters from A-Z a-z 0-9 _ . - "
                         "(no '/', '*', '$', '?', '#', spaces, empty)")
