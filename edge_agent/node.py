@@ -20,6 +20,7 @@ import os
 import random
 import struct
 import threading
+import time
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -116,6 +117,10 @@ class Hosted:
     reply_pub: zenoh.Publisher
     state_pub: zenoh.Publisher
     lock: threading.Lock
+    state_listened: bool = False
+
+    def on_matching(self, status: zenoh.MatchingStatus) -> None:
+        self.state_listened = bool(status.matching)
 
     def on_bytes(self, payload: bytes, run: str) -> Optional[p.Message]:
         """Decode, handle, persist; the reply (None when the payload was dropped)."""
@@ -124,6 +129,10 @@ class Hosted:
         except ProtocolError as exc:
             log.warning("edge %s: dropped payload: %s: %s", self.agent.edge, type(exc).__name__, exc)
             return None
+        return self.handle(message)
+
+    def handle(self, message: p.Message) -> p.Message:
+        """The agent's reply, its state file written first (unless it refused)."""
         with self.lock:
             reply = self.agent.handle(message)
             if not isinstance(reply, p.Refused):
@@ -165,9 +174,62 @@ class AgentNode:
             p.control_key(self.run), zenoh.handlers.Callback(self._on_control, indirect=False)))
         for edge, hosted in self._hosted.items():
             self._serve(edge, hosted)
+        group = self._serve_group() if len(self.edges) > 1 else None
+        live = self.session.liveliness()
         for edge in self.edges:
-            self._keep.append(self.session.liveliness().declare_token(p.agent_token(self.run, edge)))
+            self._keep.append(live.declare_token(p.agent_token(self.run, edge)))
+            if group is not None:
+                self._keep.append(live.declare_token(p.group_member_token(self.run, group, edge)))
             self._publish_state(self._hosted[edge])
+
+    # --- batches (PROTOCOL.md sections 9 and 13): many edges of this process in one payload ---
+    def _serve_group(self) -> str:
+        group = str(self.session.zid())
+        key = p.group_key(self.run, group)
+        self._group_reply = self.session.declare_publisher(group_reply_key(self.run, group),
+                                                           congestion_control=zenoh.CongestionControl.BLOCK)
+        self._keep.append(self._group_reply)
+        self._keep.append(self.session.declare_subscriber(
+            key, zenoh.handlers.Callback(self._on_batch_put, indirect=False)))
+        self._keep.append(self.session.declare_queryable(
+            key, zenoh.handlers.Callback(self._on_batch_query, indirect=False)))
+        return group
+
+    def _batch(self, payload: bytes) -> Optional[p.Batch]:
+        """Each item handled by its own agent exactly as if it had come alone."""
+        try:
+            batch = p.decode(payload, run=self.run, max_bytes=p.MAX_BULK_BYTES)
+        except ProtocolError as exc:
+            log.warning("group: dropped payload: %s: %s", type(exc).__name__, exc)
+            return None
+        if not isinstance(batch, p.Batch):
+            log.warning("group: dropped a %s (a batch was expected)", batch.KIND)
+            return None
+        replies = []
+        for item in batch.items:
+            edge = getattr(item, "edge", None)
+            hosted = self._hosted.get(edge) if isinstance(edge, str) else None
+            if hosted is None:
+                replies.append(p.Refused(run=self.run, step=item.step, edge=edge if isinstance(edge, str) else "none",
+                                         about=item.KIND, reason=p.Reason.WRONG_EDGE,
+                                         text=f"no agent for edge {edge!r} in this group"))
+                continue
+            replies.append(hosted.handle(item))
+            self._publish_state(hosted)
+        return p.Batch(run=self.run, step=batch.step, items=tuple(replies))
+
+    def _on_batch_put(self, sample: zenoh.Sample) -> None:
+        started = time.perf_counter()
+        reply = self._batch(sample.payload.to_bytes())
+        if reply is not None:
+            self._group_reply.put(reply.to_wire())
+            log.debug("batch of %d answered in %.2f ms", len(reply.items), 1e3 * (time.perf_counter() - started))
+
+    def _on_batch_query(self, query: zenoh.Query) -> None:
+        reply = self._batch(query.payload.to_bytes()) if query.payload is not None else None
+        if reply is not None:
+            query.reply(query.key_expr, reply.to_wire())
+        query.drop()
 
     def _load(self, edge: str) -> Hosted:
         state = StateFile(state_path(self.state_dir, self.run, edge))
@@ -176,10 +238,14 @@ class AgentNode:
             log.info("edge %s: resumed from %s at step %d (L = %r)", edge, state.path,
                      agent.completed_step, agent.L)
         block = zenoh.CongestionControl.BLOCK
-        return Hosted(agent, state,
-                      self.session.declare_publisher(p.reply_key(self.run, edge), congestion_control=block),
-                      self.session.declare_publisher(p.state_key(self.run, edge), congestion_control=block),
-                      threading.Lock())
+        hosted = Hosted(agent, state,
+                        self.session.declare_publisher(p.reply_key(self.run, edge), congestion_control=block),
+                        self.session.declare_publisher(p.state_key(self.run, edge), congestion_control=block),
+                        threading.Lock())
+        self._keep.append(hosted.state_pub.declare_matching_listener(
+            zenoh.handlers.Callback(hosted.on_matching, indirect=False)))
+        hosted.state_listened = hosted.state_pub.matching_status.matching
+        return hosted
 
     def _serve(self, edge: str, hosted: Hosted) -> None:
         for key in (p.configure_key(self.run, edge), p.free_key(self.run, edge), p.clamped_key(self.run, edge)):
@@ -215,8 +281,9 @@ class AgentNode:
                 self._publish_state(hosted)
 
     def _publish_state(self, hosted: Hosted) -> None:
-        # built only when someone listens (about 12 us an agent, a lot at 1,000 per process)
-        if hosted.state_pub.matching_status.matching:
+        # built only when someone listens (a matching listener keeps the flag: asking the
+        # publisher from inside a Zenoh callback costs about 0.5 ms)
+        if hosted.state_listened:
             hosted.state_pub.put(hosted.agent.state().to_wire())
 
     def _on_control(self, sample: zenoh.Sample) -> None:
@@ -239,6 +306,15 @@ class AgentNode:
         self._keep.clear()
         for hosted in self._hosted.values():
             hosted.state.close()
+
+
+def group_reply_key(run: str, group: str) -> str:
+    """Where a group publishes the batch of replies to a batch that came as a put."""
+    return f"{p.run_prefix(run)}/group/{p.check_id(group, 'group')}/reply"
+
+
+def group_reply_pattern(run: str) -> str:
+    return f"{p.run_prefix(run)}/group/*/reply"
 
 
 def held_edges(session: zenoh.Session, run: str, timeout: float = 2.0) -> set[str]:

@@ -40,6 +40,20 @@ REPORT_WAIT_S = 1.0  # how long set_L waits for the agents' own reports before a
 STATE_FIFO = 16384
 
 
+class _KeyPut:
+    """A put on a key without a declared publisher (group keys come and go)."""
+
+    def __init__(self, session: zenoh.Session, key: str):
+        self.session, self.key = session, key
+
+    def put(self, data: bytes) -> None:
+        self.session.put(self.key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def group_reply_pattern(run: str) -> str:
+    return f"{p.run_prefix(run)}/group/*/reply"
+
+
 def fingerprint(scene) -> str:
     """Identifies a scene's geometry (positions, edges, tunable set), not its L."""
     net = scene.network
@@ -48,6 +62,48 @@ def fingerprint(scene) -> str:
                 np.asarray(scene.tunable, dtype=np.int64)):
         h.update(arr.tobytes())
     return h.hexdigest()[:16]
+
+
+class GroupMembers:
+    """Which process group serves which edge (liveliness ``clnet/<run>/members/<group>/<edge>``)."""
+
+    def __init__(self, session: zenoh.Session, run: str):
+        self.run = run
+        self._lock = threading.Lock()
+        self._group_of: dict[str, str] = {}
+        self._sub = session.liveliness().declare_subscriber(
+            p.group_members_pattern(run), zenoh.handlers.Callback(self._on_token, indirect=False), history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        try:
+            _, group, edge = p.parse_group_member_token(str(sample.key_expr))
+        except ProtocolError:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._group_of[edge] = group
+            elif self._group_of.get(edge) == group:
+                del self._group_of[edge]
+
+    def split(self, edges: list[str]) -> tuple[dict[str, list[str]], list[str]]:
+        """(group -> its edges, for groups of two or more) and the edges to address alone."""
+        with self._lock:
+            groups: dict[str, list[str]] = {}
+            for edge in edges:
+                groups.setdefault(self._group_of.get(edge, ""), []).append(edge)
+        alone = groups.pop("", [])
+        for group in [g for g, members in groups.items() if len(members) < 2]:
+            alone += groups.pop(group)
+        return groups, alone
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def decode_replies(payload: bytes, run: str) -> list[p.Message]:
+    """Replies from a per-edge ``reply`` payload or a group's reply batch (items unpacked)."""
+    msg = p.decode(payload, run=run, max_bytes=p.MAX_BULK_BYTES)
+    return list(msg.items) if isinstance(msg, p.Batch) else [msg]
 
 
 class PhysicsServer:
@@ -71,12 +127,13 @@ class PhysicsServer:
         block = zenoh.CongestionControl.BLOCK
         self._pub = {(i, ch): session.declare_publisher(p.edge_key(self.run, i, ch), congestion_control=block)
                      for i in self.ids for ch in ("free", "clamped")}
+        self.groups = GroupMembers(session, self.run)
 
     # --- lifecycle --------------------------------------------------------------------------
     def start(self) -> None:
-        for i in self.ids:
+        for key in [p.reply_key(self.run, i) for i in self.ids] + [group_reply_pattern(self.run)]:
             self._keep.append(self.session.declare_subscriber(
-                p.reply_key(self.run, i), zenoh.handlers.Callback(self._on_reply, indirect=False)))
+                key, zenoh.handlers.Callback(self._on_reply, indirect=False)))
         self._keep.append(self.session.declare_queryable(
             f"{p.run_prefix(self.run)}/physics/*", zenoh.handlers.Callback(self._on_query, indirect=False)))
         self._recover_from_agents()
@@ -98,6 +155,7 @@ class PhysicsServer:
         for item in reversed(self._keep):
             item.undeclare()
         self._keep.clear()
+        self.groups.close()
 
     # --- callbacks (zenoh threads: quick) -----------------------------------------------------
     def _on_query(self, query: zenoh.Query) -> None:
@@ -109,13 +167,15 @@ class PhysicsServer:
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
         try:
-            msg = p.decode(sample.payload.to_bytes(), run=self.run)
+            replies = decode_replies(sample.payload.to_bytes(), self.run)
         except ProtocolError as exc:
             log.warning("dropped reply payload on %s: %s", sample.key_expr, exc)
             return
-        if isinstance(msg, (p.Actuated, p.Configured)):
+        reports = [(m.edge, m.step, m.L) for m in replies if isinstance(m, (p.Actuated, p.Configured))]
+        if reports:
             with self._cond:
-                self._reported[msg.edge] = (msg.step, msg.L)
+                for edge, step, L in reports:
+                    self._reported[edge] = (step, L)
                 self._cond.notify_all()
 
     def _on_control(self, sample: zenoh.Sample, stop: threading.Event) -> None:
@@ -195,14 +255,19 @@ class PhysicsServer:
             self._last = (payload, answer, sent)
         return answer
 
-    def _deliver(self, req: p.RelaxRequest, state: State) -> list[tuple[zenoh.Publisher, bytes]]:
+    def _deliver(self, req: p.RelaxRequest, state: State) -> list[tuple[Any, bytes]]:
+        """Each edge's length: one batch per process group serving many edges, else alone."""
         cls = p.FreeLength if req.phase == "free" else p.ClampedLength
-        sent = []
-        for e, i in zip(self.tunable, self.ids):
-            data = cls(run=self.run, step=req.step, task=req.task, edge=i, s=float(state.s_measured[e])).to_wire()
-            pub = self._pub[(i, req.phase)]
-            pub.put(data)
-            sent.append((pub, data))
+        msgs = {i: cls(run=self.run, step=req.step, task=req.task, edge=i, s=float(state.s_measured[e]))
+                for e, i in zip(self.tunable, self.ids)}
+        groups, alone = self.groups.split(self.ids)
+        sent: list[tuple[Any, bytes]] = []
+        for group, members in groups.items():
+            batch = p.Batch(run=self.run, step=req.step, items=tuple(msgs[i] for i in members))
+            sent.append((_KeyPut(self.session, p.group_key(self.run, group)), batch.to_wire()))
+        sent += [(self._pub[(i, req.phase)], msgs[i].to_wire()) for i in alone]
+        for target, data in sent:
+            target.put(data)
         return sent
 
     def _remember(self, state: State) -> int:

@@ -31,7 +31,7 @@ from edge_agent.errors import ProtocolError
 from physics_server import wire
 from physics_server.errors import PhysicsError
 from physics_server.measure import SignalAccuracy
-from physics_server.server import fingerprint
+from physics_server.server import decode_replies, fingerprint, group_reply_pattern
 
 from .inproc import RunResult, StepRecord, TrainConfig, Trainer, TrainingError
 
@@ -125,26 +125,30 @@ class BusTransport:
         block = zenoh.CongestionControl.BLOCK
         self._pubs = {(e, ch): session.declare_publisher(p.edge_key(run, e, ch), congestion_control=block)
                       for e in edges for ch in ("configure", "free", "clamped")}
-        self._subs = [session.declare_subscriber(p.reply_key(run, e),
-                                                 zenoh.handlers.Callback(self._on_reply, indirect=False))
-                      for e in edges]
+        keys = [p.reply_key(run, e) for e in edges] + [group_reply_pattern(run)]
+        self._subs = [session.declare_subscriber(key, zenoh.handlers.Callback(self._on_reply, indirect=False))
+                      for key in keys]
         presence.on_agent_up(self._on_agent_up)
         self.messages_in = 0
         self.messages_out = 0
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
         try:
-            msg = p.decode(sample.payload.to_bytes(), run=self.run)
+            replies = decode_replies(sample.payload.to_bytes(), self.run)
         except ProtocolError as exc:
             log.warning("dropped reply payload on %s: %s: %s", sample.key_expr, type(exc).__name__, exc)
             return
         with self.cond:
             self.messages_in += 1
             tally = self._tally
-            if tally is not None and tally.add(msg):
+            counted = False
+            for msg in replies:
+                if tally is not None and tally.add(msg):
+                    counted = True
+                elif tally is None or msg.step >= tally.step:
+                    self._inbox.append(msg)  # may belong to the next round (delivered before it began)
+            if counted:
                 self.cond.notify_all()
-            elif tally is None or msg.step >= tally.step:
-                self._inbox.append(msg)  # may belong to the next round (delivered before it began)
 
     def _on_agent_up(self, edge: str) -> None:
         with self.cond:
@@ -170,20 +174,24 @@ class BusTransport:
             for msg in messages:
                 self._send(msg)
         try:
-            self._wait(tally)
+            self._wait(tally, len(messages))
         finally:
             with self.cond:
                 self._tally = None
         return [tally.replies.get(m.edge) or tally.refusals[m.edge] for m in messages]  # type: ignore[attr-defined]
 
-    def _wait(self, tally: p.ReplyTally) -> None:
+    def _wait(self, tally: p.ReplyTally, size: int) -> None:
         deadline = time.monotonic() + self.timeout_s
         next_retry = time.monotonic() + self.retry_s
+
+        def complete() -> bool:  # O(1): tally.complete sorts the missing edges on every call
+            return len(tally.replies) + len(tally.refusals) >= size
+
         while True:
             with self.cond:
-                self.cond.wait_for(lambda: tally.complete or bool(self._wake),
+                self.cond.wait_for(lambda: complete() or bool(self._wake),
                                    timeout=max(0.0, min(deadline, next_retry) - time.monotonic()))
-                if tally.complete:
+                if complete():
                     return
                 again, self._wake = set(self._wake), set()
                 missing = tally.missing
