@@ -12,7 +12,9 @@ import numpy as np
 from supervisor.pytest_plugin import inproc_summary
 
 
-CASES = [("symmetry-sim", dict(seed=1, steps=10), 1), ("nonlinear-39", dict(seed=3, steps=6), 4)]
+# (scene, options, agents per process): 1 = per-edge messages; more = batches per process
+CASES = [("symmetry-sim", dict(seed=1, steps=10), 1), ("symmetry-sim", dict(seed=7, steps=6), 5),
+         ("nonlinear-39", dict(seed=3, steps=6), 4)]
 
 
 def test_bus_runs_learn_the_same_L_as_in_process(clnet_run):
