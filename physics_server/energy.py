@@ -277,11 +277,6 @@ class _Pattern:
                         indptr.astype(np.int32), int(kept.sum()), size)
 
 
-def _block_dofs(groups: np.ndarray, d: int) -> np.ndarray:
-    """(G, m*d) flat DOF indices of each group of m nodes, node-major then axis."""
-    return (groups[:, :, None] * d + np.arange(d)).reshape(len(groups), -1)
-
-
 def fmax(g: np.ndarray, free_mask: np.ndarray) -> float:
     """ASE's convergence measure: the largest per-node norm of the force on the free DOFs.
 
