@@ -5,8 +5,8 @@
 For each case the same training runs in process (supervisor.inproc) and over Zenoh (a
 router, the physics server, the agents and the supervisor as separate processes on
 127.0.0.1): per-step wall time is the gap between consecutive step records (median over
-the run), the overhead is bus minus in process. Agents: one per process up to 59, many
-per process at 1,000 (two processes). Memory: resident set of the agent processes once
+the run), the overhead is bus minus in process. Agents: one per process up to 59 (and 59 in two
+processes, batched), many per process at 1,000 (two processes, batched). Memory: resident set of the agent processes once
 the roster is complete. Also the wall time of `clnet train symmetry-sim --transport
 zenoh --steps 10` (everything: imports, start-up, 10 steps, shutdown).
 Not a test: numbers depend on the machine (2 shared cores here); compare within one run.
@@ -32,6 +32,7 @@ from supervisor.pytest_plugin import inproc_summary
 CASES = {  # name: (scene, size, seed, steps, agents per process)
     "symmetry": ("symmetry-sim", None, 1, 10, 1),
     "random59": ("random", 52, 5, 10, 1),        # 59 edges, every one tunable
+    "random59x2": ("random", 52, 5, 10, 30),     # the same, two processes (batches)
     "random1000": ("random", 985, 1, 6, 500),    # 1,000 edges, every one tunable
 }
 
@@ -87,8 +88,9 @@ def bus_case(name: str) -> dict:
         "roster_ready_s": roster_s, "total_wall_s": total_s,
         "agent_rss_mb_per_process": statistics.median(agent_mb),
         "rss_mb_per_agent": sum(agent_mb) / n,
-        # per step: free + free_ack + clamped + actuated + 2 state publications per edge, 4 queries (8 messages)
-        "messages_per_step": 6 * n + 8,
+        # per step and phase: a length and a reply per edge (alone) or per process (batched);
+        # 3 queries (relax free, relax clamped, alignment) = 6 messages; states only if listened
+        "messages_per_step": 4 * (n if per == 1 else len(agents)) + 6,
         "replies_counted": summary["bus"]["messages_in"],
         "same_L_as_inproc": max(abs(a - b) for a, b in zip(summary["L_final"],
                                                            inproc_summary(scene, seed=seed, steps=steps,
