@@ -47,9 +47,9 @@ def fire_dt(out: Path) -> None:
     iters = list(range(1, 400, 4))
     for m in (0.5, 1.0, 2.0, 5.0, 20.0):
         xs, ys = trace(case.network, case.hold, case.x0, "fire", iters, dt=m * limit / 10, dt_max=m * limit)
-        curves[f"FIRE dt_max = {m:g} x stable limit"] = (xs, ys)
+        curves[f"FIRE dt_max = {m:g} x automatic"] = (xs, ys)
     xs, ys = trace(case.network, case.hold, case.x0, "fire", iters, dt=20 * limit, dt_max=20 * limit)
-    curves["FIRE dt = dt_max = 20 x limit (no ramp)"] = (xs, ys)
+    curves["FIRE dt = dt_max = 20 x automatic (no ramp)"] = (xs, ys)
     bench_plots.series(curves, out / "stability-fire-dt", "symmetry-sim: FIRE against its time step",
                        "iterations", "fmax", logy=True)
 

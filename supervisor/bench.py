@@ -102,7 +102,7 @@ def settings_for(case: Case, solver: str) -> list[Setting]:
                 Setting("newton", "newton max_step=0.1", {"max_step": 0.1 * case.scale})]
     if solver == "fire":
         base = stable_dt(case)
-        out = [Setting("fire", f"fire dt_max={m:g}x stable", {"dt_max": m * base, "dt": m * base / 10})
+        out = [Setting("fire", f"fire dt_max={m:g}x auto", {"dt_max": m * base, "dt": m * base / 10})
                for m in (0.5, 1.0, 2.0)]
         return out + [Setting("fire", "fire dt=0.1 dt_max=1 (ASE's)", {"dt": 0.1, "dt_max": 1.0})]
     if solver == "lbfgs":
@@ -111,7 +111,8 @@ def settings_for(case: Case, solver: str) -> list[Setting]:
 
 
 def stable_dt(case: Case) -> float:
-    """FIRE's automatic dt_max on this case (its stability limit for the stiffest mode)."""
+    """FIRE's automatic dt_max on this case (a share of the semi-implicit Euler stability
+    limit of the stiffest mode, from the Gershgorin bound at the start)."""
     return float(_fire._stable_dt(make_problem(case.network, case.hold, case.x0, None)))
 
 

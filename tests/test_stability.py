@@ -25,7 +25,7 @@ def _kinds(findings):
 
 def test_fire_time_step_past_the_stability_limit_is_reported_and_auto_dt_is_the_fallback():
     case = bench.make_case(load_scene("symmetry-sim", seed=1))
-    limit = bench.stable_dt(case)             # 2 / sqrt(Gershgorin bound): semi-implicit Euler's limit
+    limit = bench.stable_dt(case)             # FIRE's automatic dt_max (below the Euler limit)
     big = relax(case.network, case.hold, x0=case.x0, method="fire", ftol=1e-8, dt=20 * limit,
                 dt_max=20 * limit)
     assert not big.success
