@@ -164,11 +164,14 @@ def _charts(record: RunRecord, scene, summary: dict) -> None:
 
 
 def _print(summary: dict, as_json: bool) -> None:
-    tasks = ", ".join(f"{t} {summary['error_initial'].get(t, float('nan')):.3g} -> {e:.3g}"
-                      for t, e in summary["error_final"].items())
-    print(f"{summary['scene']}: {summary['steps']} steps, halted: {summary['halted']} "
-          f"({summary['halt_message']})")
-    print(f"  error {tasks}; cost {summary['cost_initial']:.3g} -> {summary['cost_final']:.3g}")
+    # trials run one after another, each with its own task: one line each
+    for run in summary.get("trials") or [summary]:
+        tasks = ", ".join(f"{t} {run['error_initial'].get(t, float('nan')):.3g} -> {e:.3g}"
+                          for t, e in run["error_final"].items())
+        alpha = f" alpha {run['alpha']:g}," if "trials" in summary else ""
+        print(f"{summary['scene']}:{alpha} {run['steps']} steps, halted: {run['halted']} "
+              f"({run['halt_message']})")
+        print(f"  error {tasks}; cost {run['cost_initial']:.3g} -> {run['cost_final']:.3g}")
     if summary.get("signal_accuracy"):
         acc = summary["signal_accuracy"]
         print(f"  relaxation ftol {acc['ftol']:.1e}: learning signal error ~{acc['abs_error']:.1e} "
