@@ -54,14 +54,15 @@ class Stack:
         self._files: list[IO] = []
 
     # --- starting ---------------------------------------------------------------------------
-    def _spawn(self, name: str, argv: Sequence[str], stdout=None, show: bool = False) -> subprocess.Popen:
+    def _spawn(self, name: str, argv: Sequence[str], stdout=None, show: bool = False,
+               wrapper: Sequence[str] = ()) -> subprocess.Popen:
         if name in self.procs and self.procs[name].poll() is None:
             raise LaunchError(f"{name} is already running (pid {self.procs[name].pid})")
         log = None if self.inherit_logs or show else open(self.log_dir / f"{name}.log", "ab")
         if log is not None:
             self._files.append(log)
         with _interrupts_deferred():  # a Ctrl-C between fork and bookkeeping would orphan the child
-            proc = subprocess.Popen([self.python, *argv], stdout=stdout if stdout is not None else log,
+            proc = subprocess.Popen([*wrapper, self.python, *argv], stdout=stdout if stdout is not None else log,
                                     stderr=log, stdin=subprocess.DEVNULL, start_new_session=True,
                                     cwd=os.getcwd())
             self.procs[name] = proc
@@ -108,11 +109,14 @@ class Stack:
         return out
 
     def start_agent(self, edges: Sequence[str], config: Optional[str] = None,
-                    extra: Sequence[str] = (), name: Optional[str] = None) -> subprocess.Popen:
+                    extra: Sequence[str] = (), name: Optional[str] = None,
+                    wrapper: Sequence[str] = ()) -> subprocess.Popen:
+        """``wrapper``: a command prefix, e.g. ``ip netns exec NS`` (it must exec, keeping the pid)."""
         which = ["--edge", edges[0]] if len(edges) == 1 else ["--edges", ",".join(edges)]
         argv = ["-m", "edge_agent", *which, "--run", self.run, "--state-dir", str(self.state_dir),
                 "--log-level", self.log_level]
-        return self._spawn(name or agent_name(edges), argv + self.connect_args(config) + list(extra))
+        return self._spawn(name or agent_name(edges), argv + self.connect_args(config) + list(extra),
+                           wrapper=wrapper)
 
     def start_supervisor(self, train_argv: Sequence[str], config: Optional[str] = None,
                          extra: Sequence[str] = (), stdout=None, show: bool = False) -> subprocess.Popen:

@@ -22,6 +22,7 @@ def test_bus_runs_learn_the_same_L_as_in_process(clnet_run):
     for scene, opts, run in runs:
         result = run.wait()
         ref = inproc_summary(scene, **opts)
+        assert ref["steps"] > 0, ref["halt_message"]  # a reference that trained, or the test proves nothing
         assert result.summary is not None, result.stdout
         assert result.summary["halted"] == ref["halted"], result.summary["halt_message"]
         assert result.summary["steps"] == ref["steps"]
