@@ -17,7 +17,7 @@ from edge_agent import protocol as p
 from edge_agent.zenoh_config import zenoh_config
 from supervisor.launcher import Stack, free_port
 
-pytestmark = [pytest.mark.netns,
+pytestmark = [pytest.mark.netns, pytest.mark.slow,
               pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None, reason="needs root and ip netns")]
 
 
@@ -69,6 +69,7 @@ def test_agent_in_a_namespace_cut_off_mid_run_is_named_by_the_timeout(namespace,
             assert reached.wait(60), stack.log("supervisor")
             ip("link", "set", host_if, "down")  # the agent of edge 4 is cut off
             out, _ = sup.communicate(timeout=120)
+        stack.kill("agent-4")  # cut off: it cannot hear the Halt, and a clean close would wait for the link
     summary = json.loads(out.decode().strip().splitlines()[-1])
     assert sup.returncode == 1
     assert "edge(s) 4" in summary["halt_message"] and "timed out" in summary["halt_message"]
