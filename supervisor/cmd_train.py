@@ -11,7 +11,6 @@ updates-zero, step-limit, diverged), 1 when a step failed, 2 for bad arguments.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import sys
 import time
@@ -181,9 +180,5 @@ def _print(summary: dict, as_json: bool) -> None:
 
 
 def _run_zenoh(args: argparse.Namespace) -> int:
-    if importlib.util.find_spec("supervisor.launcher") is None:
-        print("clnet train: --transport zenoh needs supervisor.launcher, which is not built yet; "
-              "use --transport inproc", file=sys.stderr)
-        return 2
     from . import launcher
     return int(launcher.run_training(args) or 0)

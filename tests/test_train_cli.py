@@ -1,5 +1,4 @@
 """`clnet train`: the JSON contract, the run record, the transports, bad input."""
-import importlib.util
 import json
 
 import pytest
@@ -105,10 +104,3 @@ def test_progress_goes_to_stderr(capsys):
 def test_bad_arguments_exit_2_with_a_clear_message(capsys, argv, needle):
     code, _, err = run_cli(capsys, *argv)
     assert code == 2 and needle in err
-
-
-def test_zenoh_transport_without_launcher(capsys):
-    if importlib.util.find_spec("supervisor.launcher") is not None:
-        pytest.skip("the bus launcher exists: tested with the bus runtime")
-    code, _, err = run_cli(capsys, "motion-divider", "--transport", "zenoh")
-    assert code == 2 and "launcher" in err
