@@ -43,7 +43,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, default=30.0,
-                        help="seconds a barrier (or a physics request) may take before the run fails")
+                        help="seconds a barrier may take before the run fails (naming the silent edges)")
+    parser.add_argument("--physics-timeout", type=float, default=300.0,
+                        help="seconds a physics request (a relaxation) may take, restarts included")
     parser.add_argument("--retry", type=float, default=2.0,
                         help="seconds after which silent edges get the same request again")
     parser.add_argument("--start-timeout", type=float, default=60.0,
@@ -101,7 +103,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
             physics = bus.RemotePhysics(session, args.run, scene, presence, solver=first.solver, ftol=first.ftol,
                                         noise=first.noise, seed=first.seed, L=L,
                                         task_sets=sorted({c.task_set or scene.default_task_set for c in configs}),
-                                        timeout_s=max(args.timeout, 10.0))
+                                        timeout_s=args.physics_timeout)
             transport = bus.BusTransport(session, args.run, ids, presence, args.timeout, args.retry)
             results = bus.run_configs_bus(physics, transport, scene, configs, args.run, on_step, tasks)
         except (TrainingError, bus.RemotePhysicsError) as exc:
