@@ -164,6 +164,7 @@ def _register(kind: str, phase: str) -> Callable[[type[M]], type[M]]:
         names = {f.name for f in fields(cls)}
         assert names == set(cls.SPEC) | {"run", "step"}, f"{cls.__name__}: SPEC does not match fields"
         KINDS[kind] = cls
+        cls._CHECKS = (("run", _ident), ("step", _count)) + tuple(cls.SPEC.items())
         return cls
 
     return wrap
@@ -180,6 +181,8 @@ class Message:
     KIND: ClassVar[str] = ""
     PHASE: ClassVar[str] = ""
     SPEC: ClassVar[dict[str, Validator]] = {}
+    # (field, validator) pairs: the header here, the header plus SPEC once _register has run
+    _CHECKS: ClassVar[tuple] = (("run", _ident), ("step", _count))
 
     run: str
     step: int
@@ -188,7 +191,7 @@ class Message:
         # Validators are pure: run them with a blank path (the hot path builds no strings)
         # and, only when one refuses, again with the field's path for the message.
         setattr_ = object.__setattr__
-        for name, check in self._checks():
+        for name, check in self._CHECKS:
             value = getattr(self, name)
             try:
                 checked = check("", value)
@@ -197,14 +200,6 @@ class Message:
                 raise  # a validator that passes on the second call is a bug: keep its first error
             if checked is not value:
                 setattr_(self, name, checked)
-
-    @classmethod
-    def _checks(cls) -> tuple:
-        checks = cls.__dict__.get("_CHECKS")
-        if checks is None:
-            checks = (("run", _ident), ("step", _count)) + tuple(cls.SPEC.items())
-            cls._CHECKS = checks
-        return checks
 
     def to_map(self) -> dict:
         """The message as a msgpack-ready map (string keys, primitive values)."""
