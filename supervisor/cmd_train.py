@@ -129,7 +129,11 @@ def _task_filter(scene, task: Optional[str]):
 
 def summarise(scene_name: str, results: list[RunResult], trials: bool) -> dict:
     """One summary; for trials the first trial's start, the last one's end and each trial."""
+    from .stability import diagnose
     parts = [r.summary(scene_name) for r in results]
+    for part, result in zip(parts, results):
+        # what went wrong, named (quantisation stall, overshoot, spikes, a buckled edge ...)
+        part["findings"] = [f.as_dict() for f in diagnose(result)]
     if not trials:
         return parts[0]
     first, last = parts[0], parts[-1]
@@ -138,6 +142,7 @@ def summarise(scene_name: str, results: list[RunResult], trials: bool) -> dict:
                task_set=[p["task_set"] for p in parts],
                error_initial=first["error_initial"], cost_initial=first["cost_initial"],
                L_initial=first["L_initial"], trials=parts,
+               findings=[f for p in parts for f in p["findings"]],
                halted="failed" if any(p["halted"] == "failed" for p in parts) else last["halted"])
     return out
 
@@ -171,6 +176,8 @@ def _print(summary: dict, as_json: bool) -> None:
         print(f"{summary['scene']}:{alpha} {run['steps']} steps, halted: {run['halted']} "
               f"({run['halt_message']})")
         print(f"  error {tasks}; cost {run['cost_initial']:.3g} -> {run['cost_final']:.3g}")
+        for finding in run.get("findings", ()):
+            print(f"  finding: {finding['kind']}: {finding['message']}")
     if summary.get("signal_accuracy"):
         acc = summary["signal_accuracy"]
         print(f"  relaxation ftol {acc['ftol']:.1e}: learning signal error ~{acc['abs_error']:.1e} "

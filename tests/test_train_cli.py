@@ -104,3 +104,18 @@ def test_progress_goes_to_stderr(capsys):
 def test_bad_arguments_exit_2_with_a_clear_message(capsys, argv, needle):
     code, _, err = run_cli(capsys, *argv)
     assert code == 2 and needle in err
+
+
+def test_a_quantisation_stall_is_named_in_the_summary(capsys):
+    """alpha so small that every request is under half a 0.079 cm turn: nothing moves, and
+    the run says why (the same case with continuous turnbuckles reports no stall)."""
+    code, out, _ = run_cli(capsys, "symmetry", "--seed", "1", "--alpha", "0.005", "--steps", "6",
+                           "--no-alignment", "--json")
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert code == 0 and summary["halted"] == "updates-zero"
+    assert "quantisation-stall" in {f["kind"] for f in summary["findings"]}
+    assert "finding: quantisation-stall" in out
+    code, out, _ = run_cli(capsys, "symmetry", "--seed", "1", "--alpha", "0.005", "--steps", "6",
+                           "--no-alignment", "--no-quantize", "--json")
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert "quantisation-stall" not in {f["kind"] for f in summary["findings"]}
