@@ -118,6 +118,14 @@ class Stack:
         return self._spawn(name or agent_name(edges), argv + self.connect_args(config) + list(extra),
                            wrapper=wrapper)
 
+    def start_agent_mode(self, mode: str, name: str = "agents", config: Optional[str] = None) -> subprocess.Popen:
+        """An agent process that finds its edges itself: ``--all-of-run`` or ``--any-free-edge``."""
+        if mode not in ("--all-of-run", "--any-free-edge"):
+            raise LaunchError(f"agent mode must be --all-of-run or --any-free-edge, got {mode!r}")
+        argv = ["-m", "edge_agent", mode, "--run", self.run, "--state-dir", str(self.state_dir),
+                "--log-level", self.log_level]
+        return self._spawn(name, argv + self.connect_args(config))
+
     def start_supervisor(self, train_argv: Sequence[str], config: Optional[str] = None,
                          extra: Sequence[str] = (), stdout=None, show: bool = False) -> subprocess.Popen:
         """``show``: its stderr (progress, errors) is this process's stderr."""
