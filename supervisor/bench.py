@@ -321,7 +321,7 @@ def ase_fire(case: Case, fmax: float, steps: int) -> Optional[dict]:
     x = atoms.positions[:, :d].copy()
     _, g = energy.value_and_gradient(x)
     return {"wall_s": wall, "steps": int(opt.nsteps), "converged": converged,
-            "fmax": problem.fmax(np.where(held, 0.0, g)), "x": x}
+            "fmax": problem.fmax(np.where(held, 0.0, g)), "energy": float(energy.value(x)), "x": x}
 
 
 def scipy_default(case: Case, method: str) -> dict:

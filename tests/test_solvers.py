@@ -231,14 +231,11 @@ def test_single_held_coordinate():
 
 def test_fire_needs_no_more_steps_than_ase():
     pytest.importorskip("ase")
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    from ase_peer import ase_fire
+    from supervisor.bench import Case, ase_fire
     for seed in (0, 1):
         net = random_network(300, seed)
         ours = relax(net, None, method="fire", ftol=1e-6, certify=False)
-        theirs = ase_fire(net, 1e-6)
+        theirs = ase_fire(Case("random", net, Hold.frame(net), net.positions, 1.0, ""), 1e-6, 100_000)
         assert ours.success and theirs["converged"]
         assert ours.nit <= theirs["steps"]
 
