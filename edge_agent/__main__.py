@@ -45,10 +45,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     import zenoh
 
     from edge_agent import node  # late: --help stays fast
+    from edge_agent.protocol import check_id
     try:
-        conf = config_from_args(args)
+        check_id(args.run, "--run")
         edges = [args.edge] if args.edge else (args.edges.split(",") if args.edges else None)
-    except ConfigError as exc:
+        for edge in edges or ():
+            check_id(edge, "edge")
+        conf = config_from_args(args)
+    except (ConfigError, ProtocolError) as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()

@@ -40,10 +40,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from physics_server import server
     from physics_server.errors import SceneError
     from physics_server.scenes import load_scene
+    from edge_agent.errors import ProtocolError
+    from edge_agent.protocol import check_id
     try:
+        check_id(args.run, "--run")
         conf = config_from_args(args)
         scene = load_scene(args.scene, size=args.size, seed=args.seed)
-    except (ConfigError, SceneError) as exc:
+    except (ConfigError, SceneError, ProtocolError) as exc:
         print(f"physics_server: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()

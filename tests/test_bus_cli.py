@@ -84,3 +84,13 @@ def test_a_state_file_of_another_run_or_edge_is_refused(tmp_path):
     StateFile(path).save(configured(run="other").snapshot())
     with pytest.raises(AgentStateError, match="other"):
         load_agent("r", "3", StateFile(path))
+
+
+@pytest.mark.parametrize("argv", [["edge_agent", "--edge", "a/b", "--run", "r"],
+                                  ["edge_agent", "--edge", "1", "--run", "bad run"],
+                                  ["physics_server", "--scene", "symmetry-sim", "--run", "x*"],
+                                  ["supervisor", "symmetry-sim", "--run", "a/b"]])
+def test_a_bad_id_is_named_before_any_connection(argv):
+    out = subprocess.run([sys.executable, "-m", *argv, "--connect", "tcp/127.0.0.1:1"], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 2 and "is not 1-64 characters" in out.stderr
