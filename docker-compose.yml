@@ -3,8 +3,8 @@
 #
 #   docker compose up --scale agents=5        # symmetry-sim has 5 tunable edges
 #
-# The image is this package installed (e.g. FROM python:3.11-slim; COPY . /clnet;
-# RUN pip install /clnet); set CLNET_IMAGE to its name. Each agents replica holds one
+# The image is this package installed (Dockerfile beside this file: `docker compose build`
+# makes it; CLNET_IMAGE names another). Each agents replica holds one
 # edge nobody holds yet (--any-free-edge); for a large network give one replica many
 # edges instead (--all-of-run, or --edges 0,1,2,...). Authentication and TLS: mount a
 # Zenoh json5 file and pass --config (docs/SECURITY.md). tests/test_compose.py checks that
@@ -12,12 +12,14 @@
 
 x-clnet: &clnet
   image: ${CLNET_IMAGE:-clnet:latest}
+  build: .
   restart: on-failure
   depends_on: [router]
 
 services:
   router:
     image: ${CLNET_IMAGE:-clnet:latest}
+    build: .
     command: ["python", "-m", "supervisor.router", "--listen", "tcp/0.0.0.0:7447"]
     ports: ["7447:7447"]
 

@@ -22,7 +22,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scene", required=True, help="scene name (see `clnet scene list`) or scene file")
     parser.add_argument("--run", required=True, help="run id (the key namespace clnet/<run>/...)")
     parser.add_argument("--size", type=int, help="size of a generated scene (random)")
-    parser.add_argument("--seed", type=int, help="seed of a generated scene (as given to the supervisor)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of a generated scene and of the initial L (as given to the supervisor; default 0)")
     parser.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
     add_zenoh_arguments(parser)
     return parser

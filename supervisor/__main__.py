@@ -20,25 +20,7 @@ from typing import Optional, Sequence
 
 from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
-
-def add_train_arguments(parser: argparse.ArgumentParser) -> None:
-    """The training options of `clnet train` (the same names and meanings)."""
-    parser.add_argument("scene", help="scene name (see `clnet scene list`) or scene file")
-    parser.add_argument("--task", help="task set to train (e.g. one-output), or one task of the default set")
-    parser.add_argument("--alpha", type=float, help="learning rate alpha (scene default)")
-    parser.add_argument("--eta", type=float, help="nudge eta in (0, 1] (scene default)")
-    parser.add_argument("--steps", type=int, help="step limit (scene default)")
-    parser.add_argument("--seed", type=int, help="seed of the initial L draw and of the sensor noise")
-    parser.add_argument("--variant", help="initial-L variant of the scene (e.g. buckle)")
-    parser.add_argument("--noise", help="sensor noise sigma in scene length units, or 'lab' (default: off)")
-    parser.add_argument("--no-quantize", action="store_true", help="continuous turnbuckles")
-    parser.add_argument("--error-threshold", type=float, help="halt when every task's error is below")
-    parser.add_argument("--trials", action="store_true", help="run the scene's trials in sequence, L kept")
-    parser.add_argument("--solver", default="auto", help="relaxation method (auto, linear, newton, fire, lbfgs)")
-    parser.add_argument("--ftol", type=float, help="starting fmax tolerance (calibrated per run)")
-    parser.add_argument("--out", metavar="DIR", help="write the run record (steps.jsonl, summary.json)")
-    parser.add_argument("--size", type=int, help="size of a generated scene (random)")
-    parser.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
+from .cmd_train import add_train_arguments
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:

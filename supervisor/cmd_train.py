@@ -23,6 +23,14 @@ from .record import RunRecord, dumps
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a scene (coupled learning)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_train_arguments(p)
+    p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc")
+    p.set_defaults(run=run)
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    """The training options, shared by `clnet train` and the bus supervisor (`python -m
+    supervisor`), so that both mean the same by every name and default."""
     p.add_argument("scene", help="scene name (see `clnet scene list`) or scene file")
     p.add_argument("--task", help="task set to train (e.g. one-output), or one task of the default set")
     p.add_argument("--alpha", type=float, help="learning rate alpha (scene default)")
@@ -40,11 +48,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--ftol", type=float, help="starting fmax tolerance (calibrated per run)")
     p.add_argument("--no-alignment", action="store_true",
                    help="skip the per-step adjoint solve for the alignment cosine (large networks)")
-    p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc")
     p.add_argument("--out", metavar="DIR", help="write the run record (steps.jsonl, summary.json, charts)")
     p.add_argument("--size", type=int, help="size of a generated scene (random)")
     p.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
-    p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:

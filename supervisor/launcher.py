@@ -217,7 +217,7 @@ def train_argv(args: argparse.Namespace) -> list[str]:
         value = getattr(args, name, None)
         if value is not None:
             argv += [f"--{name.replace('_', '-')}", str(value)]
-    for flag in ("no_quantize", "trials", "json"):
+    for flag in ("no_quantize", "trials", "no_alignment", "json"):
         if getattr(args, flag, False):
             argv.append(f"--{flag.replace('_', '-')}")
     return argv

@@ -57,3 +57,15 @@ def test_agents_service_scales_to_the_scene_roster(services):
 def test_a_wrong_option_would_be_caught():
     with pytest.raises(SystemExit):
         agent_parser().parse_args(["--edge", "0"])  # --run is required
+
+
+def test_every_service_builds_from_the_dockerfile_that_installs_the_package(services):
+    root = COMPOSE.parent
+    for name, svc in services.items():
+        assert (root / svc["build"] / "Dockerfile").is_file(), name
+    lines = [ln.split() for ln in (root / "Dockerfile").read_text().splitlines() if ln and not ln.startswith("#")]
+    copied = {ln[1] for ln in lines if ln[0] == "COPY"}
+    assert {"pyproject.toml", "physics_server", "edge_agent", "supervisor"} <= copied
+    assert any(ln[0] == "RUN" and "pip" in ln and "install" in ln for ln in lines)
+    # what the services run is what the package provides
+    assert all((root / module.split(".")[0]).is_dir() for module in PARSERS)
