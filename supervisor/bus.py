@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from types import SimpleNamespace
 from typing import Any, Callable, Optional, Sequence
 
@@ -33,7 +33,7 @@ from physics_server.errors import PhysicsError
 from physics_server.measure import SignalAccuracy
 from physics_server.server import decode_replies, fingerprint, group_reply_pattern
 
-from .inproc import RunResult, StepRecord, TrainConfig, Trainer, TrainingError
+from .inproc import RunResult, StepRecord, TrainConfig, Trainer, TrainingError, run_trials
 
 log = logging.getLogger("clnet.supervisor")
 
@@ -425,17 +425,11 @@ def run_configs_bus(physics: RemotePhysics, transport: BusTransport, scene, conf
                     run: str, on_step: Optional[Callable[[StepRecord], None]] = None,
                     tasks: Optional[Sequence] = None) -> list[RunResult]:
     """``inproc.run_configs`` with the bus ports: trials in turn, L kept, steps running on."""
-    results, step = [], 1
-    for cfg in configs:
-        cfg = replace(cfg, run=run)
-        trainer = Trainer(physics, transport, tasks or scene.tasks(cfg.task_set), cfg, first_step=step)
-        physics.step_source = lambda t=trainer: t.machine.step
-        result = trainer.run(on_step)
-        results.append(result)
-        if result.failure is not None:
-            break
-        step = trainer.machine.step + 1
-    return results
+
+    def hook(trainer: Trainer) -> None:
+        physics.step_source = lambda: trainer.machine.step
+
+    return run_trials(physics, transport, scene, configs, run, on_step, tasks, on_trainer=hook)
 
 
 def publish_halt(session: zenoh.Session, run: str, step: int, reason: str) -> None:

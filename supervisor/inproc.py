@@ -385,10 +385,21 @@ def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[floa
         transport: Transport = InProcTransport(make_agents(first.run, physics.tunable))
     else:
         transport = transport_factory(first.run, physics.tunable)
+    return run_trials(physics, transport, scene, configs, first.run, on_step, tasks)
+
+
+def run_trials(physics, transport: Transport, scene, configs: Sequence[TrainConfig], run: str,
+               on_step: Optional[Callable[[StepRecord], None]] = None, tasks: Optional[Sequence] = None,
+               on_trainer: Optional[Callable[["Trainer"], None]] = None) -> list[RunResult]:
+    """The trials in turn over given ports, L kept, step numbers running on; stops at the
+    first failed trial. ``on_trainer`` sees each Trainer before it runs (the bus hooks its
+    step counter there)."""
     results, step = [], 1
     for cfg in configs:
-        cfg = replace(cfg, run=first.run)
+        cfg = replace(cfg, run=run)
         trainer = Trainer(physics, transport, tasks or scene.tasks(cfg.task_set), cfg, first_step=step)
+        if on_trainer is not None:
+            on_trainer(trainer)
         result = trainer.run(on_step)
         results.append(result)
         if result.failure is not None:
