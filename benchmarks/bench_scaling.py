@@ -8,9 +8,8 @@ to --fire-max edges; then one learning step of the in-process trainer (calibrati
 ftol 1e-10, one agent per edge), timed by part: free relaxation, clamped relaxation,
 agent exchange (2 rounds of messages), the alignment diagnostic (an adjoint solve),
 taking the new L, the minimum check inside the relaxations (certify, "auto"), the rest.
-Variants: without the alignment diagnostic; without it and without the minimum check. The step is timed with the O(K) ``set_tunable_L`` wrapper of
-benchmarks/common.py (OrderedSetL; the shipped one is O(K^2)) and, up to --shipped-max
-edges, as shipped. The first step of a run also builds the Hessian patterns: steps 1 and 2 are both
+Variants: without the alignment diagnostic; without it and without the minimum check.
+The first step of a run also builds the Hessian patterns: steps 1 and 2 are both
 reported. Prints a table, writes scaling.json and the log-log chart scaling.{png,svg}
 with fitted exponents.
 """
@@ -27,7 +26,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import REFERENCE_STEP, OrderedSetL, Timed, power_fit  # noqa: E402
+from benchmarks.common import REFERENCE_STEP, Timed, power_fit  # noqa: E402
 from physics_server.scenes import load_scene  # noqa: E402
 from physics_server.solvers import relax  # noqa: E402
 from supervisor.inproc import InProcTransport, TrainConfig, Trainer, make_agents  # noqa: E402
@@ -43,11 +42,11 @@ def relax_point(scene, method: str) -> dict:
     return {"wall_s": r.wall_s, "nit": r.nit, "success": r.success, "fmax": r.fmax}
 
 
-def step_point(scene, diagnostics: bool, ordered: bool = True, certify="auto") -> dict:
+def step_point(scene, diagnostics: bool, certify="auto") -> dict:
     cfg = TrainConfig.from_scene(scene, quantize=False, ftol=FTOL, calibrate=False, diagnostics=diagnostics,
                                  max_steps=10)
     inner = Physics(scene, solver="auto", ftol=FTOL, solver_options={"certify": certify})
-    physics = Timed(OrderedSetL(inner) if ordered else inner,
+    physics = Timed(inner,
                     ("relax_free", "relax_clamped", "alignment", "set_tunable_L"))
     transport = Timed(InProcTransport(make_agents(cfg.run, physics.tunable)), ("exchange",))
     trainer = Trainer(physics, transport, scene.tasks(), cfg)
@@ -76,8 +75,6 @@ def measure(sizes, args) -> list:
         row["learn"] = step_point(scene, diagnostics=True)
         row["learn_no_diag"] = step_point(scene, diagnostics=False)
         row["learn_lean"] = step_point(scene, diagnostics=False, certify=False)
-        if n <= args.shipped_max:
-            row["learn_shipped"] = step_point(scene, diagnostics=True, ordered=False)
         rows.append(row)
         s2, s2n = row["learn"]["step2"], row["learn_no_diag"]["step2"]
         parts = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in s2["parts"].items())
@@ -85,8 +82,7 @@ def measure(sizes, args) -> list:
               + (f", fire {row['fire']['wall_s'] * 1e3:8.1f} ms ({row['fire']['nit']} it)" if "fire" in row else "")
               + f"; step {s2['wall_s'] * 1e3:8.1f} ms [{parts}] (first {row['learn']['step1']['wall_s'] * 1e3:.1f});"
               f" without diagnostic {s2n['wall_s'] * 1e3:.1f} ms,"
-              f" without diagnostic and minimum check {row['learn_lean']['step2']['wall_s'] * 1e3:.1f} ms"
-              + (f"; as shipped {row['learn_shipped']['step2']['wall_s'] * 1e3:.1f} ms" if "learn_shipped" in row else ""),
+              f" without diagnostic and minimum check {row['learn_lean']['step2']['wall_s'] * 1e3:.1f} ms",
               flush=True)
     return rows
 
@@ -95,8 +91,6 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sizes", default=",".join(map(str, SIZES)))
     p.add_argument("--fire-max", type=int, default=10_000, help="largest size FIRE is run at")
-    p.add_argument("--shipped-max", type=int, default=5000,
-                   help="largest size the step is also timed with Physics.set_tunable_L as shipped")
     p.add_argument("--out", default="docs/figures", help="directory for scaling.json and the chart")
     p.add_argument("--replot", action="store_true", help="redraw the chart from DIR/scaling.json")
     args = p.parse_args(argv)

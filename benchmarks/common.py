@@ -35,30 +35,6 @@ class Timed:
         return timed
 
 
-class OrderedSetL:
-    """Physics port whose ``set_tunable_L(mapping)`` passes the values in tunable order.
-
-    Measure.Physics.set_tunable_L, given a mapping, rebuilds ``set(self.tunable.tolist())``
-    for every edge: O(K^2), 0.4 s of a 0.8 s step at 5,000 edges and hours at 1e5. This
-    wrapper reaches the same L (same validation) in O(K), so the scaling can be measured
-    past that; it is labelled where used.
-    """
-
-    def __init__(self, inner):
-        self._inner = inner
-
-    def __getattr__(self, name):
-        return getattr(self._inner, name)
-
-    def set_tunable_L(self, values):
-        if isinstance(values, dict):
-            order = [int(e) for e in self._inner.tunable]
-            if set(map(int, values)) == set(order):
-                current = self._inner.net.L
-                values = [float(values.get(e, values.get(str(e), current[e]))) for e in order]
-        return self._inner.set_tunable_L(values)
-
-
 def power_fit(sizes: Sequence[float], times: Sequence[float]) -> tuple[float, float]:
     """Least-squares fit t = a E^b on log-log axes; returns (b, a)."""
     x, y = np.log(np.asarray(sizes, float)), np.log(np.asarray(times, float))
