@@ -38,6 +38,7 @@ from .energy import Energy, edge_state
 from .errors import NetworkError, SolverError
 from .network import Hold, Network
 from .solvers import relax
+from .solvers.factor import Factor, FactorError
 
 DEFAULT_FTOL = 1e-10
 FTOL_FLOOR = 1e-13  # below this the forces are float rounding, not information
@@ -124,6 +125,7 @@ class Physics:
                 raise NetworkError(f"L: expected {net.L.shape[0]} lengths, got {L.shape}")
             net = net.with_L(L)
         self._energy = Energy(net)
+        self._adjoint_factors: dict[int, tuple[object, Factor]] = {}  # per Hessian pattern
         self._sensor = _Sensor(float(noise), np.random.default_rng(seed), ~net.fixed)
         self._last_free: dict[str, np.ndarray] = {}
         self.accuracy: Optional[SignalAccuracy] = None
@@ -251,8 +253,8 @@ class Physics:
             if k < 0:
                 raise NetworkError(f"output ({node}, {axis}) of task {task.name!r} is held in the free state")
             rhs[k] += r
-        H = self._energy.hessian(free.x, free=free_flat, project=False).tocsc()
-        lam_free = spla.spsolve(H, rhs)
+        H = self._energy.hessian(free.x, free=free_flat, project=False)
+        lam_free = self._adjoint_solve(H, rhs, self._energy.hessian_pattern(free_flat))
         if not np.all(np.isfinite(lam_free)):
             raise SolverError(f"adjoint solve failed for task {task.name!r}: singular free Hessian")
         lam = np.zeros(n * d)
@@ -262,6 +264,24 @@ class Physics:
         edges = net.edges[self.tunable]
         dlam = lam[edges[:, 1]] - lam[edges[:, 0]]
         return es.stiffness[self.tunable] * np.einsum("ij,ij->i", es.unit[self.tunable], dlam)
+
+    def _adjoint_solve(self, H, rhs: np.ndarray, pattern: object) -> np.ndarray:
+        """H lam = rhs by LDL^T (qdldl, its symbolic analysis kept per pattern across steps:
+        at 1e5 edges SuperLU took 2.2 s here); SuperLU when LDL^T without pivoting fails or
+        leaves a residual (an indefinite H at a saddle)."""
+        entry = self._adjoint_factors.get(id(pattern))
+        if entry is None or entry[0] is not pattern:
+            entry = (pattern, Factor())
+            self._adjoint_factors[id(pattern)] = entry
+        try:
+            entry[1].factorize(H)
+            lam = entry[1].solve(rhs)
+            scale = np.linalg.norm(rhs) or 1.0
+            if np.all(np.isfinite(lam)) and np.linalg.norm(H @ lam - rhs) <= 1e-8 * scale:
+                return lam
+        except FactorError:
+            pass
+        return spla.spsolve(H.tocsc(), rhs)
 
     def error_gradient(self, task, free: State) -> np.ndarray:
         """(K,) d|x_F,out - x_D| / dL (the gradient of the output error itself)."""
