@@ -223,3 +223,16 @@ def test_uncalibrated_loose_tolerance_is_inaccurate():
     rfree = ref.relax_free(task)
     truth = ref.learning_signal(rfree, ref.relax_clamped(task, rfree, eta))
     assert np.max(np.abs(signal - truth)) > 1e-3 * np.max(np.abs(truth))
+
+
+def test_adjoint_solve_falls_back_when_ldlt_without_pivoting_fails():
+    """A zero leading pivot (indefinite, as at a saddle) defeats LDL^T without pivoting; the
+    solve must still return the exact solution (SuperLU), not garbage."""
+    import scipy.sparse as sp
+    from physics_server.measure import Physics
+    from physics_server.scenes import load_scene
+    ph = Physics(load_scene("symmetry-sim"))
+    H = sp.csr_matrix(np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 2.0], [0.0, 2.0, 1.0]]))
+    rhs = np.array([1.0, 2.0, 3.0])
+    lam = ph._adjoint_solve(H, rhs, object())
+    np.testing.assert_allclose(H @ lam, rhs, atol=1e-12)
