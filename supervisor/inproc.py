@@ -234,6 +234,7 @@ class Trainer:
         self.tasks = {t.name: t for t in tasks}
         self.task_order = [t.name for t in tasks]
         self.tunable = [int(e) for e in physics.tunable]
+        self._gather = np.asarray(self.tunable, dtype=np.int64)  # tunable edges, as an index array
         self.ids = [edge_id(e) for e in self.tunable]
         self.machine = PhaseMachine(self.ids, TaskSchedule(tuple(self.task_order)), first_step=first_step)
         scale = float(np.max(np.abs(physics.tunable_L), initial=1.0))
@@ -259,19 +260,16 @@ class Trainer:
         plan = m.begin_step()
         task = self.tasks[plan.task]
         free = physics.relax_free(task)
-        sent = {}
-        msgs = []
-        for e, i in zip(self.tunable, self.ids):
-            sent[i] = float(free.s_measured[e])
-            msgs.append(FreeLength(run=cfg.run, step=plan.step, task=task.name, edge=i, s=sent[i]))
+        sent = dict(zip(self.ids, free.s_measured[self._gather].tolist()))  # one gather, Python floats
+        msgs = [FreeLength(run=cfg.run, step=plan.step, task=task.name, edge=i, s=s) for i, s in sent.items()]
         for ack in self._exchange(msgs, FreeAck):
             if ack.s != sent.get(ack.edge) or ack.task != task.name:
                 raise TrainingError(f"edge {ack.edge}: free acknowledgement does not echo what was sent")
             m.ack_free(ack.step, ack.edge)
         m.begin_clamped()
         clamped = physics.relax_clamped(task, free, cfg.eta)
-        msgs = [ClampedLength(run=cfg.run, step=plan.step, task=task.name, edge=i,
-                              s=float(clamped.s_measured[e])) for e, i in zip(self.tunable, self.ids)]
+        msgs = [ClampedLength(run=cfg.run, step=plan.step, task=task.name, edge=i, s=s)
+                for i, s in zip(self.ids, clamped.s_measured[self._gather].tolist())]
         acts: dict[str, Actuated] = {}
         for act in self._exchange(msgs, Actuated):
             m.record_update(act.step, act.edge, act.L)
