@@ -14,10 +14,12 @@ import argparse
 import math
 import sys
 import time
-from typing import Callable, Optional
+from typing import TYPE_CHECKING, Callable, Optional
 
-from .inproc import RunResult, StepRecord, TrainConfig, run_configs
 from .record import RunRecord, dumps
+
+if TYPE_CHECKING:  # the learning loop pulls in scipy: imported where a run needs it, so that
+    from .inproc import RunResult, StepRecord  # `clnet --help` and the bus launcher start fast
 
 
 def add_parser(subparsers) -> None:
@@ -71,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
     started = time.perf_counter()
     try:
+        from .inproc import run_configs
         results = run_configs(scene, configs, L, on_step, tasks=tasks)
     finally:
         if record is not None:
@@ -88,6 +91,8 @@ def prepare(args: argparse.Namespace):
     """Scene, initial L, the run configs (one, or the scene's trials), the tasks (None:
     each config's task set)."""
     from physics_server.scenes import initial_L, load_scene
+
+    from .inproc import TrainConfig
     scene = load_scene(args.scene, size=args.size, seed=args.seed)
     # load_scene has drawn the seeded start already; a variant overrides some of its lengths
     L = initial_L(scene, None, args.variant) if args.variant else None

@@ -230,15 +230,13 @@ def tunable_ids(args: argparse.Namespace) -> list[str]:
 
 
 def run_training(args: argparse.Namespace) -> int:
-    """`clnet train SCENE --transport zenoh`: the whole system as processes on this host."""
-    try:
-        edges = tunable_ids(args)
-    except (ValueError, LookupError) as exc:
-        print(f"clnet train: {exc}", file=sys.stderr)
-        return 2
+    """`clnet train SCENE --transport zenoh`: the whole system as processes on this host.
+
+    Router, physics server and supervisor start first, so that their imports overlap with
+    this process reading the scene for its tunable edges; the agents (light: no numpy)
+    follow. A scene that cannot be read stops everything and exits 2.
+    """
     run = f"train-{os.getpid()}-{int(time.time()) % 100000}"
-    per_process = getattr(args, "agents_per_process", None) or \
-        (1 if len(edges) <= ONE_PER_PROCESS_UP_TO else math.ceil(len(edges) / 2))
     stack = Stack(run)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     started = time.perf_counter()
@@ -246,10 +244,18 @@ def run_training(args: argparse.Namespace) -> int:
     try:
         endpoint = stack.start_router_at(free_port())
         stack.start_physics(args.scene, getattr(args, "size", None), getattr(args, "seed", None))
+        sup = stack.start_supervisor(train_argv(args), stdout=subprocess.PIPE, show=True)
+        try:
+            edges = tunable_ids(args)
+        except (ValueError, LookupError) as exc:
+            print(f"clnet train: {exc}", file=sys.stderr)
+            code = 2
+            return code
+        per_process = getattr(args, "agents_per_process", None) or \
+            (1 if len(edges) <= ONE_PER_PROCESS_UP_TO else math.ceil(len(edges) / 2))
         stack.start_agents(edges, per_process)
         print(f"clnet: run {run}: router {endpoint}, physics server, {len(edges)} agent(s) in "
               f"{math.ceil(len(edges) / per_process)} process(es), supervisor", file=sys.stderr, flush=True)
-        sup = stack.start_supervisor(train_argv(args), stdout=subprocess.PIPE, show=True)
         for line in sup.stdout:  # the supervisor's report, as it comes
             sys.stdout.write(line.decode(errors="replace"))
         code = sup.wait()
@@ -266,7 +272,7 @@ def run_training(args: argparse.Namespace) -> int:
     finally:
         stack.close()
         signal.signal(signal.SIGTERM, previous)
-        if code in (0, 130):
+        if code in (0, 2, 130):
             shutil.rmtree(stack.work_dir, ignore_errors=True)
     return code
 

@@ -47,3 +47,24 @@ def test_ctrl_c_stops_every_process():
     assert proc.returncode == 130, err
     assert "interrupted" in err
     assert processes_of(run) == []
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_an_unreadable_scene_stops_the_started_components_and_exits_2(capsys):
+    """The launcher starts router, physics and supervisor before it reads the scene (their
+    imports overlap); a scene it cannot read must still end in exit 2 with every one stopped."""
+    from supervisor.cli import main
+    code = main(["train", "no-such-scene", "--transport", "zenoh"])
+    assert code == 2 and "unknown scene 'no-such-scene'" in capsys.readouterr().err
+    assert _children_of(os.getpid()) == []
