@@ -65,6 +65,7 @@ def test_an_unreadable_scene_stops_the_started_components_and_exits_2(capsys):
     """The launcher starts router, physics and supervisor before it reads the scene (their
     imports overlap); a scene it cannot read must still end in exit 2 with every one stopped."""
     from supervisor.cli import main
+    before = set(_children_of(os.getpid()))  # e.g. the session's shared router
     code = main(["train", "no-such-scene", "--transport", "zenoh"])
     assert code == 2 and "unknown scene 'no-such-scene'" in capsys.readouterr().err
-    assert _children_of(os.getpid()) == []
+    assert set(_children_of(os.getpid())) <= before
