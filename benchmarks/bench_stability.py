@@ -20,11 +20,11 @@ import numpy as np  # noqa: E402
 
 from physics_server.measure import Physics  # noqa: E402
 from physics_server.network import Hold, make_network  # noqa: E402
-from physics_server.scenes import Scene, Task, initial_L, load_scene  # noqa: E402
+from physics_server.scenes import initial_L, load_scene  # noqa: E402
 from physics_server.solvers import relax  # noqa: E402
 from supervisor import bench, bench_plots  # noqa: E402
 from supervisor.inproc import TrainConfig, train  # noqa: E402
-from supervisor.stability import basin_crossing, diagnose  # noqa: E402
+from supervisor.stability import basin_crossing, diagnose, two_well_scene  # noqa: E402
 
 
 def trace(net, hold, x0, method, iters, **options):
@@ -108,18 +108,8 @@ def overtraining(out: Path) -> None:
                        "step", "cost C = U_C - U_F")
 
 
-def bistable_scene() -> Scene:
-    x = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, 0.6]])
-    fixed = np.array([[True, True], [True, True], [False, False]])
-    net = make_network(x, [[0, 2], [1, 2]], k=1.0, L=1.5, L_min=1.0, L_max=2.0, fixed=fixed)
-    task = Task("snap", inputs=[], outputs=[(2, 1, -1.0)])
-    return Scene(name="bistable", description="two-well toy", network=net, units={"length": "1"},
-                 task_sets={"snap": [task]}, default_task_set="snap", tunable=[0, 1],
-                 defaults={"ftol": 1e-11}, initial={"method": "fixed"})
-
-
 def basin(out: Path) -> None:
-    sc = bistable_scene()
+    sc = two_well_scene()
     ph = Physics(sc, solver="newton")
     task = sc.tasks()[0]
     free = ph.relax_free(task)

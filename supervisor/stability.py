@@ -190,3 +190,18 @@ def basin_crossing(physics, task, free, clamped, rel: float = 1e-6) -> tuple[boo
     dist = float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d)))) if d.size else 0.0
     scale = float(np.median(np.linalg.norm(net.positions[net.edges[:, 1]] - net.positions[net.edges[:, 0]], axis=1)))
     return dist > rel * max(scale, 1e-300) or not math.isfinite(dist), dist
+
+
+def two_well_scene():
+    """The smallest scene with two energy basins, for the basin-crossing case: a node on two
+    compressed springs between (-1, 0) and (1, 0) (rest length 1.5), minima at
+    y = +-sqrt(1.25); the output is its y, the target lies in the other basin (y = -1)."""
+    from physics_server.network import make_network
+    from physics_server.scenes import Scene, Task
+    x = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, 0.6]])
+    fixed = np.array([[True, True], [True, True], [False, False]])
+    net = make_network(x, [[0, 2], [1, 2]], k=1.0, L=1.5, L_min=1.0, L_max=2.0, fixed=fixed)
+    task = Task("snap", inputs=[], outputs=[(2, 1, -1.0)])
+    return Scene(name="bistable", description="two-well toy", network=net, units={"length": "1"},
+                 task_sets={"snap": [task]}, default_task_set="snap", tunable=[0, 1],
+                 defaults={"ftol": 1e-11}, initial={"method": "fixed"})

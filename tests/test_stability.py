@@ -10,11 +10,11 @@ from physics_server.energy import Energy
 from physics_server.errors import SolverError
 from physics_server.measure import Physics
 from physics_server.network import Hold, make_network
-from physics_server.scenes import Scene, Task, initial_L, load_scene
+from physics_server.scenes import initial_L, load_scene
 from physics_server.solvers import MESSAGES, relax
 from supervisor import bench
 from supervisor.inproc import TrainConfig, train
-from supervisor.stability import basin_crossing, diagnose
+from supervisor.stability import basin_crossing, diagnose, two_well_scene
 
 
 def _kinds(findings):
@@ -141,21 +141,9 @@ def test_cost_spikes_of_a_too_large_alpha_on_a_generated_network_are_found(alpha
         assert not kinds
 
 
-def _bistable_scene() -> Scene:
-    """A node on two compressed springs between (-1, 0) and (1, 0) (rest 1.5): minima at
-    y = +-sqrt(1.25); the output is its y, the target the other minimum's y."""
-    x = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, 0.6]])
-    fixed = np.array([[True, True], [True, True], [False, False]])
-    net = make_network(x, [[0, 2], [1, 2]], k=1.0, L=1.5, L_min=1.0, L_max=2.0, fixed=fixed)
-    task = Task("snap", inputs=[], outputs=[(2, 1, -1.0)])
-    return Scene(name="bistable", description="two-well toy", network=net, units={"length": "1"},
-                 task_sets={"snap": [task]}, default_task_set="snap", tunable=[0, 1],
-                 defaults={"ftol": 1e-11}, initial={"method": "fixed"})
-
-
 @pytest.mark.parametrize("eta,crossed", [(1.0, True), (0.2, False)])
 def test_a_large_nudge_crossing_into_another_basin_is_detected(eta, crossed):
-    sc = _bistable_scene()
+    sc = two_well_scene()
     ph = Physics(sc, solver="newton")
     task = sc.tasks()[0]
     free = ph.relax_free(task)
