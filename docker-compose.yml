@@ -20,7 +20,7 @@ services:
   router:
     image: ${CLNET_IMAGE:-clnet:latest}
     build: .
-    command: ["python", "-m", "supervisor.router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["python", "-m", "supervisor.runtime.router", "--listen", "tcp/0.0.0.0:7447"]
     ports: ["7447:7447"]
 
   physics:

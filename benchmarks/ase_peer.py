@@ -1,12 +1,12 @@
 """ASE's FIRE on a clnet network, for comparison (ase is a benchmark-only dependency).
 
-The adapter itself is supervisor.bench.ase_fire (per-DOF holds, one FixCartesian per mask
+The adapter itself is supervisor.studies.bench.ase_fire (per-DOF holds, one FixCartesian per mask
 pattern); this wrapper relaxes a network with only its frame held, from its positions.
 """
 from __future__ import annotations
 
 from physics_server.network import Hold, Network
-from supervisor.bench import Case, ase_fire as _ase_fire
+from supervisor.studies.bench import Case, ase_fire as _ase_fire
 
 
 def ase_fire(net: Network, fmax: float, steps: int = 1_000_000) -> dict:

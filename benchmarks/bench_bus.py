@@ -2,7 +2,7 @@
 
     python benchmarks/bench_bus.py [--cases symmetry,random59,random1000] [--json]
 
-For each case the same training runs in process (supervisor.inproc) and over Zenoh (a
+For each case the same training runs in process (supervisor.runtime.inproc) and over Zenoh (a
 router, the physics server, the agents and the supervisor as separate processes on
 127.0.0.1): per-step wall time is the gap between consecutive step records (median over
 the run), the overhead is bus minus in process. Agents: one per process up to 59 (and 59 in two
@@ -25,8 +25,8 @@ import zenoh
 
 from edge_agent.zenoh_config import zenoh_config
 from physics_server.scenes import load_scene
-from supervisor.bus import Presence
-from supervisor.launcher import Stack
+from supervisor.runtime.bus import Presence
+from supervisor.runtime.launcher import Stack
 from supervisor.pytest_plugin import inproc_summary
 
 CASES = {  # name: (scene, size, seed, steps, agents per process)
@@ -47,8 +47,8 @@ def rss_mb(pid: int) -> float:
 def inproc_steps(scene: str, size, seed, steps) -> list[float]:
     import argparse as ap
 
-    from supervisor import cmd_train
-    from supervisor.inproc import run_configs
+    from supervisor.cli import cmd_train
+    from supervisor.runtime.inproc import run_configs
     args = ap.Namespace(scene=scene, task=None, alpha=None, eta=None, steps=steps, seed=seed, variant=None,
                         noise=None, no_quantize=False, error_threshold=None, trials=False, solver="auto",
                         ftol=None, size=size)

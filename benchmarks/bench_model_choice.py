@@ -31,7 +31,7 @@ from physics_server.energy import Energy, edge_state  # noqa: E402
 from physics_server.measure import Physics  # noqa: E402
 from physics_server.scenes import load_scene  # noqa: E402
 from physics_server.solvers import default_method, relax  # noqa: E402
-from supervisor import bench, bench_plots  # noqa: E402
+from supervisor.studies import bench, bench_plots  # noqa: E402
 
 SCENES = ("motion-divider", "symmetry", "symmetry-sim", "nonlinear-39", "random")
 FTOL = 1e-10

@@ -22,8 +22,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # 2 shared cores: no BLAS t
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from physics_server.scenes import load_scene  # noqa: E402
-from supervisor import bench  # noqa: E402
-from supervisor.cmd_bench import _write, execute  # noqa: E402
+from supervisor.studies import bench  # noqa: E402
+from supervisor.cli.cmd_bench import _write, execute  # noqa: E402
 
 SCENES = ("motion-divider", "symmetry", "symmetry-sim", "nonlinear-39", "random")
 TARGETS = (1e-4, 1e-6, 1e-8, 1e-10)   # position accuracies, in units of the median edge length

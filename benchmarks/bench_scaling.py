@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from benchmarks.common import REFERENCE_STEP, Timed, power_fit  # noqa: E402
 from physics_server.scenes import load_scene  # noqa: E402
 from physics_server.solvers import relax  # noqa: E402
-from supervisor.inproc import InProcTransport, TrainConfig, Trainer, make_agents  # noqa: E402
+from supervisor.runtime.inproc import InProcTransport, TrainConfig, Trainer, make_agents  # noqa: E402
 from physics_server.measure import Physics  # noqa: E402
 
 FTOL = 1e-10
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     for name, (b, a) in fits.items():
         print(f"fit (E >= 1000) {name}: t ~ {a:.3g} E^{b:.2f}")
     try:
-        from supervisor import bench_plots
+        from supervisor.studies import bench_plots
         if bench_plots.available():
             bench_plots.scaling(E, series, fits, out / "scaling", "random scene: time against size",
                                 {"paper's first author's code, one learning step": REFERENCE_STEP})

@@ -22,9 +22,9 @@ from physics_server.measure import Physics  # noqa: E402
 from physics_server.network import Hold, make_network  # noqa: E402
 from physics_server.scenes import initial_L, load_scene  # noqa: E402
 from physics_server.solvers import relax  # noqa: E402
-from supervisor import bench, bench_plots  # noqa: E402
-from supervisor.inproc import TrainConfig, train  # noqa: E402
-from supervisor.stability import basin_crossing, diagnose, two_well_scene  # noqa: E402
+from supervisor.studies import bench, bench_plots  # noqa: E402
+from supervisor.runtime.inproc import TrainConfig, train  # noqa: E402
+from supervisor.studies.stability import basin_crossing, diagnose, two_well_scene  # noqa: E402
 
 
 def trace(net, hold, x0, method, iters, **options):

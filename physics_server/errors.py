@@ -16,7 +16,3 @@ class NetworkError(PhysicsError, ValueError):
 
 class SolverError(PhysicsError):
     """A solver was asked for something it cannot do (e.g. linear solve of a nonlinear scene)."""
-
-
-class FloppyNetworkError(SolverError):
-    """The free degrees of freedom are under-constrained (zero modes)."""

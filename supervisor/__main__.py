@@ -20,7 +20,7 @@ from typing import Optional, Sequence
 
 from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
-from .cmd_train import add_train_arguments
+from supervisor.cli.cmd_train import add_train_arguments
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,9 +52,10 @@ def run_supervisor(args: argparse.Namespace) -> int:
     from edge_agent import protocol as p
     from edge_agent.errors import ProtocolError
 
-    from . import bus, cmd_train
-    from .inproc import TrainingError
-    from .record import RunRecord
+    from supervisor.runtime import bus
+    from supervisor.cli import cmd_train
+    from supervisor.runtime.inproc import TrainingError
+    from supervisor.runtime.record import RunRecord
     try:
         p.check_id(args.run, "--run")
         conf = config_from_args(args)

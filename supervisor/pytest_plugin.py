@@ -84,8 +84,8 @@ def inproc_summary(scene: str, **options: Any) -> dict:
     """The in-process reference run with `clnet train`'s options: its summary (L_final, ...)."""
     import argparse
 
-    from supervisor import cmd_train
-    from supervisor.inproc import run_configs
+    from supervisor.cli import cmd_train
+    from supervisor.runtime.inproc import run_configs
     args = argparse.Namespace(scene=scene, task=None, alpha=None, eta=None, steps=None, seed=None, variant=None,
                               noise=None, no_quantize=False, error_threshold=None, trials=False, solver="auto",
                               ftol=None, size=None)
@@ -102,7 +102,7 @@ def _run_id(prefix: str = "t") -> str:
 @pytest.fixture(scope="session")
 def clnet_router(tmp_path_factory):
     """A Zenoh router for the whole test session; yields its endpoint."""
-    from supervisor.launcher import Stack
+    from supervisor.runtime.launcher import Stack
     stack = Stack("router", tmp_path_factory.mktemp("clnet-router"))
     try:
         yield stack.start_router()
@@ -114,7 +114,7 @@ def clnet_router(tmp_path_factory):
 def clnet_run(clnet_router, tmp_path):
     """Factory of bus runs on the shared router (see the module docstring)."""
     from physics_server.scenes import load_scene
-    from supervisor.launcher import Stack
+    from supervisor.runtime.launcher import Stack
     stacks = []
 
     def make(scene: str, own_edges: Sequence[str] = (), per_process: int = 1, start_agents: bool = True,

@@ -10,7 +10,7 @@ import pytest
 from physics_server.network import make_network
 from physics_server.scenes import Scene, Task, load_scene
 from physics_server.solvers import relax
-from supervisor import bench
+from supervisor.studies import bench
 from supervisor.cli import main
 
 

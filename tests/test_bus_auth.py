@@ -13,7 +13,7 @@ import sys
 import pytest
 import zenoh
 
-from supervisor.launcher import Stack
+from supervisor.runtime.launcher import Stack
 
 USERS = {"clnet": "correct-horse", "observer": "battery-staple"}
 

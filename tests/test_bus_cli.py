@@ -15,7 +15,7 @@ from edge_agent.node import SLOT_BYTES, StateFile, load_agent, state_path
 from edge_agent.zenoh_config import ConfigError, zenoh_config
 
 
-@pytest.mark.parametrize("module", ["edge_agent", "physics_server", "supervisor", "supervisor.router"])
+@pytest.mark.parametrize("module", ["edge_agent", "physics_server", "supervisor", "supervisor.runtime.router"])
 def test_every_entry_point_answers_help(module):
     out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "usage:" in out.stdout and "--config" in out.stdout

@@ -1,6 +1,6 @@
 """Over the bus (separate processes, one router) the learned L equals the in-process L.
 
-The second method is the in-process reference loop (``supervisor.inproc``); the bus runs
+The second method is the in-process reference loop (``supervisor.runtime.inproc``); the bus runs
 the same agent and phase-machine code behind Zenoh adapters, so L must agree to 1e-12.
 Both runs share one router at the same time, in different namespaces, so this also shows
 that two runs on one router do not interfere.
@@ -37,7 +37,7 @@ def test_peer_mode_without_a_router_learns_the_same_L(tmp_path):
     import socket
     import subprocess
 
-    from supervisor.launcher import Stack
+    from supervisor.runtime.launcher import Stack
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

@@ -12,7 +12,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.zenoh_config import zenoh_config
-from supervisor.launcher import Stack
+from supervisor.runtime.launcher import Stack
 from supervisor.pytest_plugin import inproc_summary
 
 

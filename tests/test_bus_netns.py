@@ -15,7 +15,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.zenoh_config import zenoh_config
-from supervisor.launcher import Stack, free_port
+from supervisor.runtime.launcher import Stack, free_port
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow,
               pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None, reason="needs root and ip netns")]

@@ -11,10 +11,10 @@ yaml = pytest.importorskip("yaml")
 from edge_agent.__main__ import build_parser as agent_parser  # noqa: E402
 from physics_server.__main__ import build_parser as physics_parser  # noqa: E402
 from supervisor.__main__ import build_parser as supervisor_parser  # noqa: E402
-from supervisor.router import build_parser as router_parser  # noqa: E402
+from supervisor.runtime.router import build_parser as router_parser  # noqa: E402
 
 COMPOSE = Path(__file__).resolve().parents[1] / "docker-compose.yml"
-PARSERS = {"supervisor.router": router_parser, "physics_server": physics_parser, "edge_agent": agent_parser,
+PARSERS = {"supervisor.runtime.router": router_parser, "physics_server": physics_parser, "edge_agent": agent_parser,
            "supervisor": supervisor_parser}
 
 
@@ -36,7 +36,7 @@ def test_every_component_is_a_service_and_its_command_parses(services):
 
 def test_services_share_one_run_and_reach_the_router(services):
     args = {parsed(svc)[0]: parsed(svc)[1] for svc in services.values()}
-    router = args.pop("supervisor.router")
+    router = args.pop("supervisor.runtime.router")
     port = router.listen[0].rsplit(":", 1)[1]
     assert {a.run for a in args.values()} == {"demo"}
     for module, a in args.items():

@@ -3,7 +3,7 @@ import math
 
 import pytest
 
-from supervisor.halting import Halting, HaltingRules
+from supervisor.runtime.halting import Halting, HaltingRules
 
 EDGES = (0, 1)
 

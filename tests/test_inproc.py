@@ -6,7 +6,7 @@ import pytest
 from edge_agent.protocol import ClampedLength, Configure, FreeLength, Refused
 from physics_server.measure import Physics
 from physics_server.scenes import load_scene
-from supervisor.inproc import (InProcTransport, TrainConfig, Trainer, build, make_agents, run_configs,
+from supervisor.runtime.inproc import (InProcTransport, TrainConfig, Trainer, build, make_agents, run_configs,
                                train)
 
 

@@ -24,6 +24,6 @@ def test_physics_core_imports_no_zenoh_and_no_plotting():
     assert _loaded_after(core, ["zenoh", "matplotlib"]) == []
 
 
-@pytest.mark.parametrize("module", ["supervisor.phases", "supervisor.halting", "supervisor.inproc"])
+@pytest.mark.parametrize("module", ["supervisor.runtime.phases", "supervisor.runtime.halting", "supervisor.runtime.inproc"])
 def test_learning_core_imports_no_zenoh_and_no_plotting(module):
     assert _loaded_after([module], ["zenoh", "matplotlib"]) == []

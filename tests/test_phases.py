@@ -3,7 +3,7 @@ import copy
 
 import pytest
 
-from supervisor.phases import Phase, PhaseError, PhaseMachine, TaskSchedule
+from supervisor.runtime.phases import Phase, PhaseError, PhaseMachine, TaskSchedule
 
 EDGES = (3, 7, 11)
 

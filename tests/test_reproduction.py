@@ -6,7 +6,7 @@ import pytest
 
 from physics_server.measure import Physics
 from physics_server.scenes import load_scene
-from supervisor import reproduce as rp
+from supervisor.studies import reproduce as rp
 
 
 # --- motion divider ----------------------------------------------------------------------------

@@ -231,7 +231,7 @@ def test_single_held_coordinate():
 
 def test_fire_needs_no_more_steps_than_ase():
     pytest.importorskip("ase")
-    from supervisor.bench import Case, ase_fire
+    from supervisor.studies.bench import Case, ase_fire
     for seed in (0, 1):
         net = random_network(300, seed)
         ours = relax(net, None, method="fire", ftol=1e-6, certify=False)

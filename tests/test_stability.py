@@ -12,9 +12,9 @@ from physics_server.measure import Physics
 from physics_server.network import Hold, make_network
 from physics_server.scenes import initial_L, load_scene
 from physics_server.solvers import MESSAGES, relax
-from supervisor import bench
-from supervisor.inproc import TrainConfig, train
-from supervisor.stability import basin_crossing, diagnose, two_well_scene
+from supervisor.studies import bench
+from supervisor.runtime.inproc import TrainConfig, train
+from supervisor.studies.stability import basin_crossing, diagnose, two_well_scene
 
 
 def _kinds(findings):
@@ -158,7 +158,7 @@ def test_a_large_nudge_crossing_into_another_basin_is_detected(eta, crossed):
 def test_negative_contrast_and_cost_spikes_are_found_in_records():
     steps = [{"step": 1, "task": "a", "contrast": 1e-3}, {"step": 2, "task": "a", "contrast": 5e-2},
              {"step": 3, "task": "a", "contrast": -1e-4}, {"step": 4, "task": "a", "contrast": 1e-4}]
-    from supervisor.stability import _cost_spikes, _negative_contrast
+    from supervisor.studies.stability import _cost_spikes, _negative_contrast
     assert [f.steps for f in _cost_spikes(steps, 10.0)] == [(2,)]
     assert [f.steps for f in _negative_contrast(steps)] == [(3,)]
 

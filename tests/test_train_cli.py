@@ -5,7 +5,7 @@ import pytest
 
 from physics_server.scenes import load_scene
 from supervisor.cli import main
-from supervisor.record import read_steps, read_summary
+from supervisor.runtime.record import read_steps, read_summary
 
 REQUIRED = {"scene", "alpha", "eta", "steps", "halted", "error_initial", "error_final", "cost_initial",
             "cost_final", "L_initial", "L_final"}

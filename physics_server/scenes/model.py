@@ -200,9 +200,3 @@ class Scene:
         from dataclasses import replace
         return replace(self, network=self.network.with_L(L))
 
-    def axis_index(self, axis: Union[int, str]) -> int:
-        if isinstance(axis, str):
-            if axis not in self.axes:
-                raise SceneError(f"axis {axis!r} not in {list(self.axes)}")
-            return self.axes.index(axis)
-        return int(axis)

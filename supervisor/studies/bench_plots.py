@@ -10,7 +10,7 @@ import math
 from pathlib import Path
 from typing import Mapping, Optional, Sequence
 
-from .plots import _pyplot, available  # noqa: F401  (one matplotlib set-up for the package)
+from supervisor.studies.plots import _pyplot, available  # noqa: F401  (one matplotlib set-up for the package)
 
 _MARKERS = "os^vD<>PXh*"
 _TINY = 1e-17   # exact results (error 0) are drawn at this floor of the log axis

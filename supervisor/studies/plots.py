@@ -66,7 +66,7 @@ def _save(fig, path: Path, plt) -> Path:
     return path
 
 
-# --- the paper's figures, from supervisor.reproduce.run_all() ------------------------------------
+# --- the paper's figures, from supervisor.studies.reproduce.run_all() ------------------------------------
 
 def write_reproduction(report: Mapping, out_dir: str | Path) -> list[Path]:
     """One PNG per experiment of docs/REPRODUCTION.md; returns the paths written."""

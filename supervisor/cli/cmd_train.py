@@ -16,10 +16,10 @@ import sys
 import time
 from typing import TYPE_CHECKING, Callable, Optional
 
-from .record import RunRecord, dumps
+from supervisor.runtime.record import RunRecord, dumps
 
 if TYPE_CHECKING:  # the learning loop pulls in scipy: imported where a run needs it, so that
-    from .inproc import RunResult, StepRecord  # `clnet --help` and the bus launcher start fast
+    from supervisor.runtime.inproc import RunResult, StepRecord  # `clnet --help` and the bus launcher start fast
 
 
 def add_parser(subparsers) -> None:
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
     started = time.perf_counter()
     try:
-        from .inproc import run_configs
+        from supervisor.runtime.inproc import run_configs
         results = run_configs(scene, configs, L, on_step, tasks=tasks)
     finally:
         if record is not None:
@@ -92,7 +92,7 @@ def prepare(args: argparse.Namespace):
     each config's task set)."""
     from physics_server.scenes import initial_L, load_scene
 
-    from .inproc import TrainConfig
+    from supervisor.runtime.inproc import TrainConfig
     scene = load_scene(args.scene, size=args.size, seed=args.seed)
     # load_scene has drawn the seeded start already; a variant overrides some of its lengths
     L = initial_L(scene, None, args.variant) if args.variant else None
@@ -140,7 +140,7 @@ def _task_filter(scene, task: Optional[str]):
 
 def summarise(scene_name: str, results: list[RunResult], trials: bool) -> dict:
     """One summary; for trials the first trial's start, the last one's end and each trial."""
-    from .stability import diagnose
+    from supervisor.studies.stability import diagnose
     parts = [r.summary(scene_name) for r in results]
     for part, result in zip(parts, results):
         # what went wrong, named (quantisation stall, overshoot, spikes, a buckled edge ...)
@@ -171,7 +171,7 @@ def _progress(configs, quiet: bool) -> Callable[[StepRecord], None]:
 
 
 def _charts(record: RunRecord, scene, summary: dict) -> None:
-    from . import plots
+    from supervisor.studies import plots
     if not plots.available() or not record.steps:
         return
     labels = [next((n for n, i in scene.edge_names.items() if i == e), f"edge {e}") for e in summary["tunable"]]
@@ -198,5 +198,5 @@ def _print(summary: dict, as_json: bool) -> None:
 
 
 def _run_zenoh(args: argparse.Namespace) -> int:
-    from . import launcher
+    from supervisor.runtime import launcher
     return int(launcher.run_training(args) or 0)

@@ -6,7 +6,7 @@ This is the reference path. ``Trainer`` runs the learning loop against two ports
   ``net`` (its ``L``, ``L_min``, ``L_max``), ``tunable_L``, ``set_tunable_L``, ``ftol``
   (read and set), ``calibrate``, ``relax_free``, ``relax_clamped``, ``output_residual``,
   ``output_error``, ``contrast``, ``slack_tunable``, ``alignment``; states are read for
-  ``s_measured`` and ``result.fmax``/``result.nit`` (supervisor.bus.RemotePhysics is the
+  ``s_measured`` and ``result.fmax``/``result.nit`` (supervisor.runtime.bus.RemotePhysics is the
   same port on the physics server);
 - ``transport``: ``exchange(messages) -> replies``, one reply per message (any order). It
   delivers protocol messages (``Configure``, ``FreeLength``, ``ClampedLength``) to the agent
@@ -35,12 +35,11 @@ from edge_agent.protocol import (Actuated, ClampedLength, Configure, Configured,
 from physics_server.errors import PhysicsError
 from physics_server.measure import Physics
 
-from .halting import HaltDecision, Halting, HaltingRules
-from .phases import PhaseError, PhaseMachine, TaskSchedule
+from supervisor.runtime.halting import HaltDecision, Halting, HaltingRules
+from supervisor.runtime.phases import PhaseError, PhaseMachine, TaskSchedule
 
 
-class TrainingError(RuntimeError):
-    """A step could not be completed (a refused message, a wrong reply); names the edge."""
+from supervisor.errors import TrainingError
 
 
 class Transport(Protocol):

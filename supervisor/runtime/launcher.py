@@ -25,14 +25,13 @@ import time
 from pathlib import Path
 from typing import IO, Iterator, Optional, Sequence
 
-from .router import READY_PREFIX
+from supervisor.runtime.router import READY_PREFIX
 
 GRACE_S = 3.0
 ONE_PER_PROCESS_UP_TO = 64  # beyond this, many agents share a process (1,000 interpreters do not fit)
 
 
-class LaunchError(RuntimeError):
-    """A component could not be started (the message names it and where its log is)."""
+from supervisor.errors import LaunchError
 
 
 class Stack:
@@ -77,7 +76,7 @@ class Stack:
 
     def start_router(self, config: Optional[str] = None) -> str:
         """The router on 127.0.0.1, port 0 (or the config's endpoints); returns its endpoint."""
-        argv = ["-m", "supervisor.router"] + (["--config", config] if config else ["--listen", "tcp/127.0.0.1:0"])
+        argv = ["-m", "supervisor.runtime.router"] + (["--config", config] if config else ["--listen", "tcp/127.0.0.1:0"])
         proc = self._spawn("router", argv, stdout=subprocess.PIPE)
         line = proc.stdout.readline().decode(errors="replace").strip()  # blocks until ready or dead
         if not line.startswith(READY_PREFIX):
@@ -90,7 +89,7 @@ class Stack:
         """The router on 127.0.0.1:``port`` without waiting for it: the other components,
         started at once, keep trying to connect until it is up (no start-up in series)."""
         self.endpoint = f"tcp/127.0.0.1:{int(port)}"
-        self._spawn("router", ["-m", "supervisor.router", "--listen", self.endpoint])
+        self._spawn("router", ["-m", "supervisor.runtime.router", "--listen", self.endpoint])
         return self.endpoint
 
     def start_physics(self, scene: str, size: Optional[int] = None, seed: Optional[int] = None,

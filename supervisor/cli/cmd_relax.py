@@ -41,7 +41,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .cmd_scene import load
+    from supervisor.cli.cmd_scene import load
     try:
         scene = load(args)
         if args.task_set is None and args.task in scene.task_sets:

@@ -1,4 +1,4 @@
-"""`python -m supervisor.router` / `clnet router`: a Zenoh router from the Python package.
+"""`python -m supervisor.runtime.router` / `clnet router`: a Zenoh router from the Python package.
 
 eclipse-zenoh's own router mode (no home-made broker). Once the session is open it prints
 one line, ``clnet-router listening on <locator> [<locator> ...]``, so a launcher that asked
@@ -44,14 +44,14 @@ def main(conf: zenoh.Config, stop: threading.Event) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m supervisor.router",
+    parser = argparse.ArgumentParser(prog="python -m supervisor.runtime.router",
                                      description="Run a Zenoh router (Python package, router mode).")
     add_zenoh_arguments(parser)
     return parser
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    """`clnet router`: the same entry point as `python -m supervisor.router`."""
+    """`clnet router`: the same entry point as `python -m supervisor.runtime.router`."""
     parser = subparsers.add_parser("router", help="run a Zenoh router for clnet components",
                                    description="Run a Zenoh router (Python package, router mode).")
     add_zenoh_arguments(parser)

@@ -18,7 +18,7 @@ Accuracy, learned (``learn_sweep``): a short in-process training per solver and 
 (calibration off, so the tolerance is the one used, continuous turnbuckles, no noise),
 compared with the reference training (Newton at ``LEARN_REF_FTOL``): final task error and
 cost, steps, how it halted, the largest difference of the learned L, and the failure
-modes ``supervisor.stability.diagnose`` finds in the run.
+modes ``supervisor.studies.stability.diagnose`` finds in the run.
 
 Peers (``peer_sweep``), on the same problem in the same run: ASE's FIRE (if installed)
 and scipy.optimize.minimize with its default options (L-BFGS-B and CG), so time ratios
@@ -40,7 +40,7 @@ from physics_server.solvers import fire as _fire
 from physics_server.solvers.linear import nonquadratic_reason
 from physics_server.solvers.problem import make_problem
 
-from .stability import diagnose
+from supervisor.studies.stability import diagnose
 
 REF_FTOL = 1e-13
 LEARN_REF_FTOL = 1e-12
@@ -50,8 +50,7 @@ SOLVERS = ("linear", "newton", "fire", "lbfgs")
 BASIN_REL = 1e-6   # polished end points closer than this (x median edge length) share a basin
 
 
-class BenchError(ValueError):
-    """A benchmark was asked for something that makes no sense (names the argument)."""
+from supervisor.errors import BenchError
 
 
 @dataclass(frozen=True)
@@ -355,7 +354,7 @@ class LearnPoint:
     error_final: float     # mean over tasks of the noise-free final error
     cost_final: float
     dL_vs_ref: float       # largest |L_final - L_final of the reference training|
-    findings: tuple = ()   # kinds from supervisor.stability.diagnose
+    findings: tuple = ()   # kinds from supervisor.studies.stability.diagnose
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -367,7 +366,7 @@ def train_once(scene, solver: str, ftol: float, steps: int, alpha: Optional[floa
     """One in-process training with this solver and tolerance (no calibration, continuous
     turnbuckles, no noise); returns (RunResult, wall seconds)."""
     from physics_server.measure import Physics
-    from .inproc import InProcTransport, TrainConfig, Trainer, make_agents
+    from supervisor.runtime.inproc import InProcTransport, TrainConfig, Trainer, make_agents
     cfg = TrainConfig.from_scene(scene, quantize=False, alpha=alpha, eta=eta, max_steps=steps,
                                  solver=solver, ftol=ftol, task_set=task_set, calibrate=False,
                                  diagnostics=False, noise=0.0)

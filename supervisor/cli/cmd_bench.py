@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Optional, Sequence
 
-from .record import dumps
+from supervisor.runtime.record import dumps
 
 
 def add_parser(subparsers) -> None:
@@ -56,7 +56,7 @@ def _floats(text: Optional[str], name: str) -> Optional[tuple[float, ...]]:
 
 
 def _solvers(text: Optional[str]) -> tuple[str, ...]:
-    from .bench import SOLVERS
+    from supervisor.studies.bench import SOLVERS
     if text is None:
         return SOLVERS
     names = tuple(s.strip() for s in text.split(",") if s.strip())
@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _plan(args: argparse.Namespace) -> dict:
     from physics_server.scenes import load_scene
-    from . import bench
+    from supervisor.studies import bench
     scene = load_scene(args.scene, size=args.size, seed=args.seed)
     tolerances = _floats(args.tolerances, "tolerances") or bench.TOLERANCES
     learn_tolerances = _floats(args.learn_tolerances, "learn-tolerances") or bench.LEARN_TOLERANCES
@@ -102,7 +102,7 @@ def execute(scene, case, solvers: Sequence[str], tolerances: Sequence[float], re
             learn: bool, learn_steps: int, learn_tolerances: Sequence[float], size=None, seed=None,
             progress: bool = True) -> dict:
     """Run the sweeps; a JSON-ready dict of everything measured."""
-    from . import bench
+    from supervisor.studies import bench
     t0 = time.perf_counter()
     ref = bench.reference(case)
     show = (lambda p: print(f"  {p.label:30s} ftol {p.ftol:.0e}: {p.wall_s * 1e3:9.2f} ms, "
@@ -154,7 +154,7 @@ def _print(out: dict) -> None:
 def _write(out: dict, directory: Path) -> None:
     directory.mkdir(parents=True, exist_ok=True)
     (directory / f"pareto-{out['scene']}.json").write_text(dumps(out, indent=1))
-    from . import bench_plots
+    from supervisor.studies import bench_plots
     if not bench_plots.available():
         print("clnet bench: matplotlib not installed (the plot extra): no chart", file=sys.stderr)
         return

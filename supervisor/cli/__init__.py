@@ -13,11 +13,11 @@ from typing import Sequence
 
 # subcommand name -> module that defines it
 SUBCOMMANDS = {
-    "scene": "supervisor.cmd_scene",
-    "relax": "supervisor.cmd_relax",
-    "train": "supervisor.cmd_train",
-    "bench": "supervisor.cmd_bench",
-    "router": "supervisor.router",
+    "scene": "supervisor.cli.cmd_scene",
+    "relax": "supervisor.cli.cmd_relax",
+    "train": "supervisor.cli.cmd_train",
+    "bench": "supervisor.cli.cmd_bench",
+    "router": "supervisor.runtime.router",
 }
 
 

@@ -29,11 +29,10 @@ import zenoh
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
 from physics_server import wire
-from physics_server.errors import PhysicsError
 from physics_server.measure import SignalAccuracy
 from physics_server.server import decode_replies, fingerprint, group_reply_pattern
 
-from .inproc import RunResult, StepRecord, TrainConfig, Trainer, TrainingError, run_trials
+from supervisor.runtime.inproc import RunResult, StepRecord, TrainConfig, Trainer, TrainingError, run_trials
 
 log = logging.getLogger("clnet.supervisor")
 
@@ -41,8 +40,7 @@ ROSTER_FIFO = 16384
 NOT_SET_UP = "not set up"
 
 
-class RemotePhysicsError(PhysicsError):
-    """The physics server failed a request or did not answer in time (the message says which)."""
+from supervisor.errors import RemotePhysicsError
 
 
 # ------------------------------------------------------------------ presence

@@ -23,8 +23,7 @@ from enum import Enum
 from typing import Hashable, Mapping, Optional, Sequence
 
 
-class PhaseError(RuntimeError):
-    """An event arrived that the current phase does not allow (stale, early, unknown edge)."""
+from supervisor.errors import PhaseError
 
 
 class Phase(str, Enum):

@@ -1,6 +1,6 @@
 """The paper's experiments, run by the system itself (docs/REPRODUCTION.md).
 
-``python -m supervisor.reproduce [--figures DIR] [--long]`` runs every experiment in process,
+``python -m supervisor.studies.reproduce [--figures DIR] [--long]`` runs every experiment in process,
 prints the figures as JSON lines and, when matplotlib is present, writes PNG charts. Each
 function returns plain numbers so the tests (tests/test_reproduction.py) can run fast
 versions of the same code.
@@ -18,7 +18,7 @@ from scipy.optimize import curve_fit
 
 from physics_server.scenes import load_scene
 
-from .inproc import RunResult, TrainConfig, run_configs, train
+from supervisor.runtime.inproc import RunResult, TrainConfig, run_configs, train
 
 # the paper's table (true a, fit a, true alpha, fit alpha)
 PAPER_MD = [(2.00, 2.25, 0.16, 0.13), (-1.00, -1.11, 0.32, 0.37), (0.70, 0.73, 0.48, 0.56),
@@ -146,7 +146,7 @@ def mean_error_drop(result: RunResult) -> float:
 # --- the command -------------------------------------------------------------------------------------
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m supervisor.reproduce", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m supervisor.studies.reproduce", description=__doc__)
     p.add_argument("--figures", metavar="DIR", help="write PNG charts here")
     p.add_argument("--long", action="store_true", help="also the 3000-step one-output runs")
     args = p.parse_args(argv)
@@ -154,7 +154,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for key, value in report.items():
         print(json.dumps({key: _brief(value)}))
     if args.figures:
-        from . import plots
+        from supervisor.studies import plots
         if plots.available():
             for path in plots.write_reproduction(report, Path(args.figures)):
                 print(f"wrote {path}", file=sys.stderr)
