@@ -297,35 +297,71 @@ def test_nonlinear39_structure(nl39):
     assert [t.name for t in nl39.tasks()] == ["task1", "task2"]
 
 
-def test_nonlinear39_inputs_pull_away_and_push_toward_the_output(nl39):
+def test_nonlinear39_task1_stretches_and_task2_pushes(nl39):
+    # the paper's Sec. V: task 1 stretches its input away from the output, task 2 pushes its
+    # input towards it; the sign of the input's displacement along the output -> input axis
     x = nl39.network.positions
     for task, sign in ((nl39.tasks("task1")[0], 1), (nl39.tasks("task2")[0], -1)):
         node = task.inputs[0][0]
         out = task.outputs[0][0]
         moved = np.array([task.inputs[0][2], task.inputs[1][2]])
+        axis = (x[node] - x[out]) / np.linalg.norm(x[node] - x[out])
+        along = float(np.dot(moved - x[node], axis))
+        assert sign * along > 1.0, (task.name, along)
+        assert abs(along) == pytest.approx(np.linalg.norm(moved - x[node]))  # straight along the axis
         change = np.linalg.norm(moved - x[out]) - np.linalg.norm(x[node] - x[out])
         assert sign * change > 1.0
 
 
-def test_nonlinear39_free_states_under_tension_and_targets_reachable(nl39):
+def test_nonlinear39_free_states_under_tension_and_each_target_reachable_alone(nl39):
     net = nl39.network
-    solution = np.array(net.L)
-    for e, value in nl39.goal["solution"]:
-        solution[e] = value
-    assert np.all(solution >= net.L_min) and np.all(solution <= net.L_max)
-    for L in [net.L, solution] + [initial_L(nl39, seed) for seed in range(3)]:
+    variants = nl39.initial["variants"]
+    solutions = {name: initial_L(nl39, None, f"{name}-solved") for name in ("task1", "task2")}
+    for name, L in solutions.items():
+        assert np.all(L >= net.L_min) and np.all(L <= net.L_max)
+        changed = np.flatnonzero(L != net.L)
+        assert set(changed) <= set(nl39.tunable)
+        assert len(variants[f"{name}-solved"]["set"]) == len(nl39.tunable)
+    for L in [net.L, *solutions.values()] + [initial_L(nl39, seed) for seed in range(3)]:
         for task in nl39.tasks():
             r = free_state(nl39, task, L)
             assert r.is_minimum and len(r.slack_edges) == 0
             delta = edge_lengths(r.x, net.edges) - (net.l + L)
             assert np.all(delta[net.tension_only] > 0)
-    for task in nl39.tasks():  # the planted L* solves both tasks at once
-        x = free_state(nl39, task, solution).x
-        for node, axis, target in task.outputs:
-            assert x[node, axis] == pytest.approx(target, abs=1e-8)
+    for task in nl39.tasks():  # each task's planted L*_t solves that task; the start is detuned
+        x = free_state(nl39, task, solutions[task.name]).x
         assert np.linalg.norm([x[n, a] - t for n, a, t in task.outputs]) < 1e-8
         x0 = free_state(nl39, task).x
-        assert np.linalg.norm([x0[n, a] - t for n, a, t in task.outputs]) > 0.05  # start is detuned
+        assert np.linalg.norm([x0[n, a] - t for n, a, t in task.outputs]) > 0.05
+    # the plants are separate: L*_1 does not solve task 2 (nor L*_2 task 1)
+    for task, other in ((nl39.tasks()[0], "task2"), (nl39.tasks()[1], "task1")):
+        x = free_state(nl39, task, solutions[other]).x
+        assert np.linalg.norm([x[n, a] - t for n, a, t in task.outputs]) > 0.05
+    assert "solution" not in nl39.goal
+
+
+@pytest.mark.parametrize("task_set", ["task1", "task2"])
+def test_nonlinear39_each_task_alone_trains_to_near_zero_error(nl39, task_set):
+    # the paper: "each task is trainable to zero error individually"; continuous turnbuckles,
+    # the scene's alpha and eta, from the scene's L (about 20 steps, a tenth of a second)
+    from supervisor.runtime.inproc import TrainConfig, train
+    config = TrainConfig.from_scene(nl39, quantize=False, task_set=task_set, max_steps=40,
+                                    error_threshold=1e-3, diagnostics=False)
+    r = train(nl39, config)
+    assert r.halted == "converged", r.halt.message if r.halt else r.failure
+    assert r.initial.errors[task_set] > 0.1 and r.final.errors[task_set] < 1e-3
+
+
+def test_nonlinear39_file_of_the_shared_plant_still_loads(nl39):
+    # files written before the per-task plants had goal.solution (one L* for both tasks)
+    # and no *-solved variants: the format is unchanged, so they still load
+    d = scene_to_dict(nl39)
+    d["goal"] = {"description": "a planted solution L*",
+                 "solution": [[e, float(nl39.network.L[e])] for e in nl39.tunable]}
+    d["initial"]["variants"] = {"buckle": d["initial"]["variants"]["buckle"]}
+    old = scene_from_dict(d)
+    assert old.goal["solution"][0][0] == nl39.tunable[0] and list(old.initial["variants"]) == ["buckle"]
+    assert np.array_equal(old.network.L, nl39.network.L)
 
 
 def test_nonlinear39_buckle_variant_goes_slack_in_task2_only(nl39):

@@ -220,11 +220,12 @@ def _attempt(rng: np.random.Generator):
     inputs = {1: (in1, x[in1] + STEP * (x[in1] - x[out_node]) / np.linalg.norm(x[in1] - x[out_node])),
               2: (in2, x[in2] - STEP * (x[in2] - x[out_node]) / np.linalg.norm(x[in2] - x[out_node]))}
     holds = {t: Hold.frame(net).also([v, v], [0, 1], p) for t, (v, p) in inputs.items()}
-    L_star = L.copy()
-    L_star[tunable] = L[tunable] + rng.uniform(-PLANT, PLANT, N_TUNABLE)
-    targets = {}
+    # each task's target is planted from its own L*: reachable alone, not necessarily together
+    L_star, targets = {}, {}
     for t, hold in holds.items():
-        r = _relax(net.with_L(L_star), hold)
+        L_star[t] = L.copy()
+        L_star[t][tunable] = L[tunable] + rng.uniform(-PLANT, PLANT, N_TUNABLE)
+        r = _relax(net.with_L(L_star[t]), hold)
         if r is None or len(r.slack_edges):
             return None
         targets[t] = r.x[out_node].copy()
@@ -350,9 +351,14 @@ def build(seed: int = 0) -> Scene:
                  "variants": {"buckle": {
                      "description": f"{BUCKLE_NAME} starts {BUCKLE_MARGIN:g} cm longer than the length at which it "
                                     "goes slack in task 2 with the other edges at the scene's L (paper Fig. 6)",
-                     "set": [[g["buckle"], float(g["buckle_L"])]]}}},
-        goal={"description": "a planted solution L* (targets are the free-state outputs at L*)",
-              "solution": [[e, float(g["L_star"][e])] for e in tunable_order]},
+                     "set": [[g["buckle"], float(g["buckle_L"])]]},
+                     **{f"{name}-solved": {
+                         "description": f"the planted L*_{t} that solves {name} alone (its target is the "
+                                        f"free-state output there; the other task is not solved by it)",
+                         "set": [[e, float(g["L_star"][t][e])] for e in tunable_order]}
+                        for t, name in ((1, "task1"), (2, "task2"))}}},
+        goal={"description": "each task alone is solved by its planted L*_t (variants task1-solved, "
+                             "task2-solved); no L is known to solve both at once"},
         node_names={"output": out_node, "input1": g["inputs"][1][0], "input2": g["inputs"][2][0]},
         edge_names=edge_names,
     )
