@@ -13,9 +13,9 @@ from physics_server.network import Hold, make_network
 from physics_server.solvers import MESSAGES, METHODS, relax
 
 FTOL = 1e-9
-# L-BFGS's line search works on energy values, whose round-off (eps * E) stops it near
-# fmax ~ sqrt(eps E lambda): 1e-8 on the 300-edge network. It is held to a looser target.
-FTOL_OF = {"lbfgs": 1e-7}
+# Per-method targets, if a method needs a looser one (L-BFGS did, while its line search
+# compared energy values: it stalled near fmax ~ sqrt(eps E lambda)).
+FTOL_OF: dict[str, float] = {}
 
 
 def _chain_1d(seed: int = 0):
@@ -267,3 +267,38 @@ def test_sparse_certificate_agrees_with_dense_eigenvalues(net_of, monkeypatch):
     if sparse.min_eigenvalue is not None:
         assert sparse.min_eigenvalue == pytest.approx(dense.min_eigenvalue, rel=1e-6, abs=1e-9)
     assert sparse.min_eigenvalue is not None or sparse.floppy
+
+
+def test_lbfgs_reaches_1e7_on_nonlinear39_and_agrees_with_newton():
+    # As shipped: the free state of the first task (frame and inputs held). Energies there
+    # are ~5e3 and the last steps change them by ~1e-15 relative: the line search must work
+    # on the energy change, not on energy values.
+    from physics_server.scenes import load_scene
+    scene = load_scene("nonlinear-39")
+    hold = scene.free_hold(scene.tasks()[0])
+    r = relax(scene.network, hold, method="lbfgs", ftol=1e-7)
+    assert r.success and r.fmax <= 1e-7, r.message
+    ref = relax(scene.network, hold, method="newton", ftol=1e-12)
+    assert ref.success and ref.is_minimum
+    # |x - x*| <= |g| / lambda_min and |g| <= sqrt(free nodes) fmax (both end points)
+    nodes = int(np.sum(~hold.mask.all(axis=1)))
+    bound = np.sqrt(nodes) * (r.fmax + ref.fmax) / ref.min_eigenvalue
+    assert np.linalg.norm(r.x - ref.x) <= bound
+    assert r.energy == pytest.approx(ref.energy, rel=0, abs=nodes * r.fmax**2 / ref.min_eigenvalue + 1e-12 * ref.energy)
+
+
+@pytest.mark.parametrize("scale", [1e-1, 1e-4, 1e-8])
+def test_energy_change_is_the_difference_of_energies_without_cancellation(scale):
+    from physics_server.scenes import load_scene
+    from physics_server.solvers.change import energy_change
+    net = load_scene("nonlinear-39").network    # tension-only, cubic and torsion springs
+    energy = Energy(net)
+    rng = np.random.default_rng(3)
+    x = net.positions + rng.normal(scale=0.3, size=net.positions.shape)
+    dx = rng.normal(scale=scale, size=x.shape)
+    e0, g = energy.value_and_gradient(x)
+    direct = energy.value(x + dx) - e0
+    # the direct difference carries round-off ~ eps E; the change itself is exact to eps |change|
+    assert energy_change(net, x, dx) == pytest.approx(direct, rel=1e-9, abs=1e3 * np.finfo(float).eps * abs(e0))
+    if scale <= 1e-8:   # second order is below the first: the change is g . dx
+        assert energy_change(net, x, dx) == pytest.approx(float(np.sum(g * dx)), rel=1e-5)

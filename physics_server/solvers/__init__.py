@@ -1,7 +1,8 @@
 """One front door for relaxation: ``relax(net, hold, method=...)`` -> RelaxResult.
 
 Methods: "linear" (exact, 1-D linear springs), "newton" (default in 2-D/3-D), "fire"
-(FIRE 2.0, the paper's method), "lbfgs" (scipy L-BFGS-B); "auto" picks and says why in
+(FIRE 2.0, the paper's method), "lbfgs" (L-BFGS, a strong-Wolfe
+search on the cancellation-free energy change); "auto" picks and says why in
 ``result.chosen_by``. Convergence is always judged by fmax, the largest per-node force norm
 over the free DOFs (ASE's test), against ``ftol``.
 

@@ -15,6 +15,7 @@ from ..energy import Energy, fmax as _fmax
 from ..errors import NetworkError, SolverError
 from ..network import Hold, Network
 from .certify import FULL_MAX, certify as _certify
+from .change import energy_change
 from .result import MESSAGES, RelaxResult
 
 
@@ -52,6 +53,13 @@ class Problem:
         self._last = (z, es)
         g = np.where(self.held, 0.0, g)
         return e, g.ravel()[self.free], g
+
+    def energy_change(self, x: np.ndarray, dz: np.ndarray, before=None, after=None) -> float:
+        """E(x + dz) - E(x) for (n, d) positions x and a free-DOF step dz, without
+        cancellation (solvers/change.py); ``before`` / ``after``: edge states, if known."""
+        dx = np.zeros(self.template.size)
+        dx[self.free] = dz
+        return energy_change(self.net, x, dx.reshape(self.template.shape), before, after)
 
     def edge_state(self, z: np.ndarray):
         """EdgeState at z; reused from the last evaluation when z is that very array."""
