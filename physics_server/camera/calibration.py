@@ -130,4 +130,4 @@ def read_calibration(path: Union[str, Path]) -> Calibration:
 
 
 def write_calibration(path: Union[str, Path], calibration: Calibration) -> None:
-    Path(path).write_text(json.dumps(calibration.to_dict(), indent=1) + "\n")
+    Path(path).write_text(json.dumps(calibration.to_dict()) + "\n")

@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     "relax": "supervisor.cli.cmd_relax",
     "train": "supervisor.cli.cmd_train",
     "bench": "supervisor.cli.cmd_bench",
+    "track": "supervisor.cli.cmd_track",
     "router": "supervisor.runtime.router",
 }
 
