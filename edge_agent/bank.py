@@ -1,0 +1,480 @@
+"""`AgentBank`: the agents of many edges of one run, held in numpy arrays.
+
+The same state machine as one :class:`~edge_agent.agent.EdgeAgent` per edge, each with a
+:class:`~edge_agent.actuators.SimulatedTurnbuckle` (PROTOCOL.md section 6), giving the same
+replies bit for bit: every float is computed by the same IEEE operations in the same order
+as agent.py and actuators.py, and every refusal carries the same reason and text. Each
+edge still uses only its own s_F, s_C, alpha and L; the arrays only batch the arithmetic.
+
+Two ways in:
+
+- ``handle(message) -> reply`` (and ``handle_batch``): one protocol message, for
+  equivalence and mixed use; slower than an ``EdgeAgent`` per message (numpy overhead).
+- ``configure`` / ``free`` / ``clamped``: one call per phase for every edge of the bank, in
+  bank order, with arrays and no message objects. They validate their scalar and array
+  arguments as building the messages would (``MalformedMessage`` before anything changes)
+  and return the replies' fields as arrays plus the refusals by edge index.
+
+numpy lives here only: the one-edge agent keeps its promise (edge_agent/__init__.py does
+not import this module). Grid indices of a quantised turnbuckle are int64 while
+``float(n)`` is exact; an edge whose grid is finer than that (|n| >= 2**50, far below a
+float's resolution of its range) keeps a real ``SimulatedTurnbuckle`` instead.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, NamedTuple, Optional, Sequence
+
+import numpy as np
+
+from edge_agent.actuators import SNAPSHOT_KIND, SimulatedTurnbuckle
+from edge_agent.agent import SNAPSHOT_FORMAT
+from edge_agent.errors import MalformedMessage
+from edge_agent.protocol import (Actuated, AgentState, Batch, ClampedLength, Configure, Configured, FreeAck,
+                                 FreeLength, Message, Reason, Refused, check_id)
+
+_HANDLED = ("configure", "free", "clamped")
+_GRID_LIMIT = 2.0 ** 50    # |grid index| beyond this: the scalar turnbuckle (float(n) exact, no int64 overflow)
+_MAX_STEP = 2 ** 63 - 1
+_MAX_TASK_CHARS = 128
+_F8, _I8 = np.float64, np.int64
+
+
+class Refusal(NamedTuple):
+    """Why an edge refused (a ``Reason`` code) and the agent's text."""
+
+    reason: str
+    text: str
+
+
+Refusals = dict[int, Refusal]  # edge index in the bank -> refusal, in index order
+
+
+@dataclass(frozen=True)
+class ConfigureResult:
+    """``Configured.L`` per edge (nan where refused)."""
+
+    L: np.ndarray
+    refusals: Refusals
+
+
+@dataclass(frozen=True)
+class FreeResult:
+    """``FreeAck.s`` per edge, the echo (nan where refused)."""
+
+    s: np.ndarray
+    refusals: Refusals
+
+
+@dataclass(frozen=True)
+class ClampedResult:
+    """The ``Actuated`` fields per edge (nan / False where refused). ``dL_requested`` may be
+    infinite where alpha (s_C - s_F) overflowed: the edge has moved, but an ``Actuated``
+    cannot carry it (``EdgeAgent.handle`` raises MalformedMessage there, so does ``handle``)."""
+
+    L: np.ndarray
+    dL_requested: np.ndarray
+    dL_done: np.ndarray
+    saturated: np.ndarray
+    refusals: Refusals
+
+
+class AgentBank:
+    """The agents of ``edges`` (ids, in bank order) of one run, all with simulated turnbuckles."""
+
+    def __init__(self, run: str, edges: Sequence[str]) -> None:
+        self._run = check_id(run, "run")
+        self._edges = tuple(check_id(e, "edge") for e in edges)
+        self._index = {e: i for i, e in enumerate(self._edges)}
+        if len(self._index) != len(self._edges):
+            raise ValueError("AgentBank: repeated edge ids")
+        n = len(self._edges)
+        self._all = np.arange(n, dtype=_I8)
+        self._tasks: list[str] = []
+        self._task_code: dict[str, int] = {}
+        self._scalar: dict[int, SimulatedTurnbuckle] = {}   # edges too finely quantised for int64 grids
+        z, zi, zb = (lambda: np.zeros(n, _F8)), (lambda: np.zeros(n, _I8)), (lambda: np.zeros(n, bool))
+        # configuration (== the cached configure message: both change only on a successful configure)
+        self._configured, self._cfg_step = zb(), zi()
+        self._alpha, self._ref, self._lo, self._hi, self._q = z(), z(), z(), z(), z()
+        self._cfg_reply = z()
+        # actuator: grid index and its ends (quantum > 0), position now
+        self._n, self._n_lo, self._n_hi, self._pos = zi(), zi(), zi(), z()
+        self._completed = zi()
+        # temporal memory: the pending free length
+        self._has_mem, self._mem_step, self._mem_task, self._mem_s = zb(), zi(), zi(), z()
+        # the last handled free and clamped messages and their replies
+        self._has_lf, self._lf_step, self._lf_task, self._lf_s = zb(), zi(), zi(), z()
+        self._has_lc, self._lc_step, self._lc_task, self._lc_s = zb(), zi(), zi(), z()
+        self._lc_L, self._lc_req, self._lc_done, self._lc_sat = z(), z(), z(), zb()
+
+    # ------------------------------------------------------------ read-only view
+    @property
+    def run(self) -> str:
+        return self._run
+
+    @property
+    def edges(self) -> tuple[str, ...]:
+        return self._edges
+
+    def __len__(self) -> int:
+        return len(self._edges)
+
+    def index(self, edge: str) -> int:
+        return self._index[edge]
+
+    @property
+    def L(self) -> np.ndarray:
+        """Every edge's turnbuckle length (nan before configure), a copy."""
+        return np.where(self._configured, self._pos, np.nan)
+
+    @property
+    def configured(self) -> np.ndarray:
+        return self._configured.copy()
+
+    @property
+    def completed_step(self) -> np.ndarray:
+        return self._completed.copy()
+
+    def position(self, i: int) -> Optional[float]:
+        """Edge ``i``'s L as ``EdgeAgent.L`` gives it (None before configure)."""
+        return float(self._pos[i]) if self._configured[i] else None
+
+    def state(self, i: int) -> AgentState:
+        """What ``EdgeAgent.state()`` says for edge ``i``."""
+        mem = bool(self._has_mem[i])
+        return AgentState(run=self._run, step=int(self._completed[i]), edge=self._edges[i],
+                          configured=bool(self._configured[i]), L=self.position(i),
+                          pending_step=int(self._mem_step[i]) if mem else None,
+                          pending_task=self._tasks[self._mem_task[i]] if mem else None)
+
+    def snapshot(self, i: int) -> dict:
+        """Edge ``i`` as ``EdgeAgent.snapshot()`` (``EdgeAgent.from_snapshot`` takes it over)."""
+        config = self._config_message(i) if self._configured[i] else None
+        replies = {}
+        if config is not None:
+            replies["configure"] = [config.to_map(), self._configured_reply(i).to_map()]
+        if self._has_lf[i]:
+            free = self._free_message(i, int(self._lf_step[i]), int(self._lf_task[i]), float(self._lf_s[i]))
+            replies["free"] = [free.to_map(), self._free_reply(free).to_map()]
+        if self._has_lc[i]:
+            replies["clamped"] = [self._last_clamped(i).to_map(), self._clamped_reply(i).to_map()]
+        memory = None
+        if self._has_mem[i]:
+            memory = self._free_message(i, int(self._mem_step[i]), int(self._mem_task[i]), float(self._mem_s[i]))
+        return {"format": SNAPSHOT_FORMAT, "run": self._run, "edge": self._edges[i],
+                "completed": int(self._completed[i]), "config": None if config is None else config.to_map(),
+                "memory": None if memory is None else memory.to_map(), "L": self.position(i),
+                "actuator": None if config is None else self._actuator_snapshot(i), "replies": replies}
+
+    def _actuator_snapshot(self, i: int) -> dict:
+        if i in self._scalar:
+            return self._scalar[i].snapshot()
+        grid = self._q[i] > 0   # a quantised turnbuckle never moves its continuous value off L
+        return {"kind": SNAPSHOT_KIND, "reference": float(self._ref[i]), "n": int(self._n[i]),
+                "continuous": float(self._ref[i] if grid else self._pos[i]), "L_min": float(self._lo[i]),
+                "L_max": float(self._hi[i]), "quantum": float(self._q[i])}
+
+    # ------------------------------------------------------------ the message path
+    def handle(self, message: Message) -> Message:
+        """``EdgeAgent.handle`` of the agent of ``message.edge`` (KeyError: no such edge here)."""
+        if not isinstance(message, Message):
+            raise TypeError(f"AgentBank.handle takes a protocol Message, got {type(message).__name__}")
+        edge = getattr(message, "edge", None)
+        if edge not in self._index:
+            raise KeyError(f"no agent for edge {edge!r} in this bank")
+        i = self._index[edge]
+        # The agent checks its reply cache first, but only handled kinds of its own run are cached.
+        if message.KIND not in _HANDLED:
+            return self._refused(i, message, Refusal(Reason.UNEXPECTED_KIND,
+                                                     f"an agent does not handle {message.KIND} messages"))
+        if message.run != self._run:
+            return self._refused(i, message, Refusal(
+                Reason.WRONG_RUN, f"message is for run {message.run!r}, agent is in run {self._run!r}"))
+        idx = np.array([i], _I8)
+        if isinstance(message, Configure):
+            done = self._configure(idx, message.step, *(np.array([getattr(message, k)], _F8)
+                                                        for k in ("alpha", "L", "L_min", "L_max", "quantum")))
+            return self._refused(i, message, done.refusals[i]) if done.refusals else \
+                Configured(run=self._run, step=message.step, edge=edge, L=float(done.L[0]))
+        s = np.array([message.s], _F8)
+        if isinstance(message, FreeLength):
+            free = self._free(idx, message.step, self._code(message.task), s)
+            return self._refused(i, message, free.refusals[i]) if free.refusals else \
+                FreeAck(run=self._run, step=message.step, task=message.task, edge=edge, s=float(free.s[0]))
+        act = self._clamped(idx, message.step, self._code(message.task), s)
+        if act.refusals:
+            return self._refused(i, message, act.refusals[i])
+        return Actuated(run=self._run, step=message.step, task=message.task, edge=edge, L=float(act.L[0]),
+                        dL_requested=float(act.dL_requested[0]), dL_done=float(act.dL_done[0]),
+                        saturated=bool(act.saturated[0]))
+
+    def handle_batch(self, batch: Batch) -> Batch:
+        """``agent.handle_batch`` over this bank's agents: the replies in the same order."""
+        replies = []
+        for item in batch.items:
+            edge = getattr(item, "edge", None)
+            if not isinstance(edge, str) or edge not in self._index or self._run != batch.run:
+                replies.append(Refused(run=batch.run, step=batch.step, edge=edge if isinstance(edge, str) else "none",
+                                       about=item.KIND, reason=Reason.WRONG_EDGE,
+                                       text=f"no agent for edge {edge!r} of run {batch.run!r} in this group"))
+            else:
+                replies.append(self.handle(item))
+        return Batch(run=batch.run, step=batch.step, items=tuple(replies))
+
+    def refused(self, i: int, about: str, step: int, refusal: Refusal) -> Refused:
+        """The ``Refused`` reply edge ``i`` gives for a refusal of a vectorised call."""
+        return Refused(run=self._run, step=step, edge=self._edges[i], about=about, reason=refusal.reason,
+                       text=refusal.text)
+
+    def _refused(self, i: int, message: Message, refusal: Refusal) -> Refused:
+        return self.refused(i, message.KIND, message.step, refusal)
+
+    # ------------------------------------------------------------ the vectorised phases
+    def configure(self, step: int, alpha, L, L_min, L_max, quantum) -> ConfigureResult:
+        """A ``Configure`` to every edge (scalars broadcast); ``Configured.L`` per edge."""
+        _check_step(step)
+        values = [self._floats(f"configure.{name}", v) for name, v in
+                  (("alpha", alpha), ("L", L), ("L_min", L_min), ("L_max", L_max), ("quantum", quantum))]
+        return self._configure(self._all, step, *values)
+
+    def free(self, step: int, task: str, s) -> FreeResult:
+        """A ``FreeLength`` of (step, task) to every edge, ``s`` in bank order."""
+        _check_step(step)
+        return self._free(self._all, step, self._code(_check_task(task)), self._floats("free.s", s))
+
+    def clamped(self, step: int, task: str, s) -> ClampedResult:
+        """A ``ClampedLength`` of (step, task) to every edge: the rule applied, the moves made."""
+        _check_step(step)
+        return self._clamped(self._all, step, self._code(_check_task(task)), self._floats("clamped.s", s))
+
+    def _floats(self, where: str, values) -> np.ndarray:
+        out = np.broadcast_to(np.asarray(values, dtype=_F8), (len(self._edges),))
+        bad = np.flatnonzero(~np.isfinite(out))
+        if bad.size:   # a message could not hold it
+            raise MalformedMessage(f"{where} of edge {self._edges[bad[0]]} must be finite, got {out[bad[0]]!r}")
+        return out
+
+    def _code(self, task: str) -> int:
+        code = self._task_code.get(task)
+        if code is None:
+            code = self._task_code[task] = len(self._tasks)
+            self._tasks.append(task)
+        return code
+
+    # ------------------------------------------------------------ configure
+    def _configure(self, idx: np.ndarray, step: int, alpha: np.ndarray, L: np.ndarray, lo: np.ndarray,
+                   hi: np.ndarray, q: np.ndarray) -> ConfigureResult:
+        was = self._configured[idx]
+        dup = was & (self._cfg_step[idx] == step) & (self._alpha[idx] == alpha) & (self._ref[idx] == L) \
+            & (self._lo[idx] == lo) & (self._hi[idx] == hi) & (self._q[idx] == q)
+        out = np.where(dup, self._cfg_reply[idx], np.nan)
+        refusals: Refusals = {}
+        sift = _Sifter(~dup, idx, refusals)
+        sift(was & self._has_mem[idx], lambda k: Refusal(
+            Reason.BUSY, f"step {int(self._mem_step[idx[k]])} is in progress (free length in memory)"))
+        sift(was & (step < self._completed[idx]), lambda k: Refusal(
+            Reason.STALE_STEP, f"configure at step {step} is before the last completed step "
+                               f"{int(self._completed[idx[k]])}"))
+        sift(~((0 <= lo) & (lo < hi)), lambda k: Refusal(
+            Reason.BAD_VALUE, f"need 0 <= L_min < L_max, got [{float(lo[k])}, {float(hi[k])}]"))
+        sift(~((lo <= L) & (L <= hi)), lambda k: Refusal(
+            Reason.BAD_VALUE, f"L = {float(L[k])} is outside [{float(lo[k])}, {float(hi[k])}]"))
+        sift(q < 0, lambda k: Refusal(Reason.BAD_VALUE, f"quantum must be >= 0, got {float(q[k])}"))
+        sift(alpha < 0, lambda k: Refusal(Reason.BAD_VALUE, f"alpha must be >= 0, got {float(alpha[k])}"))
+        ok = sift.todo
+        out[ok] = self._build_actuators(idx[ok], step, alpha[ok], L[ok], lo[ok], hi[ok], q[ok])
+        return ConfigureResult(out, dict(sorted(refusals.items())))
+
+    def _build_actuators(self, j: np.ndarray, step: int, alpha: np.ndarray, L: np.ndarray, lo: np.ndarray,
+                         hi: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """(Re)build the turnbuckles of edges ``j`` at L; commit; the positions reached."""
+        grid = q > 0
+        n_lo, n_hi, fine = np.zeros(j.size, _I8), np.zeros(j.size, _I8), np.zeros(j.size, bool)
+        g = np.flatnonzero(grid)
+        n_lo[g], fine_lo = _last_inside(L[g], q[g], lo[g], hi[g], -1)
+        n_hi[g], fine_hi = _last_inside(L[g], q[g], lo[g], hi[g], +1)
+        fine[g] = fine_lo | fine_hi
+        # Build the scalar turnbuckles first: if one raises (as the agent's would), nothing has changed.
+        scalar = {int(j[k]): SimulatedTurnbuckle(float(L[k]), float(lo[k]), float(hi[k]), float(q[k]))
+                  for k in np.flatnonzero(fine)}
+        for e in j.tolist():
+            self._scalar.pop(e, None)
+        self._scalar.update(scalar)
+        self._configured[j], self._cfg_step[j], self._completed[j] = True, step, step
+        self._alpha[j], self._ref[j], self._lo[j], self._hi[j], self._q[j] = alpha, L, lo, hi, q
+        self._n[j], self._n_lo[j], self._n_hi[j] = 0, n_lo, n_hi
+        pos = np.where(grid, L + np.zeros(j.size, _I8) * q, L)   # _at(0) = L + 0 * q: -0.0 becomes 0.0
+        for k in np.flatnonzero(fine):
+            pos[k] = scalar[int(j[k])].position
+        self._pos[j] = self._cfg_reply[j] = pos
+        return pos
+
+    # ------------------------------------------------------------ free
+    def _free(self, idx: np.ndarray, step: int, task: int, s: np.ndarray) -> FreeResult:
+        dup = self._has_lf[idx] & (self._lf_step[idx] == step) & (self._lf_task[idx] == task) \
+            & (self._lf_s[idx] == s)
+        out = np.where(dup, self._lf_s[idx], np.nan)
+        refusals: Refusals = {}
+        sift = _Sifter(~dup, idx, refusals)
+        sift(~self._configured[idx], lambda k: Refusal(Reason.NOT_CONFIGURED, "free before configure"))
+        sift(s < 0, lambda k: Refusal(Reason.BAD_VALUE, f"free length s must be a finite length >= 0, "
+                                                        f"got {float(s[k])}"))
+        self._sift_stale(sift, idx, step)
+        sift(self._has_mem[idx] & (step < self._mem_step[idx]), lambda k: Refusal(
+            Reason.STALE_STEP, f"step {step} is older than the free length of step "
+                               f"{int(self._mem_step[idx[k]])} in memory"))
+        ok = sift.todo
+        j, s_ok = idx[ok], s[ok]
+        self._has_mem[j], self._mem_step[j], self._mem_task[j], self._mem_s[j] = True, step, task, s_ok
+        self._has_lf[j], self._lf_step[j], self._lf_task[j], self._lf_s[j] = True, step, task, s_ok
+        out[ok] = s_ok
+        return FreeResult(out, dict(sorted(refusals.items())))
+
+    def _sift_stale(self, sift: "_Sifter", idx: np.ndarray, step: int) -> None:
+        sift(step <= self._completed[idx], lambda k: Refusal(
+            Reason.STALE_STEP, f"step {step} is not after the last completed step {int(self._completed[idx[k]])}"))
+
+    # ------------------------------------------------------------ clamped: the rule
+    def _clamped(self, idx: np.ndarray, step: int, task: int, s: np.ndarray) -> ClampedResult:
+        dup = self._has_lc[idx] & (self._lc_step[idx] == step) & (self._lc_task[idx] == task) \
+            & (self._lc_s[idx] == s)
+        nan = np.full(idx.size, np.nan)
+        L, req, done = (np.where(dup, a[idx], nan) for a in (self._lc_L, self._lc_req, self._lc_done))
+        sat = dup & self._lc_sat[idx]
+        refusals: Refusals = {}
+        sift = _Sifter(~dup, idx, refusals)
+        sift(~self._configured[idx], lambda k: Refusal(Reason.NOT_CONFIGURED, "clamped before configure"))
+        sift(s < 0, lambda k: Refusal(Reason.BAD_VALUE, f"clamped length s must be a finite length >= 0, "
+                                                        f"got {float(s[k])}"))
+        self._sift_stale(sift, idx, step)
+        task_name = self._tasks[task]
+        sift(~self._has_mem[idx] | (self._mem_step[idx] != step) | (self._mem_task[idx] != task),
+             lambda k: Refusal(Reason.NO_FREE_LENGTH, f"no free length for step {step} task {task_name!r}; "
+                                                      f"memory holds {self._held(int(idx[k]))}"))
+        ok = sift.todo
+        j = idx[ok]
+        before = self._pos[j]
+        with np.errstate(over="ignore"):   # an overflow is inf, as in Python; Actuated refuses to carry it
+            requested = self._alpha[j] * (s[ok] - self._mem_s[j])
+        wanted = before + requested
+        target = _clip(wanted, self._lo[j], self._hi[j])
+        reached = self._move(j, target)
+        self._completed[j], self._has_mem[j] = step, False
+        L[ok], req[ok], done[ok], sat[ok] = reached, requested, reached - before, target != wanted
+        self._remember_clamped(j, step, task, s[ok], L[ok], req[ok], done[ok], sat[ok])
+        return ClampedResult(L, req, done, sat, dict(sorted(refusals.items())))
+
+    def _remember_clamped(self, j: np.ndarray, step: int, task: int, s: np.ndarray, L: np.ndarray,
+                          req: np.ndarray, done: np.ndarray, sat: np.ndarray) -> None:
+        keep = np.isfinite(req)   # the agent fails to build an Actuated with an infinite request: no cache
+        j = j[keep]
+        self._has_lc[j], self._lc_step[j], self._lc_task[j], self._lc_s[j] = True, step, task, s[keep]
+        self._lc_L[j], self._lc_req[j], self._lc_done[j], self._lc_sat[j] = L[keep], req[keep], done[keep], sat[keep]
+
+    def _held(self, i: int) -> str:
+        if not self._has_mem[i]:
+            return "nothing"
+        return f"step {int(self._mem_step[i])} task {self._tasks[self._mem_task[i]]!r}"
+
+    # ------------------------------------------------------------ the turnbuckles
+    def _move(self, j: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """``SimulatedTurnbuckle.move_to`` for edges ``j``; the positions reached."""
+        ref, q = self._ref[j], self._q[j]
+        t = _clip(target, self._lo[j], self._hi[j])
+        grid = q > 0
+        with np.errstate(divide="ignore", invalid="ignore"):   # q == 0 (continuous) or scalar edges: unused
+            steps = (t - ref) / q
+            whole = np.where(grid, np.floor(np.abs(steps) + 0.5), 0.0).astype(_I8)   # nearest, half away from 0
+        n = np.minimum(np.maximum(np.where(steps >= 0, whole, -whole), self._n_lo[j]), self._n_hi[j])
+        reached = np.where(grid, ref + n * q, t)   # int64 n times q: float(n) * q, as Python's int * float
+        self._n[j] = np.where(grid, n, self._n[j])
+        for k in np.flatnonzero(np.isin(j, list(self._scalar))) if self._scalar else ():
+            reached[k] = self._scalar[int(j[k])].move_to(float(target[k]))
+        self._pos[j] = reached
+        return reached
+
+    # ------------------------------------------------------------ messages of one edge (views, caches)
+    def _config_message(self, i: int) -> Configure:
+        return Configure(run=self._run, step=int(self._cfg_step[i]), edge=self._edges[i],
+                         alpha=float(self._alpha[i]), L=float(self._ref[i]), L_min=float(self._lo[i]),
+                         L_max=float(self._hi[i]), quantum=float(self._q[i]))
+
+    def _configured_reply(self, i: int) -> Configured:
+        return Configured(run=self._run, step=int(self._cfg_step[i]), edge=self._edges[i],
+                          L=float(self._cfg_reply[i]))
+
+    def _free_message(self, i: int, step: int, task: int, s: float) -> FreeLength:
+        return FreeLength(run=self._run, step=step, task=self._tasks[task], edge=self._edges[i], s=s)
+
+    @staticmethod
+    def _free_reply(free: FreeLength) -> FreeAck:
+        return FreeAck(run=free.run, step=free.step, task=free.task, edge=free.edge, s=free.s)
+
+    def _last_clamped(self, i: int) -> ClampedLength:
+        return ClampedLength(run=self._run, step=int(self._lc_step[i]), task=self._tasks[self._lc_task[i]],
+                             edge=self._edges[i], s=float(self._lc_s[i]))
+
+    def _clamped_reply(self, i: int) -> Actuated:
+        return Actuated(run=self._run, step=int(self._lc_step[i]), task=self._tasks[self._lc_task[i]],
+                        edge=self._edges[i], L=float(self._lc_L[i]), dL_requested=float(self._lc_req[i]),
+                        dL_done=float(self._lc_done[i]), saturated=bool(self._lc_sat[i]))
+
+
+class _Sifter:
+    """Applies the agent's checks in order: each refuses, with its own text, the edges still
+    undecided that fail it (``todo`` is what remains)."""
+
+    def __init__(self, todo: np.ndarray, idx: np.ndarray, refusals: Refusals) -> None:
+        self.todo, self._idx, self._refusals = todo, idx, refusals
+
+    def __call__(self, bad: np.ndarray, make: Callable[[int], Refusal]) -> None:
+        hit = self.todo & bad
+        if hit.any():
+            for k in np.flatnonzero(hit).tolist():
+                self._refusals[int(self._idx[k])] = make(k)
+            self.todo = self.todo & ~hit
+
+
+def _clip(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Python's ``min(max(x, lo), hi)``: a bound replaces x only when strictly beyond it
+    (so the sign of a zero is kept as Python keeps it)."""
+    x = np.where(lo > x, lo, x)
+    return np.where(hi < x, hi, x)
+
+
+def _last_inside(ref: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 direction: int) -> tuple[np.ndarray, np.ndarray]:
+    """``SimulatedTurnbuckle._last_inside`` per edge: (grid index, too fine for int64 grids)."""
+    end = hi if direction > 0 else lo
+    with np.errstate(over="ignore", invalid="ignore"):
+        x = np.floor((end - ref) / q * direction)
+    fine = ~(np.abs(x) < _GRID_LIMIT)
+    n = np.where(fine, 0.0, x).astype(_I8) * direction
+
+    def inside(k: np.ndarray, m: np.ndarray) -> np.ndarray:
+        at = ref[k] + m * q[k]
+        return (lo[k] <= at) & (at <= hi[k])
+
+    k = np.flatnonzero(~fine)
+    k = k[inside(k, n[k] + direction)]
+    while k.size:   # the few whole steps the first guess fell short
+        n[k] += direction
+        k = k[inside(k, n[k] + direction)]
+    k = np.flatnonzero(~fine)
+    k = k[~inside(k, n[k])]
+    while k.size:
+        n[k] -= direction
+        k = k[~inside(k, n[k])]
+    return n, fine
+
+
+def _check_step(step: int) -> None:
+    if type(step) is not int or not 0 <= step <= _MAX_STEP:
+        raise MalformedMessage(f"step must be an integer in [0, 2^63), got {step!r}")
+
+
+def _check_task(task: str) -> str:
+    if type(task) is not str or not 1 <= len(task) <= _MAX_TASK_CHARS:
+        raise MalformedMessage(f"task must be a string of 1 to {_MAX_TASK_CHARS} characters, got {task!r}")
+    return task
