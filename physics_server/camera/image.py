@@ -29,6 +29,6 @@ def read_image(path: Union[str, Path]) -> np.ndarray:
         raise TrackingError(f"{path}: unreadable image: {exc}") from exc
 
 
-def write_image(path: Union[str, Path], frame: np.ndarray) -> None:
-    """Write an H x W x 3 uint8 frame (format from the file's suffix)."""
-    _pillow().fromarray(np.asarray(frame, np.uint8)).save(path)
+def write_image(path: Union[str, Path], frame: np.ndarray, **options) -> None:
+    """Write an H x W x 3 uint8 frame (format from the file's suffix; ``options`` go to Pillow)."""
+    _pillow().fromarray(np.asarray(frame, np.uint8)).save(path, **options)
