@@ -13,7 +13,7 @@ carried out by the actuator. Steps at or before the last completed one are stale
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping, Optional, Protocol
 
 from edge_agent.actuators import Actuator, ActuatorFactory, SimulatedTurnbuckle
 from edge_agent.errors import ActuatorError, AgentStateError
@@ -58,6 +58,7 @@ class EdgeAgent:
         self._completed = 0
         self._memory: Optional[FreeLength] = None
         self._last: dict[str, tuple[Message, Message]] = {}
+        self._revision = 0
 
     # ------------------------------------------------------------ read-only view
     @property
@@ -79,6 +80,12 @@ class EdgeAgent:
     @property
     def L(self) -> Optional[float]:
         return None if self._actuator is None else self._actuator.position
+
+    @property
+    def revision(self) -> int:
+        """Counts the messages that changed the agent's state (not duplicates, not refusals):
+        a host saves the state file and publishes ``state`` only when it moves."""
+        return self._revision
 
     @property
     def completed_step(self) -> int:
@@ -116,6 +123,7 @@ class EdgeAgent:
             return Refused(run=self._run, step=message.step, edge=self._edge, about=message.KIND,
                            reason=refusal.reason, text=refusal.text)
         self._last[message.KIND] = (message, reply)
+        self._revision += 1
         return reply
 
     def _check_addressed(self, message: Message) -> None:
@@ -257,14 +265,24 @@ def _check_restored_actuator(actuator: Optional[Actuator], config: Configure, L:
                               f"[{config.L_min}, {config.L_max}]")
 
 
-def handle_batch(agents: Mapping[str, EdgeAgent], batch: Batch) -> Batch:
-    """Dispatch a batch to the agents of one process by edge; the replies in the same order."""
+class Handler(Protocol):
+    """What a batch is dispatched to: an EdgeAgent, or a host's wrapper around one."""
+
+    @property
+    def run(self) -> str: ...
+
+    def handle(self, message: Message) -> Message: ...
+
+
+def handle_batch(agents: Mapping[str, Handler], batch: Batch) -> Batch:
+    """Dispatch a batch to the agents of one process by edge; the replies in the same order.
+    An item for an edge not served here is refused ``wrong_edge``, naming that edge."""
     replies = []
     for item in batch.items:
         edge = getattr(item, "edge", None)
         agent = agents.get(edge) if isinstance(edge, str) else None
         if agent is None or agent.run != batch.run:
-            replies.append(Refused(run=batch.run, step=batch.step, edge=edge if isinstance(edge, str) else "none",
+            replies.append(Refused(run=batch.run, step=item.step, edge=edge if isinstance(edge, str) else "none",
                                    about=item.KIND, reason=Reason.WRONG_EDGE,
                                    text=f"no agent for edge {edge!r} of run {batch.run!r} in this group"))
         else:

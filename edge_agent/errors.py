@@ -30,6 +30,10 @@ class WrongRun(ProtocolError):
     """The payload belongs to another run than the receiver's."""
 
 
+class MisaddressedMessage(ProtocolError):
+    """A message on a key that is not its own: another kind's channel or another edge's key."""
+
+
 class InvalidId(ProtocolError):
     """A run, edge or group id that cannot be a Zenoh key chunk (empty, ``/``, ``*``, ...)."""
 

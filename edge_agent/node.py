@@ -30,8 +30,8 @@ import msgpack
 import zenoh
 
 from edge_agent import protocol as p
-from edge_agent.agent import EdgeAgent
-from edge_agent.errors import AgentStateError, EdgeAgentError, ProtocolError
+from edge_agent.agent import EdgeAgent, handle_batch
+from edge_agent.errors import AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError
 
 log = logging.getLogger("clnet.agent")
 
@@ -118,26 +118,38 @@ class Hosted:
     state_pub: zenoh.Publisher
     lock: threading.Lock
     state_listened: bool = False
+    changed: bool = False  # the last message handled changed the agent (else: duplicate or refused)
 
     def on_matching(self, status: zenoh.MatchingStatus) -> None:
         self.state_listened = bool(status.matching)
 
-    def on_bytes(self, payload: bytes, run: str) -> Optional[p.Message]:
-        """Decode, handle, persist; the reply (None when the payload was dropped)."""
+    @property
+    def run(self) -> str:
+        return self.agent.run
+
+    def on_bytes(self, payload: bytes, channel: str) -> Optional[p.Message]:
+        """Decode, check it came on its own key, handle, persist; the reply (None: dropped)."""
+        agent = self.agent
         try:
-            message = p.decode(payload, run=run)
+            message = p.decode(payload, run=agent.run)
+            if message.KIND != channel or getattr(message, "edge", None) != agent.edge:
+                raise MisaddressedMessage(
+                    f"a {message.KIND} for edge {getattr(message, 'edge', None)!r} on edge {agent.edge}'s "
+                    f"{channel} key")
         except ProtocolError as exc:
-            log.warning("edge %s: dropped payload: %s: %s", self.agent.edge, type(exc).__name__, exc)
+            log.warning("edge %s: dropped payload: %s: %s", agent.edge, type(exc).__name__, exc)
             return None
         return self.handle(message)
 
     def handle(self, message: p.Message) -> p.Message:
-        """The agent's reply, its state file written first (unless it refused)."""
+        """The agent's reply; the state file is written first if the message changed the agent."""
         with self.lock:
+            before = self.agent.revision
             reply = self.agent.handle(message)
-            if not isinstance(reply, p.Refused):
+            self.changed = self.agent.revision != before
+            if self.changed:
                 self.state.save(self.agent.snapshot())
-            else:
+            elif isinstance(reply, p.Refused):
                 log.info("edge %s refused %s of step %d: %s", self.agent.edge, message.KIND,
                          message.step, reply.text)
         return reply
@@ -186,7 +198,7 @@ class AgentNode:
     def _serve_group(self) -> str:
         group = str(self.session.zid())
         key = p.group_key(self.run, group)
-        self._group_reply = self.session.declare_publisher(group_reply_key(self.run, group),
+        self._group_reply = self.session.declare_publisher(p.group_reply_key(self.run, group),
                                                            congestion_control=zenoh.CongestionControl.BLOCK)
         self._keep.append(self._group_reply)
         self._keep.append(self.session.declare_subscriber(
@@ -196,7 +208,7 @@ class AgentNode:
         return group
 
     def _batch(self, payload: bytes) -> Optional[p.Batch]:
-        """Each item handled by its own agent exactly as if it had come alone."""
+        """Each item handled by its own agent exactly as if it had come alone (agent.handle_batch)."""
         try:
             batch = p.decode(payload, run=self.run, max_bytes=p.MAX_BULK_BYTES)
         except ProtocolError as exc:
@@ -205,18 +217,12 @@ class AgentNode:
         if not isinstance(batch, p.Batch):
             log.warning("group: dropped a %s (a batch was expected)", batch.KIND)
             return None
-        replies = []
+        reply = handle_batch(self._hosted, batch)
         for item in batch.items:
-            edge = getattr(item, "edge", None)
-            hosted = self._hosted.get(edge) if isinstance(edge, str) else None
-            if hosted is None:
-                replies.append(p.Refused(run=self.run, step=item.step, edge=edge if isinstance(edge, str) else "none",
-                                         about=item.KIND, reason=p.Reason.WRONG_EDGE,
-                                         text=f"no agent for edge {edge!r} in this group"))
-                continue
-            replies.append(hosted.handle(item))
-            self._publish_state(hosted)
-        return p.Batch(run=self.run, step=batch.step, items=tuple(replies))
+            hosted = self._hosted.get(getattr(item, "edge", None))
+            if hosted is not None and hosted.changed:
+                self._publish_state(hosted)
+        return reply
 
     def _on_batch_put(self, sample: zenoh.Sample) -> None:
         started = time.perf_counter()
@@ -258,27 +264,30 @@ class AgentNode:
 
     # --- traffic ---------------------------------------------------------------------------
     def _on_put(self, hosted: Hosted, sample: zenoh.Sample) -> None:
-        reply = hosted.on_bytes(sample.payload.to_bytes(), self.run)
+        reply = hosted.on_bytes(sample.payload.to_bytes(), str(sample.key_expr).rsplit("/", 1)[-1])
         if reply is not None:
             hosted.reply_pub.put(reply.to_wire())
-            if not isinstance(reply, p.Refused):
+            if hosted.changed:
                 self._publish_state(hosted)
 
     def _on_query(self, hosted: Hosted, query: zenoh.Query) -> None:
+        # replies go on this edge's own key, also to a wildcard query (edge/*/state)
         channel = str(query.key_expr).rsplit("/", 1)[-1]
+        key = p.edge_key(self.run, hosted.agent.edge, channel) if channel in p.EDGE_CHANNELS else None
         if channel == "state":
-            query.reply(query.key_expr, hosted.agent.state().to_wire())
+            query.reply(key, hosted.agent.state().to_wire())
             query.drop()
             return
         if channel not in ("configure", "free", "clamped") or query.payload is None:
             log.warning("edge %s: dropped query on %s", hosted.agent.edge, query.key_expr)
-            return
-        reply = hosted.on_bytes(query.payload.to_bytes(), self.run)
-        if reply is not None:
-            query.reply(query.key_expr, reply.to_wire())
             query.drop()
-            if not isinstance(reply, p.Refused):
+            return
+        reply = hosted.on_bytes(query.payload.to_bytes(), channel)
+        if reply is not None:
+            query.reply(key, reply.to_wire())
+            if hosted.changed:
                 self._publish_state(hosted)
+        query.drop()
 
     def _publish_state(self, hosted: Hosted) -> None:
         # built only when someone listens (a matching listener keeps the flag: asking the
@@ -308,15 +317,6 @@ class AgentNode:
             hosted.state.close()
 
 
-def group_reply_key(run: str, group: str) -> str:
-    """Where a group publishes the batch of replies to a batch that came as a put."""
-    return f"{p.run_prefix(run)}/group/{p.check_id(group, 'group')}/reply"
-
-
-def group_reply_pattern(run: str) -> str:
-    return f"{p.run_prefix(run)}/group/*/reply"
-
-
 def held_edges(session: zenoh.Session, run: str, timeout: float = 2.0) -> set[str]:
     """Edges of ``run`` whose agent token is up now (a liveliness census)."""
     out = set()
@@ -330,14 +330,6 @@ def held_edges(session: zenoh.Session, run: str, timeout: float = 2.0) -> set[st
     return out
 
 
-ROSTER_KEY_SUFFIX = "physics/roster"
-
-
-def roster_key(run: str) -> str:
-    """Queryable of the physics server: the run's edge ids (for ``--all-of-run``)."""
-    return f"{p.run_prefix(run)}/{ROSTER_KEY_SUFFIX}"
-
-
 def edges_of_run(session: zenoh.Session, run: str, timeout: float) -> list[str]:
     """Ask the physics server which edges the run has, waiting for it to come up."""
     up = threading.Event()
@@ -346,12 +338,16 @@ def edges_of_run(session: zenoh.Session, run: str, timeout: float) -> list[str]:
     try:
         if not up.wait(timeout):
             raise NodeError(f"--all-of-run: no physics server of run {run!r} within {timeout:g} s")
-        for reply in session.get(roster_key(run), timeout=timeout):
+        for reply in session.get(p.roster_key(run), timeout=timeout):
             if reply.ok is None:
                 continue
-            obj = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
-            if isinstance(obj, dict) and obj.get("v") == p.SCHEMA_VERSION and obj.get("run") == run:
-                return [p.check_id(e, "edge") for e in obj.get("edges", [])]
+            try:
+                roster = p.decode(reply.ok.payload.to_bytes(), run=run, max_bytes=p.MAX_BULK_BYTES)
+            except ProtocolError as exc:
+                log.warning("--all-of-run: dropped a roster payload: %s", exc)
+                continue
+            if isinstance(roster, p.Roster):
+                return list(roster.edges)
         raise NodeError(f"--all-of-run: the physics server of run {run!r} did not send its roster")
     finally:
         watch.undeclare()

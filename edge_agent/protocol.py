@@ -13,7 +13,7 @@ import re
 import sys
 from array import array
 from dataclasses import dataclass, fields
-from typing import Any, Callable, ClassVar, Iterable, Mapping, Optional, TypeVar
+from typing import Any, Callable, ClassVar, Iterable, Mapping, Optional, Sequence, TypeVar
 
 import msgpack
 
@@ -28,7 +28,7 @@ from edge_agent.errors import (
     WrongVersion,
 )
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes
 # Per-edge messages are about 100 bytes; the default limit leaves room and refuses floods.
 MAX_MESSAGE_BYTES = 1 << 16
 # Receivers of RelaxDone and Batch (whole-network arrays) pass this limit explicitly.
@@ -57,6 +57,22 @@ class Reason:
 
     ALL = (NOT_CONFIGURED, WRONG_RUN, WRONG_EDGE, STALE_STEP, NO_FREE_LENGTH, BAD_VALUE, BUSY,
            UNEXPECTED_KIND)
+
+
+class ErrorCode:
+    """Why the physics server failed a request (``relax_done.code``, ``physics_answer.code``):
+    stable strings a caller branches on; the text beside them is for people."""
+
+    NONE = ""                     # success
+    NOT_SET_UP = "not_set_up"     # the server has no run set up (it restarted): send setup
+    WRONG_SCENE = "wrong_scene"   # setup for another scene (fingerprint differs)
+    UNKNOWN_TASK = "unknown_task"
+    UNKNOWN_STATE = "unknown_state"  # a state id the server no longer keeps (restarted or evicted)
+    BAD_VALUE = "bad_value"       # a value out of its range (e.g. L outside [L_min, L_max])
+    NOT_CONVERGED = "not_converged"  # the relaxation did not reach ftol
+    FAILED = "failed"             # any other physics failure (the text says what)
+
+    ALL = (NONE, NOT_SET_UP, WRONG_SCENE, UNKNOWN_TASK, UNKNOWN_STATE, BAD_VALUE, NOT_CONVERGED, FAILED)
 
 
 # ---------------------------------------------------------------- field validators
@@ -125,6 +141,66 @@ def _reason(where: str, value: Any) -> str:
     if type(value) is not str or value not in Reason.ALL:
         raise MalformedMessage(f"{where} must be one of {Reason.ALL}, got {value!r}")
     return value
+
+
+def _error_code(where: str, value: Any) -> str:
+    if type(value) is not str or value not in ErrorCode.ALL:
+        raise MalformedMessage(f"{where} must be one of {ErrorCode.ALL}, got {value!r}")
+    return value
+
+
+def _f64_bytes(where: str, value: Any) -> bytes:
+    if type(value) is not bytes:
+        raise MalformedMessage(f"{where} must be bin (packed float64), got {_type_name(value)}")
+    if len(value) % 8:
+        raise MalformedMessage(f"{where}: {len(value)} bytes is not a whole number of float64")
+    return value
+
+
+def _list_of(inner: Validator, max_items: int = 1 << 20) -> Validator:
+    def check(where: str, value: Any) -> tuple:
+        if not isinstance(value, (list, tuple)):
+            raise MalformedMessage(f"{where} must be an array, got {_type_name(value)}")
+        if len(value) > max_items:
+            raise MalformedMessage(f"{where} has more than {max_items} items")
+        return tuple(inner(f"{where}[{i}]", item) for i, item in enumerate(value))
+
+    return check
+
+
+_MAX_DEPTH = 4
+
+
+def _value(where: str, value: Any, depth: int = 0) -> Any:
+    """A primitive, or an array or map of them, nested at most _MAX_DEPTH deep (results)."""
+    if isinstance(value, (list, tuple)):
+        if depth >= _MAX_DEPTH:
+            raise MalformedMessage(f"{where} is nested deeper than {_MAX_DEPTH}")
+        return tuple(_value(f"{where}[{i}]", item, depth + 1) for i, item in enumerate(value))
+    if isinstance(value, Mapping):
+        if depth >= _MAX_DEPTH:
+            raise MalformedMessage(f"{where} is nested deeper than {_MAX_DEPTH}")
+        return {_name(f"{where} key", k): _value(f"{where}[{k!r}]", v, depth + 1) for k, v in value.items()}
+    return _primitive(where, value)
+
+
+def _value_map(where: str, value: Any) -> dict:
+    if not isinstance(value, Mapping):
+        raise MalformedMessage(f"{where} must be a map, got {_type_name(value)}")
+    return _value(where, value)
+
+
+def _spec_map(spec: Mapping[str, Validator]) -> Validator:
+    """A map whose keys are all optional but must be in ``spec``; each value checked by its validator."""
+    def check(where: str, value: Any) -> dict:
+        if not isinstance(value, Mapping):
+            raise MalformedMessage(f"{where} must be a map, got {_type_name(value)}")
+        unknown = sorted(str(k) for k in value if k not in spec)
+        if unknown:
+            raise MalformedMessage(f"{where} has unknown key(s) {', '.join(unknown)} (known: {', '.join(spec)})")
+        return {k: spec[k](f"{where}.{k}", v) for k, v in value.items()}
+
+    return check
 
 
 def _optional(inner: Validator) -> Validator:
@@ -327,17 +403,30 @@ class AgentState(Message):
     pending_task: Optional[str]
 
 
+# relax_request.options (PROTOCOL.md section 13): all optional
+RELAX_OPTIONS: dict[str, Validator] = {
+    "measure": _bool,        # apply the sensor model to the state's lengths and residuals
+    "remember": _bool,       # keep this free state as the next free solve's warm start
+    "deliver": _bool,        # publish each tunable edge's length to its key as part of this relax
+    "free": _count,          # (clamped) id of the free state to start from
+    "default_ftol": _bool,   # use the server's calibrated ftol, not the ftol field
+    "L": _f64_bytes,         # the tunable L reached at the last update (tunable order)...
+    "L_step": _count,        # ...at this step (rides on the next request: no round trip of its own)
+}
+
+
 @_register("relax_request", "control")
 @dataclass(frozen=True, kw_only=True)
 class RelaxRequest(Message):
     """supervisor -> physics: relax the ``phase`` state of (step, task) and deliver the lengths.
 
     ``eta`` is the nudge (ignored for the free phase), ``ftol`` the fmax to reach, ``method``
-    the solver ("auto", "newton", ...). ``options``: further solver options (primitives).
+    the solver ("auto", "newton", ...). ``options``: what the runtime asks besides (every key
+    optional, RELAX_OPTIONS; an unknown key makes the request malformed).
     """
 
     SPEC = {"task": _name, "phase": _phase, "eta": _float, "ftol": _float, "method": _name,
-            "options": _primitive_map}
+            "options": _spec_map(RELAX_OPTIONS)}
     task: str
     phase: str
     eta: float
@@ -351,15 +440,16 @@ class RelaxRequest(Message):
 class RelaxDone(Message):
     """physics -> supervisor: the ``phase`` state of (step, task) is relaxed and every agent answered.
 
-    ``success`` is False when the solve failed or agents did not answer (``message`` says
-    which, naming the edges). ``data``: metrics and arrays (packed float64, see pack_f64).
+    ``success`` is False when the request failed: ``code`` (ErrorCode) says why for a program,
+    ``message`` for a person. ``data``: metrics and arrays (packed float64, see pack_f64).
     """
 
-    SPEC = {"task": _name, "phase": _phase, "success": _bool, "fmax": _float, "energy": _float,
-            "nit": _count, "message": _text, "data": _primitive_map}
+    SPEC = {"task": _name, "phase": _phase, "success": _bool, "code": _error_code, "fmax": _float,
+            "energy": _float, "nit": _count, "message": _text, "data": _primitive_map}
     task: str
     phase: str
     success: bool
+    code: str
     fmax: float
     energy: float
     nit: int
@@ -374,6 +464,78 @@ class Halt(Message):
 
     SPEC = {"reason": _text}
     reason: str
+
+
+# ---------------------------------------------------------------- the physics channel
+_L_UPDATE = {"L_update": _f64_bytes, "L_step": _count}  # the last update's L, riding on any call but setup
+CALL_ARGS: dict[str, dict[str, Validator]] = {
+    "info": {},
+    "setup": {"fingerprint": _name, "L": _f64_bytes, "solver": _name, "ftol": _optional(_float),
+              "noise": _float, "seed": _optional(_count), "task_sets": _list_of(_optional(_name), 64)},
+    "calibrate": {"task": _name, "eta": _float, "rel": _float},
+    "set_ftol": {"ftol": _float},
+    "set_L": {"L": _f64_bytes},
+    "alignment": {"task": _name, "state": _count, "update": _f64_bytes},
+}
+CALL_OPS = tuple(CALL_ARGS)
+_CALL_OPTIONAL = {"setup": {"ftol", "seed"}}
+
+
+def _op(where: str, value: Any) -> str:
+    if type(value) is not str or value not in CALL_ARGS:
+        raise MalformedMessage(f"{where} must be one of {CALL_OPS}, got {value!r}")
+    return value
+
+
+@_register("physics_call", "control")
+@dataclass(frozen=True, kw_only=True)
+class PhysicsCall(Message):
+    """supervisor -> physics: one operation besides relaxing (``CALL_ARGS`` gives each op's
+    arguments, all required but those marked optional; ``L_update``/``L_step`` may ride on
+    any op but setup). ``step`` is the step the caller is at."""
+
+    SPEC = {"op": _op, "args": _value_map}  # then checked against CALL_ARGS[op]
+    op: str
+    args: dict
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        spec = dict(CALL_ARGS[self.op], **(_L_UPDATE if self.op != "setup" else {}))
+        checked = _spec_map(spec)(f"physics_call({self.op}).args", self.args)
+        missing = sorted(set(CALL_ARGS[self.op]) - set(checked) - _CALL_OPTIONAL.get(self.op, set()))
+        if missing:
+            raise MalformedMessage(f"physics_call({self.op}).args lacks {', '.join(missing)}")
+        if ("L_update" in checked) != ("L_step" in checked):
+            raise MalformedMessage(f"physics_call({self.op}).args: L_update and L_step go together")
+        object.__setattr__(self, "args", checked)
+
+
+@_register("physics_answer", "control")
+@dataclass(frozen=True, kw_only=True)
+class PhysicsAnswer(Message):
+    """physics -> supervisor: the answer to a ``physics_call`` (``op`` echoed). ``ok`` False:
+    ``code`` (ErrorCode) and ``error`` say why; ``result`` (nested primitives) otherwise."""
+
+    SPEC = {"op": _op, "ok": _bool, "code": _error_code, "error": _text, "result": _value_map}
+    op: str
+    ok: bool
+    code: str
+    error: str
+    result: dict
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.ok != (self.code == ErrorCode.NONE):
+            raise MalformedMessage(f"physics_answer: ok={self.ok} with code {self.code!r}")
+
+
+@_register("roster", "control")
+@dataclass(frozen=True, kw_only=True)
+class Roster(Message):
+    """physics -> anyone: the run's tunable edge ids, in the scene's order."""
+
+    SPEC = {"edges": _list_of(_ident)}
+    edges: tuple
 
 
 def _items(where: str, value: Any) -> tuple:
@@ -707,3 +869,67 @@ def parse_group_member_token(key: str) -> tuple[str, str, str]:
     if len(parts) != 5 or parts[0] != ROOT or parts[2] != "members":
         raise InvalidId(f"{key!r} is not a member token clnet/<run>/members/<group>/<edge>")
     return check_id(parts[1], "run"), check_id(parts[3], "group"), check_id(parts[4], "edge")
+
+
+def group_reply_key(run: str, group: str) -> str:
+    """Where a group publishes the batch of replies to a batch that came as a put."""
+    return f"{run_prefix(run)}/group/{check_id(group, 'group')}/reply"
+
+
+def group_reply_pattern(run: str) -> str:
+    return f"{run_prefix(run)}/group/*/reply"
+
+
+def physics_pattern(run: str) -> str:
+    """Every queryable of the physics server (relax, call, roster)."""
+    return f"{run_prefix(run)}/physics/*"
+
+
+def call_key(run: str) -> str:
+    """The physics server's queryable: PhysicsCall in, PhysicsAnswer out."""
+    return f"{run_prefix(run)}/physics/call"
+
+
+def roster_key(run: str) -> str:
+    """The physics server's queryable: the run's Roster (for ``--all-of-run`` agents)."""
+    return f"{run_prefix(run)}/physics/roster"
+
+
+def reply_patterns(run: str, edges: Iterable[str]) -> list[str]:
+    """What a listener for replies subscribes to: each edge's reply key and every group's."""
+    return [reply_key(run, e) for e in edges] + [group_reply_pattern(run)]
+
+
+def unpack_replies(message: Message) -> list[Message]:
+    """The replies a reply payload carries: a batch's items, else the message itself."""
+    return list(message.items) if isinstance(message, Batch) else [message]
+
+
+# ---------------------------------------------------------------- the lengths of a phase
+LENGTH_KINDS: dict[str, type[Message]] = {"free": FreeLength, "clamped": ClampedLength}
+
+
+def length_messages(run: str, step: int, task: str, phase: str, lengths: Mapping[str, float]) -> list[Message]:
+    """The per-edge ``free``/``clamped`` messages of one phase, in the order of ``lengths``
+    (edge id -> s). The one builder: the Trainer and the physics server both call it, so
+    what the supervisor counts replies against is what the server delivered."""
+    cls = LENGTH_KINDS[phase]
+    return [cls(run=run, step=step, task=task, edge=edge, s=s) for edge, s in lengths.items()]
+
+
+def plan_deliveries(run: str, step: int, messages: Sequence[Message],
+                    group_of: Mapping[str, str]) -> list[tuple[str, Message]]:
+    """(key, message) to put: one batch per group serving two or more of the edges, each
+    other edge's message on its own key (``group_of``: edge -> group, from member tokens)."""
+    groups: dict[str, list[Message]] = {}
+    alone: list[tuple[str, Message]] = []
+    for msg in messages:
+        edge = msg.edge  # type: ignore[attr-defined]
+        groups.setdefault(group_of.get(edge, ""), []).append(msg)
+    for group, members in groups.items():
+        if group and len(members) >= 2:
+            continue
+        alone += [(edge_key(run, m.edge, m.KIND), m) for m in members]  # type: ignore[attr-defined]
+    out = [(group_key(run, g), Batch(run=run, step=step, items=tuple(ms)))
+           for g, ms in groups.items() if g and len(ms) >= 2]
+    return out + alone

@@ -169,6 +169,10 @@ class Physics:
         self._energy = self._energy.with_network(self.net.with_L(L))
 
     # --- relaxed states ----------------------------------------------------------------------
+    def begin_step(self, step: int) -> None:
+        """The learning step the next requests belong to: nothing here depends on it (a
+        remote physics port tags its messages with it; see supervisor.runtime.ports)."""
+
     def relax_free(self, task, ftol: Optional[float] = None, measure: bool = True,
                    remember: bool = True) -> State:
         """Free state of ``task`` (inputs held), warm-started from its last free state;

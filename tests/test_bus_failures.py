@@ -114,7 +114,7 @@ BAD_PAYLOADS = {
     "malformed": b"\xc1 not msgpack",
     "oversized": b"\x00" * (p.MAX_MESSAGE_BYTES + 1),
     "wrong version": msgpack.packb({"v": 99, "kind": "free", "run": "x", "step": 1}),
-    "unknown kind": msgpack.packb({"v": 1, "kind": "explode", "run": "x", "step": 1}),
+    "unknown kind": msgpack.packb({"v": p.SCHEMA_VERSION, "kind": "explode", "run": "x", "step": 1}),
 }
 
 

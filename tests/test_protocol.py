@@ -38,10 +38,16 @@ def samples() -> list[p.Message]:
         p.Refused(run=RUN, step=3, edge="e07", about="clamped", reason=p.Reason.NO_FREE_LENGTH, text="why"),
         p.AgentState(run=RUN, step=2, edge="e07", configured=True, L=0.77, pending_step=3, pending_task="task1"),
         p.RelaxRequest(run=RUN, step=3, task="task1", phase="clamped", eta=1.0, ftol=1e-10, method="auto",
-                       options={"maxiter": 50, "warm": True}),
-        p.RelaxDone(run=RUN, step=3, task="task1", phase="free", success=True, fmax=3e-11, energy=0.5, nit=4,
+                       options={"free": 7, "deliver": True, "L": p.pack_f64([0.75]), "L_step": 2}),
+        p.RelaxDone(run=RUN, step=3, task="task1", phase="free", success=True, code="", fmax=3e-11, energy=0.5, nit=4,
                     message="converged", data={"s": p.pack_f64([1.0, 2.5]), "error": 0.1, "note": None}),
         p.Halt(run=RUN, step=9, reason="error below threshold"),
+        p.PhysicsCall(run=RUN, step=3, op="alignment",
+                      args={"task": "task1", "state": 7, "update": p.pack_f64([0.1]), "L_update": p.pack_f64([0.75]),
+                            "L_step": 2}),
+        p.PhysicsAnswer(run=RUN, step=3, op="info", ok=True, code="", error="",
+                        result={"scene": "s", "tunable": [1, 2], "accuracy": {"met": True}}),
+        p.Roster(run=RUN, step=0, edges=("e07", "e08")),
         p.Batch(run=RUN, step=3, items=(free, p.FreeLength(run=RUN, step=3, task="task1", edge="e08", s=2.0))),
     ]
 
@@ -202,7 +208,7 @@ def test_unknown_kind() -> None:
         p.decode(pack(m))
 
 
-@pytest.mark.parametrize("version", [0, 2, p.SCHEMA_VERSION + 1])
+@pytest.mark.parametrize("version", [0, p.SCHEMA_VERSION - 1, p.SCHEMA_VERSION + 1])
 def test_wrong_version(version: int) -> None:
     m = as_map(samples()[2])
     m["v"] = version
@@ -234,7 +240,7 @@ def test_wrong_run() -> None:
 
 
 def test_oversized_is_refused_before_unpacking() -> None:
-    big = p.RelaxDone(run=RUN, step=1, task="t", phase="free", success=True, fmax=0.0, energy=0.0, nit=1,
+    big = p.RelaxDone(run=RUN, step=1, task="t", phase="free", success=True, code="", fmax=0.0, energy=0.0, nit=1,
                       message="", data={"s": p.pack_f64([1.0] * 10_000)})
     wire = big.to_wire()
     assert len(wire) > p.MAX_MESSAGE_BYTES

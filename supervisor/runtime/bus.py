@@ -20,24 +20,21 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
-from types import SimpleNamespace
-from typing import Any, Callable, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
-from physics_server import wire
 from physics_server.measure import SignalAccuracy
-from physics_server.server import decode_replies, fingerprint, group_reply_pattern
+from physics_server.service import fingerprint
 
-from supervisor.runtime.inproc import RunResult, StepRecord, TrainConfig, Trainer, TrainingError, run_trials
+from supervisor.runtime.inproc import RunResult, StepRecord, TrainConfig, TrainingError, run_trials
 
 log = logging.getLogger("clnet.supervisor")
 
 ROSTER_FIFO = 16384
-NOT_SET_UP = "not set up"
 
 
 from supervisor.errors import RemotePhysicsError
@@ -123,16 +120,15 @@ class BusTransport:
         block = zenoh.CongestionControl.BLOCK
         self._pubs = {(e, ch): session.declare_publisher(p.edge_key(run, e, ch), congestion_control=block)
                       for e in edges for ch in ("configure", "free", "clamped")}
-        keys = [p.reply_key(run, e) for e in edges] + [group_reply_pattern(run)]
         self._subs = [session.declare_subscriber(key, zenoh.handlers.Callback(self._on_reply, indirect=False))
-                      for key in keys]
+                      for key in p.reply_patterns(run, edges)]
         presence.on_agent_up(self._on_agent_up)
         self.messages_in = 0
         self.messages_out = 0
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
         try:
-            replies = decode_replies(sample.payload.to_bytes(), self.run)
+            replies = p.unpack_replies(p.decode(sample.payload.to_bytes(), run=self.run, max_bytes=p.MAX_BULK_BYTES))
         except ProtocolError as exc:
             log.warning("dropped reply payload on %s: %s: %s", sample.key_expr, type(exc).__name__, exc)
             return
@@ -210,9 +206,27 @@ class BusTransport:
 
 
 # ------------------------------------------------------------------ the physics port
+@dataclass(frozen=True)
+class RemoteResult:
+    """The solver's result as the physics server reported it (a ports.ResultView)."""
+
+    fmax: float
+    nit: int
+    message: str
+
+
+@dataclass
+class RemoteNetwork:
+    """The supervisor's copy of the turnbuckle lengths and ranges (a ports.NetworkView)."""
+
+    L: np.ndarray
+    L_min: np.ndarray
+    L_max: np.ndarray
+
+
 @dataclass
 class StateRef:
-    """A relaxed state kept by the physics server: what the Trainer reads of it."""
+    """A relaxed state kept by the physics server: what the Trainer reads of it (a ports.StateView)."""
 
     kind: str
     task: str
@@ -222,13 +236,17 @@ class StateRef:
     s_measured: np.ndarray
     residual_measured: np.ndarray
     residual_true: np.ndarray
-    result: Any
+    result: RemoteResult
     request: dict = field(default_factory=dict)
     eta: Optional[float] = None
 
 
+def _unpack(data: bytes) -> np.ndarray:
+    return np.frombuffer(data, dtype="<f8").astype(np.float64)
+
+
 class RemotePhysics:
-    """``physics_server.measure.Physics``, as far as the Trainer uses it, on the physics server."""
+    """The physics port (supervisor.runtime.ports.PhysicsPort) carried to the physics server."""
 
     def __init__(self, session: zenoh.Session, run: str, scene, presence: Presence, *, solver: str = "auto",
                  ftol: Optional[float] = None, noise: float = 0.0, seed: Optional[int] = None,
@@ -241,59 +259,67 @@ class RemotePhysics:
         # no consolidation: take the answer as it arrives, not at the query's end
         none = zenoh.ConsolidationMode.NONE
         self._relax_querier = session.declare_querier(p.relax_key(run), timeout=self.timeout_s, consolidation=none)
-        self._call_querier = session.declare_querier(wire.call_key(run), timeout=self.timeout_s, consolidation=none)
+        self._call_querier = session.declare_querier(p.call_key(run), timeout=self.timeout_s, consolidation=none)
         L0 = np.asarray(scene.network.L if L is None else L, dtype=float)
-        self._setup = {"fingerprint": fingerprint(scene), "solver": solver, "ftol": ftol, "noise": float(noise),
-                       "seed": seed, "task_sets": list(task_sets)}
-        self._L = L0.copy()
+        self._setup = {"fingerprint": fingerprint(scene), "solver": solver, "noise": float(noise),
+                       "task_sets": list(task_sets)}
+        if seed is not None:
+            self._setup["seed"] = int(seed)
+        self.net = RemoteNetwork(L0.copy(), np.zeros_like(L0), np.zeros_like(L0))
         self._L_step = 0
         self.solver = solver
-        self.step_source: Callable[[], int] = lambda: 0
+        self.step = 0
         self.calls = 0
         self._ftol = ftol
         self._pending: Optional[tuple[bytes, int]] = None  # (packed tunable L, step) not sent yet
         self.setup()
 
     # --- plumbing ------------------------------------------------------------------------
-    def _query(self, querier: zenoh.Querier, payload: bytes, what: str) -> bytes:
+    def _query(self, querier: zenoh.Querier, payload: bytes, what: str) -> p.Message:
         """One answer; waits out a physics server restart (its token gone and back)."""
         deadline = time.monotonic() + self.timeout_s
         while True:
             self.calls += 1
             for reply in querier.get(payload=payload):
                 if reply.ok is not None:
-                    return reply.ok.payload.to_bytes()
+                    return p.decode(reply.ok.payload.to_bytes(), run=self.run, max_bytes=p.MAX_BULK_BYTES)
             left = deadline - time.monotonic()
             if left <= 0 or not self.presence.wait_physics(left):
                 raise RemotePhysicsError(f"{what}: no answer from the physics server within {self.timeout_s:g} s")
             log.warning("%s: no answer from the physics server; asking again", what)
 
     def _call(self, op: str, args: dict, step: Optional[int] = None) -> dict:
-        step = self.step_source() if step is None else step
-        if self._pending is not None and op != "setup":
-            args = dict(args, L_update=self._pending[0], L_step=self._pending[1])
+        step = self.step if step is None else step
+        pending = self._pending
+        if pending is not None and op != "setup":
+            args = dict(args, L_update=pending[0], L_step=pending[1])
         for _ in range(3):
-            data = self._query(self._call_querier, wire.encode_call(self.run, step, op, args), op)
-            answer = wire.decode_answer(data, self.run)
-            if answer["ok"]:
-                if "L_update" in args:
+            answer = self._query(self._call_querier, p.PhysicsCall(run=self.run, step=step, op=op, args=args).to_wire(),
+                                 op)
+            if not isinstance(answer, p.PhysicsAnswer) or answer.op != op:
+                raise RemotePhysicsError(f"physics {op}: the server answered {answer.KIND}")
+            if answer.ok:
+                if pending is not None and self._pending is pending and op != "setup":
                     self._pending = None
-                return answer["result"]
-            if NOT_SET_UP in answer["error"] and op != "setup":
+                return answer.result
+            if answer.code == p.ErrorCode.NOT_SET_UP and op != "setup":
                 self.setup()  # the server restarted: give it the run again, then repeat
                 continue
-            raise RemotePhysicsError(f"physics {op}: {answer['error']}")
-        raise RemotePhysicsError(f"physics {op}: the server keeps losing its setup")
+            raise RemotePhysicsError(f"physics {op}: {answer.error}", answer.code)
+        raise RemotePhysicsError(f"physics {op}: the server keeps losing its setup", p.ErrorCode.NOT_SET_UP)
 
     def setup(self) -> None:
-        args = dict(self._setup, L=wire.pack(self._L), ftol=self._ftol)
+        args = dict(self._setup, L=p.pack_f64(self.net.L.tolist()))
+        if self._ftol is not None:
+            args["ftol"] = float(self._ftol)
         result = self._call("setup", args, step=self._L_step)
-        self.net = SimpleNamespace(L=wire.unpack(result["L"], "L"), L_min=wire.unpack(result["L_min"], "L_min"),
-                                   L_max=wire.unpack(result["L_max"], "L_max"))
-        self._L = self.net.L.copy()
+        self.net = RemoteNetwork(_unpack(result["L"]), _unpack(result["L_min"]), _unpack(result["L_max"]))
         self._ftol = float(result["ftol"])
 
     # --- the network -----------------------------------------------------------------------
+    def begin_step(self, step: int) -> None:
+        self.step = int(step)
+
     @property
     def L(self) -> np.ndarray:
         return self.net.L
@@ -316,12 +342,11 @@ class RemotePhysics:
         L = self.net.L.copy()
         for edge, value in dict(values).items():
             if str(int(edge)) not in self.ids:
-                raise RemotePhysicsError(f"edge {edge} is not tunable")
+                raise RemotePhysicsError(f"edge {edge} is not tunable", p.ErrorCode.BAD_VALUE)
             L[int(edge)] = float(value)
-        step = self.step_source()
-        self.net = SimpleNamespace(L=L, L_min=self.net.L_min, L_max=self.net.L_max)
-        self._pending = (wire.pack(L[self.tunable]), step)
-        self._L, self._L_step = L.copy(), step
+        self.net = RemoteNetwork(L, self.net.L_min, self.net.L_max)
+        self._pending = (p.pack_f64(L[self.tunable].tolist()), self.step)
+        self._L_step = self.step
 
     # --- relaxed states --------------------------------------------------------------------
     def relax_free(self, task, ftol: Optional[float] = None, measure: bool = True,
@@ -338,7 +363,7 @@ class RemotePhysics:
         try:
             return self._relax("clamped", task, ftol, dict(opts, free=free.id), eta)
         except RemotePhysicsError as exc:
-            if "unknown free state" not in str(exc):
+            if exc.code != p.ErrorCode.UNKNOWN_STATE:
                 raise
         # the server restarted between the phases: relax the free state again, then go on
         fresh = self._relax("free", task, free.request["ftol"], free.request["opts"], None)
@@ -347,36 +372,34 @@ class RemotePhysics:
 
     def _relax(self, phase: str, task, ftol: Optional[float], opts: dict, eta: Optional[float]) -> StateRef:
         options = dict(opts, default_ftol=ftol is None)
-        step = self.step_source()
         pending = self._pending
         if pending is not None:
             options.update(L=pending[0], L_step=pending[1])
         for _ in range(3):
-            req = p.RelaxRequest(run=self.run, step=step, task=task.name, phase=phase,
+            req = p.RelaxRequest(run=self.run, step=self.step, task=task.name, phase=phase,
                                  eta=float(eta if eta is not None else 1.0),
                                  ftol=float(self.ftol if ftol is None else ftol), method=self.solver,
                                  options=options)
-            data = self._query(self._relax_querier, req.to_wire(), f"relax {phase}")
-            done = p.decode(data, run=self.run, max_bytes=p.MAX_BULK_BYTES)
+            done = self._query(self._relax_querier, req.to_wire(), f"relax {phase}")
             if not isinstance(done, p.RelaxDone):
                 raise RemotePhysicsError(f"relax {phase}: the server answered {done.KIND}")
             if done.success:
                 if pending is not None and self._pending is pending:
                     self._pending = None
                 break
-            if NOT_SET_UP in done.message:
+            if done.code == p.ErrorCode.NOT_SET_UP:
                 self.setup()
                 continue
-            raise RemotePhysicsError(f"relax {phase} of task {task.name!r} at step {step}: {done.message}")
+            raise RemotePhysicsError(f"relax {phase} of task {task.name!r} at step {self.step}: {done.message}",
+                                     done.code)
         else:
-            raise RemotePhysicsError(f"relax {phase}: the server keeps losing its setup")
+            raise RemotePhysicsError(f"relax {phase}: the server keeps losing its setup", p.ErrorCode.NOT_SET_UP)
         d = done.data
         s = np.full(self.net.L.shape, np.nan)
-        s[self.tunable] = wire.unpack(d["s"], "s")
-        return StateRef(phase, task.name, int(d["state"]), float(done.energy),
-                        wire.unpack(d["slack"], "slack").astype(np.int64), s,
-                        wire.unpack(d["res_m"], "res_m"), wire.unpack(d["res_t"], "res_t"),
-                        SimpleNamespace(fmax=float(done.fmax), nit=int(done.nit), message=done.message),
+        s[self.tunable] = _unpack(d["s"])
+        return StateRef(phase, task.name, int(d["state"]), float(done.energy), _unpack(d["slack"]).astype(np.int64),
+                        s, _unpack(d["res_m"]), _unpack(d["res_t"]),
+                        RemoteResult(float(done.fmax), int(done.nit), done.message),
                         {"ftol": ftol, "opts": opts}, eta)
 
     # --- measurements (from what the relax returned; same arithmetic as Physics) -------------
@@ -401,11 +424,12 @@ class RemotePhysics:
         """A diagnostic: NaN (with a warning) if a restarted server no longer has the state."""
         try:
             return float(self._call("alignment", {"task": task.name, "state": free.id,
-                                                  "update": wire.pack(update)})["alignment"])
+                                                  "update": p.pack_f64(np.asarray(update, dtype=float).tolist())})
+                         ["alignment"])
         except RemotePhysicsError as exc:
-            if "unknown state" not in str(exc):
+            if exc.code != p.ErrorCode.UNKNOWN_STATE:
                 raise
-            log.warning("alignment of step %d not available: %s", self.step_source(), exc)
+            log.warning("alignment of step %d not available: %s", self.step, exc)
             return float("nan")
 
     def calibrate(self, task, eta: float, rel: float = 1e-6) -> SignalAccuracy:
@@ -424,10 +448,7 @@ def run_configs_bus(physics: RemotePhysics, transport: BusTransport, scene, conf
                     tasks: Optional[Sequence] = None) -> list[RunResult]:
     """``inproc.run_configs`` with the bus ports: trials in turn, L kept, steps running on."""
 
-    def hook(trainer: Trainer) -> None:
-        physics.step_source = lambda: trainer.machine.step
-
-    return run_trials(physics, transport, scene, configs, run, on_step, tasks, on_trainer=hook)
+    return run_trials(physics, transport, scene, configs, run, on_step, tasks)
 
 
 def publish_halt(session: zenoh.Session, run: str, step: int, reason: str) -> None:

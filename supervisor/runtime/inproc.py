@@ -23,28 +23,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Mapping, Optional, Protocol, Sequence
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
 from edge_agent.actuators import SimulatedTurnbuckle
 from edge_agent.agent import EdgeAgent
 from edge_agent.errors import EdgeAgentError
-from edge_agent.protocol import (Actuated, ClampedLength, Configure, Configured, FreeAck, FreeLength,
-                                 Message, expect)
+from edge_agent.protocol import Actuated, Configure, Configured, FreeAck, Message, expect, length_messages
 from physics_server.errors import PhysicsError
 from physics_server.measure import Physics
 
 from supervisor.runtime.halting import HaltDecision, Halting, HaltingRules
 from supervisor.runtime.phases import PhaseError, PhaseMachine, TaskSchedule
-
-
+from supervisor.runtime.ports import PhysicsPort, Transport
 from supervisor.errors import TrainingError
-
-
-class Transport(Protocol):
-    def exchange(self, messages: Sequence[Message]) -> list[Message]:
-        """Deliver each message to its edge's agent; return one reply per message."""
 
 
 class InProcTransport:
@@ -211,7 +204,7 @@ class RunResult:
         }
 
 
-def evaluate(physics: Physics, tasks: Sequence, eta: float) -> Evaluation:
+def evaluate(physics: PhysicsPort, tasks: Sequence, eta: float) -> Evaluation:
     """Error and cost of every task, noise-free, leaving the physics' warm starts alone."""
     errors, costs = {}, {}
     for task in tasks:
@@ -225,7 +218,7 @@ def evaluate(physics: Physics, tasks: Sequence, eta: float) -> Evaluation:
 class Trainer:
     """The learning loop over a physics port and a transport (see the module docstring)."""
 
-    def __init__(self, physics: Physics, transport: Transport, tasks: Sequence, config: TrainConfig,
+    def __init__(self, physics: PhysicsPort, transport: Transport, tasks: Sequence, config: TrainConfig,
                  first_step: int = 1):
         self.physics = physics
         self.transport = transport
@@ -257,18 +250,19 @@ class Trainer:
     def step(self) -> StepRecord:
         cfg, physics, m = self.config, self.physics, self.machine
         plan = m.begin_step()
+        physics.begin_step(plan.step)
         task = self.tasks[plan.task]
         free = physics.relax_free(task)
         sent = dict(zip(self.ids, free.s_measured[self._gather].tolist()))  # one gather, Python floats
-        msgs = [FreeLength(run=cfg.run, step=plan.step, task=task.name, edge=i, s=s) for i, s in sent.items()]
+        msgs = length_messages(cfg.run, plan.step, task.name, "free", sent)
         for ack in self._exchange(msgs, FreeAck):
             if ack.s != sent.get(ack.edge) or ack.task != task.name:
                 raise TrainingError(f"edge {ack.edge}: free acknowledgement does not echo what was sent")
             m.ack_free(ack.step, ack.edge)
         m.begin_clamped()
         clamped = physics.relax_clamped(task, free, cfg.eta)
-        msgs = [ClampedLength(run=cfg.run, step=plan.step, task=task.name, edge=i, s=s)
-                for i, s in zip(self.ids, clamped.s_measured[self._gather].tolist())]
+        msgs = length_messages(cfg.run, plan.step, task.name, "clamped",
+                               dict(zip(self.ids, clamped.s_measured[self._gather].tolist())))
         acts: dict[str, Actuated] = {}
         for act in self._exchange(msgs, Actuated):
             m.record_update(act.step, act.edge, act.L)
@@ -318,6 +312,7 @@ class Trainer:
         out = RunResult(cfg, list(self.task_order), list(self.tunable), L0, L0,
                         Evaluation({}, {}), Evaluation({}, {}))
         try:
+            physics.begin_step(self.machine.step)
             self.configure()
             out.L_initial = physics.tunable_L.tolist()
             out.accuracy = self._calibrate(tasks) if cfg.calibrate else None
@@ -385,18 +380,15 @@ def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[floa
     return run_trials(physics, transport, scene, configs, first.run, on_step, tasks)
 
 
-def run_trials(physics, transport: Transport, scene, configs: Sequence[TrainConfig], run: str,
-               on_step: Optional[Callable[[StepRecord], None]] = None, tasks: Optional[Sequence] = None,
-               on_trainer: Optional[Callable[["Trainer"], None]] = None) -> list[RunResult]:
+def run_trials(physics: PhysicsPort, transport: Transport, scene, configs: Sequence[TrainConfig], run: str,
+               on_step: Optional[Callable[[StepRecord], None]] = None,
+               tasks: Optional[Sequence] = None) -> list[RunResult]:
     """The trials in turn over given ports, L kept, step numbers running on; stops at the
-    first failed trial. ``on_trainer`` sees each Trainer before it runs (the bus hooks its
-    step counter there)."""
+    first failed trial."""
     results, step = [], 1
     for cfg in configs:
         cfg = replace(cfg, run=run)
         trainer = Trainer(physics, transport, tasks or scene.tasks(cfg.task_set), cfg, first_step=step)
-        if on_trainer is not None:
-            on_trainer(trainer)
         result = trainer.run(on_step)
         results.append(result)
         if result.failure is not None:

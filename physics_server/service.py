@@ -1,0 +1,365 @@
+"""`PhysicsService`: the physics side of a run as a pure service (no zenoh, no threads, no clock).
+
+It takes decoded requests (``RelaxRequest``, ``PhysicsCall``) and the agents' reports
+(``Configured``, ``Actuated``, ``AgentState``) and returns what to answer and what to put:
+
+- ``handle(request) -> Reply | AwaitReports``. A request may carry the L of the last update
+  (``options.L``/``args.L_update`` at ``L_step``); the service takes the L the agents
+  themselves reported for that step, the supervisor's values being the cross-check. If
+  some reports have not arrived, it answers ``AwaitReports`` and keeps the request: the
+  shell waits for ``report`` to say the reports are in (an event, not a sleep), or gives up
+  with ``resume(give_up=True)``, and the supervisor's values stand in for the missing ones.
+- A repeat of the last delivering relax request gets the same ``Reply`` again, deliveries
+  included (idempotent: the agents answer the identical messages from their caches).
+- After a restart the shell feeds the agents' ``state`` to ``report``; ``setup`` then
+  resumes from the L the agents hold.
+
+Failures are answers with a typed ``ErrorCode``; only a bug raises. The Zenoh shell around
+it is ``physics_server.server``; the second implementation of the same service, a
+measured bench instead of a simulation, is the lab's (issue: hardware in the loop).
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Optional, Union
+
+import numpy as np
+
+from edge_agent import protocol as p
+from edge_agent.protocol import ErrorCode
+
+from .errors import NetworkError, PhysicsError, SceneError
+from .measure import Physics, RelaxationFailed, State
+
+log = logging.getLogger("clnet.physics")
+
+KEEP_STATES = 32  # relaxed states kept for clamped relaxes and alignment queries
+
+
+@dataclass(frozen=True)
+class Reply:
+    """The answer to a request, and the per-edge deliveries to put besides (key, message)."""
+
+    answer: p.Message
+    deliveries: tuple[tuple[str, p.Message], ...] = ()
+
+
+@dataclass(frozen=True)
+class AwaitReports:
+    """The request needs the agents' reports of ``step`` from ``edges`` first."""
+
+    step: int
+    edges: tuple[str, ...]
+
+
+Outcome = Union[Reply, AwaitReports]
+
+
+class Failure(Exception):
+    """Internal: a request that cannot be served; becomes an answer with ``code``."""
+
+    def __init__(self, code: str, text: str) -> None:
+        super().__init__(text)
+        self.code, self.text = code, text
+
+
+def fingerprint(scene: Any) -> str:
+    """Identifies a scene's geometry (positions, edges, tunable set), not its L."""
+    net = scene.network
+    h = hashlib.sha256()
+    for arr in (np.ascontiguousarray(net.positions, dtype=float), np.ascontiguousarray(net.edges, dtype=np.int64),
+                np.asarray(scene.tunable, dtype=np.int64)):
+        h.update(arr.tobytes())
+    return h.hexdigest()[:16]
+
+
+def pack(values: Any) -> bytes:
+    return p.pack_f64(np.asarray(values, dtype=float).reshape(-1).tolist())
+
+
+def unpack(data: bytes) -> np.ndarray:
+    """Packed float64 (already checked by the protocol) -> array."""
+    return np.frombuffer(data, dtype="<f8").astype(np.float64)
+
+
+def _code_of(exc: Exception) -> str:
+    if isinstance(exc, RelaxationFailed):
+        return ErrorCode.NOT_CONVERGED
+    if isinstance(exc, (NetworkError, SceneError, ValueError)):
+        return ErrorCode.BAD_VALUE
+    return ErrorCode.FAILED
+
+
+class PhysicsService:
+    """One run's physics: the simulated network behind the physics channel of PROTOCOL.md."""
+
+    def __init__(self, run: str, scene: Any) -> None:
+        self.run = p.check_id(run, "run")
+        self.scene = scene
+        self.tunable = [int(e) for e in scene.tunable]
+        self.ids = [str(e) for e in self.tunable]
+        self._id_set = frozenset(self.ids)
+        self.fingerprint = fingerprint(scene)
+        self.physics: Optional[Physics] = None
+        self.tasks: dict[str, Any] = {}
+        self._states: "OrderedDict[int, State]" = OrderedDict()
+        self._next_id = 1
+        self._last: Optional[tuple[p.RelaxRequest, Reply]] = None
+        self._reported: dict[str, tuple[int, float]] = {}  # edge -> (step, L) the agent reported
+        self._group_of: dict[str, str] = {}
+        self._pending: Optional[p.Message] = None
+
+    # --- inputs besides requests ---------------------------------------------------------
+    def report(self, message: p.Message) -> bool:
+        """An agent's ``configured``/``actuated``/``state``; True when this completes the
+        reports a waiting request needs (the shell then calls ``resume``)."""
+        if isinstance(message, p.AgentState):
+            if not (message.configured and message.L is not None):
+                return False
+            edge, step, L = message.edge, message.step, message.L
+        elif isinstance(message, (p.Actuated, p.Configured)):
+            edge, step, L = message.edge, message.step, message.L
+        else:
+            return False
+        if edge not in self._id_set:
+            return False
+        if edge in self._reported and step < self._reported[edge][0]:
+            return False  # an older report (a replayed state) never replaces a newer one
+        self._reported[edge] = (step, L)
+        return self._pending is not None and not self._missing(self._pending_step())
+
+    def set_group(self, edge: str, group: Optional[str]) -> None:
+        """Which process group serves ``edge`` (None: it left), from member tokens."""
+        if group is None:
+            self._group_of.pop(edge, None)
+        else:
+            self._group_of[edge] = group
+
+    def roster(self) -> p.Roster:
+        return p.Roster(run=self.run, step=0, edges=tuple(self.ids))
+
+    @property
+    def waiting(self) -> Optional[AwaitReports]:
+        """What the held request waits for, or None."""
+        if self._pending is None:
+            return None
+        step = self._pending_step()
+        return AwaitReports(step, tuple(self._missing(step)))
+
+    # --- requests --------------------------------------------------------------------------
+    def handle(self, request: p.Message) -> Outcome:
+        """A relax_request or physics_call -> its Reply, or AwaitReports (request kept)."""
+        if self._pending is not None:
+            raise RuntimeError("PhysicsService.handle: a request is waiting for reports; resume it first")
+        if isinstance(request, p.RelaxRequest):
+            return self._relax(request)
+        if isinstance(request, p.PhysicsCall):
+            return self._call(request)
+        raise TypeError(f"PhysicsService.handle takes relax_request or physics_call, got {request.KIND}")
+
+    def resume(self, give_up: bool = False) -> Outcome:
+        """Serve the held request again; ``give_up``: missing reports take the supervisor's L."""
+        request, self._pending = self._pending, None
+        if request is None:
+            raise RuntimeError("PhysicsService.resume: no request is waiting")
+        if isinstance(request, p.RelaxRequest):
+            return self._relax(request, give_up)
+        return self._call(request, give_up)  # type: ignore[arg-type]
+
+    # --- relax -----------------------------------------------------------------------------
+    def _relax(self, req: p.RelaxRequest, give_up: bool = False) -> Outcome:
+        if self._last is not None and self._last[0] == req:
+            return self._last[1]  # a repeat: the same lengths again, the same answer
+        opts = req.options
+        try:
+            self._need_setup()
+            if "L" in opts:
+                if self._hold_for_reports(req, opts["L_step"], give_up):
+                    return self.waiting  # type: ignore[return-value]
+                self._take_L(opts["L"], opts["L_step"])
+            task = self._task(req.task)
+            state = self._solve(req, task)
+        except Failure as failure:
+            return Reply(self._relax_failed(req, failure.code, failure.text))
+        except (PhysicsError, ValueError) as exc:
+            return Reply(self._relax_failed(req, _code_of(exc), f"{type(exc).__name__}: {exc}"))
+        reply = Reply(self._relax_done(req, task, state), self._deliveries(req, state) if opts.get("deliver") else ())
+        if opts.get("deliver"):
+            self._last = (req, reply)
+        return reply
+
+    def _solve(self, req: p.RelaxRequest, task: Any) -> State:
+        opts, physics = req.options, self.physics
+        assert physics is not None
+        ftol = None if opts.get("default_ftol", False) else req.ftol
+        measure = opts.get("measure", True)
+        if req.phase == "free":
+            return physics.relax_free(task, ftol=ftol, measure=measure, remember=opts.get("remember", True))
+        free = self._states.get(opts.get("free", -1))
+        if free is None:
+            raise Failure(ErrorCode.UNKNOWN_STATE, f"unknown free state {opts.get('free')!r} (kept: "
+                          f"{', '.join(map(str, self._states)) or 'none'})")
+        return physics.relax_clamped(task, free, req.eta, ftol=ftol, measure=measure)
+
+    def _relax_done(self, req: p.RelaxRequest, task: Any, state: State) -> p.RelaxDone:
+        physics = self.physics
+        assert physics is not None
+        data = {"state": self._remember(state), "s": pack(state.s_measured[self.tunable]),
+                "res_m": pack(physics.output_residual(task, state, True)),
+                "res_t": pack(physics.output_residual(task, state, False)),
+                "slack": pack(state.slack)}
+        r = state.result
+        return p.RelaxDone(run=self.run, step=req.step, task=req.task, phase=req.phase, success=True,
+                           code=ErrorCode.NONE, fmax=float(r.fmax), energy=float(state.energy), nit=int(r.nit),
+                           message=str(r.message)[: p.MAX_TEXT_CHARS], data=data)
+
+    def _relax_failed(self, req: p.RelaxRequest, code: str, text: str) -> p.RelaxDone:
+        log.warning("relax %s of step %d: %s: %s", req.phase, req.step, code, text)
+        return p.RelaxDone(run=self.run, step=req.step, task=req.task, phase=req.phase, success=False,
+                           code=code, fmax=0.0, energy=0.0, nit=0, message=text[: p.MAX_TEXT_CHARS], data={})
+
+    def _deliveries(self, req: p.RelaxRequest, state: State) -> tuple[tuple[str, p.Message], ...]:
+        lengths = dict(zip(self.ids, state.s_measured[self.tunable].tolist()))
+        messages = p.length_messages(self.run, req.step, req.task, req.phase, lengths)
+        return tuple(p.plan_deliveries(self.run, req.step, messages, self._group_of))
+
+    def _remember(self, state: State) -> int:
+        sid = self._next_id
+        self._next_id += 1
+        self._states[sid] = state
+        while len(self._states) > KEEP_STATES:
+            self._states.popitem(last=False)
+        return sid
+
+    # --- calls -----------------------------------------------------------------------------
+    def _call(self, call: p.PhysicsCall, give_up: bool = False) -> Outcome:
+        args = call.args
+        try:
+            if call.op not in ("info", "setup"):
+                self._need_setup()
+                if "L_update" in args:
+                    if self._hold_for_reports(call, args["L_step"], give_up):
+                        return self.waiting  # type: ignore[return-value]
+                    self._take_L(args["L_update"], args["L_step"])
+            result = getattr(self, f"_op_{call.op}")(args, call.step)
+        except Failure as failure:
+            return Reply(self._answer(call, failure.code, failure.text))
+        except (PhysicsError, ValueError) as exc:
+            return Reply(self._answer(call, _code_of(exc), f"{type(exc).__name__}: {exc}"))
+        return Reply(self._answer(call, ErrorCode.NONE, "", result))
+
+    def _answer(self, call: p.PhysicsCall, code: str, error: str, result: Optional[dict] = None) -> p.PhysicsAnswer:
+        if code:
+            log.warning("physics %s at step %d: %s: %s", call.op, call.step, code, error)
+        return p.PhysicsAnswer(run=self.run, step=call.step, op=call.op, ok=not code, code=code,
+                               error=error[: p.MAX_TEXT_CHARS], result=result or {})
+
+    def _op_info(self, args: dict, step: int) -> dict:
+        return {"scene": self.scene.name, "edges": int(self.scene.network.n_edges), "tunable": self.tunable,
+                "fingerprint": self.fingerprint, "ready": self.physics is not None}
+
+    def _op_setup(self, args: dict, step: int) -> dict:
+        if args["fingerprint"] != self.fingerprint:
+            raise Failure(ErrorCode.WRONG_SCENE,
+                          f"scene mismatch: setup is for another scene (fingerprint {args['fingerprint']!r}; this "
+                          f"server runs {self.scene.name!r}, {self.fingerprint}): same --scene, --size, --seed "
+                          "on both sides")
+        L = self._agents_L(unpack(args["L"]), step)
+        self.physics = Physics(self.scene, solver=args["solver"], ftol=args.get("ftol"), noise=args["noise"],
+                               seed=args.get("seed"), L=L)
+        self.tasks = {}
+        for set_name in args["task_sets"]:
+            for task in self.scene.tasks(set_name):
+                self.tasks.setdefault(task.name, task)
+        self._states.clear()
+        self._last = None
+        net = self.physics.net
+        log.info("set up: %s, %d tunable edges, step %d", self.scene.name, len(self.tunable), step)
+        return {"L": pack(net.L), "L_min": pack(net.L_min), "L_max": pack(net.L_max),
+                "ftol": float(self.physics.ftol)}
+
+    def _op_calibrate(self, args: dict, step: int) -> dict:
+        assert self.physics is not None
+        acc = self.physics.calibrate(self._task(args["task"]), args["eta"], rel=args["rel"])
+        return {"accuracy": {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
+                             for k, v in acc.as_dict().items() if v is not None},
+                "ftol": float(self.physics.ftol)}
+
+    def _op_set_ftol(self, args: dict, step: int) -> dict:
+        assert self.physics is not None
+        self.physics.ftol = args["ftol"]
+        return {"ftol": float(self.physics.ftol)}
+
+    def _op_alignment(self, args: dict, step: int) -> dict:
+        assert self.physics is not None
+        state = self._states.get(args["state"])
+        if state is None:
+            raise Failure(ErrorCode.UNKNOWN_STATE, f"unknown state {args['state']!r}")
+        return {"alignment": float(self.physics.alignment(self._task(args["task"]), state, unpack(args["update"])))}
+
+    def _op_set_L(self, args: dict, step: int) -> dict:
+        assert self.physics is not None
+        self._take_L(args["L"], step)
+        return {"L": pack(self.physics.tunable_L)}
+
+    # --- L from the agents -------------------------------------------------------------------
+    def _need_setup(self) -> None:
+        if self.physics is None:
+            raise Failure(ErrorCode.NOT_SET_UP, "physics not set up (server restarted?): send setup")
+
+    def _task(self, name: str) -> Any:
+        task = self.tasks.get(name)
+        if task is None:
+            raise Failure(ErrorCode.UNKNOWN_TASK, f"unknown task {name!r} (set up: {', '.join(self.tasks)})")
+        return task
+
+    def _missing(self, step: int) -> list[str]:
+        return [i for i in self.ids if self._reported.get(i, (-1, 0.0))[0] != step]
+
+    def _pending_step(self) -> int:
+        req = self._pending
+        return req.options["L_step"] if isinstance(req, p.RelaxRequest) else req.args["L_step"]  # type: ignore
+
+    def _hold_for_reports(self, request: p.Message, step: int, give_up: bool) -> bool:
+        if give_up or not self._missing(step):
+            return False
+        self._pending = request
+        return True
+
+    def _take_L(self, packed: bytes, step: int) -> None:
+        """Take the L the agents reported for ``step``; the supervisor's values cross-check
+        and stand in where an agent's report is missing."""
+        given = unpack(packed)
+        if given.size != len(self.ids):
+            raise Failure(ErrorCode.BAD_VALUE, f"L of {given.size} edges, expected {len(self.ids)}")
+        values = {}
+        for e, i, supervisor_L in zip(self.tunable, self.ids, given.tolist()):
+            got = self._reported.get(i)
+            if got is None or got[0] != step:
+                log.warning("edge %s: no report of step %d from its agent; using the supervisor's L", i, step)
+                values[e] = supervisor_L
+                continue
+            if got[1] != supervisor_L:
+                log.warning("edge %s: agent reports L = %r, supervisor %r; taking the agent's", i, got[1],
+                            supervisor_L)
+            values[e] = got[1]
+        assert self.physics is not None
+        self.physics.set_tunable_L(values)
+
+    def _agents_L(self, L: np.ndarray, step: int) -> np.ndarray:
+        """The setup's L with the agents' own L where they have completed exactly ``step``."""
+        L = np.array(L, dtype=float)
+        if L.size != self.scene.network.n_edges:
+            raise Failure(ErrorCode.BAD_VALUE, f"setup L of {L.size} edges, the scene has {self.scene.network.n_edges}")
+        taken = 0
+        for e, i in zip(self.tunable, self.ids):
+            got = self._reported.get(i)
+            if got is not None and got[0] == step:
+                L[e] = got[1]
+                taken += 1
+        if taken:
+            log.info("took L of %d edge(s) from the agents' state (step %d)", taken, step)
+        return L

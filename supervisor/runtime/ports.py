@@ -1,0 +1,90 @@
+"""The two ports of the ``Trainer``, as typing Protocols: the physics and the transport.
+
+``physics_server.measure.Physics`` (in process) and ``supervisor.runtime.bus.RemotePhysics``
+(the physics server over Zenoh) both satisfy ``PhysicsPort``; ``InProcTransport`` and
+``BusTransport`` both satisfy ``Transport``. tests/test_ports.py checks the signatures, so
+the bus port cannot drift from the in-process one.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping, Optional, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from edge_agent.protocol import Message
+
+
+@runtime_checkable
+class ResultView(Protocol):
+    """What the Trainer reads of a solver's result."""
+
+    fmax: float
+    nit: int
+    message: str
+
+
+@runtime_checkable
+class StateView(Protocol):
+    """What the Trainer reads of a relaxed state."""
+
+    kind: str
+    task: str
+    energy: float
+    s_measured: np.ndarray
+    result: Any  # a ResultView
+    eta: Optional[float]
+
+
+@runtime_checkable
+class NetworkView(Protocol):
+    """The turnbuckle lengths and their ranges, every edge (tunable or not)."""
+
+    L: np.ndarray
+    L_min: np.ndarray
+    L_max: np.ndarray
+
+
+@runtime_checkable
+class PhysicsPort(Protocol):
+    """The physics as the learning loop uses it."""
+
+    tunable: np.ndarray
+    net: Any  # a NetworkView
+
+    @property
+    def tunable_L(self) -> np.ndarray: ...
+
+    @property
+    def ftol(self) -> float: ...
+
+    @ftol.setter
+    def ftol(self, value: float) -> None: ...
+
+    def begin_step(self, step: int) -> None:
+        """Requests that follow belong to ``step`` (a remote port tags its messages with it)."""
+
+    def set_tunable_L(self, values: Mapping[int, float]) -> None: ...
+
+    def calibrate(self, task: Any, eta: float, rel: float = 1e-6) -> Any: ...
+
+    def relax_free(self, task: Any, ftol: Optional[float] = None, measure: bool = True,
+                   remember: bool = True) -> Any: ...
+
+    def relax_clamped(self, task: Any, free: Any, eta: float, ftol: Optional[float] = None,
+                      measure: bool = True) -> Any: ...
+
+    def output_residual(self, task: Any, state: Any, measured: bool = True) -> np.ndarray: ...
+
+    def output_error(self, task: Any, state: Any, measured: bool = True) -> float: ...
+
+    def contrast(self, free: Any, clamped: Any) -> float: ...
+
+    def slack_tunable(self, *states: Any) -> list[int]: ...
+
+    def alignment(self, task: Any, free: Any, update: Any) -> float: ...
+
+
+@runtime_checkable
+class Transport(Protocol):
+    def exchange(self, messages: Sequence[Message]) -> list[Message]:
+        """Deliver each message to its edge's agent; return one reply per message."""
