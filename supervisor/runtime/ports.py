@@ -48,17 +48,12 @@ class NetworkView(Protocol):
 class PhysicsPort(Protocol):
     """The physics as the learning loop uses it."""
 
-    tunable: np.ndarray
+    tunable: np.ndarray  # indices of the tunable edges, scene order
     net: Any  # a NetworkView
+    ftol: float  # the fmax relaxations reach (read and set: calibration tightens it)
 
     @property
     def tunable_L(self) -> np.ndarray: ...
-
-    @property
-    def ftol(self) -> float: ...
-
-    @ftol.setter
-    def ftol(self, value: float) -> None: ...
 
     def begin_step(self, step: int) -> None:
         """Requests that follow belong to ``step`` (a remote port tags its messages with it)."""

@@ -1,0 +1,170 @@
+"""PhysicsService without a bus: setup, relax and deliveries against an in-process Physics,
+the replay rule, restart recovery from the agents' state, reconciliation of L with the
+agents' reports (an event, not a sleep), and typed error codes."""
+import numpy as np
+import pytest
+
+from edge_agent import protocol as p
+from edge_agent.protocol import ErrorCode
+from physics_server.measure import Physics
+from physics_server.scenes import load_scene
+from physics_server.service import AwaitReports, PhysicsService, Reply, fingerprint
+
+RUN = "svc"
+
+
+def scene():
+    return load_scene("symmetry-sim")
+
+
+def setup_call(sc, L=None, step=0, **over):
+    args = {"fingerprint": fingerprint(sc), "L": p.pack_f64((sc.network.L if L is None else L).tolist()),
+            "solver": "auto", "noise": 0.0, "task_sets": [None], "ftol": 1e-12}
+    args.update(over)
+    return p.PhysicsCall(run=RUN, step=step, op="setup", args=args)
+
+
+def relax(task, phase="free", step=1, **options):
+    opts = {"deliver": True, **options}
+    return p.RelaxRequest(run=RUN, step=step, task=task, phase=phase, eta=1.0, ftol=1e-12, method="auto",
+                          options=opts)
+
+
+def ready(sc=None):
+    sc = sc or scene()
+    svc = PhysicsService(RUN, sc)
+    out = svc.handle(setup_call(sc))
+    assert isinstance(out, Reply) and out.answer.ok, out
+    return svc, sc
+
+
+def unpack(b):
+    return np.frombuffer(b, dtype="<f8")
+
+
+def test_relax_matches_an_independent_physics_and_delivers_one_message_per_edge():
+    svc, sc = ready()
+    task = sc.tasks()[0]
+    out = svc.handle(relax(task.name))
+    assert isinstance(out, Reply) and out.answer.success and out.answer.code == ErrorCode.NONE
+    ref = Physics(sc, ftol=1e-12).relax_free(task)
+    np.testing.assert_allclose(unpack(out.answer.data["s"]), ref.s_measured[list(sc.tunable)], atol=1e-10)
+    keys = [key for key, _ in out.deliveries]
+    assert keys == [p.free_key(RUN, str(e)) for e in sc.tunable]
+    # the same builder as the Trainer's: the delivered s are the answer's s, bit for bit
+    assert [m.s for _, m in out.deliveries] == unpack(out.answer.data["s"]).tolist()
+
+
+def test_a_group_of_edges_gets_one_batch_and_the_rest_go_alone():
+    svc, sc = ready()
+    for edge in ("0", "1", "2"):
+        svc.set_group(edge, "g1")
+    svc.set_group("3", "g2")  # a group of one is addressed alone
+    out = svc.handle(relax(sc.tasks()[0].name))
+    keys = [key for key, _ in out.deliveries]
+    assert keys == [p.group_key(RUN, "g1"), p.free_key(RUN, "3"), p.free_key(RUN, "4")]
+    batch = out.deliveries[0][1]
+    assert isinstance(batch, p.Batch) and [m.edge for m in batch.items] == ["0", "1", "2"]
+
+
+def test_a_repeated_request_gets_the_same_reply_without_solving_again():
+    svc, sc = ready()
+    req = relax(sc.tasks()[0].name)
+    first = svc.handle(req)
+    again = svc.handle(relax(sc.tasks()[0].name))
+    assert again is first  # the identical answer and deliveries, not a second solve
+    other = svc.handle(relax(sc.tasks()[0].name, step=2))
+    assert other is not first and other.answer.data["state"] != first.answer.data["state"]
+
+
+def test_errors_are_typed_codes():
+    sc = scene()
+    svc = PhysicsService(RUN, sc)
+    out = svc.handle(relax(sc.tasks()[0].name))
+    assert not out.answer.success and out.answer.code == ErrorCode.NOT_SET_UP
+    out = svc.handle(p.PhysicsCall(run=RUN, step=0, op="set_ftol", args={"ftol": 1e-9}))
+    assert not out.answer.ok and out.answer.code == ErrorCode.NOT_SET_UP
+    out = svc.handle(setup_call(sc, fingerprint="0" * 16))
+    assert out.answer.code == ErrorCode.WRONG_SCENE and "scene mismatch" in out.answer.error
+    svc.handle(setup_call(sc))
+    assert svc.handle(relax("no-such-task")).answer.code == ErrorCode.UNKNOWN_TASK
+    assert svc.handle(relax(sc.tasks()[0].name, phase="clamped", free=999)).answer.code == ErrorCode.UNKNOWN_STATE
+    bad_L = svc.handle(p.PhysicsCall(run=RUN, step=0, op="set_L", args={"L": p.pack_f64([1.0])}))
+    assert bad_L.answer.code == ErrorCode.BAD_VALUE and "expected 5" in bad_L.answer.error
+    info = svc.handle(p.PhysicsCall(run=RUN, step=0, op="info", args={}))
+    assert info.answer.ok and info.answer.result["fingerprint"] == fingerprint(sc)
+
+
+def test_a_bug_is_not_turned_into_an_answer():
+    svc, _ = ready()
+    with pytest.raises(TypeError):
+        svc.handle(p.Halt(run=RUN, step=0, reason="not a request"))
+
+
+def actuated(edge, step, L):
+    return p.Actuated(run=RUN, step=step, task="t", edge=edge, L=L, dL_requested=0.0, dL_done=0.0, saturated=False)
+
+
+def test_L_waits_for_the_agents_reports_then_takes_theirs():
+    svc, sc = ready()
+    task = sc.tasks()[0].name
+    ids = svc.ids
+    supervisor_L = [0.61, 0.62, 0.63, 0.64, 0.65]
+    req = relax(task, step=2, L=p.pack_f64(supervisor_L), L_step=1)
+    out = svc.handle(req)
+    assert isinstance(out, AwaitReports) and out.step == 1 and out.edges == tuple(ids)
+    agents_L = [0.71, 0.72, 0.73, 0.74, 0.75]  # the agents' own values differ: theirs are the truth
+    completed = [svc.report(actuated(i, 1, L)) for i, L in zip(ids, agents_L)]
+    assert completed == [False] * 4 + [True]  # the event the shell waits on, not a sleep
+    out = svc.resume()
+    assert isinstance(out, Reply) and out.answer.success
+    np.testing.assert_array_equal(svc.physics.tunable_L, agents_L)
+
+
+def test_missing_reports_fall_back_to_the_supervisors_L_after_giving_up():
+    svc, sc = ready()
+    ids = svc.ids
+    supervisor_L = [0.61, 0.62, 0.63, 0.64, 0.65]
+    svc.report(actuated(ids[0], 1, 0.71))
+    svc.report(actuated(ids[1], 0, 0.99))  # a report of another step does not count
+    out = svc.handle(p.PhysicsCall(run=RUN, step=2, op="set_ftol",
+                                   args={"ftol": 1e-9, "L_update": p.pack_f64(supervisor_L), "L_step": 1}))
+    assert isinstance(out, AwaitReports) and out.edges == tuple(ids[1:])
+    out = svc.resume(give_up=True)
+    assert out.answer.ok
+    np.testing.assert_array_equal(svc.physics.tunable_L, [0.71, 0.62, 0.63, 0.64, 0.65])
+
+
+def test_a_restarted_service_resumes_with_the_agents_L_from_their_state():
+    sc = scene()
+    svc = PhysicsService(RUN, sc)
+    held = {"0": 0.5, "1": 0.55, "2": 0.6, "3": 0.65, "4": 0.7}
+    for edge, L in held.items():
+        svc.report(p.AgentState(run=RUN, step=4, edge=edge, configured=True, L=L, pending_step=None,
+                                pending_task=None))
+    svc.report(p.AgentState(run=RUN, step=3, edge="0", configured=True, L=9.0, pending_step=None,
+                            pending_task=None))  # an older state never replaces a newer report
+    out = svc.handle(setup_call(sc, step=4))
+    assert out.answer.ok
+    np.testing.assert_array_equal(unpack(out.answer.result["L"])[list(sc.tunable)], list(held.values()))
+    # the supervisor at another step: its own L stands
+    svc2 = PhysicsService(RUN, sc)
+    for edge, L in held.items():
+        svc2.report(p.AgentState(run=RUN, step=3, edge=edge, configured=True, L=L, pending_step=None,
+                                 pending_task=None))
+    out = svc2.handle(setup_call(sc, step=4))
+    np.testing.assert_array_equal(unpack(out.answer.result["L"]), sc.network.L)
+
+
+def test_clamped_relax_starts_from_the_named_free_state():
+    svc, sc = ready()
+    task = sc.tasks()[0]
+    free = svc.handle(relax(task.name))
+    clamped = svc.handle(relax(task.name, phase="clamped", free=free.answer.data["state"]))
+    assert clamped.answer.success
+    assert [k for k, _ in clamped.deliveries] == [p.clamped_key(RUN, str(e)) for e in sc.tunable]
+    ref = Physics(sc, ftol=1e-12)
+    f = ref.relax_free(task)
+    c = ref.relax_clamped(task, f, 1.0)
+    np.testing.assert_allclose(unpack(clamped.answer.data["s"]), c.s_measured[list(sc.tunable)], atol=1e-10)
+    assert clamped.answer.energy == pytest.approx(c.energy, abs=1e-12)
