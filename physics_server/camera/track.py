@@ -68,6 +68,8 @@ def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibratio
     if method not in METHODS:
         raise TrackingError(f"{name}: unknown method {method!r} (one of {', '.join(METHODS)})")
     xy = np.asarray(expected_scene_xy, float)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise TrackingError(f"{name}: the camera tracks 2-D networks; expected positions have shape {xy.shape}")
     markers = marker_positions(xy, edges, L, joints)
     n_edges = len(markers) - len(xy)
     labels = list(labels) if labels is not None else marker_labels(len(xy), n_edges)
