@@ -119,8 +119,14 @@ def test_extra_blob_is_named():
 
 def test_marker_far_from_any_node_is_named():
     scene, _, r = _frame(2, joints=False, size=SMALL, omit=[4], extra_px=[(480.0, 60.0)])
-    with pytest.raises(TrackingError, match=r"far from where any node can be: .*node 4 \(source\)"):
+    with pytest.raises(TrackingError, match=r"far from where any node can be: no blob within the limit of node 4 \(source\)"):
         track_scene(r.frame, scene)
+
+
+def test_kmeans_flags_a_stray_blob():
+    scene, _, r = _frame(1, joints=False, size=SMALL, extra_px=[(300.0, 200.0)])
+    with pytest.raises(TrackingError, match=r"k-means cluster of .* spans .* stray blob"):
+        track_scene(r.frame, scene, method="kmeans")
 
 
 def test_missing_frame_anchor_names_it():
@@ -165,6 +171,11 @@ def test_cli_json_last_line(tmp_path, capsys):
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert again["calibration_source"] == "given"
     assert np.abs(np.array(again["nodes"]) - np.array(report["nodes"])).max() < 1e-9
+    previous = tmp_path / "previous.jsonl"
+    previous.write_text(json.dumps(report) + "\n")
+    assert main(["track", str(png), "--scene", "symmetry", "--expected", str(previous), "--json"]) == 0
+    chained = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert np.linalg.norm(np.array(chained["nodes"]) - x, axis=1).max() < TOL_CM
 
 
 def test_cli_exit_2_naming_the_frame_and_problem(tmp_path, capsys):

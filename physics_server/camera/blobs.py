@@ -15,6 +15,7 @@ Two ways to split the foreground into markers:
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,7 +73,9 @@ def detect_kmeans(frame: np.ndarray, seeds_px: np.ndarray, threshold: float = 10
     if len(pts) < k:
         raise TrackingError(f"{name}: {len(pts)} foreground pixels above threshold {threshold:g} "
                             f"cannot make {k} markers")
-    centroids, lab = kmeans2(pts, np.asarray(seeds_px, float), minit="matrix", iter=20)
+    with warnings.catch_warnings():  # an empty cluster is reported by the caller, by name
+        warnings.simplefilter("ignore", UserWarning)
+        centroids, lab = kmeans2(pts, np.asarray(seeds_px, float), minit="matrix", iter=20)
     area = np.bincount(lab, minlength=k)
     return Blobs(centroids, area, int(len(pts)), 0)
 

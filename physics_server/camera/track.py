@@ -86,7 +86,7 @@ def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibratio
     px = _assign(blobs, expected_px, calibration, labels, name)
     limit = _max_distance(markers) if max_distance is None else float(max_distance)
     offsets = np.linalg.norm(px - expected_px, axis=1) / calibration.scale
-    _check_offsets(offsets, px, calibration, limit, labels, name)
+    _check_offsets(offsets, px, expected_px, calibration, limit, labels, name)
     scene_xy = calibration.to_scene(px)
     n = len(xy)
     diag.update(max_offset=float(offsets.max()), max_distance=limit, areas=blobs.areas.tolist())
@@ -97,12 +97,21 @@ def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibratio
 
 def track_scene(frame: np.ndarray, scene, calibration: Optional[Calibration] = None,
                 joints: bool = False, positions=None, **options) -> TrackResult:
-    """``track`` with the expected layout, anchors (held nodes), edges, L and names of a Scene."""
+    """``track`` with the expected layout, anchors (held nodes), edges, L and names of a Scene.
+
+    positions : expected node positions, default the scene's; for a run's photos, the
+    previous photo's tracked nodes keep each marker well inside ``max_distance``.
+    """
     net = scene.network
     labels = marker_labels(net.n_nodes, net.n_edges if joints else 0, scene.node_names, scene.edge_names)
-    xy = net.positions if positions is None else positions
+    held = held_nodes(net.fixed)
+    xy = np.array(net.positions if positions is None else positions, float)
+    if xy.shape != net.positions.shape:
+        raise TrackingError(f"{options.get('name', 'frame')}: expected positions of shape {xy.shape}, "
+                            f"scene {scene.name} has {net.positions.shape}")
+    xy[held] = net.positions[held]  # the frame's nodes are where the scene holds them
     return track(frame, xy, calibration, joints=joints, edges=net.edges, L=net.L,
-                 anchors=held_nodes(net.fixed), labels=labels, **options)
+                 anchors=held, labels=labels, **options)
 
 
 def _calibrate(blobs: Blobs, xy, calibration, anchors, labels, max_rotation_deg, mirror_y, name, diag):
@@ -149,13 +158,23 @@ def _assign(blobs: Blobs, expected_px: np.ndarray, cal: Calibration, labels, nam
     return px
 
 
-def _check_offsets(offsets, px, cal, limit, labels, name) -> None:
+def _check_offsets(offsets, px, expected_px, cal, limit, labels, name) -> None:
+    """Raise if a marker's blob is beyond ``limit``, naming the stray blob and the lonely marker."""
     far = np.flatnonzero(offsets > limit)
-    if len(far):
+    if not len(far):
+        return
+    d = np.linalg.norm(px[:, None] - expected_px[None], axis=2) / cal.scale  # blob (by marker) x marker
+    stray = [i for i in far if d[i].min() > limit]
+    lonely = [j for j in far if d[:, j].min() > limit]
+    parts = [f"the blob at pixel ({px[i, 0]:.1f}, {px[i, 1]:.1f}) = scene {_fmt(cal.to_scene(px[i]))} is "
+             f"{d[i].min():.3g} from every expected marker" for i in stray]
+    parts += [f"no blob within the limit of {labels[j]}" for j in lonely]
+    if not parts:
         i = far[np.argmax(offsets[far])]
-        raise TrackingError(f"{name}: marker far from where any node can be: the blob assigned to {labels[i]} "
-                            f"at scene {_fmt(cal.to_scene(px[i]))} is {offsets[i]:.3g} from its expected "
-                            f"position (limit {limit:.3g}, scene units)")
+        parts = [f"the blob assigned to {labels[i]} at scene {_fmt(cal.to_scene(px[i]))} is "
+                 f"{offsets[i]:.3g} from its expected position"]
+    raise TrackingError(f"{name}: marker far from where any node can be: {'; '.join(parts)} "
+                        f"(limit {limit:.3g}, scene units)")
 
 
 def _max_distance(markers: np.ndarray) -> float:

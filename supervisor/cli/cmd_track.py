@@ -4,6 +4,8 @@ Red minus green, binarised at --threshold (the paper's 100), split into blobs, e
 given to the marker whose expected position is nearest in an optimal assignment. The
 pixel <-> scene calibration is found in the frame from the scene's held (frame) nodes
 unless --calibration FILE gives it (format: physics_server/camera/calibration.py);
+markers are expected at the scene's positions, or at --expected FILE's (e.g. the previous
+photo's result, so that a run's photos are tracked one after another);
 --save-calibration FILE keeps the one used, for the rest of a run. With --joints each
 edge's spring-turnbuckle joint is tracked too, which measures the turnbuckle lengths.
 With --json the last stdout line is one JSON object: image, scene, nodes ([x, y] per
@@ -28,6 +30,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--seed", type=int, help="initial-L draw of the scene (expected joint positions)")
     p.add_argument("--calibration", help="calibration JSON file to use instead of finding it")
     p.add_argument("--save-calibration", metavar="FILE", help="write the calibration used to FILE")
+    p.add_argument("--expected", metavar="FILE",
+                   help="expected node positions: a JSON file whose last line has \"nodes\" (e.g. the "
+                        "previous photo's --json output); default the scene's positions")
     p.add_argument("--joints", action="store_true", help="also track each edge's spring-turnbuckle joint")
     p.add_argument("--threshold", type=float, default=100, help="red - green binarisation threshold (100)")
     p.add_argument("--method", choices=("components", "kmeans"), default="components",
@@ -43,9 +48,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         scene = load(args)
         calibration = read_calibration(args.calibration) if args.calibration else None
+        positions = _expected(args.expected, scene) if args.expected else None
         frame = read_image(args.image)
-        result = track_scene(frame, scene, calibration, joints=args.joints, threshold=args.threshold,
-                             method=args.method, name=args.image)
+        result = track_scene(frame, scene, calibration, joints=args.joints, positions=positions,
+                             threshold=args.threshold, method=args.method, name=args.image)
         if args.save_calibration:
             write_calibration(args.save_calibration, result.calibration)
     except (PhysicsError, OSError) as exc:
@@ -57,6 +63,21 @@ def run(args: argparse.Namespace) -> int:
     else:
         _print_table(report, scene)
     return 0
+
+
+def _expected(path: str, scene):
+    """Node positions from the last JSON line of ``path`` (its "nodes"), checked against the scene."""
+    import numpy as np
+    from physics_server.camera import TrackingError
+    try:
+        lines = [ln for ln in open(path).read().splitlines() if ln.strip()]
+        nodes = np.array(json.loads(lines[-1])["nodes"], float)
+    except (OSError, IndexError, KeyError, TypeError, ValueError) as exc:
+        raise TrackingError(f"expected positions {path}: need a JSON line with \"nodes\" ({exc!r})") from exc
+    if nodes.shape != scene.network.positions.shape:
+        raise TrackingError(f"expected positions {path}: nodes have shape {nodes.shape}, the scene "
+                            f"{scene.name} needs {scene.network.positions.shape}")
+    return nodes
 
 
 def _report(args, scene, result) -> dict:
