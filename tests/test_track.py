@@ -173,7 +173,8 @@ def test_cli_json_last_line(tmp_path, capsys):
     assert np.abs(np.array(again["nodes"]) - np.array(report["nodes"])).max() < 1e-9
     previous = tmp_path / "previous.jsonl"
     previous.write_text(json.dumps(report) + "\n")
-    assert main(["track", str(png), "--scene", "symmetry", "--expected", str(previous), "--json"]) == 0
+    assert main(["track", str(png), "--scene", "symmetry", "--seed", "1", "--joints", "--expected",
+                 str(previous), "--json"]) == 0
     chained = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert np.linalg.norm(np.array(chained["nodes"]) - x, axis=1).max() < TOL_CM
 
