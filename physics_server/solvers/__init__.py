@@ -22,6 +22,7 @@ import numbers
 import numpy as np
 
 from ..energy import Energy
+from .. import methods as _names
 from ..errors import SolverError
 from ..network import Hold, Network
 from . import fire, lbfgs, linear, newton
@@ -32,6 +33,7 @@ __all__ = ["relax", "RelaxResult", "METHODS", "MESSAGES", "default_method"]
 
 _MODULES = {"linear": linear, "newton": newton, "fire": fire, "lbfgs": lbfgs}
 METHODS = tuple(_MODULES)
+assert METHODS == _names.METHODS, "physics_server.methods lists the solver modules"
 _COMMON = {"certify": "auto"}
 
 

@@ -17,8 +17,8 @@ from typing import Optional
 import numpy as np
 
 from physics_server.errors import PhysicsError
+from supervisor.cli import options
 
-SOLVERS = ("auto", "linear", "newton", "fire", "lbfgs")
 TABLE_EDGES = 12  # the human table lists edges only for small networks
 
 
@@ -26,16 +26,18 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("relax", help="relax a scene's free or clamped state",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scene", help="built-in scene name (see `clnet scene list`) or scene file")
-    p.add_argument("--size", type=int, help="size of a generated scene (random: about N edges)")
+    p.add_argument("--size", type=options.positive_int, help="size of a generated scene (random: about N edges)")
     p.add_argument("--seed", type=int, help="random: network seed; other scenes: initial-L draw")
     p.add_argument("--variant", help="initial-L variant (e.g. buckle for nonlinear-39)")
     p.add_argument("--task", default="0",
                    help="task index or name within the task set (default 0), or a task set's name")
     p.add_argument("--task-set", help="task set (default: the scene's default set)")
     p.add_argument("--state", choices=("free", "clamped"), default="free")
-    p.add_argument("--eta", type=float, help="nudge of the clamped state (scene default)")
-    p.add_argument("--solver", choices=SOLVERS, default="auto")
-    p.add_argument("--ftol", type=float, help="target fmax (largest per-node force norm); scene default")
+    p.add_argument("--eta", type=options.unit_interval, help="nudge of the clamped state (scene default)")
+    p.add_argument("--solver", choices=options.SOLVERS, default="auto")
+    p.add_argument("--fmax", "--ftol", dest="ftol", type=options.positive_float,
+                   help="target fmax, the largest per-node force norm (ASE's name; --ftol is the same); "
+                        "scene default")
     p.add_argument("--json", action="store_true", help="last stdout line: the result as JSON")
     p.set_defaults(run=run)
 

@@ -16,6 +16,7 @@ import sys
 import time
 from typing import TYPE_CHECKING, Callable, Optional
 
+from supervisor.cli import options
 from supervisor.runtime.record import RunRecord, dumps
 
 if TYPE_CHECKING:  # the learning loop pulls in scipy: imported where a run needs it, so that
@@ -26,7 +27,8 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a scene (coupled learning)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_train_arguments(p)
-    p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc")
+    p.add_argument("--transport", choices=options.TRANSPORTS, default="inproc",
+                   help="inproc: one process (the reference path); zenoh: every component a process")
     p.set_defaults(run=run)
 
 
@@ -35,23 +37,26 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     supervisor`), so that both mean the same by every name and default."""
     p.add_argument("scene", help="scene name (see `clnet scene list`) or scene file")
     p.add_argument("--task", help="task set to train (e.g. one-output), or one task of the default set")
-    p.add_argument("--alpha", type=float, help="learning rate alpha (scene default)")
-    p.add_argument("--eta", type=float, help="nudge eta in (0, 1] (scene default)")
-    p.add_argument("--steps", type=int, help="step limit (scene default)")
+    p.add_argument("--alpha", type=options.positive_float, help="learning rate alpha (scene default)")
+    p.add_argument("--eta", type=options.unit_interval, help="nudge eta in (0, 1] (scene default)")
+    p.add_argument("--steps", type=options.positive_int, help="step limit (scene default)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the initial L draw (detuned where the scene says so) and of the sensor "
                         "noise; default 0, so every run is reproducible")
     p.add_argument("--variant", help="initial-L variant of the scene (e.g. buckle)")
-    p.add_argument("--noise", help="sensor noise sigma in scene length units, or 'lab' (default: off)")
+    p.add_argument("--noise", type=options.noise,
+                   help="sensor noise sigma in scene length units, or 'lab' (default: off)")
     p.add_argument("--no-quantize", action="store_true", help="continuous turnbuckles")
-    p.add_argument("--error-threshold", type=float, help="halt when every task's error is below")
+    p.add_argument("--error-threshold", type=options.positive_float, help="halt when every task's error is below")
     p.add_argument("--trials", action="store_true", help="run the scene's trials in sequence, L kept")
-    p.add_argument("--solver", default="auto", help="relaxation method (auto, linear, newton, fire, lbfgs)")
-    p.add_argument("--ftol", type=float, help="starting fmax tolerance (calibrated per run)")
+    p.add_argument("--solver", choices=options.SOLVERS, default="auto", help="relaxation method")
+    p.add_argument("--fmax", "--ftol", dest="ftol", type=options.positive_float,
+                   help="starting fmax tolerance, the largest per-node force norm (ASE's name; --ftol is the "
+                        "same); calibrated per run")
     p.add_argument("--no-alignment", action="store_true",
                    help="skip the per-step adjoint solve for the alignment cosine (large networks)")
     p.add_argument("--out", metavar="DIR", help="write the run record (steps.jsonl, summary.json, charts)")
-    p.add_argument("--size", type=int, help="size of a generated scene (random)")
+    p.add_argument("--size", type=options.positive_int, help="size of a generated scene (random)")
     p.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
 
 
@@ -98,7 +103,7 @@ def prepare(args: argparse.Namespace):
     L = initial_L(scene, None, args.variant) if args.variant else None
     noise = None
     if args.noise is not None:
-        noise = float(scene.defaults.get("noise", 0.0)) if args.noise == "lab" else _sigma(args.noise)
+        noise = float(scene.defaults.get("noise", 0.0)) if args.noise == "lab" else args.noise
     common = dict(alpha=args.alpha, eta=args.eta, max_steps=args.steps, noise=noise if noise is not None else 0.0,
                   seed=args.seed, error_threshold=args.error_threshold, solver=args.solver, ftol=args.ftol,
                   diagnostics=not getattr(args, "no_alignment", False))
@@ -115,16 +120,6 @@ def prepare(args: argparse.Namespace):
         task_set = args.task if args.task in scene.task_sets else None
         configs = [TrainConfig.from_scene(scene, quantize, **common, task_set=task_set)]
     return scene, L, configs, _task_filter(scene, args.task)
-
-
-def _sigma(text: str) -> float:
-    try:
-        sigma = float(text)
-    except ValueError:
-        raise ValueError(f"--noise: expected a number or 'lab', got {text!r}") from None
-    if not (sigma >= 0 and math.isfinite(sigma)):
-        raise ValueError(f"--noise: sigma must be finite and >= 0, got {sigma}")
-    return sigma
 
 
 def _task_filter(scene, task: Optional[str]):

@@ -34,6 +34,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from physics_server.energy import Energy, edge_lengths
+from physics_server.methods import METHODS
 from physics_server.network import Hold, Network
 from physics_server.solvers import RelaxResult, relax
 from physics_server.solvers import fire as _fire
@@ -46,7 +47,7 @@ REF_FTOL = 1e-13
 LEARN_REF_FTOL = 1e-12
 TOLERANCES = tuple(10.0 ** -k for k in range(3, 13))          # 1e-3 .. 1e-12
 LEARN_TOLERANCES = (1e-3, 1e-5, 1e-7, 1e-9, 1e-11)
-SOLVERS = ("linear", "newton", "fire", "lbfgs")
+SOLVERS = METHODS  # every method but auto
 BASIN_REL = 1e-6   # polished end points closer than this (x median edge length) share a basin
 
 
