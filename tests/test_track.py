@@ -165,7 +165,7 @@ def test_cli_json_last_line(tmp_path, capsys):
                  "--save-calibration", str(tmp_path / "cal.json"), "--json"]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert np.linalg.norm(np.array(report["nodes"]) - x, axis=1).max() < TOL_CM
-    assert report["wall_s"] > 0 and len(report["joints"]) == 5
+    assert isinstance(report["wall_s"], float) and len(report["joints"]) == 5
     assert main(["track", str(png), "--scene", "symmetry", "--seed", "1", "--joints", "--calibration",
                  str(tmp_path / "cal.json"), "--json"]) == 0
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

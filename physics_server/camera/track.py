@@ -70,6 +70,8 @@ def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibratio
     xy = np.asarray(expected_scene_xy, float)
     if xy.ndim != 2 or xy.shape[1] != 2:
         raise TrackingError(f"{name}: the camera tracks 2-D networks; expected positions have shape {xy.shape}")
+    if joints and (edges is None or L is None):
+        raise TrackingError(f"{name}: joints=True needs the edges and their turnbuckle lengths L")
     markers = marker_positions(xy, edges, L, joints)
     n_edges = len(markers) - len(xy)
     labels = list(labels) if labels is not None else marker_labels(len(xy), n_edges)
