@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .linesearch import cubic_step
 from .problem import Problem, finish
 from .result import RelaxResult
 
@@ -61,7 +62,7 @@ class _Line:
             point.phi = point.dphi = np.inf
             return point
         dz = point.z - self.start.z    # the step actually taken (exact: Sterbenz)
-        point.phi = self.problem.energy_change(self.x, dz, self.start.edges, point.edges)
+        point.phi = self.problem.energy_change(self.x, dz, self.start.e, point.e, self.start.edges, point.edges)
         point.dphi = float(point.g @ self.p)
         return point
 
@@ -156,7 +157,7 @@ def _zoom(line: _Line, lo, hi, dphi0: float, c1: float, c2: float, ftol: float) 
     """N&W Algorithm 3.6: shrink [lo, hi] (lo meets sufficient decrease) to a strong-Wolfe step."""
     (a_lo, p_lo), (a_hi, p_hi) = lo, hi
     while line.left > 0:
-        alpha = _cubic(a_lo, p_lo, a_hi, p_hi)
+        alpha = cubic_step(a_lo, p_lo.phi, p_lo.dphi, a_hi, p_hi.phi, p_hi.dphi)
         cur = line(alpha)
         if _done(line, cur, ftol):
             return cur
@@ -174,25 +175,3 @@ def _zoom(line: _Line, lo, hi, dphi0: float, c1: float, c2: float, ftol: float) 
 
 def _done(line: _Line, point: _Point, ftol: float) -> bool:
     return bool(point.phi <= 0 and line.problem.fmax(point.g_full) <= ftol)
-
-
-def _cubic(a: float, pa: _Point, b: float, pb: _Point) -> float:
-    """Minimiser of the cubic through (phi, phi') at a and b, kept inside the middle 80% of
-    the interval (bisection when the cubic has no usable minimum or a value is not finite)."""
-    lo, hi = min(a, b), max(a, b)
-    width = hi - lo
-    mid = 0.5 * (a + b)
-    if not (np.isfinite(pa.phi) and np.isfinite(pb.phi) and np.isfinite(pa.dphi) and np.isfinite(pb.dphi)):
-        return mid
-    d1 = pa.dphi + pb.dphi - 3.0 * (pa.phi - pb.phi) / (a - b)
-    disc = d1 * d1 - pa.dphi * pb.dphi
-    if disc < 0:
-        return mid
-    d2 = np.copysign(np.sqrt(disc), b - a)
-    denom = pb.dphi - pa.dphi + 2.0 * d2
-    if denom == 0:
-        return mid
-    t = b - (b - a) * (pb.dphi + d2 - d1) / denom
-    if not np.isfinite(t) or t < lo + 0.1 * width or t > hi - 0.1 * width:
-        return mid
-    return float(t)

@@ -36,6 +36,7 @@ import time
 import numpy as np
 
 from .factor import Factor, FactorError, factor_for
+from .linesearch import cubic_step
 from .problem import Problem, finish
 from .result import RelaxResult
 
@@ -129,7 +130,7 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
         if nit >= maxiter:
             status = "maxiter"
             break
-        eta = _forcing(fm, fmax0)
+        eta = _forcing(fm, fmax0, float(np.sqrt(g @ g)), ftol)
         p = _direction(problem, z, _HessianAt(problem, z), g, M, eta, fm, cg_refresh, cg_max)
         if p is None:
             status = "floppy" if M.floppy else "stalled"
@@ -148,9 +149,11 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
                   nhev=problem.nhev, wall_s=wall, certify=certify, factor=M.factor)
 
 
-def _forcing(fm: float, fmax0: float) -> float:
-    """CG's relative residual target: loose far away, tightening with fmax (superlinear)."""
-    return min(0.5, np.sqrt(fm / fmax0))
+def _forcing(fm: float, fmax0: float, gnorm: float, ftol: float) -> float:
+    """CG's relative residual target: loose far away, tightening with fmax (superlinear),
+    but never below what the stopping test needs (|r| <= ftol / 2 bounds fmax of the
+    linear residual by ftol / 2): no oversolving in the last iteration."""
+    return max(min(0.5, np.sqrt(fm / fmax0)), 0.5 * ftol / max(gnorm, 1e-300))
 
 
 def _default_refresh(n: int) -> int:
@@ -254,35 +257,52 @@ class _HessianAt:
 
 
 def _line_search(problem: Problem, z, e, g, p, c1, backtrack, max_backtracks, extend=False):
-    """Backtracking Armijo; in the round-off regime accept a drop of |g| instead.
+    """Backtracking Armijo on the energy change (solvers/change.py: no cancellation, so the
+    test stays meaningful down to the gradient's round-off), each trial step from the cubic
+    through phi(0), phi'(0), phi(alpha), phi'(alpha), kept in [0.1, backtrack] alpha.
 
     ``extend`` (the step was cut short by negative curvature, so the model says nothing
     about its length): after a full step is accepted, keep doubling while the energy drops.
+    Returns (alpha, z, e, g, g_full) or None.
     """
     gp = float(g @ p)
     if not gp < 0:
         return None
+    x, before = problem.full(z), problem.edge_state(z)
     noise = 1e3 * _EPS * (abs(e) + 1.0)
     gnorm = float(g @ g)
-    alpha = 1.0
-    for _ in range(max_backtracks):
+
+    def trial(alpha):
         z_new = z + alpha * p
         e_new, g_new, g_full = problem.value_and_gradient(z_new)
-        if np.isfinite(e_new):
-            if e_new <= e + c1 * alpha * gp:
-                best = (alpha, z_new, e_new, g_new, g_full)
-                while extend and alpha >= 1.0 and best[0] == alpha and alpha * 2.0 <= EXTEND_MAX:
-                    alpha *= 2.0
-                    z_try = z + alpha * p
-                    e_try, g_try, gf_try = problem.value_and_gradient(z_try)
-                    if not (np.isfinite(e_try) and e_try <= best[2] + c1 * (alpha - best[0]) * gp):
-                        break
-                    best = (alpha, z_try, e_try, g_try, gf_try)
-                return best
-            if abs(alpha * gp) < noise and e_new <= e + noise and float(g_new @ g_new) < gnorm:
-                return alpha, z_new, e_new, g_new, g_full
-        alpha *= backtrack
+        if not np.isfinite(e_new):
+            return np.inf, np.inf, (alpha, z_new, e_new, g_new, g_full)
+        phi = problem.energy_change(x, z_new - z, e, e_new, before, problem.edge_state(z_new))
+        return phi, float(g_new @ p), (alpha, z_new, e_new, g_new, g_full)
+
+    alpha = 1.0
+    for _ in range(max_backtracks):
+        phi, dphi, point = trial(alpha)
+        if phi <= c1 * alpha * gp:
+            return _extended(trial, point, phi, gp, c1) if extend and alpha >= 1.0 else point
+        if abs(alpha * gp) < noise and phi <= noise and float(point[3] @ point[3]) < gnorm:
+            return point   # round-off regime: the gradient norm still drops
+        guess = cubic_step(0.0, 0.0, gp, alpha, phi, dphi, keep=0.0) if np.isfinite(phi) else 0.0
+        alpha = min(max(guess, 0.1 * alpha), backtrack * alpha)
     return None
+
+
+def _extended(trial, point, phi, gp, c1):
+    """Double an accepted full step while the energy keeps dropping (up to EXTEND_MAX)."""
+    best, best_phi = point, phi
+    alpha = point[0]
+    while alpha * 2.0 <= EXTEND_MAX:
+        alpha *= 2.0
+        phi, _, candidate = trial(alpha)
+        if not phi <= best_phi + c1 * (alpha - best[0]) * gp:
+            break
+        best, best_phi = candidate, phi
+    return best
 
 
 def _largest_node_step(problem: Problem, p: np.ndarray) -> float:

@@ -19,6 +19,9 @@ from .change import energy_change
 from .result import MESSAGES, RelaxResult
 
 
+_PLAIN_SAFE = 1e6 * np.finfo(float).eps   # summation error of E is a few hundred eps E at most
+
+
 @dataclass
 class Problem:
     energy: Energy
@@ -54,9 +57,15 @@ class Problem:
         g = np.where(self.held, 0.0, g)
         return e, g.ravel()[self.free], g
 
-    def energy_change(self, x: np.ndarray, dz: np.ndarray, before=None, after=None) -> float:
-        """E(x + dz) - E(x) for (n, d) positions x and a free-DOF step dz, without
-        cancellation (solvers/change.py); ``before`` / ``after``: edge states, if known."""
+    def energy_change(self, x: np.ndarray, dz: np.ndarray, e0: float, e1: float, before=None,
+                      after=None) -> float:
+        """E(x + dz) - E(x) for (n, d) positions x and a free-DOF step dz; e0, e1 the two
+        energies. Their plain difference when it is far above its round-off (~eps E: then
+        accurate to 1e-4 of itself), else summed without cancellation (solvers/change.py);
+        ``before`` / ``after``: the edge states at both ends, if known."""
+        plain = e1 - e0
+        if abs(plain) > _PLAIN_SAFE * (abs(e0) + abs(e1)):
+            return plain
         dx = np.zeros(self.template.size)
         dx[self.free] = dz
         return energy_change(self.net, x, dx.reshape(self.template.shape), before, after)
