@@ -14,6 +14,7 @@ import pytest
 import zenoh
 
 from edge_agent import protocol as p
+from edge_agent.node import AgentNode
 from edge_agent.zenoh_config import zenoh_config
 from supervisor.pytest_plugin import inproc_summary
 
@@ -118,23 +119,44 @@ BAD_PAYLOADS = {
 }
 
 
-def test_bad_payloads_are_logged_and_ignored(clnet_run, session):
+def test_bad_payloads_are_logged_and_ignored(clnet_run, session, tmp_path):
+    """The attack lands before the run starts, so it cannot race the run's end (it used to,
+    about one run in four under load): edge 4's agent is the test's own and comes up only
+    after agent 1 has answered two probes put behind the bad payloads on the same keys (Zenoh
+    keeps one publisher's order on one key, so the bad payloads were handled first)."""
     opts = dict(seed=5, steps=6)
-    run = clnet_run("symmetry-sim", **opts)
+    run = clnet_run("symmetry-sim", own_edges=["4"], **opts)
     watch = Watch(session)
-    started = watch.when_state(run.run, "1", lambda m: m.step == 2)
-    assert started.wait(60)
+    up = watch.when_token(p.agent_token(run.run, "1"), zenoh.SampleKind.PUT)
+    refused = {"free": threading.Event(), "clamped": threading.Event()}
+
+    def on_reply(sample):
+        msg = p.decode(sample.payload.to_bytes(), run=run.run)
+        if isinstance(msg, p.Refused) and msg.reason == p.Reason.NOT_CONFIGURED:
+            refused[msg.about].set()
+    watch._keep.append(session.declare_subscriber(p.reply_key(run.run, "1"), on_reply))
+    assert up.wait(60)
     wrong_run = p.FreeLength(run="other-run", step=3, task="y_source=eq", edge="1", s=0.5).to_wire()
-    for payload in [*BAD_PAYLOADS.values(), wrong_run]:
+    payloads = [*BAD_PAYLOADS.values(), wrong_run]
+    for payload in payloads:
         for key in (p.free_key(run.run, "1"), p.clamped_key(run.run, "1"), p.reply_key(run.run, "4"),
                     p.control_key(run.run)):
             session.put(key, payload)
-        for reply in session.get(p.relax_key(run.run), payload=payload, timeout=0.5):
+        for reply in session.get(p.relax_key(run.run), payload=payload, timeout=5.0):
             assert reply.ok is None  # the physics server answers nothing to a bad request
-    result = run.wait()
+    # probes: well-formed, before configure, of step 0, so refused without any effect
+    session.put(p.free_key(run.run, "1"), p.FreeLength(run=run.run, step=0, task="t", edge="1", s=1.0).to_wire())
+    session.put(p.clamped_key(run.run, "1"),
+                p.ClampedLength(run=run.run, step=0, task="t", edge="1", s=1.0).to_wire())
+    assert refused["free"].wait(30) and refused["clamped"].wait(30)
+    with zenoh.open(run.zenoh_config()) as own:
+        node = AgentNode(own, run.run, ["4"], tmp_path / "agent-4", halted=threading.Event())
+        node.start()
+        result = run.wait()
+        node.close()
     expected = inproc_summary("symmetry-sim", **opts)["L_final"]
     assert result.returncode == 0, run.stack.log("supervisor")
     np.testing.assert_allclose(result.summary["L_final"], expected, rtol=0, atol=1e-12)
     log = run.stack.log("agent-1")
     for name in ("Oversized", "MalformedMessage", "WrongVersion", "UnknownKind", "WrongRun"):
-        assert name in log
+        assert name in log, name
