@@ -34,6 +34,7 @@ from typing import Any, Mapping, Optional, Sequence
 import numpy as np
 import scipy.sparse.linalg as spla
 
+from . import rigidity
 from .energy import Energy, edge_state
 from .errors import NetworkError, SolverError
 from .network import Hold, Network
@@ -125,6 +126,17 @@ class Physics:
                 raise NetworkError(f"L: expected {net.L.shape[0]} lengths, got {L.shape}")
             net = net.with_L(L)
         self._energy = Energy(net)
+        # a part held by nothing or a floppy mode is named here, not as a failed relaxation:
+        # the graph checks always (about 1 ms at 1e4 edges), the mode check where it is cheap
+        # against one relaxation (small networks, docs/REPRODUCTION.md)
+        checked = set()
+        for tasks in (getattr(scene, "task_sets", None) or {}).values():
+            for task in tasks:
+                hold = scene.free_hold(task)
+                key = (hold.mask.tobytes(), hold.values[hold.mask].tobytes())
+                if key not in checked:
+                    checked.add(key)
+                    rigidity.check(net, hold, modes="auto", where=f"task {task.name!r}")
         self._adjoint_factors: dict[int, tuple[object, Factor]] = {}  # per Hessian pattern
         self._sensor = _Sensor(float(noise), np.random.default_rng(seed), ~net.fixed)
         self._last_free: dict[str, np.ndarray] = {}

@@ -88,14 +88,23 @@ def test_bad_scene_file_exits_2_naming_the_field(capsys, tmp_path):
 
 
 def test_unconverged_relax_exits_1_with_the_message(capsys, tmp_path):
-    """A free node held by one unstretched edge has a zero mode: the solver must say so."""
+    """A free node held by one unstretched edge has a zero mode: named up front (exit 2,
+    physics_server.rigidity). Two edges that end collinear and unstretched are rigid at the
+    start but floppy where the solver ends: the solver must say so (exit 1)."""
     d = {"format": "clnet-scene", "version": 1, "name": "floppy",
          "nodes": [{"x": [0.0, 0.0], "fixed": True}, {"x": [1.0, 0.0]}, {"x": [0.0, 1.0], "fixed": True}],
          "edges": [{"nodes": [0, 1], "k": 1.0, "l": 1.0, "L": 0.0}],
          "task_sets": {"none": [{"inputs": [], "outputs": []}]}}
     path = tmp_path / "floppy.json"
     path.write_text(json.dumps(d))
-    assert main(["relax", str(path), "--json"]) == 1
+    assert main(["relax", str(path), "--json"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and len(captured.err.strip().splitlines()) == 1
+    assert "floppy mode: node 1 " in captured.err
+    d["nodes"][1]["x"] = [1.0, 0.3]
+    d["edges"] = [{"nodes": [0, 1], "k": 1.0, "l": 0.5, "L": 0.0}, {"nodes": [2, 1], "k": 1.0, "l": 0.5, "L": 0.0}]
+    path.write_text(json.dumps(d))
+    assert main(["relax", str(path), "--json", "--ftol", "1e-300"]) == 1
     captured = capsys.readouterr()
     report = json.loads(captured.out.strip().splitlines()[-1])
     assert report["success"] is False and "floppy" in captured.err

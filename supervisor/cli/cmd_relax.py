@@ -53,6 +53,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"clnet relax: {exc}", file=sys.stderr)
         return 2
     ftol = float(args.ftol if args.ftol is not None else scene.defaults.get("ftol", 1e-8))
+    try:  # a part held by nothing or a floppy mode, named before a solver meets it
+        from physics_server import rigidity
+        rigidity.check(scene.network, scene.free_hold(task), where=f"task {task.name!r}")
+    except PhysicsError as exc:
+        print(f"clnet relax: {exc}", file=sys.stderr)
+        return 2
     try:
         report = relax_scene(scene, task, args.state, args.solver, ftol, args.eta)
     except PhysicsError as exc:
