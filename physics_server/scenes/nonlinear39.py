@@ -15,12 +15,15 @@ in lab units (cm, N). Construction, deterministic in ``seed`` (docs/SCENES.md):
    network is relaxed, and every edge left stretched less than 18 % gets a new, shorter
    rest length, until none is (pretension): the free states are under tension.
 4. Output: the free node nearest the centre. Tunable: the 8 tension-only edges whose
-   midpoints are nearest the output. Task 1's input is a free node about 20 cm from the
-   output, moved 3 cm away from it; task 2's input another such node, moved 3 cm toward
-   the output (it releases tension).
-5. Targets are planted: L* is drawn inside the tunable ranges and each task's output
-   target is the output position of the free state at L*, so both tasks are learnable at
-   once within range. The scene's own L is the middle of each range.
+   midpoints are nearest the output. The paper's tasks: task 1 stretches its input (a free
+   node about 20 cm from the output) 3 cm straight away from the output (adds tension);
+   task 2 pushes its input (another such node, on the other side) 3 cm straight towards
+   the output (releases tension).
+5. Each task's target is planted on its own, as the paper's tasks were each trainable to
+   zero error alone: L*_t is drawn inside the tunable ranges separately for each task t and
+   the task's output target is the output position of its free state at L*_t (variants
+   "task1-solved", "task2-solved" start there). No L is known to solve both at once. The
+   scene's own L is the middle of each range.
 6. L7 is the tunable edge that, started too long, is slack in task 2 (not task 1) and
    is stretched further by task 2's clamped state, so the local rule keeps lengthening
    it. Variant "buckle" starts it too long (0.5 cm past the length at which it goes
@@ -29,8 +32,8 @@ in lab units (cm, N). Construction, deterministic in ``seed`` (docs/SCENES.md):
    edges the window of lengths slack in task 2 only (under 1 cm wide) moves, so L7 may
    then start slack in both tasks, or in neither.
 
-A seed is accepted only if every tension-only edge is taut in both tasks' free states at
-L*, at the scene's L and at seeded draws, every free state is a certified minimum, and the
+A seed is accepted only if every tension-only edge is taut in its task's free state at
+L*_t and in both tasks' free states at the scene's L and at seeded draws, every free state is a certified minimum, and the
 buckle variant is slack in task 2; otherwise the next sub-seed is tried.
 """
 from __future__ import annotations
