@@ -22,9 +22,12 @@ Options: cg_refresh, cg_max (CG iterations per solve), c1, backtrack, max_backtr
 (Armijo), shift, max_shifts (diagonal shift of the projected Hessian: relative start,
 x100 growths), max_step (cap on the largest node displacement per step, None = off).
 
-A step that CG cut short at negative curvature has no model length; after its full step
-is accepted it is doubled (up to 16x) while the energy keeps dropping (measured at 1e5
-edges: 26 -> 21 iterations on the hardest network, no change elsewhere).
+A step that CG cut short at negative curvature has no model length: it starts at the
+largest node displacement of the last accepted step (CG's last iterate can be 10x longer
+than any useful move there: at 1e5 edges one such step backtracked to 1/300), and after
+its full step is accepted it is doubled (up to 16x) while the energy keeps dropping
+(measured at 1e5 edges, the "random" scene's free state: 20 -> 18 and 16 -> 15 iterations
+on seeds 0 and 2, no change at 1e4).
 
 Near convergence energy differences drown in round-off; there a step is accepted when it
 lowers the gradient norm instead. Stalls and limits end in a failed result, never silently.
@@ -119,6 +122,7 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
     e, g, g_full = problem.value_and_gradient(z)
     fmax0 = max(problem.fmax(g_full), 1e-300)
     nit = 0
+    last_move = np.inf
     while True:
         fm = problem.fmax(g_full)
         if not (np.isfinite(e) and np.all(np.isfinite(g))):
@@ -137,11 +141,14 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
             break
         if max_step is not None:
             p = p * min(1.0, max_step / _largest_node_step(problem, p))
+        if M.saw_negative:   # no model length: start at the last accepted step's (extended below)
+            p = p * min(1.0, last_move / _largest_node_step(problem, p))
         step = _line_search(problem, z, e, g, p, c1, backtrack, max_backtracks,
                             extend=M.saw_negative)
         if step is None:
             status = "linesearch"
             break
+        last_move = step[0] * _largest_node_step(problem, p)
         _, z, e, g, g_full = step
         nit += 1
     wall = time.perf_counter() - t0
