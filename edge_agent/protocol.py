@@ -574,8 +574,16 @@ class Batch(Message):
         raw = values["items"]
         if not isinstance(raw, list):
             raise MalformedMessage(f"batch.items must be an array, got {_type_name(raw)}")
-        items = tuple(_from_map(item, f"batch.items[{i}]") for i, item in enumerate(raw))
-        return cls(**{**values, "items": items})
+        return cls(**{**values, "items": tuple(_batch_item(item, i) for i, item in enumerate(raw))})
+
+
+def _batch_item(obj: Any, index: int) -> Message:
+    where = f"batch.items[{index}]"
+    try:
+        return _from_map(obj, where)
+    except MalformedMessage as exc:
+        text = str(exc)
+        raise MalformedMessage(text if text.startswith(where) else f"{where}: {text}") from None
 
 
 def phase_of(message: Message) -> str:
@@ -611,6 +619,16 @@ def _from_map(obj: Any, where: str) -> Message:
     return cls._from_fields({name: obj[name] for name in expected})
 
 
+def _unique_keys(pairs: list) -> dict:
+    """A map with a repeated key is malformed: two readers could see two different values."""
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set = set()
+        repeated = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise MalformedMessage(f"payload has a map with the key {repeated!r} more than once")
+    return out
+
+
 def from_map(obj: Any) -> Message:
     """An already-unpacked map -> message, validated as :func:`decode` does (no size or run check)."""
     return _from_map(obj, "message")
@@ -624,7 +642,10 @@ def decode(data: bytes, *, run: Optional[str] = None, max_bytes: int = MAX_MESSA
     if size > max_bytes:
         raise Oversized(f"payload of {size} bytes exceeds the limit of {max_bytes} bytes")
     try:
-        obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True)
+        obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True,
+                              object_pairs_hook=_unique_keys)
+    except MalformedMessage:
+        raise
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
         raise MalformedMessage(f"payload is not one msgpack object ({type(exc).__name__}: {exc})") from None
     message = _from_map(obj, "message")
