@@ -116,13 +116,35 @@ def _nodes_text(nodes, limit: int = MAX_NAMED) -> str:
     return f"node{'s' if len(nodes) > 1 else ''} {head}{more}"
 
 
+SMALL_GRAPH = 1000   # nodes up to which components are found by label propagation (no scipy overhead)
+
+
+def _components(n: int, edges: np.ndarray) -> np.ndarray:
+    """(n,) component label of every node of the edge graph (labels 0..c-1)."""
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    if n > SMALL_GRAPH or not len(edges):
+        graph = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+        return csgraph.connected_components(graph, directed=False)[1]
+    i, j = edges[:, 0], edges[:, 1]
+    label = np.arange(n)
+    while True:  # min-label propagation with pointer jumping
+        m = np.minimum(label[i], label[j])
+        new = label.copy()
+        np.minimum.at(new, i, m)
+        np.minimum.at(new, j, m)
+        new = new[new]
+        if np.array_equal(new, label):
+            return np.unique(label, return_inverse=True)[1].ravel()
+        label = new
+
+
 def unheld_parts(net: Network, hold: Hold) -> tuple[list[np.ndarray], list[int]]:
     """(parts, edgeless): connected components of the edge graph (two nodes or more) with no
     held DOF, and nodes with a free DOF but no edge. Exact; O(n + E)."""
     n = net.n_nodes
     e = net.edges
-    graph = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    _, label = csgraph.connected_components(graph, directed=False)
+    label = _components(n, e)
     held = np.asarray(hold.mask).any(axis=1)
     held_labels = np.zeros(label.max() + 1 if n else 0, dtype=bool)
     held_labels[label[held]] = True

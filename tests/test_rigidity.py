@@ -59,6 +59,19 @@ def test_a_separate_triangle_is_named_as_a_part_held_by_nothing(tmp_path):
     rigidity.check(scene_from_dict(d).network, scene_from_dict(d).free_hold(task), modes=False)
 
 
+def test_components_by_label_propagation_match_scipy():
+    import scipy.sparse as sp
+    import scipy.sparse.csgraph as csgraph
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        n, E = int(rng.integers(1, 60)), int(rng.integers(0, 80))
+        e = rng.integers(0, n, (E, 2))
+        ours = rigidity._components(n, e)
+        graph = sp.coo_matrix((np.ones(E), (e[:, 0], e[:, 1])), shape=(n, n))
+        theirs = csgraph.connected_components(graph, directed=False)[1]
+        assert len(set(zip(ours, theirs))) == len(set(ours)) == len(set(theirs))
+
+
 def test_a_node_without_edges_is_named():
     net = make_network([[0, 0], [1, 0], [0, 1], [5, 5]], [[0, 2], [1, 2]], l=0.5,
                        fixed=fixed(True, True, False, False))
