@@ -5,6 +5,14 @@ against ASE's FIRE and jax-md's jitted FIRE on the same network in the same run.
     python benchmarks/bench_relax.py --big            # and ~1e5 edges (ASE skipped there)
     python benchmarks/bench_relax.py --big --ase-big  # ASE at 1e5 too (minutes)
     python benchmarks/bench_relax.py --factor         # sparse factorisation alternatives
+    python benchmarks/bench_relax.py --shipped --big  # the `random` scene as a user meets it
+
+--shipped relaxes the project's own `random` scene (load_scene("random", size, seed)) the
+way `clnet relax random --size N --seed S` does: the free state of its task, frame and the
+task's inputs held (the inputs start displaced), from the generated positions; the peers
+get the same network with the same DOFs held (as a frame) and the same start, and stop at
+the same fmax. Newton's clamped state (eta 1, from the free state) is timed too.
+--huge adds a ~1e6-edge network (Newton to 1e-10 only: time and peak memory).
 
 Our solvers get a warmed Energy (Hessian pattern built before timing; its build time is
 printed as "setup"), jax-md its compiled loop (compile time printed apart): both are the
@@ -16,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -29,6 +38,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from dataclasses import replace  # noqa: E402
 
 from physics_server.energy import Energy  # noqa: E402
 from physics_server.generate import random_network  # noqa: E402
@@ -76,17 +87,60 @@ def _certify(net, hold, energy_label, table):
                       f"{r.energy:.9f}", f"min eig {r.min_eigenvalue}"))
 
 
+def _network(size: int, seed: int, shipped: bool):
+    """The network, its hold and a label. ``shipped``: the `random` scene's free state, as
+    a network whose frame is every held DOF (frame and inputs) and whose positions are the
+    start (inputs displaced), so that every peer relaxes exactly the same problem."""
+    if not shipped:
+        net = random_network(size, seed)
+        return net, Hold.frame(net), f"random {net.n_edges} edges ({int((~net.fixed).sum())} DOF), seed {seed}", None
+    from physics_server.scenes import load_scene
+    scene = load_scene("random", size=size, seed=seed)
+    task = scene.tasks()[0]
+    hold = scene.free_hold(task)
+    held = hold.mask | scene.network.fixed
+    start = np.where(held, hold.values, scene.network.positions)
+    net = replace(scene.network, positions=start, fixed=held)
+    label = f"scene random --size {size} (free, {int((~held).sum())} DOF), seed {seed}"
+    return net, Hold.frame(net), label, (scene, task)
+
+
+def _clamped(scene_task, net, hold, free, table, label) -> None:
+    """Newton's clamped state at eta 1 from the free state (the second relax of a step)."""
+    scene, task = scene_task
+    clamped = scene.clamped_hold(task, free.x, 1.0)   # net's frame holds the same inputs
+    energy = Energy(net)
+    energy.hessian(free.x, ~(clamped.mask | net.fixed).ravel())
+    r = relax(net, clamped, free.x, method="newton", ftol=1e-10, energy=energy, certify=False)
+    table.append(_row(label, "newton clamped (eta 1)", "1e-10", f"{r.wall_s:.3f}", r.nit, r.nfev,
+                      "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}", f"{r.nhev} Hessians"))
+
+
+def bench_huge(args, table) -> None:
+    """~1e6 edges, Newton to 1e-10: time and the process's peak resident memory."""
+    net, hold, label, _ = _network(1_000_000, args.seeds[0], args.shipped)
+    energy = Energy(net)
+    t0 = time.perf_counter()
+    energy.hessian(net.positions, ~(hold.mask | net.fixed).ravel())
+    setup = time.perf_counter() - t0
+    r = relax(net, hold, method="newton", ftol=1e-10, energy=energy, certify=False)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20   # KiB -> GiB (Linux)
+    table.append(_row(label, "newton", "1e-10", f"{r.wall_s:.3f}", r.nit, r.nfev,
+                      "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}",
+                      f"setup {setup:.1f} s, {r.nhev} Hessians, peak RSS {peak:.1f} GiB"))
+
+
 def bench_random(args, table, ratios):
     sizes = list(args.sizes) + ([100_000] if args.big else [])
     for size, seed in [(size, seed) for size in sizes for seed in args.seeds]:
-        net = random_network(size, seed)
-        hold = Hold.frame(net)
-        label = f"random {net.n_edges} edges ({int((~net.fixed).sum())} DOF), seed {seed}"
+        net, hold, label, scene_task = _network(size, seed, args.shipped)
         solvers = [s for s in args.solvers if size < 100_000 or args.all_big or s != "lbfgs"]
         ours, setup = _ours(net, hold, solvers, TOLS, label, table, args.repeat)
         table.append(_row(label, "(setup: Hessian pattern)", "", f"{setup:.3f}", "", "", "", "", ""))
         if args.certify:
             _certify(net, hold, label, table)
+        if scene_task is not None and "newton" in solvers:
+            _clamped(scene_task, net, hold, ours["newton", 1e-10], table, label)
         newton6 = ours["newton", 1e-6].wall_s
         newton10 = ours["newton", 1e-10].wall_s
         if not args.no_ase and (size < 100_000 or args.ase_big) and _has("ase"):
@@ -183,12 +237,17 @@ def main(argv=None) -> None:
     p.add_argument("--no-scenes", action="store_true")
     p.add_argument("--certify", action="store_true", help="also time newton with certification")
     p.add_argument("--factor", action="store_true", help="only the factorisation comparison")
+    p.add_argument("--shipped", action="store_true",
+                   help="the `random` scene's free state (frame and inputs held) instead of the frame-held network")
+    p.add_argument("--huge", action="store_true", help="add ~1e6 edges (newton, 1e-10, peak memory)")
     args = p.parse_args(argv)
     if args.factor:
         bench_factor(args)
         return
     table, ratios = [], []
     bench_random(args, table, ratios)
+    if args.huge:
+        bench_huge(args, table)
     if not args.no_scenes:
         bench_scenes(args, table)
     print(_row("network", "solver", "fmax", "wall s", "iterations", "evaluations", "converged", "energy", "note"))
