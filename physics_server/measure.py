@@ -128,7 +128,7 @@ class Physics:
         self._energy = Energy(net)
         # a part held by nothing or a floppy mode is named here, not as a failed relaxation:
         # the graph checks always (about 1 ms at 1e4 edges), the mode check where it is cheap
-        # against one relaxation (small networks, docs/REPRODUCTION.md)
+        # against one relaxation (small networks; figures in physics_server/rigidity.py)
         checked = set()
         for tasks in (getattr(scene, "task_sets", None) or {}).values():
             for task in tasks:

@@ -38,12 +38,14 @@ no torsion spring and no load swings about its neighbour (in equilibrium its sin
 carries no force, so no prestress holds it), whatever the tension at the state the check
 is handed. It is reported as a floppy mode.
 
-Cost (docs/REPRODUCTION.md, "Floppy and disconnected networks"): the graph checks take
-0.1-1 ms up to 1e4 edges; the mode check 0.35 ms on nonlinear-39 (a cold relaxation there
-takes 4-11 ms) and 40-80 ms at 1e4 edges (about a fifth of a relaxation: one sparse
-factorisation). ``diagnose(..., modes="auto")`` therefore runs the mode check only up to
-DENSE_MAX free DOFs: that is what ``Physics.__init__`` does for every task's free hold;
-``clnet relax`` runs the full check.
+Cost, against one cold relaxation of the same free hold (Newton, the scene's ftol; 2 shared
+cores, minimum of repeats, so ranges): nonlinear-39 (50 free DOFs) graph checks 0.05 ms,
+full check 0.22-0.27 ms against 3.3-12 ms (2-8 %); random 1e3 edges (664 free DOFs) graph
+0.14 ms, full 2.6 ms against 18 ms (14 %); random 1e4 (6662) graph 0.6 ms (0.1-0.6 %), full
+22-110 ms against 99-590 ms (about 20 %: one sparse LDL^T, the size of a Newton iteration).
+So ``modes="auto"`` runs the mode check only up to DENSE_MAX free DOFs and the graph checks
+always: that is what ``Physics.__init__`` does for every task's free hold. ``clnet relax``
+runs the full check (a one-off).
 """
 from __future__ import annotations
 
