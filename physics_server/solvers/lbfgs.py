@@ -5,8 +5,9 @@ iterate, summed edge by edge without cancellation (solvers/change.py).
 Why not scipy's L-BFGS-B: its line search compares absolute energies (thousands in lab
 units) whose changes near the minimum are 1e-12 of them, so it stopped at
 fmax ~ sqrt(eps E lambda) (8e-6 on nonlinear-39) with "no progress possible". Here
-phi(alpha) = E(z + alpha p) - E(z) is accurate relative to itself and phi'(alpha) = g . p is
-a gradient (no cancellation either), so the search keeps working down to the gradient's own
+phi(alpha) = E(z + alpha p) - E(z) is accurate relative to itself (the plain difference
+where that is far above round-off, else the edge-by-edge sum) and phi'(alpha) = g . p is a
+gradient (no cancellation either), so the search keeps working down to the gradient's own
 round-off. The run stops as soon as ASE's fmax <= ftol; a search that finds no acceptable
 step even along steepest descent ends the run as a failure, never as success.
 
@@ -111,8 +112,8 @@ def _iterate(problem: Problem, point: _Point, pairs: deque, ftol: float, maxls: 
         pairs.clear()
         p = -point.g
         dphi0 = -float(point.g @ point.g)
-    # first step without curvature information: move the largest node by about 1 length
-    # unit's worth of force (scipy's choice, |p| = 1); afterwards the unit quasi-Newton step
+    # no curvature information yet: a step of length 1 at most (scipy's first step,
+    # |alpha p| = 1); afterwards the unit quasi-Newton step
     alpha = 1.0 if pairs else min(1.0, 1.0 / np.sqrt(-dphi0))
     return _wolfe(_Line(problem, point, p, maxls), dphi0, alpha, c1, c2, ftol)
 
