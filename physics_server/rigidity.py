@@ -26,6 +26,13 @@ nodes to look at:
    N^T G N <= tol are the floppy modes; the nodes with the largest components of those null
    vectors are named.
 
+   The state: before a solve (``clnet relax``, ``Physics.__init__``) the only state known
+   is the start, the hold applied to the reference positions, with the run's L; its stress
+   is the stress the verdict uses. A mechanism held only by tension that the relaxation
+   has yet to build is therefore reported (and one held by tension the relaxation will
+   release is not). Handed a relaxed x (e.g. after a failed solve), the verdict is that of
+   the equilibrium.
+
    How: at most DENSE_MAX free DOFs, a dense Cholesky of K - tol I decides "rigid" (the
    common case), else a dense eigendecomposition gives N. Larger: the inertia of a sparse
    LDL^T of K - tol I (qdldl, Sylvester's law: all pivots positive means rigid), else one

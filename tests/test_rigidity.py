@@ -231,3 +231,25 @@ def test_cli_relax_gives_exit_2_and_one_line(capsys, tmp_path):
     lines = captured.err.strip().splitlines()
     assert captured.out == "" and len(lines) == 1
     assert lines[0].startswith("clnet relax: task ") and f"nodes {nodes[0]}, {nodes[1]}, {nodes[2]} form a part" in lines[0]
+
+
+def test_at_a_relaxed_state_the_verdict_is_the_equilibrium_s():
+    # node 1 on two edges to (0, 0) and (0, 1), rest length 0.5 each: rigid at the start
+    # (edges not collinear), but it relaxes to (0, 0.5), where both edges are collinear
+    # and unstretched: floppy across them, along x. Stretched (rest 0.4) it ends under
+    # tension there, and the prestress holds it (2 f / s along x).
+    from physics_server.solvers import relax
+    for rest, floppy in ((0.5, True), (0.4, False)):
+        net = make_network([[0.0, 0.0], [1.0, 0.3], [0.0, 1.0]], [[0, 1], [2, 1]], l=rest,
+                           fixed=fixed(True, False, True))
+        hold = frame_hold(net)
+        rigidity.check(net, hold)                                   # at the start: rigid
+        x = relax(net, hold, method="newton", ftol=1e-12).x
+        assert x[1] == pytest.approx([0.0, 0.5], abs=1e-3)   # (floppy: slow, quartic well)
+        x = np.array([[0.0, 0.0], [0.0, 0.5], [0.0, 1.0]])   # the equilibrium, closed form
+        modes = rigidity.floppy_modes(net, hold, x)
+        assert modes.first_order == 1 and (modes.count == 1) is floppy
+        if floppy:
+            assert abs(modes.directions[0][0]) == pytest.approx(1.0, abs=1e-6)
+            with pytest.raises(NetworkError, match="floppy mode: node 1 can move freely"):
+                rigidity.check(net, hold, x)
