@@ -259,7 +259,7 @@ class AgentNode:
                 key, zenoh.handlers.Callback(lambda s, h=hosted: self._on_put(h, s), indirect=False)))
         # one queryable for the query path of every request and for `state`
         self._keep.append(self.session.declare_queryable(
-            f"{p.run_prefix(self.run)}/edge/{edge}/*",
+            p.edge_channels_key(self.run, edge),
             zenoh.handlers.Callback(lambda q, h=hosted: self._on_query(h, q), indirect=False)))
 
     # --- traffic ---------------------------------------------------------------------------

@@ -820,6 +820,11 @@ def state_key(run: str, edge: str) -> str:
     return edge_key(run, edge, "state")
 
 
+def edge_channels_key(run: str, edge: str) -> str:
+    """Every channel of one edge, ``clnet/<run>/edge/<edge>/*`` (the agent's one queryable)."""
+    return f"{run_prefix(run)}/edge/{check_id(edge, 'edge')}/*"
+
+
 def edge_pattern(run: str, channel: str) -> str:
     """Every edge's key on one channel, e.g. ``clnet/<run>/edge/*/reply``."""
     if channel not in EDGE_CHANNELS:

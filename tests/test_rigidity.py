@@ -253,3 +253,14 @@ def test_at_a_relaxed_state_the_verdict_is_the_equilibrium_s():
             assert abs(modes.directions[0][0]) == pytest.approx(1.0, abs=1e-6)
             with pytest.raises(NetworkError, match="floppy mode: node 1 can move freely"):
                 rigidity.check(net, hold, x)
+
+
+def test_cli_train_refuses_a_disconnected_scene_up_front(capsys, tmp_path):
+    d, nodes = _with_triangle()
+    path = tmp_path / "disconnected.json"
+    path.write_text(json.dumps(d))
+    assert main(["train", str(path), "--steps", "2", "--json"]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert captured.out == "" and f"nodes {nodes[0]}, {nodes[1]}, {nodes[2]} form a part" in lines[-1]
+    assert lines[-1].startswith("clnet train: ")

@@ -77,9 +77,13 @@ def run(args: argparse.Namespace) -> int:
         progress(rec)
 
     started = time.perf_counter()
+    from physics_server.errors import NetworkError, SceneError
     try:
         from supervisor.runtime.inproc import run_configs
         results = run_configs(scene, configs, L, on_step, tasks=tasks)
+    except (NetworkError, SceneError) as exc:  # refused before the first step (e.g. a floppy network)
+        print(f"clnet train: {exc}", file=sys.stderr)
+        return 2
     finally:
         if record is not None:
             record.close()
