@@ -55,15 +55,17 @@ def run_supervisor(args: argparse.Namespace) -> int:
     from supervisor.runtime import bus
     from supervisor.cli import cmd_train
     from supervisor.runtime.inproc import TrainingError
-    from supervisor.runtime.record import RunRecord
+    from supervisor.runtime.record import RunRecord, check_out_dir
     try:
         p.check_id(args.run, "--run")
+        if args.out:
+            check_out_dir(args.out, args.force)  # an earlier run's record is never truncated
         conf = config_from_args(args)
         scene, L, configs, tasks = cmd_train.prepare(args)
     except (ValueError, LookupError, ConfigError, ProtocolError) as exc:
         print(f"supervisor: {exc}", file=sys.stderr)
         return 2
-    record = RunRecord(args.out) if args.out else None
+    record = RunRecord(args.out, replace=args.force) if args.out else None
     progress = cmd_train._progress(configs, quiet=False)
 
     stamps: list[float] = []

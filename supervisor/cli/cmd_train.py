@@ -56,11 +56,20 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-alignment", action="store_true",
                    help="skip the per-step adjoint solve for the alignment cosine (large networks)")
     p.add_argument("--out", metavar="DIR", help="write the run record (steps.jsonl, summary.json, charts)")
+    p.add_argument("--force", action="store_true",
+                   help="replace the record of an earlier run in --out (it is never replaced otherwise)")
     p.add_argument("--size", type=options.positive_int, help="size of a generated scene (random)")
     p.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
+    from supervisor.runtime.record import RecordError, check_out_dir
+    try:
+        if args.out:
+            check_out_dir(args.out, args.force)
+    except RecordError as exc:
+        print(f"clnet train: {exc}", file=sys.stderr)
+        return 2
     if args.transport == "zenoh":
         return _run_zenoh(args)
     try:
@@ -68,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, LookupError) as exc:  # SceneError is a ValueError
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
-    record = RunRecord(args.out) if args.out else None
+    record = RunRecord(args.out, replace=args.force) if args.out else None
     progress = _progress(configs, quiet=False)
 
     def on_step(rec: StepRecord) -> None:

@@ -216,7 +216,7 @@ def train_argv(args: argparse.Namespace) -> list[str]:
         value = getattr(args, name, None)
         if value is not None:
             argv += [f"--{name.replace('_', '-')}", str(value)]
-    for flag in ("no_quantize", "trials", "no_alignment", "json"):
+    for flag in ("no_quantize", "trials", "no_alignment", "json", "force"):
         if getattr(args, flag, False):
             argv.append(f"--{flag.replace('_', '-')}")
     return argv

@@ -13,6 +13,8 @@ from typing import Any, Mapping, Optional
 
 import numpy as np
 
+from supervisor.errors import SupervisorError
+
 STEPS_FILE = "steps.jsonl"
 SUMMARY_FILE = "summary.json"
 
@@ -39,14 +41,37 @@ def dumps(value: Any, **kwargs: Any) -> str:
     return json.dumps(jsonable(value), allow_nan=False, **kwargs)
 
 
-class RunRecord:
-    """Writes one run's record into ``out_dir`` (created if missing)."""
+RUN_CHARTS = ("L.png", "error.png", "cost.png")  # what a run's record holds besides (studies.plots.plot_run)
 
-    def __init__(self, out_dir: str | Path):
-        self.dir = Path(out_dir)
-        if self.dir.exists() and not self.dir.is_dir():
-            raise NotADirectoryError(f"--out {self.dir}: exists and is not a directory")
+
+class RecordError(SupervisorError, ValueError):
+    """An output directory that cannot take this run's record (the message says what to do)."""
+
+
+def check_out_dir(out_dir: str | Path, replace: bool = False) -> Path:
+    """``out_dir`` if a new record may go there: not a file, and not holding an earlier
+    run's record unless ``replace`` (then that record is for replacing). Writes nothing."""
+    path = Path(out_dir)
+    if path.exists() and not path.is_dir():
+        raise RecordError(f"--out {path}: exists and is not a directory")
+    steps, summary = path / STEPS_FILE, path / SUMMARY_FILE
+    if not replace and (steps.exists() or summary.exists()):
+        rows = sum(1 for line in steps.open(encoding="utf-8") if line.strip()) if steps.exists() else 0
+        raise RecordError(f"--out {path}: holds the record of an earlier run ({rows} step(s)); give another "
+                          "directory, or --force to replace it")
+    return path
+
+
+class RunRecord:
+    """Writes one run's record into ``out_dir`` (created if missing). An earlier run's record
+    there is never truncated unless ``replace`` (then it goes, with its charts, so no stale
+    chart stays beside the new summary)."""
+
+    def __init__(self, out_dir: str | Path, replace: bool = False):
+        self.dir = check_out_dir(out_dir, replace)
         self.dir.mkdir(parents=True, exist_ok=True)
+        for name in (SUMMARY_FILE, *RUN_CHARTS):
+            (self.dir / name).unlink(missing_ok=True)
         self._steps = open(self.dir / STEPS_FILE, "w", encoding="utf-8")
         self.steps: list[dict] = []
 
