@@ -2,7 +2,8 @@
 
 It owns the network and relaxes it on the supervisor's request (see physics_server/server.py).
 Give it the same --scene / --size / --seed as the supervisor (setup checks the geometry).
-Exit status: 0 after the run's Halt (or SIGTERM/SIGINT), 1 if Zenoh fails, 2 for bad arguments.
+Exit status: 0 after the run's Halt (or SIGTERM/SIGINT), 1 if Zenoh fails, 2 for bad arguments,
+5 when the supervisor went away and stayed away longer than --grace seconds.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import sys
 import threading
 from typing import Optional, Sequence
 
+from edge_agent.liveness import DEFAULT_GRACE_S, grace_seconds
 from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
 
@@ -24,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--size", type=int, help="size of a generated scene (random)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of a generated scene and of the initial L (as given to the supervisor; default 0)")
+    parser.add_argument("--grace", type=grace_seconds, default=DEFAULT_GRACE_S,
+                        help="seconds to wait for a supervisor that went away (crashed, or this host cut off) "
+                             f"before giving up, the state kept meanwhile (default {DEFAULT_GRACE_S:g})")
     parser.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
     add_zenoh_arguments(parser)
     return parser
@@ -54,7 +59,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        return server.main(conf, args.run, scene, stop)
+        return server.main(conf, args.run, scene, stop, args.grace)
     except zenoh.ZError as exc:
         print(f"physics_server: zenoh: {exc}", file=sys.stderr)
         return 1

@@ -24,6 +24,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
+from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from physics_server.service import Outcome, PhysicsService, Reply
 
 log = logging.getLogger("clnet.physics")
@@ -179,11 +180,19 @@ class PhysicsServer:
             log.info("read the state of %d agent(s)", len(states))
 
 
-def main(conf: zenoh.Config, run: str, scene, stop: threading.Event) -> int:
+EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
+
+
+def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: float = DEFAULT_GRACE_S) -> int:
+    """Serve until Halt or ``stop``; 0, or EXIT_GAVE_UP when the supervisor stayed away."""
+    gave_up: list[str] = []
     with zenoh.open(conf) as session:
         server = PhysicsServer(session, run, scene)
         server.start()
+        watch = SupervisorWatch(session, run, grace_s, lambda why: (gave_up.append(why), stop.set()),
+                                who="physics server")
         log.info("physics server of run %s up: scene %s, %d tunable edges", run, scene.name, len(server.ids))
         server.serve(stop)
+        watch.close()
         server.close()
-    return 0
+    return EXIT_GAVE_UP if gave_up else 0
