@@ -18,6 +18,7 @@ SUBCOMMANDS = {
     "train": "supervisor.cli.cmd_train",
     "bench": "supervisor.cli.cmd_bench",
     "track": "supervisor.cli.cmd_track",
+    "watch": "supervisor.cli.cmd_watch",
     "router": "supervisor.runtime.router",
 }
 

@@ -1,0 +1,135 @@
+"""`clnet watch [RUN] [--connect ENDPOINT] [--record DIR] [--scene SCENE]`: a live view of a run
+in the browser.
+
+Serves one page on http://127.0.0.1:PORT/ (a free port unless --port; the URL is the first
+stdout line) that shows the run as it goes:
+
+- from the bus (RUN with --connect ENDPOINT or --config FILE), as an observer that only
+  subscribes: each agent's status from its liveliness token and its replies (up, replied,
+  refused, missing), each tunable edge's L from the agents' configured/actuated replies,
+  the steps (task, mean |dL done|) and the supervisor's halt;
+- from the run record (--record DIR, the supervisor's --out DIR; a live run's record is
+  followed as it is written, a finished one read whole): the error and the cost of every
+  step, per task (the bus does not carry them), the L of every step and the summary;
+- the network to scale from --scene SCENE (with --seed and --size as the run has them;
+  the seed also gives the initial L an edge's change is measured from when the watch
+  starts after the configure round), or else from the record's summary.json.
+
+Runs until interrupted (Ctrl-C, SIGTERM). Exit status 2 for bad arguments.
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("watch", help="a live view of a run in the browser",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_id", nargs="?", metavar="RUN", help="run id to watch on the bus (the key namespace clnet/<run>/...)")
+    p.add_argument("--record", metavar="DIR", help="run record directory (the supervisor's --out DIR) to follow")
+    p.add_argument("--scene", help="scene of the run (name or file), to draw the network")
+    p.add_argument("--seed", type=int, help="the run's --seed (initial L draw; the network of `random`)")
+    p.add_argument("--size", type=int, help="the run's --size (the network of `random`)")
+    p.add_argument("--port", type=int, default=0, help="HTTP port on 127.0.0.1 (default: a free one)")
+    z = p.add_argument_group("zenoh")
+    z.add_argument("--connect", metavar="ENDPOINT", action="append", default=None,
+                   help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    z.add_argument("--config", metavar="FILE.json5", default=None, help="Zenoh json5 config file")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    return watch(args, args.run_id)
+
+
+def _scene(name: str, size, seed):
+    from physics_server.scenes import load_scene
+    from supervisor.watch.model import scene_view
+    return scene_view(load_scene(name, size=size, seed=seed))
+
+
+def watch(args: argparse.Namespace, run_id) -> int:
+    from edge_agent import protocol as p
+    from edge_agent.errors import ProtocolError
+
+    from supervisor.watch.model import WatchModel
+    if run_id is None and not args.record:
+        print("clnet watch: give a RUN to watch on the bus (with --connect or --config), --record DIR, "
+              "or both", file=sys.stderr)
+        return 2
+    if run_id is not None:
+        try:
+            p.check_id(run_id, "RUN")
+        except ProtocolError as exc:
+            print(f"clnet watch: {exc}", file=sys.stderr)
+            return 2
+        if not args.connect and not args.config:
+            print("clnet watch: watching a run on the bus needs --connect ENDPOINT or --config FILE",
+                  file=sys.stderr)
+            return 2
+    if not 0 <= args.port <= 65535:
+        print(f"clnet watch: --port {args.port} is not a port", file=sys.stderr)
+        return 2
+    scene = None
+    if args.scene:
+        try:
+            scene = _scene(args.scene, args.size, args.seed)
+        except (ValueError, LookupError, OSError) as exc:
+            print(f"clnet watch: --scene {args.scene}: {exc}", file=sys.stderr)
+            return 2
+    sources = (["bus"] if run_id else []) + (["record"] if args.record else [])
+    model = WatchModel(run_id, scene, sources=sources)
+
+    def scene_from_summary(summary: dict) -> None:
+        # a finished run's record names its scene (and seed): draw it if --scene was not given
+        if model.scene is not None or not isinstance(summary.get("scene"), str):
+            return
+        seed = summary.get("seed") if isinstance(summary.get("seed"), int) else args.seed
+        try:
+            model.set_scene(_scene(summary["scene"], args.size, seed))
+        except (ValueError, LookupError, OSError):
+            pass  # a scene file that is not here, or a generated scene without its size
+
+    stop = threading.Event()
+    closers = []
+    try:
+        from supervisor.watch.http import WatchServer
+        try:
+            server = WatchServer(model, args.port).start()
+        except OSError as exc:
+            print(f"clnet watch: cannot serve on 127.0.0.1:{args.port}: {exc}", file=sys.stderr)
+            return 2
+        closers.append(server.close)
+        if args.record:
+            from supervisor.watch.tail import RecordReader, RecordTail
+            tail = RecordTail(RecordReader(args.record, model, on_summary=scene_from_summary)).start()
+            closers.append(tail.close)
+        if run_id is not None:
+            import zenoh
+
+            from edge_agent.zenoh_config import ConfigError, zenoh_config
+            from supervisor.watch.bus import BusObserver
+            try:
+                conf = zenoh_config(args.config, args.connect, None, None if args.config else "client")
+            except ConfigError as exc:
+                print(f"clnet watch: {exc}", file=sys.stderr)
+                return 2
+            session = zenoh.open(conf)
+            closers.append(session.close)
+            observer = BusObserver(session, run_id, model)
+            closers.append(observer.close)
+        print(f"clnet watch: {server.url}", flush=True)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, lambda *_: stop.set())
+        while not stop.wait(0.5):
+            pass
+        return 0
+    finally:
+        for close in reversed(closers):
+            try:
+                close()
+            except Exception:  # closing the rest matters more than one close's failure
+                pass

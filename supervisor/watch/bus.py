@@ -1,0 +1,114 @@
+"""The watch's Zenoh adapter: an observer of one run that only subscribes.
+
+It declares liveliness subscribers (with history, so tokens already up are seen) on
+``clnet/<run>/agents/*``, ``clnet/<run>/members/*/*``, ``clnet/<run>/alive/physics`` and
+``clnet/<run>/alive/supervisor``, and subscribers on ``clnet/<run>/edge/*/reply``,
+``clnet/<run>/group/*/reply`` and ``clnet/<run>/control``. Nothing else: no publisher,
+no queryable, no token, no put and no query, so watching a run cannot change it (it does
+not even subscribe to the agents' ``state`` key, whose publication an agent makes only
+when someone listens). Every payload goes through ``edge_agent.protocol.decode``; what it
+refuses is counted and shown, never handled.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Callable
+
+import zenoh
+
+from edge_agent import protocol as p
+from edge_agent.errors import ProtocolError
+
+from supervisor.watch.model import WatchModel, decode_replies
+
+log = logging.getLogger("clnet.watch")
+
+
+def _guarded(name: str, fn: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
+    def call(sample: zenoh.Sample) -> None:
+        try:
+            fn(sample)
+        except Exception:  # a callback must not die on one sample; the log says which
+            log.exception("watch: %s: failed on a sample of %s", name, sample.key_expr)
+    return call
+
+
+class BusObserver:
+    """Feeds ``model`` from the bus of run ``run`` on ``session`` (see the module docstring)."""
+
+    def __init__(self, session: zenoh.Session, run: str, model: WatchModel):
+        self.run = p.check_id(run, "run")
+        self.model = model
+        live = session.liveliness()
+
+        def cb(name, fn):
+            return zenoh.handlers.Callback(_guarded(name, fn), indirect=False)
+
+        self._subs = [
+            live.declare_subscriber(p.agents_pattern(run), cb("agents", self._on_agent), history=True),
+            live.declare_subscriber(p.group_members_pattern(run), cb("members", self._on_member), history=True),
+            live.declare_subscriber(p.physics_token(run), cb("physics", self._on_physics), history=True),
+            live.declare_subscriber(p.supervisor_token(run), cb("supervisor", self._on_supervisor),
+                                    history=True),
+            session.declare_subscriber(p.edge_pattern(run, "reply"), cb("reply", self._on_reply)),
+            session.declare_subscriber(p.group_reply_pattern(run), cb("group reply", self._on_reply)),
+            session.declare_subscriber(p.control_key(run), cb("control", self._on_control)),
+        ]
+
+    def _on_agent(self, sample: zenoh.Sample) -> None:
+        try:
+            edge = p.parse_agent_token(str(sample.key_expr))[1]
+        except ProtocolError as exc:
+            self.model.on_dropped(str(sample.key_expr)[:200], exc)
+            return
+        self.model.on_agent_token(edge, sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_member(self, sample: zenoh.Sample) -> None:
+        try:
+            _, group, edge = p.parse_group_member_token(str(sample.key_expr))
+        except ProtocolError as exc:
+            self.model.on_dropped(str(sample.key_expr)[:200], exc)
+            return
+        self.model.on_member_token(group, edge, sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_physics(self, sample: zenoh.Sample) -> None:
+        self.model.on_physics_token(sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_supervisor(self, sample: zenoh.Sample) -> None:
+        self.model.on_supervisor_token(sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_reply(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            replies = decode_replies(sample.payload.to_bytes(), self.run)
+        except ProtocolError as exc:
+            self.model.on_dropped(key[:200], exc)
+            return
+        if key.endswith("/reply") and "/edge/" in key:
+            # an agent's reply must come on its own edge's key (PROTOCOL.md section 3)
+            try:
+                _, edge, _ = p.parse_edge_key(key)
+            except ProtocolError as exc:
+                self.model.on_dropped(key[:200], exc)
+                return
+            wrong = [m for m in replies if getattr(m, "edge", None) != edge]
+            if wrong:
+                self.model.on_dropped(key[:200], f"a {wrong[0].KIND} for edge "
+                                                 f"{getattr(wrong[0], 'edge', None)!r} on edge {edge}'s key")
+                return
+        for message in replies:
+            self.model.on_reply(message)
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        try:
+            message = p.decode(sample.payload.to_bytes(), run=self.run)
+        except ProtocolError as exc:
+            self.model.on_dropped(str(sample.key_expr)[:200], exc)
+            return
+        if isinstance(message, p.Halt):
+            self.model.on_halt(message)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs.clear()

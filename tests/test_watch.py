@@ -1,0 +1,441 @@
+"""`clnet watch`: the pure model (events in, view out), the record tail, the observer's
+declarations (subscribers only), the HTTP server, and the page in a real headless browser
+(Debian's chromium driven by Playwright) during a bus training and on a finished record."""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import select
+import shutil
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from edge_agent import protocol as p
+from edge_agent.errors import ProtocolError
+from supervisor.watch.model import WatchModel, decode_replies, scene_view
+
+RUN = "w1"
+HOSTILE = '<img src=x onerror="window.__pwned=1">&amp;</svg><script>window.__pwned=2</script>'
+
+
+def _scene():
+    from physics_server.scenes import load_scene
+    return scene_view(load_scene("symmetry-sim", seed=1))
+
+
+def _status(view: dict) -> dict:
+    return {a["edge"]: a["status"] for a in view["agents"]}
+
+
+def _actuated(edge: str, step: int, L: float, task: str = "y_source=eq", dL: float = 0.01) -> p.Actuated:
+    return p.Actuated(run=RUN, step=step, task=task, edge=edge, L=L, dL_requested=dL, dL_done=dL, saturated=False)
+
+
+# ---------------------------------------------------------------- the pure model
+def test_statuses_from_tokens_and_replies():
+    model = WatchModel(RUN, _scene(), sources=["bus"])
+    assert set(_status(model.view()).values()) == {"missing"}  # expected edges, no token yet
+    for edge in "01234":
+        model.on_agent_token(edge, True)
+    assert set(_status(model.view()).values()) == {"up"}
+    for edge in "01234":
+        model.on_reply(p.Configured(run=RUN, step=0, edge=edge, L=0.75))
+    assert set(_status(model.view()).values()) == {"replied"}
+    model.on_reply(p.FreeAck(run=RUN, step=1, task="y_source=eq", edge="0", s=1.2))
+    view = model.view()
+    assert _status(view) == {"0": "replied", "1": "up", "2": "up", "3": "up", "4": "up"}
+    assert view["bus_step"] == 1 and view["bus_task"] == "y_source=eq"
+    model.on_reply(p.Refused(run=RUN, step=1, edge="1", about="free", reason=p.Reason.STALE_STEP, text="late"))
+    model.on_agent_token("2", False)  # the agent of edge 2 disappears
+    view = model.view()
+    assert _status(view)["1"] == "refused" and _status(view)["2"] == "missing"
+    assert view["agents"][1]["refusal"] == {"about": "free", "reason": p.Reason.STALE_STEP, "text": "late", "step": 1}
+    assert view["counts"] == {"up": 2, "replied": 1, "refused": 1, "missing": 1, "unknown": 0}
+    # a later good reply clears the refusal (it stays counted); a token that comes back is up
+    model.on_reply(_actuated("1", 1, 0.76))
+    model.on_agent_token("2", True)
+    view = model.view()
+    assert _status(view)["1"] == "replied" and view["agents"][1]["refusals"] == 1
+    assert _status(view)["2"] == "up"
+    # edge 1 has answered the clamped phase of step 1: edge 0, which answered only its free
+    # phase, is up again (the barrier waits for it)
+    assert _status(view)["0"] == "up" and view["bus_phase"] == "clamped"
+
+
+def test_L_change_since_the_configure_round_and_bus_steps():
+    model = WatchModel(RUN, _scene(), sources=["bus"])
+    model.on_reply(p.Configured(run=RUN, step=0, edge="3", L=0.90))
+    model.on_reply(_actuated("3", 1, 0.92, dL=0.02))
+    model.on_reply(_actuated("4", 1, 0.70, dL=-0.04))
+    a3 = next(a for a in model.view()["agents"] if a["edge"] == "3")
+    assert a3["start_from"] == "configure" and a3["dL_total"] == pytest.approx(0.02)
+    a4 = next(a for a in model.view()["agents"] if a["edge"] == "4")
+    # no configured seen (the watch started late): measured from the scene's seeded initial L
+    assert a4["start_from"] == "scene" and a4["L_start"] == pytest.approx(_scene()["L_initial"]["4"])
+    rows = model.view()["bus_steps"]
+    assert rows == [{"step": 1, "task": "y_source=eq", "edges": 2, "mean_abs_dL": pytest.approx(0.03)}]
+
+
+def test_record_rows_give_error_and_cost_and_L_once_the_edges_are_known():
+    model = WatchModel(None, None, sources=["record"])
+    model.on_record_step({"step": 1, "task": "a", "error": 0.5, "contrast": 0.1, "errors": {"a": 0.5},
+                          "L": [1.1, 2.2], "dL_done": [0.1, 0.2]})
+    model.on_record_step({"step": 2, "task": "b", "error": float("nan"), "contrast": 0.05, "L": [1.2, 2.1],
+                          "dL_done": [0.1, -0.1], "halted": "step-limit"})
+    view = model.view()
+    assert [(r["step"], r["task"], r["error"], r["cost"]) for r in view["steps"]] == [(1, "a", 0.5, 0.1),
+                                                                                    (2, "b", None, 0.05)]
+    assert view["tasks"] == ["a", "b"] and view["agents"] == [] and not view["finished"]
+    # the summary names the tunable edges: the rows read before it now give each edge's L
+    model.on_record_summary({"scene": "x", "halted": "step-limit", "halt_message": "done", "tunable": [3, 7]})
+    view = model.view()
+    assert [(a["edge"], a["status"], a["L"], a["start_from"]) for a in view["agents"]] == [
+        ("3", "unknown", 1.2, "record"), ("7", "unknown", 2.1, "record")]
+    assert view["agents"][0]["dL_total"] == pytest.approx(0.2) and view["finished"]
+    assert model.view(steps_from=1)["steps"][0]["step"] == 2  # the page asks only for what is new
+    model.on_record_reset()
+    assert model.view()["steps"] == [] and model.view()["record_epoch"] == 1
+
+
+def test_record_lines_are_coerced():
+    model = WatchModel(None, None, sources=["record"])
+    model.on_record_step({"step": "x", "task": "t" * 1000, "error": "1", "contrast": True, "errors": [1]})
+    model.on_record_step(["not", "a", "map"])
+    row = model.view()["steps"][0]
+    assert row["step"] is None and len(row["task"]) == p.MAX_NAME_CHARS
+    assert row["error"] is None and row["cost"] is None and row["errors"] == {}
+    assert model.view()["dropped"]["count"] == 1
+
+
+def test_the_decoder_rejects_a_hostile_edge_id_and_lets_a_task_name_through_as_text():
+    bad = msgpack.packb({"v": p.SCHEMA_VERSION, "kind": "actuated", "run": RUN, "step": 1, "task": "t",
+                         "edge": "<img src=x>", "L": 1.0, "dL_requested": 0.0, "dL_done": 0.0, "saturated": False})
+    with pytest.raises(ProtocolError):
+        decode_replies(bad, RUN)
+    with pytest.raises(ProtocolError):
+        decode_replies(_actuated("1", 1, 0.8).to_wire(), "another-run")
+    with pytest.raises(ProtocolError):
+        decode_replies(b"\xc1 not msgpack", RUN)
+    # a task name is any 1-128 characters: it passes the decoder, the model keeps it as it
+    # is (data, not markup), and the page renders it as text (test_page_escapes_...)
+    msgs = decode_replies(_actuated("1", 1, 0.8, task=HOSTILE).to_wire(), RUN)
+    model = WatchModel(RUN, None, sources=["bus"])
+    for m in msgs:
+        model.on_reply(m)
+    assert model.view()["bus_task"] == HOSTILE
+
+
+def test_a_group_batch_of_replies_is_unpacked():
+    batch = p.Batch(run=RUN, step=2, items=(_actuated("0", 2, 0.8), _actuated("1", 2, 0.9)))
+    msgs = decode_replies(batch.to_wire(), RUN)
+    assert [m.edge for m in msgs] == ["0", "1"]
+
+
+def test_page_builds_no_markup_from_strings():
+    page = (Path(__file__).parents[1] / "supervisor" / "watch" / "page.html").read_text()
+    for sink in ("innerHTML", "outerHTML", "insertAdjacentHTML", "document.write", "eval(", "new Function",
+                 "http://", "https://"):
+        if sink == "http://":  # the SVG namespace is a name, not a resource
+            assert page.count("http://") == page.count("http://www.w3.org/2000/svg"), sink
+            continue
+        assert sink not in page, sink
+
+
+# ---------------------------------------------------------------- the record tail
+def test_record_reader_follows_partial_lines_restarts_and_ignores_a_stale_summary(tmp_path):
+    from supervisor.watch.tail import RecordReader
+    steps, summary = tmp_path / "steps.jsonl", tmp_path / "summary.json"
+    summary.write_text(json.dumps({"halted": "converged", "scene": "old"}))
+    time.sleep(0.01)
+    steps.write_text(json.dumps({"step": 1, "task": "a", "error": 1.0, "contrast": 2.0}) + "\n" + '{"step": 2')
+    model = WatchModel(None, None, sources=["record"])
+    reader = RecordReader(tmp_path, model)
+    reader.poll()
+    view = model.view()
+    assert [r["step"] for r in view["steps"]] == [1] and view["summary"] is None  # the old run's summary
+    with open(steps, "a") as fh:
+        fh.write(', "task": "a", "error": 0.5, "contrast": 1.0}\nnot json\n')
+    reader.poll()
+    assert [r["step"] for r in model.view()["steps"]] == [1, 2] and model.view()["dropped"]["count"] == 1
+    summary.write_text(json.dumps({"halted": "step-limit", "scene": "new"}))
+    reader.poll()
+    assert model.view()["summary"]["halted"] == "step-limit"
+    steps.write_text(json.dumps({"step": 1, "task": "b", "error": 3.0, "contrast": 1.0}) + "\n")  # a new run
+    reader.poll()
+    view = model.view()
+    assert view["record_epoch"] == 1 and [r["task"] for r in view["steps"]] == ["b"]
+
+
+# ---------------------------------------------------------------- the observer only subscribes
+class _Recorder:
+    """A stand-in session: subscribers are recorded, anything else fails the test."""
+
+    def __init__(self):
+        self.subscribed: list[tuple[str, str]] = []
+
+    def declare_subscriber(self, key, handler, **kw):
+        self.subscribed.append(("sub", str(key)))
+        return _Undeclare()
+
+    def liveliness(self):
+        outer = self
+
+        class Live:
+            def declare_subscriber(self, key, handler, **kw):
+                outer.subscribed.append(("live", str(key)))
+                return _Undeclare()
+
+            def __getattr__(self, name):
+                raise AssertionError(f"the observer called liveliness().{name}")
+        return Live()
+
+    def __getattr__(self, name):
+        raise AssertionError(f"the observer called session.{name}")
+
+
+class _Undeclare:
+    def undeclare(self):
+        pass
+
+
+def test_the_bus_observer_declares_subscribers_only():
+    from supervisor.watch.bus import BusObserver
+    session = _Recorder()
+    BusObserver(session, RUN, WatchModel(RUN)).close()
+    assert sorted(session.subscribed) == sorted([
+        ("live", f"clnet/{RUN}/agents/*"), ("live", f"clnet/{RUN}/members/*/*"),
+        ("live", f"clnet/{RUN}/alive/physics"), ("live", f"clnet/{RUN}/alive/supervisor"),
+        ("sub", f"clnet/{RUN}/edge/*/reply"), ("sub", f"clnet/{RUN}/group/*/reply"), ("sub", f"clnet/{RUN}/control")])
+
+
+# ---------------------------------------------------------------- the HTTP server
+def test_server_serves_the_page_with_a_nonce_and_refuses_a_foreign_host():
+    from supervisor.watch.http import WatchServer
+    model = WatchModel(RUN, _scene(), sources=["bus"])
+    server = WatchServer(model).start()
+    try:
+        assert server.url.startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(server.url, timeout=10) as r:
+            csp = r.headers["Content-Security-Policy"]
+            body = r.read().decode()
+        nonce = csp.split("'nonce-")[1].split("'")[0]
+        assert f'<script nonce="{nonce}">' in body and "__NONCE__" not in body and "default-src 'none'" in csp
+        with urllib.request.urlopen(server.url + "view.json?steps_from=x", timeout=10) as r:
+            view = json.loads(r.read())
+        assert view["run"] == RUN and len(view["agents"]) == 5
+        req = urllib.request.Request(server.url, headers={"Host": "attacker.example:80"})
+        with pytest.raises(urllib.error.HTTPError) as err:
+            urllib.request.urlopen(req, timeout=10)
+        assert err.value.code == 403
+    finally:
+        server.close()
+
+
+def test_cli_needs_a_run_or_a_record():
+    from supervisor.cli import main
+    assert main(["watch"]) == 2
+    assert main(["watch", "r1"]) == 2  # a run on the bus needs --connect or --config
+    assert main(["watch", "bad/run", "--connect", "tcp/127.0.0.1:1"]) == 2
+
+
+# ---------------------------------------------------------------- the page in a real browser
+CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else None)
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+                 "--no-first-run", "--disable-sync"]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
+    if CHROMIUM is None:
+        pytest.skip("chromium is not installed (apt-get install chromium)")
+    with sync_api.sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+class WatchProcess:
+    """`clnet watch ...` as a subprocess; its URL from the first stdout line; stopped by pid."""
+
+    def __init__(self, argv: list[str]):
+        code = "import sys; from supervisor.cli import main; sys.exit(main())"
+        self.proc = subprocess.Popen([sys.executable, "-c", code, "watch", *argv], stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True)
+        ready, _, _ = select.select([self.proc.stdout], [], [], 60)
+        line = self.proc.stdout.readline() if ready else ""
+        if not line.startswith("clnet watch: http://127.0.0.1:"):
+            self.stop()
+            raise AssertionError(f"clnet watch did not start: {line!r} {self.proc.stderr.read()}")
+        self.url = line.split()[-1]
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, 15)
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.kill(self.proc.pid, 9)
+                self.proc.wait(timeout=15)
+        return self.proc.returncode
+
+
+@pytest.fixture
+def watch_process():
+    started: list[WatchProcess] = []
+
+    def start(argv):
+        w = WatchProcess(argv)
+        started.append(w)
+        return w
+    try:
+        yield start
+    finally:
+        for w in started:
+            w.stop()
+
+
+class SlowAgent:
+    """The test's own agent of one edge: the reference EdgeAgent behind subscribers on its
+    keys, each `actuated` held back ``delay`` s, so that a step lasts long enough to be seen."""
+
+    def __init__(self, session, run: str, edge: str, delay: float):
+        from edge_agent.agent import EdgeAgent
+        import zenoh
+        self.agent, self.delay, self.lock = EdgeAgent(run, edge), delay, threading.Lock()
+        self.pub = session.declare_publisher(p.reply_key(run, edge))
+        cb = lambda fn: zenoh.handlers.Callback(fn, indirect=False)  # noqa: E731
+        self.keep = [session.declare_subscriber(key, cb(self._on_put))
+                     for key in (p.configure_key(run, edge), p.free_key(run, edge), p.clamped_key(run, edge))]
+        self.keep.append(session.declare_queryable(p.state_key(run, edge), cb(self._on_state)))
+        self.keep.append(session.liveliness().declare_token(p.agent_token(run, edge)))
+
+    def _on_put(self, sample) -> None:
+        message = p.decode(sample.payload.to_bytes(), run=self.agent.run)
+        with self.lock:
+            reply = self.agent.handle(message)
+        if isinstance(reply, p.Actuated):
+            time.sleep(self.delay)
+        self.pub.put(reply.to_wire())
+
+    def _on_state(self, query) -> None:
+        with self.lock:
+            query.reply(p.state_key(self.agent.run, self.agent.edge), self.agent.state().to_wire())
+        query.drop()
+
+    def close(self) -> None:
+        for item in reversed(self.keep):
+            item.undeclare()
+
+
+def _statuses(page) -> dict:
+    return page.evaluate("() => Object.fromEntries([...document.querySelectorAll('#agents .agent')]"
+                         ".map(e => [e.dataset.edge, e.dataset.status]))")
+
+
+def _points(page, chart: str = "cost-chart") -> int:
+    return int(page.get_attribute(f"#{chart}", "data-points"))
+
+
+@pytest.mark.slow
+def test_page_follows_a_bus_training_live(clnet_run, browser, watch_process, tmp_path):
+    import zenoh
+    steps = 15
+    # edge 0 is the test's own (slow) agent: the run waits for it, so the page is up first
+    run = clnet_run("symmetry-sim", own_edges=["0"], seed=1, steps=steps)
+    watch = watch_process([run.run, "--connect", run.endpoint, "--record", str(run.out_dir),
+                           "--scene", "symmetry-sim", "--seed", "1"])
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(watch.url)
+    page.wait_for_function("document.querySelectorAll('#agents .agent').length === 5")
+    assert page.locator("#network line.tunable").count() == 5
+    # the built-in agents come up; edge 0 has no agent yet: missing
+    page.wait_for_function("""() => { const s = {}; document.querySelectorAll('#agents .agent')
+        .forEach(e => s[e.dataset.edge] = e.dataset.status);
+        return s['0'] === 'missing' && ['1', '2', '3', '4'].every(k => s[k] !== 'missing'); }""", timeout=60000)
+    assert page.get_attribute("#run-status", "data-finished") == "false"
+    with zenoh.open(run.zenoh_config()) as session:
+        agent = SlowAgent(session, run.run, "0", delay=0.12)
+        try:
+            counts, seen, shot = [], [], False
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                finished = page.get_attribute("#run-status", "data-finished") == "true"
+                counts.append(_points(page))
+                seen.append(_statuses(page))
+                if not shot and counts[-1] >= steps // 2:
+                    page.screenshot(path=str(tmp_path / "watch-live.png"), full_page=True)
+                    shot = True
+                if finished:
+                    break
+                time.sleep(0.05)
+            result = run.wait()
+        finally:
+            agent.close()
+    assert result.returncode == 0, run.stack.log("supervisor")
+    assert result.summary["steps"] == steps
+    page.wait_for_function(f"document.getElementById('cost-chart').getAttribute('data-points') === '{steps}'",
+                           timeout=30000)
+    assert "step-limit" in page.inner_text("#run-status")
+    # the cost curve grew while the run went: several counts strictly between none and all
+    during = sorted({c for c in counts if 0 < c < steps})
+    assert len(during) >= 3, counts
+    assert counts == sorted(counts), counts  # never shrinks
+    # every agent was up and answering at some point, the slow one included
+    assert any(all(s.get(e) in ("up", "replied") for e in "01234") for s in seen), seen[-5:]
+    assert any(s.get("0") == "replied" for s in seen)
+    assert _points(page, "error-chart") == steps and _points(page, "dl-chart") == steps
+    assert page.locator("#cost-chart circle.pt").count() == steps
+    # the edges' colours follow the L change: every tunable edge moved, so none is unchanged
+    assert all(float(page.get_attribute(f'#network line[data-edge="{e}"]', "data-dl") or 0) != 0 for e in "01234")
+    assert not errors, errors
+    assert watch.stop() == 0
+
+
+@pytest.mark.slow
+def test_page_shows_a_finished_run_from_its_record(browser, watch_process, tmp_path):
+    from supervisor.cli import main
+    out = tmp_path / "out"
+    assert main(["train", "symmetry-sim", "--seed", "2", "--steps", "8", "--out", str(out)]) == 0
+    watch = watch_process(["--record", str(out)])  # no --scene: from summary.json
+    page = browser.new_page()
+    page.goto(watch.url)
+    page.wait_for_function("document.getElementById('run-status').dataset.finished === 'true'", timeout=30000)
+    page.wait_for_function("document.getElementById('cost-chart').getAttribute('data-points') === '8'")
+    page.wait_for_function("document.querySelectorAll('#network line.tunable').length === 5")
+    assert "step-limit" in page.inner_text("#run-status")
+    assert page.inner_text("#scene-name") == "symmetry-sim"
+    assert set(_statuses(page).values()) == {"unknown"}  # no bus: no status, only the record's L
+    assert _points(page, "error-chart") == 8
+
+
+@pytest.mark.slow
+def test_page_escapes_what_it_shows(browser, watch_process, tmp_path):
+    out = tmp_path / "hostile"
+    out.mkdir()
+    rows = [{"step": i, "task": HOSTILE, "error": 1.0 / i, "contrast": 0.5 / i, "errors": {HOSTILE: 1.0 / i}}
+            for i in (1, 2, 3)]
+    (out / "steps.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    time.sleep(0.01)
+    (out / "summary.json").write_text(json.dumps({"scene": HOSTILE, "halted": "step-limit", "halt_message": HOSTILE}))
+    watch = watch_process(["--record", str(out)])
+    page = browser.new_page()
+    page.goto(watch.url)
+    page.wait_for_function("document.getElementById('cost-chart').getAttribute('data-points') === '3'")
+    assert HOSTILE in page.inner_text("#cost-legend")  # shown, as text
+    assert HOSTILE in page.inner_text("#run-status")
+    assert page.evaluate("() => window.__pwned") is None
+    assert page.locator("img").count() == 0 and page.locator("body script").count() == 1
