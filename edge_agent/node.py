@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import os
-import random
 import struct
 import threading
 import time
@@ -330,36 +329,46 @@ def held_edges(session: zenoh.Session, run: str, timeout: float = 2.0) -> set[st
     return out
 
 
-def edges_of_run(session: zenoh.Session, run: str, timeout: float) -> list[str]:
-    """Ask the physics server which edges the run has, waiting for it to come up."""
+def _ask_physics(session: zenoh.Session, run: str, key: str, request: Optional[p.Message], kind: type,
+                 timeout: float, what: str) -> p.Message:
+    """The physics server's answer of ``kind`` on ``key``, waiting for it to come up."""
     up = threading.Event()
     watch = session.liveliness().declare_subscriber(
         p.physics_token(run), zenoh.handlers.Callback(lambda s: up.set(), indirect=False), history=True)
     try:
         if not up.wait(timeout):
-            raise NodeError(f"--all-of-run: no physics server of run {run!r} within {timeout:g} s")
-        for reply in session.get(p.roster_key(run), timeout=timeout):
+            raise NodeError(f"{what}: no physics server of run {run!r} within {timeout:g} s")
+        payload = None if request is None else request.to_wire()
+        for reply in session.get(key, payload=payload, timeout=timeout):
             if reply.ok is None:
                 continue
             try:
-                roster = p.decode(reply.ok.payload.to_bytes(), run=run, max_bytes=p.MAX_BULK_BYTES)
+                answer = p.decode(reply.ok.payload.to_bytes(), run=run, max_bytes=p.MAX_BULK_BYTES)
             except ProtocolError as exc:
-                log.warning("--all-of-run: dropped a roster payload: %s", exc)
+                log.warning("%s: dropped an answer: %s", what, exc)
                 continue
-            if isinstance(roster, p.Roster):
-                return list(roster.edges)
-        raise NodeError(f"--all-of-run: the physics server of run {run!r} did not send its roster")
+            if isinstance(answer, kind):
+                return answer
+        raise NodeError(f"{what}: the physics server of run {run!r} did not answer")
     finally:
         watch.undeclare()
 
 
+def edges_of_run(session: zenoh.Session, run: str, timeout: float) -> list[str]:
+    """Ask the physics server which edges the run has, waiting for it to come up."""
+    roster = _ask_physics(session, run, p.roster_key(run), None, p.Roster, timeout, "--all-of-run")
+    return list(roster.edges)  # type: ignore[attr-defined]
+
+
 def any_free_edge(session: zenoh.Session, run: str, timeout: float) -> list[str]:
-    """One edge of the run nobody holds, picked at random (replicas of a scaled service
-    starting together rarely pick the same; one that does is refused and may be restarted)."""
-    free = sorted(set(edges_of_run(session, run, timeout)) - held_edges(session, run))
-    if not free:
-        raise NodeError(f"--any-free-edge: every edge of run {run!r} is held")
-    return [random.choice(free)]
+    """One edge of the run, handed out by the physics server, which never gives one edge to
+    two claimants however they are timed (replicas of a scaled service started together)."""
+    claimant = str(session.zid())
+    claim = p.Claim(run=run, step=0, claimant=claimant)
+    answer = _ask_physics(session, run, p.claim_key(run), claim, p.Claimed, timeout, "--any-free-edge")
+    if answer.edge is None or answer.claimant != claimant:  # type: ignore[attr-defined]
+        raise NodeError(f"--any-free-edge: {answer.error or 'no edge given'}")  # type: ignore[attr-defined]
+    return [answer.edge]  # type: ignore[attr-defined]
 
 
 def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_dir: Path,

@@ -70,9 +70,10 @@ class ErrorCode:
     UNKNOWN_STATE = "unknown_state"  # a state id the server no longer keeps (restarted or evicted)
     BAD_VALUE = "bad_value"       # a value out of its range (e.g. L outside [L_min, L_max])
     NOT_CONVERGED = "not_converged"  # the relaxation did not reach ftol
+    NONE_FREE = "none_free"       # a claim found every edge held or claimed
     FAILED = "failed"             # any other physics failure (the text says what)
 
-    ALL = (NONE, NOT_SET_UP, WRONG_SCENE, UNKNOWN_TASK, UNKNOWN_STATE, BAD_VALUE, NOT_CONVERGED, FAILED)
+    ALL = (NONE, NOT_SET_UP, WRONG_SCENE, UNKNOWN_TASK, UNKNOWN_STATE, BAD_VALUE, NOT_CONVERGED, NONE_FREE, FAILED)
 
 
 # ---------------------------------------------------------------- field validators
@@ -538,6 +539,28 @@ class Roster(Message):
     edges: tuple
 
 
+@_register("claim", "control")
+@dataclass(frozen=True, kw_only=True)
+class Claim(Message):
+    """agent process -> physics: hand me one tunable edge nobody holds or has been given
+    (``--any-free-edge``). ``claimant`` names the asking process (asking again is idempotent)."""
+
+    SPEC = {"claimant": _ident}
+    claimant: str
+
+
+@_register("claimed", "control")
+@dataclass(frozen=True, kw_only=True)
+class Claimed(Message):
+    """physics -> claimant: the edge it may hold (``code`` none_free and ``edge`` nil when none is left)."""
+
+    SPEC = {"claimant": _ident, "edge": _optional(_ident), "code": _error_code, "error": _text}
+    claimant: str
+    edge: Optional[str]
+    code: str
+    error: str
+
+
 def _items(where: str, value: Any) -> tuple:
     if not isinstance(value, (list, tuple)):
         raise MalformedMessage(f"{where} must be an array, got {_type_name(value)}")
@@ -919,6 +942,11 @@ def call_key(run: str) -> str:
 def roster_key(run: str) -> str:
     """The physics server's queryable: the run's Roster (for ``--all-of-run`` agents)."""
     return f"{run_prefix(run)}/physics/roster"
+
+
+def claim_key(run: str) -> str:
+    """The physics server's queryable: Claim in, Claimed out (``--any-free-edge`` agents)."""
+    return f"{run_prefix(run)}/physics/claim"
 
 
 def reply_patterns(run: str, edges: Iterable[str]) -> list[str]:

@@ -4,6 +4,8 @@
   service's per-edge deliveries put on their keys (``free`` / ``clamped``, or a group's batch).
 - ``clnet/<run>/physics/call`` (queryable): ``physics_call`` -> ``physics_answer``.
 - ``clnet/<run>/physics/roster`` (queryable): the run's ``roster``.
+- ``clnet/<run>/physics/claim`` (queryable): ``claim`` -> ``claimed``, one edge per claimant,
+  never one edge to two (agent tokens watched: a held edge is never handed out).
 - Subscribes to every tunable edge's ``reply`` key and every group's, and gives the agents'
   reports to the service; watches member tokens for the grouping; reads the agents' ``state``
   at start so a restarted server resumes with their L.
@@ -57,6 +59,8 @@ class PhysicsServer:
             self._keep.append(self.session.declare_subscriber(key, callback(self._on_reply, indirect=False)))
         self._keep.append(self.session.liveliness().declare_subscriber(
             p.group_members_pattern(self.run), callback(self._on_member, indirect=False), history=True))
+        self._keep.append(self.session.liveliness().declare_subscriber(
+            p.agents_pattern(self.run), callback(self._on_agent, indirect=False), history=True))
         self._keep.append(self.session.declare_queryable(p.physics_pattern(self.run),
                                                          callback(self._on_query, indirect=False)))
         self._read_agent_states()
@@ -80,11 +84,35 @@ class PhysicsServer:
 
     # --- callbacks (zenoh threads: quick) -----------------------------------------------------
     def _on_query(self, query: zenoh.Query) -> None:
-        if str(query.key_expr) == p.roster_key(self.run):
-            query.reply(p.roster_key(self.run), self.service.roster().to_wire())
-            query.drop()
+        key = str(query.key_expr)
+        if key == p.roster_key(self.run):
+            query.reply(key, self.service.roster().to_wire())
+        elif key == p.claim_key(self.run):
+            self._on_claim(query)
+        else:
+            self._queue.put(query)
             return
-        self._queue.put(query)
+        query.drop()
+
+    def _on_claim(self, query: zenoh.Query) -> None:
+        try:
+            claim = p.decode(query.payload.to_bytes() if query.payload is not None else b"", run=self.run)
+            if not isinstance(claim, p.Claim):
+                raise ProtocolError(f"the claim key takes claim, got {claim.KIND}")
+        except ProtocolError as exc:
+            log.warning("dropped claim: %s", exc)
+            return
+        with self._lock:
+            answer = self.service.claim(claim, time.monotonic())
+        query.reply(p.claim_key(self.run), answer.to_wire())
+
+    def _on_agent(self, sample: zenoh.Sample) -> None:
+        try:
+            edge = p.parse_agent_token(str(sample.key_expr))[1]
+        except ProtocolError:
+            return
+        with self._lock:
+            self.service.set_held(edge, sample.kind == zenoh.SampleKind.PUT)
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
         try:

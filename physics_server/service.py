@@ -37,6 +37,7 @@ from .measure import Physics, RelaxationFailed, State
 log = logging.getLogger("clnet.physics")
 
 KEEP_STATES = 32  # relaxed states kept for clamped relaxes and alignment queries
+CLAIM_HOLD_S = 30.0  # a claimed edge whose agent has not come up by then is given to the next claimant
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,8 @@ class PhysicsService:
         self._reported: dict[str, tuple[int, float]] = {}  # edge -> (step, L) the agent reported
         self._group_of: dict[str, str] = {}
         self._pending: Optional[p.Message] = None
+        self._held: set[str] = set()  # edges whose agent token is up
+        self._claims: dict[str, tuple[str, float]] = {}  # edge -> (claimant, when granted)
 
     # --- inputs besides requests ---------------------------------------------------------
     def report(self, message: p.Message) -> bool:
@@ -140,6 +143,35 @@ class PhysicsService:
 
     def roster(self) -> p.Roster:
         return p.Roster(run=self.run, step=0, edges=tuple(self.ids))
+
+    def set_held(self, edge: str, up: bool) -> None:
+        """An agent token came (``up``) or went: a held edge is never handed out; an edge
+        whose agent went away may be claimed again (a replica restarted)."""
+        if up:
+            self._held.add(edge)
+        else:
+            self._held.discard(edge)
+            self._claims.pop(edge, None)
+
+    def claim(self, request: p.Claim, now: float) -> p.Claimed:
+        """One edge for the claimant, never the same edge to two claimants: the edge it was
+        given before, else the first tunable edge neither held nor claimed in the last
+        CLAIM_HOLD_S seconds (``now`` is the shell's clock)."""
+        for edge, (claimant, _) in self._claims.items():
+            if claimant == request.claimant and edge not in self._held:
+                return self._claimed(request, edge)
+        for edge in self.ids:
+            granted = self._claims.get(edge)
+            if edge in self._held or (granted is not None and now - granted[1] < CLAIM_HOLD_S):
+                continue
+            self._claims[edge] = (request.claimant, now)
+            return self._claimed(request, edge)
+        return p.Claimed(run=self.run, step=0, claimant=request.claimant, edge=None, code=ErrorCode.NONE_FREE,
+                         error=f"every edge of run {self.run!r} is held or claimed")
+
+    def _claimed(self, request: p.Claim, edge: str) -> p.Claimed:
+        log.info("edge %s given to %s", edge, request.claimant)
+        return p.Claimed(run=self.run, step=0, claimant=request.claimant, edge=edge, code=ErrorCode.NONE, error="")
 
     @property
     def waiting(self) -> Optional[AwaitReports]:

@@ -52,3 +52,19 @@ def test_any_free_edge_replicas_cover_the_roster(clnet_router, tmp_path):
         summary = train(stack, 9, 3)
     np.testing.assert_allclose(summary["L_final"], inproc_summary("symmetry-sim", seed=9, steps=3)["L_final"],
                                rtol=0, atol=1e-12)
+
+
+def test_replicas_started_all_at_once_get_distinct_edges_and_train(clnet_router, tmp_path):
+    """docker-compose's start: the physics server and five --any-free-edge replicas at the
+    same instant (they used to grab the same edge 2 times in 2); the claims make it race-free."""
+    with Stack("at-once", tmp_path) as stack:
+        stack.endpoint = clnet_router
+        stack.start_physics("symmetry-sim", seed=9)
+        for k in range(5):
+            stack.start_agent_mode("--any-free-edge", name=f"replica-{k}")
+        summary = train(stack, 9, 3)  # the full roster of five came up: five distinct edges
+        logs = [stack.log(f"replica-{k}") for k in range(5)]
+    assert not any("already held" in log or "Error" in log for log in logs), logs
+    np.testing.assert_allclose(summary["L_final"], inproc_summary("symmetry-sim", seed=9, steps=3)["L_final"],
+                               rtol=0, atol=1e-12)
+

@@ -168,3 +168,30 @@ def test_clamped_relax_starts_from_the_named_free_state():
     c = ref.relax_clamped(task, f, 1.0)
     np.testing.assert_allclose(unpack(clamped.answer.data["s"]), c.s_measured[list(sc.tunable)], atol=1e-10)
     assert clamped.answer.energy == pytest.approx(c.energy, abs=1e-12)
+
+
+def claim(svc, who, now):
+    return svc.claim(p.Claim(run=RUN, step=0, claimant=who), now)
+
+
+def test_claims_never_give_one_edge_to_two_claimants():
+    svc, sc = ready()
+    got = [claim(svc, f"c{k}", 0.0).edge for k in range(5)]
+    assert sorted(got) == sorted(svc.ids)  # five claimants at once: five different edges
+    again = claim(svc, "c2", 1.0)
+    assert again.edge == got[2]  # asking again is idempotent
+    late = claim(svc, "c9", 1.0)
+    assert late.edge is None and late.code == ErrorCode.NONE_FREE
+    svc.set_held(got[0], True)
+    svc.set_held(got[0], False)  # that agent died: its edge may go to a replacement
+    assert claim(svc, "c9", 2.0).edge == got[0]
+
+
+def test_a_claim_whose_agent_never_came_up_expires_and_a_held_edge_is_never_given():
+    from physics_server.service import CLAIM_HOLD_S
+    svc, _ = ready()
+    svc.set_held("0", True)  # an agent started by hand with --edge 0
+    first = claim(svc, "a", 0.0)
+    assert first.edge == "1"
+    assert claim(svc, "b", CLAIM_HOLD_S - 1).edge == "2"
+    assert claim(svc, "c", CLAIM_HOLD_S + 1).edge == "1"  # "a" never came up
