@@ -207,3 +207,20 @@ def test_buckled_edge_lengthened_while_slack_is_reported():
         kinds[variant] = [f for f in diagnose(r) if f.kind == "slack-lengthened"]
     assert [f.edges for f in kinds["buckle"]] == [(L7,)]
     assert kinds[None] == []
+
+
+def _row(step, error, dL, saturated=(), task="t"):
+    return {"step": step, "task": task, "error": error, "errors": {task: error}, "dL_done": dL,
+            "dL_requested": dL, "saturated": list(saturated), "contrast": error ** 2, "slack": [],
+            "L": [0.0, 0.0]}
+
+
+def test_a_run_that_learned_is_not_called_without_learning():
+    """The random 5000 case: the error fell 90x, the last updates cancel at a range end."""
+    from supervisor.studies.stability import _overshoot_cycle
+    falling = [_row(k, 0.497 * 0.5 ** k, [0.01, -0.01]) for k in range(1, 8)]
+    tail = [_row(8 + k, 0.00542, [0.01 * (-1) ** k, 0.0], saturated=[1]) for k in range(6)]
+    assert _overshoot_cycle(falling + tail, "step-limit", [0, 1], 1e-6) is None
+    flat = [_row(k, 0.5, [0.01 * (-1) ** k, 0.0], saturated=[1]) for k in range(1, 14)]
+    found = _overshoot_cycle(flat, "step-limit", [0, 1], 1e-6)  # the same tail without a descent
+    assert found is not None and found.kind == "overshoot-cycle"

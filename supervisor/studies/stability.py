@@ -82,6 +82,15 @@ def _unlearned(steps, threshold) -> bool:
     return any(e is None or not e < threshold for e in errors.values())
 
 
+def _learned(steps, factor: float = 2.0) -> bool:
+    """The run's last task error is ``factor`` below that task's first: whatever the updates
+    do at the end, the run did learn (a slow, noisy descent is not an overshoot cycle)."""
+    task = _get(steps[-1], "task")
+    first = next(_get(s, "error") for s in steps if _get(s, "task") == task)
+    last = _get(steps[-1], "error")
+    return bool(np.isfinite(first) and np.isfinite(last) and last * factor < first)
+
+
 def _quantisation_stall(steps, halted, tunable, threshold) -> Optional[Finding]:
     if not steps or not _unlearned(steps, threshold):
         return None
@@ -109,7 +118,7 @@ def _overshoot_cycle(steps, halted, tunable, threshold, window: int = 6) -> Opti
     net = np.abs(done.sum(axis=0))
     cancels = net <= 0.25 * np.abs(done).sum(axis=0)
     errors = [_get(s, "error") for s in tail]
-    if not (np.any(cancels & (moving > 0)) and errors[-1] >= 0.9 * min(errors)):
+    if not (np.any(cancels & (moving > 0)) and errors[-1] >= 0.9 * min(errors)) or _learned(steps):
         return None
     edges = tuple(tunable[i] for i in np.flatnonzero(cancels & (moving > 0)))
     return Finding("overshoot-cycle",
