@@ -150,6 +150,13 @@ def test_page_builds_no_markup_from_strings():
         assert sink not in page, sink
 
 
+def test_the_model_server_and_tail_import_no_zenoh():
+    code = ("import sys, supervisor.watch.model, supervisor.watch.http, supervisor.watch.tail; "
+            "print('zenoh' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
 # ---------------------------------------------------------------- the record tail
 def test_record_reader_follows_partial_lines_restarts_and_ignores_a_stale_summary(tmp_path):
     from supervisor.watch.tail import RecordReader
@@ -339,6 +346,8 @@ class SlowAgent:
             item.undeclare()
 
 
+# Page scripts are function expressions ("() => ..."): a bare expression would be polled
+# through eval, which the page's Content-Security-Policy forbids (as it should)
 def _statuses(page) -> dict:
     return page.evaluate("() => Object.fromEntries([...document.querySelectorAll('#agents .agent')]"
                          ".map(e => [e.dataset.edge, e.dataset.status]))")
@@ -360,7 +369,7 @@ def test_page_follows_a_bus_training_live(clnet_run, browser, watch_process, tmp
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(watch.url)
-    page.wait_for_function("document.querySelectorAll('#agents .agent').length === 5")
+    page.wait_for_function("() => document.querySelectorAll('#agents .agent').length === 5")
     assert page.locator("#network line.tunable").count() == 5
     # the built-in agents come up; edge 0 has no agent yet: missing
     page.wait_for_function("""() => { const s = {}; document.querySelectorAll('#agents .agent')
@@ -387,7 +396,7 @@ def test_page_follows_a_bus_training_live(clnet_run, browser, watch_process, tmp
             agent.close()
     assert result.returncode == 0, run.stack.log("supervisor")
     assert result.summary["steps"] == steps
-    page.wait_for_function(f"document.getElementById('cost-chart').getAttribute('data-points') === '{steps}'",
+    page.wait_for_function(f"() => document.getElementById('cost-chart').getAttribute('data-points') === '{steps}'",
                            timeout=30000)
     assert "step-limit" in page.inner_text("#run-status")
     # the cost curve grew while the run went: several counts strictly between none and all
@@ -413,9 +422,9 @@ def test_page_shows_a_finished_run_from_its_record(browser, watch_process, tmp_p
     watch = watch_process(["--record", str(out)])  # no --scene: from summary.json
     page = browser.new_page()
     page.goto(watch.url)
-    page.wait_for_function("document.getElementById('run-status').dataset.finished === 'true'", timeout=30000)
-    page.wait_for_function("document.getElementById('cost-chart').getAttribute('data-points') === '8'")
-    page.wait_for_function("document.querySelectorAll('#network line.tunable').length === 5")
+    page.wait_for_function("() => document.getElementById('run-status').dataset.finished === 'true'", timeout=30000)
+    page.wait_for_function("() => document.getElementById('cost-chart').getAttribute('data-points') === '8'")
+    page.wait_for_function("() => document.querySelectorAll('#network line.tunable').length === 5")
     assert "step-limit" in page.inner_text("#run-status")
     assert page.inner_text("#scene-name") == "symmetry-sim"
     assert set(_statuses(page).values()) == {"unknown"}  # no bus: no status, only the record's L
@@ -434,7 +443,7 @@ def test_page_escapes_what_it_shows(browser, watch_process, tmp_path):
     watch = watch_process(["--record", str(out)])
     page = browser.new_page()
     page.goto(watch.url)
-    page.wait_for_function("document.getElementById('cost-chart').getAttribute('data-points') === '3'")
+    page.wait_for_function("() => document.getElementById('cost-chart').getAttribute('data-points') === '3'")
     assert HOSTILE in page.inner_text("#cost-legend")  # shown, as text
     assert HOSTILE in page.inner_text("#run-status")
     assert page.evaluate("() => window.__pwned") is None

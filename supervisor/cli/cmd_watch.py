@@ -15,7 +15,9 @@ stdout line) that shows the run as it goes:
   the seed also gives the initial L an edge's change is measured from when the watch
   starts after the configure round), or else from the record's summary.json.
 
-Runs until interrupted (Ctrl-C, SIGTERM). Exit status 2 for bad arguments.
+The watch never sends anything on the bus (subscribers only), so it can be started and
+stopped at any time without touching the run. Runs until interrupted (Ctrl-C, SIGTERM;
+exit status 0). Exit status 2 for bad arguments, 1 when the Zenoh session cannot open.
 """
 from __future__ import annotations
 
@@ -28,7 +30,8 @@ import threading
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("watch", help="a live view of a run in the browser",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("run_id", nargs="?", metavar="RUN", help="run id to watch on the bus (the key namespace clnet/<run>/...)")
+    p.add_argument("run_id", nargs="?", metavar="RUN",
+                   help="run id to watch on the bus (the key namespace clnet/<run>/...)")
     p.add_argument("--record", metavar="DIR", help="run record directory (the supervisor's --out DIR) to follow")
     p.add_argument("--scene", help="scene of the run (name or file), to draw the network")
     p.add_argument("--seed", type=int, help="the run's --seed (initial L draw; the network of `random`)")
@@ -117,7 +120,12 @@ def watch(args: argparse.Namespace, run_id) -> int:
             except ConfigError as exc:
                 print(f"clnet watch: {exc}", file=sys.stderr)
                 return 2
-            session = zenoh.open(conf)
+            try:
+                session = zenoh.open(conf)
+            except zenoh.ZError as exc:
+                print(f"clnet watch: cannot open a Zenoh session ({', '.join(args.connect or [])}): {exc}",
+                      file=sys.stderr)
+                return 1
             closers.append(session.close)
             observer = BusObserver(session, run_id, model)
             closers.append(observer.close)
