@@ -1,8 +1,14 @@
 """`python -m edge_agent --edge ID --run RUN`: run one edge agent (or many, one process).
 
-Exit status: 0 after the run's Halt (or SIGTERM/SIGINT), 2 for bad arguments, 3 when an
-edge is already held by another agent, 4 for a state file that cannot be used.
-Imports no numpy or scipy: it runs on a small board.
+``--actuator NAME [--actuator-option KEY=VALUE ...]`` picks the actuator plug-in of every
+agent of the process (entry point group ``clnet.actuators``: simulated, operator, serial or
+one of your own, docs/ACTUATORS.md); without it a new agent has the simulated turnbuckle and
+a restarted one the actuator its state file names.
+
+Exit status: 0 after the run's Halt (or SIGTERM/SIGINT), 2 for bad arguments (an unknown
+actuator: one line listing the installed ones), 3 when an edge is already held by another
+agent, 4 for a state file that cannot be used. Imports no numpy or scipy: it runs on a
+small board.
 """
 from __future__ import annotations
 
@@ -14,7 +20,7 @@ import threading
 from pathlib import Path
 from typing import Optional, Sequence
 
-from edge_agent.errors import AgentStateError, ProtocolError
+from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
 from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
 
@@ -34,8 +40,27 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--roster-timeout", type=float, default=30.0,
                         help="seconds to wait for the physics server with --all-of-run")
     parser.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
+    add_actuator_arguments(parser)
     add_zenoh_arguments(parser)
     return parser
+
+
+def add_actuator_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--actuator`` and ``--actuator-option`` (also `clnet train`'s)."""
+    parser.add_argument("--actuator", metavar="NAME",
+                        help="actuator plug-in (entry point group clnet.actuators): simulated (default), "
+                             "operator, serial, or an installed one of your own")
+    parser.add_argument("--actuator-option", metavar="KEY=VALUE", action="append", default=[],
+                        help="an option of the actuator plug-in (repeatable), e.g. backlash=0.02, port=/dev/ttyUSB0")
+
+
+def actuator_from_args(args: argparse.Namespace):
+    """The ``ActuatorChoice`` of ``--actuator``/``--actuator-option`` (None: none given);
+    ActuatorError for an unknown name (listing the installed ones) or a bad option."""
+    if args.actuator is None and not args.actuator_option:
+        return None
+    from edge_agent.plugins import ActuatorChoice
+    return ActuatorChoice.resolve(args.actuator, args.actuator_option)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -52,7 +77,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         for edge in edges or ():
             check_id(edge, "edge")
         conf = config_from_args(args)
-    except (ConfigError, ProtocolError) as exc:
+        actuator = actuator_from_args(args)
+    except (ConfigError, ProtocolError, ActuatorError) as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
@@ -60,7 +86,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,
-                          any_free=args.any_free_edge)
+                          any_free=args.any_free_edge, actuator=actuator)
     except node.EdgeHeldError as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 3

@@ -13,6 +13,7 @@ carried out by the actuator. Steps at or before the last completed one are stale
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Any, Mapping, Optional, Protocol
 
 from edge_agent.actuators import Actuator, ActuatorFactory, SimulatedTurnbuckle
@@ -47,12 +48,18 @@ class _Refusal(Exception):
 
 class EdgeAgent:
     """The agent of one edge in one run. ``actuator_factory(L, L_min, L_max, quantum)`` builds
-    the actuator when Configure arrives (default: a simulated turnbuckle)."""
+    the actuator when Configure arrives (default: a simulated turnbuckle). It may also be a
+    plug-in choice (``edge_agent.plugins.ActuatorChoice``, anything with ``for_edge(edge)``),
+    whose per-edge factory also restores the actuator after a restart (``restore``) and names
+    it in the state file (``record``)."""
 
     def __init__(self, run: str, edge: str, actuator_factory: ActuatorFactory = SimulatedTurnbuckle) -> None:
         self._run = check_id(run, "run")
         self._edge = check_id(edge, "edge")
-        self._factory = actuator_factory
+        bind = getattr(actuator_factory, "for_edge", None)
+        self._factory = bind(self._edge) if callable(bind) else actuator_factory
+        self.restored_mismatch: Optional[tuple[float, float]] = None  # (file L, device L) after a restart
+        self.actuator_fault: Optional[str] = None  # the last actuator error (for the host's log)
         self._actuator: Optional[Actuator] = None
         self._config: Optional[Configure] = None
         self._completed = 0
@@ -185,15 +192,41 @@ class EdgeAgent:
         requested = config.alpha * (message.s - memory.s)
         wanted = before + requested
         target = min(max(wanted, config.L_min), config.L_max)
-        reached = actuator.move_to(target)
+        try:
+            reached = actuator.move_to(target)
+        except Exception as exc:  # ActuatorError, or a device's own error (OSError, ...)
+            reached = self._after_fault(actuator, before, target, exc)
         self._completed, self._memory = message.step, None
         return Actuated(run=self._run, step=message.step, task=message.task, edge=self._edge, L=reached,
                         dL_requested=requested, dL_done=reached - before, saturated=target != wanted)
 
+    def _after_fault(self, actuator: Actuator, before: float, target: float, exc: Exception) -> float:
+        """A move failed: where is the device? (docs/ACTUATORS.md, "When a move fails")
+
+        Read back (``read_position()`` where the actuator has it, else ``position``). If it
+        moved, that is the L reached: the step completes and ``Actuated`` reports it. If it
+        did not move, or cannot say where it is, the clamped length is refused (bad_value),
+        memory and L unchanged, so the identical message can be retried."""
+        self.actuator_fault = f"{type(exc).__name__}: {exc}"
+        try:
+            read = getattr(actuator, "read_position", None)
+            where = read() if callable(read) else actuator.position
+            if type(where) is bool or not isinstance(where, (int, float)) or not math.isfinite(where):
+                raise ActuatorError(f"the device reported L = {where!r}")
+            where = float(where)
+        except Exception as again:
+            raise _Refusal(Reason.BAD_VALUE, f"actuator fault on edge {self._edge} moving to L = {target!r}: "
+                           f"{exc}; its position cannot be read back ({again}); nothing changed, the agent "
+                           f"still holds L = {before!r}") from None
+        if where == before:
+            raise _Refusal(Reason.BAD_VALUE, f"actuator fault on edge {self._edge} moving to L = {target!r}: "
+                           f"{exc}; it did not move (L = {before!r}); nothing changed") from None
+        return where
+
     # ------------------------------------------------------------ state file
     def snapshot(self) -> dict:
         """Everything needed to resume exactly (primitives only: msgpack- and JSON-ready)."""
-        return {
+        out = {
             "format": SNAPSHOT_FORMAT,
             "run": self._run,
             "edge": self._edge,
@@ -204,12 +237,26 @@ class EdgeAgent:
             "actuator": None if self._actuator is None else self._actuator.snapshot(),
             "replies": {kind: [msg.to_map(), reply.to_map()] for kind, (msg, reply) in self._last.items()},
         }
+        record = self.actuator_record
+        if record is not None:  # a plug-in other than the plain simulated turnbuckle: which one
+            out["actuator_plugin"] = record
+        return out
+
+    @property
+    def actuator_record(self) -> Optional[dict]:
+        """The plug-in name and options the state file keeps (None: the plain simulated turnbuckle)."""
+        record = getattr(self._factory, "record", None)
+        return record() if callable(record) else None
 
     @classmethod
     def from_snapshot(cls, snap: Mapping[str, Any], actuator: Optional[Actuator] = None,
                       actuator_factory: ActuatorFactory = SimulatedTurnbuckle) -> "EdgeAgent":
         """Restore an agent from ``snapshot()``. ``actuator``: the (real) actuator, which must be
-        where the snapshot says; None rebuilds a SimulatedTurnbuckle from the snapshot."""
+        where the snapshot says. None: ``actuator_factory`` rebuilds it, through its ``restore``
+        where it has one (a plug-in's; the device is the truth: where it differs from the file,
+        the agent takes the device's L, says so in ``restored_mismatch``, and its cached
+        configured/actuated replies carry the device's L), else as a SimulatedTurnbuckle from
+        the snapshot. The snapshot's plug-in (``actuator_plugin``) must be the factory's."""
         try:
             return cls._restore(snap, actuator, actuator_factory)
         except AgentStateError:
@@ -228,10 +275,20 @@ class EdgeAgent:
         if config is not None and not isinstance(config, Configure) or \
                 memory is not None and not isinstance(memory, FreeLength):
             raise AgentStateError("snapshot config/memory are not configure/free messages")
+        saved, wanted = snap.get("actuator_plugin"), agent.actuator_record
+        if config is not None and (saved or {}).get("name", "simulated") != (wanted or {}).get("name", "simulated"):
+            raise AgentStateError(f"snapshot was written with actuator {(saved or {}).get('name', 'simulated')!r}, "
+                                  f"restoring with {(wanted or {}).get('name', 'simulated')!r}")
+        device_truth = False
         if config is not None and actuator is None:
-            actuator = SimulatedTurnbuckle.from_snapshot(snap["actuator"])
+            restore = getattr(agent._factory, "restore", None)
+            if callable(restore):
+                actuator = restore(snap["actuator"], snap["L"], config.L_min, config.L_max, config.quantum)
+                device_truth = True
+            else:
+                actuator = SimulatedTurnbuckle.from_snapshot(snap["actuator"])
         if config is not None:
-            _check_restored_actuator(actuator, config, snap["L"])
+            _check_restored_actuator(actuator, config, snap["L"], device_truth)
         completed = snap["completed"]
         if type(completed) is not int or completed < 0 or (memory is not None and memory.step <= completed):
             raise AgentStateError(f"snapshot completed step {completed!r} is inconsistent with its memory")
@@ -241,7 +298,21 @@ class EdgeAgent:
             if message.KIND != kind or kind not in _HANDLED:
                 raise AgentStateError(f"snapshot reply cache holds a {message.KIND} message under {kind!r}")
             agent._last[kind] = (message, from_map(reply))
+        if actuator is not None and config is not None and actuator.position != snap["L"]:
+            agent._take_device_position(float(snap["L"]), actuator.position)
         return agent
+
+    def _take_device_position(self, file_L: float, device_L: float) -> None:
+        """After a restart the device is elsewhere than the file says: it is the truth. The
+        cached configured/actuated replies are re-stated at the device's L, so that a re-sent
+        request learns where the edge really is."""
+        self.restored_mismatch = (file_L, device_L)
+        for kind, (message, reply) in list(self._last.items()):
+            if isinstance(reply, Configured):
+                self._last[kind] = (message, replace(reply, L=device_L))
+            elif isinstance(reply, Actuated):
+                start = reply.L - reply.dL_done
+                self._last[kind] = (message, replace(reply, L=device_L, dL_done=device_L - start))
 
 
 def _check_configure_values(message: Configure) -> None:
@@ -255,11 +326,17 @@ def _check_configure_values(message: Configure) -> None:
         raise _Refusal(Reason.BAD_VALUE, f"alpha must be >= 0, got {message.alpha}")
 
 
-def _check_restored_actuator(actuator: Optional[Actuator], config: Configure, L: Any) -> None:
+def _check_restored_actuator(actuator: Optional[Actuator], config: Configure, L: Any, device_truth: bool) -> None:
+    """A given actuator must be where the file says; a restored plug-in's may differ (its device
+    is the truth) but must be inside the range."""
     if actuator is None:
         raise AgentStateError("a configured snapshot needs an actuator")
-    if actuator.position != L:
-        raise AgentStateError(f"actuator is at L = {actuator.position}, the snapshot at L = {L}")
+    position = actuator.position
+    if not device_truth and position != L:
+        raise AgentStateError(f"actuator is at L = {position}, the snapshot at L = {L}")
+    if type(position) is bool or not isinstance(position, (int, float)) or not math.isfinite(position) \
+            or not config.L_min <= position <= config.L_max:
+        raise AgentStateError(f"restored actuator reports L = {position!r}, outside [{config.L_min}, {config.L_max}]")
     if tuple(actuator.range) != (config.L_min, config.L_max):
         raise AgentStateError(f"actuator range {tuple(actuator.range)} differs from the configured "
                               f"[{config.L_min}, {config.L_max}]")

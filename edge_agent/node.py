@@ -30,7 +30,8 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.agent import EdgeAgent, handle_batch
-from edge_agent.errors import AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError
+from edge_agent.errors import ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError
+from edge_agent.plugins import ActuatorChoice, choose_for_restart
 
 log = logging.getLogger("clnet.agent")
 
@@ -94,15 +95,32 @@ def state_path(state_dir: Path, run: str, edge: str) -> Path:
     return Path(state_dir) / p.check_id(run, "run") / f"{p.check_id(edge, 'edge')}.state"
 
 
-def load_agent(run: str, edge: str, state: StateFile) -> EdgeAgent:
-    """The agent of (run, edge) from its state file, or a new one; refuses another run's file."""
+def load_agent(run: str, edge: str, state: StateFile, actuator: Optional[ActuatorChoice] = None) -> EdgeAgent:
+    """The agent of (run, edge) from its state file, or a new one; refuses another run's file.
+
+    ``actuator``: the plug-in the command line chose (None: none chosen). A new agent uses it
+    (default: the simulated turnbuckle); a restarted one uses the state file's plug-in
+    (``plugins.choose_for_restart``), re-reads its device and logs a position that differs
+    from the file's (the device is the truth: ``configured``/``state`` carry its L)."""
     snap = state.load()
     if snap is None:
-        return EdgeAgent(run, edge)
-    agent = EdgeAgent.from_snapshot(snap)
-    if (agent.run, agent.edge) != (run, edge):
-        raise AgentStateError(f"state file {state.path} is of run {agent.run!r} edge {agent.edge!r}, "
+        return EdgeAgent(run, edge, actuator if actuator is not None else ActuatorChoice())
+    if not isinstance(snap, dict):
+        raise AgentStateError(f"state file {state.path}: the snapshot is not a map")
+    if (snap.get("run"), snap.get("edge")) != (run, edge):
+        raise AgentStateError(f"state file {state.path} is of run {snap.get('run')!r} edge {snap.get('edge')!r}, "
                               f"not run {run!r} edge {edge!r}")
+    try:
+        choice = choose_for_restart(actuator, snap.get("actuator_plugin"), snap.get("config") is not None,
+                                    f"state file {state.path}")
+    except ActuatorError as exc:
+        raise AgentStateError(str(exc)) from None
+    agent = EdgeAgent.from_snapshot(snap, actuator_factory=choice)
+    if agent.restored_mismatch is not None:
+        was, now = agent.restored_mismatch
+        log.warning("edge %s: the actuator (%s) reports L = %r, the state file L = %r (difference %+.6g): "
+                    "the device is the truth, the agent now holds L = %r", edge, choice.name, now, was,
+                    now - was, now)
     return agent
 
 
@@ -146,11 +164,15 @@ class Hosted:
             before = self.agent.revision
             reply = self.agent.handle(message)
             self.changed = self.agent.revision != before
+            fault, self.agent.actuator_fault = self.agent.actuator_fault, None
             if self.changed:
                 self.state.save(self.agent.snapshot())
+                if fault is not None:
+                    log.warning("edge %s: actuator fault, the move stopped at L = %r: %s", self.agent.edge,
+                                self.agent.L, fault)
             elif isinstance(reply, p.Refused):
-                log.info("edge %s refused %s of step %d: %s", self.agent.edge, message.KIND,
-                         message.step, reply.text)
+                (log.warning if fault is not None else log.info)(
+                    "edge %s refused %s of step %d: %s", self.agent.edge, message.KIND, message.step, reply.text)
         return reply
 
 
@@ -158,8 +180,11 @@ class AgentNode:
     """Agents of one run hosted on one Zenoh session (one or many edges)."""
 
     def __init__(self, session: zenoh.Session, run: str, edges: Sequence[str], state_dir: Path,
-                 halted: Optional[threading.Event] = None):
+                 halted: Optional[threading.Event] = None, actuator: Optional[ActuatorChoice] = None):
+        """``actuator``: the plug-in of every agent hosted here (None: the simulated turnbuckle,
+        or a restarted agent's own, from its state file)."""
         self.session = session
+        self.actuator = actuator
         self.run = p.check_id(run, "run")
         self.edges = [p.check_id(e, "edge") for e in edges]
         if not self.edges:
@@ -238,7 +263,7 @@ class AgentNode:
 
     def _load(self, edge: str) -> Hosted:
         state = StateFile(state_path(self.state_dir, self.run, edge))
-        agent = load_agent(self.run, edge, state)
+        agent = load_agent(self.run, edge, state, self.actuator)
         if agent.configured:
             log.info("edge %s: resumed from %s at step %d (L = %r)", edge, state.path,
                      agent.completed_step, agent.L)
@@ -372,14 +397,16 @@ def any_free_edge(session: zenoh.Session, run: str, timeout: float) -> list[str]
 
 
 def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_dir: Path,
-          stop: threading.Event, roster_timeout: float = 30.0, any_free: bool = False) -> int:
-    """Open a session, host the agents until Halt or ``stop``; the exit status."""
+          stop: threading.Event, roster_timeout: float = 30.0, any_free: bool = False,
+          actuator: Optional[ActuatorChoice] = None) -> int:
+    """Open a session, host the agents until Halt or ``stop``; the exit status. ``actuator``:
+    the plug-in of every hosted agent (``AgentNode``)."""
     with zenoh.open(conf) as session:
         if any_free:
             chosen = any_free_edge(session, run, roster_timeout)
         else:
             chosen = list(edges) if edges else edges_of_run(session, run, roster_timeout)
-        node = AgentNode(session, run, chosen, state_dir, halted=stop)
+        node = AgentNode(session, run, chosen, state_dir, halted=stop, actuator=actuator)
         node.start()
         shown = ",".join(chosen) if len(chosen) <= 8 else f"{chosen[0]}..{chosen[-1]} ({len(chosen)})"
         log.info("serving edge(s) %s of run %s", shown, run)

@@ -1,0 +1,313 @@
+"""The ``operator`` actuator: a person at the bench turns the turnbuckle.
+
+The agent prints an instruction a person can follow and waits for the answer::
+
+    edge 3: turn +2 half-turns (clockwise), L 13.42 -> 13.578 cm; Enter when done, or type the length you measured:
+
+Enter means "done, it is where you said"; a number (a unit after it is ignored) is the
+length the person measured, and is what the agent reports; ``stop`` (or the end of input)
+means "I did not turn it": the move fails (``ActuatorError``) and the agent refuses the
+clamped length with its memory unchanged (docs/ACTUATORS.md). An answer that is not a
+length, or outside [L_min, L_max], is asked again. A move of no whole turn asks nothing.
+
+Options (``--actuator-option KEY=VALUE``, all optional):
+
+- ``terminal``: ``tty`` (default: /dev/tty, the controlling terminal, so the agent's
+  stdout can stay a log), ``stdio`` (stdin/stdout), or a path to open for reading and
+  writing (a serial console, a pseudo-terminal).
+- ``answers``: a file of answers, one line per question, read in order (a scripted
+  operator, for dry runs and tests); the instructions then go to stderr.
+- ``unit`` (e.g. ``cm``, default none), ``turn`` (the name of one step, default
+  ``half-turn``), ``lengthen`` (``clockwise``, the default, or ``counterclockwise``: the
+  turning sense that lengthens), ``step`` (the length of one turn, default the quantum;
+  with neither, the instruction is a length to add), ``label`` (how the edge is named,
+  ``{edge}`` replaced by its id, e.g. ``L{edge}``), ``confirm`` (``yes``, the default: ask
+  at Configure and after a restart where the turnbuckle is; ``no``: trust the numbers).
+
+In Python, ``OperatorActuator(..., ask=callable)`` takes any ``ask(prompt) -> answer``
+(``ScriptedOperator`` answers from a list or a callable, and keeps the prompts).
+"""
+from __future__ import annotations
+
+import math
+import os
+import re
+import sys
+import threading
+from typing import Any, Callable, Iterable, Mapping, Optional, Union
+
+from edge_agent.errors import ActuatorError
+
+KIND = "operator"
+_OPTIONS = ("terminal", "answers", "unit", "turn", "lengthen", "step", "label", "confirm")
+_NUMBER = re.compile(r"^\s*([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)\s*([A-Za-z]*)\s*$")
+_STOP = ("stop", "q", "quit", "no", "n")
+MAX_ASKS = 5  # unusable answers in a row before the move fails
+
+Ask = Callable[[str], str]
+
+
+def fmt(x: float) -> str:
+    return format(x, ".6g")
+
+
+class OperatorStopped(ActuatorError):
+    """The person said they did not turn it (``stop``, or the end of input)."""
+
+
+class OperatorActuator:
+    """A turnbuckle a person turns, told by ``ask(prompt) -> answer`` (see the module docstring)."""
+
+    def __init__(self, edge: str, L: float, L_min: float, L_max: float, quantum: float = 0.0, *,
+                 ask: Ask, unit: str = "", turn: str = "half-turn", lengthen: str = "clockwise",
+                 step: Optional[float] = None, label: str = "{edge}", confirm: bool = True,
+                 restored_from: Optional[float] = None) -> None:
+        for name, v in (("L", L), ("L_min", L_min), ("L_max", L_max), ("quantum", quantum)):
+            if type(v) is bool or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ActuatorError(f"{name} must be a finite number, got {v!r}")
+        if not L_min <= L <= L_max:
+            raise ActuatorError(f"L = {L} is outside the range [{L_min}, {L_max}]")
+        if lengthen not in ("clockwise", "counterclockwise"):
+            raise ActuatorError(f"lengthen must be clockwise or counterclockwise, got {lengthen!r}")
+        self._ask, self._edge = ask, str(edge)
+        self._min, self._max, self._quantum = float(L_min), float(L_max), float(quantum)
+        self._step = float(step) if step is not None else float(quantum)
+        if not (math.isfinite(self._step) and self._step >= 0):
+            raise ActuatorError(f"step must be a length >= 0, got {step!r}")
+        self._unit, self._turn, self._lengthen = unit, turn, lengthen
+        self._label = label.replace("{edge}", self._edge)
+        self._position = float(L)
+        if restored_from is not None and confirm:
+            self._position = self._where(
+                f"edge {self._label}: the agent restarted; its state file says L = {fmt(L)}{self._u()}. "
+                "Enter if the turnbuckle is there, or type the length you measure: ", float(L))
+        elif confirm:
+            self._position = self._where(
+                f"edge {self._label}: set L to {fmt(L)}{self._u()} (range {fmt(L_min)} to {fmt(L_max)}); "
+                "Enter when it is, or type the length you measured: ", float(L))
+
+    def _u(self) -> str:
+        return f" {self._unit}" if self._unit else ""
+
+    # --- the Actuator interface ------------------------------------------------------------
+    @property
+    def position(self) -> float:
+        return self._position
+
+    @property
+    def range(self) -> tuple[float, float]:
+        return (self._min, self._max)
+
+    @property
+    def quantum(self) -> float:
+        return self._quantum
+
+    def instruction(self, target: float) -> tuple[Optional[str], float]:
+        """The prompt for a move to ``target`` (None: nothing to turn) and the L expected."""
+        pos, u = self._position, self._u()
+        target = min(max(float(target), self._min), self._max)
+        if self._step > 0:
+            turns = (target - pos) / self._step
+            n = int(math.floor(abs(turns) + 0.5)) * (1 if turns >= 0 else -1)
+            while n and not self._min <= pos + n * self._step <= self._max:
+                n -= 1 if n > 0 else -1
+            if n == 0:
+                return None, pos
+            expected = pos + n * self._step
+            sense = self._lengthen if n > 0 else _other(self._lengthen)
+            what = f"turn {n:+d} {self._turn}{'' if abs(n) == 1 else 's'} ({sense})"
+        else:
+            if target == pos:
+                return None, pos
+            expected = target
+            sense = self._lengthen if target > pos else _other(self._lengthen)
+            what = f"{'lengthen' if target > pos else 'shorten'} by {fmt(abs(target - pos))}{u} (turn {sense})"
+        return (f"edge {self._label}: {what}, L {fmt(pos)} -> {fmt(expected)}{u}; "
+                "Enter when done, or type the length you measured: "), expected
+
+    def move_to(self, target: float) -> float:
+        if type(target) is bool or not isinstance(target, (int, float)) or not math.isfinite(target):
+            raise ActuatorError(f"target must be a finite number, got {target!r}")
+        prompt, expected = self.instruction(target)
+        if prompt is None:
+            return self._position
+        self._position = self._where(prompt, expected)
+        return self._position
+
+    def snapshot(self) -> dict:
+        return {"kind": KIND, "L": self._position, "L_min": self._min, "L_max": self._max,
+                "quantum": self._quantum}
+
+    # --- the person ------------------------------------------------------------------------
+    def _where(self, prompt: str, expected: float) -> float:
+        """Ask until the answer is Enter (``expected``) or a length inside the range."""
+        note = ""
+        for _ in range(MAX_ASKS):
+            try:
+                answer = self._ask(note + prompt)
+            except EOFError:
+                raise OperatorStopped(f"edge {self._label}: no answer from the operator (end of input)") from None
+            text = (answer or "").strip()
+            if not text:
+                return expected
+            if text.lower() in _STOP:
+                raise OperatorStopped(f"edge {self._label}: the operator did not turn it ({text!r})")
+            m = _NUMBER.match(text)
+            value = float(m.group(1)) if m else math.nan
+            if not math.isfinite(value):
+                note = f"({text!r} is not a length) "
+            elif not self._min <= value <= self._max:
+                note = f"({fmt(value)} is outside {fmt(self._min)} to {fmt(self._max)}) "
+            else:
+                return value
+        raise ActuatorError(f"edge {self._label}: {MAX_ASKS} answers in a row were not usable lengths")
+
+    def __repr__(self) -> str:
+        return f"OperatorActuator(edge={self._edge!r}, L={self._position!r})"
+
+
+def _other(sense: str) -> str:
+    return "counterclockwise" if sense == "clockwise" else "clockwise"
+
+
+class ScriptedOperator:
+    """An ``ask`` that answers from a list (in order) or a callable ``answer(prompt) -> str``,
+    and keeps every prompt it was shown (``prompts``). Running out of answers is the end of
+    input (``EOFError``)."""
+
+    def __init__(self, answers: Union[Iterable[str], Callable[[str], str]] = ()) -> None:
+        self.prompts: list[str] = []
+        self._fn = answers if callable(answers) else None
+        self._answers = [] if callable(answers) else list(answers)
+        self._lock = threading.Lock()
+
+    def __call__(self, prompt: str) -> str:
+        with self._lock:
+            self.prompts.append(prompt)
+            if self._fn is not None:
+                return self._fn(prompt)
+            if not self._answers:
+                raise EOFError
+            return self._answers.pop(0)
+
+
+class Terminal:
+    """Questions and answers on a terminal (or stdin/stdout); one question at a time, also when
+    many agents of one process share it."""
+
+    _open: dict[str, "Terminal"] = {}
+    _open_lock = threading.Lock()
+
+    def __init__(self, read, write) -> None:
+        self._read, self._write = read, write
+        self._lock = threading.Lock()
+
+    @classmethod
+    def get(cls, where: str) -> "Terminal":
+        with cls._open_lock:
+            if where not in cls._open:
+                if where == "stdio":
+                    cls._open[where] = cls(sys.stdin, sys.stdout)
+                else:
+                    path = "/dev/tty" if where == "tty" else where
+                    try:
+                        fh = open(path, "r+", buffering=1, encoding="utf-8", errors="replace")
+                    except OSError as exc:
+                        raise ActuatorError(f"the operator's terminal {path} cannot be opened ({exc.strerror}); "
+                                            "run the agent in a terminal, or give terminal=stdio or "
+                                            "answers=FILE") from None
+                    cls._open[where] = cls(fh, fh)
+            return cls._open[where]
+
+    def __call__(self, prompt: str) -> str:
+        with self._lock:
+            self._write.write(prompt)
+            self._write.flush()
+            line = self._read.readline()
+            if not line:
+                raise EOFError
+            return line.rstrip("\r\n")
+
+
+class AnswerFile:
+    """A scripted operator from a file: one answer per line, in order; the questions to stderr."""
+
+    _open: dict[str, "AnswerFile"] = {}
+    _open_lock = threading.Lock()
+
+    def __init__(self, path: str) -> None:
+        try:
+            with open(path, encoding="utf-8") as fh:
+                self._lines = [line.rstrip("\r\n") for line in fh]
+        except OSError as exc:
+            raise ActuatorError(f"the operator's answer file {path} cannot be read ({exc.strerror})") from None
+        self._lock = threading.Lock()
+
+    @classmethod
+    def get(cls, path: str) -> "AnswerFile":
+        key = os.path.abspath(path)
+        with cls._open_lock:
+            if key not in cls._open:
+                cls._open[key] = cls(path)
+            return cls._open[key]
+
+    def __call__(self, prompt: str) -> str:
+        with self._lock:
+            if not self._lines:
+                print(prompt + "(no answers left)", file=sys.stderr, flush=True)
+                raise EOFError
+            answer = self._lines.pop(0)
+            print(prompt + answer, file=sys.stderr, flush=True)
+            return answer
+
+
+def _check_options(options: Mapping[str, str]) -> dict:
+    unknown = sorted(set(options) - set(_OPTIONS))
+    if unknown:
+        raise ActuatorError(f"unknown option(s) {', '.join(unknown)}; operator takes {', '.join(_OPTIONS)}")
+    out: dict[str, Any] = {}
+    for name in ("unit", "turn", "label"):
+        if name in options:
+            out[name] = options[name]
+    if "lengthen" in options:
+        if options["lengthen"] not in ("clockwise", "counterclockwise"):
+            raise ActuatorError(f"option lengthen={options['lengthen']!r}: clockwise or counterclockwise")
+        out["lengthen"] = options["lengthen"]
+    if "step" in options:
+        try:
+            out["step"] = float(options["step"])
+        except ValueError:
+            raise ActuatorError(f"option step={options['step']!r} is not a number") from None
+        if not (math.isfinite(out["step"]) and out["step"] >= 0):
+            raise ActuatorError(f"option step={options['step']!r} must be a length >= 0")
+    if "confirm" in options:
+        if options["confirm"] not in ("yes", "no"):
+            raise ActuatorError(f"option confirm={options['confirm']!r}: yes or no")
+        out["confirm"] = options["confirm"] == "yes"
+    if "answers" in options and "terminal" in options:
+        raise ActuatorError("options answers and terminal exclude each other")
+    return out
+
+
+def _ask_of(options: Mapping[str, str]) -> Ask:
+    if "answers" in options:
+        return AnswerFile.get(options["answers"])
+    return Terminal.get(options.get("terminal", "tty"))
+
+
+def operator(*, edge: str, L: float, L_min: float, L_max: float, quantum: float = 0.0,
+             **options: str) -> OperatorActuator:
+    """The ``operator`` plug-in (options: see the module docstring)."""
+    kw = _check_options(options)
+    return OperatorActuator(edge, L, L_min, L_max, quantum, ask=_ask_of(options), **kw)
+
+
+def _restore(snapshot: Mapping[str, Any], *, edge: str, L: float, L_min: float, L_max: float,
+             quantum: float = 0.0, **options: str) -> OperatorActuator:
+    """After a restart: the person is asked where the turnbuckle is (the answer is the truth)."""
+    kw = _check_options(options)
+    return OperatorActuator(edge, L, L_min, L_max, quantum, ask=_ask_of(options), restored_from=L, **kw)
+
+
+operator.check_options = _check_options  # type: ignore[attr-defined]
+operator.restore = _restore  # type: ignore[attr-defined]

@@ -1,0 +1,194 @@
+"""Actuator plug-ins: found by entry point (group ``clnet.actuators``), chosen by name.
+
+A plug-in is a callable ``plugin(*, edge, L, L_min, L_max, quantum, **options)`` returning an
+object with the :class:`~edge_agent.actuators.Actuator` interface, placed at (or as near as
+it can get to) L; ``options`` are the ``--actuator-option KEY=VALUE`` pairs, as strings.
+Two optional attributes of the callable:
+
+- ``check_options(options: dict[str, str]) -> None``: raise ``ActuatorError`` for an
+  unknown or bad option, so that a typo stops the agent at start (exit 2), not at Configure.
+- ``restore(snapshot, *, edge, L, L_min, L_max, quantum, **options) -> Actuator``: the
+  actuator after a restart, from its own ``snapshot()`` in the state file and the
+  configuration. A hardware actuator re-reads its device here (the device is the truth;
+  the agent reports a position that differs from the file). Without it the plug-in is
+  called again as at Configure, with the file's L.
+
+The built-in ones (``simulated``, ``operator``, ``serial``) are registered in clnet's own
+entry points and found the same way; docs/ACTUATORS.md says how to write and register one.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Iterable, Mapping, Optional, Sequence
+
+from edge_agent.actuators import Actuator, simulated
+from edge_agent.errors import ActuatorError
+
+GROUP = "clnet.actuators"
+DEFAULT_NAME = "simulated"
+# found here when clnet's own metadata is missing (a source tree run without installing it)
+_BUILTIN = {"simulated": "edge_agent.actuators:simulated",
+            "operator": "edge_agent.operator:operator",
+            "serial": "edge_agent.serial_driver:serial"}
+
+
+class UnknownActuator(ActuatorError):
+    """No installed plug-in has this name."""
+
+
+def _entry_points() -> dict[str, Any]:
+    from importlib.metadata import entry_points
+    found: dict[str, Any] = {}
+    for ep in entry_points(group=GROUP):
+        found.setdefault(ep.name, ep)
+    return found
+
+
+def installed() -> list[str]:
+    """The names of the installed actuator plug-ins, sorted."""
+    return sorted(set(_entry_points()) | set(_BUILTIN))
+
+
+def _load(name: str) -> Callable[..., Actuator]:
+    ep = _entry_points().get(name)
+    try:
+        if ep is not None:
+            return ep.load()
+        if name in _BUILTIN:
+            import importlib
+            module, attr = _BUILTIN[name].split(":")
+            return getattr(importlib.import_module(module), attr)
+    except Exception as exc:  # a broken third-party plug-in: one clear line
+        raise ActuatorError(f"actuator plug-in {name!r} cannot be loaded: {type(exc).__name__}: {exc}") from None
+    raise UnknownActuator(f"unknown actuator {name!r}; installed: {', '.join(installed())}")
+
+
+def parse_options(pairs: Optional[Iterable[str]]) -> dict[str, str]:
+    """``["KEY=VALUE", ...]`` -> dict (a later KEY wins); ActuatorError for a pair without ``=``."""
+    out: dict[str, str] = {}
+    for pair in pairs or ():
+        key, sep, value = str(pair).partition("=")
+        if not sep or not key.strip():
+            raise ActuatorError(f"actuator option {pair!r} is not KEY=VALUE")
+        out[key.strip()] = value
+    return out
+
+
+class ActuatorChoice:
+    """Which actuator the agents of a process use: a plug-in name and its string options.
+
+    ``for_edge(edge)`` is the factory ``EdgeAgent`` takes (``(L, L_min, L_max, quantum) ->
+    Actuator``, with ``restore`` and ``record`` for the state file).
+    """
+
+    def __init__(self, name: str = DEFAULT_NAME, options: Optional[Mapping[str, str]] = None,
+                 plugin: Optional[Callable[..., Actuator]] = None) -> None:
+        self.name = str(name)
+        self.options = {str(k): str(v) for k, v in (options or {}).items()}
+        self.plugin = plugin if plugin is not None else (simulated if self.name == DEFAULT_NAME else _load(self.name))
+        check = getattr(self.plugin, "check_options", None)
+        if check is not None:
+            try:
+                check(dict(self.options))
+            except ActuatorError as exc:
+                raise ActuatorError(f"actuator {self.name!r}: {exc}") from None
+
+    @classmethod
+    def resolve(cls, name: Optional[str], options: Optional[Iterable[str] | Mapping[str, str]] = None
+                ) -> "ActuatorChoice":
+        """From a command line: ``name`` (None: simulated) and KEY=VALUE pairs (or a dict)."""
+        opts = dict(options) if isinstance(options, Mapping) else parse_options(options)
+        if name is None and opts:
+            raise ActuatorError("--actuator-option needs --actuator NAME")
+        return cls(name or DEFAULT_NAME, opts)
+
+    @classmethod
+    def from_record(cls, record: Optional[Mapping[str, Any]]) -> "ActuatorChoice":
+        """From a state file's ``actuator_plugin`` (None: the plain simulated turnbuckle)."""
+        if record is None:
+            return cls()
+        try:
+            return cls(record["name"], dict(record["options"]))
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise ActuatorError(f"state file's actuator record {record!r} is malformed ({exc!r})") from None
+
+    @property
+    def is_default(self) -> bool:
+        return self.name == DEFAULT_NAME and not self.options
+
+    def record(self) -> Optional[dict]:
+        """What the state file keeps (None for the default: a plain simulated turnbuckle,
+        whose own snapshot says what it is, so that its state files stay as they were)."""
+        return None if self.is_default else {"name": self.name, "options": dict(self.options)}
+
+    def argv(self) -> list[str]:
+        """The command-line options that make the same choice in another process."""
+        if self.is_default:
+            return []
+        out = ["--actuator", self.name]
+        for key, value in self.options.items():
+            out += ["--actuator-option", f"{key}={value}"]
+        return out
+
+    def for_edge(self, edge: str) -> "EdgeActuatorFactory":
+        return EdgeActuatorFactory(self, edge)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, ActuatorChoice) and (self.name, self.options) == (other.name, other.options)
+
+    def __repr__(self) -> str:
+        return f"ActuatorChoice({self.name!r}, {self.options!r})"
+
+
+class EdgeActuatorFactory:
+    """The factory of one edge's actuator: calls the plug-in with the edge and the options,
+    and turns whatever it raises into an ``ActuatorError`` naming the plug-in and the edge."""
+
+    def __init__(self, choice: ActuatorChoice, edge: str) -> None:
+        self.choice, self.edge = choice, edge
+
+    def record(self) -> Optional[dict]:
+        return self.choice.record()
+
+    def _checked(self, actuator: Any) -> Actuator:
+        if not isinstance(actuator, Actuator):
+            raise ActuatorError(f"actuator {self.choice.name!r} of edge {self.edge}: the plug-in returned a "
+                                f"{type(actuator).__name__}, which lacks the Actuator interface "
+                                "(position, range, move_to, snapshot)")
+        return actuator
+
+    def _call(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Actuator:
+        try:
+            return self._checked(fn(*args, edge=self.edge, **kw, **self.choice.options))
+        except ActuatorError as exc:
+            text = str(exc)
+            raise ActuatorError(text if f"edge {self.edge}" in text
+                                else f"edge {self.edge} ({self.choice.name}): {text}") from None
+        except Exception as exc:
+            raise ActuatorError(f"edge {self.edge} ({self.choice.name}): {type(exc).__name__}: {exc}") from None
+
+    def __call__(self, L: float, L_min: float, L_max: float, quantum: float) -> Actuator:
+        return self._call(self.choice.plugin, L=L, L_min=L_min, L_max=L_max, quantum=quantum)
+
+    def restore(self, snapshot: Any, L: float, L_min: float, L_max: float, quantum: float) -> Actuator:
+        restore = getattr(self.choice.plugin, "restore", None)
+        if restore is None:
+            return self(L, L_min, L_max, quantum)
+        return self._call(restore, snapshot, L=L, L_min=L_min, L_max=L_max, quantum=quantum)
+
+
+def choose_for_restart(command_line: Optional[ActuatorChoice], record: Optional[Mapping[str, Any]],
+                       configured: bool, where: str) -> ActuatorChoice:
+    """The actuator a restarted agent uses: the state file's, unless the command line names
+    one. The same name with other options takes the command line's (a serial port can be
+    renamed after a reboot); another name is refused, since the file's L was written by
+    another kind of device. An agent that was never configured holds no actuator yet: the
+    command line's choice stands."""
+    if command_line is None:
+        return ActuatorChoice.from_record(record)
+    if not configured:
+        return command_line
+    saved_name = DEFAULT_NAME if record is None else str(record.get("name"))
+    if saved_name != command_line.name:
+        raise ActuatorError(f"{where} was written with actuator {saved_name!r}, the command line asks for "
+                            f"{command_line.name!r}; start it with --actuator {saved_name} (or remove the file)")
+    return command_line

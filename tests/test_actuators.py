@@ -1,0 +1,250 @@
+"""Actuators as plug-ins (entry point group ``clnet.actuators``): the built-in simulated,
+operator and serial ones, the agent's policy when a move fails, restarts that re-read the
+device, and a plug-in of a package installed beside clnet driving in-process and bus runs."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from edge_agent import protocol as p
+from edge_agent.actuators import Actuator, SimulatedDevice, SimulatedTurnbuckle, simulated
+from edge_agent.agent import EdgeAgent
+from edge_agent.errors import ActuatorError, AgentStateError
+from edge_agent.operator import OperatorActuator, ScriptedOperator
+from edge_agent.plugins import ActuatorChoice, UnknownActuator, choose_for_restart, installed, parse_options
+
+RUN, EDGE = "r1", "3"
+
+
+def configure(L=13.42, L_min=12.0, L_max=16.0, quantum=0.0, alpha=0.5, step=0, edge=EDGE):
+    return p.Configure(run=RUN, step=step, edge=edge, alpha=alpha, L=L, L_min=L_min, L_max=L_max, quantum=quantum)
+
+
+def free(n, s, edge=EDGE):
+    return p.FreeLength(run=RUN, step=n, task="t", edge=edge, s=s)
+
+
+def clamped(n, s, edge=EDGE):
+    return p.ClampedLength(run=RUN, step=n, task="t", edge=edge, s=s)
+
+
+def configured(factory, **kw) -> EdgeAgent:
+    agent = EdgeAgent(RUN, EDGE, factory)
+    p.expect(agent.handle(configure(**kw)), p.Configured)
+    return agent
+
+
+def steps(agent, pairs, first=1):
+    out = []
+    for n, (sf, sc) in enumerate(pairs, start=first):
+        p.expect(agent.handle(free(n, sf)), p.FreeAck)
+        out.append(agent.handle(clamped(n, sc)))
+    return out
+
+
+PAIRS = [(20.0, 20.3), (20.1, 19.95), (20.0, 20.0001), (19.0, 19.4), (21.0, 20.2)]
+
+
+# ------------------------------------------------------------------ the registry
+def test_built_ins_are_found_by_entry_point_like_any_plug_in():
+    from importlib.metadata import entry_points
+    names = {ep.name for ep in entry_points(group="clnet.actuators")}
+    assert {"simulated", "operator", "serial"} <= names
+    assert {"simulated", "operator", "serial"} <= set(installed())
+
+
+def test_unknown_actuator_names_the_installed_ones():
+    with pytest.raises(UnknownActuator, match=r"unknown actuator 'nope'; installed: .*operator.*serial.*simulated"):
+        ActuatorChoice.resolve("nope")
+    with pytest.raises(ActuatorError, match="needs --actuator"):
+        ActuatorChoice.resolve(None, ["backlash=1"])
+    with pytest.raises(ActuatorError, match="KEY=VALUE"):
+        parse_options(["backlash"])
+    with pytest.raises(ActuatorError, match="unknown option.*simulated takes"):
+        ActuatorChoice.resolve("simulated", ["backlsh=0.1"])
+    with pytest.raises(ActuatorError, match="serial needs --actuator-option port"):
+        ActuatorChoice.resolve("serial")
+
+
+def test_python_m_edge_agent_with_an_unknown_actuator_exits_2_with_one_line():
+    out = subprocess.run([sys.executable, "-m", "edge_agent", "--edge", "0", "--run", "r", "--actuator", "nope",
+                          "--connect", "tcp/127.0.0.1:9"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "unknown actuator 'nope'" in lines[0] and "simulated" in lines[0], out.stderr
+
+
+def test_choice_round_trips_through_argv_and_the_state_file_record():
+    choice = ActuatorChoice.resolve("simulated", ["backlash=0.02", "seed=4"])
+    assert choice.argv() == ["--actuator", "simulated", "--actuator-option", "backlash=0.02",
+                             "--actuator-option", "seed=4"]
+    assert ActuatorChoice.from_record(choice.record()) == choice
+    assert ActuatorChoice().record() is None and ActuatorChoice().argv() == []
+    # a restart: the file's choice unless the command line names one; another name is refused
+    assert choose_for_restart(None, choice.record(), True, "f") == choice
+    other_port = ActuatorChoice.resolve("simulated", ["backlash=0.03"])
+    assert choose_for_restart(other_port, choice.record(), True, "f") == other_port
+    with pytest.raises(ActuatorError, match="written with actuator 'simulated'.*asks for 'operator'"):
+        choose_for_restart(ActuatorChoice("operator", {"answers": "x"}, plugin=lambda **kw: None),
+                           None, True, "state file f")
+
+
+# ------------------------------------------------------------------ simulated
+@pytest.mark.parametrize("quantum", [0.0, 0.079])
+def test_simulated_plug_in_without_options_is_the_reference_turnbuckle_bit_for_bit(quantum):
+    ref = configured(SimulatedTurnbuckle, quantum=quantum)
+    via = configured(ActuatorChoice.resolve("simulated"), quantum=quantum)
+    assert steps(ref, PAIRS) == steps(via, PAIRS)
+    assert ref.snapshot() == via.snapshot()  # the same state file too (no plug-in record)
+    assert type(via._actuator) is SimulatedTurnbuckle
+
+
+def test_simulated_backlash_loses_travel_on_reversal():
+    dev = simulated(edge="3", L=13.0, L_min=12.0, L_max=16.0, quantum=0.0, backlash="0.1")
+    assert isinstance(dev, SimulatedDevice) and isinstance(dev, Actuator)
+    assert dev.move_to(13.5) == 13.5            # the first move up loses nothing
+    assert dev.move_to(13.3) == pytest.approx(13.4)  # reversing: 0.1 of play taken up first
+    assert dev.move_to(13.35) == pytest.approx(13.4)  # within the play: nothing moves
+    assert dev.move_to(13.6) == pytest.approx(13.6)
+
+
+def test_simulated_noise_is_seeded_and_survives_a_snapshot():
+    def run(seed):
+        dev = simulated(edge="3", L=13.0, L_min=12.0, L_max=16.0, quantum=0.0, noise="0.01", seed=seed)
+        return [dev.move_to(13.0 + 0.1 * k) for k in range(1, 6)], dev
+    a, dev = run("1")
+    assert a == run("1")[0] and a != run("2")[0]
+    assert max(abs(x - (13.0 + 0.1 * k)) for k, x in enumerate(a, 1)) > 0
+    restored = simulated.restore(json.loads(json.dumps(dev.snapshot())), edge="3", L=dev.position, L_min=12.0,
+                                 L_max=16.0, quantum=0.0, noise="0.01", seed="1")
+    assert restored.move_to(14.0) == dev.move_to(14.0)
+
+
+def test_a_stall_refuses_the_clamped_length_and_keeps_the_memory():
+    agent = configured(ActuatorChoice.resolve("simulated", ["stall_after=2"]))
+    before = steps(agent, PAIRS[:2])
+    L, snap = agent.L, agent.snapshot()
+    p.expect(agent.handle(free(3, 20.0)), p.FreeAck)
+    reply = agent.handle(clamped(3, 20.5))
+    assert isinstance(reply, p.Refused) and reply.reason == p.Reason.BAD_VALUE
+    assert "actuator fault on edge 3" in reply.text and "did not move" in reply.text and "stalled" in reply.text
+    assert agent.L == L and agent.memory == free(3, 20.0) and agent.completed_step == 2
+    assert all(isinstance(r, p.Actuated) for r in before)
+    assert agent.handle(clamped(3, 20.5)) == reply  # refused again the same way (a retry tries again)
+    assert agent.snapshot()["memory"] == free(3, 20.0).to_map() and snap["completed"] == 2
+
+
+def test_an_obstruction_reports_where_the_device_stopped():
+    agent = configured(ActuatorChoice.resolve("simulated", ["stall_at=13.5"]))
+    p.expect(agent.handle(free(1, 20.0)), p.FreeAck)
+    reply = p.expect(agent.handle(clamped(1, 20.4)), p.Actuated)  # wants 13.62, stops at 13.5
+    assert (reply.L, reply.dL_done) == (13.5, 13.5 - 13.42) and reply.dL_requested == pytest.approx(0.2)
+    assert agent.L == 13.5 and agent.memory is None and agent.completed_step == 1
+    assert agent.actuator_fault and "obstruction at L = 13.5" in agent.actuator_fault
+
+
+def test_a_device_that_cannot_tell_where_it_is_is_refused_without_change():
+    class Broken:
+        def __init__(self, L, L_min, L_max, quantum):
+            self.position, self.range, self.quantum = L, (L_min, L_max), quantum
+
+        def move_to(self, target):
+            raise OSError("cable unplugged")
+
+        def read_position(self):
+            raise ActuatorError("no reply to 'POS?'")
+
+        def snapshot(self):
+            return {"kind": "broken", "L": self.position}
+
+    agent = configured(Broken)
+    p.expect(agent.handle(free(1, 20.0)), p.FreeAck)
+    reply = agent.handle(clamped(1, 20.4))
+    assert isinstance(reply, p.Refused) and reply.reason == "bad_value"
+    assert "cable unplugged" in reply.text and "cannot be read back" in reply.text and "no reply" in reply.text
+    assert agent.L == 13.42 and agent.memory is not None and agent.completed_step == 0
+
+
+# ------------------------------------------------------------------ restarts
+def test_a_plug_in_agent_restores_from_its_state_file_and_names_its_actuator():
+    choice = ActuatorChoice.resolve("simulated", ["backlash=0.05", "noise=0.002", "seed=7"])
+    agent = configured(choice)
+    steps(agent, PAIRS[:3])
+    snap = msgpack.unpackb(msgpack.packb(agent.snapshot()), raw=False)
+    assert snap["actuator_plugin"] == {"name": "simulated", "options": {"backlash": "0.05", "noise": "0.002",
+                                                                       "seed": "7"}}
+    restored = EdgeAgent.from_snapshot(snap, actuator_factory=ActuatorChoice.from_record(snap["actuator_plugin"]))
+    assert restored.snapshot() == agent.snapshot() and restored.restored_mismatch is None
+    assert steps(restored, PAIRS[3:], first=4) == steps(agent, PAIRS[3:], first=4)
+    with pytest.raises(AgentStateError, match="written with actuator 'simulated'.*restoring with 'operator'"):
+        EdgeAgent.from_snapshot(snap, actuator_factory=ActuatorChoice("operator", plugin=lambda **kw: None))
+
+
+def test_a_restarted_device_elsewhere_is_the_truth():
+    """The device moved while the agent was down: the agent takes its L, and its cached
+    actuated reply (re-sent to a supervisor that missed it) carries the device's L."""
+    where = {"L": None}
+
+    def plugin(*, edge, L, L_min, L_max, quantum, **options):
+        return SimulatedTurnbuckle(L, L_min, L_max, quantum)
+
+    def restore(snapshot, *, edge, L, L_min, L_max, quantum, **options):
+        return SimulatedTurnbuckle(where["L"], L_min, L_max, quantum)
+
+    plugin.restore = restore
+    choice = ActuatorChoice("bench", plugin=plugin)
+    agent = configured(choice)
+    (act,) = steps(agent, PAIRS[:1])
+    where["L"] = 13.7
+    restored = EdgeAgent.from_snapshot(agent.snapshot(), actuator_factory=choice)
+    assert restored.restored_mismatch == (act.L, 13.7)
+    assert restored.L == 13.7 and restored.state().L == 13.7
+    again = restored.handle(clamped(1, PAIRS[0][1]))
+    assert again.L == 13.7 and again.dL_done == pytest.approx(13.7 - 13.42)
+    steps(restored, PAIRS[1:2], first=2)  # and it goes on from there
+    assert restored.completed_step == 2
+
+
+def test_operator_instructions_and_answers():
+    ask = ScriptedOperator(["", "", "13.55 cm", "abc", "20", "13.6", "stop"])
+    op = OperatorActuator("L3", 13.42, 12.0, 16.0, 0.079, ask=ask, unit="cm")
+    assert ask.prompts[0].startswith("edge L3: set L to 13.42 cm")
+    assert op.move_to(13.58) == pytest.approx(13.42 + 2 * 0.079)
+    assert ask.prompts[1] == ("edge L3: turn +2 half-turns (clockwise), L 13.42 -> 13.578 cm; Enter when done, "
+                              "or type the length you measured: ")
+    assert op.move_to(13.5) == 13.55  # the length the person measured
+    assert "turn -1 half-turn (counterclockwise)" in ask.prompts[2]
+    assert op.move_to(13.57) == 13.55  # less than half a turn: nothing to do, nobody asked
+    assert len(ask.prompts) == 3
+    assert op.move_to(13.7) == 13.6  # 'abc' and 20 asked again, with the reason
+    assert "'abc' is not a length" in ask.prompts[4] and "20 is outside 12 to 16" in ask.prompts[5]
+    with pytest.raises(ActuatorError, match="did not turn it"):
+        op.move_to(14.0)
+    assert op.position == 13.6
+
+
+def test_operator_through_the_agent_and_a_restart(tmp_path):
+    answers = tmp_path / "answers.txt"
+    answers.write_text("\n13.5\n\n13.61\n")
+    choice = ActuatorChoice.resolve("operator", [f"answers={answers}", "unit=cm"])
+    agent = configured(choice)                        # "" : set to 13.42
+    (a1,) = steps(agent, [(20.0, 20.2)])             # wants 13.52: "13.5" measured
+    assert a1.L == 13.5 and a1.dL_done == pytest.approx(0.08)
+    (a2,) = steps(agent, [(20.0, 20.3)], first=2)    # Enter: reached 13.65
+    assert a2.L == pytest.approx(13.65)
+    restored = EdgeAgent.from_snapshot(agent.snapshot(), actuator_factory=choice)  # asked: 13.61
+    assert restored.restored_mismatch == (a2.L, 13.61) and restored.L == 13.61
+    (a3,) = steps(restored, [(20.0, 20.1)], first=3)  # no answers left: the end of input
+    assert isinstance(a3, p.Refused) and "no answer from the operator" in a3.text
+    assert restored.L == 13.61 and restored.memory is not None
