@@ -34,7 +34,8 @@ def add_parser(subparsers) -> None:
                    help="run id to watch on the bus (the key namespace clnet/<run>/...)")
     p.add_argument("--record", metavar="DIR", help="run record directory (the supervisor's --out DIR) to follow")
     p.add_argument("--scene", help="scene of the run (name or file), to draw the network")
-    p.add_argument("--seed", type=int, help="the run's --seed (initial L draw; the network of `random`)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="the run's --seed (initial L draw; the network of `random`); default 0, as clnet train's")
     p.add_argument("--size", type=int, help="the run's --size (the network of `random`)")
     p.add_argument("--port", type=int, default=0, help="HTTP port on 127.0.0.1 (default: a free one)")
     z = p.add_argument_group("zenoh")
@@ -92,9 +93,13 @@ def watch(args: argparse.Namespace, run_id) -> int:
             return
         seed = summary.get("seed") if isinstance(summary.get("seed"), int) else args.seed
         try:
-            model.set_scene(_scene(summary["scene"], args.size, seed))
+            scene = _scene(summary["scene"], args.size, seed)
         except (ValueError, LookupError, OSError):
-            pass  # a scene file that is not here, or a generated scene without its size
+            return  # a scene file that is not here
+        tunable = summary.get("tunable")
+        if isinstance(tunable, list) and [str(t) for t in tunable] != scene["tunable"]:
+            return  # not the run's network (a generated scene without its --size)
+        model.set_scene(scene)
 
     stop = threading.Event()
     closers = []
