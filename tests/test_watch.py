@@ -81,8 +81,9 @@ def test_L_change_since_the_configure_round_and_bus_steps():
     a4 = next(a for a in model.view()["agents"] if a["edge"] == "4")
     # no configured seen (the watch started late): measured from the scene's seeded initial L
     assert a4["start_from"] == "scene" and a4["L_start"] == pytest.approx(_scene()["L_initial"]["4"])
+    model.on_reply(_actuated("4", 1, 0.70, dL=-0.04))  # a re-sent request's answer counts once
     rows = model.view()["bus_steps"]
-    assert rows == [{"step": 1, "task": "y_source=eq", "edges": 2, "mean_abs_dL": pytest.approx(0.03)}]
+    assert rows == [{"step": 1, "task": "y_source=eq", "edges": 2, "mean_abs_dL": pytest.approx(0.03), "saturated": 0}]
 
 
 def test_record_rows_give_error_and_cost_and_L_once_the_edges_are_known():

@@ -155,7 +155,7 @@ class WatchModel:
         self._bus_round: Optional[tuple] = None  # (step, phase rank) of the latest reply round
         self.bus_task: Optional[str] = None
         self._bus_steps: dict[int, dict] = {}
-        self._dL_sums: dict[int, float] = {}
+        self._bus_edges: dict[int, dict] = {}  # edge -> (|dL_done|, saturated) of the open steps
         self.halt: Optional[dict] = None
         self.record_epoch = 0
         self._rows: list[dict] = []
@@ -268,15 +268,7 @@ class WatchModel:
                 self._set_L(agent, message.L, message.step)
                 agent.dL_requested, agent.dL_done, agent.saturated = (
                     message.dL_requested, message.dL_done, message.saturated)
-                row = self._bus_steps.get(message.step)
-                if row is None:
-                    row = self._bus_steps[message.step] = {"step": message.step, "task": message.task, "edges": 0}
-                    self._dL_sums[message.step] = 0.0
-                row["edges"] += 1
-                self._dL_sums[message.step] += abs(message.dL_done)
-                row["mean_abs_dL"] = self._dL_sums[message.step] / row["edges"]
-                if message.saturated:
-                    row["saturated"] = row.get("saturated", 0) + 1
+                self._count_actuated(message)
             if message.step > 0 and (self.bus_step is None or message.step > self.bus_step):
                 self.bus_step = message.step
             if message.step == self.bus_step and getattr(message, "task", None) is not None:
@@ -284,6 +276,23 @@ class WatchModel:
             if self.bus_step is None and message.step == 0:
                 self.bus_step = 0
             self._changed()
+
+    def _count_actuated(self, message: p.Actuated) -> None:
+        """The bus's row of a step: each edge once (a re-sent request is answered again)."""
+        step = message.step
+        edges = self._bus_edges.get(step)
+        if edges is None:
+            if step in self._bus_steps:
+                return  # a late duplicate for a step already closed
+            edges = self._bus_edges[step] = {}
+            self._bus_steps[step] = {"step": step, "task": message.task}
+            for old in [k for k in self._bus_edges if k < step - 2]:
+                del self._bus_edges[old]  # close old steps: memory stays bounded
+        edges[message.edge] = (abs(message.dL_done), message.saturated)
+        row = self._bus_steps[step]
+        row["edges"] = len(edges)
+        row["mean_abs_dL"] = sum(d for d, _ in edges.values()) / len(edges)
+        row["saturated"] = sum(1 for _, sat in edges.values() if sat)
 
     def on_halt(self, message: p.Halt) -> None:
         with self._lock:
