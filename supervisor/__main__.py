@@ -6,7 +6,9 @@ and ends the run with a Halt on ``clnet/<run>/control``. ``clnet train SCENE --t
 zenoh`` starts it, with a router, the physics server and the agents, for you.
 
 Exit status: 0 when a halting rule stopped the run, 1 when a step failed (a barrier timed
-out: the message names the edges; the run record is saved first), 2 for bad arguments.
+out: the message names the edges; the run record is saved first), 2 for bad arguments, 130
+when interrupted (SIGINT or SIGTERM: the steps so far, the summary and the charts are kept,
+and the run is halted).
 """
 from __future__ import annotations
 
@@ -91,14 +93,16 @@ def run_supervisor(args: argparse.Namespace) -> int:
                                         timeout_s=args.physics_timeout)
             transport = bus.BusTransport(session, args.run, ids, presence, args.timeout, args.retry)
             results = bus.run_configs_bus(physics, transport, scene, configs, args.run, on_step, tasks)
-        except (TrainingError, bus.RemotePhysicsError) as exc:
-            print(f"supervisor: {exc}", file=sys.stderr)
-            bus.publish_halt(session, args.run, 0, f"failed: {exc}")
+        except (TrainingError, bus.RemotePhysicsError, KeyboardInterrupt) as exc:
+            halted = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
+            why = "interrupted before the first step" if halted == "interrupted" else str(exc)
+            print(f"supervisor: {why}", file=sys.stderr)
+            bus.publish_halt(session, args.run, 0, f"{halted}: {why}")
             if record is not None:
-                record.write_summary({"scene": scene.name, "halted": "failed", "halt_message": str(exc)})
+                record.write_summary({"scene": scene.name, "halted": halted, "halt_message": why})
                 record.close()
             token.undeclare()
-            return 1
+            return 130 if halted == "interrupted" else 1
         summary = cmd_train.summarise(scene.name, results, args.trials)
         summary.update(wall_s=time.perf_counter() - started, startup_s=ready_s, transport="zenoh", run=args.run,
                        bus={"physics_calls": physics.calls, "messages_out": transport.messages_out,
@@ -111,15 +115,18 @@ def run_supervisor(args: argparse.Namespace) -> int:
         presence.close()
         token.undeclare()
     if record is not None:
-        record.write_summary(summary)
         record.close()
-    cmd_train._print(summary, args.json)
-    return 1 if summary["halted"] == "failed" else 0
+    return cmd_train.finish(summary, scene, record, args.json)
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>` prints every thread's stack
+    signal.signal(signal.SIGTERM, _interrupt)  # stopped by a launcher: end like Ctrl-C, record kept
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
                         stream=sys.stderr)
     return run_supervisor(args)

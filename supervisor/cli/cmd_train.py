@@ -4,17 +4,23 @@ Defaults come from the scene (alpha, eta, steps, quantum, error threshold); ``--
 draws the initial L as the scene says (detuned where the paper says so). Sensor noise is
 off unless ``--noise SIGMA`` (or ``--noise lab``: the scene's measured lab value) is given.
 ``--trials`` runs the scene's list of trials one after another without resetting L (the
-motion divider's four trainings). With ``--json`` the last stdout line is one JSON object.
-Exit status: 0 when a halting rule stopped the run (the reason is reported: converged,
-updates-zero, step-limit, diverged), 1 when a step failed, 2 for bad arguments.
+motion divider's four trainings). With ``--json`` stdout holds only the summary as one JSON
+line (everything for people goes to stderr). The run record (steps.jsonl, summary.json,
+charts) goes to ``--out DIR``, by default a new directory under ./runs (or $CLNET_RUNS_DIR);
+``--no-record`` writes none. Ctrl-C stops the run and keeps its record (halted:
+interrupted). Exit status: 0 when a halting rule stopped the run (the reason is reported:
+converged, updates-zero, step-limit, diverged), 1 when a step failed, 2 for bad arguments,
+130 when interrupted.
 """
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
-from typing import TYPE_CHECKING, Callable, Optional
+from pathlib import Path
+from typing import TYPE_CHECKING, Callable, Optional, TextIO
 
 from supervisor.cli import options
 from supervisor.runtime.record import RunRecord, dumps
@@ -56,14 +62,29 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-alignment", action="store_true",
                    help="skip the per-step adjoint solve for the alignment cosine (large networks)")
     p.add_argument("--out", metavar="DIR", help="write the run record (steps.jsonl, summary.json, charts)")
+    p.add_argument("--no-record", action="store_true", help="write no run record (no default --out)")
     p.add_argument("--force", action="store_true",
                    help="replace the record of an earlier run in --out (it is never replaced otherwise)")
     p.add_argument("--size", type=options.positive_int, help="size of a generated scene (random)")
     p.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
 
 
+def default_out_dir(scene: str, now: Optional[float] = None) -> Path:
+    """A new directory for a run's record: <runs>/<scene>-<YYYYmmdd-HHMMSS>[-n], <runs> being
+    $CLNET_RUNS_DIR or ./runs (created by the record, not here)."""
+    root = Path(os.environ.get("CLNET_RUNS_DIR") or "runs")
+    stem = f"{Path(str(scene)).stem}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(now))}"
+    path, n = root / stem, 1
+    while path.exists():
+        n += 1
+        path = root / f"{stem}-{n}"
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
     from supervisor.runtime.record import RecordError, check_out_dir
+    if args.out is None and not args.no_record:
+        args.out = str(default_out_dir(args.scene))
     try:
         if args.out:
             check_out_dir(args.out, args.force)
@@ -93,16 +114,25 @@ def run(args: argparse.Namespace) -> int:
     except (NetworkError, SceneError) as exc:  # refused before the first step (e.g. a floppy network)
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # before the first step: nothing to keep
+        print("clnet train: interrupted before the first step", file=sys.stderr)
+        return 130
     finally:
         if record is not None:
             record.close()
     summary = summarise(scene.name, results, args.trials)
     summary["wall_s"] = time.perf_counter() - started
+    return finish(summary, scene, record, args.json)
+
+
+def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool) -> int:
+    """Summary and charts into the record, the report, the exit status (shared with the bus
+    supervisor, so both ends of a run look alike)."""
     if record is not None:
         record.write_summary(summary)
         _charts(record, scene, summary)
-    _print(summary, args.json)
-    return 1 if summary["halted"] == "failed" else 0
+    _print(summary, as_json, scene, record)
+    return {"failed": 1, "interrupted": 130}.get(summary["halted"], 0)
 
 
 def prepare(args: argparse.Namespace):
@@ -186,23 +216,49 @@ def _charts(record: RunRecord, scene, summary: dict) -> None:
     plots.plot_run(record.steps, record.dir, title=scene.name, edge_labels=labels)
 
 
-def _print(summary: dict, as_json: bool) -> None:
-    # trials run one after another, each with its own task: one line each
-    for run in summary.get("trials") or [summary]:
+def _print(summary: dict, as_json: bool, scene=None, record: Optional[RunRecord] = None) -> None:
+    """The report for people (stderr when stdout is for the JSON line), then the JSON."""
+    out: TextIO = sys.stderr if as_json else sys.stdout
+    noisy = bool(summary.get("noise"))
+    for run in summary.get("trials") or [summary]:  # trials run one after another: lines each
         tasks = ", ".join(f"{t} {run['error_initial'].get(t, float('nan')):.3g} -> {e:.3g}"
                           for t, e in run["error_final"].items())
         alpha = f" alpha {run['alpha']:g}," if "trials" in summary else ""
+        seen = "as measured: " if noisy and run["halted"] in ("converged", "diverged") else ""
         print(f"{summary['scene']}:{alpha} {run['steps']} steps, halted: {run['halted']} "
-              f"({run['halt_message']})")
-        print(f"  error {tasks}; cost {run['cost_initial']:.3g} -> {run['cost_final']:.3g}")
+              f"({seen}{run['halt_message']})", file=out)
+        true = "true error (no sensor noise)" if noisy else "error"
+        print(f"  {true} {tasks}; cost {run['cost_initial']:.3g} -> {run['cost_final']:.3g}", file=out)
         for finding in run.get("findings", ()):
-            print(f"  finding: {finding['kind']}: {finding['message']}")
+            print(f"  finding: {finding['kind']}: {finding['message']}", file=out)
     if summary.get("signal_accuracy"):
         acc = summary["signal_accuracy"]
         print(f"  relaxation ftol {acc['ftol']:.1e}: learning signal error ~{acc['abs_error']:.1e} "
-              f"(relative {acc['rel_error']:.1e})")
+              f"(relative {acc['rel_error']:.1e})", file=out)
+    for line in learned_words(scene, summary):
+        print(f"  learned: {line}", file=out)
+    if record is not None:
+        charts = [name for name in ("error.png", "L.png", "cost.png") if (record.dir / name).exists()]
+        kept = "kept " if summary["halted"] == "interrupted" else ""
+        print(f"  record {kept}in {record.dir}: summary.json, steps.jsonl"
+              + (f"; open {record.dir / charts[0]} (also {', '.join(charts[1:])})" if charts else ""), file=out)
     if as_json:
         print(dumps(summary))
+
+
+def learned_words(scene, summary: dict) -> list[str]:
+    """What was learned, as a physicist checks it: the scene's goal (pairs of turnbuckles
+    that should end equal), in its length unit."""
+    goal = getattr(scene, "goal", None) or {}
+    if not goal.get("equal") or "L_final" not in summary:
+        return [goal["description"]] if goal.get("description") and "L_final" in summary else []
+    L = dict(zip(summary["tunable"], summary["L_final"]))
+    names = {i: n for n, i in getattr(scene, "edge_names", {}).items()}
+    unit = f" {scene.units.get('length')}" if isinstance(getattr(scene, "units", None), dict) and \
+        scene.units.get("length") else ""
+    parts = [f"{names.get(a, f'edge {a}')} = {names.get(b, f'edge {b}')} to {abs(L[a] - L[b]):.2g}{unit}"
+             for a, b in goal["equal"] if a in L and b in L]
+    return [", ".join(parts) + f" ({goal.get('description', 'the goal')})"] if parts else []
 
 
 def _run_zenoh(args: argparse.Namespace) -> int:

@@ -131,12 +131,13 @@ class StepRecord:
 
     step: int
     task: str
-    error: float              # this task's output error in its free state (as measured)
+    error: float              # this task's output error in its free state (as measured), at L_before
     error_true: float         # the same without sensor noise
     errors: dict              # latest measured error of every task seen so far
     residual: list            # x_out - x_D per output DOF of this task (as measured)
     contrast: float           # U_C - U_F
     L: list                   # L after the update
+    L_before: list            # L of the step's free and clamped states (the L ``error`` belongs to)
     dL_requested: list        # alpha (s_C - s_F) as the agents computed it
     dL_done: list             # what the actuators did
     saturated: list           # edges whose request left [L_min, L_max]
@@ -180,11 +181,14 @@ class RunResult:
     halt: Optional[HaltDecision] = None
     failure: Optional[str] = None
     accuracy: Optional[dict] = None
+    interrupted: bool = False
 
     @property
     def halted(self) -> str:
         if self.failure is not None:
             return "failed"
+        if self.interrupted:
+            return "interrupted"
         return self.halt.reason if self.halt is not None else "running"
 
     def summary(self, scene_name: str) -> dict:
@@ -193,7 +197,10 @@ class RunResult:
             "scene": scene_name, "task_set": cfg.task_set, "tasks": list(self.tasks),
             "alpha": cfg.alpha, "eta": cfg.eta, "steps": len(self.steps), "max_steps": cfg.max_steps,
             "halted": self.halted,
-            "halt_message": self.failure if self.failure else (self.halt.message if self.halt else None),
+            "halt_message": self.failure if self.failure else (
+                self.halt.message if self.halt else ("interrupted (Ctrl-C) after step "
+                                                     f"{self.steps[-1].step if self.steps else 0}"
+                                                     if self.interrupted else None)),
             "halt_edges": list(self.halt.edges) if self.halt else [],
             "error_initial": self.initial.errors, "error_final": self.final.errors,
             "cost_initial": self.initial.cost, "cost_final": self.final.cost,
@@ -268,6 +275,7 @@ class Trainer:
             m.record_update(act.step, act.edge, act.L)
             acts[act.edge] = act
         reached = m.begin_update()
+        L_before = physics.tunable_L.tolist()
         physics.set_tunable_L({int(i): L for i, L in reached.items()})
         requested = np.array([acts[i].dL_requested for i in self.ids])
         done = np.array([acts[i].dL_done for i in self.ids])
@@ -278,7 +286,7 @@ class Trainer:
             step=plan.step, task=task.name, error=error,
             error_true=physics.output_error(task, free, measured=False), errors=dict(self.errors),
             residual=physics.output_residual(task, free).tolist(),
-            contrast=physics.contrast(free, clamped), L=physics.tunable_L.tolist(),
+            contrast=physics.contrast(free, clamped), L=physics.tunable_L.tolist(), L_before=L_before,
             dL_requested=requested.tolist(), dL_done=done.tolist(),
             saturated=[int(i) for i in self.ids if acts[i].saturated], slack=slack,
             alignment=physics.alignment(task, free, requested) if cfg.diagnostics else None,
@@ -326,6 +334,11 @@ class Trainer:
             out.failure = f"step {self.machine.step}: {type(exc).__name__}: {exc}"
             if self.machine.phase.value != "HALTED":
                 self.machine.halt(out.failure)
+        except KeyboardInterrupt:  # the steps so far are the record; no final evaluation
+            out.interrupted = True
+            out.halt, out.L_final = self.decision, physics.tunable_L.tolist()
+            out.final = Evaluation(dict(self.errors), {r.task: r.contrast for r in out.steps})  # as last seen
+            return out
         out.halt = self.decision
         out.L_final = physics.tunable_L.tolist()
         try:
@@ -391,7 +404,7 @@ def run_trials(physics: PhysicsPort, transport: Transport, scene, configs: Seque
         trainer = Trainer(physics, transport, tasks or scene.tasks(cfg.task_set), cfg, first_step=step)
         result = trainer.run(on_step)
         results.append(result)
-        if result.failure is not None:
+        if result.failure is not None or result.interrupted:
             break
         step = trainer.machine.step + 1
     return results

@@ -201,6 +201,23 @@ def agent_name(edges: Sequence[str]) -> str:
     return f"agent-{edges[0]}" if len(edges) == 1 else f"agents-{edges[0]}-{edges[-1]}"
 
 
+def _interrupt_supervisor(stack: "Stack", wait_s: float = 20.0) -> int:
+    """Ctrl-C of a bus run: the supervisor ends the run as its own Ctrl-C (summary, charts,
+    halt) before the rest is stopped; its exit status (130), or 130 if it had to be killed."""
+    proc = stack.procs.get("supervisor")
+    if proc is None or proc.poll() is not None:
+        return 130
+    _signal_group(proc, signal.SIGTERM)
+    try:
+        proc.wait(wait_s)
+    except subprocess.TimeoutExpired:
+        return 130
+    if proc.stdout is not None:
+        for line in proc.stdout:
+            sys.stdout.write(line.decode(errors="replace"))
+    return proc.returncode if proc.returncode == 130 else 130
+
+
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
     try:
         os.killpg(proc.pid, sig)  # the child leads its own group: its pid is the group id
@@ -263,8 +280,8 @@ def run_training(args: argparse.Namespace) -> int:
         if code not in (0, 2):
             print(f"clnet: logs of every component: {stack.log_dir}", file=sys.stderr)
     except KeyboardInterrupt:
-        print("clnet: interrupted; stopping every process", file=sys.stderr)
-        code = 130
+        print("clnet: interrupted; the supervisor keeps the record, then every process stops", file=sys.stderr)
+        code = _interrupt_supervisor(stack)
     except LaunchError as exc:
         print(f"clnet train: {exc}", file=sys.stderr)
         code = 1
