@@ -292,9 +292,9 @@ class AgentBank:
         grid = q > 0
         n_lo, n_hi, fine = np.zeros(j.size, _I8), np.zeros(j.size, _I8), np.zeros(j.size, bool)
         g = np.flatnonzero(grid)
-        n_lo[g], fine_lo = _last_inside(L[g], q[g], lo[g], hi[g], -1)
-        n_hi[g], fine_hi = _last_inside(L[g], q[g], lo[g], hi[g], +1)
-        fine[g] = fine_lo | fine_hi
+        n_lo[g], fine[g] = _last_inside(L[g], q[g], lo[g], hi[g], -1)
+        g = g[~fine[g]]   # the lower end first, as the turnbuckle does: a failing edge goes no further
+        n_hi[g], fine[g] = _last_inside(L[g], q[g], lo[g], hi[g], +1)
         # Build the scalar turnbuckles first: if one raises (as the agent's would), nothing has changed.
         scalar = {int(j[k]): SimulatedTurnbuckle(float(L[k]), float(lo[k]), float(hi[k]), float(q[k]))
                   for k in np.flatnonzero(fine)}

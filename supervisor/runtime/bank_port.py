@@ -1,0 +1,106 @@
+"""The in-process agents as one ``AgentBank``: the Trainer's fast path above a size.
+
+``BankTransport`` is a ``Transport`` (``exchange(messages) -> replies``, the very replies
+``InProcTransport`` gives, for mixed use) and has one array call per phase, which the
+Trainer uses instead of building and validating 4 messages per edge per step:
+
+- ``configure_all(step, alpha, L, L_min, L_max, quantum) -> L reached``,
+- ``free_all(step, task, s)`` (the echo is checked here),
+- ``clamped_all(step, task, s) -> BankUpdate`` (L, dL_requested, dL_done, saturated).
+
+Each raises the ``RefusedError`` that ``protocol.expect`` raises for the first refusal in
+edge order (the Trainer's ``_exchange`` wraps it in a ``TrainingError``), so a failing run
+reads the same as on the per-edge path. ``ack_free`` / ``record_update`` feed the phase
+machine its per-edge barrier events (it has no bulk call yet).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from edge_agent.bank import AgentBank, ClampedResult, Refusals
+from edge_agent.protocol import Actuated, Message, expect
+
+from supervisor.errors import TrainingError
+from supervisor.runtime.phases import PhaseMachine
+
+# Below this many tunable edges one EdgeAgent per edge costs little and stays the reference.
+BANK_MIN_EDGES = 1000
+
+
+def use_bank(n_edges: int, min_edges: int = BANK_MIN_EDGES) -> bool:
+    return n_edges >= min_edges
+
+
+@dataclass(frozen=True)
+class BankUpdate:
+    """What the agents did in a clamped phase, over the tunable edges in roster order."""
+
+    L: np.ndarray
+    dL_requested: np.ndarray
+    dL_done: np.ndarray
+    saturated: np.ndarray   # bool
+
+    def reached(self, tunable: Sequence[int]) -> dict[int, float]:
+        """Edge index -> L, as ``Physics.set_tunable_L`` takes it."""
+        return dict(zip(tunable, self.L.tolist()))
+
+
+class BankTransport:
+    """The agents of edges ``str(e)`` for ``e`` in ``edges`` (roster order), as one bank."""
+
+    def __init__(self, run: str, edges: Sequence[int]) -> None:
+        self.ids = [str(int(e)) for e in edges]
+        self.bank = AgentBank(run, self.ids)
+
+    # --- the Transport port (mixed use, equivalence) ------------------------------------
+    def exchange(self, messages: Sequence[Message]) -> list[Message]:
+        replies = []
+        for m in messages:
+            try:
+                replies.append(self.bank.handle(m))
+            except KeyError:
+                raise TrainingError(f"no agent for edge {getattr(m, 'edge', None)!r}") from None
+        return replies
+
+    # --- the fast path ------------------------------------------------------------------
+    def configure_all(self, step: int, alpha: float, L, L_min, L_max, quantum: float) -> np.ndarray:
+        done = self.bank.configure(step, alpha, L, L_min, L_max, quantum)
+        self._raise_first("configure", step, done.refusals)
+        return done.L
+
+    def free_all(self, step: int, task: str, s: np.ndarray) -> None:
+        done = self.bank.free(step, task, s)
+        self._raise_first("free", step, done.refusals)
+        bad = np.flatnonzero(done.s != s)
+        if bad.size:   # the bank echoes a duplicate's cached s: equal unless the sender changed it
+            raise TrainingError(f"edge {self.ids[bad[0]]}: free acknowledgement does not echo what was sent")
+
+    def clamped_all(self, step: int, task: str, s: np.ndarray) -> BankUpdate:
+        done: ClampedResult = self.bank.clamped(step, task, s)
+        self._raise_first("clamped", step, done.refusals)
+        bad = np.flatnonzero(~np.isfinite(done.dL_requested))
+        if bad.size:   # the per-edge path fails here building the Actuated reply: fail the same way
+            i = int(bad[0])
+            Actuated(run=self.bank.run, step=step, task=task, edge=self.ids[i], L=float(done.L[i]),
+                     dL_requested=float(done.dL_requested[i]), dL_done=float(done.dL_done[i]),
+                     saturated=bool(done.saturated[i]))   # raises MalformedMessage
+        return BankUpdate(done.L, done.dL_requested, done.dL_done, done.saturated)
+
+    def _raise_first(self, about: str, step: int, refusals: Refusals) -> None:
+        if refusals:
+            i, refusal = next(iter(refusals.items()))
+            expect(self.bank.refused(i, about, step, refusal), Message)  # raises RefusedError
+
+
+# --- the phase machine's barrier, fed edge by edge ---------------------------------------
+def ack_free(machine: PhaseMachine, step: int, ids: Sequence[str]) -> None:
+    for i in ids:
+        machine.ack_free(step, i)
+
+
+def record_update(machine: PhaseMachine, step: int, ids: Sequence[str], L: np.ndarray) -> None:
+    for i, x in zip(ids, L.tolist()):
+        machine.record_update(step, i, x)
