@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
+from edge_agent.plugins import actuator_from_args, add_actuator_arguments
 from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
 
@@ -43,24 +44,6 @@ def build_parser() -> argparse.ArgumentParser:
     add_actuator_arguments(parser)
     add_zenoh_arguments(parser)
     return parser
-
-
-def add_actuator_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--actuator`` and ``--actuator-option`` (also `clnet train`'s)."""
-    parser.add_argument("--actuator", metavar="NAME",
-                        help="actuator plug-in (entry point group clnet.actuators): simulated (default), "
-                             "operator, serial, or an installed one of your own")
-    parser.add_argument("--actuator-option", metavar="KEY=VALUE", action="append", default=[],
-                        help="an option of the actuator plug-in (repeatable), e.g. backlash=0.02, port=/dev/ttyUSB0")
-
-
-def actuator_from_args(args: argparse.Namespace):
-    """The ``ActuatorChoice`` of ``--actuator``/``--actuator-option`` (None: none given);
-    ActuatorError for an unknown name (listing the installed ones) or a bad option."""
-    if args.actuator is None and not args.actuator_option:
-        return None
-    from edge_agent.plugins import ActuatorChoice
-    return ActuatorChoice.resolve(args.actuator, args.actuator_option)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

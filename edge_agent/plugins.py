@@ -18,7 +18,8 @@ entry points and found the same way; docs/ACTUATORS.md says how to write and reg
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Iterable, Mapping, Optional, Sequence
+import argparse
+from typing import Any, Callable, Iterable, Mapping, Optional
 
 from edge_agent.actuators import Actuator, simulated
 from edge_agent.errors import ActuatorError
@@ -192,3 +193,22 @@ def choose_for_restart(command_line: Optional[ActuatorChoice], record: Optional[
         raise ActuatorError(f"{where} was written with actuator {saved_name!r}, the command line asks for "
                             f"{command_line.name!r}; start it with --actuator {saved_name} (or remove the file)")
     return command_line
+
+
+def add_actuator_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--actuator`` and ``--actuator-option`` (`python -m edge_agent`, `clnet train`)."""
+    parser.add_argument("--actuator", metavar="NAME",
+                        help="actuator plug-in (entry point group clnet.actuators): simulated (the default), "
+                             "operator, serial, or an installed one of your own (docs/ACTUATORS.md)")
+    parser.add_argument("--actuator-option", metavar="KEY=VALUE", action="append", default=[],
+                        help="an option of the actuator plug-in, repeatable (e.g. backlash=0.02, "
+                             "port=/dev/ttyUSB0)")
+
+
+def actuator_from_args(args: argparse.Namespace) -> Optional[ActuatorChoice]:
+    """The choice of ``--actuator``/``--actuator-option`` (None: none given); ActuatorError
+    for an unknown name (the message lists the installed ones) or a bad option."""
+    name, options = getattr(args, "actuator", None), getattr(args, "actuator_option", None) or []
+    if name is None and not options:
+        return None
+    return ActuatorChoice.resolve(name, options)

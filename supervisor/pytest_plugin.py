@@ -8,6 +8,11 @@
   ``own_edges`` are yours: start your agent (any language) with ``run.endpoint`` and
   ``run.run``; the supervisor waits for it (``start_timeout``). ``run.wait()`` returns the
   supervisor's exit status and summary. Every process is stopped by pid at teardown.
+  ``actuator="NAME", actuator_options={"KEY": "VALUE"}`` (or ``["KEY=VALUE", ...]``) gives
+  every built-in agent that actuator plug-in (entry point group ``clnet.actuators``, e.g.
+  of a package of yours installed beside clnet); ``run.agent_argv`` carries it too.
+- ``inproc_summary(scene, actuator=..., actuator_options=..., **train_options)``: the
+  in-process reference run, with the same actuator if given.
 
 Example::
 
@@ -16,6 +21,11 @@ Example::
         start_my_agent(edge="0", run=run.run, connect=run.endpoint)
         result = run.wait()
         assert result.returncode == 0 and result.summary["steps"] == 5
+
+    def test_my_actuator(clnet_run):  # a plug-in "myact" registered by your package
+        run = clnet_run("symmetry-sim", steps=5, no_quantize=True, actuator="myact",
+                        actuator_options={"speed": "3"})
+        assert run.wait().returncode == 0
 """
 from __future__ import annotations
 
@@ -25,7 +35,7 @@ import os
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import pytest
 
@@ -42,11 +52,13 @@ class RunResult:
 class BusRun:
     """A running bus run (physics server, supervisor, agents) on a shared router."""
 
-    def __init__(self, stack, scene: str, edges: Sequence[str], own_edges: Sequence[str]):
+    def __init__(self, stack, scene: str, edges: Sequence[str], own_edges: Sequence[str],
+                 actuator_argv: Sequence[str] = ()):
         self.stack = stack
         self.scene = scene
         self.edges = list(edges)
         self.own_edges = list(own_edges)
+        self.actuator_argv = list(actuator_argv)  # --actuator NAME --actuator-option K=V ... (or none)
 
     @property
     def run(self) -> str:
@@ -69,7 +81,7 @@ class BusRun:
         """The command line of a built-in agent for ``edges`` (for restarts in tests)."""
         which = ["--edge", edges[0]] if len(edges) == 1 else ["--edges", ",".join(edges)]
         return ["-m", "edge_agent", *which, "--run", self.run, "--connect", self.endpoint,
-                "--state-dir", str(self.stack.state_dir)]
+                "--state-dir", str(self.stack.state_dir), *self.actuator_argv]
 
     def wait(self, timeout: float = 120.0) -> RunResult:
         sup = self.stack.procs["supervisor"]
@@ -80,9 +92,33 @@ class BusRun:
         return RunResult(sup.returncode, summary, text)
 
 
-def inproc_summary(scene: str, **options: Any) -> dict:
-    """The in-process reference run with `clnet train`'s options: its summary (L_final, ...)."""
+ActuatorOptions = Union[Mapping[str, Any], Sequence[str], None]
+
+
+def _actuator_pairs(options: ActuatorOptions) -> list[str]:
+    if options is None:
+        return []
+    if isinstance(options, Mapping):
+        return [f"{k}={v}" for k, v in options.items()]
+    return [str(o) for o in options]
+
+
+def actuator_argv(actuator: Optional[str], options: ActuatorOptions = None) -> list[str]:
+    """``--actuator NAME --actuator-option K=V ...`` for an agent's command line; the name is
+    checked here (an unknown one fails the test at once, naming the installed ones)."""
+    from edge_agent.plugins import ActuatorChoice
+    if actuator is None and not options:
+        return []
+    return ActuatorChoice.resolve(actuator, _actuator_pairs(options)).argv() or ["--actuator", str(actuator)]
+
+
+def inproc_summary(scene: str, actuator: Optional[str] = None, actuator_options: ActuatorOptions = None,
+                   **options: Any) -> dict:
+    """The in-process reference run with `clnet train`'s options (and the agents' actuator
+    plug-in, if given): its summary (L_final, ...)."""
     import argparse
+
+    from edge_agent.plugins import ActuatorChoice
 
     from supervisor.cli import cmd_train
     from supervisor.runtime.inproc import run_configs
@@ -92,7 +128,9 @@ def inproc_summary(scene: str, **options: Any) -> dict:
     for name, value in options.items():
         setattr(args, name, value)
     sc, L, configs, tasks = cmd_train.prepare(args)
-    return cmd_train.summarise(sc.name, run_configs(sc, configs, L, tasks=tasks), args.trials)
+    choice = None if actuator is None and not actuator_options else \
+        ActuatorChoice.resolve(actuator, _actuator_pairs(actuator_options))
+    return cmd_train.summarise(sc.name, run_configs(sc, configs, L, tasks=tasks, actuator=choice), args.trials)
 
 
 def _run_id(prefix: str = "t") -> str:
@@ -119,7 +157,9 @@ def clnet_run(clnet_router, tmp_path):
 
     def make(scene: str, own_edges: Sequence[str] = (), per_process: int = 1, start_agents: bool = True,
              timeout: float = 30.0, retry: float = 2.0, start_timeout: float = 30.0,
-             supervisor_extra: Sequence[str] = (), **train: Any) -> BusRun:
+             supervisor_extra: Sequence[str] = (), actuator: Optional[str] = None,
+             actuator_options: ActuatorOptions = None, **train: Any) -> BusRun:
+        act_argv = actuator_argv(actuator, actuator_options)
         run = _run_id(train.pop("run_prefix", "t"))
         stack = Stack(run, tmp_path / run)
         stack.endpoint = clnet_router
@@ -129,14 +169,14 @@ def clnet_run(clnet_router, tmp_path):
         edges = [str(int(e)) for e in loaded.tunable]
         stack.start_physics(scene, size, seed)
         if start_agents:
-            stack.start_agents([e for e in edges if e not in set(own_edges)], per_process)
+            stack.start_agents([e for e in edges if e not in set(own_edges)], per_process, extra=act_argv)
         argv = [scene, "--json", "--out", str(stack.work_dir / "out"), "--timeout", str(timeout),
                 "--retry", str(retry), "--start-timeout", str(start_timeout)]
         for name, value in train.items():
             flag = f"--{name.replace('_', '-')}"
             argv += [flag] if value is True else ([] if value is False or value is None else [flag, str(value)])
         stack.start_supervisor(argv, stdout=subprocess.PIPE, extra=list(supervisor_extra))
-        return BusRun(stack, scene, edges, own_edges)
+        return BusRun(stack, scene, edges, own_edges, act_argv)
 
     try:
         yield make

@@ -248,3 +248,300 @@ def test_operator_through_the_agent_and_a_restart(tmp_path):
     (a3,) = steps(restored, [(20.0, 20.1)], first=3)  # no answers left: the end of input
     assert isinstance(a3, p.Refused) and "no answer from the operator" in a3.text
     assert restored.L == 13.61 and restored.memory is not None
+
+
+# ------------------------------------------------------------------ serial, against a fake device on a pty
+class FakeDevice:
+    """A motor driver on the other end of a pseudo-terminal (a thread): the line protocol of
+    docs/ACTUATORS.md, with faults on demand (``faults[command word] = silent | garbage | err
+    | err-moved``, consumed once each)."""
+
+    def __init__(self, L: float, L_min: float = 12.0, L_max: float = 16.0):
+        import tty
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.port = os.ttyname(self.slave)
+        self.L, self.lo, self.hi = L, L_min, L_max
+        self.faults: dict[str, list[str]] = {}
+        self.commands: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def fault(self, word: str, *kinds: str) -> None:
+        self.faults.setdefault(word, []).extend(kinds)
+
+    def _serve(self) -> None:
+        import select
+        buf = b""
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.master], [], [], 0.05)
+            if not ready:
+                continue
+            try:
+                buf += os.read(self.master, 1024)
+            except OSError:
+                return
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                reply = self._answer(line.decode().strip())
+                if reply:
+                    os.write(self.master, reply)
+
+    def _answer(self, line: str) -> bytes:
+        self.commands.append(line)
+        word, _, arg = line.partition(" ")
+        fault = self.faults.get(word, [None]).pop(0) if self.faults.get(word) else None
+        if fault == "silent":
+            return b""
+        if fault == "garbage":
+            return b"\xff\xfe\x01OK\n"
+        if word == "POS?":
+            return f"POS {self.L!r}\n".encode()
+        if word == "STOP":
+            return b"OK\n"
+        if word == "MOVE":
+            if fault == "err":
+                return b"ERR motor stalled\n"
+            target = min(max(float(arg), self.lo), self.hi)
+            if fault == "err-moved":  # got half way, then the limit switch
+                self.L = self.L + (target - self.L) / 2
+                return b"ERR limit switch\n"
+            self.L = target
+            return f"OK {self.L!r}\n".encode()
+        return b"ERR unknown command\n"
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        os.close(self.master)
+        os.close(self.slave)
+
+
+@pytest.fixture
+def device():
+    pytest.importorskip("serial")
+    dev = FakeDevice(13.0)
+    try:
+        yield dev
+    finally:
+        dev.close()
+
+
+def serial_choice(dev, **extra):
+    opts = {"port": dev.port, "timeout": "0.3", "move_timeout": "0.5", **extra}
+    return ActuatorChoice.resolve("serial", [f"{k}={v}" for k, v in opts.items()])
+
+
+def test_serial_drives_the_agent_like_the_continuous_turnbuckle_bit_for_bit(device):
+    agent = configured(serial_choice(device))  # POS? 13.0, then MOVE 13.42
+    assert device.commands[:2] == ["POS?", "MOVE 13.42"] and agent.L == 13.42
+    ref = configured(SimulatedTurnbuckle)
+    assert steps(agent, PAIRS) == steps(ref, PAIRS)
+    assert device.L == ref.L
+    assert agent.snapshot()["actuator_plugin"]["name"] == "serial"
+
+
+def test_serial_configure_read_stays_where_the_device_is(device):
+    agent = EdgeAgent(RUN, EDGE, serial_choice(device, configure="read"))
+    reply = p.expect(agent.handle(configure()), p.Configured)
+    assert reply.L == 13.0 and device.commands == ["POS?"]  # the supervisor takes the device's L
+
+
+@pytest.mark.parametrize("kind, text", [
+    ("silent", r"no reply to 'MOVE 13\.57' within 0\.5 s on /dev/"),
+    ("garbage", r"garbled reply b'\\xff\\xfe\\x01OK' to 'MOVE 13\.57'.*not ASCII"),
+    ("err", r"the device refused 'MOVE 13\.57': motor stalled"),
+])
+def test_serial_faults_are_clear_errors_and_the_agent_keeps_its_memory(device, kind, text):
+    agent = configured(serial_choice(device))
+    device.fault("MOVE", kind)
+    p.expect(agent.handle(free(1, 20.0)), p.FreeAck)
+    started = time.monotonic()
+    reply = agent.handle(clamped(1, 20.3))
+    assert time.monotonic() - started < 3  # never a hang
+    assert isinstance(reply, p.Refused) and reply.reason == "bad_value", reply
+    assert f"actuator fault on edge {EDGE}" in reply.text and "did not move" in reply.text
+    import re
+    assert re.search(text, reply.text), reply.text
+    assert agent.L == 13.42 and agent.memory == free(1, 20.0) and agent.completed_step == 0
+    if kind == "silent":
+        assert "STOP" in device.commands  # the motor must not run on
+    assert p.expect(agent.handle(clamped(1, 20.3)), p.Actuated).L == pytest.approx(13.57)  # the retry works
+
+
+def test_serial_a_move_that_stopped_half_way_reports_where(device):
+    agent = configured(serial_choice(device))
+    device.fault("MOVE", "err-moved")
+    p.expect(agent.handle(free(1, 20.0)), p.FreeAck)
+    reply = p.expect(agent.handle(clamped(1, 20.4)), p.Actuated)  # wants 13.62
+    assert reply.L == device.L == pytest.approx(13.52) and agent.L == reply.L and agent.memory is None
+    assert device.commands[-2:] == ["MOVE 13.62", "POS?"]
+
+
+def test_serial_no_device_refuses_configure_or_restart_clearly(device):
+    device.fault("POS?", "silent")
+    reply = EdgeAgent(RUN, EDGE, serial_choice(device)).handle(configure())
+    assert isinstance(reply, p.Refused) and reply.reason == "bad_value"
+    assert "edge 3: no reply to 'POS?' within 0.3 s" in reply.text
+    agent = configured(serial_choice(device))
+    device.fault("POS?", "garbage")
+    with pytest.raises(AgentStateError, match="garbled reply"):
+        EdgeAgent.from_snapshot(agent.snapshot(), actuator_factory=serial_choice(device))
+    with pytest.raises(ActuatorError, match="cannot open serial port /nonexistent"):
+        ActuatorChoice.resolve("serial", ["port=/nonexistent/tty"]).for_edge("3")(13.0, 12.0, 16.0, 0.0)
+
+
+def test_serial_restart_with_the_device_moved_by_hand_takes_the_device(device, tmp_path, caplog):
+    from edge_agent.node import StateFile, load_agent, state_path
+    choice = serial_choice(device)
+    state = StateFile(state_path(tmp_path, RUN, EDGE))
+    agent = load_agent(RUN, EDGE, state, choice)
+    p.expect(agent.handle(configure()), p.Configured)
+    (act,) = steps(agent, PAIRS[:1])
+    state.save(agent.snapshot())
+    state.close()
+    device.L = 13.9  # someone turned it while the agent was down
+    state = StateFile(state_path(tmp_path, RUN, EDGE))
+    with caplog.at_level("WARNING", logger="clnet.agent"):
+        restored = load_agent(RUN, EDGE, state)  # no --actuator: the state file names serial
+    state.close()
+    assert restored.restored_mismatch == (act.L, 13.9) and restored.state().L == 13.9
+    assert "reports L = 13.9, the state file L = 13.57" in caplog.text and "device is the truth" in caplog.text
+    assert restored.handle(clamped(1, PAIRS[0][1])).L == 13.9  # the re-sent request learns it
+    state = StateFile(state_path(tmp_path, RUN, EDGE))
+    with pytest.raises(AgentStateError, match="written with actuator 'serial'.*asks for 'simulated'"):
+        load_agent(RUN, EDGE, state, ActuatorChoice.resolve("simulated", ["backlash=0.1"]))
+    state.close()
+
+
+# ------------------------------------------------------------------ a plug-in of a package installed beside clnet
+PLUGIN = '''
+"""A bench motor plug-in of a third-party package: a continuous turnbuckle whose "device"
+(a file per edge) keeps its position across agent restarts, and a log of what it did."""
+import os
+
+
+class Motor:
+    def __init__(self, edge, L, L_min, L_max, quantum, folder):
+        self.edge, self.range, self.quantum, self.folder = edge, (L_min, L_max), quantum, folder
+        self._L = L
+        self._save("built")
+
+    def _save(self, what):
+        with open(os.path.join(self.folder, f"{self.edge}.pos"), "w") as fh:
+            fh.write(repr(self._L))
+        with open(os.path.join(self.folder, "log"), "a") as fh:
+            fh.write(f"{self.edge} {what} {self._L!r}\\n")
+
+    @property
+    def position(self):
+        return self._L
+
+    def read_position(self):
+        with open(os.path.join(self.folder, f"{self.edge}.pos")) as fh:
+            return float(fh.read())
+
+    def move_to(self, target):
+        self._L = min(max(target, self.range[0]), self.range[1])
+        self._save("moved")
+        return self._L
+
+    def snapshot(self):
+        return {"kind": "bench-motor", "L": self._L}
+
+
+def plugin(*, edge, L, L_min, L_max, quantum, folder, **options):
+    return Motor(edge, L, L_min, L_max, quantum, folder)
+
+
+def restore(snapshot, *, edge, L, L_min, L_max, quantum, folder, **options):
+    motor = Motor.__new__(Motor)
+    motor.edge, motor.range, motor.quantum, motor.folder = edge, (L_min, L_max), quantum, folder
+    motor._L = motor.read_position()
+    motor._save("restored")
+    return motor
+
+
+plugin.restore = restore
+'''
+
+
+@pytest.fixture
+def bench_motor(tmp_path, monkeypatch):
+    """A package ``bench_motor`` with an entry point ``clnet.actuators: bench-motor``, on sys.path
+    (this process) and PYTHONPATH (the agent processes), the way pip installs one: a module and
+    its dist-info beside it."""
+    site = tmp_path / "site"
+    (site / "bench_motor-0.1.dist-info").mkdir(parents=True)
+    (site / "bench_motor.py").write_text(PLUGIN)
+    (site / "bench_motor-0.1.dist-info" / "METADATA").write_text(
+        "Metadata-Version: 2.1\nName: bench-motor\nVersion: 0.1\n")
+    (site / "bench_motor-0.1.dist-info" / "entry_points.txt").write_text(
+        "[clnet.actuators]\nbench-motor = bench_motor:plugin\n")
+    monkeypatch.syspath_prepend(str(site))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(site), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    folder = tmp_path / "devices"
+    folder.mkdir()
+    assert "bench-motor" in installed()
+    return folder
+
+
+def _log(folder: Path) -> list[list[str]]:
+    return [line.split() for line in (folder / "log").read_text().splitlines()]
+
+
+OPTS = dict(seed=2, steps=6, no_quantize=True)
+
+
+def test_a_plug_in_by_entry_point_drives_every_agent_in_process_bit_for_bit(bench_motor):
+    from supervisor.pytest_plugin import inproc_summary
+    ref = inproc_summary("symmetry-sim", **OPTS)
+    mine = inproc_summary("symmetry-sim", actuator="bench-motor", actuator_options={"folder": bench_motor}, **OPTS)
+    assert mine["L_final"] == ref["L_final"] and mine["steps"] == ref["steps"] == 6  # bit for bit
+    log = _log(bench_motor)
+    assert sorted({e for e, what, _ in log if what == "built"}) == sorted(str(e) for e in ref["tunable"])
+    assert sum(what == "moved" for _, what, _ in log) == 6 * len(ref["tunable"])
+
+
+def test_clnet_train_takes_the_actuator_and_refuses_an_unknown_one(bench_motor, tmp_path, capsys):
+    from supervisor.cli import main
+    assert main(["train", "symmetry-sim", "--steps", "2", "--no-quantize", "--json", "--out", str(tmp_path / "o"),
+                 "--actuator", "bench-motor", "--actuator-option", f"folder={bench_motor}"]) == 0
+    assert any(what == "moved" for _, what, _ in _log(bench_motor))
+    capsys.readouterr()
+    assert main(["train", "symmetry-sim", "--actuator", "nope", "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"clnet train: unknown actuator 'nope'; installed: {', '.join(installed())}"]
+
+
+@pytest.mark.slow
+def test_a_plug_in_drives_a_bus_run_and_survives_a_sigkilled_agent(bench_motor, clnet_run, clnet_router):
+    import zenoh
+
+    from edge_agent.zenoh_config import zenoh_config
+    from supervisor.pytest_plugin import inproc_summary
+    run = clnet_run("symmetry-sim", actuator="bench-motor", actuator_options={"folder": bench_motor}, **OPTS)
+    with zenoh.open(zenoh_config(connect=[clnet_router])) as session:
+        pending, gone = threading.Event(), threading.Event()
+
+        def on_state(sample):
+            if p.decode(sample.payload.to_bytes(), run=run.run).pending_step == 3:
+                pending.set()
+        subs = [session.declare_subscriber(p.state_key(run.run, "2"), on_state),
+                session.liveliness().declare_subscriber(
+                    p.agent_token(run.run, "2"),
+                    lambda s: gone.set() if s.kind == zenoh.SampleKind.DELETE else None)]
+        assert pending.wait(60), run.stack.log("agent-2")
+        run.stack.kill("agent-2")  # SIGKILL, a free length in memory
+        assert gone.wait(10)
+        run.stack.start_agent(["2"])  # no --actuator: its state file names bench-motor
+        result = run.wait()
+        for sub in subs:
+            sub.undeclare()
+    assert result.returncode == 0, run.stack.log("supervisor")
+    ref = inproc_summary("symmetry-sim", **OPTS)
+    assert result.summary["L_final"] == ref["L_final"]  # the continuous turnbuckle's L, bit for bit
+    log = _log(bench_motor)
+    assert ["2", "restored"] == [x for x in next(r for r in log if r[1] == "restored")[:2]]
+    assert sorted({e for e, what, _ in log if what == "built"}) == run.edges

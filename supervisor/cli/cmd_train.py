@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Optional, TextIO
 
+from edge_agent.plugins import actuator_from_args, add_actuator_arguments
+
 from supervisor.cli import options
 from supervisor.runtime.record import RunRecord, dumps
 
@@ -66,6 +68,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true",
                    help="replace the record of an earlier run in --out (it is never replaced otherwise)")
     p.add_argument("--size", type=options.positive_int, help="size of a generated scene (random)")
+    add_actuator_arguments(p)  # the agents' actuator plug-in (docs/ACTUATORS.md); in process and over the bus
     p.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
 
 
@@ -81,7 +84,19 @@ def default_out_dir(scene: str, now: Optional[float] = None) -> Path:
     return path
 
 
+def actuator_choice(args: argparse.Namespace):
+    """The agents' actuator plug-in from ``--actuator``/``--actuator-option`` (None: the
+    simulated turnbuckle); ActuatorError for an unknown name or option."""
+    return actuator_from_args(args)
+
+
 def run(args: argparse.Namespace) -> int:
+    from edge_agent.errors import ActuatorError
+    try:
+        actuator = actuator_choice(args)
+    except ActuatorError as exc:  # before anything starts: one line, exit 2
+        print(f"clnet train: {exc}", file=sys.stderr)
+        return 2
     from supervisor.runtime.record import RecordError, check_out_dir
     if args.out is None and not args.no_record:
         args.out = str(default_out_dir(args.scene))
@@ -110,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     from physics_server.errors import NetworkError, SceneError
     try:
         from supervisor.runtime.inproc import run_configs
-        results = run_configs(scene, configs, L, on_step, tasks=tasks)
+        results = run_configs(scene, configs, L, on_step, tasks=tasks, actuator=actuator)
     except (NetworkError, SceneError) as exc:  # refused before the first step (e.g. a floppy network)
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2

@@ -60,9 +60,12 @@ def edge_id(edge: int) -> str:
     return str(int(edge))
 
 
-def make_agents(run: str, edges: Sequence[int]) -> dict[str, EdgeAgent]:
-    """One independent agent (with its own simulated turnbuckle) per edge."""
-    return {edge_id(e): EdgeAgent(run, edge_id(e), SimulatedTurnbuckle) for e in edges}
+def make_agents(run: str, edges: Sequence[int], actuator: Any = None) -> dict[str, EdgeAgent]:
+    """One independent agent per edge, each with its own actuator: ``actuator`` is an
+    ``edge_agent.plugins.ActuatorChoice`` (a plug-in by name) or a factory ``(L, L_min,
+    L_max, quantum) -> Actuator``; None: a simulated turnbuckle."""
+    factory = SimulatedTurnbuckle if actuator is None else actuator
+    return {edge_id(e): EdgeAgent(run, edge_id(e), factory) for e in edges}
 
 
 @dataclass(frozen=True)
@@ -361,11 +364,12 @@ class Trainer:
         return out
 
 
-def build(scene, config: TrainConfig, L: Optional[Sequence[float]] = None) -> Trainer:
-    """Physics (with the config's sensor and solver), one agent per tunable edge, a Trainer."""
+def build(scene, config: TrainConfig, L: Optional[Sequence[float]] = None, actuator: Any = None) -> Trainer:
+    """Physics (with the config's sensor and solver), one agent per tunable edge (with
+    ``actuator``, see ``make_agents``), a Trainer."""
     physics = Physics(scene, solver=config.solver, ftol=config.ftol, noise=config.noise,
                       seed=config.seed, L=L)
-    agents = make_agents(config.run, physics.tunable)
+    agents = make_agents(config.run, physics.tunable, actuator)
     return Trainer(physics, InProcTransport(agents), scene.tasks(config.task_set), config)
 
 
@@ -377,17 +381,19 @@ def train(scene, config: TrainConfig, L: Optional[Sequence[float]] = None,
 
 def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[float]] = None,
                 on_step: Optional[Callable[[StepRecord], None]] = None, tasks: Optional[Sequence] = None,
-                transport_factory: Optional[Callable[[str, Sequence[int]], Transport]] = None) -> list[RunResult]:
+                transport_factory: Optional[Callable[[str, Sequence[int]], Transport]] = None,
+                actuator: Any = None) -> list[RunResult]:
     """Several trainings one after another on one physics and one set of agents, without
     resetting L (the motion divider's four trials); step numbers run on across trials.
     ``tasks`` overrides each config's task set; ``transport_factory(run, tunable)`` lets the
-    bus runtime supply its transport (default: in-process agents)."""
+    bus runtime supply its transport (default: in-process agents, with ``actuator``, see
+    ``make_agents``)."""
     if not configs:
         raise ValueError("run_configs: no configs")
     first = configs[0]
     physics = Physics(scene, solver=first.solver, ftol=first.ftol, noise=first.noise, seed=first.seed, L=L)
     if transport_factory is None:
-        transport: Transport = InProcTransport(make_agents(first.run, physics.tunable))
+        transport: Transport = InProcTransport(make_agents(first.run, physics.tunable, actuator))
     else:
         transport = transport_factory(first.run, physics.tunable)
     return run_trials(physics, transport, scene, configs, first.run, on_step, tasks)

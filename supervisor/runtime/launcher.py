@@ -117,13 +117,14 @@ class Stack:
         return self._spawn(name or agent_name(edges), argv + self.connect_args(config) + list(extra),
                            wrapper=wrapper)
 
-    def start_agent_mode(self, mode: str, name: str = "agents", config: Optional[str] = None) -> subprocess.Popen:
+    def start_agent_mode(self, mode: str, name: str = "agents", config: Optional[str] = None,
+                         extra: Sequence[str] = ()) -> subprocess.Popen:
         """An agent process that finds its edges itself: ``--all-of-run`` or ``--any-free-edge``."""
         if mode not in ("--all-of-run", "--any-free-edge"):
             raise LaunchError(f"agent mode must be --all-of-run or --any-free-edge, got {mode!r}")
         argv = ["-m", "edge_agent", mode, "--run", self.run, "--state-dir", str(self.state_dir),
                 "--log-level", self.log_level]
-        return self._spawn(name, argv + self.connect_args(config))
+        return self._spawn(name, argv + self.connect_args(config) + list(extra))
 
     def start_supervisor(self, train_argv: Sequence[str], config: Optional[str] = None,
                          extra: Sequence[str] = (), stdout=None, show: bool = False) -> subprocess.Popen:
@@ -239,6 +240,15 @@ def train_argv(args: argparse.Namespace) -> list[str]:
     return argv
 
 
+def actuator_argv(args: argparse.Namespace) -> list[str]:
+    """The agents' ``--actuator NAME --actuator-option K=V ...`` from `clnet train`'s (checked
+    by `clnet train` before anything starts)."""
+    argv = ["--actuator", args.actuator] if getattr(args, "actuator", None) else []
+    for pair in getattr(args, "actuator_option", None) or ():
+        argv += ["--actuator-option", pair]
+    return argv
+
+
 def tunable_ids(args: argparse.Namespace) -> list[str]:
     from physics_server.scenes import load_scene
     scene = load_scene(args.scene, size=getattr(args, "size", None), seed=getattr(args, "seed", None))
@@ -269,7 +279,7 @@ def run_training(args: argparse.Namespace) -> int:
             return code
         per_process = getattr(args, "agents_per_process", None) or \
             (1 if len(edges) <= ONE_PER_PROCESS_UP_TO else math.ceil(len(edges) / 2))
-        stack.start_agents(edges, per_process)
+        stack.start_agents(edges, per_process, extra=actuator_argv(args))
         print(f"clnet: run {run}: router {endpoint}, physics server, {len(edges)} agent(s) in "
               f"{math.ceil(len(edges) / per_process)} process(es), supervisor", file=sys.stderr, flush=True)
         for line in sup.stdout:  # the supervisor's report, as it comes
