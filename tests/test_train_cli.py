@@ -109,13 +109,37 @@ def test_bad_arguments_exit_2_with_a_clear_message(capsys, argv, needle):
 def test_a_quantisation_stall_is_named_in_the_summary(capsys):
     """alpha so small that every request is under half a 0.079 cm turn: nothing moves, and
     the run says why (the same case with continuous turnbuckles reports no stall)."""
-    code, out, _ = run_cli(capsys, "symmetry", "--seed", "1", "--alpha", "0.005", "--steps", "6",
-                           "--no-alignment", "--json")
-    summary = json.loads(out.strip().splitlines()[-1])
+    code, out, err = run_cli(capsys, "symmetry", "--seed", "1", "--alpha", "0.005", "--steps", "6",
+                             "--no-alignment", "--json")
+    assert len(out.strip().splitlines()) == 1  # --json: stdout is the JSON line alone
+    summary = json.loads(out)
     assert code == 0 and summary["halted"] == "updates-zero"
     assert "quantisation-stall" in {f["kind"] for f in summary["findings"]}
-    assert "finding: quantisation-stall" in out
+    assert "finding: quantisation-stall" in err  # the report for people is on stderr
     code, out, _ = run_cli(capsys, "symmetry", "--seed", "1", "--alpha", "0.005", "--steps", "6",
                            "--no-alignment", "--no-quantize", "--json")
     summary = json.loads(out.strip().splitlines()[-1])
     assert "quantisation-stall" not in {f["kind"] for f in summary["findings"]}
+
+
+def test_the_report_says_what_was_learned_and_where_the_record_is(capsys, tmp_path):
+    out_dir = tmp_path / "sym"
+    code, out, _ = run_cli(capsys, "symmetry", "--seed", "3", "--out", str(out_dir))
+    assert code == 0
+    learned = next(line for line in out.splitlines() if "learned:" in line)
+    steps = [json.loads(line) for line in (out_dir / "steps.jsonl").read_text().splitlines()]
+    L = dict(zip(json.loads((out_dir / "summary.json").read_text())["tunable"], steps[-1]["L"]))
+    assert f"L1 = L2 to {abs(L[0] - L[1]):.2g} cm" in learned and f"L4 = L5 to {abs(L[3] - L[4]):.2g} cm" in learned
+    assert f"record in {out_dir}" in out and "error.png" in out
+    assert steps[1]["L_before"] == steps[0]["L"]  # a row's error belongs to the L before its update
+
+
+def test_the_default_record_goes_under_the_runs_directory(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("CLNET_RUNS_DIR", str(tmp_path / "runs"))
+    code, out, _ = run_cli(capsys, "motion-divider", "--steps", "2")
+    made = list((tmp_path / "runs").iterdir())
+    assert code == 0 and len(made) == 1 and made[0].name.startswith("motion-divider-")
+    assert (made[0] / "summary.json").exists() and f"record in {made[0]}" in out
+    code, out, _ = run_cli(capsys, "motion-divider", "--steps", "2", "--no-record")
+    assert len(list((tmp_path / "runs").iterdir())) == 1 and "record" not in out
+
