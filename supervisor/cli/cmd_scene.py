@@ -1,4 +1,7 @@
-"""`clnet scene list` and `clnet scene export NAME_OR_FILE`: the scenes, as data.
+"""`clnet scene list`, `clnet scene show NAME_OR_FILE` and `clnet scene export NAME_OR_FILE`.
+
+`show` says what a person needs to start components by hand: the size, the tunable edges
+(their ids on the bus, with names and ranges), the task sets and their tasks, the goal.
 
 `export` prints the scene file (format clnet-scene, version 1, docs/SCENES.md) on stdout:
 exactly the network `clnet relax` solves for the same arguments, so
@@ -23,11 +26,15 @@ def add_parser(subparsers) -> None:
     ls.add_argument("--json", action="store_true", help="one JSON object: {name: description}")
     ls.set_defaults(run=run_list)
     ex = sub.add_parser("export", help="print a scene as a scene file (JSON) on stdout")
-    ex.add_argument("scene", help="built-in scene name or scene file")
-    ex.add_argument("--size", type=int, help="size of a generated scene (random: about N edges)")
-    ex.add_argument("--seed", type=int, help="random: network seed; other scenes: initial-L draw")
-    ex.add_argument("--variant", help="initial-L variant (e.g. buckle for nonlinear-39)")
+    sh = sub.add_parser("show", help="the tunable edge ids (as agents use them), tasks and goal of a scene")
+    for q in (ex, sh):
+        q.add_argument("scene", help="built-in scene name or scene file")
+        q.add_argument("--size", type=int, help="size of a generated scene (random: about N edges)")
+        q.add_argument("--seed", type=int, help="random: network seed; other scenes: initial-L draw")
+        q.add_argument("--variant", help="initial-L variant (e.g. buckle for nonlinear-39)")
     ex.set_defaults(run=run_export)
+    sh.add_argument("--json", action="store_true", help="one JSON object instead of lines")
+    sh.set_defaults(run=run_show)
 
 
 def run_list(args: argparse.Namespace) -> int:
@@ -51,6 +58,43 @@ def run_export(args: argparse.Namespace) -> int:
         return 2
     sys.stdout.write(dumps_scene(scene))
     return 0
+
+
+def run_show(args: argparse.Namespace) -> int:
+    try:
+        scene = load(args)
+    except PhysicsError as exc:
+        print(f"clnet scene show: {exc}", file=sys.stderr)
+        return 2
+    info = describe(scene)
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    unit = f" {info['unit']}" if info["unit"] else ""
+    print(f"{info['name']}: {info['nodes']} nodes, {info['edges']} edges, {len(info['tunable'])} tunable")
+    print(f"  tunable edge ids (python -m edge_agent --edge ID): {', '.join(e['id'] for e in info['tunable'])}")
+    for e in info["tunable"][:64]:
+        name = f" ({e['name']})" if e["name"] else ""
+        print(f"    {e['id']}{name}: L {e['L']:.4g}{unit} in [{e['L_min']:.4g}, {e['L_max']:.4g}]")
+    for set_name, tasks in info["task_sets"].items():
+        default = " (default)" if set_name == info["default_task_set"] else ""
+        print(f"  task set {set_name}{default}: {', '.join(tasks)}")
+    if info["goal"]:
+        print(f"  goal: {info['goal']}")
+    return 0
+
+
+def describe(scene) -> dict:
+    """What `scene show` prints, as data."""
+    net = scene.network
+    names = {i: n for n, i in scene.edge_names.items()}
+    units = scene.units if isinstance(scene.units, dict) else {}
+    return {"name": scene.name, "nodes": int(net.n_nodes), "edges": int(net.n_edges), "unit": units.get("length"),
+            "tunable": [{"id": str(int(e)), "name": names.get(int(e)), "L": float(net.L[e]),
+                         "L_min": float(net.L_min[e]), "L_max": float(net.L_max[e])} for e in scene.tunable],
+            "task_sets": {k: [t.name for t in v] for k, v in scene.task_sets.items()},
+            "default_task_set": scene.default_task_set,
+            "goal": (scene.goal or {}).get("description")}
 
 
 def load(args: argparse.Namespace):
