@@ -101,6 +101,7 @@ class AgentBank:
         # actuator: grid index and its ends (quantum > 0), position now
         self._n, self._n_lo, self._n_hi, self._pos = zi(), zi(), zi(), z()
         self._completed = zi()
+        self._revision = zi()   # messages that changed the edge's state (EdgeAgent.revision)
         # temporal memory: the pending free length
         self._has_mem, self._mem_step, self._mem_task, self._mem_s = zb(), zi(), zi(), z()
         # the last handled free and clamped messages and their replies
@@ -135,6 +136,11 @@ class AgentBank:
     @property
     def completed_step(self) -> np.ndarray:
         return self._completed.copy()
+
+    @property
+    def revision(self) -> np.ndarray:
+        """Per edge, what ``EdgeAgent.revision`` counts: the messages that changed its state."""
+        return self._revision.copy()
 
     def position(self, i: int) -> Optional[float]:
         """Edge ``i``'s L as ``EdgeAgent.L`` gives it (None before configure)."""
@@ -215,7 +221,7 @@ class AgentBank:
         for item in batch.items:
             edge = getattr(item, "edge", None)
             if not isinstance(edge, str) or edge not in self._index or self._run != batch.run:
-                replies.append(Refused(run=batch.run, step=batch.step, edge=edge if isinstance(edge, str) else "none",
+                replies.append(Refused(run=batch.run, step=item.step, edge=edge if isinstance(edge, str) else "none",
                                        about=item.KIND, reason=Reason.WRONG_EDGE,
                                        text=f"no agent for edge {edge!r} of run {batch.run!r} in this group"))
             else:
@@ -308,6 +314,7 @@ class AgentBank:
         for k in np.flatnonzero(fine):
             pos[k] = scalar[int(j[k])].position
         self._pos[j] = self._cfg_reply[j] = pos
+        self._revision[j] += 1
         return pos
 
     # ------------------------------------------------------------ free
@@ -328,6 +335,7 @@ class AgentBank:
         j, s_ok = idx[ok], s[ok]
         self._has_mem[j], self._mem_step[j], self._mem_task[j], self._mem_s[j] = True, step, task, s_ok
         self._has_lf[j], self._lf_step[j], self._lf_task[j], self._lf_s[j] = True, step, task, s_ok
+        self._revision[j] += 1
         out[ok] = s_ok
         return FreeResult(out, dict(sorted(refusals.items())))
 
@@ -371,6 +379,7 @@ class AgentBank:
         j = j[keep]
         self._has_lc[j], self._lc_step[j], self._lc_task[j], self._lc_s[j] = True, step, task, s[keep]
         self._lc_L[j], self._lc_req[j], self._lc_done[j], self._lc_sat[j] = L[keep], req[keep], done[keep], sat[keep]
+        self._revision[j] += 1
 
     def _held(self, i: int) -> str:
         if not self._has_mem[i]:

@@ -70,6 +70,7 @@ def assert_states_same(agents: dict[str, EdgeAgent], bank: AgentBank) -> None:
         assert_same(agents[e].snapshot(), bank.snapshot(i), f"edge {e} snapshot")
         assert_same(agents[e].state(), bank.state(i), f"edge {e} state")
         assert_same(agents[e].L, bank.position(i), f"edge {e} L")
+        assert agents[e].revision == int(bank.revision[i]), f"edge {e} revision"
 
 
 # ---------------------------------------------------------------- message sequences
