@@ -29,8 +29,10 @@ its full step is accepted it is doubled (up to 16x) while the energy keeps dropp
 (measured at 1e5 edges, the "random" scene's free state: 20 -> 18 and 16 -> 15 iterations
 on seeds 0 and 2, no change at 1e4).
 
-Near convergence energy differences drown in round-off; there a step is accepted when it
-lowers the gradient norm instead. Stalls and limits end in a failed result, never silently.
+Decrease is judged on the energy change summed without cancellation (solvers/change.py),
+which stays accurate near convergence where E(x') - E(x) of two totals is round-off; should
+even that drown at the gradient's own round-off, a step is accepted when it lowers the
+gradient norm. Stalls and limits end in a failed result, never silently.
 """
 from __future__ import annotations
 
