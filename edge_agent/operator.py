@@ -198,8 +198,8 @@ class Terminal:
     _open: dict[str, "Terminal"] = {}
     _open_lock = threading.Lock()
 
-    def __init__(self, read, write) -> None:
-        self._read, self._write = read, write
+    def __init__(self, read, write, fd: Optional[int] = None) -> None:
+        self._read, self._write, self._fd = read, write, fd
         self._lock = threading.Lock()
 
     @classmethod
@@ -211,22 +211,39 @@ class Terminal:
                 else:
                     path = "/dev/tty" if where == "tty" else where
                     try:
-                        fh = open(path, "r+", buffering=1, encoding="utf-8", errors="replace")
+                        fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
                     except OSError as exc:
-                        raise ActuatorError(f"the operator's terminal {path} cannot be opened ({exc.strerror}); "
-                                            "run the agent in a terminal, or give terminal=stdio or "
-                                            "answers=FILE") from None
-                    cls._open[where] = cls(fh, fh)
+                        raise ActuatorError(f"the operator's terminal {path} cannot be opened "
+                                            f"({exc.strerror or exc}); run the agent in a terminal, or give "
+                                            "terminal=stdio or answers=FILE") from None
+                    cls._open[where] = cls(None, None, fd)
             return cls._open[where]
+
+    @classmethod
+    def forget(cls, where: str) -> None:
+        """Close the terminal of ``where`` (the next ``get`` opens it again)."""
+        with cls._open_lock:
+            term = cls._open.pop(where, None)
+        if term is not None and term._fd is not None:
+            os.close(term._fd)
 
     def __call__(self, prompt: str) -> str:
         with self._lock:
-            self._write.write(prompt)
-            self._write.flush()
-            line = self._read.readline()
-            if not line:
-                raise EOFError
-            return line.rstrip("\r\n")
+            if self._fd is None:
+                self._write.write(prompt)
+                self._write.flush()
+                line = self._read.readline()
+                if not line:
+                    raise EOFError
+                return line.rstrip("\r\n")
+            os.write(self._fd, prompt.encode("utf-8"))
+            raw = b""
+            while not raw.endswith(b"\n"):  # a terminal in its usual (canonical) mode gives whole lines
+                chunk = os.read(self._fd, 1)
+                if not chunk:
+                    raise EOFError
+                raw += chunk
+            return raw.decode("utf-8", errors="replace").rstrip("\r\n")
 
 
 class AnswerFile:

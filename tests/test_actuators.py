@@ -545,3 +545,79 @@ def test_a_plug_in_drives_a_bus_run_and_survives_a_sigkilled_agent(bench_motor, 
     log = _log(bench_motor)
     assert ["2", "restored"] == [x for x in next(r for r in log if r[1] == "restored")[:2]]
     assert sorted({e for e, what, _ in log if what == "built"}) == run.edges
+
+
+@pytest.mark.slow
+def test_clnet_train_over_zenoh_passes_the_actuator_to_every_agent_process(bench_motor, tmp_path, capsys):
+    from supervisor.cli import main
+    from supervisor.pytest_plugin import inproc_summary
+    code = main(["train", "symmetry-sim", "--transport", "zenoh", "--seed", "2", "--steps", "4", "--no-quantize",
+                 "--json", "--out", str(tmp_path / "o"), "--actuator", "bench-motor",
+                 "--actuator-option", f"folder={bench_motor}"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    summary = json.loads(out.strip().splitlines()[-1])
+    ref = inproc_summary("symmetry-sim", seed=2, steps=4, no_quantize=True)
+    assert summary["L_final"] == ref["L_final"]
+    assert sorted({e for e, what, _ in _log(bench_motor) if what == "built"}) == sorted(map(str, ref["tunable"]))
+
+
+@pytest.mark.slow
+def test_batched_agents_of_one_process_all_get_the_plug_in(bench_motor, clnet_run):
+    from supervisor.pytest_plugin import inproc_summary
+    run = clnet_run("symmetry-sim", per_process=5, actuator="bench-motor",
+                    actuator_options={"folder": bench_motor}, seed=3, steps=4, no_quantize=True)
+    result = run.wait()
+    assert result.returncode == 0, run.stack.log("supervisor")
+    assert result.summary["L_final"] == inproc_summary("symmetry-sim", seed=3, steps=4, no_quantize=True)["L_final"]
+    assert sorted({e for e, what, _ in _log(bench_motor) if what == "built"}) == sorted(run.edges)
+    assert len(run.stack.procs) == 3  # physics, supervisor, one agent process for the five edges
+
+
+def test_the_operator_on_a_terminal(tmp_path):
+    """The operator's questions on a real (pseudo-)terminal, a person typing the answers."""
+    import select
+    import tty
+
+    from edge_agent.operator import Terminal
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    seen: list[bytes] = []
+
+    def person():
+        answers = [b"\r\n", b"13.6\r\n"]
+        buf = b""
+        while answers:
+            ready, _, _ = select.select([master], [], [], 5)
+            if not ready:
+                return
+            buf += os.read(master, 4096)
+            if buf.endswith(b": "):
+                seen.append(buf)
+                buf = b""
+                os.write(master, answers.pop(0))
+    thread = threading.Thread(target=person, daemon=True)
+    thread.start()
+    path = os.ttyname(slave)
+    try:
+        choice = ActuatorChoice.resolve("operator", [f"terminal={path}", "unit=cm"])
+        agent = configured(choice, quantum=0.079)
+        (act,) = steps(agent, [(20.0, 20.3)])
+        thread.join(5)
+    finally:
+        Terminal.forget(path)
+        os.close(master)
+        os.close(slave)
+    assert seen[0].startswith(b"edge 3: set L to 13.42 cm")
+    assert seen[1].startswith(b"edge 3: turn +2 half-turns (clockwise), L 13.42 -> 13.578 cm; Enter when done")
+    assert act.L == 13.6 and agent.L == 13.6
+
+
+def test_the_plug_in_modules_keep_the_agents_promise():
+    """Standard library only (pyserial imported lazily, inside the serial driver's port)."""
+    code = ("import sys, json\nimport edge_agent.plugins, edge_agent.operator, edge_agent.serial_driver\n"
+            "from edge_agent.plugins import ActuatorChoice\nActuatorChoice.resolve('simulated', ['noise=0.1'])\n"
+            "print(json.dumps([m for m in ('numpy', 'scipy', 'zenoh', 'serial', 'physics_server', 'supervisor')"
+            " if m in sys.modules]))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == []
