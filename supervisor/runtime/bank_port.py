@@ -16,7 +16,7 @@ machine its per-edge barrier events (it has no bulk call yet).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -30,8 +30,9 @@ from supervisor.runtime.phases import PhaseMachine
 BANK_MIN_EDGES = 1000
 
 
-def use_bank(n_edges: int, min_edges: int = BANK_MIN_EDGES) -> bool:
-    return n_edges >= min_edges
+def use_bank(n_edges: int, min_edges: Optional[int] = None) -> bool:
+    """Whether ``n_edges`` agents are worth a bank (``min_edges`` default: BANK_MIN_EDGES now)."""
+    return n_edges >= (BANK_MIN_EDGES if min_edges is None else min_edges)
 
 
 @dataclass(frozen=True)
