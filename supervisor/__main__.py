@@ -84,6 +84,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
         token = session.liveliness().declare_token(p.supervisor_token(args.run))
         presence = bus.Presence(session, args.run)
         try:
+            bus.check_scene(session, args.run, scene, presence, args.start_timeout)
             presence.wait_roster(ids, args.start_timeout)
             ready_s = time.perf_counter() - started
             first = configs[0]
@@ -97,7 +98,8 @@ def run_supervisor(args: argparse.Namespace) -> int:
             halted = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
             why = "interrupted before the first step" if halted == "interrupted" else str(exc)
             print(f"supervisor: {why}", file=sys.stderr)
-            bus.publish_halt(session, args.run, 0, f"{halted}: {why}")
+            if not isinstance(exc, bus.RosterIncomplete):  # the run never started: the others stay up
+                bus.publish_halt(session, args.run, 0, f"{halted}: {why}")
             if record is not None:
                 record.write_summary({"scene": scene.name, "halted": halted, "halt_message": why})
                 record.close()

@@ -40,6 +40,11 @@ ROSTER_FIFO = 16384
 from supervisor.errors import RemotePhysicsError
 
 
+class RosterIncomplete(TrainingError):
+    """The run could not start: components missing. Those that are up are left running
+    (no Halt): start the missing ones and the supervisor again."""
+
+
 # ------------------------------------------------------------------ presence
 class Presence:
     """Who is up, from liveliness: agents of the run and the physics server."""
@@ -81,16 +86,26 @@ class Presence:
             self.cond.notify_all()
         log.info("physics server %s", "up" if self.physics_up else "gone")
 
-    def wait_roster(self, edges: Sequence[str], timeout: float) -> None:
-        """Until every edge's agent and the physics server are up; else name the missing."""
+    def wait_roster(self, edges: Sequence[str], timeout: float, every_s: float = 5.0) -> None:
+        """Until every edge's agent and the physics server are up, saying every ``every_s``
+        seconds what is still missing; else RosterIncomplete naming the missing."""
         need = set(edges)
+        deadline = time.monotonic() + timeout
         with self.cond:
-            ok = self.cond.wait_for(lambda: need <= self.agents and self.physics_up, timeout=timeout)
-            if not ok:
-                missing = sorted(need - self.agents, key=_edge_order)
-                parts = ([f"agents of edge(s) {', '.join(missing)}"] if missing else []) + \
-                        ([] if self.physics_up else ["the physics server"])
-                raise TrainingError(f"roster incomplete after {timeout:g} s: no {' and no '.join(parts)}")
+            while not (need <= self.agents and self.physics_up):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise RosterIncomplete(f"roster incomplete after {timeout:g} s: {self._missing(need)}")
+                if not self.cond.wait_for(lambda: need <= self.agents and self.physics_up,
+                                          timeout=min(every_s, left)):
+                    log.warning("waiting for %s (%d of %d agents up, %.0f s left)", self._missing(need),
+                                len(need & self.agents), len(need), max(0.0, deadline - time.monotonic()))
+
+    def _missing(self, need: set) -> str:
+        missing = sorted(need - self.agents, key=_edge_order)
+        shown = ", ".join(missing[:20]) + (f", ... ({len(missing)} in all)" if len(missing) > 20 else "")
+        parts = ([f"agents of edge(s) {shown}"] if missing else []) + ([] if self.physics_up else ["the physics server"])
+        return "no " + " and no ".join(parts)
 
     def wait_physics(self, timeout: float) -> bool:
         with self.cond:
@@ -449,6 +464,27 @@ def run_configs_bus(physics: RemotePhysics, transport: BusTransport, scene, conf
     """``inproc.run_configs`` with the bus ports: trials in turn, L kept, steps running on."""
 
     return run_trials(physics, transport, scene, configs, run, on_step, tasks)
+
+
+def check_scene(session: zenoh.Session, run: str, scene, presence: Presence, timeout: float) -> None:
+    """As soon as the physics server is up: does it run this scene? ``RosterIncomplete``
+    saying "scene mismatch" if not (before waiting for agents of edges it does not have)."""
+    if not presence.wait_physics(timeout):
+        return  # wait_roster names the missing server
+    call = p.PhysicsCall(run=run, step=0, op="info", args={})
+    for reply in session.get(p.call_key(run), payload=call.to_wire(), timeout=min(timeout, 30.0)):
+        if reply.ok is None:
+            continue
+        answer = p.decode(reply.ok.payload.to_bytes(), run=run, max_bytes=p.MAX_BULK_BYTES)
+        if not isinstance(answer, p.PhysicsAnswer) or not answer.ok:
+            continue
+        theirs, ours = answer.result.get("fingerprint"), fingerprint(scene)
+        if theirs != ours:
+            raise RosterIncomplete(
+                f"scene mismatch: the physics server of run {run!r} runs {answer.result.get('scene')!r} "
+                f"({answer.result.get('edges')} edges, fingerprint {theirs}), this supervisor {scene.name!r} "
+                f"({scene.network.n_edges} edges, {ours}): give both the same --scene, --size and --seed")
+        return
 
 
 def publish_halt(session: zenoh.Session, run: str, step: int, reason: str) -> None:

@@ -29,8 +29,8 @@ import numpy as np
 
 from edge_agent.actuators import SimulatedTurnbuckle
 from edge_agent.agent import EdgeAgent
-from edge_agent.errors import EdgeAgentError
-from edge_agent.protocol import Actuated, Configure, Configured, FreeAck, Message, expect, length_messages
+from edge_agent.errors import EdgeAgentError, RefusedError
+from edge_agent.protocol import Actuated, Configure, Configured, FreeAck, Message, Reason, expect, length_messages
 from physics_server.errors import PhysicsError
 from physics_server.measure import Physics
 
@@ -310,6 +310,11 @@ class Trainer:
             raise TrainingError(f"{len(messages)} messages sent, {len(replies)} replies")
         try:
             return [expect(r, kind) for r in replies]
+        except RefusedError as exc:
+            hint = (f". The agents hold a later step of run {self.config.run!r}: that run id was used before "
+                    "(their state files are in each agent's --state-dir); start a new --run id, or remove those "
+                    "state files to begin again") if exc.reason == Reason.STALE_STEP else ""
+            raise TrainingError(f"step {self.machine.step}: {exc}{hint}") from exc
         except EdgeAgentError as exc:
             raise TrainingError(f"step {self.machine.step}: {exc}") from exc
 
