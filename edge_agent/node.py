@@ -104,7 +104,7 @@ def load_agent(run: str, edge: str, state: StateFile, actuator: Optional[Actuato
     from the file's (the device is the truth: ``configured``/``state`` carry its L)."""
     snap = state.load()
     if snap is None:
-        return EdgeAgent(run, edge, actuator if actuator is not None else ActuatorChoice())
+        return EdgeAgent(run, edge, actuator if actuator is not None else ActuatorChoice.default())
     if not isinstance(snap, dict):
         raise AgentStateError(f"state file {state.path}: the snapshot is not a map")
     if (snap.get("run"), snap.get("edge")) != (run, edge):

@@ -85,7 +85,7 @@ class ActuatorChoice:
                  plugin: Optional[Callable[..., Actuator]] = None) -> None:
         self.name = str(name)
         self.options = {str(k): str(v) for k, v in (options or {}).items()}
-        self.plugin = plugin if plugin is not None else (simulated if self.name == DEFAULT_NAME else _load(self.name))
+        self.plugin = plugin if plugin is not None else _load(self.name)  # by entry point, built-ins too
         check = getattr(self.plugin, "check_options", None)
         if check is not None:
             try:
@@ -94,19 +94,24 @@ class ActuatorChoice:
                 raise ActuatorError(f"actuator {self.name!r}: {exc}") from None
 
     @classmethod
+    def default(cls) -> "ActuatorChoice":
+        """The plain simulated turnbuckle (no option): what an agent has when nothing is chosen."""
+        return cls(DEFAULT_NAME, plugin=simulated)
+
+    @classmethod
     def resolve(cls, name: Optional[str], options: Optional[Iterable[str] | Mapping[str, str]] = None
                 ) -> "ActuatorChoice":
         """From a command line: ``name`` (None: simulated) and KEY=VALUE pairs (or a dict)."""
         opts = dict(options) if isinstance(options, Mapping) else parse_options(options)
         if name is None and opts:
             raise ActuatorError("--actuator-option needs --actuator NAME")
-        return cls(name or DEFAULT_NAME, opts)
+        return cls(name, opts) if name is not None else cls.default()
 
     @classmethod
     def from_record(cls, record: Optional[Mapping[str, Any]]) -> "ActuatorChoice":
         """From a state file's ``actuator_plugin`` (None: the plain simulated turnbuckle)."""
         if record is None:
-            return cls()
+            return cls.default()
         try:
             return cls(record["name"], dict(record["options"]))
         except (KeyError, TypeError, AttributeError) as exc:

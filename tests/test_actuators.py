@@ -62,6 +62,9 @@ def test_built_ins_are_found_by_entry_point_like_any_plug_in():
     names = {ep.name for ep in entry_points(group="clnet.actuators")}
     assert {"simulated", "operator", "serial"} <= names
     assert {"simulated", "operator", "serial"} <= set(installed())
+    found = {ep.name: ep for ep in entry_points(group="clnet.actuators")}
+    for name in ("simulated", "operator", "serial"):
+        assert ActuatorChoice(name, {"port": "x"} if name == "serial" else {}).plugin is found[name].load()
 
 
 def test_unknown_actuator_names_the_installed_ones():
@@ -90,7 +93,8 @@ def test_choice_round_trips_through_argv_and_the_state_file_record():
     assert choice.argv() == ["--actuator", "simulated", "--actuator-option", "backlash=0.02",
                              "--actuator-option", "seed=4"]
     assert ActuatorChoice.from_record(choice.record()) == choice
-    assert ActuatorChoice().record() is None and ActuatorChoice().argv() == []
+    assert ActuatorChoice.default().record() is None and ActuatorChoice.default().argv() == []
+    assert ActuatorChoice.default() == ActuatorChoice.resolve("simulated") == ActuatorChoice.resolve(None)
     # a restart: the file's choice unless the command line names one; another name is refused
     assert choose_for_restart(None, choice.record(), True, "f") == choice
     other_port = ActuatorChoice.resolve("simulated", ["backlash=0.03"])
