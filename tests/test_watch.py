@@ -225,6 +225,29 @@ def test_the_bus_observer_declares_subscribers_only():
         ("sub", f"clnet/{RUN}/edge/*/reply"), ("sub", f"clnet/{RUN}/group/*/reply"), ("sub", f"clnet/{RUN}/control")])
 
 
+class _Sample:
+    def __init__(self, key: str, payload: bytes = b"", put: bool = True):
+        import zenoh
+        self.key_expr, self.kind = key, zenoh.SampleKind.PUT if put else zenoh.SampleKind.DELETE
+        self.payload = type("Payload", (), {"to_bytes": lambda _self: payload})()
+
+
+def test_the_bus_observer_drops_hostile_ids_and_misaddressed_replies():
+    from supervisor.watch.bus import BusObserver
+    model = WatchModel(RUN, None, sources=["bus"])
+    obs = BusObserver(_Recorder(), RUN, model)
+    obs._on_agent(_Sample(f"clnet/{RUN}/agents/<img src=x>"))
+    obs._on_agent(_Sample(f"clnet/{RUN}/agents/2"))
+    obs._on_reply(_Sample(f"clnet/{RUN}/edge/1/reply", _actuated("2", 1, 0.8).to_wire()))  # edge 2's, on edge 1's key
+    obs._on_reply(_Sample(f"clnet/{RUN}/edge/2/reply", _actuated("2", 1, 0.8).to_wire()))
+    obs._on_control(_Sample(f"clnet/{RUN}/control", p.Halt(run=RUN, step=1, reason=HOSTILE).to_wire()))
+    view = model.view()
+    assert [(a["edge"], a["status"], a["replies"]) for a in view["agents"]] == [("2", "replied", 1)]
+    assert view["dropped"]["count"] == 2 and view["halt"]["reason"] == HOSTILE and view["finished"]
+    obs._on_agent(_Sample(f"clnet/{RUN}/agents/2", put=False))
+    assert _status(model.view()) == {"2": "missing"}
+
+
 # ---------------------------------------------------------------- the HTTP server
 def test_server_serves_the_page_with_a_nonce_and_refuses_a_foreign_host():
     from supervisor.watch.http import WatchServer
