@@ -48,6 +48,8 @@ def samples() -> list[p.Message]:
         p.PhysicsAnswer(run=RUN, step=3, op="info", ok=True, code="", error="",
                         result={"scene": "s", "tunable": [1, 2], "accuracy": {"met": True}}),
         p.Roster(run=RUN, step=0, edges=("e07", "e08")),
+        p.Claim(run=RUN, step=0, claimant="zid-1"),
+        p.Claimed(run=RUN, step=0, claimant="zid-1", edge="e07", code="", error=""),
         p.Batch(run=RUN, step=3, items=(free, p.FreeLength(run=RUN, step=3, task="task1", edge="e08", s=2.0))),
     ]
 
