@@ -7,6 +7,11 @@ process is stopped at the end, on error and on Ctrl-C (each child leads its own 
 group, which is signalled by its pid: SIGTERM, then SIGKILL after a grace period).
 
 ``Stack`` is the reusable part (tests, the pytest plugin and the benchmark use it).
+
+Secured by default: ``run_training`` gives the run its own users and random passwords and
+the router an ``access_control`` block, default deny, with one role per component
+(``Stack.secure``; supervisor/security/policy.py, docs/SECURITY.md). The files are in the
+run's work directory (mode 0600, the directory 0700).
 """
 from __future__ import annotations
 
@@ -51,6 +56,42 @@ class Stack:
         self.endpoint: Optional[str] = None
         self.procs: dict[str, subprocess.Popen] = {}
         self._files: list[IO] = []
+        self.policy = None  # a security.policy.RunPolicy once ``secure`` was called
+        self.security_dir = self.work_dir / "security"
+        self._client_configs: dict[str, str] = {}
+
+    # --- security ---------------------------------------------------------------------------
+    def secure(self, edges: Sequence[str] = (), groups: Sequence[Sequence[str]] = (), pool: bool = False):
+        """Per-run users and roles (supervisor/security/policy.py): from now on the router is
+        started with its access control and every component with its own user. Edges can be
+        added later (``add_agents``), but before the router starts."""
+        from supervisor.security.policy import make_policy
+        self.policy = make_policy(self.run, edges, groups, pool=pool)
+        return self.policy
+
+    def add_agents(self, edges: Sequence[str], per_process: int = 1, pool: bool = False) -> None:
+        """Agent roles for ``edges`` hosted ``per_process`` to a process (the groups
+        ``start_agents`` makes of them), before the router starts."""
+        if self.policy is None:
+            raise LaunchError("call secure() first")
+        if "router" in self.procs:
+            raise LaunchError("agent roles must be added before the router starts (its access control is fixed)")
+        self.policy.add_agents(edges, agent_groups(edges, per_process), pool=pool)
+
+    def role_config(self, role: str) -> str:
+        """The client configuration file of ``role`` (written once the endpoint is known)."""
+        from supervisor.security.files import private_dir, write_client
+        if role not in self._client_configs:
+            if self.endpoint is None:
+                raise LaunchError("start the router first (or give a config file)")
+            private_dir(self.security_dir)
+            self._client_configs[role] = str(write_client(self.security_dir, self.policy, role, [self.endpoint]))
+        return self._client_configs[role]
+
+    def _router_config(self, listen: str) -> str:
+        from supervisor.security.files import private_dir, write_router
+        private_dir(self.security_dir)
+        return str(write_router(self.security_dir, self.policy, [listen]))
 
     # --- starting ---------------------------------------------------------------------------
     def _spawn(self, name: str, argv: Sequence[str], stdout=None, show: bool = False,
@@ -67,15 +108,19 @@ class Stack:
             self.procs[name] = proc
         return proc
 
-    def connect_args(self, config: Optional[str] = None) -> list[str]:
+    def connect_args(self, config: Optional[str] = None, role: Optional[str] = None) -> list[str]:
         if config:
             return ["--config", config]
+        if self.policy is not None and role is not None:
+            return ["--config", self.role_config(role)]
         if self.endpoint is None:
             raise LaunchError("start the router first (or give a config file)")
         return ["--connect", self.endpoint]
 
     def start_router(self, config: Optional[str] = None) -> str:
         """The router on 127.0.0.1, port 0 (or the config's endpoints); returns its endpoint."""
+        if config is None and self.policy is not None:
+            config = self._router_config("tcp/127.0.0.1:0")
         argv = ["-m", "supervisor.runtime.router"] + (["--config", config] if config else ["--listen", "tcp/127.0.0.1:0"])
         proc = self._spawn("router", argv, stdout=subprocess.PIPE)
         line = proc.stdout.readline().decode(errors="replace").strip()  # blocks until ready or dead
@@ -89,23 +134,25 @@ class Stack:
         """The router on 127.0.0.1:``port`` without waiting for it: the other components,
         started at once, keep trying to connect until it is up (no start-up in series)."""
         self.endpoint = f"tcp/127.0.0.1:{int(port)}"
-        self._spawn("router", ["-m", "supervisor.runtime.router", "--listen", self.endpoint])
+        where = ["--config", self._router_config(self.endpoint)] if self.policy is not None else \
+            ["--listen", self.endpoint]
+        self._spawn("router", ["-m", "supervisor.runtime.router", *where])
         return self.endpoint
+
+    def set_endpoint(self, endpoint: str) -> None:
+        """Where the router will listen (components may start before it: they keep trying)."""
+        self.endpoint = endpoint
 
     def start_physics(self, scene: str, size: Optional[int] = None, seed: Optional[int] = None,
                       config: Optional[str] = None, extra: Sequence[str] = ()) -> subprocess.Popen:
         argv = ["-m", "physics_server", "--scene", scene, "--run", self.run, "--log-level", self.log_level]
         argv += (["--size", str(size)] if size is not None else []) + (["--seed", str(seed)] if seed is not None else [])
-        return self._spawn("physics", argv + self.connect_args(config) + list(extra))
+        return self._spawn("physics", argv + self.connect_args(config, "physics") + list(extra))
 
     def start_agents(self, edges: Sequence[str], per_process: int = 1, config: Optional[str] = None,
                      extra: Sequence[str] = ()) -> list[subprocess.Popen]:
         """Agents of ``edges``: ``per_process`` independent agents per OS process."""
-        out = []
-        for k in range(0, len(edges), max(1, per_process)):
-            group = list(edges[k:k + max(1, per_process)])
-            out.append(self.start_agent(group, config=config, extra=extra))
-        return out
+        return [self.start_agent(group, config=config, extra=extra) for group in chunks(edges, per_process)]
 
     def start_agent(self, edges: Sequence[str], config: Optional[str] = None,
                     extra: Sequence[str] = (), name: Optional[str] = None,
@@ -114,7 +161,8 @@ class Stack:
         which = ["--edge", edges[0]] if len(edges) == 1 else ["--edges", ",".join(edges)]
         argv = ["-m", "edge_agent", *which, "--run", self.run, "--state-dir", str(self.state_dir),
                 "--log-level", self.log_level]
-        return self._spawn(name or agent_name(edges), argv + self.connect_args(config) + list(extra),
+        role = self.policy.agent_role(edges).user if self.policy is not None and config is None else None
+        return self._spawn(name or agent_name(edges), argv + self.connect_args(config, role) + list(extra),
                            wrapper=wrapper)
 
     def start_agent_mode(self, mode: str, name: str = "agents", config: Optional[str] = None,
@@ -124,13 +172,18 @@ class Stack:
             raise LaunchError(f"agent mode must be --all-of-run or --any-free-edge, got {mode!r}")
         argv = ["-m", "edge_agent", mode, "--run", self.run, "--state-dir", str(self.state_dir),
                 "--log-level", self.log_level]
-        return self._spawn(name, argv + self.connect_args(config) + list(extra))
+        role = None
+        if self.policy is not None and config is None:
+            from supervisor.security.policy import AGENTS
+            role = self.policy.role(AGENTS).user  # secure(..., pool=True)
+        return self._spawn(name, argv + self.connect_args(config, role) + list(extra))
 
     def start_supervisor(self, train_argv: Sequence[str], config: Optional[str] = None,
                          extra: Sequence[str] = (), stdout=None, show: bool = False) -> subprocess.Popen:
         """``show``: its stderr (progress, errors) is this process's stderr."""
         argv = ["-m", "supervisor", *train_argv, "--run", self.run, "--log-level", self.log_level]
-        return self._spawn("supervisor", argv + self.connect_args(config) + list(extra), stdout=stdout, show=show)
+        return self._spawn("supervisor", argv + self.connect_args(config, "supervisor") + list(extra), stdout=stdout,
+                           show=show)
 
     # --- stopping ----------------------------------------------------------------------------
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
@@ -198,6 +251,17 @@ def _interrupts_deferred() -> Iterator[None]:
                 raise KeyboardInterrupt
 
 
+def chunks(edges: Sequence[str], per_process: int) -> list[list[str]]:
+    """The edges of each agent process, ``per_process`` to a process, in order."""
+    step = max(1, int(per_process))
+    return [list(edges[k:k + step]) for k in range(0, len(edges), step)]
+
+
+def agent_groups(edges: Sequence[str], per_process: int) -> list[list[str]]:
+    """The processes of ``chunks`` that host two or more agents (a group, with batches)."""
+    return [c for c in chunks(edges, per_process) if len(c) > 1]
+
+
 def agent_name(edges: Sequence[str]) -> str:
     return f"agent-{edges[0]}" if len(edges) == 1 else f"agents-{edges[0]}-{edges[-1]}"
 
@@ -234,7 +298,7 @@ def train_argv(args: argparse.Namespace) -> list[str]:
         value = getattr(args, name, None)
         if value is not None:
             argv += [f"--{name.replace('_', '-')}", str(value)]
-    for flag in ("no_quantize", "trials", "no_alignment", "json", "force"):
+    for flag in ("no_quantize", "trials", "no_alignment", "json", "force", "quiet"):
         if getattr(args, flag, False):
             argv.append(f"--{flag.replace('_', '-')}")
     return argv
@@ -263,12 +327,14 @@ def run_training(args: argparse.Namespace) -> int:
     follow. A scene that cannot be read stops everything and exits 2.
     """
     run = f"train-{os.getpid()}-{int(time.time()) % 100000}"
-    stack = Stack(run)
+    work_dir = getattr(args, "work_dir", None)
+    stack = Stack(run, work_dir)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     started = time.perf_counter()
     code = 1
     try:
-        endpoint = stack.start_router_at(free_port())
+        stack.secure()  # the supervisor's and the physics server's roles need no edge list
+        stack.set_endpoint(f"tcp/127.0.0.1:{free_port()}")
         stack.start_physics(args.scene, getattr(args, "size", None), getattr(args, "seed", None))
         sup = stack.start_supervisor(train_argv(args), stdout=subprocess.PIPE, show=True)
         try:
@@ -279,9 +345,13 @@ def run_training(args: argparse.Namespace) -> int:
             return code
         per_process = getattr(args, "agents_per_process", None) or \
             (1 if len(edges) <= ONE_PER_PROCESS_UP_TO else math.ceil(len(edges) / 2))
+        stack.add_agents(edges, per_process)  # the agents' roles complete the router's access control
+        endpoint = stack.start_router_at(int(stack.endpoint.rsplit(":", 1)[1]))
         stack.start_agents(edges, per_process, extra=actuator_argv(args))
+        observer = stack.role_config("observer")  # for `clnet watch RUN --config FILE`
         print(f"clnet: run {run}: router {endpoint}, physics server, {len(edges)} agent(s) in "
-              f"{math.ceil(len(edges) / per_process)} process(es), supervisor", file=sys.stderr, flush=True)
+              f"{math.ceil(len(edges) / per_process)} process(es), supervisor; access control on "
+              f"({len(stack.policy.roles)} users; observer: {observer})", file=sys.stderr, flush=True)
         for line in sup.stdout:  # the supervisor's report, as it comes
             sys.stdout.write(line.decode(errors="replace"))
         code = sup.wait()
@@ -298,7 +368,7 @@ def run_training(args: argparse.Namespace) -> int:
     finally:
         stack.close()
         signal.signal(signal.SIGTERM, previous)
-        if code in (0, 2, 130):
+        if code in (0, 2, 130) and work_dir is None:
             shutil.rmtree(stack.work_dir, ignore_errors=True)
     return code
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -36,9 +37,23 @@ def locators(session: zenoh.Session) -> list[str]:
     return []
 
 
+def _log_to_stderr():
+    """Zenoh's own log, if RUST_LOG asks for it (e.g.
+    ``RUST_LOG=zenoh::net::routing::interceptor::access_control=trace`` names every message
+    the access control refuses), goes to stderr; stdout keeps only the ready line."""
+    if not os.environ.get("RUST_LOG"):
+        return sys.stdout
+    sys.stdout.flush()
+    ready = os.fdopen(os.dup(1), "w")
+    os.dup2(2, 1)  # Zenoh's log writes to fd 1
+    zenoh.try_init_log_from_env()
+    return ready
+
+
 def main(conf: zenoh.Config, stop: threading.Event) -> int:
+    ready = _log_to_stderr()
     with open_router(conf) as session:
-        print(f"{READY_PREFIX} {' '.join(locators(session))}", flush=True)
+        print(f"{READY_PREFIX} {' '.join(locators(session))}", file=ready, flush=True)
         stop.wait()
     return 0
 

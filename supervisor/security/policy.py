@@ -1,0 +1,381 @@
+"""Per-run roles on the Zenoh router: users, passwords and the ``access_control`` block.
+
+Pure (no zenoh import, no I/O but ``secrets``): from a run id and the run's tunable edge
+ids (and, optionally, the groups of edges that share one agent process) it builds
+
+- the users and their random passwords (``secrets``), one user per component role;
+- the router's configuration: user/password authentication (a dictionary of those users)
+  and an ``access_control`` block, **default deny**, that gives each user exactly the
+  messages its component sends (ingress) and is sent (egress) on the run's keys;
+- one client configuration per component (its own user and password).
+
+The roles (PROTOCOL.md sections 3, 9, 13; ``R`` is ``clnet/<run>``):
+
+- ``supervisor``: puts ``R/control`` (halt) and every edge's ``configure`` (and re-sends
+  ``free``/``clamped`` to a silent edge: supervisor/runtime/bus.py does that); queries
+  ``R/physics/relax`` and ``R/physics/call``; subscribes to every edge's ``reply`` and every
+  group's; its token ``R/alive/supervisor``; watches ``R/agents/*`` and ``R/alive/physics``.
+- ``physics``: puts every edge's ``free``/``clamped`` and a group's ``batch``; serves
+  ``R/physics/*`` (relax, call, roster; declares the queryable, replies); queries
+  ``R/edge/*/state``; subscribes to the replies and to ``R/control``; token
+  ``R/alive/physics``; watches ``R/members/*/*``.
+- ``agent-<edge>``: subscribes to and serves its own edge's ``configure``/``free``/
+  ``clamped`` (and answers the physics server's ``R/edge/*/state`` query, on its own key);
+  puts its own ``reply``/``state``; subscribes to ``R/control``; token ``R/agents/<edge>``
+  (and asks whether that token is already up).
+- ``group-<g>``: the agents of the edges of group ``g`` in one process (its Zenoh id is
+  ``g``, fixed in its configuration): every member's agent role plus ``R/group/<g>/batch``
+  (subscribe, serve, reply), ``R/group/<g>/reply`` (put) and ``R/members/<g>/<edge>``.
+- ``agents`` (only if asked for): one credential for processes that pick their edges at
+  run time (``--all-of-run``, ``--any-free-edge``): any edge's agent role, any group, and the
+  roster (``R/physics/roster``, ``R/alive/physics``). Weaker: it may act as any agent.
+- ``observer``: subscribes (and liveliness-subscribes) to ``R/**``; nothing else.
+
+``Grant``s are what the tests check; ``router_config`` turns them into Zenoh's rules.
+"""
+from __future__ import annotations
+
+import re
+import secrets
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Mapping, Optional, Sequence
+
+# Zenoh's ACL message names (zenoh 1.x ``access_control.rules[].messages``)
+PUT = "put"
+DELETE = "delete"
+SUB = "declare_subscriber"
+QUERY = "query"
+QUERYABLE = "declare_queryable"
+REPLY = "reply"
+TOKEN = "liveliness_token"
+LIVE_SUB = "declare_liveliness_subscriber"
+LIVE_QUERY = "liveliness_query"
+MESSAGES = (PUT, DELETE, SUB, QUERY, QUERYABLE, REPLY, TOKEN, LIVE_SUB, LIVE_QUERY)
+INGRESS, EGRESS = "ingress", "egress"  # ingress: the component sends it; egress: the router sends it to the component
+
+ROOT = "clnet"
+_ID_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")  # edge_agent.protocol.check_id's grammar (kept in step by a test)
+_ZID_RE = re.compile(r"[1-9a-f][0-9a-f]{0,31}")  # a Zenoh id as its configuration and session.zid() spell it
+
+# what edge_agent.zenoh_config gives a component without a file: it may start before its
+# router and keeps trying (tests check that the values agree)
+CONNECT_TIMEOUT_MS = 15000
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
+
+SUPERVISOR, PHYSICS, OBSERVER, ROUTER, AGENTS = "supervisor", "physics", "observer", "router", "agents"
+
+
+class PolicyError(ValueError):
+    """A run, edge or group id the policy cannot use; the message names it."""
+
+
+def _check(value: str, what: str) -> str:
+    if type(value) is not str or not _ID_RE.fullmatch(value):
+        raise PolicyError(f"{what} {value!r} is not 1-64 characters from A-Z a-z 0-9 _ . -")
+    return value
+
+
+@dataclass(frozen=True)
+class Grant:
+    """Permission for ``messages`` in ``flows`` on key expressions ``keys`` (allow)."""
+
+    messages: tuple[str, ...]
+    flows: tuple[str, ...]
+    keys: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Role:
+    """One user: its name, password and grants; ``zid``: the Zenoh id its process must use
+    (a group's batch keys are named by it); ``edges``: the edges it serves (agents)."""
+
+    user: str
+    password: str
+    grants: tuple[Grant, ...]
+    kind: str
+    edges: tuple[str, ...] = ()
+    zid: Optional[str] = None
+
+
+def agent_user(edge: str) -> str:
+    return f"agent-{edge}"
+
+
+def group_user(group: str) -> str:
+    return f"group-{group}"
+
+
+def new_group_id() -> str:
+    """A random Zenoh id (16 bytes, lowercase hex, no leading zero) for a group's process."""
+    while True:
+        zid = secrets.token_hex(16)
+        if zid[0] != "0":
+            return zid
+
+
+# ------------------------------------------------------------------ the grants of each role
+def _g(messages, flows, keys) -> Grant:
+    return Grant(tuple(messages), tuple(flows), tuple(keys))
+
+
+def supervisor_grants(run: str, resends: bool = True) -> list[Grant]:
+    """Every edge's keys by wildcard: the supervisor's and the physics server's roles do not
+    depend on the edges (so they can start before the roster is known)."""
+    R = f"{ROOT}/{run}"
+    sends = ["configure"] + (["free", "clamped"] if resends else [])
+    put_keys = [f"{R}/control"] + [f"{R}/edge/*/{ch}" for ch in sends]
+    reply_keys = [f"{R}/edge/*/reply", f"{R}/group/*/reply"]
+    physics = [f"{R}/physics/relax", f"{R}/physics/call"]
+    watched = [f"{R}/agents/*", f"{R}/alive/physics"]
+    return [
+        _g([PUT], [INGRESS], put_keys),
+        _g([SUB], [EGRESS], put_keys),  # who listens (publisher matching)
+        _g([QUERY], [INGRESS], physics),
+        _g([REPLY], [EGRESS], physics),
+        _g([QUERYABLE], [EGRESS], [f"{R}/physics/*"]),
+        _g([SUB], [INGRESS], reply_keys),
+        _g([PUT], [EGRESS], reply_keys),
+        _g([TOKEN], [INGRESS], [f"{R}/alive/supervisor"]),
+        _g([LIVE_SUB], [INGRESS], watched),
+        _g([TOKEN], [EGRESS], watched),
+    ]
+
+
+def physics_grants(run: str) -> list[Grant]:
+    R = f"{ROOT}/{run}"
+    lengths = [f"{R}/edge/*/free", f"{R}/edge/*/clamped", f"{R}/group/*/batch"]
+    served = [f"{R}/physics/relax", f"{R}/physics/call", f"{R}/physics/roster"]
+    heard = [f"{R}/edge/*/reply", f"{R}/group/*/reply", f"{R}/control"]
+    watched = [f"{R}/members/*/*", f"{R}/alive/supervisor"]
+    return [
+        _g([PUT], [INGRESS], lengths),
+        _g([SUB], [EGRESS], lengths),
+        _g([QUERYABLE], [INGRESS], [f"{R}/physics/*"]),
+        _g([QUERY], [EGRESS], served),
+        _g([REPLY], [INGRESS], served),
+        _g([QUERY], [INGRESS], [f"{R}/edge/*/state"]),
+        _g([REPLY], [EGRESS], [f"{R}/edge/*/state"]),
+        _g([QUERYABLE], [EGRESS], [f"{R}/edge/*/*"]),
+        _g([SUB], [INGRESS], heard),
+        _g([PUT], [EGRESS], heard),
+        _g([TOKEN], [INGRESS], [f"{R}/alive/physics"]),
+        _g([LIVE_SUB], [INGRESS], watched),
+        _g([TOKEN], [EGRESS], watched),
+    ]
+
+
+def agent_grants(run: str, edge: str) -> list[Grant]:
+    """One edge's agent: its own keys only (``edge`` may be ``*`` for the ``agents`` role)."""
+    R = f"{ROOT}/{run}"
+    E = f"{R}/edge/{edge}"
+    requests = [f"{E}/configure", f"{E}/free", f"{E}/clamped"]
+    published = [f"{E}/reply", f"{E}/state"]
+    return [
+        _g([SUB], [INGRESS], requests + [f"{R}/control"]),
+        _g([PUT], [EGRESS], requests + [f"{R}/control"]),
+        _g([QUERYABLE], [INGRESS], [f"{E}/*"]),
+        _g([QUERY], [EGRESS], [f"{E}/*", f"{R}/edge/*/state"]),  # the physics server asks every agent's state at once
+        _g([REPLY], [INGRESS], [f"{E}/*"]),
+        _g([PUT], [INGRESS], published),
+        _g([SUB], [EGRESS], published),  # who listens to its state (matching listener)
+        _g([TOKEN], [INGRESS, EGRESS], [f"{R}/agents/{edge}"]),
+        _g([LIVE_QUERY], [INGRESS], [f"{R}/agents/*"]),  # is my edge held already?
+        _g([LIVE_SUB], [INGRESS], [f"{R}/alive/supervisor"]),  # edge_agent.liveness
+        _g([TOKEN], [EGRESS], [f"{R}/alive/supervisor"]),
+    ]
+
+
+def group_grants(run: str, group: str, edges: Sequence[str]) -> list[Grant]:
+    R = f"{ROOT}/{run}"
+    out = [g for e in edges for g in agent_grants(run, e)]
+    batch = f"{R}/group/{group}/batch"
+    out += [
+        _g([SUB, QUERYABLE], [INGRESS], [batch]),
+        _g([PUT, QUERY], [EGRESS], [batch]),
+        _g([REPLY], [INGRESS], [batch]),
+        _g([PUT], [INGRESS], [f"{R}/group/{group}/reply"]),
+        _g([SUB], [EGRESS], [f"{R}/group/{group}/reply"]),
+        _g([TOKEN], [INGRESS, EGRESS], [f"{R}/members/{group}/{e}" for e in edges]),
+    ]
+    return out
+
+
+def agents_pool_grants(run: str, edges: Sequence[str]) -> list[Grant]:
+    """Processes that choose their edges at run time: every edge's agent role, any group, the roster."""
+    R = f"{ROOT}/{run}"
+    out = group_grants(run, "*", edges)
+    out += [
+        _g([QUERY], [INGRESS], [f"{R}/physics/roster"]),
+        _g([REPLY], [EGRESS], [f"{R}/physics/roster"]),
+        _g([QUERYABLE], [EGRESS], [f"{R}/physics/*"]),
+        _g([LIVE_SUB], [INGRESS], [f"{R}/alive/physics"]),
+        _g([TOKEN], [EGRESS], [f"{R}/alive/physics", f"{R}/agents/*"]),
+    ]
+    return out
+
+
+def observer_grants(run: str) -> list[Grant]:
+    everything = [f"{ROOT}/{run}/**"]
+    return [
+        _g([SUB, LIVE_SUB], [INGRESS], everything),
+        _g([PUT, TOKEN], [EGRESS], everything),
+    ]
+
+
+# ------------------------------------------------------------------ the policy of a run
+@dataclass
+class RunPolicy:
+    """Users, passwords and grants of one run (see the module docstring)."""
+
+    run: str
+    edges: tuple[str, ...]
+    roles: dict[str, Role] = field(default_factory=dict)
+    router_user: str = ROUTER
+    router_password: str = ""
+    token: Callable[[], str] = field(default=lambda: secrets.token_urlsafe(24), repr=False)
+
+    def add(self, name: str, grants, kind: str, members=(), zid=None) -> Role:
+        if name in self.roles:
+            raise PolicyError(f"run {self.run!r} has role {name!r} already")
+        role = self.roles[name] = Role(name, self.token(), tuple(grants), kind, tuple(members), zid)
+        return role
+
+    def add_agents(self, edges: Sequence[str], groups: Sequence[Sequence[str]] = (), *, pool: bool = False,
+                   group_ids: Optional[Sequence[str]] = None) -> list[Role]:
+        """One agent role per edge, one per group (``groups``: edge lists hosted by one process
+        each; ids ``group_ids`` or random Zenoh ids), and ``agents`` if ``pool``."""
+        edges = tuple(_check(str(e), "edge") for e in edges)
+        if len(set(edges)) != len(edges) or set(edges) & set(self.edges):
+            raise PolicyError(f"repeated edge ids in {list(self.edges) + list(edges)}")
+        self.edges += edges
+        known = set(self.edges)
+        ids = list(group_ids) if group_ids is not None else [new_group_id() for _ in groups]
+        if len(ids) != len(groups):
+            raise PolicyError(f"{len(groups)} group(s) but {len(ids)} group id(s)")
+        out = [self.add(agent_user(e), agent_grants(self.run, e), "agent", (e,)) for e in edges]
+        for members, gid in zip(groups, ids):
+            members = tuple(str(e) for e in members)
+            if not _ZID_RE.fullmatch(gid):
+                raise PolicyError(f"group id {gid!r} is not a Zenoh id (1-32 lowercase hex digits, no leading zero)")
+            unknown = sorted(set(members) - known)
+            if unknown or len(members) < 2:
+                raise PolicyError(f"group {gid}: " + ("unknown edge(s) " + ", ".join(unknown) if unknown
+                                                      else "fewer than 2 edges"))
+            out.append(self.add(group_user(gid), group_grants(self.run, gid, members), "group", members, gid))
+        if pool:
+            out.append(self.add(AGENTS, agents_pool_grants(self.run, self.edges), AGENTS, self.edges))
+        return out
+
+    def role(self, name: str) -> Role:
+        try:
+            return self.roles[name]
+        except KeyError:
+            raise PolicyError(f"run {self.run!r} has no role {name!r} (roles: {', '.join(self.roles)})") from None
+
+    def agent_role(self, edges: Sequence[str]) -> Role:
+        """The role of an agent process serving exactly ``edges`` (one edge, or a group)."""
+        edges = tuple(edges)
+        if len(edges) == 1 and agent_user(edges[0]) in self.roles:
+            return self.roles[agent_user(edges[0])]
+        for role in self.roles.values():
+            if role.kind == "group" and role.edges == edges:
+                return role
+        raise PolicyError(f"run {self.run!r} has no agent role for edge(s) {', '.join(edges)}")
+
+    def dictionary(self) -> str:
+        """The router's users file: ``user:password`` per line."""
+        return "".join(f"{r.user}:{r.password}\n" for r in self.roles.values())
+
+    def access_control(self) -> dict:
+        """Zenoh's ``access_control`` block: default deny, one subject per user."""
+        rules, subjects, policies = [], [], []
+        for name, role in self.roles.items():
+            subjects.append({"id": name, "usernames": [role.user]})
+            ids = []
+            for k, grant in enumerate(_merged(role.grants)):
+                rule_id = f"{name}-{k}"
+                rules.append({"id": rule_id, "messages": list(grant.messages), "flows": list(grant.flows),
+                              "permission": "allow", "key_exprs": list(grant.keys)})
+                ids.append(rule_id)
+            policies.append({"id": name, "rules": ids, "subjects": [name]})
+        return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+                "policies": policies}
+
+    def router_config(self, listen: Sequence[str], dictionary_file: str, tls: Optional[Mapping] = None) -> dict:
+        """The router's configuration (a dict; JSON is json5)."""
+        conf = {
+            "mode": "router",
+            "listen": {"endpoints": list(listen)},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"auth": {"usrpwd": {"user": self.router_user, "password": self.router_password,
+                                              "dictionary_file": dictionary_file}}},
+            "access_control": self.access_control(),
+        }
+        if tls:
+            conf["transport"]["link"] = {"tls": dict(tls)}
+        return conf
+
+    def client_config(self, name: str, connect: Sequence[str], tls: Optional[Mapping] = None) -> dict:
+        """The client configuration of role ``name`` (its own user, password and Zenoh id)."""
+        role = self.role(name)
+        conf: dict = {
+            "mode": "client",
+            "connect": {"endpoints": list(connect), "timeout_ms": CONNECT_TIMEOUT_MS, "retry": dict(CONNECT_RETRY)},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"auth": {"usrpwd": {"user": role.user, "password": role.password}}},
+        }
+        if role.zid is not None:
+            conf["id"] = role.zid
+        if tls:
+            conf["transport"]["link"] = {"tls": dict(tls)}
+        return conf
+
+
+def _merged(grants: Iterable[Grant]) -> list[Grant]:
+    """Grants with the same messages and flows merged into one rule (fewer, larger rules)."""
+    keys: dict[tuple, list[str]] = {}
+    for g in grants:
+        bucket = keys.setdefault((g.messages, g.flows), [])
+        bucket.extend(k for k in g.keys if k not in bucket)
+    return [Grant(m, f, tuple(k)) for (m, f), k in keys.items()]
+
+
+def make_policy(run: str, edges: Sequence[str] = (), groups: Sequence[Sequence[str]] = (), *,
+                pool: bool = False, supervisor_resends: bool = True,
+                group_ids: Optional[Sequence[str]] = None, token=None) -> RunPolicy:
+    """The run's roles: supervisor, physics, observer, then ``add_agents(edges, groups, ...)``.
+    ``token``: the password maker (default ``secrets.token_urlsafe``)."""
+    _check(run, "run")
+    policy = RunPolicy(run, (), token=token or (lambda: secrets.token_urlsafe(24)))
+    policy.router_password = policy.token()
+    policy.add(SUPERVISOR, supervisor_grants(run, supervisor_resends), SUPERVISOR)
+    policy.add(PHYSICS, physics_grants(run), PHYSICS)
+    policy.add(OBSERVER, observer_grants(run), OBSERVER)
+    if edges or groups or pool:
+        policy.add_agents(edges, groups, pool=pool, group_ids=group_ids)
+    return policy
+
+
+def allowed(grants: Iterable[Grant], message: str, flow: str, key: str) -> bool:
+    """Whether ``grants`` allow ``message`` in ``flow`` on key expression ``key``: as Zenoh
+    decides it, some granted key expression must include ``key`` (``*`` one chunk, ``**``
+    any number). For the tests and for reading a policy; the router is the authority."""
+    return any(message in g.messages and flow in g.flows and any(_includes(k, key) for k in g.keys)
+               for g in grants)
+
+
+def _includes(pattern: str, key: str) -> bool:
+    """Does key expression ``pattern`` include every key of key expression ``key``?"""
+    return _inc(pattern.split("/"), key.split("/"))
+
+
+def _inc(p: list[str], k: list[str]) -> bool:
+    if not p:
+        return not k
+    if p[0] == "**":
+        return any(_inc(p[1:], k[i:]) for i in range(len(k) + 1))
+    if not k or k[0] == "**":
+        return False
+    if p[0] == "*" or p[0] == k[0]:
+        return (p[0] == "*" or k[0] != "*") and _inc(p[1:], k[1:])
+    return False

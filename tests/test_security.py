@@ -1,0 +1,585 @@
+"""Roles enforced by Zenoh's own authentication and access control (docs/SECURITY.md).
+
+- The policy (supervisor/security/policy.py, pure): every role's allowed and denied keys.
+- The same rules on a real router (127.0.0.1): what each role's session may put, declare,
+  query and receive, seen by a witness session, matches the policy's ``allowed``.
+- The default launcher (``clnet train --transport zenoh``) under attack by a session
+  without credentials and one with the observer's: a forged Halt, a forged ``refused`` on
+  a reply key, a re-sent ``free`` with s + 0.05. The run completes (exit 0) with the
+  in-process L to 1e-12, nobody on the bus sees the forgeries, and the router's own log
+  names each refused put.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import stat
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from edge_agent import protocol as p
+from supervisor.security import policy as pol
+from supervisor.security.policy import EGRESS, INGRESS, allowed, make_policy
+
+RUN = "sec"
+EDGES = ["0", "1", "2"]
+GROUP = "a1b2c3d4e5f60718293a4b5c6d7e8f90"
+R = f"clnet/{RUN}"
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return make_policy(RUN, EDGES, groups=[["1", "2"]], group_ids=[GROUP], pool=True)
+
+
+def grants(policy, name):
+    return policy.role(name).grants
+
+
+# ------------------------------------------------------------------ the pure policy
+def test_key_expression_inclusion_is_zenohs():
+    inc = pol._includes
+    assert inc("a/*/c", "a/b/c") and inc("a/*/c", "a/*/c") and not inc("a/b/c", "a/*/c")
+    assert inc("a/**", "a") and inc("a/**", "a/b/c") and inc("a/**", "a/*/c") and inc("a/**", "a/**")
+    assert not inc("a/*", "a/**") and not inc("a/*", "a/b/c") and not inc("a/b", "a/bc")
+
+
+PUT_KEYS = {
+    "control": f"{R}/control",
+    "configure0": f"{R}/edge/0/configure",
+    "free0": f"{R}/edge/0/free",
+    "clamped0": f"{R}/edge/0/clamped",
+    "reply0": f"{R}/edge/0/reply",
+    "state0": f"{R}/edge/0/state",
+    "free1": f"{R}/edge/1/free",
+    "reply1": f"{R}/edge/1/reply",
+    "batch": f"{R}/group/{GROUP}/batch",
+    "greply": f"{R}/group/{GROUP}/reply",
+    "other_run": "clnet/other/control",
+}
+# who may put what (ingress), by the brief's roles
+MAY_PUT = {
+    "supervisor": {"control", "configure0", "free0", "clamped0", "free1"},  # free/clamped: re-sends to silent edges
+    "physics": {"free0", "clamped0", "free1", "batch"},
+    "observer": set(),
+    "agent-0": {"reply0", "state0"},
+    f"group-{GROUP}": {"reply1", "greply"},
+    "agents": {"reply0", "state0", "reply1", "greply"},
+}
+
+
+@pytest.mark.parametrize("role", sorted(MAY_PUT))
+def test_each_role_may_put_exactly_its_keys(policy, role):
+    may = {name for name, key in PUT_KEYS.items() if allowed(grants(policy, role), "put", INGRESS, key)}
+    assert may == MAY_PUT[role]
+
+
+def test_only_the_supervisor_queries_the_physics_server_and_only_the_physics_server_serves_it(policy):
+    for key in (f"{R}/physics/relax", f"{R}/physics/call"):
+        askers = {n for n in policy.roles if allowed(grants(policy, n), "query", INGRESS, key)}
+        assert askers == {"supervisor"}, key
+        servers = {n for n in policy.roles if allowed(grants(policy, n), "declare_queryable", INGRESS, f"{R}/physics/*")
+                   and allowed(grants(policy, n), "reply", INGRESS, key)}
+        assert servers == {"physics"}, key
+    roster = f"{R}/physics/roster"
+    assert {n for n in policy.roles if allowed(grants(policy, n), "query", INGRESS, roster)} == {"agents"}
+
+
+def test_tokens_each_role_may_declare(policy):
+    keys = {"agents0": f"{R}/agents/0", "agents1": f"{R}/agents/1", "physics": f"{R}/alive/physics",
+            "supervisor": f"{R}/alive/supervisor", "member1": f"{R}/members/{GROUP}/1",
+            "member0": f"{R}/members/{GROUP}/0"}
+    expect = {"supervisor": {"supervisor"}, "physics": {"physics"}, "observer": set(), "agent-0": {"agents0"},
+              f"group-{GROUP}": {"agents1", "member1"}, "agents": {"agents0", "agents1", "member0", "member1"}}
+    for role, names in expect.items():
+        got = {n for n, k in keys.items() if allowed(grants(policy, role), "liveliness_token", INGRESS, k)}
+        assert got == names, role
+
+
+def test_an_agent_serves_and_hears_only_its_own_edge(policy):
+    g = grants(policy, "agent-0")
+    for ch in ("configure", "free", "clamped"):
+        assert allowed(g, "declare_subscriber", INGRESS, f"{R}/edge/0/{ch}")
+        assert allowed(g, "put", EGRESS, f"{R}/edge/0/{ch}")
+        assert not allowed(g, "declare_subscriber", INGRESS, f"{R}/edge/1/{ch}")
+        assert not allowed(g, "put", EGRESS, f"{R}/edge/1/{ch}")
+        assert not allowed(g, "declare_subscriber", INGRESS, f"{R}/edge/*/{ch}")
+    assert allowed(g, "declare_queryable", INGRESS, f"{R}/edge/0/*")
+    assert not allowed(g, "declare_queryable", INGRESS, f"{R}/edge/*/*")
+    assert allowed(g, "reply", INGRESS, f"{R}/edge/0/state") and not allowed(g, "reply", INGRESS, f"{R}/edge/1/state")
+    assert allowed(g, "query", EGRESS, f"{R}/edge/*/state")  # the physics server's census reaches it
+    assert not allowed(g, "query", INGRESS, f"{R}/edge/*/state")
+    assert allowed(g, "liveliness_query", INGRESS, f"{R}/agents/*")
+    assert not allowed(g, "liveliness_token", EGRESS, f"{R}/agents/1")  # it learns only whether its own edge is held
+    assert not allowed(g, "declare_subscriber", INGRESS, f"{R}/edge/0/reply")  # no eavesdropping on replies
+    assert not allowed(g, "declare_subscriber", INGRESS, f"{R}/**")
+
+
+def test_a_group_adds_only_its_own_batch_keys_and_member_tokens(policy):
+    g = grants(policy, f"group-{GROUP}")
+    assert allowed(g, "declare_subscriber", INGRESS, f"{R}/group/{GROUP}/batch")
+    assert allowed(g, "declare_queryable", INGRESS, f"{R}/group/{GROUP}/batch")
+    assert allowed(g, "reply", INGRESS, f"{R}/group/{GROUP}/batch")
+    assert not allowed(g, "declare_subscriber", INGRESS, f"{R}/group/*/batch")
+    assert not allowed(g, "put", INGRESS, f"{R}/group/ffff/reply")
+    assert not allowed(g, "declare_subscriber", INGRESS, f"{R}/edge/0/free")  # edge 0 is not a member
+
+
+def test_the_observer_only_subscribes(policy):
+    g = grants(policy, "observer")
+    for key in (f"{R}/**", f"{R}/edge/*/reply", f"{R}/control"):
+        assert allowed(g, "declare_subscriber", INGRESS, key)
+        assert allowed(g, "declare_liveliness_subscriber", INGRESS, key)
+    assert not allowed(g, "declare_subscriber", INGRESS, "clnet/**")  # other runs
+    for message in ("put", "delete", "query", "declare_queryable", "reply", "liveliness_token", "liveliness_query"):
+        for key in PUT_KEYS.values():
+            assert not allowed(g, message, INGRESS, key), (message, key)
+
+
+def test_nobody_deletes_and_nobody_reaches_another_run(policy):
+    for name, role in policy.roles.items():
+        for message in pol.MESSAGES:
+            assert not allowed(role.grants, message, INGRESS, "clnet/other/control"), (name, message)
+            assert not allowed(role.grants, message, INGRESS, "@/**"), (name, message)  # the admin space
+        assert not any(allowed(role.grants, "delete", f, k) for f in (INGRESS, EGRESS) for k in PUT_KEYS.values())
+
+
+def test_supervisor_without_resends_may_not_put_lengths():
+    strict = make_policy(RUN, EDGES, supervisor_resends=False)
+    g = strict.role("supervisor").grants
+    assert allowed(g, "put", INGRESS, f"{R}/edge/0/configure")
+    assert not allowed(g, "put", INGRESS, f"{R}/edge/0/free") and not allowed(g, "put", INGRESS, f"{R}/edge/0/clamped")
+
+
+def test_router_and_client_configurations(policy):
+    conf = policy.router_config(["tcp/127.0.0.1:0"], "/x/users.txt")
+    acl = conf["access_control"]
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert {s["id"]: s["usernames"] for s in acl["subjects"]} == {n: [r.user] for n, r in policy.roles.items()}
+    rule_ids = {r["id"] for r in acl["rules"]}
+    assert len(rule_ids) == len(acl["rules"]) and all(r["permission"] == "allow" for r in acl["rules"])
+    assert all(set(pol_["rules"]) <= rule_ids for pol_ in acl["policies"])
+    assert conf["transport"]["auth"]["usrpwd"]["dictionary_file"] == "/x/users.txt"
+    users = dict(line.split(":", 1) for line in policy.dictionary().splitlines())
+    assert users == {r.user: r.password for r in policy.roles.values()}
+    assert len(set(users.values())) == len(users) and all(len(pw) >= 32 for pw in users.values())
+    client = policy.client_config(f"group-{GROUP}", ["tcp/127.0.0.1:7447"])
+    assert client["id"] == GROUP and client["mode"] == "client"
+    assert client["transport"]["auth"]["usrpwd"] == {"user": f"group-{GROUP}",
+                                                     "password": policy.role(f"group-{GROUP}").password}
+    assert "id" not in policy.client_config("agent-0", ["tcp/127.0.0.1:7447"])
+
+
+def test_passwords_are_fresh_per_run():
+    a, b = make_policy(RUN, EDGES), make_policy(RUN, EDGES)
+    assert {r.password for r in a.roles.values()}.isdisjoint(r.password for r in b.roles.values())
+
+
+def test_bad_ids_and_groups_are_refused():
+    with pytest.raises(pol.PolicyError):
+        make_policy("a/b", EDGES)
+    with pytest.raises(pol.PolicyError):
+        make_policy(RUN, ["0", "0"])
+    with pytest.raises(pol.PolicyError):
+        make_policy(RUN, EDGES, groups=[["0", "9"]])
+    with pytest.raises(pol.PolicyError):
+        make_policy(RUN, EDGES, groups=[["0", "1"]], group_ids=["0abc"])  # a Zenoh id has no leading zero
+    with pytest.raises(pol.PolicyError, match="no agent role"):
+        make_policy(RUN, EDGES).agent_role(["0", "1"])
+
+
+def test_policy_agrees_with_the_protocol_and_the_zenoh_config_defaults():
+    from edge_agent import zenoh_config
+    assert pol.CONNECT_TIMEOUT_MS == zenoh_config.CONNECT_TIMEOUT_MS and pol.CONNECT_RETRY == zenoh_config.CONNECT_RETRY
+    assert pol._ID_RE.pattern == p._ID_RE.pattern
+    pol_ = make_policy(RUN, EDGES, groups=[["1", "2"]], group_ids=[GROUP])
+    sup, phys = pol_.role("supervisor").grants, pol_.role("physics").grants
+    assert allowed(sup, "put", INGRESS, p.control_key(RUN)) and allowed(sup, "query", INGRESS, p.relax_key(RUN))
+    assert allowed(sup, "query", INGRESS, p.call_key(RUN))
+    assert allowed(phys, "put", INGRESS, p.free_key(RUN, "2")) and allowed(phys, "put", INGRESS, p.group_key(RUN, GROUP))
+    assert allowed(phys, "declare_queryable", INGRESS, p.physics_pattern(RUN))
+    assert allowed(phys, "query", INGRESS, p.edge_pattern(RUN, "state"))
+    agent = pol_.role("agent-0").grants
+    assert allowed(agent, "declare_queryable", INGRESS, p.edge_channels_key(RUN, "0"))
+    assert allowed(agent, "liveliness_token", INGRESS, p.agent_token(RUN, "0"))
+    group = pol_.role(f"group-{GROUP}").grants
+    assert allowed(group, "liveliness_token", INGRESS, p.group_member_token(RUN, GROUP, "2"))
+    assert allowed(group, "put", INGRESS, p.group_reply_key(RUN, GROUP))
+
+
+def test_files_are_private(tmp_path, policy):
+    from supervisor.security.files import write_set
+    files = write_set(tmp_path / "sec", policy, ["tcp/127.0.0.1:7447"], ["tcp/127.0.0.1:7447"])
+    assert stat.S_IMODE((tmp_path / "sec").stat().st_mode) == 0o700
+    for path in files.values():
+        assert stat.S_IMODE(Path(path).stat().st_mode) == 0o600, path
+    assert json.loads((tmp_path / "sec" / "router.json5").read_text())["access_control"]["default_permission"] == "deny"
+
+
+# ------------------------------------------------------------------ the rules on a real router
+@pytest.fixture(scope="module")
+def router(tmp_path_factory, policy):
+    """A router on 127.0.0.1 with the policy's access control; yields the Stack."""
+    from supervisor.runtime.launcher import Stack
+    stack = Stack(RUN, tmp_path_factory.mktemp("acl"))
+    stack.policy = policy
+    try:
+        stack.start_router()
+        yield stack
+    finally:
+        stack.close()
+
+
+def open_as(stack, role: str):
+    import zenoh
+    return zenoh.open(zenoh.Config.from_file(stack.role_config(role)))
+
+
+class Witness:
+    """An observer session: every put and liveliness token it is sent under ``R/**``."""
+
+    def __init__(self, stack, keys: str = f"{R}/**"):
+        import zenoh
+        self.session = open_as(stack, "observer")
+        self.samples: list[tuple[str, bytes]] = []
+        self.tokens: list[tuple[str, str]] = []
+        self.lock = threading.Lock()
+        self.session.declare_subscriber(keys, zenoh.handlers.Callback(self._on_put, indirect=False))
+        self.session.liveliness().declare_subscriber(keys, zenoh.handlers.Callback(self._on_token, indirect=False))
+
+    def _on_put(self, sample) -> None:
+        with self.lock:
+            self.samples.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_token(self, sample) -> None:
+        import zenoh
+        with self.lock:
+            self.tokens.append((str(sample.key_expr), "up" if sample.kind == zenoh.SampleKind.PUT else "gone"))
+
+    def close(self) -> None:
+        self.session.close()
+
+
+ROLES = sorted(MAY_PUT)
+SETTLE_S = 0.6
+
+
+def test_the_router_lets_through_exactly_the_puts_the_policy_allows(router, policy):
+    witness = Witness(router)
+    sessions = {role: open_as(router, role) for role in ROLES}
+    try:
+        time.sleep(SETTLE_S)
+        for role, session in sessions.items():
+            for name, key in PUT_KEYS.items():
+                session.put(key, f"{role}|{name}".encode())
+        time.sleep(2 * SETTLE_S)
+        seen = {payload.decode() for _, payload in witness.samples}
+        for role in ROLES:
+            got = {s.split("|")[1] for s in seen if s.split("|")[0] == role}
+            expect = {n for n, k in PUT_KEYS.items() if allowed(grants(policy, role), "put", INGRESS, k)}
+            assert got == expect == MAY_PUT[role], role
+    finally:
+        for session in sessions.values():
+            session.close()
+        witness.close()
+
+
+def test_the_router_lets_through_exactly_the_tokens_the_policy_allows(router, policy):
+    keys = [f"{R}/agents/0", f"{R}/agents/1", f"{R}/alive/physics", f"{R}/alive/supervisor",
+            f"{R}/members/{GROUP}/1"]
+    witness = Witness(router)
+    try:
+        for role in ROLES:
+            with open_as(router, role) as session:
+                del witness.tokens[:]
+                tokens = [session.liveliness().declare_token(k) for k in keys]
+                time.sleep(SETTLE_S)
+                got = {k for k, kind in witness.tokens if kind == "up"}
+                assert got == {k for k in keys if allowed(grants(policy, role), "liveliness_token", INGRESS, k)}, role
+                for token in tokens:
+                    token.undeclare()
+    finally:
+        witness.close()
+
+
+def test_only_the_physics_server_answers_physics_queries_and_only_the_supervisor_asks(router, policy):
+    import zenoh
+    arrived: list[tuple[str, str]] = []
+
+    def serve(name):
+        def on_query(query):
+            arrived.append((name, query.payload.to_bytes().decode() if query.payload is not None else ""))
+            query.reply(query.key_expr, name.encode())
+        return zenoh.handlers.Callback(on_query, indirect=False)
+
+    sessions = {role: open_as(router, role) for role in ROLES}
+    try:
+        sessions["physics"].declare_queryable(f"{R}/physics/*", serve("physics"))
+        for impostor in ("observer", "agent-0", "agents", f"group-{GROUP}", "supervisor"):
+            sessions[impostor].declare_queryable(f"{R}/physics/relax", serve(impostor))
+        time.sleep(SETTLE_S)
+        answers = {}
+        for role in ROLES:
+            if role == "physics":
+                continue
+            for key in (f"{R}/physics/relax", f"{R}/physics/call"):
+                got = []
+                for reply in sessions[role].get(key, payload=role.encode(), timeout=1.0):
+                    if reply.ok is not None:
+                        got.append(reply.ok.payload.to_bytes().decode())
+                answers[(role, key)] = got
+        askers = {payload for name, payload in arrived if name == "physics"}
+        assert askers == {"supervisor"}
+        # the impostors' queryables get nothing through the router
+        assert {name for name, payload in arrived if payload != name} <= {"physics"}, arrived
+        assert answers[("supervisor", f"{R}/physics/relax")] == ["physics"]
+        assert answers[("supervisor", f"{R}/physics/call")] == ["physics"]
+        # nobody else gets an answer through the router (an impostor's own queryable answers
+        # its own session locally, without the router)
+        assert all(set(got) <= {role} for (role, _), got in answers.items() if role != "supervisor"), answers
+    finally:
+        for session in sessions.values():
+            session.close()
+
+
+def test_eavesdropping_on_another_edge_gets_nothing(router, policy):
+    import zenoh
+    heard: dict[str, list[str]] = {}
+    sessions = {role: open_as(router, role) for role in ROLES}
+    try:
+        for role in ("agent-0", f"group-{GROUP}", "observer"):
+            for key in (f"{R}/edge/0/free", f"{R}/edge/1/free"):
+                sessions[role].declare_subscriber(key, zenoh.handlers.Callback(
+                    lambda s, r=role: heard.setdefault(r, []).append(str(s.key_expr)), indirect=False))
+        time.sleep(SETTLE_S)
+        sessions["physics"].put(f"{R}/edge/0/free", b"s")
+        sessions["physics"].put(f"{R}/edge/1/free", b"s")
+        time.sleep(SETTLE_S)
+        assert sorted(heard["agent-0"]) == [f"{R}/edge/0/free"]
+        assert sorted(heard[f"group-{GROUP}"]) == [f"{R}/edge/1/free"]
+        assert sorted(heard["observer"]) == [f"{R}/edge/0/free", f"{R}/edge/1/free"]
+    finally:
+        for session in sessions.values():
+            session.close()
+
+
+def test_no_session_without_the_right_password(router, tmp_path):
+    import zenoh
+    good = json.loads(Path(router.role_config("observer")).read_text())
+    for auth in (None, {"user": "observer", "password": "wrong"}, {"user": "intruder", "password": "x"}):
+        conf = dict(good, transport={"auth": {"usrpwd": auth}} if auth else {})
+        conf["connect"] = dict(conf["connect"], timeout_ms=0)
+        path = tmp_path / "c.json5"
+        path.write_text(json.dumps(conf))
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(zenoh.Config.from_file(str(path)))
+
+
+# ------------------------------------------------------------------ the default launcher under attack
+STEPS = 6
+SEED = 1
+ACL_LOG = "zenoh::net::routing::interceptor::access_control=trace"
+
+
+def train_args(work_dir: Path, **extra) -> argparse.Namespace:
+    """`clnet train symmetry-sim --transport zenoh --json` as cmd_train parses it."""
+    from supervisor.cli.cmd_train import add_train_arguments
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser)
+    args = parser.parse_args(["symmetry-sim", "--seed", str(SEED), "--steps", str(STEPS), "--json"])
+    args.work_dir = work_dir
+    for name, value in extra.items():
+        setattr(args, name, value)
+    return args
+
+
+def attack(work_dir: Path) -> None:
+    """The attacker, a separate local process (``python tests/test_security.py attack WORK``):
+    it waits for the run's observer configuration, then, as the observer and as sessions
+    without credentials, sends a forged Halt, forged ``refused`` replies on edge 0's reply
+    key for every step to come, and each ``free`` the physics server sends edge 0 again
+    with s + 0.05. A witness session (the observer's credentials) records what the bus
+    carries. Results: WORK/attack.json, written when the run's own Halt is seen."""
+    import zenoh
+    conf_path = work_dir / "security" / "observer.json5"
+    deadline = time.monotonic() + 60
+    while not conf_path.exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.05)  # written whole before it is read
+    conf = json.loads(conf_path.read_text())
+    rules = json.loads((work_dir / "security" / "router.json5").read_text())["access_control"]["rules"]
+    run = next(k.split("/")[1] for r in rules for k in r["key_exprs"] if k.endswith("/**"))  # the observer's clnet/<run>/**
+    out: dict = {"run": run, "no_credentials": [], "sent": {"halt": 0, "refused": 0, "free": 0}, "real_free": [],
+                 "control": [], "reply": [], "free0": []}
+    done = threading.Event()
+    lock = threading.RLock()  # the attacker's own forged free comes back to it at once (local delivery)
+    witness = zenoh.open(zenoh.Config.from_file(str(conf_path)))
+    attacker = zenoh.open(zenoh.Config.from_file(str(conf_path)))
+    cb = zenoh.handlers.Callback
+
+    def on_control(sample) -> None:
+        msg = p.decode(sample.payload.to_bytes(), run=run)
+        with lock:
+            out["control"].append(msg.reason)
+        if msg.reason != "forged halt":
+            done.set()
+
+    def on_reply(sample) -> None:
+        msg = p.decode(sample.payload.to_bytes(), run=run)
+        with lock:
+            out["reply"].append([msg.KIND, msg.edge, msg.step, getattr(msg, "text", "")])
+
+    def on_witness_free(sample) -> None:
+        msg = p.decode(sample.payload.to_bytes(), run=run)
+        with lock:
+            out["free0"].append([msg.step, msg.s])
+
+    def on_free(sample) -> None:  # the attacker's: every length the physics server sends edge 0
+        free = p.decode(sample.payload.to_bytes(), run=run)
+        with lock:
+            if [free.step, free.s] in out["real_free"] or any(st == free.step for st, _ in out["real_free"]):
+                return  # our own forgery, if it ever came back, or a re-send
+            out["real_free"].append([free.step, free.s])
+            attacker.put(p.control_key(run), p.Halt(run=run, step=free.step, reason="forged halt").to_wire())
+            out["sent"]["halt"] += 1
+            for step in range(free.step, STEPS + 1):
+                for about in ("free", "clamped"):
+                    attacker.put(p.reply_key(run, "0"), p.Refused(
+                        run=run, step=step, edge="0", about=about, reason="bad_value", text="forged refusal").to_wire())
+                    out["sent"]["refused"] += 1
+            forged = p.FreeLength(run=run, step=free.step, task=free.task, edge="0", s=free.s + 0.05)
+            attacker.put(p.free_key(run, "0"), forged.to_wire())
+            out["sent"]["free"] += 1
+
+    witness.declare_subscriber(p.control_key(run), cb(on_control, indirect=False))
+    witness.declare_subscriber(p.edge_pattern(run, "reply"), cb(on_reply, indirect=False))
+    witness.declare_subscriber(p.free_key(run, "0"), cb(on_witness_free, indirect=False))
+    attacker.declare_subscriber(p.free_key(run, "0"), cb(on_free, indirect=False))
+    (work_dir / "attack.ready").write_text("")
+    # outside sessions without (valid) credentials: no session at all
+    for label, auth in (("none", None), ("wrong password", {"user": "observer", "password": "guess"}),
+                        ("another user's name", {"user": "supervisor", "password": "guess"})):
+        bare = dict(conf, transport={"auth": {"usrpwd": auth}} if auth else {})
+        bare["connect"] = dict(conf["connect"], timeout_ms=0)
+        path = work_dir / f"outsider-{len(out['no_credentials'])}.json5"
+        path.write_text(json.dumps(bare))
+        try:
+            zenoh.open(zenoh.Config.from_file(str(path))).close()
+            out["no_credentials"].append(f"{label}: OPENED")
+        except zenoh.ZError as exc:
+            out["no_credentials"].append(f"{label}: refused ({exc})")
+    done.wait(120)
+    time.sleep(0.2)
+    with lock:
+        (work_dir / "attack.json").write_text(json.dumps(out))
+    os._exit(0)  # no orderly close needed: the router goes away with the run
+
+
+@pytest.fixture(scope="module")
+def attacked_run(tmp_path_factory):
+    """One default-launcher run (`clnet train symmetry-sim --transport zenoh`) under attack
+    by another local process; the router logs its access-control decisions (RUST_LOG: only
+    the router reads it)."""
+    import contextlib
+    import io
+    import signal
+    import subprocess
+    import sys
+
+    from supervisor.runtime import launcher
+    work = tmp_path_factory.mktemp("attacked")
+    attacker_log = open(work / "attacker.log", "wb")
+    proc = subprocess.Popen([sys.executable, __file__, "attack", str(work)], start_new_session=True,
+                            stdout=attacker_log, stderr=attacker_log)
+    start_agents = launcher.Stack.start_agents
+
+    def start_agents_once_the_attacker_is_ready(stack, *a, **kw):
+        # the run cannot begin before its agents are up: the attack is in place from step 1
+        stack.role_config("observer")
+        deadline = time.monotonic() + 60
+        while not (work / "attack.ready").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return start_agents(stack, *a, **kw)
+
+    saved = os.environ.get("RUST_LOG")
+    os.environ["RUST_LOG"] = ACL_LOG
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out), pytest.MonkeyPatch.context() as mp:
+            mp.setattr(launcher.Stack, "start_agents", start_agents_once_the_attacker_is_ready)
+            code = launcher.run_training(train_args(work))
+        proc.wait(30)
+    except subprocess.TimeoutExpired:
+        pass  # reported by the tests: no attack.json
+    finally:
+        if saved is None:
+            os.environ.pop("RUST_LOG", None)
+        else:
+            os.environ["RUST_LOG"] = saved
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        attacker_log.close()
+    lines = [ln for ln in out.getvalue().splitlines() if ln.startswith("{")]
+    summary = json.loads(lines[-1]) if lines else None
+    router_log = (work / "logs" / "router.log").read_text(errors="replace")
+    result = json.loads((work / "attack.json").read_text()) if (work / "attack.json").exists() else None
+    return code, summary, result, router_log, work
+
+
+def test_attacked_run_completes_with_the_in_process_L(attacked_run):
+    import numpy as np
+
+    from supervisor.pytest_plugin import inproc_summary
+    code, summary, attacker, _, _ = attacked_run
+    assert attacker is not None, "the attacker reported nothing"
+    assert code == 0 and summary is not None
+    ref = inproc_summary("symmetry-sim", seed=SEED, steps=STEPS)
+    assert summary["steps"] == ref["steps"] == STEPS and summary["halted"] == ref["halted"]
+    np.testing.assert_allclose(summary["L_final"], ref["L_final"], rtol=0, atol=1e-12)
+    # the attacks were really made, during the run, at every step
+    assert len(attacker["real_free"]) == STEPS and attacker["sent"]["free"] == STEPS
+    assert attacker["sent"]["halt"] == STEPS and attacker["sent"]["refused"] >= 2 * STEPS
+
+
+def test_outside_sessions_without_credentials_get_no_session(attacked_run):
+    _, _, attacker, _, _ = attacked_run
+    assert len(attacker["no_credentials"]) == 3
+    assert all(": refused" in line for line in attacker["no_credentials"]), attacker["no_credentials"]
+
+
+def test_a_forged_halt_is_refused_by_the_router(attacked_run):
+    _, summary, attacker, log, _ = attacked_run
+    assert attacker["control"] == [summary["halt_message"] or summary["halted"]]  # the supervisor's alone
+    assert denied(log, "observer", "Put (ingress)", p.control_key(attacker["run"]))
+
+
+def test_a_forged_refused_reply_is_refused_by_the_router(attacked_run):
+    _, _, attacker, log, _ = attacked_run
+    assert attacker["reply"], "the witness hears the agents' real replies"
+    assert not [m for m in attacker["reply"] if m[0] == "refused"]
+    assert denied(log, "observer", "Put (ingress)", p.reply_key(attacker["run"], "0"))
+
+
+def test_a_resent_free_length_is_refused_by_the_router(attacked_run):
+    _, _, attacker, log, _ = attacked_run
+    seen = {tuple(m) for m in attacker["free0"]}
+    assert seen == {tuple(m) for m in attacker["real_free"]}  # only the physics server's lengths
+    assert denied(log, "observer", "Put (ingress)", p.free_key(attacker["run"], "0"))
+
+
+def denied(log: str, user: str, what: str, key: str) -> bool:
+    """The router's own trace line: this user's message on ``key`` refused by the access control."""
+    pattern = re.compile(rf"Username\({re.escape(user)}\).* is unauthorized to {re.escape(what)} on {re.escape(key)}\b")
+    zids = {m.group(1) for m in re.finditer(rf"(\w+) on \S*Username\({re.escape(user)}\)", log)}
+    cached = any(f"Using cached result: {z} is unauthorized to {what} on {key}" in log for z in zids)
+    return bool(pattern.search(log)) or cached
+
+
+if __name__ == "__main__" and len(__import__("sys").argv) == 3 and __import__("sys").argv[1] == "attack":
+    attack(Path(__import__("sys").argv[2]))
