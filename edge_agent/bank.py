@@ -38,6 +38,9 @@ _GRID_LIMIT = 2.0 ** 50    # |grid index| beyond this: the scalar turnbuckle (fl
 _MAX_STEP = 2 ** 63 - 1
 _MAX_TASK_CHARS = 128
 _F8, _I8 = np.float64, np.int64
+# Which edges a phase call is for: an index array, or _ALL (every edge: views, no gathers).
+Edges = "np.ndarray | slice"
+_ALL = slice(None)
 
 
 class Refusal(NamedTuple):
@@ -247,12 +250,12 @@ class AgentBank:
     def free(self, step: int, task: str, s) -> FreeResult:
         """A ``FreeLength`` of (step, task) to every edge, ``s`` in bank order."""
         _check_step(step)
-        return self._free(self._all, step, self._code(_check_task(task)), self._floats("free.s", s))
+        return self._free(_ALL, step, self._code(_check_task(task)), self._floats("free.s", s))
 
     def clamped(self, step: int, task: str, s) -> ClampedResult:
         """A ``ClampedLength`` of (step, task) to every edge: the rule applied, the moves made."""
         _check_step(step)
-        return self._clamped(self._all, step, self._code(_check_task(task)), self._floats("clamped.s", s))
+        return self._clamped(_ALL, step, self._code(_check_task(task)), self._floats("clamped.s", s))
 
     def _floats(self, where: str, values) -> np.ndarray:
         out = np.broadcast_to(np.asarray(values, dtype=_F8), (len(self._edges),))
@@ -278,10 +281,10 @@ class AgentBank:
         refusals: Refusals = {}
         sift = _Sifter(~dup, idx, refusals)
         sift(was & self._has_mem[idx], lambda k: Refusal(
-            Reason.BUSY, f"step {int(self._mem_step[idx[k]])} is in progress (free length in memory)"))
+            Reason.BUSY, f"step {int(self._mem_step[sift.edge(k)])} is in progress (free length in memory)"))
         sift(was & (step < self._completed[idx]), lambda k: Refusal(
             Reason.STALE_STEP, f"configure at step {step} is before the last completed step "
-                               f"{int(self._completed[idx[k]])}"))
+                               f"{int(self._completed[sift.edge(k)])}"))
         sift(~((0 <= lo) & (lo < hi)), lambda k: Refusal(
             Reason.BAD_VALUE, f"need 0 <= L_min < L_max, got [{float(lo[k])}, {float(hi[k])}]"))
         sift(~((lo <= L) & (L <= hi)), lambda k: Refusal(
@@ -318,7 +321,7 @@ class AgentBank:
         return pos
 
     # ------------------------------------------------------------ free
-    def _free(self, idx: np.ndarray, step: int, task: int, s: np.ndarray) -> FreeResult:
+    def _free(self, idx: Edges, step: int, task: int, s: np.ndarray) -> FreeResult:
         dup = self._has_lf[idx] & (self._lf_step[idx] == step) & (self._lf_task[idx] == task) \
             & (self._lf_s[idx] == s)
         out = np.where(dup, self._lf_s[idx], np.nan)
@@ -330,24 +333,24 @@ class AgentBank:
         self._sift_stale(sift, idx, step)
         sift(self._has_mem[idx] & (step < self._mem_step[idx]), lambda k: Refusal(
             Reason.STALE_STEP, f"step {step} is older than the free length of step "
-                               f"{int(self._mem_step[idx[k]])} in memory"))
+                               f"{int(self._mem_step[sift.edge(k)])} in memory"))
         ok = sift.todo
-        j, s_ok = idx[ok], s[ok]
+        j, s_ok = _pick(idx, ok), s[ok]
         self._has_mem[j], self._mem_step[j], self._mem_task[j], self._mem_s[j] = True, step, task, s_ok
         self._has_lf[j], self._lf_step[j], self._lf_task[j], self._lf_s[j] = True, step, task, s_ok
         self._revision[j] += 1
         out[ok] = s_ok
         return FreeResult(out, dict(sorted(refusals.items())))
 
-    def _sift_stale(self, sift: "_Sifter", idx: np.ndarray, step: int) -> None:
+    def _sift_stale(self, sift: "_Sifter", idx: Edges, step: int) -> None:
         sift(step <= self._completed[idx], lambda k: Refusal(
-            Reason.STALE_STEP, f"step {step} is not after the last completed step {int(self._completed[idx[k]])}"))
+            Reason.STALE_STEP, f"step {step} is not after the last completed step {int(self._completed[sift.edge(k)])}"))
 
     # ------------------------------------------------------------ clamped: the rule
-    def _clamped(self, idx: np.ndarray, step: int, task: int, s: np.ndarray) -> ClampedResult:
+    def _clamped(self, idx: Edges, step: int, task: int, s: np.ndarray) -> ClampedResult:
         dup = self._has_lc[idx] & (self._lc_step[idx] == step) & (self._lc_task[idx] == task) \
             & (self._lc_s[idx] == s)
-        nan = np.full(idx.size, np.nan)
+        nan = np.full(dup.size, np.nan)
         L, req, done = (np.where(dup, a[idx], nan) for a in (self._lc_L, self._lc_req, self._lc_done))
         sat = dup & self._lc_sat[idx]
         refusals: Refusals = {}
@@ -359,24 +362,25 @@ class AgentBank:
         task_name = self._tasks[task]
         sift(~self._has_mem[idx] | (self._mem_step[idx] != step) | (self._mem_task[idx] != task),
              lambda k: Refusal(Reason.NO_FREE_LENGTH, f"no free length for step {step} task {task_name!r}; "
-                                                      f"memory holds {self._held(int(idx[k]))}"))
+                                                      f"memory holds {self._held(sift.edge(k))}"))
         ok = sift.todo
-        j = idx[ok]
-        before = self._pos[j]
+        j = _pick(idx, ok)
+        before = self._pos[j].copy()   # a view when j is _ALL: the move below overwrites it
         with np.errstate(over="ignore"):   # an overflow is inf, as in Python; Actuated refuses to carry it
             requested = self._alpha[j] * (s[ok] - self._mem_s[j])
         wanted = before + requested
         target = _clip(wanted, self._lo[j], self._hi[j])
         reached = self._move(j, target)
+        self._pos[j] = reached
         self._completed[j], self._has_mem[j] = step, False
         L[ok], req[ok], done[ok], sat[ok] = reached, requested, reached - before, target != wanted
         self._remember_clamped(j, step, task, s[ok], L[ok], req[ok], done[ok], sat[ok])
         return ClampedResult(L, req, done, sat, dict(sorted(refusals.items())))
 
-    def _remember_clamped(self, j: np.ndarray, step: int, task: int, s: np.ndarray, L: np.ndarray,
+    def _remember_clamped(self, j: Edges, step: int, task: int, s: np.ndarray, L: np.ndarray,
                           req: np.ndarray, done: np.ndarray, sat: np.ndarray) -> None:
         keep = np.isfinite(req)   # the agent fails to build an Actuated with an infinite request: no cache
-        j = j[keep]
+        j = _pick(j, keep)
         self._has_lc[j], self._lc_step[j], self._lc_task[j], self._lc_s[j] = True, step, task, s[keep]
         self._lc_L[j], self._lc_req[j], self._lc_done[j], self._lc_sat[j] = L[keep], req[keep], done[keep], sat[keep]
         self._revision[j] += 1
@@ -387,21 +391,32 @@ class AgentBank:
         return f"step {int(self._mem_step[i])} task {self._tasks[self._mem_task[i]]!r}"
 
     # ------------------------------------------------------------ the turnbuckles
-    def _move(self, j: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """``SimulatedTurnbuckle.move_to`` for edges ``j``; the positions reached."""
-        ref, q = self._ref[j], self._q[j]
-        t = _clip(target, self._lo[j], self._hi[j])
+    def _move(self, j: Edges, target: np.ndarray) -> np.ndarray:
+        """``SimulatedTurnbuckle.move_to`` for edges ``j``: the positions reached (the caller
+        stores them). ``target`` is already within range (the agent limits it first), so the
+        turnbuckle's own limiting is the identity and is skipped."""
+        q = self._q[j]
         grid = q > 0
-        with np.errstate(divide="ignore", invalid="ignore"):   # q == 0 (continuous) or scalar edges: unused
-            steps = (t - ref) / q
-            whole = np.where(grid, np.floor(np.abs(steps) + 0.5), 0.0).astype(_I8)   # nearest, half away from 0
-        n = np.minimum(np.maximum(np.where(steps >= 0, whole, -whole), self._n_lo[j]), self._n_hi[j])
-        reached = np.where(grid, ref + n * q, t)   # int64 n times q: float(n) * q, as Python's int * float
-        self._n[j] = np.where(grid, n, self._n[j])
-        for k in np.flatnonzero(np.isin(j, list(self._scalar))) if self._scalar else ():
-            reached[k] = self._scalar[int(j[k])].move_to(float(target[k]))
-        self._pos[j] = reached
+        reached = target.copy()   # continuous: exactly the target
+        if grid.any():
+            ref = self._ref[j]
+            with np.errstate(divide="ignore", invalid="ignore"):   # q == 0 (continuous) or scalar edges: unused
+                steps = (target - ref) / q
+                whole = np.where(grid, np.floor(np.abs(steps) + 0.5), 0.0).astype(_I8)   # nearest, half away from 0
+            n = np.minimum(np.maximum(np.where(steps >= 0, whole, -whole), self._n_lo[j]), self._n_hi[j])
+            reached = np.where(grid, ref + n * q, reached)   # int64 n times q: float(n) * q, as Python's int * float
+            self._n[j] = np.where(grid, n, self._n[j])
+        for k, e in self._scalar_in(j):
+            reached[k] = self._scalar[e].move_to(float(target[k]))
         return reached
+
+    def _scalar_in(self, j: Edges) -> list[tuple[int, int]]:
+        """(position in j, edge) of the edges of j on a scalar turnbuckle."""
+        if not self._scalar:
+            return []
+        if isinstance(j, slice):
+            return [(e, e) for e in sorted(self._scalar)]
+        return [(int(k), int(j[k])) for k in np.flatnonzero(np.isin(j, list(self._scalar)))]
 
     # ------------------------------------------------------------ messages of one edge (views, caches)
     def _config_message(self, i: int) -> Configure:
@@ -434,15 +449,26 @@ class _Sifter:
     """Applies the agent's checks in order: each refuses, with its own text, the edges still
     undecided that fail it (``todo`` is what remains)."""
 
-    def __init__(self, todo: np.ndarray, idx: np.ndarray, refusals: Refusals) -> None:
+    def __init__(self, todo: np.ndarray, idx: Edges, refusals: Refusals) -> None:
         self.todo, self._idx, self._refusals = todo, idx, refusals
+
+    def edge(self, k: int) -> int:
+        """The bank index of the k-th edge checked."""
+        return int(k) if isinstance(self._idx, slice) else int(self._idx[k])
 
     def __call__(self, bad: np.ndarray, make: Callable[[int], Refusal]) -> None:
         hit = self.todo & bad
         if hit.any():
             for k in np.flatnonzero(hit).tolist():
-                self._refusals[int(self._idx[k])] = make(k)
+                self._refusals[self.edge(k)] = make(k)
             self.todo = self.todo & ~hit
+
+
+def _pick(idx: Edges, mask: np.ndarray) -> Edges:
+    """The edges of ``idx`` where ``mask`` (positions in ``idx``), in order."""
+    if isinstance(idx, slice):
+        return idx if mask.all() else np.flatnonzero(mask)
+    return idx[mask]
 
 
 def _clip(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
