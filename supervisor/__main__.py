@@ -68,7 +68,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
         print(f"supervisor: {exc}", file=sys.stderr)
         return 2
     record = RunRecord(args.out, replace=args.force) if args.out else None
-    progress = cmd_train._progress(configs, quiet=False)
+    progress = cmd_train._progress(configs, quiet=args.quiet)
 
     stamps: list[float] = []
 

@@ -86,11 +86,46 @@ def test_alignment_can_be_skipped(tmp_path, capsys):
     assert [s["L"] for s in with_cos] == [s["L"] for s in without]
 
 
-def test_progress_goes_to_stderr(capsys):
+def test_no_progress_when_stderr_is_not_a_terminal(capsys):
     code, out, err = run_cli(capsys, "symmetry-sim", "--task", "one-output", "--alpha", "2", "--steps", "40",
                              "--seed", "0", "--json")
-    assert code == 0 and "step 40/40" in err
-    assert "step 2/40" not in out
+    assert code == 0 and "/40" not in err and "/40" not in out
+
+
+def test_a_progress_bar_on_a_terminal_and_quiet_silences_it(tmp_path):
+    import os
+    import pty
+    import subprocess
+    import sys
+
+    def on_a_terminal(*extra):
+        master, slave = pty.openpty()
+        proc = subprocess.Popen([sys.executable, "-m", "supervisor.cli", "train", "symmetry-sim", "--task",
+                                 "one-output", "--alpha", "2", "--steps", "40", "--seed", "0", "--no-record",
+                                 "--no-alignment", *extra], stdout=subprocess.DEVNULL, stderr=slave)
+        os.close(slave)
+        chunks = []
+        while True:
+            try:
+                data = os.read(master, 4096)
+            except OSError:  # the child closed the terminal
+                break
+            if not data:
+                break
+            chunks.append(data)
+        os.close(master)
+        assert proc.wait(120) == 0
+        return b"".join(chunks).decode(errors="replace")
+
+    seen = on_a_terminal()
+    assert "\r" in seen and "training [" in seen and "] 40/40 task" in seen  # redrawn in place
+    assert "/40" not in on_a_terminal("--quiet")
+
+
+def test_version(capsys):
+    from importlib.metadata import version
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"clnet {version('clnet')}"
 
 
 @pytest.mark.parametrize("argv,needle", [

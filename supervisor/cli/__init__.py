@@ -19,12 +19,22 @@ SUBCOMMANDS = {
     "bench": "supervisor.cli.cmd_bench",
     "track": "supervisor.cli.cmd_track",
     "watch": "supervisor.cli.cmd_watch",
+    "security": "supervisor.cli.cmd_security",
     "router": "supervisor.runtime.router",
 }
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("clnet")
+    except PackageNotFoundError:
+        return "(not installed)"
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clnet", description="Coupled learning in elastic networks.")
+    parser.add_argument("--version", action="version", version=f"clnet {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, module_name in SUBCOMMANDS.items():

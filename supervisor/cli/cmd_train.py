@@ -70,6 +70,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", type=options.positive_int, help="size of a generated scene (random)")
     add_actuator_arguments(p)  # the agents' actuator plug-in (docs/ACTUATORS.md); in process and over the bus
     p.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
 
 
 def default_out_dir(scene: str, now: Optional[float] = None) -> Path:
@@ -114,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
     record = RunRecord(args.out, replace=args.force) if args.out else None
-    progress = _progress(configs, quiet=False)
+    progress = _progress(configs, quiet=args.quiet)
 
     def on_step(rec: StepRecord) -> None:
         if record is not None:
@@ -212,14 +213,15 @@ def summarise(scene_name: str, results: list[RunResult], trials: bool) -> dict:
 
 
 def _progress(configs, quiet: bool) -> Callable[[StepRecord], None]:
-    total = sum(c.max_steps for c in configs)
-    every = max(1, math.ceil(total / 20)) if total > 20 else 0
+    """A step's progress for people: a bar on a terminal (stderr), nothing otherwise."""
+    from supervisor.cli.progress import Progress
+    bar = Progress(sum(c.max_steps for c in configs), "training ", quiet=quiet)
 
     def show(rec: StepRecord) -> None:
-        if quiet or not every or (rec.step % every and rec.halted is None):
-            return
-        print(f"step {rec.step}/{total} task {rec.task}: error {rec.error:.3g}, cost {rec.contrast:.3g}"
-              + (f", halted: {rec.halted}" if rec.halted else ""), file=sys.stderr, flush=True)
+        bar.update(rec.step, f"task {rec.task}: error {rec.error:.3g}, cost {rec.contrast:.3g}"
+                   + (f", halted: {rec.halted}" if rec.halted else ""))
+        if rec.halted:
+            bar.close()
     return show
 
 
