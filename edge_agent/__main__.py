@@ -7,8 +7,9 @@ a restarted one the actuator its state file names.
 
 Exit status: 0 after the run's Halt (or SIGTERM/SIGINT), 2 for bad arguments (an unknown
 actuator: one line listing the installed ones), 3 when an edge is already held by another
-agent, 4 for a state file that cannot be used. Imports no numpy or scipy: it runs on a
-small board.
+agent, 4 for a state file that cannot be used, 5 when the supervisor went away (crashed, or
+this host cut off) and stayed away longer than --grace seconds (the state file is kept: a
+restart resumes from it). Imports no numpy or scipy: it runs on a small board.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from typing import Optional, Sequence
 
 from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
 from edge_agent.plugins import actuator_from_args, add_actuator_arguments
+from edge_agent.liveness import DEFAULT_GRACE_S, grace_seconds
 from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
 
@@ -40,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="directory of the state files (<dir>/<run>/<edge>.state), default ./clnet-state")
     parser.add_argument("--roster-timeout", type=float, default=30.0,
                         help="seconds to wait for the physics server with --all-of-run")
+    parser.add_argument("--grace", type=grace_seconds, default=DEFAULT_GRACE_S,
+                        help="seconds to wait for a supervisor that went away before giving up, the state "
+                             f"kept meanwhile (default {DEFAULT_GRACE_S:g})")
     parser.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
     add_actuator_arguments(parser)
     add_zenoh_arguments(parser)
@@ -69,7 +74,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,
-                          any_free=args.any_free_edge, actuator=actuator)
+                          any_free=args.any_free_edge, actuator=actuator, grace_s=args.grace)
     except node.EdgeHeldError as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 3

@@ -30,10 +30,13 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.agent import EdgeAgent, handle_batch
+from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError
 from edge_agent.plugins import ActuatorChoice, choose_for_restart
 
 log = logging.getLogger("clnet.agent")
+
+EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 
 SLOT_BYTES = 16384
 _HEADER = struct.Struct("<IIQ")  # payload length, crc32, sequence number
@@ -398,9 +401,11 @@ def any_free_edge(session: zenoh.Session, run: str, timeout: float) -> list[str]
 
 def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_dir: Path,
           stop: threading.Event, roster_timeout: float = 30.0, any_free: bool = False,
-          actuator: Optional[ActuatorChoice] = None) -> int:
+          actuator: Optional[ActuatorChoice] = None, grace_s: float = DEFAULT_GRACE_S) -> int:
     """Open a session, host the agents until Halt or ``stop``; the exit status. ``actuator``:
-    the plug-in of every hosted agent (``AgentNode``)."""
+    the plug-in of every hosted agent (``AgentNode``). A supervisor that goes away (crashed,
+    or this host cut off) is waited for ``grace_s`` seconds, the state kept; then EXIT_GAVE_UP."""
+    gave_up: list[str] = []
     with zenoh.open(conf) as session:
         if any_free:
             chosen = any_free_edge(session, run, roster_timeout)
@@ -410,8 +415,11 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
         node.start()
         shown = ",".join(chosen) if len(chosen) <= 8 else f"{chosen[0]}..{chosen[-1]} ({len(chosen)})"
         log.info("serving edge(s) %s of run %s", shown, run)
+        watch = SupervisorWatch(session, run, grace_s, lambda why: (gave_up.append(why), stop.set()),
+                                who=f"agent of edge(s) {shown}")
         stop.wait()
+        watch.close()
         if node.halt_reason is not None:
             log.info("run %s halted: %s", run, node.halt_reason)
         node.close()
-    return 0
+    return EXIT_GAVE_UP if gave_up else 0

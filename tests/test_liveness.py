@@ -71,3 +71,30 @@ def test_the_physics_server_keeps_serving_then_gives_up(clnet_router, session, t
         log.close()
     text = (tmp_path / "physics.log").read_text()
     assert "is gone" in text and "giving up" in text
+
+
+def test_an_agent_whose_supervisor_stays_away_gives_up_with_its_state_saved(clnet_router, session, tmp_path):
+    from edge_agent.node import StateFile, state_path
+    token = session.liveliness().declare_token(p.supervisor_token("live3"))
+    config = p.Configure(run="live3", step=0, edge="0", alpha=0.5, L=1.0, L_min=0.5, L_max=1.5, quantum=0.0)
+    log = open(tmp_path / "agent.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "edge_agent", "--run", "live3", "--edge", "0", "--grace", "1",
+                             "--state-dir", str(tmp_path / "state"), "--connect", clnet_router], stderr=log)
+    try:
+        up = threading.Event()
+        sub = session.liveliness().declare_subscriber(p.agent_token("live3", "0"), lambda s: up.set(), history=True)
+        assert up.wait(60)
+        replies = [r for r in session.get(p.configure_key("live3", "0"), payload=config.to_wire(), timeout=10)
+                   if r.ok is not None]
+        assert isinstance(p.decode(replies[0].ok.payload.to_bytes()), p.Configured)
+        token.undeclare()
+        assert proc.wait(60) == 5
+        sub.undeclare()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        log.close()
+    assert "giving up" in (tmp_path / "agent.log").read_text()
+    snap = StateFile(state_path(tmp_path / "state", "live3", "0")).load()
+    assert snap["config"]["L"] == 1.0 and snap["completed"] == 0  # a restart resumes from it
