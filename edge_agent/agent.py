@@ -255,8 +255,9 @@ class EdgeAgent:
         where the snapshot says. None: ``actuator_factory`` rebuilds it, through its ``restore``
         where it has one (a plug-in's; the device is the truth: where it differs from the file,
         the agent takes the device's L, says so in ``restored_mismatch``, and its cached
-        configured/actuated replies carry the device's L), else as a SimulatedTurnbuckle from
-        the snapshot. The snapshot's plug-in (``actuator_plugin``) must be the factory's."""
+        configured/actuated replies carry the device's L), else through its ``from_snapshot``
+        (a class such as SimulatedTurnbuckle, the default), else by calling it at the file's
+        L. The snapshot's plug-in (``actuator_plugin``) must be the factory's."""
         try:
             return cls._restore(snap, actuator, actuator_factory)
         except AgentStateError:
@@ -281,12 +282,15 @@ class EdgeAgent:
                                   f"restoring with {(wanted or {}).get('name', 'simulated')!r}")
         device_truth = False
         if config is not None and actuator is None:
-            restore = getattr(agent._factory, "restore", None)
-            if callable(restore):
+            factory = agent._factory
+            restore, own = getattr(factory, "restore", None), getattr(factory, "from_snapshot", None)
+            if callable(restore):  # a plug-in's: re-reads its device
                 actuator = restore(snap["actuator"], snap["L"], config.L_min, config.L_max, config.quantum)
                 device_truth = True
-            else:
-                actuator = SimulatedTurnbuckle.from_snapshot(snap["actuator"])
+            elif callable(own):  # an actuator class that restores itself (SimulatedTurnbuckle)
+                actuator = own(snap["actuator"])
+            else:  # a plain factory: built again at the file's L
+                actuator = factory(snap["L"], config.L_min, config.L_max, config.quantum)
         if config is not None:
             _check_restored_actuator(actuator, config, snap["L"], device_truth)
         completed = snap["completed"]

@@ -23,7 +23,7 @@ import time
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import msgpack
 import zenoh
@@ -98,14 +98,22 @@ def state_path(state_dir: Path, run: str, edge: str) -> Path:
     return Path(state_dir) / p.check_id(run, "run") / f"{p.check_id(edge, 'edge')}.state"
 
 
-def load_agent(run: str, edge: str, state: StateFile, actuator: Optional[ActuatorChoice] = None) -> EdgeAgent:
+def load_agent(run: str, edge: str, state: StateFile, actuator: Any = None) -> EdgeAgent:
     """The agent of (run, edge) from its state file, or a new one; refuses another run's file.
 
-    ``actuator``: the plug-in the command line chose (None: none chosen). A new agent uses it
+    ``actuator``: the plug-in the command line chose (None: none chosen; a plain factory
+    ``(L, L_min, L_max, quantum) -> Actuator`` is used as it is). A new agent uses it
     (default: the simulated turnbuckle); a restarted one uses the state file's plug-in
     (``plugins.choose_for_restart``), re-reads its device and logs a position that differs
     from the file's (the device is the truth: ``configured``/``state`` carry its L)."""
     snap = state.load()
+    if actuator is not None and not isinstance(actuator, ActuatorChoice):  # a factory of your own
+        agent = EdgeAgent(run, edge, actuator) if snap is None else EdgeAgent.from_snapshot(
+            snap, actuator_factory=actuator)
+        if (agent.run, agent.edge) != (run, edge):
+            raise AgentStateError(f"state file {state.path} is of run {agent.run!r} edge {agent.edge!r}, "
+                                  f"not run {run!r} edge {edge!r}")
+        return agent
     if snap is None:
         return EdgeAgent(run, edge, actuator if actuator is not None else ActuatorChoice.default())
     if not isinstance(snap, dict):
@@ -183,9 +191,10 @@ class AgentNode:
     """Agents of one run hosted on one Zenoh session (one or many edges)."""
 
     def __init__(self, session: zenoh.Session, run: str, edges: Sequence[str], state_dir: Path,
-                 halted: Optional[threading.Event] = None, actuator: Optional[ActuatorChoice] = None):
-        """``actuator``: the plug-in of every agent hosted here (None: the simulated turnbuckle,
-        or a restarted agent's own, from its state file)."""
+                 halted: Optional[threading.Event] = None, actuator: Any = None):
+        """``actuator``: the plug-in (``ActuatorChoice``) or actuator factory of every agent
+        hosted here (None: the simulated turnbuckle, or a restarted agent's own, from its state
+        file)."""
         self.session = session
         self.actuator = actuator
         self.run = p.check_id(run, "run")

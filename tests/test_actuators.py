@@ -625,3 +625,37 @@ def test_the_plug_in_modules_keep_the_agents_promise():
             " if m in sys.modules]))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []
+
+
+def test_users_own_agent_with_its_own_actuator_through_the_plugin_fixture(clnet_run, tmp_path):
+    """As a user writes it: their agent for edge 3 (an AgentNode in the test process) with an
+    actuator of their own, against the fixture's physics server, supervisor and agents."""
+    import zenoh
+
+    from edge_agent.node import AgentNode
+    from supervisor.pytest_plugin import inproc_summary
+    used: list[float] = []
+
+    class MyTurnbuckle:
+        def __init__(self, L, L_min, L_max, quantum):
+            self.position, self.range, self.quantum = L, (L_min, L_max), quantum
+
+        def move_to(self, target):
+            self.position = min(max(target, self.range[0]), self.range[1])
+            used.append(self.position)
+            return self.position
+
+        def snapshot(self):
+            return {"kind": "mine", "L": self.position}
+
+    run = clnet_run("symmetry-sim", own_edges=["3"], seed=6, steps=4, no_quantize=True)
+    with zenoh.open(run.zenoh_config()) as session:
+        node = AgentNode(session, run.run, ["3"], tmp_path / "mine", halted=threading.Event(), actuator=MyTurnbuckle)
+        node.start()
+        result = run.wait()
+        node.close()
+    assert result.returncode == 0, run.stack.log("supervisor")
+    assert len(used) == 4, "my actuator was never used"
+    ref = inproc_summary("symmetry-sim", seed=6, steps=4, no_quantize=True)
+    assert result.summary["L_final"] == ref["L_final"]
+    assert used[-1] == ref["L_final"][ref["tunable"].index(3)]
