@@ -14,8 +14,8 @@ get the same network with the same DOFs held (as a frame) and the same start, an
 the same fmax. Newton's clamped state (eta 1, from the free state) is timed too.
 --huge adds a ~1e6-edge network (Newton to 1e-10 only: time and peak memory).
 
-Our solvers get a warmed Energy (Hessian pattern built before timing; its build time is
-printed as "setup"), jax-md its compiled loop (compile time printed apart): both are the
+Our solvers get a warmed Energy (Hessian pattern and the symbolic LDL^T analysis done
+before timing; their time is printed as "setup"), jax-md its compiled loop (compile time printed apart): both are the
 cost of one relaxation inside a learning run. Runs under a second are repeated
 (--repeat, best of 3), longer ones run once: the machine is shared, so compare ratios
 within a run. Certification (is it a minimum?) is timed apart.
