@@ -12,7 +12,8 @@ is one line ending in ``\\n``, each answered by one line::
 Numbers are decimal floats (Python's ``repr``, so a length crosses the line exactly).
 Every command has a deadline (``timeout``; ``move_timeout`` for MOVE): a missing, late,
 non-ASCII or malformed reply, or an ``ERR``, raises an ``ActuatorError`` naming the edge,
-the port and the command; it never hangs. After a failed MOVE the driver sends ``STOP``
+the port and the command; it never hangs. A line that cannot answer the command sent (an
+``OK`` while waiting for ``POS``: the late reply to a MOVE that timed out) is skipped. After a failed MOVE the driver sends ``STOP``
 and the agent asks ``POS?`` (``read_position``) to learn where the device stopped.
 
 Options: ``port`` (required: a device such as /dev/ttyUSB0, or any pyserial URL),
@@ -55,16 +56,26 @@ class SerialLink:
         self._errors: tuple = (serial.SerialException, OSError)
         self._lock = threading.Lock()
 
-    def command(self, line: str, timeout: float) -> str:
-        """Send ``line``; the reply line (without its end), or ActuatorError."""
+    def command(self, line: str, timeout: float, accept: tuple[str, ...] = ("OK", "ERR")) -> str:
+        """Send ``line``; its reply line (without its end), or ActuatorError. A well-formed line
+        whose first word is not in ``accept`` is a late reply to an earlier command (a MOVE
+        that timed out, say): it is skipped, and named if no reply comes in time."""
+        skipped: list[str] = []
+        deadline = time.monotonic() + timeout
         with self._lock:
             try:
                 self._ser.reset_input_buffer()  # a late reply to an earlier command is not this one's
                 self._ser.write((line + "\n").encode("ascii"))
                 self._ser.flush()
-                raw = self._read_line(line, time.monotonic() + timeout, timeout)
+                while True:
+                    text = self._decode(self._read_line(line, deadline, timeout, skipped), line)
+                    if text.split(" ", 1)[0] in accept:
+                        return text
+                    skipped.append(text)
             except self._errors as exc:
                 raise ActuatorError(f"edge {self.edge}: serial port {self.port} failed on {line!r}: {exc}") from None
+
+    def _decode(self, raw: bytes, line: str) -> str:
         try:
             text = raw.decode("ascii").strip()
         except UnicodeDecodeError:
@@ -74,7 +85,7 @@ class SerialLink:
             raise ActuatorError(f"edge {self.edge}: garbled reply {raw!r} to {line!r} on {self.port}")
         return text
 
-    def _read_line(self, line: str, deadline: float, timeout: float) -> bytes:
+    def _read_line(self, line: str, deadline: float, timeout: float, skipped: list[str]) -> bytes:
         buf = b""
         while True:
             chunk = self._ser.read(1)
@@ -90,8 +101,9 @@ class SerialLink:
                                         f"longer than {MAX_LINE} bytes: {buf[:40]!r}...)")
             if time.monotonic() > deadline:
                 got = f" (got {buf!r} without an end of line)" if buf else ""
+                other = f" (only {', '.join(map(repr, skipped))}, not a reply to it)" if skipped else ""
                 raise ActuatorError(f"edge {self.edge}: no reply to {line!r} within {timeout:g} s on "
-                                    f"{self.port}{got}")
+                                    f"{self.port}{got}{other}")
 
     def close(self) -> None:
         try:
@@ -144,7 +156,7 @@ class SerialActuator:
 
     def read_position(self) -> float:
         """``POS?``: where the device is (and remember it)."""
-        reply = self._link.command("POS?", self._timeout)
+        reply = self._link.command("POS?", self._timeout, accept=("POS", "ERR"))
         word, _, rest = reply.partition(" ")
         if word == "ERR":
             raise ActuatorError(f"edge {self._edge}: the device cannot tell its position: {rest or reply}")

@@ -300,6 +300,10 @@ class FakeDevice:
             return b""
         if fault == "garbage":
             return b"\xff\xfe\x01OK\n"
+        if fault == "wrong-word":
+            return b"YES 13.5\n"
+        if fault == "late":  # the motor takes longer than the driver waits
+            time.sleep(0.8)
         if word == "POS?":
             return f"POS {self.L!r}\n".encode()
         if word == "STOP":
@@ -372,6 +376,27 @@ def test_serial_faults_are_clear_errors_and_the_agent_keeps_its_memory(device, k
     if kind == "silent":
         assert "STOP" in device.commands  # the motor must not run on
     assert p.expect(agent.handle(clamped(1, 20.3)), p.Actuated).L == pytest.approx(13.57)  # the retry works
+
+
+def test_serial_a_late_reply_is_not_taken_for_the_next_one(device):
+    agent = configured(serial_choice(device))
+    device.fault("MOVE", "late")
+    p.expect(agent.handle(free(1, 20.0)), p.FreeAck)
+    reply = p.expect(agent.handle(clamped(1, 20.4)), p.Actuated)  # MOVE timed out, then STOP, POS?
+    assert reply.L == device.L == 13.62 and agent.L == 13.62
+    assert device.commands[-3:] == ["MOVE 13.62", "STOP", "POS?"]
+    assert "no reply to 'MOVE 13.62' within 0.5 s" in agent.actuator_fault
+
+
+def test_serial_a_reply_of_the_wrong_kind_is_named(device):
+    agent = configured(serial_choice(device))
+    device.fault("POS?", "wrong-word")
+    with pytest.raises(ActuatorError, match=r"no reply to 'POS\?' within 0.3 s on .* \(only 'YES 13.5', not a reply"):
+        agent._actuator.read_position()
+    device.fault("MOVE", "wrong-word")
+    p.expect(agent.handle(free(1, 20.0)), p.FreeAck)
+    reply = agent.handle(clamped(1, 20.4))
+    assert isinstance(reply, p.Refused) and "only 'YES 13.5'" in reply.text and agent.memory is not None
 
 
 def test_serial_a_move_that_stopped_half_way_reports_where(device):
