@@ -1,7 +1,12 @@
-"""docker-compose.yml (no Docker daemon here): it parses, and every service's command is
-accepted by the argument parser of the entry point it runs, with one run and one router."""
+"""docker-compose.yml (no Docker daemon here): it parses, every service's command is
+accepted by the argument parser of the entry point it runs, with one run and one router,
+and every service runs with the file `clnet security init` writes for its role (the
+command in the compose file's header), mounted read-only."""
 from __future__ import annotations
 
+import json
+import re
+import shlex
 from pathlib import Path
 
 import pytest
@@ -31,27 +36,73 @@ def parsed(service: dict):
 
 def test_every_component_is_a_service_and_its_command_parses(services):
     modules = {name: parsed(svc)[0] for name, svc in services.items()}
-    assert sorted(modules.values()) == sorted(PARSERS)
+    assert set(modules.values()) == set(PARSERS)
 
 
-def test_services_share_one_run_and_reach_the_router(services):
-    args = {parsed(svc)[0]: parsed(svc)[1] for svc in services.values()}
-    router = args.pop("supervisor.runtime.router")
-    port = router.listen[0].rsplit(":", 1)[1]
-    assert {a.run for a in args.values()} == {"demo"}
-    for module, a in args.items():
-        assert a.connect == [f"tcp/router:{port}"], module
-    assert args["physics_server"].scene == args["supervisor"].scene
+INIT_LINE = re.compile(r"^#\s+(clnet security init .*)$", re.M)
 
 
-def test_agents_service_scales_to_the_scene_roster(services):
+@pytest.fixture(scope="module")
+def security_set(tmp_path_factory) -> tuple[Path, str]:
+    """The files the header's `clnet security init` writes (into a temporary directory)."""
+    from supervisor.cli import main as clnet
+    line = INIT_LINE.search(COMPOSE.read_text())
+    assert line, "docker-compose.yml says how to write its security set"
+    argv = shlex.split(line.group(1))[1:]
+    assert argv[:3] == ["security", "init", "security"]
+    mounted = argv[argv.index("--mounted-at") + 1]
+    out = tmp_path_factory.mktemp("compose-security")
+    assert clnet([*argv[:2], str(out), *argv[3:]]) == 0
+    return out, mounted
+
+
+def config_of(service: dict, security_set) -> dict:
+    directory, mounted = security_set
+    command = service["command"]
+    path = command[command.index("--config") + 1]
+    assert path.startswith(mounted + "/"), path
+    assert f"./security:{mounted}:ro" in service["volumes"]
+    return json.loads((directory / path[len(mounted) + 1:]).read_text())
+
+
+def test_services_share_one_run_and_reach_the_router(services, security_set):
+    args = {name: parsed(svc)[1] for name, svc in services.items()}
+    assert {a.run for name, a in args.items() if name != "router"} == {"demo"}
+    router = config_of(services["router"], security_set)
+    port = router["listen"]["endpoints"][0].rsplit(":", 1)[1]
+    assert f"{port}:{port}" in services["router"]["ports"]
+    for name, svc in services.items():
+        if name != "router":
+            assert args[name].connect is None, name  # from its file
+            assert config_of(svc, security_set)["connect"]["endpoints"] == [f"tcp/router:{port}"], name
+    assert args["physics"].scene == args["supervisor"].scene
+
+
+def test_every_service_has_its_own_role(services, security_set):
+    """The router's file holds the access control; each component logs in as its own user."""
+    router = config_of(services["router"], security_set)
+    acl = router["access_control"]
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert router["transport"]["auth"]["usrpwd"]["dictionary_file"].startswith(security_set[1] + "/")
+    users = {s["id"]: s["usernames"][0] for s in acl["subjects"]}
+    seen = set()
+    for name, svc in services.items():
+        if name == "router":
+            continue
+        module, a = parsed(svc)
+        user = config_of(svc, security_set)["transport"]["auth"]["usrpwd"]["user"]
+        expected = {"physics_server": "physics", "supervisor": "supervisor"}.get(module) or f"agent-{a.edge}"
+        assert user == expected and user in users.values(), name
+        seen.add(user)
+    assert len(seen) == len(services) - 1  # nobody shares a user
+
+
+def test_one_agent_service_per_tunable_edge(services):
     from physics_server.scenes import load_scene
-    agents = services["agents"]
-    module, a = parsed(agents)
-    assert a.any_free_edge or a.all_of_run
     scene = load_scene(parsed(services["physics"])[1].scene)
-    if a.any_free_edge:
-        assert agents["deploy"]["replicas"] == len(scene.tunable)
+    edges = sorted(parsed(svc)[1].edge for svc in services.values() if parsed(svc)[0] == "edge_agent")
+    assert edges == sorted(str(int(e)) for e in scene.tunable)
+    assert set(services["supervisor"]["depends_on"]) == set(services) - {"supervisor"}
 
 
 def test_a_wrong_option_would_be_caught():
