@@ -38,8 +38,8 @@ from supervisor.runtime.phases import PhaseMachine, TaskSchedule  # noqa: E402
 
 
 def per_edge_step(transport: InProcTransport, run: str, ids: list[str], step: int, task: str,
-                  s_free: np.ndarray, s_clamped: np.ndarray) -> np.ndarray:
-    """The agent lines of Trainer.step, without the phase machine."""
+                  s_free: np.ndarray, s_clamped: np.ndarray) -> tuple:
+    """The agent lines of Trainer.step, without the phase machine: (L, requested, done, saturated)."""
     sent = dict(zip(ids, s_free.tolist()))
     msgs = [FreeLength(run=run, step=step, task=task, edge=i, s=s) for i, s in sent.items()]
     for ack in (expect(r, FreeAck) for r in transport.exchange(msgs)):
@@ -47,17 +47,14 @@ def per_edge_step(transport: InProcTransport, run: str, ids: list[str], step: in
             raise RuntimeError("echo")
     msgs = [ClampedLength(run=run, step=step, task=task, edge=i, s=s) for i, s in zip(ids, s_clamped.tolist())]
     acts = {a.edge: a for a in (expect(r, Actuated) for r in transport.exchange(msgs))}
-    L = np.array([acts[i].L for i in ids])
-    _requested, _done = np.array([acts[i].dL_requested for i in ids]), np.array([acts[i].dL_done for i in ids])
-    _saturated = [int(i) for i in ids if acts[i].saturated]   # what StepRecord and Halting take
-    return L
+    return (np.array([acts[i].L for i in ids]), np.array([acts[i].dL_requested for i in ids]),
+            np.array([acts[i].dL_done for i in ids]), [int(i) for i in ids if acts[i].saturated])
 
 
-def bank_step(port: BankTransport, step: int, task: str, s_free: np.ndarray, s_clamped: np.ndarray) -> np.ndarray:
+def bank_step(port: BankTransport, step: int, task: str, s_free: np.ndarray, s_clamped: np.ndarray) -> tuple:
     port.free_all(step, task, s_free)
     update = port.clamped_all(step, task, s_clamped)
-    _saturated = np.flatnonzero(update.saturated).tolist()
-    return update.L
+    return update.L, update.dL_requested, update.dL_done, np.flatnonzero(update.saturated).tolist()
 
 
 def machine_step(machine: PhaseMachine, ids: list[str], L: np.ndarray) -> None:

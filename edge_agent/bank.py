@@ -18,12 +18,13 @@ Two ways in:
 numpy lives here only: the one-edge agent keeps its promise (edge_agent/__init__.py does
 not import this module). Grid indices of a quantised turnbuckle are int64 while
 ``float(n)`` is exact; an edge whose grid is finer than that (|n| >= 2**50, far below a
-float's resolution of its range) keeps a real ``SimulatedTurnbuckle`` instead.
+float's resolution of its range) keeps a real ``SimulatedTurnbuckle`` instead, so that it
+too behaves as the agent's (an index that overflows raises OverflowError as it does).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, NamedTuple, Optional, Sequence
+from typing import Callable, NamedTuple, Optional, Sequence, Union
 
 import numpy as np
 
@@ -39,7 +40,7 @@ _MAX_STEP = 2 ** 63 - 1
 _MAX_TASK_CHARS = 128
 _F8, _I8 = np.float64, np.int64
 # Which edges a phase call is for: an index array, or _ALL (every edge: views, no gathers).
-Edges = "np.ndarray | slice"
+Edges = Union[np.ndarray, slice]
 _ALL = slice(None)
 
 

@@ -23,8 +23,8 @@ import pytest
 from edge_agent.agent import EdgeAgent, handle_batch
 from edge_agent.bank import AgentBank
 from edge_agent.errors import MalformedMessage
-from edge_agent.protocol import (Actuated, Batch, ClampedLength, Configure, Configured, FreeAck, FreeLength,
-                                 Message, Reason, Refused)
+from edge_agent.protocol import (Batch, ClampedLength, Configure, FreeAck, FreeLength, Message, Reason,
+                                 Refused)
 
 try:
     from hypothesis import HealthCheck, given, settings, strategies as st
