@@ -243,23 +243,28 @@ def run_phases(calls: list[tuple], n_edges: int) -> None:
                 continue
             call = last
         last = call
-        kind, step = call[0], call[1]
-        if kind == "configure":
-            alpha, L, lo, hi, q = (np.asarray(a, float) for a in call[2:])
-            theirs = per_edge(agents, lambda i, e: Configure(
-                run=RUN, step=step, edge=e, alpha=float(alpha[i]), L=float(L[i]), L_min=float(lo[i]),
-                L_max=float(hi[i]), quantum=float(q[i])))
-            assert_phase_same(bank, kind, step, theirs, bank.configure(step, alpha, L, lo, hi, q), ["L"])
+        phase_call(agents, bank, call)
+
+
+def phase_call(agents: dict[str, EdgeAgent], bank: AgentBank, call: tuple) -> None:
+    """One vectorised call against the same message to each agent; then the whole state."""
+    kind, step = call[0], call[1]
+    if kind == "configure":
+        alpha, L, lo, hi, q = (np.asarray(a, float) for a in call[2:])
+        theirs = per_edge(agents, lambda i, e: Configure(
+            run=RUN, step=step, edge=e, alpha=float(alpha[i]), L=float(L[i]), L_min=float(lo[i]),
+            L_max=float(hi[i]), quantum=float(q[i])))
+        assert_phase_same(bank, kind, step, theirs, bank.configure(step, alpha, L, lo, hi, q), ["L"])
+    else:
+        task, s = call[2], np.asarray(call[3], float)
+        cls = FreeLength if kind == "free" else ClampedLength
+        theirs = per_edge(agents, lambda i, e: cls(run=RUN, step=step, task=task, edge=e, s=float(s[i])))
+        if kind == "free":
+            assert_phase_same(bank, kind, step, theirs, bank.free(step, task, s), ["s"])
         else:
-            task, s = call[2], np.asarray(call[3], float)
-            cls = FreeLength if kind == "free" else ClampedLength
-            theirs = per_edge(agents, lambda i, e: cls(run=RUN, step=step, task=task, edge=e, s=float(s[i])))
-            if kind == "free":
-                assert_phase_same(bank, kind, step, theirs, bank.free(step, task, s), ["s"])
-            else:
-                assert_phase_same(bank, kind, step, theirs, bank.clamped(step, task, s),
-                                  ["L", "dL_requested", "dL_done", "saturated"])
-        assert_states_same(agents, bank)
+            assert_phase_same(bank, kind, step, theirs, bank.clamped(step, task, s),
+                              ["L", "dL_requested", "dL_done", "saturated"])
+    assert_states_same(agents, bank)
 
 
 def random_phases(rng: random.Random, n_edges: int, n: int) -> list[tuple]:
@@ -294,6 +299,28 @@ if st is not None:
     @given(st.integers(0, 2**32 - 1), st.integers(1, 8), st.integers(1, 40))
     def test_phases_property(seed: int, n_edges: int, n_calls: int) -> None:
         run_phases(random_phases(random.Random(seed), n_edges, n_calls), n_edges)
+
+
+def test_messages_and_phase_calls_mixed() -> None:
+    """Single messages to some edges between whole-bank calls: one state, either way in."""
+    n_edges = 4
+    for seed in range(30):
+        rng = random.Random(seed)
+        edges = tuple(str(i) for i in range(n_edges))
+        agents, bank = {e: EdgeAgent(RUN, e) for e in edges}, AgentBank(RUN, edges)
+        sent: dict[str, list[Message]] = {e: [] for e in edges}
+        items = [("call", c) for c in random_phases(rng, n_edges, 15) if c[0] != "repeat"] + \
+            [("op", o) for o in random_ops(rng, 40)]
+        rng.shuffle(items)
+        for how, item in items:
+            if how == "call":
+                phase_call(agents, bank, item)
+                continue
+            edge = EDGES[item[1]]
+            for message in expand(item, edge, sent[edge], agents[edge].completed_step):
+                sent[edge].append(message)
+                assert_same(outcome(lambda: agents[edge].handle(message)), outcome(lambda: bank.handle(message)))
+            assert_states_same(agents, bank)
 
 
 def test_training_like_sequence_gives_the_same_L() -> None:

@@ -154,10 +154,11 @@ def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool) -> 
 def prepare(args: argparse.Namespace):
     """Scene, initial L, the run configs (one, or the scene's trials), the tasks (None:
     each config's task set)."""
-    from physics_server.scenes import initial_L, load_scene
+    from physics_server.scenes import initial_L
 
+    from supervisor.cli.cmd_scene import load_scene_noting
     from supervisor.runtime.inproc import TrainConfig
-    scene = load_scene(args.scene, size=args.size, seed=args.seed)
+    scene = load_scene_noting(args.scene, size=args.size, seed=args.seed)
     # load_scene has drawn the seeded start already; a variant overrides some of its lengths
     L = initial_L(scene, None, args.variant) if args.variant else None
     noise = None
