@@ -18,6 +18,39 @@ _MIN_EDGES = 10
 _REST_RANGE = (0.7, 1.0)   # rest length l + L as a fraction of the initial length
 _L_FRACTION = 0.5          # share of the rest length held by the turnbuckle
 _L_RANGE = (0.5, 1.5)      # L_min, L_max as multiples of the initial L
+# Peak memory of a training on such a network, per edge: measured 2.9 KB at 1e5 edges (free and
+# clamped relax, in process, interpreter included) and 2.0 KB at 1e6 (Newton to 1e-10); the
+# rest is margin for the agents and the record (BENCHMARKS.md).
+BYTES_PER_EDGE = 4096
+BASE_BYTES = 150 << 20
+
+
+def memory_needed(n_edges: int) -> int:
+    """Estimated peak bytes of training on a random network of ``n_edges`` edges."""
+    return BASE_BYTES + BYTES_PER_EDGE * int(n_edges)
+
+
+def memory_available() -> int:
+    """Bytes this machine can give now (MemAvailable), or its physical memory."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import os
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_memory(n_edges: int, available: int | None = None) -> None:
+    """NetworkError, before anything is built, when the network would not fit."""
+    need, have = memory_needed(n_edges), memory_available() if available is None else available
+    if need > have:
+        fits = max(0, (have - BASE_BYTES) // BYTES_PER_EDGE)
+        raise NetworkError(f"size {n_edges}: a training needs about {need / 2**30:.1f} GiB "
+                           f"({BYTES_PER_EDGE // 1024} KiB an edge), this machine has {have / 2**30:.1f} GiB "
+                           f"available: choose a size below about {fits:,}")
 
 
 def random_network(n_edges: int, seed: int) -> Network:
@@ -27,6 +60,7 @@ def random_network(n_edges: int, seed: int) -> Network:
     """
     if int(n_edges) != n_edges or n_edges < _MIN_EDGES:
         raise NetworkError(f"n_edges: need an integer >= {_MIN_EDGES}, got {n_edges!r}")
+    check_memory(int(n_edges))
     rng = np.random.default_rng(seed)
     n = _nodes_for(int(n_edges))
     points = rng.random((n, 2)) * np.sqrt(n)

@@ -58,3 +58,19 @@ def test_fmax_and_ftol_are_one_option(capsys):
     import json
     ja, jb = json.loads(a), json.loads(b)
     assert code == code2 == 0 and ja["ftol"] == jb["ftol"] == 1e-9
+
+
+def test_a_size_beyond_the_machine_is_refused_with_the_estimate(capsys):
+    from physics_server.generate import BYTES_PER_EDGE, memory_available
+    size = 2 * memory_available() // BYTES_PER_EDGE  # twice what fits, whatever the machine
+    assert main(["train", "random", "--size", str(size), "--no-record"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"size {size}: a training needs about" in err[0] and "choose a size below" in err[0]
+
+
+def test_check_memory_against_a_given_budget():
+    from physics_server.errors import NetworkError
+    from physics_server.generate import check_memory, memory_needed
+    check_memory(10_000, available=memory_needed(10_000))
+    with pytest.raises(NetworkError, match="choose a size below about 9,999"):
+        check_memory(10_000, available=memory_needed(10_000) - 1)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 from physics_server.errors import PhysicsError
 
@@ -97,10 +98,30 @@ def describe(scene) -> dict:
             "goal": (scene.goal or {}).get("description")}
 
 
+LARGE = 200_000  # generating a network this large takes a while: say so, with the memory it needs
+
+
+def load_scene_noting(name, size=None, seed=None):
+    """``load_scene``, saying on stderr when a large generated network is being built."""
+    from physics_server.generate import check_memory, memory_available, memory_needed
+    from physics_server.scenes import load_scene
+    if size is None or size < LARGE:
+        return load_scene(name, size=size, seed=seed)
+    check_memory(size)  # refused before the note, not after it
+    print(f"clnet: generating a network of about {size:,} edges (a training needs about "
+          f"{memory_needed(size) / 2**30:.1f} of {memory_available() / 2**30:.1f} GiB available) ...",
+          file=sys.stderr, flush=True)
+    started = time.perf_counter()
+    scene = load_scene(name, size=size, seed=seed)
+    print(f"clnet: generated {scene.network.n_edges:,} edges in {time.perf_counter() - started:.1f} s",
+          file=sys.stderr, flush=True)
+    return scene
+
+
 def load(args: argparse.Namespace):
     """The scene the arguments name (size, seed and variant applied), shared with `relax`."""
-    from physics_server.scenes import initial_L, load_scene
-    scene = load_scene(args.scene, size=args.size, seed=args.seed)
+    from physics_server.scenes import initial_L
+    scene = load_scene_noting(args.scene, size=args.size, seed=args.seed)
     if getattr(args, "variant", None):
         seed = None if scene.name == "random" else args.seed
         scene = scene.with_L(initial_L(scene, seed, args.variant))
