@@ -83,6 +83,13 @@ class Network:
         if np.any(arrays["L_min"] > arrays["L_max"]):
             e = int(np.flatnonzero(arrays["L_min"] > arrays["L_max"])[0])
             raise NetworkError(f"L_min > L_max at edge {e}")
+        if np.any(arrays["l"] < 0):  # a spring's natural length (docs/SCENES.md, "Physical ranges")
+            e = int(np.flatnonzero(arrays["l"] < 0)[0])
+            raise NetworkError(f"l: a natural rest length must be >= 0, got {arrays['l'][e]:g} at edge {e}")
+        rest = arrays["l"] + arrays["L"]
+        if np.any(rest < 0):
+            e = int(np.flatnonzero(rest < 0)[0])
+            raise NetworkError(f"l + L: the rest length must be >= 0, got {rest[e]:g} at edge {e}")
         tension = np.array(self.tension_only, dtype=bool).reshape(E)
         fixed = np.array(self.fixed, dtype=bool)
         if fixed.shape != (n, d):

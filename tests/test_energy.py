@@ -142,6 +142,8 @@ def test_reduced_hessian_is_sliced_full(d, torsion):
     (dict(fixed=np.zeros((3, 2), bool)), "fixed"),
     (dict(load=np.zeros((2, 3))), "load"),
     (dict(L_min=2.0, L_max=1.0), "L_min"),
+    (dict(l=-1.0, L=2.0), "natural rest length must be >= 0"),
+    (dict(l=0.5, L=-1.0, L_min=-2.0), "rest length must be >= 0"),
 ])
 def test_network_validation_names_the_field(kwargs, field):
     base = dict(positions=[[0.0, 0.0], [1.0, 0.0]], edges=[[0, 1]])

@@ -417,3 +417,16 @@ def test_tunable_edge_with_negative_range_is_refused_at_load():
     d["edges"][0]["range"] = [-0.5, 1.0]
     with pytest.raises(SceneError, match=r"tunable\[0\]: edge 0 needs 0 <= L_min"):
         scene_from_dict(d)
+
+
+def test_a_negative_natural_length_in_a_scene_file_is_named(tmp_path):
+    import json as _json
+    from physics_server.errors import SceneError
+    from physics_server.scenes import load_scene as _load
+    from physics_server.scenes.format import scene_to_dict
+    d = scene_to_dict(_load("symmetry-sim"))
+    d["edges"][2]["l"] = -1
+    path = tmp_path / "neg.json"
+    path.write_text(_json.dumps(d))
+    with pytest.raises(SceneError, match=r"edges\[2\]\.l: expected a finite number >= 0, got -1"):
+        _load(path)

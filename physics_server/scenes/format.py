@@ -218,7 +218,7 @@ def _read_edges(edges: Any, defaults: Any, n: int, node_names: dict[str, int]) -
             return default
 
         k = param("k", lambda v, p: _num(v, p, 0.0))
-        l = param("l", _num)
+        l = param("l", lambda v, p: _num(v, p, 0.0))  # a natural length: >= 0 (docs/SCENES.md)
         L = param("L", _num)
         lo, hi = param("range", _read_range, (-UNBOUNDED, UNBOUNDED))
         law = param("law", _read_law, "linear")
@@ -229,6 +229,8 @@ def _read_edges(edges: Any, defaults: Any, n: int, node_names: dict[str, int]) -
             raise SceneError(f"{path}.k3: missing (a cubic edge needs k3)")
         if not lo <= L <= hi:
             raise SceneError(f"{path}.L: {L:g} outside its range [{lo:g}, {hi:g}]")
+        if not l + L >= 0:
+            raise SceneError(f"{path}: the rest length l + L must be >= 0, got {l:g} + {L:g}")
         for key, v in (("nodes", ij), ("k", k), ("l", l), ("L", L), ("L_min", lo), ("L_max", hi),
                        ("k3", k3), ("tension", law == "tension")):
             cols[key].append(v)
