@@ -122,6 +122,9 @@ def run_supervisor(args: argparse.Namespace) -> int:
 
 
 def _interrupt(signum, frame) -> None:
+    # once: the wrap-up that follows (summary, charts, halt) is not cut short by a second signal
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 
@@ -131,7 +134,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     signal.signal(signal.SIGTERM, _interrupt)  # stopped by a launcher: end like Ctrl-C, record kept
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
                         stream=sys.stderr)
-    return run_supervisor(args)
+    try:
+        return run_supervisor(args)
+    except KeyboardInterrupt:  # outside the steps (start-up, wrap-up): no traceback
+        print("supervisor: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

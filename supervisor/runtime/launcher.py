@@ -266,7 +266,7 @@ def agent_name(edges: Sequence[str]) -> str:
     return f"agent-{edges[0]}" if len(edges) == 1 else f"agents-{edges[0]}-{edges[-1]}"
 
 
-def _interrupt_supervisor(stack: "Stack", wait_s: float = 20.0) -> int:
+def _interrupt_supervisor(stack: "Stack", wait_s: float = 60.0) -> int:
     """Ctrl-C of a bus run: the supervisor ends the run as its own Ctrl-C (summary, charts,
     halt) before the rest is stopped; its exit status (130), or 130 if it had to be killed."""
     proc = stack.procs.get("supervisor")
