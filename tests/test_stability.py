@@ -224,3 +224,15 @@ def test_a_run_that_learned_is_not_called_without_learning():
     flat = [_row(k, 0.5, [0.01 * (-1) ** k, 0.0], saturated=[1]) for k in range(1, 14)]
     found = _overshoot_cycle(flat, "step-limit", [0, 1], 1e-6)  # the same tail without a descent
     assert found is not None and found.kind == "overshoot-cycle"
+
+
+def test_the_L_chart_of_a_large_network_shows_the_most_changed_edges(tmp_path):
+    from supervisor.studies import plots
+    if not plots.available():
+        pytest.skip("matplotlib is not installed")
+    from supervisor.studies.plots import MAX_L_LINES, _most_changed
+    rows = [[0.0] * 500 for _ in range(3)]
+    for k, e in enumerate((7, 123, 499)):
+        rows[2][e] = 1.0 + k  # three edges move, the rest stay
+    assert _most_changed(rows, MAX_L_LINES)[:0] == [] and {7, 123, 499} <= set(_most_changed(rows, MAX_L_LINES))
+    assert len(_most_changed(rows, MAX_L_LINES)) == MAX_L_LINES and _most_changed(rows[:1], 600) == list(range(500))

@@ -34,10 +34,13 @@ def plot_run(steps: Sequence[Mapping], out_dir: str | Path, title: str = "",
     fig, ax = plt.subplots(figsize=(6, 4))
     L = [s["L"] for s in steps]
     labels = edge_labels or [f"L{i + 1}" for i in range(len(L[0]) if L else 0)]
-    for i, label in enumerate(labels):
-        ax.plot(n, [row[i] for row in L], marker=".", label=label)
-    ax.set(xlabel="step", ylabel="turnbuckle length L", title=f"{title} L".strip())
-    ax.legend(fontsize="small", ncol=2)
+    shown = _most_changed(L, MAX_L_LINES)
+    for i in shown:
+        ax.plot(n, [row[i] for row in L], marker="." if len(n) < 60 else None, label=labels[i])
+    more = f" ({len(shown)} of {len(labels)} edges: the most changed)" if len(shown) < len(labels) else ""
+    ax.set(xlabel="step", ylabel="turnbuckle length L", title=f"{title} L{more}".strip())
+    if len(shown) <= MAX_LEGEND:
+        ax.legend(fontsize="small", ncol=2)
     paths.append(_save(fig, out / f"{prefix}L.png", plt))
 
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -57,6 +60,22 @@ def plot_run(steps: Sequence[Mapping], out_dir: str | Path, title: str = "",
     ax.set(xlabel="step", ylabel="cost C = U_C - U_F", title=f"{title} cost".strip())
     paths.append(_save(fig, out / f"{prefix}cost.png", plt))
     return paths
+
+
+MAX_L_LINES = 40   # a chart of 1,000 lines shows nothing and takes seconds to draw
+MAX_LEGEND = 12
+
+
+def _most_changed(L: Sequence[Sequence[float]], limit: int) -> list[int]:
+    """Indices of the (at most ``limit``) edges whose L moved most over the run, in edge order."""
+    if not L:
+        return []
+    width = len(L[0])
+    if width <= limit:
+        return list(range(width))
+    import numpy as np
+    span = np.ptp(np.asarray(L, dtype=float), axis=0)
+    return sorted(int(i) for i in np.argsort(-span, kind="stable")[:limit])
 
 
 def _save(fig, path: Path, plt) -> Path:
