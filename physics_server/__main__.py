@@ -29,6 +29,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--grace", type=grace_seconds, default=DEFAULT_GRACE_S,
                         help="seconds to wait for a supervisor that went away (crashed, or this host cut off) "
                              f"before giving up, the state kept meanwhile (default {DEFAULT_GRACE_S:g})")
+    parser.add_argument("--lab", metavar="BENCH", choices=("rehearsal",),
+                        help="serve a measured network (physics_server/lab) instead of the simulation: "
+                             "rehearsal, a simulated bench photographed and tracked")
+    parser.add_argument("--lab-dir", metavar="DIR", help="with --lab: keep every measurement (frame, markers) here")
+    parser.add_argument("--lab-option", metavar="KEY=VALUE", action="append", default=[],
+                        help="with --lab: an option of the bench (physics_server/lab/hosting.py), repeatable")
     parser.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
     add_zenoh_arguments(parser)
     return parser
@@ -52,14 +58,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         check_id(args.run, "--run")
         conf = config_from_args(args)
         scene = load_scene(args.scene, size=args.size, seed=args.seed)
-    except (ConfigError, SceneError, ProtocolError) as exc:
+        service = None
+        if args.lab is not None:
+            from physics_server.lab.hosting import hosted_service
+            service = hosted_service(args.lab, args.run, scene, args.seed, args.lab_dir, args.lab_option)
+    except (ConfigError, SceneError, ProtocolError, ValueError) as exc:
         print(f"physics_server: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        return server.main(conf, args.run, scene, stop, args.grace)
+        return server.main(conf, args.run, scene, stop, args.grace, service)
     except zenoh.ZError as exc:
         print(f"physics_server: zenoh: {exc}", file=sys.stderr)
         return 1

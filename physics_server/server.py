@@ -40,9 +40,11 @@ _BLOCK = zenoh.CongestionControl.BLOCK
 class PhysicsServer:
     """One run's physics service on one Zenoh session."""
 
-    def __init__(self, session: zenoh.Session, run: str, scene):
+    def __init__(self, session: zenoh.Session, run: str, scene, service: Optional[PhysicsService] = None):
+        """``service``: another implementation of the service (the lab's measured network,
+        physics_server/lab); default the simulation."""
         self.session = session
-        self.service = PhysicsService(run, scene)
+        self.service = service if service is not None else PhysicsService(run, scene)
         self.run = self.service.run
         self.ids = self.service.ids
         self._lock = threading.Condition()
@@ -211,11 +213,12 @@ class PhysicsServer:
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 
 
-def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: float = DEFAULT_GRACE_S) -> int:
+def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: float = DEFAULT_GRACE_S,
+         service: Optional[PhysicsService] = None) -> int:
     """Serve until Halt or ``stop``; 0, or EXIT_GAVE_UP when the supervisor stayed away."""
     gave_up: list[str] = []
     with zenoh.open(conf) as session:
-        server = PhysicsServer(session, run, scene)
+        server = PhysicsServer(session, run, scene, service)
         server.start()
         watch = SupervisorWatch(session, run, grace_s, lambda why: (gave_up.append(why), stop.set()),
                                 who="physics server")

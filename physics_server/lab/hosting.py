@@ -1,0 +1,49 @@
+"""A measured service for the physics server process (`python -m physics_server --lab BENCH`).
+
+``hosted_service("rehearsal", run, scene, seed, record_dir, ["size=1200x900", "fault=3:extra"])``:
+the ``MeasuredService`` of a ``RehearsalBench`` (the only bench that needs no person at the
+server's terminal; a person's bench runs in process, `clnet lab SCENE`). Options:
+``size=WxH`` (camera pixels), ``rotation=DEG``, ``fault=N:extra|missing`` (repeatable: frame
+N is bad), ``joints=yes|no``. A bad option raises ``ValueError`` naming it.
+"""
+from __future__ import annotations
+
+from typing import Iterable, Optional
+
+BENCHES = ("rehearsal",)
+DEFAULT_SIZE = (1200, 900)
+
+
+def rehearsal_options(pairs: Iterable[str]) -> dict:
+    out: dict = {"size": DEFAULT_SIZE, "faults": {}}
+    for pair in pairs or ():
+        key, sep, value = str(pair).partition("=")
+        try:
+            if not sep:
+                raise ValueError("not KEY=VALUE")
+            if key == "size":
+                w, h = value.lower().split("x")
+                out["size"] = (int(w), int(h))
+            elif key == "rotation":
+                out["rotation_deg"] = float(value)
+            elif key == "fault":
+                n, kind = value.split(":")
+                out["faults"][int(n)] = kind
+            elif key == "joints":
+                if value not in ("yes", "no"):
+                    raise ValueError("yes or no")
+                out["joints"] = value == "yes"
+            else:
+                raise ValueError("unknown option (size, rotation, fault, joints)")
+        except ValueError as exc:
+            raise ValueError(f"lab option {pair!r}: {exc}") from None
+    return out
+
+
+def hosted_service(bench: str, run: str, scene, seed: int = 0, record_dir: Optional[str] = None,
+                   options: Iterable[str] = ()):
+    from .rehearsal import RehearsalBench
+    from .service import MeasuredService
+    if bench not in BENCHES:
+        raise ValueError(f"unknown bench {bench!r} (one of {', '.join(BENCHES)})")
+    return MeasuredService(run, scene, RehearsalBench(scene, seed=seed, **rehearsal_options(options)), record_dir)
