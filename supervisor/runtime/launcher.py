@@ -335,7 +335,8 @@ def run_training(args: argparse.Namespace) -> int:
     try:
         stack.secure()  # the supervisor's and the physics server's roles need no edge list
         stack.set_endpoint(f"tcp/127.0.0.1:{free_port()}")
-        stack.start_physics(args.scene, getattr(args, "size", None), getattr(args, "seed", None))
+        stack.start_physics(args.scene, getattr(args, "size", None), getattr(args, "seed", None),
+                            extra=getattr(args, "physics_extra", ()))  # e.g. `clnet lab`'s measured network
         sup = stack.start_supervisor(train_argv(args), stdout=subprocess.PIPE, show=True)
         try:
             edges = tunable_ids(args)
