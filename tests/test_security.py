@@ -412,8 +412,11 @@ def attack(work_dir: Path) -> None:
         time.sleep(0.02)
     time.sleep(0.05)  # written whole before it is read
     conf = json.loads(conf_path.read_text())
-    rules = json.loads((work_dir / "security" / "router.json5").read_text())["access_control"]["rules"]
-    run = next(k.split("/")[1] for r in rules for k in r["key_exprs"] if k.endswith("/**"))  # the observer's clnet/<run>/**
+    if (work_dir / "attack.run").exists():  # the control experiment: no access control
+        run = (work_dir / "attack.run").read_text()
+    else:
+        rules = json.loads((work_dir / "security" / "router.json5").read_text())["access_control"]["rules"]
+        run = next(k.split("/")[1] for r in rules for k in r["key_exprs"] if k.endswith("/**"))  # clnet/<run>/**
     out: dict = {"run": run, "no_credentials": [], "sent": {"halt": 0, "refused": 0, "free": 0}, "real_free": [],
                  "control": [], "reply": [], "free0": []}
     done = threading.Event()
@@ -542,6 +545,7 @@ def test_attacked_run_completes_with_the_in_process_L(attacked_run):
     ref = inproc_summary("symmetry-sim", seed=SEED, steps=STEPS)
     assert summary["steps"] == ref["steps"] == STEPS and summary["halted"] == ref["halted"]
     np.testing.assert_allclose(summary["L_final"], ref["L_final"], rtol=0, atol=1e-12)
+    assert summary["bus"]["messages_out"] == 5  # nothing legitimate was refused (no re-sends)
     # the attacks were really made, during the run, at every step
     assert len(attacker["real_free"]) == STEPS and attacker["sent"]["free"] == STEPS
     assert attacker["sent"]["halt"] == STEPS and attacker["sent"]["refused"] >= 2 * STEPS
@@ -580,6 +584,90 @@ def denied(log: str, user: str, what: str, key: str) -> bool:
     cached = any(f"Using cached result: {z} is unauthorized to {what} on {key}" in log for z in zids)
     return bool(pattern.search(log)) or cached
 
+
+
+def test_without_the_access_control_the_same_attacks_succeed(tmp_path):
+    """The control experiment: the same attacker against a run without access control (the
+    launcher before this change: one open router) gets its forgeries onto the bus."""
+    import signal
+    import subprocess
+    import sys
+
+    from supervisor.runtime.launcher import Stack
+    with Stack("open", tmp_path) as stack:
+        endpoint = stack.start_router()
+        (tmp_path / "security").mkdir()
+        (tmp_path / "attack.run").write_text(stack.run)
+        (tmp_path / "security" / "observer.json5").write_text(json.dumps(
+            {"mode": "client", "connect": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}}}))
+        proc = subprocess.Popen([sys.executable, __file__, "attack", str(tmp_path)], start_new_session=True,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            deadline = time.monotonic() + 60
+            while not (tmp_path / "attack.ready").exists() and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.02)
+            stack.start_physics("symmetry-sim", seed=SEED)
+            stack.start_agents(["0", "1", "2", "3", "4"])
+            sup = stack.start_supervisor(["symmetry-sim", "--seed", str(SEED), "--steps", str(STEPS), "--json",
+                                          "--timeout", "5", "--physics-timeout", "5"], stdout=subprocess.PIPE)
+            sup.communicate(timeout=120)
+            proc.wait(30)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    result = json.loads((tmp_path / "attack.json").read_text())
+    assert "forged halt" in result["control"]
+    assert any(m[0] == "refused" and m[3] == "forged refusal" for m in result["reply"])
+    assert {tuple(m) for m in result["free0"]} > {tuple(m) for m in result["real_free"]}  # the s + 0.05 too
+    assert sup.returncode != 0  # the run did not complete
+
+
+# ------------------------------------------------------------------ batched agents and the pool role
+@pytest.mark.parametrize("per_process", [2, 5])
+def test_secured_default_with_agents_batched_in_groups_learns_the_in_process_L(tmp_path, per_process):
+    """Groups (one process, one fixed Zenoh id, batches on its own keys) under the policy."""
+    import contextlib
+    import io
+
+    import numpy as np
+
+    from supervisor.pytest_plugin import inproc_summary
+    from supervisor.runtime.launcher import run_training
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = run_training(train_args(tmp_path, agents_per_process=per_process, seed=7, steps=5))
+    assert code == 0
+    summary = json.loads([ln for ln in out.getvalue().splitlines() if ln.startswith("{")][-1])
+    router = json.loads((tmp_path / "security" / "router.json5").read_text())
+    groups = [s for s in router["access_control"]["subjects"] if s["id"].startswith("group-")]
+    assert len(groups) == (2 if per_process == 2 else 1)
+    np.testing.assert_allclose(summary["L_final"], inproc_summary("symmetry-sim", seed=7, steps=5)["L_final"],
+                               rtol=0, atol=1e-12)
+    # nothing legitimate was refused: no request had to be sent again (5 configures, the
+    # lengths went out in batches with the physics server's relax)
+    assert summary["bus"]["messages_out"] == 5
+
+
+def test_the_pool_role_serves_all_of_run(tmp_path):
+    """``--all-of-run`` (edges from the physics server's roster) with the ``agents`` credential."""
+    import subprocess
+
+    import numpy as np
+
+    from supervisor.pytest_plugin import inproc_summary
+    from supervisor.runtime.launcher import Stack
+    with Stack("pool", tmp_path) as stack:
+        stack.secure(["0", "1", "2", "3", "4"], pool=True)
+        stack.start_router()
+        stack.start_physics("symmetry-sim", seed=1)
+        stack.start_agent_mode("--all-of-run")
+        sup = stack.start_supervisor(["symmetry-sim", "--seed", "1", "--steps", "3", "--json"], stdout=subprocess.PIPE)
+        out, _ = sup.communicate(timeout=120)
+        assert sup.returncode == 0, stack.log("supervisor") + stack.log("agents")
+    summary = json.loads(out.decode().strip().splitlines()[-1])
+    np.testing.assert_allclose(summary["L_final"], inproc_summary("symmetry-sim", seed=1, steps=3)["L_final"],
+                               rtol=0, atol=1e-12)
 
 if __name__ == "__main__" and len(__import__("sys").argv) == 3 and __import__("sys").argv[1] == "attack":
     attack(Path(__import__("sys").argv[2]))

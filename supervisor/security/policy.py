@@ -118,6 +118,15 @@ def _g(messages, flows, keys) -> Grant:
     return Grant(tuple(messages), tuple(flows), tuple(keys))
 
 
+def discovery_grants(run: str) -> list[Grant]:
+    """Every role is told which subscribers and queryables of the run exist (egress): a
+    Zenoh client sends a put only where it knows a subscriber matches (writer-side
+    filtering, and a publisher's matching status), and the subscriber's key expression is
+    what the router checks (``clnet/<run>/group/*/reply``, an observer's ``clnet/<run>/**``).
+    It reveals key expressions, not payloads."""
+    return [_g([SUB, QUERYABLE], [EGRESS], [f"{ROOT}/{run}/**"])]
+
+
 def supervisor_grants(run: str, resends: bool = True) -> list[Grant]:
     """Every edge's keys by wildcard: the supervisor's and the physics server's roles do not
     depend on the edges (so they can start before the roster is known)."""
@@ -129,10 +138,8 @@ def supervisor_grants(run: str, resends: bool = True) -> list[Grant]:
     watched = [f"{R}/agents/*", f"{R}/alive/physics"]
     return [
         _g([PUT], [INGRESS], put_keys),
-        _g([SUB], [EGRESS], put_keys),  # who listens (publisher matching)
         _g([QUERY], [INGRESS], physics),
         _g([REPLY], [EGRESS], physics),
-        _g([QUERYABLE], [EGRESS], [f"{R}/physics/*"]),
         _g([SUB], [INGRESS], reply_keys),
         _g([PUT], [EGRESS], reply_keys),
         _g([TOKEN], [INGRESS], [f"{R}/alive/supervisor"]),
@@ -149,13 +156,11 @@ def physics_grants(run: str) -> list[Grant]:
     watched = [f"{R}/members/*/*", f"{R}/alive/supervisor"]
     return [
         _g([PUT], [INGRESS], lengths),
-        _g([SUB], [EGRESS], lengths),
         _g([QUERYABLE], [INGRESS], [f"{R}/physics/*"]),
         _g([QUERY], [EGRESS], served),
         _g([REPLY], [INGRESS], served),
         _g([QUERY], [INGRESS], [f"{R}/edge/*/state"]),
         _g([REPLY], [EGRESS], [f"{R}/edge/*/state"]),
-        _g([QUERYABLE], [EGRESS], [f"{R}/edge/*/*"]),
         _g([SUB], [INGRESS], heard),
         _g([PUT], [EGRESS], heard),
         _g([TOKEN], [INGRESS], [f"{R}/alive/physics"]),
@@ -177,7 +182,6 @@ def agent_grants(run: str, edge: str) -> list[Grant]:
         _g([QUERY], [EGRESS], [f"{E}/*", f"{R}/edge/*/state"]),  # the physics server asks every agent's state at once
         _g([REPLY], [INGRESS], [f"{E}/*"]),
         _g([PUT], [INGRESS], published),
-        _g([SUB], [EGRESS], published),  # who listens to its state (matching listener)
         _g([TOKEN], [INGRESS, EGRESS], [f"{R}/agents/{edge}"]),
         _g([LIVE_QUERY], [INGRESS], [f"{R}/agents/*"]),  # is my edge held already?
         _g([LIVE_SUB], [INGRESS], [f"{R}/alive/supervisor"]),  # edge_agent.liveness
@@ -194,7 +198,6 @@ def group_grants(run: str, group: str, edges: Sequence[str]) -> list[Grant]:
         _g([PUT, QUERY], [EGRESS], [batch]),
         _g([REPLY], [INGRESS], [batch]),
         _g([PUT], [INGRESS], [f"{R}/group/{group}/reply"]),
-        _g([SUB], [EGRESS], [f"{R}/group/{group}/reply"]),
         _g([TOKEN], [INGRESS, EGRESS], [f"{R}/members/{group}/{e}" for e in edges]),
     ]
     return out
@@ -207,7 +210,6 @@ def agents_pool_grants(run: str, edges: Sequence[str]) -> list[Grant]:
     out += [
         _g([QUERY], [INGRESS], [f"{R}/physics/roster"]),
         _g([REPLY], [EGRESS], [f"{R}/physics/roster"]),
-        _g([QUERYABLE], [EGRESS], [f"{R}/physics/*"]),
         _g([LIVE_SUB], [INGRESS], [f"{R}/alive/physics"]),
         _g([TOKEN], [EGRESS], [f"{R}/alive/physics", f"{R}/agents/*"]),
     ]
@@ -237,6 +239,7 @@ class RunPolicy:
     def add(self, name: str, grants, kind: str, members=(), zid=None) -> Role:
         if name in self.roles:
             raise PolicyError(f"run {self.run!r} has role {name!r} already")
+        grants = list(grants) + discovery_grants(self.run)
         role = self.roles[name] = Role(name, self.token(), tuple(grants), kind, tuple(members), zid)
         return role
 
