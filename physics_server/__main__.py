@@ -12,6 +12,7 @@ import logging
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Optional, Sequence
 
 from edge_agent.liveness import DEFAULT_GRACE_S, grace_seconds
@@ -26,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--size", type=int, help="size of a generated scene (random)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of a generated scene and of the initial L (as given to the supervisor; default 0)")
+    parser.add_argument("--state-dir", default="clnet-state",
+                        help="directory of the memory a restarted server goes on from (<dir>/<run>/physics.npz: "
+                             "warm starts, sensor state), default ./clnet-state; 'none' keeps nothing")
     parser.add_argument("--grace", type=grace_seconds, default=DEFAULT_GRACE_S,
                         help="seconds to wait for a supervisor that went away (crashed, or this host cut off) "
                              f"before giving up, the state kept meanwhile (default {DEFAULT_GRACE_S:g})")
@@ -69,7 +73,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        return server.main(conf, args.run, scene, stop, args.grace, service)
+        state_dir = None if args.state_dir == "none" else Path(args.state_dir)
+        return server.main(conf, args.run, scene, stop, args.grace, service, state_dir)
     except zenoh.ZError as exc:
         print(f"physics_server: zenoh: {exc}", file=sys.stderr)
         return 1

@@ -181,6 +181,27 @@ class Physics:
         self._energy = self._energy.with_network(self.net.with_L(L))
 
     # --- relaxed states ----------------------------------------------------------------------
+    # --- what a restarted physics process needs to go on exactly ------------------------------
+    def memory(self) -> dict:
+        """The state that carries from one solve to the next: each task's last free state (the
+        next free solve's warm start) and the sensor's random state. Arrays are copies."""
+        return {"warm": {task: x.copy() for task, x in self._last_free.items()},
+                "sensor": self._sensor.rng.bit_generator.state}
+
+    def restore_memory(self, memory: Mapping[str, Any]) -> None:
+        """Go on from ``memory()`` of an earlier process with the same scene: its solves then
+        start where that process's would have, so the results are the same to the bit."""
+        shape = self.net.positions.shape
+        warm = {}
+        for task, x in dict(memory.get("warm", {})).items():
+            x = np.asarray(x, dtype=float)
+            if x.shape != shape or not np.all(np.isfinite(x)):
+                raise NetworkError(f"warm start of task {task!r}: expected finite positions {shape}, got {x.shape}")
+            warm[str(task)] = x.copy()
+        self._last_free = warm
+        if memory.get("sensor") is not None:
+            self._sensor.rng.bit_generator.state = memory["sensor"]
+
     def begin_step(self, step: int) -> None:
         """The learning step the next requests belong to: nothing here depends on it (a
         remote physics port tags its messages with it; see supervisor.runtime.ports)."""

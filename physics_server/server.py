@@ -16,12 +16,16 @@ on a key that is not its kind's, is logged and dropped (no answer).
 """
 from __future__ import annotations
 
+import json
 import logging
+import os
 import queue
 import threading
 import time
+from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import zenoh
 
 from edge_agent import protocol as p
@@ -40,11 +44,16 @@ _BLOCK = zenoh.CongestionControl.BLOCK
 class PhysicsServer:
     """One run's physics service on one Zenoh session."""
 
-    def __init__(self, session: zenoh.Session, run: str, scene, service: Optional[PhysicsService] = None):
+    def __init__(self, session: zenoh.Session, run: str, scene, service: Optional[PhysicsService] = None,
+                 memory_path: Optional[Path] = None):
         """``service``: another implementation of the service (the lab's measured network,
-        physics_server/lab); default the simulation."""
+        physics_server/lab); default the simulation. ``memory_path``: where the memory a
+        restarted server goes on from is kept (warm starts, sensor state; None: nowhere)."""
         self.session = session
         self.service = service if service is not None else PhysicsService(run, scene)
+        self.memory_path = memory_path if hasattr(self.service, "take_memory") else None
+        if self.memory_path is not None and self.memory_path.exists():
+            self.service.restore(load_memory(self.memory_path))
         self.run = self.service.run
         self.ids = self.service.ids
         self._lock = threading.Condition()
@@ -160,6 +169,10 @@ class PhysicsServer:
             query.drop()
             return
         reply = self._outcome(request)
+        if self.memory_path is not None:
+            memory = self.service.take_memory()
+            if memory is not None:  # kept before the lengths go out: a restart goes on from here
+                save_memory(self.memory_path, memory)
         for key, message in reply.deliveries:
             self._put(key, message.to_wire())
         query.reply(query.key_expr, reply.answer.to_wire())
@@ -213,12 +226,36 @@ class PhysicsServer:
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 
 
+def memory_file(state_dir: Path, run: str) -> Path:
+    return Path(state_dir) / p.check_id(run, "run") / "physics.npz"
+
+
+def save_memory(path: Path, memory: dict) -> None:
+    """The service's memory, written to a temporary file and renamed over the old one."""
+    tasks = list(memory["warm"])
+    meta = json.dumps({"run": memory["run"], "fingerprint": memory["fingerprint"], "tasks": tasks,
+                       "sensor": memory["sensor"]})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, meta=np.array(meta), **{f"warm_{i}": memory["warm"][task] for i, task in enumerate(tasks)})
+    os.replace(tmp, path)
+
+
+def load_memory(path: Path) -> dict:
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(str(data["meta"]))
+        warm = {task: data[f"warm_{i}"] for i, task in enumerate(meta["tasks"])}
+    return {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm}
+
+
 def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: float = DEFAULT_GRACE_S,
-         service: Optional[PhysicsService] = None) -> int:
-    """Serve until Halt or ``stop``; 0, or EXIT_GAVE_UP when the supervisor stayed away."""
+         service: Optional[PhysicsService] = None, state_dir: Optional[Path] = None) -> int:
+    """Serve until Halt or ``stop``; 0, or EXIT_GAVE_UP when the supervisor stayed away.
+    ``state_dir``: where the memory a restart needs is kept (None: nowhere)."""
     gave_up: list[str] = []
     with zenoh.open(conf) as session:
-        server = PhysicsServer(session, run, scene, service)
+        memory = None if state_dir is None else memory_file(state_dir, run)
+        server = PhysicsServer(session, run, scene, service, memory)
         server.start()
         watch = SupervisorWatch(session, run, grace_s, lambda why: (gave_up.append(why), stop.set()),
                                 who="physics server")

@@ -112,6 +112,8 @@ class PhysicsService:
         self._reported: dict[str, tuple[int, float]] = {}  # edge -> (step, L) the agent reported
         self._group_of: dict[str, str] = {}
         self._pending: Optional[p.Message] = None
+        self._restored: Optional[dict] = None  # an earlier process's memory, for the next setup
+        self._memory_moved = False
         self._held: set[str] = set()  # edges whose agent token is up
         self._claims: dict[str, tuple[str, float]] = {}  # edge -> (claimant, when granted)
 
@@ -181,6 +183,25 @@ class PhysicsService:
         step = self._pending_step()
         return AwaitReports(step, tuple(self._missing(step)))
 
+    # --- memory across a restart --------------------------------------------------------------
+    def take_memory(self) -> Optional[dict]:
+        """What a restarted process needs to go on to the bit (warm starts, sensor state), when
+        it moved since last taken (after a remembering free relax); else None. The shell keeps it."""
+        if not self._memory_moved or self.physics is None:
+            return None
+        self._memory_moved = False
+        return dict(self.physics.memory(), run=self.run, fingerprint=self.fingerprint)
+
+    def restore(self, memory: dict) -> bool:
+        """An earlier process's ``take_memory()``, applied at the next setup; False (and
+        ignored) when it is of another run or scene."""
+        if memory.get("run") != self.run or memory.get("fingerprint") != self.fingerprint:
+            log.warning("ignored a physics memory of run %r / scene %s (this is run %r, scene %s)",
+                        memory.get("run"), memory.get("fingerprint"), self.run, self.fingerprint)
+            return False
+        self._restored = memory
+        return True
+
     # --- requests --------------------------------------------------------------------------
     def handle(self, request: p.Message) -> Outcome:
         """A relax_request or physics_call -> its Reply, or AwaitReports (request kept)."""
@@ -221,6 +242,8 @@ class PhysicsService:
         reply = Reply(self._relax_done(req, task, state), self._deliveries(req, state) if opts.get("deliver") else ())
         if opts.get("deliver"):
             self._last = (req, reply)
+        if req.phase == "free" and opts.get("remember", True):
+            self._memory_moved = True
         return reply
 
     def _solve(self, req: p.RelaxRequest, task: Any) -> State:
@@ -302,6 +325,10 @@ class PhysicsService:
         L = self._agents_L(unpack(args["L"]), step)
         self.physics = Physics(self.scene, solver=args["solver"], ftol=args.get("ftol"), noise=args["noise"],
                                seed=args.get("seed"), L=L)
+        if self._restored is not None:  # a restarted process goes on where the last one was
+            self.physics.restore_memory(self._restored)
+            log.info("restored the warm starts of %d task(s) from the last process", len(self._restored["warm"]))
+            self._restored = None
         self.tasks = {}
         for set_name in args["task_sets"]:
             for task in self.scene.tasks(set_name):

@@ -84,8 +84,8 @@ def test_physics_server_killed_and_restarted_the_run_resumes(clnet_run, session)
     expected = ref["L_final"]
     assert result.returncode == 0, run.stack.log("supervisor")
     assert result.summary["steps"] == ref["steps"]
-    # a restarted server has lost its warm starts: equal to the relaxation tolerance
-    np.testing.assert_allclose(result.summary["L_final"], expected, rtol=0, atol=1e-8)
+    # the restarted server goes on from the memory its predecessor kept: the same L to the bit
+    np.testing.assert_array_equal(result.summary["L_final"], expected)
 
 
 def test_second_agent_for_a_held_edge_is_refused(clnet_run, session):

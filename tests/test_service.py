@@ -195,3 +195,22 @@ def test_a_claim_whose_agent_never_came_up_expires_and_a_held_edge_is_never_give
     assert first.edge == "1"
     assert claim(svc, "b", CLAIM_HOLD_S - 1).edge == "2"
     assert claim(svc, "c", CLAIM_HOLD_S + 1).edge == "1"  # "a" never came up
+
+
+def test_a_restarted_service_goes_on_from_the_memory_to_the_bit(tmp_path):
+    from physics_server.server import load_memory, save_memory
+    sc = load_scene("nonlinear-39", seed=2)
+    task = sc.tasks()[0].name
+    first, _ = ready(sc)
+    first.handle(relax(task, step=1))
+    saved = first.take_memory()
+    assert saved is not None and first.take_memory() is None  # taken once per move
+    save_memory(tmp_path / "physics.npz", saved)
+    going_on = first.handle(relax(task, step=2)).answer  # the uninterrupted server's next solve
+    second = PhysicsService(RUN, sc)
+    assert second.restore(load_memory(tmp_path / "physics.npz"))
+    second.handle(setup_call(sc))
+    restarted = second.handle(relax(task, step=2)).answer
+    assert restarted.data["s"] == going_on.data["s"] and restarted.nit == going_on.nit
+    other = PhysicsService(RUN, load_scene("symmetry-sim"))
+    assert not other.restore(saved)  # another scene's memory is refused

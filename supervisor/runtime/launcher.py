@@ -145,7 +145,8 @@ class Stack:
 
     def start_physics(self, scene: str, size: Optional[int] = None, seed: Optional[int] = None,
                       config: Optional[str] = None, extra: Sequence[str] = ()) -> subprocess.Popen:
-        argv = ["-m", "physics_server", "--scene", scene, "--run", self.run, "--log-level", self.log_level]
+        argv = ["-m", "physics_server", "--scene", scene, "--run", self.run, "--log-level", self.log_level,
+                "--state-dir", str(self.state_dir)]  # a restarted server goes on from its memory
         argv += (["--size", str(size)] if size is not None else []) + (["--seed", str(seed)] if seed is not None else [])
         return self._spawn("physics", argv + self.connect_args(config, "physics") + list(extra))
 
