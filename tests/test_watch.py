@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import select
 import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import urllib.error
@@ -302,13 +302,15 @@ class WatchProcess:
 
     def __init__(self, argv: list[str]):
         code = "import sys; from supervisor.cli import main; sys.exit(main())"
+        self.stderr = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe nobody drains
         self.proc = subprocess.Popen([sys.executable, "-c", code, "watch", *argv], stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True)
+                                     stderr=self.stderr, text=True)
         ready, _, _ = select.select([self.proc.stdout], [], [], 60)
         line = self.proc.stdout.readline() if ready else ""
         if not line.startswith("clnet watch: http://127.0.0.1:"):
             self.stop()
-            raise AssertionError(f"clnet watch did not start: {line!r} {self.proc.stderr.read()}")
+            self.stderr.seek(0)
+            raise AssertionError(f"clnet watch did not start: {line!r} {self.stderr.read()}")
         self.url = line.split()[-1]
 
     def stop(self) -> int:
@@ -319,6 +321,8 @@ class WatchProcess:
             except subprocess.TimeoutExpired:
                 os.kill(self.proc.pid, 9)
                 self.proc.wait(timeout=15)
+        self.proc.stdout.close()
+        self.stderr.close()
         return self.proc.returncode
 
 
