@@ -52,6 +52,7 @@ class PhysicsServer:
         self.session = session
         self.service = service if service is not None else PhysicsService(run, scene)
         self.memory_path = memory_path if hasattr(self.service, "take_memory") else None
+        self.halted = False
         if self.memory_path is not None and self.memory_path.exists():
             self.service.restore(load_memory(self.memory_path))
         self.run = self.service.run
@@ -151,6 +152,7 @@ class PhysicsServer:
             return
         if isinstance(msg, p.Halt):
             log.info("run %s halted at step %d: %s", self.run, msg.step, msg.reason)
+            self.halted = True
             stop.set()
 
     # --- the serving thread ------------------------------------------------------------------
@@ -263,4 +265,6 @@ def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: fl
         server.serve(stop)
         watch.close()
         server.close()
+        if server.halted and server.memory_path is not None:
+            server.memory_path.unlink(missing_ok=True)  # the run is over: nothing to go on from
     return EXIT_GAVE_UP if gave_up else 0
