@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import random
 import struct
 import subprocess
@@ -34,7 +35,7 @@ except ImportError:  # the test extra may not have it: the seeded-random tests b
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "r1"
 EDGES = ("0", "1", "2")
-EXAMPLES = 600
+EXAMPLES = int(os.environ.get("CLNET_BANK_EXAMPLES", "600"))  # more for a long run: CLNET_BANK_EXAMPLES=20000
 
 
 # ---------------------------------------------------------------- bit-for-bit comparison
