@@ -235,11 +235,16 @@ def memory_file(state_dir: Path, run: str) -> Path:
 def save_memory(path: Path, memory: dict) -> None:
     """The service's memory, written to a temporary file and renamed over the old one."""
     tasks = list(memory["warm"])
+    last = memory.get("last")
     meta = json.dumps({"run": memory["run"], "fingerprint": memory["fingerprint"], "tasks": tasks,
-                       "sensor": memory["sensor"]})
+                       "sensor": memory["sensor"], "deliveries": [key for key, _ in last[2]] if last else None})
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, meta=np.array(meta), **{f"warm_{i}": memory["warm"][task] for i, task in enumerate(tasks)})
+    arrays = {f"warm_{i}": memory["warm"][task] for i, task in enumerate(tasks)}
+    if last:  # the last delivery's wire bytes: its request, its answer, each message
+        arrays.update(last_request=np.frombuffer(last[0], np.uint8), last_answer=np.frombuffer(last[1], np.uint8),
+                      **{f"last_{i}": np.frombuffer(m, np.uint8) for i, (_, m) in enumerate(last[2])})
+    np.savez(tmp, meta=np.array(meta), **arrays)
     os.replace(tmp, path)
 
 
@@ -247,7 +252,12 @@ def load_memory(path: Path) -> dict:
     with np.load(path, allow_pickle=False) as data:
         meta = json.loads(str(data["meta"]))
         warm = {task: data[f"warm_{i}"] for i, task in enumerate(meta["tasks"])}
-    return {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm}
+        last = None
+        if meta.get("deliveries") is not None:
+            last = [data["last_request"].tobytes(), data["last_answer"].tobytes(),
+                    [[key, data[f"last_{i}"].tobytes()] for i, key in enumerate(meta["deliveries"])]]
+    return {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm,
+            "last": last}
 
 
 def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: float = DEFAULT_GRACE_S,

@@ -190,7 +190,11 @@ class PhysicsService:
         if not self._memory_moved or self.physics is None:
             return None
         self._memory_moved = False
-        return dict(self.physics.memory(), run=self.run, fingerprint=self.fingerprint)
+        last = None
+        if self._last is not None:  # the last delivery, so a repeat of it is answered the same way
+            req, reply = self._last
+            last = [req.to_wire(), reply.answer.to_wire(), [[key, m.to_wire()] for key, m in reply.deliveries]]
+        return dict(self.physics.memory(), run=self.run, fingerprint=self.fingerprint, last=last)
 
     def restore(self, memory: dict) -> bool:
         """An earlier process's ``take_memory()``, applied at the next setup; False (and
@@ -201,6 +205,14 @@ class PhysicsService:
             return False
         self._restored = memory
         return True
+
+    def _restore_last(self, last: Optional[list]) -> None:
+        if not last:
+            return
+        req, answer, deliveries = last
+        self._last = (p.decode(req, run=self.run, max_bytes=p.MAX_BULK_BYTES),
+                      Reply(p.decode(answer, run=self.run, max_bytes=p.MAX_BULK_BYTES),
+                            tuple((key, p.decode(m, run=self.run, max_bytes=p.MAX_BULK_BYTES)) for key, m in deliveries)))
 
     # --- requests --------------------------------------------------------------------------
     def handle(self, request: p.Message) -> Outcome:
@@ -242,7 +254,8 @@ class PhysicsService:
         reply = Reply(self._relax_done(req, task, state), self._deliveries(req, state) if opts.get("deliver") else ())
         if opts.get("deliver"):
             self._last = (req, reply)
-        if req.phase == "free" and opts.get("remember", True):
+            self._memory_moved = True
+        elif req.phase == "free" and opts.get("remember", True):
             self._memory_moved = True
         return reply
 
@@ -325,16 +338,17 @@ class PhysicsService:
         L = self._agents_L(unpack(args["L"]), step)
         self.physics = Physics(self.scene, solver=args["solver"], ftol=args.get("ftol"), noise=args["noise"],
                                seed=args.get("seed"), L=L)
-        if self._restored is not None:  # a restarted process goes on where the last one was
-            self.physics.restore_memory(self._restored)
-            log.info("restored the warm starts of %d task(s) from the last process", len(self._restored["warm"]))
-            self._restored = None
         self.tasks = {}
         for set_name in args["task_sets"]:
             for task in self.scene.tasks(set_name):
                 self.tasks.setdefault(task.name, task)
         self._states.clear()
         self._last = None
+        if self._restored is not None:  # a restarted process goes on where the last one was
+            self.physics.restore_memory(self._restored)
+            self._restore_last(self._restored.get("last"))
+            log.info("restored the warm starts of %d task(s) from the last process", len(self._restored["warm"]))
+            self._restored = None
         net = self.physics.net
         log.info("set up: %s, %d tunable edges, step %d", self.scene.name, len(self.tunable), step)
         return {"L": pack(net.L), "L_min": pack(net.L_min), "L_max": pack(net.L_max),

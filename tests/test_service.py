@@ -214,3 +214,20 @@ def test_a_restarted_service_goes_on_from_the_memory_to_the_bit(tmp_path):
     assert restarted.data["s"] == going_on.data["s"] and restarted.nit == going_on.nit
     other = PhysicsService(RUN, load_scene("symmetry-sim"))
     assert not other.restore(saved)  # another scene's memory is refused
+
+
+def test_a_restarted_service_answers_a_repeat_of_the_last_delivery_the_same_way(tmp_path):
+    """Killed after sending the clamped lengths to some agents: the supervisor's repeat gets
+    the identical answer and lengths (agents that had them answer from their caches)."""
+    from physics_server.server import load_memory, save_memory
+    svc, sc = ready()
+    task = sc.tasks()[0].name
+    free = svc.handle(relax(task))
+    clamped_req = relax(task, phase="clamped", free=free.answer.data["state"])
+    sent = svc.handle(clamped_req)
+    save_memory(tmp_path / "physics.npz", svc.take_memory())
+    restarted = PhysicsService(RUN, sc)
+    restarted.restore(load_memory(tmp_path / "physics.npz"))
+    restarted.handle(setup_call(sc))
+    again = restarted.handle(relax(task, phase="clamped", free=free.answer.data["state"]))
+    assert again.answer == sent.answer and again.deliveries == sent.deliveries
