@@ -128,15 +128,15 @@ def _on_bench(positions, frame, names, axis: int, value: float, unit: str, axes)
     return f"{d:.2f}{u} from the {rail} rail along {axes[axis]} (frame {who})"
 
 
-Frame = Union[np.ndarray, str, Path]
+Frame = Union[np.ndarray, str, Path, tuple]
 
 
 class CameraBench:
     """A photo per phase, tracked by physics_server.camera.
 
     tell(text)         : shows the setting to the person (e.g. print to the terminal)
-    capture(setting)   : the photo of the set bench: an H x W x 3 array, or a file path (read
-                         with Pillow, the camera extra)
+    capture(setting)   : the photo of the set bench: an H x W x 3 array, a file path (read
+                         with Pillow, the camera extra), or (array, name)
     calibration        : the scene <-> pixel map (None: found in every photo from the frame nodes)
     joints             : the spring-turnbuckle joints carry markers too (the lab's 11 markers)
     L                  : () -> {edge: L}, the turnbuckle lengths the model believes (expected
@@ -171,7 +171,10 @@ class CameraBench:
         raise AssertionError("unreachable")
 
     def track(self, shot: Frame, setting: Setting, source: str = "camera") -> Measurement:
+        """``shot``: a frame, a file, or (frame, its name)."""
         name = str(shot) if not isinstance(shot, np.ndarray) else f"photo of {setting.name}"
+        if isinstance(shot, tuple):
+            shot, name = shot
         if isinstance(shot, np.ndarray):
             frame = shot
         else:

@@ -57,7 +57,7 @@ class RehearsalBench(CameraBench):
         self.physics.set_tunable_L({int(e): float(v) for e, v in L.items()})
         self._energy = self._energy.with_network(self.physics.net)
 
-    def _photo(self, setting: Setting) -> np.ndarray:
+    def _photo(self, setting: Setting) -> tuple[np.ndarray, str]:
         hold = Hold(setting.mask, setting.values)
         x0 = self._x.get(setting.task)
         result = relax(self.physics.net, hold, x0=x0, ftol=self.ftol, energy=self._energy, certify=False)
@@ -78,9 +78,8 @@ class RehearsalBench(CameraBench):
                                 nuisance=self.nuisance, seed=self.seed * 100003 + self.frames,
                                 extra_px=extra, omit=omit)
         self._truth = x
-        return rendered.frame
+        return rendered.frame, f"rehearsal frame {self.frames} ({setting.name})"
 
     def measure(self, setting: Setting) -> Measurement:
         m = super().measure(setting)
-        return replace(m, source="rehearsal", name=f"rehearsal frame {self.frames} ({setting.name})",
-                       truth=self._truth)
+        return replace(m, source="rehearsal", truth=self._truth)
