@@ -368,6 +368,16 @@ def test_eavesdropping_on_another_edge_gets_nothing(router, policy):
             session.close()
 
 
+def test_no_role_reads_the_router_admin_space(router):
+    """Only a session's own admin space answers it (locally): nothing comes from the router."""
+    for role in ROLES:
+        with open_as(router, role) as session:
+            own = f"@/{session.zid()}/"
+            others = [str(r.ok.key_expr) for r in session.get("@/**", timeout=1.0)
+                      if r.ok is not None and not str(r.ok.key_expr).startswith(own)]
+            assert not others, (role, others)
+
+
 def test_no_session_without_the_right_password(router, tmp_path):
     import zenoh
     good = json.loads(Path(router.role_config("observer")).read_text())
