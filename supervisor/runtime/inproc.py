@@ -34,6 +34,9 @@ from edge_agent.protocol import Actuated, Configure, Configured, FreeAck, Messag
 from physics_server.errors import PhysicsError
 from physics_server.measure import Physics
 
+from supervisor.runtime.bank_port import BankTransport, use_bank
+from supervisor.runtime.bank_port import ack_free as bank_ack_free
+from supervisor.runtime.bank_port import record_update as bank_record_update
 from supervisor.runtime.halting import HaltDecision, Halting, HaltingRules
 from supervisor.runtime.phases import PhaseError, PhaseMachine, TaskSchedule
 from supervisor.runtime.ports import PhysicsPort, Transport
@@ -251,6 +254,12 @@ class Trainer:
         msgs = [Configure(run=cfg.run, step=step, edge=i, alpha=float(cfg.alpha), L=float(net.L[e]),
                           L_min=float(net.L_min[e]), L_max=float(net.L_max[e]), quantum=float(cfg.quantum))
                 for e, i in zip(self.tunable, self.ids)]
+        if isinstance(self.transport, BankTransport):
+            g = self._gather
+            L = self._agents(self.transport.configure_all, step, float(cfg.alpha), net.L[g], net.L_min[g],
+                                net.L_max[g], float(cfg.quantum))
+            self.physics.set_tunable_L(dict(zip(self.tunable, L.tolist())))
+            return
         reached = {}
         for reply in self._exchange(msgs, Configured):
             reached[int(reply.edge)] = reply.L
@@ -263,25 +272,14 @@ class Trainer:
         physics.begin_step(plan.step)
         task = self.tasks[plan.task]
         free = physics.relax_free(task)
-        sent = dict(zip(self.ids, free.s_measured[self._gather].tolist()))  # one gather, Python floats
-        msgs = length_messages(cfg.run, plan.step, task.name, "free", sent)
-        for ack in self._exchange(msgs, FreeAck):
-            if ack.s != sent.get(ack.edge) or ack.task != task.name:
-                raise TrainingError(f"edge {ack.edge}: free acknowledgement does not echo what was sent")
-            m.ack_free(ack.step, ack.edge)
+        self._free_phase(plan.step, task.name, free.s_measured[self._gather])
         m.begin_clamped()
         clamped = physics.relax_clamped(task, free, cfg.eta)
-        msgs = length_messages(cfg.run, plan.step, task.name, "clamped",
-                               dict(zip(self.ids, clamped.s_measured[self._gather].tolist())))
-        acts: dict[str, Actuated] = {}
-        for act in self._exchange(msgs, Actuated):
-            m.record_update(act.step, act.edge, act.L)
-            acts[act.edge] = act
+        requested, done, saturated_mask = self._clamped_phase(plan.step, task.name, clamped.s_measured[self._gather])
         reached = m.begin_update()
         L_before = physics.tunable_L.tolist()
         physics.set_tunable_L({int(i): L for i, L in reached.items()})
-        requested = np.array([acts[i].dL_requested for i in self.ids])
-        done = np.array([acts[i].dL_done for i in self.ids])
+        saturated = [i for i, hit in zip(self.ids, saturated_mask.tolist()) if hit]
         error = physics.output_error(task, free)
         self.errors[task.name] = error
         slack = physics.slack_tunable(free, clamped)
@@ -291,32 +289,70 @@ class Trainer:
             residual=physics.output_residual(task, free).tolist(),
             contrast=physics.contrast(free, clamped), L=physics.tunable_L.tolist(), L_before=L_before,
             dL_requested=requested.tolist(), dL_done=done.tolist(),
-            saturated=[int(i) for i in self.ids if acts[i].saturated], slack=slack,
+            saturated=[int(i) for i in saturated], slack=slack,
             alignment=physics.alignment(task, free, requested) if cfg.diagnostics else None,
             fmax_free=float(free.result.fmax), fmax_clamped=float(clamped.result.fmax),
             nit_free=int(free.result.nit), nit_clamped=int(clamped.result.nit))
         decision = self.halting.observe(plan.step, task.name, self.errors, done,
-                                        [edge_id(e) for e in slack],
-                                        [i for i in self.ids if acts[i].saturated])
+                                        [edge_id(e) for e in slack], saturated)
         m.end_step(decision.reason if decision else None)
         if decision is not None:
             record.halted = decision.reason
             self.decision = decision
         return record
 
+    # --- the two phases' exchanges: per-edge messages, or one array call on an agent bank ---
+    def _free_phase(self, step: int, task: str, s: np.ndarray) -> None:
+        """Every agent gets its free length and acknowledges it (the barrier's first half)."""
+        m = self.machine
+        if isinstance(self.transport, BankTransport):
+            self._agents(self.transport.free_all, step, task, s)
+            bank_ack_free(m, step, self.ids)
+            return
+        sent = dict(zip(self.ids, s.tolist()))  # Python floats, as the wire carries them
+        msgs = self._agents(length_messages, self.config.run, step, task, "free", sent)
+        for ack in self._exchange(msgs, FreeAck):
+            if ack.s != sent.get(ack.edge) or ack.task != task:
+                raise TrainingError(f"edge {ack.edge}: free acknowledgement does not echo what was sent")
+            m.ack_free(ack.step, ack.edge)
+
+    def _clamped_phase(self, step: int, task: str, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every agent gets its clamped length and moves; (dL_requested, dL_done, saturated)
+        over the tunable edges, the L reached fed to the phase machine."""
+        m = self.machine
+        if isinstance(self.transport, BankTransport):
+            update = self._agents(self.transport.clamped_all, step, task, s)
+            bank_record_update(m, step, self.ids, update.L)
+            return update.dL_requested, update.dL_done, update.saturated
+        msgs = self._agents(length_messages, self.config.run, step, task, "clamped", dict(zip(self.ids, s.tolist())))
+        acts: dict[str, Actuated] = {}
+        for act in self._exchange(msgs, Actuated):
+            m.record_update(act.step, act.edge, act.L)
+            acts[act.edge] = act
+        return (np.array([acts[i].dL_requested for i in self.ids]), np.array([acts[i].dL_done for i in self.ids]),
+                np.array([acts[i].saturated for i in self.ids], dtype=bool))
+
+    def _agents(self, call: Callable, *args: Any) -> Any:
+        """``call(*args)``, an agent's refusal or a length no message can carry (NaN) ending
+        the step as a TrainingError, the same on the per-edge and the bank path."""
+        try:
+            return call(*args)
+        except EdgeAgentError as exc:  # a refusal, or a length no message could carry
+            raise self._failed(exc) from exc
+
+    def _failed(self, exc: EdgeAgentError) -> TrainingError:
+        hint = ""
+        if isinstance(exc, RefusedError) and exc.reason == Reason.STALE_STEP:
+            hint = (f". The agents hold a later step of run {self.config.run!r}: that run id was used before "
+                    "(their state files are in each agent's --state-dir); start a new --run id, or remove those "
+                    "state files to begin again")
+        return TrainingError(f"step {self.machine.step}: {exc}{hint}")
+
     def _exchange(self, messages: Sequence[Message], kind: type) -> list:
         replies = self.transport.exchange(messages)
         if len(replies) != len(messages):
             raise TrainingError(f"{len(messages)} messages sent, {len(replies)} replies")
-        try:
-            return [expect(r, kind) for r in replies]
-        except RefusedError as exc:
-            hint = (f". The agents hold a later step of run {self.config.run!r}: that run id was used before "
-                    "(their state files are in each agent's --state-dir); start a new --run id, or remove those "
-                    "state files to begin again") if exc.reason == Reason.STALE_STEP else ""
-            raise TrainingError(f"step {self.machine.step}: {exc}{hint}") from exc
-        except EdgeAgentError as exc:
-            raise TrainingError(f"step {self.machine.step}: {exc}") from exc
+        return self._agents(lambda: [expect(r, kind) for r in replies])
 
     # --- a whole run -----------------------------------------------------------------------
     def run(self, on_step: Optional[Callable[[StepRecord], None]] = None) -> RunResult:
@@ -374,8 +410,16 @@ def build(scene, config: TrainConfig, L: Optional[Sequence[float]] = None, actua
     ``actuator``, see ``make_agents``), a Trainer."""
     physics = Physics(scene, solver=config.solver, ftol=config.ftol, noise=config.noise,
                       seed=config.seed, L=L)
-    agents = make_agents(config.run, physics.tunable, actuator)
-    return Trainer(physics, InProcTransport(agents), scene.tasks(config.task_set), config)
+    return Trainer(physics, inproc_transport(config.run, physics.tunable, actuator), scene.tasks(config.task_set),
+                   config)
+
+
+def inproc_transport(run: str, edges: Sequence[int], actuator: Any = None) -> Transport:
+    """The in-process agents: one bank of arrays for many edges of simulated turnbuckles
+    (the same replies, bit for bit: tests/test_bank.py), else one EdgeAgent per edge."""
+    if actuator is None and use_bank(len(edges)):
+        return BankTransport(run, [int(e) for e in edges])
+    return InProcTransport(make_agents(run, edges, actuator))
 
 
 def train(scene, config: TrainConfig, L: Optional[Sequence[float]] = None,
@@ -398,7 +442,7 @@ def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[floa
     first = configs[0]
     physics = Physics(scene, solver=first.solver, ftol=first.ftol, noise=first.noise, seed=first.seed, L=L)
     if transport_factory is None:
-        transport: Transport = InProcTransport(make_agents(first.run, physics.tunable, actuator))
+        transport: Transport = inproc_transport(first.run, physics.tunable, actuator)
     else:
         transport = transport_factory(first.run, physics.tunable)
     return run_trials(physics, transport, scene, configs, first.run, on_step, tasks)
