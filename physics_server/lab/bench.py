@@ -53,10 +53,13 @@ class Setting:
     expected: np.ndarray             # (n, d) where the nodes are expected (the last measurement's)
     eta: Optional[float] = None
     unit: str = ""
+    check: bool = False              # an evaluation of the network between steps, not a learning phase
 
     @property
     def name(self) -> str:
-        return f"step {self.step} {self.phase} ({self.task})"
+        when = (f"check before step {self.step + 1}" if self.step == 0 else f"check after step {self.step}") \
+            if self.check else f"step {self.step}"
+        return f"{when} {self.phase} ({self.task})"
 
     def lines(self) -> list[str]:
         """The instructions for a person, one line each."""
@@ -97,8 +100,9 @@ class Bench(Protocol):
 
 
 def make_setting(scene, step: int, task, phase: str, mask: np.ndarray, values: np.ndarray,
-                 expected: np.ndarray, eta: Optional[float] = None) -> Setting:
-    """The setting of ``task``'s ``phase`` with the hold (mask, values) the service computed."""
+                 expected: np.ndarray, eta: Optional[float] = None, check: bool = False) -> Setting:
+    """The setting of ``task``'s ``phase`` with the hold (mask, values) the service computed;
+    ``check``: an evaluation between steps (no agent gets its lengths)."""
     net = scene.network
     unit = str(scene.units.get("length", "")) if isinstance(scene.units, Mapping) else ""
     names = {int(i): n for n, i in scene.node_names.items()}
@@ -113,7 +117,7 @@ def make_setting(scene, step: int, task, phase: str, mask: np.ndarray, values: n
     xy = np.array(expected, float)
     xy[mask] = values[mask]
     return Setting(step, task.name, phase, tuple(held), np.array(mask, bool), np.array(values, float), xy, eta,
-                   unit if unit != "1" else "")
+                   unit if unit != "1" else "", check)
 
 
 def _on_bench(positions, frame, names, axis: int, value: float, unit: str, axes) -> str:

@@ -1,9 +1,10 @@
 """The bench's part of a run record: every measurement's frame and fitted markers.
 
-``<dir>/measurements.jsonl``: one JSON line per measurement (index, step, task, phase, the
-setting's held coordinates, nodes, joints, marker pixels, calibration, tracker diagnostics,
-the L the agents had reported, and in a rehearsal the true node positions);
-``<dir>/frames/NNNN-step-S-PHASE.png`` the frame (``.npy`` when Pillow is missing).
+``<dir>/measurements.jsonl``: one JSON line per measurement (index, step, check, name, task,
+phase, the setting's held coordinates, nodes, joints, marker pixels, calibration, tracker
+diagnostics, the L the agents had reported, and in a rehearsal the true node positions);
+``<dir>/frames/NNNN-step-S-PHASE.png`` the frame (``check`` for ``step`` in the evaluations
+between steps; ``.npy`` when Pillow is missing).
 """
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ class LabRecord:
         if m.frame is not None:
             frames = self.dir / "frames"
             frames.mkdir(exist_ok=True)
-            stem = f"{self.count:04d}-step-{setting.step}-{setting.phase}"
+            stem = f"{self.count:04d}-{'check' if setting.check else 'step'}-{setting.step}-{setting.phase}"
             try:
                 from ..camera.image import write_image
                 write_image(frames / f"{stem}.png", m.frame)
@@ -42,8 +43,9 @@ class LabRecord:
             except Exception:  # Pillow missing (the camera extra): keep the pixels anyway
                 np.save(frames / f"{stem}.npy", np.asarray(m.frame))
                 frame_file = f"frames/{stem}.npy"
-        line = {"index": self.count, "step": setting.step, "task": setting.task, "phase": setting.phase,
-                "eta": setting.eta, "source": m.source, "name": m.name, "frame": frame_file,
+        line = {"index": self.count, "step": setting.step, "check": setting.check, "name": setting.name,
+                "task": setting.task, "phase": setting.phase,
+                "eta": setting.eta, "source": m.source, "measured": m.name, "frame": frame_file,
                 "held": [{"node": h.node, "axis": h.axis, "value": h.value, "kind": h.kind, "bench": h.bench}
                          for h in setting.held],
                 "nodes": _list(m.nodes), "joints": _list(m.joints), "marker_px": _list(m.marker_px),

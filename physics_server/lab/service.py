@@ -109,7 +109,8 @@ class MeasuredService(PhysicsService):
         key = (req.phase, task.name, hold.mask.tobytes(), hold.values[hold.mask].tobytes(), self._version)
         m = self._cache.get(key)
         if m is None:
-            setting = make_setting(self.scene, req.step, task, req.phase, hold.mask, hold.values, self._expected, eta)
+            setting = make_setting(self.scene, req.step, task, req.phase, hold.mask, hold.values, self._expected, eta,
+                                   check=not req.options.get("deliver", False))
             try:
                 m = self.bench.measure(setting)
             except TrackingError as exc:
