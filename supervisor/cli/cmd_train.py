@@ -15,7 +15,6 @@ converged, updates-zero, step-limit, diverged), 1 when a step failed, 2 for bad 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
