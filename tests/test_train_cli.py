@@ -178,3 +178,16 @@ def test_the_default_record_goes_under_the_runs_directory(capsys, tmp_path, monk
     code, out, _ = run_cli(capsys, "motion-divider", "--steps", "2", "--no-record")
     assert len(list((tmp_path / "runs").iterdir())) == 1 and "record" not in out
 
+
+
+def test_the_exit_status_says_how_the_run_ended(capsys):
+    """Documented codes: 0 a halting rule (converged, updates-zero, step limit), 1 failed,
+    2 bad input, 3 diverged (the buckling run of docs/REPRODUCTION.md), 130 interrupted."""
+    code, out, _ = run_cli(capsys, "nonlinear-39", "--seed", "2", "--variant", "buckle", "--no-quantize",
+                           "--steps", "60", "--no-record", "--json")
+    assert json.loads(out)["halted"] == "diverged" and code == 3
+    code, out, _ = run_cli(capsys, "motion-divider", "--steps", "2", "--no-record", "--json")
+    assert json.loads(out)["halted"] == "step-limit" and code == 0
+    from supervisor.cli.cmd_train import EXIT_STATUS
+    assert EXIT_STATUS == {"converged": 0, "updates-zero": 0, "step-limit": 0, "failed": 1, "diverged": 3,
+                           "interrupted": 130}

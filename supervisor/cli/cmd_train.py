@@ -8,9 +8,10 @@ motion divider's four trainings). With ``--json`` stdout holds only the summary 
 line (everything for people goes to stderr). The run record (steps.jsonl, summary.json,
 charts) goes to ``--out DIR``, by default a new directory under ./runs (or $CLNET_RUNS_DIR);
 ``--no-record`` writes none. Ctrl-C stops the run and keeps its record (halted:
-interrupted). Exit status: 0 when a halting rule stopped the run (the reason is reported:
-converged, updates-zero, step-limit, diverged), 1 when a step failed, 2 for bad arguments,
-130 when interrupted.
+interrupted). Exit status: 0 when a halting rule stopped the run (converged, updates-zero
+or the step limit: the report and the summary's `halted` say which), 1 when a step
+failed, 2 for bad input (arguments, scene, a network refused up front), 3 when the run
+diverged, 130 when interrupted.
 """
 from __future__ import annotations
 
@@ -147,7 +148,16 @@ def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool) -> 
         record.write_summary(summary)
         _charts(record, scene, summary)
     _print(summary, as_json, scene, record)
-    return {"failed": 1, "interrupted": 130}.get(summary["halted"], 0)
+    return exit_status(summary["halted"])
+
+
+# How a run ended, as its exit status (README, "Exit status"). A step limit is the normal
+# end of a run of fixed length (--steps N): 0, with `halted` saying which rule fired.
+EXIT_STATUS = {"converged": 0, "updates-zero": 0, "step-limit": 0, "failed": 1, "diverged": 3, "interrupted": 130}
+
+
+def exit_status(halted: str) -> int:
+    return EXIT_STATUS.get(halted, 1)
 
 
 def prepare(args: argparse.Namespace):
