@@ -201,3 +201,33 @@ def test_the_lab_core_imports_no_zenoh():
     code = "import sys, physics_server.lab; print('zenoh' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "False"
+
+
+def test_a_slipping_operator_leaves_the_rehearsal_turnbuckles_off_what_the_agents_report():
+    sc = load_scene("symmetry", seed=0)
+    bench = RehearsalBench(sc, seed=0, slip=0.079)
+    L = {int(e): float(sc.network.L[e]) for e in sc.tunable}
+    bench.turnbuckles(L)  # as configured: nothing turned, nothing slips
+    np.testing.assert_array_equal(bench.physics.tunable_L, [L[e] for e in sc.tunable])
+    turned = {**L, 0: L[0] + 0.158}
+    bench.turnbuckles(turned)
+    off = bench.physics.tunable_L - np.array([turned[e] for e in sc.tunable])
+    assert off[0] != 0 and abs(off[0]) < 0.5 and np.all(off[1:] == 0)
+
+
+def test_at_the_bench_the_terminal_says_what_to_hold_and_keeps_the_measurements(tmp_path):
+    """A person's run with typed positions on stdio: Enter to every question (the turnbuckles
+    set as told, every node where it is expected): the prompts, the record, exit 0."""
+    out = tmp_path / "bench"
+    proc = subprocess.run([sys.executable, "-m", "supervisor.cli", "lab", "symmetry", "--bench", "typed",
+                           "--terminal", "stdio", "--steps", "2", "--out", str(out), "--json"],
+                          input="\n" * 100, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    said = proc.stdout + proc.stderr
+    assert "edge 0: set L to" in said and "check before step 1 free (y_source=eq): hold the inputs" in said
+    assert "clamp  x of node 5 (target) = 0.000 cm: 22.50 cm from the left rail" in said
+    # stdio is the person's terminal here, so the questions share stdout; the JSON is its end
+    assert json.loads(proc.stdout[proc.stdout.rindex('{"scene"'):])["scene"] == "symmetry"
+    lines = [json.loads(x) for x in (out / "lab" / LINES).read_text().splitlines()]
+    assert [(ln["source"], ln["phase"]) for ln in lines] == [("typed", "free"), ("typed", "clamped")]
+    assert (out / "steps.jsonl").exists() and (out / "summary.json").exists()

@@ -4,7 +4,8 @@
 the ``MeasuredService`` of a ``RehearsalBench`` (the only bench that needs no person at the
 server's terminal; a person's bench runs in process, `clnet lab SCENE`). Options:
 ``size=WxH`` (camera pixels), ``rotation=DEG``, ``fault=N:extra|missing`` (repeatable: frame
-N is bad), ``joints=yes|no``. A bad option raises ``ValueError`` naming it.
+N is bad), ``slip=LENGTH`` (the turnbuckles end up off by N(0, slip^2) from what the
+operators report), ``joints=yes|no``. A bad option raises ``ValueError`` naming it.
 """
 from __future__ import annotations
 
@@ -29,12 +30,16 @@ def rehearsal_options(pairs: Iterable[str]) -> dict:
             elif key == "fault":
                 n, kind = value.split(":")
                 out["faults"][int(n)] = kind
+            elif key == "slip":
+                out["slip"] = float(value)
+                if not (out["slip"] >= 0 and out["slip"] < float("inf")):
+                    raise ValueError("a length >= 0")
             elif key == "joints":
                 if value not in ("yes", "no"):
                     raise ValueError("yes or no")
                 out["joints"] = value == "yes"
             else:
-                raise ValueError("unknown option (size, rotation, fault, joints)")
+                raise ValueError("unknown option (size, rotation, fault, slip, joints)")
         except ValueError as exc:
             raise ValueError(f"lab option {pair!r}: {exc}") from None
     return out

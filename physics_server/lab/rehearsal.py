@@ -10,7 +10,9 @@ real photo, calibration found in each frame. Each measurement carries the truth,
 record can say how far the tracker was from it.
 
 ``faults``: {frame index (1-based): "extra" | "missing"}: that frame gets a stray pink blob
-or loses a marker, to rehearse a bad photo.
+or loses a marker, to rehearse a bad photo. ``slip`` (length): each turnbuckle the agents
+report moved ends up off by a seeded N(0, slip^2) from what they report (a person who
+miscounts a little and says "done"): the learning is error-driven, and the photos see it.
 """
 from __future__ import annotations
 
@@ -35,7 +37,7 @@ class RehearsalBench(CameraBench):
 
     def __init__(self, scene, seed: int = 0, size=(1600, 1200), nuisance: Nuisance = Nuisance(),
                  rotation_deg: float = 1.5, joints: bool = True, faults: Optional[Mapping[int, str]] = None,
-                 ftol: Optional[float] = None, tell=lambda s: None) -> None:
+                 ftol: Optional[float] = None, slip: float = 0.0, tell=lambda s: None) -> None:
         super().__init__(scene, self._photo, tell=tell, joints=joints)
         self.physics = Physics(scene, noise=0.0)
         self._energy = Energy(self.physics.net)
@@ -49,12 +51,27 @@ class RehearsalBench(CameraBench):
             if v not in FAULTS:
                 raise ValueError(f"rehearsal fault {v!r}: one of {', '.join(FAULTS)}")
         self.frames = 0
+        if not (np.isfinite(slip) and slip >= 0):
+            raise ValueError(f"rehearsal slip must be a length >= 0, got {slip!r}")
+        self.slip = float(slip)
+        self._rng = np.random.default_rng([self.seed, 7919])
+        self._reported = {int(e): float(net.L[e]) for e in scene.tunable}
         self._x: dict[str, np.ndarray] = {}
         self._truth: Optional[np.ndarray] = None
 
     def turnbuckles(self, L: Mapping[int, float]) -> None:
         super().turnbuckles(L)
-        self.physics.set_tunable_L({int(e): float(v) for e, v in L.items()})
+        net = self.physics.net
+        actual = {}
+        for e, v in L.items():
+            e, v = int(e), float(v)
+            if self.slip > 0 and v != self._reported.get(e):
+                v = float(np.clip(v + self.slip * self._rng.standard_normal(), net.L_min[e], net.L_max[e]))
+            elif self.slip > 0:
+                v = float(net.L[e])  # not turned: stays where it really is
+            self._reported[e] = float(L[e])
+            actual[e] = v
+        self.physics.set_tunable_L(actual)
         self._energy = self._energy.with_network(self.physics.net)
 
     def _photo(self, setting: Setting) -> tuple[np.ndarray, str]:

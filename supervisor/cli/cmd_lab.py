@@ -57,7 +57,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--retries", type=int, default=2, help="photos that cannot be tracked, taken again (2)")
     p.add_argument("--terminal", default="tty", help="the person's terminal: tty (default) or stdio")
     p.add_argument("--lab-option", metavar="KEY=VALUE", action="append", default=[],
-                   help="rehearsal bench option (size=WxH, rotation=DEG, fault=N:extra|missing, joints=no)")
+                   help="rehearsal bench option (size=WxH, rotation=DEG, fault=N:extra|missing, slip=LENGTH, "
+                        "joints=no)")
     p.set_defaults(run=run)
 
 
