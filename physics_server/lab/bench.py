@@ -127,8 +127,10 @@ def _on_bench(positions, frame, names, axis: int, value: float, unit: str, axes)
     ref = int(frame[np.argmin(positions[frame, axis])])
     d = value - float(positions[ref, axis])
     u = f" {unit}" if unit and unit != "1" else ""
-    rail = {0: "left", 1: "bottom"}.get(axis, f"lowest-{axes[axis]}")
     who = f"node {ref}" + (f", {names[ref]}" if ref in names else "")
+    if positions.shape[1] != 2:
+        return f"{d:.2f}{u} from frame {who} along {axes[axis]}"
+    rail = ("left", "bottom")[axis]
     return f"{d:.2f}{u} from the {rail} rail along {axes[axis]} (frame {who})"
 
 
@@ -152,6 +154,9 @@ class CameraBench:
     def __init__(self, scene, capture: Callable[[Setting], Frame], tell: Callable[[str], None] = lambda s: None,
                  calibration: Optional[Calibration] = None, joints: bool = True, threshold: float = 100,
                  method: str = "components", retries: int = 0) -> None:
+        if scene.network.dim != 2:
+            raise TrackingError(f"scene {scene.name!r}: the camera tracks 2-D networks (this one is "
+                                f"{scene.network.dim}-D); measure it with a ruler (TypedBench, --bench typed)")
         self.scene, self.capture, self.tell = scene, capture, tell
         self.calibration, self.joints, self.threshold, self.method = calibration, joints, threshold, method
         self.retries = int(retries)
@@ -211,8 +216,9 @@ def track_setting(scene, frame: np.ndarray, setting: Setting, L: np.ndarray, *, 
 
 
 class TypedBench:
-    """Node positions typed in: ``ask(prompt) -> answer`` per free node, "x y" in scene units
-    (Enter keeps the expected position; a frame node is where the frame holds it)."""
+    """Node positions typed in (a ruler; any dimension): ``ask(prompt) -> answer`` per node
+    not wholly held, its coordinates in scene units (Enter keeps the expected position; a
+    held node is where the frame or the stoppers hold it)."""
 
     def __init__(self, scene, ask: Callable[[str], str], tell: Callable[[str], None] = lambda s: None) -> None:
         self.scene, self.ask, self.tell = scene, ask, tell
@@ -228,8 +234,8 @@ class TypedBench:
         names = {int(i): n for n, i in scene.node_names.items()}
         d = net.dim
         for node in range(net.n_nodes):
-            if np.all(net.fixed[node]):
-                continue
+            if np.all(setting.mask[node]):
+                continue  # the frame or the stoppers hold it where the setting says
             label = f"node {node}" + (f" ({names[node]})" if node in names else "")
             for _ in range(5):
                 guess = " ".join(f"{v:.3f}" for v in x[node])

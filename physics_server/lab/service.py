@@ -37,7 +37,6 @@ from edge_agent.protocol import ErrorCode
 
 from ..camera import TrackingError
 from ..energy import Energy, edge_lengths, edge_state, fmax
-from ..errors import PhysicsError
 from ..measure import State
 from ..network import Hold
 from ..service import Failure, PhysicsService
@@ -62,9 +61,6 @@ class MeasuredService(PhysicsService):
 
     def __init__(self, run: str, scene: Any, bench: Bench, record_dir=None) -> None:
         super().__init__(run, scene)
-        if scene.network.dim != 2:
-            raise PhysicsError(f"scene {scene.name!r}: the bench measures 2-D networks (this one is "
-                               f"{scene.network.dim}-D)")
         self.bench = bench
         self.record = LabRecord(record_dir) if record_dir is not None else None
         self._version = 0                      # bumps when the turnbuckles change
