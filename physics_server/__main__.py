@@ -22,7 +22,8 @@ from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_fro
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m physics_server",
                                      description="Run the clnet physics server of one run over Zenoh.")
-    parser.add_argument("--scene", required=True, help="scene name (see `clnet scene list`) or scene file")
+    parser.add_argument("scene", nargs="?", help="scene name (see `clnet scene list`) or scene file")
+    parser.add_argument("--scene", dest="scene_option", metavar="SCENE", help="the same, as an option")
     parser.add_argument("--run", required=True, help="run id (the key namespace clnet/<run>/...)")
     parser.add_argument("--size", type=int, help="size of a generated scene (random)")
     parser.add_argument("--seed", type=int, default=0,
@@ -45,7 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    given = [s for s in (args.scene, args.scene_option) if s is not None]
+    if len(set(given)) != 1:  # SCENE or --scene SCENE, as the supervisor takes it
+        parser.error("give the scene once: SCENE or --scene SCENE")
+    args.scene = given[0]
     # a relax thread and Zenoh callbacks share the GIL: switch often, so that an answer or a
     # reply is not held up by the default 5 ms interval
     sys.setswitchinterval(0.0002)

@@ -74,3 +74,14 @@ def test_check_memory_against_a_given_budget():
     check_memory(10_000, available=memory_needed(10_000))
     with pytest.raises(NetworkError, match="choose a size below about 9,999"):
         check_memory(10_000, available=memory_needed(10_000) - 1)
+
+
+def test_one_spelling_of_the_scene_for_every_component(capsys):
+    assert main(["train", "--scene", "motion-divider", "--steps", "2", "--no-record"]) == 0
+    assert main(["train", "motion-divider", "--scene", "symmetry"]) == 2
+    assert "two scenes given" in capsys.readouterr().err
+    for module in ("physics_server", "supervisor"):
+        for spelling in (["motion-divider"], ["--scene", "motion-divider"]):
+            proc = subprocess.run([sys.executable, "-m", module, *spelling, "--run", "no/such/run"],
+                                  capture_output=True, text=True, timeout=60)
+            assert proc.returncode == 2 and "no/such/run" in proc.stderr, (module, spelling, proc.stderr)

@@ -52,11 +52,23 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _subparser(parser: argparse.ArgumentParser, name: str | None) -> argparse.ArgumentParser:
+    """The subcommand's own parser, so that its errors name it (`clnet train: error: ...`)."""
+    for action in parser._subparsers._group_actions if parser._subparsers else ():
+        if name in getattr(action, "choices", {}):
+            return action.choices[name]
+    return parser
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv[0] if argv and argv[0] in SUBCOMMANDS else None
+    parser = build_parser(command)
     try:
-        args = build_parser(command).parse_args(argv)
+        args = parser.parse_args(argv)
+        if hasattr(args, "scene_option"):  # SCENE or --scene SCENE (options.add_scene_argument)
+            from supervisor.cli.options import resolve_scene
+            resolve_scene(_subparser(parser, command), args)
     except SystemExit as exc:  # a bad argument (2) or --help (0): the parser has said why
         return int(exc.code or 0)
     return int(args.run(args) or 0)

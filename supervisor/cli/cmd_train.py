@@ -43,7 +43,7 @@ def add_parser(subparsers) -> None:
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     """The training options, shared by `clnet train` and the bus supervisor (`python -m
     supervisor`), so that both mean the same by every name and default."""
-    p.add_argument("scene", help="scene name (see `clnet scene list`) or scene file")
+    options.add_scene_argument(p)
     p.add_argument("--task", help="task set to train (e.g. one-output), or one task of the default set")
     p.add_argument("--alpha", type=options.positive_float, help="learning rate alpha (scene default)")
     p.add_argument("--eta", type=options.unit_interval, help="nudge eta in (0, 1] (scene default)")

@@ -62,3 +62,20 @@ def noise(text: str) -> object:
     except argparse.ArgumentTypeError:
         raise argparse.ArgumentTypeError(
             f"expected a sigma >= 0 or one of {', '.join(NOISE_PRESETS)}, got {text!r}") from None
+
+
+def add_scene_argument(parser: argparse.ArgumentParser) -> None:
+    """The scene, spelled the same way for every component: ``SCENE`` or ``--scene SCENE``."""
+    parser.add_argument("scene", nargs="?", help="scene name (see `clnet scene list`) or scene file")
+    parser.add_argument("--scene", dest="scene_option", metavar="SCENE", help="the same, as an option")
+
+
+def resolve_scene(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """``args.scene`` from either spelling; a parser error (exit 2) if none or two differ."""
+    given = [s for s in (args.scene, getattr(args, "scene_option", None)) if s is not None]
+    if not given:
+        parser.error("a scene is needed: SCENE or --scene SCENE")
+    if len(set(given)) > 1:
+        parser.error(f"two scenes given: {given[0]!r} and --scene {given[1]!r}")
+    args.scene = given[0]
+
