@@ -397,6 +397,21 @@ def edges_of_run(session: zenoh.Session, run: str, timeout: float) -> list[str]:
     return list(roster.edges)  # type: ignore[attr-defined]
 
 
+def _check_tunable(session: zenoh.Session, run: str, edges: Sequence[str], timeout: float = 2.0) -> None:
+    """Refuse at once an edge the run does not have, when its physics server is up to say so
+    (an agent may well start first: then nothing is checked here)."""
+    up = [r for r in session.liveliness().get(p.physics_token(run), timeout=timeout) if r.ok is not None]
+    if not up:
+        log.info("no physics server of run %s yet: edge(s) %s not checked against its roster", run, ",".join(edges))
+        return
+    roster = set(edges_of_run(session, run, timeout))
+    stray = [e for e in edges if e not in roster]
+    if stray:
+        shown = ", ".join(sorted(roster, key=lambda e: (len(e), e))[:24])
+        raise NodeError(f"edge(s) {', '.join(stray)} not tunable in run {run!r} (its tunable edges: {shown}"
+                        f"{', ...' if len(roster) > 24 else ''}; `clnet scene show SCENE` lists them)")
+
+
 def any_free_edge(session: zenoh.Session, run: str, timeout: float) -> list[str]:
     """One edge of the run, handed out by the physics server, which never gives one edge to
     two claimants however they are timed (replicas of a scaled service started together)."""
@@ -418,8 +433,11 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
     with zenoh.open(conf) as session:
         if any_free:
             chosen = any_free_edge(session, run, roster_timeout)
+        elif edges:
+            chosen = list(edges)
+            _check_tunable(session, run, chosen)
         else:
-            chosen = list(edges) if edges else edges_of_run(session, run, roster_timeout)
+            chosen = edges_of_run(session, run, roster_timeout)
         node = AgentNode(session, run, chosen, state_dir, halted=stop, actuator=actuator)
         node.start()
         shown = ",".join(chosen) if len(chosen) <= 8 else f"{chosen[0]}..{chosen[-1]} ({len(chosen)})"

@@ -55,3 +55,18 @@ def test_a_run_id_used_before_gets_a_refusal_that_says_what_to_do(clnet_router, 
                     stack.procs[name].wait(30)  # halted: they exit
         assert sup.returncode == 1
         assert "that run id was used before" in said and "new --run id" in said
+
+
+def test_an_agent_for_an_edge_that_is_not_tunable_is_refused_at_once(clnet_router, tmp_path):
+    import sys
+    with Stack("stray", tmp_path) as stack, zenoh.open(zenoh_config(connect=[clnet_router])) as session:
+        stack.endpoint = clnet_router
+        stack.start_physics("nonlinear-39", seed=1)
+        up = threading.Event()
+        session.liveliness().declare_subscriber(p.physics_token(stack.run), lambda s: up.set(), history=True)
+        assert up.wait(60)
+        proc = subprocess.run([sys.executable, "-m", "edge_agent", "--run", stack.run, "--edge", "0", "--state-dir",
+                               str(tmp_path / "s"), "--connect", clnet_router], capture_output=True, text=True,
+                              timeout=60)
+    assert proc.returncode == 2
+    assert "edge(s) 0 not tunable in run" in proc.stderr and "30" in proc.stderr
