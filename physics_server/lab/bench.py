@@ -25,7 +25,7 @@ from typing import Callable, Mapping, Optional, Protocol, Union, runtime_checkab
 import numpy as np
 
 from ..camera import Calibration, TrackingError, track
-from ..camera.markers import held_nodes, marker_labels
+from ..camera.markers import held_nodes, marker_labels, turnbuckle_lengths
 
 
 @dataclass(frozen=True)
@@ -172,12 +172,27 @@ class CameraBench:
         for attempt in range(self.retries + 1):
             shot = self.capture(setting)
             try:
-                return self.track(shot, setting)
+                m = self.track(shot, setting)
+                self._tell_gaps(m)
+                return m
             except TrackingError as exc:
                 if attempt == self.retries:
                     raise
                 self.tell(f"  that photo cannot be tracked: {exc}; take it again")
         raise AssertionError("unreachable")
+
+    def _tell_gaps(self, m: Measurement) -> None:
+        """Tell the person where the camera sees a turnbuckle away from the agent's L (by more
+        than a half-turn, at least 0.1 of a length unit): a miscount, or a slipping thread."""
+        seen = m.diagnostics.get("L_seen")
+        if seen is None:
+            return
+        tol = max(float(self.scene.defaults.get("quantum", 0.0) or 0.0), 0.1)
+        names = {int(i): n for n, i in self.scene.edge_names.items()}
+        for e in self.scene.tunable:
+            if abs(seen[e] - self.L[e]) > tol:
+                self.tell(f"  note: the camera sees edge {e}{f' ({names[e]})' if e in names else ''} at "
+                          f"L = {seen[e]:.3f}, its agent holds {self.L[e]:.3f}")
 
     def track(self, shot: Frame, setting: Setting, source: str = "camera") -> Measurement:
         """``shot``: a frame, a file, or (frame, its name)."""
@@ -211,6 +226,11 @@ def track_setting(scene, frame: np.ndarray, setting: Setting, L: np.ndarray, *, 
     diag = {k: d[k] for k in ("n_blobs", "n_markers", "residual_px", "max_offset", "calibration_source")
             if k in d}
     diag["wall_s"] = result.wall_s
+    if result.joints is not None:  # the turnbuckle lengths the camera sees, against the agents'
+        seen = turnbuckle_lengths(result.nodes, result.joints, net.edges)
+        tunable = list(scene.tunable)
+        diag["L_seen"] = seen.tolist()
+        diag["L_gap_max"] = float(np.max(np.abs(seen[tunable] - np.asarray(L, float)[tunable]), initial=0.0))
     return Measurement(np.array(result.nodes, float), source, name, frame, px, result.joints,
                        result.calibration.to_dict(), diag)
 
