@@ -182,7 +182,8 @@ class SimulatedDevice:
     - ``stall_after`` N: after N moves the motor is stuck: every later move raises
       ``ActuatorError`` and nothing moves.
     - ``stall_at`` s: an obstruction at length s: a move across s stops there and raises
-      ``ActuatorError`` (``position`` says where it stopped).
+      ``ActuatorError`` (``position`` says where it stopped); further moves that way raise
+      without moving anything, until one goes back.
 
     The controller is open-loop, like a turnbuckle turned by count: the motor is sent to the
     target; where the length ends up is what ``move_to`` returns.
@@ -196,6 +197,7 @@ class SimulatedDevice:
         self._out = self._motor.position
         self._offset = 0.0
         self._moves = 0
+        self._blocked = 0  # +1 / -1: stopped at the obstruction moving up / down (it blocks that way)
         self.options = {"backlash": float(backlash), "noise": float(noise), "seed": int(seed),
                         "stall_after": stall_after, "stall_at": stall_at}
 
@@ -217,6 +219,7 @@ class SimulatedDevice:
         if opts["stall_after"] is not None and self._moves >= opts["stall_after"]:
             raise ActuatorError(f"edge {self._edge}: simulated motor stalled after {opts['stall_after']} "
                                 f"move(s); still at L = {self._out!r}")
+        kept = (self._motor.snapshot(), self._moves, self._offset)  # a move blocked outright changes nothing
         self._moves += 1
         before_motor, before = self._motor.position, self._out
         motor = self._motor.move_to(target)
@@ -227,16 +230,19 @@ class SimulatedDevice:
         lo, hi = self._motor.range
         out = min(max(out, lo), hi)
         stall = opts["stall_at"]
-        if stall is not None and (before < stall < out or out < stall < before):
-            self._out = stall
+        if stall is not None and (before < stall < out or out < stall < before or
+                                  before == stall and self._blocked and (out - stall) * self._blocked > 0):
+            if before == stall:
+                self._motor, self._moves, self._offset = SimulatedTurnbuckle.from_snapshot(kept[0]), kept[1], kept[2]
+            self._out, self._blocked = stall, (1 if out > stall else -1)
             raise ActuatorError(f"edge {self._edge}: simulated obstruction at L = {stall!r} (asked for "
                                 f"{target!r}, stopped there)")
-        self._out = out
+        self._out, self._blocked = out, (self._blocked if out == stall else 0)
         return out
 
     def snapshot(self) -> dict:
         return {"kind": DEVICE_KIND, "motor": self._motor.snapshot(), "out": self._out, "offset": self._offset,
-                "moves": self._moves}
+                "moves": self._moves, "blocked": self._blocked}
 
     def _restore_state(self, snap: Mapping[str, Any]) -> "SimulatedDevice":
         try:
@@ -249,7 +255,8 @@ class SimulatedDevice:
             if type(moves) is not int or moves < 0:
                 raise ActuatorError(f"snapshot move count {moves!r} is not a count")
             self._moves = moves
-        except (KeyError, TypeError) as exc:
+            self._blocked = int(snap.get("blocked", 0))
+        except (KeyError, TypeError, ValueError) as exc:
             raise ActuatorError(f"simulated device snapshot is incomplete or mistyped: {exc!r}") from None
         return self
 

@@ -156,6 +156,9 @@ def test_an_obstruction_reports_where_the_device_stopped():
     assert (reply.L, reply.dL_done) == (13.5, 13.5 - 13.42) and reply.dL_requested == pytest.approx(0.2)
     assert agent.L == 13.5 and agent.memory is None and agent.completed_step == 1
     assert agent.actuator_fault and "obstruction at L = 13.5" in agent.actuator_fault
+    p.expect(agent.handle(free(2, 20.0)), p.FreeAck)
+    assert isinstance(agent.handle(clamped(2, 20.4)), p.Refused)  # still blocked that way: nothing moves
+    assert p.expect(agent.handle(clamped(2, 19.6)), p.Actuated).L == pytest.approx(13.3)  # back off: free
 
 
 def test_a_device_that_cannot_tell_where_it_is_is_refused_without_change():
