@@ -18,9 +18,9 @@ measured physics server, one process per agent, the supervisor: `--transport zen
 this process with `--transport inproc`. `--lab-option fault=N:extra` makes frame N bad.
 
 With --json the last stdout line is the summary, as `clnet train --json`. Exit status as
-`clnet train`: 0 when a halting rule stopped the run, 1 when a step failed (a frame that
-cannot be tracked fails its phase, naming the frame and the problem), 2 for bad arguments,
-130 when interrupted.
+`clnet train`: 0 when a halting rule stopped the run (converged, updates-zero, step limit),
+1 when a step failed (a frame that cannot be tracked fails its phase, naming the frame and
+the problem), 2 for bad arguments, 3 when the run diverged, 130 when interrupted.
 """
 from __future__ import annotations
 
