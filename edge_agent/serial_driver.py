@@ -16,7 +16,9 @@ the port and the command; it never hangs. A line that cannot answer the command 
 ``OK`` while waiting for ``POS``: the late reply to a MOVE that timed out) is skipped. After a failed MOVE the driver sends ``STOP``
 and the agent asks ``POS?`` (``read_position``) to learn where the device stopped.
 
-Options: ``port`` (required: a device such as /dev/ttyUSB0, or any pyserial URL),
+Options: ``port`` (required: a device such as /dev/ttyUSB0, or any pyserial URL; ``{edge}``
+in it is replaced by the edge id, so that the agents of one process, one port per motor,
+take one option: ``port=/dev/clnet-edge-{edge}``),
 ``baudrate`` (default 115200), ``timeout`` (seconds per reply, default 2), ``move_timeout``
 (default 30), ``configure`` (``move``, the default: MOVE to the configured L; ``read``:
 stay where the device is and report it). After a restart the device is asked ``POS?``:
@@ -226,7 +228,7 @@ def _build(edge: str, L: float, L_min: float, L_max: float, quantum: float, opti
            restoring: bool) -> SerialActuator:
     kw = _check_options(options)
     timeout = kw.get("timeout", 2.0)
-    link = SerialLink(kw["port"], kw.get("baudrate", 115200), timeout, edge=edge)
+    link = SerialLink(kw["port"].replace("{edge}", str(edge)), kw.get("baudrate", 115200), timeout, edge=edge)
     try:
         return SerialActuator(edge, L, L_min, L_max, quantum, link=link, timeout=timeout,
                               move_timeout=kw.get("move_timeout", 30.0), configure=kw["configure"],

@@ -353,6 +353,21 @@ def test_serial_drives_the_agent_like_the_continuous_turnbuckle_bit_for_bit(devi
     assert agent.snapshot()["actuator_plugin"]["name"] == "serial"
 
 
+def test_serial_port_per_edge_from_one_option(device, tmp_path):
+    pytest.importorskip("serial")
+    other = FakeDevice(14.0)
+    try:
+        os.symlink(device.port, tmp_path / "motor-3")
+        os.symlink(other.port, tmp_path / "motor-4")
+        choice = ActuatorChoice.resolve("serial", [f"port={tmp_path}/motor-{{edge}}", "configure=read"])
+        a3, a4 = EdgeAgent(RUN, "3", choice), EdgeAgent(RUN, "4", choice)
+        assert p.expect(a3.handle(configure(edge="3")), p.Configured).L == 13.0
+        assert p.expect(a4.handle(configure(edge="4")), p.Configured).L == 14.0
+        assert device.commands == other.commands == ["POS?"]
+    finally:
+        other.close()
+
+
 def test_serial_configure_read_stays_where_the_device_is(device):
     agent = EdgeAgent(RUN, EDGE, serial_choice(device, configure="read"))
     reply = p.expect(agent.handle(configure()), p.Configured)
