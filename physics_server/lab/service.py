@@ -14,9 +14,10 @@ the measured node positions (so the agents get their free and clamped lengths ex
 simulation), the output residuals (measured; "true" is the same unless the bench knows the
 truth, as the rehearsal bench does), slack edges, and the energy of the model (the scene's
 springs at the agents' L) at the measured positions; ``fmax`` is the model's largest force
-there (how well the model explains the photo), ``nit`` 0. A measurement that fails
-(``TrackingError``: a bad frame) answers ``success = false`` with code ``failed`` and the
-tracker's message, so the supervisor fails the phase naming the frame.
+there (how well the model explains the photo), ``nit`` 0. A measurement that fails (a
+``TrackingError``: a bad frame; or no answer, an unreadable file) answers ``success =
+false`` with code ``failed`` and the tracker's message, so the supervisor fails the phase
+naming the frame.
 
 Measurements are cached by (phase, task, what is held, the agents' L): the trainer's
 evaluation before the first step and the first step's phases ask for the same settings,
@@ -109,9 +110,10 @@ class MeasuredService(PhysicsService):
                                    check=not req.options.get("deliver", False))
             try:
                 m = self.bench.measure(setting)
-            except TrackingError as exc:
+            except (TrackingError, EOFError, OSError) as exc:  # a bad frame, no answer, an unreadable file
+                why = str(exc) or type(exc).__name__
                 raise Failure(ErrorCode.FAILED, f"the measurement of the {req.phase} state of step {req.step} "
-                                                f"failed: {exc}") from None
+                                                f"failed: {why}") from None
             self._check(m, req)
             self.measured += 1
             self._cache[key] = m
@@ -137,6 +139,6 @@ class MeasuredService(PhysicsService):
         slack = np.flatnonzero(edge_state(net, xm).slack)
         diag = m.diagnostics
         text = f"measured ({m.source}: {m.name})" + (
-            f", tracker max offset {diag['max_offset']:.3g}" if "max_offset" in diag else "")
+            f", every marker within {diag['max_offset']:.3g} of where it was expected" if "max_offset" in diag else "")
         return State(phase, task.name, x, edge_lengths(x, net.edges), xm, edge_lengths(xm, net.edges), float(e),
                      slack, hold, MeasuredResult(float(force), 0, text), eta)
