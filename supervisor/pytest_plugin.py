@@ -11,6 +11,10 @@
   ``actuator="NAME", actuator_options={"KEY": "VALUE"}`` (or ``["KEY=VALUE", ...]``) gives
   every built-in agent that actuator plug-in (entry point group ``clnet.actuators``, e.g.
   of a package of yours installed beside clnet); ``run.agent_argv`` carries it too.
+  ``secure=True``: the run gets its own router with per-run users and access control
+  (the default of ``clnet train --transport zenoh``, docs/SECURITY.md) instead of the
+  shared open one; start your agent of edge E with ``--config run.config_file("agent-E")``
+  (``run.zenoh_config("E")`` in Python); ``run.config_file("observer")`` only listens.
 - ``inproc_summary(scene, actuator=..., actuator_options=..., **train_options)``: the
   in-process reference run, with the same actuator if given.
 
@@ -72,15 +76,31 @@ class BusRun:
     def out_dir(self) -> Path:
         return self.stack.work_dir / "out"
 
-    def zenoh_config(self):
-        """A client config for your own agent (connect to the shared router, no scouting)."""
+    @property
+    def secure(self) -> bool:
+        return self.stack.policy is not None
+
+    def config_file(self, role: str) -> Optional[str]:
+        """A secured run's client file of ``role`` (``agent-<edge>``, ``observer``, ...); None
+        on the shared open router."""
+        return self.stack.role_config(role) if self.secure else None
+
+    def zenoh_config(self, edge: Optional[str] = None):
+        """A client config for your own agent (of ``edge`` on a secured run; without an edge
+        there, the observer's): the router's endpoint, no scouting."""
+        import zenoh
+
         from edge_agent.zenoh_config import zenoh_config
+        if self.secure:
+            return zenoh.Config.from_file(self.config_file(f"agent-{edge}" if edge is not None else "observer"))
         return zenoh_config(connect=[self.endpoint])
 
     def agent_argv(self, edges: Sequence[str]) -> list[str]:
         """The command line of a built-in agent for ``edges`` (for restarts in tests)."""
         which = ["--edge", edges[0]] if len(edges) == 1 else ["--edges", ",".join(edges)]
-        return ["-m", "edge_agent", *which, "--run", self.run, "--connect", self.endpoint,
+        where = ["--config", self.config_file(self.stack.policy.agent_role(edges).user)] if self.secure else \
+            ["--connect", self.endpoint]
+        return ["-m", "edge_agent", *which, "--run", self.run, *where,
                 "--state-dir", str(self.stack.state_dir), *self.actuator_argv]
 
     def wait(self, timeout: float = 120.0) -> RunResult:
@@ -158,15 +178,20 @@ def clnet_run(clnet_router, tmp_path):
     def make(scene: str, own_edges: Sequence[str] = (), per_process: int = 1, start_agents: bool = True,
              timeout: float = 30.0, retry: float = 2.0, start_timeout: float = 30.0,
              supervisor_extra: Sequence[str] = (), actuator: Optional[str] = None,
-             actuator_options: ActuatorOptions = None, **train: Any) -> BusRun:
+             actuator_options: ActuatorOptions = None, secure: bool = False, **train: Any) -> BusRun:
         act_argv = actuator_argv(actuator, actuator_options)
         run = _run_id(train.pop("run_prefix", "t"))
         stack = Stack(run, tmp_path / run)
-        stack.endpoint = clnet_router
         stacks.append(stack)
         seed, size = train.get("seed"), train.get("size")
         loaded = load_scene(scene, size=size, seed=seed)
         edges = [str(int(e)) for e in loaded.tunable]
+        if secure:  # its own router: the access control names this run's edges
+            from supervisor.runtime.launcher import agent_groups
+            stack.secure(edges, agent_groups([e for e in edges if e not in set(own_edges)], per_process))
+            stack.start_router()
+        else:
+            stack.endpoint = clnet_router
         stack.start_physics(scene, size, seed)
         if start_agents:
             stack.start_agents([e for e in edges if e not in set(own_edges)], per_process, extra=act_argv)

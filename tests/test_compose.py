@@ -39,6 +39,11 @@ def test_every_component_is_a_service_and_its_command_parses(services):
     assert set(modules.values()) == set(PARSERS)
 
 
+def scene_of(args) -> str:
+    """SCENE or --scene SCENE (supervisor.cli.options.resolve_scene)."""
+    return args.scene or getattr(args, "scene_option", None)
+
+
 INIT_LINE = re.compile(r"^#\s+(clnet security init .*)$", re.M)
 
 
@@ -75,7 +80,7 @@ def test_services_share_one_run_and_reach_the_router(services, security_set):
         if name != "router":
             assert args[name].connect is None, name  # from its file
             assert config_of(svc, security_set)["connect"]["endpoints"] == [f"tcp/router:{port}"], name
-    assert args["physics"].scene == args["supervisor"].scene
+    assert scene_of(args["physics"]) == scene_of(args["supervisor"]) == "symmetry-sim"
 
 
 def test_every_service_has_its_own_role(services, security_set):
@@ -99,7 +104,7 @@ def test_every_service_has_its_own_role(services, security_set):
 
 def test_one_agent_service_per_tunable_edge(services):
     from physics_server.scenes import load_scene
-    scene = load_scene(parsed(services["physics"])[1].scene)
+    scene = load_scene(scene_of(parsed(services["physics"])[1]))
     edges = sorted(parsed(svc)[1].edge for svc in services.values() if parsed(svc)[0] == "edge_agent")
     assert edges == sorted(str(int(e)) for e in scene.tunable)
     assert set(services["supervisor"]["depends_on"]) == set(services) - {"supervisor"}

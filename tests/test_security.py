@@ -201,7 +201,8 @@ def test_policy_agrees_with_the_protocol_and_the_zenoh_config_defaults():
     sup, phys = pol_.role("supervisor").grants, pol_.role("physics").grants
     assert allowed(sup, "put", INGRESS, p.control_key(RUN)) and allowed(sup, "query", INGRESS, p.relax_key(RUN))
     assert allowed(sup, "query", INGRESS, p.call_key(RUN))
-    assert allowed(phys, "put", INGRESS, p.free_key(RUN, "2")) and allowed(phys, "put", INGRESS, p.group_key(RUN, GROUP))
+    assert allowed(phys, "put", INGRESS, p.free_key(RUN, "2"))
+    assert allowed(phys, "put", INGRESS, p.group_key(RUN, GROUP))
     assert allowed(phys, "declare_queryable", INGRESS, p.physics_pattern(RUN))
     assert allowed(phys, "query", INGRESS, p.edge_pattern(RUN, "state"))
     agent = pol_.role("agent-0").grants
@@ -678,6 +679,21 @@ def test_the_pool_role_serves_all_of_run(tmp_path):
     summary = json.loads(out.decode().strip().splitlines()[-1])
     np.testing.assert_allclose(summary["L_final"], inproc_summary("symmetry-sim", seed=1, steps=3)["L_final"],
                                rtol=0, atol=1e-12)
+
+
+def test_the_plugins_secured_run_takes_your_agent_with_its_own_file(clnet_run):
+    import numpy as np
+
+    from supervisor.pytest_plugin import inproc_summary
+    run = clnet_run("symmetry-sim", own_edges=["4"], per_process=2, secure=True, seed=1, steps=4)
+    assert run.secure and "--config" in run.agent_argv(["4"])
+    mine = run.stack.start_agent(["4"], config=run.config_file("agent-4"), name="my-agent")  # as your agent would
+    result = run.wait()
+    assert mine.poll() == 0  # your agent too exits 0 on the run's halt
+    assert result.returncode == 0, run.stack.log("supervisor")
+    np.testing.assert_allclose(result.summary["L_final"], inproc_summary("symmetry-sim", seed=1, steps=4)["L_final"],
+                               rtol=0, atol=1e-12)
+
 
 if __name__ == "__main__" and len(__import__("sys").argv) == 3 and __import__("sys").argv[1] == "attack":
     attack(Path(__import__("sys").argv[2]))

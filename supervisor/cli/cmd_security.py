@@ -38,7 +38,8 @@ def add_parser(subparsers) -> None:
     init.add_argument("--scene", required=True, help="scene name or scene file (its tunable edges get agents)")
     init.add_argument("--size", type=int, help="size of a generated scene (random)")
     init.add_argument("--seed", type=int, help="random: network seed (as given to the physics server)")
-    init.add_argument("--run", dest="run_id", default="demo", help="run id (the key namespace clnet/<run>/...), default demo")
+    init.add_argument("--run", dest="run_id", default="demo",
+                      help="run id (the key namespace clnet/<run>/...), default demo")
     init.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                       help="the router's endpoint(s), default tcp/127.0.0.1:7447 (tls/... with --tls)")
     init.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
