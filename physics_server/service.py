@@ -336,14 +336,20 @@ class PhysicsService:
                           f"server runs {self.scene.name!r}, {self.fingerprint}): same --scene, --size, --seed "
                           "on both sides")
         L = self._agents_L(unpack(args["L"]), step)
+        # set up again in the same process (a resumed supervisor): it goes on from this
+        # process's own memory, as a restarted one goes on from the file
+        carried = None if self.physics is None else self.physics.memory()
         self.physics = Physics(self.scene, solver=args["solver"], ftol=args.get("ftol"), noise=args["noise"],
                                seed=args.get("seed"), L=L)
         self.tasks = {}
         for set_name in args["task_sets"]:
             for task in self.scene.tasks(set_name):
                 self.tasks.setdefault(task.name, task)
-        self._states.clear()
-        self._last = None
+        if carried is not None:
+            self.physics.restore_memory(carried)  # states and the last delivery stay as they were
+        else:
+            self._states.clear()
+            self._last = None
         if self._restored is not None:  # a restarted process goes on where the last one was
             self.physics.restore_memory(self._restored)
             self._restore_last(self._restored.get("last"))

@@ -19,6 +19,7 @@ import logging
 import signal
 import sys
 import time
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
@@ -35,6 +36,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds after which silent edges get the same request again")
     parser.add_argument("--start-timeout", type=float, default=60.0,
                         help="seconds to wait for the physics server and the full roster")
+    parser.add_argument("--resume", action="store_true",
+                        help="go on with the run recorded in --out after its supervisor stopped (crashed, killed): "
+                             "from its last recorded step, appending to its record; same options as it had")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,14 +65,17 @@ def run_supervisor(args: argparse.Namespace) -> int:
     from supervisor.runtime.record import RunRecord, check_out_dir
     try:
         p.check_id(args.run, "--run")
+        if args.resume and (not args.out or args.trials):
+            raise ValueError("--resume needs the --out of the run to go on with (and a run without --trials)")
         if args.out:
-            check_out_dir(args.out, args.force)  # an earlier run's record is never truncated
+            check_out_dir(args.out, args.force, args.resume)  # an earlier run's record is never truncated
         conf = config_from_args(args)
         scene, L, configs, tasks = cmd_train.prepare(args)
+        record = RunRecord(args.out, replace=args.force, resume=args.resume) if args.out else None
+        resume = resumed(record, cmd_train.run_options(args), scene) if args.resume else None
     except (ValueError, LookupError, ConfigError, ProtocolError) as exc:
         print(f"supervisor: {exc}", file=sys.stderr)
         return 2
-    record = RunRecord(args.out, replace=args.force) if args.out else None
     progress = cmd_train._progress(configs, quiet=args.quiet)
 
     stamps: list[float] = []
@@ -89,12 +96,20 @@ def run_supervisor(args: argparse.Namespace) -> int:
             presence.wait_roster(ids, args.start_timeout)
             ready_s = time.perf_counter() - started
             first = configs[0]
-            physics = bus.RemotePhysics(session, args.run, scene, presence, solver=first.solver, ftol=first.ftol,
+            ftol, first_step = first.ftol, 1
+            if resume is not None:
+                L, first_step = resume.L, resume.first_step
+                ftol = resume.ftol if resume.ftol is not None else ftol
+            physics = bus.RemotePhysics(session, args.run, scene, presence, solver=first.solver, ftol=ftol,
                                         noise=first.noise, seed=first.seed, L=L,
                                         task_sets=sorted({c.task_set or scene.default_task_set for c in configs}),
-                                        timeout_s=args.physics_timeout)
+                                        timeout_s=args.physics_timeout, first_step=first_step)
             transport = bus.BusTransport(session, args.run, ids, presence, args.timeout, args.retry)
-            results = bus.run_configs_bus(physics, transport, scene, configs, args.run, on_step, tasks)
+            if resume is None:
+                results = bus.run_configs_bus(physics, transport, scene, configs, args.run, on_step, tasks,
+                                              cmd_train.record_start(record, args))
+            else:
+                results = [go_on(physics, transport, scene, configs[0], tasks, args.run, resume, on_step)]
         except (TrainingError, bus.RemotePhysicsError, KeyboardInterrupt) as exc:
             halted = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
             why = "interrupted before the first step" if halted == "interrupted" else str(exc)
@@ -120,6 +135,52 @@ def run_supervisor(args: argparse.Namespace) -> int:
     if record is not None:
         record.close()
     return cmd_train.finish(summary, scene, record, args.json)
+
+
+@dataclass(frozen=True)
+class Resumed:
+    """Where the recorded run stands: the Trainer's Resume, the L and step to go on from."""
+
+    trainer: object  # supervisor.runtime.inproc.Resume
+    L: list
+    first_step: int
+    ftol: Optional[float]
+
+
+def resumed(record, options: dict, scene) -> Resumed:
+    """From the record of a run whose supervisor stopped; ValueError when the options differ."""
+    import numpy as np
+
+    from supervisor.runtime.inproc import Evaluation, Resume
+    from supervisor.cli.cmd_train import RUN_OPTIONS
+    start = record.read_run()
+    differ = sorted(k for k in RUN_OPTIONS if start["options"].get(k) != options.get(k))
+    if differ:
+        shown = ", ".join(f"--{k.replace('_', '-')} {start['options'].get(k)!r} (given {options.get(k)!r})"
+                          for k in differ)
+        raise ValueError(f"--resume: the recorded run had other options: {shown}")
+    rows = record.steps
+    L = np.array(scene.network.L, dtype=float)
+    L[np.asarray(scene.tunable, dtype=np.int64)] = rows[-1]["L"] if rows else start["L_initial"]
+    accuracy = start.get("accuracy")
+    return Resumed(Resume(rows, start["L_initial"], Evaluation(start["initial"]["errors"], start["initial"]["costs"]),
+                          accuracy),
+                   L.tolist(), (int(rows[-1]["step"]) + 1) if rows else 1,
+                   None if not accuracy else float(accuracy["ftol"]))
+
+
+def go_on(physics, transport, scene, config, tasks, run: str, resume: Resumed, on_step):
+    """The recorded run, from its next step (the agents keep their configuration)."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from supervisor.runtime.inproc import Trainer
+    cfg = replace(config, run=run)
+    scale = float(np.max(np.abs(resume.trainer.L_initial), initial=1.0))  # as the Trainer of the start had it
+    trainer = Trainer(physics, transport, tasks or scene.tasks(cfg.task_set), cfg, first_step=resume.first_step,
+                      L_scale=scale)
+    return trainer.run(on_step, resume=resume.trainer)
 
 
 def _interrupt(signum, frame) -> None:

@@ -126,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
     from physics_server.errors import NetworkError, SceneError
     try:
         from supervisor.runtime.inproc import run_configs
-        results = run_configs(scene, configs, L, on_step, tasks=tasks, actuator=actuator)
+        results = run_configs(scene, configs, L, on_step, tasks=tasks, actuator=actuator,
+                              on_start=record_start(record, args))
     except (NetworkError, SceneError) as exc:  # refused before the first step (e.g. a floppy network)
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
@@ -139,6 +140,28 @@ def run(args: argparse.Namespace) -> int:
     summary = summarise(scene.name, results, args.trials)
     summary["wall_s"] = time.perf_counter() - started
     return finish(summary, scene, record, args.json)
+
+
+# the options that shape a run (kept in the record's run.json: a resume must be given the same)
+RUN_OPTIONS = ("scene", "size", "seed", "task", "alpha", "eta", "steps", "variant", "noise", "no_quantize",
+               "error_threshold", "solver", "ftol", "no_alignment")
+
+
+def run_options(args: argparse.Namespace) -> dict:
+    return {name: getattr(args, name, None) for name in RUN_OPTIONS}
+
+
+def record_start(record: Optional[RunRecord], args: argparse.Namespace) -> Optional[Callable]:
+    """The Trainer's ``on_start``: the record's run.json (options, calibration, initial
+    evaluation), what a resumed supervisor needs besides the steps."""
+    if record is None:
+        return None
+
+    def on_start(out) -> None:
+        record.write_run({"options": run_options(args), "L_initial": out.L_initial,
+                          "initial": {"errors": out.initial.errors, "costs": out.initial.costs},
+                          "accuracy": out.accuracy})
+    return on_start
 
 
 def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool) -> int:

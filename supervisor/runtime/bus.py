@@ -266,7 +266,7 @@ class RemotePhysics:
     def __init__(self, session: zenoh.Session, run: str, scene, presence: Presence, *, solver: str = "auto",
                  ftol: Optional[float] = None, noise: float = 0.0, seed: Optional[int] = None,
                  L: Optional[Sequence[float]] = None, task_sets: Sequence[Optional[str]] = (None,),
-                 timeout_s: float = 120.0):
+                 timeout_s: float = 120.0, first_step: int = 1):
         self.session, self.run, self.scene, self.presence = session, run, scene, presence
         self.timeout_s = float(timeout_s)
         self.tunable = np.asarray(scene.tunable, dtype=np.int64)
@@ -281,9 +281,9 @@ class RemotePhysics:
         if seed is not None:
             self._setup["seed"] = int(seed)
         self.net = RemoteNetwork(L0.copy(), np.zeros_like(L0), np.zeros_like(L0))
-        self._L_step = 0
+        self._L_step = first_step - 1  # the step whose L this port holds (a resumed run's last)
         self.solver = solver
-        self.step = 0
+        self.step = first_step - 1
         self.calls = 0
         self._ftol = ftol
         self._pending: Optional[tuple[bytes, int]] = None  # (packed tunable L, step) not sent yet
@@ -460,10 +460,11 @@ class RemotePhysics:
 # ------------------------------------------------------------------ a run
 def run_configs_bus(physics: RemotePhysics, transport: BusTransport, scene, configs: Sequence[TrainConfig],
                     run: str, on_step: Optional[Callable[[StepRecord], None]] = None,
-                    tasks: Optional[Sequence] = None) -> list[RunResult]:
+                    tasks: Optional[Sequence] = None,
+                    on_start: Optional[Callable[[RunResult], None]] = None) -> list[RunResult]:
     """``inproc.run_configs`` with the bus ports: trials in turn, L kept, steps running on."""
 
-    return run_trials(physics, transport, scene, configs, run, on_step, tasks)
+    return run_trials(physics, transport, scene, configs, run, on_step, tasks, on_start)
 
 
 def check_scene(session: zenoh.Session, run: str, scene, presence: Presence, timeout: float) -> None:

@@ -162,6 +162,18 @@ class StepRecord:
         return out
 
 
+@dataclass(frozen=True)
+class Resume:
+    """Where a crashed supervisor's run stood, from its record: the rows of its completed
+    steps (steps.jsonl), its start (run.json: L_initial, the initial evaluation, the
+    calibration's result)."""
+
+    rows: list
+    L_initial: list
+    initial: "Evaluation"
+    accuracy: Optional[dict]
+
+
 @dataclass
 class Evaluation:
     """Noise-free error and cost (contrast at the run's eta) of every task at the current L."""
@@ -232,7 +244,7 @@ class Trainer:
     """The learning loop over a physics port and a transport (see the module docstring)."""
 
     def __init__(self, physics: PhysicsPort, transport: Transport, tasks: Sequence, config: TrainConfig,
-                 first_step: int = 1):
+                 first_step: int = 1, L_scale: Optional[float] = None):
         self.physics = physics
         self.transport = transport
         self.config = config
@@ -242,7 +254,8 @@ class Trainer:
         self._gather = np.asarray(self.tunable, dtype=np.int64)  # tunable edges, as an index array
         self.ids = [edge_id(e) for e in self.tunable]
         self.machine = PhaseMachine(self.ids, TaskSchedule(tuple(self.task_order)), first_step=first_step)
-        scale = float(np.max(np.abs(physics.tunable_L), initial=1.0))
+        scale = float(np.max(np.abs(physics.tunable_L), initial=1.0)) if L_scale is None else L_scale
+        self.L_scale = scale  # the halting rules' scale, from the L at the start (kept for a resume)
         self.halting = Halting(config.rules(scale), self.ids, self.task_order)
         self.errors: dict[str, float] = {}
         self.decision: Optional[HaltDecision] = None
@@ -355,9 +368,13 @@ class Trainer:
         return self._agents(lambda: [expect(r, kind) for r in replies])
 
     # --- a whole run -----------------------------------------------------------------------
-    def run(self, on_step: Optional[Callable[[StepRecord], None]] = None) -> RunResult:
+    def run(self, on_step: Optional[Callable[[StepRecord], None]] = None,
+            on_start: Optional[Callable[["RunResult"], None]] = None,
+            resume: Optional["Resume"] = None) -> RunResult:
         """Configure, calibrate the tolerance, step until a halting rule fires or a step
-        fails (then ``failure`` says why and the record so far is kept)."""
+        fails (then ``failure`` says why and the record so far is kept). ``on_start`` sees
+        the result once calibrated and evaluated (a record keeps what a resume needs);
+        ``resume`` goes on from a crashed supervisor's record instead (``Resume``)."""
         physics, cfg = self.physics, self.config
         tasks = [self.tasks[n] for n in self.task_order]
         L0 = physics.tunable_L.tolist()
@@ -365,10 +382,15 @@ class Trainer:
                         Evaluation({}, {}), Evaluation({}, {}))
         try:
             physics.begin_step(self.machine.step)
-            self.configure()
-            out.L_initial = physics.tunable_L.tolist()
-            out.accuracy = self._calibrate(tasks) if cfg.calibrate else None
-            out.initial = evaluate(physics, tasks, cfg.eta)
+            if resume is None:
+                self.configure()
+                out.L_initial = physics.tunable_L.tolist()
+                out.accuracy = self._calibrate(tasks) if cfg.calibrate else None
+                out.initial = evaluate(physics, tasks, cfg.eta)
+                if on_start is not None:
+                    on_start(out)
+            else:
+                self._go_on(resume, out)
             while self.decision is None:
                 record = self.step()
                 out.steps.append(record)
@@ -390,6 +412,21 @@ class Trainer:
         except PhysicsError as exc:
             out.failure = out.failure or f"final evaluation: {exc}"
         return out
+
+    def _go_on(self, resume: "Resume", out: RunResult) -> None:
+        """The state a crashed supervisor had after its last recorded step: the halting
+        rules' windows replayed from the rows (they are pure), the run's start from the record.
+        The agents were configured then and are not configured again (that would move a
+        quantised turnbuckle's grid)."""
+        out.L_initial, out.initial, out.accuracy = list(resume.L_initial), resume.initial, resume.accuracy
+        out.steps = list(resume.rows)
+        for row in resume.rows:
+            self.errors = dict(row["errors"])
+            decision = self.halting.observe(int(row["step"]), row["task"], self.errors, np.asarray(row["dL_done"]),
+                                            [edge_id(e) for e in row["slack"]], [edge_id(e) for e in row["saturated"]])
+            if decision is not None:  # it had halted: only its summary was missing
+                self.decision = decision
+                self.machine.halt(decision.reason)
 
     def _calibrate(self, tasks) -> dict:
         """The strictest ftol any task needs for an accurate signal (see Physics.calibrate)."""
@@ -431,7 +468,7 @@ def train(scene, config: TrainConfig, L: Optional[Sequence[float]] = None,
 def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[float]] = None,
                 on_step: Optional[Callable[[StepRecord], None]] = None, tasks: Optional[Sequence] = None,
                 transport_factory: Optional[Callable[[str, Sequence[int]], Transport]] = None,
-                actuator: Any = None) -> list[RunResult]:
+                actuator: Any = None, on_start: Optional[Callable[[RunResult], None]] = None) -> list[RunResult]:
     """Several trainings one after another on one physics and one set of agents, without
     resetting L (the motion divider's four trials); step numbers run on across trials.
     ``tasks`` overrides each config's task set; ``transport_factory(run, tunable)`` lets the
@@ -445,19 +482,20 @@ def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[floa
         transport: Transport = inproc_transport(first.run, physics.tunable, actuator)
     else:
         transport = transport_factory(first.run, physics.tunable)
-    return run_trials(physics, transport, scene, configs, first.run, on_step, tasks)
+    return run_trials(physics, transport, scene, configs, first.run, on_step, tasks, on_start)
 
 
 def run_trials(physics: PhysicsPort, transport: Transport, scene, configs: Sequence[TrainConfig], run: str,
                on_step: Optional[Callable[[StepRecord], None]] = None,
-               tasks: Optional[Sequence] = None) -> list[RunResult]:
+               tasks: Optional[Sequence] = None,
+               on_start: Optional[Callable[[RunResult], None]] = None) -> list[RunResult]:
     """The trials in turn over given ports, L kept, step numbers running on; stops at the
     first failed trial."""
     results, step = [], 1
     for cfg in configs:
         cfg = replace(cfg, run=run)
         trainer = Trainer(physics, transport, tasks or scene.tasks(cfg.task_set), cfg, first_step=step)
-        result = trainer.run(on_step)
+        result = trainer.run(on_step, on_start if not results else None)
         results.append(result)
         if result.failure is not None or result.interrupted:
             break

@@ -48,13 +48,23 @@ class RecordError(SupervisorError, ValueError):
     """An output directory that cannot take this run's record (the message says what to do)."""
 
 
-def check_out_dir(out_dir: str | Path, replace: bool = False) -> Path:
+RUN_FILE = "run.json"  # what a resumed supervisor needs besides the steps (written at the start)
+
+
+def check_out_dir(out_dir: str | Path, replace: bool = False, resume: bool = False) -> Path:
     """``out_dir`` if a new record may go there: not a file, and not holding an earlier
-    run's record unless ``replace`` (then that record is for replacing). Writes nothing."""
+    run's record unless ``replace`` (then that record is for replacing); with ``resume``,
+    holding the record of a run that did not finish. Writes nothing."""
     path = Path(out_dir)
     if path.exists() and not path.is_dir():
         raise RecordError(f"--out {path}: exists and is not a directory")
     steps, summary = path / STEPS_FILE, path / SUMMARY_FILE
+    if resume:
+        if summary.exists():
+            raise RecordError(f"--resume: the run recorded in {path} has finished (its {SUMMARY_FILE} is there)")
+        if not (path / RUN_FILE).exists() or not steps.exists():
+            raise RecordError(f"--resume: {path} holds no run record to go on from (no {RUN_FILE} or {STEPS_FILE})")
+        return path
     if not replace and (steps.exists() or summary.exists()):
         rows = sum(1 for line in steps.open(encoding="utf-8") if line.strip()) if steps.exists() else 0
         raise RecordError(f"--out {path}: holds the record of an earlier run ({rows} step(s)); give another "
@@ -67,13 +77,26 @@ class RunRecord:
     there is never truncated unless ``replace`` (then it goes, with its charts, so no stale
     chart stays beside the new summary)."""
 
-    def __init__(self, out_dir: str | Path, replace: bool = False):
-        self.dir = check_out_dir(out_dir, replace)
+    def __init__(self, out_dir: str | Path, replace: bool = False, resume: bool = False):
+        self.dir = check_out_dir(out_dir, replace, resume)
+        if resume:  # go on appending: the record so far is kept as it is
+            _drop_torn_line(self.dir / STEPS_FILE)
+            self.steps: list[dict] = read_steps(self.dir)
+            self._steps = open(self.dir / STEPS_FILE, "a", encoding="utf-8")
+            return
         self.dir.mkdir(parents=True, exist_ok=True)
-        for name in (SUMMARY_FILE, *RUN_CHARTS):
+        for name in (SUMMARY_FILE, RUN_FILE, *RUN_CHARTS):
             (self.dir / name).unlink(missing_ok=True)
         self._steps = open(self.dir / STEPS_FILE, "w", encoding="utf-8")
-        self.steps: list[dict] = []
+        self.steps = []
+
+    def write_run(self, start: Mapping[str, Any]) -> None:
+        """What a resumed supervisor needs besides the steps: the run's options, its calibrated
+        tolerance, its initial evaluation (written once, at the start)."""
+        (self.dir / RUN_FILE).write_text(dumps(start, indent=2) + "\n", encoding="utf-8")
+
+    def read_run(self) -> dict:
+        return json.loads((self.dir / RUN_FILE).read_text(encoding="utf-8"))
 
     def write_step(self, record: Mapping[str, Any]) -> None:
         row = jsonable(record)
@@ -95,6 +118,14 @@ class RunRecord:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _drop_torn_line(path: Path) -> None:
+    """A crash mid-write can leave half a line at the end: cut it (its step is redone)."""
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        with open(path, "r+b") as fh:
+            fh.truncate(data.rfind(b"\n") + 1)
 
 
 def read_steps(out_dir: str | Path) -> list[dict]:

@@ -1,0 +1,59 @@
+"""A supervisor SIGKILLed mid-run loses nothing: the physics server and the agents keep
+their state and wait, and `python -m supervisor ... --resume` goes on from the last
+recorded step, appending to the record, to the uninterrupted run's L to the bit."""
+import json
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from supervisor.pytest_plugin import inproc_summary
+from supervisor.runtime.launcher import Stack
+from supervisor.runtime.record import read_steps
+
+OPTS = ["random", "--size", "300", "--seed", "1", "--steps", "25", "--no-alignment"]
+
+
+def rows(path):
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+def test_a_killed_supervisor_is_resumed_to_the_same_L(clnet_router, tmp_path):
+    out = tmp_path / "record"
+    with Stack("resume", tmp_path) as stack:
+        stack.endpoint = clnet_router
+        stack.start_physics("random", size=300, seed=1)
+        from physics_server.scenes import load_scene
+        ids = [str(int(e)) for e in load_scene("random", size=300, seed=1).tunable]
+        stack.start_agents(ids, per_process=len(ids) // 2 + 1)
+        stack.start_supervisor([*OPTS, "--out", str(out)], stdout=subprocess.PIPE)
+        deadline = time.monotonic() + 120
+        while len(rows(out / "steps.jsonl")) < 3:
+            assert time.monotonic() < deadline and stack.procs["supervisor"].poll() is None, stack.log("supervisor")
+            time.sleep(0.05)
+        stack.kill("supervisor")  # SIGKILL: no summary, nothing said to anyone
+        kept = len(read_steps(out))
+        assert kept >= 3 and not (out / "summary.json").exists()
+        again = stack.start_supervisor([*OPTS, "--out", str(out), "--resume", "--json"], stdout=subprocess.PIPE)
+        said, _ = again.communicate(timeout=300)
+        assert again.returncode == 0, stack.log("supervisor")
+    summary = json.loads(said.decode().strip().splitlines()[-1])
+    steps = [r["step"] for r in read_steps(out)]
+    assert steps == list(range(1, len(steps) + 1)) and len(steps) == summary["steps"] > kept  # appended, once each
+    reference = inproc_summary("random", size=300, seed=1, steps=25, no_alignment=True)
+    assert summary["halted"] == reference["halted"] and summary["steps"] == reference["steps"]
+    np.testing.assert_array_equal(summary["L_final"], reference["L_final"])
+
+
+def test_resume_refuses_other_options_and_a_finished_run(tmp_path, capsys):
+    from supervisor.cli import main
+    out = tmp_path / "done"
+    assert main(["train", "motion-divider", "--steps", "2", "--out", str(out)]) == 0
+    proc = subprocess.run(["python", "-m", "supervisor", "motion-divider", "--steps", "2", "--run", "r",
+                           "--out", str(out), "--resume"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "has finished" in proc.stderr
+    (out / "summary.json").unlink()
+    proc = subprocess.run(["python", "-m", "supervisor", "motion-divider", "--steps", "3", "--run", "r",
+                           "--out", str(out), "--resume"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--resume: the recorded run had other options: --steps 2 (given 3)" in proc.stderr
