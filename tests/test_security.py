@@ -86,8 +86,10 @@ def test_only_the_supervisor_queries_the_physics_server_and_only_the_physics_ser
         servers = {n for n in policy.roles if allowed(grants(policy, n), "declare_queryable", INGRESS, f"{R}/physics/*")
                    and allowed(grants(policy, n), "reply", INGRESS, key)}
         assert servers == {"physics"}, key
-    roster = f"{R}/physics/roster"
-    assert {n for n in policy.roles if allowed(grants(policy, n), "query", INGRESS, roster)} == {"agents"}
+    roster, claim = f"{R}/physics/roster", f"{R}/physics/claim"
+    agents = {n for n in policy.roles if n.startswith(("agent", "group"))}
+    assert {n for n in policy.roles if allowed(grants(policy, n), "query", INGRESS, roster)} == agents
+    assert {n for n in policy.roles if allowed(grants(policy, n), "query", INGRESS, claim)} == {"agents"}
 
 
 def test_tokens_each_role_may_declare(policy):
@@ -660,8 +662,10 @@ def test_secured_default_with_agents_batched_in_groups_learns_the_in_process_L(t
     assert summary["bus"]["messages_out"] == 5
 
 
-def test_the_pool_role_serves_all_of_run(tmp_path):
-    """``--all-of-run`` (edges from the physics server's roster) with the ``agents`` credential."""
+@pytest.mark.parametrize("mode", ["--all-of-run", "--any-free-edge"])
+def test_the_pool_role_serves_agents_that_find_their_edges(tmp_path, mode):
+    """``--all-of-run`` (the physics server's roster) and ``--any-free-edge`` replicas (its
+    claims) with the one ``agents`` credential."""
     import subprocess
 
     import numpy as np
@@ -672,10 +676,11 @@ def test_the_pool_role_serves_all_of_run(tmp_path):
         stack.secure(["0", "1", "2", "3", "4"], pool=True)
         stack.start_router()
         stack.start_physics("symmetry-sim", seed=1)
-        stack.start_agent_mode("--all-of-run")
+        for k in range(1 if mode == "--all-of-run" else 5):
+            stack.start_agent_mode(mode, name=f"agents-{k}")
         sup = stack.start_supervisor(["symmetry-sim", "--seed", "1", "--steps", "3", "--json"], stdout=subprocess.PIPE)
         out, _ = sup.communicate(timeout=120)
-        assert sup.returncode == 0, stack.log("supervisor") + stack.log("agents")
+        assert sup.returncode == 0, stack.log("supervisor") + stack.log("agents-0")
     summary = json.loads(out.decode().strip().splitlines()[-1])
     np.testing.assert_allclose(summary["L_final"], inproc_summary("symmetry-sim", seed=1, steps=3)["L_final"],
                                rtol=0, atol=1e-12)

@@ -9,27 +9,34 @@ ids (and, optionally, the groups of edges that share one agent process) it build
   messages its component sends (ingress) and is sent (egress) on the run's keys;
 - one client configuration per component (its own user and password).
 
-The roles (PROTOCOL.md sections 3, 9, 13; ``R`` is ``clnet/<run>``):
+The roles (PROTOCOL.md sections 3, 9, 13; ``R`` is ``clnet/<run>``; docs/SECURITY.md has
+the table):
 
-- ``supervisor``: puts ``R/control`` (halt) and every edge's ``configure`` (and re-sends
+- ``supervisor``: puts ``R/control`` (halt) and ``R/edge/*/configure`` (and re-sends
   ``free``/``clamped`` to a silent edge: supervisor/runtime/bus.py does that); queries
-  ``R/physics/relax`` and ``R/physics/call``; subscribes to every edge's ``reply`` and every
-  group's; its token ``R/alive/supervisor``; watches ``R/agents/*`` and ``R/alive/physics``.
-- ``physics``: puts every edge's ``free``/``clamped`` and a group's ``batch``; serves
-  ``R/physics/*`` (relax, call, roster; declares the queryable, replies); queries
-  ``R/edge/*/state``; subscribes to the replies and to ``R/control``; token
-  ``R/alive/physics``; watches ``R/members/*/*``.
+  ``R/physics/relax`` and ``R/physics/call``; subscribes to ``R/edge/*/reply`` and
+  ``R/group/*/reply``; its token ``R/alive/supervisor``; watches ``R/agents/*`` and
+  ``R/alive/physics``.
+- ``physics``: puts ``R/edge/*/free``/``clamped`` and ``R/group/*/batch``; serves
+  ``R/physics/*`` (relax, call, roster, claim); queries ``R/edge/*/state``; subscribes to the
+  replies and to ``R/control``; token ``R/alive/physics``; watches ``R/members/*/*`` and
+  ``R/alive/supervisor``.
 - ``agent-<edge>``: subscribes to and serves its own edge's ``configure``/``free``/
   ``clamped`` (and answers the physics server's ``R/edge/*/state`` query, on its own key);
   puts its own ``reply``/``state``; subscribes to ``R/control``; token ``R/agents/<edge>``
-  (and asks whether that token is already up).
+  (asks whether it is up already); reads the roster (``R/physics/roster``) and watches
+  ``R/alive/physics`` and ``R/alive/supervisor``.
 - ``group-<g>``: the agents of the edges of group ``g`` in one process (its Zenoh id is
   ``g``, fixed in its configuration): every member's agent role plus ``R/group/<g>/batch``
   (subscribe, serve, reply), ``R/group/<g>/reply`` (put) and ``R/members/<g>/<edge>``.
 - ``agents`` (only if asked for): one credential for processes that pick their edges at
-  run time (``--all-of-run``, ``--any-free-edge``): any edge's agent role, any group, and the
-  roster (``R/physics/roster``, ``R/alive/physics``). Weaker: it may act as any agent.
+  run time (``--all-of-run``, ``--any-free-edge``): any edge's agent role, any group, and a
+  claim (``R/physics/claim``). Weaker: it may act as any agent.
 - ``observer``: subscribes (and liveliness-subscribes) to ``R/**``; nothing else.
+
+The supervisor's and the physics server's roles name every edge by wildcard, so they can
+start before the edges are known; every role is told the run's subscribers and queryables
+(``discovery_grants``). Nothing else is allowed (``default_permission: deny``).
 
 ``Grant``s are what the tests check; ``router_config`` turns them into Zenoh's rules.
 """
@@ -151,7 +158,7 @@ def supervisor_grants(run: str, resends: bool = True) -> list[Grant]:
 def physics_grants(run: str) -> list[Grant]:
     R = f"{ROOT}/{run}"
     lengths = [f"{R}/edge/*/free", f"{R}/edge/*/clamped", f"{R}/group/*/batch"]
-    served = [f"{R}/physics/relax", f"{R}/physics/call", f"{R}/physics/roster"]
+    served = [f"{R}/physics/relax", f"{R}/physics/call", f"{R}/physics/roster", f"{R}/physics/claim"]
     heard = [f"{R}/edge/*/reply", f"{R}/group/*/reply", f"{R}/control"]
     watched = [f"{R}/members/*/*", f"{R}/alive/supervisor"]
     return [
@@ -183,9 +190,11 @@ def agent_grants(run: str, edge: str) -> list[Grant]:
         _g([REPLY], [INGRESS], [f"{E}/*"]),
         _g([PUT], [INGRESS], published),
         _g([TOKEN], [INGRESS, EGRESS], [f"{R}/agents/{edge}"]),
-        _g([LIVE_QUERY], [INGRESS], [f"{R}/agents/*"]),  # is my edge held already?
-        _g([LIVE_SUB], [INGRESS], [f"{R}/alive/supervisor"]),  # edge_agent.liveness
-        _g([TOKEN], [EGRESS], [f"{R}/alive/supervisor"]),
+        _g([LIVE_QUERY], [INGRESS], [f"{R}/agents/*", f"{R}/alive/physics"]),  # my edge held? physics up?
+        _g([LIVE_SUB], [INGRESS], [f"{R}/alive/supervisor", f"{R}/alive/physics"]),  # edge_agent.liveness
+        _g([TOKEN], [EGRESS], [f"{R}/alive/supervisor", f"{R}/alive/physics"]),
+        _g([QUERY], [INGRESS], [f"{R}/physics/roster"]),  # is my edge one of the run's? (node._check_tunable)
+        _g([REPLY], [EGRESS], [f"{R}/physics/roster"]),
     ]
 
 
@@ -208,10 +217,9 @@ def agents_pool_grants(run: str, edges: Sequence[str]) -> list[Grant]:
     R = f"{ROOT}/{run}"
     out = group_grants(run, "*", edges)
     out += [
-        _g([QUERY], [INGRESS], [f"{R}/physics/roster"]),
-        _g([REPLY], [EGRESS], [f"{R}/physics/roster"]),
-        _g([LIVE_SUB], [INGRESS], [f"{R}/alive/physics"]),
-        _g([TOKEN], [EGRESS], [f"{R}/alive/physics", f"{R}/agents/*"]),
+        _g([QUERY], [INGRESS], [f"{R}/physics/claim"]),  # --any-free-edge: the physics server hands out an edge
+        _g([REPLY], [EGRESS], [f"{R}/physics/claim"]),
+        _g([TOKEN], [EGRESS], [f"{R}/agents/*"]),
     ]
     return out
 
