@@ -590,6 +590,16 @@ def test_a_resent_free_length_is_refused_by_the_router(attacked_run):
     assert denied(log, "observer", "Put (ingress)", p.free_key(attacker["run"], "0"))
 
 
+def test_no_message_of_the_runs_own_components_was_refused(attacked_run):
+    """Every refusal the router made from its cache is the attacker's (the observer's user):
+    a key the runtime uses and the policy forgot would show up here, by its user."""
+    _, _, _, log, _ = attacked_run
+    users = dict(re.findall(r"\b([0-9a-f]{16,32}) on \S*Username\(([^)]+)\)", log))
+    refused = {(users.get(zid, zid), what) for zid, what in
+               re.findall(r"Using cached result: ([0-9a-f]+) is unauthorized to (.*)$", log, re.M)}
+    assert {u for u, _ in refused} <= {"observer"}, sorted(refused)
+
+
 def denied(log: str, user: str, what: str, key: str) -> bool:
     """The router's own trace line: this user's message on ``key`` refused by the access control."""
     pattern = re.compile(rf"Username\({re.escape(user)}\).* is unauthorized to {re.escape(what)} on {re.escape(key)}\b")
