@@ -34,7 +34,7 @@ from edge_agent.protocol import (
     from_map,
 )
 
-SNAPSHOT_FORMAT = "clnet.edge_agent/1"
+SNAPSHOT_FORMAT = "clnet.edge_agent/2"  # 2: the cached messages carry request ids (schema 2)
 _HANDLED = ("configure", "free", "clamped")
 
 
@@ -128,7 +128,7 @@ class EdgeAgent:
                 reply = self._clamped(message)
         except _Refusal as refusal:
             return Refused(run=self._run, step=message.step, edge=self._edge, about=message.KIND,
-                           reason=refusal.reason, text=refusal.text)
+                           reason=refusal.reason, text=refusal.text, re=_id_of(message))
         self._last[message.KIND] = (message, reply)
         self._revision += 1
         return reply
@@ -167,7 +167,7 @@ class EdgeAgent:
         except ActuatorError as exc:
             raise _Refusal(Reason.BAD_VALUE, f"actuator refused the configuration: {exc}") from None
         self._actuator, self._config, self._completed = actuator, message, message.step
-        return Configured(run=self._run, step=message.step, edge=self._edge, L=actuator.position)
+        return Configured(run=self._run, step=message.step, edge=self._edge, L=actuator.position, re=message.id)
 
     def _free(self, message: FreeLength) -> FreeAck:
         self._check_length("free length s", message.s)
@@ -176,7 +176,8 @@ class EdgeAgent:
             raise _Refusal(Reason.STALE_STEP, f"step {message.step} is older than the free length of step "
                            f"{self._memory.step} in memory")
         self._memory = message
-        return FreeAck(run=self._run, step=message.step, task=message.task, edge=self._edge, s=message.s)
+        return FreeAck(run=self._run, step=message.step, task=message.task, edge=self._edge, s=message.s,
+                       re=message.id)
 
     def _clamped(self, message: ClampedLength) -> Actuated:
         self._check_length("clamped length s", message.s)
@@ -198,7 +199,8 @@ class EdgeAgent:
             reached = self._after_fault(actuator, before, target, exc)
         self._completed, self._memory = message.step, None
         return Actuated(run=self._run, step=message.step, task=message.task, edge=self._edge, L=reached,
-                        dL_requested=requested, dL_done=reached - before, saturated=target != wanted)
+                        dL_requested=requested, dL_done=reached - before, saturated=target != wanted,
+                        re=message.id)
 
     def _after_fault(self, actuator: Actuator, before: float, target: float, exc: Exception) -> float:
         """A move failed: where is the device? (docs/ACTUATORS.md, "When a move fails")
@@ -355,6 +357,11 @@ class Handler(Protocol):
     def handle(self, message: Message) -> Message: ...
 
 
+def _id_of(message: Message) -> str:
+    """The id a reply echoes: the request's, "" for a message that has none."""
+    return getattr(message, "id", "")
+
+
 def handle_batch(agents: Mapping[str, Handler], batch: Batch) -> Batch:
     """Dispatch a batch to the agents of one process by edge; the replies in the same order.
     An item for an edge not served here is refused ``wrong_edge``, naming that edge."""
@@ -365,7 +372,8 @@ def handle_batch(agents: Mapping[str, Handler], batch: Batch) -> Batch:
         if agent is None or agent.run != batch.run:
             replies.append(Refused(run=batch.run, step=item.step, edge=edge if isinstance(edge, str) else "none",
                                    about=item.KIND, reason=Reason.WRONG_EDGE,
-                                   text=f"no agent for edge {edge!r} of run {batch.run!r} in this group"))
+                                   text=f"no agent for edge {edge!r} of run {batch.run!r} in this group",
+                                   re=_id_of(item)))
         else:
             replies.append(agent.handle(item))
     return Batch(run=batch.run, step=batch.step, items=tuple(replies))

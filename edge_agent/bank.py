@@ -96,10 +96,13 @@ class AgentBank:
         self._all = np.arange(n, dtype=_I8)
         self._tasks: list[str] = []
         self._task_code: dict[str, int] = {}
+        self._rids: list[str] = []   # request ids seen, coded as tasks are (index into this list)
+        self._rid_code: dict[str, int] = {}
+        self._rid("")  # code 0: no id (the arrays start at 0)
         self._scalar: dict[int, SimulatedTurnbuckle] = {}   # edges too finely quantised for int64 grids
         z, zi, zb = (lambda: np.zeros(n, _F8)), (lambda: np.zeros(n, _I8)), (lambda: np.zeros(n, bool))
         # configuration (== the cached configure message: both change only on a successful configure)
-        self._configured, self._cfg_step = zb(), zi()
+        self._configured, self._cfg_step, self._cfg_id = zb(), zi(), zi()
         self._alpha, self._ref, self._lo, self._hi, self._q = z(), z(), z(), z(), z()
         self._cfg_reply = z()
         # actuator: grid index and its ends (quantum > 0), position now
@@ -107,10 +110,10 @@ class AgentBank:
         self._completed = zi()
         self._revision = zi()   # messages that changed the edge's state (EdgeAgent.revision)
         # temporal memory: the pending free length
-        self._has_mem, self._mem_step, self._mem_task, self._mem_s = zb(), zi(), zi(), z()
+        self._has_mem, self._mem_step, self._mem_task, self._mem_s, self._mem_id = zb(), zi(), zi(), z(), zi()
         # the last handled free and clamped messages and their replies
-        self._has_lf, self._lf_step, self._lf_task, self._lf_s = zb(), zi(), zi(), z()
-        self._has_lc, self._lc_step, self._lc_task, self._lc_s = zb(), zi(), zi(), z()
+        self._has_lf, self._lf_step, self._lf_task, self._lf_s, self._lf_id = zb(), zi(), zi(), z(), zi()
+        self._has_lc, self._lc_step, self._lc_task, self._lc_s, self._lc_id = zb(), zi(), zi(), z(), zi()
         self._lc_L, self._lc_req, self._lc_done, self._lc_sat = z(), z(), z(), zb()
 
     # ------------------------------------------------------------ read-only view
@@ -165,13 +168,15 @@ class AgentBank:
         if config is not None:
             replies["configure"] = [config.to_map(), self._configured_reply(i).to_map()]
         if self._has_lf[i]:
-            free = self._free_message(i, int(self._lf_step[i]), int(self._lf_task[i]), float(self._lf_s[i]))
+            free = self._free_message(i, int(self._lf_step[i]), int(self._lf_task[i]), float(self._lf_s[i]),
+                                      int(self._lf_id[i]))
             replies["free"] = [free.to_map(), self._free_reply(free).to_map()]
         if self._has_lc[i]:
             replies["clamped"] = [self._last_clamped(i).to_map(), self._clamped_reply(i).to_map()]
         memory = None
         if self._has_mem[i]:
-            memory = self._free_message(i, int(self._mem_step[i]), int(self._mem_task[i]), float(self._mem_s[i]))
+            memory = self._free_message(i, int(self._mem_step[i]), int(self._mem_task[i]), float(self._mem_s[i]),
+                                        int(self._mem_id[i]))
         return {"format": SNAPSHOT_FORMAT, "run": self._run, "edge": self._edges[i],
                 "completed": int(self._completed[i]), "config": None if config is None else config.to_map(),
                 "memory": None if memory is None else memory.to_map(), "L": self.position(i),
@@ -202,22 +207,24 @@ class AgentBank:
             return self._refused(i, message, Refusal(
                 Reason.WRONG_RUN, f"message is for run {message.run!r}, agent is in run {self._run!r}"))
         idx = np.array([i], _I8)
+        rid = self._rid(message.id)
         if isinstance(message, Configure):
             done = self._configure(idx, message.step, *(np.array([getattr(message, k)], _F8)
-                                                        for k in ("alpha", "L", "L_min", "L_max", "quantum")))
+                                                        for k in ("alpha", "L", "L_min", "L_max", "quantum")), rid=rid)
             return self._refused(i, message, done.refusals[i]) if done.refusals else \
-                Configured(run=self._run, step=message.step, edge=edge, L=float(done.L[0]))
+                Configured(run=self._run, step=message.step, edge=edge, L=float(done.L[0]), re=message.id)
         s = np.array([message.s], _F8)
         if isinstance(message, FreeLength):
-            free = self._free(idx, message.step, self._code(message.task), s)
+            free = self._free(idx, message.step, self._code(message.task), s, rid)
             return self._refused(i, message, free.refusals[i]) if free.refusals else \
-                FreeAck(run=self._run, step=message.step, task=message.task, edge=edge, s=float(free.s[0]))
-        act = self._clamped(idx, message.step, self._code(message.task), s)
+                FreeAck(run=self._run, step=message.step, task=message.task, edge=edge, s=float(free.s[0]),
+                        re=message.id)
+        act = self._clamped(idx, message.step, self._code(message.task), s, rid)
         if act.refusals:
             return self._refused(i, message, act.refusals[i])
         return Actuated(run=self._run, step=message.step, task=message.task, edge=edge, L=float(act.L[0]),
                         dL_requested=float(act.dL_requested[0]), dL_done=float(act.dL_done[0]),
-                        saturated=bool(act.saturated[0]))
+                        saturated=bool(act.saturated[0]), re=message.id)
 
     def handle_batch(self, batch: Batch) -> Batch:
         """``agent.handle_batch`` over this bank's agents: the replies in the same order."""
@@ -227,36 +234,39 @@ class AgentBank:
             if not isinstance(edge, str) or edge not in self._index or self._run != batch.run:
                 replies.append(Refused(run=batch.run, step=item.step, edge=edge if isinstance(edge, str) else "none",
                                        about=item.KIND, reason=Reason.WRONG_EDGE,
-                                       text=f"no agent for edge {edge!r} of run {batch.run!r} in this group"))
+                                       text=f"no agent for edge {edge!r} of run {batch.run!r} in this group",
+                                       re=getattr(item, "id", "")))
             else:
                 replies.append(self.handle(item))
         return Batch(run=batch.run, step=batch.step, items=tuple(replies))
 
-    def refused(self, i: int, about: str, step: int, refusal: Refusal) -> Refused:
-        """The ``Refused`` reply edge ``i`` gives for a refusal of a vectorised call."""
+    def refused(self, i: int, about: str, step: int, refusal: Refusal, re: str = "") -> Refused:
+        """The ``Refused`` reply edge ``i`` gives for a refusal of a vectorised call (``re``: its id)."""
         return Refused(run=self._run, step=step, edge=self._edges[i], about=about, reason=refusal.reason,
-                       text=refusal.text)
+                       text=refusal.text, re=re)
 
     def _refused(self, i: int, message: Message, refusal: Refusal) -> Refused:
-        return self.refused(i, message.KIND, message.step, refusal)
+        return self.refused(i, message.KIND, message.step, refusal, getattr(message, "id", ""))
 
     # ------------------------------------------------------------ the vectorised phases
-    def configure(self, step: int, alpha, L, L_min, L_max, quantum) -> ConfigureResult:
+    def configure(self, step: int, alpha, L, L_min, L_max, quantum, request_id: str = "") -> ConfigureResult:
         """A ``Configure`` to every edge (scalars broadcast); ``Configured.L`` per edge."""
         _check_step(step)
         values = [self._floats(f"configure.{name}", v) for name, v in
                   (("alpha", alpha), ("L", L), ("L_min", L_min), ("L_max", L_max), ("quantum", quantum))]
-        return self._configure(self._all, step, *values)
+        return self._configure(self._all, step, *values, rid=self._rid(_check_rid(request_id)))
 
-    def free(self, step: int, task: str, s) -> FreeResult:
+    def free(self, step: int, task: str, s, request_id: str = "") -> FreeResult:
         """A ``FreeLength`` of (step, task) to every edge, ``s`` in bank order."""
         _check_step(step)
-        return self._free(_ALL, step, self._code(_check_task(task)), self._floats("free.s", s))
+        return self._free(_ALL, step, self._code(_check_task(task)), self._floats("free.s", s),
+                          self._rid(_check_rid(request_id)))
 
-    def clamped(self, step: int, task: str, s) -> ClampedResult:
+    def clamped(self, step: int, task: str, s, request_id: str = "") -> ClampedResult:
         """A ``ClampedLength`` of (step, task) to every edge: the rule applied, the moves made."""
         _check_step(step)
-        return self._clamped(_ALL, step, self._code(_check_task(task)), self._floats("clamped.s", s))
+        return self._clamped(_ALL, step, self._code(_check_task(task)), self._floats("clamped.s", s),
+                             self._rid(_check_rid(request_id)))
 
     def _floats(self, where: str, values) -> np.ndarray:
         out = np.broadcast_to(np.asarray(values, dtype=_F8), (len(self._edges),))
@@ -264,6 +274,13 @@ class AgentBank:
         if bad.size:   # a message could not hold it
             raise MalformedMessage(f"{where} of edge {self._edges[bad[0]]} must be finite, got {out[bad[0]]!r}")
         return out
+
+    def _rid(self, request_id: str) -> int:
+        code = self._rid_code.get(request_id)
+        if code is None:
+            code = self._rid_code[request_id] = len(self._rids)
+            self._rids.append(request_id)
+        return code
 
     def _code(self, task: str) -> int:
         code = self._task_code.get(task)
@@ -274,10 +291,10 @@ class AgentBank:
 
     # ------------------------------------------------------------ configure
     def _configure(self, idx: np.ndarray, step: int, alpha: np.ndarray, L: np.ndarray, lo: np.ndarray,
-                   hi: np.ndarray, q: np.ndarray) -> ConfigureResult:
+                   hi: np.ndarray, q: np.ndarray, rid: int = 0) -> ConfigureResult:
         was = self._configured[idx]
         dup = was & (self._cfg_step[idx] == step) & (self._alpha[idx] == alpha) & (self._ref[idx] == L) \
-            & (self._lo[idx] == lo) & (self._hi[idx] == hi) & (self._q[idx] == q)
+            & (self._lo[idx] == lo) & (self._hi[idx] == hi) & (self._q[idx] == q) & (self._cfg_id[idx] == rid)
         out = np.where(dup, self._cfg_reply[idx], np.nan)
         refusals: Refusals = {}
         sift = _Sifter(~dup, idx, refusals)
@@ -294,6 +311,7 @@ class AgentBank:
         sift(alpha < 0, lambda k: Refusal(Reason.BAD_VALUE, f"alpha must be >= 0, got {float(alpha[k])}"))
         ok = sift.todo
         out[ok] = self._build_actuators(idx[ok], step, alpha[ok], L[ok], lo[ok], hi[ok], q[ok])
+        self._cfg_id[idx[ok]] = rid
         return ConfigureResult(out, dict(sorted(refusals.items())))
 
     def _build_actuators(self, j: np.ndarray, step: int, alpha: np.ndarray, L: np.ndarray, lo: np.ndarray,
@@ -322,9 +340,9 @@ class AgentBank:
         return pos
 
     # ------------------------------------------------------------ free
-    def _free(self, idx: Edges, step: int, task: int, s: np.ndarray) -> FreeResult:
+    def _free(self, idx: Edges, step: int, task: int, s: np.ndarray, rid: int = 0) -> FreeResult:
         dup = self._has_lf[idx] & (self._lf_step[idx] == step) & (self._lf_task[idx] == task) \
-            & (self._lf_s[idx] == s)
+            & (self._lf_s[idx] == s) & (self._lf_id[idx] == rid)
         out = np.where(dup, self._lf_s[idx], np.nan)
         refusals: Refusals = {}
         sift = _Sifter(~dup, idx, refusals)
@@ -339,6 +357,7 @@ class AgentBank:
         j, s_ok = _pick(idx, ok), s[ok]
         self._has_mem[j], self._mem_step[j], self._mem_task[j], self._mem_s[j] = True, step, task, s_ok
         self._has_lf[j], self._lf_step[j], self._lf_task[j], self._lf_s[j] = True, step, task, s_ok
+        self._mem_id[j] = self._lf_id[j] = rid
         self._revision[j] += 1
         out[ok] = s_ok
         return FreeResult(out, dict(sorted(refusals.items())))
@@ -348,9 +367,9 @@ class AgentBank:
             Reason.STALE_STEP, f"step {step} is not after the last completed step {int(self._completed[sift.edge(k)])}"))
 
     # ------------------------------------------------------------ clamped: the rule
-    def _clamped(self, idx: Edges, step: int, task: int, s: np.ndarray) -> ClampedResult:
+    def _clamped(self, idx: Edges, step: int, task: int, s: np.ndarray, rid: int = 0) -> ClampedResult:
         dup = self._has_lc[idx] & (self._lc_step[idx] == step) & (self._lc_task[idx] == task) \
-            & (self._lc_s[idx] == s)
+            & (self._lc_s[idx] == s) & (self._lc_id[idx] == rid)
         nan = np.full(dup.size, np.nan)
         L, req, done = (np.where(dup, a[idx], nan) for a in (self._lc_L, self._lc_req, self._lc_done))
         sat = dup & self._lc_sat[idx]
@@ -375,14 +394,15 @@ class AgentBank:
         self._pos[j] = reached
         self._completed[j], self._has_mem[j] = step, False
         L[ok], req[ok], done[ok], sat[ok] = reached, requested, reached - before, target != wanted
-        self._remember_clamped(j, step, task, s[ok], L[ok], req[ok], done[ok], sat[ok])
+        self._remember_clamped(j, step, task, s[ok], L[ok], req[ok], done[ok], sat[ok], rid)
         return ClampedResult(L, req, done, sat, dict(sorted(refusals.items())))
 
     def _remember_clamped(self, j: Edges, step: int, task: int, s: np.ndarray, L: np.ndarray,
-                          req: np.ndarray, done: np.ndarray, sat: np.ndarray) -> None:
+                          req: np.ndarray, done: np.ndarray, sat: np.ndarray, rid: int = 0) -> None:
         keep = np.isfinite(req)   # the agent fails to build an Actuated with an infinite request: no cache
         j = _pick(j, keep)
         self._has_lc[j], self._lc_step[j], self._lc_task[j], self._lc_s[j] = True, step, task, s[keep]
+        self._lc_id[j] = rid
         self._lc_L[j], self._lc_req[j], self._lc_done[j], self._lc_sat[j] = L[keep], req[keep], done[keep], sat[keep]
         self._revision[j] += 1
 
@@ -423,27 +443,29 @@ class AgentBank:
     def _config_message(self, i: int) -> Configure:
         return Configure(run=self._run, step=int(self._cfg_step[i]), edge=self._edges[i],
                          alpha=float(self._alpha[i]), L=float(self._ref[i]), L_min=float(self._lo[i]),
-                         L_max=float(self._hi[i]), quantum=float(self._q[i]))
+                         L_max=float(self._hi[i]), quantum=float(self._q[i]), id=self._rids[self._cfg_id[i]])
 
     def _configured_reply(self, i: int) -> Configured:
         return Configured(run=self._run, step=int(self._cfg_step[i]), edge=self._edges[i],
-                          L=float(self._cfg_reply[i]))
+                          L=float(self._cfg_reply[i]), re=self._rids[self._cfg_id[i]])
 
-    def _free_message(self, i: int, step: int, task: int, s: float) -> FreeLength:
-        return FreeLength(run=self._run, step=step, task=self._tasks[task], edge=self._edges[i], s=s)
+    def _free_message(self, i: int, step: int, task: int, s: float, rid: int) -> FreeLength:
+        return FreeLength(run=self._run, step=step, task=self._tasks[task], edge=self._edges[i], s=s,
+                          id=self._rids[rid])
 
     @staticmethod
     def _free_reply(free: FreeLength) -> FreeAck:
-        return FreeAck(run=free.run, step=free.step, task=free.task, edge=free.edge, s=free.s)
+        return FreeAck(run=free.run, step=free.step, task=free.task, edge=free.edge, s=free.s, re=free.id)
 
     def _last_clamped(self, i: int) -> ClampedLength:
         return ClampedLength(run=self._run, step=int(self._lc_step[i]), task=self._tasks[self._lc_task[i]],
-                             edge=self._edges[i], s=float(self._lc_s[i]))
+                             edge=self._edges[i], s=float(self._lc_s[i]), id=self._rids[self._lc_id[i]])
 
     def _clamped_reply(self, i: int) -> Actuated:
         return Actuated(run=self._run, step=int(self._lc_step[i]), task=self._tasks[self._lc_task[i]],
                         edge=self._edges[i], L=float(self._lc_L[i]), dL_requested=float(self._lc_req[i]),
-                        dL_done=float(self._lc_done[i]), saturated=bool(self._lc_sat[i]))
+                        dL_done=float(self._lc_done[i]), saturated=bool(self._lc_sat[i]),
+                        re=self._rids[self._lc_id[i]])
 
 
 class _Sifter:
@@ -508,6 +530,12 @@ def _last_inside(ref: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray,
 def _check_step(step: int) -> None:
     if type(step) is not int or not 0 <= step <= _MAX_STEP:
         raise MalformedMessage(f"step must be an integer in [0, 2^63), got {step!r}")
+
+
+def _check_rid(request_id: str) -> str:
+    if type(request_id) is not str:
+        raise MalformedMessage(f"request id must be a string, got {type(request_id).__name__}")
+    return request_id if request_id == "" else check_id(request_id, "request id")
 
 
 def _check_task(task: str) -> str:

@@ -204,6 +204,13 @@ def _spec_map(spec: Mapping[str, Validator]) -> Validator:
     return check
 
 
+def _request_id(where: str, value: Any) -> str:
+    """A request's id, or "" (none): the id grammar, so an agent echoes it without escaping."""
+    if type(value) is not str:
+        raise MalformedMessage(f"{where} must be a string, got {_type_name(value)}")
+    return value if value == "" else _ident(where, value)
+
+
 def _optional(inner: Validator) -> Validator:
     def check(where: str, value: Any) -> Any:
         return None if value is None else inner(where, value)
@@ -299,13 +306,14 @@ class Configure(Message):
     """supervisor -> agent: parameters of the edge, and where to put its turnbuckle."""
 
     SPEC = {"edge": _ident, "alpha": _float, "L": _float, "L_min": _float, "L_max": _float,
-            "quantum": _float}
+            "quantum": _float, "id": _request_id}
     edge: str
     alpha: float
     L: float
     L_min: float
     L_max: float
     quantum: float
+    id: str = ""  # the request's id: its reply echoes it as ``re``
 
 
 @_register("configured", "configure")
@@ -313,9 +321,10 @@ class Configure(Message):
 class Configured(Message):
     """agent -> supervisor: configured; ``L`` is where the actuator actually is."""
 
-    SPEC = {"edge": _ident, "L": _float}
+    SPEC = {"edge": _ident, "L": _float, "re": _request_id}
     edge: str
     L: float
+    re: str = ""  # the id of the configure answered
 
 
 @_register("free", "free")
@@ -323,10 +332,11 @@ class Configured(Message):
 class FreeLength(Message):
     """physics -> agent: the edge's length ``s`` in the relaxed free state of (step, task)."""
 
-    SPEC = {"task": _name, "edge": _ident, "s": _float}
+    SPEC = {"task": _name, "edge": _ident, "s": _float, "id": _request_id}
     task: str
     edge: str
     s: float
+    id: str = ""
 
 
 @_register("free_ack", "free")
@@ -334,10 +344,11 @@ class FreeLength(Message):
 class FreeAck(Message):
     """agent -> physics: the free length is in memory (echoed so the sender can check)."""
 
-    SPEC = {"task": _name, "edge": _ident, "s": _float}
+    SPEC = {"task": _name, "edge": _ident, "s": _float, "re": _request_id}
     task: str
     edge: str
     s: float
+    re: str = ""
 
 
 @_register("clamped", "clamped")
@@ -345,10 +356,11 @@ class FreeAck(Message):
 class ClampedLength(Message):
     """physics -> agent: the edge's length ``s`` in the relaxed clamped state of (step, task)."""
 
-    SPEC = {"task": _name, "edge": _ident, "s": _float}
+    SPEC = {"task": _name, "edge": _ident, "s": _float, "id": _request_id}
     task: str
     edge: str
     s: float
+    id: str = ""
 
 
 @_register("actuated", "clamped")
@@ -362,13 +374,14 @@ class Actuated(Message):
     """
 
     SPEC = {"task": _name, "edge": _ident, "L": _float, "dL_requested": _float,
-            "dL_done": _float, "saturated": _bool}
+            "dL_done": _float, "saturated": _bool, "re": _request_id}
     task: str
     edge: str
     L: float
     dL_requested: float
     dL_done: float
     saturated: bool
+    re: str = ""
 
 
 @_register("refused", "control")
@@ -376,11 +389,12 @@ class Actuated(Message):
 class Refused(Message):
     """agent -> sender: the message (of kind ``about``, at ``step``) made no sense; nothing changed."""
 
-    SPEC = {"edge": _ident, "about": _name, "reason": _reason, "text": _text}
+    SPEC = {"edge": _ident, "about": _name, "reason": _reason, "text": _text, "re": _request_id}
     edge: str
     about: str
     reason: str
     text: str
+    re: str = ""  # the refused message's id: a sender counts only refusals of its own requests
 
     def raise_error(self) -> None:
         raise RefusedError(self.reason, f"edge {self.edge}, {self.about} at step {self.step}: {self.text}")
@@ -413,6 +427,7 @@ RELAX_OPTIONS: dict[str, Validator] = {
     "default_ftol": _bool,   # use the server's calibrated ftol, not the ftol field
     "L": _f64_bytes,         # the tunable L reached at the last update (tunable order)...
     "L_step": _count,        # ...at this step (rides on the next request: no round trip of its own)
+    "id": _request_id,       # (deliver) the id the per-edge lengths carry
 }
 
 
@@ -695,7 +710,9 @@ class ReplyTally:
 
     Give it the requests sent (one per edge, one kind, one run and step). ``add`` takes any
     reply and says whether it counted: replies of other runs, steps, kinds or edges, repeats,
-    and a ``free_ack`` whose echo differs from the free length sent are ignored.
+    replies whose ``re`` is not the request's ``id`` (a refusal of a message someone else
+    sent: kept in ``foreign``, for the log), and a ``free_ack`` whose echo differs from the
+    free length sent are ignored.
     """
 
     def __init__(self, requests: Iterable[Message]) -> None:
@@ -713,6 +730,7 @@ class ReplyTally:
         self.run, self.step, self.kind = keys.pop() if keys else ("", 0, "")
         self.replies: dict[str, Message] = {}
         self.refusals: dict[str, Refused] = {}
+        self.foreign: list[Refused] = []  # refusals of messages of this step that this round did not send
 
     def add(self, reply: Message) -> bool:
         edge = getattr(reply, "edge", None)
@@ -720,6 +738,10 @@ class ReplyTally:
         if request is None or reply.run != self.run or reply.step != self.step:
             return False
         if edge in self.replies or edge in self.refusals:
+            return False
+        if getattr(reply, "re", "") != getattr(request, "id", ""):
+            if isinstance(reply, Refused) and reply.about == self.kind:
+                self.foreign.append(reply)  # a refusal of a message this round did not send
             return False
         if isinstance(reply, Refused):
             if reply.about != self.kind:
@@ -963,12 +985,20 @@ def unpack_replies(message: Message) -> list[Message]:
 LENGTH_KINDS: dict[str, type[Message]] = {"free": FreeLength, "clamped": ClampedLength}
 
 
-def length_messages(run: str, step: int, task: str, phase: str, lengths: Mapping[str, float]) -> list[Message]:
+def length_messages(run: str, step: int, task: str, phase: str, lengths: Mapping[str, float],
+                    request_id: str = "") -> list[Message]:
     """The per-edge ``free``/``clamped`` messages of one phase, in the order of ``lengths``
-    (edge id -> s). The one builder: the Trainer and the physics server both call it, so
-    what the supervisor counts replies against is what the server delivered."""
+    (edge id -> s), all carrying ``request_id``. The one builder: the Trainer and the physics
+    server both call it, so what the supervisor counts replies against is what the server
+    delivered."""
     cls = LENGTH_KINDS[phase]
-    return [cls(run=run, step=step, task=task, edge=edge, s=s) for edge, s in lengths.items()]
+    return [cls(run=run, step=step, task=task, edge=edge, s=s, id=request_id) for edge, s in lengths.items()]
+
+
+def request_id(token: str, phase: str) -> str:
+    """The id of one round's requests: the sender's token for the step, and the phase
+    (``configure``, ``free``, ``clamped``), e.g. ``3fa9c2d1.7.free``."""
+    return check_id(f"{token}.{phase}", "request id")
 
 
 def plan_deliveries(run: str, step: int, messages: Sequence[Message],

@@ -202,7 +202,7 @@ class Physics:
         if memory.get("sensor") is not None:
             self._sensor.rng.bit_generator.state = memory["sensor"]
 
-    def begin_step(self, step: int) -> None:
+    def begin_step(self, step: int, token: str = "") -> None:
         """The learning step the next requests belong to: nothing here depends on it (a
         remote physics port tags its messages with it; see supervisor.runtime.ports)."""
 

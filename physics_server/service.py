@@ -291,7 +291,7 @@ class PhysicsService:
 
     def _deliveries(self, req: p.RelaxRequest, state: State) -> tuple[tuple[str, p.Message], ...]:
         lengths = dict(zip(self.ids, state.s_measured[self.tunable].tolist()))
-        messages = p.length_messages(self.run, req.step, req.task, req.phase, lengths)
+        messages = p.length_messages(self.run, req.step, req.task, req.phase, lengths, req.options.get("id", ""))
         return tuple(p.plan_deliveries(self.run, req.step, messages, self._group_of))
 
     def _remember(self, state: State) -> int:

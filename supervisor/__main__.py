@@ -145,6 +145,7 @@ class Resumed:
     L: list
     first_step: int
     ftol: Optional[float]
+    request_token: str  # the recorded run's: a repeated request is then the very same message
 
 
 def resumed(record, options: dict, scene) -> Resumed:
@@ -166,7 +167,7 @@ def resumed(record, options: dict, scene) -> Resumed:
     return Resumed(Resume(rows, start["L_initial"], Evaluation(start["initial"]["errors"], start["initial"]["costs"]),
                           accuracy),
                    L.tolist(), (int(rows[-1]["step"]) + 1) if rows else 1,
-                   None if not accuracy else float(accuracy["ftol"]))
+                   None if not accuracy else float(accuracy["ftol"]), start.get("request_token") or "")
 
 
 def go_on(physics, transport, scene, config, tasks, run: str, resume: Resumed, on_step):
@@ -179,7 +180,7 @@ def go_on(physics, transport, scene, config, tasks, run: str, resume: Resumed, o
     cfg = replace(config, run=run)
     scale = float(np.max(np.abs(resume.trainer.L_initial), initial=1.0))  # as the Trainer of the start had it
     trainer = Trainer(physics, transport, tasks or scene.tasks(cfg.task_set), cfg, first_step=resume.first_step,
-                      L_scale=scale)
+                      L_scale=scale, request_token=resume.request_token or None)
     return trainer.run(on_step, resume=resume.trainer)
 
 

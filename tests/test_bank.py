@@ -14,7 +14,7 @@ import random
 import struct
 import subprocess
 import sys
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any, Callable, Optional
 
@@ -109,14 +109,19 @@ def configure_msg(edge: str, step: int, alpha: float, lo: float, width: float, f
         lo = -lo - 1.0           # negative L_min
     if not _grid_is_sane(L, lo, hi, q):
         q = 0.0
-    return Configure(run=RUN, step=step, edge=edge, alpha=alpha, L=L, L_min=lo, L_max=hi, quantum=q)
+    return Configure(run=RUN, step=step, edge=edge, alpha=alpha, L=L, L_min=lo, L_max=hi, quantum=q, id=rid(step))
+
+
+def rid(n: int) -> str:
+    """A request id that varies with the step, "" (none) among them."""
+    return ("", "t.1.free", "t.2.clamped")[n % 3]
 
 
 def other_msg(kind: str, edge: str, step: int, task: str, s: float) -> Message:
     if kind == "free":
-        return FreeLength(run=RUN, step=step, task=task, edge=edge, s=s)
+        return FreeLength(run=RUN, step=step, task=task, edge=edge, s=s, id=rid(step))
     if kind == "clamped":
-        return ClampedLength(run=RUN, step=step, task=task, edge=edge, s=s)
+        return ClampedLength(run=RUN, step=step, task=task, edge=edge, s=s, id=rid(step + 1))
     if kind == "wrong_run":
         return FreeLength(run="other", step=step, task=task, edge=edge, s=s)
     return FreeAck(run=RUN, step=step, task=task, edge=edge, s=s)   # a kind an agent does not handle
@@ -140,15 +145,19 @@ def run_messages(ops: list[tuple]) -> int:
 def expand(op: tuple, edge: str, sent: list[Message], completed: int) -> list[Message]:
     """An op's messages. "cycle": a free and a clamped length a few steps after the last
     completed one (the clamped one sometimes of another task or step), the usual traffic."""
-    if op[0] == "repeat":
-        return [sent[-1 - op[2] % len(sent)]] if sent else []
+    if op[0] == "repeat":  # the same message again; every third time under another request id
+        if not sent:
+            return []
+        again = sent[-1 - op[2] % len(sent)]
+        return [replace(again, id="other.id") if op[2] % 3 == 2 and hasattr(again, "id") else again]
     if op[0] == "configure":
         return [configure_msg(edge, *op[2:])]
     if op[0] == "cycle":
         gap, task, other_task, other_step, s_free, s_clamped = op[2:]
         step = min(completed + gap, 2**63 - 2)
-        return [FreeLength(run=RUN, step=step, task=task, edge=edge, s=s_free),
-                ClampedLength(run=RUN, step=step + other_step, task=other_task, edge=edge, s=s_clamped)]
+        return [FreeLength(run=RUN, step=step, task=task, edge=edge, s=s_free, id=rid(step)),
+                ClampedLength(run=RUN, step=step + other_step, task=other_task, edge=edge, s=s_clamped,
+                              id=rid(step + 1))]
     return [other_msg(op[0], edge, *op[2:])]
 
 

@@ -160,3 +160,40 @@ def test_bad_payloads_are_logged_and_ignored(clnet_run, session, tmp_path):
     log = run.stack.log("agent-1")
     for name in ("Oversized", "MalformedMessage", "WrongVersion", "UnknownKind", "WrongRun"):
         assert name in log, name
+
+
+def test_a_forged_refusal_is_logged_and_ignored(clnet_router, tmp_path, session):
+    """Without the access control (a bus by hand): a refusal put on an edge's reply key for
+    every step, with an id the supervisor never sent, fails nothing; each is logged."""
+    from supervisor.runtime.launcher import Stack
+    with Stack("forged", tmp_path) as stack:
+        stack.endpoint = clnet_router
+        stack.start_physics("symmetry-sim", seed=5)
+        stack.start_agents(["0", "1", "2", "3", "4"])
+        up = Watch(session).when_token(p.agent_token(stack.run, "4"), zenoh.SampleKind.PUT)
+        assert up.wait(60)
+        forged = [p.Refused(run=stack.run, step=step, edge="1", about=about, reason=p.Reason.BAD_VALUE,
+                            text="forged", re="not.the.supervisors").to_wire()
+                  for step in range(1, 7) for about in ("free", "clamped")]
+        sup = stack.start_supervisor(["symmetry-sim", "--seed", "5", "--steps", "6", "--json",
+                                      "--log-level", "WARNING"], stdout=subprocess.PIPE)
+        done = threading.Event()
+
+        def forge():  # while the run goes on: bounded, about 20 puts a second
+            for _ in range(3000):
+                if done.wait(0.05):
+                    return
+                for payload in forged:
+                    session.put(p.reply_key(stack.run, "1"), payload)
+        forger = threading.Thread(target=forge)
+        forger.start()
+        try:
+            out, _ = sup.communicate(timeout=120)
+        finally:
+            done.set()
+            forger.join()
+        log = stack.log("supervisor")
+    assert sup.returncode == 0, log
+    summary = json.loads(out.decode().strip().splitlines()[-1])
+    np.testing.assert_array_equal(summary["L_final"], inproc_summary("symmetry-sim", seed=5, steps=6)["L_final"])
+    assert "ignored a refusal of a message this supervisor did not send" in log

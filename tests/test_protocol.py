@@ -310,11 +310,11 @@ def _fixstr(text: str) -> bytes:
 
 def test_free_length_bytes_match_the_msgpack_spec_and_protocol_md() -> None:
     """Assembled by hand from the msgpack spec: fixmap, fixstr keys, positive fixint, float64."""
-    expected = (bytes([0x87]) + _fixstr("v") + bytes([p.SCHEMA_VERSION]) + _fixstr("kind") + _fixstr("free")
+    expected = (bytes([0x88]) + _fixstr("v") + bytes([p.SCHEMA_VERSION]) + _fixstr("kind") + _fixstr("free")
                 + _fixstr("run") + _fixstr("demo") + _fixstr("step") + bytes([3])
                 + _fixstr("task") + _fixstr("task1") + _fixstr("edge") + _fixstr("e07")
-                + _fixstr("s") + b"\xcb" + struct.pack(">d", 1.25))
-    wire = p.FreeLength(run="demo", step=3, task="task1", edge="e07", s=1.25).to_wire()
+                + _fixstr("s") + b"\xcb" + struct.pack(">d", 1.25) + _fixstr("id") + _fixstr("k1.3.free"))
+    wire = p.FreeLength(run="demo", step=3, task="task1", edge="e07", s=1.25, id="k1.3.free").to_wire()
     assert wire == expected
     doc = Path(__file__).resolve().parents[1] / "PROTOCOL.md"
     assert wire.hex() in re.sub(r"\s+", "", doc.read_text())

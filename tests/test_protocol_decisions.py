@@ -165,7 +165,7 @@ def test_10_the_state_file_is_as_documented(tmp_path):
     assert set(snap) == documented
     for key in documented:
         assert f"`{key}`" in DOC
-    assert snap["format"] == "clnet.edge_agent/1" and snap["memory"]["s"] == 1.0
+    assert snap["format"] == "clnet.edge_agent/2" and snap["memory"]["s"] == 1.0
     assert set(snap["actuator"]) == {"kind", "reference", "n", "continuous", "L_min", "L_max", "quantum"}
     restored = EdgeAgent.from_snapshot(snap)
     assert restored.L == agent.L and restored.memory == agent.memory
@@ -191,3 +191,19 @@ def test_the_decisions_are_written_down():
     section = DOC[DOC.index("## 14. Decisions"):]
     for number in range(1, 13):
         assert f"\n{number}. " in section, number
+
+
+def test_a_reply_counts_only_for_the_request_it_answers():
+    """Requests carry ids, replies echo them: a refusal of a message this round did not send
+    (another sender's, with another id or none) does not count; it is kept apart for the log."""
+    sent = [free(edge="1"), free(edge="2")]
+    sent = [p.FreeLength(run=RUN, step=1, task="t", edge=m.edge, s=m.s, id="k.1.free") for m in sent]
+    tally = p.ReplyTally(sent)
+    agent = configured("1")
+    forged = agent.handle(p.FreeLength(run=RUN, step=1, task="t", edge="1", s=-1.0, id="not.mine"))
+    assert isinstance(forged, p.Refused) and forged.re == "not.mine"
+    assert not tally.add(forged) and tally.foreign == [forged] and tally.missing == ["1", "2"]
+    ack = agent.handle(sent[0])
+    assert ack.re == "k.1.free" and tally.add(ack)
+    assert not tally.add(p.FreeAck(run=RUN, step=1, task="t", edge="2", s=sent[1].s))  # no id: not an answer
+    assert tally.missing == ["2"]

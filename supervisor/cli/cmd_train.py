@@ -160,7 +160,7 @@ def record_start(record: Optional[RunRecord], args: argparse.Namespace) -> Optio
     def on_start(out) -> None:
         record.write_run({"options": run_options(args), "L_initial": out.L_initial,
                           "initial": {"errors": out.initial.errors, "costs": out.initial.costs},
-                          "accuracy": out.accuracy})
+                          "accuracy": out.accuracy, "request_token": out.request_token})
     return on_start
 
 
@@ -304,8 +304,8 @@ def learned_words(scene, summary: dict) -> list[str]:
         return [goal["description"]] if goal.get("description") and "L_final" in summary else []
     L = dict(zip(summary["tunable"], summary["L_final"]))
     names = {i: n for n, i in getattr(scene, "edge_names", {}).items()}
-    unit = f" {scene.units.get('length')}" if isinstance(getattr(scene, "units", None), dict) and \
-        scene.units.get("length") else ""
+    length = scene.units.get("length") if isinstance(getattr(scene, "units", None), dict) else None
+    unit = f" {length}" if isinstance(length, str) and length.isalpha() else ""  # "cm"; not "1" (no unit)
     parts = [f"{names.get(a, f'edge {a}')} = {names.get(b, f'edge {b}')} to {abs(L[a] - L[b]):.2g}{unit}"
              for a, b in goal["equal"] if a in L and b in L]
     return [", ".join(parts) + f" ({goal.get('description', 'the goal')})"] if parts else []

@@ -67,33 +67,34 @@ class BankTransport:
         return replies
 
     # --- the fast path ------------------------------------------------------------------
-    def configure_all(self, step: int, alpha: float, L, L_min, L_max, quantum: float) -> np.ndarray:
-        done = self.bank.configure(step, alpha, L, L_min, L_max, quantum)
-        self._raise_first("configure", step, done.refusals)
+    def configure_all(self, step: int, alpha: float, L, L_min, L_max, quantum: float,
+                      request_id: str = "") -> np.ndarray:
+        done = self.bank.configure(step, alpha, L, L_min, L_max, quantum, request_id)
+        self._raise_first("configure", step, done.refusals, request_id)
         return done.L
 
-    def free_all(self, step: int, task: str, s: np.ndarray) -> None:
-        done = self.bank.free(step, task, s)
-        self._raise_first("free", step, done.refusals)
+    def free_all(self, step: int, task: str, s: np.ndarray, request_id: str = "") -> None:
+        done = self.bank.free(step, task, s, request_id)
+        self._raise_first("free", step, done.refusals, request_id)
         bad = np.flatnonzero(done.s != s)
         if bad.size:   # the bank echoes a duplicate's cached s: equal unless the sender changed it
             raise TrainingError(f"edge {self.ids[bad[0]]}: free acknowledgement does not echo what was sent")
 
-    def clamped_all(self, step: int, task: str, s: np.ndarray) -> BankUpdate:
-        done: ClampedResult = self.bank.clamped(step, task, s)
-        self._raise_first("clamped", step, done.refusals)
+    def clamped_all(self, step: int, task: str, s: np.ndarray, request_id: str = "") -> BankUpdate:
+        done: ClampedResult = self.bank.clamped(step, task, s, request_id)
+        self._raise_first("clamped", step, done.refusals, request_id)
         bad = np.flatnonzero(~np.isfinite(done.dL_requested))
         if bad.size:   # the per-edge path fails here building the Actuated reply: fail the same way
             i = int(bad[0])
             Actuated(run=self.bank.run, step=step, task=task, edge=self.ids[i], L=float(done.L[i]),
                      dL_requested=float(done.dL_requested[i]), dL_done=float(done.dL_done[i]),
-                     saturated=bool(done.saturated[i]))   # raises MalformedMessage
+                     saturated=bool(done.saturated[i]), re=request_id)   # raises MalformedMessage
         return BankUpdate(done.L, done.dL_requested, done.dL_done, done.saturated)
 
-    def _raise_first(self, about: str, step: int, refusals: Refusals) -> None:
+    def _raise_first(self, about: str, step: int, refusals: Refusals, request_id: str = "") -> None:
         if refusals:
             i, refusal = next(iter(refusals.items()))
-            expect(self.bank.refused(i, about, step, refusal), Message)  # raises RefusedError
+            expect(self.bank.refused(i, about, step, refusal, request_id), Message)  # raises RefusedError
 
 
 # --- the phase machine's barrier, fed edge by edge ---------------------------------------

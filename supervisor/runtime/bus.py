@@ -116,6 +116,13 @@ class Presence:
             sub.undeclare()
 
 
+def _log_foreign(tally: p.ReplyTally, start: int) -> None:
+    """Say so, once each, when a refusal of a message this supervisor did not send came."""
+    for refusal in tally.foreign[start:]:
+        log.warning("ignored a refusal of a message this supervisor did not send (edge %s, %s of step %d, id %r: "
+                    "%s: %s)", refusal.edge, refusal.about, refusal.step, refusal.re, refusal.reason, refusal.text)
+
+
 def _edge_order(edge: str) -> tuple:
     return (0, int(edge), "") if edge.isdigit() else (1, 0, edge)
 
@@ -151,11 +158,14 @@ class BusTransport:
             self.messages_in += 1
             tally = self._tally
             counted = False
+            foreign = len(tally.foreign) if tally is not None else 0
             for msg in replies:
                 if tally is not None and tally.add(msg):
                     counted = True
                 elif tally is None or msg.step >= tally.step:
                     self._inbox.append(msg)  # may belong to the next round (delivered before it began)
+            if tally is not None:
+                _log_foreign(tally, foreign)
             if counted:
                 self.cond.notify_all()
 
@@ -179,6 +189,7 @@ class BusTransport:
             for msg in early:
                 if not tally.add(msg) and msg.step > tally.step:
                     self._inbox.append(msg)
+            _log_foreign(tally, 0)
         if tally.kind == "configure":
             for msg in messages:
                 self._send(msg)
@@ -284,6 +295,7 @@ class RemotePhysics:
         self._L_step = first_step - 1  # the step whose L this port holds (a resumed run's last)
         self.solver = solver
         self.step = first_step - 1
+        self._token = ""  # the step's request token: the delivered lengths carry ids made of it
         self.calls = 0
         self._ftol = ftol
         self._pending: Optional[tuple[bytes, int]] = None  # (packed tunable L, step) not sent yet
@@ -332,8 +344,8 @@ class RemotePhysics:
         self._ftol = float(result["ftol"])
 
     # --- the network -----------------------------------------------------------------------
-    def begin_step(self, step: int) -> None:
-        self.step = int(step)
+    def begin_step(self, step: int, token: str = "") -> None:
+        self.step, self._token = int(step), token
 
     @property
     def L(self) -> np.ndarray:
@@ -387,6 +399,8 @@ class RemotePhysics:
 
     def _relax(self, phase: str, task, ftol: Optional[float], opts: dict, eta: Optional[float]) -> StateRef:
         options = dict(opts, default_ftol=ftol is None)
+        if opts.get("deliver") and self._token:
+            options["id"] = p.request_id(self._token, phase)
         pending = self._pending
         if pending is not None:
             options.update(L=pending[0], L_step=pending[1])

@@ -22,6 +22,7 @@ physics takes those L; the halting rules decide. Edge ids on the wire are ``str(
 from __future__ import annotations
 
 import math
+import secrets
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Mapping, Optional, Sequence
 
@@ -30,7 +31,8 @@ import numpy as np
 from edge_agent.actuators import SimulatedTurnbuckle
 from edge_agent.agent import EdgeAgent
 from edge_agent.errors import EdgeAgentError, RefusedError
-from edge_agent.protocol import Actuated, Configure, Configured, FreeAck, Message, Reason, expect, length_messages
+from edge_agent.protocol import (Actuated, Configure, Configured, FreeAck, Message, Reason, expect,
+                                 length_messages, request_id)
 from physics_server.errors import PhysicsError
 from physics_server.measure import Physics
 
@@ -200,6 +202,7 @@ class RunResult:
     failure: Optional[str] = None
     accuracy: Optional[dict] = None
     interrupted: bool = False
+    request_token: str = ""  # the ids of the run's requests are made of it (kept for a resume)
 
     @property
     def halted(self) -> str:
@@ -244,8 +247,11 @@ class Trainer:
     """The learning loop over a physics port and a transport (see the module docstring)."""
 
     def __init__(self, physics: PhysicsPort, transport: Transport, tasks: Sequence, config: TrainConfig,
-                 first_step: int = 1, L_scale: Optional[float] = None):
+                 first_step: int = 1, L_scale: Optional[float] = None, request_token: Optional[str] = None):
         self.physics = physics
+        # requests carry ids made of this token, the step and the phase: replies echo them, so
+        # only replies to this Trainer's own requests count (kept in the record for a resume)
+        self.request_token = request_token or secrets.token_hex(4)
         self.transport = transport
         self.config = config
         self.tasks = {t.name: t for t in tasks}
@@ -264,13 +270,14 @@ class Trainer:
     def configure(self) -> None:
         """Tell every agent its alpha, range, quantum and where its turnbuckle is."""
         net, cfg, step = self.physics.net, self.config, self.machine.step
+        rid = self._request_id(step, "configure")
         msgs = [Configure(run=cfg.run, step=step, edge=i, alpha=float(cfg.alpha), L=float(net.L[e]),
-                          L_min=float(net.L_min[e]), L_max=float(net.L_max[e]), quantum=float(cfg.quantum))
+                          L_min=float(net.L_min[e]), L_max=float(net.L_max[e]), quantum=float(cfg.quantum), id=rid)
                 for e, i in zip(self.tunable, self.ids)]
         if isinstance(self.transport, BankTransport):
             g = self._gather
             L = self._agents(self.transport.configure_all, step, float(cfg.alpha), net.L[g], net.L_min[g],
-                                net.L_max[g], float(cfg.quantum))
+                             net.L_max[g], float(cfg.quantum), rid)
             self.physics.set_tunable_L(dict(zip(self.tunable, L.tolist())))
             return
         reached = {}
@@ -282,7 +289,7 @@ class Trainer:
     def step(self) -> StepRecord:
         cfg, physics, m = self.config, self.physics, self.machine
         plan = m.begin_step()
-        physics.begin_step(plan.step)
+        physics.begin_step(plan.step, self._step_token(plan.step))
         task = self.tasks[plan.task]
         free = physics.relax_free(task)
         self._free_phase(plan.step, task.name, free.s_measured[self._gather])
@@ -317,13 +324,13 @@ class Trainer:
     # --- the two phases' exchanges: per-edge messages, or one array call on an agent bank ---
     def _free_phase(self, step: int, task: str, s: np.ndarray) -> None:
         """Every agent gets its free length and acknowledges it (the barrier's first half)."""
-        m = self.machine
+        m, rid = self.machine, self._request_id(step, "free")
         if isinstance(self.transport, BankTransport):
-            self._agents(self.transport.free_all, step, task, s)
+            self._agents(self.transport.free_all, step, task, s, rid)
             bank_ack_free(m, step, self.ids)
             return
         sent = dict(zip(self.ids, s.tolist()))  # Python floats, as the wire carries them
-        msgs = self._agents(length_messages, self.config.run, step, task, "free", sent)
+        msgs = self._agents(length_messages, self.config.run, step, task, "free", sent, rid)
         for ack in self._exchange(msgs, FreeAck):
             if ack.s != sent.get(ack.edge) or ack.task != task:
                 raise TrainingError(f"edge {ack.edge}: free acknowledgement does not echo what was sent")
@@ -332,18 +339,25 @@ class Trainer:
     def _clamped_phase(self, step: int, task: str, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every agent gets its clamped length and moves; (dL_requested, dL_done, saturated)
         over the tunable edges, the L reached fed to the phase machine."""
-        m = self.machine
+        m, rid = self.machine, self._request_id(step, "clamped")
         if isinstance(self.transport, BankTransport):
-            update = self._agents(self.transport.clamped_all, step, task, s)
+            update = self._agents(self.transport.clamped_all, step, task, s, rid)
             bank_record_update(m, step, self.ids, update.L)
             return update.dL_requested, update.dL_done, update.saturated
-        msgs = self._agents(length_messages, self.config.run, step, task, "clamped", dict(zip(self.ids, s.tolist())))
+        msgs = self._agents(length_messages, self.config.run, step, task, "clamped",
+                            dict(zip(self.ids, s.tolist())), rid)
         acts: dict[str, Actuated] = {}
         for act in self._exchange(msgs, Actuated):
             m.record_update(act.step, act.edge, act.L)
             acts[act.edge] = act
         return (np.array([acts[i].dL_requested for i in self.ids]), np.array([acts[i].dL_done for i in self.ids]),
                 np.array([acts[i].saturated for i in self.ids], dtype=bool))
+
+    def _step_token(self, step: int) -> str:
+        return f"{self.request_token}.{step}"
+
+    def _request_id(self, step: int, phase: str) -> str:
+        return request_id(self._step_token(step), phase)
 
     def _agents(self, call: Callable, *args: Any) -> Any:
         """``call(*args)``, an agent's refusal or a length no message can carry (NaN) ending
@@ -379,9 +393,9 @@ class Trainer:
         tasks = [self.tasks[n] for n in self.task_order]
         L0 = physics.tunable_L.tolist()
         out = RunResult(cfg, list(self.task_order), list(self.tunable), L0, L0,
-                        Evaluation({}, {}), Evaluation({}, {}))
+                        Evaluation({}, {}), Evaluation({}, {}), request_token=self.request_token)
         try:
-            physics.begin_step(self.machine.step)
+            physics.begin_step(self.machine.step, self._step_token(self.machine.step))
             if resume is None:
                 self.configure()
                 out.L_initial = physics.tunable_L.tolist()

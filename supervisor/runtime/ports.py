@@ -55,8 +55,9 @@ class PhysicsPort(Protocol):
     @property
     def tunable_L(self) -> np.ndarray: ...
 
-    def begin_step(self, step: int) -> None:
-        """Requests that follow belong to ``step`` (a remote port tags its messages with it)."""
+    def begin_step(self, step: int, token: str = "") -> None:
+        """Requests that follow belong to ``step``; ``token`` makes their ids (a remote port
+        tags its messages with both; ``protocol.request_id``)."""
 
     def set_tunable_L(self, values: Mapping[int, float]) -> None: ...
 
