@@ -33,6 +33,7 @@ from typing import IO, Iterator, Optional, Sequence
 from supervisor.runtime.router import READY_PREFIX
 
 GRACE_S = 3.0
+UNIX_PATH_MAX = 100  # a Unix socket's path must fit sockaddr_un (108 bytes on Linux)
 ONE_PER_PROCESS_UP_TO = 64  # beyond this, many agents share a process (1,000 interpreters do not fit)
 
 
@@ -133,7 +134,11 @@ class Stack:
     def start_router_at(self, port: int) -> str:
         """The router on 127.0.0.1:``port`` without waiting for it: the other components,
         started at once, keep trying to connect until it is up (no start-up in series)."""
-        self.endpoint = f"tcp/127.0.0.1:{int(port)}"
+        return self.start_router_on(f"tcp/127.0.0.1:{int(port)}")
+
+    def start_router_on(self, endpoint: str) -> str:
+        """The router on ``endpoint`` (tcp/HOST:PORT or unixsock-stream/PATH), not waited for."""
+        self.endpoint = endpoint
         where = ["--config", self._router_config(self.endpoint)] if self.policy is not None else \
             ["--listen", self.endpoint]
         self._spawn("router", ["-m", "supervisor.runtime.router", *where])
@@ -142,6 +147,15 @@ class Stack:
     def set_endpoint(self, endpoint: str) -> None:
         """Where the router will listen (components may start before it: they keep trying)."""
         self.endpoint = endpoint
+
+    def private_endpoint(self) -> str:
+        """A Unix socket in the run's own directory (mode 0700): only this user (and root)
+        can reach the router or take its place; TCP on 127.0.0.1 if the path is too long."""
+        from supervisor.security.files import private_dir
+        path = private_dir(self.security_dir).resolve() / "router.sock"
+        if len(str(path)) <= UNIX_PATH_MAX:
+            return f"unixsock-stream/{path}"
+        return f"tcp/127.0.0.1:{free_port()}"
 
     def start_physics(self, scene: str, size: Optional[int] = None, seed: Optional[int] = None,
                       config: Optional[str] = None, extra: Sequence[str] = ()) -> subprocess.Popen:
@@ -335,7 +349,7 @@ def run_training(args: argparse.Namespace) -> int:
     code = 1
     try:
         stack.secure()  # the supervisor's and the physics server's roles need no edge list
-        stack.set_endpoint(f"tcp/127.0.0.1:{free_port()}")
+        stack.set_endpoint(stack.private_endpoint())
         stack.start_physics(args.scene, getattr(args, "size", None), getattr(args, "seed", None),
                             extra=getattr(args, "physics_extra", ()))  # e.g. `clnet lab`'s measured network
         sup = stack.start_supervisor(train_argv(args), stdout=subprocess.PIPE, show=True)
@@ -348,7 +362,7 @@ def run_training(args: argparse.Namespace) -> int:
         per_process = getattr(args, "agents_per_process", None) or \
             (1 if len(edges) <= ONE_PER_PROCESS_UP_TO else math.ceil(len(edges) / 2))
         stack.add_agents(edges, per_process)  # the agents' roles complete the router's access control
-        endpoint = stack.start_router_at(int(stack.endpoint.rsplit(":", 1)[1]))
+        endpoint = stack.start_router_on(stack.endpoint)
         stack.start_agents(edges, per_process, extra=actuator_argv(args))
         observer = stack.role_config("observer")  # for `clnet watch RUN --config FILE`
         print(f"clnet: run {run}: router {endpoint}, physics server, {len(edges)} agent(s) in "
