@@ -415,6 +415,8 @@ class Trainer:
             if self.machine.phase.value != "HALTED":
                 self.machine.halt(out.failure)
         except KeyboardInterrupt:  # the steps so far are the record; no final evaluation
+            if on_step is not None and out.steps and not isinstance(out.steps[-1], dict):
+                on_step(out.steps[-1])  # the interrupt may have come between a step and its report
             out.interrupted = True
             out.halt, out.L_final = self.decision, physics.tunable_L.tolist()
             out.final = Evaluation(dict(self.errors), {r.task: r.contrast for r in out.steps})  # as last seen

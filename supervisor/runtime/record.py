@@ -99,7 +99,11 @@ class RunRecord:
         return json.loads((self.dir / RUN_FILE).read_text(encoding="utf-8"))
 
     def write_step(self, record: Mapping[str, Any]) -> None:
+        """One step's row; a step already written is not written twice (an interrupted run
+        hands the record its last step again, not knowing whether it got there)."""
         row = jsonable(record)
+        if self.steps and self.steps[-1].get("step") == row.get("step"):
+            return
         self.steps.append(row)
         self._steps.write(json.dumps(row, allow_nan=False) + "\n")
         self._steps.flush()
