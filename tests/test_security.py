@@ -565,7 +565,12 @@ def test_attacked_run_completes_with_the_in_process_L(attacked_run):
 
 
 def test_outside_sessions_without_credentials_get_no_session(attacked_run):
-    _, _, attacker, _, _ = attacked_run
+    _, _, attacker, _, work = attacked_run
+    # the router's socket is in a directory only this user may enter (other users cannot
+    # even try; this test runs as the same user, so it connects and fails authentication)
+    listen = json.loads((work / "security" / "router.json5").read_text())["listen"]["endpoints"]
+    assert len(listen) == 1 and listen[0].startswith("unixsock-stream/")
+    assert stat.S_IMODE(Path(listen[0].split("/", 1)[1]).parent.stat().st_mode) == 0o700
     assert len(attacker["no_credentials"]) == 3
     assert all(": refused" in line for line in attacker["no_credentials"]), attacker["no_credentials"]
 
