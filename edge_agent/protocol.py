@@ -428,6 +428,7 @@ RELAX_OPTIONS: dict[str, Validator] = {
     "L": _f64_bytes,         # the tunable L reached at the last update (tunable order)...
     "L_step": _count,        # ...at this step (rides on the next request: no round trip of its own)
     "id": _request_id,       # (deliver) the id the per-edge lengths carry
+    "align_alpha": _float,   # (clamped) also the alignment cosine of alpha (s_C - s_F): data.alignment
 }
 
 

@@ -28,7 +28,7 @@ carries the estimated absolute and relative error of the signal.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
@@ -64,6 +64,7 @@ class State:
     hold: Hold
     result: Any               # the solver's RelaxResult
     eta: Optional[float] = None
+    alignment: Optional[float] = None  # (clamped, when asked) the cosine of alpha (s_C - s_F) with -grad error
 
 
 @dataclass(frozen=True)
@@ -218,15 +219,23 @@ class Physics:
         return state
 
     def relax_clamped(self, task, free: State, eta: float, ftol: Optional[float] = None,
-                      measure: bool = True) -> State:
-        """Clamped state: outputs held at x_F + eta (x_D - x_F), from the measured free state."""
+                      measure: bool = True, align_alpha: Optional[float] = None) -> State:
+        """Clamped state: outputs held at x_F + eta (x_D - x_F), from the measured free state.
+        ``align_alpha``: also the alignment cosine of the update the agents will ask for,
+        alpha (s_C - s_F) of the measured lengths (the same floats the agents compute), so a
+        remote port needs no round trip of its own for the diagnostic."""
         if free.kind != "free" or free.task != task.name:
             raise ValueError(f"relax_clamped needs the free state of task {task.name!r}, "
                              f"got the {free.kind} state of {free.task!r}")
         if not (0.0 < eta and np.isfinite(eta)):
             raise ValueError(f"eta must be a positive number, got {eta}")
         hold = self.scene.clamped_hold(task, free.x_measured, eta)
-        return self._relax("clamped", task, hold, free.x, ftol, measure, eta)
+        state = self._relax("clamped", task, hold, free.x, ftol, measure, eta)
+        if align_alpha is None:
+            return state
+        g = np.asarray(self.tunable, dtype=np.int64)
+        update = align_alpha * (state.s_measured[g] - free.s_measured[g])
+        return replace(state, alignment=self.alignment(task, free, update))
 
     def _relax(self, kind, task, hold, x0, ftol, measure, eta=None, **options) -> State:
         tol = self.ftol if ftol is None else float(ftol)

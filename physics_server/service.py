@@ -270,7 +270,8 @@ class PhysicsService:
         if free is None:
             raise Failure(ErrorCode.UNKNOWN_STATE, f"unknown free state {opts.get('free')!r} (kept: "
                           f"{', '.join(map(str, self._states)) or 'none'})")
-        return physics.relax_clamped(task, free, req.eta, ftol=ftol, measure=measure)
+        return physics.relax_clamped(task, free, req.eta, ftol=ftol, measure=measure,
+                                     align_alpha=opts.get("align_alpha"))
 
     def _relax_done(self, req: p.RelaxRequest, task: Any, state: State) -> p.RelaxDone:
         physics = self.physics
@@ -279,6 +280,8 @@ class PhysicsService:
                 "res_m": pack(physics.output_residual(task, state, True)),
                 "res_t": pack(physics.output_residual(task, state, False)),
                 "slack": pack(state.slack)}
+        if state.alignment is not None:
+            data["alignment"] = float(state.alignment)
         r = state.result
         return p.RelaxDone(run=self.run, step=req.step, task=req.task, phase=req.phase, success=True,
                            code=ErrorCode.NONE, fmax=float(r.fmax), energy=float(state.energy), nit=int(r.nit),

@@ -192,3 +192,16 @@ def test_messages_survive_the_wire_unchanged():
     trainer.transport = Wire(trainer.transport)
     wired = trainer.run()
     assert wired.L_final == direct.L_final and len(wired.steps) == len(direct.steps) == 8
+
+
+def test_the_alignment_computed_with_the_clamped_relax_is_that_of_the_agents_update():
+    """The diagnostic rides on the clamped relax (no round trip of its own over the bus): it
+    must equal the cosine of the update the agents actually asked for, to the bit."""
+    scene = load_scene("nonlinear-39", seed=3)
+    cfg = TrainConfig.from_scene(scene, max_steps=2, calibrate=False)
+    result = train(scene, cfg)
+    ref = Physics(scene, ftol=cfg.ftol)
+    task = scene.tasks(cfg.task_set)[0]
+    free = ref.relax_free(task)
+    asked = np.array(result.steps[0].dL_requested)  # from the agents' replies
+    assert result.steps[0].alignment == ref.alignment(task, free, asked)

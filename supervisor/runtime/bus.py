@@ -265,6 +265,7 @@ class StateRef:
     result: RemoteResult
     request: dict = field(default_factory=dict)
     eta: Optional[float] = None
+    alignment: Optional[float] = None
 
 
 def _unpack(data: bytes) -> np.ndarray:
@@ -382,11 +383,13 @@ class RemotePhysics:
         return self._relax("free", task, ftol, opts, None)
 
     def relax_clamped(self, task, free: StateRef, eta: float, ftol: Optional[float] = None,
-                      measure: bool = True) -> StateRef:
+                      measure: bool = True, align_alpha: Optional[float] = None) -> StateRef:
         if free.kind != "free" or free.task != task.name:
             raise ValueError(f"relax_clamped needs the free state of task {task.name!r}, "
                              f"got the {free.kind} state of {free.task!r}")
         opts = {"measure": measure, "deliver": bool(measure)}
+        if align_alpha is not None:  # the diagnostic in the same round trip
+            opts["align_alpha"] = float(align_alpha)
         try:
             return self._relax("clamped", task, ftol, dict(opts, free=free.id), eta)
         except RemotePhysicsError as exc:
@@ -429,7 +432,7 @@ class RemotePhysics:
         return StateRef(phase, task.name, int(d["state"]), float(done.energy), _unpack(d["slack"]).astype(np.int64),
                         s, _unpack(d["res_m"]), _unpack(d["res_t"]),
                         RemoteResult(float(done.fmax), int(done.nit), done.message),
-                        {"ftol": ftol, "opts": opts}, eta)
+                        {"ftol": ftol, "opts": opts}, eta, d.get("alignment"))
 
     # --- measurements (from what the relax returned; same arithmetic as Physics) -------------
     @staticmethod

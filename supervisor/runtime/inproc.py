@@ -294,7 +294,7 @@ class Trainer:
         free = physics.relax_free(task)
         self._free_phase(plan.step, task.name, free.s_measured[self._gather])
         m.begin_clamped()
-        clamped = physics.relax_clamped(task, free, cfg.eta)
+        clamped = physics.relax_clamped(task, free, cfg.eta, align_alpha=cfg.alpha if cfg.diagnostics else None)
         requested, done, saturated_mask = self._clamped_phase(plan.step, task.name, clamped.s_measured[self._gather])
         reached = m.begin_update()
         L_before = physics.tunable_L.tolist()
@@ -310,7 +310,7 @@ class Trainer:
             contrast=physics.contrast(free, clamped), L=physics.tunable_L.tolist(), L_before=L_before,
             dL_requested=requested.tolist(), dL_done=done.tolist(),
             saturated=[int(i) for i in saturated], slack=slack,
-            alignment=physics.alignment(task, free, requested) if cfg.diagnostics else None,
+            alignment=self._alignment(task, free, clamped, requested) if cfg.diagnostics else None,
             fmax_free=float(free.result.fmax), fmax_clamped=float(clamped.result.fmax),
             nit_free=int(free.result.nit), nit_clamped=int(clamped.result.nit))
         decision = self.halting.observe(plan.step, task.name, self.errors, done,
@@ -352,6 +352,13 @@ class Trainer:
             acts[act.edge] = act
         return (np.array([acts[i].dL_requested for i in self.ids]), np.array([acts[i].dL_done for i in self.ids]),
                 np.array([acts[i].saturated for i in self.ids], dtype=bool))
+
+    def _alignment(self, task, free, clamped, requested: np.ndarray) -> float:
+        """The cosine of the agents' update with the true gradient: computed with the clamped
+        relax from alpha (s_C - s_F), the very floats the agents computed; asked apart only if
+        the physics did not give it."""
+        got = getattr(clamped, "alignment", None)
+        return float(got) if got is not None else self.physics.alignment(task, free, requested)
 
     def _step_token(self, step: int) -> str:
         return f"{self.request_token}.{step}"

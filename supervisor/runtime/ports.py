@@ -33,6 +33,7 @@ class StateView(Protocol):
     s_measured: np.ndarray
     result: Any  # a ResultView
     eta: Optional[float]
+    alignment: Optional[float]  # a clamped state's, when asked for with align_alpha
 
 
 @runtime_checkable
@@ -67,7 +68,7 @@ class PhysicsPort(Protocol):
                    remember: bool = True) -> Any: ...
 
     def relax_clamped(self, task: Any, free: Any, eta: float, ftol: Optional[float] = None,
-                      measure: bool = True) -> Any: ...
+                      measure: bool = True, align_alpha: Optional[float] = None) -> Any: ...
 
     def output_residual(self, task: Any, state: Any, measured: bool = True) -> np.ndarray: ...
 
