@@ -953,7 +953,7 @@ def group_reply_pattern(run: str) -> str:
 
 
 def physics_pattern(run: str) -> str:
-    """Every queryable of the physics server (relax, call, roster)."""
+    """Every queryable of the physics server (relax, call, roster, claim)."""
     return f"{run_prefix(run)}/physics/*"
 
 
