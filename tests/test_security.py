@@ -715,5 +715,37 @@ def test_the_plugins_secured_run_takes_your_agent_with_its_own_file(clnet_run):
                                rtol=0, atol=1e-12)
 
 
+def test_a_killed_agent_restarted_with_its_own_file_resumes_on_the_secured_bus(clnet_run):
+    """The agent of edge 2, SIGKILLed while it holds a free length, comes back with its own
+    credentials; the supervisor's re-sends reach it (its role may put lengths) and the run
+    ends with the in-process L. Watched with the observer's credentials."""
+    import zenoh
+
+    import numpy as np
+
+    from supervisor.pytest_plugin import inproc_summary
+    opts = dict(seed=2, steps=8)
+    run = clnet_run("symmetry-sim", secure=True, **opts)
+    pending, gone = threading.Event(), threading.Event()
+
+    def on_state(sample):
+        if p.decode(sample.payload.to_bytes(), run=run.run).pending_step == 3:
+            pending.set()
+    with zenoh.open(run.zenoh_config()) as watcher:
+        watcher.declare_subscriber(p.state_key(run.run, "2"), on_state)
+        watcher.liveliness().declare_subscriber(
+            p.agent_token(run.run, "2"), lambda s: gone.set() if s.kind == zenoh.SampleKind.DELETE else None)
+        assert pending.wait(60)
+        run.stack.kill("agent-2")
+        assert gone.wait(10)
+        run.stack.start_agent(["2"])
+        result = run.wait()
+    assert result.returncode == 0, run.stack.log("supervisor")
+    assert result.summary["bus"]["messages_out"] > 5  # the supervisor re-sent the restarted agent its request
+    ref = inproc_summary("symmetry-sim", **opts)
+    assert result.summary["steps"] == ref["steps"]
+    np.testing.assert_allclose(result.summary["L_final"], ref["L_final"], rtol=0, atol=1e-12)
+
+
 if __name__ == "__main__" and len(__import__("sys").argv) == 3 and __import__("sys").argv[1] == "attack":
     attack(Path(__import__("sys").argv[2]))
