@@ -40,6 +40,7 @@ from supervisor.runtime.bank_port import BankTransport, use_bank
 from supervisor.runtime.bank_port import ack_free as bank_ack_free
 from supervisor.runtime.bank_port import record_update as bank_record_update
 from supervisor.runtime.halting import HaltDecision, Halting, HaltingRules
+from supervisor.runtime.interrupts import interrupts_deferred
 from supervisor.runtime.phases import PhaseError, PhaseMachine, TaskSchedule
 from supervisor.runtime.ports import PhysicsPort, Transport
 from supervisor.errors import TrainingError
@@ -414,16 +415,15 @@ class Trainer:
                 self._go_on(resume, out)
             while self.decision is None:
                 record = self.step()
-                out.steps.append(record)
-                if on_step is not None:
-                    on_step(record)
+                with interrupts_deferred():  # a step and its report (the record's row) go together
+                    out.steps.append(record)
+                    if on_step is not None:
+                        on_step(record)
         except (PhysicsError, TrainingError, PhaseError) as exc:
             out.failure = f"step {self.machine.step}: {type(exc).__name__}: {exc}"
             if self.machine.phase.value != "HALTED":
                 self.machine.halt(out.failure)
         except KeyboardInterrupt:  # the steps so far are the record; no final evaluation
-            if on_step is not None and out.steps and not isinstance(out.steps[-1], dict):
-                on_step(out.steps[-1])  # the interrupt may have come between a step and its report
             out.interrupted = True
             out.halt, out.L_final = self.decision, physics.tunable_L.tolist()
             out.final = Evaluation(dict(self.errors), {r.task: r.contrast for r in out.steps})  # as last seen

@@ -16,7 +16,6 @@ run's work directory (mode 0600, the directory 0700).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import os
 import shutil
@@ -25,10 +24,9 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
-from typing import IO, Iterator, Optional, Sequence
+from typing import IO, Optional, Sequence
 
 from supervisor.runtime.router import READY_PREFIX
 
@@ -38,6 +36,7 @@ ONE_PER_PROCESS_UP_TO = 64  # beyond this, many agents share a process (1,000 in
 
 
 from supervisor.errors import LaunchError
+from supervisor.runtime.interrupts import interrupts_deferred
 
 
 class Stack:
@@ -102,7 +101,7 @@ class Stack:
         log = None if self.inherit_logs or show else open(self.log_dir / f"{name}.log", "ab")
         if log is not None:
             self._files.append(log)
-        with _interrupts_deferred():  # a Ctrl-C between fork and bookkeeping would orphan the child
+        with interrupts_deferred():  # a Ctrl-C between fork and bookkeeping would orphan the child
             proc = subprocess.Popen([*wrapper, self.python, *argv], stdout=stdout if stdout is not None else log,
                                     stderr=log, stdin=subprocess.DEVNULL, start_new_session=True,
                                     cwd=os.getcwd())
@@ -241,29 +240,6 @@ class Stack:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-@contextlib.contextmanager
-def _interrupts_deferred() -> Iterator[None]:
-    """SIGINT/SIGTERM arriving inside the block are re-raised (as the usual handler would
-    act) once it is done. Only the main thread can do this; elsewhere it does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-    previous = {sig: signal.signal(sig, lambda signum, frame: caught.append(signum))
-                for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        for sig in caught:
-            handler = previous[sig]
-            if callable(handler):
-                handler(sig, None)
-            elif handler == signal.SIG_DFL and sig == signal.SIGINT:
-                raise KeyboardInterrupt
 
 
 def chunks(edges: Sequence[str], per_process: int) -> list[list[str]]:
