@@ -115,7 +115,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
             why = "interrupted before the first step" if halted == "interrupted" else str(exc)
             print(f"supervisor: {why}", file=sys.stderr)
             if not isinstance(exc, bus.RosterIncomplete):  # the run never started: the others stay up
-                bus.publish_halt(session, args.run, 0, f"{halted}: {why}")
+                bus.publish_halt(session, args.run, 0, f"{halted}: {why}", presence)
             if record is not None:
                 record.write_summary({"scene": scene.name, "halted": halted, "halt_message": why})
                 record.close()
@@ -127,7 +127,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
                             "messages_in": transport.messages_in,
                             "step_s": [b - a for a, b in zip(stamps, stamps[1:])]})
         bus.publish_halt(session, args.run, sum(len(r.steps) for r in results),
-                         summary.get("halt_message") or summary["halted"])
+                         summary.get("halt_message") or summary["halted"], presence)
         transport.close()
         physics.close()
         presence.close()

@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 import threading
+import time
 
 import msgpack
 import numpy as np
@@ -197,3 +198,29 @@ def test_a_forged_refusal_is_logged_and_ignored(clnet_router, tmp_path, session)
     summary = json.loads(out.decode().strip().splitlines()[-1])
     np.testing.assert_array_equal(summary["L_final"], inproc_summary("symmetry-sim", seed=5, steps=6)["L_final"])
     assert "ignored a refusal of a message this supervisor did not send" in log
+
+
+def test_a_halt_the_supervisor_did_not_send_ends_the_run_at_once(clnet_router, tmp_path, session):
+    """Without the access control (a bus by hand) any process can put a halt; the physics
+    server and the agents stop on it, and the supervisor, hearing it too, fails the run at
+    once, naming it, instead of waiting out its physics timeout."""
+    from supervisor.runtime.launcher import Stack
+    with Stack("haltforged", tmp_path) as stack:
+        stack.endpoint = clnet_router
+        stack.start_physics("symmetry-sim", seed=5)
+        stack.start_agents(["0", "1", "2", "3", "4"])
+        watch = Watch(session)
+        second = watch.when_state(stack.run, "0", lambda m: m.step == 2)
+        sup = stack.start_supervisor(["symmetry-sim", "--seed", "5", "--steps", "400", "--no-quantize",
+                                      "--error-threshold", "1e-300", "--physics-timeout", "300",
+                                      "--timeout", "300", "--out", str(tmp_path / "rec")], stdout=subprocess.PIPE)
+        assert second.wait(60)
+        started = time.monotonic()
+        session.put(p.control_key(stack.run), p.Halt(run=stack.run, step=0, reason="forged").to_wire())
+        sup.communicate(timeout=120)
+        waited = time.monotonic() - started
+        log = stack.log("supervisor")
+    assert sup.returncode == 1 and waited < 60, (waited, log[-2000:])
+    assert "halted by a message this supervisor did not send" in log
+    saved = json.loads((tmp_path / "rec" / "summary.json").read_text())
+    assert saved["halted"] == "failed" and "did not send" in saved["halt_message"]

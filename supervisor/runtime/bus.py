@@ -54,14 +54,42 @@ class Presence:
         self.cond = threading.Condition()
         self.agents: set[str] = set()
         self.physics_up = False
+        self.foreign_halt: Optional[str] = None  # a halt this supervisor did not send (then nothing waits)
+        self.halting = False  # set just before this supervisor sends its own halt
         self._listeners: list[Callable[[str], None]] = []
+        self._halt_listeners: list[Callable[[], None]] = []
         live = session.liveliness()
         self._subs = [
             live.declare_subscriber(p.agents_pattern(run), zenoh.handlers.Callback(self._on_agent, indirect=False),
                                     history=True),
             live.declare_subscriber(p.physics_token(run), zenoh.handlers.Callback(self._on_physics, indirect=False),
                                     history=True),
+            session.declare_subscriber(p.control_key(run), zenoh.handlers.Callback(self._on_control, indirect=False)),
         ]
+
+    def on_foreign_halt(self, listener: Callable[[], None]) -> None:
+        self._halt_listeners.append(listener)
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        """A halt on the run's control key that this supervisor did not send: the physics
+        server and the agents stop on it, so waiting for them would only run out the clock."""
+        try:
+            msg = p.decode(sample.payload.to_bytes(), run=self.run)
+        except ProtocolError:
+            return
+        if not isinstance(msg, p.Halt) or self.halting:
+            return
+        log.error("the run was halted by a message this supervisor did not send: %s", msg.reason)
+        with self.cond:
+            self.foreign_halt = msg.reason
+            self.cond.notify_all()
+        for listener in self._halt_listeners:
+            listener()
+
+    def check_halted(self) -> None:
+        if self.foreign_halt is not None:
+            raise TrainingError(f"the run was halted by a message this supervisor did not send "
+                                f"({self.foreign_halt!r}): the physics server and the agents have stopped")
 
     def on_agent_up(self, listener: Callable[[str], None]) -> None:
         self._listeners.append(listener)
@@ -109,7 +137,11 @@ class Presence:
 
     def wait_physics(self, timeout: float) -> bool:
         with self.cond:
-            return self.cond.wait_for(lambda: self.physics_up, timeout=timeout)
+            up = self.cond.wait_for(lambda: self.physics_up or self.foreign_halt is not None, timeout=timeout)
+        if self.foreign_halt is not None:
+            raise RemotePhysicsError(f"the run was halted by a message this supervisor did not send "
+                                     f"({self.foreign_halt!r}): the physics server has stopped")
+        return up
 
     def close(self) -> None:
         for sub in self._subs:
@@ -145,6 +177,7 @@ class BusTransport:
         self._subs = [session.declare_subscriber(key, zenoh.handlers.Callback(self._on_reply, indirect=False))
                       for key in p.reply_patterns(run, edges)]
         presence.on_agent_up(self._on_agent_up)
+        presence.on_foreign_halt(self._on_foreign_halt)
         self.messages_in = 0
         self.messages_out = 0
 
@@ -168,6 +201,10 @@ class BusTransport:
                 _log_foreign(tally, foreign)
             if counted:
                 self.cond.notify_all()
+
+    def _on_foreign_halt(self) -> None:
+        with self.cond:
+            self.cond.notify_all()
 
     def _on_agent_up(self, edge: str) -> None:
         with self.cond:
@@ -209,10 +246,11 @@ class BusTransport:
 
         while True:
             with self.cond:
-                self.cond.wait_for(lambda: complete() or bool(self._wake),
+                self.cond.wait_for(lambda: complete() or bool(self._wake) or self.presence.foreign_halt is not None,
                                    timeout=max(0.0, min(deadline, next_retry) - time.monotonic()))
                 if complete():
                     return
+                self.presence.check_halted()
                 again, self._wake = set(self._wake), set()
                 missing = tally.missing
             now = time.monotonic()
@@ -505,7 +543,11 @@ def check_scene(session: zenoh.Session, run: str, scene, presence: Presence, tim
         return
 
 
-def publish_halt(session: zenoh.Session, run: str, step: int, reason: str) -> None:
-    """Tell the physics server and the agents that the run is over."""
+def publish_halt(session: zenoh.Session, run: str, step: int, reason: str,
+                 presence: Optional[Presence] = None) -> None:
+    """Tell the physics server and the agents that the run is over (``presence``: then
+    this supervisor's own halt is not taken for a foreign one)."""
+    if presence is not None:
+        presence.halting = True
     session.put(p.control_key(run), p.Halt(run=run, step=int(step), reason=reason[: p.MAX_TEXT_CHARS]).to_wire(),
                 congestion_control=zenoh.CongestionControl.BLOCK)
