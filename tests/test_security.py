@@ -269,7 +269,16 @@ class Witness:
 
 
 ROLES = sorted(MAY_PUT)
-SETTLE_S = 0.6
+SETTLE_S = 0.6  # for what must NOT arrive; what must arrive is waited for (``eventually``)
+
+
+def eventually(predicate, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
 
 
 def test_the_router_lets_through_exactly_the_puts_the_policy_allows(router, policy):
@@ -280,8 +289,14 @@ def test_the_router_lets_through_exactly_the_puts_the_policy_allows(router, poli
         for role, session in sessions.items():
             for name, key in PUT_KEYS.items():
                 session.put(key, f"{role}|{name}".encode())
-        time.sleep(2 * SETTLE_S)
-        seen = {payload.decode() for _, payload in witness.samples}
+        expected = {f"{role}|{name}" for role in ROLES for name in MAY_PUT[role]}
+
+        def seen_now() -> set:
+            with witness.lock:
+                return {payload.decode() for _, payload in witness.samples}
+        eventually(lambda: expected <= seen_now())
+        time.sleep(SETTLE_S)  # and nothing else comes
+        seen = seen_now()
         for role in ROLES:
             got = {s.split("|")[1] for s in seen if s.split("|")[0] == role}
             expect = {n for n, k in PUT_KEYS.items() if allowed(grants(policy, role), "put", INGRESS, k)}
@@ -301,9 +316,11 @@ def test_the_router_lets_through_exactly_the_tokens_the_policy_allows(router, po
             with open_as(router, role) as session:
                 del witness.tokens[:]
                 tokens = [session.liveliness().declare_token(k) for k in keys]
+                expect = {k for k in keys if allowed(grants(policy, role), "liveliness_token", INGRESS, k)}
+                eventually(lambda: expect <= {k for k, kind in list(witness.tokens) if kind == "up"})
                 time.sleep(SETTLE_S)
                 got = {k for k, kind in witness.tokens if kind == "up"}
-                assert got == {k for k in keys if allowed(grants(policy, role), "liveliness_token", INGRESS, k)}, role
+                assert got == expect, role
                 for token in tokens:
                     token.undeclare()
     finally:
@@ -362,6 +379,7 @@ def test_eavesdropping_on_another_edge_gets_nothing(router, policy):
         time.sleep(SETTLE_S)
         sessions["physics"].put(f"{R}/edge/0/free", b"s")
         sessions["physics"].put(f"{R}/edge/1/free", b"s")
+        eventually(lambda: len(heard.get("observer", ())) >= 2 and "agent-0" in heard and f"group-{GROUP}" in heard)
         time.sleep(SETTLE_S)
         assert sorted(heard["agent-0"]) == [f"{R}/edge/0/free"]
         assert sorted(heard[f"group-{GROUP}"]) == [f"{R}/edge/1/free"]

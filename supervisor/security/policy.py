@@ -14,8 +14,8 @@ the table):
 
 - ``supervisor``: puts ``R/control`` (halt) and ``R/edge/*/configure`` (and re-sends
   ``free``/``clamped`` to a silent edge: supervisor/runtime/bus.py does that); queries
-  ``R/physics/relax`` and ``R/physics/call``; subscribes to ``R/edge/*/reply`` and
-  ``R/group/*/reply``; its token ``R/alive/supervisor``; watches ``R/agents/*`` and
+  ``R/physics/relax`` and ``R/physics/call``; subscribes to ``R/edge/*/reply``,
+  ``R/group/*/reply`` and ``R/control`` (a halt it did not send); its token ``R/alive/supervisor``; watches ``R/agents/*`` and
   ``R/alive/physics``.
 - ``physics``: puts ``R/edge/*/free``/``clamped`` and ``R/group/*/batch``; serves
   ``R/physics/*`` (relax, call, roster, claim); queries ``R/edge/*/state``; subscribes to the
@@ -140,7 +140,7 @@ def supervisor_grants(run: str, resends: bool = True) -> list[Grant]:
     R = f"{ROOT}/{run}"
     sends = ["configure"] + (["free", "clamped"] if resends else [])
     put_keys = [f"{R}/control"] + [f"{R}/edge/*/{ch}" for ch in sends]
-    reply_keys = [f"{R}/edge/*/reply", f"{R}/group/*/reply"]
+    reply_keys = [f"{R}/edge/*/reply", f"{R}/group/*/reply", f"{R}/control"]  # control: a halt it did not send
     physics = [f"{R}/physics/relax", f"{R}/physics/call"]
     watched = [f"{R}/agents/*", f"{R}/alive/physics"]
     return [
