@@ -215,6 +215,15 @@ def test_policy_agrees_with_the_protocol_and_the_zenoh_config_defaults():
     assert allowed(group, "put", INGRESS, p.group_reply_key(RUN, GROUP))
 
 
+def test_the_policy_is_pure():
+    import subprocess
+    import sys
+    code = ("import sys, supervisor.security.policy, supervisor.security.files; "
+            "print(sorted({'zenoh', 'numpy'} & set(sys.modules)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
 def test_files_are_private(tmp_path, policy):
     from supervisor.security.files import write_set
     files = write_set(tmp_path / "sec", policy, ["tcp/127.0.0.1:7447"], ["tcp/127.0.0.1:7447"])

@@ -15,8 +15,8 @@ the table):
 - ``supervisor``: puts ``R/control`` (halt) and ``R/edge/*/configure`` (and re-sends
   ``free``/``clamped`` to a silent edge: supervisor/runtime/bus.py does that); queries
   ``R/physics/relax`` and ``R/physics/call``; subscribes to ``R/edge/*/reply``,
-  ``R/group/*/reply`` and ``R/control`` (a halt it did not send); its token ``R/alive/supervisor``; watches ``R/agents/*`` and
-  ``R/alive/physics``.
+  ``R/group/*/reply`` and ``R/control`` (a halt it did not send); its token
+  ``R/alive/supervisor``; watches ``R/agents/*`` and ``R/alive/physics``.
 - ``physics``: puts ``R/edge/*/free``/``clamped`` and ``R/group/*/batch``; serves
   ``R/physics/*`` (relax, call, roster, claim); queries ``R/edge/*/state``; subscribes to the
   replies and to ``R/control``; token ``R/alive/physics``; watches ``R/members/*/*`` and
