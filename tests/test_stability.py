@@ -234,5 +234,5 @@ def test_the_L_chart_of_a_large_network_shows_the_most_changed_edges(tmp_path):
     rows = [[0.0] * 500 for _ in range(3)]
     for k, e in enumerate((7, 123, 499)):
         rows[2][e] = 1.0 + k  # three edges move, the rest stay
-    assert _most_changed(rows, MAX_L_LINES)[:0] == [] and {7, 123, 499} <= set(_most_changed(rows, MAX_L_LINES))
+    assert {7, 123, 499} <= set(_most_changed(rows, MAX_L_LINES))
     assert len(_most_changed(rows, MAX_L_LINES)) == MAX_L_LINES and _most_changed(rows[:1], 600) == list(range(500))
