@@ -241,9 +241,10 @@ def save_memory(path: Path, memory: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
     arrays = {f"warm_{i}": memory["warm"][task] for i, task in enumerate(tasks)}
-    if last:  # the last delivery's wire bytes: its request, its answer, each message
+    if last:  # the last delivery's wire bytes: its request, its answer, its messages end to end
+        sizes = np.array([len(m) for _, m in last[2]], dtype=np.int64)
         arrays.update(last_request=np.frombuffer(last[0], np.uint8), last_answer=np.frombuffer(last[1], np.uint8),
-                      **{f"last_{i}": np.frombuffer(m, np.uint8) for i, (_, m) in enumerate(last[2])})
+                      last_messages=np.frombuffer(b"".join(m for _, m in last[2]), np.uint8), last_sizes=sizes)
     np.savez(tmp, meta=np.array(meta), **arrays)
     os.replace(tmp, path)
 
@@ -254,8 +255,10 @@ def load_memory(path: Path) -> dict:
         warm = {task: data[f"warm_{i}"] for i, task in enumerate(meta["tasks"])}
         last = None
         if meta.get("deliveries") is not None:
+            blob, ends = data["last_messages"].tobytes(), np.cumsum(data["last_sizes"]).tolist()
+            starts = [0] + ends[:-1]
             last = [data["last_request"].tobytes(), data["last_answer"].tobytes(),
-                    [[key, data[f"last_{i}"].tobytes()] for i, key in enumerate(meta["deliveries"])]]
+                    [[key, blob[a:b]] for key, a, b in zip(meta["deliveries"], starts, ends)]]
     return {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm,
             "last": last}
 
