@@ -57,3 +57,66 @@ def test_resume_refuses_other_options_and_a_finished_run(tmp_path, capsys):
     proc = subprocess.run(["python", "-m", "supervisor", "motion-divider", "--steps", "3", "--run", "r",
                            "--out", str(out), "--resume"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--resume: the recorded run had other options: --steps 2 (given 3)" in proc.stderr
+
+
+def _kill_run(run_id: str) -> None:
+    """A crash of the whole host as far as this run goes: every process of the run, SIGKILL."""
+    import os
+    import signal
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmdline = open(f"/proc/{pid}/cmdline", "rb").read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if run_id in cmdline:
+            try:
+                os.kill(int(pid), signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def test_clnet_train_resume_goes_on_after_the_whole_run_was_killed(tmp_path):
+    """`clnet train ... --transport zenoh --out DIR`, every process of it SIGKILLed mid-run,
+    then `clnet train --resume DIR`: the record goes on and ends at the reference L."""
+    import re
+    import sys
+    out = tmp_path / "record"
+    argv = [sys.executable, "-m", "supervisor.cli", "train", *OPTS, "--transport", "zenoh", "--out", str(out)]
+    first = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    run_id = None
+    try:
+        deadline = time.monotonic() + 120
+        while len(rows(out / "steps.jsonl")) < 3:
+            assert time.monotonic() < deadline and first.poll() is None
+            time.sleep(0.05)
+        run_id = json.loads((out / "run.json").read_text())["run"]
+        assert re.fullmatch(r"train-\d+-\d+", run_id)
+        _kill_run(run_id)
+        first.kill()
+        first.wait(30)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    kept = len(read_steps(out))
+    again = subprocess.run([sys.executable, "-m", "supervisor.cli", "train", "--resume", str(out), "--json"],
+                           capture_output=True, text=True, timeout=300)
+    if run_id:
+        _kill_run(run_id)  # nothing of the first launch may outlive the test (its processes were killed)
+    assert again.returncode == 0, again.stderr[-3000:]
+    summary = json.loads(again.stdout.strip().splitlines()[-1])
+    steps = [r["step"] for r in read_steps(out)]
+    assert steps == list(range(1, len(steps) + 1)) and len(steps) == summary["steps"] > kept
+    reference = inproc_summary("random", size=300, seed=1, steps=25, no_alignment=True)
+    np.testing.assert_array_equal(summary["L_final"], reference["L_final"])
+
+
+def test_an_in_process_record_cannot_be_resumed(tmp_path, capsys):
+    from supervisor.cli import main
+    out = tmp_path / "inproc"
+    assert main(["train", "motion-divider", "--steps", "3", "--out", str(out)]) == 0
+    (out / "summary.json").unlink()  # as if it had been killed
+    assert main(["train", "--resume", str(out)]) == 2
+    assert "ran in process" in capsys.readouterr().err

@@ -66,7 +66,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser(command)
     try:
         args = parser.parse_args(argv)
-        if hasattr(args, "scene_option"):  # SCENE or --scene SCENE (options.add_scene_argument)
+        if hasattr(args, "scene_option") and not getattr(args, "resume", None):  # SCENE or --scene SCENE
             from supervisor.cli.options import resolve_scene
             resolve_scene(_subparser(parser, command), args)
     except SystemExit as exc:  # a bad argument (2) or --help (0): the parser has said why

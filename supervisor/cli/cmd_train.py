@@ -16,6 +16,7 @@ diverged, 130 when interrupted.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -35,6 +36,9 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a scene (coupled learning)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_train_arguments(p)
+    p.add_argument("--resume", metavar="DIR",
+                   help="go on with the bus run recorded in DIR whose supervisor or host stopped mid-run "
+                        "(its options are the record's)")
     p.add_argument("--transport", choices=options.TRANSPORTS, default="inproc",
                    help="inproc: one process (the reference path); zenoh: every component a process")
     p.set_defaults(run=run)
@@ -91,7 +95,32 @@ def actuator_choice(args: argparse.Namespace):
     return actuator_from_args(args)
 
 
+def resume(args: argparse.Namespace) -> int:
+    """`clnet train --resume DIR`: the recorded bus run again, with its run id and options,
+    its agents and physics server started on their state (DIR/state), the supervisor going
+    on from the record."""
+    from supervisor.runtime.record import RUN_FILE, RecordError, check_out_dir
+    path = Path(args.resume)
+    try:
+        check_out_dir(path, resume=True)
+        start = json.loads((path / RUN_FILE).read_text(encoding="utf-8"))
+    except (RecordError, OSError, ValueError) as exc:
+        print(f"clnet train: {exc}", file=sys.stderr)
+        return 2
+    if not start.get("run"):
+        print(f"clnet train: the run recorded in {path} ran in process: its agents lived in that process, so it "
+              "cannot be resumed (a bus run can: --transport zenoh)", file=sys.stderr)
+        return 2
+    for name, value in start["options"].items():
+        setattr(args, name, value)
+    args.out, args.run_id, args.force, args.transport = str(path), start["run"], False, "zenoh"
+    from supervisor.runtime import launcher
+    return int(launcher.run_training(args) or 0)
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.resume:
+        return resume(args)
     from edge_agent.errors import ActuatorError
     try:
         actuator = actuator_choice(args)
@@ -158,7 +187,8 @@ def record_start(record: Optional[RunRecord], args: argparse.Namespace) -> Optio
         return None
 
     def on_start(out) -> None:
-        record.write_run({"options": run_options(args), "L_initial": out.L_initial,
+        bus_run = args.run if isinstance(getattr(args, "run", None), str) else None  # the bus run's id
+        record.write_run({"options": run_options(args), "run": bus_run, "L_initial": out.L_initial,
                           "initial": {"errors": out.initial.errors, "costs": out.initial.costs},
                           "accuracy": out.accuracy, "request_token": out.request_token})
     return on_start

@@ -289,7 +289,7 @@ def train_argv(args: argparse.Namespace) -> list[str]:
         value = getattr(args, name, None)
         if value is not None:
             argv += [f"--{name.replace('_', '-')}", str(value)]
-    for flag in ("no_quantize", "trials", "no_alignment", "json", "force", "quiet"):
+    for flag in ("no_quantize", "trials", "no_alignment", "json", "force", "quiet", "resume"):
         if getattr(args, flag, False):
             argv.append(f"--{flag.replace('_', '-')}")
     return argv
@@ -317,9 +317,11 @@ def run_training(args: argparse.Namespace) -> int:
     this process reading the scene for its tunable edges; the agents (light: no numpy)
     follow. A scene that cannot be read stops everything and exits 2.
     """
-    run = f"train-{os.getpid()}-{int(time.time()) % 100000}"
+    run = getattr(args, "run_id", None) or f"train-{os.getpid()}-{int(time.time()) % 100000}"
     work_dir = getattr(args, "work_dir", None)
     stack = Stack(run, work_dir)
+    if getattr(args, "out", None):  # the agents' and the physics server's state beside the record: a resume finds it
+        stack.state_dir = Path(args.out) / "state"
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     started = time.perf_counter()
     code = 1
