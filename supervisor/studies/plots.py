@@ -184,7 +184,8 @@ def _nonlinear(plt, report):
 
 
 def _buckle(plt, report):
-    run = report["nonlinear_buckle"][0]
+    runs = report["nonlinear_buckle"]
+    run = next((r for r in runs if r["halted"] == "diverged"), runs[0])  # the failure is what it shows
     fig, ax = plt.subplots(figsize=(6, 4))
     edges = run.get("halt_edges") or []
     index = run.get("L7_index", 6)
@@ -193,6 +194,8 @@ def _buckle(plt, report):
         if pts:
             ax.plot(*zip(*pts), marker + "-", label=f"L7 update, {task}")
     ax.axhline(0, color="gray", lw=0.5)
-    ax.set(xlabel="step", ylabel="dL of L7 (cm)", title=f"L7 starts too long: {run['halted']} {edges}")
+    named = f" (edge {', '.join(map(str, edges))})" if edges else ""
+    seed = f", seed {run['seed']}" if run.get("seed") is not None else ""
+    ax.set(xlabel="step", ylabel="dL of L7 (cm)", title=f"L7 starts too long{seed}: {run['halted']}{named}")
     ax.legend(fontsize="small")
     return fig

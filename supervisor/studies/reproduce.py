@@ -201,7 +201,8 @@ def _lab(seed: int, r: RunResult) -> dict:
 def _nl(r: RunResult) -> dict:
     from physics_server.scenes import load_scene as _load
     l7 = _load("nonlinear-39", seed=r.config.seed).edge_names.get("L7")
-    return {"steps": len(r.steps), "halted": r.halted, "message": r.halt.message if r.halt else r.failure,
+    return {"seed": r.config.seed, "steps": len(r.steps), "halted": r.halted,
+            "message": r.halt.message if r.halt else r.failure,
             "halt_edges": list(r.halt.edges) if r.halt else [],
             "L7_index": r.tunable.index(l7) if l7 in r.tunable else None,
             "error_initial": r.initial.errors, "error_final": r.final.errors,
