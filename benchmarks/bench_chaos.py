@@ -271,7 +271,9 @@ class Progress:
 
 class ChaosRun:
     def __init__(self, index: int, scene: str, seed: int, steps: int, rng: random.Random, work: Path,
-                 ns: Optional[Namespace], kinds: tuple[str, ...]):
+                 ns: Optional[Namespace], kinds: tuple[str, ...], log_level: str = "WARNING",
+                 deadline_s: float = RUN_DEADLINE_S):
+        self.log_level, self.deadline_s = log_level, deadline_s
         self.index, self.scene, self.seed, self.steps, self.rng = index, scene, seed, steps, rng
         self.work, self.ns = work, ns
         self.kinds = kinds
@@ -382,7 +384,7 @@ class ChaosRun:
         res.faults = plan(self.rng, self.index, res.steps_expected, self.kinds)
         t0 = time.monotonic()
         dup = None
-        with Stack(self.run, self.work / "stack") as st:
+        with Stack(self.run, self.work / "stack", log_level=self.log_level) as st:
             self.stack = st
             try:
                 st.start_router(config=str(self.router_config()))
@@ -392,7 +394,7 @@ class ChaosRun:
                 with zenoh.open(zenoh_config(connect=[st.endpoint])) as session:
                     dup = Duplicator(session, self.run, random.Random(self.rng.random()))
                     self.start_supervisor()
-                    deadline = t0 + RUN_DEADLINE_S
+                    deadline = t0 + self.deadline_s
                     progress = Progress(session, self.run)
                     for fault in res.faults:
                         landed = progress.wait(fault.at_step, fault.phase,
@@ -405,7 +407,7 @@ class ChaosRun:
                     try:
                         res.returncode = sup.wait(max(1.0, deadline - time.monotonic()))
                     except subprocess.TimeoutExpired:
-                        res.error = f"no end within {RUN_DEADLINE_S:.0f} s"
+                        res.error = f"no end within {self.deadline_s:.0f} s"
                     dup.close()
                     progress.close()
                     res.duplicates = {"heard": dup.heard, **dup.put}
@@ -482,6 +484,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="also print every run's result as one JSON line")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, records)")
+    ap.add_argument("--only", type=int, action="append", default=None,
+                    help="run only run N of the seeded series (repeatable): to look at one again")
+    ap.add_argument("--log-level", default="WARNING", help="the components' log level (INFO to look closer)")
+    ap.add_argument("--run-deadline", type=float, default=RUN_DEADLINE_S, help="seconds one run may take")
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
     ns, why = None, ""
@@ -505,7 +511,11 @@ def main(argv=None) -> int:
         for i in range(args.runs):
             scene, steps = SCENES[i % len(SCENES)]
             seed = rng.randrange(1, 100)
-            run = ChaosRun(i, scene, seed, steps, random.Random(rng.random()), root / f"run{i}", ns, kinds)
+            run_rng = random.Random(rng.random())
+            if args.only and i not in args.only:
+                continue
+            run = ChaosRun(i, scene, seed, steps, run_rng, root / f"run{i}", ns, kinds,
+                           log_level=args.log_level, deadline_s=args.run_deadline)
             res = run.execute()
             results.append(res)
             faults = ", ".join(f"{f.kind}@{f.at_step}{f.phase[0]}{'' if f.injected else '(not injected)'}" for f in res.faults)
