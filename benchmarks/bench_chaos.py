@@ -455,7 +455,7 @@ def table(results: list[RunResult]) -> str:
     return "\n".join(lines)
 
 
-def totals(results: list[RunResult]) -> str:
+def totals(results: list[RunResult], skipped: str = "") -> str:
     kinds = list(KINDS) + ["duplicate"]
     injected = {k: 0 for k in kinds}
     survived = {k: 0 for k in kinds}
@@ -469,7 +469,8 @@ def totals(results: list[RunResult]) -> str:
         survived["duplicate"] += n if r.ok else 0
     finite = [r.max_dL for r in results if np.isfinite(r.max_dL)]
     lines = ["| fault | injected | survived |", "| --- | --- | --- |"]
-    lines += [f"| {k} | {injected[k]} | {survived[k]} |" for k in kinds]
+    lines += [f"| {k} | {injected[k]} | {survived[k]}"
+              + (f" (skipped: {skipped})" if k == "partition" and skipped else "") + " |" for k in kinds]
     lines.append("")
     lines.append(f"runs completed and equal to the reference: {sum(r.ok for r in results)}/{len(results)}; "
                  f"max abs(L_final - L_reference) over all runs: {max(finite) if finite else float('nan'):.1e}; "
@@ -546,7 +547,7 @@ def main(argv=None) -> int:
     print()
     print(table(results))
     print()
-    print(totals(results))
+    print(totals(results, "" if ns is not None or not results else (why or "no namespace")))
     print(f"\ntotal wall time {time.monotonic() - started:.1f} s")
     return 0 if results and all(r.ok for r in results) else 1
 
