@@ -235,16 +235,11 @@ def memory_file(state_dir: Path, run: str) -> Path:
 def save_memory(path: Path, memory: dict) -> None:
     """The service's memory, written to a temporary file and renamed over the old one."""
     tasks = list(memory["warm"])
-    last = memory.get("last")
     meta = json.dumps({"run": memory["run"], "fingerprint": memory["fingerprint"], "tasks": tasks,
-                       "sensor": memory["sensor"], "deliveries": [key for key, _ in last[2]] if last else None})
+                       "sensor": memory["sensor"]})
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
     arrays = {f"warm_{i}": memory["warm"][task] for i, task in enumerate(tasks)}
-    if last:  # the last delivery's wire bytes: its request, its answer, its messages end to end
-        sizes = np.array([len(m) for _, m in last[2]], dtype=np.int64)
-        arrays.update(last_request=np.frombuffer(last[0], np.uint8), last_answer=np.frombuffer(last[1], np.uint8),
-                      last_messages=np.frombuffer(b"".join(m for _, m in last[2]), np.uint8), last_sizes=sizes)
     np.savez(tmp, meta=np.array(meta), **arrays)
     os.replace(tmp, path)
 
@@ -253,14 +248,7 @@ def load_memory(path: Path) -> dict:
     with np.load(path, allow_pickle=False) as data:
         meta = json.loads(str(data["meta"]))
         warm = {task: data[f"warm_{i}"] for i, task in enumerate(meta["tasks"])}
-        last = None
-        if meta.get("deliveries") is not None:
-            blob, ends = data["last_messages"].tobytes(), np.cumsum(data["last_sizes"]).tolist()
-            starts = [0] + ends[:-1]
-            last = [data["last_request"].tobytes(), data["last_answer"].tobytes(),
-                    [[key, blob[a:b]] for key, a, b in zip(meta["deliveries"], starts, ends)]]
-    return {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm,
-            "last": last}
+    return {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm}
 
 
 def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: float = DEFAULT_GRACE_S,

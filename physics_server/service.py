@@ -190,11 +190,7 @@ class PhysicsService:
         if not self._memory_moved or self.physics is None:
             return None
         self._memory_moved = False
-        last = None
-        if self._last is not None:  # the last delivery, so a repeat of it is answered the same way
-            req, reply = self._last
-            last = [req.to_wire(), reply.answer.to_wire(), [[key, m.to_wire()] for key, m in reply.deliveries]]
-        return dict(self.physics.memory(), run=self.run, fingerprint=self.fingerprint, last=last)
+        return dict(self.physics.memory(), run=self.run, fingerprint=self.fingerprint)
 
     def restore(self, memory: dict) -> bool:
         """An earlier process's ``take_memory()``, applied at the next setup; False (and
@@ -205,14 +201,6 @@ class PhysicsService:
             return False
         self._restored = memory
         return True
-
-    def _restore_last(self, last: Optional[list]) -> None:
-        if not last:
-            return
-        req, answer, deliveries = last
-        self._last = (p.decode(req, run=self.run, max_bytes=p.MAX_BULK_BYTES),
-                      Reply(p.decode(answer, run=self.run, max_bytes=p.MAX_BULK_BYTES),
-                            tuple((key, p.decode(m, run=self.run, max_bytes=p.MAX_BULK_BYTES)) for key, m in deliveries)))
 
     # --- requests --------------------------------------------------------------------------
     def handle(self, request: p.Message) -> Outcome:
@@ -254,8 +242,7 @@ class PhysicsService:
         reply = Reply(self._relax_done(req, task, state), self._deliveries(req, state) if opts.get("deliver") else ())
         if opts.get("deliver"):
             self._last = (req, reply)
-            self._memory_moved = True
-        elif req.phase == "free" and opts.get("remember", True):
+        if req.phase == "free" and opts.get("remember", True):
             self._memory_moved = True
         return reply
 
@@ -355,7 +342,6 @@ class PhysicsService:
             self._last = None
         if self._restored is not None:  # a restarted process goes on where the last one was
             self.physics.restore_memory(self._restored)
-            self._restore_last(self._restored.get("last"))
             log.info("restored the warm starts of %d task(s) from the last process", len(self._restored["warm"]))
             self._restored = None
         net = self.physics.net

@@ -126,6 +126,8 @@ def run_supervisor(args: argparse.Namespace) -> int:
                        bus={"physics_calls": physics.calls, "messages_out": transport.messages_out,
                             "messages_in": transport.messages_in,
                             "step_s": [b - a for a, b in zip(stamps, stamps[1:])]})
+        if record is not None:  # before the halt: killed after it, the record is whole (nothing to resume)
+            record.write_summary(summary)
         bus.publish_halt(session, args.run, sum(len(r.steps) for r in results),
                          summary.get("halt_message") or summary["halted"], presence)
         transport.close()
@@ -134,7 +136,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
         token.undeclare()
     if record is not None:
         record.close()
-    return cmd_train.finish(summary, scene, record, args.json)
+    return cmd_train.finish(summary, scene, record, args.json, summary_written=True)
 
 
 @dataclass(frozen=True)

@@ -216,18 +216,23 @@ def test_a_restarted_service_goes_on_from_the_memory_to_the_bit(tmp_path):
     assert not other.restore(saved)  # another scene's memory is refused
 
 
-def test_a_restarted_service_answers_a_repeat_of_the_last_delivery_the_same_way(tmp_path):
-    """Killed after sending the clamped lengths to some agents: the supervisor's repeat gets
-    the identical answer and lengths (agents that had them answer from their caches)."""
+def test_a_server_restarted_between_the_phases_sends_the_agents_the_same_lengths(tmp_path):
+    """Killed after sending the free lengths: the restarted server has none of its states, so
+    the clamped request is refused unknown_state; the supervisor relaxes the free state again
+    (the same request) and goes on. From the kept warm start the lengths are the very same,
+    so agents that had them answer from their caches (chaos benchmark, run 17)."""
     from physics_server.server import load_memory, save_memory
     svc, sc = ready()
     task = sc.tasks()[0].name
     free = svc.handle(relax(task))
-    clamped_req = relax(task, phase="clamped", free=free.answer.data["state"])
-    sent = svc.handle(clamped_req)
     save_memory(tmp_path / "physics.npz", svc.take_memory())
+    clamped = svc.handle(relax(task, phase="clamped", free=free.answer.data["state"]))
     restarted = PhysicsService(RUN, sc)
     restarted.restore(load_memory(tmp_path / "physics.npz"))
     restarted.handle(setup_call(sc))
     again = restarted.handle(relax(task, phase="clamped", free=free.answer.data["state"]))
-    assert again.answer == sent.answer and again.deliveries == sent.deliveries
+    assert again.answer.code == ErrorCode.UNKNOWN_STATE
+    free2 = restarted.handle(relax(task))
+    assert free2.deliveries == free.deliveries
+    clamped2 = restarted.handle(relax(task, phase="clamped", free=free2.answer.data["state"]))
+    assert clamped2.deliveries == clamped.deliveries

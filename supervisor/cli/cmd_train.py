@@ -194,11 +194,12 @@ def record_start(record: Optional[RunRecord], args: argparse.Namespace) -> Optio
     return on_start
 
 
-def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool) -> int:
+def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool, summary_written: bool = False) -> int:
     """Summary and charts into the record, the report, the exit status (shared with the bus
     supervisor, so both ends of a run look alike)."""
     if record is not None:
-        record.write_summary(summary)
+        if not summary_written:
+            record.write_summary(summary)
         _charts(record, scene, summary)
     _print(summary, as_json, scene, record)
     return exit_status(summary["halted"])

@@ -54,6 +54,7 @@ class Presence:
         self.cond = threading.Condition()
         self.agents: set[str] = set()
         self.physics_up = False
+        self.physics_epoch = 0  # how many times the physics server's token went away
         self.foreign_halt: Optional[str] = None  # a halt this supervisor did not send (then nothing waits)
         self.halting = False  # set just before this supervisor sends its own halt
         self._listeners: list[Callable[[str], None]] = []
@@ -111,6 +112,8 @@ class Presence:
     def _on_physics(self, sample: zenoh.Sample) -> None:
         with self.cond:
             self.physics_up = sample.kind == zenoh.SampleKind.PUT
+            if not self.physics_up:
+                self.physics_epoch += 1  # a query pending on the server that went will never be answered
             self.cond.notify_all()
         log.info("physics server %s", "up" if self.physics_up else "gone")
 
@@ -346,13 +349,32 @@ class RemotePhysics:
         deadline = time.monotonic() + self.timeout_s
         while True:
             self.calls += 1
-            for reply in querier.get(payload=payload):
-                if reply.ok is not None:
-                    return p.decode(reply.ok.payload.to_bytes(), run=self.run, max_bytes=p.MAX_BULK_BYTES)
+            answer = self._ask(querier, payload)
+            if answer is not None:
+                return p.decode(answer, run=self.run, max_bytes=p.MAX_BULK_BYTES)
             left = deadline - time.monotonic()
             if left <= 0 or not self.presence.wait_physics(left):
                 raise RemotePhysicsError(f"{what}: no answer from the physics server within {self.timeout_s:g} s")
             log.warning("%s: no answer from the physics server; asking again", what)
+
+    def _ask(self, querier: zenoh.Querier, payload: bytes) -> Optional[bytes]:
+        """One query's first answer; None when it ended without one, or when the physics
+        server went away while it was pending (its successor never answers a dead one's
+        queries: the query is cancelled rather than left to run out the clock)."""
+        done, got = threading.Event(), []
+
+        def on_reply(reply) -> None:
+            if reply.ok is not None and not got:
+                got.append(reply.ok.payload.to_bytes())
+                done.set()
+        epoch = self.presence.physics_epoch
+        cancel = zenoh.CancellationToken()
+        querier.get(zenoh.handlers.Callback(on_reply, done.set), payload=payload, cancellation_token=cancel)
+        while not done.wait(0.25):
+            if self.presence.physics_epoch != epoch or self.presence.foreign_halt is not None:
+                cancel.cancel()
+                break
+        return got[0] if got else None
 
     def _call(self, op: str, args: dict, step: Optional[int] = None) -> dict:
         step = self.step if step is None else step
