@@ -120,3 +120,35 @@ def test_an_in_process_record_cannot_be_resumed(tmp_path, capsys):
     (out / "summary.json").unlink()  # as if it had been killed
     assert main(["train", "--resume", str(out)]) == 2
     assert "ran in process" in capsys.readouterr().err
+
+
+def test_a_supervisor_killed_as_it_halts_leaves_a_whole_record(clnet_router, tmp_path):
+    """The summary is written before the halt goes out: killed the moment the others hear the
+    halt, the supervisor leaves a finished record (nothing left to resume), found by the
+    chaos benchmark's probe."""
+    import os
+    import signal
+    import threading
+
+    import zenoh
+
+    from edge_agent import protocol as p
+    from edge_agent.zenoh_config import zenoh_config
+    out = tmp_path / "record"
+    with Stack("halting", tmp_path) as stack, zenoh.open(zenoh_config(connect=[clnet_router])) as session:
+        stack.endpoint = clnet_router
+        stack.start_physics("symmetry-sim", seed=3)
+        stack.start_agents(["0", "1", "2", "3", "4"])
+        heard = threading.Event()
+        sup = stack.start_supervisor(["symmetry-sim", "--seed", "3", "--steps", "8", "--out", str(out)],
+                                     stdout=subprocess.PIPE)
+
+        def on_halt(sample):
+            if not heard.is_set():
+                heard.set()
+                os.killpg(sup.pid, signal.SIGKILL)  # the moment the halt is out
+        session.declare_subscriber(p.control_key(stack.run), on_halt)
+        assert heard.wait(120)
+        sup.wait(30)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["halted"] == "step-limit" and summary["steps"] == 8 == len(read_steps(out))
