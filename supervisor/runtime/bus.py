@@ -361,6 +361,8 @@ class RemotePhysics:
         """One query's first answer; None when it ended without one, or when the physics
         server went away while it was pending (its successor never answers a dead one's
         queries: the query is cancelled rather than left to run out the clock)."""
+        if self.presence is None:  # no bus (a loopback to a service in this process): answers come at once
+            return next((r.ok.payload.to_bytes() for r in querier.get(payload=payload) if r.ok is not None), None)
         done, got = threading.Event(), []
 
         def on_reply(reply) -> None:
