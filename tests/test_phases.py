@@ -197,3 +197,34 @@ def test_protocol_string_ids_work_as_edges():
     m.ack_free(1, "0")
     m.begin_clamped()
     assert m.pending == ("0", "4")
+
+
+def test_the_bulk_barrier_calls_equal_the_per_edge_ones():
+    """A bank answers for every edge in one call: the machine takes it in one call, with the
+    same outcome as edge by edge, and the same refusals of a wrong step or a NaN."""
+    def through(bulk: bool) -> dict:
+        m = PhaseMachine([0, 1, 2], TaskSchedule(("t",)))
+        plan = m.begin_step()
+        if bulk:
+            m.ack_free_all(plan.step)
+        else:
+            for e in (0, 1, 2):
+                m.ack_free(plan.step, e)
+        m.begin_clamped()
+        if bulk:
+            m.record_updates(plan.step, [1.0, 2.0, 3.0])
+        else:
+            for e, L in zip((0, 1, 2), (1.0, 2.0, 3.0)):
+                m.record_update(plan.step, e, L)
+        return m.begin_update()
+    assert through(True) == through(False) == {0: 1.0, 1: 2.0, 2: 3.0}
+    m = PhaseMachine([0, 1], TaskSchedule(("t",)))
+    plan = m.begin_step()
+    with pytest.raises(PhaseError, match="stale"):
+        m.ack_free_all(plan.step - 1)
+    m.ack_free_all(plan.step)
+    m.begin_clamped()
+    with pytest.raises(PhaseError, match="non-finite"):
+        m.record_updates(plan.step, [1.0, float("nan")])
+    with pytest.raises(PhaseError, match="1 lengths for 2 edges"):
+        m.record_updates(plan.step, [1.0])

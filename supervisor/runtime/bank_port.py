@@ -10,8 +10,8 @@ Trainer uses instead of building and validating 4 messages per edge per step:
 
 Each raises the ``RefusedError`` that ``protocol.expect`` raises for the first refusal in
 edge order (the Trainer's ``_exchange`` wraps it in a ``TrainingError``), so a failing run
-reads the same as on the per-edge path. ``ack_free`` / ``record_update`` feed the phase
-machine its per-edge barrier events (it has no bulk call yet).
+reads the same as on the per-edge path. The phase machine takes a bank's barrier
+events in one call too (``ack_free_all``, ``record_updates``).
 """
 from __future__ import annotations
 
@@ -24,7 +24,6 @@ from edge_agent.bank import AgentBank, ClampedResult, Refusals
 from edge_agent.protocol import Actuated, Message, expect
 
 from supervisor.errors import TrainingError
-from supervisor.runtime.phases import PhaseMachine
 
 # Below this many tunable edges one EdgeAgent per edge costs little and stays the reference.
 BANK_MIN_EDGES = 1000
@@ -95,14 +94,3 @@ class BankTransport:
         if refusals:
             i, refusal = next(iter(refusals.items()))
             expect(self.bank.refused(i, about, step, refusal, request_id), Message)  # raises RefusedError
-
-
-# --- the phase machine's barrier, fed edge by edge ---------------------------------------
-def ack_free(machine: PhaseMachine, step: int, ids: Sequence[str]) -> None:
-    for i in ids:
-        machine.ack_free(step, i)
-
-
-def record_update(machine: PhaseMachine, step: int, ids: Sequence[str], L: np.ndarray) -> None:
-    for i, x in zip(ids, L.tolist()):
-        machine.record_update(step, i, x)

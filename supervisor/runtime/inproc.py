@@ -37,8 +37,6 @@ from physics_server.errors import PhysicsError
 from physics_server.measure import Physics
 
 from supervisor.runtime.bank_port import BankTransport, use_bank
-from supervisor.runtime.bank_port import ack_free as bank_ack_free
-from supervisor.runtime.bank_port import record_update as bank_record_update
 from supervisor.runtime.halting import HaltDecision, Halting, HaltingRules
 from supervisor.runtime.interrupts import interrupts_deferred
 from supervisor.runtime.phases import PhaseError, PhaseMachine, TaskSchedule
@@ -328,7 +326,7 @@ class Trainer:
         m, rid = self.machine, self._request_id(step, "free")
         if isinstance(self.transport, BankTransport):
             self._agents(self.transport.free_all, step, task, s, rid)
-            bank_ack_free(m, step, self.ids)
+            m.ack_free_all(step)
             return
         sent = dict(zip(self.ids, s.tolist()))  # Python floats, as the wire carries them
         msgs = self._agents(length_messages, self.config.run, step, task, "free", sent, rid)
@@ -343,7 +341,7 @@ class Trainer:
         m, rid = self.machine, self._request_id(step, "clamped")
         if isinstance(self.transport, BankTransport):
             update = self._agents(self.transport.clamped_all, step, task, s, rid)
-            bank_record_update(m, step, self.ids, update.L)
+            m.record_updates(step, update.L.tolist())
             return update.dL_requested, update.dL_done, update.saturated
         msgs = self._agents(length_messages, self.config.run, step, task, "clamped",
                             dict(zip(self.ids, s.tolist())), rid)

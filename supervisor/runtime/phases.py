@@ -133,6 +133,12 @@ class PhaseMachine:
         self._acked.add(edge)
         return True
 
+    def ack_free_all(self, step: int) -> None:
+        """Every roster edge acknowledged its free length at once (an agent bank's one call)."""
+        self._expect(Phase.FREE, "ack_free_all")
+        self._check_step(step, "free acknowledgements")
+        self._acked = set(self._roster)
+
     def begin_clamped(self) -> None:
         """FREE -> CLAMPED, once every agent has acknowledged its free length."""
         self._expect(Phase.FREE, "begin_clamped")
@@ -155,6 +161,20 @@ class PhaseMachine:
             return False
         self._reached[edge] = L
         return True
+
+    def record_updates(self, step: int, L: Sequence[float]) -> None:
+        """Every roster edge reports the length it reached, ``L`` in roster order, at once."""
+        self._expect(Phase.CLAMPED, "record_updates")
+        self._check_step(step, "updates")
+        L = [float(x) for x in L]
+        if len(L) != len(self._order):
+            raise PhaseError(f"updates at step {step}: {len(L)} lengths for {len(self._order)} edges")
+        bad = next((e for e, x in zip(self._order, L) if not math.isfinite(x)), None)
+        if bad is not None:
+            raise PhaseError(f"update from edge {bad} at step {step}: non-finite length")
+        if self._reached:
+            raise PhaseError(f"updates at step {step}: some edges had reported already")
+        self._reached = dict(zip(self._order, L))
 
     def begin_update(self) -> dict[Hashable, float]:
         """CLAMPED -> UPDATE, once every agent has reported; returns edge -> L reached."""
@@ -188,6 +208,11 @@ class PhaseMachine:
             extra = f" ({self.halt_reason})" if self.phase is Phase.HALTED else ""
             raise PhaseError(f"{event} needs phase {phase.value}, but the machine is in "
                              f"{self.phase.value}{extra} at step {self.step}")
+
+    def _check_step(self, step: int, what: str) -> None:
+        if int(step) != self.step:
+            raise PhaseError(f"{what} for step {step}, but the current step is "
+                             f"{self.step} ({'stale' if step < self.step else 'from the future'})")
 
     def _check(self, step: int, edge: Hashable, what: str) -> Hashable:
         if int(step) != self.step:
