@@ -48,6 +48,28 @@ class Actuator(Protocol):
         """Primitive-valued dict from which the actuator can be restored (state file)."""
 
 
+class DeviceBase:
+    """The read-only part of the Actuator interface for a device that keeps ``_position``
+    (where it last was), ``_min``/``_max`` (its range) and ``_quantum`` (one step)."""
+
+    _position: float
+    _min: float
+    _max: float
+    _quantum: float
+
+    @property
+    def position(self) -> float:
+        return self._position
+
+    @property
+    def range(self) -> tuple[float, float]:
+        return (self._min, self._max)
+
+    @property
+    def quantum(self) -> float:
+        return self._quantum
+
+
 # (L, L_min, L_max, quantum) -> actuator placed at (or as near as it can to) L
 ActuatorFactory = Callable[[float, float, float, float], Actuator]
 

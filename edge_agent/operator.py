@@ -36,6 +36,7 @@ import sys
 import threading
 from typing import Any, Callable, Iterable, Mapping, Optional, Union
 
+from edge_agent.actuators import DeviceBase
 from edge_agent.errors import ActuatorError
 
 KIND = "operator"
@@ -55,7 +56,7 @@ class OperatorStopped(ActuatorError):
     """The person said they did not turn it (``stop``, or the end of input)."""
 
 
-class OperatorActuator:
+class OperatorActuator(DeviceBase):
     """A turnbuckle a person turns, told by ``ask(prompt) -> answer`` (see the module docstring)."""
 
     def __init__(self, edge: str, L: float, L_min: float, L_max: float, quantum: float = 0.0, *,
@@ -89,19 +90,7 @@ class OperatorActuator:
     def _u(self) -> str:
         return f" {self._unit}" if self._unit else ""
 
-    # --- the Actuator interface ------------------------------------------------------------
-    @property
-    def position(self) -> float:
-        return self._position
-
-    @property
-    def range(self) -> tuple[float, float]:
-        return (self._min, self._max)
-
-    @property
-    def quantum(self) -> float:
-        return self._quantum
-
+    # --- the Actuator interface (position, range, quantum: DeviceBase) ------------------------
     def instruction(self, target: float) -> tuple[Optional[str], float]:
         """The prompt for a move to ``target`` (None: nothing to turn) and the L expected."""
         pos, u = self._position, self._u()

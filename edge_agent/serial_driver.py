@@ -34,6 +34,7 @@ import threading
 import time
 from typing import Any, Mapping, Optional
 
+from edge_agent.actuators import DeviceBase
 from edge_agent.errors import ActuatorError
 
 KIND = "serial"
@@ -124,7 +125,7 @@ def _number(text: str, edge: str, what: str) -> float:
     return value
 
 
-class SerialActuator:
+class SerialActuator(DeviceBase):  # position: the last one the device reported
     """A turnbuckle motor behind a serial line (the protocol in the module docstring)."""
 
     def __init__(self, edge: str, L: float, L_min: float, L_max: float, quantum: float = 0.0, *,
@@ -136,19 +137,6 @@ class SerialActuator:
         self._position = self.read_position()
         if not restoring and configure == "move" and self._position != L:
             self.move_to(L)
-
-    @property
-    def position(self) -> float:
-        """The last position the device reported."""
-        return self._position
-
-    @property
-    def range(self) -> tuple[float, float]:
-        return (self._min, self._max)
-
-    @property
-    def quantum(self) -> float:
-        return self._quantum
 
     def _inside(self, value: float, reply: str) -> float:
         if not self._min <= value <= self._max:
