@@ -30,6 +30,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.agent import EdgeAgent, handle_batch
+from edge_agent.packed import PackedBatch, pack_batch
 from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError
 from edge_agent.plugins import ActuatorChoice, choose_for_restart
@@ -243,21 +244,24 @@ class AgentNode:
             key, zenoh.handlers.Callback(self._on_batch_query, indirect=False)))
         return group
 
-    def _batch(self, payload: bytes) -> Optional[p.Batch]:
+    def _batch(self, payload: bytes) -> Optional[p.Message]:
         """Each item handled by its own agent exactly as if it had come alone (agent.handle_batch)."""
         try:
             batch = p.decode(payload, run=self.run, max_bytes=p.MAX_BULK_BYTES)
         except ProtocolError as exc:
             log.warning("group: dropped payload: %s: %s", type(exc).__name__, exc)
             return None
-        if not isinstance(batch, p.Batch):
+        if not isinstance(batch, (p.Batch, PackedBatch)):
             log.warning("group: dropped a %s (a batch was expected)", batch.KIND)
             return None
-        reply = handle_batch(self._hosted, batch)
-        for item in batch.items:
+        items = batch.items
+        reply = handle_batch(self._hosted, p.Batch(run=batch.run, step=batch.step, items=items))
+        for item in items:
             hosted = self._hosted.get(getattr(item, "edge", None))
             if hosted is not None and hosted.changed:
                 self._publish_state(hosted)
+        if isinstance(batch, PackedBatch):  # a packed batch is answered packed
+            return pack_batch(reply.run, reply.step, reply.items)
         return reply
 
     def _on_batch_put(self, sample: zenoh.Sample) -> None:

@@ -28,7 +28,10 @@ from edge_agent.errors import (
     WrongVersion,
 )
 
-SCHEMA_VERSION = 2  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes
+SCHEMA_VERSION = 3  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed
+# Versions a receiver reads: a message of version 2 means what it meant (3 only added a kind).
+READ_VERSIONS = (2, 3)
+_KIND_SINCE = {"packed": 3}  # kinds newer than the oldest version read
 # Per-edge messages are about 100 bytes; the default limit leaves room and refuses floods.
 MAX_MESSAGE_BYTES = 1 << 16
 # Receivers of RelaxDone and Batch (whole-network arrays) pass this limit explicitly.
@@ -581,7 +584,7 @@ def _items(where: str, value: Any) -> tuple:
     if not isinstance(value, (list, tuple)):
         raise MalformedMessage(f"{where} must be an array, got {_type_name(value)}")
     for i, item in enumerate(value):
-        if not isinstance(item, Message) or isinstance(item, Batch):
+        if not isinstance(item, Message) or item.KIND in ("batch", "packed"):
             raise MalformedMessage(f"{where}[{i}] must be a message other than a batch, got {_type_name(item)}")
     return tuple(value)
 
@@ -639,14 +642,17 @@ def _from_map(obj: Any, where: str) -> Message:
     version = obj["v"]
     if type(version) is not int:
         raise MalformedMessage(f"{where}.v must be an integer, got {_type_name(version)}")
-    if version != SCHEMA_VERSION:
-        raise WrongVersion(f"{where} has schema version {version}; this receiver speaks {SCHEMA_VERSION}")
+    if version not in READ_VERSIONS:
+        raise WrongVersion(f"{where} has schema version {version}; this receiver speaks {SCHEMA_VERSION} "
+                           f"(and reads {', '.join(map(str, READ_VERSIONS))})")
     kind = obj.get("kind")
     if type(kind) is not str:
         raise MalformedMessage(f"{where}.kind must be a string, got {_type_name(kind)}")
     cls = KINDS.get(kind)
     if cls is None:
         raise UnknownKind(f"{where} has unknown kind {kind!r}; known kinds: {', '.join(sorted(KINDS))}")
+    if version < _KIND_SINCE.get(kind, 0):
+        raise WrongVersion(f"{where}: kind {kind!r} needs schema version {_KIND_SINCE[kind]}, got {version}")
     expected = {"run", "step", *cls.SPEC}
     present = set(obj) - {"v", "kind"}
     missing = sorted(expected - present)
@@ -978,8 +984,8 @@ def reply_patterns(run: str, edges: Iterable[str]) -> list[str]:
 
 
 def unpack_replies(message: Message) -> list[Message]:
-    """The replies a reply payload carries: a batch's items, else the message itself."""
-    return list(message.items) if isinstance(message, Batch) else [message]
+    """The replies a reply payload carries: a (packed) batch's items, else the message itself."""
+    return list(message.items) if message.KIND in ("batch", "packed") else [message]  # type: ignore[attr-defined]
 
 
 # ---------------------------------------------------------------- the lengths of a phase
@@ -1018,3 +1024,7 @@ def plan_deliveries(run: str, step: int, messages: Sequence[Message],
     out = [(group_key(run, g), Batch(run=run, step=step, items=tuple(ms)))
            for g, ms in groups.items() if g and len(ms) >= 2]
     return out + alone
+
+
+# the packed batch (PROTOCOL.md section 15) registers its kind here, so decode knows it
+from edge_agent import packed as _packed  # noqa: E402,F401  (imports this module: last)

@@ -30,6 +30,7 @@ import numpy as np
 
 from edge_agent import protocol as p
 from edge_agent.protocol import ErrorCode
+from edge_agent.packed import plan_length_deliveries
 
 from .errors import NetworkError, PhysicsError, SceneError
 from .measure import Physics, RelaxationFailed, State
@@ -281,8 +282,8 @@ class PhysicsService:
 
     def _deliveries(self, req: p.RelaxRequest, state: State) -> tuple[tuple[str, p.Message], ...]:
         lengths = dict(zip(self.ids, state.s_measured[self.tunable].tolist()))
-        messages = p.length_messages(self.run, req.step, req.task, req.phase, lengths, req.options.get("id", ""))
-        return tuple(p.plan_deliveries(self.run, req.step, messages, self._group_of))
+        return tuple(plan_length_deliveries(self.run, req.step, req.task, req.phase, lengths, self._group_of,
+                                            req.options.get("id", "")))  # a group's as one packed batch
 
     def _remember(self, state: State) -> int:
         sid = self._next_id

@@ -10,6 +10,7 @@ import msgpack
 import pytest
 
 from edge_agent import protocol as p
+from edge_agent.packed import pack_batch
 from edge_agent.errors import (
     InvalidId,
     MalformedMessage,
@@ -50,6 +51,7 @@ def samples() -> list[p.Message]:
         p.Roster(run=RUN, step=0, edges=("e07", "e08")),
         p.Claim(run=RUN, step=0, claimant="zid-1"),
         p.Claimed(run=RUN, step=0, claimant="zid-1", edge="e07", code="", error=""),
+        pack_batch(RUN, 3, (free, p.FreeLength(run=RUN, step=3, task="task1", edge="e08", s=2.0))),
         p.Batch(run=RUN, step=3, items=(free, p.FreeLength(run=RUN, step=3, task="task1", edge="e08", s=2.0))),
     ]
 
@@ -210,7 +212,7 @@ def test_unknown_kind() -> None:
         p.decode(pack(m))
 
 
-@pytest.mark.parametrize("version", [0, p.SCHEMA_VERSION - 1, p.SCHEMA_VERSION + 1])
+@pytest.mark.parametrize("version", [0, min(p.READ_VERSIONS) - 1, p.SCHEMA_VERSION + 1])
 def test_wrong_version(version: int) -> None:
     m = as_map(samples()[2])
     m["v"] = version
@@ -227,6 +229,16 @@ def test_version_of_wrong_type_or_missing_is_malformed(version: object) -> None:
         m["v"] = version
     with pytest.raises(MalformedMessage):
         p.decode(pack(m))
+
+
+def test_an_older_version_read_means_what_it_meant_and_has_no_newer_kinds() -> None:
+    m = as_map(samples()[2])
+    m["v"] = min(p.READ_VERSIONS)
+    assert p.decode(pack(m)) == samples()[2]
+    packed = as_map(next(m for m in samples() if m.KIND == "packed"))
+    packed["v"] = min(p.READ_VERSIONS)
+    with pytest.raises(WrongVersion, match="packed"):
+        p.decode(pack(packed))
 
 
 def test_version_is_checked_before_kind_so_newer_kinds_read_as_wrong_version() -> None:

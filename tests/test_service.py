@@ -64,7 +64,7 @@ def test_a_group_of_edges_gets_one_batch_and_the_rest_go_alone():
     keys = [key for key, _ in out.deliveries]
     assert keys == [p.group_key(RUN, "g1"), p.free_key(RUN, "3"), p.free_key(RUN, "4")]
     batch = out.deliveries[0][1]
-    assert isinstance(batch, p.Batch) and [m.edge for m in batch.items] == ["0", "1", "2"]
+    assert batch.KIND == "packed" and [m.edge for m in batch.items] == ["0", "1", "2"]  # one packed batch
 
 
 def test_a_repeated_request_gets_the_same_reply_without_solving_again():

@@ -324,6 +324,7 @@ class RemotePhysics:
         self.timeout_s = float(timeout_s)
         self.tunable = np.asarray(scene.tunable, dtype=np.int64)
         self.ids = [str(int(e)) for e in self.tunable]
+        self._tunable_set = frozenset(int(e) for e in self.tunable)
         # no consolidation: take the answer as it arrives, not at the query's end
         none = zenoh.ConsolidationMode.NONE
         self._relax_querier = session.declare_querier(p.relax_key(run), timeout=self.timeout_s, consolidation=none)
@@ -430,8 +431,9 @@ class RemotePhysics:
         """The L the agents reached (the barrier's values); the physics server gets them with
         the next request and takes its own agents' reports (no round trip of its own)."""
         L = self.net.L.copy()
+        tunable = self._tunable_set
         for edge, value in dict(values).items():
-            if str(int(edge)) not in self.ids:
+            if int(edge) not in tunable:  # a set: a list's `in` made this O(E^2) a step
                 raise RemotePhysicsError(f"edge {edge} is not tunable", p.ErrorCode.BAD_VALUE)
             L[int(edge)] = float(value)
         self.net = RemoteNetwork(L, self.net.L_min, self.net.L_max)

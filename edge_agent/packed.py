@@ -1,0 +1,387 @@
+"""Packed batches: many per-edge messages of one (run, step) as columns of packed arrays.
+
+A ``packed`` payload (PROTOCOL.md section 15) means exactly the ``batch`` of its items, in
+order: the same refusals, the same replies, the same request ids. It is only cheaper to
+carry: each *part* is a run of items of one kind, and each field of that kind is one
+*column* (by field name), sent as one constant, as little-endian float64 / int64 bytes, as
+one byte per bool, or as a plain array. The columns are validated once per batch with the
+very validators of the kind's fields (``SPEC``), so a field added to a message kind packs
+and unpacks without new code here.
+
+Stdlib and msgpack only (the one-edge agent imports this through protocol); a numpy side
+reads a float column with ``np.frombuffer(part.f64(name), "<f8")`` and builds one with
+:func:`f64` of ``array.astype("<f8").tobytes()``.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from array import array
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping, Optional, Sequence
+
+from edge_agent import protocol as p
+from edge_agent.errors import MalformedMessage
+
+KIND = "packed"
+ENCODINGS = ("c", "f8", "i8", "b", "l")   # constant, float64, int64, bools, plain array
+MAX_ITEMS = 1 << 20
+_LITTLE = sys.byteorder == "little"
+_HEADER = ("run", "step")   # the batch's: never a column
+
+
+# ------------------------------------------------------------------ columns
+@dataclass(frozen=True)
+class Column:
+    """One field of ``n`` items: ``encoding`` (one of ENCODINGS) and its wire payload."""
+
+    encoding: str
+    payload: Any
+
+    def to_map(self) -> dict:
+        return {self.encoding: self.payload}
+
+
+def const(value: Any) -> Column:
+    """Every item holds ``value``."""
+    return Column("c", value)
+
+
+def f64(data: Any) -> Column:
+    """Floats: little-endian float64 bytes, or any iterable of floats."""
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        return Column("f8", bytes(data))
+    return Column("f8", _pack("d", data))
+
+
+def bools(values: Iterable[bool]) -> Column:
+    return Column("b", bytes(1 if v else 0 for v in values))
+
+
+def plain(values: Iterable[Any]) -> Column:
+    return Column("l", list(values))
+
+
+def auto(values: Sequence[Any]) -> Column:
+    """The cheapest exact encoding of ``values``: a constant when every item holds the same
+    value of the same type (floats never: -0.0 == 0.0), packed numbers, else a plain array."""
+    first = values[0]
+    kind = type(first)
+    same_type = all(type(v) is kind for v in values)
+    if same_type and kind is not float and all(v == first for v in values):
+        return const(first)
+    if same_type and kind is float:
+        return f64(values)
+    if same_type and kind is bool:
+        return bools(values)
+    if same_type and kind is int and all(-(1 << 63) <= v < (1 << 63) for v in values):
+        return Column("i8", _pack("q", values))
+    return plain(values)
+
+
+def _pack(code: str, values: Iterable[Any]) -> bytes:
+    out = array(code, values)
+    if not _LITTLE:
+        out.byteswap()
+    return out.tobytes()
+
+
+def _unpack(code: str, data: bytes) -> list:
+    out = array(code)
+    out.frombytes(data)
+    if not _LITTLE:
+        out.byteswap()
+    return out.tolist()
+
+
+# ------------------------------------------------------------------ parts
+@dataclass(frozen=True, eq=False)
+class Part:
+    """``n`` items of one per-edge ``kind``, one validated column per field present
+    (a field the kind marks optional may be absent: every item then holds its default)."""
+
+    kind: str
+    n: int
+    columns: Mapping[str, Column]
+    values: Mapping[str, list]   # the validated per-item values of each column
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Part) and (self.kind, self.n, self.values) == (other.kind, other.n, other.values)
+
+    @property
+    def cls(self) -> type:
+        return p.KINDS[self.kind]
+
+    @property
+    def edges(self) -> list:
+        return self.values["edge"]
+
+    def column(self, name: str) -> list:
+        """The items' values of field ``name`` (its default for every item when absent)."""
+        got = self.values.get(name)
+        return got if got is not None else [_defaults(self.cls)[name]] * self.n
+
+    def f64(self, name: str) -> bytes:
+        """A float field as little-endian float64 bytes (no copy when it came packed)."""
+        column = self.columns.get(name)
+        if column is not None and column.encoding == "f8":
+            return column.payload
+        return _pack("d", self.column(name))
+
+    def to_map(self) -> dict:
+        return {"kind": self.kind, "n": self.n, "cols": {k: c.to_map() for k, c in self.columns.items()}}
+
+    def messages(self, run: str, step: int) -> list:
+        """The items as messages. Their fields were validated with the batch; a kind with a
+        check across its fields (its own ``__post_init__``) is built the ordinary way."""
+        cls, names = self.cls, list(self.values)
+        rows = zip(*(self.values[k] for k in names))
+        if cls.__post_init__ is not p.Message.__post_init__:
+            return [cls(run=run, step=step, **dict(zip(names, row))) for row in rows]
+        defaults = _defaults(cls)
+        out = []
+        new = object.__new__
+        for row in rows:
+            msg = new(cls)
+            d = msg.__dict__
+            d.update(defaults)
+            d["run"], d["step"] = run, step
+            d.update(zip(names, row))
+            out.append(msg)
+        return out
+
+
+def part(kind: str, columns: Mapping[str, Any], n: Optional[int] = None) -> Part:
+    """A part of ``kind`` from columns by field name: a ``Column`` (const, f64, bools, plain)
+    or a sequence of per-item values (encoded by ``auto``). ``n``: the item count, needed
+    when every column is a constant. Raises MalformedMessage naming the problem."""
+    cols = {name: (c if isinstance(c, Column) else auto(c)) for name, c in columns.items()}
+    if n is None:
+        n = next((_length(c) for c in cols.values() if c.encoding != "c"), None)
+        if n is None:
+            raise MalformedMessage(f"packed part of {kind}: every column is a constant, give n")
+    return _checked_part(kind, n, cols, "packed.part")
+
+
+def of_messages(messages: Sequence[p.Message]) -> list[Part]:
+    """The parts of a run of messages: one part per stretch of one kind, in order."""
+    parts: list[Part] = []
+    start = 0
+    for i in range(1, len(messages) + 1):
+        if i == len(messages) or messages[i].KIND != messages[start].KIND:
+            parts.append(_part_of(messages[start:i]))
+            start = i
+    return parts
+
+
+def _part_of(messages: Sequence[p.Message]) -> Part:
+    cls = type(messages[0])
+    defaults = _defaults(cls)
+    cols = {}
+    for name in cls.SPEC:
+        values = [getattr(m, name) for m in messages]
+        if name in defaults and all(v == defaults[name] and type(v) is type(defaults[name]) for v in values):
+            continue   # as to_map leaves a default out
+        cols[name] = auto(values)
+    return _checked_part(cls.KIND, len(messages), cols, "packed.part")
+
+
+def _length(column: Column) -> int:
+    enc, data = column.encoding, column.payload
+    return len(data) // 8 if enc in ("f8", "i8") else len(data)
+
+
+def is_per_edge(cls: type) -> bool:
+    """A kind whose every message names one edge (its ``edge`` field an id, never nil)."""
+    return cls.SPEC.get("edge") is p._ident
+
+
+def _defaults(cls: type) -> dict:
+    return getattr(cls, "_DEFAULTS", {})
+
+
+# ------------------------------------------------------------------ validation (once per batch)
+def _checked_part(kind: Any, n: Any, cols: Any, where: str) -> Part:
+    if type(kind) is not str or kind not in p.KINDS:
+        raise MalformedMessage(f"{where}.kind: unknown kind {kind!r}")
+    cls = p.KINDS[kind]
+    if not is_per_edge(cls):
+        raise MalformedMessage(f"{where}.kind: {kind!r} is not a per-edge message kind")
+    if type(n) is not int or not 1 <= n <= MAX_ITEMS:
+        raise MalformedMessage(f"{where}.n must be an integer in [1, {MAX_ITEMS}], got {n!r}")
+    if not isinstance(cols, Mapping):
+        raise MalformedMessage(f"{where}.cols must be a map, got {type(cols).__name__}")
+    optional = getattr(cls, "OPTIONAL", frozenset())
+    unknown = sorted(str(k) for k in cols if k not in cls.SPEC)
+    if unknown:
+        raise MalformedMessage(f"{where}: unknown column(s) {', '.join(unknown)} for {kind} "
+                               f"(its fields: {', '.join(cls.SPEC)})")
+    missing = [k for k in cls.SPEC if k not in cols and k not in optional]
+    if missing:
+        raise MalformedMessage(f"{where}: {kind} lacks column(s) {', '.join(missing)}")
+    columns: dict[str, Column] = {}
+    values: dict[str, list] = {}
+    for name, raw in cols.items():
+        column = raw if isinstance(raw, Column) else _column(f"{where}.cols.{name}", raw)
+        columns[name] = column
+        values[name] = _column_values(f"{where}.cols.{name}", column, n, cls.SPEC[name])
+    return Part(kind, n, columns, values)
+
+
+def _column(where: str, raw: Any) -> Column:
+    if not isinstance(raw, Mapping) or len(raw) != 1:
+        raise MalformedMessage(f"{where} must be a map of one encoding ({', '.join(ENCODINGS)}), got {raw!r:.80}")
+    (encoding, payload), = raw.items()
+    if encoding not in ENCODINGS:
+        raise MalformedMessage(f"{where}: unknown encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
+    return Column(encoding, payload)
+
+
+def _column_values(where: str, column: Column, n: int, check: p.Validator) -> list:
+    enc, data = column.encoding, column.payload
+    if enc == "c":
+        return [_checked(where, check, data)] * n
+    if enc in ("f8", "i8", "b"):
+        if type(data) is not bytes:
+            raise MalformedMessage(f"{where}: {enc} needs bin, got {p._type_name(data)}")
+        width = 1 if enc == "b" else 8
+        if len(data) != width * n:
+            raise MalformedMessage(f"{where}: wrong length: {len(data)} bytes for {n} items of {width} byte(s)")
+        if enc == "b":
+            if data.strip(b"\x00\x01"):
+                raise MalformedMessage(f"{where}: bools must be bytes 0 or 1")
+            values = [b == 1 for b in data]
+        else:
+            values = _unpack("d" if enc == "f8" else "q", data)
+    else:
+        if not isinstance(data, list):
+            raise MalformedMessage(f"{where}: l needs an array, got {p._type_name(data)}")
+        if len(data) != n:
+            raise MalformedMessage(f"{where}: wrong length: {len(data)} values for {n} items")
+        values = data
+    if check is p._float and enc == "f8":   # the common case, without a call per item
+        if all(map(math.isfinite, values)):
+            return values
+    try:
+        out = [check("", v) for v in values]
+    except MalformedMessage:
+        i = next(i for i, v in enumerate(values) if not _passes(check, v))
+        check(f"{where}[{i}]", values[i])
+        raise
+    return out
+
+
+def _passes(check: p.Validator, value: Any) -> bool:
+    try:
+        check("", value)
+        return True
+    except MalformedMessage:
+        return False
+
+
+def _checked(where: str, check: p.Validator, value: Any) -> Any:
+    try:
+        return check("", value)
+    except MalformedMessage:
+        check(where, value)
+        raise
+
+
+def _parts(where: str, value: Any) -> tuple:
+    if not isinstance(value, (list, tuple)):
+        raise MalformedMessage(f"{where} must be an array, got {p._type_name(value)}")
+    for i, item in enumerate(value):
+        if not isinstance(item, Part):
+            raise MalformedMessage(f"{where}[{i}] must be a packed part, got {p._type_name(item)}")
+    return tuple(value)
+
+
+# ------------------------------------------------------------------ the message
+@p._register(KIND, "control")
+@dataclass(frozen=True, kw_only=True)
+class PackedBatch(p.Message):
+    """A ``batch`` carried as columns (PROTOCOL.md section 15): its items are the parts'
+    items in order, each of this batch's run and step; an edge at most once."""
+
+    SPEC = {"parts": _parts}
+    parts: tuple
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        total = sum(part.n for part in self.parts)
+        if total > MAX_ITEMS:
+            raise MalformedMessage(f"packed batch of {total} items exceeds {MAX_ITEMS}")
+        edges = [e for part in self.parts for e in part.edges]
+        if len(set(edges)) != len(edges):
+            seen: set = set()
+            repeated = next(e for e in edges if e in seen or seen.add(e))
+            raise MalformedMessage(f"packed batch: repeated edge {repeated!r} (each edge at most once)")
+
+    def __len__(self) -> int:
+        return sum(part.n for part in self.parts)
+
+    @property
+    def items(self) -> tuple:
+        """The items as messages (the ``batch`` this means)."""
+        return tuple(m for part in self.parts for m in part.messages(self.run, self.step))
+
+    def to_map(self) -> dict:
+        out = super().to_map()
+        out["parts"] = [part.to_map() for part in self.parts]
+        return out
+
+    @classmethod
+    def _from_fields(cls, values: dict) -> "PackedBatch":
+        raw = values["parts"]
+        if not isinstance(raw, list):
+            raise MalformedMessage(f"packed.parts must be an array, got {p._type_name(raw)}")
+        parts = []
+        for i, obj in enumerate(raw):
+            where = f"packed.parts[{i}]"
+            if not isinstance(obj, dict) or set(obj) != {"kind", "n", "cols"}:
+                raise MalformedMessage(f"{where} must be a map of kind, n and cols, got {obj!r:.80}")
+            parts.append(_checked_part(obj["kind"], obj["n"], obj["cols"], where))
+        return cls(**{**values, "parts": tuple(parts)})
+
+
+def pack_batch(run: str, step: int, messages: Sequence[p.Message]) -> PackedBatch:
+    """The packed form of ``Batch(run, step, messages)`` (same items, same order)."""
+    for i, m in enumerate(messages):
+        if m.run != run or m.step != step:
+            raise MalformedMessage(f"packed item {i} is for run {m.run!r} step {m.step}, "
+                                   f"the batch for run {run!r} step {step}")
+    return PackedBatch(run=run, step=step, parts=tuple(of_messages(messages)))
+
+
+def as_batch(message: p.Message) -> p.Message:
+    """A packed batch as the ``Batch`` it means (anything else unchanged)."""
+    if isinstance(message, PackedBatch):
+        return p.Batch(run=message.run, step=message.step, items=message.items)
+    return message
+
+
+# ------------------------------------------------------------------ a phase's lengths
+def lengths_part(phase: str, task: str, edges: Sequence[str], s: Any, request_id: str = "") -> Part:
+    """The ``free``/``clamped`` lengths of ``edges`` (s: floats or float64 bytes) as one part."""
+    return part(p.LENGTH_KINDS[phase].KIND, {"task": const(task), "edge": plain(edges), "s": f64(s),
+                                             "id": const(request_id)})
+
+
+def plan_length_deliveries(run: str, step: int, task: str, phase: str, lengths: Mapping[str, float],
+                           group_of: Mapping[str, str], request_id: str = "") -> list[tuple[str, p.Message]]:
+    """``protocol.plan_deliveries`` of ``length_messages``, with each group's lengths as one
+    packed batch (no per-edge message is built for a grouped edge)."""
+    groups: dict[str, list[str]] = {}
+    for edge in lengths:
+        groups.setdefault(group_of.get(edge, ""), []).append(edge)
+    out: list[tuple[str, p.Message]] = []
+    alone: dict[str, float] = {}
+    for group, members in groups.items():
+        if not group or len(members) < 2:
+            alone.update((e, lengths[e]) for e in members)
+            continue
+        body = lengths_part(phase, task, members, [lengths[e] for e in members], request_id)
+        out.append((p.group_key(run, group), PackedBatch(run=run, step=step, parts=(body,))))
+    for msg in p.length_messages(run, step, task, phase, alone, request_id):
+        out.append((p.edge_key(run, msg.edge, msg.KIND), msg))  # type: ignore[attr-defined]
+    return out
