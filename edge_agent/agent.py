@@ -9,6 +9,9 @@ Rules (PROTOCOL.md, "The agent"): Configure first; then per step n a FreeLength 
 memory; a newer one for a step not yet completed replaces it) and a ClampedLength of the
 same step and task, on which dL = alpha (s_C - s_F) is limited to [L_min, L_max] and
 carried out by the actuator. Steps at or before the last completed one are stale.
+An edge configured to learn its stiffness (``dof`` "k" or "both") also applies
+dk = -(alpha_k / 2) [(s_C - l - L)^2 - (s_F - l - L)^2] (edge_agent/stiffness.py) through
+its stiffness actuator, limited to [k_min, k_max], with the L it held in both states.
 """
 from __future__ import annotations
 
@@ -28,11 +31,13 @@ from edge_agent.protocol import (
     FreeAck,
     FreeLength,
     Message,
+    STIFFNESS_DOFS,
     Reason,
     Refused,
     check_id,
     from_map,
 )
+from edge_agent.stiffness import SimulatedStiffness, stiffness_update
 
 SNAPSHOT_FORMAT = "clnet.edge_agent/2"  # 2: the cached messages carry request ids (schema 2)
 _HANDLED = ("configure", "free", "clamped")
@@ -51,13 +56,17 @@ class EdgeAgent:
     the actuator when Configure arrives (default: a simulated turnbuckle). It may also be a
     plug-in choice (``edge_agent.plugins.ActuatorChoice``, anything with ``for_edge(edge)``),
     whose per-edge factory also restores the actuator after a restart (``restore``) and names
-    it in the state file (``record``)."""
+    it in the state file (``record``). ``stiffness_factory(k, k_min, k_max, k_quantum)``
+    likewise builds the stiffness actuator of an edge configured to learn k (default: a
+    simulated tunable-stiffness spring)."""
 
-    def __init__(self, run: str, edge: str, actuator_factory: ActuatorFactory = SimulatedTurnbuckle) -> None:
+    def __init__(self, run: str, edge: str, actuator_factory: ActuatorFactory = SimulatedTurnbuckle,
+                 stiffness_factory: ActuatorFactory = SimulatedStiffness) -> None:
         self._run = check_id(run, "run")
         self._edge = check_id(edge, "edge")
-        bind = getattr(actuator_factory, "for_edge", None)
-        self._factory = bind(self._edge) if callable(bind) else actuator_factory
+        self._factory = _bound(actuator_factory, self._edge)
+        self._k_factory = _bound(stiffness_factory, self._edge)
+        self._stiffness: Optional[Actuator] = None
         self.restored_mismatch: Optional[tuple[float, float]] = None  # (file L, device L) after a restart
         self.actuator_fault: Optional[str] = None  # the last actuator error (for the host's log)
         self._actuator: Optional[Actuator] = None
@@ -89,6 +98,11 @@ class EdgeAgent:
         return None if self._actuator is None else self._actuator.position
 
     @property
+    def k(self) -> Optional[float]:
+        """The stiffness, for an edge that learns it (None otherwise)."""
+        return None if self._stiffness is None else self._stiffness.position
+
+    @property
     def revision(self) -> int:
         """Counts the messages that changed the agent's state (not duplicates, not refusals):
         a host saves the state file and publishes ``state`` only when it moves."""
@@ -108,7 +122,7 @@ class EdgeAgent:
         return AgentState(run=self._run, step=self._completed, edge=self._edge,
                           configured=self.configured, L=self.L,
                           pending_step=None if memory is None else memory.step,
-                          pending_task=None if memory is None else memory.task)
+                          pending_task=None if memory is None else memory.task, k=self.k)
 
     # ------------------------------------------------------------ the state machine
     def handle(self, message: Message) -> Message:
@@ -166,8 +180,15 @@ class EdgeAgent:
             actuator = self._factory(message.L, message.L_min, message.L_max, message.quantum)
         except ActuatorError as exc:
             raise _Refusal(Reason.BAD_VALUE, f"actuator refused the configuration: {exc}") from None
-        self._actuator, self._config, self._completed = actuator, message, message.step
-        return Configured(run=self._run, step=message.step, edge=self._edge, L=actuator.position, re=message.id)
+        stiffness = None
+        if message.dof in STIFFNESS_DOFS:
+            try:
+                stiffness = self._k_factory(message.k, message.k_min, message.k_max, message.k_quantum)
+            except ActuatorError as exc:
+                raise _Refusal(Reason.BAD_VALUE, f"stiffness actuator refused the configuration: {exc}") from None
+        self._actuator, self._stiffness, self._config, self._completed = actuator, stiffness, message, message.step
+        return Configured(run=self._run, step=message.step, edge=self._edge, L=actuator.position, re=message.id,
+                          k=None if stiffness is None else stiffness.position)
 
     def _free(self, message: FreeLength) -> FreeAck:
         self._check_length("free length s", message.s)
@@ -190,17 +211,46 @@ class EdgeAgent:
         config, actuator = self._config, self._actuator
         assert config is not None and actuator is not None  # configured, checked above
         before = actuator.position
-        requested = config.alpha * (message.s - memory.s)
+        learns_L = config.dof != "k"
+        requested = config.alpha * (message.s - memory.s) if learns_L else 0.0
         wanted = before + requested
         target = min(max(wanted, config.L_min), config.L_max)
-        try:
-            reached = actuator.move_to(target)
-        except Exception as exc:  # ActuatorError, or a device's own error (OSError, ...)
-            reached = self._after_fault(actuator, before, target, exc)
+        stiffness = None
+        if config.dof in STIFFNESS_DOFS:  # the rule sees the L both states had: before the move
+            assert config.l is not None and config.alpha_k is not None
+            stiffness = self._stiffness_move(stiffness_update(config.alpha_k, memory.s, message.s,
+                                                              config.l + before, config.slack), only=not learns_L)
+        reached = before
+        if learns_L:
+            try:
+                reached = actuator.move_to(target)
+            except Exception as exc:  # ActuatorError, or a device's own error (OSError, ...)
+                reached = self._after_fault(actuator, before, target, exc)
         self._completed, self._memory = message.step, None
+        k_fields = {} if stiffness is None else stiffness
         return Actuated(run=self._run, step=message.step, task=message.task, edge=self._edge, L=reached,
                         dL_requested=requested, dL_done=reached - before, saturated=target != wanted,
-                        re=message.id)
+                        re=message.id, **k_fields)
+
+    def _stiffness_move(self, requested: float, only: bool) -> dict:
+        """Carry out dk; the Actuated fields it gives. A fault is read back as for L; when k is
+        the edge's only degree of freedom a move that did not happen refuses the message (it
+        can be retried), else k stays where the device says and L's move stands."""
+        config, stiffness = self._config, self._stiffness
+        assert config is not None and stiffness is not None and config.k_min is not None
+        before = stiffness.position
+        wanted = before + requested
+        target = min(max(wanted, config.k_min), config.k_max)  # type: ignore[type-var]
+        try:
+            reached = stiffness.move_to(target)
+        except Exception as exc:
+            if only:
+                reached = self._after_fault(stiffness, before, target, exc)
+            else:
+                self.actuator_fault = f"stiffness: {type(exc).__name__}: {exc}"
+                reached = stiffness.position
+        return {"k": reached, "dk_requested": requested, "dk_done": reached - before,
+                "k_saturated": target != wanted}
 
     def _after_fault(self, actuator: Actuator, before: float, target: float, exc: Exception) -> float:
         """A move failed: where is the device? (docs/ACTUATORS.md, "When a move fails")
@@ -242,6 +292,12 @@ class EdgeAgent:
         record = self.actuator_record
         if record is not None:  # a plug-in other than the plain simulated turnbuckle: which one
             out["actuator_plugin"] = record
+        if self._stiffness is not None:  # an edge that learns k: its stiffness actuator too
+            out["k"] = self._stiffness.position
+            out["stiffness"] = self._stiffness.snapshot()
+            k_record = getattr(self._k_factory, "record", None)
+            if callable(k_record) and k_record() is not None:
+                out["stiffness_plugin"] = k_record()
         return out
 
     @property
@@ -252,7 +308,8 @@ class EdgeAgent:
 
     @classmethod
     def from_snapshot(cls, snap: Mapping[str, Any], actuator: Optional[Actuator] = None,
-                      actuator_factory: ActuatorFactory = SimulatedTurnbuckle) -> "EdgeAgent":
+                      actuator_factory: ActuatorFactory = SimulatedTurnbuckle,
+                      stiffness_factory: ActuatorFactory = SimulatedStiffness) -> "EdgeAgent":
         """Restore an agent from ``snapshot()``. ``actuator``: the (real) actuator, which must be
         where the snapshot says. None: ``actuator_factory`` rebuilds it, through its ``restore``
         where it has one (a plug-in's; the device is the truth: where it differs from the file,
@@ -261,7 +318,7 @@ class EdgeAgent:
         (a class such as SimulatedTurnbuckle, the default), else by calling it at the file's
         L. The snapshot's plug-in (``actuator_plugin``) must be the factory's."""
         try:
-            return cls._restore(snap, actuator, actuator_factory)
+            return cls._restore(snap, actuator, actuator_factory, stiffness_factory)
         except AgentStateError:
             raise
         except (KeyError, TypeError, ValueError, AttributeError) as exc:  # ProtocolError, ActuatorError too
@@ -269,10 +326,10 @@ class EdgeAgent:
 
     @classmethod
     def _restore(cls, snap: Mapping[str, Any], actuator: Optional[Actuator],
-                 actuator_factory: ActuatorFactory) -> "EdgeAgent":
+                 actuator_factory: ActuatorFactory, stiffness_factory: ActuatorFactory) -> "EdgeAgent":
         if snap.get("format") != SNAPSHOT_FORMAT:
             raise AgentStateError(f"snapshot format is {snap.get('format')!r}, expected {SNAPSHOT_FORMAT!r}")
-        agent = cls(snap["run"], snap["edge"], actuator_factory)
+        agent = cls(snap["run"], snap["edge"], actuator_factory, stiffness_factory)
         config = None if snap["config"] is None else from_map(snap["config"])
         memory = None if snap["memory"] is None else from_map(snap["memory"])
         if config is not None and not isinstance(config, Configure) or \
@@ -299,6 +356,8 @@ class EdgeAgent:
         if type(completed) is not int or completed < 0 or (memory is not None and memory.step <= completed):
             raise AgentStateError(f"snapshot completed step {completed!r} is inconsistent with its memory")
         agent._config, agent._actuator, agent._memory, agent._completed = config, actuator, memory, completed
+        if config is not None and config.dof in STIFFNESS_DOFS:
+            agent._stiffness = agent._restore_stiffness(snap, config)
         for kind, (msg, reply) in snap["replies"].items():
             message = from_map(msg)
             if message.KIND != kind or kind not in _HANDLED:
@@ -307,6 +366,26 @@ class EdgeAgent:
         if actuator is not None and config is not None and actuator.position != snap["L"]:
             agent._take_device_position(float(snap["L"]), actuator.position)
         return agent
+
+    def _restore_stiffness(self, snap: Mapping[str, Any], config: Configure) -> Actuator:
+        """The stiffness actuator from the file: through the plug-in's ``restore`` (its device is
+        re-read), else the factory's ``from_snapshot``; it must be inside k's range."""
+        if "stiffness" not in snap or "k" not in snap:
+            raise AgentStateError("snapshot of an edge that learns k has no stiffness actuator")
+        factory = self._k_factory
+        restore, own = getattr(factory, "restore", None), getattr(factory, "from_snapshot", None)
+        if callable(restore):
+            device = restore(snap["stiffness"], snap["k"], config.k_min, config.k_max, config.k_quantum)
+        elif callable(own):
+            device = own(snap["stiffness"])
+        else:
+            device = factory(snap["k"], config.k_min, config.k_max, config.k_quantum)
+        k = device.position
+        if type(k) is bool or not isinstance(k, (int, float)) or not math.isfinite(k) \
+                or not config.k_min <= k <= config.k_max:  # type: ignore[operator]
+            raise AgentStateError(f"restored stiffness actuator reports k = {k!r}, outside "
+                                  f"[{config.k_min}, {config.k_max}]")
+        return device
 
     def _take_device_position(self, file_L: float, device_L: float) -> None:
         """After a restart the device is elsewhere than the file says: it is the truth. The
@@ -321,6 +400,12 @@ class EdgeAgent:
                 self._last[kind] = (message, replace(reply, L=device_L, dL_done=device_L - start))
 
 
+def _bound(factory: Any, edge: str) -> Any:
+    """A plug-in choice (anything with ``for_edge``) bound to the edge; a factory as it is."""
+    bind = getattr(factory, "for_edge", None)
+    return bind(edge) if callable(bind) else factory
+
+
 def _check_configure_values(message: Configure) -> None:
     if not 0 <= message.L_min < message.L_max:
         raise _Refusal(Reason.BAD_VALUE, f"need 0 <= L_min < L_max, got [{message.L_min}, {message.L_max}]")
@@ -330,6 +415,23 @@ def _check_configure_values(message: Configure) -> None:
         raise _Refusal(Reason.BAD_VALUE, f"quantum must be >= 0, got {message.quantum}")
     if message.alpha < 0:
         raise _Refusal(Reason.BAD_VALUE, f"alpha must be >= 0, got {message.alpha}")
+    if message.dof in STIFFNESS_DOFS:
+        _check_stiffness_values(message)
+
+
+def _check_stiffness_values(message: Configure) -> None:
+    k, lo, hi = message.k, message.k_min, message.k_max
+    assert k is not None and lo is not None and hi is not None  # the decoder checked presence
+    if not 0 < lo < hi:
+        raise _Refusal(Reason.BAD_VALUE, f"need 0 < k_min < k_max, got [{lo}, {hi}]")
+    if not lo <= k <= hi:
+        raise _Refusal(Reason.BAD_VALUE, f"k = {k} is outside [{lo}, {hi}]")
+    if message.k_quantum < 0:  # type: ignore[operator]
+        raise _Refusal(Reason.BAD_VALUE, f"k_quantum must be >= 0, got {message.k_quantum}")
+    if message.alpha_k < 0:  # type: ignore[operator]
+        raise _Refusal(Reason.BAD_VALUE, f"alpha_k must be >= 0, got {message.alpha_k}")
+    if message.l < 0:  # type: ignore[operator]
+        raise _Refusal(Reason.BAD_VALUE, f"the spring's natural length l must be >= 0, got {message.l}")
 
 
 def _check_restored_actuator(actuator: Optional[Actuator], config: Configure, L: Any, device_truth: bool) -> None:

@@ -239,6 +239,18 @@ def _primitive_map(where: str, value: Any) -> dict:
     return out
 
 
+# what an edge learns: its turnbuckle length, its stiffness, or both (PROTOCOL.md)
+DOFS = ("L", "k", "both")
+STIFFNESS_DOFS = ("k", "both")
+_K_FIELDS = ("l", "k", "k_min", "k_max", "k_quantum", "alpha_k")
+
+
+def _dof(where: str, value: Any) -> str:
+    if type(value) is not str or value not in DOFS:
+        raise MalformedMessage(f"{where} must be one of {DOFS}, got {value!r}")
+    return value
+
+
 # ---------------------------------------------------------------- messages
 M = TypeVar("M", bound="Message")
 KINDS: dict[str, type["Message"]] = {}
@@ -250,6 +262,8 @@ def _register(kind: str, phase: str) -> Callable[[type[M]], type[M]]:
         cls.PHASE = phase
         names = {f.name for f in fields(cls)}
         assert names == set(cls.SPEC) | {"run", "step"}, f"{cls.__name__}: SPEC does not match fields"
+        assert cls.OPTIONAL <= set(cls.SPEC), f"{cls.__name__}: OPTIONAL names a field not in SPEC"
+        cls._DEFAULTS = {f.name: f.default for f in fields(cls) if f.name in cls.OPTIONAL}
         KINDS[kind] = cls
         cls._CHECKS = (("run", _ident), ("step", _count)) + tuple(cls.SPEC.items())
         return cls
@@ -268,6 +282,10 @@ class Message:
     KIND: ClassVar[str] = ""
     PHASE: ClassVar[str] = ""
     SPEC: ClassVar[dict[str, Validator]] = {}
+    # fields that may be absent on the wire (then they take their default) and are left out
+    # of the map when they hold it: a message that does not use them is what it was before
+    OPTIONAL: ClassVar[frozenset] = frozenset()
+    _DEFAULTS: ClassVar[dict] = {}
     # (field, validator) pairs: the header here, the header plus SPEC once _register has run
     _CHECKS: ClassVar[tuple] = (("run", _ident), ("step", _count))
 
@@ -291,8 +309,12 @@ class Message:
     def to_map(self) -> dict:
         """The message as a msgpack-ready map (string keys, primitive values)."""
         out: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": self.KIND, "run": self.run, "step": self.step}
+        defaults = self._DEFAULTS
         for name in self.SPEC:
-            out[name] = getattr(self, name)
+            value = getattr(self, name)
+            if name in defaults and value == defaults[name] and type(value) is type(defaults[name]):
+                continue
+            out[name] = value
         return out
 
     def to_wire(self) -> bytes:
@@ -309,7 +331,10 @@ class Configure(Message):
     """supervisor -> agent: parameters of the edge, and where to put its turnbuckle."""
 
     SPEC = {"edge": _ident, "alpha": _float, "L": _float, "L_min": _float, "L_max": _float,
-            "quantum": _float, "id": _request_id}
+            "quantum": _float, "id": _request_id, "dof": _dof, "l": _optional(_float), "slack": _bool,
+            "k": _optional(_float), "k_min": _optional(_float), "k_max": _optional(_float),
+            "k_quantum": _optional(_float), "alpha_k": _optional(_float)}
+    OPTIONAL = frozenset(("dof", "l", "slack", "k", "k_min", "k_max", "k_quantum", "alpha_k"))
     edge: str
     alpha: float
     L: float
@@ -317,6 +342,26 @@ class Configure(Message):
     L_max: float
     quantum: float
     id: str = ""  # the request's id: its reply echoes it as ``re``
+    # what the edge learns (PROTOCOL.md, "Degrees of freedom"): "L" (its turnbuckle, the
+    # paper's), "k" (a tunable-stiffness spring) or "both". The stiffness rule needs the
+    # spring's natural length ``l``, its law (``slack``: tension-only) and k's range and step.
+    dof: str = "L"
+    l: Optional[float] = None
+    slack: bool = False
+    k: Optional[float] = None
+    k_min: Optional[float] = None
+    k_max: Optional[float] = None
+    k_quantum: Optional[float] = None
+    alpha_k: Optional[float] = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.dof in STIFFNESS_DOFS:
+            absent = [name for name in _K_FIELDS if getattr(self, name) is None]
+            if absent:
+                raise MalformedMessage(f"configure with dof {self.dof!r} lacks {', '.join(absent)}")
+        elif any(getattr(self, name) is not None for name in _K_FIELDS if name != "l"):
+            raise MalformedMessage("configure with dof 'L' carries stiffness fields")
 
 
 @_register("configured", "configure")
@@ -324,10 +369,12 @@ class Configure(Message):
 class Configured(Message):
     """agent -> supervisor: configured; ``L`` is where the actuator actually is."""
 
-    SPEC = {"edge": _ident, "L": _float, "re": _request_id}
+    SPEC = {"edge": _ident, "L": _float, "re": _request_id, "k": _optional(_float)}
+    OPTIONAL = frozenset(("k",))
     edge: str
     L: float
     re: str = ""  # the id of the configure answered
+    k: Optional[float] = None  # where the stiffness actuator is (an edge that learns k)
 
 
 @_register("free", "free")
@@ -377,7 +424,9 @@ class Actuated(Message):
     """
 
     SPEC = {"task": _name, "edge": _ident, "L": _float, "dL_requested": _float,
-            "dL_done": _float, "saturated": _bool, "re": _request_id}
+            "dL_done": _float, "saturated": _bool, "re": _request_id, "k": _optional(_float),
+            "dk_requested": _optional(_float), "dk_done": _optional(_float), "k_saturated": _optional(_bool)}
+    OPTIONAL = frozenset(("k", "dk_requested", "dk_done", "k_saturated"))
     task: str
     edge: str
     L: float
@@ -385,6 +434,11 @@ class Actuated(Message):
     dL_done: float
     saturated: bool
     re: str = ""
+    # an edge that learns k: dk = -(alpha_k / 2) [(s_C - l - L)^2 - (s_F - l - L)^2] likewise
+    k: Optional[float] = None
+    dk_requested: Optional[float] = None
+    dk_done: Optional[float] = None
+    k_saturated: Optional[bool] = None
 
 
 @_register("refused", "control")
@@ -413,12 +467,14 @@ class AgentState(Message):
     """
 
     SPEC = {"edge": _ident, "configured": _bool, "L": _optional(_float),
-            "pending_step": _optional(_count), "pending_task": _optional(_name)}
+            "pending_step": _optional(_count), "pending_task": _optional(_name), "k": _optional(_float)}
+    OPTIONAL = frozenset(("k",))
     edge: str
     configured: bool
     L: Optional[float]
     pending_step: Optional[int]
     pending_task: Optional[str]
+    k: Optional[float] = None  # an edge that learns k: its stiffness
 
 
 # relax_request.options (PROTOCOL.md section 13): all optional
@@ -432,6 +488,8 @@ RELAX_OPTIONS: dict[str, Validator] = {
     "L_step": _count,        # ...at this step (rides on the next request: no round trip of its own)
     "id": _request_id,       # (deliver) the id the per-edge lengths carry
     "align_alpha": _float,   # (clamped) also the alignment cosine of alpha (s_C - s_F): data.alignment
+    "k": _f64_bytes,         # the stiffnesses reached at the last update (tunable order; with L, at L_step)
+    "align_alpha_k": _float,  # (clamped) the alignment takes the stiffness update of alpha_k too
 }
 
 
@@ -487,18 +545,20 @@ class Halt(Message):
 
 
 # ---------------------------------------------------------------- the physics channel
-_L_UPDATE = {"L_update": _f64_bytes, "L_step": _count}  # the last update's L, riding on any call but setup
+# the last update's L (and k, for edges that learn it), riding on any call but setup
+_L_UPDATE = {"L_update": _f64_bytes, "L_step": _count, "k_update": _f64_bytes}
 CALL_ARGS: dict[str, dict[str, Validator]] = {
     "info": {},
     "setup": {"fingerprint": _name, "L": _f64_bytes, "solver": _name, "ftol": _optional(_float),
-              "noise": _float, "seed": _optional(_count), "task_sets": _list_of(_optional(_name), 64)},
+              "noise": _float, "seed": _optional(_count), "task_sets": _list_of(_optional(_name), 64),
+              "k": _f64_bytes},
     "calibrate": {"task": _name, "eta": _float, "rel": _float},
     "set_ftol": {"ftol": _float},
-    "set_L": {"L": _f64_bytes},
-    "alignment": {"task": _name, "state": _count, "update": _f64_bytes},
+    "set_L": {"L": _f64_bytes, "k": _f64_bytes},
+    "alignment": {"task": _name, "state": _count, "update": _f64_bytes, "update_k": _f64_bytes},
 }
 CALL_OPS = tuple(CALL_ARGS)
-_CALL_OPTIONAL = {"setup": {"ftol", "seed"}}
+_CALL_OPTIONAL = {"setup": {"ftol", "seed", "k"}, "set_L": {"k"}, "alignment": {"update_k"}}
 
 
 def _op(where: str, value: Any) -> str:
@@ -527,6 +587,8 @@ class PhysicsCall(Message):
             raise MalformedMessage(f"physics_call({self.op}).args lacks {', '.join(missing)}")
         if ("L_update" in checked) != ("L_step" in checked):
             raise MalformedMessage(f"physics_call({self.op}).args: L_update and L_step go together")
+        if "k_update" in checked and "L_update" not in checked:
+            raise MalformedMessage(f"physics_call({self.op}).args: k_update rides with L_update")
         object.__setattr__(self, "args", checked)
 
 
@@ -655,13 +717,13 @@ def _from_map(obj: Any, where: str) -> Message:
         raise WrongVersion(f"{where}: kind {kind!r} needs schema version {_KIND_SINCE[kind]}, got {version}")
     expected = {"run", "step", *cls.SPEC}
     present = set(obj) - {"v", "kind"}
-    missing = sorted(expected - present)
+    missing = sorted(expected - present - cls.OPTIONAL)
     if missing:
         raise MalformedMessage(f"{kind} message lacks field(s) {', '.join(missing)}")
     unknown = sorted(str(k) for k in present - expected)
     if unknown:
         raise MalformedMessage(f"{kind} message has unknown field(s) {', '.join(unknown)}")
-    return cls._from_fields({name: obj[name] for name in expected})
+    return cls._from_fields({name: obj[name] for name in expected & present})
 
 
 def _unique_keys(pairs: list) -> dict:

@@ -20,6 +20,11 @@ reached) and answers:
   measured lengths come from measured positions (a camera or a ruler measures positions),
   and the clamp is placed from the measured free output. Truth stays in ``State.x``/``s``.
 
+Stiffness (issue 13): edges the scene lets learn k (``scene.learns``) take the k their
+actuators reached through ``set_tunable_k``; ``cost_gradient`` has a k part, and the
+alignment cosine is taken over every learned parameter (L of L-learners, k of k-learners).
+Tasks with force outputs and relative tasks are resolved here (``outputs.py``).
+
 Tolerance: the learning signal is a small difference of two relaxed states, so its error
 grows like ftol / eta. ``calibrate(task, eta)`` picks the run's ftol (starting from the
 scene's ftol times min(1, eta)) and checks it once against a 100x tighter solve,
@@ -34,7 +39,7 @@ from typing import Any, Mapping, Optional, Sequence
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from . import rigidity
+from . import outputs, rigidity
 from .energy import Energy, edge_state
 from .errors import NetworkError, SolverError
 from .network import Hold, Network
@@ -65,6 +70,7 @@ class State:
     result: Any               # the solver's RelaxResult
     eta: Optional[float] = None
     alignment: Optional[float] = None  # (clamped, when asked) the cosine of alpha (s_C - s_F) with -grad error
+    rest: Optional[np.ndarray] = None  # a relative task's rest state when this state was relaxed
 
 
 @dataclass(frozen=True)
@@ -120,6 +126,13 @@ class Physics:
         self.tunable = np.asarray(scene.tunable, dtype=np.int64)
         if self.tunable.size == 0:
             raise NetworkError("scene has no tunable edges")
+        learns = np.array(getattr(scene, "learns", ()) or ("L",) * self.tunable.size)
+        self.learns = tuple(str(v) for v in learns)  # (K,) "L", "k" or "both", in tunable order
+        self.learns_L = learns != "k"   # (K,) over the tunable edges
+        self.learns_k = learns != "L"
+        k_range = np.array(getattr(scene, "k_range", ()) or [(0.0, np.inf)] * self.tunable.size, dtype=float)
+        self.k_min, self.k_max = k_range[:, 0].copy(), k_range[:, 1].copy()
+        self._rest: Optional[tuple[bytes, np.ndarray]] = None  # (L and k, the rest state) of relative tasks
         net: Network = scene.network
         if L is not None:
             L = np.asarray(L, dtype=float)
@@ -133,7 +146,7 @@ class Physics:
         checked = set()
         for tasks in (getattr(scene, "task_sets", None) or {}).values():
             for task in tasks:
-                hold = scene.free_hold(task)
+                hold = scene.free_hold(self.absolute(task)) if task.relative else scene.free_hold(task)
                 key = (hold.mask.tobytes(), hold.values[hold.mask].tobytes())
                 if key not in checked:
                     checked.add(key)
@@ -181,6 +194,58 @@ class Physics:
             raise NetworkError(f"edge {e}: L = {L[e]} outside [{self.net.L_min[e]}, {self.net.L_max[e]}]")
         self._energy = self._energy.with_network(self.net.with_L(L))
 
+    @property
+    def tunable_k(self) -> np.ndarray:
+        """(K,) stiffnesses of the tunable edges, in ``tunable`` order."""
+        return self.net.k[self.tunable].copy()
+
+    def set_tunable_k(self, values: Mapping[int, float] | Sequence[float]) -> None:
+        """Take the stiffnesses the actuators reached (edge -> k, or K values in ``tunable``
+        order). Validated (an edge that learns k, finite, inside its k range) first."""
+        k = self.net.k.copy()
+        position = {int(e): i for i, e in enumerate(self.tunable)}
+        if isinstance(values, Mapping):
+            items = [(int(e), float(v)) for e, v in values.items()]
+        else:
+            arr = np.asarray(values, dtype=float).reshape(-1)
+            if arr.shape != self.tunable.shape:
+                raise NetworkError(f"expected {self.tunable.size} tunable stiffnesses, got {arr.size}")
+            items = [(int(e), float(v)) for e, v in zip(self.tunable, arr)]
+        for e, v in items:
+            i = position.get(e)
+            if i is None:
+                raise NetworkError(f"edge {e} is not tunable")
+            if v == k[e]:
+                continue
+            if not self.learns_k[i]:
+                raise NetworkError(f"edge {e} does not learn its stiffness (k = {k[e]}, given {v})")
+            if not (np.isfinite(v) and self.k_min[i] <= v <= self.k_max[i]):
+                raise NetworkError(f"edge {e}: k = {v} outside [{self.k_min[i]}, {self.k_max[i]}]")
+            k[e] = v
+        self._energy = self._energy.with_network(self.net.with_k(k))
+
+    def absolute(self, task, state: Optional[State] = None):
+        """A relative task as an absolute one: its inputs and targets added to the rest state
+        (the equilibrium with only the frame held) that ``state`` was relaxed with, or, with
+        no state, the current one (relaxed again whenever L or k changed). An absolute task
+        as it is."""
+        if not task.relative:
+            return task
+        rest = state.rest if state is not None and state.rest is not None else self._rest_state()
+        return outputs.absolute(task, rest)
+
+    def _rest_state(self) -> np.ndarray:
+        key = self.net.L.tobytes() + self.net.k.tobytes()
+        if self._rest is None or self._rest[0] != key:
+            x0 = None if self._rest is None else self._rest[1]
+            hold = Hold.frame(self.net)
+            result = relax(self.net, hold, x0=x0, method=self.solver, ftol=self.ftol, energy=self._energy,
+                           **self.solver_options)
+            if not result.success:
+                raise RelaxationFailed(f"the rest state (frame held only) did not relax: {result.message}")
+            self._rest = (key, np.asarray(result.x, dtype=float))
+        return self._rest[1]
+
     # --- relaxed states ----------------------------------------------------------------------
     # --- what a restarted physics process needs to go on exactly ------------------------------
     def memory(self) -> dict:
@@ -211,7 +276,7 @@ class Physics:
                    remember: bool = True) -> State:
         """Free state of ``task`` (inputs held), warm-started from its last free state;
         ``remember=False`` leaves that warm start alone (for evaluations off the loop)."""
-        hold = self.scene.free_hold(task)
+        hold = self.scene.free_hold(self.absolute(task))
         x0 = self._last_free.get(task.name)
         state = self._relax("free", task, hold, x0, ftol, measure)
         if remember:
@@ -219,7 +284,8 @@ class Physics:
         return state
 
     def relax_clamped(self, task, free: State, eta: float, ftol: Optional[float] = None,
-                      measure: bool = True, align_alpha: Optional[float] = None) -> State:
+                      measure: bool = True, align_alpha: Optional[float] = None,
+                      align_alpha_k: Optional[float] = None) -> State:
         """Clamped state: outputs held at x_F + eta (x_D - x_F), from the measured free state.
         ``align_alpha``: also the alignment cosine of the update the agents will ask for,
         alpha (s_C - s_F) of the measured lengths (the same floats the agents compute), so a
@@ -229,13 +295,36 @@ class Physics:
                              f"got the {free.kind} state of {free.task!r}")
         if not (0.0 < eta and np.isfinite(eta)):
             raise ValueError(f"eta must be a positive number, got {eta}")
-        hold = self.scene.clamped_hold(task, free.x_measured, eta)
+        hold = self.clamped_hold(task, free, eta)
         state = self._relax("clamped", task, hold, free.x, ftol, measure, eta)
-        if align_alpha is None:
+        if align_alpha is None or task.relative:  # no adjoint through the rest state (see cost_gradient)
             return state
-        g = np.asarray(self.tunable, dtype=np.int64)
-        update = align_alpha * (state.s_measured[g] - free.s_measured[g])
-        return replace(state, alignment=self.alignment(task, free, update))
+        update, update_k = self.updates(free, state, align_alpha, align_alpha_k)
+        return replace(state, alignment=self.alignment(task, free, update, update_k))
+
+    def clamped_hold(self, task, free: State, eta: float) -> Hold:
+        """The clamped hold: position outputs at x_F + eta (x_D - x_F) and force outputs at
+        t_F + eta (t_D - t_F), from the measured free state (``outputs.force_clamp``)."""
+        absolute = self.absolute(task, free)
+        hold = self.scene.clamped_hold(absolute, free.x_measured, eta)
+        if not task.forces:
+            return hold
+        return outputs.force_clamp(self.net, absolute, free.x_measured, eta, hold)
+
+    def updates(self, free: State, clamped: State, alpha: float, alpha_k: Optional[float] = None
+                ) -> tuple[np.ndarray, Optional[np.ndarray]]:
+        """(K,) the updates the agents will ask for, from the measured lengths: alpha (s_C - s_F)
+        for the edges that learn L (0 elsewhere) and, with ``alpha_k``, the stiffness rule's
+        dk for those that learn k (0 elsewhere), the same floats as the agents'."""
+        g = self.tunable
+        sF, sC = free.s_measured[g], clamped.s_measured[g]
+        update = np.where(self.learns_L, alpha * (sC - sF), 0.0)
+        if alpha_k is None or not self.learns_k.any():
+            return update, None
+        net = self.net
+        rest = net.l[g] + net.L[g]
+        dk = outputs.stiffness_update(alpha_k, sF, sC, rest, net.tension_only[g])
+        return update, np.where(self.learns_k, dk, 0.0)
 
     def _relax(self, kind, task, hold, x0, ftol, measure, eta=None, **options) -> State:
         tol = self.ftol if ftol is None else float(ftol)
@@ -250,14 +339,20 @@ class Physics:
         xm = self._sensor.read(x) if measure else x
         sm = es.s if xm is x else _lengths(xm, self.net.edges)
         return State(kind, task.name, x, es.s, xm, sm, float(result.energy),
-                     np.flatnonzero(es.slack), hold, result, eta)
+                     np.flatnonzero(es.slack), hold, result, eta,
+                     rest=self._rest_state() if task.relative else None)
 
     # --- measurements ------------------------------------------------------------------------
-    @staticmethod
-    def output_residual(task, state: State, measured: bool = True) -> np.ndarray:
-        """(n_outputs,) x_out - x_D in ``state`` (as measured, or the truth)."""
+    def output_residual(self, task, state: State, measured: bool = True) -> np.ndarray:
+        """(n_outputs + n_forces,) x_out - x_D, then t_out - t_D, in ``state`` (as measured, or
+        the truth; a tension is measured through the measured length)."""
         x = state.x_measured if measured else state.x
-        return np.array([x[int(node), int(axis)] - float(target) for node, axis, target in task.outputs])
+        absolute = self.absolute(task, state)
+        positions = np.array([x[int(node), int(axis)] - float(target) for node, axis, target in absolute.outputs])
+        if not task.forces:
+            return positions
+        edges, targets = task.force_arrays()
+        return np.concatenate([positions, outputs.tensions(self.net, x, edges) - targets])
 
     def output_error(self, task, state: State, measured: bool = True) -> float:
         """Euclidean norm of the output residual (see the module docstring)."""
@@ -283,22 +378,34 @@ class Physics:
 
     # --- the exact gradient (Appendix D) ----------------------------------------------------
     def cost_gradient(self, task, free: State) -> np.ndarray:
-        """(K,) d/dL of C = 1/2 |x_F,out - x_D|^2 at the (true) free state.
+        """(K,) d/dL of C = 1/2 |r|^2 at the (true) free state (r: ``output_residual``)."""
+        return self.cost_gradients(task, free)[0]
 
-        Force balance g_f(x, L) = 0 gives dx_f/dL = -H_ff^-1 dg_f/dL, so with one adjoint
-        solve H_ff lam = S_O^T r:  dC/dL_e = f'_e u_e . (lam_j - lam_i)  (zero if slack).
+    def cost_gradients(self, task, free: State) -> tuple[np.ndarray, np.ndarray]:
+        """(K,) d/dL and (K,) d/dk of C = 1/2 |r|^2 at the (true) free state.
+
+        Force balance g_f(x, L, k) = 0 gives dx_f/dp = -H_ff^-1 dg_f/dp, so with one adjoint
+        solve H_ff lam = (dr/dx_f)^T r:  dC/dp = (dr/dp)^T r - lam . dg_f/dp, where for edge
+        e (unit u_e, i -> j) dg/dL_e = -f'_e (u_e at j, -u_e at i) and dg/dk_e = delta_e (the
+        same); the explicit dr/dp is that of a force output's own tension. A relative task's
+        targets move with the rest state, which this leaves out: its alignment is not given.
         """
         net = self.net
         n, d = net.positions.shape
         free_flat = free.hold.free
         index = np.full(n * d, -1, dtype=np.int64)
         index[free_flat] = np.arange(int(free_flat.sum()))
+        residual = self.output_residual(task, free, measured=False)
+        n_pos = len(task.outputs)
         rhs = np.zeros(int(free_flat.sum()))
-        for (node, axis, target), r in zip(task.outputs, self.output_residual(task, free, measured=False)):
+        for (node, axis, target), r in zip(task.outputs, residual[:n_pos]):
             k = index[int(node) * d + int(axis)]
             if k < 0:
                 raise NetworkError(f"output ({node}, {axis}) of task {task.name!r} is held in the free state")
             rhs[k] += r
+        es = edge_state(net, free.x)
+        force_edges, _ = task.force_arrays()
+        explicit_L, explicit_k = outputs.force_terms(net, es, force_edges, residual[n_pos:], index, rhs)
         H = self._energy.hessian(free.x, free=free_flat, project=False)
         lam_free = self._adjoint_solve(H, rhs, self._energy.hessian_pattern(free_flat))
         if not np.all(np.isfinite(lam_free)):
@@ -306,10 +413,10 @@ class Physics:
         lam = np.zeros(n * d)
         lam[free_flat] = lam_free
         lam = lam.reshape(n, d)
-        es = edge_state(net, free.x)
         edges = net.edges[self.tunable]
-        dlam = lam[edges[:, 1]] - lam[edges[:, 0]]
-        return es.stiffness[self.tunable] * np.einsum("ij,ij->i", es.unit[self.tunable], dlam)
+        along = np.einsum("ij,ij->i", es.unit[self.tunable], lam[edges[:, 1]] - lam[edges[:, 0]])
+        g = self.tunable
+        return (es.stiffness[g] * along + explicit_L[g], -es.delta[g] * along + explicit_k[g])
 
     def _adjoint_solve(self, H, rhs: np.ndarray, pattern: object) -> np.ndarray:
         """H lam = rhs by LDL^T (qdldl, its symbolic analysis kept per pattern across steps:
@@ -335,10 +442,15 @@ class Physics:
         g = self.cost_gradient(task, free)
         return g / e if e > 0 else np.zeros_like(g)
 
-    def alignment(self, task, free: State, update: np.ndarray) -> float:
-        """Cosine between a coupled-learning update and -grad C (NaN if either is zero)."""
-        g = -self.cost_gradient(task, free)
-        u = np.asarray(update, dtype=float)
+    def alignment(self, task, free: State, update: np.ndarray, update_k: Optional[np.ndarray] = None) -> float:
+        """Cosine between a coupled-learning update and -grad C over the learned parameters:
+        the L of edges that learn L (``update``) and, with ``update_k``, the k of edges that
+        learn k (NaN if either vector is zero)."""
+        gL, gk = self.cost_gradients(task, free)
+        g, u = -gL[self.learns_L], np.asarray(update, dtype=float)[self.learns_L]
+        if update_k is not None:
+            g = np.concatenate([g, -gk[self.learns_k]])
+            u = np.concatenate([u, np.asarray(update_k, dtype=float)[self.learns_k]])
         denom = float(np.linalg.norm(g) * np.linalg.norm(u))
         return float(np.dot(g, u) / denom) if denom > 0 else float("nan")
 
@@ -369,7 +481,7 @@ class Physics:
     def _signal(self, task, eta: float, ftol: float, **options) -> tuple[np.ndarray, Optional[bool]]:
         """Noise-free s_C - s_F from a cold start, and whether the free state is a minimum
         (None unless certified)."""
-        hold = self.scene.free_hold(task)
+        hold = self.scene.free_hold(self.absolute(task))
         free = self._relax("free", task, hold, None, ftol, False, **options)
         clamped = self.relax_clamped(task, free, eta, ftol=ftol, measure=False)
         return self.learning_signal(free, clamped, measured=False), free.result.is_minimum

@@ -145,6 +145,10 @@ class Network:
         """The same network with new turnbuckle lengths (validated, not clipped)."""
         return replace(self, L=np.asarray(L, dtype=float))
 
+    def with_k(self, k) -> "Network":
+        """The same network with new stiffnesses (validated: finite, >= 0)."""
+        return replace(self, k=np.asarray(k, dtype=float))
+
     def with_positions(self, x) -> "Network":
         return replace(self, positions=np.asarray(x, dtype=float))
 

@@ -21,15 +21,26 @@ def _scene(name: str):
     return load_scene(name, size=80) if name == "random" else load_scene(name)
 
 
-def assert_same_scene(a, b) -> None:
+def assert_same_scene(a, b, task_rtol: float = 0.0) -> None:
+    """Equal to the bit; ``task_rtol``: task values (targets from a relaxation) to that relative
+    tolerance, for a generator whose last bit depends on the installed numpy/scipy."""
     for key in ARRAYS:
         x, y = getattr(a.network, key), getattr(b.network, key)
         assert x.dtype == y.dtype and np.array_equal(x, y), key
     assert (a.network.load is None) == (b.network.load is None)
     for key in ("name", "description", "units", "default_task_set", "tunable", "defaults", "initial",
-                "goal", "axes", "node_names", "edge_names"):
+                "goal", "axes", "node_names", "edge_names", "learns", "k_range"):
         assert getattr(a, key) == getattr(b, key), key
-    assert a.task_sets == b.task_sets
+    if task_rtol == 0.0:
+        assert a.task_sets == b.task_sets
+        return
+    assert a.task_sets.keys() == b.task_sets.keys()
+    for name in a.task_sets:
+        for t, u in zip(a.task_sets[name], b.task_sets[name], strict=True):
+            assert (t.name, t.forces, t.relative) == (u.name, u.forces, u.relative)
+            for mine, theirs in ((t.inputs, u.inputs), (t.outputs, u.outputs)):
+                assert [d[:2] for d in mine] == [d[:2] for d in theirs]
+                np.testing.assert_allclose([d[2] for d in mine], [d[2] for d in theirs], rtol=task_rtol, atol=0)
 
 
 def free_state(scene, task, L=None, method="newton"):
@@ -95,7 +106,12 @@ BROKEN = [
     ("bad tunable edge", _set(["tunable"], [0, 1, 7]), "tunable[2]: expected a edge index"),
     ("unknown default", _set(["defaults", "speed"], 3), "defaults.speed: unknown key"),
     ("negative alpha", _set(["defaults", "alpha"], -0.4), "defaults.alpha: expected a finite number > 0"),
-    ("unsupported version", _set(["version"], 2), "version: this clnet reads version 1"),
+    ("unsupported version", _set(["version"], 3), "version: this clnet reads versions 1, 2, got 3"),
+    ("v2 key in a v1 file", lambda d: (d.update(version=1), d["edges"][0].update(learns="k")),
+     "edges[0].learns: needs scene format version 2"),
+    ("bad learns", _set(["edges", 0, "learns"], "spring"), "edges[0].learns: expected one of L, k, both"),
+    ("bad k range", _set(["edges", 0, "k_range"], [0, 2]), "edges[0].k_range[0]: expected a finite number > 0"),
+    ("k outside k range", _set(["edges", 0, "k_range"], [5, 9]), "edges[0].k: 1 outside its k_range [5, 9]"),
     ("wrong format", _set(["format"], "other"), "format: expected 'clnet-scene'"),
     ("default set missing", _set(["default_task_set"], "three-output"), "default_task_set: 'three-output'"),
     ("unknown initial method", _set(["initial", "method"], "gaussian"), "initial.method: expected one of"),
@@ -390,7 +406,7 @@ def test_nonlinear39_generator_is_seeded():
     # The scene name loads the stored seed-0 output (scenes/data/nonlinear-39.json). If this
     # fails, a solver change moved the generator: regenerate the file on purpose and re-check
     # the reproduction figures, rather than letting the scene drift.
-    assert_same_scene(a, load_scene("nonlinear-39"))
+    assert_same_scene(a, load_scene("nonlinear-39"), task_rtol=1e-13)  # the inputs' last bit is numpy's
     assert not np.array_equal(a.network.positions, b.network.positions)
 
 

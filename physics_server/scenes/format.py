@@ -1,4 +1,7 @@
-"""Scene files: JSON read, validate, write (format "clnet-scene", version 1; docs/SCENES.md).
+"""Scene files: JSON read, validate, write (format "clnet-scene", version 2; docs/SCENES.md).
+
+Version 2 adds what an edge learns (``learns``, ``k_range``) and force and relative tasks
+(``forces``, ``relative``); version 1 files load as they did (every edge learns L).
 
 Every error is a ``SceneError`` whose message starts with the field path, e.g.
 ``edges[3].k: expected a finite number >= 0, got "abc"``. Unknown keys are errors.
@@ -15,10 +18,11 @@ import numpy as np
 
 from ..errors import NetworkError, SceneError
 from ..network import Network, signed_angles
-from .model import AXES, DEFAULT_KEYS, Scene, Task
+from .model import AXES, DEFAULT_KEYS, K_RANGE_FACTOR, Scene, Task
 
 FORMAT = "clnet-scene"
-VERSION = 1
+VERSION = 2
+READS = (1, 2)
 LAWS = ("linear", "tension", "cubic")
 UNBOUNDED = 1e300  # make_network's stand-in for an infinite turnbuckle range
 
@@ -27,10 +31,13 @@ TOP_KEYS = ("format", "version", "name", "description", "units", "axes", "nodes"
             "goal")
 REQUIRED_TOP = ("format", "version", "name", "nodes", "edges", "task_sets")
 NODE_KEYS = ("x", "fixed", "name", "load")
-EDGE_PARAMS = ("k", "l", "L", "range", "law", "k3")
+EDGE_PARAMS = ("k", "l", "L", "range", "law", "k3", "learns", "k_range")
 EDGE_KEYS = ("nodes", "name") + EDGE_PARAMS
 TORSION_KEYS = ("nodes", "k", "theta0")
-TASK_KEYS = ("name", "inputs", "outputs")
+TASK_KEYS = ("name", "inputs", "outputs", "forces", "relative")
+V2_EDGE_KEYS = ("learns", "k_range")
+V2_TASK_KEYS = ("forces", "relative")
+DOFS = ("L", "k", "both")
 
 
 # --- small path-aware readers ---------------------------------------------------------------
@@ -108,8 +115,10 @@ def scene_from_dict(d: Any) -> Scene:
     _obj(d, "", TOP_KEYS, REQUIRED_TOP)
     if d["format"] != FORMAT:
         raise SceneError(f"format: expected {FORMAT!r}, got {_show(d['format'])}")
-    if d["version"] != VERSION or isinstance(d["version"], bool):
-        raise SceneError(f"version: this clnet reads version {VERSION}, got {_show(d['version'])}")
+    if d["version"] not in READS or isinstance(d["version"], bool):
+        raise SceneError(f"version: this clnet reads versions {', '.join(map(str, READS))}, got {_show(d['version'])}")
+    if d["version"] < 2:
+        _check_v1(d)
     positions, fixed, node_names, load = _read_nodes(d["nodes"])
     dim = positions.shape[1]
     axes = tuple(_str(a, _at("axes", i)) for i, a in enumerate(_list(d.get("axes", list(AXES[:dim])), "axes", dim)))
@@ -125,7 +134,8 @@ def scene_from_dict(d: Any) -> Scene:
     edge_names = edges["names"]
     E = net.n_edges
     tunable = _read_tunable(d.get("tunable", []), E, edge_names)
-    task_sets = _read_task_sets(d["task_sets"], net.n_nodes, node_names, axes)
+    learns, k_range = _learning(edges, tunable)
+    task_sets = _read_task_sets(d["task_sets"], net.n_nodes, node_names, axes, E, edge_names)
     default_set = _str(d.get("default_task_set", next(iter(task_sets), "")), "default_task_set")
     defaults = _read_defaults(d.get("defaults", {}), task_sets)
     eref = lambda v, p: _ref(v, p, E, edge_names, "edge")  # noqa: E731
@@ -135,7 +145,33 @@ def scene_from_dict(d: Any) -> Scene:
     return Scene(name=_str(d["name"], "name"), description=_str(d.get("description", ""), "description"),
                  network=net, units=units, task_sets=task_sets, default_task_set=default_set,
                  tunable=tunable, defaults=defaults, initial=initial, goal=goal, axes=axes,
-                 node_names=node_names, edge_names=edge_names)
+                 node_names=node_names, edge_names=edge_names, learns=learns, k_range=k_range)
+
+
+def _check_v1(d: dict) -> None:
+    """A version-1 file cannot carry what version 2 added: name the first such key."""
+    places = [("edge_defaults", d.get("edge_defaults", {}), V2_EDGE_KEYS)]
+    places += [(_at("edges", i), e, V2_EDGE_KEYS) for i, e in enumerate(d.get("edges", []) or [])]
+    for name, tasks in (d.get("task_sets") or {}).items() if isinstance(d.get("task_sets"), dict) else ():
+        places += [(_at(_at("task_sets", name), i), t, V2_TASK_KEYS) for i, t in enumerate(tasks or [])]
+    for path, item, keys in places:
+        for key in keys:
+            if isinstance(item, dict) and key in item:
+                raise SceneError(f"{_at(path, key)}: needs scene format version 2 (the file says version 1)")
+
+
+def _learning(edges: dict, tunable: tuple[int, ...]) -> tuple[tuple[str, ...], tuple]:
+    """Per tunable edge: what it learns and its stiffness range (None: the default range)."""
+    tunable_set = set(tunable)
+    for e, dof in enumerate(edges["learns"]):
+        if dof != "L" and e not in tunable_set:
+            raise SceneError(f"edges[{e}].learns: {dof!r} on an edge that is not tunable")
+    k = edges["k"]
+    ranges = []
+    for e in tunable:
+        given = edges["k_range"][e]
+        ranges.append(given if given is not None else (k[e] / K_RANGE_FACTOR, k[e] * K_RANGE_FACTOR))
+    return tuple(edges["learns"][e] for e in tunable), tuple(ranges)
 
 
 def _read_units(value: Any) -> dict:
@@ -197,7 +233,8 @@ def _read_fixed(value: Any, path: str, dim: int) -> list[bool]:
 def _read_edges(edges: Any, defaults: Any, n: int, node_names: dict[str, int]) -> dict:
     _list(edges, "edges")
     _obj(defaults, "edge_defaults", EDGE_PARAMS)
-    cols: dict[str, list] = {key: [] for key in ("nodes", "k", "l", "L", "L_min", "L_max", "k3", "tension")}
+    cols: dict[str, list] = {key: [] for key in ("nodes", "k", "l", "L", "L_min", "L_max", "k3", "tension",
+                                                 "learns", "k_range")}
     names: dict[str, int] = {}
     for i, edge in enumerate(edges):
         path = _at("edges", i)
@@ -231,8 +268,12 @@ def _read_edges(edges: Any, defaults: Any, n: int, node_names: dict[str, int]) -
             raise SceneError(f"{path}.L: {L:g} outside its range [{lo:g}, {hi:g}]")
         if not l + L >= 0:
             raise SceneError(f"{path}: the rest length l + L must be >= 0, got {l:g} + {L:g}")
+        learns = param("learns", _read_learns, "L")
+        k_range = param("k_range", _read_k_range, False) or None
+        if k_range is not None and not k_range[0] <= k <= k_range[1]:
+            raise SceneError(f"{path}.k: {k:g} outside its k_range [{k_range[0]:g}, {k_range[1]:g}]")
         for key, v in (("nodes", ij), ("k", k), ("l", l), ("L", L), ("L_min", lo), ("L_max", hi),
-                       ("k3", k3), ("tension", law == "tension")):
+                       ("k3", k3), ("tension", law == "tension"), ("learns", learns), ("k_range", k_range)):
             cols[key].append(v)
         if "name" in edge:
             name = _str(edge["name"], _at(path, "name"))
@@ -243,7 +284,22 @@ def _read_edges(edges: Any, defaults: Any, n: int, node_names: dict[str, int]) -
     out["nodes"] = np.array(cols["nodes"], dtype=np.int64).reshape(-1, 2)
     out["tension"] = np.array(cols["tension"], dtype=bool)
     out["names"] = names
+    out["learns"], out["k_range"] = cols["learns"], cols["k_range"]
     return out
+
+
+def _read_learns(value: Any, path: str) -> str:
+    if value not in DOFS:
+        raise SceneError(f"{path}: expected one of {', '.join(DOFS)}, got {_show(value)}")
+    return value
+
+
+def _read_k_range(value: Any, path: str) -> tuple[float, float]:
+    pair = _list(value, path, 2)
+    lo, hi = _num(pair[0], _at(path, 0), 0.0, strict=True), _num(pair[1], _at(path, 1))
+    if not lo < hi:
+        raise SceneError(f"{path}: expected [k_min, k_max] with 0 < k_min < k_max, got {_show(value)}")
+    return lo, hi
 
 
 def _read_range(value: Any, path: str) -> tuple[float, float]:
@@ -303,7 +359,8 @@ def _read_dof(item: Any, path: str, value_key: str, n: int, node_names: dict[str
     return node, a, _num(item[value_key], _at(path, value_key))
 
 
-def _read_task_sets(value: Any, n: int, node_names: dict[str, int], axes: tuple[str, ...]) -> dict:
+def _read_task_sets(value: Any, n: int, node_names: dict[str, int], axes: tuple[str, ...], n_edges: int,
+                    edge_names: dict[str, int]) -> dict:
     if not isinstance(value, dict):
         raise SceneError(f"task_sets: expected an object {{set name: [task, ...]}}, got {_show(value)}")
     out = {}
@@ -312,15 +369,30 @@ def _read_task_sets(value: Any, n: int, node_names: dict[str, int], axes: tuple[
         parsed = []
         for i, task in enumerate(_list(tasks, spath)):
             path = _at(spath, i)
-            _obj(task, path, TASK_KEYS, ("inputs", "outputs"))
+            _obj(task, path, TASK_KEYS, ("inputs",))
+            if "outputs" not in task and "forces" not in task:
+                raise SceneError(f"{_at(path, 'outputs')}: missing (a task needs outputs or forces)")
             ins = [_read_dof(v, _at(_at(path, "inputs"), j), "value", n, node_names, axes)
                    for j, v in enumerate(_list(task["inputs"], _at(path, "inputs")))]
             outs = [_read_dof(v, _at(_at(path, "outputs"), j), "target", n, node_names, axes)
-                    for j, v in enumerate(_list(task["outputs"], _at(path, "outputs")))]
+                    for j, v in enumerate(_list(task.get("outputs", []), _at(path, "outputs")))]
+            forces = [_read_force(v, _at(_at(path, "forces"), j), n_edges, edge_names)
+                      for j, v in enumerate(_list(task.get("forces", []), _at(path, "forces")))]
+            relative = task.get("relative", False)
+            if not isinstance(relative, bool):
+                raise SceneError(f"{_at(path, 'relative')}: expected true or false, got {_show(relative)}")
             name = _str(task.get("name", f"{set_name}[{i}]"), _at(path, "name"))
-            parsed.append(Task(name, ins, outs))
+            try:
+                parsed.append(Task(name, ins, outs, forces, relative))
+            except SceneError as exc:
+                raise SceneError(f"{path}.{exc}") from None
         out[set_name] = parsed
     return out
+
+
+def _read_force(item: Any, path: str, n_edges: int, edge_names: dict[str, int]) -> tuple[int, float]:
+    _obj(item, path, ("edge", "target"), ("edge", "target"))
+    return _ref(item["edge"], _at(path, "edge"), n_edges, edge_names, "edge"), _num(item["target"], _at(path, "target"))
 
 
 _DEFAULT_READERS: dict[str, Callable] = {
@@ -331,6 +403,8 @@ _DEFAULT_READERS: dict[str, Callable] = {
     "quantum": lambda v, p: _num(v, p, 0.0),
     "noise": lambda v, p: _num(v, p, 0.0),
     "error_threshold": lambda v, p: _num(v, p, 0.0),
+    "alpha_k": lambda v, p: _num(v, p, 0.0, strict=True),
+    "k_quantum": lambda v, p: _num(v, p, 0.0),
 }
 
 
@@ -472,12 +546,19 @@ def _write_edges(scene: Scene) -> tuple[dict, list[dict]]:
     net = scene.network
     names = {i: name for name, i in scene.edge_names.items()}
     laws = net.law()
+    learns: list = ["L"] * net.n_edges
+    k_range: list = [None] * net.n_edges
+    for e, dof, (lo, hi) in zip(scene.tunable, scene.learns, scene.k_range):
+        learns[e] = dof
+        if dof != "L":
+            k_range[e] = [lo, hi]
     cols: dict[str, list] = {
         "k": net.k.tolist(), "l": net.l.tolist(), "L": net.L.tolist(),
         "range": [[_bound(a), _bound(b)] for a, b in zip(net.L_min, net.L_max)],
         "law": laws, "k3": [None if c == 0 else c for c in net.k3.tolist()],
+        "learns": learns, "k_range": k_range,
     }
-    implicit = {"range": [None, None], "law": "linear", "k3": None}
+    implicit = {"range": [None, None], "law": "linear", "k3": None, "learns": "L", "k_range": None}
     shared, per_edge = {}, []
     for key, values in cols.items():
         if values and all(v == values[0] for v in values):
@@ -498,9 +579,14 @@ def _write_edges(scene: Scene) -> tuple[dict, list[dict]]:
 
 
 def _write_task(task: Task, axes: tuple[str, ...]) -> dict:
-    return {"name": task.name,
-            "inputs": [{"node": n, "axis": axes[a], "value": v} for n, a, v in task.inputs],
-            "outputs": [{"node": n, "axis": axes[a], "target": v} for n, a, v in task.outputs]}
+    out: dict[str, Any] = {"name": task.name,
+                           "inputs": [{"node": n, "axis": axes[a], "value": v} for n, a, v in task.inputs],
+                           "outputs": [{"node": n, "axis": axes[a], "target": v} for n, a, v in task.outputs]}
+    if task.forces:
+        out["forces"] = [{"edge": e, "target": t} for e, t in task.forces]
+    if task.relative:
+        out["relative"] = True
+    return out
 
 
 def dumps_scene(scene: Scene) -> str:
@@ -524,5 +610,5 @@ def dumps_scene(scene: Scene) -> str:
 
 
 def write_scene_file(scene: Scene, path: Union[str, Path]) -> None:
-    """Write the scene as a scene file (format clnet-scene, version 1)."""
+    """Write the scene as a scene file (format clnet-scene, version 2)."""
     Path(path).write_text(dumps_scene(scene), encoding="utf-8")

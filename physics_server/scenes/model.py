@@ -3,6 +3,15 @@
 A ``Task`` names DOFs by (node, axis): ``inputs`` are held at their values in both the free
 and the clamped state; ``outputs`` are held only in the clamped state, nudged to
 x_C = x_F + eta (x_D - x_F). Free and clamped states differ only in their ``Hold``.
+``forces`` are outputs that are an edge's tension t (what a force sensor in the edge
+reads): the clamped state nudges it to t_C = t_F + eta (t_D - t_F) by holding the edge's
+two end nodes at their free positions moved apart along the edge, so that its length, and
+with it its tension, is the nudged one (docs/BEYOND.md, "Force tasks"). A ``relative`` task
+gives its inputs and targets as displacements from the network's own rest state (the
+equilibrium with only the frame held), which moves when L is learned (paper, Appendix F).
+
+What an edge learns is per tunable edge: ``learns`` "L" (its turnbuckle, the paper's), "k"
+(a tunable-stiffness spring) or "both", with ``k_range`` (k_min > 0, k_max) for k.
 
 Every structural check raises ``SceneError`` naming the field with the path it has in a
 scene file (``task_sets.two-output[0].inputs[1].node``), so a file and a builder fail alike.
@@ -18,8 +27,12 @@ from ..errors import SceneError
 from ..network import Hold, Network
 
 AXES = ("x", "y", "z")
+DOFS = ("L", "k", "both")
+STIFFNESS_DOFS = ("k", "both")
+K_RANGE_FACTOR = 10.0  # a stiffness range not given: [k / 10, 10 k] (two decades, as a tunable spring)
 
 DOF = tuple[int, int, float]
+FORCE = tuple[int, float]
 
 
 def _dofs(items, path: str) -> tuple[DOF, ...]:
@@ -42,10 +55,23 @@ class Task:
     name: str
     inputs: tuple[DOF, ...]
     outputs: tuple[DOF, ...]
+    forces: tuple[FORCE, ...] = ()   # (edge, target tension)
+    relative: bool = False           # values are displacements from the rest state
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "inputs", _dofs(self.inputs, "inputs"))
         object.__setattr__(self, "outputs", _dofs(self.outputs, "outputs"))
+        object.__setattr__(self, "forces", _forces(self.forces, "forces"))
+        object.__setattr__(self, "relative", bool(self.relative))
+        if not self.outputs and not self.forces:
+            raise SceneError("outputs: a task needs at least one output or force")
+
+    def force_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(edges, target tensions) of the force outputs as arrays."""
+        if not self.forces:
+            return np.zeros(0, np.int64), np.zeros(0)
+        edges, targets = zip(*self.forces)
+        return np.array(edges, np.int64), np.array(targets, float)
 
     def input_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(nodes, axes, values) of the inputs as arrays."""
@@ -56,6 +82,19 @@ class Task:
         return _arrays(self.outputs)
 
 
+def _forces(items, path: str) -> tuple[FORCE, ...]:
+    out = []
+    for i, item in enumerate(items):
+        try:
+            edge, target = item
+            out.append((int(edge), float(target)))
+        except (TypeError, ValueError) as exc:
+            raise SceneError(f"{path}[{i}]: expected (edge, target tension), got {item!r}") from exc
+        if not np.isfinite(out[-1][1]):
+            raise SceneError(f"{path}[{i}].target: expected a finite number, got {out[-1][1]!r}")
+    return tuple(out)
+
+
 def _arrays(dofs: Sequence[DOF]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if not dofs:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
@@ -63,7 +102,8 @@ def _arrays(dofs: Sequence[DOF]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.array(nodes, np.int64), np.array(axes, np.int64), np.array(values, float)
 
 
-DEFAULT_KEYS = ("alpha", "eta", "steps", "ftol", "quantum", "noise", "error_threshold", "trials")
+DEFAULT_KEYS = ("alpha", "eta", "steps", "ftol", "quantum", "noise", "error_threshold", "trials",
+                "alpha_k", "k_quantum")
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,6 +117,9 @@ class Scene:
     initial  : how a seed draws the initial L (see ``initial.py`` and docs/SCENES.md)
     goal     : optional description of the learned state, e.g. {"equal": [[0, 1], [3, 4]]}
     node_names, edge_names : optional labels (name -> index) used by scene files
+    learns   : per tunable edge, "L", "k" or "both" (empty: every one "L")
+    k_range  : per tunable edge, (k_min, k_max) (empty: [k / 10, 10 k]); read for k learners
+    defaults also: alpha_k (the stiffness rule's rate), k_quantum (a stiffness step, 0 = continuous)
     """
 
     name: str
@@ -92,6 +135,8 @@ class Scene:
     axes: tuple[str, ...] = ()
     node_names: Mapping[str, int] = field(default_factory=dict)
     edge_names: Mapping[str, int] = field(default_factory=dict)
+    learns: tuple[str, ...] = ()
+    k_range: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self) -> None:
         net = self.network
@@ -101,6 +146,10 @@ class Scene:
         object.__setattr__(self, "axes", axes)
         object.__setattr__(self, "task_sets", {str(k): tuple(v) for k, v in self.task_sets.items()})
         object.__setattr__(self, "tunable", tuple(int(e) for e in self.tunable))
+        object.__setattr__(self, "learns", tuple(str(v) for v in self.learns) or ("L",) * len(self.tunable))
+        k = net.k[list(self.tunable)] if self.tunable else np.zeros(0)
+        ranges = self.k_range or tuple((float(v) / K_RANGE_FACTOR, float(v) * K_RANGE_FACTOR) for v in k)
+        object.__setattr__(self, "k_range", tuple((float(lo), float(hi)) for lo, hi in ranges))
         for name in ("units", "defaults", "initial", "node_names", "edge_names"):
             object.__setattr__(self, name, dict(getattr(self, name)))
         if self.goal is not None:
@@ -135,6 +184,7 @@ class Scene:
                 raise SceneError(f"tunable[{i}]: edge {e} needs 0 <= L_min < L_max, "
                                  f"got [{net.L_min[e]:g}, {net.L_max[e]:g}]")
             seen.add(e)
+        self._check_learning()
         for key in self.defaults:
             if key not in DEFAULT_KEYS:
                 raise SceneError(f"defaults.{key}: unknown key (known: {', '.join(DEFAULT_KEYS)})")
@@ -145,8 +195,37 @@ class Scene:
         from .initial import check_initial  # local: initial imports this module
         check_initial(self)
 
+    def _check_learning(self) -> None:
+        net = self.network
+        for name, values in (("learns", self.learns), ("k_range", self.k_range)):
+            if len(values) != len(self.tunable):
+                raise SceneError(f"{name}: expected one entry per tunable edge ({len(self.tunable)}), "
+                                 f"got {len(values)}")
+        for i, (e, dof, (lo, hi)) in enumerate(zip(self.tunable, self.learns, self.k_range)):
+            if dof not in DOFS:
+                raise SceneError(f"edges[{e}].learns: expected one of {', '.join(DOFS)}, got {dof!r}")
+            if dof in STIFFNESS_DOFS and not (0 < lo < hi and np.isfinite(hi) and lo <= net.k[e] <= hi):
+                raise SceneError(f"edges[{e}].k_range: a stiffness that learns needs 0 < k_min <= k <= k_max "
+                                 f"(k_min < k_max), got [{lo:g}, {hi:g}] with k = {net.k[e]:g}")
+
+    @property
+    def learns_k(self) -> bool:
+        """True when some edge learns its stiffness."""
+        return any(dof in STIFFNESS_DOFS for dof in self.learns)
+
+    def with_learning(self, dof: str) -> "Scene":
+        """The same scene with every tunable edge learning ``dof`` ("L", "k" or "both"); the
+        stiffness ranges stay (the default [k / 10, 10 k] where none was given)."""
+        from dataclasses import replace
+        if dof not in DOFS:
+            raise SceneError(f"learns: expected one of {', '.join(DOFS)}, got {dof!r}")
+        return replace(self, learns=(dof,) * len(self.tunable))
+
     def _check_task(self, task: Task, path: str) -> None:
         net = self.network
+        for j, (edge, _) in enumerate(task.forces):
+            if not 0 <= edge < net.n_edges:
+                raise SceneError(f"{path}.forces[{j}].edge: {edge} out of range 0..{net.n_edges - 1}")
         held: set[tuple[int, int]] = set()
         for kind in ("inputs", "outputs"):
             for j, (node, axis, _) in enumerate(getattr(task, kind)):
@@ -189,7 +268,9 @@ class Scene:
         return Hold.frame(self.network).also(nodes, axes, values)
 
     def clamped_hold(self, task: Task, x_free: np.ndarray, eta: Optional[float] = None) -> Hold:
-        """The free hold plus outputs at x_F + eta (x_D - x_F); eta from defaults if None."""
+        """The free hold plus outputs at x_F + eta (x_D - x_F); eta from defaults if None.
+        (A task with force outputs or relative targets is clamped by ``measure.Physics``,
+        which knows the stiffnesses and the rest state.)"""
         eta = float(self.defaults.get("eta", 1.0) if eta is None else eta)
         nodes, axes, targets = task.output_arrays()
         xf = np.asarray(x_free, dtype=float)[nodes, axes]

@@ -10,6 +10,12 @@ stretches each edge about 5.5 cm at L = 14 cm, so both springs stay in tension o
 whole turnbuckle range (tension = k (y2 - 2 l - L1 - L2) / 2 >= 45 N): a linear law is
 then exact for these extension springs, and the scene solves with the exact linear method.
 Gravity on the keyrings (grams, ~1e-2 N) would shift y1 by ~1e-3 cm: left out.
+
+Task set ``relative`` (paper, Appendix F): the input and the target as displacements from
+the rest state (y1_0 = l + L1, y2_0 = 2 l + L1 + L2): y2 = y2_0 + A, y1_D = y1_0 + B. With
+rest lengths y1_F - y1_0 = A/2 whatever L is: the updates dL1 = -dL2 = alpha eta (B - A/2)
+never change and the error never falls. With stiffnesses (``--learn k``) y1_F - y1_0 =
+A k2 / (k1 + k2): learned when k2 / (k1 + k2) = B / A.
 """
 from __future__ import annotations
 
@@ -20,6 +26,7 @@ K, L_REST, L_MIN, L_MAX, HALF_TURN = 13.0, 5.5, 12.0, 16.0, 0.079
 Y2 = 50.0
 L_START = 14.0
 TRIALS = ((2.00, 0.16), (-1.00, 0.32), (0.70, 0.48), (-1.20, 0.40))  # (a, alpha), paper's table
+REL_A, REL_B = 2.0, 0.5  # relative task: input 2 cm below its rest position, output 0.5 cm below its own
 
 
 def task_name(a: float) -> str:
@@ -33,6 +40,7 @@ def build() -> Scene:
                        L_min=L_MIN, L_max=L_MAX, fixed=[[True], [False], [False]])
     task_sets = {task_name(a): [Task(task_name(a), inputs=[(2, 0, Y2)], outputs=[(1, 0, 0.5 * Y2 + a)])]
                  for a, _ in TRIALS}
+    task_sets["relative"] = [Task("relative", inputs=[(2, 0, REL_A)], outputs=[(1, 0, REL_B)], relative=True)]
     trials = [{"task_set": task_name(a), "alpha": alpha} for a, alpha in TRIALS]
     return Scene(
         name="motion-divider",

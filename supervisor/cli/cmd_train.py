@@ -207,7 +207,8 @@ def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool, sum
 
 # How a run ended, as its exit status (README, "Exit status"). A step limit is the normal
 # end of a run of fixed length (--steps N): 0, with `halted` saying which rule fired.
-EXIT_STATUS = {"converged": 0, "updates-zero": 0, "step-limit": 0, "failed": 1, "diverged": 3, "interrupted": 130}
+EXIT_STATUS = {"converged": 0, "updates-zero": 0, "step-limit": 0, "failed": 1, "diverged": 3, "unlearnable": 3,
+               "interrupted": 130}
 
 
 def exit_status(halted: str) -> int:

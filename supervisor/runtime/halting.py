@@ -16,6 +16,11 @@
 - ``updates-zero``: the realised updates averaged over the last two steps are zero within
                     ``zero_update_tol`` on every edge (the paper's rule: with alternating
                     tasks the two updates can cancel; with a turnbuckle, no half-turn left);
+- ``unlearnable``:  over ``stuck_window`` steps of a task its error has not moved (to a
+                    relative 1e-9) while every edge got the same non-zero update each step:
+                    the error does not depend on what is learned, so the updates never end
+                    (a relative-motion task learned with rest lengths: paper, Appendix F);
+                    a slack edge taking up its slack is not this (it carries no force yet);
 - ``step-limit``:   ``max_steps`` steps observed (counted here: a run resumed or a later
                     trial may number its steps from anywhere).
 
@@ -29,7 +34,8 @@ from typing import Hashable, Mapping, Optional, Sequence
 
 import numpy as np
 
-REASONS = ("converged", "diverged", "updates-zero", "step-limit")
+REASONS = ("converged", "diverged", "updates-zero", "unlearnable", "step-limit")
+STUCK_REL = 1e-9  # "has not moved": errors and updates equal to this relative tolerance
 
 
 @dataclass(frozen=True)
@@ -43,11 +49,12 @@ class HaltingRules:
     slack_window: int = 4
     slack_shrink: float = 0.5
     divergence_fall: float = 0.05  # the error must fall by at least this fraction, or it "does not fall"
+    stuck_window: int = 5
 
     def __post_init__(self) -> None:
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        for name in ("divergence_window", "slack_window"):
+        for name in ("divergence_window", "slack_window", "stuck_window"):
             if getattr(self, name) < 2:
                 raise ValueError(f"{name} must be >= 2, got {getattr(self, name)}")
         if not 0.0 <= self.slack_shrink:
@@ -104,7 +111,7 @@ class Halting:
         history.errors.append(float(errors[task]))
         history.updates.append(u)
         self._updates.append(u)
-        for check in (self._nonfinite, self._converged, self._diverged, self._zero, self._limit):
+        for check in (self._nonfinite, self._converged, self._diverged, self._zero, self._stuck, self._limit):
             decision = check(step, task, errors, u, tuple(slack))
             if decision is not None:
                 return decision
@@ -178,6 +185,26 @@ class Halting:
             if self._saturated:
                 text += f"; edge(s) {list(self._saturated)} stopped at a range end"
         return HaltDecision("updates-zero", text, step, tuple(self._saturated))
+
+    def _stuck(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
+        history, w = self._by_task[task], self.rules.stuck_window
+        if len(history.updates) < w:
+            return None
+        errs = np.array(history.errors[-w:])
+        window = np.array(history.updates[-w:])
+        scale = float(np.max(np.abs(window), initial=0.0))
+        if scale == 0.0 or np.ptp(errs) > STUCK_REL * max(float(np.max(np.abs(errs))), 1e-300):
+            return None
+        if float(np.max(np.ptp(window, axis=0))) > STUCK_REL * scale:
+            return None
+        is_slack = np.array([e in slack for e in self.edges], dtype=bool)
+        if not np.any((window[-1] != 0) & ~is_slack):
+            return None  # only slack edges move: they carry no force, so the error waits for them
+        return HaltDecision(
+            "unlearnable",
+            f"task {task!r}: error {errs[-1]:.6g} unchanged over {w} steps while every edge got the same "
+            f"non-zero update each step (up to {scale:.3g}): its error does not depend on what is learned "
+            "(e.g. a relative-motion task learned with rest lengths; learn stiffness instead: --learn k)", step)
 
     def _limit(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
         if self.rules.max_steps is not None and len(self._updates) >= self.rules.max_steps:

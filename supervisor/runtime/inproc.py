@@ -93,6 +93,8 @@ class TrainConfig:
     signal_rel: float = 1e-6
     diagnostics: bool = True
     run: str = "inproc"
+    alpha_k: Optional[float] = None   # the stiffness rule's rate (None: alpha); read where edges learn k
+    k_quantum: float = 0.0            # one step of a tunable-stiffness spring (0: continuous)
 
     def __post_init__(self) -> None:
         for name in ("alpha", "eta"):
@@ -107,6 +109,15 @@ class TrainConfig:
             raise ValueError(f"noise must be a finite sigma >= 0, got {self.noise!r}")
         if not (self.quantum >= 0 and math.isfinite(self.quantum)):
             raise ValueError(f"quantum must be >= 0, got {self.quantum!r}")
+        if self.alpha_k is not None and not (math.isfinite(self.alpha_k) and self.alpha_k > 0):
+            raise ValueError(f"alpha_k must be a positive number, got {self.alpha_k!r}")
+        if not (self.k_quantum >= 0 and math.isfinite(self.k_quantum)):
+            raise ValueError(f"k_quantum must be >= 0, got {self.k_quantum!r}")
+
+    @property
+    def rate_k(self) -> float:
+        """alpha_k, or alpha where none was given."""
+        return float(self.alpha if self.alpha_k is None else self.alpha_k)
 
     @classmethod
     def from_scene(cls, scene, quantize: bool = True, **overrides: Any) -> "TrainConfig":
@@ -117,7 +128,8 @@ class TrainConfig:
                       quantum=float(d.get("quantum", 0.0)) if quantize else 0.0,
                       noise=0.0,  # a sensor is simulated only when asked for (not the scene's lab figure)
                       error_threshold=d.get("error_threshold"), ftol=d.get("ftol"),
-                      task_set=scene.default_task_set)
+                      task_set=scene.default_task_set, alpha_k=d.get("alpha_k"),
+                      k_quantum=float(d.get("k_quantum", 0.0)) if quantize else 0.0)
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
 
@@ -155,11 +167,19 @@ class StepRecord:
     nit_free: int
     nit_clamped: int
     halted: Optional[str] = None
+    # edges that learn k (None when none does): k after and before, the rule's dk, what was done
+    k: Optional[list] = None
+    k_before: Optional[list] = None
+    dk_requested: Optional[list] = None
+    dk_done: Optional[list] = None
 
     def as_dict(self) -> dict:
         out = dict(self.__dict__)
         if out["alignment"] is not None and not math.isfinite(out["alignment"]):
             out["alignment"] = None
+        if out["k"] is None:  # a run that learns L only keeps the rows it always had
+            for key in ("k", "k_before", "dk_requested", "dk_done"):
+                del out[key]
         return out
 
 
@@ -262,6 +282,8 @@ class Trainer:
         scale = float(np.max(np.abs(physics.tunable_L), initial=1.0)) if L_scale is None else L_scale
         self.L_scale = scale  # the halting rules' scale, from the L at the start (kept for a resume)
         self.halting = Halting(config.rules(scale), self.ids, self.task_order)
+        self.learns = list(getattr(physics, "learns", None) or ["L"] * len(self.tunable))
+        self.learns_k = any(dof != "L" for dof in self.learns)
         self.errors: dict[str, float] = {}
         self.decision: Optional[HaltDecision] = None
 
@@ -271,18 +293,33 @@ class Trainer:
         net, cfg, step = self.physics.net, self.config, self.machine.step
         rid = self._request_id(step, "configure")
         msgs = [Configure(run=cfg.run, step=step, edge=i, alpha=float(cfg.alpha), L=float(net.L[e]),
-                          L_min=float(net.L_min[e]), L_max=float(net.L_max[e]), quantum=float(cfg.quantum), id=rid)
-                for e, i in zip(self.tunable, self.ids)]
+                          L_min=float(net.L_min[e]), L_max=float(net.L_max[e]), quantum=float(cfg.quantum), id=rid,
+                          **self._stiffness_fields(n, e))
+                for n, (e, i) in enumerate(zip(self.tunable, self.ids))]
         if isinstance(self.transport, BankTransport):
             g = self._gather
             L = self._agents(self.transport.configure_all, step, float(cfg.alpha), net.L[g], net.L_min[g],
                              net.L_max[g], float(cfg.quantum), rid)
             self.physics.set_tunable_L(dict(zip(self.tunable, L.tolist())))
             return
-        reached = {}
+        reached, stiff = {}, {}
         for reply in self._exchange(msgs, Configured):
             reached[int(reply.edge)] = reply.L
+            if reply.k is not None:
+                stiff[int(reply.edge)] = reply.k
         self.physics.set_tunable_L(reached)
+        if stiff:
+            self.physics.set_tunable_k(stiff)
+
+    def _stiffness_fields(self, n: int, edge: int) -> dict:
+        """Configure's stiffness fields for the n-th tunable edge (none for an edge that learns L)."""
+        dof = self.learns[n]
+        if dof == "L":
+            return {}
+        net, physics = self.physics.net, self.physics
+        return {"dof": dof, "l": float(net.l[edge]), "slack": bool(net.tension_only[edge]), "k": float(net.k[edge]),
+                "k_min": float(physics.k_min[n]), "k_max": float(physics.k_max[n]),
+                "k_quantum": float(self.config.k_quantum), "alpha_k": self.config.rate_k}
 
     # --- one step ---------------------------------------------------------------------------
     def step(self) -> StepRecord:
@@ -293,11 +330,16 @@ class Trainer:
         free = physics.relax_free(task)
         self._free_phase(plan.step, task.name, free.s_measured[self._gather])
         m.begin_clamped()
-        clamped = physics.relax_clamped(task, free, cfg.eta, align_alpha=cfg.alpha if cfg.diagnostics else None)
+        align = cfg.diagnostics and not task.relative
+        clamped = physics.relax_clamped(task, free, cfg.eta, align_alpha=cfg.alpha if align else None,
+                                        **({"align_alpha_k": cfg.rate_k} if align and self.learns_k else {}))
         requested, done, saturated_mask = self._clamped_phase(plan.step, task.name, clamped.s_measured[self._gather])
         reached = m.begin_update()
         L_before = physics.tunable_L.tolist()
         physics.set_tunable_L({int(i): L for i, L in reached.items()})
+        k_before = physics.tunable_k.tolist() if self.learns_k else None
+        if self.learns_k:
+            physics.set_tunable_k({int(i): k for i, k in self._k_reached.items()})
         saturated = [i for i, hit in zip(self.ids, saturated_mask.tolist()) if hit]
         error = physics.output_error(task, free)
         self.errors[task.name] = error
@@ -309,10 +351,13 @@ class Trainer:
             contrast=physics.contrast(free, clamped), L=physics.tunable_L.tolist(), L_before=L_before,
             dL_requested=requested.tolist(), dL_done=done.tolist(),
             saturated=[int(i) for i in saturated], slack=slack,
-            alignment=self._alignment(task, free, clamped, requested) if cfg.diagnostics else None,
+            alignment=self._alignment(task, free, clamped, requested) if align else None,
             fmax_free=float(free.result.fmax), fmax_clamped=float(clamped.result.fmax),
             nit_free=int(free.result.nit), nit_clamped=int(clamped.result.nit))
-        decision = self.halting.observe(plan.step, task.name, self.errors, done,
+        if self.learns_k:
+            record.k, record.k_before = physics.tunable_k.tolist(), k_before
+            record.dk_requested, record.dk_done = self._dk[0].tolist(), self._dk[1].tolist()
+        decision = self.halting.observe(plan.step, task.name, self.errors, self._realised(done),
                                         [edge_id(e) for e in slack], saturated)
         m.end_step(decision.reason if decision else None)
         if decision is not None:
@@ -349,15 +394,34 @@ class Trainer:
         for act in self._exchange(msgs, Actuated):
             m.record_update(act.step, act.edge, act.L)
             acts[act.edge] = act
+        if self.learns_k:
+            self._k_reached = {i: acts[i].k for i in self.ids if acts[i].k is not None}
+            self._dk = (np.array([acts[i].dk_requested or 0.0 for i in self.ids]),
+                        np.array([acts[i].dk_done or 0.0 for i in self.ids]))
+        saturated = [acts[i].saturated or bool(acts[i].k_saturated) for i in self.ids]
         return (np.array([acts[i].dL_requested for i in self.ids]), np.array([acts[i].dL_done for i in self.ids]),
-                np.array([acts[i].saturated for i in self.ids], dtype=bool))
+                np.array(saturated, dtype=bool))
+
+    def _realised(self, done: np.ndarray) -> np.ndarray:
+        """The realised update per edge the halting rules watch: dL for an edge that learns L,
+        dk for one that learns k only, both as one signed magnitude for one that learns both."""
+        if not self.learns_k:
+            return done
+        dk = self._dk[1]
+        learns = np.array(self.learns)
+        both = np.copysign(np.hypot(done, dk), np.where(done != 0, done, dk))
+        return np.where(learns == "L", done, np.where(learns == "k", dk, both))
 
     def _alignment(self, task, free, clamped, requested: np.ndarray) -> float:
         """The cosine of the agents' update with the true gradient: computed with the clamped
-        relax from alpha (s_C - s_F), the very floats the agents computed; asked apart only if
-        the physics did not give it."""
+        relax from alpha (s_C - s_F) (and the k rule), the very floats the agents computed;
+        asked apart only if the physics did not give it."""
         got = getattr(clamped, "alignment", None)
-        return float(got) if got is not None else self.physics.alignment(task, free, requested)
+        if got is not None:
+            return float(got)
+        if self.learns_k:
+            return self.physics.alignment(task, free, requested, self._dk[0])
+        return self.physics.alignment(task, free, requested)
 
     def _step_token(self, step: int) -> str:
         return f"{self.request_token}.{step}"
@@ -468,14 +532,15 @@ def build(scene, config: TrainConfig, L: Optional[Sequence[float]] = None, actua
     ``actuator``, see ``make_agents``), a Trainer."""
     physics = Physics(scene, solver=config.solver, ftol=config.ftol, noise=config.noise,
                       seed=config.seed, L=L)
-    return Trainer(physics, inproc_transport(config.run, physics.tunable, actuator), scene.tasks(config.task_set),
-                   config)
+    return Trainer(physics, inproc_transport(config.run, physics.tunable, actuator, scene.learns_k),
+                   scene.tasks(config.task_set), config)
 
 
-def inproc_transport(run: str, edges: Sequence[int], actuator: Any = None) -> Transport:
+def inproc_transport(run: str, edges: Sequence[int], actuator: Any = None, learns_k: bool = False) -> Transport:
     """The in-process agents: one bank of arrays for many edges of simulated turnbuckles
-    (the same replies, bit for bit: tests/test_bank.py), else one EdgeAgent per edge."""
-    if actuator is None and use_bank(len(edges)):
+    (the same replies, bit for bit: tests/test_bank.py), else one EdgeAgent per edge (also
+    where edges learn k: the bank holds turnbuckles only)."""
+    if actuator is None and not learns_k and use_bank(len(edges)):
         return BankTransport(run, [int(e) for e in edges])
     return InProcTransport(make_agents(run, edges, actuator))
 
@@ -500,7 +565,7 @@ def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[floa
     first = configs[0]
     physics = Physics(scene, solver=first.solver, ftol=first.ftol, noise=first.noise, seed=first.seed, L=L)
     if transport_factory is None:
-        transport: Transport = inproc_transport(first.run, physics.tunable, actuator)
+        transport: Transport = inproc_transport(first.run, physics.tunable, actuator, scene.learns_k)
     else:
         transport = transport_factory(first.run, physics.tunable)
     return run_trials(physics, transport, scene, configs, first.run, on_step, tasks, on_start)
