@@ -118,6 +118,10 @@ def check_convertible(scene, task) -> None:
         problems.append(f"{len(net.triplets)} torsion springs")
     if net.load is not None and np.any(net.load != 0):
         problems.append("external loads")
+    if getattr(task, "forces", ()):
+        problems.append("force outputs (its node tasks have position outputs; its edge tasks are strains)")
+    if getattr(task, "relative", False):
+        problems.append("a relative task (its NodeTask has postype='relative', not mapped here)")
     for kind, items in (("input", task.inputs), ("output", task.outputs)):
         for node, axis, _ in items:
             if net.fixed[int(node)].any():
@@ -177,10 +181,9 @@ def to_learningnetworks(ln, scene, task, alpha: float, eta: float):
 
 # --- clnet's side ---------------------------------------------------------------------------
 def clnet_error(task, x) -> float:
-    """clnet's output error of positions x (n, d): Physics.output_error's definition."""
-    from physics_server.measure import Physics
-    state = types.SimpleNamespace(x=x, x_measured=x)
-    return float(np.linalg.norm(Physics.output_residual(task, state, measured=False)))
+    """clnet's output error of positions x (n, d), as physics_server.measure.Physics.output_error
+    defines it for position outputs: the Euclidean norm of x_out - x_D over the output DOFs."""
+    return float(np.linalg.norm([x[int(node), int(axis)] - float(target) for node, axis, target in task.outputs]))
 
 
 def clnet_free(scene, task, k, rest, ftol: float):
@@ -240,6 +243,28 @@ def check_line(ln, scene, task, e, ntask, step, k, rest, fs_flat, ftol, label):
             "k_min": float(np.min(k)), "k_max": float(np.max(k))}
 
 
+def tight_check(ln, scene, task, e, ntask, atol: float, ftol: float) -> dict:
+    """The conversion's independent check: their own FIRE (``utils/optimize.optimize_fire``,
+    their energy and gradient) run on from their free state to ``atol`` instead of the 1e-5
+    their ``CalcState`` fixes, against clnet's free relax of the same k, l, L. With float64 jax
+    (``--x64``) the two meet to about atol; in float32 their forces stop near 4e-6."""
+    n, d = scene.network.positions.shape
+    held = held_dofs(e, ntask, clamped=False)
+    fs = np.asarray(e.free_state(0), dtype=float)
+    params = [e.KS, e.RLS, e.EI, e.EJ, e.BIJ, e.dim, e.Epow, e.lnorm, held.tolist()]
+    t0 = time.perf_counter()
+    x, _, iters = ln.optimize.optimize_fire(fs, ln.optimize.JErg, ln.optimize.JXGrad, params, atol=atol, dt=0.02)
+    their_s = time.perf_counter() - t0
+    x = np.asarray(x, dtype=float)
+    ours = clnet_free(scene, task, e.KS, e.RLS, ftol)
+    return {"kind": "check", "label": "start-tight", "step": 0, "their_atol": atol, "their_iterations": int(iters),
+            "their_fire_s": their_s, "their_free_fmax": their_fmax(ln, e, x, held, e.KS, e.RLS),
+            "max_abs_dx": float(np.abs(x.reshape(n, d) - ours.x).max()),
+            "max_abs_dx_shipped_atol": float(np.abs(fs.reshape(n, d) - ours.x).max()),
+            "error_theirs": clnet_error(task, x.reshape(n, d)), "error_clnet": clnet_error(task, ours.x),
+            "clnet_fmax": float(ours.fmax), "clnet_method": ours.method}
+
+
 # --- the run --------------------------------------------------------------------------------
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
@@ -261,6 +286,9 @@ def main(argv=None) -> int:
     p.add_argument("--check-every", type=int, default=10,
                    help="compare their free state with clnet's every N steps (0: start and end only)")
     p.add_argument("--ftol", type=float, default=1e-10, help="clnet's relax tolerance in the checks")
+    p.add_argument("--tight-atol", type=float, default=1e-10,
+                   help="before training, run their FIRE on to this force tolerance and compare with "
+                        "clnet (0: skip); meaningful with --x64")
     p.add_argument("--x64", action="store_true", help="jax in float64 (as shipped it runs float32)")
     p.add_argument("--rng-seed", type=int, default=0,
                    help="numpy's global seed (their eq_state jiggles nodes with np.random on a NaN)")
@@ -304,6 +332,12 @@ def run(args, scene, task, alpha, eta, ln, emit) -> None:
           "python": platform.python_version(), "numpy": np.__version__,
           "jax": ln.jax.__version__, "jax_dtype": str(ln.jax.numpy.zeros(1).dtype)})
 
+    if args.tight_atol > 0:
+        c = tight_check(ln, scene, task, e, ntask, args.tight_atol, args.ftol)
+        emit(c)
+        print(f"free state, their FIRE to {args.tight_atol:g}: max |dx| against clnet {c['max_abs_dx']:.3g} "
+              f"({c['their_iterations']} iterations, their fmax {c['their_free_fmax']:.3g}); at their "
+              f"shipped 1e-5: {c['max_abs_dx_shipped_atol']:.3g}", flush=True)
     hold_free = held_dofs(e, ntask, clamped=False)
     hold_clamped = held_dofs(e, ntask, clamped=True)
     wall = cpu = 0.0   # wall time, and this process's CPU time (all threads; a shared machine's wall is noisy)
