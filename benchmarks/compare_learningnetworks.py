@@ -22,13 +22,18 @@ What maps to what (clnet scene -> LearningNetworks ``Elastic02.Elastic``):
   ``targetnodes``; one IOpair (input positions, target positions), ``postype="absolute"``;
   its clamped outputs are eta * target + (1 - eta) * free = x_F + eta (x_D - x_F), as clnet's;
 - edges that are not tunable -> ``fixededges`` (their dk is set to 0);
-- k range: LearningNetworks clips every k to one global ``clip = [lo, hi]`` (its default
-  [0.5, 1.5]); ``--clip`` sets it.
+- k range: LearningNetworks clips every k to ``clip = [lo, hi]`` after each update (its
+  default [0.5, 1.5] for every edge); ``--clip LO HI`` sets one range for all, ``--clip-scene``
+  passes the scene's per-edge ``k_range`` of the tunable edges as two arrays (np.clip takes
+  them).
 
 What cannot be mapped (refused with a message): tension-only and cubic edges, torsion
-springs, external loads, 1-D or 3-D scenes (its node tasks are written for 2-D), a task
-whose inputs or outputs are not whole nodes' DOFs on nodes off the frame (a partially held
-node is mapped per axis, which it supports); per-edge k ranges (one global clip only).
+springs, external loads, 1-D or 3-D scenes (its node tasks are written for 2-D), force
+outputs, relative tasks, an input or output on a node the frame holds on some axis. Not
+mapped either: edges learning L and k at once (its update takes one rule, KS or RLS), and
+clnet's warm starts (it starts the free and the clamped relax from its frame-only
+equilibrium; the minima are the same, the check lines show it). A task node held on one
+axis only is mapped per axis (``NodeTask.fixed``).
 
 Output: JSON lines to ``--out``: one ``run`` line (the mapping, options, versions), one
 ``check`` line per evaluation with clnet's physics (their free state against clnet's
@@ -179,6 +184,19 @@ def to_learningnetworks(ln, scene, task, alpha: float, eta: float):
     return e, mapping
 
 
+def scene_clip(scene) -> list:
+    """[lo (E,), hi (E,)]: the scene's k_range on its tunable edges (all of which learn k here,
+    whatever the scene's ``learns`` says), k itself on the others."""
+    net = scene.network
+    lo, hi = np.array(net.k, dtype=float), np.array(net.k, dtype=float)
+    ranges = getattr(scene, "k_range", ())
+    if not ranges:
+        raise SystemExit("--clip-scene: this scene has no k_range (scene format 1)")
+    for e, (a, b) in zip(scene.tunable, ranges):
+        lo[int(e)], hi[int(e)] = a, b
+    return [lo, hi]
+
+
 # --- clnet's side ---------------------------------------------------------------------------
 def clnet_error(task, x) -> float:
     """clnet's output error of positions x (n, d), as physics_server.measure.Physics.output_error
@@ -282,7 +300,9 @@ def main(argv=None) -> int:
                         "(= clnet's alpha_k / 2); default: the scene's alpha")
     p.add_argument("--eta", type=float, default=None, help="nudge (default: the scene's eta)")
     p.add_argument("--clip", type=float, nargs=2, default=(0.5, 1.5), metavar=("LO", "HI"),
-                   help="their global k range (their default: 0.5 1.5)")
+                   help="their k range for every edge (their default: 0.5 1.5)")
+    p.add_argument("--clip-scene", action="store_true",
+                   help="use the scene's per-edge k_range instead (scene format 2)")
     p.add_argument("--check-every", type=int, default=10,
                    help="compare their free state with clnet's every N steps (0: start and end only)")
     p.add_argument("--ftol", type=float, default=1e-10, help="clnet's relax tolerance in the checks")
@@ -325,9 +345,10 @@ def run(args, scene, task, alpha, eta, ln, emit) -> None:
     e, mapping = to_learningnetworks(ln, scene, task, alpha, eta)
     setup_s = time.perf_counter() - t0
     ntask = e.tasks[0]
+    clip = scene_clip(scene) if args.clip_scene else list(args.clip)
     emit({"kind": "run", "scene": scene.name, "description": scene.description, "task": task.name,
           "steps": args.steps, "alpha": alpha, "alpha_k_equivalent": 2 * alpha, "eta": eta,
-          "clip": list(args.clip), "rule": "KS", "x64": bool(args.x64), "mapping": mapping,
+          "clip": "scene k_range" if args.clip_scene else list(args.clip), "rule": "KS", "x64": bool(args.x64), "mapping": mapping,
           "learningnetworks": checkout_state(args.ln), "setup_s": setup_s,
           "python": platform.python_version(), "numpy": np.__version__,
           "jax": ln.jax.__version__, "jax_dtype": str(ln.jax.numpy.zeros(1).dtype)})
@@ -345,7 +366,7 @@ def run(args, scene, task, alpha, eta, ln, emit) -> None:
     checks = []
     for step in range(args.steps):
         t, c0 = time.perf_counter(), time.process_time()
-        e.learning_step(taskIndex=0, pairIndex=0, rule="KS", clip=list(args.clip))
+        e.learning_step(taskIndex=0, pairIndex=0, rule="KS", clip=clip)
         dt, dcpu = time.perf_counter() - t, time.process_time() - c0
         wall += dt
         cpu += dcpu
