@@ -209,6 +209,10 @@ class AgentBank:
         idx = np.array([i], _I8)
         rid = self._rid(message.id)
         if isinstance(message, Configure):
+            if message.dof != "L":  # refused, not learned wrongly: the bank's arrays are turnbuckles
+                return self._refused(i, message, Refusal(
+                    Reason.BAD_VALUE, f"this agent bank holds turnbuckles only; edge {edge} learns {message.dof!r}: "
+                    "serve it with one EdgeAgent per edge (an agent process per edge, or --actuator simulated)"))
             done = self._configure(idx, message.step, *(np.array([getattr(message, k)], _F8)
                                                         for k in ("alpha", "L", "L_min", "L_max", "quantum")), rid=rid)
             return self._refused(i, message, done.refusals[i]) if done.refusals else \

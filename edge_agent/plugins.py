@@ -29,7 +29,8 @@ DEFAULT_NAME = "simulated"
 # found here when clnet's own metadata is missing (a source tree run without installing it)
 _BUILTIN = {"simulated": "edge_agent.actuators:simulated",
             "operator": "edge_agent.operator:operator",
-            "serial": "edge_agent.serial_driver:serial"}
+            "serial": "edge_agent.serial_driver:serial",
+            "simulated-stiffness": "edge_agent.stiffness:simulated_stiffness"}
 
 
 class UnknownActuator(ActuatorError):

@@ -26,6 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scene", dest="scene_option", metavar="SCENE", help="the same, as an option")
     parser.add_argument("--run", required=True, help="run id (the key namespace clnet/<run>/...)")
     parser.add_argument("--size", type=int, help="size of a generated scene (random)")
+    parser.add_argument("--learn", choices=("L", "k", "both"),
+                        help="what every tunable edge learns (default: the scene's); the supervisor's --learn")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of a generated scene and of the initial L (as given to the supervisor; default 0)")
     parser.add_argument("--state-dir", default="clnet-state",
@@ -68,6 +70,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         check_id(args.run, "--run")
         conf = config_from_args(args)
         scene = load_scene(args.scene, size=args.size, seed=args.seed)
+        if args.learn:
+            scene = scene.with_learning(args.learn)
         service = None
         if args.lab is not None:
             from physics_server.lab.hosting import hosted_service

@@ -109,8 +109,9 @@ class Physics:
 
     def __init__(self, scene, solver: str = "auto", ftol: Optional[float] = None,
                  noise: float = 0.0, seed: Optional[int] = None, L: Optional[Sequence[float]] = None,
-                 solver_options: Optional[Mapping[str, Any]] = None):
-        """``L``: (E,) initial turnbuckle lengths of every edge (default: the scene's);
+                 solver_options: Optional[Mapping[str, Any]] = None, k: Optional[Sequence[float]] = None):
+        """``L``: (E,) initial turnbuckle lengths of every edge (default: the scene's); ``k``
+        likewise the stiffnesses (a resumed run whose edges learn k);
         ``noise``: sensor sigma; ``seed``: its random stream; ``solver_options``: passed to relax."""
         self.scene = scene
         self.solver = solver
@@ -139,6 +140,11 @@ class Physics:
             if L.shape != net.L.shape:
                 raise NetworkError(f"L: expected {net.L.shape[0]} lengths, got {L.shape}")
             net = net.with_L(L)
+        if k is not None:
+            k = np.asarray(k, dtype=float)
+            if k.shape != net.k.shape:
+                raise NetworkError(f"k: expected {net.k.shape[0]} stiffnesses, got {k.shape}")
+            net = net.with_k(k)
         self._energy = Energy(net)
         # a part held by nothing or a floppy mode is named here, not as a failed relaxation:
         # the graph checks always (about 1 ms at 1e4 edges), the mode check where it is cheap
@@ -193,6 +199,11 @@ class Physics:
             e = int(np.flatnonzero(out)[0])
             raise NetworkError(f"edge {e}: L = {L[e]} outside [{self.net.L_min[e]}, {self.net.L_max[e]}]")
         self._energy = self._energy.with_network(self.net.with_L(L))
+
+    @property
+    def springs(self) -> tuple[np.ndarray, np.ndarray]:
+        """(K,) natural lengths l and (K,) tension-only flags of the tunable edges' springs."""
+        return self.net.l[self.tunable].copy(), self.net.tension_only[self.tunable].copy()
 
     @property
     def tunable_k(self) -> np.ndarray:

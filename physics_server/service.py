@@ -75,6 +75,9 @@ def fingerprint(scene: Any) -> str:
     for arr in (np.ascontiguousarray(net.positions, dtype=float), np.ascontiguousarray(net.edges, dtype=np.int64),
                 np.asarray(scene.tunable, dtype=np.int64)):
         h.update(arr.tobytes())
+    learns = tuple(getattr(scene, "learns", ()))
+    if any(dof != "L" for dof in learns):  # what the edges learn is part of the run (L-only: as before)
+        h.update(",".join(learns).encode())
     return h.hexdigest()[:16]
 
 
@@ -111,6 +114,7 @@ class PhysicsService:
         self._next_id = 1
         self._last: Optional[tuple[p.RelaxRequest, Reply]] = None
         self._reported: dict[str, tuple[int, float]] = {}  # edge -> (step, L) the agent reported
+        self._reported_k: dict[str, tuple[int, float]] = {}  # edge -> (step, k), an edge that learns k
         self._group_of: dict[str, str] = {}
         self._pending: Optional[p.Message] = None
         self._restored: Optional[dict] = None  # an earlier process's memory, for the next setup
@@ -135,6 +139,8 @@ class PhysicsService:
         if edge in self._reported and step < self._reported[edge][0]:
             return False  # an older report (a replayed state) never replaces a newer one
         self._reported[edge] = (step, L)
+        if message.k is not None:
+            self._reported_k[edge] = (step, message.k)
         return self._pending is not None and not self._missing(self._pending_step())
 
     def set_group(self, edge: str, group: Optional[str]) -> None:
@@ -233,7 +239,7 @@ class PhysicsService:
             if "L" in opts:
                 if self._hold_for_reports(req, opts["L_step"], give_up):
                     return self.waiting  # type: ignore[return-value]
-                self._take_L(opts["L"], opts["L_step"])
+                self._take_L(opts["L"], opts["L_step"], opts.get("k"))
             task = self._task(req.task)
             state = self._solve(req, task)
         except Failure as failure:
@@ -259,7 +265,7 @@ class PhysicsService:
             raise Failure(ErrorCode.UNKNOWN_STATE, f"unknown free state {opts.get('free')!r} (kept: "
                           f"{', '.join(map(str, self._states)) or 'none'})")
         return physics.relax_clamped(task, free, req.eta, ftol=ftol, measure=measure,
-                                     align_alpha=opts.get("align_alpha"))
+                                     align_alpha=opts.get("align_alpha"), align_alpha_k=opts.get("align_alpha_k"))
 
     def _relax_done(self, req: p.RelaxRequest, task: Any, state: State) -> p.RelaxDone:
         physics = self.physics
@@ -302,7 +308,7 @@ class PhysicsService:
                 if "L_update" in args:
                     if self._hold_for_reports(call, args["L_step"], give_up):
                         return self.waiting  # type: ignore[return-value]
-                    self._take_L(args["L_update"], args["L_step"])
+                    self._take_L(args["L_update"], args["L_step"], args.get("k_update"))
             result = getattr(self, f"_op_{call.op}")(args, call.step)
         except Failure as failure:
             return Reply(self._answer(call, failure.code, failure.text))
@@ -330,8 +336,9 @@ class PhysicsService:
         # set up again in the same process (a resumed supervisor): it goes on from this
         # process's own memory, as a restarted one goes on from the file
         carried = None if self.physics is None else self.physics.memory()
+        k = self._agents_k(unpack(args["k"]), step) if "k" in args else None
         self.physics = Physics(self.scene, solver=args["solver"], ftol=args.get("ftol"), noise=args["noise"],
-                               seed=args.get("seed"), L=L)
+                               seed=args.get("seed"), L=L, k=k)
         self.tasks = {}
         for set_name in args["task_sets"]:
             for task in self.scene.tasks(set_name):
@@ -348,7 +355,7 @@ class PhysicsService:
         net = self.physics.net
         log.info("set up: %s, %d tunable edges, step %d", self.scene.name, len(self.tunable), step)
         return {"L": pack(net.L), "L_min": pack(net.L_min), "L_max": pack(net.L_max),
-                "ftol": float(self.physics.ftol)}
+                "ftol": float(self.physics.ftol), "k": pack(net.k)}
 
     def _op_calibrate(self, args: dict, step: int) -> dict:
         assert self.physics is not None
@@ -367,11 +374,13 @@ class PhysicsService:
         state = self._states.get(args["state"])
         if state is None:
             raise Failure(ErrorCode.UNKNOWN_STATE, f"unknown state {args['state']!r}")
-        return {"alignment": float(self.physics.alignment(self._task(args["task"]), state, unpack(args["update"])))}
+        update_k = unpack(args["update_k"]) if "update_k" in args else None
+        return {"alignment": float(self.physics.alignment(self._task(args["task"]), state, unpack(args["update"]),
+                                                          update_k))}
 
     def _op_set_L(self, args: dict, step: int) -> dict:
         assert self.physics is not None
-        self._take_L(args["L"], step)
+        self._take_L(args["L"], step, args.get("k"))
         return {"L": pack(self.physics.tunable_L)}
 
     # --- L from the agents -------------------------------------------------------------------
@@ -398,25 +407,48 @@ class PhysicsService:
         self._pending = request
         return True
 
-    def _take_L(self, packed: bytes, step: int) -> None:
-        """Take the L the agents reported for ``step``; the supervisor's values cross-check
-        and stand in where an agent's report is missing."""
+    def _take_L(self, packed: bytes, step: int, packed_k: Optional[bytes] = None) -> None:
+        """Take the L (and, with ``packed_k``, the k of edges that learn it) the agents
+        reported for ``step``; the supervisor's values cross-check and stand in where an
+        agent's report is missing."""
+        assert self.physics is not None
+        self.physics.set_tunable_L(self._agents_values(packed, step, self._reported, "L"))
+        if packed_k is not None:
+            self.physics.set_tunable_k(self._agents_values(packed_k, step, self._reported_k, "k"))
+
+    def _agents_values(self, packed: bytes, step: int, reported: dict, what: str) -> dict:
         given = unpack(packed)
         if given.size != len(self.ids):
-            raise Failure(ErrorCode.BAD_VALUE, f"L of {given.size} edges, expected {len(self.ids)}")
+            raise Failure(ErrorCode.BAD_VALUE, f"{what} of {given.size} edges, expected {len(self.ids)}")
         values = {}
-        for e, i, supervisor_L in zip(self.tunable, self.ids, given.tolist()):
-            got = self._reported.get(i)
+        for e, i, supervisor_value in zip(self.tunable, self.ids, given.tolist()):
+            got = reported.get(i)
             if got is None or got[0] != step:
-                log.warning("edge %s: no report of step %d from its agent; using the supervisor's L", i, step)
-                values[e] = supervisor_L
+                if what == "L" or self._learns_k(i):
+                    log.warning("edge %s: no report of step %d from its agent; using the supervisor's %s",
+                                i, step, what)
+                values[e] = supervisor_value
                 continue
-            if got[1] != supervisor_L:
-                log.warning("edge %s: agent reports L = %r, supervisor %r; taking the agent's", i, got[1],
-                            supervisor_L)
+            if got[1] != supervisor_value:
+                log.warning("edge %s: agent reports %s = %r, supervisor %r; taking the agent's", i, what, got[1],
+                            supervisor_value)
             values[e] = got[1]
+        return values
+
+    def _learns_k(self, edge_id: str) -> bool:
         assert self.physics is not None
-        self.physics.set_tunable_L(values)
+        return bool(self.physics.learns_k[self.ids.index(edge_id)])
+
+    def _agents_k(self, k: np.ndarray, step: int) -> np.ndarray:
+        """The setup's k with the agents' own k where they have completed exactly ``step``."""
+        k = np.array(k, dtype=float)
+        if k.size != self.scene.network.n_edges:
+            raise Failure(ErrorCode.BAD_VALUE, f"setup k of {k.size} edges, the scene has {self.scene.network.n_edges}")
+        for e, i in zip(self.tunable, self.ids):
+            got = self._reported_k.get(i)
+            if got is not None and got[0] == step:
+                k[e] = got[1]
+        return k
 
     def _agents_L(self, L: np.ndarray, step: int) -> np.ndarray:
         """The setup's L with the agents' own L where they have completed exactly ``step``."""

@@ -144,7 +144,7 @@ def inproc_summary(scene: str, actuator: Optional[str] = None, actuator_options:
     from supervisor.runtime.inproc import run_configs
     args = argparse.Namespace(scene=scene, task=None, alpha=None, eta=None, steps=None, seed=None, variant=None,
                               noise=None, no_quantize=False, error_threshold=None, trials=False, solver="auto",
-                              ftol=None, size=None)
+                              ftol=None, size=None, learn=None, alpha_k=None)
     for name, value in options.items():
         setattr(args, name, value)
     sc, L, configs, tasks = cmd_train.prepare(args)
@@ -192,7 +192,7 @@ def clnet_run(clnet_router, tmp_path):
             stack.start_router()
         else:
             stack.endpoint = clnet_router
-        stack.start_physics(scene, size, seed)
+        stack.start_physics(scene, size, seed, learn=train.get("learn"))
         if start_agents:
             stack.start_agents([e for e in edges if e not in set(own_edges)], per_process, extra=act_argv)
         argv = [scene, "--json", "--out", str(stack.work_dir / "out"), "--timeout", str(timeout),

@@ -56,6 +56,10 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
                    help="seed of the initial L draw (detuned where the scene says so) and of the sensor "
                         "noise; default 0, so every run is reproducible")
     p.add_argument("--variant", help="initial-L variant of the scene (e.g. buckle)")
+    p.add_argument("--learn", choices=options.LEARNED, help="what every tunable edge learns: L (its turnbuckle, "
+                   "the paper's), k (its stiffness) or both (default: the scene's, usually L)")
+    p.add_argument("--alpha-k", type=options.positive_float,
+                   help="the stiffness rule's rate alpha_k (scene default, else alpha)")
     p.add_argument("--noise", type=options.noise,
                    help="sensor noise sigma in scene length units, or 'lab' (default: off)")
     p.add_argument("--no-quantize", action="store_true", help="continuous turnbuckles")
@@ -223,6 +227,8 @@ def prepare(args: argparse.Namespace):
     from supervisor.cli.cmd_scene import load_scene_noting
     from supervisor.runtime.inproc import TrainConfig
     scene = load_scene_noting(args.scene, size=args.size, seed=args.seed)
+    if getattr(args, "learn", None):
+        scene = scene.with_learning(args.learn)
     # load_scene has drawn the seeded start already; a variant overrides some of its lengths
     L = initial_L(scene, None, args.variant) if args.variant else None
     noise = None
@@ -230,7 +236,7 @@ def prepare(args: argparse.Namespace):
         noise = float(scene.defaults.get("noise", 0.0)) if args.noise == "lab" else args.noise
     common = dict(alpha=args.alpha, eta=args.eta, max_steps=args.steps, noise=noise if noise is not None else 0.0,
                   seed=args.seed, error_threshold=args.error_threshold, solver=args.solver, ftol=args.ftol,
-                  diagnostics=not getattr(args, "no_alignment", False))
+                  diagnostics=not getattr(args, "no_alignment", False), alpha_k=getattr(args, "alpha_k", None))
     quantize = not args.no_quantize
     if args.trials:
         trials = scene.defaults.get("trials")

@@ -7,6 +7,7 @@ import argparse
 import math
 from physics_server.methods import CHOICES as SOLVERS  # noqa: F401  (re-exported: the parsers' choices)
 
+LEARNED = ("L", "k", "both")  # what an edge learns (physics_server.scenes.model.DOFS)
 TRANSPORTS = ("inproc", "zenoh")  # in process (the reference path), or every component a process on Zenoh
 NOISE_PRESETS = ("lab",)  # a scene's measured lab sensor noise (its defaults.noise)
 

@@ -335,6 +335,12 @@ class RemotePhysics:
         if seed is not None:
             self._setup["seed"] = int(seed)
         self.net = RemoteNetwork(L0.copy(), np.zeros_like(L0), np.zeros_like(L0))
+        # what each tunable edge learns, from the same scene the server runs (its fingerprint)
+        self.learns = tuple(scene.learns)
+        self.learns_k = np.array([dof != "L" for dof in self.learns], dtype=bool)
+        self.k_min = np.array([lo for lo, _ in scene.k_range], dtype=float)
+        self.k_max = np.array([hi for _, hi in scene.k_range], dtype=float)
+        self._k = np.asarray(scene.network.k, dtype=float).copy()
         self._L_step = first_step - 1  # the step whose L this port holds (a resumed run's last)
         self.solver = solver
         self.step = first_step - 1
@@ -383,7 +389,7 @@ class RemotePhysics:
         step = self.step if step is None else step
         pending = self._pending
         if pending is not None and op != "setup":
-            args = dict(args, L_update=pending[0], L_step=pending[1])
+            args = dict(args, L_update=pending[0], L_step=pending[1], **self._k_update("k_update"))
         for _ in range(3):
             answer = self._query(self._call_querier, p.PhysicsCall(run=self.run, step=step, op=op, args=args).to_wire(),
                                  op)
@@ -401,6 +407,8 @@ class RemotePhysics:
 
     def setup(self) -> None:
         args = dict(self._setup, L=p.pack_f64(self.net.L.tolist()))
+        if self.learns_k.any():
+            args["k"] = p.pack_f64(self._k.tolist())
         if self._ftol is not None:
             args["ftol"] = float(self._ftol)
         result = self._call("setup", args, step=self._L_step)
@@ -440,6 +448,28 @@ class RemotePhysics:
         self._pending = (p.pack_f64(L[self.tunable].tolist()), self.step)
         self._L_step = self.step
 
+    @property
+    def springs(self) -> tuple[np.ndarray, np.ndarray]:
+        """(K,) natural lengths l and tension-only flags of the tunable springs (the scene's)."""
+        net = self.scene.network
+        return net.l[self.tunable].copy(), net.tension_only[self.tunable].copy()
+
+    @property
+    def tunable_k(self) -> np.ndarray:
+        return self._k[self.tunable].copy()
+
+    def set_tunable_k(self, values) -> None:
+        """The k the agents reached; they ride with the next request beside the L (call
+        ``set_tunable_L`` first: the server takes both, for the same step)."""
+        for edge, value in dict(values).items():
+            if int(edge) not in self._tunable_set:
+                raise RemotePhysicsError(f"edge {edge} is not tunable", p.ErrorCode.BAD_VALUE)
+            self._k[int(edge)] = float(value)
+
+    def _k_update(self, key: str) -> dict:
+        """The tunable k to send with the L of the last update, where edges learn k."""
+        return {key: p.pack_f64(self._k[self.tunable].tolist())} if self.learns_k.any() else {}
+
     # --- relaxed states --------------------------------------------------------------------
     def relax_free(self, task, ftol: Optional[float] = None, measure: bool = True,
                    remember: bool = True) -> StateRef:
@@ -447,13 +477,16 @@ class RemotePhysics:
         return self._relax("free", task, ftol, opts, None)
 
     def relax_clamped(self, task, free: StateRef, eta: float, ftol: Optional[float] = None,
-                      measure: bool = True, align_alpha: Optional[float] = None) -> StateRef:
+                      measure: bool = True, align_alpha: Optional[float] = None,
+                      align_alpha_k: Optional[float] = None) -> StateRef:
         if free.kind != "free" or free.task != task.name:
             raise ValueError(f"relax_clamped needs the free state of task {task.name!r}, "
                              f"got the {free.kind} state of {free.task!r}")
         opts = {"measure": measure, "deliver": bool(measure)}
         if align_alpha is not None:  # the diagnostic in the same round trip
             opts["align_alpha"] = float(align_alpha)
+            if align_alpha_k is not None:
+                opts["align_alpha_k"] = float(align_alpha_k)
         try:
             return self._relax("clamped", task, ftol, dict(opts, free=free.id), eta)
         except RemotePhysicsError as exc:
@@ -470,7 +503,7 @@ class RemotePhysics:
             options["id"] = p.request_id(self._token, phase)
         pending = self._pending
         if pending is not None:
-            options.update(L=pending[0], L_step=pending[1])
+            options.update(L=pending[0], L_step=pending[1], **self._k_update("k"))
         for _ in range(3):
             req = p.RelaxRequest(run=self.run, step=self.step, task=task.name, phase=phase,
                                  eta=float(eta if eta is not None else 1.0),
@@ -516,12 +549,13 @@ class RemotePhysics:
             slack.update(int(e) for e in st.slack)
         return [int(e) for e in self.tunable if int(e) in slack]
 
-    def alignment(self, task, free: StateRef, update) -> float:
+    def alignment(self, task, free: StateRef, update, update_k=None) -> float:
         """A diagnostic: NaN (with a warning) if a restarted server no longer has the state."""
+        args = {"task": task.name, "state": free.id, "update": p.pack_f64(np.asarray(update, dtype=float).tolist())}
+        if update_k is not None:
+            args["update_k"] = p.pack_f64(np.asarray(update_k, dtype=float).tolist())
         try:
-            return float(self._call("alignment", {"task": task.name, "state": free.id,
-                                                  "update": p.pack_f64(np.asarray(update, dtype=float).tolist())})
-                         ["alignment"])
+            return float(self._call("alignment", args)["alignment"])
         except RemotePhysicsError as exc:
             if exc.code != p.ErrorCode.UNKNOWN_STATE:
                 raise

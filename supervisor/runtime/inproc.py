@@ -222,6 +222,8 @@ class RunResult:
     accuracy: Optional[dict] = None
     interrupted: bool = False
     request_token: str = ""  # the ids of the run's requests are made of it (kept for a resume)
+    k_initial: Optional[list] = None  # the tunable edges' k, where some learn it
+    k_final: Optional[list] = None
 
     @property
     def halted(self) -> str:
@@ -248,6 +250,8 @@ class RunResult:
             "tunable": list(self.tunable), "L_initial": list(self.L_initial), "L_final": list(self.L_final),
             "quantum": cfg.quantum, "noise": cfg.noise, "seed": cfg.seed, "solver": cfg.solver,
             "error_threshold": cfg.error_threshold, "signal_accuracy": self.accuracy,
+            **({} if self.k_initial is None else {"k_initial": list(self.k_initial), "k_final": list(self.k_final or []),
+                                                  "alpha_k": cfg.rate_k})
         }
 
 
@@ -316,8 +320,9 @@ class Trainer:
         dof = self.learns[n]
         if dof == "L":
             return {}
-        net, physics = self.physics.net, self.physics
-        return {"dof": dof, "l": float(net.l[edge]), "slack": bool(net.tension_only[edge]), "k": float(net.k[edge]),
+        physics = self.physics
+        l, slack = physics.springs
+        return {"dof": dof, "l": float(l[n]), "slack": bool(slack[n]), "k": float(physics.tunable_k[n]),
                 "k_min": float(physics.k_min[n]), "k_max": float(physics.k_max[n]),
                 "k_quantum": float(self.config.k_quantum), "alpha_k": self.config.rate_k}
 
@@ -469,6 +474,8 @@ class Trainer:
             if resume is None:
                 self.configure()
                 out.L_initial = physics.tunable_L.tolist()
+                if self.learns_k:
+                    out.k_initial = physics.tunable_k.tolist()
                 out.accuracy = self._calibrate(tasks) if cfg.calibrate else None
                 out.initial = evaluate(physics, tasks, cfg.eta)
                 if on_start is not None:
@@ -492,6 +499,8 @@ class Trainer:
             return out
         out.halt = self.decision
         out.L_final = physics.tunable_L.tolist()
+        if self.learns_k:
+            out.k_final = physics.tunable_k.tolist()
         try:
             out.final = evaluate(physics, tasks, cfg.eta)
         except PhysicsError as exc:

@@ -157,10 +157,12 @@ class Stack:
         return f"tcp/127.0.0.1:{free_port()}"
 
     def start_physics(self, scene: str, size: Optional[int] = None, seed: Optional[int] = None,
-                      config: Optional[str] = None, extra: Sequence[str] = ()) -> subprocess.Popen:
+                      config: Optional[str] = None, extra: Sequence[str] = (),
+                      learn: Optional[str] = None) -> subprocess.Popen:
         argv = ["-m", "physics_server", "--scene", scene, "--run", self.run, "--log-level", self.log_level,
                 "--state-dir", str(self.state_dir)]  # a restarted server goes on from its memory
         argv += (["--size", str(size)] if size is not None else []) + (["--seed", str(seed)] if seed is not None else [])
+        argv += ["--learn", learn] if learn else []
         return self._spawn("physics", argv + self.connect_args(config, "physics") + list(extra))
 
     def start_agents(self, edges: Sequence[str], per_process: int = 1, config: Optional[str] = None,
@@ -285,7 +287,7 @@ def train_argv(args: argparse.Namespace) -> list[str]:
     """The supervisor's command line from `clnet train`'s arguments (the same option names)."""
     argv = [str(args.scene)]
     for name in ("task", "alpha", "eta", "steps", "seed", "variant", "noise", "error_threshold", "solver",
-                 "ftol", "out", "size"):
+                 "ftol", "out", "size", "learn", "alpha_k"):
         value = getattr(args, name, None)
         if value is not None:
             argv += [f"--{name.replace('_', '-')}", str(value)]
@@ -329,7 +331,7 @@ def run_training(args: argparse.Namespace) -> int:
         stack.secure()  # the supervisor's and the physics server's roles need no edge list
         stack.set_endpoint(stack.private_endpoint())
         stack.start_physics(args.scene, getattr(args, "size", None), getattr(args, "seed", None),
-                            extra=getattr(args, "physics_extra", ()))  # e.g. `clnet lab`'s measured network
+                            extra=getattr(args, "physics_extra", ()), learn=getattr(args, "learn", None))  # e.g. `clnet lab`'s measured network
         sup = stack.start_supervisor(train_argv(args), stdout=subprocess.PIPE, show=True)
         try:
             edges = tunable_ids(args)

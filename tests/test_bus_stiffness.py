@@ -1,0 +1,37 @@
+"""Over the bus the learned k (and L) equal the in-process run's to the last bit, for edges
+that learn k and edges that learn both, one agent per process and two per process (issue 13).
+A group hosted as one agent bank refuses to learn k (the bank holds turnbuckles only)."""
+from __future__ import annotations
+
+import numpy as np
+
+from supervisor.pytest_plugin import inproc_summary
+
+CASES = [("symmetry-sim", dict(seed=1, steps=6, learn="k", alpha_k=5.0, no_quantize=True), 1),
+         ("symmetry-sim", dict(seed=2, steps=6, learn="both", alpha_k=5.0, no_quantize=True), 1),
+         # two agents in one process, as batches to EdgeAgents (a chosen actuator: no bank)
+         ("motion-divider", dict(task="relative", steps=12, learn="k", alpha_k=1.0, no_quantize=True), 2)]
+
+
+def test_bus_runs_learn_the_same_k_and_L_as_in_process(clnet_run):
+    runs = [(scene, opts, clnet_run(scene, per_process=per, actuator="simulated" if per > 1 else None, **opts))
+            for scene, opts, per in CASES]
+    for scene, opts, run in runs:
+        result = run.wait()
+        ref = inproc_summary(scene, **opts)
+        assert ref["steps"] > 0 and ref["k_final"] != ref["k_initial"], ref["halt_message"]
+        assert result.summary is not None, result.stdout
+        assert result.returncode == 0, result.stdout
+        assert (result.summary["halted"], result.summary["steps"]) == (ref["halted"], ref["steps"])
+        assert result.summary["k_final"] == ref["k_final"]  # to the bit
+        assert result.summary["L_final"] == ref["L_final"]
+        assert np.all(np.isfinite(result.summary["k_final"]))
+
+
+def test_an_agent_bank_refuses_to_learn_k_by_name():
+    from edge_agent.bank import AgentBank
+    from edge_agent.protocol import Configure, Refused
+    bank = AgentBank("r", ["0", "1"])
+    reply = bank.handle(Configure(run="r", step=0, edge="0", alpha=0.5, L=1.0, L_min=0.0, L_max=2.0, quantum=0.0,
+                                  id="", dof="k", l=0.5, k=1.0, k_min=0.5, k_max=2.0, k_quantum=0.0, alpha_k=1.0))
+    assert isinstance(reply, Refused) and reply.reason == "bad_value" and "turnbuckles only" in reply.text
