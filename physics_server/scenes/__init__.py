@@ -1,8 +1,8 @@
 """Scenes: networks with their learning problems, as data (JSON files, docs/SCENES.md).
 
 ``load_scene(name_or_path, size=None, seed=None)`` takes a built-in scene name or a scene
-file. ``size`` and ``seed`` follow one rule: for the generated ``random`` scene they make
-the network (about ``size`` edges, drawn from ``seed``); for every other scene ``size`` is
+file. ``size`` and ``seed`` follow one rule: for the generated scenes (``random``,
+``random-3d``) they make the network (about ``size`` edges, drawn from ``seed``); for every other scene ``size`` is
 refused and ``seed`` draws the initial L (``initial_L``), so the loaded scene is the start
 of the run ``clnet train NAME --seed S`` makes.
 """
@@ -48,6 +48,11 @@ def _random(size, seed):
     return random_scene.build(size, seed)
 
 
+def _random3d(size, seed):
+    from . import random3d
+    return random3d.build(size, seed)
+
+
 # name -> (builder(size, seed), takes size and seed itself, one-line description)
 SCENES: dict[str, tuple[Callable, bool, str]] = {
     "motion-divider": (_motion_divider, False,
@@ -60,6 +65,8 @@ SCENES: dict[str, tuple[Callable, bool, str]] = {
                      "2-D, lab units: 39 nodes, 59 edges, 8 tunable, nonlinear, two allostery tasks"),
     "random": (_random, True,
                "2-D generated network of about --size N edges from --seed S, one allostery task"),
+    "random-3d": (_random3d, True,
+                  "3-D generated network of about --size N edges from --seed S, one 3-D allostery task"),
 }
 
 
@@ -80,7 +87,7 @@ def build_scene(name: str, size: Optional[int] = None, seed: Optional[int] = Non
 
 def _seeded(scene: Scene, size: Optional[int], seed: Optional[int]) -> Scene:
     if size is not None:
-        raise SceneError(f"size: scene {scene.name!r} has a fixed size (only 'random' takes --size)")
+        raise SceneError(f"size: scene {scene.name!r} has a fixed size (only 'random' and 'random-3d' take --size)")
     return scene if seed is None else scene.with_L(initial_L(scene, seed))
 
 
