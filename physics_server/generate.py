@@ -144,7 +144,7 @@ def random_network_3d(n_edges: int, seed: int) -> Network:
     Points are uniform in a cube of side n^(1/3) (unit density); convex-hull nodes are fixed
     to the frame and edges between two of them dropped. Random edges are pruned towards
     ``n_edges`` (mean coordination about 8), keeping every free node on at least 4 edges
-    and every hull node on one; pruned edges come back around any floppy mode
+    and every hull node on one; pruned edges come back around any first-order floppy mode
     ``rigidity.floppy_modes`` finds. Rest lengths l + L are 0.7-1.0 of the drawn lengths,
     as in 2-D; the free nodes are then relaxed (FIRE, fmax 1e-12) and the relaxed
     positions are the reference, so the reference state is stressed and in equilibrium.
@@ -165,7 +165,7 @@ def random_network_3d(n_edges: int, seed: int) -> Network:
     rest = s0 * rng.uniform(*_REST_RANGE, size=len(edges))
     keep = _prune(edges, hull, int(n_edges), rng)
     fixed = np.repeat(hull[:, None], 3, axis=1)
-    keep = _repair(points, edges, rest, fixed, keep)
+    keep = _repair(points, edges, fixed, keep)
     net = _network(points, edges[keep], rest[keep], fixed)
     return _relaxed(net)
 
@@ -217,12 +217,18 @@ def _network(points, edges, rest, fixed) -> Network:
                         L_max=_L_RANGE[1] * L, fixed=fixed)
 
 
-def _repair(points, edges, rest, fixed, keep: np.ndarray) -> np.ndarray:
-    """Put pruned edges back at the nodes of any floppy mode until there is none."""
+def _repair(points, edges, fixed, keep: np.ndarray) -> np.ndarray:
+    """Put pruned edges back at the nodes of any floppy mode until there is none.
+
+    Checked unstressed (rest lengths = drawn lengths), so to first order: the drawn state is
+    no equilibrium, and a mechanism its prestress would hold (a node on two taut edges)
+    is one the relaxation would fold up.
+    """
     from . import rigidity
     from .network import Hold
+    s0 = np.linalg.norm(points[edges[:, 1]] - points[edges[:, 0]], axis=1)
     for _ in range(_REPAIR_ROUNDS):
-        net = _network(points, edges[keep], rest[keep], fixed)
+        net = _network(points, edges[keep], s0[keep], fixed)
         modes = rigidity.floppy_modes(net, Hold.frame(net))
         if modes.count == 0:
             return keep

@@ -126,7 +126,7 @@ def test_learning_in_process_lowers_the_output_error_tenfold(scene):
 
 def test_bus_run_learns_the_same_L_as_in_process_to_the_bit(clnet_run):
     opts = dict(size=SIZE, seed=SEED, steps=5)
-    run = clnet_run("random-3d", per_process=100, **opts)
+    run = clnet_run("random-3d", per_process=150, **opts)
     result = run.wait()
     ref = inproc_summary("random-3d", **opts)
     assert ref["steps"] == 5, ref["halt_message"]
@@ -148,3 +148,34 @@ def test_sizes_the_generator_cannot_build_are_refused():
     check_memory(10_000, available=need, dim=3)
     with pytest.raises(NetworkError, match="choose a size below about 9,999"):
         check_memory(10_000, available=need - 1, dim=3)
+
+
+def test_pruned_edges_come_back_where_a_floppy_mode_is():
+    from scipy.spatial import Delaunay
+
+    from physics_server import generate, rigidity
+    from physics_server.network import Hold
+    rng = np.random.default_rng(5)
+    points = rng.random((60, 3)) * 60 ** (1 / 3)
+    tri = Delaunay(points)
+    hull = np.zeros(60, dtype=bool)
+    hull[np.unique(tri.convex_hull)] = True
+    edges = generate._simplex_edges(tri.simplices)
+    edges = edges[~(hull[edges[:, 0]] & hull[edges[:, 1]])]
+    rest = np.linalg.norm(points[edges[:, 1]] - points[edges[:, 0]], axis=1) * 0.9
+    fixed = np.repeat(hull[:, None], 3, axis=1)
+    node = int(np.flatnonzero(~hull)[0])
+    at = np.flatnonzero((edges == node).any(axis=1))
+    keep = np.ones(len(edges), dtype=bool)
+    keep[at[2:]] = False                     # two edges leave the node a hinge: floppy
+    net = generate._network(points, edges[keep], rest[keep], fixed)
+    # the drawn state's prestress holds the hinge, but it is no equilibrium: the relaxation
+    # would fold the node's two edges straight, so the generator checks unstressed
+    modes = rigidity.floppy_modes(net, Hold.frame(net))
+    assert modes.count == 0 and modes.first_order == 1
+    repaired = generate._repair(points, edges, fixed, keep)
+    assert (repaired >= keep).all() and repaired[at].all() and repaired.sum() == len(edges)
+    net = generate._network(points, edges[repaired], rest[repaired], fixed)
+    _, H, _ = _hand_forces_and_hessian(net, net.positions)
+    free = ~net.fixed.ravel()
+    assert np.linalg.eigvalsh(H[np.ix_(free, free)])[0] > 0
