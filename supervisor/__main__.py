@@ -100,6 +100,9 @@ def run_supervisor(args: argparse.Namespace) -> int:
             if resume is not None:
                 L, first_step = resume.L, resume.first_step
                 ftol = resume.ftol if resume.ftol is not None else ftol
+                if resume.k is not None:  # edges that learn k go on from the recorded k too
+                    from dataclasses import replace
+                    scene = replace(scene, network=scene.network.with_k(resume.k))
             physics = bus.RemotePhysics(session, args.run, scene, presence, solver=first.solver, ftol=ftol,
                                         noise=first.noise, seed=first.seed, L=L,
                                         task_sets=sorted({c.task_set or scene.default_task_set for c in configs}),
@@ -148,6 +151,7 @@ class Resumed:
     first_step: int
     ftol: Optional[float]
     request_token: str  # the recorded run's: a repeated request is then the very same message
+    k: Optional[list] = None  # every edge's k, where the run learns k
 
 
 def resumed(record, options: dict, scene) -> Resumed:
@@ -166,10 +170,15 @@ def resumed(record, options: dict, scene) -> Resumed:
     L = np.array(scene.network.L, dtype=float)
     L[np.asarray(scene.tunable, dtype=np.int64)] = rows[-1]["L"] if rows else start["L_initial"]
     accuracy = start.get("accuracy")
+    k = None
+    if rows and "k" in rows[-1]:
+        k = np.array(scene.network.k, dtype=float)
+        k[np.asarray(scene.tunable, dtype=np.int64)] = rows[-1]["k"]
+        k = k.tolist()
     return Resumed(Resume(rows, start["L_initial"], Evaluation(start["initial"]["errors"], start["initial"]["costs"]),
                           accuracy),
                    L.tolist(), (int(rows[-1]["step"]) + 1) if rows else 1,
-                   None if not accuracy else float(accuracy["ftol"]), start.get("request_token") or "")
+                   None if not accuracy else float(accuracy["ftol"]), start.get("request_token") or "", k)
 
 
 def go_on(physics, transport, scene, config, tasks, run: str, resume: Resumed, on_step):

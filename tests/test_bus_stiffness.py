@@ -35,3 +35,35 @@ def test_an_agent_bank_refuses_to_learn_k_by_name():
     reply = bank.handle(Configure(run="r", step=0, edge="0", alpha=0.5, L=1.0, L_min=0.0, L_max=2.0, quantum=0.0,
                                   id="", dof="k", l=0.5, k=1.0, k_min=0.5, k_max=2.0, k_quantum=0.0, alpha_k=1.0))
     assert isinstance(reply, Refused) and reply.reason == "bad_value" and "turnbuckles only" in reply.text
+
+
+def test_a_killed_supervisor_of_a_k_run_is_resumed_to_the_same_k_and_L(clnet_router, tmp_path):
+    import json
+    import subprocess
+    import time
+
+    from physics_server.scenes import load_scene
+    from supervisor.runtime.launcher import Stack
+    from supervisor.runtime.record import read_steps
+    opts = ["random", "--size", "150", "--seed", "1", "--steps", "20", "--learn", "both", "--alpha-k", "2",
+            "--no-alignment"]
+    out = tmp_path / "record"
+    with Stack("resume-k", tmp_path) as stack:
+        stack.endpoint = clnet_router
+        stack.start_physics("random", size=150, seed=1, learn="both")
+        ids = [str(int(e)) for e in load_scene("random", size=150, seed=1).tunable]
+        stack.start_agents(ids, per_process=len(ids) // 2 + 1, extra=["--actuator", "simulated"])  # EdgeAgents
+        stack.start_supervisor([*opts, "--out", str(out)], stdout=subprocess.PIPE)
+        deadline = time.monotonic() + 120
+        while len(read_steps(out)) < 3 if out.exists() else True:
+            assert time.monotonic() < deadline and stack.procs["supervisor"].poll() is None, stack.log("supervisor")
+            time.sleep(0.05)
+        stack.kill("supervisor")
+        kept = len(read_steps(out))
+        again = stack.start_supervisor([*opts, "--out", str(out), "--resume", "--json"], stdout=subprocess.PIPE)
+        said, _ = again.communicate(timeout=300)
+        assert again.returncode == 0, stack.log("supervisor")
+    summary = json.loads(said.decode().strip().splitlines()[-1])
+    reference = inproc_summary("random", size=150, seed=1, steps=20, learn="both", alpha_k=2.0, no_alignment=True)
+    assert summary["steps"] == reference["steps"] > kept and summary["halted"] == reference["halted"]
+    assert summary["k_final"] == reference["k_final"] and summary["L_final"] == reference["L_final"]

@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
 
 # the options that shape a run (kept in the record's run.json: a resume must be given the same)
 RUN_OPTIONS = ("scene", "size", "seed", "task", "alpha", "eta", "steps", "variant", "noise", "no_quantize",
-               "error_threshold", "solver", "ftol", "no_alignment")
+               "error_threshold", "solver", "ftol", "no_alignment", "learn", "alpha_k")
 
 
 def run_options(args: argparse.Namespace) -> dict:

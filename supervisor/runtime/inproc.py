@@ -513,6 +513,8 @@ class Trainer:
         The agents were configured then and are not configured again (that would move a
         quantised turnbuckle's grid)."""
         out.L_initial, out.initial, out.accuracy = list(resume.L_initial), resume.initial, resume.accuracy
+        if self.learns_k and resume.rows:
+            out.k_initial = list(resume.rows[0].get("k_before") or [])
         out.steps = list(resume.rows)
         for row in resume.rows:
             self.errors = dict(row["errors"])
