@@ -117,12 +117,13 @@ class Stack:
             raise LaunchError("start the router first (or give a config file)")
         return ["--connect", self.endpoint]
 
-    def start_router(self, config: Optional[str] = None) -> str:
-        """The router on 127.0.0.1, port 0 (or the config's endpoints); returns its endpoint."""
+    def start_router(self, config: Optional[str] = None, wrapper: Sequence[str] = ()) -> str:
+        """The router on 127.0.0.1, port 0 (or the config's endpoints); returns its endpoint.
+        ``wrapper``: a command prefix that execs, e.g. ``ip netns exec NS`` (as ``start_agent``)."""
         if config is None and self.policy is not None:
             config = self._router_config("tcp/127.0.0.1:0")
         argv = ["-m", "supervisor.runtime.router"] + (["--config", config] if config else ["--listen", "tcp/127.0.0.1:0"])
-        proc = self._spawn("router", argv, stdout=subprocess.PIPE)
+        proc = self._spawn("router", argv, stdout=subprocess.PIPE, wrapper=wrapper)
         line = proc.stdout.readline().decode(errors="replace").strip()  # blocks until ready or dead
         if not line.startswith(READY_PREFIX):
             self.stop("router")
@@ -158,12 +159,12 @@ class Stack:
 
     def start_physics(self, scene: str, size: Optional[int] = None, seed: Optional[int] = None,
                       config: Optional[str] = None, extra: Sequence[str] = (),
-                      learn: Optional[str] = None) -> subprocess.Popen:
+                      learn: Optional[str] = None, wrapper: Sequence[str] = ()) -> subprocess.Popen:
         argv = ["-m", "physics_server", "--scene", scene, "--run", self.run, "--log-level", self.log_level,
                 "--state-dir", str(self.state_dir)]  # a restarted server goes on from its memory
         argv += (["--size", str(size)] if size is not None else []) + (["--seed", str(seed)] if seed is not None else [])
         argv += ["--learn", learn] if learn else []
-        return self._spawn("physics", argv + self.connect_args(config, "physics") + list(extra))
+        return self._spawn("physics", argv + self.connect_args(config, "physics") + list(extra), wrapper=wrapper)
 
     def start_agents(self, edges: Sequence[str], per_process: int = 1, config: Optional[str] = None,
                      extra: Sequence[str] = ()) -> list[subprocess.Popen]:
@@ -195,11 +196,13 @@ class Stack:
         return self._spawn(name, argv + self.connect_args(config, role) + list(extra))
 
     def start_supervisor(self, train_argv: Sequence[str], config: Optional[str] = None,
-                         extra: Sequence[str] = (), stdout=None, show: bool = False) -> subprocess.Popen:
-        """``show``: its stderr (progress, errors) is this process's stderr."""
+                         extra: Sequence[str] = (), stdout=None, show: bool = False,
+                         wrapper: Sequence[str] = ()) -> subprocess.Popen:
+        """``show``: its stderr (progress, errors) is this process's stderr. ``wrapper``: as
+        ``start_agent``'s."""
         argv = ["-m", "supervisor", *train_argv, "--run", self.run, "--log-level", self.log_level]
         return self._spawn("supervisor", argv + self.connect_args(config, "supervisor") + list(extra), stdout=stdout,
-                           show=show)
+                           show=show, wrapper=wrapper)
 
     # --- stopping ----------------------------------------------------------------------------
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
