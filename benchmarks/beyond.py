@@ -1,4 +1,4 @@
-"""Figures of docs/BEYOND.md: learning with L, k or both; a force task; a relative task.
+"""Figures of docs/BEYOND.md: learning with L, k or both; a force task; a relative task; 3-D.
 
     python benchmarks/beyond.py [--size 500] [--steps 200] [--out beyond.json]
 
@@ -66,6 +66,10 @@ def main() -> None:
     for dof in ("L", "k"):
         runs.append(curve(f"force, learns {dof}", force.with_learning(dof), max_steps=args.steps, eta=0.5,
                           alpha=1.0, alpha_k=20.0, error_threshold=1e-4 * t0))
+    cube = load_scene("random-3d", size=args.size, seed=0)
+    for dof, rate in (("L", None), ("k", 8.0), ("both", 8.0)):
+        runs.append(curve(f"3-D allostery, learns {dof}", cube.with_learning(dof), max_steps=args.steps,
+                          alpha_k=rate))
     md = load_scene("motion-divider")
     for dof in ("L", "k"):
         runs.append(curve(f"relative motion divider, {dof}", md.with_learning(dof), task_set="relative",
@@ -83,8 +87,8 @@ def plot(runs: list, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     groups = [("allostery", "allostery (random, about 500 edges)"), ("force", "force task (an edge's tension)"),
-              ("relative", "relative motion (motion divider)")]
-    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex="col")
+              ("relative", "relative motion (motion divider)"), ("3-D", "3-D allostery (random-3d, 500 edges)")]
+    fig, axes = plt.subplots(2, 4, figsize=(17, 6.5), sharex="col")
     for col, (key, title) in enumerate(groups):
         for run in (r for r in runs if r["name"].startswith(key)):
             steps = [row["step"] for row in run["steps"]]

@@ -10,7 +10,8 @@ from supervisor.pytest_plugin import inproc_summary
 CASES = [("symmetry-sim", dict(seed=1, steps=6, learn="k", alpha_k=5.0, no_quantize=True), 1),
          ("symmetry-sim", dict(seed=2, steps=6, learn="both", alpha_k=5.0, no_quantize=True), 1),
          # two agents in one process, as batches to EdgeAgents (a chosen actuator: no bank)
-         ("motion-divider", dict(task="relative", steps=12, learn="k", alpha_k=1.0, no_quantize=True), 2)]
+         ("motion-divider", dict(task="relative", steps=12, learn="k", alpha_k=1.0, no_quantize=True), 2),
+         ("random-3d", dict(size=200, seed=0, steps=4, learn="both", alpha_k=8.0, no_quantize=True), 100)]
 
 
 def test_bus_runs_learn_the_same_k_and_L_as_in_process(clnet_run):
