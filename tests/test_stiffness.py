@@ -256,5 +256,7 @@ def test_learning_k_on_a_non_tunable_edge_or_outside_its_range_is_named():
     d["edges"][3]["learns"] = "k"
     with pytest.raises(SceneError, match=r"edges\[3\].learns: 'k' on an edge that is not tunable"):
         scene_from_dict(d)
-    with pytest.raises(SceneError, match="a task needs at least one output or force"):
-        Task("none", inputs=[], outputs=[])
+    del d["edges"][3]["learns"]
+    d["task_sets"]["two-output"][0].pop("outputs")
+    with pytest.raises(SceneError, match="outputs: missing .a task needs outputs or forces."):
+        scene_from_dict(d)

@@ -63,8 +63,6 @@ class Task:
         object.__setattr__(self, "outputs", _dofs(self.outputs, "outputs"))
         object.__setattr__(self, "forces", _forces(self.forces, "forces"))
         object.__setattr__(self, "relative", bool(self.relative))
-        if not self.outputs and not self.forces:
-            raise SceneError("outputs: a task needs at least one output or force")
 
     def force_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """(edges, target tensions) of the force outputs as arrays."""

@@ -33,6 +33,8 @@ def add_parser(subparsers) -> None:
         q.add_argument("--size", type=int, help="size of a generated scene (random: about N edges)")
         q.add_argument("--seed", type=int, help="random: network seed; other scenes: initial-L draw")
         q.add_argument("--variant", help="initial-L variant (e.g. buckle for nonlinear-39)")
+        q.add_argument("--learn", choices=("L", "k", "both"),
+                       help="every tunable edge learns this (L, k: its stiffness, or both; docs/BEYOND.md)")
     ex.set_defaults(run=run_export)
     sh.add_argument("--json", action="store_true", help="one JSON object instead of lines")
     sh.set_defaults(run=run_show)
@@ -76,7 +78,9 @@ def run_show(args: argparse.Namespace) -> int:
     print(f"  tunable edge ids (python -m edge_agent --edge ID): {', '.join(e['id'] for e in info['tunable'])}")
     for e in info["tunable"][:64]:
         name = f" ({e['name']})" if e["name"] else ""
-        print(f"    {e['id']}{name}: L {e['L']:.4g}{unit} in [{e['L_min']:.4g}, {e['L_max']:.4g}]")
+        learns = "" if e["learns"] == "L" else f"; learns {e['learns']}: k {e['k']:.4g} in [{e['k_min']:.4g}, " \
+                                                f"{e['k_max']:.4g}]"
+        print(f"    {e['id']}{name}: L {e['L']:.4g}{unit} in [{e['L_min']:.4g}, {e['L_max']:.4g}]{learns}")
     for set_name, tasks in info["task_sets"].items():
         default = " (default)" if set_name == info["default_task_set"] else ""
         print(f"  task set {set_name}{default}: {', '.join(tasks)}")
@@ -92,7 +96,9 @@ def describe(scene) -> dict:
     units = scene.units if isinstance(scene.units, dict) else {}
     return {"name": scene.name, "nodes": int(net.n_nodes), "edges": int(net.n_edges), "unit": units.get("length"),
             "tunable": [{"id": str(int(e)), "name": names.get(int(e)), "L": float(net.L[e]),
-                         "L_min": float(net.L_min[e]), "L_max": float(net.L_max[e])} for e in scene.tunable],
+                         "L_min": float(net.L_min[e]), "L_max": float(net.L_max[e]), "learns": dof,
+                         "k": float(net.k[e]), "k_min": float(lo), "k_max": float(hi)}
+                        for e, dof, (lo, hi) in zip(scene.tunable, scene.learns, scene.k_range)],
             "task_sets": {k: [t.name for t in v] for k, v in scene.task_sets.items()},
             "default_task_set": scene.default_task_set,
             "goal": (scene.goal or {}).get("description")}
@@ -125,4 +131,6 @@ def load(args: argparse.Namespace):
     if getattr(args, "variant", None):
         seed = None if scene.name == "random" else args.seed
         scene = scene.with_L(initial_L(scene, seed, args.variant))
+    if getattr(args, "learn", None):
+        scene = scene.with_learning(args.learn)
     return scene
