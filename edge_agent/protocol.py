@@ -1040,8 +1040,19 @@ def claim_key(run: str) -> str:
     return f"{run_prefix(run)}/physics/claim"
 
 
+# Beyond this many edges a listener subscribes to ``edge/*/reply`` and a sender puts without
+# declaring a publisher per edge: a Zenoh 1.10 declaration costs time in proportion to those
+# already made (8,000 subscribers: 14 s on a lone session, 104 s through a router), so 10^4
+# edges' exact keys took tens of minutes to declare. Per-edge replies are then rare (batches).
+EXACT_KEYS_UP_TO = 256
+
+
 def reply_patterns(run: str, edges: Iterable[str]) -> list[str]:
-    """What a listener for replies subscribes to: each edge's reply key and every group's."""
+    """What a listener for replies subscribes to: each edge's reply key and every group's
+    (the one wildcard for all edges beyond ``EXACT_KEYS_UP_TO``)."""
+    edges = list(edges)
+    if len(edges) > EXACT_KEYS_UP_TO:
+        return [edge_pattern(run, "reply"), group_reply_pattern(run)]
     return [reply_key(run, e) for e in edges] + [group_reply_pattern(run)]
 
 

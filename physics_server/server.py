@@ -62,7 +62,8 @@ class PhysicsServer:
         self._keep: list = []
         self._pubs = {p.edge_key(self.run, i, ch): session.declare_publisher(p.edge_key(self.run, i, ch),
                                                                               congestion_control=_BLOCK)
-                      for i in self.ids for ch in ("free", "clamped")}
+                      for i in (self.ids if len(self.ids) <= p.EXACT_KEYS_UP_TO else ())
+                      for ch in ("free", "clamped")}  # beyond: declared on first use (re-sends only)
 
     # --- lifecycle --------------------------------------------------------------------------
     def start(self) -> None:

@@ -176,7 +176,8 @@ class BusTransport:
         self._wake: set[str] = set()
         block = zenoh.CongestionControl.BLOCK
         self._pubs = {(e, ch): session.declare_publisher(p.edge_key(run, e, ch), congestion_control=block)
-                      for e in edges for ch in ("configure", "free", "clamped")}
+                      for e in (edges if len(edges) <= p.EXACT_KEYS_UP_TO else ())
+                      for ch in ("configure", "free", "clamped")}  # beyond: undeclared puts (_send)
         self._subs = [session.declare_subscriber(key, zenoh.handlers.Callback(self._on_reply, indirect=False))
                       for key in p.reply_patterns(run, edges)]
         presence.on_agent_up(self._on_agent_up)
@@ -216,7 +217,12 @@ class BusTransport:
                 self.cond.notify_all()
 
     def _send(self, msg: p.Message) -> None:
-        self._pubs[(msg.edge, msg.KIND)].put(msg.to_wire())  # type: ignore[attr-defined]
+        pub = self._pubs.get((msg.edge, msg.KIND))  # type: ignore[attr-defined]
+        if pub is not None:
+            pub.put(msg.to_wire())
+        else:
+            self.session.put(p.edge_key(self.run, msg.edge, msg.KIND), msg.to_wire(),  # type: ignore[attr-defined]
+                             congestion_control=zenoh.CongestionControl.BLOCK)
         self.messages_out += 1
 
     def exchange(self, messages: Sequence[p.Message]) -> list[p.Message]:
