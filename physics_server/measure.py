@@ -5,8 +5,9 @@ sensor would measure in them.
 reached) and answers:
 
 - ``relax_free(task)`` / ``relax_clamped(task, free, eta)`` -> ``State``; the clamped solve
-  is warm-started from the free state, each free solve from the last free state of the
-  same task, and every solve reuses one cached ``Energy``. A relaxation that did not
+  is warm-started from the free state (and Newton's from the free solve's factorisation),
+  each free solve from the last free state of the same task, and every solve reuses one
+  cached ``Energy``. A relaxation that did not
   converge raises ``RelaxationFailed``: it is never used.
 - Output residual and error of a task in a state. **Error** = the Euclidean norm of
   x_out - x_D over the task's output DOFs (for one output node: its distance from where it
@@ -307,7 +308,8 @@ class Physics:
         if not (0.0 < eta and np.isfinite(eta)):
             raise ValueError(f"eta must be a positive number, got {eta}")
         hold = self.clamped_hold(task, free, eta)
-        state = self._relax("clamped", task, hold, free.x, ftol, measure, eta)
+        # and from the free solve's factorisation (Newton: no factorisation of its own)
+        state = self._relax("clamped", task, hold, free.x, ftol, measure, eta, precondition=free.result)
         if align_alpha is None or task.relative:  # no adjoint through the rest state (see cost_gradient)
             return state
         update, update_k = self.updates(free, state, align_alpha, align_alpha_k)

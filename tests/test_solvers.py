@@ -302,3 +302,71 @@ def test_energy_change_is_the_difference_of_energies_without_cancellation(scale)
     assert energy_change(net, x, dx) == pytest.approx(direct, rel=1e-9, abs=1e3 * np.finfo(float).eps * abs(e0))
     if scale <= 1e-8:   # second order is below the first: the change is g . dx
         assert energy_change(net, x, dx) == pytest.approx(float(np.sum(g * dx)), rel=1e-5)
+
+
+def _free_and_clamped(size: int = 1000, seed: int = 0):
+    """The `random` scene's free state (cold, Newton) and the clamped hold at eta 1."""
+    from physics_server.scenes import load_scene
+    scene = load_scene("random", size=size, seed=seed)
+    task = scene.tasks()[0]
+    net = scene.network
+    free = relax(net, scene.free_hold(task), method="newton", ftol=1e-10, certify=False)
+    assert free.success, free.message
+    return net, free, scene.clamped_hold(task, free.x, 1.0)
+
+
+def test_a_borrowed_factorisation_solves_the_clamped_submatrix_exactly():
+    """The free state's LDL^T, with the outputs' unit-vector solves as a correction, is the
+    exact inverse of the principal submatrix over the clamped free DOFs."""
+    import scipy.sparse.linalg as spla
+    from physics_server.solvers.newton import _Preconditioner
+    from physics_server.solvers.factor import Factor
+    from physics_server.solvers.problem import make_problem
+    net, free, clamped = _free_and_clamped(300)
+    source = free.preconditioner
+    problem = make_problem(net, clamped, free.x, None)
+    assert 0 < int(source.free.sum()) - problem.size <= 4   # the output node's DOFs
+    M = _Preconditioner(Factor(), 1e-8, 12)
+    assert M.borrow(source, problem.free)
+    keep = problem.free[source.free]
+    A = source.matrix().tocsr()[keep][:, keep].tocsc()
+    r = np.random.default_rng(0).normal(size=problem.size)
+    np.testing.assert_allclose(M.solve(r), spla.spsolve(A, r), rtol=1e-9, atol=1e-12)
+    # a free mask the source does not cover is refused, and nothing is changed
+    other = problem.free.copy()
+    other[np.flatnonzero(~source.free)[0]] = True
+    N = _Preconditioner(Factor(), 1e-8, 12)
+    assert not N.borrow(source, other) and N.matrix is None
+
+
+def test_a_borrowed_preconditioner_gives_the_same_clamped_state_with_no_factorisation():
+    """The clamped relax from the free state and its factorisation: the same state as a fresh
+    Newton solve and as FIRE (a second method) to their tolerance, no Hessian assembled."""
+    net, free, clamped = _free_and_clamped(1000)
+    fresh = relax(net, clamped, free.x, method="newton", ftol=1e-10, certify=False)
+    reused = relax(net, clamped, free.x, method="newton", ftol=1e-10, certify=True, precondition=free)
+    fire = relax(net, clamped, free.x, method="fire", ftol=1e-10, certify=False)
+    assert fresh.success and reused.success and fire.success and reused.is_minimum
+    assert reused.nhev <= 1 < fresh.nhev + 1   # only the certificate's Hessian
+    nodes = int(np.sum(~(clamped.mask | net.fixed).all(axis=1)))
+    bound = np.sqrt(nodes) * 2e-10 / reused.min_eigenvalue
+    assert np.max(np.abs(reused.x - fresh.x)) <= bound
+    assert np.max(np.abs(reused.x - fire.x)) <= bound
+
+
+def test_a_borrowed_preconditioner_is_a_pure_function_of_the_result_it_came_from():
+    """Its Factor factored something else meanwhile (as the next solve of the same pattern
+    would): the kept matrix is factored again, and the solve is the same to the bit."""
+    net, free, clamped = _free_and_clamped(1000)
+    first = relax(net, clamped, free.x, method="newton", ftol=1e-10, certify=False, precondition=free)
+    source = free.preconditioner
+    source.factor.factorize((2.0 * source.matrix()).tocsr())   # the Factor moves on
+    assert source.factor.version != source.version
+    second = relax(net, clamped, free.x, method="newton", ftol=1e-10, certify=False, precondition=free)
+    assert np.array_equal(first.x, second.x) and first.nit == second.nit
+
+
+def test_other_methods_ignore_a_preconditioner():
+    net, free, clamped = _free_and_clamped(300)
+    r = relax(net, clamped, free.x, method="fire", ftol=1e-8, precondition=free)
+    assert r.success and r.preconditioner is None

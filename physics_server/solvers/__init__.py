@@ -39,12 +39,18 @@ _COMMON = {"certify": "auto"}
 
 def relax(net: Network, hold: Hold | None = None, x0=None, method: str = "auto",
           ftol: float = 1e-8, maxiter: int | None = None, energy: Energy | None = None,
-          **options) -> RelaxResult:
+          precondition: RelaxResult | None = None, **options) -> RelaxResult:
     """Relax the free DOFs of ``net`` (held: ``hold`` plus the frame ``net.fixed``).
 
     x0 : (n, d) start positions (default ``net.positions``); held DOFs are overwritten.
     ftol : target fmax; maxiter : iteration limit (None: the method's default).
     energy : a cached ``Energy`` for this topology (its Hessian pattern is reused).
+    precondition : an earlier RelaxResult (Newton's) whose last factorisation Newton may
+        start from instead of factoring anew: one over a superset of these free DOFs,
+        e.g. the free state's for the clamped state (solvers/newton.py). It changes the
+        path, not the answer (the same fmax test); other methods ignore it. A pure
+        function of its arguments still: the borrowed factorisation is the earlier
+        result's own, factored again from its kept matrix if its Factor has moved on.
     """
     if method == "auto":
         method, chosen_by = default_method(net)
@@ -59,7 +65,8 @@ def relax(net: Network, hold: Hold | None = None, x0=None, method: str = "auto",
         raise SolverError(f"{method}: unknown option(s) {unknown}; known: {sorted(known)}")
     _check_limits(ftol, maxiter)
     problem = make_problem(net, Hold.frame(net) if hold is None else hold, x0, energy)
-    result = module.solve(problem, ftol=float(ftol), maxiter=maxiter, **{**known, **options})
+    extra = {"precondition": precondition} if method == "newton" and precondition is not None else {}
+    result = module.solve(problem, ftol=float(ftol), maxiter=maxiter, **{**known, **options}, **extra)
     result.chosen_by = chosen_by
     return result
 

@@ -31,9 +31,11 @@ class Factor:
         self._indptr: np.ndarray | None = None
         self._indices: np.ndarray | None = None
         self._upper: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.version = 0   # counts factorisations: a holder of one can tell it was replaced
 
     def factorize(self, H: sp.csr_matrix, pivots: bool = False) -> np.ndarray | None:
         """Factor the symmetric CSR matrix H; with ``pivots`` return the LDL^T diagonal D."""
+        self.version += 1
         same = self._solver is not None and self._same_pattern(H)
         if not same:
             self._indptr, self._indices = H.indptr, H.indices

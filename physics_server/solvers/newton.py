@@ -29,6 +29,14 @@ its full step is accepted it is doubled (up to 16x) while the energy keeps dropp
 (measured at 1e5 edges, the "random" scene's free state: 20 -> 18 and 16 -> 15 iterations
 on seeds 0 and 2, no change at 1e4).
 
+A solve can start from an earlier result's factorisation instead of its own
+(``precondition``: the clamped state from the free state's, whose free DOFs cover its own;
+the removed DOFs, the held outputs, are corrected for exactly: ``_Preconditioner.borrow``).
+At 1e4-1e5 edges that is the clamped relax's only factorisation gone (instrumented in
+BENCHMARKS.md). The borrowed factorisation is the earlier result's own (built again from
+its recipe if its Factor moved on), so a solve stays a pure function of its arguments:
+a restarted process that relaxes the same free state gets the same clamped state, bit for bit.
+
 Decrease is judged on the energy change summed without cancellation (solvers/change.py),
 which stays accurate near convergence where E(x') - E(x) of two totals is round-off; should
 even that drown at the gradient's own round-off, a step is accepted when it lowers the
@@ -37,6 +45,7 @@ gradient norm. Stalls and limits end in a failed result, never silently.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -49,12 +58,58 @@ OPTIONS = {"cg_refresh": None, "cg_max": 80, "c1": 1e-4, "backtrack": 0.5, "max_
            "shift": 1e-8, "max_shifts": 12, "max_step": None}
 MAXITER = 500
 MATRIX_FREE_PRODUCTS = 6
+BORROW_MAX = 64     # most DOFs a borrowed factorisation may lose (one solve each)
 EXTEND_MAX = 16.0   # longest extension of a step cut short by negative curvature
 _EPS = np.finfo(float).eps
 
 
+@dataclass
+class Reusable:
+    """The last preconditioner of a Newton solve, for a later solve to borrow: the Factor
+    that holds it, which of its factorisations it is (``version``), and how to build the
+    matrix factored again to the same bits (energy, positions, projected or not, diagonal
+    shift), should the Factor have moved on; the free mask of that solve."""
+
+    factor: Factor
+    version: int
+    energy: object
+    x: np.ndarray
+    free: np.ndarray
+    project: bool
+    tau: float
+    is_true: bool
+
+    def matrix(self):
+        """The matrix factored (assembled again: the same floats)."""
+        H = self.energy.hessian(self.x, self.free, project=self.project)
+        if self.tau != 0.0:
+            diag = _diagonal_slots(H)
+            H.data[diag] = H.data[diag] + self.tau
+        return H
+
+    def current(self) -> bool:
+        """Make the Factor hold this factorisation again if it moved on; False if it cannot."""
+        if self.factor.version == self.version:
+            return True
+        try:
+            self.factor.factorize(self.matrix())
+        except FactorError:
+            return False
+        self.version = self.factor.version
+        return True
+
+
 class _Preconditioner:
-    """A positive-definite LDL^T factorisation of (a model of) the Hessian, and its matrix."""
+    """A positive-definite LDL^T factorisation of (a model of) the Hessian, and its matrix.
+
+    It can also start borrowed (``borrow``): another solve's factorisation of a matrix
+    over a superset of these free DOFs (the free state's, for the clamped state: the
+    outputs are held there). The exact inverse of the borrowed matrix's principal
+    submatrix over these DOFs is then a Woodbury-type correction of its solve:
+    A^-1 r = y_c - W_co W_oo^-1 y_o, with y = B^-1 (r, 0) and W = B^-1 E_o the solves of
+    the removed DOFs' unit vectors (one solve each, done once). At the free state's own
+    point that is the clamped Hessian's exact inverse, with no factorisation.
+    """
 
     def __init__(self, factor: Factor, shift: float, max_shifts: int):
         self.factor = factor
@@ -65,6 +120,56 @@ class _Preconditioner:
         self.stale = False          # refresh before the next solve
         self.saw_negative = False   # the last CG met negative curvature: H_true is indefinite
         self.true_failed_at = None  # fmax when H_true last proved indefinite
+        self.borrowed: Reusable | None = None
+        self._solve = None
+        self._recipe = None         # (energy, x, free, project, tau) of the factorisation held
+
+    def borrow(self, source: "Reusable", free: np.ndarray) -> bool:
+        """Start from ``source`` (see the class docstring); False (and nothing changed)
+        when its free DOFs do not cover these, too many were removed, or it cannot be had."""
+        if source.free.shape != free.shape or np.any(free & ~source.free):
+            return False
+        keep = free[source.free]             # over the source's rows: still free here
+        out = np.flatnonzero(~keep)
+        if len(out) > BORROW_MAX or not source.current():
+            return False
+        factor = source.factor
+        n = len(keep)
+        if len(out):
+            W = np.empty((n, len(out)))
+            for c, row in enumerate(out):
+                e = np.zeros(n)
+                e[row] = 1.0
+                W[:, c] = factor.solve(e)
+            try:
+                correction = np.linalg.solve(W[out], np.eye(len(out)))
+            except np.linalg.LinAlgError:
+                return False
+            W_kept = W[keep]
+        version = source.version
+
+        def solve(r: np.ndarray) -> np.ndarray:
+            if factor.version != version:   # replaced meanwhile (never, within one solve)
+                raise FactorError("borrowed factorisation replaced")
+            b = np.zeros(n)
+            b[keep] = r
+            y = factor.solve(b)
+            if not len(out):
+                return y
+            return y[keep] - W_kept @ (correction @ y[out])
+
+        self._solve, self.borrowed = solve, source
+        self.matrix, self.is_true, self.stale = True, source.is_true, False   # (held by the source)
+        return True
+
+    def reusable(self, free: np.ndarray) -> "Reusable | None":
+        """What a later solve may borrow: this solve's last factorisation."""
+        if self.borrowed is not None:
+            return self.borrowed
+        if self.matrix is None or self._recipe is None:
+            return None
+        energy, x, project, tau = self._recipe
+        return Reusable(self.factor, self.factor.version, energy, x, free.copy(), project, tau, self.is_true)
 
     def refresh(self, problem: Problem, z: np.ndarray, hess: "_HessianAt", fm: float) -> bool:
         """Factor H_true if positive definite, else the shifted projected Hessian.
@@ -72,10 +177,18 @@ class _Preconditioner:
         H_true is not tried (a wasted factorisation) when CG just met negative curvature,
         nor again after it proved indefinite until fmax has fallen 10x.
         """
+        self.borrowed, self._solve, self.matrix = None, self.factor.solve, None
+        ok = self._refresh(problem, z, hess, fm)
+        if not ok:
+            self.matrix = self._recipe = None
+        return ok
+
+    def _refresh(self, problem: Problem, z: np.ndarray, hess: "_HessianAt", fm: float) -> bool:
         try_true = not self.saw_negative and (self.true_failed_at is None or fm < 0.1 * self.true_failed_at)
         self.stale = False
+        x = problem.full(z)
         if hess.convex:
-            ok = self._factor_shifted(hess.matrix().copy())
+            ok = self._factor_shifted(hess.matrix().copy(), problem.energy, x, False)
             self.is_true = ok
             return ok
         if try_true:
@@ -84,14 +197,15 @@ class _Preconditioner:
                 d = self.factor.factorize(H_true, pivots=True)
                 if np.all(d > 0):
                     self.matrix, self.is_true = H_true, True
+                    self._recipe = (problem.energy, x, False, 0.0)
                     return True
             except FactorError:
                 pass
             self.true_failed_at = fm
         self.is_true = False
-        return self._factor_shifted(problem.hessian(z, project=True))
+        return self._factor_shifted(problem.hessian(z, project=True), problem.energy, x, True)
 
-    def _factor_shifted(self, H) -> bool:
+    def _factor_shifted(self, H, energy, x, project: bool) -> bool:
         diag = _diagonal_slots(H)
         if diag is None:
             self.floppy = True
@@ -104,22 +218,26 @@ class _Preconditioner:
             try:
                 self.factor.factorize(H)
                 self.matrix = H
+                self._recipe = (energy, x, project, tau)
                 return True
             except FactorError:
                 tau = self.shift * scale if tau == 0 else tau * 100.0
         return False
 
     def solve(self, r: np.ndarray) -> np.ndarray:
-        return self.factor.solve(r)
+        return self._solve(r)
 
 
 def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refresh: int, cg_max: int,
           c1: float, backtrack: float, max_backtracks: int, shift: float, max_shifts: int,
-          max_step) -> RelaxResult:
+          max_step, precondition=None) -> RelaxResult:
     maxiter = MAXITER if maxiter is None else maxiter
     cg_refresh = _default_refresh(problem.size) if cg_refresh is None else cg_refresh
     t0 = time.perf_counter()
     M = _Preconditioner(factor_for(problem.energy.hessian_pattern(problem.free)), shift, max_shifts)
+    source = getattr(precondition, "preconditioner", None)
+    if isinstance(source, Reusable):
+        M.borrow(source, problem.free)
     z = problem.z0()
     e, g, g_full = problem.value_and_gradient(z)
     fmax0 = max(problem.fmax(g_full), 1e-300)
@@ -154,8 +272,11 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
         _, z, e, g, g_full = step
         nit += 1
     wall = time.perf_counter() - t0
-    return finish(problem, z, e, g_full, status=status, method="newton", ftol=ftol, nit=nit,
-                  nhev=problem.nhev, wall_s=wall, certify=certify, factor=M.factor)
+    reusable = M.reusable(problem.free)
+    result = finish(problem, z, e, g_full, status=status, method="newton", ftol=ftol, nit=nit,
+                    nhev=problem.nhev, wall_s=wall, certify=certify, factor=M.factor)
+    result.preconditioner = reusable
+    return result
 
 
 def _forcing(fm: float, fmax0: float, gnorm: float, ftol: float) -> float:

@@ -27,6 +27,8 @@ class RelaxResult:
     slack_edges : indices of tension-only edges that are slack at x
     chosen_by : why this method ran (set by `auto`)
     certify_s : wall time of the minimum check (not included in wall_s)
+    preconditioner : (Newton) the last preconditioner of the solve, which a later Newton
+                solve may borrow (``relax(..., precondition=result)``); not in ``summary``
     """
 
     x: np.ndarray
@@ -45,6 +47,7 @@ class RelaxResult:
     slack_edges: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     chosen_by: str = ""
     certify_s: float = 0.0
+    preconditioner: Optional[object] = field(default=None, repr=False, compare=False)
 
     def summary(self) -> dict:
         """JSON-ready scalars (no arrays)."""
