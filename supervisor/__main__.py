@@ -7,7 +7,7 @@ zenoh`` starts it, with a router, the physics server and the agents, for you.
 
 Exit status (as `clnet train`'s): 0 when a halting rule stopped the run, 1 when a step
 failed (a barrier timed out: the message names the edges; the run record is saved first),
-2 for bad arguments, 3 when the run diverged, 130
+2 for bad arguments, 3 when the run diverged or is unlearnable, 130
 when interrupted (SIGINT or SIGTERM: the steps so far, the summary and the charts are kept,
 and the run is halted).
 """

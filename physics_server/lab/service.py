@@ -83,7 +83,9 @@ class MeasuredService(PhysicsService):
         self._turned()
         return out
 
-    def _take_L(self, packed: bytes, step: int) -> None:
+    def _take_L(self, packed: bytes, step: int, packed_k: Optional[bytes] = None) -> None:
+        if packed_k is not None:  # a bench of turnbuckles: its springs are what they are
+            raise Failure(ErrorCode.BAD_VALUE, "the bench's springs have fixed stiffness: learn L at the bench")
         assert self.physics is not None
         before = self.physics.tunable_L
         super()._take_L(packed, step)

@@ -11,7 +11,7 @@ charts) goes to ``--out DIR``, by default a new directory under ./runs (or $CLNE
 interrupted). Exit status: 0 when a halting rule stopped the run (converged, updates-zero
 or the step limit: the report and the summary's `halted` say which), 1 when a step
 failed, 2 for bad input (arguments, scene, a network refused up front), 3 when the run
-diverged, 130 when interrupted.
+diverged or its task is unlearnable (an error that no update moves), 130 when interrupted.
 """
 from __future__ import annotations
 
