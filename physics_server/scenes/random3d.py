@@ -16,10 +16,9 @@ import numpy as np
 
 from ..generate import random_network_3d
 from .model import Scene, Task
+from .random_scene import INPUT_STEP, OUTPUT_STEP, input_output
 
 DEFAULT_SIZE = 300
-INPUT_STEP = 0.1    # input displacement, in typical edge lengths (~1 at unit density)
-OUTPUT_STEP = 0.05  # output target displacement, likewise
 
 
 def build(size: int | None = None, seed: int | None = None) -> Scene:
@@ -27,7 +26,7 @@ def build(size: int | None = None, seed: int | None = None) -> Scene:
     size = DEFAULT_SIZE if size is None else size
     seed = 0 if seed is None else seed
     net = random_network_3d(size, seed)
-    inp, out = _input_output(net.positions, ~net.fixed.any(axis=1))
+    inp, out = input_output(net.positions, ~net.fixed.any(axis=1))
     x = net.positions
     away = _unit(x[inp] - x[out])
     out_dir = _half_space_direction(away, np.random.default_rng([seed, 1]))
@@ -47,17 +46,6 @@ def build(size: int | None = None, seed: int | None = None) -> Scene:
         initial={"method": "fixed"},
         node_names={"input": inp, "output": out},
     )
-
-
-def _input_output(x: np.ndarray, free_nodes: np.ndarray) -> tuple[int, int]:
-    """(input, output): the output nearest the free nodes' centre, the input at about a
-    quarter of the network's width from it."""
-    free = np.flatnonzero(free_nodes)
-    centre = x[free].mean(axis=0)
-    out = int(free[np.argmin(np.linalg.norm(x[free] - centre, axis=1))])
-    far = np.linalg.norm(x[free] - x[out], axis=1)
-    inp = int(free[np.argmin(np.abs(far - 0.25 * np.ptp(x[:, 0])))])
-    return inp, out
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -25,13 +25,7 @@ def build(size: int | None = None, seed: int | None = None) -> Scene:
     seed = 0 if seed is None else seed
     net = random_network(size, seed)
     x = net.positions
-    free = np.flatnonzero(~net.fixed.any(axis=1))
-    centre = x[free].mean(axis=0)
-    out = int(free[np.argmin(np.linalg.norm(x[free] - centre, axis=1))])
-    far = np.linalg.norm(x[free] - x[out], axis=1)
-    # input: the free node at about a quarter of the network's width from the output
-    target_dist = 0.25 * np.ptp(x[:, 0])
-    inp = int(free[np.argmin(np.abs(far - target_dist))])
+    inp, out = input_output(x, ~net.fixed.any(axis=1))
     away = (x[inp] - x[out]) / max(np.linalg.norm(x[inp] - x[out]), 1e-12)
     rng = np.random.default_rng([seed, 1])
     turn = rng.uniform(-np.pi / 2, np.pi / 2)
@@ -52,3 +46,15 @@ def build(size: int | None = None, seed: int | None = None) -> Scene:
         initial={"method": "fixed"},
         node_names={"input": inp, "output": out},
     )
+
+
+def input_output(x: np.ndarray, free_nodes: np.ndarray) -> tuple[int, int]:
+    """(input, output) of a generated scene's task: the output is the free node nearest the
+    free nodes' centre, the input the free node at about a quarter of the network's width
+    (along x) from it. The 2-D and 3-D random scenes choose alike."""
+    free = np.flatnonzero(free_nodes)
+    centre = x[free].mean(axis=0)
+    out = int(free[np.argmin(np.linalg.norm(x[free] - centre, axis=1))])
+    far = np.linalg.norm(x[free] - x[out], axis=1)
+    inp = int(free[np.argmin(np.abs(far - 0.25 * np.ptp(x[:, 0])))])
+    return inp, out
