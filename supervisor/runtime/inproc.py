@@ -298,8 +298,8 @@ class Trainer:
         rid = self._request_id(step, "configure")
         msgs = [Configure(run=cfg.run, step=step, edge=i, alpha=float(cfg.alpha), L=float(net.L[e]),
                           L_min=float(net.L_min[e]), L_max=float(net.L_max[e]), quantum=float(cfg.quantum), id=rid,
-                          **self._stiffness_fields(n, e))
-                for n, (e, i) in enumerate(zip(self.tunable, self.ids))]
+                          **fields)
+                for e, i, fields in zip(self.tunable, self.ids, self._stiffness_fields())]
         if isinstance(self.transport, BankTransport):
             g = self._gather
             L = self._agents(self.transport.configure_all, step, float(cfg.alpha), net.L[g], net.L_min[g],
@@ -315,16 +315,17 @@ class Trainer:
         if stiff:
             self.physics.set_tunable_k(stiff)
 
-    def _stiffness_fields(self, n: int, edge: int) -> dict:
-        """Configure's stiffness fields for the n-th tunable edge (none for an edge that learns L)."""
-        dof = self.learns[n]
-        if dof == "L":
-            return {}
+    def _stiffness_fields(self) -> list[dict]:
+        """Configure's stiffness fields per tunable edge (none for an edge that learns L)."""
+        if not self.learns_k:
+            return [{}] * len(self.tunable)
         physics = self.physics
-        l, slack = physics.springs
-        return {"dof": dof, "l": float(l[n]), "slack": bool(slack[n]), "k": float(physics.tunable_k[n]),
-                "k_min": float(physics.k_min[n]), "k_max": float(physics.k_max[n]),
-                "k_quantum": float(self.config.k_quantum), "alpha_k": self.config.rate_k}
+        (l, slack), k = physics.springs, physics.tunable_k  # each read once: arrays, not per edge
+        q, rate = float(self.config.k_quantum), self.config.rate_k
+        return [{} if dof == "L" else
+                {"dof": dof, "l": float(l[n]), "slack": bool(slack[n]), "k": float(k[n]),
+                 "k_min": float(physics.k_min[n]), "k_max": float(physics.k_max[n]), "k_quantum": q, "alpha_k": rate}
+                for n, dof in enumerate(self.learns)]
 
     # --- one step ---------------------------------------------------------------------------
     def step(self) -> StepRecord:
