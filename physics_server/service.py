@@ -107,6 +107,7 @@ class PhysicsService:
         self.tunable = [int(e) for e in scene.tunable]
         self.ids = [str(e) for e in self.tunable]
         self._id_set = frozenset(self.ids)
+        self._position = {i: n for n, i in enumerate(self.ids)}  # edge id -> index in tunable order
         self.fingerprint = fingerprint(scene)
         self.physics: Optional[Physics] = None
         self.tasks: dict[str, Any] = {}
@@ -437,7 +438,7 @@ class PhysicsService:
 
     def _learns_k(self, edge_id: str) -> bool:
         assert self.physics is not None
-        return bool(self.physics.learns_k[self.ids.index(edge_id)])
+        return bool(self.physics.learns_k[self._position[edge_id]])
 
     def _agents_k(self, k: np.ndarray, step: int) -> np.ndarray:
         """The setup's k with the agents' own k where they have completed exactly ``step``."""
