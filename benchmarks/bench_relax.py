@@ -11,7 +11,8 @@ against ASE's FIRE and jax-md's jitted FIRE on the same network in the same run.
 way `clnet relax random --size N --seed S` does: the free state of its task, frame and the
 task's inputs held (the inputs start displaced), from the generated positions; the peers
 get the same network with the same DOFs held (as a frame) and the same start, and stop at
-the same fmax. Newton's clamped state (eta 1, from the free state) is timed too.
+the same fmax. Newton's clamped state (eta 1, from the free state) is timed too, fresh and
+as a learning step relaxes it (from the free solve's factorisation, ``precondition``).
 --huge adds a ~1e6-edge network (Newton to 1e-10 only: time and peak memory).
 
 Our solvers get a warmed Energy (Hessian pattern and the symbolic LDL^T analysis done
@@ -124,6 +125,11 @@ def _clamped(scene_task, net, hold, free, table, label) -> None:
     _warm(energy, free.x, ~(clamped.mask | net.fixed).ravel())
     r = relax(net, clamped, free.x, method="newton", ftol=1e-10, energy=energy, certify=False)
     table.append(_row(label, "newton clamped (eta 1)", "1e-10", f"{r.wall_s:.3f}", r.nit, r.nfev,
+                      "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}", f"{r.nhev} Hessians"))
+    # as a learning step does it (measure.Physics.relax_clamped): from the free solve's factorisation
+    free = relax(net, hold, free.x, method="newton", ftol=1e-10, certify=False)   # its Factor holds it again
+    r = relax(net, clamped, free.x, method="newton", ftol=1e-10, energy=energy, certify=False, precondition=free)
+    table.append(_row(label, "newton clamped (eta 1), free's LDL^T", "1e-10", f"{r.wall_s:.3f}", r.nit, r.nfev,
                       "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}", f"{r.nhev} Hessians"))
 
 

@@ -370,3 +370,24 @@ def test_other_methods_ignore_a_preconditioner():
     net, free, clamped = _free_and_clamped(300)
     r = relax(net, clamped, free.x, method="fire", ftol=1e-8, precondition=free)
     assert r.success and r.preconditioner is None
+
+
+def test_a_learning_step_s_warm_solves_take_one_factorisation_between_them():
+    """After a small change of L (a learning step's), the free relax from the last free state
+    factors once, and the clamped relax from the new free state borrows that factorisation."""
+    from physics_server.scenes import load_scene
+    from physics_server.solvers.newton import _forcing
+    scene = load_scene("random", size=1000, seed=0)
+    task = scene.tasks()[0]
+    net, hold = scene.network, scene.free_hold(task)
+    first = relax(net, hold, method="newton", ftol=1e-10, certify=False)
+    changed = net.with_L(net.L * (1.0 + 1e-3 * np.random.default_rng(0).standard_normal(net.n_edges)))
+    free = relax(changed, hold, first.x, method="newton", ftol=1e-10, certify=False)
+    clamped = relax(changed, scene.clamped_hold(task, free.x, 1.0), free.x, method="newton", ftol=1e-10,
+                    certify=False, precondition=free)
+    assert free.success and clamped.success
+    assert (free.nhev, clamped.nhev) == (1, 0) and free.nit <= 4 and clamped.nit <= 6
+    # the forcing term: sqrt(fmax / fmax_0), or fmax / fmax_0 on convex ground; never below ftol / 2 |g|
+    assert _forcing(1e-4, 1.0, 1.0, 1e-12) == pytest.approx(1e-2)
+    assert _forcing(1e-4, 1.0, 1.0, 1e-12, quadratic=True) == pytest.approx(1e-4)
+    assert _forcing(1e-4, 1.0, 1.0, 1e-3, quadratic=True) == pytest.approx(5e-4)

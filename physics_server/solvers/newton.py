@@ -58,6 +58,7 @@ OPTIONS = {"cg_refresh": None, "cg_max": 80, "c1": 1e-4, "backtrack": 0.5, "max_
            "shift": 1e-8, "max_shifts": 12, "max_step": None}
 MAXITER = 500
 MATRIX_FREE_PRODUCTS = 6
+QUADRATIC_FORCING = True   # see _forcing; the figures in BENCHMARKS.md (issue 11)
 BORROW_MAX = 64     # most DOFs a borrowed factorisation may lose (one solve each)
 EXTEND_MAX = 16.0   # longest extension of a step cut short by negative curvature
 _EPS = np.finfo(float).eps
@@ -254,7 +255,8 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
         if nit >= maxiter:
             status = "maxiter"
             break
-        eta = _forcing(fm, fmax0, float(np.sqrt(g @ g)), ftol)
+        eta = _forcing(fm, fmax0, float(np.sqrt(g @ g)), ftol,
+                       quadratic=QUADRATIC_FORCING and M.is_true and not M.saw_negative)
         p = _direction(problem, z, _HessianAt(problem, z), g, M, eta, fm, cg_refresh, cg_max)
         if p is None:
             status = "floppy" if M.floppy else "stalled"
@@ -279,10 +281,16 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
     return result
 
 
-def _forcing(fm: float, fmax0: float, gnorm: float, ftol: float) -> float:
-    """CG's relative residual target: loose far away, tightening with fmax (superlinear),
-    but never below what the stopping test needs (|r| <= ftol / 2 bounds fmax of the
-    linear residual by ftol / 2): no oversolving in the last iteration."""
+def _forcing(fm: float, fmax0: float, gnorm: float, ftol: float, quadratic=False) -> float:
+    """CG's relative residual target: loose far away, tightening with fmax (superlinear:
+    sqrt(fmax / fmax_0); ``quadratic``: fmax / fmax_0, used on convex ground, where M is the
+    true Hessian and CG met no negative curvature, which is where a warm-started solve of a
+    learning step spends its iterations: there Newton's rate was the forcing term's,
+    e.g. 0.36 -> 0.058 -> 0.013 -> 8.6e-4 at eta 0.40, 0.19, 0.05), but never below what the
+    stopping test needs (|r| <= ftol / 2 bounds fmax of the linear residual by ftol / 2):
+    no oversolving in the last iteration."""
+    if quadratic:
+        return max(min(0.5, fm / fmax0), 0.5 * ftol / max(gnorm, 1e-300))
     return max(min(0.5, np.sqrt(fm / fmax0)), 0.5 * ftol / max(gnorm, 1e-300))
 
 
