@@ -222,6 +222,7 @@ class StepWatch(threading.Thread):
         self.path, self.router_pids = path, list(router_pids)
         self.marks: list[tuple[int, int, int]] = []  # (rows, tx bytes, tx packets)
         self.done = threading.Event()
+        self.first_row_at: Optional[float] = None
 
     def run(self) -> None:
         rows = 0
@@ -229,6 +230,7 @@ class StepWatch(threading.Thread):
             now = self.path.read_bytes().count(b"\n") if self.path.exists() else 0
             if now != rows:
                 rows = now
+                self.first_row_at = self.first_row_at or time.perf_counter()
                 self.marks.append((rows, *wire_counters(self.router_pids)))
             self.done.wait(0.002)
 
@@ -259,6 +261,7 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
         links = _wait_links(lan, hosts, topology)
         note(f"{hosts} routers up, {sum(links) // 2} links ({topology}) in {time.perf_counter() - t0:.1f} s")
         stacks[0].start_physics("random", size, seed, wrapper=lan.exec_prefix(0))
+        t_agents = time.perf_counter()
         for i, part in enumerate(split(edges, hosts)):
             for group in split(part, agents_per_host):
                 stacks[i].start_agent(group, wrapper=lan.exec_prefix(i))
@@ -267,9 +270,9 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
                               "--observe-out", str(observed)], stdout=subprocess.PIPE)
         if obs.stdout.readline().strip() != b"observer ready":
             raise RuntimeError("the observer did not start")
-        out_dir = work / "record"
+        out_dir = work / f"record-{run}"  # a kept --work may hold an earlier run's
         argv = ["random", "--size", str(size), "--steps", str(steps), "--json", "--timeout", "600",
-                "--start-timeout", "900", "--out", str(out_dir)] + (["--seed", str(seed)] if seed is not None else [])
+                "--start-timeout", "3600", "--out", str(out_dir)] + (["--seed", str(seed)] if seed is not None else [])
         watch = StepWatch(out_dir / "steps.jsonl", [s.procs["router"].pid for s in stacks])
         watch.start()
         wire0 = wire_counters(watch.router_pids)
@@ -287,7 +290,8 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
         figures = {"hosts": hosts, "topology": topology, "links": sum(links) // 2, "edges": len(edges),
                    "agent_processes": hosts * agents_per_host, "steps": summary["steps"],
                    "bus_step_s": summary["bus"]["step_s"], "physics_calls": summary["bus"]["physics_calls"],
-                   "bus_wall_s": bus_wall, "wire_all_run": [b - a for a, b in zip(wire0, wire_total)],
+                   "bus_wall_s": bus_wall, "roster_s": summary.get("startup_s"),
+                   "agents_to_first_step_s": watch.first_row_at - t_agents if watch.first_row_at else None, "wire_all_run": [b - a for a, b in zip(wire0, wire_total)],
                    "wire_per_step": _per_step(watch.marks), "observed": _observed_per_step(counted),
                    "L_bus": summary["L_final"]}
     finally:
@@ -319,10 +323,28 @@ def _supervise(sup: subprocess.Popen, stacks, deadline_s: float) -> bytes:
 def _cleanup_once(stacks, children: Children, lan: Lan):
     def cleanup() -> None:
         children.stop()
-        for stack in reversed(stacks):  # host 0 (supervisor, physics) last: agents hear its halt first
+        _terminate_all(stacks)
+        for stack in reversed(stacks):  # reaps; SIGKILL for what outlived the grace period
             stack.close()
         lan.destroy()
     return cleanup
+
+
+def _terminate_all(stacks, grace_s: float = 5.0) -> None:
+    """SIGTERM to every component at once, by pid, then one shared grace period (one stack
+    after another, 3 s each, took a minute at 10^4 edges)."""
+    procs = [proc for stack in stacks for proc in stack.procs.values() if proc.poll() is None]
+    for proc in procs:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)  # each component leads its own process group
+        except ProcessLookupError:
+            pass
+    deadline = time.monotonic() + grace_s
+    for proc in procs:
+        try:
+            proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
 
 
 def _wait_links(lan: Lan, hosts: int, topology: str, timeout: float = 30.0) -> list[int]:
@@ -398,7 +420,9 @@ def report(f: dict) -> str:
         f"queries (relax and physics calls on host 0, whole run): {f['physics_calls']}",
         f"wire between hosts per step: {wire['bytes'] / 1e3:.1f} kB in {wire['packets']:.0f} packets; "
         f"whole run {f['wire_all_run'][0] / 1e6:.2f} MB in {f['wire_all_run'][1]} packets",
-        f"bus run wall (supervisor start to exit): {f['bus_wall_s']:.1f} s",
+        f"bus run wall (supervisor start to exit): {f['bus_wall_s']:.1f} s; roster complete after "
+        f"{f['roster_s']:.1f} s (the supervisor's start-up); agents started to step 1 recorded: "
+        f"{f['agents_to_first_step_s']:.1f} s",
         f"learned L against in process: max |diff| = {f['max_abs_L_diff']:.3g}, "
         f"{'equal to the last bit' if f['L_equal'] else 'NOT EQUAL'}",
     ]
