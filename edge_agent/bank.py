@@ -24,17 +24,19 @@ too behaves as the agent's (an index that overflows raises OverflowError as it d
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, NamedTuple, Optional, Sequence, Union
+from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence, Union
 
 import numpy as np
 
 from edge_agent.actuators import SNAPSHOT_KIND, SimulatedTurnbuckle
 from edge_agent.agent import SNAPSHOT_FORMAT
-from edge_agent.errors import MalformedMessage
+from edge_agent.errors import AgentStateError, MalformedMessage
+from edge_agent.packed import PackedBatch, Part, bools, const, f64, of_messages, part, plain
 from edge_agent.protocol import (Actuated, AgentState, Batch, ClampedLength, Configure, Configured, FreeAck,
                                  FreeLength, Message, Reason, Refused, check_id)
 
 _HANDLED = ("configure", "free", "clamped")
+BANK_SNAPSHOT_FORMAT = "clnet.agent_bank/1"   # snapshot_all(): a host's one state file of the whole bank
 _GRID_LIMIT = 2.0 ** 50    # |grid index| beyond this: the scalar turnbuckle (float(n) exact, no int64 overflow)
 _MAX_STEP = 2 ** 63 - 1
 _MAX_TASK_CHARS = 128
@@ -251,6 +253,108 @@ class AgentBank:
 
     def _refused(self, i: int, message: Message, refusal: Refusal) -> Refused:
         return self.refused(i, message.KIND, message.step, refusal, getattr(message, "id", ""))
+
+    # ------------------------------------------------------------ packed batches (PROTOCOL.md section 15)
+    def handle_packed(self, batch: PackedBatch) -> PackedBatch:
+        """``handle_batch`` of the batch ``batch`` means, answered packed. A part of free or
+        clamped lengths of this bank's edges with one task and one id (what the physics
+        server sends) is one vectorised phase call, its columns read and its replies written
+        as arrays, no message per edge; any other part goes item by item (``handle``)."""
+        parts: list[Part] = []
+        for piece in batch.parts:
+            fast = self._lengths_part(piece, batch.run, batch.step)
+            if fast is None:
+                items = tuple(piece.messages(batch.run, batch.step))
+                fast = of_messages(self.handle_batch(Batch(run=batch.run, step=batch.step, items=items)).items)
+            parts += fast
+        return PackedBatch(run=batch.run, step=batch.step, parts=tuple(parts))
+
+    def _lengths_part(self, piece: Part, run: str, step: int) -> Optional[list[Part]]:
+        task, rid = piece.columns.get("task"), piece.columns.get("id")
+        if piece.kind not in ("free", "clamped") or run != self._run or task is None or rid is None \
+                or task.encoding != "c" or rid.encoding != "c":
+            return None
+        at = [self._index.get(e) for e in piece.edges]
+        if None in at:
+            return None   # an edge not served here: wrong_edge, item by item
+        idx: Edges = np.array(at, _I8)
+        if idx.size == len(self._edges) and np.array_equal(idx, self._all):
+            idx = _ALL   # the whole bank in order: views, no gathers
+        s = np.frombuffer(piece.f64("s"), "<f8").astype(_F8)
+        code, rc = self._code(task.payload), self._rid(rid.payload)
+        if piece.kind == "free":
+            done = self._free(idx, step, code, s, rc)
+            return self._reply_parts(piece, at, "free_ack", {"s": done.s}, done.refusals, step, task.payload,
+                                     rid.payload)
+        act = self._clamped(idx, step, code, s, rc)
+        columns = {"L": act.L, "dL_requested": act.dL_requested, "dL_done": act.dL_done, "saturated": act.saturated}
+        return self._reply_parts(piece, at, "actuated", columns, act.refusals, step, task.payload, rid.payload)
+
+    def _reply_parts(self, piece: Part, at: list, kind: str, columns: Mapping[str, np.ndarray], refusals: Refusals,
+                     step: int, task: str, rid: str) -> list[Part]:
+        """The replies in item order: runs of accepted items as one part each (their fields as
+        columns), the refusals between them as ``Refused`` parts."""
+        position = {i: k for k, i in enumerate(at)} if refusals else {}
+        refused = sorted(position[i] for i in refusals)
+        out: list[Part] = []
+        start, stalled = 0, []
+        for k in refused + [piece.n]:
+            if k > start:
+                if stalled:
+                    out += of_messages(stalled)
+                    stalled = []
+                out.append(self._accepted(kind, piece.edges[start:k], {c: a[start:k] for c, a in columns.items()},
+                                          task, rid))
+            if k < piece.n:
+                stalled.append(self.refused(at[k], piece.kind, step, refusals[at[k]], rid))
+            start = k + 1
+        return out + (of_messages(stalled) if stalled else [])
+
+    @staticmethod
+    def _accepted(kind: str, edges: list, columns: Mapping[str, np.ndarray], task: str, rid: str) -> Part:
+        cols: dict[str, Any] = {"task": const(task), "edge": plain(edges), "re": const(rid)}
+        for name, a in columns.items():
+            cols[name] = bools(a.tolist()) if a.dtype == bool else f64(np.ascontiguousarray(a, "<f8").tobytes())
+        return part(kind, cols)
+
+    # ------------------------------------------------------------ the whole bank as one snapshot
+    def snapshot_all(self) -> dict:
+        """The whole bank (a host's one state file): every per-edge array by its name (so an
+        array added beside the rule is kept with no new code here), the task and request-id
+        tables and the scalar turnbuckles. ``from_snapshot_all`` resumes it exactly."""
+        n = len(self._edges)
+        arrays = {name: [a.dtype.str, a.tobytes()] for name, a in vars(self).items()
+                  if isinstance(a, np.ndarray) and a.shape == (n,)}
+        return {"format": BANK_SNAPSHOT_FORMAT, "run": self._run, "edges": list(self._edges), "arrays": arrays,
+                "tasks": list(self._tasks), "rids": list(self._rids),
+                "scalar": [[i, t.snapshot()] for i, t in sorted(self._scalar.items())]}
+
+    @classmethod
+    def from_snapshot_all(cls, snap: Mapping[str, Any]) -> "AgentBank":
+        """The bank ``snapshot_all`` saw (AgentStateError naming what does not fit). An array
+        the snapshot lacks keeps its initial value (a file written before the array existed)."""
+        try:
+            if snap.get("format") != BANK_SNAPSHOT_FORMAT:
+                raise AgentStateError(f"bank snapshot format is {snap.get('format')!r}, expected "
+                                      f"{BANK_SNAPSHOT_FORMAT!r}")
+            bank = cls(snap["run"], snap["edges"])
+            n = len(bank)
+            for name, (dtype, data) in snap["arrays"].items():
+                have = getattr(bank, name, None)
+                if not isinstance(have, np.ndarray) or have.shape != (n,) or np.dtype(dtype) != have.dtype \
+                        or len(data) != n * have.itemsize:
+                    raise AgentStateError(f"bank snapshot array {name!r} ({dtype}, {len(data)} bytes) does not fit "
+                                          f"a bank of {n} edges")
+                setattr(bank, name, np.frombuffer(data, have.dtype).copy())
+            bank._tasks, bank._rids = list(snap["tasks"]), list(snap["rids"])
+            bank._task_code = {t: i for i, t in enumerate(bank._tasks)}
+            bank._rid_code = {r: i for i, r in enumerate(bank._rids)}
+            bank._scalar = {int(i): SimulatedTurnbuckle.from_snapshot(t) for i, t in snap["scalar"]}
+            return bank
+        except AgentStateError:
+            raise
+        except (KeyError, TypeError, ValueError) as exc:
+            raise AgentStateError(f"bank snapshot cannot be restored: {type(exc).__name__}: {exc}") from None
 
     # ------------------------------------------------------------ the vectorised phases
     def configure(self, step: int, alpha, L, L_min, L_max, quantum, request_id: str = "") -> ConfigureResult:

@@ -209,6 +209,8 @@ class AgentNode:
         self.halt_reason: Optional[str] = None
         self._hosted: dict[str, Hosted] = {}
         self._keep: list = []  # subscribers, queryables, tokens: alive while the node is
+        self._bank: Any = None  # a bank_host.BankHost when the group is hosted as one bank
+        self._bank_lock = threading.Lock()
 
     # --- start -----------------------------------------------------------------------------
     def start(self) -> None:
@@ -217,6 +219,9 @@ class AgentNode:
         if held:
             raise EdgeHeldError(f"edge(s) {', '.join(held)} of run {self.run!r} already held by another "
                                 "agent (its liveliness token is up); refusing to start")
+        if self._use_bank():
+            from edge_agent.bank_host import BankHost  # numpy: only for a group hosted as a bank
+            self._bank = BankHost(self.run, self.edges, self.state_dir)
         for edge in self.edges:
             self._hosted[edge] = self._load(edge)
         self._keep.append(self.session.declare_subscriber(
@@ -230,6 +235,19 @@ class AgentNode:
             if group is not None:
                 self._keep.append(live.declare_token(p.group_member_token(self.run, group, edge)))
             self._publish_state(self._hosted[edge])
+
+    def _use_bank(self) -> bool:
+        """A group of simulated turnbuckles (no actuator chosen) with no per-agent state file
+        is hosted as one agent bank (edge_agent/bank_host.py), if numpy is there."""
+        if len(self.edges) < 2 or self.actuator is not None:
+            return False
+        if any(state_path(self.state_dir, self.run, e).exists() for e in self.edges):
+            return False  # agents that kept their own files go on from them
+        try:
+            import numpy  # noqa: F401
+        except ImportError:
+            return False
+        return True
 
     # --- batches (PROTOCOL.md sections 9 and 13): many edges of this process in one payload ---
     def _serve_group(self) -> str:
@@ -254,6 +272,12 @@ class AgentNode:
         if not isinstance(batch, (p.Batch, PackedBatch)):
             log.warning("group: dropped a %s (a batch was expected)", batch.KIND)
             return None
+        if self._bank is not None:  # one array call, one state file write
+            with self._bank_lock:
+                reply, changed = self._bank.handle_batch(batch)
+            for edge in changed:
+                self._publish_state(self._hosted[edge])
+            return reply
         items = batch.items
         reply = handle_batch(self._hosted, p.Batch(run=batch.run, step=batch.step, items=items))
         for item in items:
@@ -269,7 +293,8 @@ class AgentNode:
         reply = self._batch(sample.payload.to_bytes())
         if reply is not None:
             self._group_reply.put(reply.to_wire())
-            log.debug("batch of %d answered in %.2f ms", len(reply.items), 1e3 * (time.perf_counter() - started))
+            if log.isEnabledFor(logging.DEBUG):  # len(items) of a packed reply would build every message
+                log.debug("batch answered in %.2f ms", 1e3 * (time.perf_counter() - started))
 
     def _on_batch_query(self, query: zenoh.Query) -> None:
         reply = self._batch(query.payload.to_bytes()) if query.payload is not None else None
@@ -278,8 +303,13 @@ class AgentNode:
         query.drop()
 
     def _load(self, edge: str) -> Hosted:
-        state = StateFile(state_path(self.state_dir, self.run, edge))
-        agent = load_agent(self.run, edge, state, self.actuator)
+        if self._bank is not None:
+            from edge_agent.bank_host import BankEdge, BankEdgeState
+            agent: Any = BankEdge(self._bank, edge)
+            state: Any = BankEdgeState(self._bank)
+        else:
+            state = StateFile(state_path(self.state_dir, self.run, edge))
+            agent = load_agent(self.run, edge, state, self.actuator)
         if agent.configured:
             log.info("edge %s: resumed from %s at step %d (L = %r)", edge, state.path,
                      agent.completed_step, agent.L)
@@ -287,7 +317,7 @@ class AgentNode:
         hosted = Hosted(agent, state,
                         self.session.declare_publisher(p.reply_key(self.run, edge), congestion_control=block),
                         self.session.declare_publisher(p.state_key(self.run, edge), congestion_control=block),
-                        threading.Lock())
+                        self._bank_lock if self._bank is not None else threading.Lock())
         self._keep.append(hosted.state_pub.declare_matching_listener(
             zenoh.handlers.Callback(hosted.on_matching, indirect=False)))
         hosted.state_listened = hosted.state_pub.matching_status.matching
@@ -355,6 +385,8 @@ class AgentNode:
         self._keep.clear()
         for hosted in self._hosted.values():
             hosted.state.close()
+        if self._bank is not None:
+            self._bank.close()
 
 
 def held_edges(session: zenoh.Session, run: str, timeout: float = 2.0) -> set[str]:
