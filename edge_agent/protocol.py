@@ -1072,7 +1072,22 @@ def length_messages(run: str, step: int, task: str, phase: str, lengths: Mapping
     server both call it, so what the supervisor counts replies against is what the server
     delivered."""
     cls = LENGTH_KINDS[phase]
-    return [cls(run=run, step=step, task=task, edge=edge, s=s, id=request_id) for edge, s in lengths.items()]
+    fast = cls.__post_init__ is Message.__post_init__  # no check across fields
+    try:  # what the messages share is checked once, each edge's id and s on their own
+        shared = {"run": _ident("", run), "step": _count("", step), "task": _name("", task),
+                  "id": _request_id("", request_id)}
+        own = [(_ident("", edge), _float("", s)) for edge, s in lengths.items()]
+    except MalformedMessage:
+        fast = False
+    if not fast:  # one by one: the first bad message raises its own error
+        return [cls(run=run, step=step, task=task, edge=edge, s=s, id=request_id) for edge, s in lengths.items()]
+    out = []
+    defaults = getattr(cls, "_DEFAULTS", {})
+    for edge, s in own:  # every field checked above: built without checking again
+        msg = object.__new__(cls)
+        msg.__dict__.update(defaults, **shared, edge=edge, s=s)
+        out.append(msg)
+    return out
 
 
 def request_id(token: str, phase: str) -> str:

@@ -30,6 +30,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
+from edge_agent.packed import PackedBatch
 from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from physics_server.service import Outcome, PhysicsService, Reply
 
@@ -129,7 +130,7 @@ class PhysicsServer:
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
         try:
-            replies = p.unpack_replies(p.decode(sample.payload.to_bytes(), run=self.run, max_bytes=p.MAX_BULK_BYTES))
+            replies = _reports(p.decode(sample.payload.to_bytes(), run=self.run, max_bytes=p.MAX_BULK_BYTES))
         except ProtocolError as exc:
             log.warning("dropped reply payload on %s: %s", sample.key_expr, exc)
             return
@@ -204,8 +205,9 @@ class PhysicsServer:
         pub = self._pubs.get(key)
         if pub is not None:
             pub.put(data)
-        else:  # a group's batch key (groups come and go)
-            self.session.put(key, data, congestion_control=_BLOCK)
+        else:  # a group's batch key: its publisher declared once (groups come and go, rarely)
+            pub = self._pubs[key] = self.session.declare_publisher(key, congestion_control=_BLOCK)
+            pub.put(data)
 
     # --- restart -------------------------------------------------------------------------------
     def _read_agent_states(self) -> None:
@@ -227,6 +229,15 @@ class PhysicsServer:
 
 
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
+_REPORTED = ("configured", "actuated", "state")  # what the service takes from the agents' replies
+
+
+def _reports(message: p.Message) -> list[p.Message]:
+    """The replies of a payload that the service takes (a packed batch's other parts, e.g. a
+    phase's free acknowledgements, are not built into messages at all)."""
+    if isinstance(message, PackedBatch):
+        return [m for part in message.parts if part.kind in _REPORTED for m in part.messages(message.run, message.step)]
+    return p.unpack_replies(message)
 
 
 def memory_file(state_dir: Path, run: str) -> Path:

@@ -30,6 +30,8 @@ from edge_agent.errors import ProtocolError
 from physics_server.measure import SignalAccuracy
 from physics_server.service import fingerprint
 
+from supervisor.runtime.bank_port import BankUpdate
+from supervisor.runtime.column_tally import ColumnTally
 from supervisor.runtime.inproc import RunResult, StepRecord, TrainConfig, TrainingError, run_trials
 
 log = logging.getLogger("clnet.supervisor")
@@ -180,6 +182,8 @@ class BusTransport:
                       for ch in ("configure", "free", "clamped")}  # beyond: undeclared puts (_send)
         self._subs = [session.declare_subscriber(key, zenoh.handlers.Callback(self._on_reply, indirect=False))
                       for key in p.reply_patterns(run, edges)]
+        self.ids = list(edges)
+        self._index = {e: i for i, e in enumerate(self.ids)}
         presence.on_agent_up(self._on_agent_up)
         presence.on_foreign_halt(self._on_foreign_halt)
         self.messages_in = 0
@@ -187,24 +191,46 @@ class BusTransport:
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
         try:
-            replies = p.unpack_replies(p.decode(sample.payload.to_bytes(), run=self.run, max_bytes=p.MAX_BULK_BYTES))
+            message = p.decode(sample.payload.to_bytes(), run=self.run, max_bytes=p.MAX_BULK_BYTES)
         except ProtocolError as exc:
             log.warning("dropped reply payload on %s: %s: %s", sample.key_expr, type(exc).__name__, exc)
             return
         with self.cond:
             self.messages_in += 1
             tally = self._tally
-            counted = False
             foreign = len(tally.foreign) if tally is not None else 0
-            for msg in replies:
-                if tally is not None and tally.add(msg):
-                    counted = True
-                elif tally is None or msg.step >= tally.step:
-                    self._inbox.append(msg)  # may belong to the next round (delivered before it began)
+            counted = self._count(tally, message)
             if tally is not None:
                 _log_foreign(tally, foreign)
             if counted:
                 self.cond.notify_all()
+
+    def _count(self, tally, message: p.Message) -> bool:
+        """Feed one reply payload to the round's tally; what does not count and may belong to
+        a later round (delivered before it began) is kept. A ColumnTally takes a packed batch
+        whole (counted by columns); with no round open it is kept whole."""
+        if tally is None or isinstance(tally, ColumnTally):
+            if tally is not None and tally.add(message):
+                return True
+            if tally is None or message.step >= tally.step:
+                self._inbox.append(message)
+            return False
+        counted = False
+        for msg in p.unpack_replies(message):
+            if tally.add(msg):
+                counted = True
+            elif msg.step >= tally.step:
+                self._inbox.append(msg)
+        return counted
+
+    def _replay(self, tally) -> None:
+        """The replies that came before the round began, to its tally (under ``cond``)."""
+        early, self._inbox = self._inbox, []
+        for message in early:
+            items = [message] if isinstance(tally, ColumnTally) else p.unpack_replies(message)
+            for msg in items:
+                if not tally.add(msg) and msg.step > tally.step:
+                    self._inbox.append(msg)
 
     def _on_foreign_halt(self) -> None:
         with self.cond:
@@ -231,10 +257,7 @@ class BusTransport:
         tally = p.ReplyTally(messages)
         with self.cond:
             self._tally = tally
-            early, self._inbox = self._inbox, []
-            for msg in early:
-                if not tally.add(msg) and msg.step > tally.step:
-                    self._inbox.append(msg)
+            self._replay(tally)
             _log_foreign(tally, 0)
         if tally.kind == "configure":
             for msg in messages:
@@ -246,7 +269,40 @@ class BusTransport:
                 self._tally = None
         return [tally.replies.get(m.edge) or tally.refusals[m.edge] for m in messages]  # type: ignore[attr-defined]
 
-    def _wait(self, tally: p.ReplyTally, size: int) -> None:
+    # --- one call a phase (the Trainer's path for an agent bank, inproc.BULK_PHASES) --------
+    bulk_phases = True
+
+    def free_all(self, step: int, task: str, s: np.ndarray, request_id: str = "") -> None:
+        """The free barrier over the lengths the physics server delivered (``s`` in roster
+        order), counted by columns; the first refusal in roster order raises RefusedError."""
+        self._column_round("free", step, task, s, request_id)
+
+    def clamped_all(self, step: int, task: str, s: np.ndarray, request_id: str = "") -> BankUpdate:
+        """The clamped barrier: what the agents did, in roster order."""
+        tally = self._column_round("clamped", step, task, s, request_id)
+        return BankUpdate(tally.L, tally.dL_requested, tally.dL_done, tally.saturated)
+
+    def _column_round(self, kind: str, step: int, task: str, s: np.ndarray, request_id: str) -> ColumnTally:
+        s = np.asarray(s, dtype=np.float64)
+        bad = np.flatnonzero(~np.isfinite(s))
+        check = [0] + bad[:1].tolist()  # the shared fields, and a length no message can carry, as the
+        p.length_messages(self.run, step, task, kind, {self.ids[i]: float(s[i]) for i in check}, request_id)
+        tally = ColumnTally(self.run, step, kind, task, self.ids, self._index, s, request_id)
+        with self.cond:
+            self._tally = tally
+            self._replay(tally)
+            _log_foreign(tally, 0)
+        try:
+            self._wait(tally, len(self.ids))
+        finally:
+            with self.cond:
+                self._tally = None
+        refusal = tally.first_refusal()
+        if refusal is not None:
+            refusal.raise_error()
+        return tally
+
+    def _wait(self, tally, size: int) -> None:
         deadline = time.monotonic() + self.timeout_s
         next_retry = time.monotonic() + self.retry_s
 

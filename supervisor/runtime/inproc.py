@@ -288,6 +288,9 @@ class Trainer:
         self.halting = Halting(config.rules(scale), self.ids, self.task_order)
         self.learns = list(getattr(physics, "learns", None) or ["L"] * len(self.tunable))
         self.learns_k = any(dof != "L" for dof in self.learns)
+        # one call a phase: an agent bank, or a transport that counts a phase by columns (the bus)
+        self._bulk = isinstance(transport, BankTransport) or (getattr(transport, "bulk_phases", False)
+                                                               and not self.learns_k)
         self.errors: dict[str, float] = {}
         self.decision: Optional[HaltDecision] = None
 
@@ -375,7 +378,7 @@ class Trainer:
     def _free_phase(self, step: int, task: str, s: np.ndarray) -> None:
         """Every agent gets its free length and acknowledges it (the barrier's first half)."""
         m, rid = self.machine, self._request_id(step, "free")
-        if isinstance(self.transport, BankTransport):
+        if self._bulk:
             self._agents(self.transport.free_all, step, task, s, rid)
             m.ack_free_all(step)
             return
@@ -390,7 +393,7 @@ class Trainer:
         """Every agent gets its clamped length and moves; (dL_requested, dL_done, saturated)
         over the tunable edges, the L reached fed to the phase machine."""
         m, rid = self.machine, self._request_id(step, "clamped")
-        if isinstance(self.transport, BankTransport):
+        if self._bulk:
             update = self._agents(self.transport.clamped_all, step, task, s, rid)
             m.record_updates(step, update.L.tolist())
             return update.dL_requested, update.dL_done, update.saturated

@@ -1,0 +1,120 @@
+"""`ColumnTally`: ``protocol.ReplyTally`` for one phase of lengths, kept in arrays.
+
+The bus transport's barrier for the free and clamped phases of the learning loop: the
+requests are the lengths the physics server delivered (edge ids in roster order, one s
+each, one task, one request id), and a packed batch of replies (PROTOCOL.md section 15) is
+counted column by column, with no message built per edge. The counting rules are
+ReplyTally's, item for item: a reply counts for its edge only if its run and step are the
+round's, its ``re`` is the round's id, it is the expected kind (``free_ack`` echoing task
+and s, ``actuated`` echoing the task) or a ``refused`` about the round's kind, and the edge
+is in the round and has not answered; a refusal of an id this round did not send is kept
+in ``foreign`` (for the log) and never counted.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from edge_agent import protocol as p
+from edge_agent.packed import PackedBatch, Part
+
+
+class ColumnTally:
+    """The replies to one phase (``kind`` free or clamped) of ``ids`` (roster order)."""
+
+    def __init__(self, run: str, step: int, kind: str, task: str, ids: Sequence[str], index: dict[str, int],
+                 s: np.ndarray, request_id: str) -> None:
+        self.run, self.step, self.kind, self.task, self.id = run, step, kind, task, request_id
+        self.ids, self._index = ids, index
+        self.s = np.asarray(s, dtype=np.float64)
+        n = len(ids)
+        self.answered = np.zeros(n, dtype=bool)
+        self.replies: set[int] = set()     # edge indices that answered as expected
+        self.refusals: dict[str, p.Refused] = {}
+        self.foreign: list[p.Refused] = []
+        self.L, self.dL_requested, self.dL_done = (np.full(n, np.nan) for _ in range(3))
+        self.saturated = np.zeros(n, dtype=bool)
+
+    # --- counting ------------------------------------------------------------------------
+    def add(self, message: p.Message) -> bool:
+        """Count a reply payload (a packed batch column by column, anything else item by item)."""
+        if isinstance(message, PackedBatch):
+            counted = [self._add_part(part, message) for part in message.parts]
+            return any(counted)
+        return any([self._add_one(m) for m in p.unpack_replies(message)])
+
+    def _add_part(self, part: Part, batch: PackedBatch) -> bool:
+        cols = part.columns
+        task, re = cols.get("task"), cols.get("re")
+        if part.kind != p.REPLY_KIND[self.kind] or task is None or re is None or task.encoding != "c" \
+                or re.encoding != "c":
+            return any([self._add_one(m) for m in part.messages(batch.run, batch.step)])
+        if batch.run != self.run or batch.step != self.step or re.payload != self.id or task.payload != self.task:
+            return False
+        at = np.array([self._index.get(e, -1) for e in part.edges], dtype=np.int64)
+        ok = at >= 0
+        ok[ok] = ~self.answered[at[ok]]
+        if self.kind == "free":   # the echo of what was sent
+            ok &= np.frombuffer(part.f64("s"), "<f8") == self.s[np.where(ok, at, 0)]
+        j = at[ok]
+        if not j.size:
+            return False
+        if self.kind == "clamped":
+            for name, out in (("L", self.L), ("dL_requested", self.dL_requested), ("dL_done", self.dL_done)):
+                out[j] = np.frombuffer(part.f64(name), "<f8")[ok]
+            self.saturated[j] = np.array(part.column("saturated"), dtype=bool)[ok]
+        self.answered[j] = True
+        self.replies.update(j.tolist())
+        return True
+
+    def _add_one(self, reply: p.Message) -> bool:
+        edge = getattr(reply, "edge", None)
+        i = self._index.get(edge, -1) if isinstance(edge, str) else -1
+        if i < 0 or reply.run != self.run or reply.step != self.step or self.answered[i]:
+            return False
+        if getattr(reply, "re", "") != self.id:
+            if isinstance(reply, p.Refused) and reply.about == self.kind:
+                self.foreign.append(reply)
+            return False
+        if isinstance(reply, p.Refused):
+            if reply.about != self.kind:
+                return False
+            self.refusals[edge] = reply  # type: ignore[index]
+        elif reply.KIND != p.REPLY_KIND[self.kind] or reply.task != self.task:  # type: ignore[attr-defined]
+            return False
+        elif self.kind == "free":
+            if reply.s != float(self.s[i]):  # type: ignore[attr-defined]
+                return False
+            self.replies.add(i)
+        else:
+            self.L[i], self.dL_requested[i], self.dL_done[i] = reply.L, reply.dL_requested, reply.dL_done  # type: ignore[attr-defined]
+            self.saturated[i] = reply.saturated  # type: ignore[attr-defined]
+            self.replies.add(i)
+        self.answered[i] = True
+        return True
+
+    # --- what ReplyTally tells -----------------------------------------------------------
+    @property
+    def missing(self) -> list[str]:
+        return sorted(self.ids[i] for i in np.flatnonzero(~self.answered).tolist())
+
+    def request(self, edge: str) -> p.Message:
+        """The length sent to ``edge`` (re-send it unchanged)."""
+        i = self._index[edge]
+        return p.length_messages(self.run, self.step, self.task, self.kind, {edge: float(self.s[i])}, self.id)[0]
+
+    def first_refusal(self) -> p.Refused | None:
+        """The refusal of the first refusing edge in roster order (as the per-edge path raises)."""
+        if not self.refusals:
+            return None
+        return min(self.refusals.values(), key=lambda r: self._index[r.edge])
+
+    def summary(self) -> str:
+        parts = []
+        if self.missing:
+            parts.append(f"no {p.REPLY_KIND[self.kind]} from edge(s) {', '.join(self.missing)}")
+        for edge in sorted(self.refusals):
+            refusal = self.refusals[edge]
+            parts.append(f"edge {edge} refused {self.kind} ({refusal.reason}: {refusal.text})")
+        return "; ".join(parts) or f"all {len(self.replies)} edge(s) answered {self.kind} of step {self.step}"
