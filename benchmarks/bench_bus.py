@@ -31,9 +31,9 @@ from supervisor.pytest_plugin import inproc_summary
 
 CASES = {  # name: (scene, size, seed, steps, agents per process)
     "symmetry": ("symmetry-sim", None, 1, 10, 1),
-    "random59": ("random", 52, 5, 10, 1),        # 59 edges, every one tunable
-    "random59x2": ("random", 52, 5, 10, 30),     # the same, two processes (batches)
-    "random1000": ("random", 985, 1, 6, 500),    # 1,000 edges, every one tunable
+    "random59": ("random", 52, 5, 20, 1),        # 59 edges, every one tunable
+    "random59x2": ("random", 52, 5, 20, 30),     # the same, two processes (batches)
+    "random1000": ("random", 985, 1, 20, 500),   # 1,000 edges, every one tunable
 }
 
 

@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    # the main thread waits on answers the Zenoh callback threads hand over while they decode
+    # replies: switch often, so a hand-over is not held up by the default 5 ms GIL interval
+    sys.setswitchinterval(0.0002)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
                         stream=sys.stderr)
     import zenoh

@@ -209,6 +209,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     resolve_scene(parser, args)  # SCENE or --scene SCENE, as the other components take it
     faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>` prints every thread's stack
     signal.signal(signal.SIGTERM, _interrupt)  # stopped by a launcher: end like Ctrl-C, record kept
+    # the main thread waits on answers the Zenoh callback threads hand over while they decode
+    # replies: switch often, so a hand-over is not held up by the default 5 ms GIL interval
+    sys.setswitchinterval(0.0002)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
                         stream=sys.stderr)
     try:
