@@ -309,10 +309,17 @@ def actuator_argv(args: argparse.Namespace) -> list[str]:
     return argv
 
 
-def tunable_ids(args: argparse.Namespace) -> list[str]:
+def agent_argv(args: argparse.Namespace, learns_k: bool) -> list[str]:
+    """``actuator_argv``; where edges learn k and no actuator was chosen, the simulated one
+    named, so that a batched process hosts EdgeAgents (an agent bank holds turnbuckles only)."""
+    argv = actuator_argv(args)
+    return argv if argv or not learns_k else ["--actuator", "simulated"]
+
+
+def _scene(args: argparse.Namespace):
     from physics_server.scenes import load_scene
     scene = load_scene(args.scene, size=getattr(args, "size", None), seed=getattr(args, "seed", None))
-    return [str(int(e)) for e in scene.tunable]
+    return scene.with_learning(args.learn) if getattr(args, "learn", None) else scene
 
 
 def run_training(args: argparse.Namespace) -> int:
@@ -337,7 +344,8 @@ def run_training(args: argparse.Namespace) -> int:
                             extra=getattr(args, "physics_extra", ()), learn=getattr(args, "learn", None))  # e.g. `clnet lab`'s measured network
         sup = stack.start_supervisor(train_argv(args), stdout=subprocess.PIPE, show=True)
         try:
-            edges = tunable_ids(args)
+            scene = _scene(args)
+            edges = [str(int(e)) for e in scene.tunable]
         except (ValueError, LookupError) as exc:
             print(f"clnet train: {exc}", file=sys.stderr)
             code = 2
@@ -346,7 +354,7 @@ def run_training(args: argparse.Namespace) -> int:
             (1 if len(edges) <= ONE_PER_PROCESS_UP_TO else math.ceil(len(edges) / 2))
         stack.add_agents(edges, per_process)  # the agents' roles complete the router's access control
         endpoint = stack.start_router_on(stack.endpoint)
-        stack.start_agents(edges, per_process, extra=actuator_argv(args))
+        stack.start_agents(edges, per_process, extra=agent_argv(args, scene.learns_k))
         observer = stack.role_config("observer")  # for `clnet watch RUN --config FILE`
         print(f"clnet: run {run}: router {endpoint}, physics server, {len(edges)} agent(s) in "
               f"{math.ceil(len(edges) / per_process)} process(es), supervisor; access control on "
