@@ -8,7 +8,9 @@ router, the physics server, the agents and the supervisor as separate processes 
 the run), the overhead is bus minus in process. Agents: one per process up to 59 (and 59 in two
 processes, batched), many per process at 1,000 (two processes, batched). Memory: resident set of the agent processes once
 the roster is complete. Also the wall time of `clnet train symmetry-sim --transport
-zenoh --steps 10` (everything: imports, start-up, 10 steps, shutdown).
+zenoh --steps 10` (everything: imports, start-up, 10 steps, shutdown; ``--walls 0``: skip).
+Another code tree is measured by the same script with ``PYTHONPATH=<tree>`` (the
+components are started from it too).
 Not a test: numbers depend on the machine (2 shared cores here); compare within one run.
 """
 from __future__ import annotations
@@ -85,12 +87,16 @@ def bus_case(name: str) -> dict:
     return {
         "case": name, "agents": n, "agent_processes": len(agents), "steps": summary["steps"],
         "inproc_step_ms": 1e3 * in_step, "bus_step_ms": 1e3 * bus_step, "overhead_ms": 1e3 * (bus_step - in_step),
+        # the fastest step of each: less swayed by other jobs on a shared machine than the median
+        "inproc_best_ms": 1e3 * min(inproc), "bus_best_ms": 1e3 * min(summary["bus"]["step_s"]),
+        "overhead_best_ms": 1e3 * (min(summary["bus"]["step_s"]) - min(inproc)),
         "roster_ready_s": roster_s, "total_wall_s": total_s,
         "agent_rss_mb_per_process": statistics.median(agent_mb),
         "rss_mb_per_agent": sum(agent_mb) / n,
-        # per step and phase: a length and a reply per edge (alone) or per process (batched);
-        # 3 queries (relax free, relax clamped, alignment) = 6 messages; states only if listened
-        "messages_per_step": 4 * (n if per == 1 else len(agents)) + 6,
+        # per step and phase: a length and a reply per edge (alone) or a packed batch each way
+        # per process (batched); 2 queries (relax free, relax clamped: the alignment rides on
+        # it) = 4 messages; states only if listened
+        "messages_per_step": 4 * (n if per == 1 else len(agents)) + 4,
         "replies_counted": summary["bus"]["messages_in"],
         "same_L_as_inproc": max(abs(a - b) for a, b in zip(summary["L_final"],
                                                            inproc_summary(scene, seed=seed, steps=steps,
@@ -109,19 +115,23 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cases", default=",".join(CASES))
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--walls", type=int, default=3, help="runs of the 10-step clnet train (0: none)")
     args = parser.parse_args()
     rows = [bus_case(c) for c in args.cases.split(",") if c]
-    walls = [clnet_train_wall() for _ in range(3)]
+    walls = [clnet_train_wall() for _ in range(args.walls)]
     if args.json:
         print(json.dumps({"cases": rows, "clnet_train_symmetry_10_steps_s": walls}, indent=2))
         return 0
     print(f"{'case':12} {'agents':>6} {'procs':>5} {'inproc ms':>9} {'bus ms':>8} {'overhead':>9} "
-          f"{'roster s':>8} {'MB/agent':>8} {'msgs/step':>9} {'max |dL|':>9}")
+          f"{'best in':>8} {'best bus':>8} {'best ovh':>8} {'roster s':>8} {'MB/agent':>8} {'msgs/step':>9} "
+          f"{'max |dL|':>9}")
     for r in rows:
         print(f"{r['case']:12} {r['agents']:6d} {r['agent_processes']:5d} {r['inproc_step_ms']:9.2f} "
-              f"{r['bus_step_ms']:8.2f} {r['overhead_ms']:9.2f} {r['roster_ready_s']:8.2f} "
+              f"{r['bus_step_ms']:8.2f} {r['overhead_ms']:9.2f} {r['inproc_best_ms']:8.2f} {r['bus_best_ms']:8.2f} "
+              f"{r['overhead_best_ms']:8.2f} {r['roster_ready_s']:8.2f} "
               f"{r['rss_mb_per_agent']:8.2f} {r['messages_per_step']:9d} {r['same_L_as_inproc']:9.1e}")
-    print("clnet train symmetry-sim --transport zenoh --steps 10: " + ", ".join(f"{w:.2f} s" for w in walls))
+    if walls:
+        print("clnet train symmetry-sim --transport zenoh --steps 10: " + ", ".join(f"{w:.2f} s" for w in walls))
     return 0
 
 
