@@ -166,7 +166,7 @@ def bench_random(args, table, ratios):
             table.append(_row(label, "ASE FIRE", "1e-6", f"{a['wall_s']:.3f}", a["steps"], a["steps"],
                               "yes" if a["converged"] else "NO", f"{a['energy']:.9f}", ""))
             ratios.append(_row(label, "ASE FIRE / newton, 1e-6", f"{a['wall_s'] / newton6:.0f}x",
-                               f"FIRE steps: ours {ours['fire', 1e-6].nit} vs ASE {a['steps']}"))
+                               f"FIRE steps: ours {ours['fire', 1e-6].nit if ('fire', 1e-6) in ours else '-'} vs ASE {a['steps']}"))
         if not args.no_jax:
             import jaxmd_peer
             if jaxmd_peer.available():

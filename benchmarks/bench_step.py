@@ -2,18 +2,29 @@
 EdgeAgent per edge, alternating in one process (so a noisy machine hits both alike).
 
     python benchmarks/bench_step.py --size 5000 --steps 6 [--rounds 2]
+    python benchmarks/bench_step.py --size 100000 --steps 6 --counts   # the bank path, per step
 
 Calibration and the alignment diagnostic are off (they are not the step's own work); the
-first step is a warm-up. Prints ms per step for each path and their ratio.
+first step is a warm-up. Prints ms per step for each path and their ratio. ``--counts``
+instruments the bank path instead: per step, each relaxation's Newton iterations,
+evaluations, Hessian assemblies, LDL^T factorisations (solvers/factor.py) and CG
+iterations, its wall time and the factorisations' share of it.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
-from physics_server.scenes import load_scene
-from supervisor.runtime import bank_port
-from supervisor.runtime.inproc import TrainConfig, build
+# One BLAS thread, as in bench_relax.py: CG's dot products on 1e5-DOF vectors went to a
+# threaded BLAS, which under a load of 20 on the 2 cores took 11 s of a 38 s cold relax at
+# 1e5 edges (0.2 s with one thread). Set before numpy loads.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+from physics_server.scenes import load_scene  # noqa: E402
+from supervisor.runtime import bank_port  # noqa: E402
+from supervisor.runtime.inproc import TrainConfig, build  # noqa: E402
 
 PATHS = {"bank": 1, "per-edge": 10**12}  # BANK_MIN_EDGES that forces each path
 
@@ -29,15 +40,61 @@ def ms_per_step(scene, cfg: TrainConfig, min_edges: int, steps: int) -> float:
     return 1e3 * (time.perf_counter() - started) / (steps - 1)
 
 
+def counted_steps(scene, cfg: TrainConfig, steps: int) -> None:
+    """The bank path, step by step, with each relaxation's counts (see the docstring)."""
+    from physics_server import measure
+    from physics_server.solvers import factor, newton
+    tally = {"factorisations": 0, "factor_s": 0.0, "cg": 0}
+    factorize, pcg, relax_ = factor.Factor.factorize, newton._pcg, measure.Physics._relax
+
+    def counted_factorize(self, H, pivots=False):
+        t0 = time.perf_counter()
+        try:
+            return factorize(self, H, pivots)
+        finally:
+            tally["factorisations"] += 1
+            tally["factor_s"] += time.perf_counter() - t0
+
+    def counted_pcg(*args, **kwargs):
+        out = pcg(*args, **kwargs)
+        tally["cg"] += out[2]
+        return out
+    log = []
+
+    def counted_relax(self, kind, *args, **kwargs):
+        before = dict(tally)
+        state = relax_(self, kind, *args, **kwargs)
+        r = state.result
+        log.append(f"{kind} {r.nit} it / {r.nfev} ev / {r.nhev} H / {tally['factorisations'] - before['factorisations']} LDL^T"
+                   f" / {tally['cg'] - before['cg']} CG, {r.wall_s:.3f} s (LDL^T {tally['factor_s'] - before['factor_s']:.3f} s)")
+        return state
+    factor.Factor.factorize, newton._pcg, measure.Physics._relax = counted_factorize, counted_pcg, counted_relax
+    try:
+        bank_port.BANK_MIN_EDGES = PATHS["bank"]
+        trainer = build(scene, cfg)
+        trainer.configure()
+        for k in range(steps):
+            log.clear()
+            t0 = time.perf_counter()
+            trainer.step()
+            print(f"step {k}: {1e3 * (time.perf_counter() - t0):.0f} ms; " + "; ".join(log), flush=True)
+    finally:
+        factor.Factor.factorize, newton._pcg, measure.Physics._relax = factorize, pcg, relax_
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=5000)
     ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--counts", action="store_true", help="the bank path, per step, with relaxation counts")
     args = ap.parse_args()
     scene = load_scene("random", size=args.size, seed=0)
     cfg = TrainConfig.from_scene(scene, max_steps=args.steps + 1, diagnostics=False, calibrate=False,
                                  error_threshold=1e-30)
+    if args.counts:
+        counted_steps(scene, cfg, args.steps)
+        return
     for k in range(args.rounds):
         times = {name: ms_per_step(scene, cfg, m, args.steps) for name, m in PATHS.items()}
         print(f"round {k + 1}: {args.size} edges: " + ", ".join(f"{n} {t:.1f} ms/step" for n, t in times.items())
