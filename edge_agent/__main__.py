@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
-from edge_agent.plugins import actuator_from_args, add_actuator_arguments
+from edge_agent.plugins import actuator_from_args, add_actuator_arguments, stiffness_from_args
 from edge_agent.liveness import DEFAULT_GRACE_S, grace_seconds
 from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
@@ -69,6 +69,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             check_id(edge, "edge")
         conf = config_from_args(args)
         actuator = actuator_from_args(args)
+        stiffness = stiffness_from_args(args)
     except (ConfigError, ProtocolError, ActuatorError) as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 2
@@ -77,7 +78,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,
-                          any_free=args.any_free_edge, actuator=actuator, grace_s=args.grace)
+                          any_free=args.any_free_edge, actuator=actuator, grace_s=args.grace, stiffness=stiffness)
     except node.EdgeHeldError as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 3

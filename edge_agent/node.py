@@ -34,6 +34,7 @@ from edge_agent.packed import PackedBatch, pack_batch
 from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError
 from edge_agent.plugins import ActuatorChoice, choose_for_restart
+from edge_agent.stiffness import SimulatedStiffness
 
 log = logging.getLogger("clnet.agent")
 
@@ -99,24 +100,27 @@ def state_path(state_dir: Path, run: str, edge: str) -> Path:
     return Path(state_dir) / p.check_id(run, "run") / f"{p.check_id(edge, 'edge')}.state"
 
 
-def load_agent(run: str, edge: str, state: StateFile, actuator: Any = None) -> EdgeAgent:
+def load_agent(run: str, edge: str, state: StateFile, actuator: Any = None, stiffness: Any = None) -> EdgeAgent:
     """The agent of (run, edge) from its state file, or a new one; refuses another run's file.
 
     ``actuator``: the plug-in the command line chose (None: none chosen; a plain factory
     ``(L, L_min, L_max, quantum) -> Actuator`` is used as it is). A new agent uses it
     (default: the simulated turnbuckle); a restarted one uses the state file's plug-in
     (``plugins.choose_for_restart``), re-reads its device and logs a position that differs
-    from the file's (the device is the truth: ``configured``/``state`` carry its L)."""
+    from the file's (the device is the truth: ``configured``/``state`` carry its L).
+    ``stiffness``: the plug-in of the stiffness actuator (None: the state file's, else the
+    simulated tunable-stiffness spring)."""
     snap = state.load()
+    k_factory = _stiffness_factory(stiffness, snap)
     if actuator is not None and not isinstance(actuator, ActuatorChoice):  # a factory of your own
-        agent = EdgeAgent(run, edge, actuator) if snap is None else EdgeAgent.from_snapshot(
-            snap, actuator_factory=actuator)
+        agent = EdgeAgent(run, edge, actuator, k_factory) if snap is None else EdgeAgent.from_snapshot(
+            snap, actuator_factory=actuator, stiffness_factory=k_factory)
         if (agent.run, agent.edge) != (run, edge):
             raise AgentStateError(f"state file {state.path} is of run {agent.run!r} edge {agent.edge!r}, "
                                   f"not run {run!r} edge {edge!r}")
         return agent
     if snap is None:
-        return EdgeAgent(run, edge, actuator if actuator is not None else ActuatorChoice.default())
+        return EdgeAgent(run, edge, actuator if actuator is not None else ActuatorChoice.default(), k_factory)
     if not isinstance(snap, dict):
         raise AgentStateError(f"state file {state.path}: the snapshot is not a map")
     if (snap.get("run"), snap.get("edge")) != (run, edge):
@@ -127,13 +131,27 @@ def load_agent(run: str, edge: str, state: StateFile, actuator: Any = None) -> E
                                     f"state file {state.path}")
     except ActuatorError as exc:
         raise AgentStateError(str(exc)) from None
-    agent = EdgeAgent.from_snapshot(snap, actuator_factory=choice)
+    agent = EdgeAgent.from_snapshot(snap, actuator_factory=choice, stiffness_factory=k_factory)
     if agent.restored_mismatch is not None:
         was, now = agent.restored_mismatch
         log.warning("edge %s: the actuator (%s) reports L = %r, the state file L = %r (difference %+.6g): "
                     "the device is the truth, the agent now holds L = %r", edge, choice.name, now, was,
                     now - was, now)
     return agent
+
+
+def _stiffness_factory(stiffness: Any, snap: Any) -> Any:
+    """The command line's stiffness plug-in, else the one the state file names, else the
+    simulated tunable-stiffness spring (which restores itself from its snapshot)."""
+    if stiffness is not None:
+        return stiffness
+    record = snap.get("stiffness_plugin") if isinstance(snap, dict) else None
+    if record is not None:
+        try:
+            return ActuatorChoice.from_record(record)
+        except ActuatorError as exc:
+            raise AgentStateError(str(exc)) from None
+    return SimulatedStiffness
 
 
 # ------------------------------------------------------------------ one hosted agent
@@ -192,12 +210,13 @@ class AgentNode:
     """Agents of one run hosted on one Zenoh session (one or many edges)."""
 
     def __init__(self, session: zenoh.Session, run: str, edges: Sequence[str], state_dir: Path,
-                 halted: Optional[threading.Event] = None, actuator: Any = None):
+                 halted: Optional[threading.Event] = None, actuator: Any = None, stiffness: Any = None):
         """``actuator``: the plug-in (``ActuatorChoice``) or actuator factory of every agent
         hosted here (None: the simulated turnbuckle, or a restarted agent's own, from its state
         file)."""
         self.session = session
         self.actuator = actuator
+        self.stiffness = stiffness  # the stiffness plug-in of agents that learn k (None: simulated)
         self.run = p.check_id(run, "run")
         self.edges = [p.check_id(e, "edge") for e in edges]
         if not self.edges:
@@ -239,7 +258,7 @@ class AgentNode:
     def _use_bank(self) -> bool:
         """A group of simulated turnbuckles (no actuator chosen) with no per-agent state file
         is hosted as one agent bank (edge_agent/bank_host.py), if numpy is there."""
-        if len(self.edges) < 2 or self.actuator is not None:
+        if len(self.edges) < 2 or self.actuator is not None or self.stiffness is not None:
             return False
         if any(state_path(self.state_dir, self.run, e).exists() for e in self.edges):
             return False  # agents that kept their own files go on from them
@@ -309,7 +328,7 @@ class AgentNode:
             state: Any = BankEdgeState(self._bank)
         else:
             state = StateFile(state_path(self.state_dir, self.run, edge))
-            agent = load_agent(self.run, edge, state, self.actuator)
+            agent = load_agent(self.run, edge, state, self.actuator, self.stiffness)
         if agent.configured:
             log.info("edge %s: resumed from %s at step %d (L = %r)", edge, state.path,
                      agent.completed_step, agent.L)
@@ -461,7 +480,8 @@ def any_free_edge(session: zenoh.Session, run: str, timeout: float) -> list[str]
 
 def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_dir: Path,
           stop: threading.Event, roster_timeout: float = 30.0, any_free: bool = False,
-          actuator: Optional[ActuatorChoice] = None, grace_s: float = DEFAULT_GRACE_S) -> int:
+          actuator: Optional[ActuatorChoice] = None, grace_s: float = DEFAULT_GRACE_S,
+          stiffness: Optional[ActuatorChoice] = None) -> int:
     """Open a session, host the agents until Halt or ``stop``; the exit status. ``actuator``:
     the plug-in of every hosted agent (``AgentNode``). A supervisor that goes away (crashed,
     or this host cut off) is waited for ``grace_s`` seconds, the state kept; then EXIT_GAVE_UP."""
@@ -474,7 +494,7 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
             _check_tunable(session, run, chosen)
         else:
             chosen = edges_of_run(session, run, roster_timeout)
-        node = AgentNode(session, run, chosen, state_dir, halted=stop, actuator=actuator)
+        node = AgentNode(session, run, chosen, state_dir, halted=stop, actuator=actuator, stiffness=stiffness)
         node.start()
         shown = ",".join(chosen) if len(chosen) <= 8 else f"{chosen[0]}..{chosen[-1]} ({len(chosen)})"
         log.info("serving edge(s) %s of run %s", shown, run)

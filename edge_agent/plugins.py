@@ -209,6 +209,22 @@ def add_actuator_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--actuator-option", metavar="KEY=VALUE", action="append", default=[],
                         help="an option of the actuator plug-in, repeatable (e.g. backlash=0.02, "
                              "port=/dev/ttyUSB0)")
+    parser.add_argument("--stiffness-actuator", metavar="NAME",
+                        help="the plug-in of the tunable-stiffness spring of an edge that learns k (the same "
+                             "entry point group, called with k for L): simulated-stiffness (the default) or your own")
+    parser.add_argument("--stiffness-actuator-option", metavar="KEY=VALUE", action="append", default=[],
+                        help="an option of the stiffness plug-in, repeatable (e.g. noise=0.01)")
+
+
+def stiffness_from_args(args: argparse.Namespace) -> Optional[ActuatorChoice]:
+    """The choice of ``--stiffness-actuator``/``--stiffness-actuator-option`` (None: none
+    given: the simulated tunable-stiffness spring); ActuatorError for an unknown name or option."""
+    name, options = getattr(args, "stiffness_actuator", None), getattr(args, "stiffness_actuator_option", None) or []
+    if name is None and not options:
+        return None
+    if name is None:
+        raise ActuatorError("--stiffness-actuator-option needs --stiffness-actuator NAME")
+    return ActuatorChoice(name, parse_options(options))
 
 
 def actuator_from_args(args: argparse.Namespace) -> Optional[ActuatorChoice]:

@@ -178,8 +178,10 @@ def clnet_run(clnet_router, tmp_path):
     def make(scene: str, own_edges: Sequence[str] = (), per_process: int = 1, start_agents: bool = True,
              timeout: float = 30.0, retry: float = 2.0, start_timeout: float = 30.0,
              supervisor_extra: Sequence[str] = (), actuator: Optional[str] = None,
-             actuator_options: ActuatorOptions = None, secure: bool = False, **train: Any) -> BusRun:
-        act_argv = actuator_argv(actuator, actuator_options)
+             actuator_options: ActuatorOptions = None, secure: bool = False, agent_extra: Sequence[str] = (),
+             **train: Any) -> BusRun:
+        """``agent_extra``: more options of every agent's command line (e.g. --stiffness-actuator)."""
+        act_argv = actuator_argv(actuator, actuator_options) + list(agent_extra)
         run = _run_id(train.pop("run_prefix", "t"))
         stack = Stack(run, tmp_path / run)
         stacks.append(stack)

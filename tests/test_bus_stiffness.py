@@ -3,9 +3,20 @@ that learn k and edges that learn both, one agent per process and two per proces
 A group hosted as one agent bank refuses to learn k (the bank holds turnbuckles only)."""
 from __future__ import annotations
 
-import numpy as np
+import threading
 
+import numpy as np
+import pytest
+import zenoh
+
+from edge_agent.zenoh_config import zenoh_config
 from supervisor.pytest_plugin import inproc_summary
+
+
+@pytest.fixture
+def session(clnet_router):
+    with zenoh.open(zenoh_config(connect=[clnet_router])) as s:
+        yield s
 
 CASES = [("symmetry-sim", dict(seed=1, steps=6, learn="k", alpha_k=5.0, no_quantize=True), 1),
          ("symmetry-sim", dict(seed=2, steps=6, learn="both", alpha_k=5.0, no_quantize=True), 1),
@@ -68,3 +79,38 @@ def test_a_killed_supervisor_of_a_k_run_is_resumed_to_the_same_k_and_L(clnet_rou
     reference = inproc_summary("random", size=150, seed=1, steps=20, learn="both", alpha_k=2.0, no_alignment=True)
     assert summary["steps"] == reference["steps"] > kept and summary["halted"] == reference["halted"]
     assert summary["k_final"] == reference["k_final"] and summary["L_final"] == reference["L_final"]
+
+
+def test_a_stiffness_plugin_over_the_bus_survives_an_agent_restart_to_the_same_k(clnet_run, session):
+    """The agents' stiffness plug-in (noisy simulated springs, seeded per edge) over the bus,
+    one agent SIGKILLed mid-step and started again without the option: it takes the plug-in
+    from its state file, and the run ends at the in-process k to the bit."""
+    from edge_agent import protocol as p
+    from edge_agent.plugins import ActuatorChoice
+    from physics_server.scenes import load_scene
+    from supervisor.cli import cmd_train
+    from supervisor.runtime.inproc import TrainConfig, run_configs
+    plugin = ["--stiffness-actuator", "simulated-stiffness", "--stiffness-actuator-option", "noise=0.002",
+              "--stiffness-actuator-option", "seed=3"]
+    opts = dict(seed=1, steps=8, learn="k", alpha_k=5.0, no_quantize=True)
+    run = clnet_run("symmetry-sim", agent_extra=plugin, **opts)
+    pending, gone = threading.Event(), threading.Event()
+    subs = [session.declare_subscriber(p.state_key(run.run, "2"), lambda s: pending.set() if p.decode(
+                s.payload.to_bytes()).pending_step == 3 else None),
+            session.liveliness().declare_subscriber(p.agent_token(run.run, "2"), lambda s: gone.set()
+                                                    if s.kind == zenoh.SampleKind.DELETE else None)]
+    assert pending.wait(60)
+    run.stack.kill("agent-2")
+    assert gone.wait(10)
+    run.stack.start_agent(["2"])  # no stiffness option: the state file names the plug-in
+    result = run.wait()
+    for sub in subs:
+        sub.undeclare()
+    scene = load_scene("symmetry-sim", seed=1).with_learning("k")
+    config = TrainConfig.from_scene(scene, quantize=False, max_steps=8, alpha_k=5.0, seed=1)
+    ref = cmd_train.summarise(scene.name, run_configs(scene, [config], stiffness=ActuatorChoice(
+        "simulated-stiffness", {"noise": "0.002", "seed": "3"})), False)
+    assert result.returncode == 0, run.stack.log("supervisor")
+    assert result.summary["k_final"] == ref["k_final"] and result.summary["L_final"] == ref["L_final"]
+    plain = inproc_summary("symmetry-sim", **opts)
+    assert plain["k_final"] != ref["k_final"]  # the plug-in's noise did reach the springs

@@ -126,8 +126,10 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         return resume(args)
     from edge_agent.errors import ActuatorError
+    from edge_agent.plugins import stiffness_from_args
     try:
         actuator = actuator_choice(args)
+        stiffness = stiffness_from_args(args)
     except ActuatorError as exc:  # before anything starts: one line, exit 2
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
@@ -160,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         from supervisor.runtime.inproc import run_configs
         results = run_configs(scene, configs, L, on_step, tasks=tasks, actuator=actuator,
-                              on_start=record_start(record, args))
+                              on_start=record_start(record, args), stiffness=stiffness)
     except (NetworkError, SceneError) as exc:  # refused before the first step (e.g. a floppy network)
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2

@@ -29,6 +29,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import numpy as np
 
 from edge_agent.actuators import SimulatedTurnbuckle
+from edge_agent.stiffness import SimulatedStiffness
 from edge_agent.agent import EdgeAgent
 from edge_agent.errors import EdgeAgentError, RefusedError
 from edge_agent.protocol import (Actuated, Configure, Configured, FreeAck, Message, Reason, expect,
@@ -64,12 +65,14 @@ def edge_id(edge: int) -> str:
     return str(int(edge))
 
 
-def make_agents(run: str, edges: Sequence[int], actuator: Any = None) -> dict[str, EdgeAgent]:
+def make_agents(run: str, edges: Sequence[int], actuator: Any = None, stiffness: Any = None) -> dict[str, EdgeAgent]:
     """One independent agent per edge, each with its own actuator: ``actuator`` is an
     ``edge_agent.plugins.ActuatorChoice`` (a plug-in by name) or a factory ``(L, L_min,
-    L_max, quantum) -> Actuator``; None: a simulated turnbuckle."""
+    L_max, quantum) -> Actuator``; None: a simulated turnbuckle. ``stiffness`` likewise for
+    the stiffness actuator of an edge that learns k (None: a simulated tunable spring)."""
     factory = SimulatedTurnbuckle if actuator is None else actuator
-    return {edge_id(e): EdgeAgent(run, edge_id(e), factory) for e in edges}
+    k_factory = SimulatedStiffness if stiffness is None else stiffness
+    return {edge_id(e): EdgeAgent(run, edge_id(e), factory, k_factory) for e in edges}
 
 
 @dataclass(frozen=True)
@@ -551,13 +554,14 @@ def build(scene, config: TrainConfig, L: Optional[Sequence[float]] = None, actua
                    scene.tasks(config.task_set), config)
 
 
-def inproc_transport(run: str, edges: Sequence[int], actuator: Any = None, learns_k: bool = False) -> Transport:
+def inproc_transport(run: str, edges: Sequence[int], actuator: Any = None, learns_k: bool = False,
+                     stiffness: Any = None) -> Transport:
     """The in-process agents: one bank of arrays for many edges of simulated turnbuckles
     (the same replies, bit for bit: tests/test_bank.py), else one EdgeAgent per edge (also
     where edges learn k: the bank holds turnbuckles only)."""
     if actuator is None and not learns_k and use_bank(len(edges)):
         return BankTransport(run, [int(e) for e in edges])
-    return InProcTransport(make_agents(run, edges, actuator))
+    return InProcTransport(make_agents(run, edges, actuator, stiffness))
 
 
 def train(scene, config: TrainConfig, L: Optional[Sequence[float]] = None,
@@ -569,7 +573,8 @@ def train(scene, config: TrainConfig, L: Optional[Sequence[float]] = None,
 def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[float]] = None,
                 on_step: Optional[Callable[[StepRecord], None]] = None, tasks: Optional[Sequence] = None,
                 transport_factory: Optional[Callable[[str, Sequence[int]], Transport]] = None,
-                actuator: Any = None, on_start: Optional[Callable[[RunResult], None]] = None) -> list[RunResult]:
+                actuator: Any = None, on_start: Optional[Callable[[RunResult], None]] = None,
+                stiffness: Any = None) -> list[RunResult]:
     """Several trainings one after another on one physics and one set of agents, without
     resetting L (the motion divider's four trials); step numbers run on across trials.
     ``tasks`` overrides each config's task set; ``transport_factory(run, tunable)`` lets the
@@ -580,7 +585,7 @@ def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[floa
     first = configs[0]
     physics = Physics(scene, solver=first.solver, ftol=first.ftol, noise=first.noise, seed=first.seed, L=L)
     if transport_factory is None:
-        transport: Transport = inproc_transport(first.run, physics.tunable, actuator, scene.learns_k)
+        transport: Transport = inproc_transport(first.run, physics.tunable, actuator, scene.learns_k, stiffness)
     else:
         transport = transport_factory(first.run, physics.tunable)
     return run_trials(physics, transport, scene, configs, first.run, on_step, tasks, on_start)

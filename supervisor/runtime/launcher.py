@@ -306,6 +306,10 @@ def actuator_argv(args: argparse.Namespace) -> list[str]:
     argv = ["--actuator", args.actuator] if getattr(args, "actuator", None) else []
     for pair in getattr(args, "actuator_option", None) or ():
         argv += ["--actuator-option", pair]
+    if getattr(args, "stiffness_actuator", None):
+        argv += ["--stiffness-actuator", args.stiffness_actuator]
+    for pair in getattr(args, "stiffness_actuator_option", None) or ():
+        argv += ["--stiffness-actuator-option", pair]
     return argv
 
 
