@@ -161,6 +161,13 @@ class Physics:
         self._adjoint_factors: dict[int, tuple[object, Factor]] = {}  # per Hessian pattern
         self._sensor = _Sensor(float(noise), np.random.default_rng(seed), ~net.fixed)
         self._last_free: dict[str, np.ndarray] = {}
+        # a free state asked for again for the same step (a resumed supervisor, a restarted
+        # server) starts where that step's first solve did, so it ends on the same bits, and
+        # so does the clamped solve that borrows its factorisation: step of each warm start,
+        # and the warm start that step's solve had
+        self._step = 0
+        self._free_step: dict[str, int] = {}
+        self._before: dict[str, Optional[np.ndarray]] = {}
         self.accuracy: Optional[SignalAccuracy] = None
 
     # --- the network -----------------------------------------------------------------------
@@ -264,35 +271,49 @@ class Physics:
         """The state that carries from one solve to the next: each task's last free state (the
         next free solve's warm start) and the sensor's random state. Arrays are copies."""
         return {"warm": {task: x.copy() for task, x in self._last_free.items()},
-                "sensor": self._sensor.rng.bit_generator.state}
+                "sensor": self._sensor.rng.bit_generator.state,
+                "warm_step": dict(self._free_step),
+                "before": {task: x.copy() for task, x in self._before.items() if x is not None}}
 
     def restore_memory(self, memory: Mapping[str, Any]) -> None:
         """Go on from ``memory()`` of an earlier process with the same scene: its solves then
         start where that process's would have, so the results are the same to the bit."""
-        shape = self.net.positions.shape
-        warm = {}
-        for task, x in dict(memory.get("warm", {})).items():
-            x = np.asarray(x, dtype=float)
-            if x.shape != shape or not np.all(np.isfinite(x)):
-                raise NetworkError(f"warm start of task {task!r}: expected finite positions {shape}, got {x.shape}")
-            warm[str(task)] = x.copy()
+        warm, before = self._positions(memory.get("warm", {})), self._positions(memory.get("before", {}))
+        steps = {str(task): int(step) for task, step in dict(memory.get("warm_step", {})).items()}
         self._last_free = warm
+        self._free_step = {task: step for task, step in steps.items() if task in warm}
+        self._before = {task: before.get(task) for task in self._free_step}
         if memory.get("sensor") is not None:
             self._sensor.rng.bit_generator.state = memory["sensor"]
 
+    def _positions(self, items: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        shape, out = self.net.positions.shape, {}
+        for task, x in dict(items).items():
+            x = np.asarray(x, dtype=float)
+            if x.shape != shape or not np.all(np.isfinite(x)):
+                raise NetworkError(f"warm start of task {task!r}: expected finite positions {shape}, got {x.shape}")
+            out[str(task)] = x.copy()
+        return out
+
     def begin_step(self, step: int, token: str = "") -> None:
-        """The learning step the next requests belong to: nothing here depends on it (a
-        remote physics port tags its messages with it; see supervisor.runtime.ports)."""
+        """The learning step the next requests belong to: a free state asked for again for a
+        step it was relaxed for starts from that step's own warm start (``relax_free``)."""
+        self._step = int(step)
 
     def relax_free(self, task, ftol: Optional[float] = None, measure: bool = True,
                    remember: bool = True) -> State:
         """Free state of ``task`` (inputs held), warm-started from its last free state;
         ``remember=False`` leaves that warm start alone (for evaluations off the loop)."""
         hold = self.scene.free_hold(self.absolute(task))
-        x0 = self._last_free.get(task.name)
+        name = task.name
+        again = remember and self._free_step.get(name, -1) >= self._step > 0
+        x0 = self._before.get(name) if again else self._last_free.get(name)
         state = self._relax("free", task, hold, x0, ftol, measure)
         if remember:
-            self._last_free[task.name] = state.x
+            if not again:
+                self._before[name] = self._last_free.get(name)
+            self._last_free[name] = state.x
+            self._free_step[name] = self._step
         return state
 
     def relax_clamped(self, task, free: State, eta: float, ftol: Optional[float] = None,

@@ -247,11 +247,13 @@ def memory_file(state_dir: Path, run: str) -> Path:
 def save_memory(path: Path, memory: dict) -> None:
     """The service's memory, written to a temporary file and renamed over the old one."""
     tasks = list(memory["warm"])
+    before = [task for task in tasks if task in memory.get("before", {})]
     meta = json.dumps({"run": memory["run"], "fingerprint": memory["fingerprint"], "tasks": tasks,
-                       "sensor": memory["sensor"]})
+                       "sensor": memory["sensor"], "warm_step": memory.get("warm_step", {}), "before": before})
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
     arrays = {f"warm_{i}": memory["warm"][task] for i, task in enumerate(tasks)}
+    arrays.update({f"before_{i}": memory["before"][task] for i, task in enumerate(before)})
     np.savez(tmp, meta=np.array(meta), **arrays)
     os.replace(tmp, path)
 
@@ -260,7 +262,9 @@ def load_memory(path: Path) -> dict:
     with np.load(path, allow_pickle=False) as data:
         meta = json.loads(str(data["meta"]))
         warm = {task: data[f"warm_{i}"] for i, task in enumerate(meta["tasks"])}
-    return {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm}
+        before = {task: data[f"before_{i}"] for i, task in enumerate(meta.get("before", []))}
+    return {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm,
+            "warm_step": meta.get("warm_step", {}), "before": before}
 
 
 def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: float = DEFAULT_GRACE_S,

@@ -259,6 +259,7 @@ class PhysicsService:
         assert physics is not None
         ftol = None if opts.get("default_ftol", False) else req.ftol
         measure = opts.get("measure", True)
+        physics.begin_step(req.step)  # a free state asked for again for its step starts as it first did
         if req.phase == "free":
             return physics.relax_free(task, ftol=ftol, measure=measure, remember=opts.get("remember", True))
         free = self._states.get(opts.get("free", -1))

@@ -236,3 +236,31 @@ def test_adjoint_solve_falls_back_when_ldlt_without_pivoting_fails():
     rhs = np.array([1.0, 2.0, 3.0])
     lam = ph._adjoint_solve(H, rhs, object())
     np.testing.assert_allclose(H @ lam, rhs, atol=1e-12)
+
+
+def test_a_step_asked_for_again_gives_the_same_bits_in_this_process_and_a_restarted_one():
+    """A resumed supervisor or a restarted physics server asks for the free and clamped states
+    of a step the physics has relaxed already: they must come out the same to the bit (the
+    clamped solve borrows the free solve's factorisation, so the free solve must start where
+    it first did, not from its own result)."""
+    from physics_server.scenes import load_scene
+    scene = load_scene("random", size=300, seed=1)
+    task = scene.tasks()[0]
+    first = Physics(scene)
+    seen = {}
+    for step in (1, 2, 3):
+        first.begin_step(step)
+        free = first.relax_free(task)
+        clamped = first.relax_clamped(task, free, 1.0)
+        seen[step] = (free.s.copy(), clamped.s.copy())
+        L = first.tunable_L + 0.5 * (clamped.s[first.tunable] - free.s[first.tunable])
+        if step < 3:
+            first.set_tunable_L(L)
+    memory = first.memory()
+    for physics in (first, Physics(scene, L=first.L)):
+        if physics is not first:
+            physics.restore_memory(memory)
+        physics.begin_step(3)
+        free = physics.relax_free(task)
+        clamped = physics.relax_clamped(task, free, 1.0)
+        assert np.array_equal(free.s, seen[3][0]) and np.array_equal(clamped.s, seen[3][1])
