@@ -336,9 +336,19 @@ def _print(summary: dict, as_json: bool, scene=None, record: Optional[RunRecord]
         print(dumps(summary))
 
 
+def _stiffness_words(summary: dict) -> str:
+    k0, k1 = summary["k_initial"], summary["k_final"]
+    change = [b / a for a, b in zip(k0, k1) if a > 0]
+    text = (f"stiffnesses {', '.join(f'{v:.4g}' for v in k1)}" if len(k1) <= 6 else
+            f"{len(k1)} stiffnesses in [{min(k1):.4g}, {max(k1):.4g}]")
+    return f"{text} (from {min(k0):.4g}-{max(k0):.4g}; each changed by a factor {min(change):.3g}-{max(change):.3g})"
+
+
 def learned_words(scene, summary: dict) -> list[str]:
     """What was learned, as a physicist checks it: the scene's goal (pairs of turnbuckles
     that should end equal), in its length unit."""
+    if summary.get("k_final"):  # the goal speaks of turnbuckles: say how the stiffnesses moved
+        return [_stiffness_words(summary)]
     goal = getattr(scene, "goal", None) or {}
     if not goal.get("equal") or "L_final" not in summary:
         return [goal["description"]] if goal.get("description") and "L_final" in summary else []
