@@ -243,6 +243,7 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
     from supervisor.runtime.launcher import Stack
 
     run = f"so{os.getpid()}"
+    keep = work is not None
     work = Path(work or tempfile.mkdtemp(prefix="clnet-scaleout-"))
     edges = [str(int(e)) for e in load_scene("random", size=size, seed=seed).tunable]
     lan, children = Lan(hosts), Children()
@@ -297,6 +298,8 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
     finally:
         cleanup()
         signal.signal(signal.SIGTERM, previous)
+        if not keep:  # logs, records and 10^4 agents' state files, unless --work asked for them
+            shutil.rmtree(work, ignore_errors=True)
     figures.update(_inproc(size, seed, steps, figures.pop("L_bus")))
     return figures
 
