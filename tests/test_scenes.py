@@ -21,6 +21,17 @@ def _scene(name: str):
     return load_scene(name, size=80) if name == "random" else load_scene(name)
 
 
+def _close(x, y, atol: float) -> bool:
+    """Equal, floats within ``atol`` (nested lists, tuples and dicts alike)."""
+    if isinstance(x, float) and isinstance(y, float):
+        return abs(x - y) <= atol
+    if isinstance(x, dict) and isinstance(y, dict):
+        return x.keys() == y.keys() and all(_close(x[k], y[k], atol) for k in x)
+    if isinstance(x, (list, tuple)) and isinstance(y, (list, tuple)):
+        return len(x) == len(y) and all(_close(u, v, atol) for u, v in zip(x, y))
+    return x == y
+
+
 def assert_same_scene(a, b, task_rtol: float = 0.0, atol: float = 0.0) -> None:
     """Equal to the bit; ``task_rtol``/``atol``: task values and network arrays to that
     tolerance, for a generator whose output is a relaxed state (its last bits move with the
@@ -35,7 +46,7 @@ def assert_same_scene(a, b, task_rtol: float = 0.0, atol: float = 0.0) -> None:
     assert (a.network.load is None) == (b.network.load is None)
     for key in ("name", "description", "units", "default_task_set", "tunable", "defaults", "initial",
                 "goal", "axes", "node_names", "edge_names", "learns", "k_range"):
-        assert getattr(a, key) == getattr(b, key), key
+        assert _close(getattr(a, key), getattr(b, key), atol), key
     if task_rtol == 0.0:
         assert a.task_sets == b.task_sets
         return
