@@ -215,17 +215,17 @@ class EdgeAgent:
         requested = config.alpha * (message.s - memory.s) if learns_L else 0.0
         wanted = before + requested
         target = min(max(wanted, config.L_min), config.L_max)
-        stiffness = None
+        dk = None
         if config.dof in STIFFNESS_DOFS:  # the rule sees the L both states had: before the move
             assert config.l is not None and config.alpha_k is not None
-            stiffness = self._stiffness_move(stiffness_update(config.alpha_k, memory.s, message.s,
-                                                              config.l + before, config.slack), only=not learns_L)
+            dk = stiffness_update(config.alpha_k, memory.s, message.s, config.l + before, config.slack)
         reached = before
-        if learns_L:
+        if learns_L:  # first: a turnbuckle that did not move refuses with nothing changed, k included
             try:
                 reached = actuator.move_to(target)
             except Exception as exc:  # ActuatorError, or a device's own error (OSError, ...)
                 reached = self._after_fault(actuator, before, target, exc)
+        stiffness = None if dk is None else self._stiffness_move(dk, only=not learns_L)
         self._completed, self._memory = message.step, None
         k_fields = {} if stiffness is None else stiffness
         return Actuated(run=self._run, step=message.step, task=message.task, edge=self._edge, L=reached,

@@ -260,3 +260,21 @@ def test_learning_k_on_a_non_tunable_edge_or_outside_its_range_is_named():
     d["task_sets"]["two-output"][0].pop("outputs")
     with pytest.raises(SceneError, match="outputs: missing .a task needs outputs or forces."):
         scene_from_dict(d)
+
+
+def test_a_turnbuckle_fault_refuses_before_the_stiffness_moves():
+    """Learning both: a turnbuckle that faults without moving refuses the clamped length with
+    nothing changed, so the stiffness must not have moved either (the message can be retried)."""
+    from edge_agent.errors import ActuatorError
+
+    class Stuck(SimulatedStiffness):  # a turnbuckle (same grid) that never moves
+        def move_to(self, target):
+            raise ActuatorError("jammed")
+
+    agent = EdgeAgent("r", "3", actuator_factory=lambda L, lo, hi, q: Stuck(L, max(lo, 1e-9), hi, q))
+    agent.handle(_configure("both", L_min=0.5))
+    agent.handle(FreeLength(run="r", step=1, task="t", edge="3", s=1.2, id="t.1.free"))
+    before = agent.snapshot()
+    reply = agent.handle(ClampedLength(run="r", step=1, task="t", edge="3", s=1.9, id="t.1.clamped"))
+    assert isinstance(reply, Refused) and "did not move" in reply.text
+    assert agent.k == 2.0 and agent.snapshot()["stiffness"] == before["stiffness"]
