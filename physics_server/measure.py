@@ -221,26 +221,33 @@ class Physics:
     def set_tunable_k(self, values: Mapping[int, float] | Sequence[float]) -> None:
         """Take the stiffnesses the actuators reached (edge -> k, or K values in ``tunable``
         order). Validated (an edge that learns k, finite, inside its k range) first."""
-        k = self.net.k.copy()
-        position = {int(e): i for i, e in enumerate(self.tunable)}
+        new = self.tunable_k
         if isinstance(values, Mapping):
-            items = [(int(e), float(v)) for e, v in values.items()]
+            position = {int(e): i for i, e in enumerate(self.tunable)}
+            for e, v in values.items():
+                if int(e) not in position:
+                    raise NetworkError(f"edge {int(e)} is not tunable")
+                new[position[int(e)]] = float(v)
         else:
             arr = np.asarray(values, dtype=float).reshape(-1)
             if arr.shape != self.tunable.shape:
                 raise NetworkError(f"expected {self.tunable.size} tunable stiffnesses, got {arr.size}")
-            items = [(int(e), float(v)) for e, v in zip(self.tunable, arr)]
-        for e, v in items:
-            i = position.get(e)
-            if i is None:
-                raise NetworkError(f"edge {e} is not tunable")
-            if v == k[e]:
-                continue
-            if not self.learns_k[i]:
-                raise NetworkError(f"edge {e} does not learn its stiffness (k = {k[e]}, given {v})")
-            if not (np.isfinite(v) and self.k_min[i] <= v <= self.k_max[i]):
-                raise NetworkError(f"edge {e}: k = {v} outside [{self.k_min[i]}, {self.k_max[i]}]")
-            k[e] = v
+            new = arr.copy()
+        old = self.net.k[self.tunable]
+        moved = new != old
+        wrong = moved & ~self.learns_k
+        if wrong.any():
+            i = int(np.flatnonzero(wrong)[0])
+            raise NetworkError(f"edge {int(self.tunable[i])} does not learn its stiffness (k = {old[i]}, "
+                               f"given {new[i]})")
+        bad = moved & ~(np.isfinite(new) & (self.k_min <= new) & (new <= self.k_max))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise NetworkError(f"edge {int(self.tunable[i])}: k = {new[i]} outside [{self.k_min[i]}, {self.k_max[i]}]")
+        if not moved.any():
+            return
+        k = self.net.k.copy()
+        k[self.tunable] = new
         self._energy = self._energy.with_network(self.net.with_k(k))
 
     def absolute(self, task, state: Optional[State] = None):

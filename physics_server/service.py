@@ -98,6 +98,22 @@ def _code_of(exc: Exception) -> str:
     return ErrorCode.FAILED
 
 
+class _Reports:
+    """What the agents last reported, per tunable edge (in tunable order): the step and the
+    value (L, or k). Arrays, so a step's check and take are vector operations."""
+
+    def __init__(self, n: int) -> None:
+        self.step = np.full(n, -1, dtype=np.int64)
+        self.value = np.zeros(n)
+
+    def put(self, i: int, step: int, value: float) -> None:
+        self.step[i], self.value[i] = step, value
+
+    def of(self, step: int) -> np.ndarray:
+        """(K,) bool: the edges whose report is of ``step``."""
+        return self.step == step
+
+
 class PhysicsService:
     """One run's physics: the simulated network behind the physics channel of PROTOCOL.md."""
 
@@ -114,8 +130,8 @@ class PhysicsService:
         self._states: "OrderedDict[int, State]" = OrderedDict()
         self._next_id = 1
         self._last: Optional[tuple[p.RelaxRequest, Reply]] = None
-        self._reported: dict[str, tuple[int, float]] = {}  # edge -> (step, L) the agent reported
-        self._reported_k: dict[str, tuple[int, float]] = {}  # edge -> (step, k), an edge that learns k
+        self._reported = _Reports(len(self.ids))     # the L the agents reported, and its step
+        self._reported_k = _Reports(len(self.ids))   # the k (edges that learn it)
         self._group_of: dict[str, str] = {}
         self._pending: Optional[p.Message] = None
         self._restored: Optional[dict] = None  # an earlier process's memory, for the next setup
@@ -135,13 +151,14 @@ class PhysicsService:
             edge, step, L = message.edge, message.step, message.L
         else:
             return False
-        if edge not in self._id_set:
+        i = self._position.get(edge)
+        if i is None:
             return False
-        if edge in self._reported and step < self._reported[edge][0]:
+        if step < self._reported.step[i]:
             return False  # an older report (a replayed state) never replaces a newer one
-        self._reported[edge] = (step, L)
+        self._reported.put(i, step, L)
         if message.k is not None:
-            self._reported_k[edge] = (step, message.k)
+            self._reported_k.put(i, step, message.k)
         return self._pending is not None and not self._missing(self._pending_step())
 
     def set_group(self, edge: str, group: Optional[str]) -> None:
@@ -397,7 +414,7 @@ class PhysicsService:
         return task
 
     def _missing(self, step: int) -> list[str]:
-        return [i for i in self.ids if self._reported.get(i, (-1, 0.0))[0] != step]
+        return [self.ids[i] for i in np.flatnonzero(~self._reported.of(step)).tolist()]
 
     def _pending_step(self) -> int:
         req = self._pending
@@ -418,38 +435,37 @@ class PhysicsService:
         if packed_k is not None:
             self.physics.set_tunable_k(self._agents_values(packed_k, step, self._reported_k, "k"))
 
-    def _agents_values(self, packed: bytes, step: int, reported: dict, what: str) -> dict:
+    def _agents_values(self, packed: bytes, step: int, reported: _Reports, what: str) -> np.ndarray:
+        """(K,) in tunable order: each agent's own value where it reported ``step``, the
+        supervisor's where not (logged, naming the first few edges)."""
         given = unpack(packed)
         if given.size != len(self.ids):
             raise Failure(ErrorCode.BAD_VALUE, f"{what} of {given.size} edges, expected {len(self.ids)}")
-        values = {}
-        for e, i, supervisor_value in zip(self.tunable, self.ids, given.tolist()):
-            got = reported.get(i)
-            if got is None or got[0] != step:
-                if what == "L" or self._learns_k(i):
-                    log.warning("edge %s: no report of step %d from its agent; using the supervisor's %s",
-                                i, step, what)
-                values[e] = supervisor_value
-                continue
-            if got[1] != supervisor_value:
-                log.warning("edge %s: agent reports %s = %r, supervisor %r; taking the agent's", i, what, got[1],
-                            supervisor_value)
-            values[e] = got[1]
-        return values
-
-    def _learns_k(self, edge_id: str) -> bool:
+        have = reported.of(step)
         assert self.physics is not None
-        return bool(self.physics.learns_k[self._position[edge_id]])
+        missing = ~have if what == "L" else ~have & self.physics.learns_k
+        if missing.any():
+            log.warning("edge(s) %s: no report of step %d from the agent; using the supervisor's %s",
+                        self._some(missing), step, what)
+        differ = have & (reported.value != given)
+        if differ.any():
+            log.warning("edge(s) %s: the agent reports another %s than the supervisor (e.g. %r against %r); "
+                        "taking the agents'", self._some(differ), what, float(reported.value[differ][0]),
+                        float(given[differ][0]))
+        return np.where(have, reported.value, given)
+
+    def _some(self, mask: np.ndarray, shown: int = 5) -> str:
+        hit = np.flatnonzero(mask)
+        names = ", ".join(self.ids[i] for i in hit[:shown].tolist())
+        return names + (f" and {hit.size - shown} more" if hit.size > shown else "")
 
     def _agents_k(self, k: np.ndarray, step: int) -> np.ndarray:
         """The setup's k with the agents' own k where they have completed exactly ``step``."""
         k = np.array(k, dtype=float)
         if k.size != self.scene.network.n_edges:
             raise Failure(ErrorCode.BAD_VALUE, f"setup k of {k.size} edges, the scene has {self.scene.network.n_edges}")
-        for e, i in zip(self.tunable, self.ids):
-            got = self._reported_k.get(i)
-            if got is not None and got[0] == step:
-                k[e] = got[1]
+        have = self._reported_k.of(step)
+        k[np.asarray(self.tunable, dtype=np.int64)[have]] = self._reported_k.value[have]
         return k
 
     def _agents_L(self, L: np.ndarray, step: int) -> np.ndarray:
@@ -457,12 +473,9 @@ class PhysicsService:
         L = np.array(L, dtype=float)
         if L.size != self.scene.network.n_edges:
             raise Failure(ErrorCode.BAD_VALUE, f"setup L of {L.size} edges, the scene has {self.scene.network.n_edges}")
-        taken = 0
-        for e, i in zip(self.tunable, self.ids):
-            got = self._reported.get(i)
-            if got is not None and got[0] == step:
-                L[e] = got[1]
-                taken += 1
+        have = self._reported.of(step)
+        L[np.asarray(self.tunable, dtype=np.int64)[have]] = self._reported.value[have]
+        taken = int(have.sum())
         if taken:
             log.info("took L of %d edge(s) from the agents' state (step %d)", taken, step)
         return L
