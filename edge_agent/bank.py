@@ -32,8 +32,9 @@ from edge_agent.actuators import SNAPSHOT_KIND, SimulatedTurnbuckle
 from edge_agent.agent import SNAPSHOT_FORMAT
 from edge_agent.errors import AgentStateError, MalformedMessage
 from edge_agent.packed import PackedBatch, Part, bools, const, f64, of_messages, part, plain
-from edge_agent.protocol import (Actuated, AgentState, Batch, ClampedLength, Configure, Configured, FreeAck,
+from edge_agent.protocol import (DOFS, Actuated, AgentState, Batch, ClampedLength, Configure, Configured, FreeAck,
                                  FreeLength, Message, Reason, Refused, check_id)
+from edge_agent.stiffness import SNAPSHOT_KIND as K_SNAPSHOT_KIND, SimulatedStiffness
 
 _HANDLED = ("configure", "free", "clamped")
 BANK_SNAPSHOT_FORMAT = "clnet.agent_bank/1"   # snapshot_all(): a host's one state file of the whole bank
@@ -44,6 +45,8 @@ _F8, _I8 = np.float64, np.int64
 # Which edges a phase call is for: an index array, or _ALL (every edge: views, no gathers).
 Edges = Union[np.ndarray, slice]
 _ALL = slice(None)
+_DOF_CODE = {"L": 0, "k": 1, "both": 2}   # _dof: what an edge learns (0: L only, 1: k only, 2: both)
+_K_NAMES = ("l", "k", "k_min", "k_max", "k_quantum", "alpha_k")
 
 
 class Refusal(NamedTuple):
@@ -58,10 +61,12 @@ Refusals = dict[int, Refusal]  # edge index in the bank -> refusal, in index ord
 
 @dataclass(frozen=True)
 class ConfigureResult:
-    """``Configured.L`` per edge (nan where refused)."""
+    """``Configured.L`` per edge (nan where refused); ``k``, ``Configured.k`` (nan where
+    refused or the edge learns L only), when any edge of the call learns k (else None)."""
 
     L: np.ndarray
     refusals: Refusals
+    k: Optional[np.ndarray] = None
 
 
 @dataclass(frozen=True)
@@ -76,17 +81,26 @@ class FreeResult:
 class ClampedResult:
     """The ``Actuated`` fields per edge (nan / False where refused). ``dL_requested`` may be
     infinite where alpha (s_C - s_F) overflowed: the edge has moved, but an ``Actuated``
-    cannot carry it (``EdgeAgent.handle`` raises MalformedMessage there, so does ``handle``)."""
+    cannot carry it (``EdgeAgent.handle`` raises MalformedMessage there, so does ``handle``).
+    When any reply of the call carries the stiffness fields: ``k``, ``dk_requested``,
+    ``dk_done``, ``k_saturated`` (nan / False where refused or the reply has none: ``k`` is
+    nan exactly there; ``dk_requested`` may be infinite or nan as dL_requested may), else None."""
 
     L: np.ndarray
     dL_requested: np.ndarray
     dL_done: np.ndarray
     saturated: np.ndarray
     refusals: Refusals
+    k: Optional[np.ndarray] = None
+    dk_requested: Optional[np.ndarray] = None
+    dk_done: Optional[np.ndarray] = None
+    k_saturated: Optional[np.ndarray] = None
 
 
 class AgentBank:
-    """The agents of ``edges`` (ids, in bank order) of one run, all with simulated turnbuckles."""
+    """The agents of ``edges`` (ids, in bank order) of one run, all with simulated turnbuckles
+    and, where an edge learns k (``dof`` "k" or "both"), simulated tunable springs
+    (``SimulatedStiffness``: the turnbuckle's grid on k, held in a second set of arrays)."""
 
     def __init__(self, run: str, edges: Sequence[str]) -> None:
         self._run = check_id(run, "run")
@@ -102,6 +116,7 @@ class AgentBank:
         self._rid_code: dict[str, int] = {}
         self._rid("")  # code 0: no id (the arrays start at 0)
         self._scalar: dict[int, SimulatedTurnbuckle] = {}   # edges too finely quantised for int64 grids
+        self._k_scalar: dict[int, SimulatedStiffness] = {}  # the same for the springs of edges that learn k
         z, zi, zb = (lambda: np.zeros(n, _F8)), (lambda: np.zeros(n, _I8)), (lambda: np.zeros(n, bool))
         # configuration (== the cached configure message: both change only on a successful configure)
         self._configured, self._cfg_step, self._cfg_id = zb(), zi(), zi()
@@ -117,6 +132,14 @@ class AgentBank:
         self._has_lf, self._lf_step, self._lf_task, self._lf_s, self._lf_id = zb(), zi(), zi(), z(), zi()
         self._has_lc, self._lc_step, self._lc_task, self._lc_s, self._lc_id = zb(), zi(), zi(), z(), zi()
         self._lc_L, self._lc_req, self._lc_done, self._lc_sat = z(), z(), z(), zb()
+        # what the edge learns and its spring (the rest of the configure message; k fields 0 for dof L)
+        self._dof, self._has_l, self._l, self._slack = zi(), zb(), z(), zb()
+        self._k_ref, self._k_lo, self._k_hi, self._k_q, self._alpha_k = z(), z(), z(), z(), z()
+        self._cfg_k_reply = z()
+        # the spring: grid index and its ends, stiffness now (edges that learn k)
+        self._k_n, self._k_n_lo, self._k_n_hi, self._k_pos = zi(), zi(), zi(), z()
+        # the cached actuated reply's stiffness fields (it keeps them across a configure to dof L)
+        self._lc_has_k, self._lc_k, self._lc_dkreq, self._lc_dkdone, self._lc_ksat = zb(), z(), z(), z(), zb()
 
     # ------------------------------------------------------------ read-only view
     @property
@@ -139,6 +162,16 @@ class AgentBank:
         return np.where(self._configured, self._pos, np.nan)
 
     @property
+    def k(self) -> np.ndarray:
+        """Every edge's stiffness (nan where the edge does not learn k), a copy."""
+        return np.where(self._configured & (self._dof != 0), self._k_pos, np.nan)
+
+    @property
+    def learns_k(self) -> np.ndarray:
+        """Per edge: configured to learn its stiffness (dof "k" or "both")."""
+        return self._configured & (self._dof != 0)
+
+    @property
     def configured(self) -> np.ndarray:
         return self._configured.copy()
 
@@ -155,13 +188,17 @@ class AgentBank:
         """Edge ``i``'s L as ``EdgeAgent.L`` gives it (None before configure)."""
         return float(self._pos[i]) if self._configured[i] else None
 
+    def stiffness(self, i: int) -> Optional[float]:
+        """Edge ``i``'s k as ``EdgeAgent.k`` gives it (None unless it learns k)."""
+        return float(self._k_pos[i]) if self._configured[i] and self._dof[i] else None
+
     def state(self, i: int) -> AgentState:
         """What ``EdgeAgent.state()`` says for edge ``i``."""
         mem = bool(self._has_mem[i])
         return AgentState(run=self._run, step=int(self._completed[i]), edge=self._edges[i],
                           configured=bool(self._configured[i]), L=self.position(i),
                           pending_step=int(self._mem_step[i]) if mem else None,
-                          pending_task=self._tasks[self._mem_task[i]] if mem else None)
+                          pending_task=self._tasks[self._mem_task[i]] if mem else None, k=self.stiffness(i))
 
     def snapshot(self, i: int) -> dict:
         """Edge ``i`` as ``EdgeAgent.snapshot()`` (``EdgeAgent.from_snapshot`` takes it over)."""
@@ -179,18 +216,28 @@ class AgentBank:
         if self._has_mem[i]:
             memory = self._free_message(i, int(self._mem_step[i]), int(self._mem_task[i]), float(self._mem_s[i]),
                                         int(self._mem_id[i]))
-        return {"format": SNAPSHOT_FORMAT, "run": self._run, "edge": self._edges[i],
-                "completed": int(self._completed[i]), "config": None if config is None else config.to_map(),
-                "memory": None if memory is None else memory.to_map(), "L": self.position(i),
-                "actuator": None if config is None else self._actuator_snapshot(i), "replies": replies}
+        out = {"format": SNAPSHOT_FORMAT, "run": self._run, "edge": self._edges[i],
+               "completed": int(self._completed[i]), "config": None if config is None else config.to_map(),
+               "memory": None if memory is None else memory.to_map(), "L": self.position(i),
+               "actuator": None if config is None else self._actuator_snapshot(i), "replies": replies}
+        if config is not None and self._dof[i]:   # an edge that learns k: its spring too
+            out["k"] = float(self._k_pos[i])
+            out["stiffness"] = self._actuator_snapshot(i, stiffness=True)
+        return out
 
-    def _actuator_snapshot(self, i: int) -> dict:
-        if i in self._scalar:
-            return self._scalar[i].snapshot()
-        grid = self._q[i] > 0   # a quantised turnbuckle never moves its continuous value off L
-        return {"kind": SNAPSHOT_KIND, "reference": float(self._ref[i]), "n": int(self._n[i]),
-                "continuous": float(self._ref[i] if grid else self._pos[i]), "L_min": float(self._lo[i]),
-                "L_max": float(self._hi[i]), "quantum": float(self._q[i])}
+    def _actuator_snapshot(self, i: int, stiffness: bool = False) -> dict:
+        if stiffness:
+            if i in self._k_scalar:
+                return self._k_scalar[i].snapshot()
+            ref, n, pos, lo, hi, q = self._k_ref, self._k_n, self._k_pos, self._k_lo, self._k_hi, self._k_q
+        else:
+            if i in self._scalar:
+                return self._scalar[i].snapshot()
+            ref, n, pos, lo, hi, q = self._ref, self._n, self._pos, self._lo, self._hi, self._q
+        grid = q[i] > 0   # a quantised turnbuckle never moves its continuous value off L
+        return {"kind": K_SNAPSHOT_KIND if stiffness else SNAPSHOT_KIND, "reference": float(ref[i]),
+                "n": int(n[i]), "continuous": float(ref[i] if grid else pos[i]), "L_min": float(lo[i]),
+                "L_max": float(hi[i]), "quantum": float(q[i])}
 
     # ------------------------------------------------------------ the message path
     def handle(self, message: Message) -> Message:
@@ -211,14 +258,16 @@ class AgentBank:
         idx = np.array([i], _I8)
         rid = self._rid(message.id)
         if isinstance(message, Configure):
-            if message.dof != "L":  # refused, not learned wrongly: the bank's arrays are turnbuckles
-                return self._refused(i, message, Refusal(
-                    Reason.BAD_VALUE, f"this agent bank holds turnbuckles only; edge {edge} learns {message.dof!r}: "
-                    "serve it with one EdgeAgent per edge (an agent process per edge, or --actuator simulated)"))
+            one = lambda v: np.array([0.0 if v is None else v], _F8)  # noqa: E731
+            spring = _Spring(np.array([_DOF_CODE[message.dof]], _I8), np.array([message.l is not None]),
+                             np.array([message.slack]), *(one(getattr(message, k)) for k in _K_NAMES))
             done = self._configure(idx, message.step, *(np.array([getattr(message, k)], _F8)
-                                                        for k in ("alpha", "L", "L_min", "L_max", "quantum")), rid=rid)
-            return self._refused(i, message, done.refusals[i]) if done.refusals else \
-                Configured(run=self._run, step=message.step, edge=edge, L=float(done.L[0]), re=message.id)
+                                                        for k in ("alpha", "L", "L_min", "L_max", "quantum")),
+                                   rid=rid, spring=spring)
+            if done.refusals:
+                return self._refused(i, message, done.refusals[i])
+            k = None if done.k is None or np.isnan(done.k[0]) else float(done.k[0])
+            return Configured(run=self._run, step=message.step, edge=edge, L=float(done.L[0]), re=message.id, k=k)
         s = np.array([message.s], _F8)
         if isinstance(message, FreeLength):
             free = self._free(idx, message.step, self._code(message.task), s, rid)
@@ -230,7 +279,7 @@ class AgentBank:
             return self._refused(i, message, act.refusals[i])
         return Actuated(run=self._run, step=message.step, task=message.task, edge=edge, L=float(act.L[0]),
                         dL_requested=float(act.dL_requested[0]), dL_done=float(act.dL_done[0]),
-                        saturated=bool(act.saturated[0]), re=message.id)
+                        saturated=bool(act.saturated[0]), re=message.id, **_k_fields(act, 0))
 
     def handle_batch(self, batch: Batch) -> Batch:
         """``agent.handle_batch`` over this bank's agents: the replies in the same order."""
@@ -288,23 +337,37 @@ class AgentBank:
                                      rid.payload)
         act = self._clamped(idx, step, code, s, rc)
         columns = {"L": act.L, "dL_requested": act.dL_requested, "dL_done": act.dL_done, "saturated": act.saturated}
-        return self._reply_parts(piece, at, "actuated", columns, act.refusals, step, task.payload, rid.payload)
+        if act.k is None:
+            return self._reply_parts(piece, at, "actuated", columns, act.refusals, step, task.payload, rid.payload)
+        k_columns = {"k": act.k, "dk_requested": act.dk_requested, "dk_done": act.dk_done,
+                     "k_saturated": act.k_saturated}
+        return self._reply_parts(piece, at, "actuated", columns, act.refusals, step, task.payload, rid.payload,
+                                 k_columns)
 
     def _reply_parts(self, piece: Part, at: list, kind: str, columns: Mapping[str, np.ndarray], refusals: Refusals,
-                     step: int, task: str, rid: str) -> list[Part]:
+                     step: int, task: str, rid: str,
+                     k_columns: Optional[Mapping[str, np.ndarray]] = None) -> list[Part]:
         """The replies in item order: runs of accepted items as one part each (their fields as
-        columns), the refusals between them as ``Refused`` parts."""
+        columns), the refusals between them as ``Refused`` parts. ``k_columns``: the stiffness
+        fields, carried by the items whose ``k`` is not nan (a run splits where that changes)."""
         position = {i: k for k, i in enumerate(at)} if refusals else {}
         refused = sorted(position[i] for i in refusals)
         out: list[Part] = []
         start, stalled = 0, []
+        with_k = None if k_columns is None else ~np.isnan(k_columns["k"])
         for k in refused + [piece.n]:
             if k > start:
                 if stalled:
                     out += of_messages(stalled)
                     stalled = []
-                out.append(self._accepted(kind, piece.edges[start:k], {c: a[start:k] for c, a in columns.items()},
-                                          task, rid))
+                cuts = [start, k]
+                if with_k is not None:
+                    cuts = [start] + [c for c in range(start + 1, k) if with_k[c] != with_k[c - 1]] + [k]
+                for a, b in zip(cuts, cuts[1:]):
+                    cols = {c: v[a:b] for c, v in columns.items()}
+                    if with_k is not None and with_k[a]:
+                        cols.update({c: v[a:b] for c, v in k_columns.items()})
+                    out.append(self._accepted(kind, piece.edges[a:b], cols, task, rid))
             if k < piece.n:
                 stalled.append(self.refused(at[k], piece.kind, step, refusals[at[k]], rid))
             start = k + 1
@@ -327,7 +390,8 @@ class AgentBank:
                   if isinstance(a, np.ndarray) and a.shape == (n,)}
         return {"format": BANK_SNAPSHOT_FORMAT, "run": self._run, "edges": list(self._edges), "arrays": arrays,
                 "tasks": list(self._tasks), "rids": list(self._rids),
-                "scalar": [[i, t.snapshot()] for i, t in sorted(self._scalar.items())]}
+                "scalar": [[i, t.snapshot()] for i, t in sorted(self._scalar.items())],
+                "k_scalar": [[i, t.snapshot()] for i, t in sorted(self._k_scalar.items())]}
 
     @classmethod
     def from_snapshot_all(cls, snap: Mapping[str, Any]) -> "AgentBank":
@@ -350,6 +414,7 @@ class AgentBank:
             bank._task_code = {t: i for i, t in enumerate(bank._tasks)}
             bank._rid_code = {r: i for i, r in enumerate(bank._rids)}
             bank._scalar = {int(i): SimulatedTurnbuckle.from_snapshot(t) for i, t in snap["scalar"]}
+            bank._k_scalar = {int(i): SimulatedStiffness.from_snapshot(t) for i, t in snap.get("k_scalar", ())}
             return bank
         except AgentStateError:
             raise
@@ -357,12 +422,36 @@ class AgentBank:
             raise AgentStateError(f"bank snapshot cannot be restored: {type(exc).__name__}: {exc}") from None
 
     # ------------------------------------------------------------ the vectorised phases
-    def configure(self, step: int, alpha, L, L_min, L_max, quantum, request_id: str = "") -> ConfigureResult:
-        """A ``Configure`` to every edge (scalars broadcast); ``Configured.L`` per edge."""
+    def configure(self, step: int, alpha, L, L_min, L_max, quantum, request_id: str = "", *, dof="L",
+                  l=None, slack=False, k=None, k_min=None, k_max=None, k_quantum=None,
+                  alpha_k=None) -> ConfigureResult:
+        """A ``Configure`` to every edge (scalars broadcast); ``Configured.L`` per edge (and
+        ``Configured.k`` where edges learn k). ``dof``: "L", "k", "both" or one per edge; the
+        stiffness values (``l``, ``slack``, ``k``, ``k_min``, ``k_max``, ``k_quantum``,
+        ``alpha_k``, scalars or arrays) go to the edges that learn k, as their messages carry
+        them; an edge that learns L gets a configure without them."""
         _check_step(step)
         values = [self._floats(f"configure.{name}", v) for name, v in
                   (("alpha", alpha), ("L", L), ("L_min", L_min), ("L_max", L_max), ("quantum", quantum))]
-        return self._configure(self._all, step, *values, rid=self._rid(_check_rid(request_id)))
+        n = len(self._edges)
+        dofs = [dof] * n if isinstance(dof, str) else list(dof)
+        if len(dofs) != n or any(type(d) is not str or d not in _DOF_CODE for d in dofs):
+            raise MalformedMessage(f"configure.dof must be one of {DOFS} (or one per edge), got {dof!r}")
+        code = np.array([_DOF_CODE[d] for d in dofs], _I8)
+        spring = _Spring.none(n)
+        learns = code != 0
+        if learns.any():
+            given = {"l": l, "k": k, "k_min": k_min, "k_max": k_max, "k_quantum": k_quantum, "alpha_k": alpha_k}
+            absent = [name for name, v in given.items() if v is None]
+            if absent:
+                first = dofs[int(np.flatnonzero(learns)[0])]
+                raise MalformedMessage(f"configure with dof {first!r} lacks {', '.join(absent)}")
+            arrays = [np.where(learns, self._floats(f"configure.{name}", v), 0.0) for name, v in given.items()]
+            slack_a = np.broadcast_to(np.asarray(slack), (n,))
+            if slack_a.dtype != bool:
+                raise MalformedMessage(f"configure.slack must be booleans, got {slack_a.dtype}")
+            spring = _Spring(code, learns.copy(), learns & slack_a, *arrays)
+        return self._configure(self._all, step, *values, rid=self._rid(_check_rid(request_id)), spring=spring)
 
     def free(self, step: int, task: str, s, request_id: str = "") -> FreeResult:
         """A ``FreeLength`` of (step, task) to every edge, ``s`` in bank order."""
@@ -399,11 +488,17 @@ class AgentBank:
 
     # ------------------------------------------------------------ configure
     def _configure(self, idx: np.ndarray, step: int, alpha: np.ndarray, L: np.ndarray, lo: np.ndarray,
-                   hi: np.ndarray, q: np.ndarray, rid: int = 0) -> ConfigureResult:
+                   hi: np.ndarray, q: np.ndarray, rid: int = 0, spring: Optional["_Spring"] = None) -> ConfigureResult:
+        sp = spring if spring is not None else _Spring.none(idx.size)
         was = self._configured[idx]
         dup = was & (self._cfg_step[idx] == step) & (self._alpha[idx] == alpha) & (self._ref[idx] == L) \
-            & (self._lo[idx] == lo) & (self._hi[idx] == hi) & (self._q[idx] == q) & (self._cfg_id[idx] == rid)
+            & (self._lo[idx] == lo) & (self._hi[idx] == hi) & (self._q[idx] == q) & (self._cfg_id[idx] == rid) \
+            & (self._dof[idx] == sp.dof) & (self._has_l[idx] == sp.has_l) & (self._l[idx] == sp.l) \
+            & (self._slack[idx] == sp.slack) & (self._k_ref[idx] == sp.k) & (self._k_lo[idx] == sp.k_lo) \
+            & (self._k_hi[idx] == sp.k_hi) & (self._k_q[idx] == sp.k_q) & (self._alpha_k[idx] == sp.alpha_k)
         out = np.where(dup, self._cfg_reply[idx], np.nan)
+        learns = sp.dof != 0
+        out_k = np.where(dup & learns, self._cfg_k_reply[idx], np.nan)
         refusals: Refusals = {}
         sift = _Sifter(~dup, idx, refusals)
         sift(was & self._has_mem[idx], lambda k: Refusal(
@@ -417,35 +512,62 @@ class AgentBank:
             Reason.BAD_VALUE, f"L = {float(L[k])} is outside [{float(lo[k])}, {float(hi[k])}]"))
         sift(q < 0, lambda k: Refusal(Reason.BAD_VALUE, f"quantum must be >= 0, got {float(q[k])}"))
         sift(alpha < 0, lambda k: Refusal(Reason.BAD_VALUE, f"alpha must be >= 0, got {float(alpha[k])}"))
+        if learns.any():   # agent.py _check_stiffness_values, in its order
+            klo, khi, kk = sp.k_lo, sp.k_hi, sp.k
+            sift(learns & ~((0 < klo) & (klo < khi)), lambda k: Refusal(
+                Reason.BAD_VALUE, f"need 0 < k_min < k_max, got [{float(klo[k])}, {float(khi[k])}]"))
+            sift(learns & ~((klo <= kk) & (kk <= khi)), lambda k: Refusal(
+                Reason.BAD_VALUE, f"k = {float(kk[k])} is outside [{float(klo[k])}, {float(khi[k])}]"))
+            sift(learns & (sp.k_q < 0), lambda k: Refusal(
+                Reason.BAD_VALUE, f"k_quantum must be >= 0, got {float(sp.k_q[k])}"))
+            sift(learns & (sp.alpha_k < 0), lambda k: Refusal(
+                Reason.BAD_VALUE, f"alpha_k must be >= 0, got {float(sp.alpha_k[k])}"))
+            sift(learns & (sp.l < 0), lambda k: Refusal(
+                Reason.BAD_VALUE, f"the spring's natural length l must be >= 0, got {float(sp.l[k])}"))
         ok = sift.todo
-        out[ok] = self._build_actuators(idx[ok], step, alpha[ok], L[ok], lo[ok], hi[ok], q[ok])
+        out[ok], out_k[ok] = self._build_actuators(idx[ok], step, alpha[ok], L[ok], lo[ok], hi[ok], q[ok],
+                                                   sp.pick(ok))
         self._cfg_id[idx[ok]] = rid
-        return ConfigureResult(out, dict(sorted(refusals.items())))
+        return ConfigureResult(out, dict(sorted(refusals.items())), out_k if learns.any() else None)
 
     def _build_actuators(self, j: np.ndarray, step: int, alpha: np.ndarray, L: np.ndarray, lo: np.ndarray,
-                         hi: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """(Re)build the turnbuckles of edges ``j`` at L; commit; the positions reached."""
-        grid = q > 0
-        n_lo, n_hi, fine = np.zeros(j.size, _I8), np.zeros(j.size, _I8), np.zeros(j.size, bool)
-        g = np.flatnonzero(grid)
-        n_lo[g], fine[g] = _last_inside(L[g], q[g], lo[g], hi[g], -1)
-        g = g[~fine[g]]   # the lower end first, as the turnbuckle does: a failing edge goes no further
-        n_hi[g], fine[g] = _last_inside(L[g], q[g], lo[g], hi[g], +1)
-        # Build the scalar turnbuckles first: if one raises (as the agent's would), nothing has changed.
-        scalar = {int(j[k]): SimulatedTurnbuckle(float(L[k]), float(lo[k]), float(hi[k]), float(q[k]))
-                  for k in np.flatnonzero(fine)}
+                         hi: np.ndarray, q: np.ndarray, sp: "_Spring") -> tuple[np.ndarray, np.ndarray]:
+        """(Re)build the turnbuckles (and the springs of the edges that learn k) of edges ``j``;
+        commit; the positions reached (L, and k: nan where the edge learns L only)."""
+        learns = sp.dof != 0
+        n_lo, n_hi, fine = _grid_ends(L, lo, hi, q, np.ones(j.size, bool))
+        kn_lo, kn_hi, kfine = _grid_ends(sp.k, sp.k_lo, sp.k_hi, sp.k_q, learns)
+        # Build the scalar actuators first, edge by edge and L before k as the agent does: if one
+        # raises (as the agent's would), nothing has changed.
+        scalar, k_scalar = {}, {}
+        for k in np.flatnonzero(fine | kfine).tolist():
+            if fine[k]:
+                scalar[int(j[k])] = SimulatedTurnbuckle(float(L[k]), float(lo[k]), float(hi[k]), float(q[k]))
+            if kfine[k]:
+                k_scalar[int(j[k])] = SimulatedStiffness(float(sp.k[k]), float(sp.k_lo[k]), float(sp.k_hi[k]),
+                                                         float(sp.k_q[k]))
         for e in j.tolist():
             self._scalar.pop(e, None)
+            self._k_scalar.pop(e, None)
         self._scalar.update(scalar)
+        self._k_scalar.update(k_scalar)
         self._configured[j], self._cfg_step[j], self._completed[j] = True, step, step
         self._alpha[j], self._ref[j], self._lo[j], self._hi[j], self._q[j] = alpha, L, lo, hi, q
         self._n[j], self._n_lo[j], self._n_hi[j] = 0, n_lo, n_hi
-        pos = np.where(grid, L + np.zeros(j.size, _I8) * q, L)   # _at(0) = L + 0 * q: -0.0 becomes 0.0
+        pos = _start(L, q)
         for k in np.flatnonzero(fine):
             pos[k] = scalar[int(j[k])].position
         self._pos[j] = self._cfg_reply[j] = pos
+        self._dof[j], self._has_l[j], self._l[j], self._slack[j] = sp.dof, sp.has_l, sp.l, sp.slack
+        self._k_ref[j], self._k_lo[j], self._k_hi[j], self._k_q[j], self._alpha_k[j] = \
+            sp.k, sp.k_lo, sp.k_hi, sp.k_q, sp.alpha_k
+        self._k_n[j], self._k_n_lo[j], self._k_n_hi[j] = 0, kn_lo, kn_hi
+        k_pos = np.where(learns, _start(sp.k, sp.k_q), 0.0)
+        for k in np.flatnonzero(kfine):
+            k_pos[k] = k_scalar[int(j[k])].position
+        self._k_pos[j] = self._cfg_k_reply[j] = k_pos
         self._revision[j] += 1
-        return pos
+        return pos, np.where(learns, k_pos, np.nan)
 
     # ------------------------------------------------------------ free
     def _free(self, idx: Edges, step: int, task: int, s: np.ndarray, rid: int = 0) -> FreeResult:
@@ -481,6 +603,9 @@ class AgentBank:
         nan = np.full(dup.size, np.nan)
         L, req, done = (np.where(dup, a[idx], nan) for a in (self._lc_L, self._lc_req, self._lc_done))
         sat = dup & self._lc_sat[idx]
+        k_dup = dup & self._lc_has_k[idx]
+        k, dk_req, dk_done = (np.where(k_dup, a[idx], nan) for a in (self._lc_k, self._lc_dkreq, self._lc_dkdone))
+        k_sat = k_dup & self._lc_ksat[idx]
         refusals: Refusals = {}
         sift = _Sifter(~dup, idx, refusals)
         sift(~self._configured[idx], lambda k: Refusal(Reason.NOT_CONFIGURED, "clamped before configure"))
@@ -491,71 +616,149 @@ class AgentBank:
         sift(~self._has_mem[idx] | (self._mem_step[idx] != step) | (self._mem_task[idx] != task),
              lambda k: Refusal(Reason.NO_FREE_LENGTH, f"no free length for step {step} task {task_name!r}; "
                                                       f"memory holds {self._held(sift.edge(k))}"))
+        learn_k = sift.todo & (self._dof[idx] != 0)
+        any_k = bool(learn_k.any())
+        if any_k:   # the k rule, at the L both states had; a spring that learns alone and cannot move refuses
+            self._sift_stiffness_faults(sift, idx, s, learn_k)
         ok = sift.todo
         j = _pick(idx, ok)
         before = self._pos[j].copy()   # a view when j is _ALL: the move below overwrites it
+        dof = self._dof[j]
+        learns_L = dof != 1
         with np.errstate(over="ignore"):   # an overflow is inf, as in Python; Actuated refuses to carry it
             requested = self._alpha[j] * (s[ok] - self._mem_s[j])
+        if not learns_L.all():
+            requested = np.where(learns_L, requested, 0.0)
         wanted = before + requested
         target = _clip(wanted, self._lo[j], self._hi[j])
-        reached = self._move(j, target)
+        dk = self._dk(j, s[ok], before) if any_k else None   # before the move: the rule sees the L of both states
+        if learns_L.all():
+            reached = self._move(j, target)
+        else:   # L first; an edge that learns k only keeps its turnbuckle where it is
+            reached = before.copy()
+            reached[learns_L] = self._move(_pick(j, learns_L), target[learns_L])
         self._pos[j] = reached
         self._completed[j], self._has_mem[j] = step, False
         L[ok], req[ok], done[ok], sat[ok] = reached, requested, reached - before, target != wanted
-        self._remember_clamped(j, step, task, s[ok], L[ok], req[ok], done[ok], sat[ok], rid)
-        return ClampedResult(L, req, done, sat, dict(sorted(refusals.items())))
+        has_k = dof != 0
+        if any_k:
+            m = np.flatnonzero(has_k)
+            jk = _pick(j, has_k)
+            k_before = self._k_pos[jk].copy()
+            dk = dk[m]
+            k_wanted = k_before + dk
+            k_target = _clip(k_wanted, self._k_lo[jk], self._k_hi[jk])
+            movable = ~np.isnan(k_target)   # nan: the spring refuses to move (both: L's move stands)
+            k_reached = k_before.copy()
+            k_reached[movable] = self._move(_pick(jk, movable), k_target[movable], stiffness=True)
+            self._k_pos[jk] = k_reached
+            at = np.flatnonzero(ok)[m]
+            k[at], dk_req[at], dk_done[at], k_sat[at] = k_reached, dk, k_reached - k_before, k_target != k_wanted
+        self._remember_clamped(j, step, task, s[ok], L[ok], req[ok], done[ok], sat[ok], rid, has_k,
+                               k[ok], dk_req[ok], dk_done[ok], k_sat[ok])
+        with_k = any_k or bool(k_dup.any())
+        return ClampedResult(L, req, done, sat, dict(sorted(refusals.items())),
+                             *((k, dk_req, dk_done, k_sat) if with_k else ()))
+
+    def _dk(self, j: Edges, s: np.ndarray, L: np.ndarray) -> np.ndarray:
+        """``stiffness_update`` per edge of ``j`` (L: the turnbuckle both states had), the same
+        float operations in the same order: nan / inf where they overflow, as in Python."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            rest = self._l[j] + L
+            slack = self._slack[j]
+            free = _extension(self._mem_s[j], rest, slack)
+            clamped = _extension(s, rest, slack)
+            return -(self._alpha_k[j] / 2.0) * (clamped * clamped - free * free)
+
+    def _sift_stiffness_faults(self, sift: "_Sifter", idx: Edges, s: np.ndarray, learn_k: np.ndarray) -> None:
+        """An edge that learns k only whose spring is asked to a target no actuator takes (nan:
+        the rule overflowed) refuses the message, nothing changed, as the agent's fault path does."""
+        only = learn_k & (self._dof[idx] == 1)
+        if not only.any():
+            return
+        at = np.flatnonzero(only)
+        j = _pick(idx, only)
+        k_before = self._k_pos[j]
+        target = _clip(k_before + self._dk(j, s[at], self._pos[j]), self._k_lo[j], self._k_hi[j])
+        bad = np.zeros(only.size, bool)
+        bad[at[np.isnan(target)]] = True
+        where = {int(p): (float(t), float(b)) for p, t, b in zip(at, target, k_before)}
+        sift(bad, lambda k: Refusal(
+            Reason.BAD_VALUE, f"actuator fault on edge {self._edges[sift.edge(k)]} moving to L = {where[k][0]!r}: "
+                              f"target must be a finite number, got {where[k][0]!r}; it did not move "
+                              f"(L = {where[k][1]!r}); nothing changed"))
 
     def _remember_clamped(self, j: Edges, step: int, task: int, s: np.ndarray, L: np.ndarray,
-                          req: np.ndarray, done: np.ndarray, sat: np.ndarray, rid: int = 0) -> None:
+                          req: np.ndarray, done: np.ndarray, sat: np.ndarray, rid: int = 0,
+                          has_k: Optional[np.ndarray] = None, k: Optional[np.ndarray] = None,
+                          dk_req: Optional[np.ndarray] = None, dk_done: Optional[np.ndarray] = None,
+                          k_sat: Optional[np.ndarray] = None) -> None:
         keep = np.isfinite(req)   # the agent fails to build an Actuated with an infinite request: no cache
-        j = _pick(j, keep)
-        self._has_lc[j], self._lc_step[j], self._lc_task[j], self._lc_s[j] = True, step, task, s[keep]
-        self._lc_id[j] = rid
-        self._lc_L[j], self._lc_req[j], self._lc_done[j], self._lc_sat[j] = L[keep], req[keep], done[keep], sat[keep]
-        self._revision[j] += 1
+        if has_k is not None and has_k.any():
+            keep &= ~has_k | np.isfinite(dk_req)
+        jj = _pick(j, keep)
+        self._has_lc[jj], self._lc_step[jj], self._lc_task[jj], self._lc_s[jj] = True, step, task, s[keep]
+        self._lc_id[jj] = rid
+        self._lc_L[jj], self._lc_req[jj], self._lc_done[jj], self._lc_sat[jj] = \
+            L[keep], req[keep], done[keep], sat[keep]
+        if has_k is None:
+            self._lc_has_k[jj] = False
+        else:
+            self._lc_has_k[jj] = has_k[keep]
+            if has_k.any():
+                self._lc_k[jj], self._lc_dkreq[jj], self._lc_dkdone[jj], self._lc_ksat[jj] = \
+                    k[keep], dk_req[keep], dk_done[keep], k_sat[keep]
+        self._revision[jj] += 1
 
     def _held(self, i: int) -> str:
         if not self._has_mem[i]:
             return "nothing"
         return f"step {int(self._mem_step[i])} task {self._tasks[self._mem_task[i]]!r}"
 
-    # ------------------------------------------------------------ the turnbuckles
-    def _move(self, j: Edges, target: np.ndarray) -> np.ndarray:
-        """``SimulatedTurnbuckle.move_to`` for edges ``j``: the positions reached (the caller
-        stores them). ``target`` is already within range (the agent limits it first), so the
-        turnbuckle's own limiting is the identity and is skipped."""
-        q = self._q[j]
+    # ------------------------------------------------------------ the turnbuckles (and springs: the same grid on k)
+    def _move(self, j: Edges, target: np.ndarray, stiffness: bool = False) -> np.ndarray:
+        """``SimulatedTurnbuckle.move_to`` for edges ``j`` (``stiffness``: their springs,
+        ``SimulatedStiffness.move_to``): the positions reached (the caller stores them).
+        ``target`` is already within range (the agent limits it first), so the actuator's
+        own limiting is the identity and is skipped."""
+        if stiffness:
+            q_all, ref_all, n_all, n_lo, n_hi, scalar = (self._k_q, self._k_ref, self._k_n, self._k_n_lo,
+                                                         self._k_n_hi, self._k_scalar)
+        else:
+            q_all, ref_all, n_all, n_lo, n_hi, scalar = self._q, self._ref, self._n, self._n_lo, self._n_hi, \
+                self._scalar
+        q = q_all[j]
         grid = q > 0
         reached = target.copy()   # continuous: exactly the target
         if grid.any():
-            ref = self._ref[j]
+            ref = ref_all[j]
             with np.errstate(divide="ignore", invalid="ignore"):   # q == 0 (continuous) or scalar edges: unused
                 steps = (target - ref) / q
                 whole = np.where(grid, np.floor(np.abs(steps) + 0.5), 0.0).astype(_I8)   # nearest, half away from 0
-            n = np.minimum(np.maximum(np.where(steps >= 0, whole, -whole), self._n_lo[j]), self._n_hi[j])
+            n = np.minimum(np.maximum(np.where(steps >= 0, whole, -whole), n_lo[j]), n_hi[j])
             reached = np.where(grid, ref + n * q, reached)   # int64 n times q: float(n) * q, as Python's int * float
-            self._n[j] = np.where(grid, n, self._n[j])
-        for k, e in self._scalar_in(j):
-            reached[k] = self._scalar[e].move_to(float(target[k]))
+            n_all[j] = np.where(grid, n, n_all[j])
+        for k, e in _scalar_in(scalar, j):
+            reached[k] = scalar[e].move_to(float(target[k]))
         return reached
-
-    def _scalar_in(self, j: Edges) -> list[tuple[int, int]]:
-        """(position in j, edge) of the edges of j on a scalar turnbuckle."""
-        if not self._scalar:
-            return []
-        if isinstance(j, slice):
-            return [(e, e) for e in sorted(self._scalar)]
-        return [(int(k), int(j[k])) for k in np.flatnonzero(np.isin(j, list(self._scalar)))]
 
     # ------------------------------------------------------------ messages of one edge (views, caches)
     def _config_message(self, i: int) -> Configure:
+        dof = DOFS[int(self._dof[i])]
+        spring: dict[str, Any] = {}
+        if dof != "L":
+            spring = {"k": float(self._k_ref[i]), "k_min": float(self._k_lo[i]), "k_max": float(self._k_hi[i]),
+                      "k_quantum": float(self._k_q[i]), "alpha_k": float(self._alpha_k[i])}
         return Configure(run=self._run, step=int(self._cfg_step[i]), edge=self._edges[i],
                          alpha=float(self._alpha[i]), L=float(self._ref[i]), L_min=float(self._lo[i]),
-                         L_max=float(self._hi[i]), quantum=float(self._q[i]), id=self._rids[self._cfg_id[i]])
+                         L_max=float(self._hi[i]), quantum=float(self._q[i]), id=self._rids[self._cfg_id[i]],
+                         dof=dof, l=float(self._l[i]) if self._has_l[i] else None, slack=bool(self._slack[i]),
+                         **spring)
 
     def _configured_reply(self, i: int) -> Configured:
         return Configured(run=self._run, step=int(self._cfg_step[i]), edge=self._edges[i],
-                          L=float(self._cfg_reply[i]), re=self._rids[self._cfg_id[i]])
+                          L=float(self._cfg_reply[i]), re=self._rids[self._cfg_id[i]],
+                          k=float(self._cfg_k_reply[i]) if self._dof[i] else None)
 
     def _free_message(self, i: int, step: int, task: int, s: float, rid: int) -> FreeLength:
         return FreeLength(run=self._run, step=step, task=self._tasks[task], edge=self._edges[i], s=s,
@@ -573,7 +776,10 @@ class AgentBank:
         return Actuated(run=self._run, step=int(self._lc_step[i]), task=self._tasks[self._lc_task[i]],
                         edge=self._edges[i], L=float(self._lc_L[i]), dL_requested=float(self._lc_req[i]),
                         dL_done=float(self._lc_done[i]), saturated=bool(self._lc_sat[i]),
-                        re=self._rids[self._lc_id[i]])
+                        re=self._rids[self._lc_id[i]],
+                        **({"k": float(self._lc_k[i]), "dk_requested": float(self._lc_dkreq[i]),
+                            "dk_done": float(self._lc_dkdone[i]), "k_saturated": bool(self._lc_ksat[i])}
+                           if self._lc_has_k[i] else {}))
 
 
 class _Sifter:
@@ -593,6 +799,70 @@ class _Sifter:
             for k in np.flatnonzero(hit).tolist():
                 self._refusals[self.edge(k)] = make(k)
             self.todo = self.todo & ~hit
+
+
+class _Spring(NamedTuple):
+    """The stiffness part of configure, per edge of a call (k fields 0.0 where dof is "L")."""
+
+    dof: np.ndarray      # int64 codes (_DOF_CODE)
+    has_l: np.ndarray    # bool: the message carries l
+    slack: np.ndarray    # bool
+    l: np.ndarray
+    k: np.ndarray
+    k_lo: np.ndarray
+    k_hi: np.ndarray
+    k_q: np.ndarray
+    alpha_k: np.ndarray
+
+    @classmethod
+    def none(cls, n: int) -> "_Spring":
+        z = np.zeros(n, _F8)
+        return cls(np.zeros(n, _I8), np.zeros(n, bool), np.zeros(n, bool), z, z, z, z, z, z)
+
+    def pick(self, mask: np.ndarray) -> "_Spring":
+        return _Spring(*(a[mask] for a in self))
+
+
+def _k_fields(result: "ClampedResult", row: int) -> dict:
+    """The Actuated stiffness fields of row ``row`` of a clamped result ({} where it has none)."""
+    if result.k is None or np.isnan(result.k[row]):
+        return {}
+    assert result.dk_requested is not None and result.dk_done is not None and result.k_saturated is not None
+    return {"k": float(result.k[row]), "dk_requested": float(result.dk_requested[row]),
+            "dk_done": float(result.dk_done[row]), "k_saturated": bool(result.k_saturated[row])}
+
+
+def _extension(s: np.ndarray, rest: np.ndarray, slack: np.ndarray) -> np.ndarray:
+    """``stiffness.extension`` per edge: s - rest, 0.0 where slack and not > 0."""
+    delta = s - rest
+    return np.where(slack & ~(delta > 0.0), 0.0, delta)
+
+
+def _start(L: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Where a new turnbuckle (spring) is: ``_at(0)`` = L + 0 * q on a grid (-0.0 becomes 0.0)."""
+    return np.where(q > 0, L + np.zeros(L.size, _I8) * q, L)
+
+
+def _grid_ends(L: np.ndarray, lo: np.ndarray, hi: np.ndarray, q: np.ndarray,
+               where: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grid ends (n_lo, n_hi) of the quantised actuators among ``where``, and which are
+    too fine for int64 grids (the lower end first, as the turnbuckle does: a failing edge
+    goes no further)."""
+    n_lo, n_hi, fine = np.zeros(L.size, _I8), np.zeros(L.size, _I8), np.zeros(L.size, bool)
+    g = np.flatnonzero(where & (q > 0))
+    n_lo[g], fine[g] = _last_inside(L[g], q[g], lo[g], hi[g], -1)
+    g = g[~fine[g]]
+    n_hi[g], fine[g] = _last_inside(L[g], q[g], lo[g], hi[g], +1)
+    return n_lo, n_hi, fine
+
+
+def _scalar_in(scalar: Mapping[int, Any], j: Edges) -> list[tuple[int, int]]:
+    """(position in j, edge) of the edges of j on a scalar actuator."""
+    if not scalar:
+        return []
+    if isinstance(j, slice):
+        return [(e, e) for e in sorted(scalar)]
+    return [(int(k), int(j[k])) for k in np.flatnonzero(np.isin(j, list(scalar)))]
 
 
 def _pick(idx: Edges, mask: np.ndarray) -> Edges:

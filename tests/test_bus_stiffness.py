@@ -1,6 +1,6 @@
 """Over the bus the learned k (and L) equal the in-process run's to the last bit, for edges
 that learn k and edges that learn both, one agent per process and two per process (issue 13).
-A group hosted as one agent bank refuses to learn k (the bank holds turnbuckles only)."""
+A group hosted as one agent bank learns k too (tests/test_bank_stiffness.py: bit for bit)."""
 from __future__ import annotations
 
 import threading
@@ -40,13 +40,17 @@ def test_bus_runs_learn_the_same_k_and_L_as_in_process(clnet_run):
         assert np.all(np.isfinite(result.summary["k_final"]))
 
 
-def test_an_agent_bank_refuses_to_learn_k_by_name():
+def test_an_agent_bank_learns_k_as_the_agent_does():
+    from edge_agent.agent import EdgeAgent
     from edge_agent.bank import AgentBank
-    from edge_agent.protocol import Configure, Refused
-    bank = AgentBank("r", ["0", "1"])
-    reply = bank.handle(Configure(run="r", step=0, edge="0", alpha=0.5, L=1.0, L_min=0.0, L_max=2.0, quantum=0.0,
-                                  id="", dof="k", l=0.5, k=1.0, k_min=0.5, k_max=2.0, k_quantum=0.0, alpha_k=1.0))
-    assert isinstance(reply, Refused) and reply.reason == "bad_value" and "turnbuckles only" in reply.text
+    from edge_agent.protocol import ClampedLength, Configure, FreeLength
+    bank, agent = AgentBank("r", ["0", "1"]), EdgeAgent("r", "0")
+    for msg in (Configure(run="r", step=0, edge="0", alpha=0.5, L=1.0, L_min=0.0, L_max=2.0, quantum=0.0,
+                          id="", dof="k", l=0.5, k=1.0, k_min=0.5, k_max=2.0, k_quantum=0.0, alpha_k=1.0),
+                FreeLength(run="r", step=1, task="t", edge="0", s=1.7),
+                ClampedLength(run="r", step=1, task="t", edge="0", s=1.9)):
+        assert bank.handle(msg) == agent.handle(msg)
+    assert bank.stiffness(0) == agent.k != 1.0 and bank.snapshot(0) == agent.snapshot()
 
 
 def test_a_killed_supervisor_of_a_k_run_is_resumed_to_the_same_k_and_L(clnet_router, tmp_path):
