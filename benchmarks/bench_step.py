@@ -88,10 +88,14 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--counts", action="store_true", help="the bank path, per step, with relaxation counts")
+    ap.add_argument("--learn", choices=("L", "k", "both"), default=None, help="what the edges learn (the scene's)")
+    ap.add_argument("--alpha-k", type=float, default=None, help="the stiffness rule's rate (default: alpha)")
     args = ap.parse_args()
     scene = load_scene("random", size=args.size, seed=0)
+    if args.learn:
+        scene = scene.with_learning(args.learn)
     cfg = TrainConfig.from_scene(scene, max_steps=args.steps + 1, diagnostics=False, calibrate=False,
-                                 error_threshold=1e-30)
+                                 error_threshold=1e-30, alpha_k=args.alpha_k)
     if args.counts:
         counted_steps(scene, cfg, args.steps)
         return

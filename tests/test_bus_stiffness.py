@@ -22,11 +22,12 @@ CASES = [("symmetry-sim", dict(seed=1, steps=6, learn="k", alpha_k=5.0, no_quant
          ("symmetry-sim", dict(seed=2, steps=6, learn="both", alpha_k=5.0, no_quantize=True), 1),
          # two agents in one process, as batches to EdgeAgents (a chosen actuator: no bank)
          ("motion-divider", dict(task="relative", steps=12, learn="k", alpha_k=1.0, no_quantize=True), 2),
+         # a hundred agents in one process: an agent bank (no actuator chosen)
          ("random-3d", dict(size=200, seed=0, steps=4, learn="both", alpha_k=8.0, no_quantize=True), 100)]
 
 
 def test_bus_runs_learn_the_same_k_and_L_as_in_process(clnet_run):
-    runs = [(scene, opts, clnet_run(scene, per_process=per, actuator="simulated" if per > 1 else None, **opts))
+    runs = [(scene, opts, clnet_run(scene, per_process=per, actuator="simulated" if per == 2 else None, **opts))
             for scene, opts, per in CASES]
     for scene, opts, run in runs:
         result = run.wait()

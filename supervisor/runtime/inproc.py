@@ -308,9 +308,13 @@ class Trainer:
                 for e, i, fields in zip(self.tunable, self.ids, self._stiffness_fields())]
         if isinstance(self.transport, BankTransport):
             g = self._gather
-            L = self._agents(self.transport.configure_all, step, float(cfg.alpha), net.L[g], net.L_min[g],
-                             net.L_max[g], float(cfg.quantum), rid)
+            L, k = self._agents(lambda: self.transport.configure_k_all(
+                step, float(cfg.alpha), net.L[g], net.L_min[g], net.L_max[g], float(cfg.quantum), rid,
+                **self._stiffness_arrays()))
             self.physics.set_tunable_L(dict(zip(self.tunable, L.tolist())))
+            if k is not None:
+                self.physics.set_tunable_k({e: v for e, v, h in zip(self.tunable, k.tolist(), (~np.isnan(k)).tolist())
+                                            if h})
             return
         reached, stiff = {}, {}
         for reply in self._exchange(msgs, Configured):
@@ -320,6 +324,17 @@ class Trainer:
         self.physics.set_tunable_L(reached)
         if stiff:
             self.physics.set_tunable_k(stiff)
+
+    def _stiffness_arrays(self) -> dict:
+        """``_stiffness_fields`` as the arrays of one bank call (none when no edge learns k)."""
+        if not self.learns_k:
+            return {}
+        physics = self.physics
+        (l, slack), k = physics.springs, physics.tunable_k
+        return {"dof": self.learns, "l": np.asarray(l, float), "slack": np.asarray(slack, bool),
+                "k": np.asarray(k, float), "k_min": np.asarray(physics.k_min, float),
+                "k_max": np.asarray(physics.k_max, float), "k_quantum": float(self.config.k_quantum),
+                "alpha_k": self.config.rate_k}
 
     def _stiffness_fields(self) -> list[dict]:
         """Configure's stiffness fields per tunable edge (none for an edge that learns L)."""
@@ -399,7 +414,15 @@ class Trainer:
         if self._bulk:
             update = self._agents(self.transport.clamped_all, step, task, s, rid)
             m.record_updates(step, update.L.tolist())
-            return update.dL_requested, update.dL_done, update.saturated
+            if not self.learns_k:
+                return update.dL_requested, update.dL_done, update.saturated
+            if update.k is None:
+                raise TrainingError(f"step {step}: the agents' replies carry no k, the edges learn k")
+            has = ~np.isnan(update.k)
+            self._k_reached = {i: k for i, k, h in zip(self.ids, update.k.tolist(), has.tolist()) if h}
+            # as the per-edge path's ``dk or 0.0``: none, 0.0 and -0.0 all read 0.0
+            self._dk = tuple(np.where(has & (a != 0), a, 0.0) for a in (update.dk_requested, update.dk_done))
+            return update.dL_requested, update.dL_done, update.saturated | (has & update.k_saturated)
         msgs = self._agents(length_messages, self.config.run, step, task, "clamped",
                             dict(zip(self.ids, s.tolist())), rid)
         acts: dict[str, Actuated] = {}
@@ -556,10 +579,10 @@ def build(scene, config: TrainConfig, L: Optional[Sequence[float]] = None, actua
 
 def inproc_transport(run: str, edges: Sequence[int], actuator: Any = None, learns_k: bool = False,
                      stiffness: Any = None) -> Transport:
-    """The in-process agents: one bank of arrays for many edges of simulated turnbuckles
-    (the same replies, bit for bit: tests/test_bank.py), else one EdgeAgent per edge (also
-    where edges learn k: the bank holds turnbuckles only)."""
-    if actuator is None and not learns_k and use_bank(len(edges)):
+    """The in-process agents: one bank of arrays for many edges of simulated turnbuckles and
+    springs (the same replies, bit for bit: tests/test_bank.py, tests/test_bank_stiffness.py),
+    else one EdgeAgent per edge (a chosen actuator or stiffness plug-in)."""
+    if actuator is None and stiffness is None and use_bank(len(edges)):
         return BankTransport(run, [int(e) for e in edges])
     return InProcTransport(make_agents(run, edges, actuator, stiffness))
 

@@ -314,10 +314,9 @@ def actuator_argv(args: argparse.Namespace) -> list[str]:
 
 
 def agent_argv(args: argparse.Namespace, learns_k: bool) -> list[str]:
-    """``actuator_argv``; where edges learn k and no actuator was chosen, the simulated one
-    named, so that a batched process hosts EdgeAgents (an agent bank holds turnbuckles only)."""
-    argv = actuator_argv(args)
-    return argv if argv or not learns_k else ["--actuator", "simulated"]
+    """``actuator_argv``: the same for runs that learn k (a batched process with no actuator
+    chosen hosts an agent bank, which learns k as EdgeAgents do)."""
+    return actuator_argv(args)
 
 
 def _scene(args: argparse.Namespace):
