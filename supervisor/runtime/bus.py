@@ -280,7 +280,10 @@ class BusTransport:
     def clamped_all(self, step: int, task: str, s: np.ndarray, request_id: str = "") -> BankUpdate:
         """The clamped barrier: what the agents did, in roster order."""
         tally = self._column_round("clamped", step, task, s, request_id)
-        return BankUpdate(tally.L, tally.dL_requested, tally.dL_done, tally.saturated)
+        if np.isnan(tally.k).all():
+            return BankUpdate(tally.L, tally.dL_requested, tally.dL_done, tally.saturated)
+        return BankUpdate(tally.L, tally.dL_requested, tally.dL_done, tally.saturated,
+                          tally.k, tally.dk_requested, tally.dk_done, tally.k_saturated)
 
     def _column_round(self, kind: str, step: int, task: str, s: np.ndarray, request_id: str) -> ColumnTally:
         s = np.asarray(s, dtype=np.float64)

@@ -35,6 +35,9 @@ class ColumnTally:
         self.foreign: list[p.Refused] = []
         self.L, self.dL_requested, self.dL_done = (np.full(n, np.nan) for _ in range(3))
         self.saturated = np.zeros(n, dtype=bool)
+        # the stiffness fields of the actuated replies (nan / False where a reply has none)
+        self.k, self.dk_requested, self.dk_done = (np.full(n, np.nan) for _ in range(3))
+        self.k_saturated = np.zeros(n, dtype=bool)
 
     # --- counting ------------------------------------------------------------------------
     def add(self, message: p.Message) -> bool:
@@ -64,6 +67,10 @@ class ColumnTally:
             for name, out in (("L", self.L), ("dL_requested", self.dL_requested), ("dL_done", self.dL_done)):
                 out[j] = np.frombuffer(part.f64(name), "<f8")[ok]
             self.saturated[j] = np.array(part.column("saturated"), dtype=bool)[ok]
+            if "k" in cols:
+                for name, out in (("k", self.k), ("dk_requested", self.dk_requested), ("dk_done", self.dk_done)):
+                    out[j] = _floats(part, name)[ok]
+                self.k_saturated[j] = np.array([bool(v) for v in part.column("k_saturated")], dtype=bool)[ok]
         self.answered[j] = True
         self.replies.update(j.tolist())
         return True
@@ -90,6 +97,9 @@ class ColumnTally:
         else:
             self.L[i], self.dL_requested[i], self.dL_done[i] = reply.L, reply.dL_requested, reply.dL_done  # type: ignore[attr-defined]
             self.saturated[i] = reply.saturated  # type: ignore[attr-defined]
+            if getattr(reply, "k", None) is not None:
+                self.k[i], self.dk_requested[i], self.dk_done[i] = reply.k, reply.dk_requested, reply.dk_done  # type: ignore[attr-defined]
+                self.k_saturated[i] = bool(reply.k_saturated)  # type: ignore[attr-defined]
             self.replies.add(i)
         self.answered[i] = True
         return True
@@ -118,3 +128,11 @@ class ColumnTally:
             refusal = self.refusals[edge]
             parts.append(f"edge {edge} refused {self.kind} ({refusal.reason}: {refusal.text})")
         return "; ".join(parts) or f"all {len(self.replies)} edge(s) answered {self.kind} of step {self.step}"
+
+
+def _floats(part: Part, name: str) -> np.ndarray:
+    """An optional float column as an array, nan where an item has none."""
+    column = part.columns.get(name)
+    if column is not None and column.encoding == "f8":
+        return np.frombuffer(column.payload, "<f8")
+    return np.array([np.nan if v is None else float(v) for v in part.column(name)], dtype=np.float64)

@@ -291,9 +291,9 @@ class Trainer:
         self.halting = Halting(config.rules(scale), self.ids, self.task_order)
         self.learns = list(getattr(physics, "learns", None) or ["L"] * len(self.tunable))
         self.learns_k = any(dof != "L" for dof in self.learns)
-        # one call a phase: an agent bank, or a transport that counts a phase by columns (the bus)
-        self._bulk = isinstance(transport, BankTransport) or (getattr(transport, "bulk_phases", False)
-                                                               and not self.learns_k)
+        # one call a phase: an agent bank, or a transport that counts a phase by columns (the bus;
+        # its ColumnTally carries the replies' k columns too)
+        self._bulk = isinstance(transport, BankTransport) or getattr(transport, "bulk_phases", False)
         self.errors: dict[str, float] = {}
         self.decision: Optional[HaltDecision] = None
 
