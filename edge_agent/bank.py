@@ -1,10 +1,13 @@
 """`AgentBank`: the agents of many edges of one run, held in numpy arrays.
 
 The same state machine as one :class:`~edge_agent.agent.EdgeAgent` per edge, each with a
-:class:`~edge_agent.actuators.SimulatedTurnbuckle` (PROTOCOL.md section 6), giving the same
-replies bit for bit: every float is computed by the same IEEE operations in the same order
-as agent.py and actuators.py, and every refusal carries the same reason and text. Each
-edge still uses only its own s_F, s_C, alpha and L; the arrays only batch the arithmetic.
+:class:`~edge_agent.actuators.SimulatedTurnbuckle` (PROTOCOL.md section 6) and, where the
+edge learns its stiffness (``dof`` "k" or "both", section 16), a
+:class:`~edge_agent.stiffness.SimulatedStiffness` (the same grid on k: a second set of
+arrays), giving the same replies bit for bit: every float is computed by the same IEEE
+operations in the same order as agent.py, stiffness.py and actuators.py, and every refusal
+carries the same reason and text. Each edge still uses only its own s_F, s_C, alpha, L
+(and alpha_k, l, k); the arrays only batch the arithmetic.
 
 Two ways in:
 
