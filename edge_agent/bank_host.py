@@ -19,7 +19,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import struct
 import zlib
 from pathlib import Path
 from typing import Optional, Sequence
@@ -30,11 +29,12 @@ import numpy as np
 from edge_agent import protocol as p
 from edge_agent.bank import AgentBank
 from edge_agent.errors import AgentStateError
+from edge_agent.slots import HEADER, newest, slot
 from edge_agent.packed import PackedBatch
 
 log = logging.getLogger("clnet.agent")
 
-_HEADER = struct.Struct("<IIQ")  # body length, crc32, sequence number
+_HEADER = HEADER  # the slots' header (edge_agent/slots.py)
 
 
 class BankStateFile:
@@ -47,24 +47,12 @@ class BankStateFile:
         self._seq = 0
 
     def load(self) -> Optional[dict]:
-        best: Optional[tuple[int, bytes]] = None
-        for fd in self._fds:
-            raw = os.pread(fd, _HEADER.size, 0)
-            if len(raw) < _HEADER.size:
-                continue
-            length, crc, seq = _HEADER.unpack(raw)
-            body = os.pread(fd, length, _HEADER.size)
-            if length == 0 or len(body) != length or zlib.crc32(body) != crc:
-                continue
-            if best is None or seq > best[0]:
-                best = (seq, body)
-        if best is None:
+        found = newest((slot(os.pread(fd, _HEADER.size, 0), lambda n, fd=fd: os.pread(fd, n, _HEADER.size))
+                        for fd in self._fds), f"bank state file {self.paths[0]}")
+        if found is None:
             return None
-        self._seq = best[0]
-        try:
-            return msgpack.unpackb(best[1], raw=False)
-        except (ValueError, msgpack.UnpackException) as exc:
-            raise AgentStateError(f"bank state file {self.paths[0]}: not msgpack ({exc})") from None
+        self._seq = found[0]
+        return found[1]
 
     def save(self, snapshot: dict) -> None:
         body = msgpack.packb(snapshot, use_bin_type=True)

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import os
-import struct
 import threading
 import time
 import zlib
@@ -34,6 +33,7 @@ from edge_agent.packed import PackedBatch, pack_batch
 from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError
 from edge_agent.plugins import ActuatorChoice, choose_for_restart
+from edge_agent.slots import HEADER, newest, slot
 from edge_agent.stiffness import SimulatedStiffness
 
 log = logging.getLogger("clnet.agent")
@@ -41,7 +41,7 @@ log = logging.getLogger("clnet.agent")
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 
 SLOT_BYTES = 16384
-_HEADER = struct.Struct("<IIQ")  # payload length, crc32, sequence number
+_HEADER = HEADER  # the slots' header (edge_agent/slots.py)
 ROSTER_FIFO = 16384  # a 256-slot FIFO stalled liveliness gets during 1,000 declarations
 
 
@@ -65,24 +65,13 @@ class StateFile:
 
     def load(self) -> Optional[dict]:
         """The newest valid snapshot, or None for a new (empty) file."""
-        best: Optional[tuple[int, bytes]] = None
-        for slot in (0, 1):
-            raw = os.pread(self._fd, SLOT_BYTES, slot * SLOT_BYTES)
-            if len(raw) < _HEADER.size:
-                continue
-            length, crc, seq = _HEADER.unpack_from(raw)
-            body = raw[_HEADER.size:_HEADER.size + length]
-            if length == 0 or len(body) != length or zlib.crc32(body) != crc:
-                continue
-            if best is None or seq > best[0]:
-                best = (seq, body)
-        if best is None:
+        raws = [os.pread(self._fd, SLOT_BYTES, k * SLOT_BYTES) for k in (0, 1)]
+        found = newest((slot(raw, lambda n, raw=raw: raw[_HEADER.size:_HEADER.size + n]) for raw in raws),
+                       f"state file {self.path}")
+        if found is None:
             return None
-        self._seq = best[0]
-        try:
-            return msgpack.unpackb(best[1], raw=False)
-        except (ValueError, msgpack.UnpackException) as exc:
-            raise AgentStateError(f"state file {self.path}: snapshot is not msgpack ({exc})") from None
+        self._seq = found[0]
+        return found[1]
 
     def save(self, snapshot: dict) -> None:
         body = msgpack.packb(snapshot, use_bin_type=True)

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "edge_agent"
-CORE = ["protocol", "agent", "actuators", "stiffness", "errors"]
+CORE = ["protocol", "agent", "actuators", "stiffness", "slots", "errors"]
 FORBIDDEN = ["numpy", "scipy", "physics_server", "supervisor", "zenoh"]
 
 
