@@ -133,7 +133,8 @@ class Physics:
         self.learns_L = learns != "k"   # (K,) over the tunable edges
         self.learns_k = learns != "L"
         k_range = np.array(getattr(scene, "k_range", ()) or [(0.0, np.inf)] * self.tunable.size, dtype=float)
-        self.k_min, self.k_max = k_range[:, 0].copy(), k_range[:, 1].copy()
+        self.k_min = k_range[:, 0].copy()
+        self.k_max = k_range[:, 1].copy()
         self._rest: Optional[tuple[bytes, np.ndarray]] = None  # (L and k, the rest state) of relative tasks
         net: Network = scene.network
         if L is not None:

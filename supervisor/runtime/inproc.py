@@ -289,7 +289,7 @@ class Trainer:
         scale = float(np.max(np.abs(physics.tunable_L), initial=1.0)) if L_scale is None else L_scale
         self.L_scale = scale  # the halting rules' scale, from the L at the start (kept for a resume)
         self.halting = Halting(config.rules(scale), self.ids, self.task_order)
-        self.learns = list(getattr(physics, "learns", None) or ["L"] * len(self.tunable))
+        self.learns = list(physics.learns)
         self.learns_k = any(dof != "L" for dof in self.learns)
         # one call a phase: an agent bank, or a transport that counts a phase by columns (the bus;
         # its ColumnTally carries the replies' k columns too)

@@ -52,9 +52,21 @@ class PhysicsPort(Protocol):
     tunable: np.ndarray  # indices of the tunable edges, scene order
     net: Any  # a NetworkView
     ftol: float  # the fmax relaxations reach (read and set: calibration tightens it)
+    learns: tuple  # per tunable edge: "L", "k" or "both" (the scene's)
+    k_min: np.ndarray  # per tunable edge: the stiffness range of an edge that learns k
+    k_max: np.ndarray
 
     @property
     def tunable_L(self) -> np.ndarray: ...
+
+    @property
+    def tunable_k(self) -> np.ndarray: ...
+
+    @property
+    def springs(self) -> tuple[np.ndarray, np.ndarray]:
+        """(K,) natural lengths l and tension-only flags of the tunable springs."""
+
+    def set_tunable_k(self, values: Mapping[int, float]) -> None: ...
 
     def begin_step(self, step: int, token: str = "") -> None:
         """Requests that follow belong to ``step``; ``token`` makes their ids (a remote port
@@ -68,7 +80,8 @@ class PhysicsPort(Protocol):
                    remember: bool = True) -> Any: ...
 
     def relax_clamped(self, task: Any, free: Any, eta: float, ftol: Optional[float] = None,
-                      measure: bool = True, align_alpha: Optional[float] = None) -> Any: ...
+                      measure: bool = True, align_alpha: Optional[float] = None,
+                      align_alpha_k: Optional[float] = None) -> Any: ...
 
     def output_residual(self, task: Any, state: Any, measured: bool = True) -> np.ndarray: ...
 
@@ -78,7 +91,7 @@ class PhysicsPort(Protocol):
 
     def slack_tunable(self, *states: Any) -> list[int]: ...
 
-    def alignment(self, task: Any, free: Any, update: Any) -> float: ...
+    def alignment(self, task: Any, free: Any, update: Any, update_k: Any = None) -> float: ...
 
 
 @runtime_checkable
