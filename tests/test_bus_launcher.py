@@ -22,9 +22,15 @@ def processes_of(run: str) -> list[int]:
     return out
 
 
+def ctrl_c_as_on_a_terminal() -> None:
+    """SIGINT as on a terminal, even when the suite runs as a background job (SIGINT ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def launch(*argv: str) -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen(["clnet", "train", *argv, "--transport", "zenoh"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=ctrl_c_as_on_a_terminal)
     for line in proc.stderr:
         if line.startswith("clnet: run "):
             return proc, line.split()[2].rstrip(":")

@@ -11,11 +11,18 @@ import time
 import pytest
 
 
+def ctrl_c_as_on_a_terminal() -> None:
+    """The child takes SIGINT as a terminal's program does, even when this suite runs as a
+    background job (which starts with SIGINT ignored, and Python keeps it so)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start(tmp_path, *extra):
     out = tmp_path / "rec"
     argv = [sys.executable, "-m", "supervisor.cli", "train", "random", "--size", "1500", "--steps", "400",
             "--no-alignment", "--error-threshold", "1e-12", "--out", str(out), *extra]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+                            preexec_fn=ctrl_c_as_on_a_terminal)
     return proc, out
 
 
