@@ -16,7 +16,7 @@ import numpy as np
 
 from ..generate import random_network_3d
 from .model import Scene, Task
-from .random_scene import INPUT_STEP, OUTPUT_STEP, input_output
+from .random_scene import DEFAULTS, INPUT_STEP, OUTPUT_STEP, input_output
 
 DEFAULT_SIZE = 300
 
@@ -40,11 +40,8 @@ def build(size: int | None = None, seed: int | None = None) -> Scene:
                     "Delaunay tetrahedralisation, hull fixed, relaxed under tension; one 3-D "
                     "allostery task, every edge tunable.",
         network=net, units={"length": "1", "force": "1"}, task_sets={"allostery": [task]},
-        default_task_set="allostery", tunable=range(net.n_edges),
-        defaults={"alpha": 0.5, "eta": 1.0, "steps": 50, "ftol": 1e-10, "quantum": 0.0, "noise": 0.0,
-                  "error_threshold": 1e-4},
-        initial={"method": "fixed"},
-        node_names={"input": inp, "output": out},
+        default_task_set="allostery", tunable=range(net.n_edges), defaults=DEFAULTS,
+        initial={"method": "fixed"}, node_names={"input": inp, "output": out},
     )
 
 

@@ -17,6 +17,9 @@ from .model import Scene, Task
 
 DEFAULT_SIZE = 200
 INPUT_STEP = 0.1    # input displacement, in typical edge lengths (~1 at unit density)
+# the generated scenes' defaults (2-D and 3-D): L learns in tens of steps at these
+DEFAULTS = {"alpha": 0.5, "eta": 1.0, "steps": 50, "ftol": 1e-10, "quantum": 0.0, "noise": 0.0,
+            "error_threshold": 1e-4}
 OUTPUT_STEP = 0.05  # output target displacement, likewise
 
 
@@ -40,11 +43,8 @@ def build(size: int | None = None, seed: int | None = None) -> Scene:
         description=f"Random 2-D linear-spring network, about {size} edges, seed {seed}: pruned "
                     "Delaunay, hull fixed, under tension; one allostery task, every edge tunable.",
         network=net, units={"length": "1", "force": "1"}, task_sets={"allostery": [task]},
-        default_task_set="allostery", tunable=range(net.n_edges),
-        defaults={"alpha": 0.5, "eta": 1.0, "steps": 50, "ftol": 1e-10, "quantum": 0.0, "noise": 0.0,
-                  "error_threshold": 1e-4},
-        initial={"method": "fixed"},
-        node_names={"input": inp, "output": out},
+        default_task_set="allostery", tunable=range(net.n_edges), defaults=DEFAULTS,
+        initial={"method": "fixed"}, node_names={"input": inp, "output": out},
     )
 
 
