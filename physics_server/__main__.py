@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of a generated scene and of the initial L (as given to the supervisor; default 0)")
     parser.add_argument("--state-dir", default="clnet-state",
-                        help="directory of the memory a restarted server goes on from (<dir>/<run>/physics.npz: "
+                        help="directory of the memory a restarted server goes on from (<dir>/<run>/physics.mem: "
                              "warm starts, sensor state), default ./clnet-state; 'none' keeps nothing")
     parser.add_argument("--grace", type=grace_seconds, default=DEFAULT_GRACE_S,
                         help="seconds to wait for a supervisor that went away (crashed, or this host cut off) "

@@ -16,9 +16,7 @@ on a key that is not its kind's, is logged and dropped (no answer).
 """
 from __future__ import annotations
 
-import json
 import logging
-import os
 import queue
 import threading
 import time
@@ -32,6 +30,7 @@ from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
 from edge_agent.packed import PackedBatch
 from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
+from physics_server.memory import load_memory, save_memory  # noqa: F401 (tests and tools import them here)
 from physics_server.service import Outcome, PhysicsService, Reply
 
 log = logging.getLogger("clnet.physics")
@@ -241,30 +240,7 @@ def _reports(message: p.Message) -> list[p.Message]:
 
 
 def memory_file(state_dir: Path, run: str) -> Path:
-    return Path(state_dir) / p.check_id(run, "run") / "physics.npz"
-
-
-def save_memory(path: Path, memory: dict) -> None:
-    """The service's memory, written to a temporary file and renamed over the old one."""
-    tasks = list(memory["warm"])
-    before = [task for task in tasks if task in memory.get("before", {})]
-    meta = json.dumps({"run": memory["run"], "fingerprint": memory["fingerprint"], "tasks": tasks,
-                       "sensor": memory["sensor"], "warm_step": memory.get("warm_step", {}), "before": before})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    arrays = {f"warm_{i}": memory["warm"][task] for i, task in enumerate(tasks)}
-    arrays.update({f"before_{i}": memory["before"][task] for i, task in enumerate(before)})
-    np.savez(tmp, meta=np.array(meta), **arrays)
-    os.replace(tmp, path)
-
-
-def load_memory(path: Path) -> dict:
-    with np.load(path, allow_pickle=False) as data:
-        meta = json.loads(str(data["meta"]))
-        warm = {task: data[f"warm_{i}"] for i, task in enumerate(meta["tasks"])}
-        before = {task: data[f"before_{i}"] for i, task in enumerate(meta.get("before", []))}
-    return {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm,
-            "warm_step": meta.get("warm_step", {}), "before": before}
+    return Path(state_dir) / p.check_id(run, "run") / "physics.mem"
 
 
 def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: float = DEFAULT_GRACE_S,

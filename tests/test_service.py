@@ -205,10 +205,10 @@ def test_a_restarted_service_goes_on_from_the_memory_to_the_bit(tmp_path):
     first.handle(relax(task, step=1))
     saved = first.take_memory()
     assert saved is not None and first.take_memory() is None  # taken once per move
-    save_memory(tmp_path / "physics.npz", saved)
+    save_memory(tmp_path / "physics.mem", saved)
     going_on = first.handle(relax(task, step=2)).answer  # the uninterrupted server's next solve
     second = PhysicsService(RUN, sc)
-    assert second.restore(load_memory(tmp_path / "physics.npz"))
+    assert second.restore(load_memory(tmp_path / "physics.mem"))
     second.handle(setup_call(sc))
     restarted = second.handle(relax(task, step=2)).answer
     assert restarted.data["s"] == going_on.data["s"] and restarted.nit == going_on.nit
@@ -225,10 +225,10 @@ def test_a_server_restarted_between_the_phases_sends_the_agents_the_same_lengths
     svc, sc = ready()
     task = sc.tasks()[0].name
     free = svc.handle(relax(task))
-    save_memory(tmp_path / "physics.npz", svc.take_memory())
+    save_memory(tmp_path / "physics.mem", svc.take_memory())
     clamped = svc.handle(relax(task, phase="clamped", free=free.answer.data["state"]))
     restarted = PhysicsService(RUN, sc)
-    restarted.restore(load_memory(tmp_path / "physics.npz"))
+    restarted.restore(load_memory(tmp_path / "physics.mem"))
     restarted.handle(setup_call(sc))
     again = restarted.handle(relax(task, phase="clamped", free=free.answer.data["state"]))
     assert again.answer.code == ErrorCode.UNKNOWN_STATE
