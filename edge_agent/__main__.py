@@ -45,6 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--grace", type=grace_seconds, default=DEFAULT_GRACE_S,
                         help="seconds to wait for a supervisor that went away before giving up, the state "
                              f"kept meanwhile (default {DEFAULT_GRACE_S:g})")
+    parser.add_argument("--declare", choices=("auto", "edge", "group"), default="auto",
+                        help="how a process of many edges declares itself: each edge its own keys and token "
+                             "(edge), one token and wildcard keys for all (group, PROTOCOL.md section 17), or "
+                             "by group beyond 256 edges (auto, the default)")
     parser.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
     add_actuator_arguments(parser)
     add_zenoh_arguments(parser)
@@ -78,7 +82,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,
-                          any_free=args.any_free_edge, actuator=actuator, grace_s=args.grace, stiffness=stiffness)
+                          any_free=args.any_free_edge, actuator=actuator, grace_s=args.grace, stiffness=stiffness,
+                          declare=args.declare)
     except node.EdgeHeldError as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 3

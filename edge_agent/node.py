@@ -33,6 +33,7 @@ from edge_agent.packed import PackedBatch, pack_batch
 from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError
 from edge_agent.plugins import ActuatorChoice, choose_for_restart
+from edge_agent.roster_watch import census
 from edge_agent.slots import HEADER, newest, slot
 from edge_agent.stiffness import SimulatedStiffness
 
@@ -42,7 +43,6 @@ EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 
 SLOT_BYTES = 16384
 _HEADER = HEADER  # the slots' header (edge_agent/slots.py)
-ROSTER_FIFO = 16384  # a 256-slot FIFO stalled liveliness gets during 1,000 declarations
 
 
 class NodeError(EdgeAgentError):
@@ -195,14 +195,30 @@ class Hosted:
         return reply
 
 
+class _KeyPut:
+    """A publisher's ``put`` on one key without a declaration (a group declaring by group)."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._session, self._key = session, key
+
+    def put(self, data: bytes) -> None:
+        self._session.put(self._key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+DECLARE_MODES = ("auto", "edge", "group")
+
+
 class AgentNode:
     """Agents of one run hosted on one Zenoh session (one or many edges)."""
 
     def __init__(self, session: zenoh.Session, run: str, edges: Sequence[str], state_dir: Path,
-                 halted: Optional[threading.Event] = None, actuator: Any = None, stiffness: Any = None):
+                 halted: Optional[threading.Event] = None, actuator: Any = None, stiffness: Any = None,
+                 declare: str = "auto"):
         """``actuator``: the plug-in (``ActuatorChoice``) or actuator factory of every agent
         hosted here (None: the simulated turnbuckle, or a restarted agent's own, from its state
-        file)."""
+        file). ``declare``: ``edge`` (each edge its own keys and token, sections 3 and 9),
+        ``group`` (one token and wildcard keys for all, section 17; two or more edges) or
+        ``auto`` (by group beyond ``protocol.GROUP_DECLARATIONS_ABOVE`` edges)."""
         self.session = session
         self.actuator = actuator
         self.stiffness = stiffness  # the stiffness plug-in of agents that learn k (None: simulated)
@@ -219,11 +235,18 @@ class AgentNode:
         self._keep: list = []  # subscribers, queryables, tokens: alive while the node is
         self._bank: Any = None  # a bank_host.BankHost when the group is hosted as one bank
         self._bank_lock = threading.Lock()
+        if declare not in DECLARE_MODES:
+            raise NodeError(f"declare must be one of {', '.join(DECLARE_MODES)}, got {declare!r}")
+        if declare == "group" and len(self.edges) < 2:
+            raise NodeError("declaring by group needs two or more edges in the process")
+        self.by_group = declare == "group" or (declare == "auto" and len(self.edges) > p.GROUP_DECLARATIONS_ABOVE)
+        self.group: Optional[str] = None  # the group id (the session's Zenoh id) of a process of many edges
+        self._states_listened = False  # someone listens on the group's state key (by group)
 
     # --- start -----------------------------------------------------------------------------
     def start(self) -> None:
         """Refuse held edges, load state files, serve keys, then declare the tokens."""
-        held = sorted(set(self.edges) & held_edges(self.session, self.run))
+        held = sorted(set(self.edges) & census(self.session, self.run))
         if held:
             raise EdgeHeldError(f"edge(s) {', '.join(held)} of run {self.run!r} already held by another "
                                 "agent (its liveliness token is up); refusing to start")
@@ -234,15 +257,40 @@ class AgentNode:
             self._hosted[edge] = self._load(edge)
         self._keep.append(self.session.declare_subscriber(
             p.control_key(self.run), zenoh.handlers.Callback(self._on_control, indirect=False)))
+        if self.by_group:
+            self._start_by_group()
+            return
         for edge, hosted in self._hosted.items():
             self._serve(edge, hosted)
-        group = self._serve_group() if len(self.edges) > 1 else None
+        group = self.group = self._serve_group() if len(self.edges) > 1 else None
         live = self.session.liveliness()
         for edge in self.edges:
             self._keep.append(live.declare_token(p.agent_token(self.run, edge)))
             if group is not None:
                 self._keep.append(live.declare_token(p.group_member_token(self.run, group, edge)))
             self._publish_state(self._hosted[edge])
+
+    def _start_by_group(self) -> None:
+        """Section 17: a handful of declarations for the whole process, whatever its size."""
+        group = self.group = self._serve_group()
+        callback = zenoh.handlers.Callback
+        for channel in ("configure", "free", "clamped"):  # every edge's requests; ours are taken
+            self._keep.append(self.session.declare_subscriber(
+                p.edge_pattern(self.run, channel), callback(self._on_any_put, indirect=False)))
+        self._keep.append(self.session.declare_queryable(
+            p.every_edge_channel(self.run), callback(self._on_any_query, indirect=False)))
+        roster = p.Roster(run=self.run, step=0, edges=tuple(self.edges)).to_wire()
+        self._keep.append(self.session.declare_queryable(
+            p.group_roster_key(self.run, group),
+            callback(lambda q: (q.reply(q.key_expr, roster), q.drop()), indirect=False)))
+        self._state_pub = self.session.declare_publisher(p.group_state_key(self.run, group),
+                                                         congestion_control=zenoh.CongestionControl.BLOCK)
+        self._keep.append(self._state_pub)
+        self._keep.append(self._state_pub.declare_matching_listener(
+            callback(lambda status: setattr(self, "_states_listened", bool(status.matching)), indirect=False)))
+        self._states_listened = self._state_pub.matching_status.matching
+        self._keep.append(self.session.liveliness().declare_token(p.group_token(self.run, group)))
+        self._publish_states(list(self._hosted.values()))
 
     def _use_bank(self) -> bool:
         """A group of simulated turnbuckles (no actuator chosen) with no per-agent state file
@@ -283,15 +331,12 @@ class AgentNode:
         if self._bank is not None:  # one array call, one state file write
             with self._bank_lock:
                 reply, changed = self._bank.handle_batch(batch)
-            for edge in changed:
-                self._publish_state(self._hosted[edge])
+            self._publish_states([self._hosted[edge] for edge in changed])
             return reply
         items = batch.items
         reply = handle_batch(self._hosted, p.Batch(run=batch.run, step=batch.step, items=items))
-        for item in items:
-            hosted = self._hosted.get(getattr(item, "edge", None))
-            if hosted is not None and hosted.changed:
-                self._publish_state(hosted)
+        touched = (self._hosted.get(getattr(item, "edge", None)) for item in items)
+        self._publish_states([hosted for hosted in touched if hosted is not None and hosted.changed])
         if isinstance(batch, PackedBatch):  # a packed batch is answered packed
             return pack_batch(reply.run, reply.step, reply.items)
         return reply
@@ -321,11 +366,15 @@ class AgentNode:
         if agent.configured:
             log.info("edge %s: resumed from %s at step %d (L = %r)", edge, state.path,
                      agent.completed_step, agent.L)
+        lock = self._bank_lock if self._bank is not None else threading.Lock()
+        if self.by_group:  # no declaration an edge: its replies are undeclared puts, its state the group's
+            return Hosted(agent, state, _KeyPut(self.session, p.reply_key(self.run, edge)),  # type: ignore[arg-type]
+                          _KeyPut(self.session, p.state_key(self.run, edge)), lock)  # type: ignore[arg-type]
         block = zenoh.CongestionControl.BLOCK
         hosted = Hosted(agent, state,
                         self.session.declare_publisher(p.reply_key(self.run, edge), congestion_control=block),
                         self.session.declare_publisher(p.state_key(self.run, edge), congestion_control=block),
-                        self._bank_lock if self._bank is not None else threading.Lock())
+                        lock)
         self._keep.append(hosted.state_pub.declare_matching_listener(
             zenoh.handlers.Callback(hosted.on_matching, indirect=False)))
         hosted.state_listened = hosted.state_pub.matching_status.matching
@@ -349,29 +398,74 @@ class AgentNode:
                 self._publish_state(hosted)
 
     def _on_query(self, hosted: Hosted, query: zenoh.Query) -> None:
+        self._answer(hosted, query)
+        query.drop()
+
+    def _answer(self, hosted: Hosted, query: zenoh.Query) -> None:
         # replies go on this edge's own key, also to a wildcard query (edge/*/state)
         channel = str(query.key_expr).rsplit("/", 1)[-1]
         key = p.edge_key(self.run, hosted.agent.edge, channel) if channel in p.EDGE_CHANNELS else None
         if channel == "state":
             query.reply(key, hosted.agent.state().to_wire())
-            query.drop()
             return
         if channel not in ("configure", "free", "clamped") or query.payload is None:
             log.warning("edge %s: dropped query on %s", hosted.agent.edge, query.key_expr)
-            query.drop()
             return
         reply = hosted.on_bytes(query.payload.to_bytes(), channel)
         if reply is not None:
             query.reply(key, reply.to_wire())
             if hosted.changed:
                 self._publish_state(hosted)
+
+    # --- declared by group (section 17): every edge's keys by wildcard, ours picked out ------
+    def _on_any_put(self, sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        hosted = self._hosted.get(parts[3]) if len(parts) == 5 else None
+        if hosted is not None:  # another process's edge: not ours to answer
+            self._on_put(hosted, sample)
+
+    def _on_any_query(self, query: zenoh.Query) -> None:
+        for hosted in self._addressed(str(query.key_expr)):
+            self._answer(hosted, query)
         query.drop()
+
+    def _addressed(self, key: str) -> list[Hosted]:
+        """The hosted agents whose keys a query on ``key`` (maybe a wildcard) addresses."""
+        parts = key.split("/")
+        if len(parts) != 5:
+            return []
+        edge = parts[3]
+        if "*" not in edge and "$" not in edge:
+            hosted = self._hosted.get(edge)
+            return [] if hosted is None else [hosted]
+        if edge == "*":
+            return list(self._hosted.values())
+        asked = zenoh.KeyExpr(key)
+        return [h for e, h in self._hosted.items() if asked.intersects(zenoh.KeyExpr(p.edge_key(self.run, e, "state")))]
 
     def _publish_state(self, hosted: Hosted) -> None:
         # built only when someone listens (a matching listener keeps the flag: asking the
         # publisher from inside a Zenoh callback costs about 0.5 ms)
-        if hosted.state_listened:
+        if self.by_group:
+            self._publish_states([hosted])
+        elif hosted.state_listened:
             hosted.state_pub.put(hosted.agent.state().to_wire())
+
+    def _publish_states(self, hosted: Sequence[Hosted]) -> None:
+        """Each agent's state after a change: on its own key, or (by group) one packed
+        batch of them a step on the group's state key, when someone listens there."""
+        if not self.by_group:
+            for one in hosted:
+                self._publish_state(one)
+            return
+        if not (self._states_listened and hosted):
+            return
+        by_step: dict[int, list[p.Message]] = {}
+        for one in hosted:
+            state = one.agent.state()
+            by_step.setdefault(state.step, []).append(state)
+        for step, states in by_step.items():
+            self._state_pub.put(pack_batch(self.run, step, states).to_wire())
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
@@ -398,16 +492,8 @@ class AgentNode:
 
 
 def held_edges(session: zenoh.Session, run: str, timeout: float = 2.0) -> set[str]:
-    """Edges of ``run`` whose agent token is up now (a liveliness census)."""
-    out = set()
-    for reply in session.liveliness().get(p.agents_pattern(run), zenoh.handlers.FifoChannel(ROSTER_FIFO),
-                                          timeout=timeout):
-        if reply.ok is not None:
-            try:
-                out.add(p.parse_agent_token(str(reply.ok.key_expr))[1])
-            except ProtocolError:
-                continue
-    return out
+    """Edges of ``run`` that an agent or a group holds now (a liveliness census)."""
+    return census(session, run, timeout)
 
 
 def _ask_physics(session: zenoh.Session, run: str, key: str, request: Optional[p.Message], kind: type,
@@ -470,7 +556,7 @@ def any_free_edge(session: zenoh.Session, run: str, timeout: float) -> list[str]
 def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_dir: Path,
           stop: threading.Event, roster_timeout: float = 30.0, any_free: bool = False,
           actuator: Optional[ActuatorChoice] = None, grace_s: float = DEFAULT_GRACE_S,
-          stiffness: Optional[ActuatorChoice] = None) -> int:
+          stiffness: Optional[ActuatorChoice] = None, declare: str = "auto") -> int:
     """Open a session, host the agents until Halt or ``stop``; the exit status. ``actuator``:
     the plug-in of every hosted agent (``AgentNode``). A supervisor that goes away (crashed,
     or this host cut off) is waited for ``grace_s`` seconds, the state kept; then EXIT_GAVE_UP."""
@@ -483,7 +569,8 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
             _check_tunable(session, run, chosen)
         else:
             chosen = edges_of_run(session, run, roster_timeout)
-        node = AgentNode(session, run, chosen, state_dir, halted=stop, actuator=actuator, stiffness=stiffness)
+        node = AgentNode(session, run, chosen, state_dir, halted=stop, actuator=actuator, stiffness=stiffness,
+                         declare=declare)
         node.start()
         shown = ",".join(chosen) if len(chosen) <= 8 else f"{chosen[0]}..{chosen[-1]} ({len(chosen)})"
         log.info("serving edge(s) %s of run %s", shown, run)

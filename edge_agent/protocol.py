@@ -1020,6 +1020,42 @@ def group_reply_pattern(run: str) -> str:
     return f"{run_prefix(run)}/group/*/reply"
 
 
+def group_token(run: str, group: str) -> str:
+    """Liveliness token of a group that declares by group (section 17): its members are up."""
+    return f"{run_prefix(run)}/groups/{check_id(group, 'group')}"
+
+
+def groups_pattern(run: str) -> str:
+    return f"{run_prefix(run)}/groups/*"
+
+
+def parse_group_token(key: str) -> tuple[str, str]:
+    """``clnet/<run>/groups/<group>`` -> (run, group)."""
+    parts = str(key).split("/")
+    if len(parts) != 4 or parts[0] != ROOT or parts[2] != "groups":
+        raise InvalidId(f"{key!r} is not a group token clnet/<run>/groups/<group>")
+    return check_id(parts[1], "run"), check_id(parts[3], "group")
+
+
+def group_roster_key(run: str, group: str) -> str:
+    """A group's queryable answering the ``roster`` of the edges it serves (section 17)."""
+    return f"{run_prefix(run)}/group/{check_id(group, 'group')}/members"
+
+
+def group_state_key(run: str, group: str) -> str:
+    """Where a group that declares by group publishes its members' ``state`` (packed)."""
+    return f"{run_prefix(run)}/group/{check_id(group, 'group')}/state"
+
+
+def group_state_pattern(run: str) -> str:
+    return f"{run_prefix(run)}/group/*/state"
+
+
+def every_edge_channel(run: str) -> str:
+    """``clnet/<run>/edge/*/*``: a group that declares by group serves its edges' queries here."""
+    return f"{run_prefix(run)}/edge/*/*"
+
+
 def physics_pattern(run: str) -> str:
     """Every queryable of the physics server (relax, call, roster, claim)."""
     return f"{run_prefix(run)}/physics/*"
@@ -1045,6 +1081,12 @@ def claim_key(run: str) -> str:
 # already made (8,000 subscribers: 14 s on a lone session, 104 s through a router), so 10^4
 # edges' exact keys took tens of minutes to declare. Per-edge replies are then rare (batches).
 EXACT_KEYS_UP_TO = 256
+
+
+# A process hosting more than this many edges declares by group (section 17): one token, one
+# roster queryable and wildcard subscribers for the lot, instead of about seven declarations
+# an edge (10^4 edges over eight routers never finished declaring those).
+GROUP_DECLARATIONS_ABOVE = EXACT_KEYS_UP_TO
 
 
 def reply_patterns(run: str, edges: Iterable[str]) -> list[str]:

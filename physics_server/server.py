@@ -7,7 +7,8 @@
 - ``clnet/<run>/physics/claim`` (queryable): ``claim`` -> ``claimed``, one edge per claimant,
   never one edge to two (agent tokens watched: a held edge is never handed out).
 - Subscribes to every tunable edge's ``reply`` key and every group's, and gives the agents'
-  reports to the service; watches member tokens for the grouping; reads the agents' ``state``
+  reports to the service; watches the roster (agent, group and member tokens,
+  ``edge_agent.roster``) for held edges and the grouping; reads the agents' ``state``
   at start so a restarted server resumes with their L.
 
 Queries are queued by the Zenoh callback and served one at a time by the serving thread;
@@ -30,6 +31,8 @@ from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
 from edge_agent.packed import PackedBatch
 from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
+from edge_agent.roster import RosterChange
+from edge_agent.roster_watch import RosterWatch
 from physics_server.memory import load_memory, save_memory  # noqa: F401 (tests and tools import them here)
 from physics_server.service import Outcome, PhysicsService, Reply
 
@@ -70,10 +73,7 @@ class PhysicsServer:
         callback = zenoh.handlers.Callback
         for key in p.reply_patterns(self.run, self.ids):
             self._keep.append(self.session.declare_subscriber(key, callback(self._on_reply, indirect=False)))
-        self._keep.append(self.session.liveliness().declare_subscriber(
-            p.group_members_pattern(self.run), callback(self._on_member, indirect=False), history=True))
-        self._keep.append(self.session.liveliness().declare_subscriber(
-            p.agents_pattern(self.run), callback(self._on_agent, indirect=False), history=True))
+        self._keep.append(RosterWatch(self.session, self.run, self._on_roster))
         self._keep.append(self.session.declare_queryable(p.physics_pattern(self.run),
                                                          callback(self._on_query, indirect=False)))
         self._read_agent_states()
@@ -119,13 +119,15 @@ class PhysicsServer:
             answer = self.service.claim(claim, time.monotonic())
         query.reply(p.claim_key(self.run), answer.to_wire())
 
-    def _on_agent(self, sample: zenoh.Sample) -> None:
-        try:
-            edge = p.parse_agent_token(str(sample.key_expr))[1]
-        except ProtocolError:
-            return
+    def _on_roster(self, change: RosterChange) -> None:
+        """Held edges (never claimed) and the group serving each (its lengths go as one batch)."""
         with self._lock:
-            self.service.set_held(edge, sample.kind == zenoh.SampleKind.PUT)
+            for edge in change.up:
+                self.service.set_held(edge, True)
+            for edge in change.down:
+                self.service.set_held(edge, False)
+            for edge, _, group in change.regrouped:
+                self.service.set_group(edge, group)
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
         try:
@@ -136,14 +138,6 @@ class PhysicsServer:
         with self._lock:
             if any([self.service.report(m) for m in replies]):
                 self._lock.notify_all()
-
-    def _on_member(self, sample: zenoh.Sample) -> None:
-        try:
-            _, group, edge = p.parse_group_member_token(str(sample.key_expr))
-        except ProtocolError:
-            return
-        with self._lock:
-            self.service.set_group(edge, group if sample.kind == zenoh.SampleKind.PUT else None)
 
     def _on_control(self, sample: zenoh.Sample, stop: threading.Event) -> None:
         try:

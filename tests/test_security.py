@@ -129,7 +129,20 @@ def test_a_group_adds_only_its_own_batch_keys_and_member_tokens(policy):
     assert allowed(g, "reply", INGRESS, f"{R}/group/{GROUP}/batch")
     assert not allowed(g, "declare_subscriber", INGRESS, f"{R}/group/*/batch")
     assert not allowed(g, "put", INGRESS, f"{R}/group/ffff/reply")
-    assert not allowed(g, "declare_subscriber", INGRESS, f"{R}/edge/0/free")  # edge 0 is not a member
+    # declared by group (PROTOCOL.md section 17) it subscribes to every edge's requests by
+    # wildcard, but the router delivers it only its own edges' (egress is per edge), and it
+    # may answer and publish for its own edges only
+    assert allowed(g, "declare_subscriber", INGRESS, f"{R}/edge/*/free")
+    assert allowed(g, "declare_queryable", INGRESS, f"{R}/edge/*/*")
+    for message in ("put", "query"):
+        assert allowed(g, message, EGRESS, f"{R}/edge/1/free")
+        assert not allowed(g, message, EGRESS, f"{R}/edge/0/free")  # edge 0 is not a member
+    assert not allowed(g, "reply", INGRESS, f"{R}/edge/0/state") and not allowed(g, "put", INGRESS, f"{R}/edge/0/reply")
+    assert allowed(g, "liveliness_token", INGRESS, f"{R}/groups/{GROUP}")
+    assert not allowed(g, "liveliness_token", INGRESS, f"{R}/groups/ffff")
+    assert allowed(g, "declare_queryable", INGRESS, f"{R}/group/{GROUP}/members")
+    assert not allowed(g, "declare_queryable", INGRESS, f"{R}/group/ffff/members")
+    assert allowed(g, "put", INGRESS, f"{R}/group/{GROUP}/state") and not allowed(g, "put", INGRESS, f"{R}/group/ffff/state")
 
 
 def test_the_observer_only_subscribes(policy):

@@ -220,7 +220,7 @@ def test_the_bus_observer_declares_subscribers_only():
     session = _Recorder()
     BusObserver(session, RUN, WatchModel(RUN)).close()
     assert sorted(session.subscribed) == sorted([
-        ("live", f"clnet/{RUN}/agents/*"), ("live", f"clnet/{RUN}/members/*/*"),
+        ("live", f"clnet/{RUN}/agents/*"), ("live", f"clnet/{RUN}/members/*/*"), ("live", f"clnet/{RUN}/groups/*"),
         ("live", f"clnet/{RUN}/alive/physics"), ("live", f"clnet/{RUN}/alive/supervisor"),
         ("sub", f"clnet/{RUN}/edge/*/reply"), ("sub", f"clnet/{RUN}/group/*/reply"), ("sub", f"clnet/{RUN}/control")])
 

@@ -27,6 +27,8 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
+from edge_agent.roster import RosterChange
+from edge_agent.roster_watch import RosterWatch
 from physics_server.measure import SignalAccuracy
 from physics_server.service import fingerprint
 
@@ -36,7 +38,6 @@ from supervisor.runtime.inproc import RunResult, StepRecord, TrainConfig, Traini
 
 log = logging.getLogger("clnet.supervisor")
 
-ROSTER_FIFO = 16384
 
 
 from supervisor.errors import RemotePhysicsError
@@ -49,7 +50,8 @@ class RosterIncomplete(TrainingError):
 
 # ------------------------------------------------------------------ presence
 class Presence:
-    """Who is up, from liveliness: agents of the run and the physics server."""
+    """Who is up, from liveliness: agents of the run (their own tokens, or their group's:
+    ``edge_agent.roster``) and the physics server."""
 
     def __init__(self, session: zenoh.Session, run: str):
         self.run = run
@@ -62,9 +64,8 @@ class Presence:
         self._listeners: list[Callable[[str], None]] = []
         self._halt_listeners: list[Callable[[], None]] = []
         live = session.liveliness()
+        self._roster = RosterWatch(session, run, self._on_roster, on_group=self._on_group)
         self._subs = [
-            live.declare_subscriber(p.agents_pattern(run), zenoh.handlers.Callback(self._on_agent, indirect=False),
-                                    history=True),
             live.declare_subscriber(p.physics_token(run), zenoh.handlers.Callback(self._on_physics, indirect=False),
                                     history=True),
             session.declare_subscriber(p.control_key(run), zenoh.handlers.Callback(self._on_control, indirect=False)),
@@ -97,19 +98,20 @@ class Presence:
     def on_agent_up(self, listener: Callable[[str], None]) -> None:
         self._listeners.append(listener)
 
-    def _on_agent(self, sample: zenoh.Sample) -> None:
-        try:
-            edge = p.parse_agent_token(str(sample.key_expr))[1]
-        except ProtocolError:
-            return
-        up = sample.kind == zenoh.SampleKind.PUT
+    def _on_roster(self, change: RosterChange) -> None:
         with self.cond:
-            (self.agents.add if up else self.agents.discard)(edge)
+            self.agents.update(change.up)
+            self.agents.difference_update(change.down)
             self.cond.notify_all()
-        log.info("agent of edge %s %s", edge, "up" if up else "gone")
-        if up:
+        if len(change.up) + len(change.down) == 1:  # a group says it once (_on_group)
+            log.info("agent of edge %s %s", (change.up or change.down)[0], "up" if change.up else "gone")
+        for edge in change.up:
             for listener in self._listeners:
                 listener(edge)
+
+    @staticmethod
+    def _on_group(group: str, up: bool, members: int) -> None:
+        log.info("group %s (%d edges) %s", group, members, "up" if up else "gone")
 
     def _on_physics(self, sample: zenoh.Sample) -> None:
         with self.cond:
@@ -149,6 +151,7 @@ class Presence:
         return up
 
     def close(self) -> None:
+        self._roster.close()
         for sub in self._subs:
             sub.undeclare()
 

@@ -16,10 +16,10 @@ the table):
   ``free``/``clamped`` to a silent edge: supervisor/runtime/bus.py does that); queries
   ``R/physics/relax`` and ``R/physics/call``; subscribes to ``R/edge/*/reply``,
   ``R/group/*/reply`` and ``R/control`` (a halt it did not send); its token
-  ``R/alive/supervisor``; watches ``R/agents/*`` and ``R/alive/physics``.
+  ``R/alive/supervisor``; watches the roster (below) and ``R/alive/physics``.
 - ``physics``: puts ``R/edge/*/free``/``clamped`` and ``R/group/*/batch``; serves
   ``R/physics/*`` (relax, call, roster, claim); queries ``R/edge/*/state``; subscribes to the
-  replies and to ``R/control``; token ``R/alive/physics``; watches ``R/members/*/*`` and
+  replies and to ``R/control``; token ``R/alive/physics``; watches the roster and
   ``R/alive/supervisor``.
 - ``agent-<edge>``: subscribes to and serves its own edge's ``configure``/``free``/
   ``clamped`` (and answers the physics server's ``R/edge/*/state`` query, on its own key);
@@ -28,11 +28,20 @@ the table):
   ``R/alive/physics`` and ``R/alive/supervisor``.
 - ``group-<g>``: the agents of the edges of group ``g`` in one process (its Zenoh id is
   ``g``, fixed in its configuration): every member's agent role plus ``R/group/<g>/batch``
-  (subscribe, serve, reply), ``R/group/<g>/reply`` (put) and ``R/members/<g>/<edge>``.
+  (subscribe, serve, reply), ``R/group/<g>/reply`` (put) and ``R/members/<g>/<edge>``;
+  declared by group (PROTOCOL.md section 17) also its token ``R/groups/<g>``, its roster
+  ``R/group/<g>/members`` (serve), ``R/group/<g>/state`` (put), and subscribers and a
+  queryable on every edge's request keys by wildcard, of which the router delivers only its
+  own edges' puts and queries (egress stays per edge).
 - ``agents`` (only if asked for): one credential for processes that pick their edges at
   run time (``--all-of-run``, ``--any-free-edge``): any edge's agent role, any group, and a
   claim (``R/physics/claim``). Weaker: it may act as any agent.
-- ``observer``: subscribes (and liveliness-subscribes) to ``R/**``; nothing else.
+- ``observer``: subscribes (and liveliness-subscribes) to ``R/**`` and asks groups' rosters;
+  nothing else.
+
+Watching the roster (``edge_agent.roster``): liveliness subscribers and queries on
+``R/agents/*``, ``R/members/*/*`` and ``R/groups/*``, and queries of ``R/group/*/members``
+(read-only: a group's edge list).
 
 The supervisor's and the physics server's roles name every edge by wildcard, so they can
 start before the edges are known; every role is told the run's subscribers and queryables
@@ -134,6 +143,20 @@ def discovery_grants(run: str) -> list[Grant]:
     return [_g([SUB, QUERYABLE], [EGRESS], [f"{ROOT}/{run}/**"])]
 
 
+def roster_grants(run: str, agents: bool = True) -> list[Grant]:
+    """Watching who is up: agent, member and group tokens, and asking groups their members
+    (``agents=False``: group tokens and rosters only, for an agent that learns only whether
+    its own edge is held)."""
+    R = f"{ROOT}/{run}"
+    tokens = ([f"{R}/agents/*", f"{R}/members/*/*"] if agents else []) + [f"{R}/groups/*"]
+    return [
+        _g([LIVE_SUB, LIVE_QUERY], [INGRESS], tokens),
+        _g([TOKEN], [EGRESS], tokens),
+        _g([QUERY], [INGRESS], [f"{R}/group/*/members"]),
+        _g([REPLY], [EGRESS], [f"{R}/group/*/members"]),
+    ]
+
+
 def supervisor_grants(run: str, resends: bool = True) -> list[Grant]:
     """Every edge's keys by wildcard: the supervisor's and the physics server's roles do not
     depend on the edges (so they can start before the roster is known)."""
@@ -142,8 +165,8 @@ def supervisor_grants(run: str, resends: bool = True) -> list[Grant]:
     put_keys = [f"{R}/control"] + [f"{R}/edge/*/{ch}" for ch in sends]
     reply_keys = [f"{R}/edge/*/reply", f"{R}/group/*/reply", f"{R}/control"]  # control: a halt it did not send
     physics = [f"{R}/physics/relax", f"{R}/physics/call"]
-    watched = [f"{R}/agents/*", f"{R}/alive/physics"]
-    return [
+    watched = [f"{R}/alive/physics"]
+    return roster_grants(run) + [
         _g([PUT], [INGRESS], put_keys),
         _g([QUERY], [INGRESS], physics),
         _g([REPLY], [EGRESS], physics),
@@ -160,8 +183,8 @@ def physics_grants(run: str) -> list[Grant]:
     lengths = [f"{R}/edge/*/free", f"{R}/edge/*/clamped", f"{R}/group/*/batch"]
     served = [f"{R}/physics/relax", f"{R}/physics/call", f"{R}/physics/roster", f"{R}/physics/claim"]
     heard = [f"{R}/edge/*/reply", f"{R}/group/*/reply", f"{R}/control"]
-    watched = [f"{R}/members/*/*", f"{R}/alive/supervisor"]
-    return [
+    watched = [f"{R}/alive/supervisor"]
+    return roster_grants(run) + [
         _g([PUT], [INGRESS], lengths),
         _g([QUERYABLE], [INGRESS], [f"{R}/physics/*"]),
         _g([QUERY], [EGRESS], served),
@@ -182,7 +205,7 @@ def agent_grants(run: str, edge: str) -> list[Grant]:
     E = f"{R}/edge/{edge}"
     requests = [f"{E}/configure", f"{E}/free", f"{E}/clamped"]
     published = [f"{E}/reply", f"{E}/state"]
-    return [
+    return roster_grants(run, agents=False) + [  # is my edge held by a group (roster_watch.census)?
         _g([SUB], [INGRESS], requests + [f"{R}/control"]),
         _g([PUT], [EGRESS], requests + [f"{R}/control"]),
         _g([QUERYABLE], [INGRESS], [f"{E}/*"]),
@@ -201,13 +224,18 @@ def agent_grants(run: str, edge: str) -> list[Grant]:
 def group_grants(run: str, group: str, edges: Sequence[str]) -> list[Grant]:
     R = f"{ROOT}/{run}"
     out = [g for e in edges for g in agent_grants(run, e)]
-    batch = f"{R}/group/{group}/batch"
+    batch, members = f"{R}/group/{group}/batch", f"{R}/group/{group}/members"
     out += [
         _g([SUB, QUERYABLE], [INGRESS], [batch]),
         _g([PUT, QUERY], [EGRESS], [batch]),
         _g([REPLY], [INGRESS], [batch]),
-        _g([PUT], [INGRESS], [f"{R}/group/{group}/reply"]),
-        _g([TOKEN], [INGRESS, EGRESS], [f"{R}/members/{group}/{e}" for e in edges]),
+        _g([PUT], [INGRESS], [f"{R}/group/{group}/reply", f"{R}/group/{group}/state"]),
+        _g([TOKEN], [INGRESS, EGRESS], [f"{R}/members/{group}/{e}" for e in edges] + [f"{R}/groups/{group}"]),
+        # declared by group: every edge's request keys by wildcard (egress stays per edge)
+        _g([SUB], [INGRESS], [f"{R}/edge/*/{ch}" for ch in ("configure", "free", "clamped")]),
+        _g([QUERYABLE], [INGRESS], [f"{R}/edge/*/*", members]),
+        _g([QUERY], [EGRESS], [members]),
+        _g([REPLY], [INGRESS], [members]),
     ]
     return out
 
@@ -226,7 +254,7 @@ def agents_pool_grants(run: str, edges: Sequence[str]) -> list[Grant]:
 
 def observer_grants(run: str) -> list[Grant]:
     everything = [f"{ROOT}/{run}/**"]
-    return [
+    return roster_grants(run) + [
         _g([SUB, LIVE_SUB], [INGRESS], everything),
         _g([PUT, TOKEN], [EGRESS], everything),
     ]

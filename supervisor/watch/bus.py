@@ -1,13 +1,15 @@
 """The watch's Zenoh adapter: an observer of one run that only subscribes.
 
 It declares liveliness subscribers (with history, so tokens already up are seen) on
-``clnet/<run>/agents/*``, ``clnet/<run>/members/*/*``, ``clnet/<run>/alive/physics`` and
-``clnet/<run>/alive/supervisor``, and subscribers on ``clnet/<run>/edge/*/reply``,
-``clnet/<run>/group/*/reply`` and ``clnet/<run>/control``. Nothing else: no publisher,
-no queryable, no token, no put and no query, so watching a run cannot change it (it does
-not even subscribe to the agents' ``state`` key, whose publication an agent makes only
-when someone listens). Every payload goes through ``edge_agent.protocol.decode``; what it
-refuses is counted and shown, never handled.
+``clnet/<run>/agents/*``, ``clnet/<run>/members/*/*``, ``clnet/<run>/groups/*``,
+``clnet/<run>/alive/physics`` and ``clnet/<run>/alive/supervisor``, and subscribers on
+``clnet/<run>/edge/*/reply``, ``clnet/<run>/group/*/reply`` and ``clnet/<run>/control``.
+Its one query asks a group that declares by group which edges it serves (its roster key,
+PROTOCOL.md section 17: read-only). Nothing else: no publisher, no queryable, no token, no
+put, so watching a run cannot change it (it does not even subscribe to the agents'
+``state`` key, whose publication an agent makes only when someone listens). Every payload
+goes through ``edge_agent.protocol.decode``; what it refuses is counted and shown, never
+handled.
 """
 from __future__ import annotations
 
@@ -18,6 +20,8 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
+from edge_agent.roster import RosterChange
+from edge_agent.roster_watch import RosterWatch
 
 from supervisor.watch.model import WatchModel, decode_replies
 
@@ -44,9 +48,9 @@ class BusObserver:
         def cb(name, fn):
             return zenoh.handlers.Callback(_guarded(name, fn), indirect=False)
 
+        self._roster = RosterWatch(session, run, self._on_roster,
+                                   on_bad_key=lambda key, exc: self.model.on_dropped(key[:200], exc))
         self._subs = [
-            live.declare_subscriber(p.agents_pattern(run), cb("agents", self._on_agent), history=True),
-            live.declare_subscriber(p.group_members_pattern(run), cb("members", self._on_member), history=True),
             live.declare_subscriber(p.physics_token(run), cb("physics", self._on_physics), history=True),
             live.declare_subscriber(p.supervisor_token(run), cb("supervisor", self._on_supervisor),
                                     history=True),
@@ -56,20 +60,21 @@ class BusObserver:
         ]
 
     def _on_agent(self, sample: zenoh.Sample) -> None:
-        try:
-            edge = p.parse_agent_token(str(sample.key_expr))[1]
-        except ProtocolError as exc:
-            self.model.on_dropped(str(sample.key_expr)[:200], exc)
-            return
-        self.model.on_agent_token(edge, sample.kind == zenoh.SampleKind.PUT)
+        self._roster.on_agent(sample)
 
-    def _on_member(self, sample: zenoh.Sample) -> None:
+    def _on_roster(self, change: RosterChange) -> None:
         try:
-            _, group, edge = p.parse_group_member_token(str(sample.key_expr))
-        except ProtocolError as exc:
-            self.model.on_dropped(str(sample.key_expr)[:200], exc)
-            return
-        self.model.on_member_token(group, edge, sample.kind == zenoh.SampleKind.PUT)
+            for edge in change.up:
+                self.model.on_agent_token(edge, True)
+            for edge in change.down:
+                self.model.on_agent_token(edge, False)
+            for edge, was, now in change.regrouped:
+                if was is not None:
+                    self.model.on_member_token(was, edge, False)
+                if now is not None:
+                    self.model.on_member_token(now, edge, True)
+        except Exception:  # a callback must not die on one event; the log says which
+            log.exception("watch: failed on a roster change")
 
     def _on_physics(self, sample: zenoh.Sample) -> None:
         self.model.on_physics_token(sample.kind == zenoh.SampleKind.PUT)
@@ -109,6 +114,7 @@ class BusObserver:
             self.model.on_halt(message)
 
     def close(self) -> None:
+        self._roster.close()
         for sub in self._subs:
             sub.undeclare()
         self._subs.clear()

@@ -1,0 +1,171 @@
+"""A process of many edges that declares by group (PROTOCOL.md section 17): a handful of
+declarations whatever its size, and the run it serves is the run it would be otherwise.
+The truths: the in-process run (learned L to the bit, also through a restart of the group
+and under access control), each edge's own keys still answering, and the count of what a
+node declares on a real session."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+
+import pytest
+import zenoh
+
+from edge_agent import protocol as p
+from edge_agent.node import AgentNode
+from edge_agent.zenoh_config import zenoh_config
+from supervisor.pytest_plugin import inproc_summary
+from supervisor.runtime.launcher import agent_name
+
+BY_GROUP = ["--declare", "group"]
+
+
+@pytest.fixture
+def session(clnet_router):
+    with zenoh.open(zenoh_config(connect=[clnet_router])) as s:
+        yield s
+
+
+def _same_run(result, ref, log: str) -> None:
+    assert ref["steps"] > 0
+    assert result.returncode == 0, log
+    assert result.summary["steps"] == ref["steps"]
+    assert result.summary["L_final"] == ref["L_final"]  # to the bit
+
+
+@pytest.mark.parametrize("secure", [False, True], ids=["open", "access-control"])
+def test_groups_declared_by_group_learn_the_in_process_L(clnet_run, secure):
+    opts = dict(seed=3, steps=6)
+    run = clnet_run("nonlinear-39", per_process=4, agent_extra=BY_GROUP, secure=secure,
+                    supervisor_extra=["--log-level", "INFO"], **opts)
+    result = run.wait()
+    log = run.stack.log("supervisor")
+    _same_run(result, inproc_summary("nonlinear-39", **opts), log)
+    assert log.count("(4 edges) up") == 2, log  # two groups, each seen by its token and roster
+    assert "agent of edge" not in log  # no edge announced itself alone
+
+
+def _states(session, run: str, predicate) -> threading.Event:
+    """Set once a group publishes a packed batch of states one of which satisfies ``predicate``."""
+    event = threading.Event()
+
+    def on(sample):
+        batch = p.decode(sample.payload.to_bytes(), run=run, max_bytes=p.MAX_BULK_BYTES)
+        if any(predicate(m) for m in batch.items):
+            event.set()
+    return event, session.declare_subscriber(p.group_state_pattern(run), on)
+
+
+def test_a_group_sigkilled_mid_step_restarts_and_the_run_ends_with_the_same_L(clnet_run, session):
+    opts = dict(seed=5, steps=8)
+    run = clnet_run("nonlinear-39", per_process=4, agent_extra=BY_GROUP, **opts)
+    edges = run.edges[:4]
+    pending, sub = _states(session, run.run, lambda m: m.edge == edges[0] and m.pending_step == 3)
+    gone = threading.Event()
+    watch = session.liveliness().declare_subscriber(
+        p.groups_pattern(run.run), lambda s: gone.set() if s.kind == zenoh.SampleKind.DELETE else None)
+    assert pending.wait(60), run.stack.log("supervisor")
+    run.stack.kill(agent_name(edges))
+    assert gone.wait(10)
+    run.stack.start_agent(edges, extra=BY_GROUP)
+    result = run.wait()
+    sub.undeclare(), watch.undeclare()
+    _same_run(result, inproc_summary("nonlinear-39", **opts), run.stack.log("supervisor"))
+
+
+def test_each_edge_of_a_group_still_answers_on_its_own_keys(clnet_run, session):
+    run = clnet_run("nonlinear-39", per_process=4, agent_extra=BY_GROUP, seed=1, steps=2)
+    assert run.wait().returncode == 0
+    # the run is over but the group is gone only on halt: start one that stays
+    edges = run.edges[:4]
+    run.stack.start_agent(edges, extra=BY_GROUP, name="stay")
+    up = threading.Event()
+    watch = session.liveliness().declare_subscriber(p.groups_pattern(run.run), lambda s: up.set(), history=True)
+    assert up.wait(30)
+    # one edge's state on its own key, and every edge's by wildcard, each on its own key
+    one = [r.ok for r in session.get(p.state_key(run.run, edges[1]), timeout=5) if r.ok is not None]
+    assert [str(s.key_expr) for s in one] == [p.state_key(run.run, edges[1])]
+    assert p.decode(one[0].payload.to_bytes(), run=run.run).edge == edges[1]
+    every = [r.ok for r in session.get(p.edge_pattern(run.run, "state"), timeout=5) if r.ok is not None]
+    assert sorted(str(s.key_expr) for s in every) == sorted(p.state_key(run.run, e) for e in edges)
+    # a request put on one edge's key is answered on that edge's reply key (a re-send's path)
+    got: list = []
+    done = threading.Event()
+    reply_sub = session.declare_subscriber(p.reply_key(run.run, edges[2]),
+                                           lambda s: (got.append(p.decode(s.payload.to_bytes(), run=run.run)),
+                                                      done.set()))
+    session.put(p.free_key(run.run, edges[2]),
+                p.FreeLength(run=run.run, step=99, task="allostery-1", edge=edges[2], s=1.0, id="x").to_wire())
+    assert done.wait(10)
+    assert got[0].edge == edges[2] and got[0].KIND in ("free_ack", "refused")
+    # a second process for one of the group's edges is refused: the group holds it
+    alone = run.agent_argv([edges[3]])
+    del alone[alone.index("--declare"):alone.index("--declare") + 2]  # one edge declares by edge
+    second = subprocess.run([sys.executable, *alone], capture_output=True, text=True, timeout=60)
+    assert second.returncode == 3 and "already held" in second.stderr, second.stderr
+    reply_sub.undeclare(), watch.undeclare()
+
+
+class _Counting:
+    """A real session whose declarations are counted (publishers' matching listeners too)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._session, self.declared = session, []
+
+    def _count(self, name: str, fn):
+        def call(key, *args, **kw):
+            self.declared.append((name, str(key)))
+            out = fn(key, *args, **kw)
+            if name == "declare_publisher":
+                listen = out.declare_matching_listener
+
+                class Pub:  # the publisher, its matching listener counted
+                    def __getattr__(_self, attr):
+                        return getattr(out, attr)
+
+                    def declare_matching_listener(_self, *a, **k):
+                        self.declared.append(("matching", str(key)))
+                        return listen(*a, **k)
+                return Pub()
+            return out
+        return call
+
+    def liveliness(self):
+        live, outer = self._session.liveliness(), self
+
+        class Live:
+            def __getattr__(_self, attr):
+                fn = getattr(live, attr)
+                return outer._count(attr, fn) if attr.startswith("declare") else fn
+        return Live()
+
+    def __getattr__(self, attr):
+        fn = getattr(self._session, attr)
+        return self._count(attr, fn) if attr.startswith("declare_") else fn
+
+
+@pytest.mark.parametrize("declare", ["edge", "group"])
+def test_what_a_node_declares_grows_with_its_edges_only_when_declaring_by_edge(clnet_router, tmp_path, declare):
+    counts = {}
+    for n in (3, 40):
+        with zenoh.open(zenoh_config(connect=[clnet_router])) as real:
+            counting = _Counting(real)
+            node = AgentNode(counting, f"decl{n}{declare}", [str(i) for i in range(n)], tmp_path, declare=declare)
+            node.start()
+            node.close()
+            counts[n] = len(counting.declared)
+    if declare == "group":
+        # halt, batch (subscriber, queryable, reply publisher), the requests' three
+        # subscribers and one queryable, roster, state publisher and its listener, token
+        assert counts[3] == counts[40] == 12, counts
+    else:
+        assert counts[40] - counts[3] >= 7 * 37, counts  # three subscribers, a queryable, two publishers, ...
+
+
+def test_declaring_by_group_needs_a_group():
+    from edge_agent.node import NodeError
+    with pytest.raises(NodeError, match="two or more edges"):
+        AgentNode(None, "r", ["1"], ".", declare="group")  # type: ignore[arg-type]
+    with pytest.raises(NodeError, match="declare must be one of"):
+        AgentNode(None, "r", ["1", "2"], ".", declare="both")  # type: ignore[arg-type]
