@@ -20,8 +20,10 @@ from array import array
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Optional, Sequence
 
+import msgpack
+
 from edge_agent import protocol as p
-from edge_agent.errors import MalformedMessage
+from edge_agent.errors import MalformedMessage, WrongRun
 
 KIND = "packed"
 ENCODINGS = ("c", "f8", "i8", "b", "l")   # constant, float64, int64, bools, plain array
@@ -201,30 +203,52 @@ def _defaults(cls: type) -> dict:
 
 
 # ------------------------------------------------------------------ validation (once per batch)
+class _Kind:
+    """What checking a part of one kind needs, worked out once per kind."""
+
+    def __init__(self, cls: type) -> None:
+        self.cls, self.spec = cls, cls.SPEC
+        self.names = frozenset(cls.SPEC)
+        self.required = frozenset(k for k in cls.SPEC if k not in getattr(cls, "OPTIONAL", frozenset()))
+        self.per_edge = is_per_edge(cls)
+
+
+_KIND_INFO: dict[str, _Kind] = {}
+
+
+def _kind_info(kind: str) -> _Kind:
+    info = _KIND_INFO.get(kind)
+    if info is None or info.cls is not p.KINDS[kind]:
+        info = _KIND_INFO[kind] = _Kind(p.KINDS[kind])
+    return info
+
+
 def _checked_part(kind: Any, n: Any, cols: Any, where: str) -> Part:
     if type(kind) is not str or kind not in p.KINDS:
         raise MalformedMessage(f"{where}.kind: unknown kind {kind!r}")
-    cls = p.KINDS[kind]
-    if not is_per_edge(cls):
+    info = _kind_info(kind)
+    cls = info.cls
+    if not info.per_edge:
         raise MalformedMessage(f"{where}.kind: {kind!r} is not a per-edge message kind")
     if type(n) is not int or not 1 <= n <= MAX_ITEMS:
         raise MalformedMessage(f"{where}.n must be an integer in [1, {MAX_ITEMS}], got {n!r}")
     if not isinstance(cols, Mapping):
         raise MalformedMessage(f"{where}.cols must be a map, got {type(cols).__name__}")
-    optional = getattr(cls, "OPTIONAL", frozenset())
-    unknown = sorted(str(k) for k in cols if k not in cls.SPEC)
-    if unknown:
-        raise MalformedMessage(f"{where}: unknown column(s) {', '.join(unknown)} for {kind} "
-                               f"(its fields: {', '.join(cls.SPEC)})")
-    missing = [k for k in cls.SPEC if k not in cols and k not in optional]
-    if missing:
+    present = cols.keys()
+    if not (info.names >= present and present >= info.required):   # the common case: one set test each
+        unknown = sorted(str(k) for k in cols if k not in cls.SPEC)
+        if unknown:
+            raise MalformedMessage(f"{where}: unknown column(s) {', '.join(unknown)} for {kind} "
+                                   f"(its fields: {', '.join(cls.SPEC)})")
+        missing = [k for k in cls.SPEC if k in info.required and k not in cols]
         raise MalformedMessage(f"{where}: {kind} lacks column(s) {', '.join(missing)}")
     columns: dict[str, Column] = {}
     values: dict[str, list] = {}
+    spec = info.spec
     for name, raw in cols.items():
         column = raw if isinstance(raw, Column) else _column(f"{where}.cols.{name}", raw)
         columns[name] = column
-        values[name] = _column_values(f"{where}.cols.{name}", column, n, cls.SPEC[name])
+        values[name] = _column_values(f"{where}.cols.{name}", column, n, spec[name])
     return Part(kind, n, columns, values)
 
 
@@ -250,7 +274,7 @@ def _column_values(where: str, column: Column, n: int, check: p.Validator) -> li
         if enc == "b":
             if data.strip(b"\x00\x01"):
                 raise MalformedMessage(f"{where}: bools must be bytes 0 or 1")
-            values = [b == 1 for b in data]
+            values = list(map(bool, data))
         else:
             values = _unpack("d" if enc == "f8" else "q", data)
     else:
@@ -259,9 +283,13 @@ def _column_values(where: str, column: Column, n: int, check: p.Validator) -> li
         if len(data) != n:
             raise MalformedMessage(f"{where}: wrong length: {len(data)} values for {n} items")
         values = data
-    if check is p._float and enc == "f8":   # the common case, without a call per item
+    if check is p._float and enc == "f8":   # the common cases, without a call per item
         if all(map(math.isfinite, values)):
             return values
+    elif check is p._bool and enc == "b":   # bytes 0 and 1, checked above: booleans
+        return values
+    elif check is p._ident and _known_ids(values):
+        return values
     try:
         out = [check("", v) for v in values]
     except MalformedMessage:
@@ -269,6 +297,19 @@ def _column_values(where: str, column: Column, n: int, check: p.Validator) -> li
         check(f"{where}[{i}]", values[i])
         raise
     return out
+
+
+_STR_ONLY = {str}
+
+
+def _known_ids(values: list) -> bool:
+    """Every value a str that ``protocol.check_id`` has already found a valid id (its bounded
+    set of those), tested as two set operations rather than a call per item; False: check
+    them one by one."""
+    try:
+        return p._VALID_IDS.issuperset(values) and set(map(type, values)) <= _STR_ONLY
+    except TypeError:   # an unhashable value: not an id, the item-by-item check says so
+        return False
 
 
 def _passes(check: p.Validator, value: Any) -> bool:
@@ -351,6 +392,28 @@ def pack_batch(run: str, step: int, messages: Sequence[p.Message]) -> PackedBatc
             raise MalformedMessage(f"packed item {i} is for run {m.run!r} step {m.step}, "
                                    f"the batch for run {run!r} step {step}")
     return PackedBatch(run=run, step=step, parts=tuple(of_messages(messages)))
+
+
+def decode_unless(data: bytes, skip: frozenset, *, run: str, max_bytes: int = p.MAX_BULK_BYTES) -> Optional[p.Message]:
+    """``protocol.decode(data, run=run, max_bytes=max_bytes)``, or None, its columns unchecked,
+    for a packed batch whose every part is of a kind in ``skip``: a receiver that takes nothing
+    from those kinds (the physics server, a phase's free acknowledgements) then spends no
+    time checking columns it would ignore, valid or not."""
+    if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) > max_bytes:
+        return p.decode(data, run=run, max_bytes=max_bytes)   # names the problem
+    try:
+        obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True,
+                              object_pairs_hook=p._unique_keys)
+    except (MalformedMessage, ValueError, TypeError, msgpack.UnpackException):
+        return p.decode(data, run=run, max_bytes=max_bytes)
+    if type(obj) is dict and obj.get("kind") == KIND and obj.get("run") == run:
+        parts = obj.get("parts")
+        if type(parts) is list and parts and all(type(x) is dict and x.get("kind") in skip for x in parts):
+            return None
+    message = p.from_map(obj)
+    if message.run != run:
+        raise WrongRun(f"{message.KIND} message is for run {message.run!r}, this receiver is in run {run!r}")
+    return message
 
 
 def as_batch(message: p.Message) -> p.Message:

@@ -29,7 +29,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
-from edge_agent.packed import PackedBatch
+from edge_agent.packed import PackedBatch, decode_unless
 from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.roster import RosterChange
 from edge_agent.roster_watch import RosterWatch
@@ -130,13 +130,19 @@ class PhysicsServer:
                 self.service.set_group(edge, group)
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
-        try:
-            replies = _reports(p.decode(sample.payload.to_bytes(), run=self.run, max_bytes=p.MAX_BULK_BYTES))
+        try:  # a packed batch of nothing the service takes (a phase's free_acks) is not even checked
+            message = decode_unless(sample.payload.to_bytes(), _NOT_REPORTED, run=self.run)
         except ProtocolError as exc:
             log.warning("dropped reply payload on %s: %s", sample.key_expr, exc)
             return
+        if message is None:
+            return
         with self._lock:
-            if any([self.service.report(m) for m in replies]):
+            if isinstance(message, PackedBatch):  # taken by columns
+                complete = self.service.report_packed(message)
+            else:
+                complete = any([self.service.report(m) for m in p.unpack_replies(message)])
+            if complete:
                 self._lock.notify_all()
 
     def _on_control(self, sample: zenoh.Sample, stop: threading.Event) -> None:
@@ -170,10 +176,12 @@ class PhysicsServer:
             memory = self.service.take_memory()
             if memory is not None:  # kept before the lengths go out: a restart goes on from here
                 save_memory(self.memory_path, memory)
-        for key, message in reply.deliveries:
-            self._put(key, message.to_wire())
+        # the answer first: the supervisor takes it while the agents handle their lengths, and is
+        # free when their replies come (it counts them whenever they come, PROTOCOL.md 13)
         query.reply(query.key_expr, reply.answer.to_wire())
         query.drop()  # finalise now: the querier's get ends without waiting for its timeout
+        for key, message in reply.deliveries:
+            self._put(key, message.to_wire())
         log.debug("%s answered in %.2f ms", channel, 1e3 * (time.perf_counter() - started))
 
     def _outcome(self, request: p.Message) -> Reply:
@@ -223,14 +231,7 @@ class PhysicsServer:
 
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 _REPORTED = ("configured", "actuated", "state")  # what the service takes from the agents' replies
-
-
-def _reports(message: p.Message) -> list[p.Message]:
-    """The replies of a payload that the service takes (a packed batch's other parts, e.g. a
-    phase's free acknowledgements, are not built into messages at all)."""
-    if isinstance(message, PackedBatch):
-        return [m for part in message.parts if part.kind in _REPORTED for m in part.messages(message.run, message.step)]
-    return p.unpack_replies(message)
+_NOT_REPORTED = frozenset(p.KINDS) - frozenset(_REPORTED)
 
 
 def memory_file(state_dir: Path, run: str) -> Path:

@@ -30,7 +30,7 @@ import numpy as np
 
 from edge_agent import protocol as p
 from edge_agent.protocol import ErrorCode
-from edge_agent.packed import plan_length_deliveries
+from edge_agent.packed import PackedBatch, Part, plan_length_deliveries
 
 from .errors import NetworkError, PhysicsError, SceneError
 from .measure import Physics, RelaxationFailed, State
@@ -143,6 +143,13 @@ class PhysicsService:
     def report(self, message: p.Message) -> bool:
         """An agent's ``configured``/``actuated``/``state``; True when this completes the
         reports a waiting request needs (the shell then calls ``resume``)."""
+        return self._take(message) and self._complete()
+
+    def _complete(self) -> bool:
+        return self._pending is not None and not self._missing(self._pending_step())
+
+    def _take(self, message: p.Message) -> bool:
+        """Keep the report's L (and k); False when it is none, or older than the one kept."""
         if isinstance(message, p.AgentState):
             if not (message.configured and message.L is not None):
                 return False
@@ -159,7 +166,41 @@ class PhysicsService:
         self._reported.put(i, step, L)
         if message.k is not None:
             self._reported_k.put(i, step, message.k)
-        return self._pending is not None and not self._missing(self._pending_step())
+        return True
+
+    def report_packed(self, batch: PackedBatch) -> bool:
+        """``report`` of every ``configured``/``actuated``/``state`` a packed reply carries (its
+        other parts are not the service's), the first two taken by columns: no message per
+        edge. True as ``any(report(m) for m in batch.items)``: when a report was taken and the
+        reports a waiting request needs are in (a batch is of one step and names each edge
+        once, so they are in after some report of it exactly when they are after the last)."""
+        taken = False
+        for part in batch.parts:
+            if part.kind in ("configured", "actuated"):
+                taken = self._take_columns(part, batch.step) or taken
+            elif part.kind == "state":
+                taken = any([self._take(m) for m in part.messages(batch.run, batch.step)]) or taken
+        return taken and self._complete()
+
+    def _take_columns(self, part: Part, step: int) -> bool:
+        """``_take`` of each item of a part of configured or actuated replies (one step, each
+        edge at most once), as array operations; whether any was taken."""
+        at = [self._position.get(edge, -1) for edge in part.edges]
+        i = np.array(at, dtype=np.int64)
+        keep = i >= 0
+        keep[keep] = step >= self._reported.step[i[keep]]   # an older report never replaces a newer one
+        if not keep.any():
+            return False
+        j = i[keep]
+        self._reported.step[j] = step
+        self._reported.value[j] = np.frombuffer(part.f64("L"), "<f8")[keep]
+        if "k" in part.columns:
+            k = part.column("k")
+            has = np.array([v is not None for v in k], dtype=bool) & keep
+            if has.any():
+                self._reported_k.step[i[has]] = step
+                self._reported_k.value[i[has]] = [k[n] for n in np.flatnonzero(has).tolist()]
+        return True
 
     def set_group(self, edge: str, group: Optional[str]) -> None:
         """Which process group serves ``edge`` (None: it left), from member tokens."""

@@ -124,6 +124,11 @@ CASES = {
     "unknown encoding": (_set("s", {"f4": b"\0" * 16}), r"unknown encoding 'f4'"),
     "two encodings": (_set("s", {"f8": b"\0" * 32, "c": 1.0}), r"cols\.s must be a map of one encoding"),
     "bad id": (_set("edge", {"l": ["e0", "e/1", "e2", "e3"]}), r"cols\.edge\[1\]"),
+    # the id column's fast path (ids already checked, as two set operations) leaves these to the item check
+    "bad id among known ones": (_set("edge", {"l": ["e0", "e1", "e2", "e 3"]}), r"cols\.edge\[3\]"),
+    "unhashable id": (_set("edge", {"l": ["e0", ["e1"], "e2", "e3"]}), r"cols\.edge\[1\] must be a string"),
+    "int id": (_set("edge", {"l": ["e0", "e1", 2, "e3"]}), r"cols\.edge\[2\] must be a string"),
+    "bools for floats": (_set("s", {"b": b"\0\1\0\0"}), r"cols\.s\[0\] must be a float"),
     "bad constant": (_set("task", {"c": ""}), r"cols\.task must have 1 to 128 characters"),
     "f8 for a string": (_set("task", {"f8": b"\0" * 32}), r"cols\.task\[0\] must be a string"),
     "bool bytes": (_set("s", {"b": b"\0\1\2\0"}), r"cols\.s: bools must be bytes 0 or 1"),
@@ -205,3 +210,27 @@ def test_plan_length_deliveries_packs_groups_and_leaves_lone_edges_alone() -> No
     assert [k for k, _ in plan] == [k for k, _ in old]
     assert [list(pk.as_batch(m).items) if m.KIND == "packed" else m for _, m in plan] == \
         [list(m.items) if m.KIND == "batch" else m for _, m in old]
+
+
+def test_decode_unless_skips_only_a_batch_of_skipped_kinds() -> None:
+    """What the physics server uses for the agents' replies: a packed batch of free_acks only is
+    None (its columns unchecked: nothing there is taken), anything else decodes as decode does."""
+    from edge_agent.errors import WrongRun
+    skip = frozenset({"free_ack", "refused"})
+    acks = [p.FreeAck(run=RUN, step=3, task="task1", edge=f"e{i}", s=0.5 + i, re="k.3.free") for i in range(3)]
+    wire = pk.pack_batch(RUN, 3, acks).to_wire()
+    assert pk.decode_unless(wire, skip, run=RUN) is None
+    bad = wire_map(pk.pack_batch(RUN, 3, acks))
+    bad["parts"][0]["cols"]["s"] = {"f8": b"\0" * 5}   # not checked: never taken
+    assert pk.decode_unless(msgpack.packb(bad, use_bin_type=True), skip, run=RUN) is None
+    mixed = pk.pack_batch(RUN, 3, acks[1:] + mixed_replies()[:1]).to_wire()
+    assert pk.decode_unless(mixed, skip, run=RUN) == p.decode(mixed, run=RUN, max_bytes=p.MAX_BULK_BYTES)
+    with pytest.raises(WrongRun):
+        pk.decode_unless(wire, skip, run="other")
+    with pytest.raises(MalformedMessage):
+        pk.decode_unless(b"\xc1", skip, run=RUN)
+    twice = msgpack.packb(bad, use_bin_type=True)[:-1]   # truncated
+    with pytest.raises(MalformedMessage):
+        pk.decode_unless(twice, skip, run=RUN)
+    single = acks[0].to_wire()   # not packed: decoded
+    assert pk.decode_unless(single, skip, run=RUN) == acks[0]

@@ -121,6 +121,47 @@ def test_L_waits_for_the_agents_reports_then_takes_theirs():
     np.testing.assert_array_equal(svc.physics.tunable_L, agents_L)
 
 
+def test_a_packed_reply_is_taken_as_its_messages_one_by_one():
+    """report_packed (by columns) leaves the service as report of each item does: stale
+    reports ignored, k taken where an item has one, other kinds and edges not the service's
+    ignored, and the same answer to whether a waiting request's reports are in."""
+    from edge_agent.packed import pack_batch
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        (by_item, _), (by_columns, _) = ready(), ready()
+        ids = by_item.ids
+        for svc in (by_item, by_columns):   # a request waiting for the reports of step 2
+            if trial % 4 == 0:
+                svc.report(actuated(ids[0], 3, 0.5))   # a newer report than the batch's: it stays
+            assert isinstance(svc.handle(relax("t", step=3, L=p.pack_f64([0.6] * len(ids)), L_step=2)),
+                              AwaitReports)
+        for step in (1, 2, 2):
+            items = []
+            for edge in [str(e) for e in rng.permutation(ids + ["99"])][: rng.integers(1, len(ids) + 2)]:
+                kind = rng.integers(4)
+                L = float(rng.uniform(0.5, 1.0))
+                k = float(rng.uniform(1, 2)) if rng.random() < 0.5 else None
+                if kind == 0:
+                    items.append(p.Actuated(run=RUN, step=step, task="t", edge=edge, L=L, dL_requested=0.1,
+                                            dL_done=0.1, saturated=bool(rng.random() < 0.5), k=k,
+                                            dk_requested=None if k is None else 0.0,
+                                            dk_done=None if k is None else 0.0,
+                                            k_saturated=None if k is None else False))
+                elif kind == 1:
+                    items.append(p.Configured(run=RUN, step=step, edge=edge, L=L, k=k))
+                elif kind == 2:
+                    items.append(p.FreeAck(run=RUN, step=step, task="t", edge=edge, s=L))
+                else:
+                    items.append(p.AgentState(run=RUN, step=step, edge=edge, configured=True, L=L,
+                                              pending_step=None, pending_task=None))
+            batch = pack_batch(RUN, step, items)
+            one_by_one = any([by_item.report(m) for m in batch.items])
+            assert by_columns.report_packed(batch) == one_by_one
+            for a, b in ((by_item._reported, by_columns._reported), (by_item._reported_k, by_columns._reported_k)):
+                np.testing.assert_array_equal(a.step, b.step)
+                assert a.value.tobytes() == b.value.tobytes()
+
+
 def test_missing_reports_fall_back_to_the_supervisors_L_after_giving_up():
     svc, sc = ready()
     ids = svc.ids

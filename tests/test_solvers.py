@@ -391,3 +391,63 @@ def test_a_learning_step_s_warm_solves_take_one_factorisation_between_them():
     assert _forcing(1e-4, 1.0, 1.0, 1e-12) == pytest.approx(1e-2)
     assert _forcing(1e-4, 1.0, 1.0, 1e-12, quadratic=True) == pytest.approx(1e-4)
     assert _forcing(1e-4, 1.0, 1.0, 1e-3, quadratic=True) == pytest.approx(5e-4)
+
+
+def _factor_backends():
+    from physics_server.solvers import pardiso
+    return ["qdldl"] + (["pardiso"] if pardiso.available() else [])
+
+
+@pytest.mark.parametrize("backend", ["qdldl", "pardiso"])
+def test_factor_backends_solve_and_tell_a_positive_definite_matrix(backend):
+    """Each factorisation backend solves a positive definite Hessian, keeps its analysis for
+    a second matrix of the same pattern, and refuses an indefinite one as not definite
+    (PARDISO only when MKL's runtime is installed: the optional extra)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    from physics_server.solvers.factor import Factor, FactorError
+    if backend not in _factor_backends():
+        pytest.skip("MKL's runtime (the pardiso extra) is not installed")
+    net = random_network(300, seed=0)
+    H = Energy(net).hessian(net.positions, ~net.fixed.ravel(), project=True)
+    H = (H + 1e-6 * abs(H).max() * sp.eye(H.shape[0])).tocsr()
+    H.sort_indices()
+    f = Factor(backend)
+    assert f.backend == backend
+    r = np.random.default_rng(0).normal(size=H.shape[0])
+    for scale in (1.0, 2.0):
+        A = H * scale
+        f.factorize(A)
+        np.testing.assert_allclose(f.solve(r), spla.spsolve(A.tocsc(), r), rtol=1e-9, atol=1e-12)
+    version = f.version
+    indefinite = H.copy()
+    indefinite.setdiag(H.diagonal() - 2 * H.diagonal().max())
+    assert not f.factorize_definite(indefinite)
+    assert f.factorize_definite(H) and f.version > version
+    np.testing.assert_allclose(f.solve(r), spla.spsolve(H.tocsc(), r), rtol=1e-9, atol=1e-12)
+    if backend == "pardiso":
+        with pytest.raises(FactorError):
+            f.factorize(indefinite)
+    assert np.all(Factor(backend).factorize(H, pivots=True) > 0)   # the certificate's pivots: qdldl's
+
+
+def test_newton_reaches_the_same_state_on_either_factorisation_backend(monkeypatch):
+    """The backend changes the path's round-off, not the answer: the same state to the
+    solver's tolerance, compressed edges (an indefinite true Hessian) included."""
+    from physics_server.solvers import factor
+    backends = _factor_backends()
+    if len(backends) < 2:
+        pytest.skip("MKL's runtime (the pardiso extra) is not installed")
+    from physics_server.scenes import load_scene
+    scene = load_scene("random", size=3000, seed=0)
+    task = scene.tasks()[0]
+    results = {}
+    for backend in backends:
+        monkeypatch.setattr(factor, "BACKEND", backend)
+        results[backend] = relax(scene.network, scene.free_hold(task), method="newton", ftol=1e-10,
+                                 certify=True)   # a new Energy: a new pattern, a Factor of this backend
+        assert results[backend].success and results[backend].is_minimum, results[backend].message
+    a, b = results["qdldl"], results["pardiso"]
+    nodes = int(np.sum(~(scene.free_hold(task).mask | scene.network.fixed).all(axis=1)))
+    assert np.max(np.abs(a.x - b.x)) <= np.sqrt(nodes) * 2e-10 / a.min_eigenvalue
+    assert a.energy == pytest.approx(b.energy, rel=1e-12)

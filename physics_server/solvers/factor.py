@@ -5,14 +5,26 @@ network (67k DOF) qdldl factors in 0.34 s the first time and 0.23 s on `update` 
 against SuperLU 1.3 s (COLAMD) / 0.65 s (MMD on A^T + A, symmetric mode) and cholespy 0.41 s.
 Every Hessian of one Energy and free mask shares one CSR pattern, so the symbolic analysis
 (AMD ordering, elimination tree) is done once per solve, or once per pattern when reused.
+
+Where Intel's MKL runtime is installed (the optional ``pardiso`` extra), positive definite
+factorisations go to MKL PARDISO's supernodal Cholesky instead (solvers/pardiso.py): 3x
+faster to factor and 1.4x faster to solve at 1e5 edges. ``BACKEND`` (environment
+CLNET_FACTOR: "auto", "qdldl" or "pardiso") chooses; "auto" takes PARDISO when it loads.
+Pivots (``factorize(..., pivots=True)``: the inertia the certificate reads) are always
+qdldl's LDL^T.
 """
 from __future__ import annotations
 
+import os
 import weakref
 
 import numpy as np
 import qdldl
 import scipy.sparse as sp
+
+from . import pardiso
+
+BACKEND = os.environ.get("CLNET_FACTOR", "auto").lower()
 
 
 class FactorError(ArithmeticError):
@@ -20,25 +32,53 @@ class FactorError(ArithmeticError):
 
 
 class Factor:
-    """An LDL^T factorisation that keeps its symbolic analysis while the pattern is unchanged.
+    """A factorisation that keeps its symbolic analysis while the pattern is unchanged.
 
     qdldl reads only the upper triangle; it is cut here with an index mask kept per
     pattern (qdldl's own cut calls scipy's triu on every update: a quarter of its time).
+    With PARDISO (``backend``), ``factorize`` without pivots is its Cholesky: a matrix
+    that is not positive definite raises FactorError there (qdldl's LDL^T takes any
+    matrix without a zero pivot); ``factorize_definite`` is the test either way.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, backend: str | None = None) -> None:
+        self.backend = resolve_backend(backend)
         self._solver = None
-        self._indptr: np.ndarray | None = None
-        self._indices: np.ndarray | None = None
+        self._pattern = None     # (indptr, indices) that qdldl's analysis is of
         self._upper: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._chol: "pardiso.Cholesky | None" = None
+        self._chol_pattern = None
+        self._chol_upper = None
+        self._held = None        # "qdldl" or "pardiso": which one holds the factorisation
         self.version = 0   # counts factorisations: a holder of one can tell it was replaced
 
     def factorize(self, H: sp.csr_matrix, pivots: bool = False) -> np.ndarray | None:
         """Factor the symmetric CSR matrix H; with ``pivots`` return the LDL^T diagonal D."""
+        if self.backend == "pardiso" and not pivots and self._pardiso(H):
+            return None
+        return self._qdldl(H, pivots)
+
+    def factorize_definite(self, H: sp.csr_matrix) -> bool:
+        """Factor H if it is positive definite (True); False if it is not (or cannot be
+        told), and then what is held is undefined until the next factorisation."""
+        try:
+            if self.backend == "pardiso" and self._pardiso(H):
+                return True
+            return bool(np.all(self._qdldl(H, True) > 0))
+        except FactorError:
+            return False
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        if self._held == "pardiso":
+            return self._chol.solve(b)
+        return self._solver.solve(np.ascontiguousarray(b, dtype=float))
+
+    def _qdldl(self, H, pivots: bool) -> np.ndarray | None:
         self.version += 1
-        same = self._solver is not None and self._same_pattern(H)
+        self._held = None
+        same = self._solver is not None and _same_pattern(H, self._pattern)
         if not same:
-            self._indptr, self._indices = H.indptr, H.indices
+            self._pattern = (H.indptr, H.indices)
             self._upper = _upper_mask(H)
         keep, indices, indptr = self._upper
         # A symmetric CSR matrix read as CSC is itself; keep its upper triangle.
@@ -51,16 +91,52 @@ class Factor:
                 self._solver = qdldl.Solver(A, upper=True)
         except RuntimeError as err:
             raise FactorError(str(err)) from None
+        self._held = "qdldl"
         return self._solver.factors()[1] if pivots else None
 
-    def solve(self, b: np.ndarray) -> np.ndarray:
-        return self._solver.solve(np.ascontiguousarray(b, dtype=float))
+    def _pardiso(self, H) -> bool:
+        """PARDISO's Cholesky of H; False (nothing done) for a pattern it cannot take."""
+        if self._chol is None or not _same_pattern(H, self._chol_pattern):
+            upper = pardiso.upper_csr(H)
+            if upper is None:
+                return False
+            self._chol = self._chol_pattern = None
+            keep, indices, indptr = upper
+            self._chol = pardiso.Cholesky(indptr, indices, H.shape[0])
+            self._chol_pattern, self._chol_upper = (H.indptr, H.indices), keep
+        self.version += 1
+        self._held = None
+        try:
+            self._chol.factor(H.data[self._chol_upper])
+        except pardiso.PardisoError as err:
+            raise FactorError(str(err)) from None
+        self._held = "pardiso"
+        return True
 
-    def _same_pattern(self, H) -> bool:
-        if H.indptr is self._indptr and H.indices is self._indices:
-            return True
-        return (H.indptr.shape == self._indptr.shape and H.indices.shape == self._indices.shape
-                and np.array_equal(H.indptr, self._indptr) and np.array_equal(H.indices, self._indices))
+
+
+def _same_pattern(H, pattern) -> bool:
+    if pattern is None:
+        return False
+    indptr, indices = pattern
+    if H.indptr is indptr and H.indices is indices:
+        return True
+    return (H.indptr.shape == indptr.shape and H.indices.shape == indices.shape
+            and np.array_equal(H.indptr, indptr) and np.array_equal(H.indices, indices))
+
+
+def resolve_backend(backend: str | None = None) -> str:
+    """"qdldl" or "pardiso": ``backend`` (default BACKEND); "auto" takes PARDISO when MKL loads."""
+    choice = (backend or BACKEND).lower()
+    if choice not in ("auto", "qdldl", "pardiso"):
+        raise ValueError(f"factorisation backend: expected auto, qdldl or pardiso, got {choice!r}")
+    if choice == "qdldl":
+        return "qdldl"
+    if pardiso.available():
+        return "pardiso"
+    if choice == "pardiso":
+        raise ImportError("factorisation backend pardiso: MKL's runtime (libmkl_rt) is not installed")
+    return "qdldl"
 
 
 def _upper_mask(H: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -3,8 +3,9 @@ preconditioner and an Armijo line search (Nocedal & Wright, Algorithm 7.1, preco
 
 Each iteration solves H p = -g for the TRUE Hessian H by preconditioned conjugate
 gradients, to a relative residual eta = min(0.5, sqrt(fmax / fmax_0)) (superlinear, then
-quadratic convergence). The preconditioner M is an LDL^T factorisation (qdldl; its symbolic
-analysis is kept per Hessian pattern, across solves) of a positive-definite matrix,
+quadratic convergence). The preconditioner M is an LDL^T factorisation (qdldl, or MKL
+PARDISO's Cholesky where installed: solvers/factor.py; its symbolic analysis is kept per
+Hessian pattern, across solves) of a positive-definite matrix,
 refreshed only when CG needed more than ``cg_refresh`` iterations (default 0.05 sqrt(DOF),
 the measured break-even) or met negative curvature under a true-Hessian M:
 - the true Hessian when its LDL^T pivots are all positive (near a minimum: then M = H and
@@ -194,14 +195,10 @@ class _Preconditioner:
             return ok
         if try_true:
             H_true = hess.matrix()
-            try:
-                d = self.factor.factorize(H_true, pivots=True)
-                if np.all(d > 0):
-                    self.matrix, self.is_true = H_true, True
-                    self._recipe = (problem.energy, x, False, 0.0)
-                    return True
-            except FactorError:
-                pass
+            if self.factor.factorize_definite(H_true):
+                self.matrix, self.is_true = H_true, True
+                self._recipe = (problem.energy, x, False, 0.0)
+                return True
             self.true_failed_at = fm
         self.is_true = False
         return self._factor_shifted(problem.hessian(z, project=True), problem.energy, x, True)
