@@ -46,9 +46,11 @@ gradient norm. Stalls and limits end in a failed result, never silently.
 from __future__ import annotations
 
 import time
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from .factor import Factor, FactorError, factor_for
 from .linesearch import cubic_step
@@ -58,7 +60,7 @@ from .result import RelaxResult
 OPTIONS = {"cg_refresh": None, "cg_max": 80, "c1": 1e-4, "backtrack": 0.5, "max_backtracks": 40,
            "shift": 1e-8, "max_shifts": 12, "max_step": None}
 MAXITER = 500
-MATRIX_FREE_PRODUCTS = 6
+MATRIX_FREE_PRODUCTS = 12   # products before the matrix is assembled: 30 ms / (3.4 - 1.1 ms) at 1e5
 QUADRATIC_FORCING = True   # see _forcing; the figures in BENCHMARKS.md (issue 11)
 BORROW_MAX = 64     # most DOFs a borrowed factorisation may lose (one solve each)
 EXTEND_MAX = 16.0   # longest extension of a step cut short by negative curvature
@@ -348,10 +350,12 @@ def _diagonal_slots(H) -> np.ndarray | None:
 
 
 class _HessianAt:
-    """The true reduced Hessian at z. For edge-only networks the first products are
-    matrix-free (one edge state, no assembly); past MATRIX_FREE_PRODUCTS the CSR matrix is
-    assembled (measured: assembly costs ~7 matrix-free products at 1e4-1e5 edges, a CSR
-    product 1/7 of one). Torsion springs and preconditioner refreshes use the matrix."""
+    """The true reduced Hessian at z. For edge-only networks the products are matrix-free:
+    H v = B^T K B v with B the free DOFs' incidence (edge vector changes, built once per
+    Hessian pattern) and K each edge's 2x2 (3x3) stiffness (measured at 1e5 edges: 2 ms a
+    product against 6 ms by bincount, a CSR product 1.6 ms and an assembly 30 ms), so the
+    matrix is assembled only past MATRIX_FREE_PRODUCTS products or for a refresh. Torsion
+    springs use the matrix."""
 
     def __init__(self, problem: Problem, z: np.ndarray):
         self.problem, self.z = problem, z
@@ -365,7 +369,8 @@ class _HessianAt:
         es = problem.edge_state(z)
         self.convex = bool(np.all(es.force >= 0) and np.all(es.stiffness >= 0))
         transverse = es.force / np.maximum(es.s, 1e-300)
-        self._edge = (es.unit, es.stiffness - transverse, transverse)
+        self._edge = (es.unit * (es.stiffness - transverse)[:, None], es.unit, transverse[:, None])
+        self._incidence = _incidence(problem)
 
     def matrix(self):
         if self._matrix is None:
@@ -376,19 +381,39 @@ class _HessianAt:
         self._products += 1
         if self._matrix is not None or self._edge is None or self._products > MATRIX_FREE_PRODUCTS:
             return self.matrix() @ v
-        problem = self.problem
-        unit, along, transverse = self._edge
-        full = np.zeros(problem.template.size)
-        full[problem.free] = v
-        full = full.reshape(problem.template.shape)
-        i, j = problem.net.edges[:, 0], problem.net.edges[:, 1]
-        dv = full[j] - full[i]
-        f = (along * np.einsum("ij,ij->i", unit, dv))[:, None] * unit + transverse[:, None] * dv
-        n = full.shape[0]
-        out = np.empty_like(full)
-        for axis in range(full.shape[1]):
-            out[:, axis] = np.bincount(j, f[:, axis], minlength=n) - np.bincount(i, f[:, axis], minlength=n)
-        return out.ravel()[problem.free]
+        B, BT = self._incidence
+        scaled, unit, transverse = self._edge
+        dv = (B @ v).reshape(unit.shape)
+        f = np.einsum("ij,ij->i", unit, dv)[:, None] * scaled + transverse * dv
+        return BT @ f.ravel()
+
+
+_INCIDENCE: dict[int, tuple] = {}
+
+
+def _incidence(problem: Problem):
+    """(B, B^T) for the problem's free DOFs: B v is the (E, d) change of the edge vectors
+    (j - i) under the free-DOF step v. Kept per Hessian pattern token, like the Factor."""
+    pattern = problem.energy.hessian_pattern(problem.free)
+    key = id(pattern)
+    entry = _INCIDENCE.get(key)
+    if entry is not None and entry[0]() is pattern:
+        return entry[1]
+    net = problem.net
+    n, d = problem.template.shape
+    index = np.full(n * d, -1, dtype=np.int64)
+    index[problem.free] = np.arange(problem.size)
+    E = len(net.edges)
+    rows = np.repeat(np.arange(E * d), 2)
+    dof = (net.edges[:, [1, 0]][:, None, :] * d + np.arange(d)[None, :, None]).ravel()   # (E, d, [j, i])
+    sign = np.tile([1.0, -1.0], E * d)
+    cols = index[dof]
+    keep = cols >= 0
+    B = sp.csr_matrix((sign[keep], (rows[keep], cols[keep])), shape=(E * d, problem.size))
+    operator = (B, B.T.tocsr())
+    _INCIDENCE[key] = (weakref.ref(pattern), operator)
+    weakref.finalize(pattern, _INCIDENCE.pop, key, None)
+    return operator
 
 
 def _line_search(problem: Problem, z, e, g, p, c1, backtrack, max_backtracks, extend=False):
