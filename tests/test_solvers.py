@@ -451,3 +451,23 @@ def test_newton_reaches_the_same_state_on_either_factorisation_backend(monkeypat
     nodes = int(np.sum(~(scene.free_hold(task).mask | scene.network.fixed).all(axis=1)))
     assert np.max(np.abs(a.x - b.x)) <= np.sqrt(nodes) * 2e-10 / a.min_eigenvalue
     assert a.energy == pytest.approx(b.energy, rel=1e-12)
+
+
+def test_newton_s_local_relaxation_reaches_the_same_state(monkeypatch):
+    """Snap-through relaxed locally (the region of the largest forces as a sub-network, the
+    rest held: newton._local, used from LOCAL_MIN free DOFs) changes the path, not the
+    state: the same minimum as without it, to the solver's tolerance, in fewer iterations."""
+    from physics_server.scenes import load_scene
+    from physics_server.solvers import newton
+    scene = load_scene("random", size=10000, seed=5)
+    task = scene.tasks()[0]
+    hold = scene.free_hold(task)
+    monkeypatch.setattr(newton, "LOCAL_MIN", 10**9)
+    plain = relax(scene.network, hold, method="newton", ftol=1e-10, certify=False)
+    monkeypatch.setattr(newton, "LOCAL_MIN", 2000)   # 6,600 free DOFs here
+    local = relax(scene.network, hold, method="newton", ftol=1e-10, certify=False)
+    assert plain.success and local.success, (plain.message, local.message)
+    assert plain.local[0] == 0 and local.local[0] >= 1 and local.local[1] > 0
+    assert local.nit < plain.nit
+    assert local.energy == pytest.approx(plain.energy, rel=1e-12)
+    assert np.max(np.abs(local.x - plain.x)) <= 1e-8

@@ -38,6 +38,14 @@ BENCHMARKS.md). The borrowed factorisation is the earlier result's own (built ag
 its recipe if its Factor moved on), so a solve stays a pure function of its arguments:
 a restarted process that relaxes the same free state gets the same clamped state, bit for bit.
 
+Snap-through, locally: after a step on which CG met negative curvature (large networks,
+from LOCAL_MIN free DOFs), the region around the nodes carrying the largest forces is
+relaxed alone, as a sub-network with everything outside it held (``_local``). The global
+Newton steps otherwise share one step length among every region that snaps through, so
+their count grows with the network (10-18 at 1e5 edges); the local solve costs a fraction
+of one global iteration (at 1e5: 2,500 of 33,000 nodes, 0.07 s) and the far field then
+converges in a few global steps (BENCHMARKS.md, Relaxation, 2026-12-18).
+
 Decrease is judged on the energy change summed without cancellation (solvers/change.py),
 which stays accurate near convergence where E(x') - E(x) of two totals is round-off; should
 even that drown at the gradient's own round-off, a step is accepted when it lowers the
@@ -64,6 +72,18 @@ MATRIX_FREE_PRODUCTS = 12   # products before the matrix is assembled: 30 ms / (
 QUADRATIC_FORCING = True   # see _forcing; the figures in BENCHMARKS.md (issue 11)
 BORROW_MAX = 64     # most DOFs a borrowed factorisation may lose (one solve each)
 EXTEND_MAX = 16.0   # longest extension of a step cut short by negative curvature
+# The local relaxation after a step on indefinite ground (_local): from this many free DOFs
+# (measured, the `random` scene's free state: 1e5 edges, 67k DOF, seeds 0-3, 15-17 -> 8-10
+# iterations, 1.5-1.7x faster, seed 1 9 -> 6-7, 1.3x; 4e4 edges, 27k DOF, 10-12 -> 8-9,
+# 1.0-1.1x; 1e4, 6.7k DOF, fewer iterations on 1 seed of 6 and slower), the region's force
+# threshold (of fmax), its rings of neighbours, its largest share of the free DOFs, the
+# local tolerance (of fmax) and iteration limit.
+LOCAL_MIN = 20000
+LOCAL_THETA = 0.05
+LOCAL_RINGS = 3
+LOCAL_FRACTION = 0.25
+LOCAL_TOL = 1e-3
+LOCAL_MAXITER = 200
 _EPS = np.finfo(float).eps
 
 
@@ -231,8 +251,11 @@ class _Preconditioner:
 def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refresh: int, cg_max: int,
           c1: float, backtrack: float, max_backtracks: int, shift: float, max_shifts: int,
           max_step, precondition=None) -> RelaxResult:
+    options = dict(cg_refresh=cg_refresh, cg_max=cg_max, c1=c1, backtrack=backtrack,
+                   max_backtracks=max_backtracks, shift=shift, max_shifts=max_shifts, max_step=max_step)
     maxiter = MAXITER if maxiter is None else maxiter
     cg_refresh = _default_refresh(problem.size) if cg_refresh is None else cg_refresh
+    locals_ = []   # the local relaxations' results (see _local)
     t0 = time.perf_counter()
     M = _Preconditioner(factor_for(problem.energy.hessian_pattern(problem.free)), shift, max_shifts)
     source = getattr(precondition, "preconditioner", None)
@@ -272,12 +295,67 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
         last_move = step[0] * _largest_node_step(problem, p)
         _, z, e, g, g_full = step
         nit += 1
+        if M.saw_negative and problem.size >= LOCAL_MIN and problem.fmax(g_full) > ftol:
+            local = _local(problem, z, e, g_full, ftol, options)
+            if local is not None:
+                z, e, g, g_full, sub = local
+                locals_.append(sub)
     wall = time.perf_counter() - t0
     reusable = M.reusable(problem.free)
     result = finish(problem, z, e, g_full, status=status, method="newton", ftol=ftol, nit=nit,
                     nhev=problem.nhev, wall_s=wall, certify=certify, factor=M.factor)
     result.preconditioner = reusable
+    result.local = (len(locals_), sum(r.nit for r in locals_), sum(r.nfev for r in locals_))
     return result
+
+
+def _local(problem: Problem, z, e, g_full, ftol, options):
+    """Relax the region of the largest forces alone, the rest of the network held where it is.
+
+    The region: the free nodes whose force exceeds LOCAL_THETA fmax, grown by LOCAL_RINGS
+    rings of neighbours; its sub-network is the edges that touch it, their other ends held.
+    Newton relaxes it to max(ftol, LOCAL_TOL fmax). Edges outside it do not move, so the
+    whole energy drops by what the sub-network's does: a descent step like any other.
+    None (nothing changed) for networks with torsion springs, a region over LOCAL_FRACTION
+    of the free DOFs, or a local solve that did not move. Returns (z, e, g, g_full, result).
+    """
+    from ..network import Hold, Network
+    from .problem import make_problem
+    net = problem.net
+    if len(net.triplets):
+        return None
+    n, d = problem.template.shape
+    fm = problem.fmax(g_full)
+    region = np.sqrt(np.einsum("ij,ij->i", g_full, g_full)) > LOCAL_THETA * fm
+    i, j = net.edges[:, 0], net.edges[:, 1]
+    for _ in range(LOCAL_RINGS):
+        touch = region[i] | region[j]
+        region[i[touch]] = True
+        region[j[touch]] = True
+    region &= ~problem.held.all(axis=1)
+    if region.sum() * d > LOCAL_FRACTION * problem.size:
+        return None
+    edges = np.flatnonzero(region[i] | region[j])
+    nodes = np.unique(net.edges[edges])
+    index = np.full(n, -1, dtype=np.int64)
+    index[nodes] = np.arange(len(nodes))
+    x = problem.full(z)
+    sub = Network(positions=x[nodes], edges=index[net.edges[edges]], k=net.k[edges], l=net.l[edges],
+                  L=net.L[edges], L_min=net.L_min[edges], L_max=net.L_max[edges], k3=net.k3[edges],
+                  tension_only=net.tension_only[edges], fixed=problem.held[nodes] | ~region[nodes][:, None],
+                  triplets=np.zeros((0, 3), dtype=np.int64), k_theta=np.zeros(0), theta0=np.zeros(0),
+                  load=None if net.load is None else net.load[nodes])
+    r = solve(make_problem(sub, Hold.frame(sub), None, None), ftol=max(ftol, LOCAL_TOL * fm),
+              maxiter=LOCAL_MAXITER, certify=False, **options)
+    if r.nit == 0 or not np.all(np.isfinite(r.x)):
+        return None
+    moved = region[nodes]
+    x[nodes[moved]] = r.x[moved]
+    z_new = x.ravel()[problem.free]
+    e_new, g_new, g_full_new = problem.value_and_gradient(z_new)
+    if not e_new <= e + 1e3 * _EPS * (abs(e) + 1.0):   # (never: the sub-network's energy dropped)
+        return None
+    return z_new, e_new, g_new, g_full_new, r
 
 
 def _forcing(fm: float, fmax0: float, gnorm: float, ftol: float, quadratic=False) -> float:
