@@ -6,6 +6,7 @@ against ASE's FIRE and jax-md's jitted FIRE on the same network in the same run.
     python benchmarks/bench_relax.py --big --ase-big  # ASE at 1e5 too (minutes)
     python benchmarks/bench_relax.py --factor         # sparse factorisation alternatives
     python benchmarks/bench_relax.py --shipped --big  # the `random` scene as a user meets it
+    python benchmarks/bench_relax.py --shipped --backends pardiso qdldl   # Newton on both factorisations
 
 --shipped relaxes the project's own `random` scene (load_scene("random", size, seed)) the
 way `clnet relax random --size N --seed S` does: the free state of its task, frame and the
@@ -65,20 +66,46 @@ def _best(run, wall, repeat: int):
     return result
 
 
-def _ours(net, hold, solvers, tols, label, table, repeat=1):
-    energy = Energy(net)
-    t0 = time.perf_counter()
-    _warm(energy, net.positions, ~(hold.mask | net.fixed).ravel())
-    setup = time.perf_counter() - t0
+def _ours(net, hold, solvers, tols, label, table, repeat=1, backends=(None,)):
+    """Our solvers on one network; Newton once per factorisation backend (``backends``:
+    the first is the one the ratios use, None the default), each on a fresh Energy (a
+    new Hessian pattern, so a Factor of that backend)."""
+    from physics_server.solvers import factor
     out = {}
+    setup = None
     for solver in solvers:
-        for tol in tols:
-            r = _best(lambda: relax(net, hold, method=solver, ftol=tol, energy=energy, certify=False),
-                      lambda res: res.wall_s, repeat)
-            out[solver, tol] = r
-            table.append(_row(label, solver, f"{tol:g}", f"{r.wall_s:.3f}", r.nit, r.nfev,
-                              "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}", ""))
+        for b, backend in enumerate(backends if solver == "newton" else (None,)):
+            saved = factor.BACKEND
+            factor.BACKEND = backend or saved
+            try:
+                energy = Energy(net)
+                t0 = time.perf_counter()
+                _warm(energy, net.positions, ~(hold.mask | net.fixed).ravel())
+                if setup is None:
+                    setup = time.perf_counter() - t0
+                name = solver if b == 0 else f"{solver} [{factor.resolve_backend()}]"
+                for tol in tols:
+                    r = _best(lambda: relax(net, hold, method=solver, ftol=tol, energy=energy, certify=False),
+                              lambda res: res.wall_s, repeat)
+                    out[name, tol] = r
+                    note = _note(r, solver, backend if b == 0 else None)
+                    table.append(_row(label, name, f"{tol:g}", f"{r.wall_s:.3f}", r.nit, r.nfev,
+                                      "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}", note))
+            finally:
+                factor.BACKEND = saved
     return out, setup
+
+
+def _note(r, solver, backend) -> str:
+    """Newton's factorisation backend (when first) and its local relaxations, if any."""
+    if solver != "newton":
+        return ""
+    from physics_server.solvers import factor
+    parts = [f"{factor.resolve_backend(backend)}, {r.nhev} Hessians"]
+    count, nit, nfev = getattr(r, "local", (0, 0, 0))
+    if count:
+        parts.append(f"{count} local relaxations ({nit} iterations, {nfev} sub-network evaluations)")
+    return "; ".join(parts)
 
 
 def _warm(energy: Energy, x: np.ndarray, free: np.ndarray) -> None:
@@ -152,7 +179,7 @@ def bench_random(args, table, ratios):
     for size, seed in [(size, seed) for size in sizes for seed in args.seeds]:
         net, hold, label, scene_task = _network(size, seed, args.shipped)
         solvers = [s for s in args.solvers if size < 100_000 or args.all_big or s != "lbfgs"]
-        ours, setup = _ours(net, hold, solvers, TOLS, label, table, args.repeat)
+        ours, setup = _ours(net, hold, solvers, TOLS, label, table, args.repeat, args.backends)
         table.append(_row(label, "(setup: Hessian pattern, symbolic LDL^T)", "", f"{setup:.3f}", "", "", "", "", ""))
         if args.certify:
             _certify(net, hold, label, table)
@@ -160,6 +187,7 @@ def bench_random(args, table, ratios):
             _clamped(scene_task, net, hold, ours["newton", 1e-10], table, label)
         newton6 = ours["newton", 1e-6].wall_s
         newton10 = ours["newton", 1e-10].wall_s
+        others = [key[0] for key in ours if key[0].startswith("newton [") and key[1] == 1e-6]
         if not args.no_ase and (size < 100_000 or args.ase_big) and _has("ase"):
             from ase_peer import ase_fire
             a = _best(lambda: ase_fire(net, 1e-6), lambda res: res["wall_s"], args.repeat)
@@ -167,6 +195,8 @@ def bench_random(args, table, ratios):
                               "yes" if a["converged"] else "NO", f"{a['energy']:.9f}", ""))
             ratios.append(_row(label, "ASE FIRE / newton, 1e-6", f"{a['wall_s'] / newton6:.0f}x",
                                f"FIRE steps: ours {ours['fire', 1e-6].nit if ('fire', 1e-6) in ours else '-'} vs ASE {a['steps']}"))
+            for name in others:
+                ratios.append(_row(label, f"ASE FIRE / {name}, 1e-6", f"{a['wall_s'] / ours[name, 1e-6].wall_s:.0f}x", ""))
         if not args.no_jax:
             import jaxmd_peer
             if jaxmd_peer.available():
@@ -179,6 +209,9 @@ def bench_random(args, table, ratios):
                     ratios.append(_row(label, f"jax-md FIRE / newton, {tol:g}",
                                        f"{j['wall_s'] / (newton6 if tol == 1e-6 else newton10):.1f}x",
                                        f"steps {j['steps']} vs newton {ours['newton', tol].nit}"))
+                    for name in others:
+                        ratios.append(_row(label, f"jax-md FIRE / {name}, {tol:g}",
+                                           f"{j['wall_s'] / ours[name, tol].wall_s:.1f}x", ""))
 
 
 def bench_scenes(args, table):
@@ -257,6 +290,8 @@ def main(argv=None) -> None:
     p.add_argument("--shipped", action="store_true",
                    help="the `random` scene's free state (frame and inputs held) instead of the frame-held network")
     p.add_argument("--huge", action="store_true", help="add ~1e6 edges (newton, 1e-10, peak memory)")
+    p.add_argument("--backends", nargs="*", default=[None],
+                   help="Newton's factorisation backends (qdldl, pardiso), the first for the ratios; default: the default one")
     args = p.parse_args(argv)
     if args.factor:
         bench_factor(args)
