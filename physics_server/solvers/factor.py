@@ -62,9 +62,11 @@ class Factor:
         """Factor H if it is positive definite (True); False if it is not (or cannot be
         told), and then what is held is undefined until the next factorisation."""
         try:
-            if self.backend == "pardiso" and self._pardiso(H):
-                return True
-            return bool(np.all(self._qdldl(H, True) > 0))
+            if self.backend == "pardiso":
+                self.factorize(H)   # Cholesky: FactorError when not definite
+                if self._held == "pardiso":
+                    return True     # (else a pattern PARDISO cannot take: qdldl's pivots tell)
+            return bool(np.all(self.factorize(H, pivots=True) > 0))
         except FactorError:
             return False
 
