@@ -378,9 +378,24 @@ class AgentBank:
 
     @staticmethod
     def _accepted(kind: str, edges: list, columns: Mapping[str, np.ndarray], task: str, rid: str) -> Part:
+        """The part of accepted replies. Its task, ids and edges are those of the validated
+        request; when every float is finite (checked here, as arrays) the part is the one
+        ``part`` would build, built without checking each column again; else ``part`` checks
+        it and refuses what no message can carry, as it always did."""
+        n = len(edges)
         cols: dict[str, Any] = {"task": const(task), "edge": plain(edges), "re": const(rid)}
+        values: dict[str, list] = {"task": [task] * n, "edge": cols["edge"].payload, "re": [rid] * n}
+        finite = True
         for name, a in columns.items():
-            cols[name] = bools(a.tolist()) if a.dtype == bool else f64(np.ascontiguousarray(a, "<f8").tobytes())
+            if a.dtype == bool:
+                values[name] = a.tolist()
+                cols[name] = bools(values[name])
+            else:
+                a = np.ascontiguousarray(a, "<f8")
+                finite = finite and bool(np.isfinite(a).all())
+                cols[name], values[name] = f64(a.tobytes()), a.tolist()
+        if finite:
+            return Part(kind, n, cols, values)
         return part(kind, cols)
 
     # ------------------------------------------------------------ the whole bank as one snapshot
@@ -388,9 +403,12 @@ class AgentBank:
         """The whole bank (a host's one state file): every per-edge array by its name (so an
         array added beside the rule is kept with no new code here), the task and request-id
         tables and the scalar turnbuckles. ``from_snapshot_all`` resumes it exactly."""
-        n = len(self._edges)
-        arrays = {name: [a.dtype.str, a.tobytes()] for name, a in vars(self).items()
-                  if isinstance(a, np.ndarray) and a.shape == (n,)}
+        names = self.__dict__.get("_snapshot_names")
+        if names is None:   # the per-edge arrays, found once (they are made in __init__, never added)
+            n = len(self._edges)
+            names = self.__dict__["_snapshot_names"] = tuple(
+                name for name, a in vars(self).items() if isinstance(a, np.ndarray) and a.shape == (n,))
+        arrays = {name: [a.dtype.str, a.tobytes()] for name in names for a in (getattr(self, name),)}
         return {"format": BANK_SNAPSHOT_FORMAT, "run": self._run, "edges": list(self._edges), "arrays": arrays,
                 "tasks": list(self._tasks), "rids": list(self._rids),
                 "scalar": [[i, t.snapshot()] for i, t in sorted(self._scalar.items())],

@@ -30,7 +30,7 @@ import numpy as np
 
 from edge_agent import protocol as p
 from edge_agent.protocol import ErrorCode
-from edge_agent.packed import PackedBatch, Part, plan_length_deliveries
+from edge_agent.packed import PackedBatch, Part, lengths_part
 
 from .errors import NetworkError, PhysicsError, SceneError
 from .measure import Physics, RelaxationFailed, State
@@ -82,7 +82,8 @@ def fingerprint(scene: Any) -> str:
 
 
 def pack(values: Any) -> bytes:
-    return p.pack_f64(np.asarray(values, dtype=float).reshape(-1).tolist())
+    """Floats -> little-endian float64 bytes (``protocol.pack_f64``'s bytes, without a list)."""
+    return np.ascontiguousarray(np.asarray(values, dtype=float).reshape(-1), dtype="<f8").tobytes()
 
 
 def unpack(data: bytes) -> np.ndarray:
@@ -133,6 +134,7 @@ class PhysicsService:
         self._reported = _Reports(len(self.ids))     # the L the agents reported, and its step
         self._reported_k = _Reports(len(self.ids))   # the k (edges that learn it)
         self._group_of: dict[str, str] = {}
+        self._plan: Optional[tuple] = None  # the deliveries' grouping, kept until a group changes
         self._pending: Optional[p.Message] = None
         self._restored: Optional[dict] = None  # an earlier process's memory, for the next setup
         self._memory_moved = False
@@ -206,7 +208,10 @@ class PhysicsService:
         """Which process group serves ``edge`` (None: it left), from member tokens."""
         if group is None:
             self._group_of.pop(edge, None)
+            self._plan = None
         else:
+            if self._group_of.get(edge) != group:
+                self._plan = None
             self._group_of[edge] = group
 
     def roster(self) -> p.Roster:
@@ -347,9 +352,38 @@ class PhysicsService:
                            code=code, fmax=0.0, energy=0.0, nit=0, message=text[: p.MAX_TEXT_CHARS], data={})
 
     def _deliveries(self, req: p.RelaxRequest, state: State) -> tuple[tuple[str, p.Message], ...]:
-        lengths = dict(zip(self.ids, state.s_measured[self.tunable].tolist()))
-        return tuple(plan_length_deliveries(self.run, req.step, req.task, req.phase, lengths, self._group_of,
-                                            req.options.get("id", "")))  # a group's as one packed batch
+        """``plan_length_deliveries`` of the tunable edges' lengths (the same deliveries in the
+        same order: each group's lengths as one packed batch, then the edges alone), with the
+        grouping worked out once and each group's lengths taken from the array as bytes."""
+        s = state.s_measured[self.tunable]
+        groups, alone = self._delivery_plan()
+        rid = req.options.get("id", "")
+        out: list[tuple[str, p.Message]] = []
+        for group, members, at in groups:
+            body = lengths_part(req.phase, req.task, members, np.ascontiguousarray(s[at], dtype="<f8").tobytes(), rid)
+            out.append((p.group_key(self.run, group), PackedBatch(run=self.run, step=req.step, parts=(body,))))
+        if alone:
+            lone = dict(zip(alone[0], s[alone[1]].tolist()))
+            for msg in p.length_messages(self.run, req.step, req.task, req.phase, lone, rid):
+                out.append((p.edge_key(self.run, msg.edge, msg.KIND), msg))  # type: ignore[attr-defined]
+        return tuple(out)
+
+    def _delivery_plan(self) -> tuple:
+        """([(group, member ids, their tunable positions)], (lone ids, positions) or ()), as
+        ``plan_length_deliveries`` groups the edges (a group of one goes alone)."""
+        if self._plan is None:
+            groups: dict[str, list[int]] = {}
+            for n, edge in enumerate(self.ids):
+                groups.setdefault(self._group_of.get(edge, ""), []).append(n)
+            packed, lone = [], []
+            for group, at in groups.items():
+                if not group or len(at) < 2:
+                    lone += at
+                else:
+                    packed.append((group, [self.ids[n] for n in at], np.array(at, dtype=np.int64)))
+            # plan_length_deliveries puts the lone edges in the order their groups first appear
+            self._plan = (packed, ([self.ids[n] for n in lone], np.array(lone, dtype=np.int64)) if lone else ())
+        return self._plan
 
     def _remember(self, state: State) -> int:
         sid = self._next_id

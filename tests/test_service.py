@@ -277,3 +277,25 @@ def test_a_server_restarted_between_the_phases_sends_the_agents_the_same_lengths
     assert free2.deliveries == free.deliveries
     clamped2 = restarted.handle(relax(task, phase="clamped", free=free2.answer.data["state"]))
     assert clamped2.deliveries == clamped.deliveries
+
+
+def test_the_deliveries_are_plan_length_deliveries_of_the_lengths():
+    """The service's deliveries (grouping kept, lengths taken as bytes) are exactly what
+    plan_length_deliveries makes of the same lengths, whatever the grouping, also after it
+    changes (a group gone, an edge alone, a group of one)."""
+    from edge_agent.packed import plan_length_deliveries
+    svc, sc = ready()
+    task = sc.tasks()[0].name
+    ids = svc.ids
+    groupings = [{}, {e: "g1" for e in ids}, {ids[0]: "g1", ids[1]: "g2", ids[2]: "g1", ids[3]: "g2"},
+                 {ids[1]: "g3", ids[2]: "g3", ids[4]: "g4"}, {}]
+    for step, grouping in enumerate(groupings, start=1):
+        for edge in ids:
+            svc.set_group(edge, grouping.get(edge))
+        out = svc.handle(relax(task, step=step, id=f"k.{step}.free"))
+        state = svc._states[out.answer.data["state"]]
+        lengths = dict(zip(ids, state.s_measured[svc.tunable].tolist()))
+        assert out.deliveries == tuple(plan_length_deliveries(RUN, step, task, "free", lengths, grouping,
+                                                              f"k.{step}.free"))
+        assert [key for key, _ in out.deliveries] == [key for key, _ in plan_length_deliveries(
+            RUN, step, task, "free", lengths, grouping, f"k.{step}.free")]
