@@ -399,7 +399,7 @@ def _factor_backends():
 
 
 @pytest.mark.parametrize("backend", ["qdldl", "pardiso"])
-def test_factor_backends_solve_and_tell_a_positive_definite_matrix(backend):
+def test_factor_backends_solve_and_tell_a_positive_definite_matrix(backend, monkeypatch):
     """Each factorisation backend solves a positive definite Hessian, keeps its analysis for
     a second matrix of the same pattern, and refuses an indefinite one as not definite
     (PARDISO only when MKL's runtime is installed: the optional extra)."""
@@ -408,6 +408,7 @@ def test_factor_backends_solve_and_tell_a_positive_definite_matrix(backend):
     from physics_server.solvers.factor import Factor, FactorError
     if backend not in _factor_backends():
         pytest.skip("MKL's runtime (the pardiso extra) is not installed")
+    monkeypatch.setattr("physics_server.solvers.factor.PARDISO_MIN", 0)   # PARDISO for small matrices too
     net = random_network(300, seed=0)
     H = Energy(net).hessian(net.positions, ~net.fixed.ravel(), project=True)
     H = (H + 1e-6 * abs(H).max() * sp.eye(H.shape[0])).tocsr()
@@ -442,6 +443,7 @@ def test_newton_reaches_the_same_state_on_either_factorisation_backend(monkeypat
     scene = load_scene("random", size=3000, seed=0)
     task = scene.tasks()[0]
     results = {}
+    monkeypatch.setattr(factor, "PARDISO_MIN", 0)   # PARDISO for this 2,000-DOF network too
     for backend in backends:
         monkeypatch.setattr(factor, "BACKEND", backend)
         results[backend] = relax(scene.network, scene.free_hold(task), method="newton", ftol=1e-10,

@@ -9,7 +9,8 @@ Every Hessian of one Energy and free mask shares one CSR pattern, so the symboli
 Where Intel's MKL runtime is installed (the optional ``pardiso`` extra), positive definite
 factorisations go to MKL PARDISO's supernodal Cholesky instead (solvers/pardiso.py): 3x
 faster to factor and 1.4x faster to solve at 1e5 edges. ``BACKEND`` (environment
-CLNET_FACTOR: "auto", "qdldl" or "pardiso") chooses; "auto" takes PARDISO when it loads.
+CLNET_FACTOR: "auto", "qdldl" or "pardiso") chooses; "auto" takes PARDISO when it loads,
+for matrices of PARDISO_MIN rows or more.
 Pivots (``factorize(..., pivots=True)``: the inertia the certificate reads) are always
 qdldl's LDL^T.
 """
@@ -25,6 +26,10 @@ import scipy.sparse as sp
 from . import pardiso
 
 BACKEND = os.environ.get("CLNET_FACTOR", "auto").lower()
+# Below this many rows qdldl is the faster even where PARDISO loads (measured, a 1e3-edge
+# Hessian, 664 rows: factor 0.22 vs 0.31 ms, solve 0.023 vs 0.045 ms; 6,662 rows: 5.9 vs
+# 4.7 ms, 0.36 vs 0.32 ms; 20,010 rows: 33 vs 18 ms, 2.0 vs 1.5 ms).
+PARDISO_MIN = 4000
 
 
 class FactorError(ArithmeticError):
@@ -54,7 +59,7 @@ class Factor:
 
     def factorize(self, H: sp.csr_matrix, pivots: bool = False) -> np.ndarray | None:
         """Factor the symmetric CSR matrix H; with ``pivots`` return the LDL^T diagonal D."""
-        if self.backend == "pardiso" and not pivots and self._pardiso(H):
+        if not pivots and self._takes_pardiso(H) and self._pardiso(H):
             return None
         return self._qdldl(H, pivots)
 
@@ -62,7 +67,7 @@ class Factor:
         """Factor H if it is positive definite (True); False if it is not (or cannot be
         told), and then what is held is undefined until the next factorisation."""
         try:
-            if self.backend == "pardiso":
+            if self._takes_pardiso(H):
                 self.factorize(H)   # Cholesky: FactorError when not definite
                 if self._held == "pardiso":
                     return True     # (else a pattern PARDISO cannot take: qdldl's pivots tell)
@@ -74,6 +79,9 @@ class Factor:
         if self._held == "pardiso":
             return self._chol.solve(b)
         return self._solver.solve(np.ascontiguousarray(b, dtype=float))
+
+    def _takes_pardiso(self, H) -> bool:
+        return self.backend == "pardiso" and H.shape[0] >= PARDISO_MIN
 
     def _qdldl(self, H, pivots: bool) -> np.ndarray | None:
         self.version += 1
