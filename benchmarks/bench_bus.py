@@ -46,13 +46,13 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def inproc_steps(scene: str, size, seed, steps) -> list[float]:
+def inproc_steps(scene: str, size, seed, steps, error_threshold=None) -> list[float]:
     import argparse as ap
 
     from supervisor.cli import cmd_train
     from supervisor.runtime.inproc import run_configs
     args = ap.Namespace(scene=scene, task=None, alpha=None, eta=None, steps=steps, seed=seed, variant=None,
-                        noise=None, no_quantize=False, error_threshold=None, trials=False, solver="auto",
+                        noise=None, no_quantize=False, error_threshold=error_threshold, trials=False, solver="auto",
                         ftol=None, size=size)
     sc, L, configs, tasks = cmd_train.prepare(args)
     stamps: list[float] = []
@@ -60,8 +60,9 @@ def inproc_steps(scene: str, size, seed, steps) -> list[float]:
     return [b - a for a, b in zip(stamps, stamps[1:])]
 
 
-def bus_case(name: str) -> dict:
+def bus_case(name: str, steps_over=None, error_threshold=None) -> dict:
     scene, size, seed, steps, per = CASES[name]
+    steps = steps if steps_over is None else steps_over
     edges = [str(int(e)) for e in load_scene(scene, size=size, seed=seed).tunable]
     t0 = time.perf_counter()
     with Stack(f"bench-{name}") as stack:
@@ -76,11 +77,12 @@ def bus_case(name: str) -> dict:
         agent_mb = [rss_mb(a.pid) for a in agents]
         argv = [scene, "--seed", str(seed), "--steps", str(steps), "--json", "--timeout", "120"]
         argv += ["--size", str(size)] if size is not None else []
+        argv += ["--error-threshold", repr(error_threshold)] if error_threshold is not None else []
         sup = stack.start_supervisor(argv, stdout=subprocess.PIPE)
         out, _ = sup.communicate(timeout=1800)
         total_s = time.perf_counter() - t0
     summary = json.loads(out.decode().strip().splitlines()[-1])
-    inproc = inproc_steps(scene, size, seed, steps)
+    inproc = inproc_steps(scene, size, seed, steps, error_threshold)
     bus_step = statistics.median(summary["bus"]["step_s"])
     in_step = statistics.median(inproc)
     n = len(edges)
@@ -100,7 +102,8 @@ def bus_case(name: str) -> dict:
         "replies_counted": summary["bus"]["messages_in"],
         "same_L_as_inproc": max(abs(a - b) for a, b in zip(summary["L_final"],
                                                            inproc_summary(scene, seed=seed, steps=steps,
-                                                                          size=size)["L_final"])),
+                                                                          size=size, error_threshold=error_threshold)
+                                                           ["L_final"])),
     }
 
 
@@ -116,8 +119,11 @@ def main() -> int:
     parser.add_argument("--cases", default=",".join(CASES))
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--walls", type=int, default=3, help="runs of the 10-step clnet train (0: none)")
+    parser.add_argument("--steps", type=int, default=None, help="steps of every case (default: the case's)")
+    parser.add_argument("--error-threshold", type=float, default=None,
+                        help="the halting rule's error threshold, both paths (e.g. 1e-30: run on until another rule halts)")
     args = parser.parse_args()
-    rows = [bus_case(c) for c in args.cases.split(",") if c]
+    rows = [bus_case(c, args.steps, args.error_threshold) for c in args.cases.split(",") if c]
     walls = [clnet_train_wall() for _ in range(args.walls)]
     if args.json:
         print(json.dumps({"cases": rows, "clnet_train_symmetry_10_steps_s": walls}, indent=2))
