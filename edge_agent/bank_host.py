@@ -28,7 +28,7 @@ import numpy as np
 
 from edge_agent import protocol as p
 from edge_agent.bank import AgentBank
-from edge_agent.errors import AgentStateError
+from edge_agent.errors import AgentStateError, StoppingError
 from edge_agent.slots import HEADER, newest, slot
 from edge_agent.packed import PackedBatch
 
@@ -45,6 +45,7 @@ class BankStateFile:
         self.paths = [base.with_name(f"{base.name}.{k}") for k in (0, 1)]
         self._fds = [os.open(path, os.O_RDWR | os.O_CREAT, 0o644) for path in self.paths]
         self._seq = 0
+        self.closed = False
 
     def load(self) -> Optional[dict]:
         found = newest((slot(os.pread(fd, _HEADER.size, 0), lambda n, fd=fd: os.pread(fd, n, _HEADER.size))
@@ -55,12 +56,15 @@ class BankStateFile:
         return found[1]
 
     def save(self, snapshot: dict) -> None:
+        if self.closed:  # a batch that came as the process stops: not taken, not answered
+            raise StoppingError(f"bank state file {self.paths[0]} is closed: the agents are stopping")
         body = msgpack.packb(snapshot, use_bin_type=True)
         self._seq += 1
         fd = self._fds[self._seq % 2]
         os.pwrite(fd, _HEADER.pack(len(body), zlib.crc32(body), self._seq) + body, 0)
 
     def close(self) -> None:
+        self.closed = True
         for fd in self._fds:
             os.close(fd)
 

@@ -56,3 +56,8 @@ class ActuatorError(EdgeAgentError, ValueError):
 
 class AgentStateError(EdgeAgentError, ValueError):
     """A snapshot (state file) that cannot be restored: wrong format, or an actuator elsewhere."""
+
+
+class StoppingError(AgentStateError):
+    """A request reached an agent whose state file is closed (its process is stopping): it
+    is dropped without a reply, so the sender re-sends it to the agent that comes next."""

@@ -31,7 +31,8 @@ from edge_agent import protocol as p
 from edge_agent.agent import EdgeAgent, handle_batch
 from edge_agent.packed import PackedBatch, pack_batch
 from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
-from edge_agent.errors import ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError
+from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError,
+                               StoppingError)
 from edge_agent.plugins import ActuatorChoice, choose_for_restart
 from edge_agent.roster_watch import census
 from edge_agent.slots import HEADER, newest, slot
@@ -62,6 +63,7 @@ class StateFile:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         self._seq = 0
+        self.closed = False
 
     def load(self) -> Optional[dict]:
         """The newest valid snapshot, or None for a new (empty) file."""
@@ -74,6 +76,8 @@ class StateFile:
         return found[1]
 
     def save(self, snapshot: dict) -> None:
+        if self.closed:  # a request that came as the process stops: not taken, not answered
+            raise StoppingError(f"state file {self.path} is closed: the agent is stopping")
         body = msgpack.packb(snapshot, use_bin_type=True)
         if len(body) + _HEADER.size > SLOT_BYTES:
             raise AgentStateError(f"state file {self.path}: snapshot of {len(body)} bytes is too large")
@@ -82,6 +86,7 @@ class StateFile:
                   (self._seq % 2) * SLOT_BYTES)
 
     def close(self) -> None:
+        self.closed = True
         os.close(self._fd)
 
 
@@ -343,14 +348,14 @@ class AgentNode:
 
     def _on_batch_put(self, sample: zenoh.Sample) -> None:
         started = time.perf_counter()
-        reply = self._batch(sample.payload.to_bytes())
+        reply = _unless_stopping(self._batch, sample.payload.to_bytes())
         if reply is not None:
             self._group_reply.put(reply.to_wire())
             if log.isEnabledFor(logging.DEBUG):  # len(items) of a packed reply would build every message
                 log.debug("batch answered in %.2f ms", 1e3 * (time.perf_counter() - started))
 
     def _on_batch_query(self, query: zenoh.Query) -> None:
-        reply = self._batch(query.payload.to_bytes()) if query.payload is not None else None
+        reply = _unless_stopping(self._batch, query.payload.to_bytes()) if query.payload is not None else None
         if reply is not None:
             query.reply(query.key_expr, reply.to_wire())
         query.drop()
@@ -391,7 +396,7 @@ class AgentNode:
 
     # --- traffic ---------------------------------------------------------------------------
     def _on_put(self, hosted: Hosted, sample: zenoh.Sample) -> None:
-        reply = hosted.on_bytes(sample.payload.to_bytes(), str(sample.key_expr).rsplit("/", 1)[-1])
+        reply = _unless_stopping(hosted.on_bytes, sample.payload.to_bytes(), str(sample.key_expr).rsplit("/", 1)[-1])
         if reply is not None:
             hosted.reply_pub.put(reply.to_wire())
             if hosted.changed:
@@ -411,7 +416,7 @@ class AgentNode:
         if channel not in ("configure", "free", "clamped") or query.payload is None:
             log.warning("edge %s: dropped query on %s", hosted.agent.edge, query.key_expr)
             return
-        reply = hosted.on_bytes(query.payload.to_bytes(), channel)
+        reply = _unless_stopping(hosted.on_bytes, query.payload.to_bytes(), channel)
         if reply is not None:
             query.reply(key, reply.to_wire())
             if hosted.changed:
@@ -485,10 +490,21 @@ class AgentNode:
         for item in reversed(self._keep):
             item.undeclare()
         self._keep.clear()
-        for hosted in self._hosted.values():
-            hosted.state.close()
+        for hosted in self._hosted.values():  # under its lock: a request being handled finishes first
+            with hosted.lock:
+                hosted.state.close()
         if self._bank is not None:
-            self._bank.close()
+            with self._bank_lock:
+                self._bank.close()
+
+
+def _unless_stopping(handle, *args) -> Optional[p.Message]:
+    """``handle(*args)``, or None (no reply) for a request that came as the process stops."""
+    try:
+        return handle(*args)
+    except StoppingError as exc:
+        log.info("dropped a request: %s", exc)
+        return None
 
 
 def held_edges(session: zenoh.Session, run: str, timeout: float = 2.0) -> set[str]:
@@ -571,13 +587,16 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
             chosen = edges_of_run(session, run, roster_timeout)
         node = AgentNode(session, run, chosen, state_dir, halted=stop, actuator=actuator, stiffness=stiffness,
                          declare=declare)
-        node.start()
         shown = ",".join(chosen) if len(chosen) <= 8 else f"{chosen[0]}..{chosen[-1]} ({len(chosen)})"
-        log.info("serving edge(s) %s of run %s", shown, run)
+        # watched before the tokens go up: a supervisor that goes as they appear is seen going
         watch = SupervisorWatch(session, run, grace_s, lambda why: (gave_up.append(why), stop.set()),
                                 who=f"agent of edge(s) {shown}")
-        stop.wait()
-        watch.close()
+        try:
+            node.start()
+            log.info("serving edge(s) %s of run %s", shown, run)
+            stop.wait()
+        finally:
+            watch.close()
         if node.halt_reason is not None:
             log.info("run %s halted: %s", run, node.halt_reason)
         node.close()

@@ -850,13 +850,27 @@ class ReplyTally:
         return self._requests[edge]
 
     def summary(self) -> str:
-        parts = []
-        if self.missing:
-            parts.append(f"no {REPLY_KIND.get(self.kind, 'reply')} from edge(s) {', '.join(self.missing)}")
-        for edge in sorted(self.refusals):
-            refusal = self.refusals[edge]
-            parts.append(f"edge {edge} refused {self.kind} ({refusal.reason}: {refusal.text})")
-        return "; ".join(parts) or f"all {len(self.replies)} edge(s) answered {self.kind} of step {self.step}"
+        return tally_summary(self.kind, self.step, self.missing, self.refusals, len(self.replies))
+
+
+def edges_text(edges: Sequence[str], shown: int = 20) -> str:
+    """``edge(s) a, b, ...`` naming at most ``shown`` of them (a message about 10^4 edges stays readable)."""
+    edges = list(edges)
+    more = f", ... ({len(edges)} in all)" if len(edges) > shown else ""
+    return f"edge(s) {', '.join(edges[:shown])}{more}"
+
+
+def tally_summary(kind: str, step: int, missing: Sequence[str], refusals: Mapping[str, "Refused"],
+                  answered: int, shown: int = 10) -> str:
+    """What a barrier saw: the silent edges and the refusals (the first ``shown`` in full)."""
+    parts = [f"no {REPLY_KIND.get(kind, 'reply')} from {edges_text(missing)}"] if missing else []
+    refused = sorted(refusals)
+    for edge in refused[:shown]:
+        refusal = refusals[edge]
+        parts.append(f"edge {edge} refused {kind} ({refusal.reason}: {refusal.text})")
+    if len(refused) > shown:
+        parts.append(f"{len(refused) - shown} more refusals ({edges_text(refused[shown:])})")
+    return "; ".join(parts) or f"all {answered} edge(s) answered {kind} of step {step}"
 
 
 # ---------------------------------------------------------------- packed arrays

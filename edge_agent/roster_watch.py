@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Callable, Optional
+from typing import Callable, Iterable, Optional
 
 import zenoh
 
@@ -123,6 +123,12 @@ class RosterWatch:
                     self._on_group_event(group, True, len(members))
                 return
             self._closed.wait(1.0)
+
+    def groups_of(self, edges: Iterable[str]) -> dict[str, str]:
+        """The group serving each of ``edges`` that has one (``LiveRoster.group_of``)."""
+        with self._lock:
+            found = {edge: self.roster.group_of(edge) for edge in edges}
+        return {edge: group for edge, group in found.items() if group is not None}
 
     def close(self) -> None:
         self._closed.set()

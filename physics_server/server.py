@@ -246,9 +246,10 @@ def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: fl
     with zenoh.open(conf) as session:
         memory = None if state_dir is None else memory_file(state_dir, run)
         server = PhysicsServer(session, run, scene, service, memory)
-        server.start()
+        # watched before its token goes up: a supervisor that goes as it appears is seen going
         watch = SupervisorWatch(session, run, grace_s, lambda why: (gave_up.append(why), stop.set()),
                                 who="physics server")
+        server.start()
         log.info("physics server of run %s up: scene %s, %d tunable edges", run, scene.name, len(server.ids))
         server.serve(stop)
         watch.close()

@@ -169,3 +169,19 @@ def test_declaring_by_group_needs_a_group():
         AgentNode(None, "r", ["1"], ".", declare="group")  # type: ignore[arg-type]
     with pytest.raises(NodeError, match="declare must be one of"):
         AgentNode(None, "r", ["1", "2"], ".", declare="both")  # type: ignore[arg-type]
+
+
+def test_the_default_launcher_at_1000_edges_declares_by_group_under_access_control():
+    """`clnet train random --size 1000 --transport zenoh`: two processes of about 500 edges
+    declare by group (beyond 256), the router knows five users (no role per grouped edge),
+    configure goes to each group as one batch, and the L is the in-process L to the bit."""
+    import json
+    opts = dict(size=1000, seed=2, steps=3)
+    proc = subprocess.run(["clnet", "train", "random", "--size", "1000", "--seed", "2", "--steps", "3", "--json",
+                           "--transport", "zenoh"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "in 2 process(es)" in proc.stderr and "(5 users;" in proc.stderr, proc.stderr[-2000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    ref = inproc_summary("random", **opts)
+    assert summary["steps"] == ref["steps"] == 3
+    assert summary["L_final"] == ref["L_final"]

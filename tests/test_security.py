@@ -64,7 +64,8 @@ PUT_KEYS = {
 }
 # who may put what (ingress), by the brief's roles
 MAY_PUT = {
-    "supervisor": {"control", "configure0", "free0", "clamped0", "free1"},  # free/clamped: re-sends to silent edges
+    # free/clamped: re-sends to silent edges; batch: configure and re-sends to a group's edges
+    "supervisor": {"control", "configure0", "free0", "clamped0", "free1", "batch"},
     "physics": {"free0", "clamped0", "free1", "batch"},
     "observer": set(),
     "agent-0": {"reply0", "state0"},
@@ -712,9 +713,9 @@ def test_secured_default_with_agents_batched_in_groups_learns_the_in_process_L(t
     assert len(groups) == (2 if per_process == 2 else 1)
     np.testing.assert_allclose(summary["L_final"], inproc_summary("symmetry-sim", seed=7, steps=5)["L_final"],
                                rtol=0, atol=1e-12)
-    # nothing legitimate was refused: no request had to be sent again (5 configures, the
-    # lengths went out in batches with the physics server's relax)
-    assert summary["bus"]["messages_out"] == 5
+    # nothing legitimate was refused: no request had to be sent again (the configures went
+    # one batch a group and one alone, the lengths in batches with the physics server's relax)
+    assert summary["bus"]["messages_out"] == (3 if per_process == 2 else 1)
 
 
 @pytest.mark.parametrize("mode", ["--all-of-run", "--any-free-edge"])

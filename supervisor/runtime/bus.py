@@ -27,6 +27,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
+from edge_agent.packed import pack_batch
 from edge_agent.roster import RosterChange
 from edge_agent.roster_watch import RosterWatch
 from physics_server.measure import SignalAccuracy
@@ -109,6 +110,10 @@ class Presence:
             for listener in self._listeners:
                 listener(edge)
 
+    def groups_of(self, edges: Sequence[str]) -> dict[str, str]:
+        """The group serving each of ``edges`` that is served by one (from the roster)."""
+        return self._roster.groups_of(edges)
+
     @staticmethod
     def _on_group(group: str, up: bool, members: int) -> None:
         log.info("group %s (%d edges) %s", group, members, "up" if up else "gone")
@@ -138,8 +143,7 @@ class Presence:
 
     def _missing(self, need: set) -> str:
         missing = sorted(need - self.agents, key=_edge_order)
-        shown = ", ".join(missing[:20]) + (f", ... ({len(missing)} in all)" if len(missing) > 20 else "")
-        parts = ([f"agents of edge(s) {shown}"] if missing else []) + ([] if self.physics_up else ["the physics server"])
+        parts = ([f"agents of {p.edges_text(missing)}"] if missing else []) + ([] if self.physics_up else ["the physics server"])
         return "no " + " and no ".join(parts)
 
     def wait_physics(self, timeout: float) -> bool:
@@ -254,6 +258,24 @@ class BusTransport:
                              congestion_control=zenoh.CongestionControl.BLOCK)
         self.messages_out += 1
 
+    def _send_all(self, messages: Sequence[p.Message]) -> None:
+        """Per-edge requests: a group's edges' as one packed batch on the group's key (one
+        message and one state-file write for a bank, where each edge's own key would reach
+        every group that declares by group, PROTOCOL.md 17), the others on their own keys.
+        Never called holding ``cond`` (the roster's lock is taken under it elsewhere)."""
+        groups = self.presence.groups_of([m.edge for m in messages])  # type: ignore[attr-defined]
+        batches: dict[tuple[str, int], list[p.Message]] = {}
+        for msg in messages:
+            group = groups.get(msg.edge)  # type: ignore[attr-defined]
+            if group is None:
+                self._send(msg)
+            else:
+                batches.setdefault((group, msg.step), []).append(msg)
+        for (group, step), items in batches.items():
+            self.session.put(p.group_key(self.run, group), pack_batch(self.run, step, items).to_wire(),
+                             congestion_control=zenoh.CongestionControl.BLOCK)
+            self.messages_out += 1
+
     def exchange(self, messages: Sequence[p.Message]) -> list[p.Message]:
         """One reply per message. Configure is sent here; free/clamped lengths were delivered
         by the physics server with its relax, so they are only re-sent to silent edges."""
@@ -263,8 +285,7 @@ class BusTransport:
             self._replay(tally)
             _log_foreign(tally, 0)
         if tally.kind == "configure":
-            for msg in messages:
-                self._send(msg)
+            self._send_all(messages)
         try:
             self._wait(tally, len(messages))
         finally:
@@ -331,9 +352,10 @@ class BusTransport:
             if now >= next_retry:
                 again |= set(missing)
                 next_retry = now + self.retry_s
-            for edge in sorted(again & set(missing), key=_edge_order):
-                log.info("re-sending %s of step %d to edge %s", tally.kind, tally.step, edge)
-                self._send(tally.request(edge))
+            resend = sorted(again & set(missing), key=_edge_order)
+            if resend:
+                log.info("re-sending %s of step %d to %s", tally.kind, tally.step, p.edges_text(resend))
+                self._send_all([tally.request(edge) for edge in resend])
 
     def close(self) -> None:
         for sub in self._subs:

@@ -121,13 +121,7 @@ class ColumnTally:
         return min(self.refusals.values(), key=lambda r: self._index[r.edge])
 
     def summary(self) -> str:
-        parts = []
-        if self.missing:
-            parts.append(f"no {p.REPLY_KIND[self.kind]} from edge(s) {', '.join(self.missing)}")
-        for edge in sorted(self.refusals):
-            refusal = self.refusals[edge]
-            parts.append(f"edge {edge} refused {self.kind} ({refusal.reason}: {refusal.text})")
-        return "; ".join(parts) or f"all {len(self.replies)} edge(s) answered {self.kind} of step {self.step}"
+        return p.tally_summary(self.kind, self.step, self.missing, self.refusals, len(self.replies))
 
 
 def _floats(part: Part, name: str) -> np.ndarray:

@@ -71,12 +71,13 @@ class Stack:
 
     def add_agents(self, edges: Sequence[str], per_process: int = 1, pool: bool = False) -> None:
         """Agent roles for ``edges`` hosted ``per_process`` to a process (the groups
-        ``start_agents`` makes of them), before the router starts."""
+        ``start_agents`` makes of them; no role for an edge of a group alone), before the
+        router starts."""
         if self.policy is None:
             raise LaunchError("call secure() first")
         if "router" in self.procs:
             raise LaunchError("agent roles must be added before the router starts (its access control is fixed)")
-        self.policy.add_agents(edges, agent_groups(edges, per_process), pool=pool)
+        self.policy.add_agents(edges, agent_groups(edges, per_process), pool=pool, alone=False)
 
     def role_config(self, role: str) -> str:
         """The client configuration file of ``role`` (written once the endpoint is known)."""

@@ -13,7 +13,8 @@ The roles (PROTOCOL.md sections 3, 9, 13; ``R`` is ``clnet/<run>``; docs/SECURIT
 the table):
 
 - ``supervisor``: puts ``R/control`` (halt) and ``R/edge/*/configure`` (and re-sends
-  ``free``/``clamped`` to a silent edge: supervisor/runtime/bus.py does that); queries
+  ``free``/``clamped`` to a silent edge: supervisor/runtime/bus.py does that), the same
+  to a group's edges as one batch on ``R/group/*/batch``; queries
   ``R/physics/relax`` and ``R/physics/call``; subscribes to ``R/edge/*/reply``,
   ``R/group/*/reply`` and ``R/control`` (a halt it did not send); its token
   ``R/alive/supervisor``; watches the roster (below) and ``R/alive/physics``.
@@ -162,7 +163,7 @@ def supervisor_grants(run: str, resends: bool = True) -> list[Grant]:
     depend on the edges (so they can start before the roster is known)."""
     R = f"{ROOT}/{run}"
     sends = ["configure"] + (["free", "clamped"] if resends else [])
-    put_keys = [f"{R}/control"] + [f"{R}/edge/*/{ch}" for ch in sends]
+    put_keys = [f"{R}/control", f"{R}/group/*/batch"] + [f"{R}/edge/*/{ch}" for ch in sends]  # a group's: as a batch
     reply_keys = [f"{R}/edge/*/reply", f"{R}/group/*/reply", f"{R}/control"]  # control: a halt it did not send
     physics = [f"{R}/physics/relax", f"{R}/physics/call"]
     watched = [f"{R}/alive/physics"]
@@ -280,9 +281,11 @@ class RunPolicy:
         return role
 
     def add_agents(self, edges: Sequence[str], groups: Sequence[Sequence[str]] = (), *, pool: bool = False,
-                   group_ids: Optional[Sequence[str]] = None) -> list[Role]:
+                   group_ids: Optional[Sequence[str]] = None, alone: bool = True) -> list[Role]:
         """One agent role per edge, one per group (``groups``: edge lists hosted by one process
-        each; ids ``group_ids`` or random Zenoh ids), and ``agents`` if ``pool``."""
+        each; ids ``group_ids`` or random Zenoh ids), and ``agents`` if ``pool``. ``alone``
+        False: no agent role for an edge of a group (a launcher that never starts one alone;
+        10^4 edges' roles were 1.4 x 10^5 rules for the router to read)."""
         edges = tuple(_check(str(e), "edge") for e in edges)
         if len(set(edges)) != len(edges) or set(edges) & set(self.edges):
             raise PolicyError(f"repeated edge ids in {list(self.edges) + list(edges)}")
@@ -291,7 +294,8 @@ class RunPolicy:
         ids = list(group_ids) if group_ids is not None else [new_group_id() for _ in groups]
         if len(ids) != len(groups):
             raise PolicyError(f"{len(groups)} group(s) but {len(ids)} group id(s)")
-        out = [self.add(agent_user(e), agent_grants(self.run, e), "agent", (e,)) for e in edges]
+        grouped = set() if alone else {str(e) for members in groups for e in members}
+        out = [self.add(agent_user(e), agent_grants(self.run, e), "agent", (e,)) for e in edges if e not in grouped]
         for members, gid in zip(groups, ids):
             members = tuple(str(e) for e in members)
             if not _ZID_RE.fullmatch(gid):
@@ -372,10 +376,9 @@ class RunPolicy:
 
 def _merged(grants: Iterable[Grant]) -> list[Grant]:
     """Grants with the same messages and flows merged into one rule (fewer, larger rules)."""
-    keys: dict[tuple, list[str]] = {}
+    keys: dict[tuple, dict[str, None]] = {}  # ordered sets: a group of 5,000 edges has 10^5 keys
     for g in grants:
-        bucket = keys.setdefault((g.messages, g.flows), [])
-        bucket.extend(k for k in g.keys if k not in bucket)
+        keys.setdefault((g.messages, g.flows), {}).update(dict.fromkeys(g.keys))
     return [Grant(m, f, tuple(k)) for (m, f), k in keys.items()]
 
 
