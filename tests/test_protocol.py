@@ -419,3 +419,16 @@ def test_tally_refuses_a_mixed_round() -> None:
         p.ReplyTally(_free_round()[:1] * 2)
     with pytest.raises(ProtocolError, match="per-edge request"):
         p.ReplyTally([p.Halt(run=RUN, step=1, reason="x")])
+
+
+def test_a_barrier_summary_names_at_most_twenty_silent_edges_and_ten_refusals():
+    msgs = [p.Configure(run="r", step=0, edge=str(i), alpha=0.5, L=1.0, L_min=0.5, L_max=1.5, quantum=0.0)
+            for i in range(60)]
+    tally = p.ReplyTally(msgs)
+    for m in msgs[:15]:
+        assert tally.add(p.Refused(run="r", step=0, edge=m.edge, about="configure", reason="bad_value", text="no",
+                                   re=m.id))
+    text = tally.summary()
+    assert text.startswith("no configured from edge(s) 15, 16,") and "(45 in all)" in text
+    assert text.count("refused configure") == 10 and "5 more refusals (edge(s)" in text
+    assert len(text) < 1200
