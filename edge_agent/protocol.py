@@ -977,12 +977,17 @@ def agents_pattern(run: str) -> str:
     return f"{run_prefix(run)}/agents/*"
 
 
+def _token_of(key: str, kind: str, what: str, named: str) -> tuple[str, str]:
+    """``clnet/<run>/<kind>/<id>`` -> (run, id), else InvalidId naming the expected form."""
+    parts = str(key).split("/")
+    if len(parts) != 4 or parts[0] != ROOT or parts[2] != kind:
+        raise InvalidId(f"{key!r} is not {what} clnet/<run>/{kind}/<{named}>")
+    return check_id(parts[1], "run"), check_id(parts[3], named)
+
+
 def parse_agent_token(key: str) -> tuple[str, str]:
     """``clnet/<run>/agents/<edge>`` -> (run, edge)."""
-    parts = str(key).split("/")
-    if len(parts) != 4 or parts[0] != ROOT or parts[2] != "agents":
-        raise InvalidId(f"{key!r} is not an agent token clnet/<run>/agents/<edge>")
-    return check_id(parts[1], "run"), check_id(parts[3], "edge")
+    return _token_of(key, "agents", "an agent token", "edge")
 
 
 def physics_token(run: str) -> str:
@@ -1045,10 +1050,7 @@ def groups_pattern(run: str) -> str:
 
 def parse_group_token(key: str) -> tuple[str, str]:
     """``clnet/<run>/groups/<group>`` -> (run, group)."""
-    parts = str(key).split("/")
-    if len(parts) != 4 or parts[0] != ROOT or parts[2] != "groups":
-        raise InvalidId(f"{key!r} is not a group token clnet/<run>/groups/<group>")
-    return check_id(parts[1], "run"), check_id(parts[3], "group")
+    return _token_of(key, "groups", "a group token", "group")
 
 
 def group_roster_key(run: str, group: str) -> str:

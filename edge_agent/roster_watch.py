@@ -118,7 +118,7 @@ class RosterWatch:
                     log.warning("group %s: bad roster: %s", group, exc)
                     members = None
             if members is not None:
-                self._feed(lambda: self.roster.members(group, members))
+                self._feed(lambda members=members: self.roster.members(group, members))
                 if self._on_group_event is not None:
                     self._on_group_event(group, True, len(members))
                 return
