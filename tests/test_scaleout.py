@@ -79,9 +79,11 @@ def test_mesh_and_star_router_configs():
 
 @pytest.mark.netns
 @needs_netns
-def test_two_namespaces_learn_the_in_process_L_and_leave_nothing_behind(tmp_path):
+@pytest.mark.parametrize("size", [300, 600], ids=["by-edge", "by-group"])  # 2 processes of ~157 / ~315 edges
+def test_two_namespaces_learn_the_in_process_L_and_leave_nothing_behind(tmp_path, size):
+    """Processes of more than 256 edges declare by group (PROTOCOL.md 17): across two routers too."""
     bench = load_bench()
-    figures = bench.rehearse(hosts=2, size=300, steps=3, work=tmp_path, deadline_s=60)
+    figures = bench.rehearse(hosts=2, size=size, steps=3, work=tmp_path, deadline_s=60)
     assert figures["L_equal"] and figures["max_abs_L_diff"] == 0.0
     assert figures["links"] == 1 and figures["agent_processes"] == 2
     assert figures["observed"]["by_channel"]["group/batch"][0] == 4  # 2 groups x 2 phases a step
