@@ -48,12 +48,14 @@ class ColumnTally:
         return any([self._add_one(m) for m in p.unpack_replies(message)])
 
     def _add_part(self, part: Part, batch: PackedBatch) -> bool:
+        if batch.run != self.run or batch.step != self.step:  # e.g. a late echo of the configure round
+            return False  # (no item of it counts: not worth building 10^3 messages to find out)
         cols = part.columns
         task, re = cols.get("task"), cols.get("re")
         if part.kind != p.REPLY_KIND[self.kind] or task is None or re is None or task.encoding != "c" \
                 or re.encoding != "c":
             return any([self._add_one(m) for m in part.messages(batch.run, batch.step)])
-        if batch.run != self.run or batch.step != self.step or re.payload != self.id or task.payload != self.task:
+        if re.payload != self.id or task.payload != self.task:
             return False
         at = np.array([self._index.get(e, -1) for e in part.edges], dtype=np.int64)
         ok = at >= 0
