@@ -108,7 +108,7 @@ class RosterWatch:
                     return  # answered already, or the token went
             try:
                 members = ask_members(self.session, self.run, group)
-            except zenoh.ZError as exc:  # the session closed under us
+            except Exception as exc:  # noqa: BLE001 (the session closed under us: this thread just ends)
                 log.debug("group %s: roster query failed: %s", group, exc)
                 return
             if members is not None:
