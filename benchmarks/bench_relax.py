@@ -16,6 +16,9 @@ the same fmax. Newton's clamped state (eta 1, from the free state) is timed too,
 as a learning step relaxes it (from the free solve's factorisation, ``precondition``).
 --huge adds a ~1e6-edge network (Newton to 1e-10 only: time and peak memory).
 
+--repeat N --repeat-under S: the best of N for every run shorter than S seconds, the
+peers' included (on a loaded machine one run of jax-md at 1e5 moved 2-3x between runs).
+
 Our solvers get a warmed Energy (Hessian pattern and the symbolic LDL^T analysis done
 before timing; their time is printed as "setup"), jax-md its compiled loop (compile time printed apart): both are the
 cost of one relaxation inside a learning run. Runs under a second are repeated
@@ -55,11 +58,14 @@ def _row(*cells) -> str:
     return "| " + " | ".join(str(c) for c in cells) + " |"
 
 
+REPEAT_UNDER = 1.0   # seconds: runs shorter than this are repeated (--repeat-under)
+
+
 def _best(run, wall, repeat: int):
-    """The fastest of ``repeat`` runs for runs under a second (one run otherwise): the
-    machine is shared, and the minimum is the least disturbed figure."""
+    """The fastest of ``repeat`` runs for runs under REPEAT_UNDER seconds (one run
+    otherwise): the machine is shared, and the minimum is the least disturbed figure."""
     result = run()
-    for _ in range(repeat - 1 if wall(result) < 1.0 else 0):
+    for _ in range(repeat - 1 if wall(result) < REPEAT_UNDER else 0):
         again = run()
         if wall(again) < wall(result):
             result = again
@@ -292,7 +298,11 @@ def main(argv=None) -> None:
     p.add_argument("--huge", action="store_true", help="add ~1e6 edges (newton, 1e-10, peak memory)")
     p.add_argument("--backends", nargs="*", default=[None],
                    help="Newton's factorisation backends (qdldl, pardiso), the first for the ratios; default: the default one")
+    p.add_argument("--repeat-under", type=float, default=1.0,
+                   help="repeat runs (ours and the peers') shorter than this many seconds (default 1)")
     args = p.parse_args(argv)
+    global REPEAT_UNDER
+    REPEAT_UNDER = args.repeat_under
     if args.factor:
         bench_factor(args)
         return
