@@ -112,7 +112,10 @@ class Factor:
                 return False
             self._chol = self._chol_pattern = None
             keep, indices, indptr = upper
-            self._chol = pardiso.Cholesky(indptr, indices, H.shape[0])
+            try:
+                self._chol = pardiso.Cholesky(indptr, indices, H.shape[0])
+            except pardiso.PardisoError:
+                return False   # its analysis failed (memory, ordering): qdldl takes the pattern
             self._chol_pattern, self._chol_upper = (H.indptr, H.indices), keep
         self.version += 1
         self._held = None
