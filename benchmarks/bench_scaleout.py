@@ -101,15 +101,58 @@ class Lan:
             subprocess.run(["ip", "netns", "del", self.made.pop()], capture_output=True)
 
 
-def router_config(i: int, hosts: int, topology: str) -> dict:
+@dataclass
+class MeshSecurity:
+    """Access control on every router: the run's policy (supervisor/security) with the
+    routers as peers, mutual TLS between them, usrpwd for each host's own components."""
+
+    policy: object
+    tls: dict
+    users: Path
+
+    @staticmethod
+    def router_name(i: int) -> str:
+        return f"router-{i}"
+
+    @classmethod
+    def make(cls, run: str, edges: Sequence[str], groups: Sequence[Sequence[str]], hosts: int,
+             directory: Path) -> "MeshSecurity":
+        from supervisor.security.files import private_dir, write_mesh_tls, write_users
+        from supervisor.security.policy import make_policy
+        policy = make_policy(run)
+        policy.add_agents(edges, [g for g in groups if len(g) > 1], alone=False)
+        policy.peer_routers = tuple(cls.router_name(i) for i in range(hosts))
+        directory = private_dir(directory)
+        tls = write_mesh_tls(directory, {cls.router_name(i): [Lan.addr(i)] for i in range(hosts)})
+        return cls(policy, tls, write_users(directory, policy))
+
+    def router(self, i: int) -> dict:
+        """What router i's configuration adds: its credentials, its certificate, the ACL."""
+        name = self.router_name(i)
+        tls = {"root_ca_certificate": str(self.tls["ca"]), "enable_mtls": True,
+               "listen_private_key": str(self.tls[f"{name}-key"]), "listen_certificate": str(self.tls[f"{name}-cert"]),
+               "connect_private_key": str(self.tls[f"{name}-key"]), "connect_certificate": str(self.tls[f"{name}-cert"])}
+        policy = self.policy
+        return {"auth": {"usrpwd": {"user": policy.router_user, "password": policy.router_password,  # type: ignore[attr-defined]
+                                    "dictionary_file": str(self.users)}},
+                "link": {"tls": tls}, "access_control": policy.access_control()}  # type: ignore[attr-defined]
+
+
+def router_config(i: int, hosts: int, topology: str, security: Optional[MeshSecurity] = None) -> dict:
     peers = range(i) if topology == "mesh" else ([0] if i else [])
-    return {"mode": "router",
+    lan = "tls" if security is not None else "tcp"  # routers authenticate each other by certificate
+    conf = {"mode": "router",
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},  # links as configured only
             # the namespaces share /dev/shm: with shared memory on, Zenoh would hand payloads
             # of more than a few kB between the routers through it, not over the LAN
             "transport": {"shared_memory": {"enabled": False}},
-            "listen": {"endpoints": [LOCAL, f"tcp/{Lan.addr(i)}:{PORT}"]},
-            "connect": {"endpoints": [f"tcp/{Lan.addr(j)}:{PORT}" for j in peers]}}
+            "listen": {"endpoints": [LOCAL, f"{lan}/{Lan.addr(i)}:{PORT}"]},
+            "connect": {"endpoints": [f"{lan}/{Lan.addr(j)}:{PORT}" for j in peers]}}
+    if security is not None:
+        extra = security.router(i)
+        conf["access_control"] = extra.pop("access_control")
+        conf["transport"].update(extra)
+    return conf
 
 
 def links_of(lan: Lan, i: int) -> int:
@@ -149,7 +192,23 @@ def header(payload: bytes) -> tuple[str, int]:
     return str(got.get("kind")), int(got.get("step", -1))
 
 
-def observe(run: str, out: str) -> int:
+def forge(run: str, config: str, seconds: float = 8.0) -> int:
+    """A compromised agent process: with its group's credentials, put halts on the run's
+    control key (the supervisor's right alone) every 0.1 s; its router must drop them all."""
+    import zenoh
+
+    from edge_agent import protocol as p
+    with zenoh.open(zenoh.Config.from_file(config)) as session:
+        print("forger ready", flush=True)
+        halt = p.Halt(run=run, step=1, reason="forged by an agent").to_wire()
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            session.put(p.control_key(run), halt)
+            time.sleep(0.1)
+    return 0
+
+
+def observe(run: str, out: str, config: Optional[str] = None) -> int:
     """Count every message on OBSERVED keys by step and channel until the run's halt."""
     import zenoh
 
@@ -171,7 +230,8 @@ def observe(run: str, out: str) -> int:
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with zenoh.open(zenoh_config(connect=[LOCAL])) as session:
+    conf = zenoh.Config.from_file(config) if config else zenoh_config(connect=[LOCAL])
+    with zenoh.open(conf) as session:
         subs = [session.declare_subscriber(f"clnet/{run}/{k}", on_sample) for k in OBSERVED]
         print("observer ready", flush=True)
         while not (halted.is_set() or stop.is_set()):
@@ -237,8 +297,12 @@ class StepWatch(threading.Thread):
 
 def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host: int = 1,
              topology: str = "mesh", seed: Optional[int] = None, work: Optional[Path] = None,
-             log_level: str = "WARNING", note=lambda text: None, deadline_s: float = 3600.0) -> dict:
-    """Set up ``hosts`` namespaces, train over them, tear everything down; the figures."""
+             log_level: str = "WARNING", note=lambda text: None, deadline_s: float = 3600.0,
+             secure: bool = False, forge_halts: bool = False, forge_as: Optional[str] = None) -> dict:
+    """Set up ``hosts`` namespaces, train over them, tear everything down; the figures.
+    ``secure``: access control on every router (``MeshSecurity``); ``forge_halts``: and a
+    process on host 1 with its agents' credentials (or role ``forge_as``'s) puts halts
+    while the run goes on."""
     from physics_server.scenes import load_scene
     from supervisor.runtime.launcher import Stack
 
@@ -248,6 +312,8 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
     edges = [str(int(e)) for e in load_scene("random", size=size, seed=seed).tunable]
     lan, children = Lan(hosts), Children()
     stacks = [Stack(run, work / f"host{i}", log_level=log_level) for i in range(hosts)]
+    groups = [split(part, agents_per_host) for part in split(edges, hosts)]
+    security = MeshSecurity.make(run, edges, sum(groups, []), hosts, work / "security") if secure else None
     cleanup = _cleanup_once(stacks, children, lan)
     atexit.register(cleanup)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
@@ -256,21 +322,30 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
         t0 = time.perf_counter()
         for i, stack in enumerate(stacks):  # in order: router i connects to routers already up
             conf = stack.work_dir / "router.json5"
-            conf.write_text(json.dumps(router_config(i, hosts, topology)))
+            conf.write_text(json.dumps(router_config(i, hosts, topology, security)))
             stack.start_router(config=str(conf), wrapper=lan.exec_prefix(i))
             stack.set_endpoint(LOCAL)
+            if security is not None:  # every component with its own user, from the one policy
+                stack.policy = security.policy
         links = _wait_links(lan, hosts, topology)
         note(f"{hosts} routers up, {sum(links) // 2} links ({topology}) in {time.perf_counter() - t0:.1f} s")
         stacks[0].start_physics("random", size, seed, wrapper=lan.exec_prefix(0))
         t_agents = time.perf_counter()
-        for i, part in enumerate(split(edges, hosts)):
-            for group in split(part, agents_per_host):
+        for i, part in enumerate(groups):
+            for group in part:
                 stacks[i].start_agent(group, wrapper=lan.exec_prefix(i))
         observed = work / "observed.json"
+        as_observer = ["--observe-config", stacks[0].role_config("observer")] if security is not None else []
         obs = children.start([*lan.exec_prefix(0), sys.executable, os.path.abspath(__file__), "--observe", run,
-                              "--observe-out", str(observed)], stdout=subprocess.PIPE)
+                              "--observe-out", str(observed), *as_observer], stdout=subprocess.PIPE)
         if obs.stdout.readline().strip() != b"observer ready":
             raise RuntimeError("the observer did not start")
+        if forge_halts:
+            forger = children.start([*lan.exec_prefix(1), sys.executable, os.path.abspath(__file__), "--forge", run,
+                                     "--forge-config", str(_forger_config(stacks[1], security, groups[1][0], forge_as))],
+                                    stdout=subprocess.PIPE)
+            if forger.stdout.readline().strip() != b"forger ready":
+                raise RuntimeError("the forger did not start")
         out_dir = work / f"record-{run}"  # a kept --work may hold an earlier run's
         argv = ["random", "--size", str(size), "--steps", str(steps), "--json", "--timeout", "600",
                 "--start-timeout", "3600", "--out", str(out_dir)] + (["--seed", str(seed)] if seed is not None else [])
@@ -294,6 +369,7 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
                    "bus_wall_s": bus_wall, "roster_s": summary.get("startup_s"),
                    "agents_to_first_step_s": watch.first_row_at - t_agents if watch.first_row_at else None, "wire_all_run": [b - a for a, b in zip(wire0, wire_total)],
                    "wire_per_step": _per_step(watch.marks), "observed": _observed_per_step(counted),
+                   "halts_observed": sum(c.get("control", [0, 0])[0] for c in counted.values()),
                    "L_bus": summary["L_final"]}
     finally:
         cleanup()
@@ -301,7 +377,20 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
         if not keep:  # logs, records and 10^4 agents' state files, unless --work asked for them
             shutil.rmtree(work, ignore_errors=True)
     figures.update(_inproc(size, seed, steps, figures.pop("L_bus")))
+    figures["secure"], figures["forged_halts"] = secure, forge_halts
     return figures
+
+
+def _forger_config(stack, security: Optional[MeshSecurity], edges: Sequence[str], role: Optional[str]) -> Path:
+    """Host 1's agents' own credentials, or ``role``'s (another Zenoh id, so the real process
+    is not displaced), connecting to host 1's router as they do."""
+    if security is None:
+        raise ValueError("forging needs the secured rehearsal (--secure): without access control a halt is a halt")
+    role = role or security.policy.agent_role(edges).user  # type: ignore[attr-defined]
+    conf = security.policy.client_config(role, [LOCAL])  # type: ignore[attr-defined]
+    conf.pop("id", None)
+    from supervisor.security.files import private_dir, write_json
+    return write_json(private_dir(stack.security_dir) / "forger.json5", conf)
 
 
 def _supervise(sup: subprocess.Popen, stacks, deadline_s: float) -> bytes:
@@ -442,19 +531,31 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--work", type=Path, default=None, help="keep logs and the record here")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--secure", action="store_true",
+                        help="access control on every router, mutual TLS between them (MeshSecurity)")
+    parser.add_argument("--forge-halts", action="store_true",
+                        help="with --secure: a process on host 1 with its agents' credentials puts halts meanwhile")
     parser.add_argument("--observe", help=argparse.SUPPRESS)
     parser.add_argument("--observe-out", help=argparse.SUPPRESS)
+    parser.add_argument("--observe-config", help=argparse.SUPPRESS)
+    parser.add_argument("--forge", help=argparse.SUPPRESS)
+    parser.add_argument("--forge-config", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.observe:
-        return observe(args.observe, args.observe_out)
+        return observe(args.observe, args.observe_out, args.observe_config)
+    if args.forge:
+        return forge(args.forge, args.forge_config)
     if os.geteuid() != 0 or shutil.which("ip") is None:
         print("bench_scaleout: needs root and `ip netns`", file=sys.stderr)
         return 2
     if not 2 <= args.hosts <= 200 or args.agents_per_host < 1 or args.steps < 3:
         parser.error("--hosts 2..200, --agents-per-host >= 1, --steps >= 3")
+    if args.forge_halts and not args.secure:
+        parser.error("--forge-halts needs --secure (without access control a forged halt ends the run)")
     load0 = os.getloadavg()
     figures = rehearse(args.hosts, args.size, args.steps, args.agents_per_host, args.topology, args.seed,
-                       args.work, note=lambda t: print(f"bench_scaleout: {t}", file=sys.stderr, flush=True))
+                       args.work, note=lambda t: print(f"bench_scaleout: {t}", file=sys.stderr, flush=True),
+                       secure=args.secure, forge_halts=args.forge_halts)
     figures["load"] = f"{load0[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end (1-min average, {os.cpu_count()} cores)"
     print(json.dumps(figures, indent=1) if args.json else report(figures))
     return 0 if figures["L_equal"] else 1

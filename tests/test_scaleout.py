@@ -90,3 +90,27 @@ def test_two_namespaces_learn_the_in_process_L_and_leave_nothing_behind(tmp_path
     assert figures["wire_per_step"]["bytes"] > 10_000  # host 1's batches crossed the LAN, not shared memory
     tag = f"clso{os.getpid()}"
     assert tag not in subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+
+
+@pytest.mark.netns
+@needs_netns
+def test_access_control_on_every_router_of_the_mesh_stops_a_forged_halt_at_its_source(tmp_path):
+    """Each router checks its own components (the run's policy), the routers know each other
+    by certificate (mutual TLS): the run learns the in-process L while a process on host 1
+    with its agents' credentials puts halts; host 0 sees only the supervisor's own halt."""
+    bench = load_bench()
+    figures = bench.rehearse(hosts=2, size=300, steps=4, work=tmp_path / "agent", deadline_s=60,
+                             secure=True, forge_halts=True)
+    assert figures["L_equal"] and figures["steps"] == 4
+    assert figures["halts_observed"] == 1  # the supervisor's, at the end
+    assert figures["wire_per_step"]["bytes"] > 5_000  # the batches crossed the LAN (over TLS)
+
+
+@pytest.mark.netns
+@needs_netns
+def test_the_same_forger_with_the_supervisors_credentials_ends_the_run(tmp_path):
+    """The control for the test above: its forger's halts do end a run when their sender may halt."""
+    bench = load_bench()
+    with pytest.raises(RuntimeError, match="this supervisor did not send"):
+        bench.rehearse(hosts=2, size=300, steps=40, work=tmp_path / "sup", deadline_s=60,
+                       secure=True, forge_halts=True, forge_as="supervisor")

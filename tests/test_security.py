@@ -790,3 +790,19 @@ def test_a_killed_agent_restarted_with_its_own_file_resumes_on_the_secured_bus(c
 
 if __name__ == "__main__" and len(__import__("sys").argv) == 3 and __import__("sys").argv[1] == "attack":
     attack(Path(__import__("sys").argv[2]))
+
+
+def test_meshed_routers_know_each_other_by_certificate_and_nobody_else_gets_their_rights():
+    policy = pol.make_policy("mesh", ["0", "1"], [["0", "1"]], group_ids=[GROUP])
+    alone = policy.access_control()
+    assert pol.PEERS not in [s["id"] for s in alone["subjects"]]
+    assert not policy.dictionary().startswith(f"{policy.router_user}:")
+    policy.peer_routers = ("router-0", "router-1")
+    acl = policy.access_control()
+    peers = [s for s in acl["subjects"] if s["id"] == pol.PEERS]
+    assert peers == [{"id": pol.PEERS, "cert_common_names": ["router-0", "router-1"]}]  # no username: not a user
+    rule = next(r for r in acl["rules"] if r["id"] == pol.PEERS)
+    assert rule["key_exprs"] == ["clnet/mesh/**"] and set(rule["messages"]) == set(pol.MESSAGES)
+    assert policy.dictionary().startswith(f"{policy.router_user}:{policy.router_password}\n")
+    # every other subject keeps exactly its rules
+    assert [s for s in acl["subjects"] if s["id"] != pol.PEERS] == alone["subjects"]

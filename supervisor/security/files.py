@@ -92,17 +92,42 @@ def write_tls(directory: Path, hosts: Sequence[str] = (), days: int = 365) -> di
     """A self-signed CA and the router's key and certificate signed by it (``cryptography``).
     The certificate names localhost, 127.0.0.1, ``router`` and ``hosts``. The CA's key is
     not kept: nothing else can be signed with it."""
+    ca, leaves = _signed(["router"], {"router": ["localhost", "router", "127.0.0.1", *hosts]}, days, client=False)
+    directory = Path(directory)
+    key, cert = leaves["router"]
+    return {"ca": write_private(directory / CA_FILE, ca),
+            "router_key": write_private(directory / ROUTER_KEY_FILE, key),
+            "router_cert": write_private(directory / ROUTER_CERT_FILE, cert)}
+
+
+def write_mesh_tls(directory: Path, routers: Mapping[str, Sequence[str]], days: int = 365) -> dict[str, Path]:
+    """A CA and, for each router (name -> its addresses), a key and a certificate with that
+    name as common name, for mutual TLS between meshed routers (``RunPolicy.peer_routers``):
+    ``{"ca": path, "<name>-key": path, "<name>-cert": path, ...}``. The CA's key is not kept."""
+    ca, leaves = _signed(list(routers), {name: list(addrs) for name, addrs in routers.items()}, days, client=True)
+    directory = Path(directory)
+    out = {"ca": write_private(directory / CA_FILE, ca)}
+    for name, (key, cert) in leaves.items():
+        out[f"{name}-key"] = write_private(directory / f"{name}-key.pem", key)
+        out[f"{name}-cert"] = write_private(directory / f"{name}-cert.pem", cert)
+    return out
+
+
+def _signed(names: Sequence[str], hosts: Mapping[str, Sequence[str]], days: int,
+            client: bool) -> tuple[bytes, dict[str, tuple[bytes, bytes]]]:
+    """A new CA's certificate (PEM) and, per name, a key and a certificate it signed (PEM):
+    common name ``name``, the hosts as subject alternative names, server (and client) use."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
     now = datetime.datetime.now(datetime.timezone.utc)
     later = now + datetime.timedelta(days=days)
+    pem = serialization.Encoding.PEM
 
     def key_pem(key) -> bytes:
-        return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                 serialization.NoEncryption())
+        return key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
 
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "clnet run CA")])
@@ -113,24 +138,24 @@ def write_tls(directory: Path, hosts: Sequence[str] = (), days: int = 365) -> di
                                        content_commitment=False, key_encipherment=False, data_encipherment=False,
                                        key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
           .sign(ca_key, hashes.SHA256()))
-    names: list[x509.GeneralName] = []
-    for host in ["localhost", "router", "127.0.0.1", *hosts]:
-        try:
-            entry: x509.GeneralName = x509.IPAddress(ipaddress.ip_address(host))
-        except ValueError:
-            entry = x509.DNSName(host)
-        if entry not in names:
-            names.append(entry)
-    key = ec.generate_private_key(ec.SECP256R1())
-    cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "router")]))
-            .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now).not_valid_after(later)
-            .add_extension(x509.SubjectAlternativeName(names), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([x509.oid.ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
-            .sign(ca_key, hashes.SHA256()))
-    directory = Path(directory)
-    pem = serialization.Encoding.PEM
-    return {"ca": write_private(directory / CA_FILE, ca.public_bytes(pem)),
-            "router_key": write_private(directory / ROUTER_KEY_FILE, key_pem(key)),
-            "router_cert": write_private(directory / ROUTER_CERT_FILE, cert.public_bytes(pem))}
+    usage = [ExtendedKeyUsageOID.SERVER_AUTH] + ([ExtendedKeyUsageOID.CLIENT_AUTH] if client else [])
+    leaves = {}
+    for name in names:
+        alt: list[x509.GeneralName] = []
+        for host in hosts.get(name, ()):
+            try:
+                entry: x509.GeneralName = x509.IPAddress(ipaddress.ip_address(host))
+            except ValueError:
+                entry = x509.DNSName(host)
+            if entry not in alt:
+                alt.append(entry)
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+                .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
+                .not_valid_before(now).not_valid_after(later)
+                .add_extension(x509.SubjectAlternativeName(alt), critical=False)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(x509.ExtendedKeyUsage(usage), critical=False)
+                .sign(ca_key, hashes.SHA256()))
+        leaves[name] = (key_pem(key), cert.public_bytes(pem))
+    return ca.public_bytes(pem), leaves

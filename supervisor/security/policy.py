@@ -39,6 +39,9 @@ the table):
   claim (``R/physics/claim``). Weaker: it may act as any agent.
 - ``observer``: subscribes (and liveliness-subscribes) to ``R/**`` and asks groups' rosters;
   nothing else.
+- meshed routers (``peer_routers``, by their TLS certificates' common names, mutual TLS):
+  everything on ``R/**``. A router forwards for its own clients, which its own access
+  control has checked; so each component is checked once, by the router it connects to.
 
 Watching the roster (``edge_agent.roster``): liveliness subscribers and queries on
 ``R/agents/*``, ``R/members/*/*`` and ``R/groups/*``, and queries of ``R/group/*/members``
@@ -80,6 +83,7 @@ CONNECT_TIMEOUT_MS = 15000
 CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
 
 SUPERVISOR, PHYSICS, OBSERVER, ROUTER, AGENTS = "supervisor", "physics", "observer", "router", "agents"
+PEERS = "peer-routers"  # the subject of meshed routers (RunPolicy.peer_routers)
 
 
 class PolicyError(ValueError):
@@ -272,6 +276,10 @@ class RunPolicy:
     router_user: str = ROUTER
     router_password: str = ""
     token: Callable[[], str] = field(default=lambda: secrets.token_urlsafe(24), repr=False)
+    # routers meshed with this one, by the common name of their TLS certificate (mutual TLS
+    # between routers: usrpwd authenticates only the side that connects, so the side that
+    # was connected to would match the link to no subject and deny everything on it)
+    peer_routers: tuple[str, ...] = ()
 
     def add(self, name: str, grants, kind: str, members=(), zid=None) -> Role:
         if name in self.roles:
@@ -326,8 +334,9 @@ class RunPolicy:
         raise PolicyError(f"run {self.run!r} has no agent role for edge(s) {', '.join(edges)}")
 
     def dictionary(self) -> str:
-        """The router's users file: ``user:password`` per line."""
-        return "".join(f"{r.user}:{r.password}\n" for r in self.roles.values())
+        """The router's users file: ``user:password`` per line (and the routers' own, meshed)."""
+        routers = f"{self.router_user}:{self.router_password}\n" if self.peer_routers else ""
+        return routers + "".join(f"{r.user}:{r.password}\n" for r in self.roles.values())
 
     def access_control(self) -> dict:
         """Zenoh's ``access_control`` block: default deny, one subject per user."""
@@ -341,6 +350,11 @@ class RunPolicy:
                               "permission": "allow", "key_exprs": list(grant.keys)})
                 ids.append(rule_id)
             policies.append({"id": name, "rules": ids, "subjects": [name]})
+        if self.peer_routers:  # a peer router forwards for its own clients, whose own router checked them
+            subjects.append({"id": PEERS, "cert_common_names": list(self.peer_routers)})
+            rules.append({"id": PEERS, "messages": list(MESSAGES), "flows": [INGRESS, EGRESS], "permission": "allow",
+                          "key_exprs": [f"{ROOT}/{self.run}/**"]})
+            policies.append({"id": PEERS, "rules": [PEERS], "subjects": [PEERS]})
         return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
                 "policies": policies}
 
