@@ -285,20 +285,31 @@ class StepWatch(threading.Thread):
         self.first_row_at: Optional[float] = None
 
     def run(self) -> None:
-        rows = 0
+        rows, offset = 0, 0
         while not self.done.is_set():
-            now = self.path.read_bytes().count(b"\n") if self.path.exists() else 0
-            if now != rows:
-                rows = now
-                self.first_row_at = self.first_row_at or time.perf_counter()
-                self.marks.append((rows, *wire_counters(self.router_pids)))
+            # only what was appended since the last look (a row at 10^4 edges is ~0.5 MB:
+            # reading the whole file every 2 ms took a core from the run it measures)
+            try:
+                size = os.stat(self.path).st_size
+            except FileNotFoundError:
+                size = 0
+            if size > offset:
+                with open(self.path, "rb") as f:
+                    f.seek(offset)
+                    now = rows + f.read(size - offset).count(b"\n")
+                offset = size
+                if now != rows:
+                    rows = now
+                    self.first_row_at = self.first_row_at or time.perf_counter()
+                    self.marks.append((rows, *wire_counters(self.router_pids)))
             self.done.wait(0.002)
 
 
 def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host: int = 1,
              topology: str = "mesh", seed: Optional[int] = None, work: Optional[Path] = None,
              log_level: str = "WARNING", note=lambda text: None, deadline_s: float = 3600.0,
-             secure: bool = False, forge_halts: bool = False, forge_as: Optional[str] = None) -> dict:
+             secure: bool = False, forge_halts: bool = False, forge_as: Optional[str] = None,
+             observe: bool = True) -> dict:
     """Set up ``hosts`` namespaces, train over them, tear everything down; the figures.
     ``secure``: access control on every router (``MeshSecurity``); ``forge_halts``: and a
     process on host 1 with its agents' credentials (or role ``forge_as``'s) puts halts
@@ -336,10 +347,12 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
                 stacks[i].start_agent(group, wrapper=lan.exec_prefix(i))
         observed = work / "observed.json"
         as_observer = ["--observe-config", stacks[0].role_config("observer")] if security is not None else []
-        obs = children.start([*lan.exec_prefix(0), sys.executable, os.path.abspath(__file__), "--observe", run,
-                              "--observe-out", str(observed), *as_observer], stdout=subprocess.PIPE)
-        if obs.stdout.readline().strip() != b"observer ready":
-            raise RuntimeError("the observer did not start")
+        obs = None
+        if observe:  # it is delivered every batch and reply too: its cost is in the bus step
+            obs = children.start([*lan.exec_prefix(0), sys.executable, os.path.abspath(__file__), "--observe", run,
+                                  "--observe-out", str(observed), *as_observer], stdout=subprocess.PIPE)
+            if obs.stdout.readline().strip() != b"observer ready":
+                raise RuntimeError("the observer did not start")
         if forge_halts:
             forger = children.start([*lan.exec_prefix(1), sys.executable, os.path.abspath(__file__), "--forge", run,
                                      "--forge-config", str(_forger_config(stacks[1], security, groups[1][0], forge_as))],
@@ -360,8 +373,9 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
         if sup.returncode != 0:
             raise RuntimeError(f"supervisor exit {sup.returncode}: {stacks[0].log('supervisor')[-2000:]}")
         summary = json.loads(out.decode().strip().splitlines()[-1])
-        obs.wait(30)
-        counted = json.loads(observed.read_text())
+        if obs is not None:
+            obs.wait(30)
+        counted = json.loads(observed.read_text()) if obs is not None else {}
         wire_total = wire_counters(watch.router_pids)
         figures = {"hosts": hosts, "topology": topology, "links": sum(links) // 2, "edges": len(edges),
                    "agent_processes": hosts * agents_per_host, "steps": summary["steps"],
@@ -535,6 +549,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help="access control on every router, mutual TLS between them (MeshSecurity)")
     parser.add_argument("--forge-halts", action="store_true",
                         help="with --secure: a process on host 1 with its agents' credentials puts halts meanwhile")
+    parser.add_argument("--no-observer", action="store_true",
+                        help="no passive observer on host 0 (no message counts; it is delivered every batch)")
     parser.add_argument("--observe", help=argparse.SUPPRESS)
     parser.add_argument("--observe-out", help=argparse.SUPPRESS)
     parser.add_argument("--observe-config", help=argparse.SUPPRESS)
@@ -555,7 +571,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     load0 = os.getloadavg()
     figures = rehearse(args.hosts, args.size, args.steps, args.agents_per_host, args.topology, args.seed,
                        args.work, note=lambda t: print(f"bench_scaleout: {t}", file=sys.stderr, flush=True),
-                       secure=args.secure, forge_halts=args.forge_halts)
+                       secure=args.secure, forge_halts=args.forge_halts, observe=not args.no_observer)
     figures["load"] = f"{load0[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end (1-min average, {os.cpu_count()} cores)"
     print(json.dumps(figures, indent=1) if args.json else report(figures))
     return 0 if figures["L_equal"] else 1
