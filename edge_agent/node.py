@@ -34,6 +34,7 @@ from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError,
                                StoppingError)
 from edge_agent.plugins import ActuatorChoice, choose_for_restart
+from edge_agent.queries import first_answer
 from edge_agent.roster_watch import census
 from edge_agent.slots import HEADER, newest, slot
 from edge_agent.stiffness import SimulatedStiffness
@@ -521,18 +522,10 @@ def _ask_physics(session: zenoh.Session, run: str, key: str, request: Optional[p
     try:
         if not up.wait(timeout):
             raise NodeError(f"{what}: no physics server of run {run!r} within {timeout:g} s")
-        payload = None if request is None else request.to_wire()
-        for reply in session.get(key, payload=payload, timeout=timeout):
-            if reply.ok is None:
-                continue
-            try:
-                answer = p.decode(reply.ok.payload.to_bytes(), run=run, max_bytes=p.MAX_BULK_BYTES)
-            except ProtocolError as exc:
-                log.warning("%s: dropped an answer: %s", what, exc)
-                continue
-            if isinstance(answer, kind):
-                return answer
-        raise NodeError(f"{what}: the physics server of run {run!r} did not answer")
+        answer = first_answer(session, key, kind, run, timeout, request, what)
+        if answer is None:
+            raise NodeError(f"{what}: the physics server of run {run!r} did not answer")
+        return answer
     finally:
         watch.undeclare()
 

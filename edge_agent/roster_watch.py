@@ -17,6 +17,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
+from edge_agent.queries import first_answer
 from edge_agent.roster import LiveRoster, RosterChange
 
 log = logging.getLogger("clnet.roster")
@@ -27,18 +28,8 @@ ASK_TIMEOUT_S = 2.0
 
 def ask_members(session: zenoh.Session, run: str, group: str, timeout: float = ASK_TIMEOUT_S) -> Optional[tuple]:
     """The edges ``group`` serves, from its roster queryable (None: no valid answer)."""
-    for reply in session.get(p.group_roster_key(run, group), timeout=timeout):
-        if reply.ok is None:
-            continue
-        try:
-            roster = p.decode(reply.ok.payload.to_bytes(), run=run, max_bytes=p.MAX_BULK_BYTES)
-        except ProtocolError as exc:
-            log.warning("group %s: dropped a roster answer: %s", group, exc)
-            continue
-        if isinstance(roster, p.Roster):
-            return tuple(roster.edges)  # type: ignore[attr-defined]
-        log.warning("group %s: its members key answered a %s, not a roster", group, roster.KIND)
-    return None
+    roster = first_answer(session, p.group_roster_key(run, group), p.Roster, run, timeout, what=f"group {group}")
+    return None if roster is None else tuple(roster.edges)  # type: ignore[attr-defined]
 
 
 class RosterWatch:
