@@ -262,7 +262,8 @@ class BusTransport:
         """Per-edge requests: a group's edges' as one packed batch on the group's key (one
         message and one state-file write for a bank, where each edge's own key would reach
         every group that declares by group, PROTOCOL.md 17), the others on their own keys.
-        Never called holding ``cond`` (the roster's lock is taken under it elsewhere)."""
+        Never called holding ``cond``: the roster's watch takes ``cond`` (``_on_agent_up``)
+        while it holds its own lock, which ``groups_of`` takes."""
         groups = self.presence.groups_of([m.edge for m in messages])  # type: ignore[attr-defined]
         batches: dict[tuple[str, int], list[p.Message]] = {}
         for msg in messages:
