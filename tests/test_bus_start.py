@@ -21,7 +21,7 @@ def test_too_few_agents_the_supervisor_says_what_it_waits_for_and_the_rest_stay_
         sup.communicate(timeout=120)
         log = stack.log("supervisor")
         assert sup.returncode == 1
-        assert "waiting for no agents of edge(s) 3, 4 (3 of 5 agents up" in log
+        assert "waiting for the agents of edge(s) 3, 4 (3 of 5 agents up" in log
         assert "roster incomplete after 7 s: no agents of edge(s) 3, 4" in log
         assert physics.poll() is None and all(a.poll() is None for a in agents)  # no Halt was sent
         up = threading.Event()

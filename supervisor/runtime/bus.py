@@ -135,16 +135,18 @@ class Presence:
             while not (need <= self.agents and self.physics_up):
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise RosterIncomplete(f"roster incomplete after {timeout:g} s: {self._missing(need)}")
+                    raise RosterIncomplete(f"roster incomplete after {timeout:g} s: no "
+                                           f"{' and no '.join(self._missing(need))}")
                 if not self.cond.wait_for(lambda: need <= self.agents and self.physics_up,
                                           timeout=min(every_s, left)):
-                    log.warning("waiting for %s (%d of %d agents up, %.0f s left)", self._missing(need),
+                    log.warning("waiting for %s (%d of %d agents up, %.0f s left)",
+                                " and ".join(f"the {part}" for part in self._missing(need)),
                                 len(need & self.agents), len(need), max(0.0, deadline - time.monotonic()))
 
-    def _missing(self, need: set) -> str:
+    def _missing(self, need: set) -> list[str]:
+        """What is not up yet: "agents of edge(s) ...", "physics server"."""
         missing = sorted(need - self.agents, key=_edge_order)
-        parts = ([f"agents of {p.edges_text(missing)}"] if missing else []) + ([] if self.physics_up else ["the physics server"])
-        return "no " + " and no ".join(parts)
+        return ([f"agents of {p.edges_text(missing)}"] if missing else []) + ([] if self.physics_up else ["physics server"])
 
     def wait_physics(self, timeout: float) -> bool:
         with self.cond:
