@@ -285,10 +285,10 @@ class AgentNode:
                 p.edge_pattern(self.run, channel), callback(self._on_any_put, indirect=False)))
         self._keep.append(self.session.declare_queryable(
             p.every_edge_channel(self.run), callback(self._on_any_query, indirect=False)))
-        roster = p.Roster(run=self.run, step=0, edges=tuple(self.edges)).to_wire()
-        self._keep.append(self.session.declare_queryable(
-            p.group_roster_key(self.run, group),
-            callback(lambda q: (q.reply(q.key_expr, roster), q.drop()), indirect=False)))
+        roster, roster_key = p.Roster(run=self.run, step=0, edges=tuple(self.edges)).to_wire(), \
+            p.group_roster_key(self.run, group)
+        self._keep.append(self.session.declare_queryable(  # answered on its own key, also to group/*/members
+            roster_key, callback(lambda q: (q.reply(roster_key, roster), q.drop()), indirect=False)))
         self._state_pub = self.session.declare_publisher(p.group_state_key(self.run, group),
                                                          congestion_control=zenoh.CongestionControl.BLOCK)
         self._keep.append(self._state_pub)

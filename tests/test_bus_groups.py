@@ -185,3 +185,20 @@ def test_the_default_launcher_at_1000_edges_declares_by_group_under_access_contr
     ref = inproc_summary("random", **opts)
     assert summary["steps"] == ref["steps"] == 3
     assert summary["L_final"] == ref["L_final"]
+
+
+def test_every_groups_roster_answers_a_wildcard_question_on_its_own_key(clnet_router, tmp_path, session):
+    nodes = []
+    try:
+        for k in range(2):
+            real = zenoh.open(zenoh_config(connect=[clnet_router]))
+            node = AgentNode(real, "rosters", [f"{k}{i}" for i in range(3)], tmp_path, declare="group")
+            node.start()
+            nodes.append((real, node))
+        replies = [r.ok for r in session.get("clnet/rosters/group/*/members", timeout=5) if r.ok is not None]
+        got = {str(s.key_expr): p.decode(s.payload.to_bytes(), run="rosters").edges for s in replies}
+        assert got == {p.group_roster_key("rosters", node.group): tuple(node.edges) for _, node in nodes}
+    finally:
+        for real, node in nodes:
+            node.close()
+            real.close()
