@@ -316,6 +316,8 @@ class AgentBank:
         for piece in batch.parts:
             fast = self._lengths_part(piece, batch.run, batch.step)
             if fast is None:
+                fast = self._configure_part(piece, batch.run, batch.step)
+            if fast is None:
                 items = tuple(piece.messages(batch.run, batch.step))
                 fast = of_messages(self.handle_batch(Batch(run=batch.run, step=batch.step, items=items)).items)
             parts += fast
@@ -346,6 +348,40 @@ class AgentBank:
                      "k_saturated": act.k_saturated}
         return self._reply_parts(piece, at, "actuated", columns, act.refusals, step, task.payload, rid.payload,
                                  k_columns)
+
+    def _configure_part(self, piece: Part, run: str, step: int) -> Optional[list[Part]]:
+        """A part of configures of this bank's edges with one request id (a configure round
+        sent as a batch): one vectorised ``_configure``, the replies those ``handle`` gives
+        item by item (the edges of a packed batch are distinct, so no item sees another's)."""
+        rid = piece.columns.get("id")
+        if piece.kind != "configure" or run != self._run or rid is None or rid.encoding != "c":
+            return None
+        at = [self._index.get(e) for e in piece.edges]
+        if None in at:
+            return None   # an edge not served here: wrong_edge, item by item
+        idx: Edges = np.array(at, _I8)
+
+        def floats(name: str) -> np.ndarray:
+            return np.array([0.0 if v is None else v for v in piece.column(name)], _F8)
+
+        spring = _Spring(np.array([_DOF_CODE[d] for d in piece.column("dof")], _I8),
+                         np.array([v is not None for v in piece.column("l")], bool),
+                         np.array(piece.column("slack"), bool), *(floats(k) for k in _K_NAMES))
+        try:
+            done = self._configure(idx, step, *(floats(k) for k in ("alpha", "L", "L_min", "L_max", "quantum")),
+                                   rid=self._rid(rid.payload), spring=spring)
+        except Exception:  # noqa: BLE001 (an actuator that cannot be built, e.g. a grid too fine)
+            # _configure changed nothing (it builds every actuator before it commits); item
+            # by item, the edges before the failing one are configured, as by their agents
+            return None
+        replies: list[Message] = []
+        for row, (edge, i) in enumerate(zip(piece.edges, at)):
+            if i in done.refusals:
+                replies.append(self.refused(i, "configure", step, done.refusals[i], rid.payload))
+                continue
+            k = None if done.k is None or np.isnan(done.k[row]) else float(done.k[row])
+            replies.append(Configured(run=self._run, step=step, edge=edge, L=float(done.L[row]), re=rid.payload, k=k))
+        return of_messages(replies)
 
     def _reply_parts(self, piece: Part, at: list, kind: str, columns: Mapping[str, np.ndarray], refusals: Refusals,
                      step: int, task: str, rid: str,

@@ -293,3 +293,42 @@ def test_packed_stiffness_replies_bit_for_bit(seed: int) -> None:
             assert_states_same(agents, bank)
         if want[0] == "reply" and any(isinstance(r, p.Actuated) for r in want[1].items) and rng.random() < 0.5:
             step += 1
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_packed_configure_rounds_bit_for_bit(seed: int) -> None:
+    """A configure round sent as one packed batch (the supervisor's to a group) takes the
+    bank's vectorised path: the same replies as one EdgeAgent per edge, item by item, with
+    dof L/k/both, spoilt ranges, repeats, rounds at stale or busy steps, edges it lacks."""
+    rng = random.Random(1000 + seed)
+    agents = {e: EdgeAgent(RUN, e) for e in PACKED_EDGES}
+    bank = AgentBank(RUN, PACKED_EDGES)
+    step, last = 0, None
+    for n in range(24):
+        kind = rng.choices(["configure", "free", "clamped", "repeat"], [3, 2, 2, 1])[0]
+        if kind == "repeat" and last is not None:
+            at, items = last
+        elif kind == "configure":
+            at = rng.choice([step, step, step + 1, max(0, step - 1)])
+            edges = list(PACKED_EDGES) if rng.random() < 0.5 else rng.sample(PACKED_EDGES, rng.randint(1, 8))
+            items = [kconfigure_msg(e, at, *random_configure(rng, 0, at)[3:]) for e in edges]
+            if rng.random() < 0.1:  # an edge this bank does not serve: wrong_edge, and the item path
+                items.append(replace(items[0], edge="99"))
+        else:
+            at = rng.choice([step, step, step + 1])
+            edges = list(PACKED_EDGES) if rng.random() < 0.6 else rng.sample(PACKED_EDGES, rng.randint(1, 8))
+            s = {e: rng.uniform(0.5, 2.0) for e in edges}
+            items = p.length_messages(RUN, at, "t", "free" if kind != "clamped" else "clamped", s, f"k.{at}.{kind}")
+        last = (at, items)
+        agents_batch = p.Batch(run=RUN, step=at, items=tuple(items))
+        want = outcome(lambda: handle_batch(agents, agents_batch))
+        wire = pack_batch(RUN, at, items).to_wire()
+        got = outcome(lambda: p.decode(bank.handle_packed(p.decode(wire, run=RUN, max_bytes=p.MAX_BULK_BYTES))
+                                       .to_wire(), run=RUN, max_bytes=p.MAX_BULK_BYTES))
+        if want[0] == "raised":
+            assert got[0] == "raised" and got[1][0] is want[1][0]
+        else:
+            assert_same(list(got[1].items), list(want[1].items), f"round {n}")
+        assert_states_same(agents, bank)
+        if want[0] == "reply" and any(isinstance(r, p.Actuated) for r in want[1].items):
+            step += 1
