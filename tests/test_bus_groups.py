@@ -195,6 +195,13 @@ def test_every_groups_roster_answers_a_wildcard_question_on_its_own_key(clnet_ro
             node = AgentNode(real, "rosters", [f"{k}{i}" for i in range(3)], tmp_path, declare="group")
             node.start()
             nodes.append((real, node))
+        seen: set = set()  # as a consumer does: ask once the tokens (declared after the rosters) are seen
+        both = threading.Event()
+        watch = session.liveliness().declare_subscriber(
+            p.groups_pattern("rosters"), lambda s: (seen.add(str(s.key_expr)), len(seen) == 2 and both.set()),
+            history=True)
+        assert both.wait(10)
+        watch.undeclare()
         replies = [r.ok for r in session.get("clnet/rosters/group/*/members", timeout=5) if r.ok is not None]
         got = {str(s.key_expr): p.decode(s.payload.to_bytes(), run="rosters").edges for s in replies}
         assert got == {p.group_roster_key("rosters", node.group): tuple(node.edges) for _, node in nodes}
