@@ -491,9 +491,17 @@ def _inproc(size: int, seed: Optional[int], steps: int, L_bus: Sequence[float]) 
     args = argparse.Namespace(scene="random", task=None, alpha=None, eta=None, steps=steps, seed=seed,
                               variant=None, noise=None, no_quantize=False, error_threshold=None, trials=False,
                               solver="auto", ftol=None, size=size)
+    from supervisor.runtime.record import RunRecord
     scene, L, configs, tasks = cmd_train.prepare(args)
     stamps: list[float] = []
-    results = run_configs(scene, configs, L, lambda rec: stamps.append(time.perf_counter()), tasks=tasks)
+    with tempfile.TemporaryDirectory(prefix="clnet-scaleout-inproc-") as tmp:
+        record = RunRecord(Path(tmp) / "record")  # as the bus run's supervisor (--out) and `clnet train` write one
+
+        def on_step(rec) -> None:  # stamped, then written, as the supervisor does
+            stamps.append(time.perf_counter())
+            record.write_step(rec.as_dict())
+        results = run_configs(scene, configs, L, on_step, tasks=tasks)
+        record.close()
     L_in = cmd_train.summarise(scene.name, results, False)["L_final"]
     diff = max(abs(a - b) for a, b in zip(L_in, L_bus)) if len(L_in) == len(L_bus) else float("inf")
     return {"inproc_step_s": [b - a for a, b in zip(stamps, stamps[1:])], "max_abs_L_diff": diff,

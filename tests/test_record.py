@@ -1,6 +1,7 @@
 """A run record is never truncated by a new run: refused (exit 2, one line, nothing
 touched) unless --force, which replaces it with its charts; a file given as --out is a
 one-line error too. In process, over the bus, and for the bus supervisor alone."""
+import json
 import subprocess
 import sys
 
@@ -57,3 +58,34 @@ def test_an_empty_or_new_directory_is_fine(tmp_path):
     assert check_out_dir(tmp_path) == tmp_path
     assert check_out_dir(tmp_path / "new") == tmp_path / "new"
     assert not (tmp_path / "new").exists()  # checking writes nothing
+
+
+def test_jsonable_lists_match_item_by_item_conversion():
+    """The fast path for lists of finite floats gives what converting each item gives."""
+    import math
+    import random
+
+    import numpy as np
+
+    from supervisor.runtime.record import jsonable
+
+    def by_item(v):
+        if isinstance(v, (list, tuple)):
+            return [by_item(x) for x in v]
+        if isinstance(v, (bool, np.bool_)):
+            return bool(v)
+        if isinstance(v, (int, np.integer)):
+            return int(v)
+        if isinstance(v, (float, np.floating)):
+            return float(v) if math.isfinite(float(v)) else None
+        return v
+
+    rng = random.Random(5)
+    pool = [0.0, -0.0, 1.5, 1e308, 5e-324, float("nan"), float("inf"), -float("inf"), np.float64(2.0),
+            np.float32(0.5), 3, True, None, "x"]
+    for _ in range(500):
+        values = [rng.choice(pool) if rng.random() < 0.3 else rng.uniform(-1, 1) for _ in range(rng.randrange(0, 8))]
+        for seq in (values, tuple(values)):
+            got, want = jsonable(seq), by_item(seq)
+            assert json.dumps(got) == json.dumps(want)
+            assert [type(x) for x in got] == [type(x) for x in want]

@@ -24,6 +24,8 @@ def jsonable(value: Any) -> Any:
     if isinstance(value, Mapping):
         return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
+        if _finite_floats(value):  # a row's per-edge lists: 10^4 floats each, as they are
+            return list(value)
         return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
         return jsonable(value.tolist())
@@ -35,6 +37,14 @@ def jsonable(value: Any) -> Any:
         f = float(value)
         return f if math.isfinite(f) else None
     return value
+
+
+def _finite_floats(values: list | tuple) -> bool:
+    """Every item a finite Python float (checked as an array: at 10^4 edges a row's four
+    lists took 48 ms item by item, more than the step's own physics)."""
+    if not values or not all(type(v) is float for v in values):
+        return False
+    return bool(np.isfinite(np.fromiter(values, np.float64, len(values))).all())
 
 
 def dumps(value: Any, **kwargs: Any) -> str:
