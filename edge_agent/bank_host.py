@@ -19,17 +19,15 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import zlib
 from pathlib import Path
 from typing import Optional, Sequence
 
-import msgpack
 import numpy as np
 
 from edge_agent import protocol as p
 from edge_agent.bank import AgentBank
 from edge_agent.errors import AgentStateError, StoppingError
-from edge_agent.slots import HEADER, newest, slot
+from edge_agent.slots import HEADER, framed, newest, slot
 from edge_agent.packed import PackedBatch
 
 log = logging.getLogger("clnet.agent")
@@ -58,10 +56,8 @@ class BankStateFile:
     def save(self, snapshot: dict) -> None:
         if self.closed:  # a batch that came as the process stops: not taken, not answered
             raise StoppingError(f"bank state file {self.paths[0]} is closed: the agents are stopping")
-        body = msgpack.packb(snapshot, use_bin_type=True)
         self._seq += 1
-        fd = self._fds[self._seq % 2]
-        os.pwrite(fd, _HEADER.pack(len(body), zlib.crc32(body), self._seq) + body, 0)
+        os.pwrite(self._fds[self._seq % 2], framed(snapshot, self._seq), 0)
 
     def close(self) -> None:
         self.closed = True

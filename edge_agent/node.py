@@ -19,12 +19,10 @@ import logging
 import os
 import threading
 import time
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
-import msgpack
 import zenoh
 
 from edge_agent import protocol as p
@@ -36,7 +34,7 @@ from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, M
 from edge_agent.plugins import ActuatorChoice, choose_for_restart
 from edge_agent.queries import first_answer
 from edge_agent.roster_watch import census
-from edge_agent.slots import HEADER, newest, slot
+from edge_agent.slots import HEADER, framed, newest, slot
 from edge_agent.stiffness import SimulatedStiffness
 
 log = logging.getLogger("clnet.agent")
@@ -79,12 +77,11 @@ class StateFile:
     def save(self, snapshot: dict) -> None:
         if self.closed:  # a request that came as the process stops: not taken, not answered
             raise StoppingError(f"state file {self.path} is closed: the agent is stopping")
-        body = msgpack.packb(snapshot, use_bin_type=True)
-        if len(body) + _HEADER.size > SLOT_BYTES:
-            raise AgentStateError(f"state file {self.path}: snapshot of {len(body)} bytes is too large")
+        data = framed(snapshot, self._seq + 1)
+        if len(data) > SLOT_BYTES:
+            raise AgentStateError(f"state file {self.path}: snapshot of {len(data) - _HEADER.size} bytes is too large")
         self._seq += 1
-        os.pwrite(self._fd, _HEADER.pack(len(body), zlib.crc32(body), self._seq) + body,
-                  (self._seq % 2) * SLOT_BYTES)
+        os.pwrite(self._fd, data, (self._seq % 2) * SLOT_BYTES)
 
     def close(self) -> None:
         self.closed = True

@@ -28,6 +28,12 @@ def slot(header: bytes, read_body: Callable[[int], bytes]) -> Optional[tuple[int
     return seq, body
 
 
+def framed(snapshot: dict, seq: int) -> bytes:
+    """One slot's bytes: the header, then the msgpack body of ``snapshot``."""
+    body = msgpack.packb(snapshot, use_bin_type=True)
+    return HEADER.pack(len(body), zlib.crc32(body), seq) + body
+
+
 def newest(slots: Iterable[Optional[tuple[int, bytes]]], where: str) -> Optional[tuple[int, dict]]:
     """The newest valid slot's (sequence number, snapshot); None when none is valid."""
     best = max((s for s in slots if s is not None), key=lambda s: s[0], default=None)

@@ -258,6 +258,22 @@ def test_vectorised_configure_needs_the_stiffness_values() -> None:
 PACKED_EDGES = tuple(str(i) for i in range(8))
 
 
+def packed_round(agents: dict, bank: AgentBank, at: int, items: list, where: str) -> tuple:
+    """One batch to the agents (item by item) and, packed over the wire, to the bank: the same
+    replies (or the same exception) and the same state after; the agents' outcome."""
+    batch = p.Batch(run=RUN, step=at, items=tuple(items))
+    want = outcome(lambda: handle_batch(agents, batch))
+    wire = pack_batch(RUN, at, items).to_wire()
+    got = outcome(lambda: p.decode(bank.handle_packed(p.decode(wire, run=RUN, max_bytes=p.MAX_BULK_BYTES))
+                                   .to_wire(), run=RUN, max_bytes=p.MAX_BULK_BYTES))
+    if want[0] == "raised":
+        assert got[0] == "raised" and got[1][0] is want[1][0], where
+    else:
+        assert_same(list(got[1].items), list(want[1].items), where)
+    assert_states_same(agents, bank)
+    return want
+
+
 @pytest.mark.parametrize("seed", range(40))
 def test_packed_stiffness_replies_bit_for_bit(seed: int) -> None:
     rng = random.Random(seed)
@@ -278,15 +294,7 @@ def test_packed_stiffness_replies_bit_for_bit(seed: int) -> None:
             s = {e: rng.choice(SPECIAL_S[:6] + [rng.uniform(0.5, 2.0)] * 4) for e in edges}
             items = p.length_messages(RUN, at, rng.choice("tu"), kind, s, rng.choice(["", f"k.{at}.{kind}"]))
         last = (at, items)
-        want = outcome(lambda: handle_batch(agents, p.Batch(run=RUN, step=at, items=tuple(items))))
-        wire = pack_batch(RUN, at, items).to_wire()
-        got = outcome(lambda: p.decode(bank.handle_packed(p.decode(wire, run=RUN, max_bytes=p.MAX_BULK_BYTES))
-                                       .to_wire(), run=RUN, max_bytes=p.MAX_BULK_BYTES))
-        if want[0] == "raised":
-            assert got[0] == "raised" and got[1][0] is want[1][0]
-        else:
-            assert_same(list(got[1].items), list(want[1].items), f"round {n}")
-        assert_states_same(agents, bank)
+        want = packed_round(agents, bank, at, items, f"round {n}")
         if rng.random() < 0.2:
             snap = msgpack.unpackb(msgpack.packb(bank.snapshot_all(), use_bin_type=True), raw=False)
             bank = AgentBank.from_snapshot_all(snap)
@@ -320,15 +328,6 @@ def test_packed_configure_rounds_bit_for_bit(seed: int) -> None:
             s = {e: rng.uniform(0.5, 2.0) for e in edges}
             items = p.length_messages(RUN, at, "t", "free" if kind != "clamped" else "clamped", s, f"k.{at}.{kind}")
         last = (at, items)
-        agents_batch = p.Batch(run=RUN, step=at, items=tuple(items))
-        want = outcome(lambda: handle_batch(agents, agents_batch))
-        wire = pack_batch(RUN, at, items).to_wire()
-        got = outcome(lambda: p.decode(bank.handle_packed(p.decode(wire, run=RUN, max_bytes=p.MAX_BULK_BYTES))
-                                       .to_wire(), run=RUN, max_bytes=p.MAX_BULK_BYTES))
-        if want[0] == "raised":
-            assert got[0] == "raised" and got[1][0] is want[1][0]
-        else:
-            assert_same(list(got[1].items), list(want[1].items), f"round {n}")
-        assert_states_same(agents, bank)
+        want = packed_round(agents, bank, at, items, f"round {n}")
         if want[0] == "reply" and any(isinstance(r, p.Actuated) for r in want[1].items):
             step += 1
