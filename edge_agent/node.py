@@ -505,11 +505,6 @@ def _unless_stopping(handle, *args) -> Optional[p.Message]:
         return None
 
 
-def held_edges(session: zenoh.Session, run: str, timeout: float = 2.0) -> set[str]:
-    """Edges of ``run`` that an agent or a group holds now (a liveliness census)."""
-    return census(session, run, timeout)
-
-
 def _ask_physics(session: zenoh.Session, run: str, key: str, request: Optional[p.Message], kind: type,
                  timeout: float, what: str) -> p.Message:
     """The physics server's answer of ``kind`` on ``key``, waiting for it to come up."""
