@@ -43,7 +43,10 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import TYPE_CHECKING, Optional, Sequence
+
+if TYPE_CHECKING:
+    from supervisor.security.policy import RunPolicy
 
 SUBNET = "10.211.0"  # inside the namespaces this script creates; no route leads there from elsewhere
 PORT = 7447
@@ -106,7 +109,7 @@ class MeshSecurity:
     """Access control on every router: the run's policy (supervisor/security) with the
     routers as peers, mutual TLS between them, usrpwd for each host's own components."""
 
-    policy: object
+    policy: "RunPolicy"
     tls: dict
     users: Path
 
@@ -133,9 +136,9 @@ class MeshSecurity:
                "listen_private_key": str(self.tls[f"{name}-key"]), "listen_certificate": str(self.tls[f"{name}-cert"]),
                "connect_private_key": str(self.tls[f"{name}-key"]), "connect_certificate": str(self.tls[f"{name}-cert"])}
         policy = self.policy
-        return {"auth": {"usrpwd": {"user": policy.router_user, "password": policy.router_password,  # type: ignore[attr-defined]
+        return {"auth": {"usrpwd": {"user": policy.router_user, "password": policy.router_password,
                                     "dictionary_file": str(self.users)}},
-                "link": {"tls": tls}, "access_control": policy.access_control()}  # type: ignore[attr-defined]
+                "link": {"tls": tls}, "access_control": policy.access_control()}
 
 
 def router_config(i: int, hosts: int, topology: str, security: Optional[MeshSecurity] = None) -> dict:
@@ -400,8 +403,8 @@ def _forger_config(stack, security: Optional[MeshSecurity], edges: Sequence[str]
     is not displaced), connecting to host 1's router as they do."""
     if security is None:
         raise ValueError("forging needs the secured rehearsal (--secure): without access control a halt is a halt")
-    role = role or security.policy.agent_role(edges).user  # type: ignore[attr-defined]
-    conf = security.policy.client_config(role, [LOCAL])  # type: ignore[attr-defined]
+    role = role or security.policy.agent_role(edges).user
+    conf = security.policy.client_config(role, [LOCAL])
     conf.pop("id", None)
     from supervisor.security.files import private_dir, write_json
     return write_json(private_dir(stack.security_dir) / "forger.json5", conf)
