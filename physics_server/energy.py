@@ -20,8 +20,19 @@ _TINY = 1e-300
 
 def edge_vectors(x: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(E, d) vector from node i to node j, and (E,) its length s."""
-    dx = x[edges[:, 1]] - x[edges[:, 0]]
-    return dx, np.sqrt(np.einsum("ij,ij->i", dx, dx))
+    dx = np.take(x, edges[:, 1], axis=0)   # (np.take: ~10x x[idx] for (n, d) rows, measured at 1e4)
+    dx -= np.take(x, edges[:, 0], axis=0)
+    return dx, np.sqrt(rowdot(dx, dx))
+
+
+def rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(m,) dot products of the rows of two (m, d) arrays, column by column (3-5x
+    np.einsum("ij,ij->i") or (a * b).sum(1) for small d, measured at 1e4 rows; the same
+    sum order, a0 b0 + a1 b1 + ...)."""
+    out = a[:, 0] * b[:, 0]
+    for k in range(1, a.shape[1]):
+        out += a[:, k] * b[:, k]
+    return out
 
 
 def edge_lengths(x: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -46,6 +57,13 @@ def edge_state(net: Network, x: np.ndarray) -> EdgeState:
     unit = dx / np.maximum(s, _TINY)[:, None]
     delta = s - net.rest_length
     slack = net.tension_only & (delta < 0)
+    if not np.any(net.k3):   # linear springs: the same floats without the cubic terms' work
+        if np.any(slack):
+            delta = np.where(slack, 0.0, delta)
+            stiffness = np.where(slack, 0.0, net.k)
+        else:
+            stiffness = np.array(net.k, dtype=float)
+        return EdgeState(unit, s, delta, net.k * delta, stiffness, slack)
     delta = np.where(slack, 0.0, delta)
     force = net.k * delta + net.k3 * delta**3
     stiffness = np.where(slack, 0.0, net.k + 3.0 * net.k3 * delta**2)
@@ -53,36 +71,39 @@ def edge_state(net: Network, x: np.ndarray) -> EdgeState:
 
 
 def _edge_energy(net: Network, es: EdgeState) -> float:
+    if not np.any(net.k3):
+        return float(np.sum(0.5 * net.k * es.delta**2))
     return float(np.sum(0.5 * net.k * es.delta**2 + 0.25 * net.k3 * es.delta**4))
 
 
 def _edge_gradient(net: Network, es: EdgeState) -> np.ndarray:
     n, d = net.positions.shape
-    fvec = es.force[:, None] * es.unit
-    g = np.zeros((n, d))
+    i, j = net.edges[:, 0], net.edges[:, 1]
+    g = np.empty((n, d))
     for axis in range(d):
-        g[:, axis] = (np.bincount(net.edges[:, 1], fvec[:, axis], minlength=n)
-                      - np.bincount(net.edges[:, 0], fvec[:, axis], minlength=n))
+        f = es.force * es.unit[:, axis]
+        g[:, axis] = np.bincount(j, f, minlength=n) - np.bincount(i, f, minlength=n)
     return g
 
 
-def _edge_blocks(net: Network, es: EdgeState, project: bool) -> np.ndarray:
-    """(E, 2d, 2d) Hessian blocks over DOFs (i, j); ``project`` makes each block PSD."""
+def _edge_stiffness(net: Network, es: EdgeState, project: bool) -> np.ndarray:
+    """(E, d, d) stiffness of each edge: the block K of its Hessian [[K, -K], [-K, K]] over
+    DOFs (i, j), K = (k_axial - f / s) n n^T + (f / s) I; ``project`` makes it PSD."""
     d = net.dim
     axial = es.stiffness
     transverse = es.force / np.maximum(es.s, _TINY)
     if project:
         axial = np.maximum(axial, 0.0)
         transverse = np.maximum(transverse, 0.0)
-    nn = es.unit[:, :, None] * es.unit[:, None, :]
-    K = (axial - transverse)[:, None, None] * nn
-    K[:, np.arange(d), np.arange(d)] += transverse[:, None]
-    out = np.empty((len(K), 2, d, 2, d))    # [[K, -K], [-K, K]] without np.block's copies
-    out[:, 0, :, 0, :] = K
-    out[:, 1, :, 1, :] = K
-    np.negative(K, out=out[:, 0, :, 1, :])
-    out[:, 1, :, 0, :] = out[:, 0, :, 1, :]
-    return out.reshape(len(K), 2 * d, 2 * d)
+    c = axial - transverse
+    K = np.empty((len(c), d, d))
+    for a in range(d):
+        for b in range(a, d):
+            K[:, a, b] = c * (es.unit[:, a] * es.unit[:, b])
+            if b != a:
+                K[:, b, a] = K[:, a, b]
+        K[:, a, a] += transverse
+    return K
 
 
 # --- torsion springs (2-D): u = k_theta/2 (theta - theta0)^2 ------------------------------
@@ -185,22 +206,29 @@ class Energy:
             g = g - net.load
         return e, g, es
 
-    def hessian(self, x: np.ndarray, free: np.ndarray | None = None, project: bool = False) -> sp.csr_matrix:
+    def hessian(self, x: np.ndarray, free: np.ndarray | None = None, project: bool = False,
+                state: EdgeState | None = None) -> sp.csr_matrix:
         """Sparse Hessian (CSR, symmetric) restricted to the ``free`` flat DOFs (all if None).
 
         ``project=True`` clamps each edge's and each torsion spring's negative curvature to
         zero, giving a positive semi-definite matrix that equals the true Hessian wherever
         every edge is in tension (the safe Newton model for slack or compressed edges).
+        ``state``: the edge state at x, if the caller has it (saves computing it again).
+
+        The edges' part is one sparse product, CSR data = S K (S: which edge stiffness entry
+        goes, with which sign, into which CSR slot; kept with the pattern), torsion springs'
+        blocks are summed into their slots (measured at 1e4 edges: 0.4 ms against 3.9 ms for
+        building every (2d, 2d) block and summing them by bincount).
         """
         net = self.net
         N = net.n_dof
         free = np.ones(N, dtype=bool) if free is None else np.asarray(free, dtype=bool)
         pattern = self._pattern(free)
-        data = [_edge_blocks(net, edge_state(net, x), project).ravel()]
+        es = edge_state(net, x) if state is None else state
+        csr_data = pattern.scatter @ _edge_stiffness(net, es, project).ravel()
         if len(net.triplets):
-            data.append(_torsion_blocks(net, x, project).ravel())
-        values = (data[0] if len(data) == 1 else np.concatenate(data))[pattern.keep]
-        csr_data = np.bincount(pattern.slot, values, minlength=pattern.nnz)
+            values = _torsion_blocks(net, x, project).ravel()[pattern.torsion_keep]
+            csr_data += np.bincount(pattern.torsion_slot, values, minlength=pattern.nnz)
         return sp.csr_matrix((csr_data, pattern.indices, pattern.indptr), shape=(pattern.size, pattern.size))
 
     def hessian_pattern(self, free: np.ndarray | None = None) -> object:
@@ -229,6 +257,9 @@ class _Pattern:
     indptr: np.ndarray
     nnz: int
     size: int
+    scatter: sp.csr_matrix = None     # (nnz, E d^2): CSR data from the edges' (E, d, d) stiffness
+    torsion_keep: np.ndarray = None   # the kept entries of the torsion springs' flattened blocks
+    torsion_slot: np.ndarray = None   # and their CSR data indices
 
     @staticmethod
     def build(net: Network, free: np.ndarray) -> "_Pattern":
@@ -273,8 +304,19 @@ class _Pattern:
         keep = kept[full_slot]
         indptr = np.zeros(size + 1, dtype=np.int64)
         np.cumsum(np.bincount(reduced[full_rows[kept]], minlength=size), out=indptr[1:])
-        return _Pattern(keep, new_slot[full_slot[keep]], reduced[full_cols[kept]].astype(np.int32),
-                        indptr.astype(np.int32), int(kept.sum()), size)
+        slot, nnz = new_slot[full_slot[keep]], int(kept.sum())
+        # the edges' blocks [[K, -K], [-K, K]]: flattened entry (e, r, c) of a (2d, 2d) block
+        # is sign * K[e, r % d, c % d], sign + on the diagonal blocks
+        E, m = len(net.edges), 2 * d
+        edge_kept = int(keep[:E * m * m].sum())
+        e, rc = np.divmod(np.flatnonzero(keep[:E * m * m]), m * m)
+        (r_node, r_axis), (c_node, c_axis) = np.divmod(rc // m, d), np.divmod(rc % m, d)
+        sign = np.where(r_node == c_node, 1.0, -1.0)
+        scatter = sp.csr_matrix((sign, (slot[:edge_kept], e * d * d + r_axis * d + c_axis)),
+                                shape=(nnz, E * d * d))
+        return _Pattern(keep, slot, reduced[full_cols[kept]].astype(np.int32),
+                        indptr.astype(np.int32), nnz, size, scatter,
+                        keep[E * m * m:], slot[edge_kept:])
 
 
 def fmax(g: np.ndarray, free_mask: np.ndarray) -> float:
@@ -285,4 +327,4 @@ def fmax(g: np.ndarray, free_mask: np.ndarray) -> float:
     f = np.where(free_mask, g, 0.0)
     if f.size == 0:
         return 0.0
-    return float(np.sqrt(np.max(np.einsum("ij,ij->i", f, f))))
+    return float(np.sqrt(np.max(rowdot(f, f))))

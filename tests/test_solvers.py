@@ -304,6 +304,24 @@ def test_energy_change_is_the_difference_of_energies_without_cancellation(scale)
         assert energy_change(net, x, dx) == pytest.approx(float(np.sum(g * dx)), rel=1e-5)
 
 
+class _CountFactorisations:
+    """Counts the numeric factorisations (Factor.factorize, the true Hessian's tries included)."""
+
+    def __init__(self, monkeypatch):
+        from physics_server.solvers.factor import Factor
+        self.count, original = 0, Factor.factorize
+
+        def counted(factor, *args, **kwargs):
+            self.count += 1
+            return original(factor, *args, **kwargs)
+        monkeypatch.setattr(Factor, "factorize", counted)
+
+    def during(self, run):
+        before = self.count
+        result = run()
+        return result, self.count - before
+
+
 def _free_and_clamped(size: int = 1000, seed: int = 0):
     """The `random` scene's free state (cold, Newton) and the clamped hold at eta 1."""
     from physics_server.scenes import load_scene
@@ -339,15 +357,19 @@ def test_a_borrowed_factorisation_solves_the_clamped_submatrix_exactly():
     assert not N.borrow(source, other) and N.matrix is None
 
 
-def test_a_borrowed_preconditioner_gives_the_same_clamped_state_with_no_factorisation():
+def test_a_borrowed_preconditioner_gives_the_same_clamped_state_with_no_factorisation(monkeypatch):
     """The clamped relax from the free state and its factorisation: the same state as a fresh
-    Newton solve and as FIRE (a second method) to their tolerance, no Hessian assembled."""
+    Newton solve and as FIRE (a second method) to their tolerance, no factorisation."""
     net, free, clamped = _free_and_clamped(1000)
-    fresh = relax(net, clamped, free.x, method="newton", ftol=1e-10, certify=False)
-    reused = relax(net, clamped, free.x, method="newton", ftol=1e-10, certify=True, precondition=free)
+    counter = _CountFactorisations(monkeypatch)
+    fresh, fresh_count = counter.during(lambda: relax(net, clamped, free.x, method="newton", ftol=1e-10, certify=False))
+    reused, count = counter.during(lambda: relax(net, clamped, free.x, method="newton", ftol=1e-10, certify=False,
+                                                 precondition=free))
     fire = relax(net, clamped, free.x, method="fire", ftol=1e-10, certify=False)
-    assert fresh.success and reused.success and fire.success and reused.is_minimum
-    assert reused.nhev <= 1 < fresh.nhev + 1   # only the certificate's Hessian
+    assert fresh.success and reused.success and fire.success
+    assert count == 0 < fresh_count
+    reused = relax(net, clamped, free.x, method="newton", ftol=1e-10, certify=True, precondition=free)
+    assert reused.success and reused.is_minimum
     nodes = int(np.sum(~(clamped.mask | net.fixed).all(axis=1)))
     bound = np.sqrt(nodes) * 2e-10 / reused.min_eigenvalue
     assert np.max(np.abs(reused.x - fresh.x)) <= bound
@@ -372,7 +394,7 @@ def test_other_methods_ignore_a_preconditioner():
     assert r.success and r.preconditioner is None
 
 
-def test_a_learning_step_s_warm_solves_take_one_factorisation_between_them():
+def test_a_learning_step_s_warm_solves_take_one_factorisation_between_them(monkeypatch):
     """After a small change of L (a learning step's), the free relax from the last free state
     factors once, and the clamped relax from the new free state borrows that factorisation."""
     from physics_server.scenes import load_scene
@@ -382,11 +404,13 @@ def test_a_learning_step_s_warm_solves_take_one_factorisation_between_them():
     net, hold = scene.network, scene.free_hold(task)
     first = relax(net, hold, method="newton", ftol=1e-10, certify=False)
     changed = net.with_L(net.L * (1.0 + 1e-3 * np.random.default_rng(0).standard_normal(net.n_edges)))
-    free = relax(changed, hold, first.x, method="newton", ftol=1e-10, certify=False)
-    clamped = relax(changed, scene.clamped_hold(task, free.x, 1.0), free.x, method="newton", ftol=1e-10,
-                    certify=False, precondition=free)
+    counter = _CountFactorisations(monkeypatch)
+    free, free_count = counter.during(lambda: relax(changed, hold, first.x, method="newton", ftol=1e-10,
+                                                    certify=False))
+    clamped, count = counter.during(lambda: relax(changed, scene.clamped_hold(task, free.x, 1.0), free.x,
+                                                  method="newton", ftol=1e-10, certify=False, precondition=free))
     assert free.success and clamped.success
-    assert (free.nhev, clamped.nhev) == (1, 0) and free.nit <= 4 and clamped.nit <= 6
+    assert (free_count, count) == (1, 0) and free.nit <= 4 and clamped.nit <= 6
     # the forcing term: sqrt(fmax / fmax_0), or fmax / fmax_0 on convex ground; never below ftol / 2 |g|
     assert _forcing(1e-4, 1.0, 1.0, 1e-12) == pytest.approx(1e-2)
     assert _forcing(1e-4, 1.0, 1.0, 1e-12, quadratic=True) == pytest.approx(1e-4)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..energy import EdgeState, edge_state
+from ..energy import EdgeState, edge_state, rowdot
 from ..network import Network
 
 _TINY = 1e-300
@@ -41,9 +41,9 @@ def energy_change(net: Network, x: np.ndarray, dx: np.ndarray, before: EdgeState
 
 def _edge_change(net: Network, dx: np.ndarray, before: EdgeState, after: EdgeState) -> float:
     s, s_new = before.s, after.s
-    dv = dx[net.edges[:, 1]] - dx[net.edges[:, 0]]
+    dv = np.take(dx, net.edges[:, 1], axis=0) - np.take(dx, net.edges[:, 0], axis=0)
     v = before.unit * s[:, None]    # the edge vector, to a rounding
-    ds = np.einsum("ij,ij->i", dv, 2.0 * v + dv) / np.maximum(s + s_new, _TINY)
+    ds = rowdot(dv, 2.0 * v + dv) / np.maximum(s + s_new, _TINY)
     rest = net.rest_length
     delta, delta_new = s - rest, s_new - rest
     change = ds

@@ -60,6 +60,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..energy import rowdot
 from .factor import Factor, FactorError, factor_for
 from .linesearch import cubic_step
 from .problem import Problem, finish
@@ -68,7 +69,7 @@ from .result import RelaxResult
 OPTIONS = {"cg_refresh": None, "cg_max": 80, "c1": 1e-4, "backtrack": 0.5, "max_backtracks": 40,
            "shift": 1e-8, "max_shifts": 12, "max_step": None}
 MAXITER = 500
-MATRIX_FREE_PRODUCTS = 12   # products before the matrix is assembled: 30 ms / (3.4 - 1.1 ms) at 1e5
+MATRIX_FREE_PRODUCTS = 3    # products before the matrix is assembled: 0.5 ms / (0.24 - 0.08) at 1e4, 6.6 ms / (3.1 - 1.05) at 1e5
 QUADRATIC_FORCING = True   # see _forcing; the figures in BENCHMARKS.md (issue 11)
 BORROW_MAX = 64     # most DOFs a borrowed factorisation may lose (one solve each)
 EXTEND_MAX = 16.0   # longest extension of a step cut short by negative curvature
@@ -326,7 +327,7 @@ def _local(problem: Problem, z, e, g_full, ftol, options):
         return None
     n, d = problem.template.shape
     fm = problem.fmax(g_full)
-    region = np.sqrt(np.einsum("ij,ij->i", g_full, g_full)) > LOCAL_THETA * fm
+    region = np.sqrt(rowdot(g_full, g_full)) > LOCAL_THETA * fm
     i, j = net.edges[:, 0], net.edges[:, 1]
     for _ in range(LOCAL_RINGS):
         touch = region[i] | region[j]
@@ -462,7 +463,7 @@ class _HessianAt:
         B, BT = self._incidence
         scaled, unit, transverse = self._edge
         dv = (B @ v).reshape(unit.shape)
-        f = np.einsum("ij,ij->i", unit, dv)[:, None] * scaled + transverse * dv
+        f = rowdot(unit, dv)[:, None] * scaled + transverse * dv
         return BT @ f.ravel()
 
 
@@ -547,4 +548,4 @@ def _largest_node_step(problem: Problem, p: np.ndarray) -> float:
     dx = np.zeros(problem.template.size)
     dx[problem.free] = p
     dx = dx.reshape(problem.template.shape)
-    return max(float(np.sqrt(np.max(np.einsum("ij,ij->i", dx, dx)))), 1e-300)
+    return max(float(np.sqrt(np.max(rowdot(dx, dx)))), 1e-300)

@@ -82,7 +82,8 @@ class Problem:
     def hessian(self, z: np.ndarray, project: bool = False):
         """Reduced sparse Hessian (CSR) over the free DOFs; counted in ``nhev``."""
         self.nhev += 1
-        return self.energy.hessian(self.full(z), self.free, project=project)
+        state = self._last[1] if self._last is not None and self._last[0] is z else None
+        return self.energy.hessian(self.full(z), self.free, project=project, state=state)
 
 
 def make_problem(net: Network, hold: Hold, x0, energy: Energy | None) -> Problem:
