@@ -166,7 +166,7 @@ def resumed(record, options: dict, scene) -> Resumed:
         shown = ", ".join(f"--{k.replace('_', '-')} {start['options'].get(k)!r} (given {options.get(k)!r})"
                           for k in differ)
         raise ValueError(f"--resume: the recorded run had other options: {shown}")
-    rows = record.steps
+    rows = record.rows()  # per-edge columns mapped from edges.f64 where they are there
     L = np.array(scene.network.L, dtype=float)
     L[np.asarray(scene.tunable, dtype=np.int64)] = rows[-1]["L"] if rows else start["L_initial"]
     accuracy = start.get("accuracy")

@@ -89,3 +89,138 @@ def test_jsonable_lists_match_item_by_item_conversion():
             got, want = jsonable(seq), by_item(seq)
             assert json.dumps(got) == json.dumps(want)
             assert [type(x) for x in got] == [type(x) for x in want]
+
+
+def _rows(seed: int, edges: int, steps: int, stiffness: bool = False):
+    """Rows shaped like a run's, per-edge columns of ``edges`` floats with a few non-finite."""
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    out = []
+    for step in range(1, steps + 1):
+        row = {"step": step, "task": "a", "error": float(rng.random()), "residual": [0.1, float("nan")],
+               "saturated": [int(rng.integers(edges))], "slack": [], "alignment": None}
+        names = ["L", "L_before", "dL_requested", "dL_done"] + (["k", "k_before", "dk_requested", "dk_done"]
+                                                                 if stiffness else [])
+        for name in names:
+            values = rng.normal(size=edges)
+            values[rng.integers(edges, size=2)] = rng.choice([np.nan, np.inf, -np.inf], size=2)
+            row[name] = values.tolist() if step % 2 else values  # lists (as in process) or arrays
+        row["halted"] = None  # a key after the columns
+        out.append(row)
+    return out
+
+
+def _write(directory, rows, **kwargs):
+    with RunRecord(directory, **kwargs) as record:
+        for row in rows:
+            record.write_step(row)
+    return record
+
+
+@pytest.mark.parametrize("stiffness", [False, True])
+def test_long_columns_go_beside_the_row_and_read_back_as_inline_rows(tmp_path, monkeypatch, stiffness):
+    """Above INLINE_EDGES a row's per-edge columns go to edges.f64; read_steps gives the rows
+    a record written all inline gives (the truth: the JSON path), non-finite values as None."""
+    from supervisor.runtime import record as rec
+    edges = rec.INLINE_EDGES + 1
+    rows = _rows(1, edges, 4, stiffness)
+    beside = _write(tmp_path / "beside", rows)
+    monkeypatch.setattr(rec, "INLINE_EDGES", 10 ** 9)
+    _write(tmp_path / "inline", rows)
+    got, want = read_steps(tmp_path / "beside"), read_steps(tmp_path / "inline")
+    assert got == want  # as dicts: the columns read back from the file come last
+    columns = 8 if stiffness else 4
+    assert (tmp_path / "beside" / "edges.f64").stat().st_size == 4 * columns * edges * 8
+    assert not (tmp_path / "inline" / "edges.f64").exists()
+    lines = (tmp_path / "beside" / "steps.jsonl").read_text().splitlines()
+    assert all("edge_columns" in json.loads(line) and "L" not in json.loads(line) for line in lines)
+    assert sum(len(line) for line in lines) < 4 * 2000  # the rows hold no per-edge lists
+    mapped = beside.rows()  # arrays mapped from the file: NaN where the row says None
+    import numpy as np
+    for row, inline in zip(mapped, want):
+        assert isinstance(row["L"], np.ndarray)
+        assert [None if not np.isfinite(v) else float(v) for v in row["dL_done"]] == inline["dL_done"]
+
+
+def test_short_columns_stay_in_the_row(tmp_path):
+    from supervisor.runtime import record as rec
+    _write(tmp_path, _rows(2, rec.INLINE_EDGES, 2))
+    assert not (tmp_path / "edges.f64").exists()
+    assert all("L" in json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines())
+
+
+def test_a_resumed_record_cuts_a_block_its_row_never_followed(tmp_path):
+    """A crash between a block and its row (and a torn line): resume cuts both, and the next
+    rows read back as an uninterrupted record's."""
+    from supervisor.runtime import record as rec
+    rows = _rows(3, rec.INLINE_EDGES + 5, 4)
+    _write(tmp_path / "whole", rows)
+    out = tmp_path / "crashed"
+    _write(out, rows[:2])
+    (out / "run.json").write_text("{}")
+    with open(out / "edges.f64", "ab") as fh:  # step 3's block, then its row torn
+        fh.write(b"\0" * 8 * 4 * (rec.INLINE_EDGES + 5))
+    with open(out / "steps.jsonl", "a") as fh:
+        fh.write('{"step": 3, "ta')
+    _write(out, rows[2:], resume=True)
+    assert read_steps(out) == read_steps(tmp_path / "whole")
+    assert (out / "edges.f64").read_bytes() == (tmp_path / "whole" / "edges.f64").read_bytes()
+
+
+def test_a_damaged_edges_file_is_named_not_misread(tmp_path):
+    from supervisor.runtime import record as rec
+    out = tmp_path / "r"
+    _write(out, _rows(4, rec.INLINE_EDGES + 1, 2))
+    (out / "run.json").write_text("{}")
+    data = (out / "edges.f64").read_bytes()
+    (out / "edges.f64").write_bytes(data[:-8])
+    with pytest.raises(RecordError, match="edges.f64.*damaged"):
+        RunRecord(out, resume=True)
+    with pytest.raises(RecordError, match="step 2: its per-edge columns cannot be read"):
+        read_steps(out)
+    (out / "edges.f64").unlink()
+    with pytest.raises(RecordError, match="edges.f64: missing"):
+        RunRecord(out, resume=True)
+
+
+def test_force_removes_the_edges_file_too(tmp_path):
+    from supervisor.runtime import record as rec
+    _write(tmp_path, _rows(5, rec.INLINE_EDGES + 1, 2))
+    _write(tmp_path, _rows(5, 3, 2), replace=True)
+    assert not (tmp_path / "edges.f64").exists() and len(read_steps(tmp_path)) == 2
+
+
+def test_the_watch_reads_the_columns_beside_the_rows(tmp_path):
+    from supervisor.runtime import record as rec
+    from supervisor.watch.tail import RecordReader
+
+    class Seen:
+        def __init__(self):
+            self.rows, self.dropped = [], []
+
+        def on_record_step(self, row):
+            self.rows.append(row)
+
+        def on_dropped(self, source, why):
+            self.dropped.append(str(why))
+
+        def on_record_reset(self):
+            self.rows = []
+
+    _write(tmp_path, _rows(6, rec.INLINE_EDGES + 2, 3))
+    seen = Seen()
+    RecordReader(tmp_path, seen).poll()
+    assert not seen.dropped and seen.rows == read_steps(tmp_path)
+
+
+def test_the_chart_picks_the_most_changed_edges_row_by_row():
+    """plots._most_changed streams the rows; the truth is the span of the whole array."""
+    import numpy as np
+
+    from supervisor.studies.plots import _most_changed
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        L = rng.normal(size=(int(rng.integers(1, 9)), int(rng.integers(41, 90))))
+        want = sorted(int(i) for i in np.argsort(-np.ptp(L, axis=0), kind="stable")[:40])
+        assert _most_changed([row.tolist() for row in L], 40) == want
+        assert _most_changed(list(L), 40) == want

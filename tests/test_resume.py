@@ -19,15 +19,17 @@ def rows(path):
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
-def test_a_killed_supervisor_is_resumed_to_the_same_L(clnet_router, tmp_path):
+@pytest.mark.parametrize("size", [300, 2200])  # 2200: rows whose per-edge columns are in edges.f64
+def test_a_killed_supervisor_is_resumed_to_the_same_L(clnet_router, tmp_path, size):
     out = tmp_path / "record"
+    opts = [*OPTS[:2], str(size), *OPTS[3:]]
     with Stack("resume", tmp_path) as stack:
         stack.endpoint = clnet_router
-        stack.start_physics("random", size=300, seed=1)
+        stack.start_physics("random", size=size, seed=1)
         from physics_server.scenes import load_scene
-        ids = [str(int(e)) for e in load_scene("random", size=300, seed=1).tunable]
+        ids = [str(int(e)) for e in load_scene("random", size=size, seed=1).tunable]
         stack.start_agents(ids, per_process=len(ids) // 2 + 1)
-        stack.start_supervisor([*OPTS, "--out", str(out)], stdout=subprocess.PIPE)
+        stack.start_supervisor([*opts, "--out", str(out)], stdout=subprocess.PIPE)
         deadline = time.monotonic() + 120
         while len(rows(out / "steps.jsonl")) < 3:
             assert time.monotonic() < deadline and stack.procs["supervisor"].poll() is None, stack.log("supervisor")
@@ -35,15 +37,17 @@ def test_a_killed_supervisor_is_resumed_to_the_same_L(clnet_router, tmp_path):
         stack.kill("supervisor")  # SIGKILL: no summary, nothing said to anyone
         kept = len(read_steps(out))
         assert kept >= 3 and not (out / "summary.json").exists()
-        again = stack.start_supervisor([*OPTS, "--out", str(out), "--resume", "--json"], stdout=subprocess.PIPE)
+        assert (out / "edges.f64").exists() == (size > 2048)
+        again = stack.start_supervisor([*opts, "--out", str(out), "--resume", "--json"], stdout=subprocess.PIPE)
         said, _ = again.communicate(timeout=300)
         assert again.returncode == 0, stack.log("supervisor")
     summary = json.loads(said.decode().strip().splitlines()[-1])
     steps = [r["step"] for r in read_steps(out)]
     assert steps == list(range(1, len(steps) + 1)) and len(steps) == summary["steps"] > kept  # appended, once each
-    reference = inproc_summary("random", size=300, seed=1, steps=25, no_alignment=True)
+    reference = inproc_summary("random", size=size, seed=1, steps=25, no_alignment=True)
     assert summary["halted"] == reference["halted"] and summary["steps"] == reference["steps"]
     np.testing.assert_array_equal(summary["L_final"], reference["L_final"])
+    np.testing.assert_array_equal(read_steps(out)[-1]["L"], reference["L_final"])
 
 
 def test_resume_refuses_other_options_and_a_finished_run(tmp_path, capsys):

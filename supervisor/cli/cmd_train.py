@@ -303,7 +303,7 @@ def _charts(record: RunRecord, scene, summary: dict) -> None:
     if not plots.available() or not record.steps:
         return
     labels = [next((n for n, i in scene.edge_names.items() if i == e), f"edge {e}") for e in summary["tunable"]]
-    plots.plot_run(record.steps, record.dir, title=scene.name, edge_labels=labels)
+    plots.plot_run(record.rows(), record.dir, title=scene.name, edge_labels=labels)
 
 
 def _print(summary: dict, as_json: bool, scene=None, record: Optional[RunRecord] = None) -> None:

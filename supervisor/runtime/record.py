@@ -3,6 +3,15 @@ written as the run goes, so a crashed run keeps its steps) and ``summary.json``.
 
 Non-finite floats become ``null`` (strict JSON); numpy scalars and arrays become numbers
 and lists.
+
+A row's per-edge columns (``L``, ``L_before``, ``dL_requested``, ``dL_done`` and the
+stiffness ones) are written in the row itself up to ``INLINE_EDGES`` edges. Longer ones go
+to ``edges.f64`` beside it: raw little-endian float64, one block a row, the columns one
+after another, each ``count`` values; the row names them instead of holding them,
+``"edge_columns": {"file": "edges.f64", "offset": <byte>, "count": E, "names": [...]}``.
+At 10^5 edges a row written as JSON took 0.3-0.5 s and 8 MB, the block 2 ms and 3.2 MB.
+The block is written before its row, so a row always finds its block; ``read_steps``
+gives the same rows either way (non-finite values as ``None``, as JSON has them).
 """
 from __future__ import annotations
 
@@ -17,6 +26,9 @@ from supervisor.errors import SupervisorError
 
 STEPS_FILE = "steps.jsonl"
 SUMMARY_FILE = "summary.json"
+EDGES_FILE = "edges.f64"
+INLINE_EDGES = 2048  # per-edge columns longer than this go to EDGES_FILE
+EDGE_COLUMNS = ("L", "L_before", "dL_requested", "dL_done", "k", "k_before", "dk_requested", "dk_done")
 
 
 def jsonable(value: Any) -> Any:
@@ -85,19 +97,25 @@ def check_out_dir(out_dir: str | Path, replace: bool = False, resume: bool = Fal
 class RunRecord:
     """Writes one run's record into ``out_dir`` (created if missing). An earlier run's record
     there is never truncated unless ``replace`` (then it goes, with its charts, so no stale
-    chart stays beside the new summary)."""
+    chart stays beside the new summary).
+
+    ``steps`` holds the rows as written: a row whose per-edge columns went to ``edges.f64``
+    holds only its reference to them, so a long run at 10^5 edges does not keep 3 MB a
+    step in memory; ``rows()`` gives them with those columns as read-only arrays."""
 
     def __init__(self, out_dir: str | Path, replace: bool = False, resume: bool = False):
         self.dir = check_out_dir(out_dir, replace, resume)
         if resume:  # go on appending: the record so far is kept as it is
             _drop_torn_line(self.dir / STEPS_FILE)
-            self.steps: list[dict] = read_steps(self.dir)
+            self.steps: list[dict] = read_steps(self.dir, inflate=False)
+            self._edges_end = _cut_edges_file(self.dir, self.steps)
             self._steps = open(self.dir / STEPS_FILE, "a", encoding="utf-8")
             return
         self.dir.mkdir(parents=True, exist_ok=True)
-        for name in (SUMMARY_FILE, RUN_FILE, *RUN_CHARTS):
+        for name in (SUMMARY_FILE, RUN_FILE, EDGES_FILE, *RUN_CHARTS):
             (self.dir / name).unlink(missing_ok=True)
         self._steps = open(self.dir / STEPS_FILE, "w", encoding="utf-8")
+        self._edges_end = 0
         self.steps = []
 
     def write_run(self, start: Mapping[str, Any]) -> None:
@@ -111,12 +129,26 @@ class RunRecord:
     def write_step(self, record: Mapping[str, Any]) -> None:
         """One step's row; a step already written is not written twice (an interrupted run
         hands the record its last step again, not knowing whether it got there)."""
-        row = jsonable(record)
-        if self.steps and self.steps[-1].get("step") == row.get("step"):
+        if self.steps and self.steps[-1].get("step") == jsonable(record.get("step")):
             return
+        row = dict(record)
+        block = _edge_block(row)
+        if block is not None:
+            names, values = block
+            with open(self.dir / EDGES_FILE, "ab") as fh:  # before the row: a row finds its block
+                fh.write(values.tobytes())
+            row["edge_columns"] = {"file": EDGES_FILE, "offset": self._edges_end,
+                                   "count": int(values.shape[1]), "names": names}
+            self._edges_end += values.nbytes
+        row = jsonable(row)
         self.steps.append(row)
         self._steps.write(json.dumps(row, allow_nan=False) + "\n")
         self._steps.flush()
+
+    def rows(self) -> list[dict]:
+        """The rows written so far, per-edge columns included (those kept in ``edges.f64`` as
+        read-only float64 arrays mapped from it, NaN where the row would say ``None``)."""
+        return [_with_columns(row, self.dir, as_lists=False) for row in self.steps]
 
     def write_summary(self, summary: Mapping[str, Any]) -> Path:
         path = self.dir / SUMMARY_FILE
@@ -134,6 +166,67 @@ class RunRecord:
         self.close()
 
 
+def _edge_block(row: dict) -> Optional[tuple[list[str], np.ndarray]]:
+    """The row's per-edge columns longer than INLINE_EDGES, taken out of it as one
+    (columns, edges) float64 array; None when the row keeps them inline."""
+    names = [n for n in EDGE_COLUMNS if isinstance(row.get(n), (list, tuple, np.ndarray))
+             and len(row[n]) > INLINE_EDGES]
+    if not names:
+        return None
+    counts = {len(row[n]) for n in names}
+    if len(counts) != 1:
+        raise RecordError("a row's per-edge columns differ in length: "
+                          + ", ".join(f"{n} {len(row[n])}" for n in names))
+    return names, np.stack([np.asarray(row.pop(n), dtype="<f8") for n in names])
+
+
+def _with_columns(row: dict, directory: Path, as_lists: bool) -> dict:
+    """``row`` with the per-edge columns its ``edge_columns`` names, read from their file."""
+    ref = row.get("edge_columns")
+    if ref is None:
+        return row
+    out = {k: v for k, v in row.items() if k != "edge_columns"}
+    try:
+        count, names, offset = int(ref["count"]), list(ref["names"]), int(ref["offset"])
+        path = directory / str(ref["file"])
+        values = np.memmap(path, dtype="<f8", mode="r", offset=offset, shape=(len(names), count))
+    except (KeyError, TypeError, ValueError, OSError) as exc:
+        raise RecordError(f"{directory / STEPS_FILE}: step {row.get('step')}: its per-edge columns "
+                          f"cannot be read ({type(exc).__name__}: {exc})") from exc
+    for name, column in zip(names, values):
+        out[name] = _as_json_list(column) if as_lists else column
+    return out
+
+
+def _as_json_list(column: np.ndarray) -> list:
+    """What the row would hold inline: floats, None where not finite."""
+    values = column.tolist()
+    for i in np.flatnonzero(~np.isfinite(column)):
+        values[i] = None
+    return values
+
+
+def _cut_edges_file(directory: Path, rows: list[dict]) -> int:
+    """The end of the last recorded row's block; a block written after it (a crash between a
+    block and its row) is cut off, as the torn line is. Returns the file's new length."""
+    end = 0
+    for row in rows:
+        ref = row.get("edge_columns")
+        if ref is not None:
+            end = int(ref["offset"]) + 8 * int(ref["count"]) * len(ref["names"])
+    path = directory / EDGES_FILE
+    if path.exists():
+        size = path.stat().st_size
+        if size < end:
+            raise RecordError(f"{path}: {size} bytes, but its rows need {end}: the record is damaged")
+        if size > end:
+            with open(path, "r+b") as fh:
+                fh.truncate(end)
+    elif end:
+        raise RecordError(f"{path}: missing, but the rows of {directory / STEPS_FILE} name it")
+    return end
+
+
 def _drop_torn_line(path: Path) -> None:
     """A crash mid-write can leave half a line at the end: cut it (its step is redone)."""
     data = path.read_bytes()
@@ -142,9 +235,18 @@ def _drop_torn_line(path: Path) -> None:
             fh.truncate(data.rfind(b"\n") + 1)
 
 
-def read_steps(out_dir: str | Path) -> list[dict]:
-    with open(Path(out_dir) / STEPS_FILE, encoding="utf-8") as fh:
-        return [json.loads(line) for line in fh if line.strip()]
+def read_steps(out_dir: str | Path, inflate: bool = True) -> list[dict]:
+    """The rows of ``steps.jsonl``; with ``inflate`` (default) each as if written inline,
+    its per-edge columns read back from ``edges.f64`` as lists."""
+    directory = Path(out_dir)
+    with open(directory / STEPS_FILE, encoding="utf-8") as fh:
+        rows = [json.loads(line) for line in fh if line.strip()]
+    return [_with_columns(row, directory, as_lists=True) for row in rows] if inflate else rows
+
+
+def inflate(row: dict, out_dir: str | Path) -> dict:
+    """One row of ``out_dir``'s steps.jsonl as if written inline (see ``read_steps``)."""
+    return _with_columns(row, Path(out_dir), as_lists=True)
 
 
 def read_summary(out_dir: str | Path) -> Optional[dict]:

@@ -74,7 +74,13 @@ def _most_changed(L: Sequence[Sequence[float]], limit: int) -> list[int]:
     if width <= limit:
         return list(range(width))
     import numpy as np
-    span = np.ptp(np.asarray(L, dtype=float), axis=0)
+    low = np.full(width, np.inf)
+    high = np.full(width, -np.inf)
+    for row in L:  # row by row: at 10^5 edges the whole (steps, edges) array is 0.8 GB a 1,000 steps
+        values = np.asarray(row, dtype=float)
+        np.fmin(low, values, out=low)
+        np.fmax(high, values, out=high)
+    span = np.nan_to_num(high - low, nan=0.0, neginf=0.0)
     return sorted(int(i) for i in np.argsort(-span, kind="stable")[:limit])
 
 

@@ -15,7 +15,7 @@ import threading
 from pathlib import Path
 from typing import Callable, Optional
 
-from supervisor.runtime.record import STEPS_FILE, SUMMARY_FILE
+from supervisor.runtime.record import STEPS_FILE, SUMMARY_FILE, inflate
 from supervisor.watch.model import WatchModel
 
 MAX_LINE = 1 << 24  # a line longer than this is dropped, not kept in memory
@@ -66,7 +66,9 @@ class RecordReader:
                 continue
             try:
                 row = json.loads(line)
-            except ValueError as exc:
+                if isinstance(row, dict) and "edge_columns" in row:  # columns kept in edges.f64
+                    row = inflate(row, self.dir)
+            except ValueError as exc:  # RecordError is one
                 self.model.on_dropped(STEPS_FILE, exc)
                 continue
             self.model.on_record_step(row)
