@@ -6,9 +6,10 @@ reached) and answers:
 
 - ``relax_free(task)`` / ``relax_clamped(task, free, eta)`` -> ``State``; the clamped solve
   is warm-started from the free state (and Newton's from the free solve's factorisation),
-  each free solve from the last free state of the same task, and every solve reuses one
-  cached ``Energy``. A relaxation that did not
-  converge raises ``RelaxationFailed``: it is never used.
+  each free solve from the last free state of the same task (and Newton's from the
+  factorisation that solve ended with: the next step's free solve factors only when the
+  borrowed one has gone stale, by the CG-count rule), and every solve reuses one cached
+  ``Energy``. A relaxation that did not converge raises ``RelaxationFailed``: it is never used.
 - Output residual and error of a task in a state. **Error** = the Euclidean norm of
   x_out - x_D over the task's output DOFs (for one output node: its distance from where it
   should be, the paper's "error in position of the output node"; for one DOF: |residual|).
@@ -45,7 +46,8 @@ from .energy import Energy, edge_state
 from .errors import NetworkError, SolverError
 from .network import Hold, Network
 from .solvers import relax
-from .solvers.factor import Factor, FactorError
+from .solvers.factor import Factor, FactorError, factor_for
+from .solvers.newton import Reusable
 
 DEFAULT_FTOL = 1e-10
 FTOL_FLOOR = 1e-13  # below this the forces are float rounding, not information
@@ -90,6 +92,14 @@ class SignalAccuracy:
     def as_dict(self) -> dict:
         return {k: (v if v is None else bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
                 for k, v in self.__dict__.items()}
+
+
+@dataclass(frozen=True)
+class _Borrowed:
+    """What ``relax(..., precondition=)`` reads of an earlier Newton result: its last
+    factorisation (a ``solvers.newton.Reusable``)."""
+
+    preconditioner: Reusable
 
 
 @dataclass
@@ -169,6 +179,11 @@ class Physics:
         self._step = 0
         self._free_step: dict[str, int] = {}
         self._before: dict[str, Optional[np.ndarray]] = {}
+        # and likewise the factorisation each task's last free solve ended with (the next free
+        # solve borrows it), and the one that step's solve borrowed; carried over a restart as
+        # recipes (``memory``), factored again from them to the same bits
+        self._last_factor: dict[str, Optional[Reusable]] = {}
+        self._before_factor: dict[str, Optional[Reusable]] = {}
         self.accuracy: Optional[SignalAccuracy] = None
 
     # --- the network -----------------------------------------------------------------------
@@ -277,20 +292,79 @@ class Physics:
     # --- what a restarted physics process needs to go on exactly ------------------------------
     def memory(self) -> dict:
         """The state that carries from one solve to the next: each task's last free state (the
-        next free solve's warm start) and the sensor's random state. Arrays are copies."""
+        next free solve's warm start), the factorisation that solve ended with (which the
+        next one borrows) as its recipe, and the sensor's random state. Arrays are copies.
+
+        ``factors`` lists the recipes (each once: a free solve that kept what it borrowed
+        ends with the very factorisation it started from), ``factor_last`` / ``factor_before``
+        give each task's by position: x (n, d), the solve's free mask, the tunable L (and k,
+        where edges learn it) of the network then, projected or not, the diagonal shift."""
+        factors: list[dict] = []
+        seen: dict[int, int] = {}
+
+        def index(reusable: Optional[Reusable]) -> Optional[int]:
+            if reusable is None:
+                return None
+            if id(reusable) not in seen:
+                seen[id(reusable)] = len(factors)
+                factors.append(self._recipe(reusable))
+            return seen[id(reusable)]
+        last = {task: index(r) for task, r in self._last_factor.items() if task in self._last_free}
+        before = {task: index(self._before_factor.get(task)) for task in self._free_step}
         return {"warm": {task: x.copy() for task, x in self._last_free.items()},
                 "sensor": self._sensor.rng.bit_generator.state,
                 "warm_step": dict(self._free_step),
-                "before": {task: x.copy() for task, x in self._before.items() if x is not None}}
+                "before": {task: x.copy() for task, x in self._before.items() if x is not None},
+                "factors": factors,
+                "factor_last": {task: i for task, i in last.items() if i is not None},
+                "factor_before": {task: i for task, i in before.items() if i is not None}}
+
+    def _recipe(self, reusable: Reusable) -> dict:
+        net = reusable.energy.net
+        recipe = {"x": np.array(reusable.x, dtype=float), "free": np.array(reusable.free, dtype=bool),
+                  "L": net.L[self.tunable].copy(), "project": bool(reusable.project), "tau": float(reusable.tau),
+                  "is_true": bool(reusable.is_true)}
+        if self.learns_k.any():
+            recipe["k"] = net.k[self.tunable].copy()
+        return recipe
+
+    def _reusable(self, recipe: Mapping[str, Any]) -> Reusable:
+        """A recipe of ``memory()`` as a factorisation to borrow: the network's L (and k) as
+        they were, the same positions, mask, projection and shift; factored when first used
+        (``Reusable.current``), to the bits the earlier process's factorisation had."""
+        net = self.net
+        x, free = np.asarray(recipe["x"], dtype=float), np.asarray(recipe["free"], dtype=bool)
+        L = np.asarray(recipe["L"], dtype=float)
+        if x.shape != net.positions.shape or free.shape != (net.n_dof,) or L.shape != self.tunable.shape:
+            raise NetworkError(f"factorisation recipe: expected positions {net.positions.shape}, a mask of "
+                               f"{net.n_dof} and {self.tunable.size} lengths")
+        full_L = net.L.copy()
+        full_L[self.tunable] = L
+        then = net.with_L(full_L)
+        if recipe.get("k") is not None:
+            full_k = net.k.copy()
+            full_k[self.tunable] = np.asarray(recipe["k"], dtype=float)
+            then = then.with_k(full_k)
+        energy = self._energy.with_network(then)
+        factor = factor_for(energy.hessian_pattern(free))
+        return Reusable(factor, -1, energy, x.copy(), free.copy(), bool(recipe["project"]), float(recipe["tau"]),
+                        bool(recipe["is_true"]))   # version -1: factored again when borrowed
 
     def restore_memory(self, memory: Mapping[str, Any]) -> None:
         """Go on from ``memory()`` of an earlier process with the same scene: its solves then
-        start where that process's would have, so the results are the same to the bit."""
+        start where that process's would have (positions and factorisations), so the results
+        are the same to the bit. A memory without factorisations (an earlier format) starts
+        the next free solves with their own."""
         warm, before = self._positions(memory.get("warm", {})), self._positions(memory.get("before", {}))
         steps = {str(task): int(step) for task, step in dict(memory.get("warm_step", {})).items()}
         self._last_free = warm
         self._free_step = {task: step for task, step in steps.items() if task in warm}
         self._before = {task: before.get(task) for task in self._free_step}
+        factors = [self._reusable(recipe) for recipe in memory.get("factors", ())]
+        self._last_factor = {str(task): factors[int(i)] for task, i in dict(memory.get("factor_last", {})).items()
+                             if str(task) in warm}
+        self._before_factor = {str(task): factors[int(i)] for task, i in dict(memory.get("factor_before", {})).items()
+                               if str(task) in self._free_step}
         if memory.get("sensor") is not None:
             self._sensor.rng.bit_generator.state = memory["sensor"]
 
@@ -316,11 +390,16 @@ class Physics:
         name = task.name
         again = remember and self._free_step.get(name, -1) >= self._step > 0
         x0 = self._before.get(name) if again else self._last_free.get(name)
-        state = self._relax("free", task, hold, x0, ftol, measure)
+        # (Newton) from the factorisation the solve it starts after ended with
+        borrowed = self._before_factor.get(name) if again else self._last_factor.get(name)
+        options = {} if borrowed is None else {"precondition": _Borrowed(borrowed)}
+        state = self._relax("free", task, hold, x0, ftol, measure, **options)
         if remember:
             if not again:
                 self._before[name] = self._last_free.get(name)
+                self._before_factor[name] = self._last_factor.get(name)
             self._last_free[name] = state.x
+            self._last_factor[name] = _borrowable(state.result)
             self._free_step[name] = self._step
         return state
 
@@ -501,7 +580,7 @@ class Physics:
         """Choose this run's ftol so s_C - s_F is accurate to ``rel`` (relative to its
         largest entry), judged against a 100x tighter solve. Noise-free, no state kept."""
         ftol = max(min(self.ftol, self.ftol * eta), FTOL_FLOOR)
-        saved = dict(self._last_free)
+        saved = dict(self._last_free)   # (the factorisations kept are not touched: cold solves)
         try:
             for _ in range(max_rounds):
                 signal, _ = self._signal(task, eta, ftol)
@@ -527,6 +606,15 @@ class Physics:
         free = self._relax("free", task, hold, None, ftol, False, **options)
         clamped = self.relax_clamped(task, free, eta, ftol=ftol, measure=False)
         return self.learning_signal(free, clamped, measured=False), free.result.is_minimum
+
+
+def _borrowable(result) -> Optional[Reusable]:
+    """The factorisation a free solve ended with, for the next free solve to borrow, when it
+    is of the true Hessian: a projected, shifted one (a cold solve's model on indefinite
+    ground) would precondition the warm solve well enough never to be refreshed, and hold
+    it to the superlinear forcing (1e5 edges: 6 Newton iterations a step instead of 3-4)."""
+    reusable = getattr(result, "preconditioner", None)
+    return reusable if isinstance(reusable, Reusable) and reusable.is_true else None
 
 
 def _lengths(x: np.ndarray, edges: np.ndarray) -> np.ndarray:

@@ -10,12 +10,17 @@ written alternately in place with one ``pwrite`` each, as the agents' state file
     [8 bytes "clnetmem"][u64 capacity C][slot 0: C bytes][slot 1: C bytes]
     slot: [u32 length][u32 crc32 of the body][u64 sequence][body]   (edge_agent/slots.py)
 
-little-endian; body = msgpack ``{"meta": <JSON text: run, fingerprint, tasks, sensor,
-warm_step, before>, "arrays": {name: [dtype, shape, bytes]}}``; a write goes to slot
-``sequence mod 2``, the reader takes the valid slot with the highest sequence, so a torn
-write spoils only the slot being written. A body larger than the slots (the first write,
-or more tasks remembered) makes a new file of larger slots, written beside and renamed
-over the old one (a few times in a run). An ``.npz`` file of the earlier format is read too.
+little-endian; body = msgpack ``{"meta": <JSON text>, "arrays": {name: [dtype, shape, bytes]
+or the name of an earlier array with the same bytes}}`` (format 2; format 1 had no
+``format``, no factorisations and no shared arrays). meta: ``format``, run, fingerprint,
+tasks, sensor, warm_step, before, and the factorisations each task's next free solve
+borrows (``factors``: per recipe ``project``, ``tau``, ``is_true``, ``k``; ``factor_last`` /
+``factor_before``: task -> recipe index), whose arrays are ``factor_<i>_x``, ``_free``,
+``_L`` and ``_k``. A write goes to slot ``sequence mod 2``, the reader takes the valid slot
+with the highest sequence, so a torn write spoils only the slot being written. A body larger
+than the slots (the first write, or more tasks remembered) makes a new file of larger
+slots, written beside and renamed over the old one (a few times in a run). An ``.npz``
+file of the earliest format is read too.
 """
 from __future__ import annotations
 
@@ -40,34 +45,65 @@ class MemoryFileError(ValueError):
     """The memory file cannot be read (no valid slot, or not a memory file)."""
 
 
+FORMAT = 2
+_RECIPE_ARRAYS = ("x", "free", "L", "k")
+
+
 def encode(memory: dict) -> bytes:
     """The body of a slot: the memory's scalars as JSON text (the sensor state holds 128-bit
-    integers), its arrays as raw bytes with dtype and shape."""
+    integers), its arrays as raw bytes with dtype and shape; an array with the same bytes as
+    an earlier one (a factorisation's positions are often a warm start) names that one."""
     tasks = list(memory["warm"])
     before = [task for task in tasks if task in memory.get("before", {})]
-    meta = json.dumps({"run": memory["run"], "fingerprint": memory["fingerprint"], "tasks": tasks,
-                       "sensor": memory["sensor"], "warm_step": memory.get("warm_step", {}), "before": before})
+    factors = list(memory.get("factors", ()))
+    meta = json.dumps({"format": FORMAT, "run": memory["run"], "fingerprint": memory["fingerprint"], "tasks": tasks,
+                       "sensor": memory["sensor"], "warm_step": memory.get("warm_step", {}), "before": before,
+                       "factors": [{"project": bool(f["project"]), "tau": float(f["tau"]),
+                                    "is_true": bool(f["is_true"]), "k": f.get("k") is not None} for f in factors],
+                       "factor_last": dict(memory.get("factor_last", {})),
+                       "factor_before": dict(memory.get("factor_before", {}))})
     arrays = {f"warm_{i}": memory["warm"][task] for i, task in enumerate(tasks)}
     arrays.update({f"before_{i}": memory["before"][task] for i, task in enumerate(before)})
-    packed = {}
+    for i, f in enumerate(factors):
+        arrays.update({f"factor_{i}_{name}": f[name] for name in _RECIPE_ARRAYS if f.get(name) is not None})
+    packed: dict = {}
+    seen: dict[tuple, list] = {}
     for name, a in arrays.items():
         a = np.ascontiguousarray(a)
-        packed[name] = [a.dtype.str, list(a.shape), a.tobytes()]
+        data = a.tobytes()
+        key = (a.dtype.str, a.shape)
+        same = next((earlier for earlier, b in seen.get(key, ()) if b == data), None)
+        if same is not None:
+            packed[name] = same
+            continue
+        seen.setdefault(key, []).append((name, data))
+        packed[name] = [a.dtype.str, list(a.shape), data]
     return msgpack.packb({"meta": meta, "arrays": packed}, use_bin_type=True)
 
 
 def decode(body: bytes) -> dict:
     obj = msgpack.unpackb(body, raw=False)
-    arrays = {name: np.frombuffer(data, dtype=np.dtype(dtype)).reshape(shape).copy()
-              for name, (dtype, shape, data) in obj["arrays"].items()}
+    arrays = {}
+    for name, item in obj["arrays"].items():
+        if isinstance(item, str):
+            arrays[name] = arrays[item].copy()
+        else:
+            dtype, shape, data = item
+            arrays[name] = np.frombuffer(data, dtype=np.dtype(dtype)).reshape(shape).copy()
     return _memory(json.loads(obj["meta"]), arrays)
 
 
 def _memory(meta: dict, arrays) -> dict:
     warm = {task: arrays[f"warm_{i}"] for i, task in enumerate(meta["tasks"])}
     before = {task: arrays[f"before_{i}"] for i, task in enumerate(meta.get("before", []))}
+    factors = []
+    for i, f in enumerate(meta.get("factors", [])):
+        recipe = {"project": bool(f["project"]), "tau": float(f["tau"]), "is_true": bool(f["is_true"])}
+        recipe.update({name: arrays[f"factor_{i}_{name}"] for name in _RECIPE_ARRAYS if f"factor_{i}_{name}" in arrays})
+        factors.append(recipe)
     return {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm,
-            "warm_step": meta.get("warm_step", {}), "before": before}
+            "warm_step": meta.get("warm_step", {}), "before": before, "factors": factors,
+            "factor_last": meta.get("factor_last", {}), "factor_before": meta.get("factor_before", {})}
 
 
 class MemoryFile:

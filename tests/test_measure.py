@@ -264,3 +264,62 @@ def test_a_step_asked_for_again_gives_the_same_bits_in_this_process_and_a_restar
         free = physics.relax_free(task)
         clamped = physics.relax_clamped(task, free, 1.0)
         assert np.array_equal(free.s, seen[3][0]) and np.array_equal(clamped.s, seen[3][1])
+
+
+
+def _learn(physics, task, steps, alpha=0.5):
+    """Learning steps in process (free, clamped at eta 1, L += alpha (s_C - s_F)); per step
+    the network the free state was relaxed on and the free state."""
+    out = []
+    for step in steps:
+        physics.begin_step(step)
+        net = physics.net
+        free = physics.relax_free(task)
+        clamped = physics.relax_clamped(task, free, 1.0)
+        g = physics.tunable
+        physics.set_tunable_L(physics.tunable_L + alpha * (clamped.s[g] - free.s[g]))
+        out.append((net, free))
+    return out
+
+
+def test_the_next_free_solve_borrows_the_last_ones_factorisation_and_a_restart_goes_on_to_the_bit(monkeypatch):
+    """Each free solve starts from the factorisation the last one ended with (no Hessian of
+    its own while that stays fresh), still to the same fmax test, and a process restarted
+    mid-run from the memory (through the memory file's encoding) factors it again from its
+    recipe: the same learned L to the bit. Without the recipe the bits differ, so this
+    would catch a restore that left it out."""
+    from physics_server import memory as memfile
+    from physics_server.energy import Energy
+    from physics_server.scenes import load_scene
+    from physics_server.solvers import relax
+    from physics_server.solvers.factor import Factor
+    scene = load_scene("random", size=300, seed=1)
+    task = scene.tasks()[0]
+    first = Physics(scene)
+    steps = _learn(first, task, range(1, 4))
+    body = memfile.encode(dict(first.memory(), run="r", fingerprint="f"))
+    L_then = first.L.copy()
+    factored, factorize = [], Factor.factorize
+    monkeypatch.setattr(Factor, "factorize", lambda self, *a, **k: factored.append(1) or factorize(self, *a, **k))
+    steps += _learn(first, task, range(4, 8))
+    assert not factored   # the free solves borrowed (and the clamped ones theirs): no factorisation
+    monkeypatch.undo()
+    # the borrowed solves meet the fmax test, checked from the energy's own gradient, and land
+    # where a solve from the same start with a factorisation of its own does
+    hold = scene.free_hold(task)
+    held = hold.mask | scene.network.fixed
+    for (_, before), (net, free) in zip(steps[2:], steps[3:]):
+        _, grad = Energy(net).value_and_gradient(free.x)
+        assert np.max(np.linalg.norm(np.where(held, 0.0, grad), axis=1)) <= first.ftol
+        own = relax(net, hold, x0=before.x, method="newton", ftol=first.ftol, certify=False)
+        assert own.success and own.preconditioner is not free.result.preconditioner
+        np.testing.assert_allclose(free.x, own.x, rtol=0, atol=1e-8)
+    for strip in (False, True):
+        memory = memfile.decode(body)
+        assert memory["factors"] and memory["factor_last"] == {task.name: 0}
+        if strip:
+            memory = {key: value for key, value in memory.items() if not key.startswith("factor")}
+        again = Physics(scene, L=L_then)
+        again.restore_memory(memory)
+        _learn(again, task, range(4, 8))
+        assert np.array_equal(again.L, first.L) != strip

@@ -299,3 +299,41 @@ def test_the_deliveries_are_plan_length_deliveries_of_the_lengths():
                                                               f"k.{step}.free"))
         assert [key for key, _ in out.deliveries] == [key for key, _ in plan_length_deliveries(
             RUN, step, task, "free", lengths, grouping, f"k.{step}.free")]
+
+
+def test_a_service_restarted_mid_run_borrows_the_same_factorisation_and_goes_on_to_the_bit(tmp_path):
+    """Each free solve starts from the factorisation the last one ended with; the memory file
+    keeps it as a recipe, so a server restarted mid-run (a new service, the memory file, set
+    up with the L reached) relaxes every later step to the same bits as the uninterrupted
+    one. The same memory without its recipes gives other bits (the check would catch a
+    restore that lost them)."""
+    from physics_server.server import load_memory, save_memory
+    sc = load_scene("random", size=300, seed=1)
+    task = sc.tasks()[0].name
+
+    def learn(svc, steps):
+        seen = []
+        for k in steps:
+            free = svc.handle(relax(task, step=k)).answer
+            clamped = svc.handle(relax(task, phase="clamped", step=k, free=free.data["state"])).answer
+            assert free.success and clamped.success
+            L = svc.physics.tunable_L + 0.5 * (unpack(clamped.data["s"]) - unpack(free.data["s"]))
+            assert svc.handle(p.PhysicsCall(run=RUN, step=k, op="set_L", args={"L": p.pack_f64(L.tolist())})).answer.ok
+            seen.append((free.data["s"], clamped.data["s"], free.nit, clamped.nit))
+        return seen
+
+    first, _ = ready(sc)
+    learn(first, range(1, 4))
+    save_memory(tmp_path / "physics.mem", first.take_memory())
+    L_then = first.physics.L.copy()
+    going_on = learn(first, range(4, 7))
+    assert first.physics._last_factor[task] is not None   # borrowing across steps is on
+    for strip in (False, True):
+        memory = load_memory(tmp_path / "physics.mem")
+        assert memory["factors"]
+        if strip:
+            memory = {key: value for key, value in memory.items() if not key.startswith("factor")}
+        second = PhysicsService(RUN, sc)
+        assert second.restore(memory)
+        assert second.handle(setup_call(sc, L=L_then)).answer.ok
+        assert (learn(second, range(4, 7)) == going_on) != strip
