@@ -10,10 +10,10 @@ auto choice) to fmax 1e-10 from the generated positions, and FIRE to 1e-10 up to
 it (an agent bank above its size, calibration off, ftol 1e-10), each row written to a run
 record as ``clnet train`` writes it (timed apart: "record"), timed by part: free
 relaxation, clamped relaxation, agent exchange, the alignment diagnostic, taking the new
-L, the minimum check inside the relaxations (certify, "auto"), the rest. Steps 1 and 2
-(L moves most: the first also builds the Hessian patterns) are reported apart from the
-steady state (the median of steps 3 on). Variants: without the alignment diagnostic;
-without it and without the minimum check. ``--relax-sizes``: the Newton relaxation alone,
+L, the rest. Steps 1 and 2 (L moves most: the first also builds the Hessian patterns) are
+reported apart from the steady state (the median of steps 3 on). Three variants: as
+``clnet train`` runs it (the alignment diagnostic on, no minimum check); ``--no-alignment``;
+and with the minimum check inside the relaxations (certify "auto", which a user asks for). ``--relax-sizes``: the Newton relaxation alone,
 each in a child process so that its peak resident memory is its own. Prints a table,
 writes scaling.json and the log-log chart scaling.{png,svg} with fitted exponents.
 """
@@ -49,7 +49,7 @@ def relax_point(scene, method: str) -> dict:
     return {"wall_s": r.wall_s, "nit": r.nit, "success": r.success, "fmax": r.fmax}
 
 
-def step_point(scene, diagnostics: bool, steps: int, certify="auto") -> dict:
+def step_point(scene, diagnostics: bool, steps: int, certify=False) -> dict:
     cfg = TrainConfig.from_scene(scene, quantize=False, ftol=FTOL, calibrate=False, diagnostics=diagnostics,
                                  max_steps=steps + 1)
     inner = Physics(scene, solver="auto", ftol=FTOL, solver_options={"certify": certify})
@@ -122,7 +122,7 @@ def measure(sizes, args) -> list:
             row["fire"] = relax_point(scene, "fire")
         row["learn"] = step_point(scene, True, args.steps)
         row["learn_no_diag"] = step_point(scene, False, args.steps)
-        row["learn_lean"] = step_point(scene, False, args.steps, certify=False)
+        row["learn_certified"] = step_point(scene, True, args.steps, certify="auto")
         rows.append(row)
         st, s1 = row["learn"]["steady"], row["learn"]["step1"]
         parts = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in st["parts"].items())
@@ -130,8 +130,8 @@ def measure(sizes, args) -> list:
               + (f", fire {row['fire']['wall_s'] * 1e3:8.1f} ms ({row['fire']['nit']} it)" if "fire" in row else "")
               + f"; step (steady) {st['wall_s'] * 1e3:8.1f} ms [{parts}] (step 1 {s1['wall_s'] * 1e3:.1f},"
               f" step 2 {row['learn']['step2']['wall_s'] * 1e3:.1f});"
-              f" without diagnostic {row['learn_no_diag']['steady']['wall_s'] * 1e3:.1f} ms,"
-              f" without diagnostic and minimum check {row['learn_lean']['steady']['wall_s'] * 1e3:.1f} ms",
+              f" --no-alignment {row['learn_no_diag']['steady']['wall_s'] * 1e3:.1f} ms,"
+              f" with the minimum check {row['learn_certified']['steady']['wall_s'] * 1e3:.1f} ms",
               flush=True)
     for n in args.relax_sizes:
         r = relax_alone(n)
@@ -163,10 +163,10 @@ def main(argv=None) -> int:
 
     series = {"relax, newton 1e-10": [r["newton"]["wall_s"] for r in rows],
               "relax, fire 1e-10": [r["fire"]["wall_s"] if "fire" in r else None for r in rows],
-              "learning step (steady), with its record row": learn("learn", "steady"),
+              "learning step (steady), as clnet train, its record row included": learn("learn", "steady"),
               "learning step 2": learn("learn", "step2"),
-              "learning step (steady), no diagnostic": learn("learn_no_diag", "steady"),
-              "learning step (steady), no diagnostic, no minimum check": learn("learn_lean", "steady")}
+              "learning step (steady), --no-alignment": learn("learn_no_diag", "steady"),
+              "learning step (steady), with the minimum check": learn("learn_certified", "steady")}
     fits = {}
     for name, ts in series.items():
         pts = [(e, t) for e, t in zip(E, ts) if t is not None and e >= 1000]
