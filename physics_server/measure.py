@@ -41,7 +41,7 @@ from typing import Any, Mapping, Optional, Sequence
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from . import outputs, rigidity
+from . import adjoint, outputs, rigidity
 from .energy import Energy, edge_state
 from .errors import NetworkError, SolverError
 from .network import Hold, Network
@@ -528,7 +528,10 @@ class Physics:
         force_edges, _ = task.force_arrays()
         explicit_L, explicit_k = outputs.force_terms(net, es, force_edges, residual[n_pos:], index, rhs)
         H = self._energy.hessian(free.x, free=free_flat, project=False)
-        lam_free = self._adjoint_solve(H, rhs, self._energy.hessian_pattern(free_flat))
+        # from the free solve's own factorisation (a few CG iterations), else factor H
+        lam_free = adjoint.borrowed_solve(H, rhs, free_flat, getattr(free.result, "preconditioner", None))
+        if lam_free is None:
+            lam_free = self._adjoint_solve(H, rhs, self._energy.hessian_pattern(free_flat))
         if not np.all(np.isfinite(lam_free)):
             raise SolverError(f"adjoint solve failed for task {task.name!r}: singular free Hessian")
         lam = np.zeros(n * d)
