@@ -448,7 +448,8 @@ class _HessianAt:
         es = problem.edge_state(z)
         self.convex = bool(np.all(es.force >= 0) and np.all(es.stiffness >= 0))
         transverse = es.force / np.maximum(es.s, 1e-300)
-        self._edge = (es.unit * (es.stiffness - transverse)[:, None], es.unit, transverse[:, None])
+        unit = np.ascontiguousarray(es.unit.T)   # (d, E): axis-major, as B's rows
+        self._edge = (unit * (es.stiffness - transverse), unit, transverse)
         self._incidence = _incidence(problem)
 
     def matrix(self):
@@ -463,7 +464,10 @@ class _HessianAt:
         B, BT = self._incidence
         scaled, unit, transverse = self._edge
         dv = (B @ v).reshape(unit.shape)
-        f = rowdot(unit, dv)[:, None] * scaled + transverse * dv
+        along = unit[0] * dv[0]
+        for axis in range(1, len(unit)):
+            along += unit[axis] * dv[axis]
+        f = along * scaled + transverse * dv
         return BT @ f.ravel()
 
 
@@ -471,8 +475,10 @@ _INCIDENCE: dict[int, tuple] = {}
 
 
 def _incidence(problem: Problem):
-    """(B, B^T) for the problem's free DOFs: B v is the (E, d) change of the edge vectors
-    (j - i) under the free-DOF step v. Kept per Hessian pattern token, like the Factor."""
+    """(B, B^T) for the problem's free DOFs: B v is the change of the edge vectors (j - i)
+    under the free-DOF step v, axis-major ((d, E) flattened: each axis's components
+    contiguous, so the product's per-edge arithmetic runs on whole rows). Kept per Hessian
+    pattern token, like the Factor."""
     pattern = problem.energy.hessian_pattern(problem.free)
     key = id(pattern)
     entry = _INCIDENCE.get(key)
@@ -483,12 +489,12 @@ def _incidence(problem: Problem):
     index = np.full(n * d, -1, dtype=np.int64)
     index[problem.free] = np.arange(problem.size)
     E = len(net.edges)
-    rows = np.repeat(np.arange(E * d), 2)
-    dof = (net.edges[:, [1, 0]][:, None, :] * d + np.arange(d)[None, :, None]).ravel()   # (E, d, [j, i])
+    rows = np.repeat(np.arange(d * E), 2)                                               # axis * E + edge
+    dof = (net.edges[:, [1, 0]][None, :, :] * d + np.arange(d)[:, None, None]).ravel()   # (d, E, [j, i])
     sign = np.tile([1.0, -1.0], E * d)
     cols = index[dof]
     keep = cols >= 0
-    B = sp.csr_matrix((sign[keep], (rows[keep], cols[keep])), shape=(E * d, problem.size))
+    B = sp.csr_matrix((sign[keep], (rows[keep], cols[keep])), shape=(d * E, problem.size))
     operator = (B, B.T.tocsr())
     _INCIDENCE[key] = (weakref.ref(pattern), operator)
     weakref.finalize(pattern, _INCIDENCE.pop, key, None)
