@@ -8,7 +8,8 @@ Calibration and the alignment diagnostic are off (they are not the step's own wo
 first step is a warm-up. Prints ms per step for each path and their ratio. ``--counts``
 instruments the bank path instead: per step, each relaxation's Newton iterations,
 evaluations, Hessian assemblies, LDL^T factorisations (solvers/factor.py) and CG
-iterations, its wall time and the factorisations' share of it.
+iterations, its wall time and the factorisations' share of it; and the step's CPU time and
+its wall time outside the two relaxations (the agents, the barrier, the record).
 """
 from __future__ import annotations
 
@@ -63,7 +64,9 @@ def counted_steps(scene, cfg: TrainConfig, steps: int) -> None:
 
     def counted_relax(self, kind, *args, **kwargs):
         before = dict(tally)
+        t0 = time.perf_counter()
         state = relax_(self, kind, *args, **kwargs)
+        tally["relax_s"] = tally.get("relax_s", 0.0) + time.perf_counter() - t0
         r = state.result
         log.append(f"{kind} {r.nit} it / {r.nfev} ev / {r.nhev} H / {tally['factorisations'] - before['factorisations']} LDL^T"
                    f" / {tally['cg'] - before['cg']} CG, {r.wall_s:.3f} s (LDL^T {tally['factor_s'] - before['factor_s']:.3f} s)")
@@ -75,9 +78,12 @@ def counted_steps(scene, cfg: TrainConfig, steps: int) -> None:
         trainer.configure()
         for k in range(steps):
             log.clear()
-            t0 = time.perf_counter()
+            tally["relax_s"] = 0.0
+            t0, c0 = time.perf_counter(), time.process_time()
             trainer.step()
-            print(f"step {k}: {1e3 * (time.perf_counter() - t0):.0f} ms; " + "; ".join(log), flush=True)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            print(f"step {k}: {1e3 * wall:.0f} ms (CPU {1e3 * cpu:.0f} ms, outside the relaxations "
+                  f"{1e3 * (wall - tally['relax_s']):.0f} ms); " + "; ".join(log), flush=True)
     finally:
         factor.Factor.factorize, newton._pcg, measure.Physics._relax = factorize, pcg, relax_
 

@@ -491,11 +491,9 @@ class Physics:
         return clamped.s[self.tunable] - free.s[self.tunable]
 
     def slack_tunable(self, *states: State) -> list[int]:
-        """Tunable edges slack in any of ``states``."""
-        slack = set()
-        for st in states:
-            slack.update(int(e) for e in st.slack)
-        return [int(e) for e in self.tunable if int(e) in slack]
+        """Tunable edges slack in any of ``states``, in tunable order."""
+        slack = np.concatenate([np.asarray(st.slack, dtype=np.int64).reshape(-1) for st in states] or [[]])
+        return self.tunable[np.isin(self.tunable, slack)].tolist()
 
     # --- the exact gradient (Appendix D) ----------------------------------------------------
     def cost_gradient(self, task, free: State) -> np.ndarray:

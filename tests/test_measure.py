@@ -323,3 +323,20 @@ def test_the_next_free_solve_borrows_the_last_ones_factorisation_and_a_restart_g
         again.restore_memory(memory)
         _learn(again, task, range(4, 8))
         assert np.array_equal(again.L, first.L) != strip
+
+
+def test_slack_tunable_is_the_union_in_tunable_order():
+    """The tunable edges slack in any of the states, in tunable order (as the loop over the
+    tunable edges it replaced gave them), none for no slack."""
+    from types import SimpleNamespace
+    from physics_server.scenes import load_scene
+    physics = Physics(load_scene("random", size=300, seed=1))
+    rng = np.random.default_rng(0)
+    E = physics.net.n_edges
+    for _ in range(20):
+        states = [SimpleNamespace(slack=np.sort(rng.choice(E, size=rng.integers(0, 40), replace=False)))
+                  for _ in range(rng.integers(1, 4))]
+        union = set().union(*(set(s.slack.tolist()) for s in states))
+        got = physics.slack_tunable(*states)
+        assert got == [int(e) for e in physics.tunable if int(e) in union]
+        assert all(type(e) is int for e in got)

@@ -228,3 +228,42 @@ def test_the_bulk_barrier_calls_equal_the_per_edge_ones():
         m.record_updates(plan.step, [1.0, float("nan")])
     with pytest.raises(PhaseError, match="1 lengths for 2 edges"):
         m.record_updates(plan.step, [1.0])
+
+
+def test_the_lengths_reached_as_an_array_are_the_per_edge_ones():
+    """Taken as one array (a bank's reply, checked as one) or edge by edge, the lengths reached
+    come out the same floats, as the mapping and as the array in roster order; after the
+    array a repeated per-edge report is idempotent and a conflicting one refused; the NaN
+    refused names its edge."""
+    import numpy as np
+    L = np.random.default_rng(3).random(5) * 10.0
+    out = {}
+    for how in ("array", "list", "edges"):
+        m = PhaseMachine(list("abcde"), TaskSchedule(("t",)))
+        plan = m.begin_step()
+        m.ack_free_all(plan.step)
+        m.begin_clamped()
+        if how == "edges":
+            for e, value in zip("abcde", L.tolist()):
+                m.record_update(plan.step, e, value)
+        else:
+            m.record_updates(plan.step, L if how == "array" else L.tolist())
+            assert m.update_complete and m.pending == ()
+            assert m.record_update(plan.step, "c", float(L[2])) is False
+            with pytest.raises(PhaseError, match="different"):
+                m.record_update(plan.step, "c", float(L[2]) + 1.0)
+        assert m.reached == dict(zip("abcde", L.tolist()))
+        out[how] = m.begin_update_values()
+        assert out[how].dtype == np.float64 and out[how].tobytes() == L.tobytes()
+    m = PhaseMachine(list("abc"), TaskSchedule(("t",)))
+    plan = m.begin_step()
+    m.ack_free_all(plan.step)
+    m.begin_clamped()
+    with pytest.raises(PhaseError, match="edge b"):
+        m.record_updates(plan.step, np.array([1.0, np.inf, 2.0]))
+    assert not m.update_complete and m.pending == ("a", "b", "c")   # refused unchanged
+    m.record_updates(plan.step, [1.0, 2.0, 3.0])
+    assert m.begin_update() == {"a": 1.0, "b": 2.0, "c": 3.0}
+    m.end_step()
+    m.begin_step()
+    assert m.reached == {}   # cleared for the next step

@@ -20,7 +20,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
+from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 import zenoh
@@ -529,14 +529,22 @@ class RemotePhysics:
         self._ftol = float(self._call("set_ftol", {"ftol": float(value)})["ftol"])
 
     def set_tunable_L(self, values) -> None:
-        """The L the agents reached (the barrier's values); the physics server gets them with
-        the next request and takes its own agents' reports (no round trip of its own)."""
+        """The L the agents reached (the barrier's values: edge -> L, or K values in tunable
+        order); the physics server gets them with the next request and takes its own agents'
+        reports (no round trip of its own)."""
         L = self.net.L.copy()
-        tunable = self._tunable_set
-        for edge, value in dict(values).items():
-            if int(edge) not in tunable:  # a set: a list's `in` made this O(E^2) a step
-                raise RemotePhysicsError(f"edge {edge} is not tunable", p.ErrorCode.BAD_VALUE)
-            L[int(edge)] = float(value)
+        if isinstance(values, Mapping):
+            tunable = self._tunable_set
+            for edge, value in values.items():
+                if int(edge) not in tunable:  # a set: a list's `in` made this O(E^2) a step
+                    raise RemotePhysicsError(f"edge {edge} is not tunable", p.ErrorCode.BAD_VALUE)
+                L[int(edge)] = float(value)
+        else:
+            given = np.asarray(values, dtype=float).reshape(-1)
+            if given.shape != self.tunable.shape:
+                raise RemotePhysicsError(f"expected {self.tunable.size} tunable lengths, got {given.size}",
+                                         p.ErrorCode.BAD_VALUE)
+            L[self.tunable] = given
         self.net = RemoteNetwork(L, self.net.L_min, self.net.L_max)
         self._pending = (p.pack_f64(L[self.tunable].tolist()), self.step)
         self._L_step = self.step
@@ -637,10 +645,10 @@ class RemotePhysics:
         return clamped.energy - free.energy
 
     def slack_tunable(self, *states: StateRef) -> list[int]:
-        slack = set()
-        for st in states:
-            slack.update(int(e) for e in st.slack)
-        return [int(e) for e in self.tunable if int(e) in slack]
+        """Tunable edges slack in any of ``states``, in tunable order."""
+        slack = np.concatenate([np.asarray(st.slack, dtype=np.int64).reshape(-1) for st in states] or [[]])
+        tunable = np.asarray(self.tunable, dtype=np.int64)
+        return tunable[np.isin(tunable, slack)].tolist()
 
     def alignment(self, task, free: StateRef, update, update_k=None) -> float:
         """A diagnostic: NaN (with a warning) if a restarted server no longer has the state."""

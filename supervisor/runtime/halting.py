@@ -137,7 +137,6 @@ class Halting:
     def _diverged(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
         history = self._by_task[task]
         floor = self.rules.zero_update_tol or 0.0
-        is_slack = np.array([e in slack for e in self.edges], dtype=bool)
         for w, only_slack in ((self.rules.slack_window, True), (self.rules.divergence_window, False)):
             if len(history.updates) < w:
                 continue
@@ -148,7 +147,8 @@ class Halting:
             mags = np.abs(window)
             if only_slack:
                 persistent = np.all(window > floor, axis=0) & (mags[-1] >= self.rules.slack_shrink * mags[0])
-                flagged = persistent & is_slack
+                named = set(slack)   # (a set: `in` a tuple of every slack edge was O(E x slack) a step)
+                flagged = persistent & np.fromiter((e in named for e in self.edges), dtype=bool, count=len(self.edges))
             else:
                 flagged = np.all(np.diff(mags, axis=0) > 0, axis=0) & (mags[-1] > floor)
             if np.any(flagged):

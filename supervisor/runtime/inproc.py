@@ -361,13 +361,13 @@ class Trainer:
         clamped = physics.relax_clamped(task, free, cfg.eta, align_alpha=cfg.alpha if align else None,
                                         **({"align_alpha_k": cfg.rate_k} if align and self.learns_k else {}))
         requested, done, saturated_mask = self._clamped_phase(plan.step, task.name, clamped.s_measured[self._gather])
-        reached = m.begin_update()
+        reached = m.begin_update_values()   # roster order: the tunable order
         L_before = physics.tunable_L.tolist()
-        physics.set_tunable_L({int(i): L for i, L in reached.items()})
+        physics.set_tunable_L(reached)
         k_before = physics.tunable_k.tolist() if self.learns_k else None
         if self.learns_k:
             physics.set_tunable_k({int(i): k for i, k in self._k_reached.items()})
-        saturated = [i for i, hit in zip(self.ids, saturated_mask.tolist()) if hit]
+        saturated = [self.ids[i] for i in np.flatnonzero(saturated_mask).tolist()]
         error = physics.output_error(task, free)
         self.errors[task.name] = error
         slack = physics.slack_tunable(free, clamped)

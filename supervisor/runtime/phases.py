@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Hashable, Mapping, Optional, Sequence
 
+import numpy as np
 
 from supervisor.errors import PhaseError
 
@@ -81,6 +82,7 @@ class PhaseMachine:
         self.halt_reason: Optional[str] = None
         self._acked: set[Hashable] = set()
         self._reached: dict[Hashable, float] = {}
+        self._reached_all: Optional[np.ndarray] = None   # every edge at once (record_updates), roster order
 
     # --- queries -------------------------------------------------------------------------
     @property
@@ -96,7 +98,7 @@ class PhaseMachine:
         """Edges the current barrier still waits for (in roster order)."""
         if self.phase is Phase.FREE:
             return tuple(e for e in self._order if e not in self._acked)
-        if self.phase is Phase.CLAMPED:
+        if self.phase is Phase.CLAMPED and self._reached_all is None:
             return tuple(e for e in self._order if e not in self._reached)
         return ()
 
@@ -106,11 +108,14 @@ class PhaseMachine:
 
     @property
     def update_complete(self) -> bool:
-        return self.phase is Phase.CLAMPED and len(self._reached) == len(self._roster)
+        return self.phase is Phase.CLAMPED and (self._reached_all is not None
+                                                 or len(self._reached) == len(self._roster))
 
     @property
     def reached(self) -> Mapping[Hashable, float]:
         """Edge id -> turnbuckle length reached in this step's update."""
+        if self._reached_all is not None:
+            return dict(zip(self._order, self._reached_all.tolist()))
         return dict(self._reached)
 
     # --- transitions ---------------------------------------------------------------------
@@ -122,6 +127,7 @@ class PhaseMachine:
         self.step, self.task, self.phase = step, task, Phase.FREE
         self._acked = set()
         self._reached = {}
+        self._reached_all = None
         return StepPlan(step, task)
 
     def ack_free(self, step: int, edge: Hashable) -> bool:
@@ -154,36 +160,51 @@ class PhaseMachine:
         L = float(L)
         if not math.isfinite(L):
             raise PhaseError(f"update from edge {edge} at step {step}: non-finite length {L}")
-        if edge in self._reached:
-            if self._reached[edge] != L:
+        earlier = self._reached.get(edge) if self._reached_all is None else \
+            float(self._reached_all[self._order.index(edge)])
+        if earlier is not None:
+            if earlier != L:
                 raise PhaseError(f"update from edge {edge} at step {step}: repeated with a different "
-                                 f"length ({L} after {self._reached[edge]})")
+                                 f"length ({L} after {earlier})")
             return False
         self._reached[edge] = L
         return True
 
     def record_updates(self, step: int, L: Sequence[float]) -> None:
-        """Every roster edge reports the length it reached, ``L`` in roster order, at once."""
+        """Every roster edge reports the length it reached, ``L`` in roster order (a sequence
+        or an array), at once: kept as one float64 array, checked as one."""
         self._expect(Phase.CLAMPED, "record_updates")
         self._check_step(step, "updates")
-        L = [float(x) for x in L]
-        if len(L) != len(self._order):
-            raise PhaseError(f"updates at step {step}: {len(L)} lengths for {len(self._order)} edges")
-        bad = next((e for e, x in zip(self._order, L) if not math.isfinite(x)), None)
-        if bad is not None:
-            raise PhaseError(f"update from edge {bad} at step {step}: non-finite length")
-        if self._reached:
+        values = np.array(L, dtype=float).reshape(-1)
+        if len(values) != len(self._order):
+            raise PhaseError(f"updates at step {step}: {len(values)} lengths for {len(self._order)} edges")
+        finite = np.isfinite(values)
+        if not finite.all():
+            raise PhaseError(f"update from edge {self._order[int(np.argmin(finite))]} at step {step}: "
+                             "non-finite length")
+        if self._reached or self._reached_all is not None:
             raise PhaseError(f"updates at step {step}: some edges had reported already")
-        self._reached = dict(zip(self._order, L))
+        self._reached_all = values
 
     def begin_update(self) -> dict[Hashable, float]:
         """CLAMPED -> UPDATE, once every agent has reported; returns edge -> L reached."""
+        self._begin_update()
+        return self.reached if self._reached_all is not None else {e: self._reached[e] for e in self._order}
+
+    def begin_update_values(self) -> np.ndarray:
+        """``begin_update``, the L reached as one (edges,) float64 array in roster order (the
+        same floats; no mapping built, for many edges)."""
+        self._begin_update()
+        if self._reached_all is not None:
+            return self._reached_all.copy()
+        return np.array([self._reached[e] for e in self._order], dtype=float)
+
+    def _begin_update(self) -> None:
         self._expect(Phase.CLAMPED, "begin_update")
         if not self.update_complete:
             raise PhaseError(f"begin_update at step {self.step}: no update yet from edges "
                              f"{list(self.pending)}")
         self.phase = Phase.UPDATE
-        return {e: self._reached[e] for e in self._order}
 
     def end_step(self, halt_reason: Optional[str] = None) -> Phase:
         """UPDATE -> IDLE (next step), or -> HALTED when the halting rules gave a reason."""

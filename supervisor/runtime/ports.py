@@ -72,7 +72,8 @@ class PhysicsPort(Protocol):
         """Requests that follow belong to ``step``; ``token`` makes their ids (a remote port
         tags its messages with both; ``protocol.request_id``)."""
 
-    def set_tunable_L(self, values: Mapping[int, float]) -> None: ...
+    def set_tunable_L(self, values: Mapping[int, float] | Sequence[float]) -> None:
+        """The L the agents reached: edge -> L, or K values in ``tunable`` order."""
 
     def calibrate(self, task: Any, eta: float, rel: float = 1e-6) -> Any: ...
 
