@@ -51,6 +51,11 @@ from .solvers.newton import Reusable
 
 DEFAULT_FTOL = 1e-10
 FTOL_FLOOR = 1e-13  # below this the forces are float rounding, not information
+# A free solve borrows the last one's factorisation from this many free DOFs (measured, the
+# `random` scene's steady learning steps, bench_step.py: 1e4 edges, 6.7k DOFs, 34-39 -> 46-50
+# ms a step, the free solve 2 -> 4 Newton iterations and the clamped one, borrowing an older
+# factorisation, 2-3 -> 4; 4e4 edges, 27k DOFs, 236 -> 130 ms; 1e5, 67k DOFs, see BENCHMARKS.md)
+BORROW_ACROSS_MIN = 20000
 
 
 class RelaxationFailed(SolverError):
@@ -610,12 +615,16 @@ class Physics:
 
 
 def _borrowable(result) -> Optional[Reusable]:
-    """The factorisation a free solve ended with, for the next free solve to borrow, when it
-    is of the true Hessian: a projected, shifted one (a cold solve's model on indefinite
-    ground) would precondition the warm solve well enough never to be refreshed, and hold
-    it to the superlinear forcing (1e5 edges: 6 Newton iterations a step instead of 3-4)."""
+    """The factorisation a free solve ended with, for the next free solve to borrow: when it
+    is of the true Hessian (a projected, shifted one, a cold solve's model on indefinite
+    ground, would precondition the warm solve well enough never to be refreshed, and hold
+    it to the superlinear forcing: 1e5 edges, 6 Newton iterations a step instead of 3-4),
+    over BORROW_ACROSS_MIN free DOFs or more (below, a factorisation costs about what the
+    iterations a borrowed one adds do)."""
     reusable = getattr(result, "preconditioner", None)
-    return reusable if isinstance(reusable, Reusable) and reusable.is_true else None
+    if not isinstance(reusable, Reusable) or not reusable.is_true:
+        return None
+    return reusable if int(np.count_nonzero(reusable.free)) >= BORROW_ACROSS_MIN else None
 
 
 def _lengths(x: np.ndarray, edges: np.ndarray) -> np.ndarray:

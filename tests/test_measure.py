@@ -287,14 +287,19 @@ def test_the_next_free_solve_borrows_the_last_ones_factorisation_and_a_restart_g
     its own while that stays fresh), still to the same fmax test, and a process restarted
     mid-run from the memory (through the memory file's encoding) factors it again from its
     recipe: the same learned L to the bit. Without the recipe the bits differ, so this
-    would catch a restore that left it out."""
-    from physics_server import memory as memfile
+    would catch a restore that left it out. (At 300 edges, below the size from which a
+    learning run borrows across steps, BORROW_ACROSS_MIN, lowered here.)"""
+    from physics_server import measure, memory as memfile
     from physics_server.energy import Energy
     from physics_server.scenes import load_scene
     from physics_server.solvers import relax
     from physics_server.solvers.factor import Factor
     scene = load_scene("random", size=300, seed=1)
     task = scene.tasks()[0]
+    small = Physics(scene)
+    _learn(small, task, range(1, 3))
+    assert small._last_factor == {task.name: None} and small.memory()["factors"] == []   # as shipped
+    monkeypatch.setattr(measure, "BORROW_ACROSS_MIN", 0)
     first = Physics(scene)
     steps = _learn(first, task, range(1, 4))
     body = memfile.encode(dict(first.memory(), run="r", fingerprint="f"))
@@ -303,7 +308,7 @@ def test_the_next_free_solve_borrows_the_last_ones_factorisation_and_a_restart_g
     monkeypatch.setattr(Factor, "factorize", lambda self, *a, **k: factored.append(1) or factorize(self, *a, **k))
     steps += _learn(first, task, range(4, 8))
     assert not factored   # the free solves borrowed (and the clamped ones theirs): no factorisation
-    monkeypatch.undo()
+    monkeypatch.setattr(Factor, "factorize", factorize)
     # the borrowed solves meet the fmax test, checked from the energy's own gradient, and land
     # where a solve from the same start with a factorisation of its own does
     hold = scene.free_hold(task)

@@ -301,13 +301,16 @@ def test_the_deliveries_are_plan_length_deliveries_of_the_lengths():
             RUN, step, task, "free", lengths, grouping, f"k.{step}.free")]
 
 
-def test_a_service_restarted_mid_run_borrows_the_same_factorisation_and_goes_on_to_the_bit(tmp_path):
-    """Each free solve starts from the factorisation the last one ended with; the memory file
-    keeps it as a recipe, so a server restarted mid-run (a new service, the memory file, set
-    up with the L reached) relaxes every later step to the same bits as the uninterrupted
-    one. The same memory without its recipes gives other bits (the check would catch a
-    restore that lost them)."""
+def test_a_service_restarted_mid_run_borrows_the_same_factorisation_and_goes_on_to_the_bit(tmp_path, monkeypatch):
+    """Each free solve starts from the factorisation the last one ended with (from
+    BORROW_ACROSS_MIN free DOFs, lowered here for 300 edges); the memory file keeps it as a
+    recipe, so a server restarted mid-run (a new service, the memory file, set up with the L
+    reached) relaxes every later step to the same bits as the uninterrupted one. The same
+    memory without its recipes gives other bits (the check would catch a restore that lost
+    them)."""
+    from physics_server import measure
     from physics_server.server import load_memory, save_memory
+    monkeypatch.setattr(measure, "BORROW_ACROSS_MIN", 0)
     sc = load_scene("random", size=300, seed=1)
     task = sc.tasks()[0].name
 
