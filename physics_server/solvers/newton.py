@@ -279,7 +279,7 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
             status = "maxiter"
             break
         eta = _forcing(fm, fmax0, float(np.sqrt(g @ g)), ftol,
-                       quadratic=QUADRATIC_FORCING and M.is_true and not M.saw_negative)
+                       quadratic=QUADRATIC_FORCING and M.is_true and not M.saw_negative and not locals_)
         p = _direction(problem, z, _HessianAt(problem, z), g, M, eta, fm, cg_refresh, cg_max)
         if p is None:
             status = "floppy" if M.floppy else "stalled"
@@ -301,6 +301,9 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
             if local is not None:
                 z, e, g, g_full, sub = local
                 locals_.append(sub)
+                # the region that met negative curvature is relaxed: the true Hessian may be
+                # tried again at the next refresh (it is then often positive definite)
+                M.saw_negative, M.true_failed_at = False, None
     wall = time.perf_counter() - t0
     reusable = M.reusable(problem.free)
     result = finish(problem, z, e, g_full, status=status, method="newton", ftol=ftol, nit=nit,
@@ -364,7 +367,11 @@ def _forcing(fm: float, fmax0: float, gnorm: float, ftol: float, quadratic=False
     sqrt(fmax / fmax_0); ``quadratic``: fmax / fmax_0, used on convex ground, where M is the
     true Hessian and CG met no negative curvature, which is where a warm-started solve of a
     learning step spends its iterations: there Newton's rate was the forcing term's,
-    e.g. 0.36 -> 0.058 -> 0.013 -> 8.6e-4 at eta 0.40, 0.19, 0.05), but never below what the
+    e.g. 0.36 -> 0.058 -> 0.013 -> 8.6e-4 at eta 0.40, 0.19, 0.05; not after a local
+    relaxation, where the true Hessian's factorisation ages over the far field's last steps
+    and tight solves from it cost more CG than the iterations they save: 1e5 edges, 1e-10,
+    seeds 0 / 1: 57 / 30 -> 46 / 23 global solves, with the true Hessian tried again
+    after the local relaxation), but never below what the
     stopping test needs (|r| <= ftol / 2 bounds fmax of the linear residual by ftol / 2):
     no oversolving in the last iteration."""
     if quadratic:
