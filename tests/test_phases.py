@@ -218,6 +218,13 @@ def test_the_bulk_barrier_calls_equal_the_per_edge_ones():
                 m.record_update(plan.step, e, L)
         return m.begin_update()
     assert through(True) == through(False) == {0: 1.0, 1: 2.0, 2: 3.0}
+    m = PhaseMachine([0, 1, 2], TaskSchedule(("t",)))
+    plan = m.begin_step()
+    m.ack_free_all(plan.step)   # all at once: then as if each edge had acknowledged
+    assert m.free_complete and m.pending == () and m.acknowledged == frozenset({0, 1, 2})
+    assert m.ack_free(plan.step, 1) is False   # a repeat, ignored
+    with pytest.raises(PhaseError, match="not in the roster"):
+        m.ack_free(plan.step, 7)
     m = PhaseMachine([0, 1], TaskSchedule(("t",)))
     plan = m.begin_step()
     with pytest.raises(PhaseError, match="stale"):

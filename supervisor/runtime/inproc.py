@@ -413,7 +413,7 @@ class Trainer:
         m, rid = self.machine, self._request_id(step, "clamped")
         if self._bulk:
             update = self._agents(self.transport.clamped_all, step, task, s, rid)
-            m.record_updates(step, update.L.tolist())
+            m.record_updates(step, update.L)
             if not self.learns_k:
                 return update.dL_requested, update.dL_done, update.saturated
             if update.k is None:

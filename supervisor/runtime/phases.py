@@ -81,6 +81,7 @@ class PhaseMachine:
         self.task: Optional[str] = None
         self.halt_reason: Optional[str] = None
         self._acked: set[Hashable] = set()
+        self._acked_all = False   # every edge at once (ack_free_all): no set of the whole roster
         self._reached: dict[Hashable, float] = {}
         self._reached_all: Optional[np.ndarray] = None   # every edge at once (record_updates), roster order
 
@@ -91,20 +92,20 @@ class PhaseMachine:
 
     @property
     def acknowledged(self) -> frozenset[Hashable]:
-        return frozenset(self._acked)
+        return self._roster if self._acked_all else frozenset(self._acked)
 
     @property
     def pending(self) -> tuple[Hashable, ...]:
         """Edges the current barrier still waits for (in roster order)."""
         if self.phase is Phase.FREE:
-            return tuple(e for e in self._order if e not in self._acked)
+            return () if self._acked_all else tuple(e for e in self._order if e not in self._acked)
         if self.phase is Phase.CLAMPED and self._reached_all is None:
             return tuple(e for e in self._order if e not in self._reached)
         return ()
 
     @property
     def free_complete(self) -> bool:
-        return self.phase is Phase.FREE and len(self._acked) == len(self._roster)
+        return self.phase is Phase.FREE and (self._acked_all or len(self._acked) == len(self._roster))
 
     @property
     def update_complete(self) -> bool:
@@ -125,7 +126,7 @@ class PhaseMachine:
         step = self.step + 1
         task = self.schedule.task_for(step)
         self.step, self.task, self.phase = step, task, Phase.FREE
-        self._acked = set()
+        self._acked, self._acked_all = set(), False
         self._reached = {}
         self._reached_all = None
         return StepPlan(step, task)
@@ -134,7 +135,7 @@ class PhaseMachine:
         """An agent recorded its free length. True if new, False for a repeat (ignored)."""
         self._expect(Phase.FREE, "ack_free")
         edge = self._check(step, edge, "free acknowledgement")
-        if edge in self._acked:
+        if self._acked_all or edge in self._acked:
             return False
         self._acked.add(edge)
         return True
@@ -143,7 +144,7 @@ class PhaseMachine:
         """Every roster edge acknowledged its free length at once (an agent bank's one call)."""
         self._expect(Phase.FREE, "ack_free_all")
         self._check_step(step, "free acknowledgements")
-        self._acked = set(self._roster)
+        self._acked_all = True
 
     def begin_clamped(self) -> None:
         """FREE -> CLAMPED, once every agent has acknowledged its free length."""
