@@ -224,3 +224,25 @@ def test_the_chart_picks_the_most_changed_edges_row_by_row():
         want = sorted(int(i) for i in np.argsort(-np.ptp(L, axis=0), kind="stable")[:40])
         assert _most_changed([row.tolist() for row in L], 40) == want
         assert _most_changed(list(L), 40) == want
+
+
+def test_a_run_that_keeps_no_edge_history_has_the_same_summary_and_reports_every_column():
+    """clnet train keeps the per-edge columns of the last steps only (its record has them
+    all): the summary, findings included, is the full run's; on_step still gets them all."""
+    from physics_server.scenes import load_scene
+    from supervisor.runtime.inproc import TrainConfig, run_configs
+    from supervisor.runtime.inproc import EDGE_TAIL
+    scene = load_scene("random", size=300, seed=1)
+    steps = EDGE_TAIL + 4
+    full = run_configs(scene, [TrainConfig.from_scene(scene, max_steps=steps, calibrate=False)])[0]
+    reported = []
+    lean = run_configs(scene, [TrainConfig.from_scene(scene, max_steps=steps, calibrate=False,
+                                                      keep_edge_history=False)],
+                       on_step=lambda r: reported.append(r.as_dict()))[0]
+    assert lean.summary("random") == full.summary("random") and len(lean.steps) == steps
+    old, tail = lean.steps[:-EDGE_TAIL], lean.steps[-EDGE_TAIL:]
+    assert all(s.L is None and s.dL_requested is None and s.error is not None for s in old)
+    assert [s.dL_done.tolist() for s in old] == [s.dL_done for s in full.steps[:-EDGE_TAIL]]
+    assert [s.dL_done for s in tail] == [s.dL_done for s in full.steps[-EDGE_TAIL:]]
+    assert [r["L"] for r in reported] == [s.L for s in full.steps]
+    assert [r["dL_done"] for r in reported] == [s.dL_done for s in full.steps]

@@ -238,7 +238,8 @@ def prepare(args: argparse.Namespace):
         noise = float(scene.defaults.get("noise", 0.0)) if args.noise == "lab" else args.noise
     common = dict(alpha=args.alpha, eta=args.eta, max_steps=args.steps, noise=noise if noise is not None else 0.0,
                   seed=args.seed, error_threshold=args.error_threshold, solver=args.solver, ftol=args.ftol,
-                  diagnostics=not getattr(args, "no_alignment", False), alpha_k=getattr(args, "alpha_k", None))
+                  diagnostics=not getattr(args, "no_alignment", False), alpha_k=getattr(args, "alpha_k", None),
+                  keep_edge_history=False)  # the summary needs no step's per-edge columns (a run record has them)
     quantize = not args.no_quantize
     if args.trials:
         trials = scene.defaults.get("trials")

@@ -42,6 +42,7 @@ from supervisor.runtime.halting import HaltDecision, Halting, HaltingRules
 from supervisor.runtime.interrupts import interrupts_deferred
 from supervisor.runtime.phases import PhaseError, PhaseMachine, TaskSchedule
 from supervisor.runtime.ports import PhysicsPort, Transport
+from supervisor.runtime.record import EDGE_COLUMNS
 from supervisor.errors import TrainingError
 
 
@@ -95,6 +96,9 @@ class TrainConfig:
     calibrate: bool = True
     signal_rel: float = 1e-6
     diagnostics: bool = True
+    # every step's per-edge columns (L, dL, ...) kept in the RunResult; else only the last
+    # EDGE_TAIL steps' and older steps' dL_done (clnet train: its record has them all)
+    keep_edge_history: bool = True
     run: str = "inproc"
     alpha_k: Optional[float] = None   # the stiffness rule's rate (None: alpha); read where edges learn k
     k_quantum: float = 0.0            # one step of a tunable-stiffness spring (0: continuous)
@@ -176,6 +180,12 @@ class StepRecord:
     dk_requested: Optional[list] = None
     dk_done: Optional[list] = None
 
+    def compact(self) -> "StepRecord":
+        """What a run keeps of an older step when not ``TrainConfig.keep_edge_history``: the
+        per-edge columns dropped (None) but dL_done, as one float64 array (the stability
+        diagnosis reads it at the slack edges of every step): 0.8 of 12.8 MB at 10^5 edges."""
+        return replace(self, **{**dict.fromkeys(EDGE_COLUMNS), "dL_done": np.asarray(self.dL_done, dtype=np.float64)})
+
     def as_dict(self) -> dict:
         out = dict(self.__dict__)
         if out["alignment"] is not None and not math.isfinite(out["alignment"]):
@@ -184,6 +194,17 @@ class StepRecord:
             for key in ("k", "k_before", "dk_requested", "dk_done"):
                 del out[key]
         return out
+
+
+EDGE_TAIL = 8  # steps whose per-edge columns a run keeps at least: the stability diagnosis reads 6
+
+
+def _drop_old_columns(steps: list) -> None:
+    """The step EDGE_TAIL before the last is made compact (``StepRecord.compact``; rows of a
+    resumed record, dicts mapped from it, are left as they are)."""
+    i = len(steps) - EDGE_TAIL - 1
+    if i >= 0 and isinstance(steps[i], StepRecord):
+        steps[i] = steps[i].compact()
 
 
 @dataclass(frozen=True)
@@ -516,6 +537,8 @@ class Trainer:
                 record = self.step()
                 with interrupts_deferred():  # a step and its report (the record's row) go together
                     out.steps.append(record)
+                    if not cfg.keep_edge_history:
+                        _drop_old_columns(out.steps)
                     if on_step is not None:
                         on_step(record)
         except (PhysicsError, TrainingError, PhaseError) as exc:
