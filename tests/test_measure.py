@@ -328,6 +328,14 @@ def test_the_next_free_solve_borrows_the_last_ones_factorisation_and_a_restart_g
         again.restore_memory(memory)
         _learn(again, task, range(4, 8))
         assert np.array_equal(again.L, first.L) != strip
+    # step 3 asked for again after the restart (a resumed supervisor): from that step's own
+    # warm start and the factorisation it borrowed, the same free and clamped states
+    replay = Physics(scene, L=steps[2][0].L)
+    replay.restore_memory(memfile.decode(body))
+    replay.begin_step(3)
+    free = replay.relax_free(task)
+    assert np.array_equal(free.x, steps[2][1].x)
+    assert free.result.preconditioner is replay._before_factor[task.name]   # (kept, not refreshed)
 
 
 def test_slack_tunable_is_the_union_in_tunable_order():
