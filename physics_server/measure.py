@@ -35,6 +35,7 @@ carries the estimated absolute and relative error of the signal.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, replace
 from typing import Any, Mapping, Optional, Sequence
 
@@ -54,8 +55,10 @@ FTOL_FLOOR = 1e-13  # below this the forces are float rounding, not information
 # A free solve borrows the last one's factorisation from this many free DOFs (measured, the
 # `random` scene's steady learning steps, bench_step.py: 1e4 edges, 6.7k DOFs, 34-39 -> 46-50
 # ms a step, the free solve 2 -> 4 Newton iterations and the clamped one, borrowing an older
-# factorisation, 2-3 -> 4; 4e4 edges, 27k DOFs, 236 -> 130 ms; 1e5, 67k DOFs, see BENCHMARKS.md)
-BORROW_ACROSS_MIN = 20000
+# factorisation, 2-3 -> 4; 4e4 edges, 27k DOFs, 236 -> 130 ms; 1e5, 67k DOFs, see BENCHMARKS.md).
+# CLNET_BORROW_ACROSS_MIN sets it (the tests of a killed and resumed bus run set 0, so a small
+# network takes the path too); every process of a run must have the same.
+BORROW_ACROSS_MIN = int(os.environ.get("CLNET_BORROW_ACROSS_MIN", "20000"))
 
 
 class RelaxationFailed(SolverError):

@@ -81,11 +81,19 @@ def _kill_run(run_id: str) -> None:
                 pass
 
 
-def test_clnet_train_resume_goes_on_after_the_whole_run_was_killed(tmp_path):
+@pytest.mark.parametrize("borrow_across", [None, 0])
+def test_clnet_train_resume_goes_on_after_the_whole_run_was_killed(tmp_path, monkeypatch, borrow_across):
     """`clnet train ... --transport zenoh --out DIR`, every process of it SIGKILLed mid-run,
-    then `clnet train --resume DIR`: the record goes on and ends at the reference L."""
+    then `clnet train --resume DIR`: the record goes on and ends at the reference L. With
+    ``borrow_across`` 0 every free solve borrows the last one's factorisation, as from 20,000
+    free DOFs (measure.BORROW_ACROSS_MIN), in the reference and in every process of the bus
+    run: the restarted physics server factors it again from its memory file's recipe."""
     import re
     import sys
+    from physics_server import measure
+    if borrow_across is not None:
+        monkeypatch.setenv("CLNET_BORROW_ACROSS_MIN", str(borrow_across))
+        monkeypatch.setattr(measure, "BORROW_ACROSS_MIN", borrow_across)
     out = tmp_path / "record"
     argv = [sys.executable, "-m", "supervisor.cli", "train", *OPTS, "--transport", "zenoh", "--out", str(out)]
     first = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
