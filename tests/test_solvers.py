@@ -240,10 +240,11 @@ def test_fire_needs_no_more_steps_than_ase():
         assert ours.nit <= theirs["steps"]
 
 
-def test_newton_matrix_free_product_is_the_reduced_hessian():
+@pytest.mark.parametrize("d", [2, 3])
+def test_newton_matrix_free_product_is_the_reduced_hessian(d):
     from physics_server.solvers.newton import _HessianAt
     from physics_server.solvers.problem import make_problem
-    base = random_network(200, 5)
+    base = random_network(200, 5) if d == 2 else _delaunay(3, 40, 3)
     tension = np.arange(base.n_edges) % 4 == 0
     net = make_network(base.positions, base.edges, k=1.0, l=base.l, L=base.L * np.where(tension, 1.3, 1.0),
                        k3=0.2, tension_only=tension, fixed=base.fixed)
