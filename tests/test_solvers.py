@@ -469,15 +469,50 @@ def test_newton_reaches_the_same_state_on_either_factorisation_backend(monkeypat
     task = scene.tasks()[0]
     results = {}
     monkeypatch.setattr(factor, "PARDISO_MIN", 0)   # PARDISO for this 2,000-DOF network too
-    for backend in backends:
+    for backend, precision in [("qdldl", "double"), ("pardiso", "double"), ("pardiso", "single")]:
         monkeypatch.setattr(factor, "BACKEND", backend)
-        results[backend] = relax(scene.network, scene.free_hold(task), method="newton", ftol=1e-10,
-                                 certify=True)   # a new Energy: a new pattern, a Factor of this backend
-        assert results[backend].success and results[backend].is_minimum, results[backend].message
-    a, b = results["qdldl"], results["pardiso"]
+        monkeypatch.setattr(factor, "PRECONDITIONER_PRECISION", precision)
+        r = relax(scene.network, scene.free_hold(task), method="newton", ftol=1e-10,
+                  certify=True)   # a new Energy: a new pattern, a Factor of this backend
+        assert r.success and r.is_minimum, r.message
+        results[backend, precision] = r
+    a = results["qdldl", "double"]
     nodes = int(np.sum(~(scene.free_hold(task).mask | scene.network.fixed).all(axis=1)))
-    assert np.max(np.abs(a.x - b.x)) <= np.sqrt(nodes) * 2e-10 / a.min_eigenvalue
-    assert a.energy == pytest.approx(b.energy, rel=1e-12)
+    for b in (results["pardiso", "double"], results["pardiso", "single"]):
+        assert np.max(np.abs(a.x - b.x)) <= np.sqrt(nodes) * 2e-10 / a.min_eigenvalue
+        assert a.energy == pytest.approx(b.energy, rel=1e-12)
+
+
+def test_a_single_precision_factor_is_a_preconditioner_not_a_solver(monkeypatch):
+    """A single-precision Factor (PARDISO in float32, Newton's preconditioners) solves a
+    positive definite matrix to float32's accuracy and not to float64's, refuses an
+    indefinite one, and leaves values float32 cannot hold to qdldl, in double. An unknown
+    precision is an error that names it."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    from physics_server.solvers.factor import Factor
+    with pytest.raises(ValueError, match="precision.*'half'"):
+        Factor(precision="half")
+    if "pardiso" not in _factor_backends():
+        pytest.skip("MKL's runtime (the pardiso extra) is not installed")
+    monkeypatch.setattr("physics_server.solvers.factor.PARDISO_MIN", 0)
+    net = random_network(300, seed=0)
+    H = Energy(net).hessian(net.positions, ~net.fixed.ravel(), project=True)
+    H = (H + 1e-3 * abs(H).max() * sp.eye(H.shape[0])).tocsr()
+    H.sort_indices()
+    r = np.random.default_rng(1).normal(size=H.shape[0])
+    exact = spla.spsolve(H.tocsc(), r)
+    single = Factor("pardiso", precision="single")
+    single.factorize(H)
+    error = np.linalg.norm(single.solve(r) - exact) / np.linalg.norm(exact)
+    assert single.solve(r).dtype == np.float64
+    assert 1e-12 < error < 1e-4
+    indefinite = H.copy()
+    indefinite.setdiag(H.diagonal() - 2 * H.diagonal().max())
+    assert not single.factorize_definite(indefinite)
+    huge = H * 1e35   # beyond float32: factored by qdldl, in double
+    single.factorize(huge)
+    np.testing.assert_allclose(single.solve(r), exact / 1e35, rtol=1e-9)
 
 
 def test_newton_s_local_relaxation_reaches_the_same_state(monkeypatch):

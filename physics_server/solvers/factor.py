@@ -13,6 +13,16 @@ CLNET_FACTOR: "auto", "qdldl" or "pardiso") chooses; "auto" takes PARDISO when i
 for matrices of PARDISO_MIN rows or more.
 Pivots (``factorize(..., pivots=True)``: the inertia the certificate reads) are always
 qdldl's LDL^T.
+
+Newton's preconditioners (``factor_for``) factor in single precision on PARDISO
+(``PRECONDITIONER_PRECISION``, environment CLNET_PRECONDITIONER: "single" or "double"):
+CG runs on the true Hessian in double precision and stops on the true residual, so the
+preconditioner's round-off changes the path, never the answer. At 1e5 edges (the `random`
+scene's free state, 67k DOF) a solve takes 4 ms instead of 5.7 and a factorisation
+20-25 % less, with as many CG iterations (94 -> 95 to 1e-10; learning steps 6-10 CG a
+relaxation either way): the relaxation 0.61 -> 0.53 s, a steady learning step 225-245 ->
+192-199 ms (BENCHMARKS.md, Relaxation, 2026-12-22). Exact solves (the alignment diagnostic's
+adjoint, the certificate) keep double precision: ``Factor()``.
 """
 from __future__ import annotations
 
@@ -30,6 +40,7 @@ BACKEND = os.environ.get("CLNET_FACTOR", "auto").lower()
 # Hessian, 664 rows: factor 0.22 vs 0.31 ms, solve 0.023 vs 0.045 ms; 6,662 rows: 5.9 vs
 # 4.7 ms, 0.36 vs 0.32 ms; 20,010 rows: 33 vs 18 ms, 2.0 vs 1.5 ms).
 PARDISO_MIN = 4000
+PRECONDITIONER_PRECISION = os.environ.get("CLNET_PRECONDITIONER", "single").lower()
 
 
 class FactorError(ArithmeticError):
@@ -44,10 +55,15 @@ class Factor:
     With PARDISO (``backend``), ``factorize`` without pivots is its Cholesky: a matrix
     that is not positive definite raises FactorError there (qdldl's LDL^T takes any
     matrix without a zero pivot); ``factorize_definite`` is the test either way.
+    ``precision`` "single": PARDISO factors and solves in float32 (for preconditioners
+    only: a solve is then accurate to about 1e-7 of the condition number).
     """
 
-    def __init__(self, backend: str | None = None) -> None:
+    def __init__(self, backend: str | None = None, precision: str = "double") -> None:
         self.backend = resolve_backend(backend)
+        if precision not in ("single", "double"):
+            raise ValueError(f"factorisation precision: expected single or double, got {precision!r}")
+        self.precision = precision   # PARDISO's; qdldl's LDL^T is always double
         self._solver = None
         self._pattern = None     # (indptr, indices) that qdldl's analysis is of
         self._upper: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -105,7 +121,10 @@ class Factor:
         return self._solver.factors()[1] if pivots else None
 
     def _pardiso(self, H) -> bool:
-        """PARDISO's Cholesky of H; False (nothing done) for a pattern it cannot take."""
+        """PARDISO's Cholesky of H; False (nothing done) for a pattern it cannot take, or
+        for values a single-precision Factor cannot hold (then qdldl factors, in double)."""
+        if self.precision == "single" and not _fits_single(H.data):
+            return False
         if self._chol is None or not _same_pattern(H, self._chol_pattern):
             upper = pardiso.upper_csr(H)
             if upper is None:
@@ -113,7 +132,7 @@ class Factor:
             self._chol = self._chol_pattern = None
             keep, indices, indptr = upper
             try:
-                self._chol = pardiso.Cholesky(indptr, indices, H.shape[0])
+                self._chol = pardiso.Cholesky(indptr, indices, H.shape[0], single=self.precision == "single")
             except pardiso.PardisoError:
                 return False   # its analysis failed (memory, ordering): qdldl takes the pattern
             self._chol_pattern, self._chol_upper = (H.indptr, H.indices), keep
@@ -126,6 +145,16 @@ class Factor:
         self._held = "pardiso"
         return True
 
+
+
+def _fits_single(values: np.ndarray) -> bool:
+    """Every nonzero magnitude inside float32's normal range, with room for the factor's growth."""
+    magnitude = np.abs(values)
+    nonzero = magnitude[magnitude > 0]
+    return not len(nonzero) or (float(nonzero.max()) < _SINGLE_MAX and float(nonzero.min()) > _SINGLE_MIN)
+
+
+_SINGLE_MAX, _SINGLE_MIN = 1e30, 1e-30
 
 
 def _same_pattern(H, pattern) -> bool:
@@ -168,12 +197,13 @@ _SHARED: dict[int, tuple[weakref.ref, Factor]] = {}
 
 
 def factor_for(pattern: object) -> Factor:
-    """The Factor kept for ``pattern`` (a new one for an unseen pattern)."""
+    """The preconditioner Factor kept for ``pattern`` (a new one for an unseen pattern),
+    of PRECONDITIONER_PRECISION."""
     key = id(pattern)
     entry = _SHARED.get(key)
     if entry is not None and entry[0]() is pattern:
         return entry[1]
-    factor = Factor()
+    factor = Factor(precision=PRECONDITIONER_PRECISION)
     _SHARED[key] = (weakref.ref(pattern), factor)
     weakref.finalize(pattern, _SHARED.pop, key, None)
     return factor

@@ -94,8 +94,9 @@ class Cholesky:
     present); ``factor`` its values; ``solve`` one right-hand side.
     """
 
-    def __init__(self, indptr: np.ndarray, indices: np.ndarray, n: int):
+    def __init__(self, indptr: np.ndarray, indices: np.ndarray, n: int, single: bool = False):
         self.lib = library()
+        self.dtype = np.float32 if single else np.float64
         self.n = n
         self.indptr = np.ascontiguousarray(indptr, dtype=np.int32)
         self.indices = np.ascontiguousarray(indices, dtype=np.int32)
@@ -108,15 +109,16 @@ class Cholesky:
         iparm[7] = 0      # no iterative refinement unless pivots were perturbed (never: SPD)
         iparm[9] = 13     # (perturbation: unused for mtype 2)
         iparm[26] = 0     # no matrix check
+        iparm[27] = 1 if single else 0   # single precision factor and solves
         iparm[34] = 1     # zero-based indices
         self._data = None
         self._finalizer = weakref.finalize(self, _release, self.lib, self.pt, self.iparm, n)
-        self._call(11, np.zeros(len(self.indices)))
+        self._call(11, np.zeros(len(self.indices), dtype=self.dtype))
 
     def _call(self, phase: int, data: np.ndarray, b: np.ndarray | None = None) -> np.ndarray | None:
         error = ctypes.c_int32(0)
-        x = np.zeros(self.n) if b is not None else None
-        rhs = b if b is not None else np.zeros(1)
+        x = np.zeros(self.n, dtype=self.dtype) if b is not None else None
+        rhs = b if b is not None else np.zeros(1, dtype=self.dtype)
         self.lib.pardiso(self.pt.ctypes.data, _int(1), _int(1), _int(_MTYPE_SPD), _int(phase), _int(self.n),
                          data.ctypes.data, self.indptr.ctypes.data, self.indices.ctypes.data,
                          self.perm.ctypes.data, _int(1), self.iparm.ctypes.data, _int(0),
@@ -126,7 +128,7 @@ class Cholesky:
         return x
 
     def factor(self, data: np.ndarray) -> None:
-        data = np.ascontiguousarray(data, dtype=float)
+        data = np.ascontiguousarray(data, dtype=self.dtype)
         self._data = None
         self._call(22, data)
         self._data = data      # PARDISO reads the values again in the solve phase
@@ -134,7 +136,8 @@ class Cholesky:
     def solve(self, b: np.ndarray) -> np.ndarray:
         if self._data is None:
             raise PardisoError(-1)
-        return self._call(33, self._data, np.ascontiguousarray(b, dtype=float))
+        x = self._call(33, self._data, np.ascontiguousarray(b, dtype=self.dtype))
+        return x if self.dtype == np.float64 else x.astype(np.float64)
 
 
 def _release(lib, pt, iparm, n) -> None:
