@@ -86,7 +86,7 @@ def scaling(sizes: Sequence[float], series: Mapping[str, Sequence[float]], fits:
     """Log-log time against edges per series; ``fits[name] = (exponent, prefactor)``;
     ``reference[name] = (sizes, times)`` drawn as grey crosses."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.5, 4.6))
+    fig, ax = plt.subplots(figsize=(6.5, 6.4))
     for i, (name, times) in enumerate(series.items()):
         pts = [(n, t) for n, t in zip(sizes, times) if t is not None and t > 0]
         if not pts:
@@ -101,7 +101,7 @@ def scaling(sizes: Sequence[float], series: Mapping[str, Sequence[float]], fits:
     for name, (xs, ys) in (reference or {}).items():
         ax.loglog(xs, ys, "x", color="0.4", ms=8, label=name)
     ax.set(xlabel="edges E", ylabel="wall time (s)", title=title)
-    ax.legend(fontsize="small")
+    ax.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.14))   # below: inside, it hides points
     return _save(fig, Path(stem), plt)
 
 
