@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--edge", help="the edge id this agent holds")
     which.add_argument("--edges", help="comma-separated edge ids: many independent agents, one process")
+    which.add_argument("--edges-file", type=Path,
+                       help="the same from a file (ids separated by commas, spaces or new lines): for more "
+                            "edges than a command line holds (Linux: 128 KiB an argument)")
     which.add_argument("--all-of-run", action="store_true",
                        help="serve every edge of the run (asks the physics server for the list)")
     which.add_argument("--any-free-edge", action="store_true",
@@ -55,6 +58,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def read_edges_file(path: Path) -> list[str]:
+    """The edge ids of an ``--edges-file``: separated by commas or white space."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProtocolError(f"--edges-file {path}: cannot be read ({exc})") from None
+    edges = text.replace(",", " ").split()
+    if not edges:
+        raise ProtocolError(f"--edges-file {path}: holds no edge id")
+    return edges
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     # the main thread waits on answers the Zenoh callback threads hand over while they decode
@@ -69,6 +84,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         check_id(args.run, "--run")
         edges = [args.edge] if args.edge else (args.edges.split(",") if args.edges else None)
+        if args.edges_file is not None:
+            edges = read_edges_file(args.edges_file)
         for edge in edges or ():
             check_id(edge, "edge")
         conf = config_from_args(args)

@@ -16,7 +16,7 @@ from edge_agent import protocol as p
 from edge_agent.node import AgentNode
 from edge_agent.zenoh_config import zenoh_config
 from supervisor.pytest_plugin import inproc_summary
-from supervisor.runtime.launcher import agent_name
+from supervisor.runtime.launcher import agent_name, chunks
 
 BY_GROUP = ["--declare", "group"]
 
@@ -46,6 +46,34 @@ def test_groups_declared_by_group_learn_the_in_process_L(clnet_run, secure):
     assert "agent of edge" not in log  # no edge announced itself alone
 
 
+def test_edge_lists_too_long_for_a_command_line_go_in_a_file(clnet_run, monkeypatch):
+    """At 10^5 edges a process's 50,000 edge ids overflow Linux's 128 KiB an argument
+    (E2BIG: the run did not start). Beyond ARGV_EDGES_MAX the launcher writes them to a file
+    (``--edges-file``); here every list does (the limit at 0), and the run is the in-process
+    run to the bit."""
+    from supervisor.runtime import launcher
+    monkeypatch.setattr(launcher, "ARGV_EDGES_MAX", 0)
+    opts = dict(seed=3, steps=4)
+    run = clnet_run("nonlinear-39", per_process=4, **opts)
+    result = run.wait()
+    _same_run(result, inproc_summary("nonlinear-39", **opts), run.stack.log("supervisor"))
+    files = sorted((run.stack.work_dir / "edges").glob("*.txt"))
+    assert len(files) == 2
+    assert sum(len(f.read_text().split()) for f in files) == 8   # nonlinear-39's 8 tunable edges
+
+
+@pytest.mark.parametrize("text, error", [(None, "cannot be read"), ("\n , \n", "holds no edge id"),
+                                         ("3,4 bad/id", "edge")])
+def test_a_bad_edges_file_exits_2_naming_it(tmp_path, text, error):
+    path = tmp_path / "edges.txt"
+    if text is not None:
+        path.write_text(text)
+    out = subprocess.run([sys.executable, "-m", "edge_agent", "--edges-file", str(path), "--run", "r",
+                          "--connect", "tcp/127.0.0.1:9"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert error in out.stderr and (text != "3,4 bad/id" or "bad/id" in out.stderr), out.stderr
+
+
 def _states(session, run: str, predicate) -> threading.Event:
     """Set once a group publishes a packed batch of states one of which satisfies ``predicate``."""
     event = threading.Event()
@@ -60,7 +88,7 @@ def _states(session, run: str, predicate) -> threading.Event:
 def test_a_group_sigkilled_mid_step_restarts_and_the_run_ends_with_the_same_L(clnet_run, session):
     opts = dict(seed=5, steps=8)
     run = clnet_run("nonlinear-39", per_process=4, agent_extra=BY_GROUP, **opts)
-    edges = run.edges[:4]
+    edges = chunks(run.edges, 4)[0]   # the first process's edges (ids in string order)
     pending, sub = _states(session, run.run, lambda m: m.edge == edges[0] and m.pending_step == 3)
     gone = threading.Event()
     watch = session.liveliness().declare_subscriber(

@@ -49,6 +49,57 @@ def test_key_expression_inclusion_is_zenohs():
     assert not inc("a/*", "a/**") and not inc("a/*", "a/b/c") and not inc("a/b", "a/bc")
 
 
+def test_dollar_star_chunks_include_what_zenoh_includes():
+    inc = pol._includes
+    assert inc("a/1$*/c", "a/1/c") and inc("a/1$*/c", "a/123/c") and inc("a/1$*/c", "a/12$*/c")
+    assert not inc("a/1$*/c", "a/2/c") and not inc("a/1$*/c", "a/x1/c") and not inc("a/1$*/c", "a/*/c")
+    assert not inc("a/1$*/c", "a/1$*/d") and not inc("a/12$*/c", "a/1$*/c") and inc("a/*/c", "a/1$*/c")
+
+
+def _zenoh_includes(chunk: str, edge: str) -> bool:
+    """What a key_cover chunk takes in, spelled apart from the module: Zenoh's ``*`` (a whole
+    chunk), ``P$*`` (a chunk that starts with P), or the id itself."""
+    if chunk == "*":
+        return True
+    return edge.startswith(chunk[:-2]) if chunk.endswith("$*") else edge == chunk
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_key_cover_names_a_groups_edges_and_no_other_edge_of_the_run(seed):
+    import random
+    rng = random.Random(seed)
+    alphabet = "0123456789" if seed % 2 else "0123456789ab_.-"
+    universe = sorted({"".join(rng.choice(alphabet) for _ in range(rng.randint(1, 5)))
+                       for _ in range(rng.randint(1, 400))})
+    cut = sorted(rng.sample(range(len(universe) + 1), 2))
+    mine = universe[cut[0]:cut[1]] if seed % 4 < 2 else rng.sample(universe, rng.randint(0, len(universe)))
+    chunks = pol.key_cover(mine, universe)
+    for edge in universe:
+        assert any(_zenoh_includes(c, edge) for c in chunks) == (edge in set(mine)), (edge, chunks)
+        assert any(pol._includes(c, edge) for c in chunks) == (edge in set(mine))
+    assert len(chunks) <= len(mine)
+
+
+def test_key_cover_names_a_range_of_ids_in_a_few_chunks():
+    """What makes the router's access control small at 10^5 edges (launcher.chunks orders a
+    run's edges as strings, so that each process holds a range of them)."""
+    from supervisor.runtime.launcher import chunks
+    universe = [str(e) for e in range(100025)]
+    halves = chunks(universe, 50013)
+    sizes = [len(pol.key_cover(h, universe)) for h in halves]
+    assert sizes == [38, 12]
+    in_order = [universe[:50013], universe[50013:]]   # a numeric split: no common prefixes to speak of
+    assert min(len(pol.key_cover(h, universe)) for h in in_order) > 5000
+
+
+def test_a_later_edge_inside_a_groups_chunks_is_refused():
+    policy = make_policy(RUN, ["1", "10", "100", "2"], groups=[["10", "100"]], group_ids=[GROUP])
+    assert pol.key_cover(["10", "100"], policy.edges) == ["10$*"]
+    with pytest.raises(pol.PolicyError, match="1000 fall in the keys of group-"):
+        policy.add_agents(["1000"])
+    policy.add_agents(["3"])   # outside every group's keys
+
+
 PUT_KEYS = {
     "control": f"{R}/control",
     "configure0": f"{R}/edge/0/configure",
@@ -410,6 +461,38 @@ def test_eavesdropping_on_another_edge_gets_nothing(router, policy):
     finally:
         for session in sessions.values():
             session.close()
+
+
+def test_a_group_named_by_prefix_chunks_is_sent_and_may_send_only_its_own_edges(tmp_path):
+    """A real router with a group whose edges key_cover names by one prefix chunk
+    (``10$*``): its wildcard subscriber hears only its own edges' requests, and its replies
+    on another edge's keys are dropped."""
+    import zenoh
+    from supervisor.runtime.launcher import Stack
+    policy = make_policy(RUN, ["1", "10", "100", "101", "2"], groups=[["10", "100", "101"]], group_ids=[GROUP])
+    assert pol.key_cover(["10", "100", "101"], policy.edges) == ["10$*"]
+    stack = Stack(RUN, tmp_path)
+    stack.policy = policy
+    heard: list[str] = []
+    try:
+        stack.start_router()
+        group, physics = open_as(stack, f"group-{GROUP}"), open_as(stack, "physics")
+        witness = Witness(stack, f"{R}/edge/*/reply")
+        group.declare_subscriber(f"{R}/edge/*/free", zenoh.handlers.Callback(
+            lambda sample: heard.append(str(sample.key_expr)), indirect=False))
+        time.sleep(SETTLE_S)
+        for edge in ("1", "10", "100", "101", "2"):
+            physics.put(f"{R}/edge/{edge}/free", b"s")
+            group.put(f"{R}/edge/{edge}/reply", b"r")
+        eventually(lambda: len(heard) >= 3 and len(witness.samples) >= 3)
+        time.sleep(SETTLE_S)
+        mine = [f"{R}/edge/{e}/free" for e in ("10", "100", "101")]
+        assert sorted(heard) == mine
+        assert sorted(k for k, _ in witness.samples) == [f"{R}/edge/{e}/reply" for e in ("10", "100", "101")]
+        for session in (group, physics, witness.session):
+            session.close()
+    finally:
+        stack.close()
 
 
 def test_no_role_reads_the_router_admin_space(router):

@@ -33,6 +33,9 @@ from supervisor.runtime.router import READY_PREFIX
 GRACE_S = 3.0
 UNIX_PATH_MAX = 100  # a Unix socket's path must fit sockaddr_un (108 bytes on Linux)
 ONE_PER_PROCESS_UP_TO = 64  # beyond this, many agents share a process (1,000 interpreters do not fit)
+# Longest edge list given on the command line; a longer one goes in a file (--edges-file):
+# Linux refuses an argument over 128 KiB (E2BIG), e.g. 50,000 edge ids at 10^5 edges.
+ARGV_EDGES_MAX = 16 * 1024
 
 
 from supervisor.errors import LaunchError
@@ -177,11 +180,20 @@ class Stack:
                     wrapper: Sequence[str] = ()) -> subprocess.Popen:
         """``wrapper``: a command prefix, e.g. ``ip netns exec NS`` (it must exec, keeping the pid)."""
         which = ["--edge", edges[0]] if len(edges) == 1 else ["--edges", ",".join(edges)]
+        if len(which[1]) > ARGV_EDGES_MAX:
+            which = ["--edges-file", str(self._edges_file(name or agent_name(edges), edges))]
         argv = ["-m", "edge_agent", *which, "--run", self.run, "--state-dir", str(self.state_dir),
                 "--log-level", self.log_level]
         role = self.policy.agent_role(edges).user if self.policy is not None and config is None else None
         return self._spawn(name or agent_name(edges), argv + self.connect_args(config, role) + list(extra),
                            wrapper=wrapper)
+
+    def _edges_file(self, name: str, edges: Sequence[str]) -> Path:
+        folder = self.work_dir / "edges"
+        folder.mkdir(exist_ok=True)
+        path = folder / f"{name}.txt"
+        path.write_text("\n".join(edges) + "\n", encoding="utf-8")
+        return path
 
     def start_agent_mode(self, mode: str, name: str = "agents", config: Optional[str] = None,
                          extra: Sequence[str] = ()) -> subprocess.Popen:
@@ -249,9 +261,14 @@ class Stack:
 
 
 def chunks(edges: Sequence[str], per_process: int) -> list[list[str]]:
-    """The edges of each agent process, ``per_process`` to a process, in order."""
+    """The edges of each agent process, ``per_process`` to a process: in order, one to a
+    process; many to a process in the order of their ids as strings, so that each process
+    holds a range of ids, which the router's access control names by a few key expressions
+    (security/policy.py, ``key_cover``: 38 and 12 for the two halves of 10^5 edges, against
+    5,603 and 50,012 for the halves in numeric order)."""
     step = max(1, int(per_process))
-    return [list(edges[k:k + step]) for k in range(0, len(edges), step)]
+    ordered = list(edges) if step == 1 else sorted(edges)
+    return [ordered[k:k + step] for k in range(0, len(ordered), step)]
 
 
 def agent_groups(edges: Sequence[str], per_process: int) -> list[list[str]]:

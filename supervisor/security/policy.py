@@ -33,7 +33,11 @@ the table):
   declared by group (PROTOCOL.md section 17) also its token ``R/groups/<g>``, its roster
   ``R/group/<g>/members`` (serve), ``R/group/<g>/state`` (put), and subscribers and a
   queryable on every edge's request keys by wildcard, of which the router delivers only its
-  own edges' puts and queries (egress stays per edge).
+  own edges' puts and queries (egress stays per edge). Its edges are named by the fewest
+  chunks that take in all of them and no other edge of the run (``key_cover``: an id, or a
+  prefix ``P$*`` whose every run edge is the group's): a few dozen key expressions for a
+  range of 50,000 edges, where naming each one made the router read 8 x 10^5 of them (72
+  MB, 14-16 s before it listened, at 10^5 edges).
 - ``agents`` (only if asked for): one credential for processes that pick their edges at
   run time (``--all-of-run``, ``--any-free-edge``): any edge's agent role, any group, and a
   claim (``R/physics/claim``). Weaker: it may act as any agent.
@@ -55,6 +59,7 @@ start before the edges are known; every role is told the run's subscribers and q
 """
 from __future__ import annotations
 
+import bisect
 import re
 import secrets
 from dataclasses import dataclass, field
@@ -226,16 +231,52 @@ def agent_grants(run: str, edge: str) -> list[Grant]:
     ]
 
 
-def group_grants(run: str, group: str, edges: Sequence[str]) -> list[Grant]:
+def key_cover(mine: Iterable[str], universe: Iterable[str]) -> list[str]:
+    """The fewest key chunks that include every id of ``mine`` and no other id of
+    ``universe`` (the run's edges): an id itself, or ``P$*`` (Zenoh: the chunks that start
+    with P) for a prefix P whose every id in ``universe`` is in ``mine`` (``*`` for the
+    empty prefix). Ids outside ``universe`` that such a chunk takes in are no run's edges."""
+    mine = set(mine)
+    ids = sorted(set(universe) | mine)
+    owned = [0]
+    for i in ids:
+        owned.append(owned[-1] + (i in mine))
+    out: list[str] = []
+
+    def cover(prefix: str, lo: int, hi: int) -> None:
+        count = owned[hi] - owned[lo]
+        if count == 0:
+            return
+        if count == hi - lo:
+            out.append(ids[lo] if hi - lo == 1 else (f"{prefix}$*" if prefix else "*"))
+            return
+        if ids[lo] == prefix:       # the id that is the prefix itself sorts first
+            if ids[lo] in mine:
+                out.append(prefix)
+            lo += 1
+        while lo < hi:
+            c = ids[lo][len(prefix)]
+            end = bisect.bisect_left(ids, prefix + chr(ord(c) + 1), lo, hi)
+            cover(prefix + c, lo, end)
+            lo = end
+
+    cover("", 0, len(ids))
+    return out
+
+
+def group_grants(run: str, group: str, edges: Sequence[str], universe: Optional[Iterable[str]] = None) -> list[Grant]:
+    """A group's grants; its edges named by ``key_cover(edges, universe)`` (each by its id
+    without ``universe``)."""
     R = f"{ROOT}/{run}"
-    out = [g for e in edges for g in agent_grants(run, e)]
+    chunks = key_cover(edges, universe) if universe is not None else list(edges)
+    out = [g for e in chunks for g in agent_grants(run, e)]
     batch, members = f"{R}/group/{group}/batch", f"{R}/group/{group}/members"
     out += [
         _g([SUB, QUERYABLE], [INGRESS], [batch]),
         _g([PUT, QUERY], [EGRESS], [batch]),
         _g([REPLY], [INGRESS], [batch]),
         _g([PUT], [INGRESS], [f"{R}/group/{group}/reply", f"{R}/group/{group}/state"]),
-        _g([TOKEN], [INGRESS, EGRESS], [f"{R}/members/{group}/{e}" for e in edges] + [f"{R}/groups/{group}"]),
+        _g([TOKEN], [INGRESS, EGRESS], [f"{R}/members/{group}/{e}" for e in chunks] + [f"{R}/groups/{group}"]),
         # declared by group: every edge's request keys by wildcard (egress stays per edge)
         _g([SUB], [INGRESS], [f"{R}/edge/*/{ch}" for ch in ("configure", "free", "clamped")]),
         _g([QUERYABLE], [INGRESS], [f"{R}/edge/*/*", members]),
@@ -248,7 +289,7 @@ def group_grants(run: str, group: str, edges: Sequence[str]) -> list[Grant]:
 def agents_pool_grants(run: str, edges: Sequence[str]) -> list[Grant]:
     """Processes that choose their edges at run time: every edge's agent role, any group, the roster."""
     R = f"{ROOT}/{run}"
-    out = group_grants(run, "*", edges)
+    out = group_grants(run, "*", edges, universe=edges)
     out += [
         _g([QUERY], [INGRESS], [f"{R}/physics/claim"]),  # --any-free-edge: the physics server hands out an edge
         _g([REPLY], [EGRESS], [f"{R}/physics/claim"]),
@@ -297,6 +338,12 @@ class RunPolicy:
         edges = tuple(_check(str(e), "edge") for e in edges)
         if len(set(edges)) != len(edges) or set(edges) & set(self.edges):
             raise PolicyError(f"repeated edge ids in {list(self.edges) + list(edges)}")
+        for role in self.roles.values():   # a group's chunks were cut against the edges known then
+            if role.kind == "group":
+                taken = [e for e in edges if allowed(role.grants, TOKEN, INGRESS, f"{ROOT}/{self.run}/agents/{e}")]
+                if taken:
+                    raise PolicyError(f"edge(s) {', '.join(taken[:5])} fall in the keys of {role.user}: "
+                                      "add every edge of a run before or with its groups")
         self.edges += edges
         known = set(self.edges)
         ids = list(group_ids) if group_ids is not None else [new_group_id() for _ in groups]
@@ -312,7 +359,8 @@ class RunPolicy:
             if unknown or len(members) < 2:
                 raise PolicyError(f"group {gid}: " + ("unknown edge(s) " + ", ".join(unknown) if unknown
                                                       else "fewer than 2 edges"))
-            out.append(self.add(group_user(gid), group_grants(self.run, gid, members), "group", members, gid))
+            out.append(self.add(group_user(gid), group_grants(self.run, gid, members, universe=self.edges),
+                                "group", members, gid))
         if pool:
             out.append(self.add(AGENTS, agents_pool_grants(self.run, self.edges), AGENTS, self.edges))
         return out
@@ -432,6 +480,19 @@ def _inc(p: list[str], k: list[str]) -> bool:
         return any(_inc(p[1:], k[i:]) for i in range(len(k) + 1))
     if not k or k[0] == "**":
         return False
-    if p[0] == "*" or p[0] == k[0]:
-        return (p[0] == "*" or k[0] != "*") and _inc(p[1:], k[1:])
-    return False
+    return _chunk_includes(p[0], k[0]) and _inc(p[1:], k[1:])
+
+
+def _chunk_includes(p: str, k: str) -> bool:
+    """One chunk: ``*`` takes in any chunk, ``P$*`` (the only sub-chunk wildcard this
+    module writes) a chunk that starts with P (``Q$*`` with Q starting with P too), a
+    literal itself; another sub-chunk wildcard in ``p`` is taken to include nothing."""
+    if p == "*":
+        return True
+    if "$*" in p:
+        prefix = p[:-2]
+        if not p.endswith("$*") or "$" in prefix or "*" in prefix:
+            return False
+        body = k[:-2] if k.endswith("$*") else k
+        return "*" not in body and "$" not in body and body.startswith(prefix)
+    return p == k and "*" not in k
