@@ -215,6 +215,37 @@ def test_the_default_launcher_at_1000_edges_declares_by_group_under_access_contr
     assert summary["L_final"] == ref["L_final"]
 
 
+def test_the_default_launcher_at_60000_edges_starts_and_learns_the_in_process_L():
+    """Two processes of 30,000 edges: their edge lists (about 170 kB each) overflow a
+    command-line argument (E2BIG, the run never started) and go in files, and the router's
+    access control stays small (the run did not start at 10^5 either: 72 MB of rules).
+    The L is the in-process L to the bit."""
+    import json
+    opts = dict(size=60000, seed=1, steps=2)
+    proc = subprocess.run(["clnet", "train", "random", "--size", "60000", "--seed", "1", "--steps", "2", "--json",
+                           "--no-record", "--transport", "zenoh"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "in 2 process(es)" in proc.stderr, proc.stderr[-2000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    ref = inproc_summary("random", **opts)
+    assert summary["steps"] == ref["steps"] == 2
+    assert summary["L_final"] == ref["L_final"]
+
+
+def test_the_routers_rules_for_two_processes_of_50000_edges_stay_small(tmp_path):
+    """What the router reads at 10^5 edges as `clnet train` splits them (launcher.chunks):
+    tens of key expressions, not the 8 x 10^5 (72 MB) of naming every edge."""
+    import json as json_
+    from supervisor.runtime.launcher import agent_groups
+    from supervisor.security.policy import make_policy
+    edges = [str(e) for e in range(100025)]
+    policy = make_policy("big")
+    policy.add_agents(edges, agent_groups(edges, 50013), alone=False)   # as Stack.add_agents
+    block = json_.dumps(policy.access_control())
+    keys = sum(len(rule["key_exprs"]) for rule in policy.access_control()["rules"])
+    assert len(block) < 100_000 and keys < 1000, (len(block), keys)
+
+
 def test_every_groups_roster_answers_a_wildcard_question_on_its_own_key(clnet_router, tmp_path, session):
     nodes = []
     try:
