@@ -15,6 +15,7 @@ reads a float column with ``np.frombuffer(part.f64(name), "<f8")`` and builds on
 from __future__ import annotations
 
 import math
+import re
 import sys
 from array import array
 from dataclasses import dataclass
@@ -288,7 +289,7 @@ def _column_values(where: str, column: Column, n: int, check: p.Validator) -> li
             return values
     elif check is p._bool and enc == "b":   # bytes 0 and 1, checked above: booleans
         return values
-    elif check is p._ident and _known_ids(values):
+    elif check is p._ident and (_known_ids(values) or _valid_ids(values)):
         return values
     try:
         out = [check("", v) for v in values]
@@ -310,6 +311,21 @@ def _known_ids(values: list) -> bool:
         return p._VALID_IDS.issuperset(values) and set(map(type, values)) <= _STR_ONLY
     except TypeError:   # an unhashable value: not an id, the item-by-item check says so
         return False
+
+
+# A column of ids joined by new lines (which no id holds) as one match: 4 ms for 50,000 ids
+# where checking them one by one took 20 ms (beyond check_id's bounded set of known ids, at
+# 10^5 edges: about 0.1 s a step in the physics server).
+_IDS_RE = re.compile(f"{p._ID_RE.pattern}(?:\n{p._ID_RE.pattern})*")
+
+
+def _valid_ids(values: list) -> bool:
+    """Every value a valid id (``protocol.check_id``'s grammar), tested in one regular
+    expression match over the joined column; False: check them one by one."""
+    if not values or set(map(type, values)) - _STR_ONLY:
+        return False
+    joined = "\n".join(values)
+    return joined.count("\n") == len(values) - 1 and _IDS_RE.fullmatch(joined) is not None
 
 
 def _passes(check: p.Validator, value: Any) -> bool:

@@ -151,6 +151,25 @@ def test_malformed_payloads_are_refused_naming_the_problem(name: str) -> None:
         decode_map(malformed(edit))
 
 
+@pytest.mark.parametrize("bad", ["e\n1", "e/1", "", "x" * 65, "e\n"], ids=["newline", "slash", "empty", "long", "trailing newline"])
+def test_an_id_column_beyond_the_known_ids_is_checked_whole(monkeypatch, bad) -> None:
+    """Ids that check_id's bounded set does not hold (at 10^5 edges most of them) are checked
+    as one match over the joined column (``_valid_ids``); one bad id among 3,000 fresh ones,
+    a new line inside an id included, is still refused with its index."""
+    monkeypatch.setattr(p, "_VALID_IDS", set())
+    monkeypatch.setattr(p, "_VALID_IDS_MAX", 0)   # nothing is remembered: the column path alone
+    n = 3000
+    messages = frees(n)
+    good = wire_map(pk.pack_batch(RUN, 3, messages))
+    assert len(decode_map(good).items) == n
+    ids = [f"e{i}" for i in range(n)]
+    assert pk._valid_ids(ids) and not pk._valid_ids(ids[:1700] + [bad] + ids[1701:])
+    bad_obj = wire_map(pk.pack_batch(RUN, 3, messages))
+    bad_obj["parts"][0]["cols"]["edge"] = {"l": ids[:1700] + [bad] + ids[1701:]}
+    with pytest.raises(MalformedMessage, match=r"cols\.edge\[1700\]"):
+        decode_map(bad_obj)
+
+
 def test_repeated_edge_across_parts() -> None:
     msgs = frees(2) + [p.Refused(run=RUN, step=3, edge="e1", about="free", reason="busy", text="x", re="")]
     with pytest.raises(MalformedMessage, match="repeated edge 'e1'"):
