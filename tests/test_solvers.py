@@ -493,6 +493,14 @@ def test_a_single_precision_factor_is_a_preconditioner_not_a_solver(monkeypatch)
     from physics_server.solvers.factor import Factor
     with pytest.raises(ValueError, match="precision.*'half'"):
         Factor(precision="half")
+    monkeypatch.setattr("physics_server.solvers.factor.PRECONDITIONER_PRECISION", "half")
+    from physics_server.solvers.factor import factor_for
+
+    class Pattern:   # a fresh pattern token (weak-referenceable)
+        pass
+    with pytest.raises(ValueError, match="CLNET_PRECONDITIONER: .*'half'"):
+        factor_for(Pattern())
+    monkeypatch.undo()
     if "pardiso" not in _factor_backends():
         pytest.skip("MKL's runtime (the pardiso extra) is not installed")
     monkeypatch.setattr("physics_server.solvers.factor.PARDISO_MIN", 0)

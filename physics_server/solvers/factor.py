@@ -203,7 +203,10 @@ def factor_for(pattern: object) -> Factor:
     entry = _SHARED.get(key)
     if entry is not None and entry[0]() is pattern:
         return entry[1]
-    factor = Factor(precision=PRECONDITIONER_PRECISION)
+    try:
+        factor = Factor(precision=PRECONDITIONER_PRECISION)
+    except ValueError as exc:   # the environment's choice: say where it came from
+        raise ValueError(f"CLNET_PRECONDITIONER: {exc}") from None
     _SHARED[key] = (weakref.ref(pattern), factor)
     weakref.finalize(pattern, _SHARED.pop, key, None)
     return factor
