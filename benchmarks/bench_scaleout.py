@@ -10,7 +10,7 @@ process inside can reach its own loopback and the other hosts, nothing more. Hos
 router listening on its own 127.0.0.1 and LAN address, connected to every router j < i (a
 full mesh, ``--topology star``: to host 0 only); every component connects to its own host's
 router on 127.0.0.1. Host 0 also runs the physics server, the supervisor and a passive
-observer; the tunable edges are split in order over the hosts, ``--agents-per-host``
+observer; the tunable edges are split over the hosts in the order of their ids as strings (as the launcher groups them), ``--agents-per-host``
 batched agent processes on each.
 
 Reported: step time (gaps between consecutive step records, as the supervisor stamps them)
@@ -325,7 +325,9 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
     edges = [str(int(e)) for e in load_scene("random", size=size, seed=seed).tunable]
     lan, children = Lan(hosts), Children()
     stacks = [Stack(run, work / f"host{i}", log_level=log_level) for i in range(hosts)]
-    groups = [split(part, agents_per_host) for part in split(edges, hosts)]
+    # hosts and their processes take ranges of ids in string order, as the launcher's groups
+    # (launcher.chunks): each group's access-control rules then name a few prefixes (policy.key_cover)
+    groups = [split(part, agents_per_host) for part in split(sorted(edges), hosts)]
     security = MeshSecurity.make(run, edges, sum(groups, []), hosts, work / "security") if secure else None
     cleanup = _cleanup_once(stacks, children, lan)
     atexit.register(cleanup)
