@@ -18,10 +18,10 @@ Newton's preconditioners (``factor_for``) factor in single precision on PARDISO
 (``PRECONDITIONER_PRECISION``, environment CLNET_PRECONDITIONER: "single" or "double"):
 CG runs on the true Hessian in double precision and stops on the true residual, so the
 preconditioner's round-off changes the path, never the answer. At 1e5 edges (the `random`
-scene's free state, 67k DOF) a solve takes 4 ms instead of 5.7 and a factorisation
-20-25 % less, with as many CG iterations (94 -> 95 to 1e-10; learning steps 6-10 CG a
-relaxation either way): the relaxation 0.61 -> 0.53 s, a steady learning step 225-245 ->
-192-199 ms (BENCHMARKS.md, Relaxation, 2026-12-22). Exact solves (the alignment diagnostic's
+scene's free state, 67k DOF) a solve takes 3.5 ms instead of 6.0 and a factorisation 53
+instead of 65, with as many CG iterations (94 -> 95 to 1e-10; learning steps 6-10 CG a
+relaxation either way): the relaxation to 1e-10 0.59-0.62 -> 0.50-0.54 s, a steady
+learning step 222-243 -> 197-217 ms (BENCHMARKS.md, Relaxation, 2026-12-22). Exact solves (the alignment diagnostic's
 adjoint, the certificate) keep double precision: ``Factor()``.
 """
 from __future__ import annotations
@@ -148,13 +148,10 @@ class Factor:
 
 
 def _fits_single(values: np.ndarray) -> bool:
-    """Every nonzero magnitude inside float32's normal range, with room for the factor's growth."""
+    """Every nonzero magnitude inside float32's normal range, with room for the factor's
+    growth (1e-30 to 1e30)."""
     magnitude = np.abs(values)
-    nonzero = magnitude[magnitude > 0]
-    return not len(nonzero) or (float(nonzero.max()) < _SINGLE_MAX and float(nonzero.min()) > _SINGLE_MIN)
-
-
-_SINGLE_MAX, _SINGLE_MIN = 1e30, 1e-30
+    return not np.any((magnitude >= 1e30) | ((magnitude > 0) & (magnitude <= 1e-30)))
 
 
 def _same_pattern(H, pattern) -> bool:

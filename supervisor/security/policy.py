@@ -264,11 +264,11 @@ def key_cover(mine: Iterable[str], universe: Iterable[str]) -> list[str]:
     return out
 
 
-def group_grants(run: str, group: str, edges: Sequence[str], universe: Optional[Iterable[str]] = None) -> list[Grant]:
-    """A group's grants; its edges named by ``key_cover(edges, universe)`` (each by its id
-    without ``universe``)."""
+def group_grants(run: str, group: str, edges: Sequence[str], universe: Iterable[str]) -> list[Grant]:
+    """A group's grants; its edges named by ``key_cover(edges, universe)`` (``universe``:
+    every edge of the run known so far)."""
     R = f"{ROOT}/{run}"
-    chunks = key_cover(edges, universe) if universe is not None else list(edges)
+    chunks = key_cover(edges, universe)
     out = [g for e in chunks for g in agent_grants(run, e)]
     batch, members = f"{R}/group/{group}/batch", f"{R}/group/{group}/members"
     out += [
@@ -289,7 +289,7 @@ def group_grants(run: str, group: str, edges: Sequence[str], universe: Optional[
 def agents_pool_grants(run: str, edges: Sequence[str]) -> list[Grant]:
     """Processes that choose their edges at run time: every edge's agent role, any group, the roster."""
     R = f"{ROOT}/{run}"
-    out = group_grants(run, "*", edges, universe=edges)
+    out = group_grants(run, "*", edges, edges)
     out += [
         _g([QUERY], [INGRESS], [f"{R}/physics/claim"]),  # --any-free-edge: the physics server hands out an edge
         _g([REPLY], [EGRESS], [f"{R}/physics/claim"]),
@@ -359,7 +359,7 @@ class RunPolicy:
             if unknown or len(members) < 2:
                 raise PolicyError(f"group {gid}: " + ("unknown edge(s) " + ", ".join(unknown) if unknown
                                                       else "fewer than 2 edges"))
-            out.append(self.add(group_user(gid), group_grants(self.run, gid, members, universe=self.edges),
+            out.append(self.add(group_user(gid), group_grants(self.run, gid, members, self.edges),
                                 "group", members, gid))
         if pool:
             out.append(self.add(AGENTS, agents_pool_grants(self.run, self.edges), AGENTS, self.edges))
