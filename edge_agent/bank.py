@@ -34,7 +34,8 @@ import numpy as np
 from edge_agent.actuators import SNAPSHOT_KIND, SimulatedTurnbuckle
 from edge_agent.agent import SNAPSHOT_FORMAT
 from edge_agent.errors import AgentStateError, MalformedMessage
-from edge_agent.packed import PackedBatch, Part, bools, const, f64, of_messages, part, plain
+from edge_agent.packed import Column, PackedBatch, Part, bools, const, f64, of_messages, part
+from edge_agent.positions import Positions
 from edge_agent.protocol import (DOFS, Actuated, AgentState, Batch, ClampedLength, Configure, Configured, FreeAck,
                                  FreeLength, Message, Reason, Refused, check_id)
 from edge_agent.stiffness import SNAPSHOT_KIND as K_SNAPSHOT_KIND, SimulatedStiffness
@@ -109,6 +110,7 @@ class AgentBank:
         self._run = check_id(run, "run")
         self._edges = tuple(check_id(e, "edge") for e in edges)
         self._index = {e: i for i, e in enumerate(self._edges)}
+        self._positions = Positions(self._index)
         if len(self._index) != len(self._edges):
             raise ValueError("AgentBank: repeated edge ids")
         n = len(self._edges)
@@ -328,11 +330,11 @@ class AgentBank:
         if piece.kind not in ("free", "clamped") or run != self._run or task is None or rid is None \
                 or task.encoding != "c" or rid.encoding != "c":
             return None
-        at = [self._index.get(e) for e in piece.edges]
-        if None in at:
+        at = self._positions(piece.edges)
+        if at.size and at.min() < 0:
             return None   # an edge not served here: wrong_edge, item by item
-        idx: Edges = np.array(at, _I8)
-        if idx.size == len(self._edges) and np.array_equal(idx, self._all):
+        idx: Edges = at
+        if at.size == len(self._edges) and np.array_equal(at, self._all):
             idx = _ALL   # the whole bank in order: views, no gathers
         s = np.frombuffer(piece.f64("s"), "<f8").astype(_F8)
         code, rc = self._code(task.payload), self._rid(rid.payload)
@@ -383,12 +385,13 @@ class AgentBank:
             replies.append(Configured(run=self._run, step=step, edge=edge, L=float(done.L[row]), re=rid.payload, k=k))
         return of_messages(replies)
 
-    def _reply_parts(self, piece: Part, at: list, kind: str, columns: Mapping[str, np.ndarray], refusals: Refusals,
-                     step: int, task: str, rid: str,
+    def _reply_parts(self, piece: Part, at: Sequence[int], kind: str, columns: Mapping[str, np.ndarray],
+                     refusals: Refusals, step: int, task: str, rid: str,
                      k_columns: Optional[Mapping[str, np.ndarray]] = None) -> list[Part]:
         """The replies in item order: runs of accepted items as one part each (their fields as
         columns), the refusals between them as ``Refused`` parts. ``k_columns``: the stiffness
         fields, carried by the items whose ``k`` is not nan (a run splits where that changes)."""
+        at = at.tolist() if refusals and isinstance(at, np.ndarray) else at   # (a refusal's own edge index)
         position = {i: k for k, i in enumerate(at)} if refusals else {}
         refused = sorted(position[i] for i in refusals)
         out: list[Part] = []
@@ -406,7 +409,8 @@ class AgentBank:
                     cols = {c: v[a:b] for c, v in columns.items()}
                     if with_k is not None and with_k[a]:
                         cols.update({c: v[a:b] for c, v in k_columns.items()})
-                    out.append(self._accepted(kind, piece.edges[a:b], cols, task, rid))
+                    edges = piece.edges if (a, b) == (0, piece.n) else piece.edges[a:b]   # kept whole: as it came
+                    out.append(self._accepted(kind, edges, cols, task, rid))
             if k < piece.n:
                 stalled.append(self.refused(at[k], piece.kind, step, refusals[at[k]], rid))
             start = k + 1
@@ -419,8 +423,8 @@ class AgentBank:
         ``part`` would build, built without checking each column again; else ``part`` checks
         it and refuses what no message can carry, as it always did."""
         n = len(edges)
-        cols: dict[str, Any] = {"task": const(task), "edge": plain(edges), "re": const(rid)}
-        values: dict[str, list] = {"task": [task] * n, "edge": cols["edge"].payload, "re": [rid] * n}
+        cols: dict[str, Any] = {"task": const(task), "edge": Column("l", edges), "re": const(rid)}
+        values: dict[str, list] = {"task": [task] * n, "edge": edges, "re": [rid] * n}
         finite = True
         for name, a in columns.items():
             if a.dtype == bool:
@@ -439,16 +443,24 @@ class AgentBank:
         """The whole bank (a host's one state file): every per-edge array by its name (so an
         array added beside the rule is kept with no new code here), the task and request-id
         tables and the scalar turnbuckles. ``from_snapshot_all`` resumes it exactly."""
-        names = self.__dict__.get("_snapshot_names")
-        if names is None:   # the per-edge arrays, found once (they are made in __init__, never added)
+        fixed, arrays, tables = self.snapshot_parts()
+        return {**fixed, "arrays": {name: [a.dtype.str, a.tobytes()] for name, a in arrays.items()}, **tables}
+
+    def snapshot_parts(self) -> tuple[dict, dict[str, np.ndarray], dict]:
+        """``snapshot_all`` in three parts, as the state file keeps them: what never changes
+        (format, run, edges: the same dict each call), the per-edge arrays themselves (live,
+        not copies: read them before the bank changes) and the small tables."""
+        cached = self.__dict__.get("_snapshot_fixed")
+        if cached is None:   # the per-edge arrays, found once (they are made in __init__, never added)
             n = len(self._edges)
-            names = self.__dict__["_snapshot_names"] = tuple(
-                name for name, a in vars(self).items() if isinstance(a, np.ndarray) and a.shape == (n,))
-        arrays = {name: [a.dtype.str, a.tobytes()] for name in names for a in (getattr(self, name),)}
-        return {"format": BANK_SNAPSHOT_FORMAT, "run": self._run, "edges": list(self._edges), "arrays": arrays,
-                "tasks": list(self._tasks), "rids": list(self._rids),
-                "scalar": [[i, t.snapshot()] for i, t in sorted(self._scalar.items())],
-                "k_scalar": [[i, t.snapshot()] for i, t in sorted(self._k_scalar.items())]}
+            names = tuple(name for name, a in vars(self).items() if isinstance(a, np.ndarray) and a.shape == (n,))
+            cached = self.__dict__["_snapshot_fixed"] = (
+                {"format": BANK_SNAPSHOT_FORMAT, "run": self._run, "edges": list(self._edges)}, names)
+        fixed, names = cached
+        tables = {"tasks": list(self._tasks), "rids": list(self._rids),
+                  "scalar": [[i, t.snapshot()] for i, t in sorted(self._scalar.items())],
+                  "k_scalar": [[i, t.snapshot()] for i, t in sorted(self._k_scalar.items())]}
+        return fixed, {name: getattr(self, name) for name in names}, tables
 
     @classmethod
     def from_snapshot_all(cls, snap: Mapping[str, Any]) -> "AgentBank":

@@ -4,10 +4,10 @@ the one-edge agent; ``edge_agent.node`` imports this only for a group that uses 
 A group of simulated turnbuckles (no ``--actuator`` chosen) is hosted as one bank: a packed
 batch of lengths is one array call (``AgentBank.handle_packed``) answered packed, and the
 whole bank is kept in **one state file** (two alternating files ``<state-dir>/<run>/
-bank-<digest of the edge list>.0`` / ``.1``, each ``[u32 length][u32 crc32][u64
-sequence][msgpack of AgentBank.snapshot_all()]``, little-endian; the loader takes the valid
-one with the highest sequence), written once per batch before the reply goes out, where one
-file per agent cost a snapshot and a write per edge. A process restarted with the same edge
+bank-<digest of the edge list>.0`` / ``.1``, edge_agent/bank_file.py: each save writes only
+the arrays that changed; the loader takes the valid file with the highest sequence), saved
+once per batch before the reply goes out, where one file per agent cost a snapshot and a
+write per edge. A process restarted with the same edge
 list resumes from it exactly. Each edge still has its own keys, token and ``state``; a
 message on an edge's own key is handled by the bank as that edge's agent would.
 
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -26,43 +25,11 @@ import numpy as np
 
 from edge_agent import protocol as p
 from edge_agent.bank import AgentBank
-from edge_agent.errors import AgentStateError, StoppingError
-from edge_agent.slots import HEADER, framed, newest, slot
+from edge_agent.bank_file import BankStateFile
+from edge_agent.errors import AgentStateError
 from edge_agent.packed import PackedBatch
 
 log = logging.getLogger("clnet.agent")
-
-_HEADER = HEADER  # the slots' header (edge_agent/slots.py)
-
-
-class BankStateFile:
-    """The bank's snapshot, written alternately to two files (a torn write spoils one)."""
-
-    def __init__(self, base: Path) -> None:
-        base.parent.mkdir(parents=True, exist_ok=True)
-        self.paths = [base.with_name(f"{base.name}.{k}") for k in (0, 1)]
-        self._fds = [os.open(path, os.O_RDWR | os.O_CREAT, 0o644) for path in self.paths]
-        self._seq = 0
-        self.closed = False
-
-    def load(self) -> Optional[dict]:
-        found = newest((slot(os.pread(fd, _HEADER.size, 0), lambda n, fd=fd: os.pread(fd, n, _HEADER.size))
-                        for fd in self._fds), f"bank state file {self.paths[0]}")
-        if found is None:
-            return None
-        self._seq = found[0]
-        return found[1]
-
-    def save(self, snapshot: dict) -> None:
-        if self.closed:  # a batch that came as the process stops: not taken, not answered
-            raise StoppingError(f"bank state file {self.paths[0]} is closed: the agents are stopping")
-        self._seq += 1
-        os.pwrite(self._fds[self._seq % 2], framed(snapshot, self._seq), 0)
-
-    def close(self) -> None:
-        self.closed = True
-        for fd in self._fds:
-            os.close(fd)
 
 
 def bank_file(state_dir: Path, run: str, edges: Sequence[str]) -> Path:
@@ -87,7 +54,7 @@ class BankHost:
         self.dirty = False
 
     def save(self) -> None:
-        self.file.save(self.bank.snapshot_all())
+        self.file.save(*self.bank.snapshot_parts())
         self.dirty = False
 
     def handle_batch(self, batch: p.Message) -> tuple[p.Message, list[str]]:

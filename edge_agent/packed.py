@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import re
 import sys
+import threading
 from array import array
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Optional, Sequence
@@ -285,12 +286,16 @@ def _column_values(where: str, column: Column, n: int, check: p.Validator) -> li
             raise MalformedMessage(f"{where}: wrong length: {len(data)} values for {n} items")
         values = data
     if check is p._float and enc == "f8":   # the common cases, without a call per item
-        if all(map(math.isfinite, values)):
+        if math.isfinite(sum(values)):   # a sum is finite only when every term is (an inf or a nan spreads)
             return values
     elif check is p._bool and enc == "b":   # bytes 0 and 1, checked above: booleans
         return values
-    elif check is p._ident and (_known_ids(values) or _valid_ids(values)):
-        return values
+    elif check is p._ident and enc == "l":
+        known = ID_COLUMNS.find(values)
+        if known is not None:
+            return known   # a column seen before: one list comparison, nothing checked again
+        if _known_ids(values) or _valid_ids(values):
+            return ID_COLUMNS.add(values)
     try:
         out = [check("", v) for v in values]
     except MalformedMessage:
@@ -326,6 +331,79 @@ def _valid_ids(values: list) -> bool:
         return False
     joined = "\n".join(values)
     return joined.count("\n") == len(values) - 1 and _IDS_RE.fullmatch(joined) is not None
+
+
+class IdColumns:
+    """The id columns of recent packed parts, each checked once and kept as one list.
+
+    A group's batches name the same edges in the same order at every phase, so a column
+    equal to one kept (one list comparison, about 20 ns an id) is taken as the kept list:
+    no id is checked again, whether its ids are distinct is known, and a receiver can keep
+    what it works out from a column (the positions of its ids) by the list's identity
+    (``interned``). Kept lists are this table's own copies, never handed out to be changed.
+    Bounded, since a column may come from anyone: at most ``max_columns`` lists and
+    ``max_ids`` ids in all, the oldest dropped first; columns shorter than ``MIN_IDS`` are
+    not kept (checking them is cheap).
+    """
+
+    MIN_IDS = 64
+
+    def __init__(self, max_columns: int = 64, max_ids: int = 1 << 21) -> None:
+        self.max_columns, self.max_ids = max_columns, max_ids
+        self._by_key: dict[tuple, list] = {}          # (length, first id, last id) -> list; oldest first
+        self._distinct: dict[int, tuple[list, bool]] = {}   # id(list) -> (list, its ids are distinct)
+        self._ids = 0
+        self._lock = threading.Lock()   # adds come from several receiving threads
+
+    @staticmethod
+    def _key(values: list) -> Optional[tuple]:
+        if len(values) < IdColumns.MIN_IDS:
+            return None
+        first, last = values[0], values[-1]
+        return (len(values), first, last) if type(first) is str and type(last) is str else None
+
+    def find(self, values: list) -> Optional[list]:
+        """The kept list equal to ``values``, or None."""
+        key = self._key(values)
+        known = self._by_key.get(key) if key is not None else None
+        if known is not None and (known is values or known == values):
+            return known
+        return None
+
+    def add(self, values: list) -> list:
+        """``values`` (ids already found valid), kept when long enough: the list to use."""
+        key = self._key(values)
+        if key is None or len(values) > self.max_ids:
+            return values
+        kept = list(values)
+        distinct = len(set(kept)) == len(kept)
+        with self._lock:
+            old = self._by_key.pop(key, None)
+            if old is not None:
+                self._forget(old)
+            while self._by_key and (len(self._by_key) >= self.max_columns or self._ids + len(kept) > self.max_ids):
+                self._forget(self._by_key.pop(next(iter(self._by_key))))
+            self._by_key[key] = kept
+            self._distinct[id(kept)] = (kept, distinct)
+            self._ids += len(kept)
+        return kept
+
+    def _forget(self, kept: list) -> None:
+        self._distinct.pop(id(kept), None)
+        self._ids -= len(kept)
+
+    def distinct(self, values: list) -> bool:
+        """True when ``values`` is a kept list whose ids are distinct (False: not known)."""
+        entry = self._distinct.get(id(values))
+        return entry is not None and entry[0] is values and entry[1]
+
+    def interned(self, values: list) -> bool:
+        """``values`` is a kept list (its identity stands for its contents)."""
+        entry = self._distinct.get(id(values))
+        return entry is not None and entry[0] is values
+
+
+ID_COLUMNS = IdColumns()
 
 
 def _passes(check: p.Validator, value: Any) -> bool:
@@ -368,6 +446,8 @@ class PackedBatch(p.Message):
         total = sum(part.n for part in self.parts)
         if total > MAX_ITEMS:
             raise MalformedMessage(f"packed batch of {total} items exceeds {MAX_ITEMS}")
+        if len(self.parts) == 1 and ID_COLUMNS.distinct(self.parts[0].edges):
+            return   # a kept column whose ids were found distinct when it was kept
         edges = [e for part in self.parts for e in part.edges]
         if len(set(edges)) != len(edges):
             seen: set = set()

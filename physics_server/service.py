@@ -31,6 +31,7 @@ import numpy as np
 from edge_agent import protocol as p
 from edge_agent.protocol import ErrorCode
 from edge_agent.packed import PackedBatch, Part, lengths_part
+from edge_agent.positions import Positions
 
 from .errors import NetworkError, PhysicsError, SceneError
 from .measure import Physics, RelaxationFailed, State
@@ -125,6 +126,7 @@ class PhysicsService:
         self.ids = [str(e) for e in self.tunable]
         self._id_set = frozenset(self.ids)
         self._position = {i: n for n, i in enumerate(self.ids)}  # edge id -> index in tunable order
+        self._positions = Positions(self._position)
         self.fingerprint = fingerprint(scene)
         self.physics: Optional[Physics] = None
         self.tasks: dict[str, Any] = {}
@@ -187,8 +189,7 @@ class PhysicsService:
     def _take_columns(self, part: Part, step: int) -> bool:
         """``_take`` of each item of a part of configured or actuated replies (one step, each
         edge at most once), as array operations; whether any was taken."""
-        at = [self._position.get(edge, -1) for edge in part.edges]
-        i = np.array(at, dtype=np.int64)
+        i = self._positions(part.edges)
         keep = i >= 0
         keep[keep] = step >= self._reported.step[i[keep]]   # an older report never replaces a newer one
         if not keep.any():

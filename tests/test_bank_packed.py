@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import random
 
-import msgpack
 import pytest
 
 from edge_agent import protocol as p
 from edge_agent.agent import EdgeAgent, handle_batch
 from edge_agent.bank import AgentBank
+from edge_agent.bank_file import BankStateFile
 from edge_agent.errors import AgentStateError
 from edge_agent.packed import PackedBatch, lengths_part, pack_batch
 
@@ -45,9 +45,10 @@ def random_round(rng: random.Random, step: int) -> tuple[int, list[p.Message]]:
 
 
 @pytest.mark.parametrize("seed", range(40))
-def test_packed_batches_get_the_agents_replies_bit_for_bit(seed: int) -> None:
+def test_packed_batches_get_the_agents_replies_bit_for_bit(seed: int, tmp_path) -> None:
     rng = random.Random(seed)
     agents, bank = configured(seed)
+    state = BankStateFile(tmp_path / "bank")
     step, last = 1, None
     for n in range(30):
         if last is not None and rng.random() < 0.2:
@@ -61,9 +62,11 @@ def test_packed_batches_get_the_agents_replies_bit_for_bit(seed: int) -> None:
         back = p.decode(got.to_wire(), run=RUN, max_bytes=p.MAX_BULK_BYTES)
         assert_same(list(back.items), list(want.items), f"round {n}")
         assert_states_same(agents, bank)
+        state.save(*bank.snapshot_parts())   # as BankHost does after each batch (written in place)
         if rng.random() < 0.2:   # a host restarted from its one state file goes on the same
-            snap = msgpack.unpackb(msgpack.packb(bank.snapshot_all(), use_bin_type=True), raw=False)
-            bank = AgentBank.from_snapshot_all(snap)
+            state.close()
+            state = BankStateFile(tmp_path / "bank")
+            bank = AgentBank.from_snapshot_all(state.load())
             assert_states_same(agents, bank)
         if any(isinstance(r, p.Actuated) for r in want.items) and rng.random() < 0.5:
             step += 1

@@ -28,6 +28,7 @@ import zenoh
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
 from edge_agent.packed import pack_batch
+from edge_agent.positions import Positions
 from edge_agent.roster import RosterChange
 from edge_agent.roster_watch import RosterWatch
 from physics_server.measure import SignalAccuracy
@@ -193,6 +194,7 @@ class BusTransport:
                       for key in p.reply_patterns(run, edges)]
         self.ids = list(edges)
         self._index = {e: i for i, e in enumerate(self.ids)}
+        self._positions = Positions(self._index)
         presence.on_agent_up(self._on_agent_up)
         presence.on_foreign_halt(self._on_foreign_halt)
         self.messages_in = 0
@@ -317,7 +319,7 @@ class BusTransport:
         bad = np.flatnonzero(~np.isfinite(s))
         check = [0] + bad[:1].tolist()  # the shared fields, and a length no message can carry, as the
         p.length_messages(self.run, step, task, kind, {self.ids[i]: float(s[i]) for i in check}, request_id)
-        tally = ColumnTally(self.run, step, kind, task, self.ids, self._index, s, request_id)
+        tally = ColumnTally(self.run, step, kind, task, self.ids, self._index, s, request_id, self._positions)
         with self.cond:
             self._tally = tally
             self._replay(tally)

@@ -12,21 +12,24 @@ in ``foreign`` (for the log) and never counted.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
 from edge_agent import protocol as p
 from edge_agent.packed import PackedBatch, Part
+from edge_agent.positions import Positions
 
 
 class ColumnTally:
     """The replies to one phase (``kind`` free or clamped) of ``ids`` (roster order)."""
 
     def __init__(self, run: str, step: int, kind: str, task: str, ids: Sequence[str], index: dict[str, int],
-                 s: np.ndarray, request_id: str) -> None:
+                 s: np.ndarray, request_id: str, positions: Optional[Positions] = None) -> None:
+        """``positions``: ``Positions(index)``, kept across rounds (each round's columns are the last's)."""
         self.run, self.step, self.kind, self.task, self.id = run, step, kind, task, request_id
         self.ids, self._index = ids, index
+        self._positions = positions if positions is not None else Positions(index)
         self.s = np.asarray(s, dtype=np.float64)
         n = len(ids)
         self.answered = np.zeros(n, dtype=bool)
@@ -57,7 +60,7 @@ class ColumnTally:
             return any([self._add_one(m) for m in part.messages(batch.run, batch.step)])
         if re.payload != self.id or task.payload != self.task:
             return False
-        at = np.array([self._index.get(e, -1) for e in part.edges], dtype=np.int64)
+        at = self._positions(part.edges)
         ok = at >= 0
         ok[ok] = ~self.answered[at[ok]]
         if self.kind == "free":   # the echo of what was sent
