@@ -14,7 +14,7 @@ from typing import Mapping
 
 import numpy as np
 
-from edge_agent.packed import ID_COLUMNS
+from edge_agent import packed
 
 
 class Positions:
@@ -31,7 +31,7 @@ class Positions:
         if hit is not None and hit[0] is edges:
             return hit[1]
         at = np.fromiter(map(self.index.get, edges, repeat(-1)), np.int64, len(edges))
-        if ID_COLUMNS.interned(edges):
+        if packed.ID_COLUMNS.interned(edges):
             at.setflags(write=False)
             with self._lock:
                 while len(self._kept) >= self.keep:
