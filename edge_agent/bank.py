@@ -34,7 +34,7 @@ import numpy as np
 from edge_agent.actuators import SNAPSHOT_KIND, SimulatedTurnbuckle
 from edge_agent.agent import SNAPSHOT_FORMAT
 from edge_agent.errors import AgentStateError, MalformedMessage
-from edge_agent.packed import Column, PackedBatch, Part, bools, const, f64, of_messages, part
+from edge_agent.packed import Column, PackedBatch, Part, const, f64, of_messages, part
 from edge_agent.positions import Positions
 from edge_agent.protocol import (DOFS, Actuated, AgentState, Batch, ClampedLength, Configure, Configured, FreeAck,
                                  FreeLength, Message, Reason, Refused, check_id)
@@ -429,7 +429,7 @@ class AgentBank:
         for name, a in columns.items():
             if a.dtype == bool:
                 values[name] = a.tolist()
-                cols[name] = bools(values[name])
+                cols[name] = Column("b", a.astype(np.uint8).tobytes())   # as bools() packs them
             else:
                 a = np.ascontiguousarray(a, "<f8")
                 finite = finite and bool(np.isfinite(a).all())

@@ -28,7 +28,7 @@ import os
 import struct
 import zlib
 from pathlib import Path
-from typing import Mapping, Optional
+from typing import Mapping, Optional, Union
 
 import msgpack
 import numpy as np
@@ -42,6 +42,7 @@ _HEAD = struct.Struct("<4sIQIIQII")   # magic, version, seq, fixed len, fixed cr
 _HEAD_CRC = struct.Struct("<I")
 HEADER_SPACE = 64
 _ALIGN = 64
+_SMALL = 1 << 18     # arrays up to this many bytes are compared and kept as bytes
 _WIDEST = 1 << 63   # an offset placeholder as wide as msgpack writes any offset
 
 
@@ -66,7 +67,8 @@ class _Layout:
         self.rows = [tuple(r) for r in rows]
         self.fixed = msgpack.packb(dict(fixed, layout=rows), use_bin_type=True)
         self.meta_offset = at
-        self.key = tuple((name, dtype, nbytes) for name, dtype, _, nbytes in self.rows) + (self.fixed,)
+        self.names = tuple(name for name, *_ in self.rows)
+        self.types = tuple((np.dtype(dtype), nbytes) for _, dtype, _, nbytes in self.rows)
 
 
 class BankStateFile:
@@ -80,7 +82,7 @@ class BankStateFile:
         self.closed = False
         self._layout: Optional[_Layout] = None
         self._fixed: Optional[Mapping] = None      # the fixed part the layout was made for
-        self._saved: dict[str, np.ndarray] = {}   # the bytes last saved, per array (a copy)
+        self._saved: dict[str, Union[bytes, np.ndarray]] = {}   # the bytes last saved, per array (a copy)
         self._crc: dict[str, int] = {}
         self._version: dict[str, int] = {}         # bumped when an array's bytes change
         self._in_file: list[Optional[dict[str, int]]] = [None, None]   # the versions each file holds
@@ -154,7 +156,8 @@ class BankStateFile:
             raise AgentStateError(f"bank state file {self.paths[0]} cannot be restored: {type(exc).__name__}: "
                                   f"{exc}") from None
         self._layout, self._fixed = _Layout(fixed, arrays), fixed
-        self._saved, self._crc = arrays, {name: zlib.crc32(a) for name, a in arrays.items()}
+        self._saved = {name: a.tobytes() if a.nbytes <= _SMALL else a for name, a in arrays.items()}
+        self._crc = {name: zlib.crc32(a) for name, a in self._saved.items()}
         self._version = {name: 1 for name in arrays}
         self._in_file = [None, None]
         if k is not None:
@@ -177,7 +180,7 @@ class BankStateFile:
         crcs = []
         for name, _, offset, _ in layout.rows:
             if held is None or held.get(name) != self._version[name]:
-                self._write(fd, arrays[name], offset)
+                self._write(fd, self._saved[name], offset)   # what was compared: the same bytes
             crcs.append(self._crc[name])
         meta = msgpack.packb({"tables": dict(tables), "crc": crcs}, use_bin_type=True)
         self._write(fd, meta, layout.meta_offset)
@@ -196,13 +199,18 @@ class BankStateFile:
         self._fixed = fixed
         for name, a in arrays.items():
             last = self._saved.get(name)
-            if last is None:
+            if a.nbytes <= _SMALL:   # as bytes: a copy and a compare cost less than numpy's calls
+                now = a.tobytes()
+                if now == last:
+                    continue
+                self._saved[name] = now
+            elif last is None or isinstance(last, bytes):
                 self._saved[name] = a.copy()
             elif np.array_equal(a.view(np.uint8), last.view(np.uint8)):
                 continue   # bytes compared, not values: -0.0 and NaN payloads count as changes
             else:
                 np.copyto(last, a)
-            self._crc[name] = zlib.crc32(a)
+            self._crc[name] = zlib.crc32(self._saved[name])
             self._version[name] += 1
 
     def _fits(self, fixed: Mapping, arrays: Mapping[str, np.ndarray]) -> bool:
@@ -210,8 +218,8 @@ class BankStateFile:
         layout = self._layout
         if layout is None or len(layout.rows) != len(arrays) or (fixed is not self._fixed and fixed != self._fixed):
             return False
-        return all(name in arrays and arrays[name].dtype.str == dtype and arrays[name].nbytes == nbytes
-                   for name, dtype, _, nbytes in layout.rows)
+        return tuple(arrays) == layout.names and all(
+            a.dtype == dtype and a.nbytes == nbytes for a, (dtype, nbytes) in zip(arrays.values(), layout.types))
 
     def _write(self, fd: int, data, offset: int) -> None:
         view = memoryview(data).cast("B")

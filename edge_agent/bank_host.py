@@ -57,8 +57,9 @@ class BankHost:
         self.file.save(*self.bank.snapshot_parts())
         self.dirty = False
 
-    def handle_batch(self, batch: p.Message) -> tuple[p.Message, list[str]]:
-        """The reply to a (packed) batch and the edges it changed; saved first if any changed."""
+    def handle_batch(self, batch: p.Message) -> tuple[p.Message, np.ndarray]:
+        """The reply to a (packed) batch and the positions of the edges it changed (``edge_ids``
+        names them); saved first if any changed."""
         before = self.bank.revision
         if isinstance(batch, PackedBatch):
             reply: p.Message = self.bank.handle_packed(batch)
@@ -67,7 +68,13 @@ class BankHost:
         changed = np.flatnonzero(self.bank.revision != before)
         if changed.size:
             self.save()
-        return reply, [self.bank.edges[i] for i in changed.tolist()]
+        return reply, changed
+
+    def edge_ids(self, positions: np.ndarray) -> list[str]:
+        """The ids of the edges at ``positions`` (a phase changes every edge: asked only when
+        someone listens to their states)."""
+        edges = self.bank.edges
+        return [edges[i] for i in positions.tolist()]
 
     def close(self) -> None:
         self.file.close()

@@ -334,7 +334,8 @@ class AgentNode:
         if self._bank is not None:  # one array call, one state file write
             with self._bank_lock:
                 reply, changed = self._bank.handle_batch(batch)
-            self._publish_states([self._hosted[edge] for edge in changed])
+            if changed.size and (self._states_listened or not self.by_group):   # (no state built for no one)
+                self._publish_states([self._hosted[edge] for edge in self._bank.edge_ids(changed)])
             return reply
         items = batch.items
         reply = handle_batch(self._hosted, p.Batch(run=batch.run, step=batch.step, items=items))
