@@ -28,10 +28,12 @@ from edge_agent.errors import (
     WrongVersion,
 )
 
-SCHEMA_VERSION = 3  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed
-# Versions a receiver reads: a message of version 2 means what it meant (3 only added a kind).
-READ_VERSIONS = (2, 3)
+SCHEMA_VERSION = 4  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed;
+#                    4: the relax option free_of (a clamped relax asked for before its free state's answer)
+# Versions a receiver reads: a message of version 2 or 3 means what it meant (3 and 4 only added).
+READ_VERSIONS = (2, 3, 4)
 _KIND_SINCE = {"packed": 3}  # kinds newer than the oldest version read
+_RELAX_OPTION_SINCE = {"free_of": 4}  # relax_request options newer than the oldest version read
 # Per-edge messages are about 100 bytes; the default limit leaves room and refuses floods.
 MAX_MESSAGE_BYTES = 1 << 16
 # Receivers of RelaxDone and Batch (whole-network arrays) pass this limit explicitly.
@@ -490,6 +492,7 @@ RELAX_OPTIONS: dict[str, Validator] = {
     "align_alpha": _float,   # (clamped) also the alignment cosine of alpha (s_C - s_F): data.alignment
     "k": _f64_bytes,         # the stiffnesses reached at the last update (tunable order; with L, at L_step)
     "align_alpha_k": _float,  # (clamped) the alignment takes the stiffness update of alpha_k too
+    "free_of": _request_id,  # (clamped, schema 4) start from the free state delivered under this request id
 }
 
 
@@ -715,6 +718,11 @@ def _from_map(obj: Any, where: str) -> Message:
         raise UnknownKind(f"{where} has unknown kind {kind!r}; known kinds: {', '.join(sorted(KINDS))}")
     if version < _KIND_SINCE.get(kind, 0):
         raise WrongVersion(f"{where}: kind {kind!r} needs schema version {_KIND_SINCE[kind]}, got {version}")
+    if kind == "relax_request" and isinstance(obj.get("options"), dict):
+        newer = sorted(k for k in obj["options"] if isinstance(k, str) and version < _RELAX_OPTION_SINCE.get(k, 0))
+        if newer:
+            raise WrongVersion(f"{where}: relax option {newer[0]!r} needs schema version "
+                               f"{_RELAX_OPTION_SINCE[newer[0]]}, got {version}")
     expected = {"run", "step", *cls.SPEC}
     present = set(obj) - {"v", "kind"}
     missing = sorted(expected - present - cls.OPTIONAL)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import logging
 from collections import OrderedDict
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Optional, Union
 
@@ -116,6 +117,16 @@ class _Reports:
         return self.step == step
 
 
+def _undelivered(req: p.RelaxRequest, free: Optional[int] = None) -> p.RelaxRequest:
+    """``req`` without ``deliver`` and ``id``, its free state named by id (``free``: the one
+    ``free_of`` named): a relax asked for ahead of its delivery and the delivering request
+    that follows it (PROTOCOL.md section 13) compare equal as this."""
+    options = {k: v for k, v in req.options.items() if k not in ("deliver", "id", "free_of")}
+    if "free_of" in req.options:
+        options["free"] = -1 if free is None else free
+    return dataclasses.replace(req, options=options)
+
+
 class PhysicsService:
     """One run's physics: the simulated network behind the physics channel of PROTOCOL.md."""
 
@@ -133,6 +144,9 @@ class PhysicsService:
         self._states: "OrderedDict[int, State]" = OrderedDict()
         self._next_id = 1
         self._last: Optional[tuple[p.RelaxRequest, Reply]] = None
+        # the last relax asked for without delivery: (its request bar deliver and id, answer, state)
+        self._ahead: Optional[tuple[p.RelaxRequest, p.RelaxDone, State]] = None
+        self._free_of: OrderedDict[str, int] = OrderedDict()   # request id -> the free state it delivered
         self._reported = _Reports(len(self.ids))     # the L the agents reported, and its step
         self._reported_k = _Reports(len(self.ids))   # the k (edges that learn it)
         self._group_of: dict[str, str] = {}
@@ -279,8 +293,9 @@ class PhysicsService:
         """A relax_request or physics_call -> its Reply, or AwaitReports (request kept)."""
         if self._pending is not None:
             raise RuntimeError("PhysicsService.handle: a request is waiting for reports; resume it first")
+        ahead, self._ahead = self._ahead, None   # good for the very next request only
         if isinstance(request, p.RelaxRequest):
-            return self._relax(request)
+            return self._relax(request, ahead=ahead)
         if isinstance(request, p.PhysicsCall):
             return self._call(request)
         raise TypeError(f"PhysicsService.handle takes relax_request or physics_call, got {request.KIND}")
@@ -295,10 +310,15 @@ class PhysicsService:
         return self._call(request, give_up)  # type: ignore[arg-type]
 
     # --- relax -----------------------------------------------------------------------------
-    def _relax(self, req: p.RelaxRequest, give_up: bool = False) -> Outcome:
+    def _relax(self, req: p.RelaxRequest, give_up: bool = False, ahead: Optional[tuple] = None) -> Outcome:
+        """``ahead``: the relax just asked for without delivery (the last request), if any:
+        a delivering request equal to it but for ``deliver`` and ``id`` is answered from it,
+        its lengths delivered now and nothing relaxed again (one measurement, one answer)."""
         if self._last is not None and self._last[0] == req:
             return self._last[1]  # a repeat: the same lengths again, the same answer
         opts = req.options
+        if opts.get("deliver") and ahead is not None and ahead[0] == _undelivered(req):
+            return self._delivered(req, ahead[1], ahead[2])
         try:
             self._need_setup()
             if "L" in opts:
@@ -311,11 +331,22 @@ class PhysicsService:
             return Reply(self._relax_failed(req, failure.code, failure.text))
         except (PhysicsError, ValueError) as exc:
             return Reply(self._relax_failed(req, _code_of(exc), f"{type(exc).__name__}: {exc}"))
-        reply = Reply(self._relax_done(req, task, state), self._deliveries(req, state) if opts.get("deliver") else ())
-        if opts.get("deliver"):
-            self._last = (req, reply)
+        done = self._relax_done(req, task, state)
         if req.phase == "free" and opts.get("remember", True):
             self._memory_moved = True
+        if not opts.get("deliver"):
+            resolved = self._free_state(opts) if req.phase == "clamped" else None
+            self._ahead = (_undelivered(req, resolved), done, state)
+            return Reply(done)
+        if req.phase == "free" and opts.get("id"):   # a clamped relax may name this state by the id (free_of)
+            self._free_of[opts["id"]] = done.data["state"]
+            while len(self._free_of) > KEEP_STATES:
+                self._free_of.popitem(last=False)
+        return self._delivered(req, done, state)
+
+    def _delivered(self, req: p.RelaxRequest, done: p.RelaxDone, state: State) -> Reply:
+        reply = Reply(done, self._deliveries(req, state))
+        self._last = (req, reply)
         return reply
 
     def _solve(self, req: p.RelaxRequest, task: Any) -> State:
@@ -326,12 +357,22 @@ class PhysicsService:
         physics.begin_step(req.step)  # a free state asked for again for its step starts as it first did
         if req.phase == "free":
             return physics.relax_free(task, ftol=ftol, measure=measure, remember=opts.get("remember", True))
-        free = self._states.get(opts.get("free", -1))
+        free = self._states.get(self._free_state(opts))
         if free is None:
-            raise Failure(ErrorCode.UNKNOWN_STATE, f"unknown free state {opts.get('free')!r} (kept: "
+            named = f"of request {opts['free_of']!r}" if "free_of" in opts else repr(opts.get("free"))
+            raise Failure(ErrorCode.UNKNOWN_STATE, f"unknown free state {named} (kept: "
                           f"{', '.join(map(str, self._states)) or 'none'})")
         return physics.relax_clamped(task, free, req.eta, ftol=ftol, measure=measure,
                                      align_alpha=opts.get("align_alpha"), align_alpha_k=opts.get("align_alpha_k"))
+
+    def _free_state(self, opts: dict) -> int:
+        """The id of the free state a clamped relax starts from: ``free``, or the state the free
+        relax delivered under request id ``free_of`` (-1: none)."""
+        if "free" in opts and "free_of" in opts:
+            raise Failure(ErrorCode.BAD_VALUE, "a clamped relax names its free state once: free or free_of")
+        if "free_of" in opts:
+            return self._free_of.get(opts["free_of"], -1)
+        return opts.get("free", -1)
 
     def _relax_done(self, req: p.RelaxRequest, task: Any, state: State) -> p.RelaxDone:
         physics = self.physics
@@ -442,7 +483,8 @@ class PhysicsService:
             self.physics.restore_memory(carried)  # states and the last delivery stay as they were
         else:
             self._states.clear()
-            self._last = None
+            self._free_of.clear()
+            self._last = self._ahead = None
         if self._restored is not None:  # a restarted process goes on where the last one was
             self.physics.restore_memory(self._restored)
             log.info("restored the warm starts of %d task(s) from the last process", len(self._restored["warm"]))

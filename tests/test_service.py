@@ -340,3 +340,66 @@ def test_a_service_restarted_mid_run_borrows_the_same_factorisation_and_goes_on_
         assert second.restore(memory)
         assert second.handle(setup_call(sc, L=L_then)).answer.ok
         assert (learn(second, range(4, 7)) == going_on) != strip
+
+
+def _clamped_ahead_and_delivered(svc, task, between=None):
+    """A free relax delivered under an id, the clamped relax asked for ahead (free_of, no
+    delivery), optionally another request ``between``, then the same clamped relax delivered."""
+    free = svc.handle(relax(task.name, id="t.1.free"))
+    ahead = svc.handle(relax(task.name, phase="clamped", deliver=False, free_of="t.1.free"))
+    if between is not None:
+        svc.handle(between)
+    done = svc.handle(relax(task.name, phase="clamped", free=free.answer.data["state"], id="t.1.clamped"))
+    return free, ahead, done
+
+
+def test_a_clamped_relax_asked_ahead_is_delivered_from_that_relax_not_relaxed_again(monkeypatch):
+    svc, sc = ready()
+    task = sc.tasks()[0]
+    solves = []
+    real = svc.physics.relax_clamped
+    monkeypatch.setattr(svc.physics, "relax_clamped", lambda *a, **k: solves.append(1) or real(*a, **k))
+    free, ahead, done = _clamped_ahead_and_delivered(svc, task)
+    assert ahead.answer.success and ahead.deliveries == ()        # nothing delivered ahead of the barrier
+    assert len(solves) == 1 and done.answer is ahead.answer       # one relax, one answer
+    assert [k for k, _ in done.deliveries] == [p.clamped_key(RUN, str(e)) for e in sc.tunable]
+    assert {m.id for _, m in done.deliveries} == {"t.1.clamped"}
+    ref = Physics(sc, ftol=1e-12)
+    c = ref.relax_clamped(task, ref.relax_free(task), 1.0)
+    np.testing.assert_allclose(unpack(done.answer.data["s"]), c.s_measured[list(sc.tunable)], atol=1e-10)
+
+
+def test_a_request_between_the_ahead_relax_and_its_delivery_voids_it(monkeypatch):
+    svc, sc = ready()
+    task = sc.tasks()[0]
+    solves = []
+    real = svc.physics.relax_clamped
+    monkeypatch.setattr(svc.physics, "relax_clamped", lambda *a, **k: solves.append(1) or real(*a, **k))
+    info = p.PhysicsCall(run=RUN, step=1, op="info", args={})
+    free, ahead, done = _clamped_ahead_and_delivered(svc, task, between=info)
+    assert len(solves) == 2 and done.answer.data["state"] != ahead.answer.data["state"]   # relaxed again
+    np.testing.assert_array_equal(unpack(done.answer.data["s"]), unpack(ahead.answer.data["s"]))
+
+
+def test_free_of_names_the_free_state_by_its_request_id():
+    svc, sc = ready()
+    task = sc.tasks()[0]
+    free = svc.handle(relax(task.name, id="t.1.free"))
+    by_id = svc.handle(relax(task.name, phase="clamped", free=free.answer.data["state"]))
+    by_rid = svc.handle(relax(task.name, phase="clamped", free_of="t.1.free", id="x.1.clamped"))
+    np.testing.assert_array_equal(unpack(by_rid.answer.data["s"]), unpack(by_id.answer.data["s"]))
+    unknown = svc.handle(relax(task.name, phase="clamped", free_of="t.9.free"))
+    assert not unknown.answer.success and unknown.answer.code == ErrorCode.UNKNOWN_STATE
+    assert "of request 't.9.free'" in unknown.answer.message
+    both = svc.handle(relax(task.name, phase="clamped", free_of="t.1.free", free=free.answer.data["state"]))
+    assert not both.answer.success and both.answer.code == ErrorCode.BAD_VALUE
+
+
+def test_free_of_is_refused_in_a_message_of_schema_3():
+    import msgpack
+    m = msgpack.unpackb(relax("t", phase="clamped", free_of="t.1.free").to_wire(), raw=False)
+    m["v"] = 3
+    with pytest.raises(p.WrongVersion, match="free_of.*needs schema version 4"):
+        p.decode(msgpack.packb(m, use_bin_type=True), run=RUN)
+    del m["options"]["free_of"]
+    assert p.decode(msgpack.packb(m, use_bin_type=True), run=RUN).options == {"deliver": True}

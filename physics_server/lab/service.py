@@ -100,7 +100,7 @@ class MeasuredService(PhysicsService):
         if req.phase == "free":
             hold, eta = self.scene.free_hold(task), None
         else:
-            free = self._states.get(req.options.get("free", -1))
+            free = self._states.get(self._free_state(req.options))
             if free is None:
                 raise Failure(ErrorCode.UNKNOWN_STATE, f"unknown free state {req.options.get('free')!r} (kept: "
                               f"{', '.join(map(str, self._states)) or 'none'})")

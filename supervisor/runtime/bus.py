@@ -404,6 +404,42 @@ class StateRef:
     alignment: Optional[float] = None
 
 
+@dataclass
+class _Asked:
+    """A query on its way: its first answer (``got``) and when it came or ended (``done``)."""
+
+    done: threading.Event
+    got: list
+    cancel: zenoh.CancellationToken
+    epoch: int
+
+
+def _relax_done_of(answer: Optional[bytes], run: str) -> Optional[p.RelaxDone]:
+    """The relax_done in ``answer`` (None: no answer, or not a readable relax_done)."""
+    if answer is None:
+        return None
+    try:
+        done = p.decode(answer, run=run, max_bytes=p.MAX_BULK_BYTES)
+    except ProtocolError:
+        return None
+    return done if isinstance(done, p.RelaxDone) else None
+
+
+class ClampedAhead:
+    """A clamped relax asked for ahead of the free barrier (``RemotePhysics.relax_free_then_clamped``)."""
+
+    def __init__(self, wait: Optional[Callable[[], object]], deliver: Callable[[], StateRef]) -> None:
+        self._wait, self._deliver = wait, deliver
+
+    def result(self) -> StateRef:
+        """Call after the free barrier: the clamped state, its lengths delivered now. The relax
+        asked ahead is waited for first (whatever it answered: the delivering request that
+        follows is the ordinary one, restarts and failures handled as ever)."""
+        if self._wait is not None:
+            self._wait()
+        return self._deliver()
+
+
 def _unpack(data: bytes) -> np.ndarray:
     return np.frombuffer(data, dtype="<f8").astype(np.float64)
 
@@ -463,22 +499,31 @@ class RemotePhysics:
         """One query's first answer; None when it ended without one, or when the physics
         server went away while it was pending (its successor never answers a dead one's
         queries: the query is cancelled rather than left to run out the clock)."""
+        return self._asked(self._ask_start(querier, payload))
+
+    def _ask_start(self, querier: zenoh.Querier, payload: bytes) -> "_Asked":
+        """The query sent; its answer taken by ``_asked`` (meanwhile the caller goes on)."""
+        asked = _Asked(threading.Event(), [], zenoh.CancellationToken(),
+                       self.presence.physics_epoch if self.presence is not None else 0)
         if self.presence is None:  # no bus (a loopback to a service in this process): answers come at once
-            return next((r.ok.payload.to_bytes() for r in querier.get(payload=payload) if r.ok is not None), None)
-        done, got = threading.Event(), []
+            asked.got.extend(r.ok.payload.to_bytes() for r in querier.get(payload=payload) if r.ok is not None)
+            asked.done.set()
+            return asked
 
         def on_reply(reply) -> None:
-            if reply.ok is not None and not got:
-                got.append(reply.ok.payload.to_bytes())
-                done.set()
-        epoch = self.presence.physics_epoch
-        cancel = zenoh.CancellationToken()
-        querier.get(zenoh.handlers.Callback(on_reply, done.set), payload=payload, cancellation_token=cancel)
-        while not done.wait(0.25):
-            if self.presence.physics_epoch != epoch or self.presence.foreign_halt is not None:
-                cancel.cancel()
+            if reply.ok is not None and not asked.got:
+                asked.got.append(reply.ok.payload.to_bytes())
+                asked.done.set()
+        querier.get(zenoh.handlers.Callback(on_reply, asked.done.set), payload=payload,
+                    cancellation_token=asked.cancel)
+        return asked
+
+    def _asked(self, asked: "_Asked") -> Optional[bytes]:
+        while not asked.done.wait(0.25):
+            if self.presence.physics_epoch != asked.epoch or self.presence.foreign_halt is not None:
+                asked.cancel.cancel()
                 break
-        return got[0] if got else None
+        return asked.got[0] if asked.got else None
 
     def _call(self, op: str, args: dict, step: Optional[int] = None) -> dict:
         step = self.step if step is None else step
@@ -579,17 +624,66 @@ class RemotePhysics:
         opts = {"measure": measure, "remember": remember, "deliver": bool(measure and remember)}
         return self._relax("free", task, ftol, opts, None)
 
-    def relax_clamped(self, task, free: StateRef, eta: float, ftol: Optional[float] = None,
-                      measure: bool = True, align_alpha: Optional[float] = None,
-                      align_alpha_k: Optional[float] = None) -> StateRef:
+    def relax_free_then_clamped(self, task, eta: float, ftol: Optional[float] = None, measure: bool = True,
+                                align_alpha: Optional[float] = None,
+                                align_alpha_k: Optional[float] = None) -> tuple[StateRef, "ClampedAhead"]:
+        """``relax_free(task, ftol, measure)`` and the clamped relax of its state, asked for
+        together (PROTOCOL.md section 13): the clamped request follows the free one at once,
+        without delivery and naming its free state by the free request's id (``free_of``), so
+        the server relaxes it while the agents take their free lengths. ``result()`` of the
+        second, called after the free barrier, asks for the same clamped relax delivered,
+        which the server answers from the one done ahead: the clamped lengths still go out
+        only after the barrier. Anything but a clean first answer takes the ordinary path."""
+        ahead_opts = {"measure": measure, **self._align_options(align_alpha, align_alpha_k)}
+        free_opts = {"measure": measure, "remember": True, "deliver": bool(measure)}   # relax_free's
+        free_req = self._relax_request("free", task, ftol, free_opts, None)
+        fid = free_req.options.get("id")
+
+        def ordinary() -> tuple[StateRef, ClampedAhead]:
+            free = self.relax_free(task, ftol, measure)
+            return free, ClampedAhead(None, lambda: self.relax_clamped(task, free, eta, ftol, measure, align_alpha,
+                                                                     align_alpha_k))
+        if not (measure and fid) or self.presence is None:   # nothing delivered, no ids, or a service in this
+            return ordinary()                                     # process (answers at once: nothing to overlap)
+        clamped_req = self._relax_request("clamped", task, ftol, dict(ahead_opts, deliver=False, free_of=fid), eta,
+                                          carry_L=False)
+        pending = self._pending
+        self.calls += 2
+        asked_free = self._ask_start(self._relax_querier, free_req.to_wire())
+        asked_clamped = self._ask_start(self._relax_querier, clamped_req.to_wire())
+        answer = self._asked(asked_free)
+        done = _relax_done_of(answer, self.run)
+        if done is None or not done.success:
+            self._asked(asked_clamped)
+            if done is not None and done.code != p.ErrorCode.NOT_SET_UP:
+                raise RemotePhysicsError(f"relax free of task {task.name!r} at step {self.step}: {done.message}",
+                                         done.code)
+            return ordinary()   # no answer (a restart) or no setup: the ordinary path repeats the request
+        if pending is not None and self._pending is pending:
+            self._pending = None
+        free = self._state_ref("free", task, done, ftol, free_opts, None)
+        return free, ClampedAhead(lambda: self._asked(asked_clamped),
+                                  lambda: self.relax_clamped(task, free, eta, ftol, measure, align_alpha, align_alpha_k))
+
+    @staticmethod
+    def _align_options(align_alpha: Optional[float], align_alpha_k: Optional[float]) -> dict:
+        if align_alpha is None:
+            return {}
+        return {"align_alpha": float(align_alpha),
+                **({"align_alpha_k": float(align_alpha_k)} if align_alpha_k is not None else {})}
+
+    def _clamped_options(self, task, free: StateRef, measure: bool, align_alpha: Optional[float],
+                         align_alpha_k: Optional[float]) -> dict:
         if free.kind != "free" or free.task != task.name:
             raise ValueError(f"relax_clamped needs the free state of task {task.name!r}, "
                              f"got the {free.kind} state of {free.task!r}")
-        opts = {"measure": measure, "deliver": bool(measure)}
-        if align_alpha is not None:  # the diagnostic in the same round trip
-            opts["align_alpha"] = float(align_alpha)
-            if align_alpha_k is not None:
-                opts["align_alpha_k"] = float(align_alpha_k)
+        # the alignment diagnostic rides in the same round trip
+        return {"measure": measure, "deliver": bool(measure), **self._align_options(align_alpha, align_alpha_k)}
+
+    def relax_clamped(self, task, free: StateRef, eta: float, ftol: Optional[float] = None,
+                      measure: bool = True, align_alpha: Optional[float] = None,
+                      align_alpha_k: Optional[float] = None) -> StateRef:
+        opts = self._clamped_options(task, free, measure, align_alpha, align_alpha_k)
         try:
             return self._relax("clamped", task, ftol, dict(opts, free=free.id), eta)
         except RemotePhysicsError as exc:
@@ -600,18 +694,24 @@ class RemotePhysics:
         free.id = fresh.id
         return self._relax("clamped", task, ftol, dict(opts, free=free.id), eta)
 
-    def _relax(self, phase: str, task, ftol: Optional[float], opts: dict, eta: Optional[float]) -> StateRef:
+    def _relax_request(self, phase: str, task, ftol: Optional[float], opts: dict, eta: Optional[float],
+                       carry_L: bool = True) -> p.RelaxRequest:
+        """The request ``_relax`` sends: the step's id on what it delivers, the L of the last
+        update riding on it (``carry_L``)."""
         options = dict(opts, default_ftol=ftol is None)
         if opts.get("deliver") and self._token:
             options["id"] = p.request_id(self._token, phase)
         pending = self._pending
-        if pending is not None:
+        if carry_L and pending is not None:
             options.update(L=pending[0], L_step=pending[1], **self._k_update("k"))
+        return p.RelaxRequest(run=self.run, step=self.step, task=task.name, phase=phase,
+                              eta=float(eta if eta is not None else 1.0),
+                              ftol=float(self.ftol if ftol is None else ftol), method=self.solver, options=options)
+
+    def _relax(self, phase: str, task, ftol: Optional[float], opts: dict, eta: Optional[float]) -> StateRef:
+        pending = self._pending
         for _ in range(3):
-            req = p.RelaxRequest(run=self.run, step=self.step, task=task.name, phase=phase,
-                                 eta=float(eta if eta is not None else 1.0),
-                                 ftol=float(self.ftol if ftol is None else ftol), method=self.solver,
-                                 options=options)
+            req = self._relax_request(phase, task, ftol, opts, eta)
             done = self._query(self._relax_querier, req.to_wire(), f"relax {phase}")
             if not isinstance(done, p.RelaxDone):
                 raise RemotePhysicsError(f"relax {phase}: the server answered {done.KIND}")
@@ -626,6 +726,10 @@ class RemotePhysics:
                                      done.code)
         else:
             raise RemotePhysicsError(f"relax {phase}: the server keeps losing its setup", p.ErrorCode.NOT_SET_UP)
+        return self._state_ref(phase, task, done, ftol, opts, eta)
+
+    def _state_ref(self, phase: str, task, done: p.RelaxDone, ftol: Optional[float], opts: dict,
+                   eta: Optional[float]) -> StateRef:
         d = done.data
         s = np.full(self.net.L.shape, np.nan)
         s[self.tunable] = _unpack(d["s"])

@@ -375,12 +375,16 @@ class Trainer:
         plan = m.begin_step()
         physics.begin_step(plan.step, self._step_token(plan.step))
         task = self.tasks[plan.task]
-        free = physics.relax_free(task)
+        align = cfg.diagnostics and not task.relative
+        options = dict(align_alpha=cfg.alpha if align else None,
+                       **({"align_alpha_k": cfg.rate_k} if align and self.learns_k else {}))
+        # a remote physics relaxes the clamped state while the agents take their free lengths;
+        # its lengths go out only after the free barrier (ports.PhysicsPort.relax_free_then_clamped)
+        both = getattr(physics, "relax_free_then_clamped", None)
+        free, ahead = both(task, cfg.eta, **options) if both is not None else (physics.relax_free(task), None)
         self._free_phase(plan.step, task.name, free.s_measured[self._gather])
         m.begin_clamped()
-        align = cfg.diagnostics and not task.relative
-        clamped = physics.relax_clamped(task, free, cfg.eta, align_alpha=cfg.alpha if align else None,
-                                        **({"align_alpha_k": cfg.rate_k} if align and self.learns_k else {}))
+        clamped = ahead.result() if ahead is not None else physics.relax_clamped(task, free, cfg.eta, **options)
         requested, done, saturated_mask = self._clamped_phase(plan.step, task.name, clamped.s_measured[self._gather])
         reached = m.begin_update_values()   # roster order: the tunable order
         L_before = physics.tunable_L.tolist()

@@ -47,7 +47,14 @@ class NetworkView(Protocol):
 
 @runtime_checkable
 class PhysicsPort(Protocol):
-    """The physics as the learning loop uses it."""
+    """The physics as the learning loop uses it.
+
+    Optional: ``relax_free_then_clamped(task, eta, **relax_clamped's options)`` returning
+    ``(relax_free(task), ahead)``, where ``ahead.result()`` is ``relax_clamped(task, free,
+    eta, ...)``. A port that has it (the bus's) is asked for both before the free barrier and
+    for ``result()`` after it: it may relax the clamped state meanwhile, but delivers its
+    lengths only in ``result()``.
+    """
 
     tunable: np.ndarray  # indices of the tunable edges, scene order
     net: Any  # a NetworkView
