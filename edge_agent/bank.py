@@ -34,7 +34,7 @@ import numpy as np
 from edge_agent.actuators import SNAPSHOT_KIND, SimulatedTurnbuckle
 from edge_agent.agent import SNAPSHOT_FORMAT
 from edge_agent.errors import AgentStateError, MalformedMessage
-from edge_agent.packed import Column, PackedBatch, Part, const, f64, of_messages, part
+from edge_agent.packed import Column, PackedBatch, Part, Values, const, f64, of_messages, part
 from edge_agent.positions import Positions
 from edge_agent.protocol import (DOFS, Actuated, AgentState, Batch, ClampedLength, Configure, Configured, FreeAck,
                                  FreeLength, Message, Reason, Refused, check_id)
@@ -424,18 +424,20 @@ class AgentBank:
         it and refuses what no message can carry, as it always did."""
         n = len(edges)
         cols: dict[str, Any] = {"task": const(task), "edge": Column("l", edges), "re": const(rid)}
-        values: dict[str, list] = {"task": [task] * n, "edge": edges, "re": [rid] * n}
+        lists: dict[str, list] = {"task": [task] * n, "edge": edges, "re": [rid] * n}
+        floats: dict[str, bytes] = {}
         finite = True
         for name, a in columns.items():
             if a.dtype == bool:
-                values[name] = a.tolist()
+                lists[name] = a.tolist()
                 cols[name] = Column("b", a.astype(np.uint8).tobytes())   # as bools() packs them
             else:
                 a = np.ascontiguousarray(a, "<f8")
                 finite = finite and bool(np.isfinite(a).all())
-                cols[name], values[name] = f64(a.tobytes()), a.tolist()
+                cols[name] = f64(a.tobytes())
+                floats[name] = cols[name].payload   # a list only if someone reads it (packed.Values)
         if finite:
-            return Part(kind, n, cols, values)
+            return Part(kind, n, cols, Values(lists, floats, cols))
         return part(kind, cols)
 
     # ------------------------------------------------------------ the whole bank as one snapshot

@@ -20,6 +20,7 @@ import sys
 import threading
 from array import array
 from dataclasses import dataclass
+from collections.abc import Mapping as MappingABC
 from typing import Any, Iterable, Mapping, Optional, Sequence
 
 import msgpack
@@ -98,6 +99,33 @@ def _unpack(code: str, data: bytes) -> list:
     return out.tolist()
 
 
+# ------------------------------------------------------------------ lazy float columns
+class Values(MappingABC):
+    """A part's per-item values by field: lists, except float columns kept as their
+    (validated, finite) float64 bytes and made a list only when read. A receiver that
+    reads floats as arrays (``Part.f64``) and a sender that writes them as bytes never pay
+    for 10^4 Python floats."""
+
+    def __init__(self, lists: Optional[dict] = None, floats: Optional[dict] = None,
+                 order: Optional[Sequence[str]] = None) -> None:
+        self._lists: dict = dict(lists or {})
+        self._floats: dict = dict(floats or {})   # name -> little-endian float64 bytes
+        self._order = tuple(order) if order is not None else (*self._lists, *self._floats)
+
+    def __getitem__(self, name: str) -> list:
+        got = self._lists.get(name)
+        if got is None:
+            data = self._floats[name]   # KeyError: no such column
+            got = self._lists.setdefault(name, _unpack("d", data))   # (two readers: one list kept)
+        return got
+
+    def __iter__(self):
+        return iter(self._order)
+
+    def __len__(self) -> int:
+        return len(self._order)
+
+
 # ------------------------------------------------------------------ parts
 @dataclass(frozen=True, eq=False)
 class Part:
@@ -107,7 +135,7 @@ class Part:
     kind: str
     n: int
     columns: Mapping[str, Column]
-    values: Mapping[str, list]   # the validated per-item values of each column
+    values: Mapping[str, list]   # the validated per-item values of each column (``Values``)
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Part) and (self.kind, self.n, self.values) == (other.kind, other.n, other.values)
@@ -245,13 +273,17 @@ def _checked_part(kind: Any, n: Any, cols: Any, where: str) -> Part:
         missing = [k for k in cls.SPEC if k in info.required and k not in cols]
         raise MalformedMessage(f"{where}: {kind} lacks column(s) {', '.join(missing)}")
     columns: dict[str, Column] = {}
-    values: dict[str, list] = {}
+    lists: dict[str, list] = {}
+    floats: dict[str, bytes] = {}
     spec = info.spec
     for name, raw in cols.items():
         column = raw if isinstance(raw, Column) else _column(f"{where}.cols.{name}", raw)
         columns[name] = column
-        values[name] = _column_values(f"{where}.cols.{name}", column, n, spec[name])
-    return Part(kind, n, columns, values)
+        if spec[name] is p._float and column.encoding == "f8" and _finite_f64(column.payload, n):
+            floats[name] = column.payload   # checked as bytes: its list is made only if read
+        else:
+            lists[name] = _column_values(f"{where}.cols.{name}", column, n, spec[name])
+    return Part(kind, n, columns, Values(lists, floats, columns))
 
 
 def _column(where: str, raw: Any) -> Column:
@@ -303,6 +335,19 @@ def _column_values(where: str, column: Column, n: int, check: p.Validator) -> li
         check(f"{where}[{i}]", values[i])
         raise
     return out
+
+
+def _finite_f64(data: Any, n: int) -> bool:
+    """``data`` is ``n`` finite little-endian float64s (False: let the item-by-item check
+    say what is wrong). A sum is finite only when every term is (an inf or a nan spreads;
+    a finite sum that overflows only sends the column the long way)."""
+    if type(data) is not bytes or len(data) != 8 * n:
+        return False
+    out = array("d")
+    out.frombytes(data)
+    if not _LITTLE:
+        out.byteswap()
+    return math.isfinite(sum(out))
 
 
 _STR_ONLY = {str}

@@ -253,3 +253,17 @@ def test_decode_unless_skips_only_a_batch_of_skipped_kinds() -> None:
         pk.decode_unless(twice, skip, run=RUN)
     single = acks[0].to_wire()   # not packed: decoded
     assert pk.decode_unless(single, skip, run=RUN) == acks[0]
+
+
+def test_float_columns_become_lists_only_when_read_and_then_as_they_were():
+    messages = frees(300)
+    got = p.decode(pk.pack_batch(RUN, 3, messages).to_wire(), run=RUN, max_bytes=p.MAX_BULK_BYTES)
+    part = got.parts[0]
+    assert isinstance(part.values, pk.Values) and "s" in part.values._floats and "s" not in part.values._lists
+    assert list(part.values) == list(part.columns)   # the columns' order
+    assert part.values["s"] == [m.s for m in messages] and "s" in part.values._lists
+    assert list(got.items) == messages
+    bad = wire_map(pk.pack_batch(RUN, 3, messages))
+    bad["parts"][0]["cols"]["s"] = {"f8": struct.pack("<300d", *([1.0] * 299 + [math.inf]))}
+    with pytest.raises(MalformedMessage, match=r"cols\.s\[299\]"):
+        decode_map(bad)
