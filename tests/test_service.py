@@ -353,12 +353,17 @@ def _clamped_ahead_and_delivered(svc, task, between=None):
     return free, ahead, done
 
 
-def test_a_clamped_relax_asked_ahead_is_delivered_from_that_relax_not_relaxed_again(monkeypatch):
+def _counting_clamped_relaxes(monkeypatch):
+    """A ready service whose physics counts its clamped relaxations (the list it appends to)."""
     svc, sc = ready()
-    task = sc.tasks()[0]
     solves = []
     real = svc.physics.relax_clamped
     monkeypatch.setattr(svc.physics, "relax_clamped", lambda *a, **k: solves.append(1) or real(*a, **k))
+    return svc, sc, sc.tasks()[0], solves
+
+
+def test_a_clamped_relax_asked_ahead_is_delivered_from_that_relax_not_relaxed_again(monkeypatch):
+    svc, sc, task, solves = _counting_clamped_relaxes(monkeypatch)
     free, ahead, done = _clamped_ahead_and_delivered(svc, task)
     assert ahead.answer.success and ahead.deliveries == ()        # nothing delivered ahead of the barrier
     assert len(solves) == 1 and done.answer is ahead.answer       # one relax, one answer
@@ -370,11 +375,7 @@ def test_a_clamped_relax_asked_ahead_is_delivered_from_that_relax_not_relaxed_ag
 
 
 def test_a_request_between_the_ahead_relax_and_its_delivery_voids_it(monkeypatch):
-    svc, sc = ready()
-    task = sc.tasks()[0]
-    solves = []
-    real = svc.physics.relax_clamped
-    monkeypatch.setattr(svc.physics, "relax_clamped", lambda *a, **k: solves.append(1) or real(*a, **k))
+    svc, sc, task, solves = _counting_clamped_relaxes(monkeypatch)
     info = p.PhysicsCall(run=RUN, step=1, op="info", args={})
     free, ahead, done = _clamped_ahead_and_delivered(svc, task, between=info)
     assert len(solves) == 2 and done.answer.data["state"] != ahead.answer.data["state"]   # relaxed again
