@@ -385,7 +385,8 @@ class IdColumns:
     equal to one kept (one list comparison, about 20 ns an id) is taken as the kept list:
     no id is checked again, whether its ids are distinct is known, and a receiver can keep
     what it works out from a column (the positions of its ids) by the list's identity
-    (``interned``). Kept lists are this table's own copies, never handed out to be changed.
+    (``interned``). Kept lists are this table's own copies, handed out as a part's ``edges``
+    to be read: nothing may change a part's columns.
     Bounded, since a column may come from anyone: at most ``max_columns`` lists and
     ``max_ids`` ids in all, the oldest dropped first; columns shorter than ``MIN_IDS`` are
     not kept (checking them is cheap).

@@ -12,9 +12,11 @@ import numpy as np
 from supervisor.pytest_plugin import inproc_summary
 
 
-# (scene, options, agents per process): 1 = per-edge messages; more = batches per process
+# (scene, options, agents per process): 1 = per-edge messages; more = batches per process. With
+# sensor noise each measurement draws from the run's generator: relaxing the clamped state
+# ahead of the free barrier (PROTOCOL.md section 5) must draw as the in-process order does.
 CASES = [("symmetry-sim", dict(seed=1, steps=10), 1), ("symmetry-sim", dict(seed=7, steps=6), 5),
-         ("nonlinear-39", dict(seed=3, steps=6), 4)]
+         ("nonlinear-39", dict(seed=3, steps=6), 4), ("symmetry-sim", dict(seed=2, steps=8, noise=0.001), 5)]
 
 
 def test_bus_runs_learn_the_same_L_as_in_process(clnet_run):
