@@ -172,3 +172,22 @@ def test_an_empty_or_missing_pair_of_files_holds_no_state(tmp_path) -> None:
     for k in (0, 1):
         os.truncate(tmp_path / f"fresh.{k}", 0)
     assert reload(tmp_path / "fresh") is None
+
+
+def test_a_file_written_without_an_array_resumes_and_is_rewritten_with_it(tmp_path):
+    """A state file of an earlier version that lacked an array: the bank resumes (that array
+    keeps its initial value), and the next saves write the new layout whole, both files."""
+    bank, snap = list(states(2))[-1]
+    fixed, arrays, tables = bank.snapshot_parts()
+    older = {name: a for name, a in arrays.items() if name != "_slack"}
+    state = BankStateFile(tmp_path / "bank")
+    state.save(fixed, older, tables)
+    state.close()
+    resumed_state = BankStateFile(tmp_path / "bank")
+    resumed = AgentBank.from_snapshot_all(resumed_state.load())
+    assert np.array_equal(resumed._slack, AgentBank(RUN, EDGES)._slack)   # its initial value
+    phase(resumed, 2, "free", np.random.default_rng(5))
+    for _ in range(2):   # one save into each file: the new layout in both
+        resumed_state.save(*resumed.snapshot_parts())
+        assert reload(tmp_path / "bank") == resumed.snapshot_all()
+    resumed_state.close()
