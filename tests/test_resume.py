@@ -112,6 +112,8 @@ def test_clnet_train_resume_goes_on_after_the_whole_run_was_killed(tmp_path, mon
         if first.poll() is None:
             first.kill()
             first.wait()
+        if run_id is None:   # it failed before its run was known: its processes carry the launcher's pid
+            _kill_run(f"train-{first.pid}-")
     kept = len(read_steps(out))
     again = subprocess.run([sys.executable, "-m", "supervisor.cli", "train", "--resume", str(out), "--json"],
                            capture_output=True, text=True, timeout=300)
