@@ -19,8 +19,8 @@ import re
 import sys
 import threading
 from array import array
-from dataclasses import dataclass
 from collections.abc import Mapping as MappingABC
+from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Optional, Sequence
 
 import msgpack
@@ -317,10 +317,8 @@ def _column_values(where: str, column: Column, n: int, check: p.Validator) -> li
         if len(data) != n:
             raise MalformedMessage(f"{where}: wrong length: {len(data)} values for {n} items")
         values = data
-    if check is p._float and enc == "f8":   # the common cases, without a call per item
-        if math.isfinite(sum(values)):   # a sum is finite only when every term is (an inf or a nan spreads)
-            return values
-    elif check is p._bool and enc == "b":   # bytes 0 and 1, checked above: booleans
+    # (a float64 column whose sum is finite never gets here: _checked_part keeps it as bytes)
+    if check is p._bool and enc == "b":   # bytes 0 and 1, checked above: booleans
         return values
     elif check is p._ident and enc == "l":
         known = ID_COLUMNS.find(values)

@@ -267,3 +267,10 @@ def test_float_columns_become_lists_only_when_read_and_then_as_they_were():
     bad["parts"][0]["cols"]["s"] = {"f8": struct.pack("<300d", *([1.0] * 299 + [math.inf]))}
     with pytest.raises(MalformedMessage, match=r"cols\.s\[299\]"):
         decode_map(bad)
+
+
+def test_finite_floats_whose_sum_overflows_are_still_taken():
+    """The bytes check sums the column; finite values that overflow the sum take the item-by-item path."""
+    messages = p.length_messages(RUN, 3, "task1", "free", {f"e{i}": 1e308 for i in range(80)}, "k.3.free")
+    got = p.decode(pk.pack_batch(RUN, 3, messages).to_wire(), run=RUN, max_bytes=p.MAX_BULK_BYTES)
+    assert list(got.items) == messages and got.parts[0].values["s"] == [1e308] * 80
