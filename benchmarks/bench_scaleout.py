@@ -311,11 +311,12 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
              topology: str = "mesh", seed: Optional[int] = None, work: Optional[Path] = None,
              log_level: str = "WARNING", note=lambda text: None, deadline_s: float = 3600.0,
              secure: bool = False, forge_halts: bool = False, forge_as: Optional[str] = None,
-             observe: bool = True) -> dict:
+             observe: bool = True, error_threshold: Optional[float] = None) -> dict:
     """Set up ``hosts`` namespaces, train over them, tear everything down; the figures.
     ``secure``: access control on every router (``MeshSecurity``); ``forge_halts``: and a
     process on host 1 with its agents' credentials (or role ``forge_as``'s) puts halts
-    while the run goes on."""
+    while the run goes on. ``error_threshold``: the halting rule's, both paths (1e-30: run
+    on to the step limit, for steadier figures)."""
     from physics_server.scenes import load_scene
     from supervisor.runtime.launcher import Stack
 
@@ -366,6 +367,7 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
         out_dir = work / f"record-{run}"  # a kept --work may hold an earlier run's
         argv = ["random", "--size", str(size), "--steps", str(steps), "--json", "--timeout", "600",
                 "--start-timeout", "3600", "--out", str(out_dir)] + (["--seed", str(seed)] if seed is not None else [])
+        argv += ["--error-threshold", repr(error_threshold)] if error_threshold is not None else []
         watch = StepWatch(out_dir / "steps.jsonl", [s.procs["router"].pid for s in stacks])
         watch.start()
         wire0 = wire_counters(watch.router_pids)
@@ -394,7 +396,7 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
         signal.signal(signal.SIGTERM, previous)
         if not keep:  # logs, records and 10^4 agents' state files, unless --work asked for them
             shutil.rmtree(work, ignore_errors=True)
-    figures.update(_inproc(size, seed, steps, figures.pop("L_bus")))
+    figures.update(_inproc(size, seed, steps, figures.pop("L_bus"), error_threshold))
     figures["secure"], figures["forged_halts"] = secure, forge_halts
     return figures
 
@@ -488,13 +490,14 @@ def _observed_per_step(counted: dict) -> dict:
             "messages": sum(v[0] for v in per.values()), "bytes": sum(v[1] for v in per.values())}
 
 
-def _inproc(size: int, seed: Optional[int], steps: int, L_bus: Sequence[float]) -> dict:
+def _inproc(size: int, seed: Optional[int], steps: int, L_bus: Sequence[float],
+            error_threshold: Optional[float] = None) -> dict:
     """The same training in process (the reference): its step times and the L diff."""
     from supervisor.cli import cmd_train
     from supervisor.runtime.inproc import run_configs
     args = argparse.Namespace(scene="random", task=None, alpha=None, eta=None, steps=steps, seed=seed,
-                              variant=None, noise=None, no_quantize=False, error_threshold=None, trials=False,
-                              solver="auto", ftol=None, size=size)
+                              variant=None, noise=None, no_quantize=False, error_threshold=error_threshold,
+                              trials=False, solver="auto", ftol=None, size=size)
     from supervisor.runtime.record import RunRecord
     scene, L, configs, tasks = cmd_train.prepare(args)
     stamps: list[float] = []
@@ -563,6 +566,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help="with --secure: a process on host 1 with its agents' credentials puts halts meanwhile")
     parser.add_argument("--no-observer", action="store_true",
                         help="no passive observer on host 0 (no message counts; it is delivered every batch)")
+    parser.add_argument("--error-threshold", type=float, default=None,
+                        help="the halting rule's error threshold, both paths (e.g. 1e-30: run to --steps)")
     parser.add_argument("--observe", help=argparse.SUPPRESS)
     parser.add_argument("--observe-out", help=argparse.SUPPRESS)
     parser.add_argument("--observe-config", help=argparse.SUPPRESS)
@@ -583,7 +588,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     load0 = os.getloadavg()
     figures = rehearse(args.hosts, args.size, args.steps, args.agents_per_host, args.topology, args.seed,
                        args.work, note=lambda t: print(f"bench_scaleout: {t}", file=sys.stderr, flush=True),
-                       secure=args.secure, forge_halts=args.forge_halts, observe=not args.no_observer)
+                       secure=args.secure, forge_halts=args.forge_halts, observe=not args.no_observer,
+                       error_threshold=args.error_threshold)
     figures["load"] = f"{load0[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end (1-min average, {os.cpu_count()} cores)"
     print(json.dumps(figures, indent=1) if args.json else report(figures))
     return 0 if figures["L_equal"] else 1

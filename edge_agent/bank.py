@@ -101,6 +101,11 @@ class ClampedResult:
     k_saturated: Optional[np.ndarray] = None
 
 
+_TABLE_MIN = 64   # request ids / tasks kept before the unused ones are dropped
+_RID_ARRAYS = ("_cfg_id", "_mem_id", "_lf_id", "_lc_id")   # the arrays that hold request-id codes
+_TASK_ARRAYS = ("_mem_task", "_lf_task", "_lc_task")        # and task codes
+
+
 class AgentBank:
     """The agents of ``edges`` (ids, in bank order) of one run, all with simulated turnbuckles
     and, where an edge learns k (``dof`` "k" or "both"), simulated tunable springs
@@ -119,6 +124,7 @@ class AgentBank:
         self._task_code: dict[str, int] = {}
         self._rids: list[str] = []   # request ids seen, coded as tasks are (index into this list)
         self._rid_code: dict[str, int] = {}
+        self._limits = {"rids": _TABLE_MIN, "tasks": _TABLE_MIN}   # table sizes that trigger _compacted
         self._rid("")  # code 0: no id (the arrays start at 0)
         self._scalar: dict[int, SimulatedTurnbuckle] = {}   # edges too finely quantised for int64 grids
         self._k_scalar: dict[int, SimulatedStiffness] = {}  # the same for the springs of edges that learn k
@@ -546,6 +552,8 @@ class AgentBank:
     def _rid(self, request_id: str) -> int:
         code = self._rid_code.get(request_id)
         if code is None:
+            if len(self._rids) >= self._limits["rids"]:
+                self._rids, self._rid_code = self._compacted("rids", self._rids, _RID_ARRAYS, keep_first=True)
             code = self._rid_code[request_id] = len(self._rids)
             self._rids.append(request_id)
         return code
@@ -553,9 +561,31 @@ class AgentBank:
     def _code(self, task: str) -> int:
         code = self._task_code.get(task)
         if code is None:
+            if len(self._tasks) >= self._limits["tasks"]:
+                self._tasks, self._task_code = self._compacted("tasks", self._tasks, _TASK_ARRAYS, keep_first=False)
             code = self._task_code[task] = len(self._tasks)
             self._tasks.append(task)
         return code
+
+    def _compacted(self, name: str, table: list[str], arrays: tuple[str, ...],
+                   keep_first: bool) -> tuple[list[str], dict[str, int]]:
+        """``table`` without the entries no array in ``arrays`` refers to, the arrays' codes
+        renumbered in place. A new request id every phase would otherwise grow the table,
+        and the state file's meta written at every save, with the run's length. Called
+        just before a new entry is coded, so no caller holds an old code."""
+        used = np.zeros(len(table), bool)
+        used[0] = keep_first   # request ids: code 0 is "" (no id), what the arrays start at
+        for array in arrays:
+            used[getattr(self, array)] = True
+        kept = np.flatnonzero(used)
+        renumber = np.zeros(len(table), _I8)
+        renumber[kept] = np.arange(kept.size, dtype=_I8)
+        for array in arrays:
+            codes = getattr(self, array)
+            codes[:] = renumber[codes]
+        out = [table[k] for k in kept.tolist()]
+        self._limits[name] = max(_TABLE_MIN, 2 * len(out))   # amortised: a scan per doubling at worst
+        return out, {entry: i for i, entry in enumerate(out)}
 
     # ------------------------------------------------------------ configure
     def _configure(self, idx: np.ndarray, step: int, alpha: np.ndarray, L: np.ndarray, lo: np.ndarray,

@@ -368,6 +368,41 @@ def test_training_like_sequence_gives_the_same_L() -> None:
     assert bank.completed_step.tolist() == [80] * n
 
 
+def test_a_long_run_keeps_the_id_tables_bounded_and_the_replies_exact() -> None:
+    """A new request id every phase (as the supervisor sends) and a new task name every few
+    steps: the bank's tables, which its state file writes at every save, stay bounded; every
+    reply and state still equals the agents', including duplicates of the last request (its
+    cached reply) and requests from long ago (stale), across a save and restore."""
+    agents, bank = {e: EdgeAgent(RUN, e) for e in EDGES}, AgentBank(RUN, EDGES)
+
+    def both(message: Message) -> None:
+        edge = message.edge  # type: ignore[attr-defined]
+        mine, theirs = outcome(lambda: bank.handle(message)), outcome(lambda: agents[edge].handle(message))
+        assert_same(theirs, mine, f"{message!r} ->")
+
+    for e, L in zip(EDGES, (0.5, 1.0, 1.5)):
+        both(Configure(run=RUN, step=0, edge=e, alpha=0.3, L=L, L_min=0.0, L_max=2.0, quantum=0.0, id="cfg.0"))
+    sent: list[Message] = []
+    sizes = []
+    for step in range(1, 301):
+        task = f"t{step // 3}"   # 100 task names over the run
+        for i, e in enumerate(EDGES):
+            sent += [FreeLength(run=RUN, step=step, task=task, edge=e, s=1.0 + 0.01 * i, id=f"k.{step}.free"),
+                     ClampedLength(run=RUN, step=step, task=task, edge=e, s=1.0 + 0.02 * ((step + i) % 5),
+                                   id=f"k.{step}.clamped")]
+            both(sent[-2])
+            both(sent[-1])
+        both(sent[-1])                 # a duplicate: the cached reply
+        both(sent[-1 - 6 * (step // 2)])   # an older request: stale unless it is the last step's
+        fixed, _, tables = bank.snapshot_parts()
+        sizes.append((len(tables["rids"]), len(tables["tasks"])))
+        if step == 150:   # a restart from the state in the middle of the run
+            bank = AgentBank.from_snapshot_all(bank.snapshot_all())
+        assert_states_same(agents, bank)
+    assert max(r for r, _ in sizes) <= 64 and max(t for _, t in sizes) <= 64, sizes[-5:]
+    assert min(r for r, _ in sizes[100:]) < 64, "the request-id table never dropped an entry"
+
+
 # ---------------------------------------------------------------- smaller contracts
 def test_batch_and_unknown_edges() -> None:
     agents, bank = {e: EdgeAgent(RUN, e) for e in EDGES}, AgentBank(RUN, EDGES)
