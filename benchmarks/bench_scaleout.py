@@ -65,6 +65,7 @@ class Lan:
     """``hosts`` namespaces on one bridge in a switch namespace; nothing in the root namespace."""
 
     hosts: int
+    pin: bool = False   # host 0 on core 0, every other host on core 1 (taskset)
     tag: str = field(default_factory=lambda: f"clso{os.getpid()}")
     made: list[str] = field(default_factory=list)
 
@@ -80,8 +81,10 @@ class Lan:
         return f"{SUBNET}.{i + 1}"
 
     def exec_prefix(self, i: int) -> list[str]:
-        """``ip netns exec`` execs the command: the pid the launcher keeps is the component's."""
-        return ["ip", "netns", "exec", self.name(i)]
+        """``ip netns exec`` execs the command (and ``taskset``, when pinned): the pid the
+        launcher keeps is the component's."""
+        pinned = ["taskset", "-c", "0" if i == 0 else "1"] if self.pin else []
+        return ["ip", "netns", "exec", self.name(i), *pinned]
 
     def create(self) -> None:
         for ns in [self.switch] + [self.name(i) for i in range(self.hosts)]:
@@ -311,12 +314,14 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
              topology: str = "mesh", seed: Optional[int] = None, work: Optional[Path] = None,
              log_level: str = "WARNING", note=lambda text: None, deadline_s: float = 3600.0,
              secure: bool = False, forge_halts: bool = False, forge_as: Optional[str] = None,
-             observe: bool = True, error_threshold: Optional[float] = None) -> dict:
+             observe: bool = True, error_threshold: Optional[float] = None, pin: bool = False) -> dict:
     """Set up ``hosts`` namespaces, train over them, tear everything down; the figures.
     ``secure``: access control on every router (``MeshSecurity``); ``forge_halts``: and a
     process on host 1 with its agents' credentials (or role ``forge_as``'s) puts halts
     while the run goes on. ``error_threshold``: the halting rule's, both paths (1e-30: run
-    on to the step limit, for steadier figures)."""
+    on to the step limit, for steadier figures). ``pin``: host 0 (physics server,
+    supervisor, its router) alone on core 0, the other hosts on core 1, and the
+    in-process peer on core 0: host 0 as a machine of its own, as on real hosts."""
     from physics_server.scenes import load_scene
     from supervisor.runtime.launcher import Stack
 
@@ -324,7 +329,7 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
     keep = work is not None
     work = Path(work or tempfile.mkdtemp(prefix="clnet-scaleout-"))
     edges = [str(int(e)) for e in load_scene("random", size=size, seed=seed).tunable]
-    lan, children = Lan(hosts), Children()
+    lan, children = Lan(hosts, pin), Children()
     stacks = [Stack(run, work / f"host{i}", log_level=log_level) for i in range(hosts)]
     # hosts and their processes take ranges of ids in string order, as the launcher's groups
     # (launcher.chunks): each group's access-control rules then name a few prefixes (policy.key_cover)
@@ -396,7 +401,13 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
         signal.signal(signal.SIGTERM, previous)
         if not keep:  # logs, records and 10^4 agents' state files, unless --work asked for them
             shutil.rmtree(work, ignore_errors=True)
-    figures.update(_inproc(size, seed, steps, figures.pop("L_bus"), error_threshold))
+    affinity = os.sched_getaffinity(0)
+    if pin:
+        os.sched_setaffinity(0, {0})
+    try:
+        figures.update(_inproc(size, seed, steps, figures.pop("L_bus"), error_threshold))
+    finally:
+        os.sched_setaffinity(0, affinity)
     figures["secure"], figures["forged_halts"] = secure, forge_halts
     return figures
 
@@ -568,6 +579,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help="no passive observer on host 0 (no message counts; it is delivered every batch)")
     parser.add_argument("--error-threshold", type=float, default=None,
                         help="the halting rule's error threshold, both paths (e.g. 1e-30: run to --steps)")
+    parser.add_argument("--pin", action="store_true",
+                        help="host 0 alone on core 0 (and the in-process peer), the other hosts on core 1")
     parser.add_argument("--observe", help=argparse.SUPPRESS)
     parser.add_argument("--observe-out", help=argparse.SUPPRESS)
     parser.add_argument("--observe-config", help=argparse.SUPPRESS)
@@ -583,13 +596,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     if not 2 <= args.hosts <= 200 or args.agents_per_host < 1 or args.steps < 3:
         parser.error("--hosts 2..200, --agents-per-host >= 1, --steps >= 3")
+    if args.pin and len(os.sched_getaffinity(0)) < 2:
+        parser.error("--pin needs two cores")
     if args.forge_halts and not args.secure:
         parser.error("--forge-halts needs --secure (without access control a forged halt ends the run)")
     load0 = os.getloadavg()
     figures = rehearse(args.hosts, args.size, args.steps, args.agents_per_host, args.topology, args.seed,
                        args.work, note=lambda t: print(f"bench_scaleout: {t}", file=sys.stderr, flush=True),
                        secure=args.secure, forge_halts=args.forge_halts, observe=not args.no_observer,
-                       error_threshold=args.error_threshold)
+                       error_threshold=args.error_threshold, pin=args.pin)
     figures["load"] = f"{load0[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end (1-min average, {os.cpu_count()} cores)"
     print(json.dumps(figures, indent=1) if args.json else report(figures))
     return 0 if figures["L_equal"] else 1
