@@ -65,7 +65,7 @@ class Lan:
     """``hosts`` namespaces on one bridge in a switch namespace; nothing in the root namespace."""
 
     hosts: int
-    pin: bool = False   # host 0 on core 0, every other host on core 1 (taskset)
+    cores: tuple = ()   # pinned (taskset): host 0 on the first, every other host on the second
     tag: str = field(default_factory=lambda: f"clso{os.getpid()}")
     made: list[str] = field(default_factory=list)
 
@@ -83,7 +83,7 @@ class Lan:
     def exec_prefix(self, i: int) -> list[str]:
         """``ip netns exec`` execs the command (and ``taskset``, when pinned): the pid the
         launcher keeps is the component's."""
-        pinned = ["taskset", "-c", "0" if i == 0 else "1"] if self.pin else []
+        pinned = ["taskset", "-c", str(self.cores[0] if i == 0 else self.cores[1])] if self.cores else []
         return ["ip", "netns", "exec", self.name(i), *pinned]
 
     def create(self) -> None:
@@ -320,8 +320,8 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
     process on host 1 with its agents' credentials (or role ``forge_as``'s) puts halts
     while the run goes on. ``error_threshold``: the halting rule's, both paths (1e-30: run
     on to the step limit, for steadier figures). ``pin``: host 0 (physics server,
-    supervisor, its router) alone on core 0, the other hosts on core 1, and the
-    in-process peer on core 0: host 0 as a machine of its own, as on real hosts."""
+    supervisor, its router) alone on one core, the other hosts on another, and the
+    in-process peer on host 0's: host 0 as a machine of its own, as on real hosts."""
     from physics_server.scenes import load_scene
     from supervisor.runtime.launcher import Stack
 
@@ -329,7 +329,9 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
     keep = work is not None
     work = Path(work or tempfile.mkdtemp(prefix="clnet-scaleout-"))
     edges = [str(int(e)) for e in load_scene("random", size=size, seed=seed).tunable]
-    lan, children = Lan(hosts, pin), Children()
+    affinity = os.sched_getaffinity(0)
+    cores = tuple(sorted(affinity)[:2]) if pin else ()
+    lan, children = Lan(hosts, cores), Children()
     stacks = [Stack(run, work / f"host{i}", log_level=log_level) for i in range(hosts)]
     # hosts and their processes take ranges of ids in string order, as the launcher's groups
     # (launcher.chunks): each group's access-control rules then name a few prefixes (policy.key_cover)
@@ -401,9 +403,8 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
         signal.signal(signal.SIGTERM, previous)
         if not keep:  # logs, records and 10^4 agents' state files, unless --work asked for them
             shutil.rmtree(work, ignore_errors=True)
-    affinity = os.sched_getaffinity(0)
     if pin:
-        os.sched_setaffinity(0, {0})
+        os.sched_setaffinity(0, {cores[0]})
     try:
         figures.update(_inproc(size, seed, steps, figures.pop("L_bus"), error_threshold))
     finally:
@@ -580,7 +581,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--error-threshold", type=float, default=None,
                         help="the halting rule's error threshold, both paths (e.g. 1e-30: run to --steps)")
     parser.add_argument("--pin", action="store_true",
-                        help="host 0 alone on core 0 (and the in-process peer), the other hosts on core 1")
+                        help="host 0 alone on one core (and the in-process peer), the other hosts on another")
     parser.add_argument("--observe", help=argparse.SUPPRESS)
     parser.add_argument("--observe-out", help=argparse.SUPPRESS)
     parser.add_argument("--observe-config", help=argparse.SUPPRESS)
