@@ -49,12 +49,14 @@ def rss_mb(pid: int) -> float:
 def inproc_steps(scene: str, size, seed, steps, error_threshold=None) -> list[float]:
     import argparse as ap
 
+    from edge_agent import gc_tuning
     from supervisor.cli import cmd_train
     from supervisor.runtime.inproc import run_configs
     args = ap.Namespace(scene=scene, task=None, alpha=None, eta=None, steps=steps, seed=seed, variant=None,
                         noise=None, no_quantize=False, error_threshold=error_threshold, trials=False, solver="auto",
                         ftol=None, size=size)
     sc, L, configs, tasks = cmd_train.prepare(args)
+    gc_tuning.tune()   # as `clnet train` runs it (and every bus component)
     stamps: list[float] = []
     run_configs(sc, configs, L, lambda rec: stamps.append(time.perf_counter()), tasks=tasks)
     return [b - a for a, b in zip(stamps, stamps[1:])]

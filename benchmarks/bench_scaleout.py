@@ -506,6 +506,7 @@ def _inproc(size: int, seed: Optional[int], steps: int, L_bus: Sequence[float],
             error_threshold: Optional[float] = None) -> dict:
     """The same training in process (the reference): its step times and the L diff."""
     from supervisor.cli import cmd_train
+    from edge_agent import gc_tuning
     from supervisor.runtime.inproc import run_configs
     args = argparse.Namespace(scene="random", task=None, alpha=None, eta=None, steps=steps, seed=seed,
                               variant=None, noise=None, no_quantize=False, error_threshold=error_threshold,
@@ -519,6 +520,7 @@ def _inproc(size: int, seed: Optional[int], steps: int, L_bus: Sequence[float],
         def on_step(rec) -> None:  # stamped, then written, as the supervisor does
             stamps.append(time.perf_counter())
             record.write_step(rec.as_dict())
+        gc_tuning.tune()   # as `clnet train` runs it (and every bus component)
         results = run_configs(scene, configs, L, on_step, tasks=tasks)
         record.close()
     L_in = cmd_train.summarise(scene.name, results, False)["L_final"]

@@ -21,6 +21,7 @@ import threading
 from pathlib import Path
 from typing import Optional, Sequence
 
+from edge_agent import gc_tuning
 from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
 from edge_agent.plugins import actuator_from_args, add_actuator_arguments, stiffness_from_args
 from edge_agent.liveness import DEFAULT_GRACE_S, grace_seconds
@@ -97,6 +98,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    gc_tuning.tune()
     try:
         return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,
                           any_free=args.any_free_edge, actuator=actuator, grace_s=args.grace, stiffness=stiffness,

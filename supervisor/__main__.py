@@ -56,7 +56,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
     """The supervisor of run ``args.run``: roster, configure, steps, halt, record."""
     import zenoh
 
-    from edge_agent import protocol as p
+    from edge_agent import gc_tuning, protocol as p
     from edge_agent.errors import ProtocolError
 
     from supervisor.runtime import bus
@@ -103,6 +103,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
                 if resume.k is not None:  # edges that learn k go on from the recorded k too
                     from dataclasses import replace
                     scene = replace(scene, network=scene.network.with_k(resume.k))
+            gc_tuning.tune()
             physics = bus.RemotePhysics(session, args.run, scene, presence, solver=first.solver, ftol=ftol,
                                         noise=first.noise, seed=first.seed, L=L,
                                         task_sets=sorted({c.task_set or scene.default_task_set for c in configs}),

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "edge_agent"
-CORE = ["protocol", "agent", "actuators", "stiffness", "slots", "errors"]
+CORE = ["protocol", "agent", "actuators", "stiffness", "slots", "errors", "gc_tuning"]
 FORBIDDEN = ["numpy", "scipy", "physics_server", "supervisor", "zenoh"]
 
 

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Optional, TextIO
 
+from edge_agent import gc_tuning
 from edge_agent.plugins import actuator_from_args, add_actuator_arguments
 
 from supervisor.cli import options
@@ -161,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
     from physics_server.errors import NetworkError, SceneError
     try:
         from supervisor.runtime.inproc import run_configs
+        gc_tuning.tune()
         results = run_configs(scene, configs, L, on_step, tasks=tasks, actuator=actuator,
                               on_start=record_start(record, args), stiffness=stiffness)
     except (NetworkError, SceneError) as exc:  # refused before the first step (e.g. a floppy network)
