@@ -279,13 +279,39 @@ def split(edges: Sequence[str], parts: int) -> list[list[str]]:
     return [list(edges[a:b]) for a, b in zip(bounds, bounds[1:])]
 
 
+def cpu_seconds(pids: Sequence[int]) -> float:
+    """User plus system CPU time of ``pids`` (all their threads), from /proc/<pid>/stat; a
+    process gone counts 0 (clock ticks: 10 ms resolution, so only differences over many
+    steps mean anything)."""
+    tick, total = os.sysconf("SC_CLK_TCK"), 0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat", "rb") as f:
+                fields = f.read().rsplit(b")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        total += int(fields[11]) + int(fields[12])   # utime, stime: fields 14 and 15 of stat(5)
+    return total / tick
+
+
+def _cpu_per_step(marks: list[tuple[int, dict[str, float]]]) -> dict:
+    """CPU seconds a step by role, from the second row to the last one seen (the first row
+    holds the configure round and calibration, as for the wire counters)."""
+    if len(marks) < 3:
+        return {}
+    (r0, c0), (r1, c1) = marks[1], marks[-1]
+    return {role: (c1[role] - c0[role]) / (r1 - r0) for role in c0} if r1 > r0 else {}
+
+
 class StepWatch(threading.Thread):
     """Wire counters at each new row of steps.jsonl (polled: no component is changed)."""
 
-    def __init__(self, path: Path, router_pids: Sequence[int]):
+    def __init__(self, path: Path, router_pids: Sequence[int], roles: Optional[dict[str, list[int]]] = None):
         super().__init__(daemon=True)
         self.path, self.router_pids = path, list(router_pids)
+        self.roles = roles or {}   # role -> pids whose CPU time is read at each row
         self.marks: list[tuple[int, int, int]] = []  # (rows, tx bytes, tx packets)
+        self.cpu_marks: list[tuple[int, dict[str, float]]] = []  # (rows, role -> CPU seconds)
         self.done = threading.Event()
         self.first_row_at: Optional[float] = None
 
@@ -307,6 +333,7 @@ class StepWatch(threading.Thread):
                     rows = now
                     self.first_row_at = self.first_row_at or time.perf_counter()
                     self.marks.append((rows, *wire_counters(self.router_pids)))
+                    self.cpu_marks.append((rows, {r: cpu_seconds(p) for r, p in self.roles.items()}))
             self.done.wait(0.002)
 
 
@@ -375,11 +402,16 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
         argv = ["random", "--size", str(size), "--steps", str(steps), "--json", "--timeout", "600",
                 "--start-timeout", "3600", "--out", str(out_dir)] + (["--seed", str(seed)] if seed is not None else [])
         argv += ["--error-threshold", repr(error_threshold)] if error_threshold is not None else []
-        watch = StepWatch(out_dir / "steps.jsonl", [s.procs["router"].pid for s in stacks])
-        watch.start()
-        wire0 = wire_counters(watch.router_pids)
+        router_pids = [s.procs["router"].pid for s in stacks]
+        wire0 = wire_counters(router_pids)
         t_sup = time.perf_counter()
         sup = stacks[0].start_supervisor(argv, stdout=subprocess.PIPE, wrapper=lan.exec_prefix(0))
+        roles = {"physics server": [stacks[0].procs["physics"].pid], "supervisor": [sup.pid],
+                 "agents": [p.pid for s in stacks for n, p in s.procs.items()
+                            if n not in ("router", "physics", "supervisor")],
+                 "routers": router_pids}
+        watch = StepWatch(out_dir / "steps.jsonl", router_pids, roles)
+        watch.start()
         out = _supervise(sup, stacks, deadline_s)
         bus_wall = time.perf_counter() - t_sup
         watch.done.set()
@@ -396,6 +428,7 @@ def rehearse(hosts: int = 8, size: int = 10000, steps: int = 6, agents_per_host:
                    "bus_wall_s": bus_wall, "roster_s": summary.get("startup_s"),
                    "agents_to_first_step_s": watch.first_row_at - t_agents if watch.first_row_at else None, "wire_all_run": [b - a for a, b in zip(wire0, wire_total)],
                    "wire_per_step": _per_step(watch.marks), "observed": _observed_per_step(counted),
+                   "cpu_per_step_s": _cpu_per_step(watch.cpu_marks),
                    "halts_observed": sum(c.get("control", [0, 0])[0] for c in counted.values()),
                    "L_bus": summary["L_final"]}
     finally:
@@ -514,11 +547,13 @@ def _inproc(size: int, seed: Optional[int], steps: int, L_bus: Sequence[float],
     from supervisor.runtime.record import RunRecord
     scene, L, configs, tasks = cmd_train.prepare(args)
     stamps: list[float] = []
+    cpu: list[float] = []   # this process's CPU time at each step (the in-process run is all of it)
     with tempfile.TemporaryDirectory(prefix="clnet-scaleout-inproc-") as tmp:
         record = RunRecord(Path(tmp) / "record")  # as the bus run's supervisor (--out) and `clnet train` write one
 
         def on_step(rec) -> None:  # stamped, then written, as the supervisor does
             stamps.append(time.perf_counter())
+            cpu.append(time.process_time())
             record.write_step(rec.as_dict())
         gc_tuning.tune()   # as `clnet train` runs it (and every bus component)
         results = run_configs(scene, configs, L, on_step, tasks=tasks)
@@ -526,6 +561,7 @@ def _inproc(size: int, seed: Optional[int], steps: int, L_bus: Sequence[float],
     L_in = cmd_train.summarise(scene.name, results, False)["L_final"]
     diff = max(abs(a - b) for a, b in zip(L_in, L_bus)) if len(L_in) == len(L_bus) else float("inf")
     return {"inproc_step_s": [b - a for a, b in zip(stamps, stamps[1:])], "max_abs_L_diff": diff,
+            "inproc_cpu_per_step_s": (cpu[-1] - cpu[1]) / (len(cpu) - 2) if len(cpu) > 2 else float("nan"),
             "L_equal": len(L_in) == len(L_bus) and all(a == b for a, b in zip(L_in, L_bus))}
 
 
@@ -534,6 +570,18 @@ def _raise_interrupt(signum, frame) -> None:
 
 
 # ------------------------------------------------------------------ report
+def _cpu_line(f: dict) -> str:
+    """CPU a step by role, their sum, and that sum over the cores: the least wall a step can
+    take here however well the processes overlap."""
+    cpu = f.get("cpu_per_step_s") or {}
+    if not cpu:
+        return "CPU per step: too few steps recorded"
+    total, cores = sum(cpu.values()), len(os.sched_getaffinity(0))
+    parts = ", ".join(f"{role} {1e3 * v:.1f}" for role, v in cpu.items())
+    return (f"CPU per step, ms: {parts}; all {1e3 * total:.1f}, over {cores} cores at least "
+            f"{1e3 * total / cores:.1f} ms of wall; in process {1e3 * f['inproc_cpu_per_step_s']:.1f}")
+
+
 def report(f: dict) -> str:
     bus, inp = f["bus_step_s"], f["inproc_step_s"]
     ms = lambda xs, fn: 1e3 * fn(xs) if xs else float("nan")  # noqa: E731
@@ -558,6 +606,7 @@ def report(f: dict) -> str:
         f"bus run wall (supervisor start to exit): {f['bus_wall_s']:.1f} s; roster complete after "
         f"{f['roster_s']:.1f} s (the supervisor's start-up); agents started to step 1 recorded: "
         f"{f['agents_to_first_step_s']:.1f} s",
+        _cpu_line(f),
         f"learned L against in process: max |diff| = {f['max_abs_L_diff']:.3g}, "
         f"{'equal to the last bit' if f['L_equal'] else 'NOT EQUAL'}",
     ]

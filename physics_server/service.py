@@ -134,6 +134,8 @@ class PhysicsService:
         self.run = p.check_id(run, "run")
         self.scene = scene
         self.tunable = [int(e) for e in scene.tunable]
+        self._tunable_at = np.asarray(self.tunable, dtype=np.int64)   # indexes by an array: a list is
+        # converted at every use (0.65 ms at 10^4 edges, against 0.02)
         self.ids = [str(e) for e in self.tunable]
         self._id_set = frozenset(self.ids)
         self._position = {i: n for n, i in enumerate(self.ids)}  # edge id -> index in tunable order
@@ -377,7 +379,7 @@ class PhysicsService:
     def _relax_done(self, req: p.RelaxRequest, task: Any, state: State) -> p.RelaxDone:
         physics = self.physics
         assert physics is not None
-        data = {"state": self._remember(state), "s": pack(state.s_measured[self.tunable]),
+        data = {"state": self._remember(state), "s": pack(state.s_measured[self._tunable_at]),
                 "res_m": pack(physics.output_residual(task, state, True)),
                 "res_t": pack(physics.output_residual(task, state, False)),
                 "slack": pack(state.slack)}
@@ -397,7 +399,7 @@ class PhysicsService:
         """``plan_length_deliveries`` of the tunable edges' lengths (the same deliveries in the
         same order: each group's lengths as one packed batch, then the edges alone), with the
         grouping worked out once and each group's lengths taken from the array as bytes."""
-        s = state.s_measured[self.tunable]
+        s = state.s_measured[self._tunable_at]
         groups, alone = self._delivery_plan()
         rid = req.options.get("id", "")
         out: list[tuple[str, p.Message]] = []
@@ -583,7 +585,7 @@ class PhysicsService:
         if k.size != self.scene.network.n_edges:
             raise Failure(ErrorCode.BAD_VALUE, f"setup k of {k.size} edges, the scene has {self.scene.network.n_edges}")
         have = self._reported_k.of(step)
-        k[np.asarray(self.tunable, dtype=np.int64)[have]] = self._reported_k.value[have]
+        k[self._tunable_at[have]] = self._reported_k.value[have]
         return k
 
     def _agents_L(self, L: np.ndarray, step: int) -> np.ndarray:
@@ -592,7 +594,7 @@ class PhysicsService:
         if L.size != self.scene.network.n_edges:
             raise Failure(ErrorCode.BAD_VALUE, f"setup L of {L.size} edges, the scene has {self.scene.network.n_edges}")
         have = self._reported.of(step)
-        L[np.asarray(self.tunable, dtype=np.int64)[have]] = self._reported.value[have]
+        L[self._tunable_at[have]] = self._reported.value[have]
         taken = int(have.sum())
         if taken:
             log.info("took L of %d edge(s) from the agents' state (step %d)", taken, step)

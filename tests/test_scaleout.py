@@ -62,6 +62,36 @@ def test_split_keeps_order_and_sizes():
     assert sum(parts, []) == [str(k) for k in range(10)]
 
 
+BURN = """
+import sys, time, os
+while time.process_time() < 0.4:   # user CPU, as /proc/<pid>/stat counts it
+    pass
+print(time.process_time(), flush=True)
+sys.stdin.readline()
+"""
+
+
+def test_cpu_seconds_reads_what_a_process_itself_counts_and_a_dead_one_as_zero():
+    bench = load_bench()
+    proc = subprocess.Popen([sys.executable, "-c", BURN], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        own = float(proc.stdout.readline())
+        seen = bench.cpu_seconds([proc.pid])
+        assert abs(seen - own) < 0.05   # clock ticks of 10 ms, and start-up before the loop
+        assert bench.cpu_seconds([proc.pid, proc.pid]) == pytest.approx(2 * seen, abs=0.02)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert bench.cpu_seconds([proc.pid]) == 0.0
+
+
+def test_cpu_per_step_is_the_difference_from_the_second_row_over_the_rows_between():
+    bench = load_bench()
+    marks = [(1, {"a": 5.0}), (2, {"a": 6.0}), (3, {"a": 6.5}), (6, {"a": 8.0})]
+    assert bench._cpu_per_step(marks) == {"a": pytest.approx(0.5)}   # (8 - 6) / (6 - 2)
+    assert bench._cpu_per_step(marks[:2]) == {}
+
+
 def test_a_listener_of_many_edges_subscribes_to_one_wildcard():
     from edge_agent import protocol as p
     few = [str(k) for k in range(p.EXACT_KEYS_UP_TO)]
@@ -88,6 +118,7 @@ def test_two_namespaces_learn_the_in_process_L_and_leave_nothing_behind(tmp_path
     assert figures["links"] == 1 and figures["agent_processes"] == 2
     assert figures["observed"]["by_channel"]["group/batch"][0] == 4  # 2 groups x 2 phases a step
     assert figures["wire_per_step"]["bytes"] > 10_000  # host 1's batches crossed the LAN, not shared memory
+    assert set(figures["cpu_per_step_s"]) == {"physics server", "supervisor", "agents", "routers"}
     tag = f"clso{os.getpid()}"
     assert tag not in subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
 

@@ -514,7 +514,9 @@ class RemotePhysics:
             if reply.ok is not None and not asked.got:
                 asked.got.append(reply.ok.payload.to_bytes())
                 asked.done.set()
-        querier.get(zenoh.handlers.Callback(on_reply, asked.done.set), payload=payload,
+        # in Zenoh's own thread (indirect=False): the default starts a Python thread for every
+        # query, 3 a step, and these two calls only take a reference and set an event
+        querier.get(zenoh.handlers.Callback(on_reply, asked.done.set, indirect=False), payload=payload,
                     cancellation_token=asked.cancel)
         return asked
 
@@ -593,7 +595,7 @@ class RemotePhysics:
                                          p.ErrorCode.BAD_VALUE)
             L[self.tunable] = given
         self.net = RemoteNetwork(L, self.net.L_min, self.net.L_max)
-        self._pending = (p.pack_f64(L[self.tunable].tolist()), self.step)
+        self._pending = (np.ascontiguousarray(L[self.tunable], dtype="<f8").tobytes(), self.step)  # pack_f64's bytes
         self._L_step = self.step
 
     @property
