@@ -10,8 +10,9 @@ agent part only, fed the measured lengths of those states:
   ``expect`` and the echo check, then a ClampedLength per edge, ``expect``, and the arrays
   of L, dL_requested, dL_done and the saturated edges;
 - bank: ``BankTransport.free_all`` and ``clamped_all`` (arrays in, arrays out);
-- the phase machine's per-edge barrier calls (``ack_free``, ``record_update``,
-  ``begin_update``), which either path still pays today, timed apart.
+- the phase machine's barrier, timed apart: per edge (``ack_free`` and ``record_update``
+  for every edge, then ``begin_update``: what the per-edge path pays) and in one call a
+  phase (``ack_free_all``, ``record_updates``, ``begin_update_values``: the bank path's).
 
 Each figure is the best of ``--repeat`` steps. The learned L of both paths is checked to be
 the same, bit for bit, after the steps. Prints a Markdown table.
@@ -32,7 +33,7 @@ import numpy as np  # noqa: E402
 from edge_agent.protocol import Actuated, ClampedLength, Configure, FreeAck, FreeLength, expect  # noqa: E402
 from physics_server.measure import Physics  # noqa: E402
 from physics_server.scenes import load_scene  # noqa: E402
-from supervisor.runtime.bank_port import BankTransport, ack_free, record_update  # noqa: E402
+from supervisor.runtime.bank_port import BankTransport  # noqa: E402
 from supervisor.runtime.inproc import InProcTransport, TrainConfig, make_agents  # noqa: E402
 from supervisor.runtime.phases import PhaseMachine, TaskSchedule  # noqa: E402
 
@@ -58,11 +59,24 @@ def bank_step(port: BankTransport, step: int, task: str, s_free: np.ndarray, s_c
 
 
 def machine_step(machine: PhaseMachine, ids: list[str], L: np.ndarray) -> None:
+    """The barrier edge by edge, as the per-edge path feeds it."""
     plan = machine.begin_step()
-    ack_free(machine, plan.step, ids)
+    for i in ids:
+        machine.ack_free(plan.step, i)
     machine.begin_clamped()
-    record_update(machine, plan.step, ids, L)
+    for i, x in zip(ids, L.tolist()):
+        machine.record_update(plan.step, i, x)
     machine.begin_update()
+    machine.end_step()
+
+
+def machine_step_bulk(machine: PhaseMachine, L: np.ndarray) -> None:
+    """The barrier in one call a phase, as the bank path feeds it."""
+    plan = machine.begin_step()
+    machine.ack_free_all(plan.step)
+    machine.begin_clamped()
+    machine.record_updates(plan.step, L)
+    machine.begin_update_values()
     machine.end_step()
 
 
@@ -101,10 +115,12 @@ def measure(size: int, repeat: int) -> dict:
     t_bank = best(lambda: bank_step(port, next(steps), task.name, s_free, s_clamped), repeat)
     machine = PhaseMachine(ids, TaskSchedule((task.name,)))
     t_machine = best(lambda: machine_step(machine, ids, s_free), repeat)
+    bulk = PhaseMachine(ids, TaskSchedule((task.name,)))
+    t_bulk = best(lambda: machine_step_bulk(bulk, s_free), repeat)
     L_edge = np.array([agents.agents[i].L for i in ids])
     assert L_edge.tobytes() == port.bank.L.tobytes(), "per-edge and bank L differ"
     return {"edges": size, "tunable": len(tunable), "relax_free": t1 - t0, "relax_clamped": t2 - t1,
-            "per_edge": t_edge, "bank": t_bank, "machine": t_machine}
+            "per_edge": t_edge, "bank": t_bank, "machine": t_machine, "machine_bulk": t_bulk}
 
 
 def _configure_msgs(run: str, ids: list[str], step: int, alpha: float, L: np.ndarray, L_min: np.ndarray,
@@ -119,12 +135,13 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
     print("| edges | tunable | relax free s | relax clamped s | agents per-edge s | agents bank s | speed-up "
-          "| phase machine s |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| phase machine per edge s | phase machine bulk s |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for size in (int(s) for s in args.sizes.split(",")):
         r = measure(size, args.repeat)
         print(f"| {r['edges']} | {r['tunable']} | {r['relax_free']:.3f} | {r['relax_clamped']:.3f} "
-              f"| {r['per_edge']:.4f} | {r['bank']:.4f} | {r['per_edge'] / r['bank']:.0f}x | {r['machine']:.4f} |",
+              f"| {r['per_edge']:.4f} | {r['bank']:.4f} | {r['per_edge'] / r['bank']:.0f}x | {r['machine']:.4f} "
+              f"| {r['machine_bulk']:.5f} |",
               flush=True)
 
 

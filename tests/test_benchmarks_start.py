@@ -1,0 +1,36 @@
+"""Every benchmark script BENCHMARKS.md names starts: its imports resolve against today's
+code and its options parse (``--help``). bench_bank.py had imported two functions removed a
+week earlier and no run had noticed. The peers' own scripts (ASE, jax-md) need their
+packages, which the test install does not have."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+PEERS = {"ase_peer.py", "jaxmd_peer.py"}   # need ase / jax-md: installed by hand for the peer runs
+
+
+def scripts() -> list[Path]:
+    return sorted(p for p in BENCHMARKS.glob("*.py")
+                  if p.name not in PEERS and 'if __name__ == "__main__"' in p.read_text())
+
+
+def test_every_benchmark_script_starts_and_prints_its_usage():
+    found = scripts()
+    assert len(found) >= 10 and BENCHMARKS / "bench_bank.py" in found
+    procs = {p.name: subprocess.Popen([sys.executable, str(p), "--help"], stdout=subprocess.PIPE,
+                                      stderr=subprocess.PIPE, text=True) for p in found}
+    failed = {}
+    try:
+        for name, proc in procs.items():
+            out, err = proc.communicate(timeout=180)
+            if proc.returncode != 0 or "usage" not in out.lower():
+                failed[name] = (proc.returncode, err.strip().splitlines()[-1:] or out[:200])
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert not failed, failed
