@@ -19,8 +19,11 @@ and payload bytes per step as the observer sees them (subscribers on the keys th
 moves on, which no component's behaviour depends on; queries, i.e. the relax requests on
 host 0, are not visible to a subscriber and are counted from the supervisor's summary);
 bytes and packets on the wire between hosts (the veths' counters, read through
-/proc/<router pid>/net/dev, so TCP/IP and Zenoh framing included); the learned L against
-the in-process L (max |diff|, must be 0). Access control off: see docs/SCALE-OUT.md.
+/proc/<router pid>/net/dev, so TCP/IP and Zenoh framing included); CPU a step by
+component (physics server, supervisor, agents, routers: /proc/<pid>/stat between the
+second step row and the last) and its sum over the cores, the least wall a step can take
+on this machine, beside the in-process run's CPU a step; the learned L against the
+in-process L (max |diff|, must be 0). Access control off: see docs/SCALE-OUT.md.
 
 Everything it creates is removed at the end, on failure and on Ctrl-C (try/finally, atexit,
 SIGTERM): processes by their pid (each leads its own process group), namespaces by name.
