@@ -1,7 +1,7 @@
 """Every benchmark script BENCHMARKS.md names starts: its imports resolve against today's
 code and its options parse (``--help``). bench_bank.py had imported two functions removed a
-week earlier and no run had noticed. The peers' own scripts (ASE, jax-md) need their
-packages, which the test install does not have."""
+week earlier and no run had noticed. Modules without a ``__main__`` block (the shared
+helpers, the ASE and jax-md peers that the scripts import when asked) are not scripts."""
 from __future__ import annotations
 
 import subprocess
@@ -9,12 +9,10 @@ import sys
 from pathlib import Path
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-PEERS = {"ase_peer.py", "jaxmd_peer.py"}   # need ase / jax-md: installed by hand for the peer runs
 
 
 def scripts() -> list[Path]:
-    return sorted(p for p in BENCHMARKS.glob("*.py")
-                  if p.name not in PEERS and 'if __name__ == "__main__"' in p.read_text())
+    return sorted(p for p in BENCHMARKS.glob("*.py") if 'if __name__ == "__main__"' in p.read_text())
 
 
 def test_every_benchmark_script_starts_and_prints_its_usage():
