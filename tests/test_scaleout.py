@@ -63,7 +63,7 @@ def test_split_keeps_order_and_sizes():
 
 
 BURN = """
-import sys, time, os
+import sys, time
 while time.process_time() < 0.4:   # user CPU, as /proc/<pid>/stat counts it
     pass
 print(time.process_time(), flush=True)
