@@ -444,6 +444,11 @@ def _unpack(data: bytes) -> np.ndarray:
     return np.frombuffer(data, dtype="<f8").astype(np.float64)
 
 
+def _pack(values) -> bytes:
+    """An array as ``protocol.pack_f64`` packs its list (little-endian float64), without the list."""
+    return np.ascontiguousarray(np.asarray(values, dtype=float).reshape(-1), dtype="<f8").tobytes()
+
+
 class RemotePhysics:
     """The physics port (supervisor.runtime.ports.PhysicsPort) carried to the physics server."""
 
@@ -548,9 +553,9 @@ class RemotePhysics:
         raise RemotePhysicsError(f"physics {op}: the server keeps losing its setup", p.ErrorCode.NOT_SET_UP)
 
     def setup(self) -> None:
-        args = dict(self._setup, L=p.pack_f64(self.net.L.tolist()))
+        args = dict(self._setup, L=_pack(self.net.L))
         if self.learns_k.any():
-            args["k"] = p.pack_f64(self._k.tolist())
+            args["k"] = _pack(self._k)
         if self._ftol is not None:
             args["ftol"] = float(self._ftol)
         result = self._call("setup", args, step=self._L_step)
@@ -595,7 +600,7 @@ class RemotePhysics:
                                          p.ErrorCode.BAD_VALUE)
             L[self.tunable] = given
         self.net = RemoteNetwork(L, self.net.L_min, self.net.L_max)
-        self._pending = (np.ascontiguousarray(L[self.tunable], dtype="<f8").tobytes(), self.step)  # pack_f64's bytes
+        self._pending = (_pack(L[self.tunable]), self.step)
         self._L_step = self.step
 
     @property
@@ -618,7 +623,7 @@ class RemotePhysics:
 
     def _k_update(self, key: str) -> dict:
         """The tunable k to send with the L of the last update, where edges learn k."""
-        return {key: p.pack_f64(self._k[self.tunable].tolist())} if self.learns_k.any() else {}
+        return {key: _pack(self._k[self.tunable])} if self.learns_k.any() else {}
 
     # --- relaxed states --------------------------------------------------------------------
     def relax_free(self, task, ftol: Optional[float] = None, measure: bool = True,
@@ -760,9 +765,9 @@ class RemotePhysics:
 
     def alignment(self, task, free: StateRef, update, update_k=None) -> float:
         """A diagnostic: NaN (with a warning) if a restarted server no longer has the state."""
-        args = {"task": task.name, "state": free.id, "update": p.pack_f64(np.asarray(update, dtype=float).tolist())}
+        args = {"task": task.name, "state": free.id, "update": _pack(update)}
         if update_k is not None:
-            args["update_k"] = p.pack_f64(np.asarray(update_k, dtype=float).tolist())
+            args["update_k"] = _pack(update_k)
         try:
             return float(self._call("alignment", args)["alignment"])
         except RemotePhysicsError as exc:
