@@ -25,7 +25,7 @@ from pathlib import Path
 
 import zenoh
 
-from edge_agent.zenoh_config import zenoh_config
+from edge_agent.bus.zenoh_config import zenoh_config
 from physics_server.scenes import load_scene
 from supervisor.runtime.bus import Presence
 from supervisor.runtime.launcher import Stack
@@ -49,7 +49,7 @@ def rss_mb(pid: int) -> float:
 def inproc_steps(scene: str, size, seed, steps, error_threshold=None) -> list[float]:
     import argparse as ap
 
-    from edge_agent import gc_tuning
+    from edge_agent.bus import gc_tuning
     from supervisor.cli import cmd_train
     from supervisor.runtime.inproc import run_configs
     args = ap.Namespace(scene=scene, task=None, alpha=None, eta=None, steps=steps, seed=seed, variant=None,

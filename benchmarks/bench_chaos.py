@@ -46,7 +46,7 @@ import numpy as np
 import zenoh
 
 from edge_agent import protocol as p
-from edge_agent.zenoh_config import CONNECT_RETRY, CONNECT_TIMEOUT_MS, zenoh_config
+from edge_agent.bus.zenoh_config import CONNECT_RETRY, CONNECT_TIMEOUT_MS, zenoh_config
 from physics_server.scenes import load_scene
 from supervisor.pytest_plugin import inproc_summary
 from supervisor.runtime.launcher import Stack, agent_name, free_port

@@ -220,7 +220,7 @@ def observe(run: str, out: str, config: Optional[str] = None) -> int:
     """Count every message on OBSERVED keys by step and channel until the run's halt."""
     import zenoh
 
-    from edge_agent.zenoh_config import zenoh_config
+    from edge_agent.bus.zenoh_config import zenoh_config
     counts: dict[int, dict[str, list[int]]] = defaultdict(lambda: defaultdict(lambda: [0, 0]))
     lock, halted = threading.Lock(), threading.Event()
 
@@ -542,7 +542,7 @@ def _inproc(size: int, seed: Optional[int], steps: int, L_bus: Sequence[float],
             error_threshold: Optional[float] = None) -> dict:
     """The same training in process (the reference): its step times and the L diff."""
     from supervisor.cli import cmd_train
-    from edge_agent import gc_tuning
+    from edge_agent.bus import gc_tuning
     from supervisor.runtime.inproc import run_configs
     args = argparse.Namespace(scene="random", task=None, alpha=None, eta=None, steps=steps, seed=seed,
                               variant=None, noise=None, no_quantize=False, error_threshold=error_threshold,

@@ -21,11 +21,11 @@ import threading
 from pathlib import Path
 from typing import Optional, Sequence
 
-from edge_agent import gc_tuning
+from edge_agent.bus import gc_tuning
 from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
-from edge_agent.plugins import actuator_from_args, add_actuator_arguments, stiffness_from_args
-from edge_agent.liveness import DEFAULT_GRACE_S, grace_seconds
-from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
+from edge_agent.actuators.plugins import actuator_from_args, add_actuator_arguments, stiffness_from_args
+from edge_agent.bus.liveness import DEFAULT_GRACE_S, grace_seconds
+from edge_agent.bus.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -80,7 +80,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         stream=sys.stderr)
     import zenoh
 
-    from edge_agent import node  # late: --help stays fast
+    from edge_agent.bus import node  # late: --help stays fast
     from edge_agent.protocol import check_id
     try:
         check_id(args.run, "--run")

@@ -15,9 +15,9 @@ import threading
 from pathlib import Path
 from typing import Optional, Sequence
 
-from edge_agent import gc_tuning
-from edge_agent.liveness import DEFAULT_GRACE_S, grace_seconds
-from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
+from edge_agent.bus import gc_tuning
+from edge_agent.bus.liveness import DEFAULT_GRACE_S, grace_seconds
+from edge_agent.bus.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:

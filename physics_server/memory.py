@@ -8,7 +8,7 @@ the write-back of a file renamed over another, 1-3 ms here). So it is one file o
 written alternately in place with one ``pwrite`` each, as the agents' state files are:
 
     [8 bytes "clnetmem"][u64 capacity C][slot 0: C bytes][slot 1: C bytes]
-    slot: [u32 length][u32 crc32 of the body][u64 sequence][body]   (edge_agent/slots.py)
+    slot: [u32 length][u32 crc32 of the body][u64 sequence][body]   (edge_agent/core/slots.py)
 
 little-endian; body = msgpack ``{"meta": <JSON text>, "arrays": {name: [dtype, shape, bytes]
 or the name of an earlier array with the same bytes}}`` (format 2; format 1 had no
@@ -34,7 +34,7 @@ from typing import Optional
 import msgpack
 import numpy as np
 
-from edge_agent.slots import HEADER, slot
+from edge_agent.core.slots import HEADER, slot
 
 MAGIC = b"clnetmem"
 _PREFIX = struct.Struct("<8sQ")   # magic, slot capacity

@@ -98,7 +98,7 @@ def force_terms(net: Network, es: EdgeState, edges: np.ndarray, residual: np.nda
 def stiffness_update(alpha_k: float, s_free: np.ndarray, s_clamped: np.ndarray, rest: np.ndarray,
                      slack: np.ndarray) -> np.ndarray:
     """(K,) dk = -(alpha_k / 2) (delta_C^2 - delta_F^2), the agents' rule
-    (edge_agent/stiffness.py) in numpy, the same float operations in the same order."""
+    (edge_agent/core/stiffness.py) in numpy, the same float operations in the same order."""
     free, clamped = s_free - rest, s_clamped - rest
     free = np.where(slack & (free <= 0.0), 0.0, free)
     clamped = np.where(slack & (clamped <= 0.0), 0.0, clamped)

@@ -8,7 +8,7 @@
   never one edge to two (agent tokens watched: a held edge is never handed out).
 - Subscribes to every tunable edge's ``reply`` key and every group's, and gives the agents'
   reports to the service; watches the roster (agent, group and member tokens,
-  ``edge_agent.roster``) for held edges and the grouping; reads the agents' ``state``
+  ``edge_agent.bus.roster``) for held edges and the grouping; reads the agents' ``state``
   at start so a restarted server resumes with their L.
 
 Queries are queued by the Zenoh callback and served one at a time by the serving thread;
@@ -29,10 +29,10 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
-from edge_agent.packed import PackedBatch, decode_unless
-from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
-from edge_agent.roster import RosterChange
-from edge_agent.roster_watch import RosterWatch
+from edge_agent.protocol.packed import PackedBatch, decode_unless
+from edge_agent.bus.liveness import DEFAULT_GRACE_S, SupervisorWatch
+from edge_agent.bus.roster import RosterChange
+from edge_agent.bus.roster_watch import RosterWatch
 from physics_server.memory import load_memory, save_memory  # noqa: F401 (tests and tools import them here)
 from physics_server.service import Outcome, PhysicsService, Reply
 

@@ -31,11 +31,12 @@ import numpy as np
 
 from edge_agent import protocol as p
 from edge_agent.protocol import ErrorCode
-from edge_agent.packed import PackedBatch, Part, lengths_part
-from edge_agent.positions import Positions
+from edge_agent.protocol.packed import PackedBatch, Part, lengths_part
+from edge_agent.bank.positions import Positions
 
 from .errors import NetworkError, PhysicsError, SceneError
 from .measure import Physics, RelaxationFailed, State
+from .wire_arrays import pack_f64, unpack_f64
 
 log = logging.getLogger("clnet.physics")
 
@@ -81,16 +82,6 @@ def fingerprint(scene: Any) -> str:
     if any(dof != "L" for dof in learns):  # what the edges learn is part of the run (L-only: as before)
         h.update(",".join(learns).encode())
     return h.hexdigest()[:16]
-
-
-def pack(values: Any) -> bytes:
-    """Floats -> little-endian float64 bytes (``protocol.pack_f64``'s bytes, without a list)."""
-    return np.ascontiguousarray(np.asarray(values, dtype=float).reshape(-1), dtype="<f8").tobytes()
-
-
-def unpack(data: bytes) -> np.ndarray:
-    """Packed float64 (already checked by the protocol) -> array."""
-    return np.frombuffer(data, dtype="<f8").astype(np.float64)
 
 
 def _code_of(exc: Exception) -> str:
@@ -379,10 +370,10 @@ class PhysicsService:
     def _relax_done(self, req: p.RelaxRequest, task: Any, state: State) -> p.RelaxDone:
         physics = self.physics
         assert physics is not None
-        data = {"state": self._remember(state), "s": pack(state.s_measured[self._tunable_at]),
-                "res_m": pack(physics.output_residual(task, state, True)),
-                "res_t": pack(physics.output_residual(task, state, False)),
-                "slack": pack(state.slack)}
+        data = {"state": self._remember(state), "s": pack_f64(state.s_measured[self._tunable_at]),
+                "res_m": pack_f64(physics.output_residual(task, state, True)),
+                "res_t": pack_f64(physics.output_residual(task, state, False)),
+                "slack": pack_f64(state.slack)}
         if state.alignment is not None:
             data["alignment"] = float(state.alignment)
         r = state.result
@@ -404,7 +395,7 @@ class PhysicsService:
         rid = req.options.get("id", "")
         out: list[tuple[str, p.Message]] = []
         for group, members, at in groups:
-            body = lengths_part(req.phase, req.task, members, np.ascontiguousarray(s[at], dtype="<f8").tobytes(), rid)
+            body = lengths_part(req.phase, req.task, members, pack_f64(s[at]), rid)
             out.append((p.group_key(self.run, group), PackedBatch(run=self.run, step=req.step, parts=(body,))))
         if alone:
             lone = dict(zip(alone[0], s[alone[1]].tolist()))
@@ -470,11 +461,11 @@ class PhysicsService:
                           f"scene mismatch: setup is for another scene (fingerprint {args['fingerprint']!r}; this "
                           f"server runs {self.scene.name!r}, {self.fingerprint}): same --scene, --size, --seed "
                           "on both sides")
-        L = self._agents_L(unpack(args["L"]), step)
+        L = self._agents_L(unpack_f64(args["L"]), step)
         # set up again in the same process (a resumed supervisor): it goes on from this
         # process's own memory, as a restarted one goes on from the file
         carried = None if self.physics is None else self.physics.memory()
-        k = self._agents_k(unpack(args["k"]), step) if "k" in args else None
+        k = self._agents_k(unpack_f64(args["k"]), step) if "k" in args else None
         self.physics = Physics(self.scene, solver=args["solver"], ftol=args.get("ftol"), noise=args["noise"],
                                seed=args.get("seed"), L=L, k=k)
         self.tasks = {}
@@ -493,8 +484,8 @@ class PhysicsService:
             self._restored = None
         net = self.physics.net
         log.info("set up: %s, %d tunable edges, step %d", self.scene.name, len(self.tunable), step)
-        return {"L": pack(net.L), "L_min": pack(net.L_min), "L_max": pack(net.L_max),
-                "ftol": float(self.physics.ftol), "k": pack(net.k)}
+        return {"L": pack_f64(net.L), "L_min": pack_f64(net.L_min), "L_max": pack_f64(net.L_max),
+                "ftol": float(self.physics.ftol), "k": pack_f64(net.k)}
 
     def _op_calibrate(self, args: dict, step: int) -> dict:
         assert self.physics is not None
@@ -513,14 +504,14 @@ class PhysicsService:
         state = self._states.get(args["state"])
         if state is None:
             raise Failure(ErrorCode.UNKNOWN_STATE, f"unknown state {args['state']!r}")
-        update_k = unpack(args["update_k"]) if "update_k" in args else None
-        return {"alignment": float(self.physics.alignment(self._task(args["task"]), state, unpack(args["update"]),
+        update_k = unpack_f64(args["update_k"]) if "update_k" in args else None
+        return {"alignment": float(self.physics.alignment(self._task(args["task"]), state, unpack_f64(args["update"]),
                                                           update_k))}
 
     def _op_set_L(self, args: dict, step: int) -> dict:
         assert self.physics is not None
         self._take_L(args["L"], step, args.get("k"))
-        return {"L": pack(self.physics.tunable_L)}
+        return {"L": pack_f64(self.physics.tunable_L)}
 
     # --- L from the agents -------------------------------------------------------------------
     def _need_setup(self) -> None:
@@ -558,7 +549,7 @@ class PhysicsService:
     def _agents_values(self, packed: bytes, step: int, reported: _Reports, what: str) -> np.ndarray:
         """(K,) in tunable order: each agent's own value where it reported ``step``, the
         supervisor's where not (logged, naming the first few edges)."""
-        given = unpack(packed)
+        given = unpack_f64(packed)
         if given.size != len(self.ids):
             raise Failure(ErrorCode.BAD_VALUE, f"{what} of {given.size} edges, expected {len(self.ids)}")
         have = reported.of(step)

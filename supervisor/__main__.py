@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
-from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
+from edge_agent.bus.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
 from supervisor.cli.cmd_train import add_train_arguments
 
@@ -56,7 +56,8 @@ def run_supervisor(args: argparse.Namespace) -> int:
     """The supervisor of run ``args.run``: roster, configure, steps, halt, record."""
     import zenoh
 
-    from edge_agent import gc_tuning, protocol as p
+    from edge_agent import protocol as p
+    from edge_agent.bus import gc_tuning
     from edge_agent.errors import ProtocolError
 
     from supervisor.runtime import bus

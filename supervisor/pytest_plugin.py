@@ -90,7 +90,7 @@ class BusRun:
         there, the observer's): the router's endpoint, no scouting."""
         import zenoh
 
-        from edge_agent.zenoh_config import zenoh_config
+        from edge_agent.bus.zenoh_config import zenoh_config
         if self.secure:
             return zenoh.Config.from_file(self.config_file(f"agent-{edge}" if edge is not None else "observer"))
         return zenoh_config(connect=[self.endpoint])
@@ -126,7 +126,7 @@ def _actuator_pairs(options: ActuatorOptions) -> list[str]:
 def actuator_argv(actuator: Optional[str], options: ActuatorOptions = None) -> list[str]:
     """``--actuator NAME --actuator-option K=V ...`` for an agent's command line; the name is
     checked here (an unknown one fails the test at once, naming the installed ones)."""
-    from edge_agent.plugins import ActuatorChoice
+    from edge_agent.actuators.plugins import ActuatorChoice
     if actuator is None and not options:
         return []
     return ActuatorChoice.resolve(actuator, _actuator_pairs(options)).argv() or ["--actuator", str(actuator)]
@@ -138,7 +138,7 @@ def inproc_summary(scene: str, actuator: Optional[str] = None, actuator_options:
     plug-in, if given): its summary (L_final, ...)."""
     import argparse
 
-    from edge_agent.plugins import ActuatorChoice
+    from edge_agent.actuators.plugins import ActuatorChoice
 
     from supervisor.cli import cmd_train
     from supervisor.runtime.inproc import run_configs

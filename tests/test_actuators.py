@@ -18,11 +18,12 @@ import numpy as np
 import pytest
 
 from edge_agent import protocol as p
-from edge_agent.actuators import Actuator, SimulatedDevice, SimulatedTurnbuckle, simulated
-from edge_agent.agent import EdgeAgent
+from edge_agent.actuators.base import Actuator
+from edge_agent.actuators.simulation import SimulatedDevice, SimulatedTurnbuckle, simulated
+from edge_agent.core.agent import EdgeAgent
 from edge_agent.errors import ActuatorError, AgentStateError
-from edge_agent.operator import OperatorActuator, ScriptedOperator
-from edge_agent.plugins import ActuatorChoice, UnknownActuator, choose_for_restart, installed, parse_options
+from edge_agent.actuators.operator import OperatorActuator, ScriptedOperator
+from edge_agent.actuators.plugins import ActuatorChoice, UnknownActuator, choose_for_restart, installed, parse_options
 
 RUN, EDGE = "r1", "3"
 
@@ -440,7 +441,7 @@ def test_serial_no_device_refuses_configure_or_restart_clearly(device):
 
 
 def test_serial_restart_with_the_device_moved_by_hand_takes_the_device(device, tmp_path, caplog):
-    from edge_agent.node import StateFile, load_agent, state_path
+    from edge_agent.bus.node import StateFile, load_agent, state_path
     choice = serial_choice(device)
     state = StateFile(state_path(tmp_path, RUN, EDGE))
     agent = load_agent(RUN, EDGE, state, choice)
@@ -566,7 +567,7 @@ def test_clnet_train_takes_the_actuator_and_refuses_an_unknown_one(bench_motor, 
 def test_a_plug_in_drives_a_bus_run_and_survives_a_sigkilled_agent(bench_motor, clnet_run, clnet_router):
     import zenoh
 
-    from edge_agent.zenoh_config import zenoh_config
+    from edge_agent.bus.zenoh_config import zenoh_config
     from supervisor.pytest_plugin import inproc_summary
     run = clnet_run("symmetry-sim", actuator="bench-motor", actuator_options={"folder": bench_motor}, **OPTS)
     with zenoh.open(zenoh_config(connect=[clnet_router])) as session:
@@ -626,7 +627,7 @@ def test_the_operator_on_a_terminal(tmp_path):
     import select
     import tty
 
-    from edge_agent.operator import Terminal
+    from edge_agent.actuators.operator import Terminal
     master, slave = os.openpty()
     tty.setraw(slave)
     seen: list[bytes] = []
@@ -662,8 +663,8 @@ def test_the_operator_on_a_terminal(tmp_path):
 
 def test_the_plug_in_modules_keep_the_agents_promise():
     """Standard library only (pyserial imported lazily, inside the serial driver's port)."""
-    code = ("import sys, json\nimport edge_agent.plugins, edge_agent.operator, edge_agent.serial_driver\n"
-            "from edge_agent.plugins import ActuatorChoice\nActuatorChoice.resolve('simulated', ['noise=0.1'])\n"
+    code = ("import sys, json\nimport edge_agent.actuators.plugins, edge_agent.actuators.operator, edge_agent.actuators.serial\n"
+            "from edge_agent.actuators.plugins import ActuatorChoice\nActuatorChoice.resolve('simulated', ['noise=0.1'])\n"
             "print(json.dumps([m for m in ('numpy', 'scipy', 'zenoh', 'serial', 'physics_server', 'supervisor')"
             " if m in sys.modules]))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -675,7 +676,7 @@ def test_users_own_agent_with_its_own_actuator_through_the_plugin_fixture(clnet_
     actuator of their own, against the fixture's physics server, supervisor and agents."""
     import zenoh
 
-    from edge_agent.node import AgentNode
+    from edge_agent.bus.node import AgentNode
     from supervisor.pytest_plugin import inproc_summary
     used: list[float] = []
 

@@ -21,8 +21,8 @@ from typing import Any, Callable, Optional
 import numpy as np
 import pytest
 
-from edge_agent.agent import EdgeAgent, handle_batch
-from edge_agent.bank import AgentBank
+from edge_agent.core.agent import EdgeAgent, handle_batch
+from edge_agent.bank.arrays import AgentBank
 from edge_agent.errors import MalformedMessage
 from edge_agent.protocol import (Batch, ClampedLength, Configure, FreeAck, FreeLength, Message, Reason,
                                  Refused)
@@ -444,8 +444,8 @@ def test_a_bank_edge_restores_as_an_edge_agent() -> None:
 
 
 def test_importing_the_agent_loads_no_numpy() -> None:
-    code = ("import sys, json\nimport edge_agent, edge_agent.agent, edge_agent.node\n"
-            "print(json.dumps([m for m in ('numpy', 'edge_agent.bank') if m in sys.modules]))\n")
+    code = ("import sys, json\nimport edge_agent, edge_agent.core.agent, edge_agent.bus.node\n"
+            "print(json.dumps([m for m in ('numpy', 'edge_agent.bank.arrays') if m in sys.modules]))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []
 

@@ -1,4 +1,4 @@
-"""The bank's state file (edge_agent/bank_file.py): written in place, only what changed, and
+"""The bank's state file (edge_agent/bank/state_file.py): written in place, only what changed, and
 still crash-safe: whatever a save is cut short by, the loader gets the last complete state.
 
 The truth each test compares with is the live bank's own ``snapshot_all`` at each save."""
@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from edge_agent import protocol as p
-from edge_agent.bank import AgentBank
-from edge_agent.bank_file import BankStateFile
+from edge_agent.bank.arrays import AgentBank
+from edge_agent.bank.state_file import BankStateFile
 from edge_agent.errors import AgentStateError, StoppingError
-from edge_agent.packed import PackedBatch, lengths_part, pack_batch
-from edge_agent.slots import framed
+from edge_agent.protocol.packed import PackedBatch, lengths_part, pack_batch
+from edge_agent.core.slots import framed
 
 RUN = "r1"
 EDGES = [str(i) for i in range(40)]

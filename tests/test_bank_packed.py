@@ -7,11 +7,11 @@ import random
 import pytest
 
 from edge_agent import protocol as p
-from edge_agent.agent import EdgeAgent, handle_batch
-from edge_agent.bank import AgentBank
-from edge_agent.bank_file import BankStateFile
+from edge_agent.core.agent import EdgeAgent, handle_batch
+from edge_agent.bank.arrays import AgentBank
+from edge_agent.bank.state_file import BankStateFile
 from edge_agent.errors import AgentStateError
-from edge_agent.packed import PackedBatch, lengths_part, pack_batch
+from edge_agent.protocol.packed import PackedBatch, lengths_part, pack_batch
 
 from test_bank import SPECIAL_S, assert_same, assert_states_same
 

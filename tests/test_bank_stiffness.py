@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from edge_agent import protocol as p
-from edge_agent.agent import EdgeAgent, handle_batch
-from edge_agent.bank import AgentBank
+from edge_agent.core.agent import EdgeAgent, handle_batch
+from edge_agent.bank.arrays import AgentBank
 from edge_agent.errors import MalformedMessage
-from edge_agent.packed import pack_batch
+from edge_agent.protocol.packed import pack_batch
 
 from test_bank import (SPECIAL_ALPHA, SPECIAL_Q, SPECIAL_S, _grid_is_sane, assert_same, assert_states_same,
                        outcome, rid)

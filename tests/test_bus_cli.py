@@ -9,10 +9,10 @@ import sys
 import pytest
 
 from edge_agent import protocol as p
-from edge_agent.agent import EdgeAgent
+from edge_agent.core.agent import EdgeAgent
 from edge_agent.errors import AgentStateError
-from edge_agent.node import SLOT_BYTES, StateFile, load_agent, state_path
-from edge_agent.zenoh_config import ConfigError, zenoh_config
+from edge_agent.bus.node import SLOT_BYTES, StateFile, load_agent, state_path
+from edge_agent.bus.zenoh_config import ConfigError, zenoh_config
 
 
 @pytest.mark.parametrize("module", ["edge_agent", "physics_server", "supervisor", "supervisor.runtime.router"])
@@ -22,7 +22,7 @@ def test_every_entry_point_answers_help(module):
 
 
 def test_the_agent_process_imports_no_numerics():
-    code = ("import sys, json, edge_agent.node, edge_agent.__main__, edge_agent.zenoh_config\n"
+    code = ("import sys, json, edge_agent.bus.node, edge_agent.__main__, edge_agent.bus.zenoh_config\n"
             "print(json.dumps([m for m in ('numpy', 'scipy', 'physics_server', 'supervisor') if m in sys.modules]))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []

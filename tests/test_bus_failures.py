@@ -15,8 +15,8 @@ import pytest
 import zenoh
 
 from edge_agent import protocol as p
-from edge_agent.node import AgentNode
-from edge_agent.zenoh_config import zenoh_config
+from edge_agent.bus.node import AgentNode
+from edge_agent.bus.zenoh_config import zenoh_config
 from supervisor.pytest_plugin import inproc_summary
 
 

@@ -13,8 +13,8 @@ import pytest
 import zenoh
 
 from edge_agent import protocol as p
-from edge_agent.node import AgentNode
-from edge_agent.zenoh_config import zenoh_config
+from edge_agent.bus.node import AgentNode
+from edge_agent.bus.zenoh_config import zenoh_config
 from supervisor.pytest_plugin import inproc_summary
 from supervisor.runtime.launcher import agent_name, chunks
 
@@ -192,7 +192,7 @@ def test_what_a_node_declares_grows_with_its_edges_only_when_declaring_by_edge(c
 
 
 def test_declaring_by_group_needs_a_group():
-    from edge_agent.node import NodeError
+    from edge_agent.bus.node import NodeError
     with pytest.raises(NodeError, match="two or more edges"):
         AgentNode(None, "r", ["1"], ".", declare="group")  # type: ignore[arg-type]
     with pytest.raises(NodeError, match="declare must be one of"):

@@ -11,7 +11,7 @@ import numpy as np
 import zenoh
 
 from edge_agent import protocol as p
-from edge_agent.zenoh_config import zenoh_config
+from edge_agent.bus.zenoh_config import zenoh_config
 from supervisor.runtime.launcher import Stack
 from supervisor.pytest_plugin import inproc_summary
 

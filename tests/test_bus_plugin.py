@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import zenoh
 
-from edge_agent.node import AgentNode
+from edge_agent.bus.node import AgentNode
 from supervisor.pytest_plugin import inproc_summary
 
 

@@ -7,7 +7,7 @@ import threading
 import zenoh
 
 from edge_agent import protocol as p
-from edge_agent.zenoh_config import zenoh_config
+from edge_agent.bus.zenoh_config import zenoh_config
 from supervisor.runtime.launcher import Stack
 
 

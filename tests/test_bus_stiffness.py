@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from edge_agent.zenoh_config import zenoh_config
+from edge_agent.bus.zenoh_config import zenoh_config
 from supervisor.pytest_plugin import inproc_summary
 
 
@@ -42,8 +42,8 @@ def test_bus_runs_learn_the_same_k_and_L_as_in_process(clnet_run):
 
 
 def test_an_agent_bank_learns_k_as_the_agent_does():
-    from edge_agent.agent import EdgeAgent
-    from edge_agent.bank import AgentBank
+    from edge_agent.core.agent import EdgeAgent
+    from edge_agent.bank.arrays import AgentBank
     from edge_agent.protocol import ClampedLength, Configure, FreeLength
     bank, agent = AgentBank("r", ["0", "1"]), EdgeAgent("r", "0")
     for msg in (Configure(run="r", step=0, edge="0", alpha=0.5, L=1.0, L_min=0.0, L_max=2.0, quantum=0.0,
@@ -91,7 +91,7 @@ def test_a_stiffness_plugin_over_the_bus_survives_an_agent_restart_to_the_same_k
     one agent SIGKILLed mid-step and started again without the option: it takes the plug-in
     from its state file, and the run ends at the in-process k to the bit."""
     from edge_agent import protocol as p
-    from edge_agent.plugins import ActuatorChoice
+    from edge_agent.actuators.plugins import ActuatorChoice
     from physics_server.scenes import load_scene
     from supervisor.cli import cmd_train
     from supervisor.runtime.inproc import TrainConfig, run_configs

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from edge_agent import protocol as p
-from edge_agent.packed import pack_batch
+from edge_agent.protocol.packed import pack_batch
 from supervisor.runtime.column_tally import ColumnTally
 
 RUN = "r1"

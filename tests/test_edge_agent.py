@@ -8,8 +8,9 @@ import msgpack
 import pytest
 
 from edge_agent import protocol as p
-from edge_agent.actuators import Actuator, SimulatedTurnbuckle
-from edge_agent.agent import EdgeAgent, handle_batch
+from edge_agent.actuators.base import Actuator
+from edge_agent.actuators.simulation import SimulatedTurnbuckle
+from edge_agent.core.agent import EdgeAgent, handle_batch
 from edge_agent.errors import ActuatorError, AgentStateError, MalformedMessage
 
 RUN = "r1"

@@ -1,4 +1,4 @@
-"""edge_agent.gc_tuning: what a component's process runs with (each case in a fresh interpreter)."""
+"""edge_agent.bus.gc_tuning: what a component's process runs with (each case in a fresh interpreter)."""
 from __future__ import annotations
 
 import json
@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 PROBE = """
 import gc, json, weakref
-from edge_agent import gc_tuning
+from edge_agent.bus import gc_tuning
 before = gc.get_threshold()
 kept = [object() for _ in range(10)]   # alive at start-up: frozen
 changed = gc_tuning.tune()
@@ -35,7 +35,7 @@ def probe(**env: str) -> dict:
 
 
 def test_tune_freezes_start_up_and_collects_less_often_but_still_collects() -> None:
-    from edge_agent.gc_tuning import THRESHOLDS
+    from edge_agent.bus.gc_tuning import THRESHOLDS
     got = probe(CLNET_GC="")
     assert got["changed"] is True
     assert tuple(got["after"]) == THRESHOLDS != tuple(got["before"])

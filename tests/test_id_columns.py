@@ -1,5 +1,5 @@
 """Packed id columns kept once checked (packed.IdColumns) and the positions kept with them
-(edge_agent/positions.py): a kept column stands only for an equal one, so nothing that
+(edge_agent/bank/positions.py): a kept column stands only for an equal one, so nothing that
 would have been refused is let through, and what is kept stays bounded."""
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from edge_agent import packed as pk
+from edge_agent.protocol import packed as pk
 from edge_agent import protocol as p
 from edge_agent.errors import MalformedMessage
-from edge_agent.positions import Positions
+from edge_agent.bank.positions import Positions
 
 RUN = "r1"
 N = 500

@@ -10,8 +10,8 @@ import pytest
 import zenoh
 
 from edge_agent import protocol as p
-from edge_agent.liveness import GraceRule, SupervisorWatch
-from edge_agent.zenoh_config import zenoh_config
+from edge_agent.bus.liveness import GraceRule, SupervisorWatch
+from edge_agent.bus.zenoh_config import zenoh_config
 
 
 def test_the_rule():
@@ -74,7 +74,7 @@ def test_the_physics_server_keeps_serving_then_gives_up(clnet_router, session, t
 
 
 def test_an_agent_whose_supervisor_stays_away_gives_up_with_its_state_saved(clnet_router, session, tmp_path):
-    from edge_agent.node import StateFile, state_path
+    from edge_agent.bus.node import StateFile, state_path
     token = session.liveliness().declare_token(p.supervisor_token("live3"))
     config = p.Configure(run="live3", step=0, edge="0", alpha=0.5, L=1.0, L_min=0.5, L_max=1.5, quantum=0.0)
     log = open(tmp_path / "agent.log", "w")

@@ -8,9 +8,9 @@ import struct
 import msgpack
 import pytest
 
-from edge_agent import packed as pk
+from edge_agent.protocol import packed as pk
 from edge_agent import protocol as p
-from edge_agent.agent import EdgeAgent, handle_batch
+from edge_agent.core.agent import EdgeAgent, handle_batch
 from edge_agent.errors import MalformedMessage, WrongVersion
 
 RUN = "r1"

@@ -10,7 +10,7 @@ import msgpack
 import pytest
 
 from edge_agent import protocol as p
-from edge_agent.packed import pack_batch
+from edge_agent.protocol.packed import pack_batch
 from edge_agent.errors import (
     InvalidId,
     MalformedMessage,

@@ -12,10 +12,10 @@ import pytest
 import zenoh
 
 from edge_agent import protocol as p
-from edge_agent.agent import EdgeAgent, handle_batch
+from edge_agent.core.agent import EdgeAgent, handle_batch
 from edge_agent.errors import MalformedMessage
-from edge_agent.node import AgentNode, Hosted, StateFile
-from edge_agent.zenoh_config import zenoh_config
+from edge_agent.bus.node import AgentNode, Hosted, StateFile
+from edge_agent.bus.zenoh_config import zenoh_config
 
 RUN = "dec"
 DOC = (Path(__file__).resolve().parents[1] / "PROTOCOL.md").read_text()

@@ -147,7 +147,7 @@ def test_a_supervisor_killed_as_it_halts_leaves_a_whole_record(clnet_router, tmp
     import zenoh
 
     from edge_agent import protocol as p
-    from edge_agent.zenoh_config import zenoh_config
+    from edge_agent.bus.zenoh_config import zenoh_config
     out = tmp_path / "record"
     with Stack("halting", tmp_path) as stack, zenoh.open(zenoh_config(connect=[clnet_router])) as session:
         stack.endpoint = clnet_router

@@ -1,10 +1,10 @@
-"""The roster without I/O (edge_agent.roster): which edges are up, and which group serves each,
+"""The roster without I/O (edge_agent.bus.roster): which edges are up, and which group serves each,
 from agent, member and group tokens and groups' answers, against a brute-force model."""
 from __future__ import annotations
 
 import random
 
-from edge_agent.roster import LiveRoster
+from edge_agent.bus.roster import LiveRoster
 
 
 def test_a_group_is_up_once_its_members_are_known_and_down_when_its_token_goes():

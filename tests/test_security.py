@@ -261,7 +261,7 @@ def test_bad_ids_and_groups_are_refused():
 
 
 def test_policy_agrees_with_the_protocol_and_the_zenoh_config_defaults():
-    from edge_agent import zenoh_config
+    from edge_agent.bus import zenoh_config
     assert pol.CONNECT_TIMEOUT_MS == zenoh_config.CONNECT_TIMEOUT_MS and pol.CONNECT_RETRY == zenoh_config.CONNECT_RETRY
     assert pol._ID_RE.pattern == p._ID_RE.pattern
     pol_ = make_policy(RUN, EDGES, groups=[["1", "2"]], group_ids=[GROUP])

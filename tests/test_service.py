@@ -125,7 +125,7 @@ def test_a_packed_reply_is_taken_as_its_messages_one_by_one():
     """report_packed (by columns) leaves the service as report of each item does: stale
     reports ignored, k taken where an item has one, other kinds and edges not the service's
     ignored, and the same answer to whether a waiting request's reports are in."""
-    from edge_agent.packed import pack_batch
+    from edge_agent.protocol.packed import pack_batch
     rng = np.random.default_rng(3)
     for trial in range(40):
         (by_item, _), (by_columns, _) = ready(), ready()
@@ -283,7 +283,7 @@ def test_the_deliveries_are_plan_length_deliveries_of_the_lengths():
     """The service's deliveries (grouping kept, lengths taken as bytes) are exactly what
     plan_length_deliveries makes of the same lengths, whatever the grouping, also after it
     changes (a group gone, an edge alone, a group of one)."""
-    from edge_agent.packed import plan_length_deliveries
+    from edge_agent.protocol.packed import plan_length_deliveries
     svc, sc = ready()
     task = sc.tasks()[0].name
     ids = svc.ids

@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from edge_agent.agent import EdgeAgent
+from edge_agent.core.agent import EdgeAgent
 from edge_agent.protocol import Actuated, ClampedLength, Configure, Configured, FreeLength, Refused, from_map
-from edge_agent.stiffness import SimulatedStiffness, simulated_stiffness, stiffness_update
+from edge_agent.core.stiffness import SimulatedStiffness, simulated_stiffness, stiffness_update
 from physics_server import outputs
 from physics_server.errors import SceneError
 from physics_server.measure import Physics

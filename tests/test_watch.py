@@ -346,7 +346,7 @@ class SlowAgent:
     keys, each `actuated` held back ``delay`` s, so that a step lasts long enough to be seen."""
 
     def __init__(self, session, run: str, edge: str, delay: float):
-        from edge_agent.agent import EdgeAgent
+        from edge_agent.core.agent import EdgeAgent
         import zenoh
         self.agent, self.delay, self.lock = EdgeAgent(run, edge), delay, threading.Lock()
         self.pub = session.declare_publisher(p.reply_key(run, edge))

@@ -181,7 +181,7 @@ def _bench(args: argparse.Namespace, scene):
     from physics_server.lab.hosting import rehearsal_options
     if args.rehearse:
         return RehearsalBench(scene, seed=args.seed, **rehearsal_options(args.lab_option))
-    from edge_agent.operator import Terminal
+    from edge_agent.actuators.operator import Terminal
     ask = Terminal.get(args.terminal)  # the operator agents' terminal too: one question at a time
 
     def tell(line: str) -> None:

@@ -23,8 +23,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Optional, TextIO
 
-from edge_agent import gc_tuning
-from edge_agent.plugins import actuator_from_args, add_actuator_arguments
+from edge_agent.bus import gc_tuning
+from edge_agent.actuators.plugins import actuator_from_args, add_actuator_arguments
 
 from supervisor.cli import options
 from supervisor.runtime.record import RunRecord, dumps
@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         return resume(args)
     from edge_agent.errors import ActuatorError
-    from edge_agent.plugins import stiffness_from_args
+    from edge_agent.actuators.plugins import stiffness_from_args
     try:
         actuator = actuator_choice(args)
         stiffness = stiffness_from_args(args)

@@ -118,7 +118,7 @@ def watch(args: argparse.Namespace, run_id) -> int:
         if run_id is not None:
             import zenoh
 
-            from edge_agent.zenoh_config import ConfigError, zenoh_config
+            from edge_agent.bus.zenoh_config import ConfigError, zenoh_config
             from supervisor.watch.bus import BusObserver
             try:
                 conf = zenoh_config(args.config, args.connect, None, None if args.config else "client")

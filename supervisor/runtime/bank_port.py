@@ -22,7 +22,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from edge_agent.bank import AgentBank, ClampedResult, Refusals
+from edge_agent.bank.arrays import AgentBank, ClampedResult, Refusals
 from edge_agent.protocol import Actuated, Message, expect
 
 from supervisor.errors import TrainingError

@@ -27,10 +27,11 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
-from edge_agent.packed import pack_batch
-from edge_agent.positions import Positions
-from edge_agent.roster import RosterChange
-from edge_agent.roster_watch import RosterWatch
+from edge_agent.protocol.packed import pack_batch
+from edge_agent.bank.positions import Positions
+from edge_agent.bus.roster import RosterChange
+from edge_agent.bus.roster_watch import RosterWatch
+from physics_server.wire_arrays import pack_f64, unpack_f64
 from physics_server.measure import SignalAccuracy
 from physics_server.service import fingerprint
 
@@ -53,7 +54,7 @@ class RosterIncomplete(TrainingError):
 # ------------------------------------------------------------------ presence
 class Presence:
     """Who is up, from liveliness: agents of the run (their own tokens, or their group's:
-    ``edge_agent.roster``) and the physics server."""
+    ``edge_agent.bus.roster``) and the physics server."""
 
     def __init__(self, session: zenoh.Session, run: str):
         self.run = run
@@ -440,15 +441,6 @@ class ClampedAhead:
         return self._deliver()
 
 
-def _unpack(data: bytes) -> np.ndarray:
-    return np.frombuffer(data, dtype="<f8").astype(np.float64)
-
-
-def _pack(values) -> bytes:
-    """An array as ``protocol.pack_f64`` packs its list (little-endian float64), without the list."""
-    return np.ascontiguousarray(np.asarray(values, dtype=float).reshape(-1), dtype="<f8").tobytes()
-
-
 class RemotePhysics:
     """The physics port (supervisor.runtime.ports.PhysicsPort) carried to the physics server."""
 
@@ -553,13 +545,13 @@ class RemotePhysics:
         raise RemotePhysicsError(f"physics {op}: the server keeps losing its setup", p.ErrorCode.NOT_SET_UP)
 
     def setup(self) -> None:
-        args = dict(self._setup, L=_pack(self.net.L))
+        args = dict(self._setup, L=pack_f64(self.net.L))
         if self.learns_k.any():
-            args["k"] = _pack(self._k)
+            args["k"] = pack_f64(self._k)
         if self._ftol is not None:
             args["ftol"] = float(self._ftol)
         result = self._call("setup", args, step=self._L_step)
-        self.net = RemoteNetwork(_unpack(result["L"]), _unpack(result["L_min"]), _unpack(result["L_max"]))
+        self.net = RemoteNetwork(unpack_f64(result["L"]), unpack_f64(result["L_min"]), unpack_f64(result["L_max"]))
         self._ftol = float(result["ftol"])
 
     # --- the network -----------------------------------------------------------------------
@@ -600,7 +592,7 @@ class RemotePhysics:
                                          p.ErrorCode.BAD_VALUE)
             L[self.tunable] = given
         self.net = RemoteNetwork(L, self.net.L_min, self.net.L_max)
-        self._pending = (_pack(L[self.tunable]), self.step)
+        self._pending = (pack_f64(L[self.tunable]), self.step)
         self._L_step = self.step
 
     @property
@@ -623,7 +615,7 @@ class RemotePhysics:
 
     def _k_update(self, key: str) -> dict:
         """The tunable k to send with the L of the last update, where edges learn k."""
-        return {key: _pack(self._k[self.tunable])} if self.learns_k.any() else {}
+        return {key: pack_f64(self._k[self.tunable])} if self.learns_k.any() else {}
 
     # --- relaxed states --------------------------------------------------------------------
     def relax_free(self, task, ftol: Optional[float] = None, measure: bool = True,
@@ -739,9 +731,9 @@ class RemotePhysics:
                    eta: Optional[float]) -> StateRef:
         d = done.data
         s = np.full(self.net.L.shape, np.nan)
-        s[self.tunable] = _unpack(d["s"])
-        return StateRef(phase, task.name, int(d["state"]), float(done.energy), _unpack(d["slack"]).astype(np.int64),
-                        s, _unpack(d["res_m"]), _unpack(d["res_t"]),
+        s[self.tunable] = unpack_f64(d["s"])
+        return StateRef(phase, task.name, int(d["state"]), float(done.energy), unpack_f64(d["slack"]).astype(np.int64),
+                        s, unpack_f64(d["res_m"]), unpack_f64(d["res_t"]),
                         RemoteResult(float(done.fmax), int(done.nit), done.message),
                         {"ftol": ftol, "opts": opts}, eta, d.get("alignment"))
 
@@ -765,9 +757,9 @@ class RemotePhysics:
 
     def alignment(self, task, free: StateRef, update, update_k=None) -> float:
         """A diagnostic: NaN (with a warning) if a restarted server no longer has the state."""
-        args = {"task": task.name, "state": free.id, "update": _pack(update)}
+        args = {"task": task.name, "state": free.id, "update": pack_f64(update)}
         if update_k is not None:
-            args["update_k"] = _pack(update_k)
+            args["update_k"] = pack_f64(update_k)
         try:
             return float(self._call("alignment", args)["alignment"])
         except RemotePhysicsError as exc:

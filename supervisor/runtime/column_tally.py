@@ -17,8 +17,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from edge_agent import protocol as p
-from edge_agent.packed import PackedBatch, Part
-from edge_agent.positions import Positions
+from edge_agent.protocol.packed import PackedBatch, Part
+from edge_agent.bank.positions import Positions
 
 
 class ColumnTally:

@@ -28,9 +28,9 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
-from edge_agent.actuators import SimulatedTurnbuckle
-from edge_agent.stiffness import SimulatedStiffness
-from edge_agent.agent import EdgeAgent
+from edge_agent.actuators.simulation import SimulatedTurnbuckle
+from edge_agent.core.stiffness import SimulatedStiffness
+from edge_agent.core.agent import EdgeAgent
 from edge_agent.errors import EdgeAgentError, RefusedError
 from edge_agent.protocol import (Actuated, Configure, Configured, FreeAck, Message, Reason, expect,
                                  length_messages, request_id)
@@ -68,7 +68,7 @@ def edge_id(edge: int) -> str:
 
 def make_agents(run: str, edges: Sequence[int], actuator: Any = None, stiffness: Any = None) -> dict[str, EdgeAgent]:
     """One independent agent per edge, each with its own actuator: ``actuator`` is an
-    ``edge_agent.plugins.ActuatorChoice`` (a plug-in by name) or a factory ``(L, L_min,
+    ``edge_agent.actuators.plugins.ActuatorChoice`` (a plug-in by name) or a factory ``(L, L_min,
     L_max, quantum) -> Actuator``; None: a simulated turnbuckle. ``stiffness`` likewise for
     the stiffness actuator of an edge that learns k (None: a simulated tunable spring)."""
     factory = SimulatedTurnbuckle if actuator is None else actuator

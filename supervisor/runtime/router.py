@@ -17,7 +17,7 @@ from typing import Optional, Sequence
 
 import zenoh
 
-from edge_agent.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
+from edge_agent.bus.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
 READY_PREFIX = "clnet-router listening on"
 

@@ -47,7 +47,7 @@ the table):
   everything on ``R/**``. A router forwards for its own clients, which its own access
   control has checked; so each component is checked once, by the router it connects to.
 
-Watching the roster (``edge_agent.roster``): liveliness subscribers and queries on
+Watching the roster (``edge_agent.bus.roster``): liveliness subscribers and queries on
 ``R/agents/*``, ``R/members/*/*`` and ``R/groups/*``, and queries of ``R/group/*/members``
 (read-only: a group's edge list).
 
@@ -82,7 +82,7 @@ ROOT = "clnet"
 _ID_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")  # edge_agent.protocol.check_id's grammar (kept in step by a test)
 _ZID_RE = re.compile(r"[1-9a-f][0-9a-f]{0,31}")  # a Zenoh id as its configuration and session.zid() spell it
 
-# what edge_agent.zenoh_config gives a component without a file: it may start before its
+# what edge_agent.bus.zenoh_config gives a component without a file: it may start before its
 # router and keeps trying (tests check that the values agree)
 CONNECT_TIMEOUT_MS = 15000
 CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
@@ -224,7 +224,7 @@ def agent_grants(run: str, edge: str) -> list[Grant]:
         _g([PUT], [INGRESS], published),
         _g([TOKEN], [INGRESS, EGRESS], [f"{R}/agents/{edge}"]),
         _g([LIVE_QUERY], [INGRESS], [f"{R}/agents/*", f"{R}/alive/physics"]),  # my edge held? physics up?
-        _g([LIVE_SUB], [INGRESS], [f"{R}/alive/supervisor", f"{R}/alive/physics"]),  # edge_agent.liveness
+        _g([LIVE_SUB], [INGRESS], [f"{R}/alive/supervisor", f"{R}/alive/physics"]),  # edge_agent.bus.liveness
         _g([TOKEN], [EGRESS], [f"{R}/alive/supervisor", f"{R}/alive/physics"]),
         _g([QUERY], [INGRESS], [f"{R}/physics/roster"]),  # is my edge one of the run's? (node._check_tunable)
         _g([REPLY], [EGRESS], [f"{R}/physics/roster"]),

@@ -20,8 +20,8 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
-from edge_agent.roster import RosterChange
-from edge_agent.roster_watch import RosterWatch
+from edge_agent.bus.roster import RosterChange
+from edge_agent.bus.roster_watch import RosterWatch
 
 from supervisor.watch.model import WatchModel, decode_replies
 

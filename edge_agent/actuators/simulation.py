@@ -1,7 +1,4 @@
-"""Actuators: what turns an edge's turnbuckle. The agent talks to them through `Actuator` only.
-
-Which actuator an agent uses is a plug-in (edge_agent/plugins.py, docs/ACTUATORS.md); this
-module holds the interface and the built-in ``simulated`` plug-in: the exact
+"""The built-in ``simulated`` actuator plug-in (the interface is ``actuators.base.Actuator``): the exact
 ``SimulatedTurnbuckle`` when no option is given (bit-identical L), and, with options, a
 ``SimulatedDevice`` with backlash, seeded step noise and stalls.
 
@@ -15,63 +12,13 @@ from __future__ import annotations
 
 import math
 import random
-from typing import Any, Callable, Mapping, Optional, Protocol, runtime_checkable
+from typing import Any, Mapping, Optional
 
+from edge_agent.actuators.base import Actuator
 from edge_agent.errors import ActuatorError
 
 SNAPSHOT_KIND = "simulated_turnbuckle"
 DEVICE_KIND = "simulated_device"
-
-
-@runtime_checkable
-class Actuator(Protocol):
-    """A length actuator with a range; it reports where it actually went."""
-
-    @property
-    def position(self) -> float:
-        """Current length L."""
-
-    @property
-    def range(self) -> tuple[float, float]:
-        """(L_min, L_max): it never goes outside."""
-
-    @property
-    def quantum(self) -> float:
-        """The length of one step (0: continuous)."""
-
-    def move_to(self, target: float) -> float:
-        """Move as close to ``target`` as the hardware allows; return the L reached. On a
-        fault raise ``ActuatorError``; ``position`` (or ``read_position()``, where the
-        actuator has it) must then say where it really is (docs/ACTUATORS.md)."""
-
-    def snapshot(self) -> dict:
-        """Primitive-valued dict from which the actuator can be restored (state file)."""
-
-
-class DeviceBase:
-    """The read-only part of the Actuator interface for a device that keeps ``_position``
-    (where it last was), ``_min``/``_max`` (its range) and ``_quantum`` (one step)."""
-
-    _position: float
-    _min: float
-    _max: float
-    _quantum: float
-
-    @property
-    def position(self) -> float:
-        return self._position
-
-    @property
-    def range(self) -> tuple[float, float]:
-        return (self._min, self._max)
-
-    @property
-    def quantum(self) -> float:
-        return self._quantum
-
-
-# (L, L_min, L_max, quantum) -> actuator placed at (or as near as it can to) L
-ActuatorFactory = Callable[[float, float, float, float], Actuator]
 
 
 def _finite(name: str, value: float) -> float:

@@ -1,10 +1,10 @@
 """Many agents of one process as one ``AgentBank`` behind the node (numpy: never imported by
-the one-edge agent; ``edge_agent.node`` imports this only for a group that uses it).
+the one-edge agent; ``edge_agent.bus.node`` imports this only for a group that uses it).
 
 A group of simulated turnbuckles (no ``--actuator`` chosen) is hosted as one bank: a packed
 batch of lengths is one array call (``AgentBank.handle_packed``) answered packed, and the
 whole bank is kept in **one state file** (two alternating files ``<state-dir>/<run>/
-bank-<digest of the edge list>.0`` / ``.1``, edge_agent/bank_file.py: each save writes only
+bank-<digest of the edge list>.0`` / ``.1``, edge_agent/bank/state_file.py: each save writes only
 the arrays that changed; the loader takes the valid file with the highest sequence), saved
 once per batch before the reply goes out, where one file per agent cost a snapshot and a
 write per edge. A process restarted with the same edge
@@ -24,10 +24,10 @@ from typing import Optional, Sequence
 import numpy as np
 
 from edge_agent import protocol as p
-from edge_agent.bank import AgentBank
-from edge_agent.bank_file import BankStateFile
+from edge_agent.bank.arrays import AgentBank
+from edge_agent.bank.state_file import BankStateFile
 from edge_agent.errors import AgentStateError
-from edge_agent.packed import PackedBatch
+from edge_agent.protocol.packed import PackedBatch
 
 log = logging.getLogger("clnet.agent")
 

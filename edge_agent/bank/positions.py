@@ -14,7 +14,7 @@ from typing import Mapping
 
 import numpy as np
 
-from edge_agent import packed
+from edge_agent.protocol import packed
 
 
 class Positions:

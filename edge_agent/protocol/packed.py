@@ -25,8 +25,13 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 
 import msgpack
 
-from edge_agent import protocol as p
 from edge_agent.errors import MalformedMessage, WrongRun
+from edge_agent.protocol.messages import Batch, KINDS, Message, _register
+from edge_agent.protocol.deliveries import LENGTH_KINDS, length_messages
+from edge_agent.protocol.schema import MAX_BULK_BYTES, Validator
+from edge_agent.protocol.keys import edge_key, group_key
+from edge_agent.protocol.validators import _ID_RE, _VALID_IDS, _bool, _float, _ident, _type_name
+from edge_agent.protocol.codec import _unique_keys, decode, from_map
 
 KIND = "packed"
 ENCODINGS = ("c", "f8", "i8", "b", "l")   # constant, float64, int64, bools, plain array
@@ -142,7 +147,7 @@ class Part:
 
     @property
     def cls(self) -> type:
-        return p.KINDS[self.kind]
+        return KINDS[self.kind]
 
     @property
     def edges(self) -> list:
@@ -168,7 +173,7 @@ class Part:
         check across its fields (its own ``__post_init__``) is built the ordinary way."""
         cls, names = self.cls, list(self.values)
         rows = zip(*(self.values[k] for k in names))
-        if cls.__post_init__ is not p.Message.__post_init__:
+        if cls.__post_init__ is not Message.__post_init__:
             return [cls(run=run, step=step, **dict(zip(names, row))) for row in rows]
         defaults = _defaults(cls)
         out = []
@@ -195,7 +200,7 @@ def part(kind: str, columns: Mapping[str, Any], n: Optional[int] = None) -> Part
     return _checked_part(kind, n, cols, "packed.part")
 
 
-def of_messages(messages: Sequence[p.Message]) -> list[Part]:
+def of_messages(messages: Sequence[Message]) -> list[Part]:
     """The parts of a run of messages: one part per stretch of one kind, in order."""
     parts: list[Part] = []
     start = 0
@@ -206,7 +211,7 @@ def of_messages(messages: Sequence[p.Message]) -> list[Part]:
     return parts
 
 
-def _part_of(messages: Sequence[p.Message]) -> Part:
+def _part_of(messages: Sequence[Message]) -> Part:
     cls = type(messages[0])
     defaults = _defaults(cls)
     cols = {}
@@ -225,7 +230,7 @@ def _length(column: Column) -> int:
 
 def is_per_edge(cls: type) -> bool:
     """A kind whose every message names one edge (its ``edge`` field an id, never nil)."""
-    return cls.SPEC.get("edge") is p._ident
+    return cls.SPEC.get("edge") is _ident
 
 
 def _defaults(cls: type) -> dict:
@@ -248,13 +253,13 @@ _KIND_INFO: dict[str, _Kind] = {}
 
 def _kind_info(kind: str) -> _Kind:
     info = _KIND_INFO.get(kind)
-    if info is None or info.cls is not p.KINDS[kind]:
-        info = _KIND_INFO[kind] = _Kind(p.KINDS[kind])
+    if info is None or info.cls is not KINDS[kind]:
+        info = _KIND_INFO[kind] = _Kind(KINDS[kind])
     return info
 
 
 def _checked_part(kind: Any, n: Any, cols: Any, where: str) -> Part:
-    if type(kind) is not str or kind not in p.KINDS:
+    if type(kind) is not str or kind not in KINDS:
         raise MalformedMessage(f"{where}.kind: unknown kind {kind!r}")
     info = _kind_info(kind)
     cls = info.cls
@@ -279,7 +284,7 @@ def _checked_part(kind: Any, n: Any, cols: Any, where: str) -> Part:
     for name, raw in cols.items():
         column = raw if isinstance(raw, Column) else _column(f"{where}.cols.{name}", raw)
         columns[name] = column
-        if spec[name] is p._float and column.encoding == "f8" and _finite_f64(column.payload, n):
+        if spec[name] is _float and column.encoding == "f8" and _finite_f64(column.payload, n):
             floats[name] = column.payload   # checked as bytes: its list is made only if read
         else:
             lists[name] = _column_values(f"{where}.cols.{name}", column, n, spec[name])
@@ -295,13 +300,13 @@ def _column(where: str, raw: Any) -> Column:
     return Column(encoding, payload)
 
 
-def _column_values(where: str, column: Column, n: int, check: p.Validator) -> list:
+def _column_values(where: str, column: Column, n: int, check: Validator) -> list:
     enc, data = column.encoding, column.payload
     if enc == "c":
         return [_checked(where, check, data)] * n
     if enc in ("f8", "i8", "b"):
         if type(data) is not bytes:
-            raise MalformedMessage(f"{where}: {enc} needs bin, got {p._type_name(data)}")
+            raise MalformedMessage(f"{where}: {enc} needs bin, got {_type_name(data)}")
         width = 1 if enc == "b" else 8
         if len(data) != width * n:
             raise MalformedMessage(f"{where}: wrong length: {len(data)} bytes for {n} items of {width} byte(s)")
@@ -313,14 +318,14 @@ def _column_values(where: str, column: Column, n: int, check: p.Validator) -> li
             values = _unpack("d" if enc == "f8" else "q", data)
     else:
         if not isinstance(data, list):
-            raise MalformedMessage(f"{where}: l needs an array, got {p._type_name(data)}")
+            raise MalformedMessage(f"{where}: l needs an array, got {_type_name(data)}")
         if len(data) != n:
             raise MalformedMessage(f"{where}: wrong length: {len(data)} values for {n} items")
         values = data
     # (a float64 column whose sum is finite never gets here: _checked_part keeps it as bytes)
-    if check is p._bool and enc == "b":   # bytes 0 and 1, checked above: booleans
+    if check is _bool and enc == "b":   # bytes 0 and 1, checked above: booleans
         return values
-    elif check is p._ident and enc == "l":
+    elif check is _ident and enc == "l":
         known = ID_COLUMNS.find(values)
         if known is not None:
             return known   # a column seen before: one list comparison, nothing checked again
@@ -356,7 +361,7 @@ def _known_ids(values: list) -> bool:
     set of those), tested as two set operations rather than a call per item; False: check
     them one by one."""
     try:
-        return p._VALID_IDS.issuperset(values) and set(map(type, values)) <= _STR_ONLY
+        return _VALID_IDS.issuperset(values) and set(map(type, values)) <= _STR_ONLY
     except TypeError:   # an unhashable value: not an id, the item-by-item check says so
         return False
 
@@ -364,7 +369,7 @@ def _known_ids(values: list) -> bool:
 # A column of ids joined by new lines (which no id holds) as one match: 4 ms for 50,000 ids
 # where checking them one by one took 20 ms (beyond check_id's bounded set of known ids, at
 # 10^5 edges: about 0.1 s a step in the physics server).
-_IDS_RE = re.compile(f"{p._ID_RE.pattern}(?:\n{p._ID_RE.pattern})*")
+_IDS_RE = re.compile(f"{_ID_RE.pattern}(?:\n{_ID_RE.pattern})*")
 
 
 def _valid_ids(values: list) -> bool:
@@ -450,7 +455,7 @@ class IdColumns:
 ID_COLUMNS = IdColumns()
 
 
-def _passes(check: p.Validator, value: Any) -> bool:
+def _passes(check: Validator, value: Any) -> bool:
     try:
         check("", value)
         return True
@@ -458,7 +463,7 @@ def _passes(check: p.Validator, value: Any) -> bool:
         return False
 
 
-def _checked(where: str, check: p.Validator, value: Any) -> Any:
+def _checked(where: str, check: Validator, value: Any) -> Any:
     try:
         return check("", value)
     except MalformedMessage:
@@ -468,17 +473,17 @@ def _checked(where: str, check: p.Validator, value: Any) -> Any:
 
 def _parts(where: str, value: Any) -> tuple:
     if not isinstance(value, (list, tuple)):
-        raise MalformedMessage(f"{where} must be an array, got {p._type_name(value)}")
+        raise MalformedMessage(f"{where} must be an array, got {_type_name(value)}")
     for i, item in enumerate(value):
         if not isinstance(item, Part):
-            raise MalformedMessage(f"{where}[{i}] must be a packed part, got {p._type_name(item)}")
+            raise MalformedMessage(f"{where}[{i}] must be a packed part, got {_type_name(item)}")
     return tuple(value)
 
 
 # ------------------------------------------------------------------ the message
-@p._register(KIND, "control")
+@_register(KIND, "control")
 @dataclass(frozen=True, kw_only=True)
-class PackedBatch(p.Message):
+class PackedBatch(Message):
     """A ``batch`` carried as columns (PROTOCOL.md section 15): its items are the parts'
     items in order, each of this batch's run and step; an edge at most once."""
 
@@ -515,7 +520,7 @@ class PackedBatch(p.Message):
     def _from_fields(cls, values: dict) -> "PackedBatch":
         raw = values["parts"]
         if not isinstance(raw, list):
-            raise MalformedMessage(f"packed.parts must be an array, got {p._type_name(raw)}")
+            raise MalformedMessage(f"packed.parts must be an array, got {_type_name(raw)}")
         parts = []
         for i, obj in enumerate(raw):
             where = f"packed.parts[{i}]"
@@ -525,7 +530,7 @@ class PackedBatch(p.Message):
         return cls(**{**values, "parts": tuple(parts)})
 
 
-def pack_batch(run: str, step: int, messages: Sequence[p.Message]) -> PackedBatch:
+def pack_batch(run: str, step: int, messages: Sequence[Message]) -> PackedBatch:
     """The packed form of ``Batch(run, step, messages)`` (same items, same order)."""
     for i, m in enumerate(messages):
         if m.run != run or m.step != step:
@@ -534,57 +539,57 @@ def pack_batch(run: str, step: int, messages: Sequence[p.Message]) -> PackedBatc
     return PackedBatch(run=run, step=step, parts=tuple(of_messages(messages)))
 
 
-def decode_unless(data: bytes, skip: frozenset, *, run: str, max_bytes: int = p.MAX_BULK_BYTES) -> Optional[p.Message]:
+def decode_unless(data: bytes, skip: frozenset, *, run: str, max_bytes: int = MAX_BULK_BYTES) -> Optional[Message]:
     """``protocol.decode(data, run=run, max_bytes=max_bytes)``, or None, its columns unchecked,
     for a packed batch whose every part is of a kind in ``skip``: a receiver that takes nothing
     from those kinds (the physics server, a phase's free acknowledgements) then spends no
     time checking columns it would ignore, valid or not."""
     if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) > max_bytes:
-        return p.decode(data, run=run, max_bytes=max_bytes)   # names the problem
+        return decode(data, run=run, max_bytes=max_bytes)   # names the problem
     try:
         obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True,
-                              object_pairs_hook=p._unique_keys)
+                              object_pairs_hook=_unique_keys)
     except (MalformedMessage, ValueError, TypeError, msgpack.UnpackException):
-        return p.decode(data, run=run, max_bytes=max_bytes)
+        return decode(data, run=run, max_bytes=max_bytes)
     if type(obj) is dict and obj.get("kind") == KIND and obj.get("run") == run:
         parts = obj.get("parts")
         if type(parts) is list and parts and all(type(x) is dict and x.get("kind") in skip for x in parts):
             return None
-    message = p.from_map(obj)
+    message = from_map(obj)
     if message.run != run:
         raise WrongRun(f"{message.KIND} message is for run {message.run!r}, this receiver is in run {run!r}")
     return message
 
 
-def as_batch(message: p.Message) -> p.Message:
+def as_batch(message: Message) -> Message:
     """A packed batch as the ``Batch`` it means (anything else unchanged)."""
     if isinstance(message, PackedBatch):
-        return p.Batch(run=message.run, step=message.step, items=message.items)
+        return Batch(run=message.run, step=message.step, items=message.items)
     return message
 
 
 # ------------------------------------------------------------------ a phase's lengths
 def lengths_part(phase: str, task: str, edges: Sequence[str], s: Any, request_id: str = "") -> Part:
     """The ``free``/``clamped`` lengths of ``edges`` (s: floats or float64 bytes) as one part."""
-    return part(p.LENGTH_KINDS[phase].KIND, {"task": const(task), "edge": plain(edges), "s": f64(s),
+    return part(LENGTH_KINDS[phase].KIND, {"task": const(task), "edge": plain(edges), "s": f64(s),
                                              "id": const(request_id)})
 
 
 def plan_length_deliveries(run: str, step: int, task: str, phase: str, lengths: Mapping[str, float],
-                           group_of: Mapping[str, str], request_id: str = "") -> list[tuple[str, p.Message]]:
+                           group_of: Mapping[str, str], request_id: str = "") -> list[tuple[str, Message]]:
     """``protocol.plan_deliveries`` of ``length_messages``, with each group's lengths as one
     packed batch (no per-edge message is built for a grouped edge)."""
     groups: dict[str, list[str]] = {}
     for edge in lengths:
         groups.setdefault(group_of.get(edge, ""), []).append(edge)
-    out: list[tuple[str, p.Message]] = []
+    out: list[tuple[str, Message]] = []
     alone: dict[str, float] = {}
     for group, members in groups.items():
         if not group or len(members) < 2:
             alone.update((e, lengths[e]) for e in members)
             continue
         body = lengths_part(phase, task, members, [lengths[e] for e in members], request_id)
-        out.append((p.group_key(run, group), PackedBatch(run=run, step=step, parts=(body,))))
-    for msg in p.length_messages(run, step, task, phase, alone, request_id):
-        out.append((p.edge_key(run, msg.edge, msg.KIND), msg))  # type: ignore[attr-defined]
+        out.append((group_key(run, group), PackedBatch(run=run, step=step, parts=(body,))))
+    for msg in length_messages(run, step, task, phase, alone, request_id):
+        out.append((edge_key(run, msg.edge, msg.KIND), msg))  # type: ignore[attr-defined]
     return out

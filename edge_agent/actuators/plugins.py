@@ -1,7 +1,7 @@
 """Actuator plug-ins: found by entry point (group ``clnet.actuators``), chosen by name.
 
 A plug-in is a callable ``plugin(*, edge, L, L_min, L_max, quantum, **options)`` returning an
-object with the :class:`~edge_agent.actuators.Actuator` interface, placed at (or as near as
+object with the :class:`~edge_agent.actuators.simulation.Actuator` interface, placed at (or as near as
 it can get to) L; ``options`` are the ``--actuator-option KEY=VALUE`` pairs, as strings.
 Two optional attributes of the callable:
 
@@ -21,16 +21,17 @@ from __future__ import annotations
 import argparse
 from typing import Any, Callable, Iterable, Mapping, Optional
 
-from edge_agent.actuators import Actuator, simulated
+from edge_agent.actuators.base import Actuator
+from edge_agent.actuators.simulation import simulated
 from edge_agent.errors import ActuatorError
 
 GROUP = "clnet.actuators"
 DEFAULT_NAME = "simulated"
 # found here when clnet's own metadata is missing (a source tree run without installing it)
-_BUILTIN = {"simulated": "edge_agent.actuators:simulated",
-            "operator": "edge_agent.operator:operator",
-            "serial": "edge_agent.serial_driver:serial",
-            "simulated-stiffness": "edge_agent.stiffness:simulated_stiffness"}
+_BUILTIN = {"simulated": "edge_agent.actuators.simulation:simulated",
+            "operator": "edge_agent.actuators.operator:operator",
+            "serial": "edge_agent.actuators.serial:serial",
+            "simulated-stiffness": "edge_agent.core.stiffness:simulated_stiffness"}
 
 
 class UnknownActuator(ActuatorError):

@@ -1,4 +1,4 @@
-"""The Zenoh side of ``edge_agent.roster``: a run's liveliness fed to a ``LiveRoster``.
+"""The Zenoh side of ``edge_agent.bus.roster``: a run's liveliness fed to a ``LiveRoster``.
 
 Subscribes (with history: tokens already up are seen) to agent tokens, group tokens and
 member tokens; when a group token comes, asks the group for its ``roster`` on
@@ -17,8 +17,8 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
-from edge_agent.queries import first_answer
-from edge_agent.roster import LiveRoster, RosterChange
+from edge_agent.bus.queries import first_answer
+from edge_agent.bus.roster import LiveRoster, RosterChange
 
 log = logging.getLogger("clnet.roster")
 

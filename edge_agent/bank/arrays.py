@@ -1,9 +1,9 @@
 """`AgentBank`: the agents of many edges of one run, held in numpy arrays.
 
-The same state machine as one :class:`~edge_agent.agent.EdgeAgent` per edge, each with a
-:class:`~edge_agent.actuators.SimulatedTurnbuckle` (PROTOCOL.md section 6) and, where the
+The same state machine as one :class:`~edge_agent.core.agent.EdgeAgent` per edge, each with a
+:class:`~edge_agent.actuators.simulation.SimulatedTurnbuckle` (PROTOCOL.md section 6) and, where the
 edge learns its stiffness (``dof`` "k" or "both", section 16), a
-:class:`~edge_agent.stiffness.SimulatedStiffness` (the same grid on k: a second set of
+:class:`~edge_agent.core.stiffness.SimulatedStiffness` (the same grid on k: a second set of
 arrays), giving the same replies bit for bit: every float is computed by the same IEEE
 operations in the same order as agent.py, stiffness.py and actuators.py, and every refusal
 carries the same reason and text. Each edge still uses only its own s_F, s_C, alpha, L
@@ -31,14 +31,14 @@ from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence, Union
 
 import numpy as np
 
-from edge_agent.actuators import SNAPSHOT_KIND, SimulatedTurnbuckle
-from edge_agent.agent import SNAPSHOT_FORMAT
+from edge_agent.actuators.simulation import SNAPSHOT_KIND, SimulatedTurnbuckle
+from edge_agent.core.agent import SNAPSHOT_FORMAT
 from edge_agent.errors import AgentStateError, MalformedMessage
-from edge_agent.packed import Column, PackedBatch, Part, Values, const, f64, of_messages, part
-from edge_agent.positions import Positions
+from edge_agent.protocol.packed import Column, PackedBatch, Part, Values, const, f64, of_messages, part
+from edge_agent.bank.positions import Positions
 from edge_agent.protocol import (DOFS, Actuated, AgentState, Batch, ClampedLength, Configure, Configured, FreeAck,
                                  FreeLength, Message, Reason, Refused, check_id)
-from edge_agent.stiffness import SNAPSHOT_KIND as K_SNAPSHOT_KIND, SimulatedStiffness
+from edge_agent.core.stiffness import SNAPSHOT_KIND as K_SNAPSHOT_KIND, SimulatedStiffness
 
 _HANDLED = ("configure", "free", "clamped")
 BANK_SNAPSHOT_FORMAT = "clnet.agent_bank/1"   # snapshot_all(): a host's one state file of the whole bank

@@ -34,7 +34,7 @@ import msgpack
 import numpy as np
 
 from edge_agent.errors import AgentStateError, StoppingError
-from edge_agent.slots import HEADER as OLD_HEADER, slot
+from edge_agent.core.slots import HEADER as OLD_HEADER, slot
 
 MAGIC = b"CLNB"
 VERSION = 2

@@ -36,7 +36,7 @@ import sys
 import threading
 from typing import Any, Callable, Iterable, Mapping, Optional, Union
 
-from edge_agent.actuators import DeviceBase
+from edge_agent.actuators.base import DeviceBase
 from edge_agent.errors import ActuatorError
 
 KIND = "operator"

@@ -10,7 +10,7 @@ memory; a newer one for a step not yet completed replaces it) and a ClampedLengt
 same step and task, on which dL = alpha (s_C - s_F) is limited to [L_min, L_max] and
 carried out by the actuator. Steps at or before the last completed one are stale.
 An edge configured to learn its stiffness (``dof`` "k" or "both") also applies
-dk = -(alpha_k / 2) [(s_C - l - L)^2 - (s_F - l - L)^2] (edge_agent/stiffness.py) through
+dk = -(alpha_k / 2) [(s_C - l - L)^2 - (s_F - l - L)^2] (edge_agent/core/stiffness.py) through
 its stiffness actuator, limited to [k_min, k_max], with the L it held in both states.
 """
 from __future__ import annotations
@@ -19,7 +19,8 @@ import math
 from dataclasses import replace
 from typing import Any, Mapping, Optional, Protocol
 
-from edge_agent.actuators import Actuator, ActuatorFactory, SimulatedTurnbuckle
+from edge_agent.actuators.base import Actuator, ActuatorFactory
+from edge_agent.actuators.simulation import SimulatedTurnbuckle
 from edge_agent.errors import ActuatorError, AgentStateError
 from edge_agent.protocol import (
     Actuated,
@@ -37,7 +38,7 @@ from edge_agent.protocol import (
     check_id,
     from_map,
 )
-from edge_agent.stiffness import SimulatedStiffness, stiffness_update
+from edge_agent.core.stiffness import SimulatedStiffness, stiffness_update
 
 SNAPSHOT_FORMAT = "clnet.edge_agent/2"  # 2: the cached messages carry request ids (schema 2)
 _HANDLED = ("configure", "free", "clamped")
@@ -54,7 +55,7 @@ class _Refusal(Exception):
 class EdgeAgent:
     """The agent of one edge in one run. ``actuator_factory(L, L_min, L_max, quantum)`` builds
     the actuator when Configure arrives (default: a simulated turnbuckle). It may also be a
-    plug-in choice (``edge_agent.plugins.ActuatorChoice``, anything with ``for_edge(edge)``),
+    plug-in choice (``edge_agent.actuators.plugins.ActuatorChoice``, anything with ``for_edge(edge)``),
     whose per-edge factory also restores the actuator after a restart (``restore``) and names
     it in the state file (``record``). ``stiffness_factory(k, k_min, k_max, k_quantum)``
     likewise builds the stiffness actuator of an edge configured to learn k (default: a

@@ -26,23 +26,23 @@ from typing import Any, Optional, Sequence
 import zenoh
 
 from edge_agent import protocol as p
-from edge_agent.agent import EdgeAgent, handle_batch
-from edge_agent.packed import PackedBatch, pack_batch
-from edge_agent.liveness import DEFAULT_GRACE_S, SupervisorWatch
+from edge_agent.core.agent import EdgeAgent, handle_batch
+from edge_agent.protocol.packed import PackedBatch, pack_batch
+from edge_agent.bus.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError,
                                StoppingError)
-from edge_agent.plugins import ActuatorChoice, choose_for_restart
-from edge_agent.queries import first_answer
-from edge_agent.roster_watch import census
-from edge_agent.slots import HEADER, framed, newest, slot
-from edge_agent.stiffness import SimulatedStiffness
+from edge_agent.actuators.plugins import ActuatorChoice, choose_for_restart
+from edge_agent.bus.queries import first_answer
+from edge_agent.bus.roster_watch import census
+from edge_agent.core.slots import HEADER, framed, newest, slot
+from edge_agent.core.stiffness import SimulatedStiffness
 
 log = logging.getLogger("clnet.agent")
 
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 
 SLOT_BYTES = 16384
-_HEADER = HEADER  # the slots' header (edge_agent/slots.py)
+_HEADER = HEADER  # the slots' header (edge_agent/core/slots.py)
 
 
 class NodeError(EdgeAgentError):
@@ -254,7 +254,7 @@ class AgentNode:
             raise EdgeHeldError(f"edge(s) {', '.join(held)} of run {self.run!r} already held by another "
                                 "agent (its liveliness token is up); refusing to start")
         if self._use_bank():
-            from edge_agent.bank_host import BankHost  # numpy: only for a group hosted as a bank
+            from edge_agent.bank.host import BankHost  # numpy: only for a group hosted as a bank
             self._bank = BankHost(self.run, self.edges, self.state_dir)
         for edge in self.edges:
             self._hosted[edge] = self._load(edge)
@@ -297,7 +297,7 @@ class AgentNode:
 
     def _use_bank(self) -> bool:
         """A group of simulated turnbuckles (no actuator chosen) with no per-agent state file
-        is hosted as one agent bank (edge_agent/bank_host.py), if numpy is there."""
+        is hosted as one agent bank (edge_agent/bank/host.py), if numpy is there."""
         if len(self.edges) < 2 or self.actuator is not None or self.stiffness is not None:
             return False
         if any(state_path(self.state_dir, self.run, e).exists() for e in self.edges):
@@ -361,7 +361,7 @@ class AgentNode:
 
     def _load(self, edge: str) -> Hosted:
         if self._bank is not None:
-            from edge_agent.bank_host import BankEdge, BankEdgeState
+            from edge_agent.bank.host import BankEdge, BankEdgeState
             agent: Any = BankEdge(self._bank, edge)
             state: Any = BankEdgeState(self._bank)
         else:

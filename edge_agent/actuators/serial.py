@@ -34,7 +34,7 @@ import threading
 import time
 from typing import Any, Mapping, Optional
 
-from edge_agent.actuators import DeviceBase
+from edge_agent.actuators.base import DeviceBase
 from edge_agent.errors import ActuatorError
 
 KIND = "serial"

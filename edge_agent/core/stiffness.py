@@ -10,7 +10,7 @@ equilibria of their holds), so gradient descent on C is
 
 from the edge's own free and clamped lengths and its own rest length: local, like
 dL = alpha (s_C - s_F). The stiffness actuator has the turnbuckle's interface
-(``edge_agent.actuators.Actuator``) with k in place of L: a plug-in of the same entry-point
+(``edge_agent.actuators.simulation.Actuator``) with k in place of L: a plug-in of the same entry-point
 group, called with ``L=k, L_min=k_min, L_max=k_max, quantum=k_quantum``.
 
 Standard library only: this runs on the agent's board.
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from edge_agent.actuators import SimulatedDevice, SimulatedTurnbuckle, _simulated_options
+from edge_agent.actuators.simulation import SimulatedDevice, SimulatedTurnbuckle, _simulated_options
 from edge_agent.errors import ActuatorError
 
 SNAPSHOT_KIND = "simulated_stiffness"

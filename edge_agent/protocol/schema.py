@@ -1,0 +1,60 @@
+"""The schema: its version, the versions read, size limits, phases, reason and error codes."""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+
+SCHEMA_VERSION = 4  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed;
+#                    4: the relax option free_of (a clamped relax asked for before its free state's answer)
+# Versions a receiver reads: a message of version 2 or 3 means what it meant (3 and 4 only added).
+READ_VERSIONS = (2, 3, 4)
+_KIND_SINCE = {"packed": 3}  # kinds newer than the oldest version read
+_RELAX_OPTION_SINCE = {"free_of": 4}  # relax_request options newer than the oldest version read
+# Per-edge messages are about 100 bytes; the default limit leaves room and refuses floods.
+MAX_MESSAGE_BYTES = 1 << 16
+# Receivers of RelaxDone and Batch (whole-network arrays) pass this limit explicitly.
+MAX_BULK_BYTES = 1 << 26
+MAX_NAME_CHARS = 128
+MAX_TEXT_CHARS = 4096
+_MAX_EXACT_INT = 2**53  # ints given for float fields must convert exactly
+_MAX_STEP = 2**63 - 1
+
+PHASES = ("free", "clamped")
+
+Validator = Callable[[str, Any], Any]
+
+
+class Reason:
+    """Reason codes carried by :class:`Refused` (stable strings; the text explains)."""
+
+    NOT_CONFIGURED = "not_configured"
+    WRONG_RUN = "wrong_run"
+    WRONG_EDGE = "wrong_edge"
+    STALE_STEP = "stale_step"
+    NO_FREE_LENGTH = "no_free_length"
+    BAD_VALUE = "bad_value"
+    BUSY = "busy"
+    UNEXPECTED_KIND = "unexpected_kind"
+
+    ALL = (NOT_CONFIGURED, WRONG_RUN, WRONG_EDGE, STALE_STEP, NO_FREE_LENGTH, BAD_VALUE, BUSY,
+           UNEXPECTED_KIND)
+
+
+class ErrorCode:
+    """Why the physics server failed a request (``relax_done.code``, ``physics_answer.code``):
+    stable strings a caller branches on; the text beside them is for people."""
+
+    NONE = ""                     # success
+    NOT_SET_UP = "not_set_up"     # the server has no run set up (it restarted): send setup
+    WRONG_SCENE = "wrong_scene"   # setup for another scene (fingerprint differs)
+    UNKNOWN_TASK = "unknown_task"
+    UNKNOWN_STATE = "unknown_state"  # a state id the server no longer keeps (restarted or evicted)
+    BAD_VALUE = "bad_value"       # a value out of its range (e.g. L outside [L_min, L_max])
+    NOT_CONVERGED = "not_converged"  # the relaxation did not reach ftol
+    NONE_FREE = "none_free"       # a claim found every edge held or claimed
+    FAILED = "failed"             # any other physics failure (the text says what)
+
+    ALL = (NONE, NOT_SET_UP, WRONG_SCENE, UNKNOWN_TASK, UNKNOWN_STATE, BAD_VALUE, NOT_CONVERGED, NONE_FREE, FAILED)
+
+
+# ---------------------------------------------------------------- field validators
