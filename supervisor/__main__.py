@@ -119,6 +119,9 @@ def run_supervisor(args: argparse.Namespace) -> int:
             halted = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
             why = "interrupted before the first step" if halted == "interrupted" else str(exc)
             print(f"supervisor: {why}", file=sys.stderr)
+            if halted == "interrupted":  # Ctrl-C / SIGTERM: every actuator stops at once (emergency stop)
+                from supervisor.cli.cmd_stop import publish_stop
+                publish_stop(session, args.run, 0, "supervisor interrupted")
             if not isinstance(exc, bus.RosterIncomplete):  # the run never started: the others stay up
                 bus.publish_halt(session, args.run, 0, f"{halted}: {why}", presence)
             if record is not None:

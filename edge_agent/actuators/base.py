@@ -31,6 +31,20 @@ class Actuator(Protocol):
         """Primitive-valued dict from which the actuator can be restored (state file)."""
 
 
+# Optional members, not in the Protocol (an isinstance check would demand them):
+#   stop() -> None   emergency stop: halt the motor at once, from any thread, even while a
+#                    move_to is waiting on the device; that move then raises (abandoned).
+#   home() -> None   find the device's reference (a limit switch); called once when the agent
+#                    builds its actuator at Configure, before it moves to the configured L.
+def stop_actuator(actuator: object) -> bool:
+    """Call the actuator's optional ``stop()``; False when it has none (nothing to stop)."""
+    stop = getattr(actuator, "stop", None)
+    if not callable(stop):
+        return False
+    stop()
+    return True
+
+
 class DeviceBase:
     """The read-only part of the Actuator interface for a device that keeps ``_position``
     (where it last was), ``_min``/``_max`` (its range) and ``_quantum`` (one step)."""

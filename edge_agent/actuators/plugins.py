@@ -23,6 +23,7 @@ from typing import Any, Callable, Iterable, Mapping, Optional
 
 from edge_agent.actuators.base import Actuator
 from edge_agent.actuators.simulation import simulated
+from edge_agent.core.limits import MoveLimits, limits_for, parse_max_move
 from edge_agent.errors import ActuatorError
 
 GROUP = "clnet.actuators"
@@ -80,12 +81,17 @@ class ActuatorChoice:
     """Which actuator the agents of a process use: a plug-in name and its string options.
 
     ``for_edge(edge)`` is the factory ``EdgeAgent`` takes (``(L, L_min, L_max, quantum) ->
-    Actuator``, with ``restore`` and ``record`` for the state file).
+    Actuator``, with ``restore`` and ``record`` for the state file, and ``limits`` for the
+    framework's move checks). ``max_move``: the largest move of one step (``--max-move``;
+    None: half the travel, edge_agent/core/limits.py). The plain simulated turnbuckle with
+    no option and no ``max_move`` (the reference simulation) is not limited a step.
     """
 
     def __init__(self, name: str = DEFAULT_NAME, options: Optional[Mapping[str, str]] = None,
-                 plugin: Optional[Callable[..., Actuator]] = None) -> None:
+                 plugin: Optional[Callable[..., Actuator]] = None, max_move: Optional[float] = None) -> None:
         self.name = str(name)
+        self.max_move = None if max_move is None else float(max_move)
+        self.named = True  # the command line named the plug-in (False: only --max-move given)
         self.options = {str(k): str(v) for k, v in (options or {}).items()}
         self.plugin = plugin if plugin is not None else _load(self.name)  # by entry point, built-ins too
         check = getattr(self.plugin, "check_options", None)
@@ -101,13 +107,17 @@ class ActuatorChoice:
         return cls(DEFAULT_NAME, plugin=simulated)
 
     @classmethod
-    def resolve(cls, name: Optional[str], options: Optional[Iterable[str] | Mapping[str, str]] = None
-                ) -> "ActuatorChoice":
+    def resolve(cls, name: Optional[str], options: Optional[Iterable[str] | Mapping[str, str]] = None,
+                max_move: Optional[float] = None) -> "ActuatorChoice":
         """From a command line: ``name`` (None: simulated) and KEY=VALUE pairs (or a dict)."""
         opts = dict(options) if isinstance(options, Mapping) else parse_options(options)
         if name is None and opts:
             raise ActuatorError("--actuator-option needs --actuator NAME")
-        return cls(name, opts) if name is not None else cls.default()
+        if name is None:  # no plug-in named: a restarted agent keeps its state file's (with max_move)
+            chosen = cls(DEFAULT_NAME, plugin=simulated, max_move=max_move)
+            chosen.named = False
+            return chosen
+        return cls(name, opts, max_move=max_move)
 
     @classmethod
     def from_record(cls, record: Optional[Mapping[str, Any]]) -> "ActuatorChoice":
@@ -130,21 +140,30 @@ class ActuatorChoice:
 
     def argv(self) -> list[str]:
         """The command-line options that make the same choice in another process."""
+        out = [] if self.max_move is None else ["--max-move", repr(self.max_move)]
         if self.is_default:
-            return []
-        out = ["--actuator", self.name]
+            return out
+        out += ["--actuator", self.name]
         for key, value in self.options.items():
             out += ["--actuator-option", f"{key}={value}"]
         return out
+
+    def limits(self, L_min: float, L_max: float) -> Optional[MoveLimits]:
+        """The framework's move limits of an edge of travel [L_min, L_max] (None: the plain
+        simulated turnbuckle without --max-move, the reference simulation, is not limited)."""
+        if self.is_default and self.max_move is None:
+            return None
+        return limits_for(L_min, L_max, self.max_move)
 
     def for_edge(self, edge: str) -> "EdgeActuatorFactory":
         return EdgeActuatorFactory(self, edge)
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, ActuatorChoice) and (self.name, self.options) == (other.name, other.options)
+        return isinstance(other, ActuatorChoice) and \
+            (self.name, self.options, self.max_move) == (other.name, other.options, other.max_move)
 
     def __repr__(self) -> str:
-        return f"ActuatorChoice({self.name!r}, {self.options!r})"
+        return f"ActuatorChoice({self.name!r}, {self.options!r}, max_move={self.max_move!r})"
 
 
 class EdgeActuatorFactory:
@@ -156,6 +175,9 @@ class EdgeActuatorFactory:
 
     def record(self) -> Optional[dict]:
         return self.choice.record()
+
+    def limits(self, L_min: float, L_max: float) -> Optional[MoveLimits]:
+        return self.choice.limits(L_min, L_max)
 
     def _checked(self, actuator: Any) -> Actuator:
         if not isinstance(actuator, Actuator):
@@ -175,7 +197,17 @@ class EdgeActuatorFactory:
             raise ActuatorError(f"edge {self.edge} ({self.choice.name}): {type(exc).__name__}: {exc}") from None
 
     def __call__(self, L: float, L_min: float, L_max: float, quantum: float) -> Actuator:
-        return self._call(self.choice.plugin, L=L, L_min=L_min, L_max=L_max, quantum=quantum)
+        actuator = self._call(self.choice.plugin, L=L, L_min=L_min, L_max=L_max, quantum=quantum)
+        home = getattr(actuator, "home", None)
+        if callable(home):  # a new actuator of a plug-in that homes: its reference first, then L
+            try:
+                home()
+                if actuator.position != L:
+                    actuator.move_to(L)
+            except Exception as exc:
+                raise ActuatorError(f"edge {self.edge} ({self.choice.name}): homing failed: "
+                                    f"{type(exc).__name__}: {exc}") from None
+        return actuator
 
     def restore(self, snapshot: Any, L: float, L_min: float, L_max: float, quantum: float) -> Actuator:
         restore = getattr(self.choice.plugin, "restore", None)
@@ -195,6 +227,10 @@ def choose_for_restart(command_line: Optional[ActuatorChoice], record: Optional[
         return ActuatorChoice.from_record(record)
     if not configured:
         return command_line
+    if not command_line.named:  # only --max-move: the file's plug-in, limited by it
+        chosen = ActuatorChoice.from_record(record)
+        chosen.max_move = command_line.max_move
+        return chosen
     saved_name = DEFAULT_NAME if record is None else str(record.get("name"))
     if saved_name != command_line.name:
         raise ActuatorError(f"{where} was written with actuator {saved_name!r}, the command line asks for "
@@ -215,6 +251,16 @@ def add_actuator_arguments(parser: argparse.ArgumentParser) -> None:
                              "entry point group, called with k for L): simulated-stiffness (the default) or your own")
     parser.add_argument("--stiffness-actuator-option", metavar="KEY=VALUE", action="append", default=[],
                         help="an option of the stiffness plug-in, repeatable (e.g. noise=0.01)")
+    parser.add_argument("--max-move", metavar="LENGTH", type=_max_move,
+                        help="refuse a move of one step larger than this (the scene's length unit), before the "
+                             "device is asked; default half the edge's travel L_max - L_min (docs/ACTUATORS.md)")
+
+
+def _max_move(text: str) -> float:
+    try:
+        return parse_max_move(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def stiffness_from_args(args: argparse.Namespace) -> Optional[ActuatorChoice]:
@@ -232,6 +278,7 @@ def actuator_from_args(args: argparse.Namespace) -> Optional[ActuatorChoice]:
     """The choice of ``--actuator``/``--actuator-option`` (None: none given); ActuatorError
     for an unknown name (the message lists the installed ones) or a bad option."""
     name, options = getattr(args, "actuator", None), getattr(args, "actuator_option", None) or []
-    if name is None and not options:
+    max_move = getattr(args, "max_move", None)
+    if name is None and not options and max_move is None:
         return None
-    return ActuatorChoice.resolve(name, options)
+    return ActuatorChoice.resolve(name, options, max_move)

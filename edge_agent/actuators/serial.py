@@ -15,6 +15,8 @@ non-ASCII or malformed reply, or an ``ERR``, raises an ``ActuatorError`` naming 
 the port and the command; it never hangs. A line that cannot answer the command sent (an
 ``OK`` while waiting for ``POS``: the late reply to a MOVE that timed out) is skipped. After a failed MOVE the driver sends ``STOP``
 and the agent asks ``POS?`` (``read_position``) to learn where the device stopped.
+``stop()`` (the emergency stop, from any thread) writes ``STOP`` at once, without waiting for
+a command in flight, and that command (a MOVE waiting for the motor) is abandoned.
 
 Options: ``port`` (required: a device such as /dev/ttyUSB0, or any pyserial URL; ``{edge}``
 in it is replaced by the edge id, so that the agents of one process, one port per motor,
@@ -56,8 +58,11 @@ class SerialLink:
                                               write_timeout=timeout)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise ActuatorError(f"edge {edge}: cannot open serial port {port}: {exc}") from None
-        self._errors: tuple = (serial.SerialException, OSError)
-        self._lock = threading.Lock()
+        import termios  # a pty or tty whose other end went away fails in termios calls too
+        self._errors: tuple = (serial.SerialException, OSError, termios.error)
+        self._lock = threading.Lock()  # one command at a time
+        self._write_lock = threading.Lock()  # a STOP written in the middle of a command stays whole
+        self._abort = threading.Event()  # set by interrupt(): the command in flight gives up
 
     def command(self, line: str, timeout: float, accept: tuple[str, ...] = ("OK", "ERR")) -> str:
         """Send ``line``; its reply line (without its end), or ActuatorError. A well-formed line
@@ -66,17 +71,38 @@ class SerialLink:
         skipped: list[str] = []
         deadline = time.monotonic() + timeout
         with self._lock:
+            self._abort.clear()
             try:
                 self._ser.reset_input_buffer()  # a late reply to an earlier command is not this one's
-                self._ser.write((line + "\n").encode("ascii"))
-                self._ser.flush()
+                self._write(line)
                 while True:
                     text = self._decode(self._read_line(line, deadline, timeout, skipped), line)
                     if text.split(" ", 1)[0] in accept:
                         return text
                     skipped.append(text)
             except self._errors as exc:
-                raise ActuatorError(f"edge {self.edge}: serial port {self.port} failed on {line!r}: {exc}") from None
+                raise ActuatorError(f"edge {self.edge}: serial port {self.port} failed on {line!r}: "
+                                    f"{exc} (unplugged?)") from None
+
+    def _write(self, line: str) -> None:
+        with self._write_lock:
+            self._ser.write((line + "\n").encode("ascii"))
+            self._ser.flush()
+
+    @property
+    def interrupted(self) -> bool:
+        """An emergency stop came since the last command began."""
+        return self._abort.is_set()
+
+    def interrupt(self) -> None:
+        """Emergency stop: ``STOP`` now (not behind a command in flight, which is abandoned).
+        Its reply is not awaited: the next command flushes it."""
+        self._abort.set()
+        try:
+            self._write("STOP")
+        except self._errors as exc:
+            raise ActuatorError(f"edge {self.edge}: serial port {self.port} failed on 'STOP': "
+                                f"{exc} (unplugged?)") from None
 
     def _decode(self, raw: bytes, line: str) -> str:
         try:
@@ -91,6 +117,8 @@ class SerialLink:
     def _read_line(self, line: str, deadline: float, timeout: float, skipped: list[str]) -> bytes:
         buf = b""
         while True:
+            if self._abort.is_set():
+                raise ActuatorError(f"edge {self.edge}: {line!r} on {self.port} abandoned: emergency stop")
             chunk = self._ser.read(1)
             if chunk:
                 if chunk == b"\n":
@@ -163,19 +191,28 @@ class SerialActuator(DeviceBase):  # position: the last one the device reported
         try:
             reply = self._link.command(command, self._move_timeout)
         except ActuatorError:
-            self.stop()
+            if not self._link.interrupted:  # (an emergency stop has sent its STOP already)
+                self._stop_and_wait()
+            raise
+        except BaseException:  # Ctrl-C while the motor runs: it must not run on
+            self._link.interrupt()
             raise
         word, _, rest = reply.partition(" ")
         if word == "ERR":
             raise ActuatorError(f"edge {self._edge}: the device refused {command!r}: {rest or 'no reason given'}")
         if word != "OK" or not rest.strip():
-            self.stop()
+            self._stop_and_wait()
             raise ActuatorError(f"edge {self._edge}: garbled reply {reply!r} to {command!r} on {self._link.port}")
         self._position = self._inside(_number(rest.strip(), self._edge, reply), reply)
         return self._position
 
     def stop(self) -> None:
-        """``STOP``, best effort (after a failed move: the motor must not run on)."""
+        """Emergency stop (the Actuator's optional ``stop()``): ``STOP`` at once, from any
+        thread; a MOVE waiting for the motor is abandoned (it raises ActuatorError)."""
+        self._link.interrupt()
+
+    def _stop_and_wait(self) -> None:
+        """``STOP`` and its reply, best effort (after a failed move: the motor must not run on)."""
         try:
             self._link.command("STOP", self._timeout)
         except ActuatorError:

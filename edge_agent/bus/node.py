@@ -34,6 +34,7 @@ from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, M
 from edge_agent.actuators.plugins import ActuatorChoice, choose_for_restart
 from edge_agent.bus.queries import first_answer
 from edge_agent.bus.roster_watch import census
+from edge_agent.bus.stop_line import StopLine
 from edge_agent.core.slots import HEADER, framed, newest, slot
 from edge_agent.core.stiffness import SimulatedStiffness
 
@@ -234,6 +235,7 @@ class AgentNode:
         self.state_dir = Path(state_dir)
         self.halted = halted if halted is not None else threading.Event()
         self.halt_reason: Optional[str] = None
+        self.stop_reason: Optional[str] = None  # an emergency stop came (PROTOCOL.md, `stop`)
         self._hosted: dict[str, Hosted] = {}
         self._keep: list = []  # subscribers, queryables, tokens: alive while the node is
         self._bank: Any = None  # a bank_host.BankHost when the group is hosted as one bank
@@ -480,6 +482,29 @@ class AgentNode:
         if isinstance(message, p.Halt):
             self.halt_reason = message.reason
             self.halted.set()
+        elif isinstance(message, p.Stop):
+            self.emergency_stop(message.reason)
+
+    def stoppable(self) -> bool:
+        """Some hosted agent has a plug-in actuator (one that may have a ``stop()``)."""
+        return any(getattr(h.agent, "actuator_record", None) is not None for h in self._hosted.values())
+
+    def emergency_stop(self, reason: str) -> None:
+        """Every hosted actuator's ``stop()`` at once (a move in progress is abandoned, read back
+        and saved by its own handler), then the node ends as on a halt. Any thread; once."""
+        if self.stop_reason is not None:
+            return
+        self.stop_reason = reason
+        log.warning("run %s: emergency stop (%s): stopping every actuator", self.run, reason)
+        for hosted in self._hosted.values():
+            stop = getattr(hosted.agent, "stop_actuators", None)
+            try:
+                if callable(stop) and stop():
+                    log.warning("edge %s: actuator stopped", hosted.agent.edge)
+            except Exception as exc:  # one device that cannot be told must not spare the others
+                log.error("edge %s: the actuator did not take the stop: %s: %s", hosted.agent.edge,
+                          type(exc).__name__, exc)
+        self.halted.set()
 
     # --- queries -----------------------------------------------------------------------------
     def agent(self, edge: str) -> EdgeAgent:
@@ -577,12 +602,19 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
         # watched before the tokens go up: a supervisor that goes as they appear is seen going
         watch = SupervisorWatch(session, run, grace_s, lambda why: (gave_up.append(why), stop.set()),
                                 who=f"agent of edge(s) {shown}")
+        line = None
         try:
             node.start()
+            # a stop must not wait behind a move in progress on this session's thread
+            line = StopLine(conf, run, node.emergency_stop) if node.stoppable() else None
             log.info("serving edge(s) %s of run %s", shown, run)
             stop.wait()
         finally:
             watch.close()
+            if line is not None:
+                line.close()
+        if node.stop_reason is not None:
+            log.info("run %s: stopped (%s); state saved", run, node.stop_reason)
         if node.halt_reason is not None:
             log.info("run %s halted: %s", run, node.halt_reason)
         node.close()

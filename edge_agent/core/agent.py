@@ -19,7 +19,7 @@ import math
 from dataclasses import replace
 from typing import Any, Mapping, Optional, Protocol
 
-from edge_agent.actuators.base import Actuator, ActuatorFactory
+from edge_agent.actuators.base import Actuator, ActuatorFactory, stop_actuator
 from edge_agent.actuators.simulation import SimulatedTurnbuckle
 from edge_agent.errors import ActuatorError, AgentStateError
 from edge_agent.protocol import (
@@ -70,6 +70,7 @@ class EdgeAgent:
         self._stiffness: Optional[Actuator] = None
         self.restored_mismatch: Optional[tuple[float, float]] = None  # (file L, device L) after a restart
         self.actuator_fault: Optional[str] = None  # the last actuator error (for the host's log)
+        self._stopped = False  # an emergency stop came: no move until the agent is restarted
         self._actuator: Optional[Actuator] = None
         self._config: Optional[Configure] = None
         self._completed = 0
@@ -222,6 +223,7 @@ class EdgeAgent:
             dk = stiffness_update(config.alpha_k, memory.s, message.s, config.l + before, config.slack)
         reached = before
         if learns_L:  # first: a turnbuckle that did not move refuses with nothing changed, k included
+            self._check_limits(before, target)  # the framework's limits, before the device is asked
             try:
                 reached = actuator.move_to(target)
             except Exception as exc:  # ActuatorError, or a device's own error (OSError, ...)
@@ -232,6 +234,25 @@ class EdgeAgent:
         return Actuated(run=self._run, step=message.step, task=message.task, edge=self._edge, L=reached,
                         dL_requested=requested, dL_done=reached - before, saturated=target != wanted,
                         re=message.id, **k_fields)
+
+    def _check_limits(self, start: float, target: float) -> None:
+        """Refuse (bad_value, nothing changed) a move the plug-in choice's limits forbid
+        (edge_agent/core/limits.py; a plain factory has none), or any move after a stop."""
+        if self._stopped:
+            raise _Refusal(Reason.BAD_VALUE, f"edge {self._edge}: move from L = {start!r} to {target!r} refused: "
+                           "the actuator was stopped (emergency stop); restart the agent to move it again")
+        limits = getattr(self._factory, "limits", None)
+        found = limits(self._config.L_min, self._config.L_max) if callable(limits) else None  # type: ignore[union-attr]
+        text = None if found is None else found.refusal(self._edge, start, target)
+        if text is not None:
+            raise _Refusal(Reason.BAD_VALUE, text)
+
+    def stop_actuators(self) -> bool:
+        """Emergency stop: the optional ``stop()`` of the actuators (from any thread; a move in
+        progress is abandoned and handled as a failed move). False when none has one."""
+        self._stopped = True
+        stopped = [stop_actuator(a) for a in (self._actuator, self._stiffness) if a is not None]
+        return any(stopped)
 
     def _stiffness_move(self, requested: float, only: bool) -> dict:
         """Carry out dk; the Actuated fields it gives. A fault is read back as for L; when k is

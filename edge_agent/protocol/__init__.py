@@ -43,6 +43,7 @@ from edge_agent.protocol.messages import (  # noqa: F401
     RelaxRequest,
     RelaxDone,
     Halt,
+    Stop,
     CALL_ARGS,
     CALL_OPS,
     PhysicsCall,

@@ -96,7 +96,7 @@ def relax_key(run: str) -> str:
 
 
 def control_key(run: str) -> str:
-    """Broadcast of Halt (supervisor -> everyone)."""
+    """Broadcast of Halt (supervisor -> everyone) and Stop (the emergency stop -> every agent)."""
     return f"{run_prefix(run)}/control"
 
 

@@ -305,6 +305,16 @@ class Halt(Message):
     reason: str
 
 
+@_register("stop", "control")
+@dataclass(frozen=True, kw_only=True)
+class Stop(Message):
+    """supervisor (or `clnet stop`) -> every agent: emergency stop, every actuator at once
+    (schema 5); ``step`` is the step in progress, ``reason`` says who stopped the run."""
+
+    SPEC = {"reason": _text}
+    reason: str
+
+
 # ---------------------------------------------------------------- the physics channel
 # the last update's L (and k, for edges that learn it), riding on any call but setup
 _L_UPDATE = {"L_update": _f64_bytes, "L_step": _count, "k_update": _f64_bytes}

@@ -20,6 +20,7 @@ SUBCOMMANDS = {
     "track": "supervisor.cli.cmd_track",
     "lab": "supervisor.cli.cmd_lab",
     "watch": "supervisor.cli.cmd_watch",
+    "stop": "supervisor.cli.cmd_stop",
     "security": "supervisor.cli.cmd_security",
     "router": "supervisor.runtime.router",
 }

@@ -21,6 +21,7 @@ physics takes those L; the halting rules decide. Edge ids on the wire are ``str(
 """
 from __future__ import annotations
 
+import logging
 import math
 import secrets
 from dataclasses import dataclass, field, replace
@@ -32,7 +33,7 @@ from edge_agent.actuators.simulation import SimulatedTurnbuckle
 from edge_agent.core.stiffness import SimulatedStiffness
 from edge_agent.core.agent import EdgeAgent
 from edge_agent.errors import EdgeAgentError, RefusedError
-from edge_agent.protocol import (Actuated, Configure, Configured, FreeAck, Message, Reason, expect,
+from edge_agent.protocol import (Actuated, Configure, Configured, FreeAck, Message, Reason, Refused, expect,
                                  length_messages, request_id)
 from physics_server.errors import PhysicsError
 from physics_server.measure import Physics
@@ -44,6 +45,8 @@ from supervisor.runtime.phases import PhaseError, PhaseMachine, TaskSchedule
 from supervisor.runtime.ports import PhysicsPort, Transport
 from supervisor.runtime.record import EDGE_COLUMNS
 from supervisor.errors import TrainingError
+
+log = logging.getLogger("clnet.agent")  # the agents' log, as over the bus
 
 
 class InProcTransport:
@@ -59,7 +62,14 @@ class InProcTransport:
             if agent is None:
                 raise TrainingError(f"no agent for edge {getattr(m, 'edge', None)!r}")
             replies.append(agent.handle(m))
+            fault, agent.actuator_fault = agent.actuator_fault, None
+            if fault is not None and not isinstance(replies[-1], Refused):  # a move that stopped part way
+                log.warning("edge %s: actuator fault, the move stopped at L = %r: %s", agent.edge, agent.L, fault)
         return replies
+
+    def stop(self) -> int:
+        """Emergency stop (Ctrl-C in process): every agent's actuator ``stop()``; how many had one."""
+        return sum(agent.stop_actuators() for agent in self.agents.values())
 
 
 def edge_id(edge: int) -> str:
@@ -550,6 +560,9 @@ class Trainer:
             if self.machine.phase.value != "HALTED":
                 self.machine.halt(out.failure)
         except KeyboardInterrupt:  # the steps so far are the record; no final evaluation
+            stop = getattr(self.transport, "stop", None)
+            if callable(stop):  # in process: the emergency stop reaches the actuators here
+                stop()
             out.interrupted = True
             out.halt, out.L_final = self.decision, physics.tunable_L.tolist()
             out.final = Evaluation(dict(self.errors), {r.task: r.contrast for r in out.steps})  # as last seen

@@ -328,6 +328,8 @@ def actuator_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--stiffness-actuator", args.stiffness_actuator]
     for pair in getattr(args, "stiffness_actuator_option", None) or ():
         argv += ["--stiffness-actuator-option", pair]
+    if getattr(args, "max_move", None) is not None:  # the framework's limit a step (docs/ACTUATORS.md)
+        argv += ["--max-move", repr(args.max_move)]
     return argv
 
 

@@ -1,0 +1,83 @@
+"""A fake motor controller on a pseudo-terminal: the far end of the ``serial`` template.
+
+``PtyMotor`` answers the serial line protocol (docs/ACTUATORS.md) from a thread, so that the
+``serial`` plug-in, the emergency stop and their tests and benchmarks run without hardware:
+``port=`` the motor's ``port``. Faults on demand: ``stall`` (a MOVE that never finishes: the
+motor runs until ``STOP``, which it answers ``OK <L>`` where it stopped, half way), and
+``unplug()`` (the cable pulled: its end of the pty closed). Every line received is kept in
+``commands``, with the ``time.monotonic()`` it arrived in ``received``. POSIX only.
+"""
+from __future__ import annotations
+
+import os
+import select
+import threading
+import time
+
+
+class PtyMotor:
+    """A turnbuckle motor behind a pty (a daemon thread answers; ``close()`` ends it)."""
+
+    def __init__(self, L: float, L_min: float = 12.0, L_max: float = 16.0, stall: bool = False) -> None:
+        import tty
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.port = os.ttyname(self.slave)
+        self.L, self.lo, self.hi, self.stall = float(L), float(L_min), float(L_max), stall
+        self.commands: list[str] = []
+        self.received: list[float] = []
+        self.moving = threading.Event()  # a stalled MOVE is running (set when it arrives)
+        self._target = self.L
+        self._stop = threading.Event()
+        self._closed = False
+        self._thread = threading.Thread(target=self._serve, name="pty-motor", daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        buf = b""
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self.master], [], [], 0.02)
+                if not ready:
+                    continue
+                buf += os.read(self.master, 1024)
+            except (OSError, ValueError):
+                return
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                reply = self._answer(line.decode("ascii", "replace").strip())
+                if reply:
+                    os.write(self.master, reply.encode("ascii"))
+
+    def _answer(self, line: str) -> str:
+        self.received.append(time.monotonic())
+        self.commands.append(line)
+        word, _, arg = line.partition(" ")
+        if word == "POS?":
+            return f"POS {self.L!r}\n"
+        if word == "STOP":
+            if self.moving.is_set():  # stopped half way
+                self.L = self.L + (self._target - self.L) / 2
+                self.moving.clear()
+            return f"OK {self.L!r}\n"
+        if word == "MOVE":
+            target = min(max(float(arg), self.lo), self.hi)
+            if self.stall:
+                self._target = target
+                self.moving.set()
+                return ""  # never answers: the motor runs on until STOP
+            self.L = target
+            return f"OK {self.L!r}\n"
+        return "ERR unknown command\n"
+
+    def unplug(self) -> None:
+        """Pull the cable: this end of the pty closes; the driver's next read or write fails."""
+        self._stop.set()
+        self._thread.join(2)
+        if not self._closed:
+            self._closed = True
+            os.close(self.master)
+
+    def close(self) -> None:
+        self.unplug()
+        os.close(self.slave)

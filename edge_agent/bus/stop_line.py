@@ -1,0 +1,52 @@
+"""The emergency stop's own line: a second Zenoh session that hears only the run's control key.
+
+Zenoh calls a session's callbacks one after another on the link's thread, so while an agent
+waits in a move (a motor that stalls: up to ``move_timeout``), a ``stop`` arriving on the
+agent's own session would wait behind it. On a session of its own it is heard at once, and
+``on_stop`` stops the actuators from this thread (the move in progress is abandoned).
+The session has the agent's configuration (its user: the control key is in every agent's
+grants, docs/SECURITY.md) and a Zenoh id of its own.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import secrets
+from typing import Callable
+
+import zenoh
+
+from edge_agent import protocol as p
+from edge_agent.errors import ProtocolError
+
+log = logging.getLogger("clnet.agent")
+
+
+def _fresh_id() -> str:
+    """A Zenoh id (lowercase hex, no leading zero) unlike the main session's."""
+    return "1" + secrets.token_hex(7)
+
+
+class StopLine:
+    """Hears ``stop`` on ``clnet/<run>/control`` and calls ``on_stop(reason)``; ``close()`` ends it."""
+
+    def __init__(self, conf: zenoh.Config, run: str, on_stop: Callable[[str], None]) -> None:
+        own = zenoh.Config.from_json5(str(conf))
+        own.insert_json5("id", json.dumps(_fresh_id()))
+        self.run, self._on_stop = run, on_stop
+        self._session = zenoh.open(own)
+        self._sub = self._session.declare_subscriber(
+            p.control_key(run), zenoh.handlers.Callback(self._on_control, indirect=False))
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        try:
+            message = p.decode(sample.payload.to_bytes(), run=self.run)
+        except ProtocolError as exc:
+            log.warning("stop line: dropped payload: %s: %s", type(exc).__name__, exc)
+            return
+        if isinstance(message, p.Stop):
+            self._on_stop(message.reason)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._session.close()
