@@ -119,9 +119,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
             halted = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
             why = "interrupted before the first step" if halted == "interrupted" else str(exc)
             print(f"supervisor: {why}", file=sys.stderr)
-            if halted == "interrupted":  # Ctrl-C / SIGTERM: every actuator stops at once (emergency stop)
-                from supervisor.cli.cmd_stop import publish_stop
-                publish_stop(session, args.run, 0, "supervisor interrupted")
+            _stop_if_interrupted(session, args.run, halted)
             if not isinstance(exc, bus.RosterIncomplete):  # the run never started: the others stay up
                 bus.publish_halt(session, args.run, 0, f"{halted}: {why}", presence)
             if record is not None:
@@ -136,6 +134,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
                             "step_s": [b - a for a, b in zip(stamps, stamps[1:])]})
         if record is not None:  # before the halt: killed after it, the record is whole (nothing to resume)
             record.write_summary(summary)
+        _stop_if_interrupted(session, args.run, summary["halted"])
         bus.publish_halt(session, args.run, sum(len(r.steps) for r in results),
                          summary.get("halt_message") or summary["halted"], presence)
         transport.close()
@@ -198,6 +197,14 @@ def go_on(physics, transport, scene, config, tasks, run: str, resume: Resumed, o
     trainer = Trainer(physics, transport, tasks or scene.tasks(cfg.task_set), cfg, first_step=resume.first_step,
                       L_scale=scale, request_token=resume.request_token or None)
     return trainer.run(on_step, resume=resume.trainer)
+
+
+def _stop_if_interrupted(session, run: str, halted: str) -> None:
+    """Ctrl-C / SIGTERM: the emergency stop before the halt, so every actuator stops at once
+    (a move in progress included; docs/ACTUATORS.md)."""
+    if halted == "interrupted":
+        from supervisor.cli.cmd_stop import publish_stop
+        publish_stop(session, run, 0, "supervisor interrupted")
 
 
 def _interrupt(signum, frame) -> None:

@@ -39,8 +39,8 @@ def motor():
     pytest.importorskip("serial")
     made: list[PtyMotor] = []
 
-    def make(L=13.0, stall=False):
-        made.append(PtyMotor(L, stall=stall))
+    def make(L=13.0, stall_after=None):
+        made.append(PtyMotor(L, stall_after=stall_after))
         return made[-1]
     try:
         yield make
@@ -128,7 +128,7 @@ def test_clnet_train_max_move_refuses_the_step_naming_the_edge(tmp_path):
 
 # ------------------------------------------------------------------ the emergency stop, in process
 def test_stop_reaches_a_move_that_stalls_and_the_agent_holds_where_the_device_stopped(motor):
-    dev = motor(stall=True)
+    dev = motor(stall_after=0)
     agent = EdgeAgent(RUN, EDGE, serial(dev))
     transport = InProcTransport({EDGE: agent})
     p.expect(agent.handle(configure()), p.Configured)

@@ -2,8 +2,9 @@
 
 ``PtyMotor`` answers the serial line protocol (docs/ACTUATORS.md) from a thread, so that the
 ``serial`` plug-in, the emergency stop and their tests and benchmarks run without hardware:
-``port=`` the motor's ``port``. Faults on demand: ``stall`` (a MOVE that never finishes: the
-motor runs until ``STOP``, which it answers ``OK <L>`` where it stopped, half way), and
+``port=`` the motor's ``port``. Faults on demand: ``stall_after=N`` (the MOVEs after the
+first N never finish: the motor runs until ``STOP``, answered ``OK <L>`` where it stopped,
+half way), and
 ``unplug()`` (the cable pulled: its end of the pty closed). Every line received is kept in
 ``commands``, with the ``time.monotonic()`` it arrived in ``received``. POSIX only.
 """
@@ -13,17 +14,20 @@ import os
 import select
 import threading
 import time
+from typing import Optional
 
 
 class PtyMotor:
     """A turnbuckle motor behind a pty (a daemon thread answers; ``close()`` ends it)."""
 
-    def __init__(self, L: float, L_min: float = 12.0, L_max: float = 16.0, stall: bool = False) -> None:
+    def __init__(self, L: float, L_min: float = 12.0, L_max: float = 16.0,
+                 stall_after: Optional[int] = None) -> None:
         import tty
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
         self.port = os.ttyname(self.slave)
-        self.L, self.lo, self.hi, self.stall = float(L), float(L_min), float(L_max), stall
+        self.L, self.lo, self.hi, self.stall_after = float(L), float(L_min), float(L_max), stall_after
+        self.moves = 0
         self.commands: list[str] = []
         self.received: list[float] = []
         self.moving = threading.Event()  # a stalled MOVE is running (set when it arrives)
@@ -62,7 +66,8 @@ class PtyMotor:
             return f"OK {self.L!r}\n"
         if word == "MOVE":
             target = min(max(float(arg), self.lo), self.hi)
-            if self.stall:
+            self.moves += 1
+            if self.stall_after is not None and self.moves > self.stall_after:
                 self._target = target
                 self.moving.set()
                 return ""  # never answers: the motor runs on until STOP

@@ -1,0 +1,85 @@
+"""The emergency stop over the bus (docs/ACTUATORS.md, "Safety limits and emergency stop"):
+bus runs whose agents drive the serial template on fake motor controllers (ptys), one of
+which stalls mid-move; `clnet stop RUN` with the supervisor's credentials (and not with the
+observer's), or SIGTERM of the supervisor, makes it receive STOP; every agent exits, and
+the stalled edge's state file holds where its device stopped."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from edge_agent.actuators.pty_device import PtyMotor
+from edge_agent.bus.node import StateFile, state_path
+
+STALLED = "2"
+
+
+@pytest.fixture
+def motors(tmp_path):
+    """One fake controller per edge of `symmetry`, the edge STALLED's stalling after its
+    move to the configured L; ``port={edge}`` symlinks to them."""
+    pytest.importorskip("serial")
+    made = {e: PtyMotor(14.0, stall_after=1 if e == STALLED else None) for e in ("0", "1", "2", "3", "4")}
+    for edge, motor in made.items():
+        (tmp_path / f"motor-{edge}").symlink_to(motor.port)
+    try:
+        yield made
+    finally:
+        for motor in made.values():
+            motor.close()
+
+
+def _options(tmp_path) -> dict:
+    return {"port": f"{tmp_path}/motor-{{edge}}", "timeout": "2", "move_timeout": "120"}
+
+
+def _state_L(run, edge: str) -> float:
+    state = StateFile(state_path(run.stack.state_dir, run.run, edge))
+    try:
+        return state.load()["L"]
+    finally:
+        state.close()
+
+
+def _agents_exit(run) -> dict[str, int]:
+    return {name: proc.wait(30) for name, proc in run.stack.procs.items() if name.startswith("agent")}
+
+
+def _clnet_stop(run, role: str, wait: str = "10") -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "supervisor.cli", "stop", run.run, "--config",
+                           run.config_file(role), "--wait", wait, "--reason", "test"],
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_clnet_stop_with_the_supervisors_credentials_stops_a_stalled_motor(clnet_run, motors, tmp_path):
+    run = clnet_run("symmetry", secure=True, steps=3, actuator="serial", actuator_options=_options(tmp_path),
+                    timeout=120)
+    stalled = motors[STALLED]
+    assert stalled.moving.wait(20), stalled.commands  # step 1: its MOVE is on the line, the motor runs on
+    denied = _clnet_stop(run, "observer", wait="1")  # an observer only listens: the router drops its put
+    assert denied.returncode == 1 and "5 still up" in denied.stderr, denied.stderr
+    assert "STOP" not in stalled.commands and stalled.moving.is_set()
+    done = _clnet_stop(run, "supervisor")
+    assert done.returncode == 0 and "5 agent(s) were up, 0 still up" in done.stderr, done.stderr
+    assert stalled.commands[-3].startswith("MOVE") and stalled.commands[-2:] == ["STOP", "POS?"]  # then read back
+    assert set(_agents_exit(run).values()) == {0}
+    result = run.wait()
+    assert result.returncode == 1 and "stopped by clnet stop: test" in result.stdout + str(result.summary)
+    assert _state_L(run, STALLED) == stalled.L != 14.0  # half way: where the device stopped, saved
+    for edge, motor in motors.items():  # every other edge's file holds its device's L too
+        assert _state_L(run, edge) == motor.L
+
+
+def test_sigterm_of_the_supervisor_stops_every_actuator(clnet_run, motors, tmp_path):
+    run = clnet_run("symmetry", steps=3, actuator="serial", actuator_options=_options(tmp_path), timeout=120)
+    stalled = motors[STALLED]
+    assert stalled.moving.wait(60), stalled.commands
+    sup = run.stack.procs["supervisor"]
+    sup.send_signal(signal.SIGTERM)
+    assert run.wait().returncode == 130
+    assert "STOP" in stalled.commands and not stalled.moving.is_set()
+    assert set(_agents_exit(run).values()) == {0}
+    assert _state_L(run, STALLED) == stalled.L
