@@ -64,12 +64,12 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
     reason = f"{STOPPED_BY}: {args.reason}" if args.reason else STOPPED_BY
     with zenoh.open(conf) as session:
-        before = _agents_up(session, args.run_id)
-        publish_stop(session, args.run_id, 0, reason)
+        publish_stop(session, args.run_id, 0, reason)  # first: nothing may delay it
         session.put(p.control_key(args.run_id), p.Halt(run=args.run_id, step=0, reason=reason).to_wire(),
                     congestion_control=zenoh.CongestionControl.BLOCK)
-        left = _wait_gone(session, args.run_id, args.wait)
-    print(f"clnet stop: run {args.run_id}: stop sent; {len(before)} agent(s) were up, {len(left)} still up"
+        up = _agents_up(session, args.run_id)  # (those not gone yet)
+        left = _wait_gone(session, args.run_id, args.wait) if up else up
+    print(f"clnet stop: run {args.run_id}: stop sent; {len(up)} agent(s) were up, {len(left)} still up"
           + (f" ({', '.join(sorted(left))})" if left else ""), file=sys.stderr)
     return 1 if left else 0
 
