@@ -60,10 +60,10 @@ def test_clnet_stop_with_the_supervisors_credentials_stops_a_stalled_motor(clnet
     stalled = motors[STALLED]
     assert stalled.moving.wait(20), stalled.commands  # step 1: its MOVE is on the line, the motor runs on
     denied = _clnet_stop(run, "observer", wait="1")  # an observer only listens: the router drops its put
-    assert denied.returncode == 1 and "5 still up" in denied.stderr, denied.stderr
+    assert denied.returncode == 1 and "5 agent(s) still up (0, 1, 2, 3, 4)" in denied.stderr, denied.stderr
     assert "STOP" not in stalled.commands and stalled.moving.is_set()
     done = _clnet_stop(run, "supervisor")
-    assert done.returncode == 0 and "5 agent(s) were up, 0 still up" in done.stderr, done.stderr
+    assert done.returncode == 0 and "stop sent; 0 agent(s) still up" in done.stderr, done.stderr
     assert stalled.commands[-3].startswith("MOVE") and stalled.commands[-2:] == ["STOP", "POS?"]  # then read back
     assert set(_agents_exit(run).values()) == {0}
     result = run.wait()

@@ -6,7 +6,8 @@ progress is abandoned, read back and saved), then exits. A ``halt`` follows, so 
 supervisor and the physics server end too (the record says the run was stopped). Only the
 supervisor's role may put on the control key (docs/SECURITY.md): on a secured run give its
 client file, ``--config <security dir>/supervisor.json5``. Then it waits up to ``--wait``
-seconds for the run's agents to go (their liveliness tokens), and says how many are left.
+seconds for the run's agents to go (their liveliness tokens), and says how many are left
+(the agents are counted after the stop is sent: nothing delays it).
 
 Exit status: 0 when no agent of the run is left up, 1 when some still are after --wait, 2
 for bad input (a bad run id or Zenoh option).
@@ -67,9 +68,8 @@ def run(args: argparse.Namespace) -> int:
         publish_stop(session, args.run_id, 0, reason)  # first: nothing may delay it
         session.put(p.control_key(args.run_id), p.Halt(run=args.run_id, step=0, reason=reason).to_wire(),
                     congestion_control=zenoh.CongestionControl.BLOCK)
-        up = _agents_up(session, args.run_id)  # (those not gone yet)
-        left = _wait_gone(session, args.run_id, args.wait) if up else up
-    print(f"clnet stop: run {args.run_id}: stop sent; {len(up)} agent(s) were up, {len(left)} still up"
+        left = _wait_gone(session, args.run_id, args.wait)
+    print(f"clnet stop: run {args.run_id}: stop sent; {len(left)} agent(s) still up"
           + (f" ({', '.join(sorted(left))})" if left else ""), file=sys.stderr)
     return 1 if left else 0
 
