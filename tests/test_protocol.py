@@ -43,6 +43,7 @@ def samples() -> list[p.Message]:
         p.RelaxDone(run=RUN, step=3, task="task1", phase="free", success=True, code="", fmax=3e-11, energy=0.5, nit=4,
                     message="converged", data={"s": p.pack_f64([1.0, 2.5]), "error": 0.1, "note": None}),
         p.Halt(run=RUN, step=9, reason="error below threshold"),
+        p.Stop(run=RUN, step=3, reason="stopped by clnet stop"),
         p.PhysicsCall(run=RUN, step=3, op="alignment",
                       args={"task": "task1", "state": 7, "update": p.pack_f64([0.1]), "L_update": p.pack_f64([0.75]),
                             "L_step": 2}),
