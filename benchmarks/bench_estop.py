@@ -12,7 +12,9 @@ motor has received ``STOP`` (the time its pty thread read the line):
 (a) the command: ``clnet stop RUN --connect ... --wait 0`` spawned as a new process (its
     Python start-up, imports and Zenoh session included: what an operator sees);
 (b) the message alone: ``stop`` put on an open session (what the supervisor's Ctrl-C or
-    SIGTERM costs, and the bus part of (a)).
+    SIGTERM costs, and the bus part of (a));
+(c) for scale, the command's start-up alone: ``clnet stop --help`` from spawn to exit
+    (Python, clnet's imports; no session).
 
 Agents exit after a stop, so every repetition starts new ones (not timed). Prints the median
 and the largest of each, and the per-motor spread of (b).
@@ -127,6 +129,12 @@ def one(endpoint: str, n_edges: int, k: int, how: str, state_dir: Path) -> list[
         stalled.close()
 
 
+def startup_s() -> float:
+    started = time.monotonic()
+    subprocess.run([sys.executable, "-m", "supervisor.cli", "stop", "--help"], stdout=subprocess.DEVNULL, check=True)
+    return time.monotonic() - started
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--edges", type=int, default=5, help="agent processes, one stalled motor each (default 5)")
@@ -135,7 +143,8 @@ def main(argv=None) -> int:
     import tempfile
     router, endpoint = start_router()
     print(f"# {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"python {platform.python_version()}; {args.edges} agent processes on stalled pty motors")
+          f"python {platform.python_version()}; {args.edges} agent processes on stalled pty motors; "
+          f"load average {os.getloadavg()[0]:.1f}")
     try:
         with tempfile.TemporaryDirectory() as state:
             for how in ("command", "message"):
@@ -145,6 +154,9 @@ def main(argv=None) -> int:
                 print(f"{how:8s}: to the last motor's STOP median {statistics.median(last):7.1f} ms, max "
                       f"{max(last):7.1f} ms; first-to-last motor {statistics.median(spread):5.1f} ms "
                       f"(median of {args.repeats})", flush=True)
+        help_ms = [startup_s() * 1e3 for _ in range(args.repeats)]
+        print(f"start-up: clnet stop --help, spawn to exit median {statistics.median(help_ms):7.1f} ms, max "
+              f"{max(help_ms):7.1f} ms; load average {os.getloadavg()[0]:.1f}", flush=True)
     finally:
         router.terminate()
         router.wait(10)

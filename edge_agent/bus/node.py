@@ -34,7 +34,7 @@ from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, M
 from edge_agent.actuators.plugins import ActuatorChoice, choose_for_restart
 from edge_agent.bus.queries import first_answer
 from edge_agent.bus.roster_watch import census
-from edge_agent.bus.stop_line import StopLine
+from edge_agent.bus.stop_line import StopLine, decode_control
 from edge_agent.core.slots import HEADER, framed, newest, slot
 from edge_agent.core.stiffness import SimulatedStiffness
 
@@ -474,11 +474,7 @@ class AgentNode:
             self._state_pub.put(pack_batch(self.run, step, states).to_wire())
 
     def _on_control(self, sample: zenoh.Sample) -> None:
-        try:
-            message = p.decode(sample.payload.to_bytes(), run=self.run)
-        except ProtocolError as exc:
-            log.warning("control: dropped payload: %s: %s", type(exc).__name__, exc)
-            return
+        message = decode_control(sample, self.run, "control")
         if isinstance(message, p.Halt):
             self.halt_reason = message.reason
             self.halted.set()

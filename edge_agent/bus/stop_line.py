@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import secrets
-from typing import Callable
+from typing import Callable, Optional
 
 import zenoh
 
@@ -20,6 +20,15 @@ from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
 
 log = logging.getLogger("clnet.agent")
+
+
+def decode_control(sample: zenoh.Sample, run: str, who: str) -> Optional[p.Message]:
+    """The message of a sample on the control key; None (logged) for one that breaks the protocol."""
+    try:
+        return p.decode(sample.payload.to_bytes(), run=run)
+    except ProtocolError as exc:
+        log.warning("%s: dropped payload: %s: %s", who, type(exc).__name__, exc)
+        return None
 
 
 def _fresh_id() -> str:
@@ -39,11 +48,7 @@ class StopLine:
             p.control_key(run), zenoh.handlers.Callback(self._on_control, indirect=False))
 
     def _on_control(self, sample: zenoh.Sample) -> None:
-        try:
-            message = p.decode(sample.payload.to_bytes(), run=self.run)
-        except ProtocolError as exc:
-            log.warning("stop line: dropped payload: %s: %s", type(exc).__name__, exc)
-            return
+        message = decode_control(sample, self.run, "stop line")
         if isinstance(message, p.Stop):
             self._on_stop(message.reason)
 
