@@ -17,6 +17,7 @@ from edge_agent.actuators.plugins import ActuatorChoice, actuator_from_args, cho
 from edge_agent.actuators.pty_device import PtyMotor
 from edge_agent.core.agent import EdgeAgent
 from edge_agent.core.limits import limits_for, parse_max_move
+from edge_agent.errors import ActuatorError
 from supervisor.runtime.inproc import InProcTransport
 
 RUN, EDGE = "r1", "3"
@@ -146,6 +147,8 @@ def test_stop_reaches_a_move_that_stalls_and_the_agent_holds_where_the_device_st
     p.expect(agent.handle(free(2, 20.0)), p.FreeAck)
     again = agent.handle(clamped(2, 20.4))  # no move after a stop, the device not asked
     assert isinstance(again, p.Refused) and "emergency stop" in again.text
+    with pytest.raises(ActuatorError, match=r"'MOVE 14.0' not sent on .*: the motor was stopped"):
+        agent._actuator.move_to(14.0)  # the driver's own latch: no motion command after a STOP
     assert dev.commands[-1] == "POS?"
 
 

@@ -62,21 +62,22 @@ class SerialLink:
         self._errors: tuple = (serial.SerialException, OSError, termios.error)
         self._lock = threading.Lock()  # one command at a time
         self._write_lock = threading.Lock()  # a STOP written in the middle of a command stays whole
-        self._abort = threading.Event()  # set by interrupt(): the command in flight gives up
+        self._abort = threading.Event()  # set once by interrupt(): no motion command after it
 
-    def command(self, line: str, timeout: float, accept: tuple[str, ...] = ("OK", "ERR")) -> str:
+    def command(self, line: str, timeout: float, accept: tuple[str, ...] = ("OK", "ERR"),
+                moves: bool = False) -> str:
         """Send ``line``; its reply line (without its end), or ActuatorError. A well-formed line
         whose first word is not in ``accept`` is a late reply to an earlier command (a MOVE
-        that timed out, say): it is skipped, and named if no reply comes in time."""
+        that timed out, say): it is skipped, and named if no reply comes in time. ``moves``:
+        a motion command, abandoned by an emergency stop and never sent after one."""
         skipped: list[str] = []
         deadline = time.monotonic() + timeout
         with self._lock:
-            self._abort.clear()
             try:
                 self._ser.reset_input_buffer()  # a late reply to an earlier command is not this one's
-                self._write(line)
+                self._write(line, moves)
                 while True:
-                    text = self._decode(self._read_line(line, deadline, timeout, skipped), line)
+                    text = self._decode(self._read_line(line, deadline, timeout, skipped, moves), line)
                     if text.split(" ", 1)[0] in accept:
                         return text
                     skipped.append(text)
@@ -84,22 +85,27 @@ class SerialLink:
                 raise ActuatorError(f"edge {self.edge}: serial port {self.port} failed on {line!r}: "
                                     f"{exc} (unplugged?)") from None
 
-    def _write(self, line: str) -> None:
-        with self._write_lock:
+    def _write(self, line: str, moves: bool = False) -> None:
+        with self._write_lock:  # a motion command goes out before a STOP, or not at all
+            if moves and self._abort.is_set():
+                raise ActuatorError(f"edge {self.edge}: {line!r} not sent on {self.port}: the motor was "
+                                    "stopped (emergency stop)")
             self._ser.write((line + "\n").encode("ascii"))
             self._ser.flush()
 
     @property
     def interrupted(self) -> bool:
-        """An emergency stop came since the last command began."""
+        """An emergency stop came: this link sends no motion command any more."""
         return self._abort.is_set()
 
     def interrupt(self) -> None:
-        """Emergency stop: ``STOP`` now (not behind a command in flight, which is abandoned).
-        Its reply is not awaited: the next command flushes it."""
-        self._abort.set()
+        """Emergency stop: ``STOP`` now (not behind a command in flight, which is abandoned),
+        and no motion command after it. Its reply is not awaited: the next command flushes it."""
         try:
-            self._write("STOP")
+            with self._write_lock:
+                self._abort.set()
+                self._ser.write(b"STOP\n")
+                self._ser.flush()
         except self._errors as exc:
             raise ActuatorError(f"edge {self.edge}: serial port {self.port} failed on 'STOP': "
                                 f"{exc} (unplugged?)") from None
@@ -114,10 +120,11 @@ class SerialLink:
             raise ActuatorError(f"edge {self.edge}: garbled reply {raw!r} to {line!r} on {self.port}")
         return text
 
-    def _read_line(self, line: str, deadline: float, timeout: float, skipped: list[str]) -> bytes:
+    def _read_line(self, line: str, deadline: float, timeout: float, skipped: list[str],
+                   moves: bool = False) -> bytes:
         buf = b""
         while True:
-            if self._abort.is_set():
+            if moves and self._abort.is_set():
                 raise ActuatorError(f"edge {self.edge}: {line!r} on {self.port} abandoned: emergency stop")
             chunk = self._ser.read(1)
             if chunk:
@@ -189,7 +196,7 @@ class SerialActuator(DeviceBase):  # position: the last one the device reported
         target = min(max(float(target), self._min), self._max)
         command = f"MOVE {target!r}"
         try:
-            reply = self._link.command(command, self._move_timeout)
+            reply = self._link.command(command, self._move_timeout, moves=True)
         except ActuatorError:
             if not self._link.interrupted:  # (an emergency stop has sent its STOP already)
                 self._stop_and_wait()
