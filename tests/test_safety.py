@@ -250,3 +250,21 @@ def test_a_partial_move_logs_a_warning_in_process(caplog):
     with caplog.at_level(logging.WARNING, logger="clnet.agent"):
         transport.exchange([free(2, 20.0), clamped(2, 19.8)])  # back down: a clean move, no warning
     assert "actuator fault" not in caplog.text
+
+
+# ------------------------------------------------------------------ the command lines
+def test_clnet_train_over_the_bus_gives_every_agent_max_move():
+    import argparse
+
+    from supervisor.runtime.launcher import actuator_argv
+    argv = actuator_argv(argparse.Namespace(actuator="serial", actuator_option=["port=x"], max_move=0.3))
+    assert argv == ["--actuator", "serial", "--actuator-option", "port=x", "--max-move", "0.3"]
+    assert "--max-move" not in actuator_argv(argparse.Namespace(actuator=None, actuator_option=[], max_move=None))
+
+
+@pytest.mark.parametrize("argv, needle", [(["a/b"], "RUN"), (["r1", "--wait", "-1"], "--wait")])
+def test_clnet_stop_refuses_bad_input_with_one_line(argv, needle):
+    done = subprocess.run([sys.executable, "-m", "supervisor.cli", "stop", *argv], capture_output=True, text=True,
+                          timeout=60)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and lines[0].startswith("clnet stop:") and needle in lines[0]
