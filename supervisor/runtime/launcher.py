@@ -381,7 +381,8 @@ def run_training(args: argparse.Namespace) -> int:
         observer = stack.role_config("observer")  # for `clnet watch RUN --config FILE`
         print(f"clnet: run {run}: router {endpoint}, physics server, {len(edges)} agent(s) in "
               f"{math.ceil(len(edges) / per_process)} process(es), supervisor; access control on "
-              f"({len(stack.policy.roles)} users; observer: {observer})", file=sys.stderr, flush=True)
+              f"({len(stack.policy.roles)} users; observer: {observer}); emergency stop: clnet stop {run} "
+              f"--config {stack.role_config('supervisor')}", file=sys.stderr, flush=True)
         for line in sup.stdout:  # the supervisor's report, as it comes
             sys.stdout.write(line.decode(errors="replace"))
         code = sup.wait()
