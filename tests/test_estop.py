@@ -83,3 +83,40 @@ def test_sigterm_of_the_supervisor_stops_every_actuator(clnet_run, motors, tmp_p
     assert "STOP" in stalled.commands and not stalled.moving.is_set()
     assert set(_agents_exit(run).values()) == {0}
     assert _state_L(run, STALLED) == stalled.L
+
+
+def test_sigterm_of_an_agent_stops_its_motor_mid_move(clnet_router, tmp_path):
+    """An agent started by hand, driven by the test (configure, free, clamped as puts)."""
+    pytest.importorskip("serial")
+    import zenoh
+
+    from edge_agent import protocol as p
+    from edge_agent.bus.zenoh_config import zenoh_config
+    run, motor = "estop-agent", PtyMotor(14.0, stall_after=0)
+    agent = subprocess.Popen([sys.executable, "-m", "edge_agent", "--run", run, "--edge", "3", "--connect", clnet_router,
+                              "--state-dir", str(tmp_path), "--actuator", "serial", "--actuator-option",
+                              f"port={motor.port}", "--actuator-option", "configure=read"],
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        with zenoh.open(zenoh_config(connect=[clnet_router])) as session:
+            for message in (p.Configure(run=run, step=0, edge="3", alpha=0.5, L=14.0, L_min=12.0, L_max=16.0,
+                                        quantum=0.0), p.FreeLength(run=run, step=1, task="t", edge="3", s=20.0)):
+                answered = []
+                while not answered:  # the agent may not serve its keys yet: ask again
+                    answered = [r for r in session.get(p.edge_key(run, "3", message.KIND), payload=message.to_wire(),
+                                                       timeout=2.0) if r.ok is not None]
+            session.put(p.clamped_key(run, "3"),
+                        p.ClampedLength(run=run, step=1, task="t", edge="3", s=20.4).to_wire())
+            assert motor.moving.wait(30), motor.commands
+        agent.send_signal(signal.SIGTERM)
+        assert agent.wait(30) in (0, 143)  # (143: SIGTERM, should the agent say so)
+        assert motor.commands[-3:] == ["MOVE 14.2", "STOP", "POS?"]
+        state = StateFile(state_path(tmp_path, run, "3"))
+        assert state.load()["L"] == motor.L == pytest.approx(14.1)  # half way, saved
+        state.close()
+        assert "emergency stop (agent interrupted)" in agent.stderr.read()
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.wait()
+        motor.close()

@@ -609,6 +609,8 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
             watch.close()
             if line is not None:
                 line.close()
+        if node.halt_reason is None and not gave_up and node.stoppable():  # SIGTERM / Ctrl-C: no motor runs on
+            node.emergency_stop("agent interrupted")
         if node.stop_reason is not None:
             log.info("run %s: stopped (%s); state saved", run, node.stop_reason)
         if node.halt_reason is not None:
