@@ -42,6 +42,8 @@ def add_parser(subparsers) -> None:
                         "(its options are the record's)")
     p.add_argument("--transport", choices=options.TRANSPORTS, default="inproc",
                    help="inproc: one process (the reference path); zenoh: every component a process")
+    p.add_argument("--run", dest="run_id", metavar="ID",
+                   help="the bus run's id, its key space clnet/ID/... (--transport zenoh; default: a new one)")
     p.set_defaults(run=run)
 
 
@@ -126,6 +128,11 @@ def resume(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.resume:
         return resume(args)
+    if getattr(args, "run_id", None) is not None:
+        refused = run_id_refused(args.run_id, args.transport)
+        if refused:
+            print(f"clnet train: {refused}", file=sys.stderr)
+            return 2
     from edge_agent.errors import ActuatorError
     from edge_agent.actuators.plugins import stiffness_from_args
     try:
@@ -362,6 +369,19 @@ def learned_words(scene, summary: dict) -> list[str]:
     parts = [f"{names.get(a, f'edge {a}')} = {names.get(b, f'edge {b}')} to {abs(L[a] - L[b]):.2g}{unit}"
              for a, b in goal["equal"] if a in L and b in L]
     return [", ".join(parts) + f" ({goal.get('description', 'the goal')})"] if parts else []
+
+
+def run_id_refused(run_id: str, transport: str) -> Optional[str]:
+    """Why ``--run ID`` cannot be used (None: it can): it names a bus run's keys."""
+    from edge_agent.errors import ProtocolError
+    from edge_agent.protocol import check_id
+    if transport != "zenoh":
+        return "--run names a bus run (its keys clnet/ID/...): add --transport zenoh"
+    try:
+        check_id(run_id, "--run")
+    except ProtocolError as exc:
+        return str(exc)
+    return None
 
 
 def _run_zenoh(args: argparse.Namespace) -> int:

@@ -62,6 +62,16 @@ class InProcTransport:
         return replies
 
 
+def _check_run(transport: Transport, run: str) -> None:
+    """Agents made for another run id would refuse every message (wrong_run): say so now."""
+    agents = list((getattr(transport, "agents", None) or {}).values())
+    bank = getattr(transport, "bank", None)
+    other = sorted({a.run for a in agents + ([bank] if bank is not None else []) if a.run != run})
+    if other:
+        raise ValueError(f"the agents were made for run {other[0]!r} but TrainConfig.run is {run!r}: "
+                         "make them with the config's run, make_agents(config.run, ...)")
+
+
 def edge_id(edge: int) -> str:
     return str(int(edge))
 
@@ -78,7 +88,17 @@ def make_agents(run: str, edges: Sequence[int], actuator: Any = None, stiffness:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Hyperparameters and rules of one run (``from_scene`` fills them from scene defaults)."""
+    """Hyperparameters and rules of one run (``from_scene`` fills them from scene defaults).
+
+    The CLI's and clnet.train's names differ in one place: ``--steps`` is ``max_steps``.
+    ``alpha`` the learning rate; ``eta`` the nudge in (0, 1]; ``max_steps`` the step limit;
+    ``task_set`` (None: the scene's default); ``quantum`` one turnbuckle step (0:
+    continuous); ``noise`` the sensor sigma and ``seed`` its draw; ``error_threshold``,
+    ``zero_update_tol``, ``divergence_window``, ``slack_window`` the halting rules'
+    (``rules``); ``solver`` and ``ftol`` the relaxation's (``calibrate``: tighten ftol until
+    the signal is accurate to ``signal_rel``); ``diagnostics`` the per-step alignment
+    cosine; ``run`` the run id the agents must share (``make_agents(config.run, ...)``).
+    """
 
     alpha: float
     eta: float = 1.0
@@ -301,6 +321,7 @@ class Trainer:
         self.request_token = request_token or secrets.token_hex(4)
         self.transport = transport
         self.config = config
+        _check_run(transport, config.run)
         self.tasks = {t.name: t for t in tasks}
         self.task_order = [t.name for t in tasks]
         self.tunable = [int(e) for e in physics.tunable]
