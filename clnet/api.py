@@ -74,7 +74,7 @@ def train(scene: SceneLike, **options: Any) -> TrainResult:
             args.no_record, args.out, args.force = False, str(Path(scratch) / "record"), False
         code, printed = _quietly(args.run, args)
         summary, rows = _read_record(args.out, code, printed)
-        report = "".join(printed)
+        report = "".join(line for line in printed[0].splitlines(True) if keep or scratch not in line)
         return TrainResult.from_summary(summary, rows, Path(args.out) if keep else None, code, report)
 
 
