@@ -230,7 +230,7 @@ def test_the_L_chart_of_a_large_network_shows_the_most_changed_edges(tmp_path):
     from supervisor.studies import plots
     if not plots.available():
         pytest.skip("matplotlib is not installed")
-    from supervisor.studies.plots import MAX_L_LINES, _most_changed
+    from supervisor.studies.plots import NAMED_LINES as MAX_L_LINES, _most_changed
     rows = [[0.0] * 500 for _ in range(3)]
     for k, e in enumerate((7, 123, 499)):
         rows[2][e] = 1.0 + k  # three edges move, the rest stay

@@ -28,6 +28,7 @@ from edge_agent.actuators.plugins import actuator_from_args, add_actuator_argume
 
 from supervisor.cli import options
 from supervisor.runtime.record import RunRecord, dumps
+from supervisor.studies.plots import ChartsInterrupted
 
 if TYPE_CHECKING:  # the learning loop pulls in scipy: imported where a run needs it, so that
     from supervisor.runtime.inproc import RunResult, StepRecord  # `clnet --help` and the bus launcher start fast
@@ -211,13 +212,23 @@ def record_start(record: Optional[RunRecord], args: argparse.Namespace) -> Optio
 
 def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool, summary_written: bool = False) -> int:
     """Summary and charts into the record, the report, the exit status (shared with the bus
-    supervisor, so both ends of a run look alike)."""
+    supervisor, so both ends of a run look alike). A Ctrl-C while the charts are drawn
+    keeps those drawn and says so in one line (exit 130)."""
+    interrupted = False
+    charts: tuple[list[str], Optional[str]] = ([], None)
     if record is not None:
-        if not summary_written:
-            record.write_summary(summary)
-        _charts(record, scene, summary)
-    _print(summary, as_json, scene, record)
-    return exit_status(summary["halted"])
+        summary["record"] = str(record.dir)
+        record.write_summary(summary)  # (again, for the bus supervisor's: now with its path)
+        try:
+            charts = _charts(record, scene, summary)
+        except ChartsInterrupted as exc:
+            interrupted = True
+            charts = ([p.name for p in exc.written], f"charts interrupted (Ctrl-C): {len(exc.written)} of "
+                      f"{exc.total} drawn")
+            print(f"clnet: interrupted while drawing the charts; kept {', '.join(p.name for p in exc.written) or 'none'}",
+                  file=sys.stderr)
+    _print(summary, as_json, scene, record, charts)
+    return 130 if interrupted else exit_status(summary["halted"])
 
 
 # How a run ended, as its exit status (README, "Exit status"). A step limit is the normal
@@ -278,10 +289,13 @@ def _task_filter(scene, task: Optional[str]):
 def summarise(scene_name: str, results: list[RunResult], trials: bool) -> dict:
     """One summary; for trials the first trial's start, the last one's end and each trial."""
     from supervisor.studies.stability import diagnose
+    from supervisor.cli.report import reached_threshold
     parts = [r.summary(scene_name) for r in results]
     for part, result in zip(parts, results):
         # what went wrong, named (quantisation stall, overshoot, spikes, a buckled edge ...)
         part["findings"] = [f.as_dict() for f in diagnose(result)]
+        part["error_last_step"] = _last_errors(result)  # in the last step's free state, before its update
+        part["reached_threshold"] = reached_threshold(part)
     if not trials:
         return parts[0]
     first, last = parts[0], parts[-1]
@@ -293,6 +307,14 @@ def summarise(scene_name: str, results: list[RunResult], trials: bool) -> dict:
                findings=[f for p in parts for f in p["findings"]],
                halted="failed" if any(p["halted"] == "failed" for p in parts) else last["halted"])
     return out
+
+
+def _last_errors(result: RunResult) -> dict:
+    """Every task's latest measured error at the last step (a StepRecord, or a resumed row)."""
+    if not result.steps:
+        return {}
+    last = result.steps[-1]
+    return dict(last["errors"] if isinstance(last, dict) else last.errors)
 
 
 def _progress(configs, quiet: bool) -> Callable[[StepRecord], None]:
@@ -308,40 +330,38 @@ def _progress(configs, quiet: bool) -> Callable[[StepRecord], None]:
     return show
 
 
-def _charts(record: RunRecord, scene, summary: dict) -> None:
+def _charts(record: RunRecord, scene, summary: dict) -> tuple[list[str], Optional[str]]:
+    """The record's charts (names written) and a note when there are none to write."""
+    from supervisor.cli.report import energy_unit, length_unit
     from supervisor.studies import plots
-    if not plots.available() or not record.steps:
-        return
-    labels = [next((n for n, i in scene.edge_names.items() if i == e), f"edge {e}") for e in summary["tunable"]]
-    plots.plot_run(record.rows(), record.dir, title=scene.name, edge_labels=labels)
+    if not record.steps:
+        return [], None
+    if not plots.available():
+        return [], "no charts: matplotlib is not installed (pip install 'clnet[plot]')"
+    names = {i: n for n, i in scene.edge_names.items()}
+    labels = [names.get(e, f"edge {e}") for e in summary["tunable"]]
+    written = plots.plot_run(record.rows(), record.dir, title=scene.name, edge_labels=labels,
+                             unit=length_unit(scene).strip(), threshold=summary.get("error_threshold"),
+                             final=summary, named=[i for i, e in enumerate(summary["tunable"]) if e in names],
+                             energy_unit=energy_unit(scene))
+    order = ("error.png", "L.png", "cost.png")
+    return sorted((p.name for p in written), key=lambda n: order.index(n) if n in order else len(order)), None
 
 
-def _print(summary: dict, as_json: bool, scene=None, record: Optional[RunRecord] = None) -> None:
+def _print(summary: dict, as_json: bool, scene=None, record: Optional[RunRecord] = None,
+           charts: tuple[list[str], Optional[str]] = ([], None)) -> None:
     """The report for people (stderr when stdout is for the JSON line), then the JSON."""
+    from supervisor.cli import report
     out: TextIO = sys.stderr if as_json else sys.stdout
-    noisy = bool(summary.get("noise"))
-    for run in summary.get("trials") or [summary]:  # trials run one after another: lines each
-        tasks = ", ".join(f"{t} {run['error_initial'].get(t, float('nan')):.3g} -> {e:.3g}"
-                          for t, e in run["error_final"].items())
-        alpha = f" alpha {run['alpha']:g}," if "trials" in summary else ""
-        seen = "as measured: " if noisy and run["halted"] in ("converged", "diverged") else ""
-        print(f"{summary['scene']}:{alpha} {run['steps']} steps, halted: {run['halted']} "
-              f"({seen}{run['halt_message']})", file=out)
-        true = "true error (no sensor noise)" if noisy else "error"
-        print(f"  {true} {tasks}; cost {run['cost_initial']:.3g} -> {run['cost_final']:.3g}", file=out)
-        for finding in run.get("findings", ()):
-            print(f"  finding: {finding['kind']}: {finding['message']}", file=out)
+    lines = report.run_lines(summary, report.length_unit(scene))
     if summary.get("signal_accuracy"):
         acc = summary["signal_accuracy"]
-        print(f"  relaxation ftol {acc['ftol']:.1e}: learning signal error ~{acc['abs_error']:.1e} "
-              f"(relative {acc['rel_error']:.1e})", file=out)
-    for line in learned_words(scene, summary):
-        print(f"  learned: {line}", file=out)
-    if record is not None:
-        charts = [name for name in ("error.png", "L.png", "cost.png") if (record.dir / name).exists()]
-        kept = "kept " if summary["halted"] == "interrupted" else ""
-        print(f"  record {kept}in {record.dir}: summary.json, steps.jsonl"
-              + (f"; open {record.dir / charts[0]} (also {', '.join(charts[1:])})" if charts else ""), file=out)
+        lines.append(f"  relaxation ftol {acc['ftol']:.1e}: learning signal error ~{acc['abs_error']:.1e} "
+                     f"(relative {acc['rel_error']:.1e})")
+    lines += report.learned_lines(summary, learned_words(scene, summary))
+    lines += report.record_line(record.dir if record is not None else None, summary["halted"], *charts)
+    for line in lines:
+        print(line, file=out)
     if as_json:
         print(dumps(summary))
 
@@ -364,8 +384,8 @@ def learned_words(scene, summary: dict) -> list[str]:
         return [goal["description"]] if goal.get("description") and "L_final" in summary else []
     L = dict(zip(summary["tunable"], summary["L_final"]))
     names = {i: n for n, i in getattr(scene, "edge_names", {}).items()}
-    length = scene.units.get("length") if isinstance(getattr(scene, "units", None), dict) else None
-    unit = f" {length}" if isinstance(length, str) and length.isalpha() else ""  # "cm"; not "1" (no unit)
+    from supervisor.cli.report import length_unit
+    unit = length_unit(scene)  # "cm"; not "1" (no unit)
     parts = [f"{names.get(a, f'edge {a}')} = {names.get(b, f'edge {b}')} to {abs(L[a] - L[b]):.2g}{unit}"
              for a, b in goal["equal"] if a in L and b in L]
     return [", ".join(parts) + f" ({goal.get('description', 'the goal')})"] if parts else []

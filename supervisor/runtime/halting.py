@@ -131,7 +131,8 @@ class Halting:
             return None  # a task not measured yet cannot count as learned
         if all(errors[t] < threshold for t in self.tasks):
             shown = ", ".join(f"{name} {e:.3g}" for name, e in errors.items())
-            return HaltDecision("converged", f"every task's error is below {threshold:g} ({shown})", step)
+            return HaltDecision("converged", f"every task's error is below {threshold:g} ({shown}; each measured "
+                                             f"in its latest free state, step {step}'s before its update)", step)
         return None
 
     def _diverged(self, step, task, errors, u, slack) -> Optional[HaltDecision]:
@@ -181,7 +182,7 @@ class Halting:
         high = {t: e for t, e in errors.items() if threshold is not None and e >= threshold}
         if high:
             shown = ", ".join(f"{t} {e:.3g}" for t, e in high.items())
-            text += f"; learning stalled with error above {threshold:g} ({shown})"
+            text += f"; learning stalled with error above {threshold:g} ({shown}, measured before step {step}'s update)"
             if self._saturated:
                 text += f"; edge(s) {list(self._saturated)} stopped at a range end"
         return HaltDecision("updates-zero", text, step, tuple(self._saturated))

@@ -22,48 +22,105 @@ def _pyplot():
     return plt
 
 
+class ChartsInterrupted(KeyboardInterrupt):
+    """Ctrl-C while the charts were drawn: ``written`` are whole, the rest were not begun or
+    were dropped unfinished (a chart is saved under a temporary name, then renamed)."""
+
+    def __init__(self, written: Sequence[Path], total: int):
+        super().__init__(f"{len(written)} of {total} charts drawn")
+        self.written, self.total = list(written), total
+
+
 def plot_run(steps: Sequence[Mapping], out_dir: str | Path, title: str = "",
-             edge_labels: Optional[Sequence[str]] = None, prefix: str = "") -> list[Path]:
-    """Write L.png, error.png and cost.png (with ``prefix``) into ``out_dir``; return the paths."""
+             edge_labels: Optional[Sequence[str]] = None, prefix: str = "", unit: str = "",
+             threshold: Optional[float] = None, final: Optional[Mapping] = None, named: Sequence[int] = (),
+             energy_unit: str = "") -> list[Path]:
+    """Write error.png, L.png and cost.png (with ``prefix``) into ``out_dir``; return the paths.
+
+    The x axis is the number of updates applied: a step's error and cost are measured in its
+    free state, before its update (x = step - 1); its L is after it (x = step), so the last L
+    is the final one; ``final`` (a summary: error_final, cost_final) adds the error and cost
+    after the last update. ``unit`` labels lengths (cm; "" for simulation units),
+    ``threshold`` is drawn on the error chart, ``named`` edges (indices into the tunable
+    edges) are drawn by name where many edges are drawn as quantile bands."""
     plt = _pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    n = [s["step"] for s in steps]
-    paths = []
+    charts = (("error", lambda: _error_chart(plt, steps, title, unit, threshold, final)),
+              ("L", lambda: _L_chart(plt, steps, title, unit, edge_labels, named)),
+              ("cost", lambda: _cost_chart(plt, steps, title, energy_unit, final)))
+    written: list[Path] = []
+    try:
+        for name, draw in charts:
+            written.append(_save(draw(), out / f"{prefix}{name}.png", plt))
+    except KeyboardInterrupt:
+        plt.close("all")
+        raise ChartsInterrupted(written, len(charts)) from None
+    return written
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    L = [s["L"] for s in steps]
-    labels = edge_labels or [f"L{i + 1}" for i in range(len(L[0]) if L else 0)]
-    shown = _most_changed(L, MAX_L_LINES)
-    for i in shown:
-        ax.plot(n, [row[i] for row in L], marker="." if len(n) < 60 else None, label=labels[i])
-    more = f" ({len(shown)} of {len(labels)} edges: the most changed)" if len(shown) < len(labels) else ""
-    ax.set(xlabel="step", ylabel="turnbuckle length L", title=f"{title} L{more}".strip())
-    if len(shown) <= MAX_LEGEND:
-        ax.legend(fontsize="small", ncol=2)
-    paths.append(_save(fig, out / f"{prefix}L.png", plt))
 
+MAX_LEGEND = 12    # more edges than this are drawn as quantile bands and a few named lines
+NAMED_LINES = 5    # lines drawn over the bands: the named edges, else the most changed
+
+
+def _in(unit: str, what: str = "simulation units") -> str:
+    return f"({unit})" if unit else f"({what})"
+
+
+def _updates(step: Mapping, after: bool) -> int:
+    """Updates applied when a row's quantity holds: after its update (L), or before (error)."""
+    return int(step["step"]) - (0 if after else 1)
+
+
+def _error_chart(plt, steps, title, unit, threshold, final):
     fig, ax = plt.subplots(figsize=(6, 4))
     tasks = list(dict.fromkeys(s["task"] for s in steps))
-    for task in tasks:
-        pts = [(s["step"], s["error"]) for s in steps if s["task"] == task and s["error"] and s["error"] > 0]
+    last = _updates(steps[-1], after=True)
+    for k, task in enumerate(tasks):
+        pts = [(_updates(s, False), s["error"]) for s in steps if s["task"] == task and s["error"] and s["error"] > 0]
+        end = (final or {}).get("error_final", {}).get(task)
+        if end is not None and end > 0:
+            pts.append((last, end))  # after the last update: the final value
         if pts:
-            ax.semilogy(*zip(*pts), marker=".", label=f"task {task}")
-    ax.set(xlabel="step", ylabel="output error (free state)", title=f"{title} error".strip())
+            ax.semilogy(*zip(*pts), marker=".", color=f"C{k}", label=f"task {task}")
+    if threshold:
+        ax.axhline(threshold, color="gray", ls="--", lw=1, label=f"threshold {threshold:g}{' ' + unit if unit else ''}")
+    ax.set(xlabel="updates applied (each error measured before the next update)",
+           ylabel=f"output error {_in(unit)}, log", title=f"{title} error".strip())
     ax.legend(fontsize="small")
-    paths.append(_save(fig, out / f"{prefix}error.png", plt))
+    return fig
 
+
+def _L_chart(plt, steps, title, unit, edge_labels, named):
+    import numpy as np
     fig, ax = plt.subplots(figsize=(6, 4))
-    pts = [(s["step"], s["contrast"]) for s in steps if s["contrast"] is not None and s["contrast"] > 0]
-    if pts:
-        ax.semilogy(*zip(*pts), marker=".", color="k")
-    ax.set(xlabel="step", ylabel="cost C = U_C - U_F", title=f"{title} cost".strip())
-    paths.append(_save(fig, out / f"{prefix}cost.png", plt))
-    return paths
+    x = [_updates(steps[0], False)] + [_updates(s, True) for s in steps]
+    L0 = np.asarray(steps[0]["L_before"] if steps[0].get("L_before") is not None else steps[0]["L"], dtype=float)
+    width = len(L0)
+    labels = list(edge_labels or [f"L{i + 1}" for i in range(width)])
 
-
-MAX_L_LINES = 40   # a chart of 1,000 lines shows nothing and takes seconds to draw
-MAX_LEGEND = 12
+    def rows():  # streamed: at 10^5 edges a run's rows do not fit in memory together
+        yield L0
+        for step in steps:
+            yield np.asarray(step["L"], dtype=float)
+    if width <= MAX_LEGEND:
+        kept = list(rows())
+        for i in range(width):
+            ax.plot(x, [r[i] for r in kept], marker="." if len(x) < 60 else None, label=labels[i])
+        ax.set(ylabel=f"turnbuckle length L {_in(unit)}", title=f"{title} L".strip())
+        ax.legend(fontsize="small", ncol=2)
+        return fig
+    q = np.array([np.nanpercentile(r - L0, (0, 10, 50, 90, 100)) for r in rows()])  # (steps + 1, 5)
+    ax.fill_between(x, q[:, 0], q[:, 4], color="C0", alpha=0.15, lw=0, label="min-max")
+    ax.fill_between(x, q[:, 1], q[:, 3], color="C0", alpha=0.35, lw=0, label="10-90 %")
+    ax.plot(x, q[:, 2], color="C0", lw=1.5, label="median")
+    lines = list(named)[:NAMED_LINES] if named else _most_changed(list(rows()), NAMED_LINES)
+    picked = np.array([r[lines] - L0[lines] for r in rows()])  # (steps + 1, lines)
+    for k, i in enumerate(lines):
+        ax.plot(x, picked[:, k], color=f"C{k + 1}", lw=1, label=labels[i])
+    ax.set(ylabel=f"L - L at the start {_in(unit)}", title=f"{title} L: {width} edges, quantiles".strip())
+    ax.legend(fontsize="x-small", ncol=2)
+    return fig
 
 
 def _most_changed(L: Sequence[Sequence[float]], limit: int) -> list[int]:
@@ -84,10 +141,30 @@ def _most_changed(L: Sequence[Sequence[float]], limit: int) -> list[int]:
     return sorted(int(i) for i in np.argsort(-span, kind="stable")[:limit])
 
 
+def _cost_chart(plt, steps, title, energy_unit, final):
+    fig, ax = plt.subplots(figsize=(6, 4))
+    pts = [(_updates(s, False), s["contrast"]) for s in steps if s["contrast"] is not None and s["contrast"] > 0]
+    end = (final or {}).get("cost_final")
+    if end is not None and end > 0 and pts:
+        pts.append((_updates(steps[-1], True), end))  # after the last update (every task's, summed)
+    if pts:
+        ax.semilogy(*zip(*pts), marker=".", color="k")
+    ax.set(xlabel="updates applied (each cost measured before the next update)",
+           ylabel=f"cost C = U_C - U_F {_in(energy_unit, 'energy units')}, log", title=f"{title} cost".strip())
+    return fig
+
+
 def _save(fig, path: Path, plt) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    """Saved whole or not at all: drawn to a temporary name, then renamed."""
+    import os
+    part = path.with_name(path.name + ".part")
+    try:
+        fig.tight_layout()
+        fig.savefig(part, dpi=110, format="png")
+        os.replace(part, path)
+    finally:
+        part.unlink(missing_ok=True)
+        plt.close(fig)
     return path
 
 
