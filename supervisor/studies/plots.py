@@ -1,8 +1,8 @@
 """Matplotlib adapter (the ``plot`` extra): PNG charts of a run record.
 
 Only this module imports matplotlib; ``available()`` says whether it can. Charts: the
-tunable L per step, the output error per task (log scale) and the cost C = U_C - U_F
-(log scale), each against the step number.
+output error per task (log scale), the tunable L (quantile bands for many edges) and the
+cost C = U_C - U_F (log scale), each against the number of updates applied (plot_run).
 """
 from __future__ import annotations
 
@@ -59,12 +59,14 @@ def plot_run(steps: Sequence[Mapping], out_dir: str | Path, title: str = "",
     return written
 
 
+UPDATES = "updates applied (L after each update)"
 MAX_LEGEND = 12    # more edges than this are drawn as quantile bands and a few named lines
 NAMED_LINES = 5    # lines drawn over the bands: the named edges, else the most changed
 
 
-def _in(unit: str, what: str = "simulation units") -> str:
-    return f"({unit})" if unit else f"({what})"
+def _in(unit: str, what: str = "simulation units", scale: str = "") -> str:
+    """"(cm)", "(simulation units)", "(cm, log scale)"."""
+    return f"({unit or what}{', ' + scale if scale else ''})"
 
 
 def _updates(step: Mapping, after: bool) -> int:
@@ -86,7 +88,7 @@ def _error_chart(plt, steps, title, unit, threshold, final):
     if threshold:
         ax.axhline(threshold, color="gray", ls="--", lw=1, label=f"threshold {threshold:g}{' ' + unit if unit else ''}")
     ax.set(xlabel="updates applied (each error measured before the next update)",
-           ylabel=f"output error {_in(unit)}, log", title=f"{title} error".strip())
+           ylabel=f"output error {_in(unit, scale='log scale')}", title=f"{title} error".strip())
     ax.legend(fontsize="small")
     return fig
 
@@ -107,7 +109,7 @@ def _L_chart(plt, steps, title, unit, edge_labels, named):
         kept = list(rows())
         for i in range(width):
             ax.plot(x, [r[i] for r in kept], marker="." if len(x) < 60 else None, label=labels[i])
-        ax.set(ylabel=f"turnbuckle length L {_in(unit)}", title=f"{title} L".strip())
+        ax.set(xlabel=UPDATES, ylabel=f"turnbuckle length L {_in(unit)}", title=f"{title} L".strip())
         ax.legend(fontsize="small", ncol=2)
         return fig
     q = np.array([np.nanpercentile(r - L0, (0, 10, 50, 90, 100)) for r in rows()])  # (steps + 1, 5)
@@ -118,7 +120,7 @@ def _L_chart(plt, steps, title, unit, edge_labels, named):
     picked = np.array([r[lines] - L0[lines] for r in rows()])  # (steps + 1, lines)
     for k, i in enumerate(lines):
         ax.plot(x, picked[:, k], color=f"C{k + 1}", lw=1, label=labels[i])
-    ax.set(ylabel=f"L - L at the start {_in(unit)}", title=f"{title} L: {width} edges, quantiles".strip())
+    ax.set(xlabel=UPDATES, ylabel=f"L - L at the start {_in(unit)}", title=f"{title} L: {width} edges, quantiles".strip())
     ax.legend(fontsize="x-small", ncol=2)
     return fig
 
@@ -150,7 +152,7 @@ def _cost_chart(plt, steps, title, energy_unit, final):
     if pts:
         ax.semilogy(*zip(*pts), marker=".", color="k")
     ax.set(xlabel="updates applied (each cost measured before the next update)",
-           ylabel=f"cost C = U_C - U_F {_in(energy_unit, 'energy units')}, log", title=f"{title} cost".strip())
+           ylabel=f"cost C = U_C - U_F {_in(energy_unit, 'energy units', 'log scale')}", title=f"{title} cost".strip())
     return fig
 
 
