@@ -79,3 +79,11 @@ def test_trials_are_learned_only_if_every_trial_reached_its_threshold():
     assert report.learned_lines({**good, "trials": [good, good]}, ["x"]) == ["  learned: x"]
     assert report.learned_lines({**good, "trials": [short, good]}, ["x"]) == ["  not learned; where it stands: x"]
     assert report.reached_threshold(_run("converged", 0.1)) is False  # below, not at
+
+
+def test_the_motion_divider_reaches_its_threshold_where_its_scene_says(capsys):
+    """physics_server/scenes/motion_divider.py: alpha >= 0.395 gets below 0.1 cm with half-turns."""
+    code, out, _ = run_cli(capsys, "motion-divider", "--alpha", "0.4", "--no-record", "--json")
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["halted"] == "converged" and summary["reached_threshold"] is True
+    assert max(summary["error_final"].values()) < 0.1

@@ -11,6 +11,15 @@ whole turnbuckle range (tension = k (y2 - 2 l - L1 - L2) / 2 >= 45 N): a linear 
 then exact for these extension springs, and the scene solves with the exact linear method.
 Gravity on the keyrings (grams, ~1e-2 N) would shift y1 by ~1e-3 cm: left out.
 
+With the defaults (the first trial's alpha = 0.16, eta = 1, a half-turn quantum) the run
+stops by updates-zero above its 0.1 cm threshold, and says so: dL1 = -dL2 = alpha eta e
+moves a turnbuckle only while |dL| >= 0.0395 cm (half a half-turn), i.e. while the error
+e >= 0.0395 / 0.16 = 0.247 cm, so it stalls between 0.247 - 0.079 and 0.247 cm (0.183 cm
+from L1 = L2 = 14). The paper's lab halts the same way ("when rest length updates average
+to zero over two learning steps", the rule it states for its trainings), and its first
+trial's fit gave a = 2.25 for the true 2.00: the same quarter centimetre. Reaching 0.1 cm takes alpha >= 0.395 (the later
+trials' 0.40 and 0.48 converge) or continuous turnbuckles (--no-quantize).
+
 Task set ``relative`` (paper, Appendix F): the input and the target as displacements from
 the rest state (y1_0 = l + L1, y2_0 = 2 l + L1 + L2): y2 = y2_0 + A, y1_D = y1_0 + B. With
 rest lengths y1_F - y1_0 = A/2 whatever L is: the updates dL1 = -dL2 = alpha eta (B - A/2)

@@ -35,7 +35,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--state", choices=("free", "clamped"), default="free")
     p.add_argument("--eta", type=options.unit_interval, help="nudge of the clamped state (scene default)")
     p.add_argument("--solver", choices=options.SOLVERS, default="auto")
-    p.add_argument("--fmax", "--ftol", dest="ftol", type=options.positive_float,
+    p.add_argument("--fmax", "--ftol", dest="ftol", metavar="FMAX", type=options.positive_float,
                    help="target fmax, the largest per-node force norm (ASE's name; --ftol is the same); "
                         "scene default")
     p.add_argument("--json", action="store_true", help="last stdout line: the result as JSON")

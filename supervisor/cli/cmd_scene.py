@@ -3,7 +3,7 @@
 `show` says what a person needs to start components by hand: the size, the tunable edges
 (their ids on the bus, with names and ranges), the task sets and their tasks, the goal.
 
-`export` prints the scene file (format clnet-scene, version 1, docs/SCENES.md) on stdout:
+`export` prints the scene file (format clnet-scene, version 2, docs/SCENES.md) on stdout:
 exactly the network `clnet relax` solves for the same arguments, so
 `clnet scene export random --size N > r.json && clnet relax r.json` equals
 `clnet relax random --size N`. Exit status 2 for an unknown scene or a bad scene file.
@@ -73,14 +73,16 @@ def run_show(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(info))
         return 0
-    unit = f" {info['unit']}" if info["unit"] else ""
-    print(f"{info['name']}: {info['nodes']} nodes, {info['edges']} edges, {len(info['tunable'])} tunable")
+    from supervisor.cli.report import length_unit
+    unit = length_unit(scene)  # " cm"; none for simulation units (a unit written "1")
+    where = f"lengths in{unit}" if unit else "lengths in simulation units"
+    print(f"{info['name']}: {info['nodes']} nodes, {info['edges']} edges, {len(info['tunable'])} tunable ({where})")
     print(f"  tunable edge ids (python -m edge_agent --edge ID): {', '.join(e['id'] for e in info['tunable'])}")
     for e in info["tunable"][:64]:
         name = f" ({e['name']})" if e["name"] else ""
         learns = "" if e["learns"] == "L" else f"; learns {e['learns']}: k {e['k']:.4g} in [{e['k_min']:.4g}, " \
                                                 f"{e['k_max']:.4g}]"
-        print(f"    {e['id']}{name}: L {e['L']:.4g}{unit} in [{e['L_min']:.4g}, {e['L_max']:.4g}]{learns}")
+        print(f"    {e['id']}{name}: L {e['L']:.4g}{unit}, its range [{e['L_min']:.4g}, {e['L_max']:.4g}]{unit}{learns}")
     for set_name, tasks in info["task_sets"].items():
         default = " (default)" if set_name == info["default_task_set"] else ""
         print(f"  task set {set_name}{default}: {', '.join(tasks)}")

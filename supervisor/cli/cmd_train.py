@@ -70,7 +70,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--error-threshold", type=options.positive_float, help="halt when every task's error is below")
     p.add_argument("--trials", action="store_true", help="run the scene's trials in sequence, L kept")
     p.add_argument("--solver", choices=options.SOLVERS, default="auto", help="relaxation method")
-    p.add_argument("--fmax", "--ftol", dest="ftol", type=options.positive_float,
+    p.add_argument("--fmax", "--ftol", dest="ftol", metavar="FMAX", type=options.positive_float,
                    help="starting fmax tolerance, the largest per-node force norm (ASE's name; --ftol is the "
                         "same); calibrated per run")
     p.add_argument("--no-alignment", action="store_true",
