@@ -55,7 +55,7 @@ def load_scene(name_or_path: SceneLike, **options: Any):
     from supervisor.cli import cmd_scene
     if isinstance(name_or_path, Mapping) and not options:
         return scene_from_dict(name_or_path)
-    with _scene_file(name_or_path) as name:
+    with _scene_file(name_or_path, fix_L=False) as name:  # a seed given here draws from the scene's rule
         args = scene_command().parse(name, options)
         return cmd_scene.load(args)
 
@@ -95,18 +95,21 @@ def _is_built(scene: Any) -> bool:
 
 
 @contextlib.contextmanager
-def _scene_file(scene: SceneLike) -> Iterator[str]:
+def _scene_file(scene: SceneLike, fix_L: bool = True) -> Iterator[str]:
     """A name or path as it is; a Scene or dict written to a scene file for the command (and,
-    over the bus, its physics server) to read, its L fixed as it stands (no seeded redraw)."""
+    over the bus, its physics server) to read; with ``fix_L`` its L fixed as it stands (the
+    command's seed then draws no other start)."""
     if not _is_built(scene):
         yield str(scene)
         return
     from physics_server.scenes import write_scene_file
     built = scene_from_dict(scene) if isinstance(scene, Mapping) else scene
-    initial = {"method": "fixed", **({"variants": built.initial["variants"]} if "variants" in built.initial else {})}
+    if fix_L:
+        variants = {"variants": built.initial["variants"]} if "variants" in built.initial else {}
+        built = replace(built, initial={"method": "fixed", **variants})
     with tempfile.TemporaryDirectory(prefix="clnet-scene-") as folder:
         path = Path(folder) / f"{built.name}.json"
-        write_scene_file(replace(built, initial=initial), path)
+        write_scene_file(built, path)
         yield str(path)
 
 

@@ -115,3 +115,21 @@ def test_agents_of_another_run_id_are_refused():
     physics = Physics(scene)
     with pytest.raises(ValueError, match=r"made for run 'r2' but TrainConfig.run is 'inproc'"):
         Trainer(physics, InProcTransport(make_agents("r2", physics.tunable)), scene.tasks(), config)
+
+
+def test_a_dict_scene_loads_with_a_seeded_draw_as_its_file_would(tmp_path):
+    from physics_server.scenes import load_scene, scene_to_dict, write_scene_file
+    d = scene_to_dict(load_scene("symmetry-sim"))
+    write_scene_file(load_scene("symmetry-sim"), tmp_path / "s.json")
+    drawn = clnet.load_scene(d, seed=4)
+    assert drawn.network.L.tolist() == load_scene(tmp_path / "s.json", seed=4).network.L.tolist()
+    assert drawn.network.L.tolist() != clnet.load_scene(d).network.L.tolist()
+
+
+def test_clnet_depends_on_the_others_and_not_the_other_way_round():
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    for package in ("physics_server", "supervisor", "edge_agent"):
+        for path in (root / package).rglob("*.py"):
+            text = path.read_text(encoding="utf-8")
+            assert "import clnet" not in text and "from clnet" not in text, path

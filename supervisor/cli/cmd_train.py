@@ -27,8 +27,7 @@ from edge_agent.bus import gc_tuning
 from edge_agent.actuators.plugins import actuator_from_args, add_actuator_arguments
 
 from supervisor.cli import options
-from supervisor.runtime.record import RunRecord, dumps
-from supervisor.studies.plots import ChartsInterrupted
+from supervisor.runtime.record import RUN_CHARTS, RunRecord, dumps
 
 if TYPE_CHECKING:  # the learning loop pulls in scipy: imported where a run needs it, so that
     from supervisor.runtime.inproc import RunResult, StepRecord  # `clnet --help` and the bus launcher start fast
@@ -221,12 +220,11 @@ def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool, sum
         record.write_summary(summary)  # (again, for the bus supervisor's: now with its path)
         try:
             charts = _charts(record, scene, summary)
-        except ChartsInterrupted as exc:
+        except KeyboardInterrupt as exc:  # ChartsInterrupted from the drawing, or before it began
             interrupted = True
-            charts = ([p.name for p in exc.written], f"charts interrupted (Ctrl-C): {len(exc.written)} of "
-                      f"{exc.total} drawn")
-            print(f"clnet: interrupted while drawing the charts; kept {', '.join(p.name for p in exc.written) or 'none'}",
-                  file=sys.stderr)
+            written = [p.name for p in getattr(exc, "written", ())]
+            charts = (written, f"charts interrupted (Ctrl-C): {len(written)} of {len(RUN_CHARTS)} drawn")
+            print(f"clnet: interrupted while drawing the charts; kept {', '.join(written) or 'none'}", file=sys.stderr)
     _print(summary, as_json, scene, record, charts)
     return 130 if interrupted else exit_status(summary["halted"])
 
