@@ -124,7 +124,8 @@ def _overshoot_cycle(steps, halted, tunable, threshold, window: int = 6) -> Opti
     return Finding("overshoot-cycle",
                    f"halted '{halted}' without learning: over the last {window} steps the updates of "
                    f"edge(s) {list(edges)} cancel while edge(s) {saturated} hit their range ends and the "
-                   f"error stays at {errors[-1]:.3g} (alpha too large, or the tasks fight)",
+                   f"error stays at {errors[-1]:.3g} (measured before step {_get(tail[-1], 'step')}'s update; alpha "
+                   "too large, or the tasks fight)",
                    tuple(int(_get(s, "step")) for s in tail), edges)
 
 
