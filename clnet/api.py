@@ -72,8 +72,11 @@ def train(scene: SceneLike, **options: Any) -> TrainResult:
         keep = not args.no_record
         if not keep:  # the result is read from a record: a scratch one, gone after
             args.no_record, args.out, args.force = False, str(Path(scratch) / "record"), False
-        code, printed = _quietly(args.run, args)
+        with _charts_drawn(keep):  # a scratch record's charts would be drawn for no one
+            code, printed = _quietly(args.run, args)
         summary, rows = _read_record(args.out, code, printed)
+        if not keep:
+            summary["record"] = None  # the scratch record is gone with this call
         report = "".join(line for line in printed[0].splitlines(True) if keep or scratch not in line)
         return TrainResult.from_summary(summary, rows, Path(args.out) if keep else None, code, report)
 
@@ -111,6 +114,23 @@ def _scene_file(scene: SceneLike, fix_L: bool = True) -> Iterator[str]:
         path = Path(folder) / f"{built.name}.json"
         write_scene_file(built, path)
         yield str(path)
+
+
+@contextlib.contextmanager
+def _charts_drawn(drawn: bool) -> Iterator[None]:
+    """The command's charts switched off (its CLNET_CHARTS, inherited by a bus run's
+    supervisor) for the call, unless ``drawn``."""
+    from supervisor.cli.cmd_train import CHARTS_ENV
+    before = os.environ.get(CHARTS_ENV)
+    if not drawn:
+        os.environ[CHARTS_ENV] = "0"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(CHARTS_ENV, None)
+        else:
+            os.environ[CHARTS_ENV] = before
 
 
 def _quietly(run, args) -> tuple[int, tuple[str, str]]:

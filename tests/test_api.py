@@ -64,7 +64,7 @@ def test_train_equals_the_cli_process_to_the_bit(tmp_path):
     assert got.L_final == reference["L_final"] and got.error_final == reference["error_final"]
     assert got.halted == reference["halted"] == "step-limit" and got.exit_status == 0
     assert [row["step"] for row in got.steps] == [1, 2, 3, 4]
-    assert got.record is None and "record" not in got.report
+    assert got.record is None and got.summary["record"] is None and "record" not in got.report
 
 
 def test_a_record_where_out_says(tmp_path):
@@ -133,3 +133,24 @@ def test_clnet_depends_on_the_others_and_not_the_other_way_round():
         for path in (root / package).rglob("*.py"):
             text = path.read_text(encoding="utf-8")
             assert "import clnet" not in text and "from clnet" not in text, path
+
+
+def test_charts_are_drawn_only_into_a_record_that_is_kept(tmp_path, monkeypatch):
+    import os
+
+    from supervisor.studies import plots
+    drawn = []
+    monkeypatch.setattr(plots, "available", lambda: True)
+    monkeypatch.setattr(plots, "plot_run", lambda rows, out_dir, **kw: drawn.append(out_dir) or [])
+    monkeypatch.delenv("CLNET_CHARTS", raising=False)
+    clnet.train("motion-divider", steps=2, no_record=True)
+    assert drawn == [] and "CLNET_CHARTS" not in os.environ  # switched off for the call only
+    kept = clnet.train("motion-divider", steps=2, out=str(tmp_path / "r"))
+    assert drawn == [tmp_path / "r"] and kept.record == tmp_path / "r"
+
+
+def test_clnet_charts_0_writes_a_record_without_charts_and_says_so(tmp_path, monkeypatch, capsys):
+    from supervisor.cli import main
+    monkeypatch.setenv("CLNET_CHARTS", "0")
+    assert main(["train", "motion-divider", "--steps", "2", "--out", str(tmp_path / "r")]) == 0
+    assert "no charts (CLNET_CHARTS=0)" in capsys.readouterr().out and not list((tmp_path / "r").glob("*.png"))

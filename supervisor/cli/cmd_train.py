@@ -328,12 +328,17 @@ def _progress(configs, quiet: bool) -> Callable[[StepRecord], None]:
     return show
 
 
+CHARTS_ENV = "CLNET_CHARTS"  # "0": a record without charts (each takes a second or more to draw)
+
+
 def _charts(record: RunRecord, scene, summary: dict) -> tuple[list[str], Optional[str]]:
     """The record's charts (names written) and a note when there are none to write."""
     from supervisor.cli.report import energy_unit, length_unit
     from supervisor.studies import plots
     if not record.steps:
         return [], None
+    if os.environ.get(CHARTS_ENV) == "0":  # (clnet.train without a record: no one would open them)
+        return [], f"no charts ({CHARTS_ENV}=0)"
     if not plots.available():
         return [], "no charts: matplotlib is not installed (pip install 'clnet[plot]')"
     names = {i: n for n, i in scene.edge_names.items()}
