@@ -10,6 +10,7 @@ import pytest
 
 from edge_agent.protocol import packed as pk
 from edge_agent import protocol as p
+from edge_agent.protocol import validators
 from edge_agent.core.agent import EdgeAgent, handle_batch
 from edge_agent.errors import MalformedMessage, WrongVersion
 
@@ -156,8 +157,8 @@ def test_an_id_column_beyond_the_known_ids_is_checked_whole(monkeypatch, bad) ->
     """Ids that check_id's bounded set does not hold (at 10^5 edges most of them) are checked
     as one match over the joined column (``_valid_ids``); one bad id among 3,000 fresh ones,
     a new line inside an id included, is still refused with its index."""
-    monkeypatch.setattr(p, "_VALID_IDS", set())
-    monkeypatch.setattr(p, "_VALID_IDS_MAX", 0)   # nothing is remembered: the column path alone
+    monkeypatch.setattr(validators, "_VALID_IDS", set())
+    monkeypatch.setattr(validators, "_VALID_IDS_MAX", 0)   # nothing is remembered: the column path alone
     n = 3000
     messages = frees(n)
     good = wire_map(pk.pack_batch(RUN, 3, messages))

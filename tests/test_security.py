@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 
 from edge_agent import protocol as p
+from edge_agent.protocol import validators
 from supervisor.security import policy as pol
 from supervisor.security.policy import EGRESS, INGRESS, allowed, make_policy
 
@@ -263,7 +264,7 @@ def test_bad_ids_and_groups_are_refused():
 def test_policy_agrees_with_the_protocol_and_the_zenoh_config_defaults():
     from edge_agent.bus import zenoh_config
     assert pol.CONNECT_TIMEOUT_MS == zenoh_config.CONNECT_TIMEOUT_MS and pol.CONNECT_RETRY == zenoh_config.CONNECT_RETRY
-    assert pol._ID_RE.pattern == p._ID_RE.pattern
+    assert pol._ID_RE.pattern == validators._ID_RE.pattern
     pol_ = make_policy(RUN, EDGES, groups=[["1", "2"]], group_ids=[GROUP])
     sup, phys = pol_.role("supervisor").grants, pol_.role("physics").grants
     assert allowed(sup, "put", INGRESS, p.control_key(RUN)) and allowed(sup, "query", INGRESS, p.relax_key(RUN))

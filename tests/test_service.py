@@ -6,6 +6,7 @@ import pytest
 
 from edge_agent import protocol as p
 from edge_agent.protocol import ErrorCode
+from edge_agent.errors import WrongVersion
 from physics_server.measure import Physics
 from physics_server.scenes import load_scene
 from physics_server.service import AwaitReports, PhysicsService, Reply, fingerprint
@@ -400,7 +401,7 @@ def test_free_of_is_refused_in_a_message_of_schema_3():
     import msgpack
     m = msgpack.unpackb(relax("t", phase="clamped", free_of="t.1.free").to_wire(), raw=False)
     m["v"] = 3
-    with pytest.raises(p.WrongVersion, match="free_of.*needs schema version 4"):
+    with pytest.raises(WrongVersion, match="free_of.*needs schema version 4"):
         p.decode(msgpack.packb(m, use_bin_type=True), run=RUN)
     del m["options"]["free_of"]
     assert p.decode(msgpack.packb(m, use_bin_type=True), run=RUN).options == {"deliver": True}

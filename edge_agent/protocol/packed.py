@@ -30,7 +30,8 @@ from edge_agent.protocol.messages import Batch, KINDS, Message, _register
 from edge_agent.protocol.deliveries import LENGTH_KINDS, length_messages
 from edge_agent.protocol.schema import MAX_BULK_BYTES, Validator
 from edge_agent.protocol.keys import edge_key, group_key
-from edge_agent.protocol.validators import _ID_RE, _VALID_IDS, _bool, _float, _ident, _type_name
+from edge_agent.protocol import validators
+from edge_agent.protocol.validators import _ID_RE, _bool, _float, _ident, _type_name
 from edge_agent.protocol.codec import _unique_keys, decode, from_map
 
 KIND = "packed"
@@ -361,7 +362,7 @@ def _known_ids(values: list) -> bool:
     set of those), tested as two set operations rather than a call per item; False: check
     them one by one."""
     try:
-        return _VALID_IDS.issuperset(values) and set(map(type, values)) <= _STR_ONLY
+        return validators._VALID_IDS.issuperset(values)  # looked up each time: tests empty it and set(map(type, values)) <= _STR_ONLY
     except TypeError:   # an unhashable value: not an id, the item-by-item check says so
         return False
 
