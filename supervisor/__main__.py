@@ -209,6 +209,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     from supervisor.cli.options import resolve_scene
     resolve_scene(parser, args)  # SCENE or --scene SCENE, as the other components take it
+    from supervisor.cli.temporal_args import bus_refusal
+    if bus_refusal(args):
+        parser.error(bus_refusal(args))
     faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>` prints every thread's stack
     signal.signal(signal.SIGTERM, _interrupt)  # stopped by a launcher: end like Ctrl-C, record kept
     # the main thread waits on answers the Zenoh callback threads hand over while they decode

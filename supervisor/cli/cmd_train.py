@@ -27,6 +27,7 @@ from edge_agent.bus import gc_tuning
 from edge_agent.actuators.plugins import actuator_from_args, add_actuator_arguments
 
 from supervisor.cli import options
+from supervisor.cli.temporal_args import add_temporal_arguments, bus_refusal, run_temporal
 from supervisor.runtime.record import RunRecord, dumps
 
 if TYPE_CHECKING:  # the learning loop pulls in scipy: imported where a run needs it, so that
@@ -80,6 +81,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     add_actuator_arguments(p)  # the agents' actuator plug-in (docs/ACTUATORS.md); in process and over the bus
     p.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
+    add_temporal_arguments(p)  # --rule and the temporal rule's options (cli/temporal_args.py)
 
 
 def default_out_dir(scene: str, now: Optional[float] = None) -> Path:
@@ -143,6 +145,11 @@ def run(args: argparse.Namespace) -> int:
     except RecordError as exc:
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
+    if args.rule == "temporal":
+        if args.transport == "zenoh":
+            print(f"clnet train: {bus_refusal(args)}", file=sys.stderr)
+            return 2
+        return run_temporal(args)
     if args.transport == "zenoh":
         return _run_zenoh(args)
     try:

@@ -205,3 +205,34 @@ def _buckle(plt, report):
     ax.set(xlabel="step", ylabel="dL of L7 (cm)", title=f"L7 starts too long{seed}: {run['halted']}{named}")
     ax.legend(fontsize="small")
     return fig
+
+
+def write_temporal_study(compare: Mapping, ranges: Sequence[Mapping], out_dir: str | Path) -> list[Path]:
+    """docs/TEMPORAL.md's charts: error against relaxations and against the teacher's work for
+    both rules (supervisor/studies/temporal.py), and the learning range against tau_s / tau_f."""
+    plt = _pyplot()
+    out, paths = Path(out_dir), []
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for rule, style in (("contrastive", "o-"), ("temporal", ".-")):
+        rows = compare[rule]["rows"]
+        for ax, key in zip(axes, ("relaxes", "work")):
+            ax.semilogy([r[key] for r in rows], [r["error"] for r in rows], style, label=rule, markersize=4)
+    for ax, label in zip(axes, ("relaxations of the network (both rules)", "teacher's work (scene energy units)")):
+        ax.axhline(compare["threshold"], color="grey", linestyle="--", linewidth=1, label="threshold")
+        ax.set_xlabel(label)
+        ax.set_ylabel("output error before the update (scene length units)")
+        ax.legend()
+    fig.suptitle(f"{compare['scene']}: coupled learning with phases against the temporal rule")
+    paths.append(_save(fig, out / "temporal-vs-contrastive.png", plt))
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    ratio = [r["ratio"] for r in ranges]
+    ax.fill_between(ratio, [r["low"] for r in ranges], [r["high"] for r in ranges], alpha=0.3,
+                    label="update >= alpha |s_C - s_F| / 2")
+    ax.loglog(ratio, [r["low"] for r in ranges], "k-", linewidth=1)
+    ax.loglog(ratio, [r["high"] for r in ranges], "k-", linewidth=1)
+    ax.set_xlabel("tau_s / tau_f  (tau_K their geometric mean)")
+    ax.set_ylabel("|s_C - s_F| / theta")
+    ax.set_title("learning range of the temporal rule")
+    ax.legend(loc="upper left")
+    paths.append(_save(fig, out / "temporal-range.png", plt))
+    return paths

@@ -1,0 +1,97 @@
+"""`--rule temporal` of `clnet train`: the rule's options and its in-process run.
+
+The rule is chosen once, where the run starts; its parameters are options with defaults
+(supervisor/runtime/temporal.py, docs/TEMPORAL.md). Over the bus it is not built yet: a
+bus run with `--rule temporal` is refused before anything starts (exit 2)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from supervisor.cli import options
+from supervisor.runtime.record import RunRecord, dumps
+
+RULES = ("contrastive", "temporal")
+
+
+def add_temporal_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rule", choices=RULES, default="contrastive",
+                   help="contrastive: the paper's phases, dL = alpha (s_C - s_F); temporal: no phases, each "
+                        "edge's implicit memory of a sawtooth drive (docs/TEMPORAL.md; in process only)")
+    g = p.add_argument_group("temporal rule (with --rule temporal)")
+    g.add_argument("--tau-s", type=options.positive_float, help="slow ramp, clamped -> free (default 1000)")
+    g.add_argument("--tau-f", type=options.positive_float, help="fast ramp, free -> clamped (default 0.01)")
+    g.add_argument("--tau-k", type=options.positive_float, help="the memory's time scale tau_K (default 1)")
+    g.add_argument("--theta", type=options.positive_float,
+                   help="response threshold, a length (default: from the scene's first nudge)")
+    g.add_argument("--rate", type=options.positive_float, help="dL/dt per unit of g(u) (default alpha / tau_K)")
+    g.add_argument("--ticks", type=options.positive_int, help="samples a period, in [2, 10000] (default 8)")
+    g.add_argument("--eta-start", type=options.positive_float,
+                   help="the teacher's first nudge (default eta / 4; raised as the error falls, up to eta)")
+
+
+def bus_refusal(args: argparse.Namespace) -> str | None:
+    """The line a bus run with the temporal rule is refused with (None: not asked)."""
+    if getattr(args, "rule", "contrastive") != "temporal":
+        return None
+    return ("--rule temporal runs in process only so far: its sample stream over the bus is not built "
+            "(issue 24); use --transport inproc")
+
+
+def run_temporal(args: argparse.Namespace) -> int:
+    from supervisor.cli.cmd_scene import load_scene_noting
+    from supervisor.runtime.temporal import TemporalConfig, train_temporal
+    try:
+        scene = load_scene_noting(args.scene, size=args.size, seed=args.seed)
+        cfg = TemporalConfig.from_scene(
+            scene, alpha=args.alpha, eta=args.eta, error_threshold=args.error_threshold,
+            max_periods=args.steps, quantum=0.0 if args.no_quantize else None, task_set=args.task,
+            tau_s=args.tau_s, tau_f=args.tau_f, tau_K=args.tau_k, theta=args.theta, rate=args.rate,
+            ticks=args.ticks, eta_start=args.eta_start)
+    except (ValueError, LookupError) as exc:
+        print(f"clnet train: {exc}", file=sys.stderr)
+        return 2
+    record = RunRecord(args.out, replace=args.force) if args.out else None
+
+    def on_period(rec) -> None:
+        if record is not None:
+            record.write_step({"step": rec.period, **rec.as_dict()})
+        if not args.quiet:
+            print(f"period {rec.period:4d}  error {rec.error:.4g}  nudge {rec.eta:.3g}  "
+                  f"in range {100 * rec.in_range:.0f}%", file=sys.stderr)
+
+    started = time.perf_counter()
+    try:
+        result = train_temporal(scene, cfg, on_period=on_period, solver=args.solver, ftol=args.ftol)
+    except KeyboardInterrupt:
+        print("clnet train: interrupted", file=sys.stderr)
+        return 130
+    except ValueError as exc:
+        print(f"clnet train: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if record is not None:
+            record.close()
+    summary = {"scene": scene.name, **result.summary(), "error_threshold": cfg.error_threshold,
+               "wall_s": time.perf_counter() - started}
+    if record is not None:
+        summary["record"] = str(record.dir)
+        record.write_summary(summary)
+    _report(summary)
+    if args.json:
+        print(dumps(summary))
+    return {"error-threshold": 0, "period-limit": 0, "below-range": 0}.get(result.halted, 3)
+
+
+def _report(summary: dict) -> None:
+    lo, hi = summary["learning_range"]
+    reached = summary["halted"] == "error-threshold"
+    line = (f"temporal rule: {summary['periods']} periods, error {summary['error']:.4g} after the last "
+            f"period's moves ({'below' if reached else 'not below'} the threshold "
+            f"{summary['error_threshold']}), halted: {summary['halted']}")
+    print(line, file=sys.stderr)
+    print(f"learning range of |s_C - s_F|: {lo:.3g} to {hi:.3g}; theta {summary['params']['theta']:.3g}; "
+          f"{summary['samples']} length samples", file=sys.stderr)
+    for problem in summary["regime_problems"]:
+        print(f"outside the regime: {problem}", file=sys.stderr)
