@@ -77,7 +77,8 @@ def train(scene: SceneLike, **options: Any) -> TrainResult:
         summary, rows = _read_record(args.out, code, printed)
         if not keep:
             summary["record"] = None  # the scratch record is gone with this call
-        report = "".join(line for line in printed[0].splitlines(True) if keep or scratch not in line)
+        said = printed[0] or printed[1]  # (the temporal rule reports on stderr)
+        report = "".join(line for line in said.splitlines(True) if keep or scratch not in line)
         return TrainResult.from_summary(summary, rows, Path(args.out) if keep else None, code, report)
 
 

@@ -41,7 +41,7 @@ class TrainResult:
         return cls(scene=summary["scene"], halted=summary["halted"], halt_message=summary.get("halt_message") or "",
                    reached_threshold=summary.get("reached_threshold"), error_threshold=summary.get("error_threshold"),
                    tunable=summary.get("tunable", []), L_initial=summary.get("L_initial", []),
-                   L_final=summary.get("L_final", []), error_initial=summary.get("error_initial", {}),
+                   L_final=summary.get("L_final", summary.get("L", [])), error_initial=summary.get("error_initial", {}),
                    error_last_step=summary.get("error_last_step", {}), error_final=summary.get("error_final", {}),
                    cost_initial=summary.get("cost_initial", float("nan")),
                    cost_final=summary.get("cost_final", float("nan")), steps=steps, summary=summary,

@@ -154,3 +154,10 @@ def test_clnet_charts_0_writes_a_record_without_charts_and_says_so(tmp_path, mon
     monkeypatch.setenv("CLNET_CHARTS", "0")
     assert main(["train", "motion-divider", "--steps", "2", "--out", str(tmp_path / "r")]) == 0
     assert "no charts (CLNET_CHARTS=0)" in capsys.readouterr().out and not list((tmp_path / "r").glob("*.png"))
+
+
+def test_a_rule_the_cli_gained_is_an_api_option_with_its_refusals():
+    got = clnet.train("symmetry-sim", rule="temporal", steps=3, no_record=True)
+    assert got.halted == "period-limit" and len(got.L_final) == 5 and "temporal rule: 3 periods" in got.report
+    with pytest.raises(ValueError, match="runs in process only"):
+        clnet.train("symmetry-sim", rule="temporal", transport="zenoh", steps=3, no_record=True)
