@@ -18,7 +18,7 @@ from .blobs import Blobs, cluster_spread, detect_components, detect_kmeans
 from .calibration import Calibration
 from .constellation import find_calibration
 from .errors import TrackingError
-from .markers import held_nodes, marker_labels, marker_positions
+from .markers import held_nodes, joint_positions, marker_labels, marker_positions
 
 METHODS = ("components", "kmeans")
 MERGED_AREA = 1.8  # a blob this many times the median area is probably two touching markers
@@ -85,7 +85,7 @@ def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibratio
     expected_px = calibration.to_pixel(markers)
     if method == "kmeans":
         blobs = _kmeans(frame, expected_px, threshold, labels, name)
-    px = _assign(blobs, expected_px, calibration, labels, name)
+    px = _assign(blobs, expected_px, calibration, labels, name, _joint_hint(blobs, xy, calibration, edges, L, joints))
     limit = _max_distance(markers) if max_distance is None else float(max_distance)
     offsets = np.linalg.norm(px - expected_px, axis=1) / calibration.scale
     _check_offsets(offsets, px, expected_px, calibration, limit, labels, name)
@@ -140,8 +140,9 @@ def _kmeans(frame, expected_px, threshold, labels, name) -> Blobs:
     return blobs
 
 
-def _assign(blobs: Blobs, expected_px: np.ndarray, cal: Calibration, labels, name) -> np.ndarray:
-    """Blob pixel per marker, by minimum total squared distance; names missing/extra blobs."""
+def _assign(blobs: Blobs, expected_px: np.ndarray, cal: Calibration, labels, name, hint: str = "") -> np.ndarray:
+    """Blob pixel per marker, by minimum total squared distance; names missing/extra blobs
+    (a missing one with the pixel it was expected at: where to look for what covers it)."""
     c = blobs.centroids
     cost = np.sum((expected_px[:, None] - c[None]) ** 2, axis=2)
     rows, cols = linear_sum_assignment(cost)
@@ -149,12 +150,13 @@ def _assign(blobs: Blobs, expected_px: np.ndarray, cal: Calibration, labels, nam
     if n < m:
         lost = sorted(set(range(m)) - set(rows.tolist()))
         raise TrackingError(f"{name}: missing marker: found {n} blobs for {m} markers; no blob for "
-                            f"{', '.join(labels[i] for i in lost)}{_merged_hint(blobs)}")
+                            f"{', '.join(f'{labels[i]} (expected at pixel {_fmt(expected_px[i], 1)})' for i in lost)}"
+                          f"{_merged_hint(blobs)}")
     if n > m:
         extra = sorted(set(range(n)) - set(cols.tolist()))
         where = "; ".join(f"pixel ({c[j, 0]:.1f}, {c[j, 1]:.1f}) = scene {_fmt(cal.to_scene(c[j]))}"
                           for j in extra)
-        raise TrackingError(f"{name}: extra blob: found {n} blobs for {m} markers; not a marker: {where}")
+        raise TrackingError(f"{name}: extra blob: found {n} blobs for {m} markers; not a marker: {where}{hint}")
     px = np.empty_like(expected_px)
     px[rows] = c[cols]
     return px
@@ -179,6 +181,20 @@ def _check_offsets(offsets, px, expected_px, cal, limit, labels, name) -> None:
                         f"(limit {limit:.3g}, scene units)")
 
 
+def _joint_hint(blobs: Blobs, xy, cal: Calibration, edges, L, joints: bool) -> str:
+    """A hint when the blobs beyond the nodes sit where the edges' joint markers would be."""
+    n_extra = len(blobs.centroids) - len(xy)
+    if joints or edges is None or L is None or n_extra <= 0:
+        return ""
+    joint_px = cal.to_pixel(joint_positions(xy, edges, L))
+    d = np.linalg.norm(blobs.centroids[:, None] - joint_px[None], axis=2).min(axis=1) / cal.scale
+    near = int(np.sum(d < _max_distance(np.vstack([xy, cal.to_scene(joint_px)]))))
+    if near < min(n_extra, len(joint_px)):
+        return ""
+    return (f" (the {n_extra} extra blob(s) are where the edges' spring-turnbuckle joints would be: "
+            f"this frame has joint markers; track it with --joints)")
+
+
 def _max_distance(markers: np.ndarray) -> float:
     d = np.linalg.norm(markers[:, None] - markers[None], axis=2)
     return 0.5 * float(d[np.triu_indices(len(markers), 1)].min()) if len(markers) > 1 else np.inf
@@ -191,5 +207,7 @@ def _merged_hint(blobs: Blobs) -> str:
                    for j in big)
 
 
-def _fmt(xy) -> str:
+def _fmt(xy, decimals: int = -1) -> str:
+    if decimals >= 0:
+        return f"({xy[0]:.{decimals}f}, {xy[1]:.{decimals}f})"
     return f"({xy[0]:.3g}, {xy[1]:.3g})"
