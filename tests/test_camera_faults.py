@@ -77,13 +77,10 @@ def test_a_133_megapixel_jpeg_is_refused_from_its_header(tmp_path, capsys):
     assert len(err) == 1 and "133.0 megapixels" in err[0] and str(path) in err[0]
 
 
-def test_an_image_below_the_limit_is_read():
+def test_an_image_below_the_limit_is_read(tmp_path):
     scene, r = _rendered(False)
-    buf = io.BytesIO()
-    from PIL import Image
-    Image.fromarray(r.frame).save(buf, "PNG")
-    path = io.BytesIO(buf.getvalue())
-    np.testing.assert_array_equal(read_image(path), r.frame)
+    write_image(tmp_path / "ok.png", r.frame)
+    np.testing.assert_array_equal(read_image(tmp_path / "ok.png"), r.frame)
 
 
 class _no_warning:

@@ -6,6 +6,7 @@ JPEG would take about 1.9 GB decoded, where Pillow only warns).
 """
 from __future__ import annotations
 
+import io
 import warnings
 from pathlib import Path
 from typing import Union
@@ -27,20 +28,29 @@ def _pillow():
 
 def read_image(path: Union[str, Path]) -> np.ndarray:
     """An RGB uint8 array of the image file (PNG, JPEG, TIFF, ...)."""
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError as exc:
+        raise TrackingError(f"{path}: unreadable image: no such file") from exc
+    except OSError as exc:
+        raise TrackingError(f"{path}: unreadable image: {exc}") from exc
+    return decode_image(data, str(path))
+
+
+def decode_image(data: bytes, name: str) -> np.ndarray:
+    """An RGB uint8 array of an image file's bytes; errors start with ``name``."""
     Image = _pillow()
     try:
         with warnings.catch_warnings():  # its bomb warning: _check_size refuses the frame instead
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            im = Image.open(path)
+            im = Image.open(io.BytesIO(data))
         with im:
-            _check_size(path, im.size)
+            _check_size(name, im.size)
             return np.asarray(im.convert("RGB"))
     except TrackingError:
         raise
-    except FileNotFoundError as exc:
-        raise TrackingError(f"{path}: unreadable image: no such file") from exc
-    except (OSError, ValueError, Image.DecompressionBombError) as exc:
-        raise TrackingError(f"{path}: unreadable image: {exc}") from exc
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
+        raise TrackingError(f"{name}: unreadable image: {exc}") from exc
 
 
 def _check_size(path, size: tuple[int, int]) -> None:

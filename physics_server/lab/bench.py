@@ -18,6 +18,7 @@ rehearsal.py. No zenoh here; a bench does its own I/O through the callables it i
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, Optional, Protocol, Union, runtime_checkable
@@ -26,6 +27,8 @@ import numpy as np
 
 from ..camera import Calibration, TrackingError, track
 from ..camera.markers import held_nodes, marker_labels, turnbuckle_lengths
+from .photos import Photo, PhotoLedger, Retake, frame_photo, load_photo
+from .trust import HOLD_MULTIPLE, describe_holds, describe_turns, held_misses, hold_tolerance, turn_misses
 
 
 @dataclass(frozen=True)
@@ -134,33 +137,41 @@ def _on_bench(positions, frame, names, axis: int, value: float, unit: str, axes)
     return f"{d:.2f}{u} from the {rail} rail along {axes[axis]} (frame {who})"
 
 
-Frame = Union[np.ndarray, str, Path, tuple]
+Frame = Union[Photo, np.ndarray, str, Path, tuple]
 
 
 class CameraBench:
-    """A photo per phase, tracked by physics_server.camera.
+    """A photo per phase, tracked by physics_server.camera, and taken only if it can be trusted.
 
     tell(text)         : shows the setting to the person (e.g. print to the terminal)
-    capture(setting)   : the photo of the set bench: an H x W x 3 array, a file path (read
-                         with Pillow, the camera extra), or (array, name)
+    capture(setting)   : the photo of the set bench: a ``Photo`` (photos.py), an H x W x 3
+                         array, a file path (read with Pillow, the camera extra, once the file
+                         is complete), or (array, name); a camera plug-in (cameras/)
     calibration        : the scene <-> pixel map (None: found in every photo from the frame nodes)
     joints             : the spring-turnbuckle joints carry markers too (the lab's 11 markers)
-    L                  : () -> {edge: L}, the turnbuckle lengths the model believes (expected
-                         joint positions); default the scene's
-    retries            : photos that cannot be tracked, told to the person and taken again,
-                         before the phase fails
+    retries            : photos refused (cannot be tracked, not new, held nodes or turnbuckles
+                         not where they should be: trust.py), told to the person and taken
+                         again, before the phase fails
+    hold_multiple      : how far a held node may be seen from its command, in multiples of the
+                         tracker's precision (trust.py)
     """
 
     def __init__(self, scene, capture: Callable[[Setting], Frame], tell: Callable[[str], None] = lambda s: None,
                  calibration: Optional[Calibration] = None, joints: bool = True, threshold: float = 100,
-                 method: str = "components", retries: int = 0) -> None:
+                 method: str = "components", retries: int = 0, hold_multiple: float = HOLD_MULTIPLE,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
         if scene.network.dim != 2:
             raise TrackingError(f"scene {scene.name!r}: the camera tracks 2-D networks (this one is "
                                 f"{scene.network.dim}-D); measure it with a ruler (TypedBench, --bench typed)")
+        if not (np.isfinite(hold_multiple) and hold_multiple > 0):
+            raise ValueError(f"hold tolerance must be a multiple > 0 of the tracker's precision, got {hold_multiple!r}")
         self.scene, self.capture, self.tell = scene, capture, tell
         self.calibration, self.joints, self.threshold, self.method = calibration, joints, threshold, method
-        self.retries = int(retries)
+        self.retries, self.hold_multiple, self.sleep = int(retries), float(hold_multiple), sleep
         self.L = np.array(scene.network.L, float)
+        self.ledger = PhotoLedger()
+        units = scene.units if isinstance(scene.units, Mapping) else {}
+        self.unit = "" if str(units.get("length", "")) in ("", "1") else str(units["length"])
 
     def turnbuckles(self, L: Mapping[int, float]) -> None:
         for e, value in L.items():
@@ -169,43 +180,67 @@ class CameraBench:
     def measure(self, setting: Setting) -> Measurement:
         for line in setting.lines():
             self.tell(line)
+        refused: list[str] = []
         for attempt in range(self.retries + 1):
-            shot = self.capture(setting)
+            shot = self.capture(setting)  # outside the try: the person's "stop" is not retried
             try:
-                m = self.track(shot, setting)
-                self._tell_gaps(m)
-                return m
+                photo = self.photo(shot, setting)
+                self.ledger.check(photo)
+                m = self.track_photo(photo, setting)
+                self.trust(m, setting)
             except TrackingError as exc:
                 if attempt == self.retries:
                     raise
-                self.tell(f"  that photo cannot be tracked: {exc}; take it again")
+                refused.append(str(exc))
+                self.tell(f"  take it again: {exc}")
+                continue
+            self.ledger.use(photo, setting.name)
+            m.diagnostics["refused"] = refused
+            return m
         raise AssertionError("unreachable")
 
-    def _tell_gaps(self, m: Measurement) -> None:
-        """Tell the person where the camera sees a turnbuckle away from the agent's L (by more
-        than a half-turn, at least 0.1 of a length unit): a miscount, or a slipping thread."""
+    def trust(self, m: Measurement, setting: Setting) -> None:
+        """Raise ``Retake`` if the photo shows a held node away from its command or a
+        turnbuckle away from its agent's L (trust.py); the turnbuckles are asked again."""
+        tol = hold_tolerance(float(m.calibration["scale"]), self.hold_multiple)
+        problems = []
+        holds = held_misses(setting.held, m.nodes, tol)
+        if holds:
+            problems.append(describe_holds(holds, tol, self.unit, self.hold_multiple))
         seen = m.diagnostics.get("L_seen")
-        if seen is None:
-            return
-        tol = max(float(self.scene.defaults.get("quantum", 0.0) or 0.0), 0.1)
-        names = {int(i): n for n, i in self.scene.edge_names.items()}
-        for e in self.scene.tunable:
-            if abs(seen[e] - self.L[e]) > tol:
-                self.tell(f"  note: the camera sees edge {e}{f' ({names[e]})' if e in names else ''} at "
-                          f"L = {seen[e]:.3f}, its agent holds {self.L[e]:.3f}")
+        if seen is not None:
+            quantum = float(self.scene.defaults.get("quantum", 0.0) or 0.0)
+            names = {int(i): n for n, i in self.scene.edge_names.items()}
+            agents = {int(e): float(self.L[e]) for e in self.scene.tunable}
+            turns = turn_misses(seen, agents, 0.5 * quantum if quantum > 0 else tol, names)
+            if turns:
+                self.turn_again(turns)
+                problems.append(describe_turns(turns, quantum, self.unit))
+        if problems:
+            raise Retake(f"{m.name}: {'; and '.join(problems)}")
+
+    def turn_again(self, misses) -> None:
+        """The person is told (by the Retake) to turn these turnbuckles; a simulated bench
+        turns them here."""
+
+    def photo(self, shot: Frame, setting: Setting) -> Photo:
+        """``shot`` as a ``Photo``: a file is read once it is complete (photos.py)."""
+        if isinstance(shot, Photo):
+            return shot
+        if isinstance(shot, tuple):
+            return frame_photo(shot[0], str(shot[1]))
+        if isinstance(shot, np.ndarray):
+            return frame_photo(shot, f"photo of {setting.name}")
+        return load_photo(shot, sleep=self.sleep)
 
     def track(self, shot: Frame, setting: Setting, source: str = "camera") -> Measurement:
-        """``shot``: a frame, a file, or (frame, its name)."""
-        name = str(shot) if not isinstance(shot, np.ndarray) else f"photo of {setting.name}"
-        if isinstance(shot, tuple):
-            shot, name = shot
-        if isinstance(shot, np.ndarray):
-            frame = shot
-        else:
-            from ..camera.image import read_image
-            frame = read_image(shot)
-        return track_setting(self.scene, frame, setting, self.L, calibration=self.calibration, joints=self.joints,
-                             threshold=self.threshold, method=self.method, name=name, source=source)
+        """``shot``: a frame, a file, or (frame, its name); tracked without the trust checks."""
+        return self.track_photo(self.photo(shot, setting), setting, source)
+
+    def track_photo(self, photo: Photo, setting: Setting, source: str = "camera") -> Measurement:
+        return track_setting(self.scene, photo.frame, setting, self.L, calibration=self.calibration,
+                             joints=self.joints, threshold=self.threshold, method=self.method, name=photo.name,
+                             source=source)
 
 
 def track_setting(scene, frame: np.ndarray, setting: Setting, L: np.ndarray, *, calibration=None,

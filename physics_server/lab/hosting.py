@@ -5,7 +5,9 @@ the ``MeasuredService`` of a ``RehearsalBench`` (the only bench that needs no pe
 server's terminal; a person's bench runs in process, `clnet lab SCENE`). Options:
 ``size=WxH`` (camera pixels), ``rotation=DEG``, ``fault=N:extra|missing`` (repeatable: frame
 N is bad), ``slip=LENGTH`` (the turnbuckles end up off by N(0, slip^2) from what the
-operators report), ``joints=yes|no``. A bad option raises ``ValueError`` naming it.
+operators report), ``lazy=N`` (the first N turns reported are not made until asked
+again), ``retries=N`` (photos refused and taken again before a phase fails; default 0,
+so that a rehearsed bad frame fails its phase), ``joints=yes|no``. A bad option raises ``ValueError`` naming it.
 """
 from __future__ import annotations
 
@@ -34,12 +36,20 @@ def rehearsal_options(pairs: Iterable[str]) -> dict:
                 out["slip"] = float(value)
                 if not (out["slip"] >= 0 and out["slip"] < float("inf")):
                     raise ValueError("a length >= 0")
+            elif key == "retries":
+                out["retries"] = int(value)
+                if out["retries"] < 0:
+                    raise ValueError("a count >= 0")
+            elif key == "lazy":
+                out["lazy"] = int(value)
+                if out["lazy"] < 0:
+                    raise ValueError("a count >= 0")
             elif key == "joints":
                 if value not in ("yes", "no"):
                     raise ValueError("yes or no")
                 out["joints"] = value == "yes"
             else:
-                raise ValueError("unknown option (size, rotation, fault, slip, joints)")
+                raise ValueError("unknown option (size, rotation, fault, slip, lazy, retries, joints)")
         except ValueError as exc:
             raise ValueError(f"lab option {pair!r}: {exc}") from None
     return out

@@ -12,7 +12,10 @@ record can say how far the tracker was from it.
 ``faults``: {frame index (1-based): "extra" | "missing"}: that frame gets a stray pink blob
 or loses a marker, to rehearse a bad photo. ``slip`` (length): each turnbuckle the agents
 report moved ends up off by a seeded N(0, slip^2) from what they report (a person who
-miscounts a little and says "done"): the learning is error-driven, and the photos see it.
+miscounts a little and says "done"): the learning is error-driven, and the photos see it;
+a turnbuckle seen more than half a quantum off is asked again (bench.py), and the scripted
+operator then turns it as told. ``lazy``: the first ``lazy`` turnbuckles the agents report
+moved are not turned at all (an operator who says "done" without turning) until asked again.
 """
 from __future__ import annotations
 
@@ -37,8 +40,9 @@ class RehearsalBench(CameraBench):
 
     def __init__(self, scene, seed: int = 0, size=(1600, 1200), nuisance: Nuisance = Nuisance(),
                  rotation_deg: float = 1.5, joints: bool = True, faults: Optional[Mapping[int, str]] = None,
-                 ftol: Optional[float] = None, slip: float = 0.0, tell=lambda s: None) -> None:
-        super().__init__(scene, self._photo, tell=tell, joints=joints)
+                 ftol: Optional[float] = None, slip: float = 0.0, lazy: int = 0, retries: int = 0,
+                 tell=lambda s: None) -> None:
+        super().__init__(scene, self._photo, tell=tell, joints=joints, retries=retries)
         self.physics = Physics(scene, noise=0.0)
         self._energy = Energy(self.physics.net)
         self.ftol = float(ftol if ftol is not None else scene.defaults.get("ftol", 1e-10))
@@ -54,6 +58,9 @@ class RehearsalBench(CameraBench):
         if not (np.isfinite(slip) and slip >= 0):
             raise ValueError(f"rehearsal slip must be a length >= 0, got {slip!r}")
         self.slip = float(slip)
+        if int(lazy) < 0:
+            raise ValueError(f"rehearsal lazy must be a count >= 0, got {lazy!r}")
+        self.lazy = int(lazy)
         self._rng = np.random.default_rng([self.seed, 7919])
         self._reported = {int(e): float(net.L[e]) for e in scene.tunable}
         self._x: dict[str, np.ndarray] = {}
@@ -65,13 +72,21 @@ class RehearsalBench(CameraBench):
         actual = {}
         for e, v in L.items():
             e, v = int(e), float(v)
-            if self.slip > 0 and v != self._reported.get(e):
+            if self.lazy > 0 and v != self._reported.get(e):
+                self.lazy -= 1
+                v = float(net.L[e])  # "done", and not turned
+            elif self.slip > 0 and v != self._reported.get(e):
                 v = float(np.clip(v + self.slip * self._rng.standard_normal(), net.L_min[e], net.L_max[e]))
             elif self.slip > 0:
                 v = float(net.L[e])  # not turned: stays where it really is
             self._reported[e] = float(L[e])
             actual[e] = v
         self.physics.set_tunable_L(actual)
+        self._energy = self._energy.with_network(self.physics.net)
+
+    def turn_again(self, misses) -> None:
+        """Asked again, the scripted operator turns each turnbuckle to what its agent reported."""
+        self.physics.set_tunable_L({m.edge: self._reported[m.edge] for m in misses})
         self._energy = self._energy.with_network(self.physics.net)
 
     def _photo(self, setting: Setting) -> tuple[np.ndarray, str]:

@@ -36,7 +36,6 @@ from typing import Optional
 
 from supervisor.cli.cmd_train import add_train_arguments
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 ANSWER_LINES = 4096  # a scripted operator's answers: Enter, "done as told", for every question
 
 
@@ -50,7 +49,14 @@ def add_parser(subparsers) -> None:
                    help="inproc (default at the bench: one terminal) or zenoh (default with --rehearse)")
     p.add_argument("--bench", choices=("camera", "typed"), default="camera",
                    help="camera: a photo per phase (default); typed: node positions typed in")
+    p.add_argument("--camera", default="folder",
+                   help="camera plug-in (group clnet.cameras): folder (default: photo files) or opencv (a device)")
+    p.add_argument("--camera-option", metavar="KEY=VALUE", action="append", default=[],
+                   help="camera plug-in option, e.g. device=0 for opencv")
     p.add_argument("--photos", metavar="DIR", help="where the camera's photos appear: Enter takes the newest")
+    p.add_argument("--hold-tolerance", metavar="MULTIPLE", type=float,
+                   help="a photo whose held nodes are farther than MULTIPLE x the tracker's precision from their "
+                        "command is taken again (default and precision: docs/LAB.md)")
     p.add_argument("--calibration", metavar="FILE", help="the camera's calibration (default: found in each photo)")
     p.add_argument("--no-joints", action="store_true", help="markers on the nodes only (no joint markers)")
     p.add_argument("--threshold", type=float, default=100, help="red - green threshold of the tracker (100)")
@@ -188,41 +194,20 @@ def _bench(args: argparse.Namespace, scene):
         print(line, file=sys.stderr, flush=True)
     if args.bench == "typed":
         return TypedBench(scene, ask, tell)
+    from physics_server.lab.trust import HOLD_MULTIPLE
     calibration = read_calibration(args.calibration) if args.calibration else None
-    return CameraBench(scene, PhotoPrompt(ask, args.photos), tell, calibration=calibration,
-                       joints=not args.no_joints, threshold=args.threshold, retries=args.retries)
+    multiple = HOLD_MULTIPLE if args.hold_tolerance is None else args.hold_tolerance
+    return CameraBench(scene, _camera(args, ask, tell), tell, calibration=calibration, joints=not args.no_joints,
+                       threshold=args.threshold, retries=args.retries, hold_multiple=multiple)
 
 
-class PhotoPrompt:
-    """The person's camera: asks for the photo of a setting (a path; Enter takes the newest
-    image that appeared in ``photos`` since the question)."""
-
-    def __init__(self, ask, photos: Optional[str] = None) -> None:
-        self.ask, self.photos = ask, photos
-
-    def __call__(self, setting):
-        from physics_server.camera import TrackingError
-        asked = time.time()
-        hint = f" (Enter: the newest photo in {self.photos})" if self.photos else ""
-        while True:
-            try:
-                answer = self.ask(f"{setting.name}: set as above, take the photo, then type its file{hint}: ").strip()
-            except EOFError:
-                raise TrackingError(f"{setting.name}: no photo (end of input)") from None
-            if answer.lower() in ("stop", "q", "quit"):
-                raise TrackingError(f"{setting.name}: the operator stopped ({answer!r})")
-            if answer:
-                return answer
-            if self.photos:
-                newest = _newest(self.photos, asked - 1.0)
-                if newest is not None:
-                    return str(newest)
-            print("  no photo given" + (f" and none new in {self.photos}" if self.photos else ""), file=sys.stderr)
-
-
-def _newest(directory: str, since: float) -> Optional[Path]:
-    files = [f for f in Path(directory).iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and f.stat().st_mtime >= since]
-    return max(files, key=lambda f: f.stat().st_mtime) if files else None
+def _camera(args: argparse.Namespace, ask, tell):
+    """The capture of the chosen camera plug-in (--photos is the folder camera's photos=DIR)."""
+    from physics_server.lab.cameras import load_camera, parse_options
+    options = parse_options(args.camera_option)
+    if args.photos:
+        options.setdefault("photos", args.photos)
+    return load_camera(args.camera, options, ask, tell)
 
 
 class Loopback:
