@@ -7,16 +7,14 @@ the affine map
     pixel = A @ [x, y, 1]        (A: 2 x 3, scene units -> pixels)
 
 A similarity is the special case A[:, :2] = scale R(rotation) diag(1, -1) (``mirror_y``,
-the front-facing camera) or scale R(rotation) (not mirrored).
+the front-facing camera) or scale R(rotation) (not mirrored). With a ``lens`` (lens.py:
+intrinsics and distortion, found from checkerboard photos) the affine map gives the ideal
+pixel and the lens the recorded one: pixel = lens.distort(A @ [x, y, 1]).
 
-Calibration file (JSON), either form:
-
-    {"format": "clnet-calibration", "version": 1, "matrix": [[a, b, tx], [c, d, ty]]}
-    {"format": "clnet-calibration", "version": 1,
-     "scale": 23.1, "rotation_deg": 2.0, "offset": [960.0, 1000.0], "mirror_y": true}
-
-scale is pixels per scene unit, rotation_deg is counter-clockwise as seen in the image's
-(column, row) axes, offset is the pixel of the scene origin; mirror_y defaults to true.
+The file format (JSON) is documented in docs/LAB.md ("The calibration file"): version 1 is
+the affine map alone (a matrix, or scale, rotation_deg, offset, mirror_y); version 2 adds
+a "lens" object, and a version 2 file may hold the lens alone (``read_calibration`` then
+returns the ``Lens``: the affine map is found in each photo, through the lens).
 ``write_calibration`` writes the matrix form plus scale and rotation for reading by eye.
 """
 from __future__ import annotations
@@ -24,20 +22,22 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Union
+from typing import Optional, Union
 
 import numpy as np
 
 from .errors import TrackingError
+from .lens import Lens, lens_from_dict
 
-FORMAT, VERSION = "clnet-calibration", 1
+FORMAT, VERSION, LENS_VERSION = "clnet-calibration", 1, 2
 
 
 @dataclass(frozen=True, eq=False)
 class Calibration:
-    """Scene -> pixel affine map ``matrix`` (2 x 3); see the module docstring."""
+    """Scene -> pixel affine map ``matrix`` (2 x 3), through ``lens`` if any; see the module docstring."""
 
     matrix: np.ndarray
+    lens: Optional[Lens] = None
 
     def __post_init__(self) -> None:
         m = np.array(self.matrix, float)
@@ -70,15 +70,21 @@ class Calibration:
 
     def to_pixel(self, xy) -> np.ndarray:
         xy = np.asarray(xy, float)
-        return xy @ self.matrix[:, :2].T + self.matrix[:, 2]
+        ideal = xy @ self.matrix[:, :2].T + self.matrix[:, 2]
+        return ideal if self.lens is None else self.lens.distort(ideal)
 
     def to_scene(self, px) -> np.ndarray:
         px = np.asarray(px, float)
-        return np.linalg.solve(self.matrix[:, :2], (px - self.matrix[:, 2]).T).T
+        ideal = px if self.lens is None else self.lens.undistort(px)
+        return np.linalg.solve(self.matrix[:, :2], (ideal - self.matrix[:, 2]).T).T
 
     def to_dict(self) -> dict:
-        return {"format": FORMAT, "version": VERSION, "matrix": self.matrix.tolist(),
-                "scale": self.scale, "rotation_deg": self.rotation_deg, "mirror_y": self.mirror_y}
+        out = {"format": FORMAT, "version": VERSION if self.lens is None else LENS_VERSION,
+               "matrix": self.matrix.tolist(), "scale": self.scale, "rotation_deg": self.rotation_deg,
+               "mirror_y": self.mirror_y}
+        if self.lens is not None:
+            out["lens"] = self.lens.to_dict()
+        return out
 
 
 def fit_calibration(scene_xy, pixel_xy, model: str = "similarity", mirror_y: bool = True) -> Calibration:
@@ -103,16 +109,25 @@ def fit_calibration(scene_xy, pixel_xy, model: str = "similarity", mirror_y: boo
     return Calibration.similarity(abs(c), np.degrees(np.angle(c)), (t.real, t.imag), mirror_y)
 
 
-def calibration_from_dict(d: dict, where: str = "calibration") -> Calibration:
+def calibration_from_dict(d: dict, where: str = "calibration") -> Union[Calibration, Lens]:
+    """A ``Calibration``, or the ``Lens`` alone of a lens-only (version 2) object."""
     if not isinstance(d, dict) or d.get("format", FORMAT) != FORMAT:
         raise TrackingError(f"{where}: not a {FORMAT} object")
-    if d.get("version", VERSION) != VERSION:
-        raise TrackingError(f"{where}: version {d.get('version')!r} not supported (expected {VERSION})")
+    version = d.get("version", VERSION)
+    if version not in (VERSION, LENS_VERSION):
+        raise TrackingError(f"{where}: version {version!r} not supported (expected {VERSION} or {LENS_VERSION})")
+    if "lens" in d and version != LENS_VERSION:
+        raise TrackingError(f"{where}: a lens needs version {LENS_VERSION} (a version {version} reader would "
+                            f"ignore it)")
+    lens = lens_from_dict(d["lens"], f"{where}: lens") if "lens" in d else None
+    if lens is not None and "matrix" not in d and "scale" not in d:
+        return lens
     try:
         if "matrix" in d:
-            return Calibration(np.array(d["matrix"], float))
-        return Calibration.similarity(float(d["scale"]), float(d.get("rotation_deg", 0.0)),
-                                      np.array(d["offset"], float).reshape(2), bool(d.get("mirror_y", True)))
+            return Calibration(np.array(d["matrix"], float), lens)
+        cal = Calibration.similarity(float(d["scale"]), float(d.get("rotation_deg", 0.0)),
+                                     np.array(d["offset"], float).reshape(2), bool(d.get("mirror_y", True)))
+        return Calibration(cal.matrix, lens)
     except KeyError as exc:
         raise TrackingError(f"{where}: missing field {exc.args[0]!r} (need matrix, or scale and offset)") from exc
     except (TypeError, ValueError) as exc:
@@ -121,7 +136,7 @@ def calibration_from_dict(d: dict, where: str = "calibration") -> Calibration:
         raise TrackingError(f"{where}: bad value ({exc})") from exc
 
 
-def read_calibration(path: Union[str, Path]) -> Calibration:
+def read_calibration(path: Union[str, Path]) -> Union[Calibration, Lens]:
     try:
         d = json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
@@ -129,5 +144,9 @@ def read_calibration(path: Union[str, Path]) -> Calibration:
     return calibration_from_dict(d, f"calibration file {path}")
 
 
-def write_calibration(path: Union[str, Path], calibration: Calibration) -> None:
-    Path(path).write_text(json.dumps(calibration.to_dict()) + "\n")
+def write_calibration(path: Union[str, Path], calibration: Union[Calibration, Lens]) -> None:
+    if isinstance(calibration, Lens):
+        d = {"format": FORMAT, "version": LENS_VERSION, "lens": calibration.to_dict()}
+    else:
+        d = calibration.to_dict()
+    Path(path).write_text(json.dumps(d) + "\n")

@@ -133,3 +133,30 @@ def _degrade(img: np.ndarray, nz: Nuisance, rng: np.random.Generator) -> np.ndar
     if nz.noise > 0:
         img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(nz.noise)
     return np.clip(img + np.float32(0.5), 0, 255, out=img).astype(np.uint8)  # round half up
+
+
+def render_checkerboard(lens, homography, pattern=(9, 6), size=(960, 720), supersample: int = 3,
+                        grid_px: int = 8) -> np.ndarray:
+    """A checkerboard photographed through ``lens`` (lens.py): board point (X, Y) (one square
+    = 1) at ideal pixel ~ ``homography`` @ [X, Y, 1]; ``pattern`` inner corners at X = 0..cols-1,
+    Y = 0..rows-1, squares out to one beyond, on a white ground. Each pixel is the mean of
+    supersample^2 samples (anti-aliasing). The lens is inverted exactly on a grid of
+    ``grid_px`` and interpolated (cubic splines) between: distortion is smooth."""
+    w, h = size
+    cols, rows = pattern
+    gu, gv = np.arange(-grid_px, w + 2 * grid_px, grid_px), np.arange(-grid_px, h + 2 * grid_px, grid_px)
+    ideal = lens.undistort(np.stack(np.meshgrid(gu, gv), axis=-1).astype(float))  # (gv, gu, 2)
+    inverse = np.linalg.inv(np.asarray(homography, float))
+    board = np.concatenate([ideal, np.ones(ideal.shape[:2] + (1,))], axis=-1) @ inverse.T
+    X, Y = board[..., 0] / board[..., 2], board[..., 1] / board[..., 2]
+    offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
+    v = (np.arange(h)[:, None] + offsets[None, :]).ravel()
+    u = (np.arange(w)[:, None] + offsets[None, :]).ravel()
+    vv, uu = np.meshgrid((v + grid_px) / grid_px, (u + grid_px) / grid_px, indexing="ij")
+    Xs = ndimage.map_coordinates(X, [vv, uu], order=3)
+    Ys = ndimage.map_coordinates(Y, [vv, uu], order=3)
+    inside = (Xs >= -1) & (Xs < cols) & (Ys >= -1) & (Ys < rows)
+    black = inside & ((np.floor(Xs) + np.floor(Ys)) % 2 == 0)
+    value = np.where(black, 30.0, 225.0).reshape(h, supersample, w, supersample).mean(axis=(1, 3))
+    grey = np.clip(value + 0.5, 0, 255).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=2)

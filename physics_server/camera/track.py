@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Union
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -18,6 +18,7 @@ from .blobs import Blobs, cluster_spread, detect_components, detect_kmeans
 from .calibration import Calibration
 from .constellation import find_calibration
 from .errors import TrackingError
+from .lens import Lens
 from .markers import held_nodes, joint_positions, marker_labels, marker_positions
 
 METHODS = ("components", "kmeans")
@@ -48,7 +49,7 @@ class TrackResult:
     diagnostics: dict = field(default_factory=dict)
 
 
-def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibration] = None,
+def track(frame: np.ndarray, expected_scene_xy, calibration: Union[Calibration, Lens, None] = None,
           threshold: float = 100, joints: bool = False, *, edges=None, L=None,
           anchors: Optional[Sequence[int]] = None, method: str = "components",
           max_distance: Optional[float] = None, labels: Optional[Sequence[str]] = None,
@@ -59,8 +60,9 @@ def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibratio
     expected_scene_xy : (n, 2) where the nodes are expected (e.g. the scene's positions);
         markers may move up to ``max_distance`` (scene units; default half the smallest
         spacing of the expected markers, the most an assignment can be trusted with).
-    calibration : reuse this map; if None it is found in the frame from the ``anchors``
-        (node indices of known position, default all nodes: pass the frame's held nodes).
+    calibration : reuse this map; if None (or a ``Lens`` alone) it is found in the frame from
+        the ``anchors`` (node indices of known position, default all nodes: pass the frame's
+        held nodes), through the lens if one is given.
     joints : also track one joint marker per edge (needs ``edges`` and ``L``).
     method : "components" (default) or "kmeans" (the paper's); blobs.py says why.
     """
@@ -97,7 +99,7 @@ def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibratio
                        wall_s=time.perf_counter() - t0, diagnostics=diag)
 
 
-def track_scene(frame: np.ndarray, scene, calibration: Optional[Calibration] = None,
+def track_scene(frame: np.ndarray, scene, calibration: Union[Calibration, Lens, None] = None,
                 joints: bool = False, positions=None, **options) -> TrackResult:
     """``track`` with the expected layout, anchors (held nodes), edges, L and names of a Scene.
 
@@ -117,14 +119,19 @@ def track_scene(frame: np.ndarray, scene, calibration: Optional[Calibration] = N
 
 
 def _calibrate(blobs: Blobs, xy, calibration, anchors, labels, max_rotation_deg, mirror_y, name, diag):
-    if calibration is not None:
+    """The map given, or found in the frame from the anchors (through a given ``Lens``: the
+    blobs undistorted first, so the map is fitted on ideal pixels)."""
+    if isinstance(calibration, Calibration):
         diag["calibration_source"] = "given"
         return calibration
+    lens = calibration if isinstance(calibration, Lens) else None
+    px = blobs.centroids if lens is None else lens.undistort(blobs.centroids)
     idx = np.arange(len(xy)) if anchors is None or len(anchors) == 0 else np.asarray(anchors, int)
-    cal, found = find_calibration(blobs.centroids, xy[idx], max_rotation_deg=max_rotation_deg,
+    cal, found = find_calibration(px, xy[idx], max_rotation_deg=max_rotation_deg,
                                   mirror_y=mirror_y, labels=[labels[i] for i in idx], name=name)
-    diag.update(calibration_source="frame", residual_px=found["residual_px"], anchors=idx.tolist())
-    return cal
+    diag.update(calibration_source="frame" if lens is None else "frame, given lens",
+                residual_px=found["residual_px"], anchors=idx.tolist())
+    return cal if lens is None else Calibration(cal.matrix, lens)
 
 
 def _kmeans(frame, expected_px, threshold, labels, name) -> Blobs:

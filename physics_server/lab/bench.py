@@ -26,6 +26,7 @@ from typing import Callable, Mapping, Optional, Protocol, Union, runtime_checkab
 import numpy as np
 
 from ..camera import Calibration, TrackingError, track
+from ..camera.lens import Lens
 from ..camera.markers import held_nodes, marker_labels, turnbuckle_lengths
 from .photos import Photo, PhotoLedger, Retake, frame_photo, load_photo
 from .trust import HOLD_MULTIPLE, describe_holds, describe_turns, held_misses, hold_tolerance, turn_misses
@@ -147,7 +148,8 @@ class CameraBench:
     capture(setting)   : the photo of the set bench: a ``Photo`` (photos.py), an H x W x 3
                          array, a file path (read with Pillow, the camera extra, once the file
                          is complete), or (array, name); a camera plug-in (cameras/)
-    calibration        : the scene <-> pixel map (None: found in every photo from the frame nodes)
+    calibration        : the scene <-> pixel map (None: found in every photo from the frame nodes;
+                         a ``Lens`` alone: found in every photo, through the lens)
     joints             : the spring-turnbuckle joints carry markers too (the lab's 11 markers)
     retries            : photos refused (cannot be tracked, not new, held nodes or turnbuckles
                          not where they should be: trust.py), told to the person and taken
@@ -157,7 +159,7 @@ class CameraBench:
     """
 
     def __init__(self, scene, capture: Callable[[Setting], Frame], tell: Callable[[str], None] = lambda s: None,
-                 calibration: Optional[Calibration] = None, joints: bool = True, threshold: float = 100,
+                 calibration: Union[Calibration, Lens, None] = None, joints: bool = True, threshold: float = 100,
                  method: str = "components", retries: int = 0, hold_multiple: float = HOLD_MULTIPLE,
                  sleep: Callable[[float], None] = time.sleep) -> None:
         if scene.network.dim != 2:

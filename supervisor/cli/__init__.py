@@ -18,6 +18,7 @@ SUBCOMMANDS = {
     "train": "supervisor.cli.cmd_train",
     "bench": "supervisor.cli.cmd_bench",
     "track": "supervisor.cli.cmd_track",
+    "calibrate": "supervisor.cli.cmd_calibrate",
     "lab": "supervisor.cli.cmd_lab",
     "watch": "supervisor.cli.cmd_watch",
     "security": "supervisor.cli.cmd_security",

@@ -3,7 +3,8 @@
 Red minus green, binarised at --threshold (the paper's 100), split into blobs, each blob
 given to the marker whose expected position is nearest in an optimal assignment. The
 pixel <-> scene calibration is found in the frame from the scene's held (frame) nodes
-unless --calibration FILE gives it (format: physics_server/camera/calibration.py);
+unless --calibration FILE gives it (format: docs/LAB.md; a file holding only a lens, from
+`clnet calibrate`, has the map found in the frame through that lens);
 markers are expected at the scene's positions, or at --expected FILE's (e.g. the previous
 photo's result, so that a run's photos are tracked one after another);
 --save-calibration FILE keeps the one used, for the rest of a run. With --joints each
@@ -28,7 +29,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("image", help="photo (PNG, JPEG, TIFF; needs the camera extra, Pillow)")
     p.add_argument("--scene", required=True, help="built-in scene name or scene file (e.g. symmetry)")
     p.add_argument("--seed", type=int, help="initial-L draw of the scene (expected joint positions)")
-    p.add_argument("--calibration", help="calibration JSON file to use instead of finding it")
+    p.add_argument("--calibration", help="calibration JSON file to use instead of finding it (or a lens: clnet calibrate)")
     p.add_argument("--save-calibration", metavar="FILE", help="write the calibration used to FILE")
     p.add_argument("--expected", metavar="FILE",
                    help="expected node positions: a JSON file whose last line has \"nodes\" (e.g. the "
