@@ -90,3 +90,24 @@ def test_the_opencv_camera_refuses_a_device_it_cannot_open(tmp_path):
         load_camera("opencv", {"device": str(tmp_path / "absent.avi")}, input, print)
     with pytest.raises(ValueError, match=r"flush='x' is not a count"):
         load_camera("opencv", {"device": "0", "flush": "x"}, input, print)
+
+
+def test_a_lab_bench_measures_a_phase_from_the_opencv_camera(tmp_path):
+    cv2 = pytest.importorskip("cv2")
+    from physics_server.lab import CameraBench, RehearsalBench, make_setting
+    sc = load_scene("symmetry", seed=0)
+    task = sc.tasks()[0]
+    hold = sc.free_hold(task)
+    setting = make_setting(sc, 1, task, "free", hold.mask, hold.values, sc.network.positions)
+    rehearsal = RehearsalBench(sc, seed=0, size=SIZE)
+    rgb, _ = rehearsal._photo(setting)
+    video = tmp_path / "phase.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 5, SIZE)
+    writer.write(np.ascontiguousarray(rgb[:, :, ::-1]))
+    writer.release()
+    bench = CameraBench(sc, load_camera("opencv", {"device": str(video)}, lambda prompt: "", print))
+    m = bench.measure(setting)
+    assert m.name.startswith(f"camera {video} frame 1")
+    assert np.linalg.norm(m.nodes - rehearsal._truth, axis=1).max() < TOL_CM
+    with pytest.raises(TrackingError, match="end of the video after 1 frames"):
+        bench.measure(setting)
