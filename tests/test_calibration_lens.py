@@ -132,5 +132,5 @@ def test_a_lens_in_a_version_1_file_is_refused():
     xy = np.array([[1.0, 2.0], [-10.0, 7.5]])
     np.testing.assert_allclose(cal.to_scene(cal.to_pixel(xy)), xy, atol=1e-9)
     d["lens"] = {"camera_matrix": [[1, 0, 0]], "distortion": []}
-    with pytest.raises(TrackingError, match="lens: expected a 3 x 3 camera matrix"):
+    with pytest.raises(TrackingError, match=r"^calibration: lens: a lens needs a 3 x 3 camera matrix"):
         calibration_from_dict(d)

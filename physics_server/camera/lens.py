@@ -43,7 +43,7 @@ class Lens:
         given = np.array(self.distortion, float).ravel()
         if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0 or len(given) > 5 \
                 or not np.all(np.isfinite(given)):
-            raise TrackingError(f"lens: expected a 3 x 3 camera matrix with fx, fy > 0 and up to 5 finite "
+            raise TrackingError(f"a lens needs a 3 x 3 camera matrix with fx, fy > 0 and up to 5 finite "
                                 f"distortion coefficients, got {self.camera_matrix!r}, {self.distortion!r}")
         d[:len(given)] = given
         object.__setattr__(self, "camera_matrix", k)
@@ -98,12 +98,16 @@ class Lens:
 def lens_from_dict(d, where: str = "lens") -> Lens:
     if not isinstance(d, dict):
         raise TrackingError(f"{where}: not an object")
+    missing = [key for key in ("camera_matrix", "distortion") if key not in d]
+    if missing:
+        raise TrackingError(f"{where}: missing field {missing[0]!r} (need camera_matrix and distortion)")
     try:
-        return Lens(np.array(d["camera_matrix"], float), np.array(d["distortion"], float),
-                    tuple(d.get("image_size", (0, 0))), d.get("rms_px"))
-    except KeyError as exc:
-        raise TrackingError(f"{where}: missing field {exc.args[0]!r} (need camera_matrix and distortion)") from exc
+        k, dist = np.array(d["camera_matrix"], float), np.array(d["distortion"], float)
+        size = tuple(int(v) for v in d.get("image_size", (0, 0)))
+        rms = None if d.get("rms_px") is None else float(d["rms_px"])
     except (TypeError, ValueError) as exc:
-        if isinstance(exc, TrackingError):
-            raise TrackingError(f"{where}: {exc}") from exc
         raise TrackingError(f"{where}: bad value ({exc})") from exc
+    try:
+        return Lens(k, dist, size, rms)
+    except TrackingError as exc:
+        raise TrackingError(f"{where}: {exc}") from exc
