@@ -232,3 +232,13 @@ def test_an_operator_who_does_not_turn_is_asked_again_in_a_run(tmp_path):
     refused = [r for ln in lines for r in ln["diagnostics"]["refused"]]
     assert refused and all("a turnbuckle is not where its agent says" in r for r in refused)
     assert max(ln["diagnostics"]["L_gap_max"] for ln in lines) < 0.5 * 0.079
+
+
+@pytest.mark.parametrize("argv, words", [(["--camera", "webcam"], "unknown camera 'webcam'"),
+                                         (["--camera-option", "device"], "camera option 'device' is not KEY=VALUE"),
+                                         (["--hold-tolerance", "0"], "hold tolerance must be a multiple > 0")])
+def test_a_bad_camera_choice_exits_2_with_one_line(argv, words, capsys):
+    from supervisor.cli import main
+    assert main(["lab", "symmetry", "--terminal", "stdio", "--no-record", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0], err
