@@ -44,7 +44,7 @@ def _view(rx: float, ry: float, rz: float, square_px: float, distance: float = 1
 @functools.lru_cache(maxsize=None)
 def _boards() -> tuple:
     views = [_view(0, 0, 2, 70), _view(25, 0, -3, 65), _view(0, -25, 4, 65)]
-    return tuple(render_checkerboard(TRUE, h, PATTERN, SIZE) for h in views)
+    return tuple(render_checkerboard(TRUE, h, PATTERN, SIZE, supersample=2) for h in views)
 
 
 @functools.lru_cache(maxsize=None)

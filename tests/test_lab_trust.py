@@ -91,7 +91,7 @@ def _bench(tmp_path, actions, seed=0):
     sc = load_scene("symmetry", seed=seed)
     folder = tmp_path / "photos"
     folder.mkdir()
-    person = ScriptedPhotographer(folder, RehearsalBench(sc, seed=seed), actions)
+    person = ScriptedPhotographer(folder, RehearsalBench(sc, seed=seed, size=(960, 720)), actions)
     told: list[str] = []
     bench = CameraBench(sc, person.capture, told.append, retries=2)
     service = _ready(MeasuredService(RUN, sc, bench, tmp_path / "lab"))

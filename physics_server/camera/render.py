@@ -136,12 +136,12 @@ def _degrade(img: np.ndarray, nz: Nuisance, rng: np.random.Generator) -> np.ndar
 
 
 def render_checkerboard(lens, homography, pattern=(9, 6), size=(960, 720), supersample: int = 3,
-                        grid_px: int = 8) -> np.ndarray:
+                        grid_px: int = 4) -> np.ndarray:
     """A checkerboard photographed through ``lens`` (lens.py): board point (X, Y) (one square
     = 1) at ideal pixel ~ ``homography`` @ [X, Y, 1]; ``pattern`` inner corners at X = 0..cols-1,
     Y = 0..rows-1, squares out to one beyond, on a white ground. Each pixel is the mean of
     supersample^2 samples (anti-aliasing). The lens is inverted exactly on a grid of
-    ``grid_px`` and interpolated (cubic splines) between: distortion is smooth."""
+    ``grid_px`` and interpolated (bilinearly) between: distortion is smooth."""
     w, h = size
     cols, rows = pattern
     gu, gv = np.arange(-grid_px, w + 2 * grid_px, grid_px), np.arange(-grid_px, h + 2 * grid_px, grid_px)
@@ -153,8 +153,8 @@ def render_checkerboard(lens, homography, pattern=(9, 6), size=(960, 720), super
     v = (np.arange(h)[:, None] + offsets[None, :]).ravel()
     u = (np.arange(w)[:, None] + offsets[None, :]).ravel()
     vv, uu = np.meshgrid((v + grid_px) / grid_px, (u + grid_px) / grid_px, indexing="ij")
-    Xs = ndimage.map_coordinates(X, [vv, uu], order=3)
-    Ys = ndimage.map_coordinates(Y, [vv, uu], order=3)
+    Xs = ndimage.map_coordinates(X, [vv, uu], order=1)
+    Ys = ndimage.map_coordinates(Y, [vv, uu], order=1)
     inside = (Xs >= -1) & (Xs < cols) & (Ys >= -1) & (Ys < rows)
     black = inside & ((np.floor(Xs) + np.floor(Ys)) % 2 == 0)
     value = np.where(black, 30.0, 225.0).reshape(h, supersample, w, supersample).mean(axis=(1, 3))
