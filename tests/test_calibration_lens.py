@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from physics_server.camera import (Calibration, fit_calibration, fit_camera, marker_positions, read_calibration,
-                                   render_frame, track_scene, write_calibration)
+                                   render_frame, track_scene)
 from physics_server.camera.calibration import calibration_from_dict
 from physics_server.camera.errors import TrackingError
 from physics_server.camera.image import write_image
