@@ -36,7 +36,7 @@ def test_a_covered_marker_is_named_with_the_pixel_it_was_expected_at():
 
 def test_joint_markers_without_joints_fail_with_a_hint_to_use_joints(tmp_path, capsys):
     scene, r = _rendered(True)
-    with pytest.raises(TrackingError, match=r"extra blob: found 11 blobs for 6 markers.*track it with --joints"):
+    with pytest.raises(TrackingError, match=r"extra blob: found 11 blobs for 6 markers.*joint markers; track them: clnet track --joints"):
         track_scene(r.frame, scene)
     assert track_scene(r.frame, scene, joints=True).joints.shape == (5, 2)  # the hint is right
     png = tmp_path / "joints.png"

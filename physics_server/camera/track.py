@@ -199,7 +199,7 @@ def _joint_hint(blobs: Blobs, xy, cal: Calibration, edges, L, joints: bool) -> s
     if near < min(n_extra, len(joint_px)):
         return ""
     return (f" (the {n_extra} extra blob(s) are where the edges' spring-turnbuckle joints would be: "
-            f"this frame has joint markers; track it with --joints)")
+            f"this frame has joint markers; track them: clnet track --joints, clnet lab without --no-joints)")
 
 
 def _max_distance(markers: np.ndarray) -> float:
