@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Union
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -18,7 +18,8 @@ from .blobs import Blobs, cluster_spread, detect_components, detect_kmeans
 from .calibration import Calibration
 from .constellation import find_calibration
 from .errors import TrackingError
-from .markers import held_nodes, marker_labels, marker_positions
+from .lens import Lens
+from .markers import held_nodes, joint_positions, marker_labels, marker_positions
 
 METHODS = ("components", "kmeans")
 MERGED_AREA = 1.8  # a blob this many times the median area is probably two touching markers
@@ -48,7 +49,7 @@ class TrackResult:
     diagnostics: dict = field(default_factory=dict)
 
 
-def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibration] = None,
+def track(frame: np.ndarray, expected_scene_xy, calibration: Union[Calibration, Lens, None] = None,
           threshold: float = 100, joints: bool = False, *, edges=None, L=None,
           anchors: Optional[Sequence[int]] = None, method: str = "components",
           max_distance: Optional[float] = None, labels: Optional[Sequence[str]] = None,
@@ -59,8 +60,9 @@ def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibratio
     expected_scene_xy : (n, 2) where the nodes are expected (e.g. the scene's positions);
         markers may move up to ``max_distance`` (scene units; default half the smallest
         spacing of the expected markers, the most an assignment can be trusted with).
-    calibration : reuse this map; if None it is found in the frame from the ``anchors``
-        (node indices of known position, default all nodes: pass the frame's held nodes).
+    calibration : reuse this map; if None (or a ``Lens`` alone) it is found in the frame from
+        the ``anchors`` (node indices of known position, default all nodes: pass the frame's
+        held nodes), through the lens if one is given.
     joints : also track one joint marker per edge (needs ``edges`` and ``L``).
     method : "components" (default) or "kmeans" (the paper's); blobs.py says why.
     """
@@ -85,7 +87,7 @@ def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibratio
     expected_px = calibration.to_pixel(markers)
     if method == "kmeans":
         blobs = _kmeans(frame, expected_px, threshold, labels, name)
-    px = _assign(blobs, expected_px, calibration, labels, name)
+    px = _assign(blobs, expected_px, calibration, labels, name, _joint_hint(blobs, xy, calibration, edges, L, joints))
     limit = _max_distance(markers) if max_distance is None else float(max_distance)
     offsets = np.linalg.norm(px - expected_px, axis=1) / calibration.scale
     _check_offsets(offsets, px, expected_px, calibration, limit, labels, name)
@@ -97,7 +99,7 @@ def track(frame: np.ndarray, expected_scene_xy, calibration: Optional[Calibratio
                        wall_s=time.perf_counter() - t0, diagnostics=diag)
 
 
-def track_scene(frame: np.ndarray, scene, calibration: Optional[Calibration] = None,
+def track_scene(frame: np.ndarray, scene, calibration: Union[Calibration, Lens, None] = None,
                 joints: bool = False, positions=None, **options) -> TrackResult:
     """``track`` with the expected layout, anchors (held nodes), edges, L and names of a Scene.
 
@@ -117,14 +119,19 @@ def track_scene(frame: np.ndarray, scene, calibration: Optional[Calibration] = N
 
 
 def _calibrate(blobs: Blobs, xy, calibration, anchors, labels, max_rotation_deg, mirror_y, name, diag):
-    if calibration is not None:
+    """The map given, or found in the frame from the anchors (through a given ``Lens``: the
+    blobs undistorted first, so the map is fitted on ideal pixels)."""
+    if isinstance(calibration, Calibration):
         diag["calibration_source"] = "given"
         return calibration
+    lens = calibration if isinstance(calibration, Lens) else None
+    px = blobs.centroids if lens is None else lens.undistort(blobs.centroids)
     idx = np.arange(len(xy)) if anchors is None or len(anchors) == 0 else np.asarray(anchors, int)
-    cal, found = find_calibration(blobs.centroids, xy[idx], max_rotation_deg=max_rotation_deg,
+    cal, found = find_calibration(px, xy[idx], max_rotation_deg=max_rotation_deg,
                                   mirror_y=mirror_y, labels=[labels[i] for i in idx], name=name)
-    diag.update(calibration_source="frame", residual_px=found["residual_px"], anchors=idx.tolist())
-    return cal
+    diag.update(calibration_source="frame" if lens is None else "frame, given lens",
+                residual_px=found["residual_px"], anchors=idx.tolist())
+    return cal if lens is None else Calibration(cal.matrix, lens)
 
 
 def _kmeans(frame, expected_px, threshold, labels, name) -> Blobs:
@@ -140,8 +147,9 @@ def _kmeans(frame, expected_px, threshold, labels, name) -> Blobs:
     return blobs
 
 
-def _assign(blobs: Blobs, expected_px: np.ndarray, cal: Calibration, labels, name) -> np.ndarray:
-    """Blob pixel per marker, by minimum total squared distance; names missing/extra blobs."""
+def _assign(blobs: Blobs, expected_px: np.ndarray, cal: Calibration, labels, name, hint: str = "") -> np.ndarray:
+    """Blob pixel per marker, by minimum total squared distance; names missing/extra blobs
+    (a missing one with the pixel it was expected at: where to look for what covers it)."""
     c = blobs.centroids
     cost = np.sum((expected_px[:, None] - c[None]) ** 2, axis=2)
     rows, cols = linear_sum_assignment(cost)
@@ -149,12 +157,13 @@ def _assign(blobs: Blobs, expected_px: np.ndarray, cal: Calibration, labels, nam
     if n < m:
         lost = sorted(set(range(m)) - set(rows.tolist()))
         raise TrackingError(f"{name}: missing marker: found {n} blobs for {m} markers; no blob for "
-                            f"{', '.join(labels[i] for i in lost)}{_merged_hint(blobs)}")
+                            f"{', '.join(f'{labels[i]} (expected at pixel {_fmt(expected_px[i], 1)})' for i in lost)}"
+                          f"{_merged_hint(blobs)}")
     if n > m:
         extra = sorted(set(range(n)) - set(cols.tolist()))
         where = "; ".join(f"pixel ({c[j, 0]:.1f}, {c[j, 1]:.1f}) = scene {_fmt(cal.to_scene(c[j]))}"
                           for j in extra)
-        raise TrackingError(f"{name}: extra blob: found {n} blobs for {m} markers; not a marker: {where}")
+        raise TrackingError(f"{name}: extra blob: found {n} blobs for {m} markers; not a marker: {where}{hint}")
     px = np.empty_like(expected_px)
     px[rows] = c[cols]
     return px
@@ -179,6 +188,20 @@ def _check_offsets(offsets, px, expected_px, cal, limit, labels, name) -> None:
                         f"(limit {limit:.3g}, scene units)")
 
 
+def _joint_hint(blobs: Blobs, xy, cal: Calibration, edges, L, joints: bool) -> str:
+    """A hint when the blobs beyond the nodes sit where the edges' joint markers would be."""
+    n_extra = len(blobs.centroids) - len(xy)
+    if joints or edges is None or L is None or n_extra <= 0:
+        return ""
+    joint_px = cal.to_pixel(joint_positions(xy, edges, L))
+    d = np.linalg.norm(blobs.centroids[:, None] - joint_px[None], axis=2).min(axis=1) / cal.scale
+    near = int(np.sum(d < _max_distance(np.vstack([xy, cal.to_scene(joint_px)]))))
+    if near < min(n_extra, len(joint_px)):
+        return ""
+    return (f" (the {n_extra} extra blob(s) are where the edges' spring-turnbuckle joints would be: "
+            f"this frame has joint markers; track them: clnet track --joints, clnet lab without --no-joints)")
+
+
 def _max_distance(markers: np.ndarray) -> float:
     d = np.linalg.norm(markers[:, None] - markers[None], axis=2)
     return 0.5 * float(d[np.triu_indices(len(markers), 1)].min()) if len(markers) > 1 else np.inf
@@ -191,5 +214,7 @@ def _merged_hint(blobs: Blobs) -> str:
                    for j in big)
 
 
-def _fmt(xy) -> str:
+def _fmt(xy, decimals: int = -1) -> str:
+    if decimals >= 0:
+        return f"({xy[0]:.{decimals}f}, {xy[1]:.{decimals}f})"
     return f"({xy[0]:.3g}, {xy[1]:.3g})"
