@@ -602,7 +602,7 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
         try:
             node.start()
             # a stop must not wait behind a move in progress on this session's thread
-            line = StopLine(conf, run, node.emergency_stop) if node.stoppable() else None
+            line = StopLine.open(conf, run, node.emergency_stop) if node.stoppable() else None
             log.info("serving edge(s) %s of run %s", shown, run)
             stop.wait()
         finally:

@@ -42,6 +42,7 @@ class StopLine:
     def __init__(self, conf: zenoh.Config, run: str, on_stop: Callable[[str], None]) -> None:
         own = zenoh.Config.from_json5(str(conf))
         own.insert_json5("id", json.dumps(_fresh_id()))
+        own.insert_json5("listen/endpoints", "[]")  # the main session listens, if anyone does
         self.run, self._on_stop = run, on_stop
         self._session = zenoh.open(own)
         self._sub = self._session.declare_subscriber(
@@ -51,6 +52,16 @@ class StopLine:
         message = decode_control(sample, self.run, "stop line")
         if isinstance(message, p.Stop):
             self._on_stop(message.reason)
+
+    @classmethod
+    def open(cls, conf: zenoh.Config, run: str, on_stop: Callable[[str], None]) -> Optional["StopLine"]:
+        """The line, or None (logged: the stop is then heard on the main session only)."""
+        try:
+            return cls(conf, run, on_stop)
+        except zenoh.ZError as exc:
+            log.warning("run %s: no session of its own for the emergency stop (%s): a stop may wait behind "
+                        "a move in progress", run, exc)
+            return None
 
     def close(self) -> None:
         self._sub.undeclare()
