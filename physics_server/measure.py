@@ -45,6 +45,7 @@ import scipy.sparse.linalg as spla
 from . import adjoint, outputs, rigidity
 from .energy import Energy, edge_state
 from .errors import NetworkError, SolverError
+from .accuracy import SignalAccuracy  # noqa: F401  (its home before; the supervisor imports it without scipy)
 from .network import Hold, Network
 from .solvers import relax
 from .solvers.factor import Factor, FactorError, factor_for
@@ -82,24 +83,6 @@ class State:
     eta: Optional[float] = None
     alignment: Optional[float] = None  # (clamped, when asked) the cosine of alpha (s_C - s_F) with -grad error
     rest: Optional[np.ndarray] = None  # a relative task's rest state when this state was relaxed
-
-
-@dataclass(frozen=True)
-class SignalAccuracy:
-    """Outcome of ``calibrate``: the ftol chosen and the signal's estimated error there."""
-
-    ftol: float
-    tight_ftol: float
-    abs_error: float
-    rel_error: float
-    signal_scale: float
-    target_rel: float
-    met: bool
-    free_is_minimum: Optional[bool] = None  # the certified reference free state
-
-    def as_dict(self) -> dict:
-        return {k: (v if v is None else bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
-                for k, v in self.__dict__.items()}
 
 
 @dataclass(frozen=True)

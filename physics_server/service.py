@@ -20,7 +20,6 @@ measured bench instead of a simulation, is the lab's (issue: hardware in the loo
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 from collections import OrderedDict
 import dataclasses
@@ -35,6 +34,7 @@ from edge_agent.protocol.packed import PackedBatch, Part, lengths_part
 from edge_agent.bank.positions import Positions
 
 from .errors import NetworkError, PhysicsError, SceneError
+from .fingerprint import fingerprint  # noqa: F401  (its home before)
 from .measure import Physics, RelaxationFailed, State
 from .wire_arrays import pack_f64, unpack_f64
 
@@ -69,19 +69,6 @@ class Failure(Exception):
     def __init__(self, code: str, text: str) -> None:
         super().__init__(text)
         self.code, self.text = code, text
-
-
-def fingerprint(scene: Any) -> str:
-    """Identifies a scene's geometry (positions, edges, tunable set), not its L."""
-    net = scene.network
-    h = hashlib.sha256()
-    for arr in (np.ascontiguousarray(net.positions, dtype=float), np.ascontiguousarray(net.edges, dtype=np.int64),
-                np.asarray(scene.tunable, dtype=np.int64)):
-        h.update(arr.tobytes())
-    learns = tuple(getattr(scene, "learns", ()))
-    if any(dof != "L" for dof in learns):  # what the edges learn is part of the run (L-only: as before)
-        h.update(",".join(learns).encode())
-    return h.hexdigest()[:16]
 
 
 def _code_of(exc: Exception) -> str:

@@ -25,9 +25,9 @@ half-turn quantum and measurement noise).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
-from scipy.optimize import brentq
 
 from ..network import make_network
 from .model import Scene, Task
@@ -86,8 +86,26 @@ def _symmetric_state(u: Units, L: float) -> tuple[float, float]:
         s1 = np.hypot(half, ys)
         return 2 * u.k * (s1 - rest) * ys / s1 - u.k * (u.height - 2 * ys - rest)
 
-    ys = brentq(balance, 0.0, u.height / 2)
+    ys = _bisect(balance, 0.0, u.height / 2)
     return ys, u.height - ys
+
+
+def _bisect(f: Callable[[float], float], a: float, b: float) -> float:
+    """The root of ``f`` in [a, b] (signs differ at the ends) to the last float: bisection
+    until the midpoint is an end. Here rather than scipy's brentq, whose import (scipy.optimize,
+    0.4 s of CPU) every process of a bus run paid for one root."""
+    fa = f(a)
+    while True:
+        mid = 0.5 * (a + b)
+        if mid in (a, b):
+            return a if abs(fa) <= abs(f(b)) else b
+        fm = f(mid)
+        if fm == 0.0:
+            return mid
+        if (fm < 0.0) == (fa < 0.0):
+            a, fa = mid, fm
+        else:
+            b = mid
 
 
 def build(u: Units) -> Scene:

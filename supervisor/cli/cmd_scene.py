@@ -111,10 +111,10 @@ LARGE = 200_000  # generating a network this large takes a while: say so, with t
 
 def load_scene_noting(name, size=None, seed=None):
     """``load_scene``, saying on stderr when a large generated network is being built."""
-    from physics_server.generate import check_memory, memory_available, memory_needed
     from physics_server.scenes import load_scene
     if size is None or size < LARGE:
         return load_scene(name, size=size, seed=seed)
+    from physics_server.generate import check_memory, memory_available, memory_needed  # scipy: only here
     check_memory(size)  # refused before the note, not after it
     print(f"clnet: generating a network of about {size:,} edges (a training needs about "
           f"{memory_needed(size) / 2**30:.1f} of {memory_available() / 2**30:.1f} GiB available) ...",

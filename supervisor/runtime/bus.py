@@ -32,8 +32,8 @@ from edge_agent.bank.positions import Positions
 from edge_agent.bus.roster import RosterChange
 from edge_agent.bus.roster_watch import RosterWatch
 from physics_server.wire_arrays import pack_f64, unpack_f64
-from physics_server.measure import SignalAccuracy
-from physics_server.service import fingerprint
+from physics_server.accuracy import SignalAccuracy
+from physics_server.fingerprint import fingerprint
 
 from supervisor.runtime.bank_port import BankUpdate
 from supervisor.runtime.column_tally import ColumnTally

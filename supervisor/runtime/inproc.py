@@ -36,7 +36,6 @@ from edge_agent.errors import EdgeAgentError, RefusedError
 from edge_agent.protocol import (Actuated, Configure, Configured, FreeAck, Message, Reason, Refused, expect,
                                  length_messages, request_id)
 from physics_server.errors import PhysicsError
-from physics_server.measure import Physics
 
 from supervisor.runtime.bank_port import BankTransport, use_bank
 from supervisor.runtime.halting import HaltDecision, Halting, HaltingRules
@@ -632,6 +631,7 @@ class Trainer:
 def build(scene, config: TrainConfig, L: Optional[Sequence[float]] = None, actuator: Any = None) -> Trainer:
     """Physics (with the config's sensor and solver), one agent per tunable edge (with
     ``actuator``, see ``make_agents``), a Trainer."""
+    from physics_server.measure import Physics  # late: a bus supervisor never builds one (no scipy)
     physics = Physics(scene, solver=config.solver, ftol=config.ftol, noise=config.noise,
                       seed=config.seed, L=L)
     return Trainer(physics, inproc_transport(config.run, physics.tunable, actuator, scene.learns_k),
@@ -667,6 +667,7 @@ def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[floa
     if not configs:
         raise ValueError("run_configs: no configs")
     first = configs[0]
+    from physics_server.measure import Physics
     physics = Physics(scene, solver=first.solver, ftol=first.ftol, noise=first.noise, seed=first.seed, L=L)
     if transport_factory is None:
         transport: Transport = inproc_transport(first.run, physics.tunable, actuator, scene.learns_k, stiffness)

@@ -1,0 +1,116 @@
+"""Start-up of a secured bus run: where the time goes (BENCHMARKS.md, "Bus", start-up).
+
+    python benchmarks/bench_bus_startup.py [--runs 3] [--steps 10] [--json]
+
+Two parts, each printed as a table:
+
+1. Each component's own start, measured alone in a fresh interpreter (a process each, one
+   after another, so the figures add up to the CPU the run spends starting): the
+   interpreter itself, the imports its entry point makes before it can speak on the bus,
+   and (supervisor, physics server) reading the scene.
+2. Whole runs of ``clnet train symmetry-sim --transport zenoh --steps N`` (access control
+   on, the default): wall time, the CPU of every process together (user + system of the
+   reaped children) and, from the supervisor's summary, the time from its session open to
+   the full roster and to the end.
+
+Another code tree is measured with ``PYTHONPATH=<tree>``. Not a test: the machine is shared;
+the load average is printed beside every figure.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+# What each component imports before its first word on the bus (its __main__'s late imports).
+COMPONENTS = {
+    "interpreter alone": "pass",
+    "clnet CLI (reads the scene)": "import supervisor.cli, supervisor.runtime.launcher; "
+                                   "from physics_server.scenes import load_scene; load_scene('symmetry-sim')",
+    "router": "import supervisor.runtime.router",
+    "agent": "import edge_agent.__main__, zenoh; from edge_agent.bus import node",
+    "physics server": "import physics_server.__main__, zenoh; from physics_server import server; "
+                      "from physics_server.scenes import load_scene; load_scene('symmetry-sim')",
+    "supervisor": "import supervisor.__main__, zenoh; from supervisor.runtime import bus, record; "
+                  "from physics_server.scenes import load_scene; load_scene('symmetry-sim')",
+    "edge_agent.protocol alone": "import edge_agent.protocol",
+    "zenoh alone": "import zenoh",
+}
+
+
+def load() -> float:
+    return os.getloadavg()[0]
+
+
+def child_cpu() -> float:
+    use = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return use.ru_utime + use.ru_stime
+
+
+def timed(argv: list[str]) -> tuple[float, float, subprocess.CompletedProcess]:
+    """Wall and CPU seconds of one child process (and its reaped children)."""
+    cpu0, t0 = child_cpu(), time.perf_counter()
+    done = subprocess.run(argv, capture_output=True, text=True)
+    return time.perf_counter() - t0, child_cpu() - cpu0, done
+
+
+def components(repeat: int) -> list[dict]:
+    rows = []
+    for name, code in COMPONENTS.items():
+        walls, cpus = [], []
+        for _ in range(repeat):
+            wall, cpu, done = timed([sys.executable, "-c", code])
+            if done.returncode != 0:
+                raise SystemExit(f"{name}: {done.stderr.strip().splitlines()[-1]}")
+            walls.append(wall)
+            cpus.append(cpu)
+        rows.append({"component": name, "wall_s": min(walls), "cpu_s": min(cpus), "load": load()})
+    return rows
+
+
+def whole_runs(runs: int, steps: int) -> list[dict]:
+    argv = [sys.executable, "-m", "supervisor.cli", "train", "symmetry-sim", "--transport", "zenoh",
+            "--steps", str(steps), "--error-threshold", "1e-30", "--no-record", "--json"]
+    rows = []
+    for _ in range(runs):
+        before = load()
+        wall, cpu, done = timed(argv)
+        if done.returncode != 0:
+            raise SystemExit(f"clnet train failed ({done.returncode}): {done.stderr.strip()[-400:]}")
+        summary = json.loads(done.stdout.strip().splitlines()[-1])
+        rows.append({"wall_s": wall, "cpu_s": cpu, "supervisor_roster_s": summary["startup_s"],
+                     "supervisor_session_s": summary["wall_s"], "steps": len(summary["bus"]["step_s"]) + 1,
+                     "load": before})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each component's start (the fastest kept)")
+    parser.add_argument("--skip-components", action="store_true")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    parts = [] if args.skip_components else components(args.repeat)
+    runs = whole_runs(args.runs, args.steps)
+    if args.json:
+        print(json.dumps({"components": parts, "runs": runs}))
+        return
+    if parts:
+        print("| component | wall s (fastest) | CPU s | load |\n|---|---|---|---|")
+        for r in parts:
+            print(f"| {r['component']} | {r['wall_s']:.3f} | {r['cpu_s']:.3f} | {r['load']:.1f} |")
+    print(f"\n| run | wall s | CPU s, all processes | supervisor: session to roster s | session to end s | load |")
+    print("|---|---|---|---|---|---|")
+    for n, r in enumerate(runs, 1):
+        print(f"| {n} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['supervisor_roster_s']:.2f} | "
+              f"{r['supervisor_session_s']:.2f} | {r['load']:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
