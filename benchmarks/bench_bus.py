@@ -62,16 +62,21 @@ def inproc_steps(scene: str, size, seed, steps, error_threshold=None) -> list[fl
     return [b - a for a, b in zip(stamps, stamps[1:])]
 
 
-def bus_case(name: str, steps_over=None, error_threshold=None) -> dict:
+def bus_case(name: str, steps_over=None, error_threshold=None, secure: bool = False) -> dict:
     scene, size, seed, steps, per = CASES[name]
     steps = steps if steps_over is None else steps_over
     edges = [str(int(e)) for e in load_scene(scene, size=size, seed=seed).tunable]
     t0 = time.perf_counter()
     with Stack(f"bench-{name}") as stack:
+        if secure:  # as `clnet train` runs it: the run's own users, the router's access control
+            stack.secure()
+            stack.add_agents(edges, per)
         endpoint = stack.start_router()
         stack.start_physics(scene, size, seed)
         agents = stack.start_agents(edges, per)
-        with zenoh.open(zenoh_config(connect=[endpoint])) as session:
+        conf = zenoh.Config.from_file(stack.role_config("observer")) if secure else \
+            zenoh_config(connect=[endpoint])
+        with zenoh.open(conf) as session:
             presence = Presence(session, stack.run)
             presence.wait_roster(edges, 300)
             presence.close()
@@ -122,10 +127,12 @@ def main() -> int:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--walls", type=int, default=3, help="runs of the 10-step clnet train (0: none)")
     parser.add_argument("--steps", type=int, default=None, help="steps of every case (default: the case's)")
+    parser.add_argument("--secure", action="store_true",
+                        help="access control on, as `clnet train` runs (the run's users and the router's rules)")
     parser.add_argument("--error-threshold", type=float, default=None,
                         help="the halting rule's error threshold, both paths (e.g. 1e-30: run on until another rule halts)")
     args = parser.parse_args()
-    rows = [bus_case(c, args.steps, args.error_threshold) for c in args.cases.split(",") if c]
+    rows = [bus_case(c, args.steps, args.error_threshold, args.secure) for c in args.cases.split(",") if c]
     walls = [clnet_train_wall() for _ in range(args.walls)]
     if args.json:
         print(json.dumps({"cases": rows, "clnet_train_symmetry_10_steps_s": walls}, indent=2))

@@ -12,6 +12,9 @@ Two parts, each printed as a table:
    on, the default): wall time, the CPU of every process together (user + system of the
    reaped children) and, from the supervisor's summary, the time from its session open to
    the full roster and to the end.
+3. ``--per-step``: the step beyond in process, from whole processes as BENCHMARKS.md's
+   issue-25 figure was taken: (t(41 steps) - t(1 step)) / 40 over the bus and in process,
+   each the median of ``--runs``, runs of the two paths alternating.
 
 Another code tree is measured with ``PYTHONPATH=<tree>``. Not a test: the machine is shared;
 the load average is printed beside every figure.
@@ -22,6 +25,7 @@ import argparse
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -72,9 +76,29 @@ def components(repeat: int) -> list[dict]:
     return rows
 
 
-def whole_runs(runs: int, steps: int) -> list[dict]:
-    argv = [sys.executable, "-m", "supervisor.cli", "train", "symmetry-sim", "--transport", "zenoh",
+def train_argv(steps: int, transport: str = "zenoh") -> list[str]:
+    return [sys.executable, "-m", "supervisor.cli", "train", "symmetry-sim", "--transport", transport,
             "--steps", str(steps), "--error-threshold", "1e-30", "--no-record", "--json"]
+
+
+def per_step(runs: int, long: int = 41) -> dict:
+    """ms a step of each path from whole processes: (t(long) - t(1)) / (long - 1), medians."""
+    walls: dict[tuple[str, int], list[float]] = {}
+    for _ in range(runs):
+        for transport in ("zenoh", "inproc"):
+            for steps in (1, long):
+                wall, _, done = timed(train_argv(steps, transport))
+                if done.returncode != 0:
+                    raise SystemExit(f"clnet train failed ({done.returncode}): {done.stderr.strip()[-400:]}")
+                walls.setdefault((transport, steps), []).append(wall)
+    med = {key: statistics.median(v) for key, v in walls.items()}
+    ms = {t: 1e3 * (med[(t, long)] - med[(t, 1)]) / (long - 1) for t in ("zenoh", "inproc")}
+    return {"bus_ms": ms["zenoh"], "inproc_ms": ms["inproc"], "beyond_ms": ms["zenoh"] - ms["inproc"],
+            "walls": {f"{t}-{n}": v for (t, n), v in walls.items()}, "load": load()}
+
+
+def whole_runs(runs: int, steps: int) -> list[dict]:
+    argv = train_argv(steps)
     rows = []
     for _ in range(runs):
         before = load()
@@ -94,8 +118,15 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--repeat", type=int, default=3, help="runs of each component's start (the fastest kept)")
     parser.add_argument("--skip-components", action="store_true")
+    parser.add_argument("--per-step", action="store_true", help="only part 3: the step beyond in process")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    if args.per_step:
+        out = per_step(args.runs)
+        print(json.dumps(out) if args.json else
+              f"bus {out['bus_ms']:.1f} ms a step, in process {out['inproc_ms']:.1f}, beyond {out['beyond_ms']:.1f} "
+              f"(median of {args.runs}, load {out['load']:.1f})")
+        return
     parts = [] if args.skip_components else components(args.repeat)
     runs = whole_runs(args.runs, args.steps)
     if args.json:

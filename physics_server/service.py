@@ -298,6 +298,7 @@ class PhysicsService:
             return self._last[1]  # a repeat: the same lengths again, the same answer
         opts = req.options
         if opts.get("deliver") and ahead is not None and ahead[0] == _undelivered(req):
+            self._name_free(req, ahead[1])   # a free relax asked ahead (the next step's) is named now
             return self._delivered(req, ahead[1], ahead[2])
         try:
             self._need_setup()
@@ -318,11 +319,15 @@ class PhysicsService:
             resolved = self._free_state(opts) if req.phase == "clamped" else None
             self._ahead = (_undelivered(req, resolved), done, state)
             return Reply(done)
-        if req.phase == "free" and opts.get("id"):   # a clamped relax may name this state by the id (free_of)
-            self._free_of[opts["id"]] = done.data["state"]
+        self._name_free(req, done)
+        return self._delivered(req, done, state)
+
+    def _name_free(self, req: p.RelaxRequest, done: p.RelaxDone) -> None:
+        """A delivered free state under its request's id: a clamped relax may name it so (free_of)."""
+        if req.phase == "free" and req.options.get("id"):
+            self._free_of[req.options["id"]] = done.data["state"]
             while len(self._free_of) > KEEP_STATES:
                 self._free_of.popitem(last=False)
-        return self._delivered(req, done, state)
 
     def _delivered(self, req: p.RelaxRequest, done: p.RelaxDone, state: State) -> Reply:
         reply = Reply(done, self._deliveries(req, state))

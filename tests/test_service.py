@@ -383,6 +383,27 @@ def test_a_request_between_the_ahead_relax_and_its_delivery_voids_it(monkeypatch
     np.testing.assert_array_equal(unpack(done.answer.data["s"]), unpack(ahead.answer.data["s"]))
 
 
+def test_a_free_relax_asked_ahead_is_delivered_from_that_relax_and_named_by_its_id(monkeypatch):
+    """The next step's free relax asked for without delivery (bus.RemotePhysics.relax_free_ahead),
+    then that step's delivering request: one relaxation, its lengths out only now, and the
+    clamped relax asked ahead of the barrier finds it by the delivering request's id."""
+    svc, sc = ready()
+    task = sc.tasks()[0]
+    solves = []
+    real = svc.physics.relax_free
+    monkeypatch.setattr(svc.physics, "relax_free", lambda *a, **k: solves.append(1) or real(*a, **k))
+    ahead = svc.handle(relax(task.name, step=2, deliver=False, remember=True))
+    assert ahead.answer.success and ahead.deliveries == () and len(solves) == 1
+    done = svc.handle(relax(task.name, step=2, remember=True, id="t.2.free"))
+    assert len(solves) == 1 and done.answer is ahead.answer                  # not relaxed again
+    assert [k for k, _ in done.deliveries] == [p.free_key(RUN, str(e)) for e in sc.tunable]
+    assert {m.id for _, m in done.deliveries} == {"t.2.free"}
+    clamped = svc.handle(relax(task.name, phase="clamped", step=2, free_of="t.2.free", deliver=False))
+    assert clamped.answer.success, clamped.answer.message
+    ref = Physics(sc, ftol=1e-12)
+    np.testing.assert_array_equal(unpack(done.answer.data["s"]), ref.relax_free(task).s_measured[list(sc.tunable)])
+
+
 def test_free_of_names_the_free_state_by_its_request_id():
     svc, sc = ready()
     task = sc.tasks()[0]

@@ -476,6 +476,7 @@ class RemotePhysics:
         self.calls = 0
         self._ftol = ftol
         self._pending: Optional[tuple[bytes, int]] = None  # (packed tunable L, step) not sent yet
+        self._free_ahead: Optional[_Asked] = None  # the next step's free relax, asked ahead
         self.setup()
 
     # --- plumbing ------------------------------------------------------------------------
@@ -640,6 +641,7 @@ class RemotePhysics:
 
         def ordinary() -> tuple[StateRef, ClampedAhead]:
             free = self.relax_free(task, ftol, measure)
+            self._free_ahead_done()
             return free, ClampedAhead(None, lambda: self.relax_clamped(task, free, eta, ftol, measure, align_alpha,
                                                                      align_alpha_k))
         if not (measure and fid) or self.presence is None:   # nothing delivered, no ids, or a service in this
@@ -651,6 +653,7 @@ class RemotePhysics:
         asked_free = self._ask_start(self._relax_querier, free_req.to_wire())
         asked_clamped = self._ask_start(self._relax_querier, clamped_req.to_wire())
         answer = self._asked(asked_free)
+        self._free_ahead_done()
         done = _relax_done_of(answer, self.run)
         if done is None or not done.success:
             self._asked(asked_clamped)
@@ -663,6 +666,26 @@ class RemotePhysics:
         free = self._state_ref("free", task, done, ftol, free_opts, None)
         return free, ClampedAhead(lambda: self._asked(asked_clamped),
                                   lambda: self.relax_clamped(task, free, eta, ftol, measure, align_alpha, align_alpha_k))
+
+    def relax_free_ahead(self, step: int, task, ftol: Optional[float] = None, measure: bool = True) -> None:
+        """The free relax of ``step`` (the next one) asked for now, without delivery: the server
+        relaxes it while this supervisor records the step just done. The next step's delivering
+        free request (``relax_free_then_clamped``), equal to it but for ``deliver`` and ``id``,
+        is then answered from it (PROTOCOL.md section 5, relaxing ahead): its lengths go out
+        only then. It carries the update's L, which stays pending, so the delivering request
+        carries the very same L. Nothing to gain without a bus (answers come at once)."""
+        if self.presence is None or not measure:
+            return
+        opts = {"measure": measure, "remember": True, "deliver": False}
+        self.calls += 1
+        self._free_ahead = self._ask_start(self._relax_querier,
+                                           self._relax_request("free", task, ftol, opts, None, step=step).to_wire())
+
+    def _free_ahead_done(self) -> None:
+        """The answer of the free relax asked ahead, taken (its own: the delivering request is answered anew)."""
+        asked, self._free_ahead = self._free_ahead, None
+        if asked is not None:
+            self._asked(asked)
 
     @staticmethod
     def _align_options(align_alpha: Optional[float], align_alpha_k: Optional[float]) -> dict:
@@ -694,16 +717,16 @@ class RemotePhysics:
         return self._relax("clamped", task, ftol, dict(opts, free=free.id), eta)
 
     def _relax_request(self, phase: str, task, ftol: Optional[float], opts: dict, eta: Optional[float],
-                       carry_L: bool = True) -> p.RelaxRequest:
+                       carry_L: bool = True, step: Optional[int] = None) -> p.RelaxRequest:
         """The request ``_relax`` sends: the step's id on what it delivers, the L of the last
-        update riding on it (``carry_L``)."""
+        update riding on it (``carry_L``); ``step``: another than the current one."""
         options = dict(opts, default_ftol=ftol is None)
         if opts.get("deliver") and self._token:
             options["id"] = p.request_id(self._token, phase)
         pending = self._pending
         if carry_L and pending is not None:
             options.update(L=pending[0], L_step=pending[1], **self._k_update("k"))
-        return p.RelaxRequest(run=self.run, step=self.step, task=task.name, phase=phase,
+        return p.RelaxRequest(run=self.run, step=self.step if step is None else int(step), task=task.name, phase=phase,
                               eta=float(eta if eta is not None else 1.0),
                               ftol=float(self.ftol if ftol is None else ftol), method=self.solver, options=options)
 

@@ -445,7 +445,18 @@ class Trainer:
         if decision is not None:
             record.halted = decision.reason
             self.decision = decision
+        else:
+            self._ask_next_free()
         return record
+
+    def _ask_next_free(self) -> None:
+        """A remote physics relaxes the next step's free state while this step is recorded
+        (its lengths delivered only when that step asks: ports.PhysicsPort.relax_free_ahead).
+        Last in the step: no other request may come between it and that step's."""
+        ask = getattr(self.physics, "relax_free_ahead", None)
+        if ask is not None:
+            step = self.machine.step + 1
+            ask(step, self.tasks[self.machine.schedule.task_for(step)])
 
     # --- the two phases' exchanges: per-edge messages, or one array call on an agent bank ---
     def _free_phase(self, step: int, task: str, s: np.ndarray) -> None:

@@ -53,7 +53,9 @@ class PhysicsPort(Protocol):
     ``(relax_free(task), ahead)``, where ``ahead.result()`` is ``relax_clamped(task, free,
     eta, ...)``. A port that has it (the bus's) is asked for both before the free barrier and
     for ``result()`` after it: it may relax the clamped state meanwhile, but delivers its
-    lengths only in ``result()``.
+    lengths only in ``result()``. Optional too: ``relax_free_ahead(step, task)``, called last
+    in a step that the halting rules let go on: the next step's free relax, asked for then
+    and delivered only by that step's own request.
     """
 
     tunable: np.ndarray  # indices of the tunable edges, scene order

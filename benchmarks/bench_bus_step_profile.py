@@ -1,0 +1,104 @@
+"""Where a secured bus step goes, seen from the supervisor (BENCHMARKS.md, "Bus").
+
+    python benchmarks/bench_bus_step_profile.py [--steps 60] [--open]
+
+Router (access control on unless ``--open``), physics server and one agent process per edge
+of symmetry-sim as ``clnet train`` starts them; the supervisor runs in this process, its
+physics port and transport timed call by call (``common.Timed``): the free relax asked
+(with the clamped relax ahead), the free barrier, the delivering clamped request, the
+clamped barrier, and the rest of the step (the record, the halting rules: the step's
+wall minus the four). Medians over the steps after the first. The physics server's own
+time per relax query, from its DEBUG log.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from collections import defaultdict
+
+import supervisor.__main__ as sup_main
+from physics_server.scenes import load_scene
+from supervisor.runtime import bus
+from supervisor.runtime.launcher import Stack
+
+PARTS = ("relax free (+ clamped ahead)", "free barrier", "clamped delivered", "clamped barrier")
+
+
+def instrument(per_step: dict) -> None:
+    """Time the four calls of a bus step on the classes the supervisor builds."""
+    def timed(cls, name, part):
+        inner = getattr(cls, name)
+
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                per_step["current"][part] += time.perf_counter() - t0
+        setattr(cls, name, wrapper)
+    timed(bus.RemotePhysics, "relax_free_then_clamped", PARTS[0])
+    timed(bus.BusTransport, "free_all", PARTS[1])
+    timed(bus.ClampedAhead, "result", PARTS[2])
+    timed(bus.BusTransport, "clamped_all", PARTS[3])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--open", action="store_true", help="no access control")
+    args = parser.parse_args()
+    scene = "symmetry-sim"
+    edges = [str(int(e)) for e in load_scene(scene).tunable]
+    rows: list[dict] = []
+    per_step = {"current": defaultdict(float)}
+    stamps: list[float] = []
+    instrument(per_step)
+    real_run = bus.run_configs_bus
+
+    def run_configs(physics, transport, *rest, **kw):
+        on_step = rest[3]
+
+        def stamped(rec):
+            stamps.append(time.perf_counter())
+            rows.append(dict(per_step["current"]))
+            per_step["current"] = defaultdict(float)
+            on_step(rec)
+        return real_run(physics, transport, *rest[:3], stamped, *rest[4:], **kw)
+    bus.run_configs_bus = run_configs
+    with Stack("profile") as stack:
+        if not args.open:
+            stack.secure()
+            stack.add_agents(edges, 1)
+        endpoint = stack.start_router()
+        stack.log_level = "DEBUG"   # the server logs how long it took to answer each query
+        stack.start_physics(scene)
+        stack.log_level = "WARNING"
+        stack.start_agents(edges, 1)
+        where = ["--connect", endpoint] if args.open else ["--config", stack.role_config("supervisor")]
+        code = sup_main.main([scene, "--run", stack.run, "--steps", str(args.steps), "--error-threshold", "1e-30",
+                              "--quiet", "--json", *where])
+        served = [float(line.rsplit(" in ", 1)[1].split()[0]) for line in stack.log("physics").splitlines()
+                  if "relax answered in" in line]
+    if code != 0:
+        print(f"supervisor exit {code}", file=sys.stderr)
+        return 1
+    walls = [b - a for a, b in zip(stamps, stamps[1:])]
+    body = rows[1:len(walls) + 1]
+    print(f"\n{len(walls)} steps, access control {'off' if args.open else 'on'}; ms a step, median (best):")
+    for part in PARTS:
+        vals = [r.get(part, 0.0) * 1e3 for r in body]
+        print(f"  {part:30s} {statistics.median(vals):6.2f} ({min(vals):.2f})")
+    rest = [w * 1e3 - sum(r.values()) * 1e3 for w, r in zip(walls, body)]
+    print(f"  {'rest of the step':30s} {statistics.median(rest):6.2f} ({min(rest):.2f})")
+    print(f"  {'whole step':30s} {statistics.median(walls) * 1e3:6.2f} ({min(walls) * 1e3:.2f})")
+    if served:  # three relax queries a step: free, clamped ahead, clamped delivered
+        print(f"physics server, a relax query from its arrival to its answer (waiting for the agents' reports "
+              f"included), ms: median {statistics.median(served):.2f}, best {min(served):.2f}, "
+              f"{len(served)} queries")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
