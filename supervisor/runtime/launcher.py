@@ -240,11 +240,27 @@ class Stack:
             proc.stdout.close()
         return proc.returncode
 
+    def stop_all(self, names: Sequence[str]) -> None:
+        """``stop`` of several components, their exits overlapping: SIGTERM to each, then one
+        grace period for all, SIGKILL to what is left."""
+        running = [self.procs[n] for n in names if n in self.procs and self.procs[n].poll() is None]
+        for proc in running:
+            _signal_group(proc, signal.SIGTERM)
+        deadline = time.monotonic() + GRACE_S
+        for proc in running:
+            try:
+                proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                _signal_group(proc, signal.SIGKILL)
+                proc.wait()
+        for name in names:
+            self.stop(name)   # reaped already: closes its pipe
+
     def close(self) -> None:
-        """Stop everything: agents and supervisor first, the router last."""
-        order = sorted(self.procs, key=lambda n: (n == "router", n == "physics"))
-        for name in order:
-            self.stop(name)
+        """Stop everything: agents and supervisor first, then the physics server, the router
+        last; each group signalled at once and then waited for (not one exit after another)."""
+        for group in ([n for n in self.procs if n not in ("router", "physics")], ["physics"], ["router"]):
+            self.stop_all(group)
         for fh in self._files:
             fh.close()
         self._files.clear()
