@@ -84,7 +84,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from edge_agent.protocol import check_id
     try:
         check_id(args.run, "--run")
-        edges = [args.edge] if args.edge else (args.edges.split(",") if args.edges else None)
+        # `is not None`: an empty --edge "" is an id to refuse, not a missing option (--all-of-run)
+        edges = [args.edge] if args.edge is not None else (args.edges.split(",") if args.edges is not None else None)
         if args.edges_file is not None:
             edges = read_edges_file(args.edges_file)
         for edge in edges or ():

@@ -19,6 +19,8 @@ import numpy as np
 from ..errors import NetworkError, SceneError
 from ..network import Network, signed_angles
 from .model import AXES, DEFAULT_KEYS, K_RANGE_FACTOR, Scene, Task
+from .ranges import (MAX_ANGLE, MAX_DEPTH, MAX_FORCE, MAX_LENGTH, MAX_RATE, MAX_STEPS, MAX_STIFFNESS,
+                     depth)
 
 FORMAT = "clnet-scene"
 VERSION = 2
@@ -42,11 +44,15 @@ DOFS = ("L", "k", "both")
 
 # --- small path-aware readers ---------------------------------------------------------------
 
+SHOW_MAX = 80  # characters of a bad value quoted in an error (the message stays one short line)
+
+
 def _show(value: Any) -> str:
     try:
-        return json.dumps(value)
-    except (TypeError, ValueError):
-        return repr(value)
+        text = json.dumps(value)
+    except (TypeError, ValueError, RecursionError):
+        text = repr(value)
+    return text if len(text) <= SHOW_MAX else text[:SHOW_MAX - 3] + "..."
 
 
 def _at(path: str, key: Union[str, int]) -> str:
@@ -75,19 +81,30 @@ def _list(value: Any, path: str, length: Optional[int] = None) -> list:
     return value
 
 
-def _num(value: Any, path: str, lo: Optional[float] = None, strict: bool = False) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+def _num(value: Any, path: str, lo: Optional[float] = None, strict: bool = False,
+         limit: float = MAX_LENGTH) -> float:
+    """A finite number (above ``lo`` if given) of magnitude at most ``limit`` (ranges.py)."""
+    ok = isinstance(value, int) and not isinstance(value, bool) or isinstance(value, float) and math.isfinite(value)
     if ok and lo is not None:
         ok = value > lo if strict else value >= lo
     if not ok:
         bound = "" if lo is None else f" {'>' if strict else '>='} {lo:g}"
         raise SceneError(f"{path}: expected a finite number{bound}, got {_show(value)}")
+    _within(value, path, limit)
     return float(value)
 
 
-def _int(value: Any, path: str, lo: int = 0) -> int:
+def _within(value: Union[int, float], path: str, limit: float) -> None:
+    # compared before any float(): an integer of 400 digits must not overflow first
+    if abs(value) > limit:
+        raise SceneError(f"{path}: {_show(value)} is beyond the physical range "
+                         f"(magnitude at most {limit:g}, docs/SCENES.md \"Ranges\")")
+
+
+def _int(value: Any, path: str, lo: int = 0, limit: int = MAX_STEPS) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < lo:
         raise SceneError(f"{path}: expected an integer >= {lo}, got {_show(value)}")
+    _within(value, path, limit)
     return int(value)
 
 
@@ -201,7 +218,7 @@ def _read_nodes(nodes: Any):
         fixed.append(_read_fixed(node.get("fixed", False), _at(path, "fixed"), dim))
         if "load" in node:
             load = _list(node["load"], _at(path, "load"), dim)
-            loads.append([_num(v, _at(_at(path, "load"), j)) for j, v in enumerate(load)])
+            loads.append([_num(v, _at(_at(path, "load"), j), limit=MAX_FORCE) for j, v in enumerate(load)])
         else:
             loads.append(None)
         if "name" in node:
@@ -254,12 +271,12 @@ def _read_edges(edges: Any, defaults: Any, n: int, node_names: dict[str, int]) -
                 raise SceneError(f"{path}.{key}: missing (and no edge_defaults.{key})")
             return default
 
-        k = param("k", lambda v, p: _num(v, p, 0.0))
+        k = param("k", lambda v, p: _num(v, p, 0.0, limit=MAX_STIFFNESS))
         l = param("l", lambda v, p: _num(v, p, 0.0))  # a natural length: >= 0 (docs/SCENES.md)
         L = param("L", _num)
         lo, hi = param("range", _read_range, (-UNBOUNDED, UNBOUNDED))
         law = param("law", _read_law, "linear")
-        k3 = param("k3", _num, 0.0)
+        k3 = param("k3", lambda v, p: _num(v, p, limit=MAX_STIFFNESS), 0.0)
         if law == "linear" and k3 != 0.0:
             raise SceneError(f"{path}.k3: a linear edge has no k3 (use law \"cubic\")")
         if law == "cubic" and "k3" not in merged:
@@ -296,7 +313,8 @@ def _read_learns(value: Any, path: str) -> str:
 
 def _read_k_range(value: Any, path: str) -> tuple[float, float]:
     pair = _list(value, path, 2)
-    lo, hi = _num(pair[0], _at(path, 0), 0.0, strict=True), _num(pair[1], _at(path, 1))
+    lo = _num(pair[0], _at(path, 0), 0.0, strict=True, limit=MAX_STIFFNESS)
+    hi = _num(pair[1], _at(path, 1), limit=MAX_STIFFNESS)
     if not lo < hi:
         raise SceneError(f"{path}: expected [k_min, k_max] with 0 < k_min < k_max, got {_show(value)}")
     return lo, hi
@@ -331,9 +349,9 @@ def _read_torsion(items: Any, positions: np.ndarray, node_names: dict[str, int])
         if len(set(abc)) != 3:
             raise SceneError(f"{path}.nodes: expected three different nodes (a, vertex, b), got {_show(nodes)}")
         trip.append(abc)
-        kt.append(_num(t["k"], _at(path, "k"), 0.0))
+        kt.append(_num(t["k"], _at(path, "k"), 0.0, limit=MAX_STIFFNESS))
         if "theta0" in t:
-            th.append(_num(t["theta0"], _at(path, "theta0")))
+            th.append(_num(t["theta0"], _at(path, "theta0"), limit=MAX_ANGLE))
         else:
             th.append(float(signed_angles(positions, np.array([abc]))[0]))
     return np.array(trip, dtype=np.int64).reshape(-1, 3), np.array(kt, float), np.array(th, float)
@@ -392,19 +410,20 @@ def _read_task_sets(value: Any, n: int, node_names: dict[str, int], axes: tuple[
 
 def _read_force(item: Any, path: str, n_edges: int, edge_names: dict[str, int]) -> tuple[int, float]:
     _obj(item, path, ("edge", "target"), ("edge", "target"))
-    return _ref(item["edge"], _at(path, "edge"), n_edges, edge_names, "edge"), _num(item["target"], _at(path, "target"))
+    return _ref(item["edge"], _at(path, "edge"), n_edges, edge_names, "edge"), \
+        _num(item["target"], _at(path, "target"), limit=MAX_FORCE)
 
 
 _DEFAULT_READERS: dict[str, Callable] = {
-    "alpha": lambda v, p: _num(v, p, 0.0, strict=True),
-    "eta": lambda v, p: _num(v, p, 0.0, strict=True),
+    "alpha": lambda v, p: _num(v, p, 0.0, strict=True, limit=MAX_RATE),
+    "eta": lambda v, p: _num(v, p, 0.0, strict=True, limit=MAX_RATE),
     "steps": lambda v, p: _int(v, p, 1),
-    "ftol": lambda v, p: _num(v, p, 0.0, strict=True),
+    "ftol": lambda v, p: _num(v, p, 0.0, strict=True, limit=MAX_FORCE),
     "quantum": lambda v, p: _num(v, p, 0.0),
     "noise": lambda v, p: _num(v, p, 0.0),
     "error_threshold": lambda v, p: _num(v, p, 0.0),
-    "alpha_k": lambda v, p: _num(v, p, 0.0, strict=True),
-    "k_quantum": lambda v, p: _num(v, p, 0.0),
+    "alpha_k": lambda v, p: _num(v, p, 0.0, strict=True, limit=MAX_RATE),
+    "k_quantum": lambda v, p: _num(v, p, 0.0, limit=MAX_STIFFNESS),
 }
 
 
@@ -482,14 +501,27 @@ def read_scene_file(path: Union[str, Path]) -> Scene:
     """Read and validate a scene file."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        text = p.read_bytes().decode("utf-8")
     except OSError as exc:
         raise SceneError(f"{p}: cannot read ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise SceneError(f"{p}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
+    return scene_from_dict(_parse(text, str(p)))
+
+
+def _parse(text: str, where: str) -> Any:
+    """JSON of at most MAX_DEPTH levels (the built-in scenes need 6); every failure a SceneError."""
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise SceneError(f"{p}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from exc
-    return scene_from_dict(data)
+        raise SceneError(f"{where}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    except RecursionError:
+        raise SceneError(f"{where}: lists or objects nested too deeply (at most {MAX_DEPTH} levels)") from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts
+        raise SceneError(f"{where}: not valid JSON ({exc})") from None
+    if depth(data) > MAX_DEPTH:
+        raise SceneError(f"{where}: lists or objects nested too deeply (at most {MAX_DEPTH} levels)")
+    return data
 
 
 # --- writing ------------------------------------------------------------------------------

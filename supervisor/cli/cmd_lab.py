@@ -76,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
         if args.no_joints and "joints=no" not in args.lab_option:
             args.lab_option.append("joints=no")
         rehearsal_options(args.lab_option)
+        unit = _length_unit(args)  # a bad scene file: one line, exit 2, before anything starts
         if args.out is None and not args.no_record:
             args.out = str(cmd_train.default_out_dir(args.scene))
         if args.out:
@@ -86,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     scripted = tempfile.mkdtemp(prefix="clnet-lab-") if args.rehearse else None
     try:
         if args.actuator is None and not args.actuator_option:
-            args.actuator, args.actuator_option = "operator", _operator_options(args, scripted)
+            args.actuator, args.actuator_option = "operator", _operator_options(args, unit, scripted)
         try:
             actuator = cmd_train.actuator_choice(args)
         except ActuatorError as exc:
@@ -101,9 +102,12 @@ def run(args: argparse.Namespace) -> int:
             shutil.rmtree(scripted, ignore_errors=True)
 
 
-def _operator_options(args, scripted: Optional[str]) -> list[str]:
+def _length_unit(args) -> str:
     from physics_server.scenes import load_scene
-    unit = str(load_scene(args.scene, size=args.size, seed=args.seed).units.get("length", ""))
+    return str(load_scene(args.scene, size=args.size, seed=args.seed).units.get("length", ""))
+
+
+def _operator_options(args, unit: str, scripted: Optional[str]) -> list[str]:
     opts = [f"unit={unit}"] if unit and unit != "1" else []
     if scripted is None:
         return opts + [f"terminal={args.terminal}"]
