@@ -21,7 +21,7 @@ import threading
 from pathlib import Path
 from typing import Optional, Sequence
 
-from edge_agent.bus import gc_tuning
+from edge_agent.bus import gc_tuning, lifeline
 from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
 from edge_agent.actuators.plugins import actuator_from_args, add_actuator_arguments, stiffness_from_args
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, grace_seconds
@@ -99,6 +99,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    lifeline.watch_parent()  # the launcher gone (killed): stop as by SIGTERM
     gc_tuning.tune()
     try:
         return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,

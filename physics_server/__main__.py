@@ -15,7 +15,7 @@ import threading
 from pathlib import Path
 from typing import Optional, Sequence
 
-from edge_agent.bus import gc_tuning
+from edge_agent.bus import gc_tuning, lifeline
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, grace_seconds
 from edge_agent.bus.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
@@ -83,6 +83,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    lifeline.watch_parent()  # the launcher gone (killed): stop as by SIGTERM
     gc_tuning.tune()
     try:
         state_dir = None if args.state_dir == "none" else Path(args.state_dir)

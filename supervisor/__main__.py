@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
+from edge_agent.bus import lifeline
 from edge_agent.bus.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
 from supervisor.cli.cmd_train import add_train_arguments
@@ -211,6 +212,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     resolve_scene(parser, args)  # SCENE or --scene SCENE, as the other components take it
     faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>` prints every thread's stack
     signal.signal(signal.SIGTERM, _interrupt)  # stopped by a launcher: end like Ctrl-C, record kept
+    lifeline.watch_parent()  # and so when the launcher is gone (killed): issue 22 item 4
     # the main thread waits on answers the Zenoh callback threads hand over while they decode
     # replies: switch often, so a hand-over is not held up by the default 5 ms GIL interval
     sys.setswitchinterval(0.0002)

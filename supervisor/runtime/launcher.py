@@ -6,6 +6,13 @@ separate OS process (the same entry points as by hand or in docker-compose.yml),
 process is stopped at the end, on error and on Ctrl-C (each child leads its own process
 group, which is signalled by its pid: SIGTERM, then SIGKILL after a grace period).
 
+Nothing of a run outlives it (issue 22 item 4): each child dies with the launcher even when
+the launcher is SIGKILLed (edge_agent/bus/lifeline.py: the kernel's parent-death signal and a
+watch of the parent's pid), a reaper process removes the run's directory after a killed
+launcher (runtime/reaper.py), and the next start or resume sweeps what a whole-run kill left
+(runtime/rundir.py). The router listens on a Unix socket in the run's 0700 directory, or in a
+short one of its own when the temp dir's path is too long; never on TCP by surprise.
+
 ``Stack`` is the reusable part (tests, the pytest plugin and the benchmark use it).
 
 Secured by default: ``run_training`` gives the run its own users and random passwords and
@@ -31,14 +38,15 @@ from typing import IO, Optional, Sequence
 from supervisor.runtime.router import READY_PREFIX
 
 GRACE_S = 3.0
-UNIX_PATH_MAX = 100  # a Unix socket's path must fit sockaddr_un (108 bytes on Linux)
 ONE_PER_PROCESS_UP_TO = 64  # beyond this, many agents share a process (1,000 interpreters do not fit)
 # Longest edge list given on the command line; a longer one goes in a file (--edges-file):
 # Linux refuses an argument over 128 KiB (E2BIG), e.g. 50,000 edge ids at 10^5 edges.
 ARGV_EDGES_MAX = 16 * 1024
 
 
+from edge_agent.bus import lifeline
 from supervisor.errors import LaunchError
+from supervisor.runtime import rundir
 from supervisor.runtime.interrupts import interrupts_deferred
 
 
@@ -46,10 +54,17 @@ class Stack:
     """Processes of one bus run, each started by its entry point and stopped by its pid."""
 
     def __init__(self, run: str, work_dir: Optional[Path] = None, python: str = sys.executable,
-                 log_level: str = "WARNING", inherit_logs: bool = False):
+                 log_level: str = "WARNING", inherit_logs: bool = False, lifeline: bool = True):
+        """``lifeline``: each child dies with this process (Linux: with the thread that
+        started it, so start a stack from a thread that outlives it, e.g. the main one)."""
         self.run = run
-        self.work_dir = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix=f"clnet-{run}-"))
+        self.own_dir = not work_dir  # made here, in the temp dir: ``remove`` deletes it
+        self.work_dir = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix=f"{rundir.PREFIX}{run}-"))
         self.work_dir.mkdir(parents=True, exist_ok=True)
+        rundir.claim(self.work_dir, own=self.own_dir)
+        self.lifeline = lifeline
+        self.socket: Optional[Path] = None  # the router's Unix socket, once chosen
+        self.reaper: Optional[subprocess.Popen] = None
         self.state_dir = self.work_dir / "state"
         self.log_dir = self.work_dir / "logs"
         self.log_dir.mkdir(exist_ok=True)
@@ -105,12 +120,22 @@ class Stack:
         log = None if self.inherit_logs or show else open(self.log_dir / f"{name}.log", "ab")
         if log is not None:
             self._files.append(log)
+        env = {**os.environ, lifeline.PARENT_ENV: str(os.getpid())} if self.lifeline else None
         with interrupts_deferred():  # a Ctrl-C between fork and bookkeeping would orphan the child
             proc = subprocess.Popen([*wrapper, self.python, *argv], stdout=stdout if stdout is not None else log,
                                     stderr=log, stdin=subprocess.DEVNULL, start_new_session=True,
-                                    cwd=os.getcwd())
+                                    cwd=os.getcwd(), env=env,
+                                    preexec_fn=lifeline.die_with_parent if self.lifeline else None)
             self.procs[name] = proc
+        rundir.add_child(self.work_dir, name, proc.pid)  # what a reaper or a sweep stops
         return proc
+
+    def start_reaper(self) -> subprocess.Popen:
+        """The process that removes this run's directory if this one is killed (reaper.py)."""
+        self.reaper = subprocess.Popen([self.python, "-m", "supervisor.runtime.reaper", str(self.work_dir),
+                                        "--parent", str(os.getpid())], stdin=subprocess.DEVNULL,
+                                       start_new_session=True, cwd=os.getcwd())
+        return self.reaper
 
     def connect_args(self, config: Optional[str] = None, role: Optional[str] = None) -> list[str]:
         if config:
@@ -154,12 +179,17 @@ class Stack:
 
     def private_endpoint(self) -> str:
         """A Unix socket in the run's own directory (mode 0700): only this user (and root)
-        can reach the router or take its place; TCP on 127.0.0.1 if the path is too long."""
+        can reach the router or take its place. If that path is too long for a socket, in a
+        short 0700 directory of the run's own (rundir.socket_path); never TCP."""
         from supervisor.security.files import private_dir
-        path = private_dir(self.security_dir).resolve() / "router.sock"
-        if len(str(path)) <= UNIX_PATH_MAX:
-            return f"unixsock-stream/{path}"
-        return f"tcp/127.0.0.1:{free_port()}"
+        try:
+            self.socket, short = rundir.socket_path(private_dir(self.security_dir))
+        except rundir.RunDirError as exc:
+            raise LaunchError(str(exc)) from None
+        if short is not None:
+            rundir.claim(short)
+            rundir.add_also(self.work_dir, short)
+        return f"unixsock-stream/{self.socket}"
 
     def start_physics(self, scene: str, size: Optional[int] = None, seed: Optional[int] = None,
                       config: Optional[str] = None, extra: Sequence[str] = (),
@@ -241,13 +271,25 @@ class Stack:
         return proc.returncode
 
     def close(self) -> None:
-        """Stop everything: agents and supervisor first, the router last."""
+        """Stop everything: agents and supervisor first, the router last; then its socket
+        (a router killed after its grace cannot remove it itself)."""
         order = sorted(self.procs, key=lambda n: (n == "router", n == "physics"))
         for name in order:
             self.stop(name)
         for fh in self._files:
             fh.close()
         self._files.clear()
+        if self.socket is not None:
+            for path in (self.socket, Path(f"{self.socket}.lock")):
+                path.unlink(missing_ok=True)
+
+    def remove(self) -> None:
+        """After ``close``: delete the run's directories (the work dir if made here, the short
+        socket dir) and stop the reaper, whose job is then done."""
+        rundir.remove(self.work_dir)
+        if self.reaper is not None and self.reaper.poll() is None:
+            self.reaper.terminate()  # its own session: a Ctrl-C of ours never reached it
+            self.reaper.wait()
 
     def log(self, name: str) -> str:
         path = self.log_dir / f"{name}.log"
@@ -346,10 +388,14 @@ def _scene(args: argparse.Namespace):
 def run_training(args: argparse.Namespace) -> int:
     """`clnet train SCENE --transport zenoh`: the whole system as processes on this host.
 
-    Router, physics server and supervisor start first, so that their imports overlap with
-    this process reading the scene for its tunable edges; the agents (light: no numpy)
-    follow. A scene that cannot be read stops everything and exits 2.
+    The router's socket is chosen and the physics server started first, so that its imports
+    overlap with this process reading the scene for its tunable edges; a scene that cannot
+    be read stops everything and exits 2 (one line: the supervisor, whose errors show here,
+    starts after). The agents (light: no numpy) follow. Whatever the end (success, failure,
+    SIGTERM, Ctrl-C), the run's directories are removed; a failed run's logs are kept in the
+    record (OUT/logs).
     """
+    sweep_abandoned()
     run = getattr(args, "run_id", None) or f"train-{os.getpid()}-{int(time.time()) % 100000}"
     work_dir = getattr(args, "work_dir", None)
     stack = Stack(run, work_dir)
@@ -359,11 +405,11 @@ def run_training(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     code = 1
     try:
+        stack.start_reaper()
         stack.secure()  # the supervisor's and the physics server's roles need no edge list
         stack.set_endpoint(stack.private_endpoint())
         stack.start_physics(args.scene, getattr(args, "size", None), getattr(args, "seed", None),
                             extra=getattr(args, "physics_extra", ()), learn=getattr(args, "learn", None))  # e.g. `clnet lab`'s measured network
-        sup = stack.start_supervisor(train_argv(args), stdout=subprocess.PIPE, show=True)
         try:
             scene = _scene(args)
             edges = [str(int(e)) for e in scene.tunable]
@@ -371,6 +417,7 @@ def run_training(args: argparse.Namespace) -> int:
             print(f"clnet train: {exc}", file=sys.stderr)
             code = 2
             return code
+        sup = stack.start_supervisor(train_argv(args), stdout=subprocess.PIPE, show=True)
         per_process = getattr(args, "agents_per_process", None) or \
             (1 if len(edges) <= ONE_PER_PROCESS_UP_TO else math.ceil(len(edges) / 2))
         stack.add_agents(edges, per_process)  # the agents' roles complete the router's access control
@@ -385,8 +432,6 @@ def run_training(args: argparse.Namespace) -> int:
         code = sup.wait()
         print(f"clnet: run {run} finished in {time.perf_counter() - started:.2f} s (exit {code})",
               file=sys.stderr, flush=True)
-        if code not in (0, 2):
-            print(f"clnet: logs of every component: {stack.log_dir}", file=sys.stderr)
     except KeyboardInterrupt:
         print("clnet: interrupted; the supervisor keeps the record, then every process stops", file=sys.stderr)
         code = _interrupt_supervisor(stack)
@@ -396,9 +441,32 @@ def run_training(args: argparse.Namespace) -> int:
     finally:
         stack.close()
         signal.signal(signal.SIGTERM, previous)
-        if code in (0, 2, 130) and work_dir is None:
-            shutil.rmtree(stack.work_dir, ignore_errors=True)
+        if code not in (0, 2, 130):
+            _keep_logs(stack, getattr(args, "out", None))
+        stack.remove()
     return code
+
+
+def sweep_abandoned() -> list[Path]:
+    """Remove what killed runs left in the temp dirs (rundir.sweep), saying so."""
+    swept = rundir.sweep([Path(tempfile.gettempdir()), *rundir.short_bases()])
+    if swept:
+        print(f"clnet: removed {len(swept)} directory(ies) of killed runs: {', '.join(p.name for p in swept)}",
+              file=sys.stderr)
+    return swept
+
+
+def _keep_logs(stack: Stack, out: Optional[str]) -> None:
+    """A failed run's component logs, into its record (the work dir is about to go)."""
+    if not stack.own_dir:
+        print(f"clnet: logs of every component: {stack.log_dir}", file=sys.stderr)
+        return
+    if not out:
+        print("clnet: the components' logs are not kept without a record (--out DIR keeps them)", file=sys.stderr)
+        return
+    target = Path(out) / "logs"
+    shutil.copytree(stack.log_dir, target, dirs_exist_ok=True)
+    print(f"clnet: logs of every component: {target}", file=sys.stderr)
 
 
 def free_port() -> int:

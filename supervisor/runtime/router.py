@@ -3,7 +3,8 @@
 eclipse-zenoh's own router mode (no home-made broker). Once the session is open it prints
 one line, ``clnet-router listening on <locator> [<locator> ...]``, so a launcher that asked
 for port 0 learns the port the system gave, with no race and no polling. It then serves
-until SIGTERM / SIGINT.
+until SIGTERM / SIGINT (or its launcher's end: edge_agent/bus/lifeline.py), and removes the
+Unix sockets it listened on, and their lock files, whatever Zenoh did on closing.
 """
 from __future__ import annotations
 
@@ -13,13 +14,16 @@ import os
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Optional, Sequence
 
 import zenoh
 
+from edge_agent.bus import lifeline
 from edge_agent.bus.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
 READY_PREFIX = "clnet-router listening on"
+UNIX_PREFIX = "unixsock-stream/"
 
 
 def open_router(conf: zenoh.Config) -> zenoh.Session:
@@ -50,11 +54,29 @@ def _log_to_stderr():
     return ready
 
 
+def unix_sockets(listening: list[str]) -> list[Path]:
+    """The socket files of the Unix locators among ``listening`` (metadata after '?' cut)."""
+    return [Path(loc[len(UNIX_PREFIX):].split("?")[0]) for loc in listening if loc.startswith(UNIX_PREFIX)]
+
+
+def remove_sockets(sockets: list[Path]) -> None:
+    """Remove each socket and the ``<socket>.lock`` Zenoh's listener keeps beside it."""
+    for path in sockets:
+        for name in (path, Path(f"{path}.lock")):
+            name.unlink(missing_ok=True)
+
+
 def main(conf: zenoh.Config, stop: threading.Event) -> int:
     ready = _log_to_stderr()
-    with open_router(conf) as session:
-        print(f"{READY_PREFIX} {' '.join(locators(session))}", file=ready, flush=True)
-        stop.wait()
+    sockets: list[Path] = []
+    try:
+        with open_router(conf) as session:
+            listening = locators(session)
+            sockets = unix_sockets(listening)
+            print(f"{READY_PREFIX} {' '.join(listening)}", file=ready, flush=True)
+            stop.wait()
+    finally:
+        remove_sockets(sockets)  # also after an error: a stale socket would refuse the next router
     return 0
 
 
@@ -84,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    lifeline.watch_parent()
     try:
         return main(conf, stop)
     except zenoh.ZError as exc:
