@@ -161,13 +161,13 @@ def sweep(bases: Iterable[Path]) -> list[Path]:
 
 def short_bases() -> list[Path]:
     """Where a short socket directory may go: $XDG_RUNTIME_DIR (the user's own, mode 0700),
-    then the platform's temp directories as tempfile knows them (not from TMPDIR and the
-    like, which may be what is too long)."""
-    env = {os.environ.get(k) for k in ("TMPDIR", "TEMP", "TMP")} - {None}
-    listed = getattr(tempfile, "_candidate_tempdir_list", lambda: [])()  # no literal paths here
-    system = [d for d in listed if d not in env and d != os.getcwd()]
+    then every temp directory tempfile would consider (from TMPDIR and the like, then the
+    platform's own), not the working directory; ``socket_path`` takes the first that fits."""
+    listed = list(getattr(tempfile, "_candidate_tempdir_list", lambda: [])())  # no literal paths here
+    if listed and listed[-1] == os.getcwd():
+        listed.pop()  # tempfile's last resort: a socket never goes in the user's working directory
     runtime = os.environ.get("XDG_RUNTIME_DIR")
-    return [Path(d) for d in ([runtime] if runtime else []) + system]
+    return [Path(d) for d in dict.fromkeys(([runtime] if runtime else []) + listed)]
 
 
 def fits(path: Path) -> bool:

@@ -1,0 +1,264 @@
+"""Nothing of a bus run is left behind, and it never falls back to TCP (issue 22 item 4).
+
+Whole runs (`clnet train ... --transport zenoh`) in a temp dir of the test's own (TMPDIR):
+SIGKILL of the launcher, SIGTERM and SIGINT, a whole-run kill swept by the resume, a temp
+dir path of 150 characters; the router stopped by SIGTERM 20 times. What remains is found
+by a scan of /proc for the processes the launcher started (each carries its pid in
+CLNET_PARENT_PID), independent of the run's own bookkeeping. Every process a test starts
+is stopped by its pid.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import pytest
+
+from edge_agent.bus.lifeline import PARENT_ENV
+from supervisor.runtime import launcher, rundir
+from supervisor.runtime.router import READY_PREFIX
+
+PY = sys.executable
+SETTLE_S = 20.0  # longest wait for a run's processes to end; a pass takes about 3 s
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2] != "Z"  # a zombie has ended (its reaper may be slow)
+
+
+def started_by(parent: int) -> list[int]:
+    """Live processes whose environment names ``parent`` as the launcher (psutil-free)."""
+    mark = f"{PARENT_ENV}={parent}".encode()
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            env = (entry / "environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if mark in env and _alive(int(entry.name)):
+            found.append(int(entry.name))
+    return found
+
+
+def reapers_of(work_dir: Path) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            argv = (entry / "cmdline").read_bytes().split(b"\0") if entry.name.isdigit() else []
+        except OSError:
+            continue
+        if b"supervisor.runtime.reaper" in argv and str(work_dir).encode() in argv and _alive(int(entry.name)):
+            found.append(int(entry.name))
+    return found
+
+
+def _until(condition, what: str) -> None:
+    deadline = time.monotonic() + SETTLE_S
+    while not condition():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.1)
+
+
+class Launch:
+    """`clnet train` as a process of its own session, its stderr in a file (no pipe to fill)."""
+
+    def __init__(self, tmp: Path, *argv: str, env: Optional[dict] = None):
+        self.tmp = tmp
+        self.err = tmp / f"launch-{len(list(tmp.glob('launch-*')))}.err"
+        env = {**os.environ, "TMPDIR": str(tmp), **(env or {})}
+        with self.err.open("wb") as err:
+            self.proc = subprocess.Popen([PY, "-m", "supervisor.cli", "train", *argv], stdout=subprocess.DEVNULL,
+                                         stderr=err, stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+
+    def stderr(self) -> str:
+        return self.err.read_text(errors="replace")
+
+    def wait_started(self) -> str:
+        """The launcher's 'clnet: run ...' line (every component started)."""
+        def line() -> Optional[str]:
+            return next((x for x in self.stderr().splitlines() if x.startswith("clnet: run ") and "router" in x), None)
+        _until(lambda: line() is not None or self.proc.poll() is not None, "the run did not start")
+        assert line() is not None, self.stderr()[-2000:]
+        return line()
+
+    def work_dirs(self) -> list[Path]:
+        return sorted(self.tmp.glob("clnet-*"))
+
+    def owner(self) -> dict:
+        (work,) = self.tmp.glob("clnet-train-*")  # the run's; a short socket dir may be beside it
+        return rundir.read_owner(work)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait()
+
+
+@pytest.fixture
+def launches(tmp_path):
+    made: list[Launch] = []
+
+    def make(*argv: str, env: Optional[dict] = None) -> Launch:
+        made.append(Launch(tmp_path, *argv, env=env))
+        return made[-1]
+
+    yield make
+    for item in made:
+        children = [pid for d in item.work_dirs() for pid, _ in rundir.children(rundir.read_owner(d) or {}).values()]
+        item.stop()
+        for pid in started_by(item.proc.pid) + children:
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+
+
+def _socket(line: str) -> Path:
+    endpoint = line.split("router ", 1)[1].split(",", 1)[0]
+    assert endpoint.startswith("unixsock-stream/"), line
+    return Path(endpoint[len("unixsock-stream/"):])
+
+
+LONG = ["symmetry-sim", "--transport", "zenoh", "--steps", "100000", "--error-threshold", "1e-300", "--no-record"]  # runs until stopped
+
+
+def _assert_nothing_left(launch: Launch, socket: Path, work: list[Path]) -> None:
+    _until(lambda: not started_by(launch.proc.pid), "a process of the run outlived it")
+    _until(lambda: not any(reapers_of(w) for w in work), "the reaper outlived its run")
+    _until(lambda: not launch.work_dirs(), "the run's directory was left")
+    assert not socket.exists() and not Path(f"{socket}.lock").exists()
+
+
+def test_sigkill_of_the_launcher_leaves_no_process_no_directory_no_socket(launches):
+    launch = launches(*LONG)
+    socket = _socket(launch.wait_started())
+    work = launch.work_dirs()
+    names = set(launch.owner()["children"])
+    assert {"router", "physics", "supervisor"} <= names and len(names) == 3 + 5  # symmetry: 5 agents
+    assert len(started_by(launch.proc.pid)) == len(names)
+    _until(socket.exists, "the router never listened")  # started without waiting: the others retry
+    os.kill(launch.proc.pid, signal.SIGKILL)
+    launch.proc.wait()
+    _assert_nothing_left(launch, socket, work)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_sigterm_and_sigint_of_the_launcher_end_the_run_and_remove_it(launches, sig):
+    launch = launches(*LONG)
+    socket = _socket(launch.wait_started())
+    work = launch.work_dirs()
+    os.kill(launch.proc.pid, sig)
+    assert launch.proc.wait(timeout=120) == 130
+    assert not started_by(launch.proc.pid) and not launch.work_dirs() and not socket.exists()
+    _until(lambda: not any(reapers_of(w) for w in work), "the reaper outlived its run")
+
+
+def test_a_whole_run_kill_is_swept_by_its_resume(launches, tmp_path):
+    out = tmp_path / "record"
+    first = launches("symmetry-sim", "--transport", "zenoh", "--steps", "300", "--out", str(out))
+    first.wait_started()
+    (work,) = first.tmp.glob("clnet-train-*")
+    _until(lambda: (out / "steps.jsonl").exists() and (out / "steps.jsonl").read_text().strip(),
+           "no step recorded")
+    kids = rundir.children(first.owner())
+    os.kill(kids["supervisor"][0], signal.SIGSTOP)  # the run cannot finish while the rest is killed
+    everything = [first.proc.pid, *reapers_of(work), *(pid for pid, _ in kids.values())]
+    for pid in everything:
+        os.kill(pid, signal.SIGKILL)
+    first.proc.wait()
+    _until(lambda: not any(_alive(p) for p in everything), "a killed process is still there")
+    assert work.exists() and (work / "security" / "users.txt").exists()  # what a whole-run kill leaves
+
+    again = launches("--resume", str(out))
+    assert again.proc.wait(timeout=300) == 0, again.stderr()[-2000:]
+    assert "of killed runs: " in again.stderr() and work.name in again.stderr()
+    assert not work.exists() and not again.work_dirs() and (out / "summary.json").exists()
+
+
+def test_a_temp_dir_of_150_characters_still_runs_on_a_unix_socket(launches, tmp_path):
+    long_dir = tmp_path / ("d" * (150 - len(str(tmp_path)) - 1))
+    long_dir.mkdir()
+    assert len(str(long_dir)) == 150
+    launch = launches("symmetry-sim", "--transport", "zenoh", "--steps", "3", "--no-record",
+                      env={"TMPDIR": str(long_dir)})
+    line = launch.wait_started()
+    socket = _socket(line)
+    assert len(os.fsencode(str(socket))) <= rundir.SUN_PATH_MAX and socket.parent.name.startswith("clnet-sock-")
+    assert socket.parent.stat().st_mode & 0o077 == 0  # private: mode 0700
+    assert launch.proc.wait(timeout=120) == 0
+    assert not socket.parent.exists() and not list(long_dir.iterdir())
+
+
+def test_no_socket_path_is_a_loud_failure_never_tcp(monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(rundir, "short_bases", lambda: [])
+    monkeypatch.setattr(launcher.tempfile, "tempdir", str(tmp_path / ("d" * 120)))
+    (tmp_path / ("d" * 120)).mkdir()
+    parser_args = launcher.argparse.Namespace(scene="symmetry-sim", steps=3, out=None)
+    assert launcher.run_training(parser_args) == 1
+    err = capsys.readouterr().err
+    assert "no Unix socket path of at most 107 bytes" in err and "never falls back to TCP" in err
+    assert "tcp/" not in err and not list((tmp_path / ("d" * 120)).iterdir())
+
+
+def test_sigterm_of_the_router_leaves_no_socket_20_times(tmp_path):
+    socket = tmp_path / "r.sock"
+    for attempt in range(20):
+        proc = subprocess.Popen([PY, "-m", "supervisor.runtime.router", "--listen", f"unixsock-stream/{socket}"],
+                                stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, start_new_session=True)
+        try:
+            line = proc.stdout.readline().decode()
+            assert line.startswith(READY_PREFIX) and str(socket) in line and socket.exists(), (attempt, line)
+            os.kill(proc.pid, signal.SIGTERM)
+            assert proc.wait(timeout=30) == 0
+        finally:
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait()
+            proc.stdout.close()
+        assert not socket.exists() and not Path(f"{socket}.lock").exists(), attempt
+
+
+# --- the sweep's rules, in process --------------------------------------------------------------
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([PY, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def _fake_run(base: Path, name: str, owner: list, children: Optional[dict] = None) -> Path:
+    directory = base / f"clnet-{name}-x"
+    directory.mkdir()
+    (directory / rundir.OWNER_FILE).write_text(json.dumps({"owner": owner, "own": True,
+                                                           "children": children or {}, "also": []}))
+    return directory
+
+
+def test_the_sweep_removes_only_dead_owners_directories_and_stops_their_children(tmp_path):
+    live = _fake_run(tmp_path, "live", [os.getpid(), rundir.process_start(os.getpid())])
+    recycled = _fake_run(tmp_path, "recycled", [os.getpid(), 1])  # this pid, another start: a dead owner
+    foreign = tmp_path / "clnet-foreign-x"
+    foreign.mkdir()  # no owner file: not a run of this launcher, never touched
+    orphan = subprocess.Popen([PY, "-c", "import time; time.sleep(600)"], start_new_session=True)
+    try:
+        dead = _fake_run(tmp_path, "dead", [_dead_pid(), None],
+                         {"agent-0": [orphan.pid, rundir.process_start(orphan.pid)]})
+        assert sorted(rundir.sweep([tmp_path])) == sorted([recycled, dead])
+        assert orphan.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        if orphan.poll() is None:
+            orphan.kill()
+            orphan.wait()
+    assert live.exists() and foreign.exists() and not dead.exists() and not recycled.exists()
