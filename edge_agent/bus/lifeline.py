@@ -80,11 +80,12 @@ def wait_for_exit(pid: int, still_parent: bool = False) -> None:
         finally:
             os.close(fd)
         return
-    while (os.getppid() == pid) if still_parent else _alive(pid):
+    while (os.getppid() == pid) if still_parent else alive(pid):
         time.sleep(POLL_S)
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (another user's counts)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -22,6 +22,8 @@ import tempfile
 from pathlib import Path
 from typing import Iterable, Optional
 
+from edge_agent.bus import lifeline
+
 OWNER_FILE = "owner.json"
 PREFIX = "clnet-"
 SOCKET_NAME = "router.sock"
@@ -50,13 +52,7 @@ def same_process(pid: int, start: Optional[int]) -> bool:
         return start is None or now == start
     if Path("/proc/self/stat").exists():
         return False  # /proc works and has no such process
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+    return lifeline.alive(pid)  # no /proc: the pid alone, which may have been recycled
 
 
 def _entry(pid: int) -> list:
