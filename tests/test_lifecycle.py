@@ -262,3 +262,16 @@ def test_the_sweep_removes_only_dead_owners_directories_and_stops_their_children
             orphan.kill()
             orphan.wait()
     assert live.exists() and foreign.exists() and not dead.exists() and not recycled.exists()
+
+
+def test_a_failed_runs_logs_go_to_its_record_and_its_directory_goes(monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(launcher.tempfile, "tempdir", str(tmp_path))
+    stack = launcher.Stack("failed")
+    (stack.log_dir / "physics.log").write_text("the physics server's last words\n")
+    out = tmp_path / "record"
+    launcher._keep_logs(stack, str(out))
+    stack.close()
+    stack.remove()
+    assert (out / "logs" / "physics.log").read_text() == "the physics server's last words\n"
+    assert f"logs of every component: {out / 'logs'}" in capsys.readouterr().err
+    assert not stack.work_dir.exists() and list(tmp_path.iterdir()) == [out]

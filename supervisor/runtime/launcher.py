@@ -300,6 +300,7 @@ class Stack:
 
     def __exit__(self, *exc) -> None:
         self.close()
+        self.remove()  # a directory given by the caller stays, with its logs
 
 
 def chunks(edges: Sequence[str], per_process: int) -> list[list[str]]:
