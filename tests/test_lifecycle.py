@@ -131,7 +131,9 @@ def _socket(line: str) -> Path:
     return Path(endpoint[len("unixsock-stream/"):])
 
 
-LONG = ["symmetry-sim", "--transport", "zenoh", "--steps", "100000", "--error-threshold", "1e-300", "--no-record"]  # runs until stopped
+# runs until stopped: a slow rate, no quantum (so no updates-zero halt) and no error low enough
+LONG = ["symmetry-sim", "--transport", "zenoh", "--steps", "100000", "--error-threshold", "1e-300",
+        "--alpha", "0.0005", "--no-quantize", "--no-record"]
 
 
 def _assert_nothing_left(launch: Launch, socket: Path, work: list[Path]) -> None:
