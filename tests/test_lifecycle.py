@@ -132,8 +132,8 @@ def _socket(line: str) -> Path:
 
 
 # runs until stopped: a slow rate, no quantum (so no updates-zero halt) and no error low enough
-LONG = ["symmetry-sim", "--transport", "zenoh", "--steps", "100000", "--error-threshold", "1e-300",
-        "--alpha", "0.0005", "--no-quantize", "--no-record"]
+SLOW = ["--error-threshold", "1e-300", "--alpha", "0.0005", "--no-quantize"]
+LONG = ["symmetry-sim", "--transport", "zenoh", "--steps", "100000", *SLOW, "--no-record"]
 
 
 def _assert_nothing_left(launch: Launch, socket: Path, work: list[Path]) -> None:
@@ -169,7 +169,7 @@ def test_sigterm_and_sigint_of_the_launcher_end_the_run_and_remove_it(launches, 
 
 def test_a_whole_run_kill_is_swept_by_its_resume(launches, tmp_path):
     out = tmp_path / "record"
-    first = launches("symmetry-sim", "--transport", "zenoh", "--steps", "300", "--out", str(out))
+    first = launches("symmetry-sim", "--transport", "zenoh", "--steps", "60", *SLOW, "--out", str(out))  # ~3 s of steps
     first.wait_started()
     (work,) = first.tmp.glob("clnet-train-*")
     _until(lambda: (out / "steps.jsonl").exists() and (out / "steps.jsonl").read_text().strip(),
@@ -186,7 +186,9 @@ def test_a_whole_run_kill_is_swept_by_its_resume(launches, tmp_path):
     again = launches("--resume", str(out))
     assert again.proc.wait(timeout=300) == 0, again.stderr()[-2000:]
     assert "of killed runs: " in again.stderr() and work.name in again.stderr()
-    assert not work.exists() and not again.work_dirs() and (out / "summary.json").exists()
+    assert not work.exists() and not again.work_dirs()
+    assert json.loads((out / "summary.json").read_text())["halted"] == "step-limit"
+    assert len([row for row in (out / "steps.jsonl").read_text().splitlines() if row.strip()]) == 60
 
 
 def test_a_temp_dir_of_150_characters_still_runs_on_a_unix_socket(launches, tmp_path):
