@@ -242,11 +242,12 @@ def _dead_pid() -> int:
     return proc.pid
 
 
-def _fake_run(base: Path, name: str, owner: list, children: Optional[dict] = None) -> Path:
+def _fake_run(base: Path, name: str, owner: list, children: Optional[dict] = None,
+              boot: Optional[str] = None) -> Path:
     directory = base / f"clnet-{name}-x"
     directory.mkdir()
-    (directory / rundir.OWNER_FILE).write_text(json.dumps({"owner": owner, "own": True,
-                                                           "children": children or {}, "also": []}))
+    record = {"owner": owner, "boot": boot or rundir.boot_id(), "own": True, "children": children or {}, "also": []}
+    (directory / rundir.OWNER_FILE).write_text(json.dumps(record))
     return directory
 
 
@@ -256,15 +257,21 @@ def test_the_sweep_removes_only_dead_owners_directories_and_stops_their_children
     foreign = tmp_path / "clnet-foreign-x"
     foreign.mkdir()  # no owner file: not a run of this launcher, never touched
     orphan = subprocess.Popen([PY, "-c", "import time; time.sleep(600)"], start_new_session=True)
+    bystander = subprocess.Popen([PY, "-c", "import time; time.sleep(600)"], start_new_session=True)
     try:
         dead = _fake_run(tmp_path, "dead", [_dead_pid(), None],
                          {"agent-0": [orphan.pid, rundir.process_start(orphan.pid)]})
-        assert sorted(rundir.sweep([tmp_path])) == sorted([recycled, dead])
+        # a record of another boot: its owner and children are dead, whatever runs under their pids now
+        other_boot = _fake_run(tmp_path, "rebooted", [os.getpid(), rundir.process_start(os.getpid())],
+                               {"router": [bystander.pid, rundir.process_start(bystander.pid)]}, boot="another")
+        assert sorted(rundir.sweep([tmp_path])) == sorted([recycled, dead, other_boot])
         assert orphan.wait(timeout=30) == -signal.SIGKILL
+        assert bystander.poll() is None
     finally:
-        if orphan.poll() is None:
-            orphan.kill()
-            orphan.wait()
+        for proc in (orphan, bystander):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
     assert live.exists() and foreign.exists() and not dead.exists() and not recycled.exists()
 
 

@@ -55,14 +55,28 @@ def same_process(pid: int, start: Optional[int]) -> bool:
     return lifeline.alive(pid)  # no /proc: the pid alone, which may have been recycled
 
 
+def boot_id() -> Optional[str]:
+    """This boot's id (Linux): start times count from boot, so they compare only within one."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return None
+
+
 def _entry(pid: int) -> list:
     return [pid, process_start(pid)]
+
+
+def this_boot(data: dict) -> bool:
+    """Whether the record was written since this machine last booted (else all it names is dead)."""
+    return data.get("boot") == boot_id()
 
 
 def claim(directory: Path, own: bool = True) -> None:
     """Record this process as the owner of ``directory``. ``own``: the run made it, so its
     end removes it (not so for a directory a caller gave, which keeps its files)."""
-    _write(directory, {"owner": _entry(os.getpid()), "own": bool(own), "children": {}, "also": []})
+    _write(directory, {"owner": _entry(os.getpid()), "boot": boot_id(), "own": bool(own), "children": {},
+                       "also": []})
 
 
 def read_owner(directory: Path) -> Optional[dict]:
@@ -104,7 +118,10 @@ def live_children(data: dict) -> list[int]:
 
 def kill_children(data: dict) -> None:
     """SIGKILL what is left of a run: each child leads its own group, signalled by its pid
-    (only a child whose start time was recorded and still matches: never a recycled pid)."""
+    (only a child whose start time was recorded and still matches, in this boot: never a
+    recycled pid)."""
+    if not this_boot(data):
+        return
     for pid, start in children(data).values():
         if start is None or not same_process(pid, start):
             continue
@@ -135,7 +152,7 @@ def abandoned(directory: Path) -> Optional[dict]:
     if data is None:
         return None
     pid, start = data["owner"][0], data["owner"][1]
-    return None if same_process(int(pid), start) else data
+    return None if this_boot(data) and same_process(int(pid), start) else data
 
 
 def sweep(bases: Iterable[Path]) -> list[Path]:
