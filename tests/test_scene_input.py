@@ -3,6 +3,7 @@ reads a scene (issue 22 item 5); the physical ranges of docs/SCENES.md; empty ed
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -55,15 +56,30 @@ COMMANDS = {
 
 
 def _assert_one_line_exit_2(argv: list[str], cwd: Path) -> str:
-    proc = subprocess.run(argv, capture_output=True, text=True, cwd=cwd, timeout=120)
+    env = {**os.environ, "TMPDIR": str(cwd)}  # a bus run's sweep sees only this test's temp dir
+    proc = subprocess.run(argv, capture_output=True, text=True, cwd=cwd, timeout=120, env=env)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
     return lines[0]
 
 
-@pytest.mark.parametrize("command", list(COMMANDS))
+# through every command: the issue's three and a number Python cannot make a float of; the
+# others in process below (each command reads scenes with the same read_scene_file)
+THROUGH_COMMANDS = ["deep-nesting", "not-utf8", "coordinate-1e308", "integer-of-400-digits"]
+
+
 @pytest.mark.parametrize("kind", list(MALFORMED))
+def test_every_malformed_file_is_one_scene_error_line(kind, tmp_path):
+    scene = tmp_path / f"{kind}.json"
+    scene.write_bytes(MALFORMED[kind])
+    with pytest.raises(SceneError) as err:
+        read_scene_file(scene)
+    assert "\n" not in str(err.value) and len(str(err.value)) < 400
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+@pytest.mark.parametrize("kind", THROUGH_COMMANDS)
 def test_a_malformed_scene_file_is_one_exit_2_line(command, kind, tmp_path):
     scene = tmp_path / f"{kind}.json"
     scene.write_bytes(MALFORMED[kind])
