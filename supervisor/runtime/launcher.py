@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 from typing import IO, Optional, Sequence
 
-from supervisor.runtime.router import READY_PREFIX
+from supervisor.runtime.router import READY_PREFIX, remove_sockets
 
 GRACE_S = 3.0
 ONE_PER_PROCESS_UP_TO = 64  # beyond this, many agents share a process (1,000 interpreters do not fit)
@@ -280,8 +280,7 @@ class Stack:
             fh.close()
         self._files.clear()
         if self.socket is not None:
-            for path in (self.socket, Path(f"{self.socket}.lock")):
-                path.unlink(missing_ok=True)
+            remove_sockets([self.socket])
 
     def remove(self) -> None:
         """After ``close``: delete the run's directories (the work dir if made here, the short

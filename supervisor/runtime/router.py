@@ -76,7 +76,7 @@ def main(conf: zenoh.Config, stop: threading.Event) -> int:
             print(f"{READY_PREFIX} {' '.join(listening)}", file=ready, flush=True)
             stop.wait()
     finally:
-        remove_sockets(sockets)  # also after an error: a stale socket would refuse the next router
+        remove_sockets(sockets)  # also after an error: nothing of the run stays in its directory
     return 0
 
 
