@@ -286,3 +286,35 @@ def test_a_failed_runs_logs_go_to_its_record_and_its_directory_goes(monkeypatch,
     assert (out / "logs" / "physics.log").read_text() == "the physics server's last words\n"
     assert f"logs of every component: {out / 'logs'}" in capsys.readouterr().err
     assert not stack.work_dir.exists() and list(tmp_path.iterdir()) == [out]
+
+
+# --- the lifeline alone: a child whose launcher exits --------------------------------------------
+
+STUBBORN = ("import signal, sys, time\n"
+            "signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a wrap-up that never ends\n"
+            "from edge_agent.bus import lifeline\n"
+            "print(lifeline.parent_death_signal(), flush=True)\n"
+            "lifeline.watch_parent(grace_s=0.5)\n"
+            "time.sleep(600)\n")
+
+
+@pytest.mark.parametrize("kernel", [True, False], ids=["pdeathsig", "watch-only"])
+def test_a_child_that_ignores_sigterm_still_ends_after_the_grace(tmp_path, kernel):
+    """The launcher here is a middle process that starts the child and exits at once; the
+    child ignores SIGTERM, so only the watch's hard exit can end it."""
+    middle = ("import os, subprocess, sys\n"
+              "from edge_agent.bus import lifeline\n"
+              f"child = subprocess.Popen([sys.executable, '-c', {STUBBORN!r}], start_new_session=True,\n"
+              f"    env={{**os.environ, lifeline.PARENT_ENV: str(os.getpid())}},\n"
+              f"    preexec_fn=lifeline.die_with_parent if {kernel} else None, stdout=open({str(tmp_path / 'out')!r}, 'w'))\n"
+              "print(child.pid, flush=True)\n"
+              "while not open(" + repr(str(tmp_path / "out")) + ").read():\n"
+              "    pass\n")
+    proc = subprocess.run([PY, "-c", middle], capture_output=True, text=True, timeout=60, check=True)
+    child = int(proc.stdout.strip())
+    try:
+        _until(lambda: not _alive(child), "the orphaned child kept running")
+    finally:
+        if _alive(child):
+            os.kill(child, signal.SIGKILL)
+    assert (tmp_path / "out").read_text().strip() == (str(int(signal.SIGTERM)) if kernel else "0")
