@@ -21,7 +21,7 @@ import threading
 from pathlib import Path
 from typing import Optional, Sequence
 
-from edge_agent.bus import gc_tuning
+from edge_agent.bus import gc_tuning, lifeline
 from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
 from edge_agent.actuators.plugins import actuator_from_args, add_actuator_arguments, stiffness_from_args
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, grace_seconds
@@ -84,7 +84,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from edge_agent.protocol import check_id
     try:
         check_id(args.run, "--run")
-        edges = [args.edge] if args.edge else (args.edges.split(",") if args.edges else None)
+        # `is not None`: an empty --edge "" is an id to refuse, not a missing option (--all-of-run)
+        edges = [args.edge] if args.edge is not None else (args.edges.split(",") if args.edges is not None else None)
         if args.edges_file is not None:
             edges = read_edges_file(args.edges_file)
         for edge in edges or ():
@@ -98,6 +99,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    lifeline.watch_parent()  # the launcher gone (killed): stop as by SIGTERM
     gc_tuning.tune()
     try:
         return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,
