@@ -202,7 +202,11 @@ def test_the_observer_only_subscribes(policy):
     for key in (f"{R}/**", f"{R}/edge/*/reply", f"{R}/control"):
         assert allowed(g, "declare_subscriber", INGRESS, key)
         assert allowed(g, "declare_liveliness_subscriber", INGRESS, key)
-    assert not allowed(g, "declare_subscriber", INGRESS, "clnet/**")  # other runs
+    # a wider subscription is taken (not dropped unseen) and hears this run only
+    for key in ("clnet/**", "**"):
+        assert allowed(g, "declare_subscriber", INGRESS, key)
+    assert allowed(g, "put", EGRESS, f"{R}/edge/0/reply") and not allowed(g, "put", EGRESS, "clnet/other/control")
+    assert not allowed(g, "liveliness_token", EGRESS, "clnet/other/agents/0")
     for message in ("put", "delete", "query", "declare_queryable", "reply", "liveliness_token", "liveliness_query"):
         for key in PUT_KEYS.values():
             assert not allowed(g, message, INGRESS, key), (message, key)
@@ -211,6 +215,8 @@ def test_the_observer_only_subscribes(policy):
 def test_nobody_deletes_and_nobody_reaches_another_run(policy):
     for name, role in policy.roles.items():
         for message in pol.MESSAGES:
+            if name == "observer" and message in ("declare_subscriber", "declare_liveliness_subscriber"):
+                continue  # any subscription is taken; what reaches it is the run's (egress)
             assert not allowed(role.grants, message, INGRESS, "clnet/other/control"), (name, message)
             assert not allowed(role.grants, message, INGRESS, "@/**"), (name, message)  # the admin space
         assert not any(allowed(role.grants, "delete", f, k) for f in (INGRESS, EGRESS) for k in PUT_KEYS.values())

@@ -144,13 +144,26 @@ def _g(messages, flows, keys) -> Grant:
     return Grant(tuple(messages), tuple(flows), tuple(keys))
 
 
-def discovery_grants(run: str) -> list[Grant]:
+def discovery_grants(run: str, hears: Optional[Sequence[str]] = None) -> list[Grant]:
     """Every role is told which subscribers and queryables of the run exist (egress): a
     Zenoh client sends a put only where it knows a subscriber matches (writer-side
     filtering, and a publisher's matching status), and the subscriber's key expression is
     what the router checks (``clnet/<run>/group/*/reply``, an observer's ``clnet/<run>/**``).
-    It reveals key expressions, not payloads."""
-    return [_g([SUB, QUERYABLE], [EGRESS], [f"{ROOT}/{run}/**"])]
+    It reveals key expressions, not payloads. ``hears``: told only of subscribers whose key
+    expression these include (an agent: its replies' and states' keys), so that a
+    subscriber on the whole run (``clnet/<run>/**``, an observer's) is not one the agent's
+    ``state`` publisher matches: watching changes nothing in what the agents send."""
+    everything = [f"{ROOT}/{run}/**"]
+    if hears is None:
+        return [_g([SUB, QUERYABLE], [EGRESS], everything)]
+    return [_g([SUB], [EGRESS], hears), _g([QUERYABLE], [EGRESS], everything)]
+
+
+def agent_hears(run: str) -> list[str]:
+    """The subscribers an agent is told of: those of the replies (the supervisor's and the
+    physics server's) and of the ``state`` keys by name (a listener that asks for them)."""
+    R = f"{ROOT}/{run}"
+    return [f"{R}/edge/*/reply", f"{R}/group/*/reply", f"{R}/edge/*/state", f"{R}/group/*/state"]
 
 
 def roster_grants(run: str, agents: bool = True) -> list[Grant]:
@@ -299,9 +312,11 @@ def agents_pool_grants(run: str, edges: Sequence[str]) -> list[Grant]:
 
 
 def observer_grants(run: str) -> list[Grant]:
+    """Any subscription is taken (``**``, ``clnet/**``: none is dropped unseen), and what it
+    is sent is the run's own (egress ``clnet/<run>/**``): a wider one hears this run only."""
     everything = [f"{ROOT}/{run}/**"]
     return roster_grants(run) + [
-        _g([SUB, LIVE_SUB], [INGRESS], everything),
+        _g([SUB, LIVE_SUB], [INGRESS], ["**"]),
         _g([PUT, TOKEN], [EGRESS], everything),
     ]
 
@@ -325,7 +340,8 @@ class RunPolicy:
     def add(self, name: str, grants, kind: str, members=(), zid=None) -> Role:
         if name in self.roles:
             raise PolicyError(f"run {self.run!r} has role {name!r} already")
-        grants = list(grants) + discovery_grants(self.run)
+        hears = agent_hears(self.run) if kind in ("agent", "group", AGENTS) else None
+        grants = list(grants) + discovery_grants(self.run, hears)
         role = self.roles[name] = Role(name, self.token(), tuple(grants), kind, tuple(members), zid)
         return role
 
