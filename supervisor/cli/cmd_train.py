@@ -42,6 +42,9 @@ def add_parser(subparsers) -> None:
                         "(its options are the record's)")
     p.add_argument("--transport", choices=options.TRANSPORTS, default="inproc",
                    help="inproc: one process (the reference path); zenoh: every component a process")
+    p.add_argument("--watch", action="store_true",
+                   help="--transport zenoh: serve the run's live view (clnet watch), its URL on stderr; "
+                        "it stays up after the run until Ctrl-C")
     p.set_defaults(run=run)
 
 
@@ -145,6 +148,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.transport == "zenoh":
         return _run_zenoh(args)
+    if args.watch:  # an in-process run has no bus; its record is watched as it is written
+        print("clnet train: --watch needs --transport zenoh (an in-process run: clnet watch --record DIR)",
+              file=sys.stderr)
+        return 2
     try:
         scene, L, configs, tasks = prepare(args)
     except (ValueError, LookupError) as exc:  # SceneError is a ValueError

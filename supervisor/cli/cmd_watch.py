@@ -1,6 +1,11 @@
 """`clnet watch [RUN] [--connect ENDPOINT] [--record DIR] [--scene SCENE]`: a live view of a run
 in the browser.
 
+`clnet watch --record DIR` is the command a bus run prints: DIR is its record, which keeps
+how to join its bus (DIR/watch/, readable by you only: the observer's credentials, the run
+id, the router's endpoint, the scene). While the run goes the watch joins its bus as the
+observer; after its end it replays the record.
+
 Serves one page on http://127.0.0.1:PORT/ (a free port unless --port; the URL is the first
 stdout line) that shows the run as it goes:
 
@@ -16,15 +21,21 @@ stdout line) that shows the run as it goes:
   starts after the configure round), or else from the record's summary.json.
 
 The watch never sends anything on the bus (subscribers only), so it can be started and
-stopped at any time without touching the run. Runs until interrupted (Ctrl-C, SIGTERM;
-exit status 0). Exit status 2 for bad arguments, 1 when the Zenoh session cannot open.
+stopped at any time without touching the run. A run id nobody serves on that router is
+said within seconds (stderr and the page). Runs until interrupted (Ctrl-C, SIGTERM; exit
+status 0). Exit status 2 for bad arguments, 1 when the router cannot be reached (given
+RUN; a record's run whose router is gone is replayed from its record).
 """
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 import threading
+
+QUIET_S = 3.0    # nothing of the run heard in this long: nobody serves it (said, not fatal)
+CONNECT_S = 3    # how long the router is tried before the watch says it cannot be reached
 
 
 def add_parser(subparsers) -> None:
@@ -49,6 +60,26 @@ def run(args: argparse.Namespace) -> int:
     return watch(args, args.run_id)
 
 
+def clean_error(exc: BaseException) -> str:
+    """Zenoh's error text without the Rust source location it ends with."""
+    text = re.sub(r"\s*\bat\s+\S+\.rs:\d+(:\d+)?\.?", "", str(exc))
+    text = re.sub(r"\bSingle\(([^()]*)\)", r"\1", text).strip()  # Rust's debug form of an endpoint list
+    return text or type(exc).__name__
+
+
+def _from_record(args: argparse.Namespace):
+    """``--record DIR`` alone, of a bus run: its bus access (``supervisor.watch.access``) if
+    the run is still going (else None: the record is replayed); ``ValueError`` if unreadable."""
+    from supervisor.watch import access
+    try:
+        bus = access.read(args.record)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"--record {args.record}: cannot read how to watch its run: {exc}") from None
+    if bus is not None and not args.scene and bus.scene:
+        args.scene, args.seed, args.size, args.scene_optional = bus.scene, bus.seed or 0, bus.size, True
+    return None if bus is None or access.finished(args.record) else bus
+
+
 def _scene(name: str, size, seed):
     from physics_server.scenes import load_scene
     from supervisor.watch.model import scene_view
@@ -60,6 +91,15 @@ def watch(args: argparse.Namespace, run_id) -> int:
     from edge_agent.errors import ProtocolError
 
     from supervisor.watch.model import WatchModel
+    bus = None
+    if run_id is None and args.record and not args.connect and not args.config:
+        try:
+            bus = _from_record(args)
+        except ValueError as exc:
+            print(f"clnet watch: {exc}", file=sys.stderr)
+            return 2
+        if bus is not None:
+            run_id, args.config = bus.run, str(bus.config)
     if run_id is None and not args.record:
         print("clnet watch: give a RUN to watch on the bus (with --connect or --config), --record DIR, "
               "or both", file=sys.stderr)
@@ -82,8 +122,9 @@ def watch(args: argparse.Namespace, run_id) -> int:
         try:
             scene = _scene(args.scene, args.size, args.seed)
         except (ValueError, LookupError, OSError) as exc:
-            print(f"clnet watch: --scene {args.scene}: {exc}", file=sys.stderr)
-            return 2
+            if not getattr(args, "scene_optional", False):  # the record's scene may be a file not here
+                print(f"clnet watch: --scene {args.scene}: {exc}", file=sys.stderr)
+                return 2
     sources = (["bus"] if run_id else []) + (["record"] if args.record else [])
     model = WatchModel(run_id, scene, sources=sources)
 
@@ -122,18 +163,26 @@ def watch(args: argparse.Namespace, run_id) -> int:
             from supervisor.watch.bus import BusObserver
             try:
                 conf = zenoh_config(args.config, args.connect, None, None if args.config else "client")
-            except ConfigError as exc:
-                print(f"clnet watch: {exc}", file=sys.stderr)
+                conf.insert_json5("connect/timeout_ms", str(CONNECT_S * 1000))
+            except (ConfigError, zenoh.ZError) as exc:
+                print(f"clnet watch: {clean_error(exc)}", file=sys.stderr)
                 return 2
+            where = ", ".join(args.connect or []) or (bus.endpoint if bus is not None else args.config)
             try:
                 session = zenoh.open(conf)
             except zenoh.ZError as exc:
-                print(f"clnet watch: cannot open a Zenoh session ({', '.join(args.connect or [])}): {exc}",
-                      file=sys.stderr)
-                return 1
-            closers.append(session.close)
-            observer = BusObserver(session, run_id, model)
-            closers.append(observer.close)
+                print(f"clnet watch: cannot reach the router of run {run_id} at {where} within {CONNECT_S} s: "
+                      f"{clean_error(exc)}", file=sys.stderr)
+                if bus is None:
+                    return 1
+                print(f"clnet watch: showing the record of {args.record} only (the run stopped without its "
+                      "summary, or its router is gone)", file=sys.stderr)
+                model.sources = ["record"]
+            else:
+                closers.append(session.close)
+                observer = BusObserver(session, run_id, model)
+                closers.append(observer.close)
+                closers.append(_say_when_quiet(model, run_id, where).cancel)
         print(f"clnet watch: {server.url}", flush=True)
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, lambda *_: stop.set())
@@ -146,3 +195,17 @@ def watch(args: argparse.Namespace, run_id) -> int:
                 close()
             except Exception:  # closing the rest matters more than one close's failure
                 pass
+
+
+def _say_when_quiet(model, run_id: str, where: str) -> threading.Timer:
+    """After ``QUIET_S`` with nothing of the run heard: the page and stderr say nobody serves it."""
+    def check() -> None:
+        if not model.heard:
+            model.on_bus_quiet(QUIET_S)
+            print(f"clnet watch: nothing serves run {run_id} at {where}: no supervisor, physics server or agent "
+                  f"in {QUIET_S:g} s (a wrong run id? a finished run: clnet watch --record DIR)",
+                  file=sys.stderr, flush=True)
+    timer = threading.Timer(QUIET_S, check)
+    timer.daemon = True
+    timer.start()
+    return timer

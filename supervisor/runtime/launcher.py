@@ -376,10 +376,13 @@ def run_training(args: argparse.Namespace) -> int:
         stack.add_agents(edges, per_process)  # the agents' roles complete the router's access control
         endpoint = stack.start_router_on(stack.endpoint)
         stack.start_agents(edges, per_process, extra=agent_argv(args, scene.learns_k))
-        observer = stack.role_config("observer")  # for `clnet watch RUN --config FILE`
+        watch = _watch_command(stack, args, endpoint)
         print(f"clnet: run {run}: router {endpoint}, physics server, {len(edges)} agent(s) in "
               f"{math.ceil(len(edges) / per_process)} process(es), supervisor; access control on "
-              f"({len(stack.policy.roles)} users; observer: {observer})", file=sys.stderr, flush=True)
+              f"({len(stack.policy.roles)} users)", file=sys.stderr, flush=True)
+        print(f"clnet: watch it: {watch}", file=sys.stderr, flush=True)
+        if getattr(args, "watch", False):
+            _serve_watch(stack, args)
         for line in sup.stdout:  # the supervisor's report, as it comes
             sys.stdout.write(line.decode(errors="replace"))
         code = sup.wait()
@@ -387,6 +390,7 @@ def run_training(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
         if code not in (0, 2):
             print(f"clnet: logs of every component: {stack.log_dir}", file=sys.stderr)
+        _keep_watching(stack)
     except KeyboardInterrupt:
         print("clnet: interrupted; the supervisor keeps the record, then every process stops", file=sys.stderr)
         code = _interrupt_supervisor(stack)
@@ -399,6 +403,44 @@ def run_training(args: argparse.Namespace) -> int:
         if code in (0, 2, 130) and work_dir is None:
             shutil.rmtree(stack.work_dir, ignore_errors=True)
     return code
+
+
+def _watch_command(stack: "Stack", args: argparse.Namespace, endpoint: str) -> str:
+    """The command that watches this run: with a record, the observer's credentials are kept
+    in it (``<out>/watch/``, 0600) and the command works during and after the run; without,
+    it points at the run's work directory and works while the run goes."""
+    from supervisor.watch import access
+    if not getattr(args, "out", None):
+        return access.bus_command(stack.run, stack.role_config("observer")) + " (while it runs; --out DIR keeps it)"
+    access.keep(args.out, stack.policy, endpoint, str(args.scene), getattr(args, "seed", None),
+                getattr(args, "size", None))
+    return access.command(args.out)
+
+
+def _serve_watch(stack: "Stack", args: argparse.Namespace) -> None:
+    """`clnet train --watch`: the watch of this run as one more process (stopped with the
+    others); its URL on stderr."""
+    if not getattr(args, "out", None):
+        print("clnet: --watch needs the run's record (not --no-record)", file=sys.stderr)
+        return
+    proc = stack._spawn("watch", ["-m", "supervisor.cli", "watch", "--record", str(args.out)],
+                        stdout=subprocess.PIPE)
+    line = proc.stdout.readline().decode(errors="replace").strip()
+    url = line.split()[-1] if line.startswith("clnet watch: http") else None
+    print(f"clnet: the watch: {url}" if url else f"clnet: the watch did not start (log: {stack.log_dir / 'watch.log'})",
+          file=sys.stderr, flush=True)
+
+
+def _keep_watching(stack: "Stack") -> None:
+    """`--watch`: the page of the finished run stays up until Ctrl-C (or SIGTERM)."""
+    proc = stack.procs.get("watch")
+    if proc is None or proc.poll() is not None:
+        return
+    print("clnet: the run is over; its watch stays up until Ctrl-C", file=sys.stderr, flush=True)
+    try:
+        proc.wait()
+    except KeyboardInterrupt:
+        pass
 
 
 def free_port() -> int:

@@ -11,17 +11,22 @@ Where each piece of the view comes from:
   latest reply is a ``refused``), ``replied`` (token up, and it has answered the latest
   round seen on the bus: the step and phase, configure < free < clamped, of the newest
   reply from any agent), ``up`` (token up, not answered that round yet: the barrier waits
-  for it); ``unknown`` when the watch does not listen to the bus (a record only);
+  for it); ``done`` once the run has finished (its halt, or the record's summary: the
+  agents exit then, which is no fault); ``unknown`` when the watch does not listen to the
+  bus (a record only) and the run has not finished;
 - L per edge: the agents' ``configured`` / ``actuated`` replies on the bus, or the run
   record's ``L`` (the newer step wins); the change since the start is measured from the L
   of the ``configured`` replies (bus), else the record's first step (L - dL_done), else
   the scene's seeded initial L;
 - steps on the bus: the ``actuated`` replies of each step (task, how many edges, mean
-  |dL_done|);
+  |dL_done|); the record's rows give the same mean from the run's first step, whenever the
+  watch joined;
 - error and cost of each step: only the run record (``steps.jsonl``: ``error``,
   ``contrast``); the bus does not carry them (the supervisor computes them from
   ``relax_done``, a query's answer no observer sees);
-- the end: the supervisor's ``halt`` on ``clnet/<run>/control``, or ``summary.json``.
+- the end: the supervisor's ``halt`` on ``clnet/<run>/control``, or ``summary.json``;
+- nobody there: the bus adapter's ``on_bus_quiet(seconds)`` after that long with nothing
+  heard of the run (no token, no reply); the view says so until something is heard.
 
 Everything from the bus has passed ``edge_agent.protocol.decode`` (ids match
 ``[A-Za-z0-9_.-]{1,64}``; a task name is any 1-128 characters: the page shows text only
@@ -36,7 +41,7 @@ from typing import Any, Iterable, Mapping, Optional
 
 from edge_agent import protocol as p
 
-STATUSES = ("up", "replied", "refused", "missing", "unknown")  # unknown: not watching the bus
+STATUSES = ("up", "replied", "refused", "missing", "done", "unknown")  # unknown: not watching the bus
 MAX_NAME = p.MAX_NAME_CHARS
 MAX_TEXT = 512
 DROPPED_KEPT = 5
@@ -164,6 +169,8 @@ class WatchModel:
         self._tunable_ids: Optional[list[str]] = None
         self.dropped = 0
         self._dropped_last: list[str] = []
+        self._heard = False     # any token or reply of the run on the bus
+        self._quiet_s: Optional[float] = None
         if scene is not None:
             self.set_scene(scene)
 
@@ -179,7 +186,12 @@ class WatchModel:
                 agent.L_start, agent.start_from = self.scene["L_initial"][edge], "scene"
         return agent
 
+    def _finished(self) -> bool:
+        return self.halt is not None or (self.summary is not None and self.summary.get("halted") is not None)
+
     def _status(self, agent: _Agent) -> str:
+        if self._finished():
+            return "done"
         if "bus" not in self.sources:
             return "unknown"
         if agent.live is not True:
@@ -217,6 +229,7 @@ class WatchModel:
         edge = p.check_id(edge, "edge")
         with self._lock:
             self._agent(edge).live = bool(up)
+            self._heard = True
             self._changed()
 
     def on_member_token(self, group: str, edge: str, up: bool) -> None:
@@ -232,12 +245,26 @@ class WatchModel:
     def on_physics_token(self, up: bool) -> None:
         with self._lock:
             self.physics = bool(up)
+            self._heard = True
             self._changed()
 
     def on_supervisor_token(self, up: bool) -> None:
         with self._lock:
             self.supervisor = bool(up)
+            self._heard = True
             self._changed()
+
+    def on_bus_quiet(self, seconds: float) -> None:
+        """Nothing of the run heard on the bus for ``seconds`` since the watch joined (the
+        adapter's clock): no one serves this run id on this router, for now."""
+        with self._lock:
+            self._quiet_s = float(seconds)
+            self._changed()
+
+    @property
+    def heard(self) -> bool:
+        with self._lock:
+            return self._heard
 
     def on_reply(self, message: p.Message) -> None:
         """One decoded reply (``configured``, ``free_ack``, ``actuated``, ``refused``); other
@@ -248,6 +275,7 @@ class WatchModel:
                 self._drop(f"a {message.KIND} message on a reply key")
                 return
             agent = self._agent(edge)
+            self._heard = True
             agent.replies += 1
             agent.last_kind, agent.last_step = message.KIND, message.step
             agent.last_round = _round(message)
@@ -334,6 +362,8 @@ class WatchModel:
             return
         with self._lock:
             errors = row.get("errors")
+            done = _numbers(row.get("dL_done"))
+            moved = [abs(d) for d in done or () if d is not None]
             clean = {
                 "n": len(self._rows) + 1,
                 "step": _int(row.get("step")),
@@ -343,10 +373,11 @@ class WatchModel:
                 "errors": {_text(k): _number(v) for k, v in list(errors.items())[:64]}
                 if isinstance(errors, Mapping) else {},
                 "halted": _text(row.get("halted")),
+                "mean_abs_dL": sum(moved) / len(moved) if moved else None,  # as the bus's row has it
             }
             self._rows.append(clean)
             step = clean["step"] if clean["step"] is not None else clean["n"]
-            L, done = _numbers(row.get("L")), _numbers(row.get("dL_done"))
+            L = _numbers(row.get("L"))
             self._row_L.append((step, L, done))
             self._apply_row_L(len(self._rows) - 1, step, L, done)
             self._changed()
@@ -409,7 +440,7 @@ class WatchModel:
             counts = {s: sum(1 for a in agents if a["status"] == s) for s in STATUSES}
             bus_steps = [self._bus_steps[k] for k in sorted(self._bus_steps)]
             tasks = sorted({r["task"] for r in self._rows if r["task"] is not None})
-            finished = self.halt is not None or (self.summary is not None and self.summary.get("halted") is not None)
+            finished = self._finished()
             return {
                 "version": self.version,
                 "run": self.run,
@@ -433,6 +464,7 @@ class WatchModel:
                 "halt": self.halt,
                 "summary": self.summary,
                 "finished": finished,
+                "unserved": self._quiet_s if self._quiet_s is not None and not self._heard and not finished else None,
                 "dropped": {"count": self.dropped, "last": list(self._dropped_last)},
             }
 
