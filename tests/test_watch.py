@@ -59,7 +59,7 @@ def test_statuses_from_tokens_and_replies():
     view = model.view()
     assert _status(view)["1"] == "refused" and _status(view)["2"] == "missing"
     assert view["agents"][1]["refusal"] == {"about": "free", "reason": p.Reason.STALE_STEP, "text": "late", "step": 1}
-    assert view["counts"] == {"up": 2, "replied": 1, "refused": 1, "missing": 1, "unknown": 0}
+    assert view["counts"] == {"up": 2, "replied": 1, "refused": 1, "missing": 1, "done": 0, "unknown": 0}
     # a later good reply clears the refusal (it stays counted); a token that comes back is up
     model.on_reply(_actuated("1", 1, 0.76))
     model.on_agent_token("2", True)
@@ -100,7 +100,7 @@ def test_record_rows_give_error_and_cost_and_L_once_the_edges_are_known():
     model.on_record_summary({"scene": "x", "halted": "step-limit", "halt_message": "done", "tunable": [3, 7]})
     view = model.view()
     assert [(a["edge"], a["status"], a["L"], a["start_from"]) for a in view["agents"]] == [
-        ("3", "unknown", 1.2, "record"), ("7", "unknown", 2.1, "record")]
+        ("3", "done", 1.2, "record"), ("7", "done", 2.1, "record")]  # the run has finished
     assert view["agents"][0]["dL_total"] == pytest.approx(0.2) and view["finished"]
     assert model.view(steps_from=1)["steps"][0]["step"] == 2  # the page asks only for what is new
     model.on_record_reset()
@@ -115,6 +115,65 @@ def test_record_lines_are_coerced():
     assert row["step"] is None and len(row["task"]) == p.MAX_NAME_CHARS
     assert row["error"] is None and row["cost"] is None and row["errors"] == {}
     assert model.view()["dropped"]["count"] == 1
+
+
+def test_a_finished_run_shows_its_agents_done_not_missing():
+    model = WatchModel(RUN, _scene(), sources=["bus"])
+    for edge in "01234":
+        model.on_agent_token(edge, True)
+        model.on_reply(_actuated(edge, 3, 0.8))
+    assert set(_status(model.view()).values()) == {"replied"}
+    model.on_agent_token("1", False)  # gone before the halt: missing
+    assert _status(model.view())["1"] == "missing"
+    model.on_halt(p.Halt(run=RUN, step=3, reason="step-limit"))
+    for edge in "01234":
+        model.on_agent_token(edge, False)  # every agent exits on the halt
+    view = model.view()
+    assert set(_status(view).values()) == {"done"} and view["finished"] and view["counts"]["missing"] == 0
+
+
+def test_a_run_nobody_serves_is_said_until_something_is_heard():
+    model = WatchModel(RUN, None, sources=["bus"])
+    assert not model.heard and model.view()["unserved"] is None
+    model.on_bus_quiet(3.0)
+    assert model.view()["unserved"] == 3.0
+    model.on_supervisor_token(True)
+    assert model.heard and model.view()["unserved"] is None
+
+
+def test_the_record_gives_mean_abs_dL_from_its_first_step():
+    model = WatchModel(None, None, sources=["record"])
+    model.on_record_step({"step": 1, "task": "a", "dL_done": [0.1, -0.3]})
+    model.on_record_step({"step": 2, "task": "a", "dL_done": [None, -0.2]})
+    model.on_record_step({"step": 3, "task": "a"})
+    assert [r["mean_abs_dL"] for r in model.view()["steps"]] == [pytest.approx(0.2), pytest.approx(0.2), None]
+
+
+def test_errors_lose_the_rust_source_location():
+    from supervisor.cli.cmd_watch import clean_error
+    raw = ("Unable to connect to any of [Single(tcp/127.0.0.1:1)]. Timeout! at "
+           "/root/.cargo/git/checkouts/zenoh-0/cc83980/zenoh/src/net/runtime/orchestrator.rs:388.")
+    assert clean_error(Exception(raw)) == "Unable to connect to any of [tcp/127.0.0.1:1]. Timeout!"
+
+
+def test_the_bus_access_kept_with_a_record_is_private_and_read_back(tmp_path):
+    from supervisor.security.policy import make_policy
+    from supervisor.watch import access
+    policy = make_policy("r7", ["0", "1"])
+    config = access.keep(tmp_path, policy, "tcp/127.0.0.1:7447", "symmetry-sim", 3, None)
+    assert (tmp_path / "watch").stat().st_mode & 0o777 == 0o700
+    assert {f.name: f.stat().st_mode & 0o777 for f in (tmp_path / "watch").iterdir()} == {
+        "observer.json5": 0o600, "bus.json": 0o600}
+    conf = json.loads(config.read_text())
+    assert conf["transport"]["auth"]["usrpwd"] == {"user": "observer", "password": policy.role("observer").password}
+    assert conf["connect"]["endpoints"] == ["tcp/127.0.0.1:7447"]
+    bus = access.read(tmp_path)
+    assert (bus.run, bus.config, bus.scene, bus.seed, bus.size) == ("r7", config, "symmetry-sim", 3, None)
+    assert access.read(tmp_path / "nothing") is None and not access.finished(tmp_path)
+    (tmp_path / "steps.jsonl").write_text("{}\n")
+    time.sleep(0.01)
+    (tmp_path / "summary.json").write_text("{}")
+    assert access.finished(tmp_path)
 
 
 def test_the_decoder_rejects_a_hostile_edge_id_and_lets_a_task_name_through_as_text():
@@ -242,10 +301,10 @@ def test_the_bus_observer_drops_hostile_ids_and_misaddressed_replies():
     obs._on_reply(_Sample(f"clnet/{RUN}/edge/2/reply", _actuated("2", 1, 0.8).to_wire()))
     obs._on_control(_Sample(f"clnet/{RUN}/control", p.Halt(run=RUN, step=1, reason=HOSTILE).to_wire()))
     view = model.view()
-    assert [(a["edge"], a["status"], a["replies"]) for a in view["agents"]] == [("2", "replied", 1)]
+    assert [(a["edge"], a["status"], a["replies"]) for a in view["agents"]] == [("2", "done", 1)]  # after the halt
     assert view["dropped"]["count"] == 2 and view["halt"]["reason"] == HOSTILE and view["finished"]
     obs._on_agent(_Sample(f"clnet/{RUN}/agents/2", put=False))
-    assert _status(model.view()) == {"2": "missing"}
+    assert _status(model.view()) == {"2": "done"}  # its agent exited after the halt: no fault
 
 
 # ---------------------------------------------------------------- the HTTP server
@@ -271,11 +330,15 @@ def test_server_serves_the_page_with_a_nonce_and_refuses_a_foreign_host():
         server.close()
 
 
-def test_cli_needs_a_run_or_a_record():
+def test_cli_needs_a_run_or_a_record(capsys):
     from supervisor.cli import main
     assert main(["watch"]) == 2
     assert main(["watch", "r1"]) == 2  # a run on the bus needs --connect or --config
     assert main(["watch", "bad/run", "--connect", "tcp/127.0.0.1:1"]) == 2
+    capsys.readouterr()
+    assert main(["watch", "r1", "--connect", "tcp/127.0.0.1:1"]) == 1  # no router there: said, without Rust paths
+    err = capsys.readouterr().err
+    assert "cannot reach the router of run r1 at tcp/127.0.0.1:1" in err and ".rs:" not in err, err
 
 
 # ---------------------------------------------------------------- the page in a real browser
@@ -433,7 +496,9 @@ def test_page_follows_a_bus_training_live(clnet_run, browser, watch_process, tmp
     assert counts == sorted(counts), counts  # never shrinks
     # every agent was up and answering at some point, the slow one included
     assert any(all(s.get(e) in ("up", "replied") for e in "01234") for s in seen), seen[-5:]
-    assert any(s.get("0") == "replied" for s in seen)
+    # the slow agent's own replies were seen on the bus, up to the last step's (its card, once done)
+    assert set(_statuses(page).values()) == {"done"}
+    assert f"last actuated at step {steps}" in page.inner_text('#agents .agent[data-edge="0"]')
     assert _points(page, "error-chart") == steps and _points(page, "dl-chart") == steps
     assert page.locator("#cost-chart circle.pt").count() == steps
     # the edges' colours follow the L change: every tunable edge moved, so none is unchanged
@@ -455,7 +520,7 @@ def test_page_shows_a_finished_run_from_its_record(browser, watch_process, tmp_p
     page.wait_for_function("() => document.querySelectorAll('#network line.tunable').length === 5")
     assert "step-limit" in page.inner_text("#run-status")
     assert page.inner_text("#scene-name") == "symmetry-sim"
-    assert set(_statuses(page).values()) == {"unknown"}  # no bus: no status, only the record's L
+    assert set(_statuses(page).values()) == {"done"}  # finished: no agent is missing
     assert _points(page, "error-chart") == 8
 
 
@@ -476,3 +541,115 @@ def test_page_escapes_what_it_shows(browser, watch_process, tmp_path):
     assert HOSTILE in page.inner_text("#run-status")
     assert page.evaluate("() => window.__pwned") is None
     assert page.locator("img").count() == 0 and page.locator("body script").count() == 1
+
+
+# ---------------------------------------------------------------- a bus run, by the command it prints
+RUN_OPTS = ["--steps", "600", "--alpha", "0.004", "--no-quantize", "--error-threshold", "1e-12", "--seed", "1"]
+
+
+def _printed_watch(train: subprocess.Popen, stderr_path: Path, timeout: float = 90) -> list[str]:
+    """The watch command `clnet train --transport zenoh` printed (its stderr, a file)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for line in stderr_path.read_text(errors="replace").splitlines():
+            if line.startswith("clnet: watch it: "):
+                return line[len("clnet: watch it: "):].split()
+        if train.poll() is not None:
+            break
+        time.sleep(0.05)
+    raise AssertionError(f"no watch command printed: {stderr_path.read_text(errors='replace')}")
+
+
+def _recipe() -> str:
+    """The subscriber recipe's code block in docs/WATCH.md, as written."""
+    text = (Path(__file__).parents[1] / "docs" / "WATCH.md").read_text()
+    return text.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+@pytest.mark.slow
+def test_a_bus_run_is_watched_by_the_command_it_prints_during_and_after(browser, watch_process, tmp_path):
+    import re
+    out = tmp_path / "run"
+    err_path = tmp_path / "train.err"
+    with open(err_path, "w") as err:
+        train = subprocess.Popen([sys.executable, "-m", "supervisor.cli", "train", "symmetry-sim", "--transport",
+                                  "zenoh", "--out", str(out), "--json", *RUN_OPTS], stdout=subprocess.PIPE,
+                                 stderr=err, text=True)
+    try:
+        command = _printed_watch(train, err_path)
+        assert command[:2] == ["clnet", "watch"] and command[2:] == ["--record", str(out)], command
+        # the docs' own subscriber, with the record's observer credentials, on clnet/** (wider than the run)
+        heard: list[tuple[str, str]] = []
+        over = threading.Event()
+        code = re.sub(r'^record = .*$', f"record = {str(out)!r}", _recipe(), count=1, flags=re.M)
+        code = code.replace('f"clnet/{run}/**"', '"clnet/**"')
+        recipe = threading.Thread(target=exec, args=(code, {
+            "print": lambda key, kind, step: heard.append((str(key), kind)),
+            "input": lambda *_: over.wait(120)}), daemon=True)
+        recipe.start()
+        watch = watch_process(command[2:])
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(watch.url)
+        seen = []
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            seen.append((page.inner_text("#run-status"), page.inner_text("#sources"), _points(page), _statuses(page)))
+            if page.get_attribute("#run-status", "data-finished") == "true":
+                break
+            time.sleep(0.05)
+        stdout, _ = train.communicate(timeout=120)
+    finally:
+        if train.poll() is None:
+            os.kill(train.pid, 15)
+            train.wait(timeout=30)
+        over.set()
+    assert train.returncode == 0, err_path.read_text()
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    print("observed", len(seen), "views;", len(heard), "messages heard by the recipe")
+    steps = summary["steps"]
+    # during the run: the bus and the record, agents answering, the cost curve growing
+    during = [s for s in seen if s[0] == "running"]
+    assert during and all(s[1] == "bus + record" for s in during), seen[:3]
+    assert len({s[2] for s in during if 0 < s[2] < steps}) >= 2, [s[2] for s in seen]
+    assert any(set(s[3].values()) <= {"up", "replied"} and len(s[3]) == 5 for s in during)
+    # the end, on the same page: finished, every agent done (none missing, no dashed edge), every step drawn
+    page.wait_for_function(f"() => document.getElementById('cost-chart').dataset.points === '{steps}'")
+    assert "finished: " + summary["halted"] in page.inner_text("#run-status")
+    assert set(_statuses(page).values()) == {"done"}
+    assert page.locator('#network line.tunable[stroke-dasharray="6 5"]').count() == 0
+    assert _points(page, "dl-chart") == steps  # from the record's first step
+    assert page.text_content("#dl-chart .x-caption") == "step"
+    assert page.text_content("#error-chart .y-caption").startswith("error")
+    assert not errors, errors
+    # the docs' subscriber heard the run's messages on clnet/**, and no agent published its state for it
+    recipe.join(30)
+    kinds = {kind for _, kind in heard}
+    assert {"configure", "free", "clamped", "actuated", "halt"} <= kinds, kinds
+    assert not [key for key, _ in heard if key.endswith("/state")]
+    run = json.loads((out / "watch" / "bus.json").read_text())["run"]
+    assert heard and all(key.startswith(f"clnet/{run}/") for key, _ in heard)
+    from supervisor.pytest_plugin import inproc_summary
+    ref = inproc_summary("symmetry-sim", steps=600, alpha=0.004, no_quantize=True, error_threshold=1e-12, seed=1)
+    assert summary["steps"] == ref["steps"] and summary["L_final"] == ref["L_final"]  # watching changed nothing
+    assert watch.stop() == 0
+    # after the run, the same command: the record replayed, finished
+    again = watch_process(command[2:])
+    page = browser.new_page()
+    page.goto(again.url)
+    page.wait_for_function(f"() => document.getElementById('cost-chart').dataset.points === '{steps}'")
+    assert page.get_attribute("#run-status", "data-finished") == "true"
+    assert page.inner_text("#sources") == "record" and set(_statuses(page).values()) == {"done"}
+    assert page.locator("#network line.tunable").count() == 5
+
+
+@pytest.mark.slow
+def test_a_run_id_nobody_serves_is_said_within_seconds(clnet_router, browser, watch_process):
+    watch = watch_process(["nobody-here", "--connect", clnet_router])
+    page = browser.new_page()
+    page.goto(watch.url)
+    page.wait_for_function("() => document.getElementById('run-status').textContent.startsWith('no one serves')",
+                           timeout=15000)
+    assert page.get_attribute("#run-status", "data-failed") == "true"
+    assert watch.stop() == 0
