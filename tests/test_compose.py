@@ -1,13 +1,22 @@
-"""docker-compose.yml (no Docker daemon here): it parses, every service's command is
-accepted by the argument parser of the entry point it runs, with one run and one router,
-and every service runs with the file `clnet security init` writes for its role (the
-command in the compose file's header), mounted read-only."""
+"""docker-compose.yml (no Docker here): its services' commands parse with their entry points'
+argument parsers and use, as they are, the files the README's `clnet security init` line
+writes; and, as root with `ip netns`, the services run as the processes compose would
+start (each in its working directory with its volumes as directories, in a network
+namespace of the test's own where the service names resolve, readiness by the file's
+healthchecks), twice: both runs train, the second a new run beside the first's record."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
+from typing import Mapping
 
 import pytest
 
@@ -17,26 +26,60 @@ from edge_agent.__main__ import build_parser as agent_parser  # noqa: E402
 from physics_server.__main__ import build_parser as physics_parser  # noqa: E402
 from supervisor.__main__ import build_parser as supervisor_parser  # noqa: E402
 from supervisor.runtime.router import build_parser as router_parser  # noqa: E402
+from supervisor.watch.probe import build_parser as probe_parser  # noqa: E402
 
-COMPOSE = Path(__file__).resolve().parents[1] / "docker-compose.yml"
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = ROOT / "docker-compose.yml"
 PARSERS = {"supervisor.runtime.router": router_parser, "physics_server": physics_parser, "edge_agent": agent_parser,
            "supervisor": supervisor_parser}
+INIT_LINE = re.compile(r"^[#\s]*(clnet security init [^#\n]*?)\s*(#.*)?$", re.M)
+
+
+# ---------------------------------------------------------------- compose's own rules, as far as this file uses them
+def interpolate(value, env: Mapping[str, str]):
+    """Compose's variable substitution: ``$$`` is a ``$``, ``${VAR:-default}``, ``${VAR}``."""
+    if isinstance(value, dict):
+        return {k: interpolate(v, env) for k, v in value.items()}
+    if isinstance(value, list):
+        return [interpolate(v, env) for v in value]
+    if not isinstance(value, str):
+        return value
+
+    def one(m: re.Match) -> str:
+        if m.group(0) == "$$":
+            return "$"
+        name, default = m.group(1), m.group(3)
+        return env.get(name) or (default if default is not None else "")
+    return re.sub(r"\$\$|\$\{([A-Za-z_][A-Za-z0-9_]*)(:-([^}]*))?\}", one, value)
+
+
+def load(env: Mapping[str, str] = {}) -> dict:  # noqa: B006 (read only)
+    return interpolate(yaml.safe_load(COMPOSE.read_text()), env)["services"]
+
+
+def entry_argv(service: dict) -> list[str]:
+    """The ``python -m MODULE ...`` a service runs (from its ``sh -c`` script's ``exec``)."""
+    command = service["command"]
+    if command[0] == "sh":
+        script = command[2]
+        command = shlex.split(script[script.index("exec python") + len("exec "):])
+        command = [a for a in command if not a.startswith("$")]  # the script's own variables
+    return command
 
 
 @pytest.fixture(scope="module")
 def services() -> dict:
-    return yaml.safe_load(COMPOSE.read_text())["services"]
+    return load()
 
 
 def parsed(service: dict):
-    command = service["command"]
+    command = entry_argv(service)
     assert command[:2] == ["python", "-m"], command
     return command[2], PARSERS[command[2]]().parse_args(command[3:])
 
 
-def test_every_component_is_a_service_and_its_command_parses(services):
-    modules = {name: parsed(svc)[0] for name, svc in services.items()}
-    assert set(modules.values()) == set(PARSERS)
+def components(services: dict) -> dict:
+    return {name: svc for name, svc in services.items() if name != "prepare"}
 
 
 def scene_of(args) -> str:
@@ -44,43 +87,82 @@ def scene_of(args) -> str:
     return args.scene or getattr(args, "scene_option", None)
 
 
-INIT_LINE = re.compile(r"^#\s+(clnet security init .*)$", re.M)
+def readme_line() -> list[str]:
+    lines = [m.group(1) for m in INIT_LINE.finditer((ROOT / "README.md").read_text())]
+    assert len(lines) == 1, lines
+    return shlex.split(lines[0])
 
 
 @pytest.fixture(scope="module")
-def security_set(tmp_path_factory) -> tuple[Path, str]:
-    """The files the header's `clnet security init` writes (into a temporary directory)."""
+def security_set(tmp_path_factory) -> Path:
+    """The files the README's `clnet security init` line writes, in a compose project directory."""
+    project = tmp_path_factory.mktemp("compose-project")
+    write_security(project)
+    return project / "security"
+
+
+def write_security(project: Path) -> None:
     from supervisor.cli import main as clnet
-    line = INIT_LINE.search(COMPOSE.read_text())
-    assert line, "docker-compose.yml says how to write its security set"
-    argv = shlex.split(line.group(1))[1:]
-    assert argv[:3] == ["security", "init", "security"]
-    mounted = argv[argv.index("--mounted-at") + 1]
-    out = tmp_path_factory.mktemp("compose-security")
-    assert clnet([*argv[:2], str(out), *argv[3:]]) == 0
-    return out, mounted
+    argv = readme_line()
+    assert argv[:4] == ["clnet", "security", "init", "security"], argv
+    here = os.getcwd()
+    os.chdir(project)  # the line is run beside docker-compose.yml
+    try:
+        assert clnet(argv[1:]) == 0
+    finally:
+        os.chdir(here)
 
 
-def config_of(service: dict, security_set) -> dict:
-    directory, mounted = security_set
-    command = service["command"]
-    path = command[command.index("--config") + 1]
-    assert path.startswith(mounted + "/"), path
-    assert f"./security:{mounted}:ro" in service["volumes"]
-    return json.loads((directory / path[len(mounted) + 1:]).read_text())
+def in_container(service: dict, path: str) -> tuple[str, str]:
+    """(volume source, path below it) of a relative ``path`` in the service's working directory."""
+    full = f"{service['working_dir']}/{path}"
+    for volume in service["volumes"]:
+        source, target = volume.split(":")[:2]
+        if full.startswith(target + "/"):
+            return source, full[len(target) + 1:]
+    raise AssertionError(f"{path} is on no volume of the service: {service['volumes']}")
 
 
-def test_services_share_one_run_and_reach_the_router(services, security_set):
-    args = {name: parsed(svc)[1] for name, svc in services.items()}
+def config_of(service: dict, security_set: Path) -> dict:
+    command = entry_argv(service)
+    source, rest = in_container(service, command[command.index("--config") + 1])
+    assert source == "./security" and any(v == f"{source}:{service['working_dir']}/security:ro"
+                                          for v in service["volumes"])
+    return json.loads((security_set / rest).read_text())
+
+
+# ---------------------------------------------------------------- the file, read
+def test_the_readme_and_the_file_say_the_same_security_line():
+    header = [m.group(1) for m in INIT_LINE.finditer(COMPOSE.read_text())]
+    assert [shlex.split(h) for h in header] == [readme_line()]
+
+
+def test_every_component_is_a_service_and_its_command_parses(services):
+    modules = {name: parsed(svc)[0] for name, svc in components(services).items()}
+    assert set(modules.values()) == set(PARSERS)
+    for name, svc in services.items():
+        check = svc.get("healthcheck", {}).get("test")
+        if check and check[1:4] == ["python", "-m", "supervisor.watch.probe"]:
+            probe_parser().parse_args(check[4:])
+
+
+def test_services_share_one_run_and_reach_the_router_by_its_service_name(services, security_set):
+    args = {name: parsed(svc)[1] for name, svc in components(services).items()}
     assert {a.run for name, a in args.items() if name != "router"} == {"demo"}
     router = config_of(services["router"], security_set)
-    port = router["listen"]["endpoints"][0].rsplit(":", 1)[1]
-    assert f"{port}:{port}" in services["router"]["ports"]
-    for name, svc in services.items():
+    assert router["listen"]["endpoints"] == ["tcp/0.0.0.0:7447"] and "7447:7447" in services["router"]["ports"]
+    # the users file as the router's container sees it (relative to its working directory)
+    source, rest = in_container(services["router"], router["transport"]["auth"]["usrpwd"]["dictionary_file"])
+    assert source == "./security" and (security_set / rest).is_file()
+    for name, svc in components(services).items():
         if name != "router":
             assert args[name].connect is None, name  # from its file
-            assert config_of(svc, security_set)["connect"]["endpoints"] == [f"tcp/router:{port}"], name
+            assert config_of(svc, security_set)["connect"]["endpoints"] == ["tcp/router:7447"], name
     assert scene_of(args["physics"]) == scene_of(args["supervisor"]) == "symmetry-sim"
+    # the record and every state file on the host (./runs), inside the run's record
+    assert in_container(services["supervisor"], args["supervisor"].out) == ("./runs", "demo")
+    for name in [n for n in args if n.startswith(("agent", "physics"))]:
+        assert in_container(services[name], args[name].state_dir) == ("./runs", "demo/state"), name
 
 
 def test_every_service_has_its_own_role(services, security_set):
@@ -88,10 +170,9 @@ def test_every_service_has_its_own_role(services, security_set):
     router = config_of(services["router"], security_set)
     acl = router["access_control"]
     assert acl["enabled"] and acl["default_permission"] == "deny"
-    assert router["transport"]["auth"]["usrpwd"]["dictionary_file"].startswith(security_set[1] + "/")
     users = {s["id"]: s["usernames"][0] for s in acl["subjects"]}
     seen = set()
-    for name, svc in services.items():
+    for name, svc in components(services).items():
         if name == "router":
             continue
         module, a = parsed(svc)
@@ -99,29 +180,197 @@ def test_every_service_has_its_own_role(services, security_set):
         expected = {"physics_server": "physics", "supervisor": "supervisor"}.get(module) or f"agent-{a.edge}"
         assert user == expected and user in users.values(), name
         seen.add(user)
-    assert len(seen) == len(services) - 1  # nobody shares a user
+    assert len(seen) == len(components(services)) - 1  # nobody shares a user
 
 
-def test_one_agent_service_per_tunable_edge(services):
+def test_one_agent_service_per_tunable_edge_and_readiness_by_healthchecks(services):
     from physics_server.scenes import load_scene
     scene = load_scene(scene_of(parsed(services["physics"])[1]))
-    edges = sorted(parsed(svc)[1].edge for svc in services.values() if parsed(svc)[0] == "edge_agent")
-    assert edges == sorted(str(int(e)) for e in scene.tunable)
-    assert set(services["supervisor"]["depends_on"]) == set(services) - {"supervisor"}
+    agents = {name: parsed(svc)[1].edge for name, svc in components(services).items()
+              if parsed(svc)[0] == "edge_agent"}
+    assert sorted(agents.values()) == sorted(str(int(e)) for e in scene.tunable)
+    for name, edge in agents.items():  # each agent's probe asks for its own token
+        assert services[name]["healthcheck"]["test"][-1] == f"agents/{edge}"
+    assert services["physics"]["healthcheck"]["test"][-1] == "alive/physics"
+    waits = services["supervisor"]["depends_on"]
+    assert set(waits) == set(components(services)) - {"supervisor", "router"}
+    assert {w["condition"] for w in waits.values()} == {"service_healthy"}
+    for name, svc in components(services).items():
+        if name != "supervisor":
+            assert "healthcheck" in svc, name
+        for dep, cond in svc.get("depends_on", {}).items():
+            assert cond["condition"] in ("service_healthy", "service_completed_successfully"), (name, dep)
 
 
-def test_a_wrong_option_would_be_caught():
-    with pytest.raises(SystemExit):
-        agent_parser().parse_args(["--edge", "0"])  # --run is required
-
-
-def test_every_service_builds_from_the_dockerfile_that_installs_the_package(services):
-    root = COMPOSE.parent
-    for name, svc in services.items():
-        assert (root / svc["build"] / "Dockerfile").is_file(), name
-    lines = [ln.split() for ln in (root / "Dockerfile").read_text().splitlines() if ln and not ln.startswith("#")]
+def test_the_image_leaves_the_secrets_and_runs_out(services):
+    ignored = [ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()
+               if ln.strip() and not ln.startswith("#")]
+    assert "security" in ignored and "runs" in ignored
+    lines = [ln.split() for ln in (ROOT / "Dockerfile").read_text().splitlines() if ln and not ln.startswith("#")]
     copied = {ln[1] for ln in lines if ln[0] == "COPY"}
     assert {"pyproject.toml", "physics_server", "edge_agent", "supervisor"} <= copied
+    assert not any("security" in c for c in copied)
     assert any(ln[0] == "RUN" and "pip" in ln and "install" in ln for ln in lines)
-    # what the services run is what the package provides
-    assert all((root / module.split(".")[0]).is_dir() for module in PARSERS)
+    for name, svc in services.items():
+        assert (ROOT / svc["build"] / "Dockerfile").is_file(), name
+
+
+def test_the_compose_preset_refuses_another_run_id(tmp_path, capsys):
+    from supervisor.cli import main as clnet
+    assert clnet(["security", "init", str(tmp_path / "s"), "--scene", "symmetry-sim", "--compose", "--run", "r1"]) == 2
+    assert "docker-compose.yml runs run demo" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+
+
+# ---------------------------------------------------------------- the file, run twice
+NEEDS_NETNS = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None, reason="needs root and ip netns")
+
+
+def ip(*args: str) -> None:
+    subprocess.run(["ip", *args], check=True, capture_output=True)
+
+
+@pytest.fixture
+def namespace(services):
+    """A network namespace with loopback up whose /etc/hosts (``ip netns exec`` mounts
+    /etc/netns/<ns>/hosts there) gives every service name 127.0.0.1."""
+    ns = f"clnetc{os.getpid() % 100000}"
+    etc = Path("/etc/netns") / ns
+    ip("netns", "add", ns)
+    try:
+        ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
+        etc.mkdir(parents=True)
+        etc.joinpath("hosts").write_text("127.0.0.1 localhost " + " ".join(services) + "\n")
+        yield ns
+    finally:
+        shutil.rmtree(etc, ignore_errors=True)
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+class Compose:
+    """`docker compose up` as processes: services in the order their ``depends_on`` says,
+    each started once its dependencies' conditions hold (healthy: the healthcheck's command
+    exits 0; completed: exit status 0), in ``ip netns exec NS``, in its own working directory
+    where each volume target is a link to the project's directory. Stopped by pid."""
+
+    def __init__(self, project: Path, ns: str, env: Mapping[str, str]):
+        self.project, self.ns = project, ns
+        self.services = load(env)
+        self.env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs = project / "logs"
+        self.logs.mkdir(exist_ok=True)
+
+    def container(self, name: str) -> Path:
+        svc = self.services[name]
+        root = self.project / "containers" / name
+        shutil.rmtree(root, ignore_errors=True)
+        work = root / svc["working_dir"].lstrip("/")
+        for volume in svc.get("volumes", []):
+            source, target = volume.split(":")[:2]
+            host = (self.project / source).resolve()
+            host.mkdir(parents=True, exist_ok=True)  # as Docker makes a missing bind source
+            link = root / target.lstrip("/")
+            link.parent.mkdir(parents=True, exist_ok=True)
+            link.symlink_to(host)
+        work.mkdir(parents=True, exist_ok=True)
+        return work
+
+    def _run(self, name: str, argv: list[str], **kw) -> subprocess.Popen:
+        env = {**self.env, **{k: str(v) for k, v in (self.services[name].get("environment") or {}).items()}}
+        return subprocess.Popen(["ip", "netns", "exec", self.ns, *argv], cwd=self.cwd[name], env=env,
+                                stdin=subprocess.DEVNULL, start_new_session=True, **kw)
+
+    def healthy(self, name: str) -> bool:
+        check = self.services[name]["healthcheck"]
+        test = check["test"]
+        assert test[0] == "CMD", test
+        deadline = time.monotonic() + 2.0 * int(check["retries"]) + 10
+        while time.monotonic() < deadline:
+            if self.procs[name].poll() not in (None, 0):
+                return False
+            probe = self._run(name, test[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            if probe.wait(timeout=60) == 0:
+                return True
+            time.sleep(0.5)
+        return False
+
+    def ready(self, name: str, condition: str) -> bool:
+        if condition == "service_completed_successfully":
+            return self.procs[name].wait(timeout=60) == 0
+        if condition == "service_healthy":
+            return self.healthy(name)
+        return True
+
+    def up(self) -> int:
+        """Every service started; the supervisor's exit status."""
+        order = topological(self.services)
+        self.cwd = {name: self.container(name) for name in order}
+        for name in order:
+            for dep, cond in (self.services[name].get("depends_on") or {}).items():
+                assert self.ready(dep, cond["condition"]), f"{dep} not {cond['condition']}: {self.log(dep)}"
+            log = open(self.logs / f"{name}.log", "ab")
+            self.procs[name] = self._run(name, list(self.services[name]["command"]), stdout=log, stderr=log)
+            log.close()
+        return self.procs["supervisor"].wait(timeout=180)
+
+    def log(self, name: str) -> str:
+        path = self.logs / f"{name}.log"
+        return path.read_text(errors="replace")[-3000:] if path.exists() else ""
+
+    def down(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=10)
+
+
+def topological(services: dict) -> list[str]:
+    order: list[str] = []
+
+    def visit(name: str, path: tuple = ()) -> None:
+        assert name not in path, f"depends_on cycle {path + (name,)}"
+        if name in order:
+            return
+        for dep in services[name].get("depends_on") or {}:
+            visit(dep, path + (name,))
+        order.append(name)
+    for name in services:
+        visit(name)
+    return order
+
+
+def compose_up(project: Path, ns: str, env: Mapping[str, str] = {}) -> tuple[int, str]:  # noqa: B006
+    compose = Compose(project, ns, env)
+    try:
+        code = compose.up()
+        return code, compose.log("supervisor")
+    finally:
+        compose.down()
+
+
+@NEEDS_NETNS
+@pytest.mark.slow
+@pytest.mark.netns
+def test_compose_up_twice_trains_twice(namespace, tmp_path):
+    from supervisor.pytest_plugin import inproc_summary
+    write_security(tmp_path)  # the README's line, beside the compose file
+    ref = inproc_summary("symmetry-sim", steps=10, seed=0)  # the supervisor's default seed
+    records = []
+    for up in (1, 2):
+        code, log = compose_up(tmp_path, namespace)
+        assert code == 0, log
+        summary = json.loads((tmp_path / "runs" / "demo" / "summary.json").read_text())
+        assert summary["steps"] == 10 and summary["L_final"] == ref["L_final"], up  # it trained, as in process
+        records.append(sorted(p.name for p in (tmp_path / "runs").iterdir()))
+    # the second up was a new run: the first's record moved aside, whole, with its state
+    assert records[0] == ["demo"]
+    old = [name for name in records[1] if name != "demo"]
+    assert len(old) == 1 and old[0].startswith("demo-")
+    first = json.loads((tmp_path / "runs" / old[0] / "summary.json").read_text())
+    assert first["steps"] == 10 and (tmp_path / "runs" / old[0] / "state").is_dir()

@@ -16,14 +16,21 @@ It writes (every file mode 0600, DIR 0700; docs/SECURITY.md):
   (clients check the router; they are still told apart by their passwords).
 
 Paths inside the files are DIR's absolute path, or ``--mounted-at PATH`` when the
-components see DIR elsewhere (a container's read-only mount). Exit status 2 for a bad
-argument, an unknown scene, or a DIR that already holds a set (unless ``--force``).
+components see DIR elsewhere (a container's read-only mount; a relative PATH is taken from
+the component's working directory).
+
+``--compose`` writes the set docker-compose.yml uses as it is: run ``demo`` (the file's),
+the router listening on ``tcp/0.0.0.0:7447`` and reached by its service name
+(``tcp/router:7447``), paths as the containers see them (``security/...`` from their
+working directory /data, where ./security is mounted). Exit status 2 for a bad argument,
+an unknown scene, or a DIR that already holds a set (unless ``--force``).
 """
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+from typing import Optional
 
 from supervisor.cli.options import positive_int
 
@@ -51,7 +58,27 @@ def add_parser(subparsers) -> None:
     init.add_argument("--mounted-at", metavar="PATH", help="DIR as the components see it (e.g. /security)")
     init.add_argument("--tls", action="store_true", help="TLS endpoints, a CA and the router's certificate")
     init.add_argument("--force", action="store_true", help="overwrite a set already in DIR")
+    init.add_argument("--compose", action="store_true",
+                      help="the set docker-compose.yml uses as it is (run demo, router by its service name, "
+                           "container paths)")
     init.set_defaults(run=run_init)
+
+
+COMPOSE_RUN = "demo"                 # docker-compose.yml's --run
+COMPOSE_LISTEN = "tcp/0.0.0.0:7447"  # the router service's
+COMPOSE_CONNECT = "tcp/router:7447"  # the router by its service name
+COMPOSE_MOUNT = "security"           # ./security as the containers see it from /data
+
+
+def _compose_defaults(args: argparse.Namespace) -> Optional[str]:
+    """``--compose``: the file's run, endpoints and mount; an error line if --run differs."""
+    if args.run_id != COMPOSE_RUN:
+        return f"--compose: docker-compose.yml runs run {COMPOSE_RUN}, not {args.run_id}"
+    scheme = "tls" if args.tls else "tcp"
+    args.listen = args.listen or [COMPOSE_LISTEN.replace("tcp/", f"{scheme}/")]
+    args.connect = args.connect or [COMPOSE_CONNECT.replace("tcp/", f"{scheme}/")]
+    args.mounted_at = args.mounted_at or COMPOSE_MOUNT
+    return None
 
 
 def run_init(args: argparse.Namespace) -> int:
@@ -62,6 +89,10 @@ def run_init(args: argparse.Namespace) -> int:
     from supervisor.security.policy import PolicyError, make_policy
 
     directory = Path(args.dir)
+    problem = _compose_defaults(args) if args.compose else None
+    if problem:
+        print(f"clnet security init: {problem}", file=sys.stderr)
+        return 2
     if (directory / ROUTER_FILE).exists() and not args.force:
         print(f"clnet security init: {directory} already holds a set ({ROUTER_FILE}); --force overwrites it",
               file=sys.stderr)
@@ -100,5 +131,11 @@ def run_init(args: argparse.Namespace) -> int:
         else:
             continue
         print(f"  agent:      python -m edge_agent {which} --run {args.run_id} --config {where}/{role.user}.json5")
+    if args.compose:
+        print(f"  then:       docker compose up   (again: a new run, the last record moved aside in ./runs; "
+              f"CLNET_RESUME=1 docker compose up goes on with it)")
+        print(f"  observer:   clnet watch {args.run_id} --config {directory}/observer.json5 --connect "
+              f"{scheme}/127.0.0.1:7447   (from this host, while it runs)")
+        return 0
     print(f"  observer:   clnet watch {args.run_id} --config {where}/observer.json5")
     return 0
