@@ -374,3 +374,25 @@ def test_compose_up_twice_trains_twice(namespace, tmp_path):
     assert len(old) == 1 and old[0].startswith("demo-")
     first = json.loads((tmp_path / "runs" / old[0] / "summary.json").read_text())
     assert first["steps"] == 10 and (tmp_path / "runs" / old[0] / "state").is_dir()
+
+
+def _prepare(project: Path, env: Mapping[str, str]) -> list[str]:
+    """The prepare service's command, run in a project directory as its container would
+    (its working directory holding ./runs); the runs there afterwards."""
+    svc = load(env)["prepare"]
+    (project / "runs").mkdir(exist_ok=True)
+    full = {**os.environ, **{k: str(v) for k, v in svc["environment"].items()}}
+    subprocess.run(svc["command"], cwd=project, env=full, check=True, capture_output=True)
+    return sorted(p.name for p in (project / "runs").iterdir())
+
+
+def test_a_new_run_moves_the_last_record_aside_and_resume_keeps_it(tmp_path):
+    assert _prepare(tmp_path, {}) == []  # the first up: nothing to move
+    (tmp_path / "runs" / "demo" / "state").mkdir(parents=True)
+    (tmp_path / "runs" / "demo" / "summary.json").write_text("{}")
+    assert _prepare(tmp_path, {"CLNET_RESUME": "1"}) == ["demo"]  # go on with it: left as it is
+    moved = _prepare(tmp_path, {})
+    assert len(moved) == 1 and moved[0].startswith("demo-")  # a new run: the last one's record aside, whole
+    assert (tmp_path / "runs" / moved[0] / "summary.json").exists() and (tmp_path / "runs" / moved[0] / "state").is_dir()
+    supervisor = load({"CLNET_RESUME": "1"})["supervisor"]
+    assert supervisor["environment"] == {"CLNET_RESUME": "1"} and "$resume" in supervisor["command"][2]

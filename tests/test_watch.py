@@ -653,3 +653,36 @@ def test_a_run_id_nobody_serves_is_said_within_seconds(clnet_router, browser, wa
                            timeout=15000)
     assert page.get_attribute("#run-status", "data-failed") == "true"
     assert watch.stop() == 0
+
+
+@pytest.mark.slow
+def test_train_watch_serves_the_run_and_stays_up_after_it_until_interrupted(tmp_path):
+    out, err_path = tmp_path / "run", tmp_path / "train.err"
+    with open(err_path, "w") as err:
+        train = subprocess.Popen([sys.executable, "-m", "supervisor.cli", "train", "symmetry-sim", "--transport",
+                                  "zenoh", "--out", str(out), "--steps", "5", "--watch", "--json"],
+                                 stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        deadline, url, view = time.monotonic() + 120, None, None
+        while time.monotonic() < deadline:
+            text = err_path.read_text(errors="replace")
+            found = [ln.split()[-1] for ln in text.splitlines() if ln.startswith("clnet: the watch: http")]
+            if found and "its watch stays up until Ctrl-C" in text:
+                url = found[0]
+                with urllib.request.urlopen(url + "view.json", timeout=10) as r:
+                    view = json.loads(r.read())
+                if view["finished"]:
+                    break
+            assert train.poll() is None, text
+            time.sleep(0.1)
+        assert view is not None and view["finished"], err_path.read_text()
+        assert view["summary"]["halted"] == "step-limit" and view["steps_total"] == 5
+        assert set(a["status"] for a in view["agents"]) == {"done"} and "record" in view["sources"]
+        os.kill(train.pid, 2)  # Ctrl-C: the watch stops, the exit status is the run's
+        assert train.wait(timeout=30) == 0
+    finally:
+        if train.poll() is None:
+            os.kill(train.pid, 9)
+            train.wait()
+    with pytest.raises(OSError):
+        urllib.request.urlopen(url + "view.json", timeout=5)
