@@ -33,9 +33,11 @@ import re
 import signal
 import sys
 import threading
+from typing import Optional
 
 QUIET_S = 3.0    # nothing of the run heard in this long: nobody serves it (said, not fatal)
-CONNECT_S = 3    # how long the router is tried before the watch says it cannot be reached
+CONNECT_S = 3    # how long a router named by RUN --connect/--config is tried before the watch says so
+RECORD_CONNECT_S = 15  # a recorded run's router, which may still be starting (as its components wait)
 
 
 def add_parser(subparsers) -> None:
@@ -156,34 +158,11 @@ def watch(args: argparse.Namespace, run_id) -> int:
             from supervisor.watch.tail import RecordReader, RecordTail
             tail = RecordTail(RecordReader(args.record, model, on_summary=scene_from_summary)).start()
             closers.append(tail.close)
-        if run_id is not None:
-            import zenoh
-
-            from edge_agent.bus.zenoh_config import ConfigError, zenoh_config
-            from supervisor.watch.bus import BusObserver
-            try:
-                conf = zenoh_config(args.config, args.connect, None, None if args.config else "client")
-                conf.insert_json5("connect/timeout_ms", str(CONNECT_S * 1000))
-            except (ConfigError, zenoh.ZError) as exc:
-                print(f"clnet watch: {clean_error(exc)}", file=sys.stderr)
-                return 2
-            where = ", ".join(args.connect or []) or (bus.endpoint if bus is not None else args.config)
-            try:
-                session = zenoh.open(conf)
-            except zenoh.ZError as exc:
-                print(f"clnet watch: cannot reach the router of run {run_id} at {where} within {CONNECT_S} s: "
-                      f"{clean_error(exc)}", file=sys.stderr)
-                if bus is None:
-                    return 1
-                print(f"clnet watch: showing the record of {args.record} only (the run stopped without its "
-                      "summary, or its router is gone)", file=sys.stderr)
-                model.sources = ["record"]
-            else:
-                closers.append(session.close)
-                observer = BusObserver(session, run_id, model)
-                closers.append(observer.close)
-                closers.append(_say_when_quiet(model, run_id, where).cancel)
         print(f"clnet watch: {server.url}", flush=True)
+        if run_id is not None:
+            code = _join_bus(args, run_id, bus, model, closers)
+            if code is not None:
+                return code
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, lambda *_: stop.set())
         while not stop.wait(0.5):
@@ -195,6 +174,39 @@ def watch(args: argparse.Namespace, run_id) -> int:
                 close()
             except Exception:  # closing the rest matters more than one close's failure
                 pass
+
+
+def _join_bus(args: argparse.Namespace, run_id: str, bus, model, closers: list) -> Optional[int]:
+    """Subscribe ``model`` to run ``run_id``'s bus (``bus``: the record's access, or None for
+    RUN given); an exit status when that fails for a given RUN (a record's run whose router
+    is gone is shown from its record only)."""
+    import zenoh
+
+    from edge_agent.bus.zenoh_config import ConfigError, zenoh_config
+    from supervisor.watch.bus import BusObserver
+    wait_s = CONNECT_S if bus is None else RECORD_CONNECT_S
+    try:
+        conf = zenoh_config(args.config, args.connect, None, None if args.config else "client")
+        conf.insert_json5("connect/timeout_ms", str(wait_s * 1000))
+    except (ConfigError, zenoh.ZError) as exc:
+        print(f"clnet watch: {clean_error(exc)}", file=sys.stderr)
+        return 2
+    where = ", ".join(args.connect or []) or (bus.endpoint if bus is not None else args.config)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        print(f"clnet watch: cannot reach the router of run {run_id} at {where} within {wait_s} s: "
+              f"{clean_error(exc)}", file=sys.stderr)
+        if bus is None:
+            return 1
+        print(f"clnet watch: showing the record of {args.record} only (the run stopped without its "
+              "summary, or its router is gone)", file=sys.stderr)
+        model.set_sources(["record"])
+        return None
+    closers.append(session.close)
+    closers.append(BusObserver(session, run_id, model).close)
+    closers.append(_say_when_quiet(model, run_id, where).cancel)
+    return None
 
 
 def _say_when_quiet(model, run_id: str, where: str) -> threading.Timer:

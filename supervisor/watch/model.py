@@ -202,6 +202,12 @@ class WatchModel:
             return "replied"
         return "up"
 
+    def set_sources(self, sources: Iterable[str]) -> None:
+        """What the watch follows after all (the bus given up: the record only)."""
+        with self._lock:
+            self.sources = sorted(set(sources))
+            self._changed()
+
     # ------------------------------------------------------------------ the scene
     def set_scene(self, scene: Mapping) -> None:
         """The network to draw and its tunable edges (the expected roster)."""
