@@ -410,8 +410,9 @@ def _watch_command(stack: "Stack", args: argparse.Namespace, endpoint: str) -> s
     in it (``<out>/watch/``, 0600) and the command works during and after the run; without,
     it points at the run's work directory and works while the run goes."""
     from supervisor.watch import access
+    observer = stack.role_config("observer")  # in the work directory too, for as long as the run goes
     if not getattr(args, "out", None):
-        return access.bus_command(stack.run, stack.role_config("observer")) + " (while it runs; --out DIR keeps it)"
+        return access.bus_command(stack.run, observer) + " (while it runs; --out DIR keeps it)"
     access.keep(args.out, stack.policy, endpoint, str(args.scene), getattr(args, "seed", None),
                 getattr(args, "size", None))
     return access.command(args.out)
