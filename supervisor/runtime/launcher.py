@@ -379,7 +379,7 @@ def run_training(args: argparse.Namespace) -> int:
         watch = _watch_command(stack, args, endpoint)
         print(f"clnet: run {run}: router {endpoint}, physics server, {len(edges)} agent(s) in "
               f"{math.ceil(len(edges) / per_process)} process(es), supervisor; access control on "
-              f"({len(stack.policy.roles)} users)", file=sys.stderr, flush=True)
+              f"({len(stack.policy.roles)} users; the observer may only listen)", file=sys.stderr, flush=True)
         print(f"clnet: watch it: {watch}", file=sys.stderr, flush=True)
         if getattr(args, "watch", False):
             _serve_watch(stack, args)
