@@ -77,6 +77,8 @@ def _from_record(args: argparse.Namespace):
         bus = access.read(args.record)
     except (OSError, ValueError) as exc:
         raise ValueError(f"--record {args.record}: cannot read how to watch its run: {exc}") from None
+    if bus is not None:
+        args.run_label = bus.run  # named on the page, also when the record is replayed
     if bus is not None and not args.scene and bus.scene:
         args.scene, args.seed, args.size, args.scene_optional = bus.scene, bus.seed or 0, bus.size, True
     return None if bus is None or access.finished(args.record) else bus
@@ -128,7 +130,7 @@ def watch(args: argparse.Namespace, run_id) -> int:
                 print(f"clnet watch: --scene {args.scene}: {exc}", file=sys.stderr)
                 return 2
     sources = (["bus"] if run_id else []) + (["record"] if args.record else [])
-    model = WatchModel(run_id, scene, sources=sources)
+    model = WatchModel(run_id or getattr(args, "run_label", None), scene, sources=sources)
 
     def scene_from_summary(summary: dict) -> None:
         # a finished run's record names its scene (and seed): draw it if --scene was not given
