@@ -357,7 +357,7 @@ def compose_up(project: Path, ns: str, env: Mapping[str, str] = {}) -> tuple[int
 @NEEDS_NETNS
 @pytest.mark.slow
 @pytest.mark.netns
-def test_compose_up_twice_trains_twice(namespace, tmp_path):
+def test_compose_up_twice_trains_twice_and_resume_is_asked_for(namespace, tmp_path):
     from supervisor.pytest_plugin import inproc_summary
     write_security(tmp_path)  # the README's line, beside the compose file
     ref = inproc_summary("symmetry-sim", steps=10, seed=0)  # the supervisor's default seed
@@ -396,3 +396,7 @@ def test_a_new_run_moves_the_last_record_aside_and_resume_keeps_it(tmp_path):
     assert (tmp_path / "runs" / moved[0] / "summary.json").exists() and (tmp_path / "runs" / moved[0] / "state").is_dir()
     supervisor = load({"CLNET_RESUME": "1"})["supervisor"]
     assert supervisor["environment"] == {"CLNET_RESUME": "1"} and "$resume" in supervisor["command"][2]
+    # CLNET_RESUME=1: the last run is gone on with, not moved; a finished one is said to be so
+    code, log = compose_up(tmp_path, namespace, {"CLNET_RESUME": "1"})
+    assert code == 2 and "has finished" in log, log
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == records[1]
