@@ -302,8 +302,9 @@ class Compose:
             return self.healthy(name)
         return True
 
-    def up(self) -> int:
-        """Every service started; the supervisor's exit status."""
+    def up(self, cut_after_rows: int = 0) -> int:
+        """Every service started; the supervisor's exit status (``cut_after_rows``: SIGKILL
+        it once its record holds that many steps, as a crash would)."""
         order = topological(self.services)
         self.cwd = {name: self.container(name) for name in order}
         for name in order:
@@ -312,7 +313,18 @@ class Compose:
             log = open(self.logs / f"{name}.log", "ab")
             self.procs[name] = self._run(name, list(self.services[name]["command"]), stdout=log, stderr=log)
             log.close()
+        if cut_after_rows:
+            self.cut(cut_after_rows)
         return self.procs["supervisor"].wait(timeout=180)
+
+    def cut(self, rows: int) -> None:
+        steps = self.project / "runs" / "demo" / "steps.jsonl"
+        sup = self.procs["supervisor"]
+        while sup.poll() is None:
+            if steps.exists() and steps.read_text().count("\n") >= rows:
+                os.killpg(sup.pid, signal.SIGKILL)
+                return
+            time.sleep(0.005)
 
     def log(self, name: str) -> str:
         path = self.logs / f"{name}.log"
@@ -345,10 +357,11 @@ def topological(services: dict) -> list[str]:
     return order
 
 
-def compose_up(project: Path, ns: str, env: Mapping[str, str] = {}) -> tuple[int, str]:  # noqa: B006
+def compose_up(project: Path, ns: str, env: Mapping[str, str] = {}, cut_after_rows: int = 0  # noqa: B006
+               ) -> tuple[int, str]:
     compose = Compose(project, ns, env)
     try:
-        code = compose.up()
+        code = compose.up(cut_after_rows)
         return code, compose.log("supervisor")
     finally:
         compose.down()
@@ -400,3 +413,22 @@ def test_a_new_run_moves_the_last_record_aside_and_resume_keeps_it(tmp_path):
     code, log = compose_up(tmp_path, namespace, {"CLNET_RESUME": "1"})
     assert code == 2 and "has finished" in log, log
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == records[1]
+
+
+@NEEDS_NETNS
+@pytest.mark.slow
+@pytest.mark.netns
+def test_compose_resumes_a_run_cut_short_when_asked(namespace, tmp_path):
+    from supervisor.pytest_plugin import inproc_summary
+    write_security(tmp_path)
+    code, log = compose_up(tmp_path, namespace, cut_after_rows=2)  # the supervisor dies mid-run
+    record = tmp_path / "runs" / "demo"
+    assert code == -signal.SIGKILL and not (record / "summary.json").exists(), log
+    cut = (record / "steps.jsonl").read_text().count("\n")
+    assert 2 <= cut < 10
+    code, log = compose_up(tmp_path, namespace, {"CLNET_RESUME": "1"})
+    assert code == 0, log
+    summary = json.loads((record / "summary.json").read_text())
+    ref = inproc_summary("symmetry-sim", steps=10, seed=0)
+    assert summary["steps"] == 10 and summary["L_final"] == ref["L_final"]  # the uninterrupted run's L, to the bit
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["demo"]  # gone on with, in place
