@@ -335,6 +335,7 @@ def test_cli_needs_a_run_or_a_record(capsys):
     assert main(["watch"]) == 2
     assert main(["watch", "r1"]) == 2  # a run on the bus needs --connect or --config
     assert main(["watch", "bad/run", "--connect", "tcp/127.0.0.1:1"]) == 2
+    assert main(["watch", "--record", "no/such/dir"]) == 2
     capsys.readouterr()
     assert main(["watch", "r1", "--connect", "tcp/127.0.0.1:1"]) == 1  # no router there: said, without Rust paths
     err = capsys.readouterr().err
@@ -371,9 +372,12 @@ class WatchProcess:
         ready, _, _ = select.select([self.proc.stdout], [], [], 60)
         line = self.proc.stdout.readline() if ready else ""
         if not line.startswith("clnet watch: http://127.0.0.1:"):
-            self.stop()
+            self.proc.kill()
+            self.proc.wait()
             self.stderr.seek(0)
-            raise AssertionError(f"clnet watch did not start: {line!r} {self.stderr.read()}")
+            said = self.stderr.read()
+            self.stop()
+            raise AssertionError(f"clnet watch did not start: {line!r} {said}")
         self.url = line.split()[-1]
 
     def stop(self) -> int:
@@ -468,7 +472,7 @@ def test_page_follows_a_bus_training_live(clnet_run, browser, watch_process, tmp
         return s['0'] === 'missing' && ['1', '2', '3', '4'].every(k => s[k] !== 'missing'); }""", timeout=60000)
     assert page.get_attribute("#run-status", "data-finished") == "false"
     with zenoh.open(run.zenoh_config()) as session:
-        agent = SlowAgent(session, run.run, "0", delay=0.12)
+        agent = SlowAgent(session, run.run, "0", delay=0.25)
         try:
             counts, seen, shot = [], [], False
             deadline = time.monotonic() + 120
@@ -512,7 +516,7 @@ def test_page_shows_a_finished_run_from_its_record(browser, watch_process, tmp_p
     from supervisor.cli import main
     out = tmp_path / "out"
     assert main(["train", "symmetry-sim", "--seed", "2", "--steps", "8", "--out", str(out)]) == 0
-    watch = watch_process(["--record", str(out)])  # no --scene: from summary.json
+    watch = watch_process([str(out)])  # a record directory as RUN; no --scene: from summary.json
     page = browser.new_page()
     page.goto(watch.url)
     page.wait_for_function("() => document.getElementById('run-status').dataset.finished === 'true'", timeout=30000)

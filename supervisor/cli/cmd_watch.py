@@ -29,6 +29,7 @@ RUN; a record's run whose router is gone is replayed from its record).
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import signal
 import sys
@@ -95,6 +96,11 @@ def watch(args: argparse.Namespace, run_id) -> int:
     from edge_agent.errors import ProtocolError
 
     from supervisor.watch.model import WatchModel
+    if run_id is not None and not args.record and os.path.isdir(run_id):
+        run_id, args.record = None, run_id  # `clnet watch runs/x`: a record directory, not a run id
+    if args.record and run_id is None and not os.path.isdir(args.record):  # with RUN: it may come
+        print(f"clnet watch: --record {args.record}: no such directory (a run's --out DIR)", file=sys.stderr)
+        return 2
     bus = None
     if run_id is None and args.record and not args.connect and not args.config:
         try:
