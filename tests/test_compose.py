@@ -290,8 +290,12 @@ class Compose:
             if self.procs[name].poll() not in (None, 0):
                 return False
             probe = self._run(name, test[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            if probe.wait(timeout=60) == 0:
-                return True
+            try:
+                if probe.wait(timeout=float(check["timeout"].rstrip("s")) + 20) == 0:
+                    return True
+            except subprocess.TimeoutExpired:  # as compose, a check that hangs counts as failed
+                os.killpg(probe.pid, signal.SIGKILL)
+                probe.wait()
             time.sleep(0.5)
         return False
 
@@ -387,6 +391,10 @@ def test_compose_up_twice_trains_twice_and_resume_is_asked_for(namespace, tmp_pa
     assert len(old) == 1 and old[0].startswith("demo-")
     first = json.loads((tmp_path / "runs" / old[0] / "summary.json").read_text())
     assert first["steps"] == 10 and (tmp_path / "runs" / old[0] / "state").is_dir()
+    # CLNET_RESUME=1: the last run is gone on with, not moved; a finished one is said to be so
+    code, log = compose_up(tmp_path, namespace, {"CLNET_RESUME": "1"})
+    assert code == 2 and "has finished" in log, log
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == records[1]
 
 
 def _prepare(project: Path, env: Mapping[str, str]) -> list[str]:
@@ -409,10 +417,6 @@ def test_a_new_run_moves_the_last_record_aside_and_resume_keeps_it(tmp_path):
     assert (tmp_path / "runs" / moved[0] / "summary.json").exists() and (tmp_path / "runs" / moved[0] / "state").is_dir()
     supervisor = load({"CLNET_RESUME": "1"})["supervisor"]
     assert supervisor["environment"] == {"CLNET_RESUME": "1"} and "$resume" in supervisor["command"][2]
-    # CLNET_RESUME=1: the last run is gone on with, not moved; a finished one is said to be so
-    code, log = compose_up(tmp_path, namespace, {"CLNET_RESUME": "1"})
-    assert code == 2 and "has finished" in log, log
-    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == records[1]
 
 
 @NEEDS_NETNS
