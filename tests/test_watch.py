@@ -336,6 +336,7 @@ def test_cli_needs_a_run_or_a_record(capsys):
     assert main(["watch", "r1"]) == 2  # a run on the bus needs --connect or --config
     assert main(["watch", "bad/run", "--connect", "tcp/127.0.0.1:1"]) == 2
     assert main(["watch", "--record", "no/such/dir"]) == 2
+    assert main(["train", "symmetry-sim", "--watch", "--no-record"]) == 2  # in process: no bus to watch
     capsys.readouterr()
     assert main(["watch", "r1", "--connect", "tcp/127.0.0.1:1"]) == 1  # no router there: said, without Rust paths
     err = capsys.readouterr().err
