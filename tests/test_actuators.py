@@ -146,7 +146,9 @@ def test_a_stall_refuses_the_clamped_length_and_keeps_the_memory():
     assert "actuator fault on edge 3" in reply.text and "did not move" in reply.text and "stalled" in reply.text
     assert agent.L == L and agent.memory == free(3, 20.0) and agent.completed_step == 2
     assert all(isinstance(r, p.Actuated) for r in before)
-    assert agent.handle(clamped(3, 20.5)) == reply  # refused again the same way (a retry tries again)
+    assert agent.handle(clamped(3, 20.5)) == reply  # a re-send is answered with the same refusal
+    p.expect(agent.handle(free(3, 20.0)), p.FreeAck)
+    assert agent.handle(clamped(3, 20.5)) == reply  # tried again (free re-sent): still stalled
     assert agent.snapshot()["memory"] == free(3, 20.0).to_map() and snap["completed"] == 2
 
 
@@ -394,6 +396,8 @@ def test_serial_faults_are_clear_errors_and_the_agent_keeps_its_memory(device, k
     assert agent.L == 13.42 and agent.memory == free(1, 20.0) and agent.completed_step == 0
     if kind == "silent":
         assert "STOP" in device.commands  # the motor must not run on
+    assert agent.handle(clamped(1, 20.3)) == reply and device.commands.count("MOVE 13.57") == 1  # a re-send: answered
+    p.expect(agent.handle(free(1, 20.0)), p.FreeAck)  # the step's free length again re-arms the move
     assert p.expect(agent.handle(clamped(1, 20.3)), p.Actuated).L == pytest.approx(13.57)  # the retry works
 
 

@@ -88,6 +88,15 @@ class StateFile:
         os.close(self._fd)
 
 
+def journal_to(state: StateFile):
+    """An agent's ``on_move`` hook: the state file written at each move's intent and outcome,
+    so a process killed mid-move leaves the intent on disk (docs/ACTUATORS.md, "Journal and
+    resume")."""
+    def on_move(agent: EdgeAgent, entry: dict) -> None:
+        state.save(agent.snapshot())
+    return on_move
+
+
 def state_path(state_dir: Path, run: str, edge: str) -> Path:
     return Path(state_dir) / p.check_id(run, "run") / f"{p.check_id(edge, 'edge')}.state"
 
@@ -367,6 +376,7 @@ class AgentNode:
         else:
             state = StateFile(state_path(self.state_dir, self.run, edge))
             agent = load_agent(self.run, edge, state, self.actuator, self.stiffness)
+            agent.on_move = journal_to(state)
         if agent.configured:
             log.info("edge %s: resumed from %s at step %d (L = %r)", edge, state.path,
                      agent.completed_step, agent.L)

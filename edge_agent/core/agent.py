@@ -9,6 +9,14 @@ Rules (PROTOCOL.md, "The agent"): Configure first; then per step n a FreeLength 
 memory; a newer one for a step not yet completed replaces it) and a ClampedLength of the
 same step and task, on which dL = alpha (s_C - s_F) is limited to [L_min, L_max] and
 carried out by the actuator. Steps at or before the last completed one are stale.
+
+Every move is journaled (docs/ACTUATORS.md, "Journal and resume"): ``move`` holds the
+intent (edge, step, from, to, and the clamped message it answers) before the actuator is
+asked, then the position read back after it; a host's ``on_move(agent, entry)`` is called at
+both points, so it can write the state file before the device moves. A move that faulted
+without moving is refused and the refusal kept: a re-sent identical clamped length gets it
+again without a second try (a re-send may come after the run failed); the step's free
+length sent again re-arms the move.
 An edge configured to learn its stiffness (``dof`` "k" or "both") also applies
 dk = -(alpha_k / 2) [(s_C - l - L)^2 - (s_F - l - L)^2] (edge_agent/core/stiffness.py) through
 its stiffness actuator, limited to [k_min, k_max], with the L it held in both states.
@@ -17,7 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from typing import Any, Mapping, Optional, Protocol
+from typing import Any, Callable, Mapping, Optional, Protocol
 
 from edge_agent.actuators.base import Actuator, ActuatorFactory
 from edge_agent.actuators.simulation import SimulatedTurnbuckle
@@ -42,14 +50,18 @@ from edge_agent.core.stiffness import SimulatedStiffness, stiffness_update
 
 SNAPSHOT_FORMAT = "clnet.edge_agent/2"  # 2: the cached messages carry request ids (schema 2)
 _HANDLED = ("configure", "free", "clamped")
+STOPPED_PREFIX = "stopped on edge"  # a refusal's text when the actuator stopped the run (the operator's `stop`)
+
+OnMove = Callable[["EdgeAgent", dict], None]
 
 
 class _Refusal(Exception):
-    """Internal: a handler found the message senseless before changing anything."""
+    """Internal: a handler found the message senseless before changing anything. ``kept``:
+    a move that faulted, whose refusal is remembered (answered again to a re-send)."""
 
-    def __init__(self, reason: str, text: str) -> None:
+    def __init__(self, reason: str, text: str, kept: bool = False) -> None:
         super().__init__(text)
-        self.reason, self.text = reason, text
+        self.reason, self.text, self.kept = reason, text, kept
 
 
 class EdgeAgent:
@@ -76,6 +88,8 @@ class EdgeAgent:
         self._memory: Optional[FreeLength] = None
         self._last: dict[str, tuple[Message, Message]] = {}
         self._revision = 0
+        self._move: Optional[dict] = None  # the journal of the last move (see ``move``)
+        self.on_move: Optional[OnMove] = None  # a host's hook, before and after each move
 
     # ------------------------------------------------------------ read-only view
     @property
@@ -118,6 +132,15 @@ class EdgeAgent:
         """The free length waiting for its clamped length (None when none)."""
         return self._memory
 
+    @property
+    def move(self) -> Optional[dict]:
+        """The journal of the last move (None before the first): ``step``, ``task``, ``from``,
+        ``to``, ``state`` ("intent" while the actuator is asked, then "done", "fault" (it did
+        not move, or cannot say where it is) or "recovered" (a restart found an intent and
+        read the device)), ``L`` (the position read back; None while asked or unknown),
+        ``error``; primitives only."""
+        return None if self._move is None else dict(self._move)
+
     def state(self) -> AgentState:
         memory = self._memory
         return AgentState(run=self._run, step=self._completed, edge=self._edge,
@@ -142,8 +165,13 @@ class EdgeAgent:
             else:
                 reply = self._clamped(message)
         except _Refusal as refusal:
-            return Refused(run=self._run, step=message.step, edge=self._edge, about=message.KIND,
-                           reason=refusal.reason, text=refusal.text, re=_id_of(message))
+            refused = Refused(run=self._run, step=message.step, edge=self._edge, about=message.KIND,
+                              reason=refusal.reason, text=refusal.text, re=_id_of(message))
+            if refusal.kept:  # a faulted move: a re-send is answered, not tried; a new free re-arms it
+                self._last[message.KIND] = (message, refused)
+                self._last.pop("free", None)
+                self._revision += 1
+            return refused
         self._last[message.KIND] = (message, reply)
         self._revision += 1
         return reply
@@ -198,6 +226,9 @@ class EdgeAgent:
             raise _Refusal(Reason.STALE_STEP, f"step {message.step} is older than the free length of step "
                            f"{self._memory.step} in memory")
         self._memory = message
+        cached = self._last.get("clamped")
+        if cached is not None and isinstance(cached[1], Refused):  # the faulted move may be tried again
+            del self._last["clamped"]
         return FreeAck(run=self._run, step=message.step, task=message.task, edge=self._edge, s=message.s,
                        re=message.id)
 
@@ -222,10 +253,15 @@ class EdgeAgent:
             dk = stiffness_update(config.alpha_k, memory.s, message.s, config.l + before, config.slack)
         reached = before
         if learns_L:  # first: a turnbuckle that did not move refuses with nothing changed, k included
+            self.actuator_fault = None  # this move's, if any, for the journal and the host's log
+            self._journal(dict(step=message.step, task=message.task, state="intent", L=None, error=None,
+                               requested=requested, saturated=target != wanted, message=message.to_map(),
+                               **{"from": before, "to": target}))
             try:
                 reached = actuator.move_to(target)
             except Exception as exc:  # ActuatorError, or a device's own error (OSError, ...)
                 reached = self._after_fault(actuator, before, target, exc)
+            self._journal(dict(self._move or {}, state="done", L=reached, error=self.actuator_fault))
         stiffness = None if dk is None else self._stiffness_move(dk, only=not learns_L)
         self._completed, self._memory = message.step, None
         k_fields = {} if stiffness is None else stiffness
@@ -261,20 +297,29 @@ class EdgeAgent:
         did not move, or cannot say where it is, the clamped length is refused (bad_value),
         memory and L unchanged, so the identical message can be retried."""
         self.actuator_fault = f"{type(exc).__name__}: {exc}"
+        what = STOPPED_PREFIX if getattr(exc, "stops_run", False) else "actuator fault on edge"
+        journaled = actuator is self._actuator  # the turnbuckle's moves are journaled, not the spring's
         try:
-            read = getattr(actuator, "read_position", None)
-            where = read() if callable(read) else actuator.position
-            if type(where) is bool or not isinstance(where, (int, float)) or not math.isfinite(where):
-                raise ActuatorError(f"the device reported L = {where!r}")
-            where = float(where)
+            where = read_back(actuator)
         except Exception as again:
-            raise _Refusal(Reason.BAD_VALUE, f"actuator fault on edge {self._edge} moving to L = {target!r}: "
+            if journaled:
+                self._journal(dict(self._move or {}, state="fault", L=None, error=self.actuator_fault))
+            raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
                            f"{exc}; its position cannot be read back ({again}); nothing changed, the agent "
-                           f"still holds L = {before!r}") from None
+                           f"still holds L = {before!r}", kept=True) from None
         if where == before:
-            raise _Refusal(Reason.BAD_VALUE, f"actuator fault on edge {self._edge} moving to L = {target!r}: "
-                           f"{exc}; it did not move (L = {before!r}); nothing changed") from None
+            if journaled:
+                self._journal(dict(self._move or {}, state="fault", L=where, error=self.actuator_fault))
+            raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
+                           f"{exc}; it did not move (L = {before!r}); nothing changed", kept=True) from None
         return where
+
+    def _journal(self, entry: dict) -> None:
+        """The move's journal entry, kept in ``move`` and handed to the host's ``on_move``
+        (which writes the state file: the intent is on disk before the device is asked)."""
+        self._move = entry
+        if self.on_move is not None:
+            self.on_move(self, dict(entry, edge=self._edge))
 
     # ------------------------------------------------------------ state file
     def snapshot(self) -> dict:
@@ -290,6 +335,8 @@ class EdgeAgent:
             "actuator": None if self._actuator is None else self._actuator.snapshot(),
             "replies": {kind: [msg.to_map(), reply.to_map()] for kind, (msg, reply) in self._last.items()},
         }
+        if self._move is not None:  # the move journal (files without it stay readable)
+            out["move"] = dict(self._move)
         record = self.actuator_record
         if record is not None:  # a plug-in other than the plain simulated turnbuckle: which one
             out["actuator_plugin"] = record
@@ -364,9 +411,33 @@ class EdgeAgent:
             if message.KIND != kind or kind not in _HANDLED:
                 raise AgentStateError(f"snapshot reply cache holds a {message.KIND} message under {kind!r}")
             agent._last[kind] = (message, from_map(reply))
-        if actuator is not None and config is not None and actuator.position != snap["L"]:
+        agent._move = dict(snap["move"]) if isinstance(snap.get("move"), Mapping) else None
+        if agent._move is not None and agent._move.get("state") == "intent" and actuator is not None:
+            agent._recover_move(actuator)  # it stopped while asking the device: the device says how far
+        elif actuator is not None and config is not None and actuator.position != snap["L"]:
             agent._take_device_position(float(snap["L"]), actuator.position)
         return agent
+
+    def _recover_move(self, actuator: Actuator) -> None:
+        """A snapshot taken at a move's intent (the process stopped during the move): where the
+        restored device is decides. Moved: the step completes at that L, as the move would
+        have (the clamped message's reply cached, so a re-send learns it). Not moved: as a
+        fault, the memory kept, so the step's clamped length can be sent again."""
+        move = self._move
+        assert move is not None
+        where, start = actuator.position, float(move["from"])
+        self.restored_mismatch = (start, where) if where != start else None
+        move.update(state="recovered", L=where, error="the agent stopped during the move")
+        if where == start:
+            return
+        message = from_map(move["message"])
+        if not isinstance(message, ClampedLength) or self._memory is None or self._memory.step != message.step:
+            return  # nothing waiting for this move any more
+        reply = Actuated(run=self._run, step=message.step, task=message.task, edge=self._edge, L=where,
+                         dL_requested=float(move["requested"]), dL_done=where - start,
+                         saturated=bool(move["saturated"]), re=message.id)
+        self._completed, self._memory = message.step, None
+        self._last["clamped"] = (message, reply)
 
     def _restore_stiffness(self, snap: Mapping[str, Any], config: Configure) -> Actuator:
         """The stiffness actuator from the file: through the plug-in's ``restore`` (its device is
@@ -399,6 +470,16 @@ class EdgeAgent:
             elif isinstance(reply, Actuated):
                 start = reply.L - reply.dL_done
                 self._last[kind] = (message, replace(reply, L=device_L, dL_done=device_L - start))
+
+
+def read_back(actuator: Actuator) -> float:
+    """Where the device says it is (``read_position()`` where it has one, else ``position``),
+    a finite float; ActuatorError (or the device's own error) when it cannot say."""
+    read = getattr(actuator, "read_position", None)
+    where = read() if callable(read) else actuator.position
+    if type(where) is bool or not isinstance(where, (int, float)) or not math.isfinite(where):
+        raise ActuatorError(f"the device reported L = {where!r}")
+    return float(where)
 
 
 def _bound(factory: Any, edge: str) -> Any:
