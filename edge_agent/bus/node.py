@@ -16,7 +16,6 @@ complete snapshot.
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 from dataclasses import dataclass
@@ -34,15 +33,13 @@ from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, M
 from edge_agent.actuators.plugins import ActuatorChoice, choose_for_restart
 from edge_agent.bus.queries import first_answer
 from edge_agent.bus.roster_watch import census
-from edge_agent.core.slots import HEADER, framed, newest, slot
+from edge_agent.core.slots import SLOT_BYTES, StateFile
 from edge_agent.core.stiffness import SimulatedStiffness
 
 log = logging.getLogger("clnet.agent")
 
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 
-SLOT_BYTES = 16384
-_HEADER = HEADER  # the slots' header (edge_agent/core/slots.py)
 
 
 class NodeError(EdgeAgentError):
@@ -54,40 +51,6 @@ class EdgeHeldError(NodeError):
 
 
 # ------------------------------------------------------------------ state file
-class StateFile:
-    """A crash-safe snapshot file of one agent (two slots, CRC, sequence number)."""
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        self._seq = 0
-        self.closed = False
-
-    def load(self) -> Optional[dict]:
-        """The newest valid snapshot, or None for a new (empty) file."""
-        raws = [os.pread(self._fd, SLOT_BYTES, k * SLOT_BYTES) for k in (0, 1)]
-        found = newest((slot(raw, lambda n, raw=raw: raw[_HEADER.size:_HEADER.size + n]) for raw in raws),
-                       f"state file {self.path}")
-        if found is None:
-            return None
-        self._seq = found[0]
-        return found[1]
-
-    def save(self, snapshot: dict) -> None:
-        if self.closed:  # a request that came as the process stops: not taken, not answered
-            raise StoppingError(f"state file {self.path} is closed: the agent is stopping")
-        data = framed(snapshot, self._seq + 1)
-        if len(data) > SLOT_BYTES:
-            raise AgentStateError(f"state file {self.path}: snapshot of {len(data) - _HEADER.size} bytes is too large")
-        self._seq += 1
-        os.pwrite(self._fd, data, (self._seq % 2) * SLOT_BYTES)
-
-    def close(self) -> None:
-        self.closed = True
-        os.close(self._fd)
-
-
 def journal_to(state: StateFile):
     """An agent's ``on_move`` hook: the state file written at each move's intent and outcome,
     so a process killed mid-move leaves the intent on disk (docs/ACTUATORS.md, "Journal and
