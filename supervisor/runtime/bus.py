@@ -38,6 +38,7 @@ from physics_server.service import fingerprint
 from supervisor.runtime.bank_port import BankUpdate
 from supervisor.runtime.column_tally import ColumnTally
 from supervisor.runtime.inproc import RunResult, StepRecord, TrainConfig, TrainingError, run_trials
+from supervisor.runtime.journal import MovesRefused
 
 log = logging.getLogger("clnet.supervisor")
 
@@ -327,11 +328,17 @@ class BusTransport:
             _log_foreign(tally, 0)
         try:
             self._wait(tally, len(self.ids))
+        except TrainingError as exc:  # a silent edge: what the others did is the record's (journal.py)
+            if kind == "clamped":
+                raise MovesRefused(p.Reason.BUSY, str(exc), tally.L, tally.refusals) from exc
+            raise
         finally:
             with self.cond:
                 self._tally = None
         refusal = tally.first_refusal()
         if refusal is not None:
+            if kind == "clamped":
+                raise MovesRefused.of(refusal, tally.L, tally.refusals)
             refusal.raise_error()
         return tally
 

@@ -40,6 +40,7 @@ from physics_server.measure import Physics
 from supervisor.runtime.bank_port import BankTransport, use_bank
 from supervisor.runtime.halting import HaltDecision, Halting, HaltingRules
 from supervisor.runtime.interrupts import interrupts_deferred
+from supervisor.runtime.journal import FailedStep, MovesRefused, StepFailed, failed_step, moves_refused
 from supervisor.runtime.phases import PhaseError, PhaseMachine, TaskSchedule
 from supervisor.runtime.ports import PhysicsPort, Transport
 from supervisor.runtime.record import EDGE_COLUMNS
@@ -47,19 +48,30 @@ from supervisor.errors import TrainingError
 
 
 class InProcTransport:
-    """Direct calls into ``EdgeAgent.handle``: the same message objects, no bytes."""
+    """Direct calls into ``EdgeAgent.handle``: the same message objects, no bytes. With a
+    ``journal`` (supervisor.runtime.journal.InProcJournal) each agent's moves are journaled
+    and its state saved whenever a message changed it, as an agent process does. ``partial``
+    holds the replies of the exchange under way (what a Ctrl-C in the middle leaves)."""
 
-    def __init__(self, agents: Mapping[str, EdgeAgent]):
+    def __init__(self, agents: Mapping[str, EdgeAgent], journal: Any = None):
         self.agents = dict(agents)
+        self.journal = journal
+        self.partial: list[Message] = []
+        if journal is not None:
+            for agent in self.agents.values():
+                agent.on_move = journal.on_move
 
     def exchange(self, messages: Sequence[Message]) -> list[Message]:
-        replies = []
+        replies = self.partial = []
         for m in messages:
             agent = self.agents.get(getattr(m, "edge", None))
             if agent is None:
                 raise TrainingError(f"no agent for edge {getattr(m, 'edge', None)!r}")
+            before = agent.revision
             replies.append(agent.handle(m))
-        return replies
+            if self.journal is not None and agent.revision != before:
+                self.journal.save(agent)
+        return list(replies)
 
 
 def edge_id(edge: int) -> str:
@@ -248,9 +260,12 @@ class RunResult:
     request_token: str = ""  # the ids of the run's requests are made of it (kept for a resume)
     k_initial: Optional[list] = None  # the tunable edges' k, where some learn it
     k_final: Optional[list] = None
+    failed_step: Optional[FailedStep] = None  # a step left part-way: which edges moved, the devices' L
 
     @property
     def halted(self) -> str:
+        if self.failed_step is not None and self.failed_step.why in ("stopped", "interrupted"):
+            return self.failed_step.why
         if self.failure is not None:
             return "failed"
         if self.interrupted:
@@ -274,6 +289,7 @@ class RunResult:
             "tunable": list(self.tunable), "L_initial": list(self.L_initial), "L_final": list(self.L_final),
             "quantum": cfg.quantum, "noise": cfg.noise, "seed": cfg.seed, "solver": cfg.solver,
             "error_threshold": cfg.error_threshold, "signal_accuracy": self.accuracy,
+            "failed_step": None if self.failed_step is None else self.failed_step.as_dict(),
             **({} if self.k_initial is None else {"k_initial": list(self.k_initial), "k_final": list(self.k_final or []),
                                                   "alpha_k": cfg.rate_k})
         }
@@ -317,6 +333,7 @@ class Trainer:
         self._bulk = isinstance(transport, BankTransport) or getattr(transport, "bulk_phases", False)
         self.errors: dict[str, float] = {}
         self.decision: Optional[HaltDecision] = None
+        self.failed: Optional[FailedStep] = None  # the step left part-way, if one was
 
     # --- configuration -------------------------------------------------------------------
     def configure(self) -> None:
@@ -437,7 +454,12 @@ class Trainer:
         over the tunable edges, the L reached fed to the phase machine."""
         m, rid = self.machine, self._request_id(step, "clamped")
         if self._bulk:
-            update = self._agents(self.transport.clamped_all, step, task, s, rid)
+            try:
+                update = self.transport.clamped_all(step, task, s, rid)
+            except MovesRefused as refused:
+                raise self._step_failed(step, task, refused) from refused
+            except EdgeAgentError as exc:
+                raise self._failed(exc) from exc
             m.record_updates(step, update.L)
             if not self.learns_k:
                 return update.dL_requested, update.dL_done, update.saturated
@@ -450,8 +472,12 @@ class Trainer:
             return update.dL_requested, update.dL_done, update.saturated | (has & update.k_saturated)
         msgs = self._agents(length_messages, self.config.run, step, task, "clamped",
                             dict(zip(self.ids, s.tolist())), rid)
+        replies = self.transport.exchange(msgs)
+        refused = moves_refused(self.ids, replies)
+        if refused is not None:
+            raise self._step_failed(step, task, refused)
         acts: dict[str, Actuated] = {}
-        for act in self._exchange(msgs, Actuated):
+        for act in self._exchange(msgs, Actuated, replies):
             m.record_update(act.step, act.edge, act.L)
             acts[act.edge] = act
         if self.learns_k:
@@ -505,8 +531,18 @@ class Trainer:
                     "state files to begin again")
         return TrainingError(f"step {self.machine.step}: {exc}{hint}")
 
-    def _exchange(self, messages: Sequence[Message], kind: type) -> list:
-        replies = self.transport.exchange(messages)
+    def _step_failed(self, step: int, task: str, refused: MovesRefused,
+                     why: Optional[str] = None) -> StepFailed:
+        """The clamped phase of ``step`` was not completed by every edge: which edges moved,
+        and every device's L, taken into the physics (the model follows the hardware)."""
+        failed = failed_step(step, task, self.ids, self.physics.tunable_L.tolist(), refused.L, refused.refusals, why)
+        known = {int(e): L for e, L in zip(self.ids, failed.L) if L is not None}
+        self.physics.set_tunable_L(known)
+        self.failed = failed
+        return StepFailed(f"{self._failed(refused)}; {failed.text()}", failed)
+
+    def _exchange(self, messages: Sequence[Message], kind: type, replies: Optional[list] = None) -> list:
+        replies = self.transport.exchange(messages) if replies is None else replies
         if len(replies) != len(messages):
             raise TrainingError(f"{len(messages)} messages sent, {len(replies)} replies")
         return self._agents(lambda: [expect(r, kind) for r in replies])
@@ -547,10 +583,12 @@ class Trainer:
                         on_step(record)
         except (PhysicsError, TrainingError, PhaseError) as exc:
             out.failure = f"step {self.machine.step}: {type(exc).__name__}: {exc}"
+            out.failed_step = self.failed
             if self.machine.phase.value != "HALTED":
                 self.machine.halt(out.failure)
         except KeyboardInterrupt:  # the steps so far are the record; no final evaluation
             out.interrupted = True
+            out.failed_step = self._interrupted_moves()
             out.halt, out.L_final = self.decision, physics.tunable_L.tolist()
             out.final = Evaluation(dict(self.errors), {r.task: r.contrast for r in out.steps})  # as last seen
             return out
@@ -563,6 +601,19 @@ class Trainer:
         except PhysicsError as exc:
             out.failure = out.failure or f"final evaluation: {exc}"
         return out
+
+    def _interrupted_moves(self) -> Optional[FailedStep]:
+        """A Ctrl-C in a clamped phase: the moves the agents had reported by then (an
+        in-process transport keeps them in ``partial``; the edge being asked is unknown)."""
+        partial = getattr(self.transport, "partial", None)
+        if self.machine.phase.value != "CLAMPED" or partial is None:
+            return None
+        refused = moves_refused(self.ids, partial) or MovesRefused(Reason.BUSY, "interrupted",
+                                                                   np.full(len(self.ids), np.nan), {})
+        for reply in partial:
+            if isinstance(reply, Actuated):
+                refused.L[self.ids.index(reply.edge)] = reply.L
+        return self._step_failed(self.machine.step, self.machine.task, refused, why="interrupted").failed
 
     def _go_on(self, resume: "Resume", out: RunResult) -> None:
         """The state a crashed supervisor had after its last recorded step: the halting
@@ -605,13 +656,15 @@ def build(scene, config: TrainConfig, L: Optional[Sequence[float]] = None, actua
 
 
 def inproc_transport(run: str, edges: Sequence[int], actuator: Any = None, learns_k: bool = False,
-                     stiffness: Any = None) -> Transport:
+                     stiffness: Any = None, journal: Any = None) -> Transport:
     """The in-process agents: one bank of arrays for many edges of simulated turnbuckles and
     springs (the same replies, bit for bit: tests/test_bank.py, tests/test_bank_stiffness.py),
-    else one EdgeAgent per edge (a chosen actuator or stiffness plug-in)."""
+    else one EdgeAgent per edge (a chosen actuator or stiffness plug-in), journaled into
+    ``journal`` where given (the bank's simulated turnbuckles move in memory, all of a phase
+    at once: its journal is the step's row)."""
     if actuator is None and stiffness is None and use_bank(len(edges)):
         return BankTransport(run, [int(e) for e in edges])
-    return InProcTransport(make_agents(run, edges, actuator, stiffness))
+    return InProcTransport(make_agents(run, edges, actuator, stiffness), journal)
 
 
 def train(scene, config: TrainConfig, L: Optional[Sequence[float]] = None,
@@ -624,18 +677,19 @@ def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[floa
                 on_step: Optional[Callable[[StepRecord], None]] = None, tasks: Optional[Sequence] = None,
                 transport_factory: Optional[Callable[[str, Sequence[int]], Transport]] = None,
                 actuator: Any = None, on_start: Optional[Callable[[RunResult], None]] = None,
-                stiffness: Any = None) -> list[RunResult]:
+                stiffness: Any = None, journal: Any = None) -> list[RunResult]:
     """Several trainings one after another on one physics and one set of agents, without
     resetting L (the motion divider's four trials); step numbers run on across trials.
     ``tasks`` overrides each config's task set; ``transport_factory(run, tunable)`` lets the
     bus runtime supply its transport (default: in-process agents, with ``actuator``, see
-    ``make_agents``)."""
+    ``make_agents``, journaled into ``journal``: supervisor.runtime.journal.InProcJournal)."""
     if not configs:
         raise ValueError("run_configs: no configs")
     first = configs[0]
     physics = Physics(scene, solver=first.solver, ftol=first.ftol, noise=first.noise, seed=first.seed, L=L)
     if transport_factory is None:
-        transport: Transport = inproc_transport(first.run, physics.tunable, actuator, scene.learns_k, stiffness)
+        transport: Transport = inproc_transport(first.run, physics.tunable, actuator, scene.learns_k, stiffness,
+                                                journal)
     else:
         transport = transport_factory(first.run, physics.tunable)
     return run_trials(physics, transport, scene, configs, first.run, on_step, tasks, on_start)

@@ -1,0 +1,187 @@
+"""Issue 21 item 1: every move journaled; a failed step's record says what the devices hold.
+
+The finding: in process, edge 2 failed in step 2 after edges 0, 1, 3 and 4 had moved, and
+the record still held step 1's L; over the bus a re-send after the run failed moved edge 2.
+The truth here is what the fake devices hold (``Bench.devices``).
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from edge_agent import protocol as p
+from edge_agent.core.agent import EdgeAgent
+from edge_agent.errors import ActuatorError
+from physics_server.scenes import load_scene
+from supervisor.runtime.inproc import TrainConfig, run_configs
+from supervisor.runtime.journal import JOURNAL_FILE, InProcJournal, agent_file
+
+RUN = "j1"
+
+
+class Device:
+    """A continuous fake motor (it goes where it is told) that can fail once, on its n-th
+    move, without moving; ``log`` records what the journal said when the motor was asked."""
+
+    def __init__(self, bench: "Bench", edge: str, L: float, L_min: float, L_max: float) -> None:
+        self.bench, self.edge, self._L, self.range, self.quantum = bench, edge, float(L), (L_min, L_max), 0.0
+        self.moves = 0
+
+    @property
+    def position(self) -> float:
+        return self._L
+
+    def move_to(self, target: float) -> float:
+        self.moves += 1
+        agent = self.bench.agents.get(self.edge)
+        self.bench.log.append((self.edge, None if agent is None else agent.move))
+        if (self.edge, self.moves) in self.bench.fail:
+            self.bench.fail.discard((self.edge, self.moves))
+            raise ActuatorError(f"edge {self.edge}: motor stalled")
+        self._L = float(target)
+        return self._L
+
+    def snapshot(self) -> dict:
+        return {"kind": "fake", "L": self._L}
+
+
+class Bench:
+    """The fake devices of a run, by edge, and the failures to come: (edge, n-th move)."""
+
+    def __init__(self, fail=()) -> None:
+        self.devices: dict[str, Device] = {}
+        self.agents: dict[str, EdgeAgent] = {}
+        self.fail = set(fail)
+        self.log: list = []
+
+    def for_edge(self, edge: str):
+        def factory(L, L_min, L_max, quantum):
+            if edge not in self.devices:
+                self.devices[edge] = Device(self, edge, L, L_min, L_max)
+            return self.devices[edge]
+
+        def restore(snapshot, L, L_min, L_max, quantum):
+            return self.devices[edge]  # the device kept its position: it is the truth
+        factory.restore = restore
+        return factory
+
+
+def configure(edge="2", L=0.75):
+    return p.Configure(run=RUN, step=0, edge=edge, alpha=0.5, L=L, L_min=0.5, L_max=1.0, quantum=0.0, id="t.0.c")
+
+
+def free(step, s, edge="2"):
+    return p.FreeLength(run=RUN, step=step, task="t", edge=edge, s=s, id=f"t.{step}.f")
+
+
+def clamped(step, s, edge="2"):
+    return p.ClampedLength(run=RUN, step=step, task="t", edge=edge, s=s, id=f"t.{step}.c")
+
+
+def agent_on(bench: Bench, edge="2") -> EdgeAgent:
+    agent = EdgeAgent(RUN, edge, bench)
+    bench.agents[edge] = agent
+    p.expect(agent.handle(configure(edge)), p.Configured)
+    return agent
+
+
+def test_the_intent_is_journaled_before_the_device_is_asked_and_the_read_back_after():
+    bench = Bench()
+    agent = agent_on(bench)
+    entries = []
+    agent.on_move = lambda a, entry: entries.append((entry, a.snapshot()["move"]))
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    act = p.expect(agent.handle(clamped(1, 1.1)), p.Actuated)
+    edge, seen = bench.log[-1]
+    assert seen["state"] == "intent" and (seen["from"], seen["to"]) == (0.75, 0.75 + 0.5 * (1.1 - 1.0))
+    assert [e["state"] for e, _ in entries] == ["intent", "done"]
+    intent, done = entries[0][0], entries[1][0]
+    assert (intent["edge"], intent["step"], intent["L"]) == ("2", 1, None)
+    assert done["L"] == act.L == bench.devices["2"].position  # the position read back
+    assert entries[0][1]["state"] == "intent"  # the snapshot a host writes holds the intent
+
+
+def test_a_re_send_after_a_fault_does_not_move_the_edge():
+    bench = Bench(fail={("2", 1)})
+    agent = agent_on(bench)
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    refused = agent.handle(clamped(1, 1.1))
+    assert isinstance(refused, p.Refused) and "did not move" in refused.text
+    assert agent.move["state"] == "fault" and agent.move["L"] == 0.75
+    assert agent.handle(clamped(1, 1.1)) == refused  # the re-send of the failed run: answered, not tried
+    assert bench.devices["2"].moves == 1 and bench.devices["2"].position == 0.75
+    # the step's free length again (a resumed run redoes the step): the move is tried again
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    assert p.expect(agent.handle(clamped(1, 1.1)), p.Actuated).L == bench.devices["2"].position == 0.8
+
+
+@pytest.mark.parametrize("moved", [True, False])
+def test_an_agent_stopped_mid_move_goes_on_from_what_its_device_holds(moved):
+    bench = Bench()
+    agent = agent_on(bench)
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    crashed = {}
+
+    def die(a, entry):  # the process dies as the device is asked: the intent is on disk
+        if entry["state"] == "intent":
+            crashed["snap"] = json.loads(json.dumps(a.snapshot()))
+            if not moved:
+                raise KeyboardInterrupt
+    agent.on_move = die
+    if moved:
+        p.expect(agent.handle(clamped(1, 1.1)), p.Actuated)
+    else:
+        with pytest.raises(KeyboardInterrupt):
+            agent.handle(clamped(1, 1.1))
+    device = bench.devices["2"]
+    restored = EdgeAgent.from_snapshot(crashed["snap"], actuator_factory=bench)
+    assert restored.L == device.position and restored.move["state"] == "recovered"
+    again = restored.handle(clamped(1, 1.1))
+    if moved:  # the move happened: the step is complete at the device's L, a re-send is answered
+        assert restored.completed_step == 1 and p.expect(again, p.Actuated).L == 0.8 and device.moves == 1
+    else:  # it did not: the clamped length is tried again
+        assert p.expect(again, p.Actuated).L == 0.8 and device.moves == 1 and restored.completed_step == 1
+
+
+def run_inproc(bench: Bench, tmp_path, steps=3):
+    scene = load_scene("symmetry-sim", seed=0)
+    cfg = TrainConfig.from_scene(scene, quantize=False, max_steps=steps, error_threshold=1e-12)
+    journal = InProcJournal(tmp_path)
+    try:
+        [result] = run_configs(scene, [cfg], actuator=bench, journal=journal)
+    finally:
+        journal.close()
+    return result
+
+
+def test_in_process_a_failed_step_leaves_the_record_saying_what_the_devices_hold(tmp_path):
+    bench = Bench(fail={("2", 2)})  # edge 2's second move (step 2) fails, the others move
+    result = run_inproc(bench, tmp_path)
+    devices = [bench.devices[e].position for e in ("0", "1", "2", "3", "4")]
+    failed = result.failed_step
+    assert result.halted == "failed" and failed is not None and failed.step == 2
+    assert failed.completed == ["0", "1", "3", "4"] and failed.not_moved == ["2"] and failed.unknown == []
+    assert failed.L == devices and result.L_final == devices  # to the bit: the devices' L
+    assert result.L_final != result.steps[-1].L  # not step 1's L
+    summary = result.summary("symmetry-sim")
+    assert summary["failed_step"]["L"] == devices and summary["L_final"] == devices
+    lines = [json.loads(line) for line in (tmp_path / JOURNAL_FILE).read_text().splitlines()]
+    step2 = [(e["edge"], e["state"]) for e in lines if e["step"] == 2]
+    assert step2.count(("2", "fault")) == 1 and all((e, "done") in step2 for e in ("0", "1", "3", "4"))
+    for e in ("0", "1", "3", "4"):  # each agent's state file: step 2 done, at its device's L
+        from edge_agent.core.slots import StateFile
+        snap = StateFile(agent_file(tmp_path, e)).load()
+        assert snap["completed"] == 2 and snap["L"] == bench.devices[e].position and snap["move"]["state"] == "done"
+
+
+def test_in_process_the_journal_of_a_run_without_faults_matches_its_rows(tmp_path):
+    bench = Bench()
+    result = run_inproc(bench, tmp_path, steps=2)
+    assert result.failed_step is None and result.halted == "step-limit"
+    lines = [json.loads(line) for line in (tmp_path / JOURNAL_FILE).read_text().splitlines()]
+    for row in result.steps:
+        done = {e["edge"]: e["L"] for e in lines if e["step"] == row.step and e["state"] == "done"}
+        assert [done[str(i)] for i in result.tunable] == row.L
+    assert np.array_equal(result.L_final, [bench.devices[str(i)].position for i in result.tunable])
