@@ -19,7 +19,6 @@ import logging
 import signal
 import sys
 import time
-from dataclasses import dataclass
 from typing import Optional, Sequence
 
 from edge_agent.bus.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
@@ -64,6 +63,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
     from supervisor.cli import cmd_train
     from supervisor.runtime.inproc import TrainingError
     from supervisor.runtime.record import RunRecord, check_out_dir
+    from supervisor.runtime.resume import go_on, resumed
     try:
         p.check_id(args.run, "--run")
         if args.resume and (not args.out or args.trials):
@@ -142,59 +142,6 @@ def run_supervisor(args: argparse.Namespace) -> int:
     if record is not None:
         record.close()
     return cmd_train.finish(summary, scene, record, args.json, summary_written=True)
-
-
-@dataclass(frozen=True)
-class Resumed:
-    """Where the recorded run stands: the Trainer's Resume, the L and step to go on from."""
-
-    trainer: object  # supervisor.runtime.inproc.Resume
-    L: list
-    first_step: int
-    ftol: Optional[float]
-    request_token: str  # the recorded run's: a repeated request is then the very same message
-    k: Optional[list] = None  # every edge's k, where the run learns k
-
-
-def resumed(record, options: dict, scene) -> Resumed:
-    """From the record of a run whose supervisor stopped; ValueError when the options differ."""
-    import numpy as np
-
-    from supervisor.runtime.inproc import Evaluation, Resume
-    from supervisor.cli.cmd_train import RUN_OPTIONS
-    start = record.read_run()
-    differ = sorted(k for k in RUN_OPTIONS if start["options"].get(k) != options.get(k))
-    if differ:
-        shown = ", ".join(f"--{k.replace('_', '-')} {start['options'].get(k)!r} (given {options.get(k)!r})"
-                          for k in differ)
-        raise ValueError(f"--resume: the recorded run had other options: {shown}")
-    rows = record.rows()  # per-edge columns mapped from edges.f64 where they are there
-    L = np.array(scene.network.L, dtype=float)
-    L[np.asarray(scene.tunable, dtype=np.int64)] = rows[-1]["L"] if rows else start["L_initial"]
-    accuracy = start.get("accuracy")
-    k = None
-    if rows and "k" in rows[-1]:
-        k = np.array(scene.network.k, dtype=float)
-        k[np.asarray(scene.tunable, dtype=np.int64)] = rows[-1]["k"]
-        k = k.tolist()
-    return Resumed(Resume(rows, start["L_initial"], Evaluation(start["initial"]["errors"], start["initial"]["costs"]),
-                          accuracy),
-                   L.tolist(), (int(rows[-1]["step"]) + 1) if rows else 1,
-                   None if not accuracy else float(accuracy["ftol"]), start.get("request_token") or "", k)
-
-
-def go_on(physics, transport, scene, config, tasks, run: str, resume: Resumed, on_step):
-    """The recorded run, from its next step (the agents keep their configuration)."""
-    from dataclasses import replace
-
-    import numpy as np
-
-    from supervisor.runtime.inproc import Trainer
-    cfg = replace(config, run=run)
-    scale = float(np.max(np.abs(resume.trainer.L_initial), initial=1.0))  # as the Trainer of the start had it
-    trainer = Trainer(physics, transport, tasks or scene.tasks(cfg.task_set), cfg, first_step=resume.first_step,
-                      L_scale=scale, request_token=resume.request_token or None)
-    return trainer.run(on_step, resume=resume.trainer)
 
 
 def _interrupt(signum, frame) -> None:

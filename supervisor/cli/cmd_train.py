@@ -38,8 +38,9 @@ def add_parser(subparsers) -> None:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_train_arguments(p)
     p.add_argument("--resume", metavar="DIR",
-                   help="go on with the bus run recorded in DIR whose supervisor or host stopped mid-run "
-                        "(its options are the record's)")
+                   help="go on with the run recorded in DIR that stopped mid-run (a device fault, an operator's "
+                        "stop, Ctrl-C, a crashed supervisor or host), in process or over the bus, from the L the "
+                        "devices hold (its options are the record's)")
     p.add_argument("--transport", choices=options.TRANSPORTS, default="inproc",
                    help="inproc: one process (the reference path); zenoh: every component a process")
     p.set_defaults(run=run)
@@ -101,9 +102,10 @@ def actuator_choice(args: argparse.Namespace):
 
 
 def resume(args: argparse.Namespace) -> int:
-    """`clnet train --resume DIR`: the recorded bus run again, with its run id and options,
-    its agents and physics server started on their state (DIR/state), the supervisor going
-    on from the record."""
+    """`clnet train --resume DIR`: the recorded run again, with its options. A bus run: its
+    run id, its agents and physics server started on their state (DIR/state), the
+    supervisor going on from the record. An in-process run: its agents from the record's
+    state files (DIR/agents, their devices re-read), its physics from DIR/physics.mem."""
     from supervisor.runtime.record import RUN_FILE, RecordError, check_out_dir
     path = Path(args.resume)
     try:
@@ -112,15 +114,61 @@ def resume(args: argparse.Namespace) -> int:
     except (RecordError, OSError, ValueError) as exc:
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
-    if not start.get("run"):
-        print(f"clnet train: the run recorded in {path} ran in process: its agents lived in that process, so it "
-              "cannot be resumed (a bus run can: --transport zenoh)", file=sys.stderr)
-        return 2
     for name, value in start["options"].items():
         setattr(args, name, value)
+    if not start.get("run"):
+        return _resume_inproc(args, path, start)
     args.out, args.run_id, args.force, args.transport = str(path), start["run"], False, "zenoh"
     from supervisor.runtime import launcher
     return int(launcher.run_training(args) or 0)
+
+
+def _resume_inproc(args: argparse.Namespace, path: Path, start: dict) -> int:
+    """An in-process record, from the step that did not finish (see ``resume``)."""
+    from edge_agent.actuators.plugins import ActuatorChoice
+    from edge_agent.errors import EdgeAgentError
+    from supervisor.errors import TrainingError
+    from supervisor.runtime.journal import InProcJournal
+    from supervisor.runtime.record import RecordError
+    from supervisor.runtime.resume import resume_inproc
+    if args.trials or "request_token" not in start:
+        print(f"clnet train: --resume: the run recorded in {path} cannot be resumed in process "
+              f"({'a run of trials' if args.trials else 'its run.json is of an earlier format'})", file=sys.stderr)
+        return 2
+    try:
+        actuator = ActuatorChoice.from_record(start.get("actuator"))
+        scene, _, configs, tasks = prepare(args)
+        record = RunRecord(path, resume=True)
+    except (ValueError, LookupError, EdgeAgentError, RecordError) as exc:
+        print(f"clnet train: {exc}", file=sys.stderr)
+        return 2
+    journal = InProcJournal(path)
+    progress = _progress(configs, quiet=args.quiet)
+    started = time.perf_counter()
+    try:
+        result = resume_inproc(scene, configs[0], tasks, record, journal, actuator, on_step=_recorder(
+            record, journal, progress))
+    except (TrainingError, EdgeAgentError, RecordError) as exc:
+        print(f"clnet train: --resume: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        journal.close()
+        record.close()
+    summary = summarise(scene.name, [result], False)
+    summary["wall_s"] = time.perf_counter() - started
+    return finish(summary, scene, record, args.json)
+
+
+def _recorder(record: Optional[RunRecord], journal, progress: Callable) -> Callable:
+    """The Trainer's ``on_step``: the row, the physics' memory beside it (a resume goes on from
+    it to the bit), the progress bar."""
+    def on_step(rec: StepRecord) -> None:
+        if record is not None:
+            record.write_step(rec.as_dict())
+        if journal is not None:
+            journal.checkpoint()
+        progress(rec)
+    return on_step
 
 
 def run(args: argparse.Namespace) -> int:
@@ -151,20 +199,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
     record = RunRecord(args.out, replace=args.force) if args.out else None
+    from supervisor.runtime.journal import InProcJournal
+    journal = InProcJournal(record.dir) if record is not None and not args.trials else None
     progress = _progress(configs, quiet=args.quiet)
-
-    def on_step(rec: StepRecord) -> None:
-        if record is not None:
-            record.write_step(rec.as_dict())
-        progress(rec)
-
+    on_step = _recorder(record, journal, progress)
     started = time.perf_counter()
     from physics_server.errors import NetworkError, SceneError
     try:
         from supervisor.runtime.inproc import run_configs
         gc_tuning.tune()
         results = run_configs(scene, configs, L, on_step, tasks=tasks, actuator=actuator,
-                              on_start=record_start(record, args), stiffness=stiffness)
+                              on_start=record_start(record, args, actuator, journal), stiffness=stiffness,
+                              journal=journal)
     except (NetworkError, SceneError) as exc:  # refused before the first step (e.g. a floppy network)
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
@@ -172,6 +218,8 @@ def run(args: argparse.Namespace) -> int:
         print("clnet train: interrupted before the first step", file=sys.stderr)
         return 130
     finally:
+        if journal is not None:
+            journal.close()
         if record is not None:
             record.close()
     summary = summarise(scene.name, results, args.trials)
@@ -188,17 +236,26 @@ def run_options(args: argparse.Namespace) -> dict:
     return {name: getattr(args, name, None) for name in RUN_OPTIONS}
 
 
-def record_start(record: Optional[RunRecord], args: argparse.Namespace) -> Optional[Callable]:
-    """The Trainer's ``on_start``: the record's run.json (options, calibration, initial
-    evaluation), what a resumed supervisor needs besides the steps."""
+def record_start(record: Optional[RunRecord], args: argparse.Namespace, actuator=None,
+                 journal=None) -> Optional[Callable]:
+    """The Trainer's ``on_start``: the record's run.json (options, the actuator plug-in and its
+    options, calibration, initial evaluation), what a resume needs besides the steps; in
+    process also the physics' memory (``journal``)."""
     if record is None:
         return None
 
     def on_start(out) -> None:
         bus_run = args.run if isinstance(getattr(args, "run", None), str) else None  # the bus run's id
+        chosen = actuator.record() if actuator is not None else None
+        if chosen is None and getattr(args, "actuator", None):  # the bus launcher's agents: from the arguments
+            from edge_agent.actuators.plugins import parse_options
+            chosen = {"name": args.actuator, "options": parse_options(getattr(args, "actuator_option", None) or [])}
         record.write_run({"options": run_options(args), "run": bus_run, "L_initial": out.L_initial,
                           "initial": {"errors": out.initial.errors, "costs": out.initial.costs},
-                          "accuracy": out.accuracy, "request_token": out.request_token})
+                          "accuracy": out.accuracy, "request_token": out.request_token,
+                          "actuator": chosen})
+        if journal is not None:
+            journal.checkpoint()
     return on_start
 
 
@@ -216,7 +273,10 @@ def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool, sum
 # How a run ended, as its exit status (README, "Exit status"). A step limit is the normal
 # end of a run of fixed length (--steps N): 0, with `halted` saying which rule fired.
 EXIT_STATUS = {"converged": 0, "updates-zero": 0, "step-limit": 0, "failed": 1, "diverged": 3, "unlearnable": 3,
-               "interrupted": 130}
+               "interrupted": 130, "stopped": 0}  # stopped: the operator's `stop`, a clean halt
+
+
+UNFINISHED = ("failed", "stopped", "interrupted")  # runs that learned nothing to report (they can be resumed)
 
 
 def exit_status(halted: str) -> int:
@@ -328,8 +388,13 @@ def _print(summary: dict, as_json: bool, scene=None, record: Optional[RunRecord]
         acc = summary["signal_accuracy"]
         print(f"  relaxation ftol {acc['ftol']:.1e}: learning signal error ~{acc['abs_error']:.1e} "
               f"(relative {acc['rel_error']:.1e})", file=out)
-    for line in learned_words(scene, summary):
+    for line in learned_words(scene, summary) if summary["halted"] not in UNFINISHED else ():
         print(f"  learned: {line}", file=out)
+    failed = summary.get("failed_step")
+    if failed:  # the record follows the hardware: where the step that did not finish left the devices
+        left = ", ".join(failed["not_moved"] + failed["unknown"]) or "none"
+        print(f"  step {failed['step']} left part-way: edges moved {', '.join(failed['completed']) or 'none'}, "
+              f"not moved {left}; `clnet train --resume DIR` goes on from where the devices are", file=out)
     if record is not None:
         charts = [name for name in ("error.png", "L.png", "cost.png") if (record.dir / name).exists()]
         kept = "kept " if summary["halted"] == "interrupted" else ""

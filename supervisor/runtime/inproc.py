@@ -687,6 +687,8 @@ def run_configs(scene, configs: Sequence[TrainConfig], L: Optional[Sequence[floa
         raise ValueError("run_configs: no configs")
     first = configs[0]
     physics = Physics(scene, solver=first.solver, ftol=first.ftol, noise=first.noise, seed=first.seed, L=L)
+    if journal is not None:
+        journal.attach(physics)
     if transport_factory is None:
         transport: Transport = inproc_transport(first.run, physics.tunable, actuator, scene.learns_k, stiffness,
                                                 journal)

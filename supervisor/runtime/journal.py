@@ -130,6 +130,16 @@ class InProcJournal:
         (self.dir / AGENTS_DIR).mkdir(parents=True, exist_ok=True)
         self._lines = open(self.dir / JOURNAL_FILE, "a", encoding="utf-8")
         self._files: dict[str, StateFile] = {}
+        self._physics: Any = None
+
+    def attach(self, physics: Any) -> None:
+        """The run's physics, whose memory ``checkpoint`` keeps."""
+        self._physics = physics
+
+    def checkpoint(self) -> None:
+        """The physics' memory after a step (or the start): what the next step starts from."""
+        if self._physics is not None:
+            save_physics(self.dir, self._physics)
 
     def on_move(self, agent: EdgeAgent, entry: dict) -> None:
         """An agent's hook: the entry to the journal, then the agent's state file (the intent
@@ -186,10 +196,10 @@ def load_agents(directory: str | Path, run: str, edges: Sequence[str], actuator:
     return agents
 
 
-def save_physics(directory: str | Path, physics: Any, fingerprint: str) -> None:
+def save_physics(directory: str | Path, physics: Any) -> None:
     """The physics' memory (warm starts, factorisations, sensor), for a resume to the bit."""
     from physics_server.memory import save_memory
-    save_memory(Path(directory) / PHYSICS_FILE, dict(physics.memory(), run="inproc", fingerprint=fingerprint))
+    save_memory(Path(directory) / PHYSICS_FILE, dict(physics.memory(), run="inproc", fingerprint=""))
 
 
 def load_physics(directory: str | Path, physics: Any) -> bool:

@@ -73,6 +73,19 @@ class RecordError(SupervisorError, ValueError):
 RUN_FILE = "run.json"  # what a resumed supervisor needs besides the steps (written at the start)
 
 
+RESUMABLE = ("failed", "stopped", "interrupted")  # how a run may have halted and still go on
+
+
+def _halted(summary: Path) -> Optional[str]:
+    """How the run of a summary halted (None: no summary); an unreadable one counts as finished."""
+    if not summary.exists():
+        return None
+    try:
+        return str(json.loads(summary.read_text(encoding="utf-8")).get("halted"))
+    except (OSError, ValueError, AttributeError):
+        return "unknown (its summary cannot be read)"
+
+
 def check_out_dir(out_dir: str | Path, replace: bool = False, resume: bool = False) -> Path:
     """``out_dir`` if a new record may go there: not a file, and not holding an earlier
     run's record unless ``replace`` (then that record is for replacing); with ``resume``,
@@ -82,8 +95,10 @@ def check_out_dir(out_dir: str | Path, replace: bool = False, resume: bool = Fal
         raise RecordError(f"--out {path}: exists and is not a directory")
     steps, summary = path / STEPS_FILE, path / SUMMARY_FILE
     if resume:
-        if summary.exists():
-            raise RecordError(f"--resume: the run recorded in {path} has finished (its {SUMMARY_FILE} is there)")
+        halted = _halted(summary)
+        if halted is not None and halted not in RESUMABLE:
+            raise RecordError(f"--resume: the run recorded in {path} has finished (halted: {halted}); "
+                              f"a run that {', '.join(RESUMABLE)} can be resumed")
         if not (path / RUN_FILE).exists() or not steps.exists():
             raise RecordError(f"--resume: {path} holds no run record to go on from (no {RUN_FILE} or {STEPS_FILE})")
         return path
