@@ -127,13 +127,17 @@ def test_clnet_train_resume_goes_on_after_the_whole_run_was_killed(tmp_path, mon
     np.testing.assert_array_equal(summary["L_final"], reference["L_final"])
 
 
-def test_an_in_process_record_cannot_be_resumed(tmp_path, capsys):
+def test_an_in_process_record_killed_before_its_summary_resumes_to_its_end(tmp_path, capsys):
     from supervisor.cli import main
     out = tmp_path / "inproc"
     assert main(["train", "motion-divider", "--steps", "3", "--out", str(out)]) == 0
-    (out / "summary.json").unlink()  # as if it had been killed
-    assert main(["train", "--resume", str(out)]) == 2
-    assert "ran in process" in capsys.readouterr().err
+    finished = json.loads((out / "summary.json").read_text())
+    (out / "summary.json").unlink()  # as if it had been killed after its last row
+    capsys.readouterr()
+    assert main(["train", "--resume", str(out)]) == 0  # in process too (issue 21 item 2)
+    again = json.loads((out / "summary.json").read_text())
+    assert again["L_final"] == finished["L_final"] and again["halted"] == finished["halted"] == "step-limit"
+    assert [r["step"] for r in read_steps(out)] == [1, 2, 3]
 
 
 def test_a_supervisor_killed_as_it_halts_leaves_a_whole_record(clnet_router, tmp_path):

@@ -190,7 +190,7 @@ def test_the_exit_status_says_how_the_run_ended(capsys):
     assert json.loads(out)["halted"] == "step-limit" and code == 0
     from supervisor.cli.cmd_train import EXIT_STATUS
     assert EXIT_STATUS == {"converged": 0, "updates-zero": 0, "step-limit": 0, "failed": 1, "diverged": 3,
-                           "unlearnable": 3, "interrupted": 130}
+                           "unlearnable": 3, "interrupted": 130, "stopped": 0}
     # a relative task learned with rest lengths (paper, Appendix F): its error cannot move
     code, out, _ = run_cli(capsys, "motion-divider", "--task", "relative", "--no-quantize", "--no-record", "--json")
     assert json.loads(out)["halted"] == "unlearnable" and code == 3
