@@ -23,6 +23,7 @@ from typing import Optional, Sequence
 
 from edge_agent.bus import gc_tuning
 from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
+from edge_agent.actuators.operator import cancel_prompts
 from edge_agent.actuators.plugins import actuator_from_args, add_actuator_arguments, stiffness_from_args
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, grace_seconds
 from edge_agent.bus.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
@@ -95,14 +96,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (ConfigError, ProtocolError, ActuatorError) as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
+    stop, signalled = threading.Event(), []
+
+    def on_signal(signum: int, frame) -> None:  # an open operator prompt ends too: it would hold the agent
+        signalled.append(signum)
+        stop.set()
+        cancel_prompts(f"the agent is stopping ({signal.Signals(signum).name})")
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
     gc_tuning.tune()
     try:
-        return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,
+        code = node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,
                           any_free=args.any_free_edge, actuator=actuator, grace_s=args.grace, stiffness=stiffness,
                           declare=args.declare)
+        return 128 + signalled[0] if signalled else code  # 130 (Ctrl-C) / 143 (SIGTERM), state saved
     except node.EdgeHeldError as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 3

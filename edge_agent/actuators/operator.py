@@ -4,11 +4,18 @@ The agent prints an instruction a person can follow and waits for the answer::
 
     edge 3: turn +2 half-turns (clockwise), L 13.42 -> 13.578 cm; Enter when done, or type the length you measured:
 
-Enter means "done, it is where you said"; a number (a unit after it is ignored) is the
-length the person measured, and is what the agent reports; ``stop`` (or the end of input)
-means "I did not turn it": the move fails (``ActuatorError``) and the agent refuses the
-clamped length with its memory unchanged (docs/ACTUATORS.md). An answer that is not a
-length, or outside [L_min, L_max], is asked again. A move of no whole turn asks nothing.
+Enter means "done, it is where you said"; a number is the length the person measured, and
+is what the agent reports: in the prompt's unit, or with its own (``13.1 mm``, ``1.31 cm``,
+``0.0131 m``, ``0.52 in``), converted; a unit that is not a length, or a unit given where the
+scene's unit is not a length unit, is refused (asked again). ``stop`` (or the end of input)
+means "I did not turn it, stop the run": the move fails (``OperatorStopped``), the agent
+refuses the clamped length with its memory unchanged (docs/ACTUATORS.md), and the run halts
+cleanly (``halted: stopped``). An answer that is not a length, or outside [L_min, L_max], is
+asked again. A move of no whole turn asks nothing.
+
+Prompts end at once when the process is told to stop (``cancel_prompts``: Ctrl-C, SIGTERM,
+the run's halt): the open question is abandoned (the move did not happen), the terminal says
+why, and nothing more is asked.
 
 Options (``--actuator-option KEY=VALUE``, all optional):
 
@@ -20,9 +27,11 @@ Options (``--actuator-option KEY=VALUE``, all optional):
 - ``unit`` (e.g. ``cm``, default none), ``turn`` (the name of one step, default
   ``half-turn``), ``lengthen`` (``clockwise``, the default, or ``counterclockwise``: the
   turning sense that lengthens), ``step`` (the length of one turn, default the quantum;
-  with neither, the instruction is a length to add), ``label`` (how the edge is named,
-  ``{edge}`` replaced by its id, e.g. ``L{edge}``), ``confirm`` (``yes``, the default: ask
-  at Configure and after a restart where the turnbuckle is; ``no``: trust the numbers).
+  with neither, the instruction is a length to add), ``names`` (the scene's edge names,
+  ``ID:NAME`` pairs, e.g. ``0:L1,1:L2``; `clnet train`/`clnet lab` fill it in from the
+  scene), ``label`` (how the edge is named, ``{edge}`` replaced by its id and ``{name}`` by
+  its name; default the name, else the id), ``confirm`` (``yes``, the default: ask at
+  Configure and after a restart where the turnbuckle is; ``no``: trust the numbers).
 
 In Python, ``OperatorActuator(..., ask=callable)`` takes any ``ask(prompt) -> answer``
 (``ScriptedOperator`` answers from a list or a callable, and keeps the prompts).
@@ -32,6 +41,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import select
 import sys
 import threading
 from typing import Any, Callable, Iterable, Mapping, Optional, Union
@@ -40,10 +50,12 @@ from edge_agent.actuators.base import DeviceBase
 from edge_agent.errors import ActuatorError
 
 KIND = "operator"
-_OPTIONS = ("terminal", "answers", "unit", "turn", "lengthen", "step", "label", "confirm")
+_OPTIONS = ("terminal", "answers", "unit", "turn", "lengthen", "step", "label", "confirm", "names")
 _NUMBER = re.compile(r"^\s*([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)\s*([A-Za-z]*)\s*$")
 _STOP = ("stop", "q", "quit", "no", "n")
 MAX_ASKS = 5  # unusable answers in a row before the move fails
+METRES = {"mm": 1e-3, "cm": 1e-2, "m": 1.0, "in": 0.0254}  # the units a typed length may carry
+POLL_S = 0.1  # how often a prompt waiting on a terminal looks whether the process is stopping
 
 Ask = Callable[[str], str]
 
@@ -53,7 +65,43 @@ def fmt(x: float) -> str:
 
 
 class OperatorStopped(ActuatorError):
-    """The person said they did not turn it (``stop``, or the end of input)."""
+    """The person said they did not turn it (``stop``, or the end of input): the run halts."""
+
+    stops_run = True  # the agent's refusal says "stopped on edge ...": a clean halt, not a fault
+
+
+class PromptsCancelled(OperatorStopped):
+    """The process is stopping (Ctrl-C, SIGTERM, the run's halt): no question is asked."""
+
+
+def cancel_prompts(why: str) -> None:
+    """End every open prompt of this process (its terminals and answer files), which then ask
+    nothing more; each terminal says ``why`` at once (the agent's signal handlers, the run's
+    halt). A terminal or answer file opened later is a new one."""
+    for kind in (Terminal, AnswerFile):
+        with kind._open_lock:
+            opened, kind._open = list(kind._open.values()), {}
+        for one in opened:
+            one.cancel(why)
+
+
+class _Cancellable:
+    """A prompt that ``cancel_prompts`` can end: ``cancel`` may come from another thread
+    (a signal handler, a Zenoh callback) while a question is open."""
+
+    _why: Optional[str] = None
+
+    def cancel(self, why: str) -> None:
+        if self._why is None:
+            self._why = why
+            self.say(f"\nclnet: {why}; no more turns will be asked\n")
+
+    def say(self, text: str) -> None:
+        print(text, end="", file=sys.stderr, flush=True)
+
+    def _check_cancelled(self) -> None:
+        if self._why is not None:
+            raise PromptsCancelled(f"no turn asked: {self._why}")
 
 
 class OperatorActuator(DeviceBase):
@@ -61,8 +109,8 @@ class OperatorActuator(DeviceBase):
 
     def __init__(self, edge: str, L: float, L_min: float, L_max: float, quantum: float = 0.0, *,
                  ask: Ask, unit: str = "", turn: str = "half-turn", lengthen: str = "clockwise",
-                 step: Optional[float] = None, label: str = "{edge}", confirm: bool = True,
-                 restored_from: Optional[float] = None) -> None:
+                 step: Optional[float] = None, label: Optional[str] = None, confirm: bool = True,
+                 restored_from: Optional[float] = None, names: Optional[Mapping[str, str]] = None) -> None:
         for name, v in (("L", L), ("L_min", L_min), ("L_max", L_max), ("quantum", quantum)):
             if type(v) is bool or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ActuatorError(f"{name} must be a finite number, got {v!r}")
@@ -76,7 +124,9 @@ class OperatorActuator(DeviceBase):
         if not (math.isfinite(self._step) and self._step >= 0):
             raise ActuatorError(f"step must be a length >= 0, got {step!r}")
         self._unit, self._turn, self._lengthen = unit, turn, lengthen
-        self._label = label.replace("{edge}", self._edge)
+        name = (names or {}).get(self._edge)
+        pattern = label if label is not None else ("{name}" if name else "{edge}")
+        self._label = pattern.replace("{edge}", self._edge).replace("{name}", name or self._edge)
         self._position = float(L)
         if restored_from is not None and confirm:
             self._position = self._where(
@@ -143,13 +193,27 @@ class OperatorActuator(DeviceBase):
                 raise OperatorStopped(f"edge {self._label}: the operator did not turn it ({text!r})")
             m = _NUMBER.match(text)
             value = float(m.group(1)) if m else math.nan
-            if not math.isfinite(value):
+            value, unit_note = self._in_scene_unit(value, m.group(2) if m else "")
+            if unit_note:
+                note = f"({unit_note}) "
+            elif not math.isfinite(value):
                 note = f"({text!r} is not a length) "
             elif not self._min <= value <= self._max:
                 note = f"({fmt(value)} is outside {fmt(self._min)} to {fmt(self._max)}) "
             else:
                 return value
         raise ActuatorError(f"edge {self._label}: {MAX_ASKS} answers in a row were not usable lengths")
+
+    def _in_scene_unit(self, value: float, unit: str) -> tuple[float, str]:
+        """A typed length in the scene's unit, and why not ("" when it is)."""
+        if not unit or unit == self._unit:
+            return value, ""
+        if unit not in METRES:
+            return value, f"{unit!r} is not a unit of length ({', '.join(METRES)})"
+        if self._unit not in METRES:
+            into = f"the scene's unit {self._unit!r}" if self._unit else "the scene's unit (none is set)"
+            return value, f"a length in {unit} cannot be taken into {into}: type the number alone"
+        return value * METRES[unit] / METRES[self._unit], ""
 
     def __repr__(self) -> str:
         return f"OperatorActuator(edge={self._edge!r}, L={self._position!r})"
@@ -180,7 +244,7 @@ class ScriptedOperator:
             return self._answers.pop(0)
 
 
-class Terminal:
+class Terminal(_Cancellable):
     """Questions and answers on a terminal (or stdin/stdout); one question at a time, also when
     many agents of one process share it."""
 
@@ -216,26 +280,61 @@ class Terminal:
         if term is not None and term._fd is not None:
             os.close(term._fd)
 
+    def say(self, text: str) -> None:
+        """A line for the person, also while a question is open (not under the lock)."""
+        try:
+            if self._fd is None:
+                self._write.write(text)
+                self._write.flush()
+            else:
+                os.write(self._fd, text.encode("utf-8"))
+        except (OSError, ValueError):  # a terminal gone: nobody to tell
+            pass
+
     def __call__(self, prompt: str) -> str:
         with self._lock:
+            self._check_cancelled()
             if self._fd is None:
                 self._write.write(prompt)
                 self._write.flush()
-                line = self._read.readline()
+                fd = _fileno(self._read)
+                if fd is None:  # a stream without a descriptor: a plain blocking read
+                    line = self._read.readline()
+                else:
+                    self._wait_readable(fd)
+                    line = self._read.readline()
                 if not line:
                     raise EOFError
                 return line.rstrip("\r\n")
             os.write(self._fd, prompt.encode("utf-8"))
             raw = b""
             while not raw.endswith(b"\n"):  # a terminal in its usual (canonical) mode gives whole lines
+                self._wait_readable(self._fd)
                 chunk = os.read(self._fd, 1)
                 if not chunk:
                     raise EOFError
                 raw += chunk
             return raw.decode("utf-8", errors="replace").rstrip("\r\n")
 
+    def _wait_readable(self, fd: int) -> None:
+        """Until ``fd`` has input, looking every POLL_S whether the prompts were cancelled (a
+        blocking read would hold the agent until the next Enter, which would count as "done")."""
+        while True:
+            self._check_cancelled()
+            ready, _, _ = select.select([fd], [], [], POLL_S)
+            if ready:
+                self._check_cancelled()
+                return
 
-class AnswerFile:
+
+def _fileno(stream) -> Optional[int]:
+    try:
+        return stream.fileno()
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+class AnswerFile(_Cancellable):
     """A scripted operator from a file: one answer per line, in order; the questions to stderr."""
 
     _open: dict[str, "AnswerFile"] = {}
@@ -259,6 +358,7 @@ class AnswerFile:
 
     def __call__(self, prompt: str) -> str:
         with self._lock:
+            self._check_cancelled()
             if not self._lines:
                 print(prompt + "(no answers left)", file=sys.stderr, flush=True)
                 raise EOFError
@@ -290,9 +390,27 @@ def _check_options(options: Mapping[str, str]) -> dict:
         if options["confirm"] not in ("yes", "no"):
             raise ActuatorError(f"option confirm={options['confirm']!r}: yes or no")
         out["confirm"] = options["confirm"] == "yes"
+    if "names" in options:
+        out["names"] = _names(options["names"])
     if "answers" in options and "terminal" in options:
         raise ActuatorError("options answers and terminal exclude each other")
     return out
+
+
+def _names(text: str) -> dict[str, str]:
+    """``0:L1,1:L2`` -> {"0": "L1", "1": "L2"}; ActuatorError naming a bad pair."""
+    out = {}
+    for pair in filter(None, (p.strip() for p in text.split(","))):
+        edge, sep, name = pair.partition(":")
+        if not sep or not edge.strip() or not name.strip():
+            raise ActuatorError(f"option names: {pair!r} is not EDGE:NAME (e.g. names=0:L1,1:L2)")
+        out[edge.strip()] = name.strip()
+    return out
+
+
+def names_option(edge_names: Mapping[str, int]) -> str:
+    """The ``names`` option of a scene's edge names (name -> edge index)."""
+    return ",".join(f"{int(i)}:{n}" for n, i in sorted(edge_names.items(), key=lambda item: int(item[1])))
 
 
 def _ask_of(options: Mapping[str, str]) -> Ask:

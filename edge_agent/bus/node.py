@@ -30,6 +30,7 @@ from edge_agent.protocol.packed import PackedBatch, pack_batch
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError,
                                StoppingError)
+from edge_agent.actuators.operator import cancel_prompts
 from edge_agent.actuators.plugins import ActuatorChoice, choose_for_restart
 from edge_agent.bus.queries import first_answer
 from edge_agent.bus.roster_watch import census
@@ -452,6 +453,7 @@ class AgentNode:
             return
         if isinstance(message, p.Halt):
             self.halt_reason = message.reason
+            cancel_prompts(f"run {self.run} halted: {message.reason}")  # an operator is asked nothing more
             self.halted.set()
 
     # --- queries -----------------------------------------------------------------------------

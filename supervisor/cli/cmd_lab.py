@@ -102,9 +102,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _operator_options(args, scripted: Optional[str]) -> list[str]:
+    from edge_agent.actuators.operator import names_option
     from physics_server.scenes import load_scene
-    unit = str(load_scene(args.scene, size=args.size, seed=args.seed).units.get("length", ""))
+    scene = load_scene(args.scene, size=args.size, seed=args.seed)
+    unit = str(scene.units.get("length", ""))
     opts = [f"unit={unit}"] if unit and unit != "1" else []
+    if scene.edge_names:  # the operator is told the scene's names (L1-L5), not the edge ids
+        opts.append(f"names={names_option(scene.edge_names)}")
     if scripted is None:
         return opts + [f"terminal={args.terminal}"]
     answers = Path(scripted) / "answers.txt"

@@ -95,6 +95,16 @@ def default_out_dir(scene: str, now: Optional[float] = None) -> Path:
     return path
 
 
+def operator_names(actuator, scene):
+    """The operator plug-in told the scene's edge names (L1-L5 ...), unless named already."""
+    if actuator is None or actuator.name != "operator" or not scene.edge_names \
+            or {"names", "label"} & set(actuator.options):
+        return actuator
+    from edge_agent.actuators.operator import names_option
+    from edge_agent.actuators.plugins import ActuatorChoice
+    return ActuatorChoice.resolve("operator", {**actuator.options, "names": names_option(scene.edge_names)})
+
+
 def actuator_choice(args: argparse.Namespace):
     """The agents' actuator plug-in from ``--actuator``/``--actuator-option`` (None: the
     simulated turnbuckle); ActuatorError for an unknown name or option."""
@@ -198,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, LookupError) as exc:  # SceneError is a ValueError
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
+    actuator = operator_names(actuator, scene)
     record = RunRecord(args.out, replace=args.force) if args.out else None
     from supervisor.runtime.journal import InProcJournal
     journal = InProcJournal(record.dir) if record is not None and not args.trials else None
@@ -205,6 +216,7 @@ def run(args: argparse.Namespace) -> int:
     on_step = _recorder(record, journal, progress)
     started = time.perf_counter()
     from physics_server.errors import NetworkError, SceneError
+    terminated = _terminate_as_interrupt()
     try:
         from supervisor.runtime.inproc import run_configs
         gc_tuning.tune()
@@ -216,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     except KeyboardInterrupt:  # before the first step: nothing to keep
         print("clnet train: interrupted before the first step", file=sys.stderr)
-        return 130
+        return 143 if terminated else 130
     finally:
         if journal is not None:
             journal.close()
@@ -224,7 +236,23 @@ def run(args: argparse.Namespace) -> int:
             record.close()
     summary = summarise(scene.name, results, args.trials)
     summary["wall_s"] = time.perf_counter() - started
-    return finish(summary, scene, record, args.json)
+    code = finish(summary, scene, record, args.json)
+    return 143 if terminated and code == 130 else code
+
+
+def _terminate_as_interrupt() -> list:
+    """SIGTERM ends an in-process run as Ctrl-C does (record kept; an operator's prompt ends);
+    the list gets the signal, so the exit status can say 143."""
+    import signal
+    import threading
+    got: list = []
+    if threading.current_thread() is threading.main_thread():
+        def on_term(signum, frame) -> None:
+            got.append(signum)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the wrap-up is not cut short
+            raise KeyboardInterrupt
+        signal.signal(signal.SIGTERM, on_term)
+    return got
 
 
 # the options that shape a run (kept in the record's run.json: a resume must be given the same)

@@ -30,9 +30,9 @@ import numpy as np
 
 from edge_agent.actuators.simulation import SimulatedTurnbuckle
 from edge_agent.core.stiffness import SimulatedStiffness
-from edge_agent.core.agent import EdgeAgent
+from edge_agent.core.agent import STOPPED_PREFIX, EdgeAgent
 from edge_agent.errors import EdgeAgentError, RefusedError
-from edge_agent.protocol import (Actuated, Configure, Configured, FreeAck, Message, Reason, expect,
+from edge_agent.protocol import (Actuated, Configure, Configured, FreeAck, Message, Reason, Refused, expect,
                                  length_messages, request_id)
 from physics_server.errors import PhysicsError
 from physics_server.measure import Physics
@@ -62,15 +62,27 @@ class InProcTransport:
                 agent.on_move = journal.on_move
 
     def exchange(self, messages: Sequence[Message]) -> list[Message]:
-        replies = self.partial = []
+        """One reply per message; after an actuator's stop (the operator's ``stop``) the
+        edges not yet asked are not asked (refused here: their devices did not move)."""
+        replies: list[Message] = []
+        self.partial = replies
+        stopped: Optional[Refused] = None
         for m in messages:
             agent = self.agents.get(getattr(m, "edge", None))
             if agent is None:
                 raise TrainingError(f"no agent for edge {getattr(m, 'edge', None)!r}")
+            if stopped is not None:
+                replies.append(Refused(run=m.run, step=m.step, edge=agent.edge, about=m.KIND, reason=Reason.BAD_VALUE,
+                                       text=f"not asked: the run stopped at edge {stopped.edge}; it did not move",
+                                       re=getattr(m, "id", "")))
+                continue
             before = agent.revision
-            replies.append(agent.handle(m))
+            reply = agent.handle(m)
+            replies.append(reply)
             if self.journal is not None and agent.revision != before:
                 self.journal.save(agent)
+            if isinstance(reply, Refused) and reply.text.startswith(STOPPED_PREFIX):
+                stopped = reply
         return list(replies)
 
 
