@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -210,6 +211,7 @@ class AgentNode:
         self._hosted: dict[str, Hosted] = {}
         self._keep: list = []  # subscribers, queryables, tokens: alive while the node is
         self._bank: Any = None  # a bank_host.BankHost when the group is hosted as one bank
+        self._mover: Optional[ThreadPoolExecutor] = None  # handles requests to plug-in actuators (_on_put)
         self._bank_lock = threading.Lock()
         if declare not in DECLARE_MODES:
             raise NodeError(f"declare must be one of {', '.join(DECLARE_MODES)}, got {declare!r}")
@@ -369,7 +371,24 @@ class AgentNode:
 
     # --- traffic ---------------------------------------------------------------------------
     def _on_put(self, hosted: Hosted, sample: zenoh.Sample) -> None:
-        reply = _unless_stopping(hosted.on_bytes, sample.payload.to_bytes(), str(sample.key_expr).rsplit("/", 1)[-1])
+        payload, channel = sample.payload.to_bytes(), str(sample.key_expr).rsplit("/", 1)[-1]
+        if getattr(hosted.agent, "actuator_record", None) is None:  # the simulated turnbuckle: at once
+            self._take(hosted, payload, channel)
+            return
+        # a device or a person can take minutes: not on Zenoh's thread, which must go on bringing
+        # the run's halt (and every other callback of the session); one worker keeps the order
+        if self._mover is None:
+            self._mover = ThreadPoolExecutor(max_workers=1, thread_name_prefix="agent-moves")
+        self._mover.submit(self._take_logged, hosted, payload, channel)
+
+    def _take_logged(self, hosted: Hosted, payload: bytes, channel: str) -> None:
+        try:
+            self._take(hosted, payload, channel)
+        except Exception:  # a worker's error would vanish in its future: said in the log instead
+            log.exception("edge %s: handling a %s request failed", hosted.agent.edge, channel)
+
+    def _take(self, hosted: Hosted, payload: bytes, channel: str) -> None:
+        reply = _unless_stopping(hosted.on_bytes, payload, channel)
         if reply is not None:
             hosted.reply_pub.put(reply.to_wire())
             if hosted.changed:
@@ -464,6 +483,8 @@ class AgentNode:
         for item in reversed(self._keep):
             item.undeclare()
         self._keep.clear()
+        if self._mover is not None:  # the request being handled finishes (a prompt ends at once), no other starts
+            self._mover.shutdown(wait=True, cancel_futures=True)
         for hosted in self._hosted.values():  # under its lock: a request being handled finishes first
             with hosted.lock:
                 hosted.state.close()
