@@ -153,7 +153,8 @@ class PhysicsServer:
             return
         if isinstance(msg, p.Halt):
             log.info("run %s halted at step %d: %s", self.run, msg.step, msg.reason)
-            self.halted = True
+            # a run that failed, stopped or was interrupted may be resumed: its memory stays
+            self.halted = msg.reason.split(":", 1)[0] not in p.RESUMABLE_HALTS
             stop.set()
 
     # --- the serving thread ------------------------------------------------------------------
@@ -255,5 +256,5 @@ def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: fl
         watch.close()
         server.close()
         if server.halted and server.memory_path is not None:
-            server.memory_path.unlink(missing_ok=True)  # the run is over: nothing to go on from
+            server.memory_path.unlink(missing_ok=True)  # the run is over (not to be resumed): nothing to go on from
     return EXIT_GAVE_UP if gave_up else 0

@@ -133,8 +133,9 @@ def run_supervisor(args: argparse.Namespace) -> int:
                             "step_s": [b - a for a, b in zip(stamps, stamps[1:])]})
         if record is not None:  # before the halt: killed after it, the record is whole (nothing to resume)
             record.write_summary(summary)
-        bus.publish_halt(session, args.run, sum(len(r.steps) for r in results),
-                         summary.get("halt_message") or summary["halted"], presence)
+        halted, why = summary["halted"], summary.get("halt_message") or summary["halted"]
+        bus.publish_halt(session, args.run, sum(len(r.steps) for r in results),  # "failed: ...": resumable
+                         f"{halted}: {why}" if halted in p.RESUMABLE_HALTS else why, presence)
         transport.close()
         physics.close()
         presence.close()

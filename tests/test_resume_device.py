@@ -131,3 +131,32 @@ def test_resume_refuses_a_finished_run_naming_how_it_halted(tmp_path, capsys):
     assert main(["train", "--resume", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "has finished (halted: step-limit)" in err[0]
+
+
+def test_over_the_bus_a_fault_leaves_the_record_with_the_devices_and_resume_ends_at_the_uninterrupted_L(
+        fake_motor, tmp_path, capsys):
+    from supervisor.cli import main
+    from supervisor.pytest_plugin import inproc_summary
+    reference = inproc_summary("symmetry-sim", seed=2, steps=6, no_quantize=True, error_threshold=1e-12)
+    out = tmp_path / "bus"
+    bus = ["--transport", "zenoh", "--actuator", "fake-motor",
+           "--actuator-option", f"folder={fake_motor}", "--actuator-option", "fail=2:2"]
+    code = main(["train", *ARGS, "--out", str(out), *bus])
+    printed = capsys.readouterr()
+    assert code == 1, printed.err[-3000:]
+    summary = read_summary(out)
+    failed = summary["failed_step"]
+    assert summary["halted"] == "failed" and failed["step"] == 2 and len(read_steps(out)) == 1, summary
+    assert failed["completed"] == ["0", "1", "3", "4"] and failed["not_moved"] == ["2"]
+    assert failed["L"] == summary["L_final"] == devices(fake_motor)
+    # no re-send moved edge 2 after the run failed (the finding): it moved once, in step 1
+    assert int((fake_motor / "2.moves").read_text()) == 2 and devices(fake_motor)[2] == read_steps(out)[0]["L"][2]
+
+    code = main(["train", "--resume", str(out), "--json"])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err[-3000:]
+    summary = read_summary(out)
+    assert [r["step"] for r in read_steps(out)] == list(range(1, 7))
+    worst = max(abs(a - b) for a, b in zip(summary["L_final"], reference["L_final"]))
+    assert worst == 0.0, worst  # to the bit
+    assert devices(fake_motor) == reference["L_final"]

@@ -20,6 +20,7 @@ from edge_agent.protocol.schema import (  # noqa: F401
     MAX_NAME_CHARS,
     MAX_TEXT_CHARS,
     PHASES,
+    RESUMABLE_HALTS,
     Validator,
     Reason,
     ErrorCode,

@@ -40,6 +40,11 @@ class Reason:
            UNEXPECTED_KIND)
 
 
+# A halt whose reason starts with one of these words ("failed: ...") ended a run that can be
+# resumed (`clnet train --resume`): its components keep their state and memory.
+RESUMABLE_HALTS = ("failed", "stopped", "interrupted")
+
+
 class ErrorCode:
     """Why the physics server failed a request (``relax_done.code``, ``physics_answer.code``):
     stable strings a caller branches on; the text beside them is for people."""

@@ -22,6 +22,7 @@ from typing import Any, Mapping, Optional
 
 import numpy as np
 
+from edge_agent.protocol import RESUMABLE_HALTS
 from supervisor.errors import SupervisorError
 
 STEPS_FILE = "steps.jsonl"
@@ -73,7 +74,7 @@ class RecordError(SupervisorError, ValueError):
 RUN_FILE = "run.json"  # what a resumed supervisor needs besides the steps (written at the start)
 
 
-RESUMABLE = ("failed", "stopped", "interrupted")  # how a run may have halted and still go on
+RESUMABLE = RESUMABLE_HALTS  # how a run may have halted and still go on
 
 
 def _halted(summary: Path) -> Optional[str]:
