@@ -182,3 +182,31 @@ def test_ctrl_c_or_sigterm_at_a_prompt_ends_an_in_process_run_with_its_record(tm
     from supervisor.runtime.journal import agent_file
     snap = StateFile(agent_file(out, "0")).load()  # the agent answered: its state is saved
     assert snap["config"] is not None and snap["L"] == pytest.approx(summary["L_initial"][0])
+
+
+class _Tty:
+    """A stream that says it is a terminal, keeping what was written."""
+
+    def __init__(self) -> None:
+        self.text = ""
+
+    def isatty(self) -> bool:
+        return True
+
+    def write(self, text: str) -> None:
+        self.text += text
+
+    def flush(self) -> None:
+        pass
+
+
+def test_the_progress_bar_leaves_the_prompts_their_own_lines():
+    from supervisor.cli.progress import Progress
+    shared = _Tty()
+    bar = Progress(3, "training ", stream=shared, whole_lines=True)
+    bar.update(1, "cost 70")
+    shared.write("step 2 free: set as above: ")  # a prompt on the same terminal
+    assert "cost 70\nstep 2 free" in shared.text and "\r" not in shared.text
+    inplace = _Tty()
+    Progress(3, stream=inplace).update(1, "cost 70")
+    assert inplace.text.startswith("\r")  # the bar of a run nobody is asked in: redrawn in place

@@ -145,7 +145,7 @@ def _run_inproc(args: argparse.Namespace, actuator, lab_dir: Optional[str]) -> i
         return 2
     first = configs[0]
     record = RunRecord(args.out, replace=args.force) if args.out else None
-    progress = cmd_train._progress(configs, quiet=args.quiet)
+    progress = cmd_train._progress(configs, quiet=args.quiet, asks=not args.rehearse)  # prompts share the terminal
 
     def on_step(rec) -> None:
         if record is not None:

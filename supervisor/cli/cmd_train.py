@@ -153,7 +153,7 @@ def _resume_inproc(args: argparse.Namespace, path: Path, start: dict) -> int:
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
     journal = InProcJournal(path)
-    progress = _progress(configs, quiet=args.quiet)
+    progress = _progress(configs, quiet=args.quiet, asks=actuator.name == "operator")
     started = time.perf_counter()
     try:
         result = resume_inproc(scene, configs[0], tasks, record, journal, actuator, on_step=_recorder(
@@ -212,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
     record = RunRecord(args.out, replace=args.force) if args.out else None
     from supervisor.runtime.journal import InProcJournal
     journal = InProcJournal(record.dir) if record is not None and not args.trials else None
-    progress = _progress(configs, quiet=args.quiet)
+    progress = _progress(configs, quiet=args.quiet, asks=getattr(actuator, "name", None) == "operator")
     on_step = _recorder(record, journal, progress)
     started = time.perf_counter()
     from physics_server.errors import NetworkError, SceneError
@@ -376,10 +376,11 @@ def summarise(scene_name: str, results: list[RunResult], trials: bool) -> dict:
     return out
 
 
-def _progress(configs, quiet: bool) -> Callable[[StepRecord], None]:
-    """A step's progress for people: a bar on a terminal (stderr), nothing otherwise."""
+def _progress(configs, quiet: bool, asks: bool = False) -> Callable[[StepRecord], None]:
+    """A step's progress for people: a bar on a terminal (stderr), nothing otherwise; a line a
+    step where a person is asked questions on the terminal too (``asks``)."""
     from supervisor.cli.progress import Progress
-    bar = Progress(sum(c.max_steps for c in configs), "training ", quiet=quiet)
+    bar = Progress(sum(c.max_steps for c in configs), "training ", quiet=quiet, whole_lines=asks)
 
     def show(rec: StepRecord) -> None:
         bar.update(rec.step, f"task {rec.task}: error {rec.error:.3g}, cost {rec.contrast:.3g}"
