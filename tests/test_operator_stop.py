@@ -5,6 +5,7 @@ unit are converted or refused; edges carry the scene's names. A scripted operato
 on a pseudo-terminal where a terminal is the point."""
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import signal
@@ -15,7 +16,6 @@ import time
 
 import pytest
 
-from edge_agent import protocol as p
 from edge_agent.actuators.operator import (OperatorActuator, PromptsCancelled, ScriptedOperator, Terminal,
                                            cancel_prompts, names_option)
 from edge_agent.errors import ActuatorError
@@ -133,9 +133,10 @@ def _read_until(fd: int, end: bytes, timeout: float = 20.0) -> bytes:
     return buf
 
 
-def _on_pty(argv, env=None):
+@contextlib.contextmanager
+def on_pty(argv):
     """``argv`` with a new pseudo-terminal as its controlling terminal (Ctrl-C typed into it
-    signals the process); (process, master fd)."""
+    signals the process): yields (process, master fd); the process is stopped by its pid."""
     master, slave = os.openpty()
 
     def own_terminal():
@@ -143,38 +144,44 @@ def _on_pty(argv, env=None):
         import fcntl
         import termios
         fcntl.ioctl(0, termios.TIOCSCTTY, 0)
-    proc = subprocess.Popen(argv, stdin=slave, stdout=slave, stderr=slave, preexec_fn=own_terminal,
-                            env=env, close_fds=True)
+    proc = subprocess.Popen(argv, stdin=slave, stdout=slave, stderr=slave, preexec_fn=own_terminal, close_fds=True)
     os.close(slave)
-    return proc, master
-
-
-@pytest.mark.parametrize("how, code", [("ctrl-c", 130), ("sigterm", 143)])
-def test_ctrl_c_or_sigterm_at_a_prompt_ends_an_in_process_run_with_its_record(tmp_path, how, code):
-    out = tmp_path / "run"
-    proc, master = _on_pty([sys.executable, "-m", "supervisor.cli", "train", "symmetry", "--steps", "3",
-                            "--out", str(out), "--actuator", "operator", "--actuator-option", "terminal=tty",
-                            "--quiet"])
     try:
-        shown = _read_until(master, b"length you measured: ")
-        assert b"edge L1: set L to" in shown, shown
-        shown = _read_until(master, b"length you measured: ") if os.write(master, b"\r") else b""
-        assert b"edge L2: set L to" in shown, shown  # the next edge's question
-        started = time.monotonic()
-        if how == "ctrl-c":
-            os.write(master, b"\x03")
-        else:
-            proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=20) == code
-        elapsed = time.monotonic() - started
-        print(f"{how}: exit {proc.returncode} after {elapsed * 1e3:.0f} ms")
-        tail = _read_until(master, b"\n", timeout=1)
-        assert b"edge L3" not in tail  # nothing more asked
+        yield proc, master
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
         os.close(master)
+
+
+def interrupt(proc, master, how: str) -> float:
+    """Ctrl-C typed at the terminal, or SIGTERM; the seconds until the process ended (for the
+    report, not asserted)."""
+    started = time.monotonic()
+    if how == "ctrl-c":
+        os.write(master, b"\x03")
+    else:
+        proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=20)
+    elapsed = time.monotonic() - started
+    print(f"{how}: exit {proc.returncode} after {elapsed * 1e3:.0f} ms")
+    return elapsed
+
+
+@pytest.mark.parametrize("how, code", [("ctrl-c", 130), ("sigterm", 143)])
+def test_ctrl_c_or_sigterm_at_a_prompt_ends_an_in_process_run_with_its_record(tmp_path, how, code):
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "supervisor.cli", "train", "symmetry", "--steps", "3", "--out", str(out),
+            "--actuator", "operator", "--actuator-option", "terminal=tty", "--quiet"]
+    with on_pty(argv) as (proc, master):
+        shown = _read_until(master, b"length you measured: ")
+        assert b"edge L1: set L to" in shown, shown
+        shown = _read_until(master, b"length you measured: ") if os.write(master, b"\r") else b""
+        assert b"edge L2: set L to" in shown, shown  # the next edge's question
+        interrupt(proc, master, how)
+        assert proc.returncode == code
+        assert b"edge L3" not in _read_until(master, b"\n", timeout=1)  # nothing more asked
     from supervisor.runtime.record import read_summary
     summary = read_summary(out)
     assert summary["halted"] == "interrupted"

@@ -5,15 +5,13 @@ supervisor failed the terminal went on asking for turns of the dead run."""
 from __future__ import annotations
 
 import os
-import signal
 import sys
-import time
 
 import pytest
 
 from edge_agent.core.slots import StateFile
 from edge_agent.bus.node import state_path
-from test_operator_stop import _on_pty, _read_until  # tests/ is on sys.path (no package)
+from test_operator_stop import _read_until, interrupt, on_pty  # tests/ is on sys.path (no package)
 
 NAMES = "names=0:L1,1:L2,2:L3,3:L4,4:L5"
 
@@ -31,13 +29,12 @@ def _strip_state_dir(argv):
     return out
 
 
-def start_operator(run, tmp_path):
+def operator_argv(run, tmp_path):
+    """The operator's agent of edge 0 (L1), its terminal a pty of its own; (argv, state dir)."""
     state = tmp_path / "operator-state"
-    argv = [sys.executable, *_strip_state_dir(run.agent_argv(["0"])), "--state-dir", str(state),
+    return [sys.executable, *_strip_state_dir(run.agent_argv(["0"])), "--state-dir", str(state),
             "--actuator", "operator", "--actuator-option", "terminal=tty", "--actuator-option", "unit=cm",
-            "--actuator-option", NAMES]
-    proc, master = _on_pty(argv)
-    return proc, master, state
+            "--actuator-option", NAMES], state
 
 
 def first_turn(master) -> bytes:
@@ -54,22 +51,12 @@ def first_turn(master) -> bytes:
 def test_ctrl_c_or_sigterm_at_a_prompt_ends_the_operator_agent_and_the_run_halts_stopped(
         clnet_run, tmp_path, how, code):
     run = clnet_run("symmetry", own_edges=["0"], steps=3, seed=0, timeout=60, start_timeout=60)
-    proc, master, state = start_operator(run, tmp_path)
-    try:
+    argv, state = operator_argv(run, tmp_path)
+    with on_pty(argv) as (proc, master):
         first_turn(master)
-        started = time.monotonic()
-        if how == "ctrl-c":
-            os.write(master, b"\x03")
-        else:
-            proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=20) == code
-        print(f"operator agent, {how}: exit {code} after {(time.monotonic() - started) * 1e3:.0f} ms")
+        interrupt(proc, master, how)
+        assert proc.returncode == code
         result = run.wait()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        os.close(master)
     snap = StateFile(state_path(state, run.run, "0")).load()  # saved: the move did not happen, the memory kept
     assert snap["completed"] == 0 and snap["memory"]["step"] == 1 and snap["move"]["state"] == "fault"
     summary = result.summary
@@ -80,8 +67,8 @@ def test_ctrl_c_or_sigterm_at_a_prompt_ends_the_operator_agent_and_the_run_halts
 
 def test_a_failed_run_tells_the_operator_at_once_and_asks_nothing_more(clnet_run, tmp_path):
     run = clnet_run("symmetry", own_edges=["0"], steps=3, seed=0, timeout=3, retry=1, start_timeout=60)
-    proc, master, state = start_operator(run, tmp_path)
-    try:
+    argv, _ = operator_argv(run, tmp_path)
+    with on_pty(argv) as (proc, master):
         first_turn(master)
         run.stack.kill("agent-4")  # the supervisor's barrier will time out: the run fails
         said = _read_until(master, b"asked\r\n", timeout=60)
@@ -89,9 +76,4 @@ def test_a_failed_run_tells_the_operator_at_once_and_asks_nothing_more(clnet_run
         assert proc.wait(timeout=30) == 0  # the agent goes with its run
         assert b"edge L1:" not in _read_until(master, b"\n", timeout=1)
         result = run.wait()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        os.close(master)
     assert result.returncode == 1 and result.summary["halted"] == "failed"
