@@ -160,3 +160,32 @@ def test_over_the_bus_a_fault_leaves_the_record_with_the_devices_and_resume_ends
     worst = max(abs(a - b) for a, b in zip(summary["L_final"], reference["L_final"]))
     assert worst == 0.0, worst  # to the bit
     assert devices(fake_motor) == reference["L_final"]
+
+
+def test_a_lab_run_with_a_device_fault_resumes_asking_again_for_the_undone_turn(fake_motor, tmp_path, capsys):
+    """clnet lab (a rehearsal in process: rendered photos, tracked): the failed step cannot be
+    measured again to the same lengths, so its undone move is retried with them, then the run
+    goes on from the next step."""
+    from supervisor.cli import main
+    out = tmp_path / "lab"
+    lab = ["lab", "symmetry", "--rehearse", "--transport", "inproc", "--steps", "4", "--seed", "0", "--json",
+           "--quiet"]
+    code = main([*lab, "--out", str(out), "--actuator", "fake-motor", "--actuator-option", f"folder={fake_motor}",
+                 "--actuator-option", "fail=1:2"])
+    printed = capsys.readouterr()
+    assert code == 1, printed.err[-2000:]
+    failed = read_summary(out)["failed_step"]
+    assert failed["step"] == 2 and failed["not_moved"] == ["1"] and failed["L"] == devices(fake_motor)
+    assert set(failed["undone"]) == {"1"}
+    code = main(["lab", "--resume", str(out), "--rehearse", "--json", "--quiet"])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err[-3000:]
+    summary, rows = read_summary(out), read_steps(out)
+    # step 2 completed by its retried move (its moves are in the journal, it has no row: it was not
+    # measured whole), then on; the step limit counts the steps observed (supervisor/runtime/halting.py)
+    assert [r["step"] for r in rows] == [1, 3, 4, 5]
+    assert int((fake_motor / "1.moves").read_text()) == 6  # steps 1, 2 (failed), 2 again, 3, 4, 5
+    retried = [json.loads(x) for x in (out / "journal.jsonl").read_text().splitlines()]
+    assert [(e["step"], e["state"]) for e in retried if e["edge"] == "1" and e["step"] == 2][-2:] == \
+        [(2, "intent"), (2, "done")]
+    assert summary["L_final"] == devices(fake_motor) == rows[-1]["L"]

@@ -35,7 +35,7 @@ from edge_agent.actuators.operator import cancel_prompts
 from edge_agent.actuators.plugins import ActuatorChoice, choose_for_restart
 from edge_agent.bus.queries import first_answer
 from edge_agent.bus.roster_watch import census
-from edge_agent.core.slots import SLOT_BYTES, StateFile
+from edge_agent.core.slots import SLOT_BYTES, StateFile  # noqa: F401 (SLOT_BYTES: imported from here too)
 from edge_agent.core.stiffness import SimulatedStiffness
 
 log = logging.getLogger("clnet.agent")

@@ -56,6 +56,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--threshold", type=float, default=100, help="red - green threshold of the tracker (100)")
     p.add_argument("--retries", type=int, default=2, help="photos that cannot be tracked, taken again (2)")
     p.add_argument("--terminal", default="tty", help="the person's terminal: tty (default) or stdio")
+    p.add_argument("--resume", metavar="DIR",
+                   help="go on with the lab run recorded in DIR that stopped (a device fault, the operator's stop, "
+                        "Ctrl-C): the turns its last step left undone are asked again, then the next step; the "
+                        "run's options are the record's, the bench's (--photos, --calibration ...) this command's")
     p.add_argument("--lab-option", metavar="KEY=VALUE", action="append", default=[],
                    help="rehearsal bench option (size=WxH, rotation=DEG, fault=N:extra|missing, slip=LENGTH, "
                         "joints=no)")
@@ -67,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
     from physics_server.lab.hosting import rehearsal_options
     from supervisor.cli import cmd_train
     from supervisor.runtime.record import RecordError, check_out_dir
+    if args.resume:
+        return _resume(args)
     transport = args.transport or ("zenoh" if args.rehearse else "inproc")
     args.no_alignment = True  # no model state at the bench to take a gradient at
     try:
@@ -132,8 +138,9 @@ def _run_inproc(args: argparse.Namespace, actuator, lab_dir: Optional[str]) -> i
     from physics_server.errors import PhysicsError
     from physics_server.lab import MeasuredService
     from supervisor.cli import cmd_train
-    from supervisor.runtime.bus import RemotePhysics, RemotePhysicsError
+    from supervisor.runtime.bus import RemotePhysicsError
     from supervisor.runtime.inproc import InProcTransport, make_agents, run_trials
+    from supervisor.runtime.journal import InProcJournal
     from supervisor.runtime.record import RunRecord
     try:
         scene, L, configs, tasks = cmd_train.prepare(args)
@@ -145,21 +152,15 @@ def _run_inproc(args: argparse.Namespace, actuator, lab_dir: Optional[str]) -> i
         return 2
     first = configs[0]
     record = RunRecord(args.out, replace=args.force) if args.out else None
+    journal = InProcJournal(record.dir) if record is not None and not args.trials else None
     progress = cmd_train._progress(configs, quiet=args.quiet, asks=not args.rehearse)  # prompts share the terminal
-
-    def on_step(rec) -> None:
-        if record is not None:
-            record.write_step(rec.as_dict())
-        progress(rec)
-
+    on_step = cmd_train._recorder(record, journal, progress)
     started = time.perf_counter()
     try:
-        physics = RemotePhysics(Loopback(service), run_id, scene, None, solver=first.solver, ftol=first.ftol,
-                                noise=0.0, seed=first.seed, L=L,
-                                task_sets=sorted({c.task_set or scene.default_task_set for c in configs}))
+        physics = _physics(service, scene, configs, L)
         agents = make_agents(run_id, physics.tunable, actuator)
-        results = run_trials(physics, Reporting(InProcTransport(agents), service), scene, configs, run_id,
-                             on_step, tasks)
+        results = run_trials(physics, Reporting(InProcTransport(agents, journal), service), scene, configs, run_id,
+                             on_step, tasks, cmd_train.record_start(record, args, actuator, journal))
     except RemotePhysicsError as exc:  # the setup itself failed
         print(f"clnet lab: {exc}", file=sys.stderr)
         if record is not None:
@@ -170,12 +171,87 @@ def _run_inproc(args: argparse.Namespace, actuator, lab_dir: Optional[str]) -> i
         if record is not None:
             record.close()
         return 130
+    finally:
+        if journal is not None:
+            journal.close()
     if record is not None:
         record.close()
     summary = cmd_train.summarise(scene.name, results, args.trials)
     summary["wall_s"] = time.perf_counter() - started
     if lab_dir:
         _say_lab(lab_dir)
+    return cmd_train.finish(summary, scene, record, args.json)
+
+
+def _physics(service, scene, configs, L):
+    """The measured network as the Trainer's physics port, through a loopback session."""
+    from supervisor.runtime.bus import RemotePhysics
+    first = configs[0]
+    return RemotePhysics(Loopback(service), service.run, scene, None, solver=first.solver, ftol=first.ftol,
+                         noise=0.0, seed=first.seed, L=L,
+                         task_sets=sorted({c.task_set or scene.default_task_set for c in configs}))
+
+
+def _resume(args: argparse.Namespace) -> int:
+    """`clnet lab --resume DIR`: the agents from the record's state files (each operator asked
+    where the turnbuckle is: the device is the truth), the turns the failed step left undone
+    asked again with that step's lengths (a step measured again would give other ones), then
+    the run goes on from the next step, from the L the devices hold."""
+    from dataclasses import replace
+
+    from edge_agent.actuators.plugins import ActuatorChoice
+    from edge_agent.errors import EdgeAgentError
+    from physics_server.errors import PhysicsError
+    from physics_server.lab import MeasuredService
+    from supervisor.cli import cmd_train
+    from supervisor.errors import TrainingError
+    from supervisor.runtime.bus import RemotePhysicsError
+    from supervisor.runtime.inproc import InProcTransport
+    from supervisor.runtime.journal import InProcJournal, load_agents
+    from supervisor.runtime.record import RecordError, RunRecord, check_out_dir, read_summary
+    from supervisor.runtime.resume import go_on, resumed, retry_undone
+    path = Path(args.resume)
+    try:
+        check_out_dir(path, resume=True)
+        start = json.loads((path / "run.json").read_text(encoding="utf-8"))
+        for name, value in start["options"].items():
+            setattr(args, name, value)
+        if args.trials:
+            raise ValueError("a run of trials cannot be resumed")
+        scene, _, configs, tasks = cmd_train.prepare(args)
+        actuator = ActuatorChoice.from_record(start.get("actuator"))
+        record = RunRecord(path, resume=True)
+    except (ValueError, LookupError, OSError, EdgeAgentError, RecordError) as exc:
+        print(f"clnet lab: --resume: {exc}", file=sys.stderr)
+        return 2
+    failed = (read_summary(path) or {}).get("failed_step")
+    journal = InProcJournal(path)
+    progress = cmd_train._progress(configs, quiet=args.quiet, asks=not args.rehearse)
+    started = time.perf_counter()
+    try:
+        state = resumed(record, start["options"], scene)
+        run_id = configs[0].run
+        agents = load_agents(path, run_id, [str(int(e)) for e in scene.tunable], actuator)
+        transport = InProcTransport(agents, journal)
+        if failed:  # its moves done, the step is complete: the run goes on after it
+            retry_undone(agents, failed, run_id, state.request_token)
+            L = [float(x) for x in scene.network.L]
+            for e, agent in agents.items():
+                L[int(e)] = float(agent.L)
+            state = replace(state, L=L, first_step=int(failed["step"]) + 1)
+        service = MeasuredService(run_id, scene, _bench(args, scene), str(path / "lab"))
+        physics = _physics(service, scene, configs, state.L)
+        result = go_on(physics, Reporting(transport, service), scene, configs[0], tasks, run_id, state,
+                       cmd_train._recorder(record, journal, progress))
+    except (TrainingError, EdgeAgentError, PhysicsError, RemotePhysicsError) as exc:
+        print(f"clnet lab: --resume: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        journal.close()
+        record.close()
+    summary = cmd_train.summarise(scene.name, [result], False)
+    summary["wall_s"] = time.perf_counter() - started
+    _say_lab(str(path / "lab"))
     return cmd_train.finish(summary, scene, record, args.json)
 
 
@@ -264,6 +340,11 @@ class Reporting:
 
     def __init__(self, inner, service) -> None:
         self.inner, self.service = inner, service
+
+    @property
+    def partial(self):
+        """The replies of the exchange under way (what a Ctrl-C in the middle leaves)."""
+        return self.inner.partial
 
     def exchange(self, messages):
         replies = self.inner.exchange(messages)

@@ -346,6 +346,7 @@ class Trainer:
         self.errors: dict[str, float] = {}
         self.decision: Optional[HaltDecision] = None
         self.failed: Optional[FailedStep] = None  # the step left part-way, if one was
+        self._clamped_s: Optional[list] = None  # the clamped lengths of the phase under way
 
     # --- configuration -------------------------------------------------------------------
     def configure(self) -> None:
@@ -465,6 +466,7 @@ class Trainer:
         """Every agent gets its clamped length and moves; (dL_requested, dL_done, saturated)
         over the tunable edges, the L reached fed to the phase machine."""
         m, rid = self.machine, self._request_id(step, "clamped")
+        self._clamped_s = s.tolist()  # what a failed step leaves undone is retried with these (journal.py)
         if self._bulk:
             try:
                 update = self.transport.clamped_all(step, task, s, rid)
@@ -547,7 +549,8 @@ class Trainer:
                      why: Optional[str] = None) -> StepFailed:
         """The clamped phase of ``step`` was not completed by every edge: which edges moved,
         and every device's L, taken into the physics (the model follows the hardware)."""
-        failed = failed_step(step, task, self.ids, self.physics.tunable_L.tolist(), refused.L, refused.refusals, why)
+        failed = failed_step(step, task, self.ids, self.physics.tunable_L.tolist(), refused.L, refused.refusals, why,
+                             self._clamped_s)
         known = {int(e): L for e, L in zip(self.ids, failed.L) if L is not None}
         self.physics.set_tunable_L(known)
         self.failed = failed

@@ -48,11 +48,12 @@ class FailedStep:
     unknown: list                  # no reply, or the device cannot say where it is
     L: list                        # per edge, the L its device holds (None: unknown)
     refusals: dict = field(default_factory=dict)  # edge -> the refusal's text
+    undone: dict = field(default_factory=dict)    # edge -> the clamped length it did not act on (a retry's)
 
     def as_dict(self) -> dict:
         return {"step": self.step, "task": self.task, "why": self.why, "completed": list(self.completed),
                 "not_moved": list(self.not_moved), "unknown": list(self.unknown), "L": list(self.L),
-                "refusals": dict(self.refusals)}
+                "refusals": dict(self.refusals), "undone": dict(self.undone)}
 
     def text(self) -> str:
         done = ", ".join(self.completed) or "none"
@@ -98,10 +99,12 @@ def moves_refused(ids: Sequence[str], replies: Iterable[Message]) -> Optional[Mo
 
 
 def failed_step(step: int, task: str, ids: Sequence[str], L_before: Sequence[float], reached: np.ndarray,
-                refusals: Mapping[str, Refused], why: Optional[str] = None) -> FailedStep:
+                refusals: Mapping[str, Refused], why: Optional[str] = None,
+                clamped: Optional[Sequence[float]] = None) -> FailedStep:
     """``reached``: per edge the L of its completed move (NaN: none reported). A refused
     move did not move the device (the agent says so; it holds ``L_before``) unless the
-    device cannot say where it is; an edge without reply is unknown."""
+    device cannot say where it is; an edge without reply is unknown. ``clamped``: the
+    step's clamped lengths per edge, kept for the edges that did not complete (``undone``)."""
     completed, not_moved, unknown, L = [], [], [], []
     for edge, before, got in zip(ids, L_before, np.asarray(reached, dtype=np.float64).tolist()):
         refusal = refusals.get(edge)
@@ -117,8 +120,9 @@ def failed_step(step: int, task: str, ids: Sequence[str], L_before: Sequence[flo
     if why is None:
         stopped = any(r.text.startswith(STOPPED_PREFIX) for r in refusals.values())
         why = "stopped" if stopped else "failed"
+    undone = {} if clamped is None else {e: float(clamped[ids.index(e)]) for e in not_moved + unknown}
     return FailedStep(step, task, why, completed, not_moved, unknown, L,
-                      {e: r.text for e, r in refusals.items()})
+                      {e: r.text for e, r in refusals.items()}, undone)
 
 
 # ------------------------------------------------------------------ in process

@@ -1,5 +1,6 @@
 """Going on with an in-process run that stopped part-way (a device fault, an operator's
-``stop``, a Ctrl-C, a crash): ``clnet train --resume DIR`` on a record written in process.
+``stop``, a Ctrl-C, a crash): ``clnet train --resume DIR`` on a record written in process
+(and ``clnet lab --resume DIR``, whose measured step cannot be redone: ``retry_undone``).
 
 The agents come back from the record's state files (``journal.load_agents``: each device
 re-read, the device is the truth), the physics from its memory (``physics.mem``: the warm
@@ -12,7 +13,10 @@ free length again and retries the move.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+from edge_agent.core.agent import EdgeAgent
+from edge_agent.protocol import ClampedLength, FreeAck, Refused, expect, request_id
 
 from physics_server.measure import Physics
 
@@ -37,6 +41,28 @@ def resume_inproc(scene, config: TrainConfig, tasks: Optional[Sequence], record:
     journal.attach(physics)
     agents = load_agents(record.dir, config.run, [edge_id(e) for e in physics.tunable], actuator)
     return go_on(physics, InProcTransport(agents, journal), scene, config, tasks, config.run, state, on_step)
+
+
+def retry_undone(agents: Mapping[str, EdgeAgent], failed: Mapping[str, Any], run: str, token: str) -> list[str]:
+    """The moves a failed step left undone, tried again without measuring it again (the lab:
+    a new photo would give other lengths): each such edge gets its own free length again
+    (its memory: re-arms a faulted move) and the step's very clamped length (``undone``, the
+    request id the step had). The edges retried; TrainingError for one that fails again."""
+    step, task = int(failed["step"]), str(failed["task"])
+    retried = []
+    for edge, s in dict(failed.get("undone") or {}).items():
+        agent = agents[edge]
+        memory = agent.memory
+        if memory is None or memory.step != step or memory.task != task:
+            continue  # it completed the step after all (a restart found its move done)
+        expect(agent.handle(memory), FreeAck)
+        clamped = ClampedLength(run=run, step=step, task=task, edge=edge, s=float(s),
+                                id=request_id(f"{token}.{step}", "clamped"))
+        reply = agent.handle(clamped)
+        if isinstance(reply, Refused):
+            raise TrainingError(f"edge {edge}: the move of step {step} failed again: {reply.text}")
+        retried.append(edge)
+    return retried
 
 
 @dataclass(frozen=True)
