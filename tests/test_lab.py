@@ -224,7 +224,7 @@ def test_at_the_bench_the_terminal_says_what_to_hold_and_keeps_the_measurements(
                           input="\n" * 100, capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-2000:]
     said = proc.stdout + proc.stderr
-    assert "edge 0: set L to" in said and "check before step 1 free (y_source=eq): hold the inputs" in said
+    assert "edge L1: set L to" in said and "check before step 1 free (y_source=eq): hold the inputs" in said
     assert "clamp  x of node 5 (target) = 0.000 cm: 22.50 cm from the left rail" in said
     # stdio is the person's terminal here, so the questions share stdout; the JSON is its end
     assert json.loads(proc.stdout[proc.stdout.rindex('{"scene"'):])["scene"] == "symmetry"
