@@ -149,6 +149,8 @@ def test_over_the_bus_a_fault_leaves_the_record_with_the_devices_and_resume_ends
     assert summary["halted"] == "failed" and failed["step"] == 2 and len(read_steps(out)) == 1, summary
     assert failed["completed"] == ["0", "1", "3", "4"] and failed["not_moved"] == ["2"]
     assert failed["L"] == summary["L_final"] == devices(fake_motor)
+    run = json.loads((out / "run.json").read_text())
+    assert run["actuator"] == {"name": "fake-motor", "options": {"folder": str(fake_motor), "fail": "2:2"}}
     # no re-send moved edge 2 after the run failed (the finding): it moved once, in step 1
     assert int((fake_motor / "2.moves").read_text()) == 2 and devices(fake_motor)[2] == read_steps(out)[0]["L"][2]
 

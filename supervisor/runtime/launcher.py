@@ -315,7 +315,7 @@ def train_argv(args: argparse.Namespace) -> list[str]:
     for flag in ("no_quantize", "trials", "no_alignment", "json", "force", "quiet", "resume"):
         if getattr(args, flag, False):
             argv.append(f"--{flag.replace('_', '-')}")
-    return argv
+    return argv + actuator_argv(args)  # the agents': the supervisor names them in run.json
 
 
 def actuator_argv(args: argparse.Namespace) -> list[str]:
