@@ -185,3 +185,41 @@ def test_in_process_the_journal_of_a_run_without_faults_matches_its_rows(tmp_pat
         done = {e["edge"]: e["L"] for e in lines if e["step"] == row.step and e["state"] == "done"}
         assert [done[str(i)] for i in result.tunable] == row.L
     assert np.array_equal(result.L_final, [bench.devices[str(i)].position for i in result.tunable])
+
+
+def test_a_partial_move_in_process_is_logged_as_a_warning(caplog):
+    """docs/ACTUATORS.md: a move that stopped part-way completes the step at the L read back,
+    and the host logs the fault; in process the transport is that host."""
+    from edge_agent.actuators.plugins import ActuatorChoice
+    from supervisor.runtime.inproc import InProcTransport
+    agent = EdgeAgent(RUN, "2", ActuatorChoice.resolve("simulated", ["stall_at=0.78"]))
+    transport = InProcTransport({"2": agent})
+    p.expect(transport.exchange([configure()])[0], p.Configured)
+    p.expect(transport.exchange([free(1, 1.0)])[0], p.FreeAck)
+    with caplog.at_level("WARNING", logger="clnet.supervisor"):
+        act = p.expect(transport.exchange([clamped(1, 1.1)])[0], p.Actuated)  # wants 0.8, stops at 0.78
+    assert act.L == 0.78 and "edge 2: actuator fault, the move stopped at L = 0.78" in caplog.text
+
+
+def test_the_agent_process_writes_its_state_file_with_the_intent_before_the_device_moves(tmp_path):
+    from edge_agent.bus.node import journal_to
+    from edge_agent.core.slots import StateFile
+    bench = Bench()
+    agent = agent_on(bench)
+    state = StateFile(tmp_path / "2.state")
+    agent.on_move = journal_to(state)
+    on_disk = []
+    device_move = Device.move_to
+
+    def move_and_look(self, target):  # what a crash at this instant would leave
+        on_disk.append(StateFile(tmp_path / "2.state").load()["move"])
+        return device_move(self, target)
+    Device.move_to = move_and_look
+    try:
+        p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+        p.expect(agent.handle(clamped(1, 1.1)), p.Actuated)
+    finally:
+        Device.move_to = device_move
+        state.close()
+    assert on_disk[0]["state"] == "intent" and on_disk[0]["to"] == 0.8
+    assert StateFile(tmp_path / "2.state").load()["move"]["state"] == "done"

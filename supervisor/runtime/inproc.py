@@ -21,6 +21,7 @@ physics takes those L; the halting rules decide. Edge ids on the wire are ``str(
 """
 from __future__ import annotations
 
+import logging
 import math
 import secrets
 from dataclasses import dataclass, field, replace
@@ -45,6 +46,8 @@ from supervisor.runtime.phases import PhaseError, PhaseMachine, TaskSchedule
 from supervisor.runtime.ports import PhysicsPort, Transport
 from supervisor.runtime.record import EDGE_COLUMNS
 from supervisor.errors import TrainingError
+
+log = logging.getLogger("clnet.supervisor")
 
 
 class InProcTransport:
@@ -81,6 +84,9 @@ class InProcTransport:
             replies.append(reply)
             if self.journal is not None and agent.revision != before:
                 self.journal.save(agent)
+            fault, agent.actuator_fault = agent.actuator_fault, None
+            if fault is not None and isinstance(reply, Actuated):  # moved part of the way: said, as a host does
+                log.warning("edge %s: actuator fault, the move stopped at L = %r: %s", agent.edge, reply.L, fault)
             if isinstance(reply, Refused) and reply.text.startswith(STOPPED_PREFIX):
                 stopped = reply
         return list(replies)
