@@ -17,6 +17,10 @@ with scripted operators that do as they are told; by default over the bus (route
 measured physics server, one process per agent, the supervisor: `--transport zenoh`), or in
 this process with `--transport inproc`. `--lab-option fault=N:extra` makes frame N bad.
 
+`--resume DIR` goes on with a lab run that failed, was stopped or interrupted: the turns its
+last step left undone are asked again, then the next step (docs/ACTUATORS.md, "Journal and
+resume").
+
 With --json the last stdout line is the summary, as `clnet train --json`. Exit status as
 `clnet train`: 0 when a halting rule stopped the run (converged, updates-zero, step limit),
 1 when a step failed (a frame that cannot be tracked fails its phase, naming the frame and
