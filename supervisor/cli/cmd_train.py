@@ -7,12 +7,13 @@ off unless ``--noise SIGMA`` (or ``--noise lab``: the scene's measured lab value
 motion divider's four trainings). With ``--json`` stdout holds only the summary as one JSON
 line (everything for people goes to stderr). The run record (steps.jsonl, summary.json,
 charts) goes to ``--out DIR``, by default a new directory under ./runs (or $CLNET_RUNS_DIR);
-``--no-record`` writes none. Ctrl-C (or SIGTERM) stops the run and keeps its record (halted:
-interrupted); ``--resume DIR`` goes on with a run that failed, stopped or was interrupted. Exit status: 0 when a halting rule stopped the run (converged, updates-zero
+``--no-record`` writes none. Ctrl-C (or SIGTERM) stops the run and keeps its record
+(halted: interrupted); ``--resume DIR`` goes on with a run that failed, stopped or was
+interrupted. Exit status: 0 when a halting rule stopped the run (converged, updates-zero
 or the step limit: the report and the summary's `halted` say which; or the operator's
-`stop`: halted: stopped), 1 when a step failed, 2 for bad input (arguments, scene, a network refused up front), 3 when the run
-diverged or its task is unlearnable (an error that no update moves), 130 when interrupted
-(143 by SIGTERM).
+`stop`: halted: stopped), 1 when a step failed, 2 for bad input (arguments, scene, a
+network refused up front), 3 when the run diverged or its task is unlearnable (an error
+that no update moves), 130 when interrupted (143 by SIGTERM).
 """
 from __future__ import annotations
 
