@@ -29,7 +29,8 @@ from edge_agent.bus import gc_tuning
 from edge_agent.actuators.plugins import actuator_from_args, add_actuator_arguments
 
 from supervisor.cli import options
-from supervisor.runtime.record import RunRecord, dumps
+from supervisor.cli.temporal_args import add_temporal_arguments, bus_refusal, run_temporal
+from supervisor.runtime.record import RUN_CHARTS, RunRecord, dumps
 
 if TYPE_CHECKING:  # the learning loop pulls in scipy: imported where a run needs it, so that
     from supervisor.runtime.inproc import RunResult, StepRecord  # `clnet --help` and the bus launcher start fast
@@ -45,6 +46,8 @@ def add_parser(subparsers) -> None:
                         "devices hold (its options are the record's)")
     p.add_argument("--transport", choices=options.TRANSPORTS, default="inproc",
                    help="inproc: one process (the reference path); zenoh: every component a process")
+    p.add_argument("--run", dest="run_id", metavar="ID",
+                   help="the bus run's id, its key space clnet/ID/... (--transport zenoh; default: a new one)")
     p.set_defaults(run=run)
 
 
@@ -70,7 +73,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--error-threshold", type=options.positive_float, help="halt when every task's error is below")
     p.add_argument("--trials", action="store_true", help="run the scene's trials in sequence, L kept")
     p.add_argument("--solver", choices=options.SOLVERS, default="auto", help="relaxation method")
-    p.add_argument("--fmax", "--ftol", dest="ftol", type=options.positive_float,
+    p.add_argument("--fmax", "--ftol", dest="ftol", metavar="FMAX", type=options.positive_float,
                    help="starting fmax tolerance, the largest per-node force norm (ASE's name; --ftol is the "
                         "same); calibrated per run")
     p.add_argument("--no-alignment", action="store_true",
@@ -83,6 +86,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     add_actuator_arguments(p)  # the agents' actuator plug-in (docs/ACTUATORS.md); in process and over the bus
     p.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
+    add_temporal_arguments(p)  # --rule and the temporal rule's options (cli/temporal_args.py)
 
 
 def default_out_dir(scene: str, now: Optional[float] = None) -> Path:
@@ -186,6 +190,11 @@ def _recorder(record: Optional[RunRecord], journal, progress: Callable) -> Calla
 def run(args: argparse.Namespace) -> int:
     if args.resume:
         return resume(args)
+    if getattr(args, "run_id", None) is not None:
+        refused = run_id_refused(args.run_id, args.transport)
+        if refused:
+            print(f"clnet train: {refused}", file=sys.stderr)
+            return 2
     from edge_agent.errors import ActuatorError
     from edge_agent.actuators.plugins import stiffness_from_args
     try:
@@ -203,6 +212,11 @@ def run(args: argparse.Namespace) -> int:
     except RecordError as exc:
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
+    if args.rule == "temporal":
+        if args.transport == "zenoh":
+            print(f"clnet train: {bus_refusal(args)}", file=sys.stderr)
+            return 2
+        return run_temporal(args)
     if args.transport == "zenoh":
         return _run_zenoh(args)
     try:
@@ -291,22 +305,28 @@ def record_start(record: Optional[RunRecord], args: argparse.Namespace, actuator
 
 def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool, summary_written: bool = False) -> int:
     """Summary and charts into the record, the report, the exit status (shared with the bus
-    supervisor, so both ends of a run look alike)."""
+    supervisor, so both ends of a run look alike). A Ctrl-C while the charts are drawn
+    keeps those drawn and says so in one line (exit 130)."""
+    interrupted = False
+    charts: tuple[list[str], Optional[str]] = ([], None)
     if record is not None:
-        if not summary_written:
-            record.write_summary(summary)
-        _charts(record, scene, summary)
-    _print(summary, as_json, scene, record)
-    return exit_status(summary["halted"])
+        summary["record"] = str(record.dir)
+        record.write_summary(summary)  # (again, for the bus supervisor's: now with its path)
+        try:
+            charts = _charts(record, scene, summary)
+        except KeyboardInterrupt as exc:  # ChartsInterrupted from the drawing, or before it began
+            interrupted = True
+            written = [p.name for p in getattr(exc, "written", ())]
+            charts = (written, f"charts interrupted (Ctrl-C): {len(written)} of {len(RUN_CHARTS)} drawn")
+            print(f"clnet: interrupted while drawing the charts; kept {', '.join(written) or 'none'}", file=sys.stderr)
+    _print(summary, as_json, scene, record, charts)
+    return 130 if interrupted else exit_status(summary["halted"])
 
 
 # How a run ended, as its exit status (README, "Exit status"). A step limit is the normal
 # end of a run of fixed length (--steps N): 0, with `halted` saying which rule fired.
 EXIT_STATUS = {"converged": 0, "updates-zero": 0, "step-limit": 0, "failed": 1, "diverged": 3, "unlearnable": 3,
                "interrupted": 130, "stopped": 0}  # stopped: the operator's `stop`, a clean halt
-
-
-UNFINISHED = ("failed", "stopped", "interrupted")  # runs that learned nothing to report (they can be resumed)
 
 
 def exit_status(halted: str) -> int:
@@ -361,10 +381,13 @@ def _task_filter(scene, task: Optional[str]):
 def summarise(scene_name: str, results: list[RunResult], trials: bool) -> dict:
     """One summary; for trials the first trial's start, the last one's end and each trial."""
     from supervisor.studies.stability import diagnose
+    from supervisor.cli.report import reached_threshold
     parts = [r.summary(scene_name) for r in results]
     for part, result in zip(parts, results):
         # what went wrong, named (quantisation stall, overshoot, spikes, a buckled edge ...)
         part["findings"] = [f.as_dict() for f in diagnose(result)]
+        part["error_last_step"] = _last_errors(result)  # in the last step's free state, before its update
+        part["reached_threshold"] = reached_threshold(part)
     if not trials:
         return parts[0]
     first, last = parts[0], parts[-1]
@@ -376,6 +399,14 @@ def summarise(scene_name: str, results: list[RunResult], trials: bool) -> dict:
                findings=[f for p in parts for f in p["findings"]],
                halted="failed" if any(p["halted"] == "failed" for p in parts) else last["halted"])
     return out
+
+
+def _last_errors(result: RunResult) -> dict:
+    """Every task's latest measured error at the last step (a StepRecord, or a resumed row)."""
+    if not result.steps:
+        return {}
+    last = result.steps[-1]
+    return dict(last["errors"] if isinstance(last, dict) else last.errors)
 
 
 def _progress(configs, quiet: bool, asks: bool = False) -> Callable[[StepRecord], None]:
@@ -392,45 +423,48 @@ def _progress(configs, quiet: bool, asks: bool = False) -> Callable[[StepRecord]
     return show
 
 
-def _charts(record: RunRecord, scene, summary: dict) -> None:
+CHARTS_ENV = "CLNET_CHARTS"  # "0": a record without charts (each takes a second or more to draw)
+
+
+def _charts(record: RunRecord, scene, summary: dict) -> tuple[list[str], Optional[str]]:
+    """The record's charts (names written) and a note when there are none to write."""
+    from supervisor.cli.report import energy_unit, length_unit
     from supervisor.studies import plots
-    if not plots.available() or not record.steps:
-        return
-    labels = [next((n for n, i in scene.edge_names.items() if i == e), f"edge {e}") for e in summary["tunable"]]
-    plots.plot_run(record.rows(), record.dir, title=scene.name, edge_labels=labels)
+    if not record.steps:
+        return [], None
+    if os.environ.get(CHARTS_ENV) == "0":  # (clnet.train without a record: no one would open them)
+        return [], f"no charts ({CHARTS_ENV}=0)"
+    if not plots.available():
+        return [], "no charts: matplotlib is not installed (pip install 'clnet[plot]')"
+    names = {i: n for n, i in scene.edge_names.items()}
+    labels = [names.get(e, f"edge {e}") for e in summary["tunable"]]
+    written = plots.plot_run(record.rows(), record.dir, title=scene.name, edge_labels=labels,
+                             unit=length_unit(scene).strip(), threshold=summary.get("error_threshold"),
+                             final=summary, named=[i for i, e in enumerate(summary["tunable"]) if e in names],
+                             energy_unit=energy_unit(scene))
+    order = ("error.png", "L.png", "cost.png")
+    return sorted((p.name for p in written), key=lambda n: order.index(n) if n in order else len(order)), None
 
 
-def _print(summary: dict, as_json: bool, scene=None, record: Optional[RunRecord] = None) -> None:
+def _print(summary: dict, as_json: bool, scene=None, record: Optional[RunRecord] = None,
+           charts: tuple[list[str], Optional[str]] = ([], None)) -> None:
     """The report for people (stderr when stdout is for the JSON line), then the JSON."""
+    from supervisor.cli import report
     out: TextIO = sys.stderr if as_json else sys.stdout
-    noisy = bool(summary.get("noise"))
-    for run in summary.get("trials") or [summary]:  # trials run one after another: lines each
-        tasks = ", ".join(f"{t} {run['error_initial'].get(t, float('nan')):.3g} -> {e:.3g}"
-                          for t, e in run["error_final"].items())
-        alpha = f" alpha {run['alpha']:g}," if "trials" in summary else ""
-        seen = "as measured: " if noisy and run["halted"] in ("converged", "diverged") else ""
-        print(f"{summary['scene']}:{alpha} {run['steps']} steps, halted: {run['halted']} "
-              f"({seen}{run['halt_message']})", file=out)
-        true = "true error (no sensor noise)" if noisy else "error"
-        print(f"  {true} {tasks}; cost {run['cost_initial']:.3g} -> {run['cost_final']:.3g}", file=out)
-        for finding in run.get("findings", ()):
-            print(f"  finding: {finding['kind']}: {finding['message']}", file=out)
+    lines = report.run_lines(summary, report.length_unit(scene))
     if summary.get("signal_accuracy"):
         acc = summary["signal_accuracy"]
-        print(f"  relaxation ftol {acc['ftol']:.1e}: learning signal error ~{acc['abs_error']:.1e} "
-              f"(relative {acc['rel_error']:.1e})", file=out)
-    for line in learned_words(scene, summary) if summary["halted"] not in UNFINISHED else ():
-        print(f"  learned: {line}", file=out)
+        lines.append(f"  relaxation ftol {acc['ftol']:.1e}: learning signal error ~{acc['abs_error']:.1e} "
+                     f"(relative {acc['rel_error']:.1e})")
+    lines += report.learned_lines(summary, learned_words(scene, summary))
     failed = summary.get("failed_step")
     if failed:  # the record follows the hardware: where the step that did not finish left the devices
         left = ", ".join(failed["not_moved"] + failed["unknown"]) or "none"
-        print(f"  step {failed['step']} left part-way: edges moved {', '.join(failed['completed']) or 'none'}, "
-              f"not moved {left}; `clnet train --resume DIR` goes on from where the devices are", file=out)
-    if record is not None:
-        charts = [name for name in ("error.png", "L.png", "cost.png") if (record.dir / name).exists()]
-        kept = "kept " if summary["halted"] == "interrupted" else ""
-        print(f"  record {kept}in {record.dir}: summary.json, steps.jsonl"
-              + (f"; open {record.dir / charts[0]} (also {', '.join(charts[1:])})" if charts else ""), file=out)
+        lines.append(f"  step {failed['step']} left part-way: edges moved {', '.join(failed['completed']) or 'none'}, "
+                     f"not moved {left}; `clnet train --resume DIR` goes on from where the devices are")
+    lines += report.record_line(record.dir if record is not None else None, summary["halted"], *charts)
+    for line in lines:
+        print(line, file=out)
     if as_json:
         print(dumps(summary))
 
@@ -453,11 +487,24 @@ def learned_words(scene, summary: dict) -> list[str]:
         return [goal["description"]] if goal.get("description") and "L_final" in summary else []
     L = dict(zip(summary["tunable"], summary["L_final"]))
     names = {i: n for n, i in getattr(scene, "edge_names", {}).items()}
-    length = scene.units.get("length") if isinstance(getattr(scene, "units", None), dict) else None
-    unit = f" {length}" if isinstance(length, str) and length.isalpha() else ""  # "cm"; not "1" (no unit)
+    from supervisor.cli.report import length_unit
+    unit = length_unit(scene)  # "cm"; not "1" (no unit)
     parts = [f"{names.get(a, f'edge {a}')} = {names.get(b, f'edge {b}')} to {abs(L[a] - L[b]):.2g}{unit}"
              for a, b in goal["equal"] if a in L and b in L]
     return [", ".join(parts) + f" ({goal.get('description', 'the goal')})"] if parts else []
+
+
+def run_id_refused(run_id: str, transport: str) -> Optional[str]:
+    """Why ``--run ID`` cannot be used (None: it can): it names a bus run's keys."""
+    from edge_agent.errors import ProtocolError
+    from edge_agent.protocol import check_id
+    if transport != "zenoh":
+        return "--run names a bus run (its keys clnet/ID/...): add --transport zenoh"
+    try:
+        check_id(run_id, "--run")
+    except ProtocolError as exc:
+        return str(exc)
+    return None
 
 
 def _run_zenoh(args: argparse.Namespace) -> int:
