@@ -16,9 +16,9 @@ complete snapshot.
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -31,19 +31,18 @@ from edge_agent.protocol.packed import PackedBatch, pack_batch
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError,
                                StoppingError)
+from edge_agent.actuators.operator import cancel_prompts
 from edge_agent.actuators.plugins import ActuatorChoice, choose_for_restart
 from edge_agent.bus.queries import first_answer
 from edge_agent.bus.roster_watch import census
 from edge_agent.bus.stop_line import StopLine, decode_control
-from edge_agent.core.slots import HEADER, framed, newest, slot
+from edge_agent.core.slots import SLOT_BYTES, StateFile  # noqa: F401 (SLOT_BYTES: imported from here too)
 from edge_agent.core.stiffness import SimulatedStiffness
 
 log = logging.getLogger("clnet.agent")
 
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 
-SLOT_BYTES = 16384
-_HEADER = HEADER  # the slots' header (edge_agent/core/slots.py)
 
 
 class NodeError(EdgeAgentError):
@@ -55,38 +54,13 @@ class EdgeHeldError(NodeError):
 
 
 # ------------------------------------------------------------------ state file
-class StateFile:
-    """A crash-safe snapshot file of one agent (two slots, CRC, sequence number)."""
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        self._seq = 0
-        self.closed = False
-
-    def load(self) -> Optional[dict]:
-        """The newest valid snapshot, or None for a new (empty) file."""
-        raws = [os.pread(self._fd, SLOT_BYTES, k * SLOT_BYTES) for k in (0, 1)]
-        found = newest((slot(raw, lambda n, raw=raw: raw[_HEADER.size:_HEADER.size + n]) for raw in raws),
-                       f"state file {self.path}")
-        if found is None:
-            return None
-        self._seq = found[0]
-        return found[1]
-
-    def save(self, snapshot: dict) -> None:
-        if self.closed:  # a request that came as the process stops: not taken, not answered
-            raise StoppingError(f"state file {self.path} is closed: the agent is stopping")
-        data = framed(snapshot, self._seq + 1)
-        if len(data) > SLOT_BYTES:
-            raise AgentStateError(f"state file {self.path}: snapshot of {len(data) - _HEADER.size} bytes is too large")
-        self._seq += 1
-        os.pwrite(self._fd, data, (self._seq % 2) * SLOT_BYTES)
-
-    def close(self) -> None:
-        self.closed = True
-        os.close(self._fd)
+def journal_to(state: StateFile):
+    """An agent's ``on_move`` hook: the state file written at each move's intent and outcome,
+    so a process killed mid-move leaves the intent on disk (docs/ACTUATORS.md, "Journal and
+    resume")."""
+    def on_move(agent: EdgeAgent, entry: dict) -> None:
+        state.save(agent.snapshot())
+    return on_move
 
 
 def state_path(state_dir: Path, run: str, edge: str) -> Path:
@@ -239,6 +213,7 @@ class AgentNode:
         self._hosted: dict[str, Hosted] = {}
         self._keep: list = []  # subscribers, queryables, tokens: alive while the node is
         self._bank: Any = None  # a bank_host.BankHost when the group is hosted as one bank
+        self._mover: Optional[ThreadPoolExecutor] = None  # handles requests to plug-in actuators (_on_put)
         self._bank_lock = threading.Lock()
         if declare not in DECLARE_MODES:
             raise NodeError(f"declare must be one of {', '.join(DECLARE_MODES)}, got {declare!r}")
@@ -369,6 +344,7 @@ class AgentNode:
         else:
             state = StateFile(state_path(self.state_dir, self.run, edge))
             agent = load_agent(self.run, edge, state, self.actuator, self.stiffness)
+            agent.on_move = journal_to(state)
         if agent.configured:
             log.info("edge %s: resumed from %s at step %d (L = %r)", edge, state.path,
                      agent.completed_step, agent.L)
@@ -397,7 +373,24 @@ class AgentNode:
 
     # --- traffic ---------------------------------------------------------------------------
     def _on_put(self, hosted: Hosted, sample: zenoh.Sample) -> None:
-        reply = _unless_stopping(hosted.on_bytes, sample.payload.to_bytes(), str(sample.key_expr).rsplit("/", 1)[-1])
+        payload, channel = sample.payload.to_bytes(), str(sample.key_expr).rsplit("/", 1)[-1]
+        if getattr(hosted.agent, "actuator_record", None) is None:  # the simulated turnbuckle: at once
+            self._take(hosted, payload, channel)
+            return
+        # a device or a person can take minutes: not on Zenoh's thread, which must go on bringing
+        # the run's halt (and every other callback of the session); one worker keeps the order
+        if self._mover is None:
+            self._mover = ThreadPoolExecutor(max_workers=1, thread_name_prefix="agent-moves")
+        self._mover.submit(self._take_logged, hosted, payload, channel)
+
+    def _take_logged(self, hosted: Hosted, payload: bytes, channel: str) -> None:
+        try:
+            self._take(hosted, payload, channel)
+        except Exception:  # a worker's error would vanish in its future: said in the log instead
+            log.exception("edge %s: handling a %s request failed", hosted.agent.edge, channel)
+
+    def _take(self, hosted: Hosted, payload: bytes, channel: str) -> None:
+        reply = _unless_stopping(hosted.on_bytes, payload, channel)
         if reply is not None:
             hosted.reply_pub.put(reply.to_wire())
             if hosted.changed:
@@ -477,6 +470,7 @@ class AgentNode:
         message = decode_control(sample, self.run, "control")
         if isinstance(message, p.Halt):
             self.halt_reason = message.reason
+            cancel_prompts(f"run {self.run} halted: {message.reason}")  # an operator is asked nothing more
             self.halted.set()
         elif isinstance(message, p.Stop):
             self.emergency_stop(message.reason)
@@ -510,6 +504,8 @@ class AgentNode:
         for item in reversed(self._keep):
             item.undeclare()
         self._keep.clear()
+        if self._mover is not None:  # the request being handled finishes (a prompt ends at once), no other starts
+            self._mover.shutdown(wait=True, cancel_futures=True)
         for hosted in self._hosted.values():  # under its lock: a request being handled finishes first
             with hosted.lock:
                 hosted.state.close()
