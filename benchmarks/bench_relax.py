@@ -306,6 +306,8 @@ def main(argv=None) -> None:
     if args.factor:
         bench_factor(args)
         return
+    from common import conditions
+    print(f"Before: {conditions()}\n")
     table, ratios = [], []
     bench_random(args, table, ratios)
     if args.huge:
@@ -320,6 +322,7 @@ def main(argv=None) -> None:
         print(_row("network", "ratio", "value", "note"))
         print(_row(*["---"] * 4))
         print("\n".join(ratios))
+    print(f"\nAfter: {conditions()}")
 
 
 if __name__ == "__main__":

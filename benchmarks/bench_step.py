@@ -97,6 +97,8 @@ def main() -> None:
     ap.add_argument("--learn", choices=("L", "k", "both"), default=None, help="what the edges learn (the scene's)")
     ap.add_argument("--alpha-k", type=float, default=None, help="the stiffness rule's rate (default: alpha)")
     args = ap.parse_args()
+    from common import conditions
+    print(f"Before: {conditions()}", flush=True)
     scene = load_scene("random", size=args.size, seed=0)
     if args.learn:
         scene = scene.with_learning(args.learn)
@@ -104,11 +106,12 @@ def main() -> None:
                                  error_threshold=1e-30, alpha_k=args.alpha_k)
     if args.counts:
         counted_steps(scene, cfg, args.steps)
-        return
-    for k in range(args.rounds):
-        times = {name: ms_per_step(scene, cfg, m, args.steps) for name, m in PATHS.items()}
-        print(f"round {k + 1}: {args.size} edges: " + ", ".join(f"{n} {t:.1f} ms/step" for n, t in times.items())
-              + f"; per-edge / bank = {times['per-edge'] / times['bank']:.2f}", flush=True)
+    else:
+        for k in range(args.rounds):
+            times = {name: ms_per_step(scene, cfg, m, args.steps) for name, m in PATHS.items()}
+            print(f"round {k + 1}: {args.size} edges: " + ", ".join(f"{n} {t:.1f} ms/step" for n, t in times.items())
+                  + f"; per-edge / bank = {times['per-edge'] / times['bank']:.2f}", flush=True)
+    print(f"After: {conditions()}")
 
 
 if __name__ == "__main__":

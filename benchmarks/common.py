@@ -45,3 +45,12 @@ def power_fit(sizes: Sequence[float], times: Sequence[float]) -> tuple[float, fl
 # The paper's first author's code on this machine (shared/MEASURED.md, 2026-12-14):
 # a learning step at 500 and 5,000 edges (the latter with FIRE unconverged at its cap).
 REFERENCE_STEP = ((500, 5000), (1.2, 25.0))
+
+
+def conditions() -> str:
+    """One line for beside a run's figures: the machine's load average (1, 5, 15 min) and
+    the factorisation backend Newton uses (qdldl, or PARDISO where MKL loads)."""
+    import os
+    from physics_server.solvers.factor import BACKEND, resolve_backend
+    load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
+    return f"load average {load}; factorisation: {resolve_backend()} (CLNET_FACTOR={BACKEND}); {os.cpu_count()} cores"
