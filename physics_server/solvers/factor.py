@@ -6,7 +6,8 @@ against SuperLU 1.3 s (COLAMD) / 0.65 s (MMD on A^T + A, symmetric mode) and cho
 Every Hessian of one Energy and free mask shares one CSR pattern, so the symbolic analysis
 (AMD ordering, elimination tree) is done once per solve, or once per pattern when reused.
 
-Where Intel's MKL runtime is installed (the optional ``pardiso`` extra), positive definite
+Where Intel's MKL runtime is installed (a default dependency where its wheel exists,
+Linux x86_64 and Windows AMD64; the ``pardiso`` extra elsewhere), positive definite
 factorisations go to MKL PARDISO's supernodal Cholesky instead (solvers/pardiso.py): 3x
 faster to factor and 1.4x faster to solve at 1e5 edges. ``BACKEND`` (environment
 CLNET_FACTOR: "auto", "qdldl" or "pardiso") chooses; "auto" takes PARDISO when it loads,

@@ -1,7 +1,8 @@
 """MKL PARDISO's sparse Cholesky through ctypes: an optional, faster factorisation backend.
 
-Used by solvers/factor.py when Intel's MKL runtime (libmkl_rt, the `mkl` wheel: the
-``pardiso`` extra) can be loaded; without it everything runs on qdldl as before. Only the
+Used by solvers/factor.py when Intel's MKL runtime (libmkl_rt, the `mkl` wheel: a
+default dependency on Linux x86_64 and Windows AMD64, the ``pardiso`` extra) can be loaded;
+without it everything runs on qdldl. Only the
 real symmetric positive definite type (mtype 2) is used: a supernodal Cholesky factor, so
 a matrix that is not positive definite is refused (error -4), which is the test Newton
 needs (is the true Hessian positive definite?) at the price of one failed factorisation.
