@@ -483,6 +483,43 @@ def test_newton_reaches_the_same_state_on_either_factorisation_backend(monkeypat
         assert a.energy == pytest.approx(b.energy, rel=1e-12)
 
 
+def _misaligned(a: np.ndarray, offset: int) -> np.ndarray:
+    """A copy of ``a`` starting ``offset`` bytes past a 64-byte boundary."""
+    buf = np.zeros(a.nbytes + 128, dtype=np.uint8)
+    start = (-buf.ctypes.data) % 64 + offset
+    out = buf[start:start + a.nbytes].view(a.dtype)
+    out[:] = a
+    return out
+
+
+@pytest.mark.parametrize("precision", ["double", "single"])
+def test_pardiso_gives_the_same_bits_whatever_its_inputs_alignment(precision, monkeypatch):
+    """PARDISO (the default factorisation where MKL installs) must be a pure function of
+    its values, as the restart guarantee needs (a restored physics server factors a recipe
+    again: the same L to the bit), not of where numpy put them: MKL's vector kernels can
+    round differently on misaligned data. Fresh Factors (a new analysis each) over eight
+    alignments of the matrix values and right-hand side give one result."""
+    import scipy.sparse as sp
+    from physics_server.solvers.factor import Factor
+    if "pardiso" not in _factor_backends():
+        pytest.skip("MKL's runtime is not installed")
+    monkeypatch.setattr("physics_server.solvers.factor.PARDISO_MIN", 0)
+    net = random_network(1000, seed=0)
+    H = Energy(net).hessian(net.positions, ~net.fixed.ravel(), project=True)
+    H = (H + 1e-6 * abs(H).max() * sp.eye(H.shape[0])).tocsr()
+    H.sort_indices()
+    r = np.random.default_rng(2).normal(size=H.shape[0])
+    results = set()
+    for offset in range(0, 64, 8):
+        f = Factor("pardiso", precision=precision)
+        A = H.copy()
+        A.data = _misaligned(H.data, offset)
+        f.factorize(A)
+        assert f._held == "pardiso"
+        results.add(f.solve(_misaligned(r, offset)).tobytes())
+    assert len(results) == 1
+
+
 def test_a_single_precision_factor_is_a_preconditioner_not_a_solver(monkeypatch):
     """A single-precision Factor (PARDISO in float32, Newton's preconditioners) solves a
     positive definite matrix to float32's accuracy and not to float64's, refuses an
