@@ -309,14 +309,38 @@ class _Pattern:
         # is sign * K[e, r % d, c % d], sign + on the diagonal blocks
         E, m = len(net.edges), 2 * d
         edge_kept = int(keep[:E * m * m].sum())
-        e, rc = np.divmod(np.flatnonzero(keep[:E * m * m]), m * m)
-        (r_node, r_axis), (c_node, c_axis) = np.divmod(rc // m, d), np.divmod(rc % m, d)
-        sign = np.where(r_node == c_node, 1.0, -1.0)
-        scatter = sp.csr_matrix((sign, (slot[:edge_kept], e * d * d + r_axis * d + c_axis)),
-                                shape=(nnz, E * d * d))
+        scatter = _edge_scatter(keep[:E * m * m].reshape(E, m * m), slot[:edge_kept], d, nnz)
         return _Pattern(keep, slot, reduced[full_cols[kept]].astype(np.int32),
                         indptr.astype(np.int32), nnz, size, scatter,
                         keep[E * m * m:], slot[edge_kept:])
+
+
+def _edge_scatter(kept: np.ndarray, slot: np.ndarray, d: int, nnz: int) -> sp.csr_matrix:
+    """S (nnz, E d^2) with CSR data = S K.ravel() for the edges' (E, d, d) stiffness K.
+
+    ``kept`` (E, (2d)^2): which entries of each edge's flattened (2d, 2d) block land in the
+    reduced Hessian, ``slot`` their CSR data indices (in ``kept``'s row-major order). Entry
+    (r, c) of a block is sign * K[e, r % d, c % d], sign + on its diagonal blocks. S's
+    transpose is laid out row by row directly (its rows, e d^2 + K's entry, ascend when a
+    block's entries are visited by K's entry), so no COO sort and fewer temporaries: the
+    same arrays, a fresh process's two patterns at 1e5 edges 0.96 -> 0.67-0.77 s CPU (peak
+    357 -> 277 MB), at 1e6 14.7 -> 11.9 s (2.9 -> 2.2 GB), most of it page faults on fresh
+    memory (BENCHMARKS.md, Relaxation, issue 25).
+    """
+    E, mm = kept.shape
+    m = 2 * d
+    (r_node, r_axis), (c_node, c_axis) = np.divmod(np.arange(mm) // m, d), np.divmod(np.arange(mm) % m, d)
+    order = np.argsort(r_axis * d + c_axis, kind="stable")   # block entries grouped by K's entry
+    sign = np.where(r_node == c_node, 1.0, -1.0)[order]
+    slots = np.full(kept.shape, -1, dtype=np.int64)
+    slots[kept] = slot
+    slots = slots[:, order]
+    mask = slots >= 0
+    indptr = np.zeros(E * d * d + 1, dtype=np.int64)
+    np.cumsum(mask.reshape(E * d * d, mm // (d * d)).sum(axis=1), out=indptr[1:])
+    transpose = sp.csr_matrix((np.broadcast_to(sign, kept.shape)[mask], slots[mask], indptr),
+                              shape=(E * d * d, nnz))
+    return transpose.T.tocsr()
 
 
 def fmax(g: np.ndarray, free_mask: np.ndarray) -> float:
