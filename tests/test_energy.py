@@ -132,6 +132,26 @@ def test_reduced_hessian_is_sliced_full(d, torsion):
                                energy.hessian(x2).toarray()[np.ix_(free, free)], atol=1e-14)
 
 
+@pytest.mark.parametrize("d,torsion", [(1, False), (2, True), (3, False)])
+def test_a_pattern_restricted_from_a_wider_mask_is_the_one_built_for_it(d, torsion):
+    """A free mask inside a cached one (the clamped state's inside the free state's) gets
+    its pattern by restriction, not a new sort: the very arrays a build for it makes, so
+    Hessians, factorisations and every result stay the same bits."""
+    from physics_server.energy import _Pattern
+    net, x = _random_net(d, 3, law="cubic", torsion=torsion, n=9)
+    wide = np.random.default_rng(1).random(x.size) < 0.8
+    narrow = wide & (np.random.default_rng(2).random(x.size) < 0.7)
+    energy = Energy(net)
+    energy.hessian_pattern(wide)
+    derived, built = energy.hessian_pattern(narrow), _Pattern.build(net, narrow)
+    assert derived is not built and derived.nnz == built.nnz and derived.size == built.size
+    for name in ("keep", "slot", "indices", "indptr", "torsion_keep", "torsion_slot"):
+        a, b = getattr(derived, name), getattr(built, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b), name
+    for name in ("data", "indices", "indptr"):
+        assert np.array_equal(getattr(derived.scatter, name), getattr(built.scatter, name)), name
+
+
 @pytest.mark.parametrize("kwargs,field", [
     (dict(positions=[[0.0, np.nan], [1.0, 0.0]]), "positions"),
     (dict(edges=[[0, 5]]), "edges"),
