@@ -483,6 +483,17 @@ def test_newton_reaches_the_same_state_on_either_factorisation_backend(monkeypat
         assert a.energy == pytest.approx(b.energy, rel=1e-12)
 
 
+def _shifted_hessian(n_edges: int, shift: float):
+    """A random network's projected Hessian plus ``shift`` times its largest entry on the
+    diagonal (positive definite), CSR with sorted indices."""
+    import scipy.sparse as sp
+    net = random_network(n_edges, seed=0)
+    H = Energy(net).hessian(net.positions, ~net.fixed.ravel(), project=True)
+    H = (H + shift * abs(H).max() * sp.eye(H.shape[0])).tocsr()
+    H.sort_indices()
+    return H
+
+
 def _misaligned(a: np.ndarray, offset: int) -> np.ndarray:
     """A copy of ``a`` starting ``offset`` bytes past a 64-byte boundary."""
     buf = np.zeros(a.nbytes + 128, dtype=np.uint8)
@@ -499,15 +510,11 @@ def test_pardiso_gives_the_same_bits_whatever_its_inputs_alignment(precision, mo
     again: the same L to the bit), not of where numpy put them: MKL's vector kernels can
     round differently on misaligned data. Fresh Factors (a new analysis each) over eight
     alignments of the matrix values and right-hand side give one result."""
-    import scipy.sparse as sp
     from physics_server.solvers.factor import Factor
     if "pardiso" not in _factor_backends():
         pytest.skip("MKL's runtime is not installed")
     monkeypatch.setattr("physics_server.solvers.factor.PARDISO_MIN", 0)
-    net = random_network(1000, seed=0)
-    H = Energy(net).hessian(net.positions, ~net.fixed.ravel(), project=True)
-    H = (H + 1e-6 * abs(H).max() * sp.eye(H.shape[0])).tocsr()
-    H.sort_indices()
+    H = _shifted_hessian(1000, 1e-6)
     r = np.random.default_rng(2).normal(size=H.shape[0])
     results = set()
     for offset in range(0, 64, 8):
@@ -525,7 +532,6 @@ def test_a_single_precision_factor_is_a_preconditioner_not_a_solver(monkeypatch)
     positive definite matrix to float32's accuracy and not to float64's, refuses an
     indefinite one, and leaves values float32 cannot hold to qdldl, in double. An unknown
     precision is an error that names it."""
-    import scipy.sparse as sp
     import scipy.sparse.linalg as spla
     from physics_server.solvers.factor import Factor
     with pytest.raises(ValueError, match="precision.*'half'"):
@@ -541,10 +547,7 @@ def test_a_single_precision_factor_is_a_preconditioner_not_a_solver(monkeypatch)
     if "pardiso" not in _factor_backends():
         pytest.skip("MKL's runtime (the pardiso extra) is not installed")
     monkeypatch.setattr("physics_server.solvers.factor.PARDISO_MIN", 0)
-    net = random_network(300, seed=0)
-    H = Energy(net).hessian(net.positions, ~net.fixed.ravel(), project=True)
-    H = (H + 1e-3 * abs(H).max() * sp.eye(H.shape[0])).tocsr()
-    H.sort_indices()
+    H = _shifted_hessian(300, 1e-3)
     r = np.random.default_rng(1).normal(size=H.shape[0])
     exact = spla.spsolve(H.tocsc(), r)
     single = Factor("pardiso", precision="single")
