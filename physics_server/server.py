@@ -29,6 +29,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
+from edge_agent.protocol.identity import Forgeries
 from edge_agent.protocol.packed import PackedBatch, decode_unless
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.bus.roster import RosterChange
@@ -63,6 +64,8 @@ class PhysicsServer:
         self._lock = threading.Condition()
         self._queue: "queue.SimpleQueue[Optional[zenoh.Query]]" = queue.SimpleQueue()
         self._keep: list = []
+        self._roster: Optional[RosterWatch] = None
+        self.forgeries = Forgeries(log)
         self._pubs = {p.edge_key(self.run, i, ch): session.declare_publisher(p.edge_key(self.run, i, ch),
                                                                               congestion_control=_BLOCK)
                       for i in (self.ids if len(self.ids) <= p.EXACT_KEYS_UP_TO else ())
@@ -73,7 +76,8 @@ class PhysicsServer:
         callback = zenoh.handlers.Callback
         for key in p.reply_patterns(self.run, self.ids):
             self._keep.append(self.session.declare_subscriber(key, callback(self._on_reply, indirect=False)))
-        self._keep.append(RosterWatch(self.session, self.run, self._on_roster))
+        self._roster = RosterWatch(self.session, self.run, self._on_roster)
+        self._keep.append(self._roster)
         self._keep.append(self.session.declare_queryable(p.physics_pattern(self.run),
                                                          callback(self._on_query, indirect=False)))
         self._read_agent_states()
@@ -135,7 +139,7 @@ class PhysicsServer:
         except ProtocolError as exc:
             log.warning("dropped reply payload on %s: %s", sample.key_expr, exc)
             return
-        if message is None:
+        if message is None or not self._speaks_for(str(sample.key_expr), message):
             return
         with self._lock:
             if isinstance(message, PackedBatch):  # taken by columns
@@ -145,6 +149,12 @@ class PhysicsServer:
             if complete:
                 self._lock.notify_all()
 
+    def _speaks_for(self, key: str, message: p.Message) -> bool:
+        """``protocol.identity``: the message names only its key's edge (or group's members)
+        and no step beyond the one in progress; else dropped, counted and logged."""
+        members = self._roster.members_of if self._roster is not None else None
+        return self.forgeries.check(self.run, key, message, members, self.service.step_now)
+
     def _on_control(self, sample: zenoh.Sample, stop: threading.Event) -> None:
         try:
             msg = p.decode(sample.payload.to_bytes(), run=self.run)
@@ -152,7 +162,8 @@ class PhysicsServer:
             log.warning("dropped control payload: %s", exc)
             return
         if isinstance(msg, p.Halt):
-            log.info("run %s halted at step %d: %s", self.run, msg.step, msg.reason)
+            log.info("run %s halted at step %d: %s (forgeries dropped: %d)", self.run, msg.step, msg.reason,
+                     self.forgeries.count)
             self.halted = True
             stop.set()
 
@@ -219,9 +230,12 @@ class PhysicsServer:
             if reply.ok is None:
                 continue
             try:
-                states.append(p.decode(reply.ok.payload.to_bytes(), run=self.run))
+                state = p.decode(reply.ok.payload.to_bytes(), run=self.run)
             except ProtocolError as exc:
                 log.warning("dropped agent state: %s", exc)
+                continue
+            if self._speaks_for(str(reply.ok.key_expr), state):  # judged by the key it was answered on
+                states.append(state)
         with self._lock:
             for msg in states:
                 self.service.report(msg)

@@ -107,6 +107,12 @@ class _Reports:
         """(K,) bool: the edges whose report is of ``step``."""
         return self.step == step
 
+    def forget_beyond(self, step: int) -> int:
+        """Forget the reports of a step beyond ``step``; how many there were."""
+        beyond = self.step > step
+        self.step[beyond] = -1
+        return int(beyond.sum())
+
 
 def _undelivered(req: p.RelaxRequest, free: Optional[int] = None) -> p.RelaxRequest:
     """``req`` without ``deliver`` and ``id``, its free state named by id (``free``: the one
@@ -149,6 +155,7 @@ class PhysicsService:
         self._memory_moved = False
         self._held: set[str] = set()  # edges whose agent token is up
         self._claims: dict[str, tuple[str, float]] = {}  # edge -> (claimant, when granted)
+        self._step_now: Optional[int] = None  # the step of the latest request (None: none yet)
 
     # --- inputs besides requests ---------------------------------------------------------
     def report(self, message: p.Message) -> bool:
@@ -282,10 +289,28 @@ class PhysicsService:
         return True
 
     # --- requests --------------------------------------------------------------------------
+    @property
+    def step_now(self) -> Optional[int]:
+        """The step in progress: the latest request's (None before the first). No agent's
+        report is of a later step (``protocol.identity``): the shell drops one that is."""
+        return self._step_now
+
+    def _advance(self, request: p.Message) -> None:
+        """A request: the step in progress moves on to its step; a ``setup`` (the call a
+        restarted server resumes from the agents' L with) forgets reports beyond its step,
+        e.g. of a census of states taken before any request."""
+        if self._step_now is None or request.step > self._step_now:
+            self._step_now = request.step
+        if isinstance(request, p.PhysicsCall) and request.op == "setup":
+            beyond = self._reported.forget_beyond(request.step) + self._reported_k.forget_beyond(request.step)
+            if beyond:
+                log.warning("forgot %d report(s) of a step beyond %d, the setup's", beyond, request.step)
+
     def handle(self, request: p.Message) -> Outcome:
         """A relax_request or physics_call -> its Reply, or AwaitReports (request kept)."""
         if self._pending is not None:
             raise RuntimeError("PhysicsService.handle: a request is waiting for reports; resume it first")
+        self._advance(request)
         ahead, self._ahead = self._ahead, None   # good for the very next request only
         if isinstance(request, p.RelaxRequest):
             return self._relax(request, ahead=ahead)

@@ -109,7 +109,8 @@ def run_supervisor(args: argparse.Namespace) -> int:
                                         noise=first.noise, seed=first.seed, L=L,
                                         task_sets=sorted({c.task_set or scene.default_task_set for c in configs}),
                                         timeout_s=args.physics_timeout, first_step=first_step)
-            transport = bus.BusTransport(session, args.run, ids, presence, args.timeout, args.retry)
+            transport = bus.BusTransport(session, args.run, ids, presence, args.timeout, args.retry,
+                                         step_now=lambda: physics.step)
             if resume is None:
                 results = bus.run_configs_bus(physics, transport, scene, configs, args.run, on_step, tasks,
                                               cmd_train.record_start(record, args))
@@ -129,8 +130,9 @@ def run_supervisor(args: argparse.Namespace) -> int:
         summary = cmd_train.summarise(scene.name, results, args.trials)
         summary.update(wall_s=time.perf_counter() - started, startup_s=ready_s, transport="zenoh", run=args.run,
                        bus={"physics_calls": physics.calls, "messages_out": transport.messages_out,
-                            "messages_in": transport.messages_in,
+                            "messages_in": transport.messages_in, "forgeries": transport.forgeries.count,
                             "step_s": [b - a for a, b in zip(stamps, stamps[1:])]})
+        print(f"supervisor: forgeries dropped: {transport.forgeries.count}", file=sys.stderr)
         if record is not None:  # before the halt: killed after it, the record is whole (nothing to resume)
             record.write_summary(summary)
         bus.publish_halt(session, args.run, sum(len(r.steps) for r in results),

@@ -19,7 +19,7 @@ import logging
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -27,6 +27,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.core.agent import EdgeAgent, handle_batch
+from edge_agent.protocol.identity import Forgeries
 from edge_agent.protocol.packed import PackedBatch, pack_batch
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError,
@@ -158,6 +159,7 @@ class Hosted:
     lock: threading.Lock
     state_listened: bool = False
     changed: bool = False  # the last message handled changed the agent (else: duplicate or refused)
+    forgeries: Forgeries = field(default_factory=lambda: Forgeries(log))  # the node's, shared by its agents
 
     def on_matching(self, status: zenoh.MatchingStatus) -> None:
         self.state_listened = bool(status.matching)
@@ -171,12 +173,14 @@ class Hosted:
         agent = self.agent
         try:
             message = p.decode(payload, run=agent.run)
-            if message.KIND != channel or getattr(message, "edge", None) != agent.edge:
-                raise MisaddressedMessage(
-                    f"a {message.KIND} for edge {getattr(message, 'edge', None)!r} on edge {agent.edge}'s "
-                    f"{channel} key")
+            if message.KIND != channel:
+                raise MisaddressedMessage(f"a {message.KIND} on edge {agent.edge}'s {channel} key")
         except ProtocolError as exc:
             log.warning("edge %s: dropped payload: %s: %s", agent.edge, type(exc).__name__, exc)
+            return None
+        # a request for another edge (protocol.identity); an agent has no step in progress of its
+        # own: the step a request names is the one in progress (section 6 orders them)
+        if not self.forgeries.check(agent.run, p.edge_key(agent.run, agent.edge, channel), message):
             return None
         return self.handle(message)
 
@@ -235,6 +239,7 @@ class AgentNode:
         self.halted = halted if halted is not None else threading.Event()
         self.halt_reason: Optional[str] = None
         self._hosted: dict[str, Hosted] = {}
+        self.forgeries = Forgeries(log)  # requests naming another edge than their key's, all agents here
         self._keep: list = []  # subscribers, queryables, tokens: alive while the node is
         self._bank: Any = None  # a bank_host.BankHost when the group is hosted as one bank
         self._bank_lock = threading.Lock()
@@ -268,9 +273,9 @@ class AgentNode:
         group = self.group = self._serve_group() if len(self.edges) > 1 else None
         live = self.session.liveliness()
         for edge in self.edges:
-            self._keep.append(live.declare_token(p.agent_token(self.run, edge)))
-            if group is not None:
+            if group is not None:  # first: whoever sees the edge up knows its group (protocol.identity)
                 self._keep.append(live.declare_token(p.group_member_token(self.run, group, edge)))
+            self._keep.append(live.declare_token(p.agent_token(self.run, edge)))
             self._publish_state(self._hosted[edge])
 
     def _start_by_group(self) -> None:
@@ -373,12 +378,13 @@ class AgentNode:
         lock = self._bank_lock if self._bank is not None else threading.Lock()
         if self.by_group:  # no declaration an edge: its replies are undeclared puts, its state the group's
             return Hosted(agent, state, _KeyPut(self.session, p.reply_key(self.run, edge)),  # type: ignore[arg-type]
-                          _KeyPut(self.session, p.state_key(self.run, edge)), lock)  # type: ignore[arg-type]
+                          _KeyPut(self.session, p.state_key(self.run, edge)), lock,  # type: ignore[arg-type]
+                          forgeries=self.forgeries)
         block = zenoh.CongestionControl.BLOCK
         hosted = Hosted(agent, state,
                         self.session.declare_publisher(p.reply_key(self.run, edge), congestion_control=block),
                         self.session.declare_publisher(p.state_key(self.run, edge), congestion_control=block),
-                        lock)
+                        lock, forgeries=self.forgeries)
         self._keep.append(hosted.state_pub.declare_matching_listener(
             zenoh.handlers.Callback(hosted.on_matching, indirect=False)))
         hosted.state_listened = hosted.state_pub.matching_status.matching
@@ -584,6 +590,6 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
         finally:
             watch.close()
         if node.halt_reason is not None:
-            log.info("run %s halted: %s", run, node.halt_reason)
+            log.info("run %s halted: %s (forgeries dropped: %d)", run, node.halt_reason, node.forgeries.count)
         node.close()
     return EXIT_GAVE_UP if gave_up else 0

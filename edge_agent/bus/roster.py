@@ -35,6 +35,7 @@ class LiveRoster:
         self._unknown: set[str] = set()                 # group token up, members not known yet
         self._held: dict[str, dict[str, None]] = {}     # edge -> groups holding it, oldest first
         self._member_of: dict[str, str] = {}            # edge -> group, from member tokens
+        self._served: dict[str, frozenset] = {}         # group -> members_of(group), until a change
 
     # --- reading ---------------------------------------------------------------------------
     def is_up(self, edge: str) -> bool:
@@ -55,6 +56,15 @@ class LiveRoster:
     def groups(self) -> dict[str, tuple[str, ...]]:
         """Groups that declare by group, up, with their members."""
         return dict(self._groups)
+
+    def members_of(self, group: str) -> frozenset:
+        """Every edge ``group`` serves: its roster answer's and its member tokens' (keys only
+        the group may declare or answer, so what a message on its keys may name)."""
+        served = self._served.get(group)
+        if served is None:
+            served = frozenset(self._groups.get(group, ())) | {e for e, g in self._member_of.items() if g == group}
+            self._served[group] = served
+        return served
 
     def awaiting(self, group: str) -> bool:
         """The group's token is up and its members are not known yet (ask it)."""
@@ -110,6 +120,7 @@ class LiveRoster:
         edges = list(edges)
         before = [(self.is_up(e), self.group_of(e)) for e in edges]
         apply()
+        self._served.clear()
         change = RosterChange()
         for edge, (was_up, was_group) in zip(edges, before):
             now_up, now_group = self.is_up(edge), self.group_of(edge)

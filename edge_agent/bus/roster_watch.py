@@ -121,6 +121,11 @@ class RosterWatch:
             found = {edge: self.roster.group_of(edge) for edge in edges}
         return {edge: group for edge, group in found.items() if group is not None}
 
+    def members_of(self, group: str) -> frozenset:
+        """``LiveRoster.members_of`` (for ``protocol.identity.forgery``)."""
+        with self._lock:
+            return self.roster.members_of(group)
+
     def close(self) -> None:
         self._closed.set()
         for sub in self._subs:

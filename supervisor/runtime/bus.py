@@ -27,6 +27,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
+from edge_agent.protocol.identity import Forgeries
 from edge_agent.protocol.packed import pack_batch
 from edge_agent.bank.positions import Positions
 from edge_agent.bus.roster import RosterChange
@@ -116,6 +117,10 @@ class Presence:
         """The group serving each of ``edges`` that is served by one (from the roster)."""
         return self._roster.groups_of(edges)
 
+    def members_of(self, group: str) -> frozenset:
+        """The edges ``group`` serves (from the roster): all a message on its keys may name."""
+        return self._roster.members_of(group)
+
     @staticmethod
     def _on_group(group: str, up: bool, members: int) -> None:
         log.info("group %s (%d edges) %s", group, members, "up" if up else "gone")
@@ -180,8 +185,11 @@ class BusTransport:
     """Per-edge requests and their replies, counted per step (a barrier with a timeout)."""
 
     def __init__(self, session: zenoh.Session, run: str, edges: Sequence[str], presence: Presence,
-                 timeout_s: float = 30.0, retry_s: float = 2.0):
+                 timeout_s: float = 30.0, retry_s: float = 2.0, step_now: Optional[Callable[[], int]] = None):
+        """``step_now``: the step in progress (the physics port's); a reply beyond it is a forgery."""
         self.session, self.run, self.presence = session, run, presence
+        self._step_now = step_now
+        self.forgeries = Forgeries(log)
         self.timeout_s, self.retry_s = float(timeout_s), float(retry_s)
         self.cond = threading.Condition()
         self._inbox: list[p.Message] = []
@@ -207,6 +215,9 @@ class BusTransport:
         except ProtocolError as exc:
             log.warning("dropped reply payload on %s: %s: %s", sample.key_expr, type(exc).__name__, exc)
             return
+        step_now = self._step_now() if self._step_now is not None else None
+        if not self.forgeries.check(self.run, str(sample.key_expr), message, self.presence.members_of, step_now):
+            return  # never reaches a tally nor the early replies kept for the next round
         with self.cond:
             self.messages_in += 1
             tally = self._tally

@@ -22,7 +22,7 @@ from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
 from edge_agent.bus.roster import RosterChange
 from edge_agent.bus.roster_watch import RosterWatch
-
+from edge_agent.protocol.identity import forgery
 from supervisor.watch.model import WatchModel, decode_replies
 
 log = logging.getLogger("clnet.watch")
@@ -89,17 +89,10 @@ class BusObserver:
         except ProtocolError as exc:
             self.model.on_dropped(key[:200], exc)
             return
-        if key.endswith("/reply") and "/edge/" in key:
-            # an agent's reply must come on its own edge's key (PROTOCOL.md section 3)
-            try:
-                _, edge, _ = p.parse_edge_key(key)
-            except ProtocolError as exc:
-                self.model.on_dropped(key[:200], exc)
-                return
-            wrong = [m for m in replies if getattr(m, "edge", None) != edge]
-            if wrong:
-                self.model.on_dropped(key[:200], f"a {wrong[0].KIND} for edge "
-                                                 f"{getattr(wrong[0], 'edge', None)!r} on edge {edge}'s key")
+        for message in replies:  # each must speak for its key: its edge's, or its group's members
+            why = forgery(self.run, key, message, self._roster.members_of)
+            if why is not None:
+                self.model.on_dropped(key[:200], why)
                 return
         for message in replies:
             self.model.on_reply(message)
