@@ -162,8 +162,9 @@ class PhysicsServer:
             log.warning("dropped control payload: %s", exc)
             return
         if isinstance(msg, p.Halt):
-            log.info("run %s halted at step %d: %s (forgeries dropped: %d)", self.run, msg.step, msg.reason,
-                     self.forgeries.count)
+            (log.warning if self.forgeries.count else log.info)(
+                "run %s halted at step %d: %s (forgeries dropped: %d)", self.run, msg.step, msg.reason,
+                self.forgeries.count)
             self.halted = True
             stop.set()
 

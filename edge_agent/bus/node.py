@@ -590,6 +590,7 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
         finally:
             watch.close()
         if node.halt_reason is not None:
-            log.info("run %s halted: %s (forgeries dropped: %d)", run, node.halt_reason, node.forgeries.count)
+            (log.warning if node.forgeries.count else log.info)(
+                "run %s halted: %s (forgeries dropped: %d)", run, node.halt_reason, node.forgeries.count)
         node.close()
     return EXIT_GAVE_UP if gave_up else 0

@@ -12,6 +12,16 @@ section 15). This module is the front door: ``from edge_agent import protocol as
 """
 from __future__ import annotations
 
+from edge_agent.errors import (  # noqa: F401  (the decoder's errors, as the flat protocol.py had them)
+    ProtocolError,
+    Oversized,
+    MalformedMessage,
+    UnknownKind,
+    WrongVersion,
+    WrongRun,
+    MisaddressedMessage,
+    InvalidId,
+)
 from edge_agent.protocol.schema import (  # noqa: F401
     SCHEMA_VERSION,
     READ_VERSIONS,
