@@ -131,8 +131,10 @@ def run_supervisor(args: argparse.Namespace) -> int:
         summary.update(wall_s=time.perf_counter() - started, startup_s=ready_s, transport="zenoh", run=args.run,
                        bus={"physics_calls": physics.calls, "messages_out": transport.messages_out,
                             "messages_in": transport.messages_in, "forgeries": transport.forgeries.count,
+                            "overrides": transport.overrides,
                             "step_s": [b - a for a, b in zip(stamps, stamps[1:])]})
-        print(f"supervisor: forgeries dropped: {transport.forgeries.count}", file=sys.stderr)
+        print(f"supervisor: forgeries dropped: {transport.forgeries.count}; configures of someone else's "
+              f"accepted: {transport.overrides}", file=sys.stderr)
         if record is not None:  # before the halt: killed after it, the record is whole (nothing to resume)
             record.write_summary(summary)
         bus.publish_halt(session, args.run, sum(len(r.steps) for r in results),

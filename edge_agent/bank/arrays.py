@@ -607,6 +607,8 @@ class AgentBank:
         sift(was & (step < self._completed[idx]), lambda k: Refusal(
             Reason.STALE_STEP, f"configure at step {step} is before the last completed step "
                                f"{int(self._completed[sift.edge(k)])}"))
+        sift(was & (step == self._cfg_step[idx]), lambda k: Refusal(   # not a repeat (dup): no override
+            Reason.STALE_STEP, f"configure at step {step} differs from the configuration of step {step} in force"))
         sift(~((0 <= lo) & (lo < hi)), lambda k: Refusal(
             Reason.BAD_VALUE, f"need 0 <= L_min < L_max, got [{float(lo[k])}, {float(hi[k])}]"))
         sift(~((lo <= L) & (L <= hi)), lambda k: Refusal(

@@ -188,6 +188,7 @@ class Hosted:
         """The agent's reply; the state file is written first if the message changed the agent."""
         with self.lock:
             before = self.agent.revision
+            reconfigured = isinstance(message, p.Configure) and self.agent.configured
             reply = self.agent.handle(message)
             self.changed = self.agent.revision != before
             fault, self.agent.actuator_fault = self.agent.actuator_fault, None
@@ -196,8 +197,13 @@ class Hosted:
                 if fault is not None:
                     log.warning("edge %s: actuator fault, the move stopped at L = %r: %s", self.agent.edge,
                                 self.agent.L, fault)
+                if reconfigured:  # an override taken (PROTOCOL.md section 6, rule 3): always said
+                    log.warning("edge %s: a configure of step %d (id %r) replaced the configuration in force: "
+                                "alpha %r, L %r in [%r, %r], quantum %r", self.agent.edge, message.step,
+                                message.id, message.alpha, message.L, message.L_min, message.L_max,  # type: ignore[attr-defined]
+                                message.quantum)  # type: ignore[attr-defined]
             elif isinstance(reply, p.Refused):
-                (log.warning if fault is not None else log.info)(
+                (log.warning if fault is not None or reconfigured else log.info)(
                     "edge %s refused %s of step %d: %s", self.agent.edge, message.KIND, message.step, reply.text)
         return reply
 

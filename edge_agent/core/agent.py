@@ -176,6 +176,9 @@ class EdgeAgent:
             if message.step < self._completed:
                 raise _Refusal(Reason.STALE_STEP,
                                f"configure at step {message.step} is before the last completed step {self._completed}")
+            if message.step == self._config.step:  # not a repeat (rule 1 answered those): no override
+                raise _Refusal(Reason.STALE_STEP, f"configure at step {message.step} differs from the "
+                                                  f"configuration of step {message.step} in force")
         _check_configure_values(message)
         try:
             actuator = self._factory(message.L, message.L_min, message.L_max, message.quantum)

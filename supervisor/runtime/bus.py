@@ -28,7 +28,7 @@ import zenoh
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
 from edge_agent.protocol.identity import Forgeries
-from edge_agent.protocol.packed import pack_batch
+from edge_agent.protocol.packed import PackedBatch, pack_batch
 from edge_agent.bank.positions import Positions
 from edge_agent.bus.roster import RosterChange
 from edge_agent.bus.roster_watch import RosterWatch
@@ -176,6 +176,17 @@ def _log_foreign(tally: p.ReplyTally, start: int) -> None:
                     "%s: %s)", refusal.edge, refusal.about, refusal.step, refusal.re, refusal.reason, refusal.text)
 
 
+def _configure_replies(message: p.Message) -> list[p.Message]:
+    """The ``configured`` and configure ``refused`` replies a payload carries (a packed batch
+    of other kinds, a phase's acknowledgements, is not unpacked)."""
+    if isinstance(message, PackedBatch):
+        items = [m for part in message.parts if part.kind in ("configured", "refused")
+                 for m in part.messages(message.run, message.step)]
+    else:
+        items = p.unpack_replies(message)
+    return [m for m in items if isinstance(m, p.Configured) or (isinstance(m, p.Refused) and m.about == "configure")]
+
+
 def _edge_order(edge: str) -> tuple:
     return (0, int(edge), "") if edge.isdigit() else (1, 0, edge)
 
@@ -190,6 +201,8 @@ class BusTransport:
         self.session, self.run, self.presence = session, run, presence
         self._step_now = step_now
         self.forgeries = Forgeries(log)
+        self._configures_sent: set[tuple[int, str]] = set()  # (step, id) of this supervisor's configure rounds
+        self.overrides = 0  # configures of someone else's an agent accepted (each logged)
         self.timeout_s, self.retry_s = float(timeout_s), float(retry_s)
         self.cond = threading.Condition()
         self._inbox: list[p.Message] = []
@@ -218,6 +231,7 @@ class BusTransport:
         step_now = self._step_now() if self._step_now is not None else None
         if not self.forgeries.check(self.run, str(sample.key_expr), message, self.presence.members_of, step_now):
             return  # never reaches a tally nor the early replies kept for the next round
+        self._watch_configures(str(sample.key_expr), message)
         with self.cond:
             self.messages_in += 1
             tally = self._tally
@@ -227,6 +241,20 @@ class BusTransport:
                 _log_foreign(tally, foreign)
             if counted:
                 self.cond.notify_all()
+
+    def _watch_configures(self, key: str, message: p.Message) -> None:
+        """Say so when an agent answers a configure this supervisor did not send (PROTOCOL.md
+        section 6, rule 3): ``configured`` is an override it accepted, ``refused`` one it refused."""
+        for reply in _configure_replies(message):
+            if (reply.step, reply.re) in self._configures_sent:  # type: ignore[attr-defined]
+                continue
+            if isinstance(reply, p.Configured):
+                self.overrides += 1
+                log.warning("edge %s accepted a configure this supervisor did not send (step %d, id %r; on %s): "
+                            "its configuration was overridden", reply.edge, reply.step, reply.re, key)
+            else:
+                log.warning("edge %s refused a configure this supervisor did not send (step %d, id %r; on %s): "
+                            "%s: %s", reply.edge, reply.step, reply.re, key, reply.reason, reply.text)  # type: ignore[attr-defined]
 
     def _count(self, tally, message: p.Message) -> bool:
         """Feed one reply payload to the round's tally; what does not count and may belong to
@@ -297,6 +325,8 @@ class BusTransport:
         """One reply per message. Configure is sent here; free/clamped lengths were delivered
         by the physics server with its relax, so they are only re-sent to silent edges."""
         tally = p.ReplyTally(messages)
+        if tally.kind == "configure":
+            self._configures_sent.update((m.step, m.id) for m in messages)  # type: ignore[attr-defined]
         with self.cond:
             self._tally = tally
             self._replay(tally)
