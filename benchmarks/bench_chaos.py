@@ -1,22 +1,28 @@
 """Chaos benchmark: bus trainings with random faults injected mid-run (BENCHMARKS.md, "Chaos").
 
-    python benchmarks/bench_chaos.py [--runs 6] [--seed 0] [--json]
+    python benchmarks/bench_chaos.py [--runs 20] [--seed 0] [--json]
 
-Each run is a bus training (`symmetry-sim` and `nonlinear-39` in turn) on a Zenoh router on
-127.0.0.1, every component its own process (launcher.Stack, by hand and WITHOUT
-``secure()``: the run's bus has no access control, so that this script's own session can
-put on the agents' keys). While it runs, faults drawn from a seeded RNG land at chosen
-steps (once that many rows are in the run's steps.jsonl, plus a random fraction of a step):
+Each run is a bus training (`symmetry-sim` and `nonlinear-39` in turn) on the **secured
+default**: a Zenoh router with the run's access control and passwords (launcher.Stack,
+``secure()``), every component its own process with its own user. While it runs, faults
+drawn from a seeded RNG land at chosen steps (as soon as the first agent's reply of the
+planned phase of that step is heard):
 
 - ``agent``: SIGKILL of one agent process, restarted (it resumes from its state file);
 - ``physics``: SIGKILL of the physics server, restarted (it goes on from its memory file);
 - ``supervisor``: SIGKILL of the supervisor, restarted with ``--resume`` (same ``--out``);
 - ``partition``: the agent of one edge runs in a network namespace of this script's own
-  (a veth pair with addresses it assigns) and is cut off for a few seconds, then restored
-  (only as root with a working ``ip netns``; skipped, and said so, otherwise);
-- ``duplicate``: always on: a separate Zenoh session subscribes to the run's
-  ``edge/*/free`` and ``edge/*/clamped`` keys and re-puts some of what it saw after a random
-  delay (duplicates, some arriving out of order across keys).
+  (a veth pair with addresses it assigns) and is cut off for longer than the link's lease
+  (Zenoh's 10 s: the router drops its session and its token), then restored (only as root
+  with a working ``ip netns``; skipped, and said so, otherwise);
+- ``duplicate``: always on: the observer's session hears the run's ``edge/*/free`` and
+  ``edge/*/clamped`` puts and some of them are put again after a random delay, **with the
+  physics server's credentials** (a role that may put lengths);
+- ``forge``: always on: sessions with two agents' own credentials put, at every clamped
+  phase they hear on their own edge's key, messages that speak for someone else on their
+  own ``reply`` and ``state`` keys: another edge's ``actuated`` (with the step's request
+  id), ``refused`` and ``state``, and their own ``state`` at step 2^40 (PROTOCOL.md
+  section 3, "Identity": every receiver drops them).
 
 The truth is the fault-free in-process run (``supervisor.pytest_plugin.inproc_summary``):
 the bus run must end with the same halting rule, the same number of steps and the same L
@@ -46,16 +52,20 @@ import numpy as np
 import zenoh
 
 from edge_agent import protocol as p
-from edge_agent.bus.zenoh_config import CONNECT_RETRY, CONNECT_TIMEOUT_MS, zenoh_config
+from edge_agent.protocol.identity import forgery
 from physics_server.scenes import load_scene
 from supervisor.pytest_plugin import inproc_summary
 from supervisor.runtime.launcher import Stack, agent_name, free_port
+from supervisor.security.files import private_dir, write_client, write_router
+from supervisor.security.policy import agent_user
 
-SCENES = (("symmetry-sim", 16), ("nonlinear-39", 14))  # (scene, --steps)
+SCENES = (("symmetry-sim", 32), ("nonlinear-39", 24))  # (scene, --steps; nonlinear-39 halts before)
 KINDS = ("agent", "physics", "supervisor", "partition")
 FAULTS_PER_RUN = 4
-RUN_DEADLINE_S = 240.0      # one run, faults included, at most this long
-PARTITION_S = (2.0, 5.0)    # how long an agent is cut off
+RUN_DEADLINE_S = 300.0      # one run, faults included, at most this long
+PARTITION_S = (12.0, 16.0)  # how long an agent is cut off: past Zenoh's 10 s lease
+FORGERS = 2                 # agents whose credentials forge, per run
+BEYOND = 2 ** 40            # the step of a forged state
 DUP_PROBABILITY = 0.3       # of a seen free/clamped message being put again
 DUP_DELAY_S = (0.0, 0.4)
 DUP_MAX = 2000              # re-puts per run, at most
@@ -111,13 +121,14 @@ class Namespace:
             self.up = False
 
 
-# --- the duplicator ----------------------------------------------------------------------------
+# --- the duplicator and the forgers ------------------------------------------------------------
 class Duplicator:
     """Re-puts some of the run's free/clamped messages after a random delay (each distinct
-    payload at most once, so its own puts, heard again, are not duplicated again)."""
+    payload at most once, so its own puts, heard again, are not duplicated again): heard with
+    ``hear`` (the observer's session), put with ``put`` (the physics server's credentials)."""
 
-    def __init__(self, session: zenoh.Session, run: str, rng: random.Random):
-        self.session, self.run, self.rng = session, run, rng
+    def __init__(self, hear: zenoh.Session, put: zenoh.Session, run: str, rng: random.Random):
+        self.session, self.run, self.rng = put, run, rng
         self.seen: set[bytes] = set()
         self.queue: list[tuple[float, int, str, bytes]] = []
         self.lock = threading.Condition()
@@ -125,7 +136,7 @@ class Duplicator:
         self.put = {"free": 0, "clamped": 0}
         self.heard = 0
         self._n = 0
-        self._subs = [session.declare_subscriber(p.edge_pattern(run, ch), self._on) for ch in ("free", "clamped")]
+        self._subs = [hear.declare_subscriber(p.edge_pattern(run, ch), self._on) for ch in ("free", "clamped")]
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self._thread.start()
 
@@ -169,6 +180,80 @@ class Duplicator:
             sub.undeclare()
 
 
+class Forger:
+    """A session with agent ``edge``'s own credentials: at the first clamped length of each
+    step it hears on its own key, it puts on its own ``reply`` key another edge's
+    ``actuated`` (the step's request id, L at its range's end), ``refused`` and ``state``,
+    and its own ``state`` at step 2^40, and on its own ``state`` key another edge's state."""
+
+    def __init__(self, session: zenoh.Session, run: str, edge: str, others: list[str], rng: random.Random):
+        self.session, self.run, self.edge, self.others, self.rng = session, run, edge, others, rng
+        self.sent = 0
+        self.steps: set[int] = set()
+        self.lock = threading.Lock()
+        self._sub = session.declare_subscriber(p.clamped_key(run, edge), self._on)
+
+    def _on(self, sample) -> None:
+        try:
+            clamped = p.decode(sample.payload.to_bytes(), run=self.run)
+        except Exception:  # noqa: BLE001  (not ours to judge here)
+            return
+        with self.lock:
+            if clamped.step in self.steps:
+                return  # a re-send or a duplicate
+            self.steps.add(clamped.step)
+            other = self.rng.choice(self.others)
+        run, step, reply = self.run, clamped.step, p.reply_key(self.run, self.edge)
+
+        def state(edge: str, at: int) -> p.AgentState:
+            return p.AgentState(run=run, step=at, edge=edge, configured=True, L=1.0, pending_step=None,
+                                pending_task=None)
+        forged = [(reply, p.Actuated(run=run, step=step, task=clamped.task, edge=other, L=1.0, dL_requested=0.0,
+                                     dL_done=0.0, saturated=False, re=clamped.id)),
+                  (reply, p.Refused(run=run, step=step, edge=other, about="clamped", reason="bad_value",
+                                    text="forged", re=clamped.id)),
+                  (reply, state(other, step)), (reply, state(self.edge, BEYOND)),
+                  (p.state_key(run, self.edge), state(other, step))]
+        for key, message in forged:
+            try:
+                self.session.put(key, message.to_wire())
+                with self.lock:
+                    self.sent += 1
+            except zenoh.ZError:
+                pass
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class Tokens:
+    """The run's liveliness tokens, as the observer is told of them (a liveliness
+    subscriber: its role may not ask the physics server's token)."""
+
+    def __init__(self, session: zenoh.Session, run: str):
+        self.up: set[str] = set()
+        self.cond = threading.Condition()
+        self._sub = session.liveliness().declare_subscriber(f"{p.run_prefix(run)}/**", self._on, history=True)
+
+    def _on(self, sample) -> None:
+        with self.cond:
+            (self.up.add if sample.kind == zenoh.SampleKind.PUT else self.up.discard)(str(sample.key_expr))
+            self.cond.notify_all()
+
+    def wait(self, key: str, up: bool, limit_s: float, give_up=lambda: False) -> bool:
+        deadline = time.monotonic() + limit_s
+        with self.cond:
+            while (key in self.up) != up:
+                left = deadline - time.monotonic()
+                if left <= 0 or give_up():
+                    return False
+                self.cond.wait(min(left, 0.1))
+        return True
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
 # --- one run -------------------------------------------------------------------------------------
 @dataclass
 class Fault:
@@ -188,6 +273,8 @@ class RunResult:
     seed: int
     faults: list[Fault] = field(default_factory=list)
     duplicates: dict = field(default_factory=dict)
+    forged: int = 0           # forgeries sent with agents' own credentials
+    forgeries_counted: int = -1  # what the last supervisor's summary counted (-1: no summary)
     returncode: Optional[int] = None
     halted: str = ""
     halted_ref: str = ""
@@ -247,6 +334,8 @@ class Progress:
             msg = p.decode(sample.payload.to_bytes(), run=self.run)
         except Exception:  # noqa: BLE001  (not ours to judge here)
             return
+        if forgery(self.run, str(sample.key_expr), msg) is not None:
+            return  # a forger's: not the run's progress
         rank = self.RANK.get(msg.KIND)
         if rank is None:
             return
@@ -298,41 +387,33 @@ class ChaosRun:
 
     def start_agent(self, edge: str) -> None:
         if edge == self.guest:
-            conf = self.work / "guest.json5"
-            self.stack.start_agent([edge], config=str(conf), wrapper=self.ns.wrapper())
+            self.stack.start_agent([edge], config=str(self.guest_config), wrapper=self.ns.wrapper())
         else:
             self.stack.start_agent([edge])
 
-    def router_config(self) -> Path:
+    def start_router(self) -> None:
+        """The run's users and access control (every edge an agent process of its own); the
+        router listens on 127.0.0.1 and, for the namespace's agent, on the veth's host end."""
+        st = self.stack
+        st.secure(self.edges)
         port = free_port()
         listen = [f"tcp/127.0.0.1:{port}"] + ([f"tcp/{self.ns.host}:{port}"] if self.ns is not None else [])
-        conf = self.work / "router.json5"
-        conf.write_text(json.dumps({"mode": "router", "scouting": {"multicast": {"enabled": False}},
-                                    "listen": {"endpoints": listen}}))
-        if self.ns is not None:
-            (self.work / "guest.json5").write_text(json.dumps({
-                "mode": "client", "scouting": {"multicast": {"enabled": False}},
-                "connect": {"endpoints": [f"tcp/{self.ns.host}:{port}"], "timeout_ms": CONNECT_TIMEOUT_MS,
-                            "retry": CONNECT_RETRY}}))
-        return conf
+        st.start_router(config=str(write_router(private_dir(st.security_dir), st.policy, listen)))
+        st.set_endpoint(listen[0])
+        if self.ns is not None:  # the guest's own credentials, connecting through the namespace's link
+            self.guest_config = write_client(private_dir(self.work / "guest"), st.policy, agent_user(self.guest),
+                                             [listen[1]])
 
-    def token_gone(self, session: zenoh.Session, key: str, limit_s: float = 15.0) -> bool:
-        deadline = time.monotonic() + limit_s
-        while time.monotonic() < deadline:
-            if not [r for r in session.liveliness().get(key, timeout=1.0) if r.ok is not None]:
-                return True
-            time.sleep(0.1)
-        return False
+    def open_as(self, role: str) -> zenoh.Session:
+        return zenoh.open(zenoh.Config.from_file(self.stack.role_config(role)))
 
-    def token_back(self, session: zenoh.Session, key: str, proc, limit_s: float = 30.0) -> bool:
-        deadline = time.monotonic() + limit_s
-        while time.monotonic() < deadline and proc.poll() is None:
-            if [r for r in session.liveliness().get(key, timeout=1.0) if r.ok is not None]:
-                return True
-            time.sleep(0.1)
-        return False
+    def token_gone(self, tokens: Tokens, key: str, limit_s: float = 15.0) -> bool:
+        return tokens.wait(key, False, limit_s)
 
-    def inject(self, fault: Fault, session: zenoh.Session) -> None:
+    def token_back(self, tokens: Tokens, key: str, proc, limit_s: float = 30.0) -> bool:
+        return tokens.wait(key, True, limit_s, give_up=lambda: proc.poll() is not None)
+
+    def inject(self, fault: Fault, session: Tokens) -> None:
         st = self.stack
         started = time.monotonic()
         if fault.kind == "agent":
@@ -368,12 +449,17 @@ class ChaosRun:
         elif fault.kind == "partition":
             fault.target = f"edge {self.guest} cut off"
             cut = self.rng.uniform(*PARTITION_S)
+            token = p.agent_token(self.run, self.guest)
             self.ns.cut()
-            try:
-                time.sleep(cut)
+            try:  # the router drops the session once its lease runs out: the token goes
+                gone = self.token_gone(session, token, cut)
+                lost = time.monotonic() - started
+                time.sleep(max(0.0, cut - lost))
             finally:
                 self.ns.restore()
-            fault.note = f"{cut:.1f} s"
+            back = self.token_back(session, token, self.stack.procs[agent_name([self.guest])])
+            fault.note = f"{cut:.1f} s, " + (f"token gone at {lost:.1f} s" if gone else "token stayed") + \
+                (f", back {time.monotonic() - started - cut:.1f} s after" if back else ", not back in 30 s")
         fault.injected = True
         fault.seconds = time.monotonic() - started
 
@@ -383,43 +469,58 @@ class ChaosRun:
         res.halted_ref, res.steps_expected = ref["halted"], int(ref["steps"])
         res.faults = plan(self.rng, self.index, res.steps_expected, self.kinds)
         t0 = time.monotonic()
-        dup = None
+        sessions: list[zenoh.Session] = []
+        forgers: list[Forger] = []
         with Stack(self.run, self.work / "stack", log_level=self.log_level) as st:
             self.stack = st
             try:
-                st.start_router(config=str(self.router_config()))
+                self.start_router()
                 st.start_physics(self.scene, seed=self.seed)
                 for edge in self.edges:
                     self.start_agent(edge)
-                with zenoh.open(zenoh_config(connect=[st.endpoint])) as session:
-                    dup = Duplicator(session, self.run, random.Random(self.rng.random()))
-                    self.start_supervisor()
-                    deadline = t0 + self.deadline_s
-                    progress = Progress(session, self.run)
-                    for fault in res.faults:
-                        landed = progress.wait(fault.at_step, fault.phase,
-                                               lambda: st.procs["supervisor"].poll() is not None, deadline)
-                        if landed and st.procs["supervisor"].poll() is None:
-                            self.inject(fault, session)
-                        else:
-                            fault.note = fault.note or "not injected: the run had ended"
-                    sup = st.procs["supervisor"]
-                    try:
-                        res.returncode = sup.wait(max(1.0, deadline - time.monotonic()))
-                    except subprocess.TimeoutExpired:
-                        res.error = f"no end within {self.deadline_s:.0f} s"
-                    dup.close()
-                    progress.close()
-                    res.duplicates = {"heard": dup.heard, **dup.put}
+                observer, physics = self.open_as("observer"), self.open_as("physics")
+                sessions += [observer, physics]
+                tokens = Tokens(observer, self.run)
+                dup = Duplicator(observer, physics, self.run, random.Random(self.rng.random()))
+                for edge in self.rng.sample([e for e in self.edges if e != self.guest], FORGERS):
+                    own = self.open_as(agent_user(edge))
+                    sessions.append(own)
+                    forgers.append(Forger(own, self.run, edge, [e for e in self.edges if e != edge],
+                                          random.Random(self.rng.random())))
+                self.start_supervisor()
+                deadline = t0 + self.deadline_s
+                progress = Progress(observer, self.run)
+                for fault in res.faults:
+                    landed = progress.wait(fault.at_step, fault.phase,
+                                           lambda: st.procs["supervisor"].poll() is not None, deadline)
+                    if landed and st.procs["supervisor"].poll() is None:
+                        self.inject(fault, tokens)
+                    else:
+                        fault.note = fault.note or "not injected: the run had ended"
+                sup = st.procs["supervisor"]
+                try:
+                    res.returncode = sup.wait(max(1.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    res.error = f"no end within {self.deadline_s:.0f} s"
+                dup.close()
+                progress.close()
+                tokens.close()
+                res.duplicates = {"heard": dup.heard, **dup.put}
+                for forger in forgers:
+                    forger.close()
+                res.forged = sum(forger.sent for forger in forgers)
             except Exception as exc:  # noqa: BLE001  (reported, the run counts as failed)
                 res.error = f"{type(exc).__name__}: {exc}"
             finally:
+                for session in sessions:
+                    session.close()
                 res.wall_s = time.monotonic() - t0
                 self.logs = {name: st.log(name) for name in st.procs}
         res.rows = rows_of(self.out / "steps.jsonl")
         summary = self._summary()
         if summary is not None:
             res.halted = summary.get("halted", "")
+            res.forgeries_counted = int(summary.get("bus", {}).get("forgeries", -1))
             if summary.get("L_final") is not None and len(summary["L_final"]) == len(ref["L_final"]):
                 res.max_dL = float(np.max(np.abs(np.asarray(summary["L_final"], float)
                                                  - np.asarray(ref["L_final"], float)), initial=0.0))
@@ -442,21 +543,23 @@ class ChaosRun:
 
 # --- the report ----------------------------------------------------------------------------------
 def table(results: list[RunResult]) -> str:
-    head = ("| run | scene | seed | faults injected (at step) | dup re-puts | steps rec/exp | halted | "
-            "max abs(L - L_ref) | wall s | ok |")
-    lines = [head, "| " + " | ".join(["---"] * 10) + " |"]
+    head = ("| run | scene | seed | faults injected (at step) | dup re-puts | forged (counted by the last "
+            "supervisor) | steps rec/exp | halted | max abs(L - L_ref) | wall s | ok |")
+    lines = [head, "| " + " | ".join(["---"] * 11) + " |"]
     for r in results:
         faults = ", ".join(f"{f.kind}@{f.at_step}{f.phase[0]}" + (f" ({f.target}{', ' + f.note if f.note else ''})"
                                                      if f.injected else " (not injected)") for f in r.faults)
         dups = r.duplicates.get("free", 0) + r.duplicates.get("clamped", 0)
         rows = f"{len(r.rows)}/{r.steps_expected}" + ("" if r.rows_ok else " (missing/duplicated rows!)")
-        lines.append(f"| {r.index} | {r.scene} | {r.seed} | {faults} | {dups} | {rows} | {r.halted or '-'} | "
+        counted = "-" if r.forgeries_counted < 0 else str(r.forgeries_counted)
+        lines.append(f"| {r.index} | {r.scene} | {r.seed} | {faults} | {dups} | {r.forged} ({counted}) | {rows} | "
+                     f"{r.halted or '-'} | "
                      f"{r.max_dL:.1e} | {r.wall_s:.1f} | {'yes' if r.ok else 'NO: ' + (r.error or 'differs')} |")
     return "\n".join(lines)
 
 
 def totals(results: list[RunResult], skipped: str = "") -> str:
-    kinds = list(KINDS) + ["duplicate"]
+    kinds = list(KINDS) + ["duplicate", "forge"]
     injected = {k: 0 for k in kinds}
     survived = {k: 0 for k in kinds}
     for r in results:
@@ -467,6 +570,8 @@ def totals(results: list[RunResult], skipped: str = "") -> str:
         n = r.duplicates.get("free", 0) + r.duplicates.get("clamped", 0)
         injected["duplicate"] += n
         survived["duplicate"] += n if r.ok else 0
+        injected["forge"] += r.forged
+        survived["forge"] += r.forged if r.ok else 0
     finite = [r.max_dL for r in results if np.isfinite(r.max_dL)]
     lines = ["| fault | injected | survived |", "| --- | --- | --- |"]
     lines += [f"| {k} | {injected[k]} | {survived[k]}"
@@ -481,7 +586,7 @@ def totals(results: list[RunResult], skipped: str = "") -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--runs", type=int, default=6)
+    ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="also print every run's result as one JSON line")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, records)")
@@ -506,8 +611,8 @@ def main(argv=None) -> int:
                 ns.remove()
                 ns = None
         kinds = KINDS if ns is not None else tuple(k for k in KINDS if k != "partition")
-        print(f"bench_chaos: {args.runs} run(s), seed {args.seed}; bus by hand WITHOUT access control "
-              f"(the duplicator's session puts on the agents' keys); partition: "
+        print(f"bench_chaos: {args.runs} run(s), seed {args.seed}; the secured bus (access control, a user "
+              f"a role; duplicates put as the physics server, forgeries as {FORGERS} agents); partition: "
               f"{'on (namespace ' + ns.ns + ')' if ns else 'skipped (' + why + ')'}", file=sys.stderr, flush=True)
         for i in range(args.runs):
             scene, steps = SCENES[i % len(SCENES)]
@@ -522,7 +627,8 @@ def main(argv=None) -> int:
             faults = ", ".join(f"{f.kind}@{f.at_step}{f.phase[0]}{'' if f.injected else '(not injected)'}" for f in res.faults)
             print(f"run {i}: {scene} seed {seed}: exit {res.returncode}, halted {res.halted or '-'} "
                   f"(ref {res.halted_ref}), rows {len(res.rows)}/{res.steps_expected}, max |dL| {res.max_dL:.1e}, "
-                  f"faults {faults}, duplicates {res.duplicates}, {res.wall_s:.1f} s"
+                  f"faults {faults}, duplicates {res.duplicates}, forged {res.forged} (counted "
+                  f"{res.forgeries_counted}), {res.wall_s:.1f} s"
                   f"{'' if res.ok else ' FAILED: ' + (res.error or 'differs')}", file=sys.stderr, flush=True)
             if not res.ok:
                 for name, text in run.logs.items():
@@ -536,6 +642,7 @@ def main(argv=None) -> int:
                                   "halted": res.halted, "halted_ref": res.halted_ref, "rows": res.rows,
                                   "steps_expected": res.steps_expected, "max_dL": res.max_dL,
                                   "faults": [f.__dict__ for f in res.faults], "duplicates": res.duplicates,
+                                  "forged": res.forged, "forgeries_counted": res.forgeries_counted,
                                   "wall_s": res.wall_s, "error": res.error}), flush=True)
     finally:
         if ns is not None:
