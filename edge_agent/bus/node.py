@@ -168,8 +168,10 @@ class Hosted:
     def run(self) -> str:
         return self.agent.run
 
-    def on_bytes(self, payload: bytes, channel: str) -> Optional[p.Message]:
-        """Decode, check it came on its own key, handle, persist; the reply (None: dropped)."""
+    def on_bytes(self, payload: bytes, channel: str, wildcard: bool = False) -> Optional[p.Message]:
+        """Decode, check it came on its own key, handle, persist; the reply (None: dropped).
+        ``wildcard``: it came on a key whose edge chunk is a wildcard (``edge/*/free``): then
+        a message naming another edge is simply not this agent's (PROTOCOL.md section 14)."""
         agent = self.agent
         try:
             message = p.decode(payload, run=agent.run)
@@ -178,6 +180,8 @@ class Hosted:
         except ProtocolError as exc:
             log.warning("edge %s: dropped payload: %s: %s", agent.edge, type(exc).__name__, exc)
             return None
+        if wildcard and getattr(message, "edge", None) != agent.edge:
+            return None  # addressed to every edge the key takes in: this one is another's
         # a request for another edge (protocol.identity); an agent has no step in progress of its
         # own: the step a request names is the one in progress (section 6 orders them)
         if not self.forgeries.check(agent.run, p.edge_key(agent.run, agent.edge, channel), message):
@@ -407,7 +411,8 @@ class AgentNode:
 
     # --- traffic ---------------------------------------------------------------------------
     def _on_put(self, hosted: Hosted, sample: zenoh.Sample) -> None:
-        reply = _unless_stopping(hosted.on_bytes, sample.payload.to_bytes(), str(sample.key_expr).rsplit("/", 1)[-1])
+        key = str(sample.key_expr)
+        reply = _unless_stopping(hosted.on_bytes, sample.payload.to_bytes(), key.rsplit("/", 1)[-1], _wild(key))
         if reply is not None:
             hosted.reply_pub.put(reply.to_wire())
             if hosted.changed:
@@ -427,7 +432,7 @@ class AgentNode:
         if channel not in ("configure", "free", "clamped") or query.payload is None:
             log.warning("edge %s: dropped query on %s", hosted.agent.edge, query.key_expr)
             return
-        reply = _unless_stopping(hosted.on_bytes, query.payload.to_bytes(), channel)
+        reply = _unless_stopping(hosted.on_bytes, query.payload.to_bytes(), channel, _wild(str(query.key_expr)))
         if reply is not None:
             query.reply(key, reply.to_wire())
             if hosted.changed:
@@ -507,6 +512,12 @@ class AgentNode:
         if self._bank is not None:
             with self._bank_lock:
                 self._bank.close()
+
+
+def _wild(key: str) -> bool:
+    """The key's edge chunk is a wildcard (``*``, ``$*``, ``**``): it addresses many edges."""
+    parts = key.split("/")
+    return len(parts) < 4 or "*" in parts[3]
 
 
 def _unless_stopping(handle, *args) -> Optional[p.Message]:

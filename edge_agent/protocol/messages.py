@@ -7,7 +7,8 @@ from typing import Any, Callable, ClassVar, Optional, TypeVar
 import msgpack
 
 from edge_agent.errors import MalformedMessage, RefusedError, UnknownKind, WrongVersion
-from edge_agent.protocol.schema import (READ_VERSIONS, SCHEMA_VERSION, _KIND_SINCE, _RELAX_OPTION_SINCE, ErrorCode,
+from edge_agent.protocol.schema import (READ_VERSIONS, SCHEMA_VERSION, _KIND_SINCE, _RELAX_OPTION_SINCE,
+                                        _STIFFNESS_FIELDS, _STIFFNESS_SINCE, ErrorCode,
                                         Validator)
 from edge_agent.protocol.validators import STIFFNESS_DOFS, _K_FIELDS, _bool, _count, _dof, _error_code, _f64_bytes, _float, _ident, _list_of, _name, _optional, _phase, _primitive_map, _reason, _request_id, _spec_map, _text, _type_name, _value_map
 
@@ -424,6 +425,8 @@ class Batch(Message):
     def __post_init__(self) -> None:
         super().__post_init__()
         for i, item in enumerate(self.items):
+            if "edge" not in type(item).SPEC:  # PROTOCOL.md section 14: as a packed part's kind
+                raise MalformedMessage(f"batch.items[{i}] is a {item.KIND}: a batch carries per-edge messages only")
             if item.run != self.run or item.step != self.step:
                 raise MalformedMessage(
                     f"batch.items[{i}] is for run {item.run!r} step {item.step}, "
@@ -476,6 +479,11 @@ def _from_map(obj: Any, where: str) -> Message:
         raise UnknownKind(f"{where} has unknown kind {kind!r}; known kinds: {', '.join(sorted(KINDS))}")
     if version < _KIND_SINCE.get(kind, 0):
         raise WrongVersion(f"{where}: kind {kind!r} needs schema version {_KIND_SINCE[kind]}, got {version}")
+    if version < _STIFFNESS_SINCE:
+        newer = [k for k in _STIFFNESS_FIELDS.get(kind, ()) if k in obj]
+        if newer:
+            raise WrongVersion(f"{where}: {kind} field {newer[0]!r} needs schema version {_STIFFNESS_SINCE}, "
+                               f"got {version}")
     if kind == "relax_request" and isinstance(obj.get("options"), dict):
         newer = sorted(k for k in obj["options"] if isinstance(k, str) and version < _RELAX_OPTION_SINCE.get(k, 0))
         if newer:

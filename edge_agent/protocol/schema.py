@@ -10,6 +10,11 @@ SCHEMA_VERSION = 4  # 2: the physics channel (physics_call, physics_answer, rost
 READ_VERSIONS = (2, 3, 4)
 _KIND_SINCE = {"packed": 3}  # kinds newer than the oldest version read
 _RELAX_OPTION_SINCE = {"free_of": 4}  # relax_request options newer than the oldest version read
+# the stiffness fields of section 16 (schema 3), per kind: a version-2 message holding one is WrongVersion
+_STIFFNESS_SINCE = 3
+_STIFFNESS_FIELDS = {"configure": ("dof", "l", "slack", "k", "k_min", "k_max", "k_quantum", "alpha_k"),
+                     "configured": ("k",), "state": ("k",),
+                     "actuated": ("k", "dk_requested", "dk_done", "k_saturated")}
 # Per-edge messages are about 100 bytes; the default limit leaves room and refuses floods.
 MAX_MESSAGE_BYTES = 1 << 16
 # Receivers of RelaxDone and Batch (whole-network arrays) pass this limit explicitly.

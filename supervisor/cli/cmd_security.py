@@ -7,7 +7,8 @@ It writes (every file mode 0600, DIR 0700; docs/SECURITY.md):
 - ``router.json5``: the router's configuration: user/password authentication and an
   ``access_control`` block, default deny, one role per user (supervisor/security/policy.py);
 - ``supervisor.json5``, ``physics.json5``, ``observer.json5``: each component's own user;
-- ``agent-<edge>.json5``: one per tunable edge (``python -m edge_agent --edge <edge>``);
+- ``agent-<edge>.json5``: one per tunable edge served alone (``python -m edge_agent --edge
+  <edge>``): every edge by default, with ``--agents-per-process N`` only the edges left over;
 - ``group-<id>.json5``: with ``--agents-per-process N``, one per process of N agents
   (``python -m edge_agent --edges a,b,...``; the file fixes the process's Zenoh id, which
   names its batch keys); ``agents.json5`` with ``--pool`` (``--all-of-run`` or
@@ -77,7 +78,10 @@ def run_init(args: argparse.Namespace) -> int:
     try:
         scene = load_scene(args.scene, size=args.size, seed=args.seed)
         edges = [str(int(e)) for e in scene.tunable]
-        policy = make_policy(args.run_id, edges, agent_groups(edges, args.agents_per_process), pool=args.pool)
+        # one credential a process (SECURITY.md): a group's for a process of several edges, an
+        # agent's for an edge left alone; never both for one edge
+        policy = make_policy(args.run_id, edges, agent_groups(edges, args.agents_per_process), pool=args.pool,
+                             alone=False)
     except (PhysicsError, PolicyError, ValueError, LookupError) as exc:
         print(f"clnet security init: {exc}", file=sys.stderr)
         return 2

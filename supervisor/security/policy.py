@@ -446,9 +446,9 @@ def _merged(grants: Iterable[Grant]) -> list[Grant]:
 
 def make_policy(run: str, edges: Sequence[str] = (), groups: Sequence[Sequence[str]] = (), *,
                 pool: bool = False, supervisor_resends: bool = True,
-                group_ids: Optional[Sequence[str]] = None, token=None) -> RunPolicy:
+                group_ids: Optional[Sequence[str]] = None, token=None, alone: bool = True) -> RunPolicy:
     """The run's roles: supervisor, physics, observer, then ``add_agents(edges, groups, ...)``.
-    ``token``: the password maker (default ``secrets.token_urlsafe``)."""
+    ``token``: the password maker (default ``secrets.token_urlsafe``); ``alone``: as ``add_agents``'s."""
     _check(run, "run")
     policy = RunPolicy(run, (), token=token or (lambda: secrets.token_urlsafe(24)))
     policy.router_password = policy.token()
@@ -456,7 +456,7 @@ def make_policy(run: str, edges: Sequence[str] = (), groups: Sequence[Sequence[s
     policy.add(PHYSICS, physics_grants(run), PHYSICS)
     policy.add(OBSERVER, observer_grants(run), OBSERVER)
     if edges or groups or pool:
-        policy.add_agents(edges, groups, pool=pool, group_ids=group_ids)
+        policy.add_agents(edges, groups, pool=pool, group_ids=group_ids, alone=alone)
     return policy
 
 
