@@ -157,14 +157,9 @@ SEED = 3
 
 
 def train_args(work_dir: Path, **extra) -> argparse.Namespace:
-    from supervisor.cli.cmd_train import add_train_arguments
-    parser = argparse.ArgumentParser()
-    add_train_arguments(parser)
-    args = parser.parse_args(["symmetry-sim", "--seed", str(SEED), "--steps", str(STEPS), "--json"])
-    args.work_dir = work_dir
-    for name, value in extra.items():
-        setattr(args, name, value)
-    return args
+    """`clnet train symmetry-sim --transport zenoh --json` as tests/test_security.py launches it."""
+    from tests.test_security import train_args as security_train_args
+    return security_train_args(work_dir, **{"seed": SEED, "steps": STEPS, **extra})
 
 
 def _session_of(path: str, tmp: Path, name: str):
