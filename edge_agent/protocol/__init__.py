@@ -7,8 +7,8 @@ The format is specified in PROTOCOL.md (top level); this package is its referenc
 implementation and imports only the standard library and msgpack. Its modules, one role
 each: ``schema`` (version, limits, codes), ``validators`` (field checks), ``messages`` (the
 kinds), ``codec`` (bytes <-> messages), ``keys`` (key expressions), ``deliveries`` (a phase's
-lengths and their routing), ``tally`` (barrier bookkeeping), ``packed`` (packed batches,
-section 15). This module is the front door: ``from edge_agent import protocol as p``.
+lengths and their routing), ``tally`` (barrier bookkeeping), ``identity`` (does a message
+speak for its key: section 3), ``packed`` (packed batches, section 15). This module is the front door: ``from edge_agent import protocol as p``.
 """
 from __future__ import annotations
 

@@ -7,7 +7,8 @@
 - ``BusTransport``: the transport port, ``exchange(messages) -> replies``. Zenoh has no
   barrier, so one is built from what it has: the roster from liveliness tokens, and the
   replies counted per step and per edge (``protocol.ReplyTally``: duplicates, stale
-  steps, other runs and superseded echoes do not count). Silent edges get the identical
+  steps, other runs and superseded echoes do not count). A reply that does not speak for
+  the key it came on (``protocol.identity``) is dropped before any tally sees it. Silent edges get the identical
   request again every ``retry_s`` and at once when their token comes back (a restarted
   agent); at ``timeout_s`` the barrier fails naming the edges.
 
