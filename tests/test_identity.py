@@ -2,8 +2,8 @@
 
 The pure check (``edge_agent.protocol.identity``) against spelled-out cases, then whole
 secured runs (`clnet train symmetry-sim --transport zenoh`) in which a forger holding a real
-role's credentials puts, at every clamped phase it hears, the forgeries the issue found:
-with agent-1's credentials (one agent a process) an ``actuated`` of edge 0 with L = 1.0, a
+role's credentials puts, at every clamped phase it hears (but the last step's), the
+forgeries the issue found: with agent-1's credentials (one agent a process) an ``actuated`` of edge 0 with L = 1.0, a
 ``state`` of edge 0 at step 2^40 and a refusal of edge 0 with the step's request id, all on
 agent-1's own reply key, and agent-1's own ``state`` at step 2^40; with a group's (agents
 batched two a process) a packed ``actuated`` naming a non-member, a batch naming a member
@@ -174,7 +174,9 @@ def _session_of(path: str, tmp: Path, name: str):
 
 
 class Forger:
-    """Puts the forgeries at every clamped phase it hears (a thread of zenoh callbacks)."""
+    """Puts the forgeries at every clamped phase it hears but the last step's (a thread of
+    zenoh callbacks): the forgeries of a step are in, whatever the timing, long before the
+    run's last barrier, after which the summary counts them."""
 
     def __init__(self, run: str, session, hear: str, forge) -> None:
         import zenoh
@@ -189,8 +191,8 @@ class Forger:
         items = p.unpack_replies(message)
         clamped = [m for m in items if m.KIND == "clamped"]
         with self.lock:
-            if not clamped or message.step in self.steps:
-                return  # a free phase, or a re-send
+            if not clamped or message.step in self.steps or message.step >= STEPS:
+                return  # a free phase, a re-send, or the last step
             self.steps.add(message.step)
             for key, forged in self.forge(clamped[0]):
                 self.session.put(key, forged.to_wire())
@@ -275,8 +277,7 @@ def reference():
 def test_forgeries_with_a_real_roles_credentials_are_dropped_and_counted(tmp_path, reference, per_process):
     code, summary, forger, physics_log = attacked(tmp_path, per_process)
     assert code == 0 and summary is not None
-    assert forger.steps == set(range(1, STEPS + 1)) and forger.sent == len(forger.steps) * (4 if per_process == 1
-                                                                                           else 3)
+    assert forger.steps == set(range(1, STEPS)) and forger.sent == len(forger.steps) * (4 if per_process == 1 else 3)
     assert summary["steps"] == reference["steps"] == STEPS
     assert summary["L_final"] == reference["L_final"]  # to the bit
     # nothing real was lost to a forgery: no request had to be sent again
@@ -285,3 +286,23 @@ def test_forgeries_with_a_real_roles_credentials_are_dropped_and_counted(tmp_pat
     # the physics server hears the same keys and dropped the same forgeries (its last word)
     counted = [int(n) for n in re.findall(r"forgeries dropped: (\d+)", physics_log)]
     assert counted == [forger.sent], physics_log[-2000:]
+
+
+# ------------------------------------------------------------------ the live view
+def test_the_live_view_takes_a_groups_reply_only_for_its_members():
+    """`clnet watch` (supervisor/watch/bus.py) runs the same check: a group's reply naming
+    a member is shown, one naming an edge the roster does not give the group is dropped."""
+    from supervisor.watch.bus import BusObserver
+    from supervisor.watch.model import WatchModel
+    from tests.test_watch import RUN as WATCH_RUN, _Recorder, _Sample, _actuated
+    model = WatchModel(WATCH_RUN, None, sources=["bus"])
+    obs = BusObserver(_Recorder(), WATCH_RUN, model)
+    obs._roster.on_member(_Sample(f"clnet/{WATCH_RUN}/members/g1/0"))
+    key = f"clnet/{WATCH_RUN}/group/g1/reply"
+    obs._on_reply(_Sample(key, pack_batch(WATCH_RUN, 1, [_actuated("0", 1, 0.8)]).to_wire()))
+    obs._on_reply(_Sample(key, pack_batch(WATCH_RUN, 1, [_actuated("0", 1, 0.8), _actuated("2", 1, 0.8)]).to_wire()))
+    obs._on_reply(_Sample(f"clnet/{WATCH_RUN}/edge/1/reply", _actuated("0", 1, 0.9).to_wire()))
+    view = model.view()
+    assert [(a["edge"], a["replies"]) for a in view["agents"]] == [("0", 1)]
+    assert view["dropped"]["count"] == 2
+    assert any("not its member" in text for text in view["dropped"]["last"])
