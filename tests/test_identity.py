@@ -4,11 +4,11 @@ The pure check (``edge_agent.protocol.identity``) against spelled-out cases, the
 secured runs (`clnet train symmetry-sim --transport zenoh`) in which a forger holding a real
 role's credentials puts, at every clamped phase it hears (but the last step's), the
 forgeries the issue found: with agent-1's credentials (one agent a process) an
-``actuated`` of edge 0 with L = 1.0, a ``state`` of edge 0 at step 2^40 and a refusal of edge 0 with the step's request id, all on
-agent-1's own reply key, and agent-1's own ``state`` at step 2^40; with a group's (agents
-batched two a process) a packed ``actuated`` naming a non-member, a batch naming a member
-and a non-member, and a packed ``state`` of a member at step 2^40, on the group's own reply
-key. Each run must end at the in-process L to the bit, with no request sent twice, and the
+``actuated`` of edge 0 with L = 1.0, a ``state`` of edge 0 at step 2^40 and a refusal of
+edge 0 with the step's request id, all on agent-1's own reply key, and agent-1's own
+``state`` at step 2^40; with a group's (agents batched two a process) a packed
+``actuated`` naming a non-member, a batch naming a member and a non-member, and a packed
+``state`` of a member at step 2^40, on the group's own reply key. Each run must end at the in-process L to the bit, with no request sent twice, and the
 supervisor's summary and the physics server's log must count every forgery sent.
 """
 from __future__ import annotations
