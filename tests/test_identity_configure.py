@@ -160,3 +160,21 @@ def test_a_configure_sent_mid_run_with_the_supervisors_credentials_changes_nothi
     assert "overridden" not in err
     assert "configures of someone else's accepted: 0" in err
     assert Path(tmp_path / "logs").is_dir()
+
+
+def test_the_supervisor_says_so_of_every_refusal_nothing_will_count(caplog):
+    """A refusal of an older step than the round's (a duplicate refused stale, a forged
+    configure's answer kept for later) is not counted, and not dropped unseen either."""
+    from edge_agent.protocol.packed import pack_batch
+    from supervisor.runtime.bus import BusTransport
+    transport = BusTransport.__new__(BusTransport)   # the counting only: no session
+    transport._inbox = []
+    tally = p.ReplyTally([p.FreeLength(run=RUN, step=2, task="t", edge="1", s=1.0, id="k.2.free")])
+    old = p.Refused(run=RUN, step=1, edge="1", about="free", reason="stale_step", text="late", re="k.1.free")
+    with caplog.at_level(logging.WARNING, logger="clnet.supervisor"):
+        assert not transport._count(tally, old)
+        assert not transport._count(tally, pack_batch(RUN, 1, [old]))
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines == ["ignored a refusal of a step before step 2 (edge 1, free of step 1, id 'k.1.free': "
+                     "stale_step: late)"] * 2
+    assert transport._inbox == [] and tally.missing == ["1"]

@@ -177,15 +177,27 @@ def _log_foreign(tally: p.ReplyTally, start: int) -> None:
                     "%s: %s)", refusal.edge, refusal.about, refusal.step, refusal.re, refusal.reason, refusal.text)
 
 
-def _configure_replies(message: p.Message) -> list[p.Message]:
-    """The ``configured`` and configure ``refused`` replies a payload carries (a packed batch
-    of other kinds, a phase's acknowledgements, is not unpacked)."""
+def _replies_of(message: p.Message, kinds: tuple[str, ...]) -> list[p.Message]:
+    """The replies of ``kinds`` a payload carries (a packed batch's other parts, a phase's
+    acknowledgements, are not unpacked)."""
     if isinstance(message, PackedBatch):
-        items = [m for part in message.parts if part.kind in ("configured", "refused")
-                 for m in part.messages(message.run, message.step)]
-    else:
-        items = p.unpack_replies(message)
-    return [m for m in items if isinstance(m, p.Configured) or (isinstance(m, p.Refused) and m.about == "configure")]
+        return [m for part in message.parts if part.kind in kinds for m in part.messages(message.run, message.step)]
+    return [m for m in p.unpack_replies(message) if m.KIND in kinds]
+
+
+def _configure_replies(message: p.Message) -> list[p.Message]:
+    """The ``configured`` and configure ``refused`` replies a payload carries."""
+    return [m for m in _replies_of(message, ("configured", "refused"))
+            if isinstance(m, p.Configured) or m.about == "configure"]  # type: ignore[attr-defined]
+
+
+def _log_discarded(message: p.Message, step: int) -> None:
+    """Say so, for each refusal in a reply payload of a step before the round's (``step``),
+    that nothing will count it: no refusal goes unseen (PROTOCOL.md section 6)."""
+    for refusal in _replies_of(message, ("refused",)):
+        log.warning("ignored a refusal of a step before step %d (edge %s, %s of step %d, id %r: %s: %s)", step,
+                    refusal.edge, refusal.about, refusal.step, refusal.re, refusal.reason,  # type: ignore[attr-defined]
+                    refusal.text)  # type: ignore[attr-defined]
 
 
 def _edge_order(edge: str) -> tuple:
@@ -266,6 +278,8 @@ class BusTransport:
                 return True
             if tally is None or message.step >= tally.step:
                 self._inbox.append(message)
+            else:
+                _log_discarded(message, tally.step)
             return False
         counted = False
         for msg in p.unpack_replies(message):
@@ -273,6 +287,8 @@ class BusTransport:
                 counted = True
             elif msg.step >= tally.step:
                 self._inbox.append(msg)
+            else:
+                _log_discarded(msg, tally.step)
         return counted
 
     def _replay(self, tally) -> None:
@@ -281,8 +297,12 @@ class BusTransport:
         for message in early:
             items = [message] if isinstance(tally, ColumnTally) else p.unpack_replies(message)
             for msg in items:
-                if not tally.add(msg) and msg.step > tally.step:
+                if tally.add(msg):
+                    continue
+                if msg.step > tally.step:
                     self._inbox.append(msg)
+                elif msg.step < tally.step:  # (of the round's step: told as foreign, or not the round's kind)
+                    _log_discarded(msg, tally.step)
 
     def _on_foreign_halt(self) -> None:
         with self.cond:
