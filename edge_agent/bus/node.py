@@ -19,7 +19,7 @@ import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -27,6 +27,7 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.core.agent import EdgeAgent, handle_batch
+from edge_agent.protocol.identity import Forgeries
 from edge_agent.protocol.packed import PackedBatch, pack_batch
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError,
@@ -133,6 +134,7 @@ class Hosted:
     lock: threading.Lock
     state_listened: bool = False
     changed: bool = False  # the last message handled changed the agent (else: duplicate or refused)
+    forgeries: Forgeries = field(default_factory=lambda: Forgeries(log))  # the node's, shared by its agents
 
     def on_matching(self, status: zenoh.MatchingStatus) -> None:
         self.state_listened = bool(status.matching)
@@ -141,17 +143,23 @@ class Hosted:
     def run(self) -> str:
         return self.agent.run
 
-    def on_bytes(self, payload: bytes, channel: str) -> Optional[p.Message]:
-        """Decode, check it came on its own key, handle, persist; the reply (None: dropped)."""
+    def on_bytes(self, payload: bytes, channel: str, wildcard: bool = False) -> Optional[p.Message]:
+        """Decode, check it came on its own key, handle, persist; the reply (None: dropped).
+        ``wildcard``: it came on a key whose edge chunk is a wildcard (``edge/*/free``): then
+        a message naming another edge is simply not this agent's (PROTOCOL.md section 14)."""
         agent = self.agent
         try:
             message = p.decode(payload, run=agent.run)
-            if message.KIND != channel or getattr(message, "edge", None) != agent.edge:
-                raise MisaddressedMessage(
-                    f"a {message.KIND} for edge {getattr(message, 'edge', None)!r} on edge {agent.edge}'s "
-                    f"{channel} key")
+            if message.KIND != channel:
+                raise MisaddressedMessage(f"a {message.KIND} on edge {agent.edge}'s {channel} key")
         except ProtocolError as exc:
             log.warning("edge %s: dropped payload: %s: %s", agent.edge, type(exc).__name__, exc)
+            return None
+        if wildcard and getattr(message, "edge", None) != agent.edge:
+            return None  # addressed to every edge the key takes in: this one is another's
+        # a request for another edge (protocol.identity); an agent has no step in progress of its
+        # own: the step a request names is the one in progress (section 6 orders them)
+        if not self.forgeries.check(agent.run, p.edge_key(agent.run, agent.edge, channel), message):
             return None
         return self.handle(message)
 
@@ -159,6 +167,7 @@ class Hosted:
         """The agent's reply; the state file is written first if the message changed the agent."""
         with self.lock:
             before = self.agent.revision
+            reconfigured = isinstance(message, p.Configure) and self.agent.configured
             reply = self.agent.handle(message)
             self.changed = self.agent.revision != before
             fault, self.agent.actuator_fault = self.agent.actuator_fault, None
@@ -167,8 +176,13 @@ class Hosted:
                 if fault is not None:
                     log.warning("edge %s: actuator fault, the move stopped at L = %r: %s", self.agent.edge,
                                 self.agent.L, fault)
+                if reconfigured:  # an override taken (PROTOCOL.md section 6, rule 3): always said
+                    log.warning("edge %s: a configure of step %d (id %r) replaced the configuration in force: "
+                                "alpha %r, L %r in [%r, %r], quantum %r", self.agent.edge, message.step,
+                                message.id, message.alpha, message.L, message.L_min, message.L_max,  # type: ignore[attr-defined]
+                                message.quantum)  # type: ignore[attr-defined]
             elif isinstance(reply, p.Refused):
-                (log.warning if fault is not None else log.info)(
+                (log.warning if fault is not None or reconfigured else log.info)(
                     "edge %s refused %s of step %d: %s", self.agent.edge, message.KIND, message.step, reply.text)
         return reply
 
@@ -211,6 +225,7 @@ class AgentNode:
         self.halt_reason: Optional[str] = None
         self.stop_reason: Optional[str] = None  # an emergency stop came (PROTOCOL.md, `stop`)
         self._hosted: dict[str, Hosted] = {}
+        self.forgeries = Forgeries(log)  # requests naming another edge than their key's, all agents here
         self._keep: list = []  # subscribers, queryables, tokens: alive while the node is
         self._bank: Any = None  # a bank_host.BankHost when the group is hosted as one bank
         self._mover: Optional[ThreadPoolExecutor] = None  # handles requests to plug-in actuators (_on_put)
@@ -245,9 +260,9 @@ class AgentNode:
         group = self.group = self._serve_group() if len(self.edges) > 1 else None
         live = self.session.liveliness()
         for edge in self.edges:
-            self._keep.append(live.declare_token(p.agent_token(self.run, edge)))
-            if group is not None:
+            if group is not None:  # first: whoever sees the edge up knows its group (protocol.identity)
                 self._keep.append(live.declare_token(p.group_member_token(self.run, group, edge)))
+            self._keep.append(live.declare_token(p.agent_token(self.run, edge)))
             self._publish_state(self._hosted[edge])
 
     def _start_by_group(self) -> None:
@@ -351,12 +366,13 @@ class AgentNode:
         lock = self._bank_lock if self._bank is not None else threading.Lock()
         if self.by_group:  # no declaration an edge: its replies are undeclared puts, its state the group's
             return Hosted(agent, state, _KeyPut(self.session, p.reply_key(self.run, edge)),  # type: ignore[arg-type]
-                          _KeyPut(self.session, p.state_key(self.run, edge)), lock)  # type: ignore[arg-type]
+                          _KeyPut(self.session, p.state_key(self.run, edge)), lock,  # type: ignore[arg-type]
+                          forgeries=self.forgeries)
         block = zenoh.CongestionControl.BLOCK
         hosted = Hosted(agent, state,
                         self.session.declare_publisher(p.reply_key(self.run, edge), congestion_control=block),
                         self.session.declare_publisher(p.state_key(self.run, edge), congestion_control=block),
-                        lock)
+                        lock, forgeries=self.forgeries)
         self._keep.append(hosted.state_pub.declare_matching_listener(
             zenoh.handlers.Callback(hosted.on_matching, indirect=False)))
         hosted.state_listened = hosted.state_pub.matching_status.matching
@@ -373,24 +389,25 @@ class AgentNode:
 
     # --- traffic ---------------------------------------------------------------------------
     def _on_put(self, hosted: Hosted, sample: zenoh.Sample) -> None:
-        payload, channel = sample.payload.to_bytes(), str(sample.key_expr).rsplit("/", 1)[-1]
+        key = str(sample.key_expr)
+        payload, channel, wild = sample.payload.to_bytes(), key.rsplit("/", 1)[-1], _wild(key)
         if getattr(hosted.agent, "actuator_record", None) is None:  # the simulated turnbuckle: at once
-            self._take(hosted, payload, channel)
+            self._take(hosted, payload, channel, wild)
             return
         # a device or a person can take minutes: not on Zenoh's thread, which must go on bringing
         # the run's halt (and every other callback of the session); one worker keeps the order
         if self._mover is None:
             self._mover = ThreadPoolExecutor(max_workers=1, thread_name_prefix="agent-moves")
-        self._mover.submit(self._take_logged, hosted, payload, channel)
+        self._mover.submit(self._take_logged, hosted, payload, channel, wild)
 
-    def _take_logged(self, hosted: Hosted, payload: bytes, channel: str) -> None:
+    def _take_logged(self, hosted: Hosted, payload: bytes, channel: str, wild: bool) -> None:
         try:
-            self._take(hosted, payload, channel)
+            self._take(hosted, payload, channel, wild)
         except Exception:  # a worker's error would vanish in its future: said in the log instead
             log.exception("edge %s: handling a %s request failed", hosted.agent.edge, channel)
 
-    def _take(self, hosted: Hosted, payload: bytes, channel: str) -> None:
-        reply = _unless_stopping(hosted.on_bytes, payload, channel)
+    def _take(self, hosted: Hosted, payload: bytes, channel: str, wild: bool) -> None:
+        reply = _unless_stopping(hosted.on_bytes, payload, channel, wild)
         if reply is not None:
             hosted.reply_pub.put(reply.to_wire())
             if hosted.changed:
@@ -410,7 +427,7 @@ class AgentNode:
         if channel not in ("configure", "free", "clamped") or query.payload is None:
             log.warning("edge %s: dropped query on %s", hosted.agent.edge, query.key_expr)
             return
-        reply = _unless_stopping(hosted.on_bytes, query.payload.to_bytes(), channel)
+        reply = _unless_stopping(hosted.on_bytes, query.payload.to_bytes(), channel, _wild(str(query.key_expr)))
         if reply is not None:
             query.reply(key, reply.to_wire())
             if hosted.changed:
@@ -514,6 +531,12 @@ class AgentNode:
                 self._bank.close()
 
 
+def _wild(key: str) -> bool:
+    """The key's edge chunk is a wildcard (``*``, ``$*``, ``**``): it addresses many edges."""
+    parts = key.split("/")
+    return len(parts) < 4 or "*" in parts[3]
+
+
 def _unless_stopping(handle, *args) -> Optional[p.Message]:
     """``handle(*args)``, or None (no reply) for a request that came as the process stops."""
     try:
@@ -610,6 +633,7 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
         if node.stop_reason is not None:
             log.info("run %s: stopped (%s); state saved", run, node.stop_reason)
         if node.halt_reason is not None:
-            log.info("run %s halted: %s", run, node.halt_reason)
+            (log.warning if node.forgeries.count else log.info)(
+                "run %s halted: %s (forgeries dropped: %d)", run, node.halt_reason, node.forgeries.count)
         node.close()
     return EXIT_GAVE_UP if gave_up else 0
