@@ -21,7 +21,7 @@ from clnet.results import RelaxResult, TrainResult
 SceneLike = Union[str, "os.PathLike[str]", Mapping, Any]  # a name, a path, a scene dict or a Scene
 
 # CLI options about the terminal or another entry point: the API returns its result instead
-TERMINAL = ("json", "quiet", "resume", "help")
+TERMINAL = ("json", "quiet", "resume", "help", "watch")  # a notebook call returns: no page kept up after the run
 
 
 @lru_cache(maxsize=None)

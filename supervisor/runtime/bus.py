@@ -7,7 +7,8 @@
 - ``BusTransport``: the transport port, ``exchange(messages) -> replies``. Zenoh has no
   barrier, so one is built from what it has: the roster from liveliness tokens, and the
   replies counted per step and per edge (``protocol.ReplyTally``: duplicates, stale
-  steps, other runs and superseded echoes do not count). Silent edges get the identical
+  steps, other runs and superseded echoes do not count). A reply that does not speak for
+  the key it came on (``protocol.identity``) is dropped before any tally sees it. Silent edges get the identical
   request again every ``retry_s`` and at once when their token comes back (a restarted
   agent); at ``timeout_s`` the barrier fails naming the edges.
 
@@ -27,7 +28,8 @@ import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.errors import ProtocolError
-from edge_agent.protocol.packed import pack_batch
+from edge_agent.protocol.identity import Forgeries
+from edge_agent.protocol.packed import PackedBatch, pack_batch
 from edge_agent.bank.positions import Positions
 from edge_agent.bus.roster import RosterChange
 from edge_agent.bus.roster_watch import RosterWatch
@@ -38,6 +40,7 @@ from physics_server.fingerprint import fingerprint
 from supervisor.runtime.bank_port import BankUpdate
 from supervisor.runtime.column_tally import ColumnTally
 from supervisor.runtime.inproc import RunResult, StepRecord, TrainConfig, TrainingError, run_trials
+from supervisor.runtime.journal import MovesRefused
 
 log = logging.getLogger("clnet.supervisor")
 
@@ -116,6 +119,10 @@ class Presence:
         """The group serving each of ``edges`` that is served by one (from the roster)."""
         return self._roster.groups_of(edges)
 
+    def members_of(self, group: str) -> frozenset:
+        """The edges ``group`` serves (from the roster): all a message on its keys may name."""
+        return self._roster.members_of(group)
+
     @staticmethod
     def _on_group(group: str, up: bool, members: int) -> None:
         log.info("group %s (%d edges) %s", group, members, "up" if up else "gone")
@@ -171,6 +178,29 @@ def _log_foreign(tally: p.ReplyTally, start: int) -> None:
                     "%s: %s)", refusal.edge, refusal.about, refusal.step, refusal.re, refusal.reason, refusal.text)
 
 
+def _replies_of(message: p.Message, kinds: tuple[str, ...]) -> list[p.Message]:
+    """The replies of ``kinds`` a payload carries (a packed batch's other parts, a phase's
+    acknowledgements, are not unpacked)."""
+    if isinstance(message, PackedBatch):
+        return [m for part in message.parts if part.kind in kinds for m in part.messages(message.run, message.step)]
+    return [m for m in p.unpack_replies(message) if m.KIND in kinds]
+
+
+def _configure_replies(message: p.Message) -> list[p.Message]:
+    """The ``configured`` and configure ``refused`` replies a payload carries."""
+    return [m for m in _replies_of(message, ("configured", "refused"))
+            if isinstance(m, p.Configured) or m.about == "configure"]  # type: ignore[attr-defined]
+
+
+def _log_discarded(message: p.Message, step: int) -> None:
+    """Say so, for each refusal in a reply payload of a step before the round's (``step``),
+    that nothing will count it: no refusal goes unseen (PROTOCOL.md section 6)."""
+    for refusal in _replies_of(message, ("refused",)):
+        log.warning("ignored a refusal of a step before step %d (edge %s, %s of step %d, id %r: %s: %s)", step,
+                    refusal.edge, refusal.about, refusal.step, refusal.re, refusal.reason,  # type: ignore[attr-defined]
+                    refusal.text)  # type: ignore[attr-defined]
+
+
 def _edge_order(edge: str) -> tuple:
     return (0, int(edge), "") if edge.isdigit() else (1, 0, edge)
 
@@ -180,8 +210,13 @@ class BusTransport:
     """Per-edge requests and their replies, counted per step (a barrier with a timeout)."""
 
     def __init__(self, session: zenoh.Session, run: str, edges: Sequence[str], presence: Presence,
-                 timeout_s: float = 30.0, retry_s: float = 2.0):
+                 timeout_s: float = 30.0, retry_s: float = 2.0, step_now: Optional[Callable[[], int]] = None):
+        """``step_now``: the step in progress (the physics port's); a reply beyond it is a forgery."""
         self.session, self.run, self.presence = session, run, presence
+        self._step_now = step_now
+        self.forgeries = Forgeries(log)
+        self._configures_sent: set[tuple[int, str]] = set()  # (step, id) of this supervisor's configure rounds
+        self.overrides = 0  # configures of someone else's an agent accepted (each logged)
         self.timeout_s, self.retry_s = float(timeout_s), float(retry_s)
         self.cond = threading.Condition()
         self._inbox: list[p.Message] = []
@@ -207,6 +242,10 @@ class BusTransport:
         except ProtocolError as exc:
             log.warning("dropped reply payload on %s: %s: %s", sample.key_expr, type(exc).__name__, exc)
             return
+        step_now = self._step_now() if self._step_now is not None else None
+        if not self.forgeries.check(self.run, str(sample.key_expr), message, self.presence.members_of, step_now):
+            return  # never reaches a tally nor the early replies kept for the next round
+        self._watch_configures(str(sample.key_expr), message)
         with self.cond:
             self.messages_in += 1
             tally = self._tally
@@ -217,6 +256,20 @@ class BusTransport:
             if counted:
                 self.cond.notify_all()
 
+    def _watch_configures(self, key: str, message: p.Message) -> None:
+        """Say so when an agent answers a configure this supervisor did not send (PROTOCOL.md
+        section 6, rule 3): ``configured`` is an override it accepted, ``refused`` one it refused."""
+        for reply in _configure_replies(message):
+            if (reply.step, reply.re) in self._configures_sent:  # type: ignore[attr-defined]
+                continue
+            if isinstance(reply, p.Configured):
+                self.overrides += 1
+                log.warning("edge %s accepted a configure this supervisor did not send (step %d, id %r; on %s): "
+                            "its configuration was overridden", reply.edge, reply.step, reply.re, key)
+            else:
+                log.warning("edge %s refused a configure this supervisor did not send (step %d, id %r; on %s): "
+                            "%s: %s", reply.edge, reply.step, reply.re, key, reply.reason, reply.text)  # type: ignore[attr-defined]
+
     def _count(self, tally, message: p.Message) -> bool:
         """Feed one reply payload to the round's tally; what does not count and may belong to
         a later round (delivered before it began) is kept. A ColumnTally takes a packed batch
@@ -226,6 +279,8 @@ class BusTransport:
                 return True
             if tally is None or message.step >= tally.step:
                 self._inbox.append(message)
+            else:
+                _log_discarded(message, tally.step)
             return False
         counted = False
         for msg in p.unpack_replies(message):
@@ -233,6 +288,8 @@ class BusTransport:
                 counted = True
             elif msg.step >= tally.step:
                 self._inbox.append(msg)
+            else:
+                _log_discarded(msg, tally.step)
         return counted
 
     def _replay(self, tally) -> None:
@@ -241,8 +298,12 @@ class BusTransport:
         for message in early:
             items = [message] if isinstance(tally, ColumnTally) else p.unpack_replies(message)
             for msg in items:
-                if not tally.add(msg) and msg.step > tally.step:
+                if tally.add(msg):
+                    continue
+                if msg.step > tally.step:
                     self._inbox.append(msg)
+                elif msg.step < tally.step:  # (of the round's step: told as foreign, or not the round's kind)
+                    _log_discarded(msg, tally.step)
 
     def _on_foreign_halt(self) -> None:
         with self.cond:
@@ -286,6 +347,8 @@ class BusTransport:
         """One reply per message. Configure is sent here; free/clamped lengths were delivered
         by the physics server with its relax, so they are only re-sent to silent edges."""
         tally = p.ReplyTally(messages)
+        if tally.kind == "configure":
+            self._configures_sent.update((m.step, m.id) for m in messages)  # type: ignore[attr-defined]
         with self.cond:
             self._tally = tally
             self._replay(tally)
@@ -327,11 +390,17 @@ class BusTransport:
             _log_foreign(tally, 0)
         try:
             self._wait(tally, len(self.ids))
+        except TrainingError as exc:  # a silent edge: what the others did is the record's (journal.py)
+            if kind == "clamped":
+                raise MovesRefused(p.Reason.BUSY, str(exc), tally.L, tally.refusals) from exc
+            raise
         finally:
             with self.cond:
                 self._tally = None
         refusal = tally.first_refusal()
         if refusal is not None:
+            if kind == "clamped":
+                raise MovesRefused.of(refusal, tally.L, tally.refusals)
             refusal.raise_error()
         return tally
 
