@@ -140,6 +140,7 @@ class PhysicsService:
         self._pending: Optional[p.Message] = None
         self._restored: Optional[dict] = None  # an earlier process's memory, for the next setup
         self._memory_moved = False
+        self._ahead_moved = False  # a free relax asked ahead moved the memory: kept at the next request
         self._held: set[str] = set()  # edges whose agent token is up
         self._claims: dict[str, tuple[str, float]] = {}  # edge -> (claimant, when granted)
         self._step_now: Optional[int] = None  # the step of the latest request (None: none yet)
@@ -299,6 +300,8 @@ class PhysicsService:
             raise RuntimeError("PhysicsService.handle: a request is waiting for reports; resume it first")
         self._advance(request)
         ahead, self._ahead = self._ahead, None   # good for the very next request only
+        moved, self._ahead_moved = self._ahead_moved, False
+        self._memory_moved = self._memory_moved or moved
         if isinstance(request, p.RelaxRequest):
             return self._relax(request, ahead=ahead)
         if isinstance(request, p.PhysicsCall):
@@ -339,7 +342,10 @@ class PhysicsService:
             return Reply(self._relax_failed(req, _code_of(exc), f"{type(exc).__name__}: {exc}"))
         done = self._relax_done(req, task, state)
         if req.phase == "free" and opts.get("remember", True):
-            self._memory_moved = True
+            # a free relax asked ahead is kept for a restart with the request after it (the one
+            # it is delivered by): a server killed between the two redoes it from the memory before
+            self._ahead_moved = not opts.get("deliver") and opts.get("measure", True)
+            self._memory_moved = self._memory_moved or not self._ahead_moved
         if not opts.get("deliver"):
             resolved = self._free_state(opts) if req.phase == "clamped" else None
             self._ahead = (_undelivered(req, resolved), done, state)

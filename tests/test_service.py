@@ -392,16 +392,29 @@ def test_a_free_relax_asked_ahead_is_delivered_from_that_relax_and_named_by_its_
     solves = []
     real = svc.physics.relax_free
     monkeypatch.setattr(svc.physics, "relax_free", lambda *a, **k: solves.append(1) or real(*a, **k))
+    svc.take_memory()
     ahead = svc.handle(relax(task.name, step=2, deliver=False, remember=True))
     assert ahead.answer.success and ahead.deliveries == () and len(solves) == 1
+    assert svc.take_memory() is None   # kept with its delivery: a restart between redoes it from before
     done = svc.handle(relax(task.name, step=2, remember=True, id="t.2.free"))
     assert len(solves) == 1 and done.answer is ahead.answer                  # not relaxed again
+    assert svc.take_memory() is not None                                     # before its lengths go out
     assert [k for k, _ in done.deliveries] == [p.free_key(RUN, str(e)) for e in sc.tunable]
     assert {m.id for _, m in done.deliveries} == {"t.2.free"}
     clamped = svc.handle(relax(task.name, phase="clamped", step=2, free_of="t.2.free", deliver=False))
     assert clamped.answer.success, clamped.answer.message
     ref = Physics(sc, ftol=1e-12)
     np.testing.assert_array_equal(unpack(done.answer.data["s"]), ref.relax_free(task).s_measured[list(sc.tunable)])
+
+
+def test_a_free_relax_asked_ahead_and_voided_is_kept_for_a_restart_at_the_next_request():
+    svc, sc = ready()
+    task = sc.tasks()[0]
+    svc.take_memory()
+    svc.handle(relax(task.name, step=2, deliver=False, remember=True))
+    assert svc.take_memory() is None
+    svc.handle(p.PhysicsCall(run=RUN, step=2, op="info", args={}))   # not its delivery: the relax stands
+    assert svc.take_memory() is not None
 
 
 def test_free_of_names_the_free_state_by_its_request_id():
