@@ -18,12 +18,24 @@ import sys
 import time
 from collections import defaultdict
 
+import zenoh
+
 import supervisor.__main__ as sup_main
+from supervisor.cli import cmd_train
 from physics_server.scenes import load_scene
-from supervisor.runtime import bus
+from supervisor.runtime import bus, inproc
 from supervisor.runtime.launcher import Stack
 
 PARTS = ("relax free (+ clamped ahead)", "free barrier", "clamped delivered", "clamped barrier")
+# the supervisor's way to its first step: (module, attribute) of each stage, timed once each
+STAGES = (("the scene read, the options checked", cmd_train, "prepare"),
+          ("the zenoh session opened", zenoh, "open"),
+          ("the scene checked with the physics server", bus, "check_scene"),
+          ("the full roster", bus.Presence, "wait_roster"),
+          ("the agents configured", inproc.Trainer, "configure"),
+          ("the tolerance calibrated", inproc.Trainer, "_calibrate"),
+          ("the physics server set up", bus.RemotePhysics, "setup"),
+          ("the initial and final evaluations", inproc, "evaluate"))
 
 
 def instrument(per_step: dict) -> None:
@@ -44,6 +56,19 @@ def instrument(per_step: dict) -> None:
     timed(bus.BusTransport, "clamped_all", PARTS[3])
 
 
+def time_stages(seconds: dict) -> None:
+    for label, owner, name in STAGES:
+        inner = getattr(owner, name)
+
+        def wrapper(*args, _inner=inner, _label=label, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return _inner(*args, **kwargs)
+            finally:
+                seconds[_label] = seconds.get(_label, 0.0) + time.perf_counter() - t0
+        setattr(owner, name, wrapper)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=60)
@@ -55,6 +80,8 @@ def main() -> int:
     per_step = {"current": defaultdict(float)}
     stamps: list[float] = []
     instrument(per_step)
+    stages: dict = {}
+    time_stages(stages)
     real_run = bus.run_configs_bus
 
     def run_configs(physics, transport, *rest, **kw):
@@ -77,8 +104,10 @@ def main() -> int:
         stack.log_level = "WARNING"
         stack.start_agents(edges, 1)
         where = ["--connect", endpoint] if args.open else ["--config", stack.role_config("supervisor")]
+        started = time.perf_counter()
         code = sup_main.main([scene, "--run", stack.run, "--steps", str(args.steps), "--error-threshold", "1e-30",
                               "--quiet", "--json", *where])
+        ended = time.perf_counter()
         served = [float(line.rsplit(" in ", 1)[1].split()[0]) for line in stack.log("physics").splitlines()
                   if "relax answered in" in line]
     if code != 0:
@@ -93,6 +122,11 @@ def main() -> int:
     rest = [w * 1e3 - sum(r.values()) * 1e3 for w, r in zip(walls, body)]
     print(f"  {'rest of the step':30s} {statistics.median(rest):6.2f} ({min(rest):.2f})")
     print(f"  {'whole step':30s} {statistics.median(walls) * 1e3:6.2f} ({min(walls) * 1e3:.2f})")
+    print(f"the supervisor's run (its session open to its exit, components already up), s: {ended - started:.3f}")
+    for label, _, _ in STAGES:
+        print(f"  {label:40s} {stages.get(label, 0.0):.3f}")
+    print(f"  {'to the first step recorded':40s} {stamps[0] - started:.3f}")
+    print(f"  {'the steps':40s} {stamps[-1] - stamps[0]:.3f}")
     if served:  # three relax queries a step: free, clamped ahead, clamped delivered
         print(f"physics server, a relax query from its arrival to its answer (waiting for the agents' reports "
               f"included), ms: median {statistics.median(served):.2f}, best {min(served):.2f}, "

@@ -18,7 +18,6 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 from edge_agent.core.agent import EdgeAgent
 from edge_agent.protocol import ClampedLength, FreeAck, Refused, expect, request_id
 
-from physics_server.measure import Physics
 
 from supervisor.errors import TrainingError
 from supervisor.runtime.inproc import InProcTransport, RunResult, StepRecord, TrainConfig, edge_id
@@ -33,6 +32,7 @@ def resume_inproc(scene, config: TrainConfig, tasks: Optional[Sequence], record:
     state = resumed(record, record.read_run()["options"], scene)
     if state.k is not None:  # edges that learn k go on from the recorded k too
         scene = replace(scene, network=scene.network.with_k(state.k))
+    from physics_server.measure import Physics  # late: a bus supervisor imports this module, and needs no scipy
     physics = Physics(scene, solver=config.solver, ftol=state.ftol if state.ftol is not None else config.ftol,
                       noise=config.noise, seed=config.seed, L=state.L)
     if not load_physics(record.dir, physics):
