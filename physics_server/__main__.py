@@ -60,6 +60,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     sys.setswitchinterval(0.0002)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
                         stream=sys.stderr)
+    from physics_server.measure_late import warm_up
+    warm_up()  # scipy loads while the session opens and the token goes up (the supervisor checks the scene first)
     import zenoh
 
     from physics_server import server

@@ -24,7 +24,7 @@ import logging
 from collections import OrderedDict
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Optional, Union
+from typing import TYPE_CHECKING, Any, Optional, Union
 
 import numpy as np
 
@@ -35,7 +35,10 @@ from edge_agent.bank.positions import Positions
 
 from .errors import NetworkError, PhysicsError, SceneError
 from .fingerprint import fingerprint  # noqa: F401  (its home before)
-from .measure import Physics, RelaxationFailed, State
+from .measure_late import measure
+
+if TYPE_CHECKING:
+    from .measure import Physics, State
 from .wire_arrays import pack_f64, unpack_f64
 
 log = logging.getLogger("clnet.physics")
@@ -72,7 +75,7 @@ class Failure(Exception):
 
 
 def _code_of(exc: Exception) -> str:
-    if isinstance(exc, RelaxationFailed):
+    if isinstance(exc, measure().RelaxationFailed):
         return ErrorCode.NOT_CONVERGED
     if isinstance(exc, (NetworkError, SceneError, ValueError)):
         return ErrorCode.BAD_VALUE
@@ -489,7 +492,7 @@ class PhysicsService:
         # process's own memory, as a restarted one goes on from the file
         carried = None if self.physics is None else self.physics.memory()
         k = self._agents_k(unpack_f64(args["k"]), step) if "k" in args else None
-        self.physics = Physics(self.scene, solver=args["solver"], ftol=args.get("ftol"), noise=args["noise"],
+        self.physics = measure().Physics(self.scene, solver=args["solver"], ftol=args.get("ftol"), noise=args["noise"],
                                seed=args.get("seed"), L=L, k=k)
         self.tasks = {}
         for set_name in args["task_sets"]:

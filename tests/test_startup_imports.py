@@ -1,8 +1,8 @@
 """Start-up of a bus run: `clnet train` and the bus supervisor import no scipy.
 
 scipy costs about 0.4-0.5 s of CPU a process here (BENCHMARKS.md, Bus, issue 25); only the
-physics server relaxes, so only it needs it. Each check runs in a fresh interpreter and
-looks at what it imported.
+physics server relaxes, so only it needs it, and it imports it in a thread beside its start.
+Each check runs in a fresh interpreter and looks at what it imported.
 """
 from __future__ import annotations
 
@@ -32,10 +32,13 @@ def test_no_scipy_on_the_way_to_the_bus(name):
     assert done.stdout.strip().splitlines()[-1] == "[]", f"{name} imported scipy"
 
 
-def test_the_physics_server_does_import_it():
-    """The check above can fail: the physics server's own path imports scipy."""
+def test_the_physics_server_imports_it_beside_its_start_not_before():
+    """Its serving code imports no scipy; the warm-up its entry point starts first does (in a
+    thread, while the session opens), so the check above can fail."""
     code = ("from physics_server import server; import sys; "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy')[:1])")
+            "before = [m for m in sys.modules if m.split('.')[0] == 'scipy']; "
+            "from physics_server.measure_late import warm_up; warm_up().join(); "
+            "print(len(before), 'scipy.sparse.linalg' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip().splitlines()[-1] == "['scipy']"
+    assert done.stdout.strip().splitlines()[-1] == "0 True"
