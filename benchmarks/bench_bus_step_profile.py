@@ -16,15 +16,18 @@ import argparse
 import statistics
 import sys
 import time
-from collections import defaultdict
+from pathlib import Path
 
 import zenoh
 
-import supervisor.__main__ as sup_main
-from supervisor.cli import cmd_train
-from physics_server.scenes import load_scene
-from supervisor.runtime import bus, inproc
-from supervisor.runtime.launcher import Stack
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import supervisor.__main__ as sup_main  # noqa: E402
+from benchmarks.common import timed_in_place  # noqa: E402
+from supervisor.cli import cmd_train  # noqa: E402
+from physics_server.scenes import load_scene  # noqa: E402
+from supervisor.runtime import bus, inproc  # noqa: E402
+from supervisor.runtime.launcher import Stack  # noqa: E402
 
 PARTS = ("relax free (+ clamped ahead)", "free barrier", "clamped delivered", "clamped barrier")
 # the supervisor's way to its first step: (module, attribute) of each stage, timed once each
@@ -38,35 +41,18 @@ STAGES = (("the scene read, the options checked", cmd_train, "prepare"),
           ("the initial and final evaluations", inproc, "evaluate"))
 
 
-def instrument(per_step: dict) -> None:
-    """Time the four calls of a bus step on the classes the supervisor builds."""
-    def timed(cls, name, part):
-        inner = getattr(cls, name)
-
-        def wrapper(*args, **kwargs):
-            t0 = time.perf_counter()
-            try:
-                return inner(*args, **kwargs)
-            finally:
-                per_step["current"][part] += time.perf_counter() - t0
-        setattr(cls, name, wrapper)
-    timed(bus.RemotePhysics, "relax_free_then_clamped", PARTS[0])
-    timed(bus.BusTransport, "free_all", PARTS[1])
-    timed(bus.ClampedAhead, "result", PARTS[2])
-    timed(bus.BusTransport, "clamped_all", PARTS[3])
+# the four calls of a bus step, on the classes the supervisor builds
+STEP_CALLS = ((bus.RemotePhysics, "relax_free_then_clamped"), (bus.BusTransport, "free_all"),
+              (bus.ClampedAhead, "result"), (bus.BusTransport, "clamped_all"))
 
 
-def time_stages(seconds: dict) -> None:
-    for label, owner, name in STAGES:
-        inner = getattr(owner, name)
+def time_all(calls) -> dict:
+    """(owner, name) -> the dict in which ``timed_in_place`` adds up that call's seconds."""
+    return {(owner, name): timed_in_place(owner, [name]) for owner, name in calls}
 
-        def wrapper(*args, _inner=inner, _label=label, **kwargs):
-            t0 = time.perf_counter()
-            try:
-                return _inner(*args, **kwargs)
-            finally:
-                seconds[_label] = seconds.get(_label, 0.0) + time.perf_counter() - t0
-        setattr(owner, name, wrapper)
+
+def total(timed: dict, key) -> float:
+    return timed[key].get(key[1], 0.0)
 
 
 def main() -> int:
@@ -76,12 +62,10 @@ def main() -> int:
     args = parser.parse_args()
     scene = "symmetry-sim"
     edges = [str(int(e)) for e in load_scene(scene).tunable]
-    rows: list[dict] = []
-    per_step = {"current": defaultdict(float)}
+    rows: list[list[float]] = []   # at each step recorded: the four calls' running totals
     stamps: list[float] = []
-    instrument(per_step)
-    stages: dict = {}
-    time_stages(stages)
+    step_calls = time_all(STEP_CALLS)
+    stages = time_all([(owner, name) for _, owner, name in STAGES])
     real_run = bus.run_configs_bus
 
     def run_configs(physics, transport, *rest, **kw):
@@ -89,8 +73,7 @@ def main() -> int:
 
         def stamped(rec):
             stamps.append(time.perf_counter())
-            rows.append(dict(per_step["current"]))
-            per_step["current"] = defaultdict(float)
+            rows.append([total(step_calls, key) for key in STEP_CALLS])
             on_step(rec)
         return real_run(physics, transport, *rest[:3], stamped, *rest[4:], **kw)
     bus.run_configs_bus = run_configs
@@ -114,17 +97,17 @@ def main() -> int:
         print(f"supervisor exit {code}", file=sys.stderr)
         return 1
     walls = [b - a for a, b in zip(stamps, stamps[1:])]
-    body = rows[1:len(walls) + 1]
+    body = [[1e3 * (b - a) for a, b in zip(before, after)] for before, after in zip(rows, rows[1:])]
     print(f"\n{len(walls)} steps, access control {'off' if args.open else 'on'}; ms a step, median (best):")
-    for part in PARTS:
-        vals = [r.get(part, 0.0) * 1e3 for r in body]
+    for n, part in enumerate(PARTS):
+        vals = [r[n] for r in body]
         print(f"  {part:30s} {statistics.median(vals):6.2f} ({min(vals):.2f})")
-    rest = [w * 1e3 - sum(r.values()) * 1e3 for w, r in zip(walls, body)]
+    rest = [w * 1e3 - sum(r) for w, r in zip(walls, body)]
     print(f"  {'rest of the step':30s} {statistics.median(rest):6.2f} ({min(rest):.2f})")
     print(f"  {'whole step':30s} {statistics.median(walls) * 1e3:6.2f} ({min(walls) * 1e3:.2f})")
     print(f"the supervisor's run (its session open to its exit, components already up), s: {ended - started:.3f}")
-    for label, _, _ in STAGES:
-        print(f"  {label:40s} {stages.get(label, 0.0):.3f}")
+    for label, owner, name in STAGES:
+        print(f"  {label:40s} {total(stages, (owner, name)):.3f}")
     print(f"  {'to the first step recorded':40s} {stamps[0] - started:.3f}")
     print(f"  {'the steps':40s} {stamps[-1] - stamps[0]:.3f}")
     if served:  # three relax queries a step: free, clamped ahead, clamped delivered

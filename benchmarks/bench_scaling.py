@@ -32,7 +32,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import REFERENCE_STEP, Timed, power_fit  # noqa: E402
+from benchmarks.common import REFERENCE_STEP, Timed, power_fit, timed_in_place  # noqa: E402
 from physics_server.scenes import load_scene  # noqa: E402
 from physics_server.solvers import relax  # noqa: E402
 from supervisor.runtime.inproc import TrainConfig, Trainer, inproc_transport  # noqa: E402
@@ -78,25 +78,6 @@ def step_point(scene, diagnostics: bool, steps: int, certify=False) -> dict:
         middle = sorted(later, key=lambda r: r["wall_s"])[len(later) // 2]
         out["steady"] = {**middle, "steps": f"median of steps 3-{steps}"}
     return out
-
-
-def timed_in_place(obj, names) -> dict:
-    """Wrap ``obj``'s named methods (those it has) on the instance, so that its type, which
-    the trainer looks at, stays; their wall time adds up in the returned dict."""
-    seconds: dict = {}
-    for name in names:
-        method = getattr(obj, name, None)
-        if method is None:
-            continue
-
-        def timed(*args, _method=method, _name=name, **kwargs):
-            t0 = time.perf_counter()
-            try:
-                return _method(*args, **kwargs)
-            finally:
-                seconds[_name] = seconds.get(_name, 0.0) + time.perf_counter() - t0
-        setattr(obj, name, timed)
-    return seconds
 
 
 def relax_alone(n: int) -> dict:

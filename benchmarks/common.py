@@ -54,3 +54,22 @@ def conditions() -> str:
     from physics_server.solvers.factor import BACKEND, resolve_backend
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     return f"load average {load}; factorisation: {resolve_backend()} (CLNET_FACTOR={BACKEND}); {os.cpu_count()} cores"
+
+
+def timed_in_place(obj, names) -> dict:
+    """Wrap ``obj``'s named methods (those it has) on the instance, so that its type, which
+    the trainer looks at, stays; their wall time adds up in the returned dict."""
+    seconds: dict = {}
+    for name in names:
+        method = getattr(obj, name, None)
+        if method is None:
+            continue
+
+        def timed(*args, _method=method, _name=name, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return _method(*args, **kwargs)
+            finally:
+                seconds[_name] = seconds.get(_name, 0.0) + time.perf_counter() - t0
+        setattr(obj, name, timed)
+    return seconds
