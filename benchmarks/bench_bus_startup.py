@@ -38,6 +38,7 @@ COMPONENTS = {
     "router": "import supervisor.runtime.router",
     "agent": "import edge_agent.__main__, zenoh; from edge_agent.bus import node",
     "physics server": "import physics_server.__main__, zenoh; from physics_server import server; "
+                      "import physics_server.measure; "   # its relaxations' scipy (a warm-up thread, after)
                       "from physics_server.scenes import load_scene; load_scene('symmetry-sim')",
     "supervisor": "import supervisor.__main__, zenoh; from supervisor.runtime import bus, record; "
                   "from physics_server.scenes import load_scene; load_scene('symmetry-sim')",
