@@ -35,13 +35,17 @@ from edge_agent.protocol import (
     STIFFNESS_DOFS,
     Reason,
     Refused,
+    Sample,
+    Sampled,
     check_id,
     from_map,
 )
 from edge_agent.core.stiffness import SimulatedStiffness, stiffness_update
+from edge_agent.core.temporal import TemporalMemory, TemporalParams
+from edge_agent.core.temporal_agent import TemporalEdge
 
 SNAPSHOT_FORMAT = "clnet.edge_agent/2"  # 2: the cached messages carry request ids (schema 2)
-_HANDLED = ("configure", "free", "clamped")
+_HANDLED = ("configure", "free", "clamped", "sample")
 
 
 class _Refusal(Exception):
@@ -74,6 +78,7 @@ class EdgeAgent:
         self._config: Optional[Configure] = None
         self._completed = 0
         self._memory: Optional[FreeLength] = None
+        self._temporal: Optional[TemporalEdge] = None  # the temporal rule's memory (configured with it)
         self._last: dict[str, tuple[Message, Message]] = {}
         self._revision = 0
 
@@ -139,6 +144,8 @@ class EdgeAgent:
                 reply = self._configure(message)
             elif isinstance(message, FreeLength):
                 reply = self._free(message)
+            elif isinstance(message, Sample):
+                reply = self._sample(message)
             else:
                 reply = self._clamped(message)
         except _Refusal as refusal:
@@ -181,6 +188,13 @@ class EdgeAgent:
             actuator = self._factory(message.L, message.L_min, message.L_max, message.quantum)
         except ActuatorError as exc:
             raise _Refusal(Reason.BAD_VALUE, f"actuator refused the configuration: {exc}") from None
+        temporal = None
+        if message.rule == "temporal":
+            try:
+                temporal = TemporalEdge(self._edge, temporal_params(message), message.L, message.L_min,
+                                        message.L_max, message.quantum, actuator)
+            except ValueError as exc:
+                raise _Refusal(Reason.BAD_VALUE, f"temporal rule: {exc}") from None
         stiffness = None
         if message.dof in STIFFNESS_DOFS:
             try:
@@ -188,6 +202,7 @@ class EdgeAgent:
             except ActuatorError as exc:
                 raise _Refusal(Reason.BAD_VALUE, f"stiffness actuator refused the configuration: {exc}") from None
         self._actuator, self._stiffness, self._config, self._completed = actuator, stiffness, message, message.step
+        self._temporal = temporal
         return Configured(run=self._run, step=message.step, edge=self._edge, L=actuator.position, re=message.id,
                           k=None if stiffness is None else stiffness.position)
 
@@ -200,6 +215,31 @@ class EdgeAgent:
         self._memory = message
         return FreeAck(run=self._run, step=message.step, task=message.task, edge=self._edge, s=message.s,
                        re=message.id)
+
+    def _sample(self, message: Sample) -> Sampled:
+        """The temporal rule: integrate the sample into the memory and move as it says (no
+        phase, no stored s_F); a tick at or before the last sample's is stale."""
+        edge = self._temporal
+        if edge is None:
+            raise _Refusal(Reason.UNEXPECTED_KIND, "a length sample for an edge configured with the contrastive rule")
+        if self._memory is not None or message.step < self._completed:
+            raise _Refusal(Reason.STALE_STEP, f"a sample of step {message.step} before the last completed "
+                           f"step {self._completed}")
+        self._check_length("length sample s", message.s)
+        last = edge.memory.tick
+        if last is not None and message.tick <= last:
+            raise _Refusal(Reason.STALE_STEP, f"tick {message.tick} is not after the last sample's tick {last}")
+        memory, target, moved = edge.memory.snapshot(), edge.target, edge.moved
+        before = edge.L
+        try:
+            reached = edge.sample(message.tick, message.s)
+        except Exception as exc:  # an actuator's fault: the sample is not taken, it can come again
+            edge.memory = TemporalMemory.restore(edge.params, memory)
+            edge.target, edge.moved = target, moved
+            self._after_fault(edge.actuator, before, target, exc)
+            raise _Refusal(Reason.BAD_VALUE, f"the actuator failed on tick {message.tick}: {exc}") from None
+        return Sampled(run=self._run, step=message.step, task=message.task, edge=self._edge, tick=message.tick,
+                       L=reached, dL=edge.last_dL, re=message.id)
 
     def _clamped(self, message: ClampedLength) -> Actuated:
         self._check_length("clamped length s", message.s)
@@ -290,6 +330,9 @@ class EdgeAgent:
             "actuator": None if self._actuator is None else self._actuator.snapshot(),
             "replies": {kind: [msg.to_map(), reply.to_map()] for kind, (msg, reply) in self._last.items()},
         }
+        if self._temporal is not None:  # the temporal rule's memory (tick, s, u): a restart resumes it
+            t = self._temporal
+            out["temporal"] = {"memory": t.memory.snapshot(), "target": t.target, "moved": t.moved}
         record = self.actuator_record
         if record is not None:  # a plug-in other than the plain simulated turnbuckle: which one
             out["actuator_plugin"] = record
@@ -359,6 +402,8 @@ class EdgeAgent:
         agent._config, agent._actuator, agent._memory, agent._completed = config, actuator, memory, completed
         if config is not None and config.dof in STIFFNESS_DOFS:
             agent._stiffness = agent._restore_stiffness(snap, config)
+        if config is not None and config.rule == "temporal":
+            agent._temporal = _restore_temporal(agent._edge, config, actuator, snap.get("temporal"))
         for kind, (msg, reply) in snap["replies"].items():
             message = from_map(msg)
             if message.KIND != kind or kind not in _HANDLED:
@@ -399,6 +444,22 @@ class EdgeAgent:
             elif isinstance(reply, Actuated):
                 start = reply.L - reply.dL_done
                 self._last[kind] = (message, replace(reply, L=device_L, dL_done=device_L - start))
+
+
+def temporal_params(config: Configure) -> TemporalParams:
+    """The temporal rule's parameters a configure carries (ValueError naming a bad one)."""
+    return TemporalParams(tau_s=config.tau_s, tau_f=config.tau_f, tau_K=config.tau_K, theta=config.theta,
+                          rate=config.rate, ticks=config.ticks)  # type: ignore[arg-type]
+
+
+def _restore_temporal(edge: str, config: Configure, actuator: Any, saved: Any) -> TemporalEdge:
+    if not isinstance(saved, Mapping):
+        raise AgentStateError("snapshot of an edge on the temporal rule has no temporal memory")
+    params = temporal_params(config)
+    out = TemporalEdge(edge, params, actuator.position, config.L_min, config.L_max, config.quantum, actuator)
+    out.memory = TemporalMemory.restore(params, saved["memory"])
+    out.target, out.moved = float(saved["target"]), float(saved["moved"])
+    return out
 
 
 def _bound(factory: Any, edge: str) -> Any:

@@ -16,14 +16,15 @@ SNAPSHOT_FORMAT = "clnet.edge_agent.temporal/1"
 class TemporalEdge:
     """The agent of edge ``edge``; ``actuator`` defaults to a simulated turnbuckle."""
 
-    def __init__(self, edge: int, params: TemporalParams, L: float, L_min: float, L_max: float,
+    def __init__(self, edge: int | str, params: TemporalParams, L: float, L_min: float, L_max: float,
                  quantum: float = 0.0, actuator: Optional[Actuator] = None) -> None:
-        self.edge = int(edge)
+        self.edge = edge
         self.params = params
         self.memory = TemporalMemory(params)
         self.actuator = actuator if actuator is not None else SimulatedTurnbuckle(L, L_min, L_max, quantum)
         self.target = float(self.actuator.position)  # where the rule has asked L to be (moves add up below a quantum)
         self.moved = 0.0   # the sum of |dL| the rule asked for
+        self.last_dL = 0.0  # the move the rule asked for at the last sample
 
     @property
     def L(self) -> float:
@@ -32,7 +33,7 @@ class TemporalEdge:
     def sample(self, tick: int, s: float) -> float:
         """Take the length at ``tick``; move by the rule's integral since the last sample;
         return the L the actuator reached."""
-        dL = self.memory.sample(tick, s)
+        dL = self.last_dL = self.memory.sample(tick, s)
         if dL != 0.0:
             lo, hi = self.actuator.range
             self.target = min(hi, max(lo, self.target + dL))
@@ -52,7 +53,7 @@ class TemporalEdge:
                              f"expected {SNAPSHOT_FORMAT!r})")
         params = TemporalParams.from_map(snap["params"])
         lo, hi = actuator.range
-        agent = cls(int(snap["edge"]), params, actuator.position, lo, hi, actuator.quantum, actuator)
+        agent = cls(snap["edge"], params, actuator.position, lo, hi, actuator.quantum, actuator)
         agent.memory = TemporalMemory.restore(params, snap["memory"])
         target = snap.get("target")
         if not (isinstance(target, (int, float)) and math.isfinite(target)):

@@ -8,7 +8,7 @@ from edge_agent.protocol.validators import check_id
 
 # ---------------------------------------------------------------- key expressions
 ROOT = "clnet"
-EDGE_CHANNELS = ("configure", "free", "clamped", "reply", "state")
+EDGE_CHANNELS = ("configure", "free", "clamped", "reply", "state", "sample")  # sample: schema 5
 
 def run_prefix(run: str) -> str:
     return f"{ROOT}/{check_id(run, 'run')}"
@@ -30,6 +30,11 @@ def free_key(run: str, edge: str) -> str:
 
 def clamped_key(run: str, edge: str) -> str:
     return edge_key(run, edge, "clamped")
+
+
+def sample_key(run: str, edge: str) -> str:
+    """The temporal rule's length samples of one edge (schema 5)."""
+    return edge_key(run, edge, "sample")
 
 
 def reply_key(run: str, edge: str) -> str:

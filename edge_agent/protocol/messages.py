@@ -7,9 +7,9 @@ from typing import Any, Callable, ClassVar, Optional, TypeVar
 import msgpack
 
 from edge_agent.errors import MalformedMessage, RefusedError, UnknownKind, WrongVersion
-from edge_agent.protocol.schema import (READ_VERSIONS, SCHEMA_VERSION, _KIND_SINCE, _RELAX_OPTION_SINCE, ErrorCode,
-                                        Validator)
-from edge_agent.protocol.validators import STIFFNESS_DOFS, _K_FIELDS, _bool, _count, _dof, _error_code, _f64_bytes, _float, _ident, _list_of, _name, _optional, _phase, _primitive_map, _reason, _request_id, _spec_map, _text, _type_name, _value_map
+from edge_agent.protocol.schema import (READ_VERSIONS, SCHEMA_VERSION, TEMPORAL_FIELDS, _CONFIGURE_FIELD_SINCE, _KIND_SINCE,
+                                        _RELAX_OPTION_SINCE, ErrorCode, Validator)
+from edge_agent.protocol.validators import STIFFNESS_DOFS, _K_FIELDS, _bool, _count, _dof, _error_code, _f64_bytes, _float, _ident, _list_of, _name, _optional, _phase, _primitive_map, _reason, _request_id, _rule, _spec_map, _text, _type_name, _value_map
 
 
 M = TypeVar("M", bound="Message")
@@ -93,8 +93,11 @@ class Configure(Message):
     SPEC = {"edge": _ident, "alpha": _float, "L": _float, "L_min": _float, "L_max": _float,
             "quantum": _float, "id": _request_id, "dof": _dof, "l": _optional(_float), "slack": _bool,
             "k": _optional(_float), "k_min": _optional(_float), "k_max": _optional(_float),
-            "k_quantum": _optional(_float), "alpha_k": _optional(_float)}
-    OPTIONAL = frozenset(("dof", "l", "slack", "k", "k_min", "k_max", "k_quantum", "alpha_k"))
+            "k_quantum": _optional(_float), "alpha_k": _optional(_float), "rule": _rule,
+            "tau_s": _optional(_float), "tau_f": _optional(_float), "tau_K": _optional(_float),
+            "theta": _optional(_float), "rate": _optional(_float), "ticks": _optional(_count)}
+    OPTIONAL = frozenset(("dof", "l", "slack", "k", "k_min", "k_max", "k_quantum", "alpha_k", "rule")
+                         + TEMPORAL_FIELDS)
     edge: str
     alpha: float
     L: float
@@ -113,9 +116,26 @@ class Configure(Message):
     k_max: Optional[float] = None
     k_quantum: Optional[float] = None
     alpha_k: Optional[float] = None
+    # the learning rule (schema 5): "contrastive" (the paper's phases) or "temporal" (a
+    # sawtooth's samples into an implicit memory, docs/TEMPORAL.md) with its parameters
+    rule: str = "contrastive"
+    tau_s: Optional[float] = None
+    tau_f: Optional[float] = None
+    tau_K: Optional[float] = None
+    theta: Optional[float] = None
+    rate: Optional[float] = None
+    ticks: Optional[int] = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        given = [name for name in TEMPORAL_FIELDS if getattr(self, name) is not None]
+        if self.rule == "temporal" and len(given) != len(TEMPORAL_FIELDS):
+            absent = [name for name in TEMPORAL_FIELDS if name not in given]
+            raise MalformedMessage(f"configure with rule 'temporal' lacks {', '.join(absent)}")
+        if self.rule == "temporal" and self.dof != "L":
+            raise MalformedMessage(f"configure with rule 'temporal' learns L only, got dof {self.dof!r}")
+        if self.rule != "temporal" and given:
+            raise MalformedMessage(f"configure with rule {self.rule!r} carries temporal fields ({', '.join(given)})")
         if self.dof in STIFFNESS_DOFS:
             absent = [name for name in _K_FIELDS if getattr(self, name) is None]
             if absent:
@@ -201,6 +221,35 @@ class Actuated(Message):
     k_saturated: Optional[bool] = None
 
 
+@_register("sample", "temporal")
+@dataclass(frozen=True, kw_only=True)
+class Sample(Message):
+    """physics -> agent (temporal rule): the edge's length ``s`` at protocol tick ``tick``.
+    No phase: the tick's time follows from the configured schedule (docs/TEMPORAL.md)."""
+
+    SPEC = {"task": _name, "edge": _ident, "tick": _count, "s": _float, "id": _request_id}
+    task: str
+    edge: str
+    tick: int
+    s: float
+    id: str = ""
+
+
+@_register("sampled", "temporal")
+@dataclass(frozen=True, kw_only=True)
+class Sampled(Message):
+    """agent -> physics (temporal rule): the sample is integrated; ``L`` is where the actuator is
+    now (the next tick is relaxed with it), ``dL`` the move the rule asked for since the last sample."""
+
+    SPEC = {"task": _name, "edge": _ident, "tick": _count, "L": _float, "dL": _float, "re": _request_id}
+    task: str
+    edge: str
+    tick: int
+    L: float
+    dL: float
+    re: str = ""
+
+
 @_register("refused", "control")
 @dataclass(frozen=True, kw_only=True)
 class Refused(Message):
@@ -251,6 +300,7 @@ RELAX_OPTIONS: dict[str, Validator] = {
     "k": _f64_bytes,         # the stiffnesses reached at the last update (tunable order; with L, at L_step)
     "align_alpha_k": _float,  # (clamped) the alignment takes the stiffness update of alpha_k too
     "free_of": _request_id,  # (clamped, schema 4) start from the free state delivered under this request id
+    "tick": _count,          # (deliver, schema 5) deliver each edge's ``sample`` of this tick, not free/clamped
 }
 
 
@@ -481,6 +531,10 @@ def _from_map(obj: Any, where: str) -> Message:
         if newer:
             raise WrongVersion(f"{where}: relax option {newer[0]!r} needs schema version "
                                f"{_RELAX_OPTION_SINCE[newer[0]]}, got {version}")
+    if kind == "configure":
+        newer = sorted(k for k in obj if isinstance(k, str) and version < _CONFIGURE_FIELD_SINCE.get(k, 0))
+        if newer:
+            raise WrongVersion(f"{where}: configure field {newer[0]!r} needs schema version 5, got {version}")
     expected = {"run", "step", *cls.SPEC}
     present = set(obj) - {"v", "kind"}
     missing = sorted(expected - present - cls.OPTIONAL)

@@ -4,12 +4,17 @@ from __future__ import annotations
 from typing import Any, Callable
 
 
-SCHEMA_VERSION = 4  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed;
-#                    4: the relax option free_of (a clamped relax asked for before its free state's answer)
-# Versions a receiver reads: a message of version 2 or 3 means what it meant (3 and 4 only added).
-READ_VERSIONS = (2, 3, 4)
-_KIND_SINCE = {"packed": 3}  # kinds newer than the oldest version read
-_RELAX_OPTION_SINCE = {"free_of": 4}  # relax_request options newer than the oldest version read
+SCHEMA_VERSION = 5  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed;
+#                    4: the relax option free_of (a clamped relax asked for before its free state's answer);
+#                    5: the temporal rule (sample, sampled; configure's rule fields; the relax option tick)
+# Versions a receiver reads: a message of version 2 to 4 means what it meant (3, 4 and 5 only added).
+READ_VERSIONS = (2, 3, 4, 5)
+_KIND_SINCE = {"packed": 3, "sample": 5, "sampled": 5}  # kinds newer than the oldest version read
+_RELAX_OPTION_SINCE = {"free_of": 4, "tick": 5}  # relax_request options newer than the oldest version read
+# configure fields newer than the oldest version read (the temporal rule and its parameters)
+TEMPORAL_FIELDS = ("tau_s", "tau_f", "tau_K", "theta", "rate", "ticks")
+RULES = ("contrastive", "temporal")
+_CONFIGURE_FIELD_SINCE = {name: 5 for name in ("rule",) + TEMPORAL_FIELDS}
 # Per-edge messages are about 100 bytes; the default limit leaves room and refuses floods.
 MAX_MESSAGE_BYTES = 1 << 16
 # Receivers of RelaxDone and Batch (whole-network arrays) pass this limit explicitly.

@@ -196,6 +196,13 @@ STIFFNESS_DOFS = ("k", "both")
 _K_FIELDS = ("l", "k", "k_min", "k_max", "k_quantum", "alpha_k")
 
 
+def _rule(where: str, value: Any) -> str:
+    from edge_agent.protocol.schema import RULES
+    if type(value) is not str or value not in RULES:
+        raise MalformedMessage(f"{where} must be one of {RULES}, got {value!r}")
+    return value
+
+
 def _dof(where: str, value: Any) -> str:
     if type(value) is not str or value not in DOFS:
         raise MalformedMessage(f"{where} must be one of {DOFS}, got {value!r}")
