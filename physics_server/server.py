@@ -230,7 +230,7 @@ class PhysicsServer:
 
 
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
-_REPORTED = ("configured", "actuated", "state")  # what the service takes from the agents' replies
+_REPORTED = ("configured", "actuated", "state", "sampled")  # what the service takes from the agents' replies
 _NOT_REPORTED = frozenset(p.KINDS) - frozenset(_REPORTED)
 
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from edge_agent import protocol as p
 from edge_agent.protocol import ErrorCode
-from edge_agent.protocol.packed import PackedBatch, Part, lengths_part
+from edge_agent.protocol.packed import PackedBatch, Part, lengths_part, samples_part
 from edge_agent.bank.positions import Positions
 
 from .errors import NetworkError, PhysicsError, SceneError
@@ -167,6 +167,8 @@ class PhysicsService:
             edge, step, L = message.edge, message.step, message.L
         elif isinstance(message, (p.Actuated, p.Configured)):
             edge, step, L = message.edge, message.step, message.L
+        elif isinstance(message, p.Sampled):  # the temporal rule: the L reached at a tick, reported as of tick + 1
+            edge, step, L = message.edge, message.tick + 1, message.L
         else:
             return False
         i = self._position.get(edge)
@@ -175,7 +177,7 @@ class PhysicsService:
         if step < self._reported.step[i]:
             return False  # an older report (a replayed state) never replaces a newer one
         self._reported.put(i, step, L)
-        if message.k is not None:
+        if getattr(message, "k", None) is not None:
             self._reported_k.put(i, step, message.k)
         return True
 
@@ -189,6 +191,8 @@ class PhysicsService:
         for part in batch.parts:
             if part.kind in ("configured", "actuated"):
                 taken = self._take_columns(part, batch.step) or taken
+            elif part.kind == "sampled":
+                taken = any([self._take(m) for m in part.messages(batch.run, batch.step)]) or taken
             elif part.kind == "state":
                 taken = any([self._take(m) for m in part.messages(batch.run, batch.step)]) or taken
         return taken and self._complete()
@@ -392,14 +396,17 @@ class PhysicsService:
         grouping worked out once and each group's lengths taken from the array as bytes."""
         s = state.s_measured[self._tunable_at]
         groups, alone = self._delivery_plan()
-        rid = req.options.get("id", "")
+        rid, tick = req.options.get("id", ""), req.options.get("tick")
         out: list[tuple[str, p.Message]] = []
         for group, members, at in groups:
-            body = lengths_part(req.phase, req.task, members, pack_f64(s[at]), rid)
+            body = lengths_part(req.phase, req.task, members, pack_f64(s[at]), rid) if tick is None else \
+                samples_part(req.task, tick, members, pack_f64(s[at]), rid)  # the temporal rule: no phase
             out.append((p.group_key(self.run, group), PackedBatch(run=self.run, step=req.step, parts=(body,))))
         if alone:
             lone = dict(zip(alone[0], s[alone[1]].tolist()))
-            for msg in p.length_messages(self.run, req.step, req.task, req.phase, lone, rid):
+            msgs = p.length_messages(self.run, req.step, req.task, req.phase, lone, rid) if tick is None else \
+                p.sample_messages(self.run, req.step, req.task, tick, lone, rid)
+            for msg in msgs:
                 out.append((p.edge_key(self.run, msg.edge, msg.KIND), msg))  # type: ignore[attr-defined]
         return tuple(out)
 

@@ -42,6 +42,8 @@ log = logging.getLogger("clnet.agent")
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 
 SLOT_BYTES = 16384
+# the keys an agent takes requests on (sample: the temporal rule's length samples, schema 5)
+REQUEST_CHANNELS = ("configure", "free", "clamped", "sample")
 _HEADER = HEADER  # the slots' header (edge_agent/core/slots.py)
 
 
@@ -277,7 +279,7 @@ class AgentNode:
         """Section 17: a handful of declarations for the whole process, whatever its size."""
         group = self.group = self._serve_group()
         callback = zenoh.handlers.Callback
-        for channel in ("configure", "free", "clamped"):  # every edge's requests; ours are taken
+        for channel in REQUEST_CHANNELS:  # every edge's requests; ours are taken
             self._keep.append(self.session.declare_subscriber(
                 p.edge_pattern(self.run, channel), callback(self._on_any_put, indirect=False)))
         self._keep.append(self.session.declare_queryable(
@@ -385,7 +387,7 @@ class AgentNode:
         return hosted
 
     def _serve(self, edge: str, hosted: Hosted) -> None:
-        for key in (p.configure_key(self.run, edge), p.free_key(self.run, edge), p.clamped_key(self.run, edge)):
+        for key in (p.edge_key(self.run, edge, channel) for channel in REQUEST_CHANNELS):
             self._keep.append(self.session.declare_subscriber(
                 key, zenoh.handlers.Callback(lambda s, h=hosted: self._on_put(h, s), indirect=False)))
         # one queryable for the query path of every request and for `state`
@@ -412,7 +414,7 @@ class AgentNode:
         if channel == "state":
             query.reply(key, hosted.agent.state().to_wire())
             return
-        if channel not in ("configure", "free", "clamped") or query.payload is None:
+        if channel not in REQUEST_CHANNELS or query.payload is None:
             log.warning("edge %s: dropped query on %s", hosted.agent.edge, query.key_expr)
             return
         reply = _unless_stopping(hosted.on_bytes, query.payload.to_bytes(), channel)

@@ -117,6 +117,7 @@ from edge_agent.protocol.deliveries import (  # noqa: F401
     unpack_replies,
     LENGTH_KINDS,
     length_messages,
+    sample_messages,
     request_id,
     plan_deliveries,
 )

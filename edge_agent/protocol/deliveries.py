@@ -4,7 +4,7 @@ from __future__ import annotations
 from typing import Mapping, Sequence
 from edge_agent.errors import MalformedMessage
 from edge_agent.protocol.validators import _count, _float, _ident, _name, _request_id
-from edge_agent.protocol.messages import Batch, ClampedLength, FreeLength, Message
+from edge_agent.protocol.messages import Batch, ClampedLength, FreeLength, Message, Sample
 from edge_agent.protocol.keys import check_id, edge_key, group_key
 
 
@@ -40,6 +40,13 @@ def length_messages(run: str, step: int, task: str, phase: str, lengths: Mapping
         msg.__dict__.update(defaults, **shared, edge=edge, s=s)
         out.append(msg)
     return out
+
+
+def sample_messages(run: str, step: int, task: str, tick: int, lengths: Mapping[str, float],
+                    request_id: str = "") -> list[Message]:
+    """The temporal rule's per-edge ``sample`` messages of one tick, in the order of ``lengths``."""
+    return [Sample(run=run, step=step, task=task, edge=edge, tick=tick, s=s, id=request_id)
+            for edge, s in lengths.items()]
 
 
 def request_id(token: str, phase: str) -> str:

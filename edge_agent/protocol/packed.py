@@ -576,6 +576,12 @@ def lengths_part(phase: str, task: str, edges: Sequence[str], s: Any, request_id
                                              "id": const(request_id)})
 
 
+def samples_part(task: str, tick: int, edges: Sequence[str], s: Any, request_id: str = "") -> Part:
+    """The ``sample`` part of the temporal rule's lengths at ``tick`` (schema 5), as ``lengths_part``."""
+    return part("sample", {"task": const(task), "edge": plain(edges), "tick": const(int(tick)), "s": f64(s),
+                           "id": const(request_id)})
+
+
 def plan_length_deliveries(run: str, step: int, task: str, phase: str, lengths: Mapping[str, float],
                            group_of: Mapping[str, str], request_id: str = "") -> list[tuple[str, Message]]:
     """``protocol.plan_deliveries`` of ``length_messages``, with each group's lengths as one

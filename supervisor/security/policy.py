@@ -18,12 +18,14 @@ the table):
   ``R/physics/relax`` and ``R/physics/call``; subscribes to ``R/edge/*/reply``,
   ``R/group/*/reply`` and ``R/control`` (a halt it did not send); its token
   ``R/alive/supervisor``; watches the roster (below) and ``R/alive/physics``.
-- ``physics``: puts ``R/edge/*/free``/``clamped`` and ``R/group/*/batch``; serves
+- ``physics``: puts ``R/edge/*/free``/``clamped``, the temporal rule's ``R/edge/*/sample``
+  (only the physics server sends samples; the supervisor re-asks it, never an agent) and
+  ``R/group/*/batch``; serves
   ``R/physics/*`` (relax, call, roster, claim); queries ``R/edge/*/state``; subscribes to the
   replies and to ``R/control``; token ``R/alive/physics``; watches the roster and
   ``R/alive/supervisor``.
 - ``agent-<edge>``: subscribes to and serves its own edge's ``configure``/``free``/
-  ``clamped`` (and answers the physics server's ``R/edge/*/state`` query, on its own key);
+  ``clamped``/``sample`` (and answers the physics server's ``R/edge/*/state`` query, on its own key);
   puts its own ``reply``/``state``; subscribes to ``R/control``; token ``R/agents/<edge>``
   (asks whether it is up already); reads the roster (``R/physics/roster``) and watches
   ``R/alive/physics`` and ``R/alive/supervisor``.
@@ -190,7 +192,7 @@ def supervisor_grants(run: str, resends: bool = True) -> list[Grant]:
 
 def physics_grants(run: str) -> list[Grant]:
     R = f"{ROOT}/{run}"
-    lengths = [f"{R}/edge/*/free", f"{R}/edge/*/clamped", f"{R}/group/*/batch"]
+    lengths = [f"{R}/edge/*/free", f"{R}/edge/*/clamped", f"{R}/edge/*/sample", f"{R}/group/*/batch"]
     served = [f"{R}/physics/relax", f"{R}/physics/call", f"{R}/physics/roster", f"{R}/physics/claim"]
     heard = [f"{R}/edge/*/reply", f"{R}/group/*/reply", f"{R}/control"]
     watched = [f"{R}/alive/supervisor"]
@@ -213,7 +215,7 @@ def agent_grants(run: str, edge: str) -> list[Grant]:
     """One edge's agent: its own keys only (``edge`` may be ``*`` for the ``agents`` role)."""
     R = f"{ROOT}/{run}"
     E = f"{R}/edge/{edge}"
-    requests = [f"{E}/configure", f"{E}/free", f"{E}/clamped"]
+    requests = [f"{E}/configure", f"{E}/free", f"{E}/clamped", f"{E}/sample"]
     published = [f"{E}/reply", f"{E}/state"]
     return roster_grants(run, agents=False) + [  # is my edge held by a group (roster_watch.census)?
         _g([SUB], [INGRESS], requests + [f"{R}/control"]),
@@ -278,7 +280,7 @@ def group_grants(run: str, group: str, edges: Sequence[str], universe: Iterable[
         _g([PUT], [INGRESS], [f"{R}/group/{group}/reply", f"{R}/group/{group}/state"]),
         _g([TOKEN], [INGRESS, EGRESS], [f"{R}/members/{group}/{e}" for e in chunks] + [f"{R}/groups/{group}"]),
         # declared by group: every edge's request keys by wildcard (egress stays per edge)
-        _g([SUB], [INGRESS], [f"{R}/edge/*/{ch}" for ch in ("configure", "free", "clamped")]),
+        _g([SUB], [INGRESS], [f"{R}/edge/*/{ch}" for ch in ("configure", "free", "clamped", "sample")]),
         _g([QUERYABLE], [INGRESS], [f"{R}/edge/*/*", members]),
         _g([QUERY], [EGRESS], [members]),
         _g([REPLY], [INGRESS], [members]),
