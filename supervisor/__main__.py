@@ -72,6 +72,11 @@ def run_supervisor(args: argparse.Namespace) -> int:
             check_out_dir(args.out, args.force, args.resume)  # an earlier run's record is never truncated
         conf = config_from_args(args)
         scene, L, configs, tasks = cmd_train.prepare(args)
+        if args.rule == "temporal":
+            if args.resume or args.trials:
+                raise ValueError("--rule temporal runs from the start, one trial: no --resume, no --trials")
+            from supervisor.cli.temporal_args import temporal_config
+            temporal_config(args, scene)  # a bad option: one line, exit 2, before anything starts
         record = RunRecord(args.out, replace=args.force, resume=args.resume) if args.out else None
         resume = resumed(record, cmd_train.run_options(args), scene) if args.resume else None
     except (ValueError, LookupError, ConfigError, ProtocolError) as exc:
@@ -110,6 +115,15 @@ def run_supervisor(args: argparse.Namespace) -> int:
                                         task_sets=sorted({c.task_set or scene.default_task_set for c in configs}),
                                         timeout_s=args.physics_timeout, first_step=first_step)
             transport = bus.BusTransport(session, args.run, ids, presence, args.timeout, args.retry)
+            if args.rule == "temporal":  # the same teacher as in process, its ticks over the bus
+                from supervisor.cli.temporal_args import run_temporal_bus
+                code = run_temporal_bus(args, scene, physics, transport, record)
+                bus.publish_halt(session, args.run, 0, "the temporal run is over", presence)
+                transport.close()
+                physics.close()
+                presence.close()
+                token.undeclare()
+                return code
             if resume is None:
                 results = bus.run_configs_bus(physics, transport, scene, configs, args.run, on_step, tasks,
                                               cmd_train.record_start(record, args))
@@ -209,9 +223,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     from supervisor.cli.options import resolve_scene
     resolve_scene(parser, args)  # SCENE or --scene SCENE, as the other components take it
-    from supervisor.cli.temporal_args import bus_refusal
-    if bus_refusal(args):
-        parser.error(bus_refusal(args))
     faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>` prints every thread's stack
     signal.signal(signal.SIGTERM, _interrupt)  # stopped by a launcher: end like Ctrl-C, record kept
     # the main thread waits on answers the Zenoh callback threads hand over while they decode

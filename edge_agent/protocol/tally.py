@@ -3,10 +3,10 @@ from __future__ import annotations
 
 from typing import Iterable, Mapping, Sequence
 from edge_agent.errors import ProtocolError
-from edge_agent.protocol.messages import ClampedLength, FreeLength, Message, Refused
+from edge_agent.protocol.messages import ClampedLength, FreeLength, Message, Refused, Sample
 
 
-REPLY_KIND = {"configure": "configured", "free": "free_ack", "clamped": "actuated"}
+REPLY_KIND = {"configure": "configured", "free": "free_ack", "clamped": "actuated", "sample": "sampled"}
 
 
 class ReplyTally:
@@ -63,6 +63,8 @@ class ReplyTally:
             return (reply.task, reply.s) == (request.task, request.s)  # type: ignore[attr-defined]
         if isinstance(request, ClampedLength):
             return reply.task == request.task  # type: ignore[attr-defined]
+        if isinstance(request, Sample):
+            return (reply.task, reply.tick) == (request.task, request.tick)  # type: ignore[attr-defined]
         return True
 
     @property

@@ -1,8 +1,9 @@
 """`--rule temporal` of `clnet train`: the rule's options and its in-process run.
 
 The rule is chosen once, where the run starts; its parameters are options with defaults
-(supervisor/runtime/temporal.py, docs/TEMPORAL.md). Over the bus it is not built yet: a
-bus run with `--rule temporal` is refused before anything starts (exit 2)."""
+(supervisor/runtime/temporal.py, docs/TEMPORAL.md). Over the bus (`--transport zenoh`,
+`python -m supervisor`) the same teacher drives the ticks through the bus port
+(supervisor/runtime/temporal_bus.py); the agents learn the rule from their configure."""
 from __future__ import annotations
 
 import argparse
@@ -18,7 +19,7 @@ RULES = ("contrastive", "temporal")
 def add_temporal_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rule", choices=RULES, default="contrastive",
                    help="contrastive: the paper's phases, dL = alpha (s_C - s_F); temporal: no phases, each "
-                        "edge's implicit memory of a sawtooth drive (docs/TEMPORAL.md; in process only)")
+                        "edge's implicit memory of a sawtooth drive (docs/TEMPORAL.md)")
     g = p.add_argument_group("temporal rule (with --rule temporal)")
     g.add_argument("--tau-s", type=options.positive_float, help="slow ramp, clamped -> free (default 1000)")
     g.add_argument("--tau-f", type=options.positive_float, help="fast ramp, free -> clamped (default 0.01)")
@@ -31,39 +32,45 @@ def add_temporal_arguments(p: argparse.ArgumentParser) -> None:
                    help="the teacher's first nudge (default eta / 4; raised as the error falls, up to eta)")
 
 
-def bus_refusal(args: argparse.Namespace) -> str | None:
-    """The line a bus run with the temporal rule is refused with (None: not asked)."""
+TEMPORAL_OPTIONS = ("tau_s", "tau_f", "tau_k", "theta", "rate", "ticks", "eta_start")
+
+
+def temporal_argv(args: argparse.Namespace) -> list[str]:
+    """The rule and its options for the bus supervisor's command line (launcher.train_argv)."""
     if getattr(args, "rule", "contrastive") != "temporal":
-        return None
-    return ("--rule temporal runs in process only so far: its sample stream over the bus is not built "
-            "(issue 24); use --transport inproc")
+        return []
+    out = ["--rule", "temporal"]
+    for name in TEMPORAL_OPTIONS:
+        value = getattr(args, name, None)
+        if value is not None:
+            out += [f"--{name.replace('_', '-')}", str(value)]
+    return out
+
+
+def temporal_config(args: argparse.Namespace, scene):
+    """The run's TemporalConfig from the command line (ValueError naming a bad option)."""
+    from supervisor.runtime.temporal import TemporalConfig
+    return TemporalConfig.from_scene(
+        scene, alpha=args.alpha, eta=args.eta, error_threshold=args.error_threshold,
+        max_periods=args.steps, quantum=0.0 if args.no_quantize else None, task_set=args.task,
+        tau_s=args.tau_s, tau_f=args.tau_f, tau_K=args.tau_k, theta=args.theta, rate=args.rate,
+        ticks=args.ticks, eta_start=args.eta_start)
 
 
 def run_temporal(args: argparse.Namespace) -> int:
     from supervisor.cli.cmd_scene import load_scene_noting
-    from supervisor.runtime.temporal import TemporalConfig, train_temporal
+    from supervisor.runtime.temporal import train_temporal
     try:
         scene = load_scene_noting(args.scene, size=args.size, seed=args.seed)
-        cfg = TemporalConfig.from_scene(
-            scene, alpha=args.alpha, eta=args.eta, error_threshold=args.error_threshold,
-            max_periods=args.steps, quantum=0.0 if args.no_quantize else None, task_set=args.task,
-            tau_s=args.tau_s, tau_f=args.tau_f, tau_K=args.tau_k, theta=args.theta, rate=args.rate,
-            ticks=args.ticks, eta_start=args.eta_start)
+        cfg = temporal_config(args, scene)
     except (ValueError, LookupError) as exc:
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
     record = RunRecord(args.out, replace=args.force) if args.out else None
-
-    def on_period(rec) -> None:
-        if record is not None:
-            record.write_step({"step": rec.period, **rec.as_dict()})
-        if not args.quiet:
-            print(f"period {rec.period:4d}  error {rec.error:.4g}  nudge {rec.eta:.3g}  "
-                  f"in range {100 * rec.in_range:.0f}%", file=sys.stderr)
-
     started = time.perf_counter()
     try:
-        result = train_temporal(scene, cfg, on_period=on_period, solver=args.solver, ftol=args.ftol)
+        result = train_temporal(scene, cfg, on_period=period_writer(args, record), solver=args.solver,
+                                ftol=args.ftol)
     except KeyboardInterrupt:
         print("clnet train: interrupted", file=sys.stderr)
         return 130
@@ -73,8 +80,43 @@ def run_temporal(args: argparse.Namespace) -> int:
     finally:
         if record is not None:
             record.close()
-    summary = {"scene": scene.name, **result.summary(), "error_threshold": cfg.error_threshold,
-               "wall_s": time.perf_counter() - started}
+    return finish_temporal(args, scene, cfg, result, record, {"wall_s": time.perf_counter() - started})
+
+
+def run_temporal_bus(args: argparse.Namespace, scene, physics, transport, record) -> int:
+    """The bus supervisor's temporal run: the same teacher, its ticks over the bus."""
+    from supervisor.runtime.temporal import TemporalTeacher
+    from supervisor.runtime.temporal_bus import BusTicks
+    cfg = temporal_config(args, scene)
+    started = time.perf_counter()
+    port = BusTicks(physics, transport, physics.run, cfg.alpha)
+    try:
+        result = TemporalTeacher(physics, scene.tasks(cfg.task_set), cfg, port).run(period_writer(args, record))
+    finally:
+        if record is not None:
+            record.close()
+    bus_figures = {"physics_calls": physics.calls, "messages_out": transport.messages_out,
+                   "messages_in": transport.messages_in, "samples_delivered": port.samples_sent}
+    return finish_temporal(args, scene, cfg, result, record,
+                           {"wall_s": time.perf_counter() - started, "transport": "zenoh", "run": physics.run,
+                            "bus": bus_figures})
+
+
+def period_writer(args: argparse.Namespace, record):
+    """The on_period callback: the record's step line and the progress line."""
+
+    def on_period(rec) -> None:
+        if record is not None:
+            record.write_step({"step": rec.period, **rec.as_dict()})
+        if not args.quiet:
+            print(f"period {rec.period:4d}  error {rec.error:.4g}  nudge {rec.eta:.3g}  "
+                  f"in range {100 * rec.in_range:.0f}%", file=sys.stderr)
+    return on_period
+
+
+def finish_temporal(args: argparse.Namespace, scene, cfg, result, record, extra: dict) -> int:
+    """The summary (record, report, --json) and the exit status of a temporal run."""
+    summary = {"scene": scene.name, **result.summary(), "error_threshold": cfg.error_threshold, **extra}
     if record is not None:
         summary["record"] = str(record.dir)
         record.write_summary(summary)

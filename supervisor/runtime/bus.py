@@ -282,9 +282,12 @@ class BusTransport:
                              congestion_control=zenoh.CongestionControl.BLOCK)
             self.messages_out += 1
 
-    def exchange(self, messages: Sequence[p.Message]) -> list[p.Message]:
+    def exchange(self, messages: Sequence[p.Message],
+                 resend: Optional[Callable[[list[str]], None]] = None) -> list[p.Message]:
         """One reply per message. Configure is sent here; free/clamped lengths were delivered
-        by the physics server with its relax, so they are only re-sent to silent edges."""
+        by the physics server with its relax, so they are only re-sent to silent edges
+        (``resend``: how, instead of putting each request again; the temporal rule's samples
+        come from the physics server only, so it is asked again)."""
         tally = p.ReplyTally(messages)
         with self.cond:
             self._tally = tally
@@ -293,7 +296,7 @@ class BusTransport:
         if tally.kind == "configure":
             self._send_all(messages)
         try:
-            self._wait(tally, len(messages))
+            self._wait(tally, len(messages), resend)
         finally:
             with self.cond:
                 self._tally = None
@@ -335,7 +338,7 @@ class BusTransport:
             refusal.raise_error()
         return tally
 
-    def _wait(self, tally, size: int) -> None:
+    def _wait(self, tally, size: int, resend: Optional[Callable[[list[str]], None]] = None) -> None:
         deadline = time.monotonic() + self.timeout_s
         next_retry = time.monotonic() + self.retry_s
 
@@ -358,10 +361,13 @@ class BusTransport:
             if now >= next_retry:
                 again |= set(missing)
                 next_retry = now + self.retry_s
-            resend = sorted(again & set(missing), key=_edge_order)
-            if resend:
-                log.info("re-sending %s of step %d to %s", tally.kind, tally.step, p.edges_text(resend))
-                self._send_all([tally.request(edge) for edge in resend])
+            silent = sorted(again & set(missing), key=_edge_order)
+            if silent:
+                log.info("re-sending %s of step %d to %s", tally.kind, tally.step, p.edges_text(silent))
+                if resend is not None:
+                    resend(silent)
+                else:
+                    self._send_all([tally.request(edge) for edge in silent])
 
     def close(self) -> None:
         for sub in self._subs:
@@ -476,6 +482,7 @@ class RemotePhysics:
         self.calls = 0
         self._ftol = ftol
         self._pending: Optional[tuple[bytes, int]] = None  # (packed tunable L, step) not sent yet
+        self._last_relax: Optional[bytes] = None  # the last relax request sent (resend_last)
         self.setup()
 
     # --- plumbing ------------------------------------------------------------------------
@@ -574,10 +581,11 @@ class RemotePhysics:
     def ftol(self, value: float) -> None:
         self._ftol = float(self._call("set_ftol", {"ftol": float(value)})["ftol"])
 
-    def set_tunable_L(self, values) -> None:
+    def set_tunable_L(self, values, at_step: Optional[int] = None) -> None:
         """The L the agents reached (the barrier's values: edge -> L, or K values in tunable
         order); the physics server gets them with the next request and takes its own agents'
-        reports (no round trip of its own)."""
+        reports (no round trip of its own). ``at_step``: the step the agents report them as
+        (default the current step; the temporal rule's sampled L at tick j: j + 1)."""
         L = self.net.L.copy()
         if isinstance(values, Mapping):
             tunable = self._tunable_set
@@ -592,8 +600,8 @@ class RemotePhysics:
                                          p.ErrorCode.BAD_VALUE)
             L[self.tunable] = given
         self.net = RemoteNetwork(L, self.net.L_min, self.net.L_max)
-        self._pending = (pack_f64(L[self.tunable]), self.step)
-        self._L_step = self.step
+        self._L_step = self.step if at_step is None else int(at_step)
+        self._pending = (pack_f64(L[self.tunable]), self._L_step)
 
     @property
     def springs(self) -> tuple[np.ndarray, np.ndarray]:
@@ -693,6 +701,21 @@ class RemotePhysics:
         free.id = fresh.id
         return self._relax("clamped", task, ftol, dict(opts, free=free.id), eta)
 
+    def relax_tick(self, task, tick: int, free: Optional[StateRef], eta: float) -> StateRef:
+        """The temporal rule's tick (PROTOCOL.md, "The temporal rule"): relaxed as the free
+        state (``free`` None) or from the period's free state at nudge ``eta``, and each edge's
+        ``sample`` of it delivered (relax option ``tick``) instead of a phase's lengths."""
+        opts = {"measure": True, "deliver": True, "tick": int(tick), "id": f"tick.{int(tick)}"}
+        if free is None:
+            return self._relax("free", task, None, dict(opts, remember=True), None)
+        return self._relax("clamped", task, None, dict(opts, free=free.id), eta)
+
+    def resend_last(self, edges: Sequence[str] = ()) -> None:
+        """Ask the last relax again, unchanged: the server answers it from its memory and
+        delivers the same lengths again (agents that had them answer from their cache)."""
+        if self._last_relax is not None:
+            self._query(self._relax_querier, self._last_relax, "relax again")
+
     def _relax_request(self, phase: str, task, ftol: Optional[float], opts: dict, eta: Optional[float],
                        carry_L: bool = True) -> p.RelaxRequest:
         """The request ``_relax`` sends: the step's id on what it delivers, the L of the last
@@ -711,7 +734,8 @@ class RemotePhysics:
         pending = self._pending
         for _ in range(3):
             req = self._relax_request(phase, task, ftol, opts, eta)
-            done = self._query(self._relax_querier, req.to_wire(), f"relax {phase}")
+            self._last_relax = req.to_wire()
+            done = self._query(self._relax_querier, self._last_relax, f"relax {phase}")
             if not isinstance(done, p.RelaxDone):
                 raise RemotePhysicsError(f"relax {phase}: the server answered {done.KIND}")
             if done.success:

@@ -315,7 +315,8 @@ def train_argv(args: argparse.Namespace) -> list[str]:
     for flag in ("no_quantize", "trials", "no_alignment", "json", "force", "quiet", "resume"):
         if getattr(args, flag, False):
             argv.append(f"--{flag.replace('_', '-')}")
-    return argv
+    from supervisor.cli.temporal_args import temporal_argv
+    return argv + temporal_argv(args)  # the rule is chosen here, once: the agents learn it from configure
 
 
 def actuator_argv(args: argparse.Namespace) -> list[str]:

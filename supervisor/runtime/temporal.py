@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Protocol, Sequence
 
 import numpy as np
 
@@ -113,21 +113,77 @@ class TemporalResult:
                 "samples": self.samples, "L": self.L}
 
 
-class TemporalTeacher:
-    """Runs the temporal rule on ``physics`` with one ``TemporalEdge`` per tunable edge."""
+class TickPort(Protocol):
+    """Where the teacher's ticks go: in process (``InprocTicks``) or over the bus
+    (supervisor/runtime/temporal_bus.py). The teacher's logic is the same for both."""
 
-    def __init__(self, physics: Physics, tasks: Sequence, config: TemporalConfig) -> None:
-        self.physics, self.tasks, self.config = physics, list(tasks), config
+    def start(self, params: TemporalParams, quantum: float) -> None:
+        """Give every tunable edge the rule and its parameters (its agent's configure)."""
+
+    def relax_tick(self, task: Any, tick: int, free: Any, eta: float) -> Any:
+        """Relax tick ``tick`` with the outputs at x_F + eta (x_D - x_F), warm-started: ``free``
+        None is the free end (from the last free state), else the period's free state."""
+
+    def samples(self, tick: int, state: Any) -> np.ndarray:
+        """Each edge's sample (tick, s) of ``state`` to its agent; the L they reached
+        (tunable order), which the next tick is relaxed with."""
+
+    @property
+    def moved(self) -> np.ndarray:
+        """Per edge, the sum of |dL| its rule has asked for."""
+
+
+class InprocTicks:
+    """The ticks in this process: one ``TemporalEdge`` per tunable edge on ``physics``."""
+
+    def __init__(self, physics: Physics) -> None:
+        self.physics = physics
         self.tunable = [int(e) for e in physics.tunable]
+        self.agents: list[TemporalEdge] = []
+
+    def start(self, params: TemporalParams, quantum: float) -> None:
+        net = self.physics.net
+        self.agents = [TemporalEdge(e, params, float(net.L[e]), float(net.L_min[e]), float(net.L_max[e]), quantum)
+                       for e in self.tunable]
+
+    def relax_tick(self, task: Any, tick: int, free: Any, eta: float) -> Any:
+        if free is None:
+            return self.physics.relax_free(task)
+        return self.physics.relax_clamped(task, free, eta)
+
+    def samples(self, tick: int, state: Any) -> np.ndarray:
+        s = state.s_measured[self.physics.tunable]
+        out = np.empty(len(self.agents))
+        for i, (agent, v) in enumerate(zip(self.agents, s.tolist())):
+            out[i] = agent.sample(tick, v)
+        self.physics.set_tunable_L(dict(zip(self.tunable, out.tolist())))
+        return out
+
+    @property
+    def moved(self) -> np.ndarray:
+        return np.array([a.moved for a in self.agents])
+
+
+class TemporalTeacher:
+    """Runs the temporal rule on ``physics`` (the in-process ``Physics`` or the bus's
+    ``RemotePhysics``) through ``port`` (default: one ``TemporalEdge`` per tunable edge here)."""
+
+    def __init__(self, physics: Any, tasks: Sequence, config: TemporalConfig,
+                 port: Optional[TickPort] = None) -> None:
+        self.physics, self.tasks, self.config = physics, list(tasks), config
+        self.port: TickPort = port if port is not None else InprocTicks(physics)
         self.eta_start = config.eta_start if config.eta_start is not None else ETA_START_FRACTION * config.eta
         theta = config.theta if config.theta is not None else self._derived_theta()
         self.params = config.params(theta)
-        net = physics.net
-        self.agents = [TemporalEdge(e, self.params, float(net.L[e]), float(net.L_min[e]), float(net.L_max[e]),
-                                    config.quantum) for e in self.tunable]
+        self.port.start(self.params, config.quantum)
         self.range = learning_range(self.params)
         self.tick = 0
         self.e_ref: dict[str, float] = {}
+
+    @property
+    def agents(self) -> list:
+        """The in-process edges (empty over the bus: they are processes of their own)."""
+        return getattr(self.port, "agents", [])
 
     def _derived_theta(self) -> float:
         """theta from the first period: its largest amplitude at TOP_OF_RANGE of theta tau_s / tau_K."""
@@ -141,34 +197,31 @@ class TemporalTeacher:
         c = self.config
         return amp * c.tau_K / c.tau_s / TOP_OF_RANGE
 
-    def _feed(self, s: np.ndarray) -> np.ndarray:
-        tick, out = self.tick, np.empty(len(self.agents))
-        for i, (agent, v) in enumerate(zip(self.agents, s.tolist())):
-            out[i] = agent.sample(tick, v)
+    def _feed(self, state: Any) -> None:
+        self.port.samples(self.tick, state)
         self.tick += 1
-        return out
 
     def period(self, p: int) -> PeriodRecord:
-        physics, cfg = self.physics, self.config
+        physics, cfg, port = self.physics, self.config, self.port
         task = self.tasks[p % len(self.tasks)]
         g = physics.tunable
-        before = np.array([a.moved for a in self.agents])
-        free = physics.relax_free(task)
+        before = port.moved
+        free = port.relax_tick(task, self.tick, None, 0.0)
         error = physics.output_error(task, free)
         e_ref = self.e_ref.setdefault(task.name, error)
         eta = min(cfg.eta, self.eta_start * e_ref / error) if error > 0 else cfg.eta
-        physics.set_tunable_L(dict(zip(self.tunable, self._feed(free.s_measured[g]).tolist())))
+        self._feed(free)
         amplitude, energy, work = None, free.energy, 0.0
         for i in range(1, self.params.ticks):
-            state = physics.relax_clamped(task, free, nudge_fraction(self.params, self.tick) * eta)
+            state = port.relax_tick(task, self.tick, free, nudge_fraction(self.params, self.tick) * eta)
             if amplitude is None:
                 amplitude = np.abs(state.s_measured[g] - free.s_measured[g])
             work += max(0.0, state.energy - energy)   # what the drive puts in (it takes back the rest)
             energy = state.energy
-            physics.set_tunable_L(dict(zip(self.tunable, self._feed(state.s_measured[g]).tolist())))
+            self._feed(state)
         lo, hi = self.range
         in_range = float(np.mean((amplitude >= lo) & (amplitude <= hi))) if not math.isnan(lo) else 0.0
-        moved = float(np.sum(np.array([a.moved for a in self.agents]) - before))
+        moved = float(np.sum(port.moved - before))
         return PeriodRecord(p, task.name, error, eta, physics.tunable_L.tolist(), moved, in_range,
                             self.params.ticks, work)
 
@@ -187,7 +240,7 @@ class TemporalTeacher:
                 break
         else:
             result.periods[-1].halted = "period-limit"
-        result.samples = self.tick * len(self.agents)
+        result.samples = self.tick * len(self.physics.tunable)
         result.L = self.physics.tunable_L.tolist()
         result.error = float(np.max([self.physics.output_error(t, self.physics.relax_free(t, remember=False))
                                      for t in self.tasks]))
