@@ -37,10 +37,12 @@ from edge_agent.errors import AgentStateError, MalformedMessage
 from edge_agent.protocol.packed import Column, PackedBatch, Part, Values, const, f64, of_messages, part
 from edge_agent.bank.positions import Positions
 from edge_agent.protocol import (DOFS, Actuated, AgentState, Batch, ClampedLength, Configure, Configured, FreeAck,
-                                 FreeLength, Message, Reason, Refused, check_id)
+                                 FreeLength, Message, Reason, Refused, Sample, Sampled, check_id)
+from edge_agent.bank.temporal import TemporalMemories
+from edge_agent.core.agent import temporal_params
 from edge_agent.core.stiffness import SNAPSHOT_KIND as K_SNAPSHOT_KIND, SimulatedStiffness
 
-_HANDLED = ("configure", "free", "clamped")
+_HANDLED = ("configure", "free", "clamped", "sample")
 BANK_SNAPSHOT_FORMAT = "clnet.agent_bank/1"   # snapshot_all(): a host's one state file of the whole bank
 _GRID_LIMIT = 2.0 ** 50    # |grid index| beyond this: the scalar turnbuckle (float(n) exact, no int64 overflow)
 _MAX_STEP = 2 ** 63 - 1
@@ -102,14 +104,25 @@ class ClampedResult:
 
 
 _TABLE_MIN = 64   # request ids / tasks kept before the unused ones are dropped
-_RID_ARRAYS = ("_cfg_id", "_mem_id", "_lf_id", "_lc_id")   # the arrays that hold request-id codes
-_TASK_ARRAYS = ("_mem_task", "_lf_task", "_lc_task")        # and task codes
+_RID_ARRAYS = ("_cfg_id", "_mem_id", "_lf_id", "_lc_id", "_t_id")   # the arrays that hold request-id codes
+_TASK_ARRAYS = ("_mem_task", "_lf_task", "_lc_task", "_t_task")        # and task codes
 
 
-class AgentBank:
+@dataclass(frozen=True)
+class SampledResult:
+    """The ``Sampled`` fields per edge of one tick (nan where refused)."""
+
+    L: np.ndarray
+    dL: np.ndarray
+    refusals: Refusals
+
+
+class AgentBank(TemporalMemories):
     """The agents of ``edges`` (ids, in bank order) of one run, all with simulated turnbuckles
     and, where an edge learns k (``dof`` "k" or "both"), simulated tunable springs
-    (``SimulatedStiffness``: the turnbuckle's grid on k, held in a second set of arrays)."""
+    (``SimulatedStiffness``: the turnbuckle's grid on k, held in a second set of arrays).
+    An edge configured with the temporal rule integrates its samples in the arrays of
+    ``TemporalMemories`` (edge_agent/bank/temporal.py) and moves the same turnbuckle."""
 
     def __init__(self, run: str, edges: Sequence[str]) -> None:
         self._run = check_id(run, "run")
@@ -151,6 +164,7 @@ class AgentBank:
         self._k_n, self._k_n_lo, self._k_n_hi, self._k_pos = zi(), zi(), zi(), z()
         # the cached actuated reply's stiffness fields (it keeps them across a configure to dof L)
         self._lc_has_k, self._lc_k, self._lc_dkreq, self._lc_dkdone, self._lc_ksat = zb(), z(), z(), z(), zb()
+        self._init_temporal(n)   # the temporal rule's memories (edge_agent/bank/temporal.py)
 
     # ------------------------------------------------------------ read-only view
     @property
@@ -231,6 +245,11 @@ class AgentBank:
                "completed": int(self._completed[i]), "config": None if config is None else config.to_map(),
                "memory": None if memory is None else memory.to_map(), "L": self.position(i),
                "actuator": None if config is None else self._actuator_snapshot(i), "replies": replies}
+        if config is not None and self._t_on[i]:   # the temporal rule's memory, as EdgeAgent keeps it
+            tick = int(self._t_tick[i])
+            out["temporal"] = {"memory": {"tick": None if tick < 0 else tick, "s": float(self._t_s[i]),
+                                          "u": float(self._t_u[i]), "lost": int(self._t_lost[i])},
+                               "target": float(self._t_target[i]), "moved": float(self._t_moved[i])}
         if config is not None and self._dof[i]:   # an edge that learns k: its spring too
             out["k"] = float(self._k_pos[i])
             out["stiffness"] = self._actuator_snapshot(i, stiffness=True)
@@ -268,7 +287,20 @@ class AgentBank:
                 Reason.WRONG_RUN, f"message is for run {message.run!r}, agent is in run {self._run!r}"))
         idx = np.array([i], _I8)
         rid = self._rid(message.id)
+        if isinstance(message, Sample):
+            got = self._samples(idx, message.step, message.tick, self._code(message.task), np.array([message.s], _F8),
+                                rid)
+            if got.refusals:
+                return self._refused(i, message, got.refusals[i])
+            return Sampled(run=self._run, step=message.step, task=message.task, edge=edge, tick=message.tick,
+                           L=float(got.L[0]), dL=float(got.dL[0]), re=message.id)
         if isinstance(message, Configure):
+            params = None
+            if message.rule == "temporal":
+                try:
+                    params = temporal_params(message)
+                except ValueError as exc:
+                    return self._refused(i, message, Refusal(Reason.BAD_VALUE, f"temporal rule: {exc}"))
             one = lambda v: np.array([0.0 if v is None else v], _F8)  # noqa: E731
             spring = _Spring(np.array([_DOF_CODE[message.dof]], _I8), np.array([message.l is not None]),
                              np.array([message.slack]), *(one(getattr(message, k)) for k in _K_NAMES))
@@ -277,6 +309,10 @@ class AgentBank:
                                    rid=rid, spring=spring)
             if done.refusals:
                 return self._refused(i, message, done.refusals[i])
+            if params is not None:
+                self._t_start(idx, params, self._pos[idx])
+            else:
+                self._t_on[i] = False
             k = None if done.k is None or np.isnan(done.k[0]) else float(done.k[0])
             return Configured(run=self._run, step=message.step, edge=edge, L=float(done.L[0]), re=message.id, k=k)
         s = np.array([message.s], _F8)
@@ -324,6 +360,8 @@ class AgentBank:
         for piece in batch.parts:
             fast = self._lengths_part(piece, batch.run, batch.step)
             if fast is None:
+                fast = self._samples_part(piece, batch.run, batch.step)
+            if fast is None:
                 fast = self._configure_part(piece, batch.run, batch.step)
             if fast is None:
                 items = tuple(piece.messages(batch.run, batch.step))
@@ -357,12 +395,63 @@ class AgentBank:
         return self._reply_parts(piece, at, "actuated", columns, act.refusals, step, task.payload, rid.payload,
                                  k_columns)
 
+    def _samples_part(self, piece: Part, run: str, step: int) -> Optional[list[Part]]:
+        """A part of one tick's samples of this bank's edges with one task and id (what the
+        physics server sends): one vectorised ``_samples``, answered as columns."""
+        task, rid, tick = (piece.columns.get(name) for name in ("task", "id", "tick"))
+        if piece.kind != "sample" or run != self._run or None in (task, rid, tick) \
+                or not task.encoding == rid.encoding == tick.encoding == "c":
+            return None
+        at = self._positions(piece.edges)
+        if at.size and at.min() < 0:
+            return None   # an edge not served here: wrong_edge, item by item
+        s = np.frombuffer(piece.f64("s"), "<f8").astype(_F8)
+        got = self._samples(at, step, tick.payload, self._code(task.payload), s, self._rid(rid.payload))
+        columns = {"tick": np.full(piece.n, tick.payload, _I8), "L": got.L, "dL": got.dL}
+        return self._reply_parts(piece, at, "sampled", columns, got.refusals, step, task.payload, rid.payload)
+
+    def _samples(self, idx: np.ndarray, step: int, tick: int, task: int, s: np.ndarray, rid: int = 0) -> SampledResult:
+        """``EdgeAgent``'s sample path for edges ``idx`` (an index array) at one tick: the
+        memory integrates it (``TemporalMemories._t_sample``) and the turnbuckle moves where
+        the rule asks, limited to its range, as ``TemporalEdge.sample`` does."""
+        idx = np.asarray(idx, _I8)
+        dup = self._t_on[idx] & (self._t_tick[idx] == tick) & (self._t_task[idx] == task) \
+            & (self._t_s[idx] == s) & (self._t_id[idx] == rid)
+        L, dL = np.where(dup, self._t_L[idx], np.nan), np.where(dup, self._t_dL[idx], np.nan)
+        refusals: Refusals = {}
+        sift = _Sifter(~dup, idx, refusals)
+        sift(~self._configured[idx], lambda k: Refusal(Reason.NOT_CONFIGURED, "sample before configure"))
+        sift(~self._t_on[idx], lambda k: Refusal(Reason.UNEXPECTED_KIND,
+                                                 "a length sample for an edge configured with the contrastive rule"))
+        sift(self._has_mem[idx] | (step < self._completed[idx]), lambda k: Refusal(
+            Reason.STALE_STEP, f"a sample of step {step} before the last completed step "
+                               f"{int(self._completed[sift.edge(k)])}"))
+        sift(~(s >= 0), lambda k: Refusal(Reason.BAD_VALUE, f"length sample s must be a finite length >= 0, "
+                                                            f"got {float(s[k])}"))
+        sift((self._t_tick[idx] >= 0) & (tick <= self._t_tick[idx]), lambda k: Refusal(
+            Reason.STALE_STEP, f"tick {tick} is not after the last sample's tick {int(self._t_tick[sift.edge(k)])}"))
+        ok = sift.todo
+        j = idx[ok]
+        d = self._t_sample(j, np.full(j.size, tick, _I8), s[ok])
+        moving = d != 0.0
+        jm = j[moving]
+        if jm.size:
+            target = np.minimum(self._hi[jm], np.maximum(self._lo[jm], self._t_target[jm] + d[moving]))
+            self._t_target[jm] = target
+            self._t_moved[jm] += np.abs(d[moving])
+            self._pos[jm] = self._move(jm, target)
+        L[ok], dL[ok] = self._pos[j], d
+        self._t_id[j], self._t_task[j], self._t_L[j], self._t_dL[j] = rid, task, L[ok], d
+        self._revision[j] += 1
+        return SampledResult(L, dL, dict(sorted(refusals.items())))
+
     def _configure_part(self, piece: Part, run: str, step: int) -> Optional[list[Part]]:
         """A part of configures of this bank's edges with one request id (a configure round
         sent as a batch): one vectorised ``_configure``, the replies those ``handle`` gives
         item by item (the edges of a packed batch are distinct, so no item sees another's)."""
         rid = piece.columns.get("id")
-        if piece.kind != "configure" or run != self._run or rid is None or rid.encoding != "c":
+        if piece.kind != "configure" or run != self._run or rid is None or rid.encoding != "c" \
+                or "rule" in piece.columns:   # the temporal rule's configure: item by item (once a run)
             return None
         at = [self._index.get(e) for e in piece.edges]
         if None in at:
@@ -437,6 +526,9 @@ class AgentBank:
             if a.dtype == bool:
                 lists[name] = a.tolist()
                 cols[name] = Column("b", a.astype(np.uint8).tobytes())   # as bools() packs them
+            elif a.dtype.kind == "i":
+                lists[name] = a.tolist()
+                cols[name] = Column("i8", np.ascontiguousarray(a, "<i8").tobytes())
             else:
                 a = np.ascontiguousarray(a, "<f8")
                 finite = finite and bool(np.isfinite(a).all())
@@ -854,7 +946,7 @@ class AgentBank:
                          alpha=float(self._alpha[i]), L=float(self._ref[i]), L_min=float(self._lo[i]),
                          L_max=float(self._hi[i]), quantum=float(self._q[i]), id=self._rids[self._cfg_id[i]],
                          dof=dof, l=float(self._l[i]) if self._has_l[i] else None, slack=bool(self._slack[i]),
-                         **spring)
+                         **spring, **(dict(rule="temporal", **self._t_params(i)) if self._t_on[i] else {}))
 
     def _configured_reply(self, i: int) -> Configured:
         return Configured(run=self._run, step=int(self._cfg_step[i]), edge=self._edges[i],
