@@ -44,6 +44,21 @@ EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 SLOT_BYTES = 16384
 # the keys an agent takes requests on (sample: the temporal rule's length samples, schema 5)
 REQUEST_CHANNELS = ("configure", "free", "clamped", "sample")
+# A test hook: "EDGE:TICK,..." makes those agents lose those samples on the way to their memory
+# (they answer with the L they hold and move nothing); tests/test_temporal_bus.py measures
+# what a lost sample costs (docs/TEMPORAL.md). Unset in every real run.
+DROP_SAMPLES_ENV = "CLNET_TEST_DROP_SAMPLES"
+
+
+def dropped_samples(text: Optional[str]) -> frozenset:
+    """The (edge, tick) pairs of the test hook's value (NodeError naming a bad entry)."""
+    out = set()
+    for item in filter(None, (text or "").split(",")):
+        edge, _, tick = item.partition(":")
+        if not tick.isdigit():
+            raise NodeError(f"{DROP_SAMPLES_ENV}: {item!r} is not EDGE:TICK")
+        out.add((edge, int(tick)))
+    return frozenset(out)
 _HEADER = HEADER  # the slots' header (edge_agent/core/slots.py)
 
 
@@ -184,6 +199,11 @@ class Hosted:
 
     def handle(self, message: p.Message) -> p.Message:
         """The agent's reply; the state file is written first if the message changed the agent."""
+        if isinstance(message, p.Sample) and (message.edge, message.tick) in _DROPPED and self.agent.L is not None:
+            log.warning("edge %s: sample of tick %d lost (test hook %s)", message.edge, message.tick, DROP_SAMPLES_ENV)
+            self.changed = False
+            return p.Sampled(run=message.run, step=message.step, task=message.task, edge=message.edge,
+                             tick=message.tick, L=float(self.agent.L), dL=0.0, re=message.id)
         with self.lock:
             before = self.agent.revision
             reply = self.agent.handle(message)
@@ -198,6 +218,9 @@ class Hosted:
                 (log.warning if fault is not None else log.info)(
                     "edge %s refused %s of step %d: %s", self.agent.edge, message.KIND, message.step, reply.text)
         return reply
+
+
+_DROPPED = dropped_samples(os.environ.get(DROP_SAMPLES_ENV))
 
 
 class _KeyPut:

@@ -701,11 +701,13 @@ class RemotePhysics:
         free.id = fresh.id
         return self._relax("clamped", task, ftol, dict(opts, free=free.id), eta)
 
-    def relax_tick(self, task, tick: int, free: Optional[StateRef], eta: float) -> StateRef:
-        """The temporal rule's tick (PROTOCOL.md, "The temporal rule"): relaxed as the free
-        state (``free`` None) or from the period's free state at nudge ``eta``, and each edge's
-        ``sample`` of it delivered (relax option ``tick``) instead of a phase's lengths."""
-        opts = {"measure": True, "deliver": True, "tick": int(tick), "id": f"tick.{int(tick)}"}
+    def relax_tick(self, task, tick: Optional[int], free: Optional[StateRef], eta: float) -> StateRef:
+        """The temporal rule's tick (PROTOCOL.md section 18): relaxed as the free state (``free``
+        None) or from the period's free state at nudge ``eta``, and each edge's ``sample`` of it
+        delivered (relax option ``tick``) instead of a phase's lengths; ``tick`` None: a probe,
+        delivered to nobody."""
+        opts = {"measure": True, "deliver": False} if tick is None else \
+            {"measure": True, "deliver": True, "tick": int(tick), "id": f"tick.{int(tick)}"}
         if free is None:
             return self._relax("free", task, None, dict(opts, remember=True), None)
         return self._relax("clamped", task, None, dict(opts, free=free.id), eta)

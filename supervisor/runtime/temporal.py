@@ -120,9 +120,10 @@ class TickPort(Protocol):
     def start(self, params: TemporalParams, quantum: float) -> None:
         """Give every tunable edge the rule and its parameters (its agent's configure)."""
 
-    def relax_tick(self, task: Any, tick: int, free: Any, eta: float) -> Any:
+    def relax_tick(self, task: Any, tick: Optional[int], free: Any, eta: float) -> Any:
         """Relax tick ``tick`` with the outputs at x_F + eta (x_D - x_F), warm-started: ``free``
-        None is the free end (from the last free state), else the period's free state."""
+        None is the free end (from the last free state), else the period's free state.
+        ``tick`` None: a probe of the teacher's (its samples go to no edge)."""
 
     def samples(self, tick: int, state: Any) -> np.ndarray:
         """Each edge's sample (tick, s) of ``state`` to its agent; the L they reached
@@ -146,7 +147,7 @@ class InprocTicks:
         self.agents = [TemporalEdge(e, params, float(net.L[e]), float(net.L_min[e]), float(net.L_max[e]), quantum)
                        for e in self.tunable]
 
-    def relax_tick(self, task: Any, tick: int, free: Any, eta: float) -> Any:
+    def relax_tick(self, task: Any, tick: Optional[int], free: Any, eta: float) -> Any:
         if free is None:
             return self.physics.relax_free(task)
         return self.physics.relax_clamped(task, free, eta)
@@ -189,7 +190,7 @@ class TemporalTeacher:
         """theta from the first period: its largest amplitude at TOP_OF_RANGE of theta tau_s / tau_K."""
         task = self.tasks[0]
         free = self.physics.relax_free(task, remember=False)
-        clamped = self.physics.relax_clamped(task, free, self.eta_start)
+        clamped = self.port.relax_tick(task, None, free, self.eta_start)   # a probe: no sample sent
         g = self.physics.tunable
         amp = float(np.max(np.abs(clamped.s_measured[g] - free.s_measured[g]), initial=0.0))
         if not amp > 0:

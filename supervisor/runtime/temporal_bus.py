@@ -10,7 +10,7 @@ A silent edge is not sent a sample by the supervisor: the physics server is aske
 relax again and delivers the same samples again (only it may put them, supervisor/security)."""
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 
@@ -40,9 +40,9 @@ class BusTicks:
             raise TrainingError(f"configure of the temporal rule: edge {refused[0].edge} refused "
                                 f"({refused[0].reason}: {refused[0].text})")
 
-    def relax_tick(self, task: Any, tick: int, free: Any, eta: float) -> Any:
+    def relax_tick(self, task: Any, tick: Optional[int], free: Any, eta: float) -> Any:
         state = self.physics.relax_tick(task, tick, free, eta)
-        self.samples_sent += len(self.ids)
+        self.samples_sent += 0 if tick is None else len(self.ids)
         return state
 
     def samples(self, tick: int, state: Any) -> np.ndarray:
