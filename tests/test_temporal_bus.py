@@ -125,7 +125,9 @@ class DroppingTicks(InprocTicks):
         return out
 
 
-LOSSES = {"slow ramp": {("2", 13)}, "clamped end": {("2", 9)}}
+# period 1 of 8 ticks: tick 9 its clamped end (the jump the memory learns from), tick 10 the
+# first sample of the slow ramp after it (the memory's decay is then read across the gap)
+LOSSES = {"clamped end": {("2", 9)}, "after the jump": {("2", 10)}}
 
 
 @pytest.mark.parametrize("where", sorted(LOSSES))
@@ -147,5 +149,5 @@ def test_a_lost_sample_is_integrated_over_on_the_bus_as_in_process_and_its_cost_
     motion = np.abs(full - L0).max()
     cost = float(np.abs(np.array(with_loss.L) - full).max() / motion)
     print(f"lost sample on the {where}: |L - L_uninterrupted| max / motion max = {cost:.3g}")
-    assert 0 < cost < (0.2 if where == "clamped end" else 1e-3)
+    assert 0 < cost < (0.05 if where == "clamped end" else 1e-5)   # measured: 5.1e-3 and 4.0e-7
     assert math.isfinite(result.summary["error"])
