@@ -106,6 +106,7 @@ PUT_KEYS = {
     "configure0": f"{R}/edge/0/configure",
     "free0": f"{R}/edge/0/free",
     "clamped0": f"{R}/edge/0/clamped",
+    "sample0": f"{R}/edge/0/sample",   # the temporal rule's samples: the physics server's only
     "reply0": f"{R}/edge/0/reply",
     "state0": f"{R}/edge/0/state",
     "free1": f"{R}/edge/1/free",
@@ -118,7 +119,7 @@ PUT_KEYS = {
 MAY_PUT = {
     # free/clamped: re-sends to silent edges; batch: configure and re-sends to a group's edges
     "supervisor": {"control", "configure0", "free0", "clamped0", "free1", "batch"},
-    "physics": {"free0", "clamped0", "free1", "batch"},
+    "physics": {"free0", "clamped0", "sample0", "free1", "batch"},
     "observer": set(),
     "agent-0": {"reply0", "state0"},
     f"group-{GROUP}": {"reply1", "greply"},
@@ -158,7 +159,7 @@ def test_tokens_each_role_may_declare(policy):
 
 def test_an_agent_serves_and_hears_only_its_own_edge(policy):
     g = grants(policy, "agent-0")
-    for ch in ("configure", "free", "clamped"):
+    for ch in ("configure", "free", "clamped", "sample"):
         assert allowed(g, "declare_subscriber", INGRESS, f"{R}/edge/0/{ch}")
         assert allowed(g, "put", EGRESS, f"{R}/edge/0/{ch}")
         assert not allowed(g, "declare_subscriber", INGRESS, f"{R}/edge/1/{ch}")

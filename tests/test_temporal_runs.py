@@ -86,8 +86,8 @@ def test_clnet_train_rule_temporal_reports_and_records(tmp_path):
 
 
 @pytest.mark.parametrize("args, words", [
-    (("--transport", "zenoh"), "runs in process only"),
     (("--ticks", "1"), "ticks must be an integer in [2, 10000]"),
+    (("--ticks", "1", "--transport", "zenoh"), "ticks must be an integer in [2, 10000]"),
 ])
 def test_clnet_train_rule_temporal_refuses_in_one_line(args, words, tmp_path):
     r = _clnet("train", "symmetry-sim", "--rule", "temporal", "--no-record", *args)
@@ -96,7 +96,12 @@ def test_clnet_train_rule_temporal_refuses_in_one_line(args, words, tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
-def test_the_bus_supervisor_refuses_the_temporal_rule():
-    r = subprocess.run([sys.executable, "-m", "supervisor", "symmetry-sim", "--run", "r1", "--rule", "temporal"],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "runs in process only" in r.stderr
+@pytest.mark.parametrize("args, words", [
+    (("--tau-k", "0"), "tau-k"),
+    (("--ticks", "1"), "ticks must be an integer in [2, 10000]"),
+    (("--trials",), "no --trials"),
+])
+def test_the_bus_supervisor_refuses_a_bad_temporal_run_before_it_starts(args, words, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "supervisor", "symmetry-sim", "--run", "r1", "--rule", "temporal",
+                        "--out", str(tmp_path / "out"), *args], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr

@@ -27,7 +27,7 @@ from edge_agent.bus import gc_tuning
 from edge_agent.actuators.plugins import actuator_from_args, add_actuator_arguments
 
 from supervisor.cli import options
-from supervisor.cli.temporal_args import add_temporal_arguments, run_temporal
+from supervisor.cli.temporal_args import add_temporal_arguments, run_temporal, temporal_refusal
 from supervisor.runtime.record import RunRecord, dumps
 
 if TYPE_CHECKING:  # the learning loop pulls in scipy: imported where a run needs it, so that
@@ -147,6 +147,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.rule == "temporal" and args.transport != "zenoh":
         return run_temporal(args)
+    if args.rule == "temporal" and temporal_refusal(args):   # before any process starts
+        print(f"clnet train: {temporal_refusal(args)}", file=sys.stderr)
+        return 2
     if args.transport == "zenoh":
         return _run_zenoh(args)
     try:

@@ -57,6 +57,19 @@ def temporal_config(args: argparse.Namespace, scene):
         ticks=args.ticks, eta_start=args.eta_start)
 
 
+def temporal_refusal(args: argparse.Namespace) -> str | None:
+    """What is wrong with a temporal run's options (None: nothing), found before a bus run
+    starts any process."""
+    from physics_server.scenes import load_scene
+    try:
+        temporal_config(args, load_scene(args.scene, size=args.size, seed=args.seed))
+    except (ValueError, LookupError) as exc:
+        return str(exc)
+    if getattr(args, "resume", False) or getattr(args, "trials", False):
+        return "--rule temporal runs from the start, one trial: no --resume, no --trials"
+    return None
+
+
 def run_temporal(args: argparse.Namespace) -> int:
     from supervisor.cli.cmd_scene import load_scene_noting
     from supervisor.runtime.temporal import train_temporal
