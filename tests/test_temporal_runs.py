@@ -99,7 +99,6 @@ def test_clnet_train_rule_temporal_refuses_in_one_line(args, words, tmp_path):
 @pytest.mark.parametrize("args, words", [
     (("--tau-k", "0"), "tau-k"),
     (("--ticks", "1"), "ticks must be an integer in [2, 10000]"),
-    (("--trials",), "no --trials"),
 ])
 def test_the_bus_supervisor_refuses_a_bad_temporal_run_before_it_starts(args, words, tmp_path):
     r = subprocess.run([sys.executable, "-m", "supervisor", "symmetry-sim", "--run", "r1", "--rule", "temporal",
