@@ -102,13 +102,14 @@ def test_refusals_of_a_sample_are_the_agents():
     cases += [contrastive, sample]                             # a contrastive edge
     cases += [_configure("0", 0, ticks=1)]                     # a schedule out of range
     cases += [_configure("0", 0), sample, p.Sample(run=RUN, step=0, task="t", edge="0", tick=3, s=1.0)]  # stale tick
+    cases += [p.FreeLength(run=RUN, step=1, task="t", edge="0", s=1.0)]   # no phase for a temporal edge
     reasons = []
     for msg in cases:
         want, got = agent.handle(msg), bank.handle(msg)
         assert got == want, msg
         reasons.append(want.reason if isinstance(want, p.Refused) else want.KIND)
     assert reasons == ["not_configured", "configured", "unexpected_kind", "bad_value", "configured", "sampled",
-                       "stale_step"]
+                       "stale_step", "unexpected_kind"]
 
 
 def test_an_agent_and_a_bank_restarted_mid_period_go_on_as_if_uninterrupted():

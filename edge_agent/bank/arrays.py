@@ -770,6 +770,7 @@ class AgentBank(TemporalMemories):
         refusals: Refusals = {}
         sift = _Sifter(~dup, idx, refusals)
         sift(~self._configured[idx], lambda k: Refusal(Reason.NOT_CONFIGURED, "free before configure"))
+        self._sift_temporal(sift, idx, "free")
         sift(s < 0, lambda k: Refusal(Reason.BAD_VALUE, f"free length s must be a finite length >= 0, "
                                                         f"got {float(s[k])}"))
         self._sift_stale(sift, idx, step)
@@ -784,6 +785,10 @@ class AgentBank(TemporalMemories):
         self._revision[j] += 1
         out[ok] = s_ok
         return FreeResult(out, dict(sorted(refusals.items())))
+
+    def _sift_temporal(self, sift: "_Sifter", idx: Edges, kind: str) -> None:
+        sift(self._t_on[idx], lambda k: Refusal(Reason.UNEXPECTED_KIND, f"a {kind} length for an edge configured "
+                                                "with the temporal rule (it takes samples only)"))
 
     def _sift_stale(self, sift: "_Sifter", idx: Edges, step: int) -> None:
         sift(step <= self._completed[idx], lambda k: Refusal(
@@ -802,6 +807,7 @@ class AgentBank(TemporalMemories):
         refusals: Refusals = {}
         sift = _Sifter(~dup, idx, refusals)
         sift(~self._configured[idx], lambda k: Refusal(Reason.NOT_CONFIGURED, "clamped before configure"))
+        self._sift_temporal(sift, idx, "clamped")
         sift(s < 0, lambda k: Refusal(Reason.BAD_VALUE, f"clamped length s must be a finite length >= 0, "
                                                         f"got {float(s[k])}"))
         self._sift_stale(sift, idx, step)

@@ -206,7 +206,13 @@ class EdgeAgent:
         return Configured(run=self._run, step=message.step, edge=self._edge, L=actuator.position, re=message.id,
                           k=None if stiffness is None else stiffness.position)
 
+    def _check_contrastive(self, message: Message) -> None:
+        if self._temporal is not None:
+            raise _Refusal(Reason.UNEXPECTED_KIND, f"a {message.KIND} length for an edge configured with the "
+                           "temporal rule (it takes samples only)")
+
     def _free(self, message: FreeLength) -> FreeAck:
+        self._check_contrastive(message)
         self._check_length("free length s", message.s)
         self._check_step(message)
         if self._memory is not None and message.step < self._memory.step:
@@ -242,6 +248,7 @@ class EdgeAgent:
                        L=reached, dL=edge.last_dL, re=message.id)
 
     def _clamped(self, message: ClampedLength) -> Actuated:
+        self._check_contrastive(message)
         self._check_length("clamped length s", message.s)
         self._check_step(message)
         memory = self._memory
