@@ -88,12 +88,14 @@ def every_kind() -> list[p.Message]:
     return [p.Configure(run=RUN, step=3, edge="e1", alpha=0.1, L=1.0, L_min=0.5, L_max=2.0, quantum=0.0, id="c"),
             p.Configured(run=RUN, step=3, edge="e1", L=1.0, re="c"), *frees(1),
             p.FreeAck(run=RUN, step=3, task="t", edge="e1", s=1.0, re="x"),
-            p.ClampedLength(run=RUN, step=3, task="t", edge="e1", s=1.0, id="x"), *mixed_replies()]
+            p.ClampedLength(run=RUN, step=3, task="t", edge="e1", s=1.0, id="x"),
+            p.Sample(run=RUN, step=3, task="t", edge="e1", tick=4, s=1.0, id="x"),
+            p.Sampled(run=RUN, step=3, task="t", edge="e1", tick=4, L=1.0, dL=0.0, re="x"), *mixed_replies()]
 
 
 def test_the_per_edge_kinds() -> None:
     assert {k for k, cls in p.KINDS.items() if pk.is_per_edge(cls)} == {
-        "configure", "configured", "free", "free_ack", "clamped", "actuated", "refused", "state"}
+        "configure", "configured", "free", "free_ack", "clamped", "actuated", "refused", "state", "sample", "sampled"}
 
 
 def test_version_2_has_no_packed_kind() -> None:

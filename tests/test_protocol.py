@@ -51,6 +51,8 @@ def samples() -> list[p.Message]:
         p.Roster(run=RUN, step=0, edges=("e07", "e08")),
         p.Claim(run=RUN, step=0, claimant="zid-1"),
         p.Claimed(run=RUN, step=0, claimant="zid-1", edge="e07", code="", error=""),
+        p.Sample(run=RUN, step=0, task="task1", edge="e07", tick=9, s=1.3, id="tick.9"),   # schema 5
+        p.Sampled(run=RUN, step=0, task="task1", edge="e07", tick=9, L=0.76, dL=0.01, re="tick.9"),
         pack_batch(RUN, 3, (free, p.FreeLength(run=RUN, step=3, task="task1", edge="e08", s=2.0))),
         p.Batch(run=RUN, step=3, items=(free, p.FreeLength(run=RUN, step=3, task="task1", edge="e08", s=2.0))),
     ]
@@ -80,7 +82,7 @@ def test_round_trip(message: p.Message) -> None:
 def test_every_message_carries_version_kind_run_and_step(message: p.Message) -> None:
     m = as_map(message)
     assert (m["v"], m["kind"], m["run"], m["step"]) == (p.SCHEMA_VERSION, message.KIND, RUN, message.step)
-    assert p.phase_of(message) in ("configure", "free", "clamped", "control")
+    assert p.phase_of(message) in ("configure", "free", "clamped", "control", "temporal")
 
 
 def test_integer_given_for_a_float_field_becomes_that_float() -> None:
