@@ -112,22 +112,26 @@ def test_refusals_of_a_sample_are_the_agents():
                        "stale_step", "unexpected_kind"]
 
 
-def test_an_agent_and_a_bank_restarted_mid_period_go_on_as_if_uninterrupted():
+def test_an_agent_and_a_bank_restarted_mid_period_go_on_as_if_uninterrupted(tmp_path):
+    from edge_agent.bank.host import BankHost
     rng = np.random.default_rng(9)
     stream = [_samples(t, rng) for t in range(20)]
     whole = EdgeAgent(RUN, "0")
     whole.handle(_configure("0", 0))
     restarted = EdgeAgent(RUN, "0")
     restarted.handle(_configure("0", 0))
-    bank = AgentBank(RUN, EDGES)
-    bank.handle_packed(pack_batch(RUN, 0, [_configure(e, i) for i, e in enumerate(EDGES)]))
+    host = BankHost(RUN, EDGES, tmp_path)   # the bank's own state file, saved before each reply
+    host.handle_batch(pack_batch(RUN, 0, [_configure(e, i) for i, e in enumerate(EDGES)]))
     for tick, msgs in enumerate(stream):
         if tick == 7:   # mid-period (index 2): from the state a host writes before each reply
             restarted = EdgeAgent.from_snapshot(msgpack.unpackb(msgpack.packb(restarted.snapshot())))
-            bank = AgentBank.from_snapshot_all(bank.snapshot_all())
+            host.close()
+            host = BankHost(RUN, EDGES, tmp_path)
+            assert host.bank._t_tick.tolist() == [6] * len(EDGES)
         want = whole.handle(msgs[0])
         assert restarted.handle(msgs[0]) == want
-        assert bank.handle_packed(pack_batch(RUN, 0, msgs)).items[0] == want
+        assert host.handle_batch(pack_batch(RUN, 0, msgs))[0].items[0] == want
+    host.close()
 
 
 def test_schema_5_kinds_and_fields_are_refused_by_the_versions_before_it():
