@@ -151,3 +151,30 @@ def test_a_lost_sample_is_integrated_over_on_the_bus_as_in_process_and_its_cost_
     print(f"lost sample on the {where}: |L - L_uninterrupted| max / motion max = {cost:.3g}")
     assert 0 < cost < (0.05 if where == "clamped end" else 1e-5)   # measured: 5.1e-3 and 4.0e-7
     assert math.isfinite(result.summary["error"])
+
+
+def test_a_bank_sigkilled_mid_period_resumes_from_its_state_file_and_the_run_ends_at_the_uninterrupted_L(
+        clnet_run):
+    run = clnet_run("random", per_process=608, secure=True, rule="temporal", seed=0, size=1200, steps=3)
+    from supervisor.runtime.launcher import agent_name, chunks
+    first = chunks(run.edges, 608)[0]   # the first bank's edges (ids in string order)
+    name = agent_name(first)
+    taken = threading.Event()
+
+    def on_reply(sample) -> None:   # the first bank has answered tick 11: period 1, index 3
+        msg = p.decode(sample.payload.to_bytes(), run=run.run, max_bytes=p.MAX_BULK_BYTES)
+        if msg.KIND == "packed" and any(part.kind == "sampled" and part.column("tick")[0] == 11 and
+                                        first[0] in part.edges for part in msg.parts):
+            taken.set()
+    with zenoh.open(run.zenoh_config()) as watcher:
+        watcher.declare_subscriber(f"clnet/{run.run}/group/*/reply", on_reply)
+        assert taken.wait(120)
+        run.stack.kill(name)
+        run.stack.log_level = "INFO"   # the restarted bank says where it resumed from
+        run.stack.start_agent(first)
+        result = run.wait(timeout=300)
+    assert result.returncode == 0, run.stack.log("supervisor")
+    assert "resumed from" in run.stack.log(name)   # the bank's own file, not a fresh bank
+    L, periods = _reference("random", seed=0, size=1200, max_periods=3)
+    assert result.summary["periods"] == periods
+    assert result.summary["L"] == L
