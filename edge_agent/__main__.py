@@ -21,8 +21,9 @@ import threading
 from pathlib import Path
 from typing import Optional, Sequence
 
-from edge_agent.bus import gc_tuning
+from edge_agent.bus import gc_tuning, lifeline
 from edge_agent.errors import ActuatorError, AgentStateError, ProtocolError
+from edge_agent.actuators.operator import cancel_prompts
 from edge_agent.actuators.plugins import actuator_from_args, add_actuator_arguments, stiffness_from_args
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, grace_seconds
 from edge_agent.bus.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
@@ -84,7 +85,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from edge_agent.protocol import check_id
     try:
         check_id(args.run, "--run")
-        edges = [args.edge] if args.edge else (args.edges.split(",") if args.edges else None)
+        # `is not None`: an empty --edge "" is an id to refuse, not a missing option (--all-of-run)
+        edges = [args.edge] if args.edge is not None else (args.edges.split(",") if args.edges is not None else None)
         if args.edges_file is not None:
             edges = read_edges_file(args.edges_file)
         for edge in edges or ():
@@ -95,14 +97,21 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (ConfigError, ProtocolError, ActuatorError) as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
+    stop, signalled = threading.Event(), []
+
+    def on_signal(signum: int, frame) -> None:  # an open operator prompt ends too: it would hold the agent
+        signalled.append(signum)
+        stop.set()
+        cancel_prompts(f"the agent is stopping ({signal.Signals(signum).name})")
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
+    lifeline.watch_parent()  # the launcher gone (killed): stop as by SIGTERM
     gc_tuning.tune()
     try:
-        return node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,
+        code = node.serve(conf, args.run, edges, Path(args.state_dir), stop, args.roster_timeout,
                           any_free=args.any_free_edge, actuator=actuator, grace_s=args.grace, stiffness=stiffness,
                           declare=args.declare)
+        return 128 + signalled[0] if signalled else code  # 130 (Ctrl-C) / 143 (SIGTERM), state saved
     except node.EdgeHeldError as exc:
         print(f"edge_agent: {exc}", file=sys.stderr)
         return 3

@@ -1,7 +1,7 @@
 """The temporal rule's agent side without a bus: the vectorised memory of a bank
 (edge_agent/bank/temporal.py) against ``TemporalMemory``, property-tested, to the bit; a bank
 against one ``EdgeAgent`` per edge on the same messages (replies, repeats, refusals, a lost
-tick, a restart from the state mid-period); schema 5's new kinds and fields refused by the
+tick, a restart from the state mid-period); schema 6's new kinds and fields refused by the
 version rules of PROTOCOL.md section 2."""
 from __future__ import annotations
 
@@ -134,17 +134,17 @@ def test_an_agent_and_a_bank_restarted_mid_period_go_on_as_if_uninterrupted(tmp_
     host.close()
 
 
-def test_schema_5_kinds_and_fields_are_refused_by_the_versions_before_it():
+def test_schema_6_kinds_and_fields_are_refused_by_the_versions_before_it():
     sample = p.Sample(run=RUN, step=0, task="t", edge="0", tick=1, s=1.0).to_map()
     sampled = p.Sampled(run=RUN, step=0, task="t", edge="0", tick=1, L=1.0, dL=0.0).to_map()
     configure = _configure("0", 0).to_map()
     relax = p.RelaxRequest(run=RUN, step=0, task="t", phase="free", eta=1.0, ftol=1e-9, method="auto",
                            options={"tick": 3, "deliver": True}).to_map()
-    assert p.SCHEMA_VERSION == 5 and 5 in p.READ_VERSIONS
+    assert p.SCHEMA_VERSION == 6 and 6 in p.READ_VERSIONS
     for m in (sample, sampled, configure, relax):
         assert p.decode(msgpack.packb(m), run=RUN).to_map() == m
-        for old in (4, 3):
-            with pytest.raises(WrongVersion, match="schema version 5"):
+        for old in (5, 4, 3):
+            with pytest.raises(WrongVersion, match="schema version 6"):
                 p.decode(msgpack.packb({**m, "v": old}), run=RUN)
     plain = _configure("0", 0, rule="contrastive", **{k: None for k in p.TEMPORAL_FIELDS}).to_map()
     assert "rule" not in plain and p.decode(msgpack.packb({**plain, "v": 4}), run=RUN).rule == "contrastive"

@@ -15,6 +15,8 @@ non-ASCII or malformed reply, or an ``ERR``, raises an ``ActuatorError`` naming 
 the port and the command; it never hangs. A line that cannot answer the command sent (an
 ``OK`` while waiting for ``POS``: the late reply to a MOVE that timed out) is skipped. After a failed MOVE the driver sends ``STOP``
 and the agent asks ``POS?`` (``read_position``) to learn where the device stopped.
+``stop()`` (the emergency stop, from any thread) writes ``STOP`` at once, without waiting for
+a command in flight, and that command (a MOVE waiting for the motor) is abandoned.
 
 Options: ``port`` (required: a device such as /dev/ttyUSB0, or any pyserial URL; ``{edge}``
 in it is replaced by the edge id, so that the agents of one process, one port per motor,
@@ -56,27 +58,57 @@ class SerialLink:
                                               write_timeout=timeout)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise ActuatorError(f"edge {edge}: cannot open serial port {port}: {exc}") from None
-        self._errors: tuple = (serial.SerialException, OSError)
-        self._lock = threading.Lock()
+        import termios  # a pty or tty whose other end went away fails in termios calls too
+        self._errors: tuple = (serial.SerialException, OSError, termios.error)
+        self._lock = threading.Lock()  # one command at a time
+        self._write_lock = threading.Lock()  # a STOP written in the middle of a command stays whole
+        self._abort = threading.Event()  # set once by interrupt(): no motion command after it
 
-    def command(self, line: str, timeout: float, accept: tuple[str, ...] = ("OK", "ERR")) -> str:
+    def command(self, line: str, timeout: float, accept: tuple[str, ...] = ("OK", "ERR"),
+                moves: bool = False) -> str:
         """Send ``line``; its reply line (without its end), or ActuatorError. A well-formed line
         whose first word is not in ``accept`` is a late reply to an earlier command (a MOVE
-        that timed out, say): it is skipped, and named if no reply comes in time."""
+        that timed out, say): it is skipped, and named if no reply comes in time. ``moves``:
+        a motion command, abandoned by an emergency stop and never sent after one."""
         skipped: list[str] = []
         deadline = time.monotonic() + timeout
         with self._lock:
             try:
                 self._ser.reset_input_buffer()  # a late reply to an earlier command is not this one's
-                self._ser.write((line + "\n").encode("ascii"))
-                self._ser.flush()
+                self._write(line, moves)
                 while True:
-                    text = self._decode(self._read_line(line, deadline, timeout, skipped), line)
+                    text = self._decode(self._read_line(line, deadline, timeout, skipped, moves), line)
                     if text.split(" ", 1)[0] in accept:
                         return text
                     skipped.append(text)
             except self._errors as exc:
-                raise ActuatorError(f"edge {self.edge}: serial port {self.port} failed on {line!r}: {exc}") from None
+                raise ActuatorError(f"edge {self.edge}: serial port {self.port} failed on {line!r}: "
+                                    f"{exc} (unplugged?)") from None
+
+    def _write(self, line: str, moves: bool = False) -> None:
+        with self._write_lock:  # a motion command goes out before a STOP, or not at all
+            if moves and self._abort.is_set():
+                raise ActuatorError(f"edge {self.edge}: {line!r} not sent on {self.port}: the motor was "
+                                    "stopped (emergency stop)")
+            self._ser.write((line + "\n").encode("ascii"))
+            self._ser.flush()
+
+    @property
+    def interrupted(self) -> bool:
+        """An emergency stop came: this link sends no motion command any more."""
+        return self._abort.is_set()
+
+    def interrupt(self) -> None:
+        """Emergency stop: ``STOP`` now (not behind a command in flight, which is abandoned),
+        and no motion command after it. Its reply is not awaited: the next command flushes it."""
+        try:
+            with self._write_lock:
+                self._abort.set()
+                self._ser.write(b"STOP\n")
+                self._ser.flush()
+        except self._errors as exc:
+            raise ActuatorError(f"edge {self.edge}: serial port {self.port} failed on 'STOP': "
+                                f"{exc} (unplugged?)") from None
 
     def _decode(self, raw: bytes, line: str) -> str:
         try:
@@ -88,9 +120,12 @@ class SerialLink:
             raise ActuatorError(f"edge {self.edge}: garbled reply {raw!r} to {line!r} on {self.port}")
         return text
 
-    def _read_line(self, line: str, deadline: float, timeout: float, skipped: list[str]) -> bytes:
+    def _read_line(self, line: str, deadline: float, timeout: float, skipped: list[str],
+                   moves: bool = False) -> bytes:
         buf = b""
         while True:
+            if moves and self._abort.is_set():
+                raise ActuatorError(f"edge {self.edge}: {line!r} on {self.port} abandoned: emergency stop")
             chunk = self._ser.read(1)
             if chunk:
                 if chunk == b"\n":
@@ -161,21 +196,30 @@ class SerialActuator(DeviceBase):  # position: the last one the device reported
         target = min(max(float(target), self._min), self._max)
         command = f"MOVE {target!r}"
         try:
-            reply = self._link.command(command, self._move_timeout)
+            reply = self._link.command(command, self._move_timeout, moves=True)
         except ActuatorError:
-            self.stop()
+            if not self._link.interrupted:  # (an emergency stop has sent its STOP already)
+                self._stop_and_wait()
+            raise
+        except BaseException:  # Ctrl-C while the motor runs: it must not run on
+            self._link.interrupt()
             raise
         word, _, rest = reply.partition(" ")
         if word == "ERR":
             raise ActuatorError(f"edge {self._edge}: the device refused {command!r}: {rest or 'no reason given'}")
         if word != "OK" or not rest.strip():
-            self.stop()
+            self._stop_and_wait()
             raise ActuatorError(f"edge {self._edge}: garbled reply {reply!r} to {command!r} on {self._link.port}")
         self._position = self._inside(_number(rest.strip(), self._edge, reply), reply)
         return self._position
 
     def stop(self) -> None:
-        """``STOP``, best effort (after a failed move: the motor must not run on)."""
+        """Emergency stop (the Actuator's optional ``stop()``): ``STOP`` at once, from any
+        thread; a MOVE waiting for the motor is abandoned (it raises ActuatorError)."""
+        self._link.interrupt()
+
+    def _stop_and_wait(self) -> None:
+        """``STOP`` and its reply, best effort (after a failed move: the motor must not run on)."""
         try:
             self._link.command("STOP", self._timeout)
         except ActuatorError:

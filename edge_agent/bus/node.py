@@ -19,6 +19,7 @@ import logging
 import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -31,18 +32,19 @@ from edge_agent.protocol.packed import PackedBatch, pack_batch
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.errors import (ActuatorError, AgentStateError, EdgeAgentError, MisaddressedMessage, ProtocolError,
                                StoppingError)
+from edge_agent.actuators.operator import cancel_prompts
 from edge_agent.actuators.plugins import ActuatorChoice, choose_for_restart
 from edge_agent.bus.queries import first_answer
 from edge_agent.bus.roster_watch import census
-from edge_agent.core.slots import HEADER, framed, newest, slot
+from edge_agent.bus.stop_line import StopLine, decode_control
+from edge_agent.core.slots import SLOT_BYTES, StateFile  # noqa: F401 (SLOT_BYTES: imported from here too)
 from edge_agent.core.stiffness import SimulatedStiffness
 
 log = logging.getLogger("clnet.agent")
 
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 
-SLOT_BYTES = 16384
-# the keys an agent takes requests on (sample: the temporal rule's length samples, schema 5)
+# the keys an agent takes requests on (sample: the temporal rule's length samples, schema 6)
 REQUEST_CHANNELS = ("configure", "free", "clamped", "sample")
 # A test hook: "EDGE:TICK,..." makes those agents lose those samples on the way to their memory
 # (they answer with the L they hold and move nothing); tests/test_temporal_bus.py measures
@@ -59,7 +61,6 @@ def dropped_samples(text: Optional[str]) -> frozenset:
             raise NodeError(f"{DROP_SAMPLES_ENV}: {item!r} is not EDGE:TICK")
         out.add((edge, int(tick)))
     return frozenset(out)
-_HEADER = HEADER  # the slots' header (edge_agent/core/slots.py)
 
 
 class NodeError(EdgeAgentError):
@@ -71,38 +72,13 @@ class EdgeHeldError(NodeError):
 
 
 # ------------------------------------------------------------------ state file
-class StateFile:
-    """A crash-safe snapshot file of one agent (two slots, CRC, sequence number)."""
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        self._seq = 0
-        self.closed = False
-
-    def load(self) -> Optional[dict]:
-        """The newest valid snapshot, or None for a new (empty) file."""
-        raws = [os.pread(self._fd, SLOT_BYTES, k * SLOT_BYTES) for k in (0, 1)]
-        found = newest((slot(raw, lambda n, raw=raw: raw[_HEADER.size:_HEADER.size + n]) for raw in raws),
-                       f"state file {self.path}")
-        if found is None:
-            return None
-        self._seq = found[0]
-        return found[1]
-
-    def save(self, snapshot: dict) -> None:
-        if self.closed:  # a request that came as the process stops: not taken, not answered
-            raise StoppingError(f"state file {self.path} is closed: the agent is stopping")
-        data = framed(snapshot, self._seq + 1)
-        if len(data) > SLOT_BYTES:
-            raise AgentStateError(f"state file {self.path}: snapshot of {len(data) - _HEADER.size} bytes is too large")
-        self._seq += 1
-        os.pwrite(self._fd, data, (self._seq % 2) * SLOT_BYTES)
-
-    def close(self) -> None:
-        self.closed = True
-        os.close(self._fd)
+def journal_to(state: StateFile):
+    """An agent's ``on_move`` hook: the state file written at each move's intent and outcome,
+    so a process killed mid-move leaves the intent on disk (docs/ACTUATORS.md, "Journal and
+    resume")."""
+    def on_move(agent: EdgeAgent, entry: dict) -> None:
+        state.save(agent.snapshot())
+    return on_move
 
 
 def state_path(state_dir: Path, run: str, edge: str) -> Path:
@@ -259,9 +235,11 @@ class AgentNode:
         self.state_dir = Path(state_dir)
         self.halted = halted if halted is not None else threading.Event()
         self.halt_reason: Optional[str] = None
+        self.stop_reason: Optional[str] = None  # an emergency stop came (PROTOCOL.md, `stop`)
         self._hosted: dict[str, Hosted] = {}
         self._keep: list = []  # subscribers, queryables, tokens: alive while the node is
         self._bank: Any = None  # a bank_host.BankHost when the group is hosted as one bank
+        self._mover: Optional[ThreadPoolExecutor] = None  # handles requests to plug-in actuators (_on_put)
         self._bank_lock = threading.Lock()
         if declare not in DECLARE_MODES:
             raise NodeError(f"declare must be one of {', '.join(DECLARE_MODES)}, got {declare!r}")
@@ -392,6 +370,7 @@ class AgentNode:
         else:
             state = StateFile(state_path(self.state_dir, self.run, edge))
             agent = load_agent(self.run, edge, state, self.actuator, self.stiffness)
+            agent.on_move = journal_to(state)
         if agent.configured:
             log.info("edge %s: resumed from %s at step %d (L = %r)", edge, state.path,
                      agent.completed_step, agent.L)
@@ -420,7 +399,24 @@ class AgentNode:
 
     # --- traffic ---------------------------------------------------------------------------
     def _on_put(self, hosted: Hosted, sample: zenoh.Sample) -> None:
-        reply = _unless_stopping(hosted.on_bytes, sample.payload.to_bytes(), str(sample.key_expr).rsplit("/", 1)[-1])
+        payload, channel = sample.payload.to_bytes(), str(sample.key_expr).rsplit("/", 1)[-1]
+        if getattr(hosted.agent, "actuator_record", None) is None:  # the simulated turnbuckle: at once
+            self._take(hosted, payload, channel)
+            return
+        # a device or a person can take minutes: not on Zenoh's thread, which must go on bringing
+        # the run's halt (and every other callback of the session); one worker keeps the order
+        if self._mover is None:
+            self._mover = ThreadPoolExecutor(max_workers=1, thread_name_prefix="agent-moves")
+        self._mover.submit(self._take_logged, hosted, payload, channel)
+
+    def _take_logged(self, hosted: Hosted, payload: bytes, channel: str) -> None:
+        try:
+            self._take(hosted, payload, channel)
+        except Exception:  # a worker's error would vanish in its future: said in the log instead
+            log.exception("edge %s: handling a %s request failed", hosted.agent.edge, channel)
+
+    def _take(self, hosted: Hosted, payload: bytes, channel: str) -> None:
+        reply = _unless_stopping(hosted.on_bytes, payload, channel)
         if reply is not None:
             hosted.reply_pub.put(reply.to_wire())
             if hosted.changed:
@@ -497,14 +493,34 @@ class AgentNode:
             self._state_pub.put(pack_batch(self.run, step, states).to_wire())
 
     def _on_control(self, sample: zenoh.Sample) -> None:
-        try:
-            message = p.decode(sample.payload.to_bytes(), run=self.run)
-        except ProtocolError as exc:
-            log.warning("control: dropped payload: %s: %s", type(exc).__name__, exc)
-            return
+        message = decode_control(sample, self.run, "control")
         if isinstance(message, p.Halt):
             self.halt_reason = message.reason
+            cancel_prompts(f"run {self.run} halted: {message.reason}")  # an operator is asked nothing more
             self.halted.set()
+        elif isinstance(message, p.Stop):
+            self.emergency_stop(message.reason)
+
+    def stoppable(self) -> bool:
+        """Some hosted agent has a plug-in actuator (one that may have a ``stop()``)."""
+        return any(getattr(h.agent, "actuator_record", None) is not None for h in self._hosted.values())
+
+    def emergency_stop(self, reason: str) -> None:
+        """Every hosted actuator's ``stop()`` at once (a move in progress is abandoned, read back
+        and saved by its own handler), then the node ends as on a halt. Any thread; once."""
+        if self.stop_reason is not None:
+            return
+        self.stop_reason = reason
+        log.warning("run %s: emergency stop (%s): stopping every actuator", self.run, reason)
+        for hosted in self._hosted.values():
+            stop = getattr(hosted.agent, "stop_actuators", None)
+            try:
+                if callable(stop) and stop():
+                    log.warning("edge %s: actuator stopped", hosted.agent.edge)
+            except Exception as exc:  # one device that cannot be told must not spare the others
+                log.error("edge %s: the actuator did not take the stop: %s: %s", hosted.agent.edge,
+                          type(exc).__name__, exc)
+        self.halted.set()
 
     # --- queries -----------------------------------------------------------------------------
     def agent(self, edge: str) -> EdgeAgent:
@@ -514,6 +530,8 @@ class AgentNode:
         for item in reversed(self._keep):
             item.undeclare()
         self._keep.clear()
+        if self._mover is not None:  # the request being handled finishes (a prompt ends at once), no other starts
+            self._mover.shutdown(wait=True, cancel_futures=True)
         for hosted in self._hosted.values():  # under its lock: a request being handled finishes first
             with hosted.lock:
                 hosted.state.close()
@@ -602,12 +620,21 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
         # watched before the tokens go up: a supervisor that goes as they appear is seen going
         watch = SupervisorWatch(session, run, grace_s, lambda why: (gave_up.append(why), stop.set()),
                                 who=f"agent of edge(s) {shown}")
+        line = None
         try:
             node.start()
+            # a stop must not wait behind a move in progress on this session's thread
+            line = StopLine.open(conf, run, node.emergency_stop) if node.stoppable() else None
             log.info("serving edge(s) %s of run %s", shown, run)
             stop.wait()
         finally:
             watch.close()
+            if line is not None:
+                line.close()
+        if node.halt_reason is None and not gave_up and node.stoppable():  # SIGTERM / Ctrl-C: no motor runs on
+            node.emergency_stop("agent interrupted")
+        if node.stop_reason is not None:
+            log.info("run %s: stopped (%s); state saved", run, node.stop_reason)
         if node.halt_reason is not None:
             log.info("run %s halted: %s", run, node.halt_reason)
         node.close()

@@ -8,7 +8,7 @@ from edge_agent.protocol.validators import check_id
 
 # ---------------------------------------------------------------- key expressions
 ROOT = "clnet"
-EDGE_CHANNELS = ("configure", "free", "clamped", "reply", "state", "sample")  # sample: schema 5
+EDGE_CHANNELS = ("configure", "free", "clamped", "reply", "state", "sample")  # sample: schema 6
 
 def run_prefix(run: str) -> str:
     return f"{ROOT}/{check_id(run, 'run')}"
@@ -33,7 +33,7 @@ def clamped_key(run: str, edge: str) -> str:
 
 
 def sample_key(run: str, edge: str) -> str:
-    """The temporal rule's length samples of one edge (schema 5)."""
+    """The temporal rule's length samples of one edge (schema 6)."""
     return edge_key(run, edge, "sample")
 
 
@@ -101,7 +101,7 @@ def relax_key(run: str) -> str:
 
 
 def control_key(run: str) -> str:
-    """Broadcast of Halt (supervisor -> everyone)."""
+    """Broadcast of Halt (supervisor -> everyone) and Stop (the emergency stop -> every agent)."""
     return f"{run_prefix(run)}/control"
 
 

@@ -116,7 +116,7 @@ class Configure(Message):
     k_max: Optional[float] = None
     k_quantum: Optional[float] = None
     alpha_k: Optional[float] = None
-    # the learning rule (schema 5): "contrastive" (the paper's phases) or "temporal" (a
+    # the learning rule (schema 6): "contrastive" (the paper's phases) or "temporal" (a
     # sawtooth's samples into an implicit memory, docs/TEMPORAL.md) with its parameters
     rule: str = "contrastive"
     tau_s: Optional[float] = None
@@ -300,7 +300,7 @@ RELAX_OPTIONS: dict[str, Validator] = {
     "k": _f64_bytes,         # the stiffnesses reached at the last update (tunable order; with L, at L_step)
     "align_alpha_k": _float,  # (clamped) the alignment takes the stiffness update of alpha_k too
     "free_of": _request_id,  # (clamped, schema 4) start from the free state delivered under this request id
-    "tick": _count,          # (deliver, schema 5) deliver each edge's ``sample`` of this tick, not free/clamped
+    "tick": _count,          # (deliver, schema 6) deliver each edge's ``sample`` of this tick, not free/clamped
 }
 
 
@@ -350,6 +350,16 @@ class RelaxDone(Message):
 @dataclass(frozen=True, kw_only=True)
 class Halt(Message):
     """supervisor -> everyone: the run is over after ``step``; ``reason`` says why."""
+
+    SPEC = {"reason": _text}
+    reason: str
+
+
+@_register("stop", "control")
+@dataclass(frozen=True, kw_only=True)
+class Stop(Message):
+    """supervisor (or `clnet stop`) -> every agent: emergency stop, every actuator at once
+    (schema 5); ``step`` is the step in progress, ``reason`` says who stopped the run."""
 
     SPEC = {"reason": _text}
     reason: str
@@ -534,7 +544,8 @@ def _from_map(obj: Any, where: str) -> Message:
     if kind == "configure":
         newer = sorted(k for k in obj if isinstance(k, str) and version < _CONFIGURE_FIELD_SINCE.get(k, 0))
         if newer:
-            raise WrongVersion(f"{where}: configure field {newer[0]!r} needs schema version 5, got {version}")
+            raise WrongVersion(f"{where}: configure field {newer[0]!r} needs schema version "
+                               f"{_CONFIGURE_FIELD_SINCE[newer[0]]}, got {version}")
     expected = {"run", "step", *cls.SPEC}
     present = set(obj) - {"v", "kind"}
     missing = sorted(expected - present - cls.OPTIONAL)

@@ -4,17 +4,19 @@ from __future__ import annotations
 from typing import Any, Callable
 
 
-SCHEMA_VERSION = 5  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed;
+SCHEMA_VERSION = 6  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed;
 #                    4: the relax option free_of (a clamped relax asked for before its free state's answer);
-#                    5: the temporal rule (sample, sampled; configure's rule fields; the relax option tick)
-# Versions a receiver reads: a message of version 2 to 4 means what it meant (3, 4 and 5 only added).
-READ_VERSIONS = (2, 3, 4, 5)
-_KIND_SINCE = {"packed": 3, "sample": 5, "sampled": 5}  # kinds newer than the oldest version read
-_RELAX_OPTION_SINCE = {"free_of": 4, "tick": 5}  # relax_request options newer than the oldest version read
+#                    5: the stop kind (emergency stop on the control key);
+#                    6: the temporal rule (sample, sampled; configure's rule fields; the relax option tick)
+# Versions a receiver reads: a message of version 2 to 5 means what it meant (3 to 6 only added).
+READ_VERSIONS = (2, 3, 4, 5, 6)
+_KIND_SINCE = {"packed": 3, "stop": 5, "sample": 6, "sampled": 6}  # kinds newer than the oldest version read
+_RELAX_OPTION_SINCE = {"free_of": 4, "tick": 6}  # relax_request options newer than the oldest version read
 # configure fields newer than the oldest version read (the temporal rule and its parameters)
 TEMPORAL_FIELDS = ("tau_s", "tau_f", "tau_K", "theta", "rate", "ticks")
 RULES = ("contrastive", "temporal")
-_CONFIGURE_FIELD_SINCE = {name: 5 for name in ("rule",) + TEMPORAL_FIELDS}
+TEMPORAL_SINCE = 6
+_CONFIGURE_FIELD_SINCE = {name: TEMPORAL_SINCE for name in ("rule",) + TEMPORAL_FIELDS}
 # Per-edge messages are about 100 bytes; the default limit leaves room and refuses floods.
 MAX_MESSAGE_BYTES = 1 << 16
 # Receivers of RelaxDone and Batch (whole-network arrays) pass this limit explicitly.
@@ -43,6 +45,11 @@ class Reason:
 
     ALL = (NOT_CONFIGURED, WRONG_RUN, WRONG_EDGE, STALE_STEP, NO_FREE_LENGTH, BAD_VALUE, BUSY,
            UNEXPECTED_KIND)
+
+
+# A halt whose reason starts with one of these words ("failed: ...") ended a run that can be
+# resumed (`clnet train --resume`): its components keep their state and memory.
+RESUMABLE_HALTS = ("failed", "stopped", "interrupted")
 
 
 class ErrorCode:

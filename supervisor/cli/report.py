@@ -104,7 +104,7 @@ def learned_lines(summary: dict, learned: Sequence[str]) -> list[str]:
     goal stands at, not called learned."""
     runs = summary.get("trials") or [summary]
     short = any(r.get("error_threshold") is not None and reached_threshold(r) is False for r in runs)
-    if summary["halted"] in ("failed", "interrupted", "diverged", "unlearnable") or short:
+    if summary["halted"] in ("failed", "stopped", "interrupted", "diverged", "unlearnable") or short:
         return [f"  not learned; where it stands: {line}" for line in learned]
     return [f"  learned: {line}" for line in learned]
 
