@@ -17,6 +17,11 @@ TEMPORAL_FIELDS = ("tau_s", "tau_f", "tau_K", "theta", "rate", "ticks")
 RULES = ("contrastive", "temporal")
 TEMPORAL_SINCE = 6
 _CONFIGURE_FIELD_SINCE = {name: TEMPORAL_SINCE for name in ("rule",) + TEMPORAL_FIELDS}
+# the stiffness fields of section 16 (schema 3), per kind: a version-2 message holding one is WrongVersion
+_STIFFNESS_SINCE = 3
+_STIFFNESS_FIELDS = {"configure": ("dof", "l", "slack", "k", "k_min", "k_max", "k_quantum", "alpha_k"),
+                     "configured": ("k",), "state": ("k",),
+                     "actuated": ("k", "dk_requested", "dk_done", "k_saturated")}
 # Per-edge messages are about 100 bytes; the default limit leaves room and refuses floods.
 MAX_MESSAGE_BYTES = 1 << 16
 # Receivers of RelaxDone and Batch (whole-network arrays) pass this limit explicitly.
