@@ -80,6 +80,9 @@ def test_a_bank_answers_a_sample_stream_as_one_agent_per_edge_does(quantum):
     for tick in range(30):
         if tick == 13:
             continue   # lost by every edge: integrated over
+        if tick == 16:   # the configure round again (a re-send): a repeat, the memory kept
+            again = bank.handle_packed(pack_batch(RUN, 0, configs)).items
+            assert again == tuple(agents[c.edge].handle(c) for c in configs)
         msgs = _samples(tick, rng)
         want = tuple(agents[m.edge].handle(m) for m in msgs)
         got = bank.handle_packed(pack_batch(RUN, 0, msgs)).items
@@ -96,13 +99,15 @@ def test_a_bank_answers_a_sample_stream_as_one_agent_per_edge_does(quantum):
 
 def test_refusals_of_a_sample_are_the_agents():
     agent, bank = EdgeAgent(RUN, "0"), AgentBank(RUN, ["0"])
-    sample = p.Sample(run=RUN, step=0, task="t", edge="0", tick=4, s=1.0)
-    cases = [sample]                                           # before configure
+
+    def sample(tick: int) -> p.Sample:
+        return p.Sample(run=RUN, step=2, task="t", edge="0", tick=tick, s=1.0)
     contrastive = _configure("0", 0, rule="contrastive", **{k: None for k in p.TEMPORAL_FIELDS})
-    cases += [contrastive, sample]                             # a contrastive edge
-    cases += [_configure("0", 0, ticks=1)]                     # a schedule out of range
-    cases += [_configure("0", 0), sample, p.Sample(run=RUN, step=0, task="t", edge="0", tick=3, s=1.0)]  # stale tick
-    cases += [p.FreeLength(run=RUN, step=1, task="t", edge="0", s=1.0)]   # no phase for a temporal edge
+    cases = [sample(4),                                  # before configure
+             contrastive, sample(4),                     # a contrastive edge
+             _configure("0", 0, step=1, ticks=1),        # a schedule out of range
+             _configure("0", 0, step=2), sample(4), sample(3),   # a stale tick
+             p.FreeLength(run=RUN, step=3, task="t", edge="0", s=1.0)]   # no phase for a temporal edge
     reasons = []
     for msg in cases:
         want, got = agent.handle(msg), bank.handle(msg)

@@ -37,7 +37,7 @@ from edge_agent.errors import AgentStateError, MalformedMessage
 from edge_agent.protocol.packed import Column, PackedBatch, Part, Values, const, f64, of_messages, part
 from edge_agent.bank.positions import Positions
 from edge_agent.protocol import (DOFS, Actuated, AgentState, Batch, ClampedLength, Configure, Configured, FreeAck,
-                                 FreeLength, Message, Reason, Refused, Sample, Sampled, check_id)
+                                 FreeLength, Message, Reason, Refused, Sample, Sampled, TEMPORAL_FIELDS, check_id)
 from edge_agent.bank.temporal import TemporalMemories
 from edge_agent.core.agent import temporal_params
 from edge_agent.core.stiffness import SNAPSHOT_KIND as K_SNAPSHOT_KIND, SimulatedStiffness
@@ -295,23 +295,26 @@ class AgentBank(TemporalMemories):
             return Sampled(run=self._run, step=message.step, task=message.task, edge=edge, tick=message.tick,
                            L=float(got.L[0]), dL=float(got.dL[0]), re=message.id)
         if isinstance(message, Configure):
-            params = None
+            params, error = None, None
             if message.rule == "temporal":
                 try:
                     params = temporal_params(message)
                 except ValueError as exc:
-                    return self._refused(i, message, Refusal(Reason.BAD_VALUE, f"temporal rule: {exc}"))
+                    error = f"temporal rule: {exc}"
+            repeat = bool(self._configured[i]) and self._config_message(i) == message
+            same = bool(self._t_on[i]) == (message.rule == "temporal") and \
+                (not self._t_on[i] or self._t_params(i) == {k: getattr(message, k) for k in TEMPORAL_FIELDS})
             one = lambda v: np.array([0.0 if v is None else v], _F8)  # noqa: E731
             spring = _Spring(np.array([_DOF_CODE[message.dof]], _I8), np.array([message.l is not None]),
                              np.array([message.slack]), *(one(getattr(message, k)) for k in _K_NAMES))
             done = self._configure(idx, message.step, *(np.array([getattr(message, k)], _F8)
                                                         for k in ("alpha", "L", "L_min", "L_max", "quantum")),
-                                   rid=rid, spring=spring)
+                                   rid=rid, spring=spring, temporal_same=same, temporal_error=error)
             if done.refusals:
                 return self._refused(i, message, done.refusals[i])
-            if params is not None:
+            if params is not None and not repeat:
                 self._t_start(idx, params, self._pos[idx])
-            else:
+            elif params is None:
                 self._t_on[i] = False
             k = None if done.k is None or np.isnan(done.k[0]) else float(done.k[0])
             return Configured(run=self._run, step=message.step, edge=edge, L=float(done.L[0]), re=message.id, k=k)
@@ -681,10 +684,14 @@ class AgentBank(TemporalMemories):
 
     # ------------------------------------------------------------ configure
     def _configure(self, idx: np.ndarray, step: int, alpha: np.ndarray, L: np.ndarray, lo: np.ndarray,
-                   hi: np.ndarray, q: np.ndarray, rid: int = 0, spring: Optional["_Spring"] = None) -> ConfigureResult:
+                   hi: np.ndarray, q: np.ndarray, rid: int = 0, spring: Optional["_Spring"] = None,
+                   temporal_same: bool = True, temporal_error: Optional[str] = None) -> ConfigureResult:
+        """``temporal_same``: the rule and its parameters are those in force (else no repeat);
+        ``temporal_error``: why they are out of range (refused after the other values, as
+        ``EdgeAgent`` does)."""
         sp = spring if spring is not None else _Spring.none(idx.size)
         was = self._configured[idx]
-        dup = was & (self._cfg_step[idx] == step) & (self._alpha[idx] == alpha) & (self._ref[idx] == L) \
+        dup = was & temporal_same & (self._cfg_step[idx] == step) & (self._alpha[idx] == alpha) & (self._ref[idx] == L) \
             & (self._lo[idx] == lo) & (self._hi[idx] == hi) & (self._q[idx] == q) & (self._cfg_id[idx] == rid) \
             & (self._dof[idx] == sp.dof) & (self._has_l[idx] == sp.has_l) & (self._l[idx] == sp.l) \
             & (self._slack[idx] == sp.slack) & (self._k_ref[idx] == sp.k) & (self._k_lo[idx] == sp.k_lo) \
@@ -719,6 +726,8 @@ class AgentBank(TemporalMemories):
                 Reason.BAD_VALUE, f"alpha_k must be >= 0, got {float(sp.alpha_k[k])}"))
             sift(learns & (sp.l < 0), lambda k: Refusal(
                 Reason.BAD_VALUE, f"the spring's natural length l must be >= 0, got {float(sp.l[k])}"))
+        if temporal_error is not None:
+            sift(np.ones(idx.size, bool), lambda k: Refusal(Reason.BAD_VALUE, temporal_error))
         ok = sift.todo
         out[ok], out_k[ok] = self._build_actuators(idx[ok], step, alpha[ok], L[ok], lo[ok], hi[ok], q[ok],
                                                    sp.pick(ok))
