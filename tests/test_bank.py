@@ -66,9 +66,16 @@ def outcome(call: Callable[[], Any]) -> tuple[str, Any]:
         return "raised", (type(exc), str(exc))
 
 
+def without_move_journal(snapshot: dict) -> dict:
+    """The agent's snapshot less its move journal: a bank moves in memory and journals a
+    batch as a whole, its state file written once per batch (docs/ACTUATORS.md, "Journal and
+    resume"); everything else must be the same."""
+    return {k: v for k, v in snapshot.items() if k != "move"}
+
+
 def assert_states_same(agents: dict[str, EdgeAgent], bank: AgentBank) -> None:
     for i, e in enumerate(bank.edges):
-        assert_same(agents[e].snapshot(), bank.snapshot(i), f"edge {e} snapshot")
+        assert_same(without_move_journal(agents[e].snapshot()), bank.snapshot(i), f"edge {e} snapshot")
         assert_same(agents[e].state(), bank.state(i), f"edge {e} state")
         assert_same(agents[e].L, bank.position(i), f"edge {e} L")
         assert agents[e].revision == int(bank.revision[i]), f"edge {e} revision"

@@ -22,6 +22,7 @@ from edge_agent.errors import MalformedMessage
 from edge_agent.protocol.packed import pack_batch
 
 from test_bank import (SPECIAL_ALPHA, SPECIAL_Q, SPECIAL_S, _grid_is_sane, assert_same, assert_states_same,
+                       without_move_journal,
                        outcome, rid)
 
 try:
@@ -101,7 +102,7 @@ def run_messages(ops: list[tuple]) -> int:
         if n % 7 == 6:   # the bank's snapshots restore as agents; the whole bank resumes exactly
             for i, e in enumerate(EDGES):
                 back = EdgeAgent.from_snapshot(bank.snapshot(i))
-                assert_same(agents[e].snapshot(), back.snapshot(), f"edge {e} restored")
+                assert_same(without_move_journal(agents[e].snapshot()), back.snapshot(), f"edge {e} restored")
             snap = msgpack.unpackb(msgpack.packb(bank.snapshot_all(), use_bin_type=True), raw=False)
             bank = AgentBank.from_snapshot_all(snap)
             assert_states_same(agents, bank)

@@ -322,7 +322,9 @@ class EdgeAgent:
         memory and L unchanged, so the identical message can be retried."""
         self.actuator_fault = f"{type(exc).__name__}: {exc}"
         what = STOPPED_PREFIX if getattr(exc, "stops_run", False) else "actuator fault on edge"
-        journaled = actuator is self._actuator  # the turnbuckle's moves are journaled, not the spring's
+        # the turnbuckle's moves are journaled and their refusal kept, not the spring's (whose
+        # refusal stays unkept, as the bank's: a k fault refuses with nothing changed, retried)
+        journaled = actuator is self._actuator
         try:
             where = read_back(actuator)
         except Exception as again:
@@ -330,12 +332,12 @@ class EdgeAgent:
                 self._journal(dict(self._move or {}, state="fault", L=None, error=self.actuator_fault))
             raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
                            f"{exc}; its position cannot be read back ({again}); nothing changed, the agent "
-                           f"still holds L = {before!r}", kept=True) from None
+                           f"still holds L = {before!r}", kept=journaled) from None
         if where == before:
             if journaled:
                 self._journal(dict(self._move or {}, state="fault", L=where, error=self.actuator_fault))
             raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
-                           f"{exc}; it did not move (L = {before!r}); nothing changed", kept=True) from None
+                           f"{exc}; it did not move (L = {before!r}); nothing changed", kept=journaled) from None
         return where
 
     def _journal(self, entry: dict) -> None:
