@@ -16,6 +16,8 @@ turnbuckles are the operator agents', photographed with the lab's nuisances and 
 with scripted operators that do as they are told; by default over the bus (router, the
 measured physics server, one process per agent, the supervisor: `--transport zenoh`), or in
 this process with `--transport inproc`. `--lab-option fault=N:extra` makes frame N bad.
+`--rule temporal` (rehearsal, in process): each tick of the teacher's sawtooth is a frame
+and the edges move continuous simulated turnbuckles (docs/TEMPORAL.md, "At a bench").
 
 With --json the last stdout line is the summary, as `clnet train --json`. Exit status as
 `clnet train`: 0 when a halting rule stopped the run (converged, updates-zero, step limit),
@@ -87,6 +89,12 @@ def run(args: argparse.Namespace) -> int:
             args.out = str(cmd_train.default_out_dir(args.scene))
         if args.out:
             check_out_dir(args.out, args.force)
+        if args.rule == "temporal":  # its own loop: supervisor/cli/lab_temporal.py
+            from supervisor.cli.lab_temporal import refusal, run_lab_temporal
+            why = refusal(args, transport)
+            if why:
+                raise ValueError(why)
+            return run_lab_temporal(args, str(Path(args.out) / "lab") if args.out else None)
     except (ValueError, RecordError) as exc:
         print(f"clnet lab: {exc}", file=sys.stderr)
         return 2

@@ -13,12 +13,16 @@ nudge so that eta_p e_p (the clamp's distance from the free outputs) stays at it
 value eta_start e_0 until eta_p reaches eta: the amplitudes stay near the top of the range
 while the error falls, then shrink with it; learning stops where the largest amplitude
 falls below theta (the precision the rule can reach, reported as "below-range").
+
+The state of each tick comes through a ``TickPort``: ``physics_server.measure.Physics``
+relaxes it (`clnet train`); ``physics_server.lab.temporal.MeasuredTicks`` photographs the
+bench and tracks it (`clnet lab --rule temporal`). The teacher's loop is the same.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
+from typing import Any, Callable, Mapping, Optional, Protocol, Sequence
 
 import numpy as np
 
@@ -30,6 +34,28 @@ from physics_server.measure import Physics
 ETA_START_FRACTION = 0.25
 # theta puts the largest first-period amplitude at this fraction of the range's top
 TOP_OF_RANGE = 0.5
+
+
+class TickPort(Protocol):
+    """Where the state of each tick comes from (a subset of ports.PhysicsPort): a state has
+    ``s_measured`` (every edge) and ``energy``; ``begin_step(p)`` names the period."""
+
+    tunable: np.ndarray
+    net: Any  # L, L_min, L_max of every edge
+
+    @property
+    def tunable_L(self) -> np.ndarray: ...
+
+    def set_tunable_L(self, values: Mapping[int, float]) -> None: ...
+
+    def begin_step(self, step: int, token: str = "") -> None: ...
+
+    def relax_free(self, task: Any, ftol: Optional[float] = None, measure: bool = True,
+                   remember: bool = True) -> Any: ...
+
+    def relax_clamped(self, task: Any, free: Any, eta: float) -> Any: ...
+
+    def output_error(self, task: Any, state: Any, measured: bool = True) -> float: ...
 
 
 @dataclass(frozen=True)
@@ -114,15 +140,16 @@ class TemporalResult:
 
 
 class TemporalTeacher:
-    """Runs the temporal rule on ``physics`` with one ``TemporalEdge`` per tunable edge."""
+    """Runs the temporal rule on ``port`` (each tick's state) with one ``TemporalEdge`` per
+    tunable edge."""
 
-    def __init__(self, physics: Physics, tasks: Sequence, config: TemporalConfig) -> None:
-        self.physics, self.tasks, self.config = physics, list(tasks), config
-        self.tunable = [int(e) for e in physics.tunable]
+    def __init__(self, port: TickPort, tasks: Sequence, config: TemporalConfig) -> None:
+        self.physics, self.tasks, self.config = port, list(tasks), config
+        self.tunable = [int(e) for e in port.tunable]
         self.eta_start = config.eta_start if config.eta_start is not None else ETA_START_FRACTION * config.eta
         theta = config.theta if config.theta is not None else self._derived_theta()
         self.params = config.params(theta)
-        net = physics.net
+        net = port.net
         self.agents = [TemporalEdge(e, self.params, float(net.L[e]), float(net.L_min[e]), float(net.L_max[e]),
                                     config.quantum) for e in self.tunable]
         self.range = learning_range(self.params)
@@ -153,6 +180,7 @@ class TemporalTeacher:
         task = self.tasks[p % len(self.tasks)]
         g = physics.tunable
         before = np.array([a.moved for a in self.agents])
+        physics.begin_step(p)
         free = physics.relax_free(task)
         error = physics.output_error(task, free)
         e_ref = self.e_ref.setdefault(task.name, error)
