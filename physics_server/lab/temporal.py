@@ -12,7 +12,7 @@ at the measured positions. Every frame is kept in the lab record (record.py).
 ``bench_needs`` says what a real bench must do for a schedule: the frame rate on the fast
 ramp (the clamped end must be seen within tau_f), the quadrature's frame rate on the slow
 ramp, and the motor speed (the rule moves L for about tau_K ln(Delta / theta) after each
-fast ramp, at up to rate (Delta - theta)). docs/LAB.md, docs/TEMPORAL.md "At a bench".
+fast ramp, at up to about rate (Delta - theta)). docs/LAB.md, docs/TEMPORAL.md "At a bench".
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from typing import Mapping, Optional
 
 import numpy as np
 
-from edge_agent.core.temporal import TemporalParams
+from edge_agent.core.temporal import TemporalParams, steady_period_integral
 
 from ..energy import Energy, edge_lengths, edge_state
 from ..measure import Physics, State
@@ -128,9 +128,9 @@ class BenchNeeds:
 
     fast_frame_interval: float   # the clamped end's frame, after the free end's: tau_f
     slow_frame_interval: float   # the quadrature on the slow ramp: tau_s / (ticks - 1)
-    move_time: float             # the rule moves L for about tau_K ln(Delta / theta) after a fast ramp
-    motor_speed: float           # the largest dL/dt of the rule: rate (Delta - theta)
-    largest_move: float          # one period's largest |dL|, about rate tau_K (Delta - theta (1 + ln(Delta/theta)))
+    move_time: float             # L moves after a fast ramp for tau_K ln((Delta + c) / (theta + c)), c = tau_K Delta / tau_s
+    motor_speed: float           # the largest dL/dt of the rule, at the clamped end: about rate (Delta - theta)
+    largest_move: float          # one period's |dL| at Delta: about rate tau_K (Delta - theta (1 + ln(Delta/theta)))
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -148,8 +148,11 @@ def bench_needs(params: TemporalParams, amplitude: float) -> BenchNeeds:
     """The frame rate and motor speed ``params`` need at the largest amplitude |s_C - s_F|."""
     delta, theta = abs(float(amplitude)), params.theta
     over = delta > theta > 0
-    move_time = params.tau_K * math.log(delta / theta) if over else 0.0
-    largest = params.rate * params.tau_K * (delta - theta * (1 + math.log(delta / theta))) if over else 0.0
+    drift = params.tau_K * delta / params.tau_s   # -u where the slow ramp settles it: u decays towards -drift
+    move_time = params.tau_K * math.log((delta + drift) / (theta + drift)) if over else 0.0
+    largest = abs(params.rate * steady_period_integral(params, delta))   # the exact one for a linear ramp
+    e_f = math.exp(-params.tau_f / params.tau_K)   # the memory's filter of the fast ramp
+    peak = delta * params.tau_K / params.tau_f * (1 - e_f) - e_f * drift   # u at the clamped end
     return BenchNeeds(params.tau_f, params.tau_s / (params.ticks - 1), move_time,
-                      params.rate * max(delta - theta, 0.0), largest)
+                      params.rate * max(peak - theta, 0.0), largest)
 
