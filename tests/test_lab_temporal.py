@@ -126,6 +126,8 @@ def test_what_a_bench_needs_against_one_edges_memory():
     assert moves.sum() == pytest.approx(needs.largest_move, rel=0.02)
     # about tau_K ln(delta / theta) = 3.0; the slow ramp's drift -tau_K delta / tau_s shortens it
     assert needs.move_time == pytest.approx(math.log((delta + 0.01) / (0.05 + 0.01)))
+    # the slow ramp (delta over tau_s = 100) moves s by a precision of 0.001 in 0.1 time units
+    assert bench_needs(params, delta, 0.001).end_window == pytest.approx(0.1)
 
 
 @pytest.mark.parametrize("extra, words", [

@@ -30,6 +30,7 @@ from ..measure import Physics, State
 from ..network import Hold
 from .bench import Bench, Measurement, make_setting
 from .record import LabRecord
+from .trust import TRACKER_PRECISION_PX
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,7 @@ class MeasuredTicks:
         self.wall_s = 0.0  # in bench.measure: setting, photograph (rehearsal: relax + render), track
         self.record_s = 0.0  # writing each frame and its markers to the lab record
         self.amplitude = 0.0  # the largest |s - s_F| of a tunable edge seen (the clamped ends')
+        self.precision = 0.0  # the tracker's precision in scene units at the frames' scale (0: unknown)
         self._expected = np.array(scene.network.positions, float)
         self._energy = Energy(self.model.net)
         bench.turnbuckles({int(e): float(v) for e, v in zip(self.tunable, self.model.tunable_L)})
@@ -105,6 +107,8 @@ class MeasuredTicks:
             raise ValueError(f"{m.name}: node positions of shape {nodes.shape}, expected "
                              f"{self._expected.shape} finite")
         self._expected = nodes
+        if m.calibration and m.calibration.get("scale"):
+            self.precision = max(self.precision, TRACKER_PRECISION_PX / float(m.calibration["scale"]))
         if self.record is not None:
             started = time.perf_counter()
             self.record.write(setting, m, self.model.tunable_L.tolist())
@@ -131,6 +135,7 @@ class BenchNeeds:
     move_time: float             # L moves after a fast ramp for tau_K ln((Delta + c) / (theta + c)), c = tau_K Delta / tau_s
     motor_speed: float           # the largest dL/dt of the rule, at the clamped end: about rate (Delta - theta)
     largest_move: float          # one period's |dL| at Delta: about rate tau_K (Delta - theta (1 + ln(Delta/theta)))
+    end_window: float            # a free or clamped end's frame this close to it: the slow ramp moves s by < precision
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -139,13 +144,15 @@ class BenchNeeds:
         u = f" {unit}" if unit and unit != "1" else ""
         return [f"camera: a frame {self.fast_frame_interval:.3g} {time_unit} after the free end's (the clamped "
                 f"end, {1 / self.fast_frame_interval:.3g} frames/{time_unit}), then one every "
-                f"{self.slow_frame_interval:.3g} {time_unit} on the slow ramp",
+                f"{self.slow_frame_interval:.3g} {time_unit} on the slow ramp; a camera triggered at the ends "
+                f"has {self.end_window:.3g} {time_unit} (the slow ramp moves s by the tracker's precision)",
                 f"motor: up to {self.motor_speed:.3g}{u}/{time_unit}, moving for about {self.move_time:.3g} "
                 f"{time_unit} after each fast ramp (largest move {self.largest_move:.3g}{u} a period)"]
 
 
-def bench_needs(params: TemporalParams, amplitude: float) -> BenchNeeds:
-    """The frame rate and motor speed ``params`` need at the largest amplitude |s_C - s_F|."""
+def bench_needs(params: TemporalParams, amplitude: float, precision: float = 0.0) -> BenchNeeds:
+    """The frame rate and motor speed ``params`` need at the largest amplitude |s_C - s_F|;
+    ``precision``: the tracker's, a length (for ``end_window``; 0: not known)."""
     delta, theta = abs(float(amplitude)), params.theta
     over = delta > theta > 0
     drift = params.tau_K * delta / params.tau_s   # -u where the slow ramp settles it: u decays towards -drift
@@ -154,5 +161,6 @@ def bench_needs(params: TemporalParams, amplitude: float) -> BenchNeeds:
     e_f = math.exp(-params.tau_f / params.tau_K)   # the memory's filter of the fast ramp
     peak = delta * params.tau_K / params.tau_f * (1 - e_f) - e_f * drift   # u at the clamped end
     return BenchNeeds(params.tau_f, params.tau_s / (params.ticks - 1), move_time,
-                      params.rate * max(peak - theta, 0.0), largest)
+                      params.rate * max(peak - theta, 0.0), largest,
+                      precision * params.tau_s / delta if delta > 0 else math.inf)
 

@@ -76,7 +76,7 @@ def run_lab_temporal(args: argparse.Namespace, lab_dir: Optional[str]) -> int:
     finally:
         if record is not None:
             record.close()
-    needs = bench_needs(teacher.params, port.amplitude)
+    needs = bench_needs(teacher.params, port.amplitude, port.precision)
     wall = time.perf_counter() - started
     summary = {"scene": scene.name, "transport": "inproc", "bench": "rehearsal", **result.summary(),
                "error_threshold": cfg.error_threshold, "wall_s": wall, "frames": port.frames,
