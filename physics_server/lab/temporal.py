@@ -30,17 +30,8 @@ from ..measure import Physics, State
 from ..network import Hold
 from .bench import Bench, Measurement, make_setting
 from .record import LabRecord
+from .service import MeasuredResult
 from .trust import TRACKER_PRECISION_PX
-
-
-@dataclass(frozen=True)
-class MeasuredResult:
-    """In place of a solver's result: a measurement relaxes nothing."""
-
-    fmax: float
-    nit: int
-    message: str
-    success: bool = True
 
 
 class MeasuredTicks:
