@@ -7,11 +7,21 @@ The format is specified in PROTOCOL.md (top level); this package is its referenc
 implementation and imports only the standard library and msgpack. Its modules, one role
 each: ``schema`` (version, limits, codes), ``validators`` (field checks), ``messages`` (the
 kinds), ``codec`` (bytes <-> messages), ``keys`` (key expressions), ``deliveries`` (a phase's
-lengths and their routing), ``tally`` (barrier bookkeeping), ``packed`` (packed batches,
-section 15). This module is the front door: ``from edge_agent import protocol as p``.
+lengths and their routing), ``tally`` (barrier bookkeeping), ``identity`` (does a message
+speak for its key: section 3), ``packed`` (packed batches, section 15). This module is the front door: ``from edge_agent import protocol as p``.
 """
 from __future__ import annotations
 
+from edge_agent.errors import (  # noqa: F401  (the decoder's errors, as the flat protocol.py had them)
+    ProtocolError,
+    Oversized,
+    MalformedMessage,
+    UnknownKind,
+    WrongVersion,
+    WrongRun,
+    MisaddressedMessage,
+    InvalidId,
+)
 from edge_agent.protocol.schema import (  # noqa: F401
     SCHEMA_VERSION,
     READ_VERSIONS,
@@ -20,6 +30,7 @@ from edge_agent.protocol.schema import (  # noqa: F401
     MAX_NAME_CHARS,
     MAX_TEXT_CHARS,
     PHASES,
+    RESUMABLE_HALTS,
     Validator,
     Reason,
     ErrorCode,

@@ -7,7 +7,8 @@ It writes (every file mode 0600, DIR 0700; docs/SECURITY.md):
 - ``router.json5``: the router's configuration: user/password authentication and an
   ``access_control`` block, default deny, one role per user (supervisor/security/policy.py);
 - ``supervisor.json5``, ``physics.json5``, ``observer.json5``: each component's own user;
-- ``agent-<edge>.json5``: one per tunable edge (``python -m edge_agent --edge <edge>``);
+- ``agent-<edge>.json5``: one per tunable edge served alone (``python -m edge_agent --edge
+  <edge>``): every edge by default, with ``--agents-per-process N`` only the edges left over;
 - ``group-<id>.json5``: with ``--agents-per-process N``, one per process of N agents
   (``python -m edge_agent --edges a,b,...``; the file fixes the process's Zenoh id, which
   names its batch keys); ``agents.json5`` with ``--pool`` (``--all-of-run`` or
@@ -16,14 +17,21 @@ It writes (every file mode 0600, DIR 0700; docs/SECURITY.md):
   (clients check the router; they are still told apart by their passwords).
 
 Paths inside the files are DIR's absolute path, or ``--mounted-at PATH`` when the
-components see DIR elsewhere (a container's read-only mount). Exit status 2 for a bad
-argument, an unknown scene, or a DIR that already holds a set (unless ``--force``).
+components see DIR elsewhere (a container's read-only mount; a relative PATH is taken from
+the component's working directory).
+
+``--compose`` writes the set docker-compose.yml uses as it is: run ``demo`` (the file's),
+the router listening on ``tcp/0.0.0.0:7447`` and reached by its service name
+(``tcp/router:7447``), paths as the containers see them (``security/...`` from their
+working directory /data, where ./security is mounted). Exit status 2 for a bad argument,
+an unknown scene, or a DIR that already holds a set (unless ``--force``).
 """
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+from typing import Optional
 
 from supervisor.cli.options import positive_int
 
@@ -51,7 +59,27 @@ def add_parser(subparsers) -> None:
     init.add_argument("--mounted-at", metavar="PATH", help="DIR as the components see it (e.g. /security)")
     init.add_argument("--tls", action="store_true", help="TLS endpoints, a CA and the router's certificate")
     init.add_argument("--force", action="store_true", help="overwrite a set already in DIR")
+    init.add_argument("--compose", action="store_true",
+                      help="the set docker-compose.yml uses as it is (run demo, router by its service name, "
+                           "container paths)")
     init.set_defaults(run=run_init)
+
+
+COMPOSE_RUN = "demo"                 # docker-compose.yml's --run
+COMPOSE_LISTEN = "tcp/0.0.0.0:7447"  # the router service's
+COMPOSE_CONNECT = "tcp/router:7447"  # the router by its service name
+COMPOSE_MOUNT = "security"           # ./security as the containers see it from /data
+
+
+def _compose_defaults(args: argparse.Namespace) -> Optional[str]:
+    """``--compose``: the file's run, endpoints and mount; an error line if --run differs."""
+    if args.run_id != COMPOSE_RUN:
+        return f"--compose: docker-compose.yml runs run {COMPOSE_RUN}, not {args.run_id}"
+    scheme = "tls" if args.tls else "tcp"
+    args.listen = args.listen or [COMPOSE_LISTEN.replace("tcp/", f"{scheme}/")]
+    args.connect = args.connect or [COMPOSE_CONNECT.replace("tcp/", f"{scheme}/")]
+    args.mounted_at = args.mounted_at or COMPOSE_MOUNT
+    return None
 
 
 def run_init(args: argparse.Namespace) -> int:
@@ -62,6 +90,10 @@ def run_init(args: argparse.Namespace) -> int:
     from supervisor.security.policy import PolicyError, make_policy
 
     directory = Path(args.dir)
+    problem = _compose_defaults(args) if args.compose else None
+    if problem:
+        print(f"clnet security init: {problem}", file=sys.stderr)
+        return 2
     if (directory / ROUTER_FILE).exists() and not args.force:
         print(f"clnet security init: {directory} already holds a set ({ROUTER_FILE}); --force overwrites it",
               file=sys.stderr)
@@ -77,7 +109,10 @@ def run_init(args: argparse.Namespace) -> int:
     try:
         scene = load_scene(args.scene, size=args.size, seed=args.seed)
         edges = [str(int(e)) for e in scene.tunable]
-        policy = make_policy(args.run_id, edges, agent_groups(edges, args.agents_per_process), pool=args.pool)
+        # one credential a process (SECURITY.md): a group's for a process of several edges, an
+        # agent's for an edge left alone; never both for one edge
+        policy = make_policy(args.run_id, edges, agent_groups(edges, args.agents_per_process), pool=args.pool,
+                             alone=False)
     except (PhysicsError, PolicyError, ValueError, LookupError) as exc:
         print(f"clnet security init: {exc}", file=sys.stderr)
         return 2
@@ -100,5 +135,11 @@ def run_init(args: argparse.Namespace) -> int:
         else:
             continue
         print(f"  agent:      python -m edge_agent {which} --run {args.run_id} --config {where}/{role.user}.json5")
+    if args.compose:
+        print(f"  then:       docker compose up   (again: a new run, the last record moved aside in ./runs; "
+              f"CLNET_RESUME=1 docker compose up goes on with it)")
+        print(f"  observer:   clnet watch {args.run_id} --config {directory}/observer.json5 --connect "
+              f"{scheme}/127.0.0.1:7447   (from this host, while it runs)")
+        return 0
     print(f"  observer:   clnet watch {args.run_id} --config {where}/observer.json5")
     return 0
