@@ -141,3 +141,19 @@ def test_refused_in_one_line_before_anything_starts(tmp_path, extra, words):
     lines = [x for x in proc.stderr.splitlines() if x.strip()]
     assert len(lines) == 1 and words in lines[0] and lines[0].startswith("clnet lab: ")
     assert not out.exists()
+
+
+def test_both_tick_ports_have_what_the_teacher_uses():
+    """The relaxed physics and the measured ticks both serve ``TickPort`` (same signatures)."""
+    import inspect
+    from physics_server.lab.temporal import MeasuredTicks
+    from physics_server.measure import Physics
+    from supervisor.runtime.temporal import TickPort
+    wanted = {n: inspect.signature(f) for n, f in vars(TickPort).items()
+              if inspect.isfunction(f) and not n.startswith("_")}
+    assert {"relax_free", "relax_clamped", "set_tunable_L", "begin_step", "output_error"} <= set(wanted)
+    for port in (Physics, MeasuredTicks):
+        for name, sig in wanted.items():
+            have = list(inspect.signature(getattr(port, name)).parameters)
+            assert have[:len(sig.parameters)] == list(sig.parameters), (port.__name__, name)
+        assert isinstance(inspect.getattr_static(port, "tunable_L"), property)
