@@ -16,7 +16,7 @@ from edge_agent import protocol as p
 from edge_agent.bus.zenoh_config import zenoh_config
 from physics_server.measure import Physics
 from physics_server.scenes import load_scene
-from supervisor.runtime.temporal import InprocTicks, TemporalConfig, TemporalTeacher, train_temporal
+from supervisor.runtime.temporal import InprocEdges, TemporalConfig, TemporalTeacher, train_temporal
 
 
 class Observer:
@@ -109,8 +109,8 @@ def test_an_agent_sigkilled_mid_period_resumes_its_memory_and_the_run_ends_at_th
     assert result.summary["L"] == L
 
 
-class DroppingTicks(InprocTicks):
-    """The in-process ticks with the test hook's losses: those agents' samples never reach
+class DroppingTicks(InprocEdges):
+    """The in-process edges with the test hook's losses: those agents' samples never reach
     their memory; they hold their L (as the bus node's hook does, edge_agent/bus/node.py)."""
 
     def __init__(self, physics: Physics, lost: set) -> None:
@@ -118,10 +118,10 @@ class DroppingTicks(InprocTicks):
         self.lost = lost
 
     def samples(self, tick: int, state) -> np.ndarray:
-        s = state.s_measured[self.physics.tunable]
+        s = state.s_measured[self.port.tunable]
         out = np.array([agent.L if (str(agent.edge), tick) in self.lost else agent.sample(tick, v)
                         for agent, v in zip(self.agents, s.tolist())])
-        self.physics.set_tunable_L(dict(zip(self.tunable, out.tolist())))
+        self.port.set_tunable_L(dict(zip(self.tunable, out.tolist())))
         return out
 
 

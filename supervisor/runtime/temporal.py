@@ -13,12 +13,19 @@ nudge so that eta_p e_p (the clamp's distance from the free outputs) stays at it
 value eta_start e_0 until eta_p reaches eta: the amplitudes stay near the top of the range
 while the error falls, then shrink with it; learning stops where the largest amplitude
 falls below theta (the precision the rule can reach, reported as "below-range").
+
+The state of each tick comes through a ``TickPort``: ``physics_server.measure.Physics``
+relaxes it (`clnet train`); ``physics_server.lab.temporal.MeasuredTicks`` photographs the
+bench and tracks it (`clnet lab --rule temporal`); the bus's ``RemotePhysics`` asks the
+physics server. The edges' side goes through an ``EdgePort``: ``InprocEdges`` (one
+``TemporalEdge`` per edge in this process) or, over the bus, ``temporal_bus.BusTicks``
+(each edge's agent a process of its own, or a bank). The teacher's loop is the same.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional, Protocol, Sequence
+from typing import Any, Callable, Mapping, Optional, Protocol, Sequence
 
 import numpy as np
 
@@ -30,6 +37,79 @@ from physics_server.measure import Physics
 ETA_START_FRACTION = 0.25
 # theta puts the largest first-period amplitude at this fraction of the range's top
 TOP_OF_RANGE = 0.5
+
+
+class TickPort(Protocol):
+    """Where the state of each tick comes from (a subset of ports.PhysicsPort): a state has
+    ``s_measured`` (every edge) and ``energy``; ``begin_step(p)`` names the period."""
+
+    tunable: np.ndarray
+    net: Any  # L, L_min, L_max of every edge
+
+    @property
+    def tunable_L(self) -> np.ndarray: ...
+
+    def set_tunable_L(self, values: Mapping[int, float]) -> None: ...
+
+    def begin_step(self, step: int, token: str = "") -> None: ...
+
+    def relax_free(self, task: Any, ftol: Optional[float] = None, measure: bool = True,
+                   remember: bool = True) -> Any: ...
+
+    def relax_clamped(self, task: Any, free: Any, eta: float) -> Any: ...
+
+    def output_error(self, task: Any, state: Any, measured: bool = True) -> float: ...
+
+
+class EdgePort(Protocol):
+    """The edges' side of the ticks: relax a tick for them and send each its sample (tick, s),
+    gathering the L they reach; ``start`` gives them the rule (their configure)."""
+
+    def start(self, params: TemporalParams, quantum: float) -> None: ...
+
+    def relax_tick(self, task: Any, tick: Optional[int], free: Any, eta: float) -> Any:
+        """Tick ``tick`` relaxed with the outputs at x_F + eta (x_D - x_F), warm-started: ``free``
+        None is the free end (from the last free state), else the period's free state.
+        ``tick`` None: a probe of the teacher's (its samples go to no edge)."""
+
+    def samples(self, tick: int, state: Any) -> np.ndarray:
+        """Each edge's sample of ``state`` to its agent; the L they reached (tunable order),
+        which the next tick is relaxed with."""
+
+    @property
+    def moved(self) -> np.ndarray:
+        """Per edge, the sum of |dL| its rule has asked for."""
+
+
+class InprocEdges:
+    """The edges in this process: one ``TemporalEdge`` per tunable edge of ``port``."""
+
+    def __init__(self, port: TickPort) -> None:
+        self.port = port
+        self.tunable = [int(e) for e in port.tunable]
+        self.agents: list[TemporalEdge] = []
+
+    def start(self, params: TemporalParams, quantum: float) -> None:
+        net = self.port.net
+        self.agents = [TemporalEdge(e, params, float(net.L[e]), float(net.L_min[e]), float(net.L_max[e]), quantum)
+                       for e in self.tunable]
+
+    def relax_tick(self, task: Any, tick: Optional[int], free: Any, eta: float) -> Any:
+        if free is None:
+            return self.port.relax_free(task)
+        return self.port.relax_clamped(task, free, eta)
+
+    def samples(self, tick: int, state: Any) -> np.ndarray:
+        s = state.s_measured[self.port.tunable]
+        out = np.empty(len(self.agents))
+        for i, (agent, v) in enumerate(zip(self.agents, s.tolist())):
+            out[i] = agent.sample(tick, v)
+        self.port.set_tunable_L(dict(zip(self.tunable, out.tolist())))
+        return out
+
+    @property
+    def moved(self) -> np.ndarray:
+        return np.array([a.moved for a in self.agents])
 
 
 @dataclass(frozen=True)
@@ -113,70 +193,19 @@ class TemporalResult:
                 "samples": self.samples, "L": self.L}
 
 
-class TickPort(Protocol):
-    """Where the teacher's ticks go: in process (``InprocTicks``) or over the bus
-    (supervisor/runtime/temporal_bus.py). The teacher's logic is the same for both."""
-
-    def start(self, params: TemporalParams, quantum: float) -> None:
-        """Give every tunable edge the rule and its parameters (its agent's configure)."""
-
-    def relax_tick(self, task: Any, tick: Optional[int], free: Any, eta: float) -> Any:
-        """Relax tick ``tick`` with the outputs at x_F + eta (x_D - x_F), warm-started: ``free``
-        None is the free end (from the last free state), else the period's free state.
-        ``tick`` None: a probe of the teacher's (its samples go to no edge)."""
-
-    def samples(self, tick: int, state: Any) -> np.ndarray:
-        """Each edge's sample (tick, s) of ``state`` to its agent; the L they reached
-        (tunable order), which the next tick is relaxed with."""
-
-    @property
-    def moved(self) -> np.ndarray:
-        """Per edge, the sum of |dL| its rule has asked for."""
-
-
-class InprocTicks:
-    """The ticks in this process: one ``TemporalEdge`` per tunable edge on ``physics``."""
-
-    def __init__(self, physics: Physics) -> None:
-        self.physics = physics
-        self.tunable = [int(e) for e in physics.tunable]
-        self.agents: list[TemporalEdge] = []
-
-    def start(self, params: TemporalParams, quantum: float) -> None:
-        net = self.physics.net
-        self.agents = [TemporalEdge(e, params, float(net.L[e]), float(net.L_min[e]), float(net.L_max[e]), quantum)
-                       for e in self.tunable]
-
-    def relax_tick(self, task: Any, tick: Optional[int], free: Any, eta: float) -> Any:
-        if free is None:
-            return self.physics.relax_free(task)
-        return self.physics.relax_clamped(task, free, eta)
-
-    def samples(self, tick: int, state: Any) -> np.ndarray:
-        s = state.s_measured[self.physics.tunable]
-        out = np.empty(len(self.agents))
-        for i, (agent, v) in enumerate(zip(self.agents, s.tolist())):
-            out[i] = agent.sample(tick, v)
-        self.physics.set_tunable_L(dict(zip(self.tunable, out.tolist())))
-        return out
-
-    @property
-    def moved(self) -> np.ndarray:
-        return np.array([a.moved for a in self.agents])
-
-
 class TemporalTeacher:
-    """Runs the temporal rule on ``physics`` (the in-process ``Physics`` or the bus's
-    ``RemotePhysics``) through ``port`` (default: one ``TemporalEdge`` per tunable edge here)."""
+    """Runs the temporal rule on ``port`` (each tick's state) through ``edges`` (default: one
+    ``TemporalEdge`` per tunable edge in this process, ``InprocEdges``)."""
 
-    def __init__(self, physics: Any, tasks: Sequence, config: TemporalConfig,
-                 port: Optional[TickPort] = None) -> None:
-        self.physics, self.tasks, self.config = physics, list(tasks), config
-        self.port: TickPort = port if port is not None else InprocTicks(physics)
+    def __init__(self, port: TickPort, tasks: Sequence, config: TemporalConfig,
+                 edges: Optional[EdgePort] = None) -> None:
+        self.physics, self.tasks, self.config = port, list(tasks), config
+        self.edges: EdgePort = edges if edges is not None else InprocEdges(port)
+        self.tunable = [int(e) for e in port.tunable]
         self.eta_start = config.eta_start if config.eta_start is not None else ETA_START_FRACTION * config.eta
         theta = config.theta if config.theta is not None else self._derived_theta()
         self.params = config.params(theta)
-        self.port.start(self.params, config.quantum)
+        self.edges.start(self.params, config.quantum)
         self.range = learning_range(self.params)
         self.tick = 0
         self.e_ref: dict[str, float] = {}
@@ -184,13 +213,13 @@ class TemporalTeacher:
     @property
     def agents(self) -> list:
         """The in-process edges (empty over the bus: they are processes of their own)."""
-        return getattr(self.port, "agents", [])
+        return getattr(self.edges, "agents", [])
 
     def _derived_theta(self) -> float:
         """theta from the first period: its largest amplitude at TOP_OF_RANGE of theta tau_s / tau_K."""
         task = self.tasks[0]
         free = self.physics.relax_free(task, remember=False)
-        clamped = self.port.relax_tick(task, None, free, self.eta_start)   # a probe: no sample sent
+        clamped = self.edges.relax_tick(task, None, free, self.eta_start)   # a probe: no sample sent
         g = self.physics.tunable
         amp = float(np.max(np.abs(clamped.s_measured[g] - free.s_measured[g]), initial=0.0))
         if not amp > 0:
@@ -199,22 +228,23 @@ class TemporalTeacher:
         return amp * c.tau_K / c.tau_s / TOP_OF_RANGE
 
     def _feed(self, state: Any) -> None:
-        self.port.samples(self.tick, state)
+        self.edges.samples(self.tick, state)
         self.tick += 1
 
     def period(self, p: int) -> PeriodRecord:
-        physics, cfg, port = self.physics, self.config, self.port
+        physics, cfg, edges = self.physics, self.config, self.edges
         task = self.tasks[p % len(self.tasks)]
         g = physics.tunable
-        before = port.moved
-        free = port.relax_tick(task, self.tick, None, 0.0)
+        before = edges.moved
+        physics.begin_step(p)
+        free = edges.relax_tick(task, self.tick, None, 0.0)
         error = physics.output_error(task, free)
         e_ref = self.e_ref.setdefault(task.name, error)
         eta = min(cfg.eta, self.eta_start * e_ref / error) if error > 0 else cfg.eta
         self._feed(free)
         amplitude, energy, work = None, free.energy, 0.0
         for i in range(1, self.params.ticks):
-            state = port.relax_tick(task, self.tick, free, nudge_fraction(self.params, self.tick) * eta)
+            state = edges.relax_tick(task, self.tick, free, nudge_fraction(self.params, self.tick) * eta)
             if amplitude is None:
                 amplitude = np.abs(state.s_measured[g] - free.s_measured[g])
             work += max(0.0, state.energy - energy)   # what the drive puts in (it takes back the rest)
@@ -222,7 +252,7 @@ class TemporalTeacher:
             self._feed(state)
         lo, hi = self.range
         in_range = float(np.mean((amplitude >= lo) & (amplitude <= hi))) if not math.isnan(lo) else 0.0
-        moved = float(np.sum(port.moved - before))
+        moved = float(np.sum(edges.moved - before))
         return PeriodRecord(p, task.name, error, eta, physics.tunable_L.tolist(), moved, in_range,
                             self.params.ticks, work)
 
@@ -241,7 +271,7 @@ class TemporalTeacher:
                 break
         else:
             result.periods[-1].halted = "period-limit"
-        result.samples = self.tick * len(self.physics.tunable)
+        result.samples = self.tick * len(self.tunable)
         result.L = self.physics.tunable_L.tolist()
         result.error = float(np.max([self.physics.output_error(t, self.physics.relax_free(t, remember=False))
                                      for t in self.tasks]))

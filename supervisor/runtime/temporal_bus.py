@@ -1,5 +1,5 @@
-"""The temporal rule's ticks over the bus: the ``TickPort`` of supervisor/runtime/temporal.py
-carried by ``RemotePhysics`` and ``BusTransport`` (supervisor/runtime/bus.py).
+"""The temporal rule's ticks over the bus: the ``EdgePort`` of supervisor/runtime/temporal.py
+carried by ``RemotePhysics`` (its ``TickPort`` too) and ``BusTransport`` (supervisor/runtime/bus.py).
 
 The teacher stays the one in temporal.py; this port only moves its ticks. ``start`` is the
 configure round (rule "temporal" and its parameters: the agents learn the rule from it);
