@@ -3,8 +3,8 @@
 The teacher (supervisor/runtime/temporal.py) drives the outputs along its sawtooth; each
 tick is a camera frame (physics_server/lab/temporal.py: ``MeasuredTicks``), and each
 edge's ``TemporalEdge`` takes its length sample from the tracked positions and moves a
-continuous simulated turnbuckle (no quantum). In this process only: the sample stream over
-the bus is not built. A person cannot serve as the actuator: the rule moves L within about
+continuous simulated turnbuckle (no quantum). In this process only: the bench's measured
+ticks are not served over the bus (`clnet train --rule temporal --transport zenoh` is). A person cannot serve as the actuator: the rule moves L within about
 tau_K of each fast ramp, every period."""
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ def refusal(args: argparse.Namespace, transport: str) -> Optional[str]:
         return (f"--rule temporal at the bench moves simulated continuous turnbuckles; --actuator "
                 f"{args.actuator} is not wired to its edges")
     if transport != "inproc":
-        return ("--rule temporal at the bench runs in process only so far: its sample stream over the bus is "
-                "not built (issue 24); use --transport inproc")
+        return ("--rule temporal at the bench runs in process only: its measured ticks are not served over "
+                "the bus (clnet train --rule temporal --transport zenoh is); use --transport inproc")
     if not args.rehearse:
         return "--rule temporal at a real bench needs a camera at a frame rate and motors: rehearse it (--rehearse)"
     return None
