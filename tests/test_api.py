@@ -159,5 +159,7 @@ def test_clnet_charts_0_writes_a_record_without_charts_and_says_so(tmp_path, mon
 def test_a_rule_the_cli_gained_is_an_api_option_with_its_refusals():
     got = clnet.train("symmetry-sim", rule="temporal", steps=3, no_record=True)
     assert got.halted == "period-limit" and len(got.L_final) == 5 and "temporal rule: 3 periods" in got.report
-    with pytest.raises(ValueError, match="runs in process only"):
-        clnet.train("symmetry-sim", rule="temporal", transport="zenoh", steps=3, no_record=True)
+    over_the_bus = clnet.train("symmetry-sim", rule="temporal", transport="zenoh", steps=3, no_record=True)
+    assert over_the_bus.L_final == got.L_final   # the temporal rule over the bus: the same L to the bit
+    with pytest.raises(ValueError, match="ticks must be an integer"):
+        clnet.train("symmetry-sim", rule="temporal", transport="zenoh", ticks=1, no_record=True)

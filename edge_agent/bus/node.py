@@ -16,6 +16,7 @@ complete snapshot.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -44,6 +45,23 @@ log = logging.getLogger("clnet.agent")
 
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
 
+# the keys an agent takes requests on (sample: the temporal rule's length samples, schema 6)
+REQUEST_CHANNELS = ("configure", "free", "clamped", "sample")
+# A test hook: "EDGE:TICK,..." makes those agents lose those samples on the way to their memory
+# (they answer with the L they hold and move nothing); tests/test_temporal_bus.py measures
+# what a lost sample costs (docs/TEMPORAL.md). Unset in every real run.
+DROP_SAMPLES_ENV = "CLNET_TEST_DROP_SAMPLES"
+
+
+def dropped_samples(text: Optional[str]) -> frozenset:
+    """The (edge, tick) pairs of the test hook's value (NodeError naming a bad entry)."""
+    out = set()
+    for item in filter(None, (text or "").split(",")):
+        edge, _, tick = item.partition(":")
+        if not tick.isdigit():
+            raise NodeError(f"{DROP_SAMPLES_ENV}: {item!r} is not EDGE:TICK")
+        out.add((edge, int(tick)))
+    return frozenset(out)
 
 
 class NodeError(EdgeAgentError):
@@ -165,6 +183,11 @@ class Hosted:
 
     def handle(self, message: p.Message) -> p.Message:
         """The agent's reply; the state file is written first if the message changed the agent."""
+        if isinstance(message, p.Sample) and (message.edge, message.tick) in _DROPPED and self.agent.L is not None:
+            log.warning("edge %s: sample of tick %d lost (test hook %s)", message.edge, message.tick, DROP_SAMPLES_ENV)
+            self.changed = False
+            return p.Sampled(run=message.run, step=message.step, task=message.task, edge=message.edge,
+                             tick=message.tick, L=float(self.agent.L), dL=0.0, re=message.id)
         with self.lock:
             before = self.agent.revision
             reconfigured = isinstance(message, p.Configure) and self.agent.configured
@@ -185,6 +208,9 @@ class Hosted:
                 (log.warning if fault is not None or reconfigured else log.info)(
                     "edge %s refused %s of step %d: %s", self.agent.edge, message.KIND, message.step, reply.text)
         return reply
+
+
+_DROPPED = dropped_samples(os.environ.get(DROP_SAMPLES_ENV))
 
 
 class _KeyPut:
@@ -269,7 +295,7 @@ class AgentNode:
         """Section 17: a handful of declarations for the whole process, whatever its size."""
         group = self.group = self._serve_group()
         callback = zenoh.handlers.Callback
-        for channel in ("configure", "free", "clamped"):  # every edge's requests; ours are taken
+        for channel in REQUEST_CHANNELS:  # every edge's requests; ours are taken
             self._keep.append(self.session.declare_subscriber(
                 p.edge_pattern(self.run, channel), callback(self._on_any_put, indirect=False)))
         self._keep.append(self.session.declare_queryable(
@@ -379,7 +405,7 @@ class AgentNode:
         return hosted
 
     def _serve(self, edge: str, hosted: Hosted) -> None:
-        for key in (p.configure_key(self.run, edge), p.free_key(self.run, edge), p.clamped_key(self.run, edge)):
+        for key in (p.edge_key(self.run, edge, channel) for channel in REQUEST_CHANNELS):
             self._keep.append(self.session.declare_subscriber(
                 key, zenoh.handlers.Callback(lambda s, h=hosted: self._on_put(h, s), indirect=False)))
         # one queryable for the query path of every request and for `state`
@@ -424,7 +450,7 @@ class AgentNode:
         if channel == "state":
             query.reply(key, hosted.agent.state().to_wire())
             return
-        if channel not in ("configure", "free", "clamped") or query.payload is None:
+        if channel not in REQUEST_CHANNELS or query.payload is None:
             log.warning("edge %s: dropped query on %s", hosted.agent.edge, query.key_expr)
             return
         reply = _unless_stopping(hosted.on_bytes, query.payload.to_bytes(), channel, _wild(str(query.key_expr)))

@@ -43,13 +43,17 @@ from edge_agent.protocol import (
     STIFFNESS_DOFS,
     Reason,
     Refused,
+    Sample,
+    Sampled,
     check_id,
     from_map,
 )
 from edge_agent.core.stiffness import SimulatedStiffness, stiffness_update
+from edge_agent.core.temporal import TemporalMemory, TemporalParams
+from edge_agent.core.temporal_agent import TemporalEdge
 
 SNAPSHOT_FORMAT = "clnet.edge_agent/2"  # 2: the cached messages carry request ids (schema 2)
-_HANDLED = ("configure", "free", "clamped")
+_HANDLED = ("configure", "free", "clamped", "sample")
 STOPPED_PREFIX = "stopped on edge"  # a refusal's text when the actuator stopped the run (the operator's `stop`)
 
 OnMove = Callable[["EdgeAgent", dict], None]
@@ -87,6 +91,7 @@ class EdgeAgent:
         self._config: Optional[Configure] = None
         self._completed = 0
         self._memory: Optional[FreeLength] = None
+        self._temporal: Optional[TemporalEdge] = None  # the temporal rule's memory (configured with it)
         self._last: dict[str, tuple[Message, Message]] = {}
         self._revision = 0
         self._move: Optional[dict] = None  # the journal of the last move (see ``move``)
@@ -163,6 +168,8 @@ class EdgeAgent:
                 reply = self._configure(message)
             elif isinstance(message, FreeLength):
                 reply = self._free(message)
+            elif isinstance(message, Sample):
+                reply = self._sample(message)
             else:
                 reply = self._clamped(message)
         except _Refusal as refusal:
@@ -213,6 +220,13 @@ class EdgeAgent:
             actuator = self._factory(message.L, message.L_min, message.L_max, message.quantum)
         except ActuatorError as exc:
             raise _Refusal(Reason.BAD_VALUE, f"actuator refused the configuration: {exc}") from None
+        temporal = None
+        if message.rule == "temporal":
+            try:
+                temporal = TemporalEdge(self._edge, temporal_params(message), message.L, message.L_min,
+                                        message.L_max, message.quantum, actuator)
+            except ValueError as exc:
+                raise _Refusal(Reason.BAD_VALUE, f"temporal rule: {exc}") from None
         stiffness = None
         if message.dof in STIFFNESS_DOFS:
             try:
@@ -220,10 +234,17 @@ class EdgeAgent:
             except ActuatorError as exc:
                 raise _Refusal(Reason.BAD_VALUE, f"stiffness actuator refused the configuration: {exc}") from None
         self._actuator, self._stiffness, self._config, self._completed = actuator, stiffness, message, message.step
+        self._temporal = temporal
         return Configured(run=self._run, step=message.step, edge=self._edge, L=actuator.position, re=message.id,
                           k=None if stiffness is None else stiffness.position)
 
+    def _check_contrastive(self, message: Message) -> None:
+        if self._temporal is not None:
+            raise _Refusal(Reason.UNEXPECTED_KIND, f"a {message.KIND} length for an edge configured with the "
+                           "temporal rule (it takes samples only)")
+
     def _free(self, message: FreeLength) -> FreeAck:
+        self._check_contrastive(message)
         self._check_length("free length s", message.s)
         self._check_step(message)
         if self._memory is not None and message.step < self._memory.step:
@@ -236,7 +257,33 @@ class EdgeAgent:
         return FreeAck(run=self._run, step=message.step, task=message.task, edge=self._edge, s=message.s,
                        re=message.id)
 
+    def _sample(self, message: Sample) -> Sampled:
+        """The temporal rule: integrate the sample into the memory and move as it says (no
+        phase, no stored s_F); a tick at or before the last sample's is stale."""
+        edge = self._temporal
+        if edge is None:
+            raise _Refusal(Reason.UNEXPECTED_KIND, "a length sample for an edge configured with the contrastive rule")
+        if self._memory is not None or message.step < self._completed:
+            raise _Refusal(Reason.STALE_STEP, f"a sample of step {message.step} before the last completed "
+                           f"step {self._completed}")
+        self._check_length("length sample s", message.s)
+        last = edge.memory.tick
+        if last is not None and message.tick <= last:
+            raise _Refusal(Reason.STALE_STEP, f"tick {message.tick} is not after the last sample's tick {last}")
+        memory, target, moved = edge.memory.snapshot(), edge.target, edge.moved
+        before = edge.L
+        try:
+            reached = edge.sample(message.tick, message.s)
+        except Exception as exc:  # an actuator's fault: the sample is not taken, it can come again
+            edge.memory = TemporalMemory.restore(edge.params, memory)
+            edge.target, edge.moved = target, moved
+            self._after_fault(edge.actuator, before, target, exc)
+            raise _Refusal(Reason.BAD_VALUE, f"the actuator failed on tick {message.tick}: {exc}") from None
+        return Sampled(run=self._run, step=message.step, task=message.task, edge=self._edge, tick=message.tick,
+                       L=reached, dL=edge.last_dL, re=message.id)
+
     def _clamped(self, message: ClampedLength) -> Actuated:
+        self._check_contrastive(message)
         self._check_length("clamped length s", message.s)
         self._check_step(message)
         memory = self._memory
@@ -322,7 +369,9 @@ class EdgeAgent:
         memory and L unchanged, so the identical message can be retried."""
         self.actuator_fault = f"{type(exc).__name__}: {exc}"
         what = STOPPED_PREFIX if getattr(exc, "stops_run", False) else "actuator fault on edge"
-        journaled = actuator is self._actuator  # the turnbuckle's moves are journaled, not the spring's
+        # the turnbuckle's moves are journaled and their refusal kept, not the spring's (whose
+        # refusal stays unkept, as the bank's: a k fault refuses with nothing changed, retried)
+        journaled = actuator is self._actuator
         try:
             where = read_back(actuator)
         except Exception as again:
@@ -330,12 +379,12 @@ class EdgeAgent:
                 self._journal(dict(self._move or {}, state="fault", L=None, error=self.actuator_fault))
             raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
                            f"{exc}; its position cannot be read back ({again}); nothing changed, the agent "
-                           f"still holds L = {before!r}", kept=True) from None
+                           f"still holds L = {before!r}", kept=journaled) from None
         if where == before:
             if journaled:
                 self._journal(dict(self._move or {}, state="fault", L=where, error=self.actuator_fault))
             raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
-                           f"{exc}; it did not move (L = {before!r}); nothing changed", kept=True) from None
+                           f"{exc}; it did not move (L = {before!r}); nothing changed", kept=journaled) from None
         return where
 
     def _journal(self, entry: dict) -> None:
@@ -359,6 +408,9 @@ class EdgeAgent:
             "actuator": None if self._actuator is None else self._actuator.snapshot(),
             "replies": {kind: [msg.to_map(), reply.to_map()] for kind, (msg, reply) in self._last.items()},
         }
+        if self._temporal is not None:  # the temporal rule's memory (tick, s, u): a restart resumes it
+            t = self._temporal
+            out["temporal"] = {"memory": t.memory.snapshot(), "target": t.target, "moved": t.moved}
         if self._move is not None:  # the move journal (files without it stay readable)
             out["move"] = dict(self._move)
         record = self.actuator_record
@@ -430,6 +482,8 @@ class EdgeAgent:
         agent._config, agent._actuator, agent._memory, agent._completed = config, actuator, memory, completed
         if config is not None and config.dof in STIFFNESS_DOFS:
             agent._stiffness = agent._restore_stiffness(snap, config)
+        if config is not None and config.rule == "temporal":
+            agent._temporal = _restore_temporal(agent._edge, config, actuator, snap.get("temporal"))
         for kind, (msg, reply) in snap["replies"].items():
             message = from_map(msg)
             if message.KIND != kind or kind not in _HANDLED:
@@ -494,6 +548,22 @@ class EdgeAgent:
             elif isinstance(reply, Actuated):
                 start = reply.L - reply.dL_done
                 self._last[kind] = (message, replace(reply, L=device_L, dL_done=device_L - start))
+
+
+def temporal_params(config: Configure) -> TemporalParams:
+    """The temporal rule's parameters a configure carries (ValueError naming a bad one)."""
+    return TemporalParams(tau_s=config.tau_s, tau_f=config.tau_f, tau_K=config.tau_K, theta=config.theta,
+                          rate=config.rate, ticks=config.ticks)  # type: ignore[arg-type]
+
+
+def _restore_temporal(edge: str, config: Configure, actuator: Any, saved: Any) -> TemporalEdge:
+    if not isinstance(saved, Mapping):
+        raise AgentStateError("snapshot of an edge on the temporal rule has no temporal memory")
+    params = temporal_params(config)
+    out = TemporalEdge(edge, params, actuator.position, config.L_min, config.L_max, config.quantum, actuator)
+    out.memory = TemporalMemory.restore(params, saved["memory"])
+    out.target, out.moved = float(saved["target"]), float(saved["moved"])
+    return out
 
 
 def read_back(actuator: Actuator) -> float:

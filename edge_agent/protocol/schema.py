@@ -4,13 +4,19 @@ from __future__ import annotations
 from typing import Any, Callable
 
 
-SCHEMA_VERSION = 5  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed;
+SCHEMA_VERSION = 6  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed;
 #                    4: the relax option free_of (a clamped relax asked for before its free state's answer);
-#                    5: the stop kind (emergency stop on the control key)
-# Versions a receiver reads: a message of version 2, 3 or 4 means what it meant (3, 4 and 5 only added).
-READ_VERSIONS = (2, 3, 4, 5)
-_KIND_SINCE = {"packed": 3, "stop": 5}  # kinds newer than the oldest version read
-_RELAX_OPTION_SINCE = {"free_of": 4}  # relax_request options newer than the oldest version read
+#                    5: the stop kind (emergency stop on the control key);
+#                    6: the temporal rule (sample, sampled; configure's rule fields; the relax option tick)
+# Versions a receiver reads: a message of version 2 to 5 means what it meant (3 to 6 only added).
+READ_VERSIONS = (2, 3, 4, 5, 6)
+_KIND_SINCE = {"packed": 3, "stop": 5, "sample": 6, "sampled": 6}  # kinds newer than the oldest version read
+_RELAX_OPTION_SINCE = {"free_of": 4, "tick": 6}  # relax_request options newer than the oldest version read
+# configure fields newer than the oldest version read (the temporal rule and its parameters)
+TEMPORAL_FIELDS = ("tau_s", "tau_f", "tau_K", "theta", "rate", "ticks")
+RULES = ("contrastive", "temporal")
+TEMPORAL_SINCE = 6
+_CONFIGURE_FIELD_SINCE = {name: TEMPORAL_SINCE for name in ("rule",) + TEMPORAL_FIELDS}
 # the stiffness fields of section 16 (schema 3), per kind: a version-2 message holding one is WrongVersion
 _STIFFNESS_SINCE = 3
 _STIFFNESS_FIELDS = {"configure": ("dof", "l", "slack", "k", "k_min", "k_max", "k_quantum", "alpha_k"),

@@ -16,6 +16,8 @@ turnbuckles are the operator agents', photographed with the lab's nuisances and 
 with scripted operators that do as they are told; by default over the bus (router, the
 measured physics server, one process per agent, the supervisor: `--transport zenoh`), or in
 this process with `--transport inproc`. `--lab-option fault=N:extra` makes frame N bad.
+`--rule temporal` (rehearsal, in process): each tick of the teacher's sawtooth is a frame
+and the edges move continuous simulated turnbuckles (docs/TEMPORAL.md, "At a bench").
 
 `--resume DIR` goes on with a lab run that failed, was stopped or interrupted: the turns its
 last step left undone are asked again, then the next step (docs/ACTUATORS.md, "Journal and
@@ -97,6 +99,12 @@ def run(args: argparse.Namespace) -> int:
             args.out = str(cmd_train.default_out_dir(args.scene))
         if args.out:
             check_out_dir(args.out, args.force)
+        if args.rule == "temporal":  # its own loop: supervisor/cli/lab_temporal.py
+            from supervisor.cli.lab_temporal import refusal, run_lab_temporal
+            why = refusal(args, transport)
+            if why:
+                raise ValueError(why)
+            return run_lab_temporal(args, str(Path(args.out) / "lab") if args.out else None)
     except (ValueError, RecordError) as exc:
         print(f"clnet lab: {exc}", file=sys.stderr)
         return 2

@@ -373,7 +373,10 @@ def train_argv(args: argparse.Namespace) -> list[str]:
     for flag in ("no_quantize", "trials", "no_alignment", "json", "force", "quiet", "resume"):
         if getattr(args, flag, False):
             argv.append(f"--{flag.replace('_', '-')}")
-    return argv + actuator_argv(args)  # the agents': the supervisor names them in run.json
+    from supervisor.cli.temporal_args import temporal_argv
+    # the agents' actuators (the supervisor names them in run.json), and the rule, chosen here
+    # once: the agents learn it from their configure
+    return argv + actuator_argv(args) + temporal_argv(args)
 
 
 def actuator_argv(args: argparse.Namespace) -> list[str]:
