@@ -18,7 +18,7 @@ events in one call too (``ack_free_all``, ``record_updates``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -63,7 +63,8 @@ class BankTransport:
         self.bank = AgentBank(run, self.ids)
 
     # --- the Transport port (mixed use, equivalence) ------------------------------------
-    def exchange(self, messages: Sequence[Message]) -> list[Message]:
+    def exchange(self, messages: Sequence[Message],
+                 resend: Optional[Callable[[list[str]], None]] = None) -> list[Message]:  # no silent edge in process
         replies = []
         for m in messages:
             try:

@@ -63,7 +63,8 @@ class InProcTransport:
             for agent in self.agents.values():
                 agent.on_move = journal.on_move
 
-    def exchange(self, messages: Sequence[Message]) -> list[Message]:
+    def exchange(self, messages: Sequence[Message],
+                 resend: Optional[Callable[[list[str]], None]] = None) -> list[Message]:  # no silent edge in process
         """One reply per message; after an actuator's stop (the operator's ``stop``) the
         edges not yet asked are not asked (refused here: their devices did not move)."""
         replies: list[Message] = []

@@ -7,7 +7,7 @@ the bus port cannot drift from the in-process one.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping, Optional, Protocol, Sequence, runtime_checkable
+from typing import Any, Callable, Mapping, Optional, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
@@ -106,5 +106,8 @@ class PhysicsPort(Protocol):
 
 @runtime_checkable
 class Transport(Protocol):
-    def exchange(self, messages: Sequence[Message]) -> list[Message]:
-        """Deliver each message to its edge's agent; return one reply per message."""
+    def exchange(self, messages: Sequence[Message],
+                 resend: Optional[Callable[[list[str]], None]] = None) -> list[Message]:
+        """Deliver each message to its edge's agent; return one reply per message. ``resend``:
+        how to reach edges that stay silent, instead of putting their requests again (the
+        temporal rule's samples come from the physics server only); in process none is."""
