@@ -66,6 +66,8 @@ def bus_run(name: str, scene_options: dict, run_options: dict, per_process: int,
 
 
 def main() -> None:
+    import argparse
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     print("| scene, edges, agents | periods | wall s a period: in process / bus | puts a period on the bus "
           "(by kind; items of packed batches) | L equal |")
     print("|---|---|---|---|---|")

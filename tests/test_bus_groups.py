@@ -184,9 +184,10 @@ def test_what_a_node_declares_grows_with_its_edges_only_when_declaring_by_edge(c
             node.close()
             counts[n] = len(counting.declared)
     if declare == "group":
-        # halt, batch (subscriber, queryable, reply publisher), the requests' three
-        # subscribers and one queryable, roster, state publisher and its listener, token
-        assert counts[3] == counts[40] == 12, counts
+        # halt, batch (subscriber, queryable, reply publisher), the requests' four
+        # subscribers (configure, free, clamped, sample) and one queryable, roster, state
+        # publisher and its listener, token
+        assert counts[3] == counts[40] == 13, counts
     else:
         assert counts[40] - counts[3] >= 7 * 37, counts  # three subscribers, a queryable, two publishers, ...
 
