@@ -152,7 +152,7 @@ def test_the_record_gives_mean_abs_dL_from_its_first_step():
 def test_errors_lose_the_rust_source_location():
     from supervisor.cli.cmd_watch import clean_error
     raw = ("Unable to connect to any of [Single(tcp/127.0.0.1:1)]. Timeout! at "
-           "/root/.cargo/git/checkouts/zenoh-0/cc83980/zenoh/src/net/runtime/orchestrator.rs:388.")
+           "/build/zenoh/src/net/runtime/orchestrator.rs:388.")  # the wheel builder's path
     assert clean_error(Exception(raw)) == "Unable to connect to any of [tcp/127.0.0.1:1]. Timeout!"
 
 
