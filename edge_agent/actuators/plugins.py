@@ -66,13 +66,15 @@ def _load(name: str) -> Callable[..., Actuator]:
     raise UnknownActuator(f"unknown actuator {name!r}; installed: {', '.join(installed())}")
 
 
-def parse_options(pairs: Optional[Iterable[str]]) -> dict[str, str]:
-    """``["KEY=VALUE", ...]`` -> dict (a later KEY wins); ActuatorError for a pair without ``=``."""
+def parse_options(pairs: Optional[Iterable[str]], what: str = "actuator",
+                  error: type[Exception] = ActuatorError) -> dict[str, str]:
+    """``["KEY=VALUE", ...]`` -> dict (a later KEY wins); ``error`` for a pair without ``=``
+    (a plug-in group's options: actuators here, cameras in physics_server.lab.cameras)."""
     out: dict[str, str] = {}
     for pair in pairs or ():
         key, sep, value = str(pair).partition("=")
         if not sep or not key.strip():
-            raise ActuatorError(f"actuator option {pair!r} is not KEY=VALUE")
+            raise error(f"{what} option {pair!r} is not KEY=VALUE")
         out[key.strip()] = value
     return out
 

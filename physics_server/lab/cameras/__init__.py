@@ -52,10 +52,5 @@ def load_camera(name: str, options: Mapping[str, str], ask: Callable[[str], str]
 
 def parse_options(pairs) -> dict[str, str]:
     """``["KEY=VALUE", ...]`` -> dict (a later KEY wins); ValueError for a pair without ``=``."""
-    out: dict[str, str] = {}
-    for pair in pairs or ():
-        key, sep, value = str(pair).partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"camera option {pair!r} is not KEY=VALUE")
-        out[key.strip()] = value
-    return out
+    from edge_agent.actuators.plugins import parse_options as parse_plugin_options
+    return parse_plugin_options(pairs, "camera", ValueError)
