@@ -425,6 +425,13 @@ class EdgeAgent:
         return out
 
     @property
+    def moves_in_memory(self) -> bool:
+        """Its actuators are the plain simulations (a turnbuckle, a spring): a move cannot fail or
+        leave a device elsewhere, so a host may save its state once a step, as a bank does."""
+        return (type(self._actuator) is SimulatedTurnbuckle and self.actuator_record is None
+                and (self._stiffness is None or type(self._stiffness) is SimulatedStiffness))
+
+    @property
     def actuator_record(self) -> Optional[dict]:
         """The plug-in name and options the state file keeps (None: the plain simulated turnbuckle)."""
         record = getattr(self._factory, "record", None)

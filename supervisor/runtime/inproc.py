@@ -83,7 +83,7 @@ class InProcTransport:
             reply = agent.handle(m)
             replies.append(reply)
             if self.journal is not None and agent.revision != before:
-                self.journal.save(agent)
+                self.journal.changed(agent)
             fault, agent.actuator_fault = agent.actuator_fault, None
             if fault is not None and isinstance(reply, Actuated):  # moved part of the way: said, as a host does
                 log.warning("edge %s: actuator fault, the move stopped at L = %r: %s", agent.edge, reply.L, fault)

@@ -135,21 +135,41 @@ class InProcJournal:
         self._lines = open(self.dir / JOURNAL_FILE, "a", encoding="utf-8")
         self._files: dict[str, StateFile] = {}
         self._physics: Any = None
+        self._pending: dict[str, EdgeAgent] = {}  # changed agents whose moves are in memory
 
     def attach(self, physics: Any) -> None:
         """The run's physics, whose memory ``checkpoint`` keeps."""
         self._physics = physics
 
     def checkpoint(self) -> None:
-        """The physics' memory after a step (or the start): what the next step starts from."""
+        """After a step (or the start): the state files of the agents that move in memory, and
+        the physics' memory: what the next step starts from."""
+        self._save_pending()
         if self._physics is not None:
             save_physics(self.dir, self._physics)
 
     def on_move(self, agent: EdgeAgent, entry: dict) -> None:
         """An agent's hook: the entry to the journal, then the agent's state file (the intent
-        is on disk before its device is asked)."""
+        is on disk before its device is asked). A move in memory (the plain simulated
+        turnbuckle: it cannot fail part-way, and dies with this process) is not journaled:
+        its record is the step's row, its state saved once a step, as the bank's."""
+        if agent.moves_in_memory:
+            return
         self.write(dict(entry, event="move"))
         self.save(agent)
+
+    def changed(self, agent: EdgeAgent) -> None:
+        """A message changed the agent: its state file now, or at the step's checkpoint when
+        its moves are in memory (writing thousands of files a phase would be most of a step)."""
+        if agent.moves_in_memory:
+            self._pending[agent.edge] = agent
+        else:
+            self.save(agent)
+
+    def _save_pending(self) -> None:
+        for agent in self._pending.values():
+            self.save(agent)
+        self._pending.clear()
 
     def write(self, entry: Mapping[str, Any]) -> None:
         row = {k: v for k, v in entry.items() if k != "message"}  # the clamped message is in the state file
@@ -163,6 +183,7 @@ class InProcJournal:
         state.save(agent.snapshot())
 
     def close(self) -> None:
+        self._save_pending()  # however the run ended, the files hold the agents' last state
         self._lines.close()
         for state in self._files.values():
             state.close()
