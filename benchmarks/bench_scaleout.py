@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import atexit
 import json
+import math
 import os
 import shutil
 import signal
@@ -200,16 +201,19 @@ def header(payload: bytes) -> tuple[str, int]:
     return str(got.get("kind")), int(got.get("step", -1))
 
 
-def forge(run: str, config: str, seconds: float = 8.0) -> int:
+def forge(run: str, config: str, seconds: Optional[float] = None) -> int:
     """A compromised agent process: with its group's credentials, put halts on the run's
-    control key (the supervisor's right alone) every 0.1 s; its router must drop them all."""
+    control key (the supervisor's right alone) every 0.1 s; its router must drop them all.
+    It goes on until stopped (``seconds`` None): started before the supervisor, a forger
+    that stopped early could halt the physics server and agents before the supervisor hears
+    the control key, which then waits out its timeout (the control case's race)."""
     import zenoh
 
     from edge_agent import protocol as p
     with zenoh.open(zenoh.Config.from_file(config)) as session:
         print("forger ready", flush=True)
         halt = p.Halt(run=run, step=1, reason="forged by an agent").to_wire()
-        deadline = time.monotonic() + seconds
+        deadline = math.inf if seconds is None else time.monotonic() + seconds
         while time.monotonic() < deadline:
             session.put(p.control_key(run), halt)
             time.sleep(0.1)
