@@ -85,7 +85,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             resolve_scene(_subparser(parser, command), args)
     except SystemExit as exc:  # a bad argument (2) or --help (0): the parser has said why
         return int(exc.code or 0)
-    return int(args.run(args) or 0)
+    try:
+        return int(args.run(args) or 0)
+    except BrokenPipeError:  # `clnet scene show | head`: the reader left, which is not an error of ours
+        return _reader_gone()
+
+
+def _reader_gone() -> int:
+    """Point stdout at the null device so the interpreter's final flush cannot raise again, and
+    exit as a command killed by SIGPIPE would (128 + 13), without a traceback."""
+    import os
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 141
 
 
 if __name__ == "__main__":
