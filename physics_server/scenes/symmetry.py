@@ -66,7 +66,7 @@ LAB = Units(
 SIM = Units(
     name="symmetry-sim", width=45.0 / 8, height=40.0 / 8, k=1.0, l=1.6875, L_min=0.5, L_max=1.0,
     units={"length": "1", "force": "1"},
-    defaults={"alpha": 0.4, "eta": 1.0, "steps": 15, "ftol": 1e-11, "quantum": 0.0,
+    defaults={"alpha": 0.4, "eta": 1.0, "steps": 40, "ftol": 1e-11, "quantum": 0.0,
               "noise": 0.0, "error_threshold": 1e-6},
     min_detune=0.1, low=0.5, high=1.0,
     description="Symmetry network in the paper's simulation units (k = 1, L in [0.5, 1.0]): the lab "
