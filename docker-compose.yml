@@ -20,8 +20,10 @@
 # starts once every agent and the physics server are up. The record is on this host, in
 # ./runs/demo (`clnet watch --record runs/demo` replays it).
 #
-# The image is this package installed (Dockerfile beside this file: `docker compose build`
-# makes it; CLNET_IMAGE names another). symmetry-sim has 5 tunable edges (0-4), so 5 agent
+# Two images, both from the Dockerfile beside this file (`docker compose build` makes them):
+# the router, the agents and the healthchecks' probe run in `clnet-agent` (msgpack and
+# zenoh only, what a board beside a motor has; CLNET_AGENT_IMAGE names another), the
+# physics server and the supervisor in `clnet` (numpy, scipy, MKL; CLNET_IMAGE). symmetry-sim has 5 tunable edges (0-4), so 5 agent
 # services, each with its own agent-<edge>.json5: an agent may serve only its own edge.
 # For a large network host many edges per process instead (`clnet security init ...
 # --agents-per-process N` writes one group-<id>.json5 per process, `--edges a,b,...`).
@@ -30,7 +32,14 @@
 
 x-clnet: &clnet
   image: ${CLNET_IMAGE:-clnet:latest}
-  build: .
+  build: {context: ., target: full}
+  working_dir: /data
+  restart: on-failure
+  volumes: ["./security:/data/security:ro", "./runs:/data/runs"]
+
+x-clnet-agent: &clnet-agent
+  image: ${CLNET_AGENT_IMAGE:-clnet-agent:latest}
+  build: {context: ., target: agent}
   working_dir: /data
   restart: on-failure
   volumes: ["./security:/data/security:ro", "./runs:/data/runs"]
@@ -47,7 +56,7 @@ x-health: &health
 
 services:
   prepare:
-    <<: *clnet
+    <<: *clnet-agent
     restart: "no"
     environment: {CLNET_RESUME: "${CLNET_RESUME:-}"}
     volumes: ["./runs:/data/runs"]
@@ -55,7 +64,7 @@ services:
                if [ -e runs/demo ]; then mv runs/demo runs/demo-$$(date +%Y%m%d-%H%M%S)-$$$$; fi"]
 
   router:
-    <<: *clnet
+    <<: *clnet-agent
     depends_on:
       prepare: {condition: service_completed_successfully}
     volumes: ["./security:/data/security:ro"]
@@ -76,7 +85,7 @@ services:
              "alive/physics"]
 
   agent-0:
-    <<: *clnet
+    <<: *clnet-agent
     depends_on: *after-router
     command: ["python", "-m", "edge_agent", "--edge", "0", "--run", "demo", "--state-dir", "runs/demo/state",
               "--config", "security/agent-0.json5"]
@@ -86,7 +95,7 @@ services:
              "agents/0"]
 
   agent-1:
-    <<: *clnet
+    <<: *clnet-agent
     depends_on: *after-router
     command: ["python", "-m", "edge_agent", "--edge", "1", "--run", "demo", "--state-dir", "runs/demo/state",
               "--config", "security/agent-1.json5"]
@@ -96,7 +105,7 @@ services:
              "agents/1"]
 
   agent-2:
-    <<: *clnet
+    <<: *clnet-agent
     depends_on: *after-router
     command: ["python", "-m", "edge_agent", "--edge", "2", "--run", "demo", "--state-dir", "runs/demo/state",
               "--config", "security/agent-2.json5"]
@@ -106,7 +115,7 @@ services:
              "agents/2"]
 
   agent-3:
-    <<: *clnet
+    <<: *clnet-agent
     depends_on: *after-router
     command: ["python", "-m", "edge_agent", "--edge", "3", "--run", "demo", "--state-dir", "runs/demo/state",
               "--config", "security/agent-3.json5"]
@@ -116,7 +125,7 @@ services:
              "agents/3"]
 
   agent-4:
-    <<: *clnet
+    <<: *clnet-agent
     depends_on: *after-router
     command: ["python", "-m", "edge_agent", "--edge", "4", "--run", "demo", "--state-dir", "runs/demo/state",
               "--config", "security/agent-4.json5"]

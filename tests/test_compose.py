@@ -202,17 +202,88 @@ def test_one_agent_service_per_tunable_edge_and_readiness_by_healthchecks(servic
             assert cond["condition"] in ("service_healthy", "service_completed_successfully"), (name, dep)
 
 
+# ---------------------------------------------------------------- the agent image: msgpack and zenoh, nothing else
+AGENT_IMAGE_PACKAGES = {"msgpack", "zenoh", "edge_agent", "supervisor", "physics_server", "clnet"}
+LEAN_PYTHON = (  # `python -m MODULE ...` as in the agent image: an import beyond what it installs fails
+    "import importlib.abc, runpy, sys\n"
+    "allowed = set(sys.stdlib_module_names) | %r\n"
+    "class AgentImage(importlib.abc.MetaPathFinder):\n"
+    "    def find_spec(self, name, path=None, target=None):\n"
+    "        if name.split('.')[0] not in allowed:\n"
+    "            raise ImportError(f'{name} is not installed in the agent image')\n"
+    "sys.meta_path.insert(0, AgentImage())\n"
+    "runpy.run_module(sys.argv.pop(1), run_name='__main__', alter_sys=True)\n" % AGENT_IMAGE_PACKAGES)
+
+
+def target_of(service: dict) -> str:
+    build = service["build"]
+    return build.get("target", "") if isinstance(build, dict) else ""
+
+
+def lean(argv: list[str]) -> list[str]:
+    """``python -m MODULE ARGS`` run as the agent image would run it (shell commands as they are)."""
+    if argv[:2] != ["python", "-m"]:
+        return argv
+    return ["python", "-c", LEAN_PYTHON, *argv[2:]]
+
+
+def dockerfile_stages() -> dict[str, list[list[str]]]:
+    """Each ``FROM ... AS name`` stage's instruction lines, split into words."""
+    stages: dict[str, list[list[str]]] = {}
+    current: list[list[str]] = []
+    for line in (ROOT / "Dockerfile").read_text().splitlines():
+        words = line.split()
+        if not words or words[0].startswith("#"):
+            continue
+        if words[0] == "FROM":
+            current = stages.setdefault(words[-1], [])
+        current.append(words)
+    return stages
+
+
+def test_the_agent_image_installs_the_agent_extra_and_nothing_more():
+    import tomllib
+    extra = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["agent"]
+    run = [w for ln in dockerfile_stages()["agent"] if ln[0] == "RUN" for w in ln]
+    assert "--no-deps" in run  # the package's own code without its numerics
+    installed = {w.strip('"') for w in run if w.startswith('"')}
+    assert installed == set(extra), (installed, extra)
+
+
+def run_lean(argv: list[str]) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
+    return subprocess.run(lean(argv), capture_output=True, text=True, timeout=60, env=env)
+
+
+def test_agents_router_and_probes_run_in_the_agent_image(services):
+    """Every service of the agent target starts (its ``--help``, then its healthcheck's probe)
+    with only what that image installs: no numpy, scipy or MKL on a board."""
+    lean_ones = [n for n, svc in services.items() if target_of(svc) == "agent"]
+    assert {"router", "agent-0", "agent-4"} <= set(lean_ones)
+    assert {n for n, svc in services.items() if target_of(svc) == "full"} == {"physics", "supervisor"}
+    for name in lean_ones:
+        svc = services[name]
+        argvs = [svc["command"], svc.get("healthcheck", {}).get("test", [])[1:]]
+        for argv in (a for a in argvs if a[:2] == ["python", "-m"]):  # (prepare: mkdir and mv; router: a socket)
+            done = run_lean(argv + ["--help"])
+            assert done.returncode == 0 and "usage:" in done.stdout, (name, argv, done.stderr[-2000:])
+    numeric = run_lean(["python", "-m", "physics_server.energy"])  # numpy at its top
+    assert numeric.returncode != 0 and "not installed in the agent image" in numeric.stderr  # the check can fail
+
+
 def test_the_image_leaves_the_secrets_and_runs_out(services):
     ignored = [ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()
                if ln.strip() and not ln.startswith("#")]
     assert "security" in ignored and "runs" in ignored
     lines = [ln.split() for ln in (ROOT / "Dockerfile").read_text().splitlines() if ln and not ln.startswith("#")]
     copied = {ln[1] for ln in lines if ln[0] == "COPY"}
-    assert {"pyproject.toml", "physics_server", "edge_agent", "supervisor"} <= copied
+    assert {"pyproject.toml", "physics_server", "edge_agent", "supervisor", "clnet"} <= copied
     assert not any("security" in c for c in copied)
     assert any(ln[0] == "RUN" and "pip" in ln and "install" in ln for ln in lines)
+    stages = dockerfile_stages()
     for name, svc in services.items():
-        assert (ROOT / svc["build"] / "Dockerfile").is_file(), name
+        assert (ROOT / svc["build"]["context"] / "Dockerfile").is_file(), name
+        assert target_of(svc) in stages, name
 
 
 def test_the_compose_preset_refuses_another_run_id(tmp_path, capsys):
@@ -278,6 +349,8 @@ class Compose:
 
     def _run(self, name: str, argv: list[str], **kw) -> subprocess.Popen:
         env = {**self.env, **{k: str(v) for k, v in (self.services[name].get("environment") or {}).items()}}
+        if target_of(self.services[name]) == "agent":
+            argv = lean(argv)
         return subprocess.Popen(["ip", "netns", "exec", self.ns, *argv], cwd=self.cwd[name], env=env,
                                 stdin=subprocess.DEVNULL, start_new_session=True, **kw)
 
