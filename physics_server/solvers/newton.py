@@ -49,7 +49,9 @@ converges in a few global steps (BENCHMARKS.md, Relaxation, 2026-12-18).
 Decrease is judged on the energy change summed without cancellation (solvers/change.py),
 which stays accurate near convergence where E(x') - E(x) of two totals is round-off; should
 even that drown at the gradient's own round-off, a step is accepted when it lowers the
-gradient norm. Stalls and limits end in a failed result, never silently.
+gradient norm. Stalls and limits end in a failed result, never silently; so does a free DOF
+that runs RUNAWAY times the network's extent from its start (no minimum holds it: "unbounded").
+Each iteration is recorded in ``result.steps`` (``Step``: CG, factorisations, step length, CPU).
 """
 from __future__ import annotations
 
@@ -86,6 +88,27 @@ LOCAL_FRACTION = 0.25
 LOCAL_TOL = 1e-3
 LOCAL_MAXITER = 200
 _EPS = np.finfo(float).eps
+# A free DOF this many times the network's extent from its start: the energy has no minimum
+# there (a load beyond what softening springs can carry), reported before the floats overflow.
+RUNAWAY = 1e4
+
+
+@dataclass(frozen=True)
+class Step:
+    """One Newton iteration as it ran (``result.steps``): fmax before it, CG's iterations and
+    how CG ended ("converged", "negative": non-positive curvature met, "maxiter"), the
+    factorisations it made (a failed positive-definiteness test counts), which matrix the
+    preconditioner held ("true", "projected", "borrowed"), the step length accepted, the
+    energy evaluations of its line search and its CPU time (the process clock)."""
+
+    fmax: float
+    cg: int
+    outcome: str
+    factorisations: int
+    preconditioner: str
+    alpha: float
+    evaluations: int
+    cpu_s: float
 
 
 @dataclass
@@ -146,6 +169,7 @@ class _Preconditioner:
         self.saw_negative = False   # the last CG met negative curvature: H_true is indefinite
         self.true_failed_at = None  # fmax when H_true last proved indefinite
         self.borrowed: Reusable | None = None
+        self.last_cg = (0, "converged")   # (iterations, outcome) of the last CG
         self._solve = None
         self._recipe = None         # (energy, x, free, project, tau) of the factorisation held
 
@@ -262,11 +286,13 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
     source = getattr(precondition, "preconditioner", None)
     if isinstance(source, Reusable):
         M.borrow(source, problem.free)
-    z = problem.z0()
+    z = z_start = problem.z0()
     e, g, g_full = problem.value_and_gradient(z)
     fmax0 = max(problem.fmax(g_full), 1e-300)
+    reach = RUNAWAY * _extent(problem)
     nit = 0
     last_move = np.inf
+    steps: list[Step] = []
     while True:
         fm = problem.fmax(g_full)
         if not (np.isfinite(e) and np.all(np.isfinite(g))):
@@ -280,6 +306,7 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
             break
         eta = _forcing(fm, fmax0, float(np.sqrt(g @ g)), ftol,
                        quadratic=QUADRATIC_FORCING and M.is_true and not M.saw_negative and not locals_)
+        before = (time.process_time(), M.factor.version, problem.nfev)
         p = _direction(problem, z, _HessianAt(problem, z), g, M, eta, fm, cg_refresh, cg_max)
         if p is None:
             status = "floppy" if M.floppy else "stalled"
@@ -296,6 +323,10 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
         last_move = step[0] * _largest_node_step(problem, p)
         _, z, e, g, g_full = step
         nit += 1
+        steps.append(_step_record(fm, M, step[0], before, problem.nfev))
+        if not np.all(np.abs(z - z_start) <= reach):
+            status = "unbounded"
+            break
         if M.saw_negative and problem.size >= LOCAL_MIN and problem.fmax(g_full) > ftol:
             local = _local(problem, z, e, g_full, ftol, options)
             if local is not None:
@@ -310,7 +341,24 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
                     nhev=problem.nhev, wall_s=wall, certify=certify, factor=M.factor)
     result.preconditioner = reusable
     result.local = (len(locals_), sum(r.nit for r in locals_), sum(r.nfev for r in locals_))
+    result.steps = steps
     return result
+
+
+def _step_record(fm: float, M: "_Preconditioner", alpha: float, before: tuple, nfev: int) -> Step:
+    cpu, version, evaluations = before
+    held = "borrowed" if M.borrowed is not None else "true" if M.is_true else "projected"
+    iters, outcome = M.last_cg
+    return Step(fm, iters, outcome, M.factor.version - version, held, float(alpha), nfev - evaluations,
+                time.process_time() - cpu)
+
+
+def _extent(problem: Problem) -> float:
+    """The network's size: its bounding box's diagonal, or its longest rest length if larger."""
+    x = problem.template
+    span = float(np.sqrt(np.sum((x.max(axis=0) - x.min(axis=0)) ** 2)))
+    rest = np.abs(problem.net.rest_length)
+    return max(span, float(rest.max()) if len(rest) else 0.0, 1e-300)
 
 
 def _local(problem: Problem, z, e, g_full, ftol, options):
@@ -393,6 +441,7 @@ def _direction(problem, z, hess: "_HessianAt", g, M: _Preconditioner, eta, fm, c
     if (M.matrix is None or M.stale) and not M.refresh(problem, z, hess, fm):
         return None
     p, outcome, iters = _pcg(hess, g, M.solve, eta, cg_max)
+    M.last_cg = (iters, outcome)
     M.saw_negative = outcome == "negative"
     M.stale = iters > cg_refresh or (M.saw_negative and M.is_true) or outcome == "maxiter"
     return p

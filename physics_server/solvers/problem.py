@@ -133,8 +133,8 @@ def finish(problem: Problem, z: np.ndarray, e: float, g_full: np.ndarray, *, sta
         result.is_minimum, result.min_eigenvalue = cert.is_minimum, cert.min_eigenvalue
         if cert.floppy:
             result.success, result.message = False, MESSAGES["floppy"]
-        elif not cert.is_minimum and result.success:
-            result.message = MESSAGES["saddle"]
+        elif not cert.is_minimum and result.success:   # an unstable equilibrium: not a relaxed state
+            result.success, result.message = False, MESSAGES["saddle"]
     return result
 
 

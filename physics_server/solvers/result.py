@@ -71,6 +71,7 @@ MESSAGES = {
     "stalled": "not converged: no progress possible at machine precision",
     "floppy": "failed: network is floppy (zero modes on free DOFs)",
     "diverged": "failed: energy grew without bound (time step too large?)",
+    "unbounded": "failed: energy unbounded below (a node ran away: no minimum holds it)",
     "saddle": "converged to a saddle point, not a minimum (reduced Hessian has a negative eigenvalue)",
     "orientation": "failed: 1-D edge orientations kept changing (energy not quadratic here)",
 }
