@@ -18,6 +18,9 @@ as a learning step relaxes it (from the free solve's factorisation, ``preconditi
 
 --repeat N --repeat-under S: the best of N for every run shorter than S seconds, the
 peers' included (on a loaded machine one run of jax-md at 1e5 moved 2-3x between runs).
+--trace: Newton's iterations one by one (the first backend's run at each fmax: fmax before
+the step, CG iterations and how CG ended, factorisations, the preconditioner's matrix, step
+length, evaluations, CPU ms), from ``result.steps``.
 
 Our solvers get a warmed Energy (Hessian pattern and the symbolic LDL^T analysis done
 before timing; their time is printed as "setup"), jax-md its compiled loop (compile time printed apart): both are the
@@ -52,6 +55,7 @@ from physics_server.network import Hold  # noqa: E402
 from physics_server.solvers import relax  # noqa: E402
 
 TOLS = (1e-6, 1e-10)
+TRACES = []   # (label, fmax, Newton's result) for --trace
 
 
 def _row(*cells) -> str:
@@ -94,6 +98,8 @@ def _ours(net, hold, solvers, tols, label, table, repeat=1, backends=(None,)):
                     r = _best(lambda: relax(net, hold, method=solver, ftol=tol, energy=energy, certify=False),
                               lambda res: res.wall_s, repeat)
                     out[name, tol] = r
+                    if solver == "newton" and b == 0:
+                        TRACES.append((label, tol, r))
                     note = _note(r, solver, backend if b == 0 else None)
                     table.append(_row(label, name, f"{tol:g}", f"{r.wall_s:.3f}", r.nit, r.nfev,
                                       "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}", note))
@@ -164,6 +170,20 @@ def _clamped(scene_task, net, hold, free, table, label) -> None:
     r = relax(net, clamped, free.x, method="newton", ftol=1e-10, energy=energy, certify=False, precondition=free)
     table.append(_row(label, "newton clamped (eta 1), free's LDL^T", "1e-10", f"{r.wall_s:.3f}", r.nit, r.nfev,
                       "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}", f"{r.nhev} Hessians"))
+
+
+def trace_rows(traces) -> list[str]:
+    """Newton's iterations, one row each (``result.steps``), under a header."""
+    rows = [_row("network", "fmax", "iteration", "fmax before", "CG", "CG ended", "factorisations",
+                 "preconditioner", "step", "evaluations", "CPU ms"), _row(*["---"] * 11)]
+    for label, tol, r in traces:
+        for i, s in enumerate(r.steps, 1):
+            rows.append(_row(label, f"{tol:g}", i, f"{s.fmax:.3g}", s.cg, s.outcome, s.factorisations,
+                             s.preconditioner, f"{s.alpha:g}", s.evaluations, f"{1e3 * s.cpu_s:.2f}"))
+        total = sum(s.cpu_s for s in r.steps)
+        rows.append(_row(label, f"{tol:g}", "all", "", sum(s.cg for s in r.steps), "",
+                         sum(s.factorisations for s in r.steps), "", "", r.nfev, f"{1e3 * total:.2f}"))
+    return rows
 
 
 def bench_huge(args, table) -> None:
@@ -298,6 +318,7 @@ def main(argv=None) -> None:
     p.add_argument("--huge", action="store_true", help="add ~1e6 edges (newton, 1e-10, peak memory)")
     p.add_argument("--backends", nargs="*", default=[None],
                    help="Newton's factorisation backends (qdldl, pardiso), the first for the ratios; default: the default one")
+    p.add_argument("--trace", action="store_true", help="print Newton's iterations one by one")
     p.add_argument("--repeat-under", type=float, default=1.0,
                    help="repeat runs (ours and the peers') shorter than this many seconds (default 1)")
     args = p.parse_args(argv)
@@ -322,6 +343,8 @@ def main(argv=None) -> None:
         print(_row("network", "ratio", "value", "note"))
         print(_row(*["---"] * 4))
         print("\n".join(ratios))
+    if args.trace and TRACES:
+        print("\n" + "\n".join(trace_rows(TRACES)))
     print(f"\nAfter: {conditions()}")
 
 

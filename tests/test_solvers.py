@@ -173,7 +173,7 @@ def test_saddle_is_reported_as_not_a_minimum(method):
     assert r.fmax == 0.0 and np.all(np.isfinite(r.x))      # FIRE starts at rest on F = 0: no NaN
     assert r.is_minimum is False
     assert r.min_eigenvalue == pytest.approx(-1.0)
-    assert r.message == MESSAGES["saddle"]
+    assert r.message == MESSAGES["saddle"] and not r.success   # an unstable equilibrium is not relaxed
 
 
 def test_newton_leaves_a_nearby_saddle_for_the_minimum():
