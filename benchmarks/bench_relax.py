@@ -67,13 +67,23 @@ REPEAT_UNDER = 1.0   # seconds: runs shorter than this are repeated (--repeat-un
 
 def _best(run, wall, repeat: int):
     """The fastest of ``repeat`` runs for runs under REPEAT_UNDER seconds (one run
-    otherwise): the machine is shared, and the minimum is the least disturbed figure."""
-    result = run()
+    otherwise): the machine is shared, and the minimum is the least disturbed figure.
+    Returns (result, CPU seconds of that run: the process clock)."""
+    result, cpu = _timed(run)
     for _ in range(repeat - 1 if wall(result) < REPEAT_UNDER else 0):
-        again = run()
+        again, again_cpu = _timed(run)
         if wall(again) < wall(result):
-            result = again
-    return result
+            result, cpu = again, again_cpu
+    return result, cpu
+
+
+def _timed(run):
+    """run() and its CPU time. Newton and ASE run on one thread, so their CPU ratio is the
+    figure a loaded machine distorts least (a 20 s ASE run under load is preempted far more
+    often than a 0.05 s Newton run: the wall ratio grows with the load)."""
+    start = time.process_time()
+    result = run()
+    return result, time.process_time() - start
 
 
 def _ours(net, hold, solvers, tols, label, table, repeat=1, backends=(None,)):
@@ -95,8 +105,9 @@ def _ours(net, hold, solvers, tols, label, table, repeat=1, backends=(None,)):
                     setup = time.perf_counter() - t0
                 name = solver if b == 0 else f"{solver} [{factor.resolve_backend()}]"
                 for tol in tols:
-                    r = _best(lambda: relax(net, hold, method=solver, ftol=tol, energy=energy, certify=False),
-                              lambda res: res.wall_s, repeat)
+                    r, cpu = _best(lambda: relax(net, hold, method=solver, ftol=tol, energy=energy, certify=False),
+                                   lambda res: res.wall_s, repeat)
+                    r.cpu_s = cpu
                     out[name, tol] = r
                     if solver == "newton" and b == 0:
                         TRACES.append((label, tol, r))
@@ -200,6 +211,10 @@ def bench_huge(args, table) -> None:
                       f"setup {setup:.1f} s, {r.nhev} Hessians, peak RSS {peak:.1f} GiB"))
 
 
+def _cpu_ratio(peer_cpu: float, ours_cpu: float) -> str:
+    return f"CPU {peer_cpu / ours_cpu:.0f}x ({peer_cpu:.2f} / {ours_cpu:.4f} s)"
+
+
 def bench_random(args, table, ratios):
     sizes = list(args.sizes) + ([100_000] if args.big else [])
     for size, seed in [(size, seed) for size in sizes for seed in args.seeds]:
@@ -216,19 +231,21 @@ def bench_random(args, table, ratios):
         others = [key[0] for key in ours if key[0].startswith("newton [") and key[1] == 1e-6]
         if not args.no_ase and (size < 100_000 or args.ase_big) and _has("ase"):
             from ase_peer import ase_fire
-            a = _best(lambda: ase_fire(net, 1e-6), lambda res: res["wall_s"], args.repeat)
+            a, ase_cpu = _best(lambda: ase_fire(net, 1e-6), lambda res: res["wall_s"], args.repeat)
             table.append(_row(label, "ASE FIRE", "1e-6", f"{a['wall_s']:.3f}", a["steps"], a["steps"],
                               "yes" if a["converged"] else "NO", f"{a['energy']:.9f}", ""))
             ratios.append(_row(label, "ASE FIRE / newton, 1e-6", f"{a['wall_s'] / newton6:.0f}x",
-                               f"FIRE steps: ours {ours['fire', 1e-6].nit if ('fire', 1e-6) in ours else '-'} vs ASE {a['steps']}"))
+                               f"FIRE steps: ours {ours['fire', 1e-6].nit if ('fire', 1e-6) in ours else '-'} vs ASE {a['steps']}; "
+                               + _cpu_ratio(ase_cpu, ours["newton", 1e-6].cpu_s)))
             for name in others:
-                ratios.append(_row(label, f"ASE FIRE / {name}, 1e-6", f"{a['wall_s'] / ours[name, 1e-6].wall_s:.0f}x", ""))
+                ratios.append(_row(label, f"ASE FIRE / {name}, 1e-6", f"{a['wall_s'] / ours[name, 1e-6].wall_s:.0f}x",
+                                   _cpu_ratio(ase_cpu, ours[name, 1e-6].cpu_s)))
         if not args.no_jax:
             import jaxmd_peer
             if jaxmd_peer.available():
                 run = jaxmd_peer.make_runner(net)
                 for tol in TOLS:
-                    j = _best(lambda: run(tol), lambda res: res["wall_s"], args.repeat)
+                    j, _ = _best(lambda: run(tol), lambda res: res["wall_s"], args.repeat)
                     table.append(_row(label, "jax-md FIRE (jit, f64)", f"{tol:g}", f"{j['wall_s']:.3f}",
                                       j["steps"], j["steps"], "yes" if j["converged"] else "NO",
                                       f"{j['energy']:.9f}", f"compile {j['compile_s']:.2f} s"))

@@ -97,9 +97,11 @@ RUNAWAY = 1e4
 class Step:
     """One Newton iteration as it ran (``result.steps``): fmax before it, CG's iterations and
     how CG ended ("converged", "negative": non-positive curvature met, "maxiter"), the
-    factorisations it made (a failed positive-definiteness test counts), which matrix the
+    factorisations of its Factor (a failed positive-definiteness test counts; a local
+    relaxation factors its own sub-network apart), which matrix the
     preconditioner held ("true", "projected", "borrowed"), the step length accepted, the
-    energy evaluations of its line search and its CPU time (the process clock)."""
+    energy evaluations of its line search (and of a local relaxation's end, if one ran) and
+    its CPU time (the process clock; a local relaxation's included)."""
 
     fmax: float
     cg: int
@@ -323,10 +325,6 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
         last_move = step[0] * _largest_node_step(problem, p)
         _, z, e, g, g_full = step
         nit += 1
-        steps.append(_step_record(fm, M, step[0], before, problem.nfev))
-        if not np.all(np.abs(z - z_start) <= reach):
-            status = "unbounded"
-            break
         if M.saw_negative and problem.size >= LOCAL_MIN and problem.fmax(g_full) > ftol:
             local = _local(problem, z, e, g_full, ftol, options)
             if local is not None:
@@ -335,6 +333,10 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
                 # the region that met negative curvature is relaxed: the true Hessian may be
                 # tried again at the next refresh (it is then often positive definite)
                 M.saw_negative, M.true_failed_at = False, None
+        steps.append(_step_record(fm, M, step[0], before, problem.nfev))
+        if not np.all(np.abs(z - z_start) <= reach):
+            status = "unbounded"
+            break
     wall = time.perf_counter() - t0
     reusable = M.reusable(problem.free)
     result = finish(problem, z, e, g_full, status=status, method="newton", ftol=ftol, nit=nit,
