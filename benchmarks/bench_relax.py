@@ -20,7 +20,7 @@ as a learning step relaxes it (from the free solve's factorisation, ``preconditi
 peers' included (on a loaded machine one run of jax-md at 1e5 moved 2-3x between runs).
 --trace: Newton's iterations one by one (the first backend's run at each fmax: fmax before
 the step, CG iterations and how CG ended, factorisations, the preconditioner's matrix, step
-length, evaluations, CPU ms), from ``result.steps``.
+length, evaluations, CPU ms), from ``result.iterations``.
 
 Our solvers get a warmed Energy (Hessian pattern and the symbolic LDL^T analysis done
 before timing; their time is printed as "setup"), jax-md its compiled loop (compile time printed apart): both are the
@@ -184,16 +184,16 @@ def _clamped(scene_task, net, hold, free, table, label) -> None:
 
 
 def trace_rows(traces) -> list[str]:
-    """Newton's iterations, one row each (``result.steps``), under a header."""
+    """Newton's iterations, one row each (``result.iterations``), under a header."""
     rows = [_row("network", "fmax", "iteration", "fmax before", "CG", "CG ended", "factorisations",
                  "preconditioner", "step", "evaluations", "CPU ms"), _row(*["---"] * 11)]
     for label, tol, r in traces:
-        for i, s in enumerate(r.steps, 1):
+        for i, s in enumerate(r.iterations, 1):
             rows.append(_row(label, f"{tol:g}", i, f"{s.fmax:.3g}", s.cg, s.outcome, s.factorisations,
                              s.preconditioner, f"{s.alpha:g}", s.evaluations, f"{1e3 * s.cpu_s:.2f}"))
-        total = sum(s.cpu_s for s in r.steps)
-        rows.append(_row(label, f"{tol:g}", "all", "", sum(s.cg for s in r.steps), "",
-                         sum(s.factorisations for s in r.steps), "", "", r.nfev, f"{1e3 * total:.2f}"))
+        total = sum(s.cpu_s for s in r.iterations)
+        rows.append(_row(label, f"{tol:g}", "all", "", sum(s.cg for s in r.iterations), "",
+                         sum(s.factorisations for s in r.iterations), "", "", r.nfev, f"{1e3 * total:.2f}"))
     return rows
 
 

@@ -57,7 +57,7 @@ def test_the_arch_snaps_through_negative_curvature_to_the_closed_form_minimum():
     x0[2, 0] = 0.01                    # off the symmetry line, so the bars' sway is free too
     r = relax(net, None, x0=x0, method="newton", ftol=1e-12)
     assert r.success and r.is_minimum, r.message
-    assert any(step.outcome == "negative" for step in r.steps)     # the detour was taken
+    assert any(step.outcome == "negative" for step in r.iterations)     # the detour was taken
     second = relax(net, None, x0=x0, method="lbfgs", ftol=1e-12)
     assert second.success
     assert np.max(np.abs(r.x - second.x)) < 1e-10
@@ -83,7 +83,7 @@ def test_a_network_s_detour_ends_at_the_second_method_s_minimum():
     net, hold, x0 = _scene_start(1000, 5)
     r = relax(net, hold, x0=x0, method="newton", ftol=1e-10)
     assert r.success and r.is_minimum, r.message
-    assert sum(step.outcome == "negative" for step in r.steps) >= 1
+    assert sum(step.outcome == "negative" for step in r.iterations) >= 1
     second = relax(net, hold, x0=x0, method="lbfgs", ftol=1e-9)
     assert second.success, second.message
     # fmax 1e-9 against a smallest stiffness of order 1e-3: positions to about 1e-6
@@ -91,17 +91,17 @@ def test_a_network_s_detour_ends_at_the_second_method_s_minimum():
     assert r.energy == pytest.approx(second.energy, rel=1e-12, abs=1e-12)
 
 
-def test_the_steps_record_is_what_the_solve_did():
+def test_the_iterations_record_is_what_the_solve_did():
     net, hold, x0 = _scene_start(1000, 5)
     energy = Energy(net)
     factor = factor_for(energy.hessian_pattern(~(hold.mask | net.fixed).ravel()))
     before = factor.version
     r = relax(net, hold, x0=x0, method="newton", ftol=1e-10, energy=energy, certify=False)
-    assert len(r.steps) == r.nit
-    assert sum(s.factorisations for s in r.steps) == factor.version - before
-    assert 1 + sum(s.evaluations for s in r.steps) == r.nfev      # the start's evaluation, then the searches'
-    assert all(0.0 < s.alpha <= 16.0 and s.cpu_s >= 0.0 for s in r.steps)
-    assert [s.fmax for s in r.steps][0] == pytest.approx(relax(net, hold, x0=x0, maxiter=0, method="newton").fmax)
+    assert len(r.iterations) == r.nit
+    assert sum(s.factorisations for s in r.iterations) == factor.version - before
+    assert 1 + sum(s.evaluations for s in r.iterations) == r.nfev      # the start's evaluation, then the searches'
+    assert all(0.0 < s.alpha <= 16.0 and s.cpu_s >= 0.0 for s in r.iterations)
+    assert r.iterations[0].fmax == relax(net, hold, x0=x0, maxiter=0, method="newton", certify=False).fmax
 
 
 def test_a_load_past_what_a_softening_spring_carries_is_unbounded_not_relaxed():

@@ -51,7 +51,7 @@ which stays accurate near convergence where E(x') - E(x) of two totals is round-
 even that drown at the gradient's own round-off, a step is accepted when it lowers the
 gradient norm. Stalls and limits end in a failed result, never silently; so does a free DOF
 that runs RUNAWAY times the network's extent from its start (no minimum holds it: "unbounded").
-Each iteration is recorded in ``result.steps`` (``Step``: CG, factorisations, step length, CPU).
+Each iteration is recorded in ``result.iterations`` (``Iteration``: CG, factorisations, step length, CPU).
 """
 from __future__ import annotations
 
@@ -94,8 +94,8 @@ RUNAWAY = 1e4
 
 
 @dataclass(frozen=True)
-class Step:
-    """One Newton iteration as it ran (``result.steps``): fmax before it, CG's iterations and
+class Iteration:
+    """One Newton iteration as it ran (``result.iterations``): fmax before it, CG's iterations and
     how CG ended ("converged", "negative": non-positive curvature met, "maxiter"), the
     factorisations of its Factor (a failed positive-definiteness test counts; a local
     relaxation factors its own sub-network apart), which matrix the
@@ -294,7 +294,7 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
     reach = RUNAWAY * _extent(problem)
     nit = 0
     last_move = np.inf
-    steps: list[Step] = []
+    iterations: list[Iteration] = []
     while True:
         fm = problem.fmax(g_full)
         if not (np.isfinite(e) and np.all(np.isfinite(g))):
@@ -333,7 +333,7 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
                 # the region that met negative curvature is relaxed: the true Hessian may be
                 # tried again at the next refresh (it is then often positive definite)
                 M.saw_negative, M.true_failed_at = False, None
-        steps.append(_step_record(fm, M, step[0], before, problem.nfev))
+        iterations.append(_iteration(fm, M, step[0], before, problem.nfev))
         if not np.all(np.abs(z - z_start) <= reach):
             status = "unbounded"
             break
@@ -343,15 +343,15 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
                     nhev=problem.nhev, wall_s=wall, certify=certify, factor=M.factor)
     result.preconditioner = reusable
     result.local = (len(locals_), sum(r.nit for r in locals_), sum(r.nfev for r in locals_))
-    result.steps = steps
+    result.iterations = iterations
     return result
 
 
-def _step_record(fm: float, M: "_Preconditioner", alpha: float, before: tuple, nfev: int) -> Step:
+def _iteration(fm: float, M: "_Preconditioner", alpha: float, before: tuple, nfev: int) -> Iteration:
     cpu, version, evaluations = before
     held = "borrowed" if M.borrowed is not None else "true" if M.is_true else "projected"
     iters, outcome = M.last_cg
-    return Step(fm, iters, outcome, M.factor.version - version, held, float(alpha), nfev - evaluations,
+    return Iteration(fm, iters, outcome, M.factor.version - version, held, float(alpha), nfev - evaluations,
                 time.process_time() - cpu)
 
 
