@@ -18,6 +18,9 @@ as a learning step relaxes it (from the free solve's factorisation, ``preconditi
 
 --repeat N --repeat-under S: the best of N for every run shorter than S seconds, the
 peers' included (on a loaded machine one run of jax-md at 1e5 moved 2-3x between runs).
+--trace: Newton's iterations one by one (the first backend's run at each fmax: fmax before
+the step, CG iterations and how CG ended, factorisations, the preconditioner's matrix, step
+length, evaluations, CPU ms), from ``result.iterations``.
 
 Our solvers get a warmed Energy (Hessian pattern and the symbolic LDL^T analysis done
 before timing; their time is printed as "setup"), jax-md its compiled loop (compile time printed apart): both are the
@@ -52,6 +55,7 @@ from physics_server.network import Hold  # noqa: E402
 from physics_server.solvers import relax  # noqa: E402
 
 TOLS = (1e-6, 1e-10)
+TRACES = []   # (label, fmax, Newton's result) for --trace
 
 
 def _row(*cells) -> str:
@@ -63,13 +67,23 @@ REPEAT_UNDER = 1.0   # seconds: runs shorter than this are repeated (--repeat-un
 
 def _best(run, wall, repeat: int):
     """The fastest of ``repeat`` runs for runs under REPEAT_UNDER seconds (one run
-    otherwise): the machine is shared, and the minimum is the least disturbed figure."""
-    result = run()
+    otherwise): the machine is shared, and the minimum is the least disturbed figure.
+    Returns (result, CPU seconds of that run: the process clock)."""
+    result, cpu = _timed(run)
     for _ in range(repeat - 1 if wall(result) < REPEAT_UNDER else 0):
-        again = run()
+        again, again_cpu = _timed(run)
         if wall(again) < wall(result):
-            result = again
-    return result
+            result, cpu = again, again_cpu
+    return result, cpu
+
+
+def _timed(run):
+    """run() and its CPU time. Newton and ASE run on one thread, so their CPU ratio is the
+    figure a loaded machine distorts least (a 20 s ASE run under load is preempted far more
+    often than a 0.05 s Newton run: the wall ratio grows with the load)."""
+    start = time.process_time()
+    result = run()
+    return result, time.process_time() - start
 
 
 def _ours(net, hold, solvers, tols, label, table, repeat=1, backends=(None,)):
@@ -91,9 +105,12 @@ def _ours(net, hold, solvers, tols, label, table, repeat=1, backends=(None,)):
                     setup = time.perf_counter() - t0
                 name = solver if b == 0 else f"{solver} [{factor.resolve_backend()}]"
                 for tol in tols:
-                    r = _best(lambda: relax(net, hold, method=solver, ftol=tol, energy=energy, certify=False),
-                              lambda res: res.wall_s, repeat)
+                    r, cpu = _best(lambda: relax(net, hold, method=solver, ftol=tol, energy=energy, certify=False),
+                                   lambda res: res.wall_s, repeat)
+                    r.cpu_s = cpu
                     out[name, tol] = r
+                    if solver == "newton" and b == 0:
+                        TRACES.append((label, tol, r))
                     note = _note(r, solver, backend if b == 0 else None)
                     table.append(_row(label, name, f"{tol:g}", f"{r.wall_s:.3f}", r.nit, r.nfev,
                                       "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}", note))
@@ -166,6 +183,20 @@ def _clamped(scene_task, net, hold, free, table, label) -> None:
                       "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}", f"{r.nhev} Hessians"))
 
 
+def trace_rows(traces) -> list[str]:
+    """Newton's iterations, one row each (``result.iterations``), under a header."""
+    rows = [_row("network", "fmax", "iteration", "fmax before", "CG", "CG ended", "factorisations",
+                 "preconditioner", "step", "evaluations", "CPU ms"), _row(*["---"] * 11)]
+    for label, tol, r in traces:
+        for i, s in enumerate(r.iterations, 1):
+            rows.append(_row(label, f"{tol:g}", i, f"{s.fmax:.3g}", s.cg, s.outcome, s.factorisations,
+                             s.preconditioner, f"{s.alpha:g}", s.evaluations, f"{1e3 * s.cpu_s:.2f}"))
+        total = sum(s.cpu_s for s in r.iterations)
+        rows.append(_row(label, f"{tol:g}", "all", "", sum(s.cg for s in r.iterations), "",
+                         sum(s.factorisations for s in r.iterations), "", "", r.nfev, f"{1e3 * total:.2f}"))
+    return rows
+
+
 def bench_huge(args, table) -> None:
     """~1e6 edges, Newton to 1e-10: time and the process's peak resident memory."""
     net, hold, label, _ = _network(1_000_000, args.seeds[0], args.shipped)
@@ -178,6 +209,10 @@ def bench_huge(args, table) -> None:
     table.append(_row(label, "newton", "1e-10", f"{r.wall_s:.3f}", r.nit, r.nfev,
                       "yes" if r.success else f"NO ({r.message})", f"{r.energy:.9f}",
                       f"setup {setup:.1f} s, {r.nhev} Hessians, peak RSS {peak:.1f} GiB"))
+
+
+def _cpu_ratio(peer_cpu: float, ours_cpu: float) -> str:
+    return f"CPU {peer_cpu / ours_cpu:.0f}x ({peer_cpu:.2f} / {ours_cpu:.4f} s)"
 
 
 def bench_random(args, table, ratios):
@@ -196,19 +231,21 @@ def bench_random(args, table, ratios):
         others = [key[0] for key in ours if key[0].startswith("newton [") and key[1] == 1e-6]
         if not args.no_ase and (size < 100_000 or args.ase_big) and _has("ase"):
             from ase_peer import ase_fire
-            a = _best(lambda: ase_fire(net, 1e-6), lambda res: res["wall_s"], args.repeat)
+            a, ase_cpu = _best(lambda: ase_fire(net, 1e-6), lambda res: res["wall_s"], args.repeat)
             table.append(_row(label, "ASE FIRE", "1e-6", f"{a['wall_s']:.3f}", a["steps"], a["steps"],
                               "yes" if a["converged"] else "NO", f"{a['energy']:.9f}", ""))
             ratios.append(_row(label, "ASE FIRE / newton, 1e-6", f"{a['wall_s'] / newton6:.0f}x",
-                               f"FIRE steps: ours {ours['fire', 1e-6].nit if ('fire', 1e-6) in ours else '-'} vs ASE {a['steps']}"))
+                               f"FIRE steps: ours {ours['fire', 1e-6].nit if ('fire', 1e-6) in ours else '-'} vs ASE {a['steps']}; "
+                               + _cpu_ratio(ase_cpu, ours["newton", 1e-6].cpu_s)))
             for name in others:
-                ratios.append(_row(label, f"ASE FIRE / {name}, 1e-6", f"{a['wall_s'] / ours[name, 1e-6].wall_s:.0f}x", ""))
+                ratios.append(_row(label, f"ASE FIRE / {name}, 1e-6", f"{a['wall_s'] / ours[name, 1e-6].wall_s:.0f}x",
+                                   _cpu_ratio(ase_cpu, ours[name, 1e-6].cpu_s)))
         if not args.no_jax:
             import jaxmd_peer
             if jaxmd_peer.available():
                 run = jaxmd_peer.make_runner(net)
                 for tol in TOLS:
-                    j = _best(lambda: run(tol), lambda res: res["wall_s"], args.repeat)
+                    j, _ = _best(lambda: run(tol), lambda res: res["wall_s"], args.repeat)
                     table.append(_row(label, "jax-md FIRE (jit, f64)", f"{tol:g}", f"{j['wall_s']:.3f}",
                                       j["steps"], j["steps"], "yes" if j["converged"] else "NO",
                                       f"{j['energy']:.9f}", f"compile {j['compile_s']:.2f} s"))
@@ -298,6 +335,7 @@ def main(argv=None) -> None:
     p.add_argument("--huge", action="store_true", help="add ~1e6 edges (newton, 1e-10, peak memory)")
     p.add_argument("--backends", nargs="*", default=[None],
                    help="Newton's factorisation backends (qdldl, pardiso), the first for the ratios; default: the default one")
+    p.add_argument("--trace", action="store_true", help="print Newton's iterations one by one")
     p.add_argument("--repeat-under", type=float, default=1.0,
                    help="repeat runs (ours and the peers') shorter than this many seconds (default 1)")
     args = p.parse_args(argv)
@@ -322,6 +360,8 @@ def main(argv=None) -> None:
         print(_row("network", "ratio", "value", "note"))
         print(_row(*["---"] * 4))
         print("\n".join(ratios))
+    if args.trace and TRACES:
+        print("\n" + "\n".join(trace_rows(TRACES)))
     print(f"\nAfter: {conditions()}")
 
 
