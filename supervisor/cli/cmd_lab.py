@@ -104,6 +104,9 @@ def run(args: argparse.Namespace) -> int:
             why = refusal(args, transport)
             if why:
                 raise ValueError(why)
+            if transport == "zenoh":
+                args.no_quantize = True
+                return _run_bus(args, str(Path(args.out) / "lab") if args.out else None)
             return run_lab_temporal(args, str(Path(args.out) / "lab") if args.out else None)
     except (ValueError, RecordError) as exc:
         print(f"clnet lab: {exc}", file=sys.stderr)
@@ -347,8 +350,8 @@ class Reporting:
         """The replies of the exchange under way (what a Ctrl-C in the middle leaves)."""
         return self.inner.partial
 
-    def exchange(self, messages):
-        replies = self.inner.exchange(messages)
+    def exchange(self, messages, resend=None):
+        replies = self.inner.exchange(messages, resend)
         for reply in replies:
             self.service.report(reply)
         return replies

@@ -71,8 +71,9 @@ def temporal_refusal(args: argparse.Namespace) -> str | None:
 
 
 def run_temporal(args: argparse.Namespace) -> int:
+    from physics_server.measure import Physics
     from supervisor.cli.cmd_scene import load_scene_noting
-    from supervisor.runtime.temporal import train_temporal
+    from supervisor.runtime.temporal import InprocEdges, TemporalTeacher
     try:
         scene = load_scene_noting(args.scene, size=args.size, seed=args.seed)
         cfg = temporal_config(args, scene)
@@ -81,9 +82,10 @@ def run_temporal(args: argparse.Namespace) -> int:
         return 2
     record = RunRecord(args.out, replace=args.force) if args.out else None
     started = time.perf_counter()
+    physics = Physics(scene, solver=args.solver, ftol=args.ftol)
+    edges = traced(InprocEdges(physics), physics, record, cfg)
     try:
-        result = train_temporal(scene, cfg, on_period=period_writer(args, record), solver=args.solver,
-                                ftol=args.ftol)
+        result = TemporalTeacher(physics, scene.tasks(cfg.task_set), cfg, edges).run(period_writer(args, record))
     except KeyboardInterrupt:
         print("clnet train: interrupted", file=sys.stderr)
         return 130
@@ -91,6 +93,7 @@ def run_temporal(args: argparse.Namespace) -> int:
         print(f"clnet train: {exc}", file=sys.stderr)
         return 2
     finally:
+        edges.close()
         if record is not None:
             record.close()
     return finish_temporal(args, scene, cfg, result, record, {"wall_s": time.perf_counter() - started})
@@ -100,19 +103,47 @@ def run_temporal_bus(args: argparse.Namespace, scene, physics, transport, record
     """The bus supervisor's temporal run: the same teacher, its ticks over the bus."""
     from supervisor.runtime.temporal import TemporalTeacher
     from supervisor.runtime.temporal_bus import BusTicks
+    from supervisor.runtime.journal import StepFailed
     cfg = temporal_config(args, scene)
     started = time.perf_counter()
     port = BusTicks(physics, transport, physics.run, cfg.alpha)
+    edges = traced(port, physics, record, cfg)
+    extra = {"transport": "zenoh", "run": physics.run}
     try:
-        result = TemporalTeacher(physics, scene.tasks(cfg.task_set), cfg, port).run(period_writer(args, record))
+        result = TemporalTeacher(physics, scene.tasks(cfg.task_set), cfg, edges).run(period_writer(args, record))
+    except StepFailed as exc:   # a device's fault: the record says what every device holds
+        return finish_failed(args, scene, exc, record, dict(extra, wall_s=time.perf_counter() - started))
     finally:
+        edges.close()
         if record is not None:
             record.close()
     bus_figures = {"physics_calls": physics.calls, "messages_out": transport.messages_out,
                    "messages_in": transport.messages_in, "samples_delivered": port.samples_sent}
     return finish_temporal(args, scene, cfg, result, record,
-                           {"wall_s": time.perf_counter() - started, "transport": "zenoh", "run": physics.run,
-                            "bus": bus_figures})
+                           dict(extra, wall_s=time.perf_counter() - started, bus=bus_figures))
+
+
+def traced(edges, physics, record, cfg):
+    """``edges`` with the sawtooth kept in the record (samples.jsonl, supervisor/runtime/sample_trace.py)."""
+    from supervisor.runtime.sample_trace import SampleTrace
+    return SampleTrace(edges, [str(int(e)) for e in physics.tunable], record.dir if record is not None else None,
+                       cfg.max_periods)
+
+
+def finish_failed(args: argparse.Namespace, scene, exc, record, extra: dict) -> int:
+    """A tick a device failed: the summary names it (``failed_tick``: which edges took it,
+    every device's L) and the run exits 1."""
+    failed = exc.failed.as_dict()
+    failed["tick"] = failed.pop("step")
+    summary = {"scene": scene.name, "rule": "temporal", "halted": "failed", "halt_message": str(exc),
+               "failed_tick": failed, "L": failed["L"], **extra}
+    if record is not None:
+        summary["record"] = str(record.dir)
+        record.write_summary(summary)
+    print(f"clnet: {exc}", file=sys.stderr)
+    if args.json:
+        print(dumps(summary))
+    return 1
 
 
 def period_writer(args: argparse.Namespace, record):

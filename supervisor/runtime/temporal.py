@@ -15,7 +15,7 @@ while the error falls, then shrink with it; learning stops where the largest amp
 falls below theta (the precision the rule can reach, reported as "below-range").
 
 The state of each tick comes through a ``TickPort``: ``physics_server.measure.Physics``
-relaxes it (`clnet train`); ``physics_server.lab.temporal.MeasuredTicks`` photographs the
+relaxes it (`clnet train`); at the bench the tick is the bench service's relax, which photographs the
 bench and tracks it (`clnet lab --rule temporal`); the bus's ``RemotePhysics`` asks the
 physics server. The edges' side goes through an ``EdgePort``: ``InprocEdges`` (one
 ``TemporalEdge`` per edge in this process) or, over the bus, ``temporal_bus.BusTicks``

@@ -17,6 +17,7 @@ import numpy as np
 from edge_agent import protocol as p
 from edge_agent.core.temporal import TemporalParams
 from supervisor.runtime.inproc import TrainingError
+from supervisor.runtime.journal import StepFailed, failed_step
 
 
 class BusTicks:
@@ -54,14 +55,22 @@ class BusTicks:
         replies = self.transport.exchange(delivered, resend=self.physics.resend_last)
         refused = [r for r in replies if isinstance(r, p.Refused)]
         if refused:
-            raise TrainingError(f"tick {tick}: edge {refused[0].edge} refused its sample "
-                                f"({refused[0].reason}: {refused[0].text})")
+            raise self._tick_failed(tick, state.task, replies, refused[0])
         L = np.array([r.L for r in replies])
         for i, r in enumerate(replies):
             if r.dL != 0.0:    # as TemporalEdge adds |dL|: the same floats in the same order
                 self._moved[i] += abs(r.dL)
         self.physics.set_tunable_L(L, at_step=tick + 1)   # the agents report it as of tick + 1
         return L
+
+    def _tick_failed(self, tick: int, task: str, replies: list, first: p.Refused) -> StepFailed:
+        """A refused sample (a device's fault): which edges took the tick, and the L every
+        device holds (a refused move did not move its device: its L of the tick before)."""
+        reached = np.array([r.L if isinstance(r, p.Sampled) else np.nan for r in replies])
+        refusals = {r.edge: r for r in replies if isinstance(r, p.Refused)}
+        failed = failed_step(tick, task, self.ids, self.physics.tunable_L.tolist(), reached, refusals)
+        return StepFailed(f"tick {tick}: edge {first.edge} refused its sample ({first.reason}: {first.text}); "
+                          f"{failed.text().replace('step', 'tick', 1)}", failed)
 
     @property
     def moved(self) -> np.ndarray:
