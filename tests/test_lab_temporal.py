@@ -5,7 +5,10 @@
 - each tick is one tracked frame, the turnbuckles move continuously (no quantum), the
   record's rows say rule temporal;
 - what a bench needs (``bench_needs``) against one edge's memory driven by a sawtooth;
-- the operator actuator and the bus are refused in one line, before anything starts.
+- over the bus (the physics server hosting the bench's service, an agent a process) the
+  final L equals the in-process rehearsal's to the bit; a fake device failing once
+  mid-period ends the run, and the summary's ``failed_tick`` holds what the devices hold;
+- the operator actuator is refused in one line, before anything starts.
 
 The tolerance. An edge's update over a period is rate times the integral of g(u); in the
 regime almost all of it is the fast ramp's jump, alpha (s_1 - s_0) (docs/TEMPORAL.md), the
@@ -35,6 +38,7 @@ from physics_server.lab.temporal import bench_needs
 from physics_server.lab.trust import TRACKER_PRECISION_PX
 from physics_server.scenes import load_scene
 from supervisor.runtime.temporal import TemporalConfig, train_temporal
+from test_resume_device import devices, fake_motor  # noqa: F401 (a fixture)  tests/ is on sys.path
 
 ROOT = Path(__file__).resolve().parents[1]
 PERIODS = 5
@@ -87,8 +91,9 @@ def test_the_rehearsal_learns_and_ends_at_the_inprocess_L(lab_run, inproc):
 def test_each_tick_is_a_tracked_frame_and_the_turnbuckles_are_continuous(lab_run, inproc):
     summary, rows, lines = lab_run
     scene, _ = inproc
-    # two frames derive theta, TICKS a period, one for the final error
-    assert summary["frames"] == len(lines) == 2 + TICKS * PERIODS + 1
+    # TICKS a period, one for the final error; the two that derive theta are period 0's first
+    # two settings, measured once (the bench's service keeps a setting's measurement)
+    assert summary["frames"] == len(lines) == TICKS * PERIODS + 1
     assert all(r["rule"] == "temporal" for r in rows) and summary["rule"] == "temporal"
     period = [x for x in lines if x["step"] == 2 and not x["check"]]
     assert [x["phase"] for x in period] == ["free"] + ["clamped"] * (TICKS - 1)
@@ -130,30 +135,52 @@ def test_what_a_bench_needs_against_one_edges_memory():
     assert bench_needs(params, delta, 0.001).end_window == pytest.approx(0.1)
 
 
-@pytest.mark.parametrize("extra, words", [
-    (("--transport", "inproc", "--actuator", "operator"), "a person cannot turn within tau_K"),
-    (("--transport", "zenoh"), "in process only"),
-])
-def test_refused_in_one_line_before_anything_starts(tmp_path, extra, words):
+def test_refused_in_one_line_before_anything_starts(tmp_path):
     out = tmp_path / "run"
-    proc = _lab(*extra, out=out)
+    proc = _lab("--transport", "inproc", "--actuator", "operator", out=out)
     assert proc.returncode == 2
     lines = [x for x in proc.stderr.splitlines() if x.strip()]
-    assert len(lines) == 1 and words in lines[0] and lines[0].startswith("clnet lab: ")
+    assert len(lines) == 1 and "a person cannot turn within tau_K" in lines[0] and lines[0].startswith("clnet lab: ")
     assert not out.exists()
 
 
-def test_both_tick_ports_have_what_the_teacher_uses():
-    """The relaxed physics and the measured ticks both serve ``TickPort`` (same signatures)."""
-    import inspect
-    from physics_server.lab.temporal import MeasuredTicks
-    from physics_server.measure import Physics
-    from supervisor.runtime.temporal import TickPort
-    wanted = {n: inspect.signature(f) for n, f in vars(TickPort).items()
-              if inspect.isfunction(f) and not n.startswith("_")}
-    assert {"relax_free", "relax_clamped", "set_tunable_L", "begin_step", "output_error"} <= set(wanted)
-    for port in (Physics, MeasuredTicks):
-        for name, sig in wanted.items():
-            have = list(inspect.signature(getattr(port, name)).parameters)
-            assert have[:len(sig.parameters)] == list(sig.parameters), (port.__name__, name)
-        assert isinstance(inspect.getattr_static(port, "tunable_L"), property)
+BUS_PERIODS = 3
+
+
+@pytest.mark.slow
+def test_over_the_bus_the_rehearsal_ends_at_the_inprocess_L_to_the_bit(tmp_path):
+    runs = {}
+    for transport in ("inproc", "zenoh"):
+        proc = _lab("--transport", transport, "--steps", str(BUS_PERIODS), out=tmp_path / transport)
+        assert proc.returncode == 0, proc.stderr
+        runs[transport] = json.loads(proc.stdout.strip().splitlines()[-1])
+    inproc, bus = runs["inproc"], runs["zenoh"]
+    assert bus["transport"] == "zenoh" and bus["periods"] == inproc["periods"] == BUS_PERIODS
+    assert bus["L"] == inproc["L"] and bus["error"] == inproc["error"]   # to the bit
+    assert bus["params"] == inproc["params"]
+    # the same frames were taken (the physics server's lab record)
+    bus_lines = (tmp_path / "zenoh" / "lab" / LINES).read_text().splitlines()
+    assert len(bus_lines) == inproc["frames"] == TICKS * BUS_PERIODS + 1
+    L0 = np.asarray(load_scene("symmetry", seed=0).network.L, float)[[0, 1, 2, 3, 4]]
+    assert np.max(np.abs(np.array(bus["L"]) - L0)) > 0.1   # it learned something
+
+
+@pytest.mark.slow
+def test_a_device_failing_once_mid_period_over_the_bus_leaves_a_record_of_what_the_devices_hold(
+        fake_motor, tmp_path):
+    out = tmp_path / "run"
+    proc = _lab("--transport", "zenoh", "--steps", str(BUS_PERIODS), "--actuator", "fake-motor",
+                "--actuator-option", f"folder={fake_motor}", "--actuator-option", "fail=2:4", out=out)
+    assert proc.returncode == 1, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    failed = summary["failed_tick"]
+    assert summary["halted"] == "failed"
+    moves = int((fake_motor / "2.moves").read_text())
+    assert moves == 4   # the failed move was the fourth (edge 2 moves on ticks 1 and 2 of a period); none after
+    assert failed["tick"] % TICKS > 0 and failed["tick"] > TICKS   # mid-period, in the second period
+    assert failed["not_moved"] == ["2"] and failed["completed"] == ["0", "1", "3", "4"] and failed["unknown"] == []
+    assert failed["L"] == summary["L"] == devices(fake_motor)   # the record says what the devices hold
+    assert "motor stalled" in failed["refusals"]["2"]
+    rows = [json.loads(x) for x in (out / "samples.jsonl").read_text().splitlines()[1:]]
+    assert rows[-1]["tick"] == failed["tick"] - 1    # the sawtooth kept up to the last tick every edge took
+    assert rows[-1]["L"][2] == devices(fake_motor)[2]   # edge 2's device holds the L it reached then

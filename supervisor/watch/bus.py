@@ -3,7 +3,9 @@
 It declares liveliness subscribers (with history, so tokens already up are seen) on
 ``clnet/<run>/agents/*``, ``clnet/<run>/members/*/*``, ``clnet/<run>/groups/*``,
 ``clnet/<run>/alive/physics`` and ``clnet/<run>/alive/supervisor``, and subscribers on
-``clnet/<run>/edge/*/reply``, ``clnet/<run>/group/*/reply`` and ``clnet/<run>/control``.
+``clnet/<run>/edge/*/reply``, ``clnet/<run>/group/*/reply`` and ``clnet/<run>/control``, and
+(the temporal rule's sawtooth) ``clnet/<run>/edge/*/sample``, ``clnet/<run>/edge/*/configure``
+and ``clnet/<run>/group/*/batch``.
 Its one query asks a group that declares by group which edges it serves (its roster key,
 PROTOCOL.md section 17: read-only). Nothing else: no publisher, no queryable, no token, no
 put, so watching a run cannot change it (it does not even subscribe to the agents'
@@ -57,6 +59,10 @@ class BusObserver:
             session.declare_subscriber(p.edge_pattern(run, "reply"), cb("reply", self._on_reply)),
             session.declare_subscriber(p.group_reply_pattern(run), cb("group reply", self._on_reply)),
             session.declare_subscriber(p.control_key(run), cb("control", self._on_control)),
+            # the temporal rule's sawtooth: the edges' samples and the rule's parameters (their configure)
+            session.declare_subscriber(p.edge_pattern(run, "sample"), cb("sample", self._on_delivery)),
+            session.declare_subscriber(p.edge_pattern(run, "configure"), cb("configure", self._on_delivery)),
+            session.declare_subscriber(f"{p.run_prefix(run)}/group/*/batch", cb("group batch", self._on_delivery)),
         ]
 
     def _on_agent(self, sample: zenoh.Sample) -> None:
@@ -96,6 +102,26 @@ class BusObserver:
                 return
         for message in replies:
             self.model.on_reply(message)
+
+    def _on_delivery(self, sample: zenoh.Sample) -> None:
+        """A ``sample`` or ``configure`` put to an edge (or a group's batch of them): the
+        sawtooth's s and the rule's parameters; the rest of a batch is not the watch's."""
+        key = str(sample.key_expr)
+        try:
+            messages = decode_replies(sample.payload.to_bytes(), self.run)
+        except ProtocolError as exc:
+            self.model.on_dropped(key[:200], exc)
+            return
+        for message in messages:
+            why = forgery(self.run, key, message, self._roster.members_of)
+            if why is not None:
+                self.model.on_dropped(key[:200], why)
+                return
+        for message in messages:
+            if isinstance(message, p.Sample):
+                self.model.on_sample(message)
+            elif isinstance(message, p.Configure):
+                self.model.on_configure(message)
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:

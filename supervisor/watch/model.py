@@ -40,6 +40,8 @@ import threading
 from typing import Any, Iterable, Mapping, Optional
 
 from edge_agent import protocol as p
+from edge_agent.core.agent import temporal_params
+from supervisor.watch.sawtooth import Sawtooth
 
 STATUSES = ("up", "replied", "refused", "missing", "done", "unknown")  # unknown: not watching the bus
 MAX_NAME = p.MAX_NAME_CHARS
@@ -169,6 +171,7 @@ class WatchModel:
         self._tunable_ids: Optional[list[str]] = None
         self.dropped = 0
         self._dropped_last: list[str] = []
+        self.sawtooth = Sawtooth()   # a temporal run's samples (sawtooth.py)
         self._heard = False     # any token or reply of the run on the bus
         self._quiet_s: Optional[float] = None
         if scene is not None:
@@ -214,6 +217,7 @@ class WatchModel:
         with self._lock:
             self.scene = dict(scene)
             self._expected = list(scene["tunable"])
+            self.sawtooth.on_tunable(self._expected)
             for edge in self._expected:
                 agent = self._agent(edge)
                 if agent.L_start is None:
@@ -277,7 +281,7 @@ class WatchModel:
         kinds on a reply key are counted as dropped."""
         with self._lock:
             edge = getattr(message, "edge", None)
-            if not isinstance(message, (p.Configured, p.FreeAck, p.Actuated, p.Refused)) or edge is None:
+            if not isinstance(message, (p.Configured, p.FreeAck, p.Actuated, p.Refused, p.Sampled)) or edge is None:
                 self._drop(f"a {message.KIND} message on a reply key")
                 return
             agent = self._agent(edge)
@@ -298,6 +302,9 @@ class WatchModel:
                 self._set_L(agent, message.L, message.step)
                 if message.step == 0 or agent.start_from in (None, "scene"):
                     agent.L_start, agent.start_from = message.L, "configure"
+            if isinstance(message, p.Sampled):   # the temporal rule: the L reached at a tick
+                agent.L = message.L
+                self.sawtooth.on_sampled(message.edge, message.tick, message.L)
             if isinstance(message, p.Actuated):
                 self._set_L(agent, message.L, message.step)
                 agent.dL_requested, agent.dL_done, agent.saturated = (
@@ -327,6 +334,40 @@ class WatchModel:
         row["edges"] = len(edges)
         row["mean_abs_dL"] = sum(d for d, _ in edges.values()) / len(edges)
         row["saturated"] = sum(1 for _, sat in edges.values() if sat)
+
+    def on_sample(self, message: p.Sample) -> None:
+        """An edge's ``sample`` (the temporal rule), as the physics server put it."""
+        with self._lock:
+            self._heard = True
+            self.sawtooth.on_sample(message.edge, message.tick, message.s)
+            self._changed()
+
+    def on_configure(self, message: p.Configure) -> None:
+        """An edge's ``configure``: a temporal run's parameters (the sawtooth's memory needs them)."""
+        if message.rule != "temporal":
+            return
+        try:
+            params = temporal_params(message)
+        except ValueError as exc:
+            self.on_dropped(f"configure of edge {message.edge}", exc)
+            return
+        with self._lock:
+            self.sawtooth.on_params(params)
+            self._changed()
+
+    def on_samples_line(self, line: Mapping[str, Any]) -> None:
+        """One line of the record's samples.jsonl (its header, or a tick's row)."""
+        with self._lock:
+            try:
+                if isinstance(line, Mapping) and line.get("kind") == "header":
+                    self.sawtooth.on_header(line)
+                elif isinstance(line, Mapping):
+                    self.sawtooth.on_row(line)
+                else:
+                    raise ValueError("samples.jsonl: a line that is not an object")
+            except ValueError as exc:
+                self._drop(f"samples.jsonl: {exc}")
+            self._changed()
 
     def on_halt(self, message: p.Halt) -> None:
         with self._lock:
@@ -422,6 +463,7 @@ class WatchModel:
             if self._tunable_ids is None and isinstance(tunable, list) and all(
                     isinstance(t, int) and not isinstance(t, bool) for t in tunable):
                 self._set_tunable([str(t) for t in tunable])
+                self.sawtooth.on_tunable([str(t) for t in tunable])
             self._changed()
 
     # ------------------------------------------------------------------ the view
@@ -468,6 +510,7 @@ class WatchModel:
                 "steps": [dict(r) for r in self._rows[max(0, int(steps_from)):]],
                 "tasks": tasks,
                 "halt": self.halt,
+                "sawtooth": self.sawtooth.view(listening="bus" in self.sources and not finished),
                 "summary": self.summary,
                 "finished": finished,
                 "unserved": self._quiet_s if self._quiet_s is not None and not self._heard and not finished else None,

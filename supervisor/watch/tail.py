@@ -1,4 +1,5 @@
-"""Follow a run record directory (``steps.jsonl``, ``summary.json``) as the supervisor writes it.
+"""Follow a run record directory (``steps.jsonl``, ``summary.json``, a temporal run's
+``samples.jsonl``) as the supervisor writes it.
 
 ``RecordReader.poll()`` reads what is new since the last poll and feeds the model: whole
 lines of steps.jsonl (a trailing partial line waits for its newline), and summary.json
@@ -16,9 +17,47 @@ from pathlib import Path
 from typing import Callable, Optional
 
 from supervisor.runtime.record import STEPS_FILE, SUMMARY_FILE, inflate
+from supervisor.runtime.sample_trace import SAMPLES_FILE
 from supervisor.watch.model import WatchModel
 
 MAX_LINE = 1 << 24  # a line longer than this is dropped, not kept in memory
+
+
+class _Lines:
+    """The whole lines appended to one file since the last ``read`` (a trailing partial line
+    waits for its newline); ``reset`` is set when the file shrank or was replaced."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._ident: Optional[tuple] = None
+        self._offset = 0
+        self._partial = b""
+        self.too_long = False
+
+    def read(self) -> tuple[list[bytes], bool]:
+        try:
+            st = self.path.stat()
+        except OSError:
+            return [], False
+        ident = (st.st_dev, st.st_ino)
+        reset = self._ident is not None and (ident != self._ident or st.st_size < self._offset)
+        if reset:
+            self._offset, self._partial = 0, b""
+        self._ident = ident
+        if st.st_size == self._offset:
+            return [], reset
+        try:
+            with open(self.path, "rb") as fh:
+                fh.seek(self._offset)
+                data = fh.read(st.st_size - self._offset)
+        except OSError:
+            return [], reset
+        self._offset += len(data)
+        *lines, self._partial = (self._partial + data).split(b"\n")
+        self.too_long = len(self._partial) > MAX_LINE
+        if self.too_long:
+            self._partial = b""
+        return [line for line in lines if line.strip()], reset
 
 
 class RecordReader:
@@ -27,43 +66,23 @@ class RecordReader:
         self.dir = Path(directory)
         self.model = model
         self.on_summary = on_summary
-        self._ident: Optional[tuple] = None
-        self._offset = 0
-        self._partial = b""
+        self._steps = _Lines(self.dir / STEPS_FILE)
+        self._samples = _Lines(self.dir / SAMPLES_FILE)
         self._summary_stamp: Optional[tuple] = None
 
     def poll(self) -> None:
         self._poll_steps()
+        self._poll_samples()
         self._poll_summary()
 
     def _poll_steps(self) -> None:
-        path = self.dir / STEPS_FILE
-        try:
-            st = path.stat()
-        except OSError:
-            return
-        ident = (st.st_dev, st.st_ino)
-        if self._ident is not None and (ident != self._ident or st.st_size < self._offset):
+        lines, reset = self._steps.read()
+        if reset:
             self.model.on_record_reset()
-            self._offset, self._partial, self._summary_stamp = 0, b"", None
-        self._ident = ident
-        if st.st_size == self._offset:
-            return
-        try:
-            with open(path, "rb") as fh:
-                fh.seek(self._offset)
-                data = fh.read(st.st_size - self._offset)
-        except OSError:
-            return
-        self._offset += len(data)
-        data = self._partial + data
-        *lines, self._partial = data.split(b"\n")
-        if len(self._partial) > MAX_LINE:
+            self._summary_stamp = None
+        if self._steps.too_long:
             self.model.on_dropped(STEPS_FILE, f"a line longer than {MAX_LINE} bytes")
-            self._partial = b""
         for line in lines:
-            if not line.strip():
-                continue
             try:
                 row = json.loads(line)
                 if isinstance(row, dict) and "edge_columns" in row:  # columns kept in edges.f64
@@ -72,6 +91,15 @@ class RecordReader:
                 self.model.on_dropped(STEPS_FILE, exc)
                 continue
             self.model.on_record_step(row)
+
+    def _poll_samples(self) -> None:
+        """A temporal run's sawtooth (samples.jsonl, supervisor/runtime/sample_trace.py)."""
+        lines, _ = self._samples.read()
+        for line in lines:
+            try:
+                self.model.on_samples_line(json.loads(line))
+            except ValueError as exc:
+                self.model.on_dropped(SAMPLES_FILE, exc)
 
     def _poll_summary(self) -> None:
         path = self.dir / SUMMARY_FILE
