@@ -281,7 +281,10 @@ def test_the_bus_observer_declares_subscribers_only():
     assert sorted(session.subscribed) == sorted([
         ("live", f"clnet/{RUN}/agents/*"), ("live", f"clnet/{RUN}/members/*/*"), ("live", f"clnet/{RUN}/groups/*"),
         ("live", f"clnet/{RUN}/alive/physics"), ("live", f"clnet/{RUN}/alive/supervisor"),
-        ("sub", f"clnet/{RUN}/edge/*/reply"), ("sub", f"clnet/{RUN}/group/*/reply"), ("sub", f"clnet/{RUN}/control")])
+        ("sub", f"clnet/{RUN}/edge/*/reply"), ("sub", f"clnet/{RUN}/group/*/reply"), ("sub", f"clnet/{RUN}/control"),
+        # the temporal rule's sawtooth: the samples and the configures (and groups' batches of them)
+        ("sub", f"clnet/{RUN}/edge/*/sample"), ("sub", f"clnet/{RUN}/edge/*/configure"),
+        ("sub", f"clnet/{RUN}/group/*/batch")])
 
 
 class _Sample:
