@@ -88,36 +88,30 @@ class BusObserver:
     def _on_supervisor(self, sample: zenoh.Sample) -> None:
         self.model.on_supervisor_token(sample.kind == zenoh.SampleKind.PUT)
 
-    def _on_reply(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        try:
-            replies = decode_replies(sample.payload.to_bytes(), self.run)
-        except ProtocolError as exc:
-            self.model.on_dropped(key[:200], exc)
-            return
-        for message in replies:  # each must speak for its key: its edge's, or its group's members
-            why = forgery(self.run, key, message, self._roster.members_of)
-            if why is not None:
-                self.model.on_dropped(key[:200], why)
-                return
-        for message in replies:
-            self.model.on_reply(message)
-
-    def _on_delivery(self, sample: zenoh.Sample) -> None:
-        """A ``sample`` or ``configure`` put to an edge (or a group's batch of them): the
-        sawtooth's s and the rule's parameters; the rest of a batch is not the watch's."""
+    def _checked(self, sample: zenoh.Sample) -> list:
+        """The messages a payload carries, each speaking for its key (its edge's, or its
+        group's members'); none when the decoder refuses it or one is a forgery (counted)."""
         key = str(sample.key_expr)
         try:
             messages = decode_replies(sample.payload.to_bytes(), self.run)
         except ProtocolError as exc:
             self.model.on_dropped(key[:200], exc)
-            return
+            return []
         for message in messages:
             why = forgery(self.run, key, message, self._roster.members_of)
             if why is not None:
                 self.model.on_dropped(key[:200], why)
-                return
-        for message in messages:
+                return []
+        return messages
+
+    def _on_reply(self, sample: zenoh.Sample) -> None:
+        for message in self._checked(sample):
+            self.model.on_reply(message)
+
+    def _on_delivery(self, sample: zenoh.Sample) -> None:
+        """A ``sample`` or ``configure`` put to an edge (or a group's batch of them): the
+        sawtooth's s and the rule's parameters; the rest of a batch is not the watch's."""
+        for message in self._checked(sample):
             if isinstance(message, p.Sample):
                 self.model.on_sample(message)
             elif isinstance(message, p.Configure):
