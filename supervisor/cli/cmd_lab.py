@@ -16,8 +16,8 @@ turnbuckles are the operator agents', photographed with the lab's nuisances and 
 with scripted operators that do as they are told; by default over the bus (router, the
 measured physics server, one process per agent, the supervisor: `--transport zenoh`), or in
 this process with `--transport inproc`. `--lab-option fault=N:extra` makes frame N bad.
-`--rule temporal` (rehearsal, in process): each tick of the teacher's sawtooth is a frame
-and the edges move continuous simulated turnbuckles (docs/TEMPORAL.md, "At a bench").
+`--rule temporal` (rehearsal, over the bus or in process): each tick of the teacher's sawtooth
+is a frame and the edges move continuous turnbuckles (docs/TEMPORAL.md, "At a bench").
 
 `--resume DIR` goes on with a lab run that failed, was stopped or interrupted: the turns its
 last step left undone are asked again, then the next step (docs/ACTUATORS.md, "Journal and
@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
             why = refusal(args, transport)
             if why:
                 raise ValueError(why)
-            if transport == "zenoh":
+            if transport == "zenoh":   # the physics server hosts the bench; its agents are processes
                 args.no_quantize = True
                 return _run_bus(args, str(Path(args.out) / "lab") if args.out else None)
             return run_lab_temporal(args, str(Path(args.out) / "lab") if args.out else None)
