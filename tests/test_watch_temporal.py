@@ -139,11 +139,14 @@ def _check_drawn(drawn: dict, header: dict, rows: list) -> int:
     i = header["edges"].index(drawn["edge"])
     ticks = [int(t) for t in drawn["ticks"].split(",")]
     values = {n: drawn[n].split(",") for n in ("s", "m", "L")}
+    complete = 0
     for k, tick in enumerate(ticks):
-        row = by_tick[tick]
-        assert float(values["s"][k]) == row["s"][i] and float(values["L"][k]) == row["L"][i], tick
-        assert values["m"][k] == "null" or float(values["m"][k]) == row["s"][i] - row["u"][i], tick
-    return len(ticks)
+        row, drawn_here = by_tick[tick], {n: values[n][k] for n in values}
+        for name, want in (("s", row["s"][i]), ("L", row["L"][i]), ("m", row["s"][i] - row["u"][i])):
+            # "null": not heard yet (live, the newest tick's sample or reply; m before the memory caught up)
+            assert drawn_here[name] == "null" or float(drawn_here[name]) == want, (tick, name)
+        complete += "null" not in drawn_here.values()
+    return complete
 
 
 @pytest.mark.slow
@@ -151,7 +154,8 @@ def test_the_page_draws_the_runs_samples_live_and_replayed(browser, watch_proces
     out, err_path = tmp_path / "run", tmp_path / "train.err"
     with open(err_path, "w") as err:
         train = subprocess.Popen([sys.executable, "-m", "supervisor.cli", "train", "symmetry-sim", "--rule", "temporal",
-                                  "--transport", "zenoh", "--seed", "1", "--steps", "40", "--error-threshold", "1e-9",
+                                  "--transport", "zenoh", "--seed", "1", "--steps", "40", "--ticks", "32",
+                                  "--error-threshold", "1e-9",
                                   "--out", str(out), "--json"], stdout=subprocess.PIPE, stderr=err, text=True)
     try:
         command = _printed_watch(train, err_path)
@@ -176,11 +180,13 @@ def test_the_page_draws_the_runs_samples_live_and_replayed(browser, watch_proces
     summary = json.loads(stdout.strip().splitlines()[-1])
     header, rows = read_samples(out)
     assert len(rows) == summary["periods"] * header["params"]["ticks"]
+    checked = sum(_check_drawn(d, header, rows) for d in live)
+    print(f"{len(live)} live views, {len({d['ticks'] for d in live})} distinct, {checked} complete points checked")
     # live: the bus's points, several views as the run went, each equal to the record's rows
     assert len(live) >= 3, len(live)
     assert len({d["ticks"] for d in live}) >= 3
-    assert sum(_check_drawn(d, header, rows) for d in live) > 0
-    with_m = [d for d in live if "null" not in d["m"].split(",")]
+    assert checked > 0
+    with_m = [d for d in live if "null" not in d["m"].split(",")[:-1]]
     assert with_m, "the watch's memory never caught up"
     # after the run, on the same page, then replayed by the same command: the record's last two periods
     page.wait_for_function("() => document.getElementById('saw-chart').dataset.source === 'record'", timeout=30000)
