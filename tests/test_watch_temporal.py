@@ -208,3 +208,30 @@ def test_the_page_draws_the_runs_samples_live_and_replayed(browser, watch_proces
     assert _check_drawn(_drawn(page), header, rows) == 2 * ticks
     assert "all 5 tunable edges" in page.inner_text("#saw-note")
     page.screenshot(path=str(tmp_path / "sawtooth.png"), full_page=True)
+
+
+def test_the_observer_takes_samples_from_edge_keys_and_group_batches_and_drops_forgeries():
+    from edge_agent.protocol.packed import pack_batch
+    from supervisor.watch.bus import BusObserver
+    from test_watch import _Recorder, _Sample
+    run = "w1"
+    model = WatchModel(run, None, sources=["bus"])
+    model.sawtooth.on_tunable(["0", "1", "2"])
+    obs = BusObserver(_Recorder(), run, model)
+    params = dict(tau_s=1000.0, tau_f=0.01, tau_K=1.0, theta=1e-3, rate=0.4, ticks=8)
+    configure = p.Configure(run=run, step=0, edge="0", alpha=0.4, L=1.0, L_min=0.1, L_max=5.0, quantum=0.0,
+                            rule="temporal", **params)
+    obs._on_delivery(_Sample(f"clnet/{run}/edge/0/configure", configure.to_wire()))
+    sample = lambda e, s: p.Sample(run=run, step=0, task="t", edge=e, tick=0, s=s)  # noqa: E731
+    obs._on_delivery(_Sample(f"clnet/{run}/edge/0/sample", sample("0", 1.5).to_wire()))
+    obs._on_delivery(_Sample(f"clnet/{run}/edge/0/sample", sample("1", 9.0).to_wire()))   # edge 1's, on edge 0's key
+    obs._roster.on_member(_Sample(f"clnet/{run}/members/g/1"))   # group g serves edges 1 and 2
+    obs._roster.on_member(_Sample(f"clnet/{run}/members/g/2"))
+    batch = pack_batch(run, 0, [sample("1", 2.5), sample("2", 3.5)])
+    obs._on_delivery(_Sample(f"clnet/{run}/group/g/batch", batch.to_wire()))
+    obs._on_delivery(_Sample(f"clnet/{run}/group/h/batch", pack_batch(run, 0, [sample("2", 7.0)]).to_wire()))  # not h's
+    view = model.view()
+    (point,) = view["sawtooth"]["points"]
+    assert point["tick"] == 0 and point["s"] == {"0": 1.5, "1": 2.5, "2": 3.5}
+    assert point["m"] == point["s"]   # the memory starts at the first sample: u = 0
+    assert view["dropped"]["count"] == 2
