@@ -33,7 +33,7 @@ def test_the_records_memory_is_the_agents_own_to_the_bit(tmp_path):
     cfg = TemporalConfig.from_scene(scene, quantum=0.0, max_periods=4)
     physics = Physics(scene)
     inner = InprocEdges(physics)
-    trace = SampleTrace(inner, [str(int(e)) for e in physics.tunable], tmp_path, cfg.max_periods)
+    trace = SampleTrace(inner, physics.tunable, tmp_path, cfg.max_periods)
     seen = []
     original = trace.samples
 

@@ -126,8 +126,7 @@ def run_temporal_bus(args: argparse.Namespace, scene, physics, transport, record
 def traced(edges, physics, record, cfg):
     """``edges`` with the sawtooth kept in the record (samples.jsonl, supervisor/runtime/sample_trace.py)."""
     from supervisor.runtime.sample_trace import SampleTrace
-    return SampleTrace(edges, [str(int(e)) for e in physics.tunable], record.dir if record is not None else None,
-                       cfg.max_periods)
+    return SampleTrace(edges, physics.tunable, record.dir if record is not None else None, cfg.max_periods)
 
 
 def finish_failed(args: argparse.Namespace, scene, exc, record, extra: dict) -> int:

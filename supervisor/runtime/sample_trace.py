@@ -52,12 +52,14 @@ def period_stride(max_periods: int, ticks: int, max_rows: int = MAX_ROWS) -> int
 
 
 class SampleTrace:
-    """``inner``'s samples of ``ids`` (the tunable edges, in order) kept in ``directory``/samples.jsonl
-    (None: only the amplitude is kept); ``max_periods`` bounds the run (the stride)."""
+    """``inner``'s samples of the ``tunable`` edges (network indices, in order) kept in
+    ``directory``/samples.jsonl (None: only the amplitude is kept); ``max_periods`` bounds the
+    run (the stride)."""
 
-    def __init__(self, inner: Any, ids: Sequence[str], directory: Optional[str | Path], max_periods: int) -> None:
+    def __init__(self, inner: Any, tunable: Sequence[int], directory: Optional[str | Path], max_periods: int) -> None:
         self.inner = inner
-        self.ids = [str(e) for e in ids]
+        self.tunable = np.asarray(tunable, dtype=np.int64)
+        self.ids = [str(int(e)) for e in self.tunable]
         self.edges = watched(self.ids)
         self._at = [self.ids.index(e) for e in self.edges]
         self.dir = None if directory is None else Path(directory)
@@ -90,7 +92,7 @@ class SampleTrace:
 
     def samples(self, tick: int, state: Any) -> np.ndarray:
         L = self.inner.samples(tick, state)
-        s = np.asarray(self._lengths(state), dtype=float)
+        s = np.asarray(state.s_measured[self.tunable], dtype=float)
         period, index = tick_phase(self.params, tick)
         if index == 0:
             self._free = s
@@ -103,10 +105,6 @@ class SampleTrace:
             self._write({"tick": tick, "period": period, "index": index, "time": tick_time(self.params, tick),
                          "s": kept, "u": [m.u for m in self._memories], "L": [float(L[i]) for i in self._at]})
         return L
-
-    def _lengths(self, state: Any) -> np.ndarray:
-        tunable = getattr(self.inner, "port", None) or getattr(self.inner, "physics")
-        return state.s_measured[tunable.tunable]
 
     def _write(self, row: dict) -> None:
         assert self._fh is not None
