@@ -7,7 +7,8 @@
 - what a bench needs (``bench_needs``) against one edge's memory driven by a sawtooth;
 - over the bus (the physics server hosting the bench's service, an agent a process) the
   final L equals the in-process rehearsal's to the bit; a fake device failing once
-  mid-period ends the run, and the summary's ``failed_tick`` holds what the devices hold;
+  mid-period ends the run (over the bus and in process), and the summary's ``failed_tick``
+  holds what the devices hold;
 - the operator actuator is refused in one line, before anything starts.
 
 The tolerance. An edge's update over a period is rate times the integral of g(u); in the
@@ -166,10 +167,10 @@ def test_over_the_bus_the_rehearsal_ends_at_the_inprocess_L_to_the_bit(tmp_path)
 
 
 @pytest.mark.slow
-def test_a_device_failing_once_mid_period_over_the_bus_leaves_a_record_of_what_the_devices_hold(
-        fake_motor, tmp_path):
+@pytest.mark.parametrize("transport", ["zenoh", "inproc"])
+def test_a_device_failing_once_mid_period_leaves_a_record_of_what_the_devices_hold(fake_motor, tmp_path, transport):
     out = tmp_path / "run"
-    proc = _lab("--transport", "zenoh", "--steps", str(BUS_PERIODS), "--actuator", "fake-motor",
+    proc = _lab("--transport", transport, "--steps", str(BUS_PERIODS), "--actuator", "fake-motor",
                 "--actuator-option", f"folder={fake_motor}", "--actuator-option", "fail=2:4", out=out)
     assert proc.returncode == 1, proc.stderr
     summary = json.loads((out / "summary.json").read_text())
