@@ -12,7 +12,12 @@ Two parts, each printed as a table:
    on, the default): wall time, the CPU of every process together (user + system of the
    reaped children) and, from the supervisor's summary, the time from its session open to
    the full roster and to the end.
-3. ``--per-step``: the step beyond in process, from whole processes as BENCHMARKS.md's
+3. ``--timeline``: one whole run with every process's moments on one axis (seconds from
+   ``clnet train``'s exec): exec, interpreter up, each child spawned, the first call of the
+   functions that bound its start (zenoh.open, the physics server's scipy import, the
+   supervisor's scene check, roster, setup, calibration), exit. Taken by a
+   ``sitecustomize`` put on PYTHONPATH for that run only (benchmarks/timeline_hook/).
+4. ``--per-step``: the step beyond in process, from whole processes as BENCHMARKS.md's
    issue-25 figure was taken: (t(41 steps) - t(1 step)) / 40 over the bus and in process,
    each the median of ``--runs``, runs of the two paths alternating.
 
@@ -28,8 +33,11 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
+HOOK = Path(__file__).resolve().parent / "timeline_hook"
 # What each component imports before its first word on the bus (its __main__'s late imports).
 COMPONENTS = {
     "interpreter alone": "pass",
@@ -113,6 +121,20 @@ def whole_runs(runs: int, steps: int) -> list[dict]:
     return rows
 
 
+def timeline(steps: int) -> list[dict]:
+    """One run's events (benchmarks/timeline_hook/sitecustomize.py), times from its first exec."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "timeline.jsonl"
+        env = {**os.environ, "CLNET_TIMELINE": str(path),
+               "PYTHONPATH": os.pathsep.join(filter(None, [str(HOOK), os.environ.get("PYTHONPATH")]))}
+        done = subprocess.run(train_argv(steps), capture_output=True, text=True, env=env)
+        if done.returncode != 0:
+            raise SystemExit(f"clnet train failed ({done.returncode}): {done.stderr.strip()[-400:]}")
+        rows = [json.loads(line) for line in path.read_text().splitlines()]
+    t0 = min(r["t"] for r in rows)
+    return sorted(({**r, "t": r["t"] - t0} for r in rows), key=lambda r: r["t"])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=3)
@@ -120,8 +142,19 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3, help="runs of each component's start (the fastest kept)")
     parser.add_argument("--skip-components", action="store_true")
     parser.add_argument("--per-step", action="store_true", help="only part 3: the step beyond in process")
+    parser.add_argument("--timeline", action="store_true", help="only part 3: one run's timeline")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    if args.timeline:
+        before = load()
+        events = timeline(args.steps)
+        if args.json:
+            print(json.dumps({"events": events, "load": before}))
+            return
+        print(f"load {before:.1f}\n| s | process | event |\n|---|---|---|")
+        for r in events:
+            print(f"| {r['t']:.3f} | {r['cmd']} | {r['event']} |")
+        return
     if args.per_step:
         out = per_step(args.runs)
         print(json.dumps(out) if args.json else
