@@ -9,11 +9,14 @@ Positions ``x`` are (n, d) arrays; flat DOF index of (node, axis) is node * d + 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from .network import Network
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 _TINY = 1e-300
 
@@ -220,6 +223,7 @@ class Energy:
         blocks are summed into their slots (measured at 1e4 edges: 0.4 ms against 3.9 ms for
         building every (2d, 2d) block and summing them by bincount).
         """
+        import scipy.sparse as sp  # here: a small network relaxed densely never imports it (solvers/dense.py)
         net = self.net
         N = net.n_dof
         free = np.ones(N, dtype=bool) if free is None else np.asarray(free, dtype=bool)
@@ -359,6 +363,7 @@ def _edge_scatter(kept: np.ndarray, slot: np.ndarray, d: int, nnz: int) -> sp.cs
     357 -> 277 MB), at 1e6 14.7 -> 11.9 s (2.9 -> 2.2 GB), most of it page faults on fresh
     memory (BENCHMARKS.md, Relaxation, issue 25).
     """
+    import scipy.sparse as sp
     E, mm = kept.shape
     m = 2 * d
     (r_node, r_axis), (c_node, c_axis) = np.divmod(np.arange(mm) // m, d), np.divmod(np.arange(mm) % m, d)

@@ -37,19 +37,20 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, replace
-from typing import Any, Mapping, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Optional, Sequence
 
 import numpy as np
-import scipy.sparse.linalg as spla
 
-from . import adjoint, outputs, rigidity
+from . import outputs, rigidity
 from .energy import Energy, edge_state
 from .errors import NetworkError, SolverError
 from .accuracy import SignalAccuracy  # noqa: F401  (its home before; the supervisor imports it without scipy)
 from .network import Hold, Network
 from .solvers import relax
-from .solvers.factor import Factor, FactorError, factor_for
-from .solvers.newton import Reusable
+
+if TYPE_CHECKING:  # the sparse path's (scipy): imported where used, so a network relaxed densely needs none
+    from .solvers.factor import Factor
+    from .solvers.newton import Reusable
 
 DEFAULT_FTOL = 1e-10
 FTOL_FLOOR = 1e-13  # below this the forces are float rounding, not information
@@ -337,6 +338,8 @@ class Physics:
             full_k[self.tunable] = np.asarray(recipe["k"], dtype=float)
             then = then.with_k(full_k)
         energy = self._energy.with_network(then)
+        from .solvers.factor import factor_for
+        from .solvers.newton import Reusable
         factor = factor_for(energy.hessian_pattern(free))
         return Reusable(factor, -1, energy, x.copy(), free.copy(), bool(recipe["project"]), float(recipe["tau"]),
                         bool(recipe["is_true"]))   # version -1: factored again when borrowed
@@ -516,11 +519,7 @@ class Physics:
         es = edge_state(net, free.x)
         force_edges, _ = task.force_arrays()
         explicit_L, explicit_k = outputs.force_terms(net, es, force_edges, residual[n_pos:], index, rhs)
-        H = self._energy.hessian(free.x, free=free_flat, project=False)
-        # from the free solve's own factorisation (a few CG iterations), else factor H
-        lam_free = adjoint.borrowed_solve(H, rhs, free_flat, getattr(free.result, "preconditioner", None))
-        if lam_free is None:
-            lam_free = self._adjoint_solve(H, rhs, self._energy.hessian_pattern(free_flat))
+        lam_free = self._adjoint(free, free_flat, rhs)
         if not np.all(np.isfinite(lam_free)):
             raise SolverError(f"adjoint solve failed for task {task.name!r}: singular free Hessian")
         lam = np.zeros(n * d)
@@ -531,10 +530,29 @@ class Physics:
         g = self.tunable
         return (es.stiffness[g] * along + explicit_L[g], -es.delta[g] * along + explicit_k[g])
 
+    def _adjoint(self, free: State, free_flat: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """H_ff lam = rhs at the free state: densely where the free solve was dense (no
+        scipy), else from the free solve's own factorisation (a few CG iterations), else by
+        factoring H."""
+        if getattr(free.result, "method", None) == "dense":
+            from .solvers.dense import dense_hessian
+            H = dense_hessian(self.net, free.x, free_flat)
+            try:
+                return np.linalg.solve(H, rhs)
+            except np.linalg.LinAlgError:
+                return np.full_like(rhs, np.nan)   # singular: the caller names it
+        from . import adjoint
+        H = self._energy.hessian(free.x, free=free_flat, project=False)
+        lam = adjoint.borrowed_solve(H, rhs, free_flat, getattr(free.result, "preconditioner", None))
+        return lam if lam is not None else self._adjoint_solve(H, rhs, self._energy.hessian_pattern(free_flat))
+
     def _adjoint_solve(self, H, rhs: np.ndarray, pattern: object) -> np.ndarray:
         """H lam = rhs by LDL^T (qdldl, its symbolic analysis kept per pattern across steps:
         at 1e5 edges SuperLU took 2.2 s here); SuperLU when LDL^T without pivoting fails or
         leaves a residual (an indefinite H at a saddle)."""
+        import scipy.sparse.linalg as spla
+
+        from .solvers.factor import Factor, FactorError
         entry = self._adjoint_factors.get(id(pattern))
         if entry is None or entry[0] is not pattern:
             entry = (pattern, Factor())
@@ -608,6 +626,9 @@ def _borrowable(result) -> Optional[Reusable]:
     over BORROW_ACROSS_MIN free DOFs or more (below, a factorisation costs about what the
     iterations a borrowed one adds do)."""
     reusable = getattr(result, "preconditioner", None)
+    if reusable is None:   # (a dense or first-order solve keeps none)
+        return None
+    from .solvers.newton import Reusable
     if not isinstance(reusable, Reusable) or not reusable.is_true:
         return None
     return reusable if int(np.count_nonzero(reusable.free)) >= BORROW_ACROSS_MIN else None

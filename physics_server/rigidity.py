@@ -60,9 +60,6 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.csgraph as csgraph
-import scipy.sparse.linalg as spla
 
 from .energy import _TINY, _angle_parts, _phi_hessian, edge_state
 from .errors import NetworkError
@@ -133,6 +130,8 @@ def _components(n: int, edges: np.ndarray) -> np.ndarray:
     if n == 0:
         return np.zeros(0, dtype=np.int64)
     if n > SMALL_GRAPH or not len(edges):
+        import scipy.sparse as sp  # (here: a small network's checks need no scipy)
+        import scipy.sparse.csgraph as csgraph
         graph = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
         return csgraph.connected_components(graph, directed=False)[1]
     i, j = edges[:, 0], edges[:, 1]
@@ -201,6 +200,8 @@ def _assemble(net: Network, free: np.ndarray, blocks_edges: np.ndarray,
         rows.append(np.repeat(dofs, m, axis=1).ravel())
         cols.append(np.tile(dofs, (1, m)).ravel())
         vals.append(blocks.ravel())
+    if not dense:
+        import scipy.sparse as sp
     if not rows:
         return np.zeros((size, size)) if dense else sp.csr_matrix((size, size))
     r, c, v = (np.concatenate(a) for a in (rows, cols, vals))
@@ -266,6 +267,8 @@ def _null_space(K, tol: float) -> tuple[Optional[np.ndarray], bool, str]:
             pass
         w, V = np.linalg.eigh(K)
         return V[:, w <= tol], True, "dense"
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
     shifted = (K - tol * sp.identity(n, format="csr")).tocsr()
     try:  # fast path: the inertia of LDL^T (Sylvester): all pivots of K - tol I positive
         from .solvers.factor import Factor

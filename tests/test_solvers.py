@@ -82,11 +82,18 @@ def test_every_solver_agrees_with_every_other(name):
             assert name.startswith("random") and abs(r.energy - ref.energy) < 1e-3 * abs(ref.energy)
 
 
-def test_auto_picks_linear_in_1d_and_newton_otherwise():
+def test_auto_picks_linear_in_1d_dense_when_small_and_newton_otherwise():
+    from physics_server.methods import DENSE_AUTO_DOF
     r1 = relax(_chain_1d(1), None, ftol=FTOL)
     assert r1.method == "linear" and "1-D" in r1.chosen_by
-    r2 = relax(_delaunay(2, 20, 0), None, ftol=FTOL)
-    assert r2.method == "newton" and "2-D" in r2.chosen_by
+    small = _delaunay(2, 20, 0)
+    assert small.n_dof <= DENSE_AUTO_DOF
+    r2 = relax(small, None, ftol=FTOL)
+    assert r2.method == "dense" and "2-D" in r2.chosen_by and "dense" in r2.chosen_by
+    large = _delaunay(2, DENSE_AUTO_DOF, 0)
+    assert large.n_dof > DENSE_AUTO_DOF
+    r3 = relax(large, None, ftol=FTOL)
+    assert r3.method == "newton" and "2-D" in r3.chosen_by
 
 
 def _motion_divider(L1: float, L2: float, y2: float, **law):

@@ -1,8 +1,10 @@
-"""Start-up of a bus run: `clnet train` and the bus supervisor import no scipy.
+"""Start-up of a bus run: `clnet train` and the bus supervisor import no scipy, nor does the
+physics server of a small scene (relaxed densely, solvers/dense.py).
 
 scipy costs about 0.4-0.5 s of CPU a process here (BENCHMARKS.md, Bus, issue 25); only the
-physics server relaxes, so only it needs it, and it imports it in a thread beside its start.
-Each check runs in a fresh interpreter and looks at what it imported.
+physics server relaxes, so only it needs it, for a scene relaxed sparsely, and then imports it
+in a thread beside its start. Each check runs in a fresh interpreter and looks at what it
+imported.
 """
 from __future__ import annotations
 
@@ -32,12 +34,34 @@ def test_no_scipy_on_the_way_to_the_bus(name):
     assert done.stdout.strip().splitlines()[-1] == "[]", f"{name} imported scipy"
 
 
-def test_the_physics_server_imports_it_beside_its_start_not_before():
-    """Its serving code imports no scipy; the warm-up its entry point starts first does (in a
-    thread, while the session opens), so the check above can fail."""
+# the physics server's own way: its entry point's imports and warm-up for the scene, then a
+# whole run's physics through the service's Physics (setup, calibration, a step's relaxes,
+# the alignment's adjoint)
+SERVER = ("import physics_server.__main__, zenoh; from physics_server import server; "
+          "from physics_server.measure_late import sparse_modules, warm_up, measure; "
+          "from physics_server.scenes import load_scene; scene = load_scene({scene!r}); "
+          "warm_up().join(); warm_up(sparse_modules(scene.network)).join(); import sys; "
+          "before = sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'); "
+          "physics = measure().Physics(scene); physics.calibrate(scene.tasks()[0], 0.5); task = scene.tasks()[0]; "
+          "free = physics.relax_free(task); physics.relax_clamped(task, free, 0.5); physics.cost_gradient(task, free); "
+          "print(len(before), free.result.method, 'scipy.sparse.linalg' in sys.modules)")
+
+
+def test_the_physics_server_of_a_small_scene_never_imports_scipy():
+    done = subprocess.run([sys.executable, "-c", SERVER.format(scene="symmetry-sim")], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "0 dense False"
+
+
+def test_the_physics_server_of_a_larger_scene_imports_it_beside_its_start_not_before():
+    """Its serving code imports no scipy; the warm-up its entry point starts once the scene is
+    read does (in a thread, while the session opens), so the check above can fail."""
     code = ("from physics_server import server; import sys; "
             "before = [m for m in sys.modules if m.split('.')[0] == 'scipy']; "
-            "from physics_server.measure_late import warm_up; warm_up().join(); "
+            "from physics_server.measure_late import sparse_modules, warm_up; "
+            "from physics_server.scenes import load_scene; "
+            "warm_up(sparse_modules(load_scene('nonlinear-39').network)).join(); "
             "print(len(before), 'scipy.sparse.linalg' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr

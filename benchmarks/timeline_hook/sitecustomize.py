@@ -124,4 +124,4 @@ if PATH:
     emit("interpreter up")
     sys.meta_path.insert(0, _Finder())
     sys.addaudithook(_audit)
-    atexit.register(emit, "exit")
+    atexit.register(lambda: emit("exit" + (" (scipy was imported)" if "scipy" in sys.modules else "")))

@@ -1,9 +1,10 @@
 """One front door for relaxation: ``relax(net, hold, method=...)`` -> RelaxResult.
 
-Methods: "linear" (exact, 1-D linear springs), "newton" (default in 2-D/3-D), "fire"
-(FIRE 2.0, the paper's method), "lbfgs" (L-BFGS, a strong-Wolfe
-search on the cancellation-free energy change); "auto" picks and says why in
-``result.chosen_by``. Convergence is always judged by fmax, the largest per-node force norm
+Methods: "linear" (exact, 1-D linear springs), "newton" (default in 2-D/3-D), "dense"
+(Newton on the dense Hessian, numpy only: small networks), "fire" (FIRE 2.0, the paper's
+method), "lbfgs" (L-BFGS, a strong-Wolfe search on the cancellation-free energy change);
+"auto" picks (physics_server/methods.py) and says why in ``result.chosen_by``. A method's
+module is imported when first used: the sparse ones import scipy, "dense" does not. Convergence is always judged by fmax, the largest per-node force norm
 over the free DOFs (ASE's test), against ``ftol``.
 
 Options common to every method:
@@ -17,6 +18,7 @@ Method options are listed in each module's OPTIONS; an unknown option raises Sol
 """
 from __future__ import annotations
 
+import importlib
 import numbers
 
 import numpy as np
@@ -25,15 +27,12 @@ from ..energy import Energy
 from .. import methods as _names
 from ..errors import SolverError
 from ..network import Hold, Network
-from . import fire, lbfgs, linear, newton
 from .problem import make_problem
 from .result import MESSAGES, RelaxResult
 
-__all__ = ["relax", "RelaxResult", "METHODS", "MESSAGES", "default_method"]
+__all__ = ["relax", "RelaxResult", "METHODS", "MESSAGES", "default_method", "method_for"]
 
-_MODULES = {"linear": linear, "newton": newton, "fire": fire, "lbfgs": lbfgs}
-METHODS = tuple(_MODULES)
-assert METHODS == _names.METHODS, "physics_server.methods lists the solver modules"
+METHODS = _names.METHODS
 _COMMON = {"certify": "auto"}
 
 
@@ -54,11 +53,11 @@ def relax(net: Network, hold: Hold | None = None, x0=None, method: str = "auto",
     """
     if method == "auto":
         method, chosen_by = default_method(net)
-    elif method in _MODULES:
+    elif method in METHODS:
         chosen_by = "requested"
     else:
         raise SolverError(f"method: unknown method {method!r}; choose from {('auto',) + METHODS}")
-    module = _MODULES[method]
+    module = importlib.import_module(f"{__name__}.{method}")
     known = {**_COMMON, **module.OPTIONS}
     unknown = sorted(set(options) - set(known))
     if unknown:
@@ -71,11 +70,21 @@ def relax(net: Network, hold: Hold | None = None, x0=None, method: str = "auto",
     return result
 
 
+def method_for(net: Network, solver: str = "auto") -> tuple[str, str]:
+    """The method ``relax(net, method=solver)`` runs and why (what a run's record and
+    `clnet scene show` name)."""
+    return default_method(net) if solver == "auto" else (solver, "requested")
+
+
 def default_method(net: Network) -> tuple[str, str]:
     """The cheapest correct method for ``net`` and the reason."""
-    reason = linear.nonquadratic_reason(net)
+    from .linear import nonquadratic_reason   # (numpy only: its solve imports scipy)
+    reason = nonquadratic_reason(net)
     if reason is None:
         return "linear", "auto: 1-D linear springs, energy quadratic in positions: exact linear solve"
+    if net.n_dof <= _names.DENSE_AUTO_DOF and not len(net.triplets):
+        return "dense", (f"auto: {reason}; {net.n_dof} DOFs (at most {_names.DENSE_AUTO_DOF}): "
+                         "dense Newton, no sparse matrices")
     return "newton", f"auto: {reason}: sparse Newton"
 
 

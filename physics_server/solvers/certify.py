@@ -11,13 +11,14 @@ counts as a zero mode: the network is floppy there, which is reported, not hidde
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
-from .factor import Factor, FactorError
+if TYPE_CHECKING:
+    import scipy.sparse as sp
+
+    from .factor import Factor
 
 DENSE_MAX = 400        # dense eigvalsh below this (0.03 s at 666 DOF, cubic growth)
 FULL_MAX = 20000      # "auto": eigenvalue as well as inertia up to this many free DOFs
@@ -33,15 +34,17 @@ class Certificate:
 
 def certify(H: sp.spmatrix, level: str = "full", factor: Factor | None = None,
             zero_tol: float = ZERO_TOL) -> Certificate:
-    """Certify the reduced true Hessian ``H``; ``level`` is "full" or "inertia"."""
+    """Certify the reduced true Hessian ``H`` (sparse, or a dense array: solvers/dense.py);
+    ``level`` is "full" or "inertia"."""
     n = H.shape[0]
     if n == 0:
         return Certificate(True, False, None)
     scale = max(float(np.max(np.abs(H.diagonal()))), 1e-300)
     tol = zero_tol * scale
     if n <= DENSE_MAX:
-        lam = float(np.linalg.eigvalsh(H.toarray())[0])
+        lam = float(np.linalg.eigvalsh(H if isinstance(H, np.ndarray) else H.toarray())[0])
         return Certificate(lam > tol, abs(lam) <= tol, lam)
+    from .factor import Factor, FactorError  # (scipy: not for the small systems above)
     factor = factor if factor is not None else Factor()
     try:
         d = factor.factorize(H, pivots=True)
@@ -59,6 +62,7 @@ def certify(H: sp.spmatrix, level: str = "full", factor: Factor | None = None,
 
 
 def _nearest_zero(H, factor: Factor) -> Optional[float]:
+    import scipy.sparse.linalg as spla
     op = spla.LinearOperator(H.shape, matvec=factor.solve, dtype=float)
     try:
         w = spla.eigsh(H, k=1, sigma=0.0, which="LM", OPinv=op, tol=1e-6,
@@ -69,6 +73,7 @@ def _nearest_zero(H, factor: Factor) -> Optional[float]:
 
 
 def _smallest(H) -> Optional[float]:
+    import scipy.sparse.linalg as spla
     try:
         w = spla.eigsh(H, k=1, which="SA", tol=1e-6, maxiter=5000, return_eigenvectors=False)
     except spla.ArpackNoConvergence:

@@ -13,15 +13,17 @@ from __future__ import annotations
 
 import time
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
-from scipy.sparse.csgraph import connected_components
 
 from ..errors import SolverError
 from ..network import Network
 from .problem import Problem, finish
 from .result import RelaxResult
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 OPTIONS = {"max_flips": 10}
 
@@ -40,6 +42,7 @@ def nonquadratic_reason(net: Network) -> str | None:
 
 
 def solve(problem: Problem, ftol: float, maxiter: int | None, certify, max_flips: int) -> RelaxResult:
+    import scipy.sparse.linalg as spla   # here: `auto` reads nonquadratic_reason without scipy
     reason = nonquadratic_reason(problem.net)
     if reason is not None:
         raise SolverError(f"linear: energy is not quadratic in positions: {reason}; use newton")
@@ -71,6 +74,7 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, max_flips
 
 
 def _laplacian(net: Network) -> sp.csr_matrix:
+    import scipy.sparse as sp
     i, j, k = net.edges[:, 0], net.edges[:, 1], net.k
     n = net.n_nodes
     rows = np.concatenate([i, j, i, j])
@@ -95,6 +99,8 @@ def _orientation(net: Network, x: np.ndarray, previous: np.ndarray) -> np.ndarra
 
 def _floppy(net: Network, free: np.ndarray) -> bool:
     """A connected component (through k > 0 edges) with a free node but no held node."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
     stiff = net.edges[net.k > 0]
     n = net.n_nodes
     graph = sp.csr_matrix((np.ones(len(stiff)), (stiff[:, 0], stiff[:, 1])), shape=(n, n))

@@ -110,8 +110,9 @@ def make_problem(net: Network, hold: Hold, x0, energy: Energy | None) -> Problem
 
 def finish(problem: Problem, z: np.ndarray, e: float, g_full: np.ndarray, *, status: str,
            method: str, ftol: float, nit: int, nhev: int, wall_s: float, certify="auto",
-           factor=None) -> RelaxResult:
-    """Build the RelaxResult: judge convergence by fmax, find slack edges, certify the end."""
+           factor=None, hessian=None) -> RelaxResult:
+    """Build the RelaxResult: judge convergence by fmax, find slack edges, certify the end
+    (from ``hessian(z)``, by default the sparse ``problem.hessian``)."""
     x = problem.full(z)
     fm = problem.fmax(g_full)
     finite = np.isfinite(e) and np.all(np.isfinite(z)) and np.isfinite(fm)
@@ -128,7 +129,7 @@ def finish(problem: Problem, z: np.ndarray, e: float, g_full: np.ndarray, *, sta
     level = _certify_level(certify, problem.size)
     if level is not None:
         t0 = time.perf_counter()
-        cert = _certify(problem.hessian(z), level, factor)
+        cert = _certify((hessian or problem.hessian)(z), level, factor)
         result.certify_s = time.perf_counter() - t0
         result.is_minimum, result.min_eigenvalue = cert.is_minimum, cert.min_eigenvalue
         if cert.floppy:

@@ -88,12 +88,15 @@ def run_show(args: argparse.Namespace) -> int:
         print(f"  task set {set_name}{default}: {', '.join(tasks)}")
     if info["goal"]:
         print(f"  goal: {info['goal']}")
+    print(f"  relaxed by: {info['relaxation']['method']} ({info['relaxation']['chosen_by']})")
     return 0
 
 
 def describe(scene) -> dict:
     """What `scene show` prints, as data."""
+    from physics_server.solvers import method_for
     net = scene.network
+    method, why = method_for(net)
     names = {i: n for n, i in scene.edge_names.items()}
     units = scene.units if isinstance(scene.units, dict) else {}
     return {"name": scene.name, "nodes": int(net.n_nodes), "edges": int(net.n_edges), "unit": units.get("length"),
@@ -103,7 +106,8 @@ def describe(scene) -> dict:
                         for e, dof, (lo, hi) in zip(scene.tunable, scene.learns, scene.k_range)],
             "task_sets": {k: [t.name for t in v] for k, v in scene.task_sets.items()},
             "default_task_set": scene.default_task_set,
-            "goal": (scene.goal or {}).get("description")}
+            "goal": (scene.goal or {}).get("description"),
+            "relaxation": {"method": method, "chosen_by": why}}   # --solver auto's choice
 
 
 LARGE = 200_000  # generating a network this large takes a while: say so, with the memory it needs

@@ -244,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
         from supervisor.runtime.inproc import run_configs
         gc_tuning.tune()
         results = run_configs(scene, configs, L, on_step, tasks=tasks, actuator=actuator,
-                              on_start=record_start(record, args, actuator, journal), stiffness=stiffness,
+                              on_start=record_start(record, args, actuator, journal, scene), stiffness=stiffness,
                               journal=journal)
     except (NetworkError, SceneError) as exc:  # refused before the first step (e.g. a floppy network)
         print(f"clnet train: {exc}", file=sys.stderr)
@@ -288,12 +288,18 @@ def run_options(args: argparse.Namespace) -> dict:
 
 
 def record_start(record: Optional[RunRecord], args: argparse.Namespace, actuator=None,
-                 journal=None) -> Optional[Callable]:
+                 journal=None, scene=None) -> Optional[Callable]:
     """The Trainer's ``on_start``: the record's run.json (options, the actuator plug-in and its
-    options, calibration, initial evaluation), what a resume needs besides the steps; in
-    process also the physics' memory (``journal``)."""
+    options, calibration, initial evaluation, with ``scene`` the relaxation method that runs
+    and why), what a resume needs besides the steps; in process also the physics' memory
+    (``journal``)."""
     if record is None:
         return None
+    relaxation = None
+    if scene is not None:
+        from physics_server.solvers import method_for
+        method, why = method_for(scene.network, getattr(args, "solver", None) or "auto")
+        relaxation = {"method": method, "chosen_by": why}
 
     def on_start(out) -> None:
         bus_run = args.run if isinstance(getattr(args, "run", None), str) else None  # the bus run's id
@@ -304,7 +310,7 @@ def record_start(record: Optional[RunRecord], args: argparse.Namespace, actuator
         record.write_run({"options": run_options(args), "run": bus_run, "L_initial": out.L_initial,
                           "initial": {"errors": out.initial.errors, "costs": out.initial.costs},
                           "accuracy": out.accuracy, "request_token": out.request_token,
-                          "actuator": chosen})
+                          "actuator": chosen, **({"relaxation": relaxation} if relaxation else {})})
         if journal is not None:
             journal.checkpoint()
     return on_start
