@@ -96,7 +96,7 @@ def test_linear_solve_refused_on_1d_tension_only_edges():
                        fixed=[[True], [False], [True]])
     with pytest.raises(SolverError, match="tension-only"):
         relax(net, None, method="linear")
-    assert relax(net, None, method="auto").method == "newton"   # auto does not pick it
+    assert relax(net, None, method="auto").method == "dense"   # auto does not pick it (3 nodes: dense Newton)
 
 
 def test_training_with_the_linear_solver_on_a_2d_scene_fails_with_the_reason():
