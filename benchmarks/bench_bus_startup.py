@@ -151,9 +151,9 @@ def main() -> None:
         if args.json:
             print(json.dumps({"events": events, "load": before}))
             return
-        print(f"load {before:.1f}\n| s | process | event |\n|---|---|---|")
+        print(f"load {before:.1f}\n| s | process | event | its CPU s so far |\n|---|---|---|---|")
         for r in events:
-            print(f"| {r['t']:.3f} | {r['cmd']} | {r['event']} |")
+            print(f"| {r['t']:.3f} | {r['cmd']} | {r['event']} | {r['cpu']:.3f} |")
         return
     if args.per_step:
         out = per_step(args.runs)

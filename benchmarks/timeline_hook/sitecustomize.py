@@ -1,7 +1,7 @@
 """A start-up timeline of every process of a bus run (benchmarks/bench_bus_startup.py --timeline).
 
 Put on PYTHONPATH by the benchmark only; with ``CLNET_TIMELINE=<file>`` each Python process
-appends JSON lines ``{"pid", "cmd", "event", "t"}`` to that file (O_APPEND, one write a
+appends JSON lines ``{"pid", "cmd", "event", "cpu", "t"}`` to that file (O_APPEND, one write a
 line): when its interpreter reached this hook, each child it spawned, the first call of
 each function named in ``MARKS`` (begin and end) and its exit. Without the variable it does
 nothing. Wall clock (time.time), so the lines of all processes share one axis.
@@ -13,6 +13,7 @@ import functools
 import importlib.abc
 import json
 import os
+import resource
 import sys
 import time
 
@@ -45,8 +46,14 @@ def _cmd() -> str:
     return name
 
 
+def _cpu() -> float:
+    """CPU seconds of this process so far (all its threads, the interpreter's start included)."""
+    use = resource.getrusage(resource.RUSAGE_SELF)
+    return use.ru_utime + use.ru_stime
+
+
 def emit(event: str, when: float | None = None) -> None:
-    line = json.dumps({"pid": os.getpid(), "cmd": CMD, "event": event,
+    line = json.dumps({"pid": os.getpid(), "cmd": CMD, "event": event, "cpu": _cpu(),
                        "t": time.time() if when is None else when}) + "\n"
     fd = os.open(PATH, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
     try:
