@@ -38,22 +38,25 @@ FTOL = 1e-10
 
 
 def auto_table() -> list[str]:
-    rows = ["| scene | auto picks | why | auto: time to 1e-10 | linear | newton | fire | lbfgs |",
-            "|---|---|---|---|---|---|---|---|"]
+    rows = ["| scene | auto picks | why | auto: time to 1e-10 | linear | newton | dense | fire | lbfgs |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for name in SCENES:
         sc = load_scene(name, size=1000 if name == "random" else None, seed=0)
         case = bench.make_case(sc)
         method, why = default_method(sc.network)
         times = {}
-        for m in ("linear", "newton", "fire", "lbfgs"):
+        for m in ("linear", "newton", "dense", "fire", "lbfgs"):
             if m == "linear" and method != "linear":
                 times[m] = "refused"
+                continue
+            if m == "dense" and int((~case.hold.mask).sum()) > 4000:
+                times[m] = "refused (too large)"
                 continue
             best = min((relax(case.network, case.hold, x0=case.x0, method=m, ftol=FTOL, certify=False)
                         for _ in range(3)), key=lambda r: r.wall_s)
             times[m] = f"{best.wall_s * 1e3:.2f} ms" + ("" if best.success else f" ({best.message})")
         rows.append(f"| {name} | {method} | {why} | {times[method]} | {times['linear']} | {times['newton']} | "
-                    f"{times['fire']} | {times['lbfgs']} |")
+                    f"{times['dense']} | {times['fire']} | {times['lbfgs']} |")
     return rows
 
 
