@@ -11,9 +11,8 @@ Each iteration: the true Hessian H (the same per-edge blocks as ``Energy.hessian
 densely), its Cholesky factor if it is positive definite (an exact Newton step), else the
 projected Hessian (each element's negative curvature clamped to zero) plus a diagonal shift
 tau I, grown x100 until it factors: always a descent direction. Backtracking Armijo on the
-energy change summed without cancellation (``Problem.energy_change``), trial steps from the
-cubic through phi and phi' (linesearch.cubic_step); in the round-off regime a step is
-accepted when it lowers the gradient norm. The end point is certified from the same dense
+energy change summed without cancellation, Newton's own search (linesearch.armijo): in the
+round-off regime a step is accepted when it lowers the gradient norm. The end point is certified from the same dense
 Hessian (certify.py). A free DOF that no spring touches is floppy at once.
 
 Options: c1, backtrack, max_backtracks (Armijo), shift, max_shifts (diagonal shift of the
@@ -30,13 +29,12 @@ from ..energy import EdgeState, _edge_stiffness, _torsion_blocks, edge_state
 from ..errors import SolverError
 from ..network import Network
 from ..rigidity import _assemble, _pair_blocks
-from .linesearch import cubic_step
+from .linesearch import armijo
 from .problem import Problem, finish
 from .result import RelaxResult
 
 OPTIONS = {"c1": 1e-4, "backtrack": 0.5, "max_backtracks": 40, "shift": 1e-8, "max_shifts": 12}
 MAXITER = 500
-_EPS = np.finfo(float).eps
 
 
 def dense_hessian(net: Network, x: np.ndarray, free: np.ndarray, project: bool = False,
@@ -76,11 +74,11 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, c1: float
             status = "maxiter"
         else:
             p = _direction(problem, z, g, shift, max_shifts)
-            step = None if p is None else _line_search(problem, z, e, g, p, c1, backtrack, max_backtracks)
+            step = None if p is None else armijo(problem, z, e, g, p, c1, backtrack, max_backtracks)
             if step is None:
                 status = "stalled" if p is None else "linesearch"
             else:
-                z, e, g, g_full = step
+                _, z, e, g, g_full = step
                 nit += 1
     return finish(problem, z, e, g_full, status=status, method="dense", ftol=ftol, nit=nit,
                   nhev=problem.nhev, wall_s=time.perf_counter() - t0, certify=certify,
@@ -120,25 +118,3 @@ def _cholesky_solve(M: np.ndarray, g: np.ndarray) -> np.ndarray | None:
     except np.linalg.LinAlgError:
         return None
     return -np.linalg.solve(C.T, np.linalg.solve(C, g))
-
-
-def _line_search(problem: Problem, z, e, g, p, c1, backtrack, max_backtracks):
-    """Backtracking Armijo from the full step; (z, e, g, g_full) or None."""
-    gp = float(g @ p)
-    if not gp < 0:
-        return None
-    x, before = problem.full(z), problem.edge_state(z)
-    noise = 1e3 * _EPS * (abs(e) + 1.0)
-    gnorm = float(g @ g)
-    alpha = 1.0
-    for _ in range(max_backtracks):
-        z_new = z + alpha * p
-        e_new, g_new, g_full = problem.value_and_gradient(z_new)
-        phi = np.inf if not np.isfinite(e_new) else \
-            problem.energy_change(x, z_new - z, e, e_new, before, problem.edge_state(z_new))
-        if phi <= c1 * alpha * gp or (abs(alpha * gp) < noise and phi <= noise and float(g_new @ g_new) < gnorm):
-            return z_new, e_new, g_new, g_full
-        dphi = float(g_new @ p) if np.isfinite(phi) else np.inf
-        guess = cubic_step(0.0, 0.0, gp, alpha, phi, dphi, keep=0.0) if np.isfinite(phi) else 0.0
-        alpha = min(max(guess, 0.1 * alpha), backtrack * alpha)
-    return None

@@ -62,7 +62,7 @@ import scipy.sparse as sp
 
 from ..energy import rowdot
 from .factor import Factor, FactorError, factor_for
-from .linesearch import cubic_step
+from .linesearch import armijo
 from .problem import Problem, finish
 from .result import RelaxResult
 
@@ -72,7 +72,6 @@ MAXITER = 500
 MATRIX_FREE_PRODUCTS = 3    # products before the matrix is assembled: 0.5 ms / (0.24 - 0.08) at 1e4, 6.6 ms / (3.1 - 1.05) at 1e5
 QUADRATIC_FORCING = True   # see _forcing; the figures in BENCHMARKS.md (issue 11)
 BORROW_MAX = 64     # most DOFs a borrowed factorisation may lose (one solve each)
-EXTEND_MAX = 16.0   # longest extension of a step cut short by negative curvature
 # The local relaxation after a step on indefinite ground (_local): from this many free DOFs
 # (measured, the `random` scene's free state: 1e5 edges, 67k DOF, seeds 0-3, 15-17 -> 8-10
 # iterations, 1.5-1.7x faster, seed 1 9 -> 6-7, 1.3x; 4e4 edges, 27k DOF, 10-12 -> 8-9,
@@ -288,7 +287,7 @@ def solve(problem: Problem, ftol: float, maxiter: int | None, certify, cg_refres
             p = p * min(1.0, max_step / _largest_node_step(problem, p))
         if M.saw_negative:   # no model length: start at the last accepted step's (extended below)
             p = p * min(1.0, last_move / _largest_node_step(problem, p))
-        step = _line_search(problem, z, e, g, p, c1, backtrack, max_backtracks,
+        step = armijo(problem, z, e, g, p, c1, backtrack, max_backtracks,
                             extend=M.saw_negative)
         if step is None:
             status = "linesearch"
@@ -506,55 +505,6 @@ def _incidence(problem: Problem):
     _INCIDENCE[key] = (weakref.ref(pattern), operator)
     weakref.finalize(pattern, _INCIDENCE.pop, key, None)
     return operator
-
-
-def _line_search(problem: Problem, z, e, g, p, c1, backtrack, max_backtracks, extend=False):
-    """Backtracking Armijo on the energy change (solvers/change.py: no cancellation, so the
-    test stays meaningful down to the gradient's round-off), each trial step from the cubic
-    through phi(0), phi'(0), phi(alpha), phi'(alpha), kept in [0.1, backtrack] alpha.
-
-    ``extend`` (the step was cut short by negative curvature, so the model says nothing
-    about its length): after a full step is accepted, keep doubling while the energy drops.
-    Returns (alpha, z, e, g, g_full) or None.
-    """
-    gp = float(g @ p)
-    if not gp < 0:
-        return None
-    x, before = problem.full(z), problem.edge_state(z)
-    noise = 1e3 * _EPS * (abs(e) + 1.0)
-    gnorm = float(g @ g)
-
-    def trial(alpha):
-        z_new = z + alpha * p
-        e_new, g_new, g_full = problem.value_and_gradient(z_new)
-        if not np.isfinite(e_new):
-            return np.inf, np.inf, (alpha, z_new, e_new, g_new, g_full)
-        phi = problem.energy_change(x, z_new - z, e, e_new, before, problem.edge_state(z_new))
-        return phi, float(g_new @ p), (alpha, z_new, e_new, g_new, g_full)
-
-    alpha = 1.0
-    for _ in range(max_backtracks):
-        phi, dphi, point = trial(alpha)
-        if phi <= c1 * alpha * gp:
-            return _extended(trial, point, phi, gp, c1) if extend and alpha >= 1.0 else point
-        if abs(alpha * gp) < noise and phi <= noise and float(point[3] @ point[3]) < gnorm:
-            return point   # round-off regime: the gradient norm still drops
-        guess = cubic_step(0.0, 0.0, gp, alpha, phi, dphi, keep=0.0) if np.isfinite(phi) else 0.0
-        alpha = min(max(guess, 0.1 * alpha), backtrack * alpha)
-    return None
-
-
-def _extended(trial, point, phi, gp, c1):
-    """Double an accepted full step while the energy keeps dropping (up to EXTEND_MAX)."""
-    best, best_phi = point, phi
-    alpha = point[0]
-    while alpha * 2.0 <= EXTEND_MAX:
-        alpha *= 2.0
-        phi, _, candidate = trial(alpha)
-        if not phi <= best_phi + c1 * (alpha - best[0]) * gp:
-            break
-        best, best_phi = candidate, phi
-    return best
 
 
 def _largest_node_step(problem: Problem, p: np.ndarray) -> float:
