@@ -60,8 +60,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     sys.setswitchinterval(0.0002)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
                         stream=sys.stderr)
-    from physics_server.measure_late import sparse_modules, warm_up
-    warm_up()  # the relaxing code loads while the session opens and the token goes up (the supervisor checks the scene first)
+    from physics_server.measure_late import MEASURE, sparse_modules, warm_up
     import zenoh
 
     from physics_server import server
@@ -75,7 +74,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         scene = load_scene(args.scene, size=args.size, seed=args.seed)
         if args.learn:
             scene = scene.with_learning(args.learn)
-        warm_up(sparse_modules(scene.network))  # scipy, for a scene relaxed sparsely (none for a small one)
+        # the relaxing code (and scipy, for a scene relaxed sparsely) loads while the session
+        # opens and the token goes up: the supervisor checks the scene first
+        warm_up((MEASURE, *sparse_modules(scene.network)))
         service = None
         if args.lab is not None:
             from physics_server.lab.hosting import hosted_service

@@ -409,7 +409,8 @@ def _scene(args: argparse.Namespace):
 def run_training(args: argparse.Namespace) -> int:
     """`clnet train SCENE --transport zenoh`: the whole system as processes on this host.
 
-    The router's socket is chosen and the physics server started first, so that its imports
+    The router's socket is chosen and the physics server started first (then the reaper), so
+    that its imports, the longest way to a ready component (bench_bus_startup.py --timeline),
     overlap with this process reading the scene for its tunable edges; a scene that cannot
     be read stops everything and exits 2 (one line: the supervisor, whose errors show here,
     starts after). The agents (light: no numpy) follow. Whatever the end (success, failure,
@@ -426,11 +427,11 @@ def run_training(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     code = 1
     try:
-        stack.start_reaper()
         stack.secure()  # the supervisor's and the physics server's roles need no edge list
         stack.set_endpoint(stack.private_endpoint())
         stack.start_physics(args.scene, getattr(args, "size", None), getattr(args, "seed", None),
                             extra=getattr(args, "physics_extra", ()), learn=getattr(args, "learn", None))  # e.g. `clnet lab`'s measured network
+        stack.start_reaper()  # after the physics server, the start-up's longest path (it dies with us meanwhile)
         try:
             scene = _scene(args)
             edges = [str(int(e)) for e in scene.tunable]
