@@ -66,3 +66,18 @@ def test_the_physics_server_of_a_larger_scene_imports_it_beside_its_start_not_be
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip().splitlines()[-1] == "0 True"
+
+
+def test_clnet_train_starts_the_physics_server_before_it_imports_numpy():
+    """The physics server is the longest way to a ready component (bench_bus_startup.py
+    --timeline): `clnet train` starts it before its own numpy (0.1 s of CPU), which it needs
+    only to read the scene for the agents' edge list."""
+    code = ("import sys; import supervisor.runtime.launcher as l\n"
+            "def seen(self, *a, **k):\n"
+            "    print('numpy' in sys.modules, flush=True); raise SystemExit(0)\n"
+            "l.Stack.start_physics = seen\n"
+            "from supervisor.cli import main\n"
+            "main(['train', 'symmetry-sim', '--transport', 'zenoh', '--steps', '3', '--no-record'])")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "False"

@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
-from typing import Any, Mapping, Optional
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, Mapping, Optional
 
 from edge_agent.protocol import RESUMABLE_HALTS
 from supervisor.errors import SupervisorError
@@ -31,6 +30,13 @@ EDGES_FILE = "edges.f64"
 INLINE_EDGES = 2048  # per-edge columns longer than this go to EDGES_FILE
 EDGE_COLUMNS = ("L", "L_before", "dL_requested", "dL_done", "k", "k_before", "dk_requested", "dk_done")
 
+if TYPE_CHECKING:
+    import numpy as np
+# numpy is imported where arrays are made, not with this module: `clnet train` checks its
+# record's directory before it starts the physics server, the longest way to a ready
+# component of a bus run, and numpy is half of its own start (BENCHMARKS.md, "Issue 25:
+# start-up, session 2"); a value is of a numpy type only once numpy is imported
+
 
 def jsonable(value: Any) -> Any:
     """``value`` with numpy types, tuples and non-finite floats made strict-JSON ready."""
@@ -40,13 +46,18 @@ def jsonable(value: Any) -> Any:
         if _finite_floats(value):  # a row's per-edge lists: 10^4 floats each, as they are
             return list(value)
         return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
+    np = sys.modules.get("numpy")
+    if np is None:
+        bools, ints, floats = bool, int, float
+    elif isinstance(value, np.ndarray):
         return jsonable(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
+    else:
+        bools, ints, floats = (bool, np.bool_), (int, np.integer), (float, np.floating)
+    if isinstance(value, bools):
         return bool(value)
-    if isinstance(value, (int, np.integer)):
+    if isinstance(value, ints):
         return int(value)
-    if isinstance(value, (float, np.floating)):
+    if isinstance(value, floats):
         f = float(value)
         return f if math.isfinite(f) else None
     return value
@@ -57,6 +68,7 @@ def _finite_floats(values: list | tuple) -> bool:
     lists took 48 ms item by item, more than the step's own physics)."""
     if not values or not all(type(v) is float for v in values):
         return False
+    import numpy as np
     return bool(np.isfinite(np.fromiter(values, np.float64, len(values))).all())
 
 
@@ -185,6 +197,7 @@ class RunRecord:
 def _edge_block(row: dict) -> Optional[tuple[list[str], np.ndarray]]:
     """The row's per-edge columns longer than INLINE_EDGES, taken out of it as one
     (columns, edges) float64 array; None when the row keeps them inline."""
+    import numpy as np
     names = [n for n in EDGE_COLUMNS if isinstance(row.get(n), (list, tuple, np.ndarray))
              and len(row[n]) > INLINE_EDGES]
     if not names:
@@ -201,6 +214,7 @@ def _with_columns(row: dict, directory: Path, as_lists: bool) -> dict:
     ref = row.get("edge_columns")
     if ref is None:
         return row
+    import numpy as np
     out = {k: v for k, v in row.items() if k != "edge_columns"}
     try:
         count, names, offset = int(ref["count"]), list(ref["names"]), int(ref["offset"])
@@ -216,6 +230,7 @@ def _with_columns(row: dict, directory: Path, as_lists: bool) -> dict:
 
 def _as_json_list(column: np.ndarray) -> list:
     """What the row would hold inline: floats, None where not finite."""
+    import numpy as np
     values = column.tolist()
     for i in np.flatnonzero(~np.isfinite(column)):
         values[i] = None
