@@ -22,7 +22,7 @@ PATH = os.environ.get("CLNET_TIMELINE")
 MARKS = {
     "zenoh": ["open"],
     "physics_server.measure_late": ["measure"],
-    "physics_server.server": ["main"],
+    "physics_server.server": ["main", "PhysicsServer.start", "PhysicsServer.serve"],
     "edge_agent.bus.node": ["serve"],
     "supervisor.runtime.bus": ["check_scene", "Presence.wait_roster", "RemotePhysics.setup", "publish_halt"],
     "supervisor.runtime.inproc": ["Trainer.configure", "Trainer._calibrate", "evaluate"],
