@@ -12,8 +12,9 @@ densely), its Cholesky factor if it is positive definite (an exact Newton step),
 projected Hessian (each element's negative curvature clamped to zero) plus a diagonal shift
 tau I, grown x100 until it factors: always a descent direction. Backtracking Armijo on the
 energy change summed without cancellation, Newton's own search (linesearch.armijo): in the
-round-off regime a step is accepted when it lowers the gradient norm. The end point is certified from the same dense
-Hessian (certify.py). A free DOF that no spring touches is floppy at once.
+round-off regime a step is accepted when it lowers the gradient norm. The end point is
+certified from the same dense Hessian (certify.py). A free DOF that no spring touches is
+floppy at once.
 
 Options: c1, backtrack, max_backtracks (Armijo), shift, max_shifts (diagonal shift of the
 projected Hessian: relative start, x100 growths).
