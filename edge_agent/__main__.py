@@ -73,6 +73,7 @@ def read_edges_file(path: Path) -> list[str]:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    gc_tuning.early()  # the imports below are start-up's bulk: collected as rarely as after it
     args = build_parser().parse_args(argv)
     # the main thread waits on answers the Zenoh callback threads hand over while they decode
     # replies: switch often, so a hand-over is not held up by the default 5 ms GIL interval

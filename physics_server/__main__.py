@@ -49,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    gc_tuning.early()  # the imports below are start-up's bulk: collected as rarely as after it
     parser = build_parser()
     args = parser.parse_args(argv)
     given = [s for s in (args.scene, args.scene_option) if s is not None]

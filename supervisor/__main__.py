@@ -21,7 +21,7 @@ import sys
 import time
 from typing import Optional, Sequence
 
-from edge_agent.bus import lifeline
+from edge_agent.bus import gc_tuning, lifeline
 from edge_agent.bus.zenoh_config import ConfigError, add_zenoh_arguments, config_from_args
 
 from supervisor.cli.cmd_train import add_train_arguments
@@ -57,7 +57,6 @@ def run_supervisor(args: argparse.Namespace) -> int:
     import zenoh
 
     from edge_agent import protocol as p
-    from edge_agent.bus import gc_tuning
     from edge_agent.errors import ProtocolError
 
     from supervisor.runtime import bus
@@ -182,6 +181,7 @@ def _interrupt(signum, frame) -> None:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    gc_tuning.early()  # the imports of run_supervisor are start-up's bulk: collected as rarely as after it
     parser = build_parser()
     args = parser.parse_args(argv)
     from supervisor.cli.options import resolve_scene

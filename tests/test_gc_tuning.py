@@ -48,3 +48,30 @@ def test_clnet_gc_default_keeps_cpythons_settings() -> None:
     assert got["changed"] is False
     assert got["after"] == got["before"] and got["frozen"] == 0
     assert got["cycle_collected"]
+
+
+EARLY = """
+import gc, json, sys
+from edge_agent.bus import gc_tuning
+changed = gc_tuning.early() if sys.argv[1] == "early" else None
+before = [s["collections"] for s in gc.get_stats()]
+kept = [[i] for i in range(30000)]    # what imports build: containers, none of them garbage
+after = [s["collections"] for s in gc.get_stats()]
+print(json.dumps({"changed": changed, "young": after[0] - before[0], "threshold": gc.get_threshold()}))
+"""
+
+
+def early(how: str, **env: str) -> dict:
+    out = subprocess.run([sys.executable, "-c", EARLY, how], capture_output=True, text=True, check=True, cwd=ROOT,
+                         env={**os.environ, **env})
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_early_collects_start_up_s_imports_as_rarely_as_tune_will() -> None:
+    from edge_agent.bus.gc_tuning import THRESHOLDS
+    plain, raised = early("plain", CLNET_GC=""), early("early", CLNET_GC="")
+    assert plain["young"] >= 30                        # CPython's 700: about one each 700 containers
+    assert raised["changed"] is True and tuple(raised["threshold"]) == THRESHOLDS
+    assert raised["young"] <= 30000 // THRESHOLDS[0] + 1
+    kept = early("early", CLNET_GC="default")
+    assert kept["changed"] is False and kept["young"] == plain["young"]

@@ -1,7 +1,7 @@
 """A start-up timeline of every process of a bus run (benchmarks/bench_bus_startup.py --timeline).
 
 Put on PYTHONPATH by the benchmark only; with ``CLNET_TIMELINE=<file>`` each Python process
-appends JSON lines ``{"pid", "cmd", "event", "cpu", "t"}`` to that file (O_APPEND, one write a
+appends JSON lines ``{"pid", "cmd", "event", "cpu", "gc", "t"}`` (gc: the collections of each generation so far) to that file (O_APPEND, one write a
 line): when its interpreter reached this hook, each child it spawned, the first call of
 each function named in ``MARKS`` (begin and end) and its exit. Without the variable it does
 nothing. Wall clock (time.time), so the lines of all processes share one axis.
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import atexit
 import functools
+import gc
 import importlib.abc
 import json
 import os
@@ -54,6 +55,7 @@ def _cpu() -> float:
 
 def emit(event: str, when: float | None = None) -> None:
     line = json.dumps({"pid": os.getpid(), "cmd": CMD, "event": event, "cpu": _cpu(),
+                       "gc": [g["collections"] for g in gc.get_stats()],
                        "t": time.time() if when is None else when}) + "\n"
     fd = os.open(PATH, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
     try:

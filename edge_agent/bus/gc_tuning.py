@@ -20,6 +20,21 @@ import os
 THRESHOLDS = (20_000, 50, 100)   # generation 0 every 20,000 net container allocations (CPython: 700)
 
 
+def early() -> bool:
+    """At the start of an entry point's ``main``, before its late imports: collect the young
+    generation as rarely as ``tune`` will. Start-up's imports build tens of thousands of
+    containers, none of them garbage, and CPython's thresholds walk them again and again
+    (the physics server's imports: 65 young and 5 middle collections, 28 of their 226 ms of
+    CPU at load 20). To its session: physics server 72 / 6 -> 29 / 2 collections, supervisor
+    69 / 6 -> 39 / 3, agent 40 / 3 -> 33 / 2 (most of an agent's imports are its module's
+    own, before ``main``). ``tune`` then collects once and freezes what they built. False
+    (nothing changed) when ``CLNET_GC`` is "default"."""
+    if os.environ.get("CLNET_GC", "").lower() == "default":
+        return False
+    gc.set_threshold(*THRESHOLDS)
+    return True
+
+
 def tune() -> bool:
     """Freeze the objects alive now and set ``THRESHOLDS``; False (nothing changed) when
     ``CLNET_GC`` is "default". Call it once start-up is done, before the steps."""
