@@ -26,12 +26,17 @@ PATHS = {
 }
 
 
+def last_line(code: str) -> str:
+    """What ``code`` printed last, run in a fresh interpreter (which must succeed)."""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    return done.stdout.strip().splitlines()[-1]
+
+
 @pytest.mark.parametrize("name", sorted(PATHS))
 def test_no_scipy_on_the_way_to_the_bus(name):
     code = PATHS[name] + "; import sys; print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))"
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.strip().splitlines()[-1] == "[]", f"{name} imported scipy"
+    assert last_line(code) == "[]", f"{name} imported scipy"
 
 
 # the physics server's own way: its entry point's imports and warm-up for the scene, then a
@@ -48,10 +53,7 @@ SERVER = ("import physics_server.__main__, zenoh; from physics_server import ser
 
 
 def test_the_physics_server_of_a_small_scene_never_imports_scipy():
-    done = subprocess.run([sys.executable, "-c", SERVER.format(scene="symmetry-sim")], capture_output=True,
-                          text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.strip().splitlines()[-1] == "0 dense False"
+    assert last_line(SERVER.format(scene="symmetry-sim")) == "0 dense False"
 
 
 def test_the_physics_server_of_a_larger_scene_imports_it_beside_its_start_not_before():
@@ -63,9 +65,7 @@ def test_the_physics_server_of_a_larger_scene_imports_it_beside_its_start_not_be
             "from physics_server.scenes import load_scene; "
             "warm_up(sparse_modules(load_scene('nonlinear-39').network)).join(); "
             "print(len(before), 'scipy.sparse.linalg' in sys.modules)")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.strip().splitlines()[-1] == "0 True"
+    assert last_line(code) == "0 True"
 
 
 def test_clnet_train_starts_the_physics_server_before_it_imports_numpy():
@@ -78,6 +78,4 @@ def test_clnet_train_starts_the_physics_server_before_it_imports_numpy():
             "l.Stack.start_physics = seen\n"
             "from supervisor.cli import main\n"
             "main(['train', 'symmetry-sim', '--transport', 'zenoh', '--steps', '3', '--no-record'])")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.strip().splitlines()[-1] == "False"
+    assert last_line(code) == "False"
