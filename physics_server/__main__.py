@@ -49,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    gc_tuning.early()  # the imports below are start-up's bulk: collected as rarely as after it
     parser = build_parser()
     args = parser.parse_args(argv)
     given = [s for s in (args.scene, args.scene_option) if s is not None]
@@ -60,8 +61,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     sys.setswitchinterval(0.0002)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
                         stream=sys.stderr)
-    from physics_server.measure_late import warm_up
-    warm_up()  # scipy loads while the session opens and the token goes up (the supervisor checks the scene first)
+    from physics_server.measure_late import MEASURE, sparse_modules, warm_up
     import zenoh
 
     from physics_server import server
@@ -75,6 +75,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         scene = load_scene(args.scene, size=args.size, seed=args.seed)
         if args.learn:
             scene = scene.with_learning(args.learn)
+        # the relaxing code (and scipy, for a scene relaxed sparsely) loads while the session
+        # opens and the token goes up: the supervisor checks the scene first
+        warm_up((MEASURE, *sparse_modules(scene.network)))
         service = None
         if args.lab is not None:
             from physics_server.lab.hosting import hosted_service
