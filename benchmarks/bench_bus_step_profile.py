@@ -14,13 +14,15 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import os
 import sys
 import time
 from pathlib import Path
 
 import zenoh
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if not os.environ.get("PYTHONPATH"):  # an A/B run names the tree it measures by PYTHONPATH
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import supervisor.__main__ as sup_main  # noqa: E402
 from benchmarks.common import timed_in_place  # noqa: E402

@@ -30,7 +30,8 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not os.environ.get("PYTHONPATH"):  # an A/B run names the tree it measures by PYTHONPATH
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from edge_agent import protocol as p  # noqa: E402
 from edge_agent.actuators.pty_device import PtyMotor  # noqa: E402

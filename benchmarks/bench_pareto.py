@@ -19,7 +19,8 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # 2 shared cores: no BLAS threads spinning
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if not os.environ.get("PYTHONPATH"):  # an A/B run names the tree it measures by PYTHONPATH
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from physics_server.scenes import load_scene  # noqa: E402
 from supervisor.studies import bench  # noqa: E402

@@ -30,7 +30,8 @@ from pathlib import Path
 
 # one BLAS thread: on 2 shared cores a threaded dense eigensolve spins against other work
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if not os.environ.get("PYTHONPATH"):  # an A/B run names the tree it measures by PYTHONPATH
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.common import REFERENCE_STEP, Timed, power_fit, timed_in_place  # noqa: E402
 from physics_server.scenes import load_scene  # noqa: E402

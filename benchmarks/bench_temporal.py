@@ -11,7 +11,8 @@ import argparse
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+if not os.environ.get("PYTHONPATH"):  # an A/B run names the tree it measures by PYTHONPATH
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from physics_server.scenes import load_scene  # noqa: E402
 from supervisor.studies.temporal import compare_rules, first_below, range_against_timescales  # noqa: E402

@@ -32,3 +32,24 @@ def test_every_benchmark_script_starts_and_prints_its_usage():
                 proc.kill()
                 proc.wait()
     assert not failed, failed
+
+
+def test_a_benchmark_measures_the_tree_pythonpath_names(tmp_path):
+    """An A/B run names its baseline tree by PYTHONPATH: no script may put its own tree before
+    it (ten did, so a baseline run measured the tree it was started from)."""
+    other = tmp_path / "other-tree"
+    for package in ("physics_server", "supervisor", "edge_agent", "clnet"):
+        (other / package).mkdir(parents=True)
+        (other / package / "__init__.py").write_text("raise SystemExit('the other tree was imported')\n")
+    env = {"PYTHONPATH": str(other), "PATH": str(Path(sys.executable).parent)}
+    wrong, reached = {}, 0
+    for script in scripts():
+        done = subprocess.run([sys.executable, "-X", "importtime", str(script), "--help"], capture_output=True,
+                              text=True, cwd=tmp_path, env=env, timeout=180)
+        if "the other tree was imported" in done.stderr:
+            reached += 1
+        elif any(line.rsplit("|", 1)[-1].strip().split(".")[0] in ("physics_server", "supervisor", "edge_agent")
+                 for line in done.stderr.splitlines() if line.startswith("import time:")):
+            wrong[script.name] = "imported the project from its own tree"  # (scripts that import lazily: neither)
+    assert not wrong, wrong
+    assert reached >= 10
