@@ -48,6 +48,7 @@ from edge_agent.protocol import (
     check_id,
     from_map,
 )
+from edge_agent.core.limits import MoveLimits
 from edge_agent.core.stiffness import SimulatedStiffness, stiffness_update
 from edge_agent.core.temporal import TemporalMemory, TemporalParams
 from edge_agent.core.temporal_agent import TemporalEdge
@@ -94,7 +95,9 @@ class EdgeAgent:
         self._temporal: Optional[TemporalEdge] = None  # the temporal rule's memory (configured with it)
         self._last: dict[str, tuple[Message, Message]] = {}
         self._revision = 0
-        self._move: Optional[dict] = None  # the journal of the last move (see ``move``)
+        self._move: Optional[dict] = None  # the journal of the last move (see ``move``; its message unmapped)
+        self._limits: Optional[MoveLimits] = None  # the plug-in choice's limits for the configured travel
+        self._in_memory = False  # ``moves_in_memory``, fixed when the actuators are built
         self.on_move: Optional[OnMove] = None  # a host's hook, before and after each move
 
     # ------------------------------------------------------------ read-only view
@@ -145,7 +148,7 @@ class EdgeAgent:
         not move, or cannot say where it is) or "recovered" (a restart found an intent and
         read the device)), ``L`` (the position read back; None while asked or unknown),
         ``error``; primitives only."""
-        return None if self._move is None else dict(self._move)
+        return None if self._move is None else _journal_map(self._move)
 
     def state(self) -> AgentState:
         memory = self._memory
@@ -235,6 +238,7 @@ class EdgeAgent:
                 raise _Refusal(Reason.BAD_VALUE, f"stiffness actuator refused the configuration: {exc}") from None
         self._actuator, self._stiffness, self._config, self._completed = actuator, stiffness, message, message.step
         self._temporal = temporal
+        self._actuators_set()
         return Configured(run=self._run, step=message.step, edge=self._edge, L=actuator.position, re=message.id,
                           k=None if stiffness is None else stiffness.position)
 
@@ -306,14 +310,14 @@ class EdgeAgent:
         if learns_L:  # first: a turnbuckle that did not move refuses with nothing changed, k included
             self._check_limits(before, target)  # the framework's limits, before the device is asked
             self.actuator_fault = None  # this move's, if any, for the journal and the host's log
-            self._journal(dict(step=message.step, task=message.task, state="intent", L=None, error=None,
-                               requested=requested, saturated=target != wanted, message=message.to_map(),
-                               **{"from": before, "to": target}))
+            self._journal({"step": message.step, "task": message.task, "state": "intent", "L": None, "error": None,
+                           "requested": requested, "saturated": target != wanted, "message": message,
+                           "from": before, "to": target})
             try:
                 reached = actuator.move_to(target)
             except Exception as exc:  # ActuatorError, or a device's own error (OSError, ...)
                 reached = self._after_fault(actuator, before, target, exc)
-            self._journal(dict(self._move or {}, state="done", L=reached, error=self.actuator_fault))
+            self._journal_outcome("done", reached, self.actuator_fault)
         stiffness = None if dk is None else self._stiffness_move(dk, only=not learns_L)
         self._completed, self._memory = message.step, None
         k_fields = {} if stiffness is None else stiffness
@@ -327,11 +331,17 @@ class EdgeAgent:
         if self._stopped:
             raise _Refusal(Reason.BAD_VALUE, f"edge {self._edge}: move from L = {start!r} to {target!r} refused: "
                            "the actuator was stopped (emergency stop); restart the agent to move it again")
-        limits = getattr(self._factory, "limits", None)
-        found = limits(self._config.L_min, self._config.L_max) if callable(limits) else None  # type: ignore[union-attr]
-        text = None if found is None else found.refusal(self._edge, start, target)
+        text = None if self._limits is None else self._limits.refusal(self._edge, start, target)
         if text is not None:
             raise _Refusal(Reason.BAD_VALUE, text)
+
+    def _actuators_set(self) -> None:
+        """The configuration or its actuators changed: what each move needs is looked up once
+        here, not per message (the limits of the travel; whether the moves are in memory)."""
+        config, limits = self._config, getattr(self._factory, "limits", None)
+        self._limits = limits(config.L_min, config.L_max) if callable(limits) and config is not None else None
+        self._in_memory = (type(self._actuator) is SimulatedTurnbuckle and self.actuator_record is None
+                           and (self._stiffness is None or type(self._stiffness) is SimulatedStiffness))
 
     def stop_actuators(self) -> bool:
         """Emergency stop: the optional ``stop()`` of the actuators (from any thread; a move in
@@ -376,13 +386,13 @@ class EdgeAgent:
             where = read_back(actuator)
         except Exception as again:
             if journaled:
-                self._journal(dict(self._move or {}, state="fault", L=None, error=self.actuator_fault))
+                self._journal_outcome("fault", None, self.actuator_fault)
             raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
                            f"{exc}; its position cannot be read back ({again}); nothing changed, the agent "
                            f"still holds L = {before!r}", kept=journaled) from None
         if where == before:
             if journaled:
-                self._journal(dict(self._move or {}, state="fault", L=where, error=self.actuator_fault))
+                self._journal_outcome("fault", where, self.actuator_fault)
             raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
                            f"{exc}; it did not move (L = {before!r}); nothing changed", kept=journaled) from None
         return where
@@ -391,6 +401,14 @@ class EdgeAgent:
         """The move's journal entry, kept in ``move`` and handed to the host's ``on_move``
         (which writes the state file: the intent is on disk before the device is asked)."""
         self._move = entry
+        if self.on_move is not None:
+            self.on_move(self, dict(entry, edge=self._edge))
+
+    def _journal_outcome(self, state: str, L: Optional[float], error: Optional[str]) -> None:
+        """The move's outcome into its entry (updated in place: a host got a copy of the intent)."""
+        entry = self._move
+        assert entry is not None  # the intent came first
+        entry["state"], entry["L"], entry["error"] = state, L, error
         if self.on_move is not None:
             self.on_move(self, dict(entry, edge=self._edge))
 
@@ -412,7 +430,7 @@ class EdgeAgent:
             t = self._temporal
             out["temporal"] = {"memory": t.memory.snapshot(), "target": t.target, "moved": t.moved}
         if self._move is not None:  # the move journal (files without it stay readable)
-            out["move"] = dict(self._move)
+            out["move"] = _journal_map(self._move)
         record = self.actuator_record
         if record is not None:  # a plug-in other than the plain simulated turnbuckle: which one
             out["actuator_plugin"] = record
@@ -428,8 +446,7 @@ class EdgeAgent:
     def moves_in_memory(self) -> bool:
         """Its actuators are the plain simulations (a turnbuckle, a spring): a move cannot fail or
         leave a device elsewhere, so a host may save its state once a step, as a bank does."""
-        return (type(self._actuator) is SimulatedTurnbuckle and self.actuator_record is None
-                and (self._stiffness is None or type(self._stiffness) is SimulatedStiffness))
+        return self._in_memory
 
     @property
     def actuator_record(self) -> Optional[dict]:
@@ -491,6 +508,7 @@ class EdgeAgent:
             agent._stiffness = agent._restore_stiffness(snap, config)
         if config is not None and config.rule == "temporal":
             agent._temporal = _restore_temporal(agent._edge, config, actuator, snap.get("temporal"))
+        agent._actuators_set()
         for kind, (msg, reply) in snap["replies"].items():
             message = from_map(msg)
             if message.KIND != kind or kind not in _HANDLED:
@@ -571,6 +589,13 @@ def _restore_temporal(edge: str, config: Configure, actuator: Any, saved: Any) -
     out.memory = TemporalMemory.restore(params, saved["memory"])
     out.target, out.moved = float(saved["target"]), float(saved["moved"])
     return out
+
+
+def _journal_map(entry: dict) -> dict:
+    """A journal entry as primitives: its clamped message mapped (kept as the object until a
+    state file or a reader needs it: mapping it at every move cost about as much as the move)."""
+    message = entry.get("message")
+    return dict(entry, message=message.to_map()) if isinstance(message, Message) else dict(entry)
 
 
 def read_back(actuator: Actuator) -> float:

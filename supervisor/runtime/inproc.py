@@ -70,6 +70,7 @@ class InProcTransport:
         replies: list[Message] = []
         self.partial = replies
         stopped: Optional[Refused] = None
+        journal = self.journal
         for m in messages:
             agent = self.agents.get(getattr(m, "edge", None))
             if agent is None:
@@ -79,11 +80,14 @@ class InProcTransport:
                                        text=f"not asked: the run stopped at edge {stopped.edge}; it did not move",
                                        re=getattr(m, "id", "")))
                 continue
-            before = agent.revision
-            reply = agent.handle(m)
+            if journal is None:
+                reply = agent.handle(m)
+            else:
+                before = agent.revision
+                reply = agent.handle(m)
+                if agent.revision != before:
+                    journal.changed(agent)
             replies.append(reply)
-            if self.journal is not None and agent.revision != before:
-                self.journal.changed(agent)
             fault, agent.actuator_fault = agent.actuator_fault, None
             if fault is not None and isinstance(reply, Actuated):  # moved part of the way: said, as a host does
                 log.warning("edge %s: actuator fault, the move stopped at L = %r: %s", agent.edge, reply.L, fault)

@@ -85,15 +85,15 @@ class StepFailed(TrainingError):
 
 def moves_refused(ids: Sequence[str], replies: Iterable[Message]) -> Optional[MovesRefused]:
     """The per-edge replies of a clamped phase as a MovesRefused when one is a refusal."""
+    replies = list(replies)
+    refusals = {reply.edge: reply for reply in replies if isinstance(reply, Refused)}
+    if not refusals:  # the usual phase: nothing more to build
+        return None
     index = {e: i for i, e in enumerate(ids)}
-    L, refusals = np.full(len(ids), np.nan), {}
+    L = np.full(len(ids), np.nan)
     for reply in replies:
         if isinstance(reply, Actuated) and reply.edge in index:
             L[index[reply.edge]] = reply.L
-        elif isinstance(reply, Refused):
-            refusals[reply.edge] = reply
-    if not refusals:
-        return None
     first = min(refusals.values(), key=lambda r: index.get(r.edge, len(ids)))
     return MovesRefused.of(first, L, refusals)
 
