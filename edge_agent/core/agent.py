@@ -310,15 +310,14 @@ class EdgeAgent:
         if learns_L:  # first: a turnbuckle that did not move refuses with nothing changed, k included
             self._check_limits(before, target)  # the framework's limits, before the device is asked
             self.actuator_fault = None  # this move's, if any, for the journal and the host's log
-            self._journal({"step": message.step, "task": message.task, "state": "intent", "L": None, "error": None,
-                           "requested": requested, "saturated": target != wanted, "message": message,
-                           "from": before, "to": target})
+            self._journal(_intent(message, "L", before, target, requested, target != wanted))
             try:
                 reached = actuator.move_to(target)
             except Exception as exc:  # ActuatorError, or a device's own error (OSError, ...)
                 reached = self._after_fault(actuator, before, target, exc)
             self._journal_outcome("done", reached, self.actuator_fault)
-        stiffness = None if dk is None else self._stiffness_move(dk, only=not learns_L)
+        L_move = {"from": before, "requested": requested, "saturated": target != wanted} if learns_L else None
+        stiffness = None if dk is None else self._stiffness_move(message, dk, L_move)
         self._completed, self._memory = message.step, None
         k_fields = {} if stiffness is None else stiffness
         return Actuated(run=self._run, step=message.step, task=message.task, edge=self._edge, L=reached,
@@ -350,15 +349,21 @@ class EdgeAgent:
         stopped = [stop_actuator(a) for a in (self._actuator, self._stiffness) if a is not None]
         return any(stopped)
 
-    def _stiffness_move(self, requested: float, only: bool) -> dict:
-        """Carry out dk; the Actuated fields it gives. A fault is read back as for L; when k is
-        the edge's only degree of freedom a move that did not happen refuses the message (it
-        can be retried), else k stays where the device says and L's move stands."""
-        config, stiffness = self._config, self._stiffness
+    def _stiffness_move(self, message: ClampedLength, requested: float, L_move: Optional[dict]) -> dict:
+        """Carry out dk, journaled as an L move is (``dof`` "k"); the Actuated fields it gives.
+        A fault is read back as for L; when k is the edge's only degree of freedom a move that
+        did not happen refuses the message (kept, as L's: a re-send is answered, the step's
+        free length re-arms it), else k stays where the device says and L's move stands
+        (``L_move``, kept in the entry: a restart during the k move completes the step with it)."""
+        config, stiffness, only = self._config, self._stiffness, L_move is None
         assert config is not None and stiffness is not None and config.k_min is not None
         before = stiffness.position
         wanted = before + requested
         target = min(max(wanted, config.k_min), config.k_max)  # type: ignore[type-var]
+        if only:
+            self.actuator_fault = None
+        entry = _intent(message, "k", before, target, requested, target != wanted)
+        self._journal(entry if only else dict(entry, L_move=L_move))
         try:
             reached = stiffness.move_to(target)
         except Exception as exc:
@@ -367,6 +372,7 @@ class EdgeAgent:
             else:
                 self.actuator_fault = f"stiffness: {type(exc).__name__}: {exc}"
                 reached = stiffness.position
+        self._journal_outcome("done", reached, self.actuator_fault)
         return {"k": reached, "dk_requested": requested, "dk_done": reached - before,
                 "k_saturated": target != wanted}
 
@@ -379,22 +385,23 @@ class EdgeAgent:
         memory and L unchanged, so the identical message can be retried."""
         self.actuator_fault = f"{type(exc).__name__}: {exc}"
         what = STOPPED_PREFIX if getattr(exc, "stops_run", False) else "actuator fault on edge"
-        # the turnbuckle's moves are journaled and their refusal kept, not the spring's (whose
-        # refusal stays unkept, as the bank's: a k fault refuses with nothing changed, retried)
-        journaled = actuator is self._actuator
+        # journaled moves (the turnbuckle's, the spring's): their refusal is kept; a temporal
+        # sample's fault is not a move the journal began (it is taken again, unkept)
+        journaled = self._move is not None and self._move["state"] == "intent"
+        name = "k" if actuator is self._stiffness else "L"
         try:
             where = read_back(actuator)
         except Exception as again:
             if journaled:
                 self._journal_outcome("fault", None, self.actuator_fault)
-            raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
+            raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to {name} = {target!r}: "
                            f"{exc}; its position cannot be read back ({again}); nothing changed, the agent "
-                           f"still holds L = {before!r}", kept=journaled) from None
+                           f"still holds {name} = {before!r}", kept=journaled) from None
         if where == before:
             if journaled:
                 self._journal_outcome("fault", where, self.actuator_fault)
-            raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
-                           f"{exc}; it did not move (L = {before!r}); nothing changed", kept=journaled) from None
+            raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to {name} = {target!r}: "
+                           f"{exc}; it did not move ({name} = {before!r}); nothing changed", kept=journaled) from None
         return where
 
     def _journal(self, entry: dict) -> None:
@@ -408,7 +415,7 @@ class EdgeAgent:
         """The move's outcome into its entry (updated in place: a host got a copy of the intent)."""
         entry = self._move
         assert entry is not None  # the intent came first
-        entry["state"], entry["L"], entry["error"] = state, L, error
+        entry["state"], entry[entry.get("dof", "L")], entry["error"] = state, L, error
         if self.on_move is not None:
             self.on_move(self, dict(entry, edge=self._edge))
 
@@ -516,31 +523,48 @@ class EdgeAgent:
             agent._last[kind] = (message, from_map(reply))
         agent._move = dict(snap["move"]) if isinstance(snap.get("move"), Mapping) else None
         if agent._move is not None and agent._move.get("state") == "intent" and actuator is not None:
-            agent._recover_move(actuator)  # it stopped while asking the device: the device says how far
+            agent._recover_move()  # it stopped while asking the device: the device says how far
         elif actuator is not None and config is not None and actuator.position != snap["L"]:
             agent._take_device_position(float(snap["L"]), actuator.position)
         return agent
 
-    def _recover_move(self, actuator: Actuator) -> None:
+    def _recover_move(self) -> None:
         """A snapshot taken at a move's intent (the process stopped during the move): where the
-        restored device is decides. Moved: the step completes at that L, as the move would
-        have (the clamped message's reply cached, so a re-send learns it). Not moved: as a
-        fault, the memory kept, so the step's clamped length can be sent again."""
+        restored device (the turnbuckle, or the spring for a ``dof`` "k" entry) is decides.
+        Moved: the step completes there, as the move would have (the clamped message's reply
+        cached, so a re-send learns it). Not moved: as a fault, the memory kept, so the step's
+        clamped length can be sent again."""
         move = self._move
-        assert move is not None
-        where, start = actuator.position, float(move["from"])
-        self.restored_mismatch = (start, where) if where != start else None
-        move.update(state="recovered", L=where, error="the agent stopped during the move")
+        assert move is not None and self._actuator is not None
+        dof = move.get("dof", "L")
+        device = self._stiffness if dof == "k" else self._actuator
+        if device is None:
+            raise AgentStateError("snapshot's move journal is of a stiffness move, the edge learns no k")
+        where, start = device.position, float(move["from"])
+        if dof == "L":
+            self.restored_mismatch = (start, where) if where != start else None
+        move.update({"state": "recovered", dof: where, "error": "the agent stopped during the move"})
         if where == start:
             return
         message = from_map(move["message"])
         if not isinstance(message, ClampedLength) or self._memory is None or self._memory.step != message.step:
             return  # nothing waiting for this move any more
-        reply = Actuated(run=self._run, step=message.step, task=message.task, edge=self._edge, L=where,
-                         dL_requested=float(move["requested"]), dL_done=where - start,
-                         saturated=bool(move["saturated"]), re=message.id)
+        reply = self._recovered_reply(message, move, where - start)
         self._completed, self._memory = message.step, None
         self._last["clamped"] = (message, reply)
+
+    def _recovered_reply(self, message: ClampedLength, move: dict, done: float) -> Actuated:
+        """The Actuated a recovered move completes its step with (an L move; a k move, with the
+        L move that came before it where the edge learns both)."""
+        common = dict(run=self._run, step=message.step, task=message.task, edge=self._edge, re=message.id)
+        L = self._actuator.position  # type: ignore[union-attr]
+        if move.get("dof", "L") == "L":
+            return Actuated(**common, L=L, dL_requested=float(move["requested"]), dL_done=done,
+                            saturated=bool(move["saturated"]))
+        L_move = move.get("L_move") or {"from": L, "requested": 0.0, "saturated": False}
+        return Actuated(**common, L=L, dL_requested=float(L_move["requested"]), dL_done=L - float(L_move["from"]),
+                        saturated=bool(L_move["saturated"]), k=self._stiffness.position,  # type: ignore[union-attr]
+                        dk_requested=float(move["requested"]), dk_done=done, k_saturated=bool(move["saturated"]))
 
     def _restore_stiffness(self, snap: Mapping[str, Any], config: Configure) -> Actuator:
         """The stiffness actuator from the file: through the plug-in's ``restore`` (its device is
@@ -589,6 +613,14 @@ def _restore_temporal(edge: str, config: Configure, actuator: Any, saved: Any) -
     out.memory = TemporalMemory.restore(params, saved["memory"])
     out.target, out.moved = float(saved["target"]), float(saved["moved"])
     return out
+
+
+def _intent(message: Message, dof: str, start: float, target: float, requested: float, saturated: bool) -> dict:
+    """A move's journal entry before its device is asked: ``dof`` ("L" or "k") names the
+    device and the key its read-back goes to."""
+    return {"step": message.step, "task": getattr(message, "task", ""), "state": "intent", "dof": dof, dof: None,
+            "error": None, "requested": requested, "saturated": saturated, "message": message,
+            "from": start, "to": target}
 
 
 def _journal_map(entry: dict) -> dict:

@@ -135,6 +135,7 @@ def resume(args: argparse.Namespace) -> int:
         return 2
     for name, value in start["options"].items():
         setattr(args, name, value)
+    resumed_move_options(args, start, "clnet train")
     if not start.get("run"):
         return _resume_inproc(args, path, start)
     args.out, args.run_id, args.force, args.transport = str(path), start["run"], False, "zenoh"
@@ -142,9 +143,32 @@ def resume(args: argparse.Namespace) -> int:
     return int(launcher.run_training(args) or 0)
 
 
+def resumed_move_options(args: argparse.Namespace, start: dict, command: str) -> None:
+    """A resume moves as the recorded run did: its ``max_move`` (a different --max-move given
+    now is taken, and named in one stderr line) and its stiffness plug-in, unless given."""
+    recorded, given = start.get("max_move"), getattr(args, "max_move", None)
+    if given is None:
+        args.max_move = recorded
+    elif given != recorded:
+        was = "none (the default)" if recorded is None else repr(recorded)
+        print(f"{command}: --resume: --max-move {given!r} replaces the recorded {was}", file=sys.stderr)
+    k_record = start.get("stiffness_actuator")
+    if k_record and not getattr(args, "stiffness_actuator", None):
+        args.stiffness_actuator = k_record["name"]
+        args.stiffness_actuator_option = [f"{k}={v}" for k, v in k_record["options"].items()]
+
+
+def resumed_choices(args: argparse.Namespace, start: dict):
+    """The recorded run's actuator plug-in (limited by ``args.max_move``) and stiffness plug-in
+    (None: the simulated spring); ActuatorError for a malformed record."""
+    from edge_agent.actuators.plugins import ActuatorChoice, stiffness_from_args
+    actuator = ActuatorChoice.from_record(start.get("actuator"))
+    actuator.max_move = getattr(args, "max_move", None)
+    return actuator, stiffness_from_args(args)
+
+
 def _resume_inproc(args: argparse.Namespace, path: Path, start: dict) -> int:
     """An in-process record, from the step that did not finish (see ``resume``)."""
-    from edge_agent.actuators.plugins import ActuatorChoice
     from edge_agent.errors import EdgeAgentError
     from supervisor.errors import TrainingError
     from supervisor.runtime.journal import InProcJournal
@@ -155,7 +179,7 @@ def _resume_inproc(args: argparse.Namespace, path: Path, start: dict) -> int:
               f"({'a run of trials' if args.trials else 'its run.json is of an earlier format'})", file=sys.stderr)
         return 2
     try:
-        actuator = ActuatorChoice.from_record(start.get("actuator"))
+        actuator, stiffness = resumed_choices(args, start)
         scene, _, configs, tasks = prepare(args)
         record = RunRecord(path, resume=True)
     except (ValueError, LookupError, EdgeAgentError, RecordError) as exc:
@@ -166,7 +190,7 @@ def _resume_inproc(args: argparse.Namespace, path: Path, start: dict) -> int:
     started = time.perf_counter()
     try:
         result = resume_inproc(scene, configs[0], tasks, record, journal, actuator, on_step=_recorder(
-            record, journal, progress))
+            record, journal, progress), stiffness=stiffness)
     except (TrainingError, EdgeAgentError, RecordError) as exc:
         print(f"clnet train: --resume: {exc}", file=sys.stderr)
         return 2
@@ -244,7 +268,7 @@ def run(args: argparse.Namespace) -> int:
         from supervisor.runtime.inproc import run_configs
         gc_tuning.tune()
         results = run_configs(scene, configs, L, on_step, tasks=tasks, actuator=actuator,
-                              on_start=record_start(record, args, actuator, journal), stiffness=stiffness,
+                              on_start=record_start(record, args, actuator, journal, scene), stiffness=stiffness,
                               journal=journal)
     except (NetworkError, SceneError) as exc:  # refused before the first step (e.g. a floppy network)
         print(f"clnet train: {exc}", file=sys.stderr)
@@ -288,10 +312,10 @@ def run_options(args: argparse.Namespace) -> dict:
 
 
 def record_start(record: Optional[RunRecord], args: argparse.Namespace, actuator=None,
-                 journal=None) -> Optional[Callable]:
-    """The Trainer's ``on_start``: the record's run.json (options, the actuator plug-in and its
-    options, calibration, initial evaluation), what a resume needs besides the steps; in
-    process also the physics' memory (``journal``)."""
+                 journal=None, scene=None) -> Optional[Callable]:
+    """The Trainer's ``on_start``: the record's run.json (options, the actuator plug-ins and
+    their options, the move limits in force, calibration, initial evaluation), what a resume
+    needs besides the steps; in process also the physics' memory (``journal``)."""
     if record is None:
         return None
 
@@ -304,10 +328,48 @@ def record_start(record: Optional[RunRecord], args: argparse.Namespace, actuator
         record.write_run({"options": run_options(args), "run": bus_run, "L_initial": out.L_initial,
                           "initial": {"errors": out.initial.errors, "costs": out.initial.costs},
                           "accuracy": out.accuracy, "request_token": out.request_token,
-                          "actuator": chosen})
+                          "actuator": chosen, "stiffness_actuator": _stiffness_record(args),
+                          **move_limits_record(args, actuator, scene)})
         if journal is not None:
             journal.checkpoint()
     return on_start
+
+
+def _stiffness_record(args: argparse.Namespace) -> Optional[dict]:
+    """The stiffness plug-in and its options (None: the simulated tunable spring)."""
+    name = getattr(args, "stiffness_actuator", None)
+    if not name:
+        return None
+    from edge_agent.actuators.plugins import parse_options
+    return {"name": name, "options": parse_options(getattr(args, "stiffness_actuator_option", None) or [])}
+
+
+def move_limits_record(args: argparse.Namespace, actuator=None, scene=None) -> dict:
+    """run.json's ``max_move`` (the --max-move given; None: none, the default in force) and
+    ``limits``: where the largest move a step comes from (``source``) and, over the tunable
+    edges, the range of the travel [L_min, L_max] and of the max move in force (None: not
+    limited, the plain simulated turnbuckle), as the agents check them (edge_agent/core/limits.py).
+    Ranges, not per edge: the scene gives every edge's travel, and 1e5 edges would make a
+    run.json of megabytes."""
+    given = getattr(args, "max_move", None)
+    out: dict = {"max_move": given}
+    if scene is None:
+        return out
+    import numpy as np
+
+    from edge_agent.actuators.plugins import ActuatorChoice
+    from edge_agent.core.limits import DEFAULT_FRACTION
+    choice = actuator if isinstance(actuator, ActuatorChoice) else ActuatorChoice.resolve(
+        getattr(args, "actuator", None), getattr(args, "actuator_option", None) or [], given)
+    tunable = np.asarray(scene.tunable, dtype=np.int64)
+    lo, hi = scene.network.L_min[tunable], scene.network.L_max[tunable]
+    found = choice.limits(float(lo[0]), float(hi[0])) if len(tunable) else None
+    source = "--max-move" if given is not None else ("none" if found is None else "default: half the travel")
+    moves = None if found is None else (np.full(len(tunable), given) if given is not None else DEFAULT_FRACTION * (hi - lo))
+    out["limits"] = {"source": source, "L_min": [float(lo.min()), float(lo.max())],
+                     "L_max": [float(hi.min()), float(hi.max())],
+                     "max_move": None if moves is None else [float(moves.min()), float(moves.max())]}
+    return out
 
 
 def finish(summary: dict, scene, record: Optional[RunRecord], as_json: bool, summary_written: bool = False) -> int:

@@ -595,10 +595,13 @@ class Trainer:
                      why: Optional[str] = None) -> StepFailed:
         """The clamped phase of ``step`` was not completed by every edge: which edges moved,
         and every device's L, taken into the physics (the model follows the hardware)."""
+        k = (self.physics.tunable_k.tolist(), refused.k) if self.learns_k else None
         failed = failed_step(step, task, self.ids, self.physics.tunable_L.tolist(), refused.L, refused.refusals, why,
-                             self._clamped_s)
+                             self._clamped_s, k)
         known = {int(e): L for e, L in zip(self.ids, failed.L) if L is not None}
         self.physics.set_tunable_L(known)
+        if failed.k is not None:  # the springs likewise: the completed edges' moved in this step
+            self.physics.set_tunable_k({int(e): v for e, v in zip(self.ids, failed.k) if v is not None})
         self.failed = failed
         return StepFailed(f"{self._failed(refused)}; {failed.text()}", failed)
 

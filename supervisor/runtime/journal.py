@@ -25,6 +25,7 @@ import numpy as np
 
 from edge_agent.core.agent import STOPPED_PREFIX, EdgeAgent
 from edge_agent.core.slots import StateFile
+from edge_agent.core.stiffness import SimulatedStiffness
 from edge_agent.errors import RefusedError
 from edge_agent.protocol import Actuated, Message, Reason, Refused
 
@@ -49,11 +50,15 @@ class FailedStep:
     L: list                        # per edge, the L its device holds (None: unknown)
     refusals: dict = field(default_factory=dict)  # edge -> the refusal's text
     undone: dict = field(default_factory=dict)    # edge -> the clamped length it did not act on (a retry's)
+    k: Optional[list] = None       # where the edges learn k: per edge the k its spring holds (None: unknown)
 
     def as_dict(self) -> dict:
-        return {"step": self.step, "task": self.task, "why": self.why, "completed": list(self.completed),
-                "not_moved": list(self.not_moved), "unknown": list(self.unknown), "L": list(self.L),
-                "refusals": dict(self.refusals), "undone": dict(self.undone)}
+        out = {"step": self.step, "task": self.task, "why": self.why, "completed": list(self.completed),
+               "not_moved": list(self.not_moved), "unknown": list(self.unknown), "L": list(self.L),
+               "refusals": dict(self.refusals), "undone": dict(self.undone)}
+        if self.k is not None:
+            out["k"] = list(self.k)
+        return out
 
     def text(self) -> str:
         done = ", ".join(self.completed) or "none"
@@ -66,13 +71,17 @@ class MovesRefused(RefusedError):
     others did: ``L`` per edge in roster order (NaN where no move was reported) and the
     refusals by edge."""
 
-    def __init__(self, reason: str, text: str, L: np.ndarray, refusals: Mapping[str, Refused]) -> None:
+    def __init__(self, reason: str, text: str, L: np.ndarray, refusals: Mapping[str, Refused],
+                 k: Optional[np.ndarray] = None) -> None:
         super().__init__(reason, text)
         self.L, self.refusals = np.asarray(L, dtype=np.float64), dict(refusals)
+        self.k = None if k is None else np.asarray(k, dtype=np.float64)  # the k reported (NaN: none)
 
     @classmethod
-    def of(cls, first: Refused, L: np.ndarray, refusals: Mapping[str, Refused]) -> "MovesRefused":
-        return cls(first.reason, f"edge {first.edge}, {first.about} at step {first.step}: {first.text}", L, refusals)
+    def of(cls, first: Refused, L: np.ndarray, refusals: Mapping[str, Refused],
+           k: Optional[np.ndarray] = None) -> "MovesRefused":
+        return cls(first.reason, f"edge {first.edge}, {first.about} at step {first.step}: {first.text}", L, refusals,
+                   k)
 
 
 class StepFailed(TrainingError):
@@ -90,39 +99,49 @@ def moves_refused(ids: Sequence[str], replies: Iterable[Message]) -> Optional[Mo
     if not refusals:  # the usual phase: nothing more to build
         return None
     index = {e: i for i, e in enumerate(ids)}
-    L = np.full(len(ids), np.nan)
+    L, k = np.full(len(ids), np.nan), np.full(len(ids), np.nan)
     for reply in replies:
         if isinstance(reply, Actuated) and reply.edge in index:
             L[index[reply.edge]] = reply.L
+            if reply.k is not None:
+                k[index[reply.edge]] = reply.k
     first = min(refusals.values(), key=lambda r: index.get(r.edge, len(ids)))
-    return MovesRefused.of(first, L, refusals)
+    return MovesRefused.of(first, L, refusals, k)
 
 
 def failed_step(step: int, task: str, ids: Sequence[str], L_before: Sequence[float], reached: np.ndarray,
                 refusals: Mapping[str, Refused], why: Optional[str] = None,
-                clamped: Optional[Sequence[float]] = None) -> FailedStep:
+                clamped: Optional[Sequence[float]] = None,
+                k: Optional[tuple[Sequence[float], Optional[np.ndarray]]] = None) -> FailedStep:
     """``reached``: per edge the L of its completed move (NaN: none reported). A refused
     move did not move the device (the agent says so; it holds ``L_before``) unless the
     device cannot say where it is; an edge without reply is unknown. ``clamped``: the
-    step's clamped lengths per edge, kept for the edges that did not complete (``undone``)."""
-    completed, not_moved, unknown, L = [], [], [], []
-    for edge, before, got in zip(ids, L_before, np.asarray(reached, dtype=np.float64).tolist()):
+    step's clamped lengths per edge, kept for the edges that did not complete (``undone``).
+    ``k``: where the edges learn k, (k before the step, k reported (NaN: none)), alike."""
+    completed, not_moved, unknown, L, ks = [], [], [], [], []
+    k_before, k_got = (None, None) if k is None else k
+    k_got = np.full(len(ids), np.nan) if k_got is None else np.asarray(k_got, dtype=np.float64)
+    for i, (edge, before, got) in enumerate(zip(ids, L_before, np.asarray(reached, dtype=np.float64).tolist())):
         refusal = refusals.get(edge)
+        k_was = None if k_before is None else float(k_before[i])
         if not math.isnan(got):
             completed.append(edge)
             L.append(got)
+            ks.append(k_was if math.isnan(k_got[i]) else float(k_got[i]))
         elif refusal is not None and refusal.reason == Reason.BAD_VALUE and _UNREADABLE not in refusal.text:
             not_moved.append(edge)
             L.append(float(before))
+            ks.append(k_was)
         else:
             unknown.append(edge)
             L.append(None)
+            ks.append(None)
     if why is None:
         stopped = any(r.text.startswith(STOPPED_PREFIX) for r in refusals.values())
         why = "stopped" if stopped else "failed"
     undone = {} if clamped is None else {e: float(clamped[ids.index(e)]) for e in not_moved + unknown}
     return FailedStep(step, task, why, completed, not_moved, unknown, L,
-                      {e: r.text for e, r in refusals.items()}, undone)
+                      {e: r.text for e, r in refusals.items()}, undone, None if k_before is None else ks)
 
 
 # ------------------------------------------------------------------ in process
@@ -200,9 +219,11 @@ def agent_file(directory: str | Path, edge: str) -> Path:
     return Path(directory) / AGENTS_DIR / f"{edge}.state"
 
 
-def load_agents(directory: str | Path, run: str, edges: Sequence[str], actuator: Any) -> dict[str, EdgeAgent]:
+def load_agents(directory: str | Path, run: str, edges: Sequence[str], actuator: Any,
+                stiffness: Any = None) -> dict[str, EdgeAgent]:
     """The in-process agents of a recorded run, from their state files; each restored
-    actuator re-reads its device (the device is the truth). TrainingError for a missing file."""
+    actuator (and spring, ``stiffness``: None, the simulated one) re-reads its device (the
+    device is the truth). TrainingError for a missing file."""
     agents = {}
     for edge in edges:
         path = agent_file(directory, edge)
@@ -215,7 +236,8 @@ def load_agents(directory: str | Path, run: str, edges: Sequence[str], actuator:
             state.close()
         if snap is None:
             raise TrainingError(f"{path} holds no snapshot of edge {edge}")
-        agents[edge] = EdgeAgent.from_snapshot(snap, actuator_factory=actuator)
+        agents[edge] = EdgeAgent.from_snapshot(snap, actuator_factory=actuator, stiffness_factory=stiffness
+                                               if stiffness is not None else SimulatedStiffness)
         if agents[edge].run != run:
             raise TrainingError(f"{path} is of run {agents[edge].run!r}, not {run!r}")
     return agents

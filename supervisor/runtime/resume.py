@@ -26,9 +26,11 @@ from supervisor.runtime.record import RunRecord
 
 
 def resume_inproc(scene, config: TrainConfig, tasks: Optional[Sequence], record: RunRecord, journal: InProcJournal,
-                  actuator: Any, on_step: Optional[Callable[[StepRecord], None]] = None) -> RunResult:
-    """The recorded in-process run of ``scene`` from its next step; TrainingError when the
-    record lacks the agents' or the physics' state."""
+                  actuator: Any, on_step: Optional[Callable[[StepRecord], None]] = None,
+                  stiffness: Any = None) -> RunResult:
+    """The recorded in-process run of ``scene`` from its next step (``stiffness``: the plug-in
+    of the edges' springs, None: the simulated one); TrainingError when the record lacks the
+    agents' or the physics' state."""
     state = resumed(record, record.read_run()["options"], scene)
     if state.k is not None:  # edges that learn k go on from the recorded k too
         scene = replace(scene, network=scene.network.with_k(state.k))
@@ -39,7 +41,7 @@ def resume_inproc(scene, config: TrainConfig, tasks: Optional[Sequence], record:
         raise TrainingError(f"{record.dir} holds no physics memory (physics.mem): it was not written in process "
                             "by this version")
     journal.attach(physics)
-    agents = load_agents(record.dir, config.run, [edge_id(e) for e in physics.tunable], actuator)
+    agents = load_agents(record.dir, config.run, [edge_id(e) for e in physics.tunable], actuator, stiffness)
     return go_on(physics, InProcTransport(agents, journal), scene, config, tasks, config.run, state, on_step)
 
 
