@@ -221,7 +221,6 @@ def _resume(args: argparse.Namespace) -> int:
     the run goes on from the next step, from the L the devices hold."""
     from dataclasses import replace
 
-    from edge_agent.actuators.plugins import ActuatorChoice
     from edge_agent.errors import EdgeAgentError
     from physics_server.errors import PhysicsError
     from physics_server.lab import MeasuredService
@@ -241,7 +240,8 @@ def _resume(args: argparse.Namespace) -> int:
         if args.trials:
             raise ValueError("a run of trials cannot be resumed")
         scene, _, configs, tasks = cmd_train.prepare(args)
-        actuator = ActuatorChoice.from_record(start.get("actuator"))
+        cmd_train.resumed_move_options(args, start, "clnet lab")  # the recorded --max-move, unless given
+        actuator, _ = cmd_train.resumed_choices(args, start)
         record = RunRecord(path, resume=True)
     except (ValueError, LookupError, OSError, EdgeAgentError, RecordError) as exc:
         print(f"clnet lab: --resume: {exc}", file=sys.stderr)
