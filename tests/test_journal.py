@@ -223,3 +223,83 @@ def test_the_agent_process_writes_its_state_file_with_the_intent_before_the_devi
         state.close()
     assert on_disk[0]["state"] == "intent" and on_disk[0]["to"] == 0.8
     assert StateFile(tmp_path / "2.state").load()["move"]["state"] == "done"
+
+
+# ------------------------------------------------------------------ the temporal rule's moves
+TEMPORAL = dict(rule="temporal", tau_s=50.0, tau_f=0.05, tau_K=1.0, theta=1e-3, rate=0.4, ticks=5)
+
+
+def temporal_agent(bench: Bench, edge="2") -> EdgeAgent:
+    agent = EdgeAgent(RUN, edge, bench)
+    bench.agents[edge] = agent
+    p.expect(agent.handle(p.Configure(run=RUN, step=0, edge=edge, alpha=0.5, L=0.75, L_min=0.5, L_max=1.0,
+                                      quantum=0.0, id="t.0.c", **TEMPORAL)), p.Configured)
+    return agent
+
+
+def samples(n=12):
+    """Lengths of a few periods: a free end, a clamped jump, the slow ramp back (5 ticks each)."""
+    return [p.Sample(run=RUN, step=0, task="t", edge="2", tick=k, s=1.0 + (0.05 if k % 5 == 1 else 0.01 * (k % 5)),
+                     id=f"tick.{k}") for k in range(1, n + 1)]
+
+
+def uninterrupted(n=12) -> tuple[float, int]:
+    """The L an agent that nothing stops ends at, and how many moves its device made."""
+    bench = Bench()
+    agent = temporal_agent(bench)
+    for sample in samples(n):
+        p.expect(agent.handle(sample), p.Sampled)
+    return bench.devices["2"].position, bench.devices["2"].moves
+
+
+def test_a_temporal_move_is_journaled_and_its_fault_retried_to_the_uninterrupted_L():
+    bench = Bench(fail={("2", 3)})  # the third move fails without moving
+    agent = temporal_agent(bench)
+    entries = []
+    agent.on_move = lambda a, entry: entries.append(entry)
+    for sample in samples():
+        reply = agent.handle(sample)
+        if isinstance(reply, p.Refused):  # not taken, not kept: the same sample again is tried
+            assert "did not move" in reply.text and agent.move["state"] == "fault"
+            reply = agent.handle(sample)
+        p.expect(reply, p.Sampled)
+    moves = [(e["state"], e["dof"]) for e in entries]
+    assert moves[:6] == [("intent", "L"), ("done", "L")] * 2 + [("intent", "L"), ("fault", "L")]
+    assert all(e["message"].KIND == "sample" for e in entries)
+    seen = [s for _, s in bench.log]  # what the journal said as each move was asked: its intent
+    assert all(s["state"] == "intent" and s["message"]["kind"] == "sample" for s in seen)
+    done = [e for e in entries if e["state"] == "done"]
+    L, n_moves = uninterrupted()
+    assert n_moves >= 6 and done[-1]["L"] == bench.devices["2"].position == L  # to the bit
+    assert bench.devices["2"].moves == n_moves + 1  # the faulted try, then the same again
+
+
+@pytest.mark.parametrize("moved", [True, False])
+def test_a_temporal_agent_stopped_mid_move_goes_on_to_the_uninterrupted_L(moved):
+    bench = Bench()
+    agent = temporal_agent(bench)
+    todo = samples()
+    crashed = {}
+
+    def die(a, entry):  # the process dies as the 3rd move's device is asked: the intent is on disk
+        if entry["state"] == "intent" and bench.devices["2"].moves == 2 and "snap" not in crashed:
+            crashed["snap"] = json.loads(json.dumps(a.snapshot()))
+            if not moved:
+                raise KeyboardInterrupt
+    agent.on_move = die
+    k = 0
+    try:
+        for k, sample in enumerate(todo):
+            p.expect(agent.handle(sample), p.Sampled)
+            if "snap" in crashed:
+                break
+    except KeyboardInterrupt:
+        pass
+    restored = EdgeAgent.from_snapshot(crashed["snap"], actuator_factory=bench)
+    bench.agents["2"] = restored
+    assert restored.move["state"] == "recovered" and restored.L == bench.devices["2"].position
+    for sample in todo[k:]:  # the sample under way is sent again: answered (moved) or taken (not moved)
+        p.expect(restored.handle(sample), p.Sampled)
+    L, n_moves = uninterrupted()
+    assert bench.devices["2"].position == L  # to the bit
+    assert bench.devices["2"].moves == n_moves  # the recovered move not made twice, nor skipped

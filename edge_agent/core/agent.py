@@ -276,13 +276,24 @@ class EdgeAgent:
             raise _Refusal(Reason.STALE_STEP, f"tick {message.tick} is not after the last sample's tick {last}")
         memory, target, moved = edge.memory.snapshot(), edge.target, edge.moved
         before = edge.L
+        prior = {"memory": memory, "target": target, "moved": moved}  # what a sample not taken leaves
+
+        def intent(start: float, to: float, wanted: float) -> None:
+            self.actuator_fault = None
+            self._journal(dict(_intent(message, "L", start, to, edge.last_dL, to != wanted), prior=prior))
+        journaled = False
         try:
-            reached = edge.sample(message.tick, message.s)
+            reached = edge.sample(message.tick, message.s, intent)
+            journaled = self._move is not None and self._move["message"] is message
         except Exception as exc:  # an actuator's fault: the sample is not taken, it can come again
             edge.memory = TemporalMemory.restore(edge.params, memory)
             edge.target, edge.moved = target, moved
-            self._after_fault(edge.actuator, before, target, exc)
+            where = self._after_fault(edge.actuator, before, target, exc, keep=False)
+            if self._move is not None and self._move.get("message") is message:  # moved part-way: not taken
+                self._journal_outcome("fault", where, self.actuator_fault)
             raise _Refusal(Reason.BAD_VALUE, f"the actuator failed on tick {message.tick}: {exc}") from None
+        if journaled:
+            self._journal_outcome("done", reached, None)
         return Sampled(run=self._run, step=message.step, task=message.task, edge=self._edge, tick=message.tick,
                        L=reached, dL=edge.last_dL, re=message.id)
 
@@ -376,7 +387,8 @@ class EdgeAgent:
         return {"k": reached, "dk_requested": requested, "dk_done": reached - before,
                 "k_saturated": target != wanted}
 
-    def _after_fault(self, actuator: Actuator, before: float, target: float, exc: Exception) -> float:
+    def _after_fault(self, actuator: Actuator, before: float, target: float, exc: Exception,
+                     keep: bool = True) -> float:
         """A move failed: where is the device? (docs/ACTUATORS.md, "When a move fails")
 
         Read back (``read_position()`` where the actuator has it, else ``position``). If it
@@ -385,9 +397,10 @@ class EdgeAgent:
         memory and L unchanged, so the identical message can be retried."""
         self.actuator_fault = f"{type(exc).__name__}: {exc}"
         what = STOPPED_PREFIX if getattr(exc, "stops_run", False) else "actuator fault on edge"
-        # journaled moves (the turnbuckle's, the spring's): their refusal is kept; a temporal
-        # sample's fault is not a move the journal began (it is taken again, unkept)
+        # a journaled move's fault is written to its entry; the refusal is kept (``keep``) for a
+        # clamped length, not for a temporal sample (not taken: the same sample may come again)
         journaled = self._move is not None and self._move["state"] == "intent"
+        keep = keep and journaled
         name = "k" if actuator is self._stiffness else "L"
         try:
             where = read_back(actuator)
@@ -396,12 +409,12 @@ class EdgeAgent:
                 self._journal_outcome("fault", None, self.actuator_fault)
             raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to {name} = {target!r}: "
                            f"{exc}; its position cannot be read back ({again}); nothing changed, the agent "
-                           f"still holds {name} = {before!r}", kept=journaled) from None
+                           f"still holds {name} = {before!r}", kept=keep) from None
         if where == before:
             if journaled:
                 self._journal_outcome("fault", where, self.actuator_fault)
             raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to {name} = {target!r}: "
-                           f"{exc}; it did not move ({name} = {before!r}); nothing changed", kept=journaled) from None
+                           f"{exc}; it did not move ({name} = {before!r}); nothing changed", kept=keep) from None
         return where
 
     def _journal(self, entry: dict) -> None:
@@ -544,14 +557,34 @@ class EdgeAgent:
         if dof == "L":
             self.restored_mismatch = (start, where) if where != start else None
         move.update({"state": "recovered", dof: where, "error": "the agent stopped during the move"})
+        message = from_map(move["message"])
+        if isinstance(message, Sample):
+            self._recover_sample(message, move, where != start)
+            return
         if where == start:
             return
-        message = from_map(move["message"])
         if not isinstance(message, ClampedLength) or self._memory is None or self._memory.step != message.step:
             return  # nothing waiting for this move any more
         reply = self._recovered_reply(message, move, where - start)
         self._completed, self._memory = message.step, None
         self._last["clamped"] = (message, reply)
+
+    def _recover_sample(self, message: Sample, move: dict, moved: bool) -> None:
+        """A temporal sample's move was under way (its intent's snapshot holds the memory with
+        the sample taken): moved, the sample stands and its reply is cached; not moved, the
+        memory before it is restored (``prior``), so the same sample can come again."""
+        edge = self._temporal
+        if edge is None:
+            return
+        if moved:
+            self._last["sample"] = (message, Sampled(
+                run=self._run, step=message.step, task=message.task, edge=self._edge, tick=message.tick,
+                L=edge.L, dL=float(move["requested"]), re=message.id))
+            return
+        prior = move.get("prior")
+        if isinstance(prior, Mapping):
+            edge.memory = TemporalMemory.restore(edge.params, prior["memory"])
+            edge.target, edge.moved = float(prior["target"]), float(prior["moved"])
 
     def _recovered_reply(self, message: ClampedLength, move: dict, done: float) -> Actuated:
         """The Actuated a recovered move completes its step with (an L move; a k move, with the

@@ -4,13 +4,14 @@ actuator as the rule says. No phase, no stored s_F. Pure: no I/O, no clock."""
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Optional
+from typing import Any, Callable, Mapping, Optional
 
 from edge_agent.actuators.base import Actuator
 from edge_agent.actuators.simulation import SimulatedTurnbuckle
 from edge_agent.core.temporal import TemporalMemory, TemporalParams
 
 SNAPSHOT_FORMAT = "clnet.edge_agent.temporal/1"
+BeforeMove = Callable[[float, float, float], None]  # (L now, target, the target before the range's clip)
 
 
 class TemporalEdge:
@@ -30,14 +31,18 @@ class TemporalEdge:
     def L(self) -> float:
         return float(self.actuator.position)
 
-    def sample(self, tick: int, s: float) -> float:
+    def sample(self, tick: int, s: float, before_move: Optional[BeforeMove] = None) -> float:
         """Take the length at ``tick``; move by the rule's integral since the last sample;
-        return the L the actuator reached."""
+        return the L the actuator reached. ``before_move(start, target, wanted)`` is called
+        before the actuator is asked (a host's journal: the intent on disk first)."""
         dL = self.last_dL = self.memory.sample(tick, s)
         if dL != 0.0:
             lo, hi = self.actuator.range
-            self.target = min(hi, max(lo, self.target + dL))
+            wanted = self.target + dL
+            self.target = min(hi, max(lo, wanted))
             self.moved += abs(dL)
+            if before_move is not None:
+                before_move(self.L, self.target, wanted)
             self.actuator.move_to(self.target)
         return self.L
 
