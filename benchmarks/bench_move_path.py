@@ -7,8 +7,9 @@ Each run is a whole ``python -m supervisor.cli train random --size N --steps S -
 --no-record`` process with ``PYTHONPATH=<tree>``; the trees alternate run by run (A B A B ...)
 so the machine's load hits both alike. Printed per run: wall seconds, CPU seconds (user +
 system of the child), the same of the training alone (``Trainer.run``: no start-up) and,
-with ``--profile``, the cumulative seconds cProfile gives
-``InProcTransport.exchange`` (the agents' side of every phase) and the run's function calls.
+with ``--profile``, the training under cProfile: the cumulative seconds of
+``InProcTransport.exchange`` (the agents' side of every phase) and the function calls made
+(a count the machine's load does not move).
 Not a test: the machine is shared; the load average is printed beside every run.
 """
 from __future__ import annotations
@@ -29,11 +30,15 @@ took = {}
 
 
 def timed_run(self, *args, **kwargs):  # the training alone: no start-up, no import, no summary
+    if profile is not None:
+        profile.enable()
     wall, cpu = time.perf_counter(), time.process_time()
     try:
         return inner(self, *args, **kwargs)
     finally:
         took.update(wall=time.perf_counter() - wall, cpu=time.process_time() - cpu)
+        if profile is not None:
+            profile.disable()
 
 
 inproc.Trainer.run = timed_run
@@ -41,14 +46,10 @@ if sys.argv[1] == "profile":
     import cProfile, pstats
     profile = cProfile.Profile()
 with contextlib.redirect_stdout(io.StringIO()):
-    if profile is not None:
-        profile.enable()
     try:
         main(sys.argv[2:])
     except SystemExit:
         pass
-    if profile is not None:
-        profile.disable()
 line = f"RUN {took['wall']:.4f} {took['cpu']:.4f}"
 if profile is not None:
     stats = pstats.Stats(profile)

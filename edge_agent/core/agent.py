@@ -167,14 +167,7 @@ class EdgeAgent:
             return cached[1]
         try:
             self._check_addressed(message)
-            if isinstance(message, Configure):
-                reply = self._configure(message)
-            elif isinstance(message, FreeLength):
-                reply = self._free(message)
-            elif isinstance(message, Sample):
-                reply = self._sample(message)
-            else:
-                reply = self._clamped(message)
+            reply = _DISPATCH[message.KIND](self, message)  # the kind names its one class (protocol registry)
         except _Refusal as refusal:
             refused = Refused(run=self._run, step=message.step, edge=self._edge, about=message.KIND,
                               reason=refusal.reason, text=refusal.text, re=_id_of(message))
@@ -428,7 +421,7 @@ class EdgeAgent:
         """The move's outcome into its entry (updated in place: a host got a copy of the intent)."""
         entry = self._move
         assert entry is not None  # the intent came first
-        entry["state"], entry[entry.get("dof", "L")], entry["error"] = state, L, error
+        entry["state"], entry[entry["dof"]], entry["error"] = state, L, error
         if self.on_move is not None:
             self.on_move(self, dict(entry, edge=self._edge))
 
@@ -630,6 +623,11 @@ class EdgeAgent:
             elif isinstance(reply, Actuated):
                 start = reply.L - reply.dL_done
                 self._last[kind] = (message, replace(reply, L=device_L, dL_done=device_L - start))
+
+
+# a handler per kind in _HANDLED (the checks before it refused every other kind)
+_DISPATCH = {"configure": EdgeAgent._configure, "free": EdgeAgent._free, "sample": EdgeAgent._sample,
+             "clamped": EdgeAgent._clamped}
 
 
 def temporal_params(config: Configure) -> TemporalParams:
