@@ -303,3 +303,76 @@ def test_a_temporal_agent_stopped_mid_move_goes_on_to_the_uninterrupted_L(moved)
     L, n_moves = uninterrupted()
     assert bench.devices["2"].position == L  # to the bit
     assert bench.devices["2"].moves == n_moves  # the recovered move not made twice, nor skipped
+
+
+# ------------------------------------------------------------------ stiffness moves
+def k_agent(bench: Bench, springs: Bench, dof: str) -> EdgeAgent:
+    """Edge 2 learning ``dof`` ("k" or "both"): turnbuckle and spring fake motors."""
+    agent = EdgeAgent(RUN, "2", bench, springs)
+    bench.agents["2"] = springs.agents["2"] = agent
+    p.expect(agent.handle(p.Configure(run=RUN, step=0, edge="2", alpha=0.5, L=0.75, L_min=0.5, L_max=1.0,
+                                      quantum=0.0, id="t.0.c", dof=dof, l=0.5, slack=False, k=2.0, k_min=0.5,
+                                      k_max=8.0, k_quantum=0.0, alpha_k=3.0)), p.Configured)
+    return agent
+
+
+@pytest.mark.parametrize("dof", ["k", "both"])
+def test_a_stiffness_move_is_journaled_before_the_spring_is_asked_and_read_back_after(dof):
+    bench, springs = Bench(), Bench()
+    agent = k_agent(bench, springs, dof)
+    entries = []
+    agent.on_move = lambda a, entry: entries.append(entry)
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    act = p.expect(agent.handle(clamped(1, 1.1)), p.Actuated)
+    _, seen = springs.log[-1]  # what the journal said as the spring was asked
+    assert seen["state"] == "intent" and seen["dof"] == "k" and seen["from"] == 2.0
+    assert seen["to"] == act.k == springs.devices["2"].position
+    states = [(e["dof"], e["state"]) for e in entries]
+    assert states == ([("L", "intent"), ("L", "done")] if dof == "both" else []) + [("k", "intent"), ("k", "done")]
+    assert entries[-1]["k"] == springs.devices["2"].position
+
+
+def test_a_stiffness_fault_is_kept_and_the_steps_free_length_re_arms_it():
+    bench, springs = Bench(), Bench(fail={("2", 1)})
+    agent = k_agent(bench, springs, "k")
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    refused = agent.handle(clamped(1, 1.1))
+    assert isinstance(refused, p.Refused) and "moving to k = " in refused.text and "did not move" in refused.text
+    assert agent.move["state"] == "fault" and agent.move["k"] == 2.0
+    assert agent.handle(clamped(1, 1.1)) == refused and springs.devices["2"].moves == 1  # answered, not tried
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    act = p.expect(agent.handle(clamped(1, 1.1)), p.Actuated)
+    assert act.k == springs.devices["2"].position != 2.0 and springs.devices["2"].moves == 2
+
+
+@pytest.mark.parametrize("dof", ["k", "both"])
+@pytest.mark.parametrize("moved", [True, False])
+def test_an_agent_stopped_mid_stiffness_move_goes_on_from_what_its_spring_holds(dof, moved):
+    reference = k_agent(Bench(), Bench(), dof)  # the same messages, nothing stopped
+    p.expect(reference.handle(free(1, 1.0)), p.FreeAck)
+    want = p.expect(reference.handle(clamped(1, 1.1)), p.Actuated)
+    bench, springs = Bench(), Bench()
+    agent = k_agent(bench, springs, dof)
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    crashed = {}
+
+    def die(a, entry):
+        if entry["state"] == "intent" and entry["dof"] == "k":
+            crashed["snap"] = json.loads(json.dumps(a.snapshot()))
+            if not moved:
+                raise KeyboardInterrupt
+    agent.on_move = die
+    if moved:
+        p.expect(agent.handle(clamped(1, 1.1)), p.Actuated)
+    else:
+        with pytest.raises(KeyboardInterrupt):
+            agent.handle(clamped(1, 1.1))
+    restored = EdgeAgent.from_snapshot(crashed["snap"], actuator_factory=bench, stiffness_factory=springs)
+    assert restored.move["state"] == "recovered" and restored.k == springs.devices["2"].position
+    again = p.expect(restored.handle(clamped(1, 1.1)), p.Actuated)  # answered (moved) or the move made
+    assert (again.L, again.dL_done) == (want.L, want.dL_done) and bench.devices["2"].moves == (dof == "both")
+    if moved or dof == "k":  # as the uninterrupted agent, to the bit; the spring moved once
+        assert (again.k, again.dk_done) == (want.k, want.dk_done) and springs.devices["2"].moves == 1
+    else:  # learning both, L had moved: the step stands, k where the spring is (as after a k fault)
+        assert (again.k, again.dk_done) == (2.0, 0.0) and springs.devices["2"].moves == 0
+    assert restored.completed_step == 1

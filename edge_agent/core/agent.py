@@ -539,7 +539,8 @@ class EdgeAgent:
         restored device (the turnbuckle, or the spring for a ``dof`` "k" entry) is decides.
         Moved: the step completes there, as the move would have (the clamped message's reply
         cached, so a re-send learns it). Not moved: as a fault, the memory kept, so the step's
-        clamped length can be sent again."""
+        clamped length can be sent again; but a spring's move after the turnbuckle's (the edge
+        learns both) completes the step, L's move standing, k where the spring is."""
         move = self._move
         assert move is not None and self._actuator is not None
         dof = move.get("dof", "L")
@@ -554,8 +555,9 @@ class EdgeAgent:
         if isinstance(message, Sample):
             self._recover_sample(message, move, where != start)
             return
-        if where == start:
-            return
+        if where == start and move.get("L_move") is None:
+            return  # as a fault: the clamped may come again (an edge learning both has moved L:
+            #         its step completes, k where the spring is, as after a k fault)
         if not isinstance(message, ClampedLength) or self._memory is None or self._memory.step != message.step:
             return  # nothing waiting for this move any more
         reply = self._recovered_reply(message, move, where - start)
