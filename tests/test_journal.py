@@ -117,15 +117,13 @@ def test_a_re_send_after_a_fault_does_not_move_the_edge():
     assert p.expect(agent.handle(clamped(1, 1.1)), p.Actuated).L == bench.devices["2"].position == 0.8
 
 
-@pytest.mark.parametrize("moved", [True, False])
-def test_an_agent_stopped_mid_move_goes_on_from_what_its_device_holds(moved):
-    bench = Bench()
-    agent = agent_on(bench)
-    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+def crash_mid_move(agent: EdgeAgent, moved: bool, dof: str) -> dict:
+    """The state file a process leaves that dies as the device of ``dof`` is asked (the
+    intent is on disk): after the move (``moved``), or before it; the clamped of step 1 sent."""
     crashed = {}
 
-    def die(a, entry):  # the process dies as the device is asked: the intent is on disk
-        if entry["state"] == "intent":
+    def die(a, entry):
+        if entry["state"] == "intent" and entry["dof"] == dof:
             crashed["snap"] = json.loads(json.dumps(a.snapshot()))
             if not moved:
                 raise KeyboardInterrupt
@@ -135,8 +133,17 @@ def test_an_agent_stopped_mid_move_goes_on_from_what_its_device_holds(moved):
     else:
         with pytest.raises(KeyboardInterrupt):
             agent.handle(clamped(1, 1.1))
+    return crashed["snap"]
+
+
+@pytest.mark.parametrize("moved", [True, False])
+def test_an_agent_stopped_mid_move_goes_on_from_what_its_device_holds(moved):
+    bench = Bench()
+    agent = agent_on(bench)
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    snap = crash_mid_move(agent, moved, "L")
     device = bench.devices["2"]
-    restored = EdgeAgent.from_snapshot(crashed["snap"], actuator_factory=bench)
+    restored = EdgeAgent.from_snapshot(snap, actuator_factory=bench)
     assert restored.L == device.position and restored.move["state"] == "recovered"
     again = restored.handle(clamped(1, 1.1))
     if moved:  # the move happened: the step is complete at the device's L, a re-send is answered
@@ -354,20 +361,8 @@ def test_an_agent_stopped_mid_stiffness_move_goes_on_from_what_its_spring_holds(
     bench, springs = Bench(), Bench()
     agent = k_agent(bench, springs, dof)
     p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
-    crashed = {}
-
-    def die(a, entry):
-        if entry["state"] == "intent" and entry["dof"] == "k":
-            crashed["snap"] = json.loads(json.dumps(a.snapshot()))
-            if not moved:
-                raise KeyboardInterrupt
-    agent.on_move = die
-    if moved:
-        p.expect(agent.handle(clamped(1, 1.1)), p.Actuated)
-    else:
-        with pytest.raises(KeyboardInterrupt):
-            agent.handle(clamped(1, 1.1))
-    restored = EdgeAgent.from_snapshot(crashed["snap"], actuator_factory=bench, stiffness_factory=springs)
+    snap = crash_mid_move(agent, moved, "k")
+    restored = EdgeAgent.from_snapshot(snap, actuator_factory=bench, stiffness_factory=springs)
     assert restored.move["state"] == "recovered" and restored.k == springs.devices["2"].position
     again = p.expect(restored.handle(clamped(1, 1.1)), p.Actuated)  # answered (moved) or the move made
     assert (again.L, again.dL_done) == (want.L, want.dL_done) and bench.devices["2"].moves == (dof == "both")
