@@ -51,7 +51,8 @@ def test_an_agent_bank_learns_k_as_the_agent_does():
                 FreeLength(run="r", step=1, task="t", edge="0", s=1.7),
                 ClampedLength(run="r", step=1, task="t", edge="0", s=1.9)):
         assert bank.handle(msg) == agent.handle(msg)
-    assert bank.stiffness(0) == agent.k != 1.0 and bank.snapshot(0) == agent.snapshot()
+    journal_aside = {key: v for key, v in agent.snapshot().items() if key != "move"}  # a bank's journal is the batch
+    assert bank.stiffness(0) == agent.k != 1.0 and bank.snapshot(0) == journal_aside
 
 
 def test_a_killed_supervisor_of_a_k_run_is_resumed_to_the_same_k_and_L(clnet_router, tmp_path):

@@ -339,17 +339,18 @@ def test_a_stiffness_move_is_journaled_before_the_spring_is_asked_and_read_back_
     assert entries[-1]["k"] == springs.devices["2"].position
 
 
-def test_a_stiffness_fault_is_kept_and_the_steps_free_length_re_arms_it():
+def test_a_stiffness_fault_is_journaled_and_the_same_clamped_retries_it():
+    """The spring's fault is in the journal; its refusal is not kept (as the agent bank's, which
+    must answer alike to the bit): the same clamped tries the move again."""
     bench, springs = Bench(), Bench(fail={("2", 1)})
     agent = k_agent(bench, springs, "k")
     p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
     refused = agent.handle(clamped(1, 1.1))
-    assert isinstance(refused, p.Refused) and "moving to k = " in refused.text and "did not move" in refused.text
-    assert agent.move["state"] == "fault" and agent.move["k"] == 2.0
-    assert agent.handle(clamped(1, 1.1)) == refused and springs.devices["2"].moves == 1  # answered, not tried
-    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    assert isinstance(refused, p.Refused) and "did not move" in refused.text
+    assert agent.move["state"] == "fault" and agent.move["dof"] == "k" and agent.move["k"] == 2.0
     act = p.expect(agent.handle(clamped(1, 1.1)), p.Actuated)
     assert act.k == springs.devices["2"].position != 2.0 and springs.devices["2"].moves == 2
+    assert agent.move["state"] == "done"
 
 
 @pytest.mark.parametrize("dof", ["k", "both"])

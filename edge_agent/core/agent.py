@@ -356,8 +356,9 @@ class EdgeAgent:
     def _stiffness_move(self, message: ClampedLength, requested: float, L_move: Optional[dict]) -> dict:
         """Carry out dk, journaled as an L move is (``dof`` "k"); the Actuated fields it gives.
         A fault is read back as for L; when k is the edge's only degree of freedom a move that
-        did not happen refuses the message (kept, as L's: a re-send is answered, the step's
-        free length re-arms it), else k stays where the device says and L's move stands
+        did not happen refuses the message (the fault in the journal; the refusal not kept,
+        as the bank's: the same clamped may be retried), else k stays where the device says
+        and L's move stands
         (``L_move``, kept in the entry: a restart during the k move completes the step with it)."""
         config, stiffness, only = self._config, self._stiffness, L_move is None
         assert config is not None and stiffness is not None and config.k_min is not None
@@ -371,8 +372,8 @@ class EdgeAgent:
         try:
             reached = stiffness.move_to(target)
         except Exception as exc:
-            if only:
-                reached = self._after_fault(stiffness, before, target, exc)
+            if only:  # refused unkept, as the agent bank's (the two answer alike): a re-send retries it
+                reached = self._after_fault(stiffness, before, target, exc, keep=False)
             else:
                 self.actuator_fault = f"stiffness: {type(exc).__name__}: {exc}"
                 reached = stiffness.position
@@ -391,23 +392,23 @@ class EdgeAgent:
         self.actuator_fault = f"{type(exc).__name__}: {exc}"
         what = STOPPED_PREFIX if getattr(exc, "stops_run", False) else "actuator fault on edge"
         # a journaled move's fault is written to its entry; the refusal is kept (``keep``) for a
-        # clamped length, not for a temporal sample (not taken: the same sample may come again)
+        # turnbuckle's move, not for a spring's (as the bank's) or a temporal sample's (not
+        # taken: the same sample may come again)
         journaled = self._move is not None and self._move["state"] == "intent"
         keep = keep and journaled
-        name = "k" if actuator is self._stiffness else "L"
         try:
             where = read_back(actuator)
         except Exception as again:
             if journaled:
                 self._journal_outcome("fault", None, self.actuator_fault)
-            raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to {name} = {target!r}: "
+            raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
                            f"{exc}; its position cannot be read back ({again}); nothing changed, the agent "
-                           f"still holds {name} = {before!r}", kept=keep) from None
+                           f"still holds L = {before!r}", kept=keep) from None
         if where == before:
             if journaled:
                 self._journal_outcome("fault", where, self.actuator_fault)
-            raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to {name} = {target!r}: "
-                           f"{exc}; it did not move ({name} = {before!r}); nothing changed", kept=keep) from None
+            raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
+                           f"{exc}; it did not move (L = {before!r}); nothing changed", kept=keep) from None
         return where
 
     def _journal(self, entry: dict) -> None:
