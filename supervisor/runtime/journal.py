@@ -112,15 +112,14 @@ def moves_refused(ids: Sequence[str], replies: Iterable[Message]) -> Optional[Mo
 def failed_step(step: int, task: str, ids: Sequence[str], L_before: Sequence[float], reached: np.ndarray,
                 refusals: Mapping[str, Refused], why: Optional[str] = None,
                 clamped: Optional[Sequence[float]] = None,
-                k: Optional[tuple[Sequence[float], Optional[np.ndarray]]] = None) -> FailedStep:
+                k: Optional[tuple[Sequence[float], np.ndarray]] = None) -> FailedStep:
     """``reached``: per edge the L of its completed move (NaN: none reported). A refused
     move did not move the device (the agent says so; it holds ``L_before``) unless the
     device cannot say where it is; an edge without reply is unknown. ``clamped``: the
     step's clamped lengths per edge, kept for the edges that did not complete (``undone``).
     ``k``: where the edges learn k, (k before the step, k reported (NaN: none)), alike."""
     completed, not_moved, unknown, L, ks = [], [], [], [], []
-    k_before, k_got = (None, None) if k is None else k
-    k_got = np.full(len(ids), np.nan) if k_got is None else np.asarray(k_got, dtype=np.float64)
+    k_before, k_got = (None, np.full(len(ids), np.nan)) if k is None else (k[0], np.asarray(k[1], dtype=np.float64))
     for i, (edge, before, got) in enumerate(zip(ids, L_before, np.asarray(reached, dtype=np.float64).tolist())):
         refusal = refusals.get(edge)
         k_was = None if k_before is None else float(k_before[i])
