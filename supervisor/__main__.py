@@ -128,7 +128,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
                 return code
             if resume is None:
                 results = bus.run_configs_bus(physics, transport, scene, configs, args.run, on_step, tasks,
-                                              cmd_train.record_start(record, args))
+                                              cmd_train.record_start(record, args, scene=scene))
             else:
                 results = [go_on(physics, transport, scene, configs[0], tasks, args.run, resume, on_step)]
         except (TrainingError, bus.RemotePhysicsError, KeyboardInterrupt) as exc:
