@@ -10,13 +10,14 @@ memory; a newer one for a step not yet completed replaces it) and a ClampedLengt
 same step and task, on which dL = alpha (s_C - s_F) is limited to [L_min, L_max] and
 carried out by the actuator. Steps at or before the last completed one are stale.
 
-Every move is journaled (docs/ACTUATORS.md, "Journal and resume"): ``move`` holds the
-intent (edge, step, from, to, and the clamped message it answers) before the actuator is
-asked, then the position read back after it; a host's ``on_move(agent, entry)`` is called at
-both points, so it can write the state file before the device moves. A move that faulted
-without moving is refused and the refusal kept: a re-sent identical clamped length gets it
-again without a second try (a re-send may come after the run failed); the step's free
-length sent again re-arms the move.
+Every move is journaled (docs/ACTUATORS.md, "Journal and resume"), the turnbuckle's, the
+spring's and a temporal sample's: ``move`` holds the intent (edge, step, dof, from, to, and
+the message it answers) before the actuator is asked, then the position read back after
+it; a host's ``on_move(agent, entry)`` is called at both points, so it can write the state
+file before the device moves. A turnbuckle's move that faulted without moving is refused and
+the refusal kept: a re-sent identical clamped length gets it again without a second try (a
+re-send may come after the run failed); the step's free length sent again re-arms the move.
+(A spring's or a sample's faulted move is refused unkept: the same message tries it again.)
 An edge configured to learn its stiffness (``dof`` "k" or "both") also applies
 dk = -(alpha_k / 2) [(s_C - l - L)^2 - (s_F - l - L)^2] (edge_agent/core/stiffness.py) through
 its stiffness actuator, limited to [k_min, k_max], with the L it held in both states.
@@ -146,8 +147,9 @@ class EdgeAgent:
         """The journal of the last move (None before the first): ``step``, ``task``, ``from``,
         ``to``, ``state`` ("intent" while the actuator is asked, then "done", "fault" (it did
         not move, or cannot say where it is) or "recovered" (a restart found an intent and
-        read the device)), ``L`` (the position read back; None while asked or unknown),
-        ``error``; primitives only."""
+        read the device)), ``dof`` ("L": the turnbuckle, "k": the spring), the position read
+        back under the dof's name (``L`` or ``k``; None while asked or unknown), ``error``;
+        primitives only."""
         return None if self._move is None else _journal_map(self._move)
 
     def state(self) -> AgentState:
