@@ -117,15 +117,13 @@ def test_a_re_send_after_a_fault_does_not_move_the_edge():
     assert p.expect(agent.handle(clamped(1, 1.1)), p.Actuated).L == bench.devices["2"].position == 0.8
 
 
-@pytest.mark.parametrize("moved", [True, False])
-def test_an_agent_stopped_mid_move_goes_on_from_what_its_device_holds(moved):
-    bench = Bench()
-    agent = agent_on(bench)
-    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+def crash_mid_move(agent: EdgeAgent, moved: bool, dof: str) -> dict:
+    """The state file a process leaves that dies as the device of ``dof`` is asked (the
+    intent is on disk): after the move (``moved``), or before it; the clamped of step 1 sent."""
     crashed = {}
 
-    def die(a, entry):  # the process dies as the device is asked: the intent is on disk
-        if entry["state"] == "intent":
+    def die(a, entry):
+        if entry["state"] == "intent" and entry["dof"] == dof:
             crashed["snap"] = json.loads(json.dumps(a.snapshot()))
             if not moved:
                 raise KeyboardInterrupt
@@ -135,8 +133,17 @@ def test_an_agent_stopped_mid_move_goes_on_from_what_its_device_holds(moved):
     else:
         with pytest.raises(KeyboardInterrupt):
             agent.handle(clamped(1, 1.1))
+    return crashed["snap"]
+
+
+@pytest.mark.parametrize("moved", [True, False])
+def test_an_agent_stopped_mid_move_goes_on_from_what_its_device_holds(moved):
+    bench = Bench()
+    agent = agent_on(bench)
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    snap = crash_mid_move(agent, moved, "L")
     device = bench.devices["2"]
-    restored = EdgeAgent.from_snapshot(crashed["snap"], actuator_factory=bench)
+    restored = EdgeAgent.from_snapshot(snap, actuator_factory=bench)
     assert restored.L == device.position and restored.move["state"] == "recovered"
     again = restored.handle(clamped(1, 1.1))
     if moved:  # the move happened: the step is complete at the device's L, a re-send is answered
@@ -223,3 +230,145 @@ def test_the_agent_process_writes_its_state_file_with_the_intent_before_the_devi
         state.close()
     assert on_disk[0]["state"] == "intent" and on_disk[0]["to"] == 0.8
     assert StateFile(tmp_path / "2.state").load()["move"]["state"] == "done"
+
+
+# ------------------------------------------------------------------ the temporal rule's moves
+TEMPORAL = dict(rule="temporal", tau_s=50.0, tau_f=0.05, tau_K=1.0, theta=1e-3, rate=0.4, ticks=5)
+
+
+def temporal_agent(bench: Bench, edge="2") -> EdgeAgent:
+    agent = EdgeAgent(RUN, edge, bench)
+    bench.agents[edge] = agent
+    p.expect(agent.handle(p.Configure(run=RUN, step=0, edge=edge, alpha=0.5, L=0.75, L_min=0.5, L_max=1.0,
+                                      quantum=0.0, id="t.0.c", **TEMPORAL)), p.Configured)
+    return agent
+
+
+def samples(n=12):
+    """Lengths of a few periods: a free end, a clamped jump, the slow ramp back (5 ticks each)."""
+    return [p.Sample(run=RUN, step=0, task="t", edge="2", tick=k, s=1.0 + (0.05 if k % 5 == 1 else 0.01 * (k % 5)),
+                     id=f"tick.{k}") for k in range(1, n + 1)]
+
+
+def uninterrupted(n=12) -> tuple[float, int]:
+    """The L an agent that nothing stops ends at, and how many moves its device made."""
+    bench = Bench()
+    agent = temporal_agent(bench)
+    for sample in samples(n):
+        p.expect(agent.handle(sample), p.Sampled)
+    return bench.devices["2"].position, bench.devices["2"].moves
+
+
+def test_a_temporal_move_is_journaled_and_its_fault_retried_to_the_uninterrupted_L():
+    bench = Bench(fail={("2", 3)})  # the third move fails without moving
+    agent = temporal_agent(bench)
+    entries = []
+    agent.on_move = lambda a, entry: entries.append(entry)
+    for sample in samples():
+        reply = agent.handle(sample)
+        if isinstance(reply, p.Refused):  # not taken, not kept: the same sample again is tried
+            assert "did not move" in reply.text and agent.move["state"] == "fault"
+            reply = agent.handle(sample)
+        p.expect(reply, p.Sampled)
+    moves = [(e["state"], e["dof"]) for e in entries]
+    assert moves[:6] == [("intent", "L"), ("done", "L")] * 2 + [("intent", "L"), ("fault", "L")]
+    assert all(e["message"].KIND == "sample" for e in entries)
+    seen = [s for _, s in bench.log]  # what the journal said as each move was asked: its intent
+    assert all(s["state"] == "intent" and s["message"]["kind"] == "sample" for s in seen)
+    done = [e for e in entries if e["state"] == "done"]
+    L, n_moves = uninterrupted()
+    assert n_moves >= 6 and done[-1]["L"] == bench.devices["2"].position == L  # to the bit
+    assert bench.devices["2"].moves == n_moves + 1  # the faulted try, then the same again
+
+
+@pytest.mark.parametrize("moved", [True, False])
+def test_a_temporal_agent_stopped_mid_move_goes_on_to_the_uninterrupted_L(moved):
+    bench = Bench()
+    agent = temporal_agent(bench)
+    todo = samples()
+    crashed = {}
+
+    def die(a, entry):  # the process dies as the 3rd move's device is asked: the intent is on disk
+        if entry["state"] == "intent" and bench.devices["2"].moves == 2 and "snap" not in crashed:
+            crashed["snap"] = json.loads(json.dumps(a.snapshot()))
+            if not moved:
+                raise KeyboardInterrupt
+    agent.on_move = die
+    k = 0
+    try:
+        for k, sample in enumerate(todo):
+            p.expect(agent.handle(sample), p.Sampled)
+            if "snap" in crashed:
+                break
+    except KeyboardInterrupt:
+        pass
+    restored = EdgeAgent.from_snapshot(crashed["snap"], actuator_factory=bench)
+    bench.agents["2"] = restored
+    assert restored.move["state"] == "recovered" and restored.L == bench.devices["2"].position
+    for sample in todo[k:]:  # the sample under way is sent again: answered (moved) or taken (not moved)
+        p.expect(restored.handle(sample), p.Sampled)
+    L, n_moves = uninterrupted()
+    assert bench.devices["2"].position == L  # to the bit
+    assert bench.devices["2"].moves == n_moves  # the recovered move not made twice, nor skipped
+
+
+# ------------------------------------------------------------------ stiffness moves
+def k_agent(bench: Bench, springs: Bench, dof: str) -> EdgeAgent:
+    """Edge 2 learning ``dof`` ("k" or "both"): turnbuckle and spring fake motors."""
+    agent = EdgeAgent(RUN, "2", bench, springs)
+    bench.agents["2"] = springs.agents["2"] = agent
+    p.expect(agent.handle(p.Configure(run=RUN, step=0, edge="2", alpha=0.5, L=0.75, L_min=0.5, L_max=1.0,
+                                      quantum=0.0, id="t.0.c", dof=dof, l=0.5, slack=False, k=2.0, k_min=0.5,
+                                      k_max=8.0, k_quantum=0.0, alpha_k=3.0)), p.Configured)
+    return agent
+
+
+@pytest.mark.parametrize("dof", ["k", "both"])
+def test_a_stiffness_move_is_journaled_before_the_spring_is_asked_and_read_back_after(dof):
+    bench, springs = Bench(), Bench()
+    agent = k_agent(bench, springs, dof)
+    entries = []
+    agent.on_move = lambda a, entry: entries.append(entry)
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    act = p.expect(agent.handle(clamped(1, 1.1)), p.Actuated)
+    _, seen = springs.log[-1]  # what the journal said as the spring was asked
+    assert seen["state"] == "intent" and seen["dof"] == "k" and seen["from"] == 2.0
+    assert seen["to"] == act.k == springs.devices["2"].position
+    states = [(e["dof"], e["state"]) for e in entries]
+    assert states == ([("L", "intent"), ("L", "done")] if dof == "both" else []) + [("k", "intent"), ("k", "done")]
+    assert entries[-1]["k"] == springs.devices["2"].position
+
+
+def test_a_stiffness_fault_is_journaled_and_the_same_clamped_retries_it():
+    """The spring's fault is in the journal; its refusal is not kept (as the agent bank's, which
+    must answer alike to the bit): the same clamped tries the move again."""
+    bench, springs = Bench(), Bench(fail={("2", 1)})
+    agent = k_agent(bench, springs, "k")
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    refused = agent.handle(clamped(1, 1.1))
+    assert isinstance(refused, p.Refused) and "did not move" in refused.text
+    assert agent.move["state"] == "fault" and agent.move["dof"] == "k" and agent.move["k"] == 2.0
+    act = p.expect(agent.handle(clamped(1, 1.1)), p.Actuated)
+    assert act.k == springs.devices["2"].position != 2.0 and springs.devices["2"].moves == 2
+    assert agent.move["state"] == "done"
+
+
+@pytest.mark.parametrize("dof", ["k", "both"])
+@pytest.mark.parametrize("moved", [True, False])
+def test_an_agent_stopped_mid_stiffness_move_goes_on_from_what_its_spring_holds(dof, moved):
+    reference = k_agent(Bench(), Bench(), dof)  # the same messages, nothing stopped
+    p.expect(reference.handle(free(1, 1.0)), p.FreeAck)
+    want = p.expect(reference.handle(clamped(1, 1.1)), p.Actuated)
+    bench, springs = Bench(), Bench()
+    agent = k_agent(bench, springs, dof)
+    p.expect(agent.handle(free(1, 1.0)), p.FreeAck)
+    snap = crash_mid_move(agent, moved, "k")
+    restored = EdgeAgent.from_snapshot(snap, actuator_factory=bench, stiffness_factory=springs)
+    assert restored.move["state"] == "recovered" and restored.k == springs.devices["2"].position
+    again = p.expect(restored.handle(clamped(1, 1.1)), p.Actuated)  # answered (moved) or the move made
+    assert (again.L, again.dL_done) == (want.L, want.dL_done) and bench.devices["2"].moves == (dof == "both")
+    if moved or dof == "k":  # as the uninterrupted agent, to the bit; the spring moved once
+        assert (again.k, again.dk_done) == (want.k, want.dk_done) and springs.devices["2"].moves == 1
+    else:  # learning both, L had moved: the step stands, k where the spring is (as after a k fault)
+        assert (again.k, again.dk_done) == (2.0, 0.0) and springs.devices["2"].moves == 0
+    assert restored.completed_step == 1

@@ -10,13 +10,14 @@ memory; a newer one for a step not yet completed replaces it) and a ClampedLengt
 same step and task, on which dL = alpha (s_C - s_F) is limited to [L_min, L_max] and
 carried out by the actuator. Steps at or before the last completed one are stale.
 
-Every move is journaled (docs/ACTUATORS.md, "Journal and resume"): ``move`` holds the
-intent (edge, step, from, to, and the clamped message it answers) before the actuator is
-asked, then the position read back after it; a host's ``on_move(agent, entry)`` is called at
-both points, so it can write the state file before the device moves. A move that faulted
-without moving is refused and the refusal kept: a re-sent identical clamped length gets it
-again without a second try (a re-send may come after the run failed); the step's free
-length sent again re-arms the move.
+Every move is journaled (docs/ACTUATORS.md, "Journal and resume"), the turnbuckle's, the
+spring's and a temporal sample's: ``move`` holds the intent (edge, step, dof, from, to, and
+the message it answers) before the actuator is asked, then the position read back after
+it; a host's ``on_move(agent, entry)`` is called at both points, so it can write the state
+file before the device moves. A turnbuckle's move that faulted without moving is refused and
+the refusal kept: a re-sent identical clamped length gets it again without a second try (a
+re-send may come after the run failed); the step's free length sent again re-arms the move.
+(A spring's or a sample's faulted move is refused unkept: the same message tries it again.)
 An edge configured to learn its stiffness (``dof`` "k" or "both") also applies
 dk = -(alpha_k / 2) [(s_C - l - L)^2 - (s_F - l - L)^2] (edge_agent/core/stiffness.py) through
 its stiffness actuator, limited to [k_min, k_max], with the L it held in both states.
@@ -48,6 +49,7 @@ from edge_agent.protocol import (
     check_id,
     from_map,
 )
+from edge_agent.core.limits import MoveLimits
 from edge_agent.core.stiffness import SimulatedStiffness, stiffness_update
 from edge_agent.core.temporal import TemporalMemory, TemporalParams
 from edge_agent.core.temporal_agent import TemporalEdge
@@ -94,7 +96,9 @@ class EdgeAgent:
         self._temporal: Optional[TemporalEdge] = None  # the temporal rule's memory (configured with it)
         self._last: dict[str, tuple[Message, Message]] = {}
         self._revision = 0
-        self._move: Optional[dict] = None  # the journal of the last move (see ``move``)
+        self._move: Optional[dict] = None  # the journal of the last move (see ``move``; its message unmapped)
+        self._limits: Optional[MoveLimits] = None  # the plug-in choice's limits for the configured travel
+        self._in_memory = False  # ``moves_in_memory``, fixed when the actuators are built
         self.on_move: Optional[OnMove] = None  # a host's hook, before and after each move
 
     # ------------------------------------------------------------ read-only view
@@ -143,9 +147,10 @@ class EdgeAgent:
         """The journal of the last move (None before the first): ``step``, ``task``, ``from``,
         ``to``, ``state`` ("intent" while the actuator is asked, then "done", "fault" (it did
         not move, or cannot say where it is) or "recovered" (a restart found an intent and
-        read the device)), ``L`` (the position read back; None while asked or unknown),
-        ``error``; primitives only."""
-        return None if self._move is None else dict(self._move)
+        read the device)), ``dof`` ("L": the turnbuckle, "k": the spring), the position read
+        back under the dof's name (``L`` or ``k``; None while asked or unknown), ``error``;
+        primitives only."""
+        return None if self._move is None else _journal_map(self._move)
 
     def state(self) -> AgentState:
         memory = self._memory
@@ -164,14 +169,7 @@ class EdgeAgent:
             return cached[1]
         try:
             self._check_addressed(message)
-            if isinstance(message, Configure):
-                reply = self._configure(message)
-            elif isinstance(message, FreeLength):
-                reply = self._free(message)
-            elif isinstance(message, Sample):
-                reply = self._sample(message)
-            else:
-                reply = self._clamped(message)
+            reply = _DISPATCH[message.KIND](self, message)  # the kind names its one class (protocol registry)
         except _Refusal as refusal:
             refused = Refused(run=self._run, step=message.step, edge=self._edge, about=message.KIND,
                               reason=refusal.reason, text=refusal.text, re=_id_of(message))
@@ -235,6 +233,7 @@ class EdgeAgent:
                 raise _Refusal(Reason.BAD_VALUE, f"stiffness actuator refused the configuration: {exc}") from None
         self._actuator, self._stiffness, self._config, self._completed = actuator, stiffness, message, message.step
         self._temporal = temporal
+        self._actuators_set()
         return Configured(run=self._run, step=message.step, edge=self._edge, L=actuator.position, re=message.id,
                           k=None if stiffness is None else stiffness.position)
 
@@ -272,13 +271,24 @@ class EdgeAgent:
             raise _Refusal(Reason.STALE_STEP, f"tick {message.tick} is not after the last sample's tick {last}")
         memory, target, moved = edge.memory.snapshot(), edge.target, edge.moved
         before = edge.L
+        prior = {"memory": memory, "target": target, "moved": moved}  # what a sample not taken leaves
+
+        def intent(start: float, to: float, wanted: float) -> None:
+            self.actuator_fault = None
+            self._journal(dict(_intent(message, "L", start, to, edge.last_dL, to != wanted), prior=prior))
+        journaled = False
         try:
-            reached = edge.sample(message.tick, message.s)
+            reached = edge.sample(message.tick, message.s, intent)
+            journaled = self._move is not None and self._move["message"] is message
         except Exception as exc:  # an actuator's fault: the sample is not taken, it can come again
             edge.memory = TemporalMemory.restore(edge.params, memory)
             edge.target, edge.moved = target, moved
-            self._after_fault(edge.actuator, before, target, exc)
+            where = self._after_fault(edge.actuator, before, target, exc, keep=False)
+            if self._move is not None and self._move.get("message") is message:  # moved part-way: not taken
+                self._journal_outcome("fault", where, self.actuator_fault)
             raise _Refusal(Reason.BAD_VALUE, f"the actuator failed on tick {message.tick}: {exc}") from None
+        if journaled:
+            self._journal_outcome("done", reached, None)
         return Sampled(run=self._run, step=message.step, task=message.task, edge=self._edge, tick=message.tick,
                        L=reached, dL=edge.last_dL, re=message.id)
 
@@ -306,15 +316,14 @@ class EdgeAgent:
         if learns_L:  # first: a turnbuckle that did not move refuses with nothing changed, k included
             self._check_limits(before, target)  # the framework's limits, before the device is asked
             self.actuator_fault = None  # this move's, if any, for the journal and the host's log
-            self._journal(dict(step=message.step, task=message.task, state="intent", L=None, error=None,
-                               requested=requested, saturated=target != wanted, message=message.to_map(),
-                               **{"from": before, "to": target}))
+            self._journal(_intent(message, "L", before, target, requested, target != wanted))
             try:
                 reached = actuator.move_to(target)
             except Exception as exc:  # ActuatorError, or a device's own error (OSError, ...)
                 reached = self._after_fault(actuator, before, target, exc)
-            self._journal(dict(self._move or {}, state="done", L=reached, error=self.actuator_fault))
-        stiffness = None if dk is None else self._stiffness_move(dk, only=not learns_L)
+            self._journal_outcome("done", reached, self.actuator_fault)
+        L_move = {"from": before, "requested": requested, "saturated": target != wanted} if learns_L else None
+        stiffness = None if dk is None else self._stiffness_move(message, dk, L_move)
         self._completed, self._memory = message.step, None
         k_fields = {} if stiffness is None else stiffness
         return Actuated(run=self._run, step=message.step, task=message.task, edge=self._edge, L=reached,
@@ -327,11 +336,17 @@ class EdgeAgent:
         if self._stopped:
             raise _Refusal(Reason.BAD_VALUE, f"edge {self._edge}: move from L = {start!r} to {target!r} refused: "
                            "the actuator was stopped (emergency stop); restart the agent to move it again")
-        limits = getattr(self._factory, "limits", None)
-        found = limits(self._config.L_min, self._config.L_max) if callable(limits) else None  # type: ignore[union-attr]
-        text = None if found is None else found.refusal(self._edge, start, target)
+        text = None if self._limits is None else self._limits.refusal(self._edge, start, target)
         if text is not None:
             raise _Refusal(Reason.BAD_VALUE, text)
+
+    def _actuators_set(self) -> None:
+        """The configuration or its actuators changed: what each move needs is looked up once
+        here, not per message (the limits of the travel; whether the moves are in memory)."""
+        config, limits = self._config, getattr(self._factory, "limits", None)
+        self._limits = limits(config.L_min, config.L_max) if callable(limits) and config is not None else None
+        self._in_memory = (type(self._actuator) is SimulatedTurnbuckle and self.actuator_record is None
+                           and (self._stiffness is None or type(self._stiffness) is SimulatedStiffness))
 
     def stop_actuators(self) -> bool:
         """Emergency stop: the optional ``stop()`` of the actuators (from any thread; a move in
@@ -340,27 +355,36 @@ class EdgeAgent:
         stopped = [stop_actuator(a) for a in (self._actuator, self._stiffness) if a is not None]
         return any(stopped)
 
-    def _stiffness_move(self, requested: float, only: bool) -> dict:
-        """Carry out dk; the Actuated fields it gives. A fault is read back as for L; when k is
-        the edge's only degree of freedom a move that did not happen refuses the message (it
-        can be retried), else k stays where the device says and L's move stands."""
-        config, stiffness = self._config, self._stiffness
+    def _stiffness_move(self, message: ClampedLength, requested: float, L_move: Optional[dict]) -> dict:
+        """Carry out dk, journaled as an L move is (``dof`` "k"); the Actuated fields it gives.
+        A fault is read back as for L; when k is the edge's only degree of freedom a move that
+        did not happen refuses the message (the fault in the journal; the refusal not kept,
+        as the bank's: the same clamped may be retried), else k stays where the device says
+        and L's move stands
+        (``L_move``, kept in the entry: a restart during the k move completes the step with it)."""
+        config, stiffness, only = self._config, self._stiffness, L_move is None
         assert config is not None and stiffness is not None and config.k_min is not None
         before = stiffness.position
         wanted = before + requested
         target = min(max(wanted, config.k_min), config.k_max)  # type: ignore[type-var]
+        if only:
+            self.actuator_fault = None
+        entry = _intent(message, "k", before, target, requested, target != wanted)
+        self._journal(entry if only else dict(entry, L_move=L_move))
         try:
             reached = stiffness.move_to(target)
         except Exception as exc:
-            if only:
-                reached = self._after_fault(stiffness, before, target, exc)
+            if only:  # refused unkept, as the agent bank's (the two answer alike): a re-send retries it
+                reached = self._after_fault(stiffness, before, target, exc, keep=False)
             else:
                 self.actuator_fault = f"stiffness: {type(exc).__name__}: {exc}"
                 reached = stiffness.position
+        self._journal_outcome("done", reached, self.actuator_fault)
         return {"k": reached, "dk_requested": requested, "dk_done": reached - before,
                 "k_saturated": target != wanted}
 
-    def _after_fault(self, actuator: Actuator, before: float, target: float, exc: Exception) -> float:
+    def _after_fault(self, actuator: Actuator, before: float, target: float, exc: Exception,
+                     keep: bool = True) -> float:
         """A move failed: where is the device? (docs/ACTUATORS.md, "When a move fails")
 
         Read back (``read_position()`` where the actuator has it, else ``position``). If it
@@ -369,28 +393,38 @@ class EdgeAgent:
         memory and L unchanged, so the identical message can be retried."""
         self.actuator_fault = f"{type(exc).__name__}: {exc}"
         what = STOPPED_PREFIX if getattr(exc, "stops_run", False) else "actuator fault on edge"
-        # the turnbuckle's moves are journaled and their refusal kept, not the spring's (whose
-        # refusal stays unkept, as the bank's: a k fault refuses with nothing changed, retried)
-        journaled = actuator is self._actuator
+        # a journaled move's fault is written to its entry; the refusal is kept (``keep``) for a
+        # turnbuckle's move, not for a spring's (as the bank's) or a temporal sample's (not
+        # taken: the same sample may come again)
+        journaled = self._move is not None and self._move["state"] == "intent"
+        keep = keep and journaled
         try:
             where = read_back(actuator)
         except Exception as again:
             if journaled:
-                self._journal(dict(self._move or {}, state="fault", L=None, error=self.actuator_fault))
+                self._journal_outcome("fault", None, self.actuator_fault)
             raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
                            f"{exc}; its position cannot be read back ({again}); nothing changed, the agent "
-                           f"still holds L = {before!r}", kept=journaled) from None
+                           f"still holds L = {before!r}", kept=keep) from None
         if where == before:
             if journaled:
-                self._journal(dict(self._move or {}, state="fault", L=where, error=self.actuator_fault))
+                self._journal_outcome("fault", where, self.actuator_fault)
             raise _Refusal(Reason.BAD_VALUE, f"{what} {self._edge} moving to L = {target!r}: "
-                           f"{exc}; it did not move (L = {before!r}); nothing changed", kept=journaled) from None
+                           f"{exc}; it did not move (L = {before!r}); nothing changed", kept=keep) from None
         return where
 
     def _journal(self, entry: dict) -> None:
         """The move's journal entry, kept in ``move`` and handed to the host's ``on_move``
         (which writes the state file: the intent is on disk before the device is asked)."""
         self._move = entry
+        if self.on_move is not None:
+            self.on_move(self, dict(entry, edge=self._edge))
+
+    def _journal_outcome(self, state: str, L: Optional[float], error: Optional[str]) -> None:
+        """The move's outcome into its entry (updated in place: a host got a copy of the intent)."""
+        entry = self._move
+        assert entry is not None  # the intent came first
+        entry["state"], entry[entry["dof"]], entry["error"] = state, L, error
         if self.on_move is not None:
             self.on_move(self, dict(entry, edge=self._edge))
 
@@ -412,7 +446,7 @@ class EdgeAgent:
             t = self._temporal
             out["temporal"] = {"memory": t.memory.snapshot(), "target": t.target, "moved": t.moved}
         if self._move is not None:  # the move journal (files without it stay readable)
-            out["move"] = dict(self._move)
+            out["move"] = _journal_map(self._move)
         record = self.actuator_record
         if record is not None:  # a plug-in other than the plain simulated turnbuckle: which one
             out["actuator_plugin"] = record
@@ -428,8 +462,7 @@ class EdgeAgent:
     def moves_in_memory(self) -> bool:
         """Its actuators are the plain simulations (a turnbuckle, a spring): a move cannot fail or
         leave a device elsewhere, so a host may save its state once a step, as a bank does."""
-        return (type(self._actuator) is SimulatedTurnbuckle and self.actuator_record is None
-                and (self._stiffness is None or type(self._stiffness) is SimulatedStiffness))
+        return self._in_memory
 
     @property
     def actuator_record(self) -> Optional[dict]:
@@ -491,6 +524,7 @@ class EdgeAgent:
             agent._stiffness = agent._restore_stiffness(snap, config)
         if config is not None and config.rule == "temporal":
             agent._temporal = _restore_temporal(agent._edge, config, actuator, snap.get("temporal"))
+        agent._actuators_set()
         for kind, (msg, reply) in snap["replies"].items():
             message = from_map(msg)
             if message.KIND != kind or kind not in _HANDLED:
@@ -498,31 +532,70 @@ class EdgeAgent:
             agent._last[kind] = (message, from_map(reply))
         agent._move = dict(snap["move"]) if isinstance(snap.get("move"), Mapping) else None
         if agent._move is not None and agent._move.get("state") == "intent" and actuator is not None:
-            agent._recover_move(actuator)  # it stopped while asking the device: the device says how far
+            agent._recover_move()  # it stopped while asking the device: the device says how far
         elif actuator is not None and config is not None and actuator.position != snap["L"]:
             agent._take_device_position(float(snap["L"]), actuator.position)
         return agent
 
-    def _recover_move(self, actuator: Actuator) -> None:
+    def _recover_move(self) -> None:
         """A snapshot taken at a move's intent (the process stopped during the move): where the
-        restored device is decides. Moved: the step completes at that L, as the move would
-        have (the clamped message's reply cached, so a re-send learns it). Not moved: as a
-        fault, the memory kept, so the step's clamped length can be sent again."""
+        restored device (the turnbuckle, or the spring for a ``dof`` "k" entry) is decides.
+        Moved: the step completes there, as the move would have (the clamped message's reply
+        cached, so a re-send learns it). Not moved: as a fault, the memory kept, so the step's
+        clamped length can be sent again; but a spring's move after the turnbuckle's (the edge
+        learns both) completes the step, L's move standing, k where the spring is."""
         move = self._move
-        assert move is not None
-        where, start = actuator.position, float(move["from"])
-        self.restored_mismatch = (start, where) if where != start else None
-        move.update(state="recovered", L=where, error="the agent stopped during the move")
-        if where == start:
-            return
+        assert move is not None and self._actuator is not None
+        dof = move.get("dof", "L")
+        device = self._stiffness if dof == "k" else self._actuator
+        if device is None:
+            raise AgentStateError("snapshot's move journal is of a stiffness move, the edge learns no k")
+        where, start = device.position, float(move["from"])
+        if dof == "L":
+            self.restored_mismatch = (start, where) if where != start else None
+        move.update({"state": "recovered", dof: where, "error": "the agent stopped during the move"})
         message = from_map(move["message"])
+        if isinstance(message, Sample):
+            self._recover_sample(message, move, where != start)
+            return
+        if where == start and move.get("L_move") is None:
+            return  # as a fault: the clamped may come again (an edge learning both has moved L:
+            #         its step completes, k where the spring is, as after a k fault)
         if not isinstance(message, ClampedLength) or self._memory is None or self._memory.step != message.step:
             return  # nothing waiting for this move any more
-        reply = Actuated(run=self._run, step=message.step, task=message.task, edge=self._edge, L=where,
-                         dL_requested=float(move["requested"]), dL_done=where - start,
-                         saturated=bool(move["saturated"]), re=message.id)
+        reply = self._recovered_reply(message, move, where - start)
         self._completed, self._memory = message.step, None
         self._last["clamped"] = (message, reply)
+
+    def _recover_sample(self, message: Sample, move: dict, moved: bool) -> None:
+        """A temporal sample's move was under way (its intent's snapshot holds the memory with
+        the sample taken): moved, the sample stands and its reply is cached; not moved, the
+        memory before it is restored (``prior``), so the same sample can come again."""
+        edge = self._temporal
+        if edge is None:
+            return
+        if moved:
+            self._last["sample"] = (message, Sampled(
+                run=self._run, step=message.step, task=message.task, edge=self._edge, tick=message.tick,
+                L=edge.L, dL=float(move["requested"]), re=message.id))
+            return
+        prior = move.get("prior")
+        if isinstance(prior, Mapping):
+            edge.memory = TemporalMemory.restore(edge.params, prior["memory"])
+            edge.target, edge.moved = float(prior["target"]), float(prior["moved"])
+
+    def _recovered_reply(self, message: ClampedLength, move: dict, done: float) -> Actuated:
+        """The Actuated a recovered move completes its step with (an L move; a k move, with the
+        L move that came before it where the edge learns both)."""
+        common = dict(run=self._run, step=message.step, task=message.task, edge=self._edge, re=message.id)
+        L = self._actuator.position  # type: ignore[union-attr]
+        if move.get("dof", "L") == "L":
+            return Actuated(**common, L=L, dL_requested=float(move["requested"]), dL_done=done,
+                            saturated=bool(move["saturated"]))
+        L_move = move.get("L_move") or {"from": L, "requested": 0.0, "saturated": False}
+        return Actuated(**common, L=L, dL_requested=float(L_move["requested"]), dL_done=L - float(L_move["from"]),
+                        saturated=bool(L_move["saturated"]), k=self._stiffness.position,  # type: ignore[union-attr]
+                        dk_requested=float(move["requested"]), dk_done=done, k_saturated=bool(move["saturated"]))
 
     def _restore_stiffness(self, snap: Mapping[str, Any], config: Configure) -> Actuator:
         """The stiffness actuator from the file: through the plug-in's ``restore`` (its device is
@@ -557,6 +630,11 @@ class EdgeAgent:
                 self._last[kind] = (message, replace(reply, L=device_L, dL_done=device_L - start))
 
 
+# a handler per kind in _HANDLED (the checks before it refused every other kind)
+_DISPATCH = {"configure": EdgeAgent._configure, "free": EdgeAgent._free, "sample": EdgeAgent._sample,
+             "clamped": EdgeAgent._clamped}
+
+
 def temporal_params(config: Configure) -> TemporalParams:
     """The temporal rule's parameters a configure carries (ValueError naming a bad one)."""
     return TemporalParams(tau_s=config.tau_s, tau_f=config.tau_f, tau_K=config.tau_K, theta=config.theta,
@@ -571,6 +649,21 @@ def _restore_temporal(edge: str, config: Configure, actuator: Any, saved: Any) -
     out.memory = TemporalMemory.restore(params, saved["memory"])
     out.target, out.moved = float(saved["target"]), float(saved["moved"])
     return out
+
+
+def _intent(message: Message, dof: str, start: float, target: float, requested: float, saturated: bool) -> dict:
+    """A move's journal entry before its device is asked: ``dof`` ("L" or "k") names the
+    device and the key its read-back goes to."""
+    return {"step": message.step, "task": getattr(message, "task", ""), "state": "intent", "dof": dof, dof: None,
+            "error": None, "requested": requested, "saturated": saturated, "message": message,
+            "from": start, "to": target}
+
+
+def _journal_map(entry: dict) -> dict:
+    """A journal entry as primitives: its clamped message mapped (kept as the object until a
+    state file or a reader needs it: mapping it at every move cost about as much as the move)."""
+    message = entry.get("message")
+    return dict(entry, message=message.to_map()) if isinstance(message, Message) else dict(entry)
 
 
 def read_back(actuator: Actuator) -> float:

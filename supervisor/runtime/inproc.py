@@ -70,6 +70,7 @@ class InProcTransport:
         replies: list[Message] = []
         self.partial = replies
         stopped: Optional[Refused] = None
+        journal = self.journal
         for m in messages:
             agent = self.agents.get(getattr(m, "edge", None))
             if agent is None:
@@ -79,11 +80,14 @@ class InProcTransport:
                                        text=f"not asked: the run stopped at edge {stopped.edge}; it did not move",
                                        re=getattr(m, "id", "")))
                 continue
-            before = agent.revision
-            reply = agent.handle(m)
+            if journal is None:
+                reply = agent.handle(m)
+            else:
+                before = agent.revision
+                reply = agent.handle(m)
+                if agent.revision != before:
+                    journal.changed(agent)
             replies.append(reply)
-            if self.journal is not None and agent.revision != before:
-                self.journal.changed(agent)
             fault, agent.actuator_fault = agent.actuator_fault, None
             if fault is not None and isinstance(reply, Actuated):  # moved part of the way: said, as a host does
                 log.warning("edge %s: actuator fault, the move stopped at L = %r: %s", agent.edge, reply.L, fault)
@@ -591,10 +595,14 @@ class Trainer:
                      why: Optional[str] = None) -> StepFailed:
         """The clamped phase of ``step`` was not completed by every edge: which edges moved,
         and every device's L, taken into the physics (the model follows the hardware)."""
+        # the springs' k where the transport reported it (in process; the bus's tally does not yet)
+        k = (self.physics.tunable_k.tolist(), refused.k) if self.learns_k and refused.k is not None else None
         failed = failed_step(step, task, self.ids, self.physics.tunable_L.tolist(), refused.L, refused.refusals, why,
-                             self._clamped_s)
+                             self._clamped_s, k)
         known = {int(e): L for e, L in zip(self.ids, failed.L) if L is not None}
         self.physics.set_tunable_L(known)
+        if failed.k is not None:  # the springs likewise: the completed edges' moved in this step
+            self.physics.set_tunable_k({int(e): v for e, v in zip(self.ids, failed.k) if v is not None})
         self.failed = failed
         return StepFailed(f"{self._failed(refused)}; {failed.text()}", failed)
 
