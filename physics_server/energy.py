@@ -2,7 +2,7 @@
 
 The functions of positions are pure; ``Energy`` only caches the sparsity pattern of the
 Hessian (it depends on the topology and on which DOFs are free, not on positions or L),
-so a Newton iteration assembles its matrix with one ``np.bincount``.
+so a Newton iteration assembles its matrix with one sparse product (hessian_pattern.py).
 
 Positions ``x`` are (n, d) arrays; flat DOF index of (node, axis) is node * d + axis.
 """
@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from .hessian_pattern import Host, MaskPattern
 from .network import Network
 
 _TINY = 1e-300
@@ -168,7 +169,8 @@ def _torsion_blocks(net: Network, x: np.ndarray, project: bool) -> np.ndarray:
 # --- the energy of a whole network ---------------------------------------------------------
 
 class Energy:
-    """Energy, gradient and Hessian of ``net``; caches Hessian patterns per free-DOF mask."""
+    """Energy, gradient and Hessian of ``net``; caches the topology's Hessian pattern and
+    its part for each free-DOF mask (keyed by the mask's bytes; the host under None)."""
 
     def __init__(self, net: Network, _patterns: dict | None = None):
         self.net = net
@@ -215,164 +217,35 @@ class Energy:
         every edge is in tension (the safe Newton model for slack or compressed edges).
         ``state``: the edge state at x, if the caller has it (saves computing it again).
 
-        The edges' part is one sparse product, CSR data = S K (S: which edge stiffness entry
-        goes, with which sign, into which CSR slot; kept with the pattern), torsion springs'
-        blocks are summed into their slots (measured at 1e4 edges: 0.4 ms against 3.9 ms for
-        building every (2d, 2d) block and summing them by bincount).
+        The edges' part is one sparse product over the topology's host pattern, data = S K
+        (hessian_pattern.py), torsion springs' blocks are summed into their slots (measured
+        at 1e4 edges: 0.4 ms against 3.9 ms for building every (2d, 2d) block and summing
+        them by bincount); the free DOFs' entries are then a gather.
         """
         net = self.net
-        N = net.n_dof
-        free = np.ones(N, dtype=bool) if free is None else np.asarray(free, dtype=bool)
-        pattern = self._pattern(free)
+        pattern = self.hessian_pattern(free)
+        host = pattern.host
         es = edge_state(net, x) if state is None else state
-        csr_data = pattern.scatter @ _edge_stiffness(net, es, project).ravel()
+        data = host.scatter @ _edge_stiffness(net, es, project).ravel()
         if len(net.triplets):
-            values = _torsion_blocks(net, x, project).ravel()[pattern.torsion_keep]
-            csr_data += np.bincount(pattern.torsion_slot, values, minlength=pattern.nnz)
-        return sp.csr_matrix((csr_data, pattern.indices, pattern.indptr), shape=(pattern.size, pattern.size))
+            data += np.bincount(host.torsion_slot, _torsion_blocks(net, x, project).ravel(), minlength=host.nnz)
+        return sp.csr_matrix((pattern.gather(data), pattern.indices, pattern.indptr),
+                             shape=(pattern.size, pattern.size))
 
-    def hessian_pattern(self, free: np.ndarray | None = None) -> object:
-        """An opaque token for the sparsity pattern of ``hessian(x, free)``: the same object
-        for every call with this free mask (also across ``with_network``), so callers can
-        cache work that depends on the pattern only (e.g. a symbolic factorisation)."""
+    def hessian_pattern(self, free: np.ndarray | None = None) -> MaskPattern:
+        """The sparsity pattern of ``hessian(x, free)``: the same object for every call with
+        this free mask (also across ``with_network``), so callers can cache work that
+        depends on the pattern only (e.g. a symbolic factorisation); every mask's is a
+        principal part of one host pattern (``.host``)."""
         free = np.ones(self.net.n_dof, dtype=bool) if free is None else np.asarray(free, dtype=bool)
-        return self._pattern(free)
-
-    def _pattern(self, free: np.ndarray) -> "_Pattern":
         key = free.tobytes()
         pattern = self._patterns.get(key)
         if pattern is None:
-            wider = self._wider(free)
-            pattern = _Pattern.build(self.net, free) if wider is None else wider[1].restrict(free[wider[0]])
-            self._patterns[key] = (free.copy(), pattern)
-            return pattern
-        return pattern[1]
-
-    def _wider(self, free: np.ndarray) -> "tuple[np.ndarray, _Pattern] | None":
-        """A cached (mask, pattern) whose free DOFs include ``free``'s (the free state's for
-        the clamped state, whose outputs are held too): restricting it costs a fraction of
-        building anew (no sort of the node pairs; the `random` scene's clamped mask in a
-        fresh process: 0.22 -> 0.04 s CPU at 1e5 edges, 5.3 -> 0.65 s at 1e6)."""
-        for mask, pattern in self._patterns.values():
-            if not np.any(free & ~mask):
-                return mask, pattern
-        return None
-
-
-@dataclass(frozen=True)
-class _Pattern:
-    """Where each block entry lands in the CSR data of the free-DOF Hessian."""
-
-    keep: np.ndarray     # mask over the flattened blocks: both DOFs free
-    slot: np.ndarray     # CSR data index of each kept entry
-    indices: np.ndarray
-    indptr: np.ndarray
-    nnz: int
-    size: int
-    scatter: sp.csr_matrix = None     # (nnz, E d^2): CSR data from the edges' (E, d, d) stiffness
-    torsion_keep: np.ndarray = None   # the kept entries of the torsion springs' flattened blocks
-    torsion_slot: np.ndarray = None   # and their CSR data indices
-
-    def restrict(self, sub: np.ndarray) -> "_Pattern":
-        """The pattern over the DOFs ``sub`` (bool over this pattern's) keeps: the same
-        arrays ``build`` makes for that mask (CSR rows and sorted columns kept in order)."""
-        rows = np.repeat(np.arange(self.size), np.diff(self.indptr))
-        kept = sub[rows] & sub[self.indices]                 # over this CSR's entries
-        new_slot = np.cumsum(kept) - 1
-        reduced = np.full(self.size, -1, dtype=np.int64)
-        reduced[sub] = np.arange(int(sub.sum()))
-        indptr = np.zeros(int(sub.sum()) + 1, dtype=np.int64)
-        np.cumsum(np.bincount(rows[kept], minlength=self.size)[sub], out=indptr[1:])
-        still = kept[self.slot]                              # over this pattern's kept entries
-        keep = self.keep.copy()
-        keep[self.keep] = still
-        slot = new_slot[self.slot[still]]
-        blocks = len(self.keep) - len(self.torsion_keep)     # the edges' flattened entries
-        edge_kept = int(keep[:blocks].sum())
-        return _Pattern(keep, slot, reduced[self.indices[kept]].astype(np.int32), indptr.astype(np.int32),
-                        int(kept.sum()), len(indptr) - 1, self.scatter[kept],
-                        keep[blocks:], slot[edge_kept:])
-
-    @staticmethod
-    def build(net: Network, free: np.ndarray) -> "_Pattern":
-        """Sort node pairs (d^2 times fewer keys than DOF pairs), then place each pair's
-        d x d block in CSR order arithmetically."""
-        n, d = net.n_nodes, net.dim
-        groups = [net.edges] + ([net.triplets] if len(net.triplets) else [])
-        pair_keys = []
-        for g in groups:
-            u, v = np.meshgrid(np.arange(g.shape[1]), np.arange(g.shape[1]), indexing="ij")
-            pair_keys.append((g[:, u.ravel()] * n + g[:, v.ravel()]).ravel())
-        pairs, pair_of = np.unique(np.concatenate(pair_keys), return_inverse=True)
-        pair_of = pair_of.ravel()
-        first, second = pairs // n, pairs % n
-        degree = np.bincount(first, minlength=n)                  # pairs in node a's rows
-        rank = np.arange(len(pairs)) - (np.cumsum(degree) - degree)[first]
-        row_len = np.repeat(d * degree, d)                        # full-DOF CSR row lengths
-        row_ptr = np.concatenate([[0], np.cumsum(row_len)])
-        # full CSR slot of every flattened block entry (the order hessian() produces)
-        full_slot, offset = [], 0
-        for g in groups:
-            m = g.shape[1]
-            r, c = np.divmod(np.arange((m * d) ** 2), m * d)
-            (ru, ra), (cv, cb) = np.divmod(r, d), np.divmod(c, d)
-            pid = pair_of[offset:offset + len(g) * m * m].reshape(len(g), m * m)[:, ru * m + cv]
-            full_slot.append((row_ptr[g[:, ru] * d + ra] + d * rank[pid] + cb).ravel())
-            offset += len(g) * m * m
-        full_slot = np.concatenate(full_slot)
-        # row and column of every full slot
-        full_rows = np.repeat(np.arange(n * d), row_len)
-        full_cols = np.empty(row_ptr[-1], dtype=np.int64)
-        for ra in range(d):
-            base = row_ptr[first * d + ra] + d * rank
-            for cb in range(d):
-                full_cols[base + cb] = second * d + cb
-        # restrict to the free DOFs
-        size = int(free.sum())
-        reduced = np.full(n * d, -1, dtype=np.int64)
-        reduced[free] = np.arange(size)
-        kept = (reduced[full_rows] >= 0) & (reduced[full_cols] >= 0)
-        new_slot = np.cumsum(kept) - 1
-        keep = kept[full_slot]
-        indptr = np.zeros(size + 1, dtype=np.int64)
-        np.cumsum(np.bincount(reduced[full_rows[kept]], minlength=size), out=indptr[1:])
-        slot, nnz = new_slot[full_slot[keep]], int(kept.sum())
-        # the edges' blocks [[K, -K], [-K, K]]: flattened entry (e, r, c) of a (2d, 2d) block
-        # is sign * K[e, r % d, c % d], sign + on the diagonal blocks
-        E, m = len(net.edges), 2 * d
-        edge_kept = int(keep[:E * m * m].sum())
-        scatter = _edge_scatter(keep[:E * m * m].reshape(E, m * m), slot[:edge_kept], d, nnz)
-        return _Pattern(keep, slot, reduced[full_cols[kept]].astype(np.int32),
-                        indptr.astype(np.int32), nnz, size, scatter,
-                        keep[E * m * m:], slot[edge_kept:])
-
-
-def _edge_scatter(kept: np.ndarray, slot: np.ndarray, d: int, nnz: int) -> sp.csr_matrix:
-    """S (nnz, E d^2) with CSR data = S K.ravel() for the edges' (E, d, d) stiffness K.
-
-    ``kept`` (E, (2d)^2): which entries of each edge's flattened (2d, 2d) block land in the
-    reduced Hessian, ``slot`` their CSR data indices (in ``kept``'s row-major order). Entry
-    (r, c) of a block is sign * K[e, r % d, c % d], sign + on its diagonal blocks. S's
-    transpose is laid out row by row directly (its rows, e d^2 + K's entry, ascend when a
-    block's entries are visited by K's entry), so no COO sort and fewer temporaries: the
-    same arrays, a fresh process's two patterns at 1e5 edges 0.96 -> 0.67-0.77 s CPU (peak
-    357 -> 277 MB), at 1e6 14.7 -> 11.9 s (2.9 -> 2.2 GB), most of it page faults on fresh
-    memory (BENCHMARKS.md, Relaxation, issue 25).
-    """
-    E, mm = kept.shape
-    m = 2 * d
-    (r_node, r_axis), (c_node, c_axis) = np.divmod(np.arange(mm) // m, d), np.divmod(np.arange(mm) % m, d)
-    order = np.argsort(r_axis * d + c_axis, kind="stable")   # block entries grouped by K's entry
-    sign = np.where(r_node == c_node, 1.0, -1.0)[order]
-    slots = np.full(kept.shape, -1, dtype=np.int64)
-    slots[kept] = slot
-    slots = slots[:, order]
-    mask = slots >= 0
-    indptr = np.zeros(E * d * d + 1, dtype=np.int64)
-    np.cumsum(mask.reshape(E * d * d, mm // (d * d)).sum(axis=1), out=indptr[1:])
-    transpose = sp.csr_matrix((np.broadcast_to(sign, kept.shape)[mask], slots[mask], indptr),
-                              shape=(E * d * d, nnz))
-    return transpose.T.tocsr()
+            host = self._patterns.get(None)
+            if host is None:
+                host = self._patterns[None] = Host.build(self.net)
+            pattern = self._patterns[key] = MaskPattern.of(host, free)
+        return pattern
 
 
 def fmax(g: np.ndarray, free_mask: np.ndarray) -> float:

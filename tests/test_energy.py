@@ -132,24 +132,55 @@ def test_reduced_hessian_is_sliced_full(d, torsion):
                                energy.hessian(x2).toarray()[np.ix_(free, free)], atol=1e-14)
 
 
-@pytest.mark.parametrize("d,torsion", [(1, False), (2, True), (3, False)])
-def test_a_pattern_restricted_from_a_wider_mask_is_the_one_built_for_it(d, torsion):
-    """A free mask inside a cached one (the clamped state's inside the free state's) gets
-    its pattern by restriction, not a new sort: the very arrays a build for it makes, so
-    Hessians, factorisations and every result stay the same bits."""
-    from physics_server.energy import _Pattern
+def _doubled_net(d: int, torsion: bool):
+    """A random network with one edge given twice (parallel springs) and a node no element
+    touches (the last)."""
     net, x = _random_net(d, 3, law="cubic", torsion=torsion, n=9)
-    wide = np.random.default_rng(1).random(x.size) < 0.8
-    narrow = wide & (np.random.default_rng(2).random(x.size) < 0.7)
+    edges = np.concatenate([net.edges, net.edges[:1]])
+    pick = np.concatenate([np.arange(len(net.edges)), [0]])
+    x = np.concatenate([x, x[:1] + 1.0])
+    return make_network(x, edges, k=net.k[pick], l=net.l[pick], L=net.L[pick], k3=net.k3[pick],
+                        triplets=net.triplets, k_theta=net.k_theta, theta0=net.theta0), x
+
+
+@pytest.mark.parametrize("d,torsion", [(1, False), (2, False), (2, True), (3, False)])
+def test_the_host_pattern_laid_out_by_arithmetic_is_the_sorted_coo_one(d, torsion):
+    """The topology's host pattern (every DOF, every node's diagonal block) equals the CSR
+    that scipy sorts out of the elements' DOF pairs plus the diagonal, and a mask's pattern
+    leaves out the untouched node's DOFs: its Hessian is the full one's free part, with
+    the parallel springs summed (checked against finite differences)."""
+    import scipy.sparse as sp
+    net, x = _doubled_net(d, torsion)
     energy = Energy(net)
-    energy.hessian_pattern(wide)
-    derived, built = energy.hessian_pattern(narrow), _Pattern.build(net, narrow)
-    assert derived is not built and derived.nnz == built.nnz and derived.size == built.size
-    for name in ("keep", "slot", "indices", "indptr", "torsion_keep", "torsion_slot"):
-        a, b = getattr(derived, name), getattr(built, name)
-        assert a.dtype == b.dtype and np.array_equal(a, b), name
-    for name in ("data", "indices", "indptr"):
-        assert np.array_equal(getattr(derived.scatter, name), getattr(built.scatter, name)), name
+    host = energy.hessian_pattern().host
+    n = net.n_nodes
+    groups = [net.edges] + ([net.triplets] if torsion else [])
+    groups.append(np.arange(n)[:, None])   # every node's own block
+    dofs = [(g[:, :, None] * d + np.arange(d)).reshape(len(g), -1) for g in groups]
+    rows = np.concatenate([np.repeat(f, f.shape[1], axis=1).ravel() for f in dofs])
+    cols = np.concatenate([np.tile(f, (1, f.shape[1])).ravel() for f in dofs])
+    coo = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n * d, n * d)).tocsr()
+    coo.sort_indices()
+    assert np.array_equal(host.indptr, coo.indptr) and np.array_equal(host.indices, coo.indices)
+    H = energy.hessian(x).toarray()
+    np.testing.assert_allclose(H, _fd_hessian(energy, x, 1e-6), rtol=1e-5, atol=1e-6)
+    free = np.random.default_rng(0).random(x.size) < 0.7
+    free[-d:] = True
+    reduced = energy.hessian(x, free)
+    np.testing.assert_array_equal(reduced.toarray(), H[np.ix_(free, free)])
+    lonely = np.flatnonzero(free)[-d:]   # the untouched node's rows hold nothing, not even zeros
+    assert np.all(np.diff(reduced.indptr)[-d:] == 0) and not np.isin(lonely, free.nonzero()[0][reduced.indices]).any()
+
+
+def test_every_mask_of_a_topology_shares_one_host_pattern_and_keeps_its_own():
+    net, x = _random_net(2, 4, n=8)
+    energy = Energy(net)
+    a, b = np.ones(x.size, dtype=bool), np.ones(x.size, dtype=bool)
+    a[:2], b[:5] = False, False
+    pa = energy.hessian_pattern(a)
+    other = energy.with_network(net.with_L(net.L * 1.1))
+    assert other.hessian_pattern(a) is pa and other.hessian_pattern(b).host is pa.host
+    assert energy.hessian_pattern(b) is not pa and energy.hessian_pattern(b.copy()) is energy.hessian_pattern(b)
 
 
 @pytest.mark.parametrize("kwargs,field", [

@@ -34,7 +34,7 @@ import numpy as np
 import qdldl
 import scipy.sparse as sp
 
-from . import pardiso
+from . import hostfactor, pardiso
 
 BACKEND = os.environ.get("CLNET_FACTOR", "auto").lower()
 # Below this many rows qdldl is the faster even where PARDISO loads (measured, a 1e3-edge
@@ -60,17 +60,19 @@ class Factor:
     only: a solve is then accurate to about 1e-7 of the condition number).
     """
 
-    def __init__(self, backend: str | None = None, precision: str = "double") -> None:
+    def __init__(self, backend: str | None = None, precision: str = "double", pattern: object = None) -> None:
         self.backend = resolve_backend(backend)
+        # the Energy's MaskPattern this Factor's matrices have (weakly: factor_for's entry
+        # goes with it): PARDISO then factors them in the host's analysis (hostfactor.py)
+        self._within = None if pattern is None or not hasattr(pattern, "host") else weakref.ref(pattern)
         if precision not in ("single", "double"):
             raise ValueError(f"factorisation precision: expected single or double, got {precision!r}")
         self.precision = precision   # PARDISO's; qdldl's LDL^T is always double
         self._solver = None
         self._pattern = None     # (indptr, indices) that qdldl's analysis is of
         self._upper: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._chol: "pardiso.Cholesky | None" = None
+        self._chol: "hostfactor.Embedded | _Own | None" = None
         self._chol_pattern = None
-        self._chol_upper = None
         self._held = None        # "qdldl" or "pardiso": which one holds the factorisation
         self.version = 0   # counts factorisations: a holder of one can tell it was replaced
 
@@ -127,25 +129,50 @@ class Factor:
         if self.precision == "single" and not _fits_single(H.data):
             return False
         if self._chol is None or not _same_pattern(H, self._chol_pattern):
-            upper = pardiso.upper_csr(H)
-            if upper is None:
-                return False
             self._chol = self._chol_pattern = None
-            keep, indices, indptr = upper
-            try:
-                self._chol = pardiso.Cholesky(indptr, indices, H.shape[0], single=self.precision == "single")
-            except pardiso.PardisoError:
-                return False   # its analysis failed (memory, ordering): qdldl takes the pattern
-            self._chol_pattern, self._chol_upper = (H.indptr, H.indices), keep
+            chol = self._cholesky_for(H)
+            if chol is None:
+                return False   # its analysis failed (memory, ordering) or cannot be had: qdldl takes it
+            self._chol, self._chol_pattern = chol, (H.indptr, H.indices)
         self.version += 1
         self._held = None
         try:
-            self._chol.factor(H.data[self._chol_upper])
+            self._chol.factor(H.data)
         except pardiso.PardisoError as err:
             raise FactorError(str(err)) from None
         self._held = "pardiso"
         return True
 
+    def _cholesky_for(self, H) -> "hostfactor.Embedded | _Own | None":
+        """A Cholesky of H's pattern: in its host's analysis when H has this Factor's mask
+        pattern, else one of its own."""
+        single = self.precision == "single"
+        pattern = self._within() if self._within is not None else None
+        try:
+            if pattern is not None and _same_pattern(H, (pattern.indptr, pattern.indices)):
+                chol = hostfactor.embedded(pattern, single)
+                if chol is not None:
+                    return chol
+            upper = pardiso.upper_csr(H)
+            if upper is None:
+                return None
+            keep, indices, indptr = upper
+            return _Own(pardiso.Cholesky.of(indptr, indices, H.shape[0], single), keep)
+        except pardiso.PardisoError:
+            return None
+
+
+class _Own:
+    """A Cholesky of a matrix's own pattern: its upper triangle's values by the mask ``keep``."""
+
+    def __init__(self, cholesky: "pardiso.Cholesky", keep: np.ndarray):
+        self._cholesky, self._keep = cholesky, keep
+
+    def factor(self, data: np.ndarray) -> None:
+        self._cholesky.factor(data[self._keep])
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        return self._cholesky.solve(b)
 
 
 def _fits_single(values: np.ndarray) -> bool:
@@ -202,7 +229,7 @@ def factor_for(pattern: object) -> Factor:
     if entry is not None and entry[0]() is pattern:
         return entry[1]
     try:
-        factor = Factor(precision=PRECONDITIONER_PRECISION)
+        factor = Factor(precision=PRECONDITIONER_PRECISION, pattern=pattern)
     except ValueError as exc:   # the environment's choice: say where it came from
         raise ValueError(f"CLNET_PRECONDITIONER: {exc}") from None
     _SHARED[key] = (weakref.ref(pattern), factor)

@@ -88,17 +88,21 @@ def _int(v: int):
     return ctypes.byref(ctypes.c_int32(v))
 
 
-class Cholesky:
-    """PARDISO's Cholesky of one CSR pattern (symbolic analysis kept), refactored by value.
+MAX_FACTORS = 8   # numeric factorisations one analysis holds at once (memory is taken per factorisation)
 
-    ``analyse`` takes the pattern's upper triangle (CSR, sorted, every diagonal entry
-    present); ``factor`` its values; ``solve`` one right-hand side.
-    """
 
-    def __init__(self, indptr: np.ndarray, indices: np.ndarray, n: int, single: bool = False):
+class Analysis:
+    """PARDISO's symbolic analysis (METIS ordering, elimination structure) of one CSR
+    pattern, holding up to ``factors`` numeric factorisations of it at once (PARDISO's
+    maxfct / mnum), each a ``Cholesky`` from ``cholesky()``: the masks of one topology
+    share one analysis (solvers/hostfactor.py). ``indptr``, ``indices``: the pattern's upper
+    triangle (CSR, sorted, every diagonal entry present)."""
+
+    def __init__(self, indptr: np.ndarray, indices: np.ndarray, n: int, single: bool = False,
+                 factors: int = 1):
         self.lib = library()
         self.dtype = np.float32 if single else np.float64
-        self.n = n
+        self.n, self.factors = n, factors
         self.indptr = np.ascontiguousarray(indptr, dtype=np.int32)
         self.indices = np.ascontiguousarray(indices, dtype=np.int32)
         self.pt = np.zeros(64, dtype=np.int64)
@@ -112,41 +116,69 @@ class Cholesky:
         iparm[26] = 0     # no matrix check
         iparm[27] = 1 if single else 0   # single precision factor and solves
         iparm[34] = 1     # zero-based indices
-        self._data = None
-        self._finalizer = weakref.finalize(self, _release, self.lib, self.pt, self.iparm, n)
-        self._call(11, np.zeros(len(self.indices), dtype=self.dtype))
+        self._slots = list(range(factors, 0, -1))   # free mnum values, the lowest last
+        self._finalizer = weakref.finalize(self, _release, self.lib, self.pt, self.iparm, n, factors)
+        self.call(11, 1, np.zeros(len(self.indices), dtype=self.dtype))
 
-    def _call(self, phase: int, data: np.ndarray, b: np.ndarray | None = None) -> np.ndarray | None:
+    def cholesky(self) -> "Cholesky | None":
+        """A numeric factorisation of this analysis's own (None when all are taken)."""
+        return Cholesky(self, self._slots.pop()) if self._slots else None
+
+    def call(self, phase: int, mnum: int, data: np.ndarray, b: np.ndarray | None = None) -> np.ndarray | None:
         error = ctypes.c_int32(0)
         x = np.zeros(self.n, dtype=self.dtype) if b is not None else None
         rhs = b if b is not None else np.zeros(1, dtype=self.dtype)
-        self.lib.pardiso(self.pt.ctypes.data, _int(1), _int(1), _int(_MTYPE_SPD), _int(phase), _int(self.n),
-                         data.ctypes.data, self.indptr.ctypes.data, self.indices.ctypes.data,
+        self.lib.pardiso(self.pt.ctypes.data, _int(self.factors), _int(mnum), _int(_MTYPE_SPD), _int(phase),
+                         _int(self.n), data.ctypes.data, self.indptr.ctypes.data, self.indices.ctypes.data,
                          self.perm.ctypes.data, _int(1), self.iparm.ctypes.data, _int(0),
                          rhs.ctypes.data, (x if x is not None else rhs).ctypes.data, ctypes.byref(error))
         if error.value != 0:
             raise PardisoError(error.value)
         return x
 
+    def _give_back(self, mnum: int) -> None:
+        """Free factorisation ``mnum``'s memory (phase 0) and let another take it."""
+        try:
+            self.call(0, mnum, np.zeros(1, dtype=self.dtype))
+        except PardisoError:
+            pass
+        self._slots.append(mnum)
+
+
+class Cholesky:
+    """One numeric factorisation (``mnum``) of an ``Analysis``'s pattern, refactored by
+    value: ``factor`` takes the upper triangle's values, ``solve`` one right-hand side.
+    ``Cholesky.of(indptr, indices, n, single)``: one of a pattern's own analysis."""
+
+    def __init__(self, analysis: Analysis, mnum: int):
+        self.analysis, self.mnum = analysis, mnum
+        self.dtype = analysis.dtype
+        self._data = None
+        weakref.finalize(self, analysis._give_back, mnum)
+
+    @staticmethod
+    def of(indptr: np.ndarray, indices: np.ndarray, n: int, single: bool = False) -> "Cholesky":
+        return Analysis(indptr, indices, n, single).cholesky()
+
     def factor(self, data: np.ndarray) -> None:
         data = np.ascontiguousarray(data, dtype=self.dtype)
         self._data = None
-        self._call(22, data)
+        self.analysis.call(22, self.mnum, data)
         self._data = data      # PARDISO reads the values again in the solve phase
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         if self._data is None:
             raise PardisoError(-1)
-        x = self._call(33, self._data, np.ascontiguousarray(b, dtype=self.dtype))
+        x = self.analysis.call(33, self.mnum, self._data, np.ascontiguousarray(b, dtype=self.dtype))
         return x if self.dtype == np.float64 else x.astype(np.float64)
 
 
-def _release(lib, pt, iparm, n) -> None:
+def _release(lib, pt, iparm, n, factors) -> None:
     error = ctypes.c_int32(0)
     zero = np.zeros(1)
     index = np.zeros(1, dtype=np.int32)
     try:
-        lib.pardiso(pt.ctypes.data, _int(1), _int(1), _int(_MTYPE_SPD), _int(-1), _int(n), zero.ctypes.data,
+        lib.pardiso(pt.ctypes.data, _int(factors), _int(1), _int(_MTYPE_SPD), _int(-1), _int(n), zero.ctypes.data,
                     index.ctypes.data, index.ctypes.data, index.ctypes.data, _int(1), iparm.ctypes.data,
                     _int(0), zero.ctypes.data, zero.ctypes.data, ctypes.byref(error))
     except Exception:   # interpreter shutting down
