@@ -217,19 +217,17 @@ class Energy:
         every edge is in tension (the safe Newton model for slack or compressed edges).
         ``state``: the edge state at x, if the caller has it (saves computing it again).
 
-        The edges' part is one sparse product over the topology's host pattern, data = S K
-        (hessian_pattern.py), torsion springs' blocks are summed into their slots (measured
-        at 1e4 edges: 0.4 ms against 3.9 ms for building every (2d, 2d) block and summing
-        them by bincount); the free DOFs' entries are then a gather.
+        The CSR data is a gather from the node pairs' d x d blocks, the edges' stiffness
+        summed into them by one sparse product and the torsion springs' by one bincount
+        (hessian_pattern.py).
         """
         net = self.net
         pattern = self.hessian_pattern(free)
         host = pattern.host
         es = edge_state(net, x) if state is None else state
-        data = host.scatter @ _edge_stiffness(net, es, project).ravel()
-        if len(net.triplets):
-            data += np.bincount(host.torsion_slot, _torsion_blocks(net, x, project).ravel(), minlength=host.nnz)
-        return sp.csr_matrix((pattern.gather(data), pattern.indices, pattern.indptr),
+        torsion = _torsion_blocks(net, x, project) if len(net.triplets) else None
+        blocks = host.blocks(_edge_stiffness(net, es, project), torsion)
+        return sp.csr_matrix((blocks[pattern.entry], pattern.indices, pattern.indptr),
                              shape=(pattern.size, pattern.size))
 
     def hessian_pattern(self, free: np.ndarray | None = None) -> MaskPattern:

@@ -88,7 +88,7 @@ def embedded(pattern, single: bool) -> Embedded | None:
     hosted = entry[1]
     if not hosted.ok:
         return None
-    slots = np.arange(host.nnz) if pattern.slots is None else pattern.slots
+    slots = pattern.host_slots()
     upper = hosted.keep[slots]           # the reduced entries in the upper triangle (the map keeps order)
     outside = np.ones(host.size, dtype=bool)
     outside[pattern.dofs] = False
