@@ -3,8 +3,11 @@
 Measured on this machine (BENCHMARKS.md): for the reduced Hessian of a 10^5-edge random
 network (67k DOF) qdldl factors in 0.34 s the first time and 0.23 s on `update` (same pattern),
 against SuperLU 1.3 s (COLAMD) / 0.65 s (MMD on A^T + A, symmetric mode) and cholespy 0.41 s.
-Every Hessian of one Energy and free mask shares one CSR pattern, so the symbolic analysis
-(AMD ordering, elimination tree) is done once per solve, or once per pattern when reused.
+Every Hessian of one Energy and free mask shares one CSR pattern, so qdldl's symbolic
+analysis (AMD ordering, elimination tree) is done once per pattern; PARDISO's, for the
+preconditioners (``factor_for``), once per topology: every mask's matrix is factored in the
+host pattern's analysis with its held DOFs as identity rows (solvers/hostfactor.py), each
+mask keeping its own numeric factorisation.
 
 Where Intel's MKL runtime is installed (a default dependency where its wheel exists,
 Linux x86_64 and Windows AMD64; the ``pardiso`` extra elsewhere), positive definite
