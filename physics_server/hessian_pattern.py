@@ -14,7 +14,7 @@ Flat DOF index of (node, axis) is node * d + axis, as everywhere.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -42,6 +42,7 @@ class Host:
     sums: sp.csr_matrix
     torsion_entry: np.ndarray
     size: int
+    _scratch: dict = field(default_factory=dict, repr=False)
 
     @property
     def nnz(self) -> int:
@@ -55,9 +56,14 @@ class Host:
         """The pair blocks the CSR data is gathered from (by ``entry``), for the edges'
         (E, d, d) stiffness K and the torsion springs' (T, 3d, 3d) blocks: -K, then the sums
         (a sparse product of 2E terms per entry of K for a simple network: measured at 1e5
-        edges, an assembly 4-5 ms)."""
+        edges, an assembly 4-5 ms). The output is this host's scratch array, overwritten by
+        the next call (single-threaded use, like the solvers' caches): gather from it at
+        once (fresh memory for it at every call is page faults, most of its cost at 1e6)."""
         flat = K.reshape(len(K), -1)
-        out = np.empty(flat.size + self.sums.shape[0] * flat.shape[1])
+        size = flat.size + self.sums.shape[0] * flat.shape[1]
+        out = self._scratch.get("blocks")
+        if out is None or out.size != size:
+            out = self._scratch["blocks"] = np.empty(size)
         np.negative(flat.ravel(), out=out[:flat.size])
         out[flat.size:] = (self.sums @ flat).ravel()
         if torsion is not None and torsion.size:
@@ -73,16 +79,23 @@ class Host:
         row_len = np.repeat(d * deg, d)                    # DOF row a d + ra: its pairs' d columns each
         indptr = np.zeros(n * d + 1, dtype=np.int64)
         np.cumsum(row_len, out=indptr[1:])
-        # every entry in CSR order: its row, pair and column axis (sequential arithmetic)
+        # every entry in CSR order: its row, pair and axes (sequential arithmetic, in place:
+        # fresh memory is most of a first pattern's cost)
         rows = np.repeat(np.arange(n * d, dtype=np.int32), row_len)
-        within = np.arange(len(rows)) - indptr[rows]
-        pair = start[rows // d] + within // d
-        column_axis = within % d
+        pair = np.arange(len(rows), dtype=np.int64)
+        pair -= indptr[rows]                              # place in the row
+        column_axis = pair % d
+        pair //= d
+        pair += start[rows // d]
         block = pairs.block_start(len(net.edges), d)
-        indices = (pairs.second[pair] * d + column_axis).astype(np.int32)
-        return Host(indptr.astype(np.int32), indices, rows, pairs.touched[pair],
-                    block[pair] + (rows % d) * d + column_axis, pairs.sums(len(net.edges)),
-                    _torsion_entry(net, pairs, block), n * d)
+        entry = block[pair]
+        entry += (rows % d) * d
+        entry += column_axis
+        indices = pairs.second[pair]
+        indices *= d
+        indices += column_axis
+        return Host(indptr.astype(np.int32), indices.astype(np.int32), rows, pairs.touched[pair], entry,
+                    pairs.sums(len(net.edges)), _torsion_entry(net, pairs, block), n * d)
 
 
 class _NodePairs:
