@@ -10,6 +10,10 @@ instruments the bank path instead: per step, each relaxation's Newton iterations
 evaluations, Hessian assemblies, LDL^T factorisations (solvers/factor.py) and CG
 iterations, its wall time and the factorisations' share of it; and the step's CPU time and
 its wall time outside the two relaxations (the agents, the barrier, the record).
+``--profile K`` (with ``--counts``): step K under cProfile with the process clock, its time
+summed over what a step is made of (solves, products, analyses, patterns, ...).
+
+    python benchmarks/bench_step.py --size 100000 --steps 1 --counts --profile 0   # the cold step
 """
 from __future__ import annotations
 
@@ -41,7 +45,31 @@ def ms_per_step(scene, cfg: TrainConfig, min_edges: int, steps: int) -> float:
     return 1e3 * (time.perf_counter() - started) / (steps - 1)
 
 
-def counted_steps(scene, cfg: TrainConfig, steps: int) -> None:
+# What a step is made of: label -> (file, function), inclusive times (bench_step --profile).
+PARTS = {"PARDISO analysis": ("pardiso.py", "__init__"), "PARDISO factorisations": ("pardiso.py", "factor"),
+         "PARDISO solves": ("pardiso.py", "solve"), "Hessian patterns": ("energy.py", "hessian_pattern"),
+         "Hessian assemblies": ("energy.py", "hessian"), "CG products": ("newton.py", "matvec"),
+         "evaluations": ("problem.py", "value_and_gradient"), "local relaxations": ("newton.py", "_local"),
+         "relaxations": ("measure.py", "_relax")}
+
+
+def profiled(step) -> str:
+    """Run ``step()`` under cProfile (process clock); its parts' inclusive CPU seconds."""
+    import cProfile
+    import pstats
+    profile = cProfile.Profile(time.process_time)
+    profile.runcall(step)
+    parts: dict[str, list] = {}
+    for (path, _, name), (_, calls, _, inclusive, _) in pstats.Stats(profile).stats.items():
+        for label, (file, function) in PARTS.items():
+            if path.endswith(file) and name == function:
+                parts.setdefault(label, [0, 0.0])
+                parts[label][0] += calls
+                parts[label][1] += inclusive
+    return "; ".join(f"{label} {parts[label][1]:.3f} s ({parts[label][0]})" for label in PARTS if label in parts)
+
+
+def counted_steps(scene, cfg: TrainConfig, steps: int, profile: int | None = None) -> None:
     """The bank path, step by step, with each relaxation's counts (see the docstring)."""
     from physics_server import measure
     from physics_server.solvers import factor, newton
@@ -80,10 +108,14 @@ def counted_steps(scene, cfg: TrainConfig, steps: int) -> None:
             log.clear()
             tally["relax_s"] = 0.0
             t0, c0 = time.perf_counter(), time.process_time()
-            trainer.step()
+            parts = profiled(trainer.step) if k == profile else None
+            if parts is None:
+                trainer.step()
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             print(f"step {k}: {1e3 * wall:.0f} ms (CPU {1e3 * cpu:.0f} ms, outside the relaxations "
                   f"{1e3 * (wall - tally['relax_s']):.0f} ms); " + "; ".join(log), flush=True)
+            if parts:
+                print(f"  step {k} under cProfile, CPU: {parts}", flush=True)
     finally:
         factor.Factor.factorize, newton._pcg, measure.Physics._relax = factorize, pcg, relax_
 
@@ -96,6 +128,8 @@ def main() -> None:
     ap.add_argument("--counts", action="store_true", help="the bank path, per step, with relaxation counts")
     ap.add_argument("--learn", choices=("L", "k", "both"), default=None, help="what the edges learn (the scene's)")
     ap.add_argument("--alpha-k", type=float, default=None, help="the stiffness rule's rate (default: alpha)")
+    ap.add_argument("--profile", type=int, default=None, metavar="K",
+                    help="with --counts: step K under cProfile, its CPU by part")
     args = ap.parse_args()
     from common import conditions
     print(f"Before: {conditions()}", flush=True)
@@ -105,7 +139,7 @@ def main() -> None:
     cfg = TrainConfig.from_scene(scene, max_steps=args.steps + 1, diagnostics=False, calibrate=False,
                                  error_threshold=1e-30, alpha_k=args.alpha_k)
     if args.counts:
-        counted_steps(scene, cfg, args.steps)
+        counted_steps(scene, cfg, args.steps, args.profile)
     else:
         for k in range(args.rounds):
             times = {name: ms_per_step(scene, cfg, m, args.steps) for name, m in PATHS.items()}
