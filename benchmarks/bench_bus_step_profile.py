@@ -93,6 +93,7 @@ def main() -> int:
         ended = time.perf_counter()
         served = [float(line.rsplit(" in ", 1)[1].split()[0]) for line in stack.log("physics").splitlines()
                   if "relax answered in" in line]
+        on_acks = stack.log("physics").count("delivered on the free barrier")
     if code != 0:
         print(f"supervisor exit {code}", file=sys.stderr)
         return 1
@@ -114,6 +115,8 @@ def main() -> int:
         print(f"physics server, a relax query from its arrival to its answer (waiting for the agents' reports "
               f"included), ms: median {statistics.median(served):.2f}, best {min(served):.2f}, "
               f"{len(served)} queries")
+    print(f"clamped lengths delivered by the physics server on the free barrier it counted (on_acks): {on_acks} "
+          f"of {len(walls) + 1} steps")
     return 0
 
 

@@ -61,6 +61,7 @@ class PhysicsServer:
         self.run = self.service.run
         self.ids = self.service.ids
         self._lock = threading.Condition()
+        self._declaring = threading.Lock()
         self._queue: "queue.SimpleQueue[Optional[zenoh.Query]]" = queue.SimpleQueue()
         self._keep: list = []
         self._roster: Optional[RosterWatch] = None
@@ -133,8 +134,11 @@ class PhysicsServer:
                 self.service.set_group(edge, group)
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
-        try:  # a packed batch of nothing the service takes (a phase's free_acks) is not even checked
-            message = decode_unless(sample.payload.to_bytes(), _NOT_REPORTED, run=self.run)
+        # a packed batch of nothing the service takes is not even checked (a phase's free_acks,
+        # unless a free barrier is being counted here: on_acks, PROTOCOL.md section 5)
+        skip = _NOT_REPORTED - {"free_ack"} if self.service.wants_acks else _NOT_REPORTED
+        try:
+            message = decode_unless(sample.payload.to_bytes(), skip, run=self.run)
         except ProtocolError as exc:
             log.warning("dropped reply payload on %s: %s", sample.key_expr, exc)
             return
@@ -145,8 +149,13 @@ class PhysicsServer:
                 complete = self.service.report_packed(message)
             else:
                 complete = any([self.service.report(m) for m in p.unpack_replies(message)])
+            deliveries = self.service.acknowledge(message)
             if complete:
                 self._lock.notify_all()
+        for key, delivery in deliveries:  # the free barrier complete: the clamped lengths relaxed ahead
+            self._put(key, delivery.to_wire())
+        if deliveries:
+            log.debug("clamped lengths of step %d delivered on the free barrier", message.step)
 
     def _speaks_for(self, key: str, message: p.Message) -> bool:
         """``protocol.identity``: the message names only its key's edge (or group's members)
@@ -216,11 +225,12 @@ class PhysicsServer:
 
     def _put(self, key: str, data: bytes) -> None:
         pub = self._pubs.get(key)
-        if pub is not None:
-            pub.put(data)
-        else:  # a group's batch key: its publisher declared once (groups come and go, rarely)
-            pub = self._pubs[key] = self.session.declare_publisher(key, congestion_control=_BLOCK)
-            pub.put(data)
+        if pub is None:  # a group's batch key: its publisher declared once (groups come and go, rarely)
+            with self._declaring:  # two threads put: the serving one, and a reply's (on_acks)
+                pub = self._pubs.get(key)
+                if pub is None:
+                    pub = self._pubs[key] = self.session.declare_publisher(key, congestion_control=_BLOCK)
+        pub.put(data)
 
     # --- restart -------------------------------------------------------------------------------
     def _read_agent_states(self) -> None:

@@ -35,6 +35,7 @@ from edge_agent.bank.positions import Positions
 
 from .errors import NetworkError, PhysicsError, SceneError
 from .fingerprint import fingerprint  # noqa: F401  (its home before)
+from .free_acks import FreeAcks
 from .measure_late import measure
 
 if TYPE_CHECKING:
@@ -64,6 +65,17 @@ class AwaitReports:
 
 
 Outcome = Union[Reply, AwaitReports]
+
+
+@dataclass(frozen=True)
+class _Armed:
+    """A clamped relax asked ahead with ``on_acks``: of ``step``, from the free lengths delivered
+    under ``free_of``, its own request id, and its delivering reply."""
+
+    step: int
+    free_of: str
+    id: str
+    reply: Reply
 
 
 class Failure(Exception):
@@ -108,7 +120,7 @@ def _undelivered(req: p.RelaxRequest, free: Optional[int] = None) -> p.RelaxRequ
     """``req`` without ``deliver`` and ``id``, its free state named by id (``free``: the one
     ``free_of`` named): a relax asked for ahead of its delivery and the delivering request
     that follows it (PROTOCOL.md section 13) compare equal as this."""
-    options = {k: v for k, v in req.options.items() if k not in ("deliver", "id", "free_of")}
+    options = {k: v for k, v in req.options.items() if k not in ("deliver", "id", "free_of", "on_acks")}
     if "free_of" in req.options:
         options["free"] = -1 if free is None else free
     return dataclasses.replace(req, options=options)
@@ -136,6 +148,10 @@ class PhysicsService:
         # the last relax asked for without delivery: (its request bar deliver and id, answer, state)
         self._ahead: Optional[tuple[p.RelaxRequest, p.RelaxDone, State]] = None
         self._free_of: OrderedDict[str, int] = OrderedDict()   # request id -> the free state it delivered
+        self._acks: Optional[FreeAcks] = None   # the free barrier of the last free phase delivered, counted here
+        # a clamped relax asked ahead with on_acks: its delivering reply, and whether it went out on the barrier
+        self._armed: Optional[_Armed] = None
+        self._armed_sent = False
         self._reported = _Reports(len(self.ids))     # the L the agents reported, and its step
         self._reported_k = _Reports(len(self.ids))   # the k (edges that learn it)
         self._group_of: dict[str, str] = {}
@@ -307,10 +323,12 @@ class PhysicsService:
             raise RuntimeError("PhysicsService.handle: a request is waiting for reports; resume it first")
         self._advance(request)
         ahead, self._ahead = self._ahead, None   # good for the very next request only
+        armed = self._armed if self._armed_sent else None   # delivered on the free barrier already
+        self._armed, self._armed_sent = None, False
         moved, self._ahead_moved = self._ahead_moved, False
         self._memory_moved = self._memory_moved or moved
         if isinstance(request, p.RelaxRequest):
-            return self._relax(request, ahead=ahead)
+            return self._relax(request, ahead=ahead, sent=armed)
         if isinstance(request, p.PhysicsCall):
             return self._call(request)
         raise TypeError(f"PhysicsService.handle takes relax_request or physics_call, got {request.KIND}")
@@ -325,15 +343,21 @@ class PhysicsService:
         return self._call(request, give_up)  # type: ignore[arg-type]
 
     # --- relax -----------------------------------------------------------------------------
-    def _relax(self, req: p.RelaxRequest, give_up: bool = False, ahead: Optional[tuple] = None) -> Outcome:
+    def _relax(self, req: p.RelaxRequest, give_up: bool = False, ahead: Optional[tuple] = None,
+               sent: Optional[_Armed] = None) -> Outcome:
         """``ahead``: the relax just asked for without delivery (the last request), if any:
         a delivering request equal to it but for ``deliver`` and ``id`` is answered from it,
-        its lengths delivered now and nothing relaxed again (one measurement, one answer)."""
+        its lengths delivered now and nothing relaxed again (one measurement, one answer);
+        ``sent``: its delivering reply, when its lengths went out on the free barrier already
+        (on_acks): then they do not go out again (a repeat of the request sends them again)."""
         if self._last is not None and self._last[0] == req:
             return self._last[1]  # a repeat: the same lengths again, the same answer
         opts = req.options
         if opts.get("deliver") and ahead is not None and ahead[0] == _undelivered(req):
             self._name_free(req, ahead[1])   # a free relax asked ahead (the next step's) is named now
+            if sent is not None and sent.reply.answer is ahead[1] and opts.get("id", "") == sent.id:
+                self._last = (req, sent.reply)
+                return Reply(ahead[1])
             return self._delivered(req, ahead[1], ahead[2])
         try:
             self._need_setup()
@@ -356,6 +380,8 @@ class PhysicsService:
         if not opts.get("deliver"):
             resolved = self._free_state(opts) if req.phase == "clamped" else None
             self._ahead = (_undelivered(req, resolved), done, state)
+            if req.phase == "clamped" and opts.get("on_acks"):
+                return self._arm(req, done, state)
             return Reply(done)
         self._name_free(req, done)
         return self._delivered(req, done, state)
@@ -370,7 +396,39 @@ class PhysicsService:
     def _delivered(self, req: p.RelaxRequest, done: p.RelaxDone, state: State) -> Reply:
         reply = Reply(done, self._deliveries(req, state))
         self._last = (req, reply)
+        if req.phase == "free" and req.options.get("id") and "tick" not in req.options:
+            s = state.s_measured[self._tunable_at]   # the very floats delivered: what an ack echoes
+            self._acks = FreeAcks(self.run, req.step, req.task, req.options["id"], s, self._positions, self._position)
         return reply
+
+    # --- the clamped lengths on the free barrier (on_acks, PROTOCOL.md section 5) ----------
+    def _arm(self, req: p.RelaxRequest, done: p.RelaxDone, state: State) -> Reply:
+        """A clamped relax asked ahead with ``on_acks``: its lengths go out once every edge has
+        acknowledged the free lengths of ``free_of`` (now, if they have), not before."""
+        delivering = Reply(done, self._deliveries(req, state))
+        self._armed = _Armed(req.step, req.options.get("free_of", ""), req.options.get("id", ""), delivering)
+        self._armed_sent = self._barrier_complete()
+        return delivering if self._armed_sent else Reply(done)
+
+    def _barrier_complete(self) -> bool:
+        acks, armed = self._acks, self._armed
+        return acks is not None and armed is not None and (acks.step, acks.id) == (armed.step, armed.free_of) \
+            and acks.complete
+
+    @property
+    def wants_acks(self) -> bool:
+        """Whether free acknowledgements are worth decoding: a free barrier is being counted."""
+        return self._acks is not None and not self._acks.complete
+
+    def acknowledge(self, message: p.Message) -> tuple[tuple[str, p.Message], ...]:
+        """A reply payload the agents sent (``free_ack``s among them, or not): the deliveries
+        of the armed clamped relax when this completed its free barrier, else ()."""
+        if self._acks is None or not self._acks.add(message):
+            return ()
+        if self._armed is None or self._armed_sent or not self._barrier_complete():
+            return ()
+        self._armed_sent = True
+        return self._armed.reply.deliveries
 
     def _solve(self, req: p.RelaxRequest, task: Any) -> State:
         opts, physics = req.options, self.physics

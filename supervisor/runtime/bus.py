@@ -552,6 +552,7 @@ class RemotePhysics:
         self._ftol = ftol
         self._pending: Optional[tuple[bytes, int]] = None  # (packed tunable L, step) not sent yet
         self._free_ahead: Optional[_Asked] = None  # the next step's free relax, asked ahead
+        self._delivering: Optional[tuple[_Asked, int]] = None  # the clamped request behind the barrier, its state
         self._last_relax: Optional[bytes] = None  # the last relax request sent (resend_last)
         self.setup()
 
@@ -577,6 +578,7 @@ class RemotePhysics:
 
     def _ask_start(self, querier: zenoh.Querier, payload: bytes) -> "_Asked":
         """The query sent; its answer taken by ``_asked`` (meanwhile the caller goes on)."""
+        self._settle()   # one request in flight at a time, bar the ones asked ahead on purpose
         asked = _Asked(threading.Event(), [], zenoh.CancellationToken(),
                        self.presence.physics_epoch if self.presence is not None else 0)
         if self.presence is None:  # no bus (a loopback to a service in this process): answers come at once
@@ -707,10 +709,14 @@ class RemotePhysics:
         """``relax_free(task, ftol, measure)`` and the clamped relax of its state, asked for
         together (PROTOCOL.md section 13): the clamped request follows the free one at once,
         without delivery and naming its free state by the free request's id (``free_of``), so
-        the server relaxes it while the agents take their free lengths. ``result()`` of the
-        second, called after the free barrier, asks for the same clamped relax delivered,
-        which the server answers from the one done ahead: the clamped lengths still go out
-        only after the barrier. Anything but a clean first answer takes the ordinary path."""
+        the server relaxes it while the agents take their free lengths, and delivers it itself
+        the moment it has counted every edge's acknowledgement of the free lengths (``on_acks``,
+        PROTOCOL.md section 5): the clamped lengths go out only after the barrier, without
+        waiting for this supervisor's count and request. ``result()`` of the second, called
+        after this supervisor's own free barrier, takes the state from the answer ahead and
+        sends the delivering request behind it (answered from the relax done ahead; it
+        delivers the lengths if the server has not), whose answer is taken before the next
+        request (``_settle``). Anything but a clean first answer takes the ordinary path."""
         ahead_opts = {"measure": measure, **self._align_options(align_alpha, align_alpha_k)}
         free_opts = {"measure": measure, "remember": True, "deliver": bool(measure)}   # relax_free's
         free_req = self._relax_request("free", task, ftol, free_opts, None)
@@ -723,8 +729,9 @@ class RemotePhysics:
                                                                      align_alpha_k))
         if not (measure and fid) or self.presence is None:   # nothing delivered, no ids, or a service in this
             return ordinary()                                     # process (answers at once: nothing to overlap)
-        clamped_req = self._relax_request("clamped", task, ftol, dict(ahead_opts, deliver=False, free_of=fid), eta,
-                                          carry_L=False)
+        on_acks = {"on_acks": True, "id": p.request_id(self._token, "clamped")}
+        clamped_req = self._relax_request("clamped", task, ftol, dict(ahead_opts, deliver=False, free_of=fid, **on_acks),
+                                          eta, carry_L=False)
         pending = self._pending
         self.calls += 2
         asked_free = self._ask_start(self._relax_querier, free_req.to_wire())
@@ -741,8 +748,39 @@ class RemotePhysics:
         if pending is not None and self._pending is pending:
             self._pending = None
         free = self._state_ref("free", task, done, ftol, free_opts, None)
-        return free, ClampedAhead(lambda: self._asked(asked_clamped),
-                                  lambda: self.relax_clamped(task, free, eta, ftol, measure, align_alpha, align_alpha_k))
+        return free, ClampedAhead(None, lambda: self._clamped_on_acks(asked_clamped, task, free, eta, ftol, measure,
+                                                                     align_alpha, align_alpha_k))
+
+    def _clamped_on_acks(self, asked: "_Asked", task, free: StateRef, eta: float, ftol: Optional[float],
+                         measure: bool, align_alpha: Optional[float], align_alpha_k: Optional[float]) -> StateRef:
+        """The clamped state relaxed ahead (``on_acks``), after this supervisor's free barrier:
+        its state from the answer ahead, and the delivering request sent without waiting for
+        its answer, which is the same relax_done (the server answers it from the relax done
+        ahead) and is checked by ``_settle``. No clean answer ahead: the ordinary path."""
+        done = _relax_done_of(self._asked(asked), self.run)
+        if done is None or not done.success:
+            return self.relax_clamped(task, free, eta, ftol, measure, align_alpha, align_alpha_k)
+        opts = dict(self._clamped_options(task, free, measure, align_alpha, align_alpha_k), free=free.id)
+        self._last_relax = self._relax_request("clamped", task, ftol, opts, eta).to_wire()
+        self.calls += 1
+        self._delivering = (self._ask_start(self._relax_querier, self._last_relax), int(done.data["state"]))
+        return self._state_ref("clamped", task, done, ftol, opts, eta)
+
+    def _settle(self) -> None:
+        """The answer of the delivering clamped request sent behind the barrier, taken before
+        any other request: the state relaxed ahead, as expected; else said (the clamped
+        barrier has completed by now, its lengths re-sent by this supervisor to edges the
+        server did not reach, so the step stands: a restarted server is set up again by the
+        next request as ever)."""
+        asked, self._delivering = self._delivering, None
+        if asked is None:
+            return
+        done = _relax_done_of(self._asked(asked[0]), self.run)
+        if done is not None and done.success and int(done.data["state"]) == asked[1]:
+            return
+        why = "no answer" if done is None else (done.code or f"state {done.data.get('state')} for {asked[1]}")
+        log.warning("step %d: the delivering clamped request was not answered from the relax done ahead (%s)",
+                    self.step, why)
 
     def relax_free_ahead(self, step: int, task, ftol: Optional[float] = None, measure: bool = True) -> None:
         """The free relax of ``step`` (the next one) asked for now, without delivery: the server
@@ -892,6 +930,7 @@ class RemotePhysics:
         return SignalAccuracy(**result["accuracy"])
 
     def close(self) -> None:
+        self._settle()
         self._relax_querier.undeclare()
         self._call_querier.undeclare()
 
