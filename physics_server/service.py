@@ -408,6 +408,8 @@ class PhysicsService:
         delivering = Reply(done, self._deliveries(req, state))
         self._armed = _Armed(req.step, req.options.get("free_of", ""), req.options.get("id", ""), delivering)
         self._armed_sent = self._barrier_complete()
+        if self._armed_sent:   # every acknowledgement came while it relaxed
+            log.debug("clamped lengths of step %d delivered on the free barrier, with the relax", req.step)
         return delivering if self._armed_sent else Reply(done)
 
     def _barrier_complete(self) -> bool:
