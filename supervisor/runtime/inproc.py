@@ -457,6 +457,11 @@ class Trainer:
         error = physics.output_error(task, free)
         self.errors[task.name] = error
         slack = physics.slack_tunable(free, clamped)
+        # decided before the record is built: a remote physics relaxes the next free state meanwhile
+        decision = self.halting.observe(plan.step, task.name, self.errors, self._realised(done),
+                                        [edge_id(e) for e in slack], saturated)
+        if decision is None:
+            self._ask_next_free()
         record = StepRecord(
             step=plan.step, task=task.name, error=error,
             error_true=physics.output_error(task, free, measured=False), errors=dict(self.errors),
@@ -470,20 +475,18 @@ class Trainer:
         if self.learns_k:
             record.k, record.k_before = physics.tunable_k.tolist(), k_before
             record.dk_requested, record.dk_done = self._dk[0].tolist(), self._dk[1].tolist()
-        decision = self.halting.observe(plan.step, task.name, self.errors, self._realised(done),
-                                        [edge_id(e) for e in slack], saturated)
         m.end_step(decision.reason if decision else None)
         if decision is not None:
             record.halted = decision.reason
             self.decision = decision
-        else:
-            self._ask_next_free()
         return record
 
     def _ask_next_free(self) -> None:
         """A remote physics relaxes the next step's free state while this step is recorded
-        (its lengths delivered only when that step asks: ports.PhysicsPort.relax_free_ahead).
-        Last in the step: no other request may come between it and that step's."""
+        (its lengths delivered only when that step asks: ports.PhysicsPort.relax_free_ahead),
+        asked as soon as the halting rules have seen the update: no other request may come
+        between it and that step's (the record's are local; the alignment rides on the clamped
+        relax, and one asked apart voids the relax ahead, which is then relaxed again)."""
         ask = getattr(self.physics, "relax_free_ahead", None)
         if ask is not None:
             step = self.machine.step + 1
