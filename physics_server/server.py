@@ -41,6 +41,7 @@ log = logging.getLogger("clnet.physics")
 REPORT_WAIT_S = 1.0  # how long a request waits for the agents' own reports before asking their state
 STATE_FIFO = 16384
 _KIND_OF_CHANNEL = {"relax": p.RelaxRequest, "call": p.PhysicsCall}
+_SPECULATE = object()  # queued for the serving thread: the next free relax on the agents' reports
 _BLOCK = zenoh.CongestionControl.BLOCK
 
 
@@ -92,6 +93,10 @@ class PhysicsServer:
             query = self._queue.get()
             if query is None:
                 return
+            if query is _SPECULATE:
+                with self._lock:
+                    self.service.speculate()   # (due no more if a request of the next step came first)
+                continue
             self._serve(query)
 
     def close(self) -> None:
@@ -152,6 +157,8 @@ class PhysicsServer:
             deliveries = self.service.acknowledge(message)
             if complete:
                 self._lock.notify_all()
+            if self.service.speculation_due():   # the next free state, relaxed in the serving thread
+                self._queue.put(_SPECULATE)
         for key, delivery in deliveries:  # the free barrier complete: the clamped lengths relaxed ahead
             self._put(key, delivery.to_wire())
         if deliveries:

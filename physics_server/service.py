@@ -70,12 +70,17 @@ Outcome = Union[Reply, AwaitReports]
 @dataclass(frozen=True)
 class _Armed:
     """A clamped relax asked ahead with ``on_acks``: of ``step``, from the free lengths delivered
-    under ``free_of``, its own request id, and its delivering reply."""
+    under ``free_of``, its own request id, its delivering reply, and the request bar delivery."""
 
     step: int
     free_of: str
     id: str
     reply: Reply
+    undelivered: p.RelaxRequest
+
+    def matches(self, req: p.RelaxRequest) -> bool:
+        """``req`` is its delivering request (equal but for delivery, its free state named by id)."""
+        return req.options.get("id", "") == self.id and _undelivered(req) == self.undelivered
 
 
 class Failure(Exception):
@@ -120,7 +125,7 @@ def _undelivered(req: p.RelaxRequest, free: Optional[int] = None) -> p.RelaxRequ
     """``req`` without ``deliver`` and ``id``, its free state named by id (``free``: the one
     ``free_of`` named): a relax asked for ahead of its delivery and the delivering request
     that follows it (PROTOCOL.md section 13) compare equal as this."""
-    options = {k: v for k, v in req.options.items() if k not in ("deliver", "id", "free_of", "on_acks")}
+    options = {k: v for k, v in req.options.items() if k not in ("deliver", "id", "free_of", "on_acks", "next_task")}
     if "free_of" in req.options:
         options["free"] = -1 if free is None else free
     return dataclasses.replace(req, options=options)
@@ -152,6 +157,11 @@ class PhysicsService:
         # a clamped relax asked ahead with on_acks: its delivering reply, and whether it went out on the barrier
         self._armed: Optional[_Armed] = None
         self._armed_sent = False
+        self._free_req: Optional[p.RelaxRequest] = None   # the last delivering free request (of step n)
+        # the next step's free relax to do on the agents' reports of step n: (n, its task)
+        self._next: Optional[tuple[int, str]] = None
+        self._next_told = False
+        self._noise = 0.0
         self._reported = _Reports(len(self.ids))     # the L the agents reported, and its step
         self._reported_k = _Reports(len(self.ids))   # the k (edges that learn it)
         self._group_of: dict[str, str] = {}
@@ -353,11 +363,16 @@ class PhysicsService:
         if self._last is not None and self._last[0] == req:
             return self._last[1]  # a repeat: the same lengths again, the same answer
         opts = req.options
+        if sent is not None and opts.get("deliver") and sent.matches(req):
+            self._ahead = ahead   # (a free relax done on the reports meanwhile stays for the request after)
+            self._last = (req, sent.reply)
+            return Reply(sent.reply.answer)
+        if not opts.get("deliver") and ahead is not None and ahead[0] == _undelivered(req):
+            self._ahead = ahead   # relaxed already, on the agents' reports (next_task): kept for its delivery
+            log.debug("relax %s of step %d: answered from the one done on the agents' reports", req.phase, req.step)
+            return Reply(ahead[1])
         if opts.get("deliver") and ahead is not None and ahead[0] == _undelivered(req):
             self._name_free(req, ahead[1])   # a free relax asked ahead (the next step's) is named now
-            if sent is not None and sent.reply.answer is ahead[1] and opts.get("id", "") == sent.id:
-                self._last = (req, sent.reply)
-                return Reply(ahead[1])
             return self._delivered(req, ahead[1], ahead[2])
         try:
             self._need_setup()
@@ -397,6 +412,7 @@ class PhysicsService:
         reply = Reply(done, self._deliveries(req, state))
         self._last = (req, reply)
         if req.phase == "free" and req.options.get("id") and "tick" not in req.options:
+            self._free_req = req
             s = state.s_measured[self._tunable_at]   # the very floats delivered: what an ack echoes
             self._acks = FreeAcks(self.run, req.step, req.task, req.options["id"], s, self._positions, self._position)
         return reply
@@ -406,7 +422,12 @@ class PhysicsService:
         """A clamped relax asked ahead with ``on_acks``: its lengths go out once every edge has
         acknowledged the free lengths of ``free_of`` (now, if they have), not before."""
         delivering = Reply(done, self._deliveries(req, state))
-        self._armed = _Armed(req.step, req.options.get("free_of", ""), req.options.get("id", ""), delivering)
+        assert self._ahead is not None   # (kept just before: the same relax, bar delivery)
+        self._armed = _Armed(req.step, req.options.get("free_of", ""), req.options.get("id", ""), delivering,
+                             self._ahead[0])
+        nxt = req.options.get("next_task")
+        self._next = (req.step, nxt) if nxt in self.tasks and self._speculates(req) else None
+        self._next_told = False
         self._armed_sent = self._barrier_complete()
         if self._armed_sent:   # every acknowledgement came while it relaxed
             log.debug("clamped lengths of step %d delivered on the free barrier, with the relax", req.step)
@@ -416,6 +437,45 @@ class PhysicsService:
         acks, armed = self._acks, self._armed
         return acks is not None and armed is not None and (acks.step, acks.id) == (armed.step, armed.free_of) \
             and acks.complete
+
+    # --- the next free state on the agents' reports (next_task, PROTOCOL.md section 5) --------
+    def _speculates(self, req: p.RelaxRequest) -> bool:
+        """Whether the next free relax may be done before it is asked for: not with sensor
+        noise (a relax that is then not asked for would have drawn the sensor's noise), nor
+        where edges learn k (their k would have to ride along), nor without the free request."""
+        free = self._free_req
+        return self._noise == 0 and free is not None and free.step == req.step and "k" not in free.options
+
+    def _due(self) -> bool:
+        nxt = self._next
+        return nxt is not None and self._step_now == nxt[0] and self._pending is None \
+            and bool(self._reported.of(nxt[0]).all())
+
+    def speculation_due(self) -> bool:
+        """Every agent has reported the L it reached in the step whose next free relax may be
+        done early, and no request of a later step has come: True once, and the shell then
+        asks ``speculate`` (from its serving thread)."""
+        if self._next_told or not self._due():
+            return False
+        self._next_told = True
+        return True
+
+    def speculate(self) -> None:
+        """The next step's free relax, asked for by nobody yet, with the L the agents reported:
+        the request the supervisor will send for it (step n's free request for step n + 1,
+        its task, that L, no delivery), relaxed and kept as a relax asked ahead. Asked for
+        (equal), it is answered from this; anything else voids it (a relax asked again for its
+        step starts as it first did: ``Physics.begin_step``)."""
+        if not self._due():
+            return
+        (step, task), self._next = self._next, None   # type: ignore[misc]
+        free = self._free_req
+        assert free is not None
+        options = {k: v for k, v in free.options.items() if k not in ("deliver", "id", "L", "L_step")}
+        options.update(deliver=False, L=pack_f64(self._reported.value), L_step=step)
+        outcome = self._relax(dataclasses.replace(free, step=step + 1, task=task, options=options))
+        log.debug("free state of step %d relaxed on the agents' reports: %s", step + 1,
+                  "ok" if isinstance(outcome, Reply) and outcome.answer.success else outcome)
 
     @property
     def wants_acks(self) -> bool:
@@ -555,6 +615,7 @@ class PhysicsService:
                           f"server runs {self.scene.name!r}, {self.fingerprint}): same --scene, --size, --seed "
                           "on both sides")
         L = self._agents_L(unpack_f64(args["L"]), step)
+        self._noise = float(args["noise"])
         # set up again in the same process (a resumed supervisor): it goes on from this
         # process's own memory, as a restarted one goes on from the file
         carried = None if self.physics is None else self.physics.memory()

@@ -303,6 +303,7 @@ RELAX_OPTIONS: dict[str, Validator] = {
     "free_of": _request_id,  # (clamped, schema 4) start from the free state delivered under this request id
     "tick": _count,          # (deliver, schema 6) deliver each edge's ``sample`` of this tick, not free/clamped
     "on_acks": _bool,        # (clamped ahead, schema 7) deliver once every edge acknowledged free_of's lengths
+    "next_task": _name,      # (with on_acks, schema 7) the next step's task: its free state may be relaxed early
 }
 
 

@@ -8,11 +8,12 @@ SCHEMA_VERSION = 7  # 2: the physics channel (physics_call, physics_answer, rost
 #                    4: the relax option free_of (a clamped relax asked for before its free state's answer);
 #                    5: the stop kind (emergency stop on the control key);
 #                    6: the temporal rule (sample, sampled; configure's rule fields; the relax option tick);
-#                    7: the relax option on_acks (the clamped lengths delivered on the free barrier the server counts)
+#                    7: the relax options on_acks (the clamped lengths delivered on the free barrier the server
+#                       counts) and next_task (the next free state relaxed on the agents' reports)
 # Versions a receiver reads: a message of version 2 to 6 means what it meant (3 to 7 only added).
 READ_VERSIONS = (2, 3, 4, 5, 6, 7)
 _KIND_SINCE = {"packed": 3, "stop": 5, "sample": 6, "sampled": 6}  # kinds newer than the oldest version read
-_RELAX_OPTION_SINCE = {"free_of": 4, "tick": 6, "on_acks": 7}  # relax_request options newer than the oldest version read
+_RELAX_OPTION_SINCE = {"free_of": 4, "tick": 6, "on_acks": 7, "next_task": 7}  # relax_request options newer than the oldest version read
 # configure fields newer than the oldest version read (the temporal rule and its parameters)
 TEMPORAL_FIELDS = ("tau_s", "tau_f", "tau_K", "theta", "rate", "ticks")
 RULES = ("contrastive", "temporal")

@@ -704,8 +704,8 @@ class RemotePhysics:
         return self._relax("free", task, ftol, opts, None)
 
     def relax_free_then_clamped(self, task, eta: float, ftol: Optional[float] = None, measure: bool = True,
-                                align_alpha: Optional[float] = None,
-                                align_alpha_k: Optional[float] = None) -> tuple[StateRef, "ClampedAhead"]:
+                                align_alpha: Optional[float] = None, align_alpha_k: Optional[float] = None,
+                                next_task: Optional[str] = None) -> tuple[StateRef, "ClampedAhead"]:
         """``relax_free(task, ftol, measure)`` and the clamped relax of its state, asked for
         together (PROTOCOL.md section 13): the clamped request follows the free one at once,
         without delivery and naming its free state by the free request's id (``free_of``), so
@@ -716,7 +716,10 @@ class RemotePhysics:
         after this supervisor's own free barrier, takes the state from the answer ahead and
         sends the delivering request behind it (answered from the relax done ahead; it
         delivers the lengths if the server has not), whose answer is taken before the next
-        request (``_settle``). Anything but a clean first answer takes the ordinary path."""
+        request (``_settle``). ``next_task``: the next step's, named so that the server may
+        relax that step's free state as soon as every agent has reported its L (``next_task``,
+        PROTOCOL.md section 5; delivered only when that step asks). Anything but a clean first
+        answer takes the ordinary path."""
         ahead_opts = {"measure": measure, **self._align_options(align_alpha, align_alpha_k)}
         free_opts = {"measure": measure, "remember": True, "deliver": bool(measure)}   # relax_free's
         free_req = self._relax_request("free", task, ftol, free_opts, None)
@@ -729,7 +732,8 @@ class RemotePhysics:
                                                                      align_alpha_k))
         if not (measure and fid) or self.presence is None:   # nothing delivered, no ids, or a service in this
             return ordinary()                                     # process (answers at once: nothing to overlap)
-        on_acks = {"on_acks": True, "id": p.request_id(self._token, "clamped")}
+        on_acks = {"on_acks": True, "id": p.request_id(self._token, "clamped"),
+                   **({"next_task": next_task} if next_task is not None else {})}
         clamped_req = self._relax_request("clamped", task, ftol, dict(ahead_opts, deliver=False, free_of=fid, **on_acks),
                                           eta, carry_L=False)
         pending = self._pending

@@ -442,7 +442,9 @@ class Trainer:
         # a remote physics relaxes the clamped state while the agents take their free lengths;
         # its lengths go out only after the free barrier (ports.PhysicsPort.relax_free_then_clamped)
         both = getattr(physics, "relax_free_then_clamped", None)
-        free, ahead = both(task, cfg.eta, **options) if both is not None else (physics.relax_free(task), None)
+        nxt = m.schedule.task_for(plan.step + 1)   # it may relax the next free state on the agents' reports
+        free, ahead = both(task, cfg.eta, next_task=nxt, **options) if both is not None else \
+            (physics.relax_free(task), None)
         self._free_phase(plan.step, task.name, free.s_measured[self._gather])
         m.begin_clamped()
         clamped = ahead.result() if ahead is not None else physics.relax_clamped(task, free, cfg.eta, **options)

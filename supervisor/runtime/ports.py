@@ -49,11 +49,13 @@ class NetworkView(Protocol):
 class PhysicsPort(Protocol):
     """The physics as the learning loop uses it.
 
-    Optional: ``relax_free_then_clamped(task, eta, **relax_clamped's options)`` returning
-    ``(relax_free(task), ahead)``, where ``ahead.result()`` is ``relax_clamped(task, free,
-    eta, ...)``. A port that has it (the bus's) is asked for both before the free barrier and
-    for ``result()`` after it: it may relax the clamped state meanwhile, but delivers its
-    lengths only in ``result()``. Optional too: ``relax_free_ahead(step, task)``, called last
+    Optional: ``relax_free_then_clamped(task, eta, next_task=None, **relax_clamped's options)``
+    returning ``(relax_free(task), ahead)``, where ``ahead.result()`` is ``relax_clamped(task,
+    free, eta, ...)``. A port that has it (the bus's) is asked for both before the free barrier
+    and for ``result()`` after it: it may relax the clamped state meanwhile, and its lengths go
+    out only once every edge has its free length (the bus: on the free barrier the physics
+    server counts, PROTOCOL.md section 5); ``next_task``, the next step's, for a port that may
+    relax that step's free state early. Optional too: ``relax_free_ahead(step, task)``, called last
     in a step that the halting rules let go on: the next step's free relax, asked for then
     and delivered only by that step's own request.
     """
