@@ -7,8 +7,14 @@ the barrier must be those, byte for byte, and must not go out before every edge 
 acknowledged exactly the free lengths delivered."""
 from __future__ import annotations
 
+import msgpack
+import numpy as np
+import pytest
+
 from edge_agent import protocol as p
+from edge_agent.errors import WrongVersion
 from edge_agent.protocol.packed import PackedBatch, pack_batch
+from physics_server.scenes import load_scene
 from physics_server.service import PhysicsService
 from test_service import RUN, ready, relax, setup_call
 
@@ -101,3 +107,77 @@ def test_a_server_killed_between_the_relax_ahead_and_its_delivery_redoes_it_to_t
     done = second.handle(delivering(task, again.answer.data["state"]))
     reference = first.acknowledge(last)          # what A would have delivered on its barrier
     assert reference and wire(done.deliveries) == wire(reference)
+
+
+# --- the next free state on the agents' reports (next_task) ------------------------------
+def _step_one_moved(svc, task: str, next_task: str, shift: float = 0.01):
+    """Step 1 over the service as the bus runs it (free delivered, clamped ahead with
+    on_acks and next_task, every ack, every agent's actuated report with its L moved by
+    ``shift``); the L reported, tunable order."""
+    free = svc.handle(relax(task, id=FREE_ID, remember=True, measure=True, default_ftol=False))
+    svc.handle(ahead(task, next_task=next_task))
+    for a in acks(free):
+        svc.acknowledge(a)
+    L = [float(v) + shift for v in svc.physics.tunable_L]
+    for edge, value in zip(svc.ids, L):
+        svc.report(p.Actuated(run=RUN, step=1, task=task, edge=edge, L=value, dL_requested=shift, dL_done=shift,
+                              saturated=False, re=CLAMPED_ID))
+    return free, L
+
+
+def free_ahead(task: str, L: list, step: int = 2, deliver: bool = False) -> p.RelaxRequest:
+    """The supervisor's free request of ``step`` carrying the update's L (bus.RemotePhysics)."""
+    opts = dict(remember=True, default_ftol=False, L=p.pack_f64(L), L_step=step - 1, measure=True)
+    return relax(task, step=step, deliver=deliver, **opts, **({"id": f"t.{step}.free"} if deliver else {}))
+
+
+def test_the_next_free_state_relaxed_on_the_reports_is_the_one_asked_for_to_the_bit(monkeypatch):
+    svc, sc = ready()
+    task = sc.tasks()[0].name
+    free, L = _step_one_moved(svc, task, task)
+    assert svc.speculation_due() and not svc.speculation_due()     # told once
+    svc.speculate()
+    solves = []
+    real = svc.physics.relax_free
+    monkeypatch.setattr(svc.physics, "relax_free", lambda *a, **k: solves.append(1) or real(*a, **k))
+    asked = svc.handle(free_ahead(task, L))
+    done = svc.handle(free_ahead(task, L, deliver=True))
+    assert solves == [] and done.answer is asked.answer             # relaxed on the reports, not again
+    truth, _ = ready()                                              # the ordinary path, no speculation
+    _step_one_moved(truth, task, "none-such")
+    truth.handle(free_ahead(task, L))
+    reference = truth.handle(free_ahead(task, L, deliver=True))
+    assert done.answer.data["s"] == reference.answer.data["s"] and wire(done.deliveries) == wire(reference.deliveries)
+
+
+def test_a_server_killed_after_the_relax_on_the_reports_redoes_it_to_the_bit():
+    """The memory is kept as for a relax asked ahead (not saved with it); a server that starts
+    from it and gets the supervisor's requests of step 2 delivers the same lengths."""
+    first, sc = ready()
+    task = sc.tasks()[0].name
+    first.take_memory()
+    _, L = _step_one_moved(first, task, task)
+    memory = first.take_memory()
+    first.speculate()
+    assert first.take_memory() is None          # not kept with the relax nobody asked for yet
+    first.handle(free_ahead(task, L))
+    kept = first.take_memory()                  # kept once asked for (before its lengths go out)
+    expected = first.handle(free_ahead(task, L, deliver=True))
+    for saved in (memory, kept):
+        second = PhysicsService(RUN, sc)
+        assert second.restore(saved)
+        for edge, value in zip(second.ids, L):      # the agents' state, read at start
+            second.report(p.AgentState(run=RUN, step=1, edge=edge, configured=True, L=value, pending_step=None,
+                                       pending_task=None))
+        assert second.handle(setup_call(sc, L=np.asarray(first.physics.net.L), step=1)).answer.ok
+        second.handle(free_ahead(task, L))
+        done = second.handle(free_ahead(task, L, deliver=True))
+        assert wire(done.deliveries) == wire(expected.deliveries)
+
+
+def test_the_schema_7_options_are_refused_in_a_message_of_schema_6():
+    for extra in ({}, {"next_task": "t"}):
+        m = msgpack.unpackb(ahead("t", **extra).to_wire(), raw=False)
+        assert p.decode(msgpack.packb(m), run=RUN).options["on_acks"] is True
+        with pytest.raises(WrongVersion, match="needs schema version 7"):
+            p.decode(msgpack.packb({**m, "v": 6}), run=RUN)

@@ -1,13 +1,16 @@
-"""PROTOCOL.md section 14, decisions 25-26: the clamped lengths on the free barrier the
-physics server counts (section 5, schema 7, relax option ``on_acks``), one test each, numbered
-as there; the service without a bus, the ordinary path of a fresh service the truth."""
+"""PROTOCOL.md section 14, decisions 25-27: the clamped lengths on the free barrier the
+physics server counts and the next free state on the agents' reports (section 5, schema 7,
+relax options ``on_acks`` and ``next_task``), tested under their numbers; the service
+without a bus, the ordinary path of a fresh service the truth."""
 from __future__ import annotations
 
 from pathlib import Path
 
 from edge_agent import protocol as p
-from test_clamped_on_acks import FREE_ID, acks, ahead, delivering, ordinary, wire
-from test_service import RUN, ready, relax
+from physics_server.scenes import load_scene
+from physics_server.service import PhysicsService
+from test_clamped_on_acks import FREE_ID, _step_one_moved, acks, ahead, delivering, free_ahead, ordinary, wire
+from test_service import RUN, ready, relax, setup_call
 
 DOC = (Path(__file__).resolve().parents[1] / "PROTOCOL.md").read_text()
 
@@ -46,8 +49,32 @@ def test_25_acknowledgements_that_do_not_echo_the_delivery_never_count():
     assert wire(done.deliveries) == wire(ordinary(task).deliveries)
 
 
+def test_27_the_next_free_state_on_the_reports_answers_only_the_request_it_equals():
+    """Decision 27: the supervisor's copy of L differs from the reports: its request is
+    relaxed again, to the ordinary path's lengths."""
+    svc, sc = ready()
+    task = sc.tasks()[0].name
+    _, L = _step_one_moved(svc, task, task)
+    assert svc.speculation_due()
+    svc.speculate()
+    other = [v + 1e-3 for v in L]       # the supervisor's copy differs: its request is not the one relaxed
+    done = svc.handle(free_ahead(task, other))
+    truth, _ = ready()
+    _step_one_moved(truth, task, "none-such")
+    assert done.answer.data["s"] == truth.handle(free_ahead(task, other)).answer.data["s"]
+
+
+def test_27_no_free_state_on_the_reports_with_sensor_noise():
+    svc, sc = PhysicsService(RUN, load_scene("symmetry-sim")), load_scene("symmetry-sim")
+    assert svc.handle(setup_call(sc, noise=1e-4, seed=3)).answer.ok
+    task = sc.tasks()[0].name
+    _step_one_moved(svc, task, task)
+    assert not svc.speculation_due()
+
+
+
 def test_the_decisions_are_written_down():
     section = DOC[DOC.index("## 14. Decisions"):]
-    for number in (25, 26):
+    for number in (25, 26, 27):
         assert f"\n{number}. **" in section, number
-    assert "25-26 in tests/test_protocol_decisions_step.py" in section
+    assert "25-27 in tests/test_protocol_decisions_step.py" in section
