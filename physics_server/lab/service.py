@@ -92,6 +92,9 @@ class MeasuredService(PhysicsService):
         if not np.array_equal(before, self.physics.tunable_L):
             self._turned()
 
+    def _speculates(self, req: p.RelaxRequest) -> bool:
+        return False   # a measurement nobody asked for yet is a photo (or an operator's answer): never early
+
     def _op_alignment(self, args: dict, step: int) -> dict:
         raise Failure(ErrorCode.UNKNOWN_STATE, "no alignment at the bench (it needs the model's state)")
 
