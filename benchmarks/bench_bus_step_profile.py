@@ -8,7 +8,10 @@ physics port and transport timed call by call (``common.Timed``): the free relax
 (with the clamped relax ahead), the free barrier, the delivering clamped request, the
 clamped barrier, and the rest of the step (the record, the halting rules: the step's
 wall minus the four). Medians over the steps after the first. The physics server's own
-time per relax query, from its DEBUG log.
+time per relax query, from its DEBUG log, and how often it put the clamped lengths on the
+free barrier it counted (``on_acks``). CPU a step by component (/proc/<pid>/stat, this
+process's for the supervisor): the CPU all of them need, which on 2 shared cores bounds
+the wall more than the hops do.
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import supervisor.__main__ as sup_main  # noqa: E402
+from benchmarks.bench_scaleout import cpu_seconds  # noqa: E402
 from benchmarks.common import timed_in_place  # noqa: E402
 from supervisor.cli import cmd_train  # noqa: E402
 from physics_server.scenes import load_scene  # noqa: E402
@@ -64,6 +68,8 @@ def main() -> int:
     edges = [str(int(e)) for e in load_scene(scene).tunable]
     rows: list[list[float]] = []   # at each step recorded: the four calls' running totals
     stamps: list[float] = []
+    cpu: list[dict[str, float]] = []   # at each step recorded: CPU seconds so far by component
+    roles: dict[str, list[int]] = {}
     step_calls = time_all(STEP_CALLS)
     stages = time_all([(owner, name) for _, owner, name in STAGES])
     real_run = bus.run_configs_bus
@@ -73,6 +79,7 @@ def main() -> int:
 
         def stamped(rec):
             stamps.append(time.perf_counter())
+            cpu.append({"supervisor": time.process_time(), **{r: cpu_seconds(p) for r, p in roles.items()}})
             rows.append([total(step_calls, key) for key in STEP_CALLS])
             on_step(rec)
         return real_run(physics, transport, *rest[:3], stamped, *rest[4:], **kw)
@@ -86,6 +93,8 @@ def main() -> int:
         stack.start_physics(scene)
         stack.log_level = "WARNING"
         stack.start_agents(edges, 1)
+        roles.update(router=[stack.procs["router"].pid], physics=[stack.procs["physics"].pid],
+                     agents=[proc.pid for name, proc in stack.procs.items() if name not in ("router", "physics")])
         where = ["--connect", endpoint] if args.open else ["--config", stack.role_config("supervisor")]
         started = time.perf_counter()
         code = sup_main.main([scene, "--run", stack.run, "--steps", str(args.steps), "--error-threshold", "1e-30",
@@ -115,6 +124,10 @@ def main() -> int:
         print(f"physics server, a relax query from its arrival to its answer (waiting for the agents' reports "
               f"included), ms: median {statistics.median(served):.2f}, best {min(served):.2f}, "
               f"{len(served)} queries")
+    if len(cpu) > 2:   # clock ticks of 10 ms: only a total over many steps means anything
+        per = {role: 1e3 * (cpu[-1][role] - cpu[1][role]) / (len(cpu) - 2) for role in cpu[0]}
+        print("CPU a step by component, ms (steps 2 to the last): " + ", ".join(f"{r} {v:.2f}" for r, v in per.items())
+              + f"; all {sum(per.values()):.2f}")
     print(f"clamped lengths delivered by the physics server on the free barrier it counted (on_acks): {on_acks} "
           f"of {len(walls) + 1} steps")
     return 0
