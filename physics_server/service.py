@@ -161,6 +161,8 @@ class PhysicsService:
         # the next step's free relax to do on the agents' reports of step n: (n, its task)
         self._next: Optional[tuple[int, str]] = None
         self._next_told = False
+        # the physics as it was before the free relax done early, and its L: undone unless asked for
+        self._undo: Optional[tuple[tuple, np.ndarray]] = None
         self._noise = 0.0
         self._reported = _Reports(len(self.ids))     # the L the agents reported, and its step
         self._reported_k = _Reports(len(self.ids))   # the k (edges that learn it)
@@ -337,6 +339,8 @@ class PhysicsService:
         self._armed, self._armed_sent = None, False
         moved, self._ahead_moved = self._ahead_moved, False
         self._memory_moved = self._memory_moved or moved
+        if self._undo is not None:
+            ahead = self._settle_early(request, ahead, armed)
         if isinstance(request, p.RelaxRequest):
             return self._relax(request, ahead=ahead, sent=armed)
         if isinstance(request, p.PhysicsCall):
@@ -469,13 +473,39 @@ class PhysicsService:
         if not self._due():
             return
         (step, task), self._next = self._next, None   # type: ignore[misc]
-        free = self._free_req
-        assert free is not None
+        free, physics = self._free_req, self.physics
+        assert free is not None and physics is not None
         options = {k: v for k, v in free.options.items() if k not in ("deliver", "id", "L", "L_step")}
         options.update(deliver=False, L=pack_f64(self._reported.value), L_step=step)
+        undo = (physics.solves_mark(), physics.tunable_L)
         outcome = self._relax(dataclasses.replace(free, step=step + 1, task=task, options=options))
-        log.debug("free state of step %d relaxed on the agents' reports: %s", step + 1,
-                  "ok" if isinstance(outcome, Reply) and outcome.answer.success else outcome)
+        physics.set_tunable_L(undo[1])   # step n's L until asked: step n may be asked again (a resumed supervisor)
+        self._ahead_moved = False        # no memory of it until asked for
+        ok = isinstance(outcome, Reply) and outcome.answer.success
+        if ok:
+            self._undo = undo
+        else:
+            physics.back_to(undo[0])
+        log.debug("free state of step %d relaxed on the agents' reports: %s", step + 1, "ok" if ok else outcome)
+
+    def _settle_early(self, request: p.Message, ahead: Optional[tuple], armed: Optional[_Armed]) -> Optional[tuple]:
+        """A request after the free relax done early: the request for it takes it (its L, and
+        its memory kept with the request after, as for a relax asked ahead); the delivering
+        clamped request answered from the barrier's reply leaves it be; any other undoes it
+        (the physics as before it, to the bit). Returns what the request may use as ahead."""
+        undo, self._undo = self._undo, None
+        assert undo is not None and self.physics is not None
+        if isinstance(request, p.RelaxRequest) and ahead is not None:
+            if not request.options.get("deliver") and ahead[0] == _undelivered(request):
+                self.physics.set_tunable_L(unpack_f64(request.options["L"]))
+                self._ahead_moved = True
+                return ahead
+            if armed is not None and request.options.get("deliver") and armed.matches(request):
+                self._undo = undo
+                return ahead
+        self.physics.back_to(undo[0])
+        log.debug("the free state relaxed on the agents' reports undone by a %s of step %d", request.KIND, request.step)
+        return None
 
     @property
     def wants_acks(self) -> bool:

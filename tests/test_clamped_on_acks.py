@@ -151,8 +151,9 @@ def test_the_next_free_state_relaxed_on_the_reports_is_the_one_asked_for_to_the_
 
 
 def test_a_server_killed_after_the_relax_on_the_reports_redoes_it_to_the_bit():
-    """The memory is kept as for a relax asked ahead (not saved with it); a server that starts
-    from it and gets the supervisor's requests of step 2 delivers the same lengths."""
+    """The memory is kept as for a relax asked ahead (not with it, but with the request that
+    delivers it); a server that starts from the memory before it or after its delivery and
+    gets the supervisor's requests of step 2 delivers the same lengths."""
     first, sc = ready()
     task = sc.tasks()[0].name
     first.take_memory()
@@ -161,8 +162,9 @@ def test_a_server_killed_after_the_relax_on_the_reports_redoes_it_to_the_bit():
     first.speculate()
     assert first.take_memory() is None          # not kept with the relax nobody asked for yet
     first.handle(free_ahead(task, L))
-    kept = first.take_memory()                  # kept once asked for (before its lengths go out)
+    assert first.take_memory() is None          # asked for: kept with the request that delivers it
     expected = first.handle(free_ahead(task, L, deliver=True))
+    kept = first.take_memory()
     for saved in (memory, kept):
         second = PhysicsService(RUN, sc)
         assert second.restore(saved)
@@ -181,3 +183,20 @@ def test_the_schema_7_options_are_refused_in_a_message_of_schema_6():
         assert p.decode(msgpack.packb(m), run=RUN).options["on_acks"] is True
         with pytest.raises(WrongVersion, match="needs schema version 7"):
             p.decode(msgpack.packb({**m, "v": 6}), run=RUN)
+
+
+def test_step_n_asked_again_after_the_relax_on_the_reports_is_relaxed_as_it_first_was():
+    """A supervisor killed after the agents reported and resumed from its record asks step 1
+    again (free, then the clamped relax ahead): the relax done early is undone, the physics
+    has step 1's L and warm start again, and the lengths are those of the first time."""
+    svc, sc = ready()
+    task = sc.tasks()[0].name
+    free, L = _step_one_moved(svc, task, task)
+    first_clamped = svc._armed.reply
+    assert svc.speculation_due()
+    svc.speculate()
+    svc.handle(p.PhysicsCall(run=RUN, step=1, op="info", args={}))   # not the request for it: undone
+    again = svc.handle(relax(task, id=FREE_ID, remember=True, measure=True, default_ftol=False))
+    assert wire(again.deliveries) == wire(free.deliveries)
+    clamped = svc.handle(ahead(task, next_task=task))
+    assert wire(clamped.deliveries) == wire(first_clamped.deliveries)   # the barrier was complete: at once
