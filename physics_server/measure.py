@@ -342,16 +342,17 @@ class Physics:
                         bool(recipe["is_true"]))   # version -1: factored again when borrowed
 
     def solves_mark(self) -> tuple:
-        """What the free solves carry from one to the next as it stands (``back_to`` returns to
-        it): the dicts copied shallowly, since a solve replaces their entries and never changes
-        an array it kept, and the sensor's random state."""
-        return (dict(self._last_free), dict(self._free_step), dict(self._before), dict(self._last_factor),
-                dict(self._before_factor), self._sensor.rng.bit_generator.state)
+        """The network (its L and k) and what the free solves carry from one to the next, as
+        they stand (``back_to`` returns to them): the dicts copied shallowly, since a solve
+        replaces their entries and never changes an array it kept, and the sensor's state."""
+        return (self._energy, dict(self._last_free), dict(self._free_step), dict(self._before),
+                dict(self._last_factor), dict(self._before_factor), self._sensor.rng.bit_generator.state)
 
     def back_to(self, mark: tuple) -> None:
-        """Undo the free solves since ``solves_mark()``: the next ones start, to the bit, as
-        they would have (a free relax done early that nobody asked for, PROTOCOL.md section 5)."""
-        last, steps, before, last_factor, before_factor, sensor = mark
+        """Back to ``solves_mark()``: the network of then, and the next free solves start, to
+        the bit, as they would have (a free relax done early, PROTOCOL.md section 5, undone or
+        taken again)."""
+        self._energy, last, steps, before, last_factor, before_factor, sensor = mark
         self._last_free, self._free_step, self._before = dict(last), dict(steps), dict(before)
         self._last_factor, self._before_factor = dict(last_factor), dict(before_factor)
         self._sensor.rng.bit_generator.state = sensor

@@ -161,8 +161,9 @@ class PhysicsService:
         # the next step's free relax to do on the agents' reports of step n: (n, its task)
         self._next: Optional[tuple[int, str]] = None
         self._next_told = False
-        # the physics as it was before the free relax done early, and its L: undone unless asked for
-        self._undo: Optional[tuple[tuple, np.ndarray]] = None
+        # the physics before the free relax done early and after it (Physics.solves_mark): the
+        # first until it is asked for, the second then
+        self._undo: Optional[tuple[tuple, tuple]] = None
         self._noise = 0.0
         self._reported = _Reports(len(self.ids))     # the L the agents reported, and its step
         self._reported_k = _Reports(len(self.ids))   # the k (edges that learn it)
@@ -477,15 +478,13 @@ class PhysicsService:
         assert free is not None and physics is not None
         options = {k: v for k, v in free.options.items() if k not in ("deliver", "id", "L", "L_step")}
         options.update(deliver=False, L=pack_f64(self._reported.value), L_step=step)
-        undo = (physics.solves_mark(), physics.tunable_L)
+        before = physics.solves_mark()
         outcome = self._relax(dataclasses.replace(free, step=step + 1, task=task, options=options))
-        physics.set_tunable_L(undo[1])   # step n's L until asked: step n may be asked again (a resumed supervisor)
-        self._ahead_moved = False        # no memory of it until asked for
         ok = isinstance(outcome, Reply) and outcome.answer.success
         if ok:
-            self._undo = undo
-        else:
-            physics.back_to(undo[0])
+            self._undo = (before, physics.solves_mark())
+        physics.back_to(before)     # step n's L until asked for: step n may be asked again (a resumed supervisor)
+        self._ahead_moved = False   # no memory of it until asked for
         log.debug("free state of step %d relaxed on the agents' reports: %s", step + 1, "ok" if ok else outcome)
 
     def _settle_early(self, request: p.Message, ahead: Optional[tuple], armed: Optional[_Armed]) -> Optional[tuple]:
@@ -497,13 +496,12 @@ class PhysicsService:
         assert undo is not None and self.physics is not None
         if isinstance(request, p.RelaxRequest) and ahead is not None:
             if not request.options.get("deliver") and ahead[0] == _undelivered(request):
-                self.physics.set_tunable_L(unpack_f64(request.options["L"]))
+                self.physics.back_to(undo[1])   # as it was after the relax: its L, its warm start
                 self._ahead_moved = True
                 return ahead
             if armed is not None and request.options.get("deliver") and armed.matches(request):
                 self._undo = undo
                 return ahead
-        self.physics.back_to(undo[0])
         log.debug("the free state relaxed on the agents' reports undone by a %s of step %d", request.KIND, request.step)
         return None
 
