@@ -27,7 +27,8 @@ from pathlib import Path
 
 import zenoh
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if not os.environ.get("PYTHONPATH"):  # an A/B run names the tree it measures by PYTHONPATH
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from edge_agent import protocol as p  # noqa: E402
 from edge_agent.bus.zenoh_config import zenoh_config  # noqa: E402
