@@ -35,6 +35,7 @@ from edge_agent.bank.positions import Positions
 
 from .errors import NetworkError, PhysicsError, SceneError
 from .fingerprint import fingerprint  # noqa: F401  (its home before)
+from .free_acks import FreeAcks
 from .measure_late import measure
 
 if TYPE_CHECKING:
@@ -64,6 +65,22 @@ class AwaitReports:
 
 
 Outcome = Union[Reply, AwaitReports]
+
+
+@dataclass(frozen=True)
+class _Armed:
+    """A clamped relax asked ahead with ``on_acks``: of ``step``, from the free lengths delivered
+    under ``free_of``, its own request id, its delivering reply, and the request bar delivery."""
+
+    step: int
+    free_of: str
+    id: str
+    reply: Reply
+    undelivered: p.RelaxRequest
+
+    def matches(self, req: p.RelaxRequest) -> bool:
+        """``req`` is its delivering request (equal but for delivery, its free state named by id)."""
+        return req.options.get("id", "") == self.id and _undelivered(req) == self.undelivered
 
 
 class Failure(Exception):
@@ -108,7 +125,7 @@ def _undelivered(req: p.RelaxRequest, free: Optional[int] = None) -> p.RelaxRequ
     """``req`` without ``deliver`` and ``id``, its free state named by id (``free``: the one
     ``free_of`` named): a relax asked for ahead of its delivery and the delivering request
     that follows it (PROTOCOL.md section 13) compare equal as this."""
-    options = {k: v for k, v in req.options.items() if k not in ("deliver", "id", "free_of")}
+    options = {k: v for k, v in req.options.items() if k not in ("deliver", "id", "free_of", "on_acks", "next_task")}
     if "free_of" in req.options:
         options["free"] = -1 if free is None else free
     return dataclasses.replace(req, options=options)
@@ -136,6 +153,18 @@ class PhysicsService:
         # the last relax asked for without delivery: (its request bar deliver and id, answer, state)
         self._ahead: Optional[tuple[p.RelaxRequest, p.RelaxDone, State]] = None
         self._free_of: OrderedDict[str, int] = OrderedDict()   # request id -> the free state it delivered
+        self._acks: Optional[FreeAcks] = None   # the free barrier of the last free phase delivered, counted here
+        # a clamped relax asked ahead with on_acks: its delivering reply, and whether it went out on the barrier
+        self._armed: Optional[_Armed] = None
+        self._armed_sent = False
+        self._free_req: Optional[p.RelaxRequest] = None   # the last delivering free request (of step n)
+        # the next step's free relax to do on the agents' reports of step n: (n, its task)
+        self._next: Optional[tuple[int, str]] = None
+        self._next_told = False
+        # the physics before the free relax done early and after it (Physics.solves_mark): the
+        # first until it is asked for, the second then
+        self._undo: Optional[tuple[tuple, tuple]] = None
+        self._noise = 0.0
         self._reported = _Reports(len(self.ids))     # the L the agents reported, and its step
         self._reported_k = _Reports(len(self.ids))   # the k (edges that learn it)
         self._group_of: dict[str, str] = {}
@@ -307,10 +336,14 @@ class PhysicsService:
             raise RuntimeError("PhysicsService.handle: a request is waiting for reports; resume it first")
         self._advance(request)
         ahead, self._ahead = self._ahead, None   # good for the very next request only
+        armed = self._armed if self._armed_sent else None   # delivered on the free barrier already
+        self._armed, self._armed_sent = None, False
         moved, self._ahead_moved = self._ahead_moved, False
         self._memory_moved = self._memory_moved or moved
+        if self._undo is not None:
+            ahead = self._settle_early(request, ahead, armed)
         if isinstance(request, p.RelaxRequest):
-            return self._relax(request, ahead=ahead)
+            return self._relax(request, ahead=ahead, sent=armed)
         if isinstance(request, p.PhysicsCall):
             return self._call(request)
         raise TypeError(f"PhysicsService.handle takes relax_request or physics_call, got {request.KIND}")
@@ -325,13 +358,24 @@ class PhysicsService:
         return self._call(request, give_up)  # type: ignore[arg-type]
 
     # --- relax -----------------------------------------------------------------------------
-    def _relax(self, req: p.RelaxRequest, give_up: bool = False, ahead: Optional[tuple] = None) -> Outcome:
+    def _relax(self, req: p.RelaxRequest, give_up: bool = False, ahead: Optional[tuple] = None,
+               sent: Optional[_Armed] = None) -> Outcome:
         """``ahead``: the relax just asked for without delivery (the last request), if any:
         a delivering request equal to it but for ``deliver`` and ``id`` is answered from it,
-        its lengths delivered now and nothing relaxed again (one measurement, one answer)."""
+        its lengths delivered now and nothing relaxed again (one measurement, one answer);
+        ``sent``: its delivering reply, when its lengths went out on the free barrier already
+        (on_acks): then they do not go out again (a repeat of the request sends them again)."""
         if self._last is not None and self._last[0] == req:
             return self._last[1]  # a repeat: the same lengths again, the same answer
         opts = req.options
+        if sent is not None and opts.get("deliver") and sent.matches(req):
+            self._ahead = ahead   # (a free relax done on the reports meanwhile stays for the request after)
+            self._last = (req, sent.reply)
+            return Reply(sent.reply.answer)
+        if not opts.get("deliver") and ahead is not None and ahead[0] == _undelivered(req):
+            self._ahead = ahead   # relaxed already, on the agents' reports (next_task): kept for its delivery
+            log.debug("relax %s of step %d: answered from the one done on the agents' reports", req.phase, req.step)
+            return Reply(ahead[1])
         if opts.get("deliver") and ahead is not None and ahead[0] == _undelivered(req):
             self._name_free(req, ahead[1])   # a free relax asked ahead (the next step's) is named now
             return self._delivered(req, ahead[1], ahead[2])
@@ -356,6 +400,8 @@ class PhysicsService:
         if not opts.get("deliver"):
             resolved = self._free_state(opts) if req.phase == "clamped" else None
             self._ahead = (_undelivered(req, resolved), done, state)
+            if req.phase == "clamped" and opts.get("on_acks"):
+                return self._arm(req, done, state)
             return Reply(done)
         self._name_free(req, done)
         return self._delivered(req, done, state)
@@ -370,7 +416,109 @@ class PhysicsService:
     def _delivered(self, req: p.RelaxRequest, done: p.RelaxDone, state: State) -> Reply:
         reply = Reply(done, self._deliveries(req, state))
         self._last = (req, reply)
+        if req.phase == "free" and req.options.get("id") and "tick" not in req.options:
+            self._free_req = req
+            s = state.s_measured[self._tunable_at]   # the very floats delivered: what an ack echoes
+            self._acks = FreeAcks(self.run, req.step, req.task, req.options["id"], s, self._positions, self._position)
         return reply
+
+    # --- the clamped lengths on the free barrier (on_acks, PROTOCOL.md section 5) ----------
+    def _arm(self, req: p.RelaxRequest, done: p.RelaxDone, state: State) -> Reply:
+        """A clamped relax asked ahead with ``on_acks``: its lengths go out once every edge has
+        acknowledged the free lengths of ``free_of`` (now, if they have), not before."""
+        delivering = Reply(done, self._deliveries(req, state))
+        assert self._ahead is not None   # (kept just before: the same relax, bar delivery)
+        self._armed = _Armed(req.step, req.options.get("free_of", ""), req.options.get("id", ""), delivering,
+                             self._ahead[0])
+        nxt = req.options.get("next_task")
+        self._next = (req.step, nxt) if nxt in self.tasks and self._speculates(req) else None
+        self._next_told = False
+        self._armed_sent = self._barrier_complete()
+        if self._armed_sent:   # every acknowledgement came while it relaxed
+            log.debug("clamped lengths of step %d delivered on the free barrier, with the relax", req.step)
+        return delivering if self._armed_sent else Reply(done)
+
+    def _barrier_complete(self) -> bool:
+        acks, armed = self._acks, self._armed
+        return acks is not None and armed is not None and (acks.step, acks.id) == (armed.step, armed.free_of) \
+            and acks.complete
+
+    # --- the next free state on the agents' reports (next_task, PROTOCOL.md section 5) --------
+    def _speculates(self, req: p.RelaxRequest) -> bool:
+        """Whether the next free relax may be done before it is asked for: not with sensor
+        noise (a relax that is then not asked for would have drawn the sensor's noise), nor
+        where edges learn k (their k would have to ride along), nor without the free request."""
+        free = self._free_req
+        return self._noise == 0 and free is not None and free.step == req.step and "k" not in free.options
+
+    def _due(self) -> bool:
+        nxt = self._next
+        return nxt is not None and self._step_now == nxt[0] and self._pending is None \
+            and bool(self._reported.of(nxt[0]).all())
+
+    def speculation_due(self) -> bool:
+        """Every agent has reported the L it reached in the step whose next free relax may be
+        done early, and no request of a later step has come: True once, and the shell then
+        asks ``speculate`` (from its serving thread)."""
+        if self._next_told or not self._due():
+            return False
+        self._next_told = True
+        return True
+
+    def speculate(self) -> None:
+        """The next step's free relax, asked for by nobody yet, with the L the agents reported:
+        the request the supervisor will send for it (step n's free request for step n + 1,
+        its task, that L, no delivery), relaxed and kept as a relax asked ahead. Asked for
+        (equal), it is answered from this; anything else voids it (a relax asked again for its
+        step starts as it first did: ``Physics.begin_step``)."""
+        if not self._due():
+            return
+        (step, task), self._next = self._next, None   # type: ignore[misc]
+        free, physics = self._free_req, self.physics
+        assert free is not None and physics is not None
+        options = {k: v for k, v in free.options.items() if k not in ("deliver", "id", "L", "L_step")}
+        options.update(deliver=False, L=pack_f64(self._reported.value), L_step=step)
+        before = physics.solves_mark()
+        outcome = self._relax(dataclasses.replace(free, step=step + 1, task=task, options=options))
+        ok = isinstance(outcome, Reply) and outcome.answer.success
+        if ok:
+            self._undo = (before, physics.solves_mark())
+        physics.back_to(before)     # step n's L until asked for: step n may be asked again (a resumed supervisor)
+        self._ahead_moved = False   # no memory of it until asked for
+        log.debug("free state of step %d relaxed on the agents' reports: %s", step + 1, "ok" if ok else outcome)
+
+    def _settle_early(self, request: p.Message, ahead: Optional[tuple], armed: Optional[_Armed]) -> Optional[tuple]:
+        """A request after the free relax done early: the request for it takes it (its L, and
+        its memory kept with the request after, as for a relax asked ahead); the delivering
+        clamped request answered from the barrier's reply leaves it be; any other undoes it
+        (the physics as before it, to the bit). Returns what the request may use as ahead."""
+        undo, self._undo = self._undo, None
+        assert undo is not None and self.physics is not None
+        if isinstance(request, p.RelaxRequest) and ahead is not None:
+            if not request.options.get("deliver") and ahead[0] == _undelivered(request):
+                self.physics.back_to(undo[1])   # as it was after the relax: its L, its warm start
+                self._ahead_moved = True
+                return ahead
+            if armed is not None and request.options.get("deliver") and armed.matches(request):
+                self._undo = undo
+                return ahead
+        log.debug("the free state relaxed on the agents' reports undone by a %s of step %d", request.KIND, request.step)
+        return None
+
+    @property
+    def wants_acks(self) -> bool:
+        """Whether free acknowledgements are worth decoding: a free barrier is being counted."""
+        return self._acks is not None and not self._acks.complete
+
+    def acknowledge(self, message: p.Message) -> tuple[tuple[str, p.Message], ...]:
+        """A reply payload the agents sent (``free_ack``s among them, or not): the deliveries
+        of the armed clamped relax when this completed its free barrier, else ()."""
+        if self._acks is None or not self._acks.add(message):
+            return ()
+        if self._armed is None or self._armed_sent or not self._barrier_complete():
+            return ()
+        self._armed_sent = True
+        return self._armed.reply.deliveries
 
     def _solve(self, req: p.RelaxRequest, task: Any) -> State:
         opts, physics = req.options, self.physics
@@ -495,6 +643,7 @@ class PhysicsService:
                           f"server runs {self.scene.name!r}, {self.fingerprint}): same --scene, --size, --seed "
                           "on both sides")
         L = self._agents_L(unpack_f64(args["L"]), step)
+        self._noise = float(args["noise"])
         # set up again in the same process (a resumed supervisor): it goes on from this
         # process's own memory, as a restarted one goes on from the file
         carried = None if self.physics is None else self.physics.memory()

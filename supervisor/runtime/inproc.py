@@ -446,7 +446,9 @@ class Trainer:
         # a remote physics relaxes the clamped state while the agents take their free lengths;
         # its lengths go out only after the free barrier (ports.PhysicsPort.relax_free_then_clamped)
         both = getattr(physics, "relax_free_then_clamped", None)
-        free, ahead = both(task, cfg.eta, **options) if both is not None else (physics.relax_free(task), None)
+        nxt = m.schedule.task_for(plan.step + 1)   # it may relax the next free state on the agents' reports
+        free, ahead = both(task, cfg.eta, next_task=nxt, **options) if both is not None else \
+            (physics.relax_free(task), None)
         self._free_phase(plan.step, task.name, free.s_measured[self._gather])
         m.begin_clamped()
         clamped = ahead.result() if ahead is not None else physics.relax_clamped(task, free, cfg.eta, **options)
@@ -461,6 +463,11 @@ class Trainer:
         error = physics.output_error(task, free)
         self.errors[task.name] = error
         slack = physics.slack_tunable(free, clamped)
+        # decided before the record is built: a remote physics relaxes the next free state meanwhile
+        decision = self.halting.observe(plan.step, task.name, self.errors, self._realised(done),
+                                        [edge_id(e) for e in slack], saturated)
+        if decision is None:
+            self._ask_next_free()
         record = StepRecord(
             step=plan.step, task=task.name, error=error,
             error_true=physics.output_error(task, free, measured=False), errors=dict(self.errors),
@@ -474,20 +481,18 @@ class Trainer:
         if self.learns_k:
             record.k, record.k_before = physics.tunable_k.tolist(), k_before
             record.dk_requested, record.dk_done = self._dk[0].tolist(), self._dk[1].tolist()
-        decision = self.halting.observe(plan.step, task.name, self.errors, self._realised(done),
-                                        [edge_id(e) for e in slack], saturated)
         m.end_step(decision.reason if decision else None)
         if decision is not None:
             record.halted = decision.reason
             self.decision = decision
-        else:
-            self._ask_next_free()
         return record
 
     def _ask_next_free(self) -> None:
         """A remote physics relaxes the next step's free state while this step is recorded
-        (its lengths delivered only when that step asks: ports.PhysicsPort.relax_free_ahead).
-        Last in the step: no other request may come between it and that step's."""
+        (its lengths delivered only when that step asks: ports.PhysicsPort.relax_free_ahead),
+        asked as soon as the halting rules have seen the update: no other request may come
+        between it and that step's (the record's are local; the alignment rides on the clamped
+        relax, and one asked apart voids the relax ahead, which is then relaxed again)."""
         ask = getattr(self.physics, "relax_free_ahead", None)
         if ask is not None:
             step = self.machine.step + 1
