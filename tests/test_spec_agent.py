@@ -1,0 +1,74 @@
+"""PROTOCOL.md is enough to write an agent: tests/spec_agent/ was written from it alone (stdlib,
+msgpack, zenoh; nothing of edge_agent/), and secured bus runs served by it, alone or beside the
+reference agents, learn the in-process L (and k) to the bit."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from supervisor.pytest_plugin import inproc_summary
+
+TESTS = Path(__file__).resolve().parent
+
+
+@pytest.fixture
+def spec_agents():
+    """start(run, edges) spawns one spec agent a given edge with its own credentials; every one is
+    stopped by its pid at teardown."""
+    procs: list[subprocess.Popen] = []
+
+    def start(run, edges):
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+        for edge in edges:
+            argv = [sys.executable, "-m", "spec_agent.agent", "--run", run.run, "--edge", edge,
+                    "--config", run.config_file(f"agent-{edge}"),
+                    "--state-dir", str(run.stack.work_dir / "spec-state")]
+            procs.append(subprocess.Popen(argv, env=env, cwd=str(run.stack.work_dir),
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+        return procs[-len(edges):]
+
+    try:
+        yield start
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(timeout=10)
+
+
+def _check(run, mine, ref, keys=("L_final",)):
+    result = run.wait()
+    assert ref["steps"] > 0, ref["halt_message"]  # a reference that trained
+    assert result.returncode == 0, run.stack.log("supervisor")
+    for proc in mine:  # every spec agent exits 0 on the run's halt
+        assert proc.wait(timeout=30) == 0, proc.stderr.read().decode(errors="replace")
+    assert (result.summary["halted"], result.summary["steps"]) == (ref["halted"], ref["steps"])
+    for key in keys:
+        assert result.summary[key] == ref[key]  # to the bit
+
+
+def test_spec_agents_alone_learn_the_in_process_L(clnet_run, spec_agents):
+    opts = dict(seed=1, steps=8)
+    run = clnet_run("symmetry-sim", own_edges=["0", "1", "2", "3", "4"], secure=True, **opts)
+    mine = spec_agents(run, run.own_edges)
+    _check(run, mine, inproc_summary("symmetry-sim", **opts))
+
+
+def test_spec_agents_learn_k_to_the_bit(clnet_run, spec_agents):
+    opts = dict(seed=1, steps=6, learn="k", alpha_k=5.0, no_quantize=True)
+    run = clnet_run("symmetry-sim", own_edges=["0", "1", "2", "3", "4"], secure=True, **opts)
+    mine = spec_agents(run, run.own_edges)
+    ref = inproc_summary("symmetry-sim", **opts)
+    assert ref["k_final"] != ref["k_initial"]  # k was learned, or the test proves nothing
+    _check(run, mine, ref, keys=("L_final", "k_final"))
+
+
+def test_spec_agents_beside_reference_agents_learn_the_in_process_L(clnet_run, spec_agents):
+    opts = dict(seed=2, steps=8)
+    run = clnet_run("symmetry-sim", own_edges=["0", "2", "4"], secure=True, **opts)
+    mine = spec_agents(run, run.own_edges)
+    _check(run, mine, inproc_summary("symmetry-sim", **opts))
