@@ -4,10 +4,12 @@ reference agents, learn the in-process L (and k) to the bit."""
 from __future__ import annotations
 
 import os
+import threading
 import subprocess
 import sys
 from pathlib import Path
 
+import msgpack
 import pytest
 
 from supervisor.pytest_plugin import inproc_summary
@@ -21,12 +23,12 @@ def spec_agents():
     stopped by its pid at teardown."""
     procs: list[subprocess.Popen] = []
 
-    def start(run, edges):
+    def start(run, edges, state_dir="spec-state"):
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
         for edge in edges:
             argv = [sys.executable, "-m", "spec_agent.agent", "--run", run.run, "--edge", edge,
                     "--config", run.config_file(f"agent-{edge}"),
-                    "--state-dir", str(run.stack.work_dir / "spec-state")]
+                    "--state-dir", str(run.stack.work_dir / state_dir)]
             procs.append(subprocess.Popen(argv, env=env, cwd=str(run.stack.work_dir),
                                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
         return procs[-len(edges):]
@@ -72,3 +74,24 @@ def test_spec_agents_beside_reference_agents_learn_the_in_process_L(clnet_run, s
     run = clnet_run("symmetry-sim", own_edges=["0", "2", "4"], secure=True, **opts)
     mine = spec_agents(run, run.own_edges)
     _check(run, mine, inproc_summary("symmetry-sim", **opts))
+
+
+def test_a_killed_spec_agent_resumes_from_its_state_file(clnet_run, spec_agents):
+    """SIGKILLed while it holds step 3's free length, the spec agent of edge 2 comes back from
+    its state file (section 8) and the run still ends at the in-process L to the bit."""
+    import zenoh
+    opts = dict(seed=2, steps=8)
+    run = clnet_run("symmetry-sim", own_edges=["2"], secure=True, **opts)
+    pending = threading.Event()
+
+    def on_state(sample):
+        if msgpack.unpackb(sample.payload.to_bytes()).get("pending_step") == 3:
+            pending.set()
+    with zenoh.open(run.zenoh_config()) as watcher:
+        watcher.declare_subscriber(f"clnet/{run.run}/edge/2/state", on_state)
+        (first,) = spec_agents(run, ["2"])
+        assert pending.wait(timeout=90), "edge 2 never held step 3's free length"
+        first.kill()
+        assert first.wait(timeout=10) == -9
+        (second,) = spec_agents(run, ["2"])
+        _check(run, [second], inproc_summary("symmetry-sim", **opts))

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from typing import Optional
 
+from .codec import VERSION
 from .turnbuckle import Turnbuckle
 
 Reply = tuple  # (kind, step, fields)
@@ -137,7 +138,7 @@ class Agent:
         snap = {"format": FORMAT, "run": self.run, "edge": self.edge,
                 "completed": self.completed, "config": self.config, "memory": self.memory,
                 "L": self.L, "actuator": self.turnbuckle and self.turnbuckle.snapshot(),
-                "replies": {k: [m, [r[0], r[1], r[2]]] for k, (m, r) in self.replies.items()}}
+                "replies": {k: [m, self._wire_map(r)] for k, (m, r) in self.replies.items()}}
         if self.stiffness is not None:
             snap.update(k=self.k, stiffness=self.stiffness.snapshot())
         return snap
@@ -153,8 +154,20 @@ class Agent:
             agent.turnbuckle = Turnbuckle.restore(snap["actuator"])
         if snap.get("stiffness"):
             agent.stiffness = Turnbuckle.restore(snap["stiffness"])
-        agent.replies = {k: [m, list(r)] for k, (m, r) in snap["replies"].items()}
+        agent.replies = {k: [m, list(_from_wire_map(r))] for k, (m, r) in snap["replies"].items()}
         return agent
+
+    def _wire_map(self, reply: list) -> dict:
+        """A reply as section 8 keeps it: its wire map (header first, absent fields left out)."""
+        kind, step, fields = reply
+        body = {"v": VERSION, "kind": kind, "run": self.run, "step": step}
+        body.update((k, v) for k, v in fields.items() if v is not None)
+        return body
+
+
+def _from_wire_map(body: dict) -> Reply:
+    fields = {k: v for k, v in body.items() if k not in ("v", "kind", "run", "step")}
+    return body["kind"], body["step"], fields
 
 
 def _bad_configure(msg: dict) -> str:
