@@ -54,6 +54,15 @@ def test_an_agent_bank_learns_k_as_the_agent_does():
     assert bank.stiffness(0) == agent.k != 1.0 and bank.snapshot(0) == agent.snapshot()
 
 
+def _whole_rows(out) -> int:
+    """The record's rows so far, each a whole line: none before the supervisor has made
+    ``steps.jsonl`` (its directory comes first), a line still being written not counted."""
+    try:
+        return (out / "steps.jsonl").read_bytes().count(b"\n")
+    except FileNotFoundError:
+        return 0
+
+
 def test_a_killed_supervisor_of_a_k_run_is_resumed_to_the_same_k_and_L(clnet_router, tmp_path):
     import json
     import subprocess
@@ -61,7 +70,6 @@ def test_a_killed_supervisor_of_a_k_run_is_resumed_to_the_same_k_and_L(clnet_rou
 
     from physics_server.scenes import load_scene
     from supervisor.runtime.launcher import Stack
-    from supervisor.runtime.record import read_steps
     opts = ["random", "--size", "150", "--seed", "1", "--steps", "20", "--learn", "both", "--alpha-k", "2",
             "--no-alignment"]
     out = tmp_path / "record"
@@ -72,11 +80,11 @@ def test_a_killed_supervisor_of_a_k_run_is_resumed_to_the_same_k_and_L(clnet_rou
         stack.start_agents(ids, per_process=len(ids) // 2 + 1, extra=["--actuator", "simulated"])  # EdgeAgents
         stack.start_supervisor([*opts, "--out", str(out)], stdout=subprocess.PIPE)
         deadline = time.monotonic() + 120
-        while len(read_steps(out)) < 3 if out.exists() else True:
+        while _whole_rows(out) < 3:
             assert time.monotonic() < deadline and stack.procs["supervisor"].poll() is None, stack.log("supervisor")
             time.sleep(0.05)
         stack.kill("supervisor")
-        kept = len(read_steps(out))
+        kept = _whole_rows(out)  # a row torn by the kill is not kept: the resume cuts it and redoes its step
         again = stack.start_supervisor([*opts, "--out", str(out), "--resume", "--json"], stdout=subprocess.PIPE)
         said, _ = again.communicate(timeout=300)
         assert again.returncode == 0, stack.log("supervisor")

@@ -411,12 +411,14 @@ def watch_process():
 
 class SlowAgent:
     """The test's own agent of one edge: the reference EdgeAgent behind subscribers on its
-    keys, each `actuated` held back ``delay`` s, so that a step lasts long enough to be seen."""
+    keys, each step's `actuated` held back until the test lets that step go (``release``),
+    so that the test sees the page at every step, however slow the machine."""
 
-    def __init__(self, session, run: str, edge: str, delay: float):
+    def __init__(self, session, run: str, edge: str, hold_s: float = 60.0):
         from edge_agent.core.agent import EdgeAgent
         import zenoh
-        self.agent, self.delay, self.lock = EdgeAgent(run, edge), delay, threading.Lock()
+        self.agent, self.lock = EdgeAgent(run, edge), threading.Lock()
+        self.released, self.gate, self.hold_s = 0, threading.Condition(), hold_s
         self.pub = session.declare_publisher(p.reply_key(run, edge))
         cb = lambda fn: zenoh.handlers.Callback(fn, indirect=False)  # noqa: E731
         self.keep = [session.declare_subscriber(key, cb(self._on_put))
@@ -424,12 +426,19 @@ class SlowAgent:
         self.keep.append(session.declare_queryable(p.state_key(run, edge), cb(self._on_state)))
         self.keep.append(session.liveliness().declare_token(p.agent_token(run, edge)))
 
+    def release(self, step: int) -> None:
+        """Let the replies of steps up to ``step`` go."""
+        with self.gate:
+            self.released = max(self.released, step)
+            self.gate.notify_all()
+
     def _on_put(self, sample) -> None:
         message = p.decode(sample.payload.to_bytes(), run=self.agent.run)
         with self.lock:
             reply = self.agent.handle(message)
-        if isinstance(reply, p.Actuated):
-            time.sleep(self.delay)
+        if isinstance(reply, p.Actuated):  # (a re-sent clamped length waits as its first did)
+            with self.gate:  # bounded: a test that stopped releasing fails on its own asserts
+                self.gate.wait_for(lambda: self.released >= reply.step, timeout=self.hold_s)
         self.pub.put(reply.to_wire())
 
     def _on_state(self, query) -> None:
@@ -473,7 +482,7 @@ def test_page_follows_a_bus_training_live(clnet_run, browser, watch_process, tmp
         return s['0'] === 'missing' && ['1', '2', '3', '4'].every(k => s[k] !== 'missing'); }""", timeout=60000)
     assert page.get_attribute("#run-status", "data-finished") == "false"
     with zenoh.open(run.zenoh_config()) as session:
-        agent = SlowAgent(session, run.run, "0", delay=0.25)
+        agent = SlowAgent(session, run.run, "0")
         try:
             counts, seen, shot = [], [], False
             deadline = time.monotonic() + 120
@@ -486,6 +495,7 @@ def test_page_follows_a_bus_training_live(clnet_run, browser, watch_process, tmp
                     shot = True
                 if finished:
                     break
+                agent.release(counts[-1] + 1)  # the page shows every step before the next can end
                 time.sleep(0.05)
             result = run.wait()
         finally:

@@ -31,13 +31,15 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import IO, Optional, Sequence
 
 from supervisor.runtime.router import READY_PREFIX, remove_sockets
 
-GRACE_S = 3.0
+GRACE_S = 3.0  # a component's SIGTERM to its SIGKILL
+WRAP_UP_S = 30.0  # the supervisor's, after a Ctrl-C / SIGTERM of the run: its record, charts and halt
 ONE_PER_PROCESS_UP_TO = 64  # beyond this, many agents share a process (1,000 interpreters do not fit)
 # Longest edge list given on the command line; a longer one goes in a file (--edges-file):
 # Linux refuses an argument over 128 KiB (E2BIG), e.g. 50,000 edge ids at 10^5 edges.
@@ -278,13 +280,24 @@ class Stack:
             _signal_group(proc, signal.SIGTERM)
         deadline = time.monotonic() + GRACE_S
         for proc in running:
-            try:
-                proc.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                _signal_group(proc, signal.SIGKILL)
-                proc.wait()
+            _wait_or_kill(proc, deadline)
         for name in names:
             self.stop(name)   # reaped already: closes its pipe
+
+    def interrupt(self, wrap_up_s: float = WRAP_UP_S) -> None:
+        """A Ctrl-C or SIGTERM of the run: every component but the router SIGTERMed at once,
+        the supervisor first (it ends the run as its own Ctrl-C: record, emergency stop,
+        halt; the agents stop their actuators on their own SIGTERM); SIGKILL to what is left
+        after its grace: GRACE_S, the supervisor's ``wrap_up_s`` (its record and charts).
+        The router stays for ``close``, so that the last messages still get out."""
+        names = sorted((n for n in self.procs if n != "router"), key=lambda n: n != "supervisor")
+        running = [(n, self.procs[n]) for n in names if self.procs[n].poll() is None]
+        for _, proc in running:
+            _signal_group(proc, signal.SIGTERM)
+        start = time.monotonic()
+        graces = sorted((wrap_up_s if n == "supervisor" else GRACE_S, n) for n, _ in running)
+        for grace, name in graces:  # the shortest first: a stuck agent is killed at 3 s, not after the supervisor
+            _wait_or_kill(self.procs[name], start + grace)
 
     def close(self) -> None:
         """Stop everything: agents and supervisor first, then the physics server, the router
@@ -304,7 +317,7 @@ class Stack:
         rundir.remove(self.work_dir)
         if self.reaper is not None and self.reaper.poll() is None:
             self.reaper.terminate()  # its own session: a Ctrl-C of ours never reached it
-            self.reaper.wait()
+            _wait_or_kill(self.reaper, time.monotonic() + GRACE_S)
 
     def log(self, name: str) -> str:
         path = self.log_dir / f"{name}.log"
@@ -338,21 +351,39 @@ def agent_name(edges: Sequence[str]) -> str:
     return f"agent-{edges[0]}" if len(edges) == 1 else f"agents-{edges[0]}-{edges[-1]}"
 
 
-def _interrupt_supervisor(stack: "Stack", wait_s: float = 60.0) -> int:
-    """Ctrl-C of a bus run: the supervisor ends the run as its own Ctrl-C (summary, charts,
-    halt) before the rest is stopped; its exit status (130), or 130 if it had to be killed."""
+def _interrupt_run(stack: "Stack") -> int:
+    """Ctrl-C / SIGTERM of a bus run: ``Stack.interrupt`` (every component signalled at once,
+    none given more than WRAP_UP_S), the supervisor's report still copied to stdout; 130.
+    A second Ctrl-C or SIGTERM is ignored: the clean-up is bounded and must not be cut."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     proc = stack.procs.get("supervisor")
-    if proc is None or proc.poll() is not None:
-        return 130
-    _signal_group(proc, signal.SIGTERM)
+    copier = None
+    if proc is not None and proc.stdout is not None:  # read while it wraps up: a full pipe would block it
+        copier = threading.Thread(target=_copy_lines, args=(proc.stdout, sys.stdout), daemon=True)
+        copier.start()
+    stack.interrupt()
+    if copier is not None:
+        copier.join(GRACE_S)  # it ended: the pipe is at its end (or held by none but the dead)
+    return 130
+
+
+def _copy_lines(source: IO[bytes], target: IO[str]) -> None:
     try:
-        proc.wait(wait_s)
+        for line in source:
+            target.write(line.decode(errors="replace"))
+        target.flush()
+    except (OSError, ValueError):  # our stdout closed (a pipe's reader gone), or the pipe closed by stop()
+        pass
+
+
+def _wait_or_kill(proc: subprocess.Popen, deadline: float) -> None:
+    """Reap ``proc`` by ``deadline`` (monotonic), SIGKILLing its group if it is not done."""
+    try:
+        proc.wait(max(0.0, deadline - time.monotonic()))
     except subprocess.TimeoutExpired:
-        return 130
-    if proc.stdout is not None:
-        for line in proc.stdout:
-            sys.stdout.write(line.decode(errors="replace"))
-    return proc.returncode if proc.returncode == 130 else 130
+        _signal_group(proc, signal.SIGKILL)
+        proc.wait()
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
@@ -423,6 +454,7 @@ def run_training(args: argparse.Namespace) -> int:
     if getattr(args, "out", None):  # the agents' and the physics server's state beside the record: a resume finds it
         stack.state_dir = Path(args.out) / "state"
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    previous_int = signal.getsignal(signal.SIGINT)
     started = time.perf_counter()
     code = 1
     try:
@@ -459,14 +491,16 @@ def run_training(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
         _keep_watching(stack)
     except KeyboardInterrupt:
-        print("clnet: interrupted; the supervisor keeps the record, then every process stops", file=sys.stderr)
-        code = _interrupt_supervisor(stack)
+        print(f"clnet: interrupted; every process stops (the supervisor keeps the record, within {WRAP_UP_S:g} s)",
+              file=sys.stderr)
+        code = _interrupt_run(stack)
     except LaunchError as exc:
         print(f"clnet train: {exc}", file=sys.stderr)
         code = 1
     finally:
         stack.close()
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
         if code not in (0, 2, 130):
             _keep_logs(stack, getattr(args, "out", None))
         stack.remove()
