@@ -318,3 +318,55 @@ def test_a_child_that_ignores_sigterm_still_ends_after_the_grace(tmp_path, kerne
         if _alive(child):
             os.kill(child, signal.SIGKILL)
     assert (tmp_path / "out").read_text().strip() == (str(int(signal.SIGTERM)) if kernel else "0")
+
+
+# --- a Ctrl-C / SIGTERM of the launcher: every component at once, none waited on unbounded -----
+
+SUPERVISOR_CHILD = ("import os, signal, sys, time\n"
+                    "def stop(*_):\n"
+                    "    while os.path.exists(sys.argv[1]):  # wraps up until the stuck agent is gone\n"
+                    "        time.sleep(0.05)\n"
+                    "    sys.exit(130)\n"
+                    "signal.signal(signal.SIGTERM, stop)\n"
+                    "print('up', flush=True)\n"
+                    "time.sleep(600)\n")
+STUCK_CHILD = ("import signal, sys, time\n"
+               "signal.signal(signal.SIGTERM, lambda *_: open(sys.argv[1], 'w').write('term'))  # and goes on\n"
+               "print('up', flush=True)\n"
+               "time.sleep(600)\n")
+
+
+def test_an_interrupt_signals_every_component_at_once_and_kills_the_stuck_after_their_grace(tmp_path):
+    """The supervisor's wrap-up here can only end once the stuck agent is dead: so the agent
+    must be SIGTERMed with it and SIGKILLed after its own grace, not after the supervisor's
+    (which would then be killed too). The router is left for ``close``."""
+    stack = launcher.Stack("interrupt", tmp_path / "run", lifeline=False)
+    mark, term = tmp_path / "agent-alive", tmp_path / "agent-term"
+    mark.write_text("")
+    try:
+        procs = {"supervisor": stack._spawn("supervisor", ["-c", SUPERVISOR_CHILD, str(mark)], stdout=subprocess.PIPE),
+                 "agent-0": stack._spawn("agent-0", ["-c", STUCK_CHILD, str(term)], stdout=subprocess.PIPE),
+                 "router": stack._spawn("router", ["-c", "import time; print('up', flush=True); time.sleep(600)"],
+                                        stdout=subprocess.PIPE)}
+        for proc in procs.values():
+            assert proc.stdout.readline() == b"up\n"  # its handler is in place
+
+        def watch_agent() -> None:  # what the supervisor waits for: the agent's end
+            procs["agent-0"].wait()
+            mark.unlink()
+        import threading
+        watcher = threading.Thread(target=watch_agent, daemon=True)
+        watcher.start()
+        stack.interrupt(wrap_up_s=120.0)
+        watcher.join(30)
+        assert term.read_text() == "term" and procs["agent-0"].returncode == -signal.SIGKILL
+        assert procs["supervisor"].returncode == 130  # ended its wrap-up: not killed
+        assert procs["router"].poll() is None  # the medium of the last words stays until close
+        stack.close()
+        assert procs["router"].returncode is not None
+    finally:
+        for proc in stack.procs.values():
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        stack.remove()
