@@ -497,6 +497,7 @@ def test_page_follows_a_bus_training_live(clnet_run, browser, watch_process, tmp
                     break
                 agent.release(counts[-1] + 1)  # the page shows every step before the next can end
                 time.sleep(0.05)
+            agent.release(steps)  # (a page that stopped following must not hold the run too)
             result = run.wait()
         finally:
             agent.close()
