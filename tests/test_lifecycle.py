@@ -71,6 +71,11 @@ def _until(condition, what: str) -> None:
         time.sleep(0.1)
 
 
+def _sigint_as_on_a_terminal() -> None:
+    """SIGINT acted on, even when the suite runs as a background job (which ignores it)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class Launch:
     """`clnet train` as a process of its own session, its stderr in a file (no pipe to fill)."""
 
@@ -80,7 +85,8 @@ class Launch:
         env = {**os.environ, "TMPDIR": str(tmp), **(env or {})}
         with self.err.open("wb") as err:
             self.proc = subprocess.Popen([PY, "-m", "supervisor.cli", "train", *argv], stdout=subprocess.DEVNULL,
-                                         stderr=err, stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+                                         stderr=err, stdin=subprocess.DEVNULL, env=env, start_new_session=True,
+                                         preexec_fn=_sigint_as_on_a_terminal)
 
     def stderr(self) -> str:
         return self.err.read_text(errors="replace")
