@@ -78,7 +78,9 @@ def test_spec_agents_beside_reference_agents_learn_the_in_process_L(clnet_run, s
 
 def test_a_killed_spec_agent_resumes_from_its_state_file(clnet_run, spec_agents):
     """SIGKILLed while it holds step 3's free length, the spec agent of edge 2 comes back from
-    its state file (section 8) and the run still ends at the in-process L to the bit."""
+    its state file (section 8) and the run still ends at the in-process L to the bit. A spec
+    agent started while it is down for edge 0, which a reference agent holds, refuses to start
+    (exit status 3, sections 8 and 13)."""
     import zenoh
     opts = dict(seed=2, steps=8)
     run = clnet_run("symmetry-sim", own_edges=["2"], secure=True, **opts)
@@ -93,5 +95,7 @@ def test_a_killed_spec_agent_resumes_from_its_state_file(clnet_run, spec_agents)
         assert pending.wait(timeout=90), "edge 2 never held step 3's free length"
         first.kill()
         assert first.wait(timeout=10) == -9
+        (intruder,) = spec_agents(run, ["0"])  # the run waits for edge 2 meanwhile: edge 0 stays held
+        assert intruder.wait(timeout=60) == 3, intruder.stderr.read().decode(errors="replace")
         (second,) = spec_agents(run, ["2"])
         _check(run, [second], inproc_summary("symmetry-sim", **opts))
