@@ -115,6 +115,23 @@ class Node:
         with self.lock:
             self.state_pub.put(codec.encode(*self._state()))
 
+    def announce(self) -> None:
+        """Section 6 rule 6: the start-up `state`, once a subscriber of the state key is there."""
+        pending = [True]
+        guard = threading.Lock()
+
+        def first() -> bool:
+            with guard:
+                was, pending[0] = pending[0], False
+            return was
+
+        def matched(status: zenoh.MatchingStatus) -> None:
+            if status.matching and first():  # put from another thread than Zenoh's callback
+                threading.Thread(target=self.publish_state, daemon=True).start()
+        self.entities.append(self.state_pub.declare_matching_listener(matched))
+        if self.state_pub.matching_status.matching and first():
+            self.publish_state()
+
 
 def held(session: zenoh.Session, token: str) -> bool:
     """Section 8: is a token for this edge already up?"""
@@ -137,7 +154,7 @@ def main(conf: zenoh.Config, run: str, edge: str, state_dir: str) -> int:
         node = Node(session, agent, store)
         node.serve()
         alive = session.liveliness().declare_token(token)
-        node.publish_state()
+        node.announce()
         node.done.wait()
         with node.lock:
             store.write(agent.snapshot())
