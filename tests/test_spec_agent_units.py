@@ -103,8 +103,9 @@ def test_the_spec_rule_answers_a_script_as_the_reference_does():
         return {"kind": kind, "run": RUN, "step": step, **fields}
     script = _script()
     assert _replies(my_handle, script) == _replies(ref_handle, script)
-    restored = Agent.restore(mine.snapshot(), RUN, "0")
-    assert restored.snapshot() == mine.snapshot() and restored.L == ref.L
+    assert mine.snapshot() == ref.snapshot()  # section 8: the same state file
+    restored = Agent.restore(ref.snapshot(), RUN, "0")  # and the reference's file reads back
+    assert restored.snapshot() == ref.snapshot() and restored.L == ref.L
 
 
 def test_the_spec_rule_learns_k_as_the_reference_does():
@@ -116,3 +117,4 @@ def test_the_spec_rule_learns_k_as_the_reference_does():
     assert _replies(lambda m: {"kind": (r := mine.handle(codec.decode(_pack(m), RUN))[0])[0], "run": RUN,
                                "step": r[1], **r[2]}, script) == \
         _replies(lambda m: ref.handle(p.decode(_pack(m), run=RUN)).to_map(), script)
+    assert mine.snapshot() == ref.snapshot()

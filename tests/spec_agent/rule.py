@@ -24,6 +24,7 @@ class Agent:
         self.turnbuckle: Optional[Turnbuckle] = None
         self.stiffness: Optional[Turnbuckle] = None
         self.replies: dict[str, list] = {}
+        self.move: Optional[dict] = None  # section 8's journal of the last move
 
     # -- what it holds ------------------------------------------------------------------
     @property
@@ -114,13 +115,14 @@ class Agent:
             reached = self.turnbuckle.move_to(target)
             fields.update(L=reached, dL_requested=requested, dL_done=reached - L,
                           saturated=target != wanted)
+            self.move = _journal(msg, "L", L, target, reached, requested, target != wanted)
         fields["re"] = msg["id"]
         if self.stiffness is not None:
-            fields.update(self._move_k(cfg, L, s_F, s_C))
+            fields.update(self._move_k(cfg, L, s_F, s_C, msg))
         self.completed, self.memory = step, None
         return ("actuated", step, fields)
 
-    def _move_k(self, cfg: dict, L: float, s_F: float, s_C: float) -> dict:
+    def _move_k(self, cfg: dict, L: float, s_F: float, s_C: float, msg: dict) -> dict:
         """Section 16's stiffness rule, its float operations in the text's order."""
         rest = cfg["l"] + L
         d_F, d_C = s_F - rest, s_C - rest
@@ -130,6 +132,10 @@ class Agent:
         requested = -(cfg["alpha_k"] / 2) * (d_C * d_C - d_F * d_F)
         target = min(max(k + requested, cfg["k_min"]), cfg["k_max"])
         reached = self.stiffness.move_to(target)
+        L_move = self.move if cfg["dof"] == "both" else None
+        self.move = _journal(msg, "k", k, target, reached, requested, target != k + requested)
+        if L_move is not None:
+            self.move["L_move"] = {key: L_move[key] for key in ("from", "requested", "saturated")}
         return {"k": reached, "dk_requested": requested, "dk_done": reached - k,
                 "k_saturated": target != k + requested}
 
@@ -139,6 +145,8 @@ class Agent:
                 "completed": self.completed, "config": self.config, "memory": self.memory,
                 "L": self.L, "actuator": self.turnbuckle and self.turnbuckle.snapshot(),
                 "replies": {k: [m, self._wire_map(r)] for k, (m, r) in self.replies.items()}}
+        if self.move is not None:
+            snap["move"] = self.move
         if self.stiffness is not None:
             snap.update(k=self.k, stiffness=self.stiffness.snapshot())
         return snap
@@ -155,6 +163,7 @@ class Agent:
         if snap.get("stiffness"):
             agent.stiffness = Turnbuckle.restore(snap["stiffness"])
         agent.replies = {k: [m, list(_from_wire_map(r))] for k, (m, r) in snap["replies"].items()}
+        agent.move = snap.get("move")
         return agent
 
     def _wire_map(self, reply: list) -> dict:
@@ -163,6 +172,14 @@ class Agent:
         body = {"v": VERSION, "kind": kind, "run": self.run, "step": step}
         body.update((k, v) for k, v in fields.items() if v is not None)
         return body
+
+
+def _journal(msg: dict, dof: str, start: float, target: float, reached: float, requested: float,
+             saturated: bool) -> dict:
+    """A completed move's journal entry (a simulated device moves at once: no intent outlives it)."""
+    return {"step": msg["step"], "task": msg["task"], "state": "done", "dof": dof, dof: reached,
+            "error": None, "requested": requested, "saturated": saturated,
+            "message": {**msg, "v": VERSION}, "from": start, "to": target}
 
 
 def _from_wire_map(body: dict) -> Reply:
