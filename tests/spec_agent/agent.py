@@ -33,6 +33,7 @@ class Node:
         self.base = f"clnet/{agent.run}/edge/{agent.edge}"
         self.lock = threading.Lock()
         self.done = threading.Event()
+        self.forgeries = 0  # section 3, "Identity": said when the run halts
         self.state_pub = session.declare_publisher(f"{self.base}/state")
         self.reply_pub = session.declare_publisher(f"{self.base}/reply")
 
@@ -51,7 +52,8 @@ class Node:
         if "*" in chunks[3]:  # decision 21: a wildcard request is the named edge's alone
             return msg["edge"] == self.agent.edge
         if chunks[3] != msg["edge"] or msg["edge"] != self.agent.edge:
-            log.warning("%s for edge %s on %s: dropped", msg["kind"], msg["edge"], key)
+            self.forgeries += 1
+            log.warning("forgery: %s for edge %s on %s dropped", msg["kind"], msg["edge"], key)
             return False
         return True
 
@@ -156,6 +158,7 @@ def main(conf: zenoh.Config, run: str, edge: str, state_dir: str) -> int:
         alive = session.liveliness().declare_token(token)
         node.announce()
         node.done.wait()
+        log.warning("edge %s: forgeries dropped: %d", edge, node.forgeries)
         with node.lock:
             store.write(agent.snapshot())
         alive.undeclare()
