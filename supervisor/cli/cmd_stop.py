@@ -18,7 +18,7 @@ import argparse
 import sys
 import time
 
-STOPPED_BY = "stopped by clnet stop"
+STOPPED_BY = "by clnet stop"  # the halt says "stopped: by clnet stop[: REASON]" (a stop: resumable)
 
 
 def add_parser(subparsers) -> None:
@@ -33,15 +33,25 @@ def add_parser(subparsers) -> None:
     p.set_defaults(run=run)
 
 
+def stop_reason(reason: str = "") -> str:
+    """The reason a `clnet stop` puts in its stop and halt: "stopped: by clnet stop[: REASON]"."""
+    return f"stopped: {STOPPED_BY}: {reason}" if reason else f"stopped: {STOPPED_BY}"
+
+
 def publish_stop(session, run: str, step: int, reason: str) -> None:
     """Put the emergency ``stop`` on the run's control key (the supervisor does this too on
     Ctrl-C / SIGTERM, before its halt)."""
+    _put_control(session, "stop", run, step, reason)
+
+
+def _put_control(session, kind: str, run: str, step: int, reason: str) -> None:
     import zenoh
 
-    from edge_agent import protocol as p
-    message = p.Stop(run=run, step=int(step), reason=reason[: p.MAX_TEXT_CHARS])
-    session.put(p.control_key(run), message.to_wire(), congestion_control=zenoh.CongestionControl.BLOCK,
-                priority=zenoh.Priority.REAL_TIME, express=True)
+    from supervisor.cli.stop_wire import control_bytes, control_key
+    express = kind == "stop"  # the stop is not batched with anything: it goes out at once
+    session.put(control_key(run), control_bytes(kind, run, int(step), reason),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.REAL_TIME if express else zenoh.Priority.DEFAULT, express=express)
 
 
 def _agents_up(session, run: str) -> set[str]:
@@ -50,24 +60,23 @@ def _agents_up(session, run: str) -> set[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge_agent import protocol as p
+    # only what the two puts need is imported before them (stop_wire: no protocol package)
     from edge_agent.bus.zenoh_config import ConfigError, config_from_args
-    from edge_agent.errors import ProtocolError
+    from supervisor.cli.stop_wire import BadRunId, check_run
     try:
-        p.check_id(args.run_id, "RUN")
+        check_run(args.run_id, "RUN")
         conf = config_from_args(args)
-    except (ConfigError, ProtocolError) as exc:
+    except (ConfigError, BadRunId) as exc:
         print(f"clnet stop: {exc}", file=sys.stderr)
         return 2
     if not args.wait >= 0:
         print(f"clnet stop: --wait {args.wait} must be >= 0", file=sys.stderr)
         return 2
     import zenoh
-    reason = f"{STOPPED_BY}: {args.reason}" if args.reason else STOPPED_BY
+    reason = stop_reason(args.reason)
     with zenoh.open(conf) as session:
         publish_stop(session, args.run_id, 0, reason)  # first: nothing may delay it
-        session.put(p.control_key(args.run_id), p.Halt(run=args.run_id, step=0, reason=reason).to_wire(),
-                    congestion_control=zenoh.CongestionControl.BLOCK)
+        _put_control(session, "halt", args.run_id, 0, reason)
         left = _wait_gone(session, args.run_id, args.wait)
     print(f"clnet stop: run {args.run_id}: stop sent; {len(left)} agent(s) still up"
           + (f" ({', '.join(sorted(left))})" if left else ""), file=sys.stderr)
