@@ -43,6 +43,8 @@ def samples() -> list[p.Message]:
         p.RelaxDone(run=RUN, step=3, task="task1", phase="free", success=True, code="", fmax=3e-11, energy=0.5, nit=4,
                     message="converged", data={"s": p.pack_f64([1.0, 2.5]), "error": 0.1, "note": None}),
         p.Halt(run=RUN, step=9, reason="error below threshold"),
+        p.Halt(run=RUN, step=9, reason="stopped: by clnet stop", by="clnet stop"),
+        p.Unhalt(run=RUN, step=0, reason="clnet train --resume", by="supervisor"),
         p.Stop(run=RUN, step=3, reason="stopped by clnet stop"),
         p.PhysicsCall(run=RUN, step=3, op="alignment",
                       args={"task": "task1", "state": 7, "update": p.pack_f64([0.1]), "L_update": p.pack_f64([0.75]),
@@ -143,9 +145,10 @@ def _wrong_type(value: object) -> object:
 
 
 CASES = [(m, f) for m in samples() for f in _fields(m)]
+REQUIRED = [(m, f) for m, f in CASES if f not in m.OPTIONAL]  # an optional field may be absent
 
 
-@pytest.mark.parametrize("message,field", CASES, ids=[f"{m.KIND}.{f}" for m, f in CASES])
+@pytest.mark.parametrize("message,field", REQUIRED, ids=[f"{m.KIND}.{f}" for m, f in REQUIRED])
 def test_missing_field_is_named(message: p.Message, field: str) -> None:
     m = as_map(message)
     del m[field]

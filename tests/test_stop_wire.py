@@ -22,6 +22,9 @@ def test_its_bytes_are_the_protocols(kind, cls, step, reason):
     theirs = cls(run="run-1.a_b", step=step, reason=reason[: p.MAX_TEXT_CHARS])
     assert ours == theirs.to_wire()
     assert p.decode(ours, run="run-1.a_b") == theirs
+    if kind == "halt":  # and the halt that says who sent it
+        signed = p.Halt(run="run-1.a_b", step=step, reason=reason[: p.MAX_TEXT_CHARS], by="clnet stop")
+        assert stop_wire.control_bytes(kind, "run-1.a_b", step, reason, by="clnet stop") == signed.to_wire()
 
 
 def test_long_strings_and_big_ints_are_msgpacks():
@@ -53,6 +56,8 @@ def test_it_refuses_the_run_ids_the_protocol_refuses(run):
 def test_bad_kind_or_step_is_refused():
     with pytest.raises(ValueError, match="kind"):
         stop_wire.control_bytes("configure", "r", 0, "")
+    with pytest.raises(ValueError, match="only a halt says by"):
+        stop_wire.control_bytes("stop", "r", 0, "", by="me")
     with pytest.raises(ValueError, match="step"):
         stop_wire.control_bytes("stop", "r", -1, "")
 

@@ -145,7 +145,7 @@ def test_schema_6_kinds_and_fields_are_refused_by_the_versions_before_it():
     configure = _configure("0", 0).to_map()
     relax = p.RelaxRequest(run=RUN, step=0, task="t", phase="free", eta=1.0, ftol=1e-9, method="auto",
                            options={"tick": 3, "deliver": True}).to_map()
-    assert p.SCHEMA_VERSION == 6 and 6 in p.READ_VERSIONS
+    assert p.SCHEMA_VERSION >= 6 and 6 in p.READ_VERSIONS
     for m in (sample, sampled, configure, relax):
         assert p.decode(msgpack.packb(m), run=RUN).to_map() == m
         for old in (5, 4, 3):

@@ -58,6 +58,7 @@ from edge_agent.protocol.messages import (  # noqa: F401
     RelaxRequest,
     RelaxDone,
     Halt,
+    Unhalt,
     Stop,
     CALL_ARGS,
     CALL_OPS,

@@ -8,6 +8,7 @@ import msgpack
 
 from edge_agent.errors import MalformedMessage, RefusedError, UnknownKind, WrongVersion
 from edge_agent.protocol.schema import (READ_VERSIONS, SCHEMA_VERSION, TEMPORAL_FIELDS, _CONFIGURE_FIELD_SINCE, _KIND_SINCE,
+                                        _HALT_FIELD_SINCE,
                                         _RELAX_OPTION_SINCE, _STIFFNESS_FIELDS, _STIFFNESS_SINCE, ErrorCode,
                                         Validator)
 from edge_agent.protocol.validators import STIFFNESS_DOFS, _K_FIELDS, _bool, _count, _dof, _error_code, _f64_bytes, _float, _ident, _list_of, _name, _optional, _phase, _primitive_map, _reason, _request_id, _rule, _spec_map, _text, _type_name, _value_map
@@ -350,10 +351,25 @@ class RelaxDone(Message):
 @_register("halt", "control")
 @dataclass(frozen=True, kw_only=True)
 class Halt(Message):
-    """supervisor -> everyone: the run is over after ``step``; ``reason`` says why."""
+    """supervisor -> everyone: the run is over after ``step``; ``reason`` says why, ``by`` who
+    sent it (schema 7; "" when the sender did not say). Latched: whoever heard it keeps it
+    until an ``unhalt`` (PROTOCOL.md section 4)."""
 
-    SPEC = {"reason": _text}
+    SPEC = {"reason": _text, "by": _text}
+    OPTIONAL = frozenset(("by",))
     reason: str
+    by: str = ""
+
+
+@_register("unhalt", "control")
+@dataclass(frozen=True, kw_only=True)
+class Unhalt(Message):
+    """supervisor -> everyone (schema 7): the operator resumes the halted run; whoever keeps
+    its halt forgets it and may be driven again. ``reason`` says why, ``by`` who sent it."""
+
+    SPEC = {"reason": _text, "by": _text}
+    reason: str
+    by: str
 
 
 @_register("stop", "control")
@@ -549,11 +565,13 @@ def _from_map(obj: Any, where: str) -> Message:
         if newer:
             raise WrongVersion(f"{where}: relax option {newer[0]!r} needs schema version "
                                f"{_RELAX_OPTION_SINCE[newer[0]]}, got {version}")
-    if kind == "configure":
-        newer = sorted(k for k in obj if isinstance(k, str) and version < _CONFIGURE_FIELD_SINCE.get(k, 0))
+    for newer_kind, since in (("configure", _CONFIGURE_FIELD_SINCE), ("halt", _HALT_FIELD_SINCE)):
+        if kind != newer_kind:
+            continue
+        newer = sorted(k for k in obj if isinstance(k, str) and version < since.get(k, 0))
         if newer:
-            raise WrongVersion(f"{where}: configure field {newer[0]!r} needs schema version "
-                               f"{_CONFIGURE_FIELD_SINCE[newer[0]]}, got {version}")
+            raise WrongVersion(f"{where}: {kind} field {newer[0]!r} needs schema version "
+                               f"{since[newer[0]]}, got {version}")
     expected = {"run", "step", *cls.SPEC}
     present = set(obj) - {"v", "kind"}
     missing = sorted(expected - present - cls.OPTIONAL)

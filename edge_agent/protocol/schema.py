@@ -4,13 +4,16 @@ from __future__ import annotations
 from typing import Any, Callable
 
 
-SCHEMA_VERSION = 6  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed;
+SCHEMA_VERSION = 7  # 2: the physics channel (physics_call, physics_answer, roster) and typed error codes; 3: packed;
 #                    4: the relax option free_of (a clamped relax asked for before its free state's answer);
 #                    5: the stop kind (emergency stop on the control key);
 #                    6: the temporal rule (sample, sampled; configure's rule fields; the relax option tick)
-# Versions a receiver reads: a message of version 2 to 5 means what it meant (3 to 6 only added).
-READ_VERSIONS = (2, 3, 4, 5, 6)
-_KIND_SINCE = {"packed": 3, "stop": 5, "sample": 6, "sampled": 6}  # kinds newer than the oldest version read
+#                    7: the latched halt (halt's field by; unhalt, the resume's clearing of the latch)
+# Versions a receiver reads: a message of version 2 to 6 means what it meant (3 to 7 only added).
+READ_VERSIONS = (2, 3, 4, 5, 6, 7)
+_KIND_SINCE = {"packed": 3, "stop": 5, "sample": 6, "sampled": 6, "unhalt": 7}
+LATCH_SINCE = 7
+_HALT_FIELD_SINCE = {"by": LATCH_SINCE}  # halt fields newer than the oldest version read  # kinds newer than the oldest version read
 _RELAX_OPTION_SINCE = {"free_of": 4, "tick": 6}  # relax_request options newer than the oldest version read
 # configure fields newer than the oldest version read (the temporal rule and its parameters)
 TEMPORAL_FIELDS = ("tau_s", "tau_f", "tau_K", "theta", "rate", "ticks")

@@ -44,12 +44,12 @@ def publish_stop(session, run: str, step: int, reason: str) -> None:
     _put_control(session, "stop", run, step, reason)
 
 
-def _put_control(session, kind: str, run: str, step: int, reason: str) -> None:
+def _put_control(session, kind: str, run: str, step: int, reason: str, by: str = "") -> None:
     import zenoh
 
     from supervisor.cli.stop_wire import control_bytes, control_key
     express = kind == "stop"  # the stop is not batched with anything: it goes out at once
-    session.put(control_key(run), control_bytes(kind, run, int(step), reason),
+    session.put(control_key(run), control_bytes(kind, run, int(step), reason, by),
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 priority=zenoh.Priority.REAL_TIME if express else zenoh.Priority.DEFAULT, express=express)
 
@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     reason = stop_reason(args.reason)
     with zenoh.open(conf) as session:
         publish_stop(session, args.run_id, 0, reason)  # first: nothing may delay it
-        _put_control(session, "halt", args.run_id, 0, reason)
+        _put_control(session, "halt", args.run_id, 0, reason, by="clnet stop")
         left = _wait_gone(session, args.run_id, args.wait)
     print(f"clnet stop: run {args.run_id}: stop sent; {len(left)} agent(s) still up"
           + (f" ({', '.join(sorted(left))})" if left else ""), file=sys.stderr)

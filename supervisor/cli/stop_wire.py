@@ -13,7 +13,7 @@ from __future__ import annotations
 import re
 import struct
 
-SCHEMA_VERSION = 6    # edge_agent.protocol.SCHEMA_VERSION
+SCHEMA_VERSION = 7    # edge_agent.protocol.SCHEMA_VERSION
 MAX_TEXT_CHARS = 4096  # edge_agent.protocol.MAX_TEXT_CHARS
 _ID = re.compile(r"[A-Za-z0-9_.\-]{1,64}")  # edge_agent.protocol's run, edge and group ids
 
@@ -33,14 +33,16 @@ def control_key(run: str) -> str:
     return f"clnet/{check_run(run)}/control"
 
 
-def control_bytes(kind: str, run: str, step: int, reason: str) -> bytes:
-    """A ``stop`` or ``halt`` (PROTOCOL.md) of ``run`` at ``step``, ``reason`` cut to the limit."""
-    if kind not in ("stop", "halt"):
-        raise ValueError(f"kind must be stop or halt, got {kind!r}")
+def control_bytes(kind: str, run: str, step: int, reason: str, by: str = "") -> bytes:
+    """A ``stop`` or ``halt`` (PROTOCOL.md) of ``run`` at ``step``, ``reason`` cut to the limit;
+    ``by``: the halt's sender (left out when empty, as the protocol leaves out a default)."""
+    if kind not in ("stop", "halt") or (by and kind != "halt"):
+        raise ValueError(f"kind must be stop or halt (only a halt says by), got {kind!r}")
     if type(step) is not int or not 0 <= step < 2**63:
         raise ValueError(f"step must be an int in [0, 2^63), got {step!r}")
-    return _map({"v": SCHEMA_VERSION, "kind": kind, "run": check_run(run), "step": step,
-                 "reason": str(reason)[:MAX_TEXT_CHARS]})
+    fields = {"v": SCHEMA_VERSION, "kind": kind, "run": check_run(run), "step": step,
+              "reason": str(reason)[:MAX_TEXT_CHARS]}
+    return _map({**fields, "by": str(by)[:MAX_TEXT_CHARS]} if by else fields)
 
 
 def _map(fields: dict) -> bytes:
