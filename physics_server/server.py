@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import sys
 import threading
 import time
 from pathlib import Path
@@ -33,6 +34,8 @@ from edge_agent.protocol.packed import PackedBatch, decode_unless
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.bus.roster import RosterChange
 from edge_agent.bus.roster_watch import RosterWatch
+from edge_agent.bus import halt_latch
+from edge_agent.core import latch
 from physics_server.memory import load_memory, save_memory  # noqa: F401 (tests and tools import them here)
 from physics_server.service import Outcome, PhysicsService, Reply
 
@@ -55,6 +58,7 @@ class PhysicsServer:
         self.session = session
         self.service = service if service is not None else PhysicsService(run, scene)
         self.memory_path = memory_path if hasattr(self.service, "take_memory") else None
+        self.latch_path: Optional[Path] = None  # where a halt heard is kept (main: the state directory's)
         self.halted = False
         if self.memory_path is not None and self.memory_path.exists():
             self.service.restore(load_memory(self.memory_path))
@@ -164,6 +168,8 @@ class PhysicsServer:
             (log.warning if self.forgeries.count else log.info)(
                 "run %s halted at step %d: %s (forgeries dropped: %d)", self.run, msg.step, msg.reason,
                 self.forgeries.count)
+            if self.latch_path is not None:  # kept first: restarted, this server refuses to serve the run
+                latch.save(self.latch_path, halt_latch.latched_of(msg))
             # a run that failed, stopped or was interrupted may be resumed: its memory stays
             self.halted = msg.reason.split(":", 1)[0] not in p.RESUMABLE_HALTS
             stop.set()
@@ -249,6 +255,22 @@ _REPORTED = ("configured", "actuated", "state", "sampled")  # what the service t
 _NOT_REPORTED = frozenset(p.KINDS) - frozenset(_REPORTED)
 
 
+def _unhalted(session: zenoh.Session, run: str, latch_path: Path, wait_s: float) -> bool:
+    """True to serve: no halt kept, or the operator's unhalt came within ``wait_s`` seconds
+    (the latch is then cleared). Meanwhile the kept halt is answered on physics/halted."""
+    kept = latch.load(latch_path)
+    if kept is None:
+        return True
+    log.error("physics server of run %s: %s: serving nothing until the run is resumed", run, kept.text())
+    unhalt = halt_latch.hold(session, run, p.physics_halted_key(run), kept, wait_s)
+    if unhalt is None:
+        print(f"physics server: {kept.text()}", file=sys.stderr)
+        return False
+    latch.clear(latch_path)
+    log.warning("run %s resumed (%s, by %s): the halt is cleared", run, unhalt.reason, unhalt.by)
+    return True
+
+
 def memory_file(state_dir: Path, run: str) -> Path:
     return Path(state_dir) / p.check_id(run, "run") / "physics.mem"
 
@@ -259,8 +281,12 @@ def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: fl
     ``state_dir``: where the memory a restart needs is kept (None: nowhere)."""
     gave_up: list[str] = []
     with zenoh.open(conf) as session:
+        latch_path = None if state_dir is None else latch.latch_file(state_dir, run)
+        if latch_path is not None and not _unhalted(session, run, latch_path, grace_s):
+            return latch.EXIT_HALTED
         memory = None if state_dir is None else memory_file(state_dir, run)
         server = PhysicsServer(session, run, scene, service, memory)
+        server.latch_path = latch_path
         # watched before its token goes up: a supervisor that goes as it appears is seen going
         watch = SupervisorWatch(session, run, grace_s, lambda why: (gave_up.append(why), stop.set()),
                                 who="physics server")

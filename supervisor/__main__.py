@@ -7,9 +7,11 @@ zenoh`` starts it, with a router, the physics server and the agents, for you.
 
 Exit status (as `clnet train`'s): 0 when a halting rule stopped the run, 1 when a step
 failed (a barrier timed out: the message names the edges; the run record is saved first),
-2 for bad arguments, 3 when the run diverged or is unlearnable, 130
-when interrupted (SIGINT or SIGTERM: the steps so far, the summary and the charts are kept,
-and the run is halted).
+2 for bad arguments, 3 when the run diverged or is unlearnable, 4 when the run was halted
+before this supervisor started (a latched halt: it drives nothing; ``--resume`` goes on with
+the run), 130 when interrupted (SIGINT or SIGTERM: the steps so far, the summary and the
+charts are kept, and the run is halted). A run that `clnet stop` ended is ``stopped``: 0,
+like the operator's ``stop``, and resumable.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import faulthandler
 import logging
 import signal
 import sys
+import threading
 import time
 from typing import Optional, Sequence
 
@@ -60,6 +63,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
     from edge_agent.bus import gc_tuning
     from edge_agent.errors import ProtocolError
 
+    from edge_agent.bus import halt_latch
     from supervisor.runtime import bus
     from supervisor.cli import cmd_train
     from supervisor.runtime.inproc import TrainingError
@@ -96,11 +100,21 @@ def run_supervisor(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     ids = [str(int(e)) for e in scene.tunable]
     with zenoh.open(conf) as session:
+        unhalting = _unhalt_until_up(session, args.run) if resume is not None else None
+        latched = None if resume is not None else halt_latch.ask(session, args.run)
+        if latched is not None:  # a halted run is not driven again but by a resume (the operator's decision)
+            print(f"supervisor: {latched.text()}; `clnet train --resume DIR` goes on with it", file=sys.stderr)
+            if record is not None:
+                record.write_summary({"scene": scene.name, "halted": "latched", "halt_message": latched.text()})
+                record.close()
+            return halt_latch.EXIT_HALTED
         token = session.liveliness().declare_token(p.supervisor_token(args.run))
         presence = bus.Presence(session, args.run)
         try:
             bus.check_scene(session, args.run, scene, presence, args.start_timeout)
             presence.wait_roster(ids, args.start_timeout)
+            if unhalting is not None:
+                unhalting.set()  # every component is up: none is waiting for the unhalt any more
             ready_s = time.perf_counter() - started
             first = configs[0]
             ftol, first_step = first.ftol, 1
@@ -132,7 +146,7 @@ def run_supervisor(args: argparse.Namespace) -> int:
             else:
                 results = [go_on(physics, transport, scene, configs[0], tasks, args.run, resume, on_step)]
         except (TrainingError, bus.RemotePhysicsError, KeyboardInterrupt) as exc:
-            halted = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
+            halted = "interrupted" if isinstance(exc, KeyboardInterrupt) else "stopped" if presence.stopped else "failed"
             why = "interrupted before the first step" if halted == "interrupted" else str(exc)
             print(f"supervisor: {why}", file=sys.stderr)
             _stop_if_interrupted(session, args.run, halted)
@@ -142,8 +156,11 @@ def run_supervisor(args: argparse.Namespace) -> int:
                 record.write_summary({"scene": scene.name, "halted": halted, "halt_message": why})
                 record.close()
             token.undeclare()
-            return 130 if halted == "interrupted" else 1
-        summary = cmd_train.summarise(scene.name, results, args.trials)
+            return cmd_train.exit_status(halted)
+        finally:
+            if unhalting is not None:
+                unhalting.set()
+        summary = bus.as_stopped(cmd_train.summarise(scene.name, results, args.trials), presence)
         summary.update(wall_s=time.perf_counter() - started, startup_s=ready_s, transport="zenoh", run=args.run,
                        bus={"physics_calls": physics.calls, "messages_out": transport.messages_out,
                             "messages_in": transport.messages_in, "forgeries": transport.forgeries.count,
@@ -164,6 +181,21 @@ def run_supervisor(args: argparse.Namespace) -> int:
     if record is not None:
         record.close()
     return cmd_train.finish(summary, scene, record, args.json, summary_written=True)
+
+
+def _unhalt_until_up(session, run: str, every_s: float = 0.5) -> "threading.Event":
+    """A resume clears the run's latched halt: ``unhalt`` now and every ``every_s`` seconds
+    (a component that starts later waits for one) until the returned event is set."""
+    from supervisor.runtime.bus import publish_unhalt
+    done = threading.Event()
+
+    def repeat() -> None:
+        while True:
+            publish_unhalt(session, run, "resumed by the operator (clnet train --resume)")
+            if done.wait(every_s):
+                return
+    threading.Thread(target=repeat, name="unhalt", daemon=True).start()
+    return done
 
 
 def _stop_if_interrupted(session, run: str, halted: str) -> None:

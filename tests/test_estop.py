@@ -66,8 +66,11 @@ def test_clnet_stop_with_the_supervisors_credentials_stops_a_stalled_motor(clnet
     assert done.returncode == 0 and "stop sent; 0 agent(s) still up" in done.stderr, done.stderr
     assert stalled.commands[-3].startswith("MOVE") and stalled.commands[-2:] == ["STOP", "POS?"]  # then read back
     assert set(_agents_exit(run).values()) == {0}
-    result = run.wait()
-    assert result.returncode == 1 and "stopped by clnet stop: test" in result.stdout + str(result.summary)
+    result = run.wait()  # a stop of its own: not a failure (PROTOCOL.md section 4, `halt`)
+    assert result.returncode == 0 and result.summary["halted"] == "stopped", result.stdout[-2000:]
+    assert result.summary["halt_message"] == "stopped: by clnet stop: test (by clnet stop)"
+    failed = result.summary["failed_step"]  # the step the stop cut: the moves the record holds
+    assert failed["why"] == "stopped" and failed["step"] == 1 and STALLED not in failed["completed"]
     assert _state_L(run, STALLED) == stalled.L != 14.0  # half way: where the device stopped, saved
     for edge, motor in motors.items():  # every other edge's file holds its device's L too
         assert _state_L(run, edge) == motor.L

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -37,13 +38,16 @@ from edge_agent.actuators.operator import cancel_prompts
 from edge_agent.actuators.plugins import ActuatorChoice, choose_for_restart
 from edge_agent.bus.queries import first_answer
 from edge_agent.bus.roster_watch import census
+from edge_agent.bus import halt_latch
 from edge_agent.bus.stop_line import StopLine, decode_control
+from edge_agent.core import latch
 from edge_agent.core.slots import SLOT_BYTES, StateFile  # noqa: F401 (SLOT_BYTES: imported from here too)
 from edge_agent.core.stiffness import SimulatedStiffness
 
 log = logging.getLogger("clnet.agent")
 
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
+EXIT_HALTED = latch.EXIT_HALTED  # started into a halted run, and not resumed within the grace period
 
 # the keys an agent takes requests on (sample: the temporal rule's length samples, schema 6)
 REQUEST_CHANNELS = ("configure", "free", "clamped", "sample")
@@ -450,6 +454,8 @@ class AgentNode:
         if channel == "state":
             query.reply(key, hosted.agent.state().to_wire())
             return
+        if channel == "halted":
+            return  # a running node holds no halt (a node started into one answers: halt_latch.hold)
         if channel not in REQUEST_CHANNELS or query.payload is None:
             log.warning("edge %s: dropped query on %s", hosted.agent.edge, query.key_expr)
             return
@@ -513,6 +519,8 @@ class AgentNode:
         message = decode_control(sample, self.run, "control")
         if isinstance(message, p.Halt):
             self.halt_reason = message.reason
+            # kept first: restarted, the agents of this state directory refuse to be driven
+            latch.save(latch.latch_file(self.state_dir, self.run), halt_latch.latched_of(message))
             cancel_prompts(f"run {self.run} halted: {message.reason}")  # an operator is asked nothing more
             self.halted.set()
         elif isinstance(message, p.Stop):
@@ -621,6 +629,25 @@ def any_free_edge(session: zenoh.Session, run: str, timeout: float) -> list[str]
     return [answer.edge]  # type: ignore[attr-defined]
 
 
+def _unhalted(session: zenoh.Session, run: str, edges: list[str], state_dir: Path, wait_s: float) -> bool:
+    """True to serve: no halt kept in ``state_dir`` for ``run``, or the operator's unhalt came
+    within ``wait_s`` seconds (the latch is then cleared). Meanwhile the halt is answered on the
+    first edge's ``halted`` key (an edge of the run's: a node of unnamed edges answers on none)."""
+    path = latch.latch_file(state_dir, run)
+    kept = latch.load(path)
+    if kept is None:
+        return True
+    log.error("agent of run %s: %s: moving nothing until the run is resumed", run, kept.text())
+    key = p.edge_key(run, edges[0], "halted") if edges else None
+    unhalt = halt_latch.hold(session, run, key, kept, wait_s) if key else None
+    if unhalt is None:
+        print(f"agent: {kept.text()}", file=sys.stderr)
+        return False
+    latch.clear(path)
+    log.warning("run %s resumed (%s, by %s): the halt is cleared", run, unhalt.reason, unhalt.by)
+    return True
+
+
 def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_dir: Path,
           stop: threading.Event, roster_timeout: float = 30.0, any_free: bool = False,
           actuator: Optional[ActuatorChoice] = None, grace_s: float = DEFAULT_GRACE_S,
@@ -630,6 +657,8 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
     or this host cut off) is waited for ``grace_s`` seconds, the state kept; then EXIT_GAVE_UP."""
     gave_up: list[str] = []
     with zenoh.open(conf) as session:
+        if not _unhalted(session, run, list(edges or ()), state_dir, grace_s):
+            return EXIT_HALTED
         if any_free:
             chosen = any_free_edge(session, run, roster_timeout)
         elif edges:

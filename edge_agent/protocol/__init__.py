@@ -121,6 +121,8 @@ from edge_agent.protocol.keys import (  # noqa: F401
     physics_pattern,
     call_key,
     roster_key,
+    physics_halted_key,
+    halted_keys,
     claim_key,
     EXACT_KEYS_UP_TO,
     GROUP_DECLARATIONS_ABOVE,

@@ -8,7 +8,7 @@ from edge_agent.protocol.validators import check_id
 
 # ---------------------------------------------------------------- key expressions
 ROOT = "clnet"
-EDGE_CHANNELS = ("configure", "free", "clamped", "reply", "state", "sample")  # sample: schema 6
+EDGE_CHANNELS = ("configure", "free", "clamped", "reply", "state", "sample", "halted")  # sample: 6; halted: 7
 
 def run_prefix(run: str) -> str:
     return f"{ROOT}/{check_id(run, 'run')}"
@@ -177,6 +177,16 @@ def physics_pattern(run: str) -> str:
 def call_key(run: str) -> str:
     """The physics server's queryable: PhysicsCall in, PhysicsAnswer out."""
     return f"{run_prefix(run)}/physics/call"
+
+
+def physics_halted_key(run: str) -> str:
+    """The latched halt a physics server started into a halted run answers (schema 7)."""
+    return f"{run_prefix(run)}/physics/halted"
+
+
+def halted_keys(run: str) -> tuple[str, str]:
+    """Where a starting supervisor asks for the run's latched halt: the physics server's, every agent's."""
+    return physics_halted_key(run), f"{run_prefix(run)}/edge/*/halted"
 
 
 def roster_key(run: str) -> str:

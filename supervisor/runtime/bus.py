@@ -66,6 +66,7 @@ class Presence:
         self.physics_up = False
         self.physics_epoch = 0  # how many times the physics server's token went away
         self.foreign_halt: Optional[str] = None  # a halt this supervisor did not send (then nothing waits)
+        self.foreign_by = ""  # who sent it, as it says (schema 7's halt field by)
         self.halting = False  # set just before this supervisor sends its own halt
         self._listeners: list[Callable[[str], None]] = []
         self._halt_listeners: list[Callable[[], None]] = []
@@ -89,17 +90,33 @@ class Presence:
             return
         if not isinstance(msg, p.Halt) or self.halting:
             return
-        log.error("the run was halted by a message this supervisor did not send: %s", msg.reason)
+        self.foreign_by = msg.by
+        if foreign_stop(msg.reason):
+            log.warning("the run was stopped (%s, by %s)", msg.reason, msg.by or "a sender that did not say")
+        else:
+            log.error("the run was halted by a message this supervisor did not send (by %s): %s",
+                      msg.by or "a sender that did not say", msg.reason)
         with self.cond:
             self.foreign_halt = msg.reason
             self.cond.notify_all()
         for listener in self._halt_listeners:
             listener()
 
+    @property
+    def stopped(self) -> bool:
+        """The foreign halt is an operator's stop (`clnet stop`): the run ends ``stopped``, not failed."""
+        return self.foreign_halt is not None and foreign_stop(self.foreign_halt)
+
+    def halted_text(self) -> str:
+        """What the foreign halt was, naming its sender as it named itself."""
+        by = self.foreign_by or "a sender that did not say who it is"
+        if self.stopped:
+            return f"{self.foreign_halt} (by {by})"
+        return f"the run was halted by a message this supervisor did not send ({self.foreign_halt!r}, by {by})"
+
     def check_halted(self) -> None:
         if self.foreign_halt is not None:
-            raise TrainingError(f"the run was halted by a message this supervisor did not send "
-                                f"({self.foreign_halt!r}): the physics server and the agents have stopped")
+            raise TrainingError(f"{self.halted_text()}: the physics server and the agents have stopped")
 
     def on_agent_up(self, listener: Callable[[str], None]) -> None:
         self._listeners.append(listener)
@@ -161,8 +178,7 @@ class Presence:
         with self.cond:
             up = self.cond.wait_for(lambda: self.physics_up or self.foreign_halt is not None, timeout=timeout)
         if self.foreign_halt is not None:
-            raise RemotePhysicsError(f"the run was halted by a message this supervisor did not send "
-                                     f"({self.foreign_halt!r}): the physics server has stopped")
+            raise RemotePhysicsError(f"{self.halted_text()}: the physics server has stopped")
         return up
 
     def close(self) -> None:
@@ -933,5 +949,29 @@ def publish_halt(session: zenoh.Session, run: str, step: int, reason: str,
     this supervisor's own halt is not taken for a foreign one)."""
     if presence is not None:
         presence.halting = True
-    session.put(p.control_key(run), p.Halt(run=run, step=int(step), reason=reason[: p.MAX_TEXT_CHARS]).to_wire(),
-                congestion_control=zenoh.CongestionControl.BLOCK)
+    halt = p.Halt(run=run, step=int(step), reason=reason[: p.MAX_TEXT_CHARS], by=SENDER)
+    session.put(p.control_key(run), halt.to_wire(), congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+SENDER = "the supervisor"  # this supervisor's name in its halts and unhalts (the field by)
+
+
+def foreign_stop(reason: str) -> bool:
+    """A halt's reason that is an operator's stop ("stopped: ...", as `clnet stop` sends)."""
+    return reason.split(":", 1)[0] == "stopped"
+
+
+def as_stopped(summary: dict, presence: Presence) -> dict:
+    """A run that `clnet stop` ended is ``stopped`` (resumable, its own exit status), not failed:
+    the Trainer saw a barrier end early; the moves it saw are in ``failed_step``."""
+    if not presence.stopped or summary.get("halted") not in ("failed", "stopped"):
+        return summary
+    failed = summary.get("failed_step")
+    return {**summary, "halted": "stopped", "halt_message": presence.halted_text(),
+            "failed_step": None if failed is None else {**failed, "why": "stopped"}}
+
+
+def publish_unhalt(session: zenoh.Session, run: str, reason: str) -> None:
+    """Clear the run's latched halt (a resume: the operator's decision; PROTOCOL.md section 4)."""
+    session.put(p.control_key(run), p.Unhalt(run=run, step=0, reason=reason[: p.MAX_TEXT_CHARS],
+                                             by=SENDER).to_wire(), congestion_control=zenoh.CongestionControl.BLOCK)

@@ -190,11 +190,12 @@ def supervisor_grants(run: str, resends: bool = True) -> list[Grant]:
     put_keys = [f"{R}/control", f"{R}/group/*/batch"] + [f"{R}/edge/*/{ch}" for ch in sends]  # a group's: as a batch
     reply_keys = [f"{R}/edge/*/reply", f"{R}/group/*/reply", f"{R}/control"]  # control: a halt it did not send
     physics = [f"{R}/physics/relax", f"{R}/physics/call"]
+    halted = [f"{R}/physics/halted", f"{R}/edge/*/halted"]  # a latched halt, asked at start (schema 7)
     watched = [f"{R}/alive/physics"]
     return roster_grants(run) + [
         _g([PUT], [INGRESS], put_keys),
-        _g([QUERY], [INGRESS], physics),
-        _g([REPLY], [EGRESS], physics),
+        _g([QUERY], [INGRESS], physics + halted),
+        _g([REPLY], [EGRESS], physics + halted),
         _g([SUB], [INGRESS], reply_keys),
         _g([PUT], [EGRESS], reply_keys),
         _g([TOKEN], [INGRESS], [f"{R}/alive/supervisor"]),
@@ -206,7 +207,8 @@ def supervisor_grants(run: str, resends: bool = True) -> list[Grant]:
 def physics_grants(run: str) -> list[Grant]:
     R = f"{ROOT}/{run}"
     lengths = [f"{R}/edge/*/free", f"{R}/edge/*/clamped", f"{R}/edge/*/sample", f"{R}/group/*/batch"]
-    served = [f"{R}/physics/relax", f"{R}/physics/call", f"{R}/physics/roster", f"{R}/physics/claim"]
+    served = [f"{R}/physics/relax", f"{R}/physics/call", f"{R}/physics/roster", f"{R}/physics/claim",
+              f"{R}/physics/halted"]
     heard = [f"{R}/edge/*/reply", f"{R}/group/*/reply", f"{R}/control"]
     watched = [f"{R}/alive/supervisor"]
     return roster_grants(run) + [
