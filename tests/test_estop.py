@@ -75,6 +75,18 @@ def test_clnet_stop_with_the_supervisors_credentials_stops_a_stalled_motor(clnet
     for edge, motor in motors.items():  # every other edge's file holds its device's L too
         assert _state_L(run, edge) == motor.L
 
+    # resumable: restarted, the physics server and the agents hold the halt until the resumed
+    # supervisor's unhalt; the run then goes on to its step limit (the motor works again)
+    assert run.stack.procs["physics"].wait(60) == 0
+    stalled.stall_after = None
+    run.stack.start_physics("symmetry")
+    run.stack.start_agents(run.edges, extra=run.actuator_argv)
+    run.stack.start_supervisor(["symmetry", "--json", "--out", str(run.out_dir), "--timeout", "120", "--retry", "2.0",
+                                "--start-timeout", "60", "--steps", "3", "--resume"], stdout=subprocess.PIPE)
+    resumed = run.wait()
+    assert resumed.returncode == 0 and resumed.summary["halted"] == "step-limit", resumed.stdout[-2000:]
+    assert [_state_L(run, e) for e in sorted(motors)] == [motors[e].L for e in sorted(motors)]
+
 
 def test_sigterm_of_the_supervisor_stops_every_actuator(clnet_run, motors, tmp_path):
     run = clnet_run("symmetry", steps=3, actuator="serial", actuator_options=_options(tmp_path), timeout=120)

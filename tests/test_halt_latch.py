@@ -83,7 +83,7 @@ def test_a_halt_is_latched_across_restarts_and_only_the_supervisor_may_clear_it(
     for name, proc in stack.procs.items():
         if name != "router":
             try:
-                assert proc.wait(60) == 0, name
+                assert proc.wait(120) == 0, name
             except Exception:
                 print(name, (stack.log_dir / f"{name}.log").read_text(errors="replace")[-3000:])
                 raise

@@ -146,6 +146,18 @@ def test_only_the_supervisor_queries_the_physics_server_and_only_the_physics_ser
     assert {n for n in policy.roles if allowed(grants(policy, n), "query", INGRESS, claim)} == {"agents"}
 
 
+def test_only_the_supervisor_asks_for_a_latched_halt_and_each_holder_answers_its_own(policy):
+    """PROTOCOL.md section 4, `halt`: the physics server answers physics/halted, an agent its
+    edge's halted key; the supervisor asks both at start; an unhalt is a put on control (above)."""
+    physics_key, edge_key = f"{R}/physics/halted", f"{R}/edge/0/halted"
+    for key in (physics_key, edge_key):
+        assert {n for n in policy.roles if allowed(grants(policy, n), "query", INGRESS, key)} == {"supervisor"}, key
+    answer = {n for n in policy.roles if allowed(grants(policy, n), "reply", INGRESS, physics_key)}
+    assert answer == {"physics"}
+    answer = {n for n in policy.roles if allowed(grants(policy, n), "reply", INGRESS, edge_key)}
+    assert answer == {"agent-0", "agents"}
+
+
 def test_tokens_each_role_may_declare(policy):
     keys = {"agents0": f"{R}/agents/0", "agents1": f"{R}/agents/1", "physics": f"{R}/alive/physics",
             "supervisor": f"{R}/alive/supervisor", "member1": f"{R}/members/{GROUP}/1",
