@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import logging
 import queue
-import sys
 import threading
 import time
 from pathlib import Path
@@ -109,6 +108,8 @@ class PhysicsServer:
             query.reply(key, self.service.roster().to_wire())
         elif key == p.claim_key(self.run):
             self._on_claim(query)
+        elif key == p.physics_halted_key(self.run):
+            pass  # a serving server holds no halt: no answer (a starting supervisor asks; halt_latch)
         else:
             self._queue.put(query)
             return
@@ -169,7 +170,7 @@ class PhysicsServer:
                 "run %s halted at step %d: %s (forgeries dropped: %d)", self.run, msg.step, msg.reason,
                 self.forgeries.count)
             if self.latch_path is not None:  # kept first: restarted, this server refuses to serve the run
-                latch.save(self.latch_path, halt_latch.latched_of(msg))
+                latch.keep(self.latch_path, halt_latch.latched_of(msg), log)
             # a run that failed, stopped or was interrupted may be resumed: its memory stays
             self.halted = msg.reason.split(":", 1)[0] not in p.RESUMABLE_HALTS
             stop.set()
@@ -255,22 +256,6 @@ _REPORTED = ("configured", "actuated", "state", "sampled")  # what the service t
 _NOT_REPORTED = frozenset(p.KINDS) - frozenset(_REPORTED)
 
 
-def _unhalted(session: zenoh.Session, run: str, latch_path: Path, wait_s: float) -> bool:
-    """True to serve: no halt kept, or the operator's unhalt came within ``wait_s`` seconds
-    (the latch is then cleared). Meanwhile the kept halt is answered on physics/halted."""
-    kept = latch.load(latch_path)
-    if kept is None:
-        return True
-    log.error("physics server of run %s: %s: serving nothing until the run is resumed", run, kept.text())
-    unhalt = halt_latch.hold(session, run, p.physics_halted_key(run), kept, wait_s)
-    if unhalt is None:
-        print(f"physics server: {kept.text()}", file=sys.stderr)
-        return False
-    latch.clear(latch_path)
-    log.warning("run %s resumed (%s, by %s): the halt is cleared", run, unhalt.reason, unhalt.by)
-    return True
-
-
 def memory_file(state_dir: Path, run: str) -> Path:
     return Path(state_dir) / p.check_id(run, "run") / "physics.mem"
 
@@ -282,7 +267,8 @@ def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: fl
     gave_up: list[str] = []
     with zenoh.open(conf) as session:
         latch_path = None if state_dir is None else latch.latch_file(state_dir, run)
-        if latch_path is not None and not _unhalted(session, run, latch_path, grace_s):
+        if latch_path is not None and not halt_latch.unhalted(session, run, latch_path, p.physics_halted_key(run),
+                                                              grace_s, "physics server"):
             return latch.EXIT_HALTED
         memory = None if state_dir is None else memory_file(state_dir, run)
         server = PhysicsServer(session, run, scene, service, memory)

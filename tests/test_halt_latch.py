@@ -32,8 +32,46 @@ def test_the_latch_file_keeps_a_halt_and_a_broken_one_is_a_halt_too(tmp_path):
     assert latch.load(path).reason == "unreadable halt file halted"  # a component that cannot tell must not drive
     latch.clear(path)
     assert latch.load(path) is None and not path.exists()
+    assert sorted(q.name for q in path.parent.iterdir()) == []  # no writer's file left behind
+
+
+def test_a_halt_that_cannot_be_kept_is_logged_not_raised(tmp_path, caplog):
+    """The halt is heard in a Zenoh callback: raising there would leave the component running."""
+    import logging
+    blocked = tmp_path / "file"
+    blocked.write_text("")
+    latch.keep(blocked / "r1" / "halted", Latched("x", "", 1), logging.getLogger("t"))
+    assert "the halt could not be kept" in caplog.text
     with pytest.raises(p.ProtocolError):
         latch.latch_file(tmp_path, "../x")
+
+
+class _Heard:
+    """What a supervisor's Presence knows of a halt it did not send (supervisor/runtime/bus.py)."""
+
+    def __init__(self, reason):
+        self.foreign_halt = reason
+
+    @property
+    def stopped(self):
+        from supervisor.runtime.bus import foreign_stop
+        return self.foreign_halt is not None and foreign_stop(self.foreign_halt)
+
+    def halted_text(self):
+        return f"{self.foreign_halt} (by clnet stop)"
+
+
+def test_a_stop_ends_the_run_stopped_and_any_other_halt_leaves_it_failed():
+    from supervisor.runtime.bus import as_stopped
+    cut = {"halted": "failed", "halt_message": "barrier", "failed_step": {"why": "failed", "step": 2}}
+    stopped = as_stopped(cut, _Heard("stopped: by clnet stop: test"))
+    assert stopped["halted"] == "stopped" and stopped["failed_step"] == {"why": "stopped", "step": 2}
+    assert stopped["halt_message"] == "stopped: by clnet stop: test (by clnet stop)"
+    assert as_stopped(cut, _Heard("failed: a forger")) == cut  # another cause: still a failure
+    assert as_stopped(cut, _Heard(None)) == cut
+    done = {"halted": "converged", "failed_step": None}  # it ended before the stop came
+    assert as_stopped(done, _Heard("stopped: by clnet stop")) == done
+    assert as_stopped({"halted": "failed"}, _Heard("stopped: x"))["failed_step"] is None
 
 
 @pytest.fixture

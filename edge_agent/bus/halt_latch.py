@@ -1,9 +1,9 @@
 """The latched halt on the bus (PROTOCOL.md section 4, ``halt``; edge_agent/core/latch.py).
 
-- ``hold``: a physics server or an agent node started into a halted run (its latch file holds
-  the halt) drives nothing: it answers its halt on its ``halted`` key (so a supervisor that
-  starts late learns it) and waits for the operator's ``unhalt`` (a resume); the ``unhalt``,
-  or None when ``wait_s`` passed without one (then the component exits EXIT_HALTED).
+- ``unhalted``: a physics server or an agent node started into a halted run (its latch file
+  holds the halt) drives nothing: it says so, answers its halt on its ``halted`` key (so a
+  supervisor that starts late learns it) and waits for the operator's ``unhalt`` (a resume),
+  then clears the file; False when ``wait_s`` passed without one (it exits EXIT_HALTED).
 - ``ask``: the run's latched halt, from whoever holds it (a starting supervisor asks).
 
 Only the supervisor's role may put on the control key (docs/SECURITY.md): an ``unhalt`` put
@@ -12,13 +12,16 @@ with any other credentials is dropped by the router, so it never reaches ``hold`
 from __future__ import annotations
 
 import logging
+import sys
 import threading
+from pathlib import Path
 from typing import Optional
 
 import zenoh
 
 from edge_agent import protocol as p
 from edge_agent.bus.stop_line import decode_control
+from edge_agent.core import latch
 from edge_agent.core.latch import EXIT_HALTED, Latched  # noqa: F401 (EXIT_HALTED: the components' status)
 from edge_agent.errors import ProtocolError
 
@@ -33,7 +36,24 @@ def latched_of(halt: p.Halt) -> Latched:
     return Latched(halt.reason, halt.by, halt.step)
 
 
-def hold(session: zenoh.Session, run: str, key: str, latched: Latched, wait_s: float) -> Optional[p.Unhalt]:
+def unhalted(session: zenoh.Session, run: str, path: Path, key: Optional[str], wait_s: float, who: str) -> bool:
+    """True to serve: no halt kept in ``path``, or the operator's unhalt came within ``wait_s``
+    seconds (the file is then cleared); meanwhile the kept halt is answered on ``key`` (None:
+    nowhere). ``who`` names the component in what it says."""
+    kept = latch.load(path)
+    if kept is None:
+        return True
+    log.error("%s of run %s: %s: driving nothing until the run is resumed", who, run, kept.text())
+    unhalt = hold(session, run, key, kept, wait_s)
+    if unhalt is None:
+        print(f"{who}: {kept.text()}", file=sys.stderr)
+        return False
+    latch.clear(path)
+    log.warning("run %s resumed (%s, by %s): the halt is cleared", run, unhalt.reason, unhalt.by)
+    return True
+
+
+def hold(session: zenoh.Session, run: str, key: Optional[str], latched: Latched, wait_s: float) -> Optional[p.Unhalt]:
     """Answer ``latched`` on ``key`` until an ``unhalt`` of ``run`` comes, at most ``wait_s`` s."""
     answer = halt_message(run, latched).to_wire()
     unhalted: list[p.Unhalt] = []
@@ -50,8 +70,9 @@ def hold(session: zenoh.Session, run: str, key: str, latched: Latched, wait_s: f
             done.set()
 
     callback = zenoh.handlers.Callback
-    held = [session.declare_subscriber(p.control_key(run), callback(on_control, indirect=False)),
-            session.declare_queryable(key, callback(on_query, indirect=False))]
+    held = [session.declare_subscriber(p.control_key(run), callback(on_control, indirect=False))]
+    if key is not None:
+        held.append(session.declare_queryable(key, callback(on_query, indirect=False)))
     try:
         done.wait(wait_s)
     finally:

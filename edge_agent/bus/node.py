@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import os
-import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -520,7 +519,7 @@ class AgentNode:
         if isinstance(message, p.Halt):
             self.halt_reason = message.reason
             # kept first: restarted, the agents of this state directory refuse to be driven
-            latch.save(latch.latch_file(self.state_dir, self.run), halt_latch.latched_of(message))
+            latch.keep(latch.latch_file(self.state_dir, self.run), halt_latch.latched_of(message), log)
             cancel_prompts(f"run {self.run} halted: {message.reason}")  # an operator is asked nothing more
             self.halted.set()
         elif isinstance(message, p.Stop):
@@ -629,25 +628,6 @@ def any_free_edge(session: zenoh.Session, run: str, timeout: float) -> list[str]
     return [answer.edge]  # type: ignore[attr-defined]
 
 
-def _unhalted(session: zenoh.Session, run: str, edges: list[str], state_dir: Path, wait_s: float) -> bool:
-    """True to serve: no halt kept in ``state_dir`` for ``run``, or the operator's unhalt came
-    within ``wait_s`` seconds (the latch is then cleared). Meanwhile the halt is answered on the
-    first edge's ``halted`` key (an edge of the run's: a node of unnamed edges answers on none)."""
-    path = latch.latch_file(state_dir, run)
-    kept = latch.load(path)
-    if kept is None:
-        return True
-    log.error("agent of run %s: %s: moving nothing until the run is resumed", run, kept.text())
-    key = p.edge_key(run, edges[0], "halted") if edges else None
-    unhalt = halt_latch.hold(session, run, key, kept, wait_s) if key else None
-    if unhalt is None:
-        print(f"agent: {kept.text()}", file=sys.stderr)
-        return False
-    latch.clear(path)
-    log.warning("run %s resumed (%s, by %s): the halt is cleared", run, unhalt.reason, unhalt.by)
-    return True
-
-
 def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_dir: Path,
           stop: threading.Event, roster_timeout: float = 30.0, any_free: bool = False,
           actuator: Optional[ActuatorChoice] = None, grace_s: float = DEFAULT_GRACE_S,
@@ -657,7 +637,9 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
     or this host cut off) is waited for ``grace_s`` seconds, the state kept; then EXIT_GAVE_UP."""
     gave_up: list[str] = []
     with zenoh.open(conf) as session:
-        if not _unhalted(session, run, list(edges or ()), state_dir, grace_s):
+        # a halt kept here is answered on the first edge's key (a node of unnamed edges answers on none)
+        key = p.edge_key(run, edges[0], "halted") if edges else None
+        if not halt_latch.unhalted(session, run, latch.latch_file(state_dir, run), key, grace_s, "agent"):
             return EXIT_HALTED
         if any_free:
             chosen = any_free_edge(session, run, roster_timeout)

@@ -34,12 +34,22 @@ class Latched:
 
 
 def save(path: Path, latched: Latched) -> None:
-    """Written whole or not at all (a rename): a crash leaves the old file or the new one."""
+    """Written whole or not at all (a rename): a crash leaves the old file or the new one. The
+    components of one state directory all write it at the same halt: each through a file of
+    its own (pid), so no writer renames another's half-written one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps({"reason": latched.reason, "by": latched.by, "step": latched.step}), encoding="utf-8")
     os.replace(tmp, path)
+
+
+def keep(path: Path, latched: Latched, log) -> None:
+    """``save``, a failure logged: a halt heard must end the component even if its disk is full."""
+    try:
+        save(path, latched)
+    except OSError as exc:
+        log.error("the halt could not be kept in %s (%s): restarted, this component will not know of it", path, exc)
 
 
 def load(path: Path) -> Optional[Latched]:
