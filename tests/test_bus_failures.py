@@ -216,11 +216,11 @@ def test_a_halt_the_supervisor_did_not_send_ends_the_run_at_once(clnet_router, t
                                       "--timeout", "300", "--out", str(tmp_path / "rec")], stdout=subprocess.PIPE)
         assert second.wait(60)
         started = time.monotonic()
-        session.put(p.control_key(stack.run), p.Halt(run=stack.run, step=0, reason="forged").to_wire())
+        session.put(p.control_key(stack.run), p.Halt(run=stack.run, step=0, reason="forged", by="mallory").to_wire())
         sup.communicate(timeout=120)
         waited = time.monotonic() - started
         log = stack.log("supervisor")
     assert sup.returncode == 1 and waited < 60, (waited, log[-2000:])
     assert "halted by a message this supervisor did not send" in log
     saved = json.loads((tmp_path / "rec" / "summary.json").read_text())
-    assert saved["halted"] == "failed" and "did not send" in saved["halt_message"]
+    assert saved["halted"] == "failed" and "did not send ('forged', by mallory)" in saved["halt_message"]
