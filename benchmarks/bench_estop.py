@@ -14,7 +14,11 @@ motor has received ``STOP`` (the time its pty thread read the line):
 (b) the message alone: ``stop`` put on an open session (what the supervisor's Ctrl-C or
     SIGTERM costs, and the bus part of (a));
 (c) for scale, the command's start-up alone: ``clnet stop --help`` from spawn to exit
-    (Python, clnet's imports; no session).
+    (Python, clnet's imports; no session);
+(d) the command's CPU time (user + system, ``time.process_time``) from the interpreter's
+    start to its first put, in a process that runs `clnet stop`'s own ``main`` and exits at
+    that put: what the command costs on a quiet machine, and a figure that the other
+    processes of a loaded one inflate much less than a wall time. ``--cpu-only``: just this.
 
 Agents exit after a stop, so every repetition starts new ones (not timed). Prints the median
 and the largest of each, and the per-motor spread of (b).
@@ -135,10 +139,31 @@ def startup_s() -> float:
     return time.monotonic() - started
 
 
+# runs `clnet stop RUN --connect ENDPOINT --wait 0` and prints its CPU ms at the first put
+_CPU_TO_PUT = """
+import os, sys, time
+from supervisor.cli import main
+import supervisor.cli.cmd_stop as cmd
+put = cmd.publish_stop
+def at_the_put(*args, **kwargs):
+    put(*args, **kwargs)
+    print(f"{time.process_time() * 1e3:.2f}", flush=True)
+    os._exit(0)
+cmd.publish_stop = at_the_put
+main(["stop", "cpu-probe", "--connect", sys.argv[1], "--wait", "0"])
+"""
+
+
+def cpu_to_put_ms(endpoint: str) -> float:
+    out = subprocess.run([sys.executable, "-c", _CPU_TO_PUT, endpoint], capture_output=True, text=True, check=True)
+    return float(out.stdout.split()[-1])
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--edges", type=int, default=5, help="agent processes, one stalled motor each (default 5)")
     parser.add_argument("--repeats", type=int, default=7, help="repetitions of each way (default 7)")
+    parser.add_argument("--cpu-only", action="store_true", help="only (d): the command's CPU time to its first put")
     args = parser.parse_args(argv)
     import tempfile
     router, endpoint = start_router()
@@ -146,6 +171,11 @@ def main(argv=None) -> int:
           f"python {platform.python_version()}; {args.edges} agent processes on stalled pty motors; "
           f"load average {os.getloadavg()[0]:.1f}")
     try:
+        cpu = [cpu_to_put_ms(endpoint) for _ in range(args.repeats)]
+        print(f"cpu     : clnet stop, CPU from start to its first put median {statistics.median(cpu):7.1f} ms, "
+              f"min {min(cpu):7.1f} ms, max {max(cpu):7.1f} ms (median of {args.repeats})", flush=True)
+        if args.cpu_only:
+            return 0
         with tempfile.TemporaryDirectory() as state:
             for how in ("command", "message"):
                 runs = [one(endpoint, args.edges, k, how, Path(state)) for k in range(args.repeats)]
