@@ -84,7 +84,7 @@ def test_clnet_stop_with_the_supervisors_credentials_stops_a_stalled_motor(clnet
     run.stack.start_supervisor(["symmetry", "--json", "--out", str(run.out_dir), "--timeout", "120", "--retry", "2.0",
                                 "--start-timeout", "60", "--steps", "3", "--resume"], stdout=subprocess.PIPE)
     resumed = run.wait()
-    assert resumed.returncode == 0 and resumed.summary["halted"] == "step-limit", resumed.stdout[-2000:]
+    assert resumed.returncode == 0 and resumed.summary["halted"] == "step-limit", run.stack.log("supervisor")[-3000:]
     assert [_state_L(run, e) for e in sorted(motors)] == [motors[e].L for e in sorted(motors)]
 
 

@@ -12,12 +12,12 @@ Unit cases of the latch file (edge_agent/core/latch.py) first."""
 from __future__ import annotations
 
 import subprocess
-import threading
 
 import pytest
 
 from edge_agent import protocol as p
 from edge_agent.actuators.pty_device import PtyMotor
+from edge_agent.bus import halt_latch
 from edge_agent.core import latch
 from edge_agent.core.latch import Latched
 
@@ -103,13 +103,16 @@ def _wait_held(session, run_id: str, key: str, timeout: float = 60.0) -> p.Halt:
     raise AssertionError(f"nobody answered on {key} within {timeout} s")
 
 
-def _physics_up(session, run_id: str, timeout: float = 60.0) -> bool:
-    up = threading.Event()
-    sub = session.liveliness().declare_subscriber(p.physics_token(run_id), lambda s: up.set(), history=True)
-    try:
-        return up.wait(timeout)
-    finally:
-        sub.undeclare()
+def _physics_serves(session, run_id: str, timeout: float = 60.0) -> p.PhysicsAnswer:
+    """The physics server's answer to ``info``, asked again until it serves (queries, not sleeps)."""
+    import time
+    call = p.PhysicsCall(run=run_id, step=0, op="info", args={}).to_wire()
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for reply in session.get(p.call_key(run_id), payload=call, timeout=2.0):
+            if reply.ok is not None:
+                return p.decode(reply.ok.payload.to_bytes(), run=run_id, max_bytes=p.MAX_BULK_BYTES)
+    raise AssertionError(f"the physics server of {run_id} did not serve within {timeout} s")
 
 
 def test_a_halt_is_latched_across_restarts_and_only_the_supervisor_may_clear_it(clnet_run, motors, tmp_path):
@@ -157,5 +160,6 @@ def test_a_halt_is_latched_across_restarts_and_only_the_supervisor_may_clear_it(
 
         # the control: the same unhalt with the supervisor's credentials clears the latch
         sup.put(p.control_key(run.run), p.Unhalt(run=run.run, step=0, reason="resume", by="the supervisor").to_wire())
-        assert _physics_up(sup, run.run)
+        assert halt_latch.wait_free(sup, run.run, 60) is None  # nobody holds it any more
+        assert _physics_serves(sup, run.run).ok
         assert latch.load(latch.latch_file(stack.state_dir, run.run)) is None

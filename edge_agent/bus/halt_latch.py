@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -79,6 +80,17 @@ def hold(session: zenoh.Session, run: str, key: Optional[str], latched: Latched,
         for one in held:
             one.undeclare()
     return unhalted[0] if unhalted else None
+
+
+def wait_free(session: zenoh.Session, run: str, timeout: float, every_s: float = 0.3) -> Optional[Latched]:
+    """After an ``unhalt``: until nobody holds the run's halt any more (None), or the halt
+    still held after ``timeout`` seconds. Asked again every ``every_s`` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        held = ask(session, run)
+        if held is None or time.monotonic() >= deadline:
+            return held
+        threading.Event().wait(every_s)  # the holders hear the unhalt and let go: nothing to wait on here
 
 
 def ask(session: zenoh.Session, run: str, timeout: float = 2.0) -> Optional[Latched]:
