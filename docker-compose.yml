@@ -11,7 +11,9 @@
 # `docker compose up` again starts a new run: the `prepare` service moves the last run's
 # record (./runs/demo, the agents' and the physics server's state inside it) aside to
 # ./runs/demo-<when>. `CLNET_RESUME=1 docker compose up` goes on with the last run instead
-# (a run whose processes stopped mid-run; its record says where it got to).
+# (a run whose processes stopped mid-run; its record says where it got to): `prepare` then
+# removes its latched halt (PROTOCOL.md section 4), the operator's decision to go on, so that
+# the physics server and the agents come up (and healthy) to be resumed.
 #
 # Every service runs in /data, where ./security and ./runs are mounted: the paths in the
 # commands and in the security files are relative to it. Readiness is by healthchecks: the
@@ -51,7 +53,7 @@ services:
     restart: "no"
     environment: {CLNET_RESUME: "${CLNET_RESUME:-}"}
     volumes: ["./runs:/data/runs"]
-    command: ["sh", "-c", "mkdir -p runs && case \"$$CLNET_RESUME\" in 1|yes|true) exit 0;; esac;
+    command: ["sh", "-c", "mkdir -p runs && case \"$$CLNET_RESUME\" in 1|yes|true) rm -f runs/demo/state/demo/halted; exit 0;; esac;
                if [ -e runs/demo ]; then mv runs/demo runs/demo-$$(date +%Y%m%d-%H%M%S)-$$$$; fi"]
 
   router:
