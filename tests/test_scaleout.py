@@ -140,8 +140,10 @@ def test_access_control_on_every_router_of_the_mesh_stops_a_forged_halt_at_its_s
 @pytest.mark.netns
 @needs_netns
 def test_the_same_forger_with_the_supervisors_credentials_ends_the_run(tmp_path):
-    """The control for the test above: its forger's halts do end a run when their sender may halt."""
+    """The control for the test above: its forger's halts do end a run when their sender may halt:
+    while the supervisor drives it, or before (a halt is latched: the supervisor asks at start,
+    is told by a component that holds it, and refuses, exit 4)."""
     bench = load_bench()
-    with pytest.raises(RuntimeError, match="this supervisor did not send"):
+    with pytest.raises(RuntimeError, match="this supervisor did not send|exit 4: supervisor: halted: forged"):
         bench.rehearse(hosts=2, size=300, steps=40, work=tmp_path / "sup", deadline_s=60,
                        secure=True, forge_halts=True, forge_as="supervisor")
