@@ -37,13 +37,16 @@ from edge_agent.actuators.operator import cancel_prompts
 from edge_agent.actuators.plugins import ActuatorChoice, choose_for_restart
 from edge_agent.bus.queries import first_answer
 from edge_agent.bus.roster_watch import census
+from edge_agent.bus import halt_latch
 from edge_agent.bus.stop_line import StopLine, decode_control
+from edge_agent.core import latch
 from edge_agent.core.slots import SLOT_BYTES, StateFile  # noqa: F401 (SLOT_BYTES: imported from here too)
 from edge_agent.core.stiffness import SimulatedStiffness
 
 log = logging.getLogger("clnet.agent")
 
 EXIT_GAVE_UP = 5  # the supervisor stayed away longer than the grace period
+EXIT_HALTED = latch.EXIT_HALTED  # started into a halted run, and not resumed within the grace period
 
 # the keys an agent takes requests on (sample: the temporal rule's length samples, schema 6)
 REQUEST_CHANNELS = ("configure", "free", "clamped", "sample")
@@ -450,6 +453,8 @@ class AgentNode:
         if channel == "state":
             query.reply(key, hosted.agent.state().to_wire())
             return
+        if channel == "halted":
+            return  # a running node holds no halt (a node started into one answers: halt_latch.hold)
         if channel not in REQUEST_CHANNELS or query.payload is None:
             log.warning("edge %s: dropped query on %s", hosted.agent.edge, query.key_expr)
             return
@@ -513,6 +518,8 @@ class AgentNode:
         message = decode_control(sample, self.run, "control")
         if isinstance(message, p.Halt):
             self.halt_reason = message.reason
+            # kept first: restarted, the agents of this state directory refuse to be driven
+            latch.keep(latch.latch_file(self.state_dir, self.run), halt_latch.latched_of(message), log)
             cancel_prompts(f"run {self.run} halted: {message.reason}")  # an operator is asked nothing more
             self.halted.set()
         elif isinstance(message, p.Stop):
@@ -630,6 +637,10 @@ def serve(conf: zenoh.Config, run: str, edges: Optional[Sequence[str]], state_di
     or this host cut off) is waited for ``grace_s`` seconds, the state kept; then EXIT_GAVE_UP."""
     gave_up: list[str] = []
     with zenoh.open(conf) as session:
+        # a halt kept here is answered on the first edge's key (a node of unnamed edges answers on none)
+        key = p.edge_key(run, edges[0], "halted") if edges else None
+        if not halt_latch.unhalted(session, run, latch.latch_file(state_dir, run), key, grace_s, "agent"):
+            return EXIT_HALTED
         if any_free:
             chosen = any_free_edge(session, run, roster_timeout)
         elif edges:
