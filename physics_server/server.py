@@ -33,6 +33,8 @@ from edge_agent.protocol.packed import PackedBatch, decode_unless
 from edge_agent.bus.liveness import DEFAULT_GRACE_S, SupervisorWatch
 from edge_agent.bus.roster import RosterChange
 from edge_agent.bus.roster_watch import RosterWatch
+from edge_agent.bus import halt_latch
+from edge_agent.core import latch
 from physics_server.memory import load_memory, save_memory  # noqa: F401 (tests and tools import them here)
 from physics_server.service import Outcome, PhysicsService, Reply
 
@@ -56,6 +58,7 @@ class PhysicsServer:
         self.session = session
         self.service = service if service is not None else PhysicsService(run, scene)
         self.memory_path = memory_path if hasattr(self.service, "take_memory") else None
+        self.latch_path: Optional[Path] = None  # where a halt heard is kept (main: the state directory's)
         self.halted = False
         if self.memory_path is not None and self.memory_path.exists():
             self.service.restore(load_memory(self.memory_path))
@@ -111,6 +114,8 @@ class PhysicsServer:
             query.reply(key, self.service.roster().to_wire())
         elif key == p.claim_key(self.run):
             self._on_claim(query)
+        elif key == p.physics_halted_key(self.run):
+            pass  # a serving server holds no halt: no answer (a starting supervisor asks; halt_latch)
         else:
             self._queue.put(query)
             return
@@ -180,6 +185,8 @@ class PhysicsServer:
             (log.warning if self.forgeries.count else log.info)(
                 "run %s halted at step %d: %s (forgeries dropped: %d)", self.run, msg.step, msg.reason,
                 self.forgeries.count)
+            if self.latch_path is not None:  # kept first: restarted, this server refuses to serve the run
+                latch.keep(self.latch_path, halt_latch.latched_of(msg), log)
             # a run that failed, stopped or was interrupted may be resumed: its memory stays
             self.halted = msg.reason.split(":", 1)[0] not in p.RESUMABLE_HALTS
             stop.set()
@@ -276,8 +283,13 @@ def main(conf: zenoh.Config, run: str, scene, stop: threading.Event, grace_s: fl
     ``state_dir``: where the memory a restart needs is kept (None: nowhere)."""
     gave_up: list[str] = []
     with zenoh.open(conf) as session:
+        latch_path = None if state_dir is None else latch.latch_file(state_dir, run)
+        if latch_path is not None and not halt_latch.unhalted(session, run, latch_path, p.physics_halted_key(run),
+                                                              grace_s, "physics server"):
+            return latch.EXIT_HALTED
         memory = None if state_dir is None else memory_file(state_dir, run)
         server = PhysicsServer(session, run, scene, service, memory)
+        server.latch_path = latch_path
         # watched before its token goes up: a supervisor that goes as it appears is seen going
         watch = SupervisorWatch(session, run, grace_s, lambda why: (gave_up.append(why), stop.set()),
                                 who="physics server")
