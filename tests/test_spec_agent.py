@@ -23,12 +23,12 @@ def spec_agents():
     stopped by its pid at teardown."""
     procs: list[subprocess.Popen] = []
 
-    def start(run, edges, state_dir="spec-state"):
+    def start(run, edges, state_dir="spec-state", extra=()):
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
         for edge in edges:
             argv = [sys.executable, "-m", "spec_agent.agent", "--run", run.run, "--edge", edge,
                     "--config", run.config_file(f"agent-{edge}"),
-                    "--state-dir", str(run.stack.work_dir / state_dir)]
+                    "--state-dir", str(run.stack.work_dir / state_dir), *extra]
             procs.append(subprocess.Popen(argv, env=env, cwd=str(run.stack.work_dir),
                                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
         return procs[-len(edges):]
@@ -53,11 +53,33 @@ def _check(run, mine, ref, keys=("L_final",)):
         assert result.summary[key] == ref[key]  # to the bit
 
 
-def test_spec_agents_alone_learn_the_in_process_L(clnet_run, spec_agents):
+def test_spec_agents_alone_learn_the_in_process_L_and_keep_its_halt(clnet_run, spec_agents):
+    """... and the halt is latched (section 4, schema 7): a spec agent started again into the
+    run drives nothing, answers the kept halt on its `halted` key (read by the reference
+    decoder with the supervisor's credentials) and exits 4 when no unhalt comes."""
+    import zenoh
+
+    from edge_agent import protocol as p
     opts = dict(seed=1, steps=8)
     run = clnet_run("symmetry-sim", own_edges=["0", "1", "2", "3", "4"], secure=True, **opts)
     mine = spec_agents(run, run.own_edges)
     _check(run, mine, inproc_summary("symmetry-sim", **opts))
+    (again,) = spec_agents(run, ["0"], extra=["--grace", "20"])
+    said = again.stderr.readline().decode(errors="replace")  # before it serves its halted key
+    assert said.startswith("spec_agent: halted: ") and "(by the supervisor, step 8)" in said, said
+    with zenoh.open(zenoh.Config.from_file(run.config_file("supervisor"))) as asker:
+        halts = []
+        for _ in range(50):  # its queryable follows the line at once; a get with none returns at once
+            halts = [p.decode(r.ok.payload.to_bytes(), run=run.run) for r in
+                     asker.get(f"clnet/{run.run}/edge/0/halted", timeout=2.0) if r.ok is not None]
+            if halts or threading.Event().wait(0.1):
+                break
+    assert [(h.KIND, h.step, h.by) for h in halts] == [("halt", 8, "the supervisor")]
+    again.kill()  # no unhalt will come: it would wait out its grace, then exit 4
+    assert again.wait(timeout=10) == -9
+    (last,) = spec_agents(run, ["0"], extra=["--grace", "0.5"])
+    assert last.wait(timeout=30) == 4
+    assert "halted: " in last.stderr.read().decode(errors="replace")
 
 
 def test_spec_agents_learn_k_to_the_bit(clnet_run, spec_agents):

@@ -14,7 +14,7 @@ from edge_agent.actuators.simulation import SimulatedTurnbuckle
 from edge_agent.core.agent import EdgeAgent
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from spec_agent import codec  # noqa: E402
+from spec_agent import codec, latch  # noqa: E402
 from spec_agent.rule import Agent  # noqa: E402
 
 RUN = "demo"
@@ -118,3 +118,16 @@ def test_the_spec_rule_learns_k_as_the_reference_does():
                                "step": r[1], **r[2]}, script) == \
         _replies(lambda m: ref.handle(p.decode(_pack(m), run=RUN)).to_map(), script)
     assert mine.snapshot() == ref.snapshot()
+
+
+def test_the_latched_halt_file_is_shared_with_the_reference(tmp_path):
+    """Section 4: one state directory, one `halted` file, read alike by both implementations."""
+    from edge_agent.core import latch as ref_latch
+    halt = {**HEAD, "kind": "halt", "step": 5, "reason": "step limit", "by": "the supervisor"}
+    latch.keep(str(tmp_path), halt)
+    assert ref_latch.load(tmp_path / RUN / "halted") == ref_latch.Latched("step limit", "the supervisor", 5)
+    ref_latch.save(tmp_path / RUN / "halted", ref_latch.Latched("failed: x", "", 2))
+    assert latch.kept(str(tmp_path), RUN) == {"reason": "failed: x", "by": "", "step": 2}
+    (tmp_path / RUN / "halted").write_bytes(b"{not json")
+    assert latch.kept(str(tmp_path), RUN)["reason"] == "the kept halt file does not read as a halt"
+    assert ref_latch.load(tmp_path / RUN / "halted") is not None

@@ -16,20 +16,21 @@ import threading
 
 import zenoh
 
-from . import codec
+from . import codec, latch
 from .rule import Agent
 from .statefile import StateFile
 
 log = logging.getLogger("spec_agent")
 CHANNELS = ("configure", "free", "clamped")
 HELD = 3  # section 13: the exit status of an agent whose edge is held
+HALTED = 4  # section 4: started into a halted run, and no unhalt came within the grace
 
 
 class Node:
     """The Zenoh shell around one Agent: decode, check the key, handle, write, reply, publish."""
 
-    def __init__(self, session: zenoh.Session, agent: Agent, store: StateFile) -> None:
-        self.session, self.agent, self.store = session, agent, store
+    def __init__(self, session: zenoh.Session, agent: Agent, store: StateFile, state_dir: str) -> None:
+        self.session, self.agent, self.store, self.state_dir = session, agent, store, state_dir
         self.base = f"clnet/{agent.run}/edge/{agent.edge}"
         self.lock = threading.Lock()
         self.done = threading.Event()
@@ -109,8 +110,15 @@ class Node:
         except codec.Dropped as exc:
             log.warning("dropped control payload: %s", exc)
             return
-        if msg["kind"] in ("halt", "stop"):
-            log.info("%s at step %d: %s", msg["kind"], msg["step"], msg["reason"])
+        if msg["kind"] not in ("halt", "stop"):  # a running agent ignores unhalt
+            return
+        log.info("%s at step %d: %s", msg["kind"], msg["step"], msg["reason"])
+        try:
+            if msg["kind"] == "halt":  # latched before anything else
+                latch.keep(self.state_dir, msg)
+        except OSError as exc:
+            log.error("the halt could not be kept: %s", exc)
+        finally:
             self.done.set()
 
     def publish_state(self) -> None:
@@ -140,7 +148,27 @@ def held(session: zenoh.Session, token: str) -> bool:
     return any(reply.ok is not None for reply in session.liveliness().get(token, timeout=2.0))
 
 
-def main(conf: zenoh.Config, run: str, edge: str, state_dir: str) -> int:
+def unhalted(session: zenoh.Session, run: str, edge: str, halt: dict, grace_s: float) -> bool:
+    """Section 4: answer the kept halt on our `halted` key and wait `grace_s` for an unhalt."""
+    heard = threading.Event()
+    kept = codec.encode("halt", run, halt["step"], {"reason": halt["reason"], "by": halt.get("by")})
+
+    def on_control(sample: zenoh.Sample) -> None:
+        try:
+            if codec.decode(sample.payload.to_bytes(), run)["kind"] == "unhalt":
+                heard.set()
+        except codec.Dropped as exc:
+            log.warning("dropped control payload: %s", exc)
+    answer = session.declare_queryable(f"clnet/{run}/edge/{edge}/halted", lambda q: q.reply(q.key_expr, kept))
+    listen = session.declare_subscriber(f"clnet/{run}/control", on_control)
+    try:
+        return heard.wait(grace_s)
+    finally:
+        listen.undeclare()
+        answer.undeclare()
+
+
+def main(conf: zenoh.Config, run: str, edge: str, state_dir: str, grace_s: float = 300.0) -> int:
     store = StateFile(os.path.join(state_dir, run, f"{edge}.state"))
     snap = store.load()
     try:
@@ -150,10 +178,16 @@ def main(conf: zenoh.Config, run: str, edge: str, state_dir: str) -> int:
         return 2
     token = f"clnet/{run}/agents/{edge}"
     with zenoh.open(conf) as session:
+        halt = latch.kept(state_dir, run)
+        if halt is not None:
+            print(f"spec_agent: {latch.line(halt)}", file=sys.stderr)
+            if not unhalted(session, run, edge, halt, grace_s):
+                return HALTED
+            latch.clear(state_dir, run)
         if held(session, token):
             print(f"spec_agent: edge {edge} already held in run {run}", file=sys.stderr)
             return HELD
-        node = Node(session, agent, store)
+        node = Node(session, agent, store, state_dir)
         node.serve()
         alive = session.liveliness().declare_token(token)
         node.announce()
@@ -187,6 +221,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--config")
     p.add_argument("--state-dir", default="state")
     p.add_argument("--log-level", default="WARNING")
+    p.add_argument("--grace", type=float, default=300.0,
+                   help="seconds to wait for an unhalt when started into a halted run")
     return p
 
 
@@ -196,4 +232,6 @@ if __name__ == "__main__":
         if not codec._ID.match(value):
             _parser().error(f"{name} {value!r} is not an id (1-64 of A-Z a-z 0-9 _ . -)")
     logging.basicConfig(level=args.log_level.upper(), format="spec_agent %(levelname)s %(message)s")
-    sys.exit(main(_config(args), args.run, args.edge, args.state_dir))
+    if not args.grace > 0:
+        _parser().error(f"--grace must be > 0 seconds, got {args.grace}")
+    sys.exit(main(_config(args), args.run, args.edge, args.state_dir, args.grace))

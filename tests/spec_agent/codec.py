@@ -92,10 +92,11 @@ FIELDS: dict[str, tuple[dict, dict]] = {
     ),
     "free": ({"task": _name, "edge": _id, "s": _float, "id": _id_or_empty}, {}),
     "clamped": ({"task": _name, "edge": _id, "s": _float, "id": _id_or_empty}, {}),
-    "halt": ({"reason": _text}, {}),
+    "halt": ({"reason": _text}, {"by": _optional(_text)}),
     "stop": ({"reason": _text}, {}),
+    "unhalt": ({"reason": _text, "by": _text}, {}),
 }
-_SINCE = {"dof": 3, "l": 3, "slack": 3, **_STIFF, **_TEMPORAL, "stop": 5}
+_SINCE = {"dof": 3, "l": 3, "slack": 3, **_STIFF, **_TEMPORAL, "stop": 5, "unhalt": 7, "by": 7}
 # kinds an agent may receive whose fields it does not check (it never serves their keys)
 OTHER_KINDS = frozenset({
     "configured", "free_ack", "actuated", "refused", "state", "relax_request", "relax_done",
