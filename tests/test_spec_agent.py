@@ -55,8 +55,9 @@ def _check(run, mine, ref, keys=("L_final",)):
 
 def test_spec_agents_alone_learn_the_in_process_L_and_keep_its_halt(clnet_run, spec_agents):
     """... and the halt is latched (section 4, schema 7): a spec agent started again into the
-    run drives nothing, answers the kept halt on its `halted` key (read by the reference
-    decoder with the supervisor's credentials) and exits 4 when no unhalt comes."""
+    run drives nothing and exits 4 when no unhalt comes; given one, after answering the kept
+    halt on its `halted` key (read by the reference decoder with the supervisor's credentials),
+    it clears its file, serves (its token is up) and keeps the next halt again."""
     import zenoh
 
     from edge_agent import protocol as p
@@ -64,22 +65,30 @@ def test_spec_agents_alone_learn_the_in_process_L_and_keep_its_halt(clnet_run, s
     run = clnet_run("symmetry-sim", own_edges=["0", "1", "2", "3", "4"], secure=True, **opts)
     mine = spec_agents(run, run.own_edges)
     _check(run, mine, inproc_summary("symmetry-sim", **opts))
-    (again,) = spec_agents(run, ["0"], extra=["--grace", "20"])
-    said = again.stderr.readline().decode(errors="replace")  # before it serves its halted key
-    assert said.startswith("spec_agent: halted: ") and "(by the supervisor, step 8)" in said, said
-    with zenoh.open(zenoh.Config.from_file(run.config_file("supervisor"))) as asker:
-        halts = []
-        for _ in range(50):  # its queryable follows the line at once; a get with none returns at once
-            halts = [p.decode(r.ok.payload.to_bytes(), run=run.run) for r in
-                     asker.get(f"clnet/{run.run}/edge/0/halted", timeout=2.0) if r.ok is not None]
-            if halts or threading.Event().wait(0.1):
-                break
-    assert [(h.KIND, h.step, h.by) for h in halts] == [("halt", 8, "the supervisor")]
-    again.kill()  # no unhalt will come: it would wait out its grace, then exit 4
-    assert again.wait(timeout=10) == -9
     (last,) = spec_agents(run, ["0"], extra=["--grace", "0.5"])
     assert last.wait(timeout=30) == 4
     assert "halted: " in last.stderr.read().decode(errors="replace")
+    (again,) = spec_agents(run, ["0"], extra=["--grace", "60"])
+    said = again.stderr.readline().decode(errors="replace")  # before it serves its halted key
+    assert said.startswith("spec_agent: halted: ") and "(by the supervisor, step 8)" in said, said
+    kept = run.stack.work_dir / "spec-state" / run.run / "halted"
+    with zenoh.open(zenoh.Config.from_file(run.config_file("supervisor"))) as boss:
+        halts = []
+        for _ in range(50):  # its queryable follows the line at once; a get with none returns at once
+            halts = [p.decode(r.ok.payload.to_bytes(), run=run.run) for r in
+                     boss.get(f"clnet/{run.run}/edge/0/halted", timeout=2.0) if r.ok is not None]
+            if halts or threading.Event().wait(0.1):
+                break
+        assert [(h.KIND, h.step, h.by) for h in halts] == [("halt", 8, "the supervisor")]
+        boss.put(p.control_key(run.run), p.Unhalt(run=run.run, step=0, reason="test", by="t").to_wire())
+        token = []
+        for _ in range(100):  # the resumed agent clears its file, then declares its token
+            token = [r for r in boss.liveliness().get(p.agent_token(run.run, "0"), timeout=2.0) if r.ok is not None]
+            if token or threading.Event().wait(0.1):
+                break
+        assert token and not kept.exists()
+        boss.put(p.control_key(run.run), p.Halt(run=run.run, step=8, reason="again", by="t").to_wire())
+        assert again.wait(timeout=30) == 0 and kept.exists()
 
 
 def test_spec_agents_learn_k_to_the_bit(clnet_run, spec_agents):
