@@ -130,3 +130,33 @@ def test_a_killed_spec_agent_resumes_from_its_state_file(clnet_run, spec_agents)
         assert intruder.wait(timeout=60) == 3, intruder.stderr.read().decode(errors="replace")
         (second,) = spec_agents(run, ["2"])
         _check(run, [second], inproc_summary("symmetry-sim", **opts))
+
+
+def test_a_spec_agent_beside_groups_declared_by_group(clnet_run, spec_agents):
+    """Section 17: reference agents two a process, declared by group (no per-edge tokens).
+    A spec agent for edge 1, which a live group's roster lists, refuses to start (exit 3);
+    the spec agent of edge 4 then completes the run to the in-process L."""
+    import zenoh
+
+    from edge_agent import protocol as p
+    opts = dict(seed=3, steps=6)
+    run = clnet_run("symmetry-sim", own_edges=["4"], per_process=2, secure=True,
+                    agent_extra=["--declare", "group"], **opts)
+    with zenoh.open(run.zenoh_config()) as watcher:
+        listed = []
+        for _ in range(300):  # until the group of edges 0 and 1 is up and says so
+            groups = [str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
+                      watcher.liveliness().get(f"clnet/{run.run}/groups/*", timeout=2.0) if r.ok is not None]
+            listed = [e for g in groups for r in watcher.get(f"clnet/{run.run}/group/{g}/members", timeout=2.0)
+                      if r.ok is not None for e in p.decode(r.ok.payload.to_bytes(), run=run.run).edges]
+            if "1" in listed or threading.Event().wait(0.1):
+                break
+    assert "1" in listed
+    env = dict(os.environ, PYTHONPATH=str(TESTS))
+    intruder = subprocess.run([sys.executable, "-m", "spec_agent.agent", "--run", run.run, "--edge", "1",
+                               "--config", run.config_file("agent-4"),
+                               "--state-dir", str(run.stack.work_dir / "intruder")],
+                              env=env, capture_output=True, timeout=60)
+    assert intruder.returncode == 3, intruder.stderr.decode(errors="replace")
+    mine = spec_agents(run, ["4"])
+    _check(run, mine, inproc_summary("symmetry-sim", **opts))

@@ -143,9 +143,28 @@ class Node:
             self.publish_state()
 
 
-def held(session: zenoh.Session, token: str) -> bool:
-    """Section 8: is a token for this edge already up?"""
-    return any(reply.ok is not None for reply in session.liveliness().get(token, timeout=2.0))
+def held(session: zenoh.Session, run: str, edge: str) -> bool:
+    """Sections 8 and 17: is this edge's agent token up, or does a live group's roster list it?"""
+    if any(r.ok is not None for r in session.liveliness().get(f"clnet/{run}/agents/{edge}", timeout=2.0)):
+        return True
+    groups = [str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
+              session.liveliness().get(f"clnet/{run}/groups/*", timeout=2.0) if r.ok is not None]
+    return any(edge in _members(session, run, group) for group in groups)
+
+
+def _members(session: zenoh.Session, run: str, group: str) -> list:
+    """The edges a group says it serves (its `members` answer), [] when it does not say."""
+    for reply in session.get(f"clnet/{run}/group/{group}/members", timeout=2.0):
+        if reply.ok is None:
+            continue
+        try:
+            msg = codec.decode(reply.ok.payload.to_bytes(), run)
+        except codec.Dropped as exc:
+            log.warning("group %s: dropped members answer: %s", group, exc)
+            continue
+        if msg["kind"] == "roster":
+            return msg["edges"]
+    return []
 
 
 def unhalted(session: zenoh.Session, run: str, edge: str, halt: dict, grace_s: float) -> bool:
@@ -184,7 +203,7 @@ def main(conf: zenoh.Config, run: str, edge: str, state_dir: str, grace_s: float
             if not unhalted(session, run, edge, halt, grace_s):
                 return HALTED
             latch.clear(state_dir, run)
-        if held(session, token):
+        if held(session, run, edge):
             print(f"spec_agent: edge {edge} already held in run {run}", file=sys.stderr)
             return HELD
         node = Node(session, agent, store, state_dir)

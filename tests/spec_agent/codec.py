@@ -63,6 +63,12 @@ def _optional(check: Callable[[Any], Any]) -> Callable[[Any], Any]:
     return lambda v: None if v is None else check(v)
 
 
+def _ids(v: Any) -> list:
+    if not isinstance(v, list):
+        raise Dropped(f"not an array of ids: {v!r}")
+    return [_id(x) for x in v]
+
+
 def _dof(v: Any) -> str:
     if v not in ("L", "k", "both"):
         raise Dropped(f"not a dof: {v!r}")
@@ -95,12 +101,13 @@ FIELDS: dict[str, tuple[dict, dict]] = {
     "halt": ({"reason": _text}, {"by": _optional(_text)}),
     "stop": ({"reason": _text}, {}),
     "unhalt": ({"reason": _text, "by": _text}, {}),
+    "roster": ({"edges": _ids}, {}),  # a group's members answer (section 17)
 }
 _SINCE = {"dof": 3, "l": 3, "slack": 3, **_STIFF, **_TEMPORAL, "stop": 5, "unhalt": 7, "by": 7}
 # kinds an agent may receive whose fields it does not check (it never serves their keys)
 OTHER_KINDS = frozenset({
     "configured", "free_ack", "actuated", "refused", "state", "relax_request", "relax_done",
-    "batch", "packed", "physics_call", "physics_answer", "roster", "claim", "claimed",
+    "batch", "packed", "physics_call", "physics_answer", "claim", "claimed",
     "sample", "sampled"})
 
 
