@@ -131,3 +131,12 @@ def test_the_latched_halt_file_is_shared_with_the_reference(tmp_path):
     (tmp_path / RUN / "halted").write_bytes(b"{not json")
     assert latch.kept(str(tmp_path), RUN)["reason"] == "the kept halt file does not read as a halt"
     assert ref_latch.load(tmp_path / RUN / "halted") is not None
+
+
+def test_the_worked_example_of_section_10_decodes_to_its_table():
+    import re
+    text = (Path(__file__).resolve().parents[1] / "PROTOCOL.md").read_text(encoding="utf-8")
+    block = text.split("## 10. Worked example", 1)[1].split("```")[1]
+    wire = bytes.fromhex(re.sub(r"\s+", "", block))
+    assert codec.decode(wire, "demo") == {"v": 7, "kind": "free", "run": "demo", "step": 3, "task": "task1",
+                                          "edge": "e07", "s": 1.25, "id": "k1.3.free"}
