@@ -229,3 +229,35 @@ def test_a_stiffness_fault_mid_step_then_resume_ends_at_the_uninterrupted_L_and_
     assert summary["k_final"] == reference["k_final"] == devices(springs)  # to the bit
     assert summary["L_final"] == reference["L_final"]
     assert [int((springs / f"{e}.moves").read_text()) for e in range(5)] == [6, 6, 7, 6, 6]
+
+
+def test_over_the_bus_a_stiffness_fault_leaves_the_record_with_the_springs_and_resume_ends_at_the_uninterrupted_k(
+        fake_motor, tmp_path, capsys):
+    """The same spring fault over the bus: the supervisor's tally carries the k each agent
+    reported, so failed_step.k and k_final are what the springs hold, and the resume ends at
+    the uninterrupted run's L and k to the bit."""
+    from supervisor.cli import main
+    from supervisor.pytest_plugin import inproc_summary
+    reference = inproc_summary("symmetry-sim", seed=2, steps=6, no_quantize=True, error_threshold=1e-12, learn="k")
+    springs = tmp_path / "springs"
+    springs.mkdir()
+    out = tmp_path / "bus"
+    code = main(["train", *ARGS, "--learn", "k", "--out", str(out), "--transport", "zenoh",
+                 "--stiffness-actuator", "fake-motor", "--stiffness-actuator-option", f"folder={springs}",
+                 "--stiffness-actuator-option", "fail=2:2"])
+    printed = capsys.readouterr()
+    assert code == 1, printed.err[-3000:]
+    summary = read_summary(out)
+    failed = summary["failed_step"]
+    assert summary["halted"] == "failed" and failed["step"] == 2 and len(read_steps(out)) == 1, summary
+    assert failed["completed"] == ["0", "1", "3", "4"] and failed["not_moved"] == ["2"]
+    assert failed["k"] == summary["k_final"] == devices(springs)  # what the springs hold, to the bit
+    assert devices(springs) != read_steps(out)[0]["k"]  # the completed edges' springs moved in step 2
+
+    code = main(["train", "--resume", str(out), "--json"])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err[-3000:]
+    summary = read_summary(out)
+    assert [r["step"] for r in read_steps(out)] == list(range(1, 7))
+    assert summary["k_final"] == reference["k_final"] == devices(springs)  # to the bit
+    assert summary["L_final"] == reference["L_final"]

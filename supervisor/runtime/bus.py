@@ -411,7 +411,7 @@ class BusTransport:
             self._wait(tally, len(self.ids))
         except TrainingError as exc:  # a silent edge: what the others did is the record's (journal.py)
             if kind == "clamped":
-                raise MovesRefused(p.Reason.BUSY, str(exc), tally.L, tally.refusals) from exc
+                raise MovesRefused(p.Reason.BUSY, str(exc), tally.L, tally.refusals, tally.k) from exc
             raise
         finally:
             with self.cond:
@@ -419,7 +419,7 @@ class BusTransport:
         refusal = tally.first_refusal()
         if refusal is not None:
             if kind == "clamped":
-                raise MovesRefused.of(refusal, tally.L, tally.refusals)
+                raise MovesRefused.of(refusal, tally.L, tally.refusals, tally.k)  # k: NaN where none reported
             refusal.raise_error()
         return tally
 

@@ -600,7 +600,7 @@ class Trainer:
                      why: Optional[str] = None) -> StepFailed:
         """The clamped phase of ``step`` was not completed by every edge: which edges moved,
         and every device's L, taken into the physics (the model follows the hardware)."""
-        # the springs' k where the transport reported it (in process; the bus's tally does not yet)
+        # the springs' k where the transport reported it (in process and over the bus)
         k = (self.physics.tunable_k.tolist(), refused.k) if self.learns_k and refused.k is not None else None
         failed = failed_step(step, task, self.ids, self.physics.tunable_L.tolist(), refused.L, refused.refusals, why,
                              self._clamped_s, k)
