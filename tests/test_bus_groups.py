@@ -105,9 +105,10 @@ def test_a_group_sigkilled_mid_step_restarts_and_the_run_ends_with_the_same_L(cl
 def test_each_edge_of_a_group_still_answers_on_its_own_keys(clnet_run, session):
     run = clnet_run("nonlinear-39", per_process=4, agent_extra=BY_GROUP, seed=1, steps=2)
     assert run.wait().returncode == 0
-    # the run is over but the group is gone only on halt: start one that stays
+    # the run is over but the group is gone only on halt: start one that stays, with a state
+    # directory of its own (the run's holds the latched halt, which a new group would keep to)
     edges = run.edges[:4]
-    run.stack.start_agent(edges, extra=BY_GROUP, name="stay")
+    run.stack.start_agent(edges, extra=[*BY_GROUP, "--state-dir", str(run.stack.work_dir / "stay")], name="stay")
     up = threading.Event()
     watch = session.liveliness().declare_subscriber(p.groups_pattern(run.run), lambda s: up.set(), history=True)
     assert up.wait(30)
@@ -130,6 +131,7 @@ def test_each_edge_of_a_group_still_answers_on_its_own_keys(clnet_run, session):
     # a second process for one of the group's edges is refused: the group holds it
     alone = run.agent_argv([edges[3]])
     del alone[alone.index("--declare"):alone.index("--declare") + 2]  # one edge declares by edge
+    alone[alone.index("--state-dir") + 1] = str(run.stack.work_dir / "stay")  # beside the group, no latch
     second = subprocess.run([sys.executable, *alone], capture_output=True, text=True, timeout=60)
     assert second.returncode == 3 and "already held" in second.stderr, second.stderr
     reply_sub.undeclare(), watch.undeclare()

@@ -30,6 +30,8 @@ def test_the_latch_file_keeps_a_halt_and_a_broken_one_is_a_halt_too(tmp_path):
     assert latch.load(path).text() == "halted: step limit of 2 reached (by the supervisor, step 2)"
     path.write_text("{not json")
     assert latch.load(path).reason == "unreadable halt file halted"  # a component that cannot tell must not drive
+    path.write_bytes(b'{"reason": "\xff"}')  # not UTF-8: a halt as well, not a traceback
+    assert latch.load(path).reason == "unreadable halt file halted"
     latch.clear(path)
     assert latch.load(path) is None and not path.exists()
     assert sorted(q.name for q in path.parent.iterdir()) == []  # no writer's file left behind

@@ -56,11 +56,11 @@ def load(path: Path) -> Optional[Latched]:
     """The halt kept in ``path``, or None. A file that does not read as one is a halt too
     (unknown reason): a component that cannot tell must not drive."""
     try:
-        raw = Path(path).read_text(encoding="utf-8")
+        raw = Path(path).read_bytes()
     except FileNotFoundError:
         return None
     try:
-        data = json.loads(raw)
+        data = json.loads(raw.decode("utf-8"))  # (bytes that are not UTF-8: a ValueError, so a halt too)
         return Latched(str(data["reason"]), str(data.get("by", "")), int(data["step"]))
     except (ValueError, KeyError, TypeError):
         return Latched(f"unreadable halt file {Path(path).name}", "", 0)
