@@ -94,6 +94,24 @@ class _Borrowed:
     preconditioner: Reusable
 
 
+@dataclass(frozen=True)
+class _Start:
+    """Where a step's first free solve of a task started: its warm start (None: cold) and
+    the factorisation it borrowed (None: its own)."""
+
+    x0: Optional[np.ndarray]
+    borrowed: Optional[Reusable]
+
+
+KEEP_STARTS = 2   # steps whose start each task keeps: the step in progress and one relaxed ahead
+
+
+def _newest(starts: Mapping[int, _Start]) -> dict[int, _Start]:
+    """The starts of the KEEP_STARTS latest steps (one more Reusable per task than the
+    factorisation its next solve borrows: a recipe, whose Factor is shared per pattern)."""
+    return {step: starts[step] for step in sorted(starts)[-KEEP_STARTS:]}
+
+
 @dataclass
 class _Sensor:
     sigma: float
@@ -166,16 +184,17 @@ class Physics:
         self._last_free: dict[str, np.ndarray] = {}
         # a free state asked for again for the same step (a resumed supervisor, a restarted
         # server) starts where that step's first solve did, so it ends on the same bits, and
-        # so does the clamped solve that borrows its factorisation: step of each warm start,
-        # and the warm start that step's solve had
+        # so does the clamped solve that borrows its factorisation: the step of each task's
+        # last free solve, and per task the start (warm start, factorisation borrowed) of the
+        # first solve of each of its last KEEP_STARTS steps: step n asked again after step
+        # n + 1's was relaxed ahead (PROTOCOL.md section 5) still finds its own
         self._step = 0
         self._free_step: dict[str, int] = {}
-        self._before: dict[str, Optional[np.ndarray]] = {}
+        self._starts: dict[str, dict[int, _Start]] = {}   # (inner dicts replaced, never changed)
         # and likewise the factorisation each task's last free solve ended with (the next free
-        # solve borrows it), and the one that step's solve borrowed; carried over a restart as
-        # recipes (``memory``), factored again from them to the same bits
+        # solve borrows it); carried over a restart as recipes (``memory``), factored again
+        # from them to the same bits
         self._last_factor: dict[str, Optional[Reusable]] = {}
-        self._before_factor: dict[str, Optional[Reusable]] = {}
         self.accuracy: Optional[SignalAccuracy] = None
 
     # --- the network -----------------------------------------------------------------------
@@ -288,9 +307,12 @@ class Physics:
         next one borrows) as its recipe, and the sensor's random state. Arrays are copies.
 
         ``factors`` lists the recipes (each once: a free solve that kept what it borrowed
-        ends with the very factorisation it started from), ``factor_last`` / ``factor_before``
-        give each task's by position: x (n, d), the solve's free mask, the tunable L (and k,
-        where edges learn it) of the network then, projected or not, the diagonal shift."""
+        ends with the very factorisation it started from), ``factor_last`` gives each task's
+        and ``factor_starts`` (task -> step -> index) the ones its last steps' first solves
+        borrowed, whose warm starts are ``starts`` (task -> step -> x; ``start_steps``: the
+        steps kept, a cold start among them); a recipe: x (n, d), the solve's free mask, the
+        tunable L (and k, where edges learn it) of the network then, projected or not, the
+        diagonal shift."""
         factors: list[dict] = []
         seen: dict[int, int] = {}
 
@@ -302,14 +324,17 @@ class Physics:
                 factors.append(self._recipe(reusable))
             return seen[id(reusable)]
         last = {task: index(r) for task, r in self._last_factor.items() if task in self._last_free}
-        before = {task: index(self._before_factor.get(task)) for task in self._free_step}
+        starts = {task: self._starts.get(task, {}) for task in self._free_step}
         return {"warm": {task: x.copy() for task, x in self._last_free.items()},
                 "sensor": self._sensor.rng.bit_generator.state,
                 "warm_step": dict(self._free_step),
-                "before": {task: x.copy() for task, x in self._before.items() if x is not None},
+                "start_steps": {task: sorted(kept) for task, kept in starts.items()},
+                "starts": {task: {step: s.x0.copy() for step, s in kept.items() if s.x0 is not None}
+                           for task, kept in starts.items()},
                 "factors": factors,
                 "factor_last": {task: i for task, i in last.items() if i is not None},
-                "factor_before": {task: i for task, i in before.items() if i is not None}}
+                "factor_starts": {task: {step: index(s.borrowed) for step, s in kept.items()
+                                         if s.borrowed is not None} for task, kept in starts.items()}}
 
     def _recipe(self, reusable: Reusable) -> dict:
         net = reusable.energy.net
@@ -348,35 +373,49 @@ class Physics:
         """The network (its L and k) and what the free solves carry from one to the next, as
         they stand (``back_to`` returns to them): the dicts copied shallowly, since a solve
         replaces their entries and never changes an array it kept, and the sensor's state."""
-        return (self._energy, dict(self._last_free), dict(self._free_step), dict(self._before),
-                dict(self._last_factor), dict(self._before_factor), self._sensor.rng.bit_generator.state)
+        return (self._energy, dict(self._last_free), dict(self._free_step), dict(self._starts),
+                dict(self._last_factor), self._sensor.rng.bit_generator.state)
 
     def back_to(self, mark: tuple) -> None:
         """Back to ``solves_mark()``: the network of then, and the next free solves start, to
         the bit, as they would have (a free relax done early, PROTOCOL.md section 5, undone or
         taken again)."""
-        self._energy, last, steps, before, last_factor, before_factor, sensor = mark
-        self._last_free, self._free_step, self._before = dict(last), dict(steps), dict(before)
-        self._last_factor, self._before_factor = dict(last_factor), dict(before_factor)
+        self._energy, last, steps, starts, last_factor, sensor = mark
+        self._last_free, self._free_step, self._starts = dict(last), dict(steps), dict(starts)
+        self._last_factor = dict(last_factor)
         self._sensor.rng.bit_generator.state = sensor
 
     def restore_memory(self, memory: Mapping[str, Any]) -> None:
         """Go on from ``memory()`` of an earlier process with the same scene: its solves then
         start where that process's would have (positions and factorisations), so the results
         are the same to the bit. A memory without factorisations (an earlier format) starts
-        the next free solves with their own."""
-        warm, before = self._positions(memory.get("warm", {})), self._positions(memory.get("before", {}))
+        the next free solves with their own; one of format 2 (``before``: the start of each
+        task's last step only) gives that step's."""
+        warm = self._positions(memory.get("warm", {}))
         steps = {str(task): int(step) for task, step in dict(memory.get("warm_step", {})).items()}
         self._last_free = warm
         self._free_step = {task: step for task, step in steps.items() if task in warm}
-        self._before = {task: before.get(task) for task in self._free_step}
         factors = [self._reusable(recipe) for recipe in memory.get("factors", ())]
         self._last_factor = {str(task): factors[int(i)] for task, i in dict(memory.get("factor_last", {})).items()
                              if str(task) in warm}
-        self._before_factor = {str(task): factors[int(i)] for task, i in dict(memory.get("factor_before", {})).items()
-                               if str(task) in self._free_step}
+        self._starts = {task: self._kept_starts(memory, task, factors) for task in self._free_step}
         if memory.get("sensor") is not None:
             self._sensor.rng.bit_generator.state = memory["sensor"]
+
+    def _kept_starts(self, memory: Mapping[str, Any], task: str, factors: list) -> dict[int, "_Start"]:
+        """The starts ``memory()`` kept for ``task``'s last steps (or, format 2, its last step's)."""
+        def of(items: Mapping, key: str) -> dict:
+            return {str(k): v for k, v in dict(items.get(key, {})).items()}
+        if "start_steps" in memory:
+            kept = [int(step) for step in of(memory, "start_steps").get(task, ())]
+            x0s = {int(k): v for k, v in dict(of(memory, "starts").get(task, {})).items()}
+            borrowed = {int(k): factors[int(i)] for k, i in dict(of(memory, "factor_starts").get(task, {})).items()}
+        else:
+            kept = [self._free_step[task]]
+            x0s = {kept[0]: x for t, x in of(memory, "before").items() if t == task}
+            borrowed = {kept[0]: factors[int(i)] for t, i in of(memory, "factor_before").items() if t == task}
+        x0s = {step: self._positions({task: x})[task] for step, x in x0s.items()}
+        return {step: _Start(x0s.get(step), borrowed.get(step)) for step in kept[-KEEP_STARTS:]}
 
     def _positions(self, items: Mapping[str, Any]) -> dict[str, np.ndarray]:
         shape, out = self.net.positions.shape, {}
@@ -398,16 +437,15 @@ class Physics:
         ``remember=False`` leaves that warm start alone (for evaluations off the loop)."""
         hold = self.scene.free_hold(self.absolute(task))
         name = task.name
-        again = remember and self._free_step.get(name, -1) >= self._step > 0
-        x0 = self._before.get(name) if again else self._last_free.get(name)
+        kept = self._starts.get(name, {})
+        again = remember and self._step > 0 and self._step in kept
         # (Newton) from the factorisation the solve it starts after ended with
-        borrowed = self._before_factor.get(name) if again else self._last_factor.get(name)
-        options = {} if borrowed is None else {"precondition": _Borrowed(borrowed)}
-        state = self._relax("free", task, hold, x0, ftol, measure, **options)
+        start = kept[self._step] if again else _Start(self._last_free.get(name), self._last_factor.get(name))
+        options = {} if start.borrowed is None else {"precondition": _Borrowed(start.borrowed)}
+        state = self._relax("free", task, hold, start.x0, ftol, measure, **options)
         if remember:
             if not again:
-                self._before[name] = self._last_free.get(name)
-                self._before_factor[name] = self._last_factor.get(name)
+                self._starts[name] = _newest({**kept, self._step: start})
             self._last_free[name] = state.x
             self._last_factor[name] = _borrowable(state.result)
             self._free_step[name] = self._step

@@ -11,12 +11,15 @@ written alternately in place with one ``pwrite`` each, as the agents' state file
     slot: [u32 length][u32 crc32 of the body][u64 sequence][body]   (edge_agent/core/slots.py)
 
 little-endian; body = msgpack ``{"meta": <JSON text>, "arrays": {name: [dtype, shape, bytes]
-or the name of an earlier array with the same bytes}}`` (format 2; format 1 had no
-``format``, no factorisations and no shared arrays). meta: ``format``, run, fingerprint,
-tasks, sensor, warm_step, before, and the factorisations each task's next free solve
-borrows (``factors``: per recipe ``project``, ``tau``, ``is_true``, ``k``; ``factor_last`` /
-``factor_before``: task -> recipe index), whose arrays are ``factor_<i>_x``, ``_free``,
-``_L`` and ``_k``. A write goes to slot ``sequence mod 2``, the reader takes the valid slot
+or the name of an earlier array with the same bytes}}`` (format 3; format 2 kept the start
+of each task's last step only, ``before``; format 1 had no ``format``, no factorisations and
+no shared arrays). meta: ``format``, run, fingerprint, tasks, sensor, warm_step, the steps
+whose starts each task keeps (``start_steps``: task -> steps; their warm starts are the
+arrays ``start_<task index>_<step>``, a cold one none), and the factorisations the free
+solves borrow (``factors``: per recipe ``project``, ``tau``, ``is_true``, ``k``;
+``factor_last``: task -> recipe index, its next solve's; ``factor_starts``: task -> step ->
+recipe index, its kept steps' first solves'), whose arrays are ``factor_<i>_x``, ``_free``,
+``_L`` and ``_k``; a memory given format 2's ``before`` / ``factor_before`` keeps them. A write goes to slot ``sequence mod 2``, the reader takes the valid slot
 with the highest sequence, so a torn write spoils only the slot being written. A body larger
 than the slots (the first write, or more tasks remembered) makes a new file of larger
 slots, written beside and renamed over the old one (a few times in a run). An ``.npz``
@@ -45,7 +48,7 @@ class MemoryFileError(ValueError):
     """The memory file cannot be read (no valid slot, or not a memory file)."""
 
 
-FORMAT = 2
+FORMAT = 3
 _RECIPE_ARRAYS = ("x", "free", "L", "k")
 
 
@@ -61,9 +64,12 @@ def encode(memory: dict) -> bytes:
                        "factors": [{"project": bool(f["project"]), "tau": float(f["tau"]),
                                     "is_true": bool(f["is_true"]), "k": f.get("k") is not None} for f in factors],
                        "factor_last": dict(memory.get("factor_last", {})),
-                       "factor_before": dict(memory.get("factor_before", {}))})
+                       "factor_before": dict(memory.get("factor_before", {})),
+                       **_starts_meta(memory)})
     arrays = {f"warm_{i}": memory["warm"][task] for i, task in enumerate(tasks)}
     arrays.update({f"before_{i}": memory["before"][task] for i, task in enumerate(before)})
+    for i, task in enumerate(tasks):
+        arrays.update({f"start_{i}_{int(step)}": x for step, x in memory.get("starts", {}).get(task, {}).items()})
     for i, f in enumerate(factors):
         arrays.update({f"factor_{i}_{name}": f[name] for name in _RECIPE_ARRAYS if f.get(name) is not None})
     packed: dict = {}
@@ -79,6 +85,15 @@ def encode(memory: dict) -> bytes:
         seen.setdefault(key, []).append((name, data))
         packed[name] = [a.dtype.str, list(a.shape), data]
     return msgpack.packb({"meta": meta, "arrays": packed}, use_bin_type=True)
+
+
+def _starts_meta(memory: dict) -> dict:
+    """The kept steps' starts of ``memory`` as meta (JSON: steps as keys are text)."""
+    if "start_steps" not in memory:
+        return {}
+    return {"start_steps": {task: [int(s) for s in steps] for task, steps in memory["start_steps"].items()},
+            "factor_starts": {task: {str(int(s)): int(i) for s, i in kept.items()}
+                              for task, kept in memory.get("factor_starts", {}).items()}}
 
 
 def decode(body: bytes) -> dict:
@@ -101,9 +116,17 @@ def _memory(meta: dict, arrays) -> dict:
         recipe = {"project": bool(f["project"]), "tau": float(f["tau"]), "is_true": bool(f["is_true"])}
         recipe.update({name: arrays[f"factor_{i}_{name}"] for name in _RECIPE_ARRAYS if f"factor_{i}_{name}" in arrays})
         factors.append(recipe)
-    return {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm,
-            "warm_step": meta.get("warm_step", {}), "before": before, "factors": factors,
-            "factor_last": meta.get("factor_last", {}), "factor_before": meta.get("factor_before", {})}
+    memory = {"run": meta["run"], "fingerprint": meta["fingerprint"], "sensor": meta["sensor"], "warm": warm,
+              "warm_step": meta.get("warm_step", {}), "before": before, "factors": factors,
+              "factor_last": meta.get("factor_last", {}), "factor_before": meta.get("factor_before", {})}
+    if "start_steps" in meta:   # format 3
+        steps = {task: [int(s) for s in kept] for task, kept in meta["start_steps"].items()}
+        memory["start_steps"] = steps
+        memory["starts"] = {task: {s: arrays[f"start_{i}_{s}"] for s in steps.get(task, ())
+                                   if f"start_{i}_{s}" in arrays} for i, task in enumerate(meta["tasks"])}
+        memory["factor_starts"] = {task: {int(s): int(i) for s, i in kept.items()}
+                                   for task, kept in meta.get("factor_starts", {}).items()}
+    return memory
 
 
 class MemoryFile:

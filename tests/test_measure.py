@@ -335,7 +335,7 @@ def test_the_next_free_solve_borrows_the_last_ones_factorisation_and_a_restart_g
     replay.begin_step(3)
     free = replay.relax_free(task)
     assert np.array_equal(free.x, steps[2][1].x)
-    assert free.result.preconditioner is replay._before_factor[task.name]   # (kept, not refreshed)
+    assert free.result.preconditioner is replay._starts[task.name][3].borrowed   # (kept, not refreshed)
 
 
 def test_slack_tunable_is_the_union_in_tunable_order():
