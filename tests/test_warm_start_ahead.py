@@ -138,3 +138,33 @@ def test_the_undo_of_an_early_relax_keeps_step_n_to_the_bit(scene):
     physics.set_tunable_L(L4)
     free2, clamped2, _ = _step(physics, task, 4)
     assert _same(free2, free) and _same(clamped2, clamped)
+
+
+# --- over the service: the supervisor killed after asking for step n + 1's free relax ----------
+def test_a_supervisor_resumed_after_asking_the_next_free_relax_gets_step_ns_lengths_again(scene):
+    """Step 1 as the bus runs it (free, clamped on the barrier with next_task, the agents'
+    reports, the next free state relaxed on them), step 2's free relax asked ahead (taking
+    it), then no row: the supervisor killed and resumed from its record sets up again (step
+    0's L; the agents' step-1 reports are beyond it) and asks step 1 again. Its free and
+    clamped lengths must be the first ones byte for byte (the agents completed step 1 and
+    refuse other clamped lengths as stale), in this process and in a restarted one."""
+    from physics_server.service import PhysicsService
+    from test_clamped_on_acks import RUN, _step_one_moved, acks, ahead, free_ahead, ready, relax, setup_call, wire
+    svc, sc = ready(scene)   # (sparse Newton: the clamped solve borrows the free one's factorisation)
+    task = sc.tasks()[0].name
+    free, L = _step_one_moved(svc, task, task)
+    first_clamped = svc._armed.reply
+    assert svc.speculation_due()
+    svc.speculate()
+    assert svc.handle(free_ahead(task, L)).answer.success          # asked for: taken, step 2's warm start kept
+    assert svc.handle(setup_call(sc, step=0)).answer.ok             # the resumed supervisor
+    memory = svc.take_memory()
+    restarted = PhysicsService(RUN, sc)
+    assert memory is not None and restarted.restore(memory)
+    assert restarted.handle(setup_call(sc, step=0)).answer.ok
+    for server in (svc, restarted):
+        again = server.handle(relax(task, id="t.1.free", remember=True, measure=True, default_ftol=False))
+        assert wire(again.deliveries) == wire(free.deliveries)
+        armed = server.handle(ahead(task, next_task=task))   # (out at once if the barrier is complete)
+        sent = list(armed.deliveries) + [d for a in acks(again) for d in server.acknowledge(a)]
+        assert wire(sent) == wire(first_clamped.deliveries)
