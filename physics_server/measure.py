@@ -402,19 +402,17 @@ class Physics:
         if memory.get("sensor") is not None:
             self._sensor.rng.bit_generator.state = memory["sensor"]
 
-    def _kept_starts(self, memory: Mapping[str, Any], task: str, factors: list) -> dict[int, "_Start"]:
-        """The starts ``memory()`` kept for ``task``'s last steps (or, format 2, its last step's)."""
-        def of(items: Mapping, key: str) -> dict:
-            return {str(k): v for k, v in dict(items.get(key, {})).items()}
+    def _kept_starts(self, memory: Mapping[str, Any], task: str, factors: list) -> dict[int, _Start]:
+        """The starts ``memory()`` kept for ``task``'s last steps (format 2: its last step's)."""
         if "start_steps" in memory:
-            kept = [int(step) for step in of(memory, "start_steps").get(task, ())]
-            x0s = {int(k): v for k, v in dict(of(memory, "starts").get(task, {})).items()}
-            borrowed = {int(k): factors[int(i)] for k, i in dict(of(memory, "factor_starts").get(task, {})).items()}
+            kept = [int(step) for step in memory["start_steps"].get(task, ())]
+            x0s, borrowed = memory.get("starts", {}).get(task, {}), memory.get("factor_starts", {}).get(task, {})
         else:
             kept = [self._free_step[task]]
-            x0s = {kept[0]: x for t, x in of(memory, "before").items() if t == task}
-            borrowed = {kept[0]: factors[int(i)] for t, i in of(memory, "factor_before").items() if t == task}
-        x0s = {step: self._positions({task: x})[task] for step, x in x0s.items()}
+            x0s = {kept[0]: memory["before"][task]} if task in memory.get("before", {}) else {}
+            borrowed = {kept[0]: memory["factor_before"][task]} if task in memory.get("factor_before", {}) else {}
+        x0s = {int(step): self._positions({task: x})[task] for step, x in dict(x0s).items()}
+        borrowed = {int(step): factors[int(i)] for step, i in dict(borrowed).items()}
         return {step: _Start(x0s.get(step), borrowed.get(step)) for step in kept[-KEEP_STARTS:]}
 
     def _positions(self, items: Mapping[str, Any]) -> dict[str, np.ndarray]:
