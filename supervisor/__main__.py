@@ -102,7 +102,9 @@ def run_supervisor(args: argparse.Namespace) -> int:
         unhalting = _unhalt_until_up(session, args.run) if resume is not None else None
         latched = None if resume is not None else halt_latch.ask(session, args.run)
         if latched is not None:  # a halted run is not driven again but by a resume (the operator's decision)
-            print(f"supervisor: {latched.text()}; `clnet train --resume DIR` goes on with it", file=sys.stderr)
+            print(f"supervisor: {latched.text()}; run {args.run!r}: that run id was used before; start a new "
+                  f"--run id, or go on with that run by `clnet train --resume DIR` (`python -m supervisor ... "
+                  f"--resume`)", file=sys.stderr)
             if record is not None:
                 record.write_summary({"scene": scene.name, "halted": "latched", "halt_message": latched.text()})
                 record.close()

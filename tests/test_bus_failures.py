@@ -45,9 +45,11 @@ class Watch:
         return event
 
     def when_token(self, key: str, kind: zenoh.SampleKind) -> threading.Event:
+        """Set on a ``kind`` event of the token; a PUT also by one already declared (history:
+        a fast agent may hold its edge before this subscriber is up)."""
         event = threading.Event()
         self._keep.append(self.session.liveliness().declare_subscriber(
-            key, lambda s: event.set() if s.kind == kind else None))
+            key, lambda s: event.set() if s.kind == kind else None, history=kind == zenoh.SampleKind.PUT))
         return event
 
 

@@ -53,8 +53,9 @@ def test_a_run_id_used_before_gets_a_refusal_that_says_what_to_do(clnet_router, 
                 assert sup.returncode == 0, stack.log("supervisor")
                 for name in ("physics", "agent-0", "agent-1"):
                     stack.procs[name].wait(30)  # halted: they exit
-        assert sup.returncode == 1
-        assert "that run id was used before" in said and "new --run id" in said
+        assert sup.returncode == 4  # the run's halt is latched (PROTOCOL.md section 4): nothing is driven
+        said = stack.log("supervisor")
+        assert "that run id was used before" in said and "new --run id" in said and "--resume" in said
 
 
 def test_an_agent_for_an_edge_that_is_not_tunable_is_refused_at_once(clnet_router, tmp_path):
