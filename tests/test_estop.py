@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from edge_agent.actuators.pty_device import PtyMotor
+from edge_agent.actuators.pty_device import PtyMotor, linked_motors
 from edge_agent.bus.node import StateFile, state_path
 
 STALLED = "2"
@@ -22,14 +22,8 @@ def motors(tmp_path):
     """One fake controller per edge of `symmetry`, the edge STALLED's stalling after its
     move to the configured L; ``port={edge}`` symlinks to them."""
     pytest.importorskip("serial")
-    made = {e: PtyMotor(14.0, stall_after=1 if e == STALLED else None) for e in ("0", "1", "2", "3", "4")}
-    for edge, motor in made.items():
-        (tmp_path / f"motor-{edge}").symlink_to(motor.port)
-    try:
+    with linked_motors(tmp_path, ("0", "1", "2", "3", "4"), stall_after={STALLED: 1}) as made:
         yield made
-    finally:
-        for motor in made.values():
-            motor.close()
 
 
 def _options(tmp_path) -> dict:

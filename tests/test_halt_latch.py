@@ -16,7 +16,7 @@ import subprocess
 import pytest
 
 from edge_agent import protocol as p
-from edge_agent.actuators.pty_device import PtyMotor
+from edge_agent.actuators.pty_device import linked_motors
 from edge_agent.bus import halt_latch
 from edge_agent.core import latch
 from edge_agent.core.latch import Latched
@@ -79,14 +79,8 @@ def test_a_stop_ends_the_run_stopped_and_any_other_halt_leaves_it_failed():
 @pytest.fixture
 def motors(tmp_path):
     pytest.importorskip("serial")
-    made = {e: PtyMotor(14.0) for e in ("0", "1", "2", "3", "4")}
-    for edge, motor in made.items():
-        (tmp_path / f"motor-{edge}").symlink_to(motor.port)
-    try:
+    with linked_motors(tmp_path, ("0", "1", "2", "3", "4")) as made:
         yield made
-    finally:
-        for motor in made.values():
-            motor.close()
 
 
 def _session(run, role: str):

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from edge_agent.actuators.pty_device import PtyMotor
+from edge_agent.actuators.pty_device import PtyMotor, linked_motors
 from supervisor.runtime.record import read_summary
 
 EDGES = ("0", "1", "2", "3", "4")
@@ -18,14 +18,8 @@ EDGES = ("0", "1", "2", "3", "4")
 def motors(tmp_path):
     """One fake controller per edge of `symmetry`; ``port=<dir>/motor-{edge}`` links to them."""
     pytest.importorskip("serial")
-    made = {e: PtyMotor(14.0) for e in EDGES}
-    for edge, motor in made.items():
-        (tmp_path / f"motor-{edge}").symlink_to(motor.port)
-    try:
+    with linked_motors(tmp_path, EDGES) as made:
         yield made
-    finally:
-        for motor in made.values():
-            motor.close()
 
 
 def serial_args(tmp_path) -> list[str]:

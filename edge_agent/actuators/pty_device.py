@@ -10,11 +10,13 @@ half way), and
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import threading
 import time
-from typing import Optional
+from pathlib import Path
+from typing import Iterator, Mapping, Optional, Sequence
 
 
 class PtyMotor:
@@ -86,3 +88,18 @@ class PtyMotor:
     def close(self) -> None:
         self.unplug()
         os.close(self.slave)
+
+
+@contextlib.contextmanager
+def linked_motors(folder: Path, edges: Sequence[str], L: float = 14.0,
+                  stall_after: Mapping[str, int] = {}) -> Iterator[dict[str, PtyMotor]]:  # noqa: B006 (read only)
+    """One ``PtyMotor`` per edge, each linked as ``<folder>/motor-<edge>`` (the serial
+    plug-in's ``port=<folder>/motor-{edge}``), all closed at the end."""
+    made = {e: PtyMotor(L, stall_after=stall_after.get(e)) for e in edges}
+    try:
+        for edge, motor in made.items():
+            (Path(folder) / f"motor-{edge}").symlink_to(motor.port)
+        yield made
+    finally:
+        for motor in made.values():
+            motor.close()
