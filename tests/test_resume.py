@@ -16,7 +16,9 @@ OPTS = ["random", "--size", "300", "--seed", "1", "--steps", "25", "--no-alignme
 
 
 def rows(path):
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    """The record's whole rows: the supervisor may be writing the last one as we read."""
+    text = path.read_text() if path.exists() else ""
+    return [json.loads(line) for line in text[:text.rfind("\n") + 1].splitlines() if line.strip()]
 
 
 @pytest.mark.parametrize("size", [300, 2200])  # 2200: rows whose per-edge columns are in edges.f64
