@@ -193,56 +193,20 @@ def test_a_lab_run_with_a_device_fault_resumes_asking_again_for_the_undone_turn(
     assert summary["L_final"] == devices(fake_motor) == rows[-1]["L"]
 
 
-def test_a_stiffness_fault_mid_step_then_resume_ends_at_the_uninterrupted_L_and_k(fake_motor, tmp_path, capsys):
+@pytest.mark.parametrize("transport", ["inproc", "zenoh"])
+def test_a_stiffness_fault_mid_step_then_resume_ends_at_the_uninterrupted_L_and_k(fake_motor, tmp_path, capsys,
+                                                                                   transport):
     """Issue 21's leftover: k moves are journaled as L moves are. The fake motor as the springs
-    (k for L) fails once on edge 2's second move; the record says what the springs hold, and
-    the resume (its stiffness plug-in from run.json) ends at the uninterrupted run's L and k."""
+    (k for L) fails once on edge 2's second move; the record says what the springs hold (over
+    the bus: the supervisor's tally carries the k each agent reported), and the resume (its
+    stiffness plug-in from run.json) ends at the uninterrupted run's L and k."""
     from supervisor.cli import main
     from supervisor.pytest_plugin import inproc_summary
     reference = inproc_summary("symmetry-sim", seed=2, steps=6, no_quantize=True, error_threshold=1e-12, learn="k")
     springs = tmp_path / "springs"
     springs.mkdir()
     out = tmp_path / "run"
-    code = main(["train", *ARGS, "--learn", "k", "--out", str(out), "--stiffness-actuator", "fake-motor",
-                 "--stiffness-actuator-option", f"folder={springs}", "--stiffness-actuator-option", "fail=2:2"])
-    printed = capsys.readouterr()
-    assert code == 1, printed.err[-2000:]
-    summary = read_summary(out)
-    failed = summary["failed_step"]
-    assert summary["halted"] == "failed" and failed["step"] == 2 and len(read_steps(out)) == 1
-    assert failed["completed"] == ["0", "1", "3", "4"] and failed["not_moved"] == ["2"]
-    assert failed["k"] == summary["k_final"] == devices(springs)  # what the springs hold, to the bit
-    assert devices(springs) != read_steps(out)[0]["k"]  # the completed edges' springs moved in step 2
-    journal = [json.loads(x) for x in (out / "journal.jsonl").read_text().splitlines()]
-    edge2 = [(e["step"], e["state"], e["dof"]) for e in journal if e["edge"] == "2"]
-    assert edge2 == [(1, "intent", "k"), (1, "done", "k"), (2, "intent", "k"), (2, "fault", "k")]
-    done = {e["edge"]: e["k"] for e in journal if e["step"] == 2 and e["state"] == "done"}
-    assert [done[e] for e in ("0", "1", "3", "4")] == [devices(springs)[i] for i in (0, 1, 3, 4)]
-    run = json.loads((out / "run.json").read_text())
-    assert run["stiffness_actuator"] == {"name": "fake-motor", "options": {"folder": str(springs), "fail": "2:2"}}
-
-    code = main(["train", "--resume", str(out), "--json"])
-    printed = capsys.readouterr()
-    assert code == 0, printed.err[-2000:]
-    summary = read_summary(out)
-    assert [r["step"] for r in read_steps(out)] == list(range(1, 7))
-    assert summary["k_final"] == reference["k_final"] == devices(springs)  # to the bit
-    assert summary["L_final"] == reference["L_final"]
-    assert [int((springs / f"{e}.moves").read_text()) for e in range(5)] == [6, 6, 7, 6, 6]
-
-
-def test_over_the_bus_a_stiffness_fault_leaves_the_record_with_the_springs_and_resume_ends_at_the_uninterrupted_k(
-        fake_motor, tmp_path, capsys):
-    """The same spring fault over the bus: the supervisor's tally carries the k each agent
-    reported, so failed_step.k and k_final are what the springs hold, and the resume ends at
-    the uninterrupted run's L and k to the bit."""
-    from supervisor.cli import main
-    from supervisor.pytest_plugin import inproc_summary
-    reference = inproc_summary("symmetry-sim", seed=2, steps=6, no_quantize=True, error_threshold=1e-12, learn="k")
-    springs = tmp_path / "springs"
-    springs.mkdir()
-    out = tmp_path / "bus"
-    code = main(["train", *ARGS, "--learn", "k", "--out", str(out), "--transport", "zenoh",
+    code = main(["train", *ARGS, "--learn", "k", "--out", str(out), "--transport", transport,
                  "--stiffness-actuator", "fake-motor", "--stiffness-actuator-option", f"folder={springs}",
                  "--stiffness-actuator-option", "fail=2:2"])
     printed = capsys.readouterr()
@@ -253,6 +217,14 @@ def test_over_the_bus_a_stiffness_fault_leaves_the_record_with_the_springs_and_r
     assert failed["completed"] == ["0", "1", "3", "4"] and failed["not_moved"] == ["2"]
     assert failed["k"] == summary["k_final"] == devices(springs)  # what the springs hold, to the bit
     assert devices(springs) != read_steps(out)[0]["k"]  # the completed edges' springs moved in step 2
+    if transport == "inproc":  # the record's own journal (over the bus each agent keeps its own)
+        journal = [json.loads(x) for x in (out / "journal.jsonl").read_text().splitlines()]
+        edge2 = [(e["step"], e["state"], e["dof"]) for e in journal if e["edge"] == "2"]
+        assert edge2 == [(1, "intent", "k"), (1, "done", "k"), (2, "intent", "k"), (2, "fault", "k")]
+        done = {e["edge"]: e["k"] for e in journal if e["step"] == 2 and e["state"] == "done"}
+        assert [done[e] for e in ("0", "1", "3", "4")] == [devices(springs)[i] for i in (0, 1, 3, 4)]
+        run = json.loads((out / "run.json").read_text())
+        assert run["stiffness_actuator"] == {"name": "fake-motor", "options": {"folder": str(springs), "fail": "2:2"}}
 
     code = main(["train", "--resume", str(out), "--json"])
     printed = capsys.readouterr()
@@ -261,3 +233,5 @@ def test_over_the_bus_a_stiffness_fault_leaves_the_record_with_the_springs_and_r
     assert [r["step"] for r in read_steps(out)] == list(range(1, 7))
     assert summary["k_final"] == reference["k_final"] == devices(springs)  # to the bit
     assert summary["L_final"] == reference["L_final"]
+    if transport == "inproc":
+        assert [int((springs / f"{e}.moves").read_text()) for e in range(5)] == [6, 6, 7, 6, 6]
